@@ -1,0 +1,30 @@
+# The README's two commands: `make run` and `make test`. Both create .venv on first use.
+PY      ?= python3
+VENV    := .venv
+VPY     := $(VENV)/bin/python
+# torch is pinned here, in the install command, not in pyproject.toml: the pin names a
+# CPU build that lies on our machines; users elsewhere get their own build.
+TORCH_PIN ?= torch==2.13.0
+STAMP   := $(VENV)/.installed
+
+.PHONY: run test lint install clean
+
+$(STAMP): pyproject.toml
+	test -x $(VPY) || $(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q "$(TORCH_PIN)" -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+run: $(STAMP)
+	$(VPY) scripts/train.py
+
+lint: $(STAMP)
+	$(VPY) -m ruff check .
+	$(VPY) -m ruff format --check .
+
+test: lint
+	$(VPY) -m pytest
+
+clean:
+	rm -rf $(VENV) build *.egg-info
