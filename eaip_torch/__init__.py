@@ -1,1 +1,39 @@
-"""eaip_torch."""
+"""eaip_torch: Environment-adaptive Interaction Primitives (EaIPs) in PyTorch.
+
+The method is "Environment-adaptive Interaction Primitives for Human-Robot Motor Skill
+Learning": DMPs (eqs 1-4), Interaction Primitives (eqs 5-14) and their extension with
+environment parameters (eqs 15-19). Importing this package loads neither Hydra nor Lightning.
+"""
+
+from .dmp import DMP, derivatives, resample
+from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
+from .gaussian import (
+    ConditionedGaussian,
+    GaussianPosterior,
+    condition_gaussian,
+    condition_latent,
+    log_marginal_likelihood,
+)
+from .phase import PhaseEstimate, dtw_distance, estimate_phase
+from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DMP",
+    "ConditionedGaussian",
+    "EnvironmentAdaptiveIP",
+    "EnvironmentLikelihood",
+    "GaussianPosterior",
+    "InteractionPrimitive",
+    "LinearEnvironmentLikelihood",
+    "PhaseEstimate",
+    "Prediction",
+    "condition_gaussian",
+    "condition_latent",
+    "derivatives",
+    "dtw_distance",
+    "estimate_phase",
+    "log_marginal_likelihood",
+    "resample",
+]

@@ -30,9 +30,7 @@ def as_tensor(
             raise TypeError(f"{name} must be numeric, got an array of dtype {arr.dtype}")
         t = torch.as_tensor(arr)
     else:
-        raise TypeError(
-            f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}"
-        )
+        raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}")
     if not (t.is_floating_point() or t.dtype in (torch.int32, torch.int64, torch.int16)):
         raise TypeError(f"{name} must be a real numeric tensor, got dtype {t.dtype}")
     if dtype is not None or not t.is_floating_point():

@@ -1,0 +1,190 @@
+"""Gaussian conditioning (paper eqs 13-14) and the posterior object.
+
+Two exact algorithms, both free of explicit inverses:
+
+* :func:`condition_gaussian` is eq 14 as written, for any mean, covariance (PSD, possibly
+  singular), observation matrix and noise: it factorises A = H Sigma H^T + R (eq 13) by
+  Cholesky and forms the posterior covariance in Joseph form, a sum of congruences, so it is
+  symmetric PSD by construction.
+* :func:`condition_latent` works on a prior given as a factor, theta = mu + F z with
+  z ~ N(0, I_r). The sample covariance of S demonstrations is exactly such a factor with
+  r = S (eq 8), so conditioning costs an r x r Cholesky however large dim theta is. By the
+  Woodbury identity it is the same posterior as eq 14, and it stays exact when Sigma = F F^T is
+  rank deficient, because the matrix it factorises, I + F^T H^T R^-1 H F, is >= I.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ._checks import as_tensor, check_finite
+
+
+@dataclass
+class GaussianPosterior:
+    """N(mean, factor @ factor^T): a Gaussian held by a (possibly low-rank) factor.
+
+    Shapes: mean (..., d), factor (..., d, r). Rank-deficient covariances are represented
+    exactly, which ``torch.distributions.MultivariateNormal`` cannot do.
+    """
+
+    mean: torch.Tensor
+    factor: torch.Tensor
+
+    @property
+    def covariance_matrix(self) -> torch.Tensor:
+        cov = self.factor @ self.factor.transpose(-1, -2)
+        return 0.5 * (cov + cov.transpose(-1, -2))
+
+    @property
+    def variance(self) -> torch.Tensor:
+        return (self.factor**2).sum(-1)
+
+    @property
+    def stddev(self) -> torch.Tensor:
+        return self.variance.sqrt()
+
+    def sample(self, k: int = 1, generator: torch.Generator | None = None) -> torch.Tensor:
+        """k draws, shape (k, ..., d)."""
+        r = self.factor.shape[-1]
+        eps = torch.randn(
+            (k, *self.factor.shape[:-2], r),
+            dtype=self.factor.dtype,
+            device=self.factor.device,
+            generator=generator,
+        )
+        return self.mean + torch.einsum("...dr,k...r->k...d", self.factor, eps)
+
+    def to_distribution(self, jitter: float = 1e-9) -> torch.distributions.MultivariateNormal:
+        """A torch MultivariateNormal, with ``jitter`` times the mean variance on the diagonal
+        so that a rank-deficient covariance becomes positive definite."""
+        cov = self.covariance_matrix
+        scale = self.variance.mean(-1, keepdim=True).clamp_min(torch.finfo(cov.dtype).tiny)
+        eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+        return torch.distributions.MultivariateNormal(
+            self.mean, covariance_matrix=cov + jitter * scale.unsqueeze(-1) * eye
+        )
+
+
+@dataclass
+class ConditionedGaussian:
+    """Result of :func:`condition_gaussian`: mean (..., d) and covariance (..., d, d)."""
+
+    mean: torch.Tensor
+    covariance: torch.Tensor
+
+
+def _noise_matrix(noise_cov: torch.Tensor, m: int, name: str = "noise_cov") -> torch.Tensor:
+    if noise_cov.dim() == 0:
+        eye = torch.eye(m, dtype=noise_cov.dtype, device=noise_cov.device)
+        return noise_cov * eye
+    if noise_cov.shape[-1] == m and (noise_cov.dim() == 1 or noise_cov.shape[-2:] != (m, m)):
+        return torch.diag_embed(noise_cov)
+    if noise_cov.shape[-2:] == (m, m):
+        return noise_cov
+    raise ValueError(
+        f"{name} must be a scalar, a vector (..., {m}) or a matrix (..., {m}, {m}), "
+        f"got shape {tuple(noise_cov.shape)}"
+    )
+
+
+def condition_gaussian(mean, cov, obs_matrix, obs, noise_cov) -> ConditionedGaussian:
+    """Condition N(mean, cov) on obs = obs_matrix @ theta + eps, eps ~ N(0, noise_cov) (eq 14).
+
+    Args:
+        mean: (..., d); cov: (..., d, d), symmetric PSD (singular is fine).
+        obs_matrix: (..., m, d); obs: (..., m).
+        noise_cov: scalar, vector (..., m) of variances, or matrix (..., m, m); must make
+            A = H cov H^T + noise_cov positive definite.
+
+    Leading batch dimensions broadcast. Returns the posterior mean and covariance.
+    """
+    mean = check_finite(as_tensor(mean, "mean"), "mean")
+    cov = check_finite(as_tensor(cov, "cov", dtype=mean.dtype), "cov")
+    h = check_finite(as_tensor(obs_matrix, "obs_matrix", dtype=mean.dtype), "obs_matrix")
+    y = check_finite(as_tensor(obs, "obs", dtype=mean.dtype), "obs")
+    r = check_finite(as_tensor(noise_cov, "noise_cov", dtype=mean.dtype), "noise_cov")
+    d = mean.shape[-1]
+    if cov.dim() < 2 or cov.shape[-2:] != (d, d):
+        raise ValueError(f"cov must have shape (..., {d}, {d}), got {tuple(cov.shape)}")
+    if h.dim() < 2 or h.shape[-1] != d:
+        raise ValueError(f"obs_matrix must have shape (..., m, {d}), got {tuple(h.shape)}")
+    m = h.shape[-2]
+    if y.shape[-1:] != (m,):
+        raise ValueError(f"obs must have shape (..., {m}), got {tuple(y.shape)}")
+    r = _noise_matrix(r, m)
+    ht = h.transpose(-1, -2)
+    cov_ht = cov @ ht  # (..., d, m)
+    a = h @ cov_ht + r  # eq 13's A
+    a = 0.5 * (a + a.transpose(-1, -2))
+    chol, info = torch.linalg.cholesky_ex(a)
+    if bool((info != 0).any()):
+        raise ValueError(
+            "H cov H^T + noise_cov is not positive definite; give noise_cov > 0 "
+            "(a zero-noise observation of a singular prior has no unique posterior)"
+        )
+    resid = (y - (h @ mean.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)
+    # K = cov H^T A^-1 via two triangular solves; never an explicit inverse
+    gain_t = torch.cholesky_solve(cov_ht.transpose(-1, -2), chol)  # (..., m, d) = K^T
+    gain = gain_t.transpose(-1, -2)
+    post_mean = mean + (gain @ resid).squeeze(-1)
+    eye = torch.eye(d, dtype=mean.dtype, device=mean.device)
+    i_kh = eye - gain @ h
+    post_cov = i_kh @ cov @ i_kh.transpose(-1, -2) + gain @ r @ gain_t  # Joseph form
+    return ConditionedGaussian(post_mean, 0.5 * (post_cov + post_cov.transpose(-1, -2)))
+
+
+def condition_latent(
+    obs_factor: torch.Tensor, resid: torch.Tensor, noise_var: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Condition z ~ N(0, I_r) on resid = B z + eps, eps ~ N(0, diag(noise_var)).
+
+    Args:
+        obs_factor: B = H F, shape (..., m, r).
+        resid: y - H mu, shape (..., m).
+        noise_var: (..., m) positive variances (broadcastable).
+
+    Returns (z_mean (..., r), chol (..., r, r)) with chol the Cholesky factor of the posterior
+    precision C = I + B^T R^-1 B, so z | y ~ N(z_mean, C^-1). The posterior over theta is then
+    N(mu + F z_mean, (F L^-T)(F L^-T)^T).
+    """
+    w = obs_factor * noise_var.rsqrt().unsqueeze(-1)  # whitened rows
+    r = obs_factor.shape[-1]
+    eye = torch.eye(r, dtype=obs_factor.dtype, device=obs_factor.device)
+    prec = eye + w.transpose(-1, -2) @ w
+    chol = torch.linalg.cholesky(0.5 * (prec + prec.transpose(-1, -2)))
+    rhs = obs_factor.transpose(-1, -2) @ (resid / noise_var).unsqueeze(-1)
+    z_mean = torch.cholesky_solve(rhs, chol).squeeze(-1)
+    return z_mean, chol
+
+
+def latent_factor(chol: torch.Tensor) -> torch.Tensor:
+    """L^-T for a precision Cholesky factor L: the covariance factor of z | y."""
+    eye = torch.eye(chol.shape[-1], dtype=chol.dtype, device=chol.device).expand_as(chol)
+    return torch.linalg.solve_triangular(chol.transpose(-1, -2), eye, upper=True)
+
+
+def log_marginal_likelihood(
+    obs_factor: torch.Tensor, resid: torch.Tensor, noise_var: torch.Tensor
+) -> torch.Tensor:
+    """log N(resid; 0, B B^T + diag(noise_var)) for B (..., m, r), in O(m r^2).
+
+    By the matrix determinant lemma and Woodbury, with C = I + B^T R^-1 B = L L^T:
+    log det(B B^T + R) = log det C + sum log R, and
+    resid^T (B B^T + R)^-1 resid = resid^T R^-1 resid - |L^-1 B^T R^-1 resid|^2.
+    """
+    w = obs_factor * noise_var.rsqrt().unsqueeze(-1)
+    r = obs_factor.shape[-1]
+    eye = torch.eye(r, dtype=obs_factor.dtype, device=obs_factor.device)
+    prec = eye + w.transpose(-1, -2) @ w
+    chol = torch.linalg.cholesky(0.5 * (prec + prec.transpose(-1, -2)))
+    wr = resid * noise_var.rsqrt()
+    u = torch.linalg.solve_triangular(chol, (w.transpose(-1, -2) @ wr.unsqueeze(-1)), upper=False)
+    quad = (wr**2).sum(-1) - (u.squeeze(-1) ** 2).sum(-1)
+    logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+    logdet = logdet + torch.log(noise_var).expand_as(resid).sum(-1)
+    m = resid.shape[-1]
+    return -0.5 * (quad + logdet + m * math.log(2 * math.pi))

@@ -1,0 +1,147 @@
+"""Phase estimation by open-end DTW (paper eq 5) and the DTW distance metric.
+
+Both rest on one dynamic programme over a pairwise cost matrix c (…, Ta, Tb):
+
+    D[i, j] = c[i, j] + min(D[i-1, j], D[i-1, j-1], D[i, j-1]).
+
+A row of D depends on the row above and, through D[i, j-1], on itself. Writing
+P_j = min(D[i-1, j], D[i-1, j-1]) and C_j = sum_{l<=j} c[i, l], the recursion unrolls to
+D[i, j] = C_j + min_{k<=j} (P_k - C_{k-1}), a cumulative sum and a cumulative minimum. Each row
+is therefore a handful of vectorised tensor operations over the reference and the batch, with a
+Python loop only over the rows of the (short) query.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ._checks import as_tensor, check_finite, check_rank
+
+PHASE_FEATURES = ("position", "displacement", "velocity", "displacement+velocity")
+
+
+def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Pairwise squared Euclidean distances (..., Ta, Tb) of (..., Ta, D) and (..., Tb, D)."""
+    return ((a.unsqueeze(-2) - b.unsqueeze(-3)) ** 2).sum(-1)
+
+
+def _dtw_last_row(cost: torch.Tensor) -> torch.Tensor:
+    """Accumulated cost D[Ta-1, :] with the start tied to (0, 0). cost: (..., Ta, Tb)."""
+    row = torch.cumsum(cost[..., 0, :], dim=-1)
+    for i in range(1, cost.shape[-2]):
+        c = cost[..., i, :]
+        p = torch.cat([row[..., :1], torch.minimum(row[..., 1:], row[..., :-1])], dim=-1)
+        csum = torch.cumsum(c, dim=-1)
+        shifted = torch.cat([torch.zeros_like(csum[..., :1]), csum[..., :-1]], dim=-1)
+        row = csum + torch.cummin(p - shifted, dim=-1).values
+    return row
+
+
+def dtw_distance(a, b) -> torch.Tensor:
+    """Full DTW distance between (..., Ta, D) and (..., Tb, D) sequences: the square root of the
+    sum of squared Euclidean point costs along the optimal warping path, both ends tied. This
+    is the convention of tslearn and dtaidistance, so numbers compare directly; it is the
+    accuracy metric of the paper (Section IV). Returns (...,)."""
+    a = check_finite(as_tensor(a, "a"), "a")
+    b = check_finite(as_tensor(b, "b", dtype=a.dtype), "b")
+    check_rank(a, "a", range(2, 8), "(..., Ta, D)")
+    check_rank(b, "b", range(2, 8), "(..., Tb, D)")
+    if a.shape[-1] != b.shape[-1]:
+        raise ValueError(
+            f"a and b must have the same number of DoFs D, got a {tuple(a.shape)} and "
+            f"b {tuple(b.shape)}"
+        )
+    return _dtw_last_row(_sq_dist(a, b))[..., -1].sqrt()
+
+
+@dataclass
+class PhaseEstimate:
+    """t_star (...,): reference frames matched (1 ... T); phase (...,): x* of eq 5;
+    cost (..., T): the (normalised) open-end cost of ending at each reference frame."""
+
+    t_star: torch.Tensor
+    phase: torch.Tensor
+    cost: torch.Tensor
+
+
+def _features(y: torch.Tensor, kind: str, per_frame: float) -> torch.Tensor:
+    """Alignment features of (..., T, n) frames; ``per_frame`` converts a frame difference to
+    a derivative along the reference's normalised time."""
+    if kind == "position":
+        return y
+    disp = y - y[..., :1, :]
+    if kind == "displacement":
+        return disp
+    vel = torch.diff(y, dim=-2, prepend=y[..., :1, :]) * per_frame
+    if kind == "velocity":
+        return vel
+    return torch.cat([disp, vel], dim=-1)
+
+
+def estimate_phase(
+    observed,
+    reference,
+    *,
+    alpha_x: float = float(torch.log(torch.tensor(100.0))),
+    tau: float = 1.0,
+    features: str = "displacement",
+    normalize: bool = True,
+    rate: float | None = None,
+    rate_weight: float = 0.0,
+    scale=None,
+) -> PhaseEstimate:
+    """Estimate the phase of a partial observation by open-end DTW (eq 5).
+
+    Args:
+        observed: (T', n) or (B, T', n) frames of the observed DoFs (T' >= 3).
+        reference: (T, n) reference movement (e.g. the mean of the time-aligned demonstrations).
+        alpha_x, tau: canonical system, x* = exp(-alpha_x tau t*/T).
+        features: what is aligned. ``"position"`` is plain DTW on positions. It collapses to
+            t* ~ 1 when the partner is offset from the reference, since holding the
+            reference's first frame is then the cheapest match. ``"displacement"`` (default)
+            aligns displacements from each sequence's own first frame, which removes a start
+            offset. ``"velocity"`` and ``"displacement+velocity"`` add frame differences.
+        normalize: divide the open-end cost of ending at reference frame j by the path length
+            bound (T' + j), so longer matches are not penalised just for being longer.
+        rate: expected reference frames per observed frame (the training demonstrations'
+            T / raw length). With ``rate_weight > 0`` it adds the prior
+            rate_weight * log(t* / (rate T'))^2, the observation's own duration as evidence.
+        scale: optional (n,) per-DoF scale to divide by before aligning (units-free costs).
+
+    Returns a :class:`PhaseEstimate`; t* starts the start tied to the reference's first frame
+    and leaves the end free.
+    """
+    obs = check_finite(as_tensor(observed, "observed"), "observed")
+    ref = check_finite(as_tensor(reference, "reference", dtype=obs.dtype), "reference")
+    check_rank(obs, "observed", (2, 3), "(T', n) or (B, T', n)")
+    check_rank(ref, "reference", (2,), "(T, n)")
+    if obs.shape[-1] != ref.shape[-1]:
+        raise ValueError(
+            f"observed has {obs.shape[-1]} DoFs but reference has {ref.shape[-1]}: shapes "
+            f"{tuple(obs.shape)} and {tuple(ref.shape)}"
+        )
+    if obs.shape[-2] < 3:
+        raise ValueError(f"observed must have at least 3 frames, got shape {tuple(obs.shape)}")
+    if features not in PHASE_FEATURES:
+        raise ValueError(f"features must be one of {PHASE_FEATURES}, got {features!r}")
+    if scale is not None:
+        s = as_tensor(scale, "scale", dtype=obs.dtype)
+        if s.shape != (obs.shape[-1],) or bool((s <= 0).any()):
+            raise ValueError(f"scale must be positive of shape ({obs.shape[-1]},), got {s}")
+        obs, ref = obs / s, ref / s
+    n_obs, n_ref = obs.shape[-2], ref.shape[-2]
+    # a reference frame is 1/(T-1) of the movement and an observed frame, at the nominal
+    # rate, rate/(T-1) of it: so equal speeds give equal velocity features
+    fr = _features(ref, features, float(n_ref - 1))
+    fo = _features(obs, features, (n_ref - 1) / (1.0 if rate is None else float(rate)))
+    row = _dtw_last_row(_sq_dist(fo, fr))  # (..., T)
+    j = torch.arange(1, n_ref + 1, dtype=obs.dtype, device=obs.device)
+    cost = row / (n_obs + j) if normalize else row
+    if rate is not None and rate_weight > 0:
+        expected = float(rate) * n_obs
+        cost = cost + rate_weight * torch.log(j / expected) ** 2
+    t_star = cost.argmin(dim=-1) + 1
+    phase = torch.exp(-alpha_x * tau * t_star.to(obs.dtype) / n_ref)
+    return PhaseEstimate(t_star=t_star, phase=phase, cost=cost)

@@ -1,0 +1,668 @@
+"""Interaction Primitives (paper eqs 5-14) and Environment-adaptive IPs (eqs 15-19).
+
+Fitting (eqs 6-8): each of S demonstrations (T samples of N DoFs, human DoFs and robot DoFs
+together) is encoded by a DMP per DoF; theta stacks [w_1, g_1, ..., w_N, g_N] and the prior
+p(theta) = N(mu, Sigma) is their sample mean and covariance (eq 8, divided by S). Sigma is held
+as its exact factor F = (Theta - mu)^T / sqrt(S) (rank <= S - 1), plus, with ``cov_reg > 0``, a
+diagonal shrinkage that scales with each parameter's own spread.
+
+Prediction (eqs 9-14): the phase of a short observation of the partner's DoFs is estimated by
+open-end DTW (eq 5); each observed frame k of T' frames is placed at reference time
+k (t* - 1) / (T' - 1); the observation is a linear function of theta there, and the Gaussian
+is conditioned on it (eq 14). Two observation models:
+
+* ``obs_space="forcing"``: the paper's model. Observed frames become forcing values by eq 11,
+  which are linear in theta through Phi~ = [phi(x_t)^T, alpha_y beta_y] (eq 12). It needs
+  the second derivative of the observation.
+* ``obs_space="position"`` (default): given the start state, a DMP rollout is linear in theta
+  (see :meth:`eaip_torch.dmp.DMP.rollout_operator`), so observed positions are used directly,
+  with no derivatives of noisy data.
+
+The EaIP (eqs 15-19) adds the environment e* as further observation rows from a pluggable
+likelihood p(e | theta) (:mod:`eaip_torch.environment`).
+
+Units: every DoF is standardised internally (its mean and standard deviation over the
+demonstrations), and ``noise_var`` is relative to that scale: to a DoF's variance in position
+space, and to the variance of its forcing values in forcing space. The same defaults therefore
+work on pixels, metres or radians. Everything a user sees is in the original units.
+
+Conditioning uses the factor form (:func:`eaip_torch.gaussian.condition_latent`): an r x r
+Cholesky with r = S (or S + the number of regularised parameters), exact when Sigma is rank
+deficient, and the posterior stays a factor that is cheap to sample.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from ._buffers import ResizableBuffers
+from ._checks import as_tensor, check_finite, check_int, check_positive, check_rank
+from .dmp import DMP, derivatives
+from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
+from .gaussian import (
+    GaussianPosterior,
+    condition_latent,
+    latent_factor,
+    log_marginal_likelihood,
+)
+from .phase import PHASE_FEATURES, PhaseEstimate, estimate_phase
+
+OBS_SPACES = ("position", "forcing")
+FORMAT = "eaip_torch.model/1"
+
+
+def _lerp_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Linear interpolation of table (N, T, *rest) along T at fractional indices idx (..., K).
+
+    Returns (..., K, N, *rest)."""
+    t = table.shape[1]
+    lo = idx.floor().long().clamp(0, t - 2)
+    frac = (idx - lo.to(idx.dtype)).clamp(0, 1)
+    a = table[:, lo]  # (N, ..., K, *rest)
+    b = table[:, lo + 1]
+    extra = table.dim() - 2
+    f = frac.reshape(*frac.shape, *([1] * extra)).unsqueeze(0)
+    out = a + (b - a) * f
+    return out.movedim(0, idx.dim())
+
+
+@dataclass
+class Prediction:
+    """The result of :meth:`InteractionPrimitive.predict`.
+
+    ``mean`` (..., T, N) is the full-horizon trajectory of every DoF in original units;
+    ``phase`` (...,) is x* of eq 5 and ``t_star`` (...,) the matched reference frames. ``std``,
+    ``posterior`` and :meth:`sample` are computed on demand.
+    """
+
+    mean: torch.Tensor
+    phase: torch.Tensor
+    t_star: torch.Tensor
+    _model: InteractionPrimitive
+    _z_mean: torch.Tensor
+    _chol: torch.Tensor
+    _squeeze: bool
+
+    def _out(self, t: torch.Tensor) -> torch.Tensor:
+        return t.squeeze(0) if self._squeeze else t
+
+    @property
+    def _z_factor(self) -> torch.Tensor:
+        return latent_factor(self._chol)  # (B, r, r)
+
+    @property
+    def std(self) -> torch.Tensor:
+        """Per-step predictive standard deviation (..., T, N): the posterior spread of the
+        rollout plus the observation noise variance in position units."""
+        m = self._model
+        traj_f = torch.einsum("ntr,brq->btnq", m._pos_F, self._z_factor)
+        var = (traj_f**2).sum(-1) + m.noise_var
+        return self._out(var.sqrt() * m.scale)
+
+    @property
+    def posterior(self) -> GaussianPosterior:
+        """p(theta | observation[, e*]) in original units, theta = [w_1, g_1, ..., w_N, g_N]."""
+        m = self._model
+        mean = m.theta_mean + self._z_mean @ m.theta_factor.T
+        factor = m.theta_factor @ self._z_factor
+        s = m._theta_scale
+        post = GaussianPosterior(mean * s + m._theta_shift, factor * s.unsqueeze(-1))
+        if self._squeeze:
+            post = GaussianPosterior(post.mean.squeeze(0), post.factor.squeeze(0))
+        return post
+
+    @property
+    def theta(self) -> torch.Tensor:
+        """Posterior mean of theta as (..., N, M + 1), ready for ``model.dmp.rollout``."""
+        m = self._model
+        return self.posterior.mean.reshape(*self.phase.shape, m.n_dofs, m.dmp.n_params)
+
+    def sample(self, k: int = 1, generator: torch.Generator | None = None) -> torch.Tensor:
+        """k trajectories drawn from the posterior predictive of the rollout, (k, ..., T, N)."""
+        m = self._model
+        check_int(k, "k", minimum=1)
+        eps = torch.randn((k, *self._z_mean.shape), dtype=self._z_mean.dtype, generator=generator)
+        z = torch.einsum("brq,kbq->kbr", self._z_factor, eps)
+        dev = torch.einsum("ntr,kbr->kbtn", m._pos_F, z) * m.scale
+        out = self.mean.unsqueeze(0) if self._squeeze else self.mean
+        return (out.unsqueeze(0) if not self._squeeze else out) + (
+            dev.squeeze(1) if self._squeeze else dev
+        )
+
+
+class InteractionPrimitive(ResizableBuffers):
+    """An Interaction Primitive over N DoFs, of which ``observed_dofs`` are the partner's.
+
+    Args:
+        observed_dofs: indices of the DoFs observed at run time (the human's).
+        n_basis, alpha_y, beta_y, alpha_x, tau, width_scale, dmp_ridge, derivative,
+        savgol_window: the DMP (see :class:`eaip_torch.dmp.DMP`).
+        obs_space: ``"position"`` (default) or ``"forcing"`` (the paper's eqs 10-12).
+        noise_var: observation noise sigma^2 of eq 10, relative to each DoF's scale.
+        cov_reg: diagonal shrinkage of Sigma, as a fraction of each parameter's variance.
+        phase_features, phase_normalize, phase_rate_weight: see
+            :func:`eaip_torch.phase.estimate_phase`.
+        phase_refine, phase_candidates: after DTW, try ``phase_candidates`` values of t*
+            within +-``phase_refine`` (relative) of the DTW estimate and keep the one under
+            which the observation (and e*) is most likely. 0 keeps the paper's DTW estimate.
+    """
+
+    uses_env = False
+
+    def __init__(
+        self,
+        observed_dofs: Sequence[int],
+        n_basis: int = 20,
+        alpha_y: float = 25.0,
+        beta_y: float | None = None,
+        alpha_x: float = math.log(100.0),
+        tau: float = 1.0,
+        width_scale: float = 1.0,
+        dmp_ridge: float = 1e-8,
+        derivative: str = "savgol",
+        savgol_window: int | None = None,
+        obs_space: str = "position",
+        noise_var: float = 1e-2,
+        cov_reg: float = 0.0,
+        phase_features: str = "displacement",
+        phase_normalize: bool = True,
+        phase_rate_weight: float = 0.0,
+        phase_refine: float = 0.25,
+        phase_candidates: int = 26,
+    ) -> None:
+        super().__init__()
+        if isinstance(observed_dofs, int | str) or not isinstance(observed_dofs, Sequence):
+            raise TypeError(
+                f"observed_dofs must be a sequence of DoF indices, got {observed_dofs!r}"
+            )
+        dofs = [check_int(d, "observed_dofs[i]", minimum=0) for d in observed_dofs]
+        if len(dofs) == 0 or len(set(dofs)) != len(dofs):
+            raise ValueError(f"observed_dofs must be non-empty and unique, got {observed_dofs!r}")
+        self.observed_dofs = tuple(dofs)
+        self.dmp = DMP(
+            n_basis=n_basis,
+            alpha_y=alpha_y,
+            beta_y=beta_y,
+            alpha_x=alpha_x,
+            tau=tau,
+            width_scale=width_scale,
+            ridge=dmp_ridge,
+            derivative=derivative,
+            savgol_window=savgol_window,
+        )
+        if obs_space not in OBS_SPACES:
+            raise ValueError(f"obs_space must be one of {OBS_SPACES}, got {obs_space!r}")
+        self.obs_space = obs_space
+        self.noise_var = check_positive(noise_var, "noise_var")
+        self.cov_reg = check_positive(cov_reg, "cov_reg", allow_zero=True)
+        if phase_features not in PHASE_FEATURES:
+            raise ValueError(
+                f"phase_features must be one of {PHASE_FEATURES}, got {phase_features!r}"
+            )
+        self.phase_features = phase_features
+        self.phase_normalize = bool(phase_normalize)
+        self.phase_rate_weight = check_positive(
+            phase_rate_weight, "phase_rate_weight", allow_zero=True
+        )
+        self.phase_refine = check_positive(phase_refine, "phase_refine", allow_zero=True)
+        if self.phase_refine >= 1:
+            raise ValueError(f"phase_refine must lie in [0, 1), got {phase_refine!r}")
+        self.phase_candidates = check_int(phase_candidates, "phase_candidates", minimum=2)
+        self._config = {
+            "observed_dofs": list(self.observed_dofs),
+            "n_basis": n_basis,
+            "alpha_y": alpha_y,
+            "beta_y": beta_y,
+            "alpha_x": alpha_x,
+            "tau": tau,
+            "width_scale": width_scale,
+            "dmp_ridge": dmp_ridge,
+            "derivative": derivative,
+            "savgol_window": savgol_window,
+            "obs_space": obs_space,
+            "noise_var": noise_var,
+            "cov_reg": cov_reg,
+            "phase_features": phase_features,
+            "phase_normalize": phase_normalize,
+            "phase_rate_weight": phase_rate_weight,
+            "phase_refine": phase_refine,
+            "phase_candidates": phase_candidates,
+        }
+        e = torch.empty(0, dtype=torch.float64)
+        for name in (
+            "loc",  # (N,) per-DoF mean over the demonstrations
+            "scale",  # (N,) per-DoF standard deviation
+            "theta_mean",  # (d,) mu of eq 8, standardised
+            "theta_factor",  # (d, r) Sigma = F F^T (eq 8) [+ diagonal shrinkage]
+            "demo_theta",  # (S, d) the demonstrations' parameters, standardised
+            "reference",  # (T, N) mean time-aligned demonstration, standardised
+            "start_mean",  # (N,) mean start position, standardised
+            "start_vel_mean",  # (N,) mean start velocity, standardised, per unit time
+            "forcing_scale",  # (N,) spread of the forcing-space observation per DoF
+            "rate",  # () reference frames per observed frame
+        ):
+            self.register_buffer(name, e.clone())
+        for name in (
+            "_pos_F",
+            "_pos_mu",
+            "_frc_F",
+            "_frc_mu",
+            "_p0",
+            "_p1",
+            "_theta_scale",
+            "_theta_shift",
+        ):
+            self.register_buffer(name, e.clone(), persistent=False)
+
+    # --- bookkeeping -----------------------------------------------------------------------
+    @property
+    def config(self) -> dict:
+        """Constructor arguments: with the state_dict, enough to rebuild the model."""
+        return dict(self._config)
+
+    @property
+    def is_fitted(self) -> bool:
+        return self.theta_mean.numel() > 0
+
+    @property
+    def n_dofs(self) -> int:
+        return int(self.loc.numel())
+
+    @property
+    def length(self) -> int:
+        """T, the common length of the time-aligned demonstrations."""
+        return int(self.reference.shape[0])
+
+    def _require_fitted(self) -> None:
+        if not self.is_fitted:
+            raise RuntimeError(f"{type(self).__name__} is not fitted: call fit(demos) first")
+
+    # --- fitting (eqs 6-8, 15-16) -----------------------------------------------------------
+    def fit(self, demos, env=None, lengths=None) -> InteractionPrimitive:
+        """Fit the prior over theta to demonstrations.
+
+        Args:
+            demos: (S, T, N) time-aligned demonstrations (S >= 2), all DoFs, human and robot.
+            env: (S, k) environment parameters; required by the EaIP, ignored by the IP.
+            lengths: optional (S,) raw frame counts of the demonstrations before they were
+                resampled to T, at the frame rate of the observations. It sets the expected
+                rate used by the phase prior; by default the demos are taken at that rate.
+        """
+        y = check_finite(as_tensor(demos, "demos"), "demos")
+        check_rank(y, "demos", (3,), "(S, T, N)")
+        s, t, n = y.shape
+        if s < 2:
+            raise ValueError(
+                f"demos must hold at least 2 demonstrations, got shape {tuple(y.shape)}"
+            )
+        if t < max(10, self.dmp.n_basis // 2):
+            raise ValueError(f"demos must have at least 10 frames, got shape {tuple(y.shape)}")
+        if max(self.observed_dofs) >= n:
+            raise ValueError(
+                f"observed_dofs {list(self.observed_dofs)} do not fit demos with N={n} DoFs "
+                f"(shape {tuple(y.shape)})"
+            )
+        rate = torch.tensor(1.0, dtype=torch.float64)
+        if lengths is not None:
+            lens = check_finite(as_tensor(lengths, "lengths"), "lengths")
+            if lens.shape != (s,) or bool((lens < 3).any()):
+                raise ValueError(f"lengths must have shape ({s},) with values >= 3, got {lens}")
+            rate = torch.tensor(t / float(lens.mean()), dtype=torch.float64)
+        loc = y.mean(dim=(0, 1))
+        scale = y.std(dim=(0, 1), unbiased=False)
+        # a DoF constant over every demonstration keeps a unit scale instead of dividing by 0
+        scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
+        z = (y - loc) / scale
+        theta = self.dmp.fit(z).reshape(s, -1)  # (S, d)
+        mu = theta.mean(0)
+        factor = (theta - mu).T / math.sqrt(s)
+        if self.cov_reg > 0:
+            var = (factor**2).sum(1)
+            keep = var > 0
+            diag = torch.diag((self.cov_reg * var).sqrt())[:, keep]
+            factor = torch.cat([factor, diag], dim=1)
+        v0 = derivatives(z, 1.0 / (t - 1), self.dmp.derivative, self.dmp.savgol_window)[0]
+        self.loc, self.scale = loc, scale
+        self.theta_mean, self.theta_factor, self.demo_theta = mu, factor, theta
+        self.reference = z.mean(0)
+        self.start_mean = z[:, 0].mean(0)
+        self.start_vel_mean = v0[:, 0].mean(0)
+        self.rate = rate
+        phi_t = self.dmp.basis_tilde(self.dmp.canonical(self.dmp.time_grid(t)))
+        values = torch.einsum("tm,snm->snt", phi_t, theta.reshape(s, n, -1))
+        fs = values.std(dim=(0, 2), unbiased=False)
+        self.forcing_scale = torch.where(fs > 1e-12, fs, torch.ones_like(fs))
+        self._fit_env(theta, env)
+        self._build_tables()
+        return self
+
+    def _fit_env(self, theta: torch.Tensor, env) -> None:
+        """The IP has no environment likelihood; the EaIP overrides this."""
+
+    def _build_tables(self) -> None:
+        """Precompute, per DoF and time step, the observation rows times the prior factor.
+
+        Every prediction is then a gather from these tables and an r x r solve."""
+        t, n, p = self.length, self.n_dofs, self.dmp.n_params
+        p0, p1, rpos = self.dmp.rollout_operator(t, dtype=self.theta_mean.dtype)
+        phi_t = self.dmp.basis_tilde(self.dmp.canonical(self.dmp.time_grid(t)))
+        f = self.theta_factor.reshape(n, p, -1)
+        mu = self.theta_mean.reshape(n, p)
+        self._p0, self._p1 = p0, p1
+        self._pos_F = torch.einsum("tm,nmr->ntr", rpos, f)
+        self._pos_mu = torch.einsum("tm,nm->nt", rpos, mu)
+        self._frc_F = torch.einsum("tm,nmr->ntr", phi_t, f)
+        self._frc_mu = torch.einsum("tm,nm->nt", phi_t, mu)
+        scale = self.scale.repeat_interleave(p)
+        shift = torch.zeros(n, p, dtype=scale.dtype)
+        shift[:, -1] = self.loc  # the goal is a position; the weights only scale
+        self._theta_scale, self._theta_shift = scale, shift.reshape(-1)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        if self.is_fitted:
+            self._build_tables()
+        return out
+
+    # --- prediction (eqs 5, 9-14, 17-19) ----------------------------------------------------
+    def _check_observed(self, observed) -> tuple[torch.Tensor, bool]:
+        obs = check_finite(as_tensor(observed, "observed", dtype=self.loc.dtype), "observed")
+        n = len(self.observed_dofs)
+        check_rank(obs, "observed", (2, 3), f"(T', {n}) or (B, T', {n})")
+        if obs.shape[-1] != n:
+            raise ValueError(
+                f"observed must have shape (T', {n}) or (B, T', {n}) for observed_dofs "
+                f"{list(self.observed_dofs)}, got {tuple(obs.shape)}"
+            )
+        if obs.shape[-2] < 3:
+            raise ValueError(f"observed must have at least 3 frames, got shape {tuple(obs.shape)}")
+        squeeze = obs.dim() == 2
+        return (obs.unsqueeze(0) if squeeze else obs), squeeze
+
+    def _env_rows(self, env, batch: int):
+        """Extra observation rows (B, k, r), residuals (B, k) and noise (k,), or None."""
+        return None
+
+    def _rows_at(self, observed: torch.Tensor, t_star: torch.Tensor):
+        """Observation rows of standardised frames (B, T', n) placed on reference frames
+        1 ... t_star (B,): (rows (B, m, r) = H F, residual (B, m) = y - H mu - offset,
+        noise (m,)), m = T' n rows ordered frame-major."""
+        od = list(self.observed_dofs)
+        b, n_obs, n = observed.shape
+        span = (t_star - 1).to(observed.dtype)  # reference steps covered by the observation
+        k = torch.arange(n_obs, dtype=observed.dtype)
+        idx = k * span.unsqueeze(-1) / (n_obs - 1)  # (B, T') fractional reference indices
+        if self.obs_space == "position":
+            rows = _lerp_rows(self._pos_F[od], idx)  # (B, T', n, r)
+            mu = _lerp_rows(self._pos_mu[od], idx)  # (B, T', n)
+            p0 = _lerp_rows(self._p0.unsqueeze(0), idx)[..., 0]  # (B, T')
+            p1 = _lerp_rows(self._p1.unsqueeze(0), idx)[..., 0]
+            y0 = observed[:, :1, :]
+            offset = p0.unsqueeze(-1) * y0 + p1.unsqueeze(-1) * self.start_vel_mean[od]
+            resid = observed - mu - offset
+            noise = torch.full((n,), self.noise_var, dtype=observed.dtype)
+        else:
+            t = self.length
+            ds = (span / ((n_obs - 1) * (t - 1))).clamp_min(1e-12)  # normalised time per frame
+            yd, ydd = derivatives(observed, 1.0, self.dmp.derivative, self.dmp.savgol_window)
+            yd = yd / ds[:, None, None]
+            ydd = ydd / ds[:, None, None] ** 2
+            a, bb, tau = self.dmp.alpha_y, self.dmp.beta_y, self.dmp.tau
+            fstar = ydd / tau**2 + a * bb * observed + a * yd / tau  # eq 11
+            rows = _lerp_rows(self._frc_F[od], idx)
+            mu = _lerp_rows(self._frc_mu[od], idx)
+            resid = fstar - mu
+            noise = self.noise_var * self.forcing_scale[od] ** 2
+        r = rows.shape[-1]
+        return rows.reshape(b, n_obs * n, r), resid.reshape(b, -1), noise.repeat(n_obs)
+
+    def _estimate_phase(self, observed: torch.Tensor, extra) -> PhaseEstimate:
+        """Eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that maximises the
+        marginal likelihood of the observation (and e*) among candidates around it."""
+        od = list(self.observed_dofs)
+        pe = estimate_phase(
+            observed,
+            self.reference[:, od],
+            alpha_x=self.dmp.alpha_x,
+            tau=self.dmp.tau,
+            features=self.phase_features,
+            normalize=self.phase_normalize,
+            rate=float(self.rate),
+            rate_weight=self.phase_rate_weight,
+        )
+        if self.phase_refine <= 0:
+            return pe
+        b, t = observed.shape[0], self.length
+        grid = torch.linspace(
+            1 - self.phase_refine,
+            1 + self.phase_refine,
+            self.phase_candidates,
+            dtype=observed.dtype,
+        )
+        cand = (pe.t_star.to(observed.dtype).unsqueeze(-1) * grid).round().clamp(2, t)
+        kk = cand.shape[-1]
+        rep = observed.repeat_interleave(kk, dim=0)
+        rows, resid, noise = self._rows_at(rep, cand.reshape(-1).long())
+        noise = noise.expand(b * kk, -1)
+        if extra is not None:
+            er, eres, enoise = extra
+            rows = torch.cat([rows, er.repeat_interleave(kk, dim=0)], dim=1)
+            resid = torch.cat([resid, eres.repeat_interleave(kk, dim=0)], dim=1)
+            noise = torch.cat([noise, enoise.expand(b * kk, -1)], dim=1)
+        ll = log_marginal_likelihood(rows, resid, noise).reshape(b, kk)
+        best = cand.gather(1, ll.argmax(-1, keepdim=True)).squeeze(-1).long()
+        phase = torch.exp(-self.dmp.alpha_x * self.dmp.tau * best.to(observed.dtype) / t)
+        return PhaseEstimate(t_star=best, phase=phase, cost=pe.cost)
+
+    def predict(self, observed, env=None, start=None) -> Prediction:
+        """Predict every DoF's full-horizon trajectory from a short observation of the partner.
+
+        Args:
+            observed: (T', n) or (B, T', n) frames of ``observed_dofs`` in original units.
+            env: (k,) or (B, k) environment parameters e* (EaIP only; ignored by the IP).
+            start: optional (N,) or (B, N) start positions of all DoFs; by default the observed
+                DoFs start at their first observed frame and the others at the demonstrations'
+                mean start.
+        """
+        self._require_fitted()
+        obs, squeeze = self._check_observed(observed)
+        od = list(self.observed_dofs)
+        b = obs.shape[0]
+        z_obs = (obs - self.loc[od]) / self.scale[od]
+        extra = self._env_rows(env, b)
+        pe = self._estimate_phase(z_obs, extra)
+        rows, resid, noise = self._rows_at(z_obs, pe.t_star)
+        noise = noise.expand(b, -1)
+        if extra is not None:
+            er, eres, enoise = extra
+            rows = torch.cat([rows, er], dim=1)
+            resid = torch.cat([resid, eres], dim=1)
+            noise = torch.cat([noise, enoise.expand(b, -1)], dim=1)
+        z_mean, chol = condition_latent(rows, resid, noise)
+        y0 = self.start_mean.expand(b, -1).clone()
+        y0[:, od] = z_obs[:, 0]
+        if start is not None:
+            st = check_finite(as_tensor(start, "start", dtype=obs.dtype), "start")
+            if st.shape[-1] != self.n_dofs or st.dim() > 2:
+                raise ValueError(
+                    f"start must have shape ({self.n_dofs},) or (B, {self.n_dofs}), got "
+                    f"{tuple(st.shape)}"
+                )
+            y0 = ((st - self.loc) / self.scale).expand(b, -1)
+        mean = (
+            self._p0[:, None] * y0.unsqueeze(1)
+            + self._p1[:, None] * self.start_vel_mean
+            + self._pos_mu.T
+            + torch.einsum("ntr,br->btn", self._pos_F, z_mean)
+        )
+        mean = mean * self.scale + self.loc
+        t_star, phase = pe.t_star, pe.phase
+        if squeeze:
+            mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
+        return Prediction(mean, phase, t_star, self, z_mean, chol, squeeze)
+
+    # --- saving -----------------------------------------------------------------------------
+    def save(self, path) -> None:
+        """Write the state_dict and the constructor config to ``path``, atomically."""
+        self._require_fitted()
+        payload = {
+            "format": FORMAT,
+            "class": type(self).__name__,
+            "config": self.config,
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+        }
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                torch.save(payload, fh)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def load(cls, path) -> InteractionPrimitive:
+        """Read a model written by :meth:`save`, with ``torch.load(weights_only=True)``.
+
+        A file that carries pickled objects is refused, never executed."""
+        import pickle
+
+        try:
+            payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as err:
+            raise ValueError(
+                f"refusing to load {path}: it is not a plain-tensor eaip_torch model file "
+                f"({str(err).splitlines()[0]})"
+            ) from None
+        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+            raise ValueError(f"{path} is not an eaip_torch model file (format {FORMAT})")
+        kind = {c.__name__: c for c in (InteractionPrimitive, EnvironmentAdaptiveIP)}
+        name = payload.get("class")
+        if name not in kind or not issubclass(kind[name], cls):
+            raise ValueError(f"{path} holds a {name!r}, which is not a {cls.__name__}")
+        config = dict(payload["config"])
+        model = kind[name]._from_config(config)
+        model.load_state_dict(payload["state_dict"])
+        return model
+
+    @classmethod
+    def _from_config(cls, config: dict) -> InteractionPrimitive:
+        return cls(**config)
+
+
+def _resolve_likelihood(spec: dict) -> EnvironmentLikelihood:
+    target = spec.get("_target_", "")
+    module, _, attr = target.rpartition(".")
+    try:
+        klass = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise ValueError(f"cannot find environment likelihood class {target!r}: {err}") from None
+    if not (isinstance(klass, type) and issubclass(klass, EnvironmentLikelihood)):
+        raise ValueError(f"{target!r} is not an EnvironmentLikelihood subclass")
+    return klass(**{k: v for k, v in spec.items() if k != "_target_"})
+
+
+class EnvironmentAdaptiveIP(InteractionPrimitive):
+    """An EaIP (eqs 15-19): an IP that also conditions on environment parameters e*.
+
+    Args:
+        env_likelihood: p(e | theta) as an :class:`EnvironmentLikelihood`; by default the
+            paper's linear regression (eq 16), :class:`LinearEnvironmentLikelihood`.
+        env_noise_var: sigma_e^2 relative to each env dimension's variance; by default the
+            likelihood estimates it (leave-one-out residuals for the linear one).
+        env_ridge: ridge of the default linear likelihood.
+        Every other argument is that of :class:`InteractionPrimitive`.
+    """
+
+    uses_env = True
+
+    def __init__(
+        self,
+        observed_dofs: Sequence[int],
+        env_likelihood: EnvironmentLikelihood | None = None,
+        env_noise_var: float | None = None,
+        env_ridge: float = 1e-2,
+        **kwargs,
+    ) -> None:
+        super().__init__(observed_dofs, **kwargs)
+        if env_likelihood is None:
+            env_likelihood = LinearEnvironmentLikelihood(ridge=env_ridge, noise_var=env_noise_var)
+        if not isinstance(env_likelihood, EnvironmentLikelihood):
+            raise TypeError(
+                "env_likelihood must be an eaip_torch.environment.EnvironmentLikelihood, got "
+                f"{type(env_likelihood).__name__}"
+            )
+        self.env_likelihood = env_likelihood
+        self.register_buffer("env_loc", torch.empty(0, dtype=torch.float64))
+        self.register_buffer("env_scale", torch.empty(0, dtype=torch.float64))
+        self.register_buffer("demo_env", torch.empty(0, dtype=torch.float64))
+
+    @property
+    def config(self) -> dict:
+        cfg = super().config
+        lik = self.env_likelihood
+        cfg["env_likelihood"] = {
+            "_target_": f"{type(lik).__module__}.{type(lik).__qualname__}",
+            **lik.config,
+        }
+        return cfg
+
+    @classmethod
+    def _from_config(cls, config: dict) -> EnvironmentAdaptiveIP:
+        config = dict(config)
+        spec = config.pop("env_likelihood", None)
+        lik = _resolve_likelihood(spec) if spec else None
+        return cls(env_likelihood=lik, **config)
+
+    @property
+    def env_dim(self) -> int:
+        return int(self.env_loc.numel())
+
+    def fit(self, demos, env=None, lengths=None) -> EnvironmentAdaptiveIP:
+        """As :meth:`InteractionPrimitive.fit`; ``env`` (S, k) is required (eq 15)."""
+        if env is None:
+            raise ValueError("env is required by EnvironmentAdaptiveIP.fit: shape (S, k)")
+        return super().fit(demos, env=env, lengths=lengths)
+
+    def _fit_env(self, theta: torch.Tensor, env) -> None:
+        s = theta.shape[0]
+        e = check_finite(as_tensor(env, "env"), "env")
+        if e.dim() == 1:
+            e = e.unsqueeze(-1)
+        if e.dim() != 2 or e.shape[0] != s:
+            raise ValueError(f"env must have shape ({s}, k) for {s} demos, got {tuple(e.shape)}")
+        loc = e.mean(0)
+        scale = e.std(0, unbiased=False)
+        scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
+        self.env_loc, self.env_scale, self.demo_env = loc, scale, e
+        self.env_likelihood.fit(theta, (e - loc) / scale)
+
+    def _env_rows(self, env, batch: int):
+        if env is None:
+            raise ValueError(
+                f"env (e*) is required by EnvironmentAdaptiveIP.predict: shape ({self.env_dim},) "
+                f"or (B, {self.env_dim})"
+            )
+        e = check_finite(as_tensor(env, "env", dtype=self.loc.dtype), "env")
+        k = self.env_dim
+        if (
+            e.dim() == 0
+            or e.shape[-1] != k
+            or e.dim() > 2
+            or (e.dim() == 2 and e.shape[0] != batch)
+        ):
+            raise ValueError(f"env must have shape ({k},) or ({batch}, {k}), got {tuple(e.shape)}")
+        ez = ((e - self.env_loc) / self.env_scale).expand(batch, k)
+        h0, jac = self.env_likelihood.linearize(self.theta_mean)  # exact for a linear h
+        rows = (jac @ self.theta_factor).expand(batch, k, -1)
+        return rows, ez - h0, self.env_likelihood.noise_var
