@@ -286,16 +286,7 @@ class InteractionPrimitive(ResizableBuffers):
             raise RuntimeError(f"{type(self).__name__} is not fitted: call fit(demos) first")
 
     # --- fitting (eqs 6-8, 15-16) -----------------------------------------------------------
-    def fit(self, demos, env=None, lengths=None) -> InteractionPrimitive:
-        """Fit the prior over theta to demonstrations.
-
-        Args:
-            demos: (S, T, N) time-aligned demonstrations (S >= 2), all DoFs, human and robot.
-            env: (S, k) environment parameters; required by the EaIP, ignored by the IP.
-            lengths: optional (S,) raw frame counts of the demonstrations before they were
-                resampled to T, at the frame rate of the observations. It sets the expected
-                rate used by the phase prior; by default the demos are taken at that rate.
-        """
+    def _check_demos(self, demos) -> torch.Tensor:
         y = check_finite(as_tensor(demos, "demos"), "demos")
         check_rank(y, "demos", (3,), "(S, T, N)")
         s, t, n = y.shape
@@ -310,6 +301,20 @@ class InteractionPrimitive(ResizableBuffers):
                 f"observed_dofs {list(self.observed_dofs)} do not fit demos with N={n} DoFs "
                 f"(shape {tuple(y.shape)})"
             )
+        return y
+
+    def fit(self, demos, env=None, lengths=None) -> InteractionPrimitive:
+        """Fit the prior over theta to demonstrations.
+
+        Args:
+            demos: (S, T, N) time-aligned demonstrations (S >= 2), all DoFs, human and robot.
+            env: (S, k) environment parameters; required by the EaIP, ignored by the IP.
+            lengths: optional (S,) raw frame counts of the demonstrations before they were
+                resampled to T, at the frame rate of the observations. It sets the expected
+                rate used by the phase prior; by default the demos are taken at that rate.
+        """
+        y = self._check_demos(demos)
+        s, t, n = y.shape
         rate = torch.tensor(1.0, dtype=torch.float64)
         if lengths is not None:
             lens = check_finite(as_tensor(lengths, "lengths"), "lengths")
@@ -330,17 +335,18 @@ class InteractionPrimitive(ResizableBuffers):
             diag = torch.diag((self.cov_reg * var).sqrt())[:, keep]
             factor = torch.cat([factor, diag], dim=1)
         v0 = derivatives(z, 1.0 / (t - 1), self.dmp.derivative, self.dmp.savgol_window)[0]
+        phi_t = self.dmp.basis_tilde(self.dmp.canonical(self.dmp.time_grid(t)))
+        values = torch.einsum("tm,snm->snt", phi_t, theta.reshape(s, n, -1))
+        fs = values.std(dim=(0, 2), unbiased=False)
+        # the environment is fitted first: if it fails, the model keeps its previous state
+        self._fit_env(theta, env)
         self.loc, self.scale = loc, scale
         self.theta_mean, self.theta_factor, self.demo_theta = mu, factor, theta
         self.reference = z.mean(0)
         self.start_mean = z[:, 0].mean(0)
         self.start_vel_mean = v0[:, 0].mean(0)
         self.rate = rate
-        phi_t = self.dmp.basis_tilde(self.dmp.canonical(self.dmp.time_grid(t)))
-        values = torch.einsum("tm,snm->snt", phi_t, theta.reshape(s, n, -1))
-        fs = values.std(dim=(0, 2), unbiased=False)
         self.forcing_scale = torch.where(fs > 1e-12, fs, torch.ones_like(fs))
-        self._fit_env(theta, env)
         self._build_tables()
         return self
 
@@ -632,7 +638,11 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         """As :meth:`InteractionPrimitive.fit`; ``env`` (S, k) is required (eq 15)."""
         if env is None:
             raise ValueError("env is required by EnvironmentAdaptiveIP.fit: shape (S, k)")
-        return super().fit(demos, env=env, lengths=lengths)
+        s = self._check_demos(demos).shape[0]
+        e = check_finite(as_tensor(env, "env"), "env")
+        if e.dim() not in (1, 2) or e.shape[0] != s:
+            raise ValueError(f"env must have shape ({s}, k) for {s} demos, got {tuple(e.shape)}")
+        return super().fit(demos, env=e, lengths=lengths)
 
     def _fit_env(self, theta: torch.Tensor, env) -> None:
         s = theta.shape[0]

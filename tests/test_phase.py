@@ -1,0 +1,104 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import eaip_torch as ep
+
+
+def brute_dtw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Plain O(Ta Tb) dynamic programme; returns the accumulated squared-cost matrix."""
+    ta, tb = len(a), len(b)
+    d = np.full((ta, tb), np.inf)
+    for i in range(ta):
+        for j in range(tb):
+            c = float(((a[i] - b[j]) ** 2).sum())
+            if i == 0 and j == 0:
+                d[i, j] = c
+                continue
+            best = min(
+                d[i - 1, j] if i > 0 else np.inf,
+                d[i, j - 1] if j > 0 else np.inf,
+                d[i - 1, j - 1] if i > 0 and j > 0 else np.inf,
+            )
+            d[i, j] = c + best
+    return d
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_dtw_distance_matches_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(rng.integers(2, 9), 3))
+    b = rng.normal(size=(rng.integers(2, 9), 3))
+    ours = float(ep.dtw_distance(torch.as_tensor(a), torch.as_tensor(b)))
+    assert ours == pytest.approx(math.sqrt(brute_dtw(a, b)[-1, -1]), rel=1e-12)
+
+
+def test_dtw_distance_is_batched_and_zero_on_identity():
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(4, 7, 2, dtype=torch.float64, generator=g)
+    b = torch.randn(4, 9, 2, dtype=torch.float64, generator=g)
+    batched = ep.dtw_distance(a, b)
+    single = torch.stack([ep.dtw_distance(a[i], b[i]) for i in range(4)])
+    assert torch.allclose(batched, single)
+    assert torch.allclose(ep.dtw_distance(a, a), torch.zeros(4, dtype=torch.float64))
+
+
+def test_open_end_cost_matches_brute_force_last_row():
+    rng = np.random.default_rng(7)
+    obs, ref = rng.normal(size=(6, 2)), rng.normal(size=(15, 2))
+    pe = ep.estimate_phase(
+        torch.as_tensor(obs), torch.as_tensor(ref), features="position", normalize=False
+    )
+    last = brute_dtw(obs, ref)[-1]
+    assert np.allclose(pe.cost.numpy(), last)
+    assert int(pe.t_star) == int(np.argmin(last)) + 1
+
+
+@pytest.mark.parametrize("stretch", [0.8, 1.0, 1.3])
+@pytest.mark.parametrize("frac", [0.2, 0.5, 0.8])
+def test_prefix_of_stretched_reference_recovers_phase(stretch, frac):
+    t = 400
+    s = torch.linspace(0, 1, t, dtype=torch.float64)
+    ref = torch.stack([torch.sin(3 * s) + s, 300 * s**2 * (1 - s)], -1)
+    n = round(t * stretch)
+    stretched = ep.resample(ref, n)
+    k = round(frac * n)
+    pe = ep.estimate_phase(stretched[:k], ref)
+    true = 1 + (k - 1) * (t - 1) / (n - 1)
+    assert abs(float(pe.t_star) - true) <= 0.02 * t
+    assert float(pe.phase) == pytest.approx(math.exp(-math.log(100) * float(pe.t_star) / t))
+
+
+def test_displacement_features_survive_an_offset_partner(toy):
+    """Plain DTW on positions is biased by a start offset; displacement alignment is not."""
+    ref = toy.train.mean(0)
+    obs, true = toy.observe(50)
+    offset = obs + torch.tensor([40.0, 25.0], dtype=torch.float64)
+    err_pos = (ep.estimate_phase(offset, ref, features="position").t_star - true).abs().mean()
+    err_disp = (ep.estimate_phase(offset, ref).t_star - true).abs().mean()
+    assert err_disp < 0.02 * ref.shape[0]
+    assert err_disp < 0.5 * err_pos
+
+
+def test_phase_is_batched(toy):
+    ref = toy.train.mean(0)
+    obs, _ = toy.observe(80)
+    batched = ep.estimate_phase(obs, ref).t_star
+    single = torch.stack([ep.estimate_phase(o, ref).t_star for o in obs])
+    assert torch.equal(batched, single)
+
+
+def test_bad_inputs():
+    ref = torch.zeros(50, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        ep.estimate_phase(torch.zeros(2, 2), ref)
+    with pytest.raises(ValueError, match="DoFs"):
+        ep.estimate_phase(torch.zeros(5, 3), ref)
+    with pytest.raises(ValueError, match="NaN"):
+        ep.estimate_phase(torch.full((5, 2), float("nan")), ref)
+    with pytest.raises(ValueError, match="features"):
+        ep.estimate_phase(torch.zeros(5, 2), ref, features="nope")
+    with pytest.raises(ValueError, match="same number of DoFs"):
+        ep.dtw_distance(torch.zeros(4, 2), torch.zeros(4, 3))

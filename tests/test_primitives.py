@@ -1,0 +1,218 @@
+import numpy as np
+import pytest
+import torch
+
+import eaip_torch as ep
+
+
+def _fit(cls, data, **kw):
+    m = cls(observed_dofs=kw.pop("observed_dofs", [0, 1]), **kw)
+    return m.fit(data.train, data.train_env, lengths=data.train_lengths)
+
+
+def test_predict_shapes_and_batching(small_toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(30)
+    pred = m.predict(obs, env=small_toy.test_env)
+    b, t = obs.shape[0], small_toy.length
+    assert pred.mean.shape == (b, t, 2)
+    assert pred.std.shape == (b, t, 2)
+    assert pred.phase.shape == (b,) and pred.t_star.shape == (b,)
+    assert pred.sample(3).shape == (3, b, t, 2)
+    assert pred.posterior.mean.shape == (b, 2 * 21)
+    one = m.predict(obs[1], env=small_toy.test_env[1])
+    assert one.mean.shape == (t, 2)
+    assert torch.allclose(one.mean, pred.mean[1], atol=1e-9)
+    assert torch.allclose(one.std, pred.std[1], atol=1e-9)
+
+
+def test_posterior_mean_rollout_is_the_predicted_mean(small_toy):
+    """The predicted trajectory is the DMP rollout of the posterior mean theta (eq 1)."""
+    m = _fit(ep.InteractionPrimitive, small_toy)
+    obs, _ = small_toy.observe(40)
+    pred = m.predict(obs[0])
+    v0 = m.start_vel_mean * m.scale
+    roll = m.dmp.rollout(pred.theta, obs[0, 0], v0, length=small_toy.length)
+    assert torch.allclose(roll, pred.mean, atol=1e-8 * float(pred.mean.abs().max()))
+
+
+def test_model_matches_dense_eq14_with_explicit_observation_matrix(small_toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy, phase_refine=0.0)
+    obs, _ = small_toy.observe(30)
+    obs, env = obs[0], small_toy.test_env[0]
+    pred = m.predict(obs, env=env)
+    # rebuild H densely in standardised coordinates and condition by eq 14
+    z = (obs - m.loc) / m.scale
+    t_star = int(pred.t_star)
+    n_obs, t, p = z.shape[0], m.length, m.dmp.n_params
+    idx = torch.arange(n_obs, dtype=torch.float64) * (t_star - 1) / (n_obs - 1)
+    p0, p1, rpos = m.dmp.rollout_operator(t)
+    lo = idx.floor().long().clamp(max=t - 2)
+    fr = (idx - lo).unsqueeze(-1)
+    rows = rpos[lo] * (1 - fr) + rpos[lo + 1] * fr
+    p0i = p0[lo] * (1 - fr[:, 0]) + p0[lo + 1] * fr[:, 0]
+    p1i = p1[lo] * (1 - fr[:, 0]) + p1[lo + 1] * fr[:, 0]
+    h = torch.zeros(n_obs, 2, 2 * p, dtype=torch.float64)
+    for dof in range(2):
+        h[:, dof, dof * p : (dof + 1) * p] = rows
+    y = z - p0i[:, None] * z[0] - p1i[:, None] * m.start_vel_mean
+    h = h.reshape(-1, 2 * p)
+    lik = m.env_likelihood
+    h = torch.cat([h, lik.weight])
+    ez = (env - m.env_loc) / m.env_scale
+    y = torch.cat([y.reshape(-1), ez - lik.bias])
+    noise = torch.cat([torch.full((2 * n_obs,), m.noise_var, dtype=torch.float64), lik.noise_var])
+    cov = m.theta_factor @ m.theta_factor.T
+    dense = ep.condition_gaussian(m.theta_mean, cov, h, y, noise)
+    post = pred.posterior
+    s = m._theta_scale
+    assert torch.allclose(post.mean, dense.mean * s + m._theta_shift, rtol=1e-8, atol=1e-6)
+    dense_cov = dense.covariance * s[:, None] * s[None, :]
+    assert torch.allclose(
+        post.covariance_matrix, dense_cov, rtol=1e-6, atol=1e-6 * float(dense_cov.abs().max())
+    )
+
+
+def test_eaip_with_infinite_env_noise_equals_ip(small_toy):
+    obs, _ = small_toy.observe(30)
+    ip = _fit(ep.InteractionPrimitive, small_toy, observed_dofs=[0])
+    ea = _fit(ep.EnvironmentAdaptiveIP, small_toy, observed_dofs=[0], env_noise_var=1e14)
+    a = ip.predict(obs[..., :1])
+    b = ea.predict(obs[..., :1], env=small_toy.test_env)
+    assert torch.equal(a.t_star, b.t_star)
+    assert torch.allclose(a.mean, b.mean, atol=1e-5)
+
+
+def test_eaip_uses_the_environment_when_x_only_is_observed(toy):
+    """Claim of Section IV: with X only, the height comes from e*; the IP cannot know it."""
+    ip = _fit(ep.InteractionPrimitive, toy, observed_dofs=[0])
+    ea = _fit(ep.EnvironmentAdaptiveIP, toy, observed_dofs=[0])
+    obs, _ = toy.observe(100)
+    peak_true = toy.test[..., 1].max(-1).values
+    peak_ip = ip.predict(obs[..., :1]).mean[..., 1].max(-1).values
+    peak_ea = ea.predict(obs[..., :1], env=toy.test_env).mean[..., 1].max(-1).values
+    err_ip = (peak_ip - peak_true).abs().mean()
+    err_ea = (peak_ea - peak_true).abs().mean()
+    assert err_ea < 25.0  # px; clearance alone varies by +-15 px
+    assert err_ea < 0.3 * err_ip
+
+
+def test_more_observation_helps_and_bands_are_calibrated(toy):
+    m = _fit(ep.InteractionPrimitive, toy)
+    errs, cover = [], []
+    for n in (25, 150, 300):
+        obs, _ = toy.observe(n)
+        pred = m.predict(obs)
+        errs.append(float(ep.dtw_distance(pred.mean, toy.test).mean()))
+        cover.append(float(((toy.test - pred.mean).abs() < 1.96 * pred.std).double().mean()))
+    assert errs[2] < 0.3 * errs[0]
+    assert all(0.8 < c <= 1.0 for c in cover), cover
+
+
+def test_forcing_space_is_available_and_position_is_more_robust_to_noise():
+    noisy = ep.data.make_toy_data(noise_std=3.0, n_train_per_object=6, n_test_per_object=3)
+    clean = ep.data.make_toy_data(n_train_per_object=6, n_test_per_object=3)
+    obs, _ = noisy.observe(100)
+    errs = {}
+    for space in ("position", "forcing"):
+        m = _fit(ep.EnvironmentAdaptiveIP, noisy, obs_space=space)
+        pred = m.predict(obs, env=noisy.test_env)
+        errs[space] = float(ep.dtw_distance(pred.mean, clean.test).mean())
+    assert errs["position"] * 10 < errs["forcing"], errs
+
+
+def test_state_dict_and_save_load_round_trip(small_toy, tmp_path):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy, n_basis=12, cov_reg=1e-3)
+    obs, _ = small_toy.observe(30)
+    ref = m.predict(obs, env=small_toy.test_env)
+    fresh = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], n_basis=12, cov_reg=1e-3)
+    fresh.load_state_dict(m.state_dict())
+    again = fresh.predict(obs, env=small_toy.test_env)
+    assert torch.equal(ref.mean, again.mean) and torch.equal(ref.std, again.std)
+    m.save(tmp_path / "model.pt")
+    loaded = ep.EnvironmentAdaptiveIP.load(tmp_path / "model.pt")
+    assert loaded.config == m.config
+    assert torch.equal(loaded.predict(obs, env=small_toy.test_env).mean, ref.mean)
+    assert isinstance(ep.InteractionPrimitive.load(tmp_path / "model.pt"), ep.EnvironmentAdaptiveIP)
+    ip = _fit(ep.InteractionPrimitive, small_toy)
+    ip.save(tmp_path / "ip.pt")
+    with pytest.raises(ValueError, match="which is not a EnvironmentAdaptiveIP"):
+        ep.EnvironmentAdaptiveIP.load(tmp_path / "ip.pt")
+
+
+def test_tampered_file_is_refused_and_not_executed(tmp_path):
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    torch.save({"format": "eaip_torch.model/1", "x": Evil()}, tmp_path / "evil.pt")
+    with pytest.raises(ValueError, match="refusing to load"):
+        ep.InteractionPrimitive.load(tmp_path / "evil.pt")
+    assert not marker.exists()
+
+
+def test_degenerate_data_gives_no_nan():
+    g = torch.Generator().manual_seed(0)
+    s = torch.linspace(0, 1, 60, dtype=torch.float64)
+    base = torch.stack([s * 10, torch.sin(3 * s), torch.full_like(s, 4.0)], -1)
+    demos = base + 0.1 * torch.randn(5, 60, 3, dtype=torch.float64, generator=g)
+    demos[..., 2] = 4.0  # a DoF constant across every demonstration
+    env = torch.full((5, 1), 0.8, dtype=torch.float64)  # identical environment
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0]).fit(demos, env)
+    pred = m.predict(demos[0, :20, :1], env=torch.tensor([0.9]))
+    for t in (pred.mean, pred.std, pred.posterior.mean):
+        assert torch.isfinite(t).all()
+    assert torch.allclose(pred.mean[..., 2], torch.full((60,), 4.0, dtype=torch.float64))
+
+
+def test_fit_and_predict_errors_name_the_argument(small_toy):
+    ea = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1])
+    with pytest.raises(ValueError, match=r"demos must have shape \(S, T, N\)"):
+        ea.fit(small_toy.train[0], small_toy.train_env)
+    with pytest.raises(ValueError, match="at least 2 demonstrations"):
+        ea.fit(small_toy.train[:1], small_toy.train_env[:1])
+    with pytest.raises(ValueError, match="env is required"):
+        ea.fit(small_toy.train)
+    with pytest.raises(ValueError, match="env must have shape"):
+        ea.fit(small_toy.train, small_toy.train_env[:3])
+    bad = small_toy.train.clone()
+    bad[0, 3, 1] = float("inf")
+    with pytest.raises(ValueError, match="demos contains 1 NaN or inf"):
+        ea.fit(bad, small_toy.train_env)
+    with pytest.raises(ValueError, match="observed_dofs"):
+        ep.InteractionPrimitive(observed_dofs=[0, 5]).fit(small_toy.train)
+    with pytest.raises(RuntimeError, match="not fitted"):
+        ea.predict(small_toy.train[0, :10])
+    ea.fit(small_toy.train, small_toy.train_env)
+    obs = small_toy.train[0, :20]
+    with pytest.raises(ValueError, match="env \\(e\\*\\) is required"):
+        ea.predict(obs)
+    with pytest.raises(ValueError, match=r"env must have shape \(1,\)"):
+        ea.predict(obs, env=torch.ones(2))
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        ea.predict(obs[:2], env=torch.ones(1))
+    with pytest.raises(ValueError, match=r"observed must have shape \(T', 2\)"):
+        ea.predict(obs[:, :1], env=torch.ones(1))
+    with pytest.raises(ValueError, match="NaN"):
+        ea.predict(obs * float("nan"), env=torch.ones(1))
+    with pytest.raises(ValueError, match="obs_space"):
+        ep.InteractionPrimitive(observed_dofs=[0], obs_space="velocity")
+    with pytest.raises(TypeError, match="observed_dofs"):
+        ep.InteractionPrimitive(observed_dofs=0)
+    with pytest.raises(ValueError, match="noise_var"):
+        ep.InteractionPrimitive(observed_dofs=[0], noise_var=-1.0)
+
+
+def test_units_do_not_matter(small_toy):
+    """Defaults work in any unit: metres instead of pixels give the same prediction."""
+    a = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(30)
+    k = 1e-3
+    b = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1]).fit(
+        small_toy.train * k, small_toy.train_env * k, lengths=small_toy.train_lengths
+    )
+    pa = a.predict(obs, env=small_toy.test_env).mean
+    pb = b.predict(obs * k, env=small_toy.test_env * k).mean
+    assert np.allclose(pa.numpy() * k, pb.numpy(), rtol=1e-6, atol=1e-9)
