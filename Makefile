@@ -16,8 +16,12 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The main job: the paper's Section IV grid (IP/EaIP x full/partial x position/forcing x
+# clean/noisy), then the table, the claims and Fig 4 of that sweep.
 run: $(STAMP)
-	$(VPY) scripts/train.py
+	@sweep=outputs/paper_toy/$$(date +%Y-%m-%d_%H-%M-%S); \
+	$(VPY) scripts/train.py -m hydra.sweep.dir=$$sweep && \
+	$(VPY) scripts/report.py $$sweep
 
 lint: $(STAMP)
 	$(VPY) -m ruff check .

@@ -107,14 +107,14 @@ class ToyData:
         return obs, t_star
 
 
-def _split(heights: dict[str, float], per_object: int, length: int, noise: float, rng):
+def _split(heights: dict[str, float], per_object: int, length: int, noise: float, rng, noise_rng):
     trajs, raws, lengths, envs, labels = [], [], [], [], []
     for name, h in heights.items():
         for _ in range(per_object):
             raw_len = round(length * rng.uniform(0.8, 1.25))
             y = toy_trajectory(h, raw_len, rng)
-            if noise > 0:
-                y = y + rng.normal(0.0, noise, size=y.shape)
+            if noise > 0:  # a separate stream: the same seed gives the same clean motion
+                y = y + noise_rng.normal(0.0, noise, size=y.shape)
             raws.append(torch.as_tensor(y))
             trajs.append(_resample_np(y, length))
             lengths.append(raw_len)
@@ -149,8 +149,9 @@ def make_toy_data(
         raise ValueError(f"noise_std must be >= 0, got {noise_std!r}")
     objects = dict(TRAIN_OBJECTS if objects is None else objects)
     rng = np.random.default_rng(seed)
-    train = _split(objects, n_train_per_object, length, noise_std, rng)
-    test = _split(objects, n_test_per_object, length, noise_std, rng)
+    noise_rng = np.random.default_rng([seed, 1])
+    train = _split(objects, n_train_per_object, length, noise_std, rng, noise_rng)
+    test = _split(objects, n_test_per_object, length, noise_std, rng, noise_rng)
     return ToyData(*train, *test, objects=objects, noise_std=float(noise_std))
 
 
@@ -165,4 +166,5 @@ def make_novel_trajectories(
 
     Returns (time-scaled (S, T, 2), env (S, 1), raw lengths (S,), raw samples, labels)."""
     heights = dict(NOVEL_OBJECTS if heights is None else heights)
-    return _split(heights, per_object, length, noise_std, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed)
+    return _split(heights, per_object, length, noise_std, rng, np.random.default_rng([seed, 1]))

@@ -1,0 +1,13 @@
+# Environment-adaptive IP (eqs 15-19). observed_dofs come from the data config.
+_target_: eaip_torch.EnvironmentAdaptiveIP
+n_basis: 20
+alpha_y: 25.0
+width_scale: 1.0
+derivative: savgol
+obs_space: position      # position (default) | forcing (the paper's eqs 10-12)
+noise_var: 0.01          # sigma^2, relative to each DoF's variance
+cov_reg: 0.0             # diagonal shrinkage of Sigma, fraction of each parameter's variance
+phase_features: displacement
+phase_refine: 0.25       # 0: the paper's DTW t*; >0: refine t* by marginal likelihood
+env_ridge: 0.01
+env_noise_var: null      # null: leave-one-out estimate of sigma_e^2

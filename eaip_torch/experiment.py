@@ -1,0 +1,204 @@
+"""Experiment data and evaluation shared by the scripts (no Hydra here).
+
+:class:`ExperimentData` is what a training/evaluation script needs from any task: time-aligned
+training demonstrations of all DoFs with their environments and raw lengths, and test samples
+kept at their raw length so that a run-time observation is "the first L frames the camera
+saw". :func:`evaluate` computes the paper's accuracy metric and ours at several observed
+lengths.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from .phase import dtw_distance
+from .primitives import InteractionPrimitive
+
+OBSERVE_MODES = ("full", "partial")
+
+
+@dataclass
+class Split:
+    """Samples time-scaled to T (S, T, N), their raw versions, env (S, k) and labels."""
+
+    demos: torch.Tensor
+    env: torch.Tensor
+    lengths: torch.Tensor
+    raw: list[torch.Tensor]
+    labels: list[str]
+
+    def observe(self, n_frames: int, dofs: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """First ``n_frames`` raw frames of ``dofs`` (S, n_frames, n) and the true t* (S,)."""
+        shortest = int(self.lengths.min())
+        if not 3 <= n_frames <= shortest:
+            raise ValueError(f"observed length must lie in [3, {shortest}], got {n_frames}")
+        obs = torch.stack([r[:n_frames, list(dofs)] for r in self.raw])
+        t = self.demos.shape[1]
+        t_star = 1 + (n_frames - 1) * (t - 1) / (self.lengths.to(torch.float64) - 1)
+        return obs, t_star
+
+
+@dataclass
+class ExperimentData:
+    name: str
+    train: Split
+    test: Split
+    dof_names: list[str]
+    observed_dofs: list[int]
+    objects: dict[str, float] = field(default_factory=dict)
+    novel: Split | None = None
+    peak_dof: int | None = None  # the DoF whose maximum is the "peak height"
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        return int(self.train.demos.shape[1])
+
+
+def toy_experiment_data(
+    observe: str = "full",
+    n_train_per_object: int = 10,
+    n_test_per_object: int = 5,
+    length: int = 500,
+    noise_std: float = 0.0,
+    seed: int = 0,
+    objects: dict | None = None,
+    novel: dict | None = None,
+    n_novel_per_object: int = 5,
+) -> ExperimentData:
+    """The toy study (Section IV) as :class:`ExperimentData`. ``observe``: ``full`` (X and Y)
+    or ``partial`` (X only)."""
+    from .data.toy import NOVEL_OBJECTS, make_novel_trajectories, make_toy_data
+
+    if observe not in OBSERVE_MODES:
+        raise ValueError(f"data.observe must be one of {OBSERVE_MODES}, got {observe!r}")
+    d = make_toy_data(
+        n_train_per_object,
+        n_test_per_object,
+        length,
+        noise_std,
+        seed,
+        None if objects is None else {str(k): float(v) for k, v in dict(objects).items()},
+    )
+    novel = NOVEL_OBJECTS if novel is None else {str(k): float(v) for k, v in dict(novel).items()}
+    nv = make_novel_trajectories(novel, n_novel_per_object, length, noise_std, seed + 1000)
+    extras = {"novel_objects": dict(novel), "noise_std": float(noise_std)}
+    if noise_std > 0:  # the same motions without tracking noise: the truth to score against
+        clean = make_toy_data(n_train_per_object, n_test_per_object, length, 0.0, seed, d.objects)
+        extras["clean_test"] = clean.test
+        extras["clean_novel"] = make_novel_trajectories(
+            novel, n_novel_per_object, length, 0.0, seed + 1000
+        )[0]
+    return ExperimentData(
+        name="toy",
+        train=Split(d.train, d.train_env, d.train_lengths, d.train_raw, d.train_labels),
+        test=Split(d.test, d.test_env, d.test_lengths, d.test_raw, d.test_labels),
+        dof_names=list(d.dof_names),
+        observed_dofs=[0, 1] if observe == "full" else [0],
+        objects=dict(d.objects),
+        novel=Split(*nv),
+        peak_dof=1,
+        extras=extras,
+    )
+
+
+def fit_model(model: InteractionPrimitive, data: ExperimentData) -> InteractionPrimitive:
+    return model.fit(data.train.demos, data.train.env, lengths=data.train.lengths)
+
+
+def evaluate(
+    model: InteractionPrimitive,
+    data: ExperimentData,
+    lengths: Sequence[int],
+    split: str = "test",
+    truth: torch.Tensor | None = None,
+) -> list[dict]:
+    """Metrics per observed length, averaged over the split's samples.
+
+    * ``dtw_mean``/``dtw_std``: DTW distance (``dtw_distance``) between the predicted and the
+      original full trajectories, the paper's accuracy metric;
+    * ``coverage95``: fraction of true points inside the predictive mean +- 1.96 std band;
+    * ``phase_error``: mean |t* - true t*| / T;
+    * ``rmse``: per-point RMSE over all DoFs (time-aligned);
+    * ``peak_error``: mean |predicted - true| maximum of ``data.peak_dof``.
+
+    ``truth`` (S, T, N) replaces the split's own demos as the reference; by default the
+    noise-free versions in ``data.extras["clean_<split>"]`` are used when the data are noisy.
+    """
+    part = data.test if split == "test" else data.novel
+    if part is None:
+        raise ValueError(f"the data set has no {split!r} split")
+    if truth is None:
+        truth = data.extras.get(f"clean_{split}")
+    target = part.demos if truth is None else truth
+    rows = []
+    for n in lengths:
+        if n > int(part.lengths.min()):
+            continue
+        obs, t_true = part.observe(int(n), data.observed_dofs)
+        pred = model.predict(obs, env=part.env if model.uses_env else None)
+        dtw = dtw_distance(pred.mean, target)
+        std = pred.std
+        inside = ((target - pred.mean).abs() <= 1.96 * std).to(torch.float64).mean()
+        row = {
+            "split": split,
+            "observed": int(n),
+            "dtw_mean": float(dtw.mean()),
+            "dtw_std": float(dtw.std(unbiased=False)),
+            "coverage95": float(inside),
+            "phase_error": float(((pred.t_star - t_true).abs() / data.length).mean()),
+            "rmse": float(((pred.mean - target) ** 2).mean().sqrt()),
+        }
+        if data.peak_dof is not None:
+            peak_p = pred.mean[..., data.peak_dof].max(-1).values
+            peak_t = target[..., data.peak_dof].max(-1).values
+            row["peak_error"] = float((peak_p - peak_t).abs().mean())
+        rows.append(row)
+    return rows
+
+
+# --- atomic output -------------------------------------------------------------------------
+def write_atomic(path: str | os.PathLike, text: str | bytes) -> Path:
+    """Write ``text`` to ``path`` whole or not at all (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(text.encode() if isinstance(text, str) else text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _clean(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def write_metrics(rows: list[dict], folder: str | os.PathLike, meta: dict | None = None) -> None:
+    """``metrics.json`` (rows + meta) and ``metrics.csv`` (rows), each written atomically."""
+    folder = Path(folder)
+    payload = {"meta": meta or {}, "rows": [{k: _clean(v) for k, v in r.items()} for r in rows]}
+    write_atomic(folder / "metrics.json", json.dumps(payload, indent=2))
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    w.writerows(rows)
+    write_atomic(folder / "metrics.csv", buf.getvalue())

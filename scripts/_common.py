@@ -1,0 +1,116 @@
+"""What the thin Hydra scripts share: building, fitting, evaluating, writing a run."""
+
+from __future__ import annotations
+
+import json
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra.core.hydra_config import HydraConfig
+from hydra.errors import InstantiationException
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+import eaip_torch as ep
+from eaip_torch.experiment import evaluate, fit_model, write_atomic, write_metrics
+
+
+class ConfigError(SystemExit):
+    pass
+
+
+def fail(msg: str):
+    print(f"config error: {msg}", file=sys.stderr)
+    raise ConfigError(2)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - third-party code may use the global RNG
+    torch.manual_seed(seed)
+
+
+def build(cfg: DictConfig):
+    """Model first: a bad model value fails before any data is generated."""
+    try:
+        observe = cfg.data.get("observe")
+        observed = None
+        if cfg.data.get("_target_", "").endswith("toy_experiment_data"):
+            if observe not in ep.experiment.OBSERVE_MODES:
+                fail(f"data.observe must be one of {ep.experiment.OBSERVE_MODES}, got {observe!r}")
+            observed = [0, 1] if observe == "full" else [0]
+        model_probe = instantiate(cfg.model, observed_dofs=observed or [0])
+        del model_probe
+        data = instantiate(cfg.data)
+        model = instantiate(cfg.model, observed_dofs=data.observed_dofs)
+    except InstantiationException as err:
+        cause = err.__cause__ or err
+        fail(f"{type(cause).__name__}: {cause}")
+    return model, data
+
+
+def run_training(cfg: DictConfig) -> float:
+    out = Path(HydraConfig.get().runtime.output_dir)
+    seed_everything(int(cfg.seed))
+    model, data = build(cfg)
+    t0 = time.perf_counter()
+    fit_model(model, data)
+    fit_s = time.perf_counter() - t0
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    model.save(out / "model.pt")
+    write_atomic(out / "config_resolved.json", json.dumps(resolved, indent=2))
+    rows = evaluate_run(model, data, cfg)
+    meta = run_meta(cfg, model, data, fit_s)
+    write_metrics(rows, out, meta)
+    if cfg.eval.get("figures", True):
+        write_figures(model, data, cfg, out)
+    main = [r for r in rows if r["split"] == "test" and r["observed"] == cfg.eval.main_length]
+    score = main[0]["dtw_mean"] if main else float("nan")
+    print(
+        f"{meta['model']} ({meta['obs_space']}, observe={meta['observe']}, "
+        f"noise={meta['noise_std']}): DTW@{cfg.eval.main_length} = {score:.1f}; wrote {out}"
+    )
+    return score
+
+
+def run_meta(cfg, model, data, fit_s: float) -> dict:
+    return {
+        "model": "eaip" if model.uses_env else "ip",
+        "data": data.name,
+        "observe": cfg.data.get("observe", "custom"),
+        "obs_space": model.obs_space,
+        "noise_std": float(cfg.data.get("noise_std", 0.0)),
+        "seed": int(cfg.seed),
+        "fit_seconds": fit_s,
+        "n_train": int(data.train.demos.shape[0]),
+        "n_test": int(data.test.demos.shape[0]),
+        "length": data.length,
+    }
+
+
+def evaluate_run(model, data, cfg) -> list[dict]:
+    lengths = list(cfg.eval.observed_lengths)
+    rows = []
+    for n in tqdm(lengths, desc="evaluate", leave=False, disable=not sys.stderr.isatty()):
+        rows += evaluate(model, data, [n])
+    if data.novel is not None:
+        rows += evaluate(model, data, [cfg.eval.main_length], split="novel")
+    return rows
+
+
+def write_figures(model, data, cfg, out: Path) -> None:
+    from eaip_torch import plotting
+
+    if data.name != "toy":
+        return
+    plotting.fig2_data(data, out / "fig2_data.png")
+    plotting.predictions_plot(model, data, out / "predictions.png", cfg.eval.main_length)
+    if model.uses_env and tuple(model.observed_dofs) == (0,):
+        plotting.fig3_generalisation(
+            model, data, out / "fig3_generalisation.png", cfg.eval.main_length, seed=int(cfg.seed)
+        )

@@ -1,0 +1,223 @@
+"""Aggregate a sweep directory into one table, the paper's claims measured, and Fig 4.
+
+    python scripts/report.py outputs/multirun/<date>            # writes results.md/.csv, fig4*.png
+    python scripts/report.py <sweep> --rank dtw_mean --at 100   # rank jobs by a metric
+
+Each job's metrics.json is read from its own subdirectory; a job without one is reported as
+failed and the others are still aggregated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import sys
+from pathlib import Path
+
+from eaip_torch.experiment import write_atomic
+
+
+def load_sweep(sweep: Path) -> tuple[list[dict], list[str]]:
+    rows, failed = [], []
+    for job in sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        f = job / "metrics.json"
+        if not f.is_file():
+            failed.append(job.name)
+            continue
+        payload = json.loads(f.read_text())
+        for r in payload["rows"]:
+            rows.append({**payload["meta"], **r, "job": job.name})
+    return rows, failed
+
+
+def _get(rows, **kw):
+    out = [r for r in rows if all(r.get(k) == v for k, v in kw.items())]
+    return sorted(out, key=lambda r: r["observed"])
+
+
+def _fmt(r):
+    return f"{r['dtw_mean']:.0f} ± {r['dtw_std']:.0f}"
+
+
+def accuracy_table(rows, space="position", noise=0.0) -> str:
+    lengths = sorted({r["observed"] for r in rows if r["split"] == "test"})
+    head = "| model | observe | " + " | ".join(f"t*={n}" for n in lengths) + " | coverage95 @100 |"
+    lines = [head, "|" + "---|" * (len(lengths) + 3)]
+    for model in ("ip", "eaip"):
+        for obs in ("full", "partial"):
+            sel = _get(
+                rows, model=model, observe=obs, obs_space=space, noise_std=noise, split="test"
+            )
+            if not sel:
+                continue
+            by = {r["observed"]: r for r in sel}
+            cov = by.get(100, sel[-1])["coverage95"]
+            cells = " | ".join(_fmt(by[n]) if n in by else "–" for n in lengths)
+            lines.append(
+                f"| {model.upper().replace('EAIP', 'EaIP')} | {obs} | {cells} | {cov:.2f} |"
+            )
+    return "\n".join(lines)
+
+
+def robustness_table(rows, at=100) -> str:
+    lines = [
+        "| model | observe | obs space | noise (px) | DTW | coverage95 | phase error (% T) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(
+        (r for r in rows if r["split"] == "test" and r["observed"] == at),
+        key=lambda r: (r["noise_std"], r["obs_space"], r["observe"], r["model"]),
+    ):
+        lines.append(
+            f"| {r['model']} | {r['observe']} | {r['obs_space']} | {r['noise_std']:g} | "
+            f"{_fmt(r)} | {r['coverage95']:.2f} | {100 * r['phase_error']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def claims(rows, space="position", noise=0.0) -> list[str]:
+    out = []
+
+    def series(model, obs):
+        return {
+            r["observed"]: r["dtw_mean"]
+            for r in _get(
+                rows, model=model, observe=obs, obs_space=space, noise_std=noise, split="test"
+            )
+        }
+
+    ipf, ipp = series("ip", "full"), series("ip", "partial")
+    eaf, eap = series("eaip", "full"), series("eaip", "partial")
+    if ipf and eaf:
+        lo, hi = min(ipf), max(ipf)
+        improve = ipf[hi] < ipf[lo] and eaf[hi] < eaf[lo]
+        short = [n for n in eaf if n <= 100 and n in ipf]
+        beats = all(eaf[n] < ipf[n] for n in short)
+        out.append(
+            f"1. Full observation — both improve with more observation: "
+            f"{'HOLDS' if improve else 'DOES NOT HOLD'} (IP {ipf[lo]:.0f} → {ipf[hi]:.0f}, "
+            f"EaIP {eaf[lo]:.0f} → {eaf[hi]:.0f} from t*={lo} to {hi}); EaIP beats IP for "
+            f"t* ≤ 100: {'HOLDS' if beats else 'DOES NOT HOLD'} "
+            f"({', '.join(f'{n}: {eaf[n]:.0f} vs {ipf[n]:.0f}' for n in short)})."
+        )
+    if ipp and eap and eaf:
+        n = 300 if 300 in ipp else max(ipp)
+        ratio = ipp[n] / eap[n]
+        same = max(eap[k] / eaf[k] for k in eap if k in eaf)
+        out.append(
+            f"2. Partial observation (X only) — IP still inaccurate at t*={n} (60% of T): IP "
+            f"{ipp[n]:.0f} vs EaIP {eap[n]:.0f} ({ratio:.1f}× worse): "
+            f"{'HOLDS' if ratio > 2 else 'DOES NOT HOLD'}; EaIP partial ≈ EaIP full (worst "
+            f"ratio over t* {same:.2f}): {'HOLDS' if same < 1.5 else 'DOES NOT HOLD'}."
+        )
+    for obs in ("partial", "full"):
+        nov = {
+            r["model"]: r
+            for r in rows
+            if r["split"] == "novel"
+            and r["observe"] == obs
+            and r["obs_space"] == space
+            and r["noise_std"] == noise
+        }
+        if "eaip" in nov and "peak_error" in nov["eaip"]:
+            e, i = nov["eaip"], nov.get("ip")
+            out.append(
+                f"3. Novel objects D and E ({obs} observation, t*={e['observed']}): mean "
+                f"peak-height error EaIP {e['peak_error']:.1f} px"
+                + (f" vs IP {i['peak_error']:.1f} px" if i else "")
+                + f"; DTW EaIP {e['dtw_mean']:.0f}"
+                + (f" vs IP {i['dtw_mean']:.0f}." if i else ".")
+            )
+    return out
+
+
+def rank(rows, metric: str, at: int, split: str = "test") -> str:
+    sel = [r for r in rows if r["split"] == split and r["observed"] == at]
+    sel.sort(key=lambda r: r[metric])
+    lines = [f"| rank | job | {metric} @ {at} | coverage95 |", "|---|---|---|---|"]
+    lines += [
+        f"| {i + 1} | {r['job']} | {r[metric]:.2f} | {r['coverage95']:.2f} |"
+        for i, r in enumerate(sel)
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("sweep", type=Path)
+    ap.add_argument("--rank", metavar="METRIC", help="rank the jobs by this metric (lower first)")
+    ap.add_argument("--at", type=int, default=100, help="observed length to rank/summarise at")
+    ap.add_argument("--no-figures", action="store_true")
+    args = ap.parse_args(argv)
+    if not args.sweep.is_dir():
+        print(f"report: {args.sweep} is not a directory", file=sys.stderr)
+        return 2
+    rows, failed = load_sweep(args.sweep)
+    if not rows:
+        print(
+            f"report: no job in {args.sweep} wrote metrics.json (failed: {failed})", file=sys.stderr
+        )
+        return 1
+    parts = [f"# Results of `{args.sweep}`", ""]
+    if failed:
+        parts += [f"**Failed jobs (no metrics.json):** {', '.join(failed)}", ""]
+    if args.rank:
+        parts += [f"## Jobs ranked by {args.rank}", "", rank(rows, args.rank, args.at), ""]
+    spaces = sorted({r["obs_space"] for r in rows})
+    noises = sorted({r["noise_std"] for r in rows})
+    for space in spaces:
+        for noise in noises:
+            if not _get(rows, obs_space=space, noise_std=noise, split="test"):
+                continue
+            parts += [
+                f"## DTW distance (px, mean ± std over test samples): {space} space, "
+                f"noise {noise:g} px",
+                "",
+                accuracy_table(rows, space, noise),
+                "",
+            ]
+    parts += ["## The paper's claims, measured (position space, clean data)", ""]
+    parts += claims(rows) or ["(the sweep does not hold the IP/EaIP × full/partial grid)"]
+    parts += [
+        "",
+        f"## Observation space and tracking noise at t* = {args.at}",
+        "",
+        robustness_table(rows, args.at),
+        "",
+    ]
+    text = "\n".join(parts)
+    write_atomic(args.sweep / "results.md", text)
+    buf = io.StringIO()
+    keys = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    w.writerows(rows)
+    write_atomic(args.sweep / "results.csv", buf.getvalue())
+    figs = []
+    if not args.no_figures:
+        from eaip_torch.plotting import fig4_accuracy
+
+        for space in spaces:
+            for noise in noises:
+                if _get(rows, obs_space=space, noise_std=noise, split="test"):
+                    figs.append(
+                        fig4_accuracy(
+                            rows, args.sweep / f"fig4_{space}_noise{noise:g}.png", noise, space
+                        )
+                    )
+    print(text)
+    print(
+        f"\nwrote {args.sweep / 'results.md'}, {args.sweep / 'results.csv'}"
+        + "".join(f", {f}" for f in figs)
+    )
+    if failed:
+        print(f"{len(failed)} job(s) failed: {', '.join(failed)}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""The Hydra harness: configs compose, bad overrides fail early, train -> evaluate -> report."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+TINY = [
+    "data.n_train_per_object=4",
+    "data.n_test_per_object=2",
+    "data.n_novel_per_object=1",
+    "data.length=120",
+    "eval.observed_lengths=[20,60]",
+    "eval.main_length=60",
+]
+
+
+def _run(script, *args, cwd=ROOT, check=True):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / script), *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.mark.parametrize("model", ["ip", "eaip"])
+@pytest.mark.parametrize("observe", ["full", "partial"])
+def test_configs_compose(model, observe):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=[f"model={model}", f"data.observe={observe}"])
+    assert cfg.model._target_.endswith("InteractionPrimitive" if model == "ip" else "AdaptiveIP")
+    assert cfg.data.observe == observe
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        ev = compose("evaluate", overrides=["checkpoint=x.pt"])
+    assert ev.checkpoint == "x.pt"
+
+
+def test_train_evaluate_report_end_to_end(tmp_path):
+    run = tmp_path / "run"
+    out = _run("train.py", f"hydra.run.dir={run}", "data.observe=partial", *TINY)
+    assert "DTW@60" in out.stdout
+    for f in (
+        "model.pt",
+        "metrics.json",
+        "metrics.csv",
+        "fig2_data.png",
+        "fig3_generalisation.png",
+    ):
+        assert (run / f).is_file(), f
+    rows = json.loads((run / "metrics.json").read_text())["rows"]
+    assert {r["observed"] for r in rows} == {20, 60}
+    assert all(r["dtw_mean"] > 0 for r in rows)
+    ev = tmp_path / "ev"
+    _run(
+        "evaluate.py",
+        f"checkpoint={run / 'model.pt'}",
+        f"hydra.run.dir={ev}",
+        "eval.observed_lengths=[20,60]",
+        "eval.main_length=60",
+    )
+    again = json.loads((ev / "metrics.json").read_text())["rows"]
+    assert [r["dtw_mean"] for r in again] == pytest.approx([r["dtw_mean"] for r in rows])
+
+
+def test_two_job_multirun_and_report(tmp_path):
+    sweep = tmp_path / "sweep"
+    _run(
+        "train.py",
+        "-m",
+        f"hydra.sweep.dir={sweep}",
+        "model=ip,eaip",
+        "data.observe=partial",
+        "model.obs_space=position",
+        "data.noise_std=0.0",
+        "eval.figures=false",
+        *TINY,
+    )
+    jobs = [p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith(".")]
+    assert len(jobs) == 2
+    # a job that failed (no metrics) is reported and loses nothing of the others
+    (sweep / "99_broken").mkdir()
+    rep = _run("report.py", str(sweep), "--rank", "dtw_mean", "--at", "60")
+    assert "99_broken" in rep.stdout and "Jobs ranked by dtw_mean" in rep.stdout
+    assert (sweep / "results.md").is_file() and (sweep / "fig4_position_noise0.png").is_file()
+    csv_rows = (sweep / "results.csv").read_text().splitlines()
+    assert len(csv_rows) > 4
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("model.n_basis=-3", "n_basis"),
+        ("data.observe=sideways", "data.observe"),
+        ("model.noise_var=-1", "noise_var"),
+        ("model=gaussian_process", "model"),
+    ],
+)
+def test_bad_overrides_fail_clearly_before_work(tmp_path, override, message):
+    proc = _run("train.py", f"hydra.run.dir={tmp_path / 'r'}", override, *TINY, check=False)
+    assert proc.returncode != 0
+    assert message in proc.stderr
+    assert not (tmp_path / "r" / "model.pt").exists()
+
+
+def test_paper_claims_direction_on_default_seed():
+    """EaIP's partial-observation error at 300 steps is well below IP's (claim 2)."""
+    import eaip_torch as ep
+    from eaip_torch.experiment import evaluate, fit_model, toy_experiment_data
+
+    data = toy_experiment_data(observe="partial")
+    res = {}
+    for cls in (ep.InteractionPrimitive, ep.EnvironmentAdaptiveIP):
+        m = fit_model(cls(observed_dofs=data.observed_dofs), data)
+        res[cls.uses_env] = evaluate(m, data, [300])[0]["dtw_mean"]
+    assert res[True] < 0.5 * res[False], res
