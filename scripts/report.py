@@ -144,12 +144,35 @@ def rank(rows, metric: str, at: int, split: str = "test") -> str:
     return "\n".join(lines)
 
 
+START, END = "<!-- results:start -->", "<!-- results:end -->"
+
+
+def update_readme(readme: Path, text: str, sweep: Path) -> None:
+    """Put the report between the README's results markers (the numbers are never typed)."""
+    doc = readme.read_text()
+    if START not in doc or END not in doc:
+        raise SystemExit(f"report: {readme} has no {START} ... {END} section")
+    body = text.replace(
+        f"# Results of `{sweep}`", f"Produced by `make run` (sweep `{sweep.name}`):"
+    )
+    body = body.replace("\n## ", "\n### ")
+    head, rest = doc.split(START, 1)
+    _, tail = rest.split(END, 1)
+    write_atomic(readme, f"{head}{START}\n{body}\n{END}{tail}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("sweep", type=Path)
     ap.add_argument("--rank", metavar="METRIC", help="rank the jobs by this metric (lower first)")
     ap.add_argument("--at", type=int, default=100, help="observed length to rank/summarise at")
     ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument(
+        "--update-readme",
+        type=Path,
+        metavar="README",
+        help="replace the text between the results markers of README with this report",
+    )
     args = ap.parse_args(argv)
     if not args.sweep.is_dir():
         print(f"report: {args.sweep} is not a directory", file=sys.stderr)
@@ -165,7 +188,7 @@ def main(argv=None) -> int:
         parts += [f"**Failed jobs (no metrics.json):** {', '.join(failed)}", ""]
     if args.rank:
         parts += [f"## Jobs ranked by {args.rank}", "", rank(rows, args.rank, args.at), ""]
-    spaces = sorted({r["obs_space"] for r in rows})
+    spaces = sorted({r["obs_space"] for r in rows}, key=lambda s: (s != "position", s))
     noises = sorted({r["noise_std"] for r in rows})
     for space in spaces:
         for noise in noises:
@@ -209,6 +232,8 @@ def main(argv=None) -> int:
                             rows, args.sweep / f"fig4_{space}_noise{noise:g}.png", noise, space
                         )
                     )
+    if args.update_readme:
+        update_readme(args.update_readme, text, args.sweep)
     print(text)
     print(
         f"\nwrote {args.sweep / 'results.md'}, {args.sweep / 'results.csv'}"
