@@ -20,7 +20,7 @@ install: $(STAMP)
 # clean/noisy), then the table, the claims and Fig 4 of that sweep.
 run: $(STAMP)
 	@sweep=outputs/paper_toy/$$(date +%Y-%m-%d_%H-%M-%S); \
-	$(VPY) scripts/train.py -m hydra.sweep.dir=$$sweep && \
+	$(VPY) scripts/train.py -m experiment=paper_toy hydra.sweep.dir=$$sweep && \
 	$(VPY) scripts/report.py $$sweep
 
 lint: $(STAMP)

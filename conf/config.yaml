@@ -1,11 +1,12 @@
 # eaip_torch: one Hydra config, groups per concern (data, model, experiment, hydra/launcher).
 #   python scripts/train.py                         one run: EaIP on the toy data
 #   python scripts/train.py model=ip data.observe=partial
-#   python scripts/train.py -m                      the paper's Section IV grid (experiment=paper_toy)
+#   python scripts/train.py -m experiment=paper_toy the paper's Section IV grid
 defaults:
   - data: toy
   - model: eaip
-  - experiment: paper_toy
+  - trainer: closed_form
+  - experiment: null      # experiment=paper_toy: the Section IV grid for -m
   - override hydra/launcher: basic
   - _self_
 
@@ -23,7 +24,8 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [hydra.sweep.dir, hydra.run.dir, hydra/launcher, hydra.launcher.n_jobs]
+        exclude_keys: [hydra.sweep.dir, hydra.run.dir, hydra/launcher, hydra.launcher.n_jobs,
+                       hydra.launcher.timeout_min, eval.figures]
   run:
     dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

@@ -10,7 +10,6 @@ checkpoint); metrics.csv and metrics.json are written into this evaluation's run
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import hydra
@@ -18,11 +17,9 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import evaluate_run, fail, run_meta, seed_everything
-
 import eaip_torch as ep
 from eaip_torch.experiment import write_metrics
+from eaip_torch.runner import evaluate_run, fail, run_meta, seed_everything
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")

@@ -1,21 +1,20 @@
 """Fit an IP or EaIP, evaluate it and write checkpoint, metrics and figures (Hydra).
 
-python scripts/train.py                                  # EaIP, toy data, full observation
-python scripts/train.py model=ip data.observe=partial
-python scripts/train.py -m                               # the Section IV grid
-python scripts/report.py outputs/multirun/<date>         # table + Fig 4 of a sweep
+Examples::
+
+    python scripts/train.py                                  # EaIP, toy data, full observation
+    python scripts/train.py model=ip data.observe=partial
+    python scripts/train.py trainer=lightning                # learn sigma^2, sigma_e^2, cov_reg
+    python scripts/train.py -m experiment=paper_toy          # the Section IV grid
+    python scripts/report.py outputs/multirun/<date>         # table + Fig 4 of a sweep
 """
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import hydra
 from omegaconf import DictConfig
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import run_training
+from eaip_torch.runner import run_training
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")

@@ -1,4 +1,8 @@
-"""What the thin Hydra scripts share: building, fitting, evaluating, writing a run."""
+"""What the thin Hydra scripts share: building, fitting, evaluating, writing a run.
+
+This is the only module of the package that imports Hydra; ``import eaip_torch`` does not load
+it, so a robot controller that imports the models gets no Hydra in its process.
+"""
 
 from __future__ import annotations
 
@@ -59,13 +63,19 @@ def run_training(cfg: DictConfig) -> float:
     seed_everything(int(cfg.seed))
     model, data = build(cfg)
     t0 = time.perf_counter()
-    fit_model(model, data)
+    training = None
+    if cfg.trainer.name == "lightning":
+        model, training = learn_hyperparameters(model, data, cfg, out)
+    else:
+        fit_model(model, data)
     fit_s = time.perf_counter() - t0
     resolved = OmegaConf.to_container(cfg, resolve=True)
     model.save(out / "model.pt")
     write_atomic(out / "config_resolved.json", json.dumps(resolved, indent=2))
     rows = evaluate_run(model, data, cfg)
     meta = run_meta(cfg, model, data, fit_s)
+    if training is not None:
+        meta["training"] = training
     write_metrics(rows, out, meta)
     if cfg.eval.get("figures", True):
         write_figures(model, data, cfg, out)
@@ -78,6 +88,17 @@ def run_training(cfg: DictConfig) -> float:
     return score
 
 
+def learn_hyperparameters(model, data, cfg, out: Path):
+    from eaip_torch.training import fit_hyperparameters
+
+    t = OmegaConf.to_container(cfg.trainer, resolve=True)
+    t.pop("name")
+    model, summary = fit_hyperparameters(model, data, out, seed=int(cfg.seed), **t)
+    learned = ", ".join(f"{k}={v:.3g}" for k, v in summary["learned"].items())
+    print(f"learned {learned} (val {summary['objective']} {summary['val_loss']:.4f})")
+    return model, summary
+
+
 def run_meta(cfg, model, data, fit_s: float) -> dict:
     return {
         "model": "eaip" if model.uses_env else "ip",
@@ -86,6 +107,7 @@ def run_meta(cfg, model, data, fit_s: float) -> dict:
         "obs_space": model.obs_space,
         "noise_std": float(cfg.data.get("noise_std", 0.0)),
         "seed": int(cfg.seed),
+        "trainer": cfg.get("trainer", {}).get("name", "closed_form"),
         "fit_seconds": fit_s,
         "n_train": int(data.train.demos.shape[0]),
         "n_test": int(data.test.demos.shape[0]),

@@ -1,0 +1,30 @@
+# @package _global_
+# Section V of the paper: Baxter covers an object with a bag in tandem with a partner.
+#   python scripts/train.py data=baxter experiment=paper_baxter
+#   python scripts/train.py experiment=paper_baxter data.robot_space=pose
+#   python scripts/train.py -m experiment=paper_baxter        # the grid below
+# The task evaluation (leave-one-out over the 15 demonstrations plus the novel 1.00 m object,
+# IP and EaIP side by side, FK pose metrics, covering success, peak heights; Fig 6 and 7)
+# runs after the generic metrics and writes task_*.csv/json, peak_table.txt and PNGs.
+defaults:
+  - override /data: baxter
+
+eval:
+  observed_lengths: [25, 50, 75, 100]   # raw partner frames; the shortest demo has 120
+  main_length: 50                       # 1.5 s at 30 Hz, as in the paper
+
+task:
+  _target_: eaip_torch.baxter_task.run_baxter_task
+  n_observed: ${eval.main_length}
+  models: [ip, eaip]
+  leave_one_out: true
+  clamp: false               # true: clamp predicted joint positions into the limits (warns)
+  min_clearance: 0.02        # m the gripper must stay above the top over the footprint
+  end_tolerance: 0.02        # m the final height may lie above the top
+
+hydra:
+  sweeper:
+    params:
+      model: ip,eaip
+      data.robot_space: joints,pose
+      data.noise_std: 0.0,0.015

@@ -1,0 +1,15 @@
+# Cluster sweeps through submitit (hydra-submitit-launcher):
+#   python scripts/train.py -m hydra/launcher=slurm hydra.launcher.partition=<yours> model=ip,eaip
+# Inspect it with: python scripts/train.py --cfg hydra -p hydra.launcher hydra/launcher=slurm
+# The same plugin's local executor (CI tests it): hydra/launcher=submitit_local
+defaults:
+  - submitit_slurm
+
+timeout_min: 60
+cpus_per_task: 2
+mem_gb: 8
+nodes: 1
+tasks_per_node: 1
+gpus_per_node: null
+partition: null
+array_parallelism: 64

@@ -1,0 +1,410 @@
+"""Learning an IP's hyperparameters with Lightning (imported only when asked for).
+
+The closed-form fit of the paper (eq 8, eq 16) leaves sigma^2 (observation noise),
+sigma_e^2 (environment noise) and the covariance regulariser to the user. Here they are
+learned, in log space, by minimising an objective on held-out demonstrations:
+
+* K folds over the S demonstrations (``folds="loo"`` = leave-one-out); for each fold a model
+  is fitted in closed form on the other demonstrations (theta does not depend on the learned
+  quantities, so this happens once);
+* each training step draws (fold, held-out demonstration, observed length) triples, observes
+  the held-out demonstration's first L raw frames (and its e*), conditions, and scores the
+  predicted full trajectory of every DoF against the demonstration;
+* objectives: ``nll`` (default) -- the predictive negative log-likelihood per point under the
+  mean +- std band, in standardised units; ``mse``; ``pose`` -- a user-supplied differentiable
+  function of the predicted and true trajectories in original units (for Baxter, the FK
+  gripper-pose loss).
+
+Conditioning is differentiable in the three quantities: the noise variances enter the
+observation rows' noise, and the regulariser scales the diagonal columns of the prior factor
+(a fold model fitted with cov_reg = c0 has those columns sqrt(c0 var); cov_reg = c multiplies
+them by sqrt(c / c0), exactly). The phase t* is an argmax and is not differentiated.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import warnings
+from collections.abc import Callable, Sequence
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from .experiment import ExperimentData
+from .gaussian import condition_latent, latent_factor
+from .primitives import InteractionPrimitive
+
+LEARNABLE = ("noise_var", "env_noise_var", "cov_reg")
+OBJECTIVES = ("nll", "mse", "pose")
+
+
+def _quiet_lightning() -> None:
+    """No tips, banners or warnings a user cannot act on (they go to INFO/ignored)."""
+    for name in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", ".*does not have many workers.*")
+    warnings.filterwarnings("ignore", ".*LeafSpec.*")
+    warnings.filterwarnings("ignore", ".*TensorBoardLogger.*")
+    warnings.filterwarnings("ignore", ".*exists and is not empty.*")  # expected when resuming
+    try:
+        from lightning.fabric.utilities.warnings import PossibleUserWarning
+
+        warnings.filterwarnings("ignore", category=PossibleUserWarning)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def _folds(s: int, folds: int | str, seed: int) -> list[list[int]]:
+    if folds == "loo":
+        return [[i] for i in range(s)]
+    k = int(folds)
+    if not 2 <= k <= s:
+        raise ValueError(f"folds must be 'loo' or an int in [2, {s}], got {folds!r}")
+    perm = torch.randperm(s, generator=torch.Generator().manual_seed(seed)).tolist()
+    return [perm[i::k] for i in range(k)]
+
+
+class HeldOutDataset(Dataset):
+    """(fold, held-out demonstration, observed length) triples, fixed by the seed."""
+
+    def __init__(self, folds, lengths, observed_grid, n_items, seed):
+        g = torch.Generator().manual_seed(seed)
+        pairs = [(f, j) for f, held in enumerate(folds) for j in held]
+        shortest = int(lengths.min())
+        grid = [n for n in observed_grid if n <= shortest] or [shortest]
+        self.items = []
+        for _ in range(n_items):
+            f, j = pairs[int(torch.randint(len(pairs), (1,), generator=g))]
+            n = grid[int(torch.randint(len(grid), (1,), generator=g))]
+            self.items.append((f, j, n))
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+class HeldOutDataModule(L.LightningDataModule):
+    """Serves held-out (fold, demo, observed length) triples of an :class:`ExperimentData`:
+    the toy study, the Baxter task or demonstrations read from NPZ files alike."""
+
+    def __init__(
+        self,
+        data: ExperimentData,
+        folds=5,
+        min_observed=20,
+        max_observed=200,
+        steps_per_epoch=32,
+        batch_size=8,
+        val_items=32,
+        seed=0,
+        n_lengths=6,
+    ):
+        super().__init__()
+        self.data = data
+        self.fold_ids = _folds(int(data.train.demos.shape[0]), folds, seed)
+        # observed lengths come from a small grid, so each (fold, length) phase is estimated
+        # once, batched over the fold's held-out demonstrations
+        grid = torch.linspace(min_observed, max_observed, n_lengths).round().long().unique()
+        self.observed_grid = [int(n) for n in grid]
+        self.kw = (steps_per_epoch, batch_size, val_items, seed)
+
+    def _loader(self, n_items, seed, shuffle=False):
+        _, bs, _, _ = self.kw
+        ds = HeldOutDataset(
+            self.fold_ids, self.data.train.lengths, self.observed_grid, n_items, seed
+        )
+        return DataLoader(ds, batch_size=bs, shuffle=False, collate_fn=list, num_workers=0)
+
+    def train_dataloader(self):
+        steps, bs, _, seed = self.kw
+        # a new, seeded draw each epoch: resuming at epoch k sees exactly the same items
+        epoch = self.trainer.current_epoch if self.trainer is not None else 0
+        return self._loader(steps * bs, seed * 100003 + epoch)
+
+    def val_dataloader(self):
+        _, _, val_items, seed = self.kw
+        return self._loader(val_items, seed + 7)
+
+
+class HyperparameterLearner(L.LightningModule):
+    """Learns log sigma^2, log sigma_e^2 and log cov_reg of a model by held-out prediction.
+
+    Args:
+        model: an unfitted :class:`InteractionPrimitive` / ``EnvironmentAdaptiveIP``; its
+            constructor values are the initial values.
+        data: the demonstrations (``data.train``: demos, env, lengths, raw).
+        learn: which of ``noise_var``, ``env_noise_var``, ``cov_reg`` are learned.
+        objective: ``nll`` | ``mse`` | ``pose``; ``pose_loss(pred, true)`` is required for
+            ``pose`` (trajectories (B, T, N) in original units).
+    """
+
+    def __init__(
+        self,
+        model: InteractionPrimitive,
+        data: ExperimentData,
+        folds: Sequence[Sequence[int]],
+        learn: Sequence[str] = ("noise_var", "env_noise_var"),
+        objective: str = "nll",
+        lr: float = 0.05,
+        cov_reg_init: float = 1e-3,
+        pose_loss: Callable | None = None,
+    ) -> None:
+        super().__init__()
+        bad = [k for k in learn if k not in LEARNABLE]
+        if bad:
+            raise ValueError(f"learn must be a subset of {LEARNABLE}, got {list(learn)}")
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+        if objective == "pose" and pose_loss is None:
+            raise ValueError("objective='pose' needs a pose_loss function")
+        self.learn = (
+            tuple(learn) if model.uses_env else tuple(k for k in learn if k != "env_noise_var")
+        )
+        self.objective, self.lr, self.pose_loss = objective, float(lr), pose_loss
+        self.data = data
+        base = model.config
+        c0 = float(base["cov_reg"]) if base["cov_reg"] > 0 else cov_reg_init
+        if "cov_reg" in self.learn:
+            base["cov_reg"] = c0
+        self.c0 = c0 if base["cov_reg"] > 0 else 0.0
+        self.kind = type(model)
+        self.fold_models: list[InteractionPrimitive] = []
+        tr = data.train
+        for held in folds:
+            keep = [i for i in range(tr.demos.shape[0]) if i not in set(held)]
+            m = self.kind._from_config(copy.deepcopy(base))
+            m.fit(tr.demos[keep], tr.env[keep], lengths=tr.lengths[keep])
+            self.fold_models.append(m)
+        self.folds = [list(f) for f in folds]
+        self._phase: dict[tuple[int, int], dict[int, torch.Tensor]] = {}
+        self.log_noise = torch.nn.Parameter(
+            torch.tensor(math.log(model.noise_var), dtype=torch.float64)
+        )
+        env_init = 0.0
+        if model.uses_env:
+            env_init = float(self.fold_models[0].env_likelihood.noise_var.mean().log())
+        self.log_env_noise = torch.nn.Parameter(torch.tensor(env_init, dtype=torch.float64))
+        self.log_cov_reg = torch.nn.Parameter(
+            torch.tensor(math.log(max(self.c0, 1e-12)), dtype=torch.float64)
+        )
+        for name, p in (
+            ("noise_var", self.log_noise),
+            ("env_noise_var", self.log_env_noise),
+            ("cov_reg", self.log_cov_reg),
+        ):
+            p.requires_grad_(name in self.learn)
+
+    # --- the learned values ------------------------------------------------------------------
+    def values(self) -> dict[str, float]:
+        out = {"noise_var": float(self.log_noise.detach().exp())}
+        if self.kind.uses_env:
+            out["env_noise_var"] = float(self.log_env_noise.detach().exp())
+        if self.c0 > 0:
+            out["cov_reg"] = float(self.log_cov_reg.detach().exp())
+        return out
+
+    def _held_out_loss(self, fold: int, j: int, n_obs: int) -> torch.Tensor:
+        m = self.fold_models[fold]
+        tr = self.data.train
+        od = list(m.observed_dofs)
+        obs, _ = _observe_one(tr, j, n_obs, od)
+        z_obs = ((obs - m.loc[od]) / m.scale[od]).unsqueeze(0)
+        noise_var = self.log_noise.exp()
+        env_var = self.log_env_noise.exp()
+        t_star = self._fold_phase(fold, n_obs)[j].reshape(1)
+
+        rows, resid, noise = m._rows_at(z_obs, t_star)
+        if m.obs_space == "position":
+            noise = torch.ones_like(noise) * noise_var
+        else:
+            noise = (noise_var * m.forcing_scale[od] ** 2).repeat(n_obs)
+        noise = noise.expand(1, -1)
+        col = torch.ones(rows.shape[-1], dtype=rows.dtype)
+        n_demo = int(m.demo_theta.shape[0])
+        if self.c0 > 0:
+            col = torch.cat(
+                [col[:n_demo], (self.log_cov_reg.exp() / self.c0).sqrt() * col[n_demo:]]
+            )
+        rows = rows * col
+        if m.uses_env:
+            er, eres, _ = m._env_rows(tr.env[j], 1)
+            rows = torch.cat([rows, er * col], dim=1)
+            resid = torch.cat([resid, eres], dim=1)
+            noise = torch.cat([noise, env_var.expand(1, er.shape[1])], dim=1)
+        z_mean, chol = condition_latent(rows, resid, noise)
+        pos_f = m._pos_F * col
+        y0 = m.start_mean.clone().unsqueeze(0)
+        y0[:, od] = z_obs[:, 0]
+        mean = (
+            m._p0[:, None] * y0.unsqueeze(1)
+            + m._p1[:, None] * m.start_vel_mean
+            + m._pos_mu.T
+            + torch.einsum("ntr,br->btn", pos_f, z_mean)
+        )  # (1, T, N)
+        truth = ((tr.demos[j] - m.loc) / m.scale).unsqueeze(0)
+        if self.objective == "mse":
+            return ((mean - truth) ** 2).mean()
+        if self.objective == "pose":
+            return self.pose_loss(mean * m.scale + m.loc, tr.demos[j].unsqueeze(0))
+        fac = torch.einsum("ntr,brq->btnq", pos_f, latent_factor(chol))
+        var = (fac**2).sum(-1) + noise_var
+        return 0.5 * (torch.log(2 * math.pi * var) + (truth - mean) ** 2 / var).mean()
+
+    @torch.no_grad()
+    def _fold_phase(self, fold: int, n_obs: int) -> dict[int, torch.Tensor]:
+        """t* of every held-out demonstration of ``fold`` observed for ``n_obs`` frames (an
+        argmax, not differentiated: estimated once, at the initial hyperparameters)."""
+        key = (fold, n_obs)
+        if key not in self._phase:
+            m, held, tr = self.fold_models[fold], self.folds[fold], self.data.train
+            od = list(m.observed_dofs)
+            n = min([n_obs, *[int(tr.lengths[j]) for j in held]])
+            obs = torch.stack([tr.raw[j][:n, od] for j in held])
+            z = (obs - m.loc[od]) / m.scale[od]
+            extra = m._env_rows(tr.env[held], len(held)) if m.uses_env else None
+            t_star = m._estimate_phase(z, extra).t_star
+            self._phase[key] = {j: t_star[i] for i, j in enumerate(held)}
+        return self._phase[key]
+
+    def _batch_loss(self, batch) -> torch.Tensor:
+        return torch.stack([self._held_out_loss(f, j, n) for f, j, n in batch]).mean()
+
+    def training_step(self, batch, batch_idx):
+        loss = self._batch_loss(batch)
+        self.log("train_loss", loss, prog_bar=True, batch_size=len(batch))
+        for k, v in self.values().items():
+            self.log(k, v, batch_size=len(batch))
+        return loss
+
+    def validation_step(self, batch, batch_idx):
+        loss = self._batch_loss(batch)
+        self.log("val_loss", loss, prog_bar=True, batch_size=len(batch))
+        return loss
+
+    def configure_optimizers(self):
+        params = [
+            p for p in (self.log_noise, self.log_env_noise, self.log_cov_reg) if p.requires_grad
+        ]
+        return torch.optim.Adam(params, lr=self.lr)
+
+
+def _observe_one(split, j: int, n_obs: int, dofs) -> tuple[torch.Tensor, torch.Tensor]:
+    raw = split.raw[j]
+    n_obs = min(n_obs, raw.shape[0])
+    t = split.demos.shape[1]
+    return raw[:n_obs, dofs], torch.tensor(1 + (n_obs - 1) * (t - 1) / (raw.shape[0] - 1))
+
+
+def apply_hyperparameters(model: InteractionPrimitive, values: dict) -> InteractionPrimitive:
+    """A new, unfitted model of the same kind with the learned values set."""
+    cfg = model.config
+    cfg["noise_var"] = values["noise_var"]
+    if "cov_reg" in values:
+        cfg["cov_reg"] = values["cov_reg"]
+    if "env_noise_var" in values:
+        spec = dict(cfg.get("env_likelihood") or {})
+        if "noise_var" in spec:
+            spec["noise_var"] = values["env_noise_var"]
+            cfg["env_likelihood"] = spec
+    return type(model)._from_config(cfg)
+
+
+def fit_hyperparameters(
+    model: InteractionPrimitive,
+    data: ExperimentData,
+    out_dir,
+    *,
+    learn: Sequence[str] = ("noise_var", "env_noise_var"),
+    objective: str = "nll",
+    folds: int | str = 5,
+    max_epochs: int = 10,
+    lr: float = 0.05,
+    steps_per_epoch: int = 16,
+    batch_size: int = 8,
+    min_observed: int = 20,
+    max_observed: int = 200,
+    seed: int = 0,
+    logger: str = "csv",
+    resume: str | None = None,
+    accelerator: str = "cpu",
+    devices: int | str = 1,
+    strategy: str = "auto",
+    progress_bar: bool = True,
+    callbacks: Sequence = (),
+    pose_loss: Callable | None = None,
+) -> tuple[InteractionPrimitive, dict]:
+    """Learn the hyperparameters of ``model`` on ``data.train`` and return a model fitted on
+    all demonstrations with them, and a summary (initial and learned values, losses).
+
+    Checkpoints go to ``out_dir/checkpoints`` (``last.ckpt`` every epoch); ``resume`` is a
+    checkpoint path (or ``"last"``) to continue an interrupted run from.
+    """
+    from pathlib import Path
+
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+    out_dir = Path(out_dir)
+    _quiet_lightning()
+    L.seed_everything(seed, workers=True, verbose=False)
+    dm = HeldOutDataModule(
+        data, folds, min_observed, max_observed, steps_per_epoch, batch_size, seed=seed
+    )
+    if min_observed < 3 or max_observed < min_observed:
+        raise ValueError(
+            f"need 3 <= min_observed <= max_observed, got {min_observed} and {max_observed}"
+        )
+    learner = HyperparameterLearner(
+        model, data, dm.fold_ids, learn, objective, lr, pose_loss=pose_loss
+    )
+    initial = learner.values()
+    if logger == "csv":
+        log = CSVLogger(str(out_dir), name="lightning_logs")
+    elif logger == "tensorboard":
+        log = TensorBoardLogger(str(out_dir), name="lightning_logs")
+    elif logger in (None, "none", False):
+        log = False
+    else:
+        raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {logger!r}")
+    ckpt = ModelCheckpoint(
+        dirpath=str(out_dir / "checkpoints"),
+        save_last=True,
+        every_n_epochs=1,
+        save_top_k=1,
+        monitor="val_loss",
+    )
+    trainer = L.Trainer(
+        max_epochs=max_epochs,
+        accelerator=accelerator,
+        devices=devices,
+        strategy=strategy,
+        logger=log,
+        callbacks=[ckpt, *callbacks],
+        enable_progress_bar=progress_bar,
+        enable_model_summary=False,
+        log_every_n_steps=1,
+        reload_dataloaders_every_n_epochs=1,
+        num_sanity_val_steps=0,
+        default_root_dir=str(out_dir),
+    )
+    ckpt_path = None
+    if resume:
+        ckpt_path = str(out_dir / "checkpoints" / "last.ckpt") if resume == "last" else resume
+    trainer.fit(learner, datamodule=dm, ckpt_path=ckpt_path)
+    learned = learner.values()
+    final = apply_hyperparameters(model, learned)
+    final.fit(data.train.demos, data.train.env, lengths=data.train.lengths)
+    summary = {
+        "initial": initial,
+        "learned": learned,
+        "objective": objective,
+        "epochs": int(trainer.current_epoch),
+        "val_loss": float(trainer.callback_metrics.get("val_loss", float("nan"))),
+        "train_loss": float(trainer.callback_metrics.get("train_loss", float("nan"))),
+    }
+    return final, summary

@@ -1,0 +1,163 @@
+"""Lightning hyperparameter learning, resume, and sweeps through the launchers."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+
+import eaip_torch as ep
+from eaip_torch.experiment import toy_experiment_data
+from eaip_torch.training import HeldOutDataModule, HyperparameterLearner, fit_hyperparameters
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = dict(n_train_per_object=4, n_test_per_object=2, n_novel_per_object=1, length=120)
+FAST = dict(
+    folds=3,
+    steps_per_epoch=3,
+    batch_size=4,
+    min_observed=20,
+    max_observed=60,
+    progress_bar=False,
+    logger="none",
+)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return toy_experiment_data(observe="full", noise_std=2.0, **TINY)
+
+
+def test_training_lowers_the_held_out_objective(tiny, tmp_path):
+    model = ep.EnvironmentAdaptiveIP(observed_dofs=tiny.observed_dofs, noise_var=1.0)
+    dm = HeldOutDataModule(tiny, folds=3, min_observed=20, max_observed=60, val_items=12)
+    before = HyperparameterLearner(model, tiny, dm.fold_ids, ("noise_var", "env_noise_var"))
+    items = dm.val_dataloader().dataset.items
+    with torch.no_grad():
+        loss0 = float(before._batch_loss(items))
+    final, summary = fit_hyperparameters(model, tiny, tmp_path, max_epochs=6, lr=0.2, **FAST)
+    after = HyperparameterLearner(final, tiny, dm.fold_ids, ("noise_var", "env_noise_var"))
+    with torch.no_grad():
+        loss1 = float(after._batch_loss(items))
+    assert loss1 < loss0 - 0.1, (loss0, loss1)
+    assert summary["learned"]["noise_var"] < 1.0
+    assert final.is_fitted and final.noise_var == pytest.approx(summary["learned"]["noise_var"])
+
+
+class _Kill(L.Callback):
+    def on_train_epoch_start(self, trainer, module):
+        if trainer.current_epoch == 2:
+            raise RuntimeError("killed mid-training")
+
+
+def test_resume_after_interruption_reaches_the_same_result(tiny, tmp_path):
+    model = ep.EnvironmentAdaptiveIP(observed_dofs=tiny.observed_dofs, noise_var=0.5)
+    learn = ("noise_var", "env_noise_var", "cov_reg")
+    _, straight = fit_hyperparameters(
+        model, tiny, tmp_path / "a", max_epochs=4, learn=learn, **FAST
+    )
+    with pytest.raises(RuntimeError, match="killed"):
+        fit_hyperparameters(
+            model, tiny, tmp_path / "b", max_epochs=4, learn=learn, callbacks=[_Kill()], **FAST
+        )
+    assert (tmp_path / "b" / "checkpoints" / "last.ckpt").is_file()
+    _, resumed = fit_hyperparameters(
+        model, tiny, tmp_path / "b", max_epochs=4, learn=learn, resume="last", **FAST
+    )
+    for k, v in straight["learned"].items():
+        assert resumed["learned"][k] == pytest.approx(v, rel=1e-6), k
+
+
+def test_lightning_checkpoint_loads_with_weights_only(tiny, tmp_path):
+    model = ep.InteractionPrimitive(observed_dofs=tiny.observed_dofs)
+    fit_hyperparameters(model, tiny, tmp_path, max_epochs=1, **FAST)
+    ckpt = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)
+    assert set(ckpt["state_dict"]) >= {"log_noise"}
+
+
+def test_bad_training_arguments(tiny, tmp_path):
+    model = ep.InteractionPrimitive(observed_dofs=tiny.observed_dofs)
+    with pytest.raises(ValueError, match="learn must be"):
+        fit_hyperparameters(model, tiny, tmp_path, learn=("width",), **FAST)
+    with pytest.raises(ValueError, match="objective"):
+        fit_hyperparameters(model, tiny, tmp_path, objective="l1", **FAST)
+    with pytest.raises(ValueError, match="folds"):
+        fit_hyperparameters(model, tiny, tmp_path, **{**FAST, "folds": 1})
+
+
+HYDRA_TINY = [f"data.{k}={v}" for k, v in TINY.items()] + [
+    "eval.observed_lengths=[20,60]",
+    "eval.main_length=60",
+    "eval.figures=false",
+]
+
+
+def _train(*args, timeout=400):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "train.py"), *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc
+
+
+def test_lightning_trainer_through_hydra(tmp_path):
+    run = tmp_path / "run"
+    out = _train(
+        "trainer=lightning",
+        f"hydra.run.dir={run}",
+        "trainer.max_epochs=2",
+        "trainer.steps_per_epoch=2",
+        "trainer.folds=3",
+        "trainer.max_observed=60",
+        "trainer.progress_bar=false",
+        *HYDRA_TINY,
+    )
+    assert "learned noise_var=" in out.stdout
+    assert "Tip" not in out.stdout + out.stderr
+    meta = json.loads((run / "metrics.json").read_text())["meta"]
+    assert meta["trainer"] == "lightning" and "learned" in meta["training"]
+    assert list((run / "lightning_logs").rglob("metrics.csv"))
+
+
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_two_job_sweeps_complete_and_aggregate(tmp_path, launcher):
+    sweep = tmp_path / "sweep"
+    extra = (
+        ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else ["hydra.launcher.timeout_min=5"]
+    )
+    _train(
+        "-m",
+        f"hydra/launcher={launcher}",
+        *extra,
+        f"hydra.sweep.dir={sweep}",
+        "model=ip,eaip",
+        "data.observe=partial",
+        *HYDRA_TINY,
+    )
+    jobs = sorted(p.name for p in sweep.iterdir() if (p / "metrics.json").is_file())
+    assert len(jobs) == 2, jobs
+    rep = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "scripts" / "report.py"),
+            str(sweep),
+            "--rank",
+            "dtw_mean",
+            "--at",
+            "60",
+            "--no-figures",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert rep.returncode == 0, rep.stderr
+    assert rep.stdout.count("| 1 |") == 1 and "| 2 |" in rep.stdout
