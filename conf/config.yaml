@@ -6,9 +6,10 @@ defaults:
   - data: toy
   - model: eaip
   - trainer: closed_form
-  - experiment: null      # experiment=paper_toy: the Section IV grid for -m
-  - override hydra/launcher: basic
   - _self_
+  # after _self_, so an experiment overrides the values above
+  - experiment: null      # paper_toy: the Section IV grid for -m; paper_baxter: Section V
+  - override hydra/launcher: basic
 
 seed: 0
 

@@ -162,7 +162,8 @@ def fig4_accuracy(table: list[dict], path, noise_std: float = 0.0, obs_space: st
             )
         ax.set(xlabel="observed steps", title=f"{mode} observation", yscale="log")
         ax.grid(alpha=0.3)
-        ax.legend()
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
     axes[0].set_ylabel("DTW distance (px)")
     fig.suptitle(f"Fig 4: accuracy ({obs_space} space, noise {noise_std:g} px)", fontsize=10)
     return _save(fig, path)

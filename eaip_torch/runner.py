@@ -10,12 +10,14 @@ import json
 import random
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import InstantiationException
+from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
@@ -58,6 +60,24 @@ def build(cfg: DictConfig):
     return model, data
 
 
+def run_job(cfg: DictConfig) -> float:
+    """:func:`run_training`, except that in a multirun a failing job records its error in
+    ``error.txt`` of its own directory and returns NaN, so the other jobs still run and
+    ``scripts/report.py`` lists it as failed. A single run re-raises."""
+    try:
+        return run_training(cfg)
+    except ConfigError:
+        raise
+    except Exception:
+        hc = HydraConfig.get()
+        if hc.mode != RunMode.MULTIRUN:
+            raise
+        out = Path(hc.runtime.output_dir)
+        write_atomic(out / "error.txt", traceback.format_exc())
+        print(f"job {hc.job.num} failed; see {out / 'error.txt'}", file=sys.stderr)
+        return float("nan")
+
+
 def run_training(cfg: DictConfig) -> float:
     out = Path(HydraConfig.get().runtime.output_dir)
     seed_everything(int(cfg.seed))
@@ -79,6 +99,10 @@ def run_training(cfg: DictConfig) -> float:
     write_metrics(rows, out, meta)
     if cfg.eval.get("figures", True):
         write_figures(model, data, cfg, out)
+    task = cfg.get("task")
+    if task is not None:  # a task's own protocol (e.g. the Baxter covering task, Section V)
+        run_task = instantiate(task, _partial_=True)
+        run_task(model, data, out, figures=bool(cfg.eval.get("figures", True)))
     main = [r for r in rows if r["split"] == "test" and r["observed"] == cfg.eval.main_length]
     score = main[0]["dtw_mean"] if main else float("nan")
     print(
@@ -93,6 +117,10 @@ def learn_hyperparameters(model, data, cfg, out: Path):
 
     t = OmegaConf.to_container(cfg.trainer, resolve=True)
     t.pop("name")
+    if t.get("objective") == "pose":
+        t["pose_loss"] = data.extras.get("pose_loss")
+        if t["pose_loss"] is None:
+            fail("trainer.objective=pose needs a data set with a pose loss (data=baxter)")
     model, summary = fit_hyperparameters(model, data, out, seed=int(cfg.seed), **t)
     learned = ", ".join(f"{k}={v:.3g}" for k, v in summary["learned"].items())
     print(f"learned {learned} (val {summary['objective']} {summary['val_loss']:.4f})")

@@ -24,7 +24,9 @@ def load_sweep(sweep: Path) -> tuple[list[dict], list[str]]:
     for job in sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith(".")):
         f = job / "metrics.json"
         if not f.is_file():
-            failed.append(job.name)
+            err = job / "error.txt"
+            why = err.read_text().strip().splitlines()[-1] if err.is_file() else "no metrics.json"
+            failed.append(f"{job.name} ({why})")
             continue
         payload = json.loads(f.read_text())
         for r in payload["rows"]:

@@ -14,12 +14,13 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
-from eaip_torch.runner import run_training
+from eaip_torch.runner import run_job
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> float:
-    return run_training(cfg)
+    # in a sweep a failing job writes error.txt into its own directory and the sweep goes on
+    return run_job(cfg)
 
 
 if __name__ == "__main__":

@@ -89,8 +89,9 @@ def test_two_job_multirun_and_report(tmp_path):
     assert len(jobs) == 2
     # a job that failed (no metrics) is reported and loses nothing of the others
     (sweep / "99_broken").mkdir()
+    (sweep / "99_broken" / "error.txt").write_text("Traceback ...\nValueError: boom")
     rep = _run("report.py", str(sweep), "--rank", "dtw_mean", "--at", "60")
-    assert "99_broken" in rep.stdout and "Jobs ranked by dtw_mean" in rep.stdout
+    assert "99_broken (ValueError: boom)" in rep.stdout and "Jobs ranked by dtw_mean" in rep.stdout
     assert (sweep / "results.md").is_file() and (sweep / "fig4_position_noise0.png").is_file()
     csv_rows = (sweep / "results.csv").read_text().splitlines()
     assert len(csv_rows) > 4
@@ -123,3 +124,22 @@ def test_paper_claims_direction_on_default_seed():
         m = fit_model(cls(observed_dofs=data.observed_dofs), data)
         res[cls.uses_env] = evaluate(m, data, [300])[0]["dtw_mean"]
     assert res[True] < 0.5 * res[False], res
+
+
+def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
+    """eval.main_length=2 makes the second job fail at evaluation; the first job's results stay."""
+    sweep = tmp_path / "sweep"
+    tiny = [o for o in TINY if not o.startswith("eval.main_length")]
+    _run(
+        "train.py",
+        "-m",
+        f"hydra.sweep.dir={sweep}",
+        "eval.main_length=60,2",
+        "eval.figures=false",
+        "model=eaip",
+        *tiny,
+    )
+    done = [p for p in sweep.iterdir() if (p / "metrics.json").is_file()]
+    failed = [p for p in sweep.iterdir() if (p / "error.txt").is_file()]
+    assert len(done) == 1 and len(failed) == 1
+    assert "ValueError" in (failed[0] / "error.txt").read_text()

@@ -126,11 +126,11 @@ def test_lightning_trainer_through_hydra(tmp_path):
     assert list((run / "lightning_logs").rglob("metrics.csv"))
 
 
-@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+@pytest.mark.parametrize("launcher", ["parallel", "submitit_local"])
 def test_two_job_sweeps_complete_and_aggregate(tmp_path, launcher):
     sweep = tmp_path / "sweep"
     extra = (
-        ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else ["hydra.launcher.timeout_min=5"]
+        ["hydra.launcher.n_jobs=2"] if launcher == "parallel" else ["hydra.launcher.timeout_min=5"]
     )
     _train(
         "-m",

@@ -15,7 +15,7 @@ eval:
 
 task:
   _target_: eaip_torch.baxter_task.run_baxter_task
-  n_observed: ${eval.main_length}
+  n_observed: 50             # raw partner frames observed (1.5 s at 30 Hz), as in the paper
   models: [ip, eaip]
   leave_one_out: true
   clamp: false               # true: clamp predicted joint positions into the limits (warns)
