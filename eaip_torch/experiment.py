@@ -202,3 +202,68 @@ def write_metrics(rows: list[dict], folder: str | os.PathLike, meta: dict | None
     w.writeheader()
     w.writerows(rows)
     write_atomic(folder / "metrics.csv", buf.getvalue())
+
+
+def recording_experiment_data(
+    recording,
+    test_fraction: float = 0.2,
+    seed: int = 0,
+    rate_hz: float = 30.0,
+    name: str = "recording",
+) -> ExperimentData:
+    """Demonstrations of a :class:`eaip_torch.data.Recording` as :class:`ExperimentData`.
+
+    The partner's (human) DoFs are observed. A seeded ``test_fraction`` of the
+    demonstrations is held out. A recording stores time-scaled demonstrations; their raw
+    camera-frame versions (what the robot would see at ``rate_hz``) are rebuilt from each
+    demonstration's duration, or taken as the time-scaled ones when durations are absent.
+    """
+    from .dmp import resample
+
+    if not 0.0 <= test_fraction < 1.0:
+        raise ValueError(f"test_fraction must lie in [0, 1), got {test_fraction!r}")
+    demos = recording.demos()
+    s, t = demos.shape[:2]
+    n_test = round(test_fraction * s)
+    if s - n_test < 2 or (test_fraction > 0 and n_test < 1):
+        raise ValueError(
+            f"cannot split {s} demonstrations with test_fraction={test_fraction}: need >= 2 "
+            "training and >= 1 test demonstration"
+        )
+    if recording.durations is not None:
+        lengths = (recording.durations * rate_hz).round().long().clamp_min(3)
+    else:
+        lengths = torch.full((s,), t, dtype=torch.long)
+    raw = [resample(demos[i], int(lengths[i])) for i in range(s)]
+    perm = torch.randperm(s, generator=torch.Generator().manual_seed(seed)).tolist()
+    test_ids, train_ids = sorted(perm[:n_test]), sorted(perm[n_test:])
+    labels = [f"demo_{i:03d}" for i in range(s)]
+
+    def split(ids):
+        return Split(
+            demos[ids],
+            recording.env[ids],
+            lengths[ids],
+            [raw[i] for i in ids],
+            [labels[i] for i in ids],
+        )
+
+    return ExperimentData(
+        name=name,
+        train=split(train_ids),
+        test=split(test_ids if test_ids else train_ids[:1]),
+        dof_names=[*recording.human_names, *recording.robot_names],
+        observed_dofs=list(range(recording.n_human)),
+    )
+
+
+def npz_experiment_data(
+    path: str, test_fraction: float = 0.2, seed: int = 0, rate_hz: float = 30.0
+) -> ExperimentData:
+    """Demonstrations from an NPZ file (schema: :mod:`eaip_torch.data.recordings`), read with
+    ``allow_pickle=False``."""
+    from .data.recordings import load_npz
+
+    if not path:
+        raise ValueError("data.path must name an NPZ file of demonstrations")
+    return recording_experiment_data(load_npz(path), test_fraction, seed, rate_hz, name="npz")

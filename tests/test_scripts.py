@@ -143,3 +143,44 @@ def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
     failed = [p for p in sweep.iterdir() if (p / "error.txt").is_file()]
     assert len(done) == 1 and len(failed) == 1
     assert "ValueError" in (failed[0] / "error.txt").read_text()
+
+
+def test_npz_recordings_train_through_hydra(tmp_path):
+    """A user's own demonstrations in the NPZ schema train and evaluate through Hydra."""
+    import torch
+
+    from eaip_torch.data import Recording, save_npz
+
+    g = torch.Generator().manual_seed(0)
+    s, t = 8, 60
+    time = torch.linspace(0, 1, t, dtype=torch.float64)
+    height = torch.linspace(0.7, 1.0, s, dtype=torch.float64)
+    bump = torch.sin(torch.pi * time) ** 2
+    human = torch.stack([time.expand(s, t), height[:, None] * bump], -1)
+    human = human + 0.01 * torch.randn(s, t, 2, dtype=torch.float64, generator=g)
+    robot = (height[:, None] * bump + 0.1).unsqueeze(-1)
+    rec = Recording(
+        human=human,
+        robot=robot,
+        env=height[:, None],
+        dt=0.1,
+        human_names=["hx", "hz"],
+        robot_names=["rz"],
+        env_names=["height"],
+        durations=torch.full((s,), 5.9, dtype=torch.float64),
+    )
+    path = save_npz(rec, tmp_path / "demos.npz")
+    run = tmp_path / "run"
+    _run(
+        "train.py",
+        "data=npz",
+        f"data.path={path}",
+        f"hydra.run.dir={run}",
+        "eval.observed_lengths=[20,40]",
+        "eval.main_length=40",
+        "model.n_basis=10",
+    )
+    rows = json.loads((run / "metrics.json").read_text())["rows"]
+    assert [r["observed"] for r in rows] == [20, 40]
+    proc = _run("train.py", "data=npz", f"hydra.run.dir={tmp_path / 'bad'}", check=False)
+    assert proc.returncode != 0 and "data.path" in proc.stderr
