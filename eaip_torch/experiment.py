@@ -57,6 +57,7 @@ class ExperimentData:
     observed_dofs: list[int]
     objects: dict[str, float] = field(default_factory=dict)
     novel: Split | None = None
+    val: Split | None = None  # for model selection in sweeps; test stays untouched
     peak_dof: int | None = None  # the DoF whose maximum is the "peak height"
     extras: dict = field(default_factory=dict)
 
@@ -75,6 +76,7 @@ def toy_experiment_data(
     objects: dict | None = None,
     novel: dict | None = None,
     n_novel_per_object: int = 5,
+    n_val_per_object: int = 2,
 ) -> ExperimentData:
     """The toy study (Section IV) as :class:`ExperimentData`. ``observe``: ``full`` (X and Y)
     or ``partial`` (X only)."""
@@ -107,6 +109,11 @@ def toy_experiment_data(
         observed_dofs=[0, 1] if observe == "full" else [0],
         objects=dict(d.objects),
         novel=Split(*nv),
+        val=Split(
+            *make_novel_trajectories(d.objects, n_val_per_object, length, noise_std, seed + 2000)
+        )
+        if n_val_per_object > 0
+        else None,
         peak_dof=1,
         extras=extras,
     )
@@ -135,7 +142,9 @@ def evaluate(
     ``truth`` (S, T, N) replaces the split's own demos as the reference; by default the
     noise-free versions in ``data.extras["clean_<split>"]`` are used when the data are noisy.
     """
-    part = data.test if split == "test" else data.novel
+    if split not in ("test", "novel", "val"):
+        raise ValueError(f"split must be 'test', 'novel' or 'val', got {split!r}")
+    part = getattr(data, split)
     if part is None:
         raise ValueError(f"the data set has no {split!r} split")
     if truth is None:

@@ -150,6 +150,8 @@ def evaluate_run(model, data, cfg) -> list[dict]:
         rows += evaluate(model, data, [n])
     if data.novel is not None:
         rows += evaluate(model, data, [cfg.eval.main_length], split="novel")
+    if data.val is not None:
+        rows += evaluate(model, data, [cfg.eval.main_length], split="val")
     return rows
 
 

@@ -168,6 +168,11 @@ def main(argv=None) -> int:
     ap.add_argument("sweep", type=Path)
     ap.add_argument("--rank", metavar="METRIC", help="rank the jobs by this metric (lower first)")
     ap.add_argument("--at", type=int, default=100, help="observed length to rank/summarise at")
+    ap.add_argument(
+        "--split",
+        default=None,
+        help="split to rank by (default: val where the jobs have one, else test)",
+    )
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument(
         "--update-readme",
@@ -189,7 +194,13 @@ def main(argv=None) -> int:
     if failed:
         parts += [f"**Failed jobs (no metrics.json):** {', '.join(failed)}", ""]
     if args.rank:
-        parts += [f"## Jobs ranked by {args.rank}", "", rank(rows, args.rank, args.at), ""]
+        split = args.split or ("val" if any(r["split"] == "val" for r in rows) else "test")
+        parts += [
+            f"## Jobs ranked by {args.rank} on the {split} split",
+            "",
+            rank(rows, args.rank, args.at, split),
+            "",
+        ]
     spaces = sorted({r["obs_space"] for r in rows}, key=lambda s: (s != "position", s))
     noises = sorted({r["noise_std"] for r in rows})
     for space in spaces:

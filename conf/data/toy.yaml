@@ -9,3 +9,4 @@ seed: ${seed}
 objects: {A: 125.0, B: 215.0, C: 305.0}
 novel: {D: 170.0, E: 395.0}
 n_novel_per_object: 5
+n_val_per_object: 2     # a validation split that sweeps rank by (test stays untouched)
