@@ -34,6 +34,41 @@ def load_sweep(sweep: Path) -> tuple[list[dict], list[str]]:
     return rows, failed
 
 
+def load_task_summaries(sweep: Path) -> list[dict]:
+    """Per-job task results (e.g. the Baxter covering task's task_summary.json)."""
+    out = []
+    for job in sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        f = job / "task_summary.json"
+        if f.is_file():
+            meta = json.loads((job / "metrics.json").read_text())["meta"]
+            for r in json.loads(f.read_text()):
+                out.append({**r, "job": job.name, "trainer": meta.get("trainer", "closed_form")})
+    return out
+
+
+def task_table(rows: list[dict]) -> str:
+    """Success, pose errors and peak heights averaged over objects, per job, model and split."""
+    lines = [
+        "| job | trainer | model | split | covering success | position RMSE (m) | "
+        "orientation error (rad) | mean abs peak error (m) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    keys = sorted({(r["job"], r["model"], r["split"]) for r in rows})
+    for job, model, split in keys:
+        sel = [r for r in rows if (r["job"], r["model"], r["split"]) == (job, model, split)]
+        w = sum(r["n"] for r in sel)
+
+        def avg(k, sel=sel, w=w):
+            return sum(r[k] * r["n"] for r in sel) / w
+
+        peak = sum(abs(r["peak_height"] - r["true_peak_height"]) * r["n"] for r in sel) / w
+        lines.append(
+            f"| {job} | {sel[0]['trainer']} | {model} | {split} | {avg('success'):.0%} | "
+            f"{avg('position_rmse'):.3f} | {avg('orientation_error'):.3f} | {peak:.3f} |"
+        )
+    return "\n".join(lines)
+
+
 def _get(rows, **kw):
     out = [r for r in rows if all(r.get(k) == v for k, v in kw.items())]
     return sorted(out, key=lambda r: r["observed"])
@@ -136,13 +171,23 @@ def claims(rows, space="position", noise=0.0) -> list[str]:
 
 
 def rank(rows, metric: str, at: int, split: str = "test") -> str:
+    """Jobs ordered by ``metric`` on ``split`` (lower first), with their test figures beside."""
     sel = [r for r in rows if r["split"] == split and r["observed"] == at]
+    if not sel or metric not in sel[0]:
+        raise SystemExit(f"report: no {split!r} rows with metric {metric!r} at observed={at}")
     sel.sort(key=lambda r: r[metric])
-    lines = [f"| rank | job | {metric} @ {at} | coverage95 |", "|---|---|---|---|"]
-    lines += [
-        f"| {i + 1} | {r['job']} | {r[metric]:.2f} | {r['coverage95']:.2f} |"
-        for i, r in enumerate(sel)
+    test = {r["job"]: r for r in rows if r["split"] == "test" and r["observed"] == at}
+    nan = float("nan")
+    lines = [
+        f"| rank | job | {split} {metric} @ {at} | test {metric} | test coverage95 |",
+        "|---|---|---|---|---|",
     ]
+    for i, r in enumerate(sel):
+        t = test.get(r["job"], {})
+        lines.append(
+            f"| {i + 1} | {r['job']} | {r[metric]:.2f} | {t.get(metric, nan):.2f} | "
+            f"{t.get('coverage95', nan):.2f} |"
+        )
     return "\n".join(lines)
 
 
@@ -214,6 +259,9 @@ def main(argv=None) -> int:
                 accuracy_table(rows, space, noise),
                 "",
             ]
+    tasks = load_task_summaries(args.sweep)
+    if tasks:
+        parts += ["## Task metrics (task_summary.json of each job)", "", task_table(tasks), ""]
     parts += ["## The paper's claims, measured (position space, clean data)", ""]
     parts += claims(rows) or ["(the sweep does not hold the IP/EaIP × full/partial grid)"]
     parts += [
