@@ -6,7 +6,11 @@ environment parameters (eqs 15-19). Importing this package loads neither Hydra n
 """
 
 from .dmp import DMP, derivatives, resample
-from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
+from .environment import (
+    EnvironmentLikelihood,
+    LinearEnvironmentLikelihood,
+    MLPEnvironmentLikelihood,
+)
 from .gaussian import (
     ConditionedGaussian,
     GaussianPosterior,
@@ -27,6 +31,7 @@ __all__ = [
     "GaussianPosterior",
     "InteractionPrimitive",
     "LinearEnvironmentLikelihood",
+    "MLPEnvironmentLikelihood",
     "PhaseEstimate",
     "Prediction",
     "condition_gaussian",

@@ -1,52 +1,160 @@
-"""Environment likelihoods p(e | theta) (paper eq 16): the EaIP's extension point.
+r"""Environment likelihoods p(e | theta) (paper eqs 15-19): the EaIP's extension point.
 
-An environment likelihood is a torch module that models environment parameters e (k values,
-e.g. the height of the object to cover) given the DMP parameters theta of a demonstration:
+The model
+---------
+An environment likelihood says how the environment parameters e (k values, e.g. the height
+and width of the object to cover) relate to the DMP parameters theta (d values) of the
+demonstration performed in that environment:
 
-    e = h(theta) + eps,   eps ~ N(0, diag(noise_var)).
+    e = h(theta) + eps,    eps ~ N(0, diag(sigma_e^2)),                          (eq 16)
 
-The model conditions on an observed e* as extra observation rows of eq 18-19. For a
-nonlinear h it linearises, h(theta) ~ h(theta0) + J (theta - theta0); for a linear h that is
-exact. Subclasses implement:
+with a mean function h: R^d -> R^k and noise variances sigma_e^2 (``noise_var``, shape (k,)).
+The paper's h is linear, h(theta) = theta w_e; any differentiable h fits the same slot.
 
-* :meth:`EnvironmentLikelihood.fit` ``(theta (S, d), env (S, k)) -> self``;
-* :meth:`EnvironmentLikelihood.forward` ``theta (..., d) -> h(theta) (..., k)``;
-* a ``noise_var`` tensor (k,) of variances;
+How the EaIP conditions on it
+-----------------------------
+The prior over theta is Gaussian and held as a factor, theta = mu + F z with z ~ N(0, I_r)
+(eq 8). At run time the partner's observed frames give linear rows H theta (eq 18) and the
+environment e* gives k more rows. For a nonlinear h these come from its first-order Taylor
+expansion at a point theta0,
 
-and may override :meth:`EnvironmentLikelihood.linearize` (the default differentiates
-``forward`` with ``torch.func.jacrev``).
+    h(theta) ~ h(theta0) + J (theta - theta0),    J = dh/dtheta (theta0)   (k, d),
+
+so that e* - h(theta0) + J (theta0 - mu) = (J F) z + eps: rows J F (k, r), residual
+e* - h(theta0) + J (theta0 - mu) and noise sigma_e^2, stacked under the partner's rows and
+conditioned on together in z by eq 14 / eq 19 (:mod:`eaip_torch.gaussian`).
+
+* ``EnvironmentAdaptiveIP(env_iterations=1)`` linearises once at the prior mean theta0 = mu
+  (an extended Kalman filter update). For a linear h this is exact: it is eqs 17-19.
+* ``env_iterations=n > 1`` relinearises n - 1 more times at the current posterior mean
+  theta0 = mu + F z_mean and conditions again (the iterated EKF, i.e. Gauss-Newton on
+  |z|^2 + |y - H theta|^2_R + |e* - h(theta)|^2_{sigma_e^2}). For a linear h every
+  iteration returns the same, exact posterior.
+
+The prior stays Gaussian, so with an uninformative observation the posterior mean is the
+point of the level set {h(theta) = e*} nearest the prior mean. A learned nonlinear h helps
+most when e depends nonlinearly on a few directions of theta along which the demonstrations
+vary (e.g. a peak height that saturates with the object's size); it does not make
+extrapolation to environments far outside the demonstrations reliable.
+
+The interface
+-------------
+A likelihood is a torch module (buffers are fine, and may be registered empty: they are
+resized when a saved model is loaded, see :class:`eaip_torch._buffers.ResizableBuffers`):
+
+* :meth:`EnvironmentLikelihood.fit` ``(theta (S, d), env (S, k)) -> self``: learn h and
+  sigma_e^2 from the S demonstrations;
+* :meth:`EnvironmentLikelihood.forward` ``theta (..., d) -> h(theta) (..., k)``, batched;
+* a ``noise_var`` tensor (k,) of variances, set by ``fit``;
+* :attr:`EnvironmentLikelihood.config`, the JSON-able constructor arguments, so that a saved
+  model rebuilds the likelihood as ``{"_target_": "pkg.module.Class", **config}``;
+* optionally :meth:`EnvironmentLikelihood.linearize` ``theta0 (..., d) -> (h0 (..., k),
+  J (..., k, d))``: by default ``forward`` is differentiated with ``torch.func.jacrev``
+  (vmapped over the batch), so ``forward`` must be written in torch operations without
+  data-dependent Python control flow.
 
 All quantities are in the model's standardised coordinates: theta of per-DoF standardised
-trajectories, e standardised per dimension over the training demonstrations, so the same
-defaults work for pixels, metres or radians.
+trajectories, e standardised per dimension over the training demonstrations (zero mean, unit
+variance), so the same defaults work for pixels, metres or radians.
+
+Two likelihoods come with the package: :class:`LinearEnvironmentLikelihood` (the paper's
+regression, made well posed by ridge) and :class:`MLPEnvironmentLikelihood` (a small network
+trained with Lightning). A user's own class plugs in unchanged, in code or by config
+(``model.env_likelihood._target_=my_pkg.MyLikelihood`` with Hydra)::
+
+    import torch
+    from eaip_torch import EnvironmentAdaptiveIP, EnvironmentLikelihood
+
+    class QuadraticPeak(EnvironmentLikelihood):
+        '''e = a + b . theta + c (b . theta)^2 + eps, with b fixed by the user.'''
+
+        def __init__(self, direction: list[float], noise_var: float = 1e-2):
+            super().__init__()
+            self.direction, self.fixed_noise_var = direction, noise_var
+            self.register_buffer("coef", torch.empty(0, dtype=torch.float64))
+            self.register_buffer("noise_var", torch.empty(0, dtype=torch.float64))
+
+        @property
+        def config(self):
+            return {"direction": self.direction, "noise_var": self.fixed_noise_var}
+
+        def fit(self, theta, env):
+            theta, env = self.check_pairs(theta, env)
+            s = theta @ torch.tensor(self.direction, dtype=theta.dtype)
+            basis = torch.stack([torch.ones_like(s), s, s**2], -1)  # (S, 3)
+            self.coef = torch.linalg.lstsq(basis, env).solution  # (3, k)
+            self.noise_var = torch.full((env.shape[1],), self.fixed_noise_var, dtype=env.dtype)
+            return self
+
+        def forward(self, theta):
+            s = theta @ torch.tensor(self.direction, dtype=theta.dtype)
+            return torch.stack([torch.ones_like(s), s, s**2], -1) @ self.coef
+
+    model = EnvironmentAdaptiveIP([0], env_likelihood=QuadraticPeak([...]), env_iterations=3)
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
+import logging
+import math
+import warnings
+
 import torch
+from torch import nn
 
 from ._buffers import ResizableBuffers
-from ._checks import check_positive
+from ._checks import as_tensor, check_finite, check_int, check_positive
 
 
 class EnvironmentLikelihood(ResizableBuffers):
-    """Interface of p(e | theta) = N(e | h(theta), diag(noise_var))."""
+    """Interface of p(e | theta) = N(e | h(theta), diag(noise_var)) (eq 16).
+
+    Subclasses implement :meth:`fit` and :meth:`forward`, set ``noise_var`` (k,) and list
+    their constructor arguments in :attr:`config`; see the module docstring.
+    """
 
     noise_var: torch.Tensor
 
     @property
     def config(self) -> dict:
-        """Constructor arguments, so a saved model can rebuild its likelihood."""
+        """JSON-able constructor arguments, so a saved model can rebuild its likelihood."""
         return {}
 
-    def fit(self, theta: torch.Tensor, env: torch.Tensor) -> EnvironmentLikelihood:
-        raise NotImplementedError
+    @staticmethod
+    def check_pairs(theta, env) -> tuple[torch.Tensor, torch.Tensor]:
+        """Validate training pairs: theta (S, d) and env (S, k) (or (S,)) as float64 tensors."""
+        th = check_finite(as_tensor(theta, "theta"), "theta")
+        e = check_finite(as_tensor(env, "env", dtype=th.dtype), "env")
+        if th.dim() != 2 or th.shape[0] < 2:
+            raise ValueError(
+                f"theta must have shape (S, d) with S >= 2 demonstrations, got {tuple(th.shape)}"
+            )
+        if e.dim() == 1:
+            e = e.unsqueeze(-1)
+        if e.dim() != 2 or e.shape[0] != th.shape[0]:
+            raise ValueError(
+                f"env must have shape ({th.shape[0]}, k) to match theta {tuple(th.shape)}, got "
+                f"{tuple(e.shape)}"
+            )
+        return th, e
 
-    def forward(self, theta: torch.Tensor) -> torch.Tensor:  # h(theta)
-        raise NotImplementedError
+    def fit(self, theta: torch.Tensor, env: torch.Tensor) -> EnvironmentLikelihood:
+        """Learn h and noise_var from S pairs: theta (S, d), env (S, k)."""
+        raise NotImplementedError(f"{type(self).__name__} must implement fit(theta, env)")
+
+    def forward(self, theta: torch.Tensor) -> torch.Tensor:
+        """h(theta): theta (..., d) -> (..., k)."""
+        raise NotImplementedError(f"{type(self).__name__} must implement forward(theta)")
 
     def linearize(self, theta0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(h(theta0) (..., k), J (..., k, d)) at linearisation points theta0 (..., d)."""
+        """(h(theta0) (..., k), J (..., k, d)) at linearisation points theta0 (..., d).
+
+        The default differentiates :meth:`forward` by reverse mode, one Jacobian per point
+        (``torch.func.vmap(torch.func.jacrev(...))``)."""
+        if theta0.dim() == 0:
+            raise ValueError(f"theta0 must have shape (..., d), got {tuple(theta0.shape)}")
         flat = theta0.reshape(-1, theta0.shape[-1])
         jac = torch.func.vmap(torch.func.jacrev(lambda t: self(t.unsqueeze(0)).squeeze(0)))(flat)
         h0 = self(flat)
@@ -94,6 +202,7 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
         }
 
     def fit(self, theta: torch.Tensor, env: torch.Tensor) -> LinearEnvironmentLikelihood:
+        theta, env = self.check_pairs(theta, env)
         s = theta.shape[0]
         mu, sd = _zscore(theta)
         z = (theta - mu) / sd
@@ -123,3 +232,336 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
     def linearize(self, theta0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         jac = self.weight.expand(*theta0.shape[:-1], *self.weight.shape)
         return self(theta0), jac
+
+
+# --- a learned nonlinear likelihood -------------------------------------------------------
+
+
+class _MLPCommittee(nn.Module):
+    """K independent tanh MLPs evaluated as one batched module: u (..., q) -> (K, ..., k).
+
+    Member j is g_j(u) = body_j(u) [+ W_j u]; its parameters are slice j of every tensor, so
+    one step of (elementwise) AdamW trains all K members exactly as K separate runs would.
+    """
+
+    def __init__(
+        self,
+        n_members: int,
+        n_in: int,
+        n_out: int,
+        hidden: int,
+        depth: int,
+        linear_skip: bool,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        sizes = [n_in] + [hidden] * depth + [n_out]
+
+        def uniform(*shape, fan_in):  # nn.Linear's default initialisation, from a generator
+            u = torch.rand(*shape, generator=generator, dtype=torch.float64)
+            return nn.Parameter((2 * u - 1) / math.sqrt(fan_in))
+
+        pairs = list(itertools.pairwise(sizes))
+        self.weights = nn.ParameterList(uniform(n_members, a, b, fan_in=a) for a, b in pairs)
+        self.biases = nn.ParameterList(uniform(n_members, b, fan_in=a) for a, b in pairs)
+        self.skip = (
+            nn.Parameter(torch.zeros(n_members, n_in, n_out, dtype=torch.float64))
+            if linear_skip
+            else None
+        )
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        k, lead = self.weights[0].shape[0], u.dim() - 1
+        x = u.unsqueeze(0).expand(k, *u.shape)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.einsum("k...i,kio->k...o", x, w) + b.reshape(k, *([1] * lead), -1)
+            if i < len(self.weights) - 1:
+                x = torch.tanh(x)
+        if self.skip is not None:
+            x = x + torch.einsum("...i,kio->k...o", u, self.skip)
+        return x
+
+
+@contextlib.contextmanager
+def _quiet_lightning():
+    """Lightning's banners, tips and PossibleUserWarnings, off for the duration of a fit."""
+    loggers = [logging.getLogger(n) for n in ("lightning", "lightning.pytorch", "lightning.fabric")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", module=r"lightning(\.|$)")
+            warnings.filterwarnings("ignore", ".*does not have many workers.*")
+            warnings.filterwarnings("ignore", ".*(GPU|TPU|HPU).*available.*")
+            yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
+
+
+def _train_committee(
+    net: _MLPCommittee,
+    u: torch.Tensor,
+    env: torch.Tensor,
+    held_out: torch.Tensor,
+    *,
+    lr: float,
+    weight_decay: float,
+    max_epochs: int,
+    patience: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Full-batch AdamW with Lightning, one step per epoch; member j never sees the rows
+    where ``held_out`` (K, S) is True, and is scored on them.
+
+    Early stopping (Lightning's callback) ends training when the committee's held-out MSE has
+    not improved for ``patience`` epochs; each member keeps its own best weights. Returns the
+    best epoch (K,) and held-out MSE (K,) of each member. Lightning is imported here, so
+    importing eaip_torch never loads it.
+    """
+    import lightning as L
+    from lightning.pytorch.callbacks import EarlyStopping
+    from torch.utils.data import DataLoader, Dataset
+
+    class FullBatch(Dataset):
+        def __len__(self):
+            return 1
+
+        def __getitem__(self, i):
+            return u, env
+
+    train_w = (~held_out).to(u.dtype).unsqueeze(-1) / (~held_out).sum(1)[:, None, None]
+    val_w = held_out.to(u.dtype).unsqueeze(-1) / held_out.sum(1)[:, None, None]
+    n_members = held_out.shape[0]
+
+    class Committee(L.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.net = net
+            self.best_loss = torch.full((n_members,), math.inf, dtype=u.dtype)
+            self.best_epoch = torch.zeros(n_members, dtype=torch.long)
+            self.best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+        def _mse(self, batch, weight):  # (K,) per-member weighted MSE, summed over env dims
+            x, e = batch
+            return (((self.net(x) - e) ** 2) * weight).sum((1, 2)) / e.shape[-1]
+
+        def training_step(self, batch, batch_idx):
+            return self._mse(batch, train_w).sum()
+
+        def validation_step(self, batch, batch_idx):
+            loss = self._mse(batch, val_w).detach()
+            self.log("val_loss", loss.mean(), batch_size=u.shape[0])
+            better = loss < self.best_loss
+            if bool(better.any()):
+                self.best_loss = torch.where(better, loss, self.best_loss)
+                self.best_epoch[better] = self.current_epoch
+                for name, v in self.net.state_dict().items():
+                    self.best_state[name][better] = v.detach()[better]
+
+        def configure_optimizers(self):
+            return torch.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay)
+
+    module = Committee()
+    # DataLoader iterators draw a seed from the global RNG: keep the caller's stream intact
+    with _quiet_lightning(), torch.random.fork_rng(devices=[]):
+        trainer = L.Trainer(
+            max_epochs=max_epochs,
+            accelerator="cpu",  # a few thousand parameters: a GPU only adds transfers
+            devices=1,
+            precision="64-true",
+            callbacks=[EarlyStopping("val_loss", patience=patience, mode="min")],
+            num_sanity_val_steps=0,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            logger=False,
+            enable_checkpointing=False,
+        )
+        loader = DataLoader(FullBatch(), batch_size=None)
+        trainer.fit(module, loader, DataLoader(FullBatch(), batch_size=None))
+    if not bool(torch.isfinite(module.best_loss).all()):
+        raise RuntimeError("MLP training diverged: a held-out loss was never finite; lower lr")
+    net.load_state_dict(module.best_state)
+    return module.best_epoch, module.best_loss
+
+
+class MLPEnvironmentLikelihood(EnvironmentLikelihood):
+    r"""A learned nonlinear mean, e = h_phi(theta) + eps, eps ~ N(0, diag(sigma_e^2)).
+
+        h_phi(theta) = (1/K) sum_j g_j(u),   u = P^T D^-1 (theta - m) / s_1   (q values),
+
+    where m is the demonstrations' mean theta, D the diagonal of each component's spread
+    across them (``standardize``; else D = I), P (d, q) the q leading principal axes of the
+    standardised demonstrations (q <= S - 1, all of them by default) and s_1 the largest
+    singular value. Each g_j is a tanh MLP with ``depth`` hidden layers of ``hidden`` units
+    plus, with ``linear_skip``, a linear path u -> W_j u. The prior theta = mu + F z lies in
+    the span of the demonstrations, so with q = S - 1 the projection loses nothing the EaIP
+    can move along (with ``cov_reg = 0``). The axes share one scale instead of being
+    whitened: weight decay then penalises a direction the less the demonstrations vary along
+    it, as the ridge of :class:`LinearEnvironmentLikelihood` (which also standardises) does.
+
+    With a handful of demonstrations a single network is at the mercy of its held-out split,
+    so h_phi is a cross-validation committee: the S demonstrations are split into
+    K = ``n_folds`` folds (by ``seed``), member j is trained without fold j with AdamW weight
+    decay and stopped early on fold j, and h_phi averages the K members. ``noise_var``
+    (sigma_e^2) is the out-of-fold mean squared residual, per dimension (each demonstration is
+    scored by the member that did not see it), floored at ``min_noise_var``; a fixed value may
+    be given instead.
+
+    Training uses Lightning (imported only by :meth:`fit`), full batch on the CPU, and is
+    deterministic for a given ``seed``; the global RNG is left untouched. Use it with
+    ``EnvironmentAdaptiveIP(env_iterations=3..5)``: a nonlinear h is poorly summarised by its
+    Jacobian at the prior mean alone.
+
+    Args:
+        hidden, depth: width and number of hidden tanh layers of each member.
+        n_components: largest number of principal components of theta fed to the MLPs;
+            None: S - 1.
+        linear_skip: add a linear path from u to e.
+        standardize: scale each theta component by its spread before the PCA (as the linear
+            likelihood does). Without it the PCA follows the raw prior's axes, which are
+            dominated by the largest DMP weights; with few demonstrations that can miss the
+            directions e depends on.
+        n_folds: committee size K (at most S); each member holds out S / K demonstrations.
+        weight_decay, lr, max_epochs, patience: AdamW and early stopping (one full-batch step
+            per epoch).
+        noise_var: fixed sigma_e^2 (standardised units) instead of the out-of-fold estimate.
+        min_noise_var: floor of the estimated sigma_e^2.
+        seed: initialisation and folds.
+    """
+
+    def __init__(
+        self,
+        hidden: int = 16,
+        depth: int = 2,
+        n_components: int | None = None,
+        linear_skip: bool = True,
+        standardize: bool = True,
+        n_folds: int = 4,
+        weight_decay: float = 1e-2,
+        lr: float = 1e-2,
+        max_epochs: int = 2000,
+        patience: int = 200,
+        noise_var: float | None = None,
+        min_noise_var: float = 1e-3,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.hidden = check_int(hidden, "hidden", minimum=1)
+        self.depth = check_int(depth, "depth", minimum=1)
+        self.n_components = (
+            None if n_components is None else check_int(n_components, "n_components", minimum=1)
+        )
+        self.linear_skip = bool(linear_skip)
+        self.standardize = bool(standardize)
+        self.n_folds = check_int(n_folds, "n_folds", minimum=2)
+        self.weight_decay = check_positive(weight_decay, "weight_decay", allow_zero=True)
+        self.lr = check_positive(lr, "lr")
+        self.max_epochs = check_int(max_epochs, "max_epochs", minimum=1)
+        self.patience = check_int(patience, "patience", minimum=1)
+        self.fixed_noise_var = None if noise_var is None else check_positive(noise_var, "noise_var")
+        self.min_noise_var = check_positive(min_noise_var, "min_noise_var")
+        self.seed = check_int(seed, "seed", minimum=0)
+        for name in (
+            "proj_mean",  # (d,) m, the demonstrations' mean theta
+            "proj",  # (d, q) D^-1 P / s_1: principal axes with one common scale
+            "noise_var",  # (k,) sigma_e^2
+        ):
+            self.register_buffer(name, torch.empty(0, dtype=torch.float64))
+        self.net: _MLPCommittee | None = None  # shaped by fit, or by load_state_dict
+        self.best_epoch: torch.Tensor | None = None  # (K,) after fit
+        self.val_mse: torch.Tensor | None = None  # (K,) held-out MSE of each member
+
+    @property
+    def config(self) -> dict:
+        return {
+            "hidden": self.hidden,
+            "depth": self.depth,
+            "n_components": self.n_components,
+            "linear_skip": self.linear_skip,
+            "standardize": self.standardize,
+            "n_folds": self.n_folds,
+            "weight_decay": self.weight_decay,
+            "lr": self.lr,
+            "max_epochs": self.max_epochs,
+            "patience": self.patience,
+            "noise_var": self.fixed_noise_var,
+            "min_noise_var": self.min_noise_var,
+            "seed": self.seed,
+        }
+
+    def _new_net(self, n_members: int, q: int, k: int) -> _MLPCommittee:
+        g = torch.Generator().manual_seed(self.seed)
+        return _MLPCommittee(n_members, q, k, self.hidden, self.depth, self.linear_skip, g)
+
+    def fit(self, theta: torch.Tensor, env: torch.Tensor) -> MLPEnvironmentLikelihood:
+        theta, env = self.check_pairs(theta, env)
+        s, k = env.shape
+        n_folds = min(self.n_folds, s)
+        if s - math.ceil(s / n_folds) < 2:
+            raise ValueError(
+                f"MLPEnvironmentLikelihood needs at least 3 demonstrations, got theta of shape "
+                f"{tuple(theta.shape)}"
+            )
+        # principal axes of the demonstrations, the directions the prior can move along
+        mean, sd = _zscore(theta)
+        if not self.standardize:
+            sd = torch.ones_like(sd)
+        _, sv, vh = torch.linalg.svd((theta - mean) / sd / math.sqrt(s), full_matrices=False)
+        rank = int((sv > 1e-8 * sv[0]).sum()) if float(sv[0]) > 0 else 0
+        q = min(self.n_components or s - 1, s - 1, rank)
+        if q < 1:
+            raise ValueError(
+                f"theta must vary across demonstrations, got constant theta {tuple(theta.shape)}"
+            )
+        # one common scale (not whitening): weight decay then penalises a direction the less,
+        # the more the demonstrations vary along it, as ridge regression does
+        proj = vh[:q].T / sv[0] / sd.unsqueeze(-1)  # (d, q)
+        u = (theta - mean) @ proj
+        perm = torch.randperm(s, generator=torch.Generator().manual_seed(self.seed))
+        held_out = torch.zeros(n_folds, s, dtype=torch.bool)
+        for j in range(n_folds):
+            held_out[j, perm[j::n_folds]] = True
+        net = self._new_net(n_folds, q, k)
+        epoch, val_mse = _train_committee(
+            net,
+            u,
+            env,
+            held_out,
+            lr=self.lr,
+            weight_decay=self.weight_decay,
+            max_epochs=self.max_epochs,
+            patience=self.patience,
+        )
+        if self.fixed_noise_var is not None:
+            nv = torch.full((k,), self.fixed_noise_var, dtype=theta.dtype)
+        else:
+            with torch.no_grad():
+                resid = net(u) - env  # (K, S, k): each row is scored by the member without it
+            nv = (resid**2 * held_out.unsqueeze(-1)).sum((0, 1)) / s
+            nv = nv.clamp_min(self.min_noise_var)
+        net.requires_grad_(False)
+        self.proj_mean, self.proj, self.noise_var = mean, proj, nv
+        self.net = net
+        self.best_epoch, self.val_mse = epoch, val_mse
+        return self
+
+    def forward(self, theta: torch.Tensor) -> torch.Tensor:
+        if self.net is None:
+            raise RuntimeError("MLPEnvironmentLikelihood is not fitted: call fit(theta, env)")
+        d = self.proj_mean.shape[0]
+        if theta.dim() == 0 or theta.shape[-1] != d:
+            raise ValueError(f"theta must have shape (..., {d}), got {tuple(theta.shape)}")
+        return self.net((theta - self.proj_mean) @ self.proj).mean(0)
+
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing, unexpected, errors
+    ):
+        # the committee's shape (K members, q inputs, k outputs) is learned: build it from the
+        # incoming tensors before the children are loaded
+        w0, nv = state_dict.get(prefix + "net.weights.0"), state_dict.get(prefix + "noise_var")
+        if isinstance(w0, torch.Tensor) and isinstance(nv, torch.Tensor) and w0.dim() == 3:
+            self.net = self._new_net(w0.shape[0], w0.shape[1], nv.shape[0]).requires_grad_(False)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing, unexpected, errors
+        )

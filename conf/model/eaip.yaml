@@ -11,3 +11,5 @@ phase_features: displacement
 phase_refine: 0.25       # 0: the paper's DTW t*; >0: refine t* by marginal likelihood
 env_ridge: 0.01
 env_noise_var: null      # null: leave-one-out estimate of sigma_e^2
+env_iterations: 1        # >1: iterated linearisation (Gauss-Newton) of a nonlinear p(e|theta)
+# a learned likelihood: model.env_likelihood._target_=eaip_torch.MLPEnvironmentLikelihood
