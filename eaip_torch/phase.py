@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ._checks import as_tensor, check_finite, check_rank
@@ -23,20 +24,89 @@ PHASE_FEATURES = ("position", "displacement", "velocity", "displacement+velocity
 
 
 def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Pairwise squared Euclidean distances (..., Ta, Tb) of (..., Ta, D) and (..., Tb, D)."""
-    return ((a.unsqueeze(-2) - b.unsqueeze(-3)) ** 2).sum(-1)
+    """Pairwise squared Euclidean distances (..., Ta, Tb) of (..., Ta, D) and (..., Tb, D).
+
+    Each entry is summed from exact coordinate differences (never |a|^2 + |b|^2 - 2 a.b, which
+    cancels badly when a ~ b, i.e. on the warping path). Without autograd, torch.cdist's direct
+    kernel does that in one fused pass; its square root squared back is within a few ulp."""
+    if a.requires_grad or b.requires_grad or a.shape[-1] == 0:
+        # the square root of cdist has no finite derivative at distance 0
+        return ((a.unsqueeze(-2) - b.unsqueeze(-3)) ** 2).sum(-1)
+    if b.dim() == 2:  # one reference for a batch of queries (torch.broadcast_shapes is slow)
+        b = b.expand(*a.shape[:-2], *b.shape)
+    elif a.shape[:-2] != b.shape[:-2]:
+        batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+        a = a.expand(*batch, *a.shape[-2:])
+        b = b.expand(*batch, *b.shape[-2:])
+    return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist").square_()
+
+
+# Rows with at most this many elements run their element-wise steps through numpy views of
+# the same memory: at a few hundred elements a numpy call costs a fifth of a torch call.
+_NUMPY_ROW_MAX = 4096
+
+
+def _dtw_extend(row: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
+    """Extend the accumulated-cost row D[i-1, :] (..., Tb) by the k cost rows (..., k, Tb).
+
+    Returns D[i-1+k, :] as a new tensor; ``row`` is not modified. One step is
+
+        P_j = min(D[i-1, j], D[i-1, j-1]),  D[i, j] = C_j + cummin_j(P_j - C_{j-1})
+
+    with C the running sum of cost row i (C_{-1} = 0 and D[i-1, -1] = inf), so a query of T'
+    frames costs T' - 1 steps of a few vectorised operations each, and a stream that gains
+    one frame extends its row with one step (O(Tb))."""
+    k = cost.shape[-2]
+    if k == 0:
+        return row.clone()
+    if row.requires_grad or cost.requires_grad or row.device.type != "cpu":
+        csum = torch.cumsum(cost, dim=-1)
+        for i in range(k):
+            c = csum[..., i, :]
+            p = torch.cat([row[..., :1], torch.minimum(row[..., 1:], row[..., :-1])], dim=-1)
+            shifted = torch.cat([torch.zeros_like(c[..., :1]), c[..., :-1]], dim=-1)
+            row = c + torch.cummin(p - shifted, dim=-1).values
+        return row
+    # CPU without autograd: the same arithmetic, in place on preallocated buffers
+    shape = row.shape
+    if cost.shape[:-2] != shape[:-1]:
+        shape = torch.broadcast_shapes(shape, cost.shape[:-2] + cost.shape[-1:])
+    idx = torch.empty(shape, dtype=torch.long)
+    if row.numel() <= _NUMPY_ROW_MAX and cost[..., 0, :].numel() <= _NUMPY_ROW_MAX:
+        # column 0 of ``ext`` is a sentinel: D[i-1, -1] = inf on the left, C_{-1} = 0 in csum
+        tb = shape[-1]
+        ext = torch.full((*shape[:-1], tb + 1), torch.inf, dtype=row.dtype)
+        ext[..., 1:] = row
+        csum = torch.zeros((k, *shape[:-1], tb + 1), dtype=row.dtype)
+        csum[..., 1:] = torch.cumsum(cost, dim=-1).movedim(-2, 0)
+        p = torch.empty(shape, dtype=row.dtype)
+        ext_n, p_n = ext.numpy(), p.numpy()
+        ext_hi, ext_lo = ext_n[..., 1:], ext_n[..., :-1]
+        for c in csum.numpy():
+            np.minimum(ext_hi, ext_lo, out=p_n)
+            np.subtract(p_n, c[..., :-1], out=p_n)
+            torch.cummin(p, dim=-1, out=(p, idx))
+            np.add(c[..., 1:], p_n, out=ext_hi)
+        return ext[..., 1:]
+    prev = row.expand(shape).clone(memory_format=torch.contiguous_format)
+    p = torch.empty_like(prev)
+    # large batches: a cost row's running sum is taken when it is needed, so the cost matrix
+    # is read once, in order
+    c = torch.empty_like(prev)
+    prev_hi, prev_lo, p_hi, c_lo = prev[..., 1:], prev[..., :-1], p[..., 1:], c[..., :-1]
+    for i in range(k):
+        torch.cumsum(cost[..., i, :].expand(shape), dim=-1, out=c)
+        torch.minimum(prev_hi, prev_lo, out=p_hi)
+        p[..., 0] = prev[..., 0]
+        torch.sub(p_hi, c_lo, out=p_hi)
+        torch.cummin(p, dim=-1, out=(p, idx))
+        torch.add(c, p, out=prev)
+    return prev
 
 
 def _dtw_last_row(cost: torch.Tensor) -> torch.Tensor:
     """Accumulated cost D[Ta-1, :] with the start tied to (0, 0). cost: (..., Ta, Tb)."""
-    row = torch.cumsum(cost[..., 0, :], dim=-1)
-    for i in range(1, cost.shape[-2]):
-        c = cost[..., i, :]
-        p = torch.cat([row[..., :1], torch.minimum(row[..., 1:], row[..., :-1])], dim=-1)
-        csum = torch.cumsum(c, dim=-1)
-        shifted = torch.cat([torch.zeros_like(csum[..., :1]), csum[..., :-1]], dim=-1)
-        row = csum + torch.cummin(p - shifted, dim=-1).values
-    return row
+    return _dtw_extend(torch.cumsum(cost[..., 0, :], dim=-1), cost[..., 1:, :])
 
 
 def dtw_distance(a, b) -> torch.Tensor:
@@ -78,6 +148,45 @@ def _features(y: torch.Tensor, kind: str, per_frame: float) -> torch.Tensor:
     if kind == "velocity":
         return vel
     return torch.cat([disp, vel], dim=-1)
+
+
+def _frame_features(
+    frame: torch.Tensor, first: torch.Tensor, prev: torch.Tensor, kind: str, per_frame: float
+) -> torch.Tensor:
+    """What :func:`_features` gives the newest frame (..., n) of a sequence, from that frame,
+    the sequence's first frame and the frame before it: the features of a stream, one frame
+    at a time."""
+    if kind == "position":
+        return frame
+    disp = frame - first
+    if kind == "displacement":
+        return disp
+    vel = (frame - prev) * per_frame
+    if kind == "velocity":
+        return vel
+    return torch.cat([disp, vel], dim=-1)
+
+
+def _phase_from_row(
+    row: torch.Tensor,
+    n_obs: int,
+    *,
+    alpha_x: float,
+    tau: float,
+    normalize: bool,
+    rate: float | None,
+    rate_weight: float,
+) -> PhaseEstimate:
+    """The open-end choice of eq 5 from the last DTW row D[T'-1, :] (..., T) of T' frames."""
+    n_ref = row.shape[-1]
+    j = torch.arange(1, n_ref + 1, dtype=row.dtype, device=row.device)
+    cost = row / (n_obs + j) if normalize else row
+    if rate is not None and rate_weight > 0:
+        expected = float(rate) * n_obs
+        cost = cost + rate_weight * torch.log(j / expected) ** 2
+    t_star = cost.argmin(dim=-1) + 1
+    phase = torch.exp(-alpha_x * tau * t_star.to(row.dtype) / n_ref)
+    return PhaseEstimate(t_star=t_star, phase=phase, cost=cost)
 
 
 def estimate_phase(
@@ -131,17 +240,32 @@ def estimate_phase(
         if s.shape != (obs.shape[-1],) or bool((s <= 0).any()):
             raise ValueError(f"scale must be positive of shape ({obs.shape[-1]},), got {s}")
         obs, ref = obs / s, ref / s
+    return _open_end_phase(obs, ref, alpha_x, tau, features, normalize, rate, rate_weight)
+
+
+def _open_end_phase(
+    obs: torch.Tensor,
+    ref: torch.Tensor,
+    alpha_x: float,
+    tau: float,
+    features: str,
+    normalize: bool,
+    rate: float | None,
+    rate_weight: float,
+) -> PhaseEstimate:
+    """:func:`estimate_phase` on inputs already checked: obs (..., T', n), ref (T, n)."""
     n_obs, n_ref = obs.shape[-2], ref.shape[-2]
     # a reference frame is 1/(T-1) of the movement and an observed frame, at the nominal
     # rate, rate/(T-1) of it: so equal speeds give equal velocity features
     fr = _features(ref, features, float(n_ref - 1))
     fo = _features(obs, features, (n_ref - 1) / (1.0 if rate is None else float(rate)))
     row = _dtw_last_row(_sq_dist(fo, fr))  # (..., T)
-    j = torch.arange(1, n_ref + 1, dtype=obs.dtype, device=obs.device)
-    cost = row / (n_obs + j) if normalize else row
-    if rate is not None and rate_weight > 0:
-        expected = float(rate) * n_obs
-        cost = cost + rate_weight * torch.log(j / expected) ** 2
-    t_star = cost.argmin(dim=-1) + 1
-    phase = torch.exp(-alpha_x * tau * t_star.to(obs.dtype) / n_ref)
-    return PhaseEstimate(t_star=t_star, phase=phase, cost=cost)
+    return _phase_from_row(
+        row,
+        n_obs,
+        alpha_x=alpha_x,
+        tau=tau,
+        normalize=normalize,
+        rate=rate,
+        rate_weight=rate_weight,
+    )

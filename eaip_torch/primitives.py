@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from torch.nn.functional import embedding_bag
 
 from ._buffers import ResizableBuffers
 from ._checks import as_tensor, check_finite, check_int, check_positive, check_rank
@@ -49,11 +50,12 @@ from .dmp import DMP, derivatives
 from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
 from .gaussian import (
     GaussianPosterior,
-    condition_latent,
+    _condition_information,
+    _latent_evidence,
+    _latent_information,
     latent_factor,
-    log_marginal_likelihood,
 )
-from .phase import PHASE_FEATURES, PhaseEstimate, estimate_phase
+from .phase import PHASE_FEATURES, PhaseEstimate, _open_end_phase
 
 OBS_SPACES = ("position", "forcing")
 FORMAT = "eaip_torch.model/1"
@@ -72,6 +74,10 @@ def _lerp_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     f = frac.reshape(*frac.shape, *([1] * extra)).unsqueeze(0)
     out = a + (b - a) * f
     return out.movedim(0, idx.dim())
+
+
+def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
 @dataclass
@@ -103,8 +109,9 @@ class Prediction:
         """Per-step predictive standard deviation (..., T, N): the posterior spread of the
         rollout plus the observation noise variance in position units."""
         m = self._model
-        traj_f = torch.einsum("ntr,brq->btnq", m._pos_F, self._z_factor)
-        var = (traj_f**2).sum(-1) + m.noise_var
+        # |row of H F L^-T| per step and DoF: one matrix product, then a norm over r
+        sd = torch.linalg.vector_norm(m._traj_F @ self._z_factor, dim=-1)  # (B, T N)
+        var = sd.square().view(-1, m.length, m.n_dofs) + m.noise_var
         return self._out(var.sqrt() * m.scale)
 
     @property
@@ -259,6 +266,10 @@ class InteractionPrimitive(ResizableBuffers):
             "_p1",
             "_theta_scale",
             "_theta_shift",
+            "_obs_pos_rows",
+            "_obs_pos_aux",
+            "_traj_F",
+            "_traj_prior",
         ):
             self.register_buffer(name, e.clone(), persistent=False)
 
@@ -371,6 +382,18 @@ class InteractionPrimitive(ResizableBuffers):
         shift = torch.zeros(n, p, dtype=scale.dtype)
         shift[:, -1] = self.loc  # the goal is a position; the weights only scale
         self._theta_scale, self._theta_shift = scale, shift.reshape(-1)
+        # the observed DoFs' position-space tables, one row per reference frame, so that the
+        # rows of a frame placed between two reference frames are one weighted gather:
+        # H F (T, n r), and [H mu + p1 v0 (n) | p0] (T, n + 1): the prior mean's response
+        # with the mean start velocity's, and the response to the start position
+        od = list(self.observed_dofs)
+        self._obs_pos_rows = self._pos_F[od].transpose(0, 1).reshape(t, -1)
+        prior = self._pos_mu[od].T + p1[:, None] * self.start_vel_mean[od]
+        self._obs_pos_aux = torch.cat([prior, p0[:, None]], dim=1)
+        # every DoF's rollout, time-major, for one matrix product per prediction: H F
+        # (T N, r) and the prior mean's response with the mean start velocity's (T, N)
+        self._traj_F = self._pos_F.transpose(0, 1).reshape(t * n, -1)
+        self._traj_prior = self._pos_mu.T + p1[:, None] * self.start_vel_mean
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
@@ -404,69 +427,154 @@ class InteractionPrimitive(ResizableBuffers):
         od = list(self.observed_dofs)
         b, n_obs, n = observed.shape
         span = (t_star - 1).to(observed.dtype)  # reference steps covered by the observation
-        k = torch.arange(n_obs, dtype=observed.dtype)
+        k = torch.arange(n_obs, dtype=observed.dtype, device=observed.device)
         idx = k * span.unsqueeze(-1) / (n_obs - 1)  # (B, T') fractional reference indices
         if self.obs_space == "position":
-            rows = _lerp_rows(self._pos_F[od], idx)  # (B, T', n, r)
-            mu = _lerp_rows(self._pos_mu[od], idx)  # (B, T', n)
-            p0 = _lerp_rows(self._p0.unsqueeze(0), idx)[..., 0]  # (B, T')
-            p1 = _lerp_rows(self._p1.unsqueeze(0), idx)[..., 0]
-            y0 = observed[:, :1, :]
-            offset = p0.unsqueeze(-1) * y0 + p1.unsqueeze(-1) * self.start_vel_mean[od]
-            resid = observed - mu - offset
-            noise = torch.full((n,), self.noise_var, dtype=observed.dtype)
-        else:
-            t = self.length
-            ds = (span / ((n_obs - 1) * (t - 1))).clamp_min(1e-12)  # normalised time per frame
-            yd, ydd = derivatives(observed, 1.0, self.dmp.derivative, self.dmp.savgol_window)
-            yd = yd / ds[:, None, None]
-            ydd = ydd / ds[:, None, None] ** 2
-            a, bb, tau = self.dmp.alpha_y, self.dmp.beta_y, self.dmp.tau
-            fstar = ydd / tau**2 + a * bb * observed + a * yd / tau  # eq 11
-            rows = _lerp_rows(self._frc_F[od], idx)
-            mu = _lerp_rows(self._frc_mu[od], idx)
-            resid = fstar - mu
-            noise = self.noise_var * self.forcing_scale[od] ** 2
+            return self._position_rows(observed, idx, observed[:, 0, :])
+        t = self.length
+        ds = (span / ((n_obs - 1) * (t - 1))).clamp_min(1e-12)  # normalised time per frame
+        yd, ydd = derivatives(observed, 1.0, self.dmp.derivative, self.dmp.savgol_window)
+        yd = yd / ds[:, None, None]
+        ydd = ydd / ds[:, None, None] ** 2
+        a, bb, tau = self.dmp.alpha_y, self.dmp.beta_y, self.dmp.tau
+        fstar = ydd / tau**2 + a * bb * observed + a * yd / tau  # eq 11
+        rows = _lerp_rows(self._frc_F[od], idx)
+        mu = _lerp_rows(self._frc_mu[od], idx)
+        resid = fstar - mu
+        noise = self.noise_var * self.forcing_scale[od] ** 2
         r = rows.shape[-1]
         return rows.reshape(b, n_obs * n, r), resid.reshape(b, -1), noise.repeat(n_obs)
 
-    def _estimate_phase(self, observed: torch.Tensor, extra) -> PhaseEstimate:
+    def _position_rows(self, observed: torch.Tensor, idx: torch.Tensor, y0: torch.Tensor):
+        """Position-space rows of standardised frames ``observed`` (..., K, n) placed at
+        fractional reference indices ``idx`` (..., K) (0 ... T-1, linear between reference
+        frames), for a movement that started at ``y0`` (..., n). Leading dimensions broadcast.
+
+        Returns (rows (..., K n, r) = H F, residual (..., K n) = y - H mu - offset, noise
+        (K n,)), rows frame-major; offset = p0 y0 + p1 v0 is the response to the start state
+        (v0: the demonstrations' mean start velocity)."""
+        n, r = len(self.observed_dofs), self._pos_F.shape[-1]
+        lo = idx.floor().long().clamp(0, self.length - 2)
+        frac = (idx - lo.to(idx.dtype)).clamp(0, 1).reshape(-1, 1)
+        # linear interpolation as a bag of two table rows weighted (1 - frac, frac): one pass
+        lo = lo.reshape(-1, 1)
+        pair = torch.cat([lo, lo + 1], dim=1)
+        weight = torch.cat([1 - frac, frac], dim=1)
+        rows = embedding_bag(pair, self._obs_pos_rows, mode="sum", per_sample_weights=weight)
+        rows = rows.reshape(*idx.shape[:-1], idx.shape[-1] * n, r)
+        aux = embedding_bag(pair, self._obs_pos_aux, mode="sum", per_sample_weights=weight)
+        aux = aux.reshape(*idx.shape, n + 1)
+        prior, p0 = aux[..., :n], aux[..., n:]
+        resid = (observed - prior - p0 * y0.unsqueeze(-2)).reshape(*rows.shape[:-1])
+        noise = torch.full((rows.shape[-2],), self.noise_var, dtype=rows.dtype, device=rows.device)
+        return rows, resid, noise
+
+    def _candidate_information(self, observed: torch.Tensor, cand: torch.Tensor, env_info):
+        """The latent information of standardised frames (B, T', n) placed, as
+        :meth:`_rows_at` places them, for each candidate t* in cand (B, kk): (ll, lam
+        (B, kk, r, r), eta (B, kk, r)), see :func:`eaip_torch.gaussian._latent_information`.
+
+        ll (B, kk) is log p(observation [, e*] | t* = cand), or None for a single candidate.
+        ``env_info`` is the e* rows' (lam, eta, quad, logdet, m), the same for every candidate,
+        so it is added as r x r information rather than as rows."""
+        b, kk = cand.shape
+        if self.obs_space == "position":
+            n_obs = observed.shape[1]
+            k = torch.arange(n_obs, dtype=observed.dtype, device=observed.device)
+            idx = k * (cand - 1).unsqueeze(-1) / (n_obs - 1)  # (B, kk, T')
+            rows, resid, _ = self._position_rows(observed.unsqueeze(1), idx, observed[:, :1])
+            # every position row has the same variance: a 0-dim noise skips scaling the rows
+            noise = torch.tensor(self.noise_var, dtype=observed.dtype, device=observed.device)
+        else:
+            rep = observed.repeat_interleave(kk, dim=0)
+            rows, resid, noise = self._rows_at(rep, cand.reshape(-1).long())
+            rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
+        lam, eta, quad, logdet = _latent_information(rows, resid, noise)
+        if kk == 1:
+            return None, lam, eta
+        m = rows.shape[-2]
+        if env_info is None:
+            return _latent_evidence(lam, eta, quad, logdet, m)[0], lam, eta
+        e_lam, e_eta, e_quad, e_logdet, e_m = env_info
+        ll = _latent_evidence(
+            lam + e_lam.unsqueeze(1),
+            eta + e_eta.unsqueeze(1),
+            quad + e_quad.unsqueeze(1),
+            logdet + e_logdet.unsqueeze(-1),
+            m + e_m,
+        )[0]
+        return ll, lam, eta
+
+    def _phase_and_information(self, observed: torch.Tensor, env_info, information=True):
         """Eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that maximises the
-        marginal likelihood of the observation (and e*) among candidates around it."""
+        marginal likelihood of the observation (and e*) among candidates around it.
+
+        Returns (PhaseEstimate, (lam (B, r, r), eta (B, r)) of the observed frames placed at
+        that t*, or None without ``information``); ``env_info`` as in
+        :meth:`_candidate_information`."""
         od = list(self.observed_dofs)
-        pe = estimate_phase(
+        # estimate_phase without its input checks: predict has checked the observation
+        pe = _open_end_phase(
             observed,
             self.reference[:, od],
-            alpha_x=self.dmp.alpha_x,
-            tau=self.dmp.tau,
-            features=self.phase_features,
-            normalize=self.phase_normalize,
-            rate=float(self.rate),
-            rate_weight=self.phase_rate_weight,
+            self.dmp.alpha_x,
+            self.dmp.tau,
+            self.phase_features,
+            self.phase_normalize,
+            float(self.rate),
+            self.phase_rate_weight,
         )
-        if self.phase_refine <= 0:
-            return pe
+        refine = self.phase_refine > 0
+        if not (refine or information):
+            return pe, None
         b, t = observed.shape[0], self.length
-        grid = torch.linspace(
-            1 - self.phase_refine,
-            1 + self.phase_refine,
-            self.phase_candidates,
-            dtype=observed.dtype,
-        )
-        cand = (pe.t_star.to(observed.dtype).unsqueeze(-1) * grid).round().clamp(2, t)
-        kk = cand.shape[-1]
-        rep = observed.repeat_interleave(kk, dim=0)
-        rows, resid, noise = self._rows_at(rep, cand.reshape(-1).long())
-        noise = noise.expand(b * kk, -1)
-        if extra is not None:
-            er, eres, enoise = extra
-            rows = torch.cat([rows, er.repeat_interleave(kk, dim=0)], dim=1)
-            resid = torch.cat([resid, eres.repeat_interleave(kk, dim=0)], dim=1)
-            noise = torch.cat([noise, enoise.expand(b * kk, -1)], dim=1)
-        ll = log_marginal_likelihood(rows, resid, noise).reshape(b, kk)
-        best = cand.gather(1, ll.argmax(-1, keepdim=True)).squeeze(-1).long()
+        t_dtw = pe.t_star.to(observed.dtype).unsqueeze(-1)
+        if refine:
+            grid = torch.linspace(
+                1 - self.phase_refine,
+                1 + self.phase_refine,
+                self.phase_candidates,
+                dtype=observed.dtype,
+                device=observed.device,
+            )
+            cand = (t_dtw * grid).round().clamp(2, t)
+        else:
+            cand = t_dtw
+        # the candidates' rows are (B, kk, T' n, r): a chunk of the batch at a time keeps them
+        # near 32 MB however large B is
+        per_item = cand.shape[-1] * observed.shape[1] * observed.shape[2] * self._pos_F.shape[-1]
+        chunk = b if b * per_item <= 2**22 else max(1, 2**22 // per_item)
+        picks, lams, etas = [], [], []
+        for i in range(0, b, chunk):
+            sl = slice(i, i + chunk)
+            ext = env_info
+            if env_info is not None and chunk < b:
+                ext = (*(x[sl] for x in env_info[:4]), env_info[4])
+            ll, lam, eta = self._candidate_information(observed[sl], cand[sl], ext)
+            if ll is None:  # the single candidate
+                lams.append(lam[:, 0])
+                etas.append(eta[:, 0])
+                continue
+            pick = ll.argmax(-1)
+            rng = torch.arange(lam.shape[0], device=lam.device)
+            picks.append(pick)
+            lams.append(lam[rng, pick])
+            etas.append(eta[rng, pick])
+        info = (_cat(lams), _cat(etas)) if information else None
+        if not refine:
+            return pe, info
+        best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
         phase = torch.exp(-self.dmp.alpha_x * self.dmp.tau * best.to(observed.dtype) / t)
-        return PhaseEstimate(t_star=best, phase=phase, cost=pe.cost)
+        return PhaseEstimate(t_star=best, phase=phase, cost=pe.cost), info
+
+    def _estimate_phase(self, observed: torch.Tensor, extra) -> PhaseEstimate:
+        """Eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that maximises the
+        marginal likelihood of the observation (and e*, ``extra`` = its rows) among candidates
+        around it."""
+        env_info = None
+        if extra is not None and self.phase_refine > 0:
+            env_info = (*_latent_information(*extra), extra[0].shape[-2])
+        return self._phase_and_information(observed, env_info, information=False)[0]
 
     def predict(self, observed, env=None, start=None) -> Prediction:
         """Predict every DoF's full-horizon trajectory from a short observation of the partner.
@@ -484,36 +592,49 @@ class InteractionPrimitive(ResizableBuffers):
         b = obs.shape[0]
         z_obs = (obs - self.loc[od]) / self.scale[od]
         extra = self._env_rows(env, b)
-        pe = self._estimate_phase(z_obs, extra)
-        rows, resid, noise = self._rows_at(z_obs, pe.t_star)
-        noise = noise.expand(b, -1)
-        if extra is not None:
-            er, eres, enoise = extra
-            rows = torch.cat([rows, er], dim=1)
-            resid = torch.cat([resid, eres], dim=1)
-            noise = torch.cat([noise, enoise.expand(b, -1)], dim=1)
-        z_mean, chol = condition_latent(rows, resid, noise)
-        y0 = self.start_mean.expand(b, -1).clone()
-        y0[:, od] = z_obs[:, 0]
-        if start is not None:
-            st = check_finite(as_tensor(start, "start", dtype=obs.dtype), "start")
-            if st.shape[-1] != self.n_dofs or st.dim() > 2:
-                raise ValueError(
-                    f"start must have shape ({self.n_dofs},) or (B, {self.n_dofs}), got "
-                    f"{tuple(st.shape)}"
-                )
-            y0 = ((st - self.loc) / self.scale).expand(b, -1)
-        mean = (
-            self._p0[:, None] * y0.unsqueeze(1)
-            + self._p1[:, None] * self.start_vel_mean
-            + self._pos_mu.T
-            + torch.einsum("ntr,br->btn", self._pos_F, z_mean)
-        )
-        mean = mean * self.scale + self.loc
+        env_info = None if extra is None else (*_latent_information(*extra), extra[0].shape[-2])
+        # eq 14 in information form: the observed frames' and the e* rows' information add
+        pe, (lam, eta) = self._phase_and_information(z_obs, env_info)
+        if env_info is None:
+            z_mean, chol = _condition_information(lam, eta)
+        else:
+            z_mean, chol = _condition_information(lam + env_info[0], eta + env_info[1])
+            # iterated linearisation of a nonlinear h (EaIP ``env_iterations`` > 1, Gauss-Newton):
+            # relinearise the env rows at the posterior mean of theta, condition again
+            for _ in range(1, getattr(self, "env_iterations", 1)):
+                theta_hat = self.theta_mean + z_mean @ self.theta_factor.T
+                e_lam, e_eta, _, _ = _latent_information(*self._env_rows(env, b, theta_hat))
+                z_mean, chol = _condition_information(lam + e_lam, eta + e_eta)
+        y0 = self._start_positions(z_obs[:, 0], start)
+        mean = self._mean_trajectory(y0, z_mean)
         t_star, phase = pe.t_star, pe.phase
         if squeeze:
             mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
         return Prediction(mean, phase, t_star, self, z_mean, chol, squeeze)
+
+    def _start_positions(self, first: torch.Tensor, start=None) -> torch.Tensor:
+        """Standardised start positions (B, N) of every DoF: ``start`` (N,) or (B, N) in
+        original units if given, else the observed DoFs' first frames ``first`` (B, n,
+        standardised) and the demonstrations' mean start for the others."""
+        b = first.shape[0]
+        if start is None:
+            y0 = self.start_mean.expand(b, -1).clone()
+            y0[:, list(self.observed_dofs)] = first
+            return y0
+        st = check_finite(as_tensor(start, "start", dtype=first.dtype), "start")
+        if st.shape[-1] != self.n_dofs or st.dim() > 2:
+            raise ValueError(
+                f"start must have shape ({self.n_dofs},) or (B, {self.n_dofs}), got "
+                f"{tuple(st.shape)}"
+            )
+        return ((st - self.loc) / self.scale).expand(b, -1)
+
+    def _mean_trajectory(self, y0: torch.Tensor, z_mean: torch.Tensor) -> torch.Tensor:
+        """Full-horizon rollout mean (B, T, N) in original units from standardised start
+        positions y0 (B, N) and the latent posterior mean z_mean (B, r)."""
+        lin = (z_mean @ self._traj_F.T).view(-1, self.length, self.n_dofs)
+        mean = lin + self._p0[:, None] * y0.unsqueeze(1) + self._traj_prior
+        return mean * self.scale + self.loc
 
     # --- saving -----------------------------------------------------------------------------
     def save(self, path) -> None:
@@ -587,6 +708,10 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         env_noise_var: sigma_e^2 relative to each env dimension's variance; by default the
             likelihood estimates it (leave-one-out residuals for the linear one).
         env_ridge: ridge of the default linear likelihood.
+        env_iterations: linearisations of h per prediction. 1: once, at the prior mean (EKF
+            style; exact for a linear h); n > 1: n - 1 more at the current posterior mean of
+            theta (iterated EKF / Gauss-Newton), for a nonlinear h such as
+            :class:`eaip_torch.environment.MLPEnvironmentLikelihood`.
         Every other argument is that of :class:`InteractionPrimitive`.
     """
 
@@ -598,9 +723,11 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         env_likelihood: EnvironmentLikelihood | None = None,
         env_noise_var: float | None = None,
         env_ridge: float = 1e-2,
+        env_iterations: int = 1,
         **kwargs,
     ) -> None:
         super().__init__(observed_dofs, **kwargs)
+        self.env_iterations = check_int(env_iterations, "env_iterations", minimum=1)
         if env_likelihood is None:
             env_likelihood = LinearEnvironmentLikelihood(ridge=env_ridge, noise_var=env_noise_var)
         if not isinstance(env_likelihood, EnvironmentLikelihood):
@@ -621,6 +748,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
             "_target_": f"{type(lik).__module__}.{type(lik).__qualname__}",
             **lik.config,
         }
+        cfg["env_iterations"] = self.env_iterations
         return cfg
 
     @classmethod
@@ -657,7 +785,9 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         self.env_loc, self.env_scale, self.demo_env = loc, scale, e
         self.env_likelihood.fit(theta, (e - loc) / scale)
 
-    def _env_rows(self, env, batch: int):
+    def _env_rows(self, env, batch: int, theta0: torch.Tensor | None = None):
+        """Env rows J F (B, k, r), residuals e* - h(theta0) + J (theta0 - mu) (B, k) and noise
+        (k,), with h linearised at theta0 (B, d); by default at the prior mean mu."""
         if env is None:
             raise ValueError(
                 f"env (e*) is required by EnvironmentAdaptiveIP.predict: shape ({self.env_dim},) "
@@ -673,6 +803,16 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         ):
             raise ValueError(f"env must have shape ({k},) or ({batch}, {k}), got {tuple(e.shape)}")
         ez = ((e - self.env_loc) / self.env_scale).expand(batch, k)
-        h0, jac = self.env_likelihood.linearize(self.theta_mean)  # exact for a linear h
-        rows = (jac @ self.theta_factor).expand(batch, k, -1)
-        return rows, ez - h0, self.env_likelihood.noise_var
+        at = self.theta_mean if theta0 is None else theta0
+        h0, jac = self.env_likelihood.linearize(at)  # exact for a linear h
+        d = self.theta_mean.shape[0]
+        if h0.shape[-1:] != (k,) or jac.shape[-2:] != (k, d):
+            raise ValueError(
+                f"env_likelihood.linearize must return h0 (..., {k}) and J (..., {k}, {d}), got "
+                f"{tuple(h0.shape)} and {tuple(jac.shape)}"
+            )
+        if theta0 is None:
+            rows = (jac @ self.theta_factor).expand(batch, k, -1)
+            return rows, ez - h0, self.env_likelihood.noise_var
+        resid = ez - h0 + (jac @ (theta0 - self.theta_mean).unsqueeze(-1)).squeeze(-1)
+        return jac @ self.theta_factor, resid, self.env_likelihood.noise_var
