@@ -20,6 +20,7 @@ from .gaussian import (
 )
 from .phase import PhaseEstimate, dtw_distance, estimate_phase
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
+from .streaming import StreamingPredictor
 
 __version__ = "0.1.0"
 
@@ -34,6 +35,7 @@ __all__ = [
     "MLPEnvironmentLikelihood",
     "PhaseEstimate",
     "Prediction",
+    "StreamingPredictor",
     "condition_gaussian",
     "condition_latent",
     "derivatives",

@@ -250,12 +250,26 @@ class DMP(nn.Module):
             if start_time != 0.0:
                 raise ValueError("dt must be given when start_time is not 0")
             dt = 1.0 / max(length - 1, 1)
-        p0, p1, resp = _lti_operator(self.alpha_y, self.beta_y, self.tau, float(dt), length)
-        s = float(start_time) + dt * torch.arange(length, dtype=torch.float64)
-        u = self.tau**2 * self.basis_tilde(self.canonical(s))  # (K, M+1) input per unit theta
-        u_avg = torch.zeros_like(u)
-        u_avg[:-1] = 0.5 * (u[:-1] + u[1:])
-        r = resp @ u_avg
+        # the operator depends on the grid and the (fixed) gains and basis only: cache it, so a
+        # rollout is one matrix product (the cache is cleared if the basis buffers change)
+        key = (
+            length,
+            float(start_time),
+            float(dt),
+            self.centres.data_ptr(),
+            self.widths.data_ptr(),
+        )
+        cache = self.__dict__.setdefault("_operator_cache", {})
+        if key not in cache:
+            if len(cache) >= 16:
+                cache.clear()
+            p0, p1, resp = _lti_operator(self.alpha_y, self.beta_y, self.tau, float(dt), length)
+            s = float(start_time) + dt * torch.arange(length, dtype=torch.float64)
+            u = self.tau**2 * self.basis_tilde(self.canonical(s))  # (K, M+1) per unit theta
+            u_avg = torch.zeros_like(u)
+            u_avg[:-1] = 0.5 * (u[:-1] + u[1:])
+            cache[key] = (p0, p1, resp @ u_avg)
+        p0, p1, r = cache[key]
         return p0.to(dtype), p1.to(dtype), r.to(dtype)
 
     def rollout(
@@ -300,7 +314,7 @@ class DMP(nn.Module):
                 raise ValueError(f"start_phase must lie in (0, 1], got {start_phase!r}")
             s0 = float(self.time_of_phase(torch.tensor(x, dtype=torch.float64)))
             k = max(round((1.0 - s0) / dt) + 1, 1)
-        p0, p1, r = self.rollout_operator(k, s0, dt, dtype=theta.dtype)
+        p0, p1, r = (t.to(theta.device) for t in self.rollout_operator(k, s0, dt, theta.dtype))
         traj = torch.einsum("km,...dm->...kd", r, theta)
         return traj + p0[:, None] * y0.unsqueeze(-2) + p1[:, None] * v0.unsqueeze(-2)
 

@@ -34,9 +34,8 @@ deficient, and the posterior stays a factor that is cheap to sample.
 from __future__ import annotations
 
 import importlib
+import io
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +45,7 @@ from torch.nn.functional import embedding_bag
 
 from ._buffers import ResizableBuffers
 from ._checks import as_tensor, check_finite, check_int, check_positive, check_rank
+from ._io import write_atomic
 from .dmp import DMP, derivatives
 from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
 from .gaussian import (
@@ -469,6 +469,15 @@ class InteractionPrimitive(ResizableBuffers):
         noise = torch.full((rows.shape[-2],), self.noise_var, dtype=rows.dtype, device=rows.device)
         return rows, resid, noise
 
+    def _position_rows_at_frame(self, frame: torch.Tensor, index: int, y0: torch.Tensor):
+        """:meth:`_position_rows` of one standardised frame (n,) placed exactly on reference
+        frame ``index`` (0 ... T-1): a plain gather, equal to the interpolating one since its
+        weights are then (1, 0). Returns (rows (n, r), residual (n,))."""
+        n = len(self.observed_dofs)
+        aux = self._obs_pos_aux[index]
+        rows = self._obs_pos_rows[index].view(n, -1)
+        return rows, frame - aux[:n] - aux[n:] * y0
+
     def _candidate_information(self, observed: torch.Tensor, cand: torch.Tensor, env_info):
         """The latent information of standardised frames (B, T', n) placed, as
         :meth:`_rows_at` places them, for each candidate t* in cand (B, kk): (ll, lam
@@ -646,16 +655,9 @@ class InteractionPrimitive(ResizableBuffers):
             "config": self.config,
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                torch.save(payload, fh)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        write_atomic(path, buf.getvalue())
 
     @classmethod
     def load(cls, path) -> InteractionPrimitive:

@@ -1,0 +1,355 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import eaip_torch as ep
+from eaip_torch.phase import _dtw_last_row, _features, _sq_dist
+from eaip_torch.streaming import StreamingPredictor
+
+
+def _fit(cls, data, **kw):
+    m = cls(observed_dofs=kw.pop("observed_dofs", [0, 1]), **kw)
+    return m.fit(data.train, data.train_env, lengths=data.train_lengths)
+
+
+def _arm_demos(s=8, t=80, n_human=3, n_robot=4, seed=0):
+    """Smooth synthetic demonstrations: human and robot DoFs share a random phase offset and
+    scale with the environment value, so the robot is predictable from both."""
+    rng = np.random.default_rng(seed)
+    u = np.linspace(0.0, 1.0, t)
+    env = rng.uniform(0.7, 1.0, s)
+    y = np.empty((s, t, n_human + n_robot))
+    for i in range(s):
+        warp = u + rng.uniform(-0.1, 0.1) * np.sin(np.pi * u) / np.pi
+        for d in range(n_human + n_robot):
+            y[i, :, d] = np.sin(np.pi * (0.5 + 0.3 * d) * warp + rng.normal(0, 0.2)) + (
+                env[i] * (1 + d % 2) * warp**2
+            )
+    return torch.as_tensor(y), torch.as_tensor(env)[:, None]
+
+
+def _stream(model, frames, env=None):
+    sp = StreamingPredictor(model, env=env)
+    placed, t_star = [], []
+    for f in frames:
+        assert sp.observe(f) is sp
+        placed.append(float(sp.last_placement))
+        t_star.append(int(sp.t_star))
+    return sp, torch.tensor(placed, dtype=torch.float64), t_star
+
+
+def _dense_posterior(model, frames, placed, env=None):
+    """Eq 14 on theta with H built from the DMP rollout operator at the stream's placements."""
+    od = list(model.observed_dofs)
+    z = (frames - model.loc[od]) / model.scale[od]
+    n_obs, n, p = z.shape[0], len(od), model.dmp.n_params
+    d = model.theta_mean.shape[0]
+    p0, p1, rpos = model.dmp.rollout_operator(model.length)
+    lo = placed.floor().long().clamp(max=model.length - 2)
+    fr = (placed - lo).unsqueeze(-1)
+    rows = rpos[lo] * (1 - fr) + rpos[lo + 1] * fr
+    p0i = p0[lo] * (1 - fr[:, 0]) + p0[lo + 1] * fr[:, 0]
+    p1i = p1[lo] * (1 - fr[:, 0]) + p1[lo + 1] * fr[:, 0]
+    h = torch.zeros(n_obs, n, d, dtype=torch.float64)
+    for j, dof in enumerate(od):
+        h[:, j, dof * p : (dof + 1) * p] = rows
+    y = z - p0i[:, None] * z[0] - p1i[:, None] * model.start_vel_mean[od]
+    h, y = h.reshape(-1, d), y.reshape(-1)
+    noise = torch.full((n_obs * n,), model.noise_var, dtype=torch.float64)
+    if env is not None:
+        lik = model.env_likelihood
+        h = torch.cat([h, lik.weight])
+        y = torch.cat([y, (env - model.env_loc) / model.env_scale - lik.bias])
+        noise = torch.cat([noise, lik.noise_var])
+    cov = model.theta_factor @ model.theta_factor.T
+    return ep.condition_gaussian(model.theta_mean, cov, h, y, noise)
+
+
+@pytest.mark.parametrize("kind", ["ip", "eaip"])
+def test_stream_equals_batch_conditioning_at_the_same_placements(small_toy, kind):
+    cls = ep.EnvironmentAdaptiveIP if kind == "eaip" else ep.InteractionPrimitive
+    m = _fit(cls, small_toy)
+    obs, _ = small_toy.observe(40)
+    frames, env = obs[1], (small_toy.test_env[1] if kind == "eaip" else None)
+    sp, placed, _ = _stream(m, frames, env)
+    pred = sp.predict()
+    assert placed[0] == 0 and bool((placed[1:] >= 0).all())
+    assert bool((placed <= m.length - 1).all())
+
+    # the latent posterior: condition_latent on every frame's rows at once
+    z = (frames - m.loc) / m.scale
+    rows, resid, noise = m._position_rows(z[None], placed[None], z[:1])
+    if kind == "eaip":
+        er, eres, enoise = m._env_rows(env, 1)
+        rows, resid = torch.cat([rows, er], 1), torch.cat([resid, eres], 1)
+        noise = torch.cat([noise, enoise])
+    z_mean, chol = ep.condition_latent(rows, resid, noise)
+    assert torch.allclose(pred._z_mean, z_mean, rtol=1e-10, atol=1e-10)
+    assert torch.allclose(pred._chol, chol, rtol=1e-10, atol=1e-10)
+
+    # the same posterior over theta, densely by eq 14, independent of the model's tables
+    dense = _dense_posterior(m, frames, placed, env)
+    theta = m.theta_mean + z_mean[0] @ m.theta_factor.T
+    fac = m.theta_factor @ torch.linalg.solve_triangular(
+        chol[0].T, torch.eye(chol.shape[-1]), upper=True
+    )
+    assert torch.allclose(theta, dense.mean, rtol=1e-8, atol=1e-8)
+    cov = fac @ fac.T
+    scale = float(dense.covariance.abs().max())
+    assert torch.allclose(cov, dense.covariance, atol=1e-8 * scale)
+
+    # and the Prediction the stream hands out is the rollout of that posterior
+    post = pred.posterior
+    s = m._theta_scale
+    assert torch.allclose(post.mean, dense.mean * s + m._theta_shift, rtol=1e-8, atol=1e-6)
+    v0 = m.start_vel_mean * m.scale
+    roll = m.dmp.rollout(pred.theta, frames[0], v0, length=m.length)
+    assert torch.allclose(roll, pred.mean, atol=1e-8 * float(pred.mean.abs().max()))
+    t, n = m.length, m.n_dofs
+    assert pred.mean.shape == (t, n) and pred.std.shape == (t, n)
+    assert pred.sample(2).shape == (2, t, n)
+    assert pred.t_star.shape == () and int(pred.t_star) == int(sp.t_star)
+    expected_phase = math.exp(-m.dmp.alpha_x * m.dmp.tau * int(pred.t_star) / t)
+    assert float(pred.phase) == pytest.approx(expected_phase)
+
+
+def test_stream_on_many_dofs_with_partial_observation():
+    demos, env = _arm_demos()
+    m = ep.EnvironmentAdaptiveIP([0, 1, 2], n_basis=10).fit(demos, env)
+    g = torch.Generator().manual_seed(1)
+    frames = demos[2, :30, :3] + 0.01 * torch.randn(30, 3, generator=g, dtype=torch.float64)
+    e = env[2] + 0.02
+    sp, placed, _ = _stream(m, frames, e)
+    dense = _dense_posterior(m, frames, placed, e)
+    pred = sp.predict()
+    theta = m.theta_mean + pred._z_mean[0] @ m.theta_factor.T
+    assert torch.allclose(theta, dense.mean, rtol=1e-8, atol=1e-8)
+    assert sp.predict() is pred  # no new frame: the same result
+
+
+@pytest.mark.parametrize(
+    "features, rate_weight",
+    [
+        ("displacement", 0.0),
+        ("position", 0.0),
+        ("velocity", 0.0),
+        ("displacement+velocity", 1.0),
+    ],
+)
+def test_incremental_dtw_phase_equals_estimate_phase(small_toy, features, rate_weight):
+    m = _fit(
+        ep.InteractionPrimitive,
+        small_toy,
+        phase_features=features,
+        phase_rate_weight=rate_weight,
+        phase_refine=0.0,
+    )
+    obs, _ = small_toy.observe(60)
+    frames = obs[0]
+    sp, _, t_stream = _stream(m, frames)
+    z = (frames - m.loc) / m.scale
+    ref = m.reference
+    for k in range(3, len(frames) + 1, 7):
+        pe = ep.estimate_phase(
+            z[:k],
+            ref,
+            alpha_x=m.dmp.alpha_x,
+            tau=m.dmp.tau,
+            features=features,
+            normalize=m.phase_normalize,
+            rate=float(m.rate),
+            rate_weight=rate_weight,
+        )
+        assert int(pe.t_star) == t_stream[k - 1]
+    # the model's own DTW phase (phase_refine=0) on all frames is the stream's
+    assert int(m.predict(frames).t_star) == t_stream[-1]
+    # and the DTW row itself is the batch one
+    per_frame = (m.length - 1) / float(m.rate)
+    cost = _sq_dist(_features(z, features, per_frame), _features(ref, features, m.length - 1.0))
+    assert torch.allclose(sp._row, _dtw_last_row(cost), rtol=1e-12, atol=1e-12)
+
+
+def _state(sp):
+    return (
+        sp.n_frames,
+        None if sp.t_star is None else int(sp.t_star),
+        None if sp._row is None else sp._row.clone(),
+        sp._lam.clone(),
+        sp._eta.clone(),
+    )
+
+
+def _same_state(a, b):
+    assert a[:2] == b[:2]
+    assert (a[2] is None and b[2] is None) or torch.equal(a[2], b[2])
+    assert torch.equal(a[3], b[3]) and torch.equal(a[4], b[4])
+
+
+@pytest.mark.parametrize(
+    "bad, error, match",
+    [
+        ([float("nan"), 1.0], ValueError, r"frame contains NaN or inf.*\(2,\)"),
+        ([1.0, float("inf")], ValueError, r"frame contains NaN or inf"),
+        ([1.0, 2.0, 3.0], ValueError, r"frame must have shape \(2,\).*got shape \(3,\)"),
+        ([[1.0, 2.0]], ValueError, r"frame must have shape \(2,\).*got shape \(1, 2\)"),
+        (5.0, ValueError, r"frame must have shape \(2,\).*got shape \(\)"),
+        ("12", TypeError, r"frame must be a torch.Tensor or numpy array, got str"),
+        (None, TypeError, r"frame must be .*got NoneType"),
+        ({"x": 1.0}, TypeError, r"frame must be .*got dict"),
+        (np.array(["a", "b"]), TypeError, r"frame must be numeric"),
+        (torch.tensor([True, False]), TypeError, r"frame must be a real numeric tensor"),
+    ],
+)
+def test_bad_frames_are_rejected_and_leave_the_state_unchanged(small_toy, bad, error, match):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(20)
+    frames, env = obs[0], small_toy.test_env[0]
+    sp = StreamingPredictor(m, env=env)
+    with pytest.raises(error, match=match):  # before any frame
+        sp.observe(bad)
+    assert sp.n_frames == 0 and sp.t_star is None
+    for f in frames[:10]:
+        sp.observe(f)
+    before = _state(sp)
+    first = sp.predict()
+    with pytest.raises(error, match=match):
+        sp.observe(bad)
+    _same_state(before, _state(sp))
+    assert sp.predict() is first
+    for f in frames[10:]:
+        sp.observe(f)
+    clean, _, _ = _stream(m, frames, env)
+    _same_state(_state(clean), _state(sp))
+    assert torch.equal(clean.predict().mean, sp.predict().mean)
+
+
+def test_reset_starts_a_new_movement(small_toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(25)
+    env = small_toy.test_env[0]
+    sp, _, _ = _stream(m, obs[1], env)
+    sp.reset()
+    assert sp.n_frames == 0 and sp.t_star is None and sp.phase is None
+    with pytest.raises(RuntimeError, match="observe"):
+        sp.predict()
+    for f in obs[0]:
+        sp.observe(f)
+    fresh, _, _ = _stream(m, obs[0], env)
+    _same_state(_state(fresh), _state(sp))
+    assert torch.equal(fresh.predict().mean, sp.predict().mean)
+    assert torch.equal(fresh.predict().std, sp.predict().std)
+
+
+def test_state_memory_is_flat_in_the_number_of_frames(small_toy):
+    m = _fit(ep.InteractionPrimitive, small_toy)
+    obs, _ = small_toy.observe(100)
+
+    def state_bytes(sp):
+        return sum(
+            v.numel() * v.element_size()
+            for v in vars(sp).values()
+            if isinstance(v, torch.Tensor) and v is not sp._ref_features
+        )
+
+    sp = StreamingPredictor(m)
+    sizes = []
+    for k, f in enumerate(obs[0].repeat(3, 1)):  # a stream longer than any demonstration
+        sp.observe(f)
+        if k + 1 in (10, 100, 3 * len(obs[0])):
+            sizes.append(state_bytes(sp))
+    assert sizes[0] == sizes[1] == sizes[2]
+    assert sp.predict().mean.shape == (m.length, m.n_dofs)
+
+
+def test_constructor_checks(small_toy):
+    ea = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    with pytest.raises(ValueError, match=r"env \(e\*\) is required"):
+        StreamingPredictor(ea)
+    with pytest.raises(ValueError, match=r"env must have shape \(1,\)"):
+        StreamingPredictor(ea, env=[1.0, 2.0])
+    with pytest.raises(TypeError, match="model must be an InteractionPrimitive"):
+        StreamingPredictor("model")
+    with pytest.raises(RuntimeError, match="not fitted"):
+        StreamingPredictor(ep.InteractionPrimitive([0]))
+    frc = _fit(ep.InteractionPrimitive, small_toy, obs_space="forcing")
+    with pytest.raises(ValueError, match="obs_space='position'"):
+        StreamingPredictor(frc)
+    with pytest.raises(ValueError, match=r"start must have shape \(2,\)"):
+        StreamingPredictor(ea, env=small_toy.test_env[0], start=[1.0, 2.0, 3.0])
+
+
+def test_start_positions_are_used(small_toy):
+    m = _fit(ep.InteractionPrimitive, small_toy)
+    obs, _ = small_toy.observe(30)
+    start = small_toy.test[0, 0] + torch.tensor([5.0, -3.0], dtype=torch.float64)
+    sp = StreamingPredictor(m, start=start)
+    for f in obs[0]:
+        sp.observe(f)
+    pred = sp.predict()
+    assert torch.allclose(pred.mean[0], start, atol=1e-8)
+
+
+class _QuadraticEnv(ep.EnvironmentLikelihood):
+    """e = c0 + c1 s + c2 s^2 with s = theta . u: a nonlinear h, so that env_iterations > 1
+    relinearises (Gauss-Newton)."""
+
+    def __init__(self):
+        super().__init__()
+        for name in ("u", "coef", "noise_var"):
+            self.register_buffer(name, torch.empty(0, dtype=torch.float64))
+
+    def fit(self, theta, env):
+        theta, env = self.check_pairs(theta, env)
+        u = (theta - theta.mean(0)).T @ (env[:, 0] - env[:, 0].mean())
+        self.u = u / u.norm()
+        s = theta @ self.u
+        basis = torch.stack([torch.ones_like(s), s, s**2], -1)
+        self.coef = torch.linalg.lstsq(basis, env).solution
+        self.noise_var = torch.full((env.shape[1],), 0.05, dtype=torch.float64)
+        return self
+
+    def forward(self, theta):
+        s = theta @ self.u
+        return torch.stack([torch.ones_like(s), s, s**2], -1) @ self.coef
+
+
+def _gauss_newton_rows(m, rows, resid, noise, env, iterations):
+    """The iterated linearisation by hand, on concatenated rows and condition_latent."""
+    er, eres, enoise = m._env_rows(env, 1)
+    for i in range(iterations):
+        z_mean, chol = ep.condition_latent(
+            torch.cat([rows, er], 1), torch.cat([resid, eres], 1), torch.cat([noise, enoise])
+        )
+        if i + 1 < iterations:
+            theta_hat = m.theta_mean + z_mean @ m.theta_factor.T
+            er, eres, enoise = m._env_rows(env, 1, theta_hat)
+    return z_mean, chol
+
+
+def test_env_iterations_relinearise_in_stream_and_batch(small_toy):
+    m = _fit(
+        ep.EnvironmentAdaptiveIP,
+        small_toy,
+        env_likelihood=_QuadraticEnv(),
+        env_iterations=3,
+        phase_refine=0.0,
+    )
+    obs, _ = small_toy.observe(30)
+    frames, env = obs[0], small_toy.test_env[0] + 20.0
+    z = (frames - m.loc) / m.scale
+    # stream: information form, at the stream's placements
+    sp, placed, _ = _stream(m, frames, env)
+    pred = sp.predict()
+    rows, resid, noise = m._position_rows(z[None], placed[None], z[:1])
+    z_ref, chol_ref = _gauss_newton_rows(m, rows, resid, noise, env, 3)
+    assert torch.allclose(pred._z_mean, z_ref, rtol=1e-9, atol=1e-10)
+    assert torch.allclose(pred._chol, chol_ref, rtol=1e-9, atol=1e-10)
+    once, _ = _gauss_newton_rows(m, rows, resid, noise, env, 1)
+    assert not torch.allclose(once, z_ref, atol=1e-6)  # the iterations do something
+    # batch predict: the same iterations at its own (evenly spread) placements
+    batch = m.predict(frames, env)
+    rows, resid, noise = m._rows_at(z[None], batch.t_star[None])
+    z_ref, _ = _gauss_newton_rows(m, rows, resid, noise, env, 3)
+    assert torch.allclose(batch._z_mean, z_ref, rtol=1e-9, atol=1e-10)
