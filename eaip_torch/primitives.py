@@ -139,10 +139,7 @@ class Prediction:
         eps = torch.randn((k, *self._z_mean.shape), dtype=self._z_mean.dtype, generator=generator)
         z = torch.einsum("brq,kbq->kbr", self._z_factor, eps)
         dev = torch.einsum("ntr,kbr->kbtn", m._pos_F, z) * m.scale
-        out = self.mean.unsqueeze(0) if self._squeeze else self.mean
-        return (out.unsqueeze(0) if not self._squeeze else out) + (
-            dev.squeeze(1) if self._squeeze else dev
-        )
+        return self.mean.unsqueeze(0) + (dev.squeeze(1) if self._squeeze else dev)
 
 
 class InteractionPrimitive(ResizableBuffers):

@@ -216,3 +216,14 @@ def test_units_do_not_matter(small_toy):
     pa = a.predict(obs, env=small_toy.test_env).mean
     pb = b.predict(obs * k, env=small_toy.test_env * k).mean
     assert np.allclose(pa.numpy() * k, pb.numpy(), rtol=1e-6, atol=1e-9)
+
+
+def test_samples_follow_the_predictive_band(small_toy):
+    """Draws of the rollout scatter like the band without its observation-noise part."""
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(30)
+    pred = m.predict(obs[0], env=small_toy.test_env[0])
+    draws = pred.sample(4000, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(draws.mean(0), pred.mean, atol=0.1 * float(pred.std.max()))
+    rollout_std = (pred.std**2 - m.noise_var * m.scale**2).clamp_min(0).sqrt()
+    assert torch.allclose(draws.std(0), rollout_std, rtol=0.1, atol=0.05 * float(pred.std.max()))
