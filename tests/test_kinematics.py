@@ -449,3 +449,14 @@ def test_sample_configurations_and_default_dtype():
     torch.testing.assert_close(q.min(0).values.double(), JOINT_LOWER, rtol=0, atol=0.01)
     torch.testing.assert_close(q.max(0).values.double(), JOINT_UPPER, rtol=0, atol=0.01)
     assert arm32.forward_kinematics(np.zeros(7)).matrix.dtype == torch.float32
+
+
+def test_ik_accepts_an_unbatched_target():
+    arm = BaxterLeftArm()
+    q = torch.zeros(7, dtype=torch.float64)
+    q[1] = -0.5
+    q[3] = 1.0
+    target = arm.forward_kinematics(q).position  # shape (3,)
+    res = arm.inverse_kinematics(target, q0=q + 0.05)
+    assert res.q.shape == (7,)
+    assert float((arm.forward_kinematics(res.q).position - target).norm()) < 1e-3

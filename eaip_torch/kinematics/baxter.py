@@ -438,7 +438,7 @@ class BaxterLeftArm:
         rows = torch.arange(n, device=device)
 
         def pick(x):
-            return x[rows, best].reshape(*batch, *x.shape[2:])
+            return x[rows, best].reshape((*batch, *x.shape[2:]))
 
         return IKResult(
             q=pick(q_all),
