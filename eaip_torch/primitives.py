@@ -475,6 +475,58 @@ class InteractionPrimitive(ResizableBuffers):
         rows = self._obs_pos_rows[index].view(n, -1)
         return rows, frame - aux[:n] - aux[n:] * y0
 
+    def _position_information(self, observed: torch.Tensor, cand: torch.Tensor):
+        """:func:`eaip_torch.gaussian._latent_information` (lam (B, kk, r, r), eta (B, kk, r),
+        quad (B, kk), logdet ()) and the row count m of the position rows of standardised
+        frames (B, T', n) placed as :meth:`_rows_at` places them for each candidate t* in
+        cand (B, kk).
+
+        The rows, and so lam, depend only on the candidate's value, not on the observation:
+        for a batch they are formed once per distinct value (at most T - 1 of them however
+        large B is), and only the residuals are per item."""
+        b, kk = cand.shape
+        n_obs, n = observed.shape[1], observed.shape[2]
+        # every position row has the same variance: a 0-dim noise skips scaling the rows
+        noise = torch.tensor(self.noise_var, dtype=observed.dtype, device=observed.device)
+        k = torch.arange(n_obs, dtype=observed.dtype, device=observed.device)
+        if b == 1:
+            idx = k * (cand - 1).unsqueeze(-1) / (n_obs - 1)  # (B, kk, T')
+            rows, resid, _ = self._position_rows(observed.unsqueeze(1), idx, observed[:, :1])
+            lam, eta, quad, logdet = _latent_information(rows, resid, noise)
+            return lam, eta, quad, logdet, rows.shape[-2]
+        uniq, inv = torch.unique(cand, return_inverse=True)  # (U,), (B, kk)
+        u = uniq.shape[0]
+        idx = k * (uniq - 1).unsqueeze(-1) / (n_obs - 1)  # (U, T')
+        # the rows and the interpolated [H mu + p1 v0 | p0] of each distinct candidate, as
+        # :meth:`_position_rows` forms them
+        lo = idx.floor().long().clamp(0, self.length - 2)
+        frac = (idx - lo.to(idx.dtype)).clamp(0, 1).reshape(-1, 1)
+        lo = lo.reshape(-1, 1)
+        pair = torch.cat([lo, lo + 1], dim=1)
+        weight = torch.cat([1 - frac, frac], dim=1)
+        rows = embedding_bag(pair, self._obs_pos_rows, mode="sum", per_sample_weights=weight)
+        r = rows.shape[-1] // n
+        m = n_obs * n
+        rows = rows.view(u, m, r)
+        aux = embedding_bag(pair, self._obs_pos_aux, mode="sum", per_sample_weights=weight)
+        aux = aux.view(u, n_obs, n + 1)
+        prior, p0 = aux[..., :n], aux[..., n:]
+        resid = observed.unsqueeze(1) - prior[inv] - p0[inv] * observed[:, None, :1]
+        resid = resid.reshape(b, kk, m)
+        rt = rows.transpose(-1, -2)
+        lam = ((rt @ rows) / noise)[inv]  # (B, kk, r, r)
+        # eta: one product per distinct candidate, over the items that have it
+        flat = inv.reshape(-1)
+        order = flat.argsort()
+        counts = torch.bincount(flat, minlength=u).tolist()
+        parts = resid.reshape(-1, m)[order].split(counts)
+        out = torch.cat([p @ rows[i] for i, p in enumerate(parts) if p.shape[0]])
+        eta = torch.empty_like(out)
+        eta[order] = out
+        eta = eta.view(b, kk, r) / noise
+        quad = (resid**2).sum(-1) / noise
+        return lam, eta, quad, m * torch.log(noise), m
+
     def _candidate_information(self, observed: torch.Tensor, cand: torch.Tensor, env_info):
         """The latent information of standardised frames (B, T', n) placed, as
         :meth:`_rows_at` places them, for each candidate t* in cand (B, kk): (ll, lam
@@ -485,20 +537,15 @@ class InteractionPrimitive(ResizableBuffers):
         so it is added as r x r information rather than as rows."""
         b, kk = cand.shape
         if self.obs_space == "position":
-            n_obs = observed.shape[1]
-            k = torch.arange(n_obs, dtype=observed.dtype, device=observed.device)
-            idx = k * (cand - 1).unsqueeze(-1) / (n_obs - 1)  # (B, kk, T')
-            rows, resid, _ = self._position_rows(observed.unsqueeze(1), idx, observed[:, :1])
-            # every position row has the same variance: a 0-dim noise skips scaling the rows
-            noise = torch.tensor(self.noise_var, dtype=observed.dtype, device=observed.device)
+            lam, eta, quad, logdet, m = self._position_information(observed, cand)
         else:
             rep = observed.repeat_interleave(kk, dim=0)
             rows, resid, noise = self._rows_at(rep, cand.reshape(-1).long())
             rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
-        lam, eta, quad, logdet = _latent_information(rows, resid, noise)
+            lam, eta, quad, logdet = _latent_information(rows, resid, noise)
+            m = rows.shape[-2]
         if kk == 1:
             return None, lam, eta
-        m = rows.shape[-2]
         if env_info is None:
             return _latent_evidence(lam, eta, quad, logdet, m)[0], lam, eta
         e_lam, e_eta, e_quad, e_logdet, e_m = env_info
@@ -547,8 +594,14 @@ class InteractionPrimitive(ResizableBuffers):
         else:
             cand = t_dtw
         # the candidates' rows are (B, kk, T' n, r): a chunk of the batch at a time keeps them
-        # near 32 MB however large B is
-        per_item = cand.shape[-1] * observed.shape[1] * observed.shape[2] * self._pos_F.shape[-1]
+        # near 32 MB however large B is. In position space a batch forms them once per
+        # distinct candidate (at most T - 1), so where those fit, only the per-item r x r
+        # blocks and residuals count
+        n_obs, n, r = observed.shape[1], observed.shape[2], self._pos_F.shape[-1]
+        if self.obs_space == "position" and (t - 1) * n_obs * n * r <= 2**22:
+            per_item = cand.shape[-1] * (r * r + 4 * n_obs * n)
+        else:
+            per_item = cand.shape[-1] * n_obs * n * r
         chunk = b if b * per_item <= 2**22 else max(1, 2**22 // per_item)
         picks, lams, etas = [], [], []
         for i in range(0, b, chunk):
