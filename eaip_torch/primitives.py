@@ -442,6 +442,19 @@ class InteractionPrimitive(ResizableBuffers):
         r = rows.shape[-1]
         return rows.reshape(b, n_obs * n, r), resid.reshape(b, -1), noise.repeat(n_obs)
 
+    def _interpolate_position_tables(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The observed DoFs' position rows and [H mu + p1 v0 | p0] at fractional reference
+        indices ``idx`` (any shape), flattened to (idx.numel(), .): linear interpolation as a
+        bag of two table rows weighted (1 - frac, frac), in one pass."""
+        lo = idx.floor().long().clamp(0, self.length - 2)
+        frac = (idx - lo.to(idx.dtype)).clamp(0, 1).reshape(-1, 1)
+        lo = lo.reshape(-1, 1)
+        pair = torch.cat([lo, lo + 1], dim=1)
+        weight = torch.cat([1 - frac, frac], dim=1)
+        rows = embedding_bag(pair, self._obs_pos_rows, mode="sum", per_sample_weights=weight)
+        aux = embedding_bag(pair, self._obs_pos_aux, mode="sum", per_sample_weights=weight)
+        return rows, aux
+
     def _position_rows(self, observed: torch.Tensor, idx: torch.Tensor, y0: torch.Tensor):
         """Position-space rows of standardised frames ``observed`` (..., K, n) placed at
         fractional reference indices ``idx`` (..., K) (0 ... T-1, linear between reference
@@ -451,15 +464,8 @@ class InteractionPrimitive(ResizableBuffers):
         (K n,)), rows frame-major; offset = p0 y0 + p1 v0 is the response to the start state
         (v0: the demonstrations' mean start velocity)."""
         n, r = len(self.observed_dofs), self._pos_F.shape[-1]
-        lo = idx.floor().long().clamp(0, self.length - 2)
-        frac = (idx - lo.to(idx.dtype)).clamp(0, 1).reshape(-1, 1)
-        # linear interpolation as a bag of two table rows weighted (1 - frac, frac): one pass
-        lo = lo.reshape(-1, 1)
-        pair = torch.cat([lo, lo + 1], dim=1)
-        weight = torch.cat([1 - frac, frac], dim=1)
-        rows = embedding_bag(pair, self._obs_pos_rows, mode="sum", per_sample_weights=weight)
+        rows, aux = self._interpolate_position_tables(idx)
         rows = rows.reshape(*idx.shape[:-1], idx.shape[-1] * n, r)
-        aux = embedding_bag(pair, self._obs_pos_aux, mode="sum", per_sample_weights=weight)
         aux = aux.reshape(*idx.shape, n + 1)
         prior, p0 = aux[..., :n], aux[..., n:]
         resid = (observed - prior - p0 * y0.unsqueeze(-2)).reshape(*rows.shape[:-1])
@@ -499,16 +505,10 @@ class InteractionPrimitive(ResizableBuffers):
         idx = k * (uniq - 1).unsqueeze(-1) / (n_obs - 1)  # (U, T')
         # the rows and the interpolated [H mu + p1 v0 | p0] of each distinct candidate, as
         # :meth:`_position_rows` forms them
-        lo = idx.floor().long().clamp(0, self.length - 2)
-        frac = (idx - lo.to(idx.dtype)).clamp(0, 1).reshape(-1, 1)
-        lo = lo.reshape(-1, 1)
-        pair = torch.cat([lo, lo + 1], dim=1)
-        weight = torch.cat([1 - frac, frac], dim=1)
-        rows = embedding_bag(pair, self._obs_pos_rows, mode="sum", per_sample_weights=weight)
+        rows, aux = self._interpolate_position_tables(idx)
         r = rows.shape[-1] // n
         m = n_obs * n
         rows = rows.view(u, m, r)
-        aux = embedding_bag(pair, self._obs_pos_aux, mode="sum", per_sample_weights=weight)
         aux = aux.view(u, n_obs, n + 1)
         prior, p0 = aux[..., :n], aux[..., n:]
         resid = observed.unsqueeze(1) - prior[inv] - p0[inv] * observed[:, None, :1]
