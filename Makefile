@@ -9,7 +9,7 @@ STAMP   := $(VENV)/.installed
 
 .PHONY: run test lint install clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml eaip_torch/_dtw.c
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q "$(TORCH_PIN)" -e ".[test]"
 	touch $(STAMP)

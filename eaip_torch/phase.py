@@ -9,16 +9,31 @@ P_j = min(D[i-1, j], D[i-1, j-1]) and C_j = sum_{l<=j} c[i, l], the recursion un
 D[i, j] = C_j + min_{k<=j} (P_k - C_{k-1}), a cumulative sum and a cumulative minimum. Each row
 is therefore a handful of vectorised tensor operations over the reference and the batch, with a
 Python loop only over the rows of the (short) query.
+
+Where the package's C extension ``eaip_torch._dtw`` was built (``pip install`` compiles it
+when a C compiler is present), whole sequences are aligned by the same programme written as a
+plain double loop, with the point costs computed on the fly: the same numbers up to rounding,
+without the per-row interpreter overhead. :data:`COMPILED` says whether it is in use; tensors
+that need gradients, or live off the CPU, or are not float64, always take the vectorised path.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ._checks import as_tensor, check_finite, check_rank
+
+try:
+    from . import _dtw as _cdtw
+except ImportError:  # built without a C compiler: the vectorised scans below do the same work
+    _cdtw = None
+
+#: whether whole-sequence DTW runs in the compiled loop of ``eaip_torch._dtw``
+COMPILED = _cdtw is not None
 
 PHASE_FEATURES = ("position", "displacement", "velocity", "displacement+velocity")
 
@@ -109,6 +124,33 @@ def _dtw_last_row(cost: torch.Tensor) -> torch.Tensor:
     return _dtw_extend(torch.cumsum(cost[..., 0, :], dim=-1), cost[..., 1:, :])
 
 
+def _compiled_ok(*xs: torch.Tensor) -> bool:
+    return _cdtw is not None and all(
+        x.dtype == torch.float64 and x.device.type == "cpu" and not x.requires_grad for x in xs
+    )
+
+
+def _dtw_last_row_of(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """D[Ta-1, :] (..., Tb) of sequences a (..., Ta, D) against b (Tb, D) or (..., Tb, D)
+    (leading dimensions broadcast), squared Euclidean point costs, start tied to (0, 0):
+    ``_dtw_last_row(_sq_dist(a, b))``, in the compiled loop where it applies."""
+    if not _compiled_ok(a, b) or a.shape[-2] == 0 or b.shape[-2] == 0:
+        return _dtw_last_row(_sq_dist(a, b))
+    shared = b.dim() == 2
+    if shared:
+        batch = a.shape[:-2]
+    else:
+        batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+        b = b.expand(*batch, *b.shape[-2:])
+    a = a.expand(*batch, *a.shape[-2:]).contiguous()
+    b = b.contiguous()
+    n_a, n_b, d = a.shape[-2], b.shape[-2], a.shape[-1]
+    n = math.prod(batch)
+    out = torch.empty((*batch, n_b), dtype=torch.float64)
+    _cdtw.last_row(a.numpy(), b.numpy(), out.numpy(), n, n_a, n_b, d, shared)
+    return out
+
+
 def dtw_distance(a, b) -> torch.Tensor:
     """Full DTW distance between (..., Ta, D) and (..., Tb, D) sequences: the square root of the
     sum of squared Euclidean point costs along the optimal warping path, both ends tied. This
@@ -123,7 +165,7 @@ def dtw_distance(a, b) -> torch.Tensor:
             f"a and b must have the same number of DoFs D, got a {tuple(a.shape)} and "
             f"b {tuple(b.shape)}"
         )
-    return _dtw_last_row(_sq_dist(a, b))[..., -1].sqrt()
+    return _dtw_last_row_of(a, b)[..., -1].sqrt()
 
 
 @dataclass
@@ -259,7 +301,7 @@ def _open_end_phase(
     # rate, rate/(T-1) of it: so equal speeds give equal velocity features
     fr = _features(ref, features, float(n_ref - 1))
     fo = _features(obs, features, (n_ref - 1) / (1.0 if rate is None else float(rate)))
-    row = _dtw_last_row(_sq_dist(fo, fr))  # (..., T)
+    row = _dtw_last_row_of(fo, fr)  # (..., T)
     return _phase_from_row(
         row,
         n_obs,

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 import eaip_torch as ep
+from eaip_torch import phase
 
 
 def brute_dtw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -102,3 +103,59 @@ def test_bad_inputs():
         ep.estimate_phase(torch.zeros(5, 2), ref, features="nope")
     with pytest.raises(ValueError, match="same number of DoFs"):
         ep.dtw_distance(torch.zeros(4, 2), torch.zeros(4, 3))
+
+
+compiled = pytest.mark.skipif(not phase.COMPILED, reason="eaip_torch._dtw was not built")
+
+
+@compiled
+@pytest.mark.parametrize(
+    ("a_shape", "b_shape"),
+    [
+        ((1, 3), (5, 3)),  # a single query frame: only the first row
+        ((2, 1), (1, 1)),
+        ((9, 2), (17, 2)),  # 8 rows after the first: two sweeps of four
+        ((3, 10, 4), (12, 4)),  # a batch against one shared reference (rows 1..9: 4 + 4 + 1)
+        ((3, 6, 2), (3, 8, 2)),  # one reference per item
+        ((2, 1, 6, 2), (3, 8, 2)),  # broadcast batch dimensions
+        ((7, 0), (4, 0)),  # no coordinates: zero cost everywhere
+    ],
+)
+def test_compiled_dtw_matches_the_vectorised_scan_and_brute_force(a_shape, b_shape):
+    g = torch.Generator().manual_seed(sum(a_shape) + 10 * sum(b_shape))
+    a = torch.randn(a_shape, dtype=torch.float64, generator=g)
+    b = torch.randn(b_shape, dtype=torch.float64, generator=g)
+    fast = phase._dtw_last_row_of(a, b)
+    scan = phase._dtw_last_row(phase._sq_dist(a, b))
+    assert fast.shape == scan.shape
+    assert torch.allclose(fast, scan, rtol=1e-13, atol=1e-13)
+    if a.dim() == 2:
+        assert np.allclose(fast.numpy(), brute_dtw(a.numpy(), b.numpy())[-1], rtol=1e-13)
+
+
+@compiled
+def test_compiled_dtw_rejects_buffers_of_the_wrong_size():
+    a, b, out = np.zeros((2, 5, 3)), np.zeros((7, 3)), np.zeros((2, 7))
+    phase._cdtw.last_row(a, b, out, 2, 5, 7, 3, True)
+    with pytest.raises(ValueError, match="buffer sizes"):
+        phase._cdtw.last_row(a, b, out, 2, 5, 8, 3, True)
+    with pytest.raises(ValueError, match="bad sizes"):
+        phase._cdtw.last_row(a, b, out, 2, 0, 7, 3, True)
+
+
+def test_phase_without_the_compiled_loop_is_the_same(monkeypatch, toy):
+    """The pure torch/numpy path (a machine without a C compiler) gives the same phases, and
+    gradients, float32 and the compiled path all route where they should."""
+    model = ep.InteractionPrimitive([0], n_basis=10)
+    model.fit(toy.train, lengths=toy.train_lengths)
+    obs, _ = toy.observe(120)
+    obs = obs[..., :1]
+    with_c = model.predict(obs)
+    monkeypatch.setattr(phase, "_cdtw", None)
+    without = model.predict(obs)
+    assert torch.equal(with_c.t_star, without.t_star)
+    assert torch.allclose(with_c.mean, without.mean, rtol=1e-10, atol=1e-10)
+    a = torch.randn(6, 2, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(9, 2, dtype=torch.float64)
+    ep.dtw_distance(a, b).backward()
+    assert a.grad is not None and torch.isfinite(a.grad).all()
