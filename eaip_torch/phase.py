@@ -221,8 +221,10 @@ def _phase_from_row(
 ) -> PhaseEstimate:
     """The open-end choice of eq 5 from the last DTW row D[T'-1, :] (..., T) of T' frames."""
     n_ref = row.shape[-1]
-    j = torch.arange(1, n_ref + 1, dtype=row.dtype, device=row.device)
-    cost = row / (n_obs + j) if normalize else row
+    j = None
+    if normalize or (rate is not None and rate_weight > 0):
+        j = torch.arange(1, n_ref + 1, dtype=row.dtype, device=row.device)
+    cost = row / (j + n_obs) if normalize else row
     if rate is not None and rate_weight > 0:
         expected = float(rate) * n_obs
         cost = cost + rate_weight * torch.log(j / expected) ** 2
@@ -294,12 +296,14 @@ def _open_end_phase(
     normalize: bool,
     rate: float | None,
     rate_weight: float,
+    ref_features: torch.Tensor | None = None,
 ) -> PhaseEstimate:
-    """:func:`estimate_phase` on inputs already checked: obs (..., T', n), ref (T, n)."""
+    """:func:`estimate_phase` on inputs already checked: obs (..., T', n), ref (T, n);
+    ``ref_features``: the reference's features, if the caller keeps them."""
     n_obs, n_ref = obs.shape[-2], ref.shape[-2]
     # a reference frame is 1/(T-1) of the movement and an observed frame, at the nominal
     # rate, rate/(T-1) of it: so equal speeds give equal velocity features
-    fr = _features(ref, features, float(n_ref - 1))
+    fr = _features(ref, features, float(n_ref - 1)) if ref_features is None else ref_features
     fo = _features(obs, features, (n_ref - 1) / (1.0 if rate is None else float(rate)))
     row = _dtw_last_row_of(fo, fr)  # (..., T)
     return _phase_from_row(

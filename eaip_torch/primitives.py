@@ -53,9 +53,10 @@ from .gaussian import (
     _condition_information,
     _latent_evidence,
     _latent_information,
+    _latent_precision_cholesky,
     latent_factor,
 )
-from .phase import PHASE_FEATURES, PhaseEstimate, _open_end_phase
+from .phase import PHASE_FEATURES, PhaseEstimate, _features, _open_end_phase
 
 OBS_SPACES = ("position", "forcing")
 FORMAT = "eaip_torch.model/1"
@@ -109,10 +110,13 @@ class Prediction:
         """Per-step predictive standard deviation (..., T, N): the posterior spread of the
         rollout plus the observation noise variance in position units."""
         m = self._model
-        # |row of H F L^-T| per step and DoF: one matrix product, then a norm over r
-        sd = torch.linalg.vector_norm(m._traj_F @ self._z_factor, dim=-1)  # (B, T N)
-        var = sd.square().view(-1, m.length, m.n_dofs) + m.noise_var
-        return self._out(var.sqrt() * m.scale)
+        # |row of H F L^-T|^2 per step and DoF: one matrix product, then a sum over r. (The
+        # triangular solve returns L^-T column-major; a row-major copy of the r x r block
+        # keeps the product on the fast GEMM path, ~6x faster at Baxter size.)
+        z = self._z_factor.contiguous()
+        dev = m._traj_F @ z[0] if z.shape[0] == 1 else m._traj_F @ z  # (B, T N, r)
+        var = dev.square_().sum(-1).view(-1, m.length, m.n_dofs) + m.noise_var
+        return self._out(var.sqrt_() * m.scale)
 
     @property
     def posterior(self) -> GaussianPosterior:
@@ -267,8 +271,17 @@ class InteractionPrimitive(ResizableBuffers):
             "_obs_pos_aux",
             "_traj_F",
             "_traj_prior",
+            "_obs_loc",
+            "_obs_scale",
+            "_ref_obs",
         ):
             self.register_buffer(name, e.clone(), persistent=False)
+        # H F^T H F of the observed frames placed for a candidate t*, per observed length:
+        # see :meth:`_position_grams`
+        self._gram_cache: dict = {}
+        # other constants derived from the fitted state (the candidate grid, the reference's
+        # phase features, the e* rows at the prior mean, ...), cleared with the tables
+        self._consts: dict = {}
 
     # --- bookkeeping -----------------------------------------------------------------------
     @property
@@ -391,6 +404,10 @@ class InteractionPrimitive(ResizableBuffers):
         # (T N, r) and the prior mean's response with the mean start velocity's (T, N)
         self._traj_F = self._pos_F.transpose(0, 1).reshape(t * n, -1)
         self._traj_prior = self._pos_mu.T + p1[:, None] * self.start_vel_mean
+        self._obs_loc, self._obs_scale = self.loc[od], self.scale[od]
+        self._ref_obs = self.reference[:, od]
+        self._gram_cache = {}
+        self._consts = {}
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
@@ -416,6 +433,12 @@ class InteractionPrimitive(ResizableBuffers):
     def _env_rows(self, env, batch: int):
         """Extra observation rows (B, k, r), residuals (B, k) and noise (k,), or None."""
         return None
+
+    def _env_information(self, env, batch: int):
+        """(env_info, token): the e* rows' latent information (lam (B, r, r), eta (B, r),
+        quad (B,), logdet (B,), k) at the prior-mean linearisation, or None; ``token``
+        identifies lam (the same for every e*), so what is derived from it can be kept."""
+        return None, ("no env",)
 
     def _rows_at(self, observed: torch.Tensor, t_star: torch.Tensor):
         """Observation rows of standardised frames (B, T', n) placed on reference frames
@@ -481,6 +504,88 @@ class InteractionPrimitive(ResizableBuffers):
         rows = self._obs_pos_rows[index].view(n, -1)
         return rows, frame - aux[:n] - aux[n:] * y0
 
+    # at most this many observed lengths keep their Gram tables (each (T + 1) r^2 floats)
+    _GRAM_CACHE_LENGTHS = 16
+
+    def _placement_entry(self, n_obs: int):
+        """The per-length cache of :meth:`_position_grams`: (grams (T + 1, r, r), known
+        (T + 1,) bool, lo (T + 1, T') long, frac (T + 1, T', 1)), where row c of lo and frac
+        places T' frames for t* = c as :meth:`_rows_at` does (reference index lo + frac)."""
+        tab = self._obs_pos_rows
+        key = (n_obs, tab.device, tab.dtype)
+        entry = self._gram_cache.get(key)
+        if entry is not None:
+            return entry
+        if len(self._gram_cache) >= self._GRAM_CACHE_LENGTHS:
+            self._gram_cache.pop(next(iter(self._gram_cache)))  # the oldest length
+        n, t = len(self.observed_dofs), self.length
+        r = tab.shape[-1] // n
+        grams = torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device)
+        known = torch.zeros(t + 1, dtype=torch.bool, device=tab.device)
+        k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
+        c = torch.arange(t + 1, dtype=tab.dtype, device=tab.device)
+        idx = k * (c - 1).unsqueeze(-1) / (n_obs - 1)
+        lo = idx.floor().long().clamp(0, t - 2)
+        frac = (idx - lo.to(idx.dtype)).clamp(0, 1).unsqueeze(-1)
+        entry = self._gram_cache[key] = (grams, known, lo, frac)
+        return entry
+
+    def _position_grams(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
+        """(H F)^T (H F) (*cand.shape, r, r), unscaled by the noise, of T' = ``n_obs`` frames
+        placed as :meth:`_rows_at` places them for each candidate t* in ``cand`` (integers,
+        2 ... T).
+
+        They depend on the model and on (T', t*) alone, not on the observation, so each is
+        formed once, when first needed, and kept per observed length (a controller's
+        window is usually one length). :meth:`_build_tables` clears them."""
+        grams, known = self._placement_entry(n_obs)[:2]
+        c = cand.long()
+        new = c[~known[c]]
+        if new.numel():
+            tab = self._obs_pos_rows
+            n = len(self.observed_dofs)
+            r = tab.shape[-1] // n
+            new = torch.unique(new)
+            k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
+            idx = k * (new - 1).to(tab.dtype).unsqueeze(-1) / (n_obs - 1)
+            rows = self._interpolate_position_tables(idx)[0].view(new.shape[0], n_obs * n, r)
+            grams[new] = rows.transpose(-1, -2) @ rows
+            known[new] = True
+        return grams[c]
+
+    def _gram_cache_ok(self) -> bool:
+        """Cached Gram blocks carry no gradient: they are used unless the tables need one."""
+        return not (torch.is_grad_enabled() and self._obs_pos_rows.requires_grad)
+
+    def _position_information_one(self, observed: torch.Tensor, cand: torch.Tensor):
+        """:meth:`_position_information` of one observation (1, T', n): the Gram blocks come
+        from :meth:`_position_grams`, and eta = (H F)^T resid without forming H F. Each
+        frame's residual is split between its two neighbouring reference frames with the
+        interpolation weights (1 - frac, frac), summed onto the reference frames the
+        candidates reach, and multiplied by those frames' table rows once."""
+        kk = cand.shape[-1]
+        _, n_obs, n = observed.shape
+        tab, aux = self._obs_pos_rows, self._obs_pos_aux
+        r = tab.shape[-1] // n
+        noise = self.noise_var
+        c = cand[0].long()
+        _, _, lo_tab, frac_tab = self._placement_entry(n_obs)
+        lo, frac = lo_tab[c], frac_tab[c]  # (kk, T'), (kk, T', 1)
+        a_lo = aux[lo]
+        a = a_lo + frac * (aux[lo + 1] - a_lo)  # (kk, T', n + 1)
+        resid = observed - a[..., :n] - a[..., n:] * observed[:, :1]  # (kk, T', n)
+        span = int(lo_tab[c.max(), -1]) + 2  # the reference frames the candidates reach
+        w = torch.zeros((kk, span, n), dtype=observed.dtype, device=observed.device)
+        at = lo.unsqueeze(-1).expand(kk, n_obs, n)
+        hi = frac * resid
+        w.scatter_add_(1, at, resid - hi)
+        w.scatter_add_(1, at + 1, hi)
+        eta = (w.view(kk, span * n) @ tab[:span].view(span * n, r)) / noise
+        lam = self._position_grams(n_obs, c) / noise
+        quad = resid.square().sum((-1, -2)) / noise
+        m = n_obs * n
+        return lam[None], eta[None], quad[None], m * math.log(noise), m
+
     def _position_information(self, observed: torch.Tensor, cand: torch.Tensor):
         """:func:`eaip_torch.gaussian._latent_information` (lam (B, kk, r, r), eta (B, kk, r),
         quad (B, kk), logdet ()) and the row count m of the position rows of standardised
@@ -495,6 +600,8 @@ class InteractionPrimitive(ResizableBuffers):
         # every position row has the same variance: a 0-dim noise skips scaling the rows
         noise = torch.tensor(self.noise_var, dtype=observed.dtype, device=observed.device)
         k = torch.arange(n_obs, dtype=observed.dtype, device=observed.device)
+        if b == 1 and self._gram_cache_ok():
+            return self._position_information_one(observed, cand)
         if b == 1:
             idx = k * (cand - 1).unsqueeze(-1) / (n_obs - 1)  # (B, kk, T')
             rows, resid, _ = self._position_rows(observed.unsqueeze(1), idx, observed[:, :1])
@@ -513,8 +620,10 @@ class InteractionPrimitive(ResizableBuffers):
         prior, p0 = aux[..., :n], aux[..., n:]
         resid = observed.unsqueeze(1) - prior[inv] - p0[inv] * observed[:, None, :1]
         resid = resid.reshape(b, kk, m)
-        rt = rows.transpose(-1, -2)
-        lam = ((rt @ rows) / noise)[inv]  # (B, kk, r, r)
+        if self._gram_cache_ok():
+            lam = (self._position_grams(n_obs, uniq) / noise)[inv]  # (B, kk, r, r)
+        else:
+            lam = ((rows.transpose(-1, -2) @ rows) / noise)[inv]
         # eta: one product per distinct candidate, over the items that have it
         flat = inv.reshape(-1)
         order = flat.argsort()
@@ -527,14 +636,49 @@ class InteractionPrimitive(ResizableBuffers):
         quad = (resid**2).sum(-1) / noise
         return lam, eta, quad, m * torch.log(noise), m
 
-    def _candidate_information(self, observed: torch.Tensor, cand: torch.Tensor, env_info):
+    def _candidate_chols(self, n_obs: int, cand: torch.Tensor, e_lam, token):
+        """Cholesky factors (*cand.shape, r, r) of I + lam [+ e_lam] for position rows of T'
+        frames placed for each candidate t* in ``cand``, and their log determinants: like the
+        Gram blocks they depend on (T', t*, the noise, e_lam) alone, so they are kept;
+        ``token`` names e_lam (see :meth:`_env_information`)."""
+        tab = self._obs_pos_rows
+        key = ("chol", n_obs, self.noise_var, token, tab.dtype, tab.device)
+        entry = self._gram_cache.get(key)
+        if entry is None:
+            if len(self._gram_cache) >= self._GRAM_CACHE_LENGTHS:
+                self._gram_cache.pop(next(iter(self._gram_cache)))
+            t, r = self.length, self._pos_F.shape[-1]
+            entry = self._gram_cache[key] = (
+                torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device),
+                torch.empty(t + 1, dtype=tab.dtype, device=tab.device),
+                torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
+            )
+        chol, logdet, known = entry
+        c = cand.long()
+        new = c[~known[c]]
+        if new.numel():
+            new = torch.unique(new)
+            lam = self._position_grams(n_obs, new) / self.noise_var
+            if e_lam is not None:
+                lam = lam + e_lam
+            ch = _latent_precision_cholesky(lam)
+            chol[new] = ch
+            logdet[new] = 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
+            known[new] = True
+        return chol[c], logdet[c]
+
+    def _candidate_information(
+        self, observed: torch.Tensor, cand: torch.Tensor, env_info, token=None
+    ):
         """The latent information of standardised frames (B, T', n) placed, as
         :meth:`_rows_at` places them, for each candidate t* in cand (B, kk): (ll, lam
-        (B, kk, r, r), eta (B, kk, r)), see :func:`eaip_torch.gaussian._latent_information`.
+        (B, kk, r, r), eta (B, kk, r), chol), see :func:`eaip_torch.gaussian._latent_information`.
 
-        ll (B, kk) is log p(observation [, e*] | t* = cand), or None for a single candidate.
-        ``env_info`` is the e* rows' (lam, eta, quad, logdet, m), the same for every candidate,
-        so it is added as r x r information rather than as rows."""
+        ll (B, kk) is log p(observation [, e*] | t* = cand), None for a single candidate;
+        chol (B, kk, r, r) is the Cholesky factor of I + lam [+ the e* rows' lam], or None
+        where it was not formed. ``env_info`` is the e* rows' (lam, eta, quad, logdet, m), the
+        same for every candidate, so it is added as r x r information rather than as rows;
+        ``token`` (see :meth:`_env_information`) lets the factors be kept across calls."""
         b, kk = cand.shape
         if self.obs_space == "position":
             lam, eta, quad, logdet, m = self._position_information(observed, cand)
@@ -544,55 +688,80 @@ class InteractionPrimitive(ResizableBuffers):
             rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
             lam, eta, quad, logdet = _latent_information(rows, resid, noise)
             m = rows.shape[-2]
-        if kk == 1:
-            return None, lam, eta
+        kept = token is not None and self.obs_space == "position" and self._gram_cache_ok()
+        if kk == 1 and not kept:
+            return None, lam, eta, None
         if env_info is None:
-            return _latent_evidence(lam, eta, quad, logdet, m)[0], lam, eta
-        e_lam, e_eta, e_quad, e_logdet, e_m = env_info
-        ll = _latent_evidence(
-            lam + e_lam.unsqueeze(1),
-            eta + e_eta.unsqueeze(1),
-            quad + e_quad.unsqueeze(1),
-            logdet + e_logdet.unsqueeze(-1),
-            m + e_m,
-        )[0]
-        return ll, lam, eta
+            e_lam, eta_all, quad_all, logdet_all, m_all = None, eta, quad, logdet, m
+        else:
+            e_lam, e_eta, e_quad, e_logdet, e_m = env_info
+            eta_all = eta + e_eta.unsqueeze(1)
+            quad_all = quad + e_quad.unsqueeze(1)
+            logdet_all = logdet + e_logdet.unsqueeze(-1)
+            m_all = m + e_m
+        if not kept:
+            lam_all = lam if e_lam is None else lam + e_lam.unsqueeze(1)
+            ll, chol = _latent_evidence(lam_all, eta_all, quad_all, logdet_all, m_all)
+            return ll, lam, eta, chol
+        chol, logdet_c = self._candidate_chols(
+            observed.shape[1], cand, None if e_lam is None else e_lam[0], token
+        )
+        if kk == 1:
+            return None, lam, eta, chol
+        # the evidence as in _latent_evidence, with the factors kept
+        u = torch.linalg.solve_triangular(chol, eta_all.unsqueeze(-1), upper=False)
+        quad_all = quad_all - u.squeeze(-1).square().sum(-1)
+        ll = -0.5 * (quad_all + logdet_c + logdet_all + m_all * math.log(2 * math.pi))
+        return ll, lam, eta, chol
 
-    def _phase_and_information(self, observed: torch.Tensor, env_info, information=True):
+    def _candidates(self, t_dtw: torch.Tensor) -> torch.Tensor:
+        """The candidate t* (B, kk) around the DTW estimates t_dtw (B,): ``phase_candidates``
+        values spread over t_dtw (1 -/+ phase_refine), rounded and kept in 2 ... T."""
+        key = (self.phase_refine, self.phase_candidates, t_dtw.dtype, t_dtw.device)
+        grid = self._consts.get(key)
+        if grid is None:
+            grid = self._consts[key] = torch.linspace(
+                1 - self.phase_refine,
+                1 + self.phase_refine,
+                self.phase_candidates,
+                dtype=t_dtw.dtype,
+                device=t_dtw.device,
+            )
+        return (t_dtw.unsqueeze(-1) * grid).round_().clamp_(2, self.length)
+
+    def _phase_and_information(
+        self, observed: torch.Tensor, env_info, information=True, token=None
+    ):
         """Eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that maximises the
         marginal likelihood of the observation (and e*) among candidates around it.
 
         Returns (PhaseEstimate, (lam (B, r, r), eta (B, r)) of the observed frames placed at
-        that t*, or None without ``information``); ``env_info`` as in
-        :meth:`_candidate_information`."""
-        od = list(self.observed_dofs)
+        that t*, or None without ``information``, chol): chol (B, r, r) is the Cholesky
+        factor of I + lam [+ the e* rows' lam] where the candidate search formed it, else
+        None. ``env_info`` as in :meth:`_candidate_information`."""
         # estimate_phase without its input checks: predict has checked the observation
+        ref = self._ref_obs
+        key = ("ref", self.phase_features, ref.dtype, ref.device)
+        feat = self._consts.get(key)
+        if feat is None:
+            feat = self._consts[key] = _features(ref, self.phase_features, ref.shape[0] - 1.0)
         pe = _open_end_phase(
             observed,
-            self.reference[:, od],
+            ref,
             self.dmp.alpha_x,
             self.dmp.tau,
             self.phase_features,
             self.phase_normalize,
             float(self.rate),
             self.phase_rate_weight,
+            ref_features=feat,
         )
         refine = self.phase_refine > 0
         if not (refine or information):
-            return pe, None
+            return pe, None, None
         b, t = observed.shape[0], self.length
-        t_dtw = pe.t_star.to(observed.dtype).unsqueeze(-1)
-        if refine:
-            grid = torch.linspace(
-                1 - self.phase_refine,
-                1 + self.phase_refine,
-                self.phase_candidates,
-                dtype=observed.dtype,
-                device=observed.device,
-            )
-            cand = (t_dtw * grid).round().clamp(2, t)
-        else:
-            cand = t_dtw
+        t_dtw = pe.t_star.to(observed.dtype)
+        cand = self._candidates(t_dtw) if refine else t_dtw.unsqueeze(-1)
         # the candidates' rows are (B, kk, T' n, r): a chunk of the batch at a time keeps them
         # near 32 MB however large B is. In position space a batch forms them once per
         # distinct candidate (at most T - 1), so where those fit, only the per-item r x r
@@ -603,28 +772,32 @@ class InteractionPrimitive(ResizableBuffers):
         else:
             per_item = cand.shape[-1] * n_obs * n * r
         chunk = b if b * per_item <= 2**22 else max(1, 2**22 // per_item)
-        picks, lams, etas = [], [], []
+        picks, lams, etas, chols = [], [], [], []
         for i in range(0, b, chunk):
             sl = slice(i, i + chunk)
             ext = env_info
             if env_info is not None and chunk < b:
                 ext = (*(x[sl] for x in env_info[:4]), env_info[4])
-            ll, lam, eta = self._candidate_information(observed[sl], cand[sl], ext)
+            ll, lam, eta, chol = self._candidate_information(observed[sl], cand[sl], ext, token)
             if ll is None:  # the single candidate
                 lams.append(lam[:, 0])
                 etas.append(eta[:, 0])
+                if chol is not None:
+                    chols.append(chol[:, 0])
                 continue
             pick = ll.argmax(-1)
             rng = torch.arange(lam.shape[0], device=lam.device)
             picks.append(pick)
             lams.append(lam[rng, pick])
             etas.append(eta[rng, pick])
+            chols.append(chol[rng, pick])
         info = (_cat(lams), _cat(etas)) if information else None
+        chol = _cat(chols) if len(chols) == len(lams) else None
         if not refine:
-            return pe, info
+            return pe, info, chol
         best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
         phase = torch.exp(-self.dmp.alpha_x * self.dmp.tau * best.to(observed.dtype) / t)
-        return PhaseEstimate(t_star=best, phase=phase, cost=pe.cost), info
+        return PhaseEstimate(t_star=best, phase=phase, cost=pe.cost), info, chol
 
     def _estimate_phase(self, observed: torch.Tensor, extra) -> PhaseEstimate:
         """Eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that maximises the
@@ -647,23 +820,28 @@ class InteractionPrimitive(ResizableBuffers):
         """
         self._require_fitted()
         obs, squeeze = self._check_observed(observed)
-        od = list(self.observed_dofs)
         b = obs.shape[0]
-        z_obs = (obs - self.loc[od]) / self.scale[od]
-        extra = self._env_rows(env, b)
-        env_info = None if extra is None else (*_latent_information(*extra), extra[0].shape[-2])
-        # eq 14 in information form: the observed frames' and the e* rows' information add
-        pe, (lam, eta) = self._phase_and_information(z_obs, env_info)
-        if env_info is None:
-            z_mean, chol = _condition_information(lam, eta)
-        else:
-            z_mean, chol = _condition_information(lam + env_info[0], eta + env_info[1])
+        z_obs = (obs - self._obs_loc) / self._obs_scale
+        env_info, token = self._env_information(env, b)
+        # eq 14 in information form: the observed frames' and the e* rows' information add;
+        # the candidate search has already factored I + their lam for the t* it chose
+        pe, (lam, eta), chol = self._phase_and_information(z_obs, env_info, token=token)
+        if env_info is not None:
+            eta_all = eta + env_info[1]
+            if chol is None:
+                z_mean, chol = _condition_information(lam + env_info[0], eta_all)
+            else:
+                z_mean = torch.cholesky_solve(eta_all.unsqueeze(-1), chol).squeeze(-1)
             # iterated linearisation of a nonlinear h (EaIP ``env_iterations`` > 1, Gauss-Newton):
             # relinearise the env rows at the posterior mean of theta, condition again
             for _ in range(1, getattr(self, "env_iterations", 1)):
                 theta_hat = self.theta_mean + z_mean @ self.theta_factor.T
                 e_lam, e_eta, _, _ = _latent_information(*self._env_rows(env, b, theta_hat))
                 z_mean, chol = _condition_information(lam + e_lam, eta + e_eta)
+        elif chol is None:
+            z_mean, chol = _condition_information(lam, eta)
+        else:
+            z_mean = torch.cholesky_solve(eta.unsqueeze(-1), chol).squeeze(-1)
         y0 = self._start_positions(z_obs[:, 0], start)
         mean = self._mean_trajectory(y0, z_mean)
         t_star, phase = pe.t_star, pe.phase
@@ -855,16 +1033,56 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         ):
             raise ValueError(f"env must have shape ({k},) or ({batch}, {k}), got {tuple(e.shape)}")
         ez = ((e - self.env_loc) / self.env_scale).expand(batch, k)
-        at = self.theta_mean if theta0 is None else theta0
+        if theta0 is None:
+            h0, rows = self._env_prior()
+            return rows.expand(batch, k, -1), ez - h0, self.env_likelihood.noise_var
+        h0, jac = self._linearize(theta0)
+        resid = ez - h0 + (jac @ (theta0 - self.theta_mean).unsqueeze(-1)).squeeze(-1)
+        return jac @ self.theta_factor, resid, self.env_likelihood.noise_var
+
+    def _env_information(self, env, batch: int):
+        _, resid, noise = self._env_rows(env, batch)
+        rows = self._env_prior()[1]
+        key = ("env info", tuple(noise.tolist()))
+        hit = self._consts.get(key)
+        if hit is None:
+            isd = noise.rsqrt()
+            w = rows * isd.unsqueeze(-1)  # whitened rows (k, r)
+            hit = (w, isd, w.T @ w, torch.log(noise).sum())
+            if not (w.requires_grad or isd.requires_grad):
+                self._consts[key] = hit
+        w, isd, lam, logdet = hit
+        wr = resid * isd  # (B, k)
+        r = lam.shape[-1]
+        info = (
+            lam.expand(batch, r, r),
+            wr @ w,
+            wr.square().sum(-1),
+            logdet.expand(batch),
+            int(noise.shape[0]),
+        )
+        return info, (key if key in self._consts else None)
+
+    def _linearize(self, at: torch.Tensor):
+        """h(at) and its Jacobian J from the likelihood, shapes checked."""
+        k, d = self.env_dim, self.theta_mean.shape[0]
         h0, jac = self.env_likelihood.linearize(at)  # exact for a linear h
-        d = self.theta_mean.shape[0]
         if h0.shape[-1:] != (k,) or jac.shape[-2:] != (k, d):
             raise ValueError(
                 f"env_likelihood.linearize must return h0 (..., {k}) and J (..., {k}, {d}), got "
                 f"{tuple(h0.shape)} and {tuple(jac.shape)}"
             )
-        if theta0 is None:
-            rows = (jac @ self.theta_factor).expand(batch, k, -1)
-            return rows, ez - h0, self.env_likelihood.noise_var
-        resid = ez - h0 + (jac @ (theta0 - self.theta_mean).unsqueeze(-1)).squeeze(-1)
-        return jac @ self.theta_factor, resid, self.env_likelihood.noise_var
+        return h0, jac
+
+    def _env_prior(self):
+        """(h(mu) (k,), J F (k, r)): the e* rows linearised at the prior mean, which every
+        prediction uses first. Formed once and kept until :meth:`_build_tables` (fit, load)
+        clears it, unless they carry gradients (a likelihood being trained)."""
+        hit = self._consts.get("env_prior")
+        if hit is not None:
+            return hit
+        h0, jac = self._linearize(self.theta_mean)
+        out = (h0, jac @ self.theta_factor)
+        if not (out[0].requires_grad or out[1].requires_grad):
+            self._consts["env_prior"] = out
+        return out
