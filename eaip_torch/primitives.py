@@ -110,13 +110,14 @@ class Prediction:
         """Per-step predictive standard deviation (..., T, N): the posterior spread of the
         rollout plus the observation noise variance in position units."""
         m = self._model
-        # |row of H F L^-T|^2 per step and DoF: one matrix product, then a sum over r. (The
-        # triangular solve returns L^-T column-major; a row-major copy of the r x r block
-        # keeps the product on the fast GEMM path, ~6x faster at Baxter size.)
-        z = self._z_factor.contiguous()
-        dev = m._traj_F @ z[0] if z.shape[0] == 1 else m._traj_F @ z  # (B, T N, r)
-        var = dev.square_().sum(-1).view(-1, m.length, m.n_dofs) + m.noise_var
-        return self._out(var.sqrt_() * m.scale)
+        # |row of H F L^-T|^2 per step and DoF, as the column sums of (L^-1 (H F)^T)^2: one
+        # (r, r) x (r, T N) product, then a sum over r that runs along contiguous rows
+        r = self._chol.shape[-1]
+        z_t = self._z_factor.transpose(-1, -2)  # L^-1 (B, r, r)
+        ft = m._mean_map[:r]  # (H F)^T in original units, (r, T N)
+        dev = z_t[0] @ ft if z_t.shape[0] == 1 else z_t @ ft  # (B, r, T N) or (r, T N)
+        var = dev.square_().sum(-2).view(-1, m.length, m.n_dofs) + m.noise_var * m.scale**2
+        return self._out(var.sqrt_())
 
     @property
     def posterior(self) -> GaussianPosterior:
@@ -274,6 +275,8 @@ class InteractionPrimitive(ResizableBuffers):
             "_obs_loc",
             "_obs_scale",
             "_ref_obs",
+            "_mean_map",
+            "_mean_const",
         ):
             self.register_buffer(name, e.clone(), persistent=False)
         # H F^T H F of the observed frames placed for a candidate t*, per observed length:
@@ -404,6 +407,15 @@ class InteractionPrimitive(ResizableBuffers):
         # (T N, r) and the prior mean's response with the mean start velocity's (T, N)
         self._traj_F = self._pos_F.transpose(0, 1).reshape(t * n, -1)
         self._traj_prior = self._pos_mu.T + p1[:, None] * self.start_vel_mean
+        # the same in original units, for one product per prediction: mean (T N) =
+        # [z_mean, y0] @ [(H F)^T; P0] + const, with P0[n, t N + n] = p0[t] scale[n] the
+        # response to standardised start positions y0
+        scale_tn = self.scale.repeat(t)
+        p0_map = torch.zeros(n, t, n, dtype=scale_tn.dtype, device=scale_tn.device)
+        p0_map[torch.arange(n), :, torch.arange(n)] = p0[None, :] * self.scale[:, None]
+        traj_fs = self._traj_F * scale_tn[:, None]
+        self._mean_map = torch.cat([traj_fs.T, p0_map.reshape(n, t * n)])
+        self._mean_const = (self._traj_prior * self.scale + self.loc).reshape(-1)
         self._obs_loc, self._obs_scale = self.loc[od], self.scale[od]
         self._ref_obs = self.reference[:, od]
         self._gram_cache = {}
@@ -509,8 +521,10 @@ class InteractionPrimitive(ResizableBuffers):
 
     def _placement_entry(self, n_obs: int):
         """The per-length cache of :meth:`_position_grams`: (grams (T + 1, r, r), known
-        (T + 1,) bool, lo (T + 1, T') long, frac (T + 1, T', 1)), where row c of lo and frac
-        places T' frames for t* = c as :meth:`_rows_at` does (reference index lo + frac)."""
+        (T + 1,) bool, lo (T + 1, T') long, frac (T + 1, T', 1), prior (T + 1, T', n), p0
+        (T + 1, T', 1)), where row c of lo and frac places T' frames for t* = c as
+        :meth:`_rows_at` does (reference index lo + frac), and prior + p0 y0 is the prior
+        mean's response at those frames (see :meth:`_position_rows`)."""
         tab = self._obs_pos_rows
         key = (n_obs, tab.device, tab.dtype)
         entry = self._gram_cache.get(key)
@@ -527,7 +541,11 @@ class InteractionPrimitive(ResizableBuffers):
         idx = k * (c - 1).unsqueeze(-1) / (n_obs - 1)
         lo = idx.floor().long().clamp(0, t - 2)
         frac = (idx - lo.to(idx.dtype)).clamp(0, 1).unsqueeze(-1)
-        entry = self._gram_cache[key] = (grams, known, lo, frac)
+        aux = self._obs_pos_aux
+        a_lo = aux[lo]
+        a = a_lo + frac * (aux[lo + 1] - a_lo)  # [H mu + p1 v0 | p0] at the placed frames
+        prior, p0 = a[..., :n].contiguous(), a[..., n:].contiguous()
+        entry = self._gram_cache[key] = (grams, known, lo, frac, prior, p0)
         return entry
 
     def _position_grams(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
@@ -557,7 +575,7 @@ class InteractionPrimitive(ResizableBuffers):
         """Cached Gram blocks carry no gradient: they are used unless the tables need one."""
         return not (torch.is_grad_enabled() and self._obs_pos_rows.requires_grad)
 
-    def _position_information_one(self, observed: torch.Tensor, cand: torch.Tensor):
+    def _position_information_one(self, observed: torch.Tensor, cand: torch.Tensor, need_lam):
         """:meth:`_position_information` of one observation (1, T', n): the Gram blocks come
         from :meth:`_position_grams`, and eta = (H F)^T resid without forming H F. Each
         frame's residual is split between its two neighbouring reference frames with the
@@ -565,15 +583,13 @@ class InteractionPrimitive(ResizableBuffers):
         candidates reach, and multiplied by those frames' table rows once."""
         kk = cand.shape[-1]
         _, n_obs, n = observed.shape
-        tab, aux = self._obs_pos_rows, self._obs_pos_aux
+        tab = self._obs_pos_rows
         r = tab.shape[-1] // n
         noise = self.noise_var
         c = cand[0].long()
-        _, _, lo_tab, frac_tab = self._placement_entry(n_obs)
+        _, _, lo_tab, frac_tab, prior_tab, p0_tab = self._placement_entry(n_obs)
         lo, frac = lo_tab[c], frac_tab[c]  # (kk, T'), (kk, T', 1)
-        a_lo = aux[lo]
-        a = a_lo + frac * (aux[lo + 1] - a_lo)  # (kk, T', n + 1)
-        resid = observed - a[..., :n] - a[..., n:] * observed[:, :1]  # (kk, T', n)
+        resid = observed - prior_tab[c] - p0_tab[c] * observed[:, :1]  # (kk, T', n)
         span = int(lo_tab[c.max(), -1]) + 2  # the reference frames the candidates reach
         w = torch.zeros((kk, span, n), dtype=observed.dtype, device=observed.device)
         at = lo.unsqueeze(-1).expand(kk, n_obs, n)
@@ -581,16 +597,16 @@ class InteractionPrimitive(ResizableBuffers):
         w.scatter_add_(1, at, resid - hi)
         w.scatter_add_(1, at + 1, hi)
         eta = (w.view(kk, span * n) @ tab[:span].view(span * n, r)) / noise
-        lam = self._position_grams(n_obs, c) / noise
+        lam = (self._position_grams(n_obs, c) / noise)[None] if need_lam else None
         quad = resid.square().sum((-1, -2)) / noise
         m = n_obs * n
-        return lam[None], eta[None], quad[None], m * math.log(noise), m
+        return lam, eta[None], quad[None], m * math.log(noise), m
 
-    def _position_information(self, observed: torch.Tensor, cand: torch.Tensor):
+    def _position_information(self, observed: torch.Tensor, cand: torch.Tensor, need_lam=True):
         """:func:`eaip_torch.gaussian._latent_information` (lam (B, kk, r, r), eta (B, kk, r),
         quad (B, kk), logdet ()) and the row count m of the position rows of standardised
         frames (B, T', n) placed as :meth:`_rows_at` places them for each candidate t* in
-        cand (B, kk).
+        cand (B, kk). Where the Gram blocks are kept, lam is None unless ``need_lam``.
 
         The rows, and so lam, depend only on the candidate's value, not on the observation:
         for a batch they are formed once per distinct value (at most T - 1 of them however
@@ -600,8 +616,9 @@ class InteractionPrimitive(ResizableBuffers):
         # every position row has the same variance: a 0-dim noise skips scaling the rows
         noise = torch.tensor(self.noise_var, dtype=observed.dtype, device=observed.device)
         k = torch.arange(n_obs, dtype=observed.dtype, device=observed.device)
-        if b == 1 and self._gram_cache_ok():
-            return self._position_information_one(observed, cand)
+        kept = self._gram_cache_ok()
+        if b == 1 and kept:
+            return self._position_information_one(observed, cand, need_lam)
         if b == 1:
             idx = k * (cand - 1).unsqueeze(-1) / (n_obs - 1)  # (B, kk, T')
             rows, resid, _ = self._position_rows(observed.unsqueeze(1), idx, observed[:, :1])
@@ -620,8 +637,8 @@ class InteractionPrimitive(ResizableBuffers):
         prior, p0 = aux[..., :n], aux[..., n:]
         resid = observed.unsqueeze(1) - prior[inv] - p0[inv] * observed[:, None, :1]
         resid = resid.reshape(b, kk, m)
-        if self._gram_cache_ok():
-            lam = (self._position_grams(n_obs, uniq) / noise)[inv]  # (B, kk, r, r)
+        if kept:
+            lam = (self._position_grams(n_obs, uniq) / noise)[inv] if need_lam else None
         else:
             lam = ((rows.transpose(-1, -2) @ rows) / noise)[inv]
         # eta: one product per distinct candidate, over the items that have it
@@ -674,21 +691,22 @@ class InteractionPrimitive(ResizableBuffers):
         :meth:`_rows_at` places them, for each candidate t* in cand (B, kk): (ll, lam
         (B, kk, r, r), eta (B, kk, r), chol), see :func:`eaip_torch.gaussian._latent_information`.
 
-        ll (B, kk) is log p(observation [, e*] | t* = cand), None for a single candidate;
+        ll (B, kk) is log p(observation [, e*] | t* = cand), None for a single candidate; lam
+        is None where the factors are kept (``token``);
         chol (B, kk, r, r) is the Cholesky factor of I + lam [+ the e* rows' lam], or None
         where it was not formed. ``env_info`` is the e* rows' (lam, eta, quad, logdet, m), the
         same for every candidate, so it is added as r x r information rather than as rows;
         ``token`` (see :meth:`_env_information`) lets the factors be kept across calls."""
         b, kk = cand.shape
+        kept = token is not None and self.obs_space == "position" and self._gram_cache_ok()
         if self.obs_space == "position":
-            lam, eta, quad, logdet, m = self._position_information(observed, cand)
+            lam, eta, quad, logdet, m = self._position_information(observed, cand, not kept)
         else:
             rep = observed.repeat_interleave(kk, dim=0)
             rows, resid, noise = self._rows_at(rep, cand.reshape(-1).long())
             rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
             lam, eta, quad, logdet = _latent_information(rows, resid, noise)
             m = rows.shape[-2]
-        kept = token is not None and self.obs_space == "position" and self._gram_cache_ok()
         if kk == 1 and not kept:
             return None, lam, eta, None
         if env_info is None:
@@ -780,24 +798,34 @@ class InteractionPrimitive(ResizableBuffers):
                 ext = (*(x[sl] for x in env_info[:4]), env_info[4])
             ll, lam, eta, chol = self._candidate_information(observed[sl], cand[sl], ext, token)
             if ll is None:  # the single candidate
-                lams.append(lam[:, 0])
-                etas.append(eta[:, 0])
-                if chol is not None:
-                    chols.append(chol[:, 0])
-                continue
-            pick = ll.argmax(-1)
-            rng = torch.arange(lam.shape[0], device=lam.device)
+                pick = torch.zeros(eta.shape[0], dtype=torch.long, device=eta.device)
+                sel = (slice(None), 0)
+            elif ll.shape[0] == 1:  # one item: plain slicing is cheaper than a gather
+                pick = ll.argmax(-1)
+                sel = (slice(None), int(pick))
+            else:
+                pick = ll.argmax(-1)
+                sel = (torch.arange(eta.shape[0], device=eta.device), pick)
             picks.append(pick)
-            lams.append(lam[rng, pick])
-            etas.append(eta[rng, pick])
-            chols.append(chol[rng, pick])
-        info = (_cat(lams), _cat(etas)) if information else None
-        chol = _cat(chols) if len(chols) == len(lams) else None
-        if not refine:
-            return pe, info, chol
-        best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
-        phase = torch.exp(-self.dmp.alpha_x * self.dmp.tau * best.to(observed.dtype) / t)
-        return PhaseEstimate(t_star=best, phase=phase, cost=pe.cost), info, chol
+            etas.append(eta[sel])
+            lams.append(None if lam is None else lam[sel])
+            chols.append(None if chol is None else chol[sel])
+        chol = None if any(c is None for c in chols) else _cat(chols)
+        if refine:
+            best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
+            phase = torch.exp(-self.dmp.alpha_x * self.dmp.tau * best.to(observed.dtype) / t)
+            pe = PhaseEstimate(t_star=best, phase=phase, cost=pe.cost)
+        info = None
+        if information:
+            # lam is None where the factors were kept: chol then stands for it, and
+            # :meth:`_chosen_lam` forms it if asked
+            lam = None if any(x is None for x in lams) else _cat(lams)
+            info = (lam, _cat(etas))
+        return pe, info, chol
+
+    def _chosen_lam(self, observed: torch.Tensor, t_star: torch.Tensor) -> torch.Tensor:
+        """lam (B, r, r) of position rows of frames (B, T', n) placed for t* (B,)."""
+        return self._position_grams(observed.shape[1], t_star) / self.noise_var
 
     def _estimate_phase(self, observed: torch.Tensor, extra) -> PhaseEstimate:
         """Eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that maximises the
@@ -834,7 +862,9 @@ class InteractionPrimitive(ResizableBuffers):
                 z_mean = torch.cholesky_solve(eta_all.unsqueeze(-1), chol).squeeze(-1)
             # iterated linearisation of a nonlinear h (EaIP ``env_iterations`` > 1, Gauss-Newton):
             # relinearise the env rows at the posterior mean of theta, condition again
-            for _ in range(1, getattr(self, "env_iterations", 1)):
+            for it in range(1, getattr(self, "env_iterations", 1)):
+                if it == 1 and lam is None:
+                    lam = self._chosen_lam(z_obs, pe.t_star)
                 theta_hat = self.theta_mean + z_mean @ self.theta_factor.T
                 e_lam, e_eta, _, _ = _latent_information(*self._env_rows(env, b, theta_hat))
                 z_mean, chol = _condition_information(lam + e_lam, eta + e_eta)
@@ -869,9 +899,8 @@ class InteractionPrimitive(ResizableBuffers):
     def _mean_trajectory(self, y0: torch.Tensor, z_mean: torch.Tensor) -> torch.Tensor:
         """Full-horizon rollout mean (B, T, N) in original units from standardised start
         positions y0 (B, N) and the latent posterior mean z_mean (B, r)."""
-        lin = (z_mean @ self._traj_F.T).view(-1, self.length, self.n_dofs)
-        mean = lin + self._p0[:, None] * y0.unsqueeze(1) + self._traj_prior
-        return mean * self.scale + self.loc
+        zy = torch.cat([z_mean, y0.expand(z_mean.shape[0], -1)], dim=1)
+        return torch.addmm(self._mean_const, zy, self._mean_map).view(-1, self.length, self.n_dofs)
 
     # --- saving -----------------------------------------------------------------------------
     def save(self, path) -> None:
