@@ -81,6 +81,10 @@ def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
+# from this batch size on, Prediction.std takes the products-of-pairs route
+_STD_PAIRS_MIN_BATCH = 8
+
+
 @dataclass
 class Prediction:
     """The result of :meth:`InteractionPrimitive.predict`.
@@ -110,13 +114,23 @@ class Prediction:
         """Per-step predictive standard deviation (..., T, N): the posterior spread of the
         rollout plus the observation noise variance in position units."""
         m = self._model
-        # |row of H F L^-T|^2 per step and DoF, as the column sums of (L^-1 (H F)^T)^2: one
-        # (r, r) x (r, T N) product, then a sum over r that runs along contiguous rows
-        r = self._chol.shape[-1]
-        z_t = self._z_factor.transpose(-1, -2)  # L^-1 (B, r, r)
-        ft = m._mean_map[:r]  # (H F)^T in original units, (r, T N)
-        dev = z_t[0] @ ft if z_t.shape[0] == 1 else z_t @ ft  # (B, r, T N) or (r, T N)
-        var = dev.square_().sum(-2).view(-1, m.length, m.n_dofs) + m.noise_var * m.scale**2
+        b, r = self._chol.shape[0], self._chol.shape[-1]
+        if b < _STD_PAIRS_MIN_BATCH:
+            # |row g_t of H F L^-T|^2 per step and DoF, as the column sums of
+            # (L^-1 (H F)^T)^2: one (r, r) x (r, T N) product, then a sum over r that runs
+            # along contiguous rows
+            z_t = self._z_factor.transpose(-1, -2)  # L^-1 (B, r, r)
+            ft = m._mean_map[:r]  # (H F)^T in original units, (r, T N)
+            dev = z_t[0] @ ft if b == 1 else z_t @ ft  # (r, T N) or (B, r, T N)
+            var = dev.square_().sum(-2)
+        else:
+            # a batch: g_t^T P g_t with P = C^-1 = L^-T L^-1, as one GEMM of every item's
+            # upper triangle of P (doubled off the diagonal) against the fixed products
+            # g_ta g_tb (T N, r (r + 1) / 2); (B, r, T N) would be formed otherwise
+            pairs, iu = m._std_pairs()
+            p = torch.cholesky_inverse(self._chol)[:, iu[0], iu[1]]
+            var = (p @ pairs.T).clamp_min_(0)  # rounding only can take it below 0
+        var = var.view(-1, m.length, m.n_dofs) + m.noise_var * m.scale**2
         return self._out(var.sqrt_())
 
     @property
@@ -602,6 +616,96 @@ class InteractionPrimitive(ResizableBuffers):
         m = n_obs * n
         return lam, eta[None], quad[None], m * math.log(noise), m
 
+    def _batch_maps(self, n_obs: int, uniq: torch.Tensor):
+        """For T' frames placed for each distinct candidate t* in ``uniq`` (U,): the map
+        A (U, m + n, r + 1 + n) and constants h (U, r), cp (U,), e (U,) with which, for an
+        observation y (m = T' n, frame-major) that started at y0 (n), [y, y0] @ A gives
+        g = [(H F)^T y - K^T y0, y . prior - D . y0, sum_k y_k p0_k] and
+
+            eta = g[:r] - h,   resid^2 = |y|^2 - 2 g[r] - 2 g[r+1:] . y0 + cp + e |y0|^2,
+
+        the information of :meth:`_position_rows` without forming each item's residuals.
+        Here prior (T', n) + p0 (T',) y0 is the prior mean's response at the placed frames,
+        h = (H F)^T prior, K = (H F)^T (p0 x I_n), D = prior^T p0, cp = |prior|^2, e = |p0|^2.
+        Kept per observed length like the Gram blocks."""
+        tab = self._obs_pos_rows
+        n, t = len(self.observed_dofs), self.length
+        r = tab.shape[-1] // n
+        m = n_obs * n
+        key = ("maps", n_obs, tab.dtype, tab.device)
+        entry = self._gram_cache.get(key)
+        if entry is None:
+            if len(self._gram_cache) >= self._GRAM_CACHE_LENGTHS:
+                self._gram_cache.pop(next(iter(self._gram_cache)))
+            entry = self._gram_cache[key] = (
+                torch.empty((t + 1, m + n, r + 1 + n), dtype=tab.dtype, device=tab.device),
+                torch.empty((t + 1, r), dtype=tab.dtype, device=tab.device),
+                torch.empty((t + 1, 2), dtype=tab.dtype, device=tab.device),
+                torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
+            )
+        amap, h, ce, known = entry
+        new = uniq[~known[uniq]]
+        if new.numel():
+            u = new.shape[0]
+            _, _, _, _, prior_tab, p0_tab = self._placement_entry(n_obs)
+            k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
+            idx = k * (new - 1).to(tab.dtype).unsqueeze(-1) / (n_obs - 1)
+            rows = self._interpolate_position_tables(idx)[0].view(u, m, r)
+            prior, p0 = prior_tab[new], p0_tab[new]  # (U, T', n), (U, T', 1)
+            eye = torch.eye(n, dtype=tab.dtype, device=tab.device)
+            p0_rows = (p0.unsqueeze(-1) * eye).reshape(u, m, n)  # p0 x I_n
+            kmat = rows.transpose(-1, -2) @ p0_rows  # (U, r, n)
+            dvec = (prior * p0).sum(1)  # (U, n)
+            top = torch.cat([rows, prior.reshape(u, m, 1), p0_rows], dim=-1)
+            zero = torch.zeros((u, n, n), dtype=tab.dtype, device=tab.device)
+            bottom = torch.cat([-kmat.transpose(-1, -2), -dvec.unsqueeze(-1), zero], dim=-1)
+            amap[new] = torch.cat([top, bottom], dim=1)
+            h[new] = (rows.transpose(-1, -2) @ prior.reshape(u, m, 1)).squeeze(-1)
+            ce[new] = torch.stack([prior.square().sum((1, 2)), p0.square().sum((1, 2))], -1)
+            known[new] = True
+        return amap, h, ce
+
+    def _position_information_batch(self, observed: torch.Tensor, cand: torch.Tensor):
+        """(eta (B, kk, r), quad (B, kk), grouping) of :meth:`_position_information` for a
+        batch (unscaled by the noise), with
+        the maps of :meth:`_batch_maps`: the items that share a candidate value are one GEMM
+        against its map, so no per-item residuals are formed."""
+        b, kk = cand.shape
+        _, n_obs, n = observed.shape
+        m = n_obs * n
+        y0 = observed[:, 0]
+        y_aug = torch.cat([observed.reshape(b, m), y0], dim=1)  # (B, m + n)
+        c = cand.long()
+        uniq, inv = torch.unique(c, return_inverse=True)
+        amap, h, ce = self._batch_maps(n_obs, uniq)
+        width = amap.shape[-1]
+        flat = inv.reshape(-1)
+        order = flat.argsort()
+        counts = torch.bincount(flat, minlength=uniq.shape[0]).tolist()
+        item = order // kk  # the item of each (item, slot), in candidate order
+        out = torch.empty((b * kk, width), dtype=observed.dtype, device=observed.device)
+        start = 0
+        for cu, cnt in zip(uniq.tolist(), counts, strict=True):
+            if cnt:
+                sl = slice(start, start + cnt)
+                torch.mm(y_aug.index_select(0, item[sl]), amap[cu], out=out[sl])
+                start += cnt
+        g = torch.empty_like(out)
+        g[order] = out
+        g = g.view(b, kk, width)
+        r = h.shape[-1]
+        eta = g[..., :r] - h[c]
+        cp, e = ce[c].unbind(-1)
+        y0 = y0.unsqueeze(1)
+        quad = (
+            observed.reshape(b, 1, m).square().sum(-1)
+            - 2 * g[..., r]
+            - 2 * (g[..., r + 1 :] * y0).sum(-1)
+            + cp
+            + e * y0.square().sum(-1)
+        )
+        return eta, quad, (uniq, inv, order, counts)
+
     def _position_information(self, observed: torch.Tensor, cand: torch.Tensor, need_lam=True):
         """:func:`eaip_torch.gaussian._latent_information` (lam (B, kk, r, r), eta (B, kk, r),
         quad (B, kk), logdet ()) and the row count m of the position rows of standardised
@@ -619,6 +723,11 @@ class InteractionPrimitive(ResizableBuffers):
         kept = self._gram_cache_ok()
         if b == 1 and kept:
             return self._position_information_one(observed, cand, need_lam)
+        if kept:
+            eta, quad, _ = self._position_information_batch(observed, cand)
+            lam = (self._position_grams(n_obs, cand) / noise) if need_lam else None
+            m = n_obs * n
+            return lam, eta / noise, quad / noise, m * torch.log(noise), m
         if b == 1:
             idx = k * (cand - 1).unsqueeze(-1) / (n_obs - 1)  # (B, kk, T')
             rows, resid, _ = self._position_rows(observed.unsqueeze(1), idx, observed[:, :1])
@@ -653,11 +762,12 @@ class InteractionPrimitive(ResizableBuffers):
         quad = (resid**2).sum(-1) / noise
         return lam, eta, quad, m * torch.log(noise), m
 
-    def _candidate_chols(self, n_obs: int, cand: torch.Tensor, e_lam, token):
-        """Cholesky factors (*cand.shape, r, r) of I + lam [+ e_lam] for position rows of T'
-        frames placed for each candidate t* in ``cand``, and their log determinants: like the
-        Gram blocks they depend on (T', t*, the noise, e_lam) alone, so they are kept;
-        ``token`` names e_lam (see :meth:`_env_information`)."""
+    def _candidate_chols(self, n_obs: int, cand: torch.Tensor, e_lam, token, inverse=False):
+        """Cholesky factors (*cand.shape, r, r) of C = I + lam [+ e_lam] for position rows of
+        T' frames placed for each candidate t* in ``cand``, their log determinants and (with
+        ``inverse``) C^-1 (from the factor, never an explicit inverse): like the Gram blocks
+        they depend on (T', t*, the noise, e_lam) alone, so they are kept; ``token`` names
+        e_lam (see :meth:`_env_information`)."""
         tab = self._obs_pos_rows
         key = ("chol", n_obs, self.noise_var, token, tab.dtype, tab.device)
         entry = self._gram_cache.get(key)
@@ -668,9 +778,10 @@ class InteractionPrimitive(ResizableBuffers):
             entry = self._gram_cache[key] = (
                 torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device),
                 torch.empty(t + 1, dtype=tab.dtype, device=tab.device),
+                torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device),
                 torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
             )
-        chol, logdet, known = entry
+        chol, logdet, cinv, known = entry
         c = cand.long()
         new = c[~known[c]]
         if new.numel():
@@ -681,7 +792,10 @@ class InteractionPrimitive(ResizableBuffers):
             ch = _latent_precision_cholesky(lam)
             chol[new] = ch
             logdet[new] = 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
+            cinv[new] = torch.cholesky_inverse(ch)
             known[new] = True
+        if inverse:
+            return chol[c], logdet[c], cinv[c]
         return chol[c], logdet[c]
 
     def _candidate_information(
@@ -699,6 +813,8 @@ class InteractionPrimitive(ResizableBuffers):
         ``token`` (see :meth:`_env_information`) lets the factors be kept across calls."""
         b, kk = cand.shape
         kept = token is not None and self.obs_space == "position" and self._gram_cache_ok()
+        if kept and b > 1:
+            return self._candidate_information_batch(observed, cand, env_info, token)
         if self.obs_space == "position":
             lam, eta, quad, logdet, m = self._position_information(observed, cand, not kept)
         else:
@@ -707,16 +823,9 @@ class InteractionPrimitive(ResizableBuffers):
             rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
             lam, eta, quad, logdet = _latent_information(rows, resid, noise)
             m = rows.shape[-2]
-        if kk == 1 and not kept:
+        if kk == 1:
             return None, lam, eta, None
-        if env_info is None:
-            e_lam, eta_all, quad_all, logdet_all, m_all = None, eta, quad, logdet, m
-        else:
-            e_lam, e_eta, e_quad, e_logdet, e_m = env_info
-            eta_all = eta + e_eta.unsqueeze(1)
-            quad_all = quad + e_quad.unsqueeze(1)
-            logdet_all = logdet + e_logdet.unsqueeze(-1)
-            m_all = m + e_m
+        e_lam, eta_all, quad_all, logdet_all, m_all = self._add_env(env_info, eta, quad, logdet, m)
         if not kept:
             lam_all = lam if e_lam is None else lam + e_lam.unsqueeze(1)
             ll, chol = _latent_evidence(lam_all, eta_all, quad_all, logdet_all, m_all)
@@ -724,13 +833,60 @@ class InteractionPrimitive(ResizableBuffers):
         chol, logdet_c = self._candidate_chols(
             observed.shape[1], cand, None if e_lam is None else e_lam[0], token
         )
-        if kk == 1:
-            return None, lam, eta, chol
         # the evidence as in _latent_evidence, with the factors kept
         u = torch.linalg.solve_triangular(chol, eta_all.unsqueeze(-1), upper=False)
         quad_all = quad_all - u.squeeze(-1).square().sum(-1)
         ll = -0.5 * (quad_all + logdet_c + logdet_all + m_all * math.log(2 * math.pi))
-        return ll, lam, eta, chol
+        return ll, lam, eta, None
+
+    @staticmethod
+    def _add_env(env_info, eta, quad, logdet, m):
+        """(e_lam or None, eta, quad, logdet, m) of candidates' information with the e*
+        rows' added (the same for every candidate)."""
+        if env_info is None:
+            return None, eta, quad, logdet, m
+        e_lam, e_eta, e_quad, e_logdet, e_m = env_info
+        return (
+            e_lam,
+            eta + e_eta.unsqueeze(1),
+            quad + e_quad.unsqueeze(1),
+            logdet + e_logdet.unsqueeze(-1),
+            m + e_m,
+        )
+
+    def _candidate_information_batch(self, observed, cand, env_info, token):
+        """:meth:`_candidate_information` of a batch where the factors are kept: everything
+        per candidate value (the maps, the factors, C^-1) is formed once per distinct value
+        and applied to the items that have it, one GEMM each."""
+        b, kk = cand.shape
+        n_obs, n = observed.shape[1], observed.shape[2]
+        noise = self.noise_var
+        eta, quad, (uniq, inv, order, counts) = self._position_information_batch(observed, cand)
+        eta, quad = eta / noise, quad / noise
+        m = n_obs * n
+        e_lam, eta_all, quad_all, logdet_all, m_all = self._add_env(
+            env_info, eta, quad, m * math.log(noise), m
+        )
+        if kk == 1:
+            return None, None, eta, None
+        _, logdet_u, cinv_u = self._candidate_chols(
+            n_obs, uniq, None if e_lam is None else e_lam[0], token, inverse=True
+        )
+        # |L^-1 eta|^2 = eta^T C^-1 eta, per candidate value over the items that have it
+        r = eta.shape[-1]
+        e_sorted = eta_all.reshape(-1, r)[order]
+        q_sorted = torch.empty(b * kk, dtype=eta.dtype, device=eta.device)
+        start = 0
+        for i, cnt in enumerate(counts):
+            if cnt:
+                sl = slice(start, start + cnt)
+                q_sorted[sl] = ((e_sorted[sl] @ cinv_u[i]) * e_sorted[sl]).sum(-1)
+                start += cnt
+        q = torch.empty_like(q_sorted)
+        q[order] = q_sorted
+        quad_all = quad_all - q.view(b, kk)
+        ll = -0.5 * (quad_all + logdet_u[inv] + logdet_all + m_all * math.log(2 * math.pi))
+        return ll, None, eta, None
 
     def _candidates(self, t_dtw: torch.Tensor) -> torch.Tensor:
         """The candidate t* (B, kk) around the DTW estimates t_dtw (B,): ``phase_candidates``
@@ -815,6 +971,10 @@ class InteractionPrimitive(ResizableBuffers):
             best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
             phase = torch.exp(-self.dmp.alpha_x * self.dmp.tau * best.to(observed.dtype) / t)
             pe = PhaseEstimate(t_star=best, phase=phase, cost=pe.cost)
+        kept = token is not None and self.obs_space == "position" and self._gram_cache_ok()
+        if chol is None and kept and information:
+            e_lam = None if env_info is None else env_info[0][0]
+            chol = self._candidate_chols(n_obs, pe.t_star, e_lam, token)[0]
         info = None
         if information:
             # lam is None where the factors were kept: chol then stands for it, and
@@ -822,6 +982,20 @@ class InteractionPrimitive(ResizableBuffers):
             lam = None if any(x is None for x in lams) else _cat(lams)
             info = (lam, _cat(etas))
         return pe, info, chol
+
+    def _std_pairs(self):
+        """(pairs (T N, r (r + 1) / 2), iu): g_ta g_tb over the upper triangle iu of r x r,
+        off-diagonal terms doubled, for the rows g_t of (H F) in original units, so that
+        g_t^T P g_t = pairs_t . P[iu] for a symmetric P. Formed on first use (a batched std)."""
+        hit = self._consts.get("std pairs")
+        if hit is None:
+            r = self._pos_F.shape[-1]
+            g = self._mean_map[:r].T  # (T N, r)
+            iu = torch.triu_indices(r, r, device=g.device)
+            w = torch.where(iu[0] == iu[1], 1.0, 2.0).to(g.dtype)
+            hit = ((g[:, iu[0]] * g[:, iu[1]] * w).contiguous(), iu)
+            self._consts["std pairs"] = hit
+        return hit
 
     def _chosen_lam(self, observed: torch.Tensor, t_star: torch.Tensor) -> torch.Tensor:
         """lam (B, r, r) of position rows of frames (B, T', n) placed for t* (B,)."""
