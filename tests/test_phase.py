@@ -114,8 +114,9 @@ compiled = pytest.mark.skipif(not phase.COMPILED, reason="eaip_torch._dtw was no
     [
         ((1, 3), (5, 3)),  # a single query frame: only the first row
         ((2, 1), (1, 1)),
-        ((9, 2), (17, 2)),  # 8 rows after the first: two sweeps of four
-        ((3, 10, 4), (12, 4)),  # a batch against one shared reference (rows 1..9: 4 + 4 + 1)
+        ((9, 2), (17, 2)),  # 8 rows after the first: one sweep of eight
+        ((20, 3), (31, 3)),  # 19 rows after the first: 8 + 8 + 3 single rows
+        ((3, 10, 4), (12, 4)),  # a batch against one shared reference (rows 1..9: 8 + 1)
         ((3, 6, 2), (3, 8, 2)),  # one reference per item
         ((2, 1, 6, 2), (3, 8, 2)),  # broadcast batch dimensions
         ((7, 0), (4, 0)),  # no coordinates: zero cost everywhere
