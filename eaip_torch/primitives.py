@@ -101,6 +101,8 @@ class Prediction:
     _z_mean: torch.Tensor
     _chol: torch.Tensor
     _squeeze: bool
+    # (T', token) where _chol is the kept factor of t* (see InteractionPrimitive._std_table)
+    _std_key: tuple | None = None
 
     def _out(self, t: torch.Tensor) -> torch.Tensor:
         return t.squeeze(0) if self._squeeze else t
@@ -112,26 +114,17 @@ class Prediction:
     @property
     def std(self) -> torch.Tensor:
         """Per-step predictive standard deviation (..., T, N): the posterior spread of the
-        rollout plus the observation noise variance in position units."""
+        rollout plus the observation noise variance in position units.
+
+        In the linear-Gaussian model the posterior covariance does not depend on the observed
+        values, only on where the frames were placed (t*) and the noise: where the model kept
+        the factors (position space, prior-mean e* rows), the band is one table row per t*,
+        formed once and kept (see :meth:`InteractionPrimitive._std_table`)."""
         m = self._model
-        b, r = self._chol.shape[0], self._chol.shape[-1]
-        if b < _STD_PAIRS_MIN_BATCH:
-            # |row g_t of H F L^-T|^2 per step and DoF, as the column sums of
-            # (L^-1 (H F)^T)^2: one (r, r) x (r, T N) product, then a sum over r that runs
-            # along contiguous rows
-            z_t = self._z_factor.transpose(-1, -2)  # L^-1 (B, r, r)
-            ft = m._mean_map[:r]  # (H F)^T in original units, (r, T N)
-            dev = z_t[0] @ ft if b == 1 else z_t @ ft  # (r, T N) or (B, r, T N)
-            var = dev.square_().sum(-2)
-        else:
-            # a batch: g_t^T P g_t with P = C^-1 = L^-T L^-1, as one GEMM of every item's
-            # upper triangle of P (doubled off the diagonal) against the fixed products
-            # g_ta g_tb (T N, r (r + 1) / 2); (B, r, T N) would be formed otherwise
-            pairs, iu = m._std_pairs()
-            p = torch.cholesky_inverse(self._chol)[:, iu[0], iu[1]]
-            var = (p @ pairs.T).clamp_min_(0)  # rounding only can take it below 0
-        var = var.view(-1, m.length, m.n_dofs) + m.noise_var * m.scale**2
-        return self._out(var.sqrt_())
+        if self._std_key is not None:
+            n_obs, token = self._std_key
+            return self._out(m._std_table(n_obs, token, self.t_star.reshape(-1)))
+        return self._out(m._std_band(self._chol))
 
     @property
     def posterior(self) -> GaussianPosterior:
@@ -530,8 +523,21 @@ class InteractionPrimitive(ResizableBuffers):
         rows = self._obs_pos_rows[index].view(n, -1)
         return rows, frame - aux[:n] - aux[n:] * y0
 
-    # at most this many observed lengths keep their Gram tables (each (T + 1) r^2 floats)
+    # at most this many tables (of any kind: Gram blocks, placements, factors, maps, std
+    # bands; a few per observed length) are kept; the oldest goes first
     _GRAM_CACHE_LENGTHS = 16
+
+    def clear_cache(self) -> None:
+        """Free what predictions keep between calls.
+
+        Everything that depends on the fitted model and on where the observed frames fall
+        (T', t*), not on the observed values, is formed on first use and kept: per observed
+        length T', each candidate t*'s Gram block, Cholesky factor and C^-1, the maps of a
+        batched candidate search and the std band, at most a few MB per T' (bounded: at most
+        16 tables). ``fit`` and ``load_state_dict`` clear them; this does so on demand, e.g.
+        to time a cold start or to free the memory."""
+        self._gram_cache = {}
+        self._consts = {}
 
     def _placement_entry(self, n_obs: int):
         """The per-length cache of :meth:`_position_grams`: (grams (T + 1, r, r), known
@@ -584,6 +590,10 @@ class InteractionPrimitive(ResizableBuffers):
             grams[new] = rows.transpose(-1, -2) @ rows
             known[new] = True
         return grams[c]
+
+    def _kept(self, token) -> bool:
+        """Whether the factors of (T', t*) are kept for e* rows named ``token``."""
+        return token is not None and self.obs_space == "position" and self._gram_cache_ok()
 
     def _gram_cache_ok(self) -> bool:
         """Cached Gram blocks carry no gradient: they are used unless the tables need one."""
@@ -812,7 +822,7 @@ class InteractionPrimitive(ResizableBuffers):
         same for every candidate, so it is added as r x r information rather than as rows;
         ``token`` (see :meth:`_env_information`) lets the factors be kept across calls."""
         b, kk = cand.shape
-        kept = token is not None and self.obs_space == "position" and self._gram_cache_ok()
+        kept = self._kept(token)
         if kept and b > 1:
             return self._candidate_information_batch(observed, cand, env_info, token)
         if self.obs_space == "position":
@@ -941,7 +951,10 @@ class InteractionPrimitive(ResizableBuffers):
         # distinct candidate (at most T - 1), so where those fit, only the per-item r x r
         # blocks and residuals count
         n_obs, n, r = observed.shape[1], observed.shape[2], self._pos_F.shape[-1]
-        if self.obs_space == "position" and (t - 1) * n_obs * n * r <= 2**22:
+        kept = self._kept(token)
+        if kept:  # only small per-(item, candidate) vectors: see _candidate_information_batch
+            per_item = cand.shape[-1] * (4 * r + 2 * n + 8)
+        elif self.obs_space == "position" and (t - 1) * n_obs * n * r <= 2**22:
             per_item = cand.shape[-1] * (r * r + 4 * n_obs * n)
         else:
             per_item = cand.shape[-1] * n_obs * n * r
@@ -971,7 +984,6 @@ class InteractionPrimitive(ResizableBuffers):
             best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
             phase = torch.exp(-self.dmp.alpha_x * self.dmp.tau * best.to(observed.dtype) / t)
             pe = PhaseEstimate(t_star=best, phase=phase, cost=pe.cost)
-        kept = token is not None and self.obs_space == "position" and self._gram_cache_ok()
         if chol is None and kept and information:
             e_lam = None if env_info is None else env_info[0][0]
             chol = self._candidate_chols(n_obs, pe.t_star, e_lam, token)[0]
@@ -982,6 +994,53 @@ class InteractionPrimitive(ResizableBuffers):
             lam = None if any(x is None for x in lams) else _cat(lams)
             info = (lam, _cat(etas))
         return pe, info, chol
+
+    def _std_band(self, chol: torch.Tensor) -> torch.Tensor:
+        """(B, T, N) predictive std of every DoF from precision factors chol (B, r, r)."""
+        b, r = chol.shape[0], chol.shape[-1]
+        if b < _STD_PAIRS_MIN_BATCH:
+            # |row g_t of H F L^-T|^2 per step and DoF, as the column sums of
+            # (L^-1 (H F)^T)^2: one (r, r) x (r, T N) product, then a sum over r that runs
+            # along contiguous rows
+            z_t = latent_factor(chol).transpose(-1, -2)  # L^-1 (B, r, r)
+            ft = self._mean_map[:r]  # (H F)^T in original units, (r, T N)
+            dev = z_t[0] @ ft if b == 1 else z_t @ ft  # (r, T N) or (B, r, T N)
+            var = dev.square_().sum(-2)
+        else:
+            # a batch: g_t^T P g_t with P = C^-1 = L^-T L^-1, as one GEMM of every item's
+            # upper triangle of P (doubled off the diagonal) against the fixed products
+            # g_ta g_tb (T N, r (r + 1) / 2); (B, r, T N) would be formed otherwise
+            pairs, iu = self._std_pairs()
+            p = torch.cholesky_inverse(chol)[:, iu[0], iu[1]]
+            var = (p @ pairs.T).clamp_min_(0)  # rounding only can take it below 0
+        var = var.view(-1, self.length, self.n_dofs) + self.noise_var * self.scale**2
+        return var.sqrt_()
+
+    def _std_table(self, n_obs: int, token, t_star: torch.Tensor) -> torch.Tensor:
+        """The std band (B, T, N) of predictions whose factors are the kept ones of
+        (T' = n_obs, t*, ``token``): one band per distinct t*, formed when first asked for
+        and kept beside the factors (a batch of B predictions costs its distinct t* values,
+        and a stream whose t* recurs costs a gather)."""
+        tab = self._obs_pos_rows
+        key = ("std", n_obs, self.noise_var, token, tab.dtype, tab.device)
+        entry = self._gram_cache.get(key)
+        if entry is None:
+            if len(self._gram_cache) >= self._GRAM_CACHE_LENGTHS:
+                self._gram_cache.pop(next(iter(self._gram_cache)))
+            t, n = self.length, self.n_dofs
+            entry = self._gram_cache[key] = (
+                torch.empty((t + 1, t, n), dtype=tab.dtype, device=tab.device),
+                torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
+            )
+        table, known = entry
+        new = t_star[~known[t_star]]
+        if new.numel():
+            new = torch.unique(new)
+            e_lam = self._consts[token][2] if token in self._consts else None
+            chol = self._candidate_chols(n_obs, new, e_lam, token)[0]
+            table[new] = self._std_band(chol)
+            known[new] = True
+        return table[t_star]
 
     def _std_pairs(self):
         """(pairs (T N, r (r + 1) / 2), iu): g_ta g_tb over the upper triangle iu of r x r,
@@ -1049,9 +1108,12 @@ class InteractionPrimitive(ResizableBuffers):
         y0 = self._start_positions(z_obs[:, 0], start)
         mean = self._mean_trajectory(y0, z_mean)
         t_star, phase = pe.t_star, pe.phase
+        # the band is a function of t* where chol is the kept factor (no relinearisation)
+        relinearised = env_info is not None and getattr(self, "env_iterations", 1) > 1
+        std_key = (obs.shape[1], token) if self._kept(token) and not relinearised else None
         if squeeze:
             mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
-        return Prediction(mean, phase, t_star, self, z_mean, chol, squeeze)
+        return Prediction(mean, phase, t_star, self, z_mean, chol, squeeze, std_key)
 
     def _start_positions(self, first: torch.Tensor, start=None) -> torch.Tensor:
         """Standardised start positions (B, N) of every DoF: ``start`` (N,) or (B, N) in

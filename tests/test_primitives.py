@@ -227,3 +227,60 @@ def test_samples_follow_the_predictive_band(small_toy):
     assert torch.allclose(draws.mean(0), pred.mean, atol=0.1 * float(pred.std.max()))
     rollout_std = (pred.std**2 - m.noise_var * m.scale**2).clamp_min(0).sqrt()
     assert torch.allclose(draws.std(0), rollout_std, rtol=0.1, atol=0.05 * float(pred.std.max()))
+
+
+@pytest.mark.parametrize("cls", [ep.InteractionPrimitive, ep.EnvironmentAdaptiveIP])
+@pytest.mark.parametrize("refine", [0.25, 0.0])
+def test_kept_tables_give_the_same_predictions_as_forming_everything(small_toy, cls, refine):
+    """What predictions keep between calls (Gram blocks, factors, maps, std bands per
+    (T', t*)) changes no number: the same model with keeping switched off forms every block
+    from the rows, per call, and agrees, for single queries and batches, on a second call
+    (tables warm) as on the first."""
+    m = _fit(cls, small_toy, phase_refine=refine)
+    env = small_toy.test_env
+    for n_obs in (12, 30):
+        obs, _ = small_toy.observe(n_obs)
+        warm = [m.predict(obs, env=env) for _ in range(2)]
+        singles = [m.predict(obs[i], env=env[i]) for i in range(obs.shape[0])]
+        m._gram_cache_ok = lambda: False
+        try:
+            fresh = m.predict(obs, env=env)
+        finally:
+            del m._gram_cache_ok
+        assert fresh._std_key is None and warm[0]._std_key is not None
+        for p in (*warm, fresh):
+            assert torch.equal(p.t_star, fresh.t_star)
+            assert torch.allclose(p.mean, fresh.mean, rtol=1e-10, atol=1e-9)
+            assert torch.allclose(p.std, fresh.std, rtol=1e-10, atol=1e-9)
+            assert torch.allclose(p.posterior.factor, fresh.posterior.factor, atol=1e-9)
+        for i, p in enumerate(singles):
+            assert torch.equal(p.t_star, fresh.t_star[i])
+            assert torch.allclose(p.mean, fresh.mean[i], rtol=1e-10, atol=1e-9)
+            assert torch.allclose(p.std, fresh.std[i], rtol=1e-10, atol=1e-9)
+
+
+def test_kept_tables_follow_refits_noise_changes_and_stay_bounded(small_toy, toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(25)
+    assert m.predict(obs, env=small_toy.test_env).std.isfinite().all()  # fills the tables
+    # a refit on other data clears them: predictions equal a fresh model's
+    m.fit(toy.train[:12], toy.train_env[:12], lengths=toy.train_lengths[:12])
+    fresh = ep.EnvironmentAdaptiveIP([0, 1]).fit(
+        toy.train[:12], toy.train_env[:12], lengths=toy.train_lengths[:12]
+    )
+    obs2, _ = toy.observe(25)
+    a, b = m.predict(obs2, env=toy.test_env), fresh.predict(obs2, env=toy.test_env)
+    assert torch.equal(a.t_star, b.t_star)
+    assert torch.allclose(a.mean, b.mean) and torch.allclose(a.std, b.std)
+    # a changed noise variance is a different table, not a stale one
+    m.noise_var = fresh.noise_var = 0.05
+    fresh.clear_cache()
+    a, b = m.predict(obs2, env=toy.test_env), fresh.predict(obs2, env=toy.test_env)
+    assert torch.allclose(a.mean, b.mean) and torch.allclose(a.std, b.std)
+    # many observed lengths: the oldest tables go, the count stays bounded
+    for n_obs in range(5, 45, 2):
+        assert m.predict(obs2[:, :n_obs], env=toy.test_env).std.isfinite().all()
+    assert 0 < len(m._gram_cache) <= m._GRAM_CACHE_LENGTHS
+    m.clear_cache()
+    assert len(m._gram_cache) == 0
+    assert torch.allclose(m.predict(obs2, env=toy.test_env).std, b.std)
