@@ -251,16 +251,28 @@ def _phase_from_row(
 ) -> PhaseEstimate:
     """The open-end choice of eq 5 from the last DTW row D[T'-1, :] (..., T) of T' frames."""
     n_ref = row.shape[-1]
-    j = None
-    if normalize or (rate is not None and rate_weight > 0):
-        j = torch.arange(1, n_ref + 1, dtype=row.dtype, device=row.device)
+    j = _frames(n_ref, row.dtype, row.device)  # 1 ... T
     cost = row / (j + n_obs) if normalize else row
     if rate is not None and rate_weight > 0:
         expected = float(rate) * n_obs
         cost = cost + rate_weight * torch.log(j / expected) ** 2
     t_star = cost.argmin(dim=-1) + 1
-    phase = torch.exp(-alpha_x * tau * t_star.to(row.dtype) / n_ref)
+    phase = torch.exp(t_star.to(row.dtype) * (-alpha_x * tau / n_ref))
     return PhaseEstimate(t_star=t_star, phase=phase, cost=cost)
+
+
+_FRAMES: dict = {}
+
+
+def _frames(n: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The reference frame numbers 1 ... n, kept per (n, dtype, device); never written to."""
+    key = (n, dtype, device)
+    j = _FRAMES.get(key)
+    if j is None:
+        if len(_FRAMES) > 64:
+            _FRAMES.clear()
+        j = _FRAMES[key] = torch.arange(1, n + 1, dtype=dtype, device=device)
+    return j
 
 
 def estimate_phase(

@@ -14,7 +14,10 @@ What is measured (medians of repeated runs, wall clock):
 * Stages and end to end: DTW phase (eq 5), its likelihood refinement (``phase_refine``, the
   default), the posterior (eqs 9-14, 17-19), the full-horizon rollout mean + std band, and
   ``model.predict(observed, env).std`` end to end. The default configuration is what a user
-  gets; ``phase_refine=0`` is reported as a labelled fast mode.
+  gets; ``phase_refine=0`` is reported as a labelled fast mode. Predictions keep what depends
+  on (T', t*) alone between calls (``model.clear_cache``): the headline is the steady state
+  of a controller (tables warm), reported beside partners at six speeds cycled (t* changing
+  every call) and a cold start (tables emptied before every call).
 * Streaming (:class:`eaip_torch.streaming.StreamingPredictor`): per-frame update and predict,
   state size and time per frame after 10 ... 10^4 frames.
 * Batched throughput for B = 1 ... 4096 observations; on a GPU as well when there is one.
@@ -34,6 +37,7 @@ machine's defaults. A third process measures the peak RSS of the Baxter-size ben
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -363,7 +367,7 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
 
     import eaip_torch as ep
     from eaip_torch.data.toy import make_toy_data
-    from eaip_torch.phase import _dtw_last_row, _sq_dist
+    from eaip_torch.phase import COMPILED, _dtw_last_row, _dtw_last_row_of, _sq_dist
     from eaip_torch.streaming import StreamingPredictor
 
     if mode == "single":
@@ -400,6 +404,10 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
     prob = synthetic_problem()
     model = fit_model(prob, torch, ep)
     fast = fit_model(prob, torch, ep, phase_refine=0.0)
+    # predictions keep what depends on (T', t*) alone (model.clear_cache): ``cold`` times
+    # every call with those tables emptied first, on its own model so as not to empty
+    # ``model``'s between interleaved calls
+    cold = fit_model(prob, torch, ep)
     od = list(range(prob["n_human"]))
     obs = torch.as_tensor(prob["test"][0, :50, : prob["n_human"]])
     env = torch.as_tensor(prob["test_env"][0])
@@ -427,6 +435,18 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
         pred = ep.Prediction(mean[0], pe.phase[0], pe.t_star[0], model, z_mean, chol, True)
         return mean, pred.std
 
+    # partners at six speeds (0.6x ... 2x the demonstrations' duration; the training demos
+    # are the same, only the test movements differ): the first 50 frames of 48 movements,
+    # whose t* spread over the movement, cycled
+    speeds = (0.6, 0.8, 1.0, 1.25, 1.5, 2.0)
+    movers = [synthetic_problem(raw_factor=f) for f in speeds]
+    assert all(np.array_equal(p["demos"], prob["demos"]) for p in movers)
+    mixed_obs = torch.cat([torch.as_tensor(p["test"][:, :50, : p["n_human"]]) for p in movers])
+    mixed_env = torch.cat([torch.as_tensor(p["test_env"]) for p in movers])
+    mixed = list(zip(mixed_obs, mixed_env, strict=True))
+    for o, e in mixed:  # one pass first: the steady state of a controller that has seen them
+        _ = model.predict(o, e).std
+    varied = itertools.cycle(mixed)
     phase_kw = dict(
         alpha_x=model.dmp.alpha_x,
         tau=model.dmp.tau,
@@ -444,6 +464,11 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
             "end_to_end_default": lambda: model.predict(obs, env).std,
             "end_to_end_fast_refine0": lambda: fast.predict(obs, env).std,
             "end_to_end_default_mean_only": lambda: model.predict(obs, env),
+            "end_to_end_default_cold_tables": lambda: (
+                cold.clear_cache(),
+                cold.predict(obs, env).std,
+            ),
+            "end_to_end_default_varied": lambda: model.predict(*next(varied)).std,
         },
         reps * 2,
     )
@@ -663,7 +688,8 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
         one = interleaved(
             {
                 "ours_estimate_phase": lambda: ep.estimate_phase(z, ref, **phase_kw),
-                "ours_dtw_row": lambda: _dtw_last_row(_sq_dist(fo, fr)),
+                "ours_dtw_row": lambda: _dtw_last_row_of(fo, fr),
+                "ours_dtw_row_vectorised_scan": lambda: _dtw_last_row(_sq_dist(fo, fr)),
                 "dtai_open_end_distance": lambda: dtw_ndim.distance(
                     fo_n, fr_n, use_c=True, psi=(0, 0, 0, t_ref - 1)
                 ),
@@ -671,7 +697,15 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
             },
             reps * 2,
         )
-        row = _dtw_last_row(_sq_dist(fo, fr))
+        row = _dtw_last_row_of(fo, fr)
+        scan = _dtw_last_row(_sq_dist(fo, fr))
+        checks.add(
+            f"DTW last row, {'compiled loop' if COMPILED else 'scan (no C build)'} vs the "
+            "vectorised scan",
+            (row - scan).abs().max().item() / row.abs().max().item(),
+            1e-13,
+            "relative",
+        )
         _, paths = dtw_ndim.warping_paths(fo_n, fr_n, use_c=True)
         checks.add(
             "DTW last row vs dtaidistance warping_paths (squared)",
@@ -879,8 +913,8 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
     bs = (1, 16, 256, 1024) if quick else (1, 4, 16, 64, 256, 1024, 4096)
     if quick and mode != "single":
         bs = bs[:2]
-    pool = torch.as_tensor(prob["test"][:, :50, : prob["n_human"]])
-    penv = torch.as_tensor(prob["test_env"])
+    # the 48 movements at six speeds (t* spread as a real batch's would be), with noise
+    pool, penv = mixed_obs, mixed_env
     gen = torch.Generator().manual_seed(0)
 
     def batch(b, device="cpu"):
@@ -899,8 +933,21 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
             pr = mdl.predict(ob, eb)
             t_std = timed(lambda pr=pr: pr.std, r_b, warmup=warm)
             both = t_mean["median_s"] + t_std["median_s"]
+            cold_row = {}
+            if name == "default" and b in (1, 1024):
+                # every call from emptied tables (model.clear_cache), on its own model
+                t_cold = timed(
+                    lambda ob=ob, eb=eb: (cold.clear_cache(), cold.predict(ob, eb).std),
+                    max(2, r_b // 2),
+                    warmup=0,
+                )
+                cold_row = {
+                    "mean_std_cold_tables_per_s": b / t_cold["median_s"],
+                    "distinct_t_star": int(torch.unique(pr.t_star).numel()),
+                }
             thr.append(
                 {
+                    **cold_row,
                     "B": b,
                     "config": name,
                     "mean_only_per_s": b / t_mean["median_s"],
@@ -916,6 +963,25 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
     pb = model.predict(ob, eb)
     one = torch.stack([model.predict(ob[i], eb[i]).mean for i in range(16)])
     checks.add("batched predict vs one at a time (B=16)", (pb.mean - one).abs().max(), 1e-9)
+    # the kept tables (factors, maps, std bands per (T', t*)) against forming every block
+    # from the rows in the same call
+    ob, eb = batch(64)
+    kept = model.predict(ob, eb)
+    model._gram_cache_ok = lambda: False
+    try:
+        formed = model.predict(ob, eb)
+    finally:
+        del model._gram_cache_ok
+    checks.equal(
+        "t* with kept tables == t* formed per call (B=64, all equal)",
+        bool(torch.equal(kept.t_star, formed.t_star)),
+        True,
+    )
+    checks.add(
+        "mean and std with kept tables vs formed per call (B=64)",
+        max((kept.mean - formed.mean).abs().max(), (kept.std - formed.std).abs().max()),
+        1e-9,
+    )
     res["batched"] = thr
 
     _section("GPU")
@@ -1047,10 +1113,29 @@ def targets_table(single, default, rss):
     e2e = st["end_to_end_default"]["median_s"]
     t.append(
         (
-            "end-to-end Baxter prediction, default config (mean + std), 1 thread",
+            "end-to-end Baxter prediction, default config (mean + std), 1 thread, steady "
+            "state (tables kept from earlier calls warm)",
             "≤ 1 ms",
             _ms(e2e),
             e2e <= 1e-3,
+        )
+    )
+    e2v = st["end_to_end_default_varied"]["median_s"]
+    t.append(
+        (
+            "— same, 48 partners at six speeds cycled (t* varies call to call)",
+            "(≤ 1 ms)",
+            _ms(e2v),
+            e2v <= 1e-3,
+        )
+    )
+    e2c = st["end_to_end_default_cold_tables"]["median_s"]
+    t.append(
+        (
+            "— same, every call from emptied tables (clear_cache: a cold start)",
+            "(≤ 1 ms)",
+            _ms(e2c),
+            e2c <= 1e-3,
         )
     )
     e2f = st["end_to_end_fast_refine0"]["median_s"]
@@ -1125,6 +1210,17 @@ def targets_table(single, default, rss):
                         v >= 20000,
                     )
                 )
+                if "mean_std_cold_tables_per_s" in row:
+                    vc = row["mean_std_cold_tables_per_s"]
+                    t.append(
+                        (
+                            f"— same, mean + std from emptied tables ({row['distinct_t_star']} "
+                            "distinct t* in the batch)",
+                            "(≥ 20,000 /s)",
+                            f"{vc:,.0f} /s",
+                            vc >= 20000,
+                        )
+                    )
     g = single["streaming"]["growth"]
     flat = len({r["state_bytes"] for r in g}) == 1
     t.append(
