@@ -20,13 +20,13 @@ that need gradients, or live off the CPU, or are not float64, always take the ve
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ._checks import as_tensor, check_finite, check_rank
+from ._threads import run_split
 
 try:
     from . import _dtw as _cdtw
@@ -151,34 +151,18 @@ def _dtw_last_row_of(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     an, bn, on = a.numpy().reshape(n, n_a, d), b.numpy(), out.numpy().reshape(n, n_b)
     bn = bn if shared else bn.reshape(n, n_b, d)
     workers = min(torch.get_num_threads(), n // _DTW_PAIRS_PER_THREAD)
-    if workers <= 1:
-        _cdtw.last_row(an, bn, on, n, n_a, n_b, d, shared)
-        return out
+
     # the loop releases the GIL: torch's intra-op thread count of slices run side by side
-    bounds = [n * i // workers for i in range(workers + 1)]
+    def run(lo: int, hi: int) -> None:
+        b_part = bn if shared else bn[lo:hi]
+        _cdtw.last_row(an[lo:hi], b_part, on[lo:hi], hi - lo, n_a, n_b, d, shared)
 
-    def run(i: int) -> None:
-        lo, hi = bounds[i], bounds[i + 1]
-        _cdtw.last_row(
-            an[lo:hi], bn if shared else bn[lo:hi], on[lo:hi], hi - lo, n_a, n_b, d, shared
-        )
-
-    list(_dtw_pool(workers).map(run, range(workers)))
+    run_split(run, n, workers)
     return out
 
 
 # a batch is split across threads only where each gets at least this many pairs
 _DTW_PAIRS_PER_THREAD = 32
-_POOL: list = [None, 0]
-
-
-def _dtw_pool(workers: int) -> ThreadPoolExecutor:
-    """One shared pool, grown (replaced) when more threads are asked for."""
-    if _POOL[1] < workers:
-        if _POOL[0] is not None:
-            _POOL[0].shutdown(wait=False)
-        _POOL[0], _POOL[1] = ThreadPoolExecutor(workers, thread_name_prefix="eaip-dtw"), workers
-    return _POOL[0]
 
 
 def dtw_distance(a, b) -> torch.Tensor:

@@ -700,12 +700,11 @@ class InteractionPrimitive(ResizableBuffers):
                 sl = slice(start, start + cnt)
                 torch.mm(y_aug.index_select(0, item[sl]), amap[cu], out=out[sl])
                 start += cnt
-        g = torch.empty_like(out)
-        g[order] = out
-        g = g.view(b, kk, width)
+        g = torch.empty_like(out).index_copy_(0, order, out).view(b, kk, width)
         r = h.shape[-1]
-        eta = g[..., :r] - h[c]
-        cp, e = ce[c].unbind(-1)
+        flat_c = c.reshape(-1)
+        eta = g[..., :r] - h.index_select(0, flat_c).view(b, kk, r)
+        cp, e = ce.index_select(0, flat_c).view(b, kk, 2).unbind(-1)
         y0 = y0.unsqueeze(1)
         quad = (
             observed.reshape(b, 1, m).square().sum(-1)
@@ -884,7 +883,7 @@ class InteractionPrimitive(ResizableBuffers):
         )
         # |L^-1 eta|^2 = eta^T C^-1 eta, per candidate value over the items that have it
         r = eta.shape[-1]
-        e_sorted = eta_all.reshape(-1, r)[order]
+        e_sorted = eta_all.reshape(-1, r).index_select(0, order)
         q_sorted = torch.empty(b * kk, dtype=eta.dtype, device=eta.device)
         start = 0
         for i, cnt in enumerate(counts):
@@ -892,10 +891,10 @@ class InteractionPrimitive(ResizableBuffers):
                 sl = slice(start, start + cnt)
                 q_sorted[sl] = ((e_sorted[sl] @ cinv_u[i]) * e_sorted[sl]).sum(-1)
                 start += cnt
-        q = torch.empty_like(q_sorted)
-        q[order] = q_sorted
+        q = torch.empty_like(q_sorted).index_copy_(0, order, q_sorted)
         quad_all = quad_all - q.view(b, kk)
-        ll = -0.5 * (quad_all + logdet_u[inv] + logdet_all + m_all * math.log(2 * math.pi))
+        logdet_c = logdet_u.index_select(0, inv.reshape(-1)).view(b, kk)
+        ll = -0.5 * (quad_all + logdet_c + logdet_all + m_all * math.log(2 * math.pi))
         return ll, None, eta, None
 
     def _candidates(self, t_dtw: torch.Tensor) -> torch.Tensor:
@@ -1040,7 +1039,7 @@ class InteractionPrimitive(ResizableBuffers):
             chol = self._candidate_chols(n_obs, new, e_lam, token)[0]
             table[new] = self._std_band(chol)
             known[new] = True
-        return table[t_star]
+        return table.index_select(0, t_star)  # (a plain gather: ~2.5x faster than table[t])
 
     def _std_pairs(self):
         """(pairs (T N, r (r + 1) / 2), iu): g_ta g_tb over the upper triangle iu of r x r,

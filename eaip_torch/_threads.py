@@ -1,0 +1,36 @@
+"""Running independent slices of a batch side by side.
+
+The compiled DTW loop and torch's kernels release the GIL, so Python threads over disjoint
+slices of one batch use the cores that ``torch.get_num_threads()`` allows. With one thread (a
+real-time loop pinned with ``torch.set_num_threads(1)``) everything runs in the caller.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+_POOL: list = [None, 0]
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """One shared pool, replaced by a larger one when more workers are asked for."""
+    if _POOL[1] < workers:
+        if _POOL[0] is not None:
+            _POOL[0].shutdown(wait=False)
+        _POOL[0], _POOL[1] = ThreadPoolExecutor(workers, thread_name_prefix="eaip"), workers
+    return _POOL[0]
+
+
+def run_split(fn: Callable[[int, int], None], n: int, workers: int, bounds=None) -> None:
+    """Call fn(lo, hi) over ``workers`` consecutive slices of range(n) (or the given
+    ``bounds``, workers + 1 increasing ints from 0 to n), in parallel where workers > 1.
+    Exceptions propagate to the caller."""
+    if workers <= 1 or n <= 1:
+        fn(0, n)
+        return
+    if bounds is None:
+        bounds = [n * i // workers for i in range(workers + 1)]
+    futures = [_pool(workers).submit(fn, bounds[i], bounds[i + 1]) for i in range(workers)]
+    for f in futures:
+        f.result()
