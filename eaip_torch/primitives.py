@@ -459,6 +459,37 @@ class InteractionPrimitive(ResizableBuffers):
         identifies lam (the same for every e*), so what is derived from it can be kept."""
         return None, ("no env",)
 
+    def _env_lam_token(self):
+        """(the e* rows' whitened prior-mean information or None, token): see the EaIP's."""
+        return None, ("no env",)
+
+    def prepare(self, n_observed, *, batch: bool = False) -> InteractionPrimitive:
+        """Form, before a real-time loop starts, every table that predictions from T'
+        observed frames keep (see :meth:`clear_cache`), for every t* in 2 ... T, so that no
+        call in the loop pays for a first use. ``n_observed``: T' or a sequence of them (at
+        most 8); ``batch=True`` also forms the maps of the batched candidate search. Returns
+        the model. Where nothing is kept (``obs_space="forcing"``, or tables that carry
+        gradients), it does nothing."""
+        self._require_fitted()
+        lengths = [n_observed] if isinstance(n_observed, int) else list(n_observed)
+        lengths = [check_int(v, "n_observed", minimum=3) for v in lengths]
+        if len(lengths) > self._CACHE_LENGTHS:
+            raise ValueError(
+                f"n_observed names {len(lengths)} lengths; at most {self._CACHE_LENGTHS} are kept"
+            )
+        hit, token = self._env_lam_token()
+        if not self._kept(token):
+            return self
+        e_lam = None if hit is None else hit[2]
+        c = torch.arange(2, self.length + 1, device=self._obs_pos_rows.device)
+        with torch.no_grad():
+            for n_obs in lengths:
+                self._candidate_chols(n_obs, c, e_lam, token, inverse=True)
+                self._std_table(n_obs, token, c)
+                if batch:
+                    self._batch_maps(n_obs, c)
+        return self
+
     def _rows_at(self, observed: torch.Tensor, t_star: torch.Tensor):
         """Observation rows of standardised frames (B, T', n) placed on reference frames
         1 ... t_star (B,): (rows (B, m, r) = H F, residual (B, m) = y - H mu - offset,
@@ -523,9 +554,21 @@ class InteractionPrimitive(ResizableBuffers):
         rows = self._obs_pos_rows[index].view(n, -1)
         return rows, frame - aux[:n] - aux[n:] * y0
 
-    # at most this many tables (of any kind: Gram blocks, placements, factors, maps, std
-    # bands; a few per observed length) are kept; the oldest goes first
-    _GRAM_CACHE_LENGTHS = 16
+    # the tables of at most this many observed lengths are kept; the oldest length goes first
+    _CACHE_LENGTHS = 8
+
+    def _kept_table(self, key: tuple, make):
+        """The kept table ``key`` (its observed length at key[1]), made by ``make()`` on first
+        use; making one for a new length beyond :attr:`_CACHE_LENGTHS` drops the tables of
+        the oldest length."""
+        entry = self._gram_cache.get(key)
+        if entry is None:
+            lengths = list(dict.fromkeys(k[1] for k in self._gram_cache))
+            if key[1] not in lengths and len(lengths) >= self._CACHE_LENGTHS:
+                for k in [k for k in self._gram_cache if k[1] == lengths[0]]:
+                    del self._gram_cache[k]
+            entry = self._gram_cache[key] = make()
+        return entry
 
     def clear_cache(self) -> None:
         """Free what predictions keep between calls.
@@ -533,9 +576,10 @@ class InteractionPrimitive(ResizableBuffers):
         Everything that depends on the fitted model and on where the observed frames fall
         (T', t*), not on the observed values, is formed on first use and kept: per observed
         length T', each candidate t*'s Gram block, Cholesky factor and C^-1, the maps of a
-        batched candidate search and the std band, at most a few MB per T' (bounded: at most
-        16 tables). ``fit`` and ``load_state_dict`` clear them; this does so on demand, e.g.
-        to time a cold start or to free the memory."""
+        batched candidate search and the std band: about 12 MB per T' at Baxter size (28 MB
+        with a batch's maps), for at most 8 lengths. ``fit`` and ``load_state_dict`` clear
+        them; this does so on demand, e.g. to time a cold start or to free the memory. See
+        :meth:`prepare` to form them before a real-time loop starts."""
         self._gram_cache = {}
         self._consts = {}
 
@@ -546,12 +590,11 @@ class InteractionPrimitive(ResizableBuffers):
         :meth:`_rows_at` does (reference index lo + frac), and prior + p0 y0 is the prior
         mean's response at those frames (see :meth:`_position_rows`)."""
         tab = self._obs_pos_rows
-        key = (n_obs, tab.device, tab.dtype)
-        entry = self._gram_cache.get(key)
-        if entry is not None:
-            return entry
-        if len(self._gram_cache) >= self._GRAM_CACHE_LENGTHS:
-            self._gram_cache.pop(next(iter(self._gram_cache)))  # the oldest length
+        key = ("place", n_obs, tab.device, tab.dtype)
+        return self._kept_table(key, lambda: self._new_placement_entry(n_obs))
+
+    def _new_placement_entry(self, n_obs: int):
+        tab = self._obs_pos_rows
         n, t = len(self.observed_dofs), self.length
         r = tab.shape[-1] // n
         grams = torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device)
@@ -565,8 +608,7 @@ class InteractionPrimitive(ResizableBuffers):
         a_lo = aux[lo]
         a = a_lo + frac * (aux[lo + 1] - a_lo)  # [H mu + p1 v0 | p0] at the placed frames
         prior, p0 = a[..., :n].contiguous(), a[..., n:].contiguous()
-        entry = self._gram_cache[key] = (grams, known, lo, frac, prior, p0)
-        return entry
+        return grams, known, lo, frac, prior, p0
 
     def _position_grams(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
         """(H F)^T (H F) (*cand.shape, r, r), unscaled by the noise, of T' = ``n_obs`` frames
@@ -643,17 +685,15 @@ class InteractionPrimitive(ResizableBuffers):
         r = tab.shape[-1] // n
         m = n_obs * n
         key = ("maps", n_obs, tab.dtype, tab.device)
-        entry = self._gram_cache.get(key)
-        if entry is None:
-            if len(self._gram_cache) >= self._GRAM_CACHE_LENGTHS:
-                self._gram_cache.pop(next(iter(self._gram_cache)))
-            entry = self._gram_cache[key] = (
+        amap, h, ce, known = self._kept_table(
+            key,
+            lambda: (
                 torch.empty((t + 1, m + n, r + 1 + n), dtype=tab.dtype, device=tab.device),
                 torch.empty((t + 1, r), dtype=tab.dtype, device=tab.device),
                 torch.empty((t + 1, 2), dtype=tab.dtype, device=tab.device),
                 torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
-            )
-        amap, h, ce, known = entry
+            ),
+        )
         new = uniq[~known[uniq]]
         if new.numel():
             u = new.shape[0]
@@ -779,18 +819,16 @@ class InteractionPrimitive(ResizableBuffers):
         e_lam (see :meth:`_env_information`)."""
         tab = self._obs_pos_rows
         key = ("chol", n_obs, self.noise_var, token, tab.dtype, tab.device)
-        entry = self._gram_cache.get(key)
-        if entry is None:
-            if len(self._gram_cache) >= self._GRAM_CACHE_LENGTHS:
-                self._gram_cache.pop(next(iter(self._gram_cache)))
-            t, r = self.length, self._pos_F.shape[-1]
-            entry = self._gram_cache[key] = (
+        t, r = self.length, self._pos_F.shape[-1]
+        chol, logdet, cinv, known = self._kept_table(
+            key,
+            lambda: (
                 torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device),
                 torch.empty(t + 1, dtype=tab.dtype, device=tab.device),
                 torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device),
                 torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
-            )
-        chol, logdet, cinv, known = entry
+            ),
+        )
         c = cand.long()
         new = c[~known[c]]
         if new.numel():
@@ -1022,16 +1060,14 @@ class InteractionPrimitive(ResizableBuffers):
         and a stream whose t* recurs costs a gather)."""
         tab = self._obs_pos_rows
         key = ("std", n_obs, self.noise_var, token, tab.dtype, tab.device)
-        entry = self._gram_cache.get(key)
-        if entry is None:
-            if len(self._gram_cache) >= self._GRAM_CACHE_LENGTHS:
-                self._gram_cache.pop(next(iter(self._gram_cache)))
-            t, n = self.length, self.n_dofs
-            entry = self._gram_cache[key] = (
+        t, n = self.length, self.n_dofs
+        table, known = self._kept_table(
+            key,
+            lambda: (
                 torch.empty((t + 1, t, n), dtype=tab.dtype, device=tab.device),
                 torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
-            )
-        table, known = entry
+            ),
+        )
         new = t_star[~known[t_star]]
         if new.numel():
             new = torch.unique(new)
@@ -1304,17 +1340,26 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         resid = ez - h0 + (jac @ (theta0 - self.theta_mean).unsqueeze(-1)).squeeze(-1)
         return jac @ self.theta_factor, resid, self.env_likelihood.noise_var
 
-    def _env_information(self, env, batch: int):
-        _, resid, noise = self._env_rows(env, batch)
-        rows = self._env_prior()[1]
+    def _env_lam_token(self):
+        """((w (k, r), 1/sd (k,), lam (r, r), log det R), token) of the e* rows at the prior
+        mean, whitened by their noise: what does not depend on e*, kept under ``token`` (None
+        where it carries gradients and is not kept)."""
+        noise = self.env_likelihood.noise_var
         key = ("env info", tuple(noise.tolist()))
         hit = self._consts.get(key)
         if hit is None:
+            rows = self._env_prior()[1]
             isd = noise.rsqrt()
             w = rows * isd.unsqueeze(-1)  # whitened rows (k, r)
             hit = (w, isd, w.T @ w, torch.log(noise).sum())
-            if not (w.requires_grad or isd.requires_grad):
-                self._consts[key] = hit
+            if w.requires_grad or isd.requires_grad:
+                return hit, None
+            self._consts[key] = hit
+        return hit, key
+
+    def _env_information(self, env, batch: int):
+        _, resid, noise = self._env_rows(env, batch)
+        hit, token = self._env_lam_token()
         w, isd, lam, logdet = hit
         wr = resid * isd  # (B, k)
         r = lam.shape[-1]
@@ -1325,7 +1370,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
             logdet.expand(batch),
             int(noise.shape[0]),
         )
-        return info, (key if key in self._consts else None)
+        return info, token
 
     def _linearize(self, at: torch.Tensor):
         """h(at) and its Jacobian J from the likelihood, shapes checked."""

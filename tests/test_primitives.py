@@ -278,9 +278,35 @@ def test_kept_tables_follow_refits_noise_changes_and_stay_bounded(small_toy, toy
     a, b = m.predict(obs2, env=toy.test_env), fresh.predict(obs2, env=toy.test_env)
     assert torch.allclose(a.mean, b.mean) and torch.allclose(a.std, b.std)
     # many observed lengths: the oldest tables go, the count stays bounded
+    obs3, _ = toy.observe(60)
     for n_obs in range(5, 45, 2):
-        assert m.predict(obs2[:, :n_obs], env=toy.test_env).std.isfinite().all()
-    assert 0 < len(m._gram_cache) <= m._GRAM_CACHE_LENGTHS
+        assert m.predict(obs3[:, :n_obs], env=toy.test_env).std.isfinite().all()
+    lengths = {k[1] for k in m._gram_cache}
+    assert 0 < len(lengths) <= m._CACHE_LENGTHS and max(lengths) == 43
     m.clear_cache()
     assert len(m._gram_cache) == 0
     assert torch.allclose(m.predict(obs2, env=toy.test_env).std, b.std)
+
+
+def test_prepare_forms_every_table_a_loop_needs(small_toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(20)
+    expect = m.predict(obs, env=small_toy.test_env)
+    m.clear_cache()
+    assert m.prepare([20, 30], batch=True) is m
+    kinds = {(k[0], k[1]) for k in m._gram_cache}
+    assert {(kind, n) for kind in ("place", "chol", "std", "maps") for n in (20, 30)} <= kinds
+    before = {k: [x.clone() for x in v] for k, v in m._gram_cache.items()}
+    got = m.predict(obs, env=small_toy.test_env)
+    assert torch.equal(got.t_star, expect.t_star)
+    assert torch.allclose(got.mean, expect.mean) and torch.allclose(got.std, expect.std)
+    # nothing was formed on first use: every table was already whole
+    assert all(
+        all(torch.equal(a, b) for a, b in zip(v, before[k], strict=True))
+        for k, v in m._gram_cache.items()
+    )
+    with pytest.raises(ValueError, match="n_observed"):
+        m.prepare(2)
+    with pytest.raises(ValueError, match="at most 8"):
+        m.prepare(list(range(3, 13)))
+    assert ep.InteractionPrimitive([0], obs_space="forcing").fit(small_toy.train).prepare(20)
