@@ -284,6 +284,8 @@ class InteractionPrimitive(ResizableBuffers):
             "_ref_obs",
             "_mean_map",
             "_mean_const",
+            "_mean_map_obs",
+            "_mean_const_obs",
         ):
             self.register_buffer(name, e.clone(), persistent=False)
         # H F^T H F of the observed frames placed for a candidate t*, per observed length:
@@ -423,6 +425,17 @@ class InteractionPrimitive(ResizableBuffers):
         traj_fs = self._traj_F * scale_tn[:, None]
         self._mean_map = torch.cat([traj_fs.T, p0_map.reshape(n, t * n)])
         self._mean_const = (self._traj_prior * self.scale + self.loc).reshape(-1)
+        # with the default start (observed DoFs at their first frame, the others at the mean
+        # start) only the observed DoFs' start varies: [z_mean, y0_obs] @ map_obs + const_obs
+        r = self._traj_F.shape[-1]
+        obs_rows = torch.tensor([r + d for d in od], dtype=torch.long)
+        others = [d for d in range(n) if d not in set(od)]
+        self._mean_map_obs = torch.cat([self._mean_map[:r], self._mean_map[obs_rows]])
+        self._mean_const_obs = (
+            self._mean_const
+            + self.start_mean[others]
+            @ self._mean_map[torch.tensor([r + d for d in others], dtype=torch.long)]
+        )
         self._obs_loc, self._obs_scale = self.loc[od], self.scale[od]
         self._ref_obs = self.reference[:, od]
         self._gram_cache = {}
@@ -586,9 +599,10 @@ class InteractionPrimitive(ResizableBuffers):
     def _placement_entry(self, n_obs: int):
         """The per-length cache of :meth:`_position_grams`: (grams (T + 1, r, r), known
         (T + 1,) bool, lo (T + 1, T') long, frac (T + 1, T', 1), prior (T + 1, T', n), p0
-        (T + 1, T', 1)), where row c of lo and frac places T' frames for t* = c as
-        :meth:`_rows_at` does (reference index lo + frac), and prior + p0 y0 is the prior
-        mean's response at those frames (see :meth:`_position_rows`)."""
+        (T + 1, T', 1), lo and lo + 1 repeated over the n DoFs (T + 1, T', n), spans (list)),
+        where row c of lo and frac places T' frames for t* = c as :meth:`_rows_at` does
+        (reference index lo + frac), prior + p0 y0 is the prior mean's response at those
+        frames (see :meth:`_position_rows`) and spans[c] = lo[c, -1] + 2."""
         tab = self._obs_pos_rows
         key = ("place", n_obs, tab.device, tab.dtype)
         return self._kept_table(key, lambda: self._new_placement_entry(n_obs))
@@ -608,7 +622,11 @@ class InteractionPrimitive(ResizableBuffers):
         a_lo = aux[lo]
         a = a_lo + frac * (aux[lo + 1] - a_lo)  # [H mu + p1 v0 | p0] at the placed frames
         prior, p0 = a[..., :n].contiguous(), a[..., n:].contiguous()
-        return grams, known, lo, frac, prior, p0
+        # lo repeated over the n DoFs as scatter indices, and per t* the number of reference
+        # frames its placement reaches (a list: read without a tensor op)
+        at_lo = lo.unsqueeze(-1).expand(*lo.shape, n).contiguous()
+        spans = (lo[:, -1] + 2).tolist()
+        return grams, known, lo, frac, prior, p0, at_lo, at_lo + 1, spans
 
     def _position_grams(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
         """(H F)^T (H F) (*cand.shape, r, r), unscaled by the noise, of T' = ``n_obs`` frames
@@ -653,15 +671,14 @@ class InteractionPrimitive(ResizableBuffers):
         r = tab.shape[-1] // n
         noise = self.noise_var
         c = cand[0].long()
-        _, _, lo_tab, frac_tab, prior_tab, p0_tab = self._placement_entry(n_obs)
-        lo, frac = lo_tab[c], frac_tab[c]  # (kk, T'), (kk, T', 1)
+        _, _, _, frac_tab, prior_tab, p0_tab, at_lo, at_hi, spans = self._placement_entry(n_obs)
+        frac = frac_tab[c]  # (kk, T', 1)
         resid = observed - prior_tab[c] - p0_tab[c] * observed[:, :1]  # (kk, T', n)
-        span = int(lo_tab[c.max(), -1]) + 2  # the reference frames the candidates reach
+        span = max(spans[v] for v in c.tolist())  # the reference frames the candidates reach
         w = torch.zeros((kk, span, n), dtype=observed.dtype, device=observed.device)
-        at = lo.unsqueeze(-1).expand(kk, n_obs, n)
         hi = frac * resid
-        w.scatter_add_(1, at, resid - hi)
-        w.scatter_add_(1, at + 1, hi)
+        w.scatter_add_(1, at_lo[c], resid - hi)
+        w.scatter_add_(1, at_hi[c], hi)
         eta = (w.view(kk, span * n) @ tab[:span].view(span * n, r)) / noise
         lam = (self._position_grams(n_obs, c) / noise)[None] if need_lam else None
         quad = resid.square().sum((-1, -2)) / noise
@@ -697,7 +714,7 @@ class InteractionPrimitive(ResizableBuffers):
         new = uniq[~known[uniq]]
         if new.numel():
             u = new.shape[0]
-            _, _, _, _, prior_tab, p0_tab = self._placement_entry(n_obs)
+            prior_tab, p0_tab = self._placement_entry(n_obs)[4:6]
             k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
             idx = k * (new - 1).to(tab.dtype).unsqueeze(-1) / (n_obs - 1)
             rows = self._interpolate_position_tables(idx)[0].view(u, m, r)
@@ -884,7 +901,7 @@ class InteractionPrimitive(ResizableBuffers):
         u = torch.linalg.solve_triangular(chol, eta_all.unsqueeze(-1), upper=False)
         quad_all = quad_all - u.squeeze(-1).square().sum(-1)
         ll = -0.5 * (quad_all + logdet_c + logdet_all + m_all * math.log(2 * math.pi))
-        return ll, lam, eta, None
+        return ll, lam, eta, chol
 
     @staticmethod
     def _add_env(env_info, eta, quad, logdet, m):
@@ -1018,8 +1035,11 @@ class InteractionPrimitive(ResizableBuffers):
             chols.append(None if chol is None else chol[sel])
         chol = None if any(c is None for c in chols) else _cat(chols)
         if refine:
-            best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
-            phase = torch.exp(-self.dmp.alpha_x * self.dmp.tau * best.to(observed.dtype) / t)
+            if b == 1:
+                best = cand[:, sel[1]].long()
+            else:
+                best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
+            phase = torch.exp(best.to(observed.dtype) * (-self.dmp.alpha_x * self.dmp.tau / t))
             pe = PhaseEstimate(t_star=best, phase=phase, cost=pe.cost)
         if chol is None and kept and information:
             e_lam = None if env_info is None else env_info[0][0]
@@ -1140,8 +1160,12 @@ class InteractionPrimitive(ResizableBuffers):
             z_mean, chol = _condition_information(lam, eta)
         else:
             z_mean = torch.cholesky_solve(eta.unsqueeze(-1), chol).squeeze(-1)
-        y0 = self._start_positions(z_obs[:, 0], start)
-        mean = self._mean_trajectory(y0, z_mean)
+        if start is None:  # the observed DoFs start at their first frame, the others at the mean
+            zy = torch.cat([z_mean, z_obs[:, 0]], dim=1)
+            mean = torch.addmm(self._mean_const_obs, zy, self._mean_map_obs)
+            mean = mean.view(-1, self.length, self.n_dofs)
+        else:
+            mean = self._mean_trajectory(self._start_positions(z_obs[:, 0], start), z_mean)
         t_star, phase = pe.t_star, pe.phase
         # the band is a function of t* where chol is the kept factor (no relinearisation)
         relinearised = env_info is not None and getattr(self, "env_iterations", 1) > 1

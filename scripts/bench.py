@@ -473,6 +473,12 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
         reps * 2,
     )
     res["baxter_stages"] = stages
+    # the one-off cost of forming every table for 50-frame windows before a loop starts
+    cold.clear_cache()
+    t0 = time.perf_counter()
+    cold.prepare(50)
+    res["prepare_50_frames_s"] = time.perf_counter() - t0
+    cold.clear_cache()
     print(
         f"[{mode}] Baxter end to end (default) "
         f"{stages['end_to_end_default']['median_s'] * 1e3:.3f} ms, fast mode "
@@ -1282,6 +1288,11 @@ def markdown(meta, single, default, rss, targets, checks):
             lines.append(
                 f"| literal numpy pipeline (dtaidistance DTW + eq 14 with inv(A) + rollout) "
                 f"| {_ms(base)} | | 1× |"
+            )
+        if "prepare_50_frames_s" in res:
+            lines.append(
+                f"| one-off: model.prepare(50), every kept table for 50-frame windows "
+                f"| {_ms(res['prepare_50_frames_s'])} | | |"
             )
         lines += ["", "| peer comparison | this | peer | peer / this |", "|---|---|---|---|"]
         for key, v in res["literal"].items():

@@ -296,13 +296,22 @@ def test_prepare_forms_every_table_a_loop_needs(small_toy):
     assert m.prepare([20, 30], batch=True) is m
     kinds = {(k[0], k[1]) for k in m._gram_cache}
     assert {(kind, n) for kind in ("place", "chol", "std", "maps") for n in (20, 30)} <= kinds
-    before = {k: [x.clone() for x in v] for k, v in m._gram_cache.items()}
+
+    def tensors(entry):
+        return [x for x in entry if isinstance(x, torch.Tensor)]
+
+    before = {k: [x.clone() for x in tensors(v)] for k, v in m._gram_cache.items()}
     got = m.predict(obs, env=small_toy.test_env)
     assert torch.equal(got.t_star, expect.t_star)
     assert torch.allclose(got.mean, expect.mean) and torch.allclose(got.std, expect.std)
-    # nothing was formed on first use: every table was already whole
+    # nothing was formed on first use: every table was already whole (compared bit for bit:
+    # the rows for t* < 2 are never written)
+    assert set(m._gram_cache) == set(before)
     assert all(
-        all(torch.equal(a, b) for a, b in zip(v, before[k], strict=True))
+        all(
+            a.numpy().tobytes() == b.numpy().tobytes()
+            for a, b in zip(tensors(v), before[k], strict=True)
+        )
         for k, v in m._gram_cache.items()
     )
     with pytest.raises(ValueError, match="n_observed"):
