@@ -15,7 +15,11 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 #include <stdlib.h>
+
+/* set at import: whether the CPU runs the AVX2 four-pair path */
+static int use_four_pairs = 0;
 
 /* c[j] = |a - b_j|^2 for j < n_b, from bt = b transposed (d, n_b): the loop over j is
  * contiguous, so the compiler vectorises it (and, where it can build an AVX2 clone, runs it
@@ -100,6 +104,97 @@ static void one_pair(const double *a, const double *bt, double *row, double *c, 
     }
 }
 
+/* Four pairs against one shared reference, side by side in the four lanes of an AVX2
+ * register: each step of the recursion, and of the point costs, is one vector operation over
+ * the four pairs, and four rows are swept together as in one_pair so that the chains overlap.
+ * Each lane does the arithmetic of one_pair in the same order (no fused multiply-add), so
+ * the results are the same bit for bit. Used where the CPU has AVX2 (checked at run time). */
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define HAVE_FOUR_PAIRS 1
+#include <immintrin.h>
+#define LANES 4
+
+__attribute__((target("avx2"))) static void cost_rows4(const __m256d *ak, const double *bt,
+                                                        double *c, Py_ssize_t n_b,
+                                                        Py_ssize_t d)
+{
+    for (Py_ssize_t j = 0; j < n_b; j++) {
+        __m256d s = _mm256_setzero_pd();
+        for (Py_ssize_t k = 0; k < d; k++) {
+            __m256d e = _mm256_sub_pd(ak[k], _mm256_set1_pd(bt[k * n_b + j]));
+            s = _mm256_add_pd(s, _mm256_mul_pd(e, e));
+        }
+        _mm256_storeu_pd(c + j * LANES, s);
+    }
+}
+
+__attribute__((target("avx2"))) static inline __m256d step(__m256d c, __m256d up, __m256d diag,
+                                                            __m256d left)
+{
+    return _mm256_add_pd(c, _mm256_min_pd(_mm256_min_pd(up, diag), left));
+}
+
+/* a[l] (n_a, d) for the four lanes, bt (d, n_b) shared; out[l] (n_b) receive D[n_a - 1, :];
+ * scratch: row (LANES n_b), c (4 LANES n_b), ak (4 d vectors) */
+__attribute__((target("avx2"))) static void four_pairs(const double *const *a, const double *bt,
+                                                        double *const *out, double *row,
+                                                        double *c, __m256d *ak, Py_ssize_t n_a,
+                                                        Py_ssize_t n_b, Py_ssize_t d)
+{
+    const Py_ssize_t w = n_b * LANES;
+    for (Py_ssize_t k = 0; k < d; k++)
+        ak[k] = _mm256_set_pd(a[3][k], a[2][k], a[1][k], a[0][k]);
+    cost_rows4(ak, bt, c, n_b, d);
+    __m256d acc = _mm256_setzero_pd();
+    for (Py_ssize_t j = 0; j < n_b; j++) {
+        acc = _mm256_add_pd(acc, _mm256_loadu_pd(c + j * LANES));
+        _mm256_storeu_pd(row + j * LANES, acc);
+    }
+    const __m256d inf = _mm256_set1_pd(INFINITY);
+    Py_ssize_t i = 1;
+    for (; i + 4 <= n_a; i += 4) {
+        for (int g = 0; g < 4; g++) {
+            for (Py_ssize_t k = 0; k < d; k++)
+                ak[g * d + k] = _mm256_set_pd(a[3][(i + g) * d + k], a[2][(i + g) * d + k],
+                                              a[1][(i + g) * d + k], a[0][(i + g) * d + k]);
+            cost_rows4(ak + g * d, bt, c + g * w, n_b, d);
+        }
+        __m256d l0 = inf, l1 = inf, l2 = inf, l3 = inf, diag = inf;
+        for (Py_ssize_t j = 0; j < n_b; j++) {
+            const Py_ssize_t o = j * LANES;
+            __m256d up = _mm256_loadu_pd(row + o);
+            __m256d n0 = step(_mm256_loadu_pd(c + o), up, diag, l0);
+            __m256d n1 = step(_mm256_loadu_pd(c + w + o), n0, l0, l1);
+            __m256d n2 = step(_mm256_loadu_pd(c + 2 * w + o), n1, l1, l2);
+            __m256d n3 = step(_mm256_loadu_pd(c + 3 * w + o), n2, l2, l3);
+            diag = up;
+            l0 = n0;
+            l1 = n1;
+            l2 = n2;
+            l3 = n3;
+            _mm256_storeu_pd(row + o, n3);
+        }
+    }
+    for (; i < n_a; i++) {
+        for (Py_ssize_t k = 0; k < d; k++)
+            ak[k] = _mm256_set_pd(a[3][i * d + k], a[2][i * d + k], a[1][i * d + k],
+                                  a[0][i * d + k]);
+        cost_rows4(ak, bt, c, n_b, d);
+        __m256d left = inf, diag = inf;
+        for (Py_ssize_t j = 0; j < n_b; j++) {
+            const Py_ssize_t o = j * LANES;
+            __m256d up = _mm256_loadu_pd(row + o);
+            left = step(_mm256_loadu_pd(c + o), up, diag, left);
+            diag = up;
+            _mm256_storeu_pd(row + o, left);
+        }
+    }
+    for (Py_ssize_t j = 0; j < n_b; j++)
+        for (int l = 0; l < LANES; l++)
+            out[l][j] = row[j * LANES + l];
+}
+#endif
+
 /* b (nb, n_b, d) -> bt (nb, d, n_b) */
 static void transpose(const double *b, double *bt, Py_ssize_t nb, Py_ssize_t n_b, Py_ssize_t d)
 {
@@ -134,7 +229,10 @@ static PyObject *last_row(PyObject *self, PyObject *args)
                      a.len, b.len, out.len, n_batch, n_a, d, nb_b, n_b, d, n_batch, n_b);
         goto done;
     }
-    double *c = (double *)malloc(sizeof(double) * (size_t)(8 * n_b + nb_b * n_b * d));
+    /* scratch: one_pair's 8 rows, or four_pairs' interleaved row and 4 cost rows (20 n_b)
+     * and 4 d vectors (16 d), then the transposed reference(s) */
+    size_t scratch = (size_t)(20 * n_b + 16 * d + 4);
+    double *c = (double *)malloc(sizeof(double) * (scratch + (size_t)(nb_b * n_b * d)));
     if (c == NULL) {
         PyErr_NoMemory();
         goto done;
@@ -142,9 +240,25 @@ static PyObject *last_row(PyObject *self, PyObject *args)
     const double *pa = (const double *)a.buf, *pb = (const double *)b.buf;
     double *po = (double *)out.buf;
     Py_BEGIN_ALLOW_THREADS
-    double *bt = c + 8 * n_b;
+    double *bt = c + scratch;
     transpose(pb, bt, nb_b, n_b, d);
-    for (Py_ssize_t k = 0; k < n_batch; k++)
+    Py_ssize_t k = 0;
+#ifdef HAVE_FOUR_PAIRS
+    if (b_shared && use_four_pairs) { /* four pairs at a time against the one reference */
+        /* 32-byte aligned room for the 4 d vectors, after the row and the cost rows */
+        __m256d *ak = (__m256d *)(((uintptr_t)(c + 20 * n_b) + 31) & ~(uintptr_t)31);
+        for (; k + 4 <= n_batch; k += 4) {
+            const double *al[4];
+            double *ol[4];
+            for (int l = 0; l < 4; l++) {
+                al[l] = pa + (k + l) * n_a * d;
+                ol[l] = po + (k + l) * n_b;
+            }
+            four_pairs(al, bt, ol, c, c + 4 * n_b, ak, n_a, n_b, d);
+        }
+    }
+#endif
+    for (; k < n_batch; k++)
         one_pair(pa + k * n_a * d, bt + (b_shared ? 0 : k * n_b * d), po + k * n_b, c, n_a, n_b,
                  d);
     Py_END_ALLOW_THREADS
@@ -166,4 +280,11 @@ static PyMethodDef methods[] = {
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_dtw", NULL, -1, methods};
 
-PyMODINIT_FUNC PyInit__dtw(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__dtw(void)
+{
+#ifdef HAVE_FOUR_PAIRS
+    __builtin_cpu_init();
+    use_four_pairs = __builtin_cpu_supports("avx2");
+#endif
+    return PyModule_Create(&module);
+}

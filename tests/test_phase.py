@@ -117,6 +117,8 @@ compiled = pytest.mark.skipif(not phase.COMPILED, reason="eaip_torch._dtw was no
         ((9, 2), (17, 2)),  # 8 rows after the first: one sweep of eight
         ((20, 3), (31, 3)),  # 19 rows after the first: 8 + 8 + 3 single rows
         ((3, 10, 4), (12, 4)),  # a batch against one shared reference (rows 1..9: 8 + 1)
+        ((9, 14, 3), (21, 3)),  # two groups of four pairs side by side + one: rows 4 + 4 + 4 + 1
+        ((4, 2, 2), (5, 2)),  # four pairs, one row after the first
         ((3, 6, 2), (3, 8, 2)),  # one reference per item
         ((2, 1, 6, 2), (3, 8, 2)),  # broadcast batch dimensions
         ((7, 0), (4, 0)),  # no coordinates: zero cost everywhere
@@ -132,6 +134,18 @@ def test_compiled_dtw_matches_the_vectorised_scan_and_brute_force(a_shape, b_sha
     assert torch.allclose(fast, scan, rtol=1e-13, atol=1e-13)
     if a.dim() == 2:
         assert np.allclose(fast.numpy(), brute_dtw(a.numpy(), b.numpy())[-1], rtol=1e-13)
+
+
+@compiled
+def test_compiled_dtw_batch_equals_each_pair_bit_for_bit():
+    """Pairs against a shared reference run four at a time (vector lanes) where the CPU has
+    AVX2; each lane does one pair's arithmetic in the same order, so the numbers are equal."""
+    g = torch.Generator().manual_seed(5)
+    a = torch.randn(11, 23, 6, dtype=torch.float64, generator=g)
+    b = torch.randn(40, 6, dtype=torch.float64, generator=g)
+    batch = phase._dtw_last_row_of(a, b)
+    for i in range(a.shape[0]):
+        assert torch.equal(batch[i], phase._dtw_last_row_of(a[i], b))
 
 
 @compiled
