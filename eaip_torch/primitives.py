@@ -685,29 +685,27 @@ class InteractionPrimitive(ResizableBuffers):
         m = n_obs * n
         return lam, eta[None], quad[None], m * math.log(noise), m
 
-    def _batch_maps(self, n_obs: int, uniq: torch.Tensor):
-        """For T' frames placed for each distinct candidate t* in ``uniq`` (U,): the map
-        A (U, m + n, r + 1 + n) and constants h (U, r), cp (U,), e (U,) with which, for an
-        observation y (m = T' n, frame-major) that started at y0 (n), [y, y0] @ A gives
-        g = [(H F)^T y - K^T y0, y . prior - D . y0, sum_k y_k p0_k] and
+    def _batch_maps(self, n_obs: int, uniq: torch.Tensor) -> torch.Tensor:
+        """For T' frames placed for each distinct candidate t* in ``uniq`` (U,): the maps
+        A (U, m + n + 2, r + 1 + n) with which, for an observation y (m = T' n, frame-major)
+        that started at y0 (n), [y, y0, 1, |y0|^2] @ A gives g with
 
-            eta = g[:r] - h,   resid^2 = |y|^2 - 2 g[r] - 2 g[r+1:] . y0 + cp + e |y0|^2,
+            eta = g[:r],   resid^2 = |y|^2 - 2 g[r] - 2 g[r+1:] . y0,
 
-        the information of :meth:`_position_rows` without forming each item's residuals.
-        Here prior (T', n) + p0 (T',) y0 is the prior mean's response at the placed frames,
-        h = (H F)^T prior, K = (H F)^T (p0 x I_n), D = prior^T p0, cp = |prior|^2, e = |p0|^2.
+        the information of :meth:`_position_rows` without forming each item's residuals:
+        g[:r] = (H F)^T (y - p0 x y0 - prior), g[r] = y . prior - D . y0 - (cp + e |y0|^2) / 2,
+        g[r+1:] = sum_k y_k p0_k, where prior (T', n) + p0 (T',) y0 is the prior mean's
+        response at the placed frames, D = prior^T p0, cp = |prior|^2 and e = |p0|^2.
         Kept per observed length like the Gram blocks."""
         tab = self._obs_pos_rows
         n, t = len(self.observed_dofs), self.length
         r = tab.shape[-1] // n
         m = n_obs * n
         key = ("maps", n_obs, tab.dtype, tab.device)
-        amap, h, ce, known = self._kept_table(
+        amap, known = self._kept_table(
             key,
             lambda: (
-                torch.empty((t + 1, m + n, r + 1 + n), dtype=tab.dtype, device=tab.device),
-                torch.empty((t + 1, r), dtype=tab.dtype, device=tab.device),
-                torch.empty((t + 1, 2), dtype=tab.dtype, device=tab.device),
+                torch.empty((t + 1, m + n + 2, r + 1 + n), dtype=tab.dtype, device=tab.device),
                 torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
             ),
         )
@@ -723,54 +721,75 @@ class InteractionPrimitive(ResizableBuffers):
             p0_rows = (p0.unsqueeze(-1) * eye).reshape(u, m, n)  # p0 x I_n
             kmat = rows.transpose(-1, -2) @ p0_rows  # (U, r, n)
             dvec = (prior * p0).sum(1)  # (U, n)
+            h = (rows.transpose(-1, -2) @ prior.reshape(u, m, 1)).squeeze(-1)  # (U, r)
+            cp, e = prior.square().sum((1, 2)), p0.square().sum((1, 2))
+            zn = torch.zeros((u, n), dtype=tab.dtype, device=tab.device)
             top = torch.cat([rows, prior.reshape(u, m, 1), p0_rows], dim=-1)
-            zero = torch.zeros((u, n, n), dtype=tab.dtype, device=tab.device)
-            bottom = torch.cat([-kmat.transpose(-1, -2), -dvec.unsqueeze(-1), zero], dim=-1)
-            amap[new] = torch.cat([top, bottom], dim=1)
-            h[new] = (rows.transpose(-1, -2) @ prior.reshape(u, m, 1)).squeeze(-1)
-            ce[new] = torch.stack([prior.square().sum((1, 2)), p0.square().sum((1, 2))], -1)
+            y0_rows = torch.cat(
+                [-kmat.transpose(-1, -2), -dvec.unsqueeze(-1), zn.unsqueeze(-1).expand(u, n, n)],
+                dim=-1,
+            )
+            one_row = torch.cat([-h, -0.5 * cp.unsqueeze(-1), zn], dim=-1).unsqueeze(1)
+            sq_row = torch.cat([torch.zeros_like(h), -0.5 * e.unsqueeze(-1), zn], dim=-1).unsqueeze(
+                1
+            )
+            amap[new] = torch.cat([top, y0_rows, one_row, sq_row], dim=1)
             known[new] = True
-        return amap, h, ce
+        return amap
 
-    def _position_information_batch(self, observed: torch.Tensor, cand: torch.Tensor):
-        """(eta (B, kk, r), quad (B, kk), grouping) of :meth:`_position_information` for a
-        batch (unscaled by the noise), with
-        the maps of :meth:`_batch_maps`: the items that share a candidate value are one GEMM
-        against its map, so no per-item residuals are formed."""
+    def _position_information_batch(
+        self, observed: torch.Tensor, cand: torch.Tensor, evidence=None
+    ):
+        """(eta (B, kk, r), quad (B, kk), q) of :meth:`_position_information` for a batch
+        (divided by the noise), with the maps of :meth:`_batch_maps`: the items that share a
+        candidate value are one GEMM against its map, so no per-item residuals are formed.
+
+        With ``evidence`` = (e_eta (B, r), C^-1 (U, r, r) per value of ``torch.unique(cand)``)
+        also q (B, kk) = eta_all^T C^-1 eta_all, eta_all = eta + e_eta, in the same loop;
+        else q is None."""
         b, kk = cand.shape
         _, n_obs, n = observed.shape
         m = n_obs * n
+        noise = self.noise_var
         y0 = observed[:, 0]
-        y_aug = torch.cat([observed.reshape(b, m), y0], dim=1)  # (B, m + n)
+        ones = torch.ones((b, 1), dtype=observed.dtype, device=observed.device)
+        y0_sq = y0.square().sum(-1, keepdim=True)
+        y_aug = torch.cat([observed.reshape(b, m), y0, ones, y0_sq], dim=1)  # (B, m + n + 2)
         c = cand.long()
         uniq, inv = torch.unique(c, return_inverse=True)
-        amap, h, ce = self._batch_maps(n_obs, uniq)
+        amap = self._batch_maps(n_obs, uniq)
         width = amap.shape[-1]
+        r = width - 1 - n
         flat = inv.reshape(-1)
         order = flat.argsort()
         counts = torch.bincount(flat, minlength=uniq.shape[0]).tolist()
         item = order // kk  # the item of each (item, slot), in candidate order
         out = torch.empty((b * kk, width), dtype=observed.dtype, device=observed.device)
+        q_sorted = None
+        if evidence is not None:
+            e_eta, cinv = evidence
+            q_sorted = torch.empty(b * kk, dtype=observed.dtype, device=observed.device)
         start = 0
-        for cu, cnt in zip(uniq.tolist(), counts, strict=True):
+        for i, (cu, cnt) in enumerate(zip(uniq.tolist(), counts, strict=True)):
             if cnt:
                 sl = slice(start, start + cnt)
-                torch.mm(y_aug.index_select(0, item[sl]), amap[cu], out=out[sl])
+                rows = item[sl]
+                g = torch.mm(y_aug.index_select(0, rows), amap[cu], out=out[sl])
+                if q_sorted is not None:
+                    eta_all = g[:, :r] / noise + e_eta.index_select(0, rows)
+                    q_sorted[sl] = ((eta_all @ cinv[i]) * eta_all).sum(-1)
                 start += cnt
         g = torch.empty_like(out).index_copy_(0, order, out).view(b, kk, width)
-        r = h.shape[-1]
-        flat_c = c.reshape(-1)
-        eta = g[..., :r] - h.index_select(0, flat_c).view(b, kk, r)
-        cp, e = ce.index_select(0, flat_c).view(b, kk, 2).unbind(-1)
-        y0 = y0.unsqueeze(1)
+        eta = g[..., :r] / noise
         quad = (
             observed.reshape(b, 1, m).square().sum(-1)
             - 2 * g[..., r]
-            - 2 * (g[..., r + 1 :] * y0).sum(-1)
-            + cp
-            + e * y0.square().sum(-1)
-        )
-        return eta, quad, (uniq, inv, order, counts)
+            - 2 * (g[..., r + 1 :] * y0.unsqueeze(1)).sum(-1)
+        ) / noise
+        q = None
+        if q_sorted is not None:
+            q = torch.empty_like(q_sorted).index_copy_(0, order, q_sorted).view(b, kk)
+        return eta, quad, q
 
     def _position_information(self, observed: torch.Tensor, cand: torch.Tensor, need_lam=True):
         """:func:`eaip_torch.gaussian._latent_information` (lam (B, kk, r, r), eta (B, kk, r),
@@ -793,7 +812,7 @@ class InteractionPrimitive(ResizableBuffers):
             eta, quad, _ = self._position_information_batch(observed, cand)
             lam = (self._position_grams(n_obs, cand) / noise) if need_lam else None
             m = n_obs * n
-            return lam, eta / noise, quad / noise, m * torch.log(noise), m
+            return lam, eta, quad, m * torch.log(noise), m
         if b == 1:
             idx = k * (cand - 1).unsqueeze(-1) / (n_obs - 1)  # (B, kk, T')
             rows, resid, _ = self._position_rows(observed.unsqueeze(1), idx, observed[:, :1])
@@ -925,31 +944,25 @@ class InteractionPrimitive(ResizableBuffers):
         b, kk = cand.shape
         n_obs, n = observed.shape[1], observed.shape[2]
         noise = self.noise_var
-        eta, quad, (uniq, inv, order, counts) = self._position_information_batch(observed, cand)
-        eta, quad = eta / noise, quad / noise
         m = n_obs * n
-        e_lam, eta_all, quad_all, logdet_all, m_all = self._add_env(
+        if kk == 1:
+            eta = self._position_information_batch(observed, cand)[0]
+            return None, None, eta, None
+        e_lam = None if env_info is None else env_info[0][0]
+        uniq, inv = torch.unique(cand.long(), return_inverse=True)
+        _, logdet_u, cinv_u = self._candidate_chols(n_obs, uniq, e_lam, token, inverse=True)
+        r = cinv_u.shape[-1]
+        e_eta = (
+            torch.zeros((b, r), dtype=observed.dtype, device=observed.device)
+            if env_info is None
+            else env_info[1]
+        )
+        eta, quad, q = self._position_information_batch(observed, cand, (e_eta, cinv_u))
+        _, _, quad_all, logdet_all, m_all = self._add_env(
             env_info, eta, quad, m * math.log(noise), m
         )
-        if kk == 1:
-            return None, None, eta, None
-        _, logdet_u, cinv_u = self._candidate_chols(
-            n_obs, uniq, None if e_lam is None else e_lam[0], token, inverse=True
-        )
-        # |L^-1 eta|^2 = eta^T C^-1 eta, per candidate value over the items that have it
-        r = eta.shape[-1]
-        e_sorted = eta_all.reshape(-1, r).index_select(0, order)
-        q_sorted = torch.empty(b * kk, dtype=eta.dtype, device=eta.device)
-        start = 0
-        for i, cnt in enumerate(counts):
-            if cnt:
-                sl = slice(start, start + cnt)
-                q_sorted[sl] = ((e_sorted[sl] @ cinv_u[i]) * e_sorted[sl]).sum(-1)
-                start += cnt
-        q = torch.empty_like(q_sorted).index_copy_(0, order, q_sorted)
-        quad_all = quad_all - q.view(b, kk)
         logdet_c = logdet_u.index_select(0, inv.reshape(-1)).view(b, kk)
-        ll = -0.5 * (quad_all + logdet_c + logdet_all + m_all * math.log(2 * math.pi))
+        ll = -0.5 * (quad_all - q + logdet_c + logdet_all + m_all * math.log(2 * math.pi))
         return ll, None, eta, None
 
     def _candidates(self, t_dtw: torch.Tensor) -> torch.Tensor:
