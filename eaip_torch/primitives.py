@@ -46,6 +46,7 @@ from torch.nn.functional import embedding_bag
 from ._buffers import ResizableBuffers
 from ._checks import as_tensor, check_finite, check_int, check_positive, check_rank
 from ._io import write_atomic
+from ._kept import KeptTables
 from .dmp import DMP, derivatives
 from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
 from .gaussian import (
@@ -53,7 +54,6 @@ from .gaussian import (
     _condition_information,
     _latent_evidence,
     _latent_information,
-    _latent_precision_cholesky,
     latent_factor,
 )
 from .phase import PHASE_FEATURES, PhaseEstimate, _features, _open_end_phase
@@ -79,10 +79,6 @@ def _lerp_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts)
-
-
-# from this batch size on, Prediction.std takes the products-of-pairs route
-_STD_PAIRS_MIN_BATCH = 8
 
 
 @dataclass
@@ -154,7 +150,7 @@ class Prediction:
         return self.mean.unsqueeze(0) + (dev.squeeze(1) if self._squeeze else dev)
 
 
-class InteractionPrimitive(ResizableBuffers):
+class InteractionPrimitive(KeptTables, ResizableBuffers):
     """An Interaction Primitive over N DoFs, of which ``observed_dofs`` are the partner's.
 
     Args:
@@ -476,33 +472,6 @@ class InteractionPrimitive(ResizableBuffers):
         """(the e* rows' whitened prior-mean information or None, token): see the EaIP's."""
         return None, ("no env",)
 
-    def prepare(self, n_observed, *, batch: bool = False) -> InteractionPrimitive:
-        """Form, before a real-time loop starts, every table that predictions from T'
-        observed frames keep (see :meth:`clear_cache`), for every t* in 2 ... T, so that no
-        call in the loop pays for a first use. ``n_observed``: T' or a sequence of them (at
-        most 8); ``batch=True`` also forms the maps of the batched candidate search. Returns
-        the model. Where nothing is kept (``obs_space="forcing"``, or tables that carry
-        gradients), it does nothing."""
-        self._require_fitted()
-        lengths = [n_observed] if isinstance(n_observed, int) else list(n_observed)
-        lengths = [check_int(v, "n_observed", minimum=3) for v in lengths]
-        if len(lengths) > self._CACHE_LENGTHS:
-            raise ValueError(
-                f"n_observed names {len(lengths)} lengths; at most {self._CACHE_LENGTHS} are kept"
-            )
-        hit, token = self._env_lam_token()
-        if not self._kept(token):
-            return self
-        e_lam = None if hit is None else hit[2]
-        c = torch.arange(2, self.length + 1, device=self._obs_pos_rows.device)
-        with torch.no_grad():
-            for n_obs in lengths:
-                self._candidate_chols(n_obs, c, e_lam, token, inverse=True)
-                self._std_table(n_obs, token, c)
-                if batch:
-                    self._batch_maps(n_obs, c)
-        return self
-
     def _rows_at(self, observed: torch.Tensor, t_star: torch.Tensor):
         """Observation rows of standardised frames (B, T', n) placed on reference frames
         1 ... t_star (B,): (rows (B, m, r) = H F, residual (B, m) = y - H mu - offset,
@@ -567,230 +536,6 @@ class InteractionPrimitive(ResizableBuffers):
         rows = self._obs_pos_rows[index].view(n, -1)
         return rows, frame - aux[:n] - aux[n:] * y0
 
-    # the tables of at most this many observed lengths are kept; the oldest length goes first
-    _CACHE_LENGTHS = 8
-
-    def _kept_table(self, key: tuple, make):
-        """The kept table ``key`` (its observed length at key[1]), made by ``make()`` on first
-        use; making one for a new length beyond :attr:`_CACHE_LENGTHS` drops the tables of
-        the oldest length."""
-        entry = self._gram_cache.get(key)
-        if entry is None:
-            lengths = list(dict.fromkeys(k[1] for k in self._gram_cache))
-            if key[1] not in lengths and len(lengths) >= self._CACHE_LENGTHS:
-                for k in [k for k in self._gram_cache if k[1] == lengths[0]]:
-                    del self._gram_cache[k]
-            entry = self._gram_cache[key] = make()
-        return entry
-
-    def clear_cache(self) -> None:
-        """Free what predictions keep between calls.
-
-        Everything that depends on the fitted model and on where the observed frames fall
-        (T', t*), not on the observed values, is formed on first use and kept: per observed
-        length T', each candidate t*'s Gram block, Cholesky factor and C^-1, the maps of a
-        batched candidate search and the std band: about 12 MB per T' at Baxter size (28 MB
-        with a batch's maps), for at most 8 lengths. ``fit`` and ``load_state_dict`` clear
-        them; this does so on demand, e.g. to time a cold start or to free the memory. See
-        :meth:`prepare` to form them before a real-time loop starts."""
-        self._gram_cache = {}
-        self._consts = {}
-
-    def _placement_entry(self, n_obs: int):
-        """The per-length cache of :meth:`_position_grams`: (grams (T + 1, r, r), known
-        (T + 1,) bool, lo (T + 1, T') long, frac (T + 1, T', 1), prior (T + 1, T', n), p0
-        (T + 1, T', 1), lo and lo + 1 repeated over the n DoFs (T + 1, T', n), spans (list)),
-        where row c of lo and frac places T' frames for t* = c as :meth:`_rows_at` does
-        (reference index lo + frac), prior + p0 y0 is the prior mean's response at those
-        frames (see :meth:`_position_rows`) and spans[c] = lo[c, -1] + 2."""
-        tab = self._obs_pos_rows
-        key = ("place", n_obs, tab.device, tab.dtype)
-        return self._kept_table(key, lambda: self._new_placement_entry(n_obs))
-
-    def _new_placement_entry(self, n_obs: int):
-        tab = self._obs_pos_rows
-        n, t = len(self.observed_dofs), self.length
-        r = tab.shape[-1] // n
-        grams = torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device)
-        known = torch.zeros(t + 1, dtype=torch.bool, device=tab.device)
-        k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
-        c = torch.arange(t + 1, dtype=tab.dtype, device=tab.device)
-        idx = k * (c - 1).unsqueeze(-1) / (n_obs - 1)
-        lo = idx.floor().long().clamp(0, t - 2)
-        frac = (idx - lo.to(idx.dtype)).clamp(0, 1).unsqueeze(-1)
-        aux = self._obs_pos_aux
-        a_lo = aux[lo]
-        a = a_lo + frac * (aux[lo + 1] - a_lo)  # [H mu + p1 v0 | p0] at the placed frames
-        prior, p0 = a[..., :n].contiguous(), a[..., n:].contiguous()
-        # lo repeated over the n DoFs as scatter indices, and per t* the number of reference
-        # frames its placement reaches (a list: read without a tensor op)
-        at_lo = lo.unsqueeze(-1).expand(*lo.shape, n).contiguous()
-        spans = (lo[:, -1] + 2).tolist()
-        return grams, known, lo, frac, prior, p0, at_lo, at_lo + 1, spans
-
-    def _position_grams(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
-        """(H F)^T (H F) (*cand.shape, r, r), unscaled by the noise, of T' = ``n_obs`` frames
-        placed as :meth:`_rows_at` places them for each candidate t* in ``cand`` (integers,
-        2 ... T).
-
-        They depend on the model and on (T', t*) alone, not on the observation, so each is
-        formed once, when first needed, and kept per observed length (a controller's
-        window is usually one length). :meth:`_build_tables` clears them."""
-        grams, known = self._placement_entry(n_obs)[:2]
-        c = cand.long()
-        new = c[~known[c]]
-        if new.numel():
-            tab = self._obs_pos_rows
-            n = len(self.observed_dofs)
-            r = tab.shape[-1] // n
-            new = torch.unique(new)
-            k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
-            idx = k * (new - 1).to(tab.dtype).unsqueeze(-1) / (n_obs - 1)
-            rows = self._interpolate_position_tables(idx)[0].view(new.shape[0], n_obs * n, r)
-            grams[new] = rows.transpose(-1, -2) @ rows
-            known[new] = True
-        return grams[c]
-
-    def _kept(self, token) -> bool:
-        """Whether the factors of (T', t*) are kept for e* rows named ``token``."""
-        return token is not None and self.obs_space == "position" and self._gram_cache_ok()
-
-    def _gram_cache_ok(self) -> bool:
-        """Cached Gram blocks carry no gradient: they are used unless the tables need one."""
-        return not (torch.is_grad_enabled() and self._obs_pos_rows.requires_grad)
-
-    def _position_information_one(self, observed: torch.Tensor, cand: torch.Tensor, need_lam):
-        """:meth:`_position_information` of one observation (1, T', n): the Gram blocks come
-        from :meth:`_position_grams`, and eta = (H F)^T resid without forming H F. Each
-        frame's residual is split between its two neighbouring reference frames with the
-        interpolation weights (1 - frac, frac), summed onto the reference frames the
-        candidates reach, and multiplied by those frames' table rows once."""
-        kk = cand.shape[-1]
-        _, n_obs, n = observed.shape
-        tab = self._obs_pos_rows
-        r = tab.shape[-1] // n
-        noise = self.noise_var
-        c = cand[0].long()
-        _, _, _, frac_tab, prior_tab, p0_tab, at_lo, at_hi, spans = self._placement_entry(n_obs)
-        frac = frac_tab[c]  # (kk, T', 1)
-        resid = observed - prior_tab[c] - p0_tab[c] * observed[:, :1]  # (kk, T', n)
-        span = max(spans[v] for v in c.tolist())  # the reference frames the candidates reach
-        w = torch.zeros((kk, span, n), dtype=observed.dtype, device=observed.device)
-        hi = frac * resid
-        w.scatter_add_(1, at_lo[c], resid - hi)
-        w.scatter_add_(1, at_hi[c], hi)
-        eta = (w.view(kk, span * n) @ tab[:span].view(span * n, r)) / noise
-        lam = (self._position_grams(n_obs, c) / noise)[None] if need_lam else None
-        quad = resid.square().sum((-1, -2)) / noise
-        m = n_obs * n
-        return lam, eta[None], quad[None], m * math.log(noise), m
-
-    def _batch_maps(self, n_obs: int, uniq: torch.Tensor) -> torch.Tensor:
-        """For T' frames placed for each distinct candidate t* in ``uniq`` (U,): the maps
-        A (U, m + n + 2, r + 1 + n) with which, for an observation y (m = T' n, frame-major)
-        that started at y0 (n), [y, y0, 1, |y0|^2] @ A gives g with
-
-            eta = g[:r],   resid^2 = |y|^2 - 2 g[r] - 2 g[r+1:] . y0,
-
-        the information of :meth:`_position_rows` without forming each item's residuals:
-        g[:r] = (H F)^T (y - p0 x y0 - prior), g[r] = y . prior - D . y0 - (cp + e |y0|^2) / 2,
-        g[r+1:] = sum_k y_k p0_k, where prior (T', n) + p0 (T',) y0 is the prior mean's
-        response at the placed frames, D = prior^T p0, cp = |prior|^2 and e = |p0|^2.
-        Kept per observed length like the Gram blocks."""
-        tab = self._obs_pos_rows
-        n, t = len(self.observed_dofs), self.length
-        r = tab.shape[-1] // n
-        m = n_obs * n
-        key = ("maps", n_obs, tab.dtype, tab.device)
-        amap, known = self._kept_table(
-            key,
-            lambda: (
-                torch.empty((t + 1, m + n + 2, r + 1 + n), dtype=tab.dtype, device=tab.device),
-                torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
-            ),
-        )
-        new = uniq[~known[uniq]]
-        if new.numel():
-            u = new.shape[0]
-            prior_tab, p0_tab = self._placement_entry(n_obs)[4:6]
-            k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
-            idx = k * (new - 1).to(tab.dtype).unsqueeze(-1) / (n_obs - 1)
-            rows = self._interpolate_position_tables(idx)[0].view(u, m, r)
-            prior, p0 = prior_tab[new], p0_tab[new]  # (U, T', n), (U, T', 1)
-            eye = torch.eye(n, dtype=tab.dtype, device=tab.device)
-            p0_rows = (p0.unsqueeze(-1) * eye).reshape(u, m, n)  # p0 x I_n
-            kmat = rows.transpose(-1, -2) @ p0_rows  # (U, r, n)
-            dvec = (prior * p0).sum(1)  # (U, n)
-            h = (rows.transpose(-1, -2) @ prior.reshape(u, m, 1)).squeeze(-1)  # (U, r)
-            cp, e = prior.square().sum((1, 2)), p0.square().sum((1, 2))
-            zn = torch.zeros((u, n), dtype=tab.dtype, device=tab.device)
-            top = torch.cat([rows, prior.reshape(u, m, 1), p0_rows], dim=-1)
-            y0_rows = torch.cat(
-                [-kmat.transpose(-1, -2), -dvec.unsqueeze(-1), zn.unsqueeze(-1).expand(u, n, n)],
-                dim=-1,
-            )
-            one_row = torch.cat([-h, -0.5 * cp.unsqueeze(-1), zn], dim=-1).unsqueeze(1)
-            sq_row = torch.cat([torch.zeros_like(h), -0.5 * e.unsqueeze(-1), zn], dim=-1).unsqueeze(
-                1
-            )
-            amap[new] = torch.cat([top, y0_rows, one_row, sq_row], dim=1)
-            known[new] = True
-        return amap
-
-    def _position_information_batch(
-        self, observed: torch.Tensor, cand: torch.Tensor, evidence=None
-    ):
-        """(eta (B, kk, r), quad (B, kk), q) of :meth:`_position_information` for a batch
-        (divided by the noise), with the maps of :meth:`_batch_maps`: the items that share a
-        candidate value are one GEMM against its map, so no per-item residuals are formed.
-
-        With ``evidence`` = (e_eta (B, r), C^-1 (U, r, r) per value of ``torch.unique(cand)``)
-        also q (B, kk) = eta_all^T C^-1 eta_all, eta_all = eta + e_eta, in the same loop;
-        else q is None."""
-        b, kk = cand.shape
-        _, n_obs, n = observed.shape
-        m = n_obs * n
-        noise = self.noise_var
-        y0 = observed[:, 0]
-        ones = torch.ones((b, 1), dtype=observed.dtype, device=observed.device)
-        y0_sq = y0.square().sum(-1, keepdim=True)
-        y_aug = torch.cat([observed.reshape(b, m), y0, ones, y0_sq], dim=1)  # (B, m + n + 2)
-        c = cand.long()
-        uniq, inv = torch.unique(c, return_inverse=True)
-        amap = self._batch_maps(n_obs, uniq)
-        width = amap.shape[-1]
-        r = width - 1 - n
-        flat = inv.reshape(-1)
-        order = flat.argsort()
-        counts = torch.bincount(flat, minlength=uniq.shape[0]).tolist()
-        item = order // kk  # the item of each (item, slot), in candidate order
-        out = torch.empty((b * kk, width), dtype=observed.dtype, device=observed.device)
-        q_sorted = None
-        if evidence is not None:
-            e_eta, cinv = evidence
-            q_sorted = torch.empty(b * kk, dtype=observed.dtype, device=observed.device)
-        start = 0
-        for i, (cu, cnt) in enumerate(zip(uniq.tolist(), counts, strict=True)):
-            if cnt:
-                sl = slice(start, start + cnt)
-                rows = item[sl]
-                g = torch.mm(y_aug.index_select(0, rows), amap[cu], out=out[sl])
-                if q_sorted is not None:
-                    eta_all = g[:, :r] / noise + e_eta.index_select(0, rows)
-                    q_sorted[sl] = ((eta_all @ cinv[i]) * eta_all).sum(-1)
-                start += cnt
-        g = torch.empty_like(out).index_copy_(0, order, out).view(b, kk, width)
-        eta = g[..., :r] / noise
-        quad = (
-            observed.reshape(b, 1, m).square().sum(-1)
-            - 2 * g[..., r]
-            - 2 * (g[..., r + 1 :] * y0.unsqueeze(1)).sum(-1)
-        ) / noise
-        q = None
-        if q_sorted is not None:
-            q = torch.empty_like(q_sorted).index_copy_(0, order, q_sorted).view(b, kk)
-        return eta, quad, q
-
     def _position_information(self, observed: torch.Tensor, cand: torch.Tensor, need_lam=True):
         """:func:`eaip_torch.gaussian._latent_information` (lam (B, kk, r, r), eta (B, kk, r),
         quad (B, kk), logdet ()) and the row count m of the position rows of standardised
@@ -846,40 +591,6 @@ class InteractionPrimitive(ResizableBuffers):
         eta = eta.view(b, kk, r) / noise
         quad = (resid**2).sum(-1) / noise
         return lam, eta, quad, m * torch.log(noise), m
-
-    def _candidate_chols(self, n_obs: int, cand: torch.Tensor, e_lam, token, inverse=False):
-        """Cholesky factors (*cand.shape, r, r) of C = I + lam [+ e_lam] for position rows of
-        T' frames placed for each candidate t* in ``cand``, their log determinants and (with
-        ``inverse``) C^-1 (from the factor, never an explicit inverse): like the Gram blocks
-        they depend on (T', t*, the noise, e_lam) alone, so they are kept; ``token`` names
-        e_lam (see :meth:`_env_information`)."""
-        tab = self._obs_pos_rows
-        key = ("chol", n_obs, self.noise_var, token, tab.dtype, tab.device)
-        t, r = self.length, self._pos_F.shape[-1]
-        chol, logdet, cinv, known = self._kept_table(
-            key,
-            lambda: (
-                torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device),
-                torch.empty(t + 1, dtype=tab.dtype, device=tab.device),
-                torch.empty((t + 1, r, r), dtype=tab.dtype, device=tab.device),
-                torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
-            ),
-        )
-        c = cand.long()
-        new = c[~known[c]]
-        if new.numel():
-            new = torch.unique(new)
-            lam = self._position_grams(n_obs, new) / self.noise_var
-            if e_lam is not None:
-                lam = lam + e_lam
-            ch = _latent_precision_cholesky(lam)
-            chol[new] = ch
-            logdet[new] = 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
-            cinv[new] = torch.cholesky_inverse(ch)
-            known[new] = True
-        if inverse:
-            return chol[c], logdet[c], cinv[c]
-        return chol[c], logdet[c]
 
     def _candidate_information(
         self, observed: torch.Tensor, cand: torch.Tensor, env_info, token=None
@@ -1064,65 +775,6 @@ class InteractionPrimitive(ResizableBuffers):
             lam = None if any(x is None for x in lams) else _cat(lams)
             info = (lam, _cat(etas))
         return pe, info, chol
-
-    def _std_band(self, chol: torch.Tensor) -> torch.Tensor:
-        """(B, T, N) predictive std of every DoF from precision factors chol (B, r, r)."""
-        b, r = chol.shape[0], chol.shape[-1]
-        if b < _STD_PAIRS_MIN_BATCH:
-            # |row g_t of H F L^-T|^2 per step and DoF, as the column sums of
-            # (L^-1 (H F)^T)^2: one (r, r) x (r, T N) product, then a sum over r that runs
-            # along contiguous rows
-            z_t = latent_factor(chol).transpose(-1, -2)  # L^-1 (B, r, r)
-            ft = self._mean_map[:r]  # (H F)^T in original units, (r, T N)
-            dev = z_t[0] @ ft if b == 1 else z_t @ ft  # (r, T N) or (B, r, T N)
-            var = dev.square_().sum(-2)
-        else:
-            # a batch: g_t^T P g_t with P = C^-1 = L^-T L^-1, as one GEMM of every item's
-            # upper triangle of P (doubled off the diagonal) against the fixed products
-            # g_ta g_tb (T N, r (r + 1) / 2); (B, r, T N) would be formed otherwise
-            pairs, iu = self._std_pairs()
-            p = torch.cholesky_inverse(chol)[:, iu[0], iu[1]]
-            var = (p @ pairs.T).clamp_min_(0)  # rounding only can take it below 0
-        var = var.view(-1, self.length, self.n_dofs) + self.noise_var * self.scale**2
-        return var.sqrt_()
-
-    def _std_table(self, n_obs: int, token, t_star: torch.Tensor) -> torch.Tensor:
-        """The std band (B, T, N) of predictions whose factors are the kept ones of
-        (T' = n_obs, t*, ``token``): one band per distinct t*, formed when first asked for
-        and kept beside the factors (a batch of B predictions costs its distinct t* values,
-        and a stream whose t* recurs costs a gather)."""
-        tab = self._obs_pos_rows
-        key = ("std", n_obs, self.noise_var, token, tab.dtype, tab.device)
-        t, n = self.length, self.n_dofs
-        table, known = self._kept_table(
-            key,
-            lambda: (
-                torch.empty((t + 1, t, n), dtype=tab.dtype, device=tab.device),
-                torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
-            ),
-        )
-        new = t_star[~known[t_star]]
-        if new.numel():
-            new = torch.unique(new)
-            e_lam = self._consts[token][2] if token in self._consts else None
-            chol = self._candidate_chols(n_obs, new, e_lam, token)[0]
-            table[new] = self._std_band(chol)
-            known[new] = True
-        return table.index_select(0, t_star)  # (a plain gather: ~2.5x faster than table[t])
-
-    def _std_pairs(self):
-        """(pairs (T N, r (r + 1) / 2), iu): g_ta g_tb over the upper triangle iu of r x r,
-        off-diagonal terms doubled, for the rows g_t of (H F) in original units, so that
-        g_t^T P g_t = pairs_t . P[iu] for a symmetric P. Formed on first use (a batched std)."""
-        hit = self._consts.get("std pairs")
-        if hit is None:
-            r = self._pos_F.shape[-1]
-            g = self._mean_map[:r].T  # (T N, r)
-            iu = torch.triu_indices(r, r, device=g.device)
-            w = torch.where(iu[0] == iu[1], 1.0, 2.0).to(g.dtype)
-            hit = ((g[:, iu[0]] * g[:, iu[1]] * w).contiguous(), iu)
-            self._consts["std pairs"] = hit
-        return hit
 
     def _chosen_lam(self, observed: torch.Tensor, t_star: torch.Tensor) -> torch.Tensor:
         """lam (B, r, r) of position rows of frames (B, T', n) placed for t* (B,)."""
