@@ -91,6 +91,8 @@ class KeptTables:
         :meth:`prepare` to form them before a real-time loop starts."""
         self._gram_cache = {}
         self._consts = {}
+        # predictions made before this point must not read what is kept from now on
+        self._generation = getattr(self, "_generation", 0) + 1
 
     def _placement_entry(self, n_obs: int):
         """The per-length cache of :meth:`_position_grams`: (grams (T + 1, r, r), known
@@ -321,8 +323,10 @@ class KeptTables:
             return chol[c], logdet[c], cinv[c]
         return chol[c], logdet[c]
 
-    def _std_band(self, chol: torch.Tensor) -> torch.Tensor:
-        """(B, T, N) predictive std of every DoF from precision factors chol (B, r, r)."""
+    def _std_band(self, chol: torch.Tensor, noise_var: float | None = None) -> torch.Tensor:
+        """(B, T, N) predictive std of every DoF from precision factors chol (B, r, r) and
+        the observation noise variance (default: the model's)."""
+        noise_var = self.noise_var if noise_var is None else noise_var
         b, r = chol.shape[0], chol.shape[-1]
         if b < _STD_PAIRS_MIN_BATCH:
             # |row g_t of H F L^-T|^2 per step and DoF, as the column sums of
@@ -339,16 +343,27 @@ class KeptTables:
             pairs, iu = self._std_pairs()
             p = torch.cholesky_inverse(chol)[:, iu[0], iu[1]]
             var = (p @ pairs.T).clamp_min_(0)  # rounding only can take it below 0
-        var = var.view(-1, self.length, self.n_dofs) + self.noise_var * self.scale**2
+        var = var.view(-1, self.length, self.n_dofs) + noise_var * self.scale**2
         return var.sqrt_()
 
-    def _std_table(self, n_obs: int, token, t_star: torch.Tensor) -> torch.Tensor:
+    def _std_table(
+        self,
+        n_obs: int,
+        token,
+        t_star: torch.Tensor,
+        chol: torch.Tensor | None = None,
+        noise_var: float | None = None,
+    ) -> torch.Tensor:
         """The std band (B, T, N) of predictions whose factors are the kept ones of
         (T' = n_obs, t*, ``token``): one band per distinct t*, formed when first asked for
         and kept beside the factors (a batch of B predictions costs its distinct t* values,
-        and a stream whose t* recurs costs a gather)."""
+        and a stream whose t* recurs costs a gather). A band not yet kept is formed from
+        ``chol`` (B, r, r), the predictions' own factors, row by row as t_star (B,) names
+        them; without ``chol`` (``prepare``) from the kept factors. ``noise_var``: the noise
+        the factors were formed with (default: the model's)."""
+        noise_var = self.noise_var if noise_var is None else noise_var
         tab = self._obs_pos_rows
-        key = ("std", n_obs, self.noise_var, token, tab.dtype, tab.device)
+        key = ("std", n_obs, noise_var, token, tab.dtype, tab.device)
         t, n = self.length, self.n_dofs
         table, known = self._kept_table(
             key,
@@ -357,12 +372,20 @@ class KeptTables:
                 torch.zeros(t + 1, dtype=torch.bool, device=tab.device),
             ),
         )
-        new = t_star[~known[t_star]]
-        if new.numel():
-            new = torch.unique(new)
-            e_lam = self._consts[token][2] if token in self._consts else None
-            chol = self._candidate_chols(n_obs, new, e_lam, token)[0]
-            table[new] = self._std_band(chol)
+        missing = ~known[t_star]
+        if bool(missing.any()):
+            if chol is None:
+                new = torch.unique(t_star[missing])
+                hit, _ = self._env_lam_token()
+                e_lam = None if hit is None else hit[2]
+                factors = self._candidate_chols(n_obs, new, e_lam, token)[0]
+            else:  # a prediction with each missing t* (they share the kept factor: any one)
+                where = torch.nonzero(missing).squeeze(-1)
+                new, slot = torch.unique(t_star[where], return_inverse=True)
+                pick = torch.empty(new.shape[0], dtype=torch.long, device=where.device)
+                pick.scatter_(0, slot, where)
+                factors = chol[pick]
+            table[new] = self._std_band(factors, noise_var)
             known[new] = True
         return table.index_select(0, t_star)  # (a plain gather: ~2.5x faster than table[t])
 

@@ -97,8 +97,12 @@ class Prediction:
     _z_mean: torch.Tensor
     _chol: torch.Tensor
     _squeeze: bool
-    # (T', token) where _chol is the kept factor of t* (see InteractionPrimitive._std_table)
+    # (T', token) where _chol is the kept factor of t* (see InteractionPrimitive._std_table),
+    # and the model's table generation then: a refit, load, move or clear_cache since makes
+    # the band come from _chol instead
     _std_key: tuple | None = None
+    _generation: int = -1
+    _noise_var: float | None = None  # the model's noise_var when it predicted
 
     def _out(self, t: torch.Tensor) -> torch.Tensor:
         return t.squeeze(0) if self._squeeze else t
@@ -117,10 +121,11 @@ class Prediction:
         the factors (position space, prior-mean e* rows), the band is one table row per t*,
         formed once and kept (see :meth:`InteractionPrimitive._std_table`)."""
         m = self._model
-        if self._std_key is not None:
+        if self._std_key is not None and self._generation == m._generation:
             n_obs, token = self._std_key
-            return self._out(m._std_table(n_obs, token, self.t_star.reshape(-1)))
-        return self._out(m._std_band(self._chol))
+            t_star = self.t_star.reshape(-1)
+            return self._out(m._std_table(n_obs, token, t_star, self._chol, self._noise_var))
+        return self._out(m._std_band(self._chol, self._noise_var))
 
     @property
     def posterior(self) -> GaussianPosterior:
@@ -290,6 +295,7 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         # other constants derived from the fitted state (the candidate grid, the reference's
         # phase features, the e* rows at the prior mean, ...), cleared with the tables
         self._consts: dict = {}
+        self._generation = 0  # counts clear_cache calls; see Prediction._generation
 
     # --- bookkeeping -----------------------------------------------------------------------
     @property
@@ -434,8 +440,13 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         )
         self._obs_loc, self._obs_scale = self.loc[od], self.scale[od]
         self._ref_obs = self.reference[:, od]
-        self._gram_cache = {}
-        self._consts = {}
+        self.clear_cache()
+
+    def _apply(self, fn, *args, **kwargs):
+        # .to(), .cuda(), .double(), ...: the kept tables were formed on the old device/dtype
+        out = super()._apply(fn, *args, **kwargs)
+        self.clear_cache()
+        return out
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
@@ -837,7 +848,18 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         std_key = (obs.shape[1], token) if self._kept(token) and not relinearised else None
         if squeeze:
             mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
-        return Prediction(mean, phase, t_star, self, z_mean, chol, squeeze, std_key)
+        return Prediction(
+            mean,
+            phase,
+            t_star,
+            self,
+            z_mean,
+            chol,
+            squeeze,
+            std_key,
+            self._generation,
+            self.noise_var,
+        )
 
     def _start_positions(self, first: torch.Tensor, start=None) -> torch.Tensor:
         """Standardised start positions (B, N) of every DoF: ``start`` (N,) or (B, N) in

@@ -319,3 +319,41 @@ def test_prepare_forms_every_table_a_loop_needs(small_toy):
     with pytest.raises(ValueError, match="at most 8"):
         m.prepare(list(range(3, 13)))
     assert ep.InteractionPrimitive([0], obs_space="forcing").fit(small_toy.train).prepare(20)
+
+
+def test_moving_the_model_drops_the_kept_tables(small_toy):
+    """.to() / .float() / .double() rebuild nothing but the buffers: the kept tables (formed on
+    the old dtype or device) are dropped and formed again, so predictions still work and agree."""
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(25)
+    ref = m.predict(obs, env=small_toy.test_env)
+    assert ref.std.isfinite().all() and len(m._gram_cache) > 0
+    m.float()
+    assert len(m._gram_cache) == 0 and len(m._consts) == 0
+    p32 = m.predict(obs.float(), env=small_toy.test_env.float())
+    assert p32.mean.dtype == torch.float32 and p32.std.dtype == torch.float32
+    assert torch.allclose(p32.mean.double(), ref.mean, rtol=1e-3, atol=1e-2)
+    m.double()  # back, with the float32-rounded state: close to, not equal to, the first
+    again = m.predict(obs, env=small_toy.test_env)
+    assert again.std.dtype == torch.float64
+    assert torch.allclose(again.std, ref.std, rtol=1e-2) and torch.equal(again.t_star, ref.t_star)
+
+
+def test_a_predictions_band_is_its_own_whatever_the_model_does_next(small_toy):
+    """std is read on demand; it comes from the prediction's own factors and noise, not from
+    tables kept (or re-formed) after a change to the model: a move, a cleared cache or a new
+    noise variance between predict and .std leave the band as it was."""
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(25)
+    env = small_toy.test_env
+    preds = [m.predict(obs, env=env) for _ in range(3)]
+    one = m.predict(obs[2], env=env[2])
+    expect = m._std_band(preds[0]._chol)
+    m.float().double()  # rounds the state, drops the tables
+    assert torch.allclose(preds[0].std, expect, rtol=1e-6)  # (from the rounded tables)
+    m.clear_cache()
+    assert torch.allclose(preds[1].std, expect, rtol=1e-6)
+    m.noise_var = 0.2
+    assert m.predict(obs, env=env).std.isfinite().all()  # tables for the new noise
+    assert torch.allclose(preds[2].std, expect, rtol=1e-6)
+    assert torch.allclose(one.std, expect[2], rtol=1e-6)
