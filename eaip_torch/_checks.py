@@ -41,11 +41,16 @@ def as_tensor(
 
 
 def check_finite(t: torch.Tensor, name: str) -> torch.Tensor:
+    finite = None
     if t.device.type == "cpu" and t.dtype in (torch.float64, torch.float32):
         # the same test through a numpy view of the memory: a fifth of the cost of two
-        # torch calls on the small arrays of a real-time loop
-        finite = bool(np.isfinite(t.detach().numpy()).all())
-    else:
+        # torch calls on the small arrays of a real-time loop (not for tensors numpy cannot
+        # view: sparse ones, or those wrapped by torch.func transforms)
+        try:
+            finite = bool(np.isfinite(t.detach().numpy()).all())
+        except (RuntimeError, TypeError):
+            finite = None
+    if finite is None:
         finite = bool(torch.isfinite(t).all())
     if not finite:
         n_bad = int((~torch.isfinite(t)).sum())

@@ -22,8 +22,11 @@ The mixin is part of :class:`eaip_torch.primitives.InteractionPrimitive`, whose 
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 
+import numpy as np
 import torch
 
 from ._checks import check_int
@@ -31,6 +34,20 @@ from .gaussian import _latent_precision_cholesky, latent_factor
 
 # from this batch size on, the std band takes the products-of-pairs route
 _STD_PAIRS_MIN_BATCH = 8
+
+# one lock for every model's kept tables: predictions may run in several threads, and a
+# table is made, filled or dropped by one at a time (a module-level lock keeps models
+# deep-copyable)
+_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def keeping():
+    """The context in which kept tables are made and filled: under the lock, without
+    autograd, and outside inference mode (a table made inside ``torch.inference_mode`` would
+    be an inference tensor, which cannot be filled in place afterwards)."""
+    with _LOCK, torch.inference_mode(False), torch.no_grad():
+        yield
 
 
 class KeptTables:
@@ -44,7 +61,8 @@ class KeptTables:
         the model. Where nothing is kept (``obs_space="forcing"``, or tables that carry
         gradients), it does nothing."""
         self._require_fitted()
-        lengths = [n_observed] if isinstance(n_observed, int) else list(n_observed)
+        single = isinstance(n_observed, int | np.integer)
+        lengths = [n_observed] if single else list(n_observed)
         lengths = [check_int(v, "n_observed", minimum=3) for v in lengths]
         if len(lengths) > self._CACHE_LENGTHS:
             raise ValueError(
@@ -55,7 +73,7 @@ class KeptTables:
             return self
         e_lam = None if hit is None else hit[2]
         c = torch.arange(2, self.length + 1, device=self._obs_pos_rows.device)
-        with torch.no_grad():
+        with keeping():
             for n_obs in lengths:
                 self._candidate_chols(n_obs, c, e_lam, token, inverse=True)
                 self._std_table(n_obs, token, c)
@@ -63,21 +81,38 @@ class KeptTables:
                     self._batch_maps(n_obs, c)
         return self
 
-    # the tables of at most this many observed lengths are kept; the oldest length goes first
+    # the tables of at most this many observed lengths, and at most this many bytes, are kept;
+    # the least recently used go first
     _CACHE_LENGTHS = 8
+    _CACHE_BYTES = 256 * 2**20
 
     def _kept_table(self, key: tuple, make):
         """The kept table ``key`` (its observed length at key[1]), made by ``make()`` on first
-        use; making one for a new length beyond :attr:`_CACHE_LENGTHS` drops the tables of
-        the oldest length."""
-        entry = self._gram_cache.get(key)
-        if entry is None:
-            lengths = list(dict.fromkeys(k[1] for k in self._gram_cache))
+        use. A new table beyond :attr:`_CACHE_LENGTHS` lengths drops those of the least
+        recently used length, and beyond :attr:`_CACHE_BYTES` the least recently used
+        tables (varying noise variances make tables of one length)."""
+        with _LOCK:
+            cache = self._gram_cache
+            entry = cache.pop(key, None)
+            if entry is not None:
+                cache[key] = entry  # most recently used last
+                return entry
+            lengths = list(dict.fromkeys(k[1] for k in reversed(cache)))  # most recent first
             if key[1] not in lengths and len(lengths) >= self._CACHE_LENGTHS:
-                for k in [k for k in self._gram_cache if k[1] == lengths[0]]:
-                    del self._gram_cache[k]
-            entry = self._gram_cache[key] = make()
-        return entry
+                for k in [k for k in cache if k[1] == lengths[-1]]:
+                    del cache[k]
+            with keeping():
+                entry = make()
+            nbytes = sum(x.nbytes for x in entry if isinstance(x, torch.Tensor))
+            total = sum(
+                sum(x.nbytes for x in v if isinstance(x, torch.Tensor)) for v in cache.values()
+            )
+            for k in list(cache):
+                if total + nbytes <= self._CACHE_BYTES:
+                    break
+                total -= sum(x.nbytes for x in cache.pop(k) if isinstance(x, torch.Tensor))
+            cache[key] = entry
+            return entry
 
     def clear_cache(self) -> None:
         """Free what predictions keep between calls.
@@ -86,9 +121,11 @@ class KeptTables:
         (T', t*), not on the observed values, is formed on first use and kept: per observed
         length T', each candidate t*'s Gram block, Cholesky factor and C^-1, the maps of a
         batched candidate search and the std band: about 12 MB per T' at Baxter size (28 MB
-        with a batch's maps), for at most 8 lengths. ``fit`` and ``load_state_dict`` clear
-        them; this does so on demand, e.g. to time a cold start or to free the memory. See
-        :meth:`prepare` to form them before a real-time loop starts."""
+        with a batch's maps), for at most 8 lengths and 256 MB in all (the least recently
+        used go first). ``fit``, ``load_state_dict`` and moves (``.to``, ``.float``, ...)
+        clear them; this does so on demand, e.g. to time a cold start or to free the memory.
+        See :meth:`prepare` to form them before a real-time loop starts. Predictions in
+        several threads share them safely (one lock)."""
         self._gram_cache = {}
         self._consts = {}
         # predictions made before this point must not read what is kept from now on
@@ -138,20 +175,27 @@ class KeptTables:
         c = cand.long()
         new = c[~known[c]]
         if new.numel():
-            tab = self._obs_pos_rows
-            n = len(self.observed_dofs)
-            r = tab.shape[-1] // n
-            new = torch.unique(new)
-            k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
-            idx = k * (new - 1).to(tab.dtype).unsqueeze(-1) / (n_obs - 1)
-            rows = self._interpolate_position_tables(idx)[0].view(new.shape[0], n_obs * n, r)
-            grams[new] = rows.transpose(-1, -2) @ rows
-            known[new] = True
+            with keeping():
+                tab = self._obs_pos_rows
+                n = len(self.observed_dofs)
+                r = tab.shape[-1] // n
+                new = torch.unique(new)
+                k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
+                idx = k * (new - 1).to(tab.dtype).unsqueeze(-1) / (n_obs - 1)
+                rows = self._interpolate_position_tables(idx)[0].view(new.shape[0], n_obs * n, r)
+                grams[new] = rows.transpose(-1, -2) @ rows
+                known[new] = True
         return grams[c]
 
     def _kept(self, token) -> bool:
         """Whether the factors of (T', t*) are kept for e* rows named ``token``."""
         return token is not None and self.obs_space == "position" and self._gram_cache_ok()
+
+    @staticmethod
+    def _batch_maps_ok(observed: torch.Tensor) -> bool:
+        """The batched search writes its GEMMs into one buffer (``out=``), which autograd
+        does not follow: an observation that needs gradients takes the per-value path."""
+        return not (torch.is_grad_enabled() and observed.requires_grad)
 
     def _gram_cache_ok(self) -> bool:
         """Cached Gram blocks carry no gradient: they are used unless the tables need one."""
@@ -209,30 +253,35 @@ class KeptTables:
         )
         new = uniq[~known[uniq]]
         if new.numel():
-            u = new.shape[0]
-            prior_tab, p0_tab = self._placement_entry(n_obs)[4:6]
-            k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
-            idx = k * (new - 1).to(tab.dtype).unsqueeze(-1) / (n_obs - 1)
-            rows = self._interpolate_position_tables(idx)[0].view(u, m, r)
-            prior, p0 = prior_tab[new], p0_tab[new]  # (U, T', n), (U, T', 1)
-            eye = torch.eye(n, dtype=tab.dtype, device=tab.device)
-            p0_rows = (p0.unsqueeze(-1) * eye).reshape(u, m, n)  # p0 x I_n
-            kmat = rows.transpose(-1, -2) @ p0_rows  # (U, r, n)
-            dvec = (prior * p0).sum(1)  # (U, n)
-            h = (rows.transpose(-1, -2) @ prior.reshape(u, m, 1)).squeeze(-1)  # (U, r)
-            cp, e = prior.square().sum((1, 2)), p0.square().sum((1, 2))
-            zn = torch.zeros((u, n), dtype=tab.dtype, device=tab.device)
-            top = torch.cat([rows, prior.reshape(u, m, 1), p0_rows], dim=-1)
-            y0_rows = torch.cat(
-                [-kmat.transpose(-1, -2), -dvec.unsqueeze(-1), zn.unsqueeze(-1).expand(u, n, n)],
-                dim=-1,
-            )
-            one_row = torch.cat([-h, -0.5 * cp.unsqueeze(-1), zn], dim=-1).unsqueeze(1)
-            sq_row = torch.cat([torch.zeros_like(h), -0.5 * e.unsqueeze(-1), zn], dim=-1).unsqueeze(
-                1
-            )
-            amap[new] = torch.cat([top, y0_rows, one_row, sq_row], dim=1)
-            known[new] = True
+            with keeping():
+                u = new.shape[0]
+                prior_tab, p0_tab = self._placement_entry(n_obs)[4:6]
+                k = torch.arange(n_obs, dtype=tab.dtype, device=tab.device)
+                idx = k * (new - 1).to(tab.dtype).unsqueeze(-1) / (n_obs - 1)
+                rows = self._interpolate_position_tables(idx)[0].view(u, m, r)
+                prior, p0 = prior_tab[new], p0_tab[new]  # (U, T', n), (U, T', 1)
+                eye = torch.eye(n, dtype=tab.dtype, device=tab.device)
+                p0_rows = (p0.unsqueeze(-1) * eye).reshape(u, m, n)  # p0 x I_n
+                kmat = rows.transpose(-1, -2) @ p0_rows  # (U, r, n)
+                dvec = (prior * p0).sum(1)  # (U, n)
+                h = (rows.transpose(-1, -2) @ prior.reshape(u, m, 1)).squeeze(-1)  # (U, r)
+                cp, e = prior.square().sum((1, 2)), p0.square().sum((1, 2))
+                zn = torch.zeros((u, n), dtype=tab.dtype, device=tab.device)
+                top = torch.cat([rows, prior.reshape(u, m, 1), p0_rows], dim=-1)
+                y0_rows = torch.cat(
+                    [
+                        -kmat.transpose(-1, -2),
+                        -dvec.unsqueeze(-1),
+                        zn.unsqueeze(-1).expand(u, n, n),
+                    ],
+                    dim=-1,
+                )
+                one_row = torch.cat([-h, -0.5 * cp.unsqueeze(-1), zn], dim=-1).unsqueeze(1)
+                sq_row = torch.cat(
+                    [torch.zeros_like(h), -0.5 * e.unsqueeze(-1), zn], dim=-1
+                ).unsqueeze(1)
+                amap[new] = torch.cat([top, y0_rows, one_row, sq_row], dim=1)
+                known[new] = True
         return amap
 
     def _position_information_batch(
@@ -310,15 +359,16 @@ class KeptTables:
         c = cand.long()
         new = c[~known[c]]
         if new.numel():
-            new = torch.unique(new)
-            lam = self._position_grams(n_obs, new) / self.noise_var
-            if e_lam is not None:
-                lam = lam + e_lam
-            ch = _latent_precision_cholesky(lam)
-            chol[new] = ch
-            logdet[new] = 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
-            cinv[new] = torch.cholesky_inverse(ch)
-            known[new] = True
+            with keeping():
+                new = torch.unique(new)
+                lam = self._position_grams(n_obs, new) / self.noise_var
+                if e_lam is not None:
+                    lam = lam + e_lam
+                ch = _latent_precision_cholesky(lam)
+                chol[new] = ch
+                logdet[new] = 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
+                cinv[new] = torch.cholesky_inverse(ch)
+                known[new] = True
         if inverse:
             return chol[c], logdet[c], cinv[c]
         return chol[c], logdet[c]
@@ -374,19 +424,20 @@ class KeptTables:
         )
         missing = ~known[t_star]
         if bool(missing.any()):
-            if chol is None:
-                new = torch.unique(t_star[missing])
-                hit, _ = self._env_lam_token()
-                e_lam = None if hit is None else hit[2]
-                factors = self._candidate_chols(n_obs, new, e_lam, token)[0]
-            else:  # a prediction with each missing t* (they share the kept factor: any one)
-                where = torch.nonzero(missing).squeeze(-1)
-                new, slot = torch.unique(t_star[where], return_inverse=True)
-                pick = torch.empty(new.shape[0], dtype=torch.long, device=where.device)
-                pick.scatter_(0, slot, where)
-                factors = chol[pick]
-            table[new] = self._std_band(factors, noise_var)
-            known[new] = True
+            with keeping():
+                if chol is None:
+                    new = torch.unique(t_star[missing])
+                    hit, _ = self._env_lam_token()
+                    e_lam = None if hit is None else hit[2]
+                    factors = self._candidate_chols(n_obs, new, e_lam, token)[0]
+                else:  # a prediction with each missing t* (they share the kept factor: any one)
+                    where = torch.nonzero(missing).squeeze(-1)
+                    new, slot = torch.unique(t_star[where], return_inverse=True)
+                    pick = torch.empty(new.shape[0], dtype=torch.long, device=where.device)
+                    pick.scatter_(0, slot, where)
+                    factors = chol[pick]
+                table[new] = self._std_band(factors, noise_var)
+                known[new] = True
         return table.index_select(0, t_star)  # (a plain gather: ~2.5x faster than table[t])
 
     def _std_pairs(self):
@@ -395,10 +446,11 @@ class KeptTables:
         g_t^T P g_t = pairs_t . P[iu] for a symmetric P. Formed on first use (a batched std)."""
         hit = self._consts.get("std pairs")
         if hit is None:
-            r = self._pos_F.shape[-1]
-            g = self._mean_map[:r].T  # (T N, r)
-            iu = torch.triu_indices(r, r, device=g.device)
-            w = torch.where(iu[0] == iu[1], 1.0, 2.0).to(g.dtype)
-            hit = ((g[:, iu[0]] * g[:, iu[1]] * w).contiguous(), iu)
-            self._consts["std pairs"] = hit
+            with keeping():
+                r = self._pos_F.shape[-1]
+                g = self._mean_map[:r].T  # (T N, r)
+                iu = torch.triu_indices(r, r, device=g.device)
+                w = torch.where(iu[0] == iu[1], 1.0, 2.0).to(g.dtype)
+                hit = ((g[:, iu[0]] * g[:, iu[1]] * w).contiguous(), iu)
+                self._consts["std pairs"] = hit
         return hit

@@ -7,19 +7,22 @@ real-time loop pinned with ``torch.set_num_threads(1)``) everything runs in the 
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 _POOL: list = [None, 0]
+_LOCK = threading.Lock()
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:
-    """One shared pool, replaced by a larger one when more workers are asked for."""
-    if _POOL[1] < workers:
-        if _POOL[0] is not None:
-            _POOL[0].shutdown(wait=False)
-        _POOL[0], _POOL[1] = ThreadPoolExecutor(workers, thread_name_prefix="eaip"), workers
-    return _POOL[0]
+    """One shared pool, replaced by a larger one when more workers are asked for (the old one
+    is not shut down: a caller in another thread may still be submitting to it; its idle
+    threads end when it is collected)."""
+    with _LOCK:
+        if _POOL[1] < workers:
+            _POOL[0], _POOL[1] = ThreadPoolExecutor(workers, thread_name_prefix="eaip"), workers
+        return _POOL[0]
 
 
 def run_split(fn: Callable[[int, int], None], n: int, workers: int, bounds=None) -> None:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import importlib
 import io
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -46,7 +47,7 @@ from torch.nn.functional import embedding_bag
 from ._buffers import ResizableBuffers
 from ._checks import as_tensor, check_finite, check_int, check_positive, check_rank
 from ._io import write_atomic
-from ._kept import KeptTables
+from ._kept import KeptTables, keeping
 from .dmp import DMP, derivatives
 from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
 from .gaussian import (
@@ -564,7 +565,7 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         kept = self._gram_cache_ok()
         if b == 1 and kept:
             return self._position_information_one(observed, cand, need_lam)
-        if kept:
+        if kept and self._batch_maps_ok(observed):
             eta, quad, _ = self._position_information_batch(observed, cand)
             lam = (self._position_grams(n_obs, cand) / noise) if need_lam else None
             m = n_obs * n
@@ -618,7 +619,7 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         ``token`` (see :meth:`_env_information`) lets the factors be kept across calls."""
         b, kk = cand.shape
         kept = self._kept(token)
-        if kept and b > 1:
+        if kept and b > 1 and self._batch_maps_ok(observed):
             return self._candidate_information_batch(observed, cand, env_info, token)
         if self.obs_space == "position":
             lam, eta, quad, logdet, m = self._position_information(observed, cand, not kept)
@@ -693,13 +694,14 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         key = (self.phase_refine, self.phase_candidates, t_dtw.dtype, t_dtw.device)
         grid = self._consts.get(key)
         if grid is None:
-            grid = self._consts[key] = torch.linspace(
-                1 - self.phase_refine,
-                1 + self.phase_refine,
-                self.phase_candidates,
-                dtype=t_dtw.dtype,
-                device=t_dtw.device,
-            )
+            with keeping():
+                grid = self._consts[key] = torch.linspace(
+                    1 - self.phase_refine,
+                    1 + self.phase_refine,
+                    self.phase_candidates,
+                    dtype=t_dtw.dtype,
+                    device=t_dtw.device,
+                )
         return (t_dtw.unsqueeze(-1) * grid).round_().clamp_(2, self.length)
 
     def _phase_and_information(
@@ -717,7 +719,9 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         key = ("ref", self.phase_features, ref.dtype, ref.device)
         feat = self._consts.get(key)
         if feat is None:
-            feat = self._consts[key] = _features(ref, self.phase_features, ref.shape[0] - 1.0)
+            with keeping():
+                feat = _features(ref, self.phase_features, ref.shape[0] - 1.0)
+                self._consts[key] = feat
         pe = _open_end_phase(
             observed,
             ref,
@@ -1054,18 +1058,24 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
     def _env_lam_token(self):
         """((w (k, r), 1/sd (k,), lam (r, r), log det R), token) of the e* rows at the prior
         mean, whitened by their noise: what does not depend on e*, kept under ``token`` (None
-        where it carries gradients and is not kept)."""
+        where it is not kept: a likelihood being trained)."""
         noise = self.env_likelihood.noise_var
-        key = ("env info", tuple(noise.tolist()))
-        hit = self._consts.get(key)
-        if hit is None:
+        trainable = self._env_trainable()
+        key = ("env info", tuple(noise.tolist()), self._env_key())
+        hit = None if trainable else self._consts.get(key)
+        if hit is not None:
+            return hit, key
+
+        def whitened():
             rows = self._env_prior()[1]
             isd = noise.rsqrt()
             w = rows * isd.unsqueeze(-1)  # whitened rows (k, r)
-            hit = (w, isd, w.T @ w, torch.log(noise).sum())
-            if w.requires_grad or isd.requires_grad:
-                return hit, None
-            self._consts[key] = hit
+            return w, isd, w.T @ w, torch.log(noise).sum()
+
+        if trainable:
+            return whitened(), None
+        with keeping():
+            hit = self._consts[key] = whitened()
         return hit, key
 
     def _env_information(self, env, batch: int):
@@ -1094,15 +1104,31 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
             )
         return h0, jac
 
+    def _env_key(self) -> tuple:
+        """What the e* rows at the prior mean depend on besides the fitted model: the
+        likelihood object and its tensors (which in-place edits, loads and refits change)."""
+        lik = self.env_likelihood
+        tensors = itertools.chain(lik.parameters(), lik.buffers())
+        return (id(lik), tuple((id(x), x.data_ptr(), x._version) for x in tensors))
+
+    def _env_trainable(self) -> bool:
+        """Whether the likelihood is being trained: its rows must then carry gradients."""
+        return torch.is_grad_enabled() and any(
+            p.requires_grad for p in self.env_likelihood.parameters()
+        )
+
     def _env_prior(self):
         """(h(mu) (k,), J F (k, r)): the e* rows linearised at the prior mean, which every
-        prediction uses first. Formed once and kept until :meth:`_build_tables` (fit, load)
-        clears it, unless they carry gradients (a likelihood being trained)."""
-        hit = self._consts.get("env_prior")
-        if hit is not None:
-            return hit
-        h0, jac = self._linearize(self.theta_mean)
-        out = (h0, jac @ self.theta_factor)
-        if not (out[0].requires_grad or out[1].requires_grad):
-            self._consts["env_prior"] = out
-        return out
+        prediction uses first. Formed once per state of the likelihood (see :meth:`_env_key`)
+        and kept until :meth:`clear_cache` (fit, load, moves), unless the likelihood is being
+        trained (then formed per call, with gradients)."""
+        if self._env_trainable():
+            h0, jac = self._linearize(self.theta_mean)
+            return h0, jac @ self.theta_factor
+        key = ("env_prior", self._env_key())
+        hit = self._consts.get(key)
+        if hit is None:
+            with keeping():
+                h0, jac = self._linearize(self.theta_mean)
+                hit = self._consts[key] = (h0, jac @ self.theta_factor)
+        return hit

@@ -1,3 +1,6 @@
+import copy
+import threading
+
 import numpy as np
 import pytest
 import torch
@@ -357,3 +360,107 @@ def test_a_predictions_band_is_its_own_whatever_the_model_does_next(small_toy):
     assert m.predict(obs, env=env).std.isfinite().all()  # tables for the new noise
     assert torch.allclose(preds[2].std, expect, rtol=1e-6)
     assert torch.allclose(one.std, expect[2], rtol=1e-6)
+
+
+class _TrainableLinear(ep.EnvironmentLikelihood):
+    """A linear h(theta) = W theta whose W is a trainable parameter (a plug-in under
+    training), fixed noise."""
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("noise_var", torch.empty(0, dtype=torch.float64))
+        self.w = None
+
+    def fit(self, theta, env):
+        theta, env = self.check_pairs(theta, env)
+        self.w = torch.nn.Parameter(torch.linalg.lstsq(theta, env).solution.T.contiguous())
+        self.noise_var = torch.full((env.shape[1],), 0.1, dtype=env.dtype)
+        return self
+
+    def forward(self, theta):
+        return theta @ self.w.T
+
+
+def test_kept_tables_follow_the_likelihood_and_keep_its_gradients(small_toy):
+    """The e* rows at the prior mean are kept per state of the likelihood: swapping it or
+    editing it in place is seen at once, and a likelihood being trained gets gradients even
+    after a no_grad prediction kept rows without them."""
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(25)
+    env = small_toy.test_env * 1.3
+
+    def fresh_prediction(model):
+        clone = copy.deepcopy(model)
+        clone.clear_cache()
+        return clone.predict(obs, env=env)
+
+    m.predict(obs, env=env).std  # noqa: B018 - fills the tables
+    with torch.no_grad():
+        m.env_likelihood.weight.mul_(3.0)
+    a, b = m.predict(obs, env=env), fresh_prediction(m)
+    assert torch.allclose(a.mean, b.mean) and torch.allclose(a.std, b.std)
+    m.env_likelihood = ep.LinearEnvironmentLikelihood(ridge=10.0).fit(m.demo_theta, m.demo_env)
+    a, b = m.predict(obs, env=env), fresh_prediction(m)
+    assert torch.allclose(a.mean, b.mean) and torch.allclose(a.std, b.std)
+
+    t = ep.EnvironmentAdaptiveIP([0, 1], env_likelihood=_TrainableLinear())
+    t.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    with torch.no_grad():
+        t.predict(obs, env=env)  # a validation pass keeps nothing that needs a gradient
+    loss = t.predict(obs, env=env).mean.square().mean()
+    (grad,) = torch.autograd.grad(loss, t.env_likelihood.w)
+    assert grad.abs().sum() > 0
+    with torch.no_grad():
+        before = t.predict(obs, env=env).mean
+        t.env_likelihood.w.mul_(2.0)  # an optimiser step
+        assert not torch.allclose(t.predict(obs, env=env).mean, before)
+
+
+def test_kept_tables_under_inference_mode_threads_and_gradients(small_toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(30)
+    env = small_toy.test_env
+    with torch.inference_mode():
+        first = m.predict(obs, env=env)
+        s_first = first.std
+    later = m.predict(obs, env=env)  # the tables made inside inference mode can be filled
+    assert torch.allclose(later.std, s_first) and torch.equal(later.t_star, first.t_star)
+    # a batch whose observation needs gradients takes the path autograd follows
+    o = obs.clone().requires_grad_()
+    m.predict(o, env=env).mean.sum().backward()
+    assert o.grad is not None and o.grad.abs().sum() > 0
+    # predictions from several threads at once, more lengths than are kept: all correct
+    lengths, expect = list(range(6, 31, 2)), {}
+    for n in lengths:
+        p = m.predict(obs[:, :n], env=env)
+        expect[n] = (p.mean, p.std)
+    errors = []
+
+    def work(seed):
+        g = torch.Generator().manual_seed(seed)
+        try:
+            for _ in range(40):
+                n = lengths[int(torch.randint(len(lengths), (1,), generator=g))]
+                p = m.predict(obs[:, :n], env=env)
+                assert torch.allclose(p.mean, expect[n][0]) and torch.allclose(p.std, expect[n][1])
+        except Exception as err:  # reported below
+            errors.append(repr(err))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(3)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert errors == []
+    assert m.prepare(np.int64(30)) is m
+
+
+def test_kept_tables_stay_within_their_byte_budget(small_toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(25)
+    m._CACHE_BYTES = 2 * 2**20  # a small budget, to see it hold
+    for i in range(30):
+        m.noise_var = 0.01 * (1 + i)  # every noise value makes tables of its own
+        assert m.predict(obs, env=small_toy.test_env).std.isfinite().all()
+    total = sum(x.nbytes for v in m._gram_cache.values() for x in v if isinstance(x, torch.Tensor))
+    assert total <= m._CACHE_BYTES
