@@ -302,40 +302,50 @@ class KeptTables:
         ones = torch.ones((b, 1), dtype=observed.dtype, device=observed.device)
         y0_sq = y0.square().sum(-1, keepdim=True)
         y_aug = torch.cat([observed.reshape(b, m), y0, ones, y0_sq], dim=1)  # (B, m + n + 2)
-        c = cand.long()
-        uniq, inv = torch.unique(c, return_inverse=True)
+        # the distinct (item, value) pairs: rounding makes an item's candidates repeat where
+        # they are closer than one frame (t* below ~50 with 26 candidates over +/-25%)
+        t1 = self.length + 1
+        key = torch.arange(b, device=cand.device).unsqueeze(1) * t1 + cand.long()
+        pairs, back = torch.unique(key, return_inverse=True)  # (P,), (B, kk)
+        n_pairs = pairs.shape[0]
+        values = pairs % t1
+        order = values.argsort(stable=True)  # the pairs grouped by candidate value
+        uniq, counts = torch.unique_consecutive(values[order], return_counts=True)
+        counts = counts.tolist()
         amap = self._batch_maps(n_obs, uniq)
         width = amap.shape[-1]
         r = width - 1 - n
-        flat = inv.reshape(-1)
-        order = flat.argsort()
-        counts = torch.bincount(flat, minlength=uniq.shape[0]).tolist()
-        item = order // kk  # the item of each (item, slot), in candidate order
-        out = torch.empty((b * kk, width), dtype=observed.dtype, device=observed.device)
-        q_sorted = None
-        if evidence is not None:
-            e_eta, cinv = evidence
-            q_sorted = torch.empty(b * kk, dtype=observed.dtype, device=observed.device)
+        item = (pairs // t1)[order]  # the item of each pair, in candidate order
+        out = torch.empty((n_pairs, width), dtype=observed.dtype, device=observed.device)
         start = 0
-        for i, (cu, cnt) in enumerate(zip(uniq.tolist(), counts, strict=True)):
-            if cnt:
+        for cu, cnt in zip(uniq.tolist(), counts, strict=True):
+            sl = slice(start, start + cnt)
+            torch.mm(y_aug.index_select(0, item[sl]), amap[cu], out=out[sl])
+            start += cnt
+        q = None
+        if evidence is not None:
+            # eta_all^T C^-1 eta_all per pair: one product per candidate value, then one sum
+            e_eta, cinv = evidence
+            eta_all = out[:, :r] / noise + e_eta.index_select(0, item)
+            prod = torch.empty_like(eta_all)
+            start = 0
+            for i, cnt in enumerate(counts):
                 sl = slice(start, start + cnt)
-                rows = item[sl]
-                g = torch.mm(y_aug.index_select(0, rows), amap[cu], out=out[sl])
-                if q_sorted is not None:
-                    eta_all = g[:, :r] / noise + e_eta.index_select(0, rows)
-                    q_sorted[sl] = ((eta_all @ cinv[i]) * eta_all).sum(-1)
+                torch.mm(eta_all[sl], cinv[i], out=prod[sl])
                 start += cnt
-        g = torch.empty_like(out).index_copy_(0, order, out).view(b, kk, width)
+            q = torch.empty(n_pairs, dtype=out.dtype, device=out.device)
+            q.index_copy_(0, order, (prod * eta_all).sum(-1))
+        back = back.reshape(-1)
+        g = torch.empty_like(out).index_copy_(0, order, out)  # pair order
+        g = g.index_select(0, back).view(b, kk, width)
         eta = g[..., :r] / noise
         quad = (
             observed.reshape(b, 1, m).square().sum(-1)
             - 2 * g[..., r]
             - 2 * (g[..., r + 1 :] * y0.unsqueeze(1)).sum(-1)
         ) / noise
-        q = None
-        if q_sorted is not None:
-            q = torch.empty_like(q_sorted).index_copy_(0, order, q_sorted).view(b, kk)
+        if q is not None:
+            q = q.index_select(0, back).view(b, kk)
         return eta, quad, q
 
     def _candidate_chols(self, n_obs: int, cand: torch.Tensor, e_lam, token, inverse=False):
