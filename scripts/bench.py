@@ -932,7 +932,7 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
     thr = []
     for b in bs:
         ob, eb = batch(b)
-        r_b = max(2, min(reps, int(200 / b) + 2))
+        r_b = max(5, min(reps, int(2000 / b) + 2))  # at least 5: one slow call is no median
         warm = 0 if ((quick or mode != "single") and b >= 1024) else 1
         for name, mdl in (("default", model), ("fast_refine0", fast)):
             t_mean = timed(lambda mdl=mdl, ob=ob, eb=eb: mdl.predict(ob, eb), r_b, warmup=warm)
