@@ -192,10 +192,13 @@ class KeptTables:
         return token is not None and self.obs_space == "position" and self._gram_cache_ok()
 
     @staticmethod
-    def _batch_maps_ok(observed: torch.Tensor) -> bool:
-        """The batched search writes its GEMMs into one buffer (``out=``), which autograd
-        does not follow: an observation that needs gradients takes the per-value path."""
-        return not (torch.is_grad_enabled() and observed.requires_grad)
+    def _batch_maps_ok(observed: torch.Tensor, env_info=None) -> bool:
+        """The batched search writes its GEMMs into buffers (``out=``), which autograd does
+        not follow: an observation or e* rows that need gradients take the per-value path."""
+        if not torch.is_grad_enabled():
+            return True
+        tensors = [observed] + ([x for x in env_info[:4] if torch.is_tensor(x)] if env_info else [])
+        return not any(x.requires_grad for x in tensors)
 
     def _gram_cache_ok(self) -> bool:
         """Cached Gram blocks carry no gradient: they are used unless the tables need one."""

@@ -619,7 +619,7 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         ``token`` (see :meth:`_env_information`) lets the factors be kept across calls."""
         b, kk = cand.shape
         kept = self._kept(token)
-        if kept and b > 1 and self._batch_maps_ok(observed):
+        if kept and b > 1 and self._batch_maps_ok(observed, env_info):
             return self._candidate_information_batch(observed, cand, env_info, token)
         if self.obs_space == "position":
             lam, eta, quad, logdet, m = self._position_information(observed, cand, not kept)
@@ -1075,7 +1075,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         if trainable:
             return whitened(), None
         with keeping():
-            hit = self._consts[key] = whitened()
+            hit = self._keep_const(key, whitened())
         return hit, key
 
     def _env_information(self, env, batch: int):
@@ -1112,10 +1112,20 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         return (id(lik), tuple((id(x), x.data_ptr(), x._version) for x in tensors))
 
     def _env_trainable(self) -> bool:
-        """Whether the likelihood is being trained: its rows must then carry gradients."""
+        """Whether the likelihood is being trained (a parameter or buffer of it needs
+        gradients): its rows must then carry them, so they are formed per call, not kept."""
+        lik = self.env_likelihood
         return torch.is_grad_enabled() and any(
-            p.requires_grad for p in self.env_likelihood.parameters()
+            x.requires_grad for x in itertools.chain(lik.parameters(), lik.buffers())
         )
+
+    def _keep_const(self, key: tuple, value):
+        """Keep ``value`` under ``key`` in the model's constants, dropping the entries of the
+        same kind (key[0]) kept for earlier states of the likelihood."""
+        for k in [k for k in self._consts if isinstance(k, tuple) and k[0] == key[0]]:
+            del self._consts[k]
+        self._consts[key] = value
+        return value
 
     def _env_prior(self):
         """(h(mu) (k,), J F (k, r)): the e* rows linearised at the prior mean, which every
@@ -1130,5 +1140,5 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         if hit is None:
             with keeping():
                 h0, jac = self._linearize(self.theta_mean)
-                hit = self._consts[key] = (h0, jac @ self.theta_factor)
+                hit = self._keep_const(key, (h0, jac @ self.theta_factor))
         return hit

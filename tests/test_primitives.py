@@ -464,3 +464,27 @@ def test_kept_tables_stay_within_their_byte_budget(small_toy):
         assert m.predict(obs, env=small_toy.test_env).std.isfinite().all()
     total = sum(x.nbytes for v in m._gram_cache.values() for x in v if isinstance(x, torch.Tensor))
     assert total <= m._CACHE_BYTES
+
+
+def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(30)
+    m.predict(obs, env=small_toy.test_env).std  # noqa: B018 - tables warm
+    e = small_toy.test_env.clone().requires_grad_()
+    m.predict(obs, env=e).mean.sum().backward()  # a batch, e* needing gradients
+    assert e.grad is not None and e.grad.abs().sum() > 0
+    # a learned env noise set as the likelihood's buffer: its gradient is kept
+    log_nv = m.env_likelihood.noise_var.detach().log().clone().requires_grad_()
+    for b in (1, 3):
+        m.env_likelihood.noise_var = log_nv.exp()
+        loss = m.predict(obs[:b], env=small_toy.test_env[:b]).mean.square().mean()
+        (g,) = torch.autograd.grad(loss, log_nv)
+        assert g.abs().sum() > 0
+    # many states of the likelihood leave one kept entry per kind, not one per state
+    m.env_likelihood.noise_var = log_nv.detach().exp()
+    for _ in range(20):
+        with torch.no_grad():
+            m.env_likelihood.weight.mul_(1.01)
+            m.predict(obs, env=small_toy.test_env)
+    kinds = [k[0] for k in m._consts if isinstance(k, tuple)]
+    assert kinds.count("env_prior") == 1 and kinds.count("env info") == 1
