@@ -287,7 +287,6 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
             "_mean_map",
             "_mean_const",
             "_mean_map_obs",
-            "_mean_const_obs",
         ):
             self.register_buffer(name, e.clone(), persistent=False)
         # H F^T H F of the observed frames placed for a candidate t*, per observed length:
@@ -429,15 +428,19 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         self._mean_map = torch.cat([traj_fs.T, p0_map.reshape(n, t * n)])
         self._mean_const = (self._traj_prior * self.scale + self.loc).reshape(-1)
         # with the default start (observed DoFs at their first frame, the others at the mean
-        # start) only the observed DoFs' start varies: [z_mean, y0_obs] @ map_obs + const_obs
+        # start) only the observed DoFs' start varies: [z_mean, y0_obs, 1] @ map_obs
         r = self._traj_F.shape[-1]
         obs_rows = torch.tensor([r + d for d in od], dtype=torch.long)
         others = [d for d in range(n) if d not in set(od)]
-        self._mean_map_obs = torch.cat([self._mean_map[:r], self._mean_map[obs_rows]])
-        self._mean_const_obs = (
+        const_obs = (
             self._mean_const
             + self.start_mean[others]
             @ self._mean_map[torch.tensor([r + d for d in others], dtype=torch.long)]
+        )
+        # the constant as a last row, for a 1 appended to [z_mean, y0_obs]: one GEMM writes the
+        # mean (a broadcast bias would first copy the constant over the whole (B, T N) output)
+        self._mean_map_obs = torch.cat(
+            [self._mean_map[:r], self._mean_map[obs_rows], const_obs.unsqueeze(0)]
         )
         self._obs_loc, self._obs_scale = self.loc[od], self.scale[od]
         self._ref_obs = self.reference[:, od]
@@ -841,9 +844,9 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         else:
             z_mean = torch.cholesky_solve(eta.unsqueeze(-1), chol).squeeze(-1)
         if start is None:  # the observed DoFs start at their first frame, the others at the mean
-            zy = torch.cat([z_mean, z_obs[:, 0]], dim=1)
-            mean = torch.addmm(self._mean_const_obs, zy, self._mean_map_obs)
-            mean = mean.view(-1, self.length, self.n_dofs)
+            one = torch.ones((b, 1), dtype=z_mean.dtype, device=z_mean.device)
+            zy = torch.cat([z_mean, z_obs[:, 0], one], dim=1)
+            mean = (zy @ self._mean_map_obs).view(-1, self.length, self.n_dofs)
         else:
             mean = self._mean_trajectory(self._start_positions(z_obs[:, 0], start), z_mean)
         t_star, phase = pe.t_star, pe.phase
