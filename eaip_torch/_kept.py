@@ -26,7 +26,6 @@ import contextlib
 import math
 import threading
 
-import numpy as np
 import torch
 
 from ._checks import check_int
@@ -61,8 +60,8 @@ class KeptTables:
         the model. Where nothing is kept (``obs_space="forcing"``, or tables that carry
         gradients), it does nothing."""
         self._require_fitted()
-        single = isinstance(n_observed, int | np.integer)
-        lengths = [n_observed] if single else list(n_observed)
+        many = isinstance(n_observed, list | tuple | range)
+        lengths = list(n_observed) if many else [n_observed]  # check_int names a bad one
         lengths = [check_int(v, "n_observed", minimum=3) for v in lengths]
         if len(lengths) > self._CACHE_LENGTHS:
             raise ValueError(

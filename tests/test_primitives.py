@@ -319,6 +319,9 @@ def test_prepare_forms_every_table_a_loop_needs(small_toy):
     )
     with pytest.raises(ValueError, match="n_observed"):
         m.prepare(2)
+    for bad in (2.5, "50", [30, 1.5]):
+        with pytest.raises(TypeError, match="n_observed must be an int"):
+            m.prepare(bad)
     with pytest.raises(ValueError, match="at most 8"):
         m.prepare(list(range(3, 13)))
     assert ep.InteractionPrimitive([0], obs_space="forcing").fit(small_toy.train).prepare(20)
