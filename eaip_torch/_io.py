@@ -1,27 +1,123 @@
-"""Writing files whole or not at all."""
+"""Writing files whole or not at all: the package's one atomic writer.
+
+Every file the package writes (models, metrics, figures, recordings, reports) goes through
+:func:`atomic_file` (or :func:`write_atomic`, its one-call form): the bytes go to a temporary
+file beside the target, are flushed and fsynced, the temporary file is renamed over the target,
+and the folder is fsynced so that the rename itself survives a power cut. A failure at any
+point leaves the old file (or nothing), never half a file. :func:`atomic_dir` does the same for
+a folder of files (the CSV and ROS bag writers).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
-import tempfile
+import shutil
+import uuid
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 
-def write_atomic(path: str | os.PathLike, data: str | bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename, so
-    a failure leaves the old file (or nothing), never half a file. The result gets the usual
-    permissions (0666 less the umask), not the temporary file's 0600."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+def _temp_beside(path: Path, suffix: str) -> Path:
+    # Beside the target, so that the final os.replace is a rename within one file system.
+    return path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}{suffix}")
+
+
+def fsync_dir(folder: str | os.PathLike) -> None:
+    """Flush a folder's entries (a rename into it) to disk; a no-op where the platform cannot
+    open folders (Windows)."""
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data.encode() if isinstance(data, str) else data)
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some file systems refuse fsync on a folder; the rename is still atomic
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, overwrite: bool = True) -> Iterator[BinaryIO]:
+    """Yield a binary file beside ``path`` that replaces ``path`` only once it is complete.
+
+    The result gets the usual permissions (0666 less the umask), not a temporary file's 0600.
+    ``overwrite=False`` refuses (``FileExistsError``) to replace an existing file.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_beside(path, ".tmp")
+    try:
+        with open(tmp, "xb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
-    return path
+    fsync_dir(path.parent)
+
+
+def write_atomic(path: str | os.PathLike, data: str | bytes, overwrite: bool = True) -> Path:
+    """Write ``data`` (text as UTF-8, or bytes) to ``path`` through :func:`atomic_file`."""
+    if not isinstance(data, str | bytes | bytearray | memoryview):
+        raise TypeError(f"data must be str or bytes, got {type(data).__name__}")
+    with atomic_file(path, overwrite) as fh:
+        fh.write(data.encode("utf-8") if isinstance(data, str) else data)
+    return Path(path)
+
+
+@contextlib.contextmanager
+def atomic_dir(folder: str | os.PathLike, overwrite: bool) -> Iterator[Path]:
+    """Yield an empty folder beside ``folder`` that is renamed to ``folder`` once complete.
+
+    An existing ``folder`` is moved aside first and deleted only after the new one is in place,
+    so a failure at any point leaves either the old folder or none, never a partial one. The
+    files written into the yielded folder, the folder and its parent are fsynced before and
+    after the rename.
+    """
+    folder = Path(folder)
+    if folder.exists():
+        if not folder.is_dir():
+            raise FileExistsError(f"{folder} exists and is not a folder")
+        if not overwrite and any(folder.iterdir()):
+            raise FileExistsError(f"{folder} exists and is not empty; pass overwrite=True")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_beside(folder, ".tmp")
+    tmp.mkdir()
+    try:
+        yield tmp
+        for f in sorted(tmp.rglob("*")):  # however they were written, every file is on disk
+            if f.is_file():
+                with open(f, "rb+") as fh:
+                    os.fsync(fh.fileno())
+            elif f.is_dir():
+                fsync_dir(f)
+        fsync_dir(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    trash = None
+    try:
+        if folder.exists():
+            trash = _temp_beside(folder, ".old")
+            trash.mkdir()
+            os.replace(folder, trash / folder.name)
+        os.replace(tmp, folder)
+        fsync_dir(folder.parent)
+    except BaseException:
+        if trash is not None and (trash / folder.name).exists() and not folder.exists():
+            os.replace(trash / folder.name, folder)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if trash is not None:
+            shutil.rmtree(trash, ignore_errors=True)

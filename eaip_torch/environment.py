@@ -95,17 +95,15 @@ trained with Lightning). A user's own class plugs in unchanged, in code or by co
 
 from __future__ import annotations
 
-import contextlib
 import itertools
-import logging
 import math
-import warnings
 
 import torch
 from torch import nn
 
 from ._buffers import ResizableBuffers
 from ._checks import as_tensor, check_finite, check_int, check_positive
+from ._lightning import quiet_lightning
 
 
 class EnvironmentLikelihood(ResizableBuffers):
@@ -282,22 +280,8 @@ class _MLPCommittee(nn.Module):
         return x
 
 
-@contextlib.contextmanager
-def _quiet_lightning():
-    """Lightning's banners, tips and PossibleUserWarnings, off for the duration of a fit."""
-    loggers = [logging.getLogger(n) for n in ("lightning", "lightning.pytorch", "lightning.fabric")]
-    levels = [lg.level for lg in loggers]
-    for lg in loggers:
-        lg.setLevel(logging.ERROR)
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", module=r"lightning(\.|$)")
-            warnings.filterwarnings("ignore", ".*does not have many workers.*")
-            warnings.filterwarnings("ignore", ".*(GPU|TPU|HPU).*available.*")
-            yield
-    finally:
-        for lg, level in zip(loggers, levels):
-            lg.setLevel(level)
+# one helper quiets Lightning for the whole package
+_quiet_lightning = quiet_lightning
 
 
 def _train_committee(

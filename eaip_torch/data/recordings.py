@@ -75,14 +75,11 @@ renames it into place, so a failure leaves nothing half-written at the target.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import math
 import os
-import shutil
-import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,6 +87,7 @@ import numpy as np
 import torch
 
 from .._checks import as_tensor, check_finite, check_int, check_positive, check_rank
+from .._io import atomic_dir, atomic_file
 from ..dmp import resample
 
 __all__ = [
@@ -243,64 +241,9 @@ def _in_file(path: Path, err: Exception) -> ValueError:
 # Atomic writes
 
 
-def _temp_beside(path: Path, suffix: str) -> Path:
-    # Beside the target, so that the final os.replace is a rename within one file system.
-    return path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}{suffix}")
-
-
-@contextlib.contextmanager
-def _atomic_file(path: Path, overwrite: bool) -> Iterator:
-    """Yield a binary file beside ``path`` that replaces ``path`` only once it is complete."""
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_beside(path, ".tmp")
-    try:
-        with open(tmp, "xb") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-@contextlib.contextmanager
-def _atomic_dir(folder: Path, overwrite: bool) -> Iterator[Path]:
-    """Yield an empty folder beside ``folder`` that is renamed to ``folder`` once complete.
-
-    An existing ``folder`` is moved aside first and deleted only after the new one is in place,
-    so a failure at any point leaves either the old folder or none, never a partial one.
-    """
-    if folder.exists():
-        if not folder.is_dir():
-            raise FileExistsError(f"{folder} exists and is not a folder")
-        if not overwrite and any(folder.iterdir()):
-            raise FileExistsError(f"{folder} exists and is not empty; pass overwrite=True")
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_beside(folder, ".tmp")
-    tmp.mkdir()
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    trash = None
-    try:
-        if folder.exists():
-            trash = _temp_beside(folder, ".old")
-            trash.mkdir()
-            os.replace(folder, trash / folder.name)
-        os.replace(tmp, folder)
-    except BaseException:
-        if trash is not None and (trash / folder.name).exists() and not folder.exists():
-            os.replace(trash / folder.name, folder)
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    finally:
-        if trash is not None:
-            shutil.rmtree(trash, ignore_errors=True)
+# The package's one atomic writer (fsyncs the files and their folder), see eaip_torch._io.
+_atomic_file = atomic_file
+_atomic_dir = atomic_dir
 
 
 # ------------------------------------------------------------------------------------------------
