@@ -1,5 +1,5 @@
 """The Baxter covering task: generator (eaip_torch.data.baxter) and evaluation
-(eaip_torch.baxter_task). Small configurations keep the whole file fast."""
+(eaip_torch.baxter.task). Small configurations keep the whole file fast."""
 
 import itertools
 import math
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import eaip_torch as ep
-from eaip_torch.baxter_task import (
+from eaip_torch.baxter.task import (
     covering_success,
     evaluate_task,
     paired_models,
@@ -295,7 +295,7 @@ def test_hydra_configs_compose_and_instantiate():
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
 
-    conf = Path(__file__).resolve().parents[1] / "conf"
+    conf = Path(__file__).resolve().parents[1] / "eaip_torch" / "conf"
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(
             config_name="config",
@@ -309,7 +309,7 @@ def test_hydra_configs_compose_and_instantiate():
                 "data.progress=false",
             ],
         )
-    assert cfg.task._target_ == "eaip_torch.baxter_task.run_baxter_task"
+    assert cfg.task._target_ == "eaip_torch.baxter.task.run_baxter_task"
     data = instantiate(cfg.data)
     assert data.name == "baxter"
     assert data.train.demos.shape == (3, 40, 13)

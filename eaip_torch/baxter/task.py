@@ -33,16 +33,16 @@ from pathlib import Path
 
 import torch
 
-from .data.baxter import (
+from ..data.baxter import (
     FRAME_RATE,
     BaxterData,
     ObjectGeometry,
     pose_features_to_rotation,
     solve_path_ik,
 )
-from .kinematics import BASE_HEIGHT, BaxterLeftArm, pose_loss
-from .kinematics.baxter import _rotation_angle
-from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive
+from ..kinematics import BASE_HEIGHT, BaxterLeftArm, robot_pose_loss
+from ..kinematics.baxter import N_HUMAN, _rotation_angle
+from ..primitives import EnvironmentAdaptiveIP, InteractionPrimitive
 
 __all__ = [
     "CoveringResult",
@@ -58,8 +58,6 @@ __all__ = [
     "robot_poses",
     "run_baxter_task",
 ]
-
-N_HUMAN = 6
 
 
 def _check_space(robot_space: str) -> str:
@@ -82,33 +80,6 @@ def robot_poses(robot: torch.Tensor, robot_space: str) -> tuple[torch.Tensor, to
     if robot.shape[-1] != 6:
         raise ValueError(f"pose trajectories must be (..., T, 6), got {tuple(robot.shape)}")
     return pose_features_to_rotation(robot)
-
-
-def robot_pose_loss(
-    pred: torch.Tensor,
-    target: torch.Tensor,
-    *,
-    robot_dofs: Sequence[int] | slice = slice(N_HUMAN, N_HUMAN + 7),
-    orientation_weight: float = 0.01,
-    reduction: str = "mean",
-) -> torch.Tensor:
-    """Differentiable FK pose loss of trajectories in the model's DoF layout (..., T, N).
-
-    The robot's joint angles are ``pred[..., robot_dofs]`` (default: DoFs 6-12, after the six
-    hand coordinates); the loss is :func:`eaip_torch.kinematics.pose_loss` of them: per
-    trajectory, the mean over T of |p_pred - p_true|^2 + orientation_weight (3 - tr(R_pred^T
-    R_true)). Gradients flow to ``pred`` (and ``target``)."""
-    pred = torch.as_tensor(pred)
-    target = torch.as_tensor(target)
-    if pred.shape[-1] != target.shape[-1]:
-        raise ValueError(
-            f"pred and target must share the DoF layout, got {tuple(pred.shape)} and "
-            f"{tuple(target.shape)}"
-        )
-    q_pred, q_true = pred[..., robot_dofs], target[..., robot_dofs]
-    if q_pred.shape[-1] != 7:
-        raise ValueError(f"robot_dofs must pick the 7 joint angles, got {q_pred.shape[-1]} DoFs")
-    return pose_loss(q_pred, q_true, orientation_weight=orientation_weight, reduction=reduction)
 
 
 # --- covering success --------------------------------------------------------------------------
@@ -610,7 +581,7 @@ def run_baxter_task(model: InteractionPrimitive, data, out_dir, **kwargs) -> Tas
     import io
     import json
 
-    from .experiment import write_atomic
+    from .._io import write_atomic
 
     figures = kwargs.pop("figures", True)
     if not isinstance(data, BaxterData):

@@ -650,11 +650,11 @@ def to_experiment_data(data: BaxterData):
     DoFs: the 6 hand coordinates (observed), then the robot's 7 joint angles or 6 pose
     features. ``test`` holds the extra held-out demonstrations (``n_test_per_object``), or the
     training ones (in-sample) when there are none; ``extras["baxter"]`` is the
-    :class:`BaxterData` (the task's own evaluation, :mod:`eaip_torch.baxter_task`, needs its
+    :class:`BaxterData` (the task's own evaluation, :mod:`eaip_torch.baxter.task`, needs its
     geometry and joint trajectories), ``extras["clean_<split>"]`` the demonstrations
     without tracking noise, the truth to score against, and in joint space
     ``extras["pose_loss"]`` the differentiable FK loss
-    :func:`eaip_torch.baxter_task.robot_pose_loss`."""
+    :func:`eaip_torch.kinematics.robot_pose_loss`."""
     from ..experiment import ExperimentData, Split
 
     def split(rec, raw, lengths, labels):
@@ -669,7 +669,7 @@ def to_experiment_data(data: BaxterData):
     if data.robot_space == "joints":
         # the differentiable FK loss for trainer objective=pose: pose_loss(pred, true) of
         # trajectories (B, T, 13) in original units
-        from ..baxter_task import robot_pose_loss
+        from ..kinematics import robot_pose_loss
 
         extras["pose_loss"] = robot_pose_loss
     for name, rec in (("test", data.test), ("novel", data.novel)):

@@ -1,4 +1,5 @@
-"""Baxter's left arm: URDF description and batched kinematics on pytorch-kinematics."""
+"""Baxter's left arm: URDF description, batched kinematics on pytorch-kinematics and the
+differentiable FK pose losses."""
 
 from eaip_torch.kinematics.baxter import (
     BASE_HEIGHT,
@@ -15,6 +16,7 @@ from eaip_torch.kinematics.baxter import (
     PoseErrors,
     pose_errors,
     pose_loss,
+    robot_pose_loss,
 )
 
 __all__ = [
@@ -32,4 +34,5 @@ __all__ = [
     "PoseErrors",
     "pose_errors",
     "pose_loss",
+    "robot_pose_loss",
 ]

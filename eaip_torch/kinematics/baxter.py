@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -553,3 +554,34 @@ def pose_errors(q_pred, q_true, *, arm: BaxterLeftArm | None = None) -> PoseErro
         position_rmse=distance_sq.mean(-1).sqrt(),
         orientation_error=_rotation_angle(pred.rotation, true.rotation).mean(-1),
     )
+
+
+# The Baxter task's DoF layout: the partner's two hands (6 coordinates), then the 7 joints.
+N_HUMAN = 6
+
+
+def robot_pose_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    *,
+    robot_dofs: Sequence[int] | slice = slice(N_HUMAN, N_HUMAN + 7),
+    orientation_weight: float = 0.01,
+    reduction: str = "mean",
+) -> torch.Tensor:
+    """Differentiable FK pose loss of trajectories in the model's DoF layout (..., T, N).
+
+    The robot's joint angles are ``pred[..., robot_dofs]`` (default: DoFs 6-12, after the six
+    hand coordinates); the loss is :func:`eaip_torch.kinematics.pose_loss` of them: per
+    trajectory, the mean over T of |p_pred - p_true|^2 + orientation_weight (3 - tr(R_pred^T
+    R_true)). Gradients flow to ``pred`` (and ``target``)."""
+    pred = torch.as_tensor(pred)
+    target = torch.as_tensor(target)
+    if pred.shape[-1] != target.shape[-1]:
+        raise ValueError(
+            f"pred and target must share the DoF layout, got {tuple(pred.shape)} and "
+            f"{tuple(target.shape)}"
+        )
+    q_pred, q_true = pred[..., robot_dofs], target[..., robot_dofs]
+    if q_pred.shape[-1] != 7:
+        raise ValueError(f"robot_dofs must pick the 7 joint angles, got {q_pred.shape[-1]} DoFs")
+    return pose_loss(q_pred, q_true, orientation_weight=orientation_weight, reduction=reduction)

@@ -1,8 +1,8 @@
 # @package _global_
 # Section V of the paper: Baxter covers an object with a bag in tandem with a partner.
-#   python scripts/train.py data=baxter experiment=paper_baxter
-#   python scripts/train.py experiment=paper_baxter data.robot_space=pose
-#   python scripts/train.py -m experiment=paper_baxter        # the grid below
+#   eaip-train data=baxter experiment=paper_baxter
+#   eaip-train experiment=paper_baxter data.robot_space=pose
+#   eaip-train -m experiment=paper_baxter        # the grid below
 # The task evaluation (leave-one-out over the 15 demonstrations plus the novel 1.00 m object,
 # IP and EaIP side by side, FK pose metrics, covering success, peak heights; Fig 6 and 7)
 # runs after the generic metrics and writes task_*.csv/json, peak_table.txt and PNGs.
@@ -14,7 +14,7 @@ eval:
   main_length: 50                       # 1.5 s at 30 Hz, as in the paper
 
 task:
-  _target_: eaip_torch.baxter_task.run_baxter_task
+  _target_: eaip_torch.baxter.task.run_baxter_task
   n_observed: 50             # raw partner frames observed (1.5 s at 30 Hz), as in the paper
   models: [ip, eaip]
   leave_one_out: true
