@@ -63,7 +63,7 @@ def build(cfg: DictConfig):
 def run_job(cfg: DictConfig) -> float:
     """:func:`run_training`, except that in a multirun a failing job records its error in
     ``error.txt`` of its own directory and returns NaN, so the other jobs still run and
-    ``scripts/report.py`` lists it as failed. A single run re-raises."""
+    ``eaip-report`` lists it as failed. A single run re-raises."""
     try:
         return run_training(cfg)
     except ConfigError:
@@ -84,7 +84,7 @@ def run_training(cfg: DictConfig) -> float:
     model, data = build(cfg)
     t0 = time.perf_counter()
     training = None
-    if cfg.trainer.name == "lightning":
+    if cfg.get("trainer") is not None:  # trainer=lightning; the default closed form has none
         model, training = learn_hyperparameters(model, data, cfg, out)
     else:
         fit_model(model, data)
@@ -115,13 +115,28 @@ def run_training(cfg: DictConfig) -> float:
 def learn_hyperparameters(model, data, cfg, out: Path):
     from eaip_torch.training import fit_hyperparameters
 
-    t = OmegaConf.to_container(cfg.trainer, resolve=True)
-    t.pop("name")
+    t = OmegaConf.to_container(cfg.learner, resolve=True)
     if t.get("objective") == "pose":
         t["pose_loss"] = data.extras.get("pose_loss")
         if t["pose_loss"] is None:
-            fail("trainer.objective=pose needs a data set with a pose loss (data=baxter)")
-    model, summary = fit_hyperparameters(model, data, out, seed=int(cfg.seed), **t)
+            fail("learner.objective=pose needs a data set with a pose loss (data=baxter)")
+    try:  # the lightning-hydra-template way: Trainer, loggers and callbacks from _target_
+        trainer = instantiate(cfg.trainer, _partial_=True)
+        loggers = [instantiate(c) for c in (cfg.get("logger") or {}).values() if c]
+        callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c]
+    except InstantiationException as err:
+        cause = err.__cause__ or err
+        fail(f"{type(cause).__name__}: {cause}")
+    model, summary = fit_hyperparameters(
+        model,
+        data,
+        out,
+        seed=int(cfg.seed),
+        trainer=trainer,
+        logger=loggers,
+        callbacks=callbacks,
+        **t,
+    )
     learned = ", ".join(f"{k}={v:.3g}" for k, v in summary["learned"].items())
     print(f"learned {learned} (val {summary['objective']} {summary['val_loss']:.4f})")
     return model, summary
@@ -135,7 +150,7 @@ def run_meta(cfg, model, data, fit_s: float) -> dict:
         "obs_space": model.obs_space,
         "noise_std": float(cfg.data.get("noise_std", 0.0)),
         "seed": int(cfg.seed),
-        "trainer": cfg.get("trainer", {}).get("name", "closed_form"),
+        "trainer": "closed_form" if cfg.get("trainer") is None else "lightning",
         "fit_seconds": fit_s,
         "n_train": int(data.train.demos.shape[0]),
         "n_test": int(data.test.demos.shape[0]),

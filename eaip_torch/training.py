@@ -24,15 +24,14 @@ them by sqrt(c / c0), exactly). The phase t* is an argmax and is not differentia
 from __future__ import annotations
 
 import copy
-import logging
 import math
-import warnings
 from collections.abc import Callable, Sequence
 
 import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from ._lightning import quiet_lightning
 from .experiment import ExperimentData
 from .gaussian import condition_latent, latent_factor
 from .primitives import InteractionPrimitive
@@ -41,20 +40,8 @@ LEARNABLE = ("noise_var", "env_noise_var", "cov_reg")
 OBJECTIVES = ("nll", "mse", "pose")
 
 
-def _quiet_lightning() -> None:
-    """No tips, banners or warnings a user cannot act on (they go to INFO/ignored)."""
-    for name in ("lightning.pytorch", "lightning.fabric", "lightning"):
-        logging.getLogger(name).setLevel(logging.WARNING)
-    warnings.filterwarnings("ignore", ".*does not have many workers.*")
-    warnings.filterwarnings("ignore", ".*LeafSpec.*")
-    warnings.filterwarnings("ignore", ".*TensorBoardLogger.*")
-    warnings.filterwarnings("ignore", ".*exists and is not empty.*")  # expected when resuming
-    try:
-        from lightning.fabric.utilities.warnings import PossibleUserWarning
-
-        warnings.filterwarnings("ignore", category=PossibleUserWarning)
-    except ImportError:  # pragma: no cover
-        pass
+# one helper quiets Lightning for the whole package
+_quiet_lightning = quiet_lightning
 
 
 def _folds(s: int, folds: int | str, seed: int) -> list[list[int]]:
@@ -329,7 +316,7 @@ def fit_hyperparameters(
     min_observed: int = 20,
     max_observed: int = 200,
     seed: int = 0,
-    logger: str = "csv",
+    logger="csv",
     resume: str | None = None,
     accelerator: str = "cpu",
     devices: int | str = 1,
@@ -337,12 +324,22 @@ def fit_hyperparameters(
     progress_bar: bool = True,
     callbacks: Sequence = (),
     pose_loss: Callable | None = None,
+    trainer: Callable[..., L.Trainer] | None = None,
 ) -> tuple[InteractionPrimitive, dict]:
     """Learn the hyperparameters of ``model`` on ``data.train`` and return a model fitted on
     all demonstrations with them, and a summary (initial and learned values, losses).
 
     Checkpoints go to ``out_dir/checkpoints`` (``last.ckpt`` every epoch); ``resume`` is a
     checkpoint path (or ``"last"``) to continue an interrupted run from.
+
+    ``logger`` is ``"csv"``, ``"tensorboard"``, ``"none"``, or Lightning logger objects (one or
+    a list). ``trainer`` makes the ``lightning.Trainer`` (e.g. ``hydra.utils.instantiate(cfg,
+    _partial_=True)`` of a ``_target_: lightning.Trainer`` config, any Trainer flags in it); it
+    is called with the logger, the callbacks and the two flags this learner needs
+    (``reload_dataloaders_every_n_epochs=1``, ``num_sanity_val_steps=0``), and then
+    ``max_epochs``, ``accelerator``, ``devices``, ``strategy`` and ``progress_bar`` here are
+    not used. Without a :class:`~lightning.pytorch.callbacks.ModelCheckpoint` among
+    ``callbacks``, one keeps ``out_dir/checkpoints/last.ckpt`` every epoch.
     """
     from pathlib import Path
 
@@ -367,31 +364,44 @@ def fit_hyperparameters(
         log = CSVLogger(str(out_dir), name="lightning_logs")
     elif logger == "tensorboard":
         log = TensorBoardLogger(str(out_dir), name="lightning_logs")
-    elif logger in (None, "none", False):
+    elif logger in (None, "none", False) or (isinstance(logger, list | tuple) and not logger):
         log = False
-    else:
+    elif isinstance(logger, str):
         raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {logger!r}")
-    ckpt = ModelCheckpoint(
-        dirpath=str(out_dir / "checkpoints"),
-        save_last=True,
-        every_n_epochs=1,
-        save_top_k=1,
-        monitor="val_loss",
-    )
-    trainer = L.Trainer(
-        max_epochs=max_epochs,
-        accelerator=accelerator,
-        devices=devices,
-        strategy=strategy,
+    else:  # Lightning logger objects
+        log = list(logger) if isinstance(logger, list | tuple) else logger
+    callbacks = list(callbacks)
+    if not any(isinstance(c, ModelCheckpoint) for c in callbacks):
+        callbacks.insert(
+            0,
+            ModelCheckpoint(
+                dirpath=str(out_dir / "checkpoints"),
+                save_last=True,
+                every_n_epochs=1,
+                save_top_k=1,
+                monitor="val_loss",
+            ),
+        )
+    needed = dict(
         logger=log,
-        callbacks=[ckpt, *callbacks],
-        enable_progress_bar=progress_bar,
-        enable_model_summary=False,
-        log_every_n_steps=1,
-        reload_dataloaders_every_n_epochs=1,
+        callbacks=callbacks,
+        reload_dataloaders_every_n_epochs=1,  # a new, seeded draw of held-out items per epoch
         num_sanity_val_steps=0,
-        default_root_dir=str(out_dir),
     )
+    if trainer is not None:
+        trainer = trainer(**needed)
+    else:
+        trainer = L.Trainer(
+            max_epochs=max_epochs,
+            accelerator=accelerator,
+            devices=devices,
+            strategy=strategy,
+            enable_progress_bar=progress_bar,
+            enable_model_summary=False,
+            log_every_n_steps=1,
+            default_root_dir=str(out_dir),
+            **needed,
+        )
     ckpt_path = None
     if resume:
         ckpt_path = str(out_dir / "checkpoints" / "last.ckpt") if resume == "last" else resume

@@ -248,7 +248,8 @@ def test_user_likelihood_plugs_in_by_hydra_config(tmp_path, monkeypatch):
     proc = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "scripts" / "train.py"),
+            "-m",
+            "eaip_torch.cli.train",
             "model=eaip",
             "+model.env_likelihood._target_=mymod.MyLikelihood",
             "++model.env_iterations=3",

@@ -9,7 +9,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 ROOT = Path(__file__).resolve().parents[1]
-CONF = ROOT / "conf"
+CONF = ROOT / "eaip_torch" / "conf"
 TINY = [
     "data.n_train_per_object=4",
     "data.n_test_per_object=2",
@@ -22,7 +22,7 @@ TINY = [
 
 def _run(script, *args, cwd=ROOT, check=True):
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / script), *args],
+        [sys.executable, "-m", f"eaip_torch.cli.{Path(script).stem}", *args],
         cwd=cwd,
         capture_output=True,
         text=True,

@@ -97,7 +97,7 @@ HYDRA_TINY = [f"data.{k}={v}" for k, v in TINY.items()] + [
 
 def _train(*args, timeout=400):
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "train.py"), *args],
+        [sys.executable, "-m", "eaip_torch.cli.train", *args],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -113,10 +113,10 @@ def test_lightning_trainer_through_hydra(tmp_path):
         "trainer=lightning",
         f"hydra.run.dir={run}",
         "trainer.max_epochs=2",
-        "trainer.steps_per_epoch=2",
-        "trainer.folds=3",
-        "trainer.max_observed=60",
-        "trainer.progress_bar=false",
+        "learner.steps_per_epoch=2",
+        "learner.folds=3",
+        "learner.max_observed=60",
+        "trainer.enable_progress_bar=false",
         *HYDRA_TINY,
     )
     assert "learned noise_var=" in out.stdout
@@ -146,7 +146,8 @@ def test_two_job_sweeps_complete_and_aggregate(tmp_path, launcher):
     rep = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "scripts" / "report.py"),
+            "-m",
+            "eaip_torch.cli.report",
             str(sweep),
             "--rank",
             "dtw_mean",

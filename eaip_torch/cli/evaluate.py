@@ -1,7 +1,7 @@
-"""Re-evaluate a trained run from its checkpoint (Hydra).
+"""``eaip-evaluate``: re-evaluate a trained run from its checkpoint (Hydra).
 
-    python scripts/evaluate.py checkpoint=outputs/runs/<date>/model.pt
-    python scripts/evaluate.py checkpoint=... eval.observed_lengths=[25,50]
+    eaip-evaluate checkpoint=outputs/runs/<date>/model.pt
+    eaip-evaluate checkpoint=... eval.observed_lengths=[25,50]
 
 The data are rebuilt from the run's own resolved config (``config_resolved.json`` beside the
 checkpoint); metrics.csv and metrics.json are written into this evaluation's run directory.

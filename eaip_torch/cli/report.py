@@ -1,7 +1,7 @@
-"""Aggregate a sweep directory into one table, the paper's claims measured, and Fig 4.
+"""``eaip-report``: aggregate a sweep into one table, the paper's claims measured, and Fig 4.
 
-    python scripts/report.py outputs/multirun/<date>            # writes results.md/.csv, fig4*.png
-    python scripts/report.py <sweep> --rank dtw_mean --at 100   # rank jobs by a metric
+    eaip-report outputs/multirun/<date>            # writes results.md/.csv, fig4*.png
+    eaip-report <sweep> --rank dtw_mean --at 100   # rank jobs by a metric
 
 Each job's metrics.json is read from its own subdirectory; a job without one is reported as
 failed and the others are still aggregated.
@@ -209,7 +209,9 @@ def update_readme(readme: Path, text: str, sweep: Path) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="eaip-report", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
     ap.add_argument("sweep", type=Path)
     ap.add_argument("--rank", metavar="METRIC", help="rank the jobs by this metric (lower first)")
     ap.add_argument("--at", type=int, default=100, help="observed length to rank/summarise at")

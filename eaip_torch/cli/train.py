@@ -1,12 +1,12 @@
-"""Fit an IP or EaIP, evaluate it and write checkpoint, metrics and figures (Hydra).
+"""``eaip-train``: fit an IP or EaIP, evaluate it and write checkpoint, metrics and figures.
 
 Examples::
 
-    python scripts/train.py                                  # EaIP, toy data, full observation
-    python scripts/train.py model=ip data.observe=partial
-    python scripts/train.py trainer=lightning                # learn sigma^2, sigma_e^2, cov_reg
-    python scripts/train.py -m experiment=paper_toy          # the Section IV grid
-    python scripts/report.py outputs/multirun/<date>         # table + Fig 4 of a sweep
+    eaip-train                                  # EaIP, toy data, full observation
+    eaip-train model=ip data.observe=partial
+    eaip-train trainer=lightning                # learn sigma^2, sigma_e^2, cov_reg
+    eaip-train -m experiment=paper_toy          # the Section IV grid
+    eaip-report outputs/multirun/<date>         # table + Fig 4 of a sweep
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 # @package _global_
 # Section IV of the paper: the grid of Fig 4 plus our robustness axes. A plain run uses the
-# defaults above; `-m` sweeps the grid below, and scripts/report.py aggregates it.
+# defaults above; `-m` sweeps the grid below, and eaip-report aggregates it.
 hydra:
   sweeper:
     params:

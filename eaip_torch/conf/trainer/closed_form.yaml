@@ -1,2 +1,4 @@
-# The paper's fit: closed-form eqs 4, 8 and 16 with the model config's hyperparameters.
-name: closed_form
+# @package _global_
+# The paper's fit: closed-form eqs 4, 8 and 16 with the model config's hyperparameters. No
+# Lightning is imported (the logger and callbacks groups are not used).
+trainer: null

@@ -1,6 +1,6 @@
 # Cluster sweeps through submitit (hydra-submitit-launcher):
-#   python scripts/train.py -m hydra/launcher=slurm hydra.launcher.partition=<yours> model=ip,eaip
-# Inspect it with: python scripts/train.py --cfg hydra -p hydra.launcher hydra/launcher=slurm
+#   eaip-train -m hydra/launcher=slurm hydra.launcher.partition=<yours> model=ip,eaip
+# Inspect it with: eaip-train --cfg hydra -p hydra.launcher hydra/launcher=slurm
 # The same plugin's local executor (CI tests it): hydra/launcher=submitit_local
 defaults:
   - submitit_slurm

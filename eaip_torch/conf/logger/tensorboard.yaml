@@ -1,0 +1,6 @@
+# TensorBoard (pip install tensorboard): tensorboard --logdir <run dir>/tensorboard
+tensorboard:
+  _target_: lightning.pytorch.loggers.TensorBoardLogger
+  save_dir: ${paths.output_dir}/tensorboard
+  name: null
+  default_hp_metric: false
