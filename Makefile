@@ -7,8 +7,9 @@ VPY     := $(VENV)/bin/python
 TORCH_PIN ?= torch==2.13.0
 STAMP   := $(VENV)/.installed
 
-.PHONY: run test lint install clean
+.PHONY: run test lint install docs docs-serve examples wheel clean
 
+# [test] = [all] (train, robot, plot, ros, sweep, examples) + [docs] + the test tools
 $(STAMP): pyproject.toml eaip_torch/_dtw.c
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q "$(TORCH_PIN)" -e ".[test]"
@@ -20,15 +21,30 @@ install: $(STAMP)
 # clean/noisy), then the table, the claims and Fig 4 of that sweep.
 run: $(STAMP)
 	@sweep=outputs/paper_toy/$$(date +%Y-%m-%d_%H-%M-%S); \
-	$(VPY) scripts/train.py -m experiment=paper_toy hydra.sweep.dir=$$sweep && \
-	$(VPY) scripts/report.py $$sweep
+	$(VENV)/bin/eaip-train -m experiment=paper_toy hydra.sweep.dir=$$sweep && \
+	$(VENV)/bin/eaip-report $$sweep
 
 lint: $(STAMP)
 	$(VPY) -m ruff check .
 	$(VPY) -m ruff format --check .
 
+# pytest includes the slow packaging checks (wheel, fresh venvs), the docs build
+# (mkdocs build --strict) and the examples; `-m "not slow"` skips the fresh venvs.
 test: lint
 	$(VPY) -m pytest
 
+# the documentation site, into site/ (the API reference comes from the docstrings)
+docs: $(STAMP)
+	$(VENV)/bin/mkdocs build --strict
+
+docs-serve: $(STAMP)
+	$(VENV)/bin/mkdocs serve
+
+examples: $(STAMP)
+	cd examples && for f in *.py; do ../$(VPY) $$f || exit 1; done
+
+wheel: $(STAMP)
+	$(VPY) -m pip wheel --no-deps --no-build-isolation -w dist .
+
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build dist site *.egg-info
