@@ -35,10 +35,10 @@ test: lint
 
 # the documentation site, into site/ (the API reference comes from the docstrings)
 docs: $(STAMP)
-	$(VENV)/bin/mkdocs build --strict
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 
 docs-serve: $(STAMP)
-	$(VENV)/bin/mkdocs serve
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs serve
 
 examples: $(STAMP)
 	cd examples && for f in *.py; do ../$(VPY) $$f || exit 1; done

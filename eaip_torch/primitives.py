@@ -161,8 +161,8 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
 
     Args:
         observed_dofs: indices of the DoFs observed at run time (the human's).
-        n_basis, alpha_y, beta_y, alpha_x, tau, width_scale, dmp_ridge, derivative,
-        savgol_window: the DMP (see :class:`eaip_torch.dmp.DMP`).
+        n_basis, alpha_y, beta_y, alpha_x, tau, width_scale, dmp_ridge, derivative, savgol_window:
+            the DMP (see :class:`eaip_torch.dmp.DMP`).
         obs_space: ``"position"`` (default) or ``"forcing"`` (the paper's eqs 10-12).
         noise_var: observation noise sigma^2 of eq 10, relative to each DoF's scale.
         cov_reg: diagonal shrinkage of Sigma, as a fraction of each parameter's variance.

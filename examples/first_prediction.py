@@ -20,6 +20,7 @@ from eaip_torch.experiment import toy_experiment_data
 
 
 def main() -> dict:
+    # --8<-- [start:main]
     data = toy_experiment_data(observe="partial")  # X observed, Y predicted
     model = ep.EnvironmentAdaptiveIP(observed_dofs=[0])  # DoF 0 (X) is the partner's
     model.fit(data.train.demos, data.train.env, lengths=data.train.lengths)  # (S, T, N), (S, k)
@@ -41,6 +42,7 @@ def main() -> dict:
         f"DTW {dtw.mean():.0f} px (EaIP) vs {dtw_ip.mean():.0f} px (IP without e*); "
         f"save/load identical: {same}"
     )
+    # --8<-- [end:main]
     return {"dtw_eaip": float(dtw.mean()), "dtw_ip": float(dtw_ip.mean()), "same": same}
 
 

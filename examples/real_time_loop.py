@@ -20,6 +20,7 @@ from eaip_torch.experiment import toy_experiment_data
 
 
 def main(frames: int = 120) -> dict:
+    # --8<-- [start:loop]
     torch.set_num_threads(1)  # steady latency at these sizes
     data = toy_experiment_data(observe="partial", n_train_per_object=6, n_test_per_object=1)
     model = ep.EnvironmentAdaptiveIP(observed_dofs=[0])
@@ -34,6 +35,7 @@ def main(frames: int = 120) -> dict:
         pred = stream.predict()  # pred.mean (T, N), pred.std, pred.phase
         latency.append(time.perf_counter() - t0)
         # robot.track(pred.mean[:, robot_dofs], phase=pred.phase)
+    # --8<-- [end:loop]
     err = ep.dtw_distance(pred.mean, data.test.demos[0])
     print(
         f"{len(latency)} frames: observe + predict median {statistics.median(latency) * 1e3:.2f}"
