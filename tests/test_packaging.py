@@ -130,9 +130,9 @@ def test_bare_dependencies_are_torch_and_numpy_only():
         got = " ".join(extras[extra]).lower()
         assert all(n.lower() in got for n in needs), (extra, extras[extra])
     assert project["scripts"] == {
-        "eaip-train": "eaip_torch.cli.train:main",
-        "eaip-evaluate": "eaip_torch.cli.evaluate:main",
-        "eaip-report": "eaip_torch.cli.report:main",
+        "eaip-train": "eaip_torch.cli:train",
+        "eaip-evaluate": "eaip_torch.cli:evaluate",
+        "eaip-report": "eaip_torch.cli:report",
         "eaip-bench": "eaip_torch.bench:main",
     }
 
@@ -253,8 +253,10 @@ def test_bare_wheel_serves_a_controller_without_the_training_stack(
     assert missing == "[]", f"the bare install has {missing}"
     proc = _sh([bin_ / "python", "-c", _controller_code()], cwd=tmp_path, timeout=300)
     assert "controller ok" in proc.stdout and "compiled DTW: False" in proc.stdout
-    # the training commands say what to install instead of a bare traceback deep inside
-    assert (bin_ / "eaip-train").exists()
+    # the training commands say what to install instead of a traceback from deep inside
+    proc = subprocess.run([bin_ / "eaip-train"], cwd=tmp_path, capture_output=True, text=True)
+    assert proc.returncode == 2 and 'pip install "eaip_torch[train]"' in proc.stderr
+    assert "Traceback" not in proc.stderr
 
 
 @pytest.mark.slow

@@ -8,8 +8,42 @@ in (``outputs/``, see the ``paths`` group). Importing :mod:`eaip_torch` never im
 package, so a controller gets no Hydra in its process.
 """
 
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
 from pathlib import Path
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "conf"
 
-__all__ = ["CONFIG_DIR"]
+__all__ = ["CONFIG_DIR", "evaluate", "report", "train"]
+
+
+def _run(command: str, module: str, needs: tuple[str, ...]):
+    """Run ``eaip_torch.cli.<module>.main``, or say which extra to install (a bare install has
+    torch and numpy only) instead of a traceback from deep inside an import."""
+    missing = [m for m in needs if importlib.util.find_spec(m) is None]
+    if missing:
+        print(
+            f"{command} needs {', '.join(missing)}, which this install lacks: "
+            f'pip install "eaip_torch[train]" (or "eaip_torch[all]")',
+            file=sys.stderr,
+        )
+        return 2
+    return importlib.import_module(f"eaip_torch.cli.{module}").main()
+
+
+def train():
+    """``eaip-train``: see :mod:`eaip_torch.cli.train`."""
+    return _run("eaip-train", "train", ("hydra", "omegaconf", "tqdm"))
+
+
+def evaluate():
+    """``eaip-evaluate``: see :mod:`eaip_torch.cli.evaluate`."""
+    return _run("eaip-evaluate", "evaluate", ("hydra", "omegaconf", "tqdm"))
+
+
+def report():
+    """``eaip-report``: see :mod:`eaip_torch.cli.report` (figures need matplotlib)."""
+    return _run("eaip-report", "report", ())
