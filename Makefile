@@ -31,7 +31,7 @@ lint: $(STAMP)
 # pytest includes the slow packaging checks (wheel, fresh venvs), the docs build
 # (mkdocs build --strict) and the examples; `-m "not slow"` skips the fresh venvs.
 test: lint
-	$(VPY) -m pytest
+	$(VPY) -m pytest --durations=10
 
 # the documentation site, into site/ (the API reference comes from the docstrings)
 docs: $(STAMP)

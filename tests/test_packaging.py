@@ -236,17 +236,22 @@ def test_wheel_builds_without_a_c_compiler(wheel_without_compiler):
     assert not [n for n in names if n.endswith(".so")], "CC=/bin/false still compiled the DTW"
 
 
-def _venv(path: Path) -> Path:
+@pytest.fixture
+def venv(tmp_path):
+    """A fresh virtual environment (no system site-packages), removed afterwards: each holds
+    a whole torch install (~1 GB)."""
+    path = tmp_path / "venv"
     _sh([sys.executable, "-m", "venv", path], timeout=300)
-    return path / "bin"
+    yield path / "bin"
+    shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.mark.slow
 def test_bare_wheel_serves_a_controller_without_the_training_stack(
-    wheel_without_compiler, tmp_path
+    wheel_without_compiler, venv, tmp_path
 ):
     """torch and numpy only: fit, predict, stream, save and load, the DTW in torch/numpy."""
-    bin_ = _venv(tmp_path / "bare")
+    bin_ = venv
     _sh([bin_ / "python", "-m", "pip", "install", "-q", TORCH_PIN, wheel_without_compiler])
     probe = "import importlib.util as u; print([m for m in HEAVY if u.find_spec(m)])"
     missing = _sh([bin_ / "python", "-c", f"HEAVY = {HEAVY!r}\n{probe}"]).stdout.strip()
@@ -260,8 +265,8 @@ def test_bare_wheel_serves_a_controller_without_the_training_stack(
 
 
 @pytest.mark.slow
-def test_all_extra_runs_the_console_scripts_from_an_empty_folder(wheel, tmp_path):
-    bin_ = _venv(tmp_path / "venv")
+def test_all_extra_runs_the_console_scripts_from_an_empty_folder(wheel, venv, tmp_path):
+    bin_ = venv
     _sh([bin_ / "python", "-m", "pip", "install", "-q", TORCH_PIN, f"{wheel}[all]"])
     work = tmp_path / "empty"
     work.mkdir()
