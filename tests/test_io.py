@@ -1,0 +1,116 @@
+"""eaip_torch._io.write_atomic: outputs are written whole or not at all."""
+
+import os
+import stat
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from eaip_torch import _io
+from eaip_torch._io import write_atomic
+
+
+def _mode(path):
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_writes_text_and_bytes_and_makes_the_folder(tmp_path):
+    p = tmp_path / "a" / "b" / "out.txt"
+    assert write_atomic(p, "héllo") == p
+    assert p.read_bytes() == "héllo".encode()
+    write_atomic(p, b"\x00\x01")
+    assert p.read_bytes() == b"\x00\x01"
+    assert sorted(os.listdir(p.parent)) == ["out.txt"]  # no temporary file left
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027, 0o077])
+def test_permissions_honour_the_umask(tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        p = tmp_path / "f.json"
+        write_atomic(p, "{}")
+        assert _mode(p) == 0o666 & ~umask, oct(_mode(p))
+        # replacing an existing file gives it the same, usual, permissions
+        write_atomic(p, "{}")
+        assert _mode(p) == 0o666 & ~umask
+    finally:
+        os.umask(old)
+
+
+def test_a_failed_rename_keeps_the_old_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    p = tmp_path / "model.pt"
+    p.write_text("old contents")
+
+    def boom(*args, **kwargs):
+        raise OSError("disk gone")
+
+    monkeypatch.setattr(os, "replace", boom)
+    monkeypatch.setattr(os, "rename", boom)
+    with pytest.raises(OSError, match="disk gone"):
+        write_atomic(p, "new contents " * 1000)
+    assert p.read_text() == "old contents"
+    assert os.listdir(tmp_path) == ["model.pt"]
+
+
+def test_a_failure_mid_write_keeps_the_old_file(tmp_path):
+    """A real failure part-way through writing: the file-size limit (RLIMIT_FSIZE) makes the
+    kernel refuse bytes past 4 KiB, whatever the writer does. The old file must survive whole
+    and no partial file may be left, which writing in place cannot give."""
+    resource = pytest.importorskip("resource")
+    del resource
+    p = tmp_path / "report.md"
+    p.write_text("old contents")
+    script = textwrap.dedent(
+        f"""
+        import resource, signal, sys
+        from eaip_torch._io import write_atomic
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of the signal
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
+        try:
+            write_atomic({str(p)!r}, "x" * 100_000)
+        except OSError as err:
+            print("failed:", err.errno)
+            sys.exit(0)
+        sys.exit(3)
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert out.returncode == 0, (out.stdout, out.stderr)
+    assert "failed" in out.stdout
+    assert p.read_text() == "old contents"
+    assert os.listdir(tmp_path) == ["report.md"]
+
+
+def test_a_new_path_that_fails_leaves_nothing(tmp_path, monkeypatch):
+    monkeypatch.setattr(os, "replace", lambda *a, **k: (_ for _ in ()).throw(OSError("no")))
+    with pytest.raises(OSError):
+        write_atomic(tmp_path / "new.txt", "data")
+    assert os.listdir(tmp_path) == []
+
+
+def test_fsync_is_called_on_the_data_before_the_rename(tmp_path, monkeypatch):
+    """A rename can reach the disk before the data it names: without fsync a crash can leave
+    an empty file in place of the old one."""
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", os.fstat(fd).st_size))
+        return real_fsync(fd)
+
+    def replace(src, dst, *args, **kwargs):
+        events.append(("replace", os.path.basename(dst)))
+        return real_replace(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(_io.os, "fsync", fsync, raising=False)
+    monkeypatch.setattr(_io.os, "replace", replace, raising=False)
+    write_atomic(tmp_path / "x.bin", b"12345678")
+    names = [e[0] for e in events]
+    assert "replace" in names
+    before = events[: names.index("replace")]
+    # the temporary file's data (8 bytes) were synced before the rename
+    assert ("fsync", 8) in before, events
