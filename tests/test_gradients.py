@@ -1,0 +1,194 @@
+"""Gradients against finite differences (torch.autograd.gradcheck): of eq 14's conditioning,
+of the evidence that the phase search and Lightning optimise, and of the held-out losses
+Lightning learns the noise variances from.
+
+The position and forcing rows are private to the model; they are checked here through the
+public, differentiable paths that use them: the learner's held-out loss (as a function of
+log sigma^2, log sigma_e^2 and log cov_reg, in position and in forcing space) and predict()
+(as a function of the observed frames, of e* and of the likelihood's noise variances).
+"""
+
+import numpy as np
+import pytest
+import reference as ref
+import torch
+from torch.func import functional_call
+
+import eaip_torch as ep
+from eaip_torch.experiment import toy_experiment_data
+from eaip_torch.gaussian import latent_factor
+from eaip_torch.training import HeldOutDataModule, HyperparameterLearner
+
+F64 = torch.float64
+
+
+def _rand(*shape, seed):
+    return torch.randn(*shape, dtype=F64, generator=torch.Generator().manual_seed(seed))
+
+
+def test_condition_gaussian_gradcheck():
+    d, m = 4, 3
+    a = _rand(d, 2, seed=1)  # a rank-2 prior: singular covariance
+
+    def f(mean, fac, h, y, noise):
+        out = ep.condition_gaussian(mean, fac @ fac.T, h, y, noise.exp())
+        return out.mean, out.covariance
+
+    args = (_rand(d, seed=2), a, _rand(m, d, seed=3), _rand(m, seed=4), _rand(m, seed=5) * 0.3)
+    args = tuple(x.clone().requires_grad_() for x in args)
+    assert torch.autograd.gradcheck(f, args)
+
+
+def test_condition_gaussian_is_eq14_by_numpy():
+    d, m = 5, 3
+    fac = _rand(d, 2, seed=6)
+    mean, h, y, noise = _rand(d, seed=7), _rand(m, d, seed=8), _rand(m, seed=9), _rand(m, seed=10)
+    noise = noise.abs() + 0.1
+    out = ep.condition_gaussian(mean, fac @ fac.T, h, y, noise)
+    want_m, want_c = ref.condition(
+        mean.numpy(), (fac @ fac.T).numpy(), h.numpy(), y.numpy(), np.diag(noise.numpy())
+    )
+    # measured 2.2e-16 and 1.1e-15 absolute on values ~1 and ~0.2 (Joseph form against the
+    # textbook form)
+    np.testing.assert_allclose(out.mean.numpy(), want_m, rtol=0, atol=2e-15)
+    np.testing.assert_allclose(out.covariance.numpy(), want_c, rtol=0, atol=5e-15)
+
+
+def test_condition_latent_and_evidence_gradcheck_wrt_noise():
+    """The evidence log N(resid; 0, B B^T + diag(noise)) of observation rows stacked with
+    environment rows (their own variance), as a function of both variances."""
+    m_obs, k, r = 6, 2, 4
+    rows = _rand(m_obs + k, r, seed=11)
+    resid = _rand(m_obs + k, seed=12)
+
+    def evidence(log_noise, log_env):
+        noise = torch.cat([log_noise.exp().expand(m_obs), log_env.exp().expand(k)])
+        return ep.log_marginal_likelihood(rows, resid, noise)
+
+    def posterior(log_noise, log_env):
+        noise = torch.cat([log_noise.exp().expand(m_obs), log_env.exp().expand(k)])
+        z_mean, chol = ep.condition_latent(rows, resid, noise)
+        return z_mean, latent_factor(chol)
+
+    args = (torch.tensor(-1.2, dtype=F64), torch.tensor(0.4, dtype=F64))
+    args = tuple(x.requires_grad_() for x in args)
+    assert torch.autograd.gradcheck(evidence, args)
+    assert torch.autograd.gradcheck(posterior, args)
+    # and the value is the Gaussian density, by numpy
+    noise = np.concatenate([np.full(m_obs, np.exp(-1.2)), np.full(k, np.exp(0.4))])
+    want = ref.gaussian_logpdf(
+        resid.numpy(), np.zeros(m_obs + k), rows.numpy() @ rows.numpy().T + np.diag(noise)
+    )
+    # measured 1.8e-15 relative
+    assert float(evidence(*args).detach()) == pytest.approx(want, rel=1e-14)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return toy_experiment_data(
+        observe="full",
+        noise_std=2.0,
+        n_train_per_object=3,
+        n_test_per_object=1,
+        n_novel_per_object=1,
+        length=80,
+    )
+
+
+class _Loss(torch.nn.Module):
+    """The learner's held-out loss (what Lightning's training_step minimises) as a module
+    whose parameters functional_call can replace by gradcheck's inputs."""
+
+    def __init__(self, learner, items):
+        super().__init__()
+        self.learner, self.items = learner, items
+
+    def forward(self):
+        return self.learner._batch_loss(self.items)
+
+
+@pytest.mark.parametrize(
+    ("cls", "obs_space", "objective"),
+    [
+        (ep.EnvironmentAdaptiveIP, "position", "nll"),
+        (ep.EnvironmentAdaptiveIP, "forcing", "mse"),
+        (ep.InteractionPrimitive, "forcing", "nll"),
+    ],
+)
+def test_held_out_loss_gradcheck_wrt_the_learned_variances(tiny, cls, obs_space, objective):
+    model = cls(observed_dofs=tiny.observed_dofs, noise_var=0.1, obs_space=obs_space, cov_reg=1e-3)
+    dm = HeldOutDataModule(tiny, folds=3, min_observed=15, max_observed=40, val_items=3)
+    learn = ("noise_var", "env_noise_var", "cov_reg")
+    learner = HyperparameterLearner(model, tiny, dm.fold_ids, learn, objective=objective)
+    items = dm.val_dataloader().dataset.items
+    wrapped = _Loss(learner, items)
+    names = ["learner.log_noise", "learner.log_cov_reg"]
+    if model.uses_env:
+        names.append("learner.log_env_noise")
+    start = tuple(
+        dict(wrapped.named_parameters())[n].detach().clone().requires_grad_() for n in names
+    )
+
+    def loss(*values):
+        return functional_call(wrapped, dict(zip(names, values)), (), strict=False)
+
+    assert torch.autograd.gradcheck(loss, start, eps=1e-6, atol=1e-7)
+    # the loss does depend on every variance (measured |gradients| 5e-4 ... 0.19)
+    grads = torch.autograd.grad(loss(*start), start)
+    assert all(abs(float(g)) > 1e-4 for g in grads), grads
+
+
+def _directional_fd(f, x, v, eps=1e-5):
+    with torch.no_grad():
+        return (f(x + eps * v) - f(x - eps * v)) / (2 * eps)
+
+
+@pytest.fixture(scope="module")
+def small_eaip(small_toy):
+    m = ep.EnvironmentAdaptiveIP([0, 1])
+    return m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+
+
+def test_predict_gradients_match_finite_differences(small_toy, small_eaip):
+    """d(loss)/d(observed frames), d/d(e*) and d/d(log sigma_e^2) of a prediction's mean,
+    each against a central difference along a random direction (t* is held: it is an
+    argmax, and the step is far too small to move it)."""
+    m = small_eaip
+    obs, _ = small_toy.observe(30)
+    env = small_toy.test_env
+    w = _rand(*m.predict(obs, env=env).mean.shape, seed=13)
+
+    def loss_obs(o):
+        return (m.predict(o, env=env).mean * w).sum()
+
+    def loss_env(e):
+        return (m.predict(obs, env=e).mean * w).sum()
+
+    o = obs.clone().requires_grad_()
+    (g_obs,) = torch.autograd.grad(loss_obs(o), o)
+    v = _rand(*obs.shape, seed=14)
+    fd = _directional_fd(loss_obs, obs, v)
+    # measured 3.5e-9 relative: a central difference of a function linear in o (t* fixed)
+    assert float((g_obs * v).sum()) == pytest.approx(float(fd), rel=3e-8)
+
+    e = env.clone().requires_grad_()
+    (g_env,) = torch.autograd.grad(loss_env(e), e)
+    v = _rand(*env.shape, seed=15)
+    fd = _directional_fd(loss_env, env, v)
+    # measured 1.2e-8 relative
+    assert float((g_env * v).sum()) == pytest.approx(float(fd), rel=1e-7)
+
+    nv0 = m.env_likelihood.noise_var.detach().clone()
+    try:
+
+        def loss_nv(log_nv):
+            m.env_likelihood.noise_var = log_nv.exp()
+            return (m.predict(obs[:2], env=env[:2]).mean * w[:2]).sum()
+
+        x = nv0.log().clone().requires_grad_()
+        (g_nv,) = torch.autograd.grad(loss_nv(x), x)
+        fd = _directional_fd(loss_nv, nv0.log(), torch.ones_like(nv0))
+        # measured 1.0e-9 relative (the loss is smooth, not linear, in log sigma_e^2)
+        assert float(g_nv.sum()) == pytest.approx(float(fd), rel=1e-8)
+    finally:
+        m.env_likelihood.noise_var = nv0
