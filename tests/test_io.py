@@ -114,3 +114,21 @@ def test_fsync_is_called_on_the_data_before_the_rename(tmp_path, monkeypatch):
     before = events[: names.index("replace")]
     # the temporary file's data (8 bytes) were synced before the rename
     assert ("fsync", 8) in before, events
+
+
+def test_the_temporary_is_hidden_beside_the_target(tmp_path, monkeypatch):
+    """The temporary lies in the target's own folder (one filesystem, so the rename is atomic,
+    never a copy) under a hidden name, so a glob for the outputs never sees half a file."""
+    seen = []
+    real_replace = os.replace
+
+    def replace(src, dst, *args, **kwargs):
+        seen.append((os.path.dirname(src), os.path.basename(src), os.listdir(tmp_path)))
+        return real_replace(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
+    write_atomic(tmp_path / "table.csv", "a,b\n")
+    ((folder, name, listing),) = seen
+    assert folder == str(tmp_path)
+    assert name.startswith(".table.csv.") and name.endswith(".tmp"), name
+    assert listing == [name]
