@@ -133,9 +133,10 @@ def test_held_out_loss_gradcheck_wrt_the_learned_variances(tiny, cls, obs_space,
         return functional_call(wrapped, dict(zip(names, values)), (), strict=False)
 
     assert torch.autograd.gradcheck(loss, start, eps=1e-6, atol=1e-7)
-    # the loss does depend on every variance (measured |gradients| 5e-4 ... 0.19)
+    # the loss does depend on every variance (measured |gradients| 6e-5 ... 0.19, so a
+    # gradient cut off by a detach, exactly 0, fails; gradcheck's atol is 1e-7)
     grads = torch.autograd.grad(loss(*start), start)
-    assert all(abs(float(g)) > 1e-4 for g in grads), grads
+    assert all(abs(float(g)) > 1e-5 for g in grads), grads
 
 
 def _directional_fd(f, x, v, eps=1e-5):

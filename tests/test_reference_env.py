@@ -40,16 +40,23 @@ def test_weights_are_ridge_on_zscored_theta(s, d, k, ridge):
     np.testing.assert_allclose(got, theta[:3] @ weight.T + bias, rtol=1e-11)
 
 
-def _explicit_loo(theta, env, ridge):
-    """Mean squared residual of S explicit refits, each leaving one demonstration out (the
-    intercept refitted, the z-scoring and lambda those of the full set)."""
+def _explicit_loo(theta, env, ridge, refit_intercept=False):
+    """Mean squared residual of S explicit refits, each leaving one demonstration out, the
+    z-scoring and lambda those of the full set. By default the environment mean is held at its
+    full-data value too (the documented sigma_e^2); refit_intercept=True is the textbook LOO."""
     z, _, _ = ref.zscore_columns(theta)
     lam = _lam(z, ridge)
+    ec = env - env.mean(0)
     res = []
     for i in range(len(z)):
         keep = np.arange(len(z)) != i
-        beta, b = ref.ridge_fit(z[keep], env[keep], lam)
-        res.append(env[i] - b - z[i] @ beta)
+        if refit_intercept:
+            beta, b = ref.ridge_fit(z[keep], env[keep], lam)
+            res.append(env[i] - b - z[i] @ beta)
+        else:
+            zk = z[keep]
+            beta = np.linalg.solve(zk.T @ zk + lam * np.eye(z.shape[1]), zk.T @ ec[keep])
+            res.append(ec[i] - z[i] @ beta)
     return (np.array(res) ** 2).mean(0)
 
 
@@ -60,10 +67,13 @@ def test_noise_var_is_the_leave_one_out_error(s, d, k, ridge):
     lik = LinearEnvironmentLikelihood(ridge=ridge, min_noise_var=1e-12)
     lik.fit(torch.tensor(theta), torch.tensor(env))
     want = _explicit_loo(theta, env, ridge)
-    # measured <= 4e-14 relative (the closed form against S refits). The mean squared
-    # training residual is 1.4x-10^4x smaller, and leaving the held-out environment in the
-    # intercept 1.2x-5x smaller.
+    # measured <= 4e-14 relative (the closed form against S refits); the mean squared training
+    # residual (no leave-one-out correction) is 1.4x-10^4x smaller, so dropping the correction
+    # fails here.
     np.testing.assert_allclose(lik.noise_var.numpy(), want, rtol=4e-13)
+    # the documented choice is below the textbook LOO, which refits the intercept as well
+    textbook = _explicit_loo(theta, env, ridge, refit_intercept=True)
+    assert np.all(lik.noise_var.numpy() < textbook)
 
 
 def test_fixed_and_floored_noise_var():

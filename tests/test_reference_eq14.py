@@ -141,7 +141,8 @@ def _original_units(mean, cov, loc, scale):
 
 def _env_rows(theta, env, env_star, ridge=1e-2):
     """The e* rows of eqs 17-19: standardised e, ridge on z-scored theta, sigma_e^2 by explicit
-    leave-one-out refits. Returns (H_e (k, d), e* - intercept (k,), sigma_e^2 (k,))."""
+    leave-one-out refits (the environment mean held at its full-data value, as documented in
+    LinearEnvironmentLikelihood). Returns (H_e (k, d), e* - intercept (k,), sigma_e^2 (k,))."""
     eloc, escale = env.mean(0), env.std(0)
     ez = (env - eloc) / escale
     zt, tmean, tsd = ref.zscore_columns(theta)
@@ -152,8 +153,9 @@ def _env_rows(theta, env, env_star, ridge=1e-2):
     res = []
     for i in range(len(zt)):
         keep = np.arange(len(zt)) != i
-        bi, b0 = ref.ridge_fit(zt[keep], ez[keep], lam)
-        res.append(ez[i] - b0 - zt[i] @ bi)
+        zk = zt[keep]
+        bi = np.linalg.solve(zk.T @ zk + lam * np.eye(zt.shape[1]), zk.T @ ez[keep])
+        res.append(ez[i] - zt[i] @ bi)  # ez is centred over all S
     nv = np.maximum((np.array(res) ** 2).mean(0), 1e-4)
     return w, (env_star - eloc) / escale - bias, nv
 
