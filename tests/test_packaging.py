@@ -238,12 +238,11 @@ def test_wheel_builds_without_a_c_compiler(wheel_without_compiler):
 
 @pytest.fixture
 def venv(tmp_path):
-    """A fresh virtual environment (no system site-packages), removed afterwards: each holds
-    a whole torch install (~1 GB)."""
+    """A fresh virtual environment (no system site-packages). Left to pytest's own clean-up
+    of old temporary folders: removing its ~1 GB torch install here took 60-100 s."""
     path = tmp_path / "venv"
     _sh([sys.executable, "-m", "venv", path], timeout=300)
-    yield path / "bin"
-    shutil.rmtree(path, ignore_errors=True)
+    return path / "bin"
 
 
 @pytest.mark.slow
