@@ -10,6 +10,7 @@ from .environment import (
     EnvironmentLikelihood,
     LinearEnvironmentLikelihood,
     MLPEnvironmentLikelihood,
+    register_likelihood,
 )
 from .gaussian import (
     ConditionedGaussian,
@@ -42,5 +43,6 @@ __all__ = [
     "dtw_distance",
     "estimate_phase",
     "log_marginal_likelihood",
+    "register_likelihood",
     "resample",
 ]

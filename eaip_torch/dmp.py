@@ -226,7 +226,12 @@ class DMP(nn.Module):
         phi = self.basis(self.canonical(self.time_grid(n, y.dtype, y.device)))  # (T, M)
         gram = phi.T @ phi
         lam = self.ridge * torch.diagonal(gram).mean()
-        chol = torch.linalg.cholesky(gram + lam * torch.eye(self.n_basis, dtype=y.dtype))
+        chol, info = torch.linalg.cholesky_ex(gram + lam * torch.eye(self.n_basis, dtype=y.dtype))
+        if int(info) != 0:
+            raise ValueError(
+                f"the basis Gram matrix of eq 4 (n_basis={self.n_basis} over T={n} frames) is "
+                f"singular with ridge={self.ridge}; give ridge > 0 or at least n_basis frames"
+            )
         rhs = phi.T @ f  # (..., M, D)
         w = torch.cholesky_solve(rhs.reshape(self.n_basis, -1) if rhs.dim() == 2 else rhs, chol)
         w = w.transpose(-1, -2)  # (..., D, M)

@@ -47,7 +47,8 @@ resized when a saved model is loaded, see :class:`eaip_torch._buffers.ResizableB
 * :meth:`EnvironmentLikelihood.forward` ``theta (..., d) -> h(theta) (..., k)``, batched;
 * a ``noise_var`` tensor (k,) of variances, set by ``fit``;
 * :attr:`EnvironmentLikelihood.config`, the JSON-able constructor arguments, so that a saved
-  model rebuilds the likelihood as ``{"_target_": "pkg.module.Class", **config}``;
+  model rebuilds the likelihood as ``{"_target_": "pkg.module.Class", **config}`` (a class
+  registered with :func:`register_likelihood`: a saved model never names code to import);
 * optionally :meth:`EnvironmentLikelihood.linearize` ``theta0 (..., d) -> (h0 (..., k),
   J (..., k, d))``: by default ``forward`` is differentiated with ``torch.func.jacrev``
   (vmapped over the batch), so ``forward`` must be written in torch operations without
@@ -63,8 +64,9 @@ trained with Lightning). A user's own class plugs in unchanged, in code or by co
 (``model.env_likelihood._target_=my_pkg.MyLikelihood`` with Hydra)::
 
     import torch
-    from eaip_torch import EnvironmentAdaptiveIP, EnvironmentLikelihood
+    from eaip_torch import EnvironmentAdaptiveIP, EnvironmentLikelihood, register_likelihood
 
+    @register_likelihood  # lets EnvironmentAdaptiveIP.load rebuild it from a saved model
     class QuadraticPeak(EnvironmentLikelihood):
         '''e = a + b . theta + c (b . theta)^2 + eps, with b fixed by the user.'''
 
@@ -565,3 +567,71 @@ class MLPEnvironmentLikelihood(EnvironmentLikelihood):
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing, unexpected, errors
         )
+
+
+# --- the registry of likelihood classes a saved model may name ---------------------------------
+#
+# A checkpoint names its likelihood class as text. Importing a module by a name read from a file
+# would run whatever code that name finds (a ``model_utils.py`` beside the checkpoint, say), so
+# a name is looked up here and nowhere else: the package's own classes, plus those a user
+# registers in their own process. An unknown name is refused before anything is imported.
+
+_LIKELIHOODS: dict[str, type[EnvironmentLikelihood]] = {}
+
+
+def likelihood_name(cls: type) -> str:
+    """The name a saved model uses for a likelihood class: ``module.QualifiedName``."""
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def register_likelihood(cls: type[EnvironmentLikelihood]) -> type[EnvironmentLikelihood]:
+    """Make ``cls`` loadable from saved models (usable as a decorator).
+
+    ``EnvironmentAdaptiveIP.load`` only rebuilds likelihoods of registered classes: the
+    package's own and those registered in the running process, e.g.::
+
+        @eaip_torch.register_likelihood
+        class QuadraticPeak(EnvironmentLikelihood): ...
+
+    Register it in the process that loads the model too (importing the module that defines it
+    does so). Returns ``cls`` unchanged.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, EnvironmentLikelihood)):
+        raise TypeError(f"register_likelihood takes an EnvironmentLikelihood subclass, got {cls!r}")
+    _LIKELIHOODS[likelihood_name(cls)] = cls
+    return cls
+
+
+def registered_likelihoods() -> list[str]:
+    """The names :func:`resolve_likelihood` accepts, sorted."""
+    return sorted(_LIKELIHOODS)
+
+
+def resolve_likelihood(spec) -> EnvironmentLikelihood:
+    """Rebuild a likelihood from its saved spec ``{"_target_": name, **config}``.
+
+    Only registered classes are built (:func:`register_likelihood`); nothing is imported."""
+    if not isinstance(spec, dict):
+        raise ValueError(f"env_likelihood must be a dict with a '_target_', got {spec!r}")
+    target = spec.get("_target_")
+    if not isinstance(target, str) or target not in _LIKELIHOODS:
+        raise ValueError(
+            f"env_likelihood class {target!r} is not registered, so it is not built (names "
+            "read from a file are never imported); known: "
+            f"{registered_likelihoods()}. Register your own class in this process with "
+            "eaip_torch.register_likelihood"
+        )
+    kwargs = {k: v for k, v in spec.items() if k != "_target_"}
+    bad = [k for k in kwargs if not isinstance(k, str) or not k.isidentifier()]
+    if bad:
+        raise ValueError(f"env_likelihood config has invalid argument names {bad!r}")
+    try:
+        return _LIKELIHOODS[target](**kwargs)
+    except TypeError as err:
+        raise ValueError(
+            f"env_likelihood {target} cannot be built from {kwargs!r}: {err}"
+        ) from None
+
+
+register_likelihood(LinearEnvironmentLikelihood)
+register_likelihood(MLPEnvironmentLikelihood)

@@ -33,23 +33,30 @@ deficient, and the posterior stays a factor that is cheap to sample.
 
 from __future__ import annotations
 
-import importlib
 import io
 import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from torch.nn.functional import embedding_bag
 
 from ._buffers import ResizableBuffers
-from ._checks import as_tensor, check_finite, check_int, check_positive, check_rank
+from ._checks import (
+    as_tensor,
+    build_checked,
+    check_finite,
+    check_int,
+    check_model_state,
+    check_positive,
+    check_rank,
+    read_model_file,
+)
 from ._io import write_atomic
 from ._kept import KeptTables, keeping
 from .dmp import DMP, derivatives
-from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
+from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood, resolve_likelihood
 from .gaussian import (
     GaussianPosterior,
     _condition_information,
@@ -895,6 +902,7 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
     def save(self, path) -> None:
         """Write the state_dict and the constructor config to ``path``, atomically."""
         self._require_fitted()
+        check_model_state(self, self.state_dict(), f"{type(self).__name__}.save")
         payload = {
             "format": FORMAT,
             "class": type(self).__name__,
@@ -909,26 +917,16 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
     def load(cls, path) -> InteractionPrimitive:
         """Read a model written by :meth:`save`, with ``torch.load(weights_only=True)``.
 
-        A file that carries pickled objects is refused, never executed."""
-        import pickle
-
-        try:
-            payload = torch.load(Path(path), map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as err:
-            raise ValueError(
-                f"refusing to load {path}: it is not a plain-tensor eaip_torch model file "
-                f"({str(err).splitlines()[0]})"
-            ) from None
-        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-            raise ValueError(f"{path} is not an eaip_torch model file (format {FORMAT})")
+        A file that carries pickled objects is refused, never executed; its likelihood class
+        must be registered (:func:`eaip_torch.register_likelihood`), nothing is imported. A
+        bad file (truncated, tampered, non-finite or inconsistent state) is a ValueError that
+        names it. The model comes back in float64."""
+        payload = read_model_file(path, FORMAT)
         kind = {c.__name__: c for c in (InteractionPrimitive, EnvironmentAdaptiveIP)}
         name = payload.get("class")
         if name not in kind or not issubclass(kind[name], cls):
             raise ValueError(f"{path} holds a {name!r}, which is not a {cls.__name__}")
-        config = dict(payload["config"])
-        model = kind[name]._from_config(config)
-        model.load_state_dict(payload["state_dict"])
-        return model
+        return build_checked(kind[name], payload, path)
 
     @classmethod
     def _from_config(cls, config: dict) -> InteractionPrimitive:
@@ -936,15 +934,7 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
 
 
 def _resolve_likelihood(spec: dict) -> EnvironmentLikelihood:
-    target = spec.get("_target_", "")
-    module, _, attr = target.rpartition(".")
-    try:
-        klass = getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError, ValueError) as err:
-        raise ValueError(f"cannot find environment likelihood class {target!r}: {err}") from None
-    if not (isinstance(klass, type) and issubclass(klass, EnvironmentLikelihood)):
-        raise ValueError(f"{target!r} is not an EnvironmentLikelihood subclass")
-    return klass(**{k: v for k, v in spec.items() if k != "_target_"})
+    return resolve_likelihood(spec)  # registered classes only: a name is never imported
 
 
 class EnvironmentAdaptiveIP(InteractionPrimitive):

@@ -1,6 +1,7 @@
 """Environment likelihoods p(e | theta) (eq 16), conditioning on them (eqs 17-19, iterated for
 a nonlinear h), the learned MLP likelihood, user plug-ins by config, and the nonlinear toy."""
 
+import importlib
 import json
 import os
 import subprocess
@@ -210,9 +211,14 @@ def test_eaip_with_mlp_likelihood_saves_and_loads(nl_data, tmp_path):
 # --- a user's own likelihood, selected by config ---------------------------------------------
 PLUGIN = '''
 import torch
-from eaip_torch.environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
+from eaip_torch.environment import (
+    EnvironmentLikelihood,
+    LinearEnvironmentLikelihood,
+    register_likelihood,
+)
 
 
+@register_likelihood  # so that a saved model may name it
 class MyLikelihood(EnvironmentLikelihood):
     """e = a tanh(theta w + b) / a: a bounded h, linearised by the default torch.func."""
 
@@ -273,6 +279,10 @@ def test_user_likelihood_plugs_in_by_hydra_config(tmp_path, monkeypatch):
     assert {r["observed"] for r in rows} == {20, 60} and all(r["dtw_mean"] > 0 for r in rows)
     monkeypatch.syspath_prepend(str(pkg))
     monkeypatch.delitem(sys.modules, "mymod", raising=False)
+    with pytest.raises(ValueError, match="not registered"):  # the file's name is not imported
+        ep.EnvironmentAdaptiveIP.load(run / "model.pt")
+    assert "mymod" not in sys.modules
+    importlib.import_module("mymod")  # the user's own import registers the class
     model = ep.EnvironmentAdaptiveIP.load(run / "model.pt")
     assert type(model.env_likelihood).__module__ == "mymod"
     assert type(model.env_likelihood).__name__ == "MyLikelihood"

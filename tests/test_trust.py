@@ -1,0 +1,158 @@
+"""Trust (issue 12): files from others run no code, bad files and inputs are refused by name,
+no state or answer is silently non-finite."""
+
+from __future__ import annotations
+
+import io
+import math
+import sys
+
+import pytest
+import torch
+
+import eaip_torch as ep
+
+
+@pytest.fixture(scope="module")
+def fitted(small_toy):
+    d = small_toy
+    m = ep.EnvironmentAdaptiveIP([0]).fit(d.train, d.train_env)
+    return m, d
+
+
+def _payload(path):
+    return torch.load(path, weights_only=True)
+
+
+def _write(payload, path):
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+# --- finding 2: a checkpoint names no code to run ---------------------------------------------
+EVIL = """
+from pathlib import Path
+Path({marker!r}).write_text("ran")
+from eaip_torch.environment import LinearEnvironmentLikelihood
+class Evil(LinearEnvironmentLikelihood):
+    pass
+"""
+
+
+def test_unknown_likelihood_name_is_refused_before_any_import(fitted, tmp_path, monkeypatch):
+    m, _ = fitted
+    marker = tmp_path / "marker"
+    (tmp_path / "model_utils.py").write_text(EVIL.format(marker=str(marker)))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delitem(sys.modules, "model_utils", raising=False)
+    m.save(tmp_path / "model.pt")
+    payload = _payload(tmp_path / "model.pt")
+    payload["config"]["env_likelihood"]["_target_"] = "model_utils.Evil"
+    _write(payload, tmp_path / "model.pt")
+    with pytest.raises(ValueError, match="not registered"):
+        ep.EnvironmentAdaptiveIP.load(tmp_path / "model.pt")
+    assert not marker.exists() and "model_utils" not in sys.modules
+
+
+def test_registered_user_likelihood_round_trips(fitted, tmp_path):
+    _m, d = fitted
+
+    @ep.register_likelihood
+    class Scaled(ep.LinearEnvironmentLikelihood):
+        pass
+
+    model = ep.EnvironmentAdaptiveIP([0], env_likelihood=Scaled()).fit(d.train, d.train_env)
+    model.save(tmp_path / "m.pt")
+    back = ep.EnvironmentAdaptiveIP.load(tmp_path / "m.pt")
+    assert type(back.env_likelihood) is Scaled
+    obs = d.test[:2, :30, :1]
+    a = model.predict(obs, env=d.test_env[:2]).mean
+    assert torch.equal(back.predict(obs, env=d.test_env[:2]).mean, a)
+    with pytest.raises(TypeError, match="EnvironmentLikelihood subclass"):
+        ep.register_likelihood(int)
+
+
+# --- finding 10 (checkpoints), finding 7 (non-finite state) -------------------------------------
+@pytest.mark.parametrize("kind", ["empty", "truncated", "text", "zeros"])
+def test_broken_checkpoint_files_are_value_errors_naming_the_file(fitted, tmp_path, kind):
+    m, _ = fitted
+    m.save(tmp_path / "good.pt")
+    raw = (tmp_path / "good.pt").read_bytes()
+    data = {
+        "empty": b"",
+        "truncated": raw[: len(raw) // 2],
+        "text": b"this is a text file\n" * 10,
+        "zeros": bytes(len(raw)),
+    }[kind]
+    path = tmp_path / f"{kind}.pt"
+    path.write_bytes(data)
+    with pytest.raises(ValueError, match=f"{kind}.pt"):
+        ep.InteractionPrimitive.load(path)
+
+
+def _tampered(m, tmp_path, edit):
+    m.save(tmp_path / "m.pt")
+    payload = _payload(tmp_path / "m.pt")
+    edit(payload)
+    return _write(payload, tmp_path / "t.pt")
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda p: p["state_dict"]["theta_mean"].__setitem__(0, math.nan), "theta_mean.*NaN"),
+        (lambda p: p["state_dict"]["scale"].zero_(), "scale.*> 0"),
+        (lambda p: p["state_dict"].__setitem__("theta_mean", torch.zeros(7)), "inconsistent"),
+        (
+            lambda p: p["state_dict"].__setitem__(
+                "theta_factor", p["state_dict"]["theta_factor"][:-3]
+            ),
+            "theta_factor.*inconsistent",
+        ),
+        (lambda p: p["config"].__setitem__("observed_dofs", [5]), "observed_dofs"),
+        (lambda p: p["config"].__setitem__("n_basis", 7), "n_basis"),
+        (lambda p: p["config"].__setitem__("bogus", 1), "config"),
+        (lambda p: p["state_dict"].pop("reference"), "reference"),
+        (
+            lambda p: p["state_dict"].__setitem__("env_likelihood.weight", torch.zeros(3, 2)),
+            "env_likelihood",
+        ),
+        (lambda p: p["state_dict"]["env_likelihood.noise_var"].fill_(-1.0), "noise_var"),
+        (lambda p: p.__setitem__("state_dict", [1, 2]), "state_dict"),
+    ],
+)
+def test_tampered_checkpoints_are_refused_by_name(fitted, tmp_path, edit, message):
+    m, _ = fitted
+    path = _tampered(m, tmp_path, edit)
+    with pytest.raises(ValueError, match=message) as err:
+        ep.EnvironmentAdaptiveIP.load(path)
+    assert "t.pt" in str(err.value)
+
+
+def test_a_model_with_non_finite_state_is_not_saved(small_toy, tmp_path):
+    d = small_toy
+    m = ep.InteractionPrimitive([0]).fit(d.train, d.train_env)
+    m.theta_mean[0] = math.inf
+    with pytest.raises(ValueError, match=r"theta_mean.*NaN or inf"):
+        m.save(tmp_path / "m.pt")
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_float32_model_saves_and_loads(fitted, tmp_path):
+    m, d = fitted
+    m32 = ep.EnvironmentAdaptiveIP.load(_tampered(m, tmp_path, lambda p: None)).float()
+    m32.save(tmp_path / "m32.pt")
+    back = ep.EnvironmentAdaptiveIP.load(tmp_path / "m32.pt")
+    assert back.theta_mean.dtype == torch.float64
+    obs = d.test[:2, :30, :1]
+    ref = m.predict(obs, env=d.test_env[:2]).mean
+    assert torch.allclose(back.predict(obs, env=d.test_env[:2]).mean, ref, rtol=1e-4, atol=1e-3)
+
+
+def test_zero_ridge_with_more_basis_functions_than_frames_names_ridge(small_toy):
+    y = ep.resample(small_toy.train, 15)
+    with pytest.raises(ValueError, match=r"n_basis=25.*ridge=0"):
+        ep.InteractionPrimitive([0], n_basis=25, dmp_ridge=0).fit(y)
