@@ -68,7 +68,12 @@ def check_rank(t: torch.Tensor, name: str, ranks: Sequence[int], layout: str) ->
 
 
 def check_positive(value: float, name: str, *, allow_zero: bool = False) -> float:
-    v = float(value)
+    if isinstance(value, str | bool):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__} {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__} {value!r}") from None
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")

@@ -7,6 +7,7 @@ it, so a robot controller that imports the models gets no Hydra in its process.
 from __future__ import annotations
 
 import json
+import math
 import random
 import sys
 import time
@@ -27,12 +28,24 @@ from eaip_torch.experiment import evaluate, fit_model, write_atomic, write_metri
 
 
 class ConfigError(SystemExit):
-    pass
+    """A bad config value: the run stops before any work, with exit status 2 (a single run)
+    or with the message in the job's error.txt (a multirun job)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(2)
+        self.message = message
 
 
 def fail(msg: str):
     print(f"config error: {msg}", file=sys.stderr)
-    raise ConfigError(2)
+    raise ConfigError(msg)
+
+
+def check_seed(cfg) -> int:
+    seed = cfg.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        fail(f"seed must be an int, got {type(seed).__name__} {seed!r}")
+    return seed
 
 
 def seed_everything(seed: int) -> None:
@@ -42,46 +55,165 @@ def seed_everything(seed: int) -> None:
 
 
 def build(cfg: DictConfig):
-    """Model first: a bad model value fails before any data is generated."""
-    try:
-        observe = cfg.data.get("observe")
-        observed = None
-        if cfg.data.get("_target_", "").endswith("toy_experiment_data"):
-            if observe not in ep.experiment.OBSERVE_MODES:
-                fail(f"data.observe must be one of {ep.experiment.OBSERVE_MODES}, got {observe!r}")
-            observed = [0, 1] if observe == "full" else [0]
-        model_probe = instantiate(cfg.model, observed_dofs=observed or [0])
-        del model_probe
-        data = instantiate(cfg.data)
-        model = instantiate(cfg.model, observed_dofs=data.observed_dofs)
-    except InstantiationException as err:
-        cause = err.__cause__ or err
-        fail(f"{type(cause).__name__}: {cause}")
+    """Model first: a bad model value fails before any data is generated. A bad value is a
+    config error that names its group (model or data) and the argument."""
+    observe = cfg.data.get("observe")
+    observed = None
+    if cfg.data.get("_target_", "").endswith("toy_experiment_data"):
+        if observe not in ep.experiment.OBSERVE_MODES:
+            fail(f"data.observe must be one of {ep.experiment.OBSERVE_MODES}, got {observe!r}")
+        observed = [0, 1] if observe == "full" else [0]
+    model_probe = _instantiate(cfg.model, "model", observed_dofs=observed or [0])
+    del model_probe
+    data = _instantiate(cfg.data, "data")
+    model = _instantiate(cfg.model, "model", observed_dofs=data.observed_dofs)
     return model, data
 
 
+def _instantiate(node, group: str, **kwargs):
+    try:
+        return instantiate(node, **kwargs)
+    except InstantiationException as err:
+        cause = err.__cause__ or err
+        fail(f"{group}: {type(cause).__name__}: {cause}")
+
+
+# --- rebuilding a run's data from a file someone sent --------------------------------------------
+# A run folder's config_resolved.json is foreign input: instantiating its ``data._target_``
+# would call whatever it names (eaip_torch._io.write_atomic with a path into site-packages
+# writes a .pth file that runs at the next Python start). The data are rebuilt instead by one
+# of the package's own builders, named below, with arguments checked against its signature.
+DATA_SOURCES = {
+    "eaip_torch.experiment.toy_experiment_data": ("eaip_torch.experiment", "toy_experiment_data"),
+    "eaip_torch.experiment.npz_experiment_data": ("eaip_torch.experiment", "npz_experiment_data"),
+    "eaip_torch.data.baxter.baxter_experiment_data": (
+        "eaip_torch.data.baxter",
+        "baxter_experiment_data",
+    ),
+    "eaip_torch.data.toy_nonlinear.toy_nonlinear_experiment_data": (
+        "eaip_torch.data.toy_nonlinear",
+        "toy_nonlinear_experiment_data",
+    ),
+}
+
+
+def _plain(value, where: str) -> None:
+    """JSON scalars, lists and mappings only, and no ``_target_`` at any depth."""
+    if value is None or isinstance(value, bool | int | float | str):
+        return
+    if isinstance(value, list):
+        for i, v in enumerate(value):
+            _plain(v, f"{where}[{i}]")
+        return
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str) or k.startswith("_"):
+                raise ValueError(f"{where} has the key {k!r}; no key may name code or a hook")
+            _plain(v, f"{where}.{k}")
+        return
+    raise ValueError(f"{where} must hold plain JSON values, got {type(value).__name__}")
+
+
+def data_from_record(spec, where: str):
+    """The ExperimentData a run's recorded ``data`` config describes, rebuilt only by a builder
+    of :data:`DATA_SOURCES` with the arguments its signature names. Anything else (another
+    target, an unknown argument, a nested ``_target_``) is a ValueError naming ``where``."""
+    import importlib
+    import inspect
+
+    if not isinstance(spec, dict):
+        raise ValueError(f"{where}: 'data' must be a mapping, got {type(spec).__name__}")
+    target = spec.get("_target_")
+    if target not in DATA_SOURCES:
+        raise ValueError(
+            f"{where}: data._target_ {target!r} is not one of the known data sources "
+            f"{sorted(DATA_SOURCES)}; a recorded config never names code to run"
+        )
+    kwargs = {k: v for k, v in spec.items() if k != "_target_"}
+    _plain(kwargs, f"{where}: data")
+    module, name = DATA_SOURCES[target]
+    builder = getattr(importlib.import_module(module), name)
+    known = set(inspect.signature(builder).parameters)
+    unknown = sorted(set(kwargs) - known)
+    if unknown:
+        raise ValueError(
+            f"{where}: data has argument(s) {unknown} that {target} does not take "
+            f"(it takes {sorted(known)})"
+        )
+    return builder(**kwargs)
+
+
+MIN_OBSERVED = 3  # frames: fewer give no velocity for the phase and are refused by predict
+
+
+def check_eval(ev, data=None) -> tuple[list[int], int]:
+    """``eval.observed_lengths`` and ``eval.main_length`` as ints, checked before any work:
+    each >= 3 frames and, given ``data``, no longer than the shortest demonstration of every
+    split that is evaluated at it (a longer one would have no rows and a NaN score)."""
+    lengths = ev.get("observed_lengths")
+    if isinstance(lengths, str) or not hasattr(lengths, "__iter__"):
+        fail(f"eval.observed_lengths must be a list of frame counts, got {lengths!r}")
+    lengths = list(lengths)
+    if not lengths:
+        fail("eval.observed_lengths must name at least one observed length, got []")
+    main = ev.get("main_length")
+    for name, v in [
+        *((f"eval.observed_lengths[{i}]", v) for i, v in enumerate(lengths)),
+        ("eval.main_length", main),
+    ]:
+        if isinstance(v, bool) or not isinstance(v, int):
+            fail(f"{name} must be an int number of frames, got {type(v).__name__} {v!r}")
+        if v < MIN_OBSERVED:
+            fail(f"{name} must be >= {MIN_OBSERVED} frames, got {v}")
+    if data is not None:
+        for split in ("test", "novel", "val"):
+            part = getattr(data, split, None)
+            if part is None:
+                continue
+            shortest = int(part.lengths.min())
+            asked = [*lengths, main] if split == "test" else [main]
+            too_long = sorted({n for n in asked if n > shortest})
+            if too_long:
+                fail(
+                    f"eval lengths {too_long} exceed the shortest {split} demonstration "
+                    f"({shortest} frames); choose eval.observed_lengths and eval.main_length "
+                    f"<= {shortest}"
+                )
+    return [int(n) for n in lengths], int(main)
+
+
 def run_job(cfg: DictConfig) -> float:
-    """:func:`run_training`, except that in a multirun a failing job records its error in
-    ``error.txt`` of its own directory and returns NaN, so the other jobs still run and
-    ``scripts/report.py`` lists it as failed. A single run re-raises."""
+    """:func:`run_training`, except that in a multirun a failing job (a config error or any
+    other exception) records its error in ``error.txt`` of its own directory and returns NaN,
+    so the other jobs still run, with the basic and the joblib launcher alike, and
+    ``scripts/report.py`` lists it as failed. A single run re-raises (a config error exits 2)."""
+    hc = HydraConfig.get()
     try:
         return run_training(cfg)
-    except ConfigError:
-        raise
-    except Exception:
-        hc = HydraConfig.get()
+    except Exception as err:
         if hc.mode != RunMode.MULTIRUN:
             raise
-        out = Path(hc.runtime.output_dir)
-        write_atomic(out / "error.txt", traceback.format_exc())
-        print(f"job {hc.job.num} failed; see {out / 'error.txt'}", file=sys.stderr)
-        return float("nan")
+        text = traceback.format_exc()
+        _record_failure(hc, text, f"{type(err).__name__}: {err}")
+    except ConfigError as err:
+        if hc.mode != RunMode.MULTIRUN:
+            raise
+        _record_failure(hc, f"config error: {err.message}\n", f"config error: {err.message}")
+    return float("nan")
+
+
+def _record_failure(hc, text: str, summary: str) -> None:
+    out = Path(hc.runtime.output_dir)
+    write_atomic(out / "error.txt", text)
+    print(f"job {hc.job.num} failed ({summary}); see {out / 'error.txt'}", file=sys.stderr)
 
 
 def run_training(cfg: DictConfig) -> float:
     out = Path(HydraConfig.get().runtime.output_dir)
-    seed_everything(int(cfg.seed))
+    check_eval(cfg.eval)
+    seed_everything(check_seed(cfg))
     model, data = build(cfg)
+    check_eval(cfg.eval, data)
     t0 = time.perf_counter()
     training = None
     if cfg.trainer.name == "lightning":
@@ -105,6 +237,8 @@ def run_training(cfg: DictConfig) -> float:
         run_task(model, data, out, figures=bool(cfg.eval.get("figures", True)))
     main = [r for r in rows if r["split"] == "test" and r["observed"] == cfg.eval.main_length]
     score = main[0]["dtw_mean"] if main else float("nan")
+    if not math.isfinite(score):  # never a run that exits 0 with DTW = nan
+        raise ValueError(f"DTW@{cfg.eval.main_length} on the test split is {score}, not finite")
     print(
         f"{meta['model']} ({meta['obs_space']}, observe={meta['observe']}, "
         f"noise={meta['noise_std']}): DTW@{cfg.eval.main_length} = {score:.1f}; wrote {out}"

@@ -1,42 +1,101 @@
 """Re-evaluate a trained run from its checkpoint (Hydra).
 
     python scripts/evaluate.py checkpoint=outputs/runs/<date>/model.pt
+    python scripts/evaluate.py checkpoint=outputs/multirun/<date>/0_model=ip/model.pt
     python scripts/evaluate.py checkpoint=... eval.observed_lengths=[25,50]
 
-The data are rebuilt from the run's own resolved config (``config_resolved.json`` beside the
-checkpoint); metrics.csv and metrics.json are written into this evaluation's run directory.
+A run folder may come from someone else, so nothing in it names code to run: the model is read
+with ``torch.load(weights_only=True)`` and its likelihood from the registry
+(:func:`eaip_torch.register_likelihood`), and the data are rebuilt from ``config_resolved.json``
+beside the checkpoint only by one of the package's own data builders
+(:data:`eaip_torch.runner.DATA_SOURCES`), its arguments checked against the builder's signature.
+A tampered file is refused. metrics.csv and metrics.json are written into this evaluation's run
+directory. A ``checkpoint=`` path may hold ``=`` and ``,`` (as sweep job folders do).
 """
 
 from __future__ import annotations
 
 import json
+import math
+import sys
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 import eaip_torch as ep
-from eaip_torch.experiment import write_metrics
-from eaip_torch.runner import evaluate_run, fail, run_meta, seed_everything
+from eaip_torch.experiment import OBSERVE_MODES, write_metrics
+from eaip_torch.runner import (
+    check_eval,
+    data_from_record,
+    evaluate_run,
+    fail,
+    run_meta,
+    seed_everything,
+)
+
+_CHECKPOINT: list[str] = []  # a checkpoint= argument taken out of argv before Hydra parses it
+
+
+def read_record(path: Path) -> dict:
+    """The parts of a run's ``config_resolved.json`` an evaluation uses, checked."""
+    if not path.is_file():
+        fail(f"{path} does not exist; the checkpoint's run folder must hold it")
+    try:
+        rec = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        fail(f"{path} is not valid JSON ({err})")
+    if not isinstance(rec, dict):
+        fail(f"{path} must hold a JSON object, got {type(rec).__name__}")
+    seed = rec.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        fail(f"{path}: seed must be an int, got {seed!r}")
+    data = rec.get("data")
+    if not isinstance(data, dict):
+        fail(f"{path}: data must be a mapping, got {type(data).__name__}")
+    observe = data.get("observe", "custom")
+    if observe not in (*OBSERVE_MODES, "custom"):
+        fail(f"{path}: data.observe must be one of {OBSERVE_MODES}, got {observe!r}")
+    noise = data.get("noise_std", 0.0)
+    if isinstance(noise, bool) or not isinstance(noise, int | float) or not math.isfinite(noise):
+        fail(f"{path}: data.noise_std must be a finite number, got {noise!r}")
+    trainer = (rec.get("trainer") or {}).get("name", "closed_form")
+    if trainer not in ("closed_form", "lightning"):
+        fail(f"{path}: trainer.name must be closed_form or lightning, got {trainer!r}")
+    return {"seed": seed, "data": data, "observe": observe, "noise": noise, "trainer": trainer}
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
-    if not cfg.get("checkpoint"):
+    given = _CHECKPOINT[-1] if _CHECKPOINT else cfg.get("checkpoint")
+    if not given:
         fail("give checkpoint=<run dir>/model.pt")
-    ckpt = Path(cfg.checkpoint)
+    ckpt = Path(given)
     if not ckpt.is_file():
         fail(f"checkpoint {ckpt} does not exist")
-    trained_cfg = OmegaConf.create(json.loads((ckpt.parent / "config_resolved.json").read_text()))
-    seed_everything(int(trained_cfg.seed))
-    model = ep.InteractionPrimitive.load(ckpt)
-    data = instantiate(trained_cfg.data)
-    merged = OmegaConf.merge(trained_cfg, {"eval": cfg.eval})
-    rows = evaluate_run(model, data, merged)
+    record_path = ckpt.parent / "config_resolved.json"
+    rec = read_record(record_path)
+    check_eval(cfg.eval)
+    seed_everything(rec["seed"])
+    try:
+        model = ep.InteractionPrimitive.load(ckpt)
+        data = data_from_record(rec["data"], str(record_path))
+    except (TypeError, ValueError) as err:
+        fail(f"{type(err).__name__}: {err}")
+    check_eval(cfg.eval, data)
+    # only checked plain values from the record: nothing foreign is resolved or interpolated
+    run_cfg = OmegaConf.create(
+        {
+            "seed": rec["seed"],
+            "data": {"observe": rec["observe"], "noise_std": float(rec["noise"])},
+            "trainer": {"name": rec["trainer"]},
+            "eval": OmegaConf.to_container(cfg.eval, resolve=True),
+        }
+    )
+    rows = evaluate_run(model, data, run_cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
-    meta = run_meta(trained_cfg, model, data, float("nan"))
+    meta = run_meta(run_cfg, model, data, float("nan"))
     meta["checkpoint"] = str(ckpt)
     write_metrics(rows, out, meta)
     for r in rows:
@@ -47,5 +106,18 @@ def main(cfg: DictConfig) -> None:
     print(f"wrote {out}")
 
 
+def take_checkpoint(argv: list[str]) -> list[str]:
+    """Take ``checkpoint=PATH`` out of ``argv``: Hydra's override grammar would read the ``=``
+    and ``,`` of a sweep job's folder name as syntax (a sweep, or a parse error)."""
+    rest = []
+    for arg in argv:
+        if arg.startswith("checkpoint="):
+            _CHECKPOINT.append(arg.split("=", 1)[1])
+        else:
+            rest.append(arg)
+    return rest
+
+
 if __name__ == "__main__":
+    sys.argv = take_checkpoint(sys.argv)
     main()

@@ -3,8 +3,10 @@
     python scripts/report.py outputs/multirun/<date>            # writes results.md/.csv, fig4*.png
     python scripts/report.py <sweep> --rank dtw_mean --at 100   # rank jobs by a metric
 
-Each job's metrics.json is read from its own subdirectory; a job without one is reported as
-failed and the others are still aggregated.
+Each job's metrics.json is read from its own subdirectory. The report says how many jobs finished,
+which failed (error.txt's last line, a corrupt metrics.json, or a folder left without either) and
+which are missing (launched by the sweep per its multirun.yaml, but no folder), and aggregates the
+finished ones.
 """
 
 from __future__ import annotations
@@ -19,19 +21,89 @@ from pathlib import Path
 from eaip_torch.experiment import write_atomic
 
 
-def load_sweep(sweep: Path) -> tuple[list[dict], list[str]]:
+def _jobs(sweep: Path) -> list[Path]:
+    return sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+def _job_num(job: Path) -> int | None:
+    head = job.name.split("_", 1)[0]
+    return int(head) if head.isdigit() else None
+
+
+def _why(job: Path) -> str:
+    err = job / "error.txt"
+    if not err.is_file():
+        return "no metrics.json and no error.txt: stopped before it finished"
+    lines = err.read_text(errors="replace").strip().splitlines()
+    return lines[-1] if lines else "empty error.txt"
+
+
+def read_metrics(f: Path) -> dict:
+    """A job's metrics.json, its layout checked: a ValueError that names the file otherwise."""
+    try:
+        payload = json.loads(f.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{f} is not valid JSON ({err})") from None
+    if (
+        not isinstance(payload, dict)
+        or not isinstance(payload.get("meta"), dict)
+        or not isinstance(payload.get("rows"), list)
+        or not all(isinstance(r, dict) for r in payload["rows"])
+    ):
+        raise ValueError(f"{f} must be an object with 'meta' (object) and 'rows' (list of objects)")
+    for r in payload["rows"]:
+        missing = [k for k in ("split", "observed", "dtw_mean") if k not in r]
+        if missing:
+            raise ValueError(f"{f}: a row lacks {missing}")
+    return payload
+
+
+def expected_jobs(sweep: Path) -> int | None:
+    """How many jobs the sweep launched, from its multirun.yaml (the sweeper's parameters and
+    the command line's overrides, expanded as Hydra's basic sweeper does); None if unknown."""
+    f = sweep / "multirun.yaml"
+    if not f.is_file():
+        return None
+    try:
+        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+        from omegaconf import OmegaConf
+
+        cfg = OmegaConf.load(f)
+        params = cfg.hydra.sweeper.get("params") or {}
+        args = [f"{k}={v}" for k, v in params.items()] + list(cfg.hydra.overrides.task)
+        parsed = OverridesParser.create().parse_overrides(overrides=args)
+        batches = BasicSweeper.split_arguments(parsed, None)
+        return sum(len(b) for b in batches)
+    except Exception:
+        return None
+
+
+def load_sweep(sweep: Path) -> tuple[list[dict], list[str], list[str]]:
+    """The rows of every finished job; the failed jobs (with why); the missing ones (jobs the
+    sweep launched that left no folder, e.g. after the sweep was stopped)."""
     rows, failed = [], []
-    for job in sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith(".")):
+    nums = set()
+    for job in _jobs(sweep):
+        num = _job_num(job)
+        if num is not None:
+            nums.add(num)
         f = job / "metrics.json"
         if not f.is_file():
-            err = job / "error.txt"
-            why = err.read_text().strip().splitlines()[-1] if err.is_file() else "no metrics.json"
-            failed.append(f"{job.name} ({why})")
+            if num is not None or (job / "error.txt").is_file():
+                failed.append(f"{job.name} ({_why(job)})")
             continue
-        payload = json.loads(f.read_text())
+        try:
+            payload = read_metrics(f)
+        except ValueError as err:
+            failed.append(f"{job.name} (corrupt metrics.json: {err})")
+            continue
         for r in payload["rows"]:
             rows.append({**payload["meta"], **r, "job": job.name})
-    return rows, failed
+    n = expected_jobs(sweep)
+    limit = n if n is not None else (max(nums) + 1 if nums else 0)
+    missing = [f"job {i}" for i in range(limit) if i not in nums]
+    return rows, failed, missing
 
 
 def load_task_summaries(sweep: Path) -> list[dict]:
@@ -40,8 +112,13 @@ def load_task_summaries(sweep: Path) -> list[dict]:
     for job in sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith(".")):
         f = job / "task_summary.json"
         if f.is_file():
-            meta = json.loads((job / "metrics.json").read_text())["meta"]
-            for r in json.loads(f.read_text()):
+            try:
+                meta = read_metrics(job / "metrics.json")["meta"]
+                task_rows = json.loads(f.read_text(encoding="utf-8"))
+            except (OSError, ValueError):  # listed as failed by load_sweep, or unreadable
+                print(f"report: skipping {f}: its job has no readable metrics", file=sys.stderr)
+                continue
+            for r in task_rows:
                 out.append({**r, "job": job.name, "trainer": meta.get("trainer", "closed_form")})
     return out
 
@@ -229,15 +306,26 @@ def main(argv=None) -> int:
     if not args.sweep.is_dir():
         print(f"report: {args.sweep} is not a directory", file=sys.stderr)
         return 2
-    rows, failed = load_sweep(args.sweep)
+    rows, failed, missing = load_sweep(args.sweep)
+    finished = sorted({r["job"] for r in rows})
     if not rows:
         print(
-            f"report: no job in {args.sweep} wrote metrics.json (failed: {failed})", file=sys.stderr
+            f"report: no job in {args.sweep} wrote metrics.json (failed: {failed}; "
+            f"missing: {missing})",
+            file=sys.stderr,
         )
         return 1
     parts = [f"# Results of `{args.sweep}`", ""]
+    status = f"**Jobs:** {len(finished)} finished, {len(failed)} failed, {len(missing)} missing"
+    parts += [status, ""]
     if failed:
-        parts += [f"**Failed jobs (no metrics.json):** {', '.join(failed)}", ""]
+        parts += [f"**Failed jobs:** {', '.join(failed)}", ""]
+    if missing:
+        parts += [
+            f"**Missing jobs (launched, no folder: the sweep stopped before them):** "
+            f"{', '.join(missing)}",
+            "",
+        ]
     if args.rank:
         split = args.split or ("val" if any(r["split"] == "val" for r in rows) else "test")
         parts += [
@@ -300,8 +388,11 @@ def main(argv=None) -> int:
         f"\nwrote {args.sweep / 'results.md'}, {args.sweep / 'results.csv'}"
         + "".join(f", {f}" for f in figs)
     )
+    print(status, file=sys.stderr)
     if failed:
         print(f"{len(failed)} job(s) failed: {', '.join(failed)}", file=sys.stderr)
+    if missing:
+        print(f"{len(missing)} job(s) missing: {', '.join(missing)}", file=sys.stderr)
     return 0
 
 

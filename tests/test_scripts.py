@@ -127,7 +127,7 @@ def test_paper_claims_direction_on_default_seed():
 
 
 def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
-    """eval.main_length=2 makes the second job fail at evaluation; the first job's results stay."""
+    """eval.main_length=2 makes the second job a config error; the first job's results stay."""
     sweep = tmp_path / "sweep"
     tiny = [o for o in TINY if not o.startswith("eval.main_length")]
     _run(
@@ -142,7 +142,7 @@ def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
     done = [p for p in sweep.iterdir() if (p / "metrics.json").is_file()]
     failed = [p for p in sweep.iterdir() if (p / "error.txt").is_file()]
     assert len(done) == 1 and len(failed) == 1
-    assert "ValueError" in (failed[0] / "error.txt").read_text()
+    assert "eval.main_length must be >= 3" in (failed[0] / "error.txt").read_text()
 
 
 def test_npz_recordings_train_through_hydra(tmp_path):

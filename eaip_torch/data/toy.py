@@ -22,11 +22,12 @@ weights encode, not of its phase. Optional i.i.d. Gaussian tracking noise, off b
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+
+from .._checks import check_positive
 
 TRAIN_OBJECTS: dict[str, float] = {"A": 125.0, "B": 215.0, "C": 305.0}
 NOVEL_OBJECTS: dict[str, float] = {"D": 170.0, "E": 395.0}
@@ -145,8 +146,7 @@ def make_toy_data(
             raise ValueError(f"{name} must be a positive int, got {v!r}")
     if not isinstance(length, int) or length < 10:
         raise ValueError(f"length must be an int >= 10, got {length!r}")
-    if not math.isfinite(noise_std) or noise_std < 0:
-        raise ValueError(f"noise_std must be >= 0, got {noise_std!r}")
+    noise_std = check_positive(noise_std, "noise_std", allow_zero=True)
     objects = dict(TRAIN_OBJECTS if objects is None else objects)
     rng = np.random.default_rng(seed)
     noise_rng = np.random.default_rng([seed, 1])

@@ -1,0 +1,186 @@
+"""Sweeps and evaluation keep their promises (issue 12): a failing job stays its own, report.py
+lists finished, failed and missing jobs, a run folder from someone else runs no code."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "data.n_train_per_object=4",
+    "data.n_test_per_object=2",
+    "data.n_novel_per_object=1",
+    "data.length=120",
+    "eval.observed_lengths=[20,60]",
+    "eval.main_length=60",
+    "eval.figures=false",
+]
+
+
+def _run(script, *args, check=True):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / script), *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def _jobs(sweep: Path) -> dict[int, Path]:
+    return {int(p.name.split("_")[0]): p for p in sweep.iterdir() if p.name[0].isdigit()}
+
+
+def _sweep(out: Path, launcher: str) -> Path:
+    """model.n_basis=10,-1,20: job 1 is a config error, jobs 0 and 2 are good."""
+    extra = ["hydra/launcher=parallel", "hydra.launcher.n_jobs=2"] if launcher == "parallel" else []
+    _run("train.py", "-m", f"hydra.sweep.dir={out}", "model.n_basis=10,-1,20", *extra, *TINY)
+    return out
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    return _sweep(tmp_path_factory.mktemp("sweep"), "basic")
+
+
+def _check_sweep(sweep: Path) -> None:
+    jobs = _jobs(sweep)
+    assert sorted(jobs) == [0, 1, 2]
+    assert (jobs[0] / "metrics.json").is_file() and (jobs[2] / "metrics.json").is_file()
+    assert not (jobs[1] / "metrics.json").exists()
+    err = (jobs[1] / "error.txt").read_text()
+    assert "n_basis must be >= 2, got -1" in err
+    rep = _run("report.py", str(sweep), "--no-figures")
+    assert "2 finished, 1 failed, 0 missing" in rep.stdout
+    assert "n_basis must be >= 2, got -1" in rep.stdout
+
+
+def test_a_config_error_in_one_job_is_recorded_and_the_others_go_on(sweep):
+    _check_sweep(sweep)
+
+
+def test_the_same_with_the_joblib_launcher(tmp_path):
+    _check_sweep(_sweep(tmp_path / "sweep", "parallel"))
+
+
+def test_report_lists_missing_and_corrupt_jobs(sweep, tmp_path):
+    copy = tmp_path / "sweep"
+    shutil.copytree(sweep, copy)
+    jobs = _jobs(copy)
+    shutil.rmtree(jobs[1])  # a job the sweep never got to
+    (jobs[0] / "metrics.json").write_text('{"rows": [1, 2')  # cut off mid-write by hand
+    rep = _run("report.py", str(copy), "--no-figures")
+    assert "1 finished, 1 failed, 1 missing" in rep.stdout
+    assert "corrupt metrics.json" in rep.stdout and "job 1" in rep.stdout
+
+
+def test_evaluate_takes_a_sweep_job_checkpoint_whose_folder_holds_equals_signs(sweep, tmp_path):
+    job = _jobs(sweep)[0]
+    assert "=" in job.name and "," in job.name
+    ev = tmp_path / "ev"
+    _run(
+        "evaluate.py",
+        f"checkpoint={job / 'model.pt'}",
+        f"hydra.run.dir={ev}",
+        "eval.observed_lengths=[20,60]",
+        "eval.main_length=60",
+    )
+    again = json.loads((ev / "metrics.json").read_text())["rows"]
+    rows = json.loads((job / "metrics.json").read_text())["rows"]
+    assert [r["dtw_mean"] for r in again] == pytest.approx([r["dtw_mean"] for r in rows])
+
+
+def _tampered_run(sweep, tmp_path, edit) -> Path:
+    run = tmp_path / "run"
+    shutil.copytree(_jobs(sweep)[0], run)
+    cfg = json.loads((run / "config_resolved.json").read_text())
+    edit(cfg)
+    (run / "config_resolved.json").write_text(json.dumps(cfg))
+    return run
+
+
+def test_evaluate_refuses_a_tampered_run_config_without_running_it(sweep, tmp_path):
+    """The run folder's JSON names eaip_torch._io.write_atomic with a path: instantiating it
+    would write any file (a .pth in site-packages runs at the next Python start)."""
+    pwned = tmp_path / "PWNED"
+    bad = {"_target_": "eaip_torch._io.write_atomic", "path": str(pwned), "data": "import os"}
+    run = _tampered_run(sweep, tmp_path, lambda c: c.update(data=bad))
+    proc = _run(
+        "evaluate.py",
+        f"checkpoint={run / 'model.pt'}",
+        f"hydra.run.dir={tmp_path / 'ev'}",
+        "eval.observed_lengths=[20,60]",
+        "eval.main_length=60",
+        check=False,
+    )
+    assert proc.returncode != 0
+    assert "not one of the known data sources" in proc.stderr
+    assert not pwned.exists()
+    assert not (tmp_path / "ev" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"_target_": "builtins.exec", "source": "1"}, "known data sources"),
+        (
+            {
+                "_target_": "eaip_torch.experiment.toy_experiment_data",
+                "objects": {"_target_": "eaip_torch._io.write_atomic", "path": "x", "data": "y"},
+            },
+            "_target_",
+        ),
+        ({"_target_": "eaip_torch.experiment.npz_experiment_data", "path": "x", "evil": 1}, "evil"),
+        (
+            {"_target_": "eaip_torch.experiment.toy_experiment_data", "seed": {"a": [set()]}},
+            "plain",
+        ),
+        (["_target_"], "mapping"),
+    ],
+)
+def test_recorded_data_configs_only_build_known_sources(data, message, tmp_path):
+    from eaip_torch.runner import data_from_record
+
+    with pytest.raises(ValueError, match=message):
+        data_from_record(data, "run/config_resolved.json")
+
+
+def test_recorded_toy_config_rebuilds_the_same_data():
+    import torch
+
+    from eaip_torch.experiment import toy_experiment_data
+    from eaip_torch.runner import data_from_record
+
+    spec = {"observe": "partial", "n_train_per_object": 2, "n_test_per_object": 1, "length": 60}
+    got = data_from_record(
+        {"_target_": "eaip_torch.experiment.toy_experiment_data", **spec}, "x.json"
+    )
+    assert torch.equal(got.train.demos, toy_experiment_data(**spec).train.demos)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("eval.observed_lengths=[2]", "eval.observed_lengths[0] must be >= 3"),
+        ("eval.main_length=1000", "exceed the shortest test demonstration"),
+        ("model.noise_var=abc", "noise_var must be a number, got str 'abc'"),
+        ("data.noise_std=abc", "noise_std must be a number, got str 'abc'"),
+        ("seed=abc", "seed must be an int, got str 'abc'"),
+    ],
+)
+def test_bad_values_fail_before_training_naming_the_key(tmp_path, override, message):
+    tiny = [o for o in TINY if o.split("=")[0] != override.split("=")[0]]
+    proc = _run("train.py", f"hydra.run.dir={tmp_path / 'r'}", override, *tiny, check=False)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "r" / "model.pt").exists()
