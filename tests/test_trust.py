@@ -4,6 +4,7 @@ no state or answer is silently non-finite."""
 from __future__ import annotations
 
 import io
+import json
 import math
 import sys
 
@@ -156,3 +157,120 @@ def test_zero_ridge_with_more_basis_functions_than_frames_names_ridge(small_toy)
     y = ep.resample(small_toy.train, 15)
     with pytest.raises(ValueError, match=r"n_basis=25.*ridge=0"):
         ep.InteractionPrimitive([0], n_basis=25, dmp_ridge=0).fit(y)
+
+
+# --- findings 3, 9, 10: every reader reads all or refuses, naming the file --------------------
+def _recording(s=4):
+    from test_recordings import make_recording
+
+    rec = make_recording()
+    if s == rec.env.shape[0]:
+        return rec
+    from eaip_torch.data import Recording
+
+    idx = [i % rec.env.shape[0] for i in range(s)]
+    return Recording(
+        human=rec.human[idx],
+        robot=rec.robot[idx],
+        env=rec.env[idx],
+        dt=rec.dt,
+        human_names=rec.human_names,
+        robot_names=rec.robot_names,
+        env_names=rec.env_names,
+        durations=rec.durations[idx],
+    )
+
+
+def test_a_ros2_bag_without_metadata_is_an_error_naming_it(tmp_path):
+    from eaip_torch.data import read_rosbag, write_rosbag
+
+    paths = write_rosbag(_recording(4), tmp_path / "bags", ros_version=2)
+    (paths[2] / "metadata.yaml").unlink()  # what an interrupted `ros2 bag record` leaves
+    with pytest.raises(ValueError, match=r"demo_002.*metadata\.yaml"):
+        read_rosbag(tmp_path / "bags")
+    with pytest.raises(ValueError, match="demo_002"):
+        read_rosbag(paths)
+    with pytest.raises(ValueError, match="demo_002"):
+        read_rosbag(paths[2], env=[[1.0]])
+    with pytest.warns(UserWarning, match=r"skipped 1 incomplete bag.*demo_002"):
+        rec = read_rosbag(tmp_path / "bags", skip_incomplete=True)
+    assert rec.human.shape[0] == 3
+
+
+def _csv_folder(tmp_path):
+    from eaip_torch.data import save_csv
+
+    return save_csv(_recording(3), tmp_path / "csv")
+
+
+def _edit_meta(folder, edit):
+    meta = json.loads((folder / "meta.json").read_text())
+    edit(meta)
+    (folder / "meta.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("where", ["parent", "absolute", "link"])
+def test_csv_meta_paths_stay_inside_the_folder(tmp_path, where):
+    from eaip_torch.data import load_csv
+
+    folder = _csv_folder(tmp_path)
+    secret = tmp_path / "secret.csv"
+    secret.write_text("SECRET-FIRST-LINE\n1,2\n")
+    name = {"parent": "../secret.csv", "absolute": str(secret), "link": "inner.csv"}[where]
+    if where == "link":
+        (folder / "inner.csv").symlink_to(secret)
+    _edit_meta(folder, lambda m: m["demos"][1].update(file=name))
+    with pytest.raises(ValueError, match=r"demos\[1\]\.file") as err:
+        load_csv(folder)
+    assert "SECRET" not in str(err.value)
+
+
+@pytest.mark.parametrize("value", [True, "1.0", -1.0, 0.0, None])
+def test_csv_duration_must_be_a_positive_number(tmp_path, value):
+    from eaip_torch.data import load_csv
+
+    folder = _csv_folder(tmp_path)
+    _edit_meta(folder, lambda m: m["demos"][0].update(duration=value))
+    with pytest.raises(ValueError, match=r"demos\[0\]\.duration"):
+        load_csv(folder)
+
+
+def test_csv_env_values_must_be_numbers(tmp_path):
+    from eaip_torch.data import load_csv
+
+    folder = _csv_folder(tmp_path)
+    _edit_meta(folder, lambda m: m["demos"][0].update(env=[True]))
+    with pytest.raises(ValueError, match=r"demos\[0\]\.env"):
+        load_csv(folder)
+
+
+def test_csv_listed_file_missing_or_binary_is_a_value_error_naming_it(tmp_path):
+    from eaip_torch.data import load_csv
+
+    folder = _csv_folder(tmp_path)
+    (folder / "demo_001.csv").write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ValueError, match=r"demo_001\.csv"):
+        load_csv(folder)
+    (folder / "demo_001.csv").unlink()
+    with pytest.raises(ValueError, match=r"demo_001\.csv"):
+        load_csv(folder)
+
+
+@pytest.mark.parametrize("kind", ["empty", "truncated", "corrupt", "text"])
+def test_broken_npz_files_are_value_errors_naming_the_file(tmp_path, kind):
+    from eaip_torch.data import load_npz, save_npz
+
+    good = save_npz(_recording(3), tmp_path / "good.npz")
+    raw = bytearray(good.read_bytes())
+    if kind == "corrupt":  # flip bytes inside the first member's compressed/stored data
+        raw[100:400] = bytes(300)
+    data = {
+        "empty": b"",
+        "truncated": bytes(raw[: len(raw) // 2]),
+        "corrupt": bytes(raw),
+        "text": b"human,robot\n1,2\n",
+    }[kind]
+    path = tmp_path / f"{kind}.npz"
+    path.write_bytes(data)
+    with pytest.raises(ValueError, match=f"{kind}.npz"):
+        load_npz(path)

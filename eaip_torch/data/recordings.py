@@ -82,6 +82,7 @@ import math
 import os
 import shutil
 import uuid
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -331,10 +332,14 @@ def save_npz(recording: Recording, path: str | os.PathLike, *, overwrite: bool =
 def load_npz(path: str | os.PathLike) -> Recording:
     """Read a :class:`Recording` from an NPZ archive written by :func:`save_npz` (or by hand)."""
     path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"NPZ file {path} does not exist")
     try:
         archive = np.load(path, allow_pickle=False)
-    except ValueError as err:  # a pickled .npy, refused by allow_pickle=False
-        raise ValueError(f"{path}: not an NPZ archive of plain arrays ({err})") from err
+    except Exception as err:  # pickled, truncated, empty or not an archive: all refused
+        raise ValueError(
+            f"{path}: not an NPZ archive of plain arrays ({type(err).__name__}: {err})"
+        ) from err
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise ValueError(f"{path}: expected an NPZ archive, got a single .npy array")
     with archive:
@@ -352,6 +357,10 @@ def load_npz(path: str | os.PathLike) -> Recording:
                 raise ValueError(
                     f"{path}: key {key!r} holds an object array, which is never unpickled; "
                     f"store numbers as float arrays and names as unicode string arrays ({err})"
+                ) from err
+            except Exception as err:  # a corrupt or truncated member of the archive
+                raise ValueError(
+                    f"{path}: key {key!r} cannot be read ({type(err).__name__}: {err})"
                 ) from err
     for key in ("human_names", "robot_names", "env_names"):
         arr = arrays[key]
@@ -425,8 +434,8 @@ def load_csv(folder: str | os.PathLike, *, length: int | None = None) -> Recordi
         raise FileNotFoundError(f"{folder} has no {_CSV_META}; a CSV recording folder needs one")
     try:
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{meta_path}: not valid JSON ({err})") from err
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+        raise ValueError(f"{meta_path}: not valid JSON ({type(err).__name__}: {err})") from err
     if not isinstance(meta, dict):
         raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
     missing = [
@@ -459,13 +468,23 @@ def load_csv(folder: str | os.PathLike, *, length: int | None = None) -> Recordi
                 f"{meta_path}: demos[{i}].env must list one value per env name "
                 f"{meta['env_names']}, got {entry['env']!r}"
             )
-        t, y = _read_demo_csv(folder / entry["file"], columns, dt)
+        bad_env = [v for v in entry["env"] if not _is_number(v)]
+        if bad_env:
+            raise ValueError(
+                f"{meta_path}: demos[{i}].env must hold finite numbers, got {entry['env']!r}"
+            )
+        t, y = _read_demo_csv(
+            _inside(folder, entry["file"], f"{meta_path}: demos[{i}].file"), columns, dt
+        )
         times.append(t)
         values.append(y)
         env.append(entry["env"])
-        duration = entry.get("duration", t[-1] - t[0])
-        if not isinstance(duration, int | float):
-            raise ValueError(f"{meta_path}: demos[{i}].duration must be a number, got {duration!r}")
+        duration = entry.get("duration", float(t[-1] - t[0]))
+        if not _is_number(duration) or duration <= 0:
+            raise ValueError(
+                f"{meta_path}: demos[{i}].duration must be a finite number of seconds > 0, "
+                f"got {duration!r}"
+            )
         durations.append(float(duration))
     if length is None:
         length = round(float(np.median([len(t) for t in times])))
@@ -489,12 +508,35 @@ def load_csv(folder: str | os.PathLike, *, length: int | None = None) -> Recordi
         raise _in_file(meta_path, err) from err
 
 
+def _is_number(v) -> bool:
+    """A JSON number: int or float, not a bool (``true`` is not 1.0), finite."""
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _inside(folder: Path, name, where: str) -> Path:
+    """``folder / name`` for a relative file name that stays inside ``folder`` (no ``..``, no
+    absolute path, no link out of it): a meta.json from someone else reads nothing else."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{where} must be a file name, got {name!r}")
+    rel = Path(name)
+    if rel.is_absolute() or ".." in rel.parts or rel.drive:
+        raise ValueError(f"{where} must be a path inside the folder {folder}, got {name!r}")
+    path = folder / rel
+    root = folder.resolve()
+    if path.exists() and not path.resolve().is_relative_to(root):
+        raise ValueError(f"{where}: {name!r} leads outside the folder {folder}")
+    return path
+
+
 def _read_demo_csv(path: Path, columns: list[str], dt: float) -> tuple[np.ndarray, np.ndarray]:
     """One demonstration's times (N,) and DoF values (N, D), checked row by row."""
     if not path.is_file():
-        raise FileNotFoundError(f"{path} is listed in {_CSV_META} but does not exist")
-    with open(path, newline="", encoding="utf-8") as f:
-        rows = list(csv.reader(f))
+        raise ValueError(f"{path} is listed in {_CSV_META} but does not exist")
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"{path}: not a UTF-8 CSV file ({type(err).__name__}: {err})") from err
     header = [c.strip() for c in rows[0]] if rows else []
     if header != columns:
         raise ValueError(f"{path}: header must be {','.join(columns)}, got {','.join(header)!r}")
@@ -568,26 +610,64 @@ def _topic_stem(topic: str) -> str:
     return topic.rstrip("/").rsplit("/", 1)[-1]
 
 
-def _bag_paths(paths) -> list[Path]:
-    """One path per demonstration; a folder that is not itself a ROS 2 bag lists its bags."""
+_BAG_DATA = (".db3", ".mcap")  # the storage files of a ROS 2 bag folder
+
+
+def _incomplete_bag(path: Path) -> bool:
+    """A folder with ROS 2 storage files but no metadata.yaml (what an interrupted
+    ``ros2 bag record`` leaves), or a ROS 1 ``.bag.active`` file."""
+    if path.is_file():
+        return path.name.endswith(".bag.active")
+    return (
+        path.is_dir()
+        and not (path / "metadata.yaml").exists()
+        and any(p.suffix in _BAG_DATA for p in path.iterdir())
+    )
+
+
+def _bag_paths(paths, skip_incomplete: bool = False) -> list[Path]:
+    """One path per demonstration; a folder that is not itself a ROS 2 bag lists its bags.
+
+    An incomplete bag (see :func:`_incomplete_bag`) is an error naming it, or with
+    ``skip_incomplete`` a warning that lists every one skipped."""
     if isinstance(paths, str | os.PathLike):
         path = Path(paths)
-        if path.is_dir() and not (path / "metadata.yaml").exists():
-            bags = sorted(
+        if path.is_dir() and not (path / "metadata.yaml").exists() and not _incomplete_bag(path):
+            entries = sorted(p for p in path.iterdir() if not p.name.startswith("."))
+            bags = [
                 p
-                for p in path.iterdir()
-                if not p.name.startswith(".")
-                and ((p.is_file() and p.suffix == ".bag") or (p / "metadata.yaml").is_file())
-            )
-            if not bags:
-                raise ValueError(
-                    f"{path} holds no ROS bags (no *.bag files, no folders with metadata.yaml)"
-                )
-            return bags
-        return [path]
-    bags = [Path(p) for p in paths]
+                for p in entries
+                if (p.is_file() and p.suffix == ".bag") or (p / "metadata.yaml").is_file()
+            ]
+            incomplete = [p for p in entries if _incomplete_bag(p)]
+            return _drop_incomplete(bags, incomplete, skip_incomplete, path)
+        bags = [path]
+    else:
+        bags = [Path(p) for p in paths]
+        if not bags:
+            raise ValueError("paths must name at least one ROS bag, got none")
+    incomplete = [p for p in bags if _incomplete_bag(p)]
+    return _drop_incomplete(
+        [p for p in bags if p not in incomplete], incomplete, skip_incomplete, None
+    )
+
+
+def _drop_incomplete(bags, incomplete, skip_incomplete: bool, folder) -> list[Path]:
+    if incomplete and not skip_incomplete:
+        raise ValueError(
+            f"incomplete ROS bag(s) {[str(p) for p in incomplete]}: a ROS 2 bag folder without "
+            "metadata.yaml (an interrupted `ros2 bag record`; `ros2 bag reindex` rebuilds it) "
+            "or a .bag.active file. Fix them, or pass skip_incomplete=True to read the others"
+        )
+    if incomplete:
+        warnings.warn(
+            f"read_rosbag skipped {len(incomplete)} incomplete bag(s): "
+            f"{[str(p) for p in incomplete]}",
+            stacklevel=3,
+        )
     if not bags:
-        raise ValueError("paths must name at least one ROS bag, got none")
+        where = f"{folder} holds" if folder is not None else "paths name"
+        raise ValueError(f"{where} no ROS bags (no *.bag files, no folders with metadata.yaml)")
     return bags
 
 
@@ -604,6 +684,7 @@ def read_rosbag(
     rate: float = 30.0,
     length: int | None = None,
     use_header_stamps: bool = True,
+    skip_incomplete: bool = False,
 ) -> Recording:
     """Read one demonstration per ROS bag into a :class:`Recording` (topics in the module doc).
 
@@ -619,10 +700,12 @@ def read_rosbag(
         rate: Hz of the common time grid the streams are interpolated onto.
         length: frames per demonstration after time scaling; default the median grid length.
         use_header_stamps: synchronise on header stamps (True) or on the bag's record times.
+        skip_incomplete: a bag folder without metadata.yaml (an interrupted recording) is an
+            error naming it; True skips such bags with a warning that lists them instead.
     """
     _require_rosbags()
     rate = check_positive(rate, "rate")
-    bags = _bag_paths(paths)
+    bags = _bag_paths(paths, skip_incomplete)
     hand_topics, joint_names = list(hand_topics), list(joint_names)
     if env is not None:
         env = check_finite(check_rank(as_tensor(env, "env"), "env", (2,), "(S, k)"), "env")
@@ -742,6 +825,10 @@ def _read_bag(
                 samples[topic].append((stamp, np.asarray(msg.position)[index_cache[names]]))
     except AnyReaderError as err:
         raise ValueError(f"{bag}: not a readable ROS bag ({err})") from err
+    except Exception as err:  # a corrupt database, file or message: named, never half-read
+        if isinstance(err, ValueError) and str(err).startswith(str(bag)):
+            raise
+        raise ValueError(f"{bag}: not a readable ROS bag ({type(err).__name__}: {err})") from err
 
     if not samples[joint_topic] and index_cache:
         seen = sorted({n for names in index_cache for n in names})
