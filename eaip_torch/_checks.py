@@ -6,6 +6,8 @@ was expected, so a bad call fails at the boundary instead of as a NaN three call
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -25,7 +27,13 @@ def as_tensor(
     if isinstance(value, torch.Tensor):
         t = value
     elif isinstance(value, np.ndarray | list | tuple | float | int):
-        arr = np.asarray(value)
+        try:
+            arr = np.asarray(value)
+        except ValueError:
+            raise ValueError(
+                f"{name} must be a rectangular array (every row the same length), got a ragged "
+                f"{type(value).__name__}"
+            ) from None
         if arr.dtype == object or not np.issubdtype(arr.dtype, np.number):
             raise TypeError(f"{name} must be numeric, got an array of dtype {arr.dtype}")
         t = torch.as_tensor(arr)
@@ -232,3 +240,122 @@ def build_checked(klass, payload: dict, path):
             f"({type(err).__name__}: {first})"
         ) from None
     return model
+
+
+# --- inputs and answers of predictions -------------------------------------------------------
+
+
+def check_batch(t: torch.Tensor, name: str, layout: str) -> torch.Tensor:
+    """A batched input must hold at least one item."""
+    if t.dim() >= 3 and t.shape[0] == 0:
+        raise ValueError(
+            f"{name} must hold at least one sequence {layout}, got shape {tuple(t.shape)}"
+        )
+    return t
+
+
+def check_start(start: torch.Tensor, batch: int, n_dofs: int) -> torch.Tensor:
+    """``start`` (N,) or (B, N) for a batch of B."""
+    if (
+        start.dim() not in (1, 2)
+        or start.shape[-1] != n_dofs
+        or (start.dim() == 2 and start.shape[0] not in (1, batch))
+    ):
+        raise ValueError(
+            f"start must have shape ({n_dofs},) or ({batch}, {n_dofs}) for a batch of {batch}, "
+            f"got {tuple(start.shape)}"
+        )
+    return start
+
+
+# |z| of the latent posterior mean beyond which the observation lies so far outside the
+# demonstrations (in their standard deviations) that float64 products of it overflow
+_Z_LIMIT = 1e100
+
+
+def check_posterior(z_mean: torch.Tensor, z_obs: torch.Tensor) -> torch.Tensor:
+    """Refuse a non-finite (or overflowing) posterior mean, naming its cause, instead of
+    returning NaN or inf trajectories. ``z_obs``: the standardised observation."""
+    zd = z_mean.detach()
+    if zd.numel() == 0:
+        return z_mean
+    try:
+        peak = float(np.abs(zd.numpy()).max()) if zd.device.type == "cpu" else None
+    except (RuntimeError, TypeError):  # not viewable by numpy (e.g. inside torch.func)
+        peak = None
+    if peak is None:
+        peak = float(zd.abs().max())
+    if peak < _Z_LIMIT:  # False for NaN and inf too
+        return z_mean
+    far = float(z_obs.detach().abs().max()) if z_obs.numel() else float("nan")
+    raise ValueError(
+        "observed lies far outside the demonstrations: its frames reach "
+        f"{far:.3g} standard deviations of the demonstrated DoFs, and the posterior mean "
+        f"{'overflows float64' if math.isfinite(peak) else 'is not finite'}; check the units "
+        "and the DoF order of observed"
+    )
+
+
+# an e* further outside the training range than its width (in any dimension) warns: beyond that
+# the regression of eq 16 extrapolates further than the demonstrations span (the toy's novel
+# object E at 395 px lies half a width above 125-305 px, inside this margin)
+ENV_MARGIN = 1.0
+
+
+def warn_env_range(model, env: torch.Tensor, margin: float = ENV_MARGIN) -> None:
+    """Warn once per model when an e* lies outside the training environments' range by more
+    than ``margin`` times that range (per dimension), saying by how much: the regression of
+    eq 16 extrapolates there, and nothing in the demonstrations supports the answer."""
+    if getattr(model, "_warned_env_range", False):
+        return
+    demo = model.demo_env
+    key = (demo.data_ptr(), demo._version, tuple(demo.shape), margin)
+    kept = getattr(model, "_env_range", None)
+    if kept is None or kept[0] != key:
+        d = demo.detach().cpu().double().numpy().reshape(demo.shape[0], -1)
+        lo, hi = d.min(0), d.max(0)
+        span = np.maximum(hi - lo, 1e-12 * (1 + np.abs(hi)))
+        kept = (key, lo - margin * span, hi + margin * span, lo, hi, span)
+        model._env_range = kept
+    _, low_ok, high_ok, lo, hi, span = kept
+    e = env.detach().cpu().double().numpy().reshape(-1, lo.shape[0])
+    if (e >= low_ok).all() and (e <= high_ok).all():
+        return
+    below = ((lo - e) / span).max(0)
+    above = ((e - hi) / span).max(0)
+    out = np.maximum(below, above)
+    j = int(out.argmax())
+    side, val = ("above", e[:, j].max()) if above[j] >= below[j] else ("below", e[:, j].min())
+    model._warned_env_range = True
+    warnings.warn(
+        f"env (e*) dimension {j} = {val:.4g} lies {side} the training range "
+        f"[{lo[j]:.4g}, {hi[j]:.4g}] by {out[j]:.2f} times its width (more than {margin:g}): "
+        "the prediction extrapolates the demonstrations (warned once per model)",
+        UserWarning,
+        stacklevel=5,
+    )
+
+
+def check_dtw_inputs(a: torch.Tensor, b: torch.Tensor) -> None:
+    if a.shape[-2] == 0 or b.shape[-2] == 0:
+        raise ValueError(
+            f"a and b must hold at least one frame each, got a {tuple(a.shape)} and "
+            f"b {tuple(b.shape)}"
+        )
+    try:
+        torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    except RuntimeError:
+        raise ValueError(
+            f"the batch shapes of a {tuple(a.shape[:-2])} and b {tuple(b.shape[:-2])} must be "
+            f"equal or broadcast, got a {tuple(a.shape)} and b {tuple(b.shape)}"
+        ) from None
+
+
+def check_dtw_result(d: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    if d.numel() and not bool(torch.isfinite(d).all()):
+        big = max(float(a.abs().max()), float(b.abs().max()))
+        raise ValueError(
+            f"dtw_distance overflowed float64: a and b reach {big:.3g}, and their squared point "
+            "costs summed along the path are not finite; rescale the inputs"
+        )
+    return d

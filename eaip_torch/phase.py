@@ -25,7 +25,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ._checks import as_tensor, check_finite, check_rank
+from ._checks import (
+    as_tensor,
+    check_dtw_inputs,
+    check_dtw_result,
+    check_finite,
+    check_rank,
+)
 from ._threads import run_split
 
 try:
@@ -179,7 +185,8 @@ def dtw_distance(a, b) -> torch.Tensor:
             f"a and b must have the same number of DoFs D, got a {tuple(a.shape)} and "
             f"b {tuple(b.shape)}"
         )
-    return _dtw_last_row_of(a, b)[..., -1].sqrt()
+    check_dtw_inputs(a, b)
+    return check_dtw_result(_dtw_last_row_of(a, b)[..., -1].sqrt(), a, b)
 
 
 @dataclass

@@ -46,12 +46,16 @@ from ._buffers import ResizableBuffers
 from ._checks import (
     as_tensor,
     build_checked,
+    check_batch,
     check_finite,
     check_int,
     check_model_state,
     check_positive,
+    check_posterior,
     check_rank,
+    check_start,
     read_model_file,
+    warn_env_range,
 )
 from ._io import write_atomic
 from ._kept import KeptTables, keeping
@@ -470,6 +474,7 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
         obs = check_finite(as_tensor(observed, "observed", dtype=self.loc.dtype), "observed")
         n = len(self.observed_dofs)
         check_rank(obs, "observed", (2, 3), f"(T', {n}) or (B, T', {n})")
+        check_batch(obs, "observed", f"(B, T', {n})")
         if obs.shape[-1] != n:
             raise ValueError(
                 f"observed must have shape (T', {n}) or (B, T', {n}) for observed_dofs "
@@ -850,6 +855,7 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
             z_mean, chol = _condition_information(lam, eta)
         else:
             z_mean = torch.cholesky_solve(eta.unsqueeze(-1), chol).squeeze(-1)
+        check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
         if start is None:  # the observed DoFs start at their first frame, the others at the mean
             one = torch.ones((b, 1), dtype=z_mean.dtype, device=z_mean.device)
             zy = torch.cat([z_mean, z_obs[:, 0], one], dim=1)
@@ -885,6 +891,7 @@ class InteractionPrimitive(KeptTables, ResizableBuffers):
             y0[:, list(self.observed_dofs)] = first
             return y0
         st = check_finite(as_tensor(start, "start", dtype=first.dtype), "start")
+        check_start(st, b, self.n_dofs)
         if st.shape[-1] != self.n_dofs or st.dim() > 2:
             raise ValueError(
                 f"start must have shape ({self.n_dofs},) or (B, {self.n_dofs}), got "
@@ -1040,6 +1047,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
             or (e.dim() == 2 and e.shape[0] != batch)
         ):
             raise ValueError(f"env must have shape ({k},) or ({batch}, {k}), got {tuple(e.shape)}")
+        warn_env_range(self, e)  # once per model, beyond the training range by > its width
         ez = ((e - self.env_loc) / self.env_scale).expand(batch, k)
         if theta0 is None:
             h0, rows = self._env_prior()

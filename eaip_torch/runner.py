@@ -221,6 +221,8 @@ def run_training(cfg: DictConfig) -> float:
     else:
         fit_model(model, data)
     fit_s = time.perf_counter() - t0
+    if training is not None and training.get("global_rank", 0) != 0:
+        return float("nan")  # under DDP only rank 0 writes the run's outputs
     resolved = OmegaConf.to_container(cfg, resolve=True)
     model.save(out / "model.pt")
     write_atomic(out / "config_resolved.json", json.dumps(resolved, indent=2))
@@ -255,7 +257,23 @@ def learn_hyperparameters(model, data, cfg, out: Path):
         t["pose_loss"] = data.extras.get("pose_loss")
         if t["pose_loss"] is None:
             fail("trainer.objective=pose needs a data set with a pose loss (data=baxter)")
-    model, summary = fit_hyperparameters(model, data, out, seed=int(cfg.seed), **t)
+    # what a resumed run must share with the one it resumes (see training.check_resume)
+    run_config = {
+        "model": OmegaConf.to_container(cfg.model, resolve=True),
+        "data": OmegaConf.to_container(cfg.data, resolve=True),
+        "trainer": OmegaConf.to_container(cfg.trainer, resolve=True),
+        "seed": int(cfg.seed),
+    }
+    try:
+        model, summary = fit_hyperparameters(
+            model, data, out, seed=int(cfg.seed), run_config=run_config, **t
+        )
+    except ValueError as err:
+        if str(err).startswith("trainer.resume"):
+            fail(str(err))
+        raise
+    if summary.get("global_rank", 0) != 0:
+        return model, summary
     learned = ", ".join(f"{k}={v:.3g}" for k, v in summary["learned"].items())
     print(f"learned {learned} (val {summary['objective']} {summary['val_loss']:.4f})")
     return model, summary

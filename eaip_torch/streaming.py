@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import as_tensor
+from ._checks import as_tensor, check_posterior
 from .gaussian import _condition_information, _latent_information
 from .phase import _dtw_extend, _features, _frame_features, _phase_from_row, _sq_dist
 from .primitives import InteractionPrimitive, Prediction
@@ -211,7 +211,7 @@ class StreamingPredictor:
                 e_lam, e_eta, _, _ = _latent_information(*model._env_rows(self._env, 1, theta_hat))
                 z_mean, chol = _condition_information(self._lam + e_lam[0], self._eta + e_eta[0])
         y0 = self._start if self._start is not None else model._start_positions(self._first[None])
-        z_mean, chol = z_mean.unsqueeze(0), chol.unsqueeze(0)
+        z_mean, chol = check_posterior(z_mean.unsqueeze(0), self._first), chol.unsqueeze(0)
         mean = model._mean_trajectory(y0, z_mean)[0]
         pe = self._phase
         self._cached = Prediction(mean, pe.phase, pe.t_star, model, z_mean, chol, True)

@@ -274,23 +274,99 @@ class HyperparameterLearner(L.LightningModule):
     def _batch_loss(self, batch) -> torch.Tensor:
         return torch.stack([self._held_out_loss(f, j, n) for f, j, n in batch]).mean()
 
+    # metrics are averaged over the ranks (sync_dist): under DDP every rank logs the same
+    # numbers, so metrics.json and the checkpoint's monitor do not depend on which rank wrote
     def training_step(self, batch, batch_idx):
         loss = self._batch_loss(batch)
-        self.log("train_loss", loss, prog_bar=True, batch_size=len(batch))
+        self.log("train_loss", loss, prog_bar=True, batch_size=len(batch), sync_dist=True)
         for k, v in self.values().items():
-            self.log(k, v, batch_size=len(batch))
+            self.log(k, v, batch_size=len(batch), sync_dist=True)
         return loss
 
     def validation_step(self, batch, batch_idx):
         loss = self._batch_loss(batch)
-        self.log("val_loss", loss, prog_bar=True, batch_size=len(batch))
+        self.log("val_loss", loss, prog_bar=True, batch_size=len(batch), sync_dist=True)
         return loss
+
+    run_config: dict | None = None  # what the run was trained with, kept in its checkpoints
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint[RUN_CONFIG_KEY] = copy.deepcopy(self.run_config)
 
     def configure_optimizers(self):
         params = [
             p for p in (self.log_noise, self.log_env_noise, self.log_cov_reg) if p.requires_grad
         ]
         return torch.optim.Adam(params, lr=self.lr)
+
+
+RUN_CONFIG_KEY = "eaip_run_config"
+# what may change between an interrupted run and its resumption: the epochs to run, and how the
+# run reports (resume itself, the progress bar)
+RESUMABLE_KEYS = ("trainer.max_epochs", "trainer.resume", "trainer.progress_bar")
+
+
+def _flatten(tree, prefix: str = "") -> dict:
+    if isinstance(tree, dict):
+        out = {}
+        for k, v in tree.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: tree}
+
+
+def _digest(data: ExperimentData) -> str:
+    """A fingerprint of the training demonstrations (demos, env, lengths)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    tr = data.train
+    for t in (tr.demos, tr.env, tr.lengths):
+        if t is not None:
+            h.update(torch.as_tensor(t).detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def config_differences(saved: dict, now: dict) -> list[str]:
+    """``key: saved -> now`` for every leaf that differs, except :data:`RESUMABLE_KEYS`."""
+    a, b = _flatten(saved), _flatten(now)
+    keys = sorted(set(a) | set(b))
+    missing = "(absent)"
+    return [
+        f"{k}: {a.get(k, missing)!r} -> {b.get(k, missing)!r}"
+        for k in keys
+        if k not in RESUMABLE_KEYS and a.get(k, missing) != b.get(k, missing)
+    ]
+
+
+def check_resume(ckpt_path, run_config: dict) -> None:
+    """Refuse to resume from ``ckpt_path`` unless it was written by a run of ``run_config``
+    (max_epochs aside): a resumed run with another model, data or trainer config would mix
+    what it learned on two set-ups. The message lists the differences."""
+    from pathlib import Path
+
+    path = Path(ckpt_path)
+    if not path.is_file():
+        raise ValueError(f"trainer.resume: checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise ValueError(
+            f"trainer.resume: {path} is not a readable Lightning checkpoint "
+            f"({type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]})"
+        ) from None
+    saved = ckpt.get(RUN_CONFIG_KEY) if isinstance(ckpt, dict) else None
+    if not isinstance(saved, dict):
+        raise ValueError(
+            f"trainer.resume: {path} carries no training config, so resuming cannot be checked "
+            "against this run's; start a new run instead"
+        )
+    diff = config_differences(saved, run_config)
+    if diff:
+        raise ValueError(
+            f"trainer.resume: {path} was trained with another config; refusing to resume with "
+            f"{len(diff)} difference(s) (checkpoint -> now): " + "; ".join(diff)
+        )
 
 
 def _observe_one(split, j: int, n_obs: int, dofs) -> tuple[torch.Tensor, torch.Tensor]:
@@ -337,12 +413,17 @@ def fit_hyperparameters(
     progress_bar: bool = True,
     callbacks: Sequence = (),
     pose_loss: Callable | None = None,
+    run_config: dict | None = None,
 ) -> tuple[InteractionPrimitive, dict]:
     """Learn the hyperparameters of ``model`` on ``data.train`` and return a model fitted on
     all demonstrations with them, and a summary (initial and learned values, losses).
 
     Checkpoints go to ``out_dir/checkpoints`` (``last.ckpt`` every epoch); ``resume`` is a
-    checkpoint path (or ``"last"``) to continue an interrupted run from.
+    checkpoint path (or ``"last"``) to continue an interrupted run from. The checkpoints carry
+    ``run_config`` (by default the model's config, the data's shape and these arguments), and
+    resuming from one written under another config (``max_epochs`` aside) is refused with the
+    differences listed. Under DDP the metrics are averaged over the ranks; the summary's
+    ``global_rank`` tells the caller whether it is rank 0 (the one that writes outputs).
     """
     from pathlib import Path
 
@@ -362,6 +443,29 @@ def fit_hyperparameters(
     learner = HyperparameterLearner(
         model, data, dm.fold_ids, learn, objective, lr, pose_loss=pose_loss
     )
+    if run_config is None:
+        tr = data.train.demos
+        run_config = {
+            "model": {"class": type(model).__name__, **model.config},
+            "data": {"name": data.name, "train_shape": list(tr.shape), "sha256": _digest(data)},
+            "trainer": {
+                "learn": list(learn),
+                "objective": objective,
+                "folds": folds,
+                "lr": lr,
+                "steps_per_epoch": steps_per_epoch,
+                "batch_size": batch_size,
+                "min_observed": min_observed,
+                "max_observed": max_observed,
+                "max_epochs": max_epochs,
+            },
+            "seed": seed,
+        }
+    learner.run_config = copy.deepcopy(run_config)
+    ckpt_path = None
+    if resume:
+        ckpt_path = str(out_dir / "checkpoints" / "last.ckpt") if resume == "last" else resume
+        check_resume(ckpt_path, run_config)
     initial = learner.values()
     if logger == "csv":
         log = CSVLogger(str(out_dir), name="lightning_logs")
@@ -392,9 +496,6 @@ def fit_hyperparameters(
         num_sanity_val_steps=0,
         default_root_dir=str(out_dir),
     )
-    ckpt_path = None
-    if resume:
-        ckpt_path = str(out_dir / "checkpoints" / "last.ckpt") if resume == "last" else resume
     trainer.fit(learner, datamodule=dm, ckpt_path=ckpt_path)
     learned = learner.values()
     final = apply_hyperparameters(model, learned)
@@ -406,5 +507,6 @@ def fit_hyperparameters(
         "epochs": int(trainer.current_epoch),
         "val_loss": float(trainer.callback_metrics.get("val_loss", float("nan"))),
         "train_loss": float(trainer.callback_metrics.get("train_loss", float("nan"))),
+        "global_rank": int(trainer.global_rank),
     }
     return final, summary

@@ -184,3 +184,53 @@ def test_bad_values_fail_before_training_naming_the_key(tmp_path, override, mess
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "r" / "model.pt").exists()
+
+
+# --- finding 5: a resumed run keeps the set-up it was trained with ------------------------------
+LIGHTNING = [
+    "trainer=lightning",
+    "trainer.folds=3",
+    "trainer.steps_per_epoch=2",
+    "trainer.batch_size=4",
+    "trainer.max_observed=60",
+    "trainer.progress_bar=false",
+    "trainer.logger=none",
+]
+
+
+def test_resuming_with_another_config_is_refused_listing_the_differences(tmp_path):
+    run = tmp_path / "run"
+    common = [f"hydra.run.dir={run}", *LIGHTNING, *TINY]
+    _run("train.py", *common, "trainer.max_epochs=1")
+    before = (run / "model.pt").read_bytes()
+    proc = _run(
+        "train.py",
+        *common,
+        "trainer.max_epochs=2",
+        "trainer.resume=last",
+        "model.n_basis=10",
+        "data.noise_std=2.0",
+        check=False,
+    )
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "refusing to resume with 2 difference(s)" in proc.stderr
+    assert "model.n_basis: 20 -> 10" in proc.stderr and "data.noise_std: 0.0 -> 2.0" in proc.stderr
+    assert (run / "model.pt").read_bytes() == before
+
+
+def test_ddp_run_writes_its_outputs_once_from_rank_zero(tmp_path):
+    """Two CPU processes (gloo): rank 1 trains with rank 0 but writes and prints nothing."""
+    run = tmp_path / "run"
+    proc = _run(
+        "train.py",
+        f"hydra.run.dir={run}",
+        *LIGHTNING,
+        "trainer.max_epochs=2",
+        "trainer.strategy=ddp",
+        "trainer.devices=2",
+        *TINY,
+    )
+    assert proc.stdout.count("DTW@60") == 1, proc.stdout
+    assert proc.stdout.count("learned noise_var") == 1, proc.stdout
+    meta = json.loads((run / "metrics.json").read_text())["meta"]
+    assert meta["training"]["global_rank"] == 0 and meta["training"]["epochs"] == 2

@@ -161,3 +161,31 @@ def test_two_job_sweeps_complete_and_aggregate(tmp_path, launcher):
     )
     assert rep.returncode == 0, rep.stderr
     assert rep.stdout.count("| 1 |") == 1 and "| 2 |" in rep.stdout
+
+
+def test_resume_refuses_other_data_or_model_in_process(tiny, tmp_path):
+    model = ep.EnvironmentAdaptiveIP(observed_dofs=tiny.observed_dofs, noise_var=0.5)
+    fit_hyperparameters(model, tiny, tmp_path, max_epochs=1, **FAST)
+    other = ep.EnvironmentAdaptiveIP(observed_dofs=tiny.observed_dofs, noise_var=0.5, n_basis=10)
+    with pytest.raises(ValueError, match=r"model\.n_basis: 20 -> 10"):
+        fit_hyperparameters(other, tiny, tmp_path, max_epochs=2, resume="last", **FAST)
+    noisier = toy_experiment_data(observe="full", noise_std=3.0, **TINY)
+    with pytest.raises(ValueError, match=r"data\.sha256"):
+        fit_hyperparameters(model, noisier, tmp_path, max_epochs=2, resume="last", **FAST)
+    _, summary = fit_hyperparameters(model, tiny, tmp_path, max_epochs=2, resume="last", **FAST)
+    assert summary["epochs"] == 2
+
+
+def test_metrics_are_synced_across_ranks(tiny, monkeypatch):
+    """Every value the learner logs is averaged over DDP ranks (sync_dist=True)."""
+    model = ep.InteractionPrimitive(observed_dofs=tiny.observed_dofs)
+    dm = HeldOutDataModule(tiny, folds=3, min_observed=20, max_observed=60, val_items=4)
+    learner = HyperparameterLearner(model, tiny, dm.fold_ids, ("noise_var",))
+    calls = []
+    monkeypatch.setattr(learner, "log", lambda name, value, **kw: calls.append((name, kw)))
+    items = dm.val_dataloader().dataset.items
+    learner.training_step(items, 0)
+    learner.validation_step(items, 0)
+    names = {n for n, _ in calls}
+    assert {"train_loss", "val_loss", "noise_var"} <= names
+    assert all(kw.get("sync_dist") is True for _, kw in calls), calls

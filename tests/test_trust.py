@@ -7,6 +7,7 @@ import io
 import json
 import math
 import sys
+import warnings
 
 import pytest
 import torch
@@ -274,3 +275,63 @@ def test_broken_npz_files_are_value_errors_naming_the_file(tmp_path, kind):
     path.write_bytes(data)
     with pytest.raises(ValueError, match=f"{kind}.npz"):
         load_npz(path)
+
+
+# --- findings 7, 8, 10: finite answers, clear errors at predict and dtw_distance ----------------
+def _obs(d, b=3, n=30):
+    return d.test[:b, :n, :1]
+
+
+def test_bad_batches_and_starts_name_the_argument(fitted):
+    m, d = fitted
+    obs = _obs(d)
+    with pytest.raises(ValueError, match=r"observed must hold at least one sequence.*\(0, 30, 1\)"):
+        m.predict(obs[:0], env=d.test_env[:0])
+    ragged = [obs[0].tolist(), obs[1, :20].tolist()]
+    with pytest.raises(ValueError, match="observed must be a rectangular array"):
+        m.predict(ragged, env=d.test_env[:2])
+    with pytest.raises(ValueError, match=r"start must have shape \(2,\) or \(3, 2\).*\(2, 2\)"):
+        m.predict(obs, env=d.test_env[:3], start=torch.zeros(2, 2))
+    pred = m.predict(obs, env=d.test_env[:3], start=d.test[0, 0])  # (N,) for every item
+    assert pred.mean.shape == (3, d.test.shape[1], 2)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
+def test_observations_far_outside_the_demonstrations_raise_instead_of_nan(fitted):
+    m, d = fitted
+    with pytest.raises(ValueError, match="observed lies far outside the demonstrations"):
+        m.predict(_obs(d) * 1e200, env=d.test_env[:3])
+    stream = ep.StreamingPredictor(m, env=d.test_env[0])
+    for frame in _obs(d, 1)[0] * 1e200:
+        stream.observe(frame)
+    with pytest.raises(ValueError, match="observed lies far outside"):
+        stream.predict()
+    ok = m.predict(_obs(d), env=d.test_env[:3])  # the same model still answers finitely
+    assert bool(torch.isfinite(ok.mean).all()) and bool(torch.isfinite(ok.std).all())
+
+
+def test_dtw_distance_refuses_overflow_empty_and_mismatched_input(fitted):
+    _, d = fitted
+    a = d.test[:3, :40]
+    with pytest.raises(ValueError, match="dtw_distance overflowed"):
+        ep.dtw_distance(a * 1e200, a)
+    with pytest.raises(ValueError, match="at least one frame"):
+        ep.dtw_distance(a[0, :0], a[0])
+    with pytest.raises(ValueError, match=r"batch shapes of a \(3,\) and b \(2,\)"):
+        ep.dtw_distance(a, a[:2])
+    assert ep.dtw_distance(a, a[:1]).shape == (3,)  # broadcasting stays allowed
+
+
+def test_env_far_outside_the_training_range_warns_once_saying_by_how_much(small_toy):
+    d = small_toy
+    m = ep.EnvironmentAdaptiveIP([0]).fit(d.train, d.train_env)
+    obs = _obs(d, 1)
+    lo, hi = float(d.train_env.min()), float(d.train_env.max())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # inside, and half a width beyond (novel object E): quiet
+        m.predict(obs, env=[[hi + 0.5 * (hi - lo)]])
+    with pytest.warns(UserWarning, match=r"above the training range .* by 9\.00 times its width"):
+        m.predict(obs, env=[[hi + 9 * (hi - lo)]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per model
+        m.predict(obs, env=[[hi + 9 * (hi - lo)]])
