@@ -234,3 +234,31 @@ def test_ddp_run_writes_its_outputs_once_from_rank_zero(tmp_path):
     assert proc.stdout.count("learned noise_var") == 1, proc.stdout
     meta = json.loads((run / "metrics.json").read_text())["meta"]
     assert meta["training"]["global_rank"] == 0 and meta["training"]["epochs"] == 2
+
+
+def test_short_npz_recordings_are_refused_before_training_not_scored_nan(tmp_path):
+    """The default eval lengths (up to 300 frames) on 2-second recordings: a config error
+    naming the lengths, where it used to exit 0 with DTW@100 = nan."""
+    import torch
+
+    from eaip_torch.data import Recording, save_npz
+
+    s, t = 8, 60
+    time = torch.linspace(0, 1, t, dtype=torch.float64)
+    height = torch.linspace(0.7, 1.0, s, dtype=torch.float64)
+    bump = torch.sin(torch.pi * time) ** 2
+    rec = Recording(
+        human=torch.stack([time.expand(s, t), height[:, None] * bump], -1),
+        robot=(height[:, None] * bump + 0.1).unsqueeze(-1),
+        env=height[:, None],
+        dt=1 / 30,
+        human_names=["hx", "hz"],
+        robot_names=["rz"],
+        env_names=["height"],
+    )
+    path = save_npz(rec, tmp_path / "short.npz")
+    run = tmp_path / "run"
+    proc = _run("train.py", "data=npz", f"data.path={path}", f"hydra.run.dir={run}", check=False)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "exceed the shortest test demonstration (60 frames)" in proc.stderr
+    assert not (run / "model.pt").exists()

@@ -1,0 +1,430 @@
+"""Fuzz the boundaries (issue 12): random bytes and random structured corruptions of checkpoints,
+NPZ files, CSV folders and ROS bags are refused with a ValueError (never run code, never hang);
+random shapes and values given to fit, predict and conditioning give a correct answer or a
+ValueError/TypeError.
+
+Derandomized, so CI sees the same examples every run; each property is bounded by
+``max_examples`` and a per-example deadline, the whole file takes a few tens of seconds.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+import eaip_torch as ep
+from eaip_torch.data import (
+    Recording,
+    load_csv,
+    load_npz,
+    read_rosbag,
+    save_csv,
+    save_npz,
+    write_rosbag,
+)
+
+FUZZ = settings(
+    derandomize=True,
+    max_examples=40,
+    deadline=2000,  # ms: a reader that hangs on a corruption fails here
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+    database=None,
+)
+SMALL = settings(FUZZ, max_examples=15)
+
+JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-10, 10**6) | st.floats() | st.text(max_size=8),
+    lambda kids: (
+        st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=6), kids, max_size=4)
+    ),
+    max_leaves=12,
+)
+
+
+def _recording(s=3, t=20) -> Recording:
+    g = np.random.default_rng(0)
+    return Recording(
+        human=g.normal(size=(s, t, 6)),
+        robot=g.normal(size=(s, t, 7)),
+        env=g.uniform(0.5, 1.0, size=(s, 1)),
+        dt=0.05,
+        human_names=[f"h{i}" for i in range(6)],
+        robot_names=[f"r{i}" for i in range(7)],
+        env_names=["height"],
+        durations=[0.95] * s,
+    )
+
+
+def _corrupt(raw: bytes, data) -> bytes:
+    """A truncation, a run of overwritten bytes, or both, chosen by hypothesis."""
+    raw = bytearray(raw)
+    kind = data.draw(st.sampled_from(["truncate", "overwrite", "both"]))
+    if kind in ("overwrite", "both") and raw:
+        at = data.draw(st.integers(0, len(raw) - 1))
+        junk = data.draw(st.binary(min_size=1, max_size=64))
+        raw[at : at + len(junk)] = junk
+    if kind in ("truncate", "both"):
+        raw = raw[: data.draw(st.integers(0, max(len(raw) - 1, 0)))]
+    return bytes(raw)
+
+
+class _NoNewModules:
+    """Asserts that nothing was imported while reading a file (no code named by it ran)."""
+
+    def __enter__(self):
+        self.before = set(sys.modules)
+        return self
+
+    def __exit__(self, *exc):
+        new = set(sys.modules) - self.before
+        assert not new, f"reading the file imported {sorted(new)}"
+        return False
+
+
+# --- checkpoints ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def saved_model():
+    from eaip_torch.data.toy import make_toy_data
+
+    d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=60, seed=1)
+    m = ep.EnvironmentAdaptiveIP([0], n_basis=8).fit(d.train, d.train_env)
+    buf = io.BytesIO()
+    m.save(path := Path(tempfile.mkdtemp()) / "m.pt")
+    buf.write(path.read_bytes())
+    # warm every import a load may need, so that a new module during a fuzzed load is a finding
+    ep.EnvironmentAdaptiveIP.load(path).predict(d.test[:1, :20, :1], env=d.test_env[:1])
+    return buf.getvalue(), d
+
+
+def _load_or_refuse(path: Path, d) -> None:
+    """A load either refuses with a ValueError or gives a model whose answers are finite (or
+    refused with a ValueError)."""
+    with _NoNewModules():
+        try:
+            model = ep.InteractionPrimitive.load(path)
+        except ValueError:
+            event("load refused")
+            return
+    event("loaded")
+    env = d.test_env[:1] if model.uses_env else None
+    try:
+        pred = model.predict(d.test[:1, :20, list(model.observed_dofs)], env=env)
+    except ValueError:
+        return
+    assert bool(torch.isfinite(pred.mean).all()) and bool(torch.isfinite(pred.std).all())
+
+
+@FUZZ
+@given(raw=st.binary(max_size=2048))
+def test_random_bytes_are_not_a_checkpoint(saved_model, tmp_path, raw):
+    path = tmp_path / "x.pt"
+    path.write_bytes(raw)
+    with _NoNewModules(), pytest.raises(ValueError, match=r"x\.pt"):
+        ep.InteractionPrimitive.load(path)
+
+
+@FUZZ
+@given(data=st.data())
+def test_corrupted_checkpoint_bytes_are_refused_or_load_finite(saved_model, tmp_path, data):
+    raw, d = saved_model
+    path = tmp_path / "c.pt"
+    path.write_bytes(_corrupt(raw, data))
+    _load_or_refuse(path, d)
+
+
+@FUZZ
+@given(data=st.data())
+def test_tampered_checkpoint_payloads_are_refused_or_load_finite(saved_model, tmp_path, data):
+    raw, d = saved_model
+    payload = torch.load(io.BytesIO(raw), weights_only=True)
+    where = data.draw(st.sampled_from(["config", "state", "top"]))
+    if where == "config":
+        key = data.draw(st.sampled_from([*sorted(payload["config"]), "extra"]))
+        payload["config"][key] = data.draw(JSON)
+    elif where == "state":
+        key = data.draw(st.sampled_from(sorted(payload["state_dict"])))
+        shape = data.draw(st.lists(st.integers(0, 5), max_size=3))
+        fill = data.draw(st.sampled_from([0.0, 1.0, -1.0, math.nan, math.inf, 1e300]))
+        payload["state_dict"][key] = torch.full(shape, fill, dtype=torch.float64)
+    else:
+        key = data.draw(st.sampled_from(["format", "class", "config", "state_dict"]))
+        payload[key] = data.draw(JSON)
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    path = tmp_path / "t.pt"
+    path.write_bytes(buf.getvalue())
+    _load_or_refuse(path, d)
+
+
+# --- NPZ --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def npz_bytes():
+    path = Path(tempfile.mkdtemp()) / "r.npz"
+    save_npz(_recording(), path)
+    return path.read_bytes()
+
+
+@FUZZ
+@given(raw=st.binary(max_size=2048))
+def test_random_bytes_are_not_an_npz(tmp_path, raw):
+    path = tmp_path / "x.npz"
+    path.write_bytes(raw)
+    with _NoNewModules(), pytest.raises(ValueError, match=r"x\.npz"):
+        load_npz(path)
+
+
+@FUZZ
+@given(data=st.data())
+def test_corrupted_npz_is_refused_or_read_whole(npz_bytes, tmp_path, data):
+    path = tmp_path / "c.npz"
+    path.write_bytes(_corrupt(npz_bytes, data))
+    try:
+        rec = load_npz(path)
+    except ValueError as err:
+        assert "c.npz" in str(err)
+        return
+    assert rec.human.shape[:2] == rec.robot.shape[:2] and bool(torch.isfinite(rec.human).all())
+
+
+ARRAYS = st.one_of(
+    st.builds(
+        lambda shape, fill: np.full(shape, fill),
+        st.lists(st.integers(0, 4), max_size=3),
+        st.sampled_from([0.0, 1.5, math.nan, -math.inf, 3, True]),
+    ),
+    st.lists(st.text(max_size=4), max_size=3).map(np.array),
+    st.just(np.array([{"a": 1}], dtype=object)),
+)
+
+
+@FUZZ
+@given(data=st.data())
+def test_npz_with_random_arrays_is_refused_or_read_whole(tmp_path, data):
+    rec = _recording()
+    arrays = {
+        "human": rec.human.numpy(),
+        "robot": rec.robot.numpy(),
+        "env": rec.env.numpy(),
+        "dt": np.float64(rec.dt),
+        "human_names": np.array(rec.human_names),
+        "robot_names": np.array(rec.robot_names),
+        "env_names": np.array(rec.env_names),
+    }
+    key = data.draw(st.sampled_from([*sorted(arrays), "durations"]))
+    if data.draw(st.booleans()) and key in arrays:
+        del arrays[key]
+    else:
+        arrays[key] = data.draw(ARRAYS)
+    path = tmp_path / "a.npz"
+    np.savez(path, **arrays)  # object arrays are pickled in here; the reader never unpickles
+    try:
+        load_npz(path)
+    except ValueError as err:
+        assert "a.npz" in str(err)
+
+
+# --- CSV folders ------------------------------------------------------------------------------
+@FUZZ
+@given(meta=st.binary(max_size=512) | JSON.map(lambda v: json.dumps(v).encode()))
+def test_random_meta_json_is_refused(tmp_path, meta):
+    folder = Path(tempfile.mkdtemp(dir=tmp_path))
+    (folder / "meta.json").write_bytes(meta)
+    with pytest.raises(ValueError, match=r"meta\.json"):
+        load_csv(folder)
+
+
+@FUZZ
+@given(data=st.data())
+def test_corrupted_csv_folders_are_refused_or_read_whole(tmp_path_factory, data):
+    folder = save_csv(_recording(), tmp_path_factory.mktemp("csv") / "rec")
+    target = data.draw(st.sampled_from(["meta.json", "demo_000.csv", "demo_002.csv", "meta-key"]))
+    if target == "meta-key":
+        meta = json.loads((folder / "meta.json").read_text())
+        entry = data.draw(st.sampled_from(["dt", "human_names", "env_names", "demos", "demo0"]))
+        if entry == "demo0":
+            field = data.draw(st.sampled_from(["file", "env", "duration"]))
+            meta["demos"][0][field] = data.draw(JSON)
+        else:
+            meta[entry] = data.draw(JSON)
+        (folder / "meta.json").write_text(json.dumps(meta))
+    else:
+        path = folder / target
+        path.write_bytes(_corrupt(path.read_bytes(), data))
+    try:
+        rec = load_csv(folder)
+    except ValueError:
+        return
+    assert rec.human.shape[0] == 3 and bool(torch.isfinite(rec.demos()).all())
+
+
+# --- ROS bags ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def bags():
+    root = Path(tempfile.mkdtemp())
+    rec = _recording(s=1, t=10)
+    rec = Recording(
+        human=rec.human,
+        robot=rec.robot,
+        env=rec.env,
+        dt=rec.dt,
+        human_names=list(ep.data.HUMAN_NAMES),
+        robot_names=list(ep.data.ROBOT_NAMES),
+        env_names=["object_height"],
+        durations=[0.45],
+    )
+    ros1 = write_rosbag(rec, root / "ros1", ros_version=1)[0]
+    ros2 = write_rosbag(rec, root / "ros2", ros_version=2)[0]
+    read_rosbag(ros1), read_rosbag(ros2)  # warm the imports
+    files = {"ros1": ros1.read_bytes()}
+    files |= {f"ros2/{p.name}": p.read_bytes() for p in ros2.iterdir()}
+    return files
+
+
+def _write_bag(root: Path, files: dict[str, bytes]) -> Path:
+    for name, raw in files.items():
+        path = root / ("demo.bag" if name == "ros1" else name.replace("ros2/", "demo/"))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(raw)
+    return root / ("demo.bag" if "ros1" in files else "demo")
+
+
+@SMALL
+@given(raw=st.binary(max_size=1024), kind=st.sampled_from(["ros1", "metadata", "storage"]))
+def test_random_bytes_are_not_a_rosbag(bags, tmp_path_factory, raw, kind):
+    root = tmp_path_factory.mktemp("bag")
+    if kind == "ros1":
+        path = _write_bag(root, {"ros1": raw})
+    else:
+        name = "metadata.yaml" if kind == "metadata" else "demo_0.db3"
+        other = "demo_0.db3" if kind == "metadata" else "metadata.yaml"
+        path = _write_bag(root, {f"ros2/{name}": raw, f"ros2/{other}": b""})
+    with _NoNewModules(), pytest.raises(ValueError, match="demo"):
+        read_rosbag(path, env=[[1.0]])
+
+
+@SMALL
+@given(data=st.data())
+def test_corrupted_rosbags_are_refused_or_read_whole(bags, tmp_path_factory, data):
+    kind = data.draw(st.sampled_from(["ros1", "ros2"]))
+    files = {k: v for k, v in bags.items() if k.startswith(kind)}
+    name = data.draw(st.sampled_from(sorted(files)))
+    files[name] = _corrupt(files[name], data)
+    path = _write_bag(tmp_path_factory.mktemp("bag"), files)
+    try:
+        rec = read_rosbag(path)
+    except ValueError:
+        return
+    assert rec.human.shape[0] == 1 and bool(torch.isfinite(rec.demos()).all())
+
+
+# --- fit, predict, condition --------------------------------------------------------------------
+VALUES = st.sampled_from([0.0, 1.0, -3.0, 1e-300, 1e150, math.nan, math.inf])
+
+
+@FUZZ
+@given(
+    s=st.integers(2, 5) | st.integers(0, 5),
+    t=st.integers(10, 40) | st.integers(0, 40),
+    n=st.integers(1, 3) | st.integers(0, 3),
+    dofs=st.sampled_from([[0], [0, 1], [1]]) | st.lists(st.integers(-1, 3), max_size=3),
+    n_basis=st.integers(4, 15) | st.integers(-1, 30),
+    spoil=st.none() | st.none() | VALUES,
+    seed=st.integers(0, 3),
+    with_env=st.booleans(),
+)
+def test_fit_gives_a_finite_model_or_a_clear_error(s, t, n, dofs, n_basis, spoil, seed, with_env):
+    g = torch.Generator().manual_seed(seed)
+    demos = torch.randn(s, t, n, dtype=torch.float64, generator=g).cumsum(1)
+    env = torch.randn(s, 1, dtype=torch.float64, generator=g)
+    if spoil is not None and demos.numel():
+        demos.view(-1)[0] = spoil
+    try:
+        cls = ep.EnvironmentAdaptiveIP if with_env else ep.InteractionPrimitive
+        model = cls(dofs, n_basis=n_basis)
+        model.fit(demos, env)
+    except (ValueError, TypeError) as err:
+        event(f"refused: {type(err).__name__}")
+        return
+    event("fitted")
+    assert all(bool(torch.isfinite(b).all()) for b in model.buffers())
+    obs = demos[:, :5, list(model.observed_dofs)]
+    pred = model.predict(obs, env=env if with_env else None)
+    assert pred.mean.shape == (s, t, n) and bool(torch.isfinite(pred.mean).all())
+
+
+@pytest.fixture(scope="module")
+def toy_model():
+    from eaip_torch.data.toy import make_toy_data
+
+    d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=60, seed=2)
+    return ep.EnvironmentAdaptiveIP([0]).fit(d.train, d.train_env), d
+
+
+@FUZZ
+@given(
+    shape=st.tuples(st.integers(1, 4), st.integers(3, 30), st.just(1)).map(list)
+    | st.tuples(st.integers(3, 30), st.just(1)).map(list)
+    | st.lists(st.integers(0, 30), min_size=0, max_size=4),
+    scale=st.sampled_from([1.0, 1.0, 1e-6, 1e3, 1e200]),
+    spoil=st.none() | st.none() | VALUES,
+    env_shape=st.sampled_from([[1], [1, 1]]) | st.lists(st.integers(0, 3), max_size=2),
+    start=st.none() | st.none() | st.lists(st.integers(0, 3), max_size=2),
+    as_list=st.booleans(),
+)
+def test_predict_gives_a_finite_answer_or_a_clear_error(
+    toy_model, shape, scale, spoil, env_shape, start, as_list
+):
+    model, d = toy_model
+    obs = d.test[0, :, :1].mean() + scale * torch.randn(shape, dtype=torch.float64)
+    if spoil is not None and obs.numel():
+        obs.view(-1)[0] = spoil
+    env = torch.full(env_shape, 200.0, dtype=torch.float64)
+    st_ = None if start is None else torch.zeros(start, dtype=torch.float64)
+    try:
+        pred = model.predict(obs.tolist() if as_list else obs, env=env, start=st_)
+    except (ValueError, TypeError) as err:
+        event(f"refused: {type(err).__name__}")
+        return
+    event("predicted")
+    assert bool(torch.isfinite(pred.mean).all()) and bool(torch.isfinite(pred.std).all())
+    assert pred.mean.shape[-2:] == (model.length, model.n_dofs)
+
+
+@FUZZ
+@given(
+    d=st.integers(0, 4),
+    m=st.integers(0, 4),
+    batch=st.lists(st.integers(0, 2), max_size=2),
+    noise=st.sampled_from([1.0, 0.0, -1.0, 1e-12, math.nan]),
+    seed=st.integers(0, 3),
+    shape_error=st.booleans(),
+)
+def test_conditioning_gives_a_psd_posterior_or_a_clear_error(d, m, batch, noise, seed, shape_error):
+    g = torch.Generator().manual_seed(seed)
+    f = torch.randn(*batch, d, max(d - 1, 1), dtype=torch.float64, generator=g)
+    cov = f @ f.transpose(-1, -2)
+    mean = torch.randn(*batch, d, dtype=torch.float64, generator=g)
+    h = torch.randn(*batch, m + int(shape_error), d, dtype=torch.float64, generator=g)
+    y = torch.randn(*batch, m, dtype=torch.float64, generator=g)
+    try:
+        post = ep.condition_gaussian(mean, cov, h, y, noise)
+    except (ValueError, TypeError) as err:
+        event(f"refused: {type(err).__name__}")
+        return
+    event("conditioned")
+    assert bool(torch.isfinite(post.mean).all()) and bool(torch.isfinite(post.covariance).all())
+    c = post.covariance.numpy()
+    sym = np.abs(c - np.swapaxes(c, -1, -2))
+    assert sym.max(initial=0.0) < 1e-9
+    eig = np.linalg.eigvalsh(c) if c.size else np.zeros(0)
+    assert eig.min(initial=0.0) > -1e-8 * max(1.0, float(np.abs(cov.numpy()).max(initial=1.0)))
