@@ -100,7 +100,7 @@ def test_two_job_multirun_and_report(tmp_path):
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("model.n_basis=-3", "n_basis"),
+        ("model.n_basis=-3", "config error: model: ValueError: n_basis must be >= 2, got -3"),
         ("data.observe=sideways", "data.observe"),
         ("model.noise_var=-1", "noise_var"),
         ("model=gaussian_process", "model"),
