@@ -327,10 +327,19 @@ def warn_env_range(model, env: torch.Tensor, margin: float = ENV_MARGIN) -> None
     j = int(out.argmax())
     side, val = ("above", e[:, j].max()) if above[j] >= below[j] else ("below", e[:, j].min())
     model._warned_env_range = True
+    if hi[j] - lo[j] <= 1e-12 * (1 + abs(hi[j])):  # every demonstration shares one value
+        how = (
+            f"differs from the one value {lo[j]:.4g} every training demonstration has, by "
+            f"{abs(val - lo[j]):.4g}: the model learned nothing about this dimension"
+        )
+    else:
+        how = (
+            f"lies {side} the training range [{lo[j]:.4g}, {hi[j]:.4g}] by {out[j]:.2f} times "
+            f"its width (more than {margin:g})"
+        )
     warnings.warn(
-        f"env (e*) dimension {j} = {val:.4g} lies {side} the training range "
-        f"[{lo[j]:.4g}, {hi[j]:.4g}] by {out[j]:.2f} times its width (more than {margin:g}): "
-        "the prediction extrapolates the demonstrations (warned once per model)",
+        f"env (e*) dimension {j} = {val:.4g} {how}; the prediction extrapolates the "
+        "demonstrations (warned once per model)",
         UserWarning,
         stacklevel=5,
     )

@@ -335,3 +335,10 @@ def test_env_far_outside_the_training_range_warns_once_saying_by_how_much(small_
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # once per model
         m.predict(obs, env=[[hi + 9 * (hi - lo)]])
+
+
+def test_env_warning_when_every_demonstration_shares_one_env(small_toy):
+    d = small_toy
+    m = ep.EnvironmentAdaptiveIP([0]).fit(d.train, torch.full_like(d.train_env, 200.0))
+    with pytest.warns(UserWarning, match=r"one value 200 every training demonstration has, by 5"):
+        m.predict(_obs(d, 1), env=[[205.0]])
