@@ -21,6 +21,7 @@ import eaip_torch as ep
 from eaip_torch.data.toy_nonlinear import toy_nonlinear_experiment_data
 
 
+@ep.register_likelihood  # so that EnvironmentAdaptiveIP.load can rebuild it from a saved model
 class QuadraticLikelihood(ep.EnvironmentLikelihood):
     """e = a + b s + c s^2 + eps, s = theta . u, with u the least-squares direction for e."""
 

@@ -667,7 +667,7 @@ def to_experiment_data(data: BaxterData):
     novel = split(data.novel, data.raw_novel, data.lengths_novel, data.labels_novel)
     extras = {"baxter": data, "noise_std": data.noise_std, "test_is_train": test is None}
     if data.robot_space == "joints":
-        # the differentiable FK loss for trainer objective=pose: pose_loss(pred, true) of
+        # the differentiable FK loss for learner.objective=pose: pose_loss(pred, true) of
         # trajectories (B, T, 13) in original units
         from ..kinematics import robot_pose_loss
 
