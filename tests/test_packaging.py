@@ -147,7 +147,16 @@ def test_controller_path_imports_no_training_stack():
 def test_eaip_bench_entry_point_when_the_benchmark_is_in_the_package():
     bench = pytest.importorskip("eaip_torch.bench")
     assert callable(bench.main)
-    proc = _sh([Path(sys.executable).parent / "eaip-bench", "--help"], timeout=120)
+    # the declared console script, resolved from the installed metadata and run on this tree
+    code = (
+        "import sys\n"
+        "from importlib.metadata import entry_points\n"
+        "(ep,) = entry_points(group='console_scripts', name='eaip-bench')\n"
+        "assert ep.value == 'eaip_torch.bench:main', ep.value\n"
+        "sys.argv = ['eaip-bench', '--help']\n"
+        "sys.exit(ep.load()())\n"
+    )
+    proc = _sh([sys.executable, "-c", code], cwd=ROOT, timeout=120)
     assert "usage" in proc.stdout.lower()
 
 
