@@ -219,12 +219,9 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
         if self.fixed_noise_var is not None:
             nv = torch.full_like(e_mean, self.fixed_noise_var)
         else:
-            # LOO residual of ridge with its (unpenalised) intercept refitted too: r_i / (1 - H_ii)
-            # with the hat matrix H = 1 1^T / S + G (G + lam I)^-1 of the centred problem, so
-            # 1 - H_ii = lam [(G + lam I)^-1]_ii - 1 / S (> 0 for lam > 0). Without the 1/S the
-            # held-out environment stays in the mean it is predicted from.
+            # LOO residual of ridge: r_i / (1 - H_ii), H = G (G + lam I)^-1 = I - lam (G+lam I)^-1
             inv_diag = torch.cholesky_solve(torch.eye(s, dtype=theta.dtype), chol).diagonal()
-            loo = (ec - gram @ alpha) / (lam * inv_diag - 1.0 / s).unsqueeze(-1)
+            loo = (ec - gram @ alpha) / (lam * inv_diag).unsqueeze(-1)
             nv = (loo**2).mean(0)
         self.noise_var = nv.clamp_min(self.min_noise_var)
         return self

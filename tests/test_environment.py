@@ -131,13 +131,11 @@ def test_iterated_linearisation_reaches_the_map_of_a_nonlinear_h(small_toy):
     obs, _ = small_toy.observe(25)
     obs, env = obs[0, :, :1], small_toy.test_env[0] + 20.0  # a little off the demos
     grads = {}
-    for it in (1, 10):
+    for it in (1, 8):
         m = _fit(small_toy, env_likelihood=TanhOfLinear(gain=0.8), env_iterations=it)
         grads[it] = float(_map_gradient(m, m.predict(obs, env=env), obs, env).abs().max())
     assert grads[1] > 1e-4  # one linearisation at the prior mean is not the MAP ...
-    # ... Gauss-Newton converges to it, linearly: measured 0.077 -> 8.4e-8 in 9 steps (a
-    # factor ~0.22 a step; a wrong Jacobian stalls at ~1e-2)
-    assert grads[10] < 1e-5 * grads[1]
+    assert grads[8] < 1e-5 * grads[1]  # ... Gauss-Newton converges to it
 
 
 def test_default_linearize_matches_the_analytic_jacobian():
