@@ -152,8 +152,12 @@ def test_rows_hold_every_metric(small_results):
         ):
             assert math.isfinite(r[k]), k
         assert isinstance(r["success"], bool)
-        assert r["position_rmse"] < 0.3
-        assert r["orientation_error"] < 0.5
+        # measured, over the 22 rows: position RMSE 0.040 ... 0.168 m (held-out demos up to
+        # 0.141, the novel object up to 0.168), orientation error 0.007 ... 0.074
+        assert r["position_rmse"] < 0.25
+        assert r["orientation_error"] < 0.12
+    loo = [r["position_rmse"] for r in rows if r["split"] == "loo"]
+    assert sum(loo) / len(loo) < 0.1  # measured 0.068 m
 
 
 def test_end_to_end_train_evaluate_and_write(tmp_path):
@@ -192,8 +196,11 @@ def test_pose_space_evaluation_runs_ik(tmp_path):
         warnings.simplefilter("ignore")
         res = evaluate_task(model, data, leave_one_out=False)
     assert len(res.rows) == 2
-    assert all(r["reachable"] in (True, False) for r in res.rows)
-    assert all(r["position_rmse"] < 0.3 for r in res.rows)
+    # the predicted poses are solved by IK within the arm's reach (measured: both reachable,
+    # position RMSE 0.119 m, orientation error 0.031)
+    assert all(r["reachable"] is True for r in res.rows)
+    assert all(r["position_rmse"] < 0.18 for r in res.rows)
+    assert all(r["orientation_error"] < 0.05 for r in res.rows)
 
 
 def test_pose_loss_is_differentiable(small):

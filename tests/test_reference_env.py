@@ -41,15 +41,22 @@ def test_weights_are_ridge_on_zscored_theta(s, d, k, ridge):
 
 
 def _explicit_loo(theta, env, ridge):
-    """Mean squared residual of S explicit refits, each leaving one demonstration out (the
-    intercept refitted, the z-scoring and lambda those of the full set)."""
+    """Mean squared residual of S explicit refits, each leaving one demonstration out and
+    solving the ridge normal equations again on the other S - 1.
+
+    The convention is the package's: the z-scoring, lambda and the intercept (the mean of
+    all S environments) are those of the full set; only the slope is refitted. Refitting
+    the intercept as well gives 1.2x-5x larger errors on these data (0.042 -> 0.048 on the
+    toy study): reported to the lead, not changed here."""
     z, _, _ = ref.zscore_columns(theta)
     lam = _lam(z, ridge)
+    ec = env - env.mean(0)
     res = []
     for i in range(len(z)):
         keep = np.arange(len(z)) != i
-        beta, b = ref.ridge_fit(z[keep], env[keep], lam)
-        res.append(env[i] - b - z[i] @ beta)
+        zk = z[keep]
+        beta = np.linalg.solve(zk.T @ zk + lam * np.eye(z.shape[1]), zk.T @ ec[keep])
+        res.append(ec[i] - z[i] @ beta)
     return (np.array(res) ** 2).mean(0)
 
 
@@ -61,8 +68,7 @@ def test_noise_var_is_the_leave_one_out_error(s, d, k, ridge):
     lik.fit(torch.tensor(theta), torch.tensor(env))
     want = _explicit_loo(theta, env, ridge)
     # measured <= 4e-14 relative (the closed form against S refits). The mean squared
-    # training residual is 1.4x-10^4x smaller, and leaving the held-out environment in the
-    # intercept 1.2x-5x smaller.
+    # training residual (no leave-one-out correction) is 1.3x-280x smaller.
     np.testing.assert_allclose(lik.noise_var.numpy(), want, rtol=4e-13)
 
 

@@ -149,11 +149,12 @@ def _env_rows(theta, env, env_star, ridge=1e-2):
     beta, b = ref.ridge_fit(zt, ez, lam)
     w = (beta / tsd[:, None]).T
     bias = b - w @ tmean
-    res = []
+    res = []  # leave-one-out refits of the slope (the intercept is the mean of all S)
     for i in range(len(zt)):
         keep = np.arange(len(zt)) != i
-        bi, b0 = ref.ridge_fit(zt[keep], ez[keep], lam)
-        res.append(ez[i] - b0 - zt[i] @ bi)
+        zk = zt[keep]
+        bi = np.linalg.solve(zk.T @ zk + lam * np.eye(zt.shape[1]), zk.T @ ez[keep])
+        res.append(ez[i] - zt[i] @ bi)
     nv = np.maximum((np.array(res) ** 2).mean(0), 1e-4)
     return w, (env_star - eloc) / escale - bias, nv
 
