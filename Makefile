@@ -7,7 +7,7 @@ VPY     := $(VENV)/bin/python
 TORCH_PIN ?= torch==2.13.0
 STAMP   := $(VENV)/.installed
 
-.PHONY: run test lint install clean
+.PHONY: run test lint install clean mutation
 
 $(STAMP): pyproject.toml eaip_torch/_dtw.c
 	test -x $(VPY) || $(PY) -m venv $(VENV)
@@ -17,11 +17,12 @@ $(STAMP): pyproject.toml eaip_torch/_dtw.c
 install: $(STAMP)
 
 # The main job: the paper's Section IV grid (IP/EaIP x full/partial x position/forcing x
-# clean/noisy), then the table, the claims and Fig 4 of that sweep.
+# clean/noisy), then the table, the claims and Fig 4 of that sweep; the README's results
+# section (between its results markers) is rewritten from that sweep.
 run: $(STAMP)
 	@sweep=outputs/paper_toy/$$(date +%Y-%m-%d_%H-%M-%S); \
 	$(VPY) scripts/train.py -m experiment=paper_toy hydra.sweep.dir=$$sweep && \
-	$(VPY) scripts/report.py $$sweep
+	$(VPY) scripts/report.py $$sweep --update-readme README.md
 
 lint: $(STAMP)
 	$(VPY) -m ruff check .
@@ -29,6 +30,13 @@ lint: $(STAMP)
 
 test: lint
 	$(VPY) -m pytest
+
+# Mutation testing (mutmut) of the core modules on their fast test subsets; slow, so not in
+# CI. Writes outputs/mutation/report.md (kill rates and every survivor). One module:
+# make mutation MODULES=dmp
+MODULES ?=
+mutation: $(STAMP)
+	$(VPY) tools/mutation.py $(MODULES)
 
 clean:
 	rm -rf $(VENV) build *.egg-info

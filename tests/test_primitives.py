@@ -108,8 +108,9 @@ def test_more_observation_helps_and_bands_are_calibrated(toy):
         pred = m.predict(obs)
         errs.append(float(ep.dtw_distance(pred.mean, toy.test).mean()))
         cover.append(float(((toy.test - pred.mean).abs() < 1.96 * pred.std).double().mean()))
-    assert errs[2] < 0.3 * errs[0]
-    assert all(0.8 < c <= 1.0 for c in cover), cover
+    # measured DTW 862 -> 460 -> 121 px and coverage 0.994, 0.933, 0.953 of the 95% band
+    assert errs[2] < 0.2 * errs[0] and errs[1] < 0.7 * errs[0], errs
+    assert all(abs(c - 0.95) < 0.05 for c in cover), cover
 
 
 def test_forcing_space_is_available_and_position_is_more_robust_to_noise():
@@ -412,7 +413,19 @@ def test_kept_tables_follow_the_likelihood_and_keep_its_gradients(small_toy):
         t.predict(obs, env=env)  # a validation pass keeps nothing that needs a gradient
     loss = t.predict(obs, env=env).mean.square().mean()
     (grad,) = torch.autograd.grad(loss, t.env_likelihood.w)
-    assert grad.abs().sum() > 0
+    # against a central difference along a random direction
+    v = torch.randn(grad.shape, dtype=grad.dtype, generator=torch.Generator().manual_seed(0))
+    w0 = t.env_likelihood.w.detach().clone()
+    eps = 2e-5 * float(w0.abs().max())  # w is ~5e-4: a step relative to it
+    with torch.no_grad():
+        vals = []
+        for sign in (1, -1):
+            t.env_likelihood.w.copy_(w0 + sign * eps * v)
+            vals.append(t.predict(obs, env=env).mean.square().mean())
+        t.env_likelihood.w.copy_(w0)
+    fd = float((vals[0] - vals[1]) / (2 * eps))
+    # measured 7e-7 relative
+    assert float((grad * v).sum()) == pytest.approx(fd, rel=5e-6)
     with torch.no_grad():
         before = t.predict(obs, env=env).mean
         t.env_likelihood.w.mul_(2.0)  # an optimiser step
@@ -431,7 +444,14 @@ def test_kept_tables_under_inference_mode_threads_and_gradients(small_toy):
     # a batch whose observation needs gradients takes the path autograd follows
     o = obs.clone().requires_grad_()
     m.predict(o, env=env).mean.sum().backward()
-    assert o.grad is not None and o.grad.abs().sum() > 0
+    v = torch.randn(obs.shape, dtype=obs.dtype, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        fd = (
+            m.predict(obs + 1e-5 * v, env=env).mean.sum()
+            - m.predict(obs - 1e-5 * v, env=env).mean.sum()
+        ) / 2e-5
+    # measured 8e-8 relative (the mean is linear in the frames at fixed t*)
+    assert float((o.grad * v).sum()) == pytest.approx(float(fd), rel=1e-6)
     # predictions from several threads at once, more lengths than are kept: all correct
     lengths, expect = list(range(6, 31, 2)), {}
     for n in lengths:
@@ -475,14 +495,30 @@ def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
     m.predict(obs, env=small_toy.test_env).std  # noqa: B018 - tables warm
     e = small_toy.test_env.clone().requires_grad_()
     m.predict(obs, env=e).mean.sum().backward()  # a batch, e* needing gradients
-    assert e.grad is not None and e.grad.abs().sum() > 0
+    v = torch.randn(e.shape, dtype=e.dtype, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        e0 = small_toy.test_env
+        fd = (
+            m.predict(obs, env=e0 + 1e-4 * v).mean.sum()
+            - m.predict(obs, env=e0 - 1e-4 * v).mean.sum()
+        ) / 2e-4
+    # measured 1e-8 relative (linear in e*)
+    assert float((e.grad * v).sum()) == pytest.approx(float(fd), rel=1e-7)
     # a learned env noise set as the likelihood's buffer: its gradient is kept
     log_nv = m.env_likelihood.noise_var.detach().log().clone().requires_grad_()
     for b in (1, 3):
         m.env_likelihood.noise_var = log_nv.exp()
         loss = m.predict(obs[:b], env=small_toy.test_env[:b]).mean.square().mean()
         (g,) = torch.autograd.grad(loss, log_nv)
-        assert g.abs().sum() > 0
+        with torch.no_grad():
+            vals = []
+            for sign in (1, -1):
+                m.env_likelihood.noise_var = (log_nv + sign * 1e-4).exp()
+                vals.append(m.predict(obs[:b], env=small_toy.test_env[:b]).mean.square().mean())
+        fd = float((vals[0] - vals[1]) / 2e-4)
+        # measured 1.5e-9 (one item) and 9e-10 (three) relative run alone; the loss is ~1e4
+        # px^2, so rounding in the difference allows ~1e-7 after other tests' state
+        assert float(g.sum()) == pytest.approx(fd, rel=1e-6)
     # many states of the likelihood leave one kept entry per kind, not one per state
     m.env_likelihood.noise_var = log_nv.detach().exp()
     for _ in range(20):

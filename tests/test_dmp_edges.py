@@ -1,0 +1,206 @@
+"""The DMP module's edges: boundaries of every argument, dtypes, defaults and the documented
+rules (resampling, the default Savitzky-Golay window), each against numpy/scipy. Written to
+kill the mutants that survived the reference tests (see `make mutation`)."""
+
+import math
+
+import numpy as np
+import pytest
+import reference as ref
+import torch
+
+import eaip_torch as ep
+from eaip_torch.dmp import default_savgol_window, derivatives
+
+F64, F32 = torch.float64, torch.float32
+
+
+def _interp(y, length):
+    t_in = y.shape[-2]
+    pos = np.linspace(0, t_in - 1, length)
+    return np.stack([np.interp(pos, np.arange(t_in), y[:, d]) for d in range(y.shape[1])], 1)
+
+
+@pytest.mark.parametrize(("t_in", "length"), [(2, 2), (2, 7), (9, 4), (50, 137), (101, 37)])
+def test_resample_is_linear_interpolation(t_in, length):
+    y = np.random.default_rng(t_in).normal(size=(t_in, 3)).cumsum(0)
+    got = ep.resample(torch.tensor(y), length)
+    assert got.dtype == F64 and got.shape == (length, 3)
+    sc = np.abs(y).max()
+    # measured <= 1.2e-15 relative to the largest value
+    np.testing.assert_allclose(got.numpy(), _interp(y, length), rtol=0, atol=1e-14 * sc)
+    # float32 keeps its dtype, with positions computed in float64 (measured 2.4e-7)
+    g32 = ep.resample(torch.tensor(y, dtype=F32), length)
+    assert g32.dtype == F32
+    np.testing.assert_allclose(g32.double().numpy(), _interp(y, length), rtol=0, atol=2e-6 * sc)
+    # batched over leading dimensions
+    both = ep.resample(torch.tensor(np.stack([y, 2 * y])), length)
+    np.testing.assert_allclose(both[1].numpy(), 2 * _interp(y, length), rtol=0, atol=2e-14 * sc)
+
+
+def test_resample_of_integers_is_float64():
+    y = torch.arange(10).reshape(5, 2)
+    got = ep.resample(y, 9)
+    assert got.dtype == F64
+    np.testing.assert_allclose(got.numpy(), _interp(y.numpy().astype(float), 9), atol=1e-14)
+
+
+@pytest.mark.parametrize(
+    ("y", "length", "match"),
+    [
+        (torch.zeros(1, 2), 5, "at least 2 frames"),
+        (torch.zeros(5, 2), 1, "length"),
+        (torch.zeros(5), 3, "shape"),
+    ],
+)
+def test_resample_rejects(y, length, match):
+    with pytest.raises(ValueError, match=match):
+        ep.resample(y, length)
+
+
+def test_default_window_is_odd_4pc_at_least_5_at_most_the_sequence():
+    for n in range(3, 400):
+        w = max(5, round(n / 25))
+        w += 1 - w % 2
+        w = min(w, n if n % 2 else n - 1)  # the largest odd window that fits
+        assert default_savgol_window(n) == w, n
+        assert default_savgol_window(n) % 2 == 1 and default_savgol_window(n) <= n
+
+
+@pytest.mark.parametrize(("n", "window"), [(3, None), (4, None), (6, 9), (12, 3), (30, 5)])
+def test_savgol_window_and_order_are_clamped_as_scipys(n, window):
+    """A window longer than the data shrinks to the largest odd one that fits, and the
+    polynomial order to window - 1."""
+    s = np.linspace(0, 1, n)
+    y = np.stack([np.sin(3 * s), s**3], 1)
+    dt = 1 / (n - 1)
+    w = default_savgol_window(n) if window is None else min(window, n if n % 2 else n - 1)
+    d1, d2 = derivatives(torch.tensor(y), dt, "savgol", window=window)
+    order = min(3, w - 1)
+    r1, r2 = ref.savgol_derivatives(y, dt, w, order)
+    # measured <= 1e-12 relative
+    np.testing.assert_allclose(d1.numpy(), r1, rtol=0, atol=1e-11 * np.abs(r1).max())
+    np.testing.assert_allclose(d2.numpy(), r2, rtol=0, atol=1e-10 * max(np.abs(r2).max(), 1))
+    # float32 data stay float32
+    f1, f2 = derivatives(torch.tensor(y, dtype=F32), dt, "savgol", window=window)
+    assert f1.dtype == F32 and f2.dtype == F32
+
+
+def test_derivatives_reject():
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        derivatives(torch.zeros(2, 1), 0.1)
+    with pytest.raises(ValueError, match="odd"):
+        derivatives(torch.zeros(20, 1), 0.1, window=6)
+    with pytest.raises(ValueError, match="derivative method"):
+        derivatives(torch.zeros(20, 1), 0.1, method="spline")
+
+
+def test_constructor_defaults_and_boundaries():
+    d = ep.DMP()
+    assert (d.n_basis, d.alpha_y, d.beta_y, d.tau, d.width_scale) == (20, 25.0, 6.25, 1.0, 1.0)
+    assert d.alpha_x == pytest.approx(math.log(100.0), rel=1e-15)
+    assert ep.DMP(alpha_y=20.0).beta_y == 5.0  # critically damped: alpha_y / 4
+    assert ep.DMP(alpha_y=20.0, beta_y=3.0).beta_y == 3.0
+    assert ep.DMP(n_basis=2).n_basis == 2
+    assert ep.DMP(savgol_window=3).savgol_window == 3
+    assert ep.DMP(ridge=0.0).ridge == 0.0
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"tau": 0.0},
+        {"alpha_x": -1.0},
+        {"beta_y": 0.0},
+        {"width_scale": 0.0},
+        {"ridge": -1e-3},
+        {"savgol_window": 2},
+        {"n_basis": 1},
+    ],
+)
+def test_constructor_errors_name_the_argument(kwargs):
+    (name,) = kwargs
+    with pytest.raises((ValueError, TypeError), match=rf"\b{name}\b"):
+        ep.DMP(**kwargs)
+
+
+def test_fit_uses_the_configured_window():
+    t = 80
+    s = np.linspace(0, 1, t)
+    y = np.stack([np.sin(4 * s) * 50, s**2 * 20], 1)
+    g = {"alpha_y": 25.0, "beta_y": 6.25, "alpha_x": math.log(100.0), "tau": 1.0}
+    got = ep.DMP(n_basis=8, ridge=0.0, savgol_window=13).fit(torch.tensor(y)).numpy()
+    want = ref.fit_dmp(y, 8, window=13, **g)
+    # measured 3e-13 relative
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * np.abs(want).max())
+
+
+def test_fit_ridge_is_relative_to_the_mean_diagonal():
+    """w = (Phi^T Phi + ridge mean(diag Phi^T Phi) I)^-1 Phi^T f, by numpy."""
+    t, m, ridge = 60, 6, 0.05
+    s = np.linspace(0, 1, t)
+    y = np.stack([np.sin(4 * s) * 50], 1)
+    got = ep.DMP(n_basis=m, ridge=ridge).fit(torch.tensor(y)).numpy()[0]
+    g = {"alpha_y": 25.0, "beta_y": 6.25, "alpha_x": math.log(100.0), "tau": 1.0}
+    yd, ydd = ref.savgol_derivatives(y, 1 / (t - 1), ref.default_window(t))
+    f = ydd - g["alpha_y"] * (g["beta_y"] * (y[-1] - y) - yd)
+    phi = ref.basis(np.exp(-g["alpha_x"] * s), m, g["alpha_x"], 1.0)
+    gram = phi.T @ phi
+    w = np.linalg.solve(gram + ridge * np.diag(gram).mean() * np.eye(m), phi.T @ f)[:, 0]
+    # measured 2e-15 relative
+    np.testing.assert_allclose(got[:-1], w, rtol=0, atol=1e-13 * np.abs(w).max())
+    # three frames are enough
+    assert ep.DMP(n_basis=2).fit(torch.tensor(y[:3])).shape == (1, 3)
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        ep.DMP().fit(torch.zeros(2, 1))
+
+
+def test_basis_keeps_the_dtype_and_batches():
+    d = ep.DMP(n_basis=5)
+    x32 = torch.linspace(0.05, 1, 7, dtype=F32)
+    assert d.basis(x32).dtype == F32
+    x = torch.rand(3, 4, dtype=F64, generator=torch.Generator().manual_seed(0))
+    tilde = d.basis_tilde(x)
+    assert tilde.shape == (3, 4, 6)
+    flat = d.basis_tilde(x.reshape(-1)).reshape(3, 4, 6)
+    torch.testing.assert_close(tilde, flat, rtol=0, atol=0)
+
+
+def test_rollout_operator_defaults_and_dtype():
+    d = ep.DMP(n_basis=5)
+    p0, p1, r = d.rollout_operator(12)
+    q0, q1, q = d.rollout_operator(12, 0.0, 1 / 11)
+    assert torch.equal(p0, q0) and torch.equal(p1, q1) and torch.equal(r, q)
+    one = d.rollout_operator(1)
+    assert one[0].shape == (1,) and float(one[0][0]) == 1.0 and float(one[1][0]) == 0.0
+    a0, a1, ar = d.rollout_operator(12, dtype=F32)
+    assert a0.dtype == a1.dtype == ar.dtype == F32
+    with pytest.raises(ValueError, match="dt must be given"):
+        d.rollout_operator(5, start_time=0.2)
+    # many grids: the kept operators stay correct
+    for k in range(3, 40):
+        d.rollout_operator(k)
+    torch.testing.assert_close(d.rollout_operator(12)[2], r, rtol=0, atol=0)
+
+
+def test_rollout_batches_dtypes_and_phase_boundaries():
+    d = ep.DMP(n_basis=4)
+    g = torch.Generator().manual_seed(3)
+    theta = torch.randn(2, 3, 5, dtype=F64, generator=g) * 20  # (B, D, M + 1)
+    y0 = torch.randn(2, 3, dtype=F64, generator=g)
+    out = d.rollout(theta, y0, length=30)
+    assert out.shape == (2, 30, 3)
+    torch.testing.assert_close(out[1], d.rollout(theta[1], y0[1], length=30), rtol=0, atol=1e-13)
+    assert d.rollout(theta, y0, length=2).shape == (2, 2, 3)
+    # resuming at phase 1 is the whole movement; at the last phase it is one frame
+    full = d.rollout(theta[0], y0[0], length=30, start_phase=1.0)
+    torch.testing.assert_close(full, d.rollout(theta[0], y0[0], length=30), rtol=0, atol=1e-13)
+    end = float(d.canonical(torch.tensor(1.0, dtype=F64)))
+    assert d.rollout(theta[0], y0[0], length=30, start_phase=end).shape == (1, 3)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="start_phase"):
+            d.rollout(theta[0], y0[0], length=30, start_phase=bad)
+    with pytest.raises(ValueError, match="length"):
+        d.rollout(theta[0], y0[0])
+    with pytest.raises(ValueError, match="y0 must have shape"):
+        d.rollout(theta[0], torch.zeros(2, dtype=F64), length=10)

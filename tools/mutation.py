@@ -1,0 +1,265 @@
+"""Mutation testing of the core modules with mutmut, one module at a time (``make mutation``).
+
+For each module this copies the package, the tests and pyproject.toml into a scratch folder,
+writes a [tool.mutmut] section that mutates that module only and runs its fast subset of the
+tests, runs ``mutmut run`` there and collects the verdicts. The report (one line per module
+with its kill rate, then every surviving mutant with its diff) goes to
+``outputs/mutation/report.md``; the scratch folders stay under ``outputs/mutation/<module>``
+so a run can be resumed (mutmut keeps its results) and a survivor inspected with
+``mutmut show`` there.
+
+Usage: python tools/mutation.py [module ...] [--jobs N]   (modules: dmp phase gaussian ...)
+It is too slow for CI (minutes to hours per module on two cores) and stays out of it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tokenize
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "outputs" / "mutation"
+
+# module -> the fast tests that check it (the independent references first)
+SUBSETS = {
+    "_io": ["tests/test_io.py"],
+    "dmp": ["tests/test_reference_dmp.py", "tests/test_dmp_edges.py", "tests/test_dmp.py"],
+    "phase": ["tests/test_reference_dtw.py", "tests/test_phase.py"],
+    "gaussian": ["tests/test_gaussian.py", "tests/test_gradients.py", "tests/test_properties.py"],
+    "environment": ["tests/test_reference_env.py", "tests/test_environment.py"],
+    "primitives": [
+        "tests/test_reference_eq14.py",
+        "tests/test_properties.py",
+        "tests/test_primitives.py",
+    ],
+}
+
+
+def _config(module: str, tests: list[str]) -> str:
+    args = ", ".join(f'"{t}"' for t in tests)
+    return (
+        "\n[tool.mutmut]\n"
+        'source_paths = ["eaip_torch"]\n'
+        'also_copy = ["conf", "scripts"]\n'
+        f'only_mutate = ["eaip_torch/{module}.py"]\n'
+        f"pytest_add_cli_args_test_selection = [{args}]\n"
+        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-x", "-q"]\n'
+    )
+
+
+def prepare(module: str) -> Path:
+    work = OUT / module
+    if (work / "mutants").exists():  # resume: mutmut keeps its verdicts there
+        return work
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis")
+    shutil.copytree(ROOT / "eaip_torch", work / "eaip_torch", ignore=ignore)
+    for folder in ("tests", "conf", "scripts"):  # the Hydra tests compose conf/
+        shutil.copytree(ROOT / folder, work / folder, ignore=ignore)
+    text = (ROOT / "pyproject.toml").read_text()
+    (work / "pyproject.toml").write_text(text + _config(module, SUBSETS[module]))
+    return work
+
+
+def run(module: str) -> int:
+    work = prepare(module)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(ARGS.jobs)]
+    with open(work / "mutmut.log", "a") as log:
+        return subprocess.call(cmd, cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+
+def results(module: str) -> dict[str, list[str]]:
+    work = OUT / module
+    out = subprocess.run(
+        [sys.executable, "-m", "mutmut", "results", "--all", "true"],
+        cwd=work,
+        capture_output=True,
+        text=True,
+    ).stdout
+    verdicts: dict[str, list[str]] = {}
+    for line in out.splitlines():
+        m = re.match(r"\s*(\S+): (.+)$", line)
+        if m:
+            verdicts.setdefault(m.group(2).strip(), []).append(m.group(1))
+    return verdicts
+
+
+_SHOW = """
+import json, sys
+from mutmut.__main__ import find_mutant, get_diff_for_mutant
+out = {}
+for name in json.load(sys.stdin):
+    out[name] = get_diff_for_mutant(name, path=find_mutant(name).path)
+json.dump(out, sys.stdout)
+"""
+
+
+def diffs(module: str, names: list[str]) -> dict[str, str]:
+    """The diffs of ``names``, from one process (``mutmut show`` costs a start-up each)."""
+    if not names:
+        return {}
+    out = subprocess.run(
+        [sys.executable, "-c", _SHOW],
+        cwd=OUT / module,
+        input=json.dumps(names),
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    return json.loads(out)
+
+
+def _tokens(line: str) -> list[tuple[int, str]] | None:
+    """The line's tokens with every string literal's text blanked (None if it is not a
+    whole statement on its own, e.g. one line of a call spread over several)."""
+    try:
+        toks = list(tokenize.generate_tokens(io.StringIO(line.strip() + "\n").readline))
+    except (tokenize.TokenError, IndentationError, SyntaxError):
+        return None
+    out = []
+    for t in toks:
+        if t.type in (tokenize.NEWLINE, tokenize.NL, tokenize.ENDMARKER, tokenize.COMMENT):
+            continue
+        if t.type == tokenize.STRING or t.type in _FSTRING:
+            out.append((tokenize.STRING, ""))
+        else:
+            out.append((t.type, t.string))
+    return out
+
+
+_FSTRING = {
+    getattr(tokenize, n)
+    for n in ("FSTRING_START", "FSTRING_MIDDLE", "FSTRING_END")
+    if hasattr(tokenize, n)
+}
+_DEVICE = re.compile(r",?\s*device=[^,)]*")
+
+
+def classify(diff: str) -> str:
+    """Why a surviving mutant may be equivalent, by rule, or "" where it needs a reader:
+
+    * "message": only the text of an error message or of an argument's name in one changes
+      (a string literal, or a raise's message replaced by None); tests match the name, not
+      the whole sentence;
+    * "device": only a ``device=`` argument changes or goes, which is the same on the CPU
+      where the tests run.
+    """
+    minus = [ln[1:] for ln in diff.splitlines() if ln.startswith("-") and not ln.startswith("---")]
+    plus = [ln[1:] for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
+    if len(minus) != 1 or len(plus) != 1:
+        return ""
+    a, b = minus[0].strip(), plus[0].strip()
+    if re.match(r"raise \w+\(None\)$", b) or (a.startswith("raise ") and b.startswith("raise ")):
+        ta, tb = _tokens(a), _tokens(b)
+        if b.endswith("(None)") or ta == tb:
+            return "message"
+    if re.fullmatch(r'f?"[^"]*"\)?,?', a) and re.fullmatch(r'f?"[^"]*"\)?,?|None\)?,?', b):
+        return "message"  # one line of a message spread over several
+    ta, tb = _tokens(a), _tokens(b)
+    if ta is not None and ta == tb:
+        return "message"
+    if ta is not None and tb is not None and len(ta) == len(tb):
+        # an argument's name (a string) replaced by None, in a check that only reports it
+        pairs = [(x, y) for x, y in zip(ta, tb) if x != y]
+        if (
+            pairs
+            and all(x[0] == tokenize.STRING and y == (tokenize.NAME, "None") for x, y in pairs)
+            and re.search(r"\b(check_\w+|as_tensor)\(", a)
+        ):
+            return "message"
+    if _DEVICE.sub("", a).replace(" ", "") == _DEVICE.sub("", b).replace(" ", ""):
+        return "device"
+    return ""
+
+
+# survivors read one by one and found equivalent: mutant name -> why
+EQUIVALENT: dict[str, str] = {
+    "eaip_torch._io.x_write_atomic__mutmut_30": "os.umask(1) only reads the umask: the value"
+    " set for that instant is restored on the next line",
+    "eaip_torch._io.x_write_atomic__mutmut_43": "the temporary always exists when the except"
+    " runs (os.replace is the try's last step), so missing_ok is never consulted",
+    "eaip_torch._io.x_write_atomic__mutmut_45": "as _43",
+}
+
+
+def report(modules: list[str]) -> str:
+    lines = [
+        "# Mutation testing report (mutmut)",
+        "",
+        "Per module: mutants mutmut generated; killed (a test failed, or it timed out);",
+        "survivors by class: *message* (only error-message text changes), *device* (only a",
+        "device= argument, the same on the CPU where the tests run), *equivalent* (read and",
+        "found equivalent, reason below), *live* (a real gap in the tests); *untested*: no",
+        "test of the subset runs the mutated function. Kill rate = killed / (all - message -",
+        "device - equivalent); the raw rate is killed / all.",
+        "",
+        "| module | mutants | killed | message | device | equivalent | live | untested |"
+        " kill rate | raw |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    rows = []
+    for mod in modules:
+        if not (OUT / mod / "mutants").exists():
+            continue
+        v = results(mod)
+        killed = len(v.get("killed", [])) + len(v.get("timeout", []))
+        untested = len(v.get("no tests", []))
+        total = sum(len(x) for x in v.values())
+        classes: dict[str, list[tuple[str, str, str]]] = {}
+        surv = v.get("survived", [])
+        for name, diff in diffs(mod, surv).items():
+            cls = classify(diff) or ("equivalent" if name in EQUIVALENT else "live")
+            classes.setdefault(cls, []).append((mod, name, diff))
+        n = {k: len(classes.get(k, [])) for k in ("message", "device", "equivalent", "live")}
+        other = total - killed - untested - sum(n.values())  # not yet run, crashed, ...
+        denom = total - n["message"] - n["device"] - n["equivalent"]
+        rate = f"{100 * killed / denom:.1f}%" if denom else "-"
+        raw = f"{100 * killed / total:.1f}%" if total else "-"
+        lines.append(
+            f"| {mod} | {total} | {killed} | {n['message']} | {n['device']} |"
+            f" {n['equivalent']} | {n['live']} | {untested} | {rate} | {raw} |"
+            + (f" ({other} not run)" if other else "")
+        )
+        rows.append((mod, classes))
+    for title, key in (
+        ("Live survivors", "live"),
+        ("Equivalent (read)", "equivalent"),
+        ("Device only", "device"),
+        ("Message only", "message"),
+    ):
+        lines += ["", f"## {title}"]
+        for mod, classes in rows:
+            for _, name, diff in classes.get(key, []):
+                why = f" — {EQUIVALENT[name]}" if key == "equivalent" else ""
+                lines += ["", f"### {mod}: `{name}`{why}", "", "```diff", diff.strip(), "```"]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("modules", nargs="*", default=list(SUBSETS))
+    p.add_argument("--jobs", type=int, default=2, help="mutants run side by side")
+    p.add_argument("--report-only", action="store_true")
+    ARGS = p.parse_args()
+    bad = [m for m in ARGS.modules if m not in SUBSETS]
+    if bad:
+        p.error(f"unknown modules {bad}; choose from {list(SUBSETS)}")
+    if not ARGS.report_only:
+        for mod in ARGS.modules:
+            print(f"mutating eaip_torch/{mod}.py ...", flush=True)
+            run(mod)
+    OUT.mkdir(parents=True, exist_ok=True)
+    text = report(list(SUBSETS))
+    (OUT / "report.md").write_text(text)
+    print(text)
