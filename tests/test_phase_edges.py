@@ -1,0 +1,160 @@
+"""Eq 5's options (features, normalisation, the rate prior, per-DoF scales, batches) and DTW's
+broadcasting, against the brute-force references of tests/reference.py. Written to kill the
+mutants that survived the reference tests (see `make mutation`)."""
+
+import math
+
+import numpy as np
+import pytest
+import reference as ref
+import torch
+
+import eaip_torch as ep
+from eaip_torch import phase
+
+
+def _features(y, kind, per_frame):
+    """The documented alignment features: positions; displacements from the first frame;
+    frame differences (the first one 0) times ``per_frame``; or displacements and
+    velocities side by side."""
+    disp = y - y[0]
+    vel = np.diff(y, axis=0, prepend=y[:1]) * per_frame
+    return {
+        "position": y,
+        "displacement": disp,
+        "velocity": vel,
+        "displacement+velocity": np.concatenate([disp, vel], 1),
+    }[kind]
+
+
+def _reference_phase(obs, refm, kind, normalize, rate, rate_weight, alpha_x=2.0, tau=1.5):
+    n_obs, n_ref = len(obs), len(refm)
+    fr = _features(refm, kind, n_ref - 1.0)
+    fo = _features(obs, kind, (n_ref - 1) / (1.0 if rate is None else rate))
+    last = ref.dtw_accumulated(fo, fr)[-1]
+    j = np.arange(1, n_ref + 1)
+    cost = last / (j + n_obs) if normalize else last
+    if rate is not None and rate_weight > 0:
+        cost = cost + rate_weight * np.log(j / (rate * n_obs)) ** 2
+    t_star = int(np.argmin(cost)) + 1
+    return t_star, math.exp(-alpha_x * tau * t_star / n_ref), cost
+
+
+def _pair(seed, n_obs=14, n_ref=40):
+    g = np.random.default_rng(seed)
+    s = np.linspace(0, 1, n_ref)
+    refm = np.stack([np.sin(3 * s) * 2, s**2 * 5], 1)
+    sq = np.linspace(0, g.uniform(0.2, 0.6), n_obs)
+    obs = np.stack([np.sin(3 * sq) * 2, sq**2 * 5], 1) + g.normal(0, 0.02, (n_obs, 2)) + 0.3
+    return obs, refm
+
+
+@pytest.mark.parametrize("kind", phase.PHASE_FEATURES)
+@pytest.mark.parametrize(
+    ("normalize", "rate", "rate_weight"),
+    [(True, None, 0.0), (False, None, 0.0), (True, 1.7, 0.0), (True, 1.7, 0.5), (True, 0.6, 2.0)],
+)
+def test_estimate_phase_options_match_the_reference(kind, normalize, rate, rate_weight):
+    obs, refm = _pair(7)
+    t_star, x_star, cost = _reference_phase(obs, refm, kind, normalize, rate, rate_weight)
+    pe = ep.estimate_phase(
+        torch.tensor(obs),
+        torch.tensor(refm),
+        alpha_x=2.0,
+        tau=1.5,
+        features=kind,
+        normalize=normalize,
+        rate=rate,
+        rate_weight=rate_weight,
+    )
+    # measured 0 (the same sums in the same order); a few ulp are allowed
+    np.testing.assert_allclose(pe.cost.numpy(), cost, rtol=1e-15)
+    assert int(pe.t_star) == t_star
+    assert float(pe.phase) == pytest.approx(x_star, rel=1e-14)
+
+
+def test_estimate_phase_batches_and_scales():
+    pairs = [_pair(s) for s in range(3)]
+    refm = pairs[0][1]
+    obs = np.stack([p[0] for p in pairs])
+    want = [_reference_phase(o, refm, "displacement", True, None, 0.0) for o in obs]
+    pe = ep.estimate_phase(torch.tensor(obs), torch.tensor(refm), alpha_x=2.0, tau=1.5)
+    assert pe.t_star.tolist() == [w[0] for w in want]
+    np.testing.assert_allclose(pe.cost.numpy(), np.stack([w[2] for w in want]), rtol=1e-15)
+    # a per-DoF scale divides both sequences before aligning
+    scale = np.array([0.5, 4.0])
+    ws = [_reference_phase(o / scale, refm / scale, "position", True, None, 0.0) for o in obs]
+    ps = ep.estimate_phase(
+        torch.tensor(obs),
+        torch.tensor(refm),
+        alpha_x=2.0,
+        tau=1.5,
+        features="position",
+        scale=scale,
+    )
+    assert ps.t_star.tolist() == [w[0] for w in ws]
+    np.testing.assert_allclose(ps.cost.numpy(), np.stack([w[2] for w in ws]), rtol=1e-15)
+    # three frames are enough
+    assert ep.estimate_phase(torch.tensor(obs[0, :3]), torch.tensor(refm)).cost.shape == (40,)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"observed": np.zeros((2, 2))}, "at least 3 frames"),
+        ({"observed": np.zeros((5, 3))}, "DoFs"),
+        ({"features": "acceleration"}, "features"),
+        ({"scale": [1.0, 0.0]}, "scale"),
+        ({"scale": [1.0]}, "scale"),
+    ],
+)
+def test_estimate_phase_rejects(kwargs, match):
+    args = {"observed": np.zeros((5, 2)), "reference": np.zeros((9, 2)), **kwargs}
+    obs, refm = args.pop("observed"), args.pop("reference")
+    with pytest.raises(ValueError, match=match):
+        ep.estimate_phase(torch.tensor(obs), torch.tensor(refm), **args)
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_dtw_distance_broadcasts(grad):
+    g = np.random.default_rng(4)
+    a = g.normal(size=(2, 1, 5, 3))
+    b = g.normal(size=(3, 7, 3))
+    got = ep.dtw_distance(torch.tensor(a, requires_grad=grad), torch.tensor(b))
+    assert got.shape == (2, 3)
+    want = np.array([[ref.dtw_distance(a[i, 0], b[j]) for j in range(3)] for i in range(2)])
+    # measured 0; a few ulp are allowed
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-15)
+    # one reference for a batch of queries, and the same batch shape on both sides
+    one = ep.dtw_distance(torch.tensor(a[:, 0]), torch.tensor(b[0]))
+    np.testing.assert_allclose(one.numpy(), want[:, 0], rtol=1e-14)
+    same = ep.dtw_distance(torch.tensor(a[:, 0]), torch.tensor(b[:2]))
+    np.testing.assert_allclose(same.numpy(), [want[0, 0], want[1, 1]], rtol=1e-14)
+    f32 = ep.dtw_distance(torch.tensor(a[:, 0], dtype=torch.float32), torch.tensor(b[:2]))
+    np.testing.assert_allclose(f32.double().numpy(), [want[0, 0], want[1, 1]], rtol=1e-6)
+
+
+def test_dtw_distance_of_zero_dofs_and_bad_shapes():
+    z = ep.dtw_distance(torch.zeros(4, 0, dtype=torch.float64), torch.zeros(6, 0))
+    assert float(z) == 0.0
+    with pytest.raises(ValueError, match="same number of DoFs"):
+        ep.dtw_distance(torch.zeros(4, 2), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match=r"\ba\b"):
+        ep.dtw_distance(torch.zeros(4), torch.zeros(4, 1))
+    with pytest.raises(ValueError, match=r"\bb\b"):
+        ep.dtw_distance(torch.zeros(4, 1), torch.zeros(4))
+
+
+def test_many_threads_give_the_compiled_loop_the_same_answer():
+    """A batch large enough to be split across threads (>= 32 pairs a thread)."""
+    g = np.random.default_rng(9)
+    a = g.normal(size=(70, 6, 2))
+    b = g.normal(size=(8, 2))
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        got = ep.dtw_distance(torch.tensor(a), torch.tensor(b))
+    finally:
+        torch.set_num_threads(old)
+    want = [ref.dtw_distance(a[i], b) for i in range(70)]
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-14)
