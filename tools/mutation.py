@@ -33,7 +33,12 @@ SUBSETS = {
     "_io": ["tests/test_io.py"],
     "dmp": ["tests/test_reference_dmp.py", "tests/test_dmp_edges.py", "tests/test_dmp.py"],
     "phase": ["tests/test_reference_dtw.py", "tests/test_phase_edges.py", "tests/test_phase.py"],
-    "gaussian": ["tests/test_gaussian.py", "tests/test_gradients.py", "tests/test_properties.py"],
+    "gaussian": [
+        "tests/test_gaussian.py",
+        "tests/test_gaussian_edges.py",
+        "tests/test_gradients.py",
+        "tests/test_properties.py",
+    ],
     "environment": ["tests/test_reference_env.py", "tests/test_environment.py"],
     "primitives": [
         "tests/test_reference_eq14.py",
