@@ -183,11 +183,19 @@ def classify(diff: str) -> str:
             and re.search(r"\b(check_\w+|as_tensor)\(", a)
         ):
             return "message"
-    if _DEVICE.sub("", a).replace(" ", "") == _DEVICE.sub("", b).replace(" ", ""):
+
+    def strip(x: str) -> str:
+        return _DEVICE.sub("", x).replace(" ", "").replace(",)", ")")
+
+    if strip(a) == strip(b):
         return "device"
     return ""
 
 
+_SYM = "symmetrising a matrix that is already symmetric (to rounding): the same result"
+_EYE = "an identity in float32 promotes exactly (0 and 1) in the float64 arithmetic it enters"
+_SQ = "the matrix is square: shape[-2] == shape[-1]"
+_U31 = "scale has shape (..., 1): unsqueeze(-2) and unsqueeze(-1) both give (..., 1, 1)"
 # survivors read one by one and found equivalent: mutant name -> why
 EQUIVALENT: dict[str, str] = {
     "eaip_torch._io.x_write_atomic__mutmut_30": "os.umask(1) only reads the umask: the value"
@@ -195,6 +203,40 @@ EQUIVALENT: dict[str, str] = {
     "eaip_torch._io.x_write_atomic__mutmut_43": "the temporary always exists when the except"
     " runs (os.replace is the try's last step), so missing_ok is never consulted",
     "eaip_torch._io.x_write_atomic__mutmut_45": "as _43",
+    "eaip_torch.dmp.x_resample__mutmut_16": "dead branch: as_tensor has already made y a"
+    " floating tensor, so the integer conversion never runs",
+    "eaip_torch.dmp.x_resample__mutmut_17": "as _16",
+    "eaip_torch.dmp.x_resample__mutmut_61": "Tensor.to(None) returns lo unchanged and the"
+    " subtraction promotes it to pos's float64 anyway",
+    "eaip_torch.dmp.x_resample__mutmut_62": "pos is 1-d, so unsqueeze(+1) == unsqueeze(-1)",
+    "eaip_torch.dmp.xǁDMPǁfit__mutmut_59": "device only (positional): CPU runs",
+    "eaip_torch.dmp.xǁDMPǁfit__mutmut_62": "device only (positional): CPU runs",
+    "eaip_torch.dmp.xǁDMPǁfit__mutmut_81": "rhs of a (T, D) fit is (M, D): reshape(M, -1) is"
+    " the identity on it",
+    "eaip_torch.dmp.xǁDMPǁrollout_operator__mutmut_32": "the name of a private cache key",
+    "eaip_torch.dmp.xǁDMPǁrollout_operator__mutmut_39": "cache size policy: 16 or 17 kept"
+    " grids give the same operators",
+    "eaip_torch.dmp.xǁDMPǁrollout_operator__mutmut_40": "as _39",
+    "eaip_torch.dmp.xǁDMPǁrollout__mutmut_111": "device only: .to(None) is a no-op on the CPU",
+    "eaip_torch.dmp.xǁDMPǁrollout__mutmut_115": "theta is float64 after as_tensor, the"
+    " operator's default dtype",
+    "eaip_torch.dmp.xǁDMPǁrollout__mutmut_119": "as _115",
+    "eaip_torch.gaussian.xǁGaussianPosteriorǁto_distribution__mutmut_15": _EYE,
+    "eaip_torch.gaussian.xǁGaussianPosteriorǁto_distribution__mutmut_18": _EYE,
+    "eaip_torch.gaussian.xǁGaussianPosteriorǁto_distribution__mutmut_21": _SQ,
+    "eaip_torch.gaussian.xǁGaussianPosteriorǁto_distribution__mutmut_31": _U31,
+    "eaip_torch.gaussian.x_condition_gaussian__mutmut_126": _SYM,
+    "eaip_torch.gaussian.x_condition_gaussian__mutmut_127": _SYM,
+    "eaip_torch.gaussian.x_condition_gaussian__mutmut_209": _SYM,
+    "eaip_torch.gaussian.x_condition_gaussian__mutmut_181": _EYE,
+    "eaip_torch.gaussian.x_condition_gaussian__mutmut_184": _EYE,
+    "eaip_torch.gaussian.x__latent_precision_cholesky__mutmut_3": _EYE,
+    "eaip_torch.gaussian.x__latent_precision_cholesky__mutmut_6": _EYE,
+    "eaip_torch.gaussian.x__latent_precision_cholesky__mutmut_9": _SQ,
+    "eaip_torch.gaussian.x__latent_precision_cholesky__mutmut_21": _SYM,
+    "eaip_torch.gaussian.x_latent_factor__mutmut_4": _EYE,
+    "eaip_torch.gaussian.x_latent_factor__mutmut_7": _EYE,
+    "eaip_torch.gaussian.x_latent_factor__mutmut_10": _SQ,
 }
 
 
@@ -206,12 +248,13 @@ def report(modules: list[str]) -> str:
         "survivors by class: *message* (only error-message text changes), *device* (only a",
         "device= argument, the same on the CPU where the tests run), *equivalent* (read and",
         "found equivalent, reason below), *live* (a real gap in the tests); *untested*: no",
-        "test of the subset runs the mutated function. Kill rate = killed / (all - message -",
-        "device - equivalent); the raw rate is killed / all.",
+        "test of the subset runs the mutated function. Kill rate = killed / (run - message -",
+        "device - equivalent); the raw rate is killed / run; a partial run's rates are over",
+        "the mutants it ran.",
         "",
         "| module | mutants | killed | message | device | equivalent | live | untested |"
-        " kill rate | raw |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        " kill rate | raw | run |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     rows = []
     for mod in modules:
@@ -228,13 +271,14 @@ def report(modules: list[str]) -> str:
             classes.setdefault(cls, []).append((mod, name, diff))
         n = {k: len(classes.get(k, [])) for k in ("message", "device", "equivalent", "live")}
         other = total - killed - untested - sum(n.values())  # not yet run, crashed, ...
-        denom = total - n["message"] - n["device"] - n["equivalent"]
+        # a partial run (stopped, or still going): the rates are over the mutants it ran
+        denom = total - other - n["message"] - n["device"] - n["equivalent"]
         rate = f"{100 * killed / denom:.1f}%" if denom else "-"
-        raw = f"{100 * killed / total:.1f}%" if total else "-"
+        raw = f"{100 * killed / (total - other):.1f}%" if total - other else "-"
         lines.append(
             f"| {mod} | {total} | {killed} | {n['message']} | {n['device']} |"
             f" {n['equivalent']} | {n['live']} | {untested} | {rate} | {raw} |"
-            + (f" ({other} not run)" if other else "")
+            + (f" partial: {other} of {total} not run |" if other else " complete |")
         )
         rows.append((mod, classes))
     for title, key in (
