@@ -36,7 +36,7 @@ test: lint
 # make mutation MODULES=dmp
 MODULES ?=
 mutation: $(STAMP)
-	$(VPY) tools/mutation.py $(MODULES)
+	$(VPY) scripts/mutation.py $(MODULES)
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -1,7 +1,7 @@
 """The 8 faults issue 15 found no test caught, applied one at a time to a working copy of the
 package, with the reference tests run against each; every file is restored afterwards.
 
-Usage: python tools/faults.py [fault ...]   (prints, per fault, the tests that fail)
+Usage: python scripts/faults.py [fault ...]   (prints, per fault, the tests that fail)
 """
 
 import pathlib

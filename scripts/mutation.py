@@ -8,7 +8,7 @@ with its kill rate, then every surviving mutant with its diff) goes to
 so a run can be resumed (mutmut keeps its results) and a survivor inspected with
 ``mutmut show`` there.
 
-Usage: python tools/mutation.py [module ...] [--jobs N]   (modules: dmp phase gaussian ...)
+Usage: python scripts/mutation.py [module ...] [--jobs N]   (modules: dmp phase gaussian ...)
 It is too slow for CI (minutes to hours per module on two cores) and stays out of it.
 """
 
@@ -70,7 +70,8 @@ def prepare(module: str) -> Path:
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis")
     shutil.copytree(ROOT / "eaip_torch", work / "eaip_torch", ignore=ignore)
     for folder in ("tests", "conf", "scripts"):  # the Hydra tests compose conf/
-        shutil.copytree(ROOT / folder, work / folder, ignore=ignore)
+        if (ROOT / folder).is_dir():
+            shutil.copytree(ROOT / folder, work / folder, ignore=ignore)
     text = (ROOT / "pyproject.toml").read_text()
     (work / "pyproject.toml").write_text(text + _config(module, SUBSETS[module]))
     return work
