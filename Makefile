@@ -7,7 +7,7 @@ VPY     := $(VENV)/bin/python
 TORCH_PIN ?= torch==2.13.0
 STAMP   := $(VENV)/.installed
 
-.PHONY: run test lint install docs docs-serve examples wheel clean
+.PHONY: run test lint install docs docs-serve examples wheel clean mutation
 
 # [test] = [all] (train, robot, plot, ros, sweep, examples) + [docs] + the test tools
 $(STAMP): pyproject.toml eaip_torch/_dtw.c
@@ -18,11 +18,12 @@ $(STAMP): pyproject.toml eaip_torch/_dtw.c
 install: $(STAMP)
 
 # The main job: the paper's Section IV grid (IP/EaIP x full/partial x position/forcing x
-# clean/noisy), then the table, the claims and Fig 4 of that sweep.
+# clean/noisy), then the table, the claims and Fig 4 of that sweep; the README's results
+# section (between its results markers) is rewritten from that sweep.
 run: $(STAMP)
 	@sweep=outputs/paper_toy/$$(date +%Y-%m-%d_%H-%M-%S); \
 	$(VENV)/bin/eaip-train -m experiment=paper_toy hydra.sweep.dir=$$sweep && \
-	$(VENV)/bin/eaip-report $$sweep
+	$(VENV)/bin/eaip-report $$sweep --update-readme README.md
 
 lint: $(STAMP)
 	$(VPY) -m ruff check .
@@ -45,6 +46,13 @@ examples: $(STAMP)
 
 wheel: $(STAMP)
 	$(VPY) -m pip wheel --no-deps --no-build-isolation -w dist .
+
+# Mutation testing (mutmut) of the core modules on their fast test subsets; slow, so not in
+# CI. Writes outputs/mutation/report.md (kill rates and every survivor). One module:
+# make mutation MODULES=dmp
+MODULES ?=
+mutation: $(STAMP)
+	$(VPY) scripts/mutation.py $(MODULES)
 
 clean:
 	rm -rf $(VENV) build dist site *.egg-info
