@@ -20,7 +20,9 @@ from dataclasses import dataclass
 
 import torch
 
+from . import evidence as _ev
 from ._checks import as_tensor, check_finite
+from .evidence import _latent_precision_cholesky  # noqa: F401 - re-exported
 
 
 @dataclass
@@ -137,55 +139,10 @@ def condition_gaussian(mean, cov, obs_matrix, obs, noise_cov) -> ConditionedGaus
     return ConditionedGaussian(post_mean, 0.5 * (post_cov + post_cov.transpose(-1, -2)))
 
 
-def _latent_information(
-    obs_factor: torch.Tensor, resid: torch.Tensor, noise_var: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """What resid = B z + eps, eps ~ N(0, R = diag(noise_var)), says about z, in information
-    form: (Lambda = B^T R^-1 B (..., r, r), eta = B^T R^-1 resid (..., r),
-    q = resid^T R^-1 resid (...), log det R (...)).
-
-    Independent blocks of rows add: the information of [B1; B2] is the sum of theirs, which is
-    how a stream of frames accumulates a posterior. A 0-dim ``noise_var`` is one variance
-    shared by every row; it saves scaling the rows."""
-    m = obs_factor.shape[-2]
-    if noise_var.dim() == 0:
-        bt = obs_factor.transpose(-1, -2)
-        lam = (bt @ obs_factor) / noise_var
-        eta = (bt @ resid.unsqueeze(-1)).squeeze(-1) / noise_var
-        quad = (resid**2).sum(-1) / noise_var
-        logdet = m * torch.log(noise_var)
-    else:
-        isd = noise_var.rsqrt()
-        w = obs_factor * isd.unsqueeze(-1)  # whitened rows
-        wr = resid * isd
-        wt = w.transpose(-1, -2)
-        lam = wt @ w
-        eta = (wt @ wr.unsqueeze(-1)).squeeze(-1)
-        quad = (wr**2).sum(-1)
-        logdet = torch.log(noise_var).expand(*resid.shape[:-1], m).sum(-1)
-    return lam, eta, quad, logdet
-
-
-def _latent_precision_cholesky(lam: torch.Tensor) -> torch.Tensor:
-    """Cholesky factor of the posterior precision C = I + Lambda (>= I, so always PD)."""
-    eye = torch.eye(lam.shape[-1], dtype=lam.dtype, device=lam.device)
-    prec = eye + lam
-    return torch.linalg.cholesky(0.5 * (prec + prec.transpose(-1, -2)))
-
-
-def _latent_evidence(
-    lam: torch.Tensor, eta: torch.Tensor, quad: torch.Tensor, logdet_noise: torch.Tensor, m: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(log N(resid; 0, B B^T + R) (...), chol (..., r, r)) from the information of m rows.
-
-    By the matrix determinant lemma and Woodbury, with C = I + Lambda = L L^T:
-    log det(B B^T + R) = log det C + log det R and
-    resid^T (B B^T + R)^-1 resid = q - |L^-1 eta|^2."""
-    chol = _latent_precision_cholesky(lam)
-    u = torch.linalg.solve_triangular(chol, eta.unsqueeze(-1), upper=False).squeeze(-1)
-    quad = quad - (u**2).sum(-1)
-    logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1) + logdet_noise
-    return -0.5 * (quad + logdet + m * math.log(2 * math.pi)), chol
+def _latent_information(obs_factor, resid, noise_var):
+    """(Lambda, eta, quad, log det R) of rows B z + eps: see :func:`eaip_torch.evidence.information`."""
+    info = _ev.information(obs_factor, resid, noise_var)
+    return info.lam, info.eta, info.quad, info.logdet
 
 
 def condition_latent(
@@ -196,23 +153,15 @@ def condition_latent(
     Args:
         obs_factor: B = H F, shape (..., m, r).
         resid: y - H mu, shape (..., m).
-        noise_var: (..., m) positive variances (broadcastable).
+        noise_var: (..., m) positive variances (broadcastable), or one 0-dim variance.
 
     Returns (z_mean (..., r), chol (..., r, r)) with chol the Cholesky factor of the posterior
     precision C = I + B^T R^-1 B, so z | y ~ N(z_mean, C^-1). The posterior over theta is then
-    N(mu + F z_mean, (F L^-T)(F L^-T)^T).
+    N(mu + F z_mean, (F L^-T)(F L^-T)^T). The same algebra as every prediction's:
+    :func:`eaip_torch.evidence.information` then :func:`eaip_torch.evidence.condition`.
     """
-    lam, eta, _, _ = _latent_information(obs_factor, resid, noise_var)
-    return _condition_information(lam, eta)
-
-
-def _condition_information(
-    lam: torch.Tensor, eta: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(z_mean (..., r), chol (..., r, r)) of z | y from the information (Lambda, eta) that
-    y carries about z ~ N(0, I): precision C = I + Lambda = L L^T, z_mean = C^-1 eta."""
-    chol = _latent_precision_cholesky(lam)
-    return torch.cholesky_solve(eta.unsqueeze(-1), chol).squeeze(-1), chol
+    noise_var = torch.as_tensor(noise_var, dtype=resid.dtype, device=resid.device)
+    return _ev.condition(_ev.information(obs_factor, resid, noise_var))
 
 
 def latent_factor(chol: torch.Tensor) -> torch.Tensor:
@@ -228,7 +177,8 @@ def log_marginal_likelihood(
 
     By the matrix determinant lemma and Woodbury, with C = I + B^T R^-1 B = L L^T:
     log det(B B^T + R) = log det C + sum log R, and
-    resid^T (B B^T + R)^-1 resid = resid^T R^-1 resid - |L^-1 B^T R^-1 resid|^2.
+    resid^T (B B^T + R)^-1 resid = resid^T R^-1 resid - |L^-1 B^T R^-1 resid|^2
+    (:func:`eaip_torch.evidence.log_evidence`, which also chooses every prediction's t*).
     """
-    info = _latent_information(obs_factor, resid, noise_var)
-    return _latent_evidence(*info, obs_factor.shape[-2])[0]
+    noise_var = torch.as_tensor(noise_var, dtype=resid.dtype, device=resid.device)
+    return _ev.log_evidence(_ev.information(obs_factor, resid, noise_var))[0]

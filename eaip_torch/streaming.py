@@ -27,6 +27,11 @@ frames evenly over 1 ... t* of the final estimate. Given the same placements, th
 same conditioning: the stream's posterior equals :func:`condition_latent` (and the dense
 :func:`condition_gaussian`) on all frames at once, to rounding.
 
+**Which fit a stream uses.** A stream keeps the fitted state (``model.prior``) that was
+current when it was made or last :meth:`~StreamingPredictor.reset`: a refit of the model
+meanwhile does not touch the movement in progress (it is predicted whole from the old fit),
+and the next :meth:`~StreamingPredictor.reset` starts the next movement on the new fit.
+
 Only the position-space observation model (``obs_space="position"``, the default) streams:
 the forcing-space model needs second derivatives of the observation over a window. For an EaIP
 the e* rows are added at prediction time, relinearised ``env_iterations`` times exactly as
@@ -52,9 +57,10 @@ from __future__ import annotations
 
 import torch
 
+from . import engine
+from . import evidence as ev
 from ._checks import as_tensor
-from .gaussian import _condition_information, _latent_information
-from .phase import _dtw_extend, _features, _frame_features, _phase_from_row, _sq_dist
+from .phase import _dtw_extend, _frame_features, _phase_from_row, _sq_dist
 from .primitives import InteractionPrimitive, Prediction
 
 
@@ -70,7 +76,8 @@ class StreamingPredictor:
             mean start, as in :meth:`InteractionPrimitive.predict`.
 
     Per frame, :meth:`observe` costs O(T + n r^2) and :meth:`predict` O(r^3 + T N r); the state
-    is O(T + r^2) whatever the number of frames.
+    is O(T + r^2) whatever the number of frames. The stream uses the model's fit as it was at
+    construction or the last :meth:`reset` (see the module docstring).
     """
 
     def __init__(self, model: InteractionPrimitive, env=None, start=None) -> None:
@@ -86,40 +93,49 @@ class StreamingPredictor:
                 "forcing-space model differentiates the observation over a window"
             )
         self.model = model
-        od = list(model.observed_dofs)
-        self._od = od
-        dtype = model.loc.dtype
+        self._od = list(model.observed_dofs)
         if start is not None:
-            st = as_tensor(start, "start", dtype=dtype)
+            st = as_tensor(start, "start", dtype=model.prior.loc.dtype)
             if st.shape != (model.n_dofs,):
                 raise ValueError(f"start must have shape ({model.n_dofs},), got {tuple(st.shape)}")
-            start = model._start_positions(torch.zeros(1, len(od), dtype=dtype), st)
-        self._start = start
+        self._start_arg = start
         self._env = env
-        self._extra = model._env_rows(env, 1)  # validates e*; None for an IP
-        self._env_info = None if self._extra is None else _latent_information(*self._extra)
-        self._loc, self._scale = model.loc[od], model.scale[od]
-        t = model.length
-        rate = float(model.rate)
+        self.reset()
+
+    def _use_prior(self, prior) -> None:
+        """Take the fitted state ``prior`` for the next movement: everything derived from it."""
+        od = self._od
+        dtype = prior.loc.dtype
+        start = self._start_arg
+        if start is not None:
+            st = as_tensor(start, "start", dtype=dtype)
+            start = prior.start_positions(torch.zeros(1, len(od), dtype=dtype), st)
+        self._start = start
+        # validates e*; the e* term's information at the prior mean (None for an IP)
+        self._ez = prior.check_env(self._env, 1) if prior.uses_env else None
+        self._env_info = None if self._ez is None else ev.environment(prior, self._ez)
+        self._loc, self._scale = prior.obs_loc, prior.obs_scale
+        t = prior.length
         # the reference's features and the observation's velocity scale, as estimate_phase
         # computes them for model.predict
-        self._ref_features = _features(model.reference[:, od], model.phase_features, t - 1.0)
-        self._per_frame = (t - 1) / rate
+        self._ref_features = prior.ref_features
+        self._per_frame = (t - 1) / prior.rate
         self._phase_kw = {
-            "alpha_x": model.dmp.alpha_x,
-            "tau": model.dmp.tau,
-            "normalize": model.phase_normalize,
-            "rate": rate,
-            "rate_weight": model.phase_rate_weight,
+            "alpha_x": prior.dmp.alpha_x,
+            "tau": prior.dmp.tau,
+            "normalize": prior.phase_normalize,
+            "rate": prior.rate,
+            "rate_weight": prior.phase_rate_weight,
         }
-        self._noise = torch.tensor(model.noise_var, dtype=dtype)
-        self.reset()
+        self._prior = prior
 
     # --- state ------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget every frame: the next :meth:`observe` starts a new movement."""
-        r = self.model.theta_factor.shape[-1]
-        dtype = self.model.loc.dtype
+        """Forget every frame: the next :meth:`observe` starts a new movement, on the model's
+        current fit."""
+        self._use_prior(self.model.prior)
+        r = self._prior.rank
+        dtype = self._prior.loc.dtype
         self._n = 0
         self._first = None  # (n,) first frame, standardised: the DTW start and y0
         self._prev = None  # (n,) latest frame, standardised: velocity features
@@ -129,6 +145,11 @@ class StreamingPredictor:
         self._lam = torch.zeros(r, r, dtype=dtype)  # sum W^T W / sigma^2 over the frames
         self._eta = torch.zeros(r, dtype=dtype)  # sum W^T resid / sigma^2
         self._cached = None
+
+    @property
+    def prior(self):
+        """The fitted state this movement is predicted from."""
+        return self._prior
 
     @property
     def n_frames(self) -> int:
@@ -153,7 +174,7 @@ class StreamingPredictor:
     # --- the stream -------------------------------------------------------------------------
     def _check_frame(self, frame) -> torch.Tensor:
         n = len(self._od)
-        y = as_tensor(frame, "frame", dtype=self.model.loc.dtype)
+        y = as_tensor(frame, "frame", dtype=self._prior.loc.dtype)
         if y.shape != (n,):
             raise ValueError(
                 f"frame must have shape ({n},) (one frame of observed_dofs {self._od}), got "
@@ -167,23 +188,23 @@ class StreamingPredictor:
         """Ingest one frame (n,) of the observed DoFs in original units; returns ``self``.
 
         Updates the DTW row and t*, places the frame at its reference index (see the module
-        docstring) and adds its rows to the latent information. A frame that is not a finite
-        numeric (n,) array raises a TypeError or ValueError and leaves the state unchanged.
+        docstring) and adds its rows' information (:func:`eaip_torch.evidence.information`).
+        A frame that is not a finite numeric (n,) array raises a TypeError or ValueError and
+        leaves the state unchanged.
         """
         z = (self._check_frame(frame) - self._loc) / self._scale
-        model = self.model
+        prior = self._prior
         first = z if self._n == 0 else self._first
         prev = z if self._n == 0 else self._prev
-        feat = _frame_features(z, first, prev, model.phase_features, self._per_frame)
+        feat = _frame_features(z, first, prev, prior.phase_features, self._per_frame)
         cost = _sq_dist(feat.unsqueeze(0), self._ref_features)  # (1, T)
         row = torch.cumsum(cost[0], dim=-1) if self._n == 0 else _dtw_extend(self._row, cost)
         pe = _phase_from_row(row, self._n + 1, **self._phase_kw)
         # frame 0 sits where the DTW start is tied; frame k > 0 at the end of its match
         placed = 0 if self._n == 0 else int(pe.t_star) - 1
-        rows, resid = model._position_rows_at_frame(z, placed, first)
-        lam, eta, _, _ = _latent_information(rows, resid, self._noise)
+        info = ev.information(*prior.position_rows_at_frame(z, placed, first))
         # commit only once everything has been computed
-        self._lam, self._eta = self._lam + lam, self._eta + eta
+        self._lam, self._eta = self._lam + info.lam, self._eta + info.eta
         self._row, self._phase, self._placed = row, pe, placed
         self._first, self._prev = first, z
         self._n += 1
@@ -199,20 +220,15 @@ class StreamingPredictor:
             raise RuntimeError("StreamingPredictor.predict needs a frame first: call observe()")
         if self._cached is not None:
             return self._cached
-        model = self.model
-        lam, eta = self._lam, self._eta
-        if self._env_info is not None:
-            lam, eta = lam + self._env_info[0][0], eta + self._env_info[1][0]
-        z_mean, chol = _condition_information(lam, eta)
-        if self._extra is not None:
-            # relinearise the e* rows at the posterior mean, as InteractionPrimitive.predict
-            for _ in range(1, getattr(model, "env_iterations", 1)):
-                theta_hat = (model.theta_mean + z_mean @ model.theta_factor.T).unsqueeze(0)
-                e_lam, e_eta, _, _ = _latent_information(*model._env_rows(self._env, 1, theta_hat))
-                z_mean, chol = _condition_information(self._lam + e_lam[0], self._eta + e_eta[0])
-        y0 = self._start if self._start is not None else model._start_positions(self._first[None])
-        z_mean, chol = z_mean.unsqueeze(0), chol.unsqueeze(0)
-        mean = model._mean_trajectory(y0, z_mean)[0]
+        prior = self._prior
+        zero = torch.zeros(1, dtype=self._eta.dtype)
+        frames = ev.Information(self._lam[None], self._eta[None], zero, zero, 0)
+        # eq 14 through the same function as predict (e* relinearised as it does)
+        z_mean, chol = engine.conditioned(prior, frames, self._ez, self._env_info)
+        if self._start is not None:
+            mean = prior.mean_trajectory(self._start, z_mean)[0]
+        else:
+            mean = prior.mean_default_start(z_mean, self._first[None])[0]
         pe = self._phase
-        self._cached = Prediction(mean, pe.phase, pe.t_star, model, z_mean, chol, True)
+        self._cached = Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, True)
         return self._cached

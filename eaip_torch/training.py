@@ -33,9 +33,10 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from . import engine, evidence
 from .experiment import ExperimentData
-from .gaussian import condition_latent, latent_factor
 from .primitives import InteractionPrimitive
+from .strategy import PerCall
 
 LEARNABLE = ("noise_var", "env_noise_var", "cov_reg")
 OBJECTIVES = ("nll", "mse", "pose")
@@ -208,71 +209,63 @@ class HyperparameterLearner(L.LightningModule):
             out["cov_reg"] = float(self.log_cov_reg.detach().exp())
         return out
 
-    def _held_out_loss(self, fold: int, j: int, n_obs: int) -> torch.Tensor:
+    def _fold_prior(self, fold: int):
+        """The fold model's fitted state with the current hyperparameters: the noise
+        variances and the regularised columns carry gradients, and nothing is kept between
+        calls (a :class:`eaip_torch.strategy.PerCall` strategy). Every number a prediction of
+        the final model would form comes from this state through the same functions."""
         m = self.fold_models[fold]
+        changes = {"noise_var": self.log_noise.exp(), "strategy": PerCall()}
+        if m.uses_env and "env_noise_var" in self.learn:
+            changes["env_noise_override"] = self.log_env_noise.exp()
+        if self.c0 > 0:
+            changes["reg_scale"] = (self.log_cov_reg.exp() / self.c0).sqrt()
+        return m.prior.replace(**changes)
+
+    def _held_out_loss(self, fold: int, j: int, n_obs: int, prior=None) -> torch.Tensor:
+        """The objective of held-out demonstration j of ``fold``, observed for ``n_obs`` raw
+        frames: the public prediction path (:func:`eaip_torch.engine.conditioned` on the
+        frames' and e*'s evidence terms, relinearised ``env_iterations`` times, then the
+        rollout mean and band) with t* fixed at its estimate under the initial values."""
+        m = self.fold_models[fold]
+        prior = self._fold_prior(fold) if prior is None else prior
         tr = self.data.train
         od = list(m.observed_dofs)
         obs, _ = _observe_one(tr, j, n_obs, od)
-        z_obs = ((obs - m.loc[od]) / m.scale[od]).unsqueeze(0)
-        noise_var = self.log_noise.exp()
-        env_var = self.log_env_noise.exp()
+        z_obs = ((obs - prior.obs_loc) / prior.obs_scale).unsqueeze(0)
         t_star = self._fold_phase(fold, n_obs)[j].reshape(1)
-
-        rows, resid, noise = m._rows_at(z_obs, t_star)
-        if m.obs_space == "position":
-            noise = torch.ones_like(noise) * noise_var
-        else:
-            noise = (noise_var * m.forcing_scale[od] ** 2).repeat(n_obs)
-        noise = noise.expand(1, -1)
-        col = torch.ones(rows.shape[-1], dtype=rows.dtype)
-        n_demo = int(m.demo_theta.shape[0])
-        if self.c0 > 0:
-            col = torch.cat(
-                [col[:n_demo], (self.log_cov_reg.exp() / self.c0).sqrt() * col[n_demo:]]
-            )
-        rows = rows * col
-        if m.uses_env:
-            er, eres, _ = m._env_rows(tr.env[j], 1)
-            rows = torch.cat([rows, er * col], dim=1)
-            resid = torch.cat([resid, eres], dim=1)
-            noise = torch.cat([noise, env_var.expand(1, er.shape[1])], dim=1)
-        z_mean, chol = condition_latent(rows, resid, noise)
-        pos_f = m._pos_F * col
-        y0 = m.start_mean.clone().unsqueeze(0)
-        y0[:, od] = z_obs[:, 0]
-        mean = (
-            m._p0[:, None] * y0.unsqueeze(1)
-            + m._p1[:, None] * m.start_vel_mean
-            + m._pos_mu.T
-            + torch.einsum("ntr,br->btn", pos_f, z_mean)
-        )  # (1, T, N)
-        truth = ((tr.demos[j] - m.loc) / m.scale).unsqueeze(0)
+        ez = prior.check_env(tr.env[j], 1) if prior.uses_env else None
+        z_mean, chol = engine.conditioned(prior, evidence.frames(prior, z_obs, t_star), ez)
+        mean = prior.mean_default_start(z_mean, z_obs[:, 0])  # (1, T, N), original units
+        if self.objective == "pose":
+            return self.pose_loss(mean, tr.demos[j].unsqueeze(0))
+        mean = (mean - prior.loc) / prior.scale
+        truth = ((tr.demos[j] - prior.loc) / prior.scale).unsqueeze(0)
         if self.objective == "mse":
             return ((mean - truth) ** 2).mean()
-        if self.objective == "pose":
-            return self.pose_loss(mean * m.scale + m.loc, tr.demos[j].unsqueeze(0))
-        fac = torch.einsum("ntr,brq->btnq", pos_f, latent_factor(chol))
-        var = (fac**2).sum(-1) + noise_var
+        var = (prior.std_band(chol) / prior.scale) ** 2
         return 0.5 * (torch.log(2 * math.pi * var) + (truth - mean) ** 2 / var).mean()
 
     @torch.no_grad()
     def _fold_phase(self, fold: int, n_obs: int) -> dict[int, torch.Tensor]:
         """t* of every held-out demonstration of ``fold`` observed for ``n_obs`` frames (an
-        argmax, not differentiated: estimated once, at the initial hyperparameters)."""
+        argmax, not differentiated: estimated once, at the initial hyperparameters, as
+        ``predict`` estimates it)."""
         key = (fold, n_obs)
         if key not in self._phase:
             m, held, tr = self.fold_models[fold], self.folds[fold], self.data.train
             od = list(m.observed_dofs)
             n = min([n_obs, *[int(tr.lengths[j]) for j in held]])
             obs = torch.stack([tr.raw[j][:n, od] for j in held])
-            z = (obs - m.loc[od]) / m.scale[od]
-            extra = m._env_rows(tr.env[held], len(held)) if m.uses_env else None
-            t_star = m._estimate_phase(z, extra).t_star
+            z = (obs - m.prior.obs_loc) / m.prior.obs_scale
+            env = tr.env[held] if m.uses_env else None
+            t_star = engine.estimate_t_star(m.prior, z, env)
             self._phase[key] = {j: t_star[i] for i, j in enumerate(held)}
         return self._phase[key]
 
     def _batch_loss(self, batch) -> torch.Tensor:
-        return torch.stack([self._held_out_loss(f, j, n) for f, j, n in batch]).mean()
+        priors = {f: self._fold_prior(f) for f in {f for f, _, _ in batch}}
+        return torch.stack([self._held_out_loss(f, j, n, priors[f]) for f, j, n in batch]).mean()
 
     def training_step(self, batch, batch_idx):
         loss = self._batch_loss(batch)

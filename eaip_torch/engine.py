@@ -1,0 +1,809 @@
+"""The fitted state as a value, and the maths of prediction as functions of it.
+
+``InteractionPrimitive.fit`` produces one :class:`FittedPrior`: the prior over theta (mean,
+factor, the standardisation), the DMP operators and the tables derived from them, the
+hyperparameters that change predictions, and (EaIP) the environment likelihood. It is never
+modified after construction; a refit, a new noise variance or a move to another dtype builds
+a new one and the model swaps it in with one assignment, so a prediction running meanwhile
+sees the old state or the new one, never a mixture, and a :class:`Prediction` keeps the state
+it came from.
+
+What predictions keep between calls (the tables that depend on (T', t*) alone) is not here:
+it is the prior's prediction strategy (:mod:`eaip_torch.strategy`), a separate object.
+
+The pipeline of one prediction, :func:`predict`:
+
+1. eq 5: open-end DTW of the observation against the reference (:meth:`FittedPrior.dtw`);
+2. (``phase_refine > 0``) the t* among candidates around the DTW estimate under which the
+   frames (and e*) are most likely: each candidate's :class:`eaip_torch.evidence.Information`
+   plus the e* term's, through :func:`eaip_torch.evidence.log_evidence`;
+3. eq 14 from the chosen t*'s information plus e*'s: :func:`conditioned` (which also
+   relinearises a nonlinear likelihood, ``env_iterations`` > 1);
+4. the mean rollout :meth:`FittedPrior.mean_trajectory`; the band on demand
+   (:meth:`FittedPrior.std_band`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch.nn.functional import embedding_bag
+
+from . import evidence as ev
+from ._checks import as_tensor, check_finite
+from .dmp import derivatives
+from .gaussian import latent_factor
+from .phase import PhaseEstimate, _features, _open_end_phase
+
+OBS_SPACES = ("position", "forcing")
+
+# from this batch size on, the std band takes the products-of-pairs route
+_STD_PAIRS_MIN_BATCH = 8
+# the products of pairs are formed only up to this size (bytes); past it, the direct route
+_STD_PAIRS_BYTES = 256 * 2**20
+
+
+def _lerp_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Linear interpolation of table (N, T, *rest) along T at fractional indices idx (..., K).
+
+    Returns (..., K, N, *rest)."""
+    t = table.shape[1]
+    lo = idx.floor().long().clamp(0, t - 2)
+    frac = (idx - lo.to(idx.dtype)).clamp(0, 1)
+    a = table[:, lo]  # (N, ..., K, *rest)
+    b = table[:, lo + 1]
+    extra = table.dim() - 2
+    f = frac.reshape(*frac.shape, *([1] * extra)).unsqueeze(0)
+    out = a + (b - a) * f
+    return out.movedim(0, idx.dim())
+
+
+def sample_factor(theta: torch.Tensor) -> torch.Tensor:
+    """An exact factor F (d, min(S - 1, d)) of the sample covariance (eq 8, divided by S) of
+    theta (S, d): F F^T = (Theta - mu)^T (Theta - mu) / S.
+
+    The centred rows X = (Theta - mu) / sqrt(S) sum to zero, so their span has at most S - 1
+    dimensions: for S - 1 <= d, F = X^T Q with Q (S, S - 1) an orthonormal basis of the
+    complement of the ones vector (Q Q^T = I - 1 1^T / S, and X^T 1 = 0); for S - 1 > d, the
+    square factor R^T of a QR decomposition X = Q R. Either way no column is lost and the
+    latent dimension is min(S - 1, d)."""
+    s, d = theta.shape
+    x = (theta - theta.mean(0)) / math.sqrt(s)
+    if s - 1 <= d:
+        # Householder basis of the complement of 1 / sqrt(S): the last S - 1 columns of the
+        # Q of a QR of [1 | I]; exact to rounding for any S
+        ones = torch.ones((s, 1), dtype=theta.dtype, device=theta.device) / math.sqrt(s)
+        q, _ = torch.linalg.qr(
+            torch.cat([ones, torch.eye(s, dtype=theta.dtype, device=theta.device)], 1),
+            mode="reduced",
+        )
+        return x.T @ q[:, 1:s]
+    _, r = torch.linalg.qr(x, mode="r")
+    return r.T.contiguous()
+
+
+def truncate_factor(factor: torch.Tensor, max_rank: int | None):
+    """(factor, dropped): the leading ``max_rank`` principal components of F F^T and the
+    fraction of the total variance (trace) that the others held. None keeps F as it is."""
+    if max_rank is None or max_rank >= factor.shape[1]:
+        return factor, 0.0
+    u, sv, _ = torch.linalg.svd(factor, full_matrices=False)
+    total = float(sv.square().sum())
+    kept = u[:, :max_rank] * sv[:max_rank]
+    dropped = 0.0 if total == 0 else float(sv[max_rank:].square().sum()) / total
+    return kept, dropped
+
+
+class FittedPrior:
+    """The fitted state of an IP or EaIP, immutable: see the module docstring.
+
+    Built by :func:`build_prior`; ``replace`` gives a copy with other hyperparameters or
+    another strategy. Attributes (standardised units unless said):
+
+    * ``loc``, ``scale`` (N,): each DoF's mean and spread (original units);
+    * ``theta_mean`` (d,), ``theta_factor`` (d, r): mu and F of eq 8, Sigma = F F^T, with
+      r = min(S - 1, d) (``n_sample`` columns) plus the regularised columns;
+    * ``reference`` (T, N), ``start_mean``, ``start_vel_mean`` (N,), ``forcing_scale`` (N,),
+      ``rate``: what the phase and the observation rows need;
+    * the DMP rollout operator (``p0``, ``p1``) and the tables H F / H mu of every DoF and
+      step (``pos_F``, ``pos_mu``, ``frc_F``, ``frc_mu``, ``mean_map``, ...);
+    * the hyperparameters: ``noise_var``, ``phase_*``, ``obs_space``, ``observed_dofs``,
+      ``env_iterations`` and the environment part (``env_likelihood``, ``env_loc``,
+      ``env_scale``, ``env_noise_override``);
+    * ``strategy``: what predictions keep between calls (:mod:`eaip_torch.strategy`).
+    """
+
+    _frozen = False
+
+    def __setattr__(self, name, value):
+        if self._frozen:
+            raise AttributeError(
+                f"FittedPrior is immutable: {name!r} cannot be set (build a new one with "
+                "replace())"
+            )
+        object.__setattr__(self, name, value)
+
+    def replace(self, **changes) -> FittedPrior:
+        """A new prior with ``changes`` (hyperparameters, ``strategy``, ``reg_scale``), the
+        derived tables rebuilt where they depend on them, and a fresh strategy (nothing
+        kept carries over)."""
+        base = dict(self._base)
+        base.update(changes)
+        return build_prior(**base)
+
+    # --- sizes --------------------------------------------------------------------------
+    @property
+    def length(self) -> int:
+        return int(self.reference.shape[0])
+
+    @property
+    def n_dofs(self) -> int:
+        return int(self.loc.numel())
+
+    @property
+    def rank(self) -> int:
+        return int(self.theta_factor.shape[-1])
+
+    @property
+    def uses_env(self) -> bool:
+        return self.env_likelihood is not None
+
+    @property
+    def env_dim(self) -> int:
+        return 0 if self.env_loc is None else int(self.env_loc.numel())
+
+    def env_noise(self) -> torch.Tensor:
+        """sigma_e^2 (k,) of the e* rows, standardised: the likelihood's unless overridden."""
+        if self.env_noise_override is not None:
+            return self.env_noise_override.expand(self.env_dim)
+        return self.env_likelihood.noise_var
+
+    # --- placement of observed frames ---------------------------------------------------
+    def placement_indices(self, n_obs: int, t_star: torch.Tensor) -> torch.Tensor:
+        """Fractional reference indices (..., T') of T' frames placed on reference frames
+        1 ... t* (...,): frame k at k (t* - 1) / (T' - 1)."""
+        dtype = self.reference.dtype
+        k = torch.arange(n_obs, dtype=dtype, device=self.reference.device)
+        return k * (t_star.to(dtype) - 1).unsqueeze(-1) / (n_obs - 1)
+
+    def interpolate_position_tables(self, idx: torch.Tensor):
+        """The observed DoFs' position rows and [H mu + p1 v0 | p0] at fractional reference
+        indices ``idx`` (any shape), flattened to (idx.numel(), .): linear interpolation as a
+        bag of two table rows weighted (1 - frac, frac), in one pass."""
+        lo = idx.floor().long().clamp(0, self.length - 2)
+        frac = (idx - lo.to(idx.dtype)).clamp(0, 1).reshape(-1, 1)
+        lo = lo.reshape(-1, 1)
+        pair = torch.cat([lo, lo + 1], dim=1)
+        weight = torch.cat([1 - frac, frac], dim=1)
+        rows = embedding_bag(pair, self.obs_pos_rows, mode="sum", per_sample_weights=weight)
+        aux = embedding_bag(pair, self.obs_pos_aux, mode="sum", per_sample_weights=weight)
+        return rows, aux
+
+    def position_noise(self, dtype=None, device=None) -> torch.Tensor:
+        """The position rows' noise: one 0-dim variance shared by every row."""
+        return torch.as_tensor(self.noise_var, dtype=dtype or self.reference.dtype, device=device)
+
+    def position_rows(self, observed: torch.Tensor, idx: torch.Tensor, y0: torch.Tensor):
+        """Position-space rows of standardised frames ``observed`` (..., K, n) placed at
+        fractional reference indices ``idx`` (..., K) (0 ... T-1, linear between reference
+        frames), for a movement that started at ``y0`` (..., n). Leading dimensions broadcast.
+
+        Returns (rows (..., K n, r) = H F, residual (..., K n) = y - H mu - offset, noise
+        (0-dim, shared by every row)), rows frame-major; offset = p0 y0 + p1 v0 is the
+        response to the start state (v0: the demonstrations' mean start velocity)."""
+        n, r = len(self.observed_dofs), self.rank
+        rows, aux = self.interpolate_position_tables(idx)
+        rows = rows.reshape(*idx.shape[:-1], idx.shape[-1] * n, r)
+        aux = aux.reshape(*idx.shape, n + 1)
+        prior, p0 = aux[..., :n], aux[..., n:]
+        resid = (observed - prior - p0 * y0.unsqueeze(-2)).reshape(*rows.shape[:-1])
+        return rows, resid, self.position_noise(rows.dtype, rows.device)
+
+    def position_rows_at_frame(self, frame: torch.Tensor, index: int, y0: torch.Tensor):
+        """:meth:`position_rows` of one standardised frame (n,) placed exactly on reference
+        frame ``index`` (0 ... T-1): a plain gather, equal to the interpolating one since its
+        weights are then (1, 0). Returns (rows (n, r), residual (n,), noise)."""
+        n = len(self.observed_dofs)
+        aux = self.obs_pos_aux[index]
+        rows = self.obs_pos_rows[index].view(n, -1)
+        return rows, frame - aux[:n] - aux[n:] * y0, self.position_noise(rows.dtype, rows.device)
+
+    def forcing_rows(self, observed: torch.Tensor, t_star: torch.Tensor):
+        """Forcing-space rows (eqs 10-12) of standardised frames (B, T', n) placed on
+        reference frames 1 ... t* (B,): (rows (B, T' n, r), residual (B, T' n), noise
+        (T' n,)), rows frame-major."""
+        od = list(self.observed_dofs)
+        b, n_obs, n = observed.shape
+        idx = self.placement_indices(n_obs, t_star)
+        span = (t_star - 1).to(observed.dtype)
+        ds = (span / ((n_obs - 1) * (self.length - 1))).clamp_min(1e-12)  # time per frame
+        yd, ydd = derivatives(observed, 1.0, self.dmp.derivative, self.dmp.savgol_window)
+        yd = yd / ds[:, None, None]
+        ydd = ydd / ds[:, None, None] ** 2
+        a, bb, tau = self.dmp.alpha_y, self.dmp.beta_y, self.dmp.tau
+        fstar = ydd / tau**2 + a * bb * observed + a * yd / tau  # eq 11
+        rows = _lerp_rows(self.frc_F[od], idx)
+        mu = _lerp_rows(self.frc_mu[od], idx)
+        resid = fstar - mu
+        noise = self.noise_var * self.forcing_scale[od] ** 2
+        r = rows.shape[-1]
+        return rows.reshape(b, n_obs * n, r), resid.reshape(b, -1), noise.repeat(n_obs)
+
+    def placement(self, n_obs: int, cand: torch.Tensor):
+        """Where T' frames fall for each candidate t* in ``cand`` (C,): (lo (C, T') long,
+        frac (C, T', 1), prior (C, T', n), p0 (C, T', 1), lo and lo + 1 repeated over the n
+        DoFs (C, T', n), spans (C,) list), reference index lo + frac, prior + p0 y0 the prior
+        mean's response there (see :meth:`position_rows`), spans[c] = lo[c, -1] + 2."""
+        n, t = len(self.observed_dofs), self.length
+        idx = self.placement_indices(n_obs, cand)
+        lo = idx.floor().long().clamp(0, t - 2)
+        frac = (idx - lo.to(idx.dtype)).clamp(0, 1).unsqueeze(-1)
+        aux = self.obs_pos_aux
+        a_lo = aux[lo]
+        a = a_lo + frac * (aux[lo + 1] - a_lo)
+        prior, p0 = a[..., :n].contiguous(), a[..., n:].contiguous()
+        at_lo = lo.unsqueeze(-1).expand(*lo.shape, n).contiguous()
+        spans = (lo[:, -1] + 2).tolist()
+        return lo, frac, prior, p0, at_lo, at_lo + 1, spans
+
+    def position_grams(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
+        """(H F)^T (H F) (C, r, r), unscaled by the noise, of T' frames placed for each
+        distinct candidate t* in ``cand`` (C,)."""
+        n, r = len(self.observed_dofs), self.rank
+        idx = self.placement_indices(n_obs, cand)
+        rows = self.interpolate_position_tables(idx)[0].view(cand.shape[0], n_obs * n, r)
+        return rows.transpose(-1, -2) @ rows
+
+    def position_information_one(self, observed: torch.Tensor, cand: torch.Tensor, place):
+        """(eta (1, kk, r), quad (1, kk)) of one observation (1, T', n) at candidates cand
+        (1, kk), given their :meth:`placement` ``place``: eta = (H F)^T resid / sigma^2
+        without forming H F. Each frame's residual is split between its two neighbouring
+        reference frames with the interpolation weights (1 - frac, frac), summed onto the
+        reference frames the candidates reach, and multiplied by those frames' rows once."""
+        kk = cand.shape[-1]
+        _, n_obs, n = observed.shape
+        tab = self.obs_pos_rows
+        r = tab.shape[-1] // n
+        _, frac, prior, p0, at_lo, at_hi, spans = place
+        resid = observed - prior - p0 * observed[:, :1]  # (kk, T', n)
+        span = max(spans)  # the reference frames the candidates reach
+        w = torch.zeros((kk, span, n), dtype=observed.dtype, device=observed.device)
+        hi = frac * resid
+        w.scatter_add_(1, at_lo, resid - hi)
+        w.scatter_add_(1, at_hi, hi)
+        eta = (w.view(kk, span * n) @ tab[:span].view(span * n, r)) / self.noise_var
+        quad = resid.square().sum((-1, -2)) / self.noise_var
+        return eta[None], quad[None]
+
+    def batch_maps(self, n_obs: int, uniq: torch.Tensor, place) -> torch.Tensor:
+        """For T' frames placed for each distinct candidate t* in ``uniq`` (U,) (with their
+        :meth:`placement` ``place``): the maps A (U, m + n + 2, r + 1 + n) with which, for an
+        observation y (m = T' n, frame-major) that started at y0 (n), [y, y0, 1, |y0|^2] @ A
+        gives g with
+
+            eta = g[:r],   resid^2 = |y|^2 - 2 g[r] - 2 g[r+1:] . y0,
+
+        the information of :meth:`position_rows` without forming each item's residuals:
+        g[:r] = (H F)^T (y - p0 x y0 - prior), g[r] = y . prior - D . y0 - (cp + e |y0|^2) / 2,
+        g[r+1:] = sum_k y_k p0_k, where prior (T', n) + p0 (T',) y0 is the prior mean's
+        response at the placed frames, D = prior^T p0, cp = |prior|^2 and e = |p0|^2."""
+        tab = self.obs_pos_rows
+        n = len(self.observed_dofs)
+        r = tab.shape[-1] // n
+        m = n_obs * n
+        u = uniq.shape[0]
+        prior, p0 = place[2], place[3]  # (U, T', n), (U, T', 1)
+        idx = self.placement_indices(n_obs, uniq)
+        rows = self.interpolate_position_tables(idx)[0].view(u, m, r)
+        eye = torch.eye(n, dtype=tab.dtype, device=tab.device)
+        p0_rows = (p0.unsqueeze(-1) * eye).reshape(u, m, n)  # p0 x I_n
+        kmat = rows.transpose(-1, -2) @ p0_rows  # (U, r, n)
+        dvec = (prior * p0).sum(1)  # (U, n)
+        h = (rows.transpose(-1, -2) @ prior.reshape(u, m, 1)).squeeze(-1)  # (U, r)
+        cp, e = prior.square().sum((1, 2)), p0.square().sum((1, 2))
+        zn = torch.zeros((u, n), dtype=tab.dtype, device=tab.device)
+        top = torch.cat([rows, prior.reshape(u, m, 1), p0_rows], dim=-1)
+        y0_rows = torch.cat(
+            [-kmat.transpose(-1, -2), -dvec.unsqueeze(-1), zn.unsqueeze(-1).expand(u, n, n)],
+            dim=-1,
+        )
+        one_row = torch.cat([-h, -0.5 * cp.unsqueeze(-1), zn], dim=-1).unsqueeze(1)
+        sq_row = torch.cat([torch.zeros_like(h), -0.5 * e.unsqueeze(-1), zn], dim=-1).unsqueeze(1)
+        return torch.cat([top, y0_rows, one_row, sq_row], dim=1)
+
+    def position_information_batch(self, observed, cand, maps, evidence=None):
+        """(eta (B, kk, r), quad (B, kk), q) of a batch at candidates cand (B, kk) (divided
+        by the noise), with ``maps(uniq)`` giving :meth:`batch_maps` for the distinct values:
+        the items that share a candidate value are one GEMM against its map, so no per-item
+        residuals are formed.
+
+        With ``evidence`` = (e_eta (B, r), C^-1 (U, r, r) per value of ``torch.unique(cand)``)
+        also q (B, kk) = eta_all^T C^-1 eta_all, eta_all = eta + e_eta, in the same loop;
+        else q is None."""
+        b, kk = cand.shape
+        _, n_obs, n = observed.shape
+        m = n_obs * n
+        noise = self.noise_var
+        y0 = observed[:, 0]
+        ones = torch.ones((b, 1), dtype=observed.dtype, device=observed.device)
+        y0_sq = y0.square().sum(-1, keepdim=True)
+        y_aug = torch.cat([observed.reshape(b, m), y0, ones, y0_sq], dim=1)  # (B, m + n + 2)
+        # the distinct (item, value) pairs: rounding makes an item's candidates repeat where
+        # they are closer than one frame (t* below ~50 with 26 candidates over +/-25%)
+        t1 = self.length + 1
+        key = torch.arange(b, device=cand.device).unsqueeze(1) * t1 + cand.long()
+        pairs, back = torch.unique(key, return_inverse=True)  # (P,), (B, kk)
+        n_pairs = pairs.shape[0]
+        values = pairs % t1
+        order = values.argsort(stable=True)  # the pairs grouped by candidate value
+        uniq, counts = torch.unique_consecutive(values[order], return_counts=True)
+        counts = counts.tolist()
+        amap = maps(uniq)
+        width = amap.shape[-1]
+        r = width - 1 - n
+        item = (pairs // t1)[order]  # the item of each pair, in candidate order
+        out = torch.empty((n_pairs, width), dtype=observed.dtype, device=observed.device)
+        start = 0
+        for cu, cnt in zip(uniq.tolist(), counts, strict=True):
+            sl = slice(start, start + cnt)
+            torch.mm(y_aug.index_select(0, item[sl]), amap[cu], out=out[sl])
+            start += cnt
+        q = None
+        if evidence is not None:
+            # eta_all^T C^-1 eta_all per pair: one product per candidate value, then one sum
+            e_eta, cinv = evidence
+            eta_all = out[:, :r] / noise + e_eta.index_select(0, item)
+            prod = torch.empty_like(eta_all)
+            start = 0
+            for i, cnt in enumerate(counts):
+                sl = slice(start, start + cnt)
+                torch.mm(eta_all[sl], cinv[i], out=prod[sl])
+                start += cnt
+            q = torch.empty(n_pairs, dtype=out.dtype, device=out.device)
+            q.index_copy_(0, order, (prod * eta_all).sum(-1))
+        back = back.reshape(-1)
+        g = torch.empty_like(out).index_copy_(0, order, out)  # pair order
+        g = g.index_select(0, back).view(b, kk, width)
+        eta = g[..., :r] / noise
+        quad = (
+            observed.reshape(b, 1, m).square().sum(-1)
+            - 2 * g[..., r]
+            - 2 * (g[..., r + 1 :] * y0.unsqueeze(1)).sum(-1)
+        ) / noise
+        if q is not None:
+            q = q.index_select(0, back).view(b, kk)
+        return eta, quad, q
+
+    # --- the environment (eqs 15-19) ----------------------------------------------------
+    def check_env(self, env, batch: int) -> torch.Tensor:
+        """e* (k,) or (B, k) in original units, checked, as standardised (B, k)."""
+        if env is None:
+            raise ValueError(
+                f"env (e*) is required by EnvironmentAdaptiveIP.predict: shape ({self.env_dim},) "
+                f"or (B, {self.env_dim})"
+            )
+        e = check_finite(as_tensor(env, "env", dtype=self.loc.dtype), "env")
+        k = self.env_dim
+        if (
+            e.dim() == 0
+            or e.shape[-1] != k
+            or e.dim() > 2
+            or (e.dim() == 2 and e.shape[0] != batch)
+        ):
+            raise ValueError(f"env must have shape ({k},) or ({batch}, {k}), got {tuple(e.shape)}")
+        return ((e - self.env_loc) / self.env_scale).expand(batch, k)
+
+    def linearize(self, at: torch.Tensor):
+        """h(at) and its Jacobian J from the likelihood, shapes checked."""
+        k, d = self.env_dim, self.theta_mean.shape[0]
+        h0, jac = self.env_likelihood.linearize(at)  # exact for a linear h
+        if h0.shape[-1:] != (k,) or jac.shape[-2:] != (k, d):
+            raise ValueError(
+                f"env_likelihood.linearize must return h0 (..., {k}) and J (..., {k}, {d}), got "
+                f"{tuple(h0.shape)} and {tuple(jac.shape)}"
+            )
+        return h0, jac
+
+    def env_prior_rows(self):
+        """(h(mu) (k,), J F (k, r)): the e* rows linearised at the prior mean."""
+        h0, jac = self.linearize(self.theta_mean)
+        return h0, jac @ self.theta_factor
+
+    def env_rows(self, ez: torch.Tensor, theta0: torch.Tensor | None = None):
+        """Rows J F (B, k, r), residuals e* - h(theta0) + J (theta0 - mu) (B, k) and noise
+        (k,) of standardised e* (B, k), with h linearised at theta0 (B, d); by default at
+        the prior mean (the strategy may keep those rows)."""
+        batch, k = ez.shape
+        if theta0 is None:
+            h0, rows = self.strategy.env_prior(self)
+            return rows.expand(batch, k, -1), ez - h0, self.env_noise()
+        h0, jac = self.linearize(theta0)
+        resid = ez - h0 + (jac @ (theta0 - self.theta_mean).unsqueeze(-1)).squeeze(-1)
+        return jac @ self.theta_factor, resid, self.env_noise()
+
+    def env_trainable(self) -> bool:
+        """Whether the likelihood is being trained (a parameter or buffer of it needs
+        gradients, or the noise override does): its rows must then carry them."""
+        lik = self.env_likelihood
+        tensors = itertools.chain(lik.parameters(), lik.buffers())
+        if self.env_noise_override is not None:
+            tensors = itertools.chain(tensors, [self.env_noise_override])
+        return torch.is_grad_enabled() and any(x.requires_grad for x in tensors)
+
+    def env_key(self) -> tuple:
+        """What the e* rows at the prior mean depend on besides the fitted state: the
+        likelihood object and its tensors (which in-place edits and loads change)."""
+        lik = self.env_likelihood
+        tensors = itertools.chain(lik.parameters(), lik.buffers())
+        return (id(lik), tuple((id(x), x.data_ptr(), x._version) for x in tensors))
+
+    # --- phase (eq 5) -------------------------------------------------------------------
+    def dtw(self, observed: torch.Tensor) -> PhaseEstimate:
+        """Eq 5 by open-end DTW of standardised frames (B, T', n) against the reference."""
+        return _open_end_phase(
+            observed,
+            self.ref_obs,
+            self.dmp.alpha_x,
+            self.dmp.tau,
+            self.phase_features,
+            self.phase_normalize,
+            self.rate,
+            self.phase_rate_weight,
+            ref_features=self.ref_features,
+        )
+
+    def candidates(self, t_dtw: torch.Tensor) -> torch.Tensor:
+        """The candidate t* (B, kk) around the DTW estimates t_dtw (B,): ``phase_candidates``
+        values spread over t_dtw (1 -/+ phase_refine), rounded and kept in 2 ... T."""
+        return (t_dtw.unsqueeze(-1) * self.cand_grid).round_().clamp_(2, self.length)
+
+    def phase_of(self, t_star: torch.Tensor) -> torch.Tensor:
+        return torch.exp(
+            t_star.to(self.reference.dtype) * (-self.dmp.alpha_x * self.dmp.tau / self.length)
+        )
+
+    # --- the outputs --------------------------------------------------------------------
+    def start_positions(self, first: torch.Tensor, start=None) -> torch.Tensor:
+        """Standardised start positions (B, N) of every DoF: ``start`` (N,) or (B, N) in
+        original units if given, else the observed DoFs' first frames ``first`` (B, n,
+        standardised) and the demonstrations' mean start for the others."""
+        b = first.shape[0]
+        if start is None:
+            y0 = self.start_mean.expand(b, -1).clone()
+            y0[:, list(self.observed_dofs)] = first
+            return y0
+        st = check_finite(as_tensor(start, "start", dtype=first.dtype), "start")
+        if st.shape[-1] != self.n_dofs or st.dim() > 2:
+            raise ValueError(
+                f"start must have shape ({self.n_dofs},) or (B, {self.n_dofs}), got "
+                f"{tuple(st.shape)}"
+            )
+        return ((st - self.loc) / self.scale).expand(b, -1)
+
+    def mean_trajectory(self, y0: torch.Tensor, z_mean: torch.Tensor) -> torch.Tensor:
+        """Full-horizon rollout mean (B, T, N) in original units from standardised start
+        positions y0 (B, N) and the latent posterior mean z_mean (B, r)."""
+        zy = torch.cat([z_mean, y0.expand(z_mean.shape[0], -1)], dim=1)
+        return torch.addmm(self.mean_const, zy, self.mean_map).view(-1, self.length, self.n_dofs)
+
+    def mean_default_start(self, z_mean: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
+        """:meth:`mean_trajectory` with the default start (the observed DoFs at their first
+        frame ``first`` (B, n), the others at the mean start): one GEMM."""
+        one = torch.ones((z_mean.shape[0], 1), dtype=z_mean.dtype, device=z_mean.device)
+        zy = torch.cat([z_mean, first, one], dim=1)
+        return (zy @ self.mean_map_obs).view(-1, self.length, self.n_dofs)
+
+    def std_band(self, chol: torch.Tensor) -> torch.Tensor:
+        """(B, T, N) predictive std of every DoF from precision factors chol (B, r, r): the
+        posterior spread of the rollout plus the observation noise in position units."""
+        b, r = chol.shape[0], chol.shape[-1]
+        tn = self.length * self.n_dofs
+        if b < _STD_PAIRS_MIN_BATCH or tn * r * (r + 1) * 4 > _STD_PAIRS_BYTES:
+            # |row g_t of H F L^-T|^2 per step and DoF, as the column sums of
+            # (L^-1 (H F)^T)^2: one (r, r) x (r, T N) product, then a sum over r that runs
+            # along contiguous rows
+            z_t = latent_factor(chol).transpose(-1, -2)  # L^-1 (B, r, r)
+            ft = self.mean_map[:r]  # (H F)^T in original units, (r, T N)
+            dev = z_t[0] @ ft if b == 1 else z_t @ ft  # (r, T N) or (B, r, T N)
+            var = dev.square_().sum(-2) if not dev.requires_grad else dev.square().sum(-2)
+        else:
+            # a batch: g_t^T P g_t with P = C^-1 = L^-T L^-1, as one GEMM of every item's
+            # upper triangle of P (doubled off the diagonal) against the fixed products
+            # g_ta g_tb (T N, r (r + 1) / 2); (B, r, T N) would be formed otherwise
+            pairs, iu = self.strategy.std_pairs(self)
+            p = torch.cholesky_inverse(chol)[:, iu[0], iu[1]]
+            var = (p @ pairs.T).clamp_min(0)  # rounding only can take it below 0
+        var = var.view(-1, self.length, self.n_dofs) + self.noise_var * self.scale**2
+        return var.sqrt()
+
+    def std_pairs(self):
+        """(pairs (T N, r (r + 1) / 2), iu): g_ta g_tb over the upper triangle iu of r x r,
+        off-diagonal terms doubled, for the rows g_t of (H F) in original units, so that
+        g_t^T P g_t = pairs_t . P[iu] for a symmetric P."""
+        r = self.rank
+        g = self.mean_map[:r].T  # (T N, r)
+        iu = torch.triu_indices(r, r, device=g.device)
+        w = torch.where(iu[0] == iu[1], 1.0, 2.0).to(g.dtype)
+        return (g[:, iu[0]] * g[:, iu[1]] * w).contiguous(), iu
+
+    def theta_posterior(self, z_mean: torch.Tensor, z_factor: torch.Tensor):
+        """(mean (B, d), factor (B, d, r)) of theta | data in original units."""
+        mean = self.theta_mean + z_mean @ self.theta_factor.T
+        factor = self.theta_factor @ z_factor
+        s = self.theta_scale
+        return mean * s + self.theta_shift, factor * s.unsqueeze(-1)
+
+
+def build_prior(
+    *,
+    dmp,
+    observed_dofs,
+    obs_space,
+    noise_var,
+    phase_features,
+    phase_normalize,
+    phase_rate_weight,
+    phase_refine,
+    phase_candidates,
+    loc,
+    scale,
+    theta_mean,
+    theta_factor,
+    n_sample,
+    reference,
+    start_mean,
+    start_vel_mean,
+    forcing_scale,
+    rate,
+    env_likelihood=None,
+    env_loc=None,
+    env_scale=None,
+    env_iterations=1,
+    env_noise_override=None,
+    reg_scale=None,
+    strategy=None,
+) -> FittedPrior:
+    """The :class:`FittedPrior` of fitted tensors and hyperparameters: the DMP operators and
+    every table a prediction reads, formed once. ``reg_scale`` (0-dim) multiplies the
+    regularised columns of the factor (the learner's cov_reg); ``strategy`` is what the
+    prior's predictions keep (default: :class:`eaip_torch.strategy.KeptTables`)."""
+    from .strategy import KeptTables
+
+    p = FittedPrior.__new__(FittedPrior)
+    base = {k: v for k, v in locals().items() if k not in ("p", "KeptTables")}
+    base["strategy"] = None if strategy is None else strategy.fresh()
+    set_ = p.__setattr__
+    set_("_base", base)
+    for name in (
+        "dmp",
+        "obs_space",
+        "noise_var",
+        "phase_features",
+        "phase_normalize",
+        "phase_rate_weight",
+        "phase_refine",
+        "phase_candidates",
+        "loc",
+        "scale",
+        "theta_mean",
+        "n_sample",
+        "reference",
+        "start_mean",
+        "start_vel_mean",
+        "forcing_scale",
+        "env_likelihood",
+        "env_loc",
+        "env_scale",
+        "env_iterations",
+        "env_noise_override",
+    ):
+        set_(name, base[name])
+    set_("observed_dofs", tuple(observed_dofs))
+    set_("rate", float(rate))
+    if reg_scale is not None:
+        theta_factor = torch.cat(
+            [theta_factor[:, :n_sample], theta_factor[:, n_sample:] * reg_scale], dim=1
+        )
+    set_("theta_factor", theta_factor)
+    set_("strategy", KeptTables() if strategy is None else base["strategy"])
+    t, n, pp = reference.shape[0], loc.numel(), dmp.n_params
+    dtype, device = theta_mean.dtype, theta_mean.device
+    p0, p1, rpos = dmp.rollout_operator(t, dtype=dtype)
+    p0, p1, rpos = p0.to(device), p1.to(device), rpos.to(device)
+    phi_t = dmp.basis_tilde(dmp.canonical(dmp.time_grid(t, dtype=dtype, device=device)))
+    f = theta_factor.reshape(n, pp, -1)
+    mu = theta_mean.reshape(n, pp)
+    set_("p0", p0)
+    set_("p1", p1)
+    pos_f = torch.einsum("tm,nmr->ntr", rpos, f)
+    pos_mu = torch.einsum("tm,nm->nt", rpos, mu)
+    set_("pos_F", pos_f)
+    set_("pos_mu", pos_mu)
+    set_("frc_F", torch.einsum("tm,nmr->ntr", phi_t, f))
+    set_("frc_mu", torch.einsum("tm,nm->nt", phi_t, mu))
+    sc = scale.repeat_interleave(pp)
+    shift = torch.zeros(n, pp, dtype=sc.dtype, device=device)
+    shift[:, -1] = loc  # the goal is a position; the weights only scale
+    set_("theta_scale", sc)
+    set_("theta_shift", shift.reshape(-1))
+    # the observed DoFs' position-space tables, one row per reference frame, so that the
+    # rows of a frame placed between two reference frames are one weighted gather:
+    # H F (T, n r), and [H mu + p1 v0 (n) | p0] (T, n + 1): the prior mean's response
+    # with the mean start velocity's, and the response to the start position
+    od = list(observed_dofs)
+    set_("obs_pos_rows", pos_f[od].transpose(0, 1).reshape(t, -1))
+    prior_resp = pos_mu[od].T + p1[:, None] * start_vel_mean[od]
+    set_("obs_pos_aux", torch.cat([prior_resp, p0[:, None]], dim=1))
+    # every DoF's rollout in original units, for one product per prediction: mean (T N) =
+    # [z_mean, y0] @ [(H F)^T; P0] + const, with P0[n, t N + n] = p0[t] scale[n] the
+    # response to standardised start positions y0
+    traj_f = pos_f.transpose(0, 1).reshape(t * n, -1)
+    traj_prior = pos_mu.T + p1[:, None] * start_vel_mean
+    scale_tn = scale.repeat(t)
+    p0_map = torch.zeros(n, t, n, dtype=dtype, device=device)
+    p0_map[torch.arange(n), :, torch.arange(n)] = p0[None, :] * scale[:, None]
+    mean_map = torch.cat([(traj_f * scale_tn[:, None]).T, p0_map.reshape(n, t * n)])
+    mean_const = (traj_prior * scale + loc).reshape(-1)
+    set_("mean_map", mean_map)
+    set_("mean_const", mean_const)
+    # with the default start (observed DoFs at their first frame, the others at the mean
+    # start) only the observed DoFs' start varies: [z_mean, y0_obs, 1] @ map_obs, the
+    # constant as a last row (one GEMM writes the mean)
+    r = traj_f.shape[-1]
+    others = [d for d in range(n) if d not in set(od)]
+    const_obs = mean_const + start_mean[others] @ mean_map[[r + d for d in others]]
+    set_(
+        "mean_map_obs",
+        torch.cat([mean_map[:r], mean_map[[r + d for d in od]], const_obs.unsqueeze(0)]),
+    )
+    set_("obs_loc", loc[od])
+    set_("obs_scale", scale[od])
+    ref_obs = reference[:, od]
+    set_("ref_obs", ref_obs)
+    set_("ref_features", _features(ref_obs, phase_features, t - 1.0))
+    set_(
+        "cand_grid",
+        torch.linspace(
+            1 - phase_refine, 1 + phase_refine, phase_candidates, dtype=dtype, device=device
+        ),
+    )
+    object.__setattr__(p, "_frozen", True)
+    return p
+
+
+# --- the pipeline ------------------------------------------------------------------------
+
+
+def conditioned(
+    prior: FittedPrior,
+    frames: ev.Information,
+    ez: torch.Tensor | None = None,
+    env_info: ev.Information | None = None,
+    chol: torch.Tensor | None = None,
+    frames_lam=None,
+):
+    """Eq 14 (and eqs 17-19): (z_mean (B, r), chol (B, r, r)) from the frames' information
+    plus the e* term's (standardised e* ``ez`` (B, k); ``env_info``: its information at the
+    prior mean if already formed). ``chol``: the factor of I + the summed Lambda where a
+    strategy or the t* search already formed it; ``frames_lam()`` forms the frames' Lambda
+    where ``frames.lam`` is None and a relinearisation needs it.
+
+    A nonlinear likelihood is relinearised ``env_iterations`` - 1 times at the current
+    posterior mean of theta (iterated EKF / Gauss-Newton), conditioning again each time."""
+    if ez is not None and env_info is None:
+        env_info = ev.environment(prior, ez)
+    total = frames + env_info
+    z_mean, chol = ev.condition(total, chol)
+    if ez is None:
+        return z_mean, chol
+    for _ in range(1, prior.env_iterations):
+        if frames.lam is None:
+            frames = ev.Information(frames_lam(), frames.eta, frames.quad, frames.logdet, frames.m)
+        theta_hat = prior.theta_mean + z_mean @ prior.theta_factor.T
+        relin = ev.environment(prior, ez, theta_hat)
+        z_mean, chol = ev.condition(frames + relin)
+    return z_mean, chol
+
+
+def search_phase(prior: FittedPrior, observed: torch.Tensor, env_info, token, information=True):
+    """Eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that maximises the log
+    evidence of the observation (and e*) among candidates around it.
+
+    Returns (PhaseEstimate, the frames' Information at that t* (lam None where the strategy
+    keeps the factor), chol): chol (B, r, r) is the Cholesky factor of I + the summed Lambda
+    where the search formed it or the strategy keeps it, else None."""
+    pe = prior.dtw(observed)
+    refine = prior.phase_refine > 0
+    if not (refine or information):
+        return pe, None, None
+    b = observed.shape[0]
+    t_dtw = pe.t_star.to(observed.dtype)
+    cand = prior.candidates(t_dtw) if refine else t_dtw.unsqueeze(-1)
+    strat = prior.strategy
+    chunk = strat.chunk(prior, observed, cand, token)
+    picks, infos, chols = [], [], []
+    for i in range(0, b, chunk):
+        sl = slice(i, i + chunk)
+        ext = env_info if env_info is None or chunk >= b else env_info.select(sl)
+        ll, info, chol = strat.candidate_information(prior, observed[sl], cand[sl], ext, token)
+        n_i = info.eta.shape[0]
+        if ll is None:  # the single candidate
+            pick = torch.zeros(n_i, dtype=torch.long, device=info.eta.device)
+            sel = (slice(None), 0)
+        elif ll.shape[0] == 1:  # one item: plain slicing is cheaper than a gather
+            pick = ll.argmax(-1)
+            sel = (slice(None), int(pick))
+        else:
+            pick = ll.argmax(-1)
+            sel = (torch.arange(n_i, device=info.eta.device), pick)
+        picks.append(pick)
+        infos.append(
+            ev.Information(
+                None if info.lam is None else info.lam[sel],
+                info.eta[sel],
+                info.quad[sel],
+                info.logdet[sel] if torch.is_tensor(info.logdet) and info.logdet.dim() else (
+                    info.logdet
+                ),
+                info.m,
+            )
+        )
+        chols.append(None if chol is None else chol[sel])
+    chol = None if any(c is None for c in chols) else _cat(chols)
+    if refine:
+        if b == 1:
+            best = cand[:, sel[1]].long()
+        else:
+            best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
+        pe = PhaseEstimate(t_star=best, phase=prior.phase_of(best), cost=pe.cost)
+    if not information:
+        return pe, None, None
+    if chol is None:
+        chol = strat.chosen_chol(prior, observed.shape[1], pe.t_star, env_info, token)
+    lam = None if any(x.lam is None for x in infos) else _cat([x.lam for x in infos])
+    logdet = infos[0].logdet
+    if torch.is_tensor(logdet) and logdet.dim():
+        logdet = _cat([x.logdet for x in infos])
+    info = ev.Information(
+        lam, _cat([x.eta for x in infos]), _cat([x.quad for x in infos]), logdet, infos[0].m
+    )
+    return pe, info, chol
+
+
+def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
+def predict(prior: FittedPrior, z_obs: torch.Tensor, env=None, start=None):
+    """One prediction from standardised frames (B, T', n): (z_mean (B, r), chol (B, r, r),
+    mean (B, T, N), PhaseEstimate, std_key) where std_key = (T', token) names the band the
+    strategy keeps for the chosen t*, or None."""
+    b = z_obs.shape[0]
+    ez = prior.check_env(env, b) if prior.uses_env else None
+    env_info, token = prior.strategy.env_information(prior, ez)
+    pe, frames, chol = search_phase(prior, z_obs, env_info, token)
+    relin = ez is not None and prior.env_iterations > 1
+    z_mean, chol = conditioned(
+        prior,
+        frames,
+        ez,
+        env_info,
+        chol,
+        frames_lam=lambda: prior.strategy.chosen_lam(prior, z_obs.shape[1], pe.t_star),
+    )
+    if start is None:
+        mean = prior.mean_default_start(z_mean, z_obs[:, 0])
+    else:
+        mean = prior.mean_trajectory(prior.start_positions(z_obs[:, 0], start), z_mean)
+    keeps = prior.strategy.keeps(prior, token) and not relin
+    std_key = (z_obs.shape[1], token) if keeps else None
+    return z_mean, chol, mean, pe, std_key
+
+
+def estimate_t_star(prior: FittedPrior, z_obs: torch.Tensor, env=None) -> torch.Tensor:
+    """t* (B,) that :func:`predict` chooses for standardised frames (B, T', n) (and e*)."""
+    ez = prior.check_env(env, z_obs.shape[0]) if prior.uses_env else None
+    env_info, token = prior.strategy.env_information(prior, ez)
+    return search_phase(prior, z_obs, env_info, token, information=False)[0].t_star

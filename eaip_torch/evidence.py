@@ -1,0 +1,172 @@
+"""Evidence terms: what each source of information says about theta, in one currency.
+
+The prior of a fitted model is theta = mu + F z with z ~ N(0, I_r) (eq 8, see
+:class:`eaip_torch.engine.FittedPrior`). Every source of information about theta is a set of
+rows resid = B z + eps, eps ~ N(0, diag(R)), with B = H F (H: how theta produces the
+observation). What such rows say about z is an :class:`Information`:
+
+    Lambda = B^T R^-1 B (r x r),  eta = B^T R^-1 resid (r),
+    quad = resid^T R^-1 resid,     logdet = log det R,     m rows.
+
+Independent terms add (the information of stacked rows is the sum of theirs). The posterior
+(eq 14 in information form) and the log evidence log p(resid) used to choose t* come from
+the sum through :func:`condition` and :func:`log_evidence`, the only two places in the
+package where those formulas are written.
+
+The terms (each a function of the fitted prior; see :mod:`eaip_torch.engine`):
+
+* :func:`position_frames` -- the partner's observed frames in position space (the DMP
+  rollout is linear in theta given the start state);
+* :func:`forcing_frames` -- the same frames in the paper's forcing space (eqs 10-12);
+* :func:`environment` -- e* (eqs 15-19), from a linear likelihood or one linearised at a
+  given estimate of theta.
+
+A future term (via-points: position rows at given steps) is one more function of this kind.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+
+
+def _latent_precision_cholesky(lam: torch.Tensor) -> torch.Tensor:
+    """Cholesky factor of the posterior precision C = I + Lambda (>= I, so always PD)."""
+    eye = torch.eye(lam.shape[-1], dtype=lam.dtype, device=lam.device)
+    prec = eye + lam
+    return torch.linalg.cholesky(0.5 * (prec + prec.transpose(-1, -2)))
+
+
+@dataclass(frozen=True)
+class Information:
+    """What m observation rows say about the latent z ~ N(0, I_r): see the module docstring.
+
+    Shapes: lam (..., r, r), eta (..., r), quad (...), logdet (...) or a number. ``lam`` is
+    None where a prediction strategy keeps the Cholesky factor of I + Lambda in its place
+    (see :mod:`eaip_torch.strategy`); such information still adds, its lam stays None."""
+
+    lam: torch.Tensor | None
+    eta: torch.Tensor
+    quad: torch.Tensor
+    logdet: torch.Tensor | float
+    m: int
+
+    def __add__(self, other: Information) -> Information:
+        if other is None:
+            return self
+        lam = None if self.lam is None or other.lam is None else self.lam + other.lam
+        return Information(
+            lam,
+            self.eta + other.eta,
+            self.quad + other.quad,
+            self.logdet + other.logdet,
+            self.m + other.m,
+        )
+
+    __radd__ = __add__
+
+    def expand_candidates(self) -> Information:
+        """The information of one set of rows per item (B, ...) seen by every candidate
+        t* of a search (B, 1, ...): it broadcasts against (B, kk, ...)."""
+        lam = None if self.lam is None else self.lam.unsqueeze(1)
+        logdet = self.logdet.unsqueeze(-1) if torch.is_tensor(self.logdet) else self.logdet
+        return Information(lam, self.eta.unsqueeze(1), self.quad.unsqueeze(-1), logdet, self.m)
+
+    def select(self, index) -> Information:
+        """The items ``index`` of a batch (a slice or index tensor on the first dim)."""
+        lam = None if self.lam is None else self.lam[index]
+        logdet = self.logdet[index] if torch.is_tensor(self.logdet) and self.logdet.dim() else (
+            self.logdet
+        )
+        return Information(lam, self.eta[index], self.quad[index], logdet, self.m)
+
+
+def information(rows: torch.Tensor, resid: torch.Tensor, noise_var: torch.Tensor) -> Information:
+    """The :class:`Information` of rows B (..., m, r), residuals (..., m) and noise variances
+    (m,) or one shared 0-dim variance (which saves scaling the rows)."""
+    m = rows.shape[-2]
+    if noise_var.dim() == 0:
+        bt = rows.transpose(-1, -2)
+        lam = (bt @ rows) / noise_var
+        eta = (bt @ resid.unsqueeze(-1)).squeeze(-1) / noise_var
+        quad = resid.square().sum(-1) / noise_var
+        logdet = m * torch.log(noise_var)
+    else:
+        isd = noise_var.rsqrt()
+        w = rows * isd.unsqueeze(-1)  # whitened rows
+        wr = resid * isd
+        wt = w.transpose(-1, -2)
+        lam = wt @ w
+        eta = (wt @ wr.unsqueeze(-1)).squeeze(-1)
+        quad = wr.square().sum(-1)
+        logdet = torch.log(noise_var).expand(*resid.shape[:-1], m).sum(-1)
+    return Information(lam, eta, quad, logdet, m)
+
+
+def condition(info: Information, chol: torch.Tensor | None = None):
+    """Eq 14 in information form: (z_mean (..., r), chol (..., r, r)) of z given the
+    information, C = I + Lambda = L L^T and z_mean = C^-1 eta. ``chol``: L where it is
+    already known (a kept factor, or one formed by :func:`log_evidence`)."""
+    if chol is None:
+        chol = _latent_precision_cholesky(info.lam)
+    return torch.cholesky_solve(info.eta.unsqueeze(-1), chol).squeeze(-1), chol
+
+
+def log_evidence(
+    info: Information,
+    chol: torch.Tensor | None = None,
+    logdet_chol: torch.Tensor | None = None,
+    eta_cinv_eta: torch.Tensor | None = None,
+):
+    """(log N(resid; 0, B B^T + R) (...), chol (..., r, r)) of the rows behind ``info``.
+
+    By the matrix determinant lemma and Woodbury, with C = I + Lambda = L L^T:
+    log det(B B^T + R) = log det C + log det R and
+    resid^T (B B^T + R)^-1 resid = quad - eta^T C^-1 eta.
+
+    A strategy that keeps L (and log det C) passes them; one that keeps C^-1 may pass
+    eta^T C^-1 eta itself (``eta_cinv_eta``), the same number formed another way."""
+    if chol is None and (logdet_chol is None or eta_cinv_eta is None):
+        chol = _latent_precision_cholesky(info.lam)
+    if logdet_chol is None:
+        logdet_chol = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+    if eta_cinv_eta is None:
+        u = torch.linalg.solve_triangular(chol, info.eta.unsqueeze(-1), upper=False)
+        eta_cinv_eta = u.squeeze(-1).square().sum(-1)
+    quad = info.quad - eta_cinv_eta
+    return -0.5 * (quad + logdet_chol + info.logdet + info.m * math.log(2 * math.pi)), chol
+
+
+# --- the terms ---------------------------------------------------------------------------
+
+
+def position_frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:
+    """Standardised frames (B, T', n) of the observed DoFs, placed on reference frames
+    1 ... t* (B,) as :meth:`eaip_torch.engine.FittedPrior.placement_indices` places them, as
+    position-space rows (the rollout from the first frame is linear in theta)."""
+    idx = prior.placement_indices(observed.shape[-2], t_star)
+    rows, resid, noise = prior.position_rows(observed, idx, observed[..., 0, :])
+    return information(rows, resid, noise)
+
+
+def forcing_frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:
+    """The same frames as forcing values (eq 11), linear in theta through Phi~ (eq 12)."""
+    rows, resid, noise = prior.forcing_rows(observed, t_star)
+    return information(rows, resid, noise)
+
+
+def frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:
+    """The partner's frames in the prior's observation space."""
+    term = position_frames if prior.obs_space == "position" else forcing_frames
+    return term(prior, observed, t_star)
+
+
+def environment(prior, ez: torch.Tensor, theta0: torch.Tensor | None = None) -> Information:
+    """Standardised e* (B, k) (see ``FittedPrior.check_env``) as rows of p(e | theta)
+    (eq 16), linearised at theta0 (B, d) (standardised theta) or, by default, at the prior
+    mean (exact for a linear h)."""
+    rows, resid, noise = prior.env_rows(ez, theta0)
+    return information(rows, resid, noise)

@@ -1,0 +1,531 @@
+"""Prediction strategies: what a fitted prior's predictions keep between calls.
+
+In the linear-Gaussian model, T' observed frames placed for a candidate t* give observation
+rows H F that depend on the fitted prior and on (T', t*), never on the observed values; so do
+the Gram block (H F)^T H F, the Cholesky factor of C = I + Lambda (+ the e* rows' Lambda, the
+same for every e* where they are linearised at the prior mean), C^-1, and the whole predictive
+std band. Only the residual, and with it eta, the posterior mean and the evidence of each
+candidate, depends on what was observed.
+
+Two strategies compute the same numbers (to rounding; a test holds them to 1e-10):
+
+* :class:`PerCall` forms everything from the rows on every call;
+* :class:`KeptTables` (the default) keeps the tables above, indexed by t*, so that the slowly
+  varying t* of a control loop finds them. A table is kept only if it fits the strategy's
+  byte budget (``max_bytes``, 256 MB by default) -- its size is known before it is made; one
+  that does not fit is never made, and that quantity is formed per call instead. At most
+  ``max_lengths`` observed lengths are kept; the least recently used go first.
+
+A strategy belongs to one :class:`eaip_torch.engine.FittedPrior` (a refit builds a new prior
+with a fresh strategy, so nothing kept is ever stale). Switch keeping off with
+``model.keep_tables = False`` (or on again with ``True``).
+
+The strategy decides what to keep and calls the maths of :mod:`eaip_torch.engine` and
+:mod:`eaip_torch.evidence`; those modules hold no cache.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+
+import torch
+
+from . import evidence as ev
+from ._checks import check_int
+from .evidence import _latent_precision_cholesky
+
+# one lock for every strategy's tables: predictions may run in several threads, and a
+# table is made, filled or dropped by one at a time
+_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def keeping():
+    """The context in which kept tables are made and filled: under the lock, without
+    autograd, and outside inference mode (a table made inside ``torch.inference_mode`` would
+    be an inference tensor, which cannot be filled in place afterwards)."""
+    with _LOCK, torch.inference_mode(False), torch.no_grad():
+        yield
+
+
+def _nbytes(entry) -> int:
+    return sum(x.nbytes for x in entry if isinstance(x, torch.Tensor))
+
+
+class PerCall:
+    """Forms everything a prediction needs from the rows, on every call."""
+
+    keeps_tables = False
+
+    def fresh(self) -> PerCall:
+        """A new, empty strategy of the same kind and settings."""
+        return type(self)()
+
+    def keeps(self, prior, token) -> bool:
+        """Whether the factors and band of (T', t*) are kept for e* rows named ``token``."""
+        return False
+
+    # --- the environment -------------------------------------------------------------
+    def env_prior(self, prior):
+        return prior.env_prior_rows()
+
+    def env_information(self, prior, ez):
+        """(the e* term's Information at the prior mean or None, token)."""
+        if ez is None:
+            return None, None
+        return ev.information(*prior.env_rows(ez)), None
+
+    # --- the candidate search --------------------------------------------------------
+    def chunk(self, prior, observed, cand, token) -> int:
+        """Items per chunk of a batched search: the candidates' rows are (B, kk, T' n, r); a
+        chunk at a time keeps them near 32 MB however large B is."""
+        b, kk = cand.shape
+        n_obs, n, r, t = observed.shape[1], observed.shape[2], prior.rank, prior.length
+        if prior.obs_space == "position" and (t - 1) * n_obs * n * r <= 2**22:
+            per_item = kk * (r * r + 4 * n_obs * n)
+        else:
+            per_item = kk * n_obs * n * r
+        return b if b * per_item <= 2**22 else max(1, 2**22 // per_item)
+
+    def frames_information(self, prior, observed, cand, with_lam=True) -> ev.Information:
+        """The frames' Information (B, kk) at each candidate t* of cand (B, kk)."""
+        b, kk = cand.shape
+        if prior.obs_space != "position":
+            rep = observed.repeat_interleave(kk, dim=0)
+            rows, resid, noise = prior.forcing_rows(rep, cand.reshape(-1).long())
+            rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
+            return ev.information(rows, resid, noise)
+        if b == 1:
+            idx = prior.placement_indices(observed.shape[1], cand)  # (1, kk, T')
+            rows, resid, noise = prior.position_rows(observed.unsqueeze(1), idx, observed[:, :1])
+            return ev.information(rows, resid, noise)
+        return _distinct_values_information(prior, observed, cand, with_lam)
+
+    def candidate_information(self, prior, observed, cand, env_info, token):
+        """(ll (B, kk) or None for one candidate, the frames' Information (B, kk), chol
+        (B, kk, r, r) of I + the summed Lambda or None)."""
+        info = PerCall.frames_information(self, prior, observed, cand)
+        if cand.shape[1] == 1:
+            return None, info, None
+        total = info + (None if env_info is None else env_info.expand_candidates())
+        ll, chol = ev.log_evidence(total)
+        return ll, info, chol
+
+    def chosen_chol(self, prior, n_obs, t_star, env_info, token):
+        return None
+
+    def chosen_lam(self, prior, n_obs, t_star):
+        return prior.position_grams(n_obs, t_star) / prior.noise_var
+
+    # --- outputs ---------------------------------------------------------------------
+    def std(self, prior, n_obs, token, t_star, chol):
+        return prior.std_band(chol)
+
+    def std_pairs(self, prior):
+        return prior.std_pairs()
+
+    def prepare(self, prior, lengths, batch: bool) -> None:
+        """Nothing is kept: nothing to prepare."""
+
+
+def _distinct_values_information(prior, observed, cand, with_lam):
+    """The frames' Information (B, kk) of a batch, rows formed once per distinct candidate
+    value (at most T - 1 of them however large B is); only the residuals are per item."""
+    b, kk = cand.shape
+    n_obs, n = observed.shape[1], observed.shape[2]
+    noise = prior.position_noise(observed.dtype, observed.device)
+    uniq, inv = torch.unique(cand, return_inverse=True)  # (U,), (B, kk)
+    u = uniq.shape[0]
+    idx = prior.placement_indices(n_obs, uniq)  # (U, T')
+    rows, aux = prior.interpolate_position_tables(idx)
+    r = rows.shape[-1] // n
+    m = n_obs * n
+    rows = rows.view(u, m, r)
+    aux = aux.view(u, n_obs, n + 1)
+    pri, p0 = aux[..., :n], aux[..., n:]
+    resid = observed.unsqueeze(1) - pri[inv] - p0[inv] * observed[:, None, :1]
+    resid = resid.reshape(b, kk, m)
+    lam = ((rows.transpose(-1, -2) @ rows) / noise)[inv] if with_lam else None
+    # eta: one product per distinct candidate, over the items that have it
+    flat = inv.reshape(-1)
+    order = flat.argsort()
+    counts = torch.bincount(flat, minlength=u).tolist()
+    parts = resid.reshape(-1, m)[order].split(counts)
+    out = torch.cat([p @ rows[i] for i, p in enumerate(parts) if p.shape[0]])
+    eta = torch.empty_like(out)
+    eta[order] = out
+    eta = eta.view(b, kk, r) / noise
+    quad = resid.square().sum(-1) / noise
+    return ev.Information(lam, eta, quad, m * torch.log(noise), m)
+
+
+class KeptTables(PerCall):
+    """Keeps, per observed length T' and t*, what depends on them alone: see the module
+    docstring. ``max_bytes``: the budget of everything kept; ``max_lengths``: observed
+    lengths kept at once."""
+
+    keeps_tables = True
+
+    def __init__(self, max_bytes: int = 256 * 2**20, max_lengths: int = 8) -> None:
+        self.max_bytes = check_int(max_bytes, "max_bytes", minimum=0)
+        self.max_lengths = check_int(max_lengths, "max_lengths", minimum=1)
+        self.tables: dict = {}  # (kind, T', ...) -> tuple of tensors indexed by t*
+        self.consts: dict = {}  # the e* rows at the prior mean, the std pairs, ...
+
+    def fresh(self) -> KeptTables:
+        return KeptTables(self.max_bytes, self.max_lengths)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes kept now."""
+        return sum(_nbytes(v) for v in self.tables.values())
+
+    def _ok(self, prior) -> bool:
+        """Kept tables carry no gradient: they are used unless the prior's tables need one."""
+        return not (torch.is_grad_enabled() and prior.obs_pos_rows.requires_grad)
+
+    def keeps(self, prior, token) -> bool:
+        return token is not None and prior.obs_space == "position" and self._ok(prior)
+
+    def _table(self, key: tuple, shapes: list, prior):
+        """The kept table ``key`` (observed length at key[1]): tensors of ``shapes`` (a
+        shape and a dtype each) plus a (T + 1,) mask of the t* filled in, made empty on first
+        use; None where it does not fit the budget. A new length beyond ``max_lengths`` drops
+        the least recently used length's tables, and beyond ``max_bytes`` the least recently
+        used tables go."""
+        ref = prior.obs_pos_rows
+        t1 = prior.length + 1
+        nbytes = t1
+        for shape, dtype in shapes:
+            numel = 1
+            for s in shape:
+                numel *= s
+            nbytes += numel * torch.empty((), dtype=dtype).element_size()
+        if nbytes > self.max_bytes // 2:
+            return None  # never made: the per-call path forms it
+        with _LOCK:
+            cache = self.tables
+            entry = cache.pop(key, None)
+            if entry is not None:
+                cache[key] = entry  # most recently used last
+                return entry
+            lengths = list(dict.fromkeys(k[1] for k in reversed(cache)))  # most recent first
+            if key[1] not in lengths and len(lengths) >= self.max_lengths:
+                for k in [k for k in cache if k[1] == lengths[-1]]:
+                    del cache[k]
+            total = self.nbytes
+            for k in list(cache):
+                if total + nbytes <= self.max_bytes:
+                    break
+                total -= _nbytes(cache.pop(k))
+            with keeping():
+                entry = tuple(
+                    torch.empty(shape, dtype=dtype, device=ref.device) for shape, dtype in shapes
+                ) + (torch.zeros(t1, dtype=torch.bool, device=ref.device),)
+            cache[key] = entry
+            return entry
+
+    def _keep_const(self, key: tuple, make):
+        """Keep make() under ``key``, dropping the entries of the same kind (key[0]) kept
+        for earlier states of the likelihood."""
+        hit = self.consts.get(key)
+        if hit is None:
+            with keeping():
+                hit = make()
+                for k in [k for k in self.consts if k[0] == key[0]]:
+                    del self.consts[k]
+                self.consts[key] = hit
+        return hit
+
+    # --- the environment -------------------------------------------------------------
+    def env_prior(self, prior):
+        """The e* rows at the prior mean, formed once per state of the likelihood (see
+        ``FittedPrior.env_key``), unless it is being trained (then per call, with
+        gradients)."""
+        if prior.env_trainable():
+            return prior.env_prior_rows()
+        return self._keep_const(("env_prior", prior.env_key()), prior.env_prior_rows)
+
+    def _env_lam_token(self, prior):
+        """((w (k, r), 1/sd (k,), Lambda (r, r), log det R), token) of the e* rows at the
+        prior mean, whitened by their noise: what does not depend on e*, kept under
+        ``token`` (None where it is not kept: a likelihood being trained)."""
+        noise = prior.env_noise()
+
+        def whitened():
+            rows = prior.env_prior_rows()[1] if trainable else self.env_prior(prior)[1]
+            isd = noise.rsqrt()
+            w = rows * isd.unsqueeze(-1)
+            return w, isd, w.T @ w, torch.log(noise).sum()
+
+        trainable = prior.env_trainable()
+        if trainable:
+            return whitened(), None
+        key = ("env info", tuple(noise.tolist()), prior.env_key())
+        return self._keep_const(key, whitened), key
+
+    def env_information(self, prior, ez):
+        if ez is None:
+            return None, ("no env",)
+        b = ez.shape[0]
+        _, resid, _ = prior.env_rows(ez)
+        (w, isd, lam, logdet), token = self._env_lam_token(prior)
+        wr = resid * isd
+        r = lam.shape[-1]
+        info = ev.Information(
+            lam.expand(b, r, r), wr @ w, wr.square().sum(-1), logdet.expand(b), int(w.shape[0])
+        )
+        return info, token
+
+    # --- tables of (T', t*) ------------------------------------------------------------
+    def placement(self, prior, n_obs: int, c: torch.Tensor):
+        """:meth:`FittedPrior.placement` of candidates c (C,), from the kept table of
+        every t* when it fits."""
+        n, t = len(prior.observed_dofs), prior.length
+        dt = prior.obs_pos_rows.dtype
+        key = ("place", n_obs, dt)
+        t1 = t + 1
+        shapes = [((t1, n_obs), torch.long), ((t1, n_obs, 1), dt), ((t1, n_obs, n), dt)]
+        shapes += [((t1, n_obs, 1), dt), ((t1, n_obs, n), torch.long), ((t1, n_obs, n), torch.long)]
+        entry = self._table(key, shapes, prior)
+        if entry is None:
+            return prior.placement(n_obs, c)
+        known = entry[-1]
+        if not bool(known[1]):  # made whole on first use: the placement of every t*
+            with keeping():
+                allc = torch.arange(t1, device=c.device)
+                place = prior.placement(n_obs, allc)
+                for dst, src in zip(entry[:6], place[:6], strict=True):
+                    dst.copy_(src)
+                self.consts[("spans", n_obs)] = place[6]
+                known.fill_(True)
+        spans = self.consts[("spans", n_obs)]
+        cl = c.tolist()
+        return (*(x[c] for x in entry[:6]), [spans[v] for v in cl])
+
+    def grams(self, prior, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
+        """(H F)^T (H F) (*cand.shape, r, r), kept per (T', t*)."""
+        r, t1 = prior.rank, prior.length + 1
+        dt = prior.obs_pos_rows.dtype
+        entry = self._table(("gram", n_obs, dt), [((t1, r, r), dt)], prior)
+        c = cand.long()
+        if entry is None:
+            flat = c.reshape(-1)
+            return prior.position_grams(n_obs, flat).view(*c.shape, r, r)
+        grams, known = entry
+        new = c[~known[c]]
+        if new.numel():
+            with keeping():
+                new = torch.unique(new)
+                grams[new] = prior.position_grams(n_obs, new)
+                known[new] = True
+        return grams[c]
+
+    def candidate_chols(self, prior, n_obs: int, cand, e_lam, token, inverse=False):
+        """Cholesky factors (*cand.shape, r, r) of C = I + Lambda [+ e_lam] of T' frames
+        placed for each candidate t*, their log determinants and (``inverse``) C^-1 (from the
+        factor, never an explicit inverse), kept per (T', t*, noise, ``token``)."""
+        r, t1 = prior.rank, prior.length + 1
+        dt = prior.obs_pos_rows.dtype
+        key = ("chol", n_obs, prior.noise_var, token, dt)
+        shapes = [((t1, r, r), dt), ((t1,), dt), ((t1, r, r), dt)]
+        entry = self._table(key, shapes, prior)
+        c = cand.long()
+
+        def form(values):
+            lam = self.grams(prior, n_obs, values) / prior.noise_var
+            if e_lam is not None:
+                lam = lam + e_lam
+            ch = _latent_precision_cholesky(lam)
+            logdet = 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
+            return ch, logdet, (torch.cholesky_inverse(ch) if inverse else None)
+
+        if entry is None:
+            ch, logdet, cinv = form(c)
+            return (ch, logdet, cinv) if inverse else (ch, logdet)
+        chol, logdet, cinv, known = entry
+        new = c[~known[c]]
+        if new.numel():
+            with keeping():
+                new = torch.unique(new)
+                ch, ld, _ = form(new)
+                chol[new] = ch
+                logdet[new] = ld
+                cinv[new] = torch.cholesky_inverse(ch)
+                known[new] = True
+        if inverse:
+            return chol[c], logdet[c], cinv[c]
+        return chol[c], logdet[c]
+
+    def batch_maps(self, prior, n_obs: int, uniq: torch.Tensor):
+        """:meth:`FittedPrior.batch_maps` of the distinct values uniq, kept per (T', t*);
+        None where the table does not fit."""
+        n, t1, r = len(prior.observed_dofs), prior.length + 1, prior.rank
+        m = n_obs * n
+        dt = prior.obs_pos_rows.dtype
+        entry = self._table(("maps", n_obs, dt), [((t1, m + n + 2, r + 1 + n), dt)], prior)
+        if entry is None:
+            return None
+        amap, known = entry
+        new = uniq[~known[uniq]]
+        if new.numel():
+            with keeping():
+                amap[new] = prior.batch_maps(n_obs, new, self.placement(prior, n_obs, new))
+                known[new] = True
+        return amap
+
+    # --- the candidate search --------------------------------------------------------
+    def chunk(self, prior, observed, cand, token) -> int:
+        if not self.keeps(prior, token):
+            return super().chunk(prior, observed, cand, token)
+        b, kk = cand.shape
+        per_item = kk * (4 * prior.rank + 2 * observed.shape[2] + 8)
+        return b if b * per_item <= 2**22 else max(1, 2**22 // per_item)
+
+    @staticmethod
+    def _maps_ok(observed, env_info) -> bool:
+        """The batched search writes its GEMMs into buffers (``out=``), which autograd does
+        not follow: an observation or e* rows that need gradients take the per-value path."""
+        if not torch.is_grad_enabled():
+            return True
+        tensors = [observed]
+        if env_info is not None:
+            tensors += [x for x in (env_info.lam, env_info.eta, env_info.quad) if x is not None]
+            if torch.is_tensor(env_info.logdet):
+                tensors.append(env_info.logdet)
+        return not any(x.requires_grad for x in tensors)
+
+    def frames_information(self, prior, observed, cand, with_lam=False) -> ev.Information:
+        """As :class:`PerCall`'s, with lam None: the kept factors stand for it."""
+        b, kk = cand.shape
+        n_obs, n = observed.shape[1], observed.shape[2]
+        m = n_obs * n
+        noise = prior.noise_var
+        if b == 1:
+            place = self.placement(prior, n_obs, cand[0].long())
+            eta, quad = prior.position_information_one(observed, cand, place)
+            return ev.Information(None, eta, quad, m * torch.log(torch.as_tensor(noise)), m)
+        return _distinct_values_information(prior, observed, cand, False)
+
+    def candidate_information(self, prior, observed, cand, env_info, token):
+        if not self.keeps(prior, token):
+            return super().candidate_information(prior, observed, cand, env_info, token)
+        b, kk = cand.shape
+        n_obs = observed.shape[1]
+        if b > 1 and self._maps_ok(observed, env_info):
+            out = self._batch_search(prior, observed, cand, env_info, token)
+            if out is not None:
+                return out
+        info = self.frames_information(prior, observed, cand)
+        if kk == 1:
+            return None, info, None
+        e_lam = None if env_info is None else env_info.lam[0]
+        chol, logdet_c = self.candidate_chols(prior, n_obs, cand, e_lam, token)
+        total = info + (None if env_info is None else env_info.expand_candidates())
+        ll, _ = ev.log_evidence(total, chol, logdet_c)
+        return ll, info, chol
+
+    def _batch_search(self, prior, observed, cand, env_info, token):
+        """The search of a batch: everything per candidate value (the maps, the factors,
+        C^-1) is kept and applied to the items that have it, one GEMM each; None where the
+        maps do not fit the budget."""
+        b, kk = cand.shape
+        n_obs, n = observed.shape[1], observed.shape[2]
+        m = n_obs * n
+        noise = prior.noise_var
+        logdet_r = m * torch.log(torch.as_tensor(noise, dtype=observed.dtype))
+
+        def maps(uniq):
+            return self.batch_maps(prior, n_obs, uniq)
+
+        probe = self._table(
+            ("maps", n_obs, prior.obs_pos_rows.dtype),
+            [((prior.length + 1, m + n + 2, prior.rank + 1 + n), prior.obs_pos_rows.dtype)],
+            prior,
+        )
+        if probe is None:
+            return None
+        if kk == 1:
+            eta, quad, _ = prior.position_information_batch(observed, cand, maps)
+            return None, ev.Information(None, eta, quad, logdet_r, m), None
+        e_lam = None if env_info is None else env_info.lam[0]
+        uniq, inv = torch.unique(cand.long(), return_inverse=True)
+        _, logdet_u, cinv_u = self.candidate_chols(prior, n_obs, uniq, e_lam, token, inverse=True)
+        r = cinv_u.shape[-1]
+        e_eta = (
+            torch.zeros((b, r), dtype=observed.dtype, device=observed.device)
+            if env_info is None
+            else env_info.eta
+        )
+        eta, quad, q = prior.position_information_batch(observed, cand, maps, (e_eta, cinv_u))
+        info = ev.Information(None, eta, quad, logdet_r, m)
+        total = info + (None if env_info is None else env_info.expand_candidates())
+        logdet_c = logdet_u.index_select(0, inv.reshape(-1)).view(b, kk)
+        ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
+        return ll, info, None
+
+    def chosen_chol(self, prior, n_obs, t_star, env_info, token):
+        if not self.keeps(prior, token):
+            return None
+        e_lam = None if env_info is None else env_info.lam[0]
+        return self.candidate_chols(prior, n_obs, t_star, e_lam, token)[0]
+
+    def chosen_lam(self, prior, n_obs, t_star):
+        return self.grams(prior, n_obs, t_star) / prior.noise_var
+
+    # --- outputs ---------------------------------------------------------------------
+    def std(self, prior, n_obs, token, t_star, chol):
+        """The std band (B, T, N) of predictions whose factors are the kept ones of
+        (T', t*, ``token``): one band per distinct t*, formed when first asked for and kept
+        beside the factors (a batch of B predictions costs its distinct t* values, and a
+        stream whose t* recurs costs a gather). A band not yet kept is formed from ``chol``
+        (B, r, r), the predictions' own factors; without ``chol`` (``prepare``) from the
+        kept factors."""
+        t, n = prior.length, prior.n_dofs
+        dt = prior.obs_pos_rows.dtype
+        key = ("std", n_obs, prior.noise_var, token, dt)
+        entry = self._table(key, [((t + 1, t, n), dt)], prior)
+        if entry is None:
+            if chol is None:
+                return None
+            return prior.std_band(chol)
+        table, known = entry
+        missing = ~known[t_star]
+        if bool(missing.any()):
+            with keeping():
+                if chol is None:
+                    new = torch.unique(t_star[missing])
+                    hit = self._env_lam_token(prior)[0] if prior.uses_env else None
+                    e_lam = None if hit is None else hit[2]
+                    factors = self.candidate_chols(prior, n_obs, new, e_lam, token)[0]
+                else:  # a prediction with each missing t* (they share the kept factor: any one)
+                    where = torch.nonzero(missing).squeeze(-1)
+                    new, slot = torch.unique(t_star[where], return_inverse=True)
+                    pick = torch.empty(new.shape[0], dtype=torch.long, device=where.device)
+                    pick.scatter_(0, slot, where)
+                    factors = chol[pick]
+                table[new] = prior.std_band(factors)
+                known[new] = True
+        return table.index_select(0, t_star)  # (a plain gather: ~2.5x faster than table[t])
+
+    def std_pairs(self, prior):
+        return self._keep_const(("std pairs",), prior.std_pairs)
+
+    def prepare(self, prior, lengths, batch: bool) -> None:
+        """Form every table that predictions from each T' in ``lengths`` keep, for every t*
+        in 2 ... T, so that no call in a loop pays for a first use."""
+        if prior.uses_env:
+            hit, token = self._env_lam_token(prior)
+        else:
+            hit, token = None, ("no env",)
+        if not self.keeps(prior, token):
+            return
+        e_lam = None if hit is None else hit[2]
+        c = torch.arange(2, prior.length + 1, device=prior.obs_pos_rows.device)
+        with keeping():
+            for n_obs in lengths:
+                self.candidate_chols(prior, n_obs, c, e_lam, token, inverse=True)
+                self.std(prior, n_obs, token, c, None)
+                if batch:
+                    self.batch_maps(prior, n_obs, c)
