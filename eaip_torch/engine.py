@@ -120,8 +120,7 @@ class FittedPrior:
     def __setattr__(self, name, value):
         if self._frozen:
             raise AttributeError(
-                f"FittedPrior is immutable: {name!r} cannot be set (build a new one with "
-                "replace())"
+                f"FittedPrior is immutable: {name!r} cannot be set (build a new one with replace())"
             )
         object.__setattr__(self, name, value)
 
@@ -262,8 +261,7 @@ class FittedPrior:
         without forming H F. Each frame's residual is split between its two neighbouring
         reference frames with the interpolation weights (1 - frac, frac), summed onto the
         reference frames the candidates reach, and multiplied by those frames' rows once."""
-        kk = cand.shape[-1]
-        _, n_obs, n = observed.shape
+        kk, n = cand.shape[-1], observed.shape[-1]
         tab = self.obs_pos_rows
         r = tab.shape[-1] // n
         _, frac, prior, p0, at_lo, at_hi, spans = place
@@ -315,7 +313,8 @@ class FittedPrior:
 
     def position_information_batch(self, observed, cand, maps, evidence=None):
         """(eta (B, kk, r), quad (B, kk), q) of a batch at candidates cand (B, kk) (divided
-        by the noise), with ``maps(uniq)`` giving :meth:`batch_maps` for the distinct values:
+        by the noise), with ``maps(uniq)`` giving :meth:`batch_maps` (U, ...) for the
+        distinct values (in their order):
         the items that share a candidate value are one GEMM against its map, so no per-item
         residuals are formed.
 
@@ -346,9 +345,9 @@ class FittedPrior:
         item = (pairs // t1)[order]  # the item of each pair, in candidate order
         out = torch.empty((n_pairs, width), dtype=observed.dtype, device=observed.device)
         start = 0
-        for cu, cnt in zip(uniq.tolist(), counts, strict=True):
+        for i, cnt in enumerate(counts):  # amap[i]: the map of value uniq[i]
             sl = slice(start, start + cnt)
-            torch.mm(y_aug.index_select(0, item[sl]), amap[cu], out=out[sl])
+            torch.mm(y_aug.index_select(0, item[sl]), amap[i], out=out[sl])
             start += cnt
         q = None
         if evidence is not None:
@@ -568,11 +567,12 @@ def build_prior(
     """The :class:`FittedPrior` of fitted tensors and hyperparameters: the DMP operators and
     every table a prediction reads, formed once. ``reg_scale`` (0-dim) multiplies the
     regularised columns of the factor (the learner's cov_reg); ``strategy`` is what the
-    prior's predictions keep (default: :class:`eaip_torch.strategy.KeptTables`)."""
-    from .strategy import KeptTables
+    prior's predictions keep (a fresh one of the kind given; by default
+    :class:`eaip_torch.strategy.PerCall`, which keeps nothing)."""
+    from .strategy import PerCall
 
     p = FittedPrior.__new__(FittedPrior)
-    base = {k: v for k, v in locals().items() if k not in ("p", "KeptTables")}
+    base = {k: v for k, v in locals().items() if k not in ("p", "PerCall")}
     base["strategy"] = None if strategy is None else strategy.fresh()
     set_ = p.__setattr__
     set_("_base", base)
@@ -607,7 +607,7 @@ def build_prior(
             [theta_factor[:, :n_sample], theta_factor[:, n_sample:] * reg_scale], dim=1
         )
     set_("theta_factor", theta_factor)
-    set_("strategy", KeptTables() if strategy is None else base["strategy"])
+    set_("strategy", PerCall() if strategy is None else base["strategy"])
     t, n, pp = reference.shape[0], loc.numel(), dmp.n_params
     dtype, device = theta_mean.dtype, theta_mean.device
     p0, p1, rpos = dmp.rollout_operator(t, dtype=dtype)
@@ -744,9 +744,9 @@ def search_phase(prior: FittedPrior, observed: torch.Tensor, env_info, token, in
                 None if info.lam is None else info.lam[sel],
                 info.eta[sel],
                 info.quad[sel],
-                info.logdet[sel] if torch.is_tensor(info.logdet) and info.logdet.dim() else (
-                    info.logdet
-                ),
+                info.logdet[sel]
+                if torch.is_tensor(info.logdet) and info.logdet.dim()
+                else (info.logdet),
                 info.m,
             )
         )

@@ -32,7 +32,6 @@ from dataclasses import dataclass
 import torch
 
 
-
 def _latent_precision_cholesky(lam: torch.Tensor) -> torch.Tensor:
     """Cholesky factor of the posterior precision C = I + Lambda (>= I, so always PD)."""
     eye = torch.eye(lam.shape[-1], dtype=lam.dtype, device=lam.device)
@@ -78,8 +77,10 @@ class Information:
     def select(self, index) -> Information:
         """The items ``index`` of a batch (a slice or index tensor on the first dim)."""
         lam = None if self.lam is None else self.lam[index]
-        logdet = self.logdet[index] if torch.is_tensor(self.logdet) and self.logdet.dim() else (
-            self.logdet
+        logdet = (
+            self.logdet[index]
+            if torch.is_tensor(self.logdet) and self.logdet.dim()
+            else (self.logdet)
         )
         return Information(lam, self.eta[index], self.quad[index], logdet, self.m)
 

@@ -15,7 +15,6 @@ Two exact algorithms, both free of explicit inverses:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -140,7 +139,7 @@ def condition_gaussian(mean, cov, obs_matrix, obs, noise_cov) -> ConditionedGaus
 
 
 def _latent_information(obs_factor, resid, noise_var):
-    """(Lambda, eta, quad, log det R) of rows B z + eps: see :func:`eaip_torch.evidence.information`."""
+    """(Lambda, eta, quad, log det R) of rows B z + eps: :func:`eaip_torch.evidence.information`."""
     info = _ev.information(obs_factor, resid, noise_var)
     return info.lam, info.eta, info.quad, info.logdet
 

@@ -188,22 +188,63 @@ class KeptTables(PerCall):
     def keeps(self, prior, token) -> bool:
         return token is not None and prior.obs_space == "position" and self._ok(prior)
 
-    def _table(self, key: tuple, shapes: list, prior):
-        """The kept table ``key`` (observed length at key[1]): tensors of ``shapes`` (a
-        shape and a dtype each) plus a (T + 1,) mask of the t* filled in, made empty on first
-        use; None where it does not fit the budget. A new length beyond ``max_lengths`` drops
-        the least recently used length's tables, and beyond ``max_bytes`` the least recently
-        used tables go."""
-        ref = prior.obs_pos_rows
-        t1 = prior.length + 1
-        nbytes = t1
+    def _rows(self, key: tuple, shapes: list, prior, c: torch.Tensor, fill):
+        """Rows ``c`` (1-D long: t* values, 0 ... T) of the kept table ``key`` (observed
+        length at key[1]): a tuple of tensors (len(c), *shape) for ``shapes`` (a row shape
+        and a dtype each). Missing rows are formed by ``fill(values)`` (a tuple of
+        (len(values), *shape) tensors) and kept. None where one row alone does not fit the
+        budget: the caller forms what it needs per call.
+
+        A table is kept in blocks of consecutive t* (about max_bytes / 64 each, the whole
+        table where it is that small), allocated on first use: the slowly varying t* of a
+        control loop reads one or two blocks, and a long movement never allocates rows for
+        t* it does not meet. A new length beyond ``max_lengths`` drops the least recently
+        used length's blocks, and beyond ``max_bytes`` the least recently used blocks go."""
+        row_bytes = 0
         for shape, dtype in shapes:
             numel = 1
-            for s in shape:
-                numel *= s
-            nbytes += numel * torch.empty((), dtype=dtype).element_size()
-        if nbytes > self.max_bytes // 2:
-            return None  # never made: the per-call path forms it
+            for sz in shape:
+                numel *= sz
+            row_bytes += numel * torch.empty((), dtype=dtype).element_size()
+        row_bytes += 1
+        if row_bytes > self.max_bytes // 8:
+            return None
+        t1 = prior.length + 1
+        per = max(1, min(t1, (self.max_bytes // 64) // row_bytes))
+        if per == t1:
+            return self._block_rows(key, 0, per, shapes, prior, c, fill, row_bytes)
+        ids = torch.div(c, per, rounding_mode="floor")
+        blocks = torch.unique(ids).tolist()
+        if len(blocks) == 1:
+            return self._block_rows(key, blocks[0], per, shapes, prior, c, fill, row_bytes)
+        outs = None
+        for b in blocks:
+            where = torch.nonzero(ids == b).squeeze(-1)
+            got = self._block_rows(key, b, per, shapes, prior, c[where], fill, row_bytes)
+            if outs is None:
+                outs = [x.new_empty((c.shape[0], *x.shape[1:])) for x in got]
+            for o, x in zip(outs, got, strict=True):
+                o[where] = x
+        return tuple(outs)
+
+    def _block_rows(self, key, b, per, shapes, prior, c, fill, row_bytes):
+        entry = self._block((*key, b), per, shapes, prior, row_bytes)
+        local = c - b * per
+        known = entry[-1]
+        miss = local[~known[local]]
+        if miss.numel():
+            with keeping():
+                miss = torch.unique(miss)
+                for dst, src in zip(entry[:-1], fill(miss + b * per), strict=True):
+                    dst[miss] = src
+                known[miss] = True
+        if local.shape[0] == per and b == 0 and bool((local[1:] > local[:-1]).all()):
+            return entry[:-1]  # every row, in order (prepare)
+        return tuple(x.index_select(0, local) for x in entry[:-1])
+
+    def _block(self, key: tuple, per: int, shapes: list, prior, row_bytes: int):
+        """The kept block ``key``: ``per`` rows of each of ``shapes`` and a mask of the rows
+        filled in, made empty on first use (see :meth:`_rows`)."""
         with _LOCK:
             cache = self.tables
             entry = cache.pop(key, None)
@@ -214,15 +255,21 @@ class KeptTables(PerCall):
             if key[1] not in lengths and len(lengths) >= self.max_lengths:
                 for k in [k for k in cache if k[1] == lengths[-1]]:
                     del cache[k]
+            nbytes = per * row_bytes
             total = self.nbytes
             for k in list(cache):
                 if total + nbytes <= self.max_bytes:
                     break
                 total -= _nbytes(cache.pop(k))
+            dev = prior.obs_pos_rows.device
             with keeping():
-                entry = tuple(
-                    torch.empty(shape, dtype=dtype, device=ref.device) for shape, dtype in shapes
-                ) + (torch.zeros(t1, dtype=torch.bool, device=ref.device),)
+                entry = (
+                    *(
+                        torch.empty((per, *shape), dtype=dtype, device=dev)
+                        for shape, dtype in shapes
+                    ),
+                    torch.zeros(per, dtype=torch.bool, device=dev),
+                )
             cache[key] = entry
             return entry
 
@@ -280,100 +327,73 @@ class KeptTables(PerCall):
 
     # --- tables of (T', t*) ------------------------------------------------------------
     def placement(self, prior, n_obs: int, c: torch.Tensor):
-        """:meth:`FittedPrior.placement` of candidates c (C,), from the kept table of
-        every t* when it fits."""
-        n, t = len(prior.observed_dofs), prior.length
+        """:meth:`FittedPrior.placement` of candidates c (C,), kept per (T', t*)."""
+        n = len(prior.observed_dofs)
         dt = prior.obs_pos_rows.dtype
-        key = ("place", n_obs, dt)
-        t1 = t + 1
-        shapes = [((t1, n_obs), torch.long), ((t1, n_obs, 1), dt), ((t1, n_obs, n), dt)]
-        shapes += [((t1, n_obs, 1), dt), ((t1, n_obs, n), torch.long), ((t1, n_obs, n), torch.long)]
-        entry = self._table(key, shapes, prior)
-        if entry is None:
+        shapes = [((n_obs,), torch.long), ((n_obs, 1), dt), ((n_obs, n), dt), ((n_obs, 1), dt)]
+        shapes += [((n_obs, n), torch.long), ((n_obs, n), torch.long), ((), torch.long)]
+
+        def fill(values):
+            place = prior.placement(n_obs, values)
+            return (*place[:6], torch.tensor(place[6], dtype=torch.long))
+
+        got = self._rows(("place", n_obs, dt), shapes, prior, c, fill)
+        if got is None:
             return prior.placement(n_obs, c)
-        known = entry[-1]
-        if not bool(known[1]):  # made whole on first use: the placement of every t*
-            with keeping():
-                allc = torch.arange(t1, device=c.device)
-                place = prior.placement(n_obs, allc)
-                for dst, src in zip(entry[:6], place[:6], strict=True):
-                    dst.copy_(src)
-                self.consts[("spans", n_obs)] = place[6]
-                known.fill_(True)
-        spans = self.consts[("spans", n_obs)]
-        cl = c.tolist()
-        return (*(x[c] for x in entry[:6]), [spans[v] for v in cl])
+        return (*got[:6], got[6].tolist())
 
     def grams(self, prior, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
         """(H F)^T (H F) (*cand.shape, r, r), kept per (T', t*)."""
-        r, t1 = prior.rank, prior.length + 1
+        r = prior.rank
         dt = prior.obs_pos_rows.dtype
-        entry = self._table(("gram", n_obs, dt), [((t1, r, r), dt)], prior)
-        c = cand.long()
-        if entry is None:
-            flat = c.reshape(-1)
-            return prior.position_grams(n_obs, flat).view(*c.shape, r, r)
-        grams, known = entry
-        new = c[~known[c]]
-        if new.numel():
-            with keeping():
-                new = torch.unique(new)
-                grams[new] = prior.position_grams(n_obs, new)
-                known[new] = True
-        return grams[c]
+        c = cand.long().reshape(-1)
+        got = self._rows(
+            ("gram", n_obs, dt),
+            [((r, r), dt)],
+            prior,
+            c,
+            lambda v: (prior.position_grams(n_obs, v),),
+        )
+        out = prior.position_grams(n_obs, c) if got is None else got[0]
+        return out.view(*cand.shape, r, r)
 
     def candidate_chols(self, prior, n_obs: int, cand, e_lam, token, inverse=False):
         """Cholesky factors (*cand.shape, r, r) of C = I + Lambda [+ e_lam] of T' frames
         placed for each candidate t*, their log determinants and (``inverse``) C^-1 (from the
         factor, never an explicit inverse), kept per (T', t*, noise, ``token``)."""
-        r, t1 = prior.rank, prior.length + 1
+        r = prior.rank
         dt = prior.obs_pos_rows.dtype
-        key = ("chol", n_obs, prior.noise_var, token, dt)
-        shapes = [((t1, r, r), dt), ((t1,), dt), ((t1, r, r), dt)]
-        entry = self._table(key, shapes, prior)
-        c = cand.long()
+        c = cand.long().reshape(-1)
 
-        def form(values):
+        def fill(values):
             lam = self.grams(prior, n_obs, values) / prior.noise_var
             if e_lam is not None:
                 lam = lam + e_lam
             ch = _latent_precision_cholesky(lam)
             logdet = 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
-            return ch, logdet, (torch.cholesky_inverse(ch) if inverse else None)
+            return ch, logdet, torch.cholesky_inverse(ch)
 
-        if entry is None:
-            ch, logdet, cinv = form(c)
-            return (ch, logdet, cinv) if inverse else (ch, logdet)
-        chol, logdet, cinv, known = entry
-        new = c[~known[c]]
-        if new.numel():
-            with keeping():
-                new = torch.unique(new)
-                ch, ld, _ = form(new)
-                chol[new] = ch
-                logdet[new] = ld
-                cinv[new] = torch.cholesky_inverse(ch)
-                known[new] = True
+        key = ("chol", n_obs, prior.noise_var, token, dt)
+        got = self._rows(key, [((r, r), dt), ((), dt), ((r, r), dt)], prior, c, fill)
+        if got is None:
+            got = fill(c)
+        chol, logdet, cinv = (x.view(*cand.shape, *x.shape[1:]) for x in got)
         if inverse:
-            return chol[c], logdet[c], cinv[c]
-        return chol[c], logdet[c]
+            return chol, logdet, cinv
+        return chol, logdet
 
     def batch_maps(self, prior, n_obs: int, uniq: torch.Tensor):
-        """:meth:`FittedPrior.batch_maps` of the distinct values uniq, kept per (T', t*);
-        None where the table does not fit."""
-        n, t1, r = len(prior.observed_dofs), prior.length + 1, prior.rank
+        """:meth:`FittedPrior.batch_maps` (U, ...) of the distinct values uniq (U,), kept
+        per (T', t*); None where one map does not fit the budget."""
+        n, r = len(prior.observed_dofs), prior.rank
         m = n_obs * n
         dt = prior.obs_pos_rows.dtype
-        entry = self._table(("maps", n_obs, dt), [((t1, m + n + 2, r + 1 + n), dt)], prior)
-        if entry is None:
-            return None
-        amap, known = entry
-        new = uniq[~known[uniq]]
-        if new.numel():
-            with keeping():
-                amap[new] = prior.batch_maps(n_obs, new, self.placement(prior, n_obs, new))
-                known[new] = True
-        return amap
+
+        def fill(values):
+            return (prior.batch_maps(n_obs, values, self.placement(prior, n_obs, values)),)
+
+        got = self._rows(("maps", n_obs, dt), [((m + n + 2, r + 1 + n), dt)], prior, uniq, fill)
+        return None if got is None else got[0]
 
     # --- the candidate search --------------------------------------------------------
     def chunk(self, prior, observed, cand, token) -> int:
@@ -398,7 +418,7 @@ class KeptTables(PerCall):
 
     def frames_information(self, prior, observed, cand, with_lam=False) -> ev.Information:
         """As :class:`PerCall`'s, with lam None: the kept factors stand for it."""
-        b, kk = cand.shape
+        b = cand.shape[0]
         n_obs, n = observed.shape[1], observed.shape[2]
         m = n_obs * n
         noise = prior.noise_var
@@ -439,13 +459,10 @@ class KeptTables(PerCall):
         def maps(uniq):
             return self.batch_maps(prior, n_obs, uniq)
 
-        probe = self._table(
-            ("maps", n_obs, prior.obs_pos_rows.dtype),
-            [((prior.length + 1, m + n + 2, prior.rank + 1 + n), prior.obs_pos_rows.dtype)],
-            prior,
-        )
-        if probe is None:
-            return None
+        n_, r_ = len(prior.observed_dofs), prior.rank
+        row = (m + n_ + 2) * (r_ + 1 + n_) * observed.element_size()
+        if row > self.max_bytes // 8:
+            return None  # the maps are not kept: the per-value path
         if kk == 1:
             eta, quad, _ = prior.position_information_batch(observed, cand, maps)
             return None, ev.Information(None, eta, quad, logdet_r, m), None
@@ -485,29 +502,29 @@ class KeptTables(PerCall):
         t, n = prior.length, prior.n_dofs
         dt = prior.obs_pos_rows.dtype
         key = ("std", n_obs, prior.noise_var, token, dt)
-        entry = self._table(key, [((t + 1, t, n), dt)], prior)
-        if entry is None:
+        uniq, inv = torch.unique(t_star, return_inverse=True)
+
+        def fill(values):
             if chol is None:
-                return None
-            return prior.std_band(chol)
-        table, known = entry
-        missing = ~known[t_star]
-        if bool(missing.any()):
-            with keeping():
-                if chol is None:
-                    new = torch.unique(t_star[missing])
-                    hit = self._env_lam_token(prior)[0] if prior.uses_env else None
-                    e_lam = None if hit is None else hit[2]
-                    factors = self.candidate_chols(prior, n_obs, new, e_lam, token)[0]
-                else:  # a prediction with each missing t* (they share the kept factor: any one)
-                    where = torch.nonzero(missing).squeeze(-1)
-                    new, slot = torch.unique(t_star[where], return_inverse=True)
-                    pick = torch.empty(new.shape[0], dtype=torch.long, device=where.device)
-                    pick.scatter_(0, slot, where)
-                    factors = chol[pick]
-                table[new] = prior.std_band(factors)
-                known[new] = True
-        return table.index_select(0, t_star)  # (a plain gather: ~2.5x faster than table[t])
+                hit = self._env_lam_token(prior)[0] if prior.uses_env else None
+                e_lam = None if hit is None else hit[2]
+                factors = self.candidate_chols(prior, n_obs, values, e_lam, token)[0]
+            else:  # a prediction with each t* (they share the kept factor: any one)
+                pick = torch.empty(uniq.shape[0], dtype=torch.long, device=t_star.device)
+                pick.scatter_(0, inv, torch.arange(t_star.shape[0], device=t_star.device))
+                where = torch.searchsorted(uniq, values)
+                factors = chol[pick[where]]
+            return (prior.std_band(factors),)
+
+        got = self._rows(key, [((t, n), dt)], prior, uniq, fill)
+        if got is None:
+            return None if chol is None else prior.std_band(chol)
+        band = got[0]
+        return (
+            band
+            if uniq.shape[0] == t_star.shape[0] and bool((uniq == t_star).all())
+            else (band.index_select(0, inv))
+        )
 
     def std_pairs(self, prior):
         return self._keep_const(("std pairs",), prior.std_pairs)

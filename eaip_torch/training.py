@@ -222,21 +222,28 @@ class HyperparameterLearner(L.LightningModule):
             changes["reg_scale"] = (self.log_cov_reg.exp() / self.c0).sqrt()
         return m.prior.replace(**changes)
 
-    def _held_out_loss(self, fold: int, j: int, n_obs: int, prior=None) -> torch.Tensor:
-        """The objective of held-out demonstration j of ``fold``, observed for ``n_obs`` raw
-        frames: the public prediction path (:func:`eaip_torch.engine.conditioned` on the
-        frames' and e*'s evidence terms, relinearised ``env_iterations`` times, then the
-        rollout mean and band) with t* fixed at its estimate under the initial values."""
-        m = self.fold_models[fold]
+    def held_out_prediction(self, fold: int, j: int, n_obs: int, prior=None):
+        """(mean (1, T, N) in original units, chol (1, r, r), prior) of held-out demonstration j
+        of ``fold`` observed for ``n_obs`` raw frames, by the public prediction path: the
+        frames' and e*'s evidence terms through :func:`eaip_torch.engine.conditioned` (which
+        relinearises a nonlinear likelihood ``env_iterations`` times, as ``predict`` does),
+        with t* fixed at what ``predict`` chooses under the initial values. With the current
+        values it is ``predict`` of the model those values make (a test holds it so)."""
         prior = self._fold_prior(fold) if prior is None else prior
         tr = self.data.train
-        od = list(m.observed_dofs)
+        od = list(prior.observed_dofs)
         obs, _ = _observe_one(tr, j, n_obs, od)
         z_obs = ((obs - prior.obs_loc) / prior.obs_scale).unsqueeze(0)
         t_star = self._fold_phase(fold, n_obs)[j].reshape(1)
         ez = prior.check_env(tr.env[j], 1) if prior.uses_env else None
         z_mean, chol = engine.conditioned(prior, evidence.frames(prior, z_obs, t_star), ez)
-        mean = prior.mean_default_start(z_mean, z_obs[:, 0])  # (1, T, N), original units
+        return prior.mean_default_start(z_mean, z_obs[:, 0]), chol, prior
+
+    def _held_out_loss(self, fold: int, j: int, n_obs: int, prior=None) -> torch.Tensor:
+        """The objective of held-out demonstration j of ``fold`` observed for ``n_obs`` frames,
+        on :meth:`held_out_prediction`."""
+        mean, chol, prior = self.held_out_prediction(fold, j, n_obs, prior)
+        tr = self.data.train
         if self.objective == "pose":
             return self.pose_loss(mean, tr.demos[j].unsqueeze(0))
         mean = (mean - prior.loc) / prior.scale

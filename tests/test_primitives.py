@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import eaip_torch as ep
+from eaip_torch.strategy import KeptTables
 
 
 def _fit(cls, data, **kw):
@@ -232,36 +233,6 @@ def test_samples_follow_the_predictive_band(small_toy):
     assert torch.allclose(draws.std(0), rollout_std, rtol=0.1, atol=0.05 * float(pred.std.max()))
 
 
-@pytest.mark.parametrize("cls", [ep.InteractionPrimitive, ep.EnvironmentAdaptiveIP])
-@pytest.mark.parametrize("refine", [0.25, 0.0])
-def test_kept_tables_give_the_same_predictions_as_forming_everything(small_toy, cls, refine):
-    """What predictions keep between calls (Gram blocks, factors, maps, std bands per
-    (T', t*)) changes no number: the same model with keeping switched off forms every block
-    from the rows, per call, and agrees, for single queries and batches, on a second call
-    (tables warm) as on the first."""
-    m = _fit(cls, small_toy, phase_refine=refine)
-    env = small_toy.test_env
-    for n_obs in (12, 30):
-        obs, _ = small_toy.observe(n_obs)
-        warm = [m.predict(obs, env=env) for _ in range(2)]
-        singles = [m.predict(obs[i], env=env[i]) for i in range(obs.shape[0])]
-        m._gram_cache_ok = lambda: False
-        try:
-            fresh = m.predict(obs, env=env)
-        finally:
-            del m._gram_cache_ok
-        assert fresh._std_key is None and warm[0]._std_key is not None
-        for p in (*warm, fresh):
-            assert torch.equal(p.t_star, fresh.t_star)
-            assert torch.allclose(p.mean, fresh.mean, rtol=1e-10, atol=1e-9)
-            assert torch.allclose(p.std, fresh.std, rtol=1e-10, atol=1e-9)
-            assert torch.allclose(p.posterior.factor, fresh.posterior.factor, atol=1e-9)
-        for i, p in enumerate(singles):
-            assert torch.equal(p.t_star, fresh.t_star[i])
-            assert torch.allclose(p.mean, fresh.mean[i], rtol=1e-10, atol=1e-9)
-            assert torch.allclose(p.std, fresh.std[i], rtol=1e-10, atol=1e-9)
-
-
 def test_kept_tables_follow_refits_noise_changes_and_stay_bounded(small_toy, toy):
     m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
     obs, _ = small_toy.observe(25)
@@ -284,10 +255,10 @@ def test_kept_tables_follow_refits_noise_changes_and_stay_bounded(small_toy, toy
     obs3, _ = toy.observe(60)
     for n_obs in range(5, 45, 2):
         assert m.predict(obs3[:, :n_obs], env=toy.test_env).std.isfinite().all()
-    lengths = {k[1] for k in m._gram_cache}
-    assert 0 < len(lengths) <= m._CACHE_LENGTHS and max(lengths) == 43
+    lengths = {k[1] for k in m.prior.strategy.tables}
+    assert 0 < len(lengths) <= m.prior.strategy.max_lengths and max(lengths) == 43
     m.clear_cache()
-    assert len(m._gram_cache) == 0
+    assert len(m.prior.strategy.tables) == 0
     assert torch.allclose(m.predict(obs2, env=toy.test_env).std, b.std)
 
 
@@ -297,25 +268,28 @@ def test_prepare_forms_every_table_a_loop_needs(small_toy):
     expect = m.predict(obs, env=small_toy.test_env)
     m.clear_cache()
     assert m.prepare([20, 30], batch=True) is m
-    kinds = {(k[0], k[1]) for k in m._gram_cache}
-    assert {(kind, n) for kind in ("place", "chol", "std", "maps") for n in (20, 30)} <= kinds
+    kept = m.prior.strategy.tables
+    kinds = {(k[0], k[1]) for k in kept}
+    assert {
+        (kind, n) for kind in ("place", "gram", "chol", "std", "maps") for n in (20, 30)
+    } <= kinds
 
     def tensors(entry):
         return [x for x in entry if isinstance(x, torch.Tensor)]
 
-    before = {k: [x.clone() for x in tensors(v)] for k, v in m._gram_cache.items()}
+    before = {k: [x.clone() for x in tensors(v)] for k, v in kept.items()}
     got = m.predict(obs, env=small_toy.test_env)
     assert torch.equal(got.t_star, expect.t_star)
     assert torch.allclose(got.mean, expect.mean) and torch.allclose(got.std, expect.std)
     # nothing was formed on first use: every table was already whole (compared bit for bit:
     # the rows for t* < 2 are never written)
-    assert set(m._gram_cache) == set(before)
+    assert m.prior.strategy.tables is kept and set(kept) == set(before)
     assert all(
         all(
             a.numpy().tobytes() == b.numpy().tobytes()
             for a, b in zip(tensors(v), before[k], strict=True)
         )
-        for k, v in m._gram_cache.items()
+        for k, v in kept.items()
     )
     with pytest.raises(ValueError, match="n_observed"):
         m.prepare(2)
@@ -333,9 +307,9 @@ def test_moving_the_model_drops_the_kept_tables(small_toy):
     m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
     obs, _ = small_toy.observe(25)
     ref = m.predict(obs, env=small_toy.test_env)
-    assert ref.std.isfinite().all() and len(m._gram_cache) > 0
+    assert ref.std.isfinite().all() and len(m.prior.strategy.tables) > 0
     m.float()
-    assert len(m._gram_cache) == 0 and len(m._consts) == 0
+    assert len(m.prior.strategy.tables) == 0 and len(m.prior.strategy.consts) == 0
     p32 = m.predict(obs.float(), env=small_toy.test_env.float())
     assert p32.mean.dtype == torch.float32 and p32.std.dtype == torch.float32
     assert torch.allclose(p32.mean.double(), ref.mean, rtol=1e-3, atol=1e-2)
@@ -459,14 +433,23 @@ def test_kept_tables_under_inference_mode_threads_and_gradients(small_toy):
 
 
 def test_kept_tables_stay_within_their_byte_budget(small_toy):
+    """What is kept stays within the strategy's budget, and a table larger than half of it
+    is never made: those predictions form it per call, with the same numbers."""
     m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
     obs, _ = small_toy.observe(25)
-    m._CACHE_BYTES = 2 * 2**20  # a small budget, to see it hold
-    for i in range(30):
-        m.noise_var = 0.01 * (1 + i)  # every noise value makes tables of its own
-        assert m.predict(obs, env=small_toy.test_env).std.isfinite().all()
-    total = sum(x.nbytes for v in m._gram_cache.values() for x in v if isinstance(x, torch.Tensor))
-    assert total <= m._CACHE_BYTES
+    expect = m.predict(obs, env=small_toy.test_env)
+    expect_std = expect.std
+    m.prediction_strategy = KeptTables(max_bytes=2 * 2**20)  # a small budget, to see it hold
+    for n_obs in range(5, 26, 2):  # more lengths than fit
+        assert m.predict(obs[:, :n_obs], env=small_toy.test_env).std.isfinite().all()
+        assert m.prior.strategy.nbytes <= 2 * 2**20
+    # a budget so small that no table fits: nothing is kept, the numbers do not move
+    m.prediction_strategy = KeptTables(max_bytes=4096)
+    got = m.predict(obs, env=small_toy.test_env)
+    assert len(m.prior.strategy.tables) == 0
+    assert torch.equal(got.t_star, expect.t_star)
+    assert torch.allclose(got.mean, expect.mean, rtol=1e-10, atol=1e-9)
+    assert torch.allclose(got.std, expect_std, rtol=1e-10, atol=1e-9)
 
 
 def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
@@ -489,5 +472,5 @@ def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
         with torch.no_grad():
             m.env_likelihood.weight.mul_(1.01)
             m.predict(obs, env=small_toy.test_env)
-    kinds = [k[0] for k in m._consts if isinstance(k, tuple)]
+    kinds = [k[0] for k in m.prior.strategy.consts if isinstance(k, tuple)]
     assert kinds.count("env_prior") == 1 and kinds.count("env info") == 1

@@ -1,0 +1,367 @@
+"""The prediction engine: the fitted state as a value, evidence terms, strategies, scaling."""
+
+import copy
+import math
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+import eaip_torch as ep
+from eaip_torch import engine, evidence
+from eaip_torch.engine import FittedPrior, sample_factor
+from eaip_torch.strategy import KeptTables, PerCall
+
+
+def _fit(cls, data, **kw):
+    m = cls(observed_dofs=kw.pop("observed_dofs", [0, 1]), **kw)
+    return m.fit(data.train, data.train_env, lengths=data.train_lengths)
+
+
+def _same(a, b, tol=1e-10):
+    """Predictions a and b agree to ``tol`` relative to their size (mean, band, posterior)."""
+    assert torch.equal(a.t_star, b.t_star)
+    for x, y in ((a.mean, b.mean), (a.std, b.std), (a.posterior.factor, b.posterior.factor)):
+        scale = float(y.abs().max())
+        assert float((x - y).abs().max()) <= tol * scale, float((x - y).abs().max()) / scale
+
+
+# --- kept == not kept --------------------------------------------------------------------
+@pytest.mark.parametrize("cls", [ep.InteractionPrimitive, ep.EnvironmentAdaptiveIP])
+@pytest.mark.parametrize("space", ["position", "forcing"])
+@pytest.mark.parametrize("refine", [0.25, 0.0])
+def test_kept_equals_not_kept(small_toy, cls, space, refine):
+    """The strategy that keeps the tables of (T', t*) and the one that forms everything per
+    call give the same numbers to 1e-10, single and batched, at several lengths, on the
+    first call (tables cold) and on later ones (warm)."""
+    kept = _fit(cls, small_toy, obs_space=space, phase_refine=refine)
+    per_call = copy.deepcopy(kept)
+    per_call.keep_tables = False
+    assert isinstance(per_call.prior.strategy, PerCall) and not per_call.keep_tables
+    assert isinstance(kept.prior.strategy, KeptTables) and kept.keep_tables
+    env = small_toy.test_env
+    for n_obs in (8, 25, 60):
+        obs, _ = small_toy.observe(n_obs)
+        ref = per_call.predict(obs, env=env)
+        for _ in range(2):  # cold, then warm
+            _same(kept.predict(obs, env=env), ref)
+        for i in (0, obs.shape[0] - 1):
+            one = per_call.predict(obs[i], env=env[i])
+            _same(kept.predict(obs[i], env=env[i]), one)
+            assert torch.allclose(one.mean, ref.mean[i], rtol=1e-10, atol=1e-9)
+    if space == "position":
+        assert len(kept.prior.strategy.tables) > 0  # something was kept
+    assert not hasattr(per_call.prior.strategy, "tables")
+
+
+def test_the_maths_modules_hold_no_cache():
+    """engine.py and evidence.py keep nothing between calls: no dict, no lock, no strategy
+    type test (what to keep is the strategy's business)."""
+    import inspect
+
+    for mod in (engine, evidence):
+        src = inspect.getsource(mod)
+        for word in ("KeptTables", "_LOCK", "keeping(", ".tables", ".consts", "known["):
+            assert word not in src, (mod, word)
+
+
+# --- the fitted state is a value -----------------------------------------------------------
+def test_the_fitted_state_is_immutable_and_swapped_whole(small_toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    prior = m.prior
+    assert isinstance(prior, FittedPrior)
+    with pytest.raises(AttributeError, match="immutable"):
+        prior.noise_var = 0.5
+    m.noise_var = 0.05  # a new state, recorded in config
+    assert m.prior is not prior and m.prior.noise_var == 0.05 and prior.noise_var == 0.01
+    assert m.config["noise_var"] == 0.05
+    with pytest.raises(AttributeError, match="fixed when the model is built"):
+        m.cov_reg = 0.1
+    with pytest.raises(ValueError, match="noise_var"):
+        m.noise_var = -1.0
+
+
+def test_hyperparameters_set_by_attribute_are_saved(small_toy, tmp_path):
+    """Every hyperparameter that changes predictions and may be set on a fitted model is
+    written by save and read by load."""
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(30)
+    env = small_toy.test_env
+    m.noise_var = 0.3
+    m.phase_refine = 0.1
+    m.phase_candidates = 9
+    m.phase_rate_weight = 0.2
+    m.env_iterations = 2
+    before = m.predict(obs, env=env)
+    m.save(tmp_path / "m.pt")
+    back = ep.EnvironmentAdaptiveIP.load(tmp_path / "m.pt")
+    for k in ("noise_var", "phase_refine", "phase_candidates", "phase_rate_weight"):
+        assert getattr(back, k) == getattr(m, k)
+    assert back.env_iterations == 2
+    _same(back.predict(obs, env=env), before, tol=1e-12)
+
+
+def test_a_prediction_read_after_a_refit_is_unchanged(small_toy, toy):
+    """std, posterior and sample come from what the Prediction owns: a refit on other data,
+    a new noise variance, a cleared cache or a move afterwards leave them as they were."""
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(25)
+    env = small_toy.test_env
+    preds = [m.predict(obs, env=env), m.predict(obs[1], env=env[1])]
+    fresh = copy.deepcopy(m)
+    expect = [fresh.predict(obs, env=env), fresh.predict(obs[1], env=env[1])]
+    m.fit(toy.train[:12], toy.train_env[:12], lengths=toy.train_lengths[:12])
+    m.noise_var = 0.2
+    m.clear_cache()
+    m.float().double()
+    for p, e in zip(preds, expect, strict=True):
+        _same(p, e, tol=0)
+        assert torch.equal(p.posterior.mean, e.posterior.mean)
+        g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
+        assert torch.equal(p.sample(3, generator=g1), e.sample(3, generator=g2))
+    assert m.predict(obs, env=env).std.shape != preds[0].std.shape  # the model moved (T 500)
+
+
+def test_refit_during_predict_gives_one_model_or_the_other(small_toy):
+    """One thread refits the model back and forth between two data sets while others
+    predict: every prediction (mean, band, posterior) equals one of the two models'."""
+    fits = [
+        (small_toy.train, small_toy.train_env, small_toy.train_lengths),
+        # the same shapes, other numbers: a mixture would be a wrong number, not an error
+        (small_toy.train.flip(0) * 1.05 + 2.0, small_toy.train_env * 1.1, small_toy.train_lengths),
+    ]
+    obs, _ = small_toy.observe(25)
+    env = small_toy.test_env
+    models = [ep.EnvironmentAdaptiveIP([0, 1]).fit(*f) for f in fits]
+    expect = [m.predict(obs, env=env) for m in models]
+    assert not torch.allclose(expect[0].mean, expect[1].mean)
+    m = ep.EnvironmentAdaptiveIP([0, 1]).fit(*fits[0])
+    stop = threading.Event()
+    got, errors = [], []
+
+    def refit():
+        i = 0
+        while not stop.is_set():
+            i += 1
+            m.fit(*fits[i % 2])
+
+    def work():
+        try:
+            for _ in range(25):
+                p = m.predict(obs, env=env)
+                got.append((p.t_star, p.mean, p.std, p.posterior.factor))
+        except Exception as err:  # reported below
+            errors.append(repr(err))
+
+    t_refit = threading.Thread(target=refit)
+    workers = [threading.Thread(target=work) for _ in range(2)]
+    t_refit.start()
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    stop.set()
+    t_refit.join()
+    assert errors == []
+    seen = set()
+    for t_star, mean, std, factor in got:
+        match = [
+            i
+            for i, e in enumerate(expect)
+            if torch.equal(t_star, e.t_star)
+            and torch.allclose(mean, e.mean, rtol=1e-10, atol=1e-9)
+            and torch.allclose(std, e.std, rtol=1e-10, atol=1e-9)
+            and torch.allclose(factor, e.posterior.factor, rtol=1e-10, atol=1e-12)
+        ]
+        assert match, "a prediction that matches neither model"
+        seen.add(match[0])
+    assert len(got) == 50
+
+
+def test_a_stream_keeps_its_fit_until_reset(small_toy, toy):
+    """As documented in eaip_torch.streaming: a refit does not touch the movement in
+    progress; reset() starts the next movement on the new fit."""
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    old = copy.deepcopy(m)
+    obs, _ = small_toy.observe(30)
+    frames, env = obs[0], small_toy.test_env[0]
+    sp = ep.StreamingPredictor(m, env=env)
+    ref = ep.StreamingPredictor(old, env=env)
+    for k in range(30):
+        if k == 15:
+            m.fit(toy.train[:12], toy.train_env[:12], lengths=toy.train_lengths[:12])
+        sp.observe(frames[k])
+        ref.observe(frames[k])
+    assert sp.prior is not m.prior
+    a, b = sp.predict(), ref.predict()
+    assert torch.allclose(a.mean, b.mean, rtol=1e-12, atol=1e-10)
+    assert torch.allclose(a.std, b.std, rtol=1e-12, atol=1e-10)
+    sp.reset()
+    assert sp.prior is m.prior
+    new = ep.StreamingPredictor(m, env=env)
+    for k in range(30):
+        sp.observe(frames[k])
+        new.observe(frames[k])
+    assert torch.allclose(sp.predict().mean, new.predict().mean, rtol=1e-12, atol=1e-10)
+    assert sp.predict().mean.shape != b.mean.shape  # the new fit (T 500)
+
+
+# --- the latent dimension ------------------------------------------------------------------
+def test_sample_factor_is_exact_with_min_s_minus_1_d_columns():
+    g = torch.Generator().manual_seed(0)
+    for s, d in ((2, 9), (5, 9), (10, 9), (11, 9), (200, 9)):
+        theta = torch.randn(s, d, dtype=torch.float64, generator=g)
+        f = sample_factor(theta)
+        assert f.shape == (d, min(s - 1, d))
+        x = theta.numpy() - theta.numpy().mean(0)
+        cov = x.T @ x / s
+        np.testing.assert_allclose((f @ f.T).numpy(), cov, rtol=0, atol=1e-13 * np.abs(cov).max())
+
+
+def test_more_demonstrations_than_parameters_equals_dense_eq14():
+    """S = 60 demonstrations of 2 DoFs with 4 basis functions (dim theta = 10): the factor is
+    square (r = 10, not 60) and the posterior equals eq 14 with Sigma formed densely from the
+    demonstrations' parameters by numpy."""
+    data = ep.data.make_toy_data(n_train_per_object=20, n_test_per_object=1, length=80, seed=5)
+    m = ep.EnvironmentAdaptiveIP([0, 1], n_basis=4, phase_refine=0.0)
+    m.fit(data.train, data.train_env, lengths=data.train_lengths)
+    s, d = m.demo_theta.shape
+    assert s == 60 and d == 10 and m.prior.rank == 10
+    obs, _ = data.observe(30)
+    obs, env = obs[0], data.test_env[0]
+    pred = m.predict(obs, env=env)
+    # H densely, in standardised coordinates, from the public DMP operator
+    z = (obs - m.loc) / m.scale
+    t_star = int(pred.t_star)
+    n_obs, t, p = z.shape[0], m.length, m.dmp.n_params
+    idx = torch.arange(n_obs, dtype=torch.float64) * (t_star - 1) / (n_obs - 1)
+    p0, p1, rpos = m.dmp.rollout_operator(t)
+    lo = idx.floor().long().clamp(max=t - 2)
+    fr = (idx - lo).unsqueeze(-1)
+    rows = rpos[lo] * (1 - fr) + rpos[lo + 1] * fr
+    p0i = p0[lo] * (1 - fr[:, 0]) + p0[lo + 1] * fr[:, 0]
+    p1i = p1[lo] * (1 - fr[:, 0]) + p1[lo + 1] * fr[:, 0]
+    h = torch.zeros(n_obs, 2, 2 * p, dtype=torch.float64)
+    for dof in range(2):
+        h[:, dof, dof * p : (dof + 1) * p] = rows
+    y = z - p0i[:, None] * z[0] - p1i[:, None] * m.start_vel_mean
+    lik = m.env_likelihood
+    h = torch.cat([h.reshape(-1, 2 * p), lik.weight])
+    y = torch.cat([y.reshape(-1), (env - m.env_loc) / m.env_scale - lik.bias])
+    noise = torch.cat([torch.full((2 * n_obs,), m.noise_var, dtype=torch.float64), lik.noise_var])
+    theta = m.demo_theta.numpy()
+    mu = theta.mean(0)
+    cov = torch.from_numpy(np.cov(theta.T, bias=True))
+    dense = ep.condition_gaussian(torch.from_numpy(mu), cov, h, y, noise)
+    post = pred.posterior
+    s_ = m.prior.theta_scale
+    assert torch.allclose(post.mean, dense.mean * s_ + m.prior.theta_shift, rtol=1e-9, atol=1e-8)
+    dense_cov = dense.covariance * s_[:, None] * s_[None, :]
+    assert torch.allclose(
+        post.covariance_matrix, dense_cov, rtol=0, atol=1e-9 * float(dense_cov.abs().max())
+    )
+
+
+def test_max_rank_at_full_rank_is_exact_and_below_it_reports_what_it_dropped(small_toy):
+    full = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    r = full.prior.rank
+    same = _fit(ep.EnvironmentAdaptiveIP, small_toy, max_rank=r)
+    assert same.prior.rank == r and float(same.dropped_variance) == 0.0
+    obs, _ = small_toy.observe(30)
+    env = small_toy.test_env
+    _same(same.predict(obs, env=env), full.predict(obs, env=env), tol=1e-9)
+    low = _fit(ep.EnvironmentAdaptiveIP, small_toy, max_rank=3)
+    assert low.prior.rank == 3 and low.config["max_rank"] == 3
+    sv = torch.linalg.svdvals(full.theta_factor).square()
+    assert float(low.dropped_variance) == pytest.approx(float(sv[3:].sum() / sv.sum()), rel=1e-9)
+    assert low.predict(obs, env=env).std.isfinite().all()
+
+
+def test_a_table_too_large_for_the_budget_is_never_made(small_toy):
+    """The budget is checked before a table is allocated: with a tiny budget nothing is
+    kept and the predictions are those of the per-call path."""
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    m.prediction_strategy = KeptTables(max_bytes=1000)
+    obs, _ = small_toy.observe(25)
+    ref = copy.deepcopy(m)
+    ref.keep_tables = False
+    _same(m.predict(obs, env=small_toy.test_env), ref.predict(obs, env=small_toy.test_env))
+    assert m.prior.strategy.nbytes == 0
+
+
+# --- evidence terms add -------------------------------------------------------------------
+def test_evidence_terms_add_and_condition_like_stacked_rows(small_toy):
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy, phase_refine=0.0)
+    prior = m.prior
+    obs, _ = small_toy.observe(20)
+    z, _ = m.standardise_observed(obs)
+    t_star = torch.full((z.shape[0],), 40)
+    frames = evidence.frames(prior, z, t_star)
+    ez = prior.check_env(small_toy.test_env, z.shape[0])
+    env = evidence.environment(prior, ez)
+    total = frames + env
+    # the same as the rows stacked
+    rows, resid, noise = m._rows_at(z, t_star)
+    er, eres, enoise = prior.env_rows(ez)
+    stacked = evidence.information(
+        torch.cat([rows, er], 1), torch.cat([resid, eres], 1), torch.cat([noise, enoise])
+    )
+    for a, b in ((total.lam, stacked.lam), (total.eta, stacked.eta), (total.quad, stacked.quad)):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert total.m == stacked.m
+    z_mean, _ = evidence.condition(total)
+    ll, _ = evidence.log_evidence(total)
+    lml = ep.log_marginal_likelihood(
+        torch.cat([rows, er], 1), torch.cat([resid, eres], 1), torch.cat([noise, enoise])
+    )
+    assert torch.allclose(ll, lml, rtol=1e-12)
+    ref_mean, _ = engine.conditioned(prior, frames, ez)
+    assert torch.allclose(z_mean, ref_mean, rtol=1e-12, atol=1e-12)
+
+
+# --- the learner predicts with the model it learns for --------------------------------------
+def test_learned_hyperparameters_belong_to_the_model_that_predicts():
+    """With a nonlinear likelihood and env_iterations = 3 on toy_nonlinear, the learner's
+    held-out prediction is the public predict of the model its values make: the same
+    relinearised evidence, the same t*, the same band."""
+    from eaip_torch.data.toy_nonlinear import toy_nonlinear_experiment_data
+    from eaip_torch.training import HyperparameterLearner, apply_hyperparameters
+
+    data = toy_nonlinear_experiment_data(
+        observe="partial", n_train_per_object=3, n_test_per_object=1, length=120, seed=0
+    )
+    lik = ep.MLPEnvironmentLikelihood(hidden=8, max_epochs=150, patience=30, seed=1)
+    model = ep.EnvironmentAdaptiveIP(
+        data.observed_dofs, env_likelihood=lik, env_iterations=3, noise_var=0.05
+    )
+    tr = data.train
+    folds = [[0, 4], [1, 5, 8]]
+    learner = HyperparameterLearner(model, data, folds, ("noise_var", "env_noise_var"))
+    with torch.no_grad():  # a learning step's worth of change
+        learner.log_noise.add_(0.7)
+        learner.log_env_noise.sub_(0.4)
+    values = learner.values()
+    for fold, held in enumerate(folds):
+        keep = [i for i in range(tr.demos.shape[0]) if i not in set(held)]
+        public = apply_hyperparameters(learner.fold_models[fold], values)
+        public.fit(tr.demos[keep], tr.env[keep], lengths=tr.lengths[keep])
+        assert public.env_iterations == 3
+        for j in held:
+            with torch.no_grad():
+                mean, chol, prior = learner.held_out_prediction(fold, j, 30)
+            obs = tr.raw[j][:30, list(model.observed_dofs)]
+            pred = public.predict(obs, env=tr.env[j])
+            assert int(pred.t_star) == int(learner._fold_phase(fold, 30)[j])
+            assert torch.allclose(pred.mean, mean[0], rtol=1e-9, atol=1e-9)
+            assert torch.allclose(pred.std, prior.std_band(chol)[0], rtol=1e-9, atol=1e-12)
+    # and the relinearisation matters here: one linearisation predicts otherwise
+    once = apply_hyperparameters(learner.fold_models[0], values)
+    once.env_iterations = 1
+    keep = [i for i in range(tr.demos.shape[0]) if i not in {0, 4}]
+    once.fit(tr.demos[keep], tr.env[keep], lengths=tr.lengths[keep])
+    with torch.no_grad():
+        mean3 = learner.held_out_prediction(0, 0, 30)[0][0]
+    mean1 = once.predict(tr.raw[0][:30, list(model.observed_dofs)], env=tr.env[0]).mean
+    assert not torch.allclose(mean1, mean3, rtol=1e-6)
+    assert math.isfinite(float(learner._batch_loss([(0, 0, 30), (1, 5, 40)]).detach()))
