@@ -109,10 +109,55 @@ def derivatives(
     if w % 2 == 0 or w < 3:
         raise ValueError(f"savgol window must be odd and >= 3, got {window!r}")
     order = min(order, w - 1)
+    if n > _DENSE_MAX:
+        d1y, d2y = _savgol_banded(y, w, order)
+        return d1y / dt, d2y / dt**2
     d1, d2 = _savgol_matrices(n, w, order)
     d1 = torch.as_tensor(d1, dtype=y.dtype, device=y.device)
     d2 = torch.as_tensor(d2, dtype=y.dtype, device=y.device)
     return (d1 @ y) / dt, (d2 @ y) / dt**2
+
+
+# up to this many frames the derivative and rollout operators are dense (n, n) matrices;
+# beyond, they are applied in O(n) memory (a long recording would need n^2 of them)
+_DENSE_MAX = 2048
+
+
+def _savgol_stencils(window: int, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """(d1, d2) coefficient rows (window, window) of the Savitzky-Golay derivatives at each
+    offset u = -half ... half from the window centre: the rows of :func:`_savgol_matrices`."""
+    half = window // 2
+    offsets = np.arange(-half, half + 1, dtype=np.float64)
+    pinv = np.linalg.pinv(np.vander(offsets, order + 1, increasing=True))
+    rows1, rows2 = [], []
+    for u in offsets:
+        dv = np.array([k * u ** (k - 1) if k >= 1 else 0.0 for k in range(order + 1)])
+        ddv = np.array([k * (k - 1) * u ** (k - 2) if k >= 2 else 0.0 for k in range(order + 1)])
+        rows1.append(dv @ pinv)
+        rows2.append(ddv @ pinv)
+    return np.stack(rows1), np.stack(rows2)
+
+
+def _savgol_banded(y: torch.Tensor, window: int, order: int):
+    """What ``_savgol_matrices(n, window, order) @ y`` gives, in O(n) memory: the centred
+    stencil as a 1-D convolution over the interior (by FFT), the off-centre stencils at the
+    edges."""
+    n, half = y.shape[-2], window // 2
+    s1, s2 = (
+        torch.as_tensor(x, dtype=y.dtype, device=y.device) for x in _savgol_stencils(window, order)
+    )
+    size = n + window  # no wrap-around
+    fy = torch.fft.rfft(y, n=size, dim=-2)
+    out = []
+    for st in (s1, s2):
+        # correlation with the stencil = convolution with it reversed
+        k = torch.fft.rfft(st[half].flip(0), n=size)
+        full = torch.fft.irfft(fy * k.unsqueeze(-1), n=size, dim=-2)
+        mid = full[..., window - 1 : n, :]  # frames half ... n - half - 1
+        first = torch.einsum("uw,...wd->...ud", st[:half], y[..., :window, :])
+        last = torch.einsum("uw,...wd->...ud", st[half + 1 :], y[..., n - window :, :])
+        out.append(torch.cat([first, mid, last], dim=-2))
+    return out[0], out[1]
 
 
 class DMP(nn.Module):
@@ -268,7 +313,16 @@ class DMP(nn.Module):
             u = self.tau**2 * self.basis_tilde(self.canonical(s))  # (K, M+1) per unit theta
             u_avg = torch.zeros_like(u)
             u_avg[:-1] = 0.5 * (u[:-1] + u[1:])
-            cache[key] = (p0, p1, resp @ u_avg)
+            if isinstance(resp, tuple):  # a long grid: x_{k+1} = Ad x_k + Bd u_k, O(K) memory
+                ad, bd = resp
+                r = torch.zeros_like(u_avg)
+                state = torch.zeros(2, u_avg.shape[-1], dtype=torch.float64)
+                for k in range(1, length):
+                    state = ad @ state + bd[:, None] * u_avg[k - 1]
+                    r[k] = state[0]
+                cache[key] = (p0, p1, r)
+            else:
+                cache[key] = (p0, p1, resp @ u_avg)
         p0, p1, r = cache[key]
         return p0.to(dtype), p1.to(dtype), r.to(dtype)
 
@@ -344,6 +398,8 @@ def _lti_operator(
         powers[k] = powers[k - 1] @ ad
     p0, p1 = powers[:, 0, 0], powers[:, 0, 1]
     h = powers[:, 0, :] @ bd  # h_m = e1^T Ad^m Bd
+    if length > _DENSE_MAX:  # the response is applied by recursion: see rollout_operator
+        return p0, p1, (ad, bd)
     idx = torch.arange(length)
     lag = idx[:, None] - 1 - idx[None, :]
     resp = torch.where(lag >= 0, h[lag.clamp(min=0)], torch.zeros((), dtype=torch.float64))

@@ -206,13 +206,20 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
         s = theta.shape[0]
         mu, sd = _zscore(theta)
         z = (theta - mu) / sd
-        gram = z @ z.T  # (S, S)
-        lam = self.ridge * torch.diagonal(gram).sum() / s + torch.finfo(theta.dtype).eps
         e_mean = env.mean(0)
         ec = env - e_mean
-        chol = torch.linalg.cholesky(gram + lam * torch.eye(s, dtype=theta.dtype))
-        alpha = torch.cholesky_solve(ec, chol)  # (S, k)
-        beta = z.T @ alpha  # (d, k)
+        d = z.shape[1]
+        if s <= d:  # the S x S dual form
+            gram = z @ z.T  # (S, S)
+            lam = self.ridge * torch.diagonal(gram).sum() / s + torch.finfo(theta.dtype).eps
+            chol = torch.linalg.cholesky(gram + lam * torch.eye(s, dtype=theta.dtype))
+            alpha = torch.cholesky_solve(ec, chol)  # (S, k)
+            beta = z.T @ alpha  # (d, k)
+        else:  # more demonstrations than parameters: the same ridge in its d x d primal form
+            gram_d = z.T @ z  # (d, d); trace(Z Z^T) = trace(Z^T Z)
+            lam = self.ridge * torch.diagonal(gram_d).sum() / s + torch.finfo(theta.dtype).eps
+            chol = torch.linalg.cholesky(gram_d + lam * torch.eye(d, dtype=theta.dtype))
+            beta = torch.cholesky_solve(z.T @ ec, chol)  # (d, k)
         weight = (beta / sd.unsqueeze(-1)).T  # (k, d) in theta coordinates
         self.weight = weight
         self.bias = e_mean - weight @ mu
@@ -220,8 +227,12 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
             nv = torch.full_like(e_mean, self.fixed_noise_var)
         else:
             # LOO residual of ridge: r_i / (1 - H_ii), H = G (G + lam I)^-1 = I - lam (G+lam I)^-1
-            inv_diag = torch.cholesky_solve(torch.eye(s, dtype=theta.dtype), chol).diagonal()
-            loo = (ec - gram @ alpha) / (lam * inv_diag).unsqueeze(-1)
+            if s <= d:
+                inv_diag = torch.cholesky_solve(torch.eye(s, dtype=theta.dtype), chol).diagonal()
+                loo = (ec - gram @ alpha) / (lam * inv_diag).unsqueeze(-1)
+            else:  # H_ii = z_i^T (Z^T Z + lam I)^-1 z_i, without forming the S x S H
+                u = torch.linalg.solve_triangular(chol, z.T, upper=False)  # (d, S)
+                loo = (ec - z @ beta) / (1 - u.square().sum(0)).unsqueeze(-1)
             nv = (loo**2).mean(0)
         self.noise_var = nv.clamp_min(self.min_noise_var)
         return self

@@ -54,7 +54,7 @@ from . import engine
 from ._buffers import ResizableBuffers
 from ._checks import as_tensor, check_finite, check_int, check_positive, check_rank
 from ._io import write_atomic
-from .dmp import DMP, derivatives
+from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
 from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
 from .gaussian import GaussianPosterior, latent_factor
@@ -449,7 +449,10 @@ class InteractionPrimitive(ResizableBuffers):
         # a DoF constant over every demonstration keeps a unit scale instead of dividing by 0
         scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
         z = (y - loc) / scale
-        theta = self.dmp.fit(z).reshape(s, -1)  # (S, d)
+        # eq 4 per demonstration, a chunk of them at a time (bounded temporaries for large S)
+        chunk = max(1, 2**24 // (t * n))
+        theta = torch.cat([self.dmp.fit(z[i : i + chunk]) for i in range(0, s, chunk)])
+        theta = theta.reshape(s, -1)  # (S, d)
         mu = theta.mean(0)
         # Sigma = F F^T exactly, with min(S - 1, d) columns (a square factor for S > d)
         factor, dropped = truncate_factor(sample_factor(theta), self._config.get("max_rank"))
@@ -459,10 +462,16 @@ class InteractionPrimitive(ResizableBuffers):
             keep = var > 0
             diag = torch.diag((self.cov_reg * var).sqrt())[:, keep]
             factor = torch.cat([factor, diag], dim=1)
-        v0 = derivatives(z, 1.0 / (t - 1), self.dmp.derivative, self.dmp.savgol_window)[0]
+        # the first frame's velocity depends on the first window only (Savitzky-Golay's, or
+        # the three frames of the one-sided difference): the same number from those frames
+        win = self.dmp.savgol_window or default_savgol_window(t)
+        head = min(t, win if self.dmp.derivative == "savgol" else 3)
+        v0 = derivatives(z[:, :head], 1.0 / (t - 1), self.dmp.derivative, win)[0]
         phi_t = self.dmp.basis_tilde(self.dmp.canonical(self.dmp.time_grid(t)))
-        values = torch.einsum("tm,snm->snt", phi_t, theta.reshape(s, n, -1))
-        fs = values.std(dim=(0, 2), unbiased=False)
+        th = theta.reshape(s, n, -1)
+        fs = torch.stack(  # the spread of each DoF's forcing values, one DoF at a time
+            [(th[:, i] @ phi_t.T).std(unbiased=False) for i in range(n)]
+        )
         fitted = {
             "loc": loc,
             "scale": scale,

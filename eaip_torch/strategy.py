@@ -49,6 +49,10 @@ def keeping():
         yield
 
 
+# from this latent dimension on, a single prediction reads the kept factors in place
+_VIEW_RANK = 48
+
+
 def _nbytes(entry) -> int:
     return sum(x.nbytes for x in entry if isinstance(x, torch.Tensor))
 
@@ -195,7 +199,7 @@ class KeptTables(PerCall):
         (len(values), *shape) tensors) and kept. None where one row alone does not fit the
         budget: the caller forms what it needs per call.
 
-        A table is kept in blocks of consecutive t* (about max_bytes / 64 each, the whole
+        A table is kept in blocks of consecutive t* (about max_bytes / 256 each, the whole
         table where it is that small), allocated on first use: the slowly varying t* of a
         control loop reads one or two blocks, and a long movement never allocates rows for
         t* it does not meet. A new length beyond ``max_lengths`` drops the least recently
@@ -210,7 +214,7 @@ class KeptTables(PerCall):
         if row_bytes > self.max_bytes // 8:
             return None
         t1 = prior.length + 1
-        per = max(1, min(t1, (self.max_bytes // 64) // row_bytes))
+        per = max(1, min(t1, (self.max_bytes // 256) // row_bytes))
         if per == t1:
             return self._block_rows(key, 0, per, shapes, prior, c, fill, row_bytes)
         ids = torch.div(c, per, rounding_mode="floor")
@@ -227,7 +231,38 @@ class KeptTables(PerCall):
                 o[where] = x
         return tuple(outs)
 
-    def _block_rows(self, key, b, per, shapes, prior, c, fill, row_bytes):
+    def _row_views(self, key: tuple, shapes: list, prior, values: list, fill):
+        """As :meth:`_rows`, but a list (one per value) of tuples of views into the kept
+        blocks, without copying them out: for large rows read once each. None where one row
+        does not fit the budget."""
+        row_bytes = 1
+        for shape, dtype in shapes:
+            numel = 1
+            for sz in shape:
+                numel *= sz
+            row_bytes += numel * torch.empty((), dtype=dtype).element_size()
+        if row_bytes > self.max_bytes // 8:
+            return None
+        t1 = prior.length + 1
+        per = max(1, min(t1, (self.max_bytes // 256) // row_bytes))
+        out = [None] * len(values)
+        by_block: dict = {}
+        for i, v in enumerate(values):
+            by_block.setdefault(v // per, []).append(i)
+        for b, items in by_block.items():
+            c = torch.tensor([values[i] for i in items], dtype=torch.long)
+            self._block_rows(key, b, per, shapes, prior, c, fill, row_bytes, gather=False)
+            entry = self.tables.get((*key, b))
+            if entry is None:  # dropped meanwhile by another thread: formed afresh
+                got = fill(c)
+                for j, i in enumerate(items):
+                    out[i] = tuple(x[j] for x in got)
+                continue
+            for i in items:
+                out[i] = tuple(x[values[i] - b * per] for x in entry[:-1])
+        return out
+
+    def _block_rows(self, key, b, per, shapes, prior, c, fill, row_bytes, gather=True):
         entry = self._block((*key, b), per, shapes, prior, row_bytes)
         local = c - b * per
         known = entry[-1]
@@ -238,6 +273,8 @@ class KeptTables(PerCall):
                 for dst, src in zip(entry[:-1], fill(miss + b * per), strict=True):
                     dst[miss] = src
                 known[miss] = True
+        if not gather:
+            return None
         if local.shape[0] == per and b == 0 and bool((local[1:] > local[:-1]).all()):
             return entry[:-1]  # every row, in order (prepare)
         return tuple(x.index_select(0, local) for x in entry[:-1])
@@ -357,7 +394,7 @@ class KeptTables(PerCall):
         out = prior.position_grams(n_obs, c) if got is None else got[0]
         return out.view(*cand.shape, r, r)
 
-    def candidate_chols(self, prior, n_obs: int, cand, e_lam, token, inverse=False):
+    def candidate_chols(self, prior, n_obs: int, cand, e_lam, token, inverse=False, _fresh=False):
         """Cholesky factors (*cand.shape, r, r) of C = I + Lambda [+ e_lam] of T' frames
         placed for each candidate t*, their log determinants and (``inverse``) C^-1 (from the
         factor, never an explicit inverse), kept per (T', t*, noise, ``token``)."""
@@ -370,17 +407,40 @@ class KeptTables(PerCall):
             if e_lam is not None:
                 lam = lam + e_lam
             ch = _latent_precision_cholesky(lam)
-            logdet = 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
-            return ch, logdet, torch.cholesky_inverse(ch)
+            return ch, 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
 
+        if _fresh:  # the fill of :meth:`_chol_views`
+            return fill(c)
         key = ("chol", n_obs, prior.noise_var, token, dt)
-        got = self._rows(key, [((r, r), dt), ((), dt), ((r, r), dt)], prior, c, fill)
+        got = self._rows(key, [((r, r), dt), ((), dt)], prior, c, fill)
         if got is None:
             got = fill(c)
-        chol, logdet, cinv = (x.view(*cand.shape, *x.shape[1:]) for x in got)
-        if inverse:
-            return chol, logdet, cinv
-        return chol, logdet
+        chol, logdet = (x.view(*cand.shape, *x.shape[1:]) for x in got)
+        if not inverse:
+            return chol, logdet
+        # C^-1 from the factor (never an explicit inverse), kept beside it for the batch search
+        cinv = self._rows(
+            ("cinv", n_obs, prior.noise_var, token, dt),
+            [((r, r), dt)],
+            prior,
+            c,
+            lambda v: (
+                torch.cholesky_inverse(self.candidate_chols(prior, n_obs, v, e_lam, token)[0]),
+            ),
+        )
+        cinv = torch.cholesky_inverse(chol.reshape(-1, r, r)) if cinv is None else cinv[0]
+        return chol, logdet, cinv.view(*cand.shape, r, r)
+
+    def _chol_views(self, prior, n_obs: int, values: list, e_lam, token):
+        """Views (chol (r, r), log det C) of the kept factors of ``values``, or None."""
+        r = prior.rank
+        dt = prior.obs_pos_rows.dtype
+
+        def fill(v):
+            return self.candidate_chols(prior, n_obs, v, e_lam, token, _fresh=True)
+
+        key = ("chol", n_obs, prior.noise_var, token, dt)
+        return self._row_views(key, [((r, r), dt), ((), dt)], prior, values, fill)
 
     def batch_maps(self, prior, n_obs: int, uniq: torch.Tensor):
         """:meth:`FittedPrior.batch_maps` (U, ...) of the distinct values uniq (U,), kept
@@ -441,8 +501,24 @@ class KeptTables(PerCall):
         if kk == 1:
             return None, info, None
         e_lam = None if env_info is None else env_info.lam[0]
-        chol, logdet_c = self.candidate_chols(prior, n_obs, cand, e_lam, token)
         total = info + (None if env_info is None else env_info.expand_candidates())
+        if b == 1 and prior.rank >= _VIEW_RANK:
+            # large factors: read each kept one in place (copying 26 of them out would cost
+            # more than the solves)
+            views = self._chol_views(prior, n_obs, cand[0].long().tolist(), e_lam, token)
+            if views is not None:
+                q = torch.stack(
+                    [
+                        torch.linalg.solve_triangular(ch, total.eta[0, i, :, None], upper=False)
+                        .square()
+                        .sum()
+                        for i, (ch, _) in enumerate(views)
+                    ]
+                )
+                logdet_c = torch.stack([ld for _, ld in views])
+                ll, _ = ev.log_evidence(total, logdet_chol=logdet_c[None], eta_cinv_eta=q[None])
+                return ll, info, None
+        chol, logdet_c = self.candidate_chols(prior, n_obs, cand, e_lam, token)
         ll, _ = ev.log_evidence(total, chol, logdet_c)
         return ll, info, chol
 

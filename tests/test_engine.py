@@ -365,3 +365,43 @@ def test_learned_hyperparameters_belong_to_the_model_that_predicts():
     mean1 = once.predict(tr.raw[0][:30, list(model.observed_dofs)], env=tr.env[0]).mean
     assert not torch.allclose(mean1, mean3, rtol=1e-6)
     assert math.isfinite(float(learner._batch_loss([(0, 0, 30), (1, 5, 40)]).detach()))
+
+
+# --- long movements and many demonstrations: nothing quadratic ------------------------------
+def test_long_movements_use_operators_linear_in_their_length(monkeypatch):
+    """Past a few thousand frames, the Savitzky-Golay derivatives and the rollout operator
+    are applied in O(T) memory (FFT convolution, a recursion) instead of (T, T) matrices;
+    they give the dense results to rounding."""
+    import eaip_torch.dmp as dm
+
+    g = torch.Generator().manual_seed(0)
+    y = torch.randn(2, 700, 3, dtype=torch.float64, generator=g).cumsum(-2)
+    dense = dm.derivatives(y, 0.01, "savgol", 41)
+    dmp_dense = dm.DMP(n_basis=8)
+    op_dense = dmp_dense.rollout_operator(700)
+    monkeypatch.setattr(dm, "_DENSE_MAX", 100)
+    dm._lti_operator.cache_clear()
+    banded = dm.derivatives(y, 0.01, "savgol", 41)
+    op_long = dm.DMP(n_basis=8).rollout_operator(700)
+    for a, b in zip(banded, dense, strict=True):
+        assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max())
+    for a, b in zip(op_long, op_dense, strict=True):
+        assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max())
+    dm._lti_operator.cache_clear()
+
+
+def test_linear_likelihood_primal_form_equals_the_dual_one():
+    """With more demonstrations than parameters the ridge regression is solved in its d x d
+    primal form (no S x S matrices); weights and leave-one-out noise equal the dual form's."""
+    from eaip_torch.environment import LinearEnvironmentLikelihood
+
+    g = torch.Generator().manual_seed(1)
+    theta = torch.randn(40, 6, dtype=torch.float64, generator=g)
+    env = theta[:, :2] @ torch.tensor([[1.0], [-0.5]], dtype=torch.float64)
+    env = env + 0.1 * torch.randn(40, 1, dtype=torch.float64, generator=g)
+    primal = LinearEnvironmentLikelihood().fit(theta, env)
+    # the same regression with 40 extra all-zero columns of theta: S <= d, the dual form
+    padded = torch.cat([theta, torch.zeros(40, 40, dtype=torch.float64)], 1)
+    dual = LinearEnvironmentLikelihood().fit(padded, env)
+    assert torch.allclose(dual.weight[:, :6], primal.weight, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(dual.noise_var, primal.noise_var, rtol=1e-10)

@@ -62,20 +62,55 @@ def _run_child(args: list[str], env: dict) -> None:
         raise SystemExit(f"benchmark worker {args} failed with exit status {proc.returncode}")
 
 
+def _scaling(out: Path, quick: bool) -> tuple[list, list[Path]]:
+    """The scaling section: each point in a one-thread process; scaling.{json,md} and the
+    log-log plots, written atomically."""
+    from . import scaling
+
+    res = scaling.run(out, quick)
+    tg = scaling.targets(res)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "grid": res,
+        "targets": [dict(zip(("target", "wanted", "measured", "met"), t)) for t in tg],
+    }
+    _atomic_write(out / "scaling.json", json.dumps(doc, indent=1))
+    _atomic_write(out / "scaling.md", scaling.markdown(res, tg))
+    return tg, [out / "scaling.json", out / "scaling.md", *scaling.plots(res, out)]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sweeps, few repetitions (<1 min)")
     ap.add_argument("--out", type=Path, default=Path("outputs") / "bench")
-    ap.add_argument("--worker", choices=("single", "default", "rss"), help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--no-scaling", action="store_true", help="skip the scaling section (S, T, N grid)"
+    )
+    ap.add_argument("--scaling-only", action="store_true", help="run only the scaling section")
+    ap.add_argument(
+        "--worker", choices=("single", "default", "rss", "scale"), help=argparse.SUPPRESS
+    )
     ap.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--point", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker == "rss":
         rss_probe(args.worker_out, args.quick)
         return 0
+    if args.worker == "scale":
+        from .scaling import point_main
+
+        point_main(args.point, args.worker_out, args.quick)
+        return 0
     if args.worker:
         worker(args.worker, args.quick, args.worker_out)
         return 0
-
+    if args.scaling_only:
+        t0 = time.perf_counter()
+        tg, files = _scaling(args.out, args.quick)
+        _print_targets(tg)
+        print("\nwrote " + "\n      ".join(str(f) for f in files))
+        print(f"total {time.perf_counter() - t0:.0f} s")
+        return 0
     t0 = time.perf_counter()
     out = args.out
     with tempfile.TemporaryDirectory() as tmp:
@@ -117,14 +152,12 @@ def main(argv=None) -> int:
     _atomic_write(out / "bench.json", json.dumps(doc, indent=1))
     _atomic_write(out / "bench.md", markdown(meta, single, default, rss, targets, checks))
     pngs = plots({**single, "_default": default}, out)
+    if not args.no_scaling:
+        tg, files = _scaling(out, args.quick)
+        targets = [*targets, *tg]
+        pngs += files
     failed = [f"{w}: {c['check']}" for w, c in checks if not c["ok"]]
-    print(
-        "\n"
-        + "\n".join(
-            f"  {'met ' if d else ('    ' if d is None else 'NOT ')} {a}: {c}"
-            for a, b, c, d in targets
-        )
-    )
+    _print_targets(targets)
     print(f"\nwrote {out / 'bench.json'}\n      {out / 'bench.md'}")
     for p_ in pngs:
         print(f"      {p_}")
@@ -133,3 +166,13 @@ def main(argv=None) -> int:
         print("\nFAILED correctness checks (fast but wrong):\n  " + "\n  ".join(failed))
         return 1
     return 0
+
+
+def _print_targets(targets) -> None:
+    print(
+        "\n"
+        + "\n".join(
+            f"  {'met ' if d else ('    ' if d is None else 'NOT ')} {a}: {c}"
+            for a, b, c, d in targets
+        )
+    )
