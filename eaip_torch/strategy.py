@@ -176,6 +176,7 @@ class KeptTables(PerCall):
         self.max_lengths = check_int(max_lengths, "max_lengths", minimum=1)
         self.tables: dict = {}  # (kind, T', ...) -> tuple of tensors indexed by t*
         self.consts: dict = {}  # the e* rows at the prior mean, the std pairs, ...
+        self._layouts: dict = {}  # (shapes, T) -> (row bytes, rows per block)
 
     def fresh(self) -> KeptTables:
         return KeptTables(self.max_bytes, self.max_lengths)
@@ -204,23 +205,19 @@ class KeptTables(PerCall):
         control loop reads one or two blocks, and a long movement never allocates rows for
         t* it does not meet. A new length beyond ``max_lengths`` drops the least recently
         used length's blocks, and beyond ``max_bytes`` the least recently used blocks go."""
-        row_bytes = 0
-        for shape, dtype in shapes:
-            numel = 1
-            for sz in shape:
-                numel *= sz
-            row_bytes += numel * torch.empty((), dtype=dtype).element_size()
-        row_bytes += 1
-        if row_bytes > self.max_bytes // 8:
+        row_bytes, per = self._layout(shapes, prior)
+        if row_bytes is None:
             return None
-        t1 = prior.length + 1
-        per = max(1, min(t1, (self.max_bytes // 256) // row_bytes))
-        if per == t1:
+        if per == prior.length + 1:
             return self._block_rows(key, 0, per, shapes, prior, c, fill, row_bytes)
+        first, last = (int(c[0]) // per, int(c[-1]) // per) if c.shape[0] < 3 else (None, None)
+        if first is None:
+            lo, hi = torch.aminmax(c)
+            first, last = int(lo) // per, int(hi) // per
+        if first == last:
+            return self._block_rows(key, first, per, shapes, prior, c, fill, row_bytes)
         ids = torch.div(c, per, rounding_mode="floor")
         blocks = torch.unique(ids).tolist()
-        if len(blocks) == 1:
-            return self._block_rows(key, blocks[0], per, shapes, prior, c, fill, row_bytes)
         outs = None
         for b in blocks:
             where = torch.nonzero(ids == b).squeeze(-1)
@@ -235,16 +232,9 @@ class KeptTables(PerCall):
         """As :meth:`_rows`, but a list (one per value) of tuples of views into the kept
         blocks, without copying them out: for large rows read once each. None where one row
         does not fit the budget."""
-        row_bytes = 1
-        for shape, dtype in shapes:
-            numel = 1
-            for sz in shape:
-                numel *= sz
-            row_bytes += numel * torch.empty((), dtype=dtype).element_size()
-        if row_bytes > self.max_bytes // 8:
+        row_bytes, per = self._layout(shapes, prior)
+        if row_bytes is None:
             return None
-        t1 = prior.length + 1
-        per = max(1, min(t1, (self.max_bytes // 256) // row_bytes))
         out = [None] * len(values)
         by_block: dict = {}
         for i, v in enumerate(values):
@@ -264,20 +254,38 @@ class KeptTables(PerCall):
 
     def _block_rows(self, key, b, per, shapes, prior, c, fill, row_bytes, gather=True):
         entry = self._block((*key, b), per, shapes, prior, row_bytes)
-        local = c - b * per
+        local = c - b * per if b else c
         known = entry[-1]
-        miss = local[~known[local]]
-        if miss.numel():
+        have = known.index_select(0, local)
+        if not bool(have.all()):
             with keeping():
-                miss = torch.unique(miss)
+                miss = torch.unique(local[~have])
                 for dst, src in zip(entry[:-1], fill(miss + b * per), strict=True):
                     dst[miss] = src
                 known[miss] = True
         if not gather:
             return None
-        if local.shape[0] == per and b == 0 and bool((local[1:] > local[:-1]).all()):
-            return entry[:-1]  # every row, in order (prepare)
         return tuple(x.index_select(0, local) for x in entry[:-1])
+
+    def _layout(self, shapes: list, prior):
+        """(bytes of one row, rows per block) of a table of ``shapes``, or (None, None) where
+        one row does not fit the budget."""
+        key = (tuple(shapes), prior.length)
+        hit = self._layouts.get(key)
+        if hit is None:
+            row_bytes = 1  # the mask
+            for shape, dtype in shapes:
+                numel = 1
+                for sz in shape:
+                    numel *= sz
+                row_bytes += numel * dtype.itemsize
+            if row_bytes > self.max_bytes // 8:
+                hit = (None, None)
+            else:
+                t1 = prior.length + 1
+                hit = (row_bytes, max(1, min(t1, (self.max_bytes // 256) // row_bytes)))
+            self._layouts[key] = hit
+        return hit
 
     def _block(self, key: tuple, per: int, shapes: list, prior, row_bytes: int):
         """The kept block ``key``: ``per`` rows of each of ``shapes`` and a mask of the rows

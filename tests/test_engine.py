@@ -405,3 +405,46 @@ def test_linear_likelihood_primal_form_equals_the_dual_one():
     dual = LinearEnvironmentLikelihood().fit(padded, env)
     assert torch.allclose(dual.weight[:, :6], primal.weight, rtol=1e-10, atol=1e-12)
     assert torch.allclose(dual.noise_var, primal.noise_var, rtol=1e-10)
+
+
+def test_the_readme_equation_map_names_what_the_default_path_runs(small_toy):
+    """Every function the README's map lists under 'what the default path runs' is called by
+    a default EaIP fit, predict (one observation, then a batch) and .std, traced."""
+    import re
+    import sys
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text.split("## Where each equation lives")[1].split("\n## ")[0]
+    named = set()
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.split("|")]
+        if (len(cells) > 3 and cells[1].startswith("eq")) or (
+            len(cells) > 3 and "outputs" in cells[1]
+        ):
+            for name in re.findall(r"`([A-Za-z_][\w.]*)`", cells[2]):
+                if not name.startswith("eaip_torch"):  # module paths are not functions
+                    named.add(name)
+    assert len(named) >= 20, named
+    called = set()
+
+    def prof(frame, event, arg):
+        if event == "call":
+            code = frame.f_code
+            mod = frame.f_globals.get("__name__", "").rsplit(".", 1)[-1]
+            called.add(code.co_qualname)
+            called.add(f"{mod}.{code.co_qualname}")
+
+    obs, _ = small_toy.observe(25)
+    sys.setprofile(prof)
+    try:
+        m = ep.EnvironmentAdaptiveIP([0, 1])
+        m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+        p = m.predict(obs[0], env=small_toy.test_env[0])
+        _ = p.std
+        q = m.predict(obs, env=small_toy.test_env)
+        _ = q.std
+    finally:
+        sys.setprofile(None)
+    missing = sorted(n for n in named if n not in called)
+    assert missing == [], missing

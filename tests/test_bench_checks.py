@@ -1,0 +1,131 @@
+"""The benchmark's fast-vs-exact checks, as tests (the benchmark times and compares; these
+decide). At Baxter size: 6 partner + 7 robot DoFs, M = 20, S = 15, T = 300, 50 frames."""
+
+import numpy as np
+import pytest
+import torch
+
+import eaip_torch as ep
+from eaip_torch import engine
+from eaip_torch.bench.peers import (
+    dense_posterior,
+    literal_condition,
+    literal_position_omega,
+    literal_tables,
+    slow_refined_t_star,
+)
+from eaip_torch.bench.problems import fit_model, synthetic_problem
+
+
+@pytest.fixture(scope="module")
+def baxter():
+    prob = synthetic_problem()
+    model = fit_model(prob, torch, ep)
+    od = list(range(prob["n_human"]))
+    obs = torch.as_tensor(prob["test"][0, :50, : prob["n_human"]])
+    env = torch.as_tensor(prob["test_env"][0])
+    return prob, model, od, obs, env
+
+
+def test_predict_equals_dense_eq14_and_the_rollout_of_its_theta(baxter):
+    _, model, od, obs, env = baxter
+    pred = model.predict(obs, env)
+    z = (obs - model.loc[od]) / model.scale[od]
+    idx = torch.arange(50, dtype=torch.float64) * (int(pred.t_star) - 1) / 49
+    dense, _ = dense_posterior(torch, ep, model, z, idx, env)
+    s, shift = model.prior.theta_scale, model.prior.theta_shift
+    post = pred.posterior
+    # measured 3e-15 relative (bench, 2026-12-14); tolerance 1e-12
+    rel = (post.mean - (dense.mean * s + shift)).abs().max() / (dense.mean * s).abs().max()
+    assert float(rel) < 1e-12
+    dcov = dense.covariance * s[:, None] * s[None, :]
+    assert float((post.covariance_matrix - dcov).abs().max() / dcov.abs().max()) < 1e-11
+    # the band: R Sigma_post R^T per DoF, densely
+    _, _, r_op = model.dmp.rollout_operator(model.length)
+    p = model.dmp.n_params
+    var = torch.stack(
+        [
+            torch.einsum(
+                "tm,mk,tk->t",
+                r_op,
+                dense.covariance[i * p : (i + 1) * p, i * p : (i + 1) * p],
+                r_op,
+            )
+            for i in range(model.n_dofs)
+        ],
+        -1,
+    )
+    std_dense = (var + model.noise_var).sqrt() * model.scale
+    assert float((pred.std - std_dense).abs().max()) < 1e-11 * float(std_dense.max())
+    # the mean is the DMP rollout of the posterior mean theta
+    y0 = model.prior.start_positions(z[None, 0])[0] * model.scale + model.loc
+    roll = model.dmp.rollout(
+        pred.theta, y0, model.start_vel_mean * model.scale, length=model.length
+    )
+    assert float((roll - pred.mean).abs().max()) < 1e-10 * float(pred.mean.abs().max())
+
+
+def test_refined_t_star_is_the_brute_force_dense_evidence_argmax(baxter):
+    _, model, od, obs, env = baxter
+    z = ((obs - model.loc[od]) / model.scale[od])[None]
+    t_dtw = int(model.prior.dtw(z).t_star)
+    ref = model.reference[:, od]
+    public = ep.estimate_phase(
+        z,
+        ref,
+        alpha_x=model.dmp.alpha_x,
+        tau=model.dmp.tau,
+        features=model.phase_features,
+        normalize=model.phase_normalize,
+        rate=float(model.rate),
+        rate_weight=model.phase_rate_weight,
+    )
+    assert t_dtw == int(public.t_star)
+    best = slow_refined_t_star(torch, model, z[0], env, t_dtw)
+    assert int(model.predict(obs, env).t_star) == best
+    assert int(engine.estimate_t_star(model.prior, z, env)) == best
+
+
+@pytest.mark.parametrize("n_obs", [50, 200])
+def test_conditioning_equals_the_literal_inverse_of_eq14(baxter, n_obs):
+    prob, model, od, _, env = baxter
+    lit = literal_tables(model)
+    o = torch.as_tensor(prob["test"][1, :n_obs, : prob["n_human"]])
+    zz = ((o - model.loc[od]) / model.scale[od])[None]
+    t_star = torch.tensor([min(model.length, round(1 + (n_obs - 1) * 300 / 449))])
+    idx = np.arange(n_obs) * (int(t_star) - 1) / (n_obs - 1)
+    omega, y = literal_position_omega(
+        lit["r_op"], lit["p0"], lit["p1"], zz[0].numpy(), idx, od, lit["v0"], lit["p"], lit["d"]
+    )
+    omega = np.vstack([omega, lit["w_env"]])
+    ez = (env.numpy() - lit["env_loc"]) / lit["env_scale"]
+    y = np.concatenate([y, ez - lit["b_env"]])
+    nz = np.concatenate([np.full(len(y) - len(ez), lit["noise"]), lit["noise_env"]])
+    mean, cov = literal_condition(lit["mu"], lit["sigma"], omega, y, nz)
+    prior = model.prior
+    frames = ep.evidence.frames(prior, zz, t_star)
+    zm, chol = engine.conditioned(prior, frames, prior.check_env(env, 1))
+    ours = (model.theta_mean + zm @ model.theta_factor.T)[0].numpy()
+    fac = (model.theta_factor @ ep.gaussian.latent_factor(chol)[0]).numpy()
+    # measured 1e-13 (200 frames) against the explicit inverse; tolerance 1e-9
+    np.testing.assert_allclose(ours, mean, rtol=0, atol=1e-9 * np.abs(mean).max())
+    np.testing.assert_allclose(fac @ fac.T, cov, rtol=0, atol=1e-9 * np.abs(cov).max())
+
+
+def test_batched_equals_one_at_a_time_and_kept_equals_per_call_at_baxter_size(baxter):
+    prob, model, _, _, _ = baxter
+    ob = torch.as_tensor(prob["test"][:, :50, : prob["n_human"]])
+    eb = torch.as_tensor(prob["test_env"])
+    pb = model.predict(ob, eb)
+    for i in range(ob.shape[0]):
+        one = model.predict(ob[i], eb[i])
+        assert torch.allclose(one.mean, pb.mean[i], rtol=1e-10, atol=1e-10)
+        assert torch.allclose(one.std, pb.std[i], rtol=1e-10, atol=1e-12)
+    model.keep_tables = False
+    try:
+        formed = model.predict(ob, eb)
+    finally:
+        model.keep_tables = True
+    assert torch.equal(formed.t_star, pb.t_star)
+    assert torch.allclose(formed.mean, pb.mean, rtol=1e-10, atol=1e-10)
+    assert torch.allclose(formed.std, pb.std, rtol=1e-10, atol=1e-12)
