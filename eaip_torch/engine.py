@@ -32,7 +32,7 @@ import torch
 from torch.nn.functional import embedding_bag
 
 from . import evidence as ev
-from ._checks import as_tensor, check_finite
+from ._checks import as_tensor, check_finite, check_start
 from .dmp import derivatives
 from .gaussian import latent_factor
 from .phase import PhaseEstimate, _features, _open_end_phase
@@ -474,6 +474,7 @@ class FittedPrior:
             y0[:, list(self.observed_dofs)] = first
             return y0
         st = check_finite(as_tensor(start, "start", dtype=first.dtype), "start")
+        check_start(st, b, self.n_dofs)
         if st.shape[-1] != self.n_dofs or st.dim() > 2:
             raise ValueError(
                 f"start must have shape ({self.n_dofs},) or (B, {self.n_dofs}), got "

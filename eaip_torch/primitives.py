@@ -40,23 +40,33 @@ calls is its prediction strategy (:mod:`eaip_torch.strategy`), switched off with
 from __future__ import annotations
 
 import copy
-import importlib
 import io
 import math
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 
 from . import engine
 from ._buffers import ResizableBuffers
-from ._checks import as_tensor, check_finite, check_int, check_positive, check_rank
+from ._checks import (
+    as_tensor,
+    build_checked,
+    check_batch,
+    check_finite,
+    check_int,
+    check_model_state,
+    check_positive,
+    check_posterior,
+    check_rank,
+    read_model_file,
+    warn_env_range,
+)
 from ._io import write_atomic
 from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
-from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
+from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood, resolve_likelihood
 from .gaussian import GaussianPosterior, latent_factor
 from .phase import PHASE_FEATURES
 from .strategy import KeptTables, PerCall
@@ -589,6 +599,7 @@ class InteractionPrimitive(ResizableBuffers):
         obs = check_finite(as_tensor(observed, "observed", dtype=prior.loc.dtype), "observed")
         n = len(self.observed_dofs)
         check_rank(obs, "observed", (2, 3), f"(T', {n}) or (B, T', {n})")
+        check_batch(obs, "observed", f"(B, T', {n})")
         if obs.shape[-1] != n:
             raise ValueError(
                 f"observed must have shape (T', {n}) or (B, T', {n}) for observed_dofs "
@@ -621,6 +632,9 @@ class InteractionPrimitive(ResizableBuffers):
         z_mean, chol, mean, pe, std_key = engine.predict(
             prior, z_obs, env if self.uses_env else None, start
         )
+        check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
+        if self.uses_env:
+            warn_env_range(self, as_tensor(env, "env"))  # once per model, far outside
         t_star, phase = pe.t_star, pe.phase
         if squeeze:
             mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
@@ -655,6 +669,7 @@ class InteractionPrimitive(ResizableBuffers):
     def save(self, path) -> None:
         """Write the state_dict and the constructor config to ``path``, atomically."""
         self._require_fitted()
+        check_model_state(self, self.state_dict(), f"{type(self).__name__}.save")
         payload = {
             "format": FORMAT,
             "class": type(self).__name__,
@@ -669,26 +684,16 @@ class InteractionPrimitive(ResizableBuffers):
     def load(cls, path) -> InteractionPrimitive:
         """Read a model written by :meth:`save`, with ``torch.load(weights_only=True)``.
 
-        A file that carries pickled objects is refused, never executed."""
-        import pickle
-
-        try:
-            payload = torch.load(Path(path), map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as err:
-            raise ValueError(
-                f"refusing to load {path}: it is not a plain-tensor eaip_torch model file "
-                f"({str(err).splitlines()[0]})"
-            ) from None
-        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-            raise ValueError(f"{path} is not an eaip_torch model file (format {FORMAT})")
+        A file that carries pickled objects is refused, never executed; its likelihood class
+        must be registered (:func:`eaip_torch.register_likelihood`), nothing is imported. A
+        bad file (truncated, tampered, non-finite or inconsistent state) is a ValueError that
+        names it. The model comes back in float64."""
+        payload = read_model_file(path, FORMAT)
         kind = {c.__name__: c for c in (InteractionPrimitive, EnvironmentAdaptiveIP)}
         name = payload.get("class")
         if name not in kind or not issubclass(kind[name], cls):
             raise ValueError(f"{path} holds a {name!r}, which is not a {cls.__name__}")
-        config = dict(payload["config"])
-        model = kind[name]._from_config(config)
-        model.load_state_dict(payload["state_dict"])
-        return model
+        return build_checked(kind[name], payload, path)
 
     @classmethod
     def _from_config(cls, config: dict) -> InteractionPrimitive:
@@ -696,15 +701,7 @@ class InteractionPrimitive(ResizableBuffers):
 
 
 def _resolve_likelihood(spec: dict) -> EnvironmentLikelihood:
-    target = spec.get("_target_", "")
-    module, _, attr = target.rpartition(".")
-    try:
-        klass = getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError, ValueError) as err:
-        raise ValueError(f"cannot find environment likelihood class {target!r}: {err}") from None
-    if not (isinstance(klass, type) and issubclass(klass, EnvironmentLikelihood)):
-        raise ValueError(f"{target!r} is not an EnvironmentLikelihood subclass")
-    return klass(**{k: v for k, v in spec.items() if k != "_target_"})
+    return resolve_likelihood(spec)  # registered classes only: a name is never imported
 
 
 class EnvironmentAdaptiveIP(InteractionPrimitive):
@@ -820,6 +817,10 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         self._modules["env_likelihood"] = copy.deepcopy(self._modules["env_likelihood"])
         for name in ("env_loc", "env_scale", "demo_env"):
             self._buffers[name] = torch.empty(0, dtype=torch.float64)
+
+    def _linearize(self, at: torch.Tensor):
+        """h(at) and its Jacobian from the likelihood, shapes checked (the fitted state's)."""
+        return self.prior.linearize(at)
 
     def _env_rows(self, env, batch: int, theta0: torch.Tensor | None = None):
         """(rows (B, k, r), residual (B, k), noise (k,)) of e* in original units."""

@@ -59,7 +59,7 @@ import torch
 
 from . import engine
 from . import evidence as ev
-from ._checks import as_tensor
+from ._checks import as_tensor, check_posterior, warn_env_range
 from .phase import _dtw_extend, _frame_features, _phase_from_row, _sq_dist
 from .primitives import InteractionPrimitive, Prediction
 
@@ -113,6 +113,8 @@ class StreamingPredictor:
         self._start = start
         # validates e*; the e* term's information at the prior mean (None for an IP)
         self._ez = prior.check_env(self._env, 1) if prior.uses_env else None
+        if self._ez is not None:
+            warn_env_range(self.model, as_tensor(self._env, "env"))
         self._env_info = None if self._ez is None else ev.environment(prior, self._ez)
         self._loc, self._scale = prior.obs_loc, prior.obs_scale
         t = prior.length
@@ -225,6 +227,7 @@ class StreamingPredictor:
         frames = ev.Information(self._lam[None], self._eta[None], zero, zero, 0)
         # eq 14 through the same function as predict (e* relinearised as it does)
         z_mean, chol = engine.conditioned(prior, frames, self._ez, self._env_info)
+        z_mean = check_posterior(z_mean, self._first)  # never a silent NaN/inf
         if self._start is not None:
             mean = prior.mean_trajectory(self._start, z_mean)[0]
         else:
