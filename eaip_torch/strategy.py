@@ -208,6 +208,13 @@ class KeptTables(PerCall):
         row_bytes, per = self._layout(shapes, prior)
         if row_bytes is None:
             return None
+        if c.shape[0] == 1:  # one row (a single prediction's band): no tensor bookkeeping
+            v = int(c)
+            b = v // per
+            entry = self._block((*key, b), per, shapes, prior, row_bytes)
+            if not bool(entry[-1][v - b * per]):
+                self._block_rows(key, b, per, shapes, prior, c, fill, row_bytes, gather=False)
+            return tuple(x[v - b * per : v - b * per + 1].clone() for x in entry[:-1])
         if per == prior.length + 1:
             return self._block_rows(key, 0, per, shapes, prior, c, fill, row_bytes)
         first, last = (int(c[0]) // per, int(c[-1]) // per) if c.shape[0] < 3 else (None, None)
@@ -361,14 +368,29 @@ class KeptTables(PerCall):
         if ez is None:
             return None, ("no env",)
         b = ez.shape[0]
-        _, resid, _ = prior.env_rows(ez)
-        (w, isd, lam, logdet), token = self._env_lam_token(prior)
-        wr = resid * isd
+        if prior.env_trainable():
+            (w, isd, lam, logdet), token = self._env_lam_token(prior)
+            h0 = prior.env_prior_rows()[0]
+        else:  # one look at the likelihood's state serves both kept entries
+            state = prior.env_key()
+            h0 = self._keep_const(("env_prior", state), prior.env_prior_rows)[0]
+            noise = prior.env_noise()
+            token = ("env info", tuple(noise.tolist()), state)
+            w, isd, lam, logdet = self._keep_const(
+                token, lambda: self._whiten(prior, self.env_prior(prior)[1], noise)
+            )
+        wr = (ez - h0) * isd
         r = lam.shape[-1]
         info = ev.Information(
             lam.expand(b, r, r), wr @ w, wr.square().sum(-1), logdet.expand(b), int(w.shape[0])
         )
         return info, token
+
+    @staticmethod
+    def _whiten(prior, rows, noise):
+        isd = noise.rsqrt()
+        w = rows * isd.unsqueeze(-1)
+        return w, isd, w.T @ w, torch.log(noise).sum()
 
     # --- tables of (T', t*) ------------------------------------------------------------
     def placement(self, prior, n_obs: int, c: torch.Tensor):
@@ -586,13 +608,18 @@ class KeptTables(PerCall):
         t, n = prior.length, prior.n_dofs
         dt = prior.obs_pos_rows.dtype
         key = ("std", n_obs, prior.noise_var, token, dt)
-        uniq, inv = torch.unique(t_star, return_inverse=True)
+        if t_star.shape[0] == 1:
+            uniq, inv = t_star, None
+        else:
+            uniq, inv = torch.unique(t_star, return_inverse=True)
 
         def fill(values):
             if chol is None:
                 hit = self._env_lam_token(prior)[0] if prior.uses_env else None
                 e_lam = None if hit is None else hit[2]
                 factors = self.candidate_chols(prior, n_obs, values, e_lam, token)[0]
+            elif inv is None:
+                factors = chol
             else:  # a prediction with each t* (they share the kept factor: any one)
                 pick = torch.empty(uniq.shape[0], dtype=torch.long, device=t_star.device)
                 pick.scatter_(0, inv, torch.arange(t_star.shape[0], device=t_star.device))
