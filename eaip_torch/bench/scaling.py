@@ -238,5 +238,6 @@ def plots(res: dict, out_dir: Path) -> list[Path]:
         ax.set_title(f"scaling in {col} (one thread)")
         ax.legend(fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
         written.append(_save(fig, out_dir / f"scaling_grid_{key}.png", plt))
     return written
