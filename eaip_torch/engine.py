@@ -339,8 +339,8 @@ class FittedPrior:
         order = values.argsort(stable=True)  # the pairs grouped by candidate value
         uniq, counts = torch.unique_consecutive(values[order], return_counts=True)
         counts = counts.tolist()
-        amap = maps(uniq)
-        width = amap.shape[-1]
+        amap = maps(uniq)  # one map per distinct value (a tensor or a list of them)
+        width = amap[0].shape[-1]
         r = width - 1 - n
         item = (pairs // t1)[order]  # the item of each pair, in candidate order
         out = torch.empty((n_pairs, width), dtype=observed.dtype, device=observed.device)

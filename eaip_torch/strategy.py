@@ -200,11 +200,12 @@ class KeptTables(PerCall):
         (len(values), *shape) tensors) and kept. None where one row alone does not fit the
         budget: the caller forms what it needs per call.
 
-        A table is kept in blocks of consecutive t* (about max_bytes / 256 each, the whole
-        table where it is that small), allocated on first use: the slowly varying t* of a
-        control loop reads one or two blocks, and a long movement never allocates rows for
-        t* it does not meet. A new length beyond ``max_lengths`` drops the least recently
-        used length's blocks, and beyond ``max_bytes`` the least recently used blocks go."""
+        A table is kept whole where it takes at most max_bytes / 8, else in blocks of
+        consecutive t* (about max_bytes / 256 each), allocated on first use: the slowly
+        varying t* of a control loop reads one or two blocks, and a long movement never
+        allocates rows for t* it does not meet. A new length beyond ``max_lengths`` drops the
+        least recently used length's blocks, and beyond ``max_bytes`` the least recently used
+        blocks go."""
         row_bytes, per = self._layout(shapes, prior)
         if row_bytes is None:
             return None
@@ -286,10 +287,12 @@ class KeptTables(PerCall):
                 for sz in shape:
                     numel *= sz
                 row_bytes += numel * dtype.itemsize
+            t1 = prior.length + 1
             if row_bytes > self.max_bytes // 8:
                 hit = (None, None)
+            elif t1 * row_bytes <= self.max_bytes // 8:  # small enough: the whole table
+                hit = (row_bytes, t1)
             else:
-                t1 = prior.length + 1
                 hit = (row_bytes, max(1, min(t1, (self.max_bytes // 256) // row_bytes)))
             self._layouts[key] = hit
         return hit
@@ -473,8 +476,8 @@ class KeptTables(PerCall):
         return self._row_views(key, [((r, r), dt), ((), dt)], prior, values, fill)
 
     def batch_maps(self, prior, n_obs: int, uniq: torch.Tensor):
-        """:meth:`FittedPrior.batch_maps` (U, ...) of the distinct values uniq (U,), kept
-        per (T', t*); None where one map does not fit the budget."""
+        """:meth:`FittedPrior.batch_maps` of the distinct values uniq (U,) as a list of U
+        views into the kept table (per (T', t*)); None where one map does not fit the budget."""
         n, r = len(prior.observed_dofs), prior.rank
         m = n_obs * n
         dt = prior.obs_pos_rows.dtype
@@ -482,8 +485,9 @@ class KeptTables(PerCall):
         def fill(values):
             return (prior.batch_maps(n_obs, values, self.placement(prior, n_obs, values)),)
 
-        got = self._rows(("maps", n_obs, dt), [((m + n + 2, r + 1 + n), dt)], prior, uniq, fill)
-        return None if got is None else got[0]
+        key = ("maps", n_obs, dt)
+        got = self._row_views(key, [((m + n + 2, r + 1 + n), dt)], prior, uniq.tolist(), fill)
+        return None if got is None else [x[0] for x in got]  # views: no map is copied
 
     # --- the candidate search --------------------------------------------------------
     def chunk(self, prior, observed, cand, token) -> int:
@@ -608,7 +612,8 @@ class KeptTables(PerCall):
         t, n = prior.length, prior.n_dofs
         dt = prior.obs_pos_rows.dtype
         key = ("std", n_obs, prior.noise_var, token, dt)
-        if t_star.shape[0] == 1:
+        whole = self._layout([((t, n), dt)], prior)[1] == t + 1
+        if t_star.shape[0] == 1 or whole:  # rows gathered straight from the table
             uniq, inv = t_star, None
         else:
             uniq, inv = torch.unique(t_star, return_inverse=True)
@@ -618,8 +623,9 @@ class KeptTables(PerCall):
                 hit = self._env_lam_token(prior)[0] if prior.uses_env else None
                 e_lam = None if hit is None else hit[2]
                 factors = self.candidate_chols(prior, n_obs, values, e_lam, token)[0]
-            elif inv is None:
-                factors = chol
+            elif inv is None:  # each value's first prediction in t_star
+                first = (t_star.unsqueeze(0) == values.unsqueeze(1)).to(torch.int8).argmax(1)
+                factors = chol[first]
             else:  # a prediction with each t* (they share the kept factor: any one)
                 pick = torch.empty(uniq.shape[0], dtype=torch.long, device=t_star.device)
                 pick.scatter_(0, inv, torch.arange(t_star.shape[0], device=t_star.device))
