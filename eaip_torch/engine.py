@@ -38,6 +38,19 @@ from .gaussian import latent_factor
 from .phase import PhaseEstimate, _features, _open_end_phase
 
 OBS_SPACES = ("position", "forcing")
+# what FittedPrior.replace may change without rebuilding the tables
+_LIGHT = {
+    "strategy",
+    "noise_var",
+    "phase_features",
+    "phase_normalize",
+    "phase_rate_weight",
+    "phase_refine",
+    "phase_candidates",
+    "env_iterations",
+    "env_likelihood",
+    "env_noise_override",
+}
 
 # from this batch size on, the std band takes the products-of-pairs route
 _STD_PAIRS_MIN_BATCH = 8
@@ -130,7 +143,32 @@ class FittedPrior:
         kept carries over)."""
         base = dict(self._base)
         base.update(changes)
-        return build_prior(**base)
+        if not set(changes) <= _LIGHT:
+            return build_prior(**base)
+        # nothing the tables depend on changes: the tensors are shared (they are never
+        # written), only the hyperparameters, the strategy and what the phase uses are new
+        p = FittedPrior.__new__(FittedPrior)
+        state = dict(self.__dict__)
+        state.pop("_frozen", None)
+        strategy = base["strategy"]
+        base["strategy"] = None if strategy is None else strategy.fresh()
+        state["_base"] = base
+        for name in changes:
+            if name != "strategy":
+                state[name] = changes[name]
+        state["strategy"] = self.strategy.fresh() if strategy is None else base["strategy"]
+        dtype, device = self.reference.dtype, self.reference.device
+        state["ref_features"] = _features(self.ref_obs, base["phase_features"], self.length - 1.0)
+        state["cand_grid"] = torch.linspace(
+            1 - base["phase_refine"],
+            1 + base["phase_refine"],
+            base["phase_candidates"],
+            dtype=dtype,
+            device=device,
+        )
+        p.__dict__.update(state)
+        object.__setattr__(p, "_frozen", True)
+        return p
 
     # --- sizes --------------------------------------------------------------------------
     @property
