@@ -17,3 +17,27 @@ def small_toy():
 def random_psd(d: int, rank: int, generator: torch.Generator) -> torch.Tensor:
     f = torch.randn(d, rank, dtype=torch.float64, generator=generator)
     return f @ f.T
+
+
+def dense_eaip_evidence(m, obs, env, t_star: int):
+    """H, y and the noise of eqs 17-19 built densely for an EaIP observing DoFs 0 and 1, in
+    standardised coordinates: the position rows from the public DMP operator, interpolated at
+    each frame's reference step k (t* - 1) / (T' - 1), and the e* rows of its likelihood."""
+    z = (obs - m.loc) / m.scale
+    n_obs, t, p = z.shape[0], m.length, m.dmp.n_params
+    idx = torch.arange(n_obs, dtype=torch.float64) * (t_star - 1) / (n_obs - 1)
+    p0, p1, rpos = m.dmp.rollout_operator(t)
+    lo = idx.floor().long().clamp(max=t - 2)
+    fr = (idx - lo).unsqueeze(-1)
+    rows = rpos[lo] * (1 - fr) + rpos[lo + 1] * fr
+    p0i = p0[lo] * (1 - fr[:, 0]) + p0[lo + 1] * fr[:, 0]
+    p1i = p1[lo] * (1 - fr[:, 0]) + p1[lo + 1] * fr[:, 0]
+    h = torch.zeros(n_obs, 2, 2 * p, dtype=torch.float64)
+    for dof in range(2):
+        h[:, dof, dof * p : (dof + 1) * p] = rows
+    y = z - p0i[:, None] * z[0] - p1i[:, None] * m.start_vel_mean
+    lik = m.env_likelihood
+    h = torch.cat([h.reshape(-1, 2 * p), lik.weight])
+    y = torch.cat([y.reshape(-1), (env - m.env_loc) / m.env_scale - lik.bias])
+    noise = torch.cat([torch.full((2 * n_obs,), m.noise_var, dtype=torch.float64), lik.noise_var])
+    return h, y, noise

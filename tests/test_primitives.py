@@ -4,6 +4,7 @@ import threading
 import numpy as np
 import pytest
 import torch
+from conftest import dense_eaip_evidence
 
 import eaip_torch as ep
 from eaip_torch.strategy import KeptTables
@@ -45,27 +46,8 @@ def test_model_matches_dense_eq14_with_explicit_observation_matrix(small_toy):
     obs, _ = small_toy.observe(30)
     obs, env = obs[0], small_toy.test_env[0]
     pred = m.predict(obs, env=env)
-    # rebuild H densely in standardised coordinates and condition by eq 14
-    z = (obs - m.loc) / m.scale
-    t_star = int(pred.t_star)
-    n_obs, t, p = z.shape[0], m.length, m.dmp.n_params
-    idx = torch.arange(n_obs, dtype=torch.float64) * (t_star - 1) / (n_obs - 1)
-    p0, p1, rpos = m.dmp.rollout_operator(t)
-    lo = idx.floor().long().clamp(max=t - 2)
-    fr = (idx - lo).unsqueeze(-1)
-    rows = rpos[lo] * (1 - fr) + rpos[lo + 1] * fr
-    p0i = p0[lo] * (1 - fr[:, 0]) + p0[lo + 1] * fr[:, 0]
-    p1i = p1[lo] * (1 - fr[:, 0]) + p1[lo + 1] * fr[:, 0]
-    h = torch.zeros(n_obs, 2, 2 * p, dtype=torch.float64)
-    for dof in range(2):
-        h[:, dof, dof * p : (dof + 1) * p] = rows
-    y = z - p0i[:, None] * z[0] - p1i[:, None] * m.start_vel_mean
-    h = h.reshape(-1, 2 * p)
-    lik = m.env_likelihood
-    h = torch.cat([h, lik.weight])
-    ez = (env - m.env_loc) / m.env_scale
-    y = torch.cat([y.reshape(-1), ez - lik.bias])
-    noise = torch.cat([torch.full((2 * n_obs,), m.noise_var, dtype=torch.float64), lik.noise_var])
+    # H densely, in standardised coordinates, from the public DMP operator
+    h, y, noise = dense_eaip_evidence(m, obs, env, int(pred.t_star))
     cov = m.theta_factor @ m.theta_factor.T
     dense = ep.condition_gaussian(m.theta_mean, cov, h, y, noise)
     post = pred.posterior
