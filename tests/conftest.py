@@ -41,3 +41,23 @@ def dense_eaip_evidence(m, obs, env, t_star: int):
     y = torch.cat([y.reshape(-1), (env - m.env_loc) / m.env_scale - lik.bias])
     noise = torch.cat([torch.full((2 * n_obs,), m.noise_var, dtype=torch.float64), lik.noise_var])
     return h, y, noise
+
+
+def run_cli(script, *args, cwd=None, check=True):
+    """Run one of the package's Hydra commands (``train``, ``evaluate``, ``report``) in a fresh
+    Python, as its console script would; ``check`` raises with its output on a non-zero exit."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(
+        [sys.executable, "-m", f"eaip_torch.cli.{Path(script).stem}", *args],
+        cwd=cwd or root,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc

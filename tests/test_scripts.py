@@ -1,11 +1,10 @@
 """The Hydra harness: configs compose, bad overrides fail early, train -> evaluate -> report."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from conftest import run_cli
 from hydra import compose, initialize_config_dir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -20,17 +19,7 @@ TINY = [
 ]
 
 
-def _run(script, *args, cwd=ROOT, check=True):
-    proc = subprocess.run(
-        [sys.executable, "-m", f"eaip_torch.cli.{Path(script).stem}", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{script} failed:\n{proc.stdout}\n{proc.stderr}")
-    return proc
+_run = run_cli
 
 
 @pytest.mark.parametrize("model", ["ip", "eaip"])

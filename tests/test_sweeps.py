@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -23,17 +22,7 @@ TINY = [
 ]
 
 
-def _run(script, *args, check=True):
-    proc = subprocess.run(
-        [sys.executable, "-m", f"eaip_torch.cli.{Path(script).stem}", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{script} failed:\n{proc.stdout}\n{proc.stderr}")
-    return proc
+_run = run_cli
 
 
 def _jobs(sweep: Path) -> dict[int, Path]:
