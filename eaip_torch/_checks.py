@@ -306,11 +306,12 @@ def warn_env_range(model, env: torch.Tensor, margin: float = ENV_MARGIN) -> None
     """Warn once per model when an e* lies outside the training environments' range by more
     than ``margin`` times that range (per dimension), saying by how much: the regression of
     eq 16 extrapolates there, and nothing in the demonstrations supports the answer."""
-    if getattr(model, "_warned_env_range", False):
+    state = vars(model)  # plain attributes, read without nn.Module's __getattr__
+    if state.get("_warned_env_range", False):
         return
-    demo = model.demo_env
+    demo = state["_buffers"]["demo_env"] if "_buffers" in state else model.demo_env
     key = (demo.data_ptr(), demo._version, tuple(demo.shape), margin)
-    kept = getattr(model, "_env_range", None)
+    kept = state.get("_env_range")
     if kept is None or kept[0] != key:
         d = demo.detach().cpu().double().numpy().reshape(demo.shape[0], -1)
         lo, hi = d.min(0), d.max(0)
@@ -318,8 +319,11 @@ def warn_env_range(model, env: torch.Tensor, margin: float = ENV_MARGIN) -> None
         kept = (key, lo - margin * span, hi + margin * span, lo, hi, span)
         model._env_range = kept
     _, low_ok, high_ok, lo, hi, span = kept
-    e = env.detach().cpu().double().numpy().reshape(-1, lo.shape[0])
-    if (e >= low_ok).all() and (e <= high_ok).all():
+    if env.dtype == torch.float64 and env.device.type == "cpu" and not env.requires_grad:
+        e = env.numpy().reshape(-1, lo.shape[0])
+    else:
+        e = env.detach().cpu().double().numpy().reshape(-1, lo.shape[0])
+    if ((e >= low_ok) & (e <= high_ok)).all():
         return
     below = ((lo - e) / span).max(0)
     above = ((e - hi) / span).max(0)

@@ -460,21 +460,34 @@ class FittedPrior:
         resid = ez - h0 + (jac @ (theta0 - self.theta_mean).unsqueeze(-1)).squeeze(-1)
         return jac @ self.theta_factor, resid, self.env_noise()
 
-    def env_trainable(self) -> bool:
-        """Whether the likelihood is being trained (a parameter or buffer of it needs
-        gradients, or the noise override does): its rows must then carry them."""
+    def env_state(self) -> tuple[bool, tuple]:
+        """(trainable, key) in one pass over the likelihood's tensors: whether it is being
+        trained (a parameter or buffer of it needs gradients, or the noise override does: its
+        rows must then carry them), and what the e* rows at the prior mean depend on besides
+        the fitted state (the likelihood object and its tensors, which in-place edits and
+        loads change)."""
         lik = self.env_likelihood
-        tensors = itertools.chain(lik.parameters(), lik.buffers())
-        if self.env_noise_override is not None:
-            tensors = itertools.chain(tensors, [self.env_noise_override])
-        return torch.is_grad_enabled() and any(x.requires_grad for x in tensors)
+        grad = torch.is_grad_enabled()
+        trainable = False
+        tensors = []
+        for mod in lik.modules():
+            for x in itertools.chain(mod._parameters.values(), mod._buffers.values()):
+                if x is None:
+                    continue
+                tensors.append((id(x), x.data_ptr(), x._version))
+                trainable = trainable or (grad and x.requires_grad)
+        over = self.env_noise_override
+        if over is not None and grad and over.requires_grad:
+            trainable = True
+        return trainable, (id(lik), tuple(tensors))
+
+    def env_trainable(self) -> bool:
+        """Whether the likelihood is being trained: see :meth:`env_state`."""
+        return self.env_state()[0]
 
     def env_key(self) -> tuple:
-        """What the e* rows at the prior mean depend on besides the fitted state: the
-        likelihood object and its tensors (which in-place edits and loads change)."""
-        lik = self.env_likelihood
-        tensors = itertools.chain(lik.parameters(), lik.buffers())
-        return (id(lik), tuple((id(x), x.data_ptr(), x._version) for x in tensors))
+        """What the e* rows at the prior mean depend on: see :meth:`env_state`."""
+        return self.env_state()[1]
 
     # --- phase (eq 5) -------------------------------------------------------------------
     def dtw(self, observed: torch.Tensor) -> PhaseEstimate:
@@ -762,53 +775,71 @@ def search_phase(prior: FittedPrior, observed: torch.Tensor, env_info, token, in
     cand = prior.candidates(t_dtw) if refine else t_dtw.unsqueeze(-1)
     strat = prior.strategy
     chunk = strat.chunk(prior, observed, cand, token)
-    picks, infos, chols = [], [], []
-    for i in range(0, b, chunk):
-        sl = slice(i, i + chunk)
-        ext = env_info if env_info is None or chunk >= b else env_info.select(sl)
-        ll, info, chol = strat.candidate_information(prior, observed[sl], cand[sl], ext, token)
-        n_i = info.eta.shape[0]
-        if ll is None:  # the single candidate
-            pick = torch.zeros(n_i, dtype=torch.long, device=info.eta.device)
-            sel = (slice(None), 0)
-        elif ll.shape[0] == 1:  # one item: plain slicing is cheaper than a gather
-            pick = ll.argmax(-1)
-            sel = (slice(None), int(pick))
-        else:
-            pick = ll.argmax(-1)
-            sel = (torch.arange(n_i, device=info.eta.device), pick)
-        picks.append(pick)
-        infos.append(
-            ev.Information(
-                None if info.lam is None else info.lam[sel],
-                info.eta[sel],
-                info.quad[sel],
-                info.logdet[sel]
-                if torch.is_tensor(info.logdet) and info.logdet.dim()
-                else (info.logdet),
-                info.m,
+    if chunk >= b:  # one chunk (a single prediction always): no slicing, nothing to join
+        ll, info, chol = strat.candidate_information(prior, observed, cand, env_info, token)
+        pick, info, chol = _best_candidate(ll, info, chol)
+    else:
+        parts = []
+        for i in range(0, b, chunk):
+            sl = slice(i, i + chunk)
+            ext = None if env_info is None else env_info.select(sl)
+            parts.append(
+                _best_candidate(
+                    *strat.candidate_information(prior, observed[sl], cand[sl], ext, token)
+                )
             )
+        infos = [p[1] for p in parts]
+        pick = _cat(
+            [
+                p if torch.is_tensor(p) else torch.full_like(x.quad, p, dtype=torch.long)
+                for p, x in zip([p[0] for p in parts], infos, strict=True)
+            ]
         )
-        chols.append(None if chol is None else chol[sel])
-    chol = None if any(c is None for c in chols) else _cat(chols)
+        chol = None if any(p[2] is None for p in parts) else _cat([p[2] for p in parts])
+        logdet = infos[0].logdet
+        if torch.is_tensor(logdet) and logdet.dim():
+            logdet = _cat([x.logdet for x in infos])
+        info = ev.Information(
+            None if any(x.lam is None for x in infos) else _cat([x.lam for x in infos]),
+            _cat([x.eta for x in infos]),
+            _cat([x.quad for x in infos]),
+            logdet,
+            infos[0].m,
+        )
     if refine:
-        if b == 1:
-            best = cand[:, sel[1]].long()
+        if isinstance(pick, int):
+            best = cand[:, pick].long()
         else:
-            best = cand.gather(1, _cat(picks).unsqueeze(-1)).squeeze(-1).long()
+            best = cand.gather(1, pick.unsqueeze(-1)).squeeze(-1).long()
         pe = PhaseEstimate(t_star=best, phase=prior.phase_of(best), cost=pe.cost)
     if not information:
         return pe, None, None
     if chol is None:
         chol = strat.chosen_chol(prior, observed.shape[1], pe.t_star, env_info, token)
-    lam = None if any(x.lam is None for x in infos) else _cat([x.lam for x in infos])
-    logdet = infos[0].logdet
-    if torch.is_tensor(logdet) and logdet.dim():
-        logdet = _cat([x.logdet for x in infos])
-    info = ev.Information(
-        lam, _cat([x.eta for x in infos]), _cat([x.quad for x in infos]), logdet, infos[0].m
-    )
     return pe, info, chol
+
+
+def _best_candidate(ll, info: ev.Information, chol):
+    """(pick, the Information at it (B, ...), chol (B, r, r) or None) of one chunk of the
+    search: the candidate of largest log evidence ``ll`` (B, kk) per item (the only one where
+    ll is None). ``pick`` is an int where every item takes the same index (one item, or one
+    candidate), else a (B,) long tensor."""
+    n_i = info.eta.shape[0]
+    if ll is None:  # the single candidate
+        pick, sel = 0, (slice(None), 0)
+    elif n_i == 1:  # one item: plain slicing is cheaper than a gather
+        pick = int(ll.argmax())
+        sel = (slice(None), pick)
+    else:
+        pick = ll.argmax(-1)
+        sel = (torch.arange(n_i, device=info.eta.device), pick)
+    logdet = info.logdet
+    if torch.is_tensor(logdet) and logdet.dim():
+        logdet = logdet[sel]
+    info = ev.Information(
+        None if info.lam is None else info.lam[sel], info.eta[sel], info.quad[sel], logdet, info.m
+    )
+    return pick, info, None if chol is None else chol[sel]
 
 
 def _cat(parts: list[torch.Tensor]) -> torch.Tensor:

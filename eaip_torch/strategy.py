@@ -27,6 +27,7 @@ The strategy decides what to keep and calls the maths of :mod:`eaip_torch.engine
 from __future__ import annotations
 
 import contextlib
+import math
 import threading
 
 import torch
@@ -213,9 +214,11 @@ class KeptTables(PerCall):
             v = int(c)
             b = v // per
             entry = self._block((*key, b), per, shapes, prior, row_bytes)
-            if not bool(entry[-1][v - b * per]):
+            i = v - b * per
+            known = entry[-1]
+            if not (known.numpy()[i] if known.device.type == "cpu" else bool(known[i])):
                 self._block_rows(key, b, per, shapes, prior, c, fill, row_bytes, gather=False)
-            return tuple(x[v - b * per : v - b * per + 1].clone() for x in entry[:-1])
+            return tuple(x[i : i + 1].clone() for x in entry[:-1])
         if per == prior.length + 1:
             return self._block_rows(key, 0, per, shapes, prior, c, fill, row_bytes)
         first, last = (int(c[0]) // per, int(c[-1]) // per) if c.shape[0] < 3 else (None, None)
@@ -306,16 +309,7 @@ class KeptTables(PerCall):
             if entry is not None:
                 cache[key] = entry  # most recently used last
                 return entry
-            lengths = list(dict.fromkeys(k[1] for k in reversed(cache)))  # most recent first
-            if key[1] not in lengths and len(lengths) >= self.max_lengths:
-                for k in [k for k in cache if k[1] == lengths[-1]]:
-                    del cache[k]
-            nbytes = per * row_bytes
-            total = self.nbytes
-            for k in list(cache):
-                if total + nbytes <= self.max_bytes:
-                    break
-                total -= _nbytes(cache.pop(k))
+            self._make_room(key, per * row_bytes)
             dev = prior.obs_pos_rows.device
             with keeping():
                 entry = (
@@ -327,6 +321,21 @@ class KeptTables(PerCall):
                 )
             cache[key] = entry
             return entry
+
+    def _make_room(self, key: tuple, nbytes: int) -> None:
+        """Before a new entry ``key`` of ``nbytes`` is kept (under the lock): drop the least
+        recently used observed length's entries if ``key[1]`` would be one length too many,
+        then the least recently used entries until it fits the budget."""
+        cache = self.tables
+        lengths = list(dict.fromkeys(k[1] for k in reversed(cache)))  # most recent first
+        if key[1] not in lengths and len(lengths) >= self.max_lengths:
+            for k in [k for k in cache if k[1] == lengths[-1]]:
+                del cache[k]
+        total = self.nbytes
+        for k in list(cache):
+            if total + nbytes <= self.max_bytes:
+                break
+            total -= _nbytes(cache.pop(k))
 
     def _keep_const(self, key: tuple, make):
         """Keep make() under ``key``, dropping the entries of the same kind (key[0]) kept
@@ -345,9 +354,10 @@ class KeptTables(PerCall):
         """The e* rows at the prior mean, formed once per state of the likelihood (see
         ``FittedPrior.env_key``), unless it is being trained (then per call, with
         gradients)."""
-        if prior.env_trainable():
+        trainable, state = prior.env_state()
+        if trainable:
             return prior.env_prior_rows()
-        return self._keep_const(("env_prior", prior.env_key()), prior.env_prior_rows)
+        return self._keep_const(("env_prior", state), prior.env_prior_rows)
 
     def _env_lam_token(self, prior):
         """((w (k, r), 1/sd (k,), Lambda (r, r), log det R), token) of the e* rows at the
@@ -361,21 +371,21 @@ class KeptTables(PerCall):
             w = rows * isd.unsqueeze(-1)
             return w, isd, w.T @ w, torch.log(noise).sum()
 
-        trainable = prior.env_trainable()
+        trainable, state = prior.env_state()
         if trainable:
             return whitened(), None
-        key = ("env info", tuple(noise.tolist()), prior.env_key())
+        key = ("env info", tuple(noise.tolist()), state)
         return self._keep_const(key, whitened), key
 
     def env_information(self, prior, ez):
         if ez is None:
             return None, ("no env",)
         b = ez.shape[0]
-        if prior.env_trainable():
+        trainable, state = prior.env_state()
+        if trainable:
             (w, isd, lam, logdet), token = self._env_lam_token(prior)
             h0 = prior.env_prior_rows()[0]
         else:  # one look at the likelihood's state serves both kept entries
-            state = prior.env_key()
             h0 = self._keep_const(("env_prior", state), prior.env_prior_rows)[0]
             noise = prior.env_noise()
             token = ("env info", tuple(noise.tolist()), state)
@@ -464,6 +474,32 @@ class KeptTables(PerCall):
         cinv = torch.cholesky_inverse(chol.reshape(-1, r, r)) if cinv is None else cinv[0]
         return chol, logdet, cinv.view(*cand.shape, r, r)
 
+    def candidate_set(self, prior, n_obs: int, cand: torch.Tensor, e_lam, token):
+        """(placement, chol (1, kk, r, r), log det C (1, kk)) of one item's candidates cand
+        (1, kk), read whole from one kept entry per distinct set of candidate values. The
+        candidates are a function of the DTW estimate, which a control loop meets again and
+        again: a single prediction then reads them without gathering kk rows from each
+        per-t* table. Made from those tables on first use; a set that would take more than
+        max_bytes / 256 is formed each call and not kept."""
+        c = cand[0].long()
+        dt = prior.obs_pos_rows.dtype
+        key = ("set", n_obs, prior.noise_var, token, dt, tuple(c.tolist()))
+        with _LOCK:
+            entry = self.tables.pop(key, None)
+            if entry is not None:
+                self.tables[key] = entry  # most recently used last
+        if entry is None:
+            with keeping():
+                place = self.placement(prior, n_obs, c)
+                chol, logdet = self.candidate_chols(prior, n_obs, cand, e_lam, token)
+            entry = (*place[:6], chol, logdet, place[6])
+            nbytes = _nbytes(entry)
+            if nbytes <= self.max_bytes // 256:
+                with _LOCK:
+                    self._make_room(key, nbytes)
+                    self.tables[key] = entry
+        return (*entry[:6], entry[8]), entry[6], entry[7]
+
     def _chol_views(self, prior, n_obs: int, values: list, e_lam, token):
         """Views (chol (r, r), log det C) of the kept factors of ``values``, or None."""
         r = prior.rank
@@ -510,16 +546,24 @@ class KeptTables(PerCall):
                 tensors.append(env_info.logdet)
         return not any(x.requires_grad for x in tensors)
 
-    def frames_information(self, prior, observed, cand, with_lam=False) -> ev.Information:
-        """As :class:`PerCall`'s, with lam None: the kept factors stand for it."""
+    def frames_information(
+        self, prior, observed, cand, with_lam=False, place=None
+    ) -> ev.Information:
+        """As :class:`PerCall`'s, with lam None: the kept factors stand for it. ``place``:
+        the placement of a single item's candidates where the caller has it."""
         b = cand.shape[0]
         n_obs, n = observed.shape[1], observed.shape[2]
         m = n_obs * n
-        noise = prior.noise_var
         if b == 1:
-            place = self.placement(prior, n_obs, cand[0].long())
+            if place is None:
+                place = self.placement(prior, n_obs, cand[0].long())
             eta, quad = prior.position_information_one(observed, cand, place)
-            return ev.Information(None, eta, quad, m * torch.log(torch.as_tensor(noise)), m)
+            noise = prior.noise_var
+            if isinstance(noise, float):
+                logdet = m * math.log(noise)
+            else:
+                logdet = m * torch.log(torch.as_tensor(noise, dtype=observed.dtype))
+            return ev.Information(None, eta, quad, logdet, m)
         return _distinct_values_information(prior, observed, cand, False)
 
     def candidate_information(self, prior, observed, cand, env_info, token):
@@ -531,10 +575,17 @@ class KeptTables(PerCall):
             out = self._batch_search(prior, observed, cand, env_info, token)
             if out is not None:
                 return out
+        e_lam = None if env_info is None else env_info.lam[0]
+        if b == 1 and kk > 1 and prior.rank < _VIEW_RANK:
+            # a single prediction: its candidates' placement and factors in one kept entry
+            place, chol, logdet_c = self.candidate_set(prior, n_obs, cand, e_lam, token)
+            info = self.frames_information(prior, observed, cand, place=place)
+            total = info + (None if env_info is None else env_info.expand_candidates())
+            ll, _ = ev.log_evidence(total, chol, logdet_c)
+            return ll, info, chol
         info = self.frames_information(prior, observed, cand)
         if kk == 1:
             return None, info, None
-        e_lam = None if env_info is None else env_info.lam[0]
         total = info + (None if env_info is None else env_info.expand_candidates())
         if b == 1 and prior.rank >= _VIEW_RANK:
             # large factors: read each kept one in place (copying 26 of them out would cost
@@ -637,11 +688,7 @@ class KeptTables(PerCall):
         if got is None:
             return None if chol is None else prior.std_band(chol)
         band = got[0]
-        return (
-            band
-            if uniq.shape[0] == t_star.shape[0] and bool((uniq == t_star).all())
-            else (band.index_select(0, inv))
-        )
+        return band if inv is None else band.index_select(0, inv)
 
     def std_pairs(self, prior):
         return self._keep_const(("std pairs",), prior.std_pairs)
