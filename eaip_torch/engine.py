@@ -293,6 +293,30 @@ class FittedPrior:
         rows = self.interpolate_position_tables(idx)[0].view(cand.shape[0], n_obs * n, r)
         return rows.transpose(-1, -2) @ rows
 
+    def candidate_rows(self, n_obs: int, cand: torch.Tensor):
+        """(rows (C, T' n, r) = H F, prior (C, T', n), p0 (C, T', 1)) of T' frames placed for
+        each candidate t* in ``cand`` (C,): the rows of :meth:`position_rows` and the prior
+        mean's response prior + p0 y0 there, for any start y0."""
+        n, r = len(self.observed_dofs), self.rank
+        idx = self.placement_indices(n_obs, cand)
+        rows, aux = self.interpolate_position_tables(idx)
+        aux = aux.view(cand.shape[0], n_obs, n + 1)
+        return (
+            rows.view(cand.shape[0], n_obs * n, r),
+            aux[..., :n].contiguous(),
+            aux[..., n:].contiguous(),
+        )
+
+    def position_information_rows(self, observed: torch.Tensor, rows, prior, p0):
+        """(eta (1, kk, r), quad (1, kk)) of one observation (1, T', n) against the kk
+        candidates' :meth:`candidate_rows` (rows, prior, p0): eta = (H F)^T resid / sigma^2,
+        one batched product."""
+        kk = rows.shape[0]
+        resid = (observed - prior - p0 * observed[:, :1]).view(kk, 1, -1)  # (kk, 1, T' n)
+        eta = torch.bmm(resid, rows).view(1, kk, -1) / self.noise_var
+        quad = torch.linalg.vecdot(resid, resid).view(1, kk) / self.noise_var
+        return eta, quad
+
     def position_information_one(self, observed: torch.Tensor, cand: torch.Tensor, place):
         """(eta (1, kk, r), quad (1, kk)) of one observation (1, T', n) at candidates cand
         (1, kk), given their :meth:`placement` ``place``: eta = (H F)^T resid / sigma^2

@@ -134,6 +134,14 @@ class PerCall:
         """Nothing is kept: nothing to prepare."""
 
 
+def _noise_logdet(noise, observed: torch.Tensor):
+    """log det R of the T' n position rows of ``observed`` (B, T', n), one shared variance."""
+    m = observed.shape[1] * observed.shape[2]
+    if isinstance(noise, float):
+        return m * math.log(noise)
+    return m * torch.log(torch.as_tensor(noise, dtype=observed.dtype))
+
+
 def _distinct_values_information(prior, observed, cand, with_lam):
     """The frames' Information (B, kk) of a batch, rows formed once per distinct candidate
     value (at most T - 1 of them however large B is); only the residuals are per item."""
@@ -475,12 +483,13 @@ class KeptTables(PerCall):
         return chol, logdet, cinv.view(*cand.shape, r, r)
 
     def candidate_set(self, prior, n_obs: int, cand: torch.Tensor, e_lam, token):
-        """(placement, chol (1, kk, r, r), log det C (1, kk)) of one item's candidates cand
-        (1, kk), read whole from one kept entry per distinct set of candidate values. The
-        candidates are a function of the DTW estimate, which a control loop meets again and
-        again: a single prediction then reads them without gathering kk rows from each
-        per-t* table. Made from those tables on first use; a set that would take more than
-        max_bytes / 256 is formed each call and not kept."""
+        """(rows (kk, T' n, r), prior (kk, T', n), p0 (kk, T', 1), chol (1, kk, r, r), log det
+        C (1, kk)) of one item's candidates cand (1, kk): their
+        :meth:`FittedPrior.candidate_rows` and kept factors, read whole from one kept entry
+        per distinct set of candidate values. The candidates are a function of the DTW
+        estimate, which a control loop meets again and again: a single prediction then costs
+        one batched product against the rows, and gathers nothing. Made on first use; a set
+        that would take more than max_bytes / 128 is formed each call and not kept."""
         c = cand[0].long()
         dt = prior.obs_pos_rows.dtype
         key = ("set", n_obs, prior.noise_var, token, dt, tuple(c.tolist()))
@@ -490,15 +499,14 @@ class KeptTables(PerCall):
                 self.tables[key] = entry  # most recently used last
         if entry is None:
             with keeping():
-                place = self.placement(prior, n_obs, c)
-                chol, logdet = self.candidate_chols(prior, n_obs, cand, e_lam, token)
-            entry = (*place[:6], chol, logdet, place[6])
+                rows = prior.candidate_rows(n_obs, c)
+                entry = (*rows, *self.candidate_chols(prior, n_obs, cand, e_lam, token))
             nbytes = _nbytes(entry)
-            if nbytes <= self.max_bytes // 256:
+            if nbytes <= self.max_bytes // 128:
                 with _LOCK:
                     self._make_room(key, nbytes)
                     self.tables[key] = entry
-        return (*entry[:6], entry[8]), entry[6], entry[7]
+        return entry
 
     def _chol_views(self, prior, n_obs: int, values: list, e_lam, token):
         """Views (chol (r, r), log det C) of the kept factors of ``values``, or None."""
@@ -547,23 +555,19 @@ class KeptTables(PerCall):
         return not any(x.requires_grad for x in tensors)
 
     def frames_information(
-        self, prior, observed, cand, with_lam=False, place=None
+        self, prior, observed, cand, with_lam=False, rows=None
     ) -> ev.Information:
-        """As :class:`PerCall`'s, with lam None: the kept factors stand for it. ``place``:
-        the placement of a single item's candidates where the caller has it."""
+        """As :class:`PerCall`'s, with lam None: the kept factors stand for it. ``rows``: a
+        single item's candidates' (rows, prior, p0) of :meth:`candidate_set`, if kept."""
         b = cand.shape[0]
-        n_obs, n = observed.shape[1], observed.shape[2]
-        m = n_obs * n
         if b == 1:
-            if place is None:
-                place = self.placement(prior, n_obs, cand[0].long())
-            eta, quad = prior.position_information_one(observed, cand, place)
-            noise = prior.noise_var
-            if isinstance(noise, float):
-                logdet = m * math.log(noise)
+            if rows is not None:
+                eta, quad = prior.position_information_rows(observed, *rows)
             else:
-                logdet = m * torch.log(torch.as_tensor(noise, dtype=observed.dtype))
-            return ev.Information(None, eta, quad, logdet, m)
+                place = self.placement(prior, observed.shape[1], cand[0].long())
+                eta, quad = prior.position_information_one(observed, cand, place)
+            m = observed.shape[1] * observed.shape[2]
+            return ev.Information(None, eta, quad, _noise_logdet(prior.noise_var, observed), m)
         return _distinct_values_information(prior, observed, cand, False)
 
     def candidate_information(self, prior, observed, cand, env_info, token):
@@ -577,9 +581,9 @@ class KeptTables(PerCall):
                 return out
         e_lam = None if env_info is None else env_info.lam[0]
         if b == 1 and kk > 1 and prior.rank < _VIEW_RANK:
-            # a single prediction: its candidates' placement and factors in one kept entry
-            place, chol, logdet_c = self.candidate_set(prior, n_obs, cand, e_lam, token)
-            info = self.frames_information(prior, observed, cand, place=place)
+            # a single prediction: its candidates' rows and factors in one kept entry
+            *rows, chol, logdet_c = self.candidate_set(prior, n_obs, cand, e_lam, token)
+            info = self.frames_information(prior, observed, cand, rows=rows)
             total = info + (None if env_info is None else env_info.expand_candidates())
             ll, _ = ev.log_evidence(total, chol, logdet_c)
             return ll, info, chol
