@@ -160,6 +160,21 @@ def _savgol_banded(y: torch.Tensor, window: int, order: int):
     return out[0], out[1]
 
 
+# the constructor arguments: the basis, the operators and every fit depend on them, so they are
+# read-only once the DMP is built (a DMP with other values is a new DMP)
+_FIXED = (
+    "n_basis",
+    "alpha_y",
+    "beta_y",
+    "alpha_x",
+    "tau",
+    "width_scale",
+    "ridge",
+    "derivative",
+    "savgol_window",
+)
+
+
 class DMP(nn.Module):
     """A discrete DMP over D independent DoFs (eqs 1-4).
 
@@ -208,6 +223,29 @@ class DMP(nn.Module):
         sigma = self.width_scale * spacing
         self.register_buffer("centres", centres)
         self.register_buffer("widths", 0.5 / sigma**2)
+        self._owner = None  # set by a model that owns this DMP: the message then names it
+        self._built = True
+
+    def __setattr__(self, name, value):
+        if name in _FIXED and self.__dict__.get("_built", False):
+            if self._owner is not None:
+                key = "dmp_ridge" if name == "ridge" else name
+                extra = (
+                    ", 'env_likelihood': model.env_likelihood"
+                    if self._owner == "EnvironmentAdaptiveIP"
+                    else ""
+                )
+                raise AttributeError(
+                    f"{self._owner}.dmp.{name} is fixed when the model is built (the fit and "
+                    "its predictions depend on it, and config/save would not record a change): "
+                    f"build a new model, e.g. {self._owner}(**{{**model.config, {key!r}: "
+                    f"{value!r}{extra}}}), and fit it"
+                )
+            raise AttributeError(
+                f"DMP.{name} is fixed when the DMP is built (its basis and operators depend on "
+                f"it): build a new DMP(..., {name}={value!r})"
+            )
+        super().__setattr__(name, value)
 
     @property
     def n_params(self) -> int:

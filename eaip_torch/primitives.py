@@ -278,6 +278,7 @@ class InteractionPrimitive(ResizableBuffers):
             derivative=derivative,
             savgol_window=savgol_window,
         )
+        self.dmp._owner = type(self).__name__
         if obs_space not in OBS_SPACES:
             raise ValueError(f"obs_space must be one of {OBS_SPACES}, got {obs_space!r}")
         if max_rank is not None:
@@ -323,6 +324,19 @@ class InteractionPrimitive(ResizableBuffers):
             "dropped_variance",  # () fraction of Sigma's trace that max_rank dropped
         ):
             self.register_buffer(name, e.clone())
+
+    def __setattr__(self, name, value):
+        # the DMP and the observed DoFs are part of what was built (the DMP's own
+        # hyperparameters are read-only too: see eaip_torch.dmp.DMP)
+        state = self.__dict__
+        if name in ("dmp", "observed_dofs") and (
+            name in state or name in state.get("_modules", {})
+        ):
+            raise AttributeError(
+                f"{name} is fixed when the model is built (the fit depends on it): build a new "
+                f"model, e.g. type(model)(**{{**model.config, ...}}), and fit it"
+            )
+        super().__setattr__(name, value)
 
     # --- bookkeeping -----------------------------------------------------------------------
     @property

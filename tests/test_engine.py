@@ -432,3 +432,30 @@ def test_the_readme_equation_map_names_what_the_default_path_runs(small_toy):
         sys.setprofile(None)
     missing = sorted(n for n in named if n not in called)
     assert missing == [], missing
+
+
+def test_dmp_hyperparameters_are_read_only_on_a_built_model(small_toy):
+    """model.dmp.<hyperparameter> = v would change (or silently not change) predictions
+    without config/save recording it: it raises, names the way to build a new model, and
+    leaves predictions and config as they were; the recipe in the message works."""
+    from eaip_torch.dmp import _FIXED
+
+    m = ep.EnvironmentAdaptiveIP([0, 1], noise_var=1e-2)
+    m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    obs, _ = small_toy.observe(25)
+    before = m.predict(obs[0], env=small_toy.test_env[0]).mean
+    config = m.config
+    for name in _FIXED:
+        with pytest.raises(AttributeError, match=rf"dmp\.{name} is fixed.*EnvironmentAdaptiveIP\("):
+            setattr(m.dmp, name, 3)
+    for name in ("dmp", "observed_dofs"):
+        with pytest.raises(AttributeError, match=f"{name} is fixed when the model is built"):
+            setattr(m, name, ep.DMP() if name == "dmp" else (1,))
+    assert m.config == config and m.dmp.alpha_y == config["alpha_y"]
+    assert torch.equal(m.predict(obs[0], env=small_toy.test_env[0]).mean, before)
+    with pytest.raises(AttributeError, match=r"DMP\.tau is fixed when the DMP is built"):
+        ep.DMP().tau = 2.0
+    rebuilt = ep.EnvironmentAdaptiveIP(
+        **{**m.config, "alpha_y": 30.0, "env_likelihood": m.env_likelihood}
+    )
+    assert rebuilt.dmp.alpha_y == 30.0 and rebuilt.config["alpha_y"] == 30.0
