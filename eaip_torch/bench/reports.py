@@ -244,13 +244,14 @@ def markdown(meta, single, default, rss, targets, checks):
                 )
             lines += [
                 "",
-                "| frames streamed | state bytes | observe median | max RSS growth |",
-                "|---|---|---|---|",
+                "| frames streamed | state bytes | observe median | observe p90 | max RSS growth |",
+                "|---|---|---|---|---|",
             ]
             for g in res["streaming"]["growth"]:
+                p90 = _us(g["observe_p90_s"]) if "observe_p90_s" in g else "–"
                 lines.append(
                     f"| {g['frames']} | {g['state_bytes']} | {_us(g['observe_median_s'])} "
-                    f"| {g['maxrss_kb_delta']} kB |"
+                    f"| {p90} | {g['maxrss_kb_delta']} kB |"
                 )
         lines += ["", "| batched B | config | mean only /s | mean + std /s |", "|---|---|---|---|"]
         for row in res["batched"]:
