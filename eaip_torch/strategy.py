@@ -488,10 +488,14 @@ class KeptTables(PerCall):
         :meth:`FittedPrior.candidate_rows` and kept factors, read whole from one kept entry
         per distinct set of candidate values. The candidates are a function of the DTW
         estimate, which a control loop meets again and again: a single prediction then costs
-        one batched product against the rows, and gathers nothing. Made on first use; a set
-        that would take more than max_bytes / 128 is formed each call and not kept."""
-        c = cand[0].long()
+        one batched product against the rows, and gathers nothing. Made on first use. None
+        where one set would take more than max_bytes / 128 (long observations): the caller
+        then takes the per-t* tables' path, which forms no rows."""
+        kk, n, r = cand.shape[1], len(prior.observed_dofs), prior.rank
         dt = prior.obs_pos_rows.dtype
+        if kk * (n_obs * (n * r + n + 1) + r * r + 1) * dt.itemsize > self.max_bytes // 128:
+            return None
+        c = cand[0].long()
         key = ("set", n_obs, prior.noise_var, token, dt, tuple(c.tolist()))
         with _LOCK:
             entry = self.tables.pop(key, None)
@@ -501,11 +505,9 @@ class KeptTables(PerCall):
             with keeping():
                 rows = prior.candidate_rows(n_obs, c)
                 entry = (*rows, *self.candidate_chols(prior, n_obs, cand, e_lam, token))
-            nbytes = _nbytes(entry)
-            if nbytes <= self.max_bytes // 128:
-                with _LOCK:
-                    self._make_room(key, nbytes)
-                    self.tables[key] = entry
+            with _LOCK:
+                self._make_room(key, _nbytes(entry))
+                self.tables[key] = entry
         return entry
 
     def _chol_views(self, prior, n_obs: int, values: list, e_lam, token):
@@ -582,11 +584,13 @@ class KeptTables(PerCall):
         e_lam = None if env_info is None else env_info.lam[0]
         if b == 1 and kk > 1 and prior.rank < _VIEW_RANK:
             # a single prediction: its candidates' rows and factors in one kept entry
-            *rows, chol, logdet_c = self.candidate_set(prior, n_obs, cand, e_lam, token)
-            info = self.frames_information(prior, observed, cand, rows=rows)
-            total = info + (None if env_info is None else env_info.expand_candidates())
-            ll, _ = ev.log_evidence(total, chol, logdet_c)
-            return ll, info, chol
+            got = self.candidate_set(prior, n_obs, cand, e_lam, token)
+            if got is not None:
+                *rows, chol, logdet_c = got
+                info = self.frames_information(prior, observed, cand, rows=rows)
+                total = info + (None if env_info is None else env_info.expand_candidates())
+                ll, _ = ev.log_evidence(total, chol, logdet_c)
+                return ll, info, chol
         info = self.frames_information(prior, observed, cand)
         if kk == 1:
             return None, info, None
