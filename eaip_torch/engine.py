@@ -798,7 +798,7 @@ def search_phase(prior: FittedPrior, observed: torch.Tensor, env_info, token, in
     t_dtw = pe.t_star.to(observed.dtype)
     cand = prior.candidates(t_dtw) if refine else t_dtw.unsqueeze(-1)
     strat = prior.strategy
-    chunk = strat.chunk(prior, observed, cand, token)
+    chunk = 1 if b == 1 else strat.chunk(prior, observed, cand, token)
     if chunk >= b:  # one chunk (a single prediction always): no slicing, nothing to join
         ll, info, chol = strat.candidate_information(prior, observed, cand, env_info, token)
         pick, info, chol = _best_candidate(ll, info, chol)

@@ -484,7 +484,7 @@ class KeptTables(PerCall):
 
     def candidate_set(self, prior, n_obs: int, cand: torch.Tensor, e_lam, token):
         """(rows (kk, T' n, r), prior (kk, T', n), p0 (kk, T', 1), chol (1, kk, r, r), log det
-        C (1, kk)) of one item's candidates cand (1, kk): their
+        C (1, kk), C^-1 (1, kk, r, r)) of one item's candidates cand (1, kk): their
         :meth:`FittedPrior.candidate_rows` and kept factors, read whole from one kept entry
         per distinct set of candidate values. The candidates are a function of the DTW
         estimate, which a control loop meets again and again: a single prediction then costs
@@ -493,7 +493,7 @@ class KeptTables(PerCall):
         then takes the per-t* tables' path, which forms no rows."""
         kk, n, r = cand.shape[1], len(prior.observed_dofs), prior.rank
         dt = prior.obs_pos_rows.dtype
-        if kk * (n_obs * (n * r + n + 1) + r * r + 1) * dt.itemsize > self.max_bytes // 128:
+        if kk * (n_obs * (n * r + n + 1) + 2 * r * r + 1) * dt.itemsize > self.max_bytes // 128:
             return None
         c = cand[0].long()
         key = ("set", n_obs, prior.noise_var, token, dt, tuple(c.tolist()))
@@ -504,7 +504,8 @@ class KeptTables(PerCall):
         if entry is None:
             with keeping():
                 rows = prior.candidate_rows(n_obs, c)
-                entry = (*rows, *self.candidate_chols(prior, n_obs, cand, e_lam, token))
+                chols = self.candidate_chols(prior, n_obs, cand, e_lam, token, inverse=True)
+                entry = (*rows, *chols)
             with _LOCK:
                 self._make_room(key, _nbytes(entry))
                 self.tables[key] = entry
@@ -586,10 +587,14 @@ class KeptTables(PerCall):
             # a single prediction: its candidates' rows and factors in one kept entry
             got = self.candidate_set(prior, n_obs, cand, e_lam, token)
             if got is not None:
-                *rows, chol, logdet_c = got
+                *rows, chol, logdet_c, cinv = got
                 info = self.frames_information(prior, observed, cand, rows=rows)
                 total = info + (None if env_info is None else env_info.expand_candidates())
-                ll, _ = ev.log_evidence(total, chol, logdet_c)
+                # eta^T C^-1 eta with the kept C^-1 (from the factor): one batched product
+                q = torch.linalg.vecdot(
+                    torch.matmul(total.eta.unsqueeze(-2), cinv).squeeze(-2), total.eta
+                )
+                ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
                 return ll, info, chol
         info = self.frames_information(prior, observed, cand)
         if kk == 1:
