@@ -495,15 +495,14 @@ class KeptTables(PerCall):
         dt = prior.obs_pos_rows.dtype
         if kk * (n_obs * (n * r + n + 1) + 2 * r * r + 1) * dt.itemsize > self.max_bytes // 128:
             return None
-        c = cand[0].long()
-        key = ("set", n_obs, prior.noise_var, token, dt, tuple(c.tolist()))
+        key = ("set", n_obs, prior.noise_var, token, dt, tuple(cand.tolist()[0]))
         with _LOCK:
             entry = self.tables.pop(key, None)
             if entry is not None:
                 self.tables[key] = entry  # most recently used last
         if entry is None:
             with keeping():
-                rows = prior.candidate_rows(n_obs, c)
+                rows = prior.candidate_rows(n_obs, cand[0].long())
                 chols = self.candidate_chols(prior, n_obs, cand, e_lam, token, inverse=True)
                 entry = (*rows, *chols)
             with _LOCK:
@@ -591,9 +590,9 @@ class KeptTables(PerCall):
                 info = self.frames_information(prior, observed, cand, rows=rows)
                 total = info + (None if env_info is None else env_info.expand_candidates())
                 # eta^T C^-1 eta with the kept C^-1 (from the factor): one batched product
-                q = torch.linalg.vecdot(
-                    torch.matmul(total.eta.unsqueeze(-2), cinv).squeeze(-2), total.eta
-                )
+                r = cinv.shape[-1]
+                eta = total.eta.view(kk, 1, r)
+                q = torch.linalg.vecdot(torch.bmm(eta, cinv.view(kk, r, r)), eta).view(1, kk)
                 ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
                 return ll, info, chol
         info = self.frames_information(prior, observed, cand)
