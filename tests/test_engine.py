@@ -459,3 +459,27 @@ def test_dmp_hyperparameters_are_read_only_on_a_built_model(small_toy):
         **{**m.config, "alpha_y": 30.0, "env_likelihood": m.env_likelihood}
     )
     assert rebuilt.dmp.alpha_y == 30.0 and rebuilt.config["alpha_y"] == 30.0
+
+
+def test_a_single_predictions_candidate_set_is_kept_once_within_the_budget(small_toy):
+    """A single prediction keeps its candidates' rows and factors as one entry (one per
+    distinct candidate set: the same window again adds none), inside the byte budget; with a
+    budget too small for a set none is kept, and the answers are the same either way."""
+    from eaip_torch.strategy import KeptTables
+
+    m = ep.EnvironmentAdaptiveIP([0, 1], noise_var=1e-2)
+    m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    obs, _ = small_toy.observe(25)
+    env = small_toy.test_env[0]
+    first = m.predict(obs[0], env=env)
+    sets = [k for k in m.prior.strategy.tables if k[0] == "set"]
+    again = m.predict(obs[0], env=env)
+    assert len(sets) == 1 and [k for k in m.prior.strategy.tables if k[0] == "set"] == sets
+    assert m.prior.strategy.nbytes <= m.prior.strategy.max_bytes
+    m.prediction_strategy = KeptTables(max_bytes=2**16)  # a set (~0.4 MB) > 2**16 / 128
+    small = m.predict(obs[0], env=env)
+    assert not [k for k in m.prior.strategy.tables if k[0] == "set"]
+    for p in (again, small):
+        assert torch.equal(p.t_star, first.t_star)
+        torch.testing.assert_close(p.mean, first.mean, rtol=0, atol=1e-10)
+        torch.testing.assert_close(p.std, first.std, rtol=0, atol=1e-10)
