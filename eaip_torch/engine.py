@@ -566,9 +566,9 @@ class FittedPrior:
     def mean_default_start(self, z_mean: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
         """:meth:`mean_trajectory` with the default start (the observed DoFs at their first
         frame ``first`` (B, n), the others at the mean start): one GEMM."""
-        zy = torch.cat([z_mean, first], dim=1)
-        mean = torch.addmm(self.mean_const_obs, zy, self.mean_map_obs)
-        return mean.view(-1, self.length, self.n_dofs)
+        one = torch.ones((z_mean.shape[0], 1), dtype=z_mean.dtype, device=z_mean.device)
+        zy = torch.cat([z_mean, first, one], dim=1)
+        return (zy @ self.mean_map_obs).view(-1, self.length, self.n_dofs)
 
     def std_band(self, chol: torch.Tensor) -> torch.Tensor:
         """(B, T, N) predictive std of every DoF from precision factors chol (B, r, r): the
@@ -725,13 +725,15 @@ def build_prior(
     set_("mean_map", mean_map)
     set_("mean_const", mean_const)
     # with the default start (observed DoFs at their first frame, the others at the mean
-    # start) only the observed DoFs' start varies: const_obs + [z_mean, y0_obs] @ map_obs
-    # (one GEMM writes the mean)
+    # start) only the observed DoFs' start varies: [z_mean, y0_obs, 1] @ map_obs, the
+    # constant as a last row (one GEMM writes the mean)
     r = traj_f.shape[-1]
     others = [d for d in range(n) if d not in set(od)]
     const_obs = mean_const + start_mean[others] @ mean_map[[r + d for d in others]]
-    set_("mean_map_obs", torch.cat([mean_map[:r], mean_map[[r + d for d in od]]]))
-    set_("mean_const_obs", const_obs)
+    set_(
+        "mean_map_obs",
+        torch.cat([mean_map[:r], mean_map[[r + d for d in od]], const_obs.unsqueeze(0)]),
+    )
     set_("obs_loc", loc[od])
     set_("obs_scale", scale[od])
     ref_obs = reference[:, od]
