@@ -19,9 +19,11 @@ The terms (each a function of the fitted prior; see :mod:`eaip_torch.engine`):
   rollout is linear in theta given the start state);
 * :func:`forcing_frames` -- the same frames in the paper's forcing space (eqs 10-12);
 * :func:`environment` -- e* (eqs 15-19), from a linear likelihood or one linearised at a
-  given estimate of theta.
-
-A future term (via-points: position rows at given steps) is one more function of this kind.
+  given estimate of theta;
+* :func:`via_points` -- positions that the movement passes through at given steps of the
+  predicted trajectory (via-points, a goal, the robot's own measured joint state): position
+  rows at those steps, from the same rollout tables as :func:`position_frames`
+  (:func:`positions_at_steps`).
 """
 
 from __future__ import annotations
@@ -171,3 +173,38 @@ def environment(prior, ez: torch.Tensor, theta0: torch.Tensor | None = None) -> 
     mean (exact for a linear h)."""
     rows, resid, noise = prior.env_rows(ez, theta0)
     return information(rows, resid, noise)
+
+
+def positions_at_steps(prior, steps: torch.Tensor, dofs, y0: torch.Tensor):
+    """The standardised positions of DoFs ``dofs`` (n,) at steps ``steps`` (K,) (0 ... T-1) of
+    the predicted trajectory, as an affine map of the latent z: (rows (K, n, r), offset
+    (B, K, n)) with position = offset + rows @ z, for a movement that started at the
+    standardised positions ``y0`` (B, N) with the demonstrations' mean start velocity.
+
+    The same DMP rollout tables as the partner's frames (:func:`position_frames`; there at
+    fractional reference indices, here at whole steps): rows = (H F) at those steps and
+    offset = H mu + p1 v0 + p0 y0 there."""
+    dofs = torch.as_tensor(dofs, dtype=torch.long, device=steps.device)
+    rows = prior.pos_F[dofs][:, steps].transpose(0, 1)  # (K, n, r)
+    mu = prior.pos_mu[dofs][:, steps].T  # (K, n)
+    p0, p1 = prior.p0[steps].unsqueeze(-1), prior.p1[steps].unsqueeze(-1)  # (K, 1)
+    offset = mu + p1 * prior.start_vel_mean[dofs] + p0 * y0[:, dofs].unsqueeze(-2)
+    return rows, offset
+
+
+def via_points(
+    prior, steps: torch.Tensor, dofs, values: torch.Tensor, y0: torch.Tensor, noise_var
+) -> Information:
+    """Standardised positions ``values`` (B, K, n) of DoFs ``dofs`` (n,) at steps ``steps``
+    (K,) as position rows (:func:`positions_at_steps`), for movements that started at ``y0``
+    (B, N): value = offset + rows z + eps, eps ~ N(0, noise_var), with ``noise_var``
+    relative to each DoF's variance (a number, or (K, n) for one per point), like the model's
+    own ``noise_var``. Rows are step-major, DoFs inner."""
+    rows, offset = positions_at_steps(prior, steps, dofs, y0)
+    k, n, r = rows.shape
+    b = values.shape[0]
+    resid = (values - offset).reshape(b, k * n)
+    noise = torch.as_tensor(noise_var, dtype=rows.dtype, device=rows.device)
+    if noise.dim():
+        noise = noise.expand(k, n).reshape(k * n)
+    return information(rows.reshape(1, k * n, r).expand(b, k * n, r), resid, noise)

@@ -148,6 +148,98 @@ class Prediction:
         dev = torch.einsum("ntr,kbr->kbtn", p.pos_F, z) * p.scale
         return self.mean.unsqueeze(0) + (dev.squeeze(1) if self._squeeze else dev)
 
+    # --- more evidence: via-points, a goal, joint limits (:mod:`eaip_torch.conditioning`) ---
+    @property
+    def latent_mean(self) -> torch.Tensor:
+        """The posterior mean (B, r) of the latent z of the prior theta = mu + F z (B = 1 for
+        a single prediction): the z at which :meth:`positions_affine` gives ``mean``."""
+        return self._z_mean
+
+    def condition(self, steps, values, dofs=None, noise_var: float = 1e-6) -> Prediction:
+        """This prediction made to pass through ``values`` at ``steps``: a new Prediction
+        (this one is unchanged).
+
+        Args:
+            steps: an int or a sequence of K steps of the predicted trajectory, 1 ... T-1;
+                negative ones count from the end, so -1 is the goal. Step 0 is the start
+                state, which the prediction fixes: set it with ``predict(..., start=...)``.
+            values: (K, n) positions of the n DoFs at those steps, or (B, K, n) for a batched
+                prediction, in the DoFs' original units; with an int step also (n,) or (B, n).
+            dofs: the n DoF indices; by default every DoF that is not observed (the robot's).
+            noise_var: the via-points' noise variance, relative to each DoF's variance like
+                the model's ``noise_var``; 1e-6 puts the mean within about 1e-3 of the DoF's
+                spread of the value where the prior lets that DoF move. It must be > 0: 0
+                would be a hard constraint, whose posterior precision is infinite, and the
+                prediction holds its posterior by the Cholesky factor of that precision (a
+                value such as 1e-12 is exact to rounding).
+
+        This is exact in the linear-Gaussian model: the via-points are one more evidence
+        term (:func:`eaip_torch.evidence.via_points`, position rows from the same rollout
+        tables as the partner's frames), added to the posterior by :meth:`condition_on`.
+        Conditioning twice equals conditioning once on both sets; the band (``std``) at a
+        via-point shrinks to the via-point's noise plus the model's own noise floor
+        (``noise_var`` of the model, which ``std`` always includes). Any bad argument is a
+        ValueError or TypeError naming it and the expected shape."""
+        from .conditioning import via_information
+
+        return self.condition_on(via_information(self, steps, values, dofs, noise_var))
+
+    def condition_on(self, info) -> Prediction:
+        """A new Prediction that adds any evidence term's information about the latent z
+        (:class:`eaip_torch.evidence.Information`, lam (r, r) or (B, r, r), eta (r,) or
+        (B, r)) to this one's posterior: C' = C + lam, eta' = C z_mean + eta. The mean is
+        rolled out again from the same start state; ``std``, ``posterior`` and ``sample``
+        follow the new posterior; ``phase`` and ``t_star`` are kept. This prediction is
+        unchanged."""
+        from .conditioning import condition_on
+
+        return condition_on(self, info)
+
+    def positions_affine(self, steps):
+        """The predicted positions of all N DoFs at ``steps`` as an affine map of the latent
+        z: (offset (B, K, N), rows (B, K, N, r)) in original units, with positions = offset
+        + rows @ z (B = 1 for a single prediction; the batch dimension is always there).
+
+        ``steps``: an int or a sequence of K steps 0 ... T-1 (negative from the end). The
+        map includes this prediction's start state; at z = :attr:`latent_mean` it gives
+        ``mean`` at those steps. It is the map behind :meth:`condition` (at step 0 the rows
+        are zero: the start is fixed), for terms that linearise a function of the positions
+        (e.g. forward kinematics) and add their rows through :meth:`condition_on`."""
+        from .conditioning import positions_affine
+
+        return positions_affine(self, steps)
+
+    def within_limits(
+        self,
+        lower,
+        upper,
+        dofs=None,
+        margin: float = 0.01,
+        noise_var: float = 1e-6,
+        max_iter: int = 20,
+    ):
+        """Pull a mean that breaches joint limits back inside by conditioning (not clamping):
+        (new Prediction, :class:`eaip_torch.conditioning.LimitReport`).
+
+        Args:
+            lower, upper: (n,) limits of the DoFs ``dofs`` in original units (-inf / inf for
+                none); by default the DoFs that are not observed.
+            margin: how far inside a limit a breaching point is pinned, as a fraction of the
+                DoF's spread (and at most half the range).
+            noise_var, max_iter: the pins' relative noise (see :meth:`condition`) and the
+                most rounds.
+
+        Each round finds, per DoF, the step of largest excursion in each run of breaching
+        steps and adds a via-point there at the limit (moved inside by ``margin``); the
+        original prediction is conditioned on all pins so far, until no step 1 ... T-1
+        breaches. The movement stays a draw of the model's posterior, smooth, not a clamped
+        copy; the band narrows at the pins, as at any via-point. The report says what was
+        pinned, the excursions before and after, and whether it converged (a start outside
+        the limits cannot be moved, and is reported)."""
+        from .conditioning import within_limits
+
+        return within_limits(self, lower, upper, dofs, margin, noise_var, max_iter)
+
 
 def _hyperparameter(name: str, check):
     """A constructor argument that changes predictions but not the fit: setting it validates

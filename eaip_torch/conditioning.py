@@ -1,0 +1,400 @@
+"""Conditioning a prediction on more evidence: via-points, a goal, joint limits.
+
+A :class:`eaip_torch.primitives.Prediction` holds the latent posterior z | data ~
+N(C^-1 eta, C^-1) of the prior theta = mu + F z, by its mean and the Cholesky factor of C.
+Any further evidence term (:mod:`eaip_torch.evidence`) about z adds to it in information form:
+
+    C' = C + Lambda,   eta' = C z_mean + eta,   z_mean' = C'^-1 eta',
+
+which is exactly conditioning on the union of the old and the new rows (eq 14 for the
+stacked rows): conditioning twice equals conditioning once on both, to rounding.
+
+This module holds the argument checks and the algorithms behind ``Prediction.condition``,
+``Prediction.condition_on``, ``Prediction.positions_affine`` and
+``Prediction.within_limits``; the methods are the public entry points.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from . import evidence as ev
+from ._checks import as_tensor, check_posterior
+
+
+# --- argument checks ---------------------------------------------------------------------------
+def check_steps(steps, length: int, name: str = "steps") -> tuple[torch.Tensor, bool]:
+    """(steps as a long tensor (K,) in 0 ... T-1, scalar): an int or a sequence of K ints in
+    -T ... T-1; negative ones count from the end (-1 is the goal)."""
+    scalar = isinstance(steps, int | np.integer) and not isinstance(steps, bool)
+    if isinstance(steps, torch.Tensor):
+        if steps.is_floating_point() or steps.is_complex() or steps.dtype == torch.bool:
+            raise TypeError(f"{name} must hold ints, got a tensor of dtype {steps.dtype}")
+        scalar = steps.dim() == 0
+        t = steps.reshape(-1).long()
+    elif scalar:
+        t = torch.tensor([int(steps)])
+    elif isinstance(steps, Sequence | np.ndarray) and not isinstance(steps, str):
+        arr = np.asarray(steps)
+        if (arr.size and not np.issubdtype(arr.dtype, np.integer)) or arr.dtype == bool:
+            raise TypeError(f"{name} must be an int or a sequence of ints, got {steps!r}")
+        if arr.ndim > 1:
+            raise ValueError(f"{name} must be an int or a 1-D sequence (K,), got shape {arr.shape}")
+        t = torch.as_tensor(arr.reshape(-1).astype(np.int64))
+    else:
+        raise TypeError(f"{name} must be an int or a sequence of ints, got {type(steps).__name__}")
+    if t.numel() == 0:
+        raise ValueError(f"{name} must name at least one step (K >= 1), got an empty sequence")
+    bad = (t < -length) | (t >= length)
+    if bool(bad.any()):
+        raise ValueError(
+            f"{name} must lie in -{length} ... {length - 1} (steps 0 ... {length - 1} of the "
+            f"predicted trajectory, negative from the end), got {t[bad].tolist()}"
+        )
+    t = torch.where(t < 0, t + length, t)
+    if bool((t == 0).any()):
+        raise ValueError(
+            f"{name} includes step 0, the start state, which the prediction fixes (the "
+            "observed DoFs' first frame, the others' mean start or predict(start=...)); "
+            "set the start with predict(..., start=...) and condition on steps 1 ... "
+            f"{length - 1}"
+        )
+    return t, scalar
+
+
+def check_dofs(dofs, n_dofs: int, observed: Sequence[int], name: str = "dofs") -> list[int]:
+    """The DoF indices (n,) as a list: by default every DoF that is not observed."""
+    if dofs is None:
+        out = [d for d in range(n_dofs) if d not in set(observed)]
+        if not out:
+            raise ValueError(
+                f"{name}: every DoF ({n_dofs}) is observed, so there is no default; name the "
+                f"DoFs to condition, a sequence of indices in 0 ... {n_dofs - 1}"
+            )
+        return out
+    if isinstance(dofs, int | np.integer) and not isinstance(dofs, bool):
+        dofs = [int(dofs)]
+    if isinstance(dofs, torch.Tensor):
+        dofs = dofs.reshape(-1).tolist()
+    if isinstance(dofs, str) or not isinstance(dofs, Sequence | np.ndarray):
+        raise TypeError(f"{name} must be a sequence of DoF indices (n,), got {dofs!r}")
+    out = []
+    for d in list(dofs):
+        if isinstance(d, bool) or not isinstance(d, int | np.integer):
+            raise TypeError(f"{name} must hold int DoF indices, got {d!r}")
+        out.append(int(d))
+    if not out or len(set(out)) != len(out):
+        raise ValueError(
+            f"{name} must be a non-empty sequence (n,) of unique indices, got {dofs!r}"
+        )
+    bad = [d for d in out if not 0 <= d < n_dofs]
+    if bad:
+        raise ValueError(
+            f"{name} must lie in 0 ... {n_dofs - 1} (the model's {n_dofs} DoFs), got {bad}"
+        )
+    return out
+
+
+def check_noise(noise_var, name: str = "noise_var") -> float:
+    """A relative via-point noise variance > 0 (see ``Prediction.condition`` for why not 0)."""
+    if isinstance(noise_var, str | bool) or not isinstance(noise_var, int | float | np.floating):
+        raise TypeError(
+            f"{name} must be a number > 0, got {type(noise_var).__name__} {noise_var!r}"
+        )
+    v = float(noise_var)
+    if not np.isfinite(v) or v <= 0:
+        raise ValueError(
+            f"{name} must be a finite number > 0 (relative to each DoF's variance), got "
+            f"{noise_var!r}; 0 would be a hard constraint, which has no precision factor: use "
+            "a small value such as 1e-9 for a practically exact via-point"
+        )
+    return v
+
+
+def check_values(values, batch: int | None, k: int, n: int, scalar_step: bool, dtype):
+    """``values`` as (B, K, n): (K, n) for a single prediction, (B, K, n) for a batch of B;
+    with an int step also (n,) or (B, n)."""
+    v = as_tensor(values, "values", dtype=dtype)
+    single = batch is None
+    if scalar_step and v.dim() == (1 if single else 2):
+        v = v.unsqueeze(-2)  # (n,) -> (1, n), (B, n) -> (B, 1, n)
+    want = f"({k}, {n})" if single else f"({batch}, {k}, {n})"
+    extra = f" (or ({n},) for the int step)" if single else f" (or ({batch}, {n}))"
+    extra = extra if scalar_step else ""
+    if single and v.dim() == 3:
+        raise ValueError(
+            f"values must have shape {want}{extra} for a single prediction (K steps, n DoFs), "
+            f"got {tuple(v.shape)}"
+        )
+    if not single and v.dim() == 2:
+        raise ValueError(
+            f"values must have shape {want}{extra} for a batched prediction of {batch} items "
+            f"(one set of values per item), got unbatched values of shape {tuple(v.shape)}"
+        )
+    expect = (k, n) if single else (batch, k, n)
+    if tuple(v.shape) != expect:
+        raise ValueError(
+            f"values must have shape {want}{extra} for {k} step(s) and {n} DoF(s), got "
+            f"{tuple(v.shape)}"
+        )
+    if not bool(torch.isfinite(v).all()):
+        n_bad = int((~torch.isfinite(v)).sum())
+        raise ValueError(
+            f"values contains {n_bad} NaN or inf value(s); shape {tuple(v.shape)} (expected "
+            f"finite {want})"
+        )
+    return v.unsqueeze(0) if single else v
+
+
+# --- the maths ---------------------------------------------------------------------------------
+def _batched(pred, t: torch.Tensor) -> torch.Tensor:
+    return t.unsqueeze(0) if pred._squeeze else t
+
+
+def start_positions(pred) -> torch.Tensor:
+    """The standardised start state y0 (B, N) of a prediction: its mean at step 0 (the DMP
+    rollout starts there exactly)."""
+    p = pred.prior
+    return (_batched(pred, pred.mean)[:, 0] - p.loc) / p.scale
+
+
+def condition_on(pred, info: ev.Information):
+    """``Prediction.condition_on``: see there."""
+    if not isinstance(info, ev.Information):
+        raise TypeError(
+            f"info must be an eaip_torch.evidence.Information, got {type(info).__name__}"
+        )
+    z, chol = pred._z_mean, pred._chol
+    b, r = z.shape
+    if info.lam is None:
+        raise ValueError(
+            "info.lam is None (a strategy's kept factor stands in its place); form the term's "
+            "information with eaip_torch.evidence.information(rows, resid, noise)"
+        )
+    lam = torch.as_tensor(info.lam, dtype=z.dtype)
+    eta = torch.as_tensor(info.eta, dtype=z.dtype)
+    if lam.shape not in ((r, r), (b, r, r)) or eta.shape not in ((r,), (b, r)):
+        raise ValueError(
+            f"info must carry lam of shape ({r}, {r}) or ({b}, {r}, {r}) and eta of shape "
+            f"({r},) or ({b}, {r}) for this prediction (latent dimension {r}, batch {b}), got "
+            f"{tuple(lam.shape)} and {tuple(eta.shape)}"
+        )
+    if not (bool(torch.isfinite(lam).all()) and bool(torch.isfinite(eta).all())):
+        raise ValueError("info contains NaN or inf in lam or eta")
+    c = chol @ chol.transpose(-1, -2)
+    prec = c + lam
+    new_chol, bad = torch.linalg.cholesky_ex(0.5 * (prec + prec.transpose(-1, -2)))
+    if bool(bad.any()):
+        raise ValueError(
+            "info.lam makes the posterior precision C + lam not positive definite; lam must be "
+            "symmetric positive semi-definite (B^T R^-1 B of the term's rows)"
+        )
+    eta_new = (c @ z.unsqueeze(-1)).squeeze(-1) + eta
+    z_new = torch.cholesky_solve(eta_new.unsqueeze(-1), new_chol).squeeze(-1)
+    y0 = start_positions(pred)
+    check_posterior(z_new, y0)
+    mean = pred.prior.mean_trajectory(y0, z_new)
+    return type(pred)(
+        mean.squeeze(0) if pred._squeeze else mean,
+        pred.phase,
+        pred.t_star,
+        pred.prior,
+        z_new,
+        new_chol,
+        pred._squeeze,
+        None,
+    )
+
+
+def via_information(pred, steps, values, dofs=None, noise_var=1e-6) -> ev.Information:
+    """The via-point term of ``Prediction.condition``'s arguments, checked."""
+    p = pred.prior
+    t, scalar = check_steps(steps, p.length)
+    d = check_dofs(dofs, p.n_dofs, p.observed_dofs)
+    nv = check_noise(noise_var)
+    b = None if pred._squeeze else int(pred._z_mean.shape[0])
+    v = check_values(values, b, t.numel(), len(d), scalar, p.loc.dtype)
+    zv = (v - p.loc[d]) / p.scale[d]
+    return ev.via_points(p, t, d, zv, start_positions(pred), nv)
+
+
+def positions_affine(pred, steps):
+    """``Prediction.positions_affine``: see there."""
+    p = pred.prior
+    t, _ = _check_any_steps(steps, p.length)
+    rows, offset = ev.positions_at_steps(p, t, list(range(p.n_dofs)), start_positions(pred))
+    b = offset.shape[0]
+    rows = (rows * p.scale[:, None]).unsqueeze(0).expand(b, *rows.shape)
+    return offset * p.scale + p.loc, rows
+
+
+def _check_any_steps(steps, length):
+    """As :func:`check_steps`, with step 0 allowed (its rows are zero: the start is fixed)."""
+    try:
+        return check_steps(steps, length)
+    except ValueError as err:
+        if "step 0" not in str(err):
+            raise
+    t = torch.as_tensor(np.asarray(steps if not torch.is_tensor(steps) else steps.tolist()))
+    t = t.reshape(-1).long()
+    return torch.where(t < 0, t + length, t), False
+
+
+# --- joint limits ----------------------------------------------------------------------------
+@dataclass
+class LimitReport:
+    """What :meth:`Prediction.within_limits` did, per item of the prediction (a list of one
+    for a single prediction).
+
+    * ``converged``: the mean lies within [lower, upper] at every step 1 ... T-1 of every
+      limited DoF (step 0 is the fixed start: a start outside the limits is reported, never
+      moved);
+    * ``iterations``: rounds of conditioning (0 where nothing breached);
+    * ``pinned``: (step, dof, value) of every point the mean was conditioned to, in original
+      units (a limit, moved inside by the margin);
+    * ``breach_before`` / ``breach_after``: the largest excursion of the mean beyond a limit
+      (original units; 0 where inside), before and after;
+    * ``start_outside``: DoFs whose start (step 0) lies outside their limits.
+    """
+
+    converged: list[bool]
+    iterations: list[int]
+    pinned: list[list[tuple[int, int, float]]] = field(default_factory=list)
+    breach_before: list[float] = field(default_factory=list)
+    breach_after: list[float] = field(default_factory=list)
+    start_outside: list[list[int]] = field(default_factory=list)
+
+    @property
+    def all_converged(self) -> bool:
+        return all(self.converged)
+
+
+def _limits(value, name: str, n: int, dtype) -> torch.Tensor:
+    v = as_tensor(value, name, dtype=dtype)
+    if v.dim() == 0:
+        v = v.expand(n)
+    if v.shape != (n,):
+        raise ValueError(
+            f"{name} must have shape ({n},) (one limit per DoF in dofs), got {tuple(v.shape)}"
+        )
+    if bool(torch.isnan(v).any()):
+        raise ValueError(f"{name} contains NaN; shape ({n},) (use -inf or inf for no limit)")
+    return v
+
+
+def _excursion(mean, lower, upper):
+    """Per step and DoF, how far the mean (T, n) lies beyond a limit (>= 0)."""
+    return torch.maximum(mean - upper, lower - mean).clamp_min(0)
+
+
+def within_limits(pred, lower, upper, dofs=None, margin=0.01, noise_var=1e-6, max_iter=20):
+    """``Prediction.within_limits``: see there."""
+    p = pred.prior
+    d = check_dofs(dofs, p.n_dofs, p.observed_dofs)
+    lo = _limits(lower, "lower", len(d), p.loc.dtype)
+    hi = _limits(upper, "upper", len(d), p.loc.dtype)
+    if bool((lo >= hi).any()):
+        raise ValueError(
+            f"lower must lie below upper for every DoF, got lower {lo.tolist()}, "
+            f"upper {hi.tolist()}"
+        )
+    if isinstance(margin, bool) or not isinstance(margin, int | float) or not 0 <= margin < 0.5:
+        raise ValueError(
+            f"margin must be a number in [0, 0.5) (a fraction of each DoF's spread), got {margin!r}"
+        )
+    nv = check_noise(noise_var)
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
+    sc = p.scale[d]
+    span = torch.where(torch.isfinite(hi - lo), hi - lo, torch.full_like(sc, float("inf")))
+    inset = margin * torch.minimum(sc, span / 2)  # never past the middle of a narrow range
+    z_all = pred._z_mean
+    items = [pred] if pred._squeeze else [_item(pred, i) for i in range(z_all.shape[0])]
+    out, report = [], LimitReport([], [], [], [], [], [])
+    for item in items:
+        m0 = item.mean[:, d]
+        exc0 = _excursion(m0, lo, hi)
+        report.start_outside.append([d[j] for j in range(len(d)) if float(exc0[0, j]) > 0])
+        report.breach_before.append(float(exc0.max()))
+        pins: dict[tuple[int, int], float] = {}
+        cur, it = item, 0
+        while True:
+            exc = _excursion(cur.mean[:, d], lo, hi)
+            exc[0] = 0  # the start is fixed
+            if not bool((exc > 0).any()) or it == max_iter:
+                break
+            it += 1
+            added = False
+            for j in range(len(d)):
+                for s in _segment_peaks(exc[:, j]):
+                    if (s, j) in pins:
+                        continue
+                    above = bool(cur.mean[s, d[j]] > hi[j])
+                    pins[(s, j)] = float(hi[j] - inset[j] if above else lo[j] + inset[j])
+                    added = True
+            if not added:  # every breach peak is pinned already: no more progress
+                break
+            keys = sorted(pins)
+            steps = torch.tensor([s for s, _ in keys])
+            dof_j = torch.tensor([j for _, j in keys])
+            # one via-point row per pin: the pins of each DoF are one term, the terms add
+            y0 = start_positions(item)
+            info = None
+            for jj in sorted(set(dof_j.tolist())):
+                sel = dof_j == jj
+                vals = torch.tensor([pins[k] for k in keys if k[1] == jj], dtype=p.loc.dtype)
+                zv = ((vals - p.loc[d[jj]]) / p.scale[d[jj]]).reshape(1, -1, 1)
+                info = info + ev.via_points(p, steps[sel], [d[jj]], zv, y0, nv)
+            cur = condition_on(item, info)
+        exc = _excursion(cur.mean[:, d], lo, hi)
+        exc[0] = 0
+        report.converged.append(not bool((exc > 0).any()) and not report.start_outside[-1])
+        report.iterations.append(it)
+        report.pinned.append([(s, d[j], v) for (s, j), v in sorted(pins.items())])
+        report.breach_after.append(float(_excursion(cur.mean[:, d], lo, hi).max()))
+        out.append(cur)
+    if pred._squeeze:
+        return out[0], report
+    res = type(pred)(
+        torch.stack([o.mean for o in out]),
+        pred.phase,
+        pred.t_star,
+        p,
+        torch.cat([o._z_mean for o in out]),
+        torch.cat([o._chol for o in out]),
+        False,
+        None,
+    )
+    return res, report
+
+
+def _item(pred, i: int):
+    """Item i of a batched prediction as a single one."""
+    return type(pred)(
+        pred.mean[i],
+        pred.phase[i],
+        pred.t_star[i],
+        pred.prior,
+        pred._z_mean[i : i + 1],
+        pred._chol[i : i + 1],
+        True,
+        None,
+    )
+
+
+def _segment_peaks(exc: torch.Tensor) -> list[int]:
+    """The step of largest excursion in each run of consecutive breaching steps of exc (T,)."""
+    idx = torch.nonzero(exc > 0).reshape(-1).tolist()
+    peaks, run = [], []
+    for s in idx:
+        if run and s != run[-1] + 1:
+            peaks.append(max(run, key=lambda q: float(exc[q])))
+            run = []
+        run.append(s)
+    if run:
+        peaks.append(max(run, key=lambda q: float(exc[q])))
+    return peaks
