@@ -32,6 +32,17 @@ current when it was made or last :meth:`~StreamingPredictor.reset`: a refit of t
 meanwhile does not touch the movement in progress (it is predicted whole from the old fit),
 and the next :meth:`~StreamingPredictor.reset` starts the next movement on the new fit.
 
+**Via-points and the robot's own state.** Standing via-points (:meth:`~StreamingPredictor.add_via`,
+:meth:`~StreamingPredictor.remove_via`) are positions of given DoFs at given steps of the
+predicted trajectory that every prediction of the stream passes through, as in
+:meth:`Prediction.condition`; they may be added or removed between any two frames. Their
+information is formed once, when first needed after a change, and added at prediction time.
+The robot's measured joint state (``observe(frame, robot=q)``) is its executed prefix: at
+frame 0 it becomes the robot DoFs' start (unless ``start`` was given), and at frame k > 0 it
+is placed where the partner's frame k is placed, as position rows of the robot DoFs, so the
+prediction continues from where the robot actually is. Both add r x r information, O(n r^2)
+per frame, and keep the state flat in the number of frames.
+
 Only the position-space observation model (``obs_space="position"``, the default) streams:
 the forcing-space model needs second derivatives of the observation over a window. For an EaIP
 the e* rows are added at prediction time, relinearised ``env_iterations`` times exactly as
@@ -57,6 +68,7 @@ from __future__ import annotations
 
 import torch
 
+from . import conditioning as cond
 from . import engine
 from . import evidence as ev
 from ._checks import as_tensor, check_posterior, warn_env_range
@@ -73,14 +85,26 @@ class StreamingPredictor:
         env: e* of shape (k,), required by an EaIP (fixed for the stream), ignored by an IP.
         start: optional (N,) start positions of every DoF in original units; by default the
             observed DoFs start at their first frame and the others at the demonstrations'
-            mean start, as in :meth:`InteractionPrimitive.predict`.
+            mean start (or at the robot's measured state at frame 0), as in
+            :meth:`InteractionPrimitive.predict`.
+        robot_dofs: the DoFs whose measured state ``observe(frame, robot=...)`` takes; by
+            default every DoF that is not observed.
+        robot_noise_var: the noise variance of that measured state, relative to each DoF's
+            variance; by default the model's ``noise_var``.
 
     Per frame, :meth:`observe` costs O(T + n r^2) and :meth:`predict` O(r^3 + T N r); the state
     is O(T + r^2) whatever the number of frames. The stream uses the model's fit as it was at
     construction or the last :meth:`reset` (see the module docstring).
     """
 
-    def __init__(self, model: InteractionPrimitive, env=None, start=None) -> None:
+    def __init__(
+        self,
+        model: InteractionPrimitive,
+        env=None,
+        start=None,
+        robot_dofs=None,
+        robot_noise_var: float | None = None,
+    ) -> None:
         if not isinstance(model, InteractionPrimitive):
             raise TypeError(
                 f"model must be an InteractionPrimitive or EnvironmentAdaptiveIP, got "
@@ -100,6 +124,20 @@ class StreamingPredictor:
                 raise ValueError(f"start must have shape ({model.n_dofs},), got {tuple(st.shape)}")
         self._start_arg = start
         self._env = env
+        has_robot = robot_dofs is not None or len(model.observed_dofs) < model.n_dofs
+        self._robot_dofs = (
+            cond.check_dofs(robot_dofs, model.n_dofs, model.observed_dofs, "robot_dofs")
+            if has_robot
+            else []
+        )
+        self._robot_noise_arg = (
+            None
+            if robot_noise_var is None
+            else cond.check_noise(robot_noise_var, "robot_noise_var")
+        )
+        # handle -> (steps (K,), dofs, values (1, K, n) in original units, noise)
+        self._vias: dict[int, tuple] = {}
+        self._next_via = 0
         self.reset()
 
     def _use_prior(self, prior) -> None:
@@ -117,6 +155,18 @@ class StreamingPredictor:
             warn_env_range(self.model, as_tensor(self._env, "env"))
         self._env_info = None if self._ez is None else ev.environment(prior, self._ez)
         self._loc, self._scale = prior.obs_loc, prior.obs_scale
+        rd = self._robot_dofs
+        self._robot_loc, self._robot_scale = prior.loc[rd], prior.scale[rd]
+        self._robot_noise = torch.as_tensor(
+            prior.noise_var if self._robot_noise_arg is None else self._robot_noise_arg,
+            dtype=dtype,
+        )
+        # the robot DoFs' rows at every step, (T, n_r, r), and [H mu + p1 v0 | p0] (T, n_r + 1)
+        self._robot_rows = prior.pos_F[rd].transpose(0, 1).contiguous()
+        self._robot_aux = torch.cat(
+            [prior.pos_mu[rd].T + prior.p1[:, None] * prior.start_vel_mean[rd], prior.p0[:, None]],
+            dim=1,
+        )
         t = prior.length
         # the reference's features and the observation's velocity scale, as estimate_phase
         # computes them for model.predict
@@ -134,8 +184,15 @@ class StreamingPredictor:
     # --- state ------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget every frame: the next :meth:`observe` starts a new movement, on the model's
-        current fit."""
-        self._use_prior(self.model.prior)
+        current fit. Standing via-points stay (:meth:`clear_vias` drops them)."""
+        prior = self.model.prior
+        for h, (t, _, _, _) in getattr(self, "_vias", {}).items():
+            if int(t.max()) >= prior.length:
+                raise ValueError(
+                    f"via-point {h} has steps {t.tolist()} beyond the refit model's "
+                    f"{prior.length} steps; remove_via({h}) first"
+                )
+        self._use_prior(prior)
         r = self._prior.rank
         dtype = self._prior.loc.dtype
         self._n = 0
@@ -146,6 +203,10 @@ class StreamingPredictor:
         self._placed = None  # reference index of the latest frame's rows
         self._lam = torch.zeros(r, r, dtype=dtype)  # sum W^T W / sigma^2 over the frames
         self._eta = torch.zeros(r, dtype=dtype)  # sum W^T resid / sigma^2
+        self._y0 = None  # (1, N) standardised start of every DoF, fixed at frame 0
+        self._robot_start = False  # whether the robot's measured state set the start
+        self._robot_frames = 0
+        self._via_info = None  # the standing via-points' Information (formed on demand)
         self._cached = None
 
     @property
@@ -186,15 +247,33 @@ class StreamingPredictor:
             raise ValueError(f"frame contains NaN or inf: {y.tolist()} (shape ({n},))")
         return y
 
-    def observe(self, frame) -> StreamingPredictor:
+    def _check_robot(self, robot) -> torch.Tensor:
+        n = len(self._robot_dofs)
+        if n == 0:
+            raise ValueError("robot: this stream has no robot DoFs (every DoF is observed)")
+        q = as_tensor(robot, "robot", dtype=self._prior.loc.dtype)
+        if q.shape != (n,):
+            raise ValueError(
+                f"robot must have shape ({n},) (the measured state of robot_dofs "
+                f"{self._robot_dofs}), got shape {tuple(q.shape)}"
+            )
+        if not bool(torch.isfinite(q).all()):
+            raise ValueError(f"robot contains NaN or inf: {q.tolist()} (shape ({n},))")
+        return (q - self._robot_loc) / self._robot_scale
+
+    def observe(self, frame, robot=None) -> StreamingPredictor:
         """Ingest one frame (n,) of the observed DoFs in original units; returns ``self``.
 
         Updates the DTW row and t*, places the frame at its reference index (see the module
         docstring) and adds its rows' information (:func:`eaip_torch.evidence.information`).
-        A frame that is not a finite numeric (n,) array raises a TypeError or ValueError and
-        leaves the state unchanged.
+        ``robot``: optionally the robot's measured state (n_r,) of ``robot_dofs`` at this
+        frame, in original units: at frame 0 the robot DoFs' start (unless ``start`` was
+        given), later position rows of those DoFs at the frame's placement. An input that is
+        not a finite numeric array of its shape raises a TypeError or ValueError and leaves
+        the state unchanged.
         """
         z = (self._check_frame(frame) - self._loc) / self._scale
+        q = None if robot is None else self._check_robot(robot)
         prior = self._prior
         first = z if self._n == 0 else self._first
         prev = z if self._n == 0 else self._prev
@@ -205,13 +284,94 @@ class StreamingPredictor:
         # frame 0 sits where the DTW start is tied; frame k > 0 at the end of its match
         placed = 0 if self._n == 0 else int(pe.t_star) - 1
         info = ev.information(*prior.position_rows_at_frame(z, placed, first))
+        lam, eta = self._lam + info.lam, self._eta + info.eta
+        y0, robot_start = self._y0, self._robot_start
+        if self._n == 0:
+            y0 = self._start_state(z, q)
+            robot_start = q is not None and self._start is None
+        elif q is not None:
+            # the robot's executed prefix: its DoFs' position rows at this frame's placement
+            rd = self._robot_dofs
+            aux = self._robot_aux[placed]
+            n_r = len(rd)
+            resid = q - aux[:n_r] - aux[n_r:] * y0[0, rd]
+            rinfo = ev.information(self._robot_rows[placed], resid, self._robot_noise)
+            lam, eta = lam + rinfo.lam, eta + rinfo.eta
         # commit only once everything has been computed
-        self._lam, self._eta = self._lam + info.lam, self._eta + info.eta
+        self._lam, self._eta = lam, eta
+        if self._n == 0:
+            self._y0, self._robot_start, self._via_info = y0, robot_start, None
+        self._robot_frames += q is not None
         self._row, self._phase, self._placed = row, pe, placed
         self._first, self._prev = first, z
         self._n += 1
         self._cached = None
         return self
+
+    def _start_state(self, first: torch.Tensor, q) -> torch.Tensor:
+        """(1, N) standardised start of every DoF: ``start`` if given, else the observed
+        DoFs' first frame, the robot's measured state if given, else the mean start."""
+        if self._start is not None:
+            return self._start
+        y0 = self._prior.start_positions(first[None])
+        if q is not None:
+            y0[0, self._robot_dofs] = q
+        return y0
+
+    # --- standing via-points ------------------------------------------------------------
+    def add_via(self, steps, values, dofs=None, noise_var: float = 1e-6) -> int:
+        """A via-point (or several, one per step) that every prediction passes through until
+        it is removed: the arguments of :meth:`Prediction.condition` (``values`` (K, n) in
+        original units, or (n,) for an int step). Returns a handle for :meth:`remove_via`.
+        May be called before or between frames."""
+        p = self._prior
+        t, scalar = cond.check_steps(steps, p.length)
+        d = cond.check_dofs(dofs, p.n_dofs, p.observed_dofs)
+        nv = cond.check_noise(noise_var)
+        v = cond.check_values(values, None, t.numel(), len(d), scalar, p.loc.dtype)
+        handle = self._next_via
+        self._next_via += 1
+        self._vias[handle] = (t, d, v, nv)
+        self._via_info, self._cached = None, None
+        return handle
+
+    def remove_via(self, handle: int) -> None:
+        """Drop the via-point(s) that :meth:`add_via` returned ``handle`` for."""
+        if handle not in self._vias:
+            raise ValueError(
+                f"handle {handle!r} names no standing via-point (have {sorted(self._vias)})"
+            )
+        del self._vias[handle]
+        self._via_info, self._cached = None, None
+
+    def clear_vias(self) -> None:
+        """Drop every standing via-point."""
+        self._vias.clear()
+        self._via_info, self._cached = None, None
+
+    @property
+    def via_points(self) -> dict:
+        """handle -> (steps (K,), dofs, values (K, n) in original units) of the standing
+        via-points."""
+        return {h: (t, d, v[0]) for h, (t, d, v, _) in self._vias.items()}
+
+    @property
+    def robot_dofs(self) -> list[int]:
+        """The DoFs whose measured state :meth:`observe` takes as ``robot``."""
+        return list(self._robot_dofs)
+
+    def _standing_information(self):
+        """The standing via-points' Information for this movement's start (or None)."""
+        if not self._vias:
+            return None
+        if self._via_info is None:
+            info = None
+            p = self._prior
+            for t, d, v, nv in self._vias.values():
+                zv = (v - p.loc[d]) / p.scale[d]
+                info = info + ev.via_points(p, t, d, zv, self._y0, nv)
+            self._via_info = info
+        return self._via_info
 
     def predict(self) -> Prediction:
         """The prediction from every frame so far: a :class:`Prediction` with ``mean`` (T, N) in
@@ -225,11 +385,12 @@ class StreamingPredictor:
         prior = self._prior
         zero = torch.zeros(1, dtype=self._eta.dtype)
         frames = ev.Information(self._lam[None], self._eta[None], zero, zero, 0)
+        frames = frames + self._standing_information()
         # eq 14 through the same function as predict (e* relinearised as it does)
         z_mean, chol = engine.conditioned(prior, frames, self._ez, self._env_info)
         z_mean = check_posterior(z_mean, self._first)  # never a silent NaN/inf
-        if self._start is not None:
-            mean = prior.mean_trajectory(self._start, z_mean)[0]
+        if self._start is not None or self._robot_start:
+            mean = prior.mean_trajectory(self._y0, z_mean)[0]
         else:
             mean = prior.mean_default_start(z_mean, self._first[None])[0]
         pe = self._phase
