@@ -38,6 +38,10 @@ def check_steps(steps, length: int, name: str = "steps") -> tuple[torch.Tensor, 
         t = steps.reshape(-1).long()
     elif scalar:
         t = torch.tensor([int(steps)])
+    elif isinstance(steps, list | tuple) and all(
+        isinstance(s, int) and not isinstance(s, bool) for s in steps
+    ):
+        t = torch.tensor(list(steps), dtype=torch.long)
     elif isinstance(steps, Sequence | np.ndarray) and not isinstance(steps, str):
         arr = np.asarray(steps)
         if (arr.size and not np.issubdtype(arr.dtype, np.integer)) or arr.dtype == bool:

@@ -185,8 +185,9 @@ def positions_at_steps(prior, steps: torch.Tensor, dofs, y0: torch.Tensor):
     fractional reference indices, here at whole steps): rows = (H F) at those steps and
     offset = H mu + p1 v0 + p0 y0 there."""
     dofs = torch.as_tensor(dofs, dtype=torch.long, device=steps.device)
-    rows = prior.pos_F[dofs][:, steps].transpose(0, 1)  # (K, n, r)
-    mu = prior.pos_mu[dofs][:, steps].T  # (K, n)
+    at = (steps.unsqueeze(-1), dofs)  # (K, 1), (n,): one gather of the K n rows
+    rows = prior.pos_F.transpose(0, 1)[at]  # (K, n, r)
+    mu = prior.pos_mu.T[at]  # (K, n)
     p0, p1 = prior.p0[steps].unsqueeze(-1), prior.p1[steps].unsqueeze(-1)  # (K, 1)
     offset = mu + p1 * prior.start_vel_mean[dofs] + p0 * y0[:, dofs].unsqueeze(-2)
     return rows, offset

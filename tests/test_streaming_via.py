@@ -126,3 +126,17 @@ def test_bad_robot_states_and_vias_leave_the_state_unchanged(arm):
         StreamingPredictor(m, env=env, robot_dofs=[9])
     with pytest.raises(ValueError, match="robot_noise_var must be a finite number > 0"):
         StreamingPredictor(m, env=env, robot_noise_var=0.0)
+
+
+def test_the_via_benchmark_runs_and_reports(arm):
+    """The benchmark's streaming-with-via-points section on a small problem (no timing is
+    asserted: the figures are printed by ``python -m eaip_torch.bench.via``)."""
+    from eaip_torch.bench import via
+
+    m, _, _ = arm
+    prob = synthetic_problem(s=10, t=120, n_human=3, n_robot=4, n_test=2, seed=4)
+    res = via.streaming(m, prob, reps=2)
+    assert {"observe", "observe_robot", "via_change_observe_robot_predict_mean"} <= set(res)
+    rows = via.target_rows({"streaming": {"via": res}})
+    assert rows[0][1] == "≤ 0.3 ms" and rows[0][3] in (True, False)
+    assert via.target_rows({"streaming": {}}) == []

@@ -65,6 +65,9 @@ def targets_table(single, default, rss):
     )
     sp = single["streaming"]["observe_predict_mean_std"]["median_s"]
     t.append(("— observe + predict (mean + std band) per frame, 1 thread", "(info)", _ms(sp), None))
+    from .via import target_rows  # issue 11: the robot's state and standing via-points
+
+    t += target_rows(single)
     lit = single["literal"]["position_200"]["speedup"]
     t.append(
         (

@@ -509,6 +509,9 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
                 }
             )
         strm["growth"] = grow
+        from .via import streaming as via_streaming  # issue 11: via-points, the robot's state
+
+        strm["via"] = via_streaming(model, prob, reps * 3)
         res["streaming"] = strm
         # streaming correctness: batch conditioning at the same placements, and the DTW phase
         sp.reset()
