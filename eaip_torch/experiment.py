@@ -156,24 +156,89 @@ def evaluate(
             continue
         obs, t_true = part.observe(int(n), data.observed_dofs)
         pred = model.predict(obs, env=part.env if model.uses_env else None)
-        dtw = dtw_distance(pred.mean, target)
-        std = pred.std
-        inside = ((target - pred.mean).abs() <= 1.96 * std).to(torch.float64).mean()
-        row = {
-            "split": split,
-            "observed": int(n),
-            "dtw_mean": float(dtw.mean()),
-            "dtw_std": float(dtw.std(unbiased=False)),
-            "coverage95": float(inside),
-            "phase_error": float(((pred.t_star - t_true).abs() / data.length).mean()),
-            "rmse": float(((pred.mean - target) ** 2).mean().sqrt()),
-        }
-        if data.peak_dof is not None:
-            peak_p = pred.mean[..., data.peak_dof].max(-1).values
-            peak_t = target[..., data.peak_dof].max(-1).values
-            row["peak_error"] = float((peak_p - peak_t).abs().mean())
-        rows.append(row)
+        rows.append({"split": split, "observed": int(n), **_metrics(pred, target, t_true, data)})
     return rows
+
+
+def _metrics(pred, target: torch.Tensor, t_true: torch.Tensor, data: ExperimentData) -> dict:
+    """The metrics of :func:`evaluate` of a batched prediction against ``target``."""
+    dtw = dtw_distance(pred.mean, target)
+    std = pred.std
+    inside = ((target - pred.mean).abs() <= 1.96 * std).to(torch.float64).mean()
+    row = {
+        "dtw_mean": float(dtw.mean()),
+        "dtw_std": float(dtw.std(unbiased=False)),
+        "coverage95": float(inside),
+        "phase_error": float(((pred.t_star - t_true).abs() / data.length).mean()),
+        "rmse": float(((pred.mean - target) ** 2).mean().sqrt()),
+    }
+    if data.peak_dof is not None:
+        peak_p = pred.mean[..., data.peak_dof].max(-1).values
+        peak_t = target[..., data.peak_dof].max(-1).values
+        row["peak_error"] = float((peak_p - peak_t).abs().mean())
+    return row
+
+
+# --- via-points (``eval.via_points``) ----------------------------------------------------------
+@dataclass(frozen=True)
+class ViaPoint:
+    """One entry of ``eval.via_points``: the DoFs ``dofs`` pass through ``values`` (one per
+    DoF, original units) at step ``step`` of the predicted trajectory (negative from the end);
+    ``values=None`` takes each evaluated movement's own (time-aligned) value there, a true
+    via-point of a held-out movement. ``noise_var``: relative, see ``Prediction.condition``."""
+
+    step: int
+    dofs: tuple[int, ...]
+    values: tuple[float, ...] | None
+    noise_var: float = 1e-6
+
+
+def via_targets(via: ViaPoint, target: torch.Tensor) -> torch.Tensor:
+    """(B, n) values of ``via`` for the movements ``target`` (B, T, N)."""
+    if via.values is None:
+        return target[:, via.step, list(via.dofs)]
+    v = torch.tensor(via.values, dtype=target.dtype)
+    return v.expand(target.shape[0], -1)
+
+
+def condition_on_vias(pred, vias: Sequence[ViaPoint], target: torch.Tensor):
+    """``pred`` (batched) conditioned on every via-point in turn (equal to all at once)."""
+    for via in vias:
+        pred = pred.condition(via.step, via_targets(via, target), via.dofs, via.noise_var)
+    return pred
+
+
+def evaluate_via(
+    model: InteractionPrimitive,
+    data: ExperimentData,
+    vias: Sequence[ViaPoint],
+    n_observed: int,
+    split: str = "test",
+) -> list[dict]:
+    """One row (split ``"via"``) of :func:`evaluate`'s metrics at ``n_observed`` frames of
+    ``split`` after conditioning every prediction on ``vias``, with the same metrics without
+    them (``*_without``), the mean |mean - value| at the via-points (``via_hit_error``, in
+    the DoFs' units) and the mean ratio of the band there after / before (``via_band_ratio``)."""
+    if not vias:
+        return []
+    part = getattr(data, split)
+    truth = data.extras.get(f"clean_{split}")
+    target = part.demos if truth is None else truth
+    obs, t_true = part.observe(int(n_observed), data.observed_dofs)
+    pred = model.predict(obs, env=part.env if model.uses_env else None)
+    via = condition_on_vias(pred, vias, target)
+    hit, ratio = [], []
+    for v in vias:
+        d = list(v.dofs)
+        hit.append((via.mean[:, v.step, d] - via_targets(v, target)).abs().mean())
+        ratio.append((via.std[:, v.step, d] / pred.std[:, v.step, d]).mean())
+    base = _metrics(pred, target, t_true, data)
+    row = {"split": "via", "observed": int(n_observed), **_metrics(via, target, t_true, data)}
+    row.update({f"{k}_without": v for k, v in base.items()})
+    row["n_via"] = len(vias)
+    row["via_hit_error"] = float(torch.stack(hit).mean())
+    row["via_band_ratio"] = float(torch.stack(ratio).mean())
+    return [row]
 
 
 # --- atomic output -------------------------------------------------------------------------

@@ -133,6 +133,49 @@ def predictions_plot(
     return _save(fig, path)
 
 
+def via_points_plot(
+    model: InteractionPrimitive, data: ExperimentData, path, n_observed: int, vias, sample=0
+) -> Path:
+    """One test movement predicted without and with the via-points ``vias``
+    (:class:`eaip_torch.experiment.ViaPoint`), one panel per DoF they name: mean and 95% band
+    of each, the truth, and the via-points."""
+    from .experiment import condition_on_vias, via_targets
+
+    plt = _plt()
+    truth = data.extras.get("clean_test")
+    target = data.test.demos if truth is None else truth
+    obs, _ = data.test.observe(n_observed, data.observed_dofs)
+    pred = model.predict(obs, env=data.test.env if model.uses_env else None)
+    via = condition_on_vias(pred, vias, target)
+    dofs = sorted({d for v in vias for d in v.dofs})
+    cols = min(len(dofs), 4)
+    rows = -(-len(dofs) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 3.2 * rows), squeeze=False)
+    for ax in axes.flat[len(dofs) :]:
+        ax.set_visible(False)
+    t = torch.arange(data.length)
+    for ax, k in zip(axes.flat, dofs, strict=False):
+        for p, c, label in ((pred, "tab:blue", "without"), (via, "tab:orange", "with via-points")):
+            m, sd = p.mean[sample, :, k], p.std[sample, :, k]
+            ax.fill_between(t, m - 1.96 * sd, m + 1.96 * sd, color=c, alpha=0.2)
+            ax.plot(t, m, color=c, lw=1.5, label=label)
+        ax.plot(t, target[sample, :, k], color="k", ls=":", lw=1.2, label="truth")
+        for v in vias:
+            if k in v.dofs:
+                y = via_targets(v, target)[sample, list(v.dofs).index(k)]
+                ax.plot([v.step], [float(y)], "kx", ms=9, mew=2)
+        ax.set(xlabel="step", ylabel=data.dof_names[k])
+    axes[0][0].plot([], [], "kx", ms=9, mew=2, label="via-point")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(
+        f"{type(model).__name__}: test {sample} ({data.test.labels[sample]}), {n_observed} "
+        f"observed frames of {data.observed_dofs}, {len(vias)} via-point(s); band = 95%",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def fig4_accuracy(table: list[dict], path, noise_std: float = 0.0, obs_space: str = "position"):
     """DTW distance against observed steps, IP vs EaIP, full and partial panels (Fig 4)."""
     plt = _plt()

@@ -24,7 +24,14 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 import eaip_torch as ep
-from eaip_torch.experiment import evaluate, fit_model, write_atomic, write_metrics
+from eaip_torch.experiment import (
+    ViaPoint,
+    evaluate,
+    evaluate_via,
+    fit_model,
+    write_atomic,
+    write_metrics,
+)
 
 
 class ConfigError(SystemExit):
@@ -182,6 +189,81 @@ def check_eval(ev, data=None) -> tuple[list[int], int]:
     return [int(n) for n in lengths], int(main)
 
 
+def check_via_points(ev, data, model) -> list[ViaPoint]:
+    """``eval.via_points`` (absent or [] for none) as :class:`ViaPoint` s, checked before any
+    work: each a mapping with ``step`` (an int in 1 ... T-1, or negative from the end),
+    optional ``dofs`` (indices; by default every DoF that is not observed), ``values`` (one
+    number per DoF, or ``truth``: each evaluated movement's own value there) and optional
+    ``noise_var`` (> 0, relative to each DoF's variance)."""
+    spec = ev.get("via_points")
+    if spec is None:
+        return []
+    if isinstance(spec, str) or not hasattr(spec, "__iter__") or hasattr(spec, "keys"):
+        fail(f"eval.via_points must be a list of via-points, got {spec!r}")
+    t, n_dofs = data.length, len(data.dof_names)
+    observed = set(data.observed_dofs)
+    out = []
+    for i, entry in enumerate(spec):
+        where = f"eval.via_points[{i}]"
+        if not hasattr(entry, "keys"):
+            fail(
+                f"{where} must be a mapping with step, values (and dofs, noise_var), got {entry!r}"
+            )
+        unknown = sorted(set(entry.keys()) - {"step", "dofs", "values", "noise_var"})
+        if unknown:
+            fail(f"{where} has unknown key(s) {unknown}; it takes step, dofs, values, noise_var")
+        step = entry.get("step")
+        if isinstance(step, bool) or not isinstance(step, int) or not -t <= step < t:
+            fail(f"{where}.step must be an int in -{t} ... {t - 1}, got {step!r}")
+        step = step + t if step < 0 else step
+        if step == 0:
+            fail(f"{where}.step is 0, the start state, which a prediction fixes; use 1 ... {t - 1}")
+        dofs = entry.get("dofs")
+        if dofs is None:
+            dofs = [d for d in range(n_dofs) if d not in observed]
+            if not dofs:
+                fail(f"{where}.dofs: every DoF is observed (data.observe=full?); name the DoFs")
+        if isinstance(dofs, int) and not isinstance(dofs, bool):
+            dofs = [dofs]
+        if isinstance(dofs, str) or not hasattr(dofs, "__iter__"):
+            fail(f"{where}.dofs must be a list of DoF indices, got {dofs!r}")
+        dofs = list(dofs)
+        bad = [
+            d for d in dofs if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d < n_dofs
+        ]
+        if bad or not dofs or len(set(dofs)) != len(dofs):
+            fail(
+                f"{where}.dofs must be unique DoF indices in 0 ... {n_dofs - 1} "
+                f"({', '.join(data.dof_names)}), got {dofs!r}"
+            )
+        values = entry.get("values")
+        if values == "truth":
+            values = None
+        else:
+            if isinstance(values, int | float) and not isinstance(values, bool):
+                values = [values]
+            ok = (
+                values is not None
+                and not isinstance(values, str)
+                and hasattr(values, "__iter__")
+                and all(
+                    isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                    for v in values
+                )
+            )
+            if not ok or len(list(values)) != len(dofs):
+                fail(
+                    f"{where}.values must be 'truth' or {len(dofs)} finite number(s), one per "
+                    f"DoF of dofs {dofs}, got {values!r}"
+                )
+            values = tuple(float(v) for v in values)
+        noise = entry.get("noise_var", 1e-6)
+        if isinstance(noise, bool) or not isinstance(noise, int | float) or not noise > 0:
+            fail(f"{where}.noise_var must be a number > 0, got {noise!r}")
+        out.append(ViaPoint(step, tuple(int(d) for d in dofs), values, float(noise)))
+    return out
+
+
 def run_job(cfg: DictConfig) -> float:
     """:func:`run_training`, except that in a multirun a failing job (a config error or any
     other exception) records its error in ``error.txt`` of its own directory and returns NaN,
@@ -214,6 +296,7 @@ def run_training(cfg: DictConfig) -> float:
     seed_everything(check_seed(cfg))
     model, data = build(cfg)
     check_eval(cfg.eval, data)
+    check_via_points(cfg.eval, data, model)
     t0 = time.perf_counter()
     training = None
     if cfg.get("trainer") is not None:  # trainer=lightning; the default closed form has none
@@ -319,12 +402,17 @@ def evaluate_run(model, data, cfg) -> list[dict]:
         rows += evaluate(model, data, [cfg.eval.main_length], split="novel")
     if data.val is not None:
         rows += evaluate(model, data, [cfg.eval.main_length], split="val")
+    vias = check_via_points(cfg.eval, data, model)
+    rows += evaluate_via(model, data, vias, cfg.eval.main_length)
     return rows
 
 
 def write_figures(model, data, cfg, out: Path) -> None:
     from eaip_torch import plotting
 
+    vias = check_via_points(cfg.eval, data, model)
+    if vias:
+        plotting.via_points_plot(model, data, out / "via_points.png", cfg.eval.main_length, vias)
     if data.name != "toy":
         return
     plotting.fig2_data(data, out / "fig2_data.png")

@@ -247,6 +247,24 @@ def claims(rows, space="position", noise=0.0) -> list[str]:
     return out
 
 
+def via_table(rows) -> str:
+    """The effect of ``eval.via_points``: each job's rows of split ``via`` (its test split at
+    main_length conditioned on the via-points) beside the same predictions without them."""
+    lines = [
+        "| job | model | observe | obs space | t* | via-points | DTW without → with | "
+        "RMSE without → with | coverage95 without → with | hit error | band ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted((r for r in rows if r["split"] == "via"), key=lambda r: r["job"]):
+        lines.append(
+            f"| {r['job']} | {r['model']} | {r['observe']} | {r['obs_space']} | "
+            f"{r['observed']} | {r['n_via']} | {r['dtw_mean_without']:.0f} → {r['dtw_mean']:.0f} "
+            f"| {r['rmse_without']:.3g} → {r['rmse']:.3g} | {r['coverage95_without']:.2f} → "
+            f"{r['coverage95']:.2f} | {r['via_hit_error']:.2g} | {r['via_band_ratio']:.3f} |"
+        )
+    return "\n".join(lines)
+
+
 def rank(rows, metric: str, at: int, split: str = "test") -> str:
     """Jobs ordered by ``metric`` on ``split`` (lower first), with their test figures beside."""
     sel = [r for r in rows if r["split"] == split and r["observed"] == at]
@@ -349,6 +367,16 @@ def main(argv=None) -> int:
                 accuracy_table(rows, space, noise),
                 "",
             ]
+    if any(r["split"] == "via" for r in rows):
+        parts += [
+            "## Via-points (eval.via_points): the test predictions conditioned on them",
+            "",
+            "hit error: mean |mean − value| at the via-points (DoF units); band ratio: the "
+            "band there after / before.",
+            "",
+            via_table(rows),
+            "",
+        ]
     tasks = load_task_summaries(args.sweep)
     if tasks:
         parts += ["## Task metrics (task_summary.json of each job)", "", task_table(tasks), ""]

@@ -12,6 +12,11 @@ defaults:
 eval:
   observed_lengths: [25, 50, 75, 100]   # raw partner frames; the shortest demo has 120
   main_length: 50                       # 1.5 s at 30 Hz, as in the paper
+  # Joint-space via-points every test prediction at main_length is also conditioned on (see
+  # conf/experiment/paper_toy.yaml for the entry format; dofs default to the robot's), e.g.
+  # the true robot joints half way and at the end of each test movement:
+  #   eaip-train experiment=paper_baxter 'eval.via_points=[{step:150,values:truth},{step:-1,values:truth}]'
+  via_points: []
 
 task:
   _target_: eaip_torch.baxter.task.run_baxter_task
