@@ -27,9 +27,12 @@ from ._checks import as_tensor, check_posterior
 
 
 # --- argument checks ---------------------------------------------------------------------------
-def check_steps(steps, length: int, name: str = "steps") -> tuple[torch.Tensor, bool]:
+def check_steps(
+    steps, length: int, name: str = "steps", allow_start: bool = False
+) -> tuple[torch.Tensor, bool]:
     """(steps as a long tensor (K,) in 0 ... T-1, scalar): an int or a sequence of K ints in
-    -T ... T-1; negative ones count from the end (-1 is the goal)."""
+    -T ... T-1; negative ones count from the end (-1 is the goal). Step 0, the fixed start,
+    is refused unless ``allow_start``."""
     scalar = isinstance(steps, int | np.integer) and not isinstance(steps, bool)
     if isinstance(steps, torch.Tensor):
         if steps.is_floating_point() or steps.is_complex() or steps.dtype == torch.bool:
@@ -60,7 +63,7 @@ def check_steps(steps, length: int, name: str = "steps") -> tuple[torch.Tensor, 
             f"predicted trajectory, negative from the end), got {t[bad].tolist()}"
         )
     t = torch.where(t < 0, t + length, t)
-    if bool((t == 0).any()):
+    if not allow_start and bool((t == 0).any()):
         raise ValueError(
             f"{name} includes step 0, the start state, which the prediction fixes (the "
             "observed DoFs' first frame, the others' mean start or predict(start=...)); "
@@ -229,23 +232,11 @@ def via_information(pred, steps, values, dofs=None, noise_var=1e-6) -> ev.Inform
 def positions_affine(pred, steps):
     """``Prediction.positions_affine``: see there."""
     p = pred.prior
-    t, _ = _check_any_steps(steps, p.length)
+    t, _ = check_steps(steps, p.length, allow_start=True)  # at step 0 the rows are zero
     rows, offset = ev.positions_at_steps(p, t, list(range(p.n_dofs)), start_positions(pred))
     b = offset.shape[0]
     rows = (rows * p.scale[:, None]).unsqueeze(0).expand(b, *rows.shape)
     return offset * p.scale + p.loc, rows
-
-
-def _check_any_steps(steps, length):
-    """As :func:`check_steps`, with step 0 allowed (its rows are zero: the start is fixed)."""
-    try:
-        return check_steps(steps, length)
-    except ValueError as err:
-        if "step 0" not in str(err):
-            raise
-    t = torch.as_tensor(np.asarray(steps if not torch.is_tensor(steps) else steps.tolist()))
-    t = t.reshape(-1).long()
-    return torch.where(t < 0, t + length, t), False
 
 
 # --- joint limits ----------------------------------------------------------------------------

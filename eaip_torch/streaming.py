@@ -130,6 +130,12 @@ class StreamingPredictor:
             if has_robot
             else []
         )
+        both = sorted(set(self._robot_dofs) & set(self._od))
+        if both:
+            raise ValueError(
+                f"robot_dofs must not include observed DoFs (the partner's frames give them), "
+                f"got {both} of observed_dofs {self._od}"
+            )
         self._robot_noise_arg = (
             None
             if robot_noise_var is None

@@ -124,6 +124,8 @@ def test_bad_robot_states_and_vias_leave_the_state_unchanged(arm):
     assert sp.via_points == {}
     with pytest.raises(ValueError, match=r"robot_dofs must lie in 0 \.\.\. 6"):
         StreamingPredictor(m, env=env, robot_dofs=[9])
+    with pytest.raises(ValueError, match=r"robot_dofs must not include observed DoFs.*\[1\]"):
+        StreamingPredictor(m, env=env, robot_dofs=[1, 4])
     with pytest.raises(ValueError, match="robot_noise_var must be a finite number > 0"):
         StreamingPredictor(m, env=env, robot_noise_var=0.0)
 
