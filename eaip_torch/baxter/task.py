@@ -18,6 +18,11 @@ Metrics per prediction, against the held-out demonstration:
   for joint angles by IK (an unreachable waypoint fails the limits check). Violations are
   flagged in the rows and warned about; ``clamp=True`` clamps positions into the limits (with
   a warning) before the remaining metrics are computed.
+* a gripper via-point (``gripper_via``, :class:`GripperVia`): each joint-space prediction is
+  also conditioned so that the gripper passes a point (by default 5 cm further along the sweep
+  than where it ends), by :func:`eaip_torch.kinematics.gripper_via_points`; the ``via_*``
+  columns give the remaining distance, whether it converged and whether the conditioned
+  motion still covers the object.
 
 Importing this module loads neither Hydra nor Lightning; matplotlib is imported by the figure
 functions only.
@@ -27,7 +32,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,18 +45,21 @@ from ..data.baxter import (
     pose_features_to_rotation,
     solve_path_ik,
 )
-from ..kinematics import BASE_HEIGHT, BaxterLeftArm, robot_pose_loss
+from ..kinematics import BASE_HEIGHT, BaxterLeftArm, gripper_via_points, robot_pose_loss
 from ..kinematics.baxter import N_HUMAN, _rotation_angle
 from ..primitives import EnvironmentAdaptiveIP, InteractionPrimitive
 
 __all__ = [
     "CoveringResult",
+    "GripperVia",
     "PredictionRecord",
     "TaskResults",
     "covering_success",
     "evaluate_task",
     "fig6_training_data",
     "fig7_predictions",
+    "fig_gripper_via",
+    "gripper_via_table",
     "paired_models",
     "peak_table",
     "robot_pose_loss",
@@ -161,6 +169,137 @@ def covering_success(
     )
 
 
+# --- gripper via-points ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GripperVia:
+    """A task-space via-point for every prediction of the protocol (config key
+    ``task.gripper_via``): the left gripper is made to pass a point at ``step`` of the
+    predicted joint trajectory by :func:`eaip_torch.kinematics.gripper_via_points`.
+
+    Attributes:
+        step: step of the predicted trajectory (T steps; negative counts from the end, so -1
+            is the goal).
+        offset: (x, y, z) m in the base frame, added to the unconditioned prediction's own
+            gripper position at ``step``: the default (0, 0.05, 0) is 5 cm further along the
+            sweep (+y), i.e. further past the object's far edge at the end of the motion.
+        position: an absolute target (x, y, z) in the base frame, m, for every prediction,
+            instead of ``offset``; ``None`` to use ``offset``.
+        noise_std: how tightly the target is held, m (see ``gripper_via_points``).
+        tolerance: distance within which the target counts as hit, m.
+        max_iterations: most linearise-and-condition rounds.
+    """
+
+    step: int = -1
+    offset: tuple[float, float, float] = (0.0, 0.05, 0.0)
+    position: tuple[float, float, float] | None = None
+    noise_std: float = 1e-4
+    tolerance: float = 0.01
+    max_iterations: int = 20
+
+    @classmethod
+    def from_config(cls, cfg) -> GripperVia | None:
+        """A ``GripperVia`` from a mapping (a Hydra node) of its fields; ``None`` stays None."""
+        if cfg is None or isinstance(cfg, GripperVia):
+            return cfg
+        if not isinstance(cfg, Mapping):
+            raise ValueError(
+                f"gripper_via must be a mapping of {list(cls.__dataclass_fields__)} or null, "
+                f"got {cfg!r}"
+            )
+        unknown = sorted(set(cfg) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(
+                f"gripper_via has unknown keys {unknown}; expected some of "
+                f"{list(cls.__dataclass_fields__)}"
+            )
+        fields = dict(cfg)
+        for key in ("offset", "position"):
+            value = fields.get(key)
+            if value is None:
+                continue
+            try:
+                vec = tuple(float(v) for v in value)
+            except (TypeError, ValueError):
+                vec = ()
+            if len(vec) != 3 or not all(math.isfinite(v) for v in vec):
+                raise ValueError(
+                    f"gripper_via.{key} must be 3 finite numbers (x, y, z in m), got {value!r}"
+                )
+            fields[key] = vec
+        step = fields.get("step", -1)
+        if isinstance(step, bool) or not isinstance(step, int):
+            raise ValueError(f"gripper_via.step must be an int, got {step!r}")
+        return cls(**fields)
+
+    def apply(self, prediction, geometry: ObjectGeometry, cover: dict):
+        """(target (3,), conditioned gripper path (T, 3), the ``via_*`` row entries) for one
+        joint-space prediction of the task."""
+        arm = BaxterLeftArm()
+        before = arm.forward_kinematics(prediction.mean[self.step, N_HUMAN:]).position
+        if self.position is not None:
+            target = torch.tensor(self.position, dtype=torch.float64)
+        else:
+            target = before + torch.tensor(self.offset, dtype=torch.float64)
+        res = gripper_via_points(
+            prediction,
+            self.step,
+            target,
+            joint_dofs=range(N_HUMAN, N_HUMAN + 7),
+            noise_std=self.noise_std,
+            tolerance=self.tolerance,
+            max_iterations=self.max_iterations,
+            arm=arm,
+        )
+        path = arm.forward_kinematics(res.prediction.mean[:, N_HUMAN:]).position
+        result = covering_success(path, geometry, **cover)
+        row = {
+            "via_error_before": float(res.error_before[0]),
+            "via_error": float(res.error[0]),
+            "via_converged": bool(res.converged),
+            "via_settled": bool(res.settled),
+            "via_iterations": res.iterations,
+            "via_limit_excess": float(res.limit_excess),
+            "via_success": result.success,
+            "via_min_clearance": result.min_clearance,
+            "via_end_height": result.end_height,
+        }
+        return target, path, row
+
+
+def gripper_via_table(results: TaskResults) -> str:
+    """Per model and object: how the gripper via-point went (``via_*`` rows): the share of
+    predictions that converged, the mean and largest remaining distance to the target (cm),
+    the mean iterations, and covering success without and with the via-point."""
+    rows = [r for r in results.rows if "via_error" in r]
+    if not rows:
+        return "no gripper via-point results"
+    keys = sorted({(r["model"], r["object_height"], r["object"]) for r in rows})
+    head = (
+        f"{'model':<6}{'object':<17}{'n':>3}{'conv':>6}{'before cm':>10}{'hit cm':>8}"
+        f"{'max cm':>8}{'iters':>6}{'succ':>6}{'succ via':>9}"
+    )
+    lines = [head, "-" * len(head)]
+    for model, _, obj in sorted(keys, key=lambda k: (k[0] != "ip", k[1])):
+        rs = [r for r in rows if r["model"] == model and r["object"] == obj]
+        split = " *" if rs[0]["split"] == "novel" else ""
+        n = len(rs)
+        lines.append(
+            f"{model:<6}{obj + split:<17}{n:>3}"
+            f"{sum(r['via_converged'] for r in rs) / n:>6.0%}"
+            f"{100 * sum(r['via_error_before'] for r in rs) / n:>10.2f}"
+            f"{100 * sum(r['via_error'] for r in rs) / n:>8.3f}"
+            f"{100 * max(r['via_error'] for r in rs):>8.3f}"
+            f"{sum(r['via_iterations'] for r in rs) / n:>6.1f}"
+            f"{sum(r['success'] for r in rs) / n:>6.0%}"
+            f"{sum(r['via_success'] for r in rs) / n:>9.0%}"
+        )
+    lines.append(
+        "conv: converged (settled, within tolerance); before/hit: distance from the target "
+        "without/with the via-point; succ: covering success. * novel object."
+    )
+    return "\n".join(lines)
+
+
 # --- evaluation --------------------------------------------------------------------------------
 def paired_models(model: InteractionPrimitive) -> dict[str, InteractionPrimitive]:
     """An unfitted IP and EaIP sharing ``model``'s DMP, phase and observation settings."""
@@ -188,6 +327,8 @@ class PredictionRecord:
     gripper_pred: torch.Tensor
     gripper_true: torch.Tensor
     row: dict
+    via_target: torch.Tensor | None = None
+    gripper_via: torch.Tensor | None = None
 
 
 @dataclass
@@ -307,6 +448,7 @@ def evaluate_task(
     min_clearance: float = 0.02,
     end_tolerance: float = 0.02,
     leave_one_out: bool = True,
+    gripper_via: Mapping | None = None,
 ) -> TaskResults:
     """The Section V protocol (module doc) for an IP and an EaIP built like ``model``.
 
@@ -318,6 +460,11 @@ def evaluate_task(
         models: which of "ip" and "eaip" to run.
         clamp: clamp predicted joint positions into the limits (with a warning).
         leave_one_out: also run the leave-one-out over the training demonstrations.
+        gripper_via: a task-space via-point (:class:`GripperVia`'s fields as a mapping, e.g.
+            ``{"step": -1, "offset": [0, 0.05, 0]}``) every joint-space prediction is also
+            conditioned on (:func:`eaip_torch.kinematics.gripper_via_points`); its hit error,
+            convergence and the conditioned motion's covering success go into the rows as
+            ``via_*``. ``None``: none. Pose-space predictions skip it (with a warning).
     """
     if isinstance(n_observed, bool) or not isinstance(n_observed, int) or n_observed < 3:
         raise ValueError(f"n_observed must be an int >= 3, got {n_observed!r}")
@@ -332,12 +479,21 @@ def evaluate_task(
     if unknown or not models:
         raise ValueError(f"models must be a non-empty subset of ('ip', 'eaip'), got {models!r}")
     space = data.robot_space
+    via = GripperVia.from_config(gripper_via)
+    if via is not None and space != "joints":
+        warnings.warn(
+            "gripper_via needs joint-space predictions (data.robot_space=joints); in pose space "
+            "the gripper position is a DoF: condition it with Prediction.condition. Skipped.",
+            stacklevel=2,
+        )
+        via = None
     train = data.train
     demos = train.demos()
     s, t = demos.shape[:2]
     base = paired_models(model)
 
     pending = []  # (name, split, index, label, env, robot_pred, robot_true, t_star)
+    predictions = []  # the Prediction behind each pending entry
 
     def run(name, fitted, split, index, raw, label, env, robot_true):
         obs = raw[:n_observed, :N_HUMAN]
@@ -346,6 +502,7 @@ def evaluate_task(
         pending.append(
             (name, split, index, label, env, pred.mean[:, N_HUMAN:], robot_true, pred.t_star)
         )
+        predictions.append(pred)
 
     for name in models:
         if leave_one_out:
@@ -389,10 +546,16 @@ def evaluate_task(
         )
         row = {"model": name, "split": split, "index": index, "object": label, **row}
         row["t_star"] = float(t_star)
-        rows.append(row)
-        records.append(
-            PredictionRecord(name, split, index, label, robot_pred, robot_true, pos_p, pos_t, row)
+        record = PredictionRecord(
+            name, split, index, label, robot_pred, robot_true, pos_p, pos_t, row
         )
+        if via is not None:
+            geom = data.objects[label]
+            cover = dict(min_clearance=min_clearance, end_tolerance=end_tolerance)
+            record.via_target, record.gripper_via, via_row = via.apply(predictions[k], geom, cover)
+            row.update(via_row)
+        rows.append(row)
+        records.append(record)
     return TaskResults(rows, records)
 
 
@@ -569,10 +732,73 @@ def fig7_predictions(results: TaskResults, data: BaxterData, out_dir) -> Path:
     return path
 
 
+def fig_gripper_via(results: TaskResults, data: BaxterData, out_dir, model: str = "eaip"):
+    """The gripper via-point beside the unconditioned motion, one prediction per object
+    (``model``'s, else the other model's): in 3-D, and from the side as height over the sweep
+    coordinate y with each object's profile drawn. Dashed: the prediction; solid: conditioned
+    on the via-point (star). Returns the PNG path, or None without via-point results."""
+    recs = [r for r in _representatives(results, model) if r.gripper_via is not None]
+    if not recs:
+        other = "ip" if model == "eaip" else "eaip"
+        recs = [r for r in _representatives(results, other) if r.gripper_via is not None]
+    if not recs:
+        return None
+    plt = _pyplot()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    colors = plt.get_cmap("viridis")
+    fig = plt.figure(figsize=(13, 5.5))
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    ax2 = fig.add_subplot(1, 2, 2)
+    n = max(len(recs) - 1, 1)
+    for k, rec in enumerate(recs):
+        c = colors(0.85 * k / n)
+        geom = data.objects[rec.label]
+        g, gv, tgt = rec.gripper_pred, rec.gripper_via, rec.via_target
+        tag = f"{rec.label} ({geom.height:.2f} m)" + (" novel" if rec.split == "novel" else "")
+        err = 100 * rec.row["via_error"]
+        ok = "hit" if rec.row["via_converged"] else "NOT converged"
+        _draw_box(ax3, geom, c, alpha=0.08)
+        ax3.plot(g[:, 0], g[:, 1], _floor(g[:, 2]), color=c, lw=1.2, ls="--")
+        ax3.plot(gv[:, 0], gv[:, 1], _floor(gv[:, 2]), color=c, lw=2, label=tag)
+        ax3.scatter([tgt[0]], [tgt[1]], [_floor(tgt[2])], color=c, marker="*", s=120)
+        (y0, y1) = geom.y_range
+        ax2.fill_between([y0, y1], [0, 0], [geom.height] * 2, color=c, alpha=0.12)
+        ax2.plot(g[:, 1], _floor(g[:, 2]), color=c, lw=1.2, ls="--")
+        ax2.plot(
+            gv[:, 1],
+            _floor(gv[:, 2]),
+            color=c,
+            lw=2,
+            label=f"{rec.model.upper()} {tag}: {ok}, {err:.2f} cm, "
+            f"covering {'yes' if rec.row['via_success'] else 'NO'}",
+        )
+        ax2.scatter([tgt[1]], [_floor(tgt[2])], color=c, marker="*", s=140, zorder=5)
+    ax3.set_xlabel("x (m)")
+    ax3.set_ylabel("y (m)")
+    ax3.set_zlabel("height (m)")
+    ax3.set_zlim(0.0, 1.3)
+    ax3.view_init(elev=15, azim=-120)
+    ax3.legend(loc="upper left", fontsize=8)
+    ax3.set_title("Left-gripper paths: predicted (dashed), with the via-point (solid, star)")
+    ax2.set_xlabel("y along the sweep (m)")
+    ax2.set_ylabel("gripper height above the floor (m)")
+    ax2.set_ylim(0.0, 1.3)
+    ax2.set_title("Side view; shaded: object profile; star: gripper target")
+    ax2.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    path = out / "fig_gripper_via.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 # --- harness entry point -----------------------------------------------------------------------
 def run_baxter_task(model: InteractionPrimitive, data, out_dir, **kwargs) -> TaskResults:
     """Evaluate (:func:`evaluate_task`), print the peak table and write ``task_rows.csv``,
-    ``task_summary.json``, ``peak_table.txt`` and the Fig 6/7 PNGs into ``out_dir``.
+    ``task_summary.json``, ``peak_table.txt`` and the Fig 6/7 PNGs into ``out_dir``; with a
+    ``gripper_via`` also print and write ``gripper_via.txt`` (:func:`gripper_via_table`) and
+    ``fig_gripper_via.png``.
 
     ``data`` is a :class:`BaxterData` or an ``ExperimentData`` holding one in
     ``extras["baxter"]``; ``kwargs`` go to :func:`evaluate_task` (``figures=False`` skips
@@ -600,7 +826,12 @@ def run_baxter_task(model: InteractionPrimitive, data, out_dir, **kwargs) -> Tas
     write_atomic(out / "task_rows.csv", buf.getvalue())
     write_atomic(out / "task_summary.json", json.dumps(results.summary(), indent=2))
     write_atomic(out / "peak_table.txt", table + "\n")
+    if any("via_error" in r for r in results.rows):
+        via = gripper_via_table(results)
+        print(via)
+        write_atomic(out / "gripper_via.txt", via + "\n")
     if figures:
         fig6_training_data(data, out)
         fig7_predictions(results, data, out)
+        fig_gripper_via(results, data, out)
     return results

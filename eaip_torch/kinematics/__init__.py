@@ -1,5 +1,5 @@
-"""Baxter's left arm: URDF description, batched kinematics on pytorch-kinematics and the
-differentiable FK pose losses."""
+"""Baxter's left arm: URDF description, batched kinematics on pytorch-kinematics, the
+differentiable FK pose losses and task-space (gripper) via-points on predictions."""
 
 from eaip_torch.kinematics.baxter import (
     BASE_HEIGHT,
@@ -18,6 +18,7 @@ from eaip_torch.kinematics.baxter import (
     pose_loss,
     robot_pose_loss,
 )
+from eaip_torch.kinematics.taskspace import GripperViaResult, gripper_via_points
 
 __all__ = [
     "BASE_HEIGHT",
@@ -28,10 +29,12 @@ __all__ = [
     "URDF_PATH",
     "VELOCITY_LIMITS",
     "BaxterLeftArm",
+    "GripperViaResult",
     "IKResult",
     "LimitReport",
     "Pose",
     "PoseErrors",
+    "gripper_via_points",
     "pose_errors",
     "pose_loss",
     "robot_pose_loss",

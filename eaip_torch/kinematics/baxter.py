@@ -299,6 +299,16 @@ class BaxterLeftArm:
         jac = _chain(q.dtype, q.device).jacobian(q.reshape(-1, N_JOINTS))
         return jac.reshape(*q.shape[:-1], 6, N_JOINTS)
 
+    def position_jacobian(self, q) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gripper position (..., 3) and its Jacobian (..., 3, 7) w.r.t. the joint angles
+        ``q`` (..., 7), from one pass of the chain (base frame, m and m/rad).
+
+        The Jacobian is the linear-velocity part of :meth:`jacobian`: d position / d q."""
+        q = self._joints(q)
+        jac, pose = _chain(q.dtype, q.device).jacobian(q.reshape(-1, N_JOINTS), ret_eef_pose=True)
+        batch = q.shape[:-1]
+        return pose[:, :3, 3].reshape(*batch, 3), jac[:, :3].reshape(*batch, 3, N_JOINTS)
+
     def sample_configurations(self, batch_shape=(), generator: torch.Generator | None = None):
         """Joint angles (*batch_shape, 7) drawn uniformly within the joint limits.
 

@@ -21,6 +21,16 @@ task:
   clamp: false               # true: clamp predicted joint positions into the limits (warns)
   min_clearance: 0.02        # m the gripper must stay above the top over the footprint
   end_tolerance: 0.02        # m the final height may lie above the top
+  gripper_via:               # task-space via-point (null: none): every joint-space prediction is
+                             # also conditioned so the gripper passes a point (iterated FK
+                             # linearisation); via_* columns, gripper_via.txt, fig_gripper_via.png
+    step: -1                 # step of the predicted trajectory; -1: the end of the motion
+    offset: [0.0, 0.05, 0.0] # m (base frame) from the prediction's own gripper position there:
+                             # 5 cm further along the sweep, past the object's far edge
+    position: null           # or an absolute target [x, y, z] (base frame, m) for every prediction
+    noise_std: 1.0e-4        # m: how tightly the target is held
+    tolerance: 0.01          # m: counts as hit within this
+    max_iterations: 20
 
 hydra:
   sweeper:

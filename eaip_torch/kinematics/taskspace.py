@@ -1,0 +1,221 @@
+"""Task-space via-points: make Baxter's gripper pass given points at given steps of a
+predicted joint trajectory.
+
+A prediction's joint angles at a step are affine in its latent z (theta = mu + F z, and a DMP
+rollout is linear in theta), but the gripper position is a nonlinear function of them, the
+forward kinematics p = FK(q). So the target is a nonlinear observation of z,
+
+    target = FK(q(z)) + eps,  q(z) = offset + R z,  eps ~ N(0, noise_std^2 I),
+
+and, as the EaIP treats a nonlinear environment likelihood (eqs 17-19 with a linearised
+p(e | theta)), it is conditioned on by iterated linearisation (the iterated EKF, i.e.
+Gauss-Newton on the MAP objective): at the current linearisation point q_i,
+
+    FK(q(z)) ~= FK(q_i) + J(q_i) (offset + R z - q_i),
+
+an evidence term with rows J R and residual target - FK(q_i) + J (q_i - offset); the ORIGINAL
+prediction (partner frames and e*) is conditioned on it again, and the new posterior mean at
+the steps is the next linearisation point. With a target the arm can reach the fixed point
+is the MAP estimate and the gripper lies within a few noise_std of it.
+
+A target the arm cannot reach (outside its workspace, or one that fights the partner's
+evidence harder than the noise allows) is never silently accepted: the result says it did not
+converge and gives the distance that remains (:class:`GripperViaResult`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from .._checks import as_tensor, check_finite, check_int, check_positive
+from ..conditioning import check_steps
+from ..evidence import information
+from .baxter import JOINT_LOWER, JOINT_UPPER, N_JOINTS, BaxterLeftArm, _default_arm
+
+__all__ = ["GripperViaResult", "gripper_via_points"]
+
+
+@dataclass(frozen=True)
+class GripperViaResult:
+    """The outcome of :func:`gripper_via_points` for a prediction of batch shape (...)
+    (empty for an unbatched one) and K targets.
+
+    Attributes:
+        prediction: the conditioned :class:`~eaip_torch.primitives.Prediction` (the original
+            one's partner frames and e*, plus the linearised targets at the last
+            linearisation point).
+        converged: (...,) the iteration settled and every target is within ``tolerance``.
+        settled: (...,) the linearisation point stopped moving (its largest joint change in
+            the last iteration was below ``step_tolerance``); settled but not converged means
+            the target is out of reach.
+        error: (..., K) distance from the gripper at the conditioned mean to each target, m.
+        error_before: (..., K) the same distance for the original prediction, m.
+        iterations: linearise-and-condition rounds run (the batch stops when every item has
+            settled, or after ``max_iterations``).
+        limit_excess: (...,) how far the conditioned mean's joint trajectory goes beyond the
+            joint position limits, rad (0 inside them).
+    """
+
+    prediction: object
+    converged: torch.Tensor
+    settled: torch.Tensor
+    error: torch.Tensor
+    error_before: torch.Tensor
+    iterations: int
+    limit_excess: torch.Tensor
+
+
+def _check_targets(targets, batch: tuple[int, ...], k: int, single: bool, dtype) -> torch.Tensor:
+    """targets as (B, K, 3) for a prediction of batch shape ``batch`` (() or (B,))."""
+    t = as_tensor(targets, "targets", dtype=dtype)
+    want = [(*batch, k, 3)] + ([(*batch, 3)] if single else [])
+    if tuple(t.shape) not in want:
+        shapes = " or ".join(str(w) for w in want)
+        what = f"a batched prediction of B={batch[0]}" if batch else "an unbatched prediction"
+        raise ValueError(
+            f"targets must have shape {shapes} (K={k} steps, x y z in m) for {what}, "
+            f"got {tuple(t.shape)}"
+        )
+    t = check_finite(t, "targets")
+    if single and tuple(t.shape) == (*batch, 3):
+        t = t.unsqueeze(-2)
+    return t if batch else t.unsqueeze(0)
+
+
+def _check_dofs(joint_dofs, prior) -> list[int]:
+    n = prior.n_dofs
+    if joint_dofs is None:
+        free = [d for d in range(n) if d not in set(prior.observed_dofs)]
+        if len(free) != N_JOINTS:
+            raise ValueError(
+                f"joint_dofs must be given: the prediction has {len(free)} unobserved DoFs, "
+                f"not the arm's {N_JOINTS} joint angles"
+            )
+        return free
+    dofs = list(joint_dofs) if not isinstance(joint_dofs, torch.Tensor) else joint_dofs.tolist()
+    bad = [d for d in dofs if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d < n]
+    if len(dofs) != N_JOINTS or bad or len(set(dofs)) != N_JOINTS:
+        raise ValueError(
+            f"joint_dofs must be {N_JOINTS} distinct DoF indices in [0, {n}) (s0, s1, e0, e1, "
+            f"w0, w1, w2), got {joint_dofs!r}"
+        )
+    return dofs
+
+
+def _affine(prediction, steps: list[int], dofs: list[int]):
+    """(offset (B, K, 7), rows (B, K, 7, r)): the joint angles at the steps are
+    offset + rows @ z."""
+    offset, rows = prediction.positions_affine(steps)  # the batch dim is always there
+    return offset[..., dofs], rows[..., dofs, :]
+
+
+def _joints_at(prediction, steps: list[int], dofs: list[int]) -> torch.Tensor:
+    """(B, K, 7) joint angles of the prediction's mean at the steps."""
+    mean = prediction.mean
+    mean = mean if mean.dim() == 3 else mean.unsqueeze(0)
+    return mean[:, steps][..., dofs]
+
+
+def gripper_via_points(
+    prediction,
+    steps,
+    targets,
+    *,
+    joint_dofs: Sequence[int] | None = None,
+    noise_std: float = 1e-3,
+    tolerance: float = 0.01,
+    max_iterations: int = 20,
+    step_tolerance: float = 1e-6,
+    max_joint_step: float = 0.5,
+    arm: BaxterLeftArm | None = None,
+) -> GripperViaResult:
+    """Condition a predicted Baxter joint trajectory so that the left gripper passes
+    ``targets`` at ``steps`` (iterated linearisation of the FK; see the module doc).
+
+    Args:
+        prediction: a :class:`~eaip_torch.primitives.Prediction` (unbatched, or batched over
+            B) whose ``joint_dofs`` are the arm's joint angles (rad).
+        steps: an int or K step indices of the predicted trajectory (1 ... T - 1; negative
+            ones count from the end, so -1 is the goal). Step 0 is refused: the prediction
+            fixes its start state.
+        targets: (K, 3) gripper positions in Baxter's base frame (m), or (B, K, 3) for a
+            batched prediction; (3,) or (B, 3) where ``steps`` is an int.
+        joint_dofs: the 7 DoF indices of s0, s1, e0, e1, w0, w1, w2; by default the
+            prediction's unobserved DoFs (the robot's), which must be 7.
+        noise_std: standard deviation of each target coordinate, m: how tightly it is held.
+        tolerance: distance within which a target counts as hit, m.
+        max_iterations: most linearise-and-condition rounds.
+        step_tolerance: the iteration has settled once no joint angle at the steps moves by
+            more than this (rad) in a round.
+        max_joint_step: the linearisation point moves at most this far (rad, largest joint)
+            per round, along the way to the new posterior mean; a damping that keeps a round
+            from jumping across the workspace where the linearisation is poor.
+        arm: the kinematics (default: a float64 :class:`BaxterLeftArm`).
+
+    Returns:
+        :class:`GripperViaResult`: the conditioned prediction, whether it converged and the
+        distance that remains at each target.
+    """
+    arm = arm or _default_arm()
+    prior = prediction.prior
+    length = prediction.mean.shape[-2]
+    steps_t, single = check_steps(steps, length)  # 1 ... T-1: step 0 is the fixed start
+    steps_i = steps_t.tolist()
+    batch = tuple(prediction.phase.shape)
+    dofs = _check_dofs(joint_dofs, prior)
+    dtype = prediction.mean.dtype
+    target = _check_targets(targets, batch, len(steps_i), single, dtype)  # (B, K, 3)
+    noise_std = check_positive(noise_std, "noise_std")
+    tolerance = check_positive(tolerance, "tolerance")
+    max_iterations = check_int(max_iterations, "max_iterations", minimum=1)
+    step_tolerance = check_positive(step_tolerance, "step_tolerance")
+    max_joint_step = check_positive(max_joint_step, "max_joint_step")
+
+    b, k = target.shape[:2]
+    offset, rows = _affine(prediction, steps_i, dofs)  # (B, K, 7), (B, K, 7, r)
+    noise_var = torch.tensor(noise_std**2, dtype=dtype)
+    q_lin = _joints_at(prediction, steps_i, dofs)
+    p0 = arm.forward_kinematics(q_lin).position
+    error_before = (p0 - target).norm(dim=-1)
+
+    current = prediction
+    settled = torch.zeros(b, dtype=torch.bool)
+    iterations = 0
+    while iterations < max_iterations:
+        iterations += 1
+        p, jac = arm.position_jacobian(q_lin)  # (B, K, 3), (B, K, 3, 7)
+        b_rows = (jac @ rows).reshape(b, 3 * k, -1)  # (B, 3K, r)
+        resid = target - p + (jac @ (q_lin - offset).unsqueeze(-1)).squeeze(-1)
+        current = prediction.condition_on(information(b_rows, resid.reshape(b, 3 * k), noise_var))
+        q_new = _joints_at(current, steps_i, dofs)
+        move = q_new - q_lin
+        change = move.abs().flatten(1).amax(1)  # (B,)
+        settled = change < step_tolerance
+        if bool(settled.all()):
+            break
+        scale = (max_joint_step / change.clamp_min(1e-300)).clamp(max=1.0)
+        q_lin = q_lin + scale[:, None, None] * move
+
+    q_final = _joints_at(current, steps_i, dofs)
+    error = (arm.forward_kinematics(q_final).position - target).norm(dim=-1)  # (B, K)
+    mean = current.mean if current.mean.dim() == 3 else current.mean.unsqueeze(0)
+    q_all = mean[..., dofs]
+    lower, upper = JOINT_LOWER.to(q_all), JOINT_UPPER.to(q_all)
+    excess = torch.maximum(lower - q_all, q_all - upper).clamp(min=0.0).flatten(1).amax(1)
+    converged = settled & (error <= tolerance).all(-1)
+
+    def out(t):
+        return t if batch else t.squeeze(0)
+
+    return GripperViaResult(
+        prediction=current,
+        converged=out(converged),
+        settled=out(settled),
+        error=out(error),
+        error_before=out(error_before),
+        iterations=iterations,
+        limit_excess=out(excess),
+    )
