@@ -192,7 +192,7 @@ class GripperVia:
     step: int = -1
     offset: tuple[float, float, float] = (0.0, 0.05, 0.0)
     position: tuple[float, float, float] | None = None
-    noise_std: float = 1e-4
+    noise_std: float = 1e-5
     tolerance: float = 0.01
     max_iterations: int = 20
 
@@ -257,7 +257,7 @@ class GripperVia:
             "via_error": float(res.error[0]),
             "via_converged": bool(res.converged),
             "via_settled": bool(res.settled),
-            "via_iterations": res.iterations,
+            "via_iterations": int(res.iterations),
             "via_limit_excess": float(res.limit_excess),
             "via_success": result.success,
             "via_min_clearance": result.min_clearance,
@@ -268,15 +268,16 @@ class GripperVia:
 
 def gripper_via_table(results: TaskResults) -> str:
     """Per model and object: how the gripper via-point went (``via_*`` rows): the share of
-    predictions that converged, the mean and largest remaining distance to the target (cm),
-    the mean iterations, and covering success without and with the via-point."""
+    predictions that converged, the distance to the target without the via-point (cm), the
+    mean and largest distance that remains with it (mm), the mean iterations, and covering
+    success without and with the via-point."""
     rows = [r for r in results.rows if "via_error" in r]
     if not rows:
         return "no gripper via-point results"
     keys = sorted({(r["model"], r["object_height"], r["object"]) for r in rows})
     head = (
-        f"{'model':<6}{'object':<17}{'n':>3}{'conv':>6}{'before cm':>10}{'hit cm':>8}"
-        f"{'max cm':>8}{'iters':>6}{'succ':>6}{'succ via':>9}"
+        f"{'model':<6}{'object':<17}{'n':>3}{'conv':>6}{'before cm':>10}{'hit mm':>8}"
+        f"{'max mm':>8}{'iters':>6}{'succ':>6}{'succ via':>9}"
     )
     lines = [head, "-" * len(head)]
     for model, _, obj in sorted(keys, key=lambda k: (k[0] != "ip", k[1])):
@@ -287,8 +288,8 @@ def gripper_via_table(results: TaskResults) -> str:
             f"{model:<6}{obj + split:<17}{n:>3}"
             f"{sum(r['via_converged'] for r in rs) / n:>6.0%}"
             f"{100 * sum(r['via_error_before'] for r in rs) / n:>10.2f}"
-            f"{100 * sum(r['via_error'] for r in rs) / n:>8.3f}"
-            f"{100 * max(r['via_error'] for r in rs):>8.3f}"
+            f"{1000 * sum(r['via_error'] for r in rs) / n:>8.3f}"
+            f"{1000 * max(r['via_error'] for r in rs):>8.3f}"
             f"{sum(r['via_iterations'] for r in rs) / n:>6.1f}"
             f"{sum(r['success'] for r in rs) / n:>6.0%}"
             f"{sum(r['via_success'] for r in rs) / n:>9.0%}"

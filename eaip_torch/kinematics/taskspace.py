@@ -15,8 +15,12 @@ Gauss-Newton on the MAP objective): at the current linearisation point q_i,
 
 an evidence term with rows J R and residual target - FK(q_i) + J (q_i - offset); the ORIGINAL
 prediction (partner frames and e*) is conditioned on it again, and the new posterior mean at
-the steps is the next linearisation point. With a target the arm can reach the fixed point
-is the MAP estimate and the gripper lies within a few noise_std of it.
+the steps is the next linearisation point. The fixed point is the MAP estimate (the
+gradient of the objective, prior plus target misfit, vanishes there). In each direction the
+mean moves the fraction s^2 / (s^2 + noise_std^2) of the way to the target, s being the
+prediction's own spread of the gripper position there: the default noise_std of 1e-5 m holds
+a target practically exactly wherever the prediction leaves the gripper 0.1 mm or more of
+spread.
 
 A target the arm cannot reach (outside its workspace, or one that fights the partner's
 evidence harder than the noise allows) is never silently accepted: the result says it did not
@@ -37,6 +41,8 @@ from .baxter import JOINT_LOWER, JOINT_UPPER, N_JOINTS, BaxterLeftArm, _default_
 
 __all__ = ["GripperViaResult", "gripper_via_points"]
 
+_LINE_SEARCH = 20  # step lengths tried per round: 1, 1/2, ..., 2^-19
+
 
 @dataclass(frozen=True)
 class GripperViaResult:
@@ -53,8 +59,9 @@ class GripperViaResult:
             the target is out of reach.
         error: (..., K) distance from the gripper at the conditioned mean to each target, m.
         error_before: (..., K) the same distance for the original prediction, m.
-        iterations: linearise-and-condition rounds run (the batch stops when every item has
-            settled, or after ``max_iterations``).
+        iterations: (...,) linearise-and-condition rounds until each item settled (at most
+            ``max_iterations``; a settled item keeps its linearisation point while the rest of
+            the batch goes on, so a batch gives each item's single result).
         limit_excess: (...,) how far the conditioned mean's joint trajectory goes beyond the
             joint position limits, rad (0 inside them).
     """
@@ -64,7 +71,7 @@ class GripperViaResult:
     settled: torch.Tensor
     error: torch.Tensor
     error_before: torch.Tensor
-    iterations: int
+    iterations: torch.Tensor
     limit_excess: torch.Tensor
 
 
@@ -125,11 +132,10 @@ def gripper_via_points(
     targets,
     *,
     joint_dofs: Sequence[int] | None = None,
-    noise_std: float = 1e-3,
+    noise_std: float = 1e-5,
     tolerance: float = 0.01,
     max_iterations: int = 20,
     step_tolerance: float = 1e-6,
-    max_joint_step: float = 0.5,
     arm: BaxterLeftArm | None = None,
 ) -> GripperViaResult:
     """Condition a predicted Baxter joint trajectory so that the left gripper passes
@@ -145,14 +151,12 @@ def gripper_via_points(
             batched prediction; (3,) or (B, 3) where ``steps`` is an int.
         joint_dofs: the 7 DoF indices of s0, s1, e0, e1, w0, w1, w2; by default the
             prediction's unobserved DoFs (the robot's), which must be 7.
-        noise_std: standard deviation of each target coordinate, m: how tightly it is held.
+        noise_std: standard deviation of each target coordinate, m: how tightly it is held
+            (see the module doc; > 0, as a hard constraint has no precision).
         tolerance: distance within which a target counts as hit, m.
         max_iterations: most linearise-and-condition rounds.
         step_tolerance: the iteration has settled once no joint angle at the steps moves by
             more than this (rad) in a round.
-        max_joint_step: the linearisation point moves at most this far (rad, largest joint)
-            per round, along the way to the new posterior mean; a damping that keeps a round
-            from jumping across the workspace where the linearisation is poor.
         arm: the kinematics (default: a float64 :class:`BaxterLeftArm`).
 
     Returns:
@@ -172,32 +176,51 @@ def gripper_via_points(
     tolerance = check_positive(tolerance, "tolerance")
     max_iterations = check_int(max_iterations, "max_iterations", minimum=1)
     step_tolerance = check_positive(step_tolerance, "step_tolerance")
-    max_joint_step = check_positive(max_joint_step, "max_joint_step")
 
     b, k = target.shape[:2]
     offset, rows = _affine(prediction, steps_i, dofs)  # (B, K, 7), (B, K, 7, r)
     noise_var = torch.tensor(noise_std**2, dtype=dtype)
-    q_lin = _joints_at(prediction, steps_i, dofs)
-    p0 = arm.forward_kinematics(q_lin).position
-    error_before = (p0 - target).norm(dim=-1)
+    z0 = prediction.latent_mean  # (B, r): the original posterior, C0 = L0 L0^T
+    chol0 = prediction._chol
+    alphas = 0.5 ** torch.arange(_LINE_SEARCH, dtype=dtype)  # step lengths 1, 1/2, ...
 
+    def cost(z):  # the MAP objective (..., B): prior part + target misfit / noise_var
+        u = ((z - z0).unsqueeze(-2) @ chol0).squeeze(-2)
+        q = offset + (rows @ z.unsqueeze(-2).unsqueeze(-1)).squeeze(-1)
+        misfit = arm.forward_kinematics(q).position - target
+        return 0.5 * u.square().sum(-1) + 0.5 * misfit.square().sum((-1, -2)) / noise_var
+
+    z_lin = z0
+    q_lin = _joints_at(prediction, steps_i, dofs)
+    error_before = (arm.forward_kinematics(q_lin).position - target).norm(dim=-1)
+    j_lin = cost(z_lin)
     current = prediction
     settled = torch.zeros(b, dtype=torch.bool)
-    iterations = 0
-    while iterations < max_iterations:
-        iterations += 1
+    rounds = torch.zeros(b, dtype=torch.long)
+    for _ in range(max_iterations):
+        rounds += (~settled).long()
         p, jac = arm.position_jacobian(q_lin)  # (B, K, 3), (B, K, 3, 7)
         b_rows = (jac @ rows).reshape(b, 3 * k, -1)  # (B, 3K, r)
         resid = target - p + (jac @ (q_lin - offset).unsqueeze(-1)).squeeze(-1)
         current = prediction.condition_on(information(b_rows, resid.reshape(b, 3 * k), noise_var))
-        q_new = _joints_at(current, steps_i, dofs)
-        move = q_new - q_lin
-        change = move.abs().flatten(1).amax(1)  # (B,)
-        settled = change < step_tolerance
+        step = current.latent_mean - z_lin  # the Gauss-Newton step (B, r)
+        # damping: the longest of the steps 1, 1/2, ... that lowers the objective (a full
+        # step near the solution, so the fixed point is the undamped one)
+        j_try = cost(z_lin + alphas[:, None, None] * step)  # (A, B)
+        better = j_try < j_lin
+        pick = torch.where(better.any(0), better.to(torch.uint8).argmax(0), len(alphas) - 1)
+        alpha = torch.where(better.any(0), alphas[pick], 0.0)
+        move = alpha[:, None, None] * (rows @ step[:, None, :, None]).squeeze(-1)  # (B, K, 7)
+        # settled: the point stopped moving, or no step along the direction lowers the
+        # objective (a stationary point, to rounding). A settled item keeps its point, so its
+        # result is the one it settled on whatever the rest of the batch does.
+        settled = settled | (move.abs().flatten(1).amax(1) < step_tolerance)
         if bool(settled.all()):
             break
-        scale = (max_joint_step / change.clamp_min(1e-300)).clamp(max=1.0)
-        q_lin = q_lin + scale[:, None, None] * move
+        keep = settled[:, None]
+        z_lin = torch.where(keep, z_lin, z_lin + alpha[:, None] * step)
+        q_lin = torch.where(keep[..., None], q_lin, q_lin + move)
+        j_lin = torch.where(settled, j_lin, j_try[pick, torch.arange(b)])
 
     q_final = _joints_at(current, steps_i, dofs)
     error = (arm.forward_kinematics(q_final).position - target).norm(dim=-1)  # (B, K)
@@ -216,6 +239,6 @@ def gripper_via_points(
         settled=out(settled),
         error=out(error),
         error_before=out(error_before),
-        iterations=iterations,
+        iterations=out(rounds),
         limit_excess=out(excess),
     )

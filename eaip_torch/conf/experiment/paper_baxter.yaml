@@ -28,7 +28,7 @@ task:
     offset: [0.0, 0.05, 0.0] # m (base frame) from the prediction's own gripper position there:
                              # 5 cm further along the sweep, past the object's far edge
     position: null           # or an absolute target [x, y, z] (base frame, m) for every prediction
-    noise_std: 1.0e-4        # m: how tightly the target is held
+    noise_std: 1.0e-5        # m: how tightly the target is held
     tolerance: 0.01          # m: counts as hit within this
     max_iterations: 20
 
