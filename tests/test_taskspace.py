@@ -221,3 +221,20 @@ def test_hydra_experiment_holds_the_gripper_target(small, pred):
     target, path, row = via.apply(pred, small.objects["raised_cabinet"], {})
     torch.testing.assert_close(target, gripper(pred, 150) + torch.tensor([0.0, 0.05, 0.0]).double())
     assert row["via_converged"] and float((path[150] - target).norm()) < 0.01
+
+
+def test_in_pose_space_the_via_point_is_one_exact_conditioning():
+    data = make_baxter_data(
+        seed=4, n_per_object=2, length=60, n_novel_per_object=1, robot_space="pose", progress=False
+    )
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=list(range(6)), n_basis=12, noise_var=1e-2)
+    m.fit(data.train.demos(), data.train.env, lengths=data.lengths_train)
+    pred = m.predict(data.raw_novel[0][:50, :6], env=torch.tensor([1.0], dtype=torch.float64))
+    target, path, row = GripperVia().apply(pred, data.objects["raised_cabinet"], {}, "pose")
+    torch.testing.assert_close(target, pred.mean[-1, 6:9] + torch.tensor([0.0, 0.05, 0.0]).double())
+    assert row["via_converged"] and row["via_iterations"] == 1
+    assert (
+        float((path[-1] - target).norm()) == pytest.approx(row["via_error"])
+        and row["via_error"] < 1e-3
+    )
+    assert math.isnan(row["via_limit_excess"])

@@ -231,34 +231,60 @@ class GripperVia:
             raise ValueError(f"gripper_via.step must be an int, got {step!r}")
         return cls(**fields)
 
-    def apply(self, prediction, geometry: ObjectGeometry, cover: dict):
+    def apply(self, prediction, geometry: ObjectGeometry, cover: dict, robot_space="joints"):
         """(target (3,), conditioned gripper path (T, 3), the ``via_*`` row entries) for one
-        joint-space prediction of the task."""
-        arm = BaxterLeftArm()
-        before = arm.forward_kinematics(prediction.mean[self.step, N_HUMAN:]).position
+        prediction of the task.
+
+        Joint-space predictions go through :func:`eaip_torch.kinematics.gripper_via_points`.
+        In pose space the gripper position is itself three DoFs (6-8), linear in theta, so
+        the via-point is one exact conditioning (``Prediction.condition``, with the noise
+        ``noise_std`` in every coordinate): 1 iteration, and no joint-limit excess
+        (``via_limit_excess`` NaN: the joints come from IK only when scored)."""
+        _check_space(robot_space)
+        if robot_space == "joints":
+            arm = BaxterLeftArm()
+            before = arm.forward_kinematics(prediction.mean[self.step, N_HUMAN:]).position
+        else:
+            before = prediction.mean[self.step, N_HUMAN : N_HUMAN + 3]
         if self.position is not None:
             target = torch.tensor(self.position, dtype=torch.float64)
         else:
             target = before + torch.tensor(self.offset, dtype=torch.float64)
-        res = gripper_via_points(
-            prediction,
-            self.step,
-            target,
-            joint_dofs=range(N_HUMAN, N_HUMAN + 7),
-            noise_std=self.noise_std,
-            tolerance=self.tolerance,
-            max_iterations=self.max_iterations,
-            arm=arm,
-        )
-        path = arm.forward_kinematics(res.prediction.mean[:, N_HUMAN:]).position
+        if robot_space == "joints":
+            res = gripper_via_points(
+                prediction,
+                self.step,
+                target,
+                joint_dofs=range(N_HUMAN, N_HUMAN + 7),
+                noise_std=self.noise_std,
+                tolerance=self.tolerance,
+                max_iterations=self.max_iterations,
+                arm=arm,
+            )
+            path = arm.forward_kinematics(res.prediction.mean[:, N_HUMAN:]).position
+            error, settled = float(res.error[0]), bool(res.settled)
+            iterations, excess = int(res.iterations), float(res.limit_excess)
+        else:
+            dofs = list(range(N_HUMAN, N_HUMAN + 3))
+            spread = float(prediction.prior.scale[dofs].max())
+            conditioned = prediction.condition(
+                self.step, target, dofs=dofs, noise_var=(self.noise_std / spread) ** 2
+            )
+            path = conditioned.mean[:, N_HUMAN : N_HUMAN + 3]
+            error, settled, iterations, excess = (
+                float((path[self.step] - target).norm()),
+                True,
+                1,
+                math.nan,
+            )
         result = covering_success(path, geometry, **cover)
         row = {
-            "via_error_before": float(res.error_before[0]),
-            "via_error": float(res.error[0]),
-            "via_converged": bool(res.converged),
-            "via_settled": bool(res.settled),
-            "via_iterations": int(res.iterations),
-            "via_limit_excess": float(res.limit_excess),
+            "via_error_before": float((before - target).norm()),
+            "via_error": error,
+            "via_converged": settled and error <= self.tolerance,
+            "via_settled": settled,
+            "via_iterations": iterations,
+            "via_limit_excess": excess,
             "via_success": result.success,
             "via_min_clearance": result.min_clearance,
             "via_end_height": result.end_height,
@@ -465,7 +491,8 @@ def evaluate_task(
             ``{"step": -1, "offset": [0, 0.05, 0]}``) every joint-space prediction is also
             conditioned on (:func:`eaip_torch.kinematics.gripper_via_points`); its hit error,
             convergence and the conditioned motion's covering success go into the rows as
-            ``via_*``. ``None``: none. Pose-space predictions skip it (with a warning).
+            ``via_*``. ``None``: none. In pose space it is one exact conditioning of the
+            position DoFs (:meth:`GripperVia.apply`).
     """
     if isinstance(n_observed, bool) or not isinstance(n_observed, int) or n_observed < 3:
         raise ValueError(f"n_observed must be an int >= 3, got {n_observed!r}")
@@ -481,13 +508,6 @@ def evaluate_task(
         raise ValueError(f"models must be a non-empty subset of ('ip', 'eaip'), got {models!r}")
     space = data.robot_space
     via = GripperVia.from_config(gripper_via)
-    if via is not None and space != "joints":
-        warnings.warn(
-            "gripper_via needs joint-space predictions (data.robot_space=joints); in pose space "
-            "the gripper position is a DoF: condition it with Prediction.condition. Skipped.",
-            stacklevel=2,
-        )
-        via = None
     train = data.train
     demos = train.demos()
     s, t = demos.shape[:2]
@@ -553,7 +573,9 @@ def evaluate_task(
         if via is not None:
             geom = data.objects[label]
             cover = dict(min_clearance=min_clearance, end_tolerance=end_tolerance)
-            record.via_target, record.gripper_via, via_row = via.apply(predictions[k], geom, cover)
+            record.via_target, record.gripper_via, via_row = via.apply(
+                predictions[k], geom, cover, space
+            )
             row.update(via_row)
         rows.append(row)
         records.append(record)
@@ -757,8 +779,8 @@ def fig_gripper_via(results: TaskResults, data: BaxterData, out_dir, model: str 
         geom = data.objects[rec.label]
         g, gv, tgt = rec.gripper_pred, rec.gripper_via, rec.via_target
         tag = f"{rec.label} ({geom.height:.2f} m)" + (" novel" if rec.split == "novel" else "")
-        err = 100 * rec.row["via_error"]
         ok = "hit" if rec.row["via_converged"] else "NOT converged"
+        err = 1000 * rec.row["via_error"]
         _draw_box(ax3, geom, c, alpha=0.08)
         ax3.plot(g[:, 0], g[:, 1], _floor(g[:, 2]), color=c, lw=1.2, ls="--")
         ax3.plot(gv[:, 0], gv[:, 1], _floor(gv[:, 2]), color=c, lw=2, label=tag)
@@ -771,7 +793,7 @@ def fig_gripper_via(results: TaskResults, data: BaxterData, out_dir, model: str 
             _floor(gv[:, 2]),
             color=c,
             lw=2,
-            label=f"{rec.model.upper()} {tag}: {ok}, {err:.2f} cm, "
+            label=f"{rec.model.upper()} {tag}: {ok}, {err:.3f} mm off, "
             f"covering {'yes' if rec.row['via_success'] else 'NO'}",
         )
         ax2.scatter([tgt[1]], [_floor(tgt[2])], color=c, marker="*", s=140, zorder=5)
