@@ -142,6 +142,7 @@ def test_unreachable_target_is_reported_not_accepted(pred):
         (dict(targets=[[[0.1, 0.2, 0.3]]]), r"targets must have shape .*unbatched prediction"),
         (dict(joint_dofs=[6, 7, 8]), r"joint_dofs must be 7 distinct DoF indices in \[0, 13\)"),
         (dict(joint_dofs=list(range(7, 14))), r"joint_dofs must be 7 distinct"),
+        (dict(joint_dofs=6), r"joint_dofs must be 7 distinct"),
         (dict(noise_std=0.0), r"noise_std"),
         (dict(tolerance=-1.0), r"tolerance"),
         (dict(max_iterations=0), r"max_iterations"),
@@ -151,6 +152,11 @@ def test_bad_inputs_name_the_argument(pred, kwargs, match):
     args = dict(steps=-1, targets=[0.6, 0.6, 0.0]) | kwargs
     with pytest.raises(ValueError, match=match):
         gripper_via_points(pred, args.pop("steps"), args.pop("targets"), **args)
+
+
+def test_a_prediction_is_required(pred):
+    with pytest.raises(TypeError, match="prediction must be an eaip_torch Prediction"):
+        gripper_via_points(pred.mean, -1, [0.6, 0.6, 0.0])
 
 
 def test_a_batched_prediction_needs_batched_targets(small, model):

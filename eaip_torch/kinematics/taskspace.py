@@ -37,6 +37,7 @@ import torch
 from .._checks import as_tensor, check_finite, check_int, check_positive
 from ..conditioning import check_steps
 from ..evidence import information
+from ..primitives import Prediction
 from .baxter import JOINT_LOWER, JOINT_UPPER, N_JOINTS, BaxterLeftArm, _default_arm
 
 __all__ = ["GripperViaResult", "gripper_via_points"]
@@ -66,7 +67,7 @@ class GripperViaResult:
             joint position limits, rad (0 inside them).
     """
 
-    prediction: object
+    prediction: Prediction
     converged: torch.Tensor
     settled: torch.Tensor
     error: torch.Tensor
@@ -102,7 +103,10 @@ def _check_dofs(joint_dofs, prior) -> list[int]:
                 f"not the arm's {N_JOINTS} joint angles"
             )
         return free
-    dofs = list(joint_dofs) if not isinstance(joint_dofs, torch.Tensor) else joint_dofs.tolist()
+    try:
+        dofs = joint_dofs.tolist() if isinstance(joint_dofs, torch.Tensor) else list(joint_dofs)
+    except TypeError:
+        dofs = [None]  # not a sequence: reported below
     bad = [d for d in dofs if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d < n]
     if len(dofs) != N_JOINTS or bad or len(set(dofs)) != N_JOINTS:
         raise ValueError(
@@ -163,6 +167,11 @@ def gripper_via_points(
         :class:`GripperViaResult`: the conditioned prediction, whether it converged and the
         distance that remains at each target.
     """
+    if not isinstance(prediction, Prediction):
+        raise TypeError(
+            f"prediction must be an eaip_torch Prediction (from model.predict), got "
+            f"{type(prediction).__name__}"
+        )
     arm = arm or _default_arm()
     prior = prediction.prior
     length = prediction.mean.shape[-2]
