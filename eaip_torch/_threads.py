@@ -7,12 +7,17 @@ real-time loop pinned with ``torch.set_num_threads(1)``) everything runs in the 
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 _POOL: list = [None, 0]
 _LOCK = threading.Lock()
+# a forked child has none of the parent's pool threads: it starts a pool of its own (a pool
+# inherited from the parent would queue work that no thread ever runs)
+if hasattr(os, "register_at_fork"):  # POSIX
+    os.register_at_fork(after_in_child=lambda: _POOL.__setitem__(slice(None), [None, 0]))
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:

@@ -45,18 +45,49 @@ SUBSETS = {
         "tests/test_properties.py",
         "tests/test_primitives.py",
     ],
+    # the prediction engine: the evidence terms, the fitted prior and its pipeline, and the
+    # strategies (the kept tables against the per-call maths)
+    "evidence": [
+        "tests/test_engine.py",
+        "tests/test_reference_eq14.py",
+        "tests/test_properties.py",
+        "tests/test_gradients.py",
+    ],
+    "engine": [
+        "tests/test_engine.py",
+        "tests/test_reference_eq14.py",
+        "tests/test_properties.py",
+        "tests/test_primitives.py",
+    ],
+    "strategy": [
+        "tests/test_engine.py",
+        "tests/test_primitives.py",
+        "tests/test_reference_eq14.py",
+    ],
+}
+
+# tests left out of a module's subset because they take many seconds each (mutmut runs the
+# subset once per mutant); what only they reach shows up as "untested" or "live"
+SLOW = {
+    "environment": ["mlp_fits_the_training_pairs", "mlp_likelihood_saves_and_loads"],
+    "engine": ["learned_hyperparameters_belong_to_the_model"],
+    "evidence": ["learned_hyperparameters_belong_to_the_model"],
+    "strategy": ["learned_hyperparameters_belong_to_the_model"],
 }
 
 
 def _config(module: str, tests: list[str]) -> str:
     args = ", ".join(f'"{t}"' for t in tests)
+    extra = ", ".join(f'"{a}"' for a in ["-p", "no:cacheprovider", "-x", "-q"])
+    if SLOW.get(module):
+        extra += f', "-k", "{" and ".join("not " + k for k in SLOW[module])}"'
     return (
         "\n[tool.mutmut]\n"
         'source_paths = ["eaip_torch"]\n'
         'also_copy = ["scripts"]\n'
         f'only_mutate = ["eaip_torch/{module}.py"]\n'
         f"pytest_add_cli_args_test_selection = [{args}]\n"
-        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-x", "-q"]\n'
+        f"pytest_add_cli_args = [{extra}]\n"
     )
 
 
