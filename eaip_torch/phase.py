@@ -100,7 +100,7 @@ def _dtw_extend(row: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
         ext = torch.full((*shape[:-1], tb + 1), torch.inf, dtype=row.dtype)
         ext[..., 1:] = row
         csum = torch.zeros((k, *shape[:-1], tb + 1), dtype=row.dtype)
-        csum[..., 1:] = torch.cumsum(cost, dim=-1).movedim(-2, 0)
+        csum[..., 1:] = torch.cumsum(cost, dim=-1).expand(*shape[:-1], k, tb).movedim(-2, 0)
         p = torch.empty(shape, dtype=row.dtype)
         ext_n, p_n = ext.numpy(), p.numpy()
         ext_hi, ext_lo = ext_n[..., 1:], ext_n[..., :-1]

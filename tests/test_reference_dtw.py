@@ -143,3 +143,108 @@ def test_estimate_phase_is_open_end_dtw_and_eq5(grad):
     assert float(pe.phase) == pytest.approx(x_star, rel=1e-14)
     np.testing.assert_allclose(pe.cost.detach().numpy(), cost, rtol=1e-12)
     assert 0.25 * 80 <= t_star <= 0.35 * 80  # the match is where the observation ends
+
+
+# --- the row scan's broadcasting, the paths' dispatch, and each argument's gradient ----------
+
+
+def _sq(a, b):
+    """Squared Euclidean point costs (Ta, Tb), plain numpy."""
+    return ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+
+
+@pytest.mark.parametrize(
+    ("path", "tb"),
+    [("numpy views", 9), ("in-place torch", phase._NUMPY_ROW_MAX // 2 + 10), ("autograd", 9)],
+)
+def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
+    """_dtw_extend(D[i-1, :], cost rows) is D of the longer query, for one row shared by a
+    batch of queries that go on differently, and for a batch of rows that go on alike.
+    The three sizes/flags take the numpy-view scan, the in-place torch scan (rows past the
+    numpy-view limit) and the autograd scan."""
+    g = np.random.default_rng(41)
+    b = np.cumsum(g.normal(size=(tb, 2)), axis=0) * (0.05 if tb > 100 else 1.0)
+    head = [np.cumsum(g.normal(size=(3, 2)), axis=0) for _ in range(2)]
+    tails = [g.normal(size=(2, 2)) for _ in range(2)]
+    grad = path == "autograd"
+
+    def t(x):
+        return torch.tensor(np.asarray(x), requires_grad=grad)
+
+    # one row (prefix head[0]) extended by two different tails: cost (2, 2, Tb)
+    row = ref.dtw_accumulated(head[0], b)[-1]
+    cost = np.stack([_sq(tl, b) for tl in tails])
+    want = [ref.dtw_accumulated(np.concatenate([head[0], tl]), b)[-1] for tl in tails]
+    got = phase._dtw_extend(t(row), t(cost))
+    assert got.shape == (2, tb)
+    # measured <= 2.3e-16 relative (rows of ~1e3 summed costs on the wide grid: 1e-15)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-13)
+    # two rows (prefixes head[0], head[1]) extended by the same tail: cost (2, Tb)
+    rows = np.stack([ref.dtw_accumulated(h, b)[-1] for h in head])
+    want = [ref.dtw_accumulated(np.concatenate([h, tails[0]]), b)[-1] for h in head]
+    got = phase._dtw_extend(t(rows), t(_sq(tails[0], b)))
+    assert got.shape == (2, tb)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-13)
+    # the row passed in is not modified
+    np.testing.assert_array_equal(rows, np.stack([ref.dtw_accumulated(h, b)[-1] for h in head]))
+
+
+def test_a_cost_that_needs_gradients_takes_the_autograd_scan_on_its_own():
+    """A row without gradients (e.g. a stream's row kept from earlier frames) extended by
+    cost rows that need them: the result carries the cost's gradient."""
+    g = np.random.default_rng(42)
+    a, b = np.cumsum(g.normal(size=(5, 2)), axis=0), np.cumsum(g.normal(size=(7, 2)), axis=0)
+    row = torch.tensor(ref.dtw_accumulated(a[:3], b)[-1])
+    cost = torch.tensor(_sq(a[3:], b), requires_grad=True)
+    out = phase._dtw_extend(row, cost)
+    np.testing.assert_allclose(out.detach().numpy(), ref.dtw_accumulated(a, b)[-1], rtol=1e-14)
+    out[-1].backward()
+    # d D[-1, -1] / d cost is 1 on the cells of the (unique) optimal path's last two query
+    # rows, 0 elsewhere: the gradient has only 0s and 1s and the last cell is on it
+    grad = cost.grad.numpy()
+    assert set(np.unique(grad)) <= {0.0, 1.0} and grad[-1, -1] == 1.0 and grad.sum() >= 2
+
+
+@pytest.mark.parametrize("which", ["a", "b"])
+def test_dtw_gradient_through_either_argument_alone(which):
+    """Only one of the two sequences needs gradients; they share their first frame, so the
+    path starts on a point cost of 0, where the square root of cdist has no derivative."""
+    a, b = _pair(50, ta=5, tb=6)
+    b[0] = a[0]
+    ta = torch.tensor(a, requires_grad=which == "a")
+    tb = torch.tensor(b, requires_grad=which == "b")
+    ep.dtw_distance(ta, tb).backward()
+    x = ta if which == "a" else tb
+    if which == "a":
+        want = _numeric_gradient(lambda v: ref.dtw_distance(v, b), a)
+    else:
+        want = _numeric_gradient(lambda v: ref.dtw_distance(a, v), b)
+    # as the two-sided check above: measured <= 1e-9 absolute on gradients of size ~1
+    np.testing.assert_allclose(x.grad.numpy(), want, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    ("a_shape", "b_shape"), [((2, 1, 5, 3), (3, 7, 3)), ((5, 3), (2, 7, 3)), ((4, 5, 3), (7, 3))]
+)
+def test_without_the_compiled_loop_dtw_broadcasts_like_the_reference(monkeypatch, a_shape, b_shape):
+    """A build without a C compiler (and a GPU) aligns by the vectorised scan, with its own
+    point costs (torch.cdist, batch dimensions broadcast)."""
+    monkeypatch.setattr(phase, "_cdtw", None)
+    g = np.random.default_rng(43)
+    a, b = g.normal(size=a_shape), g.normal(size=b_shape)
+    got = ep.dtw_distance(torch.tensor(a), torch.tensor(b))
+    shape = np.broadcast_shapes(a_shape[:-2], b_shape[:-2])
+    assert got.shape == shape
+    aa = np.broadcast_to(a, (*shape, *a_shape[-2:]))
+    bb = np.broadcast_to(b, (*shape, *b_shape[-2:]))
+    want = np.array([ref.dtw_distance(aa[i], bb[i]) for i in np.ndindex(shape)]).reshape(shape)
+    # measured <= 2.2e-16 relative; cdist's root squared back costs a few ulp
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-14)
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_zero_dof_sequences_on_the_vectorised_paths(monkeypatch, grad):
+    monkeypatch.setattr(phase, "_cdtw", None)
+    a = torch.zeros(4, 0, dtype=torch.float64, requires_grad=grad)
+    z = ep.dtw_distance(a, torch.zeros(2, 6, 0))
+    assert z.shape == (2,) and bool((z == 0).all())
