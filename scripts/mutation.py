@@ -32,7 +32,12 @@ OUT = ROOT / "outputs" / "mutation"
 SUBSETS = {
     "_io": ["tests/test_io.py"],
     "dmp": ["tests/test_reference_dmp.py", "tests/test_dmp_edges.py", "tests/test_dmp.py"],
-    "phase": ["tests/test_reference_dtw.py", "tests/test_phase_edges.py", "tests/test_phase.py"],
+    "phase": [
+        "tests/test_reference_dtw.py",
+        "tests/test_phase_edges.py",
+        "tests/test_phase.py",
+        "tests/test_streaming.py",  # a stream's features and row, one frame at a time
+    ],
     "gaussian": [
         "tests/test_gaussian.py",
         "tests/test_gaussian_edges.py",
@@ -74,17 +79,20 @@ SLOW = {
     "evidence": ["learned_hyperparameters_belong_to_the_model"],
     "strategy": ["learned_hyperparameters_belong_to_the_model"],
 }
+# left out of every subset: it traces the names of the functions a prediction calls, which
+# mutmut's trampolines rename (it checks the README's map, not the maths)
+NOT_UNDER_MUTMUT = ["readme_equation_map"]
 
 
 def _config(module: str, tests: list[str]) -> str:
     args = ", ".join(f'"{t}"' for t in tests)
     extra = ", ".join(f'"{a}"' for a in ["-p", "no:cacheprovider", "-x", "-q"])
-    if SLOW.get(module):
-        extra += f', "-k", "{" and ".join("not " + k for k in SLOW[module])}"'
+    left_out = NOT_UNDER_MUTMUT + SLOW.get(module, [])
+    extra += f', "-k", "{" and ".join("not " + k for k in left_out)}"'
     return (
         "\n[tool.mutmut]\n"
         'source_paths = ["eaip_torch"]\n'
-        'also_copy = ["scripts"]\n'
+        'also_copy = ["scripts", "README.md"]\n'
         f'only_mutate = ["eaip_torch/{module}.py"]\n'
         f"pytest_add_cli_args_test_selection = [{args}]\n"
         f"pytest_add_cli_args = [{extra}]\n"
@@ -103,6 +111,7 @@ def prepare(module: str) -> Path:
     for folder in ("tests", "scripts"):  # the Hydra configs are in eaip_torch/conf
         if (ROOT / folder).is_dir():
             shutil.copytree(ROOT / folder, work / folder, ignore=ignore)
+    shutil.copy(ROOT / "README.md", work / "README.md")  # test_engine reads its equation map
     text = (ROOT / "pyproject.toml").read_text()
     (work / "pyproject.toml").write_text(text + _config(module, SUBSETS[module]))
     return work
@@ -134,7 +143,10 @@ def results(module: str) -> dict[str, list[str]]:
 
 _SHOW = """
 import json, sys
-from mutmut.__main__ import find_mutant, get_diff_for_mutant
+try:  # mutmut >= 3.10
+    from mutmut.mutation.diff_apply import find_mutant, get_diff_for_mutant
+except ImportError:
+    from mutmut.__main__ import find_mutant, get_diff_for_mutant
 out = {}
 for name in json.load(sys.stdin):
     out[name] = get_diff_for_mutant(name, path=find_mutant(name).path)

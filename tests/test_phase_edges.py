@@ -158,3 +158,76 @@ def test_many_threads_give_the_compiled_loop_the_same_answer():
         torch.set_num_threads(old)
     want = [ref.dtw_distance(a[i], b) for i in range(70)]
     np.testing.assert_allclose(got.numpy(), want, rtol=1e-14)
+
+
+# --- what the reference checks above left open (see docs/mutation-report.md) ---------------
+
+
+def test_batched_displacement_and_velocity_features_match_one_at_a_time():
+    """The two feature blocks are joined along the DoFs, also for a batch (B, T', n)."""
+    pairs = [_pair(s) for s in (21, 22)]
+    obs = torch.tensor(np.stack([o for o, _ in pairs]))
+    refm = pairs[0][1]
+    kw = {"features": "displacement+velocity", "alpha_x": 2.0, "tau": 1.5}
+    pe = ep.estimate_phase(obs, torch.tensor(refm), **kw)
+    for i, (o, _) in enumerate(pairs):
+        t_star, _, cost = _reference_phase(o, refm, "displacement+velocity", True, None, 0.0)
+        assert int(pe.t_star[i]) == t_star
+        np.testing.assert_allclose(pe.cost[i].numpy(), cost, rtol=1e-12)  # as above
+
+
+def test_the_rate_prior_is_off_unless_weighted():
+    """rate alone changes the velocity features' scale, not the cost's prior; rate_weight
+    without a rate has nothing to weigh."""
+    obs, refm = _pair(23)
+    o, r = torch.tensor(obs), torch.tensor(refm)
+    kw = {"features": "displacement", "alpha_x": 2.0, "tau": 1.5}
+    plain = ep.estimate_phase(o, r, **kw)
+    # displacement features do not depend on the rate: with no weight the costs are equal
+    assert torch.equal(ep.estimate_phase(o, r, rate=3.0, **kw).cost, plain.cost)
+    assert torch.equal(ep.estimate_phase(o, r, rate_weight=2.0, **kw).cost, plain.cost)
+
+
+def test_a_float32_reference_is_aligned_in_float64():
+    obs, refm = _pair(24)
+    want = ep.estimate_phase(torch.tensor(obs), torch.tensor(refm.astype(np.float32)).double())
+    got = ep.estimate_phase(torch.tensor(obs), torch.tensor(refm, dtype=torch.float32))
+    assert got.cost.dtype == torch.float64 and torch.equal(got.t_star, want.t_star)
+    np.testing.assert_allclose(got.cost.numpy(), want.cost.numpy(), rtol=1e-15)  # same numbers
+
+
+def test_the_frame_numbers_are_right_on_a_cold_cache_and_the_cache_stays_bounded():
+    """The normalisation's frame numbers j = 1 ... T (kept per length): right when they are
+    first made, and at most 65 lengths are kept."""
+    obs, refm = _pair(25)
+    phase._FRAMES.clear()
+    pe = ep.estimate_phase(torch.tensor(obs), torch.tensor(refm), alpha_x=2.0, tau=1.5)
+    t_star, _, cost = _reference_phase(obs, refm, "displacement", True, None, 0.0)
+    assert int(pe.t_star) == t_star
+    np.testing.assert_allclose(pe.cost.numpy(), cost, rtol=1e-12)
+    for n in range(3, 80):
+        j = phase._frames(n, torch.float64, torch.device("cpu"))
+        assert j.dtype == torch.float64 and torch.equal(j, torch.arange(1.0, n + 1))
+        assert len(phase._FRAMES) <= 65
+    assert phase._frames(5, torch.float32, torch.device("cpu")).dtype == torch.float32
+
+
+def test_dtw_distance_rejects_ranks_it_does_not_take_by_name():
+    with pytest.raises(ValueError, match=r"a must have shape \(\.\.\., Ta, D\)"):
+        ep.dtw_distance(torch.zeros(3), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match=r"b must have shape \(\.\.\., Tb, D\)"):
+        ep.dtw_distance(torch.zeros(4, 3), torch.zeros(3))
+    eight = torch.zeros((1,) * 6 + (3, 2))  # 8 dims: one more than the 7 documented
+    with pytest.raises(ValueError, match=r"a must have shape"):
+        ep.dtw_distance(eight, torch.zeros(3, 2))
+    with pytest.raises(ValueError, match=r"b must have shape"):
+        ep.dtw_distance(torch.zeros(3, 2), eight)
+
+
+@pytest.mark.parametrize("big", ["a", "b"])
+def test_dtw_distance_that_overflows_says_so(big):
+    huge = torch.full((3, 2), 1e200, dtype=torch.float64)
+    small = torch.zeros(4, 2, dtype=torch.float64)
+    a, b = (huge, small) if big == "a" else (small, huge)
+    with pytest.raises(ValueError, match="overflowed float64: a and b reach 1e\\+200"):
+        ep.dtw_distance(a, b)

@@ -248,3 +248,17 @@ def test_zero_dof_sequences_on_the_vectorised_paths(monkeypatch, grad):
     a = torch.zeros(4, 0, dtype=torch.float64, requires_grad=grad)
     z = ep.dtw_distance(a, torch.zeros(2, 6, 0))
     assert z.shape == (2,) and bool((z == 0).all())
+
+
+def test_point_costs_do_not_cancel_for_near_identical_frames_far_from_the_origin(monkeypatch):
+    """Far from the origin, |a|^2 + |b|^2 - 2 a.b loses every digit of a small distance; the
+    point costs are summed from coordinate differences instead (the uncompiled build, and
+    more than 25 frames, where torch.cdist would switch to that matrix-product form)."""
+    monkeypatch.setattr(phase, "_cdtw", None)
+    g = np.random.default_rng(44)
+    b = 1e4 + np.cumsum(g.normal(size=(40, 3)), axis=0)
+    a = b[:30] + 1e-3 * g.normal(size=(30, 3))
+    want = ref.dtw_distance(a, b)
+    got = float(ep.dtw_distance(torch.tensor(a), torch.tensor(b)))
+    # measured 3.2e-15 relative; the matrix-product form is off by 2.9e-9 relative here
+    assert got == pytest.approx(want, rel=3e-14)
