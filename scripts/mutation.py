@@ -53,19 +53,24 @@ SUBSETS = {
     # the prediction engine: the evidence terms, the fitted prior and its pipeline, and the
     # strategies (the kept tables against the per-call maths)
     "evidence": [
+        "tests/test_evidence_terms.py",
         "tests/test_engine.py",
         "tests/test_reference_eq14.py",
         "tests/test_properties.py",
         "tests/test_gradients.py",
+        "tests/test_environment.py",  # relinearised e* rows (a nonlinear h)
     ],
     "engine": [
         "tests/test_engine.py",
+        "tests/test_evidence_terms.py",
         "tests/test_reference_eq14.py",
         "tests/test_properties.py",
         "tests/test_primitives.py",
+        "tests/test_environment.py",
     ],
     "strategy": [
         "tests/test_engine.py",
+        "tests/test_evidence_terms.py",
         "tests/test_primitives.py",
         "tests/test_reference_eq14.py",
     ],
@@ -75,8 +80,16 @@ SUBSETS = {
 # subset once per mutant); what only they reach shows up as "untested" or "live"
 SLOW = {
     "environment": ["mlp_fits_the_training_pairs", "mlp_likelihood_saves_and_loads"],
-    "engine": ["learned_hyperparameters_belong_to_the_model"],
-    "evidence": ["learned_hyperparameters_belong_to_the_model"],
+    "engine": [
+        "learned_hyperparameters_belong_to_the_model",
+        "mlp_fits_the_training_pairs",
+        "mlp_likelihood_saves_and_loads",
+    ],
+    "evidence": [
+        "learned_hyperparameters_belong_to_the_model",
+        "mlp_fits_the_training_pairs",
+        "mlp_likelihood_saves_and_loads",
+    ],
     "strategy": ["learned_hyperparameters_belong_to_the_model"],
 }
 # left out of every subset: it traces the names of the functions a prediction calls, which
@@ -142,14 +155,21 @@ def results(module: str) -> dict[str, list[str]]:
 
 
 _SHOW = """
-import json, sys
+import json, sys, time
 try:  # mutmut >= 3.10
     from mutmut.mutation.diff_apply import find_mutant, get_diff_for_mutant
 except ImportError:
     from mutmut.__main__ import find_mutant, get_diff_for_mutant
 out = {}
 for name in json.load(sys.stdin):
-    out[name] = get_diff_for_mutant(name, path=find_mutant(name).path)
+    for attempt in range(5):  # a run still going rewrites the verdict files meanwhile
+        try:
+            out[name] = get_diff_for_mutant(name, path=find_mutant(name).path)
+            break
+        except Exception:
+            if attempt == 4:
+                raise
+            time.sleep(0.5)
 json.dump(out, sys.stdout)
 """
 

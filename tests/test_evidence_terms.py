@@ -1,0 +1,157 @@
+"""The evidence terms' algebra (eaip_torch/evidence.py) on the cases the model's default path
+does not reach: information kept without its Lambda, shared and per-row noise, evidence from
+a kept factor's parts, a batch searched in chunks, the forcing-space frames. Written to kill
+the mutants that survived the engine's tests (see docs/mutation-report.md)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import eaip_torch as ep
+from eaip_torch import evidence
+from eaip_torch.strategy import KeptTables, PerCall
+
+
+def _rows(seed, b=3, m=7, r=4):
+    g = torch.Generator().manual_seed(seed)
+    rows = torch.randn(b, m, r, dtype=torch.float64, generator=g)
+    resid = torch.randn(b, m, dtype=torch.float64, generator=g)
+    noise = 0.1 + torch.rand(m, dtype=torch.float64, generator=g)
+    return rows, resid, noise
+
+
+def _dense_log_evidence(rows, resid, noise):
+    """log N(resid; 0, B B^T + diag(R)) per item, by numpy's dense solve and slogdet."""
+    out = []
+    for bi, ri in zip(rows.numpy(), resid.numpy(), strict=True):
+        cov = bi @ bi.T + np.diag(np.broadcast_to(noise.numpy(), ri.shape))
+        _, logdet = np.linalg.slogdet(cov)
+        quad = ri @ np.linalg.solve(cov, ri)
+        out.append(-0.5 * (quad + logdet + len(ri) * math.log(2 * math.pi)))
+    return np.array(out)
+
+
+def _close(got, want, tol):
+    """max |got - want| <= tol max |want| (errors relative to the array's size)."""
+    got, want = np.asarray(got), np.asarray(want)
+    assert np.abs(got - want).max() <= tol * np.abs(want).max(), np.abs(got - want).max()
+
+
+def test_information_per_row_and_shared_noise():
+    """lam, eta, quad and log det R from their definitions, for per-row variances (m,) and
+    for one shared 0-dim variance; log det R has one value per item (B,) with per-row noise."""
+    rows, resid, noise = _rows(0)
+    for nv in (noise, torch.tensor(0.37, dtype=torch.float64)):
+        info = evidence.information(rows, resid, nv)
+        r_inv = np.diag(1 / np.broadcast_to(nv.numpy(), (rows.shape[1],)))
+        for i in range(rows.shape[0]):
+            bi, ri = rows[i].numpy(), resid[i].numpy()
+            # the same sums in another order: measured <= 3.9e-16 relative
+            _close(info.lam[i].numpy(), bi.T @ r_inv @ bi, 4e-15)
+            _close(info.eta[i].numpy(), bi.T @ r_inv @ ri, 4e-15)
+            _close(float(info.quad[i]), ri @ r_inv @ ri, 4e-15)
+        want = float(np.log(np.broadcast_to(nv.numpy(), (rows.shape[1],))).sum())
+        logdet = torch.as_tensor(info.logdet)
+        if nv.dim():
+            assert logdet.shape == (rows.shape[0],)
+        np.testing.assert_allclose(logdet.numpy(), want, rtol=1e-14)
+        assert info.m == rows.shape[1]
+
+
+def test_log_evidence_is_the_dense_gaussian_from_any_parts_given():
+    """log_evidence from the information alone, and from a caller that passes only
+    log det C or only eta^T C^-1 eta (the rest is formed): the dense Gaussian each time."""
+    rows, resid, noise = _rows(1)
+    info = evidence.information(rows, resid, noise)
+    want = _dense_log_evidence(rows, resid, noise)
+    ll, chol = evidence.log_evidence(info)
+    # measured <= 4.8e-16 relative against the dense slogdet / solve
+    np.testing.assert_allclose(ll.numpy(), want, rtol=5e-15)
+    logdet_c = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+    u = torch.linalg.solve_triangular(chol, info.eta.unsqueeze(-1), upper=False)
+    q = u.squeeze(-1).square().sum(-1)
+    for kw in ({"logdet_chol": logdet_c}, {"eta_cinv_eta": q}, {"chol": chol}):
+        np.testing.assert_allclose(evidence.log_evidence(info, **kw)[0].numpy(), want, rtol=5e-15)
+    # the posterior of eq 14 in information form: (I + Lambda)^-1 eta (measured 8e-16)
+    z, _ = evidence.condition(info)
+    eye = np.eye(rows.shape[-1])
+    for i in range(rows.shape[0]):
+        _close(z[i].numpy(), np.linalg.solve(eye + info.lam[i].numpy(), info.eta[i].numpy()), 1e-14)
+
+
+def test_information_without_lambda_and_with_a_number_for_logdet_broadcasts_and_selects():
+    """Information kept without its Lambda (a strategy keeps the factor instead), with
+    log det R a number or a 0-dim tensor: expanding to candidates and selecting items keep
+    that form and the values."""
+    rows, resid, _ = _rows(2)
+    shared = evidence.information(rows, resid, torch.tensor(0.5, dtype=torch.float64))
+    assert torch.is_tensor(shared.logdet) and shared.logdet.dim() == 0
+    for logdet in (shared.logdet, 3.25):
+        info = evidence.Information(None, shared.eta, shared.quad, logdet, shared.m)
+        ex = info.expand_candidates()
+        assert ex.lam is None
+        assert ex.eta.shape == (3, 1, 4) and ex.quad.shape == (3, 1)
+        assert torch.equal(ex.eta[:, 0], shared.eta) and torch.equal(ex.quad[:, 0], shared.quad)
+        assert float(torch.as_tensor(ex.logdet).reshape(-1)[0]) == float(logdet)
+        sel = info.select(slice(1, 3))
+        assert sel.lam is None and torch.equal(sel.eta, shared.eta[1:3])
+        assert float(torch.as_tensor(sel.logdet)) == float(logdet)
+        # a sum with information that has its Lambda: lam stays None, the rest adds
+        total = info + shared
+        assert total.lam is None and total.m == 2 * shared.m
+        assert torch.equal(total.eta, 2 * shared.eta)
+    # per-item log det R (B,): both follow the items
+    per = evidence.information(rows, resid, _rows(2)[2])
+    assert per.expand_candidates().logdet.shape == (3, 1)
+    assert torch.equal(per.select(torch.tensor([2, 0])).logdet, per.logdet[[2, 0]])
+    assert torch.equal(per.select(torch.tensor([2, 0])).lam, per.lam[[2, 0]])
+
+
+class _TwoAtATime(PerCall):
+    """A strategy whose batched search takes two items at a time (as a batch too large for
+    one pass is taken)."""
+
+    def chunk(self, prior, observed, cand, token):
+        return 2
+
+
+class _TwoAtATimeKept(KeptTables):
+    def chunk(self, prior, observed, cand, token):
+        return 2
+
+
+@pytest.mark.parametrize("space", ["position", "forcing"])
+def test_a_batch_searched_in_chunks_equals_one_pass(small_toy, space):
+    m = ep.EnvironmentAdaptiveIP([0, 1], obs_space=space, noise_var=1e-3)
+    m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    obs, _ = small_toy.observe(20)
+    env = small_toy.test_env
+    m.prediction_strategy = PerCall()
+    want = m.predict(obs, env=env)
+    for strat in (_TwoAtATime(), _TwoAtATimeKept()):
+        m.prediction_strategy = strat
+        got = m.predict(obs, env=env)
+        assert torch.equal(got.t_star, want.t_star)
+        scale = float(want.mean.abs().max())
+        # the same sums in another grouping: measured <= 8e-16 relative
+        assert float((got.mean - want.mean).abs().max()) <= 1e-14 * scale
+        assert float((got.std - want.std).abs().max()) <= 1e-14 * float(want.std.max())
+
+
+def test_frames_are_the_prior_s_observation_space(small_toy):
+    obs, _ = small_toy.observe(20)
+    for space, term in (
+        ("position", evidence.position_frames),
+        ("forcing", evidence.forcing_frames),
+    ):
+        m = ep.InteractionPrimitive([0, 1], obs_space=space, noise_var=1e-3)
+        m.fit(small_toy.train, lengths=small_toy.train_lengths)
+        z, _ = m.standardise_observed(obs)
+        t_star = torch.full((z.shape[0],), 40)
+        got, want = evidence.frames(m.prior, z, t_star), term(m.prior, z, t_star)
+        assert torch.equal(got.eta, want.eta) and torch.equal(got.lam, want.lam)
+        # and the two spaces are different rows (so the choice is visible)
+        other = evidence.forcing_frames if space == "position" else evidence.position_frames
+        assert not torch.allclose(other(m.prior, z, t_star).eta, want.eta)
