@@ -44,7 +44,11 @@ SUBSETS = {
         "tests/test_gradients.py",
         "tests/test_properties.py",
     ],
-    "environment": ["tests/test_reference_env.py", "tests/test_environment.py"],
+    "environment": [
+        "tests/test_reference_env.py",
+        "tests/test_mlp_likelihood.py",  # the MLP on short trainings (the slow ones left out)
+        "tests/test_environment.py",
+    ],
     "primitives": [
         "tests/test_reference_eq14.py",
         "tests/test_properties.py",
