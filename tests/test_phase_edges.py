@@ -231,3 +231,35 @@ def test_dtw_distance_that_overflows_says_so(big):
     a, b = (huge, small) if big == "a" else (small, huge)
     with pytest.raises(ValueError, match="overflowed float64: a and b reach 1e\\+200"):
         ep.dtw_distance(a, b)
+
+
+@pytest.mark.parametrize(
+    ("a_shape", "b_shape"),
+    [((40, 6, 2), (8, 2)), ((70, 6, 2), (70, 8, 2)), ((2, 35, 6, 2), (2, 35, 8, 2))],
+)
+def test_the_compiled_loop_splits_any_batch_across_threads(a_shape, b_shape):
+    """Batches with fewer pairs than two threads' worth (40: one thread), with a reference
+    per item (not shared), and with two batch dimensions, on two threads."""
+    g = np.random.default_rng(10)
+    a, b = g.normal(size=a_shape), g.normal(size=b_shape)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        got = ep.dtw_distance(torch.tensor(a), torch.tensor(b))
+    finally:
+        torch.set_num_threads(old)
+    shape = np.broadcast_shapes(a_shape[:-2], b_shape[:-2])
+    aa = np.broadcast_to(a, (*shape, *a_shape[-2:]))
+    bb = np.broadcast_to(b, (*shape, *b_shape[-2:]))
+    want = np.array([ref.dtw_distance(aa[i], bb[i]) for i in np.ndindex(shape)]).reshape(shape)
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-14)  # as the test above
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug for the lead: a reference of 0 frames passes estimate_phase's checks and "
+    "fails later with IndexError from argmin, not a ValueError naming 'reference'",
+)
+def test_an_empty_reference_is_refused_by_name():
+    with pytest.raises(ValueError, match="reference"):
+        ep.estimate_phase(torch.zeros(5, 2), torch.zeros(0, 2))
