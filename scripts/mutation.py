@@ -96,9 +96,10 @@ SLOW = {
     ],
     "strategy": ["learned_hyperparameters_belong_to_the_model"],
 }
-# left out of every subset: it traces the names of the functions a prediction calls, which
-# mutmut's trampolines rename (it checks the README's map, not the maths)
-NOT_UNDER_MUTMUT = ["readme_equation_map"]
+# left out of every subset: the first traces the names of the functions a prediction calls,
+# which mutmut's trampolines rename (it checks the README's map, not the maths); the second
+# registers a likelihood class for the whole process, and mutmut runs the tests twice in one
+NOT_UNDER_MUTMUT = ["readme_equation_map", "user_likelihood_plugs_in_by_hydra_config"]
 
 
 def _config(module: str, tests: list[str]) -> str:
@@ -264,6 +265,27 @@ _SYM = "symmetrising a matrix that is already symmetric (to rounding): the same 
 _EYE = "an identity in float32 promotes exactly (0 and 1) in the float64 arithmetic it enters"
 _SQ = "the matrix is square: shape[-2] == shape[-1]"
 _U31 = "scale has shape (..., 1): unsqueeze(-2) and unsqueeze(-1) both give (..., 1, 1)"
+_CDIST0 = (
+    "points of 0 dimensions (D = 0) then go to torch.cdist, which returns the same zeros as the"
+    " direct branch (test_zero_dof_sequences_on_the_vectorised_paths passes either way)"
+)
+_BRANCH = (
+    "a dimension count sent to the other branch: exact differences summed, or cdist's direct"
+    " kernel squared back; the same squared distances to a few ulp, no autograd involved"
+)
+_SCAN = (
+    "the choice between two scans of the same recursion (compiled loop, numpy views, in-place"
+    " torch or autograd scan), each checked against the brute force: speed only"
+)
+_EMPTY = (
+    "a sequence of 0 frames never gets here: dtw_distance refuses it (check_dtw_inputs), and"
+    " estimate_phase needs 3 observed frames (an empty reference fails either way: xfail test)"
+)
+_F64 = "as_tensor's default dtype is float64, which the other argument already has"
+_SCALE = (
+    "obs / s promotes s to obs's float64 exactly (every float dtype embeds in float64): the"
+    " same quotient"
+)
 # survivors read one by one and found equivalent: mutant name -> why
 EQUIVALENT: dict[str, str] = {
     "eaip_torch._io.x_write_atomic__mutmut_30": "os.umask(1) only reads the umask: the value"
@@ -305,6 +327,39 @@ EQUIVALENT: dict[str, str] = {
     "eaip_torch.gaussian.x_latent_factor__mutmut_4": _EYE,
     "eaip_torch.gaussian.x_latent_factor__mutmut_7": _EYE,
     "eaip_torch.gaussian.x_latent_factor__mutmut_10": _SQ,
+    # phase
+    "eaip_torch.phase.x__sq_dist__mutmut_3": _CDIST0,
+    "eaip_torch.phase.x__sq_dist__mutmut_4": _CDIST0,
+    "eaip_torch.phase.x__sq_dist__mutmut_5": _BRANCH,
+    "eaip_torch.phase.x__sq_dist__mutmut_6": _BRANCH,
+    "eaip_torch.phase.x__dtw_extend__mutmut_8": _SCAN,
+    "eaip_torch.phase.x__dtw_extend__mutmut_76": _SCAN,
+    "eaip_torch.phase.x__dtw_extend__mutmut_77": _SCAN,
+    "eaip_torch.phase.x__dtw_extend__mutmut_79": _SCAN,
+    "eaip_torch.phase.x__dtw_extend__mutmut_161": "the copy's memory layout only: the in-place"
+    " scan writes the same numbers into it either way",
+    "eaip_torch.phase.x__dtw_last_row_of__mutmut_1": _EMPTY,
+    "eaip_torch.phase.x__dtw_last_row_of__mutmut_11": _SCAN,
+    "eaip_torch.phase.x__dtw_last_row_of__mutmut_15": _SCAN,
+    "eaip_torch.phase.x__dtw_last_row_of__mutmut_21": "a shared reference handed to the loop"
+    " as one copy per item (expand + contiguous): the same numbers, more memory",
+    "eaip_torch.phase.x_dtw_distance__mutmut_24": _F64,
+    "eaip_torch.phase.x_estimate_phase__mutmut_29": _F64,
+    "eaip_torch.phase.x_estimate_phase__mutmut_66": "reference is checked 2-d, so shape[+1] is"
+    " shape[-1]",
+    "eaip_torch.phase.x_estimate_phase__mutmut_87": _SCALE,
+    "eaip_torch.phase.x_estimate_phase__mutmut_90": _SCALE,
+    "eaip_torch.phase.x__open_end_phase__mutmut_8": "the caller's ref_features are"
+    " _features(ref, features, T - 1) itself (FittedPrior builds them so): recomputing gives"
+    " the same tensor",
+    "eaip_torch.phase.x__frame_features__mutmut_18": "a stream's frame is 1-d (n,): dim 0 is"
+    " dim -1",
+    "eaip_torch.phase.x__phase_from_row__mutmut_7": "device only (positional): CPU runs",
+    "eaip_torch.phase.x__phase_from_row__mutmut_18": "rate_weight >= 0 adds 0 * log(j / rate"
+    " T')^2, a finite term (j >= 1, rate > 0) times 0",
+    "eaip_torch.phase.x__frames__mutmut_5": "cache size policy: 64 or 65 kept lengths give"
+    " the same frame numbers",
+    "eaip_torch.phase.x__frames__mutmut_6": "as _5",
 }
 
 
