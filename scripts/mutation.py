@@ -5,8 +5,9 @@ writes a [tool.mutmut] section that mutates that module only and runs its fast s
 tests, runs ``mutmut run`` there and collects the verdicts. The report (one line per module
 with its kill rate, then every surviving mutant with its diff) goes to
 ``outputs/mutation/report.md``; the scratch folders stay under ``outputs/mutation/<module>``
-so a run can be resumed (mutmut keeps its results) and a survivor inspected with
-``mutmut show`` there.
+so a run can be resumed (mutmut keeps its results; after new tests, a second run re-runs
+only the mutants they reach) and a survivor inspected with ``mutmut show`` there. A module
+whose source changed since its run starts over.
 
 Usage: python scripts/mutation.py [module ...] [--jobs N]   (modules: dmp phase gaussian ...)
 It is too slow for CI (minutes to hours per module on two cores) and stays out of it.
@@ -119,12 +120,18 @@ def _config(module: str, tests: list[str]) -> str:
 
 def prepare(module: str) -> Path:
     work = OUT / module
-    if (work / "mutants").exists():  # resume: mutmut keeps its verdicts there
-        return work
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis")
+    src = f"eaip_torch/{module}.py"
+    if (work / "mutants").exists():
+        if (work / src).read_bytes() == (ROOT / src).read_bytes():
+            # resume: mutmut keeps its verdicts, and re-runs the mutants that new or changed
+            # tests reach (it copies tests/ into mutants/ on every run)
+            shutil.copytree(ROOT / "tests", work / "tests", ignore=ignore, dirs_exist_ok=True)
+            return work
+        print(f"{src} changed since the last run: starting {module} over", flush=True)
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis")
     shutil.copytree(ROOT / "eaip_torch", work / "eaip_torch", ignore=ignore)
     for folder in ("tests", "scripts"):  # the Hydra configs are in eaip_torch/conf
         if (ROOT / folder).is_dir():
