@@ -288,6 +288,11 @@ _EMPTY = (
     "a sequence of 0 frames never gets here: dtw_distance refuses it (check_dtw_inputs), and"
     " estimate_phase needs 3 observed frames (an empty reference fails either way: xfail test)"
 )
+_CDISTB = (
+    "the explicit expand of the batch dimensions before torch.cdist, skipped or done when they"
+    " already agree: cdist broadcasts batch dimensions itself (the uncompiled build's"
+    " broadcasting test passes either way); the expand spares it torch.broadcast_shapes"
+)
 _F64 = "as_tensor's default dtype is float64, which the other argument already has"
 _SCALE = (
     "obs / s promotes s to obs's float64 exactly (every float dtype embeds in float64): the"
@@ -364,6 +369,18 @@ EQUIVALENT: dict[str, str] = {
     "eaip_torch.phase.x__phase_from_row__mutmut_7": "device only (positional): CPU runs",
     "eaip_torch.phase.x__phase_from_row__mutmut_18": "rate_weight >= 0 adds 0 * log(j / rate"
     " T')^2, a finite term (j >= 1, rate > 0) times 0",
+    "eaip_torch.phase.x__sq_dist__mutmut_22": _CDISTB,
+    "eaip_torch.phase.x__sq_dist__mutmut_25": _CDISTB,
+    "eaip_torch.phase.x__sq_dist__mutmut_26": _CDISTB,
+    "eaip_torch.phase.x__sq_dist__mutmut_27": _CDISTB,
+    "eaip_torch.phase.x__sq_dist__mutmut_28": _CDISTB,
+    "eaip_torch.phase.x__sq_dist__mutmut_29": _CDISTB,
+    "eaip_torch.phase.x__sq_dist__mutmut_30": _CDISTB,
+    "eaip_torch.phase.x__sq_dist__mutmut_36": _CDISTB,
+    "eaip_torch.phase.x__sq_dist__mutmut_43": _CDISTB,
+    "eaip_torch.phase.x__frames__mutmut_2": "the cache is bypassed: the same frame numbers,"
+    " made anew on every call",
+    "eaip_torch.phase.x__frames__mutmut_3": "as _2 (no entry has the key None)",
     "eaip_torch.phase.x__frames__mutmut_5": "cache size policy: 64 or 65 kept lengths give"
     " the same frame numbers",
     "eaip_torch.phase.x__frames__mutmut_6": "as _5",

@@ -177,16 +177,27 @@ def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
     want = [ref.dtw_accumulated(np.concatenate([head[0], tl]), b)[-1] for tl in tails]
     got = phase._dtw_extend(t(row), t(cost))
     assert got.shape == (2, tb)
-    # measured <= 2.3e-16 relative (rows of ~1e3 summed costs on the wide grid: 1e-15)
-    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-13)
+    # measured <= 1.8e-15 relative (the wide grid's rows sum ~2000 costs)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-14)
     # two rows (prefixes head[0], head[1]) extended by the same tail: cost (2, Tb)
     rows = np.stack([ref.dtw_accumulated(h, b)[-1] for h in head])
     want = [ref.dtw_accumulated(np.concatenate([h, tails[0]]), b)[-1] for h in head]
     got = phase._dtw_extend(t(rows), t(_sq(tails[0], b)))
     assert got.shape == (2, tb)
-    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-13)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-14)
     # the row passed in is not modified
     np.testing.assert_array_equal(rows, np.stack([ref.dtw_accumulated(h, b)[-1] for h in head]))
+    if tb > 100:
+        return
+    # batch shapes that only broadcasting relates: one row (1, 1, Tb) against cost rows of a
+    # (1, 1, 3) batch, and one row (Tb,) against a batch of Tb queries (Tb, 2, Tb)
+    for lead, n in (((1, 1), 3), ((), tb)):
+        more = [g.normal(size=(2, 2)) for _ in range(n)]
+        cost = np.stack([_sq(tl, b) for tl in more])
+        want = [ref.dtw_accumulated(np.concatenate([head[0], tl]), b)[-1] for tl in more]
+        got = phase._dtw_extend(t(row.reshape(*lead, tb)), t(cost.reshape(*lead, n, 2, tb)))
+        assert got.shape == (*lead, n, tb)
+        np.testing.assert_allclose(got.detach().numpy().reshape(n, tb), want, rtol=1e-14)
 
 
 def test_a_cost_that_needs_gradients_takes_the_autograd_scan_on_its_own():
