@@ -376,8 +376,6 @@ EQUIVALENT: dict[str, str] = {
     "eaip_torch.phase.x__sq_dist__mutmut_28": _CDISTB,
     "eaip_torch.phase.x__sq_dist__mutmut_29": _CDISTB,
     "eaip_torch.phase.x__sq_dist__mutmut_30": _CDISTB,
-    "eaip_torch.phase.x__sq_dist__mutmut_36": _CDISTB,
-    "eaip_torch.phase.x__sq_dist__mutmut_43": _CDISTB,
     "eaip_torch.phase.x__frames__mutmut_2": "the cache is bypassed: the same frame numbers,"
     " made anew on every call",
     "eaip_torch.phase.x__frames__mutmut_3": "as _2 (no entry has the key None)",

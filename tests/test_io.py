@@ -132,3 +132,36 @@ def test_the_temporary_is_hidden_beside_the_target(tmp_path, monkeypatch):
     assert folder == str(tmp_path)
     assert name.startswith(".table.csv.") and name.endswith(".tmp"), name
     assert listing == [name]
+
+
+def test_write_atomic_can_refuse_to_replace(tmp_path):
+    target = tmp_path / "kept.txt"
+    write_atomic(target, "first")
+    with pytest.raises(FileExistsError):
+        write_atomic(target, "second", overwrite=False)
+    assert target.read_text() == "first"
+    write_atomic(target, "third")  # overwrite=True by default
+    assert target.read_text() == "third"
+
+
+def _recorded_fsyncs(monkeypatch):
+    calls = []
+    real = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append(os.fstat(fd)), real(fd))[1])
+    return calls
+
+
+def test_fsync_dir_flushes_a_folder_and_only_a_folder(tmp_path, monkeypatch):
+    """O_DIRECTORY: a folder is opened and fsynced; a path that is not a folder is left
+    alone (the open refuses it), as is a platform without the flag (the folder is then
+    opened read-only, as Windows cannot)."""
+    calls = _recorded_fsyncs(monkeypatch)
+    _io.fsync_dir(tmp_path)
+    assert len(calls) == 1 and stat.S_ISDIR(calls[0].st_mode)
+    a_file = tmp_path / "f"
+    a_file.write_text("x")
+    _io.fsync_dir(a_file)
+    assert len(calls) == 1  # not a folder: no fsync
+    monkeypatch.delattr(os, "O_DIRECTORY", raising=False)
+    _io.fsync_dir(tmp_path)  # no flag: still opened read-only, and flushed
+    assert len(calls) == 2 and stat.S_ISDIR(calls[1].st_mode)
