@@ -339,6 +339,16 @@ EQUIVALENT: dict[str, str] = {
     "eaip_torch.gaussian.x_latent_factor__mutmut_4": _EYE,
     "eaip_torch.gaussian.x_latent_factor__mutmut_7": _EYE,
     "eaip_torch.gaussian.x_latent_factor__mutmut_10": _SQ,
+    # evidence
+    "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_3": _EYE,
+    "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_6": _EYE,
+    "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_9": _SQ,
+    "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_21": _SYM
+    + " (I + B^T R^-1 B; and the Cholesky factor reads the lower triangle only)",
+    "eaip_torch.evidence.xǁInformationǁexpand_candidates__mutmut_27": "quad has one value per"
+    " item, shape (B,): unsqueeze(+1) == unsqueeze(-1)",
+    "eaip_torch.evidence.x_information__mutmut_37": "per-row noise variances are (m,), so their"
+    " inverse roots are 1-d: unsqueeze(+1) == unsqueeze(-1)",
     # phase
     "eaip_torch.phase.x__sq_dist__mutmut_3": _CDIST0,
     "eaip_torch.phase.x__sq_dist__mutmut_4": _CDIST0,
