@@ -67,11 +67,13 @@ SUBSETS = {
     ],
     "engine": [
         "tests/test_engine.py",
+        "tests/test_engine_paths.py",
         "tests/test_evidence_terms.py",
         "tests/test_reference_eq14.py",
         "tests/test_properties.py",
         "tests/test_primitives.py",
         "tests/test_environment.py",
+        "tests/test_streaming.py",  # a stream's one-frame rows
     ],
     "strategy": [
         "tests/test_engine.py",
