@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from eaip_torch.environment import LinearEnvironmentLikelihood, MLPEnvironmentLikelihood
+from eaip_torch.environment import (
+    EnvironmentLikelihood,
+    LinearEnvironmentLikelihood,
+    MLPEnvironmentLikelihood,
+    likelihood_name,
+)
 
 
 def _pairs(s=12, d=14, k=2, seed=0):
@@ -159,3 +164,71 @@ def test_the_linear_likelihood_linearises_a_batch_with_one_jacobian_per_point():
     assert h0.shape == (3, 2, 2) and jac.shape == (3, 2, 2, 4)
     assert torch.equal(jac[2, 1], lik.weight)
     torch.testing.assert_close(h0, pts @ lik.weight.T + lik.bias, rtol=0, atol=0)
+
+
+def test_a_fitted_mlp_reloads_from_its_state_dict(trained):
+    """load_state_dict shapes the committee from the saved tensors (K members, q inputs,
+    k outputs) before loading them: the reloaded likelihood is the same function."""
+    from eaip_torch.environment import resolve_likelihood
+
+    lik, theta, _ = trained
+    back = resolve_likelihood({"_target_": likelihood_name(MLPEnvironmentLikelihood), **lik.config})
+    back.load_state_dict(lik.state_dict())
+    assert not any(p.requires_grad for p in back.parameters())
+    assert torch.equal(back(theta), lik(theta))
+    torch.testing.assert_close(back.noise_var, lik.noise_var, rtol=0, atol=0)
+    ws = [w.shape for w in back.net.weights]
+    assert ws == [w.shape for w in lik.net.weights] and back.net.skip is not None
+
+
+class _Fixed(EnvironmentLikelihood):
+    """A user likelihood for the registry tests: e = c, whatever theta."""
+
+    def __init__(self, c: float = 1.0):
+        super().__init__()
+        self.c = c
+
+    @property
+    def config(self):
+        return {"c": self.c}
+
+
+def test_the_registry_builds_registered_classes_only_and_says_why_not():
+    from eaip_torch.environment import (
+        register_likelihood,
+        registered_likelihoods,
+        resolve_likelihood,
+    )
+
+    name = likelihood_name(LinearEnvironmentLikelihood)
+    assert name == "eaip_torch.environment.LinearEnvironmentLikelihood"
+    assert {name, likelihood_name(MLPEnvironmentLikelihood)} <= set(registered_likelihoods())
+    assert registered_likelihoods() == sorted(registered_likelihoods())
+    built = resolve_likelihood({"_target_": name, "ridge": 0.5, "noise_var": 0.2})
+    assert isinstance(built, LinearEnvironmentLikelihood)
+    assert built.config == {"ridge": 0.5, "noise_var": 0.2, "min_noise_var": 1e-4}
+    user = likelihood_name(_Fixed)
+    if user not in registered_likelihoods():  # (a second run in the same process)
+        with pytest.raises(ValueError, match="is not registered"):
+            resolve_likelihood({"_target_": user})
+    assert register_likelihood(_Fixed) is _Fixed
+    assert user in registered_likelihoods()
+    assert resolve_likelihood({"_target_": user, "c": 2.0}).c == 2.0
+    for spec, match in (
+        ("LinearEnvironmentLikelihood", "must be a dict"),
+        ({"ridge": 1.0}, "None is not registered"),
+        ({"_target_": "os.system"}, "'os.system' is not registered"),
+        ({"_target_": name, "not an identifier": 1}, "invalid argument names"),
+        ({"_target_": name, "bogus": 1}, "cannot be built from"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            resolve_likelihood(spec)
+    with pytest.raises(TypeError, match="EnvironmentLikelihood subclass"):
+        register_likelihood(dict)
+    with pytest.raises(TypeError, match="EnvironmentLikelihood subclass"):
+        register_likelihood(_Fixed(1.0))
+    # the interface's methods a subclass must write say so by name
+    with pytest.raises(NotImplementedError, match="_Fixed must implement fit"):
+        _Fixed().fit(torch.zeros(3, 2), torch.zeros(3, 1))
+    with pytest.raises(NotImplementedError, match="_Fixed must implement forward"):
+        _Fixed()(torch.zeros(3, 2))
