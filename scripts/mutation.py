@@ -295,6 +295,10 @@ _CDISTB = (
     " already agree: cdist broadcasts batch dimensions itself (the uncompiled build's"
     " broadcasting test passes either way); the expand spares it torch.broadcast_shapes"
 )
+_TABLE_DTYPE = (
+    "the rows come from the prior's tables, in the reference's dtype, which is"
+    " position_noise's default dtype"
+)
 _F64 = "as_tensor's default dtype is float64, which the other argument already has"
 _SCALE = (
     "obs / s promotes s to obs's float64 exactly (every float dtype embeds in float64): the"
@@ -341,6 +345,21 @@ EQUIVALENT: dict[str, str] = {
     "eaip_torch.gaussian.x_latent_factor__mutmut_4": _EYE,
     "eaip_torch.gaussian.x_latent_factor__mutmut_7": _EYE,
     "eaip_torch.gaussian.x_latent_factor__mutmut_10": _SQ,
+    # engine
+    "eaip_torch.engine.x__lerp_rows__mutmut_4": "placement indices k (t* - 1) / (T' - 1) are"
+    " >= 0 (t* >= 1): the lower clamp never acts",
+    "eaip_torch.engine.x__lerp_rows__mutmut_12": "lo = floor(idx), only ever clamped down, so"
+    " frac = idx - lo >= 0: the lower clamp never acts",
+    "eaip_torch.engine.x__lerp_rows__mutmut_13": "idx <= T - 1 (t* <= T) and lo >= floor(idx)"
+    " - 1 there, so frac <= 1: the upper clamp never acts",
+    "eaip_torch.engine.xǁFittedPriorǁposition_rows__mutmut_31": _TABLE_DTYPE,
+    "eaip_torch.engine.xǁFittedPriorǁposition_rows__mutmut_32": "device only (positional):"
+    " CPU runs",
+    "eaip_torch.engine.xǁFittedPriorǁposition_rows__mutmut_34": "as _32",
+    "eaip_torch.engine.xǁFittedPriorǁposition_rows_at_frame__mutmut_13": _TABLE_DTYPE,
+    "eaip_torch.engine.xǁFittedPriorǁposition_rows_at_frame__mutmut_14": "device only"
+    " (positional): CPU runs",
+    "eaip_torch.engine.xǁFittedPriorǁposition_rows_at_frame__mutmut_16": "as _14",
     # evidence
     "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_3": _EYE,
     "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_6": _EYE,
