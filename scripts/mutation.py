@@ -352,6 +352,10 @@ EQUIVALENT: dict[str, str] = {
     " frac = idx - lo >= 0: the lower clamp never acts",
     "eaip_torch.engine.x__lerp_rows__mutmut_13": "idx <= T - 1 (t* <= T) and lo >= floor(idx)"
     " - 1 there, so frac <= 1: the upper clamp never acts",
+    "eaip_torch.engine.x__lerp_rows__mutmut_15": "as _13 (no upper clamp at all)",
+    "eaip_torch.engine.x__lerp_rows__mutmut_19": "as _13 (an upper clamp at 2)",
+    "eaip_torch.engine.x__lerp_rows__mutmut_17": "idx - lo promotes the long lo to idx's"
+    " float dtype anyway",
     "eaip_torch.engine.xǁFittedPriorǁposition_rows__mutmut_31": _TABLE_DTYPE,
     "eaip_torch.engine.xǁFittedPriorǁposition_rows__mutmut_32": "device only (positional):"
     " CPU runs",

@@ -116,3 +116,24 @@ def test_forcing_rows_reach_the_reference_s_last_frame(small_toy):
         got = rows[0].reshape(t, 2, -1)[:, dof]
         # integer indices: the interpolation weights are exactly (1, 0), measured 0
         torch.testing.assert_close(got, want, rtol=0, atol=1e-15 * float(want.abs().max()))
+
+
+def test_forcing_rows_use_the_model_s_savgol_window(small_toy):
+    """Eq 11's f* of the observed frames, from Savitzky-Golay derivatives over the window the
+    model was given (scipy's filter as the reference), per unit of normalised time."""
+    import reference as ref
+
+    m = _fit(ep.InteractionPrimitive, small_toy, obs_space="forcing", savgol_window=7)
+    prior, t, n_obs = m.prior, m.length, 30
+    z = torch.cumsum(
+        torch.randn(1, n_obs, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(1)),
+        dim=1,
+    )
+    # t* = T': frame k on reference index k exactly, one reference frame per observed frame
+    _, resid, _ = prior.forcing_rows(z, torch.tensor([n_obs]))
+    fstar = resid[0].reshape(n_obs, 2) + prior.frc_mu[[0, 1], :n_obs].T
+    d1, d2 = ref.savgol_derivatives(z[0].numpy(), 1.0 / (t - 1), 7)
+    a, b, tau = m.dmp.alpha_y, m.dmp.beta_y, m.dmp.tau
+    want = d2 / tau**2 + a * b * z[0].numpy() + a * d1 / tau
+    # measured 1.4e-15 relative to the largest value (the default window instead: 1.45)
+    np.testing.assert_allclose(fstar.numpy(), want, rtol=0, atol=1.4e-14 * np.abs(want).max())
