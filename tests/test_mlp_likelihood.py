@@ -232,3 +232,21 @@ def test_the_registry_builds_registered_classes_only_and_says_why_not():
         _Fixed().fit(torch.zeros(3, 2), torch.zeros(3, 1))
     with pytest.raises(NotImplementedError, match="_Fixed must implement forward"):
         _Fixed()(torch.zeros(3, 2))
+
+
+def test_loading_an_incomplete_or_padded_state_dict_names_the_keys(trained):
+    lik, theta, _ = trained
+    sd = lik.state_dict()
+    # an unfitted likelihood's state has no committee: loading it builds none
+    empty = MLPEnvironmentLikelihood()
+    MLPEnvironmentLikelihood().load_state_dict(empty.state_dict())
+    fresh = MLPEnvironmentLikelihood(**lik.config)
+    with pytest.raises(RuntimeError, match="Unexpected key"):
+        fresh.load_state_dict({**sd, "bogus": torch.zeros(1)})
+    no_noise = {k: v for k, v in sd.items() if k != "noise_var"}
+    with pytest.raises(RuntimeError, match="Missing key.*noise_var"):
+        MLPEnvironmentLikelihood(**lik.config).load_state_dict(no_noise)
+    back = MLPEnvironmentLikelihood(**lik.config)
+    result = back.load_state_dict({**sd, "bogus": torch.zeros(1)}, strict=False)
+    assert result.unexpected_keys == ["bogus"] and result.missing_keys == []
+    assert torch.equal(back(theta), lik(theta))
