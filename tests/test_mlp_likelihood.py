@@ -244,7 +244,7 @@ def test_loading_an_incomplete_or_padded_state_dict_names_the_keys(trained):
     with pytest.raises(RuntimeError, match="Unexpected key"):
         fresh.load_state_dict({**sd, "bogus": torch.zeros(1)})
     no_noise = {k: v for k, v in sd.items() if k != "noise_var"}
-    with pytest.raises(RuntimeError, match="Missing key.*noise_var"):
+    with pytest.raises(RuntimeError, match=r"Missing key.*noise_var"):
         MLPEnvironmentLikelihood(**lik.config).load_state_dict(no_noise)
     back = MLPEnvironmentLikelihood(**lik.config)
     result = back.load_state_dict({**sd, "bogus": torch.zeros(1)}, strict=False)
