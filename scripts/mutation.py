@@ -383,7 +383,7 @@ EQUIVALENT: dict[str, str] = {
     "eaip_torch.phase.x__dtw_extend__mutmut_76": _SCAN,
     "eaip_torch.phase.x__dtw_extend__mutmut_77": _SCAN,
     "eaip_torch.phase.x__dtw_extend__mutmut_79": _SCAN,
-    "eaip_torch.phase.x__dtw_extend__mutmut_161": "the copy's memory layout only: the in-place"
+    "eaip_torch.phase.x__dtw_extend__mutmut_168": "the copy's memory layout only: the in-place"
     " scan writes the same numbers into it either way",
     "eaip_torch.phase.x__dtw_last_row_of__mutmut_1": _EMPTY,
     "eaip_torch.phase.x__dtw_last_row_of__mutmut_11": _SCAN,

@@ -198,6 +198,12 @@ def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
         got = phase._dtw_extend(t(row.reshape(*lead, tb)), t(cost.reshape(*lead, n, 2, tb)))
         assert got.shape == (*lead, n, tb)
         np.testing.assert_allclose(got.detach().numpy().reshape(n, tb), want, rtol=1e-14)
+    # rows (2, 1, Tb) against cost rows (2, 2, Tb): item [i, j] is prefix i then tail j
+    got = phase._dtw_extend(t(rows.reshape(2, 1, tb)), t(cost[:2]))
+    assert got.shape == (2, 2, tb)
+    for i, j in np.ndindex(2, 2):
+        want = ref.dtw_accumulated(np.concatenate([head[i], more[j]]), b)[-1]
+        np.testing.assert_allclose(got[i, j].detach().numpy(), want, rtol=1e-14)
 
 
 def test_a_cost_that_needs_gradients_takes_the_autograd_scan_on_its_own():
