@@ -179,16 +179,34 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
 
         beta = Z^T (Z Z^T + lambda I)^-1 e,   lambda = ridge * trace(Z Z^T) / S.
 
-    ``noise_var`` (sigma_e^2 of eq 16) defaults to the mean squared leave-one-out residual of
-    that regression, which is available in closed form; a fixed value may be given instead.
+    ``noise_var`` (sigma_e^2 of eq 16):
+
+    * ``"loo"`` (or None): the mean squared leave-one-out residual of that regression, in
+      closed form (see :meth:`fit`);
+    * ``"auto"``: chosen by the EaIP that owns the likelihood, at its ``fit``, by the held-out
+      objective of :mod:`eaip_torch.noise`. Fitted on its own, the likelihood holds the
+      leave-one-out estimate (the search's start);
+    * a float: fixed.
     """
 
     def __init__(
-        self, ridge: float = 1e-2, noise_var: float | None = None, min_noise_var: float = 1e-4
+        self,
+        ridge: float = 1e-2,
+        noise_var: float | str | None = "loo",
+        min_noise_var: float = 1e-4,
     ) -> None:
         super().__init__()
         self.ridge = check_positive(ridge, "ridge")
-        self.fixed_noise_var = None if noise_var is None else check_positive(noise_var, "noise_var")
+        if noise_var is None:
+            noise_var = "loo"
+        if isinstance(noise_var, str):
+            if noise_var not in ("loo", "auto"):
+                raise ValueError(
+                    f"noise_var must be 'auto', 'loo' or a float > 0, got {noise_var!r}"
+                )
+            self.fixed_noise_var = noise_var
+        else:
+            self.fixed_noise_var = check_positive(noise_var, "noise_var")
         self.min_noise_var = check_positive(min_noise_var, "min_noise_var")
         for name in ("weight", "bias", "noise_var"):
             self.register_buffer(name, torch.empty(0, dtype=torch.float64))
@@ -223,7 +241,7 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
         weight = (beta / sd.unsqueeze(-1)).T  # (k, d) in theta coordinates
         self.weight = weight
         self.bias = e_mean - weight @ mu
-        if self.fixed_noise_var is not None:
+        if not isinstance(self.fixed_noise_var, str):
             nv = torch.full_like(e_mean, self.fixed_noise_var)
         else:
             # Leave-one-out residual of the ridge part, r_i / (1 - H_ii) with H = G (G + lam I)^-1,

@@ -68,6 +68,7 @@ from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
 from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood, resolve_likelihood
 from .gaussian import GaussianPosterior, latent_factor
+from .noise import AUTO, NoiseSelection, select_noise
 from .phase import PHASE_FEATURES
 from .strategy import KeptTables, PerCall
 
@@ -183,6 +184,42 @@ def _fixed(name: str):
     return property(get, set_)
 
 
+def _check_noise(v, name: str = "noise_var"):
+    """A noise variance: "auto" (chosen by ``fit``, see :mod:`eaip_torch.noise`) or > 0."""
+    if isinstance(v, str):
+        if v != AUTO:
+            raise ValueError(f"{name} must be 'auto' or a float > 0, got {v!r}")
+        return v
+    return check_positive(v, name)
+
+
+def _noise_property():
+    """``noise_var``: the sigma^2 in effect (the chosen one after a fit with "auto"); setting
+    a float on a fitted model swaps in a fitted state that uses it (saved in ``config``)."""
+
+    def get(self):
+        spec = self._config["noise_var"]
+        if spec == AUTO and self._prior is not None:
+            return float(self._prior.noise_var)
+        return spec
+
+    def set_(self, value):
+        value = _check_noise(value)
+        with _FIT_LOCK:
+            if value == AUTO and self._prior is not None:
+                raise ValueError(
+                    "noise_var='auto' is chosen by fit from the demonstrations: build the model "
+                    "with it (or set it before fit) and fit again"
+                )
+            self._config["noise_var"] = value
+            if self._prior is not None:
+                self._noise_selection = None
+                self.noise_selected = torch.empty(0, dtype=torch.float64)
+                self._prior = self._prior.replace(noise_var=value)
+
+    return property(get, set_, doc=get.__doc__)
+
+
 def _check_refine(v):
     v = check_positive(v, "phase_refine", allow_zero=True)
     if v >= 1:
@@ -196,6 +233,14 @@ def _check_features(v):
     return v
 
 
+_SELECTION_BUFFERS = (
+    "noise_selected",  # () sigma^2 chosen by fit (noise_var="auto")
+    "noise_curve",  # (2, G) the sigma^2 tried and the held-out objective at each
+    "env_noise_curve",  # (2, G) the same for sigma_e^2 (EaIP, env_noise_var="auto")
+    "noise_folds",  # (2,) folds and held-out demonstrations scored
+)
+
+
 class InteractionPrimitive(ResizableBuffers):
     """An Interaction Primitive over N DoFs, of which ``observed_dofs`` are the partner's.
 
@@ -204,7 +249,10 @@ class InteractionPrimitive(ResizableBuffers):
         n_basis, alpha_y, beta_y, alpha_x, tau, width_scale, dmp_ridge, derivative, savgol_window:
             the DMP (see :class:`eaip_torch.dmp.DMP`).
         obs_space: ``"position"`` (default) or ``"forcing"`` (the paper's eqs 10-12).
-        noise_var: observation noise sigma^2 of eq 10, relative to each DoF's scale.
+        noise_var: observation noise sigma^2 of eq 10, relative to each DoF's scale: a float,
+            or ``"auto"`` (the default): chosen by ``fit`` by empirical Bayes on held-out
+            demonstrations (:mod:`eaip_torch.noise`; the choice and its curve are in
+            ``noise_selection`` and :meth:`summary`).
         cov_reg: diagonal shrinkage of Sigma, as a fraction of each parameter's variance.
         phase_features, phase_normalize, phase_rate_weight: see
             :func:`eaip_torch.phase.estimate_phase`.
@@ -221,7 +269,7 @@ class InteractionPrimitive(ResizableBuffers):
 
     uses_env = False
 
-    noise_var = _hyperparameter("noise_var", lambda v: check_positive(v, "noise_var"))
+    noise_var = _noise_property()
     phase_features = _hyperparameter("phase_features", _check_features)
     phase_normalize = _hyperparameter("phase_normalize", bool)
     phase_rate_weight = _hyperparameter(
@@ -248,7 +296,7 @@ class InteractionPrimitive(ResizableBuffers):
         derivative: str = "savgol",
         savgol_window: int | None = None,
         obs_space: str = "position",
-        noise_var: float = 1e-2,
+        noise_var: float | str = AUTO,
         cov_reg: float = 0.0,
         phase_features: str = "displacement",
         phase_normalize: bool = True,
@@ -294,7 +342,7 @@ class InteractionPrimitive(ResizableBuffers):
             "derivative": derivative,
             "savgol_window": savgol_window,
             "obs_space": obs_space,
-            "noise_var": check_positive(noise_var, "noise_var"),
+            "noise_var": _check_noise(noise_var),
             "cov_reg": check_positive(cov_reg, "cov_reg", allow_zero=True),
             "phase_features": _check_features(phase_features),
             "phase_normalize": bool(phase_normalize),
@@ -323,6 +371,11 @@ class InteractionPrimitive(ResizableBuffers):
             "dropped_variance",  # () fraction of Sigma's trace that max_rank dropped
         ):
             self.register_buffer(name, e.clone())
+        # noise_var / env_noise_var = "auto": what fit chose and the held-out objective's
+        # curves (values, objective), empty otherwise (see eaip_torch.noise)
+        for name in _SELECTION_BUFFERS:
+            self.register_buffer(name, e.clone())
+        self._noise_selection = None
 
     # --- bookkeeping -----------------------------------------------------------------------
     @property
@@ -463,6 +516,50 @@ class InteractionPrimitive(ResizableBuffers):
         chunk = max(1, 2**24 // (t * n))
         theta = torch.cat([self.dmp.fit(z[i : i + chunk]) for i in range(0, s, chunk)])
         theta = theta.reshape(s, -1)  # (S, d)
+        # the first frame's velocity depends on the first window only (Savitzky-Golay's, or
+        # the three frames of the one-sided difference): the same number from those frames
+        win = self.dmp.savgol_window or default_savgol_window(t)
+        head = min(t, win if self.dmp.derivative == "savgol" else 3)
+        v0 = derivatives(z[:, :head], 1.0 / (t - 1), self.dmp.derivative, win)[0][:, 0]
+        phi_t = self.dmp.basis_tilde(self.dmp.canonical(self.dmp.time_grid(t)))
+        th = theta.reshape(s, n, -1)
+        fs = torch.stack(  # the spread of each DoF's forcing values, one DoF at a time
+            [(th[:, i] @ phi_t.T).std(unbiased=False) for i in range(n)]
+        )
+        fitted = {
+            "loc": loc,
+            "scale": scale,
+            **self._prior_moments(theta, z, v0),
+            "demo_theta": theta,
+            "forcing_scale": torch.where(fs > 1e-12, fs, torch.ones_like(fs)),
+            "rate": rate,
+        }
+        # the environment is fitted first, on a copy: if it fails, the model keeps its state
+        env_part = self._fit_env(theta, env)
+        raw = torch.full((s,), float(t)) if lengths is None else lens.to(torch.float64)
+        selection = self._select_noise(fitted, env_part, theta, z, v0, raw)
+        chosen = {}
+        if selection is not None:
+            chosen = self._selection_buffers(selection)
+            if "env_noise_var" in selection.chosen:
+                lik = env_part["likelihood"]
+                lik.noise_var = torch.full_like(lik.noise_var, selection.env_noise_var)
+        prior = self._make_prior(fitted, env_part, chosen.get("noise_selected"))
+        with _FIT_LOCK:
+            for name, value in fitted.items():
+                setattr(self, name, value)
+            for name in _SELECTION_BUFFERS:
+                setattr(self, name, chosen.get(name, torch.empty(0, dtype=torch.float64)))
+            self._noise_selection = selection
+            self._set_env(env_part)
+            self._prior = prior  # the swap
+        return self
+
+    def _prior_moments(self, theta: torch.Tensor, z: torch.Tensor, v0: torch.Tensor) -> dict:
+        """The prior's part that depends on which demonstrations are used: mu and F of eq 8
+        (exact, with min(S - 1, d) columns, plus the cov_reg shrinkage), the reference and
+        the mean start state, from theta (S, d), standardised demos z (S, T, N) and their
+        start velocities v0 (S, N)."""
         mu = theta.mean(0)
         # Sigma = F F^T exactly, with min(S - 1, d) columns (a square factor for S > d)
         factor, dropped = truncate_factor(sample_factor(theta), self._config.get("max_rank"))
@@ -472,39 +569,121 @@ class InteractionPrimitive(ResizableBuffers):
             keep = var > 0
             diag = torch.diag((self.cov_reg * var).sqrt())[:, keep]
             factor = torch.cat([factor, diag], dim=1)
-        # the first frame's velocity depends on the first window only (Savitzky-Golay's, or
-        # the three frames of the one-sided difference): the same number from those frames
-        win = self.dmp.savgol_window or default_savgol_window(t)
-        head = min(t, win if self.dmp.derivative == "savgol" else 3)
-        v0 = derivatives(z[:, :head], 1.0 / (t - 1), self.dmp.derivative, win)[0]
-        phi_t = self.dmp.basis_tilde(self.dmp.canonical(self.dmp.time_grid(t)))
-        th = theta.reshape(s, n, -1)
-        fs = torch.stack(  # the spread of each DoF's forcing values, one DoF at a time
-            [(th[:, i] @ phi_t.T).std(unbiased=False) for i in range(n)]
-        )
-        fitted = {
-            "loc": loc,
-            "scale": scale,
+        return {
             "theta_mean": mu,
             "theta_factor": factor,
-            "demo_theta": theta,
             "reference": z.mean(0),
             "start_mean": z[:, 0].mean(0),
-            "start_vel_mean": v0[:, 0].mean(0),
-            "forcing_scale": torch.where(fs > 1e-12, fs, torch.ones_like(fs)),
-            "rate": rate,
+            "start_vel_mean": v0.mean(0),
             "n_sample": torch.tensor(n_sample),
             "dropped_variance": torch.tensor(dropped, dtype=torch.float64),
         }
-        # the environment is fitted first, on a copy: if it fails, the model keeps its state
-        env_part = self._fit_env(theta, env)
-        prior = self._make_prior(fitted, env_part)
-        with _FIT_LOCK:
-            for name, value in fitted.items():
-                setattr(self, name, value)
-            self._set_env(env_part)
-            self._prior = prior  # the swap
-        return self
+
+    # --- noise levels from the data (noise_var / env_noise_var = "auto") --------------------
+    def _auto(self) -> tuple[bool, bool]:
+        """Whether sigma^2 and sigma_e^2 are chosen by fit."""
+        return self._config["noise_var"] == AUTO, False
+
+    def _select_noise(self, fitted, env_part, theta, z, v0, lengths) -> NoiseSelection | None:
+        """The held-out search of :mod:`eaip_torch.noise` where a noise level is "auto"."""
+        auto_noise, auto_env = self._auto()
+        if not (auto_noise or auto_env):
+            return None
+        search_env, env_fixed, ez = self._env_for_selection(env_part, auto_env)
+
+        def fold_prior(keep):
+            part = dict(fitted)
+            part.update(self._prior_moments(theta[keep], z[keep], v0[keep]))
+            kw = self._prior_kwargs(part, self._fold_env(env_part, theta, keep))
+            kw.update(noise_var=1.0, strategy=PerCall())
+            if search_env:
+                kw["env_noise_override"] = torch.tensor(1.0, dtype=theta.dtype)
+            return build_prior(**kw)
+
+        start = self._config["noise_var"]
+        return select_noise(
+            fold_prior,
+            z,
+            lengths,
+            ez,
+            search_noise=auto_noise,
+            search_env=search_env,
+            noise_var=1e-2 if start == AUTO else float(start),
+            env_noise_var=env_fixed,
+        )
+
+    def _env_for_selection(self, env_part, auto_env):
+        """(search sigma_e^2?, its start or fixed value, standardised e (S, k) or None)."""
+        return False, None, None
+
+    def _fold_env(self, env_part, theta, keep):
+        return env_part
+
+    def _selection_buffers(self, sel: NoiseSelection) -> dict:
+        def curve(name):
+            if name not in sel.curves:
+                return torch.empty(0, dtype=torch.float64)
+            values, obj = sel.curves[name]
+            return torch.stack([values, obj]).to(torch.float64)
+
+        out = {
+            "noise_curve": curve("noise_var"),
+            "env_noise_curve": curve("env_noise_var"),
+            "noise_folds": torch.tensor([sel.n_folds, sel.n_scored], dtype=torch.float64),
+        }
+        if "noise_var" in sel.chosen:
+            out["noise_selected"] = torch.tensor(sel.noise_var, dtype=torch.float64)
+        return out
+
+    @property
+    def noise_selection(self) -> NoiseSelection | None:
+        """What ``fit`` chose for ``noise_var`` / ``env_noise_var`` = "auto" and the held-out
+        objective's curves (:class:`eaip_torch.noise.NoiseSelection`); None where both are
+        fixed or the model is not fitted. Kept by save/load."""
+        if self._noise_selection is None and self.noise_folds.numel() == 2:
+            self._noise_selection = self._selection_from_buffers()
+        return self._noise_selection
+
+    def _selection_from_buffers(self) -> NoiseSelection:
+        curves = {}
+        for name, buf in (("noise_var", self.noise_curve), ("env_noise_var", self.env_noise_curve)):
+            if buf.numel():
+                curves[name] = (buf[0].clone(), buf[1].clone())
+        env = self._env_noise_value() if self.uses_env else None
+        return NoiseSelection(
+            noise_var=float(self._prior.noise_var),
+            env_noise_var=env,
+            chosen=tuple(curves),
+            curves=curves,
+            n_folds=int(self.noise_folds[0]),
+            n_scored=int(self.noise_folds[1]),
+        )
+
+    def _env_noise_value(self):
+        return None
+
+    def summary(self) -> dict:
+        """A JSON-able description of the fitted model: sizes, the noise levels in effect and
+        how they were chosen (``noise_selection``, with the held-out objective's curves)."""
+        self._require_fitted()
+        p = self._prior
+        sel = self.noise_selection
+        out = {
+            "class": type(self).__name__,
+            "n_demos": int(self.demo_theta.shape[0]),
+            "n_dofs": self.n_dofs,
+            "length": self.length,
+            "observed_dofs": list(self.observed_dofs),
+            "obs_space": self.obs_space,
+            "rank": p.rank,
+            "noise_var": float(p.noise_var),
+            "noise_var_spec": self._config["noise_var"],
+        }
+        if self.uses_env:
+            out["env_noise_var"] = self._env_noise_value()
+            out["env_noise_var_spec"] = self.env_likelihood.config.get("noise_var", "own")
+        out["noise_selection"] = None if sel is None else sel.as_dict()
+        return out
 
     def _fit_env(self, theta: torch.Tensor, env):
         """The IP has no environment likelihood; the EaIP overrides this."""
@@ -538,8 +717,11 @@ class InteractionPrimitive(ResizableBuffers):
             "strategy": self._strategy,
         }
 
-    def _make_prior(self, fitted: dict, env_part) -> FittedPrior:
-        return build_prior(**self._prior_kwargs(fitted, env_part))
+    def _make_prior(self, fitted: dict, env_part, noise_selected=None) -> FittedPrior:
+        kw = self._prior_kwargs(fitted, env_part)
+        if noise_selected is not None:
+            kw["noise_var"] = float(noise_selected)
+        return build_prior(**kw)
 
     def _fitted_buffers(self) -> dict:
         names = (
@@ -566,7 +748,8 @@ class InteractionPrimitive(ResizableBuffers):
         if self.theta_mean.numel() == 0:
             self._prior = None
             return
-        self._prior = self._make_prior(self._fitted_buffers(), self._env_part_of_buffers())
+        chosen = self.noise_selected if self.noise_selected.numel() == 1 else None
+        self._prior = self._make_prior(self._fitted_buffers(), self._env_part_of_buffers(), chosen)
 
     def _apply(self, fn, *args, **kwargs):
         # .to(), .cuda(), .double(), ...: a new fitted state on the new device/dtype
@@ -582,11 +765,14 @@ class InteractionPrimitive(ResizableBuffers):
             # a file of an earlier version: its factor had one column per demonstration
             sd["n_sample"] = torch.tensor(int(sd["demo_theta"].shape[0]))
             sd["dropped_variance"] = torch.tensor(0.0, dtype=torch.float64)
+        for name in _SELECTION_BUFFERS:  # files of versions before noise_var="auto"
+            sd.setdefault(name, torch.empty(0, dtype=torch.float64))
         with _FIT_LOCK:
             # the loaded tensors are new ones: the fitted state in use is never written to
             for name in self._fitted_buffers():
                 self._buffers[name] = torch.empty(0, dtype=self._buffers[name].dtype)
             self._detach_env_for_load()
+            self._noise_selection = None
             out = super().load_state_dict(sd, strict=strict, assign=assign)
             self._rebuild_prior()
         return out
@@ -710,8 +896,11 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
     Args:
         env_likelihood: p(e | theta) as an :class:`EnvironmentLikelihood`; by default the
             paper's linear regression (eq 16), :class:`LinearEnvironmentLikelihood`.
-        env_noise_var: sigma_e^2 relative to each env dimension's variance; by default the
-            likelihood estimates it (leave-one-out residuals for the linear one).
+        env_noise_var: sigma_e^2 of the default linear likelihood, relative to each env
+            dimension's variance: ``"auto"`` (the default) chooses it at ``fit`` with sigma^2
+            by the held-out objective of :mod:`eaip_torch.noise`; ``"loo"`` (or None) is the
+            regression's leave-one-out residual (the default before "auto"); or a float.
+            A likelihood passed as ``env_likelihood`` keeps its own sigma_e^2.
         env_ridge: ridge of the default linear likelihood.
         env_iterations: linearisations of h per prediction. 1: once, at the prior mean (EKF
             style; exact for a linear h); n > 1: n - 1 more at the current posterior mean of
@@ -734,7 +923,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         self,
         observed_dofs: Sequence[int],
         env_likelihood: EnvironmentLikelihood | None = None,
-        env_noise_var: float | None = None,
+        env_noise_var: float | str | None = AUTO,
         env_ridge: float = 1e-2,
         env_iterations: int = 1,
         **kwargs,
@@ -789,6 +978,37 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         if e.dim() not in (1, 2) or e.shape[0] != s:
             raise ValueError(f"env must have shape ({s}, k) for {s} demos, got {tuple(e.shape)}")
         return super().fit(demos, env=e, lengths=lengths)
+
+    def _auto(self) -> tuple[bool, bool]:
+        lik = self.env_likelihood
+        auto_env = isinstance(lik, LinearEnvironmentLikelihood) and lik.fixed_noise_var == AUTO
+        return self._config["noise_var"] == AUTO, auto_env
+
+    def _env_for_selection(self, env_part, auto_env):
+        e = env_part["demo_env"]
+        e = e.unsqueeze(-1) if e.dim() == 1 else e
+        ez = (e - env_part["env_loc"]) / env_part["env_scale"]
+        nv = env_part["likelihood"].noise_var
+        # the start of sigma_e^2's search (and sigma^2's before it): the regression's
+        # leave-one-out estimate; a likelihood's own sigma_e^2 where it is not searched
+        return auto_env, float(nv.mean()), ez
+
+    def _fold_env(self, env_part, theta, keep):
+        """The e* term of a fold: the default linear regression refitted on the fold's
+        demonstrations (cheap, closed form); another likelihood is used as fitted on all of
+        them (see :mod:`eaip_torch.noise`)."""
+        lik = env_part["likelihood"]
+        if not isinstance(lik, LinearEnvironmentLikelihood):
+            return env_part
+        e = env_part["demo_env"]
+        e = e.unsqueeze(-1) if e.dim() == 1 else e
+        ez = (e - env_part["env_loc"]) / env_part["env_scale"]
+        fold = copy.deepcopy(self.env_likelihood).fit(theta[keep], ez[keep])
+        return {**env_part, "likelihood": fold}
+
+    def _env_noise_value(self):
+        nv = self.env_likelihood.noise_var
+        return float(nv.mean()) if nv.numel() else None
 
     def _fit_env(self, theta: torch.Tensor, env):
         s = theta.shape[0]

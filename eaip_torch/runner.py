@@ -307,7 +307,20 @@ def run_meta(cfg, model, data, fit_s: float) -> dict:
         "n_train": int(data.train.demos.shape[0]),
         "n_test": int(data.test.demos.shape[0]),
         "length": data.length,
+        **noise_meta(model),
     }
+
+
+def noise_meta(model) -> dict:
+    """The noise levels the run used and, where "auto" chose them, the held-out objective's
+    curves (``model.noise_selection``, see :mod:`eaip_torch.noise`)."""
+    summary = model.summary()
+    out = {"noise_var": summary["noise_var"], "noise_var_spec": summary["noise_var_spec"]}
+    if model.uses_env:
+        out["env_noise_var"] = summary["env_noise_var"]
+        out["env_noise_var_spec"] = summary["env_noise_var_spec"]
+    out["noise_selection"] = summary["noise_selection"]
+    return out
 
 
 def evaluate_run(model, data, cfg) -> list[dict]:

@@ -119,12 +119,30 @@ class HeldOutDataModule(L.LightningDataModule):
         return self._loader(val_items, seed + 7)
 
 
+def start_values(model: InteractionPrimitive, data: ExperimentData) -> dict:
+    """``model.config`` with every "auto" noise level replaced by the value the closed-form
+    search of :mod:`eaip_torch.noise` chooses on ``data.train``: the learner starts from
+    those, and its fold models fit without searching again."""
+    base = copy.deepcopy(model.config)
+    spec = base.get("env_likelihood") or {}
+    if base["noise_var"] != "auto" and spec.get("noise_var") != "auto":
+        return base
+    tr = data.train
+    probe = type(model)._from_config(copy.deepcopy(base))
+    probe.fit(tr.demos, tr.env, lengths=tr.lengths)
+    base["noise_var"] = float(probe.noise_var)
+    if spec.get("noise_var") == "auto":
+        base["env_likelihood"] = {**spec, "noise_var": probe.summary()["env_noise_var"]}
+    return base
+
+
 class HyperparameterLearner(L.LightningModule):
     """Learns log sigma^2, log sigma_e^2 and log cov_reg of a model by held-out prediction.
 
     Args:
         model: an unfitted :class:`InteractionPrimitive` / ``EnvironmentAdaptiveIP``; its
-            constructor values are the initial values.
+            constructor values are the initial values, a noise level "auto" starting at what
+            the closed-form search chooses (:func:`start_values`).
         data: the demonstrations (``data.train``: demos, env, lengths, raw).
         learn: which of ``noise_var``, ``env_noise_var``, ``cov_reg`` are learned.
         objective: ``nll`` | ``mse`` | ``pose``; ``pose_loss(pred, true)`` is required for
@@ -155,7 +173,7 @@ class HyperparameterLearner(L.LightningModule):
         )
         self.objective, self.lr, self.pose_loss = objective, float(lr), pose_loss
         self.data = data
-        base = model.config
+        base = start_values(model, data)
         c0 = float(base["cov_reg"]) if base["cov_reg"] > 0 else cov_reg_init
         if "cov_reg" in self.learn:
             base["cov_reg"] = c0
@@ -171,7 +189,7 @@ class HyperparameterLearner(L.LightningModule):
         self.folds = [list(f) for f in folds]
         self._phase: dict[tuple[int, int], dict[int, torch.Tensor]] = {}
         self.log_noise = torch.nn.Parameter(
-            torch.tensor(math.log(model.noise_var), dtype=torch.float64)
+            torch.tensor(math.log(base["noise_var"]), dtype=torch.float64)
         )
         env_init = 0.0
         if model.uses_env:

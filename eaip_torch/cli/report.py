@@ -98,8 +98,11 @@ def load_sweep(sweep: Path) -> tuple[list[dict], list[str], list[str]]:
         except ValueError as err:
             failed.append(f"{job.name} (corrupt metrics.json: {err})")
             continue
+        # the meta's scalars go on every row; its nested records (the noise search's curves,
+        # the learner's summary) stay in the job's metrics.json
+        meta = {k: v for k, v in payload["meta"].items() if not isinstance(v, dict | list)}
         for r in payload["rows"]:
-            rows.append({**payload["meta"], **r, "job": job.name})
+            rows.append({**meta, **r, "job": job.name})
     n = expected_jobs(sweep)
     limit = n if n is not None else (max(nums) + 1 if nums else 0)
     missing = [f"job {i}" for i in range(limit) if i not in nums]
@@ -220,11 +223,17 @@ def claims(rows, space="position", noise=0.0) -> list[str]:
         n = 300 if 300 in ipp else max(ipp)
         ratio = ipp[n] / eap[n]
         same = max(eap[k] / eaf[k] for k in eap if k in eaf)
+        bad = sorted(k for k in eap if k in eaf and eap[k] / eaf[k] >= SAME)
+        where = (
+            f"; fails at t* = {', '.join(f'{k} ({eap[k] / eaf[k]:.2f})' for k in bad)}"
+            if bad
+            else ""
+        )
         out.append(
             f"2. Partial observation (X only) — IP still inaccurate at t*={n} (60% of T): IP "
             f"{ipp[n]:.0f} vs EaIP {eap[n]:.0f} ({ratio:.1f}× worse): "
             f"{'HOLDS' if ratio > 2 else 'DOES NOT HOLD'}; EaIP partial ≈ EaIP full (worst "
-            f"ratio over t* {same:.2f}): {'HOLDS' if same < 1.5 else 'DOES NOT HOLD'}."
+            f"ratio over t* {same:.2f}{where}): {'HOLDS' if same < SAME else 'DOES NOT HOLD'}."
         )
     for obs in ("partial", "full"):
         nov = {
@@ -245,6 +254,142 @@ def claims(rows, space="position", noise=0.0) -> list[str]:
                 + (f" vs IP {i['dtw_mean']:.0f}." if i else ".")
             )
     return out
+
+
+# EaIP partial is "about as accurate as" EaIP full where its DTW is at most this many times
+# full's (the claims' threshold, as in claims())
+SAME = 1.5
+
+
+def _conditions(rows):
+    spaces = sorted({r["obs_space"] for r in rows}, key=lambda s: (s != "position", s))
+    noises = sorted({r["noise_std"] for r in rows})
+    return [(s, n) for s in spaces for n in noises if _get(rows, obs_space=s, noise_std=n)]
+
+
+def _verdicts(rows, space, noise) -> dict[str, str]:
+    """Each claim's verdict under one condition, with the numbers it rests on."""
+
+    def series(model, obs):
+        return {
+            r["observed"]: r["dtw_mean"]
+            for r in _get(
+                rows, model=model, observe=obs, obs_space=space, noise_std=noise, split="test"
+            )
+        }
+
+    ipf, ipp = series("ip", "full"), series("ip", "partial")
+    eaf, eap = series("eaip", "full"), series("eaip", "partial")
+    out = {}
+
+    def verdict(ok: bool) -> str:
+        return "holds" if ok else "**fails**"
+
+    if ipf and eaf:
+        lo, hi = min(ipf), max(ipf)
+        ok = ipf[hi] < ipf[lo] and eaf[hi] < eaf[lo]
+        out["1a"] = (
+            f"{verdict(ok)}: IP {ipf[lo]:.0f} → {ipf[hi]:.0f}, EaIP {eaf[lo]:.0f} → {eaf[hi]:.0f}"
+        )
+        short = [n for n in eaf if n <= 100 and n in ipf]
+        worst = max(eaf[n] / ipf[n] for n in short) if short else float("nan")
+        out["1b"] = f"{verdict(worst < 1)}: EaIP/IP at most {worst:.2f}"
+    if ipp and eap:
+        n = 300 if 300 in ipp else max(ipp)
+        ratio = ipp[n] / eap[n]
+        out["2a"] = f"{verdict(ratio > 2)}: IP/EaIP {ratio:.1f}× at t*={n}"
+    if eap and eaf:
+        common = sorted(k for k in eap if k in eaf)
+        ratios = {k: eap[k] / eaf[k] for k in common}
+        bad = [k for k in common if ratios[k] >= SAME]
+        cell = ", ".join(f"{k}: {ratios[k]:.2f}" for k in common)
+        if bad:
+            out["2b"] = f"**fails** at t* = {', '.join(map(str, bad))} (partial/full {cell})"
+        else:
+            out["2b"] = f"holds (partial/full {cell})"
+    return out
+
+
+CLAIMS = {
+    "1a": "1a. Full observation: IP and EaIP improve with more observation",
+    "1b": "1b. Full observation: EaIP beats IP for t* ≤ 100",
+    "2a": "2a. Partial (X only): IP still inaccurate at 60% of T (> 2× EaIP)",
+    "2b": f"2b. Partial (X only): EaIP partial ≈ EaIP full (< {SAME}×)",
+}
+
+
+def claims_table(rows) -> list[str]:
+    """The paper's claims under every condition the sweep holds (observation space × tracking
+    noise), each verdict with its numbers, and where a verdict depends on the data."""
+    conds = _conditions(rows)
+    table = {c: _verdicts(rows, *c) for c in conds}
+    keys = [k for k in CLAIMS if any(k in v for v in table.values())]
+    if not keys:
+        return []
+    head = "| claim | " + " | ".join(f"{s}, {n:g} px" for s, n in conds) + " |"
+    lines = [head, "|" + "---|" * (len(conds) + 1)]
+    for k in keys:
+        cells = " | ".join(table[c].get(k, "–") for c in conds)
+        lines.append(f"| {CLAIMS[k]} | {cells} |")
+    lines += ["", *depends_on_data(rows, table)]
+    return lines
+
+
+def depends_on_data(rows, table) -> list[str]:
+    """Sentences saying where a claim's verdict changes with the condition or the observed
+    length, i.e. where it is a property of these demonstrations rather than of the method."""
+    out = []
+    for k in CLAIMS:
+        cells = {c: v[k] for c, v in table.items() if k in v}
+        verdicts = {c: not v.startswith("**fails**") for c, v in cells.items()}
+        if len(set(verdicts.values())) > 1:
+            held = [f"{s} {n:g} px" for (s, n), ok in verdicts.items() if ok]
+            failed = [f"{s} {n:g} px" for (s, n), ok in verdicts.items() if not ok]
+            out.append(
+                f"- Claim {k} depends on the data: it holds on {', '.join(held)} and fails on "
+                f"{', '.join(failed)} (numbers in the table)."
+            )
+    part = table.get(("position", 0.0), {}).get("2b", "")
+    if "fails at" in part:
+        toy = any(r.get("data") == "toy" for r in rows)
+        why = (
+            " On this toy, the full observation has by then seen the Y plateau's offset above "
+            "the object, which X alone does not carry: the gap comes from what the "
+            "demonstrations put in Y, not from the EaIP."
+            if toy
+            else ""
+        )
+        out.append(
+            f"- Claim 2b holds only for short observations: in position space on clean data it "
+            f"{part.removeprefix('**fails**')}.{why}"
+        )
+    return out
+
+
+def noise_table(rows) -> str:
+    """The noise levels each job's fit used (chosen by "auto" or fixed)."""
+    jobs = {}
+    for r in rows:
+        jobs.setdefault(r["job"], r)
+    if not any("noise_var" in r for r in jobs.values()):
+        return ""
+    lines = [
+        "| model | observe | obs space | noise (px) | σ² | σ_e² |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in sorted(
+        jobs.values(),
+        key=lambda r: (r.get("obs_space"), r.get("noise_std"), r.get("observe"), r["model"]),
+    ):
+        env = r.get("env_noise_var")
+        spec = "auto" if r.get("noise_var_spec") == "auto" else "fixed"
+        env_spec = r.get("env_noise_var_spec")
+        env_cell = "–" if env is None else f"{env:.3g} ({env_spec})"
+        lines.append(
+            f"| {r['model']} | {r.get('observe')} | {r.get('obs_space')} | "
+            f"{r.get('noise_std', 0):g} | {r['noise_var']:.3g} ({spec}) | {env_cell} |"
+        )
+    return "\n".join(lines)
 
 
 def rank(rows, metric: str, at: int, split: str = "test") -> str:
@@ -354,6 +499,12 @@ def main(argv=None) -> int:
         parts += ["## Task metrics (task_summary.json of each job)", "", task_table(tasks), ""]
     parts += ["## The paper's claims, measured (position space, clean data)", ""]
     parts += claims(rows) or ["(the sweep does not hold the IP/EaIP × full/partial grid)"]
+    table = claims_table(rows)
+    if table:
+        parts += ["", "## Where the claims depend on the data", "", *table]
+    noise = noise_table(rows)
+    if noise:
+        parts += ["", "## Noise levels each fit used", "", noise]
     parts += [
         "",
         f"## Observation space and tracking noise at t* = {args.at}",

@@ -1,0 +1,426 @@
+r"""Noise levels from the data: ``noise_var="auto"`` and ``env_noise_var="auto"``.
+
+sigma^2 (eq 10, relative to each DoF's variance) and sigma_e^2 (eq 16, relative to each env
+dimension's variance) are chosen at ``fit`` by empirical Bayes on held-out demonstrations:
+the values under which the model, fitted without a demonstration, gives the highest
+predictive density to the rest of that demonstration after seeing its beginning.
+
+The held-out objective
+----------------------
+* **Folds.** Leave-one-out over the S demonstrations (for S > :data:`LOO_MAX`, 10 folds, and
+  at most :data:`MAX_SCORED` held-out demonstrations scored, a seeded choice). Each fold's
+  prior (mean, factor, start state, and the default linear environment regression) is
+  fitted in closed form on the other demonstrations, as ``fit`` fits the final one. The
+  per-DoF standardisation (and e's) is held at its full-data value, so that sigma^2 means
+  the same in every fold.
+* **What is observed.** The model's own ``observed_dofs`` (the partner's), over the first
+  fraction f of the held-out demonstration, f in :data:`FRACTIONS` (0.1 ... 0.5, the first
+  half of a movement, where an IP is used: it predicts the rest from an early observation;
+  the fractions are fixed, not tuned), placed at their true phase t* = 1 + f (T - 1) and at
+  the demonstration's own frame rate (``round(f (L - 1)) + 1`` frames for a demonstration
+  of L raw frames, read off its time-aligned version), exactly as ``predict`` places frames
+  (position or forcing rows, :func:`eaip_torch.evidence.frames`), plus e* (EaIP). The phase
+  search is not part of the objective: it is a separate choice, and the true phase is known
+  for a training demonstration.
+* **What is scored.** Everything that was not observed: every DoF at every reference frame
+  after t* (the observed DoFs' future and all of the robot's), and the robot's DoFs before
+  it, in position space, each from the start ``predict`` uses (the observed DoFs at their
+  first frame, the others at the mean start). Its score is the log density of the model's
+  joint Gaussian predictive, log p(rest | prefix, e*), whose covariance is the posterior
+  spread of the rollout plus sigma^2 on every value: by the chain rule
+  log p(rest, prefix, e*) - log p(prefix, e*), two log evidences of summed evidence terms
+  (:func:`eaip_torch.evidence.log_evidence`), exact and in closed form. The objective is the
+  sum over held-out demonstrations and fractions, reported per predicted value (nats).
+* **The search.** A 1-D search in log10 space per quantity: a grid of :data:`GRID` points
+  (0.25 decade apart) over :data:`NOISE_RANGE` (sigma^2) or :data:`ENV_RANGE` (sigma_e^2),
+  then 9 points over the half decade around the best. With both "auto", in turn: sigma^2
+  with sigma_e^2 at the regression's leave-one-out estimate, then sigma_e^2 at that sigma^2,
+  then sigma^2 again at the chosen sigma_e^2 (coordinate ascent, one round). A chosen value
+  on the edge of its range is kept (and reported: ``at_edge``).
+
+Why this objective: it is the model's own probability of what it is asked to predict, from
+what it will be shown, on demonstrations it did not see. sigma^2 plays two parts at once (how
+much the frames pull the posterior, and the width of the band); a held-out density scores
+both, where an error alone would only score the first.
+
+What it does not cover: a likelihood other than the default linear one is not refitted per
+fold (a learned one can take seconds): its h, fitted on all demonstrations, gives the e*
+term of every fold, and its own sigma_e^2 is used, not searched. ``env_iterations > 1``
+relinearisation is not part of the objective (the e* rows are linearised at each fold's
+prior mean).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+
+from . import engine
+from . import evidence as ev
+
+FRACTIONS = (0.1, 0.3, 0.5)
+LOO_MAX = 20
+K_FOLDS = 10
+MAX_SCORED = 40
+NOISE_RANGE = (-5.0, 1.0)  # log10 sigma^2
+ENV_RANGE = (-4.0, 2.0)  # log10 sigma_e^2
+GRID = 13
+FINE = 9
+SCORED_FRAMES = 64
+
+AUTO = "auto"
+
+
+@dataclass(frozen=True)
+class NoiseSelection:
+    """What ``fit`` chose for ``noise_var`` / ``env_noise_var`` = "auto", and why.
+
+    ``noise_var`` (sigma^2) and ``env_noise_var`` (sigma_e^2, EaIP; None for the IP) are the
+    values in effect (chosen or fixed); ``chosen`` names those that were searched. Each
+    searched quantity has a curve: ``curves[name] = (values (G,), objective (G,))``, the
+    held-out log predictive density per predicted value at each tried value (its last
+    pass), sorted by value. ``n_folds`` folds, ``n_scored`` held-out demonstrations scored at
+    the observed ``fractions``; ``seconds`` the time the search took (0 after a load)."""
+
+    noise_var: float
+    env_noise_var: float | None
+    chosen: tuple[str, ...]
+    curves: dict = field(default_factory=dict)
+    n_folds: int = 0
+    n_scored: int = 0
+    fractions: tuple[float, ...] = FRACTIONS
+    seconds: float = 0.0
+
+    @property
+    def at_edge(self) -> dict[str, bool]:
+        """Per searched quantity: whether its choice lies on the edge of the searched range."""
+        out = {}
+        for name, (_values, _) in self.curves.items():
+            v = self.noise_var if name == "noise_var" else self.env_noise_var
+            lo, hi = NOISE_RANGE if name == "noise_var" else ENV_RANGE
+            lv = math.log10(v)
+            out[name] = lv <= lo + 1e-9 or lv >= hi - 1e-9
+        return out
+
+    def objective(self, name: str = "noise_var") -> float:
+        """The held-out objective at the chosen value of ``name``."""
+        values, obj = self.curves[name]
+        v = self.noise_var if name == "noise_var" else self.env_noise_var
+        return float(obj[int((values - v).abs().argmin())])
+
+    def as_dict(self) -> dict:
+        """JSON-able: the values, what was searched, the curves as lists."""
+        return {
+            "noise_var": self.noise_var,
+            "env_noise_var": self.env_noise_var,
+            "chosen": list(self.chosen),
+            "objective": "held-out log p(rest | first fraction, e*) per predicted value",
+            "fractions": list(self.fractions),
+            "n_folds": self.n_folds,
+            "n_scored": self.n_scored,
+            "seconds": self.seconds,
+            "at_edge": self.at_edge,
+            "curves": {
+                k: {"values": v.tolist(), "objective": o.tolist()}
+                for k, (v, o) in self.curves.items()
+            },
+        }
+
+
+def folds_of(s: int, seed: int = 0) -> list[list[int]]:
+    """The held-out sets: leave-one-out up to :data:`LOO_MAX` demonstrations, else
+    :data:`K_FOLDS` seeded folds."""
+    if s <= LOO_MAX:
+        return [[i] for i in range(s)]
+    perm = torch.randperm(s, generator=torch.Generator().manual_seed(seed)).tolist()
+    return [perm[i::K_FOLDS] for i in range(K_FOLDS)]
+
+
+def _scored(folds: list[list[int]], seed: int = 0) -> list[list[int]]:
+    """At most :data:`MAX_SCORED` held-out demonstrations in all, spread over the folds."""
+    total = sum(len(f) for f in folds)
+    if total <= MAX_SCORED:
+        return folds
+    g = torch.Generator().manual_seed(seed + 1)
+    per = max(1, MAX_SCORED // len(folds))
+    out = []
+    for f in folds:
+        pick = torch.randperm(len(f), generator=g)[:per].tolist()
+        out.append([f[i] for i in sorted(pick)])
+    return out
+
+
+def _interp(z: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """z (T, n) at fractional indices idx (K,), linearly."""
+    t = z.shape[0]
+    lo = idx.floor().long().clamp(0, t - 2)
+    frac = (idx - lo.to(idx.dtype)).clamp(0, 1).unsqueeze(-1)
+    return z[lo] + frac * (z[lo + 1] - z[lo])
+
+
+def _scored_frames(t: int, k: int) -> torch.Tensor:
+    """k evenly spaced reference frames (the first and last included) at which the rest is
+    scored: the objective is a mean over values, which a subsample of a smooth trajectory
+    estimates, and its cost no longer grows with T."""
+    return torch.linspace(0, t - 1, min(t, k)).round().long().unique()
+
+
+def _unit_terms(
+    prior, zj: torch.Tensor, length: float, ezj, fractions, frames: torch.Tensor, phase_prior
+):
+    """What one held-out demonstration gives, per fraction: the prefix's unit-noise
+    Information, and the rows (m, r), residuals (m,) and 0/1 weights (m,) of the values
+    scored (every DoF at ``frames``; weight 1 where not observed), plus the e* term (or
+    None). zj (T, N) and ezj (k,) standardised; the prior was built with noise_var = 1
+    (and sigma_e^2 = 1 where it is searched)."""
+    t, n_dofs = zj.shape
+    od = list(prior.observed_dofs)
+    r = prior.rank
+    dtype = zj.dtype
+    # every DoF's rows and residuals at the scored frames, standardised, from predict's start
+    scale_tn = prior.scale.repeat(t)
+    rows_all = (prior.mean_map[:r] / scale_tn).T.reshape(t, n_dofs, r)[frames]
+    z0 = torch.zeros((1, r), dtype=dtype)
+    mean0 = prior.mean_default_start(z0, zj[None, 0, od])[0]  # (T, N) original units
+    resid_all = (zj - (mean0 - prior.loc) / prior.scale)[frames]
+    unobserved = torch.ones(n_dofs, dtype=torch.bool)
+    unobserved[od] = False
+    env = None if ezj is None else ev.environment(prior, ezj.unsqueeze(0))
+    # predict's t* search takes e* in original units
+    e_orig = None if ezj is None else (ezj * prior.env_scale + prior.env_loc).unsqueeze(0)
+    pres, weights = [], []
+    for f in fractions:
+        t_star = 1.0 + f * (t - 1)
+        n_obs = max(3, round(f * (float(length) - 1)) + 1)
+        ts = torch.tensor([t_star], dtype=dtype)
+        idx = prior.placement_indices(n_obs, ts)[0]
+        obs = _interp(zj[:, od], idx).unsqueeze(0)  # (1, n_obs, n)
+        # t* as predict finds it (DTW and the evidence refinement), under phase_prior's noise
+        est = engine.estimate_t_star(phase_prior, obs, e_orig)
+        pres.append(ev.frames(prior, obs, est.to(dtype)))
+        after = frames > t_star - 1  # reference frames after the last observed one
+        weights.append((unobserved[None, :] | after[:, None]).to(dtype).reshape(-1))
+    return pres, rows_all.reshape(-1, r), resid_all.reshape(-1), weights, env
+
+
+def _stack(infos: list[ev.Information]) -> ev.Information:
+    """Items of one latent size as one batch (P, ...); m becomes a (P,) tensor."""
+    dtype = infos[0].eta.dtype
+
+    def flat(x):
+        return x.reshape(-1) if torch.is_tensor(x) else torch.tensor([x], dtype=dtype)
+
+    return ev.Information(
+        torch.cat([i.lam.reshape(-1, *i.lam.shape[-2:]) for i in infos]),
+        torch.cat([i.eta.reshape(-1, i.eta.shape[-1]) for i in infos]),
+        torch.cat([flat(i.quad) for i in infos]),
+        torch.cat([flat(i.logdet).expand(i.quad.numel()) for i in infos]),
+        torch.tensor([float(i.m) for i in infos], dtype=dtype),
+    )
+
+
+def _times(info: ev.Information, c: float) -> ev.Information:
+    """The information of the same rows at noise variances multiplied by 1 / c (c > 0)."""
+    return ev.Information(
+        info.lam * c, info.eta * c, info.quad * c, info.logdet - info.m * math.log(c), info.m
+    )
+
+
+def _none_like(info: ev.Information) -> ev.Information:
+    """No rows: the zero information of info's batch and latent size."""
+    z = torch.zeros_like(info.quad)
+    return ev.Information(torch.zeros_like(info.lam), torch.zeros_like(info.eta), z, z, z)
+
+
+class PredictiveScan:
+    """The posterior predictive of given rows, at many noise scales, for one
+    eigendecomposition per item (instead of one Cholesky per item and scale).
+
+    The latent information is ``fixed + varying`` with the varying rows' noise variances
+    multiplied by s. With I + Lambda_f = L L^T and L^-1 Lambda_v L^-T = Q diag(l) Q^T, the
+    posterior precision is C(s) = L Q D(s) Q^T L^T, D(s) = I + diag(l) / s, so for a row g
+    (standardised units) the predictive mean g^T C^-1 eta(s) = a^T (x / D) and the variance
+    g^T C^-1 g = a^T (a / D), with a = Q^T L^-1 g and x = Q^T L^-1 (eta_f + eta_v / s): eq 14
+    in information form (:func:`eaip_torch.evidence.condition`), exactly; a test holds them
+    equal."""
+
+    def __init__(self, fixed: ev.Information, varying: ev.Information, rows: torch.Tensor):
+        chol = ev._latent_precision_cholesky(fixed.lam)
+        half = torch.linalg.solve_triangular(chol, varying.lam, upper=False)
+        m = torch.linalg.solve_triangular(chol, half.transpose(-1, -2), upper=False)
+        lam, q = torch.linalg.eigh(0.5 * (m + m.transpose(-1, -2)))
+        self.lam = lam.clamp_min(0)  # Lambda_v is PSD; rounding only takes it below 0
+        qt = q.transpose(-1, -2)
+
+        def rotate(x):  # (P, r, c) -> Q^T L^-1 x
+            return qt @ torch.linalg.solve_triangular(chol, x, upper=False)
+
+        self.wf = rotate(fixed.eta.unsqueeze(-1)).squeeze(-1)
+        self.wv = rotate(varying.eta.unsqueeze(-1)).squeeze(-1)
+        self.a = rotate(rows.transpose(-1, -2))  # (P, r, m)
+        self.a2 = self.a.square()
+
+    def __call__(self, s: torch.Tensor):
+        """(mean (P, G, m), latent variance (P, G, m)) of the rows at noise scales s (G,)."""
+        d = 1 + self.lam[:, None, :] / s[None, :, None]  # (P, G, r)
+        coef = (self.wf[:, None, :] + self.wv[:, None, :] / s[None, :, None]) / d
+        mean = coef @ self.a
+        var = (1 / d) @ self.a2
+        return mean, var
+
+
+class _Objective:
+    """The held-out objective of the module docstring, over sigma^2 or over sigma_e^2."""
+
+    def __init__(self, groups, n_values: float, env_search: bool):
+        # per latent size: (prefix info, rows, resid, weight, env info or None), unit noise
+        self.groups = groups
+        self.n_values = n_values
+        self.env_search = env_search
+
+    def _score(self, scans, band):
+        def f(v: torch.Tensor) -> torch.Tensor:
+            total = torch.zeros_like(v)
+            for scan, resid, weight in scans:
+                mean, var = scan(v)
+                var = var + band(v)[None, :, None]
+                nll = torch.log(2 * math.pi * var) + (resid[:, None, :] - mean).square() / var
+                total = total - 0.5 * (nll * weight[:, None, :]).sum((0, 2))
+            return total / self.n_values
+
+        return f
+
+    def over_noise(self, se2: float):
+        """The objective as a function of sigma^2 (G,), at sigma_e^2 = se2."""
+        scans = []
+        for pre, rows, resid, weight, env in self.groups:
+            if env is None:
+                fixed = _none_like(pre)
+            else:
+                fixed = _times(env, 1.0 / se2) if self.env_search else env
+            scans.append((PredictiveScan(fixed, pre, rows), resid, weight))
+        return self._score(scans, lambda v: v)
+
+    def over_env(self, s2: float):
+        """The objective as a function of sigma_e^2 (G,), at sigma^2 = s2."""
+        scans = [
+            (PredictiveScan(_times(pre, 1.0 / s2), env, rows), resid, weight)
+            for pre, rows, resid, weight, env in self.groups
+        ]
+        return self._score(scans, lambda v: torch.full_like(v, s2))
+
+
+def _search(f: Callable[[torch.Tensor], torch.Tensor], lo: float, hi: float):
+    """(best value, values (G,), objective (G,)): the grid, then a finer one around its best."""
+    grid = torch.linspace(lo, hi, GRID, dtype=torch.float64)
+    vals = f(10.0**grid)
+    step = (hi - lo) / (GRID - 1)
+    i = int(torch.nan_to_num(vals, nan=-math.inf).argmax())
+    fine = torch.linspace(
+        max(lo, float(grid[i]) - step), min(hi, float(grid[i]) + step), FINE, dtype=torch.float64
+    )
+    fv = f(10.0**fine)
+    allg, allv = torch.cat([grid, fine]), torch.cat([vals, fv])
+    order = allg.argsort()
+    allg, allv = allg[order], allv[order]
+    keep = torch.ones_like(allg, dtype=torch.bool)
+    keep[1:] = allg[1:] - allg[:-1] > 1e-12
+    allg, allv = allg[keep], allv[keep]
+    j = int(torch.nan_to_num(allv, nan=-math.inf).argmax())
+    return float(10.0 ** allg[j]), 10.0**allg, allv
+
+
+def select_noise(
+    fold_prior: Callable[[list[int]], object],
+    z: torch.Tensor,
+    lengths: torch.Tensor,
+    ez: torch.Tensor | None,
+    *,
+    search_noise: bool,
+    search_env: bool,
+    noise_var: float,
+    env_noise_var: float | None,
+    seed: int = 0,
+) -> NoiseSelection:
+    """Choose sigma^2 (``search_noise``) and sigma_e^2 (``search_env``) by the held-out
+    objective of the module docstring.
+
+    Args:
+        fold_prior: ``keep`` (indices of the training demonstrations) -> the FittedPrior
+            fitted on them with noise_var = 1 (and, where sigma_e^2 is searched, sigma_e^2 =
+            1), the standardisation held at its full-data value.
+        z: (S, T, N) standardised time-aligned demonstrations; lengths (S,) raw lengths.
+        ez: (S, k) standardised environments (EaIP) or None.
+        noise_var, env_noise_var: the values used where not searched (and sigma_e^2's start).
+    """
+    t0 = time.perf_counter()
+    s = z.shape[0]
+    folds = folds_of(s, seed)
+    scored = _scored(folds, seed)
+    by_rank: dict[int, list] = {}
+    n_values = 0.0
+    t, _n_dofs = z.shape[1], z.shape[2]
+    frames = None
+    for held, score in zip(folds, scored, strict=True):
+        if not score:
+            continue
+        keep = [i for i in range(s) if i not in set(held)]
+        prior = fold_prior(keep)
+        changes = {"noise_var": float(noise_var)}
+        if search_env:
+            changes["env_noise_override"] = torch.tensor(float(env_noise_var), dtype=z.dtype)
+        phase_prior = prior.replace(**changes)
+        if frames is None:
+            frames = _scored_frames(t, SCORED_FRAMES)
+        for j in score:
+            pres, rows, resid, weights, env = _unit_terms(
+                prior,
+                z[j],
+                float(lengths[j]),
+                None if ez is None else ez[j],
+                FRACTIONS,
+                frames,
+                phase_prior,
+            )
+            n_values += float(sum(w.sum() for w in weights))
+            by_rank.setdefault(prior.rank, []).append((pres, rows, resid, weights, env))
+    groups = []
+    nf = len(FRACTIONS)
+    for items in by_rank.values():
+        pre = _stack([p for it in items for p in it[0]])
+        rows = torch.stack([it[1] for it in items for _ in range(nf)])
+        resid = torch.stack([it[2] for it in items for _ in range(nf)])
+        weight = torch.stack([w for it in items for w in it[3]])
+        env = None
+        if items[0][4] is not None:
+            env = _stack([it[4] for it in items for _ in range(nf)])
+        groups.append((pre, rows, resid, weight, env))
+    obj = _Objective(groups, n_values, search_env)
+    s2 = float(noise_var)
+    se2 = 1.0 if env_noise_var is None else float(env_noise_var)
+    curves = {}
+
+    if search_noise:
+        s2, g, c = _search(obj.over_noise(se2), *NOISE_RANGE)
+        curves["noise_var"] = (g, c)
+    if search_env and ez is not None:
+        se2, g, c = _search(obj.over_env(s2), *ENV_RANGE)
+        curves["env_noise_var"] = (g, c)
+        if search_noise:
+            s2, g, c = _search(obj.over_noise(se2), *NOISE_RANGE)
+            curves["noise_var"] = (g, c)
+    chosen = tuple(curves)
+    return NoiseSelection(
+        noise_var=s2,
+        env_noise_var=None if ez is None else (se2 if search_env else env_noise_var),
+        chosen=chosen,
+        curves=curves,
+        n_folds=len(folds),
+        n_scored=sum(len(x) for x in scored),
+        fractions=FRACTIONS,
+        seconds=time.perf_counter() - t0,
+    )

@@ -1,0 +1,142 @@
+"""noise_var / env_noise_var = "auto": the held-out search of eaip_torch.noise."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import eaip_torch as ep
+from eaip_torch import evidence as ev
+from eaip_torch import noise
+
+
+@pytest.fixture(scope="module")
+def fitted(request):
+    from conftest import make_toy_data
+
+    d = make_toy_data(n_train_per_object=4, n_test_per_object=2, length=120, seed=3)
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0]).fit(
+        d.train, d.train_env, lengths=d.train_lengths
+    )
+    return d, m
+
+
+def test_predictive_scan_equals_eq14_at_every_scale():
+    """The eigendecomposed scan gives eq 14's mean and variance (evidence.condition) exactly."""
+    g = torch.Generator().manual_seed(0)
+    p, r, m = 3, 5, 7
+
+    def info(rows_n):
+        rows = torch.randn(p, rows_n, r, dtype=torch.float64, generator=g)
+        resid = torch.randn(p, rows_n, dtype=torch.float64, generator=g)
+        return ev.information(rows, resid, torch.tensor(1.0, dtype=torch.float64))
+
+    fixed, varying = info(2), info(9)
+    rows = torch.randn(p, m, r, dtype=torch.float64, generator=g)
+    s = torch.tensor([1e-3, 0.1, 2.0], dtype=torch.float64)
+    mean, var = noise.PredictiveScan(fixed, varying, rows)(s)
+    for k, sk in enumerate(s.tolist()):
+        total = fixed + ev.Information(
+            varying.lam / sk, varying.eta / sk, varying.quad / sk, 0.0, varying.m
+        )
+        z, chol = ev.condition(total)
+        cinv = torch.cholesky_inverse(chol)
+        torch.testing.assert_close(mean[:, k], (rows @ z.unsqueeze(-1)).squeeze(-1))
+        torch.testing.assert_close(var[:, k], torch.einsum("pmr,prq,pmq->pm", rows, cinv, rows))
+
+
+def test_auto_is_the_default_and_is_chosen_by_fit(fitted):
+    _d, m = fitted
+    assert m.config["noise_var"] == "auto"
+    assert m.env_likelihood.config["noise_var"] == "auto"
+    sel = m.noise_selection
+    assert sel is not None and set(sel.chosen) == {"noise_var", "env_noise_var"}
+    # the values in effect are the chosen ones, and each is the maximum of its curve
+    assert m.noise_var == sel.noise_var == float(m.prior.noise_var)
+    assert float(m.env_likelihood.noise_var.mean()) == pytest.approx(sel.env_noise_var)
+    for name, value in (("noise_var", sel.noise_var), ("env_noise_var", sel.env_noise_var)):
+        values, obj = sel.curves[name]
+        assert values.shape == obj.shape and len(values) >= noise.GRID
+        assert float(values[obj.argmax()]) == pytest.approx(value)
+        assert bool(torch.isfinite(obj).all())
+    assert sel.n_folds == 12 and sel.n_scored == 12  # leave-one-out over 12 demos
+    summary = m.summary()
+    assert summary["noise_var"] == sel.noise_var
+    curve = summary["noise_selection"]["curves"]["env_noise_var"]
+    assert curve["values"] == values.tolist() and curve["objective"] == obj.tolist()
+
+
+def test_selection_survives_save_and_load(fitted, tmp_path):
+    d, m = fitted
+    m.save(tmp_path / "m.pt")
+    back = ep.EnvironmentAdaptiveIP.load(tmp_path / "m.pt")
+    assert back.noise_var == m.noise_var
+    assert back.summary()["env_noise_var"] == m.summary()["env_noise_var"]
+    a, b = m.noise_selection, back.noise_selection
+    assert b.chosen == a.chosen and (b.n_folds, b.n_scored) == (a.n_folds, a.n_scored)
+    for name in a.curves:
+        torch.testing.assert_close(b.curves[name][0], a.curves[name][0])
+        torch.testing.assert_close(b.curves[name][1], a.curves[name][1])
+    obs, _ = d.observe(30)
+    torch.testing.assert_close(
+        back.predict(obs[:, :, :1], env=d.test_env).mean,
+        m.predict(obs[:, :, :1], env=d.test_env).mean,
+    )
+
+
+def test_fixed_values_skip_the_search_and_loo_is_the_former_estimator(fitted):
+    d, _ = fitted
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0], noise_var=0.01, env_noise_var="loo")
+    m.fit(d.train, d.train_env, lengths=d.train_lengths)
+    assert m.noise_selection is None and m.noise_var == 0.01
+    old = ep.LinearEnvironmentLikelihood(noise_var=None)  # a file of an earlier version
+    assert old.config["noise_var"] == "loo"
+    old.fit(m.demo_theta, (m.demo_env - m.env_loc) / m.env_scale)
+    torch.testing.assert_close(m.env_likelihood.noise_var, old.noise_var)
+    # only sigma_e^2 searched: sigma^2 stays fixed
+    e = ep.EnvironmentAdaptiveIP(observed_dofs=[0], noise_var=0.02)
+    e.fit(d.train, d.train_env, lengths=d.train_lengths)
+    assert e.noise_var == 0.02 and e.noise_selection.chosen == ("env_noise_var",)
+
+
+def test_bad_values_are_refused_by_name(fitted):
+    _, m = fitted
+    with pytest.raises(ValueError, match="noise_var must be 'auto' or a float"):
+        ep.InteractionPrimitive(observed_dofs=[0], noise_var="automatic")
+    with pytest.raises(ValueError, match="noise_var must be 'auto', 'loo' or a float"):
+        ep.EnvironmentAdaptiveIP(observed_dofs=[0], env_noise_var="best")
+    with pytest.raises(ValueError, match="noise_var='auto' is chosen by fit"):
+        m.noise_var = "auto"
+
+
+def test_the_choice_does_not_depend_on_units(fitted):
+    d, m = fitted
+    k = 1e-3
+    b = ep.EnvironmentAdaptiveIP(observed_dofs=[0]).fit(
+        d.train * k, d.train_env * k, lengths=d.train_lengths
+    )
+    assert b.noise_var == pytest.approx(m.noise_var, rel=1e-9)
+    assert b.summary()["env_noise_var"] == pytest.approx(m.summary()["env_noise_var"], rel=1e-9)
+
+
+def test_noisier_demonstrations_get_a_larger_sigma2():
+    """The same latent family with white noise of variance v (in each DoF's standardised
+    units) added: the chosen sigma^2 grows with v (it is a predictive choice, which also
+    pays for the phase and DMP errors, so it is not v itself)."""
+    g = torch.Generator().manual_seed(1)
+    t, s = 150, 24
+    x = torch.linspace(0, 1, t, dtype=torch.float64)
+    a = torch.randn(s, 2, dtype=torch.float64, generator=g)
+    base = torch.stack([x * 3, torch.sin(math.pi * x)], -1)  # (T, 2)
+    shape = torch.stack([torch.sin(2 * math.pi * x), x**2], -1)
+    clean = base + 0.3 * a[:, :1, None] * shape + 0.2 * a[:, 1:, None] * shape.flip(-1)
+    scale = clean.std(dim=(0, 1))
+    white = torch.randn(clean.shape, dtype=torch.float64, generator=g) * scale
+    chosen = [
+        ep.InteractionPrimitive(observed_dofs=[0]).fit(clean + math.sqrt(v) * white).noise_var
+        for v in (1e-4, 1e-2, 1e-1)
+    ]
+    assert chosen[0] < chosen[1] < chosen[2], chosen
+    assert chosen[2] >= 1e-1 / 2, chosen
