@@ -213,8 +213,10 @@ def _noise_property():
                 )
             self._config["noise_var"] = value
             if self._prior is not None:
+                # a fixed value replaces the search's choice: nothing chosen is left
                 self._noise_selection = None
-                self.noise_selected = torch.empty(0, dtype=torch.float64)
+                for name in _SELECTION_BUFFERS:
+                    setattr(self, name, torch.empty(0, dtype=torch.float64))
                 self._prior = self._prior.replace(noise_var=value)
 
     return property(get, set_, doc=get.__doc__)

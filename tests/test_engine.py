@@ -74,8 +74,9 @@ def test_the_fitted_state_is_immutable_and_swapped_whole(small_toy):
     assert isinstance(prior, FittedPrior)
     with pytest.raises(AttributeError, match="immutable"):
         prior.noise_var = 0.5
+    chosen = prior.noise_var  # noise_var="auto": what fit chose
     m.noise_var = 0.05  # a new state, recorded in config
-    assert m.prior is not prior and m.prior.noise_var == 0.05 and prior.noise_var == 0.01
+    assert m.prior is not prior and m.prior.noise_var == 0.05 and prior.noise_var == chosen
     assert m.config["noise_var"] == 0.05
     with pytest.raises(AttributeError, match="fixed when the model is built"):
         m.cov_reg = 0.1

@@ -118,9 +118,12 @@ def test_linear_likelihood_iterated_equals_single_equals_exact(small_toy):
 def test_default_jacrev_linearize_gives_the_same_prediction_for_a_linear_h(small_toy):
     obs, _ = small_toy.observe(25)
     obs, env = obs[:, :, :1], small_toy.test_env
-    ref = _fit(small_toy).predict(obs, env=env)
+    # the same noise levels for both (a likelihood of one's own keeps its sigma_e^2: here
+    # the linear one's leave-one-out estimate)
+    ref = _fit(small_toy, noise_var=0.01, env_noise_var="loo").predict(obs, env=env)
     for it in (1, 5):
-        pred = _fit(small_toy, env_likelihood=LinearViaJacrev(), env_iterations=it).predict(
+        lik = LinearViaJacrev()
+        pred = _fit(small_toy, env_likelihood=lik, env_iterations=it, noise_var=0.01).predict(
             obs, env=env
         )
         torch.testing.assert_close(
@@ -337,7 +340,10 @@ def test_eaip_rejects_bad_iterations_and_likelihood_outputs_by_name(small_toy):
         def forward(self, theta):
             return torch.cat([self.inner(theta)] * 2, -1)  # 2 outputs for a 1-D e
 
-    m = _fit(small_toy, env_likelihood=WrongK())
+    # noise_var="auto" linearises the likelihood while fitting: the error comes from fit
+    with pytest.raises(ValueError, match=r"env_likelihood\.linearize"):
+        _fit(small_toy, env_likelihood=WrongK())
+    m = _fit(small_toy, env_likelihood=WrongK(), noise_var=0.01)
     obs, _ = small_toy.observe(25)
     with pytest.raises(ValueError, match=r"env_likelihood\.linearize"):
         m.predict(obs[0, :, :1], env=small_toy.test_env[0])

@@ -111,6 +111,16 @@ def test_bad_values_are_refused_by_name(fitted):
         m.noise_var = "auto"
 
 
+def test_setting_a_float_replaces_the_choice(fitted):
+    d, _ = fitted
+    m2 = ep.EnvironmentAdaptiveIP(observed_dofs=[0]).fit(
+        d.train, d.train_env, lengths=d.train_lengths
+    )
+    m2.noise_var = 0.05
+    assert m2.noise_var == 0.05 == float(m2.prior.noise_var)
+    assert m2.noise_selection is None and m2.summary()["noise_selection"] is None
+
+
 def test_the_choice_does_not_depend_on_units(fitted):
     d, m = fitted
     k = 1e-3
