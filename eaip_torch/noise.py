@@ -7,33 +7,35 @@ predictive density to the rest of that demonstration after seeing its beginning.
 
 The held-out objective
 ----------------------
-* **Folds.** Leave-one-out over the S demonstrations (for S > :data:`LOO_MAX`, 10 folds, and
-  at most :data:`MAX_SCORED` held-out demonstrations scored, a seeded choice). Each fold's
-  prior (mean, factor, start state, and the default linear environment regression) is
-  fitted in closed form on the other demonstrations, as ``fit`` fits the final one. The
-  per-DoF standardisation (and e's) is held at its full-data value, so that sigma^2 means
-  the same in every fold.
+* **Folds.** Leave-one-out over the S demonstrations up to :data:`LOO_MAX` of them, else
+  :data:`K_FOLDS` seeded folds, with at most :data:`MAX_SCORED` held-out demonstrations
+  scored in all (a seeded choice, spread over the folds). Each fold's prior (mean, factor,
+  start state, and the default linear environment regression) is fitted in closed form on the
+  other demonstrations, as ``fit`` fits the final one. The per-DoF standardisation (and e's)
+  is held at its full-data value, so that sigma^2 means the same in every fold.
 * **What is observed.** The model's own ``observed_dofs`` (the partner's), over the first
-  fraction f of the held-out demonstration, f in :data:`FRACTIONS` (0.1 ... 0.5, the first
-  half of a movement, where an IP is used: it predicts the rest from an early observation;
-  the fractions are fixed, not tuned), placed at their true phase t* = 1 + f (T - 1) and at
-  the demonstration's own frame rate (``round(f (L - 1)) + 1`` frames for a demonstration
-  of L raw frames, read off its time-aligned version), exactly as ``predict`` places frames
-  (position or forcing rows, :func:`eaip_torch.evidence.frames`), plus e* (EaIP). The phase
-  search is not part of the objective: it is a separate choice, and the true phase is known
-  for a training demonstration.
-* **What is scored.** Everything that was not observed: every DoF at every reference frame
-  after t* (the observed DoFs' future and all of the robot's), and the robot's DoFs before
-  it, in position space, each from the start ``predict`` uses (the observed DoFs at their
-  first frame, the others at the mean start). Its score is the log density of the model's
-  joint Gaussian predictive, log p(rest | prefix, e*), whose covariance is the posterior
-  spread of the rollout plus sigma^2 on every value: by the chain rule
-  log p(rest, prefix, e*) - log p(prefix, e*), two log evidences of summed evidence terms
-  (:func:`eaip_torch.evidence.log_evidence`), exact and in closed form. The objective is the
-  sum over held-out demonstrations and fractions, reported per predicted value (nats).
+  fraction f of each held-out demonstration, f in :data:`FRACTIONS` (0.1, 0.3, 0.5: the first
+  half of a movement, where an IP is used, since it predicts the rest from an early
+  observation; fixed, not tuned), ending at its true phase t* = 1 + f (T - 1), at the frame
+  rate of the fold's held-out demonstrations (``round(f (L - 1)) + 1`` frames for their mean
+  raw length L, read off the time-aligned demonstrations), plus e* (EaIP). ``predict``'s own
+  phase search (DTW and the evidence refinement, at the search's starting noise levels)
+  places them, and they become position or forcing rows as in ``predict``
+  (:func:`eaip_torch.evidence.frames`): the phase is part of the prediction, so its errors
+  are part of what sigma^2 must cover.
+* **What is scored.** Everything that was not observed: every DoF at each of
+  :data:`SCORED_FRAMES` evenly spaced reference frames, where it lies after t* (the observed
+  DoFs' future) or belongs to a DoF that is not observed (the robot's, throughout), each
+  from the start ``predict`` uses (the observed DoFs at their first frame, the others at the
+  mean start). Its score is the mean *marginal* log predictive density, log N(y; mean,
+  band^2), with the mean and band of eq 14 (the posterior spread of the rollout plus
+  sigma^2), in standardised units: the band is what a user reads, and a marginal score is
+  robust to what the iid noise of eq 10 gets wrong (the residuals of a smooth trajectory are
+  correlated; the joint density counts hundreds of them as independent and chose sigma^2
+  ~1e-5 on the clean toy, where the band then covered a third of the truth).
 * **The search.** A 1-D search in log10 space per quantity: a grid of :data:`GRID` points
-  (0.25 decade apart) over :data:`NOISE_RANGE` (sigma^2) or :data:`ENV_RANGE` (sigma_e^2),
-  then 9 points over the half decade around the best. With both "auto", in turn: sigma^2
+  (0.5 decade apart) over :data:`NOISE_RANGE` (sigma^2) or :data:`ENV_RANGE` (sigma_e^2),
+  then :data:`FINE` points over the decade around the best. With both "auto", in turn: sigma^2
   with sigma_e^2 at the regression's leave-one-out estimate, then sigma_e^2 at that sigma^2,
   then sigma^2 again at the chosen sigma_e^2 (coordinate ascent, one round). A chosen value
   on the edge of its range is kept (and reported: ``at_edge``).
@@ -63,9 +65,9 @@ from . import engine
 from . import evidence as ev
 
 FRACTIONS = (0.1, 0.3, 0.5)
-LOO_MAX = 20
+LOO_MAX = 10
 K_FOLDS = 10
-MAX_SCORED = 40
+MAX_SCORED = 20
 NOISE_RANGE = (-5.0, 1.0)  # log10 sigma^2
 ENV_RANGE = (-4.0, 2.0)  # log10 sigma_e^2
 GRID = 13
@@ -169,42 +171,54 @@ def _scored_frames(t: int, k: int) -> torch.Tensor:
     return torch.linspace(0, t - 1, min(t, k)).round().long().unique()
 
 
-def _unit_terms(
-    prior, zj: torch.Tensor, length: float, ezj, fractions, frames: torch.Tensor, phase_prior
-):
-    """What one held-out demonstration gives, per fraction: the prefix's unit-noise
-    Information, and the rows (m, r), residuals (m,) and 0/1 weights (m,) of the values
-    scored (every DoF at ``frames``; weight 1 where not observed), plus the e* term (or
-    None). zj (T, N) and ezj (k,) standardised; the prior was built with noise_var = 1
-    (and sigma_e^2 = 1 where it is searched)."""
-    t, n_dofs = zj.shape
+def _unit_terms(prior, zs: torch.Tensor, length: float, ez, fractions, frames, phase_prior):
+    """What the held-out demonstrations of one fold give: a list, per fraction and
+    demonstration, of (the prefix's unit-noise Information, the rows (m, r), residuals (m,)
+    and 0/1 weights (m,) of the values scored (every DoF at ``frames``; weight 1 where not
+    observed), the e* term or None). zs (B, T, N) and ez (B, k) standardised; ``length``
+    the raw length at whose frame rate the prefixes are observed (the fold's mean, so that
+    the fold's demonstrations are observed for as many frames and their phase is found in
+    one batched call); the prior was built with noise_var = 1 (and sigma_e^2 = 1 where it
+    is searched)."""
+    b, t, n_dofs = zs.shape
     od = list(prior.observed_dofs)
     r = prior.rank
-    dtype = zj.dtype
+    dtype = zs.dtype
     # every DoF's rows and residuals at the scored frames, standardised, from predict's start
     scale_tn = prior.scale.repeat(t)
-    rows_all = (prior.mean_map[:r] / scale_tn).T.reshape(t, n_dofs, r)[frames]
-    z0 = torch.zeros((1, r), dtype=dtype)
-    mean0 = prior.mean_default_start(z0, zj[None, 0, od])[0]  # (T, N) original units
-    resid_all = (zj - (mean0 - prior.loc) / prior.scale)[frames]
+    rows_all = (prior.mean_map[:r] / scale_tn).T.reshape(t, n_dofs, r)[frames].reshape(-1, r)
+    z0 = torch.zeros((b, r), dtype=dtype)
+    mean0 = prior.mean_default_start(z0, zs[:, 0, od])  # (B, T, N) original units
+    resid_all = (zs - (mean0 - prior.loc) / prior.scale)[:, frames].reshape(b, -1)
     unobserved = torch.ones(n_dofs, dtype=torch.bool)
     unobserved[od] = False
-    env = None if ezj is None else ev.environment(prior, ezj.unsqueeze(0))
+    env = None if ez is None else ev.environment(prior, ez)
     # predict's t* search takes e* in original units
-    e_orig = None if ezj is None else (ezj * prior.env_scale + prior.env_loc).unsqueeze(0)
-    pres, weights = [], []
+    e_orig = None if ez is None else ez * prior.env_scale + prior.env_loc
+    out = []
     for f in fractions:
         t_star = 1.0 + f * (t - 1)
         n_obs = max(3, round(f * (float(length) - 1)) + 1)
-        ts = torch.tensor([t_star], dtype=dtype)
-        idx = prior.placement_indices(n_obs, ts)[0]
-        obs = _interp(zj[:, od], idx).unsqueeze(0)  # (1, n_obs, n)
+        ts = torch.full((b,), t_star, dtype=dtype)
+        idx = prior.placement_indices(n_obs, ts[:1])[0]
+        obs = torch.stack([_interp(z[:, od], idx) for z in zs])  # (B, n_obs, n)
         # t* as predict finds it (DTW and the evidence refinement), under phase_prior's noise
         est = engine.estimate_t_star(phase_prior, obs, e_orig)
-        pres.append(ev.frames(prior, obs, est.to(dtype)))
+        pre = ev.frames(prior, obs, est.to(dtype))
         after = frames > t_star - 1  # reference frames after the last observed one
-        weights.append((unobserved[None, :] | after[:, None]).to(dtype).reshape(-1))
-    return pres, rows_all.reshape(-1, r), resid_all.reshape(-1), weights, env
+        weight = (unobserved[None, :] | after[:, None]).to(dtype).reshape(-1)
+        for i in range(b):
+            sel = slice(i, i + 1)
+            out.append(
+                (
+                    pre.select(sel),
+                    rows_all,
+                    resid_all[i],
+                    weight,
+                    None if env is None else env.select(sel),
+                )
+            )
+    return out
 
 
 def _stack(infos: list[ev.Information]) -> ev.Information:
@@ -219,7 +233,7 @@ def _stack(infos: list[ev.Information]) -> ev.Information:
         torch.cat([i.eta.reshape(-1, i.eta.shape[-1]) for i in infos]),
         torch.cat([flat(i.quad) for i in infos]),
         torch.cat([flat(i.logdet).expand(i.quad.numel()) for i in infos]),
-        torch.tensor([float(i.m) for i in infos], dtype=dtype),
+        torch.cat([torch.full((i.quad.numel(),), float(i.m), dtype=dtype) for i in infos]),
     )
 
 
@@ -376,28 +390,25 @@ def select_noise(
         phase_prior = prior.replace(**changes)
         if frames is None:
             frames = _scored_frames(t, SCORED_FRAMES)
-        for j in score:
-            pres, rows, resid, weights, env = _unit_terms(
-                prior,
-                z[j],
-                float(lengths[j]),
-                None if ez is None else ez[j],
-                FRACTIONS,
-                frames,
-                phase_prior,
-            )
-            n_values += float(sum(w.sum() for w in weights))
-            by_rank.setdefault(prior.rank, []).append((pres, rows, resid, weights, env))
+        length = float(lengths[score].to(torch.float64).mean())
+        terms = _unit_terms(
+            prior,
+            z[score],
+            length,
+            None if ez is None else ez[score],
+            FRACTIONS,
+            frames,
+            phase_prior,
+        )
+        n_values += float(sum(w.sum() for _, _, _, w, _ in terms))
+        by_rank.setdefault(prior.rank, []).extend(terms)
     groups = []
-    nf = len(FRACTIONS)
     for items in by_rank.values():
-        pre = _stack([p for it in items for p in it[0]])
-        rows = torch.stack([it[1] for it in items for _ in range(nf)])
-        resid = torch.stack([it[2] for it in items for _ in range(nf)])
-        weight = torch.stack([w for it in items for w in it[3]])
-        env = None
-        if items[0][4] is not None:
-            env = _stack([it[4] for it in items for _ in range(nf)])
+        pre = _stack([it[0] for it in items])
+        rows = torch.stack([it[1] for it in items])
+        resid = torch.stack([it[2] for it in items])
+        weight = torch.stack([it[3] for it in items])
+        env = None if items[0][4] is None else _stack([it[4] for it in items])
         groups.append((pre, rows, resid, weight, env))
     obj = _Objective(groups, n_values, search_env)
     s2 = float(noise_var)

@@ -61,7 +61,7 @@ def test_auto_is_the_default_and_is_chosen_by_fit(fitted):
         assert values.shape == obj.shape and len(values) >= noise.GRID
         assert float(values[obj.argmax()]) == pytest.approx(value)
         assert bool(torch.isfinite(obj).all())
-    assert sel.n_folds == 12 and sel.n_scored == 12  # leave-one-out over 12 demos
+    assert sel.n_folds == 10 and sel.n_scored == 12  # 10 folds over 12 demos, all scored
     summary = m.summary()
     assert summary["noise_var"] == sel.noise_var
     curve = summary["noise_selection"]["curves"]["env_noise_var"]
