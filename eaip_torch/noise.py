@@ -66,6 +66,10 @@ from . import evidence as ev
 
 FRACTIONS = (0.1, 0.3, 0.5)
 LOO_MAX = 10
+# fewer demonstrations leave a fold without spread: "auto" then keeps the search's start
+# values (sigma^2 = FALLBACK_NOISE_VAR, sigma_e^2 the regression's leave-one-out residual)
+MIN_DEMOS = 3
+FALLBACK_NOISE_VAR = 1e-2
 K_FOLDS = 10
 MAX_SCORED = 20
 NOISE_RANGE = (-5.0, 1.0)  # log10 sigma^2
@@ -373,6 +377,13 @@ def select_noise(
     """
     t0 = time.perf_counter()
     s = z.shape[0]
+    if s < MIN_DEMOS:  # a fold of one demonstration has no spread: nothing to score
+        return NoiseSelection(
+            noise_var=float(noise_var),
+            env_noise_var=env_noise_var if ez is not None else None,
+            chosen=(),
+            seconds=time.perf_counter() - t0,
+        )
     folds = folds_of(s, seed)
     scored = _scored(folds, seed)
     by_rank: dict[int, list] = {}

@@ -68,7 +68,7 @@ from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
 from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood, resolve_likelihood
 from .gaussian import GaussianPosterior, latent_factor
-from .noise import AUTO, NoiseSelection, select_noise
+from .noise import AUTO, FALLBACK_NOISE_VAR, NoiseSelection, select_noise
 from .phase import PHASE_FEATURES
 from .strategy import KeptTables, PerCall
 
@@ -610,7 +610,7 @@ class InteractionPrimitive(ResizableBuffers):
             ez,
             search_noise=auto_noise,
             search_env=search_env,
-            noise_var=1e-2 if start == AUTO else float(start),
+            noise_var=FALLBACK_NOISE_VAR if start == AUTO else float(start),
             env_noise_var=env_fixed,
         )
 
@@ -633,7 +633,7 @@ class InteractionPrimitive(ResizableBuffers):
             "env_noise_curve": curve("env_noise_var"),
             "noise_folds": torch.tensor([sel.n_folds, sel.n_scored], dtype=torch.float64),
         }
-        if "noise_var" in sel.chosen:
+        if self._config["noise_var"] == AUTO:  # chosen, or the fallback of too few demos
             out["noise_selected"] = torch.tensor(sel.noise_var, dtype=torch.float64)
         return out
 

@@ -146,7 +146,8 @@ def _directional_fd(f, x, v, eps=1e-5):
 
 @pytest.fixture(scope="module")
 def small_eaip(small_toy):
-    m = ep.EnvironmentAdaptiveIP([0, 1])
+    # the tolerances below were measured at these noise levels (the former fixed defaults)
+    m = ep.EnvironmentAdaptiveIP([0, 1], noise_var=0.01, env_noise_var="loo")
     return m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
 
 
