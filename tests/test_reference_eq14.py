@@ -183,6 +183,8 @@ def test_eq14_from_raw_demonstrations(demos, rollout_matrices, obs_space, use_en
     y, env = demos
     kw = {"n_basis": M, **GAINS, "dmp_ridge": 0.0, "phase_refine": 0.0, "noise_var": 0.05}
     cls = ep.EnvironmentAdaptiveIP if use_env else ep.InteractionPrimitive
+    if use_env:  # the reference's sigma_e^2 is the regression's leave-one-out residual
+        kw["env_noise_var"] = "loo"
     model = cls(OBSERVED, obs_space=obs_space, **kw)
     model.fit(torch.tensor(y), torch.tensor(env))
     obs = _observation(y)
