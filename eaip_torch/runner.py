@@ -67,6 +67,11 @@ def build(cfg: DictConfig):
     del model_probe
     data = _instantiate(cfg.data, "data")
     model = _instantiate(cfg.model, "model", observed_dofs=data.observed_dofs)
+    if model.uses_env and data.train.env.shape[-1] == 0:
+        fail(
+            f"model: an EaIP needs environment parameters and data={data.name} has none; "
+            "use model=ip"
+        )
     return model, data
 
 
@@ -94,6 +99,7 @@ DATA_SOURCES = {
         "eaip_torch.data.toy_nonlinear",
         "toy_nonlinear_experiment_data",
     ),
+    "eaip_torch.data.lasa.lasa_experiment_data": ("eaip_torch.data.lasa", "lasa_experiment_data"),
 }
 
 

@@ -123,6 +123,24 @@ def load_task_summaries(sweep: Path) -> list[dict]:
     return out
 
 
+def load_lasa_summaries(sweep: Path) -> list[tuple[str, list[dict]]]:
+    """Per job, the LASA study's per-shape summary (``lasa_summary.json``, data=lasa runs)."""
+    out = []
+    for job in _jobs(sweep):
+        f = job / "lasa_summary.json"
+        if not f.is_file():
+            continue
+        try:
+            summary = json.loads(f.read_text(encoding="utf-8"))
+            if not isinstance(summary, list) or not all(isinstance(r, dict) for r in summary):
+                raise ValueError("not a list of objects")
+        except (OSError, UnicodeDecodeError, ValueError) as err:
+            print(f"report: skipping {f}: {err}", file=sys.stderr)
+            continue
+        out.append((job.name, summary))
+    return out
+
+
 def task_table(rows: list[dict]) -> str:
     """Success, pose errors and peak heights averaged over objects, per job, model and split."""
     lines = [
@@ -352,6 +370,21 @@ def main(argv=None) -> int:
     tasks = load_task_summaries(args.sweep)
     if tasks:
         parts += ["## Task metrics (task_summary.json of each job)", "", task_table(tasks), ""]
+    lasa = load_lasa_summaries(args.sweep)
+    if lasa:
+        from eaip_torch.data.lasa import lasa_table
+
+        parts += [
+            "## LASA, per shape: error on the unseen rest / that of the prior mean, 95% band "
+            "coverage (lasa_summary.json of each job)",
+            "",
+            "\n".join(
+                line
+                for i, (job, summary) in enumerate(lasa)
+                for line in lasa_table(summary, job=job).splitlines()[(2 if i else 0) :]
+            ),
+            "",
+        ]
     parts += ["## The paper's claims, measured (position space, clean data)", ""]
     parts += claims(rows) or ["(the sweep does not hold the IP/EaIP × full/partial grid)"]
     parts += [
