@@ -7,7 +7,7 @@ VPY     := $(VENV)/bin/python
 TORCH_PIN ?= torch==2.13.0
 STAMP   := $(VENV)/.installed
 
-.PHONY: run test lint install docs docs-serve examples wheel clean mutation
+.PHONY: run test lint install docs docs-serve examples wheel clean mutation robustness
 
 # [test] = [all] (train, robot, plot, ros, sweep, examples) + [docs] + the test tools
 $(STAMP): pyproject.toml eaip_torch/_dtw.c
@@ -46,6 +46,11 @@ examples: $(STAMP)
 
 wheel: $(STAMP)
 	$(VPY) -m pip wheel --no-deps --no-build-isolation -w dist .
+
+# The README's robustness table (auto noise levels against the former fixed defaults on the toy,
+# Baxter and LASA), rewritten between its robustness markers; a few minutes, so not in CI.
+robustness: $(STAMP)
+	nice -n 10 $(VPY) scripts/robustness.py --update-readme README.md
 
 # Mutation testing (mutmut) of the core modules on their fast test subsets; slow, so not in
 # CI. Writes outputs/mutation/report.md (kill rates and every survivor). One module:
