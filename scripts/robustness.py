@@ -3,7 +3,7 @@ not tune them on (issue 14, part 2).
 
 For an IP and an EaIP, on each row's data, the prediction error and the 95% band's coverage
 with ``noise_var="auto", env_noise_var="auto"`` (chosen at fit from the demonstrations) beside
-those with the fixed defaults the package had before (``noise_var=0.01``; ``env_noise_var=None``,
+those with the fixed defaults the package had before (``noise_var=0.01``; ``env_noise_var="loo"``,
 the regression's leave-one-out residual). Rows:
 
 * the toy (Section IV), full observation, t* = 100 frames: clean and with 3 px noise, with 10
@@ -41,7 +41,7 @@ from eaip_torch.experiment import evaluate, toy_experiment_data
 
 START, END = "<!-- robustness:start -->", "<!-- robustness:end -->"
 SETTINGS = {
-    "fixed": {"noise_var": 0.01, "env_noise_var": None},  # the defaults before issue 14
+    "fixed": {"noise_var": 0.01, "env_noise_var": "loo"},  # the defaults before issue 14
     "auto": {"noise_var": "auto", "env_noise_var": "auto"},
 }
 
@@ -207,6 +207,48 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def verdicts(results: list[dict]) -> list[str]:
+    """The issue's targets, checked on ``results``: auto at least as good as fixed on every
+    row, the 95% band's coverage under auto within [0.9, 0.99], and LASA's mean error /
+    prior-error <= 0.62 with no held-out demonstration more than 10% worse than the prior."""
+    pairs = {}
+    for r in results:
+        pairs.setdefault((r["label"], r["model"]), {})[r["setting"]] = r
+    name = {"ip": "IP", "eaip": "EaIP"}
+    worse = [
+        f"{label} {name[m]} ({p['auto']['error'] / p['fixed']['error'] - 1:+.1%})"
+        for (label, m), p in pairs.items()
+        if p["auto"]["error"] > p["fixed"]["error"]
+    ]
+    out = [
+        "Error, auto against fixed: "
+        + (
+            "auto is at least as good on every row."
+            if not worse
+            else f"auto is worse on {len(worse)} of {len(pairs)}: {'; '.join(worse)}."
+        )
+    ]
+    outside = [
+        f"{label} {name[m]} ({p['auto']['coverage95']:.2f})"
+        for (label, m), p in pairs.items()
+        if not 0.9 <= round(p["auto"]["coverage95"], 2) <= 0.99
+    ]
+    out.append(
+        f"Coverage of the 95% band under auto within [0.9, 0.99]: {len(pairs) - len(outside)} "
+        f"of {len(pairs)} rows" + (f"; outside: {'; '.join(outside)}." if outside else ".")
+    )
+    for p in pairs.values():
+        a = p["auto"]
+        if "worst" in a:
+            met = a["error"] <= 0.62 and a["n_worse_10"] == 0
+            out.append(
+                f"LASA target (mean error / prior-error <= 0.62, none more than 1.1x): mean "
+                f"{a['error']:.3f}, {a['n_worse_10']} of {a['n']} above 1.1x (worst "
+                f"{a['worst']:.2f}): {'met' if met else 'NOT MET'}."
+            )
+    return out
+
+
 def update_readme(readme: Path, body: str) -> None:
     """Replace what lies between the README's robustness markers by ``body``, atomically; a
     README without both markers (in that order) is refused and left as it is."""
@@ -236,7 +278,7 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         results += run_row(row)
         print(f"{row.label}: {time.perf_counter() - t:.1f} s", file=sys.stderr)
-    text = table(results)
+    text = table(results) + "\n\n" + "\n".join(f"- {v}" for v in verdicts(results))
     total = time.perf_counter() - t0
     print(text)
     print(f"\n{len(rows)} rows in {total:.0f} s", file=sys.stderr)
