@@ -173,3 +173,22 @@ def test_npz_recordings_train_through_hydra(tmp_path):
     assert [r["observed"] for r in rows] == [20, 40]
     proc = _run("train.py", "data=npz", f"hydra.run.dir={tmp_path / 'bad'}", check=False)
     assert proc.returncode != 0 and "data.path" in proc.stderr
+
+
+def test_console_evaluate_takes_a_sweep_jobs_checkpoint_path_as_it_is(tmp_path):
+    # the installed ``eaip-evaluate`` entry point (eaip_torch.cli.evaluate), not ``python -m``:
+    # a sweep job's folder name holds "=" and ",", which Hydra's grammar would parse as a sweep
+    import subprocess
+    import sys
+
+    path = tmp_path / "0_model=ip,data.observe=full" / "model.pt"
+    code = (
+        "import sys; from eaip_torch.cli import evaluate; "
+        f"sys.argv = ['eaip-evaluate', 'checkpoint={path}', 'hydra.run.dir={tmp_path}/run']; "
+        "sys.exit(evaluate())"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0
+    assert f"checkpoint {path} does not exist" in out, out
+    assert "override_grammar" not in out

@@ -31,7 +31,11 @@ def _run(command: str, module: str, needs: tuple[str, ...]):
             file=sys.stderr,
         )
         return 2
-    return importlib.import_module(f"eaip_torch.cli.{module}").main()
+    mod = importlib.import_module(f"eaip_torch.cli.{module}")
+    take = getattr(mod, "take_checkpoint", None)
+    if take is not None:  # as ``python -m``: a path's ``=`` and ``,`` are not Hydra syntax
+        sys.argv = take(sys.argv)
+    return mod.main()
 
 
 def train():
