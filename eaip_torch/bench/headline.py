@@ -29,7 +29,18 @@ def headline(ctx: dict) -> None:
     checks = ctx["checks"]
     prob = synthetic_problem()
     model = fit_model(prob, torch, ep)
-    fast = fit_model(prob, torch, ep, phase_refine=0.0)
+    # the same model but for phase_refine: the noise levels "auto" chose for ``model`` (the
+    # search predicts with the model's own phase search, so a fit with phase_refine=0 would
+    # choose its own), so that fast and default differ only in how t* is found
+    chosen = model.noise_selection
+    fast = fit_model(
+        prob,
+        torch,
+        ep,
+        phase_refine=0.0,
+        noise_var=chosen.noise_var,
+        env_noise_var=chosen.env_noise_var,
+    )
     # predictions keep what depends on (T', t*) alone (model.clear_cache): ``cold`` times
     # every call with those tables emptied first, on its own model so as not to empty
     # ``model``'s between interleaved calls

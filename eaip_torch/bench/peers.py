@@ -128,7 +128,8 @@ def literal_tables(model):
         "w_env": lik.weight.numpy(),
         "b_env": lik.bias.numpy(),
         "noise": model.noise_var,
-        "noise_env": lik.noise_var.numpy(),
+        # the fit's sigma_e^2 (what "auto" chose overrides the likelihood's)
+        "noise_env": model.prior.env_noise().numpy(),
         "start": start,
     }
 
@@ -158,7 +159,7 @@ def dense_posterior(torch, ep, model, z, idx, env):
         lik = model.env_likelihood
         h = torch.cat([h, lik.weight])
         y = torch.cat([y, (env - model.env_loc) / model.env_scale - lik.bias])
-        noise = torch.cat([noise, lik.noise_var])
+        noise = torch.cat([noise, model.prior.env_noise()])
     cov = model.theta_factor @ model.theta_factor.T
     return ep.condition_gaussian(model.theta_mean, cov, h, y, noise), (h, y, noise)
 
@@ -180,7 +181,7 @@ def slow_refined_t_star(torch, model, z, env, t_dtw):
             lik = model.env_likelihood
             h = torch.cat([h, lik.weight])
             y = torch.cat([y, (env - model.env_loc) / model.env_scale - lik.bias])
-            noise = torch.cat([noise, lik.noise_var])
+            noise = torch.cat([noise, model.prior.env_noise()])
         a = h @ cov @ h.T + torch.diag(noise)
         mvn = torch.distributions.MultivariateNormal(h @ model.theta_mean, covariance_matrix=a)
         ll = float(mvn.log_prob(y))
