@@ -310,6 +310,10 @@ def estimate_phase(
         )
     if obs.shape[-2] < 3:
         raise ValueError(f"observed must have at least 3 frames, got shape {tuple(obs.shape)}")
+    if ref.shape[0] < 2:  # the phase of eq 5 runs over (t* - 1) / (T - 1)
+        raise ValueError(
+            f"reference must have at least 2 frames (T, n), got shape {tuple(ref.shape)}"
+        )
     if features not in PHASE_FEATURES:
         raise ValueError(f"features must be one of {PHASE_FEATURES}, got {features!r}")
     if scale is not None:

@@ -255,11 +255,9 @@ def test_the_compiled_loop_splits_any_batch_across_threads(a_shape, b_shape):
     np.testing.assert_allclose(got.numpy(), want, rtol=1e-14)  # as the test above
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug for the lead: a reference of 0 frames passes estimate_phase's checks and "
-    "fails later with IndexError from argmin, not a ValueError naming 'reference'",
-)
-def test_an_empty_reference_is_refused_by_name():
-    with pytest.raises(ValueError, match="reference"):
-        ep.estimate_phase(torch.zeros(5, 2), torch.zeros(0, 2))
+def test_an_empty_or_one_frame_reference_is_refused_by_name():
+    # eq 5's phase runs over (t* - 1) / (T - 1): a reference needs two frames
+    for t in (0, 1):
+        with pytest.raises(ValueError, match=r"reference must have at least 2 frames"):
+            ep.estimate_phase(torch.zeros(5, 2), torch.zeros(t, 2))
+    ep.estimate_phase(torch.zeros(5, 2), torch.zeros(2, 2))  # two frames are enough
