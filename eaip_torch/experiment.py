@@ -93,14 +93,23 @@ def toy_experiment_data(
         None if objects is None else {str(k): float(v) for k, v in dict(objects).items()},
     )
     novel = NOVEL_OBJECTS if novel is None else {str(k): float(v) for k, v in dict(novel).items()}
-    nv = make_novel_trajectories(novel, n_novel_per_object, length, noise_std, seed + 1000)
-    extras = {"novel_objects": dict(novel), "noise_std": float(noise_std)}
+    if n_novel_per_object < 0:
+        raise ValueError(f"n_novel_per_object must be >= 0, got {n_novel_per_object!r}")
+    # 0 novel movements (or no novel object): no novel split, as for data without one
+    has_novel = n_novel_per_object > 0 and len(novel) > 0
+    nv = (
+        make_novel_trajectories(novel, n_novel_per_object, length, noise_std, seed + 1000)
+        if has_novel
+        else None
+    )
+    extras = {"novel_objects": dict(novel) if has_novel else {}, "noise_std": float(noise_std)}
     if noise_std > 0:  # the same motions without tracking noise: the truth to score against
         clean = make_toy_data(n_train_per_object, n_test_per_object, length, 0.0, seed, d.objects)
         extras["clean_test"] = clean.test
-        extras["clean_novel"] = make_novel_trajectories(
-            novel, n_novel_per_object, length, 0.0, seed + 1000
-        )[0]
+        if has_novel:
+            extras["clean_novel"] = make_novel_trajectories(
+                novel, n_novel_per_object, length, 0.0, seed + 1000
+            )[0]
     return ExperimentData(
         name="toy",
         train=Split(d.train, d.train_env, d.train_lengths, d.train_raw, d.train_labels),
@@ -108,7 +117,7 @@ def toy_experiment_data(
         dof_names=list(d.dof_names),
         observed_dofs=[0, 1] if observe == "full" else [0],
         objects=dict(d.objects),
-        novel=Split(*nv),
+        novel=None if nv is None else Split(*nv),
         val=Split(
             *make_novel_trajectories(d.objects, n_val_per_object, length, noise_std, seed + 2000)
         )

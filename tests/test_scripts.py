@@ -192,3 +192,17 @@ def test_console_evaluate_takes_a_sweep_jobs_checkpoint_path_as_it_is(tmp_path):
     assert proc.returncode != 0
     assert f"checkpoint {path} does not exist" in out, out
     assert "override_grammar" not in out
+
+
+def test_toy_data_without_novel_movements_has_no_novel_split():
+    from eaip_torch.experiment import toy_experiment_data
+
+    d = toy_experiment_data(n_train_per_object=3, n_test_per_object=1, n_novel_per_object=0)
+    assert d.novel is None and d.extras["novel_objects"] == {}
+    noisy = toy_experiment_data(
+        n_train_per_object=3, n_test_per_object=1, noise_std=3.0, n_novel_per_object=0
+    )
+    assert noisy.novel is None and "clean_novel" not in noisy.extras
+    assert toy_experiment_data(n_train_per_object=3, n_test_per_object=1).novel.demos.shape[0] == 10
+    with pytest.raises(ValueError, match="n_novel_per_object must be >= 0"):
+        toy_experiment_data(n_novel_per_object=-1)
