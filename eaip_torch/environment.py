@@ -262,7 +262,7 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
         return self
 
     def forward(self, theta: torch.Tensor) -> torch.Tensor:
-        return theta @ self.weight.T + self.bias
+        return theta @ self.weight.mT + self.bias  # weight (k, d); a 1-D one fails
 
     def linearize(self, theta0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         jac = self.weight.expand(*theta0.shape[:-1], *self.weight.shape)
