@@ -86,16 +86,20 @@ def timed(fn, reps, warmup=3, sync=None):
     }
 
 
-def interleaved(fns: dict, reps, warmup=3):
-    """Time several functions round-robin, so load drift on a shared machine hits all alike."""
+def interleaved(fns: dict, reps, warmup=3, rotate=False):
+    """Time several functions round-robin, so load drift on a shared machine hits all alike.
+    ``rotate``: start each round at the next function, so that what the previous call left in
+    the caches is not always paid by the same one."""
+    names = list(fns)
     for f in fns.values():
         for _ in range(warmup):
             f()
-    ts = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, f in fns.items():
+    ts = {k: [] for k in names}
+    for i in range(reps):
+        for j in range(len(names)):
+            k = names[(i + j) % len(names)] if rotate else names[j]
             t0 = time.perf_counter()
-            f()
+            fns[k]()
             ts[k].append(time.perf_counter() - t0)
     return {
         k: {

@@ -4,9 +4,9 @@
 controller runs); the full benchmark (``python -m eaip_torch.bench``) calls :func:`streaming`
 from its streaming section and records the same dict under ``streaming.via``.
 
-What is timed, per new frame, round-robin with a rotating start (:func:`rotated`) so that load
-drift on a shared machine hits every variant alike (each variant is its own stream fed the same
-frames):
+What is timed, per new frame, round-robin with a rotating start (``interleaved(...,
+rotate=True)``) so that load drift on a shared machine hits every variant alike (each variant is
+its own stream fed the same frames):
 
 * ``observe`` -- the partner's frame only (the existing target: <= 0.3 ms);
 * ``observe_robot`` -- the frame and the robot's measured joint state (its executed prefix);
@@ -21,11 +21,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
-import numpy as np
-
-from .problems import fit_model, synthetic_problem
+from .problems import fit_model, interleaved, synthetic_problem
 
 GOAL = 3e-4  # s: the per-frame target of the streaming update
 
@@ -99,32 +96,7 @@ def streaming(model, prob, reps: int) -> dict:
 
     fns = {name: make(name) for name in variants}
     fns["via_change_observe_robot_predict_mean"] = via_change
-    return rotated(fns, reps, warmup=10)
-
-
-def rotated(fns: dict, reps: int, warmup: int = 3) -> dict:
-    """Time several functions round-robin, starting each round at the next one, so that load
-    drift and what the previous call left in the caches hit every variant alike."""
-    names = list(fns)
-    for name in names:
-        for _ in range(warmup):
-            fns[name]()
-    ts = {k: [] for k in names}
-    for i in range(reps):
-        for j in range(len(names)):
-            name = names[(i + j) % len(names)]
-            t0 = time.perf_counter()
-            fns[name]()
-            ts[name].append(time.perf_counter() - t0)
-    return {
-        k: {
-            "median_s": float(np.median(v)),
-            "p10_s": float(np.percentile(v, 10)),
-            "p90_s": float(np.percentile(v, 90)),
-            "reps": reps,
-        }
-        for k, v in ts.items()
-    }
+    return interleaved(fns, reps, warmup=10, rotate=True)
 
 
 def target_rows(single: dict) -> list[tuple]:

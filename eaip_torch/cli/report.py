@@ -212,8 +212,9 @@ def robustness_table(rows, at=100) -> str:
     return "\n".join(lines)
 
 
-def claims(rows, space="position", noise=0.0) -> list[str]:
-    out = []
+def _grid_series(rows, space, noise):
+    """The test DTW by observed length of IP full, IP partial, EaIP full and EaIP partial
+    under one condition (each a dict {observed: dtw_mean}; empty where the sweep lacks it)."""
 
     def series(model, obs):
         return {
@@ -223,8 +224,18 @@ def claims(rows, space="position", noise=0.0) -> list[str]:
             )
         }
 
-    ipf, ipp = series("ip", "full"), series("ip", "partial")
-    eaf, eap = series("eaip", "full"), series("eaip", "partial")
+    return (
+        series("ip", "full"),
+        series("ip", "partial"),
+        series("eaip", "full"),
+        series("eaip", "partial"),
+    )
+
+
+def claims(rows, space="position", noise=0.0) -> list[str]:
+    out = []
+
+    ipf, ipp, eaf, eap = _grid_series(rows, space, noise)
     if ipf and eaf:
         lo, hi = min(ipf), max(ipf)
         improve = ipf[hi] < ipf[lo] and eaf[hi] < eaf[lo]
@@ -306,16 +317,7 @@ def _conditions(rows):
 def _verdicts(rows, space, noise) -> dict[str, str]:
     """Each claim's verdict under one condition, with the numbers it rests on."""
 
-    def series(model, obs):
-        return {
-            r["observed"]: r["dtw_mean"]
-            for r in _get(
-                rows, model=model, observe=obs, obs_space=space, noise_std=noise, split="test"
-            )
-        }
-
-    ipf, ipp = series("ip", "full"), series("ip", "partial")
-    eaf, eap = series("eaip", "full"), series("eaip", "partial")
+    ipf, ipp, eaf, eap = _grid_series(rows, space, noise)
     out = {}
 
     def verdict(ok: bool) -> str:
