@@ -270,154 +270,19 @@ def classify(diff: str) -> str:
     return ""
 
 
-_SYM = "symmetrising a matrix that is already symmetric (to rounding): the same result"
-_EYE = "an identity in float32 promotes exactly (0 and 1) in the float64 arithmetic it enters"
-_SQ = "the matrix is square: shape[-2] == shape[-1]"
-_U31 = "scale has shape (..., 1): unsqueeze(-2) and unsqueeze(-1) both give (..., 1, 1)"
-_CDIST0 = (
-    "points of 0 dimensions (D = 0) then go to torch.cdist, which returns the same zeros as the"
-    " direct branch (test_zero_dof_sequences_on_the_vectorised_paths passes either way)"
-)
-_BRANCH = (
-    "a dimension count sent to the other branch: exact differences summed, or cdist's direct"
-    " kernel squared back; the same squared distances to a few ulp, no autograd involved"
-)
-_SCAN = (
-    "the choice between two scans of the same recursion (compiled loop, numpy views, in-place"
-    " torch or autograd scan), each checked against the brute force: speed only"
-)
-_EMPTY = (
-    "a sequence of 0 frames never gets here: dtw_distance refuses it (check_dtw_inputs), and"
-    " estimate_phase needs 3 observed frames (an empty reference fails either way: xfail test)"
-)
-_CDISTB = (
-    "the explicit expand of the batch dimensions before torch.cdist, skipped or done when they"
-    " already agree: cdist broadcasts batch dimensions itself (the uncompiled build's"
-    " broadcasting test passes either way); the expand spares it torch.broadcast_shapes"
-)
-_TABLE_DTYPE = (
-    "the rows come from the prior's tables, in the reference's dtype, which is"
-    " position_noise's default dtype"
-)
-_F64 = "as_tensor's default dtype is float64, which the other argument already has"
-_SCALE = (
-    "obs / s promotes s to obs's float64 exactly (every float dtype embeds in float64): the"
-    " same quotient"
-)
-# survivors read one by one and found equivalent: mutant name -> why
-EQUIVALENT: dict[str, str] = {
-    "eaip_torch._io.x_write_atomic__mutmut_30": "os.umask(1) only reads the umask: the value"
-    " set for that instant is restored on the next line",
-    "eaip_torch._io.x_write_atomic__mutmut_43": "the temporary always exists when the except"
-    " runs (os.replace is the try's last step), so missing_ok is never consulted",
-    "eaip_torch._io.x_write_atomic__mutmut_45": "as _43",
-    "eaip_torch.dmp.x_resample__mutmut_16": "dead branch: as_tensor has already made y a"
-    " floating tensor, so the integer conversion never runs",
-    "eaip_torch.dmp.x_resample__mutmut_17": "as _16",
-    "eaip_torch.dmp.x_resample__mutmut_61": "Tensor.to(None) returns lo unchanged and the"
-    " subtraction promotes it to pos's float64 anyway",
-    "eaip_torch.dmp.x_resample__mutmut_62": "pos is 1-d, so unsqueeze(+1) == unsqueeze(-1)",
-    "eaip_torch.dmp.xǁDMPǁfit__mutmut_59": "device only (positional): CPU runs",
-    "eaip_torch.dmp.xǁDMPǁfit__mutmut_62": "device only (positional): CPU runs",
-    "eaip_torch.dmp.xǁDMPǁfit__mutmut_81": "rhs of a (T, D) fit is (M, D): reshape(M, -1) is"
-    " the identity on it",
-    "eaip_torch.dmp.xǁDMPǁrollout_operator__mutmut_32": "the name of a private cache key",
-    "eaip_torch.dmp.xǁDMPǁrollout_operator__mutmut_39": "cache size policy: 16 or 17 kept"
-    " grids give the same operators",
-    "eaip_torch.dmp.xǁDMPǁrollout_operator__mutmut_40": "as _39",
-    "eaip_torch.dmp.xǁDMPǁrollout__mutmut_111": "device only: .to(None) is a no-op on the CPU",
-    "eaip_torch.dmp.xǁDMPǁrollout__mutmut_115": "theta is float64 after as_tensor, the"
-    " operator's default dtype",
-    "eaip_torch.dmp.xǁDMPǁrollout__mutmut_119": "as _115",
-    "eaip_torch.gaussian.xǁGaussianPosteriorǁto_distribution__mutmut_15": _EYE,
-    "eaip_torch.gaussian.xǁGaussianPosteriorǁto_distribution__mutmut_18": _EYE,
-    "eaip_torch.gaussian.xǁGaussianPosteriorǁto_distribution__mutmut_21": _SQ,
-    "eaip_torch.gaussian.xǁGaussianPosteriorǁto_distribution__mutmut_31": _U31,
-    "eaip_torch.gaussian.x_condition_gaussian__mutmut_126": _SYM,
-    "eaip_torch.gaussian.x_condition_gaussian__mutmut_127": _SYM,
-    "eaip_torch.gaussian.x_condition_gaussian__mutmut_209": _SYM,
-    "eaip_torch.gaussian.x_condition_gaussian__mutmut_181": _EYE,
-    "eaip_torch.gaussian.x_condition_gaussian__mutmut_184": _EYE,
-    "eaip_torch.gaussian.x__latent_precision_cholesky__mutmut_3": _EYE,
-    "eaip_torch.gaussian.x__latent_precision_cholesky__mutmut_6": _EYE,
-    "eaip_torch.gaussian.x__latent_precision_cholesky__mutmut_9": _SQ,
-    "eaip_torch.gaussian.x__latent_precision_cholesky__mutmut_21": _SYM,
-    "eaip_torch.gaussian.x_latent_factor__mutmut_4": _EYE,
-    "eaip_torch.gaussian.x_latent_factor__mutmut_7": _EYE,
-    "eaip_torch.gaussian.x_latent_factor__mutmut_10": _SQ,
-    # engine
-    "eaip_torch.engine.x__lerp_rows__mutmut_4": "placement indices k (t* - 1) / (T' - 1) are"
-    " >= 0 (t* >= 1): the lower clamp never acts",
-    "eaip_torch.engine.x__lerp_rows__mutmut_12": "lo = floor(idx), only ever clamped down, so"
-    " frac = idx - lo >= 0: the lower clamp never acts",
-    "eaip_torch.engine.x__lerp_rows__mutmut_13": "idx <= T - 1 (t* <= T) and lo >= floor(idx)"
-    " - 1 there, so frac <= 1: the upper clamp never acts",
-    "eaip_torch.engine.x__lerp_rows__mutmut_15": "as _13 (no upper clamp at all)",
-    "eaip_torch.engine.x__lerp_rows__mutmut_19": "as _13 (an upper clamp at 2)",
-    "eaip_torch.engine.x__lerp_rows__mutmut_17": "idx - lo promotes the long lo to idx's"
-    " float dtype anyway",
-    "eaip_torch.engine.xǁFittedPriorǁposition_rows__mutmut_31": _TABLE_DTYPE,
-    "eaip_torch.engine.xǁFittedPriorǁposition_rows__mutmut_32": "device only (positional):"
-    " CPU runs",
-    "eaip_torch.engine.xǁFittedPriorǁposition_rows__mutmut_34": "as _32",
-    "eaip_torch.engine.xǁFittedPriorǁposition_rows_at_frame__mutmut_13": _TABLE_DTYPE,
-    "eaip_torch.engine.xǁFittedPriorǁposition_rows_at_frame__mutmut_14": "device only"
-    " (positional): CPU runs",
-    "eaip_torch.engine.xǁFittedPriorǁposition_rows_at_frame__mutmut_16": "as _14",
-    # evidence
-    "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_3": _EYE,
-    "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_6": _EYE,
-    "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_9": _SQ,
-    "eaip_torch.evidence.x__latent_precision_cholesky__mutmut_21": _SYM
-    + " (I + B^T R^-1 B; and the Cholesky factor reads the lower triangle only)",
-    "eaip_torch.evidence.xǁInformationǁexpand_candidates__mutmut_27": "quad has one value per"
-    " item, shape (B,): unsqueeze(+1) == unsqueeze(-1)",
-    "eaip_torch.evidence.x_information__mutmut_37": "per-row noise variances are (m,), so their"
-    " inverse roots are 1-d: unsqueeze(+1) == unsqueeze(-1)",
-    # phase
-    "eaip_torch.phase.x__sq_dist__mutmut_3": _CDIST0,
-    "eaip_torch.phase.x__sq_dist__mutmut_4": _CDIST0,
-    "eaip_torch.phase.x__sq_dist__mutmut_5": _BRANCH,
-    "eaip_torch.phase.x__sq_dist__mutmut_6": _BRANCH,
-    "eaip_torch.phase.x__dtw_extend__mutmut_8": _SCAN,
-    "eaip_torch.phase.x__dtw_extend__mutmut_76": _SCAN,
-    "eaip_torch.phase.x__dtw_extend__mutmut_77": _SCAN,
-    "eaip_torch.phase.x__dtw_extend__mutmut_79": _SCAN,
-    "eaip_torch.phase.x__dtw_extend__mutmut_168": "the copy's memory layout only: the in-place"
-    " scan writes the same numbers into it either way",
-    "eaip_torch.phase.x__dtw_last_row_of__mutmut_1": _EMPTY,
-    "eaip_torch.phase.x__dtw_last_row_of__mutmut_11": _SCAN,
-    "eaip_torch.phase.x__dtw_last_row_of__mutmut_15": _SCAN,
-    "eaip_torch.phase.x__dtw_last_row_of__mutmut_21": "a shared reference handed to the loop"
-    " as one copy per item (expand + contiguous): the same numbers, more memory",
-    "eaip_torch.phase.x_dtw_distance__mutmut_24": _F64,
-    "eaip_torch.phase.x_estimate_phase__mutmut_29": _F64,
-    "eaip_torch.phase.x_estimate_phase__mutmut_66": "reference is checked 2-d, so shape[+1] is"
-    " shape[-1]",
-    "eaip_torch.phase.x_estimate_phase__mutmut_87": _SCALE,
-    "eaip_torch.phase.x_estimate_phase__mutmut_90": _SCALE,
-    "eaip_torch.phase.x__open_end_phase__mutmut_8": "the caller's ref_features are"
-    " _features(ref, features, T - 1) itself (FittedPrior builds them so): recomputing gives"
-    " the same tensor",
-    "eaip_torch.phase.x__frame_features__mutmut_18": "a stream's frame is 1-d (n,): dim 0 is"
-    " dim -1",
-    "eaip_torch.phase.x__phase_from_row__mutmut_7": "device only (positional): CPU runs",
-    "eaip_torch.phase.x__phase_from_row__mutmut_18": "rate_weight >= 0 adds 0 * log(j / rate"
-    " T')^2, a finite term (j >= 1, rate > 0) times 0",
-    "eaip_torch.phase.x__sq_dist__mutmut_22": _CDISTB,
-    "eaip_torch.phase.x__sq_dist__mutmut_25": _CDISTB,
-    "eaip_torch.phase.x__sq_dist__mutmut_26": _CDISTB,
-    "eaip_torch.phase.x__sq_dist__mutmut_27": _CDISTB,
-    "eaip_torch.phase.x__sq_dist__mutmut_28": _CDISTB,
-    "eaip_torch.phase.x__sq_dist__mutmut_29": _CDISTB,
-    "eaip_torch.phase.x__sq_dist__mutmut_30": _CDISTB,
-    "eaip_torch.phase.x__frames__mutmut_2": "the cache is bypassed: the same frame numbers,"
-    " made anew on every call",
-    "eaip_torch.phase.x__frames__mutmut_3": "as _2 (no entry has the key None)",
-    "eaip_torch.phase.x__frames__mutmut_5": "cache size policy: 64 or 65 kept lengths give"
-    " the same frame numbers",
-    "eaip_torch.phase.x__frames__mutmut_6": "as _5",
-}
+# survivors read one by one and found equivalent: scripts/mutation_equivalent/<module>.json
+# maps each mutant's name to why (one file per module, so each can be read and reviewed alone)
+EQUIVALENT_DIR = ROOT / "scripts" / "mutation_equivalent"
+
+
+def equivalent() -> dict[str, str]:
+    out: dict[str, str] = {}
+    for path in sorted(EQUIVALENT_DIR.glob("*.json")):
+        out.update(json.loads(path.read_text()))
+    return out
+
+
+EQUIVALENT = equivalent()
 
 
 def report(modules: list[str]) -> str:
