@@ -124,3 +124,182 @@ def test_posterior_object_moments_samples_and_distribution():
     torch.testing.assert_close(dist.mean, mean, rtol=0, atol=0)
     jit = 1e-6 * post.variance.mean(-1)[:, None, None] * torch.eye(4, dtype=F64)
     torch.testing.assert_close(dist.covariance_matrix, cov + jit, rtol=1e-12, atol=1e-15)
+
+
+# --- added for the mutants that survived the tests above (issue 15, part 4) -------------------
+
+
+def _sym(a):
+    return 0.5 * (a + a.T)
+
+
+def test_batched_noise_matrices_and_their_symmetric_part():
+    """A batch of full noise matrices (..., m, m), each symmetric only to 1e-8 (as a matrix
+    formed in float32 and cast is): the posterior of each item is eq 14 with the symmetric part
+    of its noise (A is symmetrised before its Cholesky factor is taken), and the batched
+    posterior covariance is exactly symmetric (symmetrised last)."""
+    b, d, m = 3, 4, 2
+    fac = _rand(b, d, 2, seed=11)
+    cov = fac @ fac.transpose(-1, -2)
+    mean, h, y = _rand(b, d, seed=12), _rand(b, m, d, seed=13), _rand(b, m, seed=14)
+    a = _rand(b, m, m, seed=15)
+    noise = a @ a.transpose(-1, -2) + 0.1 * torch.eye(m, dtype=F64) + 1e-8 * _rand(b, m, m, seed=16)
+    out = ep.condition_gaussian(mean, cov, h, y, noise)
+    assert out.mean.shape == (b, d) and out.covariance.shape == (b, d, d)
+    assert torch.equal(out.covariance, out.covariance.transpose(-1, -2))
+    for i in range(b):
+        wm, wc = ref.condition(
+            mean[i].numpy(), cov[i].numpy(), h[i].numpy(), y[i].numpy(), _sym(noise[i].numpy())
+        )
+        # measured <= 3.1e-15 on values ~2; eq 14 with the unsymmetrised noise differs by
+        # 7e-10 to 3e-9
+        np.testing.assert_allclose(out.mean[i].numpy(), wm, rtol=0, atol=3e-14)
+        np.testing.assert_allclose(out.covariance[i].numpy(), wc, rtol=0, atol=3e-14)
+
+
+def test_inputs_in_float32_are_taken_in_float64():
+    """cov, obs_matrix, obs and noise_cov given as float32 tensors: the float64 posterior of
+    the same (exactly promoted) values, as the float64 mean sets the dtype."""
+    d, m = 4, 3
+    fac = _rand(d, 2, seed=17)
+    mean, h, y = _rand(d, seed=18), _rand(m, d, seed=19), _rand(m, seed=20)
+    cov32, h32, y32 = (fac @ fac.T).float(), h.float(), y.float()
+    for noise32 in (torch.tensor(0.3).float(), torch.tensor([0.3, 0.5, 0.2]).float()):
+        out = ep.condition_gaussian(mean, cov32, h32, y32, noise32)
+        assert out.mean.dtype == F64 and out.covariance.dtype == F64
+        r = np.diag(np.broadcast_to(noise32.double().numpy(), (m,)))
+        wm, wc = ref.condition(
+            mean.numpy(), cov32.double().numpy(), h32.double().numpy(), y32.double().numpy(), r
+        )
+        # measured <= 3.3e-15 on values ~0.5 (float64 throughout; a float32 step: ~1e-7)
+        np.testing.assert_allclose(out.mean.numpy(), wm, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(out.covariance.numpy(), wc, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("which", range(5))
+def test_a_bad_input_is_named(which):
+    """NaN in one argument is a ValueError, a string a TypeError, each naming the argument."""
+    names = ["mean", "cov", "obs_matrix", "obs", "noise_cov"]
+    args = [np.zeros(3), np.eye(3), np.ones((2, 3)), np.zeros(2), 1.0]
+    nan = list(args)
+    nan[which] = np.full_like(np.asarray(args[which], dtype=float), np.nan)
+    with pytest.raises(ValueError, match=rf"^{names[which]} contains \d+ NaN"):
+        ep.condition_gaussian(*nan)
+    bad = list(args)
+    bad[which] = "abc"
+    with pytest.raises(TypeError, match=rf"^{names[which]} must be a torch.Tensor"):
+        ep.condition_gaussian(*bad)
+
+
+def test_latent_noise_given_as_a_python_float_is_taken_in_float64():
+    """noise_var as a Python float (or list) with float64 rows: float64 throughout, not
+    torch's float32 default (0.4 in float32 is off by 1.5e-8)."""
+    rows, resid = _rand(2, 6, 3, seed=21), _rand(2, 6, seed=22)
+    for noise in (0.4, [0.4] * 6):
+        z, chol = ep.condition_latent(rows, resid, noise)
+        lml = ep.log_marginal_likelihood(rows, resid, noise)
+        assert z.dtype == F64 and chol.dtype == F64 and lml.dtype == F64
+        for i in range(2):
+            b, e = rows[i].numpy(), resid[i].numpy()
+            wm, wc = ref.condition(np.zeros(3), np.eye(3), b, e, 0.4 * np.eye(6))
+            f = latent_factor(chol[i])
+            # measured <= 1.9e-15 on values ~1.2; the float32 0.4 moves z by 3e-9 to 7e-9
+            np.testing.assert_allclose(z[i].numpy(), wm, rtol=0, atol=1e-14)
+            np.testing.assert_allclose((f @ f.T).numpy(), wc, rtol=0, atol=1e-14)
+            want = ref.gaussian_logpdf(e, np.zeros(6), b @ b.T + 0.4 * np.eye(6))
+            assert float(lml[i]) == pytest.approx(want, rel=1e-14, abs=0)  # measured 7.8e-16
+
+
+def test_latent_factor_of_a_two_level_batch():
+    """latent_factor on chol (2, 3, r, r), r = 4: each item's L^-T by numpy."""
+    a = _rand(2, 3, 4, 4, seed=23)
+    chol = torch.linalg.cholesky(a @ a.transpose(-1, -2) + torch.eye(4, dtype=F64))
+    f = latent_factor(chol)
+    assert f.shape == (2, 3, 4, 4)
+    for i in range(2):
+        for j in range(3):
+            want = np.linalg.solve(chol[i, j].numpy().T, np.eye(4))
+            # measured 0 (numpy's solve and torch's triangular solve agree) on values <= 0.9
+            np.testing.assert_allclose(f[i, j].numpy(), want, rtol=0, atol=1e-15)
+
+
+def test_to_distribution_of_a_two_level_batch():
+    """A posterior with batch (2, 3) and d = 4: each item's covariance F F^T plus jitter times
+    its mean variance on the diagonal, by numpy."""
+    mean, factor = _rand(2, 3, 4, seed=24), _rand(2, 3, 4, 2, seed=25)
+    dist = GaussianPosterior(mean, factor).to_distribution(jitter=1e-3)
+    assert dist.covariance_matrix.shape == (2, 3, 4, 4)
+    for i in range(2):
+        for j in range(3):
+            fij = factor[i, j].numpy()
+            cov = fij @ fij.T
+            want = cov + 1e-3 * np.mean(np.diag(cov)) * np.eye(4)
+            # measured <= 4.4e-16 on values ~7
+            np.testing.assert_allclose(
+                dist.covariance_matrix[i, j].numpy(), want, rtol=0, atol=4e-15
+            )
+
+
+def test_float32_posterior_stays_float32_under_a_float64_default():
+    """A user who sets torch's default dtype to float64 and holds a float32 posterior: its
+    distribution is float32 (the jitter's identity takes the posterior's dtype)."""
+    mean, factor = _rand(2, 3, seed=26).float(), _rand(2, 3, 3, seed=27).float()
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        dist = GaussianPosterior(mean, factor).to_distribution(jitter=1e-3)
+    finally:
+        torch.set_default_dtype(old)
+    assert dist.covariance_matrix.dtype == torch.float32
+    for i in range(2):
+        fi = factor[i].double().numpy()
+        want = fi @ fi.T + 1e-3 * np.mean(np.diag(fi @ fi.T)) * np.eye(3)
+        # float32 rounding: measured <= 4.1e-7 on values ~13
+        np.testing.assert_allclose(dist.covariance_matrix[i].numpy(), want, rtol=0, atol=4e-6)
+
+
+def test_sample_is_mean_plus_factor_times_the_generators_normals():
+    """sample() is one draw; sample(k, generator) is mean + F z with z the generator's standard
+    normals in shape (k, *batch, r), one z per batch item (so two posteriors sampled with one
+    seed share their z, and common random numbers work)."""
+    mean, factor = _rand(2, 4, seed=28), _rand(2, 4, 3, seed=29)
+    post = GaussianPosterior(mean, factor)
+    assert post.sample(generator=torch.Generator().manual_seed(1)).shape == (1, 2, 4)
+    draws = post.sample(5, generator=torch.Generator().manual_seed(1))
+    z = torch.randn((5, 2, 3), dtype=F64, generator=torch.Generator().manual_seed(1)).numpy()
+    f, mu = factor.numpy(), mean.numpy()
+    for k in range(5):
+        for b in range(2):
+            # measured <= 4.4e-16 on values ~4
+            want = mu[b] + f[b] @ z[k, b]
+            np.testing.assert_allclose(draws[k, b].numpy(), want, rtol=0, atol=4e-15)
+
+
+def test_sample_draws_each_batch_item_independently():
+    """The draws of two batch items are uncorrelated: their empirical cross-covariance is
+    within Monte Carlo error of 0 (the same z for both would give F0 F1^T, entries ~1)."""
+    mean, factor = torch.zeros(2, 3, dtype=F64), _rand(2, 3, 2, seed=30)
+    draws = GaussianPosterior(mean, factor).sample(
+        20000, generator=torch.Generator().manual_seed(2)
+    )
+    cross = (draws[:, 0].T @ draws[:, 1] / 20000).numpy()
+    sd = factor.square().sum(-1).sqrt().numpy()
+    # each entry's standard error is ~ sd0 sd1 / sqrt(20000) (measured: at most 0.96 of it);
+    # 5 sigma allowed, <= 0.2 here, where one shared z gives entries up to 4.8
+    assert np.all(np.abs(cross) < 5 * np.outer(sd[0], sd[1]) / np.sqrt(20000))
+
+
+def test_latent_information_is_the_whitened_rows_by_numpy():
+    """gaussian._latent_information: (B^T R^-1 B, B^T R^-1 e, e^T R^-1 e, log det R)."""
+    from eaip_torch.gaussian import _latent_information
+
+    rows, resid = _rand(5, 3, seed=31), _rand(5, seed=32)
+    noise = _rand(5, seed=33).abs() + 0.1
+    lam, eta, quad, logdet = _latent_information(rows, resid, noise)
+    b, e, r = rows.numpy(), resid.numpy(), noise.numpy()
+    rinv = np.diag(1 / r)
+    # measured <= 4.4e-16 absolute on values up to ~6, and <= 2.7e-16 relative
+    np.testing.assert_allclose(lam.numpy(), b.T @ rinv @ b, rtol=0, atol=4e-15)
+    np.testing.assert_allclose(eta.numpy(), b.T @ rinv @ e, rtol=0, atol=4e-15)
+    assert float(quad) == pytest.approx(e @ rinv @ e, rel=3e-15, abs=0)
+    assert float(logdet) == pytest.approx(np.sum(np.log(r)), rel=3e-15, abs=0)
