@@ -240,6 +240,8 @@ def classify(diff: str) -> str:
     """
     minus = [ln[1:] for ln in diff.splitlines() if ln.startswith("-") and not ln.startswith("---")]
     plus = [ln[1:] for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
+    if len(minus) == 1 and not plus and _DEVICE.fullmatch(minus[0].strip().rstrip(",")):
+        return "device"  # a device= argument on its own line, deleted
     if len(minus) != 1 or len(plus) != 1:
         return ""
     a, b = minus[0].strip(), plus[0].strip()
@@ -247,10 +249,14 @@ def classify(diff: str) -> str:
         ta, tb = _tokens(a), _tokens(b)
         if b.endswith("(None)") or ta == tb:
             return "message"
-    if re.fullmatch(r'f?"[^"]*"\)?,?', a) and re.fullmatch(r'f?"[^"]*"\)?,?|None\)?,?', b):
+    # a string literal's text changes where the diff shows an error or a warning being made
+    # (a string elsewhere, an einsum's subscripts or a mode's name, is left to a reader)
+    in_message = re.search(r"\braise\b|Error\(|warn\(", diff) is not None
+    one_string = r'f?"[^"]*"\)?,?'
+    if in_message and re.fullmatch(one_string, a) and re.fullmatch(one_string + "|None\\)?,?", b):
         return "message"  # one line of a message spread over several
     ta, tb = _tokens(a), _tokens(b)
-    if ta is not None and ta == tb:
+    if in_message and ta is not None and ta == tb:
         return "message"
     if ta is not None and tb is not None and len(ta) == len(tb):
         # an argument's name (a string) replaced by None, in a check that only reports it
