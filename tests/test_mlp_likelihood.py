@@ -5,6 +5,7 @@ the committee's parameters, the projection from the demonstrations' SVD, the ini
 and the held-out scores recomputed from the folds. Plus the linear likelihood's edge cases."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -57,7 +58,7 @@ def _folds(s, k, seed):
     return held
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture  # per test, not per module: mutmut credits a module fixture's fit to one test
 def trained():
     theta, env = _pairs()
     lik = MLPEnvironmentLikelihood(
@@ -250,3 +251,243 @@ def test_loading_an_incomplete_or_padded_state_dict_names_the_keys(trained):
     result = back.load_state_dict({**sd, "bogus": torch.zeros(1)}, strict=False)
     assert result.unexpected_keys == ["bogus"] and result.missing_keys == []
     assert torch.equal(back(theta), lik(theta))
+
+
+# --- the training recipe, against a plain-torch loop --------------------------------------------
+
+
+def _reference_training(net, u, e, held, *, lr, weight_decay, max_epochs, patience):
+    """The documented recipe written out as a plain loop, without Lightning: one full-batch
+    AdamW step per epoch on the sum over members of each member's MSE on its own training
+    rows (mean over rows and env dims); after each step every member's MSE on its held-out
+    fold, a member keeping its weights of the epoch where that MSE was strictly lowest
+    (the initial weights are never scored); training stops once the committee's mean
+    held-out MSE has not improved for ``patience`` epochs, or after ``max_epochs``.
+    Returns (best epoch (K,), best held-out MSE (K,), epochs run); ``net`` ends at the kept
+    weights."""
+    held = torch.as_tensor(held)
+    train, val = (~held).double(), held.double()
+
+    def per_member(w):  # (K,): member j's mean squared error over the rows where w[j] is 1
+        r = ((net(u) - e) ** 2).mean(-1)  # (K, S)
+        return (r * w).sum(1) / w.sum(1)
+
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
+    k = held.shape[0]
+    best = torch.full((k,), math.inf, dtype=torch.float64)
+    best_epoch = torch.zeros(k, dtype=torch.long)
+    kept = {name: v.detach().clone() for name, v in net.state_dict().items()}
+    monitor, wait, epochs = math.inf, 0, 0
+    for epoch in range(max_epochs):
+        opt.zero_grad()
+        per_member(train).sum().backward()
+        opt.step()
+        epochs += 1
+        with torch.no_grad():
+            loss = per_member(val)
+        better = loss < best
+        best = torch.where(better, loss, best)
+        best_epoch[better] = epoch
+        for name, v in net.state_dict().items():
+            kept[name][better] = v.detach()[better]
+        if float(loss.mean()) < monitor:
+            monitor, wait = float(loss.mean()), 0
+        else:
+            wait += 1
+            if wait >= patience:
+                break
+    net.load_state_dict(kept)
+    return best_epoch, best, epochs
+
+
+# S = 10 in 3 folds: 4, 3 and 3 held out (no power of two, so no count is exact in float32).
+# "stops early": the mean held-out MSE stops improving at epoch 2, so patience 2 ends the run
+# after 5 of 25 epochs (patience 3 would keep member 2's epoch 5, no stopping its epoch 19);
+# no weight decay, and member 1's best is its first step (scoring the initial weights
+# would change it). "runs to max_epochs": the loss still improves at epoch 8 (patience 6, so a
+# longer run would go on), weight decay 0.1. "never moves": a step of 1e-300 leaves every
+# weight but the zero-initialised skip path as it was (that one moves by 1e-300), so every
+# held-out loss ties the first one and each member keeps epoch 0.
+TRAININGS = {
+    "stops early": dict(max_epochs=25, patience=2, lr=3e-2, weight_decay=0.0, seed=0),
+    "runs to max_epochs": dict(max_epochs=8, patience=6, lr=3e-2, weight_decay=0.1, seed=0),
+    "never moves": dict(max_epochs=10, patience=2, lr=1e-300, weight_decay=0.1, seed=0),
+}
+
+
+@pytest.mark.parametrize("case", list(TRAININGS))
+def test_training_is_full_batch_adamw_stopped_early_on_the_held_out_folds(case):
+    kw = TRAININGS[case]
+    theta, env = _pairs(s=10, seed=0)
+    lik = MLPEnvironmentLikelihood(hidden=4, depth=1, n_folds=3, noise_var=0.1, **kw)
+    lik.fit(theta, env)
+    # the same start: the seeded initialisation (checked on its own above), and u from the
+    # projection (checked against numpy above)
+    net = MLPEnvironmentLikelihood(hidden=4, depth=1, seed=kw["seed"])._new_net(3, 9, 2)
+    u = (theta - lik.proj_mean) @ lik.proj
+    want_epoch, want_mse, epochs = _reference_training(
+        net, u, env, _folds(10, 3, kw["seed"]), **{k: kw[k] for k in TRAININGS[case] if k != "seed"}
+    )
+    # the cases do what their names say (of the reference; the package is compared below)
+    if case == "stops early":
+        assert epochs == 5 and want_epoch.tolist() == [1, 0, 4]
+    elif case == "runs to max_epochs":
+        assert epochs == 8 and int(want_epoch.max()) == 7
+    else:
+        assert epochs == 3 and want_epoch.tolist() == [0, 0, 0]
+    assert torch.equal(lik.best_epoch, want_epoch) and lik.best_epoch.dtype == torch.long
+    # measured 0 (weights) and 2.2e-16 (MSE): Adam's normalised steps absorb the rounding of a
+    # gradient; 1e-14 leaves room for another BLAS. Scaling a member's training loss (which
+    # only Adam's eps sees) moves the weights by >= 4e-13, and float32 weights by 1e-8.
+    for got, want in zip(lik.net.parameters(), net.parameters(), strict=True):
+        want = want.detach()
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-14 * float(want.abs().max()))
+    torch.testing.assert_close(lik.val_mse, want_mse, rtol=1e-14, atol=0)
+
+
+def test_fit_prints_nothing_writes_nothing_and_leaves_the_global_rng_alone(
+    tmp_path, monkeypatch, capfd
+):
+    """No progress bar, model summary, logger or checkpoint (Lightning's defaults write
+    lightning_logs/ and checkpoints/ into the working directory), and the folds and the
+    DataLoader draw from their own generators, not torch's global one."""
+    monkeypatch.chdir(tmp_path)
+    theta, env = _pairs(s=8, d=5)
+    capfd.readouterr()
+    state = torch.get_rng_state()
+    MLPEnvironmentLikelihood(hidden=3, depth=1, n_folds=2, max_epochs=2, noise_var=0.1).fit(
+        theta, env
+    )
+    assert torch.equal(torch.get_rng_state(), state)
+    assert os.listdir(tmp_path) == []
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+def test_the_default_hyperparameters():
+    """The defaults a user gets with no arguments (the signature's): a change to any of them
+    changes every model trained with them, so it must be deliberate."""
+    assert MLPEnvironmentLikelihood().config == {
+        "hidden": 16,
+        "depth": 2,
+        "n_components": None,
+        "linear_skip": True,
+        "standardize": True,
+        "n_folds": 4,
+        "weight_decay": 1e-2,
+        "lr": 1e-2,
+        "max_epochs": 2000,
+        "patience": 200,
+        "noise_var": None,
+        "min_noise_var": 1e-3,
+        "seed": 0,
+    }
+
+
+def test_the_smallest_arguments_are_accepted_and_one_less_is_refused_by_name():
+    smallest = dict(
+        hidden=1,
+        depth=1,
+        n_components=1,
+        n_folds=2,
+        weight_decay=0.0,
+        lr=1e-300,
+        max_epochs=1,
+        patience=1,
+        noise_var=1e-300,
+        min_noise_var=1e-300,
+        seed=0,
+    )
+    lik = MLPEnvironmentLikelihood(**smallest)
+    assert {k: lik.config[k] for k in smallest} == smallest
+    for name, bad, err in (
+        ("hidden", 0, ValueError),
+        ("depth", 0, ValueError),
+        ("n_components", 0, ValueError),
+        ("n_folds", 1, ValueError),
+        ("weight_decay", -1e-3, ValueError),
+        ("lr", 0.0, ValueError),
+        ("max_epochs", 0, ValueError),
+        ("patience", 0, ValueError),
+        ("noise_var", 0.0, ValueError),
+        ("min_noise_var", 0.0, ValueError),
+        ("seed", -1, ValueError),
+        ("max_epochs", 2.0, TypeError),
+        ("lr", "fast", TypeError),
+    ):
+        with pytest.raises(err, match=name):
+            MLPEnvironmentLikelihood(**{**smallest, name: bad})
+    # one hidden unit on one principal component trains (q = n_components = 1)
+    theta, env = _pairs(s=6, d=4)
+    one = MLPEnvironmentLikelihood(**{**smallest, "lr": 1e-2}).fit(theta, env)
+    assert one.proj.shape == (4, 1) and [w.shape for w in one.net.weights] == [(2, 1, 1), (2, 1, 2)]
+
+
+def test_a_fixed_noise_var_is_used_as_given_and_an_unfitted_model_holds_nothing():
+    fresh = MLPEnvironmentLikelihood()
+    assert fresh.best_epoch is None and fresh.val_mse is None and fresh.net is None
+    for name in ("proj_mean", "proj", "noise_var"):  # empty float64 buffers, resized on load
+        buf = getattr(fresh, name)
+        assert buf.shape == (0,) and buf.dtype == torch.float64
+    theta, env = _pairs(s=6, d=4)
+    lik = MLPEnvironmentLikelihood(hidden=2, depth=1, n_folds=2, max_epochs=1, noise_var=0.3)
+    lik.fit(theta, env)
+    assert lik.noise_var.dtype == torch.float64 and lik.noise_var.tolist() == [0.3, 0.3]
+
+
+def test_the_principal_axes_follow_the_numerical_rank_and_at_most_s_minus_1(trained):
+    """q = min(n_components, S - 1, rank), rank counting singular values above 1e-8 of the
+    largest, and fit refuses theta that does not vary."""
+    fast = dict(hidden=2, depth=1, n_folds=2, max_epochs=1, noise_var=0.1)
+    g = np.random.default_rng(3)
+    a, b = g.normal(size=(8, 1)), g.normal(size=(1, 6))
+    # rank 1 at a scale of 1e6 (standardize=False keeps it): the centring's rounding leaves
+    # singular values of ~1e-10 that are not directions of the data
+    for scale in (1e6, 1e-3):  # sigma_1 far above and far below 1
+        lik = MLPEnvironmentLikelihood(standardize=False, **fast)
+        lik.fit(torch.tensor(scale * a @ b), torch.tensor(g.normal(size=(8, 1))))
+        assert lik.proj.shape == (6, 1)
+    # an offset of 1e10 on a spread of 1e-2: the centring's rounding (1e-6) leaves an S-th
+    # direction above 1e-8; q still stops at S - 1 = 5, even with n_components = 8
+    theta = 1e10 + 1e-2 * g.normal(size=(6, 8))
+    sv = np.linalg.svd((theta - theta.mean(0)) / theta.std(0), compute_uv=False)
+    assert sv[5] > 1e-6 * sv[0]
+    lik = MLPEnvironmentLikelihood(n_components=8, **fast)
+    lik.fit(torch.tensor(theta), torch.tensor(g.normal(size=(6, 1))))
+    assert lik.proj.shape == (8, 5)
+    # d = 1: a single singular value
+    one = MLPEnvironmentLikelihood(**fast).fit(torch.tensor(g.normal(size=(6, 1))), torch.ones(6))
+    assert one.proj.shape == (1, 1)
+    with pytest.raises(ValueError, match="theta must vary"):
+        MLPEnvironmentLikelihood(**fast).fit(torch.full((6, 3), 2.0), torch.ones(6))
+
+
+def test_three_demonstrations_are_enough_and_the_raw_axes_are_used_unstandardised():
+    """S = 3 with the default 4 folds: 3 folds of one, each member trained on 2. Without
+    ``standardize`` the axes are those of the raw, centred theta: P from its SVD, D = I."""
+    theta, env = _pairs(s=3, d=4)
+    MLPEnvironmentLikelihood(hidden=2, depth=1, max_epochs=1, noise_var=0.1).fit(theta, env)
+    theta, env = _pairs(s=7, d=5)
+    lik = MLPEnvironmentLikelihood(hidden=2, depth=1, n_folds=2, max_epochs=1, standardize=False)
+    lik.fit(theta, env)
+    th = theta.numpy()
+    _, sv, vh = np.linalg.svd((th - th.mean(0)) / math.sqrt(7), full_matrices=False)
+    proj = vh[:6].T / sv[0]
+    signs = np.sign((lik.proj.numpy() * proj).sum(0))
+    # as the standardised axes above (7.0e-15 relative)
+    np.testing.assert_allclose(lik.proj.numpy(), proj * signs, rtol=0, atol=7e-14 * abs(proj).max())
+
+
+def test_one_theta_without_a_batch_dimension(trained):
+    lik, theta, _ = trained
+    assert torch.equal(lik(theta[3]), lik(theta[3:4])[0])
+    with pytest.raises(ValueError, match="theta must have shape"):
+        lik(torch.tensor(1.0, dtype=torch.float64))
+
+
+def test_loading_a_committee_of_the_wrong_shape_names_the_tensor(trained):
+    lik, _, _ = trained
+    sd = dict(lik.state_dict())
+    sd["net.biases.0"] = torch.zeros(3, 4, dtype=torch.float64)  # hidden 5, not 4
+    with pytest.raises(RuntimeError, match=r"size mismatch for net\.biases\.0"):
+        MLPEnvironmentLikelihood(**lik.config).load_state_dict(sd)

@@ -7,8 +7,10 @@ import reference as ref
 import torch
 
 from eaip_torch import LinearEnvironmentLikelihood
+from eaip_torch.environment import EnvironmentLikelihood
 
-CASES = [(30, 42, 1), (15, 63, 2), (8, 5, 1), (40, 6, 3)]  # (S, d, k): d > S and d < S
+# (S, d, k): d > S and d < S, and S = d (the last S that takes the S x S dual form)
+CASES = [(30, 42, 1), (15, 63, 2), (8, 5, 1), (40, 6, 3), (6, 6, 2)]
 
 
 def _data(s, d, k, seed):
@@ -81,3 +83,72 @@ def test_fixed_and_floored_noise_var():
     floored = LinearEnvironmentLikelihood(ridge=1e-8, min_noise_var=1e-3)
     floored.fit(torch.tensor(theta), torch.tensor(exact[:, None]))
     assert floored.noise_var.tolist() == [1e-3]
+
+
+def test_noise_var_none_means_the_leave_one_out_estimate():
+    theta, env = _data(12, 4, 1, seed=1)
+    loo = LinearEnvironmentLikelihood(noise_var="loo").fit(torch.tensor(theta), torch.tensor(env))
+    none = LinearEnvironmentLikelihood(noise_var=None)
+    assert none.config["noise_var"] == "loo"
+    none.fit(torch.tensor(theta), torch.tensor(env))
+    assert torch.equal(none.noise_var, loo.noise_var)
+
+
+def test_components_that_vary_less_than_1e_12_of_their_size_count_as_constant():
+    """The z-scoring's rule: a component whose spread (the population standard deviation)
+    is at most 1e-12 (1 + |mean|) keeps scale 1, so it adds (almost) nothing; one just above
+    is scaled to unit spread like any other and gets its full share of the weights."""
+    g = np.random.default_rng(7)
+    sign = np.array([1.0, -1.0, 1.0, -1.0])  # population sd of m + a * sign is a, exactly
+    cols = {  # (mean, spread) -> constant?
+        (0.0, 0.9e-12): True,  # the sample sd (ddof 1) would be 1.04e-12: above the bound
+        (0.0, 1.0e-12): True,  # exactly at the bound
+        (1.0, 1.5e-12): True,  # below 1e-12 (1 + 1)
+        (0.0, 1.5e-12): False,  # above 1e-12 (1 + 0)
+    }
+    tiny = np.stack([m + a * sign for m, a in cols], 1)
+    theta = np.concatenate([g.normal(size=(4, 3)), tiny], 1)
+    env = g.normal(size=(4, 1))
+    lik = LinearEnvironmentLikelihood(ridge=0.1, noise_var=0.1)
+    lik.fit(torch.tensor(theta), torch.tensor(env))
+    mean, sd = theta.mean(0), theta.std(0)
+    const = np.array([False] * 3 + list(cols.values()))
+    sd = np.where(const, 1.0, sd)
+    beta, _ = ref.ridge_fit((theta - mean) / sd, env, _lam((theta - mean) / sd, 0.1))
+    weight = (beta / sd[:, None]).T
+    got = lik.weight.numpy()
+    # a constant-treated column's weight is ~1e-12, a scaled one's ~1e11: the rule decides
+    assert np.abs(got[0, const]).max() < 1e-6 and np.abs(got[0, ~const]).min() > 1e-2
+    # measured 1.5e-14 relative per column (the dual Cholesky against the primal solve)
+    np.testing.assert_allclose(got, weight, rtol=1.5e-13)
+
+
+def test_training_pairs_are_float64_and_a_vector_env_is_one_column():
+    theta = np.random.default_rng(0).normal(size=(5, 3))
+    env32 = torch.arange(5, dtype=torch.float32)
+    th, e = EnvironmentLikelihood.check_pairs(theta.astype(np.float32), env32)
+    assert th.dtype == torch.float64 and e.dtype == torch.float64
+    assert e.shape == (5, 1) and e[:, 0].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
+    th, e = EnvironmentLikelihood.check_pairs(theta[:, :1], env32[:, None])  # d = 1 is fine
+    assert th.shape == (5, 1) and e.shape == (5, 1)
+    # a float32 env with float64 theta fits as float64 (the Cholesky solve needs one dtype)
+    lik = LinearEnvironmentLikelihood(noise_var=0.1).fit(torch.tensor(theta), env32)
+    want = LinearEnvironmentLikelihood(noise_var=0.1).fit(torch.tensor(theta), env32.double())
+    assert torch.equal(lik.weight, want.weight) and lik.bias.dtype == torch.float64
+    for bad in (theta[0], theta[:1], theta[None]):  # (d,), S = 1, (1, S, d)
+        with pytest.raises(ValueError, match=r"theta must have shape \(S, d\) with S >= 2"):
+            EnvironmentLikelihood.check_pairs(bad, np.zeros(len(bad)))
+    with pytest.raises(ValueError, match=r"env must have shape \(5, k\)"):
+        EnvironmentLikelihood.check_pairs(theta, np.zeros((1, 5)))
+
+
+def test_an_unfitted_linear_likelihood_is_empty_and_reloads_a_fitted_one():
+    fresh = LinearEnvironmentLikelihood()
+    for name in ("weight", "bias", "noise_var"):  # empty float64 buffers, resized on load
+        buf = getattr(fresh, name)
+        assert buf.shape == (0,) and buf.dtype == torch.float64
+    theta, env = _data(8, 5, 2, seed=3)
+    lik = LinearEnvironmentLikelihood(noise_var=0.1).fit(torch.tensor(theta), torch.tensor(env))
+    fresh.load_state_dict(lik.state_dict())
+    assert torch.equal(fresh(torch.tensor(theta)), lik(torch.tensor(theta)))
+    assert torch.equal(fresh.noise_var, lik.noise_var)
