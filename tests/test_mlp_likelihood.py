@@ -300,14 +300,17 @@ def _reference_training(net, u, e, held, *, lr, weight_decay, max_epochs, patien
     return best_epoch, best, epochs
 
 
-# S = 10 in 3 folds: 4, 3 and 3 held out (no power of two, so no count is exact in float32).
-# "stops early": the mean held-out MSE stops improving at epoch 2, so patience 2 ends the run
-# after 5 of 25 epochs (patience 3 would keep member 2's epoch 5, no stopping its epoch 19);
-# no weight decay, and member 1's best is its first step (scoring the initial weights
-# would change it). "runs to max_epochs": the loss still improves at epoch 8 (patience 6, so a
-# longer run would go on), weight decay 0.1. "never moves": a step of 1e-300 leaves every
-# weight but the zero-initialised skip path as it was (that one moves by 1e-300), so every
-# held-out loss ties the first one and each member keeps epoch 0.
+# S = 10 in 3 folds: 4, 3 and 3 held out, 6, 7 and 7 trained on (1/3, 1/6 and 1/7 are not
+# exact in float32).
+# "stops early": the mean held-out MSE stops improving at epoch 2, so patience 2 ends the
+# run after 5 of 25 epochs (with patience 3 member 2 would keep epoch 5; without stopping
+# members 1 and 2 would keep epochs 24 and 19); no weight decay; member 1's best is its
+# first step (scoring the initial weights too would change it).
+# "runs to max_epochs": a member still improves at the 8th and last epoch (patience 6, so a
+# longer run would go on); weight decay 0.1.
+# "never moves": a step of 1e-300 leaves every weight but the zero-initialised skip path as
+# it was (that one moves by 1e-300), so every held-out loss ties the first one and each
+# member keeps epoch 0.
 TRAININGS = {
     "stops early": dict(max_epochs=25, patience=2, lr=3e-2, weight_decay=0.0, seed=0),
     "runs to max_epochs": dict(max_epochs=8, patience=6, lr=3e-2, weight_decay=0.1, seed=0),
@@ -338,7 +341,9 @@ def test_training_is_full_batch_adamw_stopped_early_on_the_held_out_folds(case):
     assert torch.equal(lik.best_epoch, want_epoch) and lik.best_epoch.dtype == torch.long
     # measured 0 (weights) and 2.2e-16 (MSE): Adam's normalised steps absorb the rounding of a
     # gradient; 1e-14 leaves room for another BLAS. Scaling a member's training loss (which
-    # only Adam's eps sees) moves the weights by >= 4e-13, and float32 weights by 1e-8.
+    # only Adam's eps sees) moves the weights by ~1e-5 relative; the training rows' weights
+    # rounded to float32 (a loss scale of 1 + 1e-8) by 1e-14, 7x the bound; the held-out
+    # rows' weights rounded to float32 move val_mse by 1e-8.
     for got, want in zip(lik.net.parameters(), net.parameters(), strict=True):
         want = want.detach()
         torch.testing.assert_close(got, want, rtol=0, atol=1e-14 * float(want.abs().max()))
@@ -435,7 +440,7 @@ def test_a_fixed_noise_var_is_used_as_given_and_an_unfitted_model_holds_nothing(
     assert lik.noise_var.dtype == torch.float64 and lik.noise_var.tolist() == [0.3, 0.3]
 
 
-def test_the_principal_axes_follow_the_numerical_rank_and_at_most_s_minus_1(trained):
+def test_the_principal_axes_follow_the_numerical_rank_and_at_most_s_minus_1():
     """q = min(n_components, S - 1, rank), rank counting singular values above 1e-8 of the
     largest, and fit refuses theta that does not vary."""
     fast = dict(hidden=2, depth=1, n_folds=2, max_epochs=1, noise_var=0.1)
@@ -455,6 +460,13 @@ def test_the_principal_axes_follow_the_numerical_rank_and_at_most_s_minus_1(trai
     lik = MLPEnvironmentLikelihood(n_components=8, **fast)
     lik.fit(torch.tensor(theta), torch.tensor(g.normal(size=(6, 1))))
     assert lik.proj.shape == (8, 5)
+    # orthogonal columns of spreads 1 and 1e-8: singular values [1, 1e-8] exactly, and one
+    # at exactly 1e-8 of the largest is not above it
+    edge = torch.tensor(
+        [[1.0, 1e-8], [-1.0, 1e-8], [1.0, -1e-8], [-1.0, -1e-8]], dtype=torch.float64
+    )
+    lik = MLPEnvironmentLikelihood(standardize=False, **fast).fit(edge, torch.arange(4.0))
+    assert lik.proj.shape == (2, 1)
     # d = 1: a single singular value
     one = MLPEnvironmentLikelihood(**fast).fit(torch.tensor(g.normal(size=(6, 1))), torch.ones(6))
     assert one.proj.shape == (1, 1)
@@ -490,4 +502,8 @@ def test_loading_a_committee_of_the_wrong_shape_names_the_tensor(trained):
     sd = dict(lik.state_dict())
     sd["net.biases.0"] = torch.zeros(3, 4, dtype=torch.float64)  # hidden 5, not 4
     with pytest.raises(RuntimeError, match=r"size mismatch for net\.biases\.0"):
+        MLPEnvironmentLikelihood(**lik.config).load_state_dict(sd)
+    sd = dict(lik.state_dict())
+    sd["proj"] = [[1.0]]  # the likelihood's own buffer, not a tensor
+    with pytest.raises(RuntimeError, match="proj must be a tensor, got list"):
         MLPEnvironmentLikelihood(**lik.config).load_state_dict(sd)
