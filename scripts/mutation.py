@@ -295,7 +295,7 @@ def report(modules: list[str]) -> str:
     lines = [
         "# Mutation testing report (mutmut)",
         "",
-        "Per module: mutants mutmut generated; killed (a test failed, or it timed out);",
+        "Per module: mutants mutmut generated; killed (a test failed, timed out or crashed);",
         "survivors by class: *message* (only error-message text changes), *device* (only a",
         "device= argument, the same on the CPU where the tests run), *equivalent* (read and",
         "found equivalent, reason below), *live* (a real gap in the tests); *untested*: no",
@@ -312,7 +312,8 @@ def report(modules: list[str]) -> str:
         if not (OUT / mod / "mutants").exists():
             continue
         v = results(mod)
-        killed = len(v.get("killed", [])) + len(v.get("timeout", []))
+        # a test process that crashed (segfault) detected the mutant as surely as a failure
+        killed = sum(len(v.get(k, [])) for k in ("killed", "timeout", "segfault"))
         untested = len(v.get("no tests", []))
         total = sum(len(x) for x in v.values())
         classes: dict[str, list[tuple[str, str, str]]] = {}

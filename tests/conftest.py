@@ -1,7 +1,17 @@
+import os
+
 import pytest
 import torch
 
 from eaip_torch.data.toy import make_toy_data
+
+
+def module_scope(fixture_name: str, config) -> str:
+    """The scope of a fixture that fits a model once per test module: "module", except in
+    mutmut's stats run (MUTANT_UNDER_TEST=stats), where it is "function". mutmut credits the
+    functions a module-scoped fixture calls to the first test that uses it only, so a mutant
+    of ``fit`` would never meet the module's other tests (it survived where they kill it)."""
+    return "function" if os.environ.get("MUTANT_UNDER_TEST") == "stats" else "module"
 
 
 @pytest.fixture(scope="session")

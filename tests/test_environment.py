@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import module_scope
 
 import eaip_torch as ep
 from eaip_torch.data.toy_nonlinear import (
@@ -164,14 +165,14 @@ def test_default_linearize_matches_the_analytic_jacobian():
 
 
 # --- the MLP likelihood -------------------------------------------------------------------
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=module_scope)
 def nl_data():
     return toy_nonlinear_experiment_data(
         n_train_per_object=2, n_test_per_object=1, length=150, n_novel_per_object=1
     )
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=module_scope)
 def nl_pairs(nl_data):
     m = ep.EnvironmentAdaptiveIP(nl_data.observed_dofs)
     m.fit(nl_data.train.demos, nl_data.train.env, lengths=nl_data.train.lengths)

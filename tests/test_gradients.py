@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
+from conftest import module_scope
 from torch.func import functional_call
 
 import eaip_torch as ep
@@ -83,7 +84,7 @@ def test_condition_latent_and_evidence_gradcheck_wrt_noise():
     assert float(evidence(*args).detach()) == pytest.approx(want, rel=1e-14)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=module_scope)
 def tiny():
     return toy_experiment_data(
         observe="full",
@@ -144,7 +145,7 @@ def _directional_fd(f, x, v, eps=1e-5):
         return (f(x + eps * v) - f(x - eps * v)) / (2 * eps)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=module_scope)
 def small_eaip(small_toy):
     # the tolerances below were measured at these noise levels (the former fixed defaults)
     m = ep.EnvironmentAdaptiveIP([0, 1], noise_var=0.01, env_noise_var="loo")

@@ -6,13 +6,14 @@ import math
 
 import pytest
 import torch
+from conftest import module_scope
 
 import eaip_torch as ep
 from eaip_torch import evidence as ev
 from eaip_torch import noise
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=module_scope)
 def fitted(request):
     from conftest import make_toy_data
 

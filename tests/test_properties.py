@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from conftest import module_scope
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -127,7 +128,7 @@ def _fit(cls, demos, env, **kw):
     return m.fit(demos, env) if cls is ep.EnvironmentAdaptiveIP else m.fit(demos)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=module_scope)
 def toy_small():
     from eaip_torch.data.toy import make_toy_data
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
+from conftest import module_scope
 
 import eaip_torch as ep
 
@@ -43,12 +44,12 @@ def _demos():
     return np.array(demos), env[:, None] * 100.0  # the environment in cm
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=module_scope)
 def demos():
     return _demos()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=module_scope)
 def rollout_matrices():
     """p0, p1 (T,) and R (T, M + 1) of the reference integrator: eq 1 is linear in
     (y0, v0, theta), so each is the response to one unit input."""
