@@ -40,6 +40,13 @@ The held-out objective
   then sigma^2 again at the chosen sigma_e^2 (coordinate ascent, one round). A chosen value
   on the edge of its range is kept (and reported: ``at_edge``).
 
+``cov_reg="auto"`` (opt-in, see :class:`eaip_torch.InteractionPrimitive`): the same
+objective, its noise searches run once per shrinkage of :data:`COV_REG_GRID` (0, none, among
+them) on fold priors with that shrinkage, the best kept. The held-out phases are found once,
+under the unshrunk fold priors, and reused for every shrinkage. With S - 1 < dim theta a
+held-out demonstration leaves the span of the others, which only a shrinkage's band covers;
+the price is a latent size of about dim theta in every prediction.
+
 Why this objective: it is the model's own probability of what it is asked to predict, from
 what it will be shown, on demonstrations it did not see. sigma^2 plays two parts at once (how
 much the frames pull the posterior, and the width of the band); a held-out density scores
@@ -77,6 +84,10 @@ ENV_RANGE = (-4.0, 2.0)  # log10 sigma_e^2
 GRID = 13
 FINE = 9
 SCORED_FRAMES = 64
+# cov_reg="auto" tries these shrinkages (fractions of each parameter's variance), 0 (none)
+# first, then a decade apart up to 1 (as much shrinkage as spread): each with its own
+# noise search, the best held-out objective kept
+COV_REG_GRID = (0.0, 1e-3, 1e-2, 1e-1, 1.0)
 
 AUTO = "auto"
 
@@ -100,13 +111,24 @@ class NoiseSelection:
     n_scored: int = 0
     fractions: tuple[float, ...] = FRACTIONS
     seconds: float = 0.0
+    cov_reg: float | None = None
+    score: float = math.nan
+
+    def _value(self, name: str) -> float:
+        return {"noise_var": self.noise_var, "env_noise_var": self.env_noise_var}.get(
+            name, self.cov_reg
+        )
 
     @property
     def at_edge(self) -> dict[str, bool]:
-        """Per searched quantity: whether its choice lies on the edge of the searched range."""
+        """Per searched quantity: whether its choice lies on the edge of the searched range
+        (for cov_reg: its largest value; 0, no shrinkage, is a value like any other)."""
         out = {}
         for name, (_values, _) in self.curves.items():
-            v = self.noise_var if name == "noise_var" else self.env_noise_var
+            if name == "cov_reg":
+                out[name] = self.cov_reg >= COV_REG_GRID[-1]
+                continue
+            v = self._value(name)
             lo, hi = NOISE_RANGE if name == "noise_var" else ENV_RANGE
             lv = math.log10(v)
             out[name] = lv <= lo + 1e-9 or lv >= hi - 1e-9
@@ -115,7 +137,7 @@ class NoiseSelection:
     def objective(self, name: str = "noise_var") -> float:
         """The held-out objective at the chosen value of ``name``."""
         values, obj = self.curves[name]
-        v = self.noise_var if name == "noise_var" else self.env_noise_var
+        v = self._value(name)
         return float(obj[int((values - v).abs().argmin())])
 
     def as_dict(self) -> dict:
@@ -123,6 +145,7 @@ class NoiseSelection:
         return {
             "noise_var": self.noise_var,
             "env_noise_var": self.env_noise_var,
+            "cov_reg": self.cov_reg,
             "chosen": list(self.chosen),
             "objective": "held-out log p(rest | first fraction, e*) per predicted value",
             "fractions": list(self.fractions),
@@ -175,7 +198,9 @@ def _scored_frames(t: int, k: int) -> torch.Tensor:
     return torch.linspace(0, t - 1, min(t, k)).round().long().unique()
 
 
-def _unit_terms(prior, zs: torch.Tensor, length: float, ez, fractions, frames, phase_prior):
+def _unit_terms(
+    prior, zs: torch.Tensor, length: float, ez, fractions, frames, phase_prior, phases=None
+):
     """What the held-out demonstrations of one fold give: a list, per fraction and
     demonstration, of (the prefix's unit-noise Information, the rows (m, r), residuals (m,)
     and 0/1 weights (m,) of the values scored (every DoF at ``frames``; weight 1 where not
@@ -183,7 +208,9 @@ def _unit_terms(prior, zs: torch.Tensor, length: float, ez, fractions, frames, p
     the raw length at whose frame rate the prefixes are observed (the fold's mean, so that
     the fold's demonstrations are observed for as many frames and their phase is found in
     one batched call); the prior was built with noise_var = 1 (and sigma_e^2 = 1 where it
-    is searched)."""
+    is searched). ``phases``: a dict fraction -> t* (B,) of these demonstrations, used where
+    it has the fraction and filled where it has not (cov_reg="auto" finds the phases once,
+    under the unshrunk fold priors, for every shrinkage it tries)."""
     b, t, n_dofs = zs.shape
     od = list(prior.observed_dofs)
     r = prior.rank
@@ -207,7 +234,12 @@ def _unit_terms(prior, zs: torch.Tensor, length: float, ez, fractions, frames, p
         idx = prior.placement_indices(n_obs, ts[:1])[0]
         obs = torch.stack([_interp(z[:, od], idx) for z in zs])  # (B, n_obs, n)
         # t* as predict finds it (DTW and the evidence refinement), under phase_prior's noise
-        est = engine.estimate_t_star(phase_prior, obs, e_orig)
+        if phases is not None and f in phases:
+            est = phases[f]
+        else:
+            est = engine.estimate_t_star(phase_prior, obs, e_orig)
+            if phases is not None:
+                phases[f] = est
         pre = ev.frames(prior, obs, est.to(dtype))
         after = frames > t_star - 1  # reference frames after the last observed one
         weight = (unobserved[None, :] | after[:, None]).to(dtype).reshape(-1)
@@ -363,6 +395,8 @@ def select_noise(
     noise_var: float,
     env_noise_var: float | None,
     seed: int = 0,
+    score: bool = False,
+    phases: dict | None = None,
 ) -> NoiseSelection:
     """Choose sigma^2 (``search_noise``) and sigma_e^2 (``search_env``) by the held-out
     objective of the module docstring.
@@ -374,6 +408,10 @@ def select_noise(
         z: (S, T, N) standardised time-aligned demonstrations; lengths (S,) raw lengths.
         ez: (S, k) standardised environments (EaIP) or None.
         noise_var, env_noise_var: the values used where not searched (and sigma_e^2's start).
+        score: also give the objective at the values kept (``NoiseSelection.score``), searched
+            or not: what ``cov_reg="auto"`` compares its fold priors by.
+        phases: a dict that keeps the held-out phases found, per fold, between calls (see
+            :func:`_unit_terms`); None finds them anew.
     """
     t0 = time.perf_counter()
     s = z.shape[0]
@@ -410,6 +448,7 @@ def select_noise(
             FRACTIONS,
             frames,
             phase_prior,
+            None if phases is None else phases.setdefault(tuple(held), {}),
         )
         n_values += float(sum(w.sum() for _, _, _, w, _ in terms))
         by_rank.setdefault(prior.rank, []).extend(terms)
@@ -436,6 +475,11 @@ def select_noise(
             s2, g, c = _search(obj.over_noise(se2), *NOISE_RANGE)
             curves["noise_var"] = (g, c)
     chosen = tuple(curves)
+    best = math.nan
+    if score and curves:  # the last search's best is the objective at the values kept
+        best = float(torch.nan_to_num(c, nan=-math.inf).max())
+    elif score:
+        best = float(obj.over_noise(se2)(torch.tensor([s2], dtype=torch.float64))[0])
     return NoiseSelection(
         noise_var=s2,
         env_noise_var=None if ez is None else (se2 if search_env else env_noise_var),
@@ -445,4 +489,5 @@ def select_noise(
         n_scored=sum(len(x) for x in scored),
         fractions=FRACTIONS,
         seconds=time.perf_counter() - t0,
+        score=best,
     )

@@ -40,6 +40,7 @@ calls is its prediction strategy (:mod:`eaip_torch.strategy`), switched off with
 from __future__ import annotations
 
 import copy
+import dataclasses
 import io
 import math
 import threading
@@ -68,7 +69,7 @@ from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
 from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood, resolve_likelihood
 from .gaussian import GaussianPosterior, latent_factor
-from .noise import AUTO, FALLBACK_NOISE_VAR, NoiseSelection, select_noise
+from .noise import AUTO, COV_REG_GRID, FALLBACK_NOISE_VAR, NoiseSelection, select_noise
 from .phase import PHASE_FEATURES
 from .strategy import KeptTables, PerCall
 
@@ -314,6 +315,34 @@ def _noise_property():
     return property(get, set_, doc=get.__doc__)
 
 
+def _check_cov_reg(v):
+    """The diagonal shrinkage: "auto" (chosen by ``fit`` from :data:`COV_REG_GRID`) or >= 0."""
+    if isinstance(v, str):
+        if v != AUTO:
+            raise ValueError(f"cov_reg must be 'auto' or a float >= 0, got {v!r}")
+        return v
+    return check_positive(v, "cov_reg", allow_zero=True)
+
+
+def _cov_reg_property():
+    """``cov_reg``: the shrinkage in effect (the chosen one after a fit with "auto"). Fixed
+    when the model is built: set it by building a new model from ``config``."""
+
+    def get(self):
+        spec = self._config["cov_reg"]
+        if spec == AUTO and self.cov_reg_selected.numel():
+            return float(self.cov_reg_selected)
+        return spec
+
+    def set_(self, value):
+        raise AttributeError(
+            "cov_reg is fixed when the model is built (the fit depends on it): build a new model, "
+            f"e.g. type(model)(**{{**model.config, 'cov_reg': {value!r}}}), and fit it"
+        )
+
+    return property(get, set_, doc=get.__doc__)
+
+
 def _check_refine(v):
     v = check_positive(v, "phase_refine", allow_zero=True)
     if v >= 1:
@@ -333,6 +362,12 @@ _SELECTION_BUFFERS = (
     "env_noise_curve",  # (2, G) the same for sigma_e^2 (EaIP, env_noise_var="auto")
     "noise_folds",  # (2,) folds and held-out demonstrations scored
 )
+# cov_reg="auto": the shrinkage fit chose and the held-out objective at each tried value
+# (kept apart: setting noise_var on a fitted model drops the noise curves, not these)
+_COV_REG_BUFFERS = (
+    "cov_reg_selected",  # () the cov_reg chosen by fit
+    "cov_reg_curve",  # (2, G) the cov_reg tried (0 first) and the objective at each
+)
 
 
 class InteractionPrimitive(ResizableBuffers):
@@ -347,7 +382,13 @@ class InteractionPrimitive(ResizableBuffers):
             or ``"auto"`` (the default): chosen by ``fit`` by empirical Bayes on held-out
             demonstrations (:mod:`eaip_torch.noise`; the choice and its curve are in
             ``noise_selection`` and :meth:`summary`).
-        cov_reg: diagonal shrinkage of Sigma, as a fraction of each parameter's variance.
+        cov_reg: diagonal shrinkage of Sigma, as a fraction of each parameter's variance: a
+            float >= 0 (default 0: the exact sample covariance, rank min(S - 1, dim theta)),
+            or ``"auto"``: ``fit`` tries each value of :data:`COV_REG_GRID` (0 among them)
+            with the held-out objective of :mod:`eaip_torch.noise` (the noise levels searched
+            at each) and keeps the best. A shrinkage > 0 makes Sigma full rank: it helps
+            where the demonstrations are few for dim theta, at the cost of a latent size of
+            about dim theta in every prediction instead of S - 1 (slower).
         phase_features, phase_normalize, phase_rate_weight: see
             :func:`eaip_torch.phase.estimate_phase`.
         phase_refine, phase_candidates: after DTW, try ``phase_candidates`` values of t*
@@ -374,7 +415,7 @@ class InteractionPrimitive(ResizableBuffers):
         "phase_candidates", lambda v: check_int(v, "phase_candidates", minimum=2)
     )
     obs_space = _fixed("obs_space")
-    cov_reg = _fixed("cov_reg")
+    cov_reg = _cov_reg_property()
     max_rank = _fixed("max_rank")
 
     def __init__(
@@ -391,7 +432,7 @@ class InteractionPrimitive(ResizableBuffers):
         savgol_window: int | None = None,
         obs_space: str = "position",
         noise_var: float | str = AUTO,
-        cov_reg: float = 0.0,
+        cov_reg: float | str = 0.0,
         phase_features: str = "displacement",
         phase_normalize: bool = True,
         phase_rate_weight: float = 0.0,
@@ -438,7 +479,7 @@ class InteractionPrimitive(ResizableBuffers):
             "savgol_window": savgol_window,
             "obs_space": obs_space,
             "noise_var": _check_noise(noise_var),
-            "cov_reg": check_positive(cov_reg, "cov_reg", allow_zero=True),
+            "cov_reg": _check_cov_reg(cov_reg),
             "phase_features": _check_features(phase_features),
             "phase_normalize": bool(phase_normalize),
             "phase_rate_weight": check_positive(
@@ -468,7 +509,7 @@ class InteractionPrimitive(ResizableBuffers):
             self.register_buffer(name, e.clone())
         # noise_var / env_noise_var = "auto": what fit chose and the held-out objective's
         # curves (values, objective), empty otherwise (see eaip_torch.noise)
-        for name in _SELECTION_BUFFERS:
+        for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS:
             self.register_buffer(name, e.clone())
         self._noise_selection = None
 
@@ -634,10 +675,12 @@ class InteractionPrimitive(ResizableBuffers):
         fs = torch.stack(  # the spread of each DoF's forcing values, one DoF at a time
             [(th[:, i] @ phi_t.T).std(unbiased=False) for i in range(n)]
         )
+        c_spec = self._config["cov_reg"]
+        c0 = 0.0 if c_spec == AUTO else float(c_spec)  # "auto": 0 until the search
         fitted = {
             "loc": loc,
             "scale": scale,
-            **self._prior_moments(theta, z, v0),
+            **self._prior_moments(theta, z, v0, c0),
             "demo_theta": theta,
             "forcing_scale": torch.where(fs > 1e-12, fs, torch.ones_like(fs)),
             "rate": rate,
@@ -645,10 +688,17 @@ class InteractionPrimitive(ResizableBuffers):
         # the environment is fitted first, on a copy: if it fails, the model keeps its state
         env_part = self._fit_env(theta, env)
         raw = torch.full((s,), float(t)) if lengths is None else lens.to(torch.float64)
-        selection = self._select_noise(fitted, env_part, theta, z, v0, raw)
+        selection, c = self._select(fitted, env_part, theta, z, v0, raw, c0)
+        if c != c0:  # cov_reg="auto" chose a shrinkage: the final prior's factor uses it
+            fitted.update(self._prior_moments(theta, z, v0, c))
         chosen = {}
+        if c_spec == AUTO:
+            chosen["cov_reg_selected"] = torch.tensor(c, dtype=torch.float64)
+            curve = selection.curves.get("cov_reg") if selection is not None else None
+            if curve is not None:
+                chosen["cov_reg_curve"] = torch.stack(curve).to(torch.float64)
         if selection is not None:
-            chosen = self._selection_buffers(selection)
+            chosen.update(self._selection_buffers(selection))
             if "env_noise_var" in selection.chosen:
                 lik = env_part["likelihood"]
                 lik.noise_var = torch.full_like(lik.noise_var, selection.env_noise_var)
@@ -656,26 +706,28 @@ class InteractionPrimitive(ResizableBuffers):
         with _FIT_LOCK:
             for name, value in fitted.items():
                 setattr(self, name, value)
-            for name in _SELECTION_BUFFERS:
+            for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS:
                 setattr(self, name, chosen.get(name, torch.empty(0, dtype=torch.float64)))
             self._noise_selection = selection
             self._set_env(env_part)
             self._prior = prior  # the swap
         return self
 
-    def _prior_moments(self, theta: torch.Tensor, z: torch.Tensor, v0: torch.Tensor) -> dict:
+    def _prior_moments(
+        self, theta: torch.Tensor, z: torch.Tensor, v0: torch.Tensor, cov_reg: float
+    ) -> dict:
         """The prior's part that depends on which demonstrations are used: mu and F of eq 8
-        (exact, with min(S - 1, d) columns, plus the cov_reg shrinkage), the reference and
-        the mean start state, from theta (S, d), standardised demos z (S, T, N) and their
+        (exact, with min(S - 1, d) columns, plus the ``cov_reg`` shrinkage), the reference
+        and the mean start state, from theta (S, d), standardised demos z (S, T, N) and their
         start velocities v0 (S, N)."""
         mu = theta.mean(0)
         # Sigma = F F^T exactly, with min(S - 1, d) columns (a square factor for S > d)
         factor, dropped = truncate_factor(sample_factor(theta), self._config.get("max_rank"))
         n_sample = factor.shape[1]
-        if self.cov_reg > 0:
+        if cov_reg > 0:
             var = (theta - mu).square().mean(0)
             keep = var > 0
-            diag = torch.diag((self.cov_reg * var).sqrt())[:, keep]
+            diag = torch.diag((cov_reg * var).sqrt())[:, keep]
             factor = torch.cat([factor, diag], dim=1)
         return {
             "theta_mean": mu,
@@ -692,16 +744,49 @@ class InteractionPrimitive(ResizableBuffers):
         """Whether sigma^2 and sigma_e^2 are chosen by fit."""
         return self._config["noise_var"] == AUTO, False
 
-    def _select_noise(self, fitted, env_part, theta, z, v0, lengths) -> NoiseSelection | None:
-        """The held-out search of :mod:`eaip_torch.noise` where a noise level is "auto"."""
+    def _select(self, fitted, env_part, theta, z, v0, lengths, c0):
+        """(the noise selection or None, the cov_reg to fit with): with cov_reg="auto", the
+        held-out search at each value of :data:`COV_REG_GRID`, the best kept (the first of
+        equals: the smallest shrinkage)."""
+        if self._config["cov_reg"] != AUTO:
+            return self._select_noise(fitted, env_part, theta, z, v0, lengths, c0), c0
+        tried, phases = [], {}  # the held-out phases, found once (at c = 0) for every c
+        for c in COV_REG_GRID:
+            sel = self._select_noise(
+                fitted, env_part, theta, z, v0, lengths, c, score=True, phases=phases
+            )
+            if not sel.n_folds:  # too few demonstrations to score: no shrinkage
+                return dataclasses.replace(sel, cov_reg=0.0), 0.0
+            tried.append(sel)
+        scores = torch.tensor([t.score for t in tried], dtype=torch.float64)
+        best = int(torch.nan_to_num(scores, nan=-math.inf).argmax())
+        sel = tried[best]
+        grid = torch.tensor(COV_REG_GRID, dtype=torch.float64)
+        return (
+            dataclasses.replace(
+                sel,
+                cov_reg=COV_REG_GRID[best],
+                chosen=(*sel.chosen, "cov_reg"),
+                curves={**sel.curves, "cov_reg": (grid, scores)},
+                seconds=sum(t.seconds for t in tried),
+            ),
+            COV_REG_GRID[best],
+        )
+
+    def _select_noise(
+        self, fitted, env_part, theta, z, v0, lengths, cov_reg, score=False, phases=None
+    ) -> NoiseSelection | None:
+        """The held-out search of :mod:`eaip_torch.noise` where a noise level is "auto" (with
+        ``score``, also the objective at the values it keeps, searched or not), for fold
+        priors with shrinkage ``cov_reg``."""
         auto_noise, auto_env = self._auto()
-        if not (auto_noise or auto_env):
+        if not (auto_noise or auto_env or score):
             return None
         search_env, env_fixed, ez = self._env_for_selection(env_part, auto_env)
 
         def fold_prior(keep):
             part = dict(fitted)
-            part.update(self._prior_moments(theta[keep], z[keep], v0[keep]))
+            part.update(self._prior_moments(theta[keep], z[keep], v0[keep], cov_reg))
             kw = self._prior_kwargs(part, self._fold_env(env_part, theta, keep))
             kw.update(noise_var=1.0, strategy=PerCall())
             if search_env:
@@ -718,6 +803,8 @@ class InteractionPrimitive(ResizableBuffers):
             search_env=search_env,
             noise_var=FALLBACK_NOISE_VAR if start == AUTO else float(start),
             env_noise_var=env_fixed,
+            score=score,
+            phases=phases,
         )
 
     def _env_for_selection(self, env_part, auto_env):
@@ -754,7 +841,11 @@ class InteractionPrimitive(ResizableBuffers):
 
     def _selection_from_buffers(self) -> NoiseSelection:
         curves = {}
-        for name, buf in (("noise_var", self.noise_curve), ("env_noise_var", self.env_noise_curve)):
+        for name, buf in (
+            ("noise_var", self.noise_curve),
+            ("env_noise_var", self.env_noise_curve),
+            ("cov_reg", self.cov_reg_curve),
+        ):
             if buf.numel():
                 curves[name] = (buf[0].clone(), buf[1].clone())
         env = self._env_noise_value() if self.uses_env else None
@@ -765,6 +856,7 @@ class InteractionPrimitive(ResizableBuffers):
             curves=curves,
             n_folds=int(self.noise_folds[0]),
             n_scored=int(self.noise_folds[1]),
+            cov_reg=float(self.cov_reg_selected) if self.cov_reg_selected.numel() else None,
         )
 
     def _env_noise_value(self):
@@ -786,6 +878,8 @@ class InteractionPrimitive(ResizableBuffers):
             "rank": p.rank,
             "noise_var": float(p.noise_var),
             "noise_var_spec": self._config["noise_var"],
+            "cov_reg": float(self.cov_reg),
+            "cov_reg_spec": self._config["cov_reg"],
         }
         if self.uses_env:
             out["env_noise_var"] = self._env_noise_value()
@@ -873,7 +967,8 @@ class InteractionPrimitive(ResizableBuffers):
             # a file of an earlier version: its factor had one column per demonstration
             sd["n_sample"] = torch.tensor(int(sd["demo_theta"].shape[0]))
             sd["dropped_variance"] = torch.tensor(0.0, dtype=torch.float64)
-        for name in _SELECTION_BUFFERS:  # files of versions before noise_var="auto"
+        # files of versions before noise_var="auto" (and cov_reg="auto")
+        for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS:
             sd.setdefault(name, torch.empty(0, dtype=torch.float64))
         with _FIT_LOCK:
             # the loaded tensors are new ones: the fitted state in use is never written to

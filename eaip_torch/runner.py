@@ -405,6 +405,7 @@ def noise_meta(model) -> dict:
     curves (``model.noise_selection``, see :mod:`eaip_torch.noise`)."""
     summary = model.summary()
     out = {"noise_var": summary["noise_var"], "noise_var_spec": summary["noise_var_spec"]}
+    out["cov_reg"], out["cov_reg_spec"] = summary["cov_reg"], summary["cov_reg_spec"]
     if model.uses_env:
         out["env_noise_var"] = summary["env_noise_var"]
         out["env_noise_var_spec"] = summary["env_noise_var_spec"]

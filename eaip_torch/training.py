@@ -120,17 +120,18 @@ class HeldOutDataModule(L.LightningDataModule):
 
 
 def start_values(model: InteractionPrimitive, data: ExperimentData) -> dict:
-    """``model.config`` with every "auto" noise level replaced by the value the closed-form
-    search of :mod:`eaip_torch.noise` chooses on ``data.train``: the learner starts from
-    those, and its fold models fit without searching again."""
+    """``model.config`` with every "auto" (a noise level or cov_reg) replaced by the value
+    the closed-form search of :mod:`eaip_torch.noise` chooses on ``data.train``: the learner
+    starts from those, and its fold models fit without searching again."""
     base = copy.deepcopy(model.config)
     spec = base.get("env_likelihood") or {}
-    if base["noise_var"] != "auto" and spec.get("noise_var") != "auto":
+    if "auto" not in (base["noise_var"], spec.get("noise_var"), base["cov_reg"]):
         return base
     tr = data.train
     probe = type(model)._from_config(copy.deepcopy(base))
     probe.fit(tr.demos, tr.env, lengths=tr.lengths)
     base["noise_var"] = float(probe.noise_var)
+    base["cov_reg"] = float(probe.cov_reg)
     if spec.get("noise_var") == "auto":
         base["env_likelihood"] = {**spec, "noise_var": probe.summary()["env_noise_var"]}
     return base

@@ -6,6 +6,6 @@ width_scale: 1.0
 derivative: savgol
 obs_space: position      # position (default) | forcing (the paper's eqs 10-12)
 noise_var: auto          # sigma^2 relative to each DoF's variance: auto (chosen at fit, eaip_torch.noise) | a float
-cov_reg: 0.0             # diagonal shrinkage of Sigma, fraction of each parameter's variance
+cov_reg: 0.0             # diagonal shrinkage of Sigma, fraction of each parameter's variance | auto (chosen at fit; slower predictions when > 0)
 phase_features: displacement
 phase_refine: 0.25       # 0: the paper's DTW t*; >0: refine t* by marginal likelihood
