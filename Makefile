@@ -50,7 +50,7 @@ wheel: $(STAMP)
 # The README's robustness table (auto noise levels against the former fixed defaults on the toy,
 # Baxter and LASA), rewritten between its robustness markers; a few minutes, so not in CI.
 robustness: $(STAMP)
-	nice -n 10 $(VPY) scripts/robustness.py --update-readme README.md
+	nice -n 10 $(VPY) scripts/robustness.py --shrinkage --update-readme README.md
 
 # Mutation testing (mutmut) of the core modules on their fast test subsets; slow, so not in
 # CI. Writes outputs/mutation/report.md (kill rates and every survivor). One module:

@@ -4,7 +4,8 @@ not tune them on (issue 14, part 2).
 For an IP and an EaIP, on each row's data, the prediction error and the 95% band's coverage
 with ``noise_var="auto", env_noise_var="auto"`` (chosen at fit from the demonstrations) beside
 those with the fixed defaults the package had before (``noise_var=0.01``; ``env_noise_var="loo"``,
-the regression's leave-one-out residual). Rows:
+the regression's leave-one-out residual); with ``--shrinkage`` (as ``make robustness`` runs it),
+also those with ``cov_reg="auto"`` added (the opt-in shrinkage of Sigma). Rows:
 
 * the toy (Section IV), full observation, t* = 100 frames: clean and with 3 px noise, with 10
   and with 100 demonstrations per object; error = DTW distance (px) to the clean truth;
@@ -18,7 +19,7 @@ the regression's leave-one-out residual). Rows:
 Usage::
 
     nice -n 10 python scripts/robustness.py                          # prints the table
-    nice -n 10 python scripts/robustness.py --update-readme README.md  # `make robustness`
+    nice -n 10 python scripts/robustness.py --shrinkage --update-readme README.md  # `make robustness`
     python scripts/robustness.py --rows toy_clean,lasa               # a subset
 
 ``--update-readme`` replaces the text between the README's robustness markers, atomically.
@@ -43,7 +44,10 @@ START, END = "<!-- robustness:start -->", "<!-- robustness:end -->"
 SETTINGS = {
     "fixed": {"noise_var": 0.01, "env_noise_var": "loo"},  # the defaults before issue 14
     "auto": {"noise_var": "auto", "env_noise_var": "auto"},
+    # opt-in (--shrinkage): the auto noise levels and cov_reg="auto", the shrinkage of Sigma
+    "shrink": {"noise_var": "auto", "env_noise_var": "auto", "cov_reg": "auto"},
 }
+DEFAULT_SETTINGS = ("fixed", "auto")
 
 
 class Row(NamedTuple):
@@ -70,16 +74,17 @@ TOY_OBSERVED, BAXTER_OBSERVED = 100, 50
 def build(model: str, setting: str, observed_dofs):
     """An IP or EaIP with the row's noise setting; every other argument is the default."""
     s = SETTINGS[setting]
+    reg = s.get("cov_reg", 0.0)
     if model == "ip":
-        return ep.InteractionPrimitive(observed_dofs, noise_var=s["noise_var"])
+        return ep.InteractionPrimitive(observed_dofs, noise_var=s["noise_var"], cov_reg=reg)
     return ep.EnvironmentAdaptiveIP(
-        observed_dofs, noise_var=s["noise_var"], env_noise_var=s["env_noise_var"]
+        observed_dofs, noise_var=s["noise_var"], env_noise_var=s["env_noise_var"], cov_reg=reg
     )
 
 
 def chosen(m) -> dict:
     """The sigma^2 (and sigma_e^2) the fitted model predicts with, relative units."""
-    out = {"noise_var": float(m.noise_var)}
+    out = {"noise_var": float(m.noise_var), "cov_reg": float(m.cov_reg)}
     if m.uses_env:
         out["env_noise_var"] = float(m.prior.env_noise().mean())
     return out
@@ -125,13 +130,13 @@ def load(row: Row):
     raise ValueError(f"row.data must be toy, baxter or lasa, got {row.data!r}")
 
 
-def run_row(row: Row, data=None) -> list[dict]:
+def run_row(row: Row, data=None, settings=DEFAULT_SETTINGS) -> list[dict]:
     """One result per (model, setting): error, coverage95, the chosen noise levels, seconds."""
     data = load(row) if data is None else data
     out = []
     models = ("ip",) if row.data == "lasa" else ("ip", "eaip")
     for model in models:
-        for setting in SETTINGS:
+        for setting in settings:
             t0 = time.perf_counter()
             m = build(model, setting, data.observed_dofs)
             if row.data == "lasa":
@@ -150,7 +155,7 @@ def run_row(row: Row, data=None) -> list[dict]:
                 s = summarize(rows)[-1]  # over all shapes
                 err, cov = s["ratio_mean"], s["coverage95"]
                 extra = {"worst": s["ratio_max"], "n_worse_10": s["n_worse_10"], "n": s["n"]}
-                picked = {"noise_var": s["noise_var"]}
+                picked = {"noise_var": s["noise_var"], "cov_reg": s["cov_reg"]}
             else:
                 m.fit(data.train.demos, data.train.env, lengths=data.train.lengths)
                 score = score_toy if row.data == "toy" else score_baxter
@@ -180,30 +185,40 @@ METRIC = {
 
 
 def table(results: list[dict]) -> str:
-    """The markdown table: one line per (row, model), fixed beside auto."""
-    lines = [
+    """The markdown table: one line per (row, model), fixed beside auto (and, where the
+    results have it, auto with cov_reg="auto": the shrinkage column group)."""
+    shrink = any(r["setting"] == "shrink" for r in results)
+    head = (
         "| data | model | error | fixed | auto | auto / fixed | coverage95 fixed | "
-        "coverage95 auto | σ² auto | σₑ² auto |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
+        "coverage95 auto | σ² auto | σₑ² auto |"
+    )
+    if shrink:
+        head += " auto + cov_reg | coverage95 auto + cov_reg | cov_reg chosen |"
+    lines = [head, "|" + "---|" * head.count(" |")]
     keys = list(dict.fromkeys((r["row"], r["model"]) for r in results))
     data_of = {r.key: r.data for r in ROWS}
+
+    def lasa(r):  # LASA: the worst held-out demonstration and how many > 1.1x
+        return f"{r['error']:.3f} (worst {r['worst']:.2f}, {r['n_worse_10']}/{r['n']} > 1.1)"
+
     for key, model in keys:
         by = {r["setting"]: r for r in results if (r["row"], r["model"]) == (key, model)}
         f, a = by["fixed"], by["auto"]
         env = f"{a['env_noise_var']:.3g}" if "env_noise_var" in a else "–"
         metric = METRIC.get(data_of.get(key, ""), "error")
         err = f"{f['error']:.3g} | {a['error']:.3g}"
-        if "worst" in f:  # LASA: the worst held-out demonstration and how many > 1.1x
-            err = (
-                f"{f['error']:.3f} (worst {f['worst']:.2f}, {f['n_worse_10']}/{f['n']} > 1.1) | "
-                f"{a['error']:.3f} (worst {a['worst']:.2f}, {a['n_worse_10']}/{a['n']} > 1.1)"
-            )
-        lines.append(
+        if "worst" in f:
+            err = f"{lasa(f)} | {lasa(a)}"
+        line = (
             f"| {f['label']} | {'EaIP' if model == 'eaip' else 'IP'} | {metric} | {err} | "
             f"{a['error'] / f['error']:.2f} | {f['coverage95']:.2f} | {a['coverage95']:.2f} | "
             f"{a['noise_var']:.3g} | {env} |"
         )
+        if shrink:
+            c = by["shrink"]
+            e = lasa(c) if "worst" in c else f"{c['error']:.3g}"
+            line += f" {e} | {c['coverage95']:.2f} | {c['cov_reg']:.3g} |"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -237,6 +252,20 @@ def verdicts(results: list[dict]) -> list[str]:
         f"Coverage of the 95% band under auto within [0.9, 0.99]: {len(pairs) - len(outside)} "
         f"of {len(pairs)} rows" + (f"; outside: {'; '.join(outside)}." if outside else ".")
     )
+    with_shrink = {k: p for k, p in pairs.items() if "shrink" in p}
+    if with_shrink:
+        better = sum(p["shrink"]["error"] <= p["auto"]["error"] for p in with_shrink.values())
+        off = [
+            f"{label} {name[m]} ({p['shrink']['coverage95']:.2f})"
+            for (label, m), p in with_shrink.items()
+            if not 0.9 <= round(p["shrink"]["coverage95"], 2) <= 0.99
+        ]
+        out.append(
+            f"With cov_reg=\"auto\" as well (opt-in): error at most auto's on {better} of "
+            f"{len(with_shrink)} rows; coverage within [0.9, 0.99] on "
+            f"{len(with_shrink) - len(off)} of {len(with_shrink)}"
+            + (f"; outside: {'; '.join(off)}." if off else ".")
+        )
     for p in pairs.values():
         a = p["auto"]
         if "worst" in a:
@@ -263,6 +292,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rows", default=None, help="comma-separated row keys (default: all)")
     ap.add_argument("--update-readme", type=Path, metavar="README")
+    ap.add_argument(
+        "--shrinkage",
+        action="store_true",
+        help='also run auto with cov_reg="auto" (opt-in shrinkage; slower fits)',
+    )
     args = ap.parse_args(argv)
     rows = ROWS
     if args.rows:
@@ -276,7 +310,8 @@ def main(argv=None) -> int:
     results = []
     for row in rows:
         t = time.perf_counter()
-        results += run_row(row)
+        settings = (*DEFAULT_SETTINGS, "shrink") if args.shrinkage else DEFAULT_SETTINGS
+        results += run_row(row, settings=settings)
         print(f"{row.label}: {time.perf_counter() - t:.1f} s", file=sys.stderr)
     text = table(results) + "\n\n" + "\n".join(f"- {v}" for v in verdicts(results))
     total = time.perf_counter() - t0

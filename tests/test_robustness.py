@@ -111,3 +111,21 @@ def test_one_cheap_row_for_real(rb):
     assert fixed["error"] == pytest.approx(direct["dtw_mean"])
     assert fixed["coverage95"] == pytest.approx(direct["coverage95"])
     assert fixed["noise_var"] == 0.01
+
+
+def test_the_shrinkage_columns_and_verdict_where_the_results_have_them(rb):
+    results = [
+        _result(rb, "toy_clean", "ip", "fixed", 100.0, 0.97),
+        _result(rb, "toy_clean", "ip", "auto", 90.0, 0.88),
+        _result(rb, "toy_clean", "ip", "shrink", 80.0, 0.93, cov_reg=0.01),
+    ]
+    lines = rb.table(results).splitlines()
+    assert lines[0].endswith("| auto + cov_reg | coverage95 auto + cov_reg | cov_reg chosen |")
+    assert lines[1] == "|" + "---|" * 13
+    assert lines[2].endswith("| 0.04 | – | 80 | 0.93 | 0.01 |")
+    shrink = rb.verdicts(results)[2]
+    assert shrink == (
+        'With cov_reg="auto" as well (opt-in): error at most auto\'s on 1 of 1 rows; coverage '
+        "within [0.9, 0.99] on 1 of 1."
+    )
+    assert len(rb.verdicts(results[:2])) == 2  # no shrinkage results: no such line

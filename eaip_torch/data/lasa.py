@@ -251,7 +251,8 @@ def evaluate_study(
     Row fields: ``rmse`` and ``prior_rmse`` (mm) over the unseen rest (the time-aligned
     frames after the true t*), ``ratio`` = rmse / prior_rmse, ``ratio_full`` the same over the
     whole trajectory, ``coverage95`` (share of the rest's true coordinates inside mean +- 1.96
-    std), ``t_star``/``t_star_true`` and ``noise_var`` (the value the fitted model used).
+    std), ``t_star``/``t_star_true``, ``noise_var`` and ``cov_reg`` (the values the fitted
+    model used).
     With ``keep``, also returns ``{shape: (train, truth, observed, mean, std, t_star)}`` of the
     ``test_demo`` prediction, for figures."""
     dofs = OBSERVE[observe]
@@ -292,6 +293,7 @@ def evaluate_study(
                     "ratio_full": _rms_norm(mean, truth) / _rms_norm(prior, truth),
                     "coverage95": float(inside.to(torch.float64).mean()),
                     "noise_var": _used_noise_var(m),
+                    "cov_reg": float(m.cov_reg),
                 }
             )
             if keep and i == test_demo:
@@ -334,6 +336,7 @@ def summarize(rows: list[dict]) -> list[dict]:
                         np.mean([abs(r["t_star"] - r["t_star_true"]) for r in rs])
                     ),
                     "noise_var": float(np.median([r["noise_var"] for r in rs])),
+                    "cov_reg": float(np.median([r.get("cov_reg", 0.0) for r in rs])),
                 }
             )
     return out
