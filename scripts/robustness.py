@@ -18,9 +18,9 @@ also those with ``cov_reg="auto"`` added (the opt-in shrinkage of Sigma). Rows:
 
 Usage::
 
-    nice -n 10 python scripts/robustness.py                          # prints the table
-    nice -n 10 python scripts/robustness.py --shrinkage --update-readme README.md  # `make robustness`
-    python scripts/robustness.py --rows toy_clean,lasa               # a subset
+    nice -n 10 python scripts/robustness.py     # prints the table (fixed and auto)
+    nice -n 10 python scripts/robustness.py --shrinkage --update-readme README.md  # make robustness
+    python scripts/robustness.py --rows toy_clean,lasa     # a subset
 
 ``--update-readme`` replaces the text between the README's robustness markers, atomically.
 """
@@ -261,7 +261,7 @@ def verdicts(results: list[dict]) -> list[str]:
             if not 0.9 <= round(p["shrink"]["coverage95"], 2) <= 0.99
         ]
         out.append(
-            f"With cov_reg=\"auto\" as well (opt-in): error at most auto's on {better} of "
+            f'With cov_reg="auto" as well (opt-in): error at most auto\'s on {better} of '
             f"{len(with_shrink)} rows; coverage within [0.9, 0.99] on "
             f"{len(with_shrink) - len(off)} of {len(with_shrink)}"
             + (f"; outside: {'; '.join(off)}." if off else ".")
