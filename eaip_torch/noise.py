@@ -395,7 +395,7 @@ def select_noise(
     noise_var: float,
     env_noise_var: float | None,
     seed: int = 0,
-    score: bool = False,
+    with_score: bool = False,
     phases: dict | None = None,
 ) -> NoiseSelection:
     """Choose sigma^2 (``search_noise``) and sigma_e^2 (``search_env``) by the held-out
@@ -408,7 +408,7 @@ def select_noise(
         z: (S, T, N) standardised time-aligned demonstrations; lengths (S,) raw lengths.
         ez: (S, k) standardised environments (EaIP) or None.
         noise_var, env_noise_var: the values used where not searched (and sigma_e^2's start).
-        score: also give the objective at the values kept (``NoiseSelection.score``), searched
+        with_score: also give the objective at the values kept (``NoiseSelection.score``), searched
             or not: what ``cov_reg="auto"`` compares its fold priors by.
         phases: a dict that keeps the held-out phases found, per fold, between calls (see
             :func:`_unit_terms`); None finds them anew.
@@ -476,9 +476,9 @@ def select_noise(
             curves["noise_var"] = (g, c)
     chosen = tuple(curves)
     best = math.nan
-    if score and curves:  # the last search's best is the objective at the values kept
+    if with_score and curves:  # the last search's best: the objective at the values kept
         best = float(torch.nan_to_num(c, nan=-math.inf).max())
-    elif score:
+    elif with_score:
         best = float(obj.over_noise(se2)(torch.tensor([s2], dtype=torch.float64))[0])
     return NoiseSelection(
         noise_var=s2,

@@ -803,7 +803,7 @@ class InteractionPrimitive(ResizableBuffers):
             search_env=search_env,
             noise_var=FALLBACK_NOISE_VAR if start == AUTO else float(start),
             env_noise_var=env_fixed,
-            score=score,
+            with_score=score,
             phases=phases,
         )
 

@@ -121,3 +121,12 @@ def test_model_cov_reg_auto_from_hydra_reaches_the_run_metrics():
     meta = runner.noise_meta(model)
     assert meta["cov_reg_spec"] == "auto" and meta["cov_reg"] in noise.COV_REG_GRID
     assert meta["noise_selection"]["cov_reg"] == meta["cov_reg"]
+
+
+def test_a_fit_with_a_fixed_shrinkage_does_not_score_its_choice():
+    """The objective at the choice is computed only for cov_reg="auto" (the others have
+    their curves): the plain fit's selection leaves score unset."""
+    import math
+
+    m = ep.InteractionPrimitive([0], n_basis=6).fit(_demos(8))
+    assert math.isnan(m.noise_selection.score) and "cov_reg" not in m.noise_selection.curves
