@@ -5,11 +5,11 @@ writes a [tool.mutmut] section that mutates that module only and runs its fast s
 tests, runs ``mutmut run`` there and collects the verdicts. The report (one line per module
 with its kill rate, then every surviving mutant with its diff) goes to
 ``outputs/mutation/report.md``; the scratch folders stay under ``outputs/mutation/<module>``
-so a run can be resumed (mutmut keeps its results; after new tests, a second run re-runs
-only the mutants they reach) and a survivor inspected with ``mutmut show`` there. A module
-whose source changed since its run starts over.
+so a run can be resumed and a survivor inspected with ``mutmut show`` there. A module whose
+source changed since its run starts over. After tests were added, ``--recheck`` re-runs only
+the last run's survivors against them and keeps the other verdicts (``verdicts.json``).
 
-Usage: python scripts/mutation.py [module ...] [--jobs N]   (modules: dmp phase gaussian ...)
+Usage: python scripts/mutation.py [module ...] [--jobs N] [--recheck | --report-only]
 It is too slow for CI (minutes to hours per module on two cores) and stays out of it.
 """
 
@@ -149,22 +149,67 @@ def run(module: str) -> int:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(ARGS.jobs)]
     with open(work / "mutmut.log", "a") as log:
-        return subprocess.call(cmd, cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
+        code = subprocess.call(cmd, cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
+    (work / VERDICTS).write_text(json.dumps(_mutmut_statuses(module), indent=0))
+    return code
 
 
-def results(module: str) -> dict[str, list[str]]:
-    work = OUT / module
+# the verdicts of a module's last run (mutant -> status), which --recheck updates
+VERDICTS = "verdicts.json"
+RECHECK = ("survived", "no tests", "not checked")
+
+
+def recheck(module: str) -> int:
+    """Re-run only the mutants that survived (or that no test reached) against today's
+    tests, keeping every other verdict of the last run. Tests only ever added since then
+    cannot revive a killed mutant; mutmut itself would re-run every mutant of each function
+    that an edited test file reaches (most of a module: an hour for engine on two cores)."""
+    work = prepare(module)
+    path = work / VERDICTS
+    if not path.exists():  # before mutmut resets any verdict for the edited tests
+        path.write_text(json.dumps(_mutmut_statuses(module), indent=0))
+    before = json.loads(path.read_text())
+    names = sorted(n for n, st in before.items() if st in RECHECK)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    code = 0
+    with open(work / "mutmut.log", "a") as log:
+        for i in range(0, len(names), 200):
+            cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(ARGS.jobs)]
+            code |= subprocess.call(
+                cmd + names[i : i + 200],
+                cwd=work,
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+    now = _mutmut_statuses(module)
+    after = {**before, **{n: now.get(n, before[n]) for n in names}}
+    path.write_text(json.dumps(after, indent=0))
+    return code
+
+
+def _mutmut_statuses(module: str) -> dict[str, str]:
     out = subprocess.run(
         [sys.executable, "-m", "mutmut", "results", "--all", "true"],
-        cwd=work,
+        cwd=OUT / module,
         capture_output=True,
         text=True,
     ).stdout
-    verdicts: dict[str, list[str]] = {}
+    statuses = {}
     for line in out.splitlines():
         m = re.match(r"\s*(\S+): (.+)$", line)
         if m:
-            verdicts.setdefault(m.group(2).strip(), []).append(m.group(1))
+            statuses[m.group(1)] = m.group(2).strip()
+    return statuses
+
+
+def results(module: str) -> dict[str, list[str]]:
+    """status -> mutants: the module's verdicts file where a run wrote one, else mutmut's."""
+    path = OUT / module / VERDICTS
+    statuses = json.loads(path.read_text()) if path.exists() else _mutmut_statuses(module)
+    verdicts: dict[str, list[str]] = {}
+    for name, status in statuses.items():
+        verdicts.setdefault(status, []).append(name)
     return verdicts
 
 
@@ -352,6 +397,11 @@ if __name__ == "__main__":
     p.add_argument("modules", nargs="*", default=list(SUBSETS))
     p.add_argument("--jobs", type=int, default=2, help="mutants run side by side")
     p.add_argument("--report-only", action="store_true")
+    p.add_argument(
+        "--recheck",
+        action="store_true",
+        help="re-run only the last run's survivors against today's tests (see recheck)",
+    )
     ARGS = p.parse_args()
     bad = [m for m in ARGS.modules if m not in SUBSETS]
     if bad:
@@ -359,7 +409,7 @@ if __name__ == "__main__":
     if not ARGS.report_only:
         for mod in ARGS.modules:
             print(f"mutating eaip_torch/{mod}.py ...", flush=True)
-            run(mod)
+            recheck(mod) if ARGS.recheck else run(mod)
     OUT.mkdir(parents=True, exist_ok=True)
     text = report(list(SUBSETS))
     (OUT / "report.md").write_text(text)
