@@ -171,17 +171,12 @@ def recheck(module: str) -> int:
     before = json.loads(path.read_text())
     names = sorted(n for n, st in before.items() if st in RECHECK)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    code = 0
+    # one mutmut call for all of them: each call starts by resetting the verdicts that the
+    # edited tests reach (a named run does not record the tests as seen), so a second call
+    # would undo the first one's
+    cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(ARGS.jobs), *names]
     with open(work / "mutmut.log", "a") as log:
-        for i in range(0, len(names), 200):
-            cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(ARGS.jobs)]
-            code |= subprocess.call(
-                cmd + names[i : i + 200],
-                cwd=work,
-                env=env,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
+        code = subprocess.call(cmd, cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
     now = _mutmut_statuses(module)
     after = {**before, **{n: now.get(n, before[n]) for n in names}}
     path.write_text(json.dumps(after, indent=0))
