@@ -64,6 +64,7 @@ SUBSETS = {
         "tests/test_properties.py",
         "tests/test_gradients.py",
         "tests/test_environment.py",  # relinearised e* rows (a nonlinear h)
+        "tests/test_via_points.py",  # via_points and positions_at_steps (issue 11)
     ],
     "engine": [
         "tests/test_engine.py",
