@@ -130,6 +130,9 @@ def prepare(module: str) -> Path:
             # resume: mutmut keeps its verdicts, and re-runs the mutants that new or changed
             # tests reach (it copies tests/ into mutants/ on every run)
             shutil.copytree(ROOT / "tests", work / "tests", ignore=ignore, dirs_exist_ok=True)
+            # and today's subset (SUBSETS may have gained a test file since)
+            text = (ROOT / "pyproject.toml").read_text()
+            (work / "pyproject.toml").write_text(text + _config(module, SUBSETS[module]))
             return work
         print(f"{src} changed since the last run: starting {module} over", flush=True)
     if work.exists():
