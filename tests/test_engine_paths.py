@@ -7,9 +7,11 @@ mutants that survived the engine's tests (see docs/mutation-report.md)."""
 import numpy as np
 import pytest
 import torch
+from conftest import module_scope
 
 import eaip_torch as ep
 from eaip_torch import engine
+from eaip_torch.strategy import KeptTables, PerCall
 
 
 def _fit(cls, data, **kw):
@@ -137,3 +139,186 @@ def test_forcing_rows_use_the_model_s_savgol_window(small_toy):
     want = d2 / tau**2 + a * b * z[0].numpy() + a * d1 / tau
     # measured 1.4e-15 relative to the largest value (the default window instead: 1.45)
     np.testing.assert_allclose(fstar.numpy(), want, rtol=0, atol=1.4e-14 * np.abs(want).max())
+
+
+# --- held to dense references, one engine route at a time --------------------------------
+# Written against the survivors of the engine's mutation run (scripts/mutation.py engine):
+# the batched search's maps, the single search's placement, the band's two routes, the
+# fitted state's replace, e* checks, the phase, and a float32 model.
+def _dense_information(prior, dmp, y, c):
+    """(rows (T' n, r) = H F, eta (r,), quad) of standardised frames y (T', n) placed on
+    reference frames 1 ... c, built from the public DMP operator and the fitted theta prior
+    (none of the prior's tables): frame k at reference index k (c - 1) / (T' - 1), linear
+    between frames, the start-state response p0 y0 + p1 v0 taken off."""
+    n_obs, n = y.shape
+    t, p = prior.length, dmp.n_params
+    p0, p1, rpos = dmp.rollout_operator(t)
+    idx = torch.arange(n_obs, dtype=torch.float64) * (c - 1) / (n_obs - 1)
+    lo = idx.floor().long().clamp(max=t - 2)
+    fr = idx - lo
+    interp = lambda a: a[lo] * (1 - fr).reshape(-1, *[1] * (a.dim() - 1)) + a[lo + 1] * fr.reshape(
+        -1, *[1] * (a.dim() - 1)
+    )
+    h, p0i, p1i = interp(rpos), interp(p0), interp(p1)
+    dofs = list(prior.observed_dofs)
+    rows = torch.stack([h @ prior.theta_factor[d * p : (d + 1) * p] for d in dofs], 1)
+    mean = torch.stack([h @ prior.theta_mean[d * p : (d + 1) * p] for d in dofs], 1)
+    resid = y - mean - p0i[:, None] * y[0] - p1i[:, None] * prior.start_vel_mean[dofs]
+    rows = rows.reshape(n_obs * n, -1)
+    noise = prior.noise_var
+    return rows, rows.T @ resid.reshape(-1) / noise, float(resid.square().sum()) / noise
+
+
+@pytest.fixture(scope=module_scope)
+def ip(small_toy):
+    return _fit(ep.InteractionPrimitive, small_toy)
+
+
+@pytest.fixture(scope=module_scope)
+def eaip(small_toy):
+    return _fit(ep.EnvironmentAdaptiveIP, small_toy, env_noise_var=0.05)
+
+
+def _frames(data, n_obs, b, seed=0):
+    """b standardised-looking observations (b, T', 2): the test movements' first n_obs
+    frames, jittered so that items differ."""
+    obs, _ = data.observe(n_obs)
+    g = torch.Generator().manual_seed(seed)
+    reps = obs.repeat((b + obs.shape[0] - 1) // obs.shape[0], 1, 1)[:b]
+    return reps + 0.5 * torch.randn(reps.shape, dtype=torch.float64, generator=g)
+
+
+def test_the_single_search_at_candidates_up_to_the_last_frame_is_dense_eq_14(ip):
+    """position_information_one (the single prediction's rows-free route, with placement) and
+    position_information_rows (with candidate_rows), at candidates that reach t* = T (the
+    last frame on the reference's last frame) and T - 1, against the dense rows."""
+    prior, t = ip.prior, ip.length
+    y = torch.randn(1, 30, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    cand = torch.tensor([[2.0, 57.0, t - 1.0, float(t)]], dtype=torch.float64)
+    place = prior.placement(30, cand[0].long())
+    eta1, quad1 = prior.position_information_one(y, cand, place)
+    eta2, quad2 = prior.position_information_rows(y, *prior.candidate_rows(30, cand[0]))
+    for j, c in enumerate(cand[0].tolist()):
+        _, eta, quad = _dense_information(prior, ip.dmp, y[0], c)
+        scale = float(eta.abs().max())
+        # three orderings of the same sums: measured <= 2e-15 relative
+        for e, q in ((eta1, quad1), (eta2, quad2)):
+            torch.testing.assert_close(e[0, j], eta, rtol=0, atol=1e-13 * scale)
+            assert float(q[0, j]) == pytest.approx(quad, rel=1e-13)
+
+
+def test_the_batched_search_maps_give_each_item_its_dense_information(ip):
+    """position_information_batch with batch_maps (the kept batch search): every item's eta,
+    quad and eta_all^T C^-1 eta_all at its candidates, against the dense rows, with
+    candidates that repeat within an item, are shared between items, reach T - 1 and T, and
+    (second case) a batch whose candidates are all one value."""
+    prior, t = ip.prior, ip.length
+    n_obs = 20
+    g = torch.Generator().manual_seed(5)
+    r = prior.rank
+    cases = [
+        [[50.0, 50.0, 51.0, float(t)], [t - 1.0, 60.0, 50.0, 2.0], [float(t), t - 1.0, 3.0, 3.0]],
+        [[40.0], [40.0]],
+    ]
+    for cand in cases:
+        cand = torch.tensor(cand, dtype=torch.float64)
+        b = cand.shape[0]
+        y = torch.randn(b, n_obs, 2, dtype=torch.float64, generator=g)
+        uniq = torch.unique(cand.long())
+        c_inv = {}
+        for v in uniq.tolist():
+            a = torch.randn(r, r, dtype=torch.float64, generator=g)
+            c_inv[v] = a @ a.T + torch.eye(r, dtype=torch.float64)
+        e_eta = torch.randn(b, r, dtype=torch.float64, generator=g)
+
+        def maps(u):
+            return prior.batch_maps(n_obs, u, prior.placement(n_obs, u.long()))
+
+        stacked = torch.stack([c_inv[v] for v in uniq.tolist()])
+        eta, quad, q = prior.position_information_batch(y, cand, maps, (e_eta, stacked))
+        for i in range(b):
+            for j, c in enumerate(cand[i].tolist()):
+                _, eta_d, quad_d = _dense_information(prior, ip.dmp, y[i], c)
+                scale = float(eta_d.abs().max())
+                # the maps expand |y - prior - p0 y0|^2: measured <= 3e-14 relative
+                torch.testing.assert_close(eta[i, j], eta_d, rtol=0, atol=1e-12 * scale)
+                assert float(quad[i, j]) == pytest.approx(quad_d, rel=1e-11)
+                ea = eta_d + e_eta[i]
+                assert float(q[i, j]) == pytest.approx(float(ea @ c_inv[int(c)] @ ea), rel=1e-11)
+
+
+def _reference_band(m, chol):
+    """(B, T, N) std from the public DMP operator: var = g^T C^-1 g + sigma^2 scale^2 with
+    g the rollout rows (H F, original units) of each step and DoF and C = chol chol^T."""
+    prior, p = m.prior, m.dmp.n_params
+    _, _, rpos = m.dmp.rollout_operator(m.length)
+    c = chol @ chol.transpose(-1, -2)
+    out = []
+    for d in range(m.n_dofs):
+        g = rpos @ prior.theta_factor[d * p : (d + 1) * p] * prior.scale[d]  # (T, r)
+        sol = torch.linalg.solve(c, g.T.expand(c.shape[0], -1, -1))  # (B, r, T)
+        var = (g.T * sol).sum(-2) + prior.noise_var * prior.scale[d] ** 2
+        out.append(var.sqrt())
+    return torch.stack(out, -1)
+
+
+@pytest.mark.parametrize("b", [1, 2, 7, 8, 9])
+def test_the_band_of_either_route_is_the_dense_band_with_its_gradient(ip, b):
+    """std_band from precision factors (B, r, r), below and above the batch size where it
+    takes the products-of-pairs route, with and without gradients: the dense band, and the
+    dense band's gradient with respect to the factors."""
+    prior = ip.prior
+    r = prior.rank
+    g = torch.Generator().manual_seed(10 + b)
+    a = torch.randn(b, r, r, dtype=torch.float64, generator=g)
+    chol = torch.linalg.cholesky(a @ a.transpose(-1, -2) + torch.eye(r, dtype=torch.float64))
+    want = _reference_band(ip, chol)
+    got = prior.std_band(chol)
+    # measured <= 4e-15 relative (a solve against a triangular inverse or the pairs' GEMM)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
+    w = torch.randn(want.shape, dtype=torch.float64, generator=g)
+    leaf = chol.clone().requires_grad_(True)
+    (prior.std_band(leaf) * w).sum().backward()
+    ref_leaf = chol.clone().requires_grad_(True)
+    (_reference_band(ip, ref_leaf) * w).sum().backward()
+    # a factor is read as lower triangular: the gradients of its lower triangle
+    torch.testing.assert_close(leaf.grad.tril(), ref_leaf.grad.tril(), rtol=1e-9, atol=1e-12)
+
+
+def test_a_batch_band_is_each_item_s_band(ip, small_toy):
+    """Predictions of a batch (per call, so the band is std_band of the batch's factors):
+    each item's band is the one it gets alone, for B = 2 (the direct route) and 9 (pairs)."""
+    per_call = ip.prior.replace(strategy=PerCall())
+    for b in (2, 9):
+        obs = _frames(small_toy, 25, b)
+        z, _ = ip.standardise_observed(obs)
+        _, chol, _, _, _ = engine.predict(per_call, z)
+        band = per_call.std_band(chol)
+        for i in range(b):
+            one = per_call.std_band(chol[i : i + 1])
+            # the same sums, batched or not: measured <= 3e-16 relative
+            torch.testing.assert_close(band[i], one[0], rtol=1e-13, atol=0)
+
+
+def test_the_phase_is_eq_5_of_the_chosen_t_star(small_toy):
+    """x* = exp(-alpha_x (t*/T) tau) (eq 5) of the t* chosen, in float64, with tau != 1 and a
+    non-default alpha_x, with and without the t* search."""
+    for refine in (0.25, 0.0):
+        m = _fit(ep.InteractionPrimitive, small_toy, tau=1.7, alpha_x=3.0, phase_refine=refine)
+        obs, _ = small_toy.observe(25)
+        pred = m.predict(obs)
+        assert pred.phase.dtype == torch.float64
+        want = np.exp(-3.0 * (pred.t_star.numpy() / m.length) * 1.7)
+        np.testing.assert_allclose(pred.phase.numpy(), want, rtol=1e-15, atol=0)
+
+
+def test_candidates_are_rounded_and_kept_in_2_to_t(ip):
+    """candidates(t_dtw): phase_candidates values over t_dtw (1 -/+ phase_refine), rounded,
+    clamped to 2 ... T (numpy's arithmetic as the reference)."""
+    prior, t = ip.prior, ip.length
+    t_dtw = torch.tensor([1.0, 2.0, 40.0, t - 3.0, float(t)], dtype=torch.float64)
+    grid = np.linspace(0.75, 1.25, prior.phase_candidates)
+    want = np.clip(np.round(t_dtw.numpy()[:, None] * grid), 2, t)
+    got = prior.candidates(t_dtw)
+    assert got.shape == (5, prior.phase_candidates)
+    np.testing.assert_array_equal(got.numpy(), want)
