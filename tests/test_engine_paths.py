@@ -4,6 +4,8 @@ one-frame rows, and observations that reach the reference's last frame. Each is 
 default route or to a reference built from the public DMP operators. Written to kill the
 mutants that survived the engine's tests (see docs/mutation-report.md)."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -322,3 +324,265 @@ def test_candidates_are_rounded_and_kept_in_2_to_t(ip):
     got = prior.candidates(t_dtw)
     assert got.shape == (5, prior.phase_candidates)
     np.testing.assert_array_equal(got.numpy(), want)
+
+
+def test_a_float32_model_under_a_float64_default_predicts_as_under_float32(ip, eaip, small_toy):
+    """A user who sets torch's default dtype to float64 and runs a float32 copy of the model
+    (env and start given as float64): the predictions are float32 and the same numbers as
+    under torch's float32 default, in a batch (the batched search, the band's pairs route)
+    and alone, kept or per call. Every tensor the engine makes takes the model's dtype."""
+    obs = _frames(small_toy, 25, 9)
+    env = small_toy.test_env.repeat(2, 1)[:9]
+    for model in (ip, eaip):
+        m32 = copy.deepcopy(model).float()
+        e = env if model is eaip else None
+        start = torch.tensor([1.0, 2.0, -1.0, 0.5], dtype=torch.float64)[: m32.n_dofs]
+        for keep in (True, False):
+            m32.keep_tables = keep
+            args = [(obs, e, None), (obs[0], None if e is None else e[0], None), (obs, e, start)]
+            want = [m32.predict(o, env=v, start=s) for o, v, s in args]
+            want = [(p.mean, p.std, p.phase) for p in want]
+            default = torch.get_default_dtype()
+            torch.set_default_dtype(torch.float64)
+            try:
+                m32.keep_tables = not keep
+                m32.keep_tables = keep  # a fresh strategy: nothing kept from float32 runs
+                got = [m32.predict(o, env=v, start=s) for o, v, s in args]
+                got = [(p.mean, p.std, p.phase) for p in got]
+            finally:
+                torch.set_default_dtype(default)
+            for g, w in zip(got, want, strict=True):
+                for x, y in zip(g, w, strict=True):
+                    assert x.dtype == torch.float32
+                    torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+def test_env_of_a_wrong_shape_or_kind_is_refused_by_name(eaip, small_toy):
+    """e* (k,) or (B, k) in a batch of B = 2: other shapes, NaN and non-numbers are refused
+    with errors that name env; (k,) serves every item."""
+    obs, _ = small_toy.observe(25)
+    obs = obs[:2]
+    k = eaip.env_loc.numel()
+    for bad in (torch.zeros(1, 1, k), torch.zeros(3, k), torch.zeros(1, k), torch.zeros(2, k + 1)):
+        with pytest.raises(ValueError, match=r"^env must have shape"):
+            eaip.predict(obs, env=bad)
+    with pytest.raises(ValueError, match=r"^env contains 1 NaN"):
+        eaip.predict(obs, env=torch.tensor([[float("nan")], [0.0]]))
+    with pytest.raises(TypeError, match=r"^env must be numeric"):
+        eaip.predict(obs, env=[["a"], ["b"]])
+    one = small_toy.test_env[0]
+    shared = eaip.predict(obs, env=one)
+    both = eaip.predict(obs, env=one.expand(2, k))
+    torch.testing.assert_close(shared.mean, both.mean, rtol=0, atol=0)
+
+
+class _Bent(ep.EnvironmentLikelihood):
+    """h(theta) = mix (u + bend u^2), u = W theta + b: a nonlinear likelihood made from a
+    fitted linear one, with a None buffer first (the state scan must skip it, not stop)."""
+
+    def __init__(self, lin, bend=0.3):
+        super().__init__()
+        k = lin.weight.shape[0]
+        self.register_buffer("gap", None)
+        self.register_buffer("weight", lin.weight.clone())
+        mix = torch.eye(k, dtype=torch.float64)
+        mix[0, -1] = 0.5 if k > 1 else 0.0
+        self.register_buffer("mix", mix)
+        self.register_buffer("bias", lin.bias.clone())
+        self.register_buffer("noise_var", lin.noise_var.clone())
+        self.bend = bend
+
+    def forward(self, theta):
+        u = theta @ self.weight.T + self.bias
+        return (u + self.bend * u**2) @ self.mix.T
+
+
+@pytest.fixture(scope=module_scope)
+def eaip2(small_toy):
+    """An EaIP with two environment components (the toy's e* and a second, made from it)."""
+    env = torch.cat([small_toy.train_env, small_toy.train_env.square() / 100], 1)
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05)
+    return m.fit(small_toy.train, env, lengths=small_toy.train_lengths)
+
+
+def _env2(small_toy):
+    e = small_toy.test_env
+    return torch.cat([e, e.square() / 100], 1)
+
+
+def _prediction(prior, z, env=None):
+    """engine.predict wrapped as the model wraps it (the band on demand)."""
+    from eaip_torch.primitives import Prediction
+
+    z_mean, chol, mean, pe, key = engine.predict(prior, z, env)
+    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
+
+
+def test_relinearising_a_linear_likelihood_of_two_components_changes_nothing(eaip2, small_toy):
+    """For a linear h the e* rows relinearised at the posterior mean are the rows at the
+    prior mean: env_iterations = 3 gives env_iterations = 1's prediction (k = 2)."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip2.standardise_observed(obs)
+    env = _env2(small_toy)
+    once = _prediction(eaip2.prior, z, env)
+    thrice = _prediction(eaip2.prior.replace(env_iterations=3), z, env)
+    assert torch.equal(once.t_star, thrice.t_star)
+    scale = float(once.mean.abs().max())
+    # measured <= 1e-15 relative (the same rows, formed at another point)
+    torch.testing.assert_close(thrice.mean, once.mean, rtol=0, atol=1e-12 * scale)
+    torch.testing.assert_close(thrice.std, once.std, rtol=1e-12, atol=0)
+
+
+def test_a_relinearised_prediction_s_band_is_its_own_posterior_s(eaip2, small_toy):
+    """A nonlinear likelihood relinearised (env_iterations 2, 3): the band read from a
+    prediction of the strategy that keeps tables is the one of its own (relinearised)
+    factor, as the per-call strategy gives it, not the kept band of the prior-mean rows."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip2.standardise_observed(obs)
+    env = _env2(small_toy)
+    bent = _Bent(eaip2.env_likelihood)
+    for iters in (2, 3):
+        kept = eaip2.prior.replace(env_likelihood=bent, env_iterations=iters)
+        assert isinstance(kept.strategy, KeptTables)
+        per_call = kept.replace(strategy=PerCall())
+        a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
+        assert torch.equal(a.t_star, b.t_star)
+        # the kept and per-call maths, 1e-10 by the strategies' contract (measured ~1e-14)
+        torch.testing.assert_close(a.std, b.std, rtol=1e-10, atol=0)
+        one = kept.replace(env_iterations=1)
+        assert float((_prediction(one, z, env).std - b.std).abs().max()) > 1e-6
+
+
+def test_a_kept_prediction_s_band_is_kept(ip, eaip, small_toy):
+    """The band of a prediction whose factors are kept (IP; EaIP linearised once) is kept
+    beside them, one row per t*: reading it makes a kept std table."""
+    obs, _ = small_toy.observe(25)
+    for m, env in ((ip, None), (eaip, small_toy.test_env)):
+        m = copy.deepcopy(m)
+        for x in (obs, obs[0]):
+            m.keep_tables = False
+            m.keep_tables = True
+            pred = m.predict(x, env=env if x is obs or env is None else env[0])
+            assert not any(key[0] == "std" for key in m.prior.strategy.tables)
+            pred.std
+            assert any(key[0] == "std" for key in m.prior.strategy.tables)
+
+
+def test_a_likelihood_that_linearises_to_wrong_shapes_is_refused(eaip):
+    """env_likelihood.linearize must give h0 (..., k) and J (..., k, d): either one wrong
+    is refused by name."""
+
+    class Wrong(ep.EnvironmentLikelihood):
+        def __init__(self, lin, which):
+            super().__init__()
+            self.lin, self.which = lin, which
+            self.register_buffer("noise_var", lin.noise_var.clone())
+
+        def linearize(self, theta0):
+            h0, jac = self.lin.linearize(theta0)
+            if self.which == "h0":
+                return torch.cat([h0, h0], -1), jac
+            return h0, torch.cat([jac, jac], -1)
+
+    for which in ("h0", "jac"):
+        prior = eaip.prior.replace(env_likelihood=Wrong(eaip.env_likelihood, which))
+        with pytest.raises(ValueError, match=r"env_likelihood\.linearize must return h0"):
+            prior.env_prior_rows()
+
+
+def test_the_kept_env_rows_follow_in_place_edits_and_new_views(eaip2, small_toy):
+    """The e* rows at the prior mean, kept, are formed again after an in-place edit of a
+    likelihood buffer that follows a None buffer, and after a buffer is replaced by a view
+    of the same memory (same data pointer and version, new values): each prediction equals
+    the per-call one of the likelihood as it is then."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip2.standardise_observed(obs)
+    env = _env2(small_toy)
+    bent = _Bent(eaip2.env_likelihood)
+    kept = eaip2.prior.replace(env_likelihood=bent)
+    assert kept.env_trainable() is False
+    per_call = kept.replace(strategy=PerCall())
+
+    def check():
+        a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
+        scale = float(b.mean.abs().max())
+        # the kept and per-call maths: 1e-10 by contract (measured ~1e-14)
+        torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=1e-10 * scale)
+        return b.mean
+
+    first = check()
+    bent.bias.add_(0.5)
+    second = check()
+    bent.mix = bent.mix.T  # a view: the same memory, read transposed
+    third = check()
+    assert float((second - first).abs().max()) > 1e-3
+    assert float((third - second).abs().max()) > 1e-3
+
+
+def test_a_noise_override_that_needs_gradients_gets_them_through_kept_tables(eaip, small_toy):
+    """sigma_e^2 overridden by a tensor that requires gradients (being learned): the kept
+    strategy forms the e* rows per call, so the prediction's gradient with respect to it is
+    the per-call strategy's."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip.standardise_observed(obs)
+    grads = []
+    for strategy in (KeptTables(), PerCall()):
+        over = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)
+        prior = eaip.prior.replace(env_noise_override=over, strategy=strategy)
+        assert prior.env_trainable() is True
+        z_mean = engine.predict(prior, z, small_toy.test_env)[0]
+        z_mean.square().sum().backward()
+        grads.append(over.grad)
+    assert grads[0] is not None and float(grads[1].abs()) > 0
+    # measured ~1e-15 relative
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-10, atol=0)
+
+
+def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip, small_toy):
+    """FittedPrior.replace: the copy is immutable; a hyperparameter change shares the tables
+    (never written); a change the tables depend on (observed DoFs) rebuilds them as
+    build_prior does; a new phase_features gets its own reference features (the DTW of a
+    prior built with it); a prior built with no strategy replaced keeps the per-call one."""
+    prior = ip.prior
+    light = prior.replace(noise_var=2e-3)
+    with pytest.raises(AttributeError, match="immutable"):
+        light.noise_var = 1.0
+    assert light.noise_var == 2e-3 and light.pos_F is prior.pos_F
+    heavy = prior.replace(observed_dofs=(0,))
+    fresh = engine.build_prior(**{**prior._base, "observed_dofs": (0,)})
+    assert heavy.obs_pos_rows.shape == fresh.obs_pos_rows.shape == (ip.length, prior.rank)
+    assert torch.equal(heavy.obs_pos_rows, fresh.obs_pos_rows)
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    for kind in ("velocity", "position"):
+        new = prior.replace(phase_features=kind).dtw(z)
+        want = engine.build_prior(**{**prior._base, "phase_features": kind}).dtw(z)
+        assert torch.equal(new.t_star, want.t_star) and torch.equal(new.cost, want.cost)
+    bare = engine.build_prior(**{**prior._base, "strategy": None})
+    moved = bare.replace(noise_var=2e-3)
+    assert type(moved.strategy) is PerCall
+    a, b = _prediction(moved, z), _prediction(light.replace(strategy=PerCall()), z)
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("refine", [0.25, 0.0])
+def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monkeypatch, refine):
+    """A batch searched a few items at a time (chunks of 2 of B = 5, the last one alone),
+    kept or per call, IP and EaIP: the same t*, mean and band as one search of the batch."""
+    obs = _frames(small_toy, 25, 5, seed=3)
+    env = small_toy.test_env.repeat(2, 1)[:5]
+    for model in (ip, eaip):
+        e = env if model is eaip else None
+        z, _ = model.standardise_observed(obs)
+        for strategy in (KeptTables(), PerCall()):
+            prior = model.prior.replace(phase_refine=refine, strategy=strategy)
+            whole = _prediction(prior, z, e)
+            with monkeypatch.context() as mp:
+                for cls in (PerCall, KeptTables):
+                    mp.setattr(cls, "chunk", lambda self, *a: 2)
+                parts = _prediction(prior.replace(strategy=strategy), z, e)
+            assert torch.equal(parts.t_star, whole.t_star)
+            scale = float(whole.mean.abs().max())
+            # the same per-item maths in smaller batches: measured <= 1e-15 relative
+            torch.testing.assert_close(parts.mean, whole.mean, rtol=0, atol=1e-12 * scale)
+            torch.testing.assert_close(parts.std, whole.std, rtol=1e-12, atol=0)
