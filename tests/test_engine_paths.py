@@ -5,6 +5,7 @@ default route or to a reference built from the public DMP operators. Written to 
 mutants that survived the engine's tests (see docs/mutation-report.md)."""
 
 import copy
+import itertools
 
 import numpy as np
 import pytest
@@ -158,9 +159,11 @@ def _dense_information(prior, dmp, y, c):
     idx = torch.arange(n_obs, dtype=torch.float64) * (c - 1) / (n_obs - 1)
     lo = idx.floor().long().clamp(max=t - 2)
     fr = idx - lo
-    interp = lambda a: a[lo] * (1 - fr).reshape(-1, *[1] * (a.dim() - 1)) + a[lo + 1] * fr.reshape(
-        -1, *[1] * (a.dim() - 1)
-    )
+
+    def interp(a):
+        w = fr.reshape(-1, *[1] * (a.dim() - 1))
+        return a[lo] * (1 - w) + a[lo + 1] * w
+
     h, p0i, p1i = interp(rpos), interp(p0), interp(p1)
     dofs = list(prior.observed_dofs)
     rows = torch.stack([h @ prior.theta_factor[d * p : (d + 1) * p] for d in dofs], 1)
@@ -464,7 +467,7 @@ def test_a_kept_prediction_s_band_is_kept(ip, eaip, small_toy):
             m.keep_tables = True
             pred = m.predict(x, env=env if x is obs or env is None else env[0])
             assert not any(key[0] == "std" for key in m.prior.strategy.tables)
-            pred.std
+            assert pred.std.shape[-2:] == (m.length, m.n_dofs)
             assert any(key[0] == "std" for key in m.prior.strategy.tables)
 
 
@@ -567,22 +570,83 @@ def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip
 
 @pytest.mark.parametrize("refine", [0.25, 0.0])
 def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monkeypatch, refine):
-    """A batch searched a few items at a time (chunks of 2 of B = 5, the last one alone),
-    kept or per call, IP and EaIP: the same t*, mean and band as one search of the batch."""
-    obs = _frames(small_toy, 25, 5, seed=3)
-    env = small_toy.test_env.repeat(2, 1)[:5]
-    for model in (ip, eaip):
-        e = env if model is eaip else None
-        z, _ = model.standardise_observed(obs)
-        for strategy in (KeptTables(), PerCall()):
-            prior = model.prior.replace(phase_refine=refine, strategy=strategy)
-            whole = _prediction(prior, z, e)
-            with monkeypatch.context() as mp:
-                for cls in (PerCall, KeptTables):
-                    mp.setattr(cls, "chunk", lambda self, *a: 2)
-                parts = _prediction(prior.replace(strategy=strategy), z, e)
-            assert torch.equal(parts.t_star, whole.t_star)
-            scale = float(whole.mean.abs().max())
-            # the same per-item maths in smaller batches: measured <= 1e-15 relative
-            torch.testing.assert_close(parts.mean, whole.mean, rtol=0, atol=1e-12 * scale)
-            torch.testing.assert_close(parts.std, whole.std, rtol=1e-12, atol=0)
+    """A batch searched a few items at a time (chunks of 2 of B = 4, and of B = 5 with the last
+    one alone), kept or per call, IP and EaIP: the same t*, mean and band as one search of
+    the batch."""
+    obs5 = _frames(small_toy, 25, 5, seed=3)
+    env5 = small_toy.test_env.repeat(2, 1)[:5]
+    for model, b, strategy in itertools.product((ip, eaip), (4, 5), (KeptTables(), PerCall())):
+        e = env5[:b] if model is eaip else None
+        z, _ = model.standardise_observed(obs5[:b])
+        prior = model.prior.replace(phase_refine=refine, strategy=strategy)
+        whole = _prediction(prior, z, e)
+        with monkeypatch.context() as mp:
+            for cls in (PerCall, KeptTables):
+                mp.setattr(cls, "chunk", lambda self, *a: 2)
+            parts = _prediction(prior.replace(strategy=strategy), z, e)
+        assert torch.equal(parts.t_star, whole.t_star)
+        scale = float(whole.mean.abs().max())
+        # the same per-item maths in smaller batches: measured <= 1e-15 relative
+        torch.testing.assert_close(parts.mean, whole.mean, rtol=0, atol=1e-12 * scale)
+        torch.testing.assert_close(parts.std, whole.std, rtol=1e-12, atol=0)
+
+
+def test_a_still_observation_without_search_is_placed_on_the_first_frame(ip, small_toy):
+    """Frames that never leave the start match the reference's first frame: with no t*
+    search, t* = 1 (every frame on reference index 0), and the posterior is dense eq 14
+    there: z = C^-1 eta, C = I + (H F)^T (H F) / sigma^2."""
+    obs, _ = small_toy.observe(25)
+    still = obs[:1, :1].expand(1, 10, 2).clone()
+    prior = ip.prior.replace(phase_refine=0.0)
+    z, _ = ip.standardise_observed(still)
+    z_mean, _, _, pe, _ = engine.predict(prior, z)
+    assert pe.t_star.tolist() == [1]
+    rows, eta, _ = _dense_information(prior, ip.dmp, z[0], 1.0)
+    c = torch.eye(prior.rank, dtype=torch.float64) + rows.T @ rows / prior.noise_var
+    want = torch.linalg.solve(c, eta)
+    # measured <= 1e-15 relative
+    torch.testing.assert_close(z_mean[0], want, rtol=0, atol=1e-12 * float(want.abs().max()))
+
+
+def test_one_candidate_is_the_search_s_only_choice(ip, small_toy):
+    """phase_candidates = 1: the t* search has one candidate, t_dtw (1 - phase_refine)
+    rounded, and takes it, alone and in a batch."""
+    obs, _ = small_toy.observe(40)
+    prior = ip.prior.replace(phase_candidates=1)
+    for x in (obs[:1], obs):
+        z, _ = ip.standardise_observed(x)
+        t_dtw = prior.dtw(z).t_star.to(torch.float64)
+        want = torch.clamp(torch.round(t_dtw * 0.75), 2, ip.length).long()
+        assert torch.equal(engine.predict(prior, z)[3].t_star, want)
+        assert torch.equal(engine.estimate_t_star(prior, z), want)
+
+
+def test_a_rank_one_prior_s_batch_band_is_each_item_s(small_toy):
+    """A prior of one latent dimension (max_rank = 1): each item of a batch gets its own
+    band (the dense one), B = 2 and 9."""
+    m = _fit(ep.InteractionPrimitive, small_toy, max_rank=1)
+    assert m.prior.rank == 1
+    g = torch.Generator().manual_seed(12)
+    for b in (2, 9):
+        chol = 0.5 + torch.rand(b, 1, 1, dtype=torch.float64, generator=g)
+        # measured <= 3e-16 relative
+        torch.testing.assert_close(
+            m.prior.std_band(chol), _reference_band(m, chol), rtol=1e-12, atol=0
+        )
+
+
+def test_a_likelihood_with_no_tensors_is_not_being_trained(eaip):
+    """A user's likelihood that registers no parameter or buffer (its noise a plain
+    attribute): env_trainable() is False, not merely falsy."""
+
+    class Fixed(ep.EnvironmentLikelihood):
+        def __init__(self, lin):
+            super().__init__()
+            self.__dict__["noise_var"] = lin.noise_var.clone()
+            self.__dict__["lin"] = lin
+
+        def forward(self, theta):
+            return self.lin(theta)
+
+    prior = eaip.prior.replace(env_likelihood=Fixed(eaip.env_likelihood))
+    assert prior.env_trainable() is False
