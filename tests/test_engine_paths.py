@@ -206,9 +206,9 @@ def test_the_single_search_at_candidates_up_to_the_last_frame_is_dense_eq_14(ip)
     for j, c in enumerate(cand[0].tolist()):
         _, eta, quad = _dense_information(prior, ip.dmp, y[0], c)
         scale = float(eta.abs().max())
-        # three orderings of the same sums: measured <= 2e-15 relative
+        # three orderings of the same sums: measured <= 9e-16 of the largest entry
         for e, q in ((eta1, quad1), (eta2, quad2)):
-            torch.testing.assert_close(e[0, j], eta, rtol=0, atol=1e-13 * scale)
+            torch.testing.assert_close(e[0, j], eta, rtol=0, atol=1e-14 * scale)
             assert float(q[0, j]) == pytest.approx(quad, rel=1e-13)
 
 
@@ -245,8 +245,9 @@ def test_the_batched_search_maps_give_each_item_its_dense_information(ip):
             for j, c in enumerate(cand[i].tolist()):
                 _, eta_d, quad_d = _dense_information(prior, ip.dmp, y[i], c)
                 scale = float(eta_d.abs().max())
-                # the maps expand |y - prior - p0 y0|^2: measured <= 3e-14 relative
-                torch.testing.assert_close(eta[i, j], eta_d, rtol=0, atol=1e-12 * scale)
+                # measured <= 1e-15 of the largest entry (the quad expands |y - prior - p0 y0|^2
+                # into terms that cancel: allowed 1e-11 relative)
+                torch.testing.assert_close(eta[i, j], eta_d, rtol=0, atol=1e-14 * scale)
                 assert float(quad[i, j]) == pytest.approx(quad_d, rel=1e-11)
                 ea = eta_d + e_eta[i]
                 assert float(q[i, j]) == pytest.approx(float(ea @ c_inv[int(c)] @ ea), rel=1e-11)
@@ -279,15 +280,16 @@ def test_the_band_of_either_route_is_the_dense_band_with_its_gradient(ip, b):
     chol = torch.linalg.cholesky(a @ a.transpose(-1, -2) + torch.eye(r, dtype=torch.float64))
     want = _reference_band(ip, chol)
     got = prior.std_band(chol)
-    # measured <= 4e-15 relative (a solve against a triangular inverse or the pairs' GEMM)
-    torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
+    # measured <= 7.4e-16 relative (a solve against a triangular inverse or the pairs' GEMM)
+    torch.testing.assert_close(got, want, rtol=1e-14, atol=0)
     w = torch.randn(want.shape, dtype=torch.float64, generator=g)
     leaf = chol.clone().requires_grad_(True)
     (prior.std_band(leaf) * w).sum().backward()
     ref_leaf = chol.clone().requires_grad_(True)
     (_reference_band(ip, ref_leaf) * w).sum().backward()
     # a factor is read as lower triangular: the gradients of its lower triangle
-    torch.testing.assert_close(leaf.grad.tril(), ref_leaf.grad.tril(), rtol=1e-9, atol=1e-12)
+    # measured <= 3.2e-15 of the largest entry
+    torch.testing.assert_close(leaf.grad.tril(), ref_leaf.grad.tril(), rtol=1e-11, atol=1e-12)
 
 
 def test_a_batch_band_is_each_item_s_band(ip, small_toy):
@@ -301,8 +303,8 @@ def test_a_batch_band_is_each_item_s_band(ip, small_toy):
         band = per_call.std_band(chol)
         for i in range(b):
             one = per_call.std_band(chol[i : i + 1])
-            # the same sums, batched or not: measured <= 3e-16 relative
-            torch.testing.assert_close(band[i], one[0], rtol=1e-13, atol=0)
+            # the same sums, batched or not: measured <= 6.3e-16 relative
+            torch.testing.assert_close(band[i], one[0], rtol=5e-15, atol=0)
 
 
 def test_the_phase_is_eq_5_of_the_chosen_t_star(small_toy):
@@ -431,9 +433,10 @@ def test_relinearising_a_linear_likelihood_of_two_components_changes_nothing(eai
     thrice = _prediction(eaip2.prior.replace(env_iterations=3), z, env)
     assert torch.equal(once.t_star, thrice.t_star)
     scale = float(once.mean.abs().max())
-    # measured <= 1e-15 relative (the same rows, formed at another point)
-    torch.testing.assert_close(thrice.mean, once.mean, rtol=0, atol=1e-12 * scale)
-    torch.testing.assert_close(thrice.std, once.std, rtol=1e-12, atol=0)
+    # measured <= 6e-16 of the largest value, 6.5e-15 relative on the band (the same rows,
+    # formed at another point)
+    torch.testing.assert_close(thrice.mean, once.mean, rtol=0, atol=1e-14 * scale)
+    torch.testing.assert_close(thrice.std, once.std, rtol=5e-14, atol=0)
 
 
 def test_a_relinearised_prediction_s_band_is_its_own_posterior_s(eaip2, small_toy):
@@ -450,8 +453,8 @@ def test_a_relinearised_prediction_s_band_is_its_own_posterior_s(eaip2, small_to
         per_call = kept.replace(strategy=PerCall())
         a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
         assert torch.equal(a.t_star, b.t_star)
-        # the kept and per-call maths, 1e-10 by the strategies' contract (measured ~1e-14)
-        torch.testing.assert_close(a.std, b.std, rtol=1e-10, atol=0)
+        # the kept and per-call maths: measured <= 2.6e-15 relative
+        torch.testing.assert_close(a.std, b.std, rtol=3e-14, atol=0)
         one = kept.replace(env_iterations=1)
         assert float((_prediction(one, z, env).std - b.std).abs().max()) > 1e-6
 
@@ -509,8 +512,8 @@ def test_the_kept_env_rows_follow_in_place_edits_and_new_views(eaip2, small_toy)
     def check():
         a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
         scale = float(b.mean.abs().max())
-        # the kept and per-call maths: 1e-10 by contract (measured ~1e-14)
-        torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=1e-10 * scale)
+        # the kept and per-call maths: measured <= 1.1e-15 of the largest value
+        torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=1e-14 * scale)
         return b.mean
 
     first = check()
@@ -537,8 +540,8 @@ def test_a_noise_override_that_needs_gradients_gets_them_through_kept_tables(eai
         z_mean.square().sum().backward()
         grads.append(over.grad)
     assert grads[0] is not None and float(grads[1].abs()) > 0
-    # measured ~1e-15 relative
-    torch.testing.assert_close(grads[0], grads[1], rtol=1e-10, atol=0)
+    # measured 4.6e-16 relative
+    torch.testing.assert_close(grads[0], grads[1], rtol=5e-15, atol=0)
 
 
 def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip, small_toy):
@@ -586,9 +589,10 @@ def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monk
             parts = _prediction(prior.replace(strategy=strategy), z, e)
         assert torch.equal(parts.t_star, whole.t_star)
         scale = float(whole.mean.abs().max())
-        # the same per-item maths in smaller batches: measured <= 1e-15 relative
-        torch.testing.assert_close(parts.mean, whole.mean, rtol=0, atol=1e-12 * scale)
-        torch.testing.assert_close(parts.std, whole.std, rtol=1e-12, atol=0)
+        # the same per-item maths in smaller batches: measured <= 2.5e-15 of the largest
+        # value (mean), 2.5e-14 relative (band)
+        torch.testing.assert_close(parts.mean, whole.mean, rtol=0, atol=3e-14 * scale)
+        torch.testing.assert_close(parts.std, whole.std, rtol=3e-13, atol=0)
 
 
 def test_a_still_observation_without_search_is_placed_on_the_first_frame(ip, small_toy):
@@ -604,8 +608,8 @@ def test_a_still_observation_without_search_is_placed_on_the_first_frame(ip, sma
     rows, eta, _ = _dense_information(prior, ip.dmp, z[0], 1.0)
     c = torch.eye(prior.rank, dtype=torch.float64) + rows.T @ rows / prior.noise_var
     want = torch.linalg.solve(c, eta)
-    # measured <= 1e-15 relative
-    torch.testing.assert_close(z_mean[0], want, rtol=0, atol=1e-12 * float(want.abs().max()))
+    # measured 0 (the same solve of the same sums)
+    torch.testing.assert_close(z_mean[0], want, rtol=0, atol=1e-14 * float(want.abs().max()))
 
 
 def test_one_candidate_is_the_search_s_only_choice(ip, small_toy):
@@ -629,9 +633,9 @@ def test_a_rank_one_prior_s_batch_band_is_each_item_s(small_toy):
     g = torch.Generator().manual_seed(12)
     for b in (2, 9):
         chol = 0.5 + torch.rand(b, 1, 1, dtype=torch.float64, generator=g)
-        # measured <= 3e-16 relative
+        # measured <= 3.6e-15 relative
         torch.testing.assert_close(
-            m.prior.std_band(chol), _reference_band(m, chol), rtol=1e-12, atol=0
+            m.prior.std_band(chol), _reference_band(m, chol), rtol=3e-14, atol=0
         )
 
 
