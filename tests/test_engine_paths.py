@@ -677,3 +677,15 @@ def test_the_band_forms_its_pairs_table_only_within_its_byte_budget(ip, monkeypa
         assert bool(made) is formed, (budget - need, b)
         # measured <= 7.4e-16 relative (see the test of both routes)
         torch.testing.assert_close(band, _reference_band(ip, chol), rtol=1e-14, atol=0)
+
+
+def test_the_t_star_estimate_alone_uses_the_kept_tables(ip, eaip, small_toy):
+    """estimate_t_star (the learner's) searches through the strategy's kept tables, as
+    predict does: after it, the tables of its (T', t*) candidates are kept."""
+    obs, _ = small_toy.observe(25)
+    for m, env in ((ip, None), (eaip, small_toy.test_env)):
+        z, _ = m.standardise_observed(obs)
+        for x, e in ((z, env), (z[:1], None if env is None else env[0])):
+            prior = m.prior.replace(strategy=KeptTables())
+            engine.estimate_t_star(prior, x, e)
+            assert prior.strategy.tables, (type(m).__name__, x.shape[0])
