@@ -4,12 +4,17 @@ one-frame rows, and observations that reach the reference's last frame. Each is 
 default route or to a reference built from the public DMP operators. Written to kill the
 mutants that survived the engine's tests (see docs/mutation-report.md)."""
 
+import copy
+import itertools
+
 import numpy as np
 import pytest
 import torch
+from conftest import module_scope
 
 import eaip_torch as ep
 from eaip_torch import engine
+from eaip_torch.strategy import KeptTables, PerCall
 
 
 def _fit(cls, data, **kw):
@@ -137,3 +142,550 @@ def test_forcing_rows_use_the_model_s_savgol_window(small_toy):
     want = d2 / tau**2 + a * b * z[0].numpy() + a * d1 / tau
     # measured 1.4e-15 relative to the largest value (the default window instead: 1.45)
     np.testing.assert_allclose(fstar.numpy(), want, rtol=0, atol=1.4e-14 * np.abs(want).max())
+
+
+# --- held to dense references, one engine route at a time --------------------------------
+# Written against the survivors of the engine's mutation run (scripts/mutation.py engine):
+# the batched search's maps, the single search's placement, the band's two routes, the
+# fitted state's replace, e* checks, the phase, and a float32 model.
+def _dense_information(prior, dmp, y, c):
+    """(rows (T' n, r) = H F, eta (r,), quad) of standardised frames y (T', n) placed on
+    reference frames 1 ... c, built from the public DMP operator and the fitted theta prior
+    (none of the prior's tables): frame k at reference index k (c - 1) / (T' - 1), linear
+    between frames, the start-state response p0 y0 + p1 v0 taken off."""
+    n_obs, n = y.shape
+    t, p = prior.length, dmp.n_params
+    p0, p1, rpos = dmp.rollout_operator(t)
+    idx = torch.arange(n_obs, dtype=torch.float64) * (c - 1) / (n_obs - 1)
+    lo = idx.floor().long().clamp(max=t - 2)
+    fr = idx - lo
+
+    def interp(a):
+        w = fr.reshape(-1, *[1] * (a.dim() - 1))
+        return a[lo] * (1 - w) + a[lo + 1] * w
+
+    h, p0i, p1i = interp(rpos), interp(p0), interp(p1)
+    dofs = list(prior.observed_dofs)
+    rows = torch.stack([h @ prior.theta_factor[d * p : (d + 1) * p] for d in dofs], 1)
+    mean = torch.stack([h @ prior.theta_mean[d * p : (d + 1) * p] for d in dofs], 1)
+    resid = y - mean - p0i[:, None] * y[0] - p1i[:, None] * prior.start_vel_mean[dofs]
+    rows = rows.reshape(n_obs * n, -1)
+    noise = prior.noise_var
+    return rows, rows.T @ resid.reshape(-1) / noise, float(resid.square().sum()) / noise
+
+
+@pytest.fixture(scope=module_scope)
+def ip(small_toy):
+    return _fit(ep.InteractionPrimitive, small_toy)
+
+
+@pytest.fixture(scope=module_scope)
+def eaip(small_toy):
+    return _fit(ep.EnvironmentAdaptiveIP, small_toy, env_noise_var=0.05)
+
+
+def _frames(data, n_obs, b, seed=0):
+    """b standardised-looking observations (b, T', 2): the test movements' first n_obs
+    frames, jittered so that items differ."""
+    obs, _ = data.observe(n_obs)
+    g = torch.Generator().manual_seed(seed)
+    reps = obs.repeat((b + obs.shape[0] - 1) // obs.shape[0], 1, 1)[:b]
+    return reps + 0.5 * torch.randn(reps.shape, dtype=torch.float64, generator=g)
+
+
+def test_the_single_search_at_candidates_up_to_the_last_frame_is_dense_eq_14(ip):
+    """position_information_one (the single prediction's rows-free route, with placement) and
+    position_information_rows (with candidate_rows), at candidates that reach t* = T (the
+    last frame on the reference's last frame) and T - 1, against the dense rows."""
+    prior, t = ip.prior, ip.length
+    y = torch.randn(1, 30, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    cand = torch.tensor([[2.0, 57.0, t - 1.0, float(t)]], dtype=torch.float64)
+    place = prior.placement(30, cand[0].long())
+    eta1, quad1 = prior.position_information_one(y, cand, place)
+    eta2, quad2 = prior.position_information_rows(y, *prior.candidate_rows(30, cand[0]))
+    for j, c in enumerate(cand[0].tolist()):
+        _, eta, quad = _dense_information(prior, ip.dmp, y[0], c)
+        scale = float(eta.abs().max())
+        # three orderings of the same sums: measured <= 9e-16 of the largest entry
+        for e, q in ((eta1, quad1), (eta2, quad2)):
+            torch.testing.assert_close(e[0, j], eta, rtol=0, atol=1e-14 * scale)
+            assert float(q[0, j]) == pytest.approx(quad, rel=1e-13)
+
+
+def test_the_batched_search_maps_give_each_item_its_dense_information(ip):
+    """position_information_batch with batch_maps (the kept batch search): every item's eta,
+    quad and eta_all^T C^-1 eta_all at its candidates, against the dense rows, with
+    candidates that repeat within an item, are shared between items, reach T - 1 and T, and
+    (second case) a batch whose candidates are all one value."""
+    prior, t = ip.prior, ip.length
+    n_obs = 20
+    g = torch.Generator().manual_seed(5)
+    r = prior.rank
+    cases = [
+        [[50.0, 50.0, 51.0, float(t)], [t - 1.0, 60.0, 50.0, 2.0], [float(t), t - 1.0, 3.0, 3.0]],
+        [[40.0], [40.0]],
+    ]
+    for cand in cases:
+        cand = torch.tensor(cand, dtype=torch.float64)
+        b = cand.shape[0]
+        y = torch.randn(b, n_obs, 2, dtype=torch.float64, generator=g)
+        uniq = torch.unique(cand.long())
+        c_inv = {}
+        for v in uniq.tolist():
+            a = torch.randn(r, r, dtype=torch.float64, generator=g)
+            c_inv[v] = a @ a.T + torch.eye(r, dtype=torch.float64)
+        e_eta = torch.randn(b, r, dtype=torch.float64, generator=g)
+
+        def maps(u):
+            return prior.batch_maps(n_obs, u, prior.placement(n_obs, u.long()))
+
+        stacked = torch.stack([c_inv[v] for v in uniq.tolist()])
+        eta, quad, q = prior.position_information_batch(y, cand, maps, (e_eta, stacked))
+        for i in range(b):
+            for j, c in enumerate(cand[i].tolist()):
+                _, eta_d, quad_d = _dense_information(prior, ip.dmp, y[i], c)
+                scale = float(eta_d.abs().max())
+                # measured <= 1e-15 of the largest entry (the quad expands |y - prior - p0 y0|^2
+                # into terms that cancel: allowed 1e-11 relative)
+                torch.testing.assert_close(eta[i, j], eta_d, rtol=0, atol=1e-14 * scale)
+                assert float(quad[i, j]) == pytest.approx(quad_d, rel=1e-11)
+                ea = eta_d + e_eta[i]
+                assert float(q[i, j]) == pytest.approx(float(ea @ c_inv[int(c)] @ ea), rel=1e-11)
+
+
+def _reference_band(m, chol):
+    """(B, T, N) std from the public DMP operator: var = g^T C^-1 g + sigma^2 scale^2 with
+    g the rollout rows (H F, original units) of each step and DoF and C = chol chol^T."""
+    prior, p = m.prior, m.dmp.n_params
+    _, _, rpos = m.dmp.rollout_operator(m.length)
+    c = chol @ chol.transpose(-1, -2)
+    out = []
+    for d in range(m.n_dofs):
+        g = rpos @ prior.theta_factor[d * p : (d + 1) * p] * prior.scale[d]  # (T, r)
+        sol = torch.linalg.solve(c, g.T.expand(c.shape[0], -1, -1))  # (B, r, T)
+        var = (g.T * sol).sum(-2) + prior.noise_var * prior.scale[d] ** 2
+        out.append(var.sqrt())
+    return torch.stack(out, -1)
+
+
+@pytest.mark.parametrize("b", [1, 2, 7, 8, 9])
+def test_the_band_of_either_route_is_the_dense_band_with_its_gradient(ip, b):
+    """std_band from precision factors (B, r, r), below and above the batch size where it
+    takes the products-of-pairs route, with and without gradients: the dense band, and the
+    dense band's gradient with respect to the factors."""
+    prior = ip.prior
+    r = prior.rank
+    g = torch.Generator().manual_seed(10 + b)
+    a = torch.randn(b, r, r, dtype=torch.float64, generator=g)
+    chol = torch.linalg.cholesky(a @ a.transpose(-1, -2) + torch.eye(r, dtype=torch.float64))
+    want = _reference_band(ip, chol)
+    got = prior.std_band(chol)
+    # measured <= 7.4e-16 relative (a solve against a triangular inverse or the pairs' GEMM)
+    torch.testing.assert_close(got, want, rtol=1e-14, atol=0)
+    w = torch.randn(want.shape, dtype=torch.float64, generator=g)
+    leaf = chol.clone().requires_grad_(True)
+    (prior.std_band(leaf) * w).sum().backward()
+    ref_leaf = chol.clone().requires_grad_(True)
+    (_reference_band(ip, ref_leaf) * w).sum().backward()
+    # a factor is read as lower triangular: the gradients of its lower triangle
+    # measured <= 3.2e-15 of the largest entry
+    torch.testing.assert_close(leaf.grad.tril(), ref_leaf.grad.tril(), rtol=1e-11, atol=1e-12)
+
+
+def test_a_batch_band_is_each_item_s_band(ip, small_toy):
+    """Predictions of a batch (per call, so the band is std_band of the batch's factors):
+    each item's band is the one it gets alone, for B = 2 (the direct route) and 9 (pairs)."""
+    per_call = ip.prior.replace(strategy=PerCall())
+    for b in (2, 9):
+        obs = _frames(small_toy, 25, b)
+        z, _ = ip.standardise_observed(obs)
+        _, chol, _, _, _ = engine.predict(per_call, z)
+        band = per_call.std_band(chol)
+        for i in range(b):
+            one = per_call.std_band(chol[i : i + 1])
+            # the same sums, batched or not: measured <= 6.3e-16 relative
+            torch.testing.assert_close(band[i], one[0], rtol=5e-15, atol=0)
+
+
+def test_the_phase_is_eq_5_of_the_chosen_t_star(small_toy):
+    """x* = exp(-alpha_x (t*/T) tau) (eq 5) of the t* chosen, in float64, with tau != 1 and a
+    non-default alpha_x, with and without the t* search."""
+    for refine in (0.25, 0.0):
+        m = _fit(ep.InteractionPrimitive, small_toy, tau=1.7, alpha_x=3.0, phase_refine=refine)
+        obs, _ = small_toy.observe(25)
+        pred = m.predict(obs)
+        assert pred.phase.dtype == torch.float64
+        want = np.exp(-3.0 * (pred.t_star.numpy() / m.length) * 1.7)
+        np.testing.assert_allclose(pred.phase.numpy(), want, rtol=1e-15, atol=0)
+
+
+def test_candidates_are_rounded_and_kept_in_2_to_t(ip):
+    """candidates(t_dtw): phase_candidates values over t_dtw (1 -/+ phase_refine), rounded,
+    clamped to 2 ... T (numpy's arithmetic as the reference)."""
+    prior, t = ip.prior, ip.length
+    t_dtw = torch.tensor([1.0, 2.0, 40.0, t - 3.0, float(t)], dtype=torch.float64)
+    grid = np.linspace(0.75, 1.25, prior.phase_candidates)
+    want = np.clip(np.round(t_dtw.numpy()[:, None] * grid), 2, t)
+    got = prior.candidates(t_dtw)
+    assert got.shape == (5, prior.phase_candidates)
+    np.testing.assert_array_equal(got.numpy(), want)
+
+
+def test_a_float32_model_under_a_float64_default_predicts_as_under_float32(ip, eaip, small_toy):
+    """A user who sets torch's default dtype to float64 and runs a float32 copy of the model
+    (env and start given as float64): the predictions are float32 and the same numbers as
+    under torch's float32 default, in a batch (the batched search, the band's pairs route)
+    and alone, kept or per call. Every tensor the engine makes takes the model's dtype."""
+    obs = _frames(small_toy, 25, 9)
+    env = small_toy.test_env.repeat(2, 1)[:9]
+    for model in (ip, eaip):
+        m32 = copy.deepcopy(model).float()
+        e = env if model is eaip else None
+        start = torch.tensor([1.0, 2.0, -1.0, 0.5], dtype=torch.float64)[: m32.n_dofs]
+        for keep in (True, False):
+            m32.keep_tables = keep
+            args = [(obs, e, None), (obs[0], None if e is None else e[0], None), (obs, e, start)]
+            want = [m32.predict(o, env=v, start=s) for o, v, s in args]
+            want = [(p.mean, p.std, p.phase) for p in want]
+            default = torch.get_default_dtype()
+            torch.set_default_dtype(torch.float64)
+            try:
+                m32.keep_tables = not keep
+                m32.keep_tables = keep  # a fresh strategy: nothing kept from float32 runs
+                got = [m32.predict(o, env=v, start=s) for o, v, s in args]
+                got = [(p.mean, p.std, p.phase) for p in got]
+            finally:
+                torch.set_default_dtype(default)
+            for g, w in zip(got, want, strict=True):
+                for x, y in zip(g, w, strict=True):
+                    assert x.dtype == torch.float32
+                    torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+def test_env_of_a_wrong_shape_or_kind_is_refused_by_name(eaip, small_toy):
+    """e* (k,) or (B, k) in a batch of B = 2: other shapes, NaN and non-numbers are refused
+    with errors that name env; (k,) serves every item."""
+    obs, _ = small_toy.observe(25)
+    obs = obs[:2]
+    k = eaip.env_loc.numel()
+    for bad in (torch.zeros(1, 1, k), torch.zeros(3, k), torch.zeros(1, k), torch.zeros(2, k + 1)):
+        with pytest.raises(ValueError, match=r"^env must have shape"):
+            eaip.predict(obs, env=bad)
+    with pytest.raises(ValueError, match=r"^env contains 1 NaN"):
+        eaip.predict(obs, env=torch.tensor([[float("nan")], [0.0]]))
+    with pytest.raises(TypeError, match=r"^env must be numeric"):
+        eaip.predict(obs, env=[["a"], ["b"]])
+    one = small_toy.test_env[0]
+    shared = eaip.predict(obs, env=one)
+    both = eaip.predict(obs, env=one.expand(2, k))
+    torch.testing.assert_close(shared.mean, both.mean, rtol=0, atol=0)
+
+
+class _Bent(ep.EnvironmentLikelihood):
+    """h(theta) = mix (u + bend u^2), u = W theta + b: a nonlinear likelihood made from a
+    fitted linear one, with a None buffer first (the state scan must skip it, not stop)."""
+
+    def __init__(self, lin, bend=0.3):
+        super().__init__()
+        k = lin.weight.shape[0]
+        self.register_buffer("gap", None)
+        self.register_buffer("weight", lin.weight.clone())
+        mix = torch.eye(k, dtype=torch.float64)
+        mix[0, -1] = 0.5 if k > 1 else 0.0
+        self.register_buffer("mix", mix)
+        self.register_buffer("bias", lin.bias.clone())
+        self.register_buffer("noise_var", lin.noise_var.clone())
+        self.bend = bend
+
+    def forward(self, theta):
+        u = theta @ self.weight.T + self.bias
+        return (u + self.bend * u**2) @ self.mix.T
+
+
+@pytest.fixture(scope=module_scope)
+def eaip2(small_toy):
+    """An EaIP with two environment components (the toy's e* and a second, made from it)."""
+    env = torch.cat([small_toy.train_env, small_toy.train_env.square() / 100], 1)
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05)
+    return m.fit(small_toy.train, env, lengths=small_toy.train_lengths)
+
+
+def _env2(small_toy):
+    e = small_toy.test_env
+    return torch.cat([e, e.square() / 100], 1)
+
+
+def _prediction(prior, z, env=None):
+    """engine.predict wrapped as the model wraps it (the band on demand)."""
+    from eaip_torch.primitives import Prediction
+
+    z_mean, chol, mean, pe, key = engine.predict(prior, z, env)
+    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
+
+
+def test_relinearising_a_linear_likelihood_of_two_components_changes_nothing(eaip2, small_toy):
+    """For a linear h the e* rows relinearised at the posterior mean are the rows at the
+    prior mean: env_iterations = 3 gives env_iterations = 1's prediction (k = 2)."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip2.standardise_observed(obs)
+    env = _env2(small_toy)
+    once = _prediction(eaip2.prior, z, env)
+    thrice = _prediction(eaip2.prior.replace(env_iterations=3), z, env)
+    assert torch.equal(once.t_star, thrice.t_star)
+    scale = float(once.mean.abs().max())
+    # measured <= 6e-16 of the largest value, 6.5e-15 relative on the band (the same rows,
+    # formed at another point)
+    torch.testing.assert_close(thrice.mean, once.mean, rtol=0, atol=1e-14 * scale)
+    torch.testing.assert_close(thrice.std, once.std, rtol=5e-14, atol=0)
+
+
+def test_a_relinearised_prediction_s_band_is_its_own_posterior_s(eaip2, small_toy):
+    """A nonlinear likelihood relinearised (env_iterations 2, 3): the band read from a
+    prediction of the strategy that keeps tables is the one of its own (relinearised)
+    factor, as the per-call strategy gives it, not the kept band of the prior-mean rows."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip2.standardise_observed(obs)
+    env = _env2(small_toy)
+    bent = _Bent(eaip2.env_likelihood)
+    for iters in (2, 3):
+        kept = eaip2.prior.replace(env_likelihood=bent, env_iterations=iters)
+        assert isinstance(kept.strategy, KeptTables)
+        per_call = kept.replace(strategy=PerCall())
+        a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
+        assert torch.equal(a.t_star, b.t_star)
+        # the kept and per-call maths: measured <= 2.6e-15 relative
+        torch.testing.assert_close(a.std, b.std, rtol=3e-14, atol=0)
+        one = kept.replace(env_iterations=1)
+        assert float((_prediction(one, z, env).std - b.std).abs().max()) > 1e-6
+
+
+def test_a_kept_prediction_s_band_is_kept(ip, eaip, small_toy):
+    """The band of a prediction whose factors are kept (IP; EaIP linearised once) is kept
+    beside them, one row per t*: reading it makes a kept std table."""
+    obs, _ = small_toy.observe(25)
+    for m, env in ((ip, None), (eaip, small_toy.test_env)):
+        m = copy.deepcopy(m)
+        for x in (obs, obs[0]):
+            m.keep_tables = False
+            m.keep_tables = True
+            pred = m.predict(x, env=env if x is obs or env is None else env[0])
+            assert not any(key[0] == "std" for key in m.prior.strategy.tables)
+            assert pred.std.shape[-2:] == (m.length, m.n_dofs)
+            assert any(key[0] == "std" for key in m.prior.strategy.tables)
+
+
+def test_a_likelihood_that_linearises_to_wrong_shapes_is_refused(eaip):
+    """env_likelihood.linearize must give h0 (..., k) and J (..., k, d): either one wrong
+    is refused by name."""
+
+    class Wrong(ep.EnvironmentLikelihood):
+        def __init__(self, lin, which):
+            super().__init__()
+            self.lin, self.which = lin, which
+            self.register_buffer("noise_var", lin.noise_var.clone())
+
+        def linearize(self, theta0):
+            h0, jac = self.lin.linearize(theta0)
+            if self.which == "h0":
+                return torch.cat([h0, h0], -1), jac
+            return h0, torch.cat([jac, jac], -1)
+
+    for which in ("h0", "jac"):
+        prior = eaip.prior.replace(env_likelihood=Wrong(eaip.env_likelihood, which))
+        with pytest.raises(ValueError, match=r"env_likelihood\.linearize must return h0"):
+            prior.env_prior_rows()
+
+
+def test_the_kept_env_rows_follow_in_place_edits_and_new_views(eaip2, small_toy):
+    """The e* rows at the prior mean, kept, are formed again after an in-place edit of a
+    likelihood buffer that follows a None buffer, and after a buffer is replaced by a view
+    of the same memory (same data pointer and version, new values): each prediction equals
+    the per-call one of the likelihood as it is then."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip2.standardise_observed(obs)
+    env = _env2(small_toy)
+    bent = _Bent(eaip2.env_likelihood)
+    kept = eaip2.prior.replace(env_likelihood=bent)
+    assert kept.env_trainable() is False
+    per_call = kept.replace(strategy=PerCall())
+
+    def check():
+        a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
+        scale = float(b.mean.abs().max())
+        # the kept and per-call maths: measured <= 1.1e-15 of the largest value
+        torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=1e-14 * scale)
+        return b.mean
+
+    first = check()
+    bent.bias.add_(0.5)
+    second = check()
+    bent.mix = bent.mix.T  # a view: the same memory, read transposed
+    third = check()
+    assert float((second - first).abs().max()) > 1e-3
+    assert float((third - second).abs().max()) > 1e-3
+
+
+def test_a_noise_override_that_needs_gradients_gets_them_through_kept_tables(eaip, small_toy):
+    """sigma_e^2 overridden by a tensor that requires gradients (being learned): the kept
+    strategy forms the e* rows per call, so the prediction's gradient with respect to it is
+    the per-call strategy's."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip.standardise_observed(obs)
+    grads = []
+    for strategy in (KeptTables(), PerCall()):
+        over = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)
+        prior = eaip.prior.replace(env_noise_override=over, strategy=strategy)
+        assert prior.env_trainable() is True
+        z_mean = engine.predict(prior, z, small_toy.test_env)[0]
+        z_mean.square().sum().backward()
+        grads.append(over.grad)
+    assert grads[0] is not None and float(grads[1].abs()) > 0
+    # measured 4.6e-16 relative
+    torch.testing.assert_close(grads[0], grads[1], rtol=5e-15, atol=0)
+
+
+def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip, small_toy):
+    """FittedPrior.replace: the copy is immutable; a hyperparameter change shares the tables
+    (never written); a change the tables depend on (observed DoFs) rebuilds them as
+    build_prior does; a new phase_features gets its own reference features (the DTW of a
+    prior built with it); a prior built with no strategy replaced keeps the per-call one."""
+    prior = ip.prior
+    light = prior.replace(noise_var=2e-3)
+    with pytest.raises(AttributeError, match="immutable"):
+        light.noise_var = 1.0
+    assert light.noise_var == 2e-3 and light.pos_F is prior.pos_F
+    heavy = prior.replace(observed_dofs=(0,))
+    fresh = engine.build_prior(**{**prior._base, "observed_dofs": (0,)})
+    assert heavy.obs_pos_rows.shape == fresh.obs_pos_rows.shape == (ip.length, prior.rank)
+    assert torch.equal(heavy.obs_pos_rows, fresh.obs_pos_rows)
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    for kind in ("velocity", "position"):
+        new = prior.replace(phase_features=kind).dtw(z)
+        want = engine.build_prior(**{**prior._base, "phase_features": kind}).dtw(z)
+        assert torch.equal(new.t_star, want.t_star) and torch.equal(new.cost, want.cost)
+    bare = engine.build_prior(**{**prior._base, "strategy": None})
+    moved = bare.replace(noise_var=2e-3)
+    assert type(moved.strategy) is PerCall
+    a, b = _prediction(moved, z), _prediction(light.replace(strategy=PerCall()), z)
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("refine", [0.25, 0.0])
+def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monkeypatch, refine):
+    """A batch searched a few items at a time (chunks of 2 of B = 4, and of B = 5 with the last
+    one alone), kept or per call, IP and EaIP: the same t*, mean and band as one search of
+    the batch."""
+    obs5 = _frames(small_toy, 25, 5, seed=3)
+    env5 = small_toy.test_env.repeat(2, 1)[:5]
+    for model, b, strategy in itertools.product((ip, eaip), (4, 5), (KeptTables(), PerCall())):
+        e = env5[:b] if model is eaip else None
+        z, _ = model.standardise_observed(obs5[:b])
+        prior = model.prior.replace(phase_refine=refine, strategy=strategy)
+        whole = _prediction(prior, z, e)
+        with monkeypatch.context() as mp:
+            for cls in (PerCall, KeptTables):
+                mp.setattr(cls, "chunk", lambda self, *a: 2)
+            parts = _prediction(prior.replace(strategy=strategy), z, e)
+        assert torch.equal(parts.t_star, whole.t_star)
+        scale = float(whole.mean.abs().max())
+        # the same per-item maths in smaller batches: measured <= 2.5e-15 of the largest
+        # value (mean), 2.5e-14 relative (band)
+        torch.testing.assert_close(parts.mean, whole.mean, rtol=0, atol=3e-14 * scale)
+        torch.testing.assert_close(parts.std, whole.std, rtol=3e-13, atol=0)
+
+
+def test_a_still_observation_without_search_is_placed_on_the_first_frame(ip, small_toy):
+    """Frames that never leave the start match the reference's first frame: with no t*
+    search, t* = 1 (every frame on reference index 0), and the posterior is dense eq 14
+    there: z = C^-1 eta, C = I + (H F)^T (H F) / sigma^2."""
+    obs, _ = small_toy.observe(25)
+    still = obs[:1, :1].expand(1, 10, 2).clone()
+    prior = ip.prior.replace(phase_refine=0.0)
+    z, _ = ip.standardise_observed(still)
+    z_mean, _, _, pe, _ = engine.predict(prior, z)
+    assert pe.t_star.tolist() == [1]
+    rows, eta, _ = _dense_information(prior, ip.dmp, z[0], 1.0)
+    c = torch.eye(prior.rank, dtype=torch.float64) + rows.T @ rows / prior.noise_var
+    want = torch.linalg.solve(c, eta)
+    # measured 0 (the same solve of the same sums)
+    torch.testing.assert_close(z_mean[0], want, rtol=0, atol=1e-14 * float(want.abs().max()))
+
+
+def test_one_candidate_is_the_search_s_only_choice(ip, small_toy):
+    """phase_candidates = 1: the t* search has one candidate, t_dtw (1 - phase_refine)
+    rounded, and takes it, alone and in a batch."""
+    obs, _ = small_toy.observe(40)
+    prior = ip.prior.replace(phase_candidates=1)
+    for x in (obs[:1], obs):
+        z, _ = ip.standardise_observed(x)
+        t_dtw = prior.dtw(z).t_star.to(torch.float64)
+        want = torch.clamp(torch.round(t_dtw * 0.75), 2, ip.length).long()
+        assert torch.equal(engine.predict(prior, z)[3].t_star, want)
+        assert torch.equal(engine.estimate_t_star(prior, z), want)
+
+
+def test_a_rank_one_prior_s_batch_band_is_each_item_s(small_toy):
+    """A prior of one latent dimension (max_rank = 1): each item of a batch gets its own
+    band (the dense one), B = 2 and 9."""
+    m = _fit(ep.InteractionPrimitive, small_toy, max_rank=1)
+    assert m.prior.rank == 1
+    g = torch.Generator().manual_seed(12)
+    for b in (2, 9):
+        chol = 0.5 + torch.rand(b, 1, 1, dtype=torch.float64, generator=g)
+        # measured <= 3.6e-15 relative
+        torch.testing.assert_close(
+            m.prior.std_band(chol), _reference_band(m, chol), rtol=3e-14, atol=0
+        )
+
+
+def test_a_likelihood_with_no_tensors_is_not_being_trained(eaip):
+    """A user's likelihood that registers no parameter or buffer (its noise a plain
+    attribute): env_trainable() is False, not merely falsy."""
+
+    class Fixed(ep.EnvironmentLikelihood):
+        def __init__(self, lin):
+            super().__init__()
+            self.__dict__["noise_var"] = lin.noise_var.clone()
+            self.__dict__["lin"] = lin
+
+        def forward(self, theta):
+            return self.lin(theta)
+
+    prior = eaip.prior.replace(env_likelihood=Fixed(eaip.env_likelihood))
+    assert prior.env_trainable() is False
+
+
+def test_the_band_forms_its_pairs_table_only_within_its_byte_budget(ip, monkeypatch):
+    """The products-of-pairs route of std_band (batches of 8 or more) forms a table of the
+    T N rows' r (r + 1) / 2 products, float64: T N r (r + 1) 4 bytes. It is formed only where
+    that fits _STD_PAIRS_BYTES (a budget of exactly that size is enough, one byte less is
+    not), and never for a batch of 7; the band is the dense one either way."""
+    prior = ip.prior.replace(strategy=PerCall())
+    r = prior.rank
+    need = ip.length * ip.n_dofs * (r * (r + 1) // 2) * 8
+    made = []
+    real = PerCall.std_pairs
+    monkeypatch.setattr(PerCall, "std_pairs", lambda self, p: made.append(1) or real(self, p))
+    g = torch.Generator().manual_seed(13)
+    for budget, b, formed in ((need, 8, True), (need - 1, 8, False), (need, 7, False)):
+        monkeypatch.setattr(engine, "_STD_PAIRS_BYTES", budget)
+        a = torch.randn(b, r, r, dtype=torch.float64, generator=g)
+        chol = torch.linalg.cholesky(a @ a.transpose(-1, -2) + torch.eye(r, dtype=torch.float64))
+        made.clear()
+        band = prior.std_band(chol)
+        assert bool(made) is formed, (budget - need, b)
+        # measured <= 7.4e-16 relative (see the test of both routes)
+        torch.testing.assert_close(band, _reference_band(ip, chol), rtol=1e-14, atol=0)
+
+
+def test_the_t_star_estimate_alone_uses_the_kept_tables(ip, eaip, small_toy):
+    """estimate_t_star (the learner's) searches through the strategy's kept tables, as
+    predict does: after it, the tables of its (T', t*) candidates are kept."""
+    obs, _ = small_toy.observe(25)
+    for m, env in ((ip, None), (eaip, small_toy.test_env)):
+        z, _ = m.standardise_observed(obs)
+        for x, e in ((z, env), (z[:1], None if env is None else env[0])):
+            prior = m.prior.replace(strategy=KeptTables())
+            engine.estimate_t_star(prior, x, e)
+            assert prior.strategy.tables, (type(m).__name__, x.shape[0])
