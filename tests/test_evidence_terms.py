@@ -155,3 +155,49 @@ def test_frames_are_the_prior_s_observation_space(small_toy):
         # and the two spaces are different rows (so the choice is visible)
         other = evidence.forcing_frames if space == "position" else evidence.position_frames
         assert not torch.allclose(other(m.prior, z, t_star).eta, want.eta)
+
+
+def _toy_prediction(data):
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=1e-5)  # explicit noise: fast
+    m.fit(data.train, data.train_env, lengths=data.train_lengths)
+    return m.predict(data.test_raw[0][:30, [0]])
+
+
+def test_positions_at_steps_take_dofs_as_any_integer_array(small_toy):
+    """DoFs given as a list, an int32 tensor or a uint8 numpy array all index DoFs (a uint8
+    array left uncast would be read as a mask): offset + rows z at the posterior mean is the
+    prediction's own mean there (the DMP rollout against the gathered tables: measured 3.3e-16
+    relative)."""
+    from eaip_torch.conditioning import start_positions
+
+    pred = _toy_prediction(small_toy)
+    p = pred.prior
+    steps = torch.tensor([3, 25, p.length - 1])
+    want = ((pred.mean[steps] - p.loc) / p.scale)[:, [1, 0]]
+    y0 = start_positions(pred)
+    for dofs in ([1, 0], torch.tensor([1, 0], dtype=torch.int32), np.array([1, 0], np.uint8)):
+        rows, offset = evidence.positions_at_steps(p, steps, dofs, y0)
+        assert rows.shape == (3, 2, p.rank) and offset.shape == (1, 3, 2)
+        got = offset[0] + (rows @ pred.latent_mean[0].unsqueeze(-1)).squeeze(-1)
+        _close(got.numpy(), want.numpy(), 3e-15)
+
+
+def test_via_points_noise_given_as_python_numbers_is_taken_in_float64(small_toy):
+    """noise_var as a float (0.01, not representable in float32) or as a (K, n) list of
+    floats: lam = B^T R^-1 B, eta = B^T R^-1 (v - offset) in float64 (a float32 noise would
+    be off by 5e-9 to 2e-8 relative; measured <= 2.8e-16 here)."""
+    from eaip_torch.conditioning import start_positions
+
+    pred = _toy_prediction(small_toy)
+    p = pred.prior
+    steps = torch.tensor([10, 40])
+    y0 = start_positions(pred)
+    rows, offset = evidence.positions_at_steps(p, steps, [0, 1], y0)
+    values = offset + 0.3  # (1, 2, 2)
+    b = rows.reshape(4, -1).numpy()
+    resid = (values - offset).reshape(4).numpy()
+    per_point = [[0.01, 0.03], [0.07, 0.11]]
+    for nv, r_diag in ((0.01, np.full(4, 0.01)), (per_point, np.array(per_point).ravel())):
+        info = evidence.via_points(p, steps, [0, 1], values, y0, nv)
+        _close(info.lam[0].numpy(), b.T @ np.diag(1 / r_diag) @ b, 3e-15)
+        _close(info.eta[0].numpy(), b.T @ (resid / r_diag), 3e-15)

@@ -261,3 +261,35 @@ def test_an_empty_or_one_frame_reference_is_refused_by_name():
         with pytest.raises(ValueError, match=r"reference must have at least 2 frames"):
             ep.estimate_phase(torch.zeros(5, 2), torch.zeros(t, 2))
     ep.estimate_phase(torch.zeros(5, 2), torch.zeros(2, 2))  # two frames are enough
+
+
+_GOOD = np.zeros((5, 2))
+_NAN = np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, 0.0], [0.0, 0.0]])
+
+
+@pytest.mark.parametrize(
+    ("call", "bad", "error", "match"),
+    [
+        # each argument is refused under its own name, whole (anchored: not "XXaXX", not "A")
+        ("dtw", "a", TypeError, r"^a must be a torch\.Tensor or numpy array, got str"),
+        ("dtw", "b", TypeError, r"^b must be a torch\.Tensor or numpy array, got str"),
+        ("dtw", "a", ValueError, r"^a contains 1 NaN or inf value\(s\)"),
+        ("dtw", "b", ValueError, r"^b contains 1 NaN or inf value\(s\)"),
+        ("phase", "observed", TypeError, r"^observed must be a torch\.Tensor or numpy array"),
+        ("phase", "reference", TypeError, r"^reference must be a torch\.Tensor or numpy array"),
+        ("phase", "observed", ValueError, r"^observed contains 1 NaN or inf value\(s\)"),
+        ("phase", "reference", ValueError, r"^reference contains 1 NaN or inf value\(s\)"),
+    ],
+)
+def test_a_non_numeric_or_non_finite_argument_is_refused_under_its_own_name(
+    call, bad, error, match
+):
+    value = "frames" if error is TypeError else _NAN
+    if call == "dtw":
+        args = {"a": _GOOD, "b": _GOOD, bad: value}
+        with pytest.raises(error, match=match):
+            ep.dtw_distance(args["a"], args["b"])
+    else:
+        args = {"observed": _GOOD, "reference": _GOOD, bad: value}
+        with pytest.raises(error, match=match):
+            ep.estimate_phase(args["observed"], args["reference"])
