@@ -300,7 +300,9 @@ def classify(diff: str) -> str:
     if in_message and re.fullmatch(one_string, a) and re.fullmatch(one_string + "|None\\)?,?", b):
         return "message"  # one line of a message spread over several
     ta, tb = _tokens(a), _tokens(b)
-    if in_message and ta is not None and ta == tb:
+    # ... or where it is the argument's name handed to a check that only reports it
+    names_arg = re.search(r"\b(check_\w+|as_tensor)\(", a) is not None
+    if (in_message or names_arg) and ta is not None and ta == tb:
         return "message"
     if ta is not None and tb is not None and len(ta) == len(tb):
         # an argument's name (a string) replaced by None, in a check that only reports it
