@@ -297,6 +297,12 @@ def classify(diff: str) -> str:
     # (a string elsewhere, an einsum's subscripts or a mode's name, is left to a reader)
     in_message = re.search(r"\braise\b|Error\(|warn\(", diff) is not None
     one_string = r'f?"[^"]*"\)?,?'
+    context = [ln[1:].strip() for ln in diff.splitlines() if ln.startswith(" ")]
+    # a line of a string spread over several (its neighbours strings too): a message's
+    in_message = in_message or (
+        re.fullmatch(one_string, a) is not None
+        and sum(re.match(r'f?"', c) is not None for c in context) >= 2
+    )
     if in_message and re.fullmatch(one_string, a) and re.fullmatch(one_string + "|None\\)?,?", b):
         return "message"  # one line of a message spread over several
     ta, tb = _tokens(a), _tokens(b)
