@@ -110,6 +110,7 @@ def test_constructor_defaults_and_boundaries():
     "kwargs",
     [
         {"tau": 0.0},
+        {"alpha_y": -1.0},
         {"alpha_x": -1.0},
         {"beta_y": 0.0},
         {"width_scale": 0.0},
@@ -204,3 +205,153 @@ def test_rollout_batches_dtypes_and_phase_boundaries():
         d.rollout(theta[0], y0[0])
     with pytest.raises(ValueError, match="y0 must have shape"):
         d.rollout(theta[0], torch.zeros(2, dtype=F64), length=10)
+
+
+# --- long recordings: past _DENSE_MAX frames the operators are applied in O(T) memory ------
+# (the subset's other tests stay below 2048 frames, so nothing else reaches these routes)
+LONG = 2049  # the first length past dmp._DENSE_MAX = 2048
+
+
+# (window, order, tolerance of d1, of d2): 10x the measured error relative to the largest
+# value (the unscaled local polynomials of order 4-5 over 31-41 frames lose digits, in scipy's
+# filter or ours)
+LONG_CASES = [
+    (5, 2, 3e-12, 1e-10),  # measured 3.1e-13, 1.0e-11
+    (7, 3, 3e-11, 3e-10),  # 2.5e-12, 2.6e-11
+    (31, 4, 6e-11, 6e-8),  # 5.5e-12, 6.3e-9
+    (None, 3, 1e-12, 1.2e-9),  # the default window (83 frames): 1.0e-13, 1.2e-10
+    (41, 5, 4e-9, 4e-8),  # 4.4e-10, 3.9e-9
+]
+
+
+@pytest.mark.parametrize(("window", "order", "tol1", "tol2"), LONG_CASES)
+def test_long_savgol_derivatives_match_scipy(window, order, tol1, tol2):
+    """The FFT-convolution route (interior) and its off-centre edge stencils against scipy's
+    savgol_filter(mode="interp"), batched, with dt = 1 / (T - 1)."""
+    t = LONG + 40
+    s = np.linspace(0, 1, t)
+    rng = np.random.default_rng(7)
+    y = np.stack([np.sin(9 * s) + s**3, np.exp(-3 * s) * 40, s**5 * 3], 1)
+    y = y + rng.normal(0, 1e-3, y.shape)
+    batch = np.stack([y, -2 * y[:, ::-1]])  # (2, T, 3)
+    dt = 1 / (t - 1)
+    w = ref.default_window(t) if window is None else window
+    d1, d2 = derivatives(torch.tensor(batch), dt, "savgol", window=window, order=order)
+    assert d1.shape == d2.shape == batch.shape and d1.dtype == d2.dtype == F64
+    for b in range(2):
+        r1, r2 = ref.savgol_derivatives(batch[b], dt, w, order)
+        np.testing.assert_allclose(d1[b].numpy(), r1, rtol=0, atol=tol1 * np.abs(r1).max())
+        np.testing.assert_allclose(d2[b].numpy(), r2, rtol=0, atol=tol2 * np.abs(r2).max())
+    # float32 data stay float32 on this route too: against float64 on the same (rounded)
+    # data, measured <= 1.2e-4 (d1) and 3.2e-3 (d2) relative (float32 FFT rounding / dt^2)
+    y32 = torch.tensor(batch, dtype=F32)
+    f1, f2 = derivatives(y32, dt, "savgol", window=window, order=order)
+    g1, g2 = derivatives(y32.double(), dt, "savgol", window=window, order=order)
+    assert f1.dtype == f2.dtype == F32
+    torch.testing.assert_close(f1.double(), g1, rtol=0, atol=1.5e-3 * float(g1.abs().max()))
+    torch.testing.assert_close(f2.double(), g2, rtol=0, atol=4e-2 * float(g2.abs().max()))
+
+
+def test_savgol_route_changes_past_2048_frames(monkeypatch):
+    """Up to _DENSE_MAX frames the dense (n, n) matrices serve, beyond the banded route
+    (the module's documented boundary)."""
+    import eaip_torch.dmp as dm
+
+    calls = []
+    real = dm._savgol_banded
+
+    def spy(y, window, order):
+        calls.append(y.shape[-2])
+        return real(y, window, order)
+
+    monkeypatch.setattr(dm, "_savgol_banded", spy)
+    y = torch.randn(dm._DENSE_MAX + 1, 1, dtype=F64, generator=torch.Generator().manual_seed(0))
+    derivatives(y[:-1], 0.1, "savgol", window=5)
+    assert calls == []
+    derivatives(y, 0.1, "savgol", window=5)
+    assert calls == [dm._DENSE_MAX + 1]
+
+
+GAINS = {"alpha_y": 18.0, "beta_y": 3.1, "alpha_x": 2.3, "tau": 1.7}
+
+
+def test_long_rollout_is_the_trapezoid_hold_of_eq1():
+    """Past _DENSE_MAX steps the operator is built by its recursion: against the RK4
+    reference of the trapezoid hold, two DoFs, float64 and float32."""
+    m, t = 6, LONG + 10
+    dmp = ep.DMP(n_basis=m, **GAINS)
+    rng = np.random.default_rng(11)
+    th = rng.normal(0.0, 40.0, size=(2, m + 1))
+    y0, v0 = np.array([0.5, -1.0]), np.array([1.5, -0.3])
+    got = dmp.rollout(torch.tensor(th), torch.tensor(y0), torch.tensor(v0), length=t)
+    want = np.stack(
+        [
+            ref.integrate_eq1(th[d], y0[d], v0[d], t, hold="trapezoid", substeps=2, **GAINS)
+            for d in range(2)
+        ],
+        1,
+    )
+    scale = np.abs(want).max()
+    # measured 1e-12 relative (RK4 at two sub-steps of 1/2058)
+    assert np.abs(got.numpy() - want).max() / scale < 1e-11
+    p0, p1, r = dmp.rollout_operator(t, dtype=F32)
+    assert p0.dtype == p1.dtype == r.dtype == F32 and r.shape == (t, m + 1)
+    assert float(r[0].abs().max()) == 0.0
+
+
+def test_two_sample_rollout_spans_the_whole_movement():
+    """rollout_operator(2) steps dt = 1 (s = 0 and 1), as eq 1 over the whole movement."""
+    dmp = ep.DMP(n_basis=4, **GAINS)
+    th = np.array([30.0, -20.0, 10.0, 5.0, 1.5])
+    p0, p1, r = dmp.rollout_operator(2)
+    got = p0 * 0.4 + p1 * 2.0 + r @ torch.tensor(th)
+    want = ref.integrate_eq1(th, 0.4, 2.0, 2, hold="trapezoid", substeps=400, **GAINS)
+    # measured 2e-12 relative (RK4 at 400 sub-steps)
+    np.testing.assert_allclose(got.numpy(), want, rtol=0, atol=2e-11 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("x", [0.3, 0.77, 0.5])
+def test_start_phase_is_converted_to_time_in_float64(x):
+    """A resumed rollout runs on s_k = s* + k dt with s* = -ln(x*) / (alpha_x tau) in float64:
+    a float32 s* moves it by 1e-10 relative."""
+    dmp = ep.DMP(n_basis=8, **GAINS)
+    th = torch.tensor(np.random.default_rng(3).normal(0, 40, size=(1, 9)))
+    t, dt = 51, 1 / 50
+    s0 = -math.log(x) / (GAINS["alpha_x"] * GAINS["tau"])
+    k = round((1 - s0) / dt) + 1
+    p0, p1, r = dmp.rollout_operator(k, s0, dt)
+    want = r @ th[0] + p0 * 0.2 - p1 * 1.0
+    got = dmp.rollout(
+        th, torch.tensor([0.2], dtype=F64), torch.tensor([-1.0], dtype=F64), length=t, start_phase=x
+    )[:, 0]
+    # measured 3e-16 relative
+    assert float((got - want).abs().max() / want.abs().max()) < 1e-14
+
+
+@pytest.mark.parametrize("name", ["n_basis", "alpha_y", "beta_y", "tau", "ridge", "derivative"])
+def test_constructor_arguments_are_fixed_once_built(name):
+    d = ep.DMP()
+    before = getattr(d, name)
+    with pytest.raises(AttributeError, match=rf"^DMP\.{name} is fixed .* build a new DMP"):
+        setattr(d, name, 3)
+    assert getattr(d, name) == before
+
+
+def test_fit_and_resample_errors_name_y():
+    bad = torch.zeros(6, 2, dtype=F64)
+    bad[2, 1] = float("nan")
+    for call in (ep.DMP().fit, lambda y: ep.resample(y, 4)):
+        with pytest.raises(ValueError, match=r"^y contains 1 NaN"):
+            call(bad)
+        with pytest.raises(TypeError, match=r"^y must be"):
+            call([["a", "b"], ["c", "d"], ["e", "f"]])
+    # (..., T, D) up to 7 dims: a rank-8 array is refused by name
+    ep.DMP(n_basis=3).fit(torch.zeros(1, 1, 1, 1, 1, 6, 2, dtype=F64))
+    with pytest.raises(ValueError, match=r"^y must have shape \(\.\.\., T, D\)"):
+        ep.DMP(n_basis=3).fit(torch.zeros(1, 1, 1, 1, 1, 1, 6, 2, dtype=F64))
+
+
+def test_singular_gram_is_refused_with_its_sizes():
+    y = torch.linspace(0, 1, 4, dtype=F64)[:, None]
+    with pytest.raises(ValueError, match=r"n_basis=12 over T=4 frames\) is singular"):
+        ep.DMP(n_basis=12, ridge=0.0).fit(y)
