@@ -217,18 +217,18 @@ LONG = 2049  # the first length past dmp._DENSE_MAX = 2048
 # filter or ours)
 LONG_CASES = [
     (5, 2, 3e-12, 1e-10),  # measured 3.1e-13, 1.0e-11
-    (7, 3, 3e-11, 3e-10),  # 2.5e-12, 2.6e-11
+    (7, 3, 3e-11, 3e-10),  # 2.8e-12, 2.6e-11
     (31, 4, 6e-11, 6e-8),  # 5.5e-12, 6.3e-9
-    (None, 3, 1e-12, 1.2e-9),  # the default window (83 frames): 1.0e-13, 1.2e-10
+    (None, 3, 1e-12, 1.5e-9),  # the default window (85 frames): 1.0e-13, 1.5e-10
     (41, 5, 4e-9, 4e-8),  # 4.4e-10, 3.9e-9
 ]
 
 
+@pytest.mark.parametrize("t", [LONG + 40, LONG + 41])  # odd and even: FFT sizes of each parity
 @pytest.mark.parametrize(("window", "order", "tol1", "tol2"), LONG_CASES)
-def test_long_savgol_derivatives_match_scipy(window, order, tol1, tol2):
+def test_long_savgol_derivatives_match_scipy(t, window, order, tol1, tol2):
     """The FFT-convolution route (interior) and its off-centre edge stencils against scipy's
     savgol_filter(mode="interp"), batched, with dt = 1 / (T - 1)."""
-    t = LONG + 40
     s = np.linspace(0, 1, t)
     rng = np.random.default_rng(7)
     y = np.stack([np.sin(9 * s) + s**3, np.exp(-3 * s) * 40, s**5 * 3], 1)
@@ -243,7 +243,7 @@ def test_long_savgol_derivatives_match_scipy(window, order, tol1, tol2):
         np.testing.assert_allclose(d1[b].numpy(), r1, rtol=0, atol=tol1 * np.abs(r1).max())
         np.testing.assert_allclose(d2[b].numpy(), r2, rtol=0, atol=tol2 * np.abs(r2).max())
     # float32 data stay float32 on this route too: against float64 on the same (rounded)
-    # data, measured <= 1.2e-4 (d1) and 3.2e-3 (d2) relative (float32 FFT rounding / dt^2)
+    # data, measured <= 1.4e-4 (d1) and 3.9e-3 (d2) relative (float32 FFT rounding / dt^2)
     y32 = torch.tensor(batch, dtype=F32)
     f1, f2 = derivatives(y32, dt, "savgol", window=window, order=order)
     g1, g2 = derivatives(y32.double(), dt, "savgol", window=window, order=order)
