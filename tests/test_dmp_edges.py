@@ -355,3 +355,37 @@ def test_singular_gram_is_refused_with_its_sizes():
     y = torch.linspace(0, 1, 4, dtype=F64)[:, None]
     with pytest.raises(ValueError, match=r"n_basis=12 over T=4 frames\) is singular"):
         ep.DMP(n_basis=12, ridge=0.0).fit(y)
+
+
+def test_rollout_errors_name_the_argument_exactly():
+    """Each refusal starts with the argument's own name (not a look-alike)."""
+    d = ep.DMP(n_basis=3)
+    theta, y0 = torch.zeros(2, 4, dtype=F64), torch.zeros(2, dtype=F64)
+    nan = torch.tensor([0.0, float("nan")], dtype=F64)
+    cases = [
+        (
+            ValueError,
+            r"^theta contains 4 NaN",
+            lambda: d.rollout(theta * nan[:, None], y0, length=5),
+        ),
+        (TypeError, r"^theta must be", lambda: d.rollout([["a"] * 4] * 2, y0, length=5)),
+        (ValueError, r"^y0 contains 1 NaN", lambda: d.rollout(theta, nan, length=5)),
+        (TypeError, r"^y0 must be", lambda: d.rollout(theta, ["a", "b"], length=5)),
+        (ValueError, r"^v0 contains 1 NaN", lambda: d.rollout(theta, y0, nan, length=5)),
+        (TypeError, r"^v0 must be", lambda: d.rollout(theta, y0, ["a", "b"], length=5)),
+        (ValueError, r"^length \(number of samples", lambda: d.rollout(theta, y0)),
+        (ValueError, r"^length must be >= 2", lambda: d.rollout(theta, y0, length=1)),
+        (TypeError, r"^length must be an int", lambda: d.rollout(theta, y0, length=5.0)),
+        (ValueError, r"^length must be >= 1", lambda: d.rollout_operator(0)),
+        (TypeError, r"^length must be an int", lambda: d.rollout_operator(3.0)),
+        (
+            ValueError,
+            r"^dt must be given when start_time is not 0$",
+            lambda: d.rollout_operator(4, start_time=0.5),
+        ),
+        (ValueError, r"^length must be >= 2", lambda: ep.resample(torch.zeros(4, 1), 1)),
+        (TypeError, r"^length must be an int", lambda: ep.resample(torch.zeros(4, 1), 2.0)),
+    ]
+    for kind, match, call in cases:
+        with pytest.raises(kind, match=match):
+            call()
