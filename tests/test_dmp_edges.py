@@ -389,3 +389,20 @@ def test_rollout_errors_name_the_argument_exactly():
     for kind, match, call in cases:
         with pytest.raises(kind, match=match):
             call()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: the operator cache is keyed on the buffers' data_ptr, and load_state_dict "
+    "copies into them in place, so rollout_operator keeps the old basis's operator",
+)
+def test_rollout_operator_follows_a_loaded_basis():
+    """After load_state_dict, rollout_operator agrees with basis() (which reads the loaded
+    buffers) and with a DMP that loaded the same state before its first rollout."""
+    other = ep.DMP(n_basis=5, width_scale=2.0).state_dict()
+    d = ep.DMP(n_basis=5)
+    d.rollout_operator(10)  # fills the cache with the width_scale=1 basis
+    d.load_state_dict(other)
+    fresh = ep.DMP(n_basis=5)
+    fresh.load_state_dict(other)
+    torch.testing.assert_close(d.rollout_operator(10)[2], fresh.rollout_operator(10)[2])
