@@ -339,13 +339,17 @@ class DMP(nn.Module):
                 raise ValueError("dt must be given when start_time is not 0")
             dt = 1.0 / max(length - 1, 1)
         # the operator depends on the grid and the (fixed) gains and basis only: cache it, so a
-        # rollout is one matrix product (the cache is cleared if the basis buffers change)
+        # rollout is one matrix product. The key holds the basis buffers' memory and version
+        # counters: load_state_dict and in-place edits write into the same memory, and bump
+        # the version, so a changed basis never meets an operator of the old one
         key = (
             length,
             float(start_time),
             float(dt),
             self.centres.data_ptr(),
             self.widths.data_ptr(),
+            self.centres._version,
+            self.widths._version,
         )
         cache = self.__dict__.setdefault("_operator_cache", {})
         if key not in cache:

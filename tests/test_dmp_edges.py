@@ -391,11 +391,6 @@ def test_rollout_errors_name_the_argument_exactly():
             call()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: the operator cache is keyed on the buffers' data_ptr, and load_state_dict "
-    "copies into them in place, so rollout_operator keeps the old basis's operator",
-)
 def test_rollout_operator_follows_a_loaded_basis():
     """After load_state_dict, rollout_operator agrees with basis() (which reads the loaded
     buffers) and with a DMP that loaded the same state before its first rollout."""
@@ -406,3 +401,12 @@ def test_rollout_operator_follows_a_loaded_basis():
     fresh = ep.DMP(n_basis=5)
     fresh.load_state_dict(other)
     torch.testing.assert_close(d.rollout_operator(10)[2], fresh.rollout_operator(10)[2])
+    # and an in-place edit of the basis (the same memory, a new version)
+    before = d.rollout_operator(10)[2].clone()
+    with torch.no_grad():
+        d.widths.mul_(1.5)
+    edited = ep.DMP(n_basis=5)
+    edited.load_state_dict(d.state_dict())
+    after = d.rollout_operator(10)[2]
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, edited.rollout_operator(10)[2])
