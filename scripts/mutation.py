@@ -81,6 +81,7 @@ SUBSETS = {
         "tests/test_evidence_terms.py",
         "tests/test_primitives.py",
         "tests/test_reference_eq14.py",
+        "tests/test_strategy_kept.py",  # kept == per-call off the default routes (issue 15)
     ],
 }
 

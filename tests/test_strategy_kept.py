@@ -1,0 +1,169 @@
+"""KeptTables (eaip_torch/strategy.py) against PerCall and exact references on the routes
+the default prediction does not take: a unit or tensor noise variance, batches whose maps do
+not fit the budget, the candidate-set budget at its border, prepare (IP and EaIP),
+relinearisation and latent ranks from _VIEW_RANK on. Kept tables are a cache: each
+prediction must equal the per-call one to rounding. Written to kill the mutants that
+survived the strategy's subset (see docs/mutation-report.md)."""
+
+import copy
+
+import pytest
+import torch
+from conftest import module_scope
+
+import eaip_torch as ep
+from eaip_torch import engine
+from eaip_torch.primitives import Prediction
+from eaip_torch.strategy import _VIEW_RANK, KeptTables, PerCall
+
+
+@pytest.fixture(scope=module_scope)
+def ip(small_toy):
+    m = ep.InteractionPrimitive(observed_dofs=[0, 1], noise_var=1e-3)
+    return m.fit(small_toy.train, lengths=small_toy.train_lengths)
+
+
+@pytest.fixture(scope=module_scope)
+def eaip(small_toy):
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05)
+    return m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+
+
+def _prediction(prior, z, env=None):
+    """engine.predict wrapped as the model wraps it (the band on demand)."""
+    z_mean, chol, mean, pe, key = engine.predict(prior, z, env)
+    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
+
+
+def _same(a, b, tol):
+    """The same t*, and mean and band equal to ``tol`` relative to the largest value."""
+    assert torch.equal(a.t_star, b.t_star)
+    for x, y in ((a.mean, b.mean), (a.std, b.std)):
+        scale = float(y.abs().max())
+        assert float((x - y).abs().max()) <= tol * scale, float((x - y).abs().max()) / scale
+
+
+def _nbytes(entry):
+    return sum(x.nbytes for x in entry if torch.is_tensor(x))
+
+
+def test_kept_single_prediction_at_unit_noise_float_and_tensor_equals_per_call(ip, small_toy):
+    """noise_var = 1 (log R = 0) as a float and as a 0-dim tensor: the kept single
+    prediction's candidate search (its log det R term) chooses the per-call t*."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    for noise in (1.0, torch.tensor(1.0, dtype=torch.float64)):
+        kept = ip.prior.replace(noise_var=noise)
+        assert isinstance(kept.strategy, KeptTables)
+        per_call = kept.replace(strategy=PerCall())
+        for i in range(z.shape[0]):
+            a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
+            # kept and per-call maths: measured <= 1e-15 relative
+            _same(a, b, 1e-13)
+
+
+@pytest.mark.parametrize("refine", [0.25, 0.0])
+def test_a_batch_whose_maps_do_not_fit_takes_the_per_value_path_and_equals_per_call(
+    ip, small_toy, refine
+):
+    """A budget too small for the batch maps: batches of 2 and 3 items with their own t*
+    (one candidate each, or several) are searched per distinct value, as PerCall does."""
+    obs, _ = small_toy.observe(40)
+    z, _ = ip.standardise_observed(obs)
+    base = ip.prior.replace(phase_refine=refine)
+    kept = base.replace(strategy=KeptTables(max_bytes=40000))
+    r, n, m = kept.rank, 2, 40 * 2
+    assert (m + n + 2) * (r + 1 + n) * 8 > 40000 // 8  # the maps are not kept
+    per_call = base.replace(strategy=PerCall())
+    for b in (2, 3):
+        want = _prediction(per_call, z[:b])
+        assert len(set(want.t_star.tolist())) == b  # the items' t* differ
+        # kept and per-call maths: measured <= 1e-15 relative
+        _same(_prediction(kept, z[:b]), want, 1e-13)
+
+
+def test_a_candidate_set_is_kept_exactly_when_it_fits_a_128th_of_the_budget(ip, small_toy):
+    """candidate_set's documented border: a set of S bytes is kept under max_bytes = 128 S
+    and not under 128 S - 1; the predictions are the per-call ones either way."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs[:1])
+    per_call = ip.prior.replace(strategy=PerCall())
+    want = _prediction(per_call, z)
+    probe = ip.prior.replace(strategy=KeptTables())
+    _prediction(probe, z)
+    sets = [v for k, v in probe.strategy.tables.items() if k[0] == "set"]
+    assert len(sets) == 1
+    size = _nbytes(sets[0])
+    for budget, kept_set in ((128 * size, True), (128 * size - 1, False)):
+        prior = ip.prior.replace(strategy=KeptTables(max_bytes=budget))
+        got = _prediction(prior, z)
+        assert any(k[0] == "set" for k in prior.strategy.tables) is kept_set, budget
+        # kept and per-call maths: measured <= 1e-15 relative
+        _same(got, want, 1e-13)
+
+
+def test_prepare_fills_every_t_star_and_its_tables_give_the_per_call_prediction(
+    ip, eaip, small_toy
+):
+    """prepare(T') fills the factors, C^-1 and band of every t* in 2 ... T (IP, and EaIP
+    with the e* rows' Lambda in them); a prediction afterwards fills nothing new of them,
+    and its mean and band are the per-call ones."""
+    obs, _ = small_toy.observe(25)
+    for model, env in ((ip, None), (eaip, small_toy.test_env)):
+        m = copy.deepcopy(model)
+        m.prepare(25)
+        tables = m.prior.strategy.tables
+        kinds = ("chol", "cinv", "std")
+        masks = {k: v[-1].clone() for k, v in tables.items() if k[0] in kinds}
+        assert {k[0] for k in masks} == set(kinds)
+        for k, known in masks.items():
+            assert known.shape[0] == m.length + 1, k  # whole tables at the default budget
+            assert bool(known[2:].all()), k
+        ref = copy.deepcopy(model)
+        ref.keep_tables = False
+        for x, e in ((obs, env), (obs[0], None if env is None else env[0])):
+            got, want = m.predict(x, env=e), ref.predict(x, env=e)
+            # kept and per-call maths: measured <= 1e-15 relative
+            _same(got, want, 1e-12)
+        after = {k: v[-1] for k, v in tables.items() if k[0] in kinds}
+        assert after.keys() == masks.keys()
+        assert all(torch.equal(after[k], masks[k]) for k in masks)
+
+
+def test_relinearising_a_linear_likelihood_kept_and_per_call_change_nothing(eaip, small_toy):
+    """env_iterations = 2 with the linear likelihood: the frames' Lambda comes from
+    chosen_lam (kept grams / noise, or per call) and the prediction is the one of
+    env_iterations = 1, for both strategies."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip.standardise_observed(obs)
+    env = small_toy.test_env
+    once = _prediction(eaip.prior.replace(strategy=PerCall()), z, env)
+    for strategy in (KeptTables(), PerCall()):
+        twice = eaip.prior.replace(env_iterations=2, strategy=strategy)
+        for sl in (slice(0, 1), slice(None)):
+            got = _prediction(twice, z[sl], env[sl])
+            assert torch.equal(got.t_star, once.t_star[sl])
+            scale = float(once.mean.abs().max())
+            # relinearised at the posterior mean: measured <= 1e-13 of the largest value
+            err = float((got.mean - once.mean[sl]).abs().max())
+            assert err <= 1e-11 * scale, (strategy, err / scale)
+
+
+def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place():
+    """r >= _VIEW_RANK: a single prediction's search reads each kept factor as a view
+    (_chol_views); cold and warm, it equals the per-call prediction."""
+    data = ep.data.make_toy_data(n_train_per_object=20, n_test_per_object=1, length=80, seed=5)
+    m = ep.InteractionPrimitive([0, 1], n_basis=30, noise_var=1e-3)
+    m.fit(data.train, lengths=data.train_lengths)
+    assert m.prior.rank >= _VIEW_RANK
+    obs, _ = data.observe(30)
+    z, _ = m.standardise_observed(obs)
+    kept = m.prior
+    assert isinstance(kept.strategy, KeptTables)
+    per_call = kept.replace(strategy=PerCall())
+    for i in (0, 1):
+        want = _prediction(per_call, z[i : i + 1])
+        for _ in range(2):  # cold, then warm
+            # kept and per-call maths: measured <= 1e-14 relative
+            _same(_prediction(kept, z[i : i + 1]), want, 1e-12)
+    assert any(k[0] == "chol" for k in kept.strategy.tables)
