@@ -58,8 +58,8 @@ def test_kept_single_prediction_at_unit_noise_float_and_tensor_equals_per_call(i
         per_call = kept.replace(strategy=PerCall())
         for i in range(z.shape[0]):
             a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
-            # kept and per-call maths: measured <= 1e-15 relative
-            _same(a, b, 1e-13)
+            # the same products in both strategies here: measured 0
+            _same(a, b, 1e-14)
 
 
 @pytest.mark.parametrize("refine", [0.25, 0.0])
@@ -78,8 +78,8 @@ def test_a_batch_whose_maps_do_not_fit_takes_the_per_value_path_and_equals_per_c
     for b in (2, 3):
         want = _prediction(per_call, z[:b])
         assert len(set(want.t_star.tolist())) == b  # the items' t* differ
-        # kept and per-call maths: measured <= 1e-15 relative
-        _same(_prediction(kept, z[:b]), want, 1e-13)
+        # the same products in both strategies here: measured 0
+        _same(_prediction(kept, z[:b]), want, 1e-14)
 
 
 def test_a_candidate_set_is_kept_exactly_when_it_fits_a_128th_of_the_budget(ip, small_toy):
@@ -98,8 +98,8 @@ def test_a_candidate_set_is_kept_exactly_when_it_fits_a_128th_of_the_budget(ip, 
         prior = ip.prior.replace(strategy=KeptTables(max_bytes=budget))
         got = _prediction(prior, z)
         assert any(k[0] == "set" for k in prior.strategy.tables) is kept_set, budget
-        # kept and per-call maths: measured <= 1e-15 relative
-        _same(got, want, 1e-13)
+        # kept and per-call maths: measured 1.3e-16 relative
+        _same(got, want, 1e-15)
 
 
 def test_prepare_fills_every_t_star_and_its_tables_give_the_per_call_prediction(
@@ -123,8 +123,8 @@ def test_prepare_fills_every_t_star_and_its_tables_give_the_per_call_prediction(
         ref.keep_tables = False
         for x, e in ((obs, env), (obs[0], None if env is None else env[0])):
             got, want = m.predict(x, env=e), ref.predict(x, env=e)
-            # kept and per-call maths: measured <= 1e-15 relative
-            _same(got, want, 1e-12)
+            # kept and per-call maths: measured <= 1.9e-15 relative
+            _same(got, want, 2e-14)
         after = {k: v[-1] for k, v in tables.items() if k[0] in kinds}
         assert after.keys() == masks.keys()
         assert all(torch.equal(after[k], masks[k]) for k in masks)
@@ -144,9 +144,9 @@ def test_relinearising_a_linear_likelihood_kept_and_per_call_change_nothing(eaip
             got = _prediction(twice, z[sl], env[sl])
             assert torch.equal(got.t_star, once.t_star[sl])
             scale = float(once.mean.abs().max())
-            # relinearised at the posterior mean: measured <= 1e-13 of the largest value
+            # relinearised at the posterior mean: measured <= 1.1e-15 of the largest value
             err = float((got.mean - once.mean[sl]).abs().max())
-            assert err <= 1e-11 * scale, (strategy, err / scale)
+            assert err <= 1e-14 * scale, (strategy, err / scale)
 
 
 def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place():
@@ -164,6 +164,6 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place():
     for i in (0, 1):
         want = _prediction(per_call, z[i : i + 1])
         for _ in range(2):  # cold, then warm
-            # kept and per-call maths: measured <= 1e-14 relative
-            _same(_prediction(kept, z[i : i + 1]), want, 1e-12)
+            # kept and per-call maths: measured <= 9.2e-16 relative
+            _same(_prediction(kept, z[i : i + 1]), want, 1e-14)
     assert any(k[0] == "chol" for k in kept.strategy.tables)
