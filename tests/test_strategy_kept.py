@@ -29,6 +29,14 @@ def eaip(small_toy):
     return m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
 
 
+@pytest.fixture(scope=module_scope)
+def eaip2(small_toy):
+    """An EaIP with two environment components (k = 2: the toy's e* and its square)."""
+    env = torch.cat([small_toy.train_env, small_toy.train_env.square() / 100], 1)
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05)
+    return m.fit(small_toy.train, env, lengths=small_toy.train_lengths)
+
+
 def _prediction(prior, z, env=None):
     """engine.predict wrapped as the model wraps it (the band on demand)."""
     z_mean, chol, mean, pe, key = engine.predict(prior, z, env)
@@ -103,13 +111,14 @@ def test_a_candidate_set_is_kept_exactly_when_it_fits_a_128th_of_the_budget(ip, 
 
 
 def test_prepare_fills_every_t_star_and_its_tables_give_the_per_call_prediction(
-    ip, eaip, small_toy
+    ip, eaip2, small_toy
 ):
     """prepare(T') fills the factors, C^-1 and band of every t* in 2 ... T (IP, and EaIP
-    with the e* rows' Lambda in them); a prediction afterwards fills nothing new of them,
-    and its mean and band are the per-call ones."""
+    with the e* rows' Lambda in them, k = 2 components); a prediction afterwards fills
+    nothing new of them, and its mean and band are the per-call ones."""
     obs, _ = small_toy.observe(25)
-    for model, env in ((ip, None), (eaip, small_toy.test_env)):
+    env2 = torch.cat([small_toy.test_env, small_toy.test_env.square() / 100], 1)
+    for model, env in ((ip, None), (eaip2, env2)):
         m = copy.deepcopy(model)
         m.prepare(25)
         tables = m.prior.strategy.tables
