@@ -176,3 +176,20 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place():
             # kept and per-call maths: measured <= 9.2e-16 relative
             _same(_prediction(kept, z[i : i + 1]), want, 1e-14)
     assert any(k[0] == "chol" for k in kept.strategy.tables)
+
+
+def test_chosen_lam_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
+    """chosen_lam (the frames' Lambda that relinearisation reads where the search left it
+    out) equals the Lambda of the frames' Information at the same t*, for both strategies."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    prior = ip.prior
+    t_star = torch.tensor([40, 70, 41])
+    want = PerCall().frames_information(prior, z[:3], t_star[:, None]).lam[:, 0]
+    one = PerCall().frames_information(prior, z[:1], t_star[:1, None]).lam[:, 0]
+    scale = float(want.abs().max())
+    # the same Gram product (kept or not): measured 0; 1e-14 allows a reordered sum
+    torch.testing.assert_close(one, want[:1], rtol=0, atol=1e-14 * scale)
+    for strategy in (PerCall(), KeptTables()):
+        got = strategy.chosen_lam(prior, 25, t_star)
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-14 * scale)
