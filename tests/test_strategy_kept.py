@@ -68,6 +68,8 @@ def test_kept_single_prediction_at_unit_noise_float_and_tensor_equals_per_call(i
             a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
             # the same products in both strategies here: measured 0
             _same(a, b, 1e-14)
+        # the batch search (its log det R term), kept maps
+        _same(_prediction(kept, z), _prediction(per_call, z), 1e-13)
 
 
 @pytest.mark.parametrize("refine", [0.25, 0.0])
@@ -158,24 +160,61 @@ def test_relinearising_a_linear_likelihood_kept_and_per_call_change_nothing(eaip
             assert err <= 1e-14 * scale, (strategy, err / scale)
 
 
-def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place():
-    """r >= _VIEW_RANK: a single prediction's search reads each kept factor as a view
-    (_chol_views); cold and warm, it equals the per-call prediction."""
+@pytest.mark.parametrize("max_bytes", [256 * 2**20, 2**23])
+def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max_bytes):
+    """r >= _VIEW_RANK (an EaIP: the e* rows' Lambda is in each factor): a single
+    prediction's search reads each kept factor as a view (_chol_views); cold and warm, it
+    equals the per-call prediction. With 2**23 bytes each factor is a block of its own, and
+    a block dropped between its fill and its read (another thread's prediction making room)
+    is formed afresh."""
     data = ep.data.make_toy_data(n_train_per_object=20, n_test_per_object=1, length=80, seed=5)
-    m = ep.InteractionPrimitive([0, 1], n_basis=30, noise_var=1e-3)
-    m.fit(data.train, lengths=data.train_lengths)
+    m = ep.EnvironmentAdaptiveIP([0, 1], n_basis=30, noise_var=1e-3, env_noise_var=0.05)
+    m.fit(data.train, data.train_env, lengths=data.train_lengths)
     assert m.prior.rank >= _VIEW_RANK
     obs, _ = data.observe(30)
     z, _ = m.standardise_observed(obs)
-    kept = m.prior
-    assert isinstance(kept.strategy, KeptTables)
+    env = data.test_env
+    kept = m.prior.replace(strategy=KeptTables(max_bytes=max_bytes))
     per_call = kept.replace(strategy=PerCall())
-    for i in (0, 1):
-        want = _prediction(per_call, z[i : i + 1])
-        for _ in range(2):  # cold, then warm
-            # kept and per-call maths: measured <= 9.2e-16 relative
-            _same(_prediction(kept, z[i : i + 1]), want, 1e-14)
-    assert any(k[0] == "chol" for k in kept.strategy.tables)
+    strat = kept.strategy
+    for drop in (False, True):
+        if drop:
+            real = strat._block_rows
+
+            def dropping(key, b, *args, real=real, **kw):
+                out = real(key, b, *args, **kw)
+                if key[0] == "chol":
+                    strat.tables.pop((*key, b), None)
+                return out
+
+            strat._block_rows = dropping
+        for i in (0, 1):
+            want = _prediction(per_call, z[i : i + 1], env[i : i + 1])
+            for _ in range(2):  # cold, then warm
+                # kept and per-call maths: measured <= 9.2e-16 relative
+                got = _prediction(kept, z[i : i + 1], env[i : i + 1])
+                _same(got, want, 1e-14)
+    assert drop or any(k[0] == "chol" for k in strat.tables)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=TypeError,
+    reason="bug: _batch_search checks the map row against max_bytes // 8 without the mask "
+    "byte that _layout adds, so at max_bytes // 8 == the row's bytes it takes the kept-maps "
+    "path, batch_maps returns None and the batch prediction fails",
+)
+def test_a_batch_at_the_maps_budget_border_equals_per_call(ip, small_toy):
+    """A budget whose eighth is exactly one batch map's bytes (the maps do not fit, with
+    their mask byte): the batch prediction is the per-call one (today: TypeError)."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    r, n, m = ip.prior.rank, 2, 25 * 2
+    row = (m + n + 2) * (r + 1 + n) * 8
+    kept = ip.prior.replace(strategy=KeptTables(max_bytes=8 * row))
+    want = _prediction(ip.prior.replace(strategy=PerCall()), z)
+    # the same products in both strategies here: measured 0
+    _same(_prediction(kept, z), want, 1e-14)
 
 
 def test_chosen_lam_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
