@@ -265,3 +265,18 @@ def test_prepare_under_a_budget_too_small_for_a_band_keeps_none(ip, small_toy):
     obs, _ = small_toy.observe(25)
     # kept and per-call maths: measured <= 1.9e-15 relative
     _same(m.predict(obs), ref.predict(obs), 2e-14)
+
+
+def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_toy):
+    """PerCall.std (the strategy interface's band; no prediction of PerCall calls it, as
+    PerCall keeps nothing) is the band of the factor it is given, the kept band of the
+    same factors."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    kept = ip.prior
+    pred = _prediction(kept, z)
+    t = pred.t_star.reshape(-1)
+    got = PerCall().std(kept, 25, ("no env",), t, pred._chol)
+    want = kept.strategy.std(kept, 25, ("no env",), t, pred._chol)
+    # the same band formula on the same factors: measured 0
+    torch.testing.assert_close(got, want, rtol=1e-14, atol=0)
