@@ -280,3 +280,16 @@ def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_
     want = kept.strategy.std(kept, 25, ("no env",), t, pred._chol)
     # the same band formula on the same factors: measured 0
     torch.testing.assert_close(got, want, rtol=1e-14, atol=0)
+
+
+def test_kept_predictions_with_two_e_star_components_equal_per_call(eaip2, small_toy):
+    """k = 2 e* components, nothing prepared (the e* rows whitened on first use): single and
+    batched kept predictions are the per-call ones."""
+    obs, _ = small_toy.observe(25)
+    env = torch.cat([small_toy.test_env, small_toy.test_env.square() / 100], 1)
+    m = copy.deepcopy(eaip2)
+    ref = copy.deepcopy(eaip2)
+    ref.keep_tables = False
+    for x, e in ((obs[0], env[0]), (obs, env)):
+        # kept and per-call maths: measured <= 1.9e-15 relative
+        _same(m.predict(x, env=e), ref.predict(x, env=e), 2e-14)
