@@ -68,8 +68,8 @@ def test_kept_single_prediction_at_unit_noise_float_and_tensor_equals_per_call(i
             a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
             # the same products in both strategies here: measured 0
             _same(a, b, 1e-14)
-        # the batch search (its log det R term), kept maps
-        _same(_prediction(kept, z), _prediction(per_call, z), 1e-13)
+        # the batch search (its log det R term), kept maps: measured 1.3e-16 relative
+        _same(_prediction(kept, z), _prediction(per_call, z), 1e-15)
 
 
 @pytest.mark.parametrize("refine", [0.25, 0.0])
@@ -247,7 +247,7 @@ def test_prepare_after_an_in_place_edit_of_the_likelihood_gives_the_edited_band(
     ref = copy.deepcopy(m)
     ref.keep_tables = False
     for x, e in ((obs, env), (obs[0], env[0])):
-        # kept and per-call maths: measured <= 1.9e-15 relative
+        # kept and per-call maths: measured <= 1.6e-15 relative
         _same(m.predict(x, env=e), ref.predict(x, env=e), 2e-14)
 
 
@@ -263,8 +263,8 @@ def test_prepare_under_a_budget_too_small_for_a_band_keeps_none(ip, small_toy):
     ref = copy.deepcopy(ip)
     ref.keep_tables = False
     obs, _ = small_toy.observe(25)
-    # kept and per-call maths: measured <= 1.9e-15 relative
-    _same(m.predict(obs), ref.predict(obs), 2e-14)
+    # the same products in both strategies here: measured 0
+    _same(m.predict(obs), ref.predict(obs), 1e-14)
 
 
 def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_toy):
@@ -291,5 +291,5 @@ def test_kept_predictions_with_two_e_star_components_equal_per_call(eaip2, small
     ref = copy.deepcopy(eaip2)
     ref.keep_tables = False
     for x, e in ((obs[0], env[0]), (obs, env)):
-        # kept and per-call maths: measured <= 1.9e-15 relative
+        # kept and per-call maths: measured <= 1.1e-15 relative
         _same(m.predict(x, env=e), ref.predict(x, env=e), 2e-14)
