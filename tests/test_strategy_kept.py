@@ -293,3 +293,18 @@ def test_kept_predictions_with_two_e_star_components_equal_per_call(eaip2, small
     for x, e in ((obs[0], env[0]), (obs, env)):
         # kept and per-call maths: measured <= 1.1e-15 relative
         _same(m.predict(x, env=e), ref.predict(x, env=e), 2e-14)
+
+
+def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small_toy):
+    """std with no factor given (prepare's call) on a strategy that keeps nothing yet forms
+    the factors itself, with the e* rows' Lambda at the prior mean: the band of the
+    per-call prediction at the same t*."""
+    obs, _ = small_toy.observe(25)
+    env = torch.cat([small_toy.test_env, small_toy.test_env.square() / 100], 1)
+    z, _ = eaip2.standardise_observed(obs)
+    per_call = _prediction(eaip2.prior.replace(strategy=PerCall()), z, env)
+    kept = eaip2.prior.replace(strategy=KeptTables())
+    token = kept.strategy._env_lam_token(kept)[1]
+    band = kept.strategy.std(kept, 25, token, per_call.t_star, None)
+    # the kept factors and the per-call ones: measured <= 1e-15 relative
+    torch.testing.assert_close(band, per_call.std, rtol=1e-14, atol=0)
