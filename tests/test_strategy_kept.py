@@ -306,5 +306,5 @@ def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small
     kept = eaip2.prior.replace(strategy=KeptTables())
     token = kept.strategy._env_lam_token(kept)[1]
     band = kept.strategy.std(kept, 25, token, per_call.t_star, None)
-    # the kept factors and the per-call ones: measured <= 1e-15 relative
-    torch.testing.assert_close(band, per_call.std, rtol=1e-14, atol=0)
+    # the kept factors and the per-call ones: measured 3.7e-16 relative
+    torch.testing.assert_close(band, per_call.std, rtol=4e-15, atol=0)
