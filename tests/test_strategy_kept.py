@@ -1,0 +1,310 @@
+"""KeptTables (eaip_torch/strategy.py) against PerCall and exact references on the routes
+the default prediction does not take: a unit or tensor noise variance, batches whose maps do
+not fit the budget, the candidate-set budget at its border, prepare (IP and EaIP),
+relinearisation and latent ranks from _VIEW_RANK on. Kept tables are a cache: each
+prediction must equal the per-call one to rounding. Written to kill the mutants that
+survived the strategy's subset (see docs/mutation-report.md)."""
+
+import copy
+
+import pytest
+import torch
+from conftest import module_scope
+
+import eaip_torch as ep
+from eaip_torch import engine
+from eaip_torch.primitives import Prediction
+from eaip_torch.strategy import _VIEW_RANK, KeptTables, PerCall
+
+
+@pytest.fixture(scope=module_scope)
+def ip(small_toy):
+    m = ep.InteractionPrimitive(observed_dofs=[0, 1], noise_var=1e-3)
+    return m.fit(small_toy.train, lengths=small_toy.train_lengths)
+
+
+@pytest.fixture(scope=module_scope)
+def eaip(small_toy):
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05)
+    return m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+
+
+@pytest.fixture(scope=module_scope)
+def eaip2(small_toy):
+    """An EaIP with two environment components (k = 2: the toy's e* and its square)."""
+    env = torch.cat([small_toy.train_env, small_toy.train_env.square() / 100], 1)
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05)
+    return m.fit(small_toy.train, env, lengths=small_toy.train_lengths)
+
+
+def _prediction(prior, z, env=None):
+    """engine.predict wrapped as the model wraps it (the band on demand)."""
+    z_mean, chol, mean, pe, key = engine.predict(prior, z, env)
+    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
+
+
+def _same(a, b, tol):
+    """The same t*, and mean and band equal to ``tol`` relative to the largest value."""
+    assert torch.equal(a.t_star, b.t_star)
+    for x, y in ((a.mean, b.mean), (a.std, b.std)):
+        scale = float(y.abs().max())
+        assert float((x - y).abs().max()) <= tol * scale, float((x - y).abs().max()) / scale
+
+
+def _nbytes(entry):
+    return sum(x.nbytes for x in entry if torch.is_tensor(x))
+
+
+def test_kept_single_prediction_at_unit_noise_float_and_tensor_equals_per_call(ip, small_toy):
+    """noise_var = 1 (log R = 0) as a float and as a 0-dim tensor: the kept single
+    prediction's candidate search (its log det R term) chooses the per-call t*."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    for noise in (1.0, torch.tensor(1.0, dtype=torch.float64)):
+        kept = ip.prior.replace(noise_var=noise)
+        assert isinstance(kept.strategy, KeptTables)
+        per_call = kept.replace(strategy=PerCall())
+        for i in range(z.shape[0]):
+            a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
+            # the same products in both strategies here: measured 0
+            _same(a, b, 1e-14)
+        # the batch search (its log det R term), kept maps: measured 1.3e-16 relative
+        _same(_prediction(kept, z), _prediction(per_call, z), 1e-15)
+
+
+@pytest.mark.parametrize("refine", [0.25, 0.0])
+def test_a_batch_whose_maps_do_not_fit_takes_the_per_value_path_and_equals_per_call(
+    ip, small_toy, refine
+):
+    """A budget too small for the batch maps: batches of 2 and 3 items with their own t*
+    (one candidate each, or several) are searched per distinct value, as PerCall does."""
+    obs, _ = small_toy.observe(40)
+    z, _ = ip.standardise_observed(obs)
+    base = ip.prior.replace(phase_refine=refine)
+    kept = base.replace(strategy=KeptTables(max_bytes=40000))
+    r, n, m = kept.rank, 2, 40 * 2
+    assert (m + n + 2) * (r + 1 + n) * 8 > 40000 // 8  # the maps are not kept
+    per_call = base.replace(strategy=PerCall())
+    for b in (2, 3):
+        want = _prediction(per_call, z[:b])
+        assert len(set(want.t_star.tolist())) == b  # the items' t* differ
+        # the same products in both strategies here: measured 0
+        _same(_prediction(kept, z[:b]), want, 1e-14)
+
+
+def test_a_candidate_set_is_kept_exactly_when_it_fits_a_128th_of_the_budget(ip, small_toy):
+    """candidate_set's documented border: a set of S bytes is kept under max_bytes = 128 S
+    and not under 128 S - 1; the predictions are the per-call ones either way."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs[:1])
+    per_call = ip.prior.replace(strategy=PerCall())
+    want = _prediction(per_call, z)
+    probe = ip.prior.replace(strategy=KeptTables())
+    _prediction(probe, z)
+    sets = [v for k, v in probe.strategy.tables.items() if k[0] == "set"]
+    assert len(sets) == 1
+    size = _nbytes(sets[0])
+    for budget, kept_set in ((128 * size, True), (128 * size - 1, False)):
+        prior = ip.prior.replace(strategy=KeptTables(max_bytes=budget))
+        got = _prediction(prior, z)
+        assert any(k[0] == "set" for k in prior.strategy.tables) is kept_set, budget
+        # kept and per-call maths: measured 1.3e-16 relative
+        _same(got, want, 1e-15)
+
+
+def test_prepare_fills_every_t_star_and_its_tables_give_the_per_call_prediction(
+    ip, eaip2, small_toy
+):
+    """prepare(T') fills the factors, C^-1 and band of every t* in 2 ... T (IP, and EaIP
+    with the e* rows' Lambda in them, k = 2 components); a prediction afterwards fills
+    nothing new of them, and its mean and band are the per-call ones."""
+    obs, _ = small_toy.observe(25)
+    env2 = torch.cat([small_toy.test_env, small_toy.test_env.square() / 100], 1)
+    for model, env in ((ip, None), (eaip2, env2)):
+        m = copy.deepcopy(model)
+        m.prepare(25)
+        tables = m.prior.strategy.tables
+        kinds = ("chol", "cinv", "std")
+        masks = {k: v[-1].clone() for k, v in tables.items() if k[0] in kinds}
+        assert {k[0] for k in masks} == set(kinds)
+        for k, known in masks.items():
+            assert known.shape[0] == m.length + 1, k  # whole tables at the default budget
+            assert bool(known[2:].all()), k
+        ref = copy.deepcopy(model)
+        ref.keep_tables = False
+        for x, e in ((obs, env), (obs[0], None if env is None else env[0])):
+            got, want = m.predict(x, env=e), ref.predict(x, env=e)
+            # kept and per-call maths: measured <= 1.9e-15 relative
+            _same(got, want, 2e-14)
+        after = {k: v[-1] for k, v in tables.items() if k[0] in kinds}
+        assert after.keys() == masks.keys()
+        assert all(torch.equal(after[k], masks[k]) for k in masks)
+
+
+def test_relinearising_a_linear_likelihood_kept_and_per_call_change_nothing(eaip, small_toy):
+    """env_iterations = 2 with the linear likelihood: the frames' Lambda comes from
+    chosen_lam (kept grams / noise, or per call) and the prediction is the one of
+    env_iterations = 1, for both strategies."""
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip.standardise_observed(obs)
+    env = small_toy.test_env
+    once = _prediction(eaip.prior.replace(strategy=PerCall()), z, env)
+    for strategy in (KeptTables(), PerCall()):
+        twice = eaip.prior.replace(env_iterations=2, strategy=strategy)
+        for sl in (slice(0, 1), slice(None)):
+            got = _prediction(twice, z[sl], env[sl])
+            assert torch.equal(got.t_star, once.t_star[sl])
+            scale = float(once.mean.abs().max())
+            # relinearised at the posterior mean: measured <= 1.1e-15 of the largest value
+            err = float((got.mean - once.mean[sl]).abs().max())
+            assert err <= 1e-14 * scale, (strategy, err / scale)
+
+
+@pytest.mark.parametrize("max_bytes", [256 * 2**20, 2**23])
+def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max_bytes):
+    """r >= _VIEW_RANK (an EaIP: the e* rows' Lambda is in each factor): a single
+    prediction's search reads each kept factor as a view (_chol_views); cold and warm, it
+    equals the per-call prediction. With 2**23 bytes each factor is a block of its own, and
+    a block dropped between its fill and its read (another thread's prediction making room)
+    is formed afresh."""
+    data = ep.data.make_toy_data(n_train_per_object=20, n_test_per_object=1, length=80, seed=5)
+    m = ep.EnvironmentAdaptiveIP([0, 1], n_basis=30, noise_var=1e-3, env_noise_var=0.05)
+    m.fit(data.train, data.train_env, lengths=data.train_lengths)
+    assert m.prior.rank >= _VIEW_RANK
+    obs, _ = data.observe(30)
+    z, _ = m.standardise_observed(obs)
+    env = data.test_env
+    kept = m.prior.replace(strategy=KeptTables(max_bytes=max_bytes))
+    per_call = kept.replace(strategy=PerCall())
+    strat = kept.strategy
+    for drop in (False, True):
+        if drop:
+            real = strat._block_rows
+
+            def dropping(key, b, *args, real=real, **kw):
+                out = real(key, b, *args, **kw)
+                if key[0] == "chol":
+                    strat.tables.pop((*key, b), None)
+                return out
+
+            strat._block_rows = dropping
+        for i in (0, 1):
+            want = _prediction(per_call, z[i : i + 1], env[i : i + 1])
+            for _ in range(2):  # cold, then warm
+                # kept and per-call maths: measured <= 9.2e-16 relative
+                got = _prediction(kept, z[i : i + 1], env[i : i + 1])
+                _same(got, want, 1e-14)
+    assert drop or any(k[0] == "chol" for k in strat.tables)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=TypeError,
+    reason="bug: _batch_search checks the map row against max_bytes // 8 without the mask "
+    "byte that _layout adds, so at max_bytes // 8 == the row's bytes it takes the kept-maps "
+    "path, batch_maps returns None and the batch prediction fails",
+)
+def test_a_batch_at_the_maps_budget_border_equals_per_call(ip, small_toy):
+    """A budget whose eighth is exactly one batch map's bytes (the maps do not fit, with
+    their mask byte): the batch prediction is the per-call one (today: TypeError)."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    r, n, m = ip.prior.rank, 2, 25 * 2
+    row = (m + n + 2) * (r + 1 + n) * 8
+    kept = ip.prior.replace(strategy=KeptTables(max_bytes=8 * row))
+    want = _prediction(ip.prior.replace(strategy=PerCall()), z)
+    # the same products in both strategies here: measured 0
+    _same(_prediction(kept, z), want, 1e-14)
+
+
+def test_chosen_lam_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
+    """chosen_lam (the frames' Lambda that relinearisation reads where the search left it
+    out) equals the Lambda of the frames' Information at the same t*, for both strategies."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    prior = ip.prior
+    t_star = torch.tensor([40, 70, 41])
+    want = PerCall().frames_information(prior, z[:3], t_star[:, None]).lam[:, 0]
+    one = PerCall().frames_information(prior, z[:1], t_star[:1, None]).lam[:, 0]
+    scale = float(want.abs().max())
+    # the same Gram product (kept or not): measured 0; 1e-14 allows a reordered sum
+    torch.testing.assert_close(one, want[:1], rtol=0, atol=1e-14 * scale)
+    for strategy in (PerCall(), KeptTables()):
+        got = strategy.chosen_lam(prior, 25, t_star)
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-14 * scale)
+
+
+def test_prepare_after_an_in_place_edit_of_the_likelihood_gives_the_edited_band(eaip2, small_toy):
+    """prepare, an in-place edit of the likelihood's weight (a new state: new kept
+    entries), prepare again: the predictions read the bands of the edited likelihood."""
+    obs, _ = small_toy.observe(25)
+    env = torch.cat([small_toy.test_env, small_toy.test_env.square() / 100], 1)
+    m = copy.deepcopy(eaip2)
+    m.prepare(25)
+    with torch.no_grad():
+        m.env_likelihood.weight.mul_(3.0)
+    m.prepare(25)
+    ref = copy.deepcopy(m)
+    ref.keep_tables = False
+    for x, e in ((obs, env), (obs[0], env[0])):
+        # kept and per-call maths: measured <= 1.6e-15 relative
+        _same(m.predict(x, env=e), ref.predict(x, env=e), 2e-14)
+
+
+def test_prepare_under_a_budget_too_small_for_a_band_keeps_none(ip, small_toy):
+    """A budget whose eighth is below one band row (T N floats and a mask byte): prepare
+    keeps factors but no band, and the predictions are the per-call ones."""
+    row = ip.length * ip.n_dofs * 8 + 1
+    m = copy.deepcopy(ip)
+    m.prediction_strategy = KeptTables(max_bytes=8 * row - 8)
+    m.prepare(25)
+    tables = m.prior.strategy.tables
+    assert not any(k[0] == "std" for k in tables) and any(k[0] == "chol" for k in tables)
+    ref = copy.deepcopy(ip)
+    ref.keep_tables = False
+    obs, _ = small_toy.observe(25)
+    # the same products in both strategies here: measured 0
+    _same(m.predict(obs), ref.predict(obs), 1e-14)
+
+
+def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_toy):
+    """PerCall.std (the strategy interface's band; no prediction of PerCall calls it, as
+    PerCall keeps nothing) is the band of the factor it is given, the kept band of the
+    same factors."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    kept = ip.prior
+    pred = _prediction(kept, z)
+    t = pred.t_star.reshape(-1)
+    got = PerCall().std(kept, 25, ("no env",), t, pred._chol)
+    want = kept.strategy.std(kept, 25, ("no env",), t, pred._chol)
+    # the same band formula on the same factors: measured 0
+    torch.testing.assert_close(got, want, rtol=1e-14, atol=0)
+
+
+def test_kept_predictions_with_two_e_star_components_equal_per_call(eaip2, small_toy):
+    """k = 2 e* components, nothing prepared (the e* rows whitened on first use): single and
+    batched kept predictions are the per-call ones."""
+    obs, _ = small_toy.observe(25)
+    env = torch.cat([small_toy.test_env, small_toy.test_env.square() / 100], 1)
+    m = copy.deepcopy(eaip2)
+    ref = copy.deepcopy(eaip2)
+    ref.keep_tables = False
+    for x, e in ((obs[0], env[0]), (obs, env)):
+        # kept and per-call maths: measured <= 1.1e-15 relative
+        _same(m.predict(x, env=e), ref.predict(x, env=e), 2e-14)
+
+
+def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small_toy):
+    """std with no factor given (prepare's call) on a strategy that keeps nothing yet forms
+    the factors itself, with the e* rows' Lambda at the prior mean: the band of the
+    per-call prediction at the same t*."""
+    obs, _ = small_toy.observe(25)
+    env = torch.cat([small_toy.test_env, small_toy.test_env.square() / 100], 1)
+    z, _ = eaip2.standardise_observed(obs)
+    per_call = _prediction(eaip2.prior.replace(strategy=PerCall()), z, env)
+    kept = eaip2.prior.replace(strategy=KeptTables())
+    token = kept.strategy._env_lam_token(kept)[1]
+    band = kept.strategy.std(kept, 25, token, per_call.t_star, None)
+    # the kept factors and the per-call ones: measured 3.7e-16 relative
+    torch.testing.assert_close(band, per_call.std, rtol=4e-15, atol=0)
