@@ -633,7 +633,9 @@ class KeptTables(PerCall):
             return self.batch_maps(prior, n_obs, uniq)
 
         n_, r_ = len(prior.observed_dofs), prior.rank
-        row = (m + n_ + 2) * (r_ + 1 + n_) * observed.element_size()
+        # one kept map's row as _layout counts it (its mask byte included), so that both
+        # agree on whether the maps are kept
+        row = 1 + (m + n_ + 2) * (r_ + 1 + n_) * observed.element_size()
         if row > self.max_bytes // 8:
             return None  # the maps are not kept: the per-value path
         if kk == 1:

@@ -161,7 +161,7 @@ def run(module: str) -> int:
 
 # the verdicts of a module's last run (mutant -> status), which --recheck updates
 VERDICTS = "verdicts.json"
-RECHECK = ("survived", "no tests", "not checked")
+RECHECK = ("survived", "no tests")  # not "not checked": on a partial run, the rest of it
 
 
 def recheck(module: str) -> int:

@@ -197,13 +197,6 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
     assert drop or any(k[0] == "chol" for k in strat.tables)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="bug: _batch_search checks the map row against max_bytes // 8 without the mask "
-    "byte that _layout adds, so at max_bytes // 8 == the row's bytes it takes the kept-maps "
-    "path, batch_maps returns None and the batch prediction fails",
-)
 def test_a_batch_at_the_maps_budget_border_equals_per_call(ip, small_toy):
     """A budget whose eighth is exactly one batch map's bytes (the maps do not fit, with
     their mask byte): the batch prediction is the per-call one (today: TypeError)."""
