@@ -243,11 +243,16 @@ def verdicts(results: list[dict]) -> list[str]:
             else f"auto is worse on {len(worse)} of {len(pairs)}: {'; '.join(worse)}."
         )
     ]
-    outside = [
-        f"{label} {name[m]} ({p['auto']['coverage95']:.2f})"
-        for (label, m), p in pairs.items()
-        if not 0.9 <= round(p["auto"]["coverage95"], 2) <= 0.99
-    ]
+
+    def outside_band(rows: dict, setting: str) -> list[str]:
+        """The rows whose 95% band under ``setting`` covers outside [0.9, 0.99]."""
+        return [
+            f"{label} {name[m]} ({p[setting]['coverage95']:.2f})"
+            for (label, m), p in rows.items()
+            if not 0.9 <= round(p[setting]["coverage95"], 2) <= 0.99
+        ]
+
+    outside = outside_band(pairs, "auto")
     out.append(
         f"Coverage of the 95% band under auto within [0.9, 0.99]: {len(pairs) - len(outside)} "
         f"of {len(pairs)} rows" + (f"; outside: {'; '.join(outside)}." if outside else ".")
@@ -255,11 +260,7 @@ def verdicts(results: list[dict]) -> list[str]:
     with_shrink = {k: p for k, p in pairs.items() if "shrink" in p}
     if with_shrink:
         better = sum(p["shrink"]["error"] <= p["auto"]["error"] for p in with_shrink.values())
-        off = [
-            f"{label} {name[m]} ({p['shrink']['coverage95']:.2f})"
-            for (label, m), p in with_shrink.items()
-            if not 0.9 <= round(p["shrink"]["coverage95"], 2) <= 0.99
-        ]
+        off = outside_band(with_shrink, "shrink")
         out.append(
             f'With cov_reg="auto" as well (opt-in): error at most auto\'s on {better} of '
             f"{len(with_shrink)} rows; coverage within [0.9, 0.99] on "
