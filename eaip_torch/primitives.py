@@ -243,38 +243,50 @@ class Prediction:
         return within_limits(self, lower, upper, dofs, margin, noise_var, max_iter)
 
 
-def _hyperparameter(name: str, check):
+class _Setting:
+    """A constructor argument exposed as an attribute that reads ``config``. The settings are
+    descriptor classes, not ``property`` objects built by a factory, so that their code runs
+    (and is checked) at each get and set rather than once when the class is made."""
+
+    def __init__(self, name: str, doc: str):
+        self.name = name
+        self.__doc__ = doc
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        return obj._config[self.name]
+
+    def __set__(self, obj, value):
+        raise AttributeError(
+            f"{self.name} is fixed when the model is built (the fit depends on it): build a new "
+            f"model, e.g. type(model)(**{{**model.config, {self.name!r}: value}}), and fit it"
+        )
+
+
+class _Hyperparameter(_Setting):
     """A constructor argument that changes predictions but not the fit: setting it validates
     the value, records it in ``config`` (so ``save`` keeps it) and swaps in a fitted state
     that uses it."""
 
-    def get(self):
-        return self._config[name]
+    def __init__(self, name: str, check):
+        super().__init__(name, f"``{name}``: see the constructor; saved in ``config``.")
+        self.check = check
 
-    def set_(self, value):
-        value = check(value)
+    def __set__(self, obj, value):
+        value = self.check(value)
         with _FIT_LOCK:
-            self._config[name] = value
-            if self._prior is not None:
-                self._prior = self._prior.replace(**{name: value})
-
-    return property(get, set_, doc=f"``{name}``: see the constructor; saved in ``config``.")
+            obj._config[self.name] = value
+            if obj._prior is not None:
+                obj._prior = obj._prior.replace(**{self.name: value})
 
 
-def _fixed(name: str):
+class _Fixed(_Setting):
     """A constructor argument that the fit depends on: read-only (set it by building a new
     model from ``config``)."""
 
-    def get(self):
-        return self._config[name]
-
-    def set_(self, value):
-        raise AttributeError(
-            f"{name} is fixed when the model is built (the fit depends on it): build a new model, "
-            f"e.g. type(model)(**{{**model.config, {name!r}: value}}), and fit it"
-        )
-
-    return property(get, set_)
+    def __init__(self, name: str):
+        super().__init__(name, f"``{name}``: see the constructor; fixed when the model is built.")
 
 
 def _check_noise(v, name: str = "noise_var"):
@@ -286,33 +298,36 @@ def _check_noise(v, name: str = "noise_var"):
     return check_positive(v, name)
 
 
-def _noise_property():
+class _NoiseVar(_Setting):
     """``noise_var``: the sigma^2 in effect (the chosen one after a fit with "auto"); setting
     a float on a fitted model swaps in a fitted state that uses it (saved in ``config``)."""
 
-    def get(self):
-        spec = self._config["noise_var"]
-        if spec == AUTO and self._prior is not None:
-            return float(self._prior.noise_var)
+    def __init__(self):
+        super().__init__("noise_var", _NoiseVar.__doc__)
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        spec = obj._config["noise_var"]
+        if spec == AUTO and obj._prior is not None:
+            return float(obj._prior.noise_var)
         return spec
 
-    def set_(self, value):
+    def __set__(self, obj, value):
         value = _check_noise(value)
         with _FIT_LOCK:
-            if value == AUTO and self._prior is not None:
+            if value == AUTO and obj._prior is not None:
                 raise ValueError(
                     "noise_var='auto' is chosen by fit from the demonstrations: build the model "
                     "with it (or set it before fit) and fit again"
                 )
-            self._config["noise_var"] = value
-            if self._prior is not None:
+            obj._config["noise_var"] = value
+            if obj._prior is not None:
                 # a fixed value replaces the search's choice: nothing chosen is left
-                self._noise_selection = None
+                obj._noise_selection = None
                 for name in _SELECTION_BUFFERS:
-                    setattr(self, name, torch.empty(0, dtype=torch.float64))
-                self._prior = self._prior.replace(noise_var=value)
-
-    return property(get, set_, doc=get.__doc__)
+                    setattr(obj, name, torch.empty(0, dtype=torch.float64))
+                obj._prior = obj._prior.replace(noise_var=value)
 
 
 def _check_cov_reg(v):
@@ -324,23 +339,20 @@ def _check_cov_reg(v):
     return check_positive(v, "cov_reg", allow_zero=True)
 
 
-def _cov_reg_property():
+class _CovReg(_Setting):
     """``cov_reg``: the shrinkage in effect (the chosen one after a fit with "auto"). Fixed
     when the model is built: set it by building a new model from ``config``."""
 
-    def get(self):
-        spec = self._config["cov_reg"]
-        if spec == AUTO and self.cov_reg_selected.numel():
-            return float(self.cov_reg_selected)
+    def __init__(self):
+        super().__init__("cov_reg", _CovReg.__doc__)
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        spec = obj._config["cov_reg"]
+        if spec == AUTO and obj.cov_reg_selected.numel():
+            return float(obj.cov_reg_selected)
         return spec
-
-    def set_(self, value):
-        raise AttributeError(
-            "cov_reg is fixed when the model is built (the fit depends on it): build a new model, "
-            f"e.g. type(model)(**{{**model.config, 'cov_reg': {value!r}}}), and fit it"
-        )
-
-    return property(get, set_, doc=get.__doc__)
 
 
 def _check_refine(v):
@@ -404,19 +416,19 @@ class InteractionPrimitive(ResizableBuffers):
 
     uses_env = False
 
-    noise_var = _noise_property()
-    phase_features = _hyperparameter("phase_features", _check_features)
-    phase_normalize = _hyperparameter("phase_normalize", bool)
-    phase_rate_weight = _hyperparameter(
+    noise_var = _NoiseVar()
+    phase_features = _Hyperparameter("phase_features", _check_features)
+    phase_normalize = _Hyperparameter("phase_normalize", bool)
+    phase_rate_weight = _Hyperparameter(
         "phase_rate_weight", lambda v: check_positive(v, "phase_rate_weight", allow_zero=True)
     )
-    phase_refine = _hyperparameter("phase_refine", _check_refine)
-    phase_candidates = _hyperparameter(
+    phase_refine = _Hyperparameter("phase_refine", _check_refine)
+    phase_candidates = _Hyperparameter(
         "phase_candidates", lambda v: check_int(v, "phase_candidates", minimum=2)
     )
-    obs_space = _fixed("obs_space")
-    cov_reg = _cov_reg_property()
-    max_rank = _fixed("max_rank")
+    obs_space = _Fixed("obs_space")
+    cov_reg = _CovReg()
+    max_rank = _Fixed("max_rank")
 
     def __init__(
         self,
@@ -1118,7 +1130,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
 
     uses_env = True
 
-    env_iterations = _hyperparameter(
+    env_iterations = _Hyperparameter(
         "env_iterations", lambda v: check_int(v, "env_iterations", minimum=1)
     )
 

@@ -7,15 +7,18 @@ with its kill rate, then every surviving mutant with its diff) goes to
 ``outputs/mutation/report.md``; the scratch folders stay under ``outputs/mutation/<module>``
 so a run can be resumed and a survivor inspected with ``mutmut show`` there. A module whose
 source changed since its run starts over. After tests were added, ``--recheck`` re-runs only
-the last run's survivors against them and keeps the other verdicts (``verdicts.json``).
+the last run's survivors against them and keeps the other verdicts (``verdicts.json``);
+``--continue`` finishes a partial run on a module edited since: it keeps the verdicts of the
+functions whose code did not change and runs every other mutant.
 
-Usage: python scripts/mutation.py [module ...] [--jobs N] [--recheck | --report-only]
+Usage: python scripts/mutation.py [module ...] [--jobs N] [--recheck | --continue | --report-only]
 It is too slow for CI (minutes to hours per module on two cores) and stays out of it.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import io
 import json
 import os
@@ -54,6 +57,10 @@ SUBSETS = {
         "tests/test_reference_eq14.py",
         "tests/test_properties.py",
         "tests/test_primitives.py",
+        "tests/test_engine.py",  # the settings' descriptors, the rows a prediction places
+        "tests/test_via_points.py",  # Prediction.condition, positions_affine, within_limits
+        "tests/test_noise.py",  # noise_var="auto": the selection, its buffers and summary
+        "tests/test_streaming.py",  # the position rows of one frame
     ],
     # the prediction engine: the evidence terms, the fitted prior and its pipeline, and the
     # strategies (the kept tables against the per-call maths)
@@ -100,6 +107,7 @@ SLOW = {
         "mlp_likelihood_saves_and_loads",
     ],
     "strategy": ["learned_hyperparameters_belong_to_the_model"],
+    "primitives": ["learned_hyperparameters_belong_to_the_model"],
 }
 # left out of every subset: the first traces the names of the functions a prediction calls,
 # which mutmut's trampolines rename (it checks the README's map, not the maths); the second
@@ -122,12 +130,16 @@ def _config(module: str, tests: list[str]) -> str:
     )
 
 
-def prepare(module: str) -> Path:
+def prepare(module: str, keep: bool = False) -> Path:
+    """The module's scratch folder. ``keep``: resume it even where the source changed (the
+    package is copied over; mutmut resets the verdicts of the functions that changed)."""
     work = OUT / module
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis")
     src = f"eaip_torch/{module}.py"
     if (work / "mutants").exists():
-        if (work / src).read_bytes() == (ROOT / src).read_bytes():
+        if keep:
+            shutil.copytree(ROOT / "eaip_torch", work / "eaip_torch", ignore=ignore, dirs_exist_ok=True)
+        if keep or (work / src).read_bytes() == (ROOT / src).read_bytes():
             # resume: mutmut keeps its verdicts, and re-runs the mutants that new or changed
             # tests reach (it copies tests/ into mutants/ on every run)
             shutil.copytree(ROOT / "tests", work / "tests", ignore=ignore, dirs_exist_ok=True)
@@ -185,6 +197,57 @@ def recheck(module: str) -> int:
     now = _mutmut_statuses(module)
     after = {**before, **{n: now.get(n, before[n]) for n in names}}
     path.write_text(json.dumps(after, indent=0))
+    return code
+
+
+def _functions(path: Path) -> dict[str, str]:
+    """mutmut's name of each function and method of a module (x_f, xǁClassǁmethod) -> its code."""
+    out = {}
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            out[f"x_{node.name}"] = ast.dump(node)
+        elif isinstance(node, ast.ClassDef):
+            for sub in node.body:
+                if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    out[f"x\u01c1{node.name}\u01c1{sub.name}"] = ast.dump(sub)
+    return out
+
+
+def _function_of(mutant: str) -> str:
+    return mutant.rpartition("__mutmut_")[0].rpartition(".")[2]
+
+
+def continue_(module: str) -> int:
+    """Finish a partial run on a module edited since: keep the verdicts of the functions whose
+    code is unchanged and run the rest (not yet run, survived, no tests, and every mutant of a
+    changed function, under today's numbering), as --recheck does, in named mutmut calls."""
+    work = OUT / module
+    path = work / VERDICTS
+    if not path.exists():
+        raise SystemExit(f"--continue: {module} has no earlier run ({path} is missing)")
+    src = f"eaip_torch/{module}.py"
+    old, new = _functions(work / src), _functions(ROOT / src)
+    changed = {f for f in old.keys() | new.keys() if old.get(f) != new.get(f)}
+    print(f"  functions changed since the last run: {sorted(changed) or 'none'}", flush=True)
+    before = json.loads(path.read_text())
+    kept = {n: st for n, st in before.items() if _function_of(n) not in changed}
+    prepare(module, keep=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    todo = sorted(n for n, st in kept.items() if st in RECHECK + ("not checked",))
+    todo += sorted(n for n in before if _function_of(n) in changed)
+    code, done = 0, set()
+    for _ in range(2):  # the second call: mutants of a changed function that are new today
+        with open(work / "mutmut.log", "a") as log:
+            cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(ARGS.jobs), *todo]
+            code |= subprocess.call(cmd, cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
+        now = _mutmut_statuses(module)
+        kept.update({n: now[n] for n in todo if n in now})
+        done |= set(todo)
+        # the changed functions' mutants under today's numbering that no call has run yet
+        todo = sorted(n for n in now if _function_of(n) in changed and n not in done)
+        path.write_text(json.dumps(kept, indent=0))
+        if not todo:
+            break
     return code
 
 
@@ -410,6 +473,12 @@ if __name__ == "__main__":
         action="store_true",
         help="re-run only the last run's survivors against today's tests (see recheck)",
     )
+    p.add_argument(
+        "--continue",
+        dest="cont",
+        action="store_true",
+        help="finish a partial run on an edited module, keeping unchanged functions' verdicts",
+    )
     ARGS = p.parse_args()
     bad = [m for m in ARGS.modules if m not in SUBSETS]
     if bad:
@@ -417,7 +486,10 @@ if __name__ == "__main__":
     if not ARGS.report_only:
         for mod in ARGS.modules:
             print(f"mutating eaip_torch/{mod}.py ...", flush=True)
-            recheck(mod) if ARGS.recheck else run(mod)
+            if ARGS.cont:
+                continue_(mod)
+            else:
+                recheck(mod) if ARGS.recheck else run(mod)
     OUT.mkdir(parents=True, exist_ok=True)
     text = report(list(SUBSETS))
     (OUT / "report.md").write_text(text)
