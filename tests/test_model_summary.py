@@ -158,6 +158,20 @@ def test_an_unfitted_likelihood_has_no_sigma_e2(eaip_loo):
     json.dumps(s, allow_nan=False)
 
 
+@pytest.mark.xfail(
+    strict=True,
+    raises=RuntimeError,
+    reason="bug: the unfitted likelihood's empty weight fails inside its forward (RuntimeError "
+    "'tensor.mT is only supported on matrices'), not with an error naming env_likelihood",
+)
+def test_a_prediction_with_an_unfitted_likelihood_names_it(eaip_loo, data):
+    y, env = data
+    m = copy.deepcopy(eaip_loo)
+    m.env_likelihood = ep.LinearEnvironmentLikelihood()
+    with pytest.raises(ValueError, match="env_likelihood"):
+        m.predict(y[0, :10, :1], env=env[0])
+
+
 def test_settings_of_a_model_not_fitted_read_as_given():
     assert ep.InteractionPrimitive([0]).noise_var == "auto"
     assert ep.InteractionPrimitive([0], noise_var=0.03).noise_var == 0.03
