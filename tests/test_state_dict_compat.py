@@ -1,0 +1,290 @@
+"""load_state_dict, load and _apply of the models: files of earlier versions, strict / assign,
+partial loads, and the fitted state in use never written to (issue 15, mutation testing).
+
+The files of earlier versions are built from today's state by the changes each version
+lacked (their layouts are in git history):
+
+* before the engine (e996632): no ``n_sample`` / ``dropped_variance``; the factor had one
+  column per demonstration, (Theta - mu)^T / sqrt(S), then the cov_reg columns;
+* before noise_var="auto" (998f177) and cov_reg="auto" (4ddd271): no noise-selection and no
+  cov_reg buffers.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import re
+
+import pytest
+import torch
+from conftest import module_scope
+
+import eaip_torch as ep
+from eaip_torch.environment import LinearEnvironmentLikelihood
+from eaip_torch.primitives import _COV_REG_BUFFERS, _SELECTION_BUFFERS, FORMAT
+
+# explicit noise levels: fast fits whose state does not depend on a search
+FIXED = {"noise_var": 1e-2}
+ENV_FIXED = {"noise_var": 1e-2, "env_noise_var": 0.05}
+
+
+@pytest.fixture(scope=module_scope)
+def ip_reg(small_toy):
+    """An IP with shrinkage (its factor has S - 1 sample columns and d regularised ones)."""
+    m = ep.InteractionPrimitive([0, 1], n_basis=10, cov_reg=0.05, **FIXED)
+    return m.fit(small_toy.train, lengths=small_toy.train_lengths)
+
+
+@pytest.fixture(scope=module_scope)
+def eaip(small_toy):
+    """An EaIP whose every setting differs from the default where a load could lose it:
+    a truncated factor (max_rank, so dropped_variance > 0) and a likelihood of its own."""
+    m = ep.EnvironmentAdaptiveIP([0, 1], max_rank=3, env_ridge=0.5, **ENV_FIXED)
+    return m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+
+
+def _fresh(m):
+    """An unfitted model of ``m``'s config."""
+    return type(m)._from_config(m.config)
+
+
+def _predict(m, data):
+    obs = data.observe(30)[0][:2]  # two test demonstrations, their first 30 frames
+    return m.predict(obs, env=data.test_env[:2]) if m.uses_env else m.predict(obs)
+
+
+def assert_same_state(got: dict, want: dict) -> None:
+    """Same keys, and each tensor of the same dtype, shape and values."""
+    assert sorted(got) == sorted(want)
+    for k, v in want.items():
+        assert (got[k].dtype, got[k].shape) == (v.dtype, v.shape), k
+        assert torch.equal(got[k], v), k
+
+
+def assert_same_predictions(a, b, data, rtol=0.0) -> None:
+    """The same mean, band, t* and posterior over theta (to ``rtol`` of each's largest entry)."""
+    pa, pb = _predict(a, data), _predict(b, data)
+    assert torch.equal(pa.t_star, pb.t_star)
+    for x, y in (
+        (pa.mean, pb.mean),
+        (pa.std, pb.std),
+        (pa.posterior.mean, pb.posterior.mean),
+        (pa.posterior.covariance_matrix, pb.posterior.covariance_matrix),
+    ):
+        assert x.dtype == y.dtype == torch.float64
+        torch.testing.assert_close(x, y, rtol=0, atol=rtol * float(y.abs().max()))
+
+
+def _write(path, m, state, config=None):
+    """A model file as ``save`` writes it, with the given state (and config)."""
+    payload = {
+        "format": FORMAT,
+        "class": type(m).__name__,
+        "config": m.config if config is None else config,
+        "state_dict": state,
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+# --- files of earlier versions ---------------------------------------------------------------
+
+
+def test_a_file_of_the_first_version_loads_and_predicts_as_the_model_it_came_from(
+    ip_reg, small_toy, tmp_path
+):
+    m = ip_reg
+    sd = m.state_dict()
+    s, n_sample = m.demo_theta.shape[0], int(m.n_sample)
+    assert n_sample == s - 1  # today: min(S - 1, d) sample columns
+    old = {
+        k: v
+        for k, v in sd.items()
+        if k not in ("n_sample", "dropped_variance", *_SELECTION_BUFFERS, *_COV_REG_BUFFERS)
+    }
+    # its factor: one column per demonstration, then the same cov_reg columns
+    centred = (m.demo_theta - m.theta_mean).T / math.sqrt(s)
+    old["theta_factor"] = torch.cat([centred, m.theta_factor[:, n_sample:]], dim=1)
+    config = m.config
+    del config["max_rank"]  # (max_rank came later)
+    loaded = ep.InteractionPrimitive.load(_write(tmp_path / "v0.pt", m, old, config))
+    # the migration: S sample columns, nothing dropped, the later buffers empty
+    assert loaded.n_sample.dtype == torch.int64 and int(loaded.n_sample) == s
+    want = dict(sd, theta_factor=old["theta_factor"], n_sample=torch.tensor(s))
+    assert_same_state(loaded.state_dict(), want)
+    # the same Sigma in one more latent column: the same predictions to rounding (measured
+    # 2.6e-15 of the largest entry; the bound is 10x that, rounded up)
+    assert_same_predictions(loaded, m, small_toy, rtol=3e-14)
+    got, ref = loaded.summary(), m.summary()
+    assert got.pop("rank") == ref.pop("rank") + 1  # the factor's extra column
+    assert got == ref
+    # training's reg_scale scales the cov_reg columns only: the same Sigma as today's model
+    k = torch.tensor(2.0, dtype=torch.float64)
+    f_old = loaded.prior.replace(reg_scale=k).theta_factor
+    f_new = m.prior.replace(reg_scale=k).theta_factor
+    sig_new = f_new @ f_new.T
+    # measured 2.3e-16 of the largest entry, bound 10x
+    torch.testing.assert_close(
+        f_old @ f_old.T, sig_new, rtol=0, atol=3e-15 * float(sig_new.abs().max())
+    )
+
+
+@pytest.mark.parametrize("fixture", ["ip_reg", "eaip"])
+def test_a_state_before_noise_selection_loads_as_the_model_it_came_from(
+    fixture, request, small_toy
+):
+    """A state dict of 998f177^ (no noise-selection, no cov_reg buffers): the missing buffers
+    come back empty, in float64, as a fit with fixed noise levels leaves them."""
+    m = request.getfixturevalue(fixture)
+    sd = m.state_dict()
+    old = {k: v for k, v in sd.items() if k not in _SELECTION_BUFFERS + _COV_REG_BUFFERS}
+    loaded = _fresh(m)
+    result = loaded.load_state_dict(old)
+    assert result.missing_keys == [] and result.unexpected_keys == []
+    assert_same_state(loaded.state_dict(), sd)
+    assert_same_predictions(loaded, m, small_toy)
+    assert loaded.summary() == m.summary()
+
+
+# --- today's files ---------------------------------------------------------------------------
+
+
+def test_save_and_load_keep_a_truncated_factor_and_the_likelihood_config(eaip, small_toy, tmp_path):
+    m = eaip
+    assert int(m.n_sample) == 3 and float(m.dropped_variance) > 0  # max_rank=3 dropped some
+    m.save(tmp_path / "m.pt")
+    loaded = ep.EnvironmentAdaptiveIP.load(tmp_path / "m.pt")
+    # the likelihood rebuilt from its spec in the config (ridge 0.5, sigma_e^2 0.05)
+    assert loaded.config == m.config
+    assert loaded.env_likelihood.config == {"ridge": 0.5, "noise_var": 0.05, "min_noise_var": 1e-4}
+    assert_same_state(loaded.state_dict(), m.state_dict())
+    assert_same_predictions(loaded, m, small_toy)
+    assert loaded.summary() == m.summary()
+
+
+def test_an_eaip_file_without_a_likelihood_spec_loads_with_the_default_likelihood(
+    eaip, small_toy, tmp_path
+):
+    """A config with no ``env_likelihood`` builds the constructor's default (the linear
+    regression of eq 16), which then takes the file's fitted weights."""
+    config = eaip.config
+    del config["env_likelihood"]
+    path = _write(tmp_path / "m.pt", eaip, eaip.state_dict(), config)
+    loaded = ep.EnvironmentAdaptiveIP.load(path)
+    assert type(loaded.env_likelihood) is LinearEnvironmentLikelihood
+    assert loaded.env_likelihood.config == LinearEnvironmentLikelihood(noise_var="auto").config
+    assert_same_state(loaded.state_dict(), eaip.state_dict())
+    assert_same_predictions(loaded, eaip, small_toy)
+
+
+@pytest.mark.parametrize("part", ["config", "state"])
+def test_a_file_that_does_not_build_is_a_value_error_naming_it(part, ip_reg, tmp_path):
+    config, state = ip_reg.config, ip_reg.state_dict()
+    if part == "config":
+        config["n_basis"] = 0
+    else:
+        state["theta_mean"] = state["theta_mean"][:-1]
+    path = _write(tmp_path / f"bad_{part}.pt", ip_reg, state, config)
+    with pytest.raises(ValueError, match=re.escape(str(path))):
+        ep.InteractionPrimitive.load(path)
+
+
+# --- strict, assign, partial loads -----------------------------------------------------------
+
+
+def test_strict_refuses_an_unknown_key_and_strict_false_reports_it(ip_reg, small_toy):
+    sd = dict(ip_reg.state_dict(), bogus=torch.zeros(2))
+    with pytest.raises(RuntimeError, match=r'Unexpected key\(s\) in state_dict: "bogus"'):
+        _fresh(ip_reg).load_state_dict(sd)  # strict by default, as torch's
+    loaded = _fresh(ip_reg)
+    result = loaded.load_state_dict(sd, strict=False)
+    assert result.unexpected_keys == ["bogus"] and result.missing_keys == []
+    assert_same_state(loaded.state_dict(), ip_reg.state_dict())
+    assert_same_predictions(loaded, ip_reg, small_toy)
+
+
+def test_a_load_copies_the_tensors_and_assign_true_takes_them(ip_reg, small_toy):
+    sd = {k: v.clone() for k, v in ip_reg.state_dict().items()}
+    copied, taken = _fresh(ip_reg), _fresh(ip_reg)
+    copied.load_state_dict(sd)
+    taken.load_state_dict(sd, assign=True)
+    for k, v in sd.items():
+        if v.numel() == 0:  # (an empty tensor has no memory to compare)
+            continue
+        # (state_dict() detaches: a new tensor object over the same memory)
+        assert taken.state_dict()[k].data_ptr() == v.data_ptr(), k
+        assert copied.state_dict()[k].data_ptr() != v.data_ptr(), k
+    assert_same_predictions(copied, ip_reg, small_toy)
+    assert_same_predictions(taken, ip_reg, small_toy)
+
+
+@pytest.mark.parametrize("fixture", ["ip_reg", "eaip"])
+def test_a_load_of_nothing_with_strict_false_leaves_an_unfitted_model(fixture, request):
+    """Every fitted buffer it did not receive is empty, in the dtype it had: no stale fitted
+    state, and the model is not fitted (predict raises)."""
+    fitted = request.getfixturevalue(fixture)
+    m = _fresh(fitted)
+    m.load_state_dict(fitted.state_dict())
+    before = {k: v.dtype for k, v in m.named_buffers(recurse=False)}
+    result = m.load_state_dict({}, strict=False)
+    own = set(before) - {*_SELECTION_BUFFERS, *_COV_REG_BUFFERS}  # (those default to empty)
+    assert own <= set(result.missing_keys)
+    assert not m.is_fitted
+    for k, v in m.named_buffers(recurse=False):
+        assert v.numel() == 0 and v.dtype == before[k], k
+    with pytest.raises(RuntimeError, match="not fitted"):
+        m.predict(torch.zeros(5, 2), env=torch.zeros(1))
+
+
+def test_an_unfitted_state_loads_into_a_fitted_model_and_unfits_it(ip_reg):
+    m = _fresh(ip_reg)
+    m.load_state_dict(ip_reg.state_dict())
+    assert m.is_fitted
+    m.load_state_dict(_fresh(ip_reg).state_dict())
+    assert not m.is_fitted and m.theta_mean.numel() == 0
+
+
+def test_a_load_never_writes_into_the_fitted_state_in_use(eaip, small_toy):
+    """A prediction running during a load keeps the old state: the prior it holds, the
+    likelihood's tensors included, are unchanged; the model's new prior is the loaded one."""
+    m = _fresh(eaip)
+    m.load_state_dict(eaip.state_dict())
+    old = m.prior
+    kept = {k: v.clone() for k, v in old.env_likelihood.state_dict().items()}
+    loc = old.loc.clone()
+    sd = eaip.state_dict()
+    sd["loc"] = sd["loc"] + 1.0
+    sd["env_likelihood.weight"] = sd["env_likelihood.weight"] * 2.0
+    m.load_state_dict(sd)
+    assert torch.equal(old.loc, loc)
+    assert_same_state(old.env_likelihood.state_dict(), kept)
+    assert torch.equal(m.prior.loc, sd["loc"])
+    assert torch.equal(m.prior.env_likelihood.weight, sd["env_likelihood.weight"])
+
+
+# --- _apply ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("how", ["positional", "keyword"])
+def test_apply_passes_recurse_to_torch(how, eaip, small_toy):
+    """The override keeps nn.Module._apply's signature: recurse=False, positional (as torch's
+    RNNBase passes it) or by keyword (as to_empty does), leaves the submodules' tensors alone."""
+    m = _fresh(eaip)
+    m.load_state_dict(eaip.state_dict())
+    child = dict(m.env_likelihood.named_buffers())
+    own = dict(m.named_buffers(recurse=False))
+    if how == "positional":
+        m._apply(lambda t: t.clone(), False)
+    else:
+        m._apply(lambda t: t.clone(), recurse=False)
+    for k, v in m.env_likelihood.named_buffers():
+        assert v is child[k], k
+    for k, v in m.named_buffers(recurse=False):
+        assert v is not own[k], k
+    assert_same_predictions(m, eaip, small_toy)
+    m._apply(lambda t: t.clone())  # the default recurses, as torch's
+    for k, v in m.env_likelihood.named_buffers():
+        assert v is not child[k], k
