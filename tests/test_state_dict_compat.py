@@ -115,8 +115,8 @@ def test_a_file_of_the_first_version_loads_and_predicts_as_the_model_it_came_fro
     assert loaded.n_sample.dtype == torch.int64 and int(loaded.n_sample) == s
     want = dict(sd, theta_factor=old["theta_factor"], n_sample=torch.tensor(s))
     assert_same_state(loaded.state_dict(), want)
-    # the same Sigma in one more latent column: the same predictions to rounding (measured
-    # 2.6e-15 of the largest entry; the bound is 10x that, rounded up)
+    # the same Sigma in one more latent column: the same predictions to rounding (measured:
+    # at most 6.7e-15 of the largest entry, the posterior mean's; the trajectory's 2.0e-15)
     assert_same_predictions(loaded, m, small_toy, rtol=3e-14)
     got, ref = loaded.summary(), m.summary()
     assert got.pop("rank") == ref.pop("rank") + 1  # the factor's extra column
@@ -126,9 +126,9 @@ def test_a_file_of_the_first_version_loads_and_predicts_as_the_model_it_came_fro
     f_old = loaded.prior.replace(reg_scale=k).theta_factor
     f_new = m.prior.replace(reg_scale=k).theta_factor
     sig_new = f_new @ f_new.T
-    # measured 2.3e-16 of the largest entry, bound 10x
+    # measured 1.7e-16 of the largest entry
     torch.testing.assert_close(
-        f_old @ f_old.T, sig_new, rtol=0, atol=3e-15 * float(sig_new.abs().max())
+        f_old @ f_old.T, sig_new, rtol=0, atol=2e-15 * float(sig_new.abs().max())
     )
 
 
