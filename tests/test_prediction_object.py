@@ -1,0 +1,217 @@
+"""The Prediction object (``sample``, ``std``'s batch handling, ``within_limits``) and the
+model's ``prepare``, ``predict(start=...)`` and ``_rows_at``, each against a reference that
+does not share the code under test: the DMP rollout of the posterior (its mean, and its
+covariance pushed through the rollout's Jacobian), the unprepared model, and a dense solve
+of the latent posterior from the rows."""
+
+import copy
+import math
+
+import pytest
+import torch
+from conftest import module_scope
+
+import eaip_torch as ep
+from eaip_torch.strategy import KeptTables, PerCall
+
+
+@pytest.fixture(scope=module_scope)
+def ip(small_toy):
+    """An IP that observes DoF 0 (x) and predicts DoF 1, explicit noise (a fast fit)."""
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01)
+    return m.fit(small_toy.train, lengths=small_toy.train_lengths)
+
+
+@pytest.fixture(scope="module")
+def obs(small_toy):
+    frames, _ = small_toy.observe(30)
+    return frames[..., :1]  # (B, 30, 1)
+
+
+def _rollout(m, pred, theta=None):
+    """The DMP rollout (eq 1) of ``theta`` (default: the posterior mean) from the prediction's
+    start state: the start positions it fixes and the demonstrations' mean start velocity."""
+    theta = pred.theta if theta is None else theta
+    v0 = m.start_vel_mean * m.scale
+    return m.dmp.rollout(theta, pred.mean[0], v0, length=m.length)
+
+
+# --- sample ----------------------------------------------------------------------------------
+def test_sample_default_is_one_draw_and_k_one_is_allowed(ip, obs):
+    pred = ip.predict(obs[0])
+    t = ip.length
+    assert pred.sample().shape == (1, t, 2)
+    assert pred.sample(1).shape == (1, t, 2)
+    assert pred.sample(5).shape == (5, t, 2)
+    with pytest.raises(ValueError, match="k"):
+        pred.sample(0)
+
+
+def test_samples_scatter_as_the_posterior_pushed_through_the_rollout(ip, obs):
+    """Draws reproduce per seed; their mean is the predicted mean and their covariance at a
+    few steps is J Sigma J^T, Sigma the posterior covariance of theta and J the Jacobian of
+    the DMP rollout in theta, each within five Monte Carlo standard errors for k draws."""
+    pred = ip.predict(obs[0])
+    k = 4000
+    draws = pred.sample(k, generator=torch.Generator().manual_seed(5))
+    again = pred.sample(k, generator=torch.Generator().manual_seed(5))
+    other = pred.sample(k, generator=torch.Generator().manual_seed(6))
+    assert torch.equal(draws, again)
+    assert not torch.allclose(draws, other)
+    # the reference: the rollout is affine in theta, so its covariance is J Sigma J^T
+    steps = [10, 40, 80, ip.length - 1]
+    post = pred.posterior
+    shape = pred.theta.shape
+
+    def positions(flat):
+        return _rollout(ip, pred, flat.reshape(shape))[steps, 1]  # the predicted DoF
+
+    jac = torch.autograd.functional.jacobian(positions, post.mean)  # (4, dim theta)
+    cov = jac @ post.covariance_matrix @ jac.T
+    var = cov.diagonal()
+    assert bool((var > 0).all())
+    x = draws[:, steps, 1]
+    mean_err = (x.mean(0) - pred.mean[steps, 1]).abs()
+    assert bool((mean_err <= 5 * (var / k).sqrt()).all()), (mean_err, var)
+    sample_cov = torch.cov(x.T)
+    se = ((var[:, None] * var[None, :] + cov**2) / k).sqrt()
+    assert bool(((sample_cov - cov).abs() <= 5 * se).all()), (sample_cov, cov)
+
+
+def test_each_draw_is_the_rollout_of_the_posterior_draw_of_the_same_seed(ip, obs):
+    """With one seed, trajectory draws and theta draws pair up: draw i of ``sample`` is the
+    DMP rollout of draw i of ``posterior.sample`` (both take the same normals, in order)."""
+    pred = ip.predict(obs[0])
+    k = 4
+    draws = pred.sample(k, generator=torch.Generator().manual_seed(11))
+    thetas = pred.posterior.sample(k, generator=torch.Generator().manual_seed(11))
+    for i in range(k):
+        roll = _rollout(ip, pred, thetas[i].reshape(pred.theta.shape))
+        assert torch.allclose(draws[i], roll, rtol=1e-9, atol=1e-9 * float(roll.abs().max()))
+    assert not torch.allclose(draws[0], pred.mean)  # the draws do scatter
+
+
+# --- a batch of one keeps its batch dimension ------------------------------------------------
+def test_a_batch_of_one_keeps_its_batch_dimension_in_std_and_sample(ip, obs):
+    one = ip.predict(obs[0])
+    batch = ip.predict(obs[:1])
+    t = ip.length
+    assert batch.mean.shape == (1, t, 2)
+    assert batch.std.shape == (1, t, 2)
+    assert torch.allclose(batch.std[0], one.std, rtol=1e-10)
+    draws = batch.sample(3, generator=torch.Generator().manual_seed(0))
+    assert draws.shape == (3, 1, t, 2)
+    single = one.sample(3, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(draws[:, 0], single, rtol=1e-10, atol=1e-10)
+
+
+# --- predict(start=...) --------------------------------------------------------------------
+def test_predict_starts_at_the_given_start(ip, obs):
+    default = ip.predict(obs[0])
+    start = default.mean[0] + torch.tensor([0.0, 7.5], dtype=torch.float64)
+    pred = ip.predict(obs[0], start=start)
+    assert torch.allclose(pred.mean[0], start, rtol=0, atol=1e-9)
+    assert not torch.allclose(pred.mean[0], default.mean[0])
+    # the whole trajectory is the rollout of the posterior mean from that start
+    roll = _rollout(ip, pred)
+    assert torch.allclose(roll, pred.mean, atol=1e-8 * float(pred.mean.abs().max()))
+
+
+def test_an_observation_far_outside_the_demonstrations_is_a_clear_error(ip, obs):
+    """The posterior mean overflows: a ValueError that says how far outside the frames are
+    (from the standardised observation), never NaN trajectories."""
+    with pytest.raises(ValueError, match=r"observed lies far outside.*standard deviations"):
+        ip.predict(obs[0] * 1e150)
+
+
+# --- within_limits -------------------------------------------------------------------------
+def _upper_below_peak(pred, frac):
+    """An upper limit on DoF 1 a fraction ``frac`` of the way from its start to its peak."""
+    y = pred.mean[:, 1]
+    return float(y[0] + frac * (y.max() - y[0]))
+
+
+def test_within_limits_that_do_not_bind_change_nothing(ip, obs):
+    pred = ip.predict(obs[0])
+    lo, hi = float(pred.mean[:, 1].min()) - 1.0, float(pred.mean[:, 1].max()) + 1.0
+    new, rep = pred.within_limits([lo], [hi])
+    assert rep.converged == [True] and rep.iterations == [0] and rep.pinned == [[]]
+    assert torch.equal(new.mean, pred.mean)
+
+
+def test_within_limits_pulls_the_mean_inside_and_names_the_dofs(ip, obs):
+    pred = ip.predict(obs[0])
+    hi = _upper_below_peak(pred, 0.9)
+    new, rep = pred.within_limits([-math.inf], [hi])
+    assert rep.all_converged and rep.iterations[0] >= 1
+    assert float(new.mean[1:, 1].max()) <= hi
+    assert float(pred.mean[1:, 1].max()) > hi  # it did bind
+    # naming the DoFs: DoF 0 (observed, not in the default) with limits that do not bind
+    # gives the same as the default DoFs; the limits then have one entry per named DoF
+    named, rep2 = pred.within_limits([-math.inf, -math.inf], [math.inf, hi], dofs=[0, 1])
+    assert rep2.pinned == rep.pinned
+    assert torch.allclose(named.mean, new.mean, rtol=1e-12, atol=1e-12)
+    # DoF 0 alone, limited below its own peak: only DoF 0's steps are pinned
+    hi0 = float(pred.mean[0, 0] + 0.9 * (pred.mean[:, 0].max() - pred.mean[0, 0]))
+    only0, rep0 = pred.within_limits([-math.inf], [hi0], dofs=[0])
+    assert rep0.pinned[0] and {d for _, d, _ in rep0.pinned[0]} == {0}
+    assert float(only0.mean[1:, 0].max()) <= hi0
+
+
+def test_within_limits_stops_after_max_iter_rounds(ip, obs):
+    pred = ip.predict(obs[0])
+    hi = _upper_below_peak(pred, 0.9)
+    _, full = pred.within_limits([-math.inf], [hi], margin=0.0)
+    assert full.iterations[0] >= 2  # the case needs more than one round
+    _, one = pred.within_limits([-math.inf], [hi], margin=0.0, max_iter=1)
+    assert one.iterations == [1]
+    assert len(one.pinned[0]) < len(full.pinned[0])
+
+
+# --- prepare -------------------------------------------------------------------------------
+def test_prepare_then_predict_equals_predict_and_batch_maps_only_when_asked(ip, obs):
+    m = copy.deepcopy(ip)
+    m.prediction_strategy = KeptTables()
+    ref = copy.deepcopy(m)
+    assert m.prepare(30) is m
+    plain = m.prior.strategy.nbytes
+    assert plain > 0
+    m.prepare(30, batch=True)
+    assert m.prior.strategy.nbytes > plain  # the batched search's maps: only with batch=True
+    a, b = m.predict(obs), ref.predict(obs)
+    assert torch.equal(a.t_star, b.t_star)
+    assert torch.allclose(a.mean, b.mean, rtol=1e-10, atol=1e-10)
+    assert torch.allclose(a.std, b.std, rtol=1e-10, atol=1e-10)
+
+
+def test_prepare_allows_as_many_lengths_as_the_strategy_keeps(ip):
+    m = copy.deepcopy(ip)
+    # a strategy's own max_lengths (a budget of 0 keeps nothing: the check alone is timed)
+    m.prediction_strategy = KeptTables(max_bytes=0, max_lengths=2)
+    assert m.prepare([5, 6]) is m
+    with pytest.raises(ValueError, match="n_observed names 3 lengths; at most 2"):
+        m.prepare([5, 6, 7])
+    # a strategy that keeps nothing: at most 8 all the same
+    m.prediction_strategy = PerCall()
+    assert m.prepare(range(3, 11)) is m
+    with pytest.raises(ValueError, match="n_observed names 9 lengths; at most 8"):
+        m.prepare(range(3, 12))
+
+
+# --- _rows_at in forcing space ---------------------------------------------------------------
+def test_rows_at_of_a_forcing_space_model_are_the_rows_it_conditions_on(small_toy, obs):
+    """The latent posterior mean of a forcing-space prediction, solved densely from
+    ``_rows_at``'s rows at its t*: (I + R^T N^-1 R) z = R^T N^-1 r (z has prior N(0, I))."""
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01, obs_space="forcing")
+    m.fit(small_toy.train, lengths=small_toy.train_lengths)
+    pred = m.predict(obs[0])
+    z_obs, _ = m.standardise_observed(obs[0])
+    rows, resid, noise = m._rows_at(z_obs, pred.t_star.reshape(1))
+    r = rows[0]
+    prec = torch.eye(r.shape[-1], dtype=r.dtype) + r.T @ (r / noise[:, None])
+    z = torch.cholesky_solve((r.T @ (resid[0] / noise)).unsqueeze(-1), torch.linalg.cholesky(prec))
+    assert torch.allclose(z[:, 0], pred.latent_mean[0], rtol=1e-8, atol=1e-8)
+    # position-space rows of the same frames give another posterior: the test can tell
+    idx = m.prior.placement_indices(z_obs.shape[-2], pred.t_star.reshape(1))
+    pos_rows, _, _ = m._position_rows(z_obs, idx, z_obs[..., 0, :])
+    assert not torch.allclose(pos_rows, rows)
