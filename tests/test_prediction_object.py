@@ -215,3 +215,22 @@ def test_rows_at_of_a_forcing_space_model_are_the_rows_it_conditions_on(small_to
     idx = m.prior.placement_indices(z_obs.shape[-2], pred.t_star.reshape(1))
     pos_rows, _, _ = m._position_rows(z_obs, idx, z_obs[..., 0, :])
     assert not torch.allclose(pos_rows, rows)
+
+
+def test_within_limits_takes_at_most_20_rounds_by_default():
+    """A band of +-1e-5 around the start, pinned with margin 0, keeps breaching between the
+    pins round after round (over 20 rounds here): the default stops at max_iter = 20 rounds;
+    21 goes one round further."""
+    from eaip_torch.data.toy import make_toy_data
+
+    data = make_toy_data(n_train_per_object=4, n_test_per_object=2, length=200, seed=3)
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01)
+    m.fit(data.train, lengths=data.train_lengths)
+    frames, _ = data.observe(30)
+    pred = m.predict(frames[0, :, :1])
+    s0 = float(pred.mean[0, 1])
+    kw = {"margin": 0.0, "noise_var": 3e-7}
+    _, default = pred.within_limits([s0 - 1e-5], [s0 + 1e-5], **kw)
+    _, more = pred.within_limits([s0 - 1e-5], [s0 + 1e-5], max_iter=21, **kw)
+    assert default.iterations == [20] and not default.all_converged
+    assert more.iterations == [21] and len(more.pinned[0]) > len(default.pinned[0])
