@@ -569,6 +569,10 @@ class InteractionPrimitive(ResizableBuffers):
         if not self.is_fitted:
             raise RuntimeError(f"{type(self).__name__} is not fitted: call fit(demos) first")
 
+    def _require_predictable(self) -> None:
+        """Fitted, and (EaIP) with a fitted likelihood: what a prediction needs."""
+        self._require_fitted()
+
     # --- what predictions keep -------------------------------------------------------------
     @property
     def prediction_strategy(self):
@@ -618,7 +622,7 @@ class InteractionPrimitive(ResizableBuffers):
         forms the maps of the batched candidate search. Returns the model. Where nothing is
         kept (``obs_space="forcing"``, ``keep_tables=False``, tables that carry gradients or do
         not fit the strategy's budget), it does nothing."""
-        self._require_fitted()
+        self._require_predictable()
         many = isinstance(n_observed, list | tuple | range)
         lengths = list(n_observed) if many else [n_observed]  # check_int names a bad one
         lengths = [check_int(v, "n_observed", minimum=3) for v in lengths]
@@ -1027,7 +1031,7 @@ class InteractionPrimitive(ResizableBuffers):
                 DoFs start at their first observed frame and the others at the demonstrations'
                 mean start.
         """
-        self._require_fitted()
+        self._require_predictable()
         prior = self._prior  # read once: the whole prediction uses this state
         z_obs, squeeze = self.standardise_observed(observed, prior)
         z_mean, chol, mean, pe, std_key = engine.predict(
@@ -1200,9 +1204,8 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         return self._config["noise_var"] == AUTO, auto_env
 
     def _env_for_selection(self, env_part, auto_env):
-        e = env_part["demo_env"]
-        e = e.unsqueeze(-1) if e.dim() == 1 else e
-        ez = (e - env_part["env_loc"]) / env_part["env_scale"]
+        # demo_env is (S, k): _fit_env made a 1-D env a column
+        ez = (env_part["demo_env"] - env_part["env_loc"]) / env_part["env_scale"]
         nv = env_part["likelihood"].noise_var
         # the start of sigma_e^2's search (and sigma^2's before it): the regression's
         # leave-one-out estimate; a likelihood's own sigma_e^2 where it is not searched
@@ -1215,11 +1218,22 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         lik = env_part["likelihood"]
         if not isinstance(lik, LinearEnvironmentLikelihood):
             return env_part
-        e = env_part["demo_env"]
-        e = e.unsqueeze(-1) if e.dim() == 1 else e
-        ez = (e - env_part["env_loc"]) / env_part["env_scale"]
+        ez = (env_part["demo_env"] - env_part["env_loc"]) / env_part["env_scale"]  # (S, k)
         fold = copy.deepcopy(self.env_likelihood).fit(theta[keep], ez[keep])
         return {**env_part, "likelihood": fold}
+
+    def _require_predictable(self) -> None:
+        super()._require_predictable()
+        # a likelihood assigned after the fit and not fitted yet (fit fits a copy of it)
+        nv = getattr(self.env_likelihood, "noise_var", None)
+        k = self.demo_env.shape[-1]
+        if not torch.is_tensor(nv) or tuple(nv.shape) != (k,):
+            got = tuple(nv.shape) if torch.is_tensor(nv) else type(nv).__name__
+            raise RuntimeError(
+                f"env_likelihood is not fitted (its noise_var is {got}, not ({k},) for the {k} "
+                "environment parameters): fit it on the demonstrations' theta and e, or call "
+                "fit(demos, env) again, which fits a copy of it"
+            )
 
     def _env_noise_value(self):
         nv = self.env_likelihood.noise_var

@@ -110,7 +110,7 @@ class StreamingPredictor:
                 f"model must be an InteractionPrimitive or EnvironmentAdaptiveIP, got "
                 f"{type(model).__name__}"
             )
-        model._require_fitted()
+        model._require_predictable()
         if model.obs_space != "position":
             raise ValueError(
                 f"StreamingPredictor needs obs_space='position', got {model.obs_space!r}: the "

@@ -61,6 +61,10 @@ SUBSETS = {
         "tests/test_via_points.py",  # Prediction.condition, positions_affine, within_limits
         "tests/test_noise.py",  # noise_var="auto": the selection, its buffers and summary
         "tests/test_streaming.py",  # the position rows of one frame
+        "tests/test_model_summary.py",  # summary(), the settings, the selection's buffers
+        "tests/test_state_dict_compat.py",  # load_state_dict, files of earlier versions
+        "tests/test_prediction_object.py",  # the Prediction object, prepare, predict(start=)
+        "tests/test_eaip_setup.py",  # the EaIP's construction, its env, a fold's e* term
     ],
     # the prediction engine: the evidence terms, the fitted prior and its pipeline, and the
     # strategies (the kept tables against the per-call maths)
@@ -138,7 +142,8 @@ def prepare(module: str, keep: bool = False) -> Path:
     src = f"eaip_torch/{module}.py"
     if (work / "mutants").exists():
         if keep:
-            shutil.copytree(ROOT / "eaip_torch", work / "eaip_torch", ignore=ignore, dirs_exist_ok=True)
+            pkg = work / "eaip_torch"
+            shutil.copytree(ROOT / "eaip_torch", pkg, ignore=ignore, dirs_exist_ok=True)
         if keep or (work / src).read_bytes() == (ROOT / src).read_bytes():
             # resume: mutmut keeps its verdicts, and re-runs the mutants that new or changed
             # tests reach (it copies tests/ into mutants/ on every run)
@@ -233,7 +238,7 @@ def continue_(module: str) -> int:
     kept = {n: st for n, st in before.items() if _function_of(n) not in changed}
     prepare(module, keep=True)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    todo = sorted(n for n, st in kept.items() if st in RECHECK + ("not checked",))
+    todo = sorted(n for n, st in kept.items() if st in (*RECHECK, "not checked"))
     todo += sorted(n for n in before if _function_of(n) in changed)
     code, done = 0, set()
     for _ in range(2):  # the second call: mutants of a changed function that are new today

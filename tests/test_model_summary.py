@@ -158,18 +158,18 @@ def test_an_unfitted_likelihood_has_no_sigma_e2(eaip_loo):
     json.dumps(s, allow_nan=False)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=RuntimeError,
-    reason="bug: the unfitted likelihood's empty weight fails inside its forward (RuntimeError "
-    "'tensor.mT is only supported on matrices'), not with an error naming env_likelihood",
-)
 def test_a_prediction_with_an_unfitted_likelihood_names_it(eaip_loo, data):
     y, env = data
     m = copy.deepcopy(eaip_loo)
     m.env_likelihood = ep.LinearEnvironmentLikelihood()
-    with pytest.raises(ValueError, match="env_likelihood"):
+    # before the fix: RuntimeError 'tensor.mT is only supported on matrices' from its forward
+    unfitted = r"env_likelihood is not fitted .* \(0,\), not \(2,\) for the 2"
+    with pytest.raises(RuntimeError, match=unfitted):
         m.predict(y[0, :10, :1], env=env[0])
+    with pytest.raises(RuntimeError, match="env_likelihood is not fitted"):
+        m.prepare(10)
+    m.fit(*data)  # fit fits a copy of the assigned likelihood: predictions work again
+    m.predict(y[0, :10, :1], env=env[0])
 
 
 def test_settings_of_a_model_not_fitted_read_as_given():
