@@ -7,9 +7,9 @@ with its kill rate, then every surviving mutant with its diff) goes to
 ``outputs/mutation/report.md``; the scratch folders stay under ``outputs/mutation/<module>``
 so a run can be resumed and a survivor inspected with ``mutmut show`` there. A module whose
 source changed since its run starts over. After tests were added, ``--recheck`` re-runs only
-the last run's survivors against them and keeps the other verdicts (``verdicts.json``);
-``--continue`` finishes a partial run on a module edited since: it keeps the verdicts of the
-functions whose code did not change and runs every other mutant.
+the last run's live survivors against the new or edited tests only and keeps the other
+verdicts (``verdicts.json``); it also finishes a partial run, and one on a module edited since
+(every mutant of a changed function runs again; see ``recheck``).
 
 Usage: python scripts/mutation.py [module ...] [--jobs N] [--recheck | --continue | --report-only]
 It is too slow for CI (minutes to hours per module on two cores) and stays out of it.
@@ -178,31 +178,86 @@ def run(module: str) -> int:
 
 # the verdicts of a module's last run (mutant -> status), which --recheck updates
 VERDICTS = "verdicts.json"
-RECHECK = ("survived", "no tests")  # not "not checked": on a partial run, the rest of it
+
+
+def _changed_tests(module: str) -> list[str]:
+    """The module's subset files that differ from the scratch copy its run used (new or
+    edited since): all of them where conftest.py changed."""
+    work = OUT / module
+
+    def differs(t: str) -> bool:
+        return not (work / t).exists() or (work / t).read_bytes() != (ROOT / t).read_bytes()
+
+    if differs("tests/conftest.py"):
+        return list(SUBSETS[module])
+    return [t for t in SUBSETS[module] if differs(t)]
+
+
+def _live(module: str, statuses: dict[str, str]) -> list[str]:
+    """The survivors (and untested) that no rule or reader has called equivalent."""
+    surv = [n for n, st in statuses.items() if st == "survived"]
+    d = diffs(module, surv)
+    live = [n for n in surv if not classify(d[n]) and n not in EQUIVALENT]
+    return sorted(live + [n for n, st in statuses.items() if st == "no tests"])
+
+
+def _mutmut(module: str, names: list[str], tests: list[str]) -> dict[str, str]:
+    """Run the named mutants in one mutmut call against ``tests``; today's statuses."""
+    work = OUT / module
+    text = (ROOT / "pyproject.toml").read_text()
+    (work / "pyproject.toml").write_text(text + _config(module, tests))
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(ARGS.jobs), *names]
+    with open(work / "mutmut.log", "a") as log:
+        subprocess.call(cmd, cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
+    # the next run compares against today's subset
+    (work / "pyproject.toml").write_text(text + _config(module, SUBSETS[module]))
+    return _mutmut_statuses(module)
 
 
 def recheck(module: str) -> int:
-    """Re-run only the mutants that survived (or that no test reached) against today's
-    tests, keeping every other verdict of the last run. Tests only ever added since then
-    cannot revive a killed mutant; mutmut itself would re-run every mutant of each function
-    that an edited test file reaches (most of a module: an hour for engine on two cores)."""
-    work = prepare(module)
+    """Bring a module's last run (partial or whole) up to today's source and tests, keeping
+    every verdict that cannot have changed:
+
+    1. every mutant of a function whose code changed (under today's numbering) and every
+       mutant not yet run, against the whole subset;
+    2. the live survivors (and the untested) against the test files new or edited since the
+       run only: a survivor passed every other test of the subset already, and tests only
+       ever added cannot revive a killed mutant.
+    mutmut alone would re-run every mutant of each function that an edited test file
+    reaches (most of a module: an hour for engine on two cores). Each stage is one mutmut
+    call: a call starts by resetting the verdicts that edited tests reach."""
+    work = OUT / module
     path = work / VERDICTS
+    if not (work / "mutants").exists():
+        raise SystemExit(f"--recheck: {module} has no earlier run (run it first)")
     if not path.exists():  # before mutmut resets any verdict for the edited tests
         path.write_text(json.dumps(_mutmut_statuses(module), indent=0))
+    tests = _changed_tests(module)  # before prepare copies today's tests over
+    src = f"eaip_torch/{module}.py"
+    old, new = _functions(work / src), _functions(ROOT / src)
+    changed = {f for f in old.keys() | new.keys() if old.get(f) != new.get(f)}
+    print(f"  functions changed since the run: {sorted(changed) or 'none'}", flush=True)
     before = json.loads(path.read_text())
-    names = sorted(n for n, st in before.items() if st in RECHECK)
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    # one mutmut call for all of them: each call starts by resetting the verdicts that the
-    # edited tests reach (a named run does not record the tests as seen), so a second call
-    # would undo the first one's
-    cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(ARGS.jobs), *names]
-    with open(work / "mutmut.log", "a") as log:
-        code = subprocess.call(cmd, cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
-    now = _mutmut_statuses(module)
-    after = {**before, **{n: now.get(n, before[n]) for n in names}}
-    path.write_text(json.dumps(after, indent=0))
-    return code
+    kept = {n: st for n, st in before.items() if _function_of(n) not in changed}
+    prepare(module, keep=True)
+    todo = sorted(n for n, st in kept.items() if st == "not checked")
+    todo += sorted(n for n in before if _function_of(n) in changed)
+    done: set[str] = set()
+    while todo:  # a second call: the changed functions' mutants that are new today
+        now = _mutmut(module, todo, SUBSETS[module])
+        kept.update({n: now[n] for n in todo if n in now})
+        done |= set(todo)
+        todo = sorted(n for n in now if _function_of(n) in changed and n not in done)
+        path.write_text(json.dumps(kept, indent=0))
+    names = [n for n in _live(module, kept) if n not in done]
+    print(f"  {len(names)} live or untested, against {tests or 'no changed test'}", flush=True)
+    if names and tests:
+        now = _mutmut(module, names, tests)
+        # a mutant no changed test reaches keeps its verdict ("no tests" here: others ran it)
+        kept.update({n: now[n] for n in names if now.get(n) not in (None, "no tests")})
+        path.write_text(json.dumps(kept, indent=0))
+    return 0
 
 
 def _functions(path: Path) -> dict[str, str]:
@@ -220,40 +275,6 @@ def _functions(path: Path) -> dict[str, str]:
 
 def _function_of(mutant: str) -> str:
     return mutant.rpartition("__mutmut_")[0].rpartition(".")[2]
-
-
-def continue_(module: str) -> int:
-    """Finish a partial run on a module edited since: keep the verdicts of the functions whose
-    code is unchanged and run the rest (not yet run, survived, no tests, and every mutant of a
-    changed function, under today's numbering), as --recheck does, in named mutmut calls."""
-    work = OUT / module
-    path = work / VERDICTS
-    if not path.exists():
-        raise SystemExit(f"--continue: {module} has no earlier run ({path} is missing)")
-    src = f"eaip_torch/{module}.py"
-    old, new = _functions(work / src), _functions(ROOT / src)
-    changed = {f for f in old.keys() | new.keys() if old.get(f) != new.get(f)}
-    print(f"  functions changed since the last run: {sorted(changed) or 'none'}", flush=True)
-    before = json.loads(path.read_text())
-    kept = {n: st for n, st in before.items() if _function_of(n) not in changed}
-    prepare(module, keep=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    todo = sorted(n for n, st in kept.items() if st in (*RECHECK, "not checked"))
-    todo += sorted(n for n in before if _function_of(n) in changed)
-    code, done = 0, set()
-    for _ in range(2):  # the second call: mutants of a changed function that are new today
-        with open(work / "mutmut.log", "a") as log:
-            cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(ARGS.jobs), *todo]
-            code |= subprocess.call(cmd, cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
-        now = _mutmut_statuses(module)
-        kept.update({n: now[n] for n in todo if n in now})
-        done |= set(todo)
-        # the changed functions' mutants under today's numbering that no call has run yet
-        todo = sorted(n for n in now if _function_of(n) in changed and n not in done)
-        path.write_text(json.dumps(kept, indent=0))
-        if not todo:
-            break
-    return code
 
 
 def _mutmut_statuses(module: str) -> dict[str, str]:
@@ -482,7 +503,7 @@ if __name__ == "__main__":
         "--continue",
         dest="cont",
         action="store_true",
-        help="finish a partial run on an edited module, keeping unchanged functions' verdicts",
+        help="the same as --recheck (which also finishes a partial run on an edited module)",
     )
     ARGS = p.parse_args()
     bad = [m for m in ARGS.modules if m not in SUBSETS]
@@ -491,10 +512,7 @@ if __name__ == "__main__":
     if not ARGS.report_only:
         for mod in ARGS.modules:
             print(f"mutating eaip_torch/{mod}.py ...", flush=True)
-            if ARGS.cont:
-                continue_(mod)
-            else:
-                recheck(mod) if ARGS.recheck else run(mod)
+            recheck(mod) if ARGS.recheck or ARGS.cont else run(mod)
     OUT.mkdir(parents=True, exist_ok=True)
     text = report(list(SUBSETS))
     (OUT / "report.md").write_text(text)
