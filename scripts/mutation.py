@@ -65,6 +65,7 @@ SUBSETS = {
         "tests/test_state_dict_compat.py",  # load_state_dict, files of earlier versions
         "tests/test_prediction_object.py",  # the Prediction object, prepare, predict(start=)
         "tests/test_eaip_setup.py",  # the EaIP's construction, its env, a fold's e* term
+        "tests/test_cov_reg_auto.py",  # cov_reg="auto": the shrinkage search (_select)
     ],
     # the prediction engine: the evidence terms, the fitted prior and its pipeline, and the
     # strategies (the kept tables against the per-call maths)
@@ -190,7 +191,15 @@ def _changed_tests(module: str) -> list[str]:
 
     if differs("tests/conftest.py"):
         return list(SUBSETS[module])
-    return [t for t in SUBSETS[module] if differs(t)]
+    # and the files added to the subset since (the run's selection is in its pyproject.toml)
+    pattern = r"^pytest_add_cli_args_test_selection = \[(.*)\]$"
+    m = re.search(pattern, _read(work / "pyproject.toml"), re.M)
+    ran = set(re.findall(r'"([^"]+)"', m.group(1))) if m else set()
+    return [t for t in SUBSETS[module] if differs(t) or t not in ran]
+
+
+def _read(path: Path) -> str:
+    return path.read_text() if path.exists() else ""
 
 
 def _live(module: str, statuses: dict[str, str]) -> list[str]:
