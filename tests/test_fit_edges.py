@@ -1,0 +1,242 @@
+"""Edges of InteractionPrimitive.fit checked against what the stored values mean: the demos'
+bounds, ``lengths`` (the rate and the raw lengths given to the held-out search), the
+standardisation's thresholds, the first frame's velocity, the stored theta and its moments
+against numpy, the cov_reg shrinkage (fixed and "auto") and the buffers fit stores with their
+dtypes. Small fits with explicit noise levels (fast)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import eaip_torch.primitives as primitives
+from eaip_torch.dmp import derivatives
+from eaip_torch.noise import COV_REG_GRID
+from eaip_torch.primitives import EnvironmentAdaptiveIP, InteractionPrimitive
+from tests.conftest import module_scope
+
+F64 = torch.float64
+
+
+def smooth_demos(s=6, t=40, n=3, seed=0):
+    """(S, T, N) smooth random trajectories: three sine modes plus a ramp per DoF."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.linspace(0, 1, t, dtype=F64)
+    c = torch.randn(s, n, 3, generator=g, dtype=F64)
+    y = sum(c[:, :, k, None] * torch.sin((k + 1) * math.pi * x) for k in range(3))
+    y = y + torch.linspace(0, 1, n, dtype=F64)[:, None] * x
+    return y.transpose(1, 2).contiguous()
+
+
+def ip(**kw):
+    kw.setdefault("n_basis", 5)
+    kw.setdefault("noise_var", 1e-3)
+    return InteractionPrimitive([0], **kw)
+
+
+def sigma(m):
+    f = m.theta_factor
+    return (f @ f.T).numpy()
+
+
+# --- the demos' bounds ----------------------------------------------------------------------
+def test_two_demonstrations_and_ten_frames_are_enough():
+    y = smooth_demos(s=2, t=10)
+    m = ip().fit(y)
+    assert m.demo_theta.shape[0] == 2
+    with pytest.raises(ValueError, match="at least 2 demonstrations"):
+        ip().fit(y[:1])
+    with pytest.raises(ValueError, match="at least 10 frames"):
+        ip().fit(smooth_demos(s=2, t=9))
+
+
+def test_frames_needed_are_half_the_basis_functions_rounded_down():
+    # n_basis = 23: at least 11 frames (23 // 2), so 11 frames are enough
+    y11 = smooth_demos(s=3, t=11)
+    ip(n_basis=23)._check_demos(y11)
+    # n_basis = 24: at least 12 frames, so 11 are too few
+    with pytest.raises(ValueError, match="frames"):
+        ip(n_basis=24)._check_demos(y11)
+    ip(n_basis=24)._check_demos(smooth_demos(s=3, t=12))
+
+
+def test_observed_dof_beyond_the_demos_is_refused_by_name():
+    y = smooth_demos(n=3)
+    with pytest.raises(ValueError, match=r"observed_dofs \[3\].*N=3"):
+        InteractionPrimitive([3], n_basis=5, noise_var=1e-3).fit(y)
+    InteractionPrimitive([2], n_basis=5, noise_var=1e-3).fit(y)  # the last DoF is fine
+
+
+# --- lengths ----------------------------------------------------------------------------------
+def test_rate_is_one_in_float64_without_lengths():
+    m = ip().fit(smooth_demos())
+    assert m.rate.dtype == F64
+    assert float(m.rate) == 1.0
+
+
+def test_rate_is_frames_over_mean_raw_length():
+    y = smooth_demos()
+    lens = [20, 30, 40, 50, 60, 3]
+    m = ip().fit(y, lengths=lens)
+    assert m.rate.dtype == F64
+    assert float(m.rate) == pytest.approx(40 / np.mean(lens), rel=1e-15)
+
+
+def test_eaip_passes_lengths_on():
+    y = smooth_demos()
+    env = torch.linspace(0, 1, 6, dtype=F64)[:, None]
+    m = EnvironmentAdaptiveIP([0], n_basis=5, noise_var=1e-3, env_noise_var=1e-2)
+    m.fit(y, env, lengths=[80] * 6)
+    assert float(m.rate) == pytest.approx(0.5, rel=1e-15)
+
+
+@pytest.mark.parametrize(
+    "lens",
+    [[40] * 5, [40] * 7, [40, 40, 40, 40, 40, 2], [2] * 6],
+    ids=["short", "long", "one_below_3", "all_below_3"],
+)
+def test_bad_lengths_are_refused(lens):
+    with pytest.raises(ValueError, match=r"lengths must have shape \(6,\)"):
+        ip().fit(smooth_demos(), lengths=lens)
+
+
+def test_raw_lengths_reach_the_held_out_search(monkeypatch):
+    seen = []
+    original = primitives.select_noise
+
+    def spy(fold_prior, z, lengths, *a, **kw):
+        seen.append(lengths.clone())
+        return original(fold_prior, z, lengths, *a, **kw)
+
+    monkeypatch.setattr(primitives, "select_noise", spy)
+    lens = [30, 35, 40, 45, 50, 55]
+    ip(noise_var="auto").fit(smooth_demos(), lengths=lens)
+    assert seen and all(torch.equal(v, torch.tensor(lens, dtype=F64)) for v in seen)
+    seen.clear()
+    ip(noise_var="auto").fit(smooth_demos())
+    assert seen and all(torch.equal(v, torch.full((6,), 40.0, dtype=F64)) for v in seen)
+
+
+# --- standardisation ------------------------------------------------------------------------
+@pytest.fixture(scope=module_scope)
+def odd_scales():
+    """DoF 0 ordinary; DoF 1 a tiny wiggle (1e-8) on a large offset (1e6): under the relative
+    threshold 1e-12 (1 + |loc|), so unit scale; DoF 2 alternating +-1.5e-12 about exactly 0:
+    above 1e-12 (1 + 0), so kept; DoF 3 constant."""
+    y = smooth_demos(s=6, t=40, n=4)
+    wiggle = smooth_demos(s=6, t=40, n=1, seed=1)[..., 0]
+    y[..., 1] = 1e6 + 1e-8 * wiggle
+    sign = torch.tensor([1.0, -1.0], dtype=F64).repeat(20)
+    y[..., 2] = 1.5e-12 * sign
+    y[..., 3] = 0.25
+    return y, ip().fit(y)
+
+
+def test_scale_thresholds_are_relative_to_the_offset(odd_scales):
+    y, m = odd_scales
+    std = y.numpy().reshape(-1, 4).std(0)
+    assert std[1] < 1e-6 and float(m.scale[1]) == 1.0
+    assert float(m.scale[2]) == pytest.approx(1.5e-12, rel=1e-12)
+    assert float(m.scale[3]) == 1.0
+    assert float(m.scale[0]) == pytest.approx(std[0], rel=1e-12)
+
+
+def test_forcing_scale_keeps_a_tiny_spread(odd_scales):
+    _, m = odd_scales
+    fs = m.forcing_scale
+    assert 0 < float(fs[1]) < 1e-3  # DoF 1's forcing is tiny (z ~ 1e-8): kept, not 1
+    assert float(fs[3]) == 1.0  # a constant DoF has no forcing: the unit fallback
+
+
+def test_shrinkage_adds_columns_only_where_a_parameter_varies(odd_scales):
+    y, _ = odd_scales
+    m = ip(cov_reg=0.5).fit(y)
+    theta = m.demo_theta.numpy()
+    var = theta.var(0)
+    assert (var == 0).any()  # the constant DoF's weights and goal are exactly 0
+    f = m.theta_factor
+    assert f.shape[1] == int(m.n_sample) + int((var > 0).sum())
+    assert bool((f.abs().sum(0) > 0).all())
+
+
+# --- theta, its moments and the first frame's velocity --------------------------------------
+def test_theta_and_moments_against_numpy():
+    y = smooth_demos()
+    m = ip().fit(y)
+    z = (y - m.loc) / m.scale
+    for i in range(6):  # each demonstration's DMP fit on its own
+        ref = m.dmp.fit(z[i : i + 1]).reshape(-1)
+        torch.testing.assert_close(m.demo_theta[i], ref, rtol=1e-12, atol=1e-12)
+    theta = m.demo_theta.numpy()
+    np.testing.assert_allclose(m.theta_mean.numpy(), theta.mean(0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(sigma(m), np.cov(theta.T, bias=True), rtol=1e-10, atol=1e-10)
+    assert int(m.n_sample) == np.linalg.matrix_rank(theta - theta.mean(0)) == 5
+
+
+def test_start_velocity_uses_the_dmp_savgol_window():
+    y = smooth_demos(t=40)
+    m = ip(savgol_window=9).fit(y)
+    z = (y - m.loc) / m.scale
+    v0 = derivatives(z, 1.0 / 39, "savgol", 9)[0][:, 0]  # the whole demos, window 9
+    torch.testing.assert_close(m.start_vel_mean, v0.mean(0), rtol=1e-10, atol=1e-10)
+
+
+def test_fixed_shrinkage_is_a_fraction_of_each_variance():
+    y = smooth_demos()
+    m = ip(cov_reg=0.5).fit(y)
+    theta = m.demo_theta.numpy()
+    ref = np.cov(theta.T, bias=True) + 0.5 * np.diag(theta.var(0))
+    np.testing.assert_allclose(sigma(m), ref, rtol=1e-10, atol=1e-12)
+    assert m.cov_reg_selected.numel() == 0 and m.cov_reg_selected.dtype == F64
+    assert m.cov_reg_curve.numel() == 0 and m.cov_reg_curve.dtype == F64
+
+
+# --- cov_reg="auto" -------------------------------------------------------------------------
+@pytest.fixture(scope=module_scope)
+def auto_cov():
+    y = smooth_demos()
+    return y, ip(cov_reg="auto").fit(y)
+
+
+def test_auto_cov_reg_stores_its_choice_and_curve(auto_cov):
+    _, m = auto_cov
+    c = m.cov_reg_selected
+    curve = m.cov_reg_curve
+    assert c.dtype == F64 and c.shape == () and curve.dtype == F64
+    assert curve.shape == (2, len(COV_REG_GRID))
+    assert curve[0].tolist() == list(COV_REG_GRID)
+    assert float(c) == COV_REG_GRID[int(curve[1].argmax())]
+    sel = m.noise_selection
+    assert sel.cov_reg == float(c) and math.isfinite(sel.score) and sel.seconds > 0
+
+
+def test_auto_cov_reg_prior_is_the_fixed_fit_at_its_choice(auto_cov):
+    y, m = auto_cov
+    c = float(m.cov_reg_selected)
+    assert c > 0  # these few demos choose a shrinkage: the prior is formed again with it
+    fixed = ip(cov_reg=c).fit(y)
+    torch.testing.assert_close(m.theta_factor, fixed.theta_factor, rtol=0, atol=0)
+    theta = m.demo_theta.numpy()
+    ref = np.cov(theta.T, bias=True) + c * np.diag(theta.var(0))
+    np.testing.assert_allclose(sigma(m), ref, rtol=1e-10, atol=1e-12)
+
+
+# --- the buffers of the noise selection -----------------------------------------------------
+def test_fixed_noise_leaves_empty_float64_buffers():
+    m = ip().fit(smooth_demos())
+    for name in primitives._SELECTION_BUFFERS + primitives._COV_REG_BUFFERS:
+        buf = getattr(m, name)
+        assert buf.numel() == 0 and buf.dtype == F64, name
+    assert m.noise_selection is None
+
+
+def test_auto_noise_buffers_and_selection():
+    m = ip(noise_var="auto").fit(smooth_demos())
+    assert m.noise_folds.dtype == F64 and m.noise_folds.tolist() == [6.0, 6.0]
+    assert m.env_noise_curve.numel() == 0 and m.env_noise_curve.dtype == F64
+    assert m.noise_curve.dtype == F64 and m.noise_curve.shape[0] == 2
+    assert m.noise_selected.dtype == F64
+    sel = m.noise_selection
+    assert sel.seconds > 0  # the fit's own selection, not one formed again from buffers
+    assert float(m.noise_selected) == sel.noise_var
