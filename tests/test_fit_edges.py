@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import module_scope
 
 import eaip_torch.primitives as primitives
 from eaip_torch.dmp import derivatives
 from eaip_torch.noise import COV_REG_GRID
 from eaip_torch.primitives import EnvironmentAdaptiveIP, InteractionPrimitive
-from tests.conftest import module_scope
 
 F64 = torch.float64
 
