@@ -67,6 +67,7 @@ SUBSETS = {
         "tests/test_eaip_setup.py",  # the EaIP's construction, its env, a fold's e* term
         "tests/test_cov_reg_auto.py",  # cov_reg="auto": the shrinkage search (_select)
         "tests/test_construction_edges.py",  # defaults, argument checks, _fit_env's scaling
+        "tests/test_fit_edges.py",  # fit: lengths, scales, theta's moments, the buffers
     ],
     # the prediction engine: the evidence terms, the fitted prior and its pipeline, and the
     # strategies (the kept tables against the per-call maths)
