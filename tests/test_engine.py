@@ -212,13 +212,57 @@ def test_a_stream_keeps_its_fit_until_reset(small_toy, toy):
 # --- the latent dimension ------------------------------------------------------------------
 def test_sample_factor_is_exact_with_min_s_minus_1_d_columns():
     g = torch.Generator().manual_seed(0)
-    for s, d in ((2, 9), (5, 9), (10, 9), (11, 9), (200, 9)):
+    # S - 1 < d, S = d (S - 1 just below d: still the complement's basis), S - 1 = d, S - 1 > d
+    for s, d in ((2, 9), (5, 9), (9, 9), (10, 9), (11, 9), (200, 9)):
         theta = torch.randn(s, d, dtype=torch.float64, generator=g)
         f = sample_factor(theta)
         assert f.shape == (d, min(s - 1, d))
         x = theta.numpy() - theta.numpy().mean(0)
         cov = x.T @ x / s
         np.testing.assert_allclose((f @ f.T).numpy(), cov, rtol=0, atol=1e-13 * np.abs(cov).max())
+
+
+def test_sample_factor_of_float32_demos_under_a_float64_default_is_float32_and_exact():
+    """A user who sets torch's default dtype to float64 and fits float32 parameters: the
+    factor's basis is made in theta's dtype, not the default one, so F is float32 and exact."""
+    g = torch.Generator().manual_seed(1)
+    theta = torch.randn(5, 9, dtype=torch.float64, generator=g).float()
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        f = sample_factor(theta)
+    finally:
+        torch.set_default_dtype(default)
+    assert f.dtype == torch.float32 and f.shape == (9, 4)
+    x = theta.double().numpy()
+    x = x - x.mean(0)
+    cov = x.T @ x / 5
+    f = f.double().numpy()
+    # float32 rounding: measured 1.3e-7 of the largest entry
+    np.testing.assert_allclose(f @ f.T, cov, rtol=0, atol=1.5e-6 * np.abs(cov).max())
+
+
+def test_truncate_factor_keeps_the_leading_eigenpairs_of_f_f_t():
+    """Against numpy's eigendecomposition of F F^T: the kept factor K (d, k) has K K^T =
+    V_k diag(w_k) V_k^T and the dropped fraction is the other eigenvalues' share of the trace;
+    a zero factor drops nothing (no 0 / 0), and a trace of exactly 1 is no special case."""
+    g = torch.Generator().manual_seed(2)
+    f = torch.randn(8, 6, dtype=torch.float64, generator=g)
+    kept, dropped = engine.truncate_factor(f, 3)
+    w, v = np.linalg.eigh((f @ f.T).numpy())
+    w, v = w[::-1], v[:, ::-1]
+    want = (v[:, :3] * w[:3]) @ v[:, :3].T
+    assert kept.shape == (8, 3)
+    k = kept.numpy()
+    # measured 1.2e-15 of the largest entry, and 7e-17 for the fraction
+    np.testing.assert_allclose(k @ k.T, want, rtol=0, atol=1e-14 * np.abs(want).max())
+    assert dropped == pytest.approx(w[3:].sum() / w.sum(), rel=0, abs=1e-15)
+    zero, none = engine.truncate_factor(torch.zeros(5, 3, dtype=torch.float64), 1)
+    assert none == 0.0 and zero.shape == (5, 1) and not zero.any()
+    half = 0.5 * torch.eye(4, dtype=torch.float64)  # singular values 1/2: a trace of exactly 1
+    assert float(torch.linalg.svdvals(half).square().sum()) == 1.0
+    kept, dropped = engine.truncate_factor(half, 1)
+    assert dropped == 0.75 and float(kept.square().sum()) == pytest.approx(0.25, rel=1e-15)
 
 
 def test_more_demonstrations_than_parameters_equals_dense_eq14():
