@@ -571,6 +571,58 @@ def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip
     torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=0)
 
 
+def test_reg_scale_rescales_the_shrinkage_columns_to_another_cov_reg(small_toy):
+    """The learner's route to another cov_reg without a refit: replace(reg_scale=a) multiplies
+    the regularised columns sqrt(c var) by a and leaves the sample factor's, so reg_scale
+    sqrt(c1 / c0) on a fit with cov_reg c0 is the fit with c1: the same factor and prediction."""
+    a = _fit(ep.InteractionPrimitive, small_toy, cov_reg=0.1)
+    b = _fit(ep.InteractionPrimitive, small_toy, cov_reg=0.4)
+    n = a.prior.n_sample
+    assert 0 < n < a.prior.rank == b.prior.rank
+    moved = a.prior.replace(reg_scale=torch.tensor(2.0, dtype=torch.float64))  # sqrt(0.4 / 0.1)
+    assert torch.equal(moved.theta_factor[:, :n], a.prior.theta_factor[:, :n])
+    want = b.prior.theta_factor
+    # the same products sqrt(0.1 var) 2 and sqrt(0.4 var): measured equal (0.0)
+    torch.testing.assert_close(moved.theta_factor, want, rtol=0, atol=1e-14 * float(want.abs().max()))
+    obs, _ = small_toy.observe(25)
+    z, _ = b.standardise_observed(obs)
+    got, ref = _prediction(moved, z), _prediction(b.prior, z)
+    assert torch.equal(got.t_star, ref.t_star)
+    torch.testing.assert_close(got.mean, ref.mean, rtol=0, atol=1e-12 * float(ref.mean.abs().max()))
+
+
+def test_build_prior_linearises_e_star_once_by_default(eaip):
+    """build_prior called without env_iterations (a caller of the engine's own function) gets
+    the model's documented default, one linearisation at the prior mean."""
+    base = {k: v for k, v in eaip.prior._base.items() if k != "env_iterations"}
+    assert engine.build_prior(**base).env_iterations == 1
+    assert eaip.config["env_iterations"] == eaip.prior.env_iterations == 1
+
+
+def test_placement_indices_take_the_reference_s_dtype(ip):
+    """Frame k of T' at k (t* - 1) / (T' - 1), in the prior's dtype whatever t*'s: a float64
+    t* on a float32 prior gives float32 indices."""
+    prior = copy.deepcopy(ip).float().prior
+    t_star = torch.tensor([7.0, 60.5, float(ip.length)], dtype=torch.float64)
+    idx = prior.placement_indices(5, t_star)
+    assert idx.dtype == torch.float32 and idx.shape == (3, 5)
+    want = np.arange(5)[None, :] * (t_star.numpy()[:, None] - 1) / 4
+    # float32 rounding at most (measured 0: these values are exact in float32)
+    np.testing.assert_allclose(idx.numpy(), want, rtol=1e-7, atol=0)
+
+
+def test_a_refined_t_star_keeps_the_dtw_s_cost_and_its_own_phase(ip, small_toy):
+    """engine.predict with the t* search (phase_refine > 0): the PhaseEstimate it returns has
+    the chosen t*'s phase and the open-end DTW's cost row, as without the search."""
+    prior = ip.prior
+    assert prior.phase_refine > 0
+    z, _ = ip.standardise_observed(_frames(small_toy, 25, 3))
+    pe = engine.predict(prior, z)[3]
+    dtw = prior.dtw(z)
+    assert pe.cost is not None and torch.equal(pe.cost, dtw.cost)
+    assert torch.equal(pe.phase, prior.phase_of(pe.t_star))
+
+
 @pytest.mark.parametrize("refine", [0.25, 0.0])
 def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monkeypatch, refine):
     """A batch searched a few items at a time (chunks of 2 of B = 4, and of B = 5 with the last
