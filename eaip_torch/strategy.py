@@ -54,8 +54,19 @@ def keeping():
 _VIEW_RANK = 48
 
 
+# the elements (about 32 MB of float64) that the temporaries of one chunk of a batched
+# search may take: the chunk size only bounds memory, it changes no result
+_CHUNK_ELEMENTS = 2**22
+
+
 def _nbytes(entry) -> int:
     return sum(x.nbytes for x in entry if isinstance(x, torch.Tensor))
+
+
+def _items_per_chunk(b: int, per_item: int) -> int:
+    """Items of a batch of ``b`` per chunk where each takes ``per_item`` elements: all of
+    them where they fit _CHUNK_ELEMENTS, else as many as fit, at least one."""
+    return min(b, max(1, _CHUNK_ELEMENTS // per_item))
 
 
 class PerCall:
@@ -87,11 +98,11 @@ class PerCall:
         chunk at a time keeps them near 32 MB however large B is."""
         b, kk = cand.shape
         n_obs, n, r, t = observed.shape[1], observed.shape[2], prior.rank, prior.length
-        if prior.obs_space == "position" and (t - 1) * n_obs * n * r <= 2**22:
+        if prior.obs_space == "position" and (t - 1) * n_obs * n * r <= _CHUNK_ELEMENTS:
             per_item = kk * (r * r + 4 * n_obs * n)
         else:
             per_item = kk * n_obs * n * r
-        return b if b * per_item <= 2**22 else max(1, 2**22 // per_item)
+        return _items_per_chunk(b, per_item)
 
     def frames_information(self, prior, observed, cand, with_lam=True) -> ev.Information:
         """The frames' Information (B, kk) at each candidate t* of cand (B, kk)."""
@@ -541,7 +552,7 @@ class KeptTables(PerCall):
             return super().chunk(prior, observed, cand, token)
         b, kk = cand.shape
         per_item = kk * (4 * prior.rank + 2 * observed.shape[2] + 8)
-        return b if b * per_item <= 2**22 else max(1, 2**22 // per_item)
+        return _items_per_chunk(b, per_item)
 
     @staticmethod
     def _maps_ok(observed, env_info) -> bool:

@@ -12,7 +12,7 @@ import torch
 from conftest import module_scope
 
 import eaip_torch as ep
-from eaip_torch import engine
+from eaip_torch import engine, strategy
 from eaip_torch.primitives import Prediction
 from eaip_torch.strategy import _VIEW_RANK, KeptTables, PerCall
 
@@ -197,19 +197,6 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
     assert drop or any(k[0] == "chol" for k in strat.tables)
 
 
-def test_a_batch_at_the_maps_budget_border_equals_per_call(ip, small_toy):
-    """A budget whose eighth is exactly one batch map's bytes (the maps do not fit, with
-    their mask byte): the batch prediction is the per-call one (today: TypeError)."""
-    obs, _ = small_toy.observe(25)
-    z, _ = ip.standardise_observed(obs)
-    r, n, m = ip.prior.rank, 2, 25 * 2
-    row = (m + n + 2) * (r + 1 + n) * 8
-    kept = ip.prior.replace(strategy=KeptTables(max_bytes=8 * row))
-    want = _prediction(ip.prior.replace(strategy=PerCall()), z)
-    # the same products in both strategies here: measured 0
-    _same(_prediction(kept, z), want, 1e-14)
-
-
 def test_chosen_lam_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
     """chosen_lam (the frames' Lambda that relinearisation reads where the search left it
     out) equals the Lambda of the frames' Information at the same t*, for both strategies."""
@@ -301,3 +288,134 @@ def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small
     band = kept.strategy.std(kept, 25, token, per_call.t_star, None)
     # the kept factors and the per-call ones: measured 3.7e-16 relative
     torch.testing.assert_close(band, per_call.std, rtol=4e-15, atol=0)
+
+
+@pytest.mark.parametrize("cls", [KeptTables, PerCall])
+def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
+    ip, small_toy, monkeypatch, cls
+):
+    """The chunk of a batched search only bounds its temporaries (strategy._CHUNK_ELEMENTS
+    elements): with the budget lowered, chunk gives an int in 1 ... B (1 where no item fits,
+    B where all do), the search runs in ceil(B / chunk) chunks, and the t*, mean and band
+    are those of the unchunked batch (chunks of one: each item predicted alone). The test
+    that shows every chunk size gives the same result (mutants that only resize chunks).
+
+    B = 8 (the toy's 6 and 2 again), so that 2**16 elements hold PerCall's position rows of
+    every t* ((T - 1) T' n r = 65450 here: the branch whose items take less) but not the
+    whole batch."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    z = torch.cat([z, z[:2]])
+    b = z.shape[0]
+    prior = ip.prior.replace(strategy=cls())
+    whole = _prediction(prior, z)
+    cand = prior.candidates(prior.dtw(z).t_star.to(z.dtype))
+    token = ("no env",)
+    seen = set()
+    for budget in (1, 2**7, 2**9, 2**13, 2**16, 2**22):
+        monkeypatch.setattr(strategy, "_CHUNK_ELEMENTS", budget)
+        p = prior.replace(strategy=cls())
+        chunk = p.strategy.chunk(p, z, cand, token)
+        assert type(chunk) is int and 1 <= chunk <= b, (budget, chunk)
+        if budget == 1:
+            assert chunk == 1  # no item fits: one at a time
+        if budget == 2**22:
+            assert chunk == b  # the default: the whole batch at once
+        if chunk in seen:
+            continue  # the prediction depends on the chunk size alone
+        seen.add(chunk)
+        calls = []
+        real = p.strategy.candidate_information
+
+        def counting(prior_, observed, *args, real=real, calls=calls):
+            calls.append(observed.shape[0])
+            return real(prior_, observed, *args)
+
+        p.strategy.candidate_information = counting
+        got = _prediction(p, z)
+        assert calls == [min(chunk, b - i) for i in range(0, b, chunk)], (chunk, calls)
+        # the same per-item maths in smaller batches (or alone): measured <= 1.9e-15 relative
+        _same(got, whole, 2e-14)
+    assert len(seen) == 3, seen  # one at a time, the whole batch and a size between
+
+
+@pytest.mark.parametrize("extra", [0, 1])
+def test_a_batch_at_the_maps_budget_border_keeps_the_maps_exactly_when_they_fit(
+    ip, small_toy, extra
+):
+    """A budget whose eighth is one batch map's bytes without (extra = 0) or with (extra =
+    1) its mask byte: the batch search keeps the maps exactly in the second case, as
+    _layout counts them, and the batch prediction is the per-call one in both (at 0:
+    TypeError before the fix of the border)."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    r, n, m = ip.prior.rank, 2, 25 * 2
+    row = (m + n + 2) * (r + 1 + n) * 8
+    kept = ip.prior.replace(strategy=KeptTables(max_bytes=8 * (row + extra)))
+    strat = kept.strategy
+    got_maps = []
+    real = strat.batch_maps
+    strat.batch_maps = lambda *a: got_maps.append(real(*a)) or got_maps[-1]
+    want = _prediction(ip.prior.replace(strategy=PerCall()), z)
+    got = _prediction(kept, z)
+    # the maps in one row a block: 8 blocks fit the budget, the batch's values are more
+    assert bool(got_maps) is bool(extra) and all(x is not None for x in got_maps)
+    # the same products in both strategies here: measured 0 (extra = 0), 1.3e-16 relative (1)
+    _same(got, want, 1e-14)
+
+
+@pytest.mark.parametrize("n_cand", [2, 1])
+def test_a_batch_search_over_one_or_two_candidates_equals_per_call(ip, small_toy, n_cand):
+    """phase_candidates = 2 (t_dtw x 0.75 and x 1.25; some items take the second) and 1 (the
+    search's fast path of one candidate): the kept batch search (its maps) gives the
+    per-call t*, mean and band."""
+    obs, _ = small_toy.observe(25)
+    z, _ = ip.standardise_observed(obs)
+    base = ip.prior.replace(phase_candidates=n_cand)
+    want = _prediction(base.replace(strategy=PerCall()), z)
+    kept = base.replace(strategy=KeptTables())
+    got = _prediction(kept, z)
+    assert any(k[0] == "maps" for k in kept.strategy.tables)  # the batch search's path
+    if n_cand == 2:
+        cand = base.candidates(base.dtw(z).t_star.to(z.dtype))
+        assert not torch.equal(want.t_star, cand[:, 0].long())  # not all the first candidate
+    # kept and per-call maths: measured <= 1.3e-16 relative
+    _same(got, want, 1e-14)
+
+
+def test_a_float32_batch_under_a_float64_default_is_the_float32_one(ip, small_toy):
+    """torch's default dtype float64 and a float32 model: the kept batch search (no e*: its
+    zero e* information made in the model's dtype) gives the prediction of the float32
+    default, in float32."""
+    obs, _ = small_toy.observe(25)
+    m32 = copy.deepcopy(ip).float()
+    want = m32.predict(obs)
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        m32.keep_tables = False
+        m32.keep_tables = True  # a fresh strategy: nothing kept from the float32 run
+        got = m32.predict(obs)
+    finally:
+        torch.set_default_dtype(default)
+    assert got.mean.dtype == torch.float32
+    # the same float32 products: measured 0
+    torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=0)
+    torch.testing.assert_close(got.std, want.std, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("max_bytes", [256 * 2**20, 0])
+def test_the_kept_placement_is_the_prior_s(ip, max_bytes):
+    """KeptTables.placement (T' frames placed for each candidate t*, unsorted and repeated)
+    is FittedPrior.placement itself, dtypes and shapes included: formed, read back, and
+    (max_bytes = 0: no row fits) formed per call."""
+    prior = ip.prior.replace(strategy=KeptTables(max_bytes=max_bytes))
+    c = torch.tensor([40, 2, ip.length, 40, 77])
+    want = prior.placement(25, c)
+    for _ in range(2):  # formed, then read from the kept table
+        got = prior.strategy.placement(prior, 25, c)
+        assert len(got) == len(want)
+        for x, y in zip(got[:6], want[:6], strict=True):
+            assert x.dtype == y.dtype and torch.equal(x, y)
+        assert got[6] == want[6]
+    assert any(k[0] == "place" for k in prior.strategy.tables) is (max_bytes > 0)
