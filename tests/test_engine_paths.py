@@ -583,7 +583,8 @@ def test_reg_scale_rescales_the_shrinkage_columns_to_another_cov_reg(small_toy):
     assert torch.equal(moved.theta_factor[:, :n], a.prior.theta_factor[:, :n])
     want = b.prior.theta_factor
     # the same products sqrt(0.1 var) 2 and sqrt(0.4 var): measured equal (0.0)
-    torch.testing.assert_close(moved.theta_factor, want, rtol=0, atol=1e-14 * float(want.abs().max()))
+    scale = float(want.abs().max())
+    torch.testing.assert_close(moved.theta_factor, want, rtol=0, atol=1e-14 * scale)
     obs, _ = small_toy.observe(25)
     z, _ = b.standardise_observed(obs)
     got, ref = _prediction(moved, z), _prediction(b.prior, z)

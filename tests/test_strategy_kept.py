@@ -149,15 +149,15 @@ def test_relinearising_a_linear_likelihood_kept_and_per_call_change_nothing(eaip
     z, _ = eaip.standardise_observed(obs)
     env = small_toy.test_env
     once = _prediction(eaip.prior.replace(strategy=PerCall()), z, env)
-    for strategy in (KeptTables(), PerCall()):
-        twice = eaip.prior.replace(env_iterations=2, strategy=strategy)
+    for strat in (KeptTables(), PerCall()):
+        twice = eaip.prior.replace(env_iterations=2, strategy=strat)
         for sl in (slice(0, 1), slice(None)):
             got = _prediction(twice, z[sl], env[sl])
             assert torch.equal(got.t_star, once.t_star[sl])
             scale = float(once.mean.abs().max())
             # relinearised at the posterior mean: measured <= 1.1e-15 of the largest value
             err = float((got.mean - once.mean[sl]).abs().max())
-            assert err <= 1e-14 * scale, (strategy, err / scale)
+            assert err <= 1e-14 * scale, (strat, err / scale)
 
 
 @pytest.mark.parametrize("max_bytes", [256 * 2**20, 2**23])
@@ -209,8 +209,8 @@ def test_chosen_lam_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
     scale = float(want.abs().max())
     # the same Gram product (kept or not): measured 0; 1e-14 allows a reordered sum
     torch.testing.assert_close(one, want[:1], rtol=0, atol=1e-14 * scale)
-    for strategy in (PerCall(), KeptTables()):
-        got = strategy.chosen_lam(prior, 25, t_star)
+    for strat in (PerCall(), KeptTables()):
+        got = strat.chosen_lam(prior, 25, t_star)
         torch.testing.assert_close(got, want, rtol=0, atol=1e-14 * scale)
 
 
