@@ -1,0 +1,203 @@
+"""KeptTables' table bookkeeping (eaip_torch/strategy.py): the layout of a table (whole or in
+blocks of consecutive t*) at the borders of its byte budget, rows read across blocks in any
+order, the eviction of the least recently used lengths and blocks, the kept constants, and
+fresh(). Kept tables are a cache: every row read must be the per-call one, and the bytes kept
+never exceed max_bytes. Written to kill the mutants of issue 15 part 4 (see
+docs/mutation-report.md)."""
+
+import pytest
+import torch
+from conftest import module_scope
+
+import eaip_torch as ep
+from eaip_torch import engine
+from eaip_torch.primitives import Prediction
+from eaip_torch.strategy import KeptTables, PerCall
+
+
+@pytest.fixture(scope=module_scope)
+def ip(small_toy):
+    m = ep.InteractionPrimitive(observed_dofs=[0, 1], noise_var=1e-3)
+    return m.fit(small_toy.train, lengths=small_toy.train_lengths)
+
+
+def _gram_row_bytes(prior):
+    """One row of the kept Gram table as _layout counts it: r x r float64 and a mask byte."""
+    return 1 + prior.rank**2 * prior.obs_pos_rows.element_size()
+
+
+def _gram_layout_key(prior):
+    return (((((prior.rank, prior.rank), prior.obs_pos_rows.dtype),)), prior.length)
+
+
+def _check_grams(kt, prior, n_obs, c):
+    """kt.grams of t* values c equals the prior's per-call Gram blocks, and the budget holds."""
+    got = kt.grams(prior, n_obs, c)
+    want = prior.position_grams(n_obs, c)
+    # the same products on a subset of the rows: measured 0
+    torch.testing.assert_close(got, want, rtol=1e-13, atol=0)
+    assert kt.nbytes <= kt.max_bytes
+
+
+def _prediction(prior, z):
+    """engine.predict wrapped as the model wraps it (the band on demand)."""
+    z_mean, chol, mean, pe, key = engine.predict(prior, z, None)
+    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
+
+
+def _lengths_kept(kt):
+    return {k[1] for k in kt.tables}
+
+
+@pytest.mark.parametrize(
+    "budget, want_per",
+    [
+        # (max_bytes as a function of one row's bytes rb and T + 1 = t1, rows per block)
+        (lambda rb, t1: 8 * rb - 1, None),  # one row exceeds max_bytes // 8: nothing kept
+        (lambda rb, t1: 8 * rb, 1),  # one row is exactly max_bytes // 8: blocks of one row
+        (lambda rb, t1: 8 * t1 * rb, "t1"),  # the whole table is exactly max_bytes // 8
+        (lambda rb, t1: 8 * t1 * rb - 1, 3),  # just over: blocks of (mb // 256) // rb rows
+        (lambda rb, t1: 512 * rb, 2),  # blocks of exactly (mb // 256) // rb = 2 rows
+    ],
+)
+def test_a_table_s_layout_at_the_borders_of_its_budget(ip, budget, want_per):
+    """_layout's (row bytes, rows per block) as its docstring and _rows' give them, cached in
+    _layouts; the rows read (t* spread over the whole horizon, unsorted, repeated) are the
+    per-call ones, and each block kept has exactly that many rows."""
+    prior = ip.prior
+    rb, t1 = _gram_row_bytes(prior), prior.length + 1
+    kt = KeptTables(max_bytes=budget(rb, t1))
+    c = torch.tensor([prior.length, 0, 57, 3, 57, 119, 2, 64])
+    _check_grams(kt, prior, 25, c)
+    _check_grams(kt, prior, 25, c)  # read back
+    want = (None, None) if want_per is None else (rb, t1 if want_per == "t1" else want_per)
+    assert kt._layouts[_gram_layout_key(prior)] == want
+    if want_per is None:
+        assert kt.tables == {}
+        return
+    per = want[1]
+    assert kt.tables
+    for key, entry in kt.tables.items():
+        assert key[:2] == ("gram", 25)
+        assert all(x.shape[0] == per for x in entry)
+        assert sum(x.nbytes for x in entry) == per * rb
+    assert {k[-1] for k in kt.tables} == {int(v) // per for v in c}
+
+
+@pytest.mark.parametrize("c", [[0, 4, 1], [4, 0, 1], [7, 6], [3, 5, 4], [5, 3, 4, 3]])
+def test_rows_in_any_order_within_one_block_or_across_blocks(ip, c):
+    """Blocks of 2 and of 3 rows: t* values unsorted, whose first and last lie in one block
+    while the others do not, or all in one block not yet made."""
+    prior = ip.prior
+    rb, t1 = _gram_row_bytes(prior), prior.length + 1
+    for mb in (512 * rb, 8 * t1 * rb - 1):  # 2, 3 rows per block
+        kt = KeptTables(max_bytes=mb)
+        _check_grams(kt, prior, 25, torch.tensor(c))
+        _check_grams(kt, prior, 25, torch.tensor(c[::-1]))
+
+
+def test_a_full_budget_keeps_exactly_max_bytes_and_drops_the_oldest_blocks(ip):
+    """Blocks of 2 rows under a budget of exactly 256 of them: filling every t* of 5 observed
+    lengths (305 blocks) keeps max_bytes exactly (a block goes only where the new one would
+    not fit), and those kept are the most recently used ones."""
+    prior = ip.prior
+    rb = _gram_row_bytes(prior)
+    kt = KeptTables(max_bytes=512 * rb)
+    every = torch.arange(0, prior.length + 1)
+    order = []
+    for n_obs in (5, 9, 14, 25, 40):
+        for lo in range(0, prior.length + 1, 8):  # in slices, as a loop would meet them
+            _check_grams(kt, prior, n_obs, every[lo : lo + 8])
+        order += [(n_obs, b) for b in range(61)]
+    assert kt.nbytes == kt.max_bytes
+    assert [(k[1], k[-1]) for k in kt.tables] == order[-256:]
+
+
+def test_more_observed_lengths_than_max_lengths_drop_the_least_recently_used(ip):
+    """max_lengths = 3 and 5 lengths, each with t* spread over the horizon (blocks of 3
+    rows): at most 3 lengths are kept, the least recently used one goes first, and a new
+    block of a length already kept drops no other length."""
+    prior = ip.prior
+    rb, t1 = _gram_row_bytes(prior), prior.length + 1
+    kt = KeptTables(max_bytes=8 * t1 * rb - 1, max_lengths=3)
+    c = torch.tensor([2, 40, 80, 120])
+    for n_obs in (5, 9, 14):
+        _check_grams(kt, prior, n_obs, c)
+    assert _lengths_kept(kt) == {5, 9, 14}
+    _check_grams(kt, prior, 5, c)  # 5 used again: 9 is now the least recently used
+    _check_grams(kt, prior, 5, torch.tensor([60]))  # a new block of 5 drops nothing
+    assert _lengths_kept(kt) == {5, 9, 14}
+    _check_grams(kt, prior, 25, c)
+    assert _lengths_kept(kt) == {5, 14, 25}
+    # blocks of 5 made before and after 25 are all kept
+    assert {k[-1] for k in kt.tables if k[1] == 5} == {int(v) // 3 for v in c} | {20}
+    _check_grams(kt, prior, 40, c)
+    assert _lengths_kept(kt) == {5, 25, 40}
+
+    one = KeptTables(max_bytes=8 * t1 * rb - 1, max_lengths=1)
+    for n_obs in (5, 9, 5):
+        _check_grams(one, prior, n_obs, c)
+        assert _lengths_kept(one) == {n_obs}
+
+
+def test_kept_predictions_under_a_small_budget_and_few_lengths_equal_per_call(ip, small_toy):
+    """Whole predictions from 4 observed lengths under a budget that keeps tables in blocks
+    and 2 lengths at most: the per-call ones, within the budget after every call."""
+    rb, t1 = _gram_row_bytes(ip.prior), ip.length + 1
+    kt = KeptTables(max_bytes=8 * t1 * rb - 1, max_lengths=2)
+    kept = ip.prior.replace(strategy=kt)
+    per_call = ip.prior.replace(strategy=PerCall())
+    for n_obs in (20, 45, 70, 20, 100):
+        obs, _ = small_toy.observe(n_obs)
+        z, _ = ip.standardise_observed(obs)
+        for i in range(2):
+            a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
+            assert torch.equal(a.t_star, b.t_star)
+            # measured 1e-16 relative
+            for x, y in ((a.mean, b.mean), (a.std, b.std)):
+                assert float((x - y).abs().max()) <= 1e-12 * float(y.abs().max())
+            assert kt.nbytes <= kt.max_bytes
+        assert len(_lengths_kept(kt)) <= 2
+
+
+def test_a_constant_is_made_once_and_replaces_those_of_its_kind(ip):
+    """_keep_const makes a value once per key, keeps it in consts, and a new key of the
+    same kind (key[0]) drops the earlier ones; std_pairs reads the kept pairs."""
+    kt = KeptTables()
+    made = []
+
+    def make(v):
+        def f():
+            made.append(v)
+            return torch.tensor([float(v)])
+
+        return f
+
+    a = kt._keep_const(("k", 1), make(1))
+    assert kt._keep_const(("k", 1), make(99)) is a
+    assert made == [1] and kt.consts[("k", 1)] is a
+    kt._keep_const(("other",), make(3))
+    b = kt._keep_const(("k", 2), make(2))
+    assert made == [1, 3, 2]
+    assert set(kt.consts) == {("other",), ("k", 2)} and kt.consts[("k", 2)] is b
+    pairs = kt.std_pairs(ip.prior)
+    assert kt.std_pairs(ip.prior) is pairs and kt.consts[("std pairs",)] is pairs
+
+
+def test_the_smallest_budgets_are_accepted_and_fresh_keeps_them(ip):
+    """max_bytes = 0 (nothing kept: every row per call) and max_lengths = 1 are valid;
+    below them a ValueError names the argument. fresh() is empty, with the same budget."""
+    zero = KeptTables(max_bytes=0)
+    _check_grams(zero, ip.prior, 25, torch.tensor([3, 90]))
+    assert zero.tables == {} and zero.nbytes == 0
+    assert KeptTables(max_lengths=1).max_lengths == 1
+    with pytest.raises(ValueError, match="max_bytes"):
+        KeptTables(max_bytes=-1)
+    with pytest.raises(ValueError, match="max_lengths"):
+        KeptTables(max_lengths=0)
+    kt = KeptTables(max_bytes=12345, max_lengths=3)
+    _check_grams(kt, ip.prior, 25, torch.tensor([3, 90]))
+    new = kt.fresh()
+    assert isinstance(new, KeptTables) and new is not kt
+    assert (new.max_bytes, new.max_lengths) == (12345, 3)
+    assert new.tables == {} and new.consts == {} and new._layouts == {}
