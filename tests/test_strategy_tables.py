@@ -34,8 +34,8 @@ def _check_grams(kt, prior, n_obs, c):
     """kt.grams of t* values c equals the prior's per-call Gram blocks, and the budget holds."""
     got = kt.grams(prior, n_obs, c)
     want = prior.position_grams(n_obs, c)
-    # the same products on a subset of the rows: measured 0
-    torch.testing.assert_close(got, want, rtol=1e-13, atol=0)
+    # the same products on a subset of the rows: measured 0 (budgets and t* of these tests)
+    torch.testing.assert_close(got, want, rtol=1e-14, atol=0)
     assert kt.nbytes <= kt.max_bytes
 
 
@@ -153,9 +153,9 @@ def test_kept_predictions_under_a_small_budget_and_few_lengths_equal_per_call(ip
         for i in range(2):
             a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
             assert torch.equal(a.t_star, b.t_star)
-            # measured 1e-16 relative
+            # measured 1.4e-14 relative to the largest value (mean and band)
             for x, y in ((a.mean, b.mean), (a.std, b.std)):
-                assert float((x - y).abs().max()) <= 1e-12 * float(y.abs().max())
+                assert float((x - y).abs().max()) <= 1e-13 * float(y.abs().max())
             assert kt.nbytes <= kt.max_bytes
         assert len(_lengths_kept(kt)) <= 2
 
