@@ -96,6 +96,8 @@ SUBSETS = {
         "tests/test_primitives.py",
         "tests/test_reference_eq14.py",
         "tests/test_strategy_kept.py",  # kept == per-call off the default routes (issue 15)
+        "tests/test_strategy_tables.py",  # the tables' blocks, layouts and eviction
+        "tests/test_strategy_search.py",  # the kept candidate search against per-call
     ],
 }
 
