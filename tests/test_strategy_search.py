@@ -73,16 +73,17 @@ def _search(prior, z, cand, env):
     ek, token = kept.env_information(prior, ez)
     ep_, _ = PerCall().env_information(prior, ez)
     if ez is not None:
-        # the same products: measured <= 4e-16 relative
-        _close(ek.lam, ep_.lam, 1e-13, "env lam")
-        _info_close(ek, ep_, 1e-13, "env info")
+        # the same products: measured <= 2.2e-16 relative
+        _close(ek.lam, ep_.lam, 2e-15, "env lam")
+        _info_close(ek, ep_, 2e-15, "env info")
     llk, infok, cholk = kept.candidate_information(prior, z, cand, ek, token)
     llp, infop, cholp = PerCall().candidate_information(prior, z, cand, ep_, None)
-    # kept and per-call maths: measured <= 1e-13 relative (ll of a few hundred)
+    # kept and per-call maths, relative to the largest value (at least 1), over this file:
+    # measured ll <= 2.8e-12, frames' eta, quad, log det R <= 7.7e-13, factors <= 6.4e-16
     _close(llk, llp, 1e-11, "ll")
-    _info_close(infok, infop, 1e-11, "frames")
+    _info_close(infok, infop, 5e-12, "frames")
     if cholk is not None and cholp is not None:
-        _close(cholk, cholp, 1e-11, "chol")
+        _close(cholk, cholp, 5e-15, "chol")
     return llk
 
 
@@ -100,6 +101,9 @@ def _inputs(m, d, n_obs, b):
     [256 * 2**20, 2**20, 2**15],  # default; no candidate set; no batch maps
 )
 def test_the_kept_search_equals_per_call_on_each_route(models, small_toy, name, max_bytes):
+    """IP and EaIP (k = 1, 2), two observed lengths, single and batched searches over many,
+    one or two candidates, cold and warm, under the default budget, one too small for a
+    candidate set (the per-t* tables) and one too small for the batch maps (per value)."""
     m = models[name]
     prior = m.prior.replace(strategy=KeptTables(max_bytes=max_bytes))
     for n_obs in (25, 40):
@@ -116,6 +120,8 @@ def test_the_kept_search_equals_per_call_on_each_route(models, small_toy, name, 
 def test_a_batch_needing_gradients_takes_the_per_value_path_and_equals_per_call(
     models, small_toy, name
 ):
+    """An observation that needs gradients (see _maps_ok): the batch search is not used,
+    the per-value one equals PerCall and carries the gradient."""
     m = models[name]
     prior = m.prior.replace(strategy=KeptTables())
     z, cand = _inputs(m, small_toy, 25, 3)
