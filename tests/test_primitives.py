@@ -148,7 +148,9 @@ def test_degenerate_data_gives_no_nan():
     demos[..., 2] = 4.0  # a DoF constant across every demonstration
     env = torch.full((5, 1), 0.8, dtype=torch.float64)  # identical environment
     m = ep.EnvironmentAdaptiveIP(observed_dofs=[0]).fit(demos, env)
-    pred = m.predict(demos[0, :20, :1], env=torch.tensor([0.9]))
+    # an e* the demonstrations never varied: a finite prediction, and the warning that says so
+    with pytest.warns(UserWarning, match="the model learned nothing about this dimension"):
+        pred = m.predict(demos[0, :20, :1], env=torch.tensor([0.9]))
     for t in (pred.mean, pred.std, pred.posterior.mean):
         assert torch.isfinite(t).all()
     assert torch.allclose(pred.mean[..., 2], torch.full((60,), 4.0, dtype=torch.float64))
