@@ -93,3 +93,21 @@ def test_a_fold_keeps_a_learned_likelihood_as_fitted(small_toy, eaip):
     part = {**_env_part(eaip, small_toy.train_env), "likelihood": MLPEnvironmentLikelihood()}
     keep = torch.arange(eaip.demo_theta.shape[0]) != 0
     assert eaip._fold_env(part, eaip.demo_theta, keep) is part
+
+
+class _NoNoiseYet(ep.EnvironmentLikelihood):
+    """A user's likelihood before its fit: it has not set noise_var at all."""
+
+    def fit(self, theta, env):  # pragma: no cover - never called here
+        raise NotImplementedError
+
+    def forward(self, theta):  # pragma: no cover - never called here
+        raise NotImplementedError
+
+
+def test_a_likelihood_that_has_not_set_noise_var_is_named_before_a_prediction(eaip, small_toy):
+    m = copy.deepcopy(eaip)
+    m.env_likelihood = _NoNoiseYet()
+    obs, _ = small_toy.observe(25)
+    with pytest.raises(RuntimeError, match=r"its noise_var is NoneType, not \(1,\) for the 1"):
+        m.predict(obs[0], env=small_toy.test_env[0])
