@@ -255,12 +255,18 @@ class _Setting:
     def __get__(self, obj, owner=None):
         if obj is None:
             return self
-        return obj._config[self.name]
+        spec = obj._config[self.name]
+        chosen = self._chosen(obj) if isinstance(spec, str) and spec == AUTO else None
+        return spec if chosen is None else chosen
+
+    def _chosen(self, obj):
+        """The value a fit chose for a setting given as "auto" (None: nothing chosen yet)."""
+        return None
 
     def __set__(self, obj, value):
         raise AttributeError(
             f"{self.name} is fixed when the model is built (the fit depends on it): build a new "
-            f"model, e.g. type(model)(**{{**model.config, {self.name!r}: value}}), and fit it"
+            f"model, e.g. type(model)(**{{**model.config, {self.name!r}: {value!r}}}), and fit it"
         )
 
 
@@ -305,13 +311,8 @@ class _NoiseVar(_Setting):
     def __init__(self):
         super().__init__("noise_var", _NoiseVar.__doc__)
 
-    def __get__(self, obj, owner=None):
-        if obj is None:
-            return self
-        spec = obj._config["noise_var"]
-        if spec == AUTO and obj._prior is not None:
-            return float(obj._prior.noise_var)
-        return spec
+    def _chosen(self, obj):
+        return None if obj._prior is None else float(obj._prior.noise_var)
 
     def __set__(self, obj, value):
         value = _check_noise(value)
@@ -346,13 +347,8 @@ class _CovReg(_Setting):
     def __init__(self):
         super().__init__("cov_reg", _CovReg.__doc__)
 
-    def __get__(self, obj, owner=None):
-        if obj is None:
-            return self
-        spec = obj._config["cov_reg"]
-        if spec == AUTO and obj.cov_reg_selected.numel():
-            return float(obj.cov_reg_selected)
-        return spec
+    def _chosen(self, obj):
+        return float(obj.cov_reg_selected) if obj.cov_reg_selected.numel() else None
 
 
 def _check_refine(v):

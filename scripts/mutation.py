@@ -255,7 +255,8 @@ def recheck(module: str) -> int:
     kept = {n: st for n, st in before.items() if _function_of(n) not in changed}
     prepare(module, keep=True)
     todo = sorted(n for n, st in kept.items() if st == "not checked")
-    todo += sorted(n for n in before if _function_of(n) in changed)
+    # (a function gone since has no mutants today: its verdicts go with it)
+    todo += sorted(n for n in before if _function_of(n) in changed and _function_of(n) in new)
     done: set[str] = set()
     while todo:  # a second call: the changed functions' mutants that are new today
         now = _mutmut(module, todo, SUBSETS[module])
