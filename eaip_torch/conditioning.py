@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from . import evidence as ev
+from .present import apply_mean as apply_present
 from ._checks import as_tensor, check_posterior
 
 
@@ -205,6 +206,7 @@ def condition_on(pred, info: ev.Information):
     y0 = start_positions(pred)
     check_posterior(z_new, y0)
     mean = pred.prior.mean_trajectory(y0, z_new)
+    mean = apply_present(pred.prior, pred._present, mean, z_new)
     return type(pred)(
         mean.squeeze(0) if pred._squeeze else mean,
         pred.phase,
@@ -214,6 +216,7 @@ def condition_on(pred, info: ev.Information):
         new_chol,
         pred._squeeze,
         None,
+        pred._present,
     )
 
 
@@ -226,16 +229,18 @@ def via_information(pred, steps, values, dofs=None, noise_var=1e-6) -> ev.Inform
     b = None if pred._squeeze else int(pred._z_mean.shape[0])
     v = check_values(values, b, t.numel(), len(d), scalar, p.loc.dtype)
     zv = (v - p.loc[d]) / p.scale[d]
-    return ev.via_points(p, t, d, zv, start_positions(pred), nv)
+    return ev.via_points(p, t, d, zv, start_positions(pred), nv, pred._present)
 
 
 def positions_affine(pred, steps):
     """``Prediction.positions_affine``: see there."""
     p = pred.prior
     t, _ = check_steps(steps, p.length, allow_start=True)  # at step 0 the rows are zero
-    rows, offset = ev.positions_at_steps(p, t, list(range(p.n_dofs)), start_positions(pred))
+    rows, offset = ev.positions_at_steps(
+        p, t, list(range(p.n_dofs)), start_positions(pred), pred._present
+    )
     b = offset.shape[0]
-    rows = (rows * p.scale[:, None]).unsqueeze(0).expand(b, *rows.shape)
+    rows = (rows * p.scale[:, None]).expand(b, *rows.shape[-3:])
     return offset * p.scale + p.loc, rows
 
 
@@ -343,7 +348,7 @@ def within_limits(pred, lower, upper, dofs=None, margin=0.01, noise_var=1e-6, ma
                 sel = dof_j == jj
                 vals = torch.tensor([pins[k] for k in keys if k[1] == jj], dtype=p.loc.dtype)
                 zv = ((vals - p.loc[d[jj]]) / p.scale[d[jj]]).reshape(1, -1, 1)
-                info = info + ev.via_points(p, steps[sel], [d[jj]], zv, y0, nv)
+                info = info + ev.via_points(p, steps[sel], [d[jj]], zv, y0, nv, item._present)
             cur = condition_on(item, info)
         exc = _excursion(cur.mean[:, d], lo, hi)
         exc[0] = 0
@@ -378,6 +383,7 @@ def _item(pred, i: int):
         pred._chol[i : i + 1],
         True,
         None,
+        None if pred._present is None else pred._present.select(slice(i, i + 1)),
     )
 
 

@@ -32,6 +32,7 @@ import torch
 from torch.nn.functional import embedding_bag
 
 from . import evidence as ev
+from . import present as pr
 from ._checks import as_tensor, check_finite, check_start
 from .dmp import derivatives
 from .gaussian import latent_factor
@@ -50,6 +51,8 @@ _LIGHT = {
     "env_iterations",
     "env_likelihood",
     "env_noise_override",
+    "phase_search",
+    "from_present",
 }
 
 # from this batch size on, the std band takes the products-of-pairs route
@@ -533,6 +536,24 @@ class FittedPrior:
         values spread over t_dtw (1 -/+ phase_refine), rounded and kept in 2 ... T."""
         return (t_dtw.unsqueeze(-1) * self.cand_grid).round_().clamp_(2, self.length)
 
+    def phase_centre(self, n_obs: int) -> float | None:
+        """The t* at which T' = ``n_obs`` frames end at the demonstrations' typical rate (the
+        phase prior's centre), or None without a phase prior."""
+        if self.rate_prior is None:
+            return None
+        return 1.0 + (n_obs - 1) * math.exp(float(self.rate_prior[0]))
+
+    def phase_log_prior(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor | None:
+        """log p(t*) (up to a constant) of candidates cand (..., kk) for T' = ``n_obs``
+        frames: the log of the rate (t* - 1) / (T' - 1) they imply is normal with the
+        demonstrations' mean and predictive spread of log (T - 1) / (L - 1) over their raw
+        lengths L (``fit(..., lengths=...)``); None (flat) where no lengths were given."""
+        if self.rate_prior is None:
+            return None
+        mean, sd = self.rate_prior[0], self.rate_prior[1]
+        u = torch.log((cand - 1).clamp_min(0.5) / (n_obs - 1))
+        return -0.5 * ((u - mean) / sd).square()
+
     def phase_of(self, t_star: torch.Tensor) -> torch.Tensor:
         return torch.exp(
             t_star.to(self.reference.dtype) * (-self.dmp.alpha_x * self.dmp.tau / self.length)
@@ -639,6 +660,9 @@ def build_prior(
     env_noise_override=None,
     reg_scale=None,
     strategy=None,
+    phase_search="global",
+    from_present=True,
+    rate_prior=None,
 ) -> FittedPrior:
     """The :class:`FittedPrior` of fitted tensors and hyperparameters: the DMP operators and
     every table a prediction reads, formed once. ``reg_scale`` (0-dim) multiplies the
@@ -674,8 +698,12 @@ def build_prior(
         "env_scale",
         "env_iterations",
         "env_noise_override",
+        "phase_search",
+        "from_present",
     ):
         set_(name, base[name])
+    rp = None if rate_prior is None or rate_prior.numel() != 2 else rate_prior
+    set_("rate_prior", None if rp is None else rp.to(theta_mean.dtype))
     set_("observed_dofs", tuple(observed_dofs))
     set_("rate", float(rate))
     if reg_scale is not None:
@@ -783,33 +811,55 @@ def conditioned(
     return z_mean, chol
 
 
-def search_phase(prior: FittedPrior, observed: torch.Tensor, env_info, token, information=True):
+def search_phase(
+    prior: FittedPrior, observed: torch.Tensor, env_info, token, information=True, t_star=None
+):
     """Eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that maximises the log
-    evidence of the observation (and e*) among candidates around it.
+    evidence of the observation (and e*) among candidates around it. A known ``t_star`` (B,)
+    long replaces the search: its information alone is formed.
 
     Returns (PhaseEstimate, the frames' Information at that t* (lam None where the strategy
     keeps the factor), chol): chol (B, r, r) is the Cholesky factor of I + the summed Lambda
     where the search formed it or the strategy keeps it, else None."""
-    pe = prior.dtw(observed)
-    refine = prior.phase_refine > 0
-    if not (refine or information):
+    if t_star is not None:
+        pe = PhaseEstimate(t_star=t_star, phase=prior.phase_of(t_star), cost=None)
+        cand = t_star.to(observed.dtype).unsqueeze(-1)
+    elif prior.phase_refine > 0 and prior.phase_search == "global":
+        return _global_search(prior, observed, env_info, token, information)
+    else:
+        pe = prior.dtw(observed)
+        if not (prior.phase_refine > 0 or information):
+            return pe, None, None
+        t_dtw = pe.t_star.to(observed.dtype)
+        cand = prior.candidates(t_dtw) if prior.phase_refine > 0 else t_dtw.unsqueeze(-1)
+    best, info, chol = _pick(prior, observed, cand, env_info, token)
+    if cand.shape[1] > 1:
+        pe = PhaseEstimate(t_star=best, phase=prior.phase_of(best), cost=pe.cost)
+    if not information:
         return pe, None, None
+    if chol is None:
+        chol = prior.strategy.chosen_chol(prior, observed.shape[1], pe.t_star, env_info, token)
+    return pe, info, chol
+
+
+def _pick(prior, observed, cand, env_info, token, log_prior=None):
+    """(t* (B,) long, the frames' Information there, chol or None) of the candidate of
+    largest log evidence (plus ``log_prior`` (B, kk), the phase prior) among cand (B, kk)."""
     b = observed.shape[0]
-    t_dtw = pe.t_star.to(observed.dtype)
-    cand = prior.candidates(t_dtw) if refine else t_dtw.unsqueeze(-1)
     strat = prior.strategy
     chunk = 1 if b == 1 else strat.chunk(prior, observed, cand, token)
     if chunk >= b:  # one chunk (a single prediction always): no slicing, nothing to join
         ll, info, chol = strat.candidate_information(prior, observed, cand, env_info, token)
-        pick, info, chol = _best_candidate(ll, info, chol)
+        pick, info, chol = _best_candidate(ll, info, chol, log_prior)
     else:
         parts = []
         for i in range(0, b, chunk):
             sl = slice(i, i + chunk)
             ext = None if env_info is None else env_info.select(sl)
+            bias = None if log_prior is None else log_prior[sl]
             parts.append(
                 _best_candidate(
-                    *strat.candidate_information(prior, observed[sl], cand[sl], ext, token)
+                    *strat.candidate_information(prior, observed[sl], cand[sl], ext, token), bias
                 )
             )
         infos = [p[1] for p in parts]
@@ -830,25 +880,65 @@ def search_phase(prior: FittedPrior, observed: torch.Tensor, env_info, token, in
             logdet,
             infos[0].m,
         )
-    if refine:
-        if isinstance(pick, int):
-            best = cand[:, pick].long()
-        else:
-            best = cand.gather(1, pick.unsqueeze(-1)).squeeze(-1).long()
-        pe = PhaseEstimate(t_star=best, phase=prior.phase_of(best), cost=pe.cost)
+    if isinstance(pick, int):
+        best = cand[:, pick].long()
+    else:
+        best = cand.gather(1, pick.unsqueeze(-1)).squeeze(-1).long()
+    return best, info, chol
+
+
+# the refinement rounds of the global search: offsets of the best t* so far, in steps
+_ROUND = torch.arange(-3, 4)
+
+
+def _global_search(prior, observed, env_info, token, information=True):
+    """The t* of largest posterior probability over the whole admissible range 2 ... T:
+    the log evidence of the frames (and e*) plus the phase prior's log density
+    (:meth:`FittedPrior.phase_log_prior`), coarse to fine.
+
+    The coarse round tries ``phase_candidates`` values spread evenly over 2 ... T, the
+    phase prior's centre and open-end DTW's estimate (eq 5); each later round tries the best
+    so far and 3 values either side of it, at a quarter of the last round's spacing, down to
+    whole frames. A t* that is never the best of a round is never looked at closely: the
+    coarse spacing (T / ``phase_candidates``) is the resolution at which the evidence must
+    single out the right region."""
+    b, n_obs = observed.shape[0], observed.shape[1]
+    t = prior.length
+    dtype = observed.dtype
+    pe = prior.dtw(observed)
+    k = prior.phase_candidates
+    grid = torch.linspace(2, t, k, dtype=dtype, device=observed.device)
+    centre = prior.phase_centre(n_obs)
+    extra = [pe.t_star.to(dtype).unsqueeze(-1)]
+    if centre is not None:
+        extra.append(torch.full((b, 1), float(centre), dtype=dtype, device=observed.device))
+    cand = torch.cat([grid.expand(b, k), *extra], 1).round_().clamp_(2, t)
+    step = (t - 2) / max(k - 1, 1)
+    offsets = _ROUND.to(dtype=dtype, device=observed.device)
+    while True:
+        best, info, chol = _pick(
+            prior, observed, cand, env_info, token, prior.phase_log_prior(n_obs, cand)
+        )
+        if step <= 1:
+            break
+        step = max(1.0, math.ceil(step / 4))
+        cand = (best.to(dtype).unsqueeze(-1) + step * offsets).clamp_(2, t)
+    pe = PhaseEstimate(t_star=best, phase=prior.phase_of(best), cost=pe.cost)
     if not information:
         return pe, None, None
     if chol is None:
-        chol = strat.chosen_chol(prior, observed.shape[1], pe.t_star, env_info, token)
+        chol = prior.strategy.chosen_chol(prior, n_obs, best, env_info, token)
     return pe, info, chol
 
 
-def _best_candidate(ll, info: ev.Information, chol):
+def _best_candidate(ll, info: ev.Information, chol, log_prior=None):
     """(pick, the Information at it (B, ...), chol (B, r, r) or None) of one chunk of the
-    search: the candidate of largest log evidence ``ll`` (B, kk) per item (the only one where
-    ll is None). ``pick`` is an int where every item takes the same index (one item, or one
+    search: the candidate of largest log evidence ``ll`` (B, kk) plus ``log_prior`` per item
+    (the only one where ll is None). ``pick`` is an int where every item takes the same index (one item, or one
     candidate), else a (B,) long tensor."""
     n_i = info.eta.shape[0]
+    if ll is not None and log_prior is not None:
+        ll = ll + log_prior
     if ll is None:  # the single candidate
         pick, sel = 0, (slice(None), 0)
     elif n_i == 1:  # one item: plain slicing is cheaper than a gather
@@ -870,14 +960,20 @@ def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
-def predict(prior: FittedPrior, z_obs: torch.Tensor, env=None, start=None):
+def predict(
+    prior: FittedPrior, z_obs: torch.Tensor, env=None, start=None, t_star=None, robot_z=None
+):
     """One prediction from standardised frames (B, T', n): (z_mean (B, r), chol (B, r, r),
-    mean (B, T, N), PhaseEstimate, std_key) where std_key = (T', token) names the band the
-    strategy keeps for the chosen t*, or None."""
+    mean (B, T, N), PhaseEstimate, std_key, present) where std_key = (T', token) names the
+    band the strategy keeps for the chosen t*, or None, and ``present`` is the continuation
+    from the present state (:mod:`eaip_torch.present`) or None (``from_present`` off).
+    ``t_star`` (B,) long: a known phase, checked by :func:`check_t_star`, used instead of
+    the search; ``robot_z`` (B, N - n): the robot DoFs' measured, standardised positions at
+    t*, which their future then continues from."""
     b = z_obs.shape[0]
     ez = prior.check_env(env, b) if prior.uses_env else None
     env_info, token = prior.strategy.env_information(prior, ez)
-    pe, frames, chol = search_phase(prior, z_obs, env_info, token)
+    pe, frames, chol = search_phase(prior, z_obs, env_info, token, t_star=t_star)
     relin = ez is not None and prior.env_iterations > 1
     z_mean, chol = conditioned(
         prior,
@@ -889,11 +985,46 @@ def predict(prior: FittedPrior, z_obs: torch.Tensor, env=None, start=None):
     )
     if start is None:
         mean = prior.mean_default_start(z_mean, z_obs[:, 0])
+        y0 = None
     else:
-        mean = prior.mean_trajectory(prior.start_positions(z_obs[:, 0], start), z_mean)
+        y0 = prior.start_positions(z_obs[:, 0], start)
+        mean = prior.mean_trajectory(y0, z_mean)
+    present = None
+    if prior.from_present or robot_z is not None:
+        ts = pe.t_star.long()
+        if prior.from_present:
+            present = pr.observed_present(prior, z_obs, ts)
+        if robot_z is not None:
+            if y0 is None:
+                y0 = prior.start_positions(z_obs[:, 0])
+            present = pr.merge(present, pr.robot_present(prior, robot_z, ts, y0))
+        mean = pr.apply_mean(prior, present, mean, z_mean)
     keeps = prior.strategy.keeps(prior, token) and not relin
     std_key = (z_obs.shape[1], token) if keeps else None
-    return z_mean, chol, mean, pe, std_key
+    return z_mean, chol, mean, pe, std_key, present
+
+
+def check_t_star(t_star, batch: int, length: int, device=None) -> torch.Tensor:
+    """A known phase ``t_star`` (an int, or (B,) ints) as a (B,) long tensor in 2 ... T: the
+    reference frame that the last observed frame is placed on (the first sits on frame 1)."""
+    t = torch.as_tensor(t_star, device=device)
+    if t.is_floating_point():
+        if not bool(torch.isfinite(t).all()) or bool((t != t.round()).any()):
+            raise ValueError(f"t_star must be whole reference frames, got {t_star!r}")
+    elif t.dtype == torch.bool or t.is_complex():
+        raise TypeError(f"t_star must be an int or a (B,) tensor of ints, got {t.dtype}")
+    if t.dim() > 1 or (t.dim() == 1 and t.shape[0] not in (1, batch)):
+        raise ValueError(
+            f"t_star must be an int or have shape ({batch},) for {batch} observations, got "
+            f"shape {tuple(t.shape)}"
+        )
+    t = t.long().reshape(-1).expand(batch).clone()
+    if bool(((t < 2) | (t > length)).any()):
+        raise ValueError(
+            f"t_star must lie in 2 ... {length} (reference frames of the last observed frame), "
+            f"got {t_star!r}"
+        )
+    return t
 
 
 def estimate_t_star(prior: FittedPrior, z_obs: torch.Tensor, env=None) -> torch.Tensor:

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .present import rows_at as continued_rows
+
 
 def _latent_precision_cholesky(lam: torch.Tensor) -> torch.Tensor:
     """Cholesky factor of the posterior precision C = I + Lambda (>= I, so always PD)."""
@@ -175,7 +177,7 @@ def environment(prior, ez: torch.Tensor, theta0: torch.Tensor | None = None) -> 
     return information(rows, resid, noise)
 
 
-def positions_at_steps(prior, steps: torch.Tensor, dofs, y0: torch.Tensor):
+def positions_at_steps(prior, steps: torch.Tensor, dofs, y0: torch.Tensor, present=None):
     """The standardised positions of DoFs ``dofs`` (n,) at steps ``steps`` (K,) (0 ... T-1) of
     the predicted trajectory, as an affine map of the latent z: (rows (K, n, r), offset
     (B, K, n)) with position = offset + rows @ z, for a movement that started at the
@@ -190,22 +192,25 @@ def positions_at_steps(prior, steps: torch.Tensor, dofs, y0: torch.Tensor):
     mu = prior.pos_mu.T[at]  # (K, n)
     p0, p1 = prior.p0[steps].unsqueeze(-1), prior.p1[steps].unsqueeze(-1)  # (K, 1)
     offset = mu + p1 * prior.start_vel_mean[dofs] + p0 * y0[:, dofs].unsqueeze(-2)
+    if present is not None:  # the continued rollout (eaip_torch.present): rows (B, K, n, r)
+        return continued_rows(prior, present, steps, dofs.tolist(), rows, offset)
     return rows, offset
 
 
 def via_points(
-    prior, steps: torch.Tensor, dofs, values: torch.Tensor, y0: torch.Tensor, noise_var
+    prior, steps: torch.Tensor, dofs, values: torch.Tensor, y0: torch.Tensor, noise_var, present=None
 ) -> Information:
     """Standardised positions ``values`` (B, K, n) of DoFs ``dofs`` (n,) at steps ``steps``
     (K,) as position rows (:func:`positions_at_steps`), for movements that started at ``y0``
     (B, N): value = offset + rows z + eps, eps ~ N(0, noise_var), with ``noise_var``
     relative to each DoF's variance (a number, or (K, n) for one per point), like the model's
-    own ``noise_var``. Rows are step-major, DoFs inner."""
-    rows, offset = positions_at_steps(prior, steps, dofs, y0)
-    k, n, r = rows.shape
+    own ``noise_var``. Rows are step-major, DoFs inner. ``present``: the prediction's
+    continuation from the present state (:mod:`eaip_torch.present`), whose rows then hold."""
+    rows, offset = positions_at_steps(prior, steps, dofs, y0, present)
+    k, n, r = rows.shape[-3:]
     b = values.shape[0]
     resid = (values - offset).reshape(b, k * n)
     noise = torch.as_tensor(noise_var, dtype=rows.dtype, device=rows.device)
     if noise.dim():
         noise = noise.expand(k, n).reshape(k * n)
-    return information(rows.reshape(1, k * n, r).expand(b, k * n, r), resid, noise)
+    return information(rows.reshape(-1, k * n, r).expand(b, k * n, r), resid, noise)

@@ -70,6 +70,7 @@ import torch
 
 from . import engine
 from . import evidence as ev
+from . import present
 
 FRACTIONS = (0.1, 0.3, 0.5)
 LOO_MAX = 10
@@ -217,10 +218,13 @@ def _unit_terms(
     dtype = zs.dtype
     # every DoF's rows and residuals at the scored frames, standardised, from predict's start
     scale_tn = prior.scale.repeat(t)
-    rows_all = (prior.mean_map[:r] / scale_tn).T.reshape(t, n_dofs, r)[frames].reshape(-1, r)
+    rows_k = (prior.mean_map[:r] / scale_tn).T.reshape(t, n_dofs, r)[frames]  # (K, N, r)
+    rows_all = rows_k.reshape(-1, r)
+    all_dofs = list(range(n_dofs))
     z0 = torch.zeros((b, r), dtype=dtype)
     mean0 = prior.mean_default_start(z0, zs[:, 0, od])  # (B, T, N) original units
-    resid_all = (zs - (mean0 - prior.loc) / prior.scale)[:, frames].reshape(b, -1)
+    offset0 = ((mean0 - prior.loc) / prior.scale)[:, frames]  # (B, K, N) at z = 0
+    resid_all = (zs[:, frames] - offset0).reshape(b, -1)
     unobserved = torch.ones(n_dofs, dtype=torch.bool)
     unobserved[od] = False
     env = None if ez is None else ev.environment(prior, ez)
@@ -243,13 +247,22 @@ def _unit_terms(
         pre = ev.frames(prior, obs, est.to(dtype))
         after = frames > t_star - 1  # reference frames after the last observed one
         weight = (unobserved[None, :] | after[:, None]).to(dtype).reshape(-1)
+        # the prediction scored is predict's: continued from the present where it is
+        now = present.observed_present(prior, obs, est.long()) if prior.from_present else None
         for i in range(b):
             sel = slice(i, i + 1)
+            rows_i, resid_i = rows_all, resid_all[i]
+            if now is not None:
+                rows_c, off_c = present.rows_at(
+                    prior, now.select(sel), frames, all_dofs, rows_k, offset0[sel]
+                )
+                rows_i = rows_c[0].reshape(-1, r)
+                resid_i = (zs[i, frames] - off_c[0]).reshape(-1)
             out.append(
                 (
                     pre.select(sel),
-                    rows_all,
-                    resid_all[i],
+                    rows_i,
+                    resid_i,
                     weight,
                     None if env is None else env.select(sel),
                 )

@@ -71,6 +71,8 @@ from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood, res
 from .gaussian import GaussianPosterior, latent_factor
 from .noise import AUTO, COV_REG_GRID, FALLBACK_NOISE_VAR, NoiseSelection, select_noise
 from .phase import PHASE_FEATURES
+from .present import band_variance as present_band_variance
+from .present import deviation as present_deviation
 from .strategy import KeptTables, PerCall
 
 OBS_SPACES = engine.OBS_SPACES
@@ -103,6 +105,8 @@ class Prediction:
     # (T', token) where _chol is the factor the prior's strategy keeps for t*: the band is
     # then one kept row per t*
     _std_key: tuple | None = None
+    # the continuation from the present state (eaip_torch.present), or None
+    _present: object = None
 
     def _out(self, t: torch.Tensor) -> torch.Tensor:
         return t.squeeze(0) if self._squeeze else t
@@ -123,8 +127,16 @@ class Prediction:
         if self._std_key is not None:
             n_obs, token = self._std_key
             band = p.strategy.std(p, n_obs, token, self.t_star.reshape(-1), self._chol)
-            return self._out(band)
-        return self._out(p.std_band(self._chol))
+        else:
+            band = p.std_band(self._chol)
+        if self._present is not None:
+            # the band of the continued rollout: the latent part with the free response's
+            # rows (eaip_torch.present), the observation noise as before
+            noise = p.noise_var * p.scale**2
+            var = (band.reshape(-1, p.length, p.n_dofs).square() - noise).clamp_min(0)
+            var = present_band_variance(p, self._present, var, self._chol)
+            band = (var + noise).sqrt()
+        return self._out(band)
 
     @property
     def posterior(self) -> GaussianPosterior:
@@ -147,7 +159,10 @@ class Prediction:
         check_int(k, "k", minimum=1)
         eps = torch.randn((k, *self._z_mean.shape), dtype=self._z_mean.dtype, generator=generator)
         z = torch.einsum("brq,kbq->kbr", self._z_factor, eps)
-        dev = torch.einsum("ntr,kbr->kbtn", p.pos_F, z) * p.scale
+        dev = torch.einsum("ntr,kbr->kbtn", p.pos_F, z)
+        if self._present is not None:  # the continued rollout's deviation
+            dev = present_deviation(p, self._present, dev, z)
+        dev = dev * p.scale
         return self.mean.unsqueeze(0) + (dev.squeeze(1) if self._squeeze else dev)
 
     # --- more evidence: via-points, a goal, joint limits (:mod:`eaip_torch.conditioning`) ---
@@ -331,6 +346,35 @@ class _NoiseVar(_Setting):
                 obj._prior = obj._prior.replace(noise_var=value)
 
 
+PHASE_SEARCHES = ("global", "dtw")
+
+
+def _check_choice(v, name: str):
+    if v not in PHASE_SEARCHES:
+        raise ValueError(f"{name} must be one of {PHASE_SEARCHES}, got {v!r}")
+    return v
+
+
+def _check_bool(v, name: str) -> bool:
+    if not isinstance(v, bool):
+        raise TypeError(f"{name} must be True or False, got {v!r}")
+    return v
+
+
+def _rate_prior(lengths: torch.Tensor, t: int) -> torch.Tensor:
+    """(2,) the phase prior of raw lengths L (S,) of demonstrations time-scaled to T frames:
+    the mean of log r, r = (T - 1) / (L - 1) the reference frames per observed frame of each,
+    and the spread of a new demonstration's log r about it (the sample's, times
+    sqrt(1 + 1/S)). Lengths are whole frames, so r is known to a relative 0.5 / L at best:
+    the spread is at least that, which keeps equal lengths a (sharp) prior, not a division
+    by 0."""
+    u = torch.log((t - 1) / (lengths - 1))
+    s = lengths.numel()
+    sd = float(u.std(unbiased=True)) * math.sqrt(1 + 1 / s) if s > 1 else 0.0
+    sd = max(sd, 0.5 / float(lengths.mean()))
+    return torch.tensor([float(u.mean()), sd], dtype=torch.float64)
+
+
 def _check_cov_reg(v):
     """The diagonal shrinkage: "auto" (chosen by ``fit`` from :data:`COV_REG_GRID`) or >= 0."""
     if isinstance(v, str):
@@ -399,9 +443,19 @@ class InteractionPrimitive(ResizableBuffers):
             about dim theta in every prediction instead of S - 1 (slower).
         phase_features, phase_normalize, phase_rate_weight: see
             :func:`eaip_torch.phase.estimate_phase`.
-        phase_refine, phase_candidates: after DTW, try ``phase_candidates`` values of t*
-            within +-``phase_refine`` (relative) of the DTW estimate and keep the one under
-            which the observation (and e*) is most likely. 0 keeps the paper's DTW estimate.
+        phase_search, phase_refine, phase_candidates: how t* is found. ``"global"`` (the
+            default): the t* of largest posterior probability over the whole range 2 ... T,
+            the evidence of the observation (and e*) times a phase prior from the
+            demonstrations' raw lengths (``fit(..., lengths=...)``; flat without them),
+            coarse to fine from ``phase_candidates`` evenly spread values (see
+            :func:`eaip_torch.engine.search_phase`). ``"dtw"``: open-end DTW (eq 5), then
+            ``phase_candidates`` values within +-``phase_refine`` (relative) of its estimate,
+            the most likely kept. ``phase_refine=0`` keeps the paper's DTW estimate alone.
+        from_present: (default True) the predicted future of the observed DoFs continues
+            from their present state, position and velocity at the last frame: the DMP
+            restarted there with the posterior parameters (:mod:`eaip_torch.present`);
+            affine in theta, so the band stays exact. False: the posterior rollout from the
+            start, as in the paper.
         max_rank: keep only this many leading principal components of the sample covariance
             (None, the default, keeps all min(S - 1, dim theta)); ``dropped_variance`` then
             reports the fraction of its trace that was dropped.
@@ -422,6 +476,8 @@ class InteractionPrimitive(ResizableBuffers):
     phase_candidates = _Hyperparameter(
         "phase_candidates", lambda v: check_int(v, "phase_candidates", minimum=2)
     )
+    phase_search = _Hyperparameter("phase_search", lambda v: _check_choice(v, "phase_search"))
+    from_present = _Hyperparameter("from_present", lambda v: _check_bool(v, "from_present"))
     obs_space = _Fixed("obs_space")
     cov_reg = _CovReg()
     max_rank = _Fixed("max_rank")
@@ -447,6 +503,8 @@ class InteractionPrimitive(ResizableBuffers):
         phase_refine: float = 0.25,
         phase_candidates: int = 26,
         max_rank: int | None = None,
+        phase_search: str = "global",
+        from_present: bool = True,
     ) -> None:
         super().__init__()
         self._prior = None
@@ -495,6 +553,8 @@ class InteractionPrimitive(ResizableBuffers):
             ),
             "phase_refine": _check_refine(phase_refine),
             "phase_candidates": check_int(phase_candidates, "phase_candidates", minimum=2),
+            "phase_search": _check_choice(phase_search, "phase_search"),
+            "from_present": _check_bool(from_present, "from_present"),
         }
         if max_rank is not None:  # (left out otherwise: files of earlier versions load)
             self._config["max_rank"] = max_rank
@@ -511,6 +571,7 @@ class InteractionPrimitive(ResizableBuffers):
             "start_vel_mean",  # (N,) mean start velocity, standardised, per unit time
             "forcing_scale",  # (N,) spread of the forcing-space observation per DoF
             "rate",  # () reference frames per observed frame
+            "rate_prior",  # (2,) mean, spread of log (T-1)/(L-1) over raw lengths L; or empty
             "n_sample",  # () the factor's sample columns (the others are regularised)
             "dropped_variance",  # () fraction of Sigma's trace that max_rank dropped
         ):
@@ -668,6 +729,9 @@ class InteractionPrimitive(ResizableBuffers):
             if lens.shape != (s,) or bool((lens < 3).any()):
                 raise ValueError(f"lengths must have shape ({s},) with values >= 3, got {lens}")
             rate = torch.tensor(t / float(lens.mean()), dtype=torch.float64)
+            rate_prior = _rate_prior(lens.to(torch.float64), t)
+        else:
+            rate_prior = torch.empty(0, dtype=torch.float64)
         loc = y.mean(dim=(0, 1))
         scale = y.std(dim=(0, 1), unbiased=False)
         # a DoF constant over every demonstration keeps a unit scale instead of dividing by 0
@@ -696,6 +760,7 @@ class InteractionPrimitive(ResizableBuffers):
             "demo_theta": theta,
             "forcing_scale": torch.where(fs > 1e-12, fs, torch.ones_like(fs)),
             "rate": rate,
+            "rate_prior": rate_prior,
         }
         # the environment is fitted first, on a copy: if it fails, the model keeps its state
         env_part = self._fit_env(theta, env)
@@ -928,6 +993,9 @@ class InteractionPrimitive(ResizableBuffers):
             "start_vel_mean": fitted["start_vel_mean"],
             "forcing_scale": fitted["forcing_scale"],
             "rate": float(fitted["rate"]),
+            "rate_prior": fitted.get("rate_prior"),
+            "phase_search": cfg.get("phase_search", "global"),
+            "from_present": cfg.get("from_present", True),
             "strategy": self._strategy,
         }
 
@@ -949,6 +1017,7 @@ class InteractionPrimitive(ResizableBuffers):
             "start_vel_mean",
             "forcing_scale",
             "rate",
+            "rate_prior",
             "n_sample",
             "dropped_variance",
         )
@@ -982,6 +1051,8 @@ class InteractionPrimitive(ResizableBuffers):
         # files of versions before noise_var="auto" (and cov_reg="auto")
         for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS:
             sd.setdefault(name, torch.empty(0, dtype=torch.float64))
+        # files of versions before the phase prior: none (a flat prior over t*)
+        sd.setdefault("rate_prior", torch.empty(0, dtype=torch.float64))
         with _FIT_LOCK:
             # the loaded tensors are new ones: the fitted state in use is never written to
             for name in self._fitted_buffers():
@@ -1017,7 +1088,7 @@ class InteractionPrimitive(ResizableBuffers):
         obs, squeeze = self._check_observed(observed, prior)
         return (obs - prior.obs_loc) / prior.obs_scale, squeeze
 
-    def predict(self, observed, env=None, start=None) -> Prediction:
+    def predict(self, observed, env=None, start=None, t_star=None, robot=None) -> Prediction:
         """Predict every DoF's full-horizon trajectory from a short observation of the partner.
 
         Args:
@@ -1026,12 +1097,21 @@ class InteractionPrimitive(ResizableBuffers):
             start: optional (N,) or (B, N) start positions of all DoFs; by default the observed
                 DoFs start at their first observed frame and the others at the demonstrations'
                 mean start.
+            t_star: optional known phase, an int or (B,) ints in 2 ... T: the reference frame
+                of the last observed frame (the first is on frame 1). By default it is
+                estimated (see ``phase_search``).
+            robot: optional (N - n,) or (B, N - n) measured positions of the robot's DoFs (those
+                not observed, in index order) at the last observed frame, in original units:
+                their predicted future then continues from there (see ``from_present``).
         """
         self._require_predictable()
         prior = self._prior  # read once: the whole prediction uses this state
         z_obs, squeeze = self.standardise_observed(observed, prior)
-        z_mean, chol, mean, pe, std_key = engine.predict(
-            prior, z_obs, env if self.uses_env else None, start
+        if t_star is not None:
+            t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
+        robot_z = None if robot is None else self._check_robot_state(robot, prior, z_obs)
+        z_mean, chol, mean, pe, std_key, present = engine.predict(
+            prior, z_obs, env if self.uses_env else None, start, t_star, robot_z
         )
         check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
         if self.uses_env:
@@ -1039,7 +1119,23 @@ class InteractionPrimitive(ResizableBuffers):
         t_star, phase = pe.t_star, pe.phase
         if squeeze:
             mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
-        return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, std_key)
+        return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, std_key, present)
+
+    @staticmethod
+    def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.Tensor:
+        """``robot`` (N - n,) or (B, N - n) in original units as (B, N - n) standardised."""
+        others = [d for d in range(prior.n_dofs) if d not in set(prior.observed_dofs)]
+        b, c = z_obs.shape[0], len(others)
+        if c == 0:
+            raise ValueError("robot: this model has no robot DoFs (every DoF is observed)")
+        q = check_finite(as_tensor(robot, "robot", dtype=z_obs.dtype), "robot")
+        if q.shape not in ((c,), (1, c), (b, c)):
+            raise ValueError(
+                f"robot must have shape ({c},) or ({b}, {c}) (the measured positions of DoFs "
+                f"{others} at the last observed frame), got shape {tuple(q.shape)}"
+            )
+        q = q.reshape(-1, c).expand(b, c)
+        return (q - prior.loc[others]) / prior.scale[others]
 
     # --- the earlier private layout, delegated to the engine (tests and scripts written
     # against it keep working; new code reads ``model.prior`` and :mod:`eaip_torch.evidence`)

@@ -71,6 +71,7 @@ import torch
 from . import conditioning as cond
 from . import engine
 from . import evidence as ev
+from . import present
 from ._checks import as_tensor, check_posterior, warn_env_range
 from .phase import _dtw_extend, _frame_features, _phase_from_row, _sq_dist
 from .primitives import InteractionPrimitive, Prediction
@@ -213,6 +214,8 @@ class StreamingPredictor:
         self._robot_start = False  # whether the robot's measured state set the start
         self._robot_frames = 0
         self._via_info = None  # the standing via-points' Information (formed on demand)
+        self._recent = []  # the last frames (standardised) and their placements: the present
+        self._last_q = None  # the robot's standardised state at the latest frame, if given
         self._cached = None
 
     @property
@@ -310,6 +313,8 @@ class StreamingPredictor:
         self._robot_frames += q is not None
         self._row, self._phase, self._placed = row, pe, placed
         self._first, self._prev = first, z
+        self._recent = [*self._recent[-present.VELOCITY_FRAMES :], (z, placed)]
+        self._last_q = q
         self._n += 1
         self._cached = None
         return self
@@ -379,6 +384,25 @@ class StreamingPredictor:
             self._via_info = info
         return self._via_info
 
+    def _present_state(self, t_star: torch.Tensor):
+        """The continuation from the present (:mod:`eaip_torch.present`): the observed DoFs
+        from the last frames as they were placed (``from_present``), the robot's DoFs from
+        their state at the latest frame where it was given; or None."""
+        prior = self._prior
+        ts = t_star.reshape(1).long().clamp_min(2)
+        now = None
+        if prior.from_present and self._n >= 2:
+            k = min(present.VELOCITY_FRAMES, len(self._recent) - 1)
+            (z1, i1), (z0, i0) = self._recent[-1], self._recent[-1 - k]
+            frames = torch.stack([z1, z0])[None]
+            idx = torch.tensor([[i1, i0]], dtype=frames.dtype)
+            y0 = self._y0[:, self._od]
+            now = present.frames_present(prior, frames, idx, k, self._n, ts, y0)
+        if self._last_q is not None and self._n >= 2:
+            rob = present.robot_present(prior, self._last_q[None], ts, self._y0, self._robot_dofs)
+            now = present.merge(now, rob)
+        return now
+
     def predict(self) -> Prediction:
         """The prediction from every frame so far: a :class:`Prediction` with ``mean`` (T, N) in
         original units, ``std`` (T, N), ``phase`` and ``t_star`` (0-dim), ``posterior`` and
@@ -400,5 +424,7 @@ class StreamingPredictor:
         else:
             mean = prior.mean_default_start(z_mean, self._first[None])[0]
         pe = self._phase
-        self._cached = Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, True)
+        now = self._present_state(pe.t_star)
+        mean = present.apply_mean(prior, now, mean[None], z_mean)[0]
+        self._cached = Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, True, None, now)
         return self._cached
