@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from . import evidence as ev
-from .present import apply_mean as apply_present
 from ._checks import as_tensor, check_posterior
+from .present import apply_mean as apply_present
 
 
 # --- argument checks ---------------------------------------------------------------------------

@@ -543,6 +543,19 @@ class FittedPrior:
             return None
         return 1.0 + (n_obs - 1) * math.exp(float(self.rate_prior[0]))
 
+    def admissible_range(self, n_obs: int) -> tuple[int, int]:
+        """(lo, hi): the whole reference frames t* that T' = ``n_obs`` frames may end on,
+        2 ... T narrowed by the phase prior to rates within ``_PRIOR_SDS`` spreads of its
+        centre (see :func:`_global_search`); never empty."""
+        t = self.length
+        if self.rate_prior is None:
+            return 2, t
+        mean, sd = float(self.rate_prior[0]), float(self.rate_prior[1])
+        lo = 1 + (n_obs - 1) * math.exp(mean - _PRIOR_SDS * sd)
+        hi = 1 + (n_obs - 1) * math.exp(mean + _PRIOR_SDS * sd)
+        lo = min(max(2, math.floor(lo)), t)
+        return lo, max(lo, min(t, math.ceil(hi)))
+
     def phase_log_prior(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor | None:
         """log p(t*) (up to a constant) of candidates cand (..., kk) for T' = ``n_obs``
         frames: the log of the rate (t* - 1) / (T' - 1) they imply is normal with the
@@ -889,32 +902,42 @@ def _pick(prior, observed, cand, env_info, token, log_prior=None):
 
 # the refinement rounds of the global search: offsets of the best t* so far, in steps
 _ROUND = torch.arange(-3, 4)
+# the phase prior's admissible range: rates within this many spreads of the typical one
+# (a prior density below exp(-8) of its peak: no evidence of a few frames outweighs that)
+_PRIOR_SDS = 4.0
 
 
 def _global_search(prior, observed, env_info, token, information=True):
-    """The t* of largest posterior probability over the whole admissible range 2 ... T:
-    the log evidence of the frames (and e*) plus the phase prior's log density
+    """The t* of largest posterior probability over the admissible range: the log evidence
+    of the frames (and e*) plus the phase prior's log density
     (:meth:`FittedPrior.phase_log_prior`), coarse to fine.
 
-    The coarse round tries ``phase_candidates`` values spread evenly over 2 ... T, the
-    phase prior's centre and open-end DTW's estimate (eq 5); each later round tries the best
-    so far and 3 values either side of it, at a quarter of the last round's spacing, down to
-    whole frames. A t* that is never the best of a round is never looked at closely: the
-    coarse spacing (T / ``phase_candidates``) is the resolution at which the evidence must
-    single out the right region."""
+    The admissible range is 2 ... T, narrowed by the phase prior (where the demonstrations'
+    raw lengths gave one) to the t* whose rate lies within :data:`_PRIOR_SDS` of its spread
+    of the typical rate. Where it holds at most ``phase_candidates`` whole frames, each is
+    tried. Otherwise the coarse round tries ``phase_candidates`` values spread evenly over
+    it, the phase prior's centre and open-end DTW's estimate (eq 5); each later round tries
+    the best so far and 3 values either side of it, at a quarter of the last round's spacing,
+    down to whole frames. A t* that is never the best of a round is never looked at closely:
+    the coarse spacing is the resolution at which the evidence must single out the region."""
     b, n_obs = observed.shape[0], observed.shape[1]
-    t = prior.length
-    dtype = observed.dtype
-    pe = prior.dtw(observed)
+    dtype, device = observed.dtype, observed.device
+    lo, hi = prior.admissible_range(n_obs)
     k = prior.phase_candidates
-    grid = torch.linspace(2, t, k, dtype=dtype, device=observed.device)
-    centre = prior.phase_centre(n_obs)
-    extra = [pe.t_star.to(dtype).unsqueeze(-1)]
-    if centre is not None:
-        extra.append(torch.full((b, 1), float(centre), dtype=dtype, device=observed.device))
-    cand = torch.cat([grid.expand(b, k), *extra], 1).round_().clamp_(2, t)
-    step = (t - 2) / max(k - 1, 1)
-    offsets = _ROUND.to(dtype=dtype, device=observed.device)
+    pe = None
+    if hi - lo + 1 <= k:
+        cand = torch.arange(lo, hi + 1, dtype=dtype, device=device).expand(b, -1)
+        step = 1.0
+    else:
+        pe = prior.dtw(observed)
+        grid = torch.linspace(lo, hi, k, dtype=dtype, device=device)
+        extra = [pe.t_star.to(dtype).unsqueeze(-1)]
+        centre = prior.phase_centre(n_obs)
+        if centre is not None:
+            extra.append(torch.full((b, 1), centre, dtype=dtype, device=device))
+        cand = torch.cat([grid.expand(b, k), *extra], 1).round_().clamp_(lo, hi)
+        step = (hi - lo) / (k - 1)
+    offsets = _ROUND.to(dtype=dtype, device=device)
     while True:
         best, info, chol = _pick(
             prior, observed, cand, env_info, token, prior.phase_log_prior(n_obs, cand)
@@ -922,8 +945,9 @@ def _global_search(prior, observed, env_info, token, information=True):
         if step <= 1:
             break
         step = max(1.0, math.ceil(step / 4))
-        cand = (best.to(dtype).unsqueeze(-1) + step * offsets).clamp_(2, t)
-    pe = PhaseEstimate(t_star=best, phase=prior.phase_of(best), cost=pe.cost)
+        cand = (best.to(dtype).unsqueeze(-1) + step * offsets).clamp_(lo, hi)
+    cost = None if pe is None else pe.cost
+    pe = PhaseEstimate(t_star=best, phase=prior.phase_of(best), cost=cost)
     if not information:
         return pe, None, None
     if chol is None:
@@ -934,8 +958,8 @@ def _global_search(prior, observed, env_info, token, information=True):
 def _best_candidate(ll, info: ev.Information, chol, log_prior=None):
     """(pick, the Information at it (B, ...), chol (B, r, r) or None) of one chunk of the
     search: the candidate of largest log evidence ``ll`` (B, kk) plus ``log_prior`` per item
-    (the only one where ll is None). ``pick`` is an int where every item takes the same index (one item, or one
-    candidate), else a (B,) long tensor."""
+    (the only one where ll is None). ``pick`` is an int where every item takes the same
+    index (one item, or one candidate), else a (B,) long tensor."""
     n_i = info.eta.shape[0]
     if ll is not None and log_prior is not None:
         ll = ll + log_prior

@@ -198,7 +198,13 @@ def positions_at_steps(prior, steps: torch.Tensor, dofs, y0: torch.Tensor, prese
 
 
 def via_points(
-    prior, steps: torch.Tensor, dofs, values: torch.Tensor, y0: torch.Tensor, noise_var, present=None
+    prior,
+    steps: torch.Tensor,
+    dofs,
+    values: torch.Tensor,
+    y0: torch.Tensor,
+    noise_var,
+    present=None,
 ) -> Information:
     """Standardised positions ``values`` (B, K, n) of DoFs ``dofs`` (n,) at steps ``steps``
     (K,) as position rows (:func:`positions_at_steps`), for movements that started at ``y0``

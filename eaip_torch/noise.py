@@ -68,9 +68,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from . import engine
+from . import engine, present
 from . import evidence as ev
-from . import present
 
 FRACTIONS = (0.1, 0.3, 0.5)
 LOO_MAX = 10

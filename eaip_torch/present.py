@@ -7,7 +7,7 @@ S - 1) rarely holds the partner's own deviation. A DMP restarted at t* from the 
 and time invariant, so that rollout is the posterior rollout plus the spring-damper's free
 response to the gap at t*:
 
-    y_c(t) = y(t) + p0(t - t*) (y* - y(t*)) + p1(t - t*) (v* - v(t*)),     t > t*
+    y_c(t) = y(t) + p0(t - t*) (y* - y(t*)) + p1(t - t*) (v* - v(t*)),     t >= t*
 
 with p0, p1 the responses to a unit start position and velocity (those of
 :meth:`eaip_torch.dmp.DMP.rollout_operator`), y*, v* the present state and y(t*), v(t*) the
@@ -16,10 +16,10 @@ y_c is affine in z too: its band, samples and via-points stay exact (this module
 :class:`Present` carries the affine pieces; :func:`apply_mean`, :func:`band_variance`,
 :func:`rows_at`).
 
-* The observed DoFs: y* is the last frame, v* the backward difference over the last
-  :data:`VELOCITY_FRAMES` frames, each frame placed on the reference as for the evidence (so
-  v* is per unit of the reference's normalised time); y(t*), v(t*) are the rollout's at the
-  same placed frames.
+* The observed DoFs: the gap y* - y(t*), v* - v(t*) is the value at the last frame and the
+  slope of a least-squares line through the gaps between the last frames and the rollout at
+  their placements (the frames placed on the reference as for the evidence, so velocities are
+  per unit of the reference's normalised time), over :func:`window` frames.
 * The robot's DoFs, where its measured joints ``robot`` are given: y* is the measurement and
   v* the rollout's own velocity (a joint reading carries no velocity), so only the position
   gap is closed.
@@ -34,9 +34,10 @@ from dataclasses import dataclass
 
 import torch
 
-# frames of the backward difference of the present velocity: 3 averages the last frames'
-# jitter over two more frames while still reading the motion of the present
-VELOCITY_FRAMES = 3
+# the present state is read off the last frames spanning this many free-response times of
+# eq 1 (1 / (alpha_y tau / 2) each, the time over which the gap itself changes): long enough
+# to average tracking noise, short enough to follow the gap
+RESPONSE_TIMES = 1.0
 
 
 @dataclass(frozen=True)
@@ -76,50 +77,78 @@ class Present:
 
 def _responses(prior, step: torch.Tensor, steps: torch.Tensor | None = None):
     """(P0, P1) (B, K): the free responses p0, p1 at each of ``steps`` (K,) (default every
-    step 0 ... T-1) after each item's present ``step`` (B,), 0 at and before it."""
+    step 0 ... T-1) from each item's present ``step`` (B,) on, 0 before it: at the present
+    itself (p0 = 1, p1 = 0) the continued rollout is the present state."""
     t = prior.length
     if steps is None:
         steps = torch.arange(t, device=step.device)
     lag = steps[None, :] - step[:, None]
-    after = lag > 0
+    after = lag >= 0
     lag = lag.clamp(0, t - 1)
     zero = torch.zeros((), dtype=prior.p0.dtype, device=prior.p0.device)
     return torch.where(after, prior.p0[lag], zero), torch.where(after, prior.p1[lag], zero)
+
+
+def window(prior, n_obs: int, t_star: torch.Tensor) -> torch.Tensor:
+    """Frames (B,) long of the line fitted to the last frames' gap, for T' = ``n_obs`` frames
+    ending at t* (B,): those of the last :data:`RESPONSE_TIMES` free-response times
+    1 / (alpha_y tau / 2) of the movement, at the observation's rate of (t* - 1) / (T' - 1)
+    reference frames per frame; at least 2 (a line) and at most T'."""
+    ref = RESPONSE_TIMES * (prior.length - 1) * 2.0 / (prior.dmp.alpha_y * prior.dmp.tau)
+    per_frame = (t_star.to(torch.float64) - 1).clamp_min(1.0) / (n_obs - 1)
+    return (ref / per_frame).round().long().add(1).clamp(2, n_obs)
 
 
 def observed_present(prior, z_obs: torch.Tensor, t_star: torch.Tensor) -> Present:
     """The observed DoFs' :class:`Present` from standardised frames z_obs (B, T', n) placed
     on reference frames 1 ... t* (B,) (as the evidence places them)."""
     n_obs = z_obs.shape[1]
-    k = min(VELOCITY_FRAMES, n_obs - 1)
-    last = [n_obs - 1, n_obs - 1 - k]
-    idx = prior.placement_indices(n_obs, t_star)[:, last]  # (B, 2)
-    return frames_present(prior, z_obs[:, last], idx, k, n_obs, t_star, z_obs[:, 0])
+    w = window(prior, n_obs, t_star)
+    k = int(w.max())
+    idx = prior.placement_indices(n_obs, t_star)[:, n_obs - k :]  # (B, W)
+    return frames_present(prior, z_obs[:, n_obs - k :], idx, n_obs, t_star, z_obs[:, 0], w)
 
 
-def frames_present(prior, frames, idx, k: int, n_obs: int, t_star, y0) -> Present:
-    """:class:`Present` of the observed DoFs from the last frame and the one k frames before
-    it, frames (B, 2, n) standardised, placed at reference indices idx (B, 2), of T' =
-    ``n_obs`` frames ending at t* (B,), of a movement that started at y0 (B, n). The frames'
-    time apart is that of k frames at the observation's mean rate, (t* - 1) / (T' - 1)
-    reference frames per frame (a frame placed by DTW may share its reference frame with its
-    neighbour, which would make a placement difference 0)."""
-    b, _, n = frames.shape
+def frames_present(prior, frames, idx, n_obs: int, t_star, y0, w=None) -> Present:
+    """:class:`Present` of the observed DoFs from the last K frames (B, K, n) standardised,
+    placed at reference indices idx (B, K), of T' = ``n_obs`` frames ending at t* (B,), of a
+    movement that started at y0 (B, n); ``w`` (B,): how many of the K each item uses (all
+    by default).
+
+    The gap between the frames and the rollout at their placements is fitted with a line in
+    time by least squares: its value at the last frame is the position gap, its slope the
+    velocity gap. The frames are taken evenly spaced at the observation's mean rate,
+    (t* - 1) / (T' - 1) reference frames per frame (a frame placed by DTW may share its
+    reference frame with its neighbour). The fit is linear in the gap, so the gaps stay
+    affine in z; it averages the tracking noise of its frames, where the last frame alone,
+    and a difference of two, would carry it whole."""
+    b, k, n = frames.shape
     r = prior.rank
+    dtype = frames.dtype
     rows, aux = prior.interpolate_position_tables(idx)
-    rows = rows.reshape(b, 2, n, r)
-    aux = aux.reshape(b, 2, n + 1)
-    # the rollout's position at the two frames without the latent part: the prior mean's
+    rows = rows.reshape(b, k, n, r)
+    aux = aux.reshape(b, k, n + 1)
+    # the rollout's position at the frames without the latent part: the prior mean's
     # response plus the start position's (see FittedPrior.position_rows)
     const = aux[..., :n] + aux[..., n:] * y0[:, None]
-    # normalised time between the two frames: a reference frame is 1 / (T - 1)
-    ds = k * (t_star.to(frames.dtype) - 1) / ((n_obs - 1) * (prior.length - 1))
-    ds = ds.clamp_min(torch.finfo(frames.dtype).tiny)[:, None]
-    gap = frames - const  # (B, 2, n): the gap at z = 0
-    pos0 = gap[:, 0]
-    vel0 = (gap[:, 0] - gap[:, 1]) / ds
-    pos_rows = rows[:, 0]
-    vel_rows = (rows[:, 0] - rows[:, 1]) / ds[..., None]
+    gap = frames - const  # (B, K, n): the gap at z = 0
+    # least-squares line through (u_j, gap_j) over each item's last w frames, u_j = j - (K-1)
+    # frames (0 at the last): its value at u = 0 and slope per frame, as fixed weights
+    u = torch.arange(k, dtype=dtype, device=frames.device) - (k - 1)
+    w = torch.full((b,), k, device=frames.device) if w is None else w.to(frames.device)
+    use = (u[None, :] > -w[:, None].to(dtype)).to(dtype)  # (B, K)
+    cnt = use.sum(-1, keepdim=True)
+    mean_u = (use * u).sum(-1, keepdim=True) / cnt
+    dev = use * (u - mean_u)
+    slope_w = dev / dev.square().sum(-1, keepdim=True)
+    value_w = use / cnt - mean_u * slope_w
+    # a frame is (t* - 1) / ((T' - 1) (T - 1)) of the normalised time
+    ds = (t_star.to(dtype) - 1) / ((n_obs - 1) * (prior.length - 1))
+    ds = ds.clamp_min(torch.finfo(dtype).tiny)
+    pos0 = torch.einsum("bk,bkn->bn", value_w, gap)
+    vel0 = torch.einsum("bk,bkn->bn", slope_w, gap) / ds[:, None]
+    pos_rows = torch.einsum("bk,bknr->bnr", value_w, rows)
+    vel_rows = torch.einsum("bk,bknr->bnr", slope_w, rows) / ds[:, None, None]
     step = t_star.long() - 1
     return Present(step, tuple(prior.observed_dofs), pos0, pos_rows, vel0, vel_rows)
 

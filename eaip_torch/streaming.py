@@ -69,9 +69,8 @@ from __future__ import annotations
 import torch
 
 from . import conditioning as cond
-from . import engine
+from . import engine, present
 from . import evidence as ev
-from . import present
 from ._checks import as_tensor, check_posterior, warn_env_range
 from .phase import _dtw_extend, _frame_features, _phase_from_row, _sq_dist
 from .primitives import InteractionPrimitive, Prediction
@@ -313,7 +312,8 @@ class StreamingPredictor:
         self._robot_frames += q is not None
         self._row, self._phase, self._placed = row, pe, placed
         self._first, self._prev = first, z
-        self._recent = [*self._recent[-present.VELOCITY_FRAMES :], (z, placed)]
+        # the frames the present is read from: at most T (the window never holds more)
+        self._recent = [*self._recent[-(prior.length - 1) :], (z, placed)]
         self._last_q = q
         self._n += 1
         self._cached = None
@@ -392,12 +392,12 @@ class StreamingPredictor:
         ts = t_star.reshape(1).long().clamp_min(2)
         now = None
         if prior.from_present and self._n >= 2:
-            k = min(present.VELOCITY_FRAMES, len(self._recent) - 1)
-            (z1, i1), (z0, i0) = self._recent[-1], self._recent[-1 - k]
-            frames = torch.stack([z1, z0])[None]
-            idx = torch.tensor([[i1, i0]], dtype=frames.dtype)
+            w = min(int(present.window(prior, self._n, ts)), len(self._recent))
+            last = self._recent[-w:]
+            frames = torch.stack([z for z, _ in last])[None]
+            idx = torch.tensor([[i for _, i in last]], dtype=frames.dtype)
             y0 = self._y0[:, self._od]
-            now = present.frames_present(prior, frames, idx, k, self._n, ts, y0)
+            now = present.frames_present(prior, frames, idx, self._n, ts, y0)
         if self._last_q is not None and self._n >= 2:
             rob = present.robot_present(prior, self._last_q[None], ts, self._y0, self._robot_dofs)
             now = present.merge(now, rob)

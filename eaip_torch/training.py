@@ -31,7 +31,7 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from . import engine, evidence
+from . import engine, evidence, present
 from ._lightning import quiet_lightning
 from .experiment import ExperimentData
 from .primitives import InteractionPrimitive
@@ -229,7 +229,8 @@ class HyperparameterLearner(L.LightningModule):
         return m.prior.replace(**changes)
 
     def held_out_prediction(self, fold: int, j: int, n_obs: int, prior=None):
-        """(mean (1, T, N) in original units, chol (1, r, r), prior) of held-out demonstration j
+        """(mean (1, T, N) in original units, chol (1, r, r), prior, the continuation from the
+        present (:mod:`eaip_torch.present`) or None) of held-out demonstration j
         of ``fold`` observed for ``n_obs`` raw frames, by the public prediction path: the
         frames' and e*'s evidence terms through :func:`eaip_torch.engine.conditioned` (which
         relinearises a nonlinear likelihood ``env_iterations`` times, as ``predict`` does),
@@ -243,12 +244,14 @@ class HyperparameterLearner(L.LightningModule):
         t_star = self._fold_phase(fold, n_obs)[j].reshape(1)
         ez = prior.check_env(tr.env[j], 1) if prior.uses_env else None
         z_mean, chol = engine.conditioned(prior, evidence.frames(prior, z_obs, t_star), ez)
-        return prior.mean_default_start(z_mean, z_obs[:, 0]), chol, prior
+        mean = prior.mean_default_start(z_mean, z_obs[:, 0])
+        now = present.observed_present(prior, z_obs, t_star.long()) if prior.from_present else None
+        return present.apply_mean(prior, now, mean, z_mean), chol, prior, now
 
     def _held_out_loss(self, fold: int, j: int, n_obs: int, prior=None) -> torch.Tensor:
         """The objective of held-out demonstration j of ``fold`` observed for ``n_obs`` frames,
         on :meth:`held_out_prediction`."""
-        mean, chol, prior = self.held_out_prediction(fold, j, n_obs, prior)
+        mean, chol, prior, now = self.held_out_prediction(fold, j, n_obs, prior)
         tr = self.data.train
         if self.objective == "pose":
             return self.pose_loss(mean, tr.demos[j].unsqueeze(0))
@@ -256,7 +259,7 @@ class HyperparameterLearner(L.LightningModule):
         truth = ((tr.demos[j] - prior.loc) / prior.scale).unsqueeze(0)
         if self.objective == "mse":
             return ((mean - truth) ** 2).mean()
-        var = (prior.std_band(chol) / prior.scale) ** 2
+        var = predictive_variance(prior, chol, now) / prior.scale**2
         return 0.5 * (torch.log(2 * math.pi * var) + (truth - mean) ** 2 / var).mean()
 
     @torch.no_grad()
@@ -310,6 +313,16 @@ RUN_CONFIG_KEY = "eaip_run_config"
 # what may change between an interrupted run and its resumption: the epochs to run, and how the
 # run reports (resume itself, the progress bar)
 RESUMABLE_KEYS = ("trainer.max_epochs", "trainer.enable_progress_bar", "learner.resume")
+
+
+def predictive_variance(prior, chol: torch.Tensor, now) -> torch.Tensor:
+    """The predictive variance (B, T, N) in original units, as ``Prediction.std`` squared:
+    the continued rollout's latent spread (where ``now`` continues it) plus the noise."""
+    noise = prior.noise_var * prior.scale**2
+    var = prior.std_band(chol).square()
+    if now is None:
+        return var
+    return present.band_variance(prior, now, (var - noise).clamp_min(0), chol) + noise
 
 
 def _flatten(tree, prefix: str = "") -> dict:

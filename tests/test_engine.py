@@ -355,7 +355,11 @@ def test_learned_hyperparameters_belong_to_the_model_that_predicts():
     held-out prediction is the public predict of the model its values make: the same
     relinearised evidence, the same t*, the same band."""
     from eaip_torch.data.toy_nonlinear import toy_nonlinear_experiment_data
-    from eaip_torch.training import HyperparameterLearner, apply_hyperparameters
+    from eaip_torch.training import (
+        HyperparameterLearner,
+        apply_hyperparameters,
+        predictive_variance,
+    )
 
     data = toy_nonlinear_experiment_data(
         observe="partial", n_train_per_object=3, n_test_per_object=1, length=120, seed=0
@@ -378,12 +382,13 @@ def test_learned_hyperparameters_belong_to_the_model_that_predicts():
         assert public.env_iterations == 3
         for j in held:
             with torch.no_grad():
-                mean, chol, prior = learner.held_out_prediction(fold, j, 30)
+                mean, chol, prior, now = learner.held_out_prediction(fold, j, 30)
             obs = tr.raw[j][:30, list(model.observed_dofs)]
             pred = public.predict(obs, env=tr.env[j])
             assert int(pred.t_star) == int(learner._fold_phase(fold, 30)[j])
             assert torch.allclose(pred.mean, mean[0], rtol=1e-9, atol=1e-9)
-            assert torch.allclose(pred.std, prior.std_band(chol)[0], rtol=1e-9, atol=1e-12)
+            band = predictive_variance(prior, chol, now).sqrt()[0]
+            assert torch.allclose(pred.std, band, rtol=1e-9, atol=1e-12)
     # and the relinearisation matters here: one linearisation predicts otherwise
     once = apply_hyperparameters(learner.fold_models[0], values)
     once.env_iterations = 1

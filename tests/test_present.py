@@ -1,0 +1,226 @@
+"""The phase search and the future continued from the present (eaip_torch.present).
+
+What is checked, against independent computations through the public API:
+- ``predict(t_star=...)`` uses the phase given, and refuses one outside 2 ... T;
+- the phase prior from the demonstrations' raw lengths: equal lengths put t* where the
+  observation's own length says;
+- the continued mean is the DMP of the posterior theta restarted at t* from the present
+  state (the rollout's state plus the gap a line through the last frames gives), near the
+  last frame;
+- the band is that of the continued rollout: the affine map of ``positions_affine`` under
+  the posterior covariance, and the moments of ``sample``;
+- the robot's measured joints (``predict(robot=...)``) start the robot DoFs' future;
+- via-points hold on the continued prediction;
+- ``from_present=False`` is the paper's rollout from the start.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import eaip_torch as ep
+from eaip_torch.present import window
+
+EPS = torch.finfo(torch.float64).eps
+
+
+def _demos(s=8, t=120, seed=0):
+    """S smooth 3-DoF movements (2 observed, 1 robot) with a random amplitude and phase
+    offset each: a small, well-conditioned problem whose truth is known."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.linspace(0, 1, t, dtype=torch.float64)
+    a = 1 + 0.3 * torch.randn(s, 1, generator=g, dtype=torch.float64)
+    b = 0.2 * torch.randn(s, 1, generator=g, dtype=torch.float64)
+    x = a * torch.sin(math.pi * u) + b * u
+    y = a * u**2 - b * torch.cos(2 * u)
+    r = a * torch.sin(0.5 * math.pi * u) * 2 + b
+    return torch.stack([x, y, r], -1) * 100.0  # (S, T, 3)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    demos = _demos()
+    test = _demos(s=1, seed=7)[0]
+    lengths = torch.full((demos.shape[0],), float(demos.shape[1]))
+    m = ep.InteractionPrimitive(observed_dofs=[0, 1], noise_var=0.05).fit(demos, lengths=lengths)
+    return m, test
+
+
+def test_a_known_phase_is_used_and_a_bad_one_refused(fitted):
+    m, test = fitted
+    obs = test[:40, :2]
+    p = m.predict(obs, t_star=55)
+    assert int(p.t_star) == 55
+    pb = m.predict(torch.stack([obs, obs]), t_star=torch.tensor([40, 60]))
+    assert pb.t_star.tolist() == [40, 60]
+    one = m.predict(obs, t_star=40).mean
+    # batched and single products round differently: ~T steps of eps at the trajectory's scale
+    tol = 1e3 * m.length * EPS * float(one.abs().max())
+    assert torch.allclose(pb.mean[0], one, rtol=0, atol=tol)
+    for bad in (1, m.length + 1, 40.5, [40, 41, 42]):
+        with pytest.raises(ValueError, match="t_star"):
+            m.predict(obs, t_star=bad)
+
+
+def test_equal_raw_lengths_put_t_star_where_the_observation_ends(fitted):
+    """All demonstrations took T raw frames, so T' frames of a new one end on reference
+    frame T' (the phase prior is sharp); the global search finds it."""
+    m, test = fitted
+    for n in (12, 40, 90):
+        assert int(m.predict(test[:n, :2]).t_star) == n
+
+
+def test_without_lengths_the_search_runs_over_the_whole_range(fitted):
+    """No raw lengths: no phase prior; the evidence alone over 2 ... T still finds the phase
+    of an observation drawn from the demonstrations' own family to within a few frames."""
+    _m0, test = fitted
+    m = ep.InteractionPrimitive(observed_dofs=[0, 1], noise_var=0.05).fit(_demos())
+    assert m.prior.rate_prior is None
+    assert m.prior.admissible_range(40) == (2, m.length)
+    assert abs(int(m.predict(test[:40, :2]).t_star) - 40) <= 6
+
+
+def test_the_future_is_the_dmp_restarted_from_the_present(fitted):
+    """The continued mean is the posterior rollout from the start until t*, then the DMP of
+    the same theta restarted at t* from the present state: the rollout's own state there plus
+    the gap, read off a least-squares line (numpy's polyfit here) through the last frames'
+    gaps to the rollout."""
+    m, test = fitted
+    n = 40
+    obs = test[:n, :2]
+    p = m.predict(obs)
+    ts = int(p.t_star)
+    t = m.length
+    theta = p.theta  # (N, M + 1), original units
+    v0 = m.start_vel_mean * m.scale
+    y0 = torch.cat([obs[0], (m.start_mean * m.scale + m.loc)[2:]])
+    full = m.dmp.rollout(theta, y0, v0, length=t)
+    w = int(window(m.prior, n, torch.tensor([ts])))
+    idx = torch.arange(n, dtype=torch.float64) * (ts - 1) / (n - 1)
+    at = idx[n - w :]
+    lo = at.floor().long().clamp(max=t - 2)
+    fr = (at - lo)[:, None]
+    model_pos = full[lo, :2] * (1 - fr) + full[lo + 1, :2] * fr  # at the placed frames
+    gap = (obs[n - w :] - model_pos).numpy()
+    ds = (ts - 1) / ((n - 1) * (t - 1))  # normalised time per frame
+    u = (np.arange(w) - (w - 1)) * ds
+    fit = [np.polyfit(u, gap[:, j], 1) for j in range(2)]  # (slope, value at u = 0)
+    gap_v = torch.tensor([f[0] for f in fit], dtype=torch.float64)
+    gap_y = torch.tensor([f[1] for f in fit], dtype=torch.float64)
+    # eq 1 is time invariant: the restart is the full rollout plus the free response
+    p0, p1, _ = m.dmp.rollout_operator(t)
+    lag = torch.arange(t - ts + 1)
+    expect = full[ts - 1 :, :2] + p0[lag, None] * gap_y + p1[lag, None] * gap_v
+    got = p.mean[ts - 1 :, :2]
+    # ~T rounding steps of the rollout, and the line fit's conditioning (~W^2), times 1e3
+    tol = 1e3 * t * w**2 * EPS * float(full.abs().max())
+    assert torch.allclose(got, expect, rtol=0, atol=tol)
+    # before the present, the posterior rollout as in the paper
+    assert torch.allclose(p.mean[: ts - 1], full[: ts - 1], rtol=0, atol=tol)
+    # and the present is near the last frame (the line through the frames' gaps passes
+    # within their scatter: this movement is smooth, so well within 1% of its range)
+    assert (p.mean[ts - 1, :2] - obs[-1]).abs().max() < 0.01 * float(test.abs().max())
+
+
+def test_the_band_is_that_of_the_continued_rollout(fitted):
+    m, test = fitted
+    p = m.predict(test[:40, :2], robot=test[39, 2:])
+    t = m.length
+    offset, rows = p.positions_affine(list(range(t)))  # (1, T, N), (1, T, N, r)
+    # the latent posterior covariance P = C^-1 from the prediction's own posterior over theta
+    post = p.posterior
+    f = m.prior.theta_factor * m.prior.theta_scale[:, None]  # d theta / d z, original units
+    cov_theta = post.factor @ post.factor.T
+    # z = F^+ (theta - mu): F has full column rank, so P = F^+ Cov F^+T
+    fp = torch.linalg.pinv(f)
+    pz = fp @ cov_theta @ fp.T
+    var = torch.einsum("tnr,rq,tnq->tn", rows[0], pz, rows[0])
+    band = (var + m.prior.noise_var * m.scale**2).sqrt()
+    cond = float(torch.linalg.cond(f))
+    assert torch.allclose(
+        p.std, band, rtol=1e4 * cond * EPS, atol=1e4 * cond * EPS * float(band.max())
+    )
+    at_mean = offset[0] + rows[0] @ p.latent_mean[0]
+    assert torch.allclose(at_mean, p.mean, rtol=0, atol=1e3 * t * EPS * float(p.mean.abs().max()))
+    # at the present the measured robot DoF's latent spread is 0, and the observed DoFs'
+    # is below that of the rollout from the start
+    floor = (m.prior.noise_var * m.scale**2).sqrt()
+    assert torch.allclose(p.std[39, 2], floor[2], rtol=1e-6)
+    m.from_present = False
+    try:
+        assert (p.std[39, :2] < m.predict(test[:40, :2]).std[39, :2]).all()
+    finally:
+        m.from_present = True
+    # samples: their spread is the band's latent part (Monte Carlo, 4000 draws: ~5% on a std)
+    g = torch.Generator().manual_seed(0)
+    draws = p.sample(4000, generator=g)
+    sd = draws.std(0)
+    latent = var.sqrt()
+    big = latent > 0.05 * float(latent.max())
+    assert ((sd[big] / latent[big]) - 1).abs().max() < 0.1
+
+
+def test_the_robots_measured_joint_starts_its_future(fitted):
+    m, test = fitted
+    q = test[39, 2:] + 5.0
+    p = m.predict(test[:40, :2], robot=q)
+    ts = int(p.t_star)
+    tol = 1e3 * m.length * EPS * float(p.mean.abs().max())
+    assert torch.allclose(p.mean[ts - 1, 2:], q, rtol=0, atol=tol)
+    free = m.predict(test[:40, :2])
+    assert torch.allclose(p.mean[: ts - 1], free.mean[: ts - 1], rtol=0, atol=tol)
+    with pytest.raises(ValueError, match="robot must have shape"):
+        m.predict(test[:40, :2], robot=torch.zeros(2))
+
+
+def test_via_points_hold_on_the_continued_prediction(fitted):
+    m, test = fitted
+    p = m.predict(test[:40, :2], robot=test[39, 2:])
+    c = p.condition([80, -1], torch.tensor([[150.0], [120.0]]), noise_var=1e-10)
+    # 1e-10 relative noise: the mean within ~1e-5 of the DoF's scale of the value
+    assert torch.allclose(
+        c.mean[[80, -1], 2], torch.tensor([150.0, 120.0], dtype=torch.float64), atol=1e-3
+    )
+    # the observed DoFs still continue from the present: near the last frame (the via-points
+    # move the posterior, and the line through the last frames' gaps with it, a little)
+    assert (c.mean[39, :2] - test[39, :2]).abs().max() < 0.02 * float(test.abs().max())
+
+
+def test_from_present_false_is_the_papers_rollout(fitted):
+    m, test = fitted
+    m2 = ep.InteractionPrimitive(**{**m.config, "from_present": False})
+    m2.load_state_dict(m.state_dict())
+    obs = test[:40, :2]
+    p = m2.predict(obs)
+    v0 = m2.start_vel_mean * m2.scale
+    roll = m2.dmp.rollout(
+        p.theta, torch.cat([obs[0], (m2.start_mean * m2.scale + m2.loc)[2:]]), v0, length=m2.length
+    )
+    assert torch.allclose(
+        roll, p.mean, rtol=0, atol=1e3 * m2.length * EPS * float(roll.abs().max())
+    )
+    with pytest.raises(TypeError, match="from_present"):
+        m2.from_present = 1
+
+
+def test_a_stream_continues_from_its_last_frame(fitted):
+    m, test = fitted
+    s = ep.StreamingPredictor(m)
+    for f in test[:40, :2]:
+        s.observe(f)
+    p = s.predict()
+    ts = int(p.t_star)
+    assert (p.mean[ts - 1, :2] - test[39, :2]).abs().max() < 0.01 * float(test.abs().max())
+    m.from_present = False
+    try:
+        far = ep.StreamingPredictor(m)
+        for f in test[:40, :2]:
+            far.observe(f)
+        away = (far.predict().mean[ts - 1, :2] - test[39, :2]).abs().max()
+    finally:
+        m.from_present = True
+    assert (p.mean[ts - 1, :2] - test[39, :2]).abs().max() < away
