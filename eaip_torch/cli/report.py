@@ -127,7 +127,9 @@ def load_task_summaries(sweep: Path) -> list[dict]:
 
 
 def load_lasa_summaries(sweep: Path) -> list[tuple[str, list[dict]]]:
-    """Per job, the LASA study's per-shape summary (``lasa_summary.json``, data=lasa runs)."""
+    """Per job, the LASA study's summary (``lasa_summary.json``, data=lasa runs): one row per
+    study, observed fraction and group. A summary of an earlier release (per shape, without
+    those fields) is skipped with a note."""
     out = []
     for job in _jobs(sweep):
         f = job / "lasa_summary.json"
@@ -137,6 +139,8 @@ def load_lasa_summaries(sweep: Path) -> list[tuple[str, list[dict]]]:
             summary = json.loads(f.read_text(encoding="utf-8"))
             if not isinstance(summary, list) or not all(isinstance(r, dict) for r in summary):
                 raise ValueError("not a list of objects")
+            if not all({"study", "fraction", "group"} <= set(r) for r in summary):
+                raise ValueError("a per-shape summary of an earlier release; rerun the job")
         except (OSError, UnicodeDecodeError, ValueError) as err:
             print(f"report: skipping {f}: {err}", file=sys.stderr)
             continue
@@ -550,8 +554,9 @@ def main(argv=None) -> int:
         from eaip_torch.data.lasa import lasa_table
 
         parts += [
-            "## LASA, per shape: error on the unseen rest / that of the prior mean, 95% band "
-            "coverage (lasa_summary.json of each job)",
+            "## LASA: mean error on the unseen rest / that of the prior mean, per study, group "
+            "and observed fraction, beside the baselines; 95% band coverage and phase error "
+            "(lasa_summary.json of each job; per shape: lasa_rows.csv)",
             "",
             "\n".join(
                 line
