@@ -308,3 +308,16 @@ def test_an_eaip_on_lasa_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError) as err:
         build(cfg)
     assert "data=lasa has none; use model=ip" in err.value.message
+
+
+def test_the_report_skips_a_per_shape_summary_of_an_earlier_release(tmp_path, capsys):
+    from eaip_torch.cli.report import load_lasa_summaries
+
+    old, new = tmp_path / "0_old", tmp_path / "1_new"
+    old.mkdir(), new.mkdir()
+    (old / "lasa_summary.json").write_text(json.dumps([{"study": "full", "shape": "all"}]))
+    row = {"study": "full", "fraction": 0.4, "group": "all"}
+    (new / "lasa_summary.json").write_text(json.dumps([row]))
+    assert load_lasa_summaries(tmp_path) == [("1_new", [row])]
+    err = capsys.readouterr().err
+    assert "skipping" in err and "0_old" in err and "earlier release; rerun the job" in err
