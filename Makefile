@@ -1,4 +1,5 @@
-# The README's two commands: `make run` and `make test`. Both create .venv on first use.
+# The README's two commands: `make run` and `make test`. Both create .venv on first use:
+# `make run` installs the extras the study needs ([all]), `make test` adds the test tools.
 PY      ?= python3
 VENV    := .venv
 VPY     := $(VENV)/bin/python
@@ -6,8 +7,10 @@ VPY     := $(VENV)/bin/python
 # CPU build that lies on our machines; users elsewhere get their own build.
 TORCH_PIN ?= torch==2.13.0
 STAMP   := $(VENV)/.installed
+STAMP_ALL := $(VENV)/.installed-all
 
-.PHONY: run test lint install docs docs-serve examples wheel clean mutation robustness
+.PHONY: run readme test lint install install-all docs docs-serve examples wheel release clean \
+	mutation robustness
 
 # [test] = [all] (train, robot, plot, ros, sweep, examples) + [docs] + the test tools
 $(STAMP): pyproject.toml eaip_torch/_dtw.c
@@ -17,13 +20,28 @@ $(STAMP): pyproject.toml eaip_torch/_dtw.c
 
 install: $(STAMP)
 
+# [all] only: what the console scripts and the study use, no test tools
+$(STAMP_ALL): pyproject.toml eaip_torch/_dtw.c
+	test -x $(VPY) || $(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q "$(TORCH_PIN)" -e ".[all]"
+	touch $(STAMP_ALL)
+
+install-all: $(STAMP_ALL)
+
 # The main job: the paper's Section IV grid (IP/EaIP x full/partial x position/forcing x
-# clean/noisy), then the table, the claims and Fig 4 of that sweep; the README's results
-# section (between its results markers) is rewritten from that sweep.
-run: $(STAMP)
+# clean/noisy), then the table, the claims and Fig 4 of that sweep, all under outputs/
+# (which git ignores): it changes no tracked file.
+run: $(STAMP_ALL)
 	@sweep=outputs/paper_toy/$$(date +%Y-%m-%d_%H-%M-%S); \
 	$(VENV)/bin/eaip-train -m experiment=paper_toy hydra.sweep.dir=$$sweep && \
-	$(VENV)/bin/eaip-report $$sweep --update-readme README.md
+	$(VENV)/bin/eaip-report $$sweep
+
+# The same sweep, then its headline table into README.md and every table into
+# docs/results.md (each between its results markers).
+readme: $(STAMP_ALL)
+	@sweep=outputs/paper_toy/$$(date +%Y-%m-%d_%H-%M-%S); \
+	$(VENV)/bin/eaip-train -m experiment=paper_toy hydra.sweep.dir=$$sweep && \
+	$(VENV)/bin/eaip-report $$sweep --update-readme README.md --update-results docs/results.md
 
 lint: $(STAMP)
 	$(VPY) -m ruff check .
@@ -47,10 +65,20 @@ examples: $(STAMP)
 wheel: $(STAMP)
 	$(VPY) -m pip wheel --no-deps --no-build-isolation -w dist .
 
-# The README's robustness table (auto noise levels against the former fixed defaults on the toy,
-# Baxter and LASA), rewritten between its robustness markers; a few minutes, so not in CI.
+# A release's files: the sdist and a wheel (python -m build), checked by twine. The version is
+# eaip_torch.__version__ (pyproject.toml reads it). Publishing is then `twine upload dist/*`;
+# .github/workflows/release.yml does all of it on a tag vX.Y.Z, with manylinux wheels.
+release: $(STAMP_ALL)
+	$(VPY) -m pip install -q "$(TORCH_PIN)" -e ".[release]"
+	rm -rf dist
+	$(VPY) -m build --outdir dist .
+	$(VPY) -m twine check --strict dist/*
+	@echo "built eaip_torch $$($(VPY) -c 'import eaip_torch; print(eaip_torch.__version__)') into dist/"
+
+# The robustness table (auto noise levels against fixed ones on the toy, Baxter and LASA),
+# rewritten between the robustness markers of docs/robustness.md; a few minutes, so not in CI.
 robustness: $(STAMP)
-	nice -n 10 $(VPY) scripts/robustness.py --shrinkage --update-readme README.md
+	nice -n 10 $(VPY) scripts/robustness.py --shrinkage --update-readme docs/robustness.md
 
 # Mutation testing (mutmut) of the core modules on their fast test subsets; slow, so not in
 # CI. Writes outputs/mutation/report.md (kill rates and every survivor). One module:
