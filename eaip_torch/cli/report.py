@@ -453,19 +453,79 @@ def rank(rows, metric: str, at: int, split: str = "test") -> str:
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 
+# the observed lengths the README's headline shows (where the sweep has them)
+HEADLINE_LENGTHS = (25, 100, 300)
 
-def update_readme(readme: Path, text: str, sweep: Path) -> None:
-    """Put the report between the README's results markers (the numbers are never typed)."""
-    doc = readme.read_text()
-    if START not in doc or END not in doc:
-        raise SystemExit(f"report: {readme} has no {START} ... {END} section")
+
+def headline(rows, sweep: Path, results: str | None = None) -> str:
+    """The README's short version of the report: the test DTW in position space on clean data
+    at a few observed lengths, the claims' verdicts there, and the novel objects' peak error.
+    ``results`` names the page that holds every table."""
+    lines = [f"Produced by `make readme` (sweep `{sweep.name}`)"]
+    lines[0] += f"; every table of the sweep: [{results}]({results})." if results else "."
+    test = [r for r in rows if r["split"] == "test"]
+    space = "position" if any(r["obs_space"] == "position" for r in test) else None
+    noise = min((r["noise_std"] for r in test if r["obs_space"] == space), default=None)
+    if space is None:
+        return "\n".join(lines)
+    have = sorted({r["observed"] for r in test})
+    lengths = [n for n in HEADLINE_LENGTHS if n in have] or have
+    lines += [
+        "",
+        f"DTW distance (px, mean ± std over the test movements), {space} space, "
+        f"{noise:g} px tracking noise:",
+        "",
+        "| model | observe | " + " | ".join(f"t*={n}" for n in lengths) + " | coverage95 @100 |",
+        "|" + "---|" * (len(lengths) + 3),
+    ]
+    for model in ("ip", "eaip"):
+        for obs in ("full", "partial"):
+            sel = _get(rows, model=model, observe=obs, obs_space=space, noise_std=noise)
+            by = {r["observed"]: r for r in sel if r["split"] == "test"}
+            if not by:
+                continue
+            cov = by.get(100, by[max(by)])["coverage95"]
+            cells = " | ".join(_fmt(by[n]) if n in by else "–" for n in lengths)
+            name = model.upper().replace("EAIP", "EaIP")
+            lines.append(f"| {name} | {obs} | {cells} | {cov:.2f} |")
+    verdicts = _verdicts(rows, space, noise)
+    if verdicts:
+        lines += ["", "The paper's claims there:", ""]
+        lines += [f"- {CLAIMS[k].split('. ', 1)[1]}: {v}." for k, v in verdicts.items()]
+    for r in claims(rows, space, noise):
+        if r.startswith("3. Novel objects D and E (partial"):
+            lines.append("- " + r.removeprefix("3. "))
+    return "\n".join(lines)
+
+
+def _between_markers(path: Path, body: str) -> None:
+    """Replace what lies between the results markers of ``path`` by ``body``, atomically; a file
+    without both markers, in that order, is refused and left as it is."""
+    doc = path.read_text(encoding="utf-8")
+    i, j = doc.find(START), doc.find(END)
+    if i < 0 or j < i:
+        raise SystemExit(f"report: {path} has no {START} ... {END} section")
+    write_atomic(path, f"{doc[: i + len(START)]}\n{body}\n{doc[j:]}")
+
+
+def update_readme(readme: Path, rows, sweep: Path, results: Path | None = None) -> None:
+    """Put the headline between the README's results markers (the numbers are never typed).
+    ``results``, the page with every table, is linked relative to the README."""
+    link = None
+    if results is not None:
+        try:
+            link = Path(results).resolve().relative_to(readme.resolve().parent).as_posix()
+        except ValueError:
+            link = str(results)
+    _between_markers(readme, headline(rows, sweep, link))
+
+
+def update_results(page: Path, text: str, sweep: Path) -> None:
+    """Put the whole report (every table) between the results markers of a docs page."""
     body = text.replace(
-        f"# Results of `{sweep}`", f"Produced by `make run` (sweep `{sweep.name}`):"
+        f"# Results of `{sweep}`", f"Produced by `make readme` (sweep `{sweep.name}`):"
     )
-    body = body.replace("\n## ", "\n### ")
-    head, rest = doc.split(START, 1)
-    _, tail = rest.split(END, 1)
-    write_atomic(readme, f"{head}{START}\n{body}\n{END}{tail}")
+    _between_markers(page, body)
 
 
 def main(argv=None) -> int:
@@ -485,7 +545,13 @@ def main(argv=None) -> int:
         "--update-readme",
         type=Path,
         metavar="README",
-        help="replace the text between the results markers of README with this report",
+        help="replace the text between the results markers of README with the headline table",
+    )
+    ap.add_argument(
+        "--update-results",
+        type=Path,
+        metavar="PAGE",
+        help="replace the text between the results markers of PAGE with the whole report",
     )
     args = ap.parse_args(argv)
     if not args.sweep.is_dir():
@@ -597,8 +663,10 @@ def main(argv=None) -> int:
                             rows, args.sweep / f"fig4_{space}_noise{noise:g}.png", noise, space
                         )
                     )
+    if args.update_results:
+        update_results(args.update_results, text, args.sweep)
     if args.update_readme:
-        update_readme(args.update_readme, text, args.sweep)
+        update_readme(args.update_readme, rows, args.sweep, args.update_results)
     print(text)
     print(
         f"\nwrote {args.sweep / 'results.md'}, {args.sweep / 'results.csv'}"
