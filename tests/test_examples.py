@@ -32,6 +32,7 @@ def test_every_example_is_tested():
     assert sorted(p.stem for p in EXAMPLES.glob("*.py")) == [
         "first_prediction",
         "lasa_handwriting",
+        "own_arrays",
         "own_environment_likelihood",
         "real_time_loop",
     ]
@@ -82,6 +83,16 @@ def test_real_time_loop(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert "120 frames: observe + predict median" in proc.stdout
+
+
+def test_own_arrays():
+    """Plain numpy arrays in: the streamed prediction ends at its goal (a via-point of relative
+    noise 1e-6 holds it to ~1e-3 of the DoF's spread, ~0.3 m here: 3e-4 m), follows e* (its
+    peak is nearer the truth than the demonstrations' mean peak), and save/load is exact."""
+    res = _load("own_arrays").main()
+    assert res["same"]
+    assert res["goal_error"] < 3e-3
+    assert res["peak_error"] < res["mean_peak_error"]
 
 
 def test_own_environment_likelihood():
