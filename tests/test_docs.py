@@ -3,8 +3,10 @@ a docstring mkdocstrings cannot read fails it), and its API reference lists the 
 
 from __future__ import annotations
 
+import html
 import inspect
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -59,6 +61,18 @@ def test_site_has_every_page_of_the_guide(site):
     for page in (
         "getting-started",
         "concepts",
+        "choices",
+        "via-points",
+        "streaming",
+        "noise",
+        "commands",
+        "results",
+        "baxter",
+        "lasa",
+        "robustness",
+        "performance",
+        "tests",
+        "mutation-report",
         "how-to/recordings",
         "how-to/hyperparameters",
         "how-to/sweeps",
@@ -77,3 +91,24 @@ def test_site_has_every_page_of_the_guide(site):
     assert "toy_experiment_data" in start and "--8&lt;--" not in start
     assert (site / "figures" / "lasa_GShape.png").is_file()
     assert "Unreleased" in (site / "changelog" / "index.html").read_text()
+
+
+def test_the_reference_shows_defaults_schemas_and_module_overviews(site):
+    """The rendered reference says what help() says: "auto" (not the constant's name) as a
+    default, each parameter of a grouped docstring entry with its own default, the module
+    overviews that class docstrings point to, and the recordings' schema as a table."""
+    page = (site / "reference" / "index.html").read_text()
+    text = html.unescape(re.sub(r"<[^>]+>", "", page))
+    assert 'noise_var: float | str = "auto"' in text
+    assert 'env_noise_var: float | str | None = "auto"' in text
+    assert "AUTO" not in text
+    # "n_basis, alpha_y, ...: the DMP" is one entry per name, with the signature's default
+    row = re.search(r"<code>alpha_y</code>.*?</tr>", page, flags=re.S)
+    assert row and "<code>25.0</code>" in row.group(0)
+    assert not re.search(r"<td>\s*<code>\w+, \w+", page), "a grouped entry is left"
+    for module in ("streaming", "noise", "evidence", "engine", "environment", "data.recordings"):
+        assert f'id="eaip_torch.{module}"' in page, module
+    schema = page[page.index('id="eaip_torch.data.recordings"') :]
+    assert re.search(r"<th>field</th>\s*<th>shape</th>\s*<th>meaning</th>", schema)
+    assert "<td>human_names, robot_names, env_names</td>" in schema
+    assert "meta.json" in schema and "(S, T, n_h)" in schema

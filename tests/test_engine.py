@@ -436,14 +436,15 @@ def test_linear_likelihood_primal_form_equals_the_dual_one():
     assert torch.allclose(dual.noise_var, primal.noise_var, rtol=1e-10)
 
 
-def test_the_readme_equation_map_names_what_the_default_path_runs(small_toy):
-    """Every function the README's map lists under 'what the default path runs' is called by
-    a default EaIP fit, predict (one observation, then a batch) and .std, traced."""
+def test_the_equation_map_names_what_the_default_path_runs(small_toy):
+    """Every function the equation map (docs/concepts.md) lists under 'what the default path
+    runs' is called by a default EaIP fit, predict (one observation, then a batch) and .std,
+    traced."""
     import re
     import sys
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    text = (Path(__file__).resolve().parents[1] / "docs" / "concepts.md").read_text()
     section = text.split("## Where each equation lives")[1].split("\n## ")[0]
     named = set()
     for line in section.splitlines():
