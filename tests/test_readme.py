@@ -86,7 +86,7 @@ def test_make_readme_writes_the_headline_and_the_full_tables_between_the_markers
     body = doc.split(start)[1].split(end)[0]
     assert f"sweep `{sweep.name}`" in body and "[docs/results.md](docs/results.md)" in body
     # the headline: the lengths it shows, each cell from the sweep (EaIP full at 100: 190 - 10)
-    assert "| model | observe | t*=25 | t*=100 | t*=300 | coverage95 @100 |" in body
+    assert r"| model | observe | t\*=25 | t\*=100 | t\*=300 | coverage95 @100 |" in body
     assert "| EaIP | full | 188 ± 10 | 180 ± 10 | 160 ± 10 | 0.95 |" in body
     assert "| IP | partial | 878 ± 10 | 870 ± 10 | 850 ± 10 | 0.95 |" in body
     assert "STALE TABLE" not in body and len(body.splitlines()) < 25

@@ -15,6 +15,7 @@ import argparse
 import csv
 import io
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -498,9 +499,19 @@ def headline(rows, sweep: Path, results: str | None = None) -> str:
     return "\n".join(lines)
 
 
+def _escape_stars(text: str) -> str:
+    """``t*`` and ``e*`` as literal asterisks in Markdown (two on a line would read as emphasis),
+    outside code spans; ``**bold**`` is kept."""
+    parts = re.split(r"(`[^`]*`)", text)
+    return "".join(
+        p if p.startswith("`") else re.sub(r"(?<=[A-Za-z])\*(?!\*)", r"\\*", p) for p in parts
+    )
+
+
 def _between_markers(path: Path, body: str) -> None:
-    """Replace what lies between the results markers of ``path`` by ``body``, atomically; a file
-    without both markers, in that order, is refused and left as it is."""
+    """Replace what lies between the results markers of ``path`` by ``body`` (Markdown),
+    atomically; a file without both markers, in that order, is refused and left as it is."""
+    body = _escape_stars(body)
     doc = path.read_text(encoding="utf-8")
     i, j = doc.find(START), doc.find(END)
     if i < 0 or j < i:
