@@ -333,6 +333,76 @@ def test_csv_bad_meta_and_header(tmp_path):
         load_csv(tmp_path / "rec")
 
 
+def _set_meta(folder: Path, edit) -> None:
+    meta_path = folder / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    edit(meta)
+    meta_path.write_text(json.dumps(meta))
+
+
+def test_csv_cut_short_at_a_row_boundary_is_refused_not_stretched(tmp_path):
+    """36 rows (1.75 s) with meta.json's duration 2.95 s: refused, where it was read as 2.95 s."""
+    write_csv_folder(tmp_path / "rec", lengths=[60, 60, 36])
+
+    def durations(meta):
+        for d in meta["demos"]:
+            d["duration"] = 2.95
+
+    _set_meta(tmp_path / "rec", durations)
+    with pytest.raises(
+        ValueError, match=r"demo_002\.csv: its 36 rows span 1\.75 s .*duration = 2\.95 s"
+    ):
+        load_csv(tmp_path / "rec")
+
+
+@pytest.mark.parametrize(
+    ("frames_off", "ok"), [(-1.0, True), (1.0, True), (-2.0, False), (2, False)]
+)
+def test_csv_duration_must_match_the_rows_to_a_frame(tmp_path, frames_off, ok):
+    """1.5 frame intervals: a duration measured to the end of the last frame (one interval more)
+    is read; two rows missing (or two beyond the duration) are not."""
+    spans = write_csv_folder(tmp_path / "rec", lengths=[40, 40, 40])
+
+    def durations(meta):
+        meta["demos"][1]["duration"] = spans[1] + frames_off * DT
+
+    _set_meta(tmp_path / "rec", durations)
+    if ok:
+        rec = load_csv(tmp_path / "rec")
+        assert rec.durations[1] == pytest.approx(spans[1] + frames_off * DT)
+    else:
+        with pytest.raises(ValueError, match=r"demo_001\.csv: its 40 rows span 1\.95 s"):
+            load_csv(tmp_path / "rec")
+
+
+def test_csv_round_trip_of_demonstrations_of_different_durations(tmp_path):
+    """Time-scaled frames of demonstrations of 1, 1.5 and 2.5 s: each file's rows span its own
+    duration (its entry gives its dt), so the reader's check holds and nothing is stretched."""
+    base = make_recording()
+    rec = Recording(**{**base.__dict__, "durations": [1.0, 1.5, 2.5], "dt": 5.0 / 3 / (T - 1)})
+    folder = save_csv(rec, tmp_path / "rec")
+    back = load_csv(folder)
+    assert torch.equal(back.demos(), rec.demos())
+    assert back.durations.tolist() == pytest.approx([1.0, 1.5, 2.5], rel=1e-12)
+    assert back.dt == pytest.approx(rec.dt, rel=1e-12)
+    with open(folder / "demo_002.csv") as f:
+        last = list(csv.reader(f))[-1]
+    assert float(last[0]) == pytest.approx(2.5, rel=1e-12)
+
+
+@pytest.mark.parametrize("name", ["demo_003.csv", "extra.CSV"])
+def test_csv_file_that_meta_does_not_list_is_refused_with_its_name(tmp_path, name):
+    """A file without an entry has no env row: it is named, never left out of the recording."""
+    write_csv_folder(tmp_path / "rec", lengths=[20, 20, 20])
+    (tmp_path / "rec" / name).write_text((tmp_path / "rec" / "demo_000.csv").read_text())
+    (tmp_path / "rec" / ".demo_000.csv.swp").write_text("an editor's, hidden: not a demo")
+    (tmp_path / "rec" / "notes.txt").write_text("not a CSV")
+    with pytest.raises(ValueError, match=rf"\['{name}'\] are not listed in meta\.json"):
+        load_csv(tmp_path / "rec")
+    (tmp_path / "rec" / name).unlink()
+    assert load_csv(tmp_path / "rec").human.shape[0] == 3
+
+
 # ------------------------------------------------------------------------------------------------
 # ROS bags
 
@@ -545,8 +615,51 @@ def test_rosbag_unreadable_file(tmp_path):
     (tmp_path / "bags" / "broken.bag").write_bytes(b"not a bag at all")
     with pytest.raises(ValueError, match=r"broken\.bag: not a readable ROS bag"):
         read_rosbag(tmp_path / "bags", env=[[0.7]])
+    with pytest.raises(ValueError, match=r"holds folder\(s\) of ROS bags one level down.*bags"):
+        read_rosbag(tmp_path)
+    (tmp_path / "bags" / "broken.bag").unlink()
     with pytest.raises(ValueError, match=r"holds no ROS bags"):
         read_rosbag(tmp_path)
+
+
+@pytest.mark.parametrize("storage", ["demo_003_0.db3.zstd", "demo_003_0.mcap.zstd"])
+def test_rosbag_compressed_bag_without_metadata_is_refused_with_its_name(tmp_path, storage):
+    """`ros2 bag record --compression-mode file` leaves *.db3.zstd (or *.mcap.zstd) files and,
+    when interrupted, no metadata.yaml: that bag is an error naming it, never skipped."""
+    write_rosbag(make_recording(), tmp_path / "bags", ros_version=2)
+    broken = tmp_path / "bags" / "demo_003"
+    broken.mkdir()
+    (broken / storage).write_bytes(b"(zstd-compressed storage)")
+    with pytest.raises(ValueError, match=r"incomplete ROS bag\(s\) .*demo_003.*metadata\.yaml"):
+        read_rosbag(tmp_path / "bags")
+    with pytest.raises(ValueError, match=r"demo_003"):
+        read_rosbag(broken, env=[[0.7]])
+    with pytest.warns(UserWarning, match=r"skipped 1 incomplete bag.*demo_003"):
+        assert read_rosbag(tmp_path / "bags", skip_incomplete=True).human.shape[0] == S
+
+
+def test_rosbag_ros1_bag_with_an_upper_case_extension_is_read(tmp_path):
+    rec = make_recording()
+    paths = write_rosbag(rec, tmp_path / "bags", ros_version=1)
+    paths[1].rename(paths[1].with_suffix(".BAG"))
+    back = read_rosbag(tmp_path / "bags", length=T)
+    assert back.human.shape[0] == S
+    assert (back.demos() - rec.demos()).abs().max() < BAG_ATOL
+    one = read_rosbag([tmp_path / "bags" / "demo_001.BAG"], length=T)
+    assert torch.equal(one.demos()[0], back.demos()[1])
+
+
+def test_rosbag_folder_of_bags_one_level_down_is_refused_with_its_name(tmp_path):
+    rec = make_recording()
+    write_rosbag(rec, tmp_path / "bags", ros_version=1)
+    write_rosbag(rec, tmp_path / "bags" / "session_2", ros_version=1)
+    with pytest.raises(ValueError, match=r"bags one level down.*session_2"):
+        read_rosbag(tmp_path / "bags")
+    assert read_rosbag(tmp_path / "bags" / "session_2").human.shape[0] == S
+    (tmp_path / "bags" / "plots").mkdir()  # a folder without bags is no demonstration
+    (tmp_path / "bags" / "plots" / "fig.png").write_bytes(b"")
+    (tmp_path / "bags" / "session_2").rename(tmp_path / "session_2")
+    assert read_rosbag(tmp_path / "bags").human.shape[0] == S
 
 
 def test_rosbags_is_optional(monkeypatch, tmp_path):

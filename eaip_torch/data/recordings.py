@@ -39,14 +39,23 @@ are ignored.
     folder/demo_000.csv  header ``t,<human names...>,<robot names...>``, then one row per frame
 
 Rows are evenly spaced frames: ``t`` (seconds) must increase, its median step must match ``dt``
-to 1 % and no step may exceed 1.5 ``dt`` (a dropped frame). ``duration`` is optional and defaults
-to the span of ``t``. Demonstrations may have different numbers of rows: the reader time-scales
-each one to ``length`` frames (default: the median number of rows, rounded) with
-:func:`eaip_torch.dmp.resample`, which keeps its first and last row.
+to 1 % and no step may exceed 1.5 ``dt`` (a dropped frame). A demonstration's own ``dt`` (optional,
+in its entry of ``demos``) replaces the folder's for its rows. ``duration`` is optional and defaults
+to the span of ``t``; given, it must agree with that span to 1.5 frame intervals, so a file cut
+short (or one with rows beyond its duration) is refused, never stretched to ``duration``.
+Demonstrations may have different numbers of rows: the reader time-scales each one to ``length``
+frames (default: the median number of rows, rounded) with :func:`eaip_torch.dmp.resample`, which
+keeps its first and last row. Every ``.csv`` file beside a listed one must be listed too: a file
+that ``meta.json`` does not name has no ``env`` row, and it is refused with its name rather than
+left out of the recording. :func:`save_csv` writes each demonstration's rows at its own interval
+``duration / (T - 1)`` (with its ``dt`` in its entry when that differs from the folder's).
 
 **ROS bags** (:func:`read_rosbag`, :func:`write_rosbag`; needs ``pip install eaip_torch[ros]``):
-one bag per demonstration, ROS 2 (sqlite3 or mcap folder) or ROS 1 (``.bag`` file), read with the
-pure-Python ``rosbags`` library; no ROS install is needed.
+one bag per demonstration, ROS 2 (sqlite3 or mcap folder) or ROS 1 (``.bag`` file, in any case:
+``demo.BAG`` too), read with the pure-Python ``rosbags`` library; no ROS install is needed. A folder
+of bags is read one level deep: a subfolder that is not itself a bag but holds bags is an error
+naming it (pass it, or its bags, instead), and so is a bag folder without ``metadata.yaml``
+(``.db3``, ``.mcap``, ``.db3.zstd`` or ``.mcap.zstd`` files only: an interrupted recording).
 
 =============================  ==========================  ========================================
 topic (default; configurable)  type                        gives
@@ -338,19 +347,26 @@ def save_csv(recording: Recording, folder: str | os.PathLike, *, overwrite: bool
     if "t" in columns:
         raise ValueError(f"a human or robot DoF may not be named 't' in a CSV folder: {columns}")
     data = recording.demos().detach().cpu().numpy()
-    times = np.arange(data.shape[1]) * recording.dt
+    n_frames = data.shape[1]
     demos = []
     with _atomic_dir(folder, overwrite) as tmp:
         for s, demo in enumerate(data):
             name = f"demo_{s:03d}.csv"
+            entry = {"file": name, "env": recording.env[s].tolist()}
+            step = recording.dt
+            if recording.durations is not None:
+                entry["duration"] = float(recording.durations[s])
+                # Rows span the demonstration's own duration, so that the reader's check of
+                # rows against duration holds for demonstrations of different durations.
+                step = entry["duration"] / (n_frames - 1)
+                if not math.isclose(step, recording.dt, rel_tol=1e-12):
+                    entry["dt"] = step
+            times = np.arange(n_frames) * step
             # str(float) is the shortest repr that reads back to the same float64.
             with open(tmp / name, "w", newline="", encoding="utf-8") as f:
                 writer = csv.writer(f)
                 writer.writerow(["t", *columns])
                 writer.writerows([float(t), *map(float, row)] for t, row in zip(times, demo))
-            entry = {"file": name, "env": recording.env[s].tolist()}
-            if recording.durations is not None:
-                entry["duration"] = float(recording.durations[s])
             demos.append(entry)
         meta = {
             "format": _CSV_FORMAT,
@@ -399,7 +415,7 @@ def load_csv(folder: str | os.PathLike, *, length: int | None = None) -> Recordi
             raise ValueError(f"{meta_path}: {key!r} must be a list of str, got {meta[key]!r}")
     columns = ["t", *meta["human_names"], *meta["robot_names"]]
 
-    times, values, env, durations = [], [], [], []
+    times, values, env, durations, listed = [], [], [], [], []
     for i, entry in enumerate(meta["demos"]):
         if not isinstance(entry, dict) or "file" not in entry or "env" not in entry:
             raise ValueError(
@@ -416,19 +432,37 @@ def load_csv(folder: str | os.PathLike, *, length: int | None = None) -> Recordi
             raise ValueError(
                 f"{meta_path}: demos[{i}].env must hold finite numbers, got {entry['env']!r}"
             )
-        t, y = _read_demo_csv(
-            _inside(folder, entry["file"], f"{meta_path}: demos[{i}].file"), columns, dt
-        )
+        demo_dt = entry.get("dt", dt)
+        if not _is_number(demo_dt) or demo_dt <= 0:
+            raise ValueError(
+                f"{meta_path}: demos[{i}].dt must be a finite number of seconds > 0, "
+                f"got {demo_dt!r}"
+            )
+        path = _inside(folder, entry["file"], f"{meta_path}: demos[{i}].file")
+        listed.append(path)
+        t, y = _read_demo_csv(path, columns, float(demo_dt))
         times.append(t)
         values.append(y)
         env.append(entry["env"])
-        duration = entry.get("duration", float(t[-1] - t[0]))
+        span = float(t[-1] - t[0])
+        duration = entry.get("duration", span)
         if not _is_number(duration) or duration <= 0:
             raise ValueError(
                 f"{meta_path}: demos[{i}].duration must be a finite number of seconds > 0, "
                 f"got {duration!r}"
             )
+        # The rows are frames demo_dt apart, so they span the duration to within a frame: one
+        # frame interval for a duration measured to the end of the last frame rather than its
+        # start, and half of one for the clocks' jitter. A file cut short by 2 rows or more (or
+        # one with 2 rows or more beyond its duration) is refused, never stretched to fit.
+        if abs(duration - span) > 1.5 * demo_dt:
+            raise ValueError(
+                f"{path}: its {len(t)} rows span {span:g} s but {_CSV_META} gives demos[{i}]"
+                f".duration = {duration:g} s (dt = {demo_dt:g} s); the file may be cut short. "
+                f"Rows of time-scaled frames need their own demos[{i}].dt = duration / (rows - 1)"
+            )
         durations.append(float(duration))
+    _check_all_listed(folder, listed, meta_path)
     if length is None:
         length = round(float(np.median([len(t) for t in times])))
     length = check_int(length, "length", minimum=2)
@@ -449,6 +483,32 @@ def load_csv(folder: str | os.PathLike, *, length: int | None = None) -> Recordi
         )
     except (TypeError, ValueError) as err:
         raise _in_file(meta_path, err) from err
+
+
+def _check_all_listed(folder: Path, listed: list[Path], meta_path: Path) -> None:
+    """Every visible ``.csv`` file in a folder that holds a listed demonstration is listed: a
+    file that meta.json does not name has no env row, so it can neither be read nor left out of
+    the recording in silence."""
+    names = {p.resolve() for p in listed}
+    unlisted = []
+    for where in sorted({p.parent for p in listed}):
+        if not where.is_dir():
+            continue
+        unlisted += [
+            p
+            for p in sorted(where.iterdir())
+            if p.suffix.lower() == ".csv"
+            and not p.name.startswith(".")
+            and p.is_file()
+            and p.resolve() not in names
+        ]
+    if unlisted:
+        shown = [str(p.relative_to(folder)) for p in unlisted]
+        raise ValueError(
+            f"{folder}: CSV file(s) {shown} are not listed in {_CSV_META}'s demos; list each "
+            "one with its env (it would otherwise be left out of the recording), or move it "
+            "out of the folder"
+        )
 
 
 def _is_number(v) -> bool:
@@ -553,18 +613,39 @@ def _topic_stem(topic: str) -> str:
     return topic.rstrip("/").rsplit("/", 1)[-1]
 
 
-_BAG_DATA = (".db3", ".mcap")  # the storage files of a ROS 2 bag folder
+# The storage files of a ROS 2 bag folder, plain or compressed file by file (zstd).
+_BAG_DATA = (".db3", ".mcap", ".db3.zstd", ".mcap.zstd")
+
+
+def _is_ros1_bag(path: Path) -> bool:
+    """A ROS 1 bag file, its extension in any case (``demo.bag``, ``demo.BAG``)."""
+    return path.suffix.lower() == ".bag" and path.is_file()
+
+
+def _is_ros2_bag(path: Path) -> bool:
+    return (path / "metadata.yaml").is_file()
 
 
 def _incomplete_bag(path: Path) -> bool:
     """A folder with ROS 2 storage files but no metadata.yaml (what an interrupted
     ``ros2 bag record`` leaves), or a ROS 1 ``.bag.active`` file."""
     if path.is_file():
-        return path.name.endswith(".bag.active")
+        return path.name.lower().endswith(".bag.active")
     return (
         path.is_dir()
         and not (path / "metadata.yaml").exists()
-        and any(p.suffix in _BAG_DATA for p in path.iterdir())
+        and any(p.name.lower().endswith(_BAG_DATA) for p in path.iterdir())
+    )
+
+
+def _holds_bags(path: Path) -> bool:
+    """A folder that is not a bag but holds bags (complete or not) directly."""
+    if not path.is_dir() or _is_ros2_bag(path) or _incomplete_bag(path):
+        return False
+    return any(
+        _is_ros1_bag(p) or _is_ros2_bag(p) or _incomplete_bag(p)
+        for p in path.iterdir()
+        if not p.name.startswith(".")
     )
 
 
@@ -577,11 +658,16 @@ def _bag_paths(paths, skip_incomplete: bool = False) -> list[Path]:
         path = Path(paths)
         if path.is_dir() and not (path / "metadata.yaml").exists() and not _incomplete_bag(path):
             entries = sorted(p for p in path.iterdir() if not p.name.startswith("."))
-            bags = [
-                p
-                for p in entries
-                if (p.is_file() and p.suffix == ".bag") or (p / "metadata.yaml").is_file()
-            ]
+            nested = [p for p in entries if _holds_bags(p)]
+            if nested:
+                # Which sessions make up one recording (and in which order) is the caller's
+                # call: bags one level down are named, never skipped or read unasked.
+                raise ValueError(
+                    f"{path} holds folder(s) of ROS bags one level down "
+                    f"{[str(p) for p in nested]}; read_rosbag reads the bags directly in a "
+                    "folder: pass that folder, or a list of bag paths, instead"
+                )
+            bags = [p for p in entries if _is_ros1_bag(p) or _is_ros2_bag(p)]
             incomplete = [p for p in entries if _incomplete_bag(p)]
             return _drop_incomplete(bags, incomplete, skip_incomplete, path)
         bags = [path]
@@ -715,10 +801,14 @@ def _read_bag(
     wanted |= {t: _ENV_TYPES for t in env_topics}
     samples: dict[str, list] = {t: [] for t in wanted}
     index_cache: dict[tuple[str, ...], list[int] | None] = {}
+    ros1 = bag.suffix.lower() == ".bag"
     # Only used for bags that carry no message definitions (old rosbag2 versions).
-    store = Stores.ROS1_NOETIC if bag.suffix == ".bag" else Stores.ROS2_HUMBLE
+    store = Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE
+    # AnyReader tells ROS 1 from ROS 2 by a suffix of exactly ".bag"; demo.BAG is given to it
+    # as a path whose suffix reads so.
+    source = _Ros1BagPath(bag) if ros1 and bag.suffix != ".bag" else bag
     try:
-        with AnyReader([bag], default_typestore=get_typestore(store)) as reader:
+        with AnyReader([source], default_typestore=get_typestore(store)) as reader:
             types: dict[str, set[str]] = {}
             for c in reader.connections:
                 types.setdefault(c.topic, set()).add(c.msgtype)
@@ -791,6 +881,14 @@ def _read_bag(
         streams[topic] = (np.asarray([s for s, _ in rows], dtype=np.int64), values)
     env_row = [float(streams.pop(t)[1].mean()) for t in env_topics]
     return streams, env_row
+
+
+class _Ros1BagPath(type(Path())):
+    """A ROS 1 bag's path whose suffix reads ``.bag`` whatever the case of its extension."""
+
+    @property
+    def suffix(self) -> str:
+        return ".bag"
 
 
 def _synchronise(
