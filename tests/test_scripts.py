@@ -119,7 +119,7 @@ def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
     """eval.main_length=2 makes the second job a config error; the first job's results stay."""
     sweep = tmp_path / "sweep"
     tiny = [o for o in TINY if not o.startswith("eval.main_length")]
-    _run(
+    proc = _run(
         "train.py",
         "-m",
         f"hydra.sweep.dir={sweep}",
@@ -127,7 +127,9 @@ def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
         "eval.figures=false",
         "model=eaip",
         *tiny,
+        check=False,
     )
+    assert proc.returncode == 1 and "job 1 (eval.main_length=2)" in proc.stderr, proc.stderr
     done = [p for p in sweep.iterdir() if (p / "metrics.json").is_file()]
     failed = [p for p in sweep.iterdir() if (p / "error.txt").is_file()]
     assert len(done) == 1 and len(failed) == 1
@@ -206,3 +208,11 @@ def test_toy_data_without_novel_movements_has_no_novel_split():
     assert toy_experiment_data(n_train_per_object=3, n_test_per_object=1).novel.demos.shape[0] == 10
     with pytest.raises(ValueError, match="n_novel_per_object must be >= 0"):
         toy_experiment_data(n_novel_per_object=-1)
+
+
+@pytest.mark.parametrize("seed", [-1, 2.5, True])
+def test_data_builders_name_a_bad_seed(seed):
+    from eaip_torch.experiment import toy_experiment_data
+
+    with pytest.raises((TypeError, ValueError), match=r"seed must be"):
+        toy_experiment_data(seed=seed, n_train_per_object=2, n_test_per_object=1, length=30)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -30,9 +31,21 @@ def _jobs(sweep: Path) -> dict[int, Path]:
 
 
 def _sweep(out: Path, launcher: str) -> Path:
-    """model.n_basis=10,-1,20: job 1 is a config error, jobs 0 and 2 are good."""
+    """model.n_basis=10,-1,20: job 1 is a config error, jobs 0 and 2 are good. The sweep exits 1
+    and lists job 1, whichever process ran it."""
     extra = ["hydra/launcher=parallel", "hydra.launcher.n_jobs=2"] if launcher == "parallel" else []
-    _run("train.py", "-m", f"hydra.sweep.dir={out}", "model.n_basis=10,-1,20", *extra, *TINY)
+    proc = _run(
+        "train.py",
+        "-m",
+        f"hydra.sweep.dir={out}",
+        "model.n_basis=10,-1,20",
+        *extra,
+        *TINY,
+        check=False,
+    )
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "1 of 3 job(s) failed" in proc.stderr
+    assert "job 1 (model.n_basis=-1): config error: model: ValueError: n_basis" in proc.stderr
     return out
 
 
@@ -59,6 +72,81 @@ def test_a_config_error_in_one_job_is_recorded_and_the_others_go_on(sweep):
 
 def test_the_same_with_the_joblib_launcher(tmp_path):
     _check_sweep(_sweep(tmp_path / "sweep", "parallel"))
+
+
+# A job that is cheap to run: fixed noise levels (no selection), one observed length, no val split.
+FAST = [
+    "data.n_train_per_object=3",
+    "data.n_test_per_object=1",
+    "data.n_novel_per_object=1",
+    "data.n_val_per_object=0",
+    "data.length=80",
+    "model.noise_var=0.01",
+    "eval.observed_lengths=[30]",
+    "eval.main_length=30",
+    "eval.figures=false",
+]
+
+
+def test_a_sweep_whose_jobs_all_fail_exits_1_and_lists_them(tmp_path):
+    """The console script: `-m model.n_basis=-1,-2` used to exit 0."""
+    sweep = tmp_path / "sweep"
+    proc = _run(
+        "train.py", "-m", f"hydra.sweep.dir={sweep}", "model.n_basis=-1,-2", *FAST, check=False
+    )
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    listed = proc.stderr.split("2 of 2 job(s) failed:", 1)[1]
+    for job, value in ((0, -1), (1, -2)):
+        assert (
+            f"job {job} (model.n_basis={value}): config error: model: ValueError: n_basis must "
+            f"be >= 2, got {value}" in listed
+        )
+    assert "Traceback" not in proc.stderr
+
+
+def _train_in_process(monkeypatch, *args) -> int:
+    from eaip_torch.cli.train import main
+
+    monkeypatch.setattr(sys, "argv", ["eaip-train", *args])
+    return main()
+
+
+@pytest.mark.parametrize(
+    ("sweep_args", "bad_job", "bad", "good", "message"),
+    [
+        (["data=toy,nonexistent"], 1, "data=nonexistent", "data=toy", "Could not find 'data/"),
+        (
+            ["model=ip,eaip", "model.env_noise_var=0.01"],
+            0,
+            "model=ip",
+            "model=eaip",
+            "Could not override 'model.env_noise_var'",
+        ),
+    ],
+    ids=["unknown-option", "key-one-option-lacks"],
+)
+def test_a_job_that_cannot_be_composed_is_reported_and_the_others_run(
+    tmp_path, monkeypatch, capsys, sweep_args, bad_job, bad, good, message
+):
+    """An unknown group option, or a key that one option lacks, used to stop the whole sweep
+    before any job ran; now that job is reported (error.txt in its own folder) and the others
+    run."""
+    from eaip_torch.cli.report import main as report
+
+    sweep = tmp_path / "sweep"
+    assert _train_in_process(monkeypatch, "-m", f"hydra.sweep.dir={sweep}", *sweep_args, *FAST) == 1
+    err = capsys.readouterr().err
+    assert f"1 of 2 job(s) failed:\n  job {bad_job} ({bad}): config error: " in err
+    assert message in err
+    jobs = {p.name: p for p in sweep.iterdir() if p.is_dir()}
+    (done,) = [p for n, p in jobs.items() if good in n.split(",")]
+    (failed,) = [p for n, p in jobs.items() if bad in n.split(",")]
+    assert (done / "metrics.json").is_file() and not (failed / "metrics.json").exists()
+    assert message in (failed / "error.txt").read_text()
+    capsys.readouterr()
+    assert report([str(sweep), "--no-figures"]) == 0
+    out = capsys.readouterr().out
+    assert "1 finished, 1 failed, 0 missing" in out and message in out
 
 
 def test_report_lists_missing_and_corrupt_jobs(sweep, tmp_path):
@@ -164,15 +252,31 @@ def test_recorded_toy_config_rebuilds_the_same_data():
         ("model.noise_var=abc", "noise_var must be 'auto' or a float > 0, got 'abc'"),
         ("data.noise_std=abc", "noise_std must be a number, got str 'abc'"),
         ("seed=abc", "seed must be an int, got str 'abc'"),
+        ("seed=-1", "seed must be an int in 0 ... 4294967295, got -1"),
     ],
 )
 def test_bad_values_fail_before_training_naming_the_key(tmp_path, override, message):
+    """A config error (exit 2) that names the key, before any work, and no run folder left
+    behind: Hydra makes it (.hydra/ and train.log) before the run starts."""
     tiny = [o for o in TINY if o.split("=")[0] != override.split("=")[0]]
     proc = _run("train.py", f"hydra.run.dir={tmp_path / 'r'}", override, *tiny, check=False)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
-    assert not (tmp_path / "r" / "model.pt").exists()
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_failed_run_keeps_a_folder_that_holds_anything_else(tmp_path, monkeypatch, capsys):
+    run = tmp_path / "mine"
+    run.mkdir()
+    (run / "notes.txt").write_text("the user's own")
+    for where, kept in ((run, True), (tmp_path / "fresh", False)):
+        with pytest.raises(SystemExit) as exit_:
+            _train_in_process(monkeypatch, f"hydra.run.dir={where}", "model.n_basis=-3", *FAST)
+        assert exit_.value.code == 2
+        assert "n_basis must be >= 2, got -3" in capsys.readouterr().err
+        assert where.exists() == kept
+    assert (run / "notes.txt").read_text() == "the user's own" and (run / ".hydra").is_dir()
 
 
 # --- finding 5: a resumed run keeps the set-up it was trained with ------------------------------

@@ -16,6 +16,7 @@ defaults:
   # after _self_, so an experiment overrides the values above
   - experiment: null      # paper_toy: the Section IV grid for -m; paper_baxter: Section V
   - override hydra/launcher: basic
+  - override hydra/sweeper: checked   # a sweep with a failed job exits 1 and lists them
 
 seed: 0
 
