@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from ._checks import check_int
 from ._io import write_atomic
 from .phase import dtw_distance
 from .primitives import InteractionPrimitive
@@ -84,6 +85,7 @@ def toy_experiment_data(
 
     if observe not in OBSERVE_MODES:
         raise ValueError(f"data.observe must be one of {OBSERVE_MODES}, got {observe!r}")
+    seed = check_int(seed, "seed", minimum=0)  # numpy's generators take no negative seed
     d = make_toy_data(
         n_train_per_object,
         n_test_per_object,
@@ -290,6 +292,7 @@ def recording_experiment_data(
 
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must lie in [0, 1), got {test_fraction!r}")
+    seed = check_int(seed, "seed", minimum=0)
     demos = recording.demos()
     s, t = demos.shape[:2]
     n_test = round(test_fraction * s)

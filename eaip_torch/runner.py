@@ -48,10 +48,16 @@ def fail(msg: str):
     raise ConfigError(msg)
 
 
+# numpy's legacy seed, Lightning's seed_everything and the data builders take 0 ... 2**32 - 1
+SEED_MAX = 2**32 - 1
+
+
 def check_seed(cfg) -> int:
     seed = cfg.get("seed")
     if isinstance(seed, bool) or not isinstance(seed, int):
         fail(f"seed must be an int, got {type(seed).__name__} {seed!r}")
+    if not 0 <= seed <= SEED_MAX:
+        fail(f"seed must be an int in 0 ... {SEED_MAX}, got {seed}")
     return seed
 
 
@@ -276,18 +282,51 @@ def run_job(cfg: DictConfig) -> float:
     so the other jobs still run, with the basic and the joblib launcher alike, and
     ``eaip-report`` lists it as failed. A single run re-raises (a config error exits 2)."""
     hc = HydraConfig.get()
+    out = Path(hc.runtime.output_dir)
+    if hc.mode == RunMode.MULTIRUN:  # a job run again into its folder: no earlier failure stays
+        (out / "error.txt").unlink(missing_ok=True)
     try:
         return run_training(cfg)
     except Exception as err:
         if hc.mode != RunMode.MULTIRUN:
+            drop_unused_run_dir(out, hc.job.name)
             raise
         text = traceback.format_exc()
         _record_failure(hc, text, f"{type(err).__name__}: {err}")
     except ConfigError as err:
         if hc.mode != RunMode.MULTIRUN:
+            drop_unused_run_dir(out, hc.job.name)
             raise
         _record_failure(hc, f"config error: {err.message}\n", f"config error: {err.message}")
     return float("nan")
+
+
+_HYDRA_FILES = {"config.yaml", "hydra.yaml", "overrides.yaml"}
+
+
+def drop_unused_run_dir(out: Path, job_name: str) -> None:
+    """Remove the folder of a single run that failed before writing anything: one that holds
+    what Hydra writes at a run's start (``.hydra/`` with its three files, ``<job>.log``) and
+    nothing else. A folder with anything else in it (an earlier run's outputs, a folder of the
+    user's) is left as it is, and so is the folder the command runs in."""
+    try:
+        if not out.is_dir() or out.resolve() == Path.cwd().resolve():
+            return
+        log = out / f"{job_name}.log"
+        entries = {p.name for p in out.iterdir()}
+        hydra_dir = out / ".hydra"
+        if not entries <= {".hydra", log.name}:
+            return
+        if hydra_dir.is_dir() and not {p.name for p in hydra_dir.iterdir()} <= _HYDRA_FILES:
+            return
+        for f in _HYDRA_FILES:
+            (hydra_dir / f).unlink(missing_ok=True)
+        if hydra_dir.is_dir():
+            hydra_dir.rmdir()
+        log.unlink(missing_ok=True)
+        out.rmdir()
+    except OSError:  # a file held open (Windows) or a race with another process: keep it
+        pass
 
 
 def _record_failure(hc, text: str, summary: str) -> None:
