@@ -133,10 +133,109 @@ def _plain(value, where: str) -> None:
     raise ValueError(f"{where} must hold plain JSON values, got {type(value).__name__}")
 
 
-def data_from_record(spec, where: str):
+# What a recorded data config may build: a run folder from someone else could ask for any
+# number of demonstrations (data.n_train_per_object = 10**7 made eaip-evaluate allocate GBs).
+MAX_DATA_MB = 1024
+
+
+def _count(v) -> int:
+    """A size argument as the builder will take it; anything else counts 0 (the builder then
+    refuses it by name)."""
+    return int(v) if isinstance(v, int) and not isinstance(v, bool) and v > 0 else 0
+
+
+def _n_items(v, default) -> int:
+    return len(v) if isinstance(v, dict | list) else len(default)
+
+
+def _data_size(target: str, kwargs: dict) -> tuple[int, int, int, list[tuple[str, int]], str]:
+    """An upper bound on what ``target(**kwargs)`` builds: (demonstrations, frames of the
+    longest, DoFs, [(size argument, the demonstrations it asks for)], the argument that sets
+    the frames). It counts each demonstration at the longest raw length the builder draws."""
+    import inspect
+
+    module, name = DATA_SOURCES[target]
+    builder = getattr(__import__(module, fromlist=[name]), name)
+    args = {
+        k: p.default
+        for k, p in inspect.signature(builder).parameters.items()
+        if p.default is not inspect.Parameter.empty
+    }
+    args.update(kwargs)
+    length = _count(args.get("length"))
+    if name == "npz_experiment_data":
+        return 0, 0, 0, [], "path"  # bounded by the file itself
+    if name == "lasa_experiment_data":
+        shapes = args.get("shapes")
+        n = 7 * (len(shapes) if isinstance(shapes, list | tuple) else 1)
+        # 1000 samples per LASA demonstration, or rate_hz (<= 1000 Hz) over <= 5 s
+        return n, max(length, 5000), 2, [("shapes", n)], "length"
+    frames_key = "length"
+    if name == "toy_nonlinear_experiment_data":
+        from .data.toy_nonlinear import OUTSIDE_OBJECTS, TRAIN_HEIGHTS, TRAIN_WIDTHS
+
+        objects = _n_items(args.get("heights"), TRAIN_HEIGHTS) * _n_items(
+            args.get("widths"), TRAIN_WIDTHS
+        )
+        novel, dofs, raw = _n_items(args.get("novel"), OUTSIDE_OBJECTS), 2, 1.25 * length
+    elif name == "baxter_experiment_data":
+        from .data.baxter import FRAME_RATE, NOVEL_OBJECTS, TRAIN_OBJECTS
+
+        objects = _n_items(args.get("objects"), TRAIN_OBJECTS)
+        novel, dofs = _n_items(args.get("novel"), NOVEL_OBJECTS), 13
+        span = args.get("duration")
+        seconds = [float(v) for v in span if _is_real(v)] if isinstance(span, list | tuple) else []
+        raw = max(seconds, default=0.0) * FRAME_RATE
+        frames_key = "duration" if raw > length else "length"
+    else:  # toy_experiment_data: raw lengths drawn up to 1.25 length
+        from .data.toy import NOVEL_OBJECTS, TRAIN_OBJECTS
+
+        objects = _n_items(args.get("objects"), TRAIN_OBJECTS)
+        novel, dofs, raw = _n_items(args.get("novel"), NOVEL_OBJECTS), 2, 1.25 * length
+    asks = [
+        (k, _count(v) * (novel if "novel" in k else objects))
+        for k, v in args.items()
+        if k.startswith("n_") and k.endswith("per_object")
+    ]
+    return sum(n for _, n in asks), max(length, math.ceil(raw)), dofs, asks, frames_key
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_data_size(spec: dict, where: str, max_mb: float = MAX_DATA_MB) -> None:
+    """Refuse, before building anything, a recorded data config that would build more than
+    ``max_mb`` MB: a ValueError naming the argument that asks for it and the cap."""
+    target = spec.get("_target_")
+    if target not in DATA_SOURCES:
+        return
+    kwargs = {k: v for k, v in spec.items() if k != "_target_"}
+    n, frames, dofs, asks, frames_key = _data_size(target, kwargs)
+    # float64; the time-scaled and the raw version of each demonstration, and as much again
+    # for the clean (noise-free) copies that noisy data keep to score against
+    mb = n * frames * dofs * 8 * 4 / 2**20
+    if mb <= max_mb:
+        return
+    # name what grew the most over the builder's defaults: a count, or the frames
+    n0, frames0, _, asks0, _ = _data_size(target, {})
+    key = frames_key
+    if asks and n / max(n0, 1) >= frames / max(frames0, 1):
+        key = max(asks, key=lambda a: a[1] / max(dict(asks0).get(a[0], 0), 1))[0]
+    value = kwargs.get(key, "its default")
+    raise ValueError(
+        f"{where}: data.{key} = {value} would build about {mb:,.{0 if mb >= 10 else 2}f} MB "
+        "of demonstrations "
+        f"({n:,} of up to {frames:,} frames), above the cap of {max_mb:g} MB for data rebuilt "
+        "from a run's record; if you trust this run folder, raise the cap with max_data_mb=<MB>"
+    )
+
+
+def data_from_record(spec, where: str, max_mb: float = MAX_DATA_MB):
     """The ExperimentData a run's recorded ``data`` config describes, rebuilt only by a builder
-    of :data:`DATA_SOURCES` with the arguments its signature names. Anything else (another
-    target, an unknown argument, a nested ``_target_``) is a ValueError naming ``where``."""
+    of :data:`DATA_SOURCES` with the arguments its signature names, and only if it takes at most
+    ``max_mb`` MB (:func:`check_data_size`). Anything else (another target, an unknown argument,
+    a nested ``_target_``, too large a size) is a ValueError naming ``where``."""
     import importlib
     import inspect
 
@@ -159,6 +258,7 @@ def data_from_record(spec, where: str):
             f"{where}: data has argument(s) {unknown} that {target} does not take "
             f"(it takes {sorted(known)})"
         )
+    check_data_size(spec, where, max_mb)
     return builder(**kwargs)
 
 

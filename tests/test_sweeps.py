@@ -4,6 +4,7 @@ lists finished, failed and missing jobs, a run folder from someone else runs no 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -203,6 +204,91 @@ def test_evaluate_refuses_a_tampered_run_config_without_running_it(sweep, tmp_pa
     assert "not one of the known data sources" in proc.stderr
     assert not pwned.exists()
     assert not (tmp_path / "ev" / "metrics.json").exists()
+
+
+def _evaluate_in_process(monkeypatch, *args) -> None:
+    import importlib
+
+    monkeypatch.setattr(sys, "argv", ["eaip-evaluate", *args])
+    importlib.import_module("eaip_torch.cli.evaluate").main()
+
+
+def test_evaluate_caps_what_a_foreign_config_may_build(sweep, tmp_path, monkeypatch, capsys):
+    """data.n_train_per_object = 10**7 made eaip-evaluate build GBs; now it is refused by name
+    before anything is built, and no evaluation folder is left behind."""
+    run = _tampered_run(sweep, tmp_path, lambda c: c["data"].update(n_train_per_object=10**7))
+    ev = tmp_path / "ev"
+    with pytest.raises(SystemExit) as done:
+        _evaluate_in_process(monkeypatch, f"checkpoint={run / 'model.pt'}", f"hydra.run.dir={ev}")
+    assert done.value.code == 2
+    err = capsys.readouterr().err
+    assert "data.n_train_per_object = 10000000 would build about" in err
+    assert "above the cap of 1024 MB" in err and "max_data_mb=" in err
+    assert not ev.exists()
+
+
+@pytest.mark.parametrize(
+    ("spec", "key"),
+    [
+        ({"length": 10**8}, "length"),
+        ({"n_novel_per_object": 10**8}, "n_novel_per_object"),
+        ({"objects": {f"o{i}": 100.0 + i for i in range(3000)}, "n_train_per_object": 3000}, ""),
+    ],
+)
+def test_recorded_data_sizes_are_capped_before_building(spec, key):
+    from eaip_torch.runner import data_from_record
+
+    target = {"_target_": "eaip_torch.experiment.toy_experiment_data"}
+    with pytest.raises(ValueError, match=rf"x\.json: data\.{key}.* above the cap of 1024 MB"):
+        data_from_record({**target, **spec}, "x.json")
+    small = {**target, "n_train_per_object": 2, "n_test_per_object": 1, "length": 40}
+    with pytest.raises(ValueError, match=r"about 0\.0\d+ MB .* above the cap of 0\.001 MB"):
+        data_from_record(small, "x.json", max_mb=0.001)
+    assert data_from_record(small, "x.json").train.demos.shape == (6, 40, 2)
+
+
+USER_LIKELIHOOD = """
+import eaip_torch as ep
+from eaip_torch.environment import LinearEnvironmentLikelihood
+
+
+@ep.register_likelihood
+class MyLinear(LinearEnvironmentLikelihood):
+    \"\"\"The package's linear likelihood under a name of the user's own.\"\"\"
+"""
+
+
+def test_evaluate_imports_the_users_module_that_registers_a_likelihood(
+    sweep, tmp_path, monkeypatch, capsys
+):
+    """`eaip-evaluate ... imports=[trustb_user_lik]`: "register your own class in this process"
+    was impossible from a console script."""
+    import torch
+
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "trustb_user_lik.py").write_text(USER_LIKELIHOOD)
+    run = _tampered_run(sweep, tmp_path, lambda c: None)
+    payload = torch.load(run / "model.pt", weights_only=True)
+    payload["config"]["env_likelihood"]["_target_"] = "trustb_user_lik.MyLinear"
+    torch.save(payload, run / "model.pt")
+    ev = ["eval.observed_lengths=[20,60]", "eval.main_length=60"]
+
+    for imports, message in (
+        ([], "imports=[my_pkg.lik]"),
+        (["imports=[no_such_module]"], "imports[0]: cannot import 'no_such_module'"),
+    ):
+        with pytest.raises(SystemExit):
+            _evaluate_in_process(monkeypatch, f"checkpoint={run / 'model.pt'}", *imports, *ev)
+        assert message in capsys.readouterr().err
+    assert "trustb_user_lik" not in sys.modules
+
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path / "pkg"), str(ROOT)]))
+    out = tmp_path / "ev"
+    args = [f"checkpoint={run / 'model.pt'}", f"hydra.run.dir={out}", *ev]
+    _run("evaluate.py", *args, "imports=[trustb_user_lik]")
+    again = json.loads((out / "metrics.json").read_text())["rows"]
+    rows = json.loads((run / "metrics.json").read_text())["rows"]
+    assert [r["dtw_mean"] for r in again] == pytest.approx([r["dtw_mean"] for r in rows])
 
 
 @pytest.mark.parametrize(

@@ -9,12 +9,20 @@ with ``torch.load(weights_only=True)`` and its likelihood from the registry
 (:func:`eaip_torch.register_likelihood`), and the data are rebuilt from ``config_resolved.json``
 beside the checkpoint only by one of the package's own data builders
 (:data:`eaip_torch.runner.DATA_SOURCES`), its arguments checked against the builder's signature.
-A tampered file is refused. metrics.csv and metrics.json are written into this evaluation's run
+A tampered file is refused, and so is a record that would build more than ``max_data_mb`` MB
+of data (default 1024). metrics.csv and metrics.json are written into this evaluation's run
 directory. A ``checkpoint=`` path may hold ``=`` and ``,`` (as sweep job folders do).
+
+A model with a likelihood of your own needs its class registered in this process: name the
+modules that register it with ``imports``, and they are imported before the checkpoint is read
+(from the command line only, never from the run folder)::
+
+    eaip-evaluate checkpoint=outputs/runs/<date>/model.pt imports=[my_pkg.lik]
 """
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import sys
@@ -27,8 +35,10 @@ from omegaconf import DictConfig, OmegaConf
 import eaip_torch as ep
 from eaip_torch.experiment import OBSERVE_MODES, write_metrics
 from eaip_torch.runner import (
+    ConfigError,
     check_eval,
     data_from_record,
+    drop_unused_run_dir,
     evaluate_run,
     fail,
     run_meta,
@@ -66,23 +76,67 @@ def read_record(path: Path) -> dict:
     return {"seed": seed, "data": data, "observe": observe, "noise": noise, "trainer": trainer}
 
 
+def import_user_modules(names) -> list[str]:
+    """Import the modules ``imports`` names (each registers a likelihood class, see
+    :func:`eaip_torch.register_likelihood`): a config error naming the entry otherwise."""
+    if names is None:
+        return []
+    if isinstance(names, str) or not hasattr(names, "__iter__"):
+        fail(f"imports must be a list of module names, e.g. imports=[my_pkg.lik], got {names!r}")
+    names = list(names)
+    for i, name in enumerate(names):
+        if not isinstance(name, str) or not all(p.isidentifier() for p in name.split(".")):
+            fail(f"imports[{i}] must be a dotted module name such as my_pkg.lik, got {name!r}")
+        try:
+            importlib.import_module(name)
+        except ImportError as err:
+            fail(
+                f"imports[{i}]: cannot import {name!r} ({type(err).__name__}: {err}); "
+                "is its folder on PYTHONPATH?"
+            )
+    return names
+
+
+def check_max_mb(value) -> float:
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or value <= 0:
+        fail(f"max_data_mb must be a number of MB > 0, got {value!r}")
+    return float(value)
+
+
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
+    hc = HydraConfig.get()
+    try:
+        evaluate_checkpoint(cfg)
+    except (Exception, ConfigError):
+        # a refused file or value: no run folder with Hydra's files only is left behind
+        drop_unused_run_dir(Path(hc.runtime.output_dir), hc.job.name)
+        raise
+
+
+def evaluate_checkpoint(cfg: DictConfig) -> None:
+    """The evaluation ``eaip-evaluate`` runs with its composed config ``cfg``."""
     given = _CHECKPOINT[-1] if _CHECKPOINT else cfg.get("checkpoint")
     if not given:
         fail("give checkpoint=<run dir>/model.pt")
     ckpt = Path(given)
     if not ckpt.is_file():
         fail(f"checkpoint {ckpt} does not exist")
+    max_mb = check_max_mb(cfg.get("max_data_mb"))
+    import_user_modules(cfg.get("imports"))
     record_path = ckpt.parent / "config_resolved.json"
     rec = read_record(record_path)
     check_eval(cfg.eval)
     seed_everything(rec["seed"])
     try:
         model = ep.InteractionPrimitive.load(ckpt)
-        data = data_from_record(rec["data"], str(record_path))
+        data = data_from_record(rec["data"], str(record_path), max_mb)
     except (TypeError, ValueError) as err:
-        fail(f"{type(err).__name__}: {err}")
+        hint = ""
+        if "is not registered" in str(err):
+            hint = "; with eaip-evaluate, name the module that registers it: imports=[my_pkg.lik]"
+        fail(f"{type(err).__name__}: {err}{hint}")
     check_eval(cfg.eval, data)
     # only checked plain values from the record: nothing foreign is resolved or interpolated
     run_cfg = OmegaConf.create(
