@@ -170,3 +170,35 @@ def test_closed_form_training_runs_without_lightning(tmp_path):
     assert proc.returncode == 0, proc.stderr
     meta = json.loads((run / "metrics.json").read_text())["meta"]
     assert meta["trainer"] == "closed_form"
+
+
+def test_train_help_lists_every_group_with_an_example(monkeypatch, capsys):
+    """`eaip-train --help` was Hydra's generic text, without learner or hydra/launcher."""
+    import importlib
+
+    train = importlib.import_module("eaip_torch.cli.train")
+    evaluate = importlib.import_module("eaip_torch.cli.evaluate")
+
+    def help_of(command, module) -> str:
+        monkeypatch.setattr(sys, "argv", [command, "--help"])
+        with pytest.raises(SystemExit) as done:
+            module.main()
+        assert done.value.code == 0
+        return capsys.readouterr().out
+
+    text = help_of("eaip-train", train)
+    examples = [ln.split(None, 1) for ln in text.splitlines() if "  eaip-train " in ln]
+    by_group = {parts[0]: parts[1] for parts in examples if len(parts) == 2}
+    groups = sorted(p.name for p in CONFIG_DIR.iterdir() if p.is_dir() and p.name != "hydra")
+    for group in [*groups, "learner", "hydra/launcher"]:
+        assert group in by_group, (group, text)
+        assert f"{group}=" in by_group[group] or f"{group}." in by_group[group], by_group[group]
+    for group in groups:  # and the options Hydra finds
+        options = sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+        assert f"{group}: {', '.join(options)}" in text
+    for launcher in (CONFIG_DIR / "hydra" / "launcher").glob("*.yaml"):
+        assert launcher.stem in text.split("hydra/launcher:", 1)[1].splitlines()[0]
+    assert "learner.objective" in text and "Exit status" in text
+
+    text = help_of("eaip-evaluate", evaluate)
+    assert "imports=[my_pkg.lik]" in text and "max_data_mb" in text

@@ -216,3 +216,14 @@ def test_data_builders_name_a_bad_seed(seed):
 
     with pytest.raises((TypeError, ValueError), match=r"seed must be"):
         toy_experiment_data(seed=seed, n_train_per_object=2, n_test_per_object=1, length=30)
+
+
+def test_report_help_shows_no_rest_markup(capsys):
+    from eaip_torch.cli.report import main as report
+
+    with pytest.raises(SystemExit) as done:
+        report(["--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: eaip-report") and "eaip-report: aggregate a sweep" in out
+    assert "``" not in out

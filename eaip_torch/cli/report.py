@@ -470,9 +470,12 @@ def update_readme(readme: Path, text: str, sweep: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        prog="eaip-report", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+        prog="eaip-report",
+        # the module doc without its reST markup (``eaip-report`` showed literally)
+        description=__doc__.replace("``", ""),
+        formatter_class=argparse.RawTextHelpFormatter,
     )
-    ap.add_argument("sweep", type=Path)
+    ap.add_argument("sweep", type=Path, help="a sweep's folder (outputs/multirun/<date>)")
     ap.add_argument("--rank", metavar="METRIC", help="rank the jobs by this metric (lower first)")
     ap.add_argument("--at", type=int, default=100, help="observed length to rank/summarise at")
     ap.add_argument(
