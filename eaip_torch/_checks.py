@@ -106,6 +106,8 @@ def read_model_file(path, fmt: str) -> dict:
     from pathlib import Path
 
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"model file {path} is a folder; give the model file in it")
     if not path.is_file():
         raise FileNotFoundError(f"model file {path} does not exist")
     try:

@@ -6,22 +6,88 @@ file beside the target, are flushed and fsynced, the temporary file is renamed o
 and the folder is fsynced so that the rename itself survives a power cut. A failure at any
 point leaves the old file (or nothing), never half a file. :func:`atomic_dir` does the same for
 a folder of files (the CSV and ROS bag writers).
+
+A writer that is killed (``kill -9``, a power cut) leaves its temporary behind: a hidden
+``.<name>.<pid>-<random>.tmp`` beside the target. The next write of the same target removes such
+leftovers once they are stale: untouched for a minute and written by a process that is no
+longer running on this machine, or untouched for a day whatever wrote them. A temporary that a
+running writer still holds is never removed.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
+import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+# A temporary of a writer that is no longer running is stale once it has been untouched this
+# long (the margin covers a writer on another machine sharing the folder, whose process this
+# machine cannot see); any temporary is stale after STALE_ANY_S.
+STALE_DEAD_S = 60.0
+STALE_ANY_S = 24 * 3600.0
+
 
 def _temp_beside(path: Path, suffix: str) -> Path:
-    # Beside the target, so that the final os.replace is a rename within one file system.
-    return path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}{suffix}")
+    # Beside the target, so that the final os.replace is a rename within one file system. The
+    # writer's pid in the name tells a later writer whether it is still running.
+    return path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:12]}{suffix}")
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` runs on this machine; True where that cannot be told."""
+    if os.name != "posix":
+        return True  # os.kill(pid, 0) is not a probe on Windows
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def _last_touched(p: Path) -> float:
+    if p.is_dir() and not p.is_symlink():
+        return max([p.lstat().st_mtime, *(f.lstat().st_mtime for f in p.rglob("*"))])
+    return p.lstat().st_mtime
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Remove the stale temporaries that killed writes of ``path`` left beside it (see the
+    module doc): the hidden ``.<name>.[<pid>-]<12 hex>.tmp`` files or folders. Returns those
+    removed; one that cannot be removed (or changes meanwhile) is left."""
+    path = Path(path)
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.(?:(\d+)-)?[0-9a-f]{{12}}\.tmp")
+    removed = []
+    try:
+        siblings = list(path.parent.iterdir())
+    except OSError:
+        return removed
+    now = time.time()
+    for p in siblings:
+        m = pattern.fullmatch(p.name)
+        if m is None:
+            continue
+        try:
+            age = now - _last_touched(p)
+            pid = None if m.group(1) is None else int(m.group(1))
+            writer_gone = pid is not None and pid != os.getpid() and not _running(pid)
+            if not (age > STALE_ANY_S or (age > STALE_DEAD_S and writer_gone)):
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            removed.append(p)
+        except OSError:
+            continue
+    return removed
 
 
 def fsync_dir(folder: str | os.PathLike) -> None:
@@ -50,6 +116,7 @@ def atomic_file(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Bin
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path)
     tmp = _temp_beside(path, ".tmp")
     try:
         with open(tmp, "xb") as f:
@@ -91,6 +158,7 @@ def atomic_dir(folder: str | os.PathLike, overwrite: bool) -> Iterator[Path]:
         if not overwrite and any(folder.iterdir()):
             raise FileExistsError(f"{folder} exists and is not empty; pass overwrite=True")
     folder.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(folder)
     tmp = _temp_beside(folder, ".tmp")
     tmp.mkdir()
     try:

@@ -165,3 +165,94 @@ def test_fsync_dir_flushes_a_folder_and_only_a_folder(tmp_path, monkeypatch):
     monkeypatch.delattr(os, "O_DIRECTORY", raising=False)
     _io.fsync_dir(tmp_path)  # no flag: still opened read-only, and flushed
     assert len(calls) == 2 and stat.S_ISDIR(calls[1].st_mode)
+
+
+# --- killed writes leave temporaries; the next write of the same target removes stale ones ----
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def _age(path, seconds: float) -> None:
+    past = os.path.getmtime(path) - seconds
+    os.utime(path, (past, past))
+
+
+def test_a_killed_write_leaves_a_temporary_that_the_next_write_removes(tmp_path):
+    """kill -9 mid-write (the writer loads _io alone, which imports the standard library only)."""
+    target = tmp_path / "model.pt"
+    code = textwrap.dedent(
+        f"""
+        import importlib.util, os, signal
+        spec = importlib.util.spec_from_file_location("io_", {_io.__file__!r})
+        io_ = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(io_)
+        with io_.atomic_file({str(target)!r}) as f:
+            f.write(b"half a model" * 1000)
+            f.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", code], timeout=60)
+    assert proc.returncode == -9
+    (left,) = tmp_path.iterdir()
+    assert left.name.startswith(".model.pt.") and left.name.endswith(".tmp")
+    write_atomic(target, b"a fresh one")  # within a minute: the dead writer's file stays
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([left.name, "model.pt"])
+    _age(left, 120)
+    write_atomic(target, b"the next one")
+    assert [p.name for p in tmp_path.iterdir()] == ["model.pt"]
+    assert target.read_bytes() == b"the next one"
+
+
+def test_only_stale_temporaries_of_the_same_target_are_removed(tmp_path):
+    made = []
+
+    def temp(name: str, pid, minutes: float, folder: bool = False):
+        made.append(1)
+        tag = f"{len(made):012x}"
+        p = tmp_path / (f".{name}.{pid}-{tag}.tmp" if pid else f".{name}.{tag}.tmp")
+        if folder:
+            p.mkdir()
+            (p / "demo_000.csv").write_text("t,x\n")
+            _age(p / "demo_000.csv", 60 * minutes)
+        else:
+            p.write_bytes(b"x")
+        _age(p, 60 * minutes)
+        return p
+
+    dead = _dead_pid()
+    gone = [
+        temp("out.csv", dead, 2),  # its writer is gone, a minute has passed
+        temp("out.csv", None, 25 * 60),  # no writer named (an earlier release's), a day old
+        temp("out.csv", os.getpid() + 10**7, 25 * 60),  # any writer, untouched for a day
+    ]
+    kept = [
+        temp("out.csv", dead, 0.2),  # the writer may be on another machine: wait a minute
+        temp("out.csv", os.getpid(), 30),  # a writer that is running (this one)
+        temp("out.csv", None, 30),
+        temp("other.csv", dead, 30),  # another target's
+    ]
+    (tmp_path / ".out.csv.notes.tmp").write_text("not a temporary of ours")
+    write_atomic(tmp_path / "out.csv", "a,b\n")
+    assert not any(p.exists() for p in gone)
+    assert all(p.exists() for p in kept)
+    assert (tmp_path / ".out.csv.notes.tmp").exists()
+
+    from eaip_torch._io import atomic_dir  # a killed CSV or bag folder write: a folder
+
+    stale_dir = temp("rec", dead, 2, folder=True)
+    fresh_dir = temp("rec", dead, 0.2, folder=True)
+    with atomic_dir(tmp_path / "rec", overwrite=False) as tmp:
+        (tmp / "demo_000.csv").write_text("t,x\n")
+    assert not stale_dir.exists() and fresh_dir.exists()
+
+
+def test_loading_a_folder_says_it_is_a_folder(tmp_path):
+    import eaip_torch as ep
+
+    with pytest.raises(IsADirectoryError, match=rf"model file {tmp_path} is a folder"):
+        ep.InteractionPrimitive.load(tmp_path)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        ep.InteractionPrimitive.load(tmp_path / "model.pt")
