@@ -103,6 +103,7 @@ def _runs(nums: list[int]) -> list[list[int]]:
 
 def _one_line(err: BaseException) -> str:
     text = " ".join(ln.strip() for ln in str(err).splitlines() if ln.strip())
+    text = text.split(" Config search path:", 1)[0]  # Hydra's list of its config sources
     text = text if len(text) <= 500 else text[:497] + "..."
     return f"{type(err).__name__}: {text or '(no message)'}"
 
