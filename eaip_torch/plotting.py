@@ -27,6 +27,47 @@ def _save(fig, path) -> Path:
     return write_atomic(path, buf.getvalue())
 
 
+# the units of each data set's DoFs: the toy studies draw in pixels, LASA's tablet in mm
+_DATA_UNITS = {"toy": "px", "toy_nonlinear": "px", "lasa": "mm"}
+
+
+def dof_units(data: ExperimentData) -> list[str]:
+    """The unit of each DoF of ``data``, "" where none is known: ``data.extras["dof_units"]``
+    (one string per DoF) when given, else px for the toy studies and mm for LASA; DoFs named as
+    in the recordings' schema (:mod:`eaip_torch.data.recordings`) are hands in m and joint
+    angles in rad, the Baxter task's pose features gripper position in m and quaternion parts
+    without a unit."""
+    n = len(data.dof_names)
+    given = data.extras.get("dof_units")
+    if given is not None:
+        if isinstance(given, str) or len(given) != n:
+            raise ValueError(
+                f'data.extras["dof_units"] must hold one unit per DoF ({n}), got {given!r}'
+            )
+        return [str(u) for u in given]
+    if data.name in _DATA_UNITS:
+        return [_DATA_UNITS[data.name]] * n
+    from .data.recordings import HUMAN_NAMES, ROBOT_NAMES
+
+    known = {**dict.fromkeys(HUMAN_NAMES, "m"), **dict.fromkeys(ROBOT_NAMES, "rad")}
+    known.update(dict.fromkeys(("gripper_x", "gripper_y", "gripper_z"), "m"))
+    return [known.get(name, "") for name in data.dof_names]
+
+
+def _label(name: str, unit: str) -> str:
+    return f"{name} ({unit})" if unit else name
+
+
+def _observed(data: ExperimentData, dofs) -> str:
+    """The observed DoFs by name and index: "x (DoF 0)", "x, y (DoFs 0, 1)"."""
+    dofs = list(dofs)
+    if len(dofs) > 3:  # e.g. the partner's six hand coordinates
+        names = f"{data.dof_names[dofs[0]]} ... {data.dof_names[dofs[-1]]}"
+    else:
+        names = ", ".join(data.dof_names[d] for d in dofs)
+    return f"{names} (DoF{'s' if len(dofs) > 1 else ''} {', '.join(map(str, dofs))})"
+
+
 def _draw_objects(ax, objects: dict[str, float], style=None) -> None:
     from matplotlib.patches import Rectangle
 
@@ -83,7 +124,7 @@ def fig3_generalisation(
             pred.mean[:, 1],
             color=c,
             lw=2,
-            label=f"{name}: e={h:.0f}{' (novel)' if novel else ''}",
+            label=f"{name}: e = {h:.0f} px{' (novel)' if novel else ''}",
         )
     _draw_objects(ax, objects, {"color": "0.5", "ls": "--"})
     truth = data.test.demos[sample]
@@ -93,7 +134,7 @@ def fig3_generalisation(
         torch.stack([r[:n_observed, 1] for r in data.test.raw])[sample],
         color="k",
         lw=3,
-        label=f"observed ({n_observed} steps, X only)",
+        label=f"observed: X only, first {n_observed} frames",
     )
     ax.set(
         xlabel="X (px)",
@@ -107,29 +148,45 @@ def fig3_generalisation(
 def predictions_plot(
     model: InteractionPrimitive, data: ExperimentData, path, n_observed=100, samples=(0, 5, 10)
 ) -> Path:
-    """Predicted mean and 95% band against the truth for a few test samples."""
+    """Predicted mean and 95% band against the truth for a few test samples, one panel per
+    DoF (named, with its unit, :func:`dof_units`)."""
     plt = _plt()
     obs, _ = data.test.observe(n_observed, data.observed_dofs)
     pred = model.predict(obs, env=data.test.env if model.uses_env else None)
     samples = [s for s in samples if s < obs.shape[0]] or [0]
-    fig, axes = plt.subplots(1, len(data.dof_names), figsize=(11, 3.6))
+    units = dof_units(data)
+    n = len(data.dof_names)
+    cols = min(n, 4)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(5.5 * cols if cols < 3 else 3.6 * cols, 3.6 * rows), squeeze=False
+    )
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
     t = torch.arange(data.length)
-    for k, ax in enumerate(axes):
+    t_star = float(pred.t_star.double().mean())
+    for k, ax in enumerate(axes.flat[:n]):
         for j, s in enumerate(samples):
             c = f"C{j}"
             m, sd = pred.mean[s, :, k], pred.std[s, :, k]
             ax.fill_between(t, m - 1.96 * sd, m + 1.96 * sd, color=c, alpha=0.2)
-            ax.plot(t, m, color=c, lw=1.5, label=f"test {s} ({data.test.labels[s]})")
+            frames = int(data.test.lengths[s])
+            label = f"test {s} ({data.test.labels[s]}, {frames} frames)"
+            ax.plot(t, m, color=c, lw=1.5, label=label)
             ax.plot(t, data.test.demos[s, :, k], color=c, ls=":", lw=1.2)
-        ax.axvline(float(pred.t_star.double().mean()), color="k", lw=0.8, ls="--")
-        ax.set(xlabel="reference step", ylabel=data.dof_names[k])
-    axes[0].legend(fontsize=7)
-    name = type(model).__name__
+        ax.axvline(t_star, color="k", lw=0.8, ls="--", label="end of the observation (mean t*)")
+        observed = " (observed)" if k in data.observed_dofs else " (predicted)"
+        ax.set_title(data.dof_names[k] + observed, fontsize=9)
+        ax.set(
+            xlabel=f"time step (of T = {data.length})", ylabel=_label(data.dof_names[k], units[k])
+        )
+    axes.flat[0].legend(fontsize=7)
     fig.suptitle(
-        f"{name}: {n_observed} observed frames of {data.observed_dofs}; "
-        "solid = mean, band = 95%, dotted = truth",
+        f"{type(model).__name__}: observed {_observed(data, data.observed_dofs)}, the first "
+        f"{n_observed} frames of each test movement; solid = mean, band = 95%, dotted = truth",
         fontsize=9,
     )
+    fig.tight_layout()
     return _save(fig, path)
 
 
@@ -150,10 +207,11 @@ def via_points_plot(
     dofs = sorted({d for v in vias for d in v.dofs})
     cols = min(len(dofs), 4)
     rows = -(-len(dofs) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 3.2 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(max(4.0 * cols, 5.5), 3.4 * rows), squeeze=False)
     for ax in axes.flat[len(dofs) :]:
         ax.set_visible(False)
     t = torch.arange(data.length)
+    units = dof_units(data)
     for ax, k in zip(axes.flat, dofs, strict=False):
         for p, c, label in ((pred, "tab:blue", "without"), (via, "tab:orange", "with via-points")):
             m, sd = p.mean[sample, :, k], p.std[sample, :, k]
@@ -164,12 +222,15 @@ def via_points_plot(
             if k in v.dofs:
                 y = via_targets(v, target)[sample, list(v.dofs).index(k)]
                 ax.plot([v.step], [float(y)], "kx", ms=9, mew=2)
-        ax.set(xlabel="step", ylabel=data.dof_names[k])
+        ax.set(
+            xlabel=f"time step (of T = {data.length})", ylabel=_label(data.dof_names[k], units[k])
+        )
     axes[0][0].plot([], [], "kx", ms=9, mew=2, label="via-point")
     axes[0][0].legend(fontsize=7)
     fig.suptitle(
-        f"{type(model).__name__}: test {sample} ({data.test.labels[sample]}), {n_observed} "
-        f"observed frames of {data.observed_dofs}, {len(vias)} via-point(s); band = 95%",
+        f"{type(model).__name__}: test {sample} ({data.test.labels[sample]}), {len(vias)} "
+        f"via-point(s); band = 95%\nobserved {_observed(data, data.observed_dofs)}, the first "
+        f"{n_observed} frames",
         fontsize=9,
     )
     fig.tight_layout()
@@ -203,7 +264,8 @@ def fig4_accuracy(table: list[dict], path, noise_std: float = 0.0, obs_space: st
                 capsize=3,
                 label=model.upper().replace("EAIP", "EaIP"),
             )
-        ax.set(xlabel="observed steps", title=f"{mode} observation", yscale="log")
+        title = {"full": "full observation (X, Y)", "partial": "partial observation (X only)"}
+        ax.set(xlabel="observed frames", title=title[mode], yscale="log")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend()
