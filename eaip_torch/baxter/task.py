@@ -642,6 +642,24 @@ def _floor(z: torch.Tensor) -> torch.Tensor:
     return z + BASE_HEIGHT
 
 
+_MODEL_NAMES = {"ip": "IP", "eaip": "EaIP"}
+
+
+def _axes_3d(ax, z_max: float, elev: float, azim: float) -> None:
+    """Labels (m, base frame; height above the floor) and at most 5 ticks a side in a small
+    font, so that the tick labels of the foreshortened x and y axes do not run together."""
+    from matplotlib.ticker import MaxNLocator
+
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(MaxNLocator(nbins=5))
+    ax.tick_params(labelsize=7, pad=1)
+    ax.set_xlabel("x (m)", fontsize=8, labelpad=2)
+    ax.set_ylabel("y (m)", fontsize=8, labelpad=2)
+    ax.set_zlabel("height above the floor (m)", fontsize=8, labelpad=2)
+    ax.set_zlim(0.0, z_max)
+    ax.view_init(elev=elev, azim=azim)
+
+
 def fig6_training_data(data: BaxterData, out_dir) -> Path:
     """Fig 6 style: the training demonstrations in 3-D, one panel per object: both hands and
     the left gripper (FK), in the base frame with z above the floor. Returns the PNG path."""
@@ -677,12 +695,8 @@ def fig6_training_data(data: BaxterData, out_dir) -> Path:
                 lw=1.5,
                 label="left gripper" if first else None,
             )
-        ax.set_title(f"{label} ({geom.height:.2f} m)")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_zlabel("height (m)")
-        ax.set_zlim(0.0, 1.4)
-        ax.view_init(elev=20, azim=-130)
+        ax.set_title(f"{label} ({geom.height:.2f} m high)")
+        _axes_3d(ax, 1.4, elev=20, azim=-130)
         if k == 0:
             ax.legend(loc="upper left", fontsize=8)
     fig.suptitle("Training demonstrations: partner's hands and Baxter's left gripper")
@@ -726,7 +740,7 @@ def fig7_predictions(results: TaskResults, data: BaxterData, out_dir) -> Path:
         tag = f"{rec.label} ({geom.height:.2f} m)" + (" novel" if rec.split == "novel" else "")
         ax3.plot(g[:, 0], g[:, 1], _floor(g[:, 2]), color=c, lw=2, label=tag)
         u = torch.linspace(0, 1, g.shape[0])
-        ax2.plot(u, _floor(g[:, 2]), color=c, lw=2, label=f"{rec.model.upper()} {tag}")
+        ax2.plot(u, _floor(g[:, 2]), color=c, lw=2, label=f"{_MODEL_NAMES[rec.model]} {tag}")
         ax2.plot(u, _floor(gt[:, 2]), color=c, lw=1, ls=":")
         if rec.label in ip and rec is not ip[rec.label]:
             gi = ip[rec.label].gripper_pred
@@ -737,16 +751,14 @@ def fig7_predictions(results: TaskResults, data: BaxterData, out_dir) -> Path:
             idx = torch.nonzero(over).flatten()
             ax2.hlines(geom.height, float(u[idx[0]]), float(u[idx[-1]]), color=c, lw=4, alpha=0.5)
         ax2.axhline(geom.height, color=c, lw=0.6, alpha=0.4)
-    ax3.set_xlabel("x (m)")
-    ax3.set_ylabel("y (m)")
-    ax3.set_zlabel("height (m)")
-    ax3.set_zlim(0.0, 1.3)
-    ax3.view_init(elev=15, azim=-120)
+    _axes_3d(ax3, 1.3, elev=15, azim=-120)
     ax3.legend(loc="upper left", fontsize=8)
-    ax3.set_title("Predicted left-gripper paths (EaIP)")
-    ax2.set_xlabel("normalised time")
+    shown = _MODEL_NAMES[main[0].model]
+    ax3.set_title(f"Predicted left-gripper paths ({shown})")
+    ax2.set_xlabel("normalised time (0: start, 1: end of the movement)")
     ax2.set_ylabel("gripper height above the floor (m)")
-    ax2.set_title("Height: EaIP solid, IP dashed, demonstration dotted;\nthick bar: object top")
+    dashed = ", IP dashed" if eaip and ip else ""
+    ax2.set_title(f"Height: {shown} solid{dashed}, demonstration dotted;\nthick bar: object top")
     ax2.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     path = out / "fig7_predictions.png"
@@ -793,17 +805,16 @@ def fig_gripper_via(results: TaskResults, data: BaxterData, out_dir, model: str 
             _floor(gv[:, 2]),
             color=c,
             lw=2,
-            label=f"{rec.model.upper()} {tag}: {ok}, {err:.3f} mm off, "
+            label=f"{_MODEL_NAMES[rec.model]} {tag}: {ok}, {err:.3f} mm off, "
             f"covering {'yes' if rec.row['via_success'] else 'NO'}",
         )
         ax2.scatter([tgt[1]], [_floor(tgt[2])], color=c, marker="*", s=140, zorder=5)
-    ax3.set_xlabel("x (m)")
-    ax3.set_ylabel("y (m)")
-    ax3.set_zlabel("height (m)")
-    ax3.set_zlim(0.0, 1.3)
-    ax3.view_init(elev=15, azim=-120)
+    _axes_3d(ax3, 1.3, elev=15, azim=-120)
     ax3.legend(loc="upper left", fontsize=8)
-    ax3.set_title("Left-gripper paths: predicted (dashed), with the via-point (solid, star)")
+    ax3.set_title(
+        f"{_MODEL_NAMES[recs[0].model]} left-gripper paths: predicted (dashed),\n"
+        "with the via-point (solid, star)"
+    )
     ax2.set_xlabel("y along the sweep (m)")
     ax2.set_ylabel("gripper height above the floor (m)")
     ax2.set_ylim(0.0, 1.3)
