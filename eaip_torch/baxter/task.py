@@ -68,6 +68,9 @@ __all__ = [
 ]
 
 
+_MODEL_NAMES = {"ip": "IP", "eaip": "EaIP"}
+
+
 def _check_space(robot_space: str) -> str:
     if robot_space not in ("joints", "pose"):
         raise ValueError(f"robot_space must be 'joints' or 'pose', got {robot_space!r}")
@@ -396,7 +399,19 @@ def _execution_dt(t_star: torch.Tensor, n_observed: int, length: int) -> torch.T
     return raw_total / FRAME_RATE / (length - 1)
 
 
-def _joint_trajectories(robot: torch.Tensor, robot_space: str) -> tuple[torch.Tensor, torch.Tensor]:
+def _bar(iterable, progress: bool, desc: str, total: int | None = None):
+    """``iterable`` behind a tqdm bar like the data's "Baxter IK" one (cleared when done), or
+    as it is without ``progress``."""
+    if not progress:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, desc=desc, total=total, leave=False)
+
+
+def _joint_trajectories(
+    robot: torch.Tensor, robot_space: str, progress: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Joint angles (B, T, 7) the robot would execute for predictions (B, T, n_r), and (B,)
     whether every waypoint is reachable: pose-space predictions are solved by IK, in one
     batch."""
@@ -405,7 +420,7 @@ def _joint_trajectories(robot: torch.Tensor, robot_space: str) -> tuple[torch.Te
     import pytorch_kinematics as pk
 
     pos, rot = robot_poses(robot, "pose")
-    q, ok = solve_path_ik(pos, pk.matrix_to_quaternion(rot))
+    q, ok = solve_path_ik(pos, pk.matrix_to_quaternion(rot), progress_bar=progress)
     return q, ok.all(-1)
 
 
@@ -421,6 +436,7 @@ def _score(
     clamp,
     min_clearance,
     end_tolerance,
+    which: str = "",
 ) -> tuple[dict, torch.Tensor, torch.Tensor]:
     arm = BaxterLeftArm()
     report = arm.check_limits(q, float(dt))
@@ -428,9 +444,9 @@ def _score(
     vel_bad = bool(report.velocity_violation.any())
     if pos_bad or vel_bad or not reachable:
         msg = (
-            f"predicted trajectory over {geometry.name} violates the arm's limits: position "
-            f"excess {float(report.max_position_excess):.3g} rad, speed ratio "
-            f"{float(report.max_velocity_ratio):.3g}"
+            f"predicted trajectory over {geometry.name}{which} violates the arm's limits: "
+            f"position excess {float(report.max_position_excess):.3g} rad, peak joint speed "
+            f"{float(report.max_velocity_ratio):.3g} x its limit"
             + ("" if reachable else ", unreachable pose waypoints")
         )
         if clamp and pos_bad and robot_space == "joints":
@@ -476,6 +492,7 @@ def evaluate_task(
     end_tolerance: float = 0.02,
     leave_one_out: bool = True,
     gripper_via: Mapping | None = None,
+    progress: bool = False,
 ) -> TaskResults:
     """The Section V protocol (module doc) for an IP and an EaIP built like ``model``.
 
@@ -493,6 +510,8 @@ def evaluate_task(
             convergence and the conditioned motion's covering success go into the rows as
             ``via_*``. ``None``: none. In pose space it is one exact conditioning of the
             position DoFs (:meth:`GripperVia.apply`).
+        progress: show tqdm bars (the fits and predictions, the scoring; in pose space the
+            IK) on stderr.
     """
     if isinstance(n_observed, bool) or not isinstance(n_observed, int) or n_observed < 3:
         raise ValueError(f"n_observed must be an int >= 3, got {n_observed!r}")
@@ -525,33 +544,40 @@ def evaluate_task(
         )
         predictions.append(pred)
 
+    # one fit per entry: (model, "loo", the held-out demonstration) or (model, "novel", None)
+    fits = []
     for name in models:
         if leave_one_out:
-            for i in range(s):
-                keep = [j for j in range(s) if j != i]
-                fitted = _clone(base[name]).fit(
-                    demos[keep], train.env[keep], lengths=data.lengths_train[keep]
-                )
-                env_i = float(train.env[i, 0])
-                run(
-                    name,
-                    fitted,
-                    "loo",
-                    i,
-                    data.raw_train[i],
-                    data.labels_train[i],
-                    env_i,
-                    train.robot[i],
-                )
+            fits += [(name, "loo", i) for i in range(s)]
         if data.novel is not None:
+            fits.append((name, "novel", None))
+    for name, split, i in _bar(fits, progress, "Baxter task: fit and predict"):
+        if split == "loo":
+            keep = [j for j in range(s) if j != i]
+            fitted = _clone(base[name]).fit(
+                demos[keep], train.env[keep], lengths=data.lengths_train[keep]
+            )
+            env_i = float(train.env[i, 0])
+            run(
+                name,
+                fitted,
+                "loo",
+                i,
+                data.raw_train[i],
+                data.labels_train[i],
+                env_i,
+                train.robot[i],
+            )
+        else:
             fitted = _clone(base[name]).fit(demos, train.env, lengths=data.lengths_train)
-            for i, raw in enumerate(data.raw_novel):
-                env_i = float(data.novel.env[i, 0])
-                run(name, fitted, "novel", i, raw, data.labels_novel[i], env_i, data.novel.robot[i])
+            for j, raw in enumerate(data.raw_novel):
+                env_j = float(data.novel.env[j, 0])
+                run(name, fitted, "novel", j, raw, data.labels_novel[j], env_j, data.novel.robot[j])
 
-    joints, reachable = _joint_trajectories(torch.stack([p[5] for p in pending]), space)
+    joints, reachable = _joint_trajectories(torch.stack([p[5] for p in pending]), space, progress)
     rows, records = [], []
-    for k, (name, split, index, label, env, robot_pred, robot_true, t_star) in enumerate(pending):
+    scoring = _bar(enumerate(pending), progress, "Baxter task: score", total=len(pending))
+    for k, (name, split, index, label, env, robot_pred, robot_true, t_star) in scoring:
         row, pos_p, pos_t = _score(
             robot_pred,
             robot_true,
@@ -564,6 +590,9 @@ def evaluate_task(
             clamp,
             min_clearance,
             end_tolerance,
+            f" ({_MODEL_NAMES[name]}, "
+            + (f"leave-one-out demonstration {index}" if split == "loo" else f"novel {index}")
+            + ")",
         )
         row = {"model": name, "split": split, "index": index, "object": label, **row}
         row["t_star"] = float(t_star)
@@ -640,9 +669,6 @@ def _draw_box(ax, geom: ObjectGeometry, color, alpha=0.15):
 
 def _floor(z: torch.Tensor) -> torch.Tensor:
     return z + BASE_HEIGHT
-
-
-_MODEL_NAMES = {"ip": "IP", "eaip": "EaIP"}
 
 
 def _axes_3d(ax, z_max: float, elev: float, azim: float) -> None:
@@ -836,7 +862,7 @@ def run_baxter_task(model: InteractionPrimitive, data, out_dir, **kwargs) -> Tas
 
     ``data`` is a :class:`BaxterData` or an ``ExperimentData`` holding one in
     ``extras["baxter"]``; ``kwargs`` go to :func:`evaluate_task` (``figures=False`` skips
-    the PNGs)."""
+    the PNGs; ``progress=False`` the progress bars, shown by default)."""
     import csv
     import io
     import json
@@ -844,6 +870,7 @@ def run_baxter_task(model: InteractionPrimitive, data, out_dir, **kwargs) -> Tas
     from .._io import write_atomic
 
     figures = kwargs.pop("figures", True)
+    progress = kwargs.setdefault("progress", True)
     if not isinstance(data, BaxterData):
         extras = getattr(data, "extras", {})
         if "baxter" not in extras:
@@ -865,7 +892,11 @@ def run_baxter_task(model: InteractionPrimitive, data, out_dir, **kwargs) -> Tas
         print(via)
         write_atomic(out / "gripper_via.txt", via + "\n")
     if figures:
-        fig6_training_data(data, out)
-        fig7_predictions(results, data, out)
-        fig_gripper_via(results, data, out)
+        drawn = (
+            lambda: fig6_training_data(data, out),
+            lambda: fig7_predictions(results, data, out),
+            lambda: fig_gripper_via(results, data, out),
+        )
+        for draw in _bar(drawn, progress, "Baxter task: figures"):
+            draw()
     return results
