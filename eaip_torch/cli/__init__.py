@@ -13,11 +13,29 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import sys
+import warnings
 from pathlib import Path
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 __all__ = ["CONFIG_DIR", "evaluate", "report", "train"]
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """How the console scripts show a warning: one line, ``Category: message``, without the
+    library's source line, printed above a running progress bar. Only the scripts set it (in
+    :func:`_run`); importing eaip_torch leaves Python's warning display as it is."""
+    stream = sys.stderr if file is None else file
+    text = f"{category.__name__}: {message}"
+    try:
+        try:
+            from tqdm import tqdm
+        except ImportError:
+            stream.write(text + "\n")
+        else:
+            tqdm.write(text, file=stream)
+    except OSError:  # stderr gone: a warning is lost, as with Python's own display
+        pass
 
 
 def _run(command: str, module: str, needs: tuple[str, ...]):
@@ -35,6 +53,7 @@ def _run(command: str, module: str, needs: tuple[str, ...]):
     take = getattr(mod, "take_checkpoint", None)
     if take is not None:  # as ``python -m``: a path's ``=`` and ``,`` are not Hydra syntax
         sys.argv = take(sys.argv)
+    warnings.showwarning = _show_warning
     return mod.main()
 
 
