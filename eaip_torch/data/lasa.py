@@ -444,11 +444,13 @@ def _figure(kept: dict, title: str, path: Path) -> Path:
         ax.fill_between(steps, lo, hi, color="C0", alpha=0.25, label="95% band")
         ax.plot(steps, truth[:, 1], "k--", lw=1.2, label="truth")
         ax.plot(steps, mean[:, 1], color="C0", lw=2, label="prediction")
-        ax.axvspan(0, t_star - 1, color="0.9", label="observed (to t*)")
-        ax.set(xlabel="time step (of T)", ylabel="y (mm)")
+        span = "observed" if obs.shape[-1] == 2 else "x observed"
+        ax.axvspan(0, t_star - 1, color="0.9", label=f"{span} (to t*)")
+        ax.set(xlabel=f"time step (of T = {len(mean)})", ylabel="y (mm)")
     axes[0, 0].legend(fontsize=7, loc="best")
     axes[1, 0].legend(fontsize=7, loc="best")
-    fig.suptitle(f"LASA, {title}")
+    observed = "x and y observed" if obs.shape[-1] == 2 else "x observed, y predicted"
+    fig.suptitle(f"LASA, {title}\n{observed}", fontsize=11)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
