@@ -159,7 +159,11 @@ def predictions_plot(
     cols = min(n, 4)
     rows = -(-n // cols)
     fig, axes = plt.subplots(
-        rows, cols, figsize=(5.5 * cols if cols < 3 else 3.6 * cols, 3.6 * rows), squeeze=False
+        rows,
+        cols,
+        figsize=(5.5 * cols if cols < 3 else 3.6 * cols, 3.6 * rows),
+        squeeze=False,
+        layout="constrained",  # room for the suptitle above the panels' titles
     )
     for ax in axes.flat[n:]:
         ax.set_visible(False)
@@ -186,7 +190,6 @@ def predictions_plot(
         f"{n_observed} frames of each test movement; solid = mean, band = 95%, dotted = truth",
         fontsize=9,
     )
-    fig.tight_layout()
     return _save(fig, path)
 
 
@@ -238,7 +241,7 @@ def via_points_plot(
 
 
 def fig4_accuracy(table: list[dict], path, noise_std: float = 0.0, obs_space: str = "position"):
-    """DTW distance against observed steps, IP vs EaIP, full and partial panels (Fig 4)."""
+    """DTW distance against observed frames, IP vs EaIP, full and partial panels (Fig 4)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
     for ax, mode in zip(axes, ("full", "partial")):
