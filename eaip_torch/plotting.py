@@ -34,7 +34,7 @@ _DATA_UNITS = {"toy": "px", "toy_nonlinear": "px", "lasa": "mm"}
 def dof_units(data: ExperimentData) -> list[str]:
     """The unit of each DoF of ``data``, "" where none is known: ``data.extras["dof_units"]``
     (one string per DoF) when given, else px for the toy studies and mm for LASA; DoFs named as
-    in the recordings' schema (:mod:`eaip_torch.data.recordings`) are hands in m and joint
+    in the recordings' schema (`eaip_torch.data.recordings`) are hands in m and joint
     angles in rad, the Baxter task's pose features gripper position in m and quaternion parts
     without a unit."""
     n = len(data.dof_names)
@@ -149,7 +149,7 @@ def predictions_plot(
     model: InteractionPrimitive, data: ExperimentData, path, n_observed=100, samples=(0, 5, 10)
 ) -> Path:
     """Predicted mean and 95% band against the truth for a few test samples, one panel per
-    DoF (named, with its unit, :func:`dof_units`)."""
+    DoF (named, with its unit, `dof_units`)."""
     plt = _plt()
     obs, _ = data.test.observe(n_observed, data.observed_dofs)
     pred = model.predict(obs, env=data.test.env if model.uses_env else None)

@@ -24,7 +24,7 @@ __all__ = ["CONFIG_DIR", "evaluate", "report", "train"]
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """How the console scripts show a warning: one line, ``Category: message``, without the
     library's source line, printed above a running progress bar. Only the scripts set it (in
-    :func:`_run`); importing eaip_torch leaves Python's warning display as it is."""
+    ``_run``); importing eaip_torch leaves Python's warning display as it is."""
     stream = sys.stderr if file is None else file
     text = f"{category.__name__}: {message}"
     try:
