@@ -779,12 +779,17 @@ def _figure(kept: dict, title: str, path: Path) -> Path:
         ax.plot(steps, truth[:, 1], "k--", lw=1.2, label="truth")
         ax.plot(steps, mean[:, 1], color="C0", lw=2, label="prediction")
         ax.tick_params(labelsize=7)
+        ax.set_xlabel(f"time step (of T = {len(mean)})", fontsize=8)
         if k % cols == 0:
             ax.set_ylabel("y (mm)", fontsize=8)
     axes[0, 0].legend(fontsize=6, loc="best")
     axes[1, 0].legend(fontsize=6, loc="best")
-    fig.suptitle(f"LASA, {title} (x, y in mm; below: y over the time steps of T)", fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.4 / fig.get_figheight()))  # room for the title
+    first = next(iter(kept.values()))
+    observed = "x and y observed" if first["observed"].shape[-1] == 2 else "x observed, y predicted"
+    fig.suptitle(
+        f"LASA, {title} (x, y in mm; below: y over the time steps of T)\n{observed}", fontsize=11
+    )
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.6 / fig.get_figheight()))  # room for the title
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=80)
     plt.close(fig)
