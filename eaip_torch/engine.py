@@ -543,6 +543,13 @@ class FittedPrior:
             return None
         return 1.0 + (n_obs - 1) * math.exp(float(self.rate_prior[0]))
 
+    @property
+    def searches_globally(self) -> bool:
+        """Whether t* is searched over the whole admissible range (``phase_search`` "global",
+        or "auto" in position space), else around open-end DTW's estimate."""
+        mode = self.phase_search
+        return mode == "global" or (mode == "auto" and self.obs_space == "position")
+
     def admissible_range(self, n_obs: int) -> tuple[int, int]:
         """(lo, hi): the whole reference frames t* that T' = ``n_obs`` frames may end on,
         2 ... T narrowed by the phase prior to rates within ``_PRIOR_SDS`` spreads of its
@@ -673,7 +680,7 @@ def build_prior(
     env_noise_override=None,
     reg_scale=None,
     strategy=None,
-    phase_search="global",
+    phase_search="auto",
     from_present=True,
     rate_prior=None,
 ) -> FittedPrior:
@@ -837,7 +844,7 @@ def search_phase(
     if t_star is not None:
         pe = PhaseEstimate(t_star=t_star, phase=prior.phase_of(t_star), cost=None)
         cand = t_star.to(observed.dtype).unsqueeze(-1)
-    elif prior.phase_refine > 0 and prior.phase_search == "global":
+    elif prior.phase_refine > 0 and prior.searches_globally:
         return _global_search(prior, observed, env_info, token, information)
     else:
         pe = prior.dtw(observed)

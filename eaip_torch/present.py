@@ -34,10 +34,12 @@ from dataclasses import dataclass
 
 import torch
 
-# the present state is read off the last frames spanning this many free-response times of
-# eq 1 (1 / (alpha_y tau / 2) each, the time over which the gap itself changes): long enough
-# to average tracking noise, short enough to follow the gap
-RESPONSE_TIMES = 1.0
+# the present state is read off the last frames spanning this fraction of the free response
+# time 1 / (alpha_y tau / 2) of eq 1 (the time over which the gap itself changes): about 8
+# reference frames of 250 at the default gains. Measured: 0.15 follows clean handwriting
+# (LASA) a little better but lets 3 px of tracking noise through (10% worse on the noisy toy
+# than no continuation); 1.0 smooths the noise and lags the handwriting; 0.4 keeps both
+RESPONSE_TIMES = 0.4
 
 
 @dataclass(frozen=True)

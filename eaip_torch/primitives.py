@@ -346,7 +346,7 @@ class _NoiseVar(_Setting):
                 obj._prior = obj._prior.replace(noise_var=value)
 
 
-PHASE_SEARCHES = ("global", "dtw")
+PHASE_SEARCHES = ("auto", "global", "dtw")
 
 
 def _check_choice(v, name: str):
@@ -443,8 +443,11 @@ class InteractionPrimitive(ResizableBuffers):
             about dim theta in every prediction instead of S - 1 (slower).
         phase_features, phase_normalize, phase_rate_weight: see
             :func:`eaip_torch.phase.estimate_phase`.
-        phase_search, phase_refine, phase_candidates: how t* is found. ``"global"`` (the
-            default): the t* of largest posterior probability over the whole range 2 ... T,
+        phase_search, phase_refine, phase_candidates: how t* is found. ``"auto"`` (the
+            default): ``"global"`` in position space, ``"dtw"`` in forcing space, whose
+            observed forcing values are derivatives rescaled by the t* tried (so their
+            evidence at t* far apart is that of different data). ``"global"``: the t* of
+            largest posterior probability over the whole range 2 ... T,
             the evidence of the observation (and e*) times a phase prior from the
             demonstrations' raw lengths (``fit(..., lengths=...)``; flat without them),
             coarse to fine from ``phase_candidates`` evenly spread values (see
@@ -503,7 +506,7 @@ class InteractionPrimitive(ResizableBuffers):
         phase_refine: float = 0.25,
         phase_candidates: int = 26,
         max_rank: int | None = None,
-        phase_search: str = "global",
+        phase_search: str = "auto",
         from_present: bool = True,
     ) -> None:
         super().__init__()
@@ -994,7 +997,7 @@ class InteractionPrimitive(ResizableBuffers):
             "forcing_scale": fitted["forcing_scale"],
             "rate": float(fitted["rate"]),
             "rate_prior": fitted.get("rate_prior"),
-            "phase_search": cfg.get("phase_search", "global"),
+            "phase_search": cfg.get("phase_search", "auto"),
             "from_present": cfg.get("from_present", True),
             "strategy": self._strategy,
         }
