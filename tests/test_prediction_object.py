@@ -7,6 +7,7 @@ of the latent posterior from the rows."""
 import copy
 import math
 
+import numpy as np
 import pytest
 import torch
 from conftest import module_scope
@@ -234,3 +235,75 @@ def test_within_limits_takes_at_most_20_rounds_by_default():
     _, more = pred.within_limits([s0 - 1e-5], [s0 + 1e-5], max_iter=21, **kw)
     assert default.iterations == [20] and not default.all_converged
     assert more.iterations == [21] and len(more.pinned[0]) > len(default.pinned[0])
+
+
+# --- inputs in any memory layout -------------------------------------------------------------
+def _layouts(x: torch.Tensor) -> dict:
+    """The values of x (..., T', n) in the layouts users hand in: Fortran-ordered numpy
+    (pandas' ``to_numpy()`` often is), a tensor made from it, a tensor transposed back from a
+    contiguous transpose, and every other row of a longer one."""
+    f = np.asfortranarray(x.numpy())
+    return {
+        "fortran numpy": f,
+        "fortran tensor": torch.tensor(f),
+        "transposed": x.transpose(-1, -2).contiguous().transpose(-1, -2),
+        "strided": torch.repeat_interleave(x, 2, dim=-2)[..., ::2, :],
+    }
+
+
+def _strided(v: torch.Tensor) -> torch.Tensor:
+    """v (..., k) as every other element of a longer last dimension: not contiguous."""
+    return torch.repeat_interleave(v, 2, dim=-1)[..., ::2]
+
+
+@pytest.fixture(scope=module_scope)
+def eaip_two(small_toy):
+    """An EaIP that observes both DoFs (the observation's rows then have two columns)."""
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=0.01, env_noise_var=0.05)
+    return m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_an_observation_in_any_memory_layout_predicts_as_its_contiguous_copy(
+    eaip_two, small_toy, keep
+):
+    """Observations, e* and start positions that are not C-contiguous (single and batched)
+    give the prediction of their contiguous copies, with kept tables or without. Each is
+    standardised elementwise, which rounds every element as the copy's, so the same numbers
+    enter the same maths: the answers are equal, not merely close."""
+    m = copy.deepcopy(eaip_two)
+    m.keep_tables = keep
+    frames, _ = small_toy.observe(30)
+    for x, e in ((frames[0], small_toy.test_env[0]), (frames[:3], small_toy.test_env[:3])):
+        st = x[..., 0, :] + 0.5
+        for kw, odd_kw in (({}, {}), ({"start": st}, {"start": _strided(st)})):
+            ref = m.predict(x, e, **kw)
+            for name, odd in _layouts(x).items():
+                assert not torch.as_tensor(odd).is_contiguous(), name
+                for odd_e in (e, _strided(e)):
+                    pred = m.predict(odd, odd_e, **odd_kw)
+                    assert torch.equal(pred.t_star, ref.t_star), name
+                    assert torch.equal(pred.mean, ref.mean), name
+                    assert torch.equal(pred.std, ref.std), name
+
+
+def test_via_values_and_stream_frames_in_any_memory_layout(eaip_two, small_toy):
+    """Via-point values and a stream's frames that are not C-contiguous are taken as their
+    contiguous copies."""
+    from eaip_torch.streaming import StreamingPredictor
+
+    frames, _ = small_toy.observe(12)
+    e = small_toy.test_env[0]
+    pred = eaip_two.predict(frames[0], e)
+    values = pred.mean[[40, 60]] + 1.0  # (2, 2)
+    ref = pred.condition([40, 60], values, dofs=[0, 1])
+    for name, odd in _layouts(values).items():
+        got = pred.condition([40, 60], odd, dofs=[0, 1])
+        assert torch.equal(got.mean, ref.mean), name
+        assert torch.equal(got.std, ref.std), name
+    plain, odd = StreamingPredictor(eaip_two, env=e), StreamingPredictor(eaip_two, env=e)
+    rows = np.asfortranarray(frames[0].numpy())  # each frame a (strided) row of it
+    for k in range(frames.shape[1]):
+        plain.observe(frames[0, k])
+        odd.observe(torch.from_numpy(rows)[k])
+        assert torch.equal(odd.predict().mean, plain.predict().mean)
