@@ -312,9 +312,9 @@ class FittedPrior:
         candidates' :meth:`candidate_rows` (rows, prior, p0): eta = (H F)^T resid / sigma^2,
         one batched product."""
         kk = rows.shape[0]
-        resid = (observed - prior - p0 * observed[:, :1]).view(kk, 1, -1)  # (kk, 1, T' n)
-        eta = torch.bmm(resid, rows).view(1, kk, -1) / self.noise_var
-        quad = torch.linalg.vecdot(resid, resid).view(1, kk) / self.noise_var
+        resid = (observed - prior - p0 * observed[:, :1]).reshape(kk, 1, -1)  # (kk, 1, T' n)
+        eta = torch.bmm(resid, rows).reshape(1, kk, -1) / self.noise_var
+        quad = torch.linalg.vecdot(resid, resid).reshape(1, kk) / self.noise_var
         return eta, quad
 
     def position_information_one(self, observed: torch.Tensor, cand: torch.Tensor, place):

@@ -1012,10 +1012,12 @@ class InteractionPrimitive(ResizableBuffers):
         return (obs.unsqueeze(0) if squeeze else obs), squeeze
 
     def standardise_observed(self, observed, prior: FittedPrior | None = None):
-        """(standardised frames (B, T', n), squeeze) of ``observed`` (T', n) or (B, T', n)."""
+        """(standardised frames (B, T', n), squeeze) of ``observed`` (T', n) or (B, T', n),
+        in any memory layout (Fortran-ordered arrays, transposed or strided views): the frames
+        are C-contiguous from here on, whatever layout came in."""
         prior = self.prior if prior is None else prior
         obs, squeeze = self._check_observed(observed, prior)
-        return (obs - prior.obs_loc) / prior.obs_scale, squeeze
+        return ((obs - prior.obs_loc) / prior.obs_scale).contiguous(), squeeze
 
     def predict(self, observed, env=None, start=None) -> Prediction:
         """Predict every DoF's full-horizon trajectory from a short observation of the partner.

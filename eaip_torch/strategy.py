@@ -165,8 +165,8 @@ def _distinct_values_information(prior, observed, cand, with_lam):
     rows, aux = prior.interpolate_position_tables(idx)
     r = rows.shape[-1] // n
     m = n_obs * n
-    rows = rows.view(u, m, r)
-    aux = aux.view(u, n_obs, n + 1)
+    rows = rows.reshape(u, m, r)
+    aux = aux.reshape(u, n_obs, n + 1)
     pri, p0 = aux[..., :n], aux[..., n:]
     resid = observed.unsqueeze(1) - pri[inv] - p0[inv] * observed[:, None, :1]
     resid = resid.reshape(b, kk, m)
@@ -179,7 +179,7 @@ def _distinct_values_information(prior, observed, cand, with_lam):
     out = torch.cat([p @ rows[i] for i, p in enumerate(parts) if p.shape[0]])
     eta = torch.empty_like(out)
     eta[order] = out
-    eta = eta.view(b, kk, r) / noise
+    eta = eta.reshape(b, kk, r) / noise
     quad = resid.square().sum(-1) / noise
     return ev.Information(lam, eta, quad, m * torch.log(noise), m)
 
@@ -454,7 +454,7 @@ class KeptTables(PerCall):
             lambda v: (prior.position_grams(n_obs, v),),
         )
         out = prior.position_grams(n_obs, c) if got is None else got[0]
-        return out.view(*cand.shape, r, r)
+        return out.reshape(*cand.shape, r, r)
 
     def candidate_chols(self, prior, n_obs: int, cand, e_lam, token, inverse=False, _fresh=False):
         """Cholesky factors (*cand.shape, r, r) of C = I + Lambda [+ e_lam] of T' frames
@@ -477,7 +477,7 @@ class KeptTables(PerCall):
         got = self._rows(key, [((r, r), dt), ((), dt)], prior, c, fill)
         if got is None:
             got = fill(c)
-        chol, logdet = (x.view(*cand.shape, *x.shape[1:]) for x in got)
+        chol, logdet = (x.reshape(*cand.shape, *x.shape[1:]) for x in got)
         if not inverse:
             return chol, logdet
         # C^-1 from the factor (never an explicit inverse), kept beside it for the batch search
@@ -491,7 +491,7 @@ class KeptTables(PerCall):
             ),
         )
         cinv = torch.cholesky_inverse(chol.reshape(-1, r, r)) if cinv is None else cinv[0]
-        return chol, logdet, cinv.view(*cand.shape, r, r)
+        return chol, logdet, cinv.reshape(*cand.shape, r, r)
 
     def candidate_set(self, prior, n_obs: int, cand: torch.Tensor, e_lam, token):
         """(rows (kk, T' n, r), prior (kk, T', n), p0 (kk, T', 1), chol (1, kk, r, r), log det
@@ -602,8 +602,8 @@ class KeptTables(PerCall):
                 total = info + (None if env_info is None else env_info.expand_candidates())
                 # eta^T C^-1 eta with the kept C^-1 (from the factor): one batched product
                 r = cinv.shape[-1]
-                eta = total.eta.view(kk, 1, r)
-                q = torch.linalg.vecdot(torch.bmm(eta, cinv.view(kk, r, r)), eta).view(1, kk)
+                eta = total.eta.reshape(kk, 1, r)
+                q = torch.linalg.vecdot(torch.bmm(eta, cinv.reshape(kk, r, r)), eta).reshape(1, kk)
                 ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
                 return ll, info, chol
         info = self.frames_information(prior, observed, cand)
@@ -664,7 +664,7 @@ class KeptTables(PerCall):
         eta, quad, q = prior.position_information_batch(observed, cand, maps, (e_eta, cinv_u))
         info = ev.Information(None, eta, quad, logdet_r, m)
         total = info + (None if env_info is None else env_info.expand_candidates())
-        logdet_c = logdet_u.index_select(0, inv.reshape(-1)).view(b, kk)
+        logdet_c = logdet_u.index_select(0, inv.reshape(-1)).reshape(b, kk)
         ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
         return ll, info, None
 
