@@ -108,14 +108,71 @@ from ._checks import as_tensor, check_finite, check_int, check_positive
 from ._lightning import quiet_lightning
 
 
+class _Same:
+    """A part of a key that stands for one object: equal to a part for the same object only,
+    and holding it alive, so that its id is not reused while a key holds it."""
+
+    __slots__ = ("obj",)
+
+    def __init__(self, obj) -> None:
+        self.obj = obj
+
+    def __hash__(self) -> int:
+        return id(self.obj)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _Same) and other.obj is self.obj
+
+
+def tensor_state(module: nn.Module) -> tuple:
+    """The identity, memory and version of every parameter and buffer of ``module`` and its
+    submodules: it changes with an in-place edit (through torch), an assignment, a load or
+    a move to another device or dtype."""
+    out = []
+    for mod in module.modules():
+        for x in itertools.chain(mod._parameters.values(), mod._buffers.values()):
+            if x is not None:
+                out.append((_Same(x), x.data_ptr(), x._version))
+    return tuple(out)
+
+
 class EnvironmentLikelihood(ResizableBuffers):
     """Interface of p(e | theta) = N(e | h(theta), diag(noise_var)) (eq 16).
 
     Subclasses implement :meth:`fit` and :meth:`forward`, set ``noise_var`` (k,) and list
     their constructor arguments in :attr:`config`; see the module docstring.
+
+    What predictions keep of a likelihood. A model that keeps tables between predictions
+    (``keep_tables=True``, the default) keeps the e* rows linearised at the prior mean, and the
+    factors and bands formed with them, under the key :meth:`cache_key` returns, and forms
+    them again whenever that key changes. Which likelihoods are kept:
+
+    * the package's own (:class:`LinearEnvironmentLikelihood`,
+      :class:`MLPEnvironmentLikelihood`; not a subclass of them), whose h and noise_var read
+      their parameters and buffers only: kept under the default key, the identity, memory
+      and version of every parameter and buffer (an in-place edit, an assignment, a load or
+      a move changes it);
+    * a class that defines ``cache_key``: kept under the key it returns, which must hold
+      everything h and noise_var read besides parameters and buffers, as hashable values,
+      e.g. ``return (super().cache_key(), self.offset)`` (``return super().cache_key()`` where
+      they read parameters and buffers only). A key of None: never kept;
+    * any other class (one that defines no ``cache_key``, a subclass of the package's
+      included): its h may read plain attributes that no key sees, so what depends on it
+      is formed on every call, never answered from an earlier state. It is correct and
+      slower; define ``cache_key`` to have it kept.
+
+    :class:`eaip_torch.testing.LikelihoodTestCase` checks a class against this (and its other
+    duties).
     """
 
     noise_var: torch.Tensor
+
+    def cache_key(self):
+        """A hashable value that changes whenever h or noise_var may change (see the class
+        docstring). The default: :func:`tensor_state` of the likelihood, the parameters'
+        and buffers' identity and version, which is complete only where h and noise_var read
+        nothing else."""
+        return tensor_state(self)
 
     @property
     def config(self) -> dict:
@@ -586,6 +643,23 @@ class MLPEnvironmentLikelihood(EnvironmentLikelihood):
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing, unexpected, errors
         )
+
+
+# --- what a prediction may keep of a likelihood ---------------------------------------------
+
+# the classes whose h and noise_var read their parameters and buffers only (exactly these
+# classes: a subclass may read more)
+_KEYED_BY_TENSORS = (LinearEnvironmentLikelihood, MLPEnvironmentLikelihood)
+
+
+def memo_key(likelihood: EnvironmentLikelihood):
+    """The key under which what predictions form from ``likelihood`` may be kept, or None
+    where it must be formed on every call: see :class:`EnvironmentLikelihood`."""
+    cls = type(likelihood)
+    if cls.cache_key is EnvironmentLikelihood.cache_key and cls not in _KEYED_BY_TENSORS:
+        return None  # h may read what no key sees
+    key = likelihood.cache_key()
+    return None if key is None else (_Same(likelihood), key)
 
 
 # --- the registry of likelihood classes a saved model may name ---------------------------------

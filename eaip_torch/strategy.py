@@ -27,6 +27,7 @@ The strategy decides what to keep and calls the maths of :mod:`eaip_torch.engine
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import threading
 
@@ -34,6 +35,7 @@ import torch
 
 from . import evidence as ev
 from ._checks import check_int
+from .environment import memo_key
 from .evidence import _latent_precision_cholesky
 
 # one lock for every strategy's tables: predictions may run in several threads, and a
@@ -57,6 +59,22 @@ _VIEW_RANK = 48
 # the elements (about 32 MB of float64) that the temporaries of one chunk of a batched
 # search may take: the chunk size only bounds memory, it changes no result
 _CHUNK_ELEMENTS = 2**22
+
+
+def env_state(prior):
+    """The key of everything the e* rows at the prior mean read besides the fitted state
+    (the likelihood's :func:`eaip_torch.environment.memo_key`), or None where they are formed
+    on every call: a likelihood that no key describes, or one being trained (a parameter or
+    buffer of it, or the noise override, needs gradients, which its rows must then carry)."""
+    if torch.is_grad_enabled():
+        lik, over = prior.env_likelihood, prior.env_noise_override
+        if over is not None and over.requires_grad:
+            return None
+        for mod in lik.modules():
+            for x in itertools.chain(mod._parameters.values(), mod._buffers.values()):
+                if x is not None and x.requires_grad:
+                    return None
+    return memo_key(prior.env_likelihood)
 
 
 def _nbytes(entry) -> int:
@@ -371,46 +389,36 @@ class KeptTables(PerCall):
     # --- the environment -------------------------------------------------------------
     def env_prior(self, prior):
         """The e* rows at the prior mean, formed once per state of the likelihood (see
-        ``FittedPrior.env_key``), unless it is being trained (then per call, with
-        gradients)."""
-        trainable, state = prior.env_state()
-        if trainable:
+        :func:`env_state`), or per call where no key describes it or it is being trained."""
+        state = env_state(prior)
+        if state is None:
             return prior.env_prior_rows()
         return self._keep_const(("env_prior", state), prior.env_prior_rows)
 
     def _env_lam_token(self, prior):
         """((w (k, r), 1/sd (k,), Lambda (r, r), log det R), token) of the e* rows at the
         prior mean, whitened by their noise: what does not depend on e*, kept under
-        ``token`` (None where it is not kept: a likelihood being trained)."""
+        ``token`` (None where it is not kept: see :func:`env_state`)."""
+        got, token, _ = self._env_whitened(prior, env_state(prior))
+        return got, token
+
+    def _env_whitened(self, prior, state):
+        """(whitened rows as :meth:`_env_lam_token`, token, h(mu) (k,)) for the likelihood's
+        ``state`` (:func:`env_state`): kept under the token, or formed now where state is
+        None."""
         noise = prior.env_noise()
-
-        def whitened():
-            rows = prior.env_prior_rows()[1] if trainable else self.env_prior(prior)[1]
-            isd = noise.rsqrt()
-            w = rows * isd.unsqueeze(-1)
-            return w, isd, w.T @ w, torch.log(noise).sum()
-
-        trainable, state = prior.env_state()
-        if trainable:
-            return whitened(), None
-        key = ("env info", tuple(noise.tolist()), state)
-        return self._keep_const(key, whitened), key
+        if state is None:
+            h0, rows = prior.env_prior_rows()
+            return self._whiten(rows, noise), None, h0
+        h0, rows = self._keep_const(("env_prior", state), prior.env_prior_rows)
+        token = ("env info", tuple(noise.tolist()), state)
+        return self._keep_const(token, lambda: self._whiten(rows, noise)), token, h0
 
     def env_information(self, prior, ez):
         if ez is None:
             return None, ("no env",)
         b = ez.shape[0]
-        trainable, state = prior.env_state()
-        if trainable:
-            (w, isd, lam, logdet), token = self._env_lam_token(prior)
-            h0 = prior.env_prior_rows()[0]
-        else:  # one look at the likelihood's state serves both kept entries
-            h0 = self._keep_const(("env_prior", state), prior.env_prior_rows)[0]
-            noise = prior.env_noise()
-            token = ("env info", tuple(noise.tolist()), state)
-            w, isd, lam, logdet = self._keep_const(
-                token, lambda: self._whiten(prior, self.env_prior(prior)[1], noise)
-            )
+        (w, isd, lam, logdet), token, h0 = self._env_whitened(prior, env_state(prior))
         wr = (ez - h0) * isd
         r = lam.shape[-1]
         info = ev.Information(
@@ -419,7 +427,8 @@ class KeptTables(PerCall):
         return info, token
 
     @staticmethod
-    def _whiten(prior, rows, noise):
+    def _whiten(rows, noise):
+        """(w = rows / sd (k, r), 1/sd (k,), w^T w, log det R) of e* rows with noise (k,)."""
         isd = noise.rsqrt()
         w = rows * isd.unsqueeze(-1)
         return w, isd, w.T @ w, torch.log(noise).sum()
