@@ -570,9 +570,11 @@ class FittedPrior:
         zy = torch.cat([z_mean, first, one], dim=1)
         return (zy @ self.mean_map_obs).view(-1, self.length, self.n_dofs)
 
-    def std_band(self, chol: torch.Tensor) -> torch.Tensor:
-        """(B, T, N) predictive std of every DoF from precision factors chol (B, r, r): the
-        posterior spread of the rollout plus the observation noise in position units."""
+    def std_band(self, chol: torch.Tensor, noise: bool = True) -> torch.Tensor:
+        """(B, T, N) std of every DoF from precision factors chol (B, r, r) of the latent
+        posterior, C = L L^T: the rollout's posterior spread sqrt(g_t^T C^-1 g_t), g_t the
+        rows of (H F)^T in original units (J Sigma_theta J^T, J the rollout's Jacobian), plus,
+        with ``noise`` (the predictive band), the observation noise noise_var scale^2."""
         b, r = chol.shape[0], chol.shape[-1]
         tn = self.length * self.n_dofs
         if b < _STD_PAIRS_MIN_BATCH or tn * r * (r + 1) * 4 > _STD_PAIRS_BYTES:
@@ -590,7 +592,9 @@ class FittedPrior:
             pairs, iu = self.strategy.std_pairs(self)
             p = torch.cholesky_inverse(chol)[:, iu[0], iu[1]]
             var = (p @ pairs.T).clamp_min(0)  # rounding only can take it below 0
-        var = var.view(-1, self.length, self.n_dofs) + self.noise_var * self.scale**2
+        var = var.reshape(-1, self.length, self.n_dofs)
+        if noise:
+            var = var + self.noise_var * self.scale**2
         return var.sqrt()
 
     def std_pairs(self):

@@ -113,18 +113,32 @@ class Prediction:
 
     @property
     def std(self) -> torch.Tensor:
-        """Per-step predictive standard deviation (..., T, N): the posterior spread of the
-        rollout plus the observation noise variance in position units.
+        """Per-step predictive standard deviation (..., T, N): ``band(noise=True)``, the
+        posterior spread of the rollout plus the observation noise in position units."""
+        return self.band(noise=True)
+
+    def band(self, noise: bool = True) -> torch.Tensor:
+        """Per-step standard deviation (..., T, N) of every DoF, in original units.
+
+        * ``noise=True`` (= :attr:`std`), the predictive band: where a new measurement of
+          the movement would fall, sqrt(Var[y_t] + sigma^2 scale^2) with the model's
+          ``noise_var``. Use it to compare the prediction with data (a tracked hand, a
+          recorded trajectory), or to gate on observations.
+        * ``noise=False``, the band of the trajectory itself: sqrt(J Sigma J^T) at each step,
+          Sigma the posterior covariance of theta and J the DMP rollout's Jacobian; what
+          :meth:`sample` draws scatter by. Use it for how sure the model is of the movement
+          it commands: it narrows to the via-point's own noise at a via-point
+          (:meth:`condition`), and to 0 at the start, which the prediction fixes.
 
         In the linear-Gaussian model the posterior covariance does not depend on the observed
         values, only on where the frames were placed (t*) and the noise: where the prior's
-        strategy keeps the factors, the band is one kept row per t*."""
+        strategy keeps the factors, each band is one kept row per t*."""
         p = self.prior
         if self._std_key is not None:
             n_obs, token = self._std_key
-            band = p.strategy.std(p, n_obs, token, self.t_star.reshape(-1), self._chol)
+            band = p.strategy.std(p, n_obs, token, self.t_star.reshape(-1), self._chol, noise)
             return self._out(band)
-        return self._out(p.std_band(self._chol))
+        return self._out(p.std_band(self._chol, noise))
 
     @property
     def posterior(self) -> GaussianPosterior:

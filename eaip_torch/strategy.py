@@ -153,8 +153,8 @@ class PerCall:
         return prior.position_grams(n_obs, t_star) / prior.noise_var
 
     # --- outputs ---------------------------------------------------------------------
-    def std(self, prior, n_obs, token, t_star, chol):
-        return prior.std_band(chol)
+    def std(self, prior, n_obs, token, t_star, chol, noise=True):
+        return prior.std_band(chol, noise)
 
     def std_pairs(self, prior):
         return prior.std_pairs()
@@ -687,8 +687,9 @@ class KeptTables(PerCall):
         return self.grams(prior, n_obs, t_star) / prior.noise_var
 
     # --- outputs ---------------------------------------------------------------------
-    def std(self, prior, n_obs, token, t_star, chol):
-        """The std band (B, T, N) of predictions whose factors are the kept ones of
+    def std(self, prior, n_obs, token, t_star, chol, noise=True):
+        """The std band (B, T, N) (``noise``: :meth:`FittedPrior.std_band`'s) of predictions
+        whose factors are the kept ones of
         (T', t*, ``token``): one band per distinct t*, formed when first asked for and kept
         beside the factors (a batch of B predictions costs its distinct t* values, and a
         stream whose t* recurs costs a gather). A band not yet kept is formed from ``chol``
@@ -696,7 +697,7 @@ class KeptTables(PerCall):
         kept factors."""
         t, n = prior.length, prior.n_dofs
         dt = prior.obs_pos_rows.dtype
-        key = ("std", n_obs, prior.noise_var, token, dt)
+        key = ("std" if noise else "latent std", n_obs, prior.noise_var, token, dt)
         whole = self._layout([((t, n), dt)], prior)[1] == t + 1
         if t_star.shape[0] == 1 or whole:  # rows gathered straight from the table
             uniq, inv = t_star, None
@@ -716,11 +717,11 @@ class KeptTables(PerCall):
                 pick.scatter_(0, inv, torch.arange(t_star.shape[0], device=t_star.device))
                 where = torch.searchsorted(uniq, values)
                 factors = chol[pick[where]]
-            return (prior.std_band(factors),)
+            return (prior.std_band(factors, noise),)
 
         got = self._rows(key, [((t, n), dt)], prior, uniq, fill)
         if got is None:
-            return None if chol is None else prior.std_band(chol)
+            return None if chol is None else prior.std_band(chol, noise)
         band = got[0]
         return band if inv is None else band.index_select(0, inv)
 

@@ -307,3 +307,71 @@ def test_via_values_and_stream_frames_in_any_memory_layout(eaip_two, small_toy):
         plain.observe(frames[0, k])
         odd.observe(torch.from_numpy(rows)[k])
         assert torch.equal(odd.predict().mean, plain.predict().mean)
+
+
+# --- the band: predictive (std) and the trajectory's own -------------------------------------
+def _variance_tolerance(m, n_obs: int, extra: int) -> torch.Tensor:
+    """(T, N) bound on the rounding of a band's variance g_t^T C^-1 g_t (g_t: step t's rows
+    of the rollout in latent coordinates, C = L L^T the posterior precision) between two
+    computations of it from the same factor: sums of ``extra`` + r terms round by
+    eps (extra + r) |g_t|^2, and a triangular solve with L multiplies that by L's condition
+    number sqrt(kappa(C)), kappa(C) <= 1 + T' max_t |H_t F|^2 / sigma^2. |g_t|^2 is the prior
+    variance of step t (C >= I bounds the posterior's by it). Times 100 for margin."""
+    p = m.prior
+    r, eps = p.rank, torch.finfo(torch.float64).eps
+    prior_var = p.mean_map[:r].square().sum(0).reshape(m.length, m.n_dofs)
+    od = list(m.observed_dofs)
+    kappa = 1 + n_obs * float(p.pos_F[od].square().sum((0, 2)).max()) / p.noise_var
+    return 100 * eps * (extra + r) * kappa**0.5 * prior_var
+
+
+def test_the_trajectory_band_is_the_posterior_pushed_through_the_rollout(ip, obs):
+    """band(noise=False)^2 is diag(J Sigma J^T), Sigma the posterior covariance of theta and J
+    the Jacobian of the DMP rollout (autograd through dmp.rollout, an independent route); the
+    predictive band adds the observation noise: band()^2 = band(noise=False)^2 + sigma^2
+    scale^2, and band() is std."""
+    pred = ip.predict(obs[0])
+    lat = pred.band(noise=False)
+    assert torch.equal(pred.band(), pred.std) and torch.equal(pred.band(noise=True), pred.std)
+    post, shape = pred.posterior, pred.theta.shape
+
+    def positions(flat):
+        return _rollout(ip, pred, flat.reshape(shape)).reshape(-1)
+
+    jac = torch.autograd.functional.jacobian(positions, post.mean)  # (T N, dim theta)
+    var = (jac @ post.covariance_matrix @ jac.T).diagonal().reshape(lat.shape)
+    # the rollout's T steps and J Sigma J^T's dim theta terms: measured 0.002 of the bound
+    tol = _variance_tolerance(ip, obs.shape[1], ip.length + shape.numel())
+    assert bool(((lat**2 - var).abs() <= tol).all())
+    assert bool((var[1:] > 1e3 * tol[1:]).all())  # the test can tell a wrong band
+    noise = ip.prior.noise_var * ip.scale**2
+    eps = torch.finfo(torch.float64).eps
+    torch.testing.assert_close(pred.std**2, lat**2 + noise, rtol=100 * eps, atol=0)
+    assert torch.equal(lat[0], torch.zeros_like(lat[0]))  # the start is fixed
+
+
+def test_at_a_pinned_via_point_only_the_predictive_band_keeps_the_noise(ip, obs):
+    """A via-point of noise 1e-12 pins DoF 1 at step 60: the trajectory's band there is the
+    via-point's own sqrt(1e-12) scale, while std keeps the model's noise floor sqrt(noise_var)
+    scale, here 1e5 times larger."""
+    pred = ip.predict(obs[0])
+    pinned = pred.condition([60], pred.mean[60:61, 1:] + 2.0, noise_var=1e-12)
+    scale = float(ip.scale[1])
+    assert float(pinned.band(noise=False)[60, 1]) <= 1e-6 * scale
+    assert float(pred.band(noise=False)[60, 1]) > 1e-2 * scale  # it was not pinned before
+    assert float(pinned.std[60, 1]) >= (ip.prior.noise_var**0.5) * scale
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_the_trajectory_band_of_a_batch_is_each_item_s(ip, obs, keep):
+    """A batched prediction's band(noise=False) is each single prediction's, with kept tables
+    or without, for a batch of 4 and one of 8 (the band's products-of-pairs route)."""
+    m = copy.deepcopy(ip)
+    m.keep_tables = keep
+    tol = _variance_tolerance(m, obs.shape[1], m.length * m.n_dofs)
+    eight = torch.cat([obs, obs[:2] * 1.01])
+    for b in (4, 8):
+        lat = m.predict(eight[:b]).band(noise=False)
+        for i in range(b):
+            one = m.predict(eight[i]).band(noise=False)
+            assert bool(((lat[i] ** 2 - one**2).abs() <= tol).all()), (b, i)
