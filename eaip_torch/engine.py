@@ -244,7 +244,7 @@ class FittedPrior:
         weights are then (1, 0). Returns (rows (n, r), residual (n,), noise)."""
         n = len(self.observed_dofs)
         aux = self.obs_pos_aux[index]
-        rows = self.obs_pos_rows[index].view(n, -1)
+        rows = self.obs_pos_rows[index].reshape(n, -1)
         return rows, frame - aux[:n] - aux[n:] * y0, self.position_noise(rows.dtype, rows.device)
 
     def forcing_rows(self, observed: torch.Tensor, t_star: torch.Tensor):
@@ -333,7 +333,7 @@ class FittedPrior:
         hi = frac * resid
         w.scatter_add_(1, at_lo, resid - hi)
         w.scatter_add_(1, at_hi, hi)
-        eta = (w.view(kk, span * n) @ tab[:span].view(span * n, r)) / self.noise_var
+        eta = (w.reshape(kk, span * n) @ tab[:span].reshape(span * n, r)) / self.noise_var
         quad = resid.square().sum((-1, -2)) / self.noise_var
         return eta[None], quad[None]
 
