@@ -92,11 +92,18 @@ trained with Lightning). A user's own class plugs in unchanged, in code or by co
             s = theta @ torch.tensor(self.direction, dtype=theta.dtype)
             return torch.stack([torch.ones_like(s), s, s**2], -1) @ self.coef
 
+        def cache_key(self):  # h reads a plain attribute besides the buffers: declare it
+            return (super().cache_key(), tuple(self.direction))
+
     model = EnvironmentAdaptiveIP([0], env_likelihood=QuadraticPeak([...]), env_iterations=3)
+
+Check a class of your own against every duty of :class:`EnvironmentLikelihood` with
+:class:`eaip_torch.testing.LikelihoodTestCase`.
 """
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 
@@ -141,6 +148,38 @@ class EnvironmentLikelihood(ResizableBuffers):
 
     Subclasses implement :meth:`fit` and :meth:`forward`, set ``noise_var`` (k,) and list
     their constructor arguments in :attr:`config`; see the module docstring.
+
+    The duties of a likelihood. The first five are checked at the EaIP's ``fit`` (a
+    ValueError or TypeError that names the duty), and every one that can be checked is a test
+    of :class:`eaip_torch.testing.LikelihoodTestCase`:
+
+    1. *deepcopy*: ``copy.deepcopy`` works and shares no state with the original (the EaIP
+       fits a copy, so a prediction running meanwhile keeps the old one);
+    2. *noise_var*: after ``fit``, ``noise_var`` is a floating tensor of shape (k,), finite
+       and > 0;
+    3. *linearize*: ``linearize(theta0 (B, d))`` returns h0 (B, k) = h(theta0) and the
+       Jacobian J (B, k, d), and (d,) gives (k,) and (k, d); the default differentiates
+       ``forward`` with ``torch.func``, so ``forward`` is made of torch operations without
+       data-dependent Python control flow;
+    4. *forward*: ``forward(theta (..., d))`` returns h (..., k), batched over the leading
+       dimensions, finite;
+    5. *cache_key*: where the class defines ``cache_key``, it returns a hashable value;
+    6. *fit*: ``fit(theta (S, d), env (S, k))`` learns h and noise_var and returns ``self``;
+    7. *standardised units*: theta and e arrive standardised (e with zero mean and unit
+       variance per dimension over the demonstrations), and h and noise_var are in those
+       units: nothing may assume pixels, metres or radians;
+    8. *state*: everything h and noise_var read is a registered parameter or buffer (moved
+       by ``.to()``, saved by ``state_dict``, seen by the default ``cache_key``) or is part of
+       ``cache_key()``; buffers may be registered empty, and a fresh instance loads a fitted
+       one's ``state_dict`` and predicts the same;
+    9. *fitted once*: the EaIP fits the likelihood once, on all demonstrations; the
+       held-out noise search of :mod:`eaip_torch.noise` does not refit it per fold and uses
+       its noise_var as given, so noise_var should be a held-out estimate (leave-one-out or
+       out-of-fold), not the in-sample residual;
+    10. *config*: the JSON-able constructor arguments, with ``type(lik)(**config)``
+        rebuilding it;
+    11. *registered*: ``@register_likelihood`` on the class, so that a saved model that
+        names it can be loaded.
 
     What predictions keep of a likelihood. A model that keeps tables between predictions
     (``keep_tables=True``, the default) keeps the e* rows linearised at the prior mean, and the
@@ -660,6 +699,83 @@ def memo_key(likelihood: EnvironmentLikelihood):
         return None  # h may read what no key sees
     key = likelihood.cache_key()
     return None if key is None else (_Same(likelihood), key)
+
+
+def _duty(name: str, cls: type, text: str) -> str:
+    return f"env_likelihood {cls.__name__} breaks its duty {name!r}: {text}"
+
+
+def _describe(x) -> str:
+    if not torch.is_tensor(x):
+        return type(x).__name__
+    return f"{x.dtype} tensor of shape {tuple(x.shape)}"
+
+
+def check_fitted(likelihood: EnvironmentLikelihood, theta: torch.Tensor, k: int) -> None:
+    """The duties of a fitted likelihood that cost little to check (noise_var, linearize,
+    forward, cache_key; see :class:`EnvironmentLikelihood`), at theta (S, d) of the
+    demonstrations and k environment parameters: a ValueError or TypeError naming the
+    duty that is broken."""
+    cls, (s, d) = type(likelihood), theta.shape
+    nv = getattr(likelihood, "noise_var", None)
+    if not (torch.is_tensor(nv) and nv.is_floating_point() and tuple(nv.shape) == (k,)):
+        raise TypeError(
+            _duty(
+                "noise_var",
+                cls,
+                f"after fit, noise_var must be a floating tensor of shape ({k},) (one variance "
+                f"per environment parameter), got {_describe(nv)}",
+            )
+        )
+    if not bool((torch.isfinite(nv) & (nv > 0)).all()):
+        raise ValueError(
+            _duty("noise_var", cls, f"noise_var must be finite and > 0, got {nv.tolist()}")
+        )
+    with torch.no_grad():
+        for at, lead in ((theta[:2], (min(s, 2),)), (theta.mean(0), ())):
+            h0, jac = likelihood.linearize(at)
+            want = ((*lead, k), (*lead, k, d))
+            got = (tuple(h0.shape), tuple(jac.shape))
+            if got != want:
+                raise ValueError(
+                    "env_likelihood.linearize must return h0 and J of shapes "
+                    f"{want[0]} and {want[1]} for theta0 {tuple(at.shape)}, got {got[0]} and "
+                    f"{got[1]} ({cls.__name__}'s duty 'linearize')"
+                )
+            if not (bool(torch.isfinite(h0).all()) and bool(torch.isfinite(jac).all())):
+                raise ValueError(
+                    _duty("linearize", cls, "linearize gave NaN or inf at the demonstrations")
+                )
+        h = likelihood(theta)
+    if tuple(h.shape) != (s, k) or not bool(torch.isfinite(h).all()):
+        raise ValueError(
+            _duty(
+                "forward",
+                cls,
+                f"forward(theta {tuple(theta.shape)}) must return finite h of shape ({s}, {k}), "
+                f"got {_describe(h)}" + ("" if tuple(h.shape) != (s, k) else " with NaN or inf"),
+            )
+        )
+    try:
+        hash(memo_key(likelihood))
+    except TypeError as err:
+        raise TypeError(
+            _duty("cache_key", cls, f"cache_key() must return a hashable value: {err}")
+        ) from None
+
+
+def fit_copy(likelihood: EnvironmentLikelihood, theta, env) -> EnvironmentLikelihood:
+    """A deep copy of ``likelihood`` fitted to theta (S, d) and standardised env (S, k),
+    its duties checked (:func:`check_fitted`); the original is left as it was."""
+    try:
+        lik = copy.deepcopy(likelihood)
+    except Exception as err:  # whatever a user's class raises, named as the duty
+        raise TypeError(
+            _duty("deepcopy", type(likelihood), f"copy.deepcopy failed ({err!r}); fit fits a copy")
+        ) from err
+    lik.fit(theta, env)
+    check_fitted(lik, torch.as_tensor(theta), int(env.shape[-1]) if env.dim() > 1 else 1)
+    return lik
 
 
 # --- the registry of likelihood classes a saved model may name ---------------------------------

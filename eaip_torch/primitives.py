@@ -67,7 +67,12 @@ from ._checks import (
 from ._io import write_atomic
 from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
-from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood, resolve_likelihood
+from .environment import (
+    EnvironmentLikelihood,
+    LinearEnvironmentLikelihood,
+    fit_copy,
+    resolve_likelihood,
+)
 from .gaussian import GaussianPosterior, latent_factor
 from .noise import AUTO, COV_REG_GRID, FALLBACK_NOISE_VAR, NoiseSelection, select_noise
 from .phase import PHASE_FEATURES
@@ -1261,9 +1266,9 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         loc = e.mean(0)
         scale = e.std(0, unbiased=False)
         scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
-        # a copy is fitted, so that predictions using the current one are not disturbed
-        lik = copy.deepcopy(self.env_likelihood)
-        lik.fit(theta, (e - loc) / scale)
+        # a copy is fitted, so that predictions using the current one are not disturbed;
+        # the likelihood's duties that cost little are checked there, each by name
+        lik = fit_copy(self.env_likelihood, theta, (e - loc) / scale)
         return {"env_loc": loc, "env_scale": scale, "demo_env": e, "likelihood": lik}
 
     def _set_env(self, env_part) -> None:

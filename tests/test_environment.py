@@ -341,10 +341,15 @@ def test_eaip_rejects_bad_iterations_and_likelihood_outputs_by_name(small_toy):
         def forward(self, theta):
             return torch.cat([self.inner(theta)] * 2, -1)  # 2 outputs for a 1-D e
 
-    # noise_var="auto" linearises the likelihood while fitting: the error comes from fit
-    with pytest.raises(ValueError, match=r"env_likelihood\.linearize"):
-        _fit(small_toy, env_likelihood=WrongK())
-    m = _fit(small_toy, env_likelihood=WrongK(), noise_var=0.01)
+    # fit checks the likelihood's shapes (its duty 'linearize'), noise_var "auto" or not
+    for kw in ({}, {"noise_var": 0.01}):
+        with pytest.raises(ValueError, match=r"env_likelihood\.linearize.*'linearize'"):
+            _fit(small_toy, env_likelihood=WrongK(), **kw)
+    # and a prediction does, for one assigned to a fitted model
+    m = _fit(small_toy, noise_var=0.01)
+    wrong = WrongK()
+    wrong.fit(m.demo_theta, (m.demo_env - m.env_loc) / m.env_scale)
+    m.env_likelihood = wrong
     obs, _ = small_toy.observe(25)
     with pytest.raises(ValueError, match=r"env_likelihood\.linearize"):
         m.predict(obs[0, :, :1], env=small_toy.test_env[0])
