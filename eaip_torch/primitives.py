@@ -138,6 +138,8 @@ class Prediction:
         In the linear-Gaussian model the posterior covariance does not depend on the observed
         values, only on where the frames were placed (t*) and the noise: where the prior's
         strategy keeps the factors, each band is one kept row per t*."""
+        if not isinstance(noise, bool):
+            raise TypeError(f"noise must be a bool, got {noise!r}")
         p = self.prior
         if self._std_key is not None:
             n_obs, token = self._std_key

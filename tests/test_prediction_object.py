@@ -348,6 +348,8 @@ def test_the_trajectory_band_is_the_posterior_pushed_through_the_rollout(ip, obs
     eps = torch.finfo(torch.float64).eps
     torch.testing.assert_close(pred.std**2, lat**2 + noise, rtol=100 * eps, atol=0)
     assert torch.equal(lat[0], torch.zeros_like(lat[0]))  # the start is fixed
+    with pytest.raises(TypeError, match="noise must be a bool, got 'no'"):
+        pred.band("no")
 
 
 def test_at_a_pinned_via_point_only_the_predictive_band_keeps_the_noise(ip, obs):
