@@ -247,7 +247,7 @@ class FittedPrior:
         weights are then (1, 0). Returns (rows (n, r), residual (n,), noise)."""
         n = len(self.observed_dofs)
         aux = self.obs_pos_aux[index]
-        rows = self.obs_pos_rows[index].view(n, -1)
+        rows = self.obs_pos_rows[index].reshape(n, -1)
         return rows, frame - aux[:n] - aux[n:] * y0, self.position_noise(rows.dtype, rows.device)
 
     def forcing_rows(self, observed: torch.Tensor, t_star: torch.Tensor):
@@ -315,9 +315,9 @@ class FittedPrior:
         candidates' :meth:`candidate_rows` (rows, prior, p0): eta = (H F)^T resid / sigma^2,
         one batched product."""
         kk = rows.shape[0]
-        resid = (observed - prior - p0 * observed[:, :1]).view(kk, 1, -1)  # (kk, 1, T' n)
-        eta = torch.bmm(resid, rows).view(1, kk, -1) / self.noise_var
-        quad = torch.linalg.vecdot(resid, resid).view(1, kk) / self.noise_var
+        resid = (observed - prior - p0 * observed[:, :1]).reshape(kk, 1, -1)  # (kk, 1, T' n)
+        eta = torch.bmm(resid, rows).reshape(1, kk, -1) / self.noise_var
+        quad = torch.linalg.vecdot(resid, resid).reshape(1, kk) / self.noise_var
         return eta, quad
 
     def position_information_one(self, observed: torch.Tensor, cand: torch.Tensor, place):
@@ -336,7 +336,7 @@ class FittedPrior:
         hi = frac * resid
         w.scatter_add_(1, at_lo, resid - hi)
         w.scatter_add_(1, at_hi, hi)
-        eta = (w.view(kk, span * n) @ tab[:span].view(span * n, r)) / self.noise_var
+        eta = (w.reshape(kk, span * n) @ tab[:span].reshape(span * n, r)) / self.noise_var
         quad = resid.square().sum((-1, -2)) / self.noise_var
         return eta[None], quad[None]
 
@@ -611,9 +611,11 @@ class FittedPrior:
         zy = torch.cat([z_mean, first, one], dim=1)
         return (zy @ self.mean_map_obs).view(-1, self.length, self.n_dofs)
 
-    def std_band(self, chol: torch.Tensor) -> torch.Tensor:
-        """(B, T, N) predictive std of every DoF from precision factors chol (B, r, r): the
-        posterior spread of the rollout plus the observation noise in position units."""
+    def std_band(self, chol: torch.Tensor, noise: bool = True) -> torch.Tensor:
+        """(B, T, N) std of every DoF from precision factors chol (B, r, r) of the latent
+        posterior, C = L L^T: the rollout's posterior spread sqrt(g_t^T C^-1 g_t), g_t the
+        rows of (H F)^T in original units (J Sigma_theta J^T, J the rollout's Jacobian), plus,
+        with ``noise`` (the predictive band), the observation noise noise_var scale^2."""
         b, r = chol.shape[0], chol.shape[-1]
         tn = self.length * self.n_dofs
         if b < _STD_PAIRS_MIN_BATCH or tn * r * (r + 1) * 4 > _STD_PAIRS_BYTES:
@@ -631,7 +633,9 @@ class FittedPrior:
             pairs, iu = self.strategy.std_pairs(self)
             p = torch.cholesky_inverse(chol)[:, iu[0], iu[1]]
             var = (p @ pairs.T).clamp_min(0)  # rounding only can take it below 0
-        var = var.view(-1, self.length, self.n_dofs) + self.noise_var * self.scale**2
+        var = var.reshape(-1, self.length, self.n_dofs)
+        if noise:
+            var = var + self.noise_var * self.scale**2
         return var.sqrt()
 
     def std_pairs(self):

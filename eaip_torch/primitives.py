@@ -67,7 +67,12 @@ from ._checks import (
 from ._io import write_atomic
 from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
-from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood, resolve_likelihood
+from .environment import (
+    EnvironmentLikelihood,
+    LinearEnvironmentLikelihood,
+    fit_copy,
+    resolve_likelihood,
+)
 from .gaussian import GaussianPosterior, latent_factor
 from .noise import AUTO, COV_REG_GRID, FALLBACK_NOISE_VAR, NoiseSelection, select_noise
 from .phase import PHASE_FEATURES
@@ -117,26 +122,44 @@ class Prediction:
 
     @property
     def std(self) -> torch.Tensor:
-        """Per-step predictive standard deviation (..., T, N): the posterior spread of the
-        rollout plus the observation noise variance in position units.
+        """Per-step predictive standard deviation (..., T, N): ``band(noise=True)``, the
+        posterior spread of the rollout plus the observation noise in position units."""
+        return self.band(noise=True)
+
+    def band(self, noise: bool = True) -> torch.Tensor:
+        """Per-step standard deviation (..., T, N) of every DoF, in original units.
+
+        * ``noise=True`` (= :attr:`std`), the predictive band: where a new measurement of
+          the movement would fall, sqrt(Var[y_t] + sigma^2 scale^2) with the model's
+          ``noise_var``. Use it to compare the prediction with data (a tracked hand, a
+          recorded trajectory), or to gate on observations.
+        * ``noise=False``, the band of the trajectory itself: sqrt(J Sigma J^T) at each step,
+          Sigma the posterior covariance of theta and J the DMP rollout's Jacobian; what
+          :meth:`sample` draws scatter by. Use it for how sure the model is of the movement
+          it commands: it narrows to the via-point's own noise at a via-point
+          (:meth:`condition`), and to 0 at the start, which the prediction fixes.
 
         In the linear-Gaussian model the posterior covariance does not depend on the observed
         values, only on where the frames were placed (t*) and the noise: where the prior's
-        strategy keeps the factors, the band is one kept row per t*."""
+        strategy keeps the factors, each band is one kept row per t*."""
+        if not isinstance(noise, bool):
+            raise TypeError(f"noise must be a bool, got {noise!r}")
         p = self.prior
         if self._std_key is not None:
             n_obs, token = self._std_key
-            band = p.strategy.std(p, n_obs, token, self.t_star.reshape(-1), self._chol)
+            latent = p.strategy.std(p, n_obs, token, self.t_star.reshape(-1), self._chol, False)
         else:
-            band = p.std_band(self._chol)
+            latent = p.std_band(self._chol, False)
+        if self._present is None and not noise:
+            return self._out(latent)
+        var = latent.reshape(-1, p.length, p.n_dofs).square()
         if self._present is not None:
             # the band of the continued rollout: the latent part with the free response's
-            # rows (eaip_torch.present), the observation noise as before
-            noise = p.noise_var * p.scale**2
-            var = (band.reshape(-1, p.length, p.n_dofs).square() - noise).clamp_min(0)
+            # rows (eaip_torch.present)
             var = present_band_variance(p, self._present, var, self._chol)
-            band = (var + noise).sqrt()
-        return self._out(band)
+        if noise:
+            var = var + p.noise_var * p.scale**2
+        return self._out(var.sqrt())
 
     @property
     def posterior(self) -> GaussianPosterior:
@@ -1086,10 +1109,12 @@ class InteractionPrimitive(ResizableBuffers):
         return (obs.unsqueeze(0) if squeeze else obs), squeeze
 
     def standardise_observed(self, observed, prior: FittedPrior | None = None):
-        """(standardised frames (B, T', n), squeeze) of ``observed`` (T', n) or (B, T', n)."""
+        """(standardised frames (B, T', n), squeeze) of ``observed`` (T', n) or (B, T', n),
+        in any memory layout (Fortran-ordered arrays, transposed or strided views): the frames
+        are C-contiguous from here on, whatever layout came in."""
         prior = self.prior if prior is None else prior
         obs, squeeze = self._check_observed(observed, prior)
-        return (obs - prior.obs_loc) / prior.obs_scale, squeeze
+        return ((obs - prior.obs_loc) / prior.obs_scale).contiguous(), squeeze
 
     def predict(self, observed, env=None, start=None, t_star=None, robot=None) -> Prediction:
         """Predict every DoF's full-horizon trajectory from a short observation of the partner.
@@ -1344,9 +1369,9 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         loc = e.mean(0)
         scale = e.std(0, unbiased=False)
         scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
-        # a copy is fitted, so that predictions using the current one are not disturbed
-        lik = copy.deepcopy(self.env_likelihood)
-        lik.fit(theta, (e - loc) / scale)
+        # a copy is fitted, so that predictions using the current one are not disturbed;
+        # the likelihood's duties that cost little are checked there, each by name
+        lik = fit_copy(self.env_likelihood, theta, (e - loc) / scale)
         return {"env_loc": loc, "env_scale": scale, "demo_env": e, "likelihood": lik}
 
     def _set_env(self, env_part) -> None:

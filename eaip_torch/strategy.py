@@ -27,6 +27,7 @@ The strategy decides what to keep and calls the maths of :mod:`eaip_torch.engine
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import threading
 
@@ -34,6 +35,7 @@ import torch
 
 from . import evidence as ev
 from ._checks import check_int
+from .environment import memo_key
 from .evidence import _latent_precision_cholesky
 
 # one lock for every strategy's tables: predictions may run in several threads, and a
@@ -57,6 +59,22 @@ _VIEW_RANK = 48
 # the elements (about 32 MB of float64) that the temporaries of one chunk of a batched
 # search may take: the chunk size only bounds memory, it changes no result
 _CHUNK_ELEMENTS = 2**22
+
+
+def env_state(prior):
+    """The key of everything the e* rows at the prior mean read besides the fitted state
+    (the likelihood's :func:`eaip_torch.environment.memo_key`), or None where they are formed
+    on every call: a likelihood that no key describes, or one being trained (a parameter or
+    buffer of it, or the noise override, needs gradients, which its rows must then carry)."""
+    if torch.is_grad_enabled():
+        lik, over = prior.env_likelihood, prior.env_noise_override
+        if over is not None and over.requires_grad:
+            return None
+        for mod in lik.modules():
+            for x in itertools.chain(mod._parameters.values(), mod._buffers.values()):
+                if x is not None and x.requires_grad:
+                    return None
+    return memo_key(prior.env_likelihood)
 
 
 def _nbytes(entry) -> int:
@@ -135,8 +153,8 @@ class PerCall:
         return prior.position_grams(n_obs, t_star) / prior.noise_var
 
     # --- outputs ---------------------------------------------------------------------
-    def std(self, prior, n_obs, token, t_star, chol):
-        return prior.std_band(chol)
+    def std(self, prior, n_obs, token, t_star, chol, noise=True):
+        return prior.std_band(chol, noise)
 
     def std_pairs(self, prior):
         return prior.std_pairs()
@@ -165,8 +183,8 @@ def _distinct_values_information(prior, observed, cand, with_lam):
     rows, aux = prior.interpolate_position_tables(idx)
     r = rows.shape[-1] // n
     m = n_obs * n
-    rows = rows.view(u, m, r)
-    aux = aux.view(u, n_obs, n + 1)
+    rows = rows.reshape(u, m, r)
+    aux = aux.reshape(u, n_obs, n + 1)
     pri, p0 = aux[..., :n], aux[..., n:]
     resid = observed.unsqueeze(1) - pri[inv] - p0[inv] * observed[:, None, :1]
     resid = resid.reshape(b, kk, m)
@@ -179,7 +197,7 @@ def _distinct_values_information(prior, observed, cand, with_lam):
     out = torch.cat([p @ rows[i] for i, p in enumerate(parts) if p.shape[0]])
     eta = torch.empty_like(out)
     eta[order] = out
-    eta = eta.view(b, kk, r) / noise
+    eta = eta.reshape(b, kk, r) / noise
     quad = resid.square().sum(-1) / noise
     return ev.Information(lam, eta, quad, m * torch.log(noise), m)
 
@@ -371,46 +389,36 @@ class KeptTables(PerCall):
     # --- the environment -------------------------------------------------------------
     def env_prior(self, prior):
         """The e* rows at the prior mean, formed once per state of the likelihood (see
-        ``FittedPrior.env_key``), unless it is being trained (then per call, with
-        gradients)."""
-        trainable, state = prior.env_state()
-        if trainable:
+        :func:`env_state`), or per call where no key describes it or it is being trained."""
+        state = env_state(prior)
+        if state is None:
             return prior.env_prior_rows()
         return self._keep_const(("env_prior", state), prior.env_prior_rows)
 
     def _env_lam_token(self, prior):
         """((w (k, r), 1/sd (k,), Lambda (r, r), log det R), token) of the e* rows at the
         prior mean, whitened by their noise: what does not depend on e*, kept under
-        ``token`` (None where it is not kept: a likelihood being trained)."""
+        ``token`` (None where it is not kept: see :func:`env_state`)."""
+        got, token, _ = self._env_whitened(prior, env_state(prior))
+        return got, token
+
+    def _env_whitened(self, prior, state):
+        """(whitened rows as :meth:`_env_lam_token`, token, h(mu) (k,)) for the likelihood's
+        ``state`` (:func:`env_state`): kept under the token, or formed now where state is
+        None."""
         noise = prior.env_noise()
-
-        def whitened():
-            rows = prior.env_prior_rows()[1] if trainable else self.env_prior(prior)[1]
-            isd = noise.rsqrt()
-            w = rows * isd.unsqueeze(-1)
-            return w, isd, w.T @ w, torch.log(noise).sum()
-
-        trainable, state = prior.env_state()
-        if trainable:
-            return whitened(), None
-        key = ("env info", tuple(noise.tolist()), state)
-        return self._keep_const(key, whitened), key
+        if state is None:
+            h0, rows = prior.env_prior_rows()
+            return self._whiten(rows, noise), None, h0
+        h0, rows = self._keep_const(("env_prior", state), prior.env_prior_rows)
+        token = ("env info", tuple(noise.tolist()), state)
+        return self._keep_const(token, lambda: self._whiten(rows, noise)), token, h0
 
     def env_information(self, prior, ez):
         if ez is None:
             return None, ("no env",)
         b = ez.shape[0]
-        trainable, state = prior.env_state()
-        if trainable:
-            (w, isd, lam, logdet), token = self._env_lam_token(prior)
-            h0 = prior.env_prior_rows()[0]
-        else:  # one look at the likelihood's state serves both kept entries
-            h0 = self._keep_const(("env_prior", state), prior.env_prior_rows)[0]
-            noise = prior.env_noise()
-            token = ("env info", tuple(noise.tolist()), state)
-            w, isd, lam, logdet = self._keep_const(
-                token, lambda: self._whiten(prior, self.env_prior(prior)[1], noise)
-            )
+        (w, isd, lam, logdet), token, h0 = self._env_whitened(prior, env_state(prior))
         wr = (ez - h0) * isd
         r = lam.shape[-1]
         info = ev.Information(
@@ -419,7 +427,8 @@ class KeptTables(PerCall):
         return info, token
 
     @staticmethod
-    def _whiten(prior, rows, noise):
+    def _whiten(rows, noise):
+        """(w = rows / sd (k, r), 1/sd (k,), w^T w, log det R) of e* rows with noise (k,)."""
         isd = noise.rsqrt()
         w = rows * isd.unsqueeze(-1)
         return w, isd, w.T @ w, torch.log(noise).sum()
@@ -454,7 +463,7 @@ class KeptTables(PerCall):
             lambda v: (prior.position_grams(n_obs, v),),
         )
         out = prior.position_grams(n_obs, c) if got is None else got[0]
-        return out.view(*cand.shape, r, r)
+        return out.reshape(*cand.shape, r, r)
 
     def candidate_chols(self, prior, n_obs: int, cand, e_lam, token, inverse=False, _fresh=False):
         """Cholesky factors (*cand.shape, r, r) of C = I + Lambda [+ e_lam] of T' frames
@@ -477,7 +486,7 @@ class KeptTables(PerCall):
         got = self._rows(key, [((r, r), dt), ((), dt)], prior, c, fill)
         if got is None:
             got = fill(c)
-        chol, logdet = (x.view(*cand.shape, *x.shape[1:]) for x in got)
+        chol, logdet = (x.reshape(*cand.shape, *x.shape[1:]) for x in got)
         if not inverse:
             return chol, logdet
         # C^-1 from the factor (never an explicit inverse), kept beside it for the batch search
@@ -491,7 +500,7 @@ class KeptTables(PerCall):
             ),
         )
         cinv = torch.cholesky_inverse(chol.reshape(-1, r, r)) if cinv is None else cinv[0]
-        return chol, logdet, cinv.view(*cand.shape, r, r)
+        return chol, logdet, cinv.reshape(*cand.shape, r, r)
 
     def candidate_set(self, prior, n_obs: int, cand: torch.Tensor, e_lam, token):
         """(rows (kk, T' n, r), prior (kk, T', n), p0 (kk, T', 1), chol (1, kk, r, r), log det
@@ -602,8 +611,8 @@ class KeptTables(PerCall):
                 total = info + (None if env_info is None else env_info.expand_candidates())
                 # eta^T C^-1 eta with the kept C^-1 (from the factor): one batched product
                 r = cinv.shape[-1]
-                eta = total.eta.view(kk, 1, r)
-                q = torch.linalg.vecdot(torch.bmm(eta, cinv.view(kk, r, r)), eta).view(1, kk)
+                eta = total.eta.reshape(kk, 1, r)
+                q = torch.linalg.vecdot(torch.bmm(eta, cinv.reshape(kk, r, r)), eta).reshape(1, kk)
                 ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
                 return ll, info, chol
         info = self.frames_information(prior, observed, cand)
@@ -664,7 +673,7 @@ class KeptTables(PerCall):
         eta, quad, q = prior.position_information_batch(observed, cand, maps, (e_eta, cinv_u))
         info = ev.Information(None, eta, quad, logdet_r, m)
         total = info + (None if env_info is None else env_info.expand_candidates())
-        logdet_c = logdet_u.index_select(0, inv.reshape(-1)).view(b, kk)
+        logdet_c = logdet_u.index_select(0, inv.reshape(-1)).reshape(b, kk)
         ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
         return ll, info, None
 
@@ -678,8 +687,9 @@ class KeptTables(PerCall):
         return self.grams(prior, n_obs, t_star) / prior.noise_var
 
     # --- outputs ---------------------------------------------------------------------
-    def std(self, prior, n_obs, token, t_star, chol):
-        """The std band (B, T, N) of predictions whose factors are the kept ones of
+    def std(self, prior, n_obs, token, t_star, chol, noise=True):
+        """The std band (B, T, N) (``noise``: :meth:`FittedPrior.std_band`'s) of predictions
+        whose factors are the kept ones of
         (T', t*, ``token``): one band per distinct t*, formed when first asked for and kept
         beside the factors (a batch of B predictions costs its distinct t* values, and a
         stream whose t* recurs costs a gather). A band not yet kept is formed from ``chol``
@@ -687,7 +697,7 @@ class KeptTables(PerCall):
         kept factors."""
         t, n = prior.length, prior.n_dofs
         dt = prior.obs_pos_rows.dtype
-        key = ("std", n_obs, prior.noise_var, token, dt)
+        key = ("std" if noise else "latent std", n_obs, prior.noise_var, token, dt)
         whole = self._layout([((t, n), dt)], prior)[1] == t + 1
         if t_star.shape[0] == 1 or whole:  # rows gathered straight from the table
             uniq, inv = t_star, None
@@ -707,11 +717,11 @@ class KeptTables(PerCall):
                 pick.scatter_(0, inv, torch.arange(t_star.shape[0], device=t_star.device))
                 where = torch.searchsorted(uniq, values)
                 factors = chol[pick[where]]
-            return (prior.std_band(factors),)
+            return (prior.std_band(factors, noise),)
 
         got = self._rows(key, [((t, n), dt)], prior, uniq, fill)
         if got is None:
-            return None if chol is None else prior.std_band(chol)
+            return None if chol is None else prior.std_band(chol, noise)
         band = got[0]
         return band if inv is None else band.index_select(0, inv)
 
@@ -732,6 +742,6 @@ class KeptTables(PerCall):
         with keeping():
             for n_obs in lengths:
                 self.candidate_chols(prior, n_obs, c, e_lam, token, inverse=True)
-                self.std(prior, n_obs, token, c, None)
+                self.std(prior, n_obs, token, c, None, False)  # the band reads the latent one
                 if batch:
                     self.batch_maps(prior, n_obs, c)

@@ -317,12 +317,12 @@ RESUMABLE_KEYS = ("trainer.max_epochs", "trainer.enable_progress_bar", "learner.
 
 def predictive_variance(prior, chol: torch.Tensor, now) -> torch.Tensor:
     """The predictive variance (B, T, N) in original units, as ``Prediction.std`` squared:
-    the continued rollout's latent spread (where ``now`` continues it) plus the noise."""
-    noise = prior.noise_var * prior.scale**2
-    var = prior.std_band(chol).square()
-    if now is None:
-        return var
-    return present.band_variance(prior, now, (var - noise).clamp_min(0), chol) + noise
+    the rollout's latent spread (continued from the present where ``now`` is not None, see
+    :func:`eaip_torch.present.band_variance`) plus the observation noise."""
+    var = prior.std_band(chol, noise=False).square()
+    if now is not None:
+        var = present.band_variance(prior, now, var, chol)
+    return var + prior.noise_var * prior.scale**2
 
 
 def _flatten(tree, prefix: str = "") -> dict:

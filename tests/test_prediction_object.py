@@ -7,6 +7,7 @@ of the latent posterior from the rows."""
 import copy
 import math
 
+import numpy as np
 import pytest
 import torch
 from conftest import module_scope
@@ -17,8 +18,10 @@ from eaip_torch.strategy import KeptTables, PerCall
 
 @pytest.fixture(scope=module_scope)
 def ip(small_toy):
-    """An IP that observes DoF 0 (x) and predicts DoF 1, explicit noise (a fast fit)."""
-    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01)
+    """An IP that observes DoF 0 (x) and predicts DoF 1, explicit noise (a fast fit). These
+    tests are of the rollout of the posterior (eq 1 from the start): ``from_present=False``;
+    the continuation from the present is tested in test_present.py."""
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01, from_present=False)
     return m.fit(small_toy.train, lengths=small_toy.train_lengths)
 
 
@@ -234,3 +237,145 @@ def test_within_limits_takes_at_most_20_rounds_by_default():
     _, more = pred.within_limits([s0 - 1e-5], [s0 + 1e-5], max_iter=21, **kw)
     assert default.iterations == [20] and not default.all_converged
     assert more.iterations == [21] and len(more.pinned[0]) > len(default.pinned[0])
+
+
+# --- inputs in any memory layout -------------------------------------------------------------
+def _layouts(x: torch.Tensor) -> dict:
+    """The values of x (..., T', n) in the layouts users hand in: Fortran-ordered numpy
+    (pandas' ``to_numpy()`` often is), a tensor made from it, a tensor transposed back from a
+    contiguous transpose, and every other row of a longer one."""
+    f = np.asfortranarray(x.numpy())
+    return {
+        "fortran numpy": f,
+        "fortran tensor": torch.tensor(f),
+        "transposed": x.transpose(-1, -2).contiguous().transpose(-1, -2),
+        "strided": torch.repeat_interleave(x, 2, dim=-2)[..., ::2, :],
+    }
+
+
+def _strided(v: torch.Tensor) -> torch.Tensor:
+    """v (..., k) as every other element of a longer last dimension: not contiguous."""
+    return torch.repeat_interleave(v, 2, dim=-1)[..., ::2]
+
+
+@pytest.fixture(scope=module_scope)
+def eaip_two(small_toy):
+    """An EaIP that observes both DoFs (the observation's rows then have two columns)."""
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=0.01, env_noise_var=0.05)
+    return m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_an_observation_in_any_memory_layout_predicts_as_its_contiguous_copy(
+    eaip_two, small_toy, keep
+):
+    """Observations, e* and start positions that are not C-contiguous (single and batched)
+    give the prediction of their contiguous copies, with kept tables or without. Each is
+    standardised elementwise, which rounds every element as the copy's, so the same numbers
+    enter the same maths: the answers are equal, not merely close."""
+    m = copy.deepcopy(eaip_two)
+    m.keep_tables = keep
+    frames, _ = small_toy.observe(30)
+    for x, e in ((frames[0], small_toy.test_env[0]), (frames[:3], small_toy.test_env[:3])):
+        st = x[..., 0, :] + 0.5
+        for kw, odd_kw in (({}, {}), ({"start": st}, {"start": _strided(st)})):
+            ref = m.predict(x, e, **kw)
+            for name, odd in _layouts(x).items():
+                assert not torch.as_tensor(odd).is_contiguous(), name
+                for odd_e in (e, _strided(e)):
+                    pred = m.predict(odd, odd_e, **odd_kw)
+                    assert torch.equal(pred.t_star, ref.t_star), name
+                    assert torch.equal(pred.mean, ref.mean), name
+                    assert torch.equal(pred.std, ref.std), name
+
+
+def test_via_values_and_stream_frames_in_any_memory_layout(eaip_two, small_toy):
+    """Via-point values and a stream's frames that are not C-contiguous are taken as their
+    contiguous copies."""
+    from eaip_torch.streaming import StreamingPredictor
+
+    frames, _ = small_toy.observe(12)
+    e = small_toy.test_env[0]
+    pred = eaip_two.predict(frames[0], e)
+    values = pred.mean[[40, 60]] + 1.0  # (2, 2)
+    ref = pred.condition([40, 60], values, dofs=[0, 1])
+    for name, odd in _layouts(values).items():
+        got = pred.condition([40, 60], odd, dofs=[0, 1])
+        assert torch.equal(got.mean, ref.mean), name
+        assert torch.equal(got.std, ref.std), name
+    plain, odd = StreamingPredictor(eaip_two, env=e), StreamingPredictor(eaip_two, env=e)
+    rows = np.asfortranarray(frames[0].numpy())  # each frame a (strided) row of it
+    for k in range(frames.shape[1]):
+        plain.observe(frames[0, k])
+        odd.observe(torch.from_numpy(rows)[k])
+        assert torch.equal(odd.predict().mean, plain.predict().mean)
+
+
+# --- the band: predictive (std) and the trajectory's own -------------------------------------
+def _variance_tolerance(m, n_obs: int, extra: int) -> torch.Tensor:
+    """(T, N) bound on the rounding of a band's variance g_t^T C^-1 g_t (g_t: step t's rows
+    of the rollout in latent coordinates, C = L L^T the posterior precision) between two
+    computations of it from the same factor: sums of ``extra`` + r terms round by
+    eps (extra + r) |g_t|^2, and a triangular solve with L multiplies that by L's condition
+    number sqrt(kappa(C)), kappa(C) <= 1 + T' max_t |H_t F|^2 / sigma^2. |g_t|^2 is the prior
+    variance of step t (C >= I bounds the posterior's by it). Times 100 for margin."""
+    p = m.prior
+    r, eps = p.rank, torch.finfo(torch.float64).eps
+    prior_var = p.mean_map[:r].square().sum(0).reshape(m.length, m.n_dofs)
+    od = list(m.observed_dofs)
+    kappa = 1 + n_obs * float(p.pos_F[od].square().sum((0, 2)).max()) / p.noise_var
+    return 100 * eps * (extra + r) * kappa**0.5 * prior_var
+
+
+def test_the_trajectory_band_is_the_posterior_pushed_through_the_rollout(ip, obs):
+    """band(noise=False)^2 is diag(J Sigma J^T), Sigma the posterior covariance of theta and J
+    the Jacobian of the DMP rollout (autograd through dmp.rollout, an independent route); the
+    predictive band adds the observation noise: band()^2 = band(noise=False)^2 + sigma^2
+    scale^2, and band() is std."""
+    pred = ip.predict(obs[0])
+    lat = pred.band(noise=False)
+    assert torch.equal(pred.band(), pred.std) and torch.equal(pred.band(noise=True), pred.std)
+    post, shape = pred.posterior, pred.theta.shape
+
+    def positions(flat):
+        return _rollout(ip, pred, flat.reshape(shape)).reshape(-1)
+
+    jac = torch.autograd.functional.jacobian(positions, post.mean)  # (T N, dim theta)
+    var = (jac @ post.covariance_matrix @ jac.T).diagonal().reshape(lat.shape)
+    # the rollout's T steps and J Sigma J^T's dim theta terms: measured 0.002 of the bound
+    tol = _variance_tolerance(ip, obs.shape[1], ip.length + shape.numel())
+    assert bool(((lat**2 - var).abs() <= tol).all())
+    assert bool((var[1:] > 1e3 * tol[1:]).all())  # the test can tell a wrong band
+    noise = ip.prior.noise_var * ip.scale**2
+    eps = torch.finfo(torch.float64).eps
+    torch.testing.assert_close(pred.std**2, lat**2 + noise, rtol=100 * eps, atol=0)
+    assert torch.equal(lat[0], torch.zeros_like(lat[0]))  # the start is fixed
+    with pytest.raises(TypeError, match="noise must be a bool, got 'no'"):
+        pred.band("no")
+
+
+def test_at_a_pinned_via_point_only_the_predictive_band_keeps_the_noise(ip, obs):
+    """A via-point of noise 1e-12 pins DoF 1 at step 60: the trajectory's band there is the
+    via-point's own sqrt(1e-12) scale, while std keeps the model's noise floor sqrt(noise_var)
+    scale, here 1e5 times larger."""
+    pred = ip.predict(obs[0])
+    pinned = pred.condition([60], pred.mean[60:61, 1:] + 2.0, noise_var=1e-12)
+    scale = float(ip.scale[1])
+    assert float(pinned.band(noise=False)[60, 1]) <= 1e-6 * scale
+    assert float(pred.band(noise=False)[60, 1]) > 1e-2 * scale  # it was not pinned before
+    assert float(pinned.std[60, 1]) >= (ip.prior.noise_var**0.5) * scale
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_the_trajectory_band_of_a_batch_is_each_item_s(ip, obs, keep):
+    """A batched prediction's band(noise=False) is each single prediction's, with kept tables
+    or without, for a batch of 4 and one of 8 (the band's products-of-pairs route)."""
+    m = copy.deepcopy(ip)
+    m.keep_tables = keep
+    tol = _variance_tolerance(m, obs.shape[1], m.length * m.n_dofs)
+    eight = torch.cat([obs, obs[:2] * 1.01])
+    for b in (4, 8):
+        lat = m.predict(eight[:b]).band(noise=False)
+        for i in range(b):
+            one = m.predict(eight[i]).band(noise=False)
+            assert bool(((lat[i] ** 2 - one**2).abs() <= tol).all()), (b, i)

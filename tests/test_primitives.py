@@ -260,7 +260,7 @@ def test_prepare_forms_every_table_a_loop_needs(small_toy):
     kept = m.prior.strategy.tables
     kinds = {(k[0], k[1]) for k in kept}
     assert {
-        (kind, n) for kind in ("place", "gram", "chol", "std", "maps") for n in (20, 30)
+        (kind, n) for kind in ("place", "gram", "chol", "latent std", "maps") for n in (20, 30)
     } <= kinds
 
     def tensors(entry):
