@@ -30,9 +30,12 @@ default beta_y = alpha_y / 4): the gap closes over about 4 / (alpha_y tau) of th
 
 from __future__ import annotations
 
+import functools
+import weakref
 from dataclasses import dataclass
 
 import torch
+from torch.nn.functional import embedding_bag
 
 # the present state is read off the last frames spanning this fraction of the free response
 # time 1 / (alpha_y tau / 2) of eq 1 (the time over which the gap itself changes): about 8
@@ -57,6 +60,8 @@ class Present:
     pos_rows: torch.Tensor
     vel0: torch.Tensor
     vel_rows: torch.Tensor
+    # (B, T, 2): the free responses p0, p1 from the present on (0 before), see _responses
+    resp: torch.Tensor | None = None
 
     def select(self, sl) -> Present:
         """The items ``sl`` (a slice or index tensor) of the batch."""
@@ -67,6 +72,7 @@ class Present:
             self.pos_rows[sl],
             self.vel0[sl],
             self.vel_rows[sl],
+            None if self.resp is None else self.resp[sl],
         )
 
     def gaps(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -97,18 +103,37 @@ def window(prior, n_obs: int, t_star: torch.Tensor) -> torch.Tensor:
     1 / (alpha_y tau / 2) of the movement, at the observation's rate of (t* - 1) / (T' - 1)
     reference frames per frame; at least 2 (a line) and at most T'."""
     ref = RESPONSE_TIMES * (prior.length - 1) * 2.0 / (prior.dmp.alpha_y * prior.dmp.tau)
+    if t_star.numel() == 1:  # a single prediction: plain numbers are cheaper
+        per_frame = max(float(t_star) - 1.0, 1.0) / (n_obs - 1)
+        return torch.tensor([min(n_obs, max(2, round(ref / per_frame) + 1))])
     per_frame = (t_star.to(torch.float64) - 1).clamp_min(1.0) / (n_obs - 1)
     return (ref / per_frame).round().long().add(1).clamp(2, n_obs)
 
 
 def observed_present(prior, z_obs: torch.Tensor, t_star: torch.Tensor) -> Present:
     """The observed DoFs' :class:`Present` from standardised frames z_obs (B, T', n) placed
-    on reference frames 1 ... t* (B,) (as the evidence places them)."""
-    n_obs = z_obs.shape[1]
+    on reference frames 1 ... t* (B,) (as the evidence places them). What depends on (T', t*)
+    alone (the line's weights, the fitted table rows, the free responses) is memoised per
+    fitted state for a single prediction, whose t* a control loop meets again and again."""
+    b, n_obs, _ = z_obs.shape
     w = window(prior, n_obs, t_star)
     k = int(w.max())
-    idx = prior.placement_indices(n_obs, t_star)[:, n_obs - k :]  # (B, W)
+    if b == 1:
+        memo = _MEMO.setdefault(prior, {})
+        key = (n_obs, int(t_star), z_obs.dtype, z_obs.device)
+        part = memo.get(key)
+        if part is None:
+            if len(memo) >= _MEMO_SIZE:
+                memo.pop(next(iter(memo)))
+            idx = prior.placement_indices(n_obs, t_star)[:, n_obs - k :]
+            part = memo[key] = _table_fit(prior, idx, n_obs, t_star, w, k)
+        return _with_frames(prior, part, z_obs[:, n_obs - k :], z_obs[:, 0])
+    idx = prior.placement_indices(n_obs, t_star)[:, n_obs - k :]  # (B, K)
     return frames_present(prior, z_obs[:, n_obs - k :], idx, n_obs, t_star, z_obs[:, 0], w)
+
+
+_MEMO: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_MEMO_SIZE = 1024
 
 
 def frames_present(prior, frames, idx, n_obs: int, t_star, y0, w=None) -> Present:
@@ -123,36 +148,60 @@ def frames_present(prior, frames, idx, n_obs: int, t_star, y0, w=None) -> Presen
     (t* - 1) / (T' - 1) reference frames per frame (a frame placed by DTW may share its
     reference frame with its neighbour). The fit is linear in the gap, so the gaps stay
     affine in z; it averages the tracking noise of its frames, where the last frame alone,
-    and a difference of two, would carry it whole."""
-    b, k, n = frames.shape
-    r = prior.rank
-    dtype = frames.dtype
-    rows, aux = prior.interpolate_position_tables(idx)
-    rows = rows.reshape(b, k, n, r)
-    aux = aux.reshape(b, k, n + 1)
-    # the rollout's position at the frames without the latent part: the prior mean's
-    # response plus the start position's (see FittedPrior.position_rows)
-    const = aux[..., :n] + aux[..., n:] * y0[:, None]
-    gap = frames - const  # (B, K, n): the gap at z = 0
-    # least-squares line through (u_j, gap_j) over each item's last w frames, u_j = j - (K-1)
-    # frames (0 at the last): its value at u = 0 and slope per frame, as fixed weights
-    u = torch.arange(k, dtype=dtype, device=frames.device) - (k - 1)
-    w = torch.full((b,), k, device=frames.device) if w is None else w.to(frames.device)
-    use = (u[None, :] > -w[:, None].to(dtype)).to(dtype)  # (B, K)
-    cnt = use.sum(-1, keepdim=True)
-    mean_u = (use * u).sum(-1, keepdim=True) / cnt
-    dev = use * (u - mean_u)
-    slope_w = dev / dev.square().sum(-1, keepdim=True)
-    value_w = use / cnt - mean_u * slope_w
+    and a difference of two, would carry it whole. Each fit of the rollout's tables is one
+    weighted bag of table rows (the interpolation's weights times the line's)."""
+    part = _table_fit(prior, idx, n_obs, t_star, w, frames.shape[1])
+    return _with_frames(prior, part, frames, y0)
+
+
+def _table_fit(prior, idx, n_obs: int, t_star, w, k: int):
+    """What :func:`frames_present` needs of the fitted state at placements idx (B, K): the
+    line's weights (B, 2, K), the fitted table rows (B, 2, n, r) and [prior | p0] (B, 2,
+    n + 1), 1 / the normalised time per frame (B,), the step and the free responses."""
+    b = idx.shape[0]
+    n, r = len(prior.observed_dofs), prior.rank
+    dtype, device = idx.dtype, idx.device
+    if w is None or bool((w == w[0]).all()):
+        wts = _line_weights(k, k if w is None else int(w[0])).to(dtype=dtype, device=device)
+        wts = wts.expand(b, 2, k)
+    else:
+        wts = torch.stack([_line_weights(k, int(x)) for x in w.tolist()]).to(device, dtype)
+    t = prior.length
+    lo = idx.floor().long().clamp(0, t - 2)  # (B, K)
+    frac = (idx - lo.to(dtype)).clamp(0, 1)
+    # bags (B, 2): rows lo and lo + 1 of each frame, weighted by line x interpolation weight
+    pair = torch.cat([lo, lo + 1], -1).unsqueeze(1).expand(b, 2, 2 * k).reshape(2 * b, 2 * k)
+    lerp = torch.cat([1 - frac, frac], -1).unsqueeze(1)  # (B, 1, 2K)
+    weight = (wts.repeat(1, 1, 2) * lerp).reshape(2 * b, 2 * k)
+    rows = embedding_bag(pair, prior.obs_pos_rows, mode="sum", per_sample_weights=weight)
+    aux = embedding_bag(pair, prior.obs_pos_aux, mode="sum", per_sample_weights=weight)
     # a frame is (t* - 1) / ((T' - 1) (T - 1)) of the normalised time
-    ds = (t_star.to(dtype) - 1) / ((n_obs - 1) * (prior.length - 1))
-    ds = ds.clamp_min(torch.finfo(dtype).tiny)
-    pos0 = torch.einsum("bk,bkn->bn", value_w, gap)
-    vel0 = torch.einsum("bk,bkn->bn", slope_w, gap) / ds[:, None]
-    pos_rows = torch.einsum("bk,bknr->bnr", value_w, rows)
-    vel_rows = torch.einsum("bk,bknr->bnr", slope_w, rows) / ds[:, None, None]
+    ds = (t_star.to(dtype) - 1) / ((n_obs - 1) * (t - 1))
+    inv_ds = 1.0 / ds.clamp_min(torch.finfo(dtype).tiny)
     step = t_star.long() - 1
-    return Present(step, tuple(prior.observed_dofs), pos0, pos_rows, vel0, vel_rows)
+    resp = torch.stack(_responses(prior, step), -1)
+    rows = rows.reshape(b, 2, n, r)
+    return (
+        wts,
+        rows[:, 0],
+        rows[:, 1] * inv_ds[:, None, None],
+        aux.reshape(b, 2, n + 1),
+        inv_ds,
+        step,
+        resp,
+    )
+
+
+def _with_frames(prior, part, frames, y0) -> Present:
+    """The :class:`Present` of frames (B, K, n) and start y0 (B, n) from :func:`_table_fit`'s
+    ``part``: the line through the frames' gaps to the rollout at z = 0."""
+    wts, pos_rows, vel_rows, aux, inv_ds, step, resp = part
+    n = frames.shape[-1]
+    # the rollout's fitted position without the latent part: the prior mean's response plus
+    # the start position's (see FittedPrior.position_rows); the gap at z = 0
+    gap = torch.bmm(wts, frames) - (aux[..., :n] + aux[..., n:] * y0[:, None])  # (B, 2, n)
+    vel0 = gap[:, 1] * inv_ds[:, None]
+    return Present(step, tuple(prior.observed_dofs), gap[:, 0], pos_rows, vel0, vel_rows, resp)
 
 
 def robot_present(prior, robot_z: torch.Tensor, t_star: torch.Tensor, y0: torch.Tensor, dofs=None):
@@ -169,7 +218,9 @@ def robot_present(prior, robot_z: torch.Tensor, t_star: torch.Tensor, y0: torch.
     resp = prior.pos_mu[d][:, j].T + prior.p1[j, None] * prior.start_vel_mean[d]
     const = resp + prior.p0[j, None] * y0[:, d]
     zeros = torch.zeros_like(pos_rows)
-    return Present(t_star - 1, dofs, robot_z - const, pos_rows, torch.zeros_like(robot_z), zeros)
+    step = t_star.long() - 1
+    resp = torch.stack(_responses(prior, step), -1)
+    return Present(step, dofs, robot_z - const, pos_rows, torch.zeros_like(robot_z), zeros, resp)
 
 
 def merge(a: Present | None, b: Present | None) -> Present | None:
@@ -184,7 +235,15 @@ def merge(a: Present | None, b: Present | None) -> Present | None:
         cat([a.pos_rows, b.pos_rows], 1),
         cat([a.vel0, b.vel0], 1),
         cat([a.vel_rows, b.vel_rows], 1),
+        a.resp,
     )
+
+
+def _resp(prior, present: Present) -> torch.Tensor:
+    """(B, T, 2) the present's free responses (kept in it, or formed)."""
+    if present.resp is not None:
+        return present.resp
+    return torch.stack(_responses(prior, present.step), -1)
 
 
 def apply_mean(prior, present: Present | None, mean: torch.Tensor, z: torch.Tensor):
@@ -193,12 +252,11 @@ def apply_mean(prior, present: Present | None, mean: torch.Tensor, z: torch.Tens
     if present is None:
         return mean
     pos, vel = present.gaps(z)  # (B, c)
-    p0, p1 = _responses(prior, present.step)  # (B, T)
     d = list(present.dofs)
-    corr = p0[..., None] * pos[:, None] + p1[..., None] * vel[:, None]  # (B, T, c)
-    out = mean.clone()
-    out[..., d] += corr * prior.scale[d]
-    return out
+    gaps = torch.stack([pos, vel], 1) * prior.scale[d]  # (B, 2, c), original units
+    corr = torch.bmm(_resp(prior, present), gaps)  # (B, T, c)
+    idx = torch.tensor(d, device=mean.device)
+    return mean.index_add(-1, idx, corr)
 
 
 def rows_at(prior, present: Present | None, steps: torch.Tensor, dofs, rows, offset):
@@ -225,38 +283,81 @@ def rows_at(prior, present: Present | None, steps: torch.Tensor, dofs, rows, off
     return rows, offset
 
 
-def band_variance(prior, present: Present | None, var: torch.Tensor, chol: torch.Tensor):
-    """The latent part of the band's variance (B, T, N) in original units with the
-    continuation: for a continued DoF at a step after the present, the row g of the rollout
-    becomes g - s (P0 a + P1 b) (s the DoF's scale, a and b its position and velocity rows),
-    whose variance under the posterior covariance P = C^-1 (C = chol chol^T) is expanded
-    term by term: one solve per item, no (B, r, T N) temporaries."""
+@functools.lru_cache(maxsize=256)
+def _line_weights(k: int, w: int) -> torch.Tensor:
+    """(2, K) weights of the value at the last of K frames and of the slope per frame of the
+    least-squares line through the last w of them (the first K - w weigh 0)."""
+    u = torch.arange(k, dtype=torch.float64) - (k - 1)
+    use = (u > -w).to(torch.float64)
+    mean_u = (use * u).sum() / w
+    dev = use * (u - mean_u)
+    slope = dev / dev.square().sum()
+    return torch.stack([use / w - mean_u * slope, slope])
+
+
+def _dof_rows(prior, dofs: tuple[int, ...]) -> torch.Tensor:
+    """The rollout's latent rows of DoFs ``dofs`` at every step, original units, (c, T, r):
+    a slice of the prior's mean map, kept per prior (which is immutable) and DoF set."""
+    per = _ROWS.setdefault(prior, {})
+    got = per.get(dofs)
+    if got is None:
+        r, t = prior.rank, prior.length
+        g = prior.mean_map[:r].reshape(r, t, prior.n_dofs)[:, :, list(dofs)]
+        got = per[dofs] = g.permute(2, 1, 0).contiguous()
+    return got
+
+
+_ROWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def band_variance(prior, present: Present | None, var: torch.Tensor, chol: torch.Tensor, key=None):
+    """The latent part of the band's variance (B, T, N) in original units, ``var`` that of
+    the rollout from the start, with the continuation: for a continued DoF at a step from
+    the present on, the row g of the rollout becomes g - s (P0 a + P1 b) (s the DoF's scale,
+    a and b its position and velocity rows), whose variance under the posterior covariance
+    P = C^-1 (C = chol chol^T) is expanded term by term: one solve per item and one batched
+    product, no (B, r, T N) temporaries. ``key``: where the factor is the one the prior's
+    strategy keeps for (T', t*, e* rows), that triple: the terms are then memoised with it."""
     if present is None:
         return var
     d = list(present.dofs)
-    b, r = chol.shape[0], chol.shape[-1]
-    t = prior.length
-    a, bb = present.pos_rows, present.vel_rows  # (B, c, r)
-    both = torch.cat([a, bb], 1).transpose(-1, -2)  # (B, r, 2c)
-    p_both = torch.cholesky_solve(both, chol)  # P [a | b]
-    c = len(d)
-    pa, pb = p_both[..., :c], p_both[..., c:]  # (B, r, c)
-    g = prior.mean_map[:r].reshape(r, t, prior.n_dofs)[:, :, d]  # (r, T, c), original units
-    gpa = torch.einsum("rtc,brc->btc", g, pa)
-    gpb = torch.einsum("rtc,brc->btc", g, pb)
-    apa = (a * pa.transpose(-1, -2)).sum(-1)  # (B, c)
-    apb = (a * pb.transpose(-1, -2)).sum(-1)
-    bpb = (bb * pb.transpose(-1, -2)).sum(-1)
-    p0, p1 = _responses(prior, present.step)  # (B, T)
-    p0, p1 = p0[..., None], p1[..., None]
-    s = prior.scale[d]
-    extra = -2 * s * (p0 * gpa + p1 * gpb) + s**2 * (
-        p0**2 * apa[:, None] + 2 * p0 * p1 * apb[:, None] + p1**2 * bpb[:, None]
-    )
-    out = var.clone() if var.dim() == 3 else var.reshape(b, t, -1).clone()
+    b = chol.shape[0]
+    memo = _MEMO.setdefault(prior, {}) if key is not None else None
+    extra = None if memo is None else memo.get(("band", key))
+    if extra is None:
+        extra = _band_terms(prior, present, chol)
+        if memo is not None:
+            if len(memo) >= _MEMO_SIZE:
+                memo.pop(next(iter(memo)))
+            memo[("band", key)] = extra
+    out = var.reshape(b, prior.length, -1).clone()
     # the expansion of a squared norm: rounding alone can take it below 0
     out[..., d] = (out[..., d] + extra).clamp_min(0)
     return out
+
+
+def _band_terms(prior, present: Present, chol: torch.Tensor) -> torch.Tensor:
+    """(B, T, c) what the continuation adds to the continued DoFs' latent variance (see
+    :func:`band_variance`)."""
+    d = list(present.dofs)
+    b = chol.shape[0]
+    c = len(d)
+    ab = torch.cat([present.pos_rows, present.vel_rows], 1)  # (B, 2c, r): [a | b]
+    p_ab = torch.cholesky_solve(ab.transpose(-1, -2), chol)  # (B, r, 2c): P [a | b]
+    quad = torch.bmm(ab, p_ab)  # (B, 2c, 2c): [a | b]^T P [a | b]
+    i = torch.arange(c, device=chol.device)
+    apa, apb, bpb = quad[:, i, i], quad[:, i, i + c], quad[:, i + c, i + c]  # (B, c)
+    # g^T P a and g^T P b at every step: (c, T, r) @ (c, r, 2B)
+    g = _dof_rows(prior, present.dofs)
+    rhs = torch.cat([p_ab[..., :c], p_ab[..., c:]], 0).permute(2, 1, 0)  # (c, r, 2B)
+    gp = torch.bmm(g, rhs).permute(2, 1, 0)  # (2B, T, c)
+    gpa, gpb = gp[:b], gp[b:]
+    rp = _resp(prior, present)
+    p0, p1 = rp[..., :1], rp[..., 1:]  # (B, T, 1)
+    s = prior.scale[d]
+    return -2 * s * (p0 * gpa + p1 * gpb) + s**2 * (
+        p0**2 * apa[:, None] + 2 * p0 * p1 * apb[:, None] + p1**2 * bpb[:, None]
+    )
 
 
 def deviation(prior, present: Present | None, dev: torch.Tensor, z: torch.Tensor):
@@ -268,7 +369,8 @@ def deviation(prior, present: Present | None, dev: torch.Tensor, z: torch.Tensor
     d = list(present.dofs)
     pos = torch.einsum("bcr,kbr->kbc", present.pos_rows, z)
     vel = torch.einsum("bcr,kbr->kbc", present.vel_rows, z)
-    p0, p1 = _responses(prior, present.step)  # (B, T)
+    rp = _resp(prior, present)
+    p0, p1 = rp[..., 0], rp[..., 1]  # (B, T)
     out = dev.clone()
     out[..., d] -= p0[None, ..., None] * pos[:, :, None] + p1[None, ..., None] * vel[:, :, None]
     return out

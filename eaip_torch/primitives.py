@@ -156,7 +156,10 @@ class Prediction:
         if self._present is not None:
             # the band of the continued rollout: the latent part with the free response's
             # rows (eaip_torch.present)
-            var = present_band_variance(p, self._present, var, self._chol)
+            key = None
+            if self._std_key is not None and self._chol.shape[0] == 1:
+                key = (*self._std_key, int(self.t_star))  # the kept factor of (T', e*, t*)
+            var = present_band_variance(p, self._present, var, self._chol, key)
         if noise:
             var = var + p.noise_var * p.scale**2
         return self._out(var.sqrt())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import itertools
 import time
 
@@ -119,8 +120,12 @@ def headline(ctx: dict) -> None:
         flush=True,
     )
 
-    # correctness of the fast prediction path against slow exact ones
-    pred = model.predict(obs, env)
+    # correctness of the fast prediction path against slow exact ones: the paper's
+    # prediction (the rollout from the start, t* around DTW's), whose literal forms these are
+    paper = copy.deepcopy(model)
+    paper.from_present = False
+    paper.phase_search = "dtw"
+    pred = paper.predict(obs, env)
     zs = z[0]
     idx = torch.arange(50, dtype=torch.float64) * (int(pred.t_star) - 1) / 49
     dense, _ = dense_posterior(torch, ep, model, zs, idx, env)
@@ -171,9 +176,9 @@ def headline(ctx: dict) -> None:
         int(ep.estimate_phase(z, ref, **phase_kw).t_star),
     )
     checks.equal(
-        "refined t* (default) == brute-force dense evidence over candidates",
+        "refined t* (phase_search='dtw') == brute-force dense evidence over candidates",
         int(pred.t_star),
-        slow_refined_t_star(torch, model, zs, env, int(t_dtw)),
+        slow_refined_t_star(torch, paper, zs, env, int(t_dtw)),
     )
     ctx.update(
         prob=prob,
