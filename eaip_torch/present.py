@@ -31,6 +31,7 @@ default beta_y = alpha_y / 4): the gap closes over about 4 / (alpha_y tau) of th
 from __future__ import annotations
 
 import functools
+import threading
 import weakref
 from dataclasses import dataclass
 
@@ -119,21 +120,33 @@ def observed_present(prior, z_obs: torch.Tensor, t_star: torch.Tensor) -> Presen
     w = window(prior, n_obs, t_star)
     k = int(w.max())
     if b == 1:
-        memo = _MEMO.setdefault(prior, {})
         key = (n_obs, int(t_star), z_obs.dtype, z_obs.device)
-        part = memo.get(key)
+        part = _memo_get(prior, key)
         if part is None:
-            if len(memo) >= _MEMO_SIZE:
-                memo.pop(next(iter(memo)))
             idx = prior.placement_indices(n_obs, t_star)[:, n_obs - k :]
-            part = memo[key] = _table_fit(prior, idx, n_obs, t_star, w, k)
+            part = _memo_put(prior, key, _table_fit(prior, idx, n_obs, t_star, w, k))
         return _with_frames(prior, part, z_obs[:, n_obs - k :], z_obs[:, 0])
     idx = prior.placement_indices(n_obs, t_star)[:, n_obs - k :]  # (B, K)
     return frames_present(prior, z_obs[:, n_obs - k :], idx, n_obs, t_star, z_obs[:, 0], w)
 
 
 _MEMO: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-_MEMO_SIZE = 1024
+_MEMO_SIZE = 1024  # entries per fitted state; the oldest go first
+_MEMO_LOCK = threading.Lock()
+
+
+def _memo_get(prior, key):
+    with _MEMO_LOCK:
+        return _MEMO.get(prior, {}).get(key)
+
+
+def _memo_put(prior, key, value):
+    with _MEMO_LOCK:
+        memo = _MEMO.setdefault(prior, {})
+        if len(memo) >= _MEMO_SIZE:
+            memo.pop(next(iter(memo)))
+        memo[key] = value
+    return value
 
 
 def frames_present(prior, frames, idx, n_obs: int, t_star, y0, w=None) -> Present:
@@ -322,14 +335,11 @@ def band_variance(prior, present: Present | None, var: torch.Tensor, chol: torch
         return var
     d = list(present.dofs)
     b = chol.shape[0]
-    memo = _MEMO.setdefault(prior, {}) if key is not None else None
-    extra = None if memo is None else memo.get(("band", key))
+    extra = None if key is None else _memo_get(prior, ("band", key))
     if extra is None:
         extra = _band_terms(prior, present, chol)
-        if memo is not None:
-            if len(memo) >= _MEMO_SIZE:
-                memo.pop(next(iter(memo)))
-            memo[("band", key)] = extra
+        if key is not None:
+            _memo_put(prior, ("band", key), extra)
     out = var.reshape(b, prior.length, -1).clone()
     # the expansion of a squared norm: rounding alone can take it below 0
     out[..., d] = (out[..., d] + extra).clamp_min(0)
