@@ -127,6 +127,14 @@ def read_model_file(path, fmt: str) -> dict:
     for k, v in payload["state_dict"].items():
         if not isinstance(k, str) or not isinstance(v, torch.Tensor):
             raise ValueError(f"{path}: state_dict entry {k!r} is not a named tensor")
+        # a tensor is at most as large as the data the file stores for it: a view that
+        # repeats a small storage (stride 0) would make any copy of it allocate its full size
+        stored = v.untyped_storage().nbytes()
+        if v.numel() * v.element_size() > stored:
+            raise ValueError(
+                f"{path}: state_dict entry {k!r} of shape {tuple(v.shape)} is a view over "
+                f"{stored} stored bytes, not the {v.numel() * v.element_size()} its values need"
+            )
         if v.is_floating_point():
             v = v.to(DEFAULT_DTYPE)  # a float32 model's state: inference runs in float64
         state[k] = v
@@ -151,8 +159,184 @@ _STATE_LAYOUT = {
 _ENV_LAYOUT = {"env_loc": ("k",), "env_scale": ("k",), "demo_env": ("S", "k")}
 
 
+# the config's sizes that the constructor and the first fitted state allocate from: checked
+# against what the file holds before anything is built (see check_config_sizes)
+_CONFIG_SIZES = ("n_basis", "savgol_window", "phase_candidates", "max_rank")
+# a size below this is never refused by the cap (a small model's 26 candidates of t*)
+_MIN_SIZE_CAP = 4096
+
+
+def check_config_sizes(config: dict, state: dict, where: str) -> None:
+    """Refuse a config whose sizes would allocate more than the file holds, before the
+    model is built from it: ``n_basis`` sizes the DMP's basis, ``savgol_window`` and
+    ``phase_candidates`` arrays at prediction (whether the sizes fit the state exactly is
+    checked once the model is built, by :func:`check_model_state`). A size is capped by
+    the number of values the state stores (at least 4096): a genuine file stores at least
+    one value per basis function and DoF, so the cap bounds what a load allocates by the
+    file's own size."""
+    held = sum(v.numel() for v in state.values() if isinstance(v, torch.Tensor))
+    cap = max(held, _MIN_SIZE_CAP)
+    for key in _CONFIG_SIZES:
+        v = config.get(key)
+        if isinstance(v, int | np.integer) and not isinstance(v, bool) and v > cap:
+            raise ValueError(
+                f"{where}: its config's {key}={v} exceeds the {cap} values the file stores; "
+                "a genuine model's sizes are bounded by its state (refused before anything "
+                "is allocated)"
+            )
+
+
+# the fit's floor of a spread: a DoF (or e* dimension) whose spread is below this fraction of
+# 1 + |mean| keeps a unit scale (see InteractionPrimitive.fit)
+_SCALE_FLOOR = 1e-12
+# relative difference a value of the config and the same value recorded by the fit may have:
+# a float32 file rounds each to 6e-8 of itself; 100 times over (with margin) that
+_CONFIG_RTOL = 1e-5
+
+
+def _close(a: torch.Tensor, b: torch.Tensor) -> bool:
+    a, b = a.to(torch.float64), b.to(torch.float64)
+    return a.shape == b.shape and bool(((a - b).abs() <= _CONFIG_RTOL * b.abs()).all())
+
+
+def _scalar(state: dict, key: str, where: str) -> float | None:
+    """The value of a state entry that holds one number (None where it is empty)."""
+    v = state[key]
+    if v.numel() == 0:
+        return None
+    if v.numel() != 1:
+        raise ValueError(
+            f"{where}: state {key!r} must hold one value (or none), got shape {tuple(v.shape)}"
+        )
+    return float(v.reshape(()))
+
+
+def _check_domains(model, state: dict, sizes: dict, where: str) -> None:
+    """The values the maths needs in their domain, and the config consistent with what the
+    fit recorded (called by check_model_state once the shapes are known)."""
+    n, t, s, r = sizes["N"], sizes["T"], sizes["S"], sizes["r"]
+    floors = {"scale": "loc", "env_scale": "env_loc", "forcing_scale": None}
+    for key, loc_key in floors.items():
+        if key not in state or (key == "env_scale" and not getattr(model, "uses_env", False)):
+            continue
+        v = state[key].to(torch.float64)
+        base = 1.0 if loc_key is None else 1 + state[loc_key].to(torch.float64).abs()
+        ok = (v > _SCALE_FLOOR * base) | (v == 1.0)
+        if not bool(ok.all()):
+            raise ValueError(
+                f"{where}: state {key!r} must be > 0 everywhere (and above {_SCALE_FLOOR:g} "
+                f"times 1 + |mean|, the fit's floor), got {state[key].tolist()}"
+            )
+    rate = float(state["rate"])
+    # rate = T / mean(raw lengths), and fit refuses raw lengths below 3 frames
+    if not 0 < rate <= t / 3 * (1 + _CONFIG_RTOL):
+        raise ValueError(
+            f"{where}: state 'rate' must lie in (0, T/3] = (0, {t / 3:.4g}] (T={t} reference "
+            f"frames per observed frame of a demonstration of at least 3 frames), got {rate}"
+        )
+    cfg = model._config
+    for key in ("n_sample", "dropped_variance", "noise_selected", "cov_reg_selected"):
+        if key not in state:
+            continue
+        value = _scalar(state, key, where)
+        if key == "n_sample" and value is not None:
+            # today's factor has min(S - 1, d) sample columns, the first version's S
+            if value != int(value) or not 1 <= value <= min(r, s):
+                raise ValueError(
+                    f"{where}: state 'n_sample' must be a whole number of the factor's sample "
+                    f"columns in 1 ... {min(r, s)} (r={r}, S={s}), got {value}"
+                )
+            extra = r - int(value)
+            fixed = cfg.get("cov_reg")
+            if extra and isinstance(fixed, float | int) and fixed == 0:
+                raise ValueError(
+                    f"{where}: its config's cov_reg=0 does not fit its state: theta_factor has "
+                    f"{extra} regularised column(s) beyond its {int(value)} sample columns"
+                )
+            limit = cfg.get("max_rank")
+            if isinstance(limit, int) and int(value) > limit:
+                raise ValueError(
+                    f"{where}: its config's max_rank={limit} does not fit its state: "
+                    f"n_sample={int(value)} sample columns"
+                )
+        if key == "dropped_variance" and value is not None and not 0 <= value <= 1:
+            raise ValueError(
+                f"{where}: state 'dropped_variance' is a fraction of Sigma's trace, in [0, 1], "
+                f"got {value}"
+            )
+        if key == "noise_selected":
+            if value is not None and not value > 0:
+                raise ValueError(
+                    f"{where}: state 'noise_selected' (the sigma^2 fit chose for "
+                    f"noise_var='auto') must be > 0, got {value}"
+                )
+            if value is None and cfg.get("noise_var") == "auto":
+                raise ValueError(
+                    f"{where}: its config has noise_var='auto' but state 'noise_selected' is "
+                    "empty: the file does not say which sigma^2 the fit chose"
+                )
+        if key == "cov_reg_selected":
+            if value is not None and not value >= 0:
+                raise ValueError(f"{where}: state 'cov_reg_selected' must be >= 0, got {value}")
+            if value is None and cfg.get("cov_reg") == "auto":
+                raise ValueError(
+                    f"{where}: its config has cov_reg='auto' but state 'cov_reg_selected' is "
+                    "empty: the file does not say which shrinkage the fit chose"
+                )
+    for key in ("noise_curve", "env_noise_curve", "cov_reg_curve"):
+        v = state.get(key)
+        if v is not None and v.numel() and (v.dim() != 2 or v.shape[0] != 2):
+            raise ValueError(
+                f"{where}: state {key!r} must be empty or (2, G) (values, objective), got "
+                f"{tuple(v.shape)}"
+            )
+    folds = state.get("noise_folds")
+    if folds is not None and folds.numel() and (folds.shape != (2,) or bool((folds < 0).any())):
+        raise ValueError(
+            f"{where}: state 'noise_folds' must be empty or (2,) counts >= 0, got {folds.tolist()}"
+        )
+    rng = state.get("demo_range")
+    if rng is not None and rng.numel():
+        if tuple(rng.shape) != (2, n) or not bool((rng[0] <= rng[1]).all()):
+            raise ValueError(
+                f"{where}: state 'demo_range' must be (2, {n}): each DoF's lowest and highest "
+                f"demonstrated value, low <= high; got shape {tuple(rng.shape)}"
+            )
+    _check_dmp(model, state, where)
+
+
+def _check_dmp(model, state: dict, where: str) -> None:
+    """The DMP the config builds is the one the state was fitted with: its basis (centres and
+    widths follow from n_basis, alpha_x, tau and width_scale) and, where the fit recorded them
+    (``dmp_gains``), alpha_y, beta_y and tau."""
+    from .dmp import DMP
+
+    d = model.dmp
+    ref = DMP(n_basis=d.n_basis, alpha_x=d.alpha_x, tau=d.tau, width_scale=d.width_scale)
+    for name in ("centres", "widths"):
+        got = state.get(f"dmp.{name}")
+        if got is not None and not _close(got, getattr(ref, name)):
+            raise ValueError(
+                f"{where}: state 'dmp.{name}' (shape {tuple(got.shape)}, from "
+                f"{float(got.min()) if got.numel() else 0:.4g}) differs from the basis its "
+                f"config builds (n_basis={d.n_basis}, alpha_x={d.alpha_x:.4g}, tau={d.tau}, "
+                f"width_scale={d.width_scale}){'; widths must be > 0' if name == 'widths' else ''}"
+            )
+    gains = state.get("dmp_gains")
+    if gains is not None and gains.numel():
+        want = torch.tensor([d.alpha_y, d.beta_y, d.tau], dtype=torch.float64)
+        if not _close(gains.reshape(-1), want):
+            raise ValueError(
+                f"{where}: its config's DMP gains (alpha_y={d.alpha_y}, beta_y={d.beta_y}, "
+                f"tau={d.tau}) differ from those the state was fitted with "
+                f"{gains.reshape(-1).tolist()}: the rollout would not reproduce the fit"
+            )
+
+
 def check_model_state(model, state: dict, where: str) -> None:
-    """Refuse a fitted state that is non-finite or does not fit the model's config.
+    """Refuse a fitted state that is non-finite or does not fit the model's config, or whose
+    values lie outside the domain the maths needs (positive spreads and noise, a factor of
+    the columns the config implies, the DMP the state was fitted with).
 
     ``state`` is a state_dict for ``model`` (an InteractionPrimitive, possibly unfitted);
     ``where`` names the file or object in the message."""
@@ -202,19 +386,78 @@ def check_model_state(model, state: dict, where: str) -> None:
             f"{where}: observed_dofs {list(model.observed_dofs)} name DoF(s) {bad_dofs}, but the "
             f"model has N={n} DoFs"
         )
-    for key in ("scale", "forcing_scale", "env_scale"):
-        if key in layout and not bool((state[key] > 0).all()):
+    _check_domains(model, state, sizes, where)
+
+
+# the prior's rollout, in the demonstrations' standard deviations (RMS over the steps), beyond
+# which a state is refused, as a multiple of sqrt(S T): a standardised sample of S T values has
+# no value beyond sqrt(S T - 1) of its spread (Samuelson's inequality), and the spread and mean
+# of the fitted rollouts follow the demonstrations (measured at most 0.6 sqrt(S T) over toy,
+# Baxter-size and random-walk fits, cov_reg up to 1); 1000 times that (far above the 100x
+# margin) still keeps every product of a prediction far from overflowing float64
+_SPREAD_LIMIT = 1e3
+
+
+def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
+    """Refuse a fitted state whose prior cannot predict (called once it is built): a noise
+    variance that is not a number > 0, non-finite tables, or a rollout whose prior mean or
+    spread lies further from the demonstrations than any fit of them can give (and, with
+    ``env``, the same of the e* that the likelihood predicts)."""
+    nv = prior.noise_var
+    if isinstance(nv, str) or not math.isfinite(float(nv)) or not float(nv) > 0:
+        raise ValueError(
+            f"{where}: the noise variance in effect (noise_var, or noise_selected where the "
+            f"config says 'auto') must be a finite number > 0, got {nv!r}"
+        )
+    for name in ("pos_F", "pos_mu", "frc_F", "frc_mu", "mean_map", "mean_const"):
+        if not bool(torch.isfinite(getattr(prior, name)).all()):
             raise ValueError(
-                f"{where}: state {key!r} must be > 0 everywhere, got {state[key].tolist()}"
+                f"{where}: theta_mean and theta_factor make the DMP's rollout tables non-finite "
+                f"({name}); the state's parameters overflow float64"
             )
-    if not float(state["rate"]) > 0:
-        raise ValueError(f"{where}: state 'rate' must be > 0, got {float(state['rate'])}")
+    t = prior.length
+    bound = _SPREAD_LIMIT * math.sqrt(max(n_demos, 1) * t)
+    spread = prior.pos_F.detach().square().sum(-1).mean(-1).sqrt()  # (N,)
+    mean = prior.pos_mu + prior.p0 * prior.start_mean[:, None]
+    mean = (mean + prior.p1 * prior.start_vel_mean[:, None]).detach().square().mean(-1).sqrt()
+    for what, value, key in (
+        ("spread", spread, "theta_factor"),
+        ("mean", mean, "theta_mean, start_mean or start_vel_mean"),
+    ):
+        j = int(value.argmax())
+        if not float(value[j]) <= bound:
+            raise ValueError(
+                f"{where}: {key} put the prior {what} of DoF {j}'s rollout at "
+                f"{float(value[j]):.3g} standard deviations of the demonstrations (RMS over the "
+                f"steps); no fit of S={n_demos} demonstrations of T={t} frames gives more than "
+                f"{bound:.3g} ({_SPREAD_LIMIT:g} sqrt(S T)): the state is refused"
+            )
+    if env and prior.uses_env:
+        # the same for e* (standardised over S demonstrations: none beyond sqrt(S)): what the
+        # likelihood predicts at the prior mean, and the prior's spread of it
+        try:
+            h0, rows = prior.env_prior_rows()
+        except (RuntimeError, ValueError, TypeError, IndexError) as err:
+            first = (str(err).splitlines() or [""])[0][:300]
+            raise ValueError(
+                f"{where}: its env_likelihood state does not fit the model "
+                f"({type(err).__name__}: {first})"
+            ) from None
+        bound = _SPREAD_LIMIT * math.sqrt(max(n_demos, 1))
+        for what, value in (("mean", h0.detach().abs()), ("spread", rows.detach().norm(dim=-1))):
+            if not bool((value <= bound).all()):  # (False for NaN too)
+                raise ValueError(
+                    f"{where}: env_likelihood puts the prior {what} of e* at "
+                    f"{value.tolist()} standard deviations of the demonstrations' e*; no fit of "
+                    f"S={n_demos} demonstrations gives more than {bound:.3g}: refused"
+                )
 
 
 def build_checked(klass, payload: dict, path):
     """A model of ``klass`` rebuilt from a payload of :func:`read_model_file`: its config
     checked by the constructor, its state by :func:`check_model_state`, its likelihood's
     output shapes by one linearisation. Every failure is a ValueError naming ``path``."""
+    check_config_sizes(payload["config"], payload["state_dict"], str(path))
     try:
         model = klass._from_config(dict(payload["config"]))
     except (TypeError, ValueError) as err:
@@ -223,6 +466,7 @@ def build_checked(klass, payload: dict, path):
     check_model_state(model, state, str(path))
     part = "state"
     try:
+        model._load_where = str(path)  # load_state_dict's own checks name the file
         model.load_state_dict(state)
         if getattr(model, "uses_env", False):
             part = "env_likelihood state"
@@ -234,6 +478,8 @@ def build_checked(klass, payload: dict, path):
                     f"{noise.tolist()}"
                 )
     except (RuntimeError, ValueError, TypeError, IndexError, KeyError) as err:
+        if isinstance(err, ValueError) and str(err).startswith(str(path)):
+            raise  # a check that names the file already
         first = (str(err).splitlines() or [""])[0][:300]
         raise ValueError(
             f"{path}: its {part} does not fit a {klass.__name__} of its config "
@@ -271,11 +517,22 @@ def check_start(start: torch.Tensor, batch: int, n_dofs: int) -> torch.Tensor:
 # |z| of the latent posterior mean beyond which the observation lies so far outside the
 # demonstrations (in their standard deviations) that float64 products of it overflow
 _Z_LIMIT = 1e100
+# an input this many standard deviations from the demonstrations is the cause of such an
+# overflow: the posterior mean is the input times gains of at most about 1 / noise_var (and
+# sqrt(frames)), nowhere near 1e50, so a moderate input cannot reach _Z_LIMIT
+_FAR = math.sqrt(_Z_LIMIT)
 
 
-def check_posterior(z_mean: torch.Tensor, z_obs: torch.Tensor) -> torch.Tensor:
+def check_posterior(
+    z_mean: torch.Tensor,
+    z_obs: torch.Tensor,
+    name: str = "observed",
+    unit: str = "standard deviations of the demonstrated DoFs",
+) -> torch.Tensor:
     """Refuse a non-finite (or overflowing) posterior mean, naming its cause, instead of
-    returning NaN or inf trajectories. ``z_obs``: the standardised observation."""
+    returning NaN or inf trajectories. ``z_obs``: the input conditioned on, standardised
+    (``unit`` says in what), named ``name`` in the message; where it is moderate, the cause
+    is not the input and the message says so."""
     zd = z_mean.detach()
     if zd.numel() == 0:
         return z_mean
@@ -288,12 +545,170 @@ def check_posterior(z_mean: torch.Tensor, z_obs: torch.Tensor) -> torch.Tensor:
     if peak < _Z_LIMIT:  # False for NaN and inf too
         return z_mean
     far = float(z_obs.detach().abs().max()) if z_obs.numel() else float("nan")
+    how = "overflows float64" if math.isfinite(peak) else "is not finite"
+    if not far < _FAR:  # (NaN included)
+        raise ValueError(
+            f"{name} lies far outside the demonstrations: its values reach {far:.3g} {unit}, "
+            f"and the posterior mean {how}; check the units and the DoF order of {name}"
+        )
     raise ValueError(
-        "observed lies far outside the demonstrations: its frames reach "
-        f"{far:.3g} standard deviations of the demonstrated DoFs, and the posterior mean "
-        f"{'overflows float64' if math.isfinite(peak) else 'is not finite'}; check the units "
-        "and the DoF order of observed"
+        f"the posterior mean {how} although {name} lies within {far:.3g} {unit}: the cause "
+        "is not the input but the model's fitted state (model.prior); fit or load it again"
     )
+
+
+# how many widths of the demonstrations' range an input may lie outside it (per DoF) before it
+# warns (or is refused, strict_inputs=True): one width is as far again beyond the last
+# demonstration as the demonstrations span, where the model extrapolates further than all the
+# variation it has seen (the env (e*) check, ENV_MARGIN, uses the same width)
+PLAUSIBLE_RANGE = 1.0
+
+
+class InputRange:
+    """The demonstrations' range per DoF (or per coordinate) and what an input far outside
+    it meets: a warning, once per model and input name (the ``warned`` set the model owns),
+    or a ValueError where ``strict``. An input whose standardised value lies beyond
+    1e50 (``_FAR``) is refused whatever the setting: no float64 posterior holds it.
+
+    ``low``, ``high`` (n,) in original units; ``loc``, ``scale`` (n,) the standardisation
+    (None: the units are their own); ``margin``: ``plausible_range`` (None: no plausibility
+    check, only the refusal of what overflows); ``labels``: names of the n entries; ``unit``:
+    what the distance from ``loc`` in units of ``scale`` is, for the messages."""
+
+    def __init__(
+        self,
+        low,
+        high,
+        loc=None,
+        scale=None,
+        *,
+        margin,
+        strict,
+        warned,
+        labels=None,
+        unit="standard deviations from the demonstrations' mean",
+    ) -> None:
+        self.low = np.asarray(low, dtype=np.float64).reshape(-1)
+        self.high = np.asarray(high, dtype=np.float64).reshape(-1)
+        n = self.low.shape[0]
+        self.loc = np.zeros(n) if loc is None else np.asarray(loc, dtype=np.float64)
+        self.scale = np.ones(n) if scale is None else np.asarray(scale, dtype=np.float64)
+        width = self.high - self.low
+        self.constant = width <= _SCALE_FLOOR * (1 + np.abs(self.high))
+        self.span = np.where(self.constant, _SCALE_FLOOR * (1 + np.abs(self.high)), width)
+        self.margin = margin
+        self.strict = bool(strict)
+        self.warned = warned
+        self.labels = labels
+        self.unit = unit
+        self._kept: dict = {}
+
+    def replace(self, **changes) -> InputRange:
+        """The same range with another ``margin`` or ``strict`` (the same ``warned`` set)."""
+        kw = {"margin": self.margin, "strict": self.strict, "warned": self.warned}
+        kw.update(changes)
+        return InputRange(
+            self.low, self.high, self.loc, self.scale, labels=self.labels, unit=self.unit, **kw
+        )
+
+    def _bounds(self, dofs, standardised: bool):
+        """(low, high, middle, half width) of what passes, for the entries ``dofs``."""
+        key = (dofs, standardised)
+        kept = self._kept.get(key)
+        if kept is None:
+            idx = slice(None) if dofs is None else list(dofs)
+            loc, scale = self.loc[idx], self.scale[idx]
+            if self.margin is None:
+                lo, hi = loc - _FAR * scale, loc + _FAR * scale
+            else:
+                pad = self.margin * self.span[idx]
+                lo, hi = self.low[idx] - pad, self.high[idx] + pad
+            if standardised:
+                lo, hi = (lo - loc) / scale, (hi - loc) / scale
+            kept = self._kept[key] = (lo, hi, (lo + hi) / 2, (hi - lo) / 2)
+        return kept
+
+    @staticmethod
+    def _numpy(values) -> np.ndarray:
+        if isinstance(values, torch.Tensor):
+            if values.dtype == torch.float64 and values.device.type == "cpu":
+                try:
+                    return values.detach().numpy()
+                except (RuntimeError, TypeError):  # not viewable (e.g. inside torch.func)
+                    pass
+            return values.detach().cpu().double().numpy()
+        return np.asarray(values, dtype=np.float64)
+
+    def passes(self, values, dofs=None, standardised: bool = False) -> bool:
+        """Whether every one of ``values`` (..., n) is finite and plausible: one pass over
+        them (it stands in for the finiteness check of an input). False as well where the
+        last dimension does not fit ``dofs`` (the caller's checks then say why)."""
+        kept = self._kept.get((dofs, standardised)) or self._bounds(dofs, standardised)
+        try:
+            try:  # the usual input, a float64 CPU tensor: a view of its memory
+                a = values.numpy()
+            except (AttributeError, RuntimeError, TypeError):
+                a = self._numpy(values)
+            return bool((np.abs(a - kept[2]) <= kept[3]).all())
+        except (ValueError, TypeError, RuntimeError):
+            return False
+
+    def check(self, name: str, values, dofs=None, standardised: bool = False) -> None:
+        """``values`` (..., n), finite, of the entries ``dofs`` (a tuple; None: all), in
+        original units or, with ``standardised``, in the standardised ones: a warning or a
+        ValueError where they lie far outside (see the class)."""
+        if self.passes(values, dofs, standardised):
+            return
+        a = self._numpy(values)
+        if a.size == 0:
+            return
+        a = a.reshape(-1, a.shape[-1])
+        self._report(name, a.min(0), a.max(0), dofs, standardised)
+
+    def _report(self, name, low, high, dofs, standardised) -> None:
+        idx = np.arange(self.low.shape[0]) if dofs is None else np.asarray(dofs)
+        loc, scale = self.loc[idx], self.scale[idx]
+        if standardised:
+            low, high = low * scale + loc, high * scale + loc
+        lo, hi, span = self.low[idx], self.high[idx], self.span[idx]
+        below, above = (lo - low) / span, (high - hi) / span
+        out = np.maximum(below, above)
+        j = int(np.argmax(out))
+        side, val = ("above", high[j]) if above[j] >= below[j] else ("below", low[j])
+        entry = f"DoF {int(idx[j])}" if self.labels is None else self.labels[int(idx[j])]
+        far = abs(val - loc[j]) / scale[j]
+        if not far < _FAR:
+            raise ValueError(
+                f"{name} lies far outside the demonstrations: {entry} = {val:.4g} is "
+                f"{far:.3g} {self.unit}, beyond what a float64 posterior holds; check the "
+                f"units and the order of {name}"
+            )
+        if self.margin is None:
+            return
+        if self.constant[idx[j]]:
+            how = (
+                f"differs by {abs(val - lo[j]):.4g} from the one value {lo[j]:.4g} every "
+                "demonstration has: the model learned nothing about it"
+            )
+        else:
+            how = (
+                f"lies {side} the demonstrations' range [{lo[j]:.4g}, {hi[j]:.4g}] by "
+                f"{out[j]:.3g} times its width (more than plausible_range={self.margin:g})"
+            )
+        msg = (
+            f"{name}: {entry} = {val:.4g} {how}; a prediction from it extrapolates beyond "
+            f"anything demonstrated (check the units and the order of {name})"
+        )
+        if self.strict:
+            raise ValueError(f"{msg}; refused because strict_inputs=True")
+        if name in self.warned:
+            return
+        self.warned.add(name)
+        warnings.warn(
+            f"{msg} (warned once per model for {name}; strict_inputs=True refuses it)",
+            UserWarning,
+            stacklevel=4,
+        )
 
 
 # an e* further outside the training range than its width (in any dimension) warns: beyond that

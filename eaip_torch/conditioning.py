@@ -16,6 +16,7 @@ This module holds the argument checks and the algorithms behind ``Prediction.con
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -163,14 +164,89 @@ def _batched(pred, t: torch.Tensor) -> torch.Tensor:
 
 
 def start_positions(pred) -> torch.Tensor:
-    """The standardised start state y0 (B, N) of a prediction: its mean at step 0 (the DMP
+    """The standardised start state y0 (B, N) of a prediction: the one it was rolled out from
+    (its own copy), or for a Prediction built without one its mean at step 0 (the DMP
     rollout starts there exactly)."""
+    y0 = pred._y0
+    if isinstance(y0, tuple):  # as predict left it: the frames and start
+        frames, start = y0
+        return pred.prior.start_positions(frames[:, 0], start)
+    if y0 is not None:
+        return y0
     p = pred.prior
     return (_batched(pred, pred.mean)[:, 0] - p.loc) / p.scale
 
 
-def condition_on(pred, info: ev.Information):
-    """``Prediction.condition_on``: see there."""
+def own_mean(pred) -> torch.Tensor:
+    """The mean (B, T, N) of a prediction from what it owns (its latent posterior mean and
+    start), whatever the caller did to ``pred.mean``."""
+    if pred._y0 is None:
+        return _batched(pred, pred.mean)
+    return pred.prior.mean_trajectory(start_positions(pred), pred._z_mean)
+
+
+# the via-points' noise floor, in units of eps r |w|^2 (see via_noise_floor)
+_FLOOR_MARGIN = 100.0
+
+
+def via_noise_floor(prior, steps: torch.Tensor, dofs) -> float:
+    """The smallest relative noise variance of via-points at ``steps`` of ``dofs`` whose
+    posterior precision float64 can still factor: C + W^T W / noise_var with C = I + ... (its
+    eigenvalues >= 1) is factored by Cholesky within rounding of about eps r |W^T W| /
+    noise_var, which must stay below those eigenvalues; with |W^T W| bounded by the rows'
+    largest squared norm |w|^2 times their number in the worst case, measured failures start
+    at noise_var ~ eps |w|^2 / 10 (one via-point on the toy data); the floor is 100 times
+    eps r |w|^2, at least 1000 times above them."""
+    rows = prior.pos_F[list(dofs)][:, steps]  # (n, K, r), standardised
+    w2 = float(rows.detach().square().sum(-1).max()) if rows.numel() else 0.0
+    return _FLOOR_MARGIN * float(torch.finfo(rows.dtype).eps) * prior.rank * w2
+
+
+def check_via_noise(prior, steps, dofs, noise_var: float, name: str = "noise_var") -> float:
+    floor = via_noise_floor(prior, steps, dofs)
+    if noise_var < floor:
+        raise ValueError(
+            f"{name}={noise_var!r} is below {floor:.3g}, the smallest relative noise variance "
+            "whose via-point precision float64 can factor alongside the prediction's own (100 "
+            "eps r |w|^2, |w|^2 the largest squared row of the via-points); a via-point held "
+            f"practically exactly needs no less: use {name} >= {floor:.3g}"
+        )
+    return noise_var
+
+
+def _check_contradictions(steps: torch.Tensor, dofs, values: torch.Tensor, scale, noise_var):
+    """Refuse two via-points at one step and DoF whose values differ by more than their
+    noise allows: the posterior would average them to a point neither asked for.
+
+    ``values`` (B, K, n) in original units; ``scale`` (n,) the DoFs' spreads. Values within
+    4 standard deviations of the two points' noise together (sqrt(2 noise_var) scale) are
+    one point said twice (the chance that two draws of one point differ by more is 5e-5)."""
+    uniq, inverse = torch.unique(steps, return_inverse=True)
+    if uniq.numel() == steps.numel():
+        return
+    tol = 4.0 * math.sqrt(2.0 * noise_var) * scale  # (n,)
+    for u in range(uniq.numel()):
+        at = torch.nonzero(inverse == u).reshape(-1)
+        if at.numel() < 2:
+            continue
+        v = values[:, at]  # (B, m, n)
+        gap = v.amax(1) - v.amin(1)  # (B, n)
+        bad = gap > tol
+        if bool(bad.any()):
+            b, j = (int(i) for i in torch.nonzero(bad)[0])
+            got = v[b, :, j].tolist()
+            item = f" (item {b})" if values.shape[0] > 1 else ""
+            raise ValueError(
+                f"values: the via-points at step {int(uniq[u])} of DoF {dofs[j]}{item} "
+                f"contradict each other: {got} differ by {float(gap[b, j]):.4g}, more than "
+                f"their noise allows ({float(tol[j]):.3g}); give one value per step and DoF"
+            )
+
+
+def condition_on(pred, info: ev.Information, name: str = "info", ref=None, unit=None):
+    """``Prediction.condition_on``: see there. ``name`` names the argument the information
+    came from in the messages (``ref``: that argument, standardised, or in ``unit``, for the
+    message of an overflowing posterior)."""
     if not isinstance(info, ev.Information):
         raise TypeError(
             f"info must be an eaip_torch.evidence.Information, got {type(info).__name__}"
@@ -191,42 +267,77 @@ def condition_on(pred, info: ev.Information):
             f"{tuple(lam.shape)} and {tuple(eta.shape)}"
         )
     if not (bool(torch.isfinite(lam).all()) and bool(torch.isfinite(eta).all())):
-        raise ValueError("info contains NaN or inf in lam or eta")
+        if name == "info":
+            raise ValueError("info contains NaN or inf in lam or eta")
+        raise ValueError(
+            f"{name}: the information it gives overflows float64 (NaN or inf); check {name}"
+        )
     c = chol @ chol.transpose(-1, -2)
     prec = c + lam
     new_chol, bad = torch.linalg.cholesky_ex(0.5 * (prec + prec.transpose(-1, -2)))
     if bool(bad.any()):
+        if name == "info":
+            raise ValueError(
+                "info.lam makes the posterior precision C + lam not positive definite; lam "
+                "must be symmetric positive semi-definite (B^T R^-1 B of the term's rows)"
+            )
         raise ValueError(
-            "info.lam makes the posterior precision C + lam not positive definite; lam must be "
-            "symmetric positive semi-definite (B^T R^-1 B of the term's rows)"
+            f"{name}: the posterior precision with it cannot be factored in float64; check "
+            f"{name} (a noise far below the prediction's own spread)"
         )
     eta_new = (c @ z.unsqueeze(-1)).squeeze(-1) + eta
     z_new = torch.cholesky_solve(eta_new.unsqueeze(-1), new_chol).squeeze(-1)
     y0 = start_positions(pred)
-    check_posterior(z_new, y0)
+    if name == "info":
+        check_posterior(z_new, eta, "info", "in its eta (the information about z)")
+    else:
+        unit = unit or "standard deviations of the demonstrated DoFs"
+        check_posterior(z_new, y0 if ref is None else ref, name, unit)
     mean = pred.prior.mean_trajectory(y0, z_new)
     return type(pred)(
         mean.squeeze(0) if pred._squeeze else mean,
-        pred.phase,
-        pred.t_star,
+        pred.phase.clone(),
+        pred.t_star.clone(),
         pred.prior,
         z_new,
         new_chol,
         pred._squeeze,
         None,
+        y0,
     )
+
+
+def check_via(prior, steps, values, dofs, noise_var, batch, name="values"):
+    """(steps (K,), dofs, values (B, K, n) in original units, noise_var) of via-points,
+    checked: their noise above its floor, their values plausible (``plausible_range``) and
+    not contradicting each other at one step and DoF."""
+    t, scalar = check_steps(steps, prior.length)
+    d = check_dofs(dofs, prior.n_dofs, prior.observed_dofs)
+    nv = check_via_noise(prior, t, d, check_noise(noise_var))
+    v = check_values(values, batch, t.numel(), len(d), scalar, prior.loc.dtype)
+    if prior.input_range is not None:
+        prior.input_range.check(name, v, tuple(d))
+    _check_contradictions(t, d, v, prior.scale[d], nv)
+    return t, d, v, nv
 
 
 def via_information(pred, steps, values, dofs=None, noise_var=1e-6) -> ev.Information:
     """The via-point term of ``Prediction.condition``'s arguments, checked."""
     p = pred.prior
-    t, scalar = check_steps(steps, p.length)
-    d = check_dofs(dofs, p.n_dofs, p.observed_dofs)
-    nv = check_noise(noise_var)
     b = None if pred._squeeze else int(pred._z_mean.shape[0])
-    v = check_values(values, b, t.numel(), len(d), scalar, p.loc.dtype)
+    t, d, v, nv = check_via(p, steps, values, dofs, noise_var, b)
     zv = (v - p.loc[d]) / p.scale[d]
     return ev.via_points(p, t, d, zv, start_positions(pred), nv)
+
+
+def condition(pred, steps, values, dofs=None, noise_var=1e-6):
+    """``Prediction.condition``: see there."""
+    p = pred.prior
+    b = None if pred._squeeze else int(pred._z_mean.shape[0])
+    t, d, v, nv = check_via(p, steps, values, dofs, noise_var, b)
+    zv = (v - p.loc[d]) / p.scale[d]
+    info = ev.via_points(p, t, d, zv, start_positions(pred), nv)
+    return condition_on(pred, info, "values", zv)
 
 
 def positions_affine(pred, steps):
@@ -301,7 +412,8 @@ def within_limits(pred, lower, upper, dofs=None, margin=0.01, noise_var=1e-6, ma
         raise ValueError(
             f"margin must be a number in [0, 0.5) (a fraction of each DoF's spread), got {margin!r}"
         )
-    nv = check_noise(noise_var)
+    # every step may be pinned: the floor of the rows of all steps 1 ... T-1 of the DoFs
+    nv = check_via_noise(p, torch.arange(1, p.length), d, check_noise(noise_var))
     if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
         raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
     sc = p.scale[d]
@@ -311,14 +423,15 @@ def within_limits(pred, lower, upper, dofs=None, margin=0.01, noise_var=1e-6, ma
     items = [pred] if pred._squeeze else [_item(pred, i) for i in range(z_all.shape[0])]
     out, report = [], LimitReport([], [], [], [], [], [])
     for item in items:
-        m0 = item.mean[:, d]
+        m0 = own_mean(item)[0][:, d]
         exc0 = _excursion(m0, lo, hi)
         report.start_outside.append([d[j] for j in range(len(d)) if float(exc0[0, j]) > 0])
         report.breach_before.append(float(exc0.max()))
         pins: dict[tuple[int, int], float] = {}
         cur, it = item, 0
         while True:
-            exc = _excursion(cur.mean[:, d], lo, hi)
+            cm = own_mean(cur)[0]
+            exc = _excursion(cm[:, d], lo, hi)
             exc[0] = 0  # the start is fixed
             if not bool((exc > 0).any()) or it == max_iter:
                 break
@@ -328,7 +441,7 @@ def within_limits(pred, lower, upper, dofs=None, margin=0.01, noise_var=1e-6, ma
                 for s in _segment_peaks(exc[:, j]):
                     if (s, j) in pins:
                         continue
-                    above = bool(cur.mean[s, d[j]] > hi[j])
+                    above = bool(cm[s, d[j]] > hi[j])
                     pins[(s, j)] = float(hi[j] - inset[j] if above else lo[j] + inset[j])
                     added = True
             if not added:  # every breach peak is pinned already: no more progress
@@ -344,40 +457,45 @@ def within_limits(pred, lower, upper, dofs=None, margin=0.01, noise_var=1e-6, ma
                 vals = torch.tensor([pins[k] for k in keys if k[1] == jj], dtype=p.loc.dtype)
                 zv = ((vals - p.loc[d[jj]]) / p.scale[d[jj]]).reshape(1, -1, 1)
                 info = info + ev.via_points(p, steps[sel], [d[jj]], zv, y0, nv)
-            cur = condition_on(item, info)
-        exc = _excursion(cur.mean[:, d], lo, hi)
+            cur = condition_on(item, info, "lower and upper")
+        final = own_mean(cur)[0][:, d]
+        exc = _excursion(final, lo, hi)
         exc[0] = 0
         report.converged.append(not bool((exc > 0).any()) and not report.start_outside[-1])
         report.iterations.append(it)
         report.pinned.append([(s, d[j], v) for (s, j), v in sorted(pins.items())])
-        report.breach_after.append(float(_excursion(cur.mean[:, d], lo, hi).max()))
+        report.breach_after.append(float(_excursion(final, lo, hi).max()))
         out.append(cur)
     if pred._squeeze:
         return out[0], report
     res = type(pred)(
         torch.stack([o.mean for o in out]),
-        pred.phase,
-        pred.t_star,
+        pred.phase.clone(),
+        pred.t_star.clone(),
         p,
         torch.cat([o._z_mean for o in out]),
         torch.cat([o._chol for o in out]),
         False,
         None,
+        torch.cat([start_positions(o) for o in out]),
     )
     return res, report
 
 
 def _item(pred, i: int):
-    """Item i of a batched prediction as a single one."""
+    """Item i of a batched prediction as a single one (its mean from what it owns)."""
+    y0 = start_positions(pred)[i : i + 1]
+    z = pred._z_mean[i : i + 1]
     return type(pred)(
-        pred.mean[i],
-        pred.phase[i],
-        pred.t_star[i],
+        pred.prior.mean_trajectory(y0, z)[0],
+        pred.phase[i].clone(),
+        pred.t_star[i].clone(),
         pred.prior,
-        pred._z_mean[i : i + 1],
+        z,
         pred._chol[i : i + 1],
         True,
         None,
+        y0,
     )
 
 

@@ -50,6 +50,7 @@ _LIGHT = {
     "env_iterations",
     "env_likelihood",
     "env_noise_override",
+    "input_range",
 }
 
 # from this batch size on, the std band takes the products-of-pairs route
@@ -125,7 +126,9 @@ class FittedPrior:
     * the hyperparameters: ``noise_var``, ``phase_*``, ``obs_space``, ``observed_dofs``,
       ``env_iterations`` and the environment part (``env_likelihood``, ``env_loc``,
       ``env_scale``, ``env_noise_override``);
-    * ``strategy``: what predictions keep between calls (:mod:`eaip_torch.strategy`).
+    * ``strategy``: what predictions keep between calls (:mod:`eaip_torch.strategy`);
+    * ``input_range``: the demonstrations' range per DoF and what an input far outside it
+      meets (:class:`eaip_torch._checks.InputRange`; None where unknown).
     """
 
     _frozen = False
@@ -439,7 +442,8 @@ class FittedPrior:
 
     # --- the environment (eqs 15-19) ----------------------------------------------------
     def check_env(self, env, batch: int) -> torch.Tensor:
-        """e* (k,) or (B, k) in original units, checked, as standardised (B, k)."""
+        """e* (k,) or (B, k) in original units (a number where k = 1), checked, as
+        standardised (B, k)."""
         if env is None:
             raise ValueError(
                 f"env (e*) is required by EnvironmentAdaptiveIP.predict: shape ({self.env_dim},) "
@@ -447,6 +451,8 @@ class FittedPrior:
             )
         e = check_finite(as_tensor(env, "env", dtype=self.loc.dtype), "env")
         k = self.env_dim
+        if e.dim() == 0 and k == 1:
+            e = e.reshape(1)  # one environment parameter, given as a number
         if (
             e.dim() == 0
             or e.shape[-1] != k
@@ -639,6 +645,7 @@ def build_prior(
     env_noise_override=None,
     reg_scale=None,
     strategy=None,
+    input_range=None,
 ) -> FittedPrior:
     """The :class:`FittedPrior` of fitted tensors and hyperparameters: the DMP operators and
     every table a prediction reads, formed once. ``reg_scale`` (0-dim) multiplies the
@@ -674,6 +681,7 @@ def build_prior(
         "env_scale",
         "env_iterations",
         "env_noise_override",
+        "input_range",
     ):
         set_(name, base[name])
     set_("observed_dofs", tuple(observed_dofs))

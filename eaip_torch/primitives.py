@@ -43,7 +43,9 @@ import copy
 import dataclasses
 import io
 import math
+import operator
 import threading
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -52,6 +54,8 @@ import torch
 from . import engine
 from ._buffers import ResizableBuffers
 from ._checks import (
+    PLAUSIBLE_RANGE,
+    InputRange,
     as_tensor,
     build_checked,
     check_batch,
@@ -60,7 +64,9 @@ from ._checks import (
     check_model_state,
     check_positive,
     check_posterior,
+    check_prior,
     check_rank,
+    check_start,
     read_model_file,
     warn_env_range,
 )
@@ -69,7 +75,7 @@ from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
 from .environment import EnvironmentLikelihood, LinearEnvironmentLikelihood, resolve_likelihood
 from .gaussian import GaussianPosterior, latent_factor
-from .noise import AUTO, COV_REG_GRID, FALLBACK_NOISE_VAR, NoiseSelection, select_noise
+from .noise import AUTO, COV_REG_GRID, FALLBACK_NOISE_VAR, MIN_DEMOS, NoiseSelection, select_noise
 from .phase import PHASE_FEATURES
 from .strategy import KeptTables, PerCall
 
@@ -89,8 +95,13 @@ class Prediction:
     ``phase`` (...,) is x* of eq 5 and ``t_star`` (...,) the matched reference frames. ``std``,
     ``posterior`` and :meth:`sample` are computed on demand, from what the prediction owns:
     its latent posterior and the fitted state it came from (``prior``), which is immutable. A
-    refit, a new noise variance or a move of the model after ``predict`` returned changes
-    none of them.
+    refit, a new noise variance, an in-place edit of the model's buffers or a move of the
+    model after ``predict`` returned changes none of them.
+
+    The tensors a caller sees (``mean``, ``latent_mean``, ...) are the caller's: editing them
+    changes nothing of what :meth:`condition`, :meth:`condition_on`, :meth:`within_limits`
+    and :meth:`positions_affine` compute, which work from the prediction's own latent
+    posterior and start state.
     """
 
     mean: torch.Tensor
@@ -103,6 +114,11 @@ class Prediction:
     # (T', token) where _chol is the factor the prior's strategy keeps for t*: the band is
     # then one kept row per t*
     _std_key: tuple | None = None
+    # the start state the mean was rolled out from, the prediction's own: y0 (B, N)
+    # standardised, or (frames (B, T', n) standardised, start (N,) / (B, N) in original
+    # units or None) to form it from when it is needed (None: read off ``mean`` at step 0,
+    # for a Prediction built elsewhere)
+    _y0: torch.Tensor | tuple | None = None
 
     def _out(self, t: torch.Tensor) -> torch.Tensor:
         return t.squeeze(0) if self._squeeze else t
@@ -154,8 +170,9 @@ class Prediction:
     @property
     def latent_mean(self) -> torch.Tensor:
         """The posterior mean (B, r) of the latent z of the prior theta = mu + F z (B = 1 for
-        a single prediction): the z at which :meth:`positions_affine` gives ``mean``."""
-        return self._z_mean
+        a single prediction): the z at which :meth:`positions_affine` gives ``mean``. A copy:
+        the prediction keeps its own."""
+        return self._z_mean.clone()
 
     def condition(self, steps, values, dofs=None, noise_var: float = 1e-6) -> Prediction:
         """This prediction made to pass through ``values`` at ``steps``: a new Prediction
@@ -173,7 +190,10 @@ class Prediction:
                 spread of the value where the prior lets that DoF move. It must be > 0: 0
                 would be a hard constraint, whose posterior precision is infinite, and the
                 prediction holds its posterior by the Cholesky factor of that precision (a
-                value such as 1e-12 is exact to rounding).
+                value such as 1e-12 is exact to rounding). A value below the floor where
+                that factor no longer exists in float64, 100 eps r |w|^2 (|w|^2 the largest
+                squared row of the via-points, about the prior variance of the DoF there;
+                r the latent size), is refused naming ``noise_var``.
 
         This is exact in the linear-Gaussian model: the via-points are one more evidence
         term (:func:`eaip_torch.evidence.via_points`, position rows from the same rollout
@@ -181,10 +201,14 @@ class Prediction:
         Conditioning twice equals conditioning once on both sets; the band (``std``) at a
         via-point shrinks to the via-point's noise plus the model's own noise floor
         (``noise_var`` of the model, which ``std`` always includes). Any bad argument is a
-        ValueError or TypeError naming it and the expected shape."""
-        from .conditioning import via_information
+        ValueError or TypeError naming it and the expected shape. Two via-points at one step
+        and DoF whose values differ by more than their noise allows (4 standard deviations
+        of the two together) contradict each other and are refused; ``values`` far outside
+        the demonstrations' range warn or are refused as the model's ``plausible_range``
+        and ``strict_inputs`` say."""
+        from .conditioning import condition
 
-        return self.condition_on(via_information(self, steps, values, dofs, noise_var))
+        return condition(self, steps, values, dofs, noise_var)
 
     def condition_on(self, info) -> Prediction:
         """A new Prediction that adds any evidence term's information about the latent z
@@ -295,6 +319,44 @@ class _Fixed(_Setting):
         super().__init__(name, f"``{name}``: see the constructor; fixed when the model is built.")
 
 
+class _InputSetting(_Hyperparameter):
+    """``plausible_range`` / ``strict_inputs``: what an input far outside the demonstrations
+    meets. Setting one on a fitted model swaps in a fitted state that uses it (saved in
+    ``config``); what was warned of stays warned."""
+
+    def __init__(self, name: str, check, field: str):
+        super().__init__(name, check)
+        self.field = field
+
+    def __set__(self, obj, value):
+        value = self.check(value)
+        with _FIT_LOCK:
+            obj._config[self.name] = value
+            rng = None if obj._prior is None else obj._prior.input_range
+            if rng is not None:
+                obj._prior = obj._prior.replace(input_range=rng.replace(**{self.field: value}))
+
+
+def _check_plausible(v):
+    return None if v is None else check_positive(v, "plausible_range", allow_zero=True)
+
+
+def _check_strict(v):
+    if not isinstance(v, bool):
+        raise TypeError(f"strict_inputs must be a bool, got {type(v).__name__} {v!r}")
+    return v
+
+
+_VERSION = operator.attrgetter("_version")
+
+
+def _version(t: torch.Tensor) -> int:
+    try:
+        return t._version
+    except RuntimeError:  # an inference tensor keeps no version: its edits are not seen
+        return -1
+
+
 def _check_noise(v, name: str = "noise_var"):
     """A noise variance: "auto" (chosen by ``fit``, see :mod:`eaip_torch.noise`) or > 0."""
     if isinstance(v, str):
@@ -329,6 +391,7 @@ class _NoiseVar(_Setting):
                 for name in _SELECTION_BUFFERS:
                     setattr(obj, name, torch.empty(0, dtype=torch.float64))
                 obj._prior = obj._prior.replace(noise_var=value)
+                obj._stamp = obj._buffer_stamp()
 
 
 def _check_cov_reg(v):
@@ -389,7 +452,11 @@ class InteractionPrimitive(ResizableBuffers):
         noise_var: observation noise sigma^2 of eq 10, relative to each DoF's scale: a float,
             or ``"auto"`` (the default): chosen by ``fit`` by empirical Bayes on held-out
             demonstrations (:mod:`eaip_torch.noise`; the choice and its curve are in
-            ``noise_selection`` and :meth:`summary`).
+            ``noise_selection`` and :meth:`summary`). With fewer than 3 demonstrations none
+            can be held out: "auto" then keeps the fallback sigma^2 = 0.01 (and, for an
+            EaIP, the regression's leave-one-out sigma_e^2, floored at its
+            ``min_noise_var``), ``fit`` warns, and ``summary()["noise_selection"]["fallback"]``
+            says so.
         cov_reg: diagonal shrinkage of Sigma, as a fraction of each parameter's variance: a
             float >= 0 (default 0: the exact sample covariance, rank min(S - 1, dim theta)),
             or ``"auto"``: ``fit`` tries each value of :data:`COV_REG_GRID` (0 among them)
@@ -405,9 +472,24 @@ class InteractionPrimitive(ResizableBuffers):
         max_rank: keep only this many leading principal components of the sample covariance
             (None, the default, keeps all min(S - 1, dim theta)); ``dropped_variance`` then
             reports the fraction of its trace that was dropped.
+        plausible_range: how far outside the demonstrations' range (per DoF, from their lowest
+            to their highest value) an input may lie, in widths of that range: default 1, as
+            far again beyond the last demonstration as the demonstrations span, where the
+            model extrapolates further than all the variation it has seen (None: no check).
+            Observations, ``start``, a stream's robot state and via-points, via-point values
+            and gripper targets beyond it warn, naming the input and the DoF (once per model
+            and input).
+        strict_inputs: refuse such an input with a ValueError instead of warning (default
+            False). Either may be set on a fitted model, and is saved.
 
     ``noise_var`` and the ``phase_*`` arguments may be set on a fitted model (the change is
     recorded in ``config``, so ``save`` keeps it); the others are fixed when it is built.
+
+    The fitted buffers (``theta_mean``, ``loc``, ...) are what predicts and what ``save``
+    writes: an in-place edit of one (or a new tensor assigned to it) is taken up by the next
+    prediction, ``save`` or ``prior``, which rebuild the fitted state from the buffers and
+    check them as a load does (a non-finite or inconsistent edit is a ValueError naming the
+    buffer). Predictions and streams made before keep the state they came from.
     """
 
     uses_env = False
@@ -425,6 +507,8 @@ class InteractionPrimitive(ResizableBuffers):
     obs_space = _Fixed("obs_space")
     cov_reg = _CovReg()
     max_rank = _Fixed("max_rank")
+    plausible_range = _InputSetting("plausible_range", _check_plausible, "margin")
+    strict_inputs = _InputSetting("strict_inputs", _check_strict, "strict")
 
     def __init__(
         self,
@@ -447,9 +531,13 @@ class InteractionPrimitive(ResizableBuffers):
         phase_refine: float = 0.25,
         phase_candidates: int = 26,
         max_rank: int | None = None,
+        plausible_range: float | None = PLAUSIBLE_RANGE,
+        strict_inputs: bool = False,
     ) -> None:
         super().__init__()
         self._prior = None
+        self._stamp = None  # the buffers (and their versions) the fitted state was built from
+        self._warned_inputs: set[str] = set()  # inputs warned of as implausible (once each)
         if isinstance(observed_dofs, int | str) or not isinstance(observed_dofs, Sequence):
             raise TypeError(
                 f"observed_dofs must be a sequence of DoF indices, got {observed_dofs!r}"
@@ -495,6 +583,8 @@ class InteractionPrimitive(ResizableBuffers):
             ),
             "phase_refine": _check_refine(phase_refine),
             "phase_candidates": check_int(phase_candidates, "phase_candidates", minimum=2),
+            "plausible_range": _check_plausible(plausible_range),
+            "strict_inputs": _check_strict(strict_inputs),
         }
         if max_rank is not None:  # (left out otherwise: files of earlier versions load)
             self._config["max_rank"] = max_rank
@@ -513,6 +603,8 @@ class InteractionPrimitive(ResizableBuffers):
             "rate",  # () reference frames per observed frame
             "n_sample",  # () the factor's sample columns (the others are regularised)
             "dropped_variance",  # () fraction of Sigma's trace that max_rank dropped
+            "demo_range",  # (2, N) each DoF's lowest and highest demonstrated value
+            "dmp_gains",  # (3,) the DMP's alpha_y, beta_y, tau the fit used
         ):
             self.register_buffer(name, e.clone())
         # noise_var / env_noise_var = "auto": what fit chose and the held-out objective's
@@ -564,6 +656,61 @@ class InteractionPrimitive(ResizableBuffers):
     def _require_fitted(self) -> None:
         if not self.is_fitted:
             raise RuntimeError(f"{type(self).__name__} is not fitted: call fit(demos) first")
+        if not self._stamp_holds(self._stamp):
+            self._take_up_edits()
+
+    def _buffer_stamp(self) -> tuple:
+        """What the fitted state is built from: the buffers (the model's and its DMP's) and
+        their versions (None for inference tensors, which keep no version)."""
+        own, basis = self._buffers, self.dmp._buffers
+        bufs = [*own.values(), *basis.values()]
+        try:
+            versions = list(map(_VERSION, bufs))
+        except RuntimeError:
+            versions = None
+        return own, basis, bufs, versions
+
+    def _stamp_holds(self, stamp) -> bool:
+        """Whether the buffers are the tensors, at the versions, the fitted state was built
+        from (an in-place edit bumps a tensor's version; an assignment replaces it). Two
+        C-level passes over the buffers: a few microseconds per prediction."""
+        if stamp is None:
+            return True
+        own, basis, held, versions = stamp
+        bufs = [*own.values(), *basis.values()]
+        if len(bufs) != len(held) or not all(map(operator.is_, bufs, held)):
+            return False
+        try:
+            return versions is None or list(map(_VERSION, bufs)) == versions
+        except RuntimeError:  # an inference tensor assigned since
+            return False
+
+    def _take_up_edits(self) -> None:
+        """Rebuild the fitted state from buffers edited in place (or replaced) since it was
+        built, checked as a load checks them: what predicts is what ``save`` writes."""
+        with _FIT_LOCK:
+            stamp = self._stamp
+            if self._stamp_holds(stamp):  # a fit or load took the lock first
+                return
+            names = [*self._buffers, *(f"dmp.{k}" for k in self.dmp._buffers)]
+            now = [*self._buffers.values(), *self.dmp._buffers.values()]
+            old = stamp[2]
+            versions = stamp[3] or [None] * len(old)
+            changed = [
+                k
+                for k, a, b, v in zip(names, now, old, versions, strict=False)
+                if a is not b or (v is not None and _version(a) != v)
+            ]
+            where = (
+                f"{type(self).__name__} (buffer(s) {changed} changed in place since the fit or "
+                "load)"
+            )
+            check_model_state(self, self.state_dict(), where)
+            prior = self._prior_of_buffers()
+            if prior is not None:  # (the likelihood is not a buffer: checked at fit and load)
+                check_prior(prior, int(self.demo_theta.shape[0]), where, env=False)
+            self._noise_selection = None
+            self._prior, self._stamp = prior, self._buffer_stamp()
 
     def _require_predictable(self) -> None:
         """Fitted, and (EaIP) with a fitted likelihood: what a prediction needs."""
@@ -696,6 +843,10 @@ class InteractionPrimitive(ResizableBuffers):
             "demo_theta": theta,
             "forcing_scale": torch.where(fs > 1e-12, fs, torch.ones_like(fs)),
             "rate": rate,
+            "demo_range": torch.stack([y.amin((0, 1)), y.amax((0, 1))]),
+            "dmp_gains": torch.tensor(
+                [self.dmp.alpha_y, self.dmp.beta_y, self.dmp.tau], dtype=torch.float64
+            ),
         }
         # the environment is fitted first, on a copy: if it fails, the model keeps its state
         env_part = self._fit_env(theta, env)
@@ -723,7 +874,34 @@ class InteractionPrimitive(ResizableBuffers):
             self._noise_selection = selection
             self._set_env(env_part)
             self._prior = prior  # the swap
+            self._stamp = self._buffer_stamp()
+        if selection is not None and selection.n_folds == 0 and self._any_auto():
+            # (through EnvironmentAdaptiveIP.fit, one frame more to the caller's)
+            level = 2 if type(self).fit is InteractionPrimitive.fit else 3
+            warnings.warn(self._fallback_reason(s, selection), UserWarning, stacklevel=level)
         return self
+
+    def _any_auto(self) -> bool:
+        return any(self._auto()) or self._config["cov_reg"] == AUTO
+
+    def _fallback_reason(self, s: int, sel: NoiseSelection) -> str:
+        """Why "auto" kept its fallback values: too few demonstrations to hold one out."""
+        auto_noise, auto_env = self._auto()
+        kept = []
+        if auto_noise:
+            kept.append(f"noise_var={sel.noise_var:g}")
+        if auto_env and sel.env_noise_var is not None:
+            kept.append(
+                f"env_noise_var={sel.env_noise_var:.3g} (the regression's leave-one-out "
+                "residual, floored)"
+            )
+        if self._config["cov_reg"] == AUTO:
+            kept.append("cov_reg=0")
+        return (
+            f"'auto' needs at least {MIN_DEMOS} demonstrations to hold one out and score the "
+            f"rest, got S={s}: it fell back to {', '.join(kept)} instead of choosing from the "
+            "data (give more demonstrations, or fixed values)"
+        )
 
     def _prior_moments(
         self, theta: torch.Tensor, z: torch.Tensor, v0: torch.Tensor, cov_reg: float
@@ -876,7 +1054,9 @@ class InteractionPrimitive(ResizableBuffers):
 
     def summary(self) -> dict:
         """A JSON-able description of the fitted model: sizes, the noise levels in effect and
-        how they were chosen (``noise_selection``, with the held-out objective's curves)."""
+        how they were chosen (``noise_selection``, with the held-out objective's curves; its
+        ``fallback`` says why, where "auto" had too few demonstrations to choose and kept its
+        fallback values, else None)."""
         self._require_fitted()
         p = self._prior
         sel = self.noise_selection
@@ -897,6 +1077,13 @@ class InteractionPrimitive(ResizableBuffers):
             out["env_noise_var"] = self._env_noise_value()
             out["env_noise_var_spec"] = self.env_likelihood.config.get("noise_var", "own")
         out["noise_selection"] = None if sel is None else sel.as_dict()
+        if sel is not None:
+            # "auto" with too few demonstrations keeps fallback values: say so, and why
+            fell_back = sel.n_folds == 0 and self._any_auto()
+            s = int(self.demo_theta.shape[0])
+            out["noise_selection"]["fallback"] = (
+                self._fallback_reason(s, sel) if fell_back else None
+            )
         return out
 
     def _fit_env(self, theta: torch.Tensor, env):
@@ -935,7 +1122,29 @@ class InteractionPrimitive(ResizableBuffers):
         kw = self._prior_kwargs(fitted, env_part)
         if noise_selected is not None:
             kw["noise_var"] = float(noise_selected)
+        # the prior's own copies: an in-place edit of a buffer never reaches a prior, nor a
+        # prediction, already made (the model rebuilds its prior from the edited buffers)
+        kw = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in kw.items()}
+        kw["input_range"] = self._input_range(
+            fitted.get("demo_range"), fitted["loc"], fitted["scale"]
+        )
         return build_prior(**kw)
+
+    def _input_range(self, demo_range, loc, scale) -> InputRange | None:
+        """The plausibility check of inputs against the demonstrations' range (None where the
+        range is unknown)."""
+        if demo_range is None or demo_range.numel() == 0:
+            return None
+        rng = demo_range.detach().cpu().double().numpy()
+        return InputRange(
+            rng[0],
+            rng[1],
+            loc.detach().cpu().double().numpy(),
+            scale.detach().cpu().double().numpy(),
+            margin=self._config.get("plausible_range", PLAUSIBLE_RANGE),
+            strict=self._config.get("strict_inputs", False),
+            warned=self._warned_inputs,
+        )
 
     def _fitted_buffers(self) -> dict:
         names = (
@@ -951,6 +1160,8 @@ class InteractionPrimitive(ResizableBuffers):
             "rate",
             "n_sample",
             "dropped_variance",
+            "demo_range",
+            "dmp_gains",
         )
         return {k: getattr(self, k) for k in names}
 
@@ -959,11 +1170,27 @@ class InteractionPrimitive(ResizableBuffers):
 
     def _rebuild_prior(self) -> None:
         """The fitted state from the buffers (after a load or a move)."""
+        self._prior = self._prior_of_buffers()
+        self._stamp = self._buffer_stamp()
+
+    def _prior_of_buffers(self) -> FittedPrior | None:
         if self.theta_mean.numel() == 0:
-            self._prior = None
-            return
+            return None
         chosen = self.noise_selected if self.noise_selected.numel() == 1 else None
-        self._prior = self._make_prior(self._fitted_buffers(), self._env_part_of_buffers(), chosen)
+        return self._make_prior(self._fitted_buffers(), self._env_part_of_buffers(), chosen)
+
+    def _demo_range_of_buffers(self) -> torch.Tensor:
+        """(2, N) for a state of a version that did not record the demonstrations' range: the
+        range of the rollouts of their parameters (demo_theta) from the mean start, and of
+        the mean demonstration (reference), in original units."""
+        th, n, t = self.demo_theta, self.loc.numel(), self.reference.shape[0]
+        p0, p1, rpos = self.dmp.rollout_operator(t, dtype=th.dtype)
+        roll = torch.einsum("tm,snm->stn", rpos.to(th), th.reshape(th.shape[0], n, -1))
+        roll = (
+            roll + p0.to(th)[:, None] * self.start_mean + p1.to(th)[:, None] * self.start_vel_mean
+        )
+        z = torch.cat([roll.reshape(-1, n), self.reference])
+        return torch.stack([z.amin(0), z.amax(0)]) * self.scale + self.loc
 
     def _apply(self, fn, *args, **kwargs):
         # .to(), .cuda(), .double(), ...: a new fitted state on the new device/dtype
@@ -974,22 +1201,48 @@ class InteractionPrimitive(ResizableBuffers):
         return out
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """As ``nn.Module.load_state_dict``; a fitted state is checked first as
+        :meth:`load` checks a file's (a ValueError names what is wrong), and states of
+        earlier versions are migrated."""
+        where = self.__dict__.pop("_load_where", "load_state_dict")
         sd = dict(state_dict)
-        if "theta_factor" in sd and "n_sample" not in sd:
+        if "theta_factor" in sd and "n_sample" not in sd and "demo_theta" in sd:
             # a file of an earlier version: its factor had one column per demonstration
             sd["n_sample"] = torch.tensor(int(sd["demo_theta"].shape[0]))
             sd["dropped_variance"] = torch.tensor(0.0, dtype=torch.float64)
         # files of versions before noise_var="auto" (and cov_reg="auto")
         for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS:
             sd.setdefault(name, torch.empty(0, dtype=torch.float64))
+        mu = sd.get("theta_mean")
+        if isinstance(mu, torch.Tensor) and mu.numel():  # a fitted state (not an unfitted one)
+            # files of versions that did not record the demonstrations' range (rebuilt below)
+            # or the DMP's gains (then not checked)
+            for name in ("demo_range", "dmp_gains"):
+                sd.setdefault(name, torch.empty(0, dtype=torch.float64))
+            check_model_state(self, sd, where)
         with _FIT_LOCK:
+            # what a load that fails its checks restores
+            kept = (dict(self._buffers), self._modules.get("env_likelihood"), self._prior)
+            kept += (self._stamp, self._noise_selection)
             # the loaded tensors are new ones: the fitted state in use is never written to
             for name in self._fitted_buffers():
                 self._buffers[name] = torch.empty(0, dtype=self._buffers[name].dtype)
             self._detach_env_for_load()
             self._noise_selection = None
             out = super().load_state_dict(sd, strict=strict, assign=assign)
-            self._rebuild_prior()
+            try:
+                if self.theta_mean.numel() and self.demo_range.numel() == 0:
+                    self._buffers["demo_range"] = self._demo_range_of_buffers()
+                prior = self._prior_of_buffers()
+                if prior is not None:
+                    check_prior(prior, int(self.demo_theta.shape[0]), where)
+            except (ValueError, RuntimeError):
+                self._buffers.update(kept[0])  # the model as it was before the load
+                if kept[1] is not None:
+                    self._modules["env_likelihood"] = kept[1]
+                self._prior, self._stamp, self._noise_selection = kept[2:]
+                raise
+            self._prior, self._stamp = prior, self._buffer_stamp()
         return out
 
     def _detach_env_for_load(self) -> None:
@@ -997,7 +1250,12 @@ class InteractionPrimitive(ResizableBuffers):
 
     # --- prediction (eqs 5, 9-14, 17-19) ----------------------------------------------------
     def _check_observed(self, observed, prior: FittedPrior) -> tuple[torch.Tensor, bool]:
-        obs = check_finite(as_tensor(observed, "observed", dtype=prior.loc.dtype), "observed")
+        obs = as_tensor(observed, "observed", dtype=prior.loc.dtype)
+        # plausible frames are finite: one pass over them where they are (the usual case)
+        rng = prior.input_range
+        plausible = rng is not None and rng.passes(obs, prior.observed_dofs)
+        if not plausible:
+            check_finite(obs, "observed")
         n = len(self.observed_dofs)
         check_rank(obs, "observed", (2, 3), f"(T', {n}) or (B, T', {n})")
         check_batch(obs, "observed", f"(B, T', {n})")
@@ -1008,6 +1266,8 @@ class InteractionPrimitive(ResizableBuffers):
             )
         if obs.shape[-2] < 3:
             raise ValueError(f"observed must have at least 3 frames, got shape {tuple(obs.shape)}")
+        if not plausible and rng is not None:  # warn or refuse, naming the DoF
+            rng.check("observed", obs, prior.observed_dofs)
         squeeze = obs.dim() == 2
         return (obs.unsqueeze(0) if squeeze else obs), squeeze
 
@@ -1022,14 +1282,24 @@ class InteractionPrimitive(ResizableBuffers):
 
         Args:
             observed: (T', n) or (B, T', n) frames of ``observed_dofs`` in original units.
-            env: (k,) or (B, k) environment parameters e* (EaIP only; ignored by the IP).
+            env: (k,) or (B, k) environment parameters e* (EaIP only; ignored by the IP); a
+                number where k = 1.
             start: optional (N,) or (B, N) start positions of all DoFs; by default the observed
                 DoFs start at their first observed frame and the others at the demonstrations'
                 mean start.
+
+        ``observed`` and ``start`` far outside the demonstrations' range warn, or are refused,
+        as ``plausible_range`` and ``strict_inputs`` say (the message names the DoF).
         """
         self._require_predictable()
         prior = self._prior  # read once: the whole prediction uses this state
         z_obs, squeeze = self.standardise_observed(observed, prior)
+        if start is not None:
+            # the prediction's own copy of the caller's start
+            start = check_finite(as_tensor(start, "start", dtype=z_obs.dtype), "start").clone()
+            check_start(start, z_obs.shape[0], prior.n_dofs)
+            if prior.input_range is not None:
+                prior.input_range.check("start", start)
         z_mean, chol, mean, pe, std_key = engine.predict(
             prior, z_obs, env if self.uses_env else None, start
         )
@@ -1039,7 +1309,9 @@ class InteractionPrimitive(ResizableBuffers):
         t_star, phase = pe.t_star, pe.phase
         if squeeze:
             mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
-        return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, std_key)
+        # the start is the prediction's own: its frames (z_obs is formed here) and start
+        y0 = (z_obs, start)
+        return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, std_key, y0)
 
     # --- the earlier private layout, delegated to the engine (tests and scripts written
     # against it keep working; new code reads ``model.prior`` and :mod:`eaip_torch.evidence`)

@@ -82,7 +82,8 @@ class StreamingPredictor:
     Args:
         model: a fitted :class:`InteractionPrimitive` or :class:`EnvironmentAdaptiveIP` with
             ``obs_space="position"``.
-        env: e* of shape (k,), required by an EaIP (fixed for the stream), ignored by an IP.
+        env: e* of shape (k,) (a number where k = 1), required by an EaIP (fixed for the
+            stream), ignored by an IP.
         start: optional (N,) start positions of every DoF in original units; by default the
             observed DoFs start at their first frame and the others at the demonstrations'
             mean start (or at the robot's measured state at frame 0), as in
@@ -95,6 +96,12 @@ class StreamingPredictor:
     Per frame, :meth:`observe` costs O(T + n r^2) and :meth:`predict` O(r^3 + T N r); the state
     is O(T + r^2) whatever the number of frames. The stream uses the model's fit as it was at
     construction or the last :meth:`reset` (see the module docstring).
+
+    What the stream is given (``env``, ``start``, :meth:`add_via`'s values) is copied: editing
+    the caller's tensors afterwards changes nothing. Frames, the robot's state, ``start`` and
+    via-point values far outside the demonstrations' range warn or are refused as the model's
+    ``plausible_range`` and ``strict_inputs`` say, naming the argument and the DoF; a
+    via-point that contradicts a standing one at the same step and DoF is refused.
     """
 
     def __init__(
@@ -119,11 +126,21 @@ class StreamingPredictor:
         self.model = model
         self._od = list(model.observed_dofs)
         if start is not None:
-            st = as_tensor(start, "start", dtype=model.prior.loc.dtype)
-            if st.shape != (model.n_dofs,):
-                raise ValueError(f"start must have shape ({model.n_dofs},), got {tuple(st.shape)}")
+            # a copy: what the stream was given stays put whatever the caller does with it
+            start = as_tensor(start, "start", dtype=model.prior.loc.dtype).clone()
+            if start.shape != (model.n_dofs,):
+                raise ValueError(
+                    f"start must have shape ({model.n_dofs},), got {tuple(start.shape)}"
+                )
         self._start_arg = start
-        self._env = env
+        if model.uses_env:
+            if env is None:
+                raise ValueError(
+                    f"env (e*) is required by StreamingPredictor for an EnvironmentAdaptiveIP: "
+                    f"shape ({model.prior.env_dim},), fixed for the stream"
+                )
+            env = as_tensor(env, "env", dtype=model.prior.loc.dtype).clone()
+        self._env = env if model.uses_env else None
         has_robot = robot_dofs is not None or len(model.observed_dofs) < model.n_dofs
         self._robot_dofs = (
             cond.check_dofs(robot_dofs, model.n_dofs, model.observed_dofs, "robot_dofs")
@@ -141,6 +158,7 @@ class StreamingPredictor:
             if robot_noise_var is None
             else cond.check_noise(robot_noise_var, "robot_noise_var")
         )
+        self._robot_key = tuple(self._robot_dofs)
         # handle -> (steps (K,), dofs, values (1, K, n) in original units, noise)
         self._vias: dict[int, tuple] = {}
         self._next_via = 0
@@ -152,13 +170,20 @@ class StreamingPredictor:
         dtype = prior.loc.dtype
         start = self._start_arg
         if start is not None:
-            st = as_tensor(start, "start", dtype=dtype)
+            st = start.to(dtype)
             start = prior.start_positions(torch.zeros(1, len(od), dtype=dtype), st)
+            if prior.input_range is not None:
+                prior.input_range.check("start", st)
         self._start = start
         # validates e*; the e* term's information at the prior mean (None for an IP)
         self._ez = prior.check_env(self._env, 1) if prior.uses_env else None
         if self._ez is not None:
-            warn_env_range(self.model, as_tensor(self._env, "env"))
+            warn_env_range(self.model, self._env)
+        if self._robot_noise_arg is not None and self._robot_dofs:
+            steps = torch.arange(1, prior.length)
+            cond.check_via_noise(
+                prior, steps, self._robot_dofs, self._robot_noise_arg, "robot_noise_var"
+            )
         self._env_info = None if self._ez is None else ev.environment(prior, self._ez)
         self._loc, self._scale = prior.obs_loc, prior.obs_scale
         rd = self._robot_dofs
@@ -249,8 +274,12 @@ class StreamingPredictor:
                 f"frame must have shape ({n},) (one frame of observed_dofs {self._od}), got "
                 f"shape {tuple(y.shape)}"
             )
-        if not bool(torch.isfinite(y).all()):
-            raise ValueError(f"frame contains NaN or inf: {y.tolist()} (shape ({n},))")
+        rng, od = self._prior.input_range, self._prior.observed_dofs
+        if rng is None or not rng.passes(y, od):  # (one pass: plausible frames are finite)
+            if not bool(torch.isfinite(y).all()):
+                raise ValueError(f"frame contains NaN or inf: {y.tolist()} (shape ({n},))")
+            if rng is not None:
+                rng.check("frame", y, od)
         return y
 
     def _check_robot(self, robot) -> torch.Tensor:
@@ -263,8 +292,12 @@ class StreamingPredictor:
                 f"robot must have shape ({n},) (the measured state of robot_dofs "
                 f"{self._robot_dofs}), got shape {tuple(q.shape)}"
             )
-        if not bool(torch.isfinite(q).all()):
-            raise ValueError(f"robot contains NaN or inf: {q.tolist()} (shape ({n},))")
+        rng = self._prior.input_range
+        if rng is None or not rng.passes(q, self._robot_key):
+            if not bool(torch.isfinite(q).all()):
+                raise ValueError(f"robot contains NaN or inf: {q.tolist()} (shape ({n},))")
+            if rng is not None:
+                rng.check("robot", q, self._robot_key)
         return (q - self._robot_loc) / self._robot_scale
 
     def observe(self, frame, robot=None) -> StreamingPredictor:
@@ -331,15 +364,36 @@ class StreamingPredictor:
         original units, or (n,) for an int step). Returns a handle for :meth:`remove_via`.
         May be called before or between frames."""
         p = self._prior
-        t, scalar = cond.check_steps(steps, p.length)
-        d = cond.check_dofs(dofs, p.n_dofs, p.observed_dofs)
-        nv = cond.check_noise(noise_var)
-        v = cond.check_values(values, None, t.numel(), len(d), scalar, p.loc.dtype)
+        t, d, v, nv = cond.check_via(p, steps, values, dofs, noise_var, None)
+        v = v.clone()  # the stream's own copy: it stays put whatever the caller does
+        for h, (t2, d2, v2, nv2) in self._vias.items():
+            self._check_agree(h, (t2, d2, v2, nv2), (t, d, v, nv))
         handle = self._next_via
         self._next_via += 1
         self._vias[handle] = (t, d, v, nv)
         self._via_info, self._cached = None, None
         return handle
+
+    def _check_agree(self, handle, old, new) -> None:
+        """Refuse a via-point that contradicts standing via-point ``handle`` at a step and DoF
+        they share (see :meth:`Prediction.condition`)."""
+        (t1, d1, v1, nv1), (t2, d2, v2, nv2) = old, new
+        scale = self._prior.scale
+        for j2, dof in enumerate(d2):
+            if dof not in d1:
+                continue
+            j1 = d1.index(dof)
+            tol = 4.0 * float((nv1 + nv2) ** 0.5 * scale[dof])
+            for k2, step in enumerate(t2.tolist()):
+                for k1 in torch.nonzero(t1 == step).reshape(-1).tolist():
+                    a, b = float(v1[0, k1, j1]), float(v2[0, k2, j2])
+                    if abs(a - b) > tol:
+                        raise ValueError(
+                            f"values: the via-point at step {step} of DoF {dof} ({b:.6g}) "
+                            f"contradicts standing via-point {handle} there ({a:.6g}): they "
+                            f"differ by {abs(a - b):.4g}, more than their noise allows "
+                            f"({tol:.3g}); remove_via({handle}) first"
+                        )
 
     def remove_via(self, handle: int) -> None:
         """Drop the via-point(s) that :meth:`add_via` returned ``handle`` for."""
@@ -400,5 +454,8 @@ class StreamingPredictor:
         else:
             mean = prior.mean_default_start(z_mean, self._first[None])[0]
         pe = self._phase
-        self._cached = Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, True)
+        # the stream's start is its own (never written after frame 0): the prediction's too
+        self._cached = Prediction(
+            mean, pe.phase, pe.t_star, prior, z_mean, chol, True, None, self._y0
+        )
         return self._cached

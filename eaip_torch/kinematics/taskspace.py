@@ -29,13 +29,14 @@ converge and gives the distance that remains (:class:`GripperViaResult`).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
-from .._checks import as_tensor, check_finite, check_int, check_positive
-from ..conditioning import check_steps
+from .._checks import InputRange, as_tensor, check_finite, check_int, check_positive
+from ..conditioning import check_steps, condition_on, own_mean
 from ..evidence import information
 from ..primitives import Prediction
 from .baxter import JOINT_LOWER, JOINT_UPPER, N_JOINTS, BaxterLeftArm, _default_arm
@@ -113,7 +114,47 @@ def _check_dofs(joint_dofs, prior) -> list[int]:
             f"joint_dofs must be {N_JOINTS} distinct DoF indices in [0, {n}) (s0, s1, e0, e1, "
             f"w0, w1, w2), got {joint_dofs!r}"
         )
+    observed = sorted(set(dofs) & set(prior.observed_dofs))
+    if observed:
+        # the partner's DoFs are observed, not the arm's: conditioning them moves nothing
+        # the robot executes, and a "converged" result would be about the wrong trajectory
+        raise ValueError(
+            f"joint_dofs must be the robot arm's DoFs, not observed ones: {observed} are among "
+            f"observed_dofs {list(prior.observed_dofs)} (the partner's), got {joint_dofs!r}"
+        )
     return dofs
+
+
+_AXES = ("coordinate x", "coordinate y", "coordinate z")
+
+
+def _gripper_range(prior, dofs: list[int], arm, cached: bool) -> InputRange | None:
+    """The demonstrations' range of the gripper position (x y z, m): over the mean
+    demonstration's path and the corners of the box of the joints' demonstrated ranges (the
+    FK of a box is not a box; its corners and the path bound what the demonstrations reach
+    closely enough to tell a target metres away). None where the prior has no range."""
+    rng = prior.input_range
+    if rng is None:
+        return None
+    key = ("gripper", tuple(dofs))
+    if cached and key in rng._kept:
+        return rng._kept[key]
+    lo, hi = rng.low[dofs], rng.high[dofs]
+    corners = torch.tensor(list(itertools.product(*zip(lo, hi, strict=True))), dtype=torch.float64)
+    path = (prior.reference * prior.scale + prior.loc)[:, dofs].detach().cpu().double()
+    pos = arm.forward_kinematics(torch.cat([corners, path])).position.detach()
+    out = InputRange(
+        pos.amin(0).numpy(),
+        pos.amax(0).numpy(),
+        margin=rng.margin,
+        strict=rng.strict,
+        warned=rng.warned,
+        labels=_AXES,
+        unit="m from the base frame's origin",
+    )
+    if cached:
+        rng._kept[key] = out
+    return out
 
 
 def _affine(prediction, steps: list[int], dofs: list[int]):
@@ -154,7 +195,8 @@ def gripper_via_points(
         targets: (K, 3) gripper positions in Baxter's base frame (m), or (B, K, 3) for a
             batched prediction; (3,) or (B, 3) where ``steps`` is an int.
         joint_dofs: the 7 DoF indices of s0, s1, e0, e1, w0, w1, w2; by default the
-            prediction's unobserved DoFs (the robot's), which must be 7.
+            prediction's unobserved DoFs (the robot's), which must be 7. Observed DoFs (the
+            partner's) are refused.
         noise_std: standard deviation of each target coordinate, m: how tightly it is held
             (see the module doc; > 0, as a hard constraint has no precision).
         tolerance: distance within which a target counts as hit, m.
@@ -166,12 +208,18 @@ def gripper_via_points(
     Returns:
         :class:`GripperViaResult`: the conditioned prediction, whether it converged and the
         distance that remains at each target.
+
+    Targets far outside the gripper's positions over the demonstrations (its path along the
+    mean demonstration and at the corners of the joints' demonstrated ranges) warn or are
+    refused, as the model's ``plausible_range`` and ``strict_inputs`` say. The prediction's
+    own latent posterior and start are used, whatever was done to its ``mean``.
     """
     if not isinstance(prediction, Prediction):
         raise TypeError(
             f"prediction must be an eaip_torch Prediction (from model.predict), got "
             f"{type(prediction).__name__}"
         )
+    default_arm = arm is None
     arm = arm or _default_arm()
     prior = prediction.prior
     length = prediction.mean.shape[-2]
@@ -185,11 +233,14 @@ def gripper_via_points(
     tolerance = check_positive(tolerance, "tolerance")
     max_iterations = check_int(max_iterations, "max_iterations", minimum=1)
     step_tolerance = check_positive(step_tolerance, "step_tolerance")
+    reach = _gripper_range(prior, dofs, arm, cached=default_arm)
+    if reach is not None:  # far outside what the demonstrations reach: warn, or refuse
+        reach.check("targets", target)
 
     b, k = target.shape[:2]
     offset, rows = _affine(prediction, steps_i, dofs)  # (B, K, 7), (B, K, 7, r)
     noise_var = torch.tensor(noise_std**2, dtype=dtype)
-    z0 = prediction.latent_mean  # (B, r): the original posterior, C0 = L0 L0^T
+    z0 = prediction._z_mean  # (B, r): the original posterior, C0 = L0 L0^T
     chol0 = prediction._chol
     alphas = 0.5 ** torch.arange(_LINE_SEARCH, dtype=dtype)  # step lengths 1, 1/2, ...
 
@@ -200,7 +251,7 @@ def gripper_via_points(
         return 0.5 * u.square().sum(-1) + 0.5 * misfit.square().sum((-1, -2)) / noise_var
 
     z_lin = z0
-    q_lin = _joints_at(prediction, steps_i, dofs)
+    q_lin = own_mean(prediction)[:, steps_i][..., dofs]  # the prediction's own, (B, K, 7)
     error_before = (arm.forward_kinematics(q_lin).position - target).norm(dim=-1)
     j_lin = cost(z_lin)
     current = prediction
@@ -211,8 +262,9 @@ def gripper_via_points(
         p, jac = arm.position_jacobian(q_lin)  # (B, K, 3), (B, K, 3, 7)
         b_rows = (jac @ rows).reshape(b, 3 * k, -1)  # (B, 3K, r)
         resid = target - p + (jac @ (q_lin - offset).unsqueeze(-1)).squeeze(-1)
-        current = prediction.condition_on(information(b_rows, resid.reshape(b, 3 * k), noise_var))
-        step = current.latent_mean - z_lin  # the Gauss-Newton step (B, r)
+        info = information(b_rows, resid.reshape(b, 3 * k), noise_var)
+        current = condition_on(prediction, info, "targets", target, "m")
+        step = current._z_mean - z_lin  # the Gauss-Newton step (B, r)
         # damping: the longest of the steps 1, 1/2, ... that lowers the objective (a full
         # step near the solution, so the fixed point is the undamped one)
         j_try = cost(z_lin + alphas[:, None, None] * step)  # (A, B)
