@@ -432,6 +432,18 @@ def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
                 f"steps); no fit of S={n_demos} demonstrations of T={t} frames gives more than "
                 f"{bound:.3g} ({_SPREAD_LIMIT:g} sqrt(S T)): the state is refused"
             )
+    # the frames' precision W^T W / noise_var beside I must still be factored in float64: the
+    # floor of Prediction.condition's via-points (100 eps r |w|^2), for the observed DoFs' rows
+    rows = prior.obs_pos_rows.detach()
+    r = prior.rank
+    w2 = float(rows.reshape(rows.shape[0], -1, r).square().sum(-1).max()) if rows.numel() else 0.0
+    floor = 100.0 * float(torch.finfo(rows.dtype).eps) * r * w2
+    if float(nv) < floor:
+        raise ValueError(
+            f"{where}: the noise variance in effect ({float(nv):.3g}: noise_var, or "
+            f"noise_selected where the config says 'auto') is below {floor:.3g}, the smallest "
+            "whose frames' precision float64 can factor (100 eps r |w|^2)"
+        )
     if env and prior.uses_env:
         # the same for e* (standardised over S demonstrations: none beyond sqrt(S)): what the
         # likelihood predicts at the prior mean, and the prior's spread of it
