@@ -428,3 +428,109 @@ def test_conditioning_gives_a_psd_posterior_or_a_clear_error(d, m, batch, noise,
     assert sym.max(initial=0.0) < 1e-9
     eig = np.linalg.eigvalsh(c) if c.size else np.zeros(0)
     assert eig.min(initial=0.0) > -1e-8 * max(1.0, float(np.abs(cov.numpy()).max(initial=1.0)))
+
+
+# --- hostile inputs at run time and in checkpoints (issue 23's probes) --------------------------
+# what the robot is given, at every scale a wrong unit or a corrupted message gives, each named
+# by its argument in the warning or the error; each probe is (input, how it is given)
+PROBES = ("observed", "start", "robot", "values", "standing values", "frame")
+SCALES = st.sampled_from([1.0, 1e3, 1e6, 1e50, 1e200, -1e6])
+
+
+def _probe(model, d, probe: str, scale: float):
+    obs = d.test[0, :20, :1]
+    y = d.test[0, :, 1]
+    if probe == "observed":
+        return model.predict(obs * scale, env=d.test_env[0])
+    if probe == "start":
+        return model.predict(obs, env=d.test_env[0], start=[float(obs[0, 0]), 50.0 * scale])
+    if probe == "values":
+        return model.predict(obs, env=d.test_env[0]).condition([30], [[float(y[30]) * scale]])
+    stream = ep.StreamingPredictor(model, env=d.test_env[0])
+    if probe == "standing values":
+        stream.add_via(30, [float(y[30]) * scale])
+    for k, f in enumerate(obs):
+        robot = y[k : k + 1] * scale if probe == "robot" else None
+        stream.observe(f * scale if probe == "frame" else f, robot=robot)
+    return stream.predict()
+
+
+@SMALL
+@given(probe=st.sampled_from(PROBES), scale=SCALES, strict=st.booleans())
+def test_implausible_inputs_warn_or_are_refused_by_their_name(toy_model, probe, scale, strict):
+    import warnings
+
+    model, d = toy_model
+    model = ep.EnvironmentAdaptiveIP.load(_saved(model))  # a fresh model: warnings once each
+    model.strict_inputs = strict
+    name = "values" if probe == "standing values" else probe
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        try:
+            pred = _probe(model, d, probe, scale)
+        except ValueError as err:
+            event(f"refused {probe}")
+            assert str(err).startswith(name), str(err)
+            return
+    event(f"predicted {probe}")
+    assert bool(torch.isfinite(pred.mean).all()) and bool(torch.isfinite(pred.std).all())
+    ours = [str(w.message) for w in seen if "demonstrations' range" in str(w.message)]
+    assert all(m.startswith(f"{name}: DoF") for m in ours), ours
+    if scale in (1e3, 1e6, -1e6):  # far beyond one width of the toy's 0-360 px: said
+        assert ours and not strict
+
+
+_SAVED = {}
+
+
+def _saved(model) -> Path:
+    if id(model) not in _SAVED:
+        path = Path(tempfile.mkdtemp()) / "m.pt"
+        model.save(path)
+        _SAVED[id(model)] = path
+    return _SAVED[id(model)]
+
+
+@SMALL
+@given(data=st.data())
+def test_scaled_checkpoint_values_and_config_sizes_are_refused_or_load_finite(
+    saved_model, tmp_path, data
+):
+    """A state tensor scaled (its shape kept) or a config size made huge: refused with a
+    ValueError naming the file, or loaded whole and predicting finitely."""
+    raw, d = saved_model
+    payload = torch.load(io.BytesIO(raw), weights_only=True)
+    if data.draw(st.booleans()):
+        key = data.draw(
+            st.sampled_from(
+                sorted(
+                    k
+                    for k, v in payload["state_dict"].items()
+                    if v.is_floating_point() and v.numel()
+                )
+            )
+        )
+        factor = data.draw(st.sampled_from([1e150, 1e-300, -1.0, 0.0, 1e6]))
+        payload["state_dict"][key] = payload["state_dict"][key] * factor
+    else:
+        key = data.draw(
+            st.sampled_from(
+                ["n_basis", "phase_candidates", "savgol_window", "max_rank", "alpha_y", "tau"]
+            )
+        )
+        # (sizes past the cap whose allocation would still be harmless were the cap lost: the
+        # 10**9 of a crafted file is test_trust's, with the allocation guarded)
+        payload["config"][key] = data.draw(st.sampled_from([10**5, 5000, 3, 50.0]))
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    path = tmp_path / "s.pt"
+    path.write_bytes(buf.getvalue())
+    try:
+        model = ep.InteractionPrimitive.load(path)
+    except ValueError as err:
+        event("load refused")
+        assert "s.pt" in str(err)
+        return
+    event("loaded")
+    pred = model.predict(d.test[:1, :20, :1], env=d.test_env[:1])
+    assert bool(torch.isfinite(pred.mean).all()) and bool(torch.isfinite(pred.std).all())

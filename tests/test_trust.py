@@ -301,11 +301,10 @@ def test_observations_far_outside_the_demonstrations_raise_instead_of_nan(fitted
     m, d = fitted
     with pytest.raises(ValueError, match="observed lies far outside the demonstrations"):
         m.predict(_obs(d) * 1e200, env=d.test_env[:3])
-    stream = ep.StreamingPredictor(m, env=d.test_env[0])
-    for frame in _obs(d, 1)[0] * 1e200:
-        stream.observe(frame)
-    with pytest.raises(ValueError, match="observed lies far outside"):
-        stream.predict()
+    stream = ep.StreamingPredictor(m, env=d.test_env[0])  # refused at the frame, by its name
+    with pytest.raises(ValueError, match="frame lies far outside the demonstrations: DoF 0"):
+        stream.observe(_obs(d, 1)[0, 0] * 1e200)
+    assert stream.n_frames == 0
     ok = m.predict(_obs(d), env=d.test_env[:3])  # the same model still answers finitely
     assert bool(torch.isfinite(ok.mean).all()) and bool(torch.isfinite(ok.std).all())
 
@@ -342,3 +341,413 @@ def test_env_warning_when_every_demonstration_shares_one_env(small_toy):
     m = ep.EnvironmentAdaptiveIP([0]).fit(d.train, torch.full_like(d.train_env, 200.0))
     with pytest.warns(UserWarning, match=r"one value 200 every training demonstration has, by 5"):
         m.predict(_obs(d, 1), env=[[205.0]])
+
+
+# === issue 23: plausible inputs, values that stay put, checkpoints checked before use ========
+def _quiet():
+    """A context in which any warning fails the test."""
+    ctx = warnings.catch_warnings()
+    ctx.__enter__()
+    warnings.simplefilter("error")
+    return ctx
+
+
+@pytest.fixture
+def ip(small_toy):
+    """A fresh IP per test (the plausibility warnings are once per model)."""
+    return ep.InteractionPrimitive([0], noise_var=1e-2).fit(small_toy.train)
+
+
+def _frames(d, n=30):
+    return d.test[0, :n, :1]
+
+
+# --- 1. plausibility of what the robot is given -----------------------------------------------
+def test_observations_far_outside_the_demonstrations_warn_once_naming_the_dof(ip, small_toy):
+    d = small_toy
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the test movement: inside the range, quiet
+        ip.predict(_frames(d))
+        ip.predict(d.test[:, :30, :1])
+    with pytest.warns(
+        UserWarning,
+        match=r"observed: DoF 0 = .* lies above the demonstrations' "
+        r"range \[.*\] by .* times its width \(more than plausible_range=1\)",
+    ):
+        ip.predict(_frames(d) * 1000)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per model and input
+        ip.predict(_frames(d) * 1000)
+    with pytest.warns(UserWarning, match=r"start: DoF 1 = -5e\+04 lies below"):
+        ip.predict(_frames(d), start=[float(d.test[0, 0, 0]), -5e4])
+
+
+def test_strict_inputs_refuses_what_would_warn_and_can_be_set_on_a_fitted_model(
+    small_toy, tmp_path
+):
+    d = small_toy
+    m = ep.InteractionPrimitive([0], noise_var=1e-2, strict_inputs=True).fit(d.train)
+    with pytest.raises(ValueError, match=r"observed: DoF 0 .*refused because strict_inputs=True"):
+        m.predict(_frames(d) * 1000)
+    with pytest.raises(ValueError, match=r"observed: DoF 0"):  # every time, not once
+        m.predict(_frames(d) * 1000)
+    m.save(tmp_path / "m.pt")
+    back = ep.InteractionPrimitive.load(tmp_path / "m.pt")
+    assert back.strict_inputs is True and back.config["strict_inputs"] is True
+    with pytest.raises(ValueError, match="strict_inputs=True"):
+        back.predict(_frames(d) * 1000)
+    back.strict_inputs = False
+    back.plausible_range = 2000.0  # 1000x the toy's positions lies within 2000 widths
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        back.predict(_frames(d) * 1000)
+    back.plausible_range = None  # no check at all
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        back.predict(_frames(d) * 1e6)
+    with pytest.raises(ValueError, match="plausible_range must be a finite number >= 0"):
+        back.plausible_range = -1.0
+    with pytest.raises(TypeError, match="strict_inputs must be a bool"):
+        ep.InteractionPrimitive([0], strict_inputs="yes")
+
+
+def test_the_robots_measured_state_and_a_streams_start_are_checked(ip, small_toy):
+    d = small_toy
+    y = d.test[0, :, 1]
+    stream = ep.StreamingPredictor(ip)
+    stream.observe(d.test[0, 0, :1], robot=y[:1])
+    with pytest.warns(UserWarning, match=r"robot: DoF 1 = 1e\+06 lies above"):
+        stream.observe(d.test[0, 1, :1], robot=y[1:2] + 1e6)
+    ip.strict_inputs = True
+    strict = ep.StreamingPredictor(ip)
+    strict.observe(d.test[0, 0, :1], robot=y[:1])
+    with pytest.raises(ValueError, match=r"robot: DoF 1 .*strict_inputs=True"):
+        strict.observe(d.test[0, 1, :1], robot=y[1:2] + 1e6)
+    assert strict.n_frames == 1  # the refused frame left the state as it was
+    with pytest.raises(ValueError, match=r"frame: DoF 0"):
+        strict.observe(d.test[0, 1, :1] * 1000)
+    with pytest.raises(ValueError, match=r"start: DoF 1"):
+        ep.StreamingPredictor(ip, start=[float(d.test[0, 0, 0]), 1e6])
+
+
+def test_via_points_and_standing_via_points_far_outside_warn_or_are_refused(ip, small_toy):
+    d = small_toy
+    pred = ip.predict(_frames(d))
+    with pytest.warns(UserWarning, match=r"values: DoF 1 = 4e\+04 lies above"):
+        pred.condition([60], [[4e4]])
+    ip.strict_inputs = True
+    pred = ip.predict(_frames(d))
+    with pytest.raises(ValueError, match=r"values: DoF 1 .*strict_inputs=True"):
+        pred.condition([60], [[4e4]])
+    with pytest.raises(ValueError, match=r"values: DoF 1 .*strict_inputs=True"):
+        ep.StreamingPredictor(ip).add_via(60, [4e4])
+
+
+def test_contradictory_via_points_at_one_step_are_refused(ip, small_toy):
+    d = small_toy
+    pred = ip.predict(_frames(d))
+    with pytest.raises(ValueError, match=r"step 100 of DoF 1 contradict each other: \[0\.0, 300"):
+        pred.condition([100, 100], [[0.0], [300.0]])
+    with pytest.raises(ValueError, match=r"step 100 of DoF 1 \(item 1\) contradict"):
+        ip.predict(d.test[:2, :30, :1]).condition([100, -20], [[[5.0], [5.0]], [[5.0], [9.0]]])
+    # the same point said twice is one point: conditioning on it equals conditioning once
+    # on it with half its noise (two rows of the same value)
+    twice = pred.condition([100, 100], [[200.0], [200.0]], noise_var=1e-4)
+    once = pred.condition([100], [[200.0]], noise_var=0.5e-4)
+    torch.testing.assert_close(twice.mean, once.mean, rtol=0, atol=1e-9 * 360)
+    stream = ep.StreamingPredictor(ip)
+    h = stream.add_via(100, [0.0])
+    with pytest.raises(ValueError, match=rf"contradicts standing via-point {h}.*remove_via"):
+        stream.add_via([50, 100], [[10.0], [300.0]])
+    stream.add_via(100, [0.0])  # agrees: allowed
+    assert len(stream.via_points) == 2
+
+
+# --- 2. values that stay put ------------------------------------------------------------------
+def _stream_mean(m, d, **kw):
+    s = ep.StreamingPredictor(m, **kw)
+    for f in d.test[0, :20, :1]:
+        s.observe(f)
+    return s.predict().mean.clone()
+
+
+def test_a_stream_copies_its_via_points_start_and_env(small_toy):
+    d = small_toy
+    m = ep.EnvironmentAdaptiveIP([0], noise_var=1e-2, env_noise_var=0.05).fit(d.train, d.train_env)
+    env = d.test_env[0].clone()
+    start = d.test[0, 0].clone()
+    v = torch.tensor([179.5], dtype=torch.float64)
+    ref = ep.StreamingPredictor(m, env=env.clone(), start=start.clone())
+    ref.add_via(100, v.clone())
+    s = ep.StreamingPredictor(m, env=env, start=start)
+    s.add_via(100, v)
+    v.fill_(-1e4)
+    start.fill_(1e4)
+    env.fill_(-1e4)
+    s.reset()
+    ref.reset()
+    for f in d.test[0, :20, :1]:
+        s.observe(f)
+        ref.observe(f)
+    assert torch.equal(s.predict().mean, ref.predict().mean)
+    assert float(s.via_points[0][2][0, 0]) == 179.5
+
+
+def test_conditioning_works_from_the_predictions_own_copy(ip, small_toy):
+    d = small_toy
+    pred = ip.predict(d.test[:2, :30, :1])
+    want = pred.condition([100], [[[200.0]], [[220.0]]])
+    limits = pred.within_limits([-1e9], [150.0])
+    pred.mean.add_(1000)
+    pred.latent_mean.add_(5.0)  # a copy: the prediction keeps its own
+    got = pred.condition([100], [[[200.0]], [[220.0]]])
+    assert torch.equal(got.mean, want.mean)
+    # at the via-points, not 1000 px off (noise_var 1e-6: within about 1e-3 of the DoF's spread)
+    at = torch.tensor([200.0, 220.0], dtype=torch.float64)
+    assert float((got.mean[:, 100, 1] - at).abs().max()) < 1e-2 * float(ip.scale[1])
+    again, report = pred.within_limits([-1e9], [150.0])
+    assert torch.equal(again.mean, limits[0].mean) and report == limits[1]
+    # a conditioned prediction shares no tensor the caller can edit with the original
+    got.t_star.add_(7)
+    assert not torch.equal(got.t_star, pred.t_star)
+
+
+def test_in_place_edits_of_fitted_buffers_are_what_predicts_and_what_is_saved(small_toy, tmp_path):
+    d = small_toy
+    m = ep.InteractionPrimitive([0], noise_var=1e-2).fit(d.train)
+    before = m.predict(_frames(d))
+    post = before.posterior.mean.clone()
+    m.theta_mean.add_(0.5)
+    edited = m.predict(_frames(d))
+    assert float((edited.mean - before.mean).abs().max()) > 1.0  # the edit is taken up
+    assert torch.equal(before.posterior.mean, post)  # a prediction made before keeps its state
+    m.save(tmp_path / "m.pt")
+    back = ep.InteractionPrimitive.load(tmp_path / "m.pt")
+    assert torch.equal(back.predict(_frames(d)).mean, edited.mean)
+    m.scale = torch.zeros_like(m.scale)  # an assignment too, checked as a load checks it
+    with pytest.raises(ValueError, match=r"\['scale'\] changed in place.*'scale' must be > 0"):
+        m.predict(_frames(d))
+    with pytest.raises(ValueError, match="'scale' must be > 0"):
+        m.save(tmp_path / "bad.pt")
+    assert not (tmp_path / "bad.pt").exists()
+
+
+# --- 3. checkpoints checked before use --------------------------------------------------------
+def _sd(p):
+    return p["state_dict"]
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda p: _sd(p)["noise_selected"].fill_(-0.5), r"'noise_selected'.* must be > 0"),
+        (
+            lambda p: _sd(p)["noise_selected"].fill_(1e-300),
+            r"\(1e-300: noise_var, or noise_selected .*\) is below",
+        ),
+        (
+            lambda p: _sd(p).__setitem__("noise_selected", torch.empty(0)),
+            r"noise_var='auto' but state 'noise_selected' is empty",
+        ),
+        (lambda p: _sd(p)["dmp.widths"].zero_(), r"'dmp\.widths'.*differs from the basis"),
+        (lambda p: _sd(p)["dmp.widths"].fill_(-1.0), r"'dmp\.widths'.*widths must be > 0"),
+        (lambda p: p["config"].__setitem__("alpha_y", 50.0), r"alpha_y=50.0.*differ from"),
+        (lambda p: p["config"].__setitem__("tau", 2.0), r"'dmp\.centres'.*tau=2\.0"),
+        (lambda p: _sd(p)["theta_factor"].mul_(1e150), r"theta_factor put the prior spread"),
+        (lambda p: _sd(p)["theta_mean"].fill_(1e200), r"theta_mean.* non-finite|prior mean"),
+        (lambda p: _sd(p)["start_vel_mean"].fill_(1e200), r"start_vel_mean"),
+        (lambda p: _sd(p)["rate"].fill_(1e300), r"'rate' must lie in \(0, T/3\]"),
+        (lambda p: _sd(p)["forcing_scale"].fill_(1e-300), r"'forcing_scale' must be > 0"),
+        (lambda p: _sd(p)["scale"].fill_(1e-300), r"'scale' must be > 0"),
+        (lambda p: _sd(p)["n_sample"].fill_(0), r"'n_sample' must be a whole number"),
+        (lambda p: _sd(p)["n_sample"].fill_(100), r"'n_sample' must be a whole number"),
+        (lambda p: _sd(p)["dropped_variance"].fill_(2.0), r"'dropped_variance'"),
+        (lambda p: p["config"].__setitem__("cov_reg", "auto"), r"cov_reg='auto'.*empty"),
+        (lambda p: p["config"].__setitem__("max_rank", 2), r"max_rank=2"),
+        (
+            lambda p: _sd(p).__setitem__("demo_range", _sd(p)["demo_range"].flip(0)),
+            r"'demo_range'.*low <= high",
+        ),
+    ],
+)
+def test_values_the_maths_needs_are_checked_at_load(fitted, tmp_path, edit, message):
+    m, _ = fitted
+    path = _tampered(m, tmp_path, edit)
+    with pytest.raises(ValueError, match=message) as err:
+        ep.EnvironmentAdaptiveIP.load(path)
+    assert str(err.value).startswith(str(path))
+    assert "_LinAlgError" not in str(err.value) and "observed lies" not in str(err.value)
+
+
+def test_a_huge_config_size_is_refused_before_anything_is_allocated(fitted, tmp_path, monkeypatch):
+    m, _ = fitted
+    built = []
+    real = ep.dmp.DMP.__init__
+
+    def spy(self, n_basis=20, *args, **kwargs):
+        built.append(n_basis)
+        if n_basis > 10**6:
+            raise AssertionError(f"a DMP of n_basis={n_basis} was built (8 GB of basis)")
+        real(self, n_basis, *args, **kwargs)
+
+    monkeypatch.setattr(ep.dmp.DMP, "__init__", spy)
+    for key in ("n_basis", "phase_candidates", "savgol_window"):
+        path = _tampered(m, tmp_path, lambda p, k=key: p["config"].__setitem__(k, 10**9))
+        assert path.stat().st_size < 100_000
+        with pytest.raises(ValueError, match=rf"{key}=1000000000 exceeds the \d+ values the file"):
+            ep.EnvironmentAdaptiveIP.load(path)
+    assert all(n <= 10**6 for n in built)
+
+
+def test_a_stored_view_larger_than_its_data_is_refused(fitted, tmp_path):
+    m, _ = fitted
+    path = _tampered(
+        m,
+        tmp_path,
+        lambda p: _sd(p).__setitem__(
+            "demo_theta", torch.zeros(1, dtype=torch.float64).expand(10**5, 42)
+        ),
+    )
+    with pytest.raises(ValueError, match=r"'demo_theta' of shape \(100000, 42\) is a view"):
+        ep.EnvironmentAdaptiveIP.load(path)
+
+
+def test_load_state_dict_checks_the_state_and_names_the_buffer(fitted):
+    m, d = fitted
+    sd = m.state_dict()
+    sd["theta_mean"] = torch.full_like(sd["theta_mean"], math.nan)
+    fresh = ep.EnvironmentAdaptiveIP._from_config(m.config)
+    with pytest.raises(ValueError, match=r"load_state_dict: state 'theta_mean' holds \d+ NaN"):
+        fresh.load_state_dict(sd)
+    assert not fresh.is_fitted
+    fresh.load_state_dict(m.state_dict())
+    obs = _obs(d, 1)
+    want = fresh.predict(obs, env=d.test_env[:1]).mean
+    sd = m.state_dict()
+    sd["theta_factor"] = sd["theta_factor"] * 1e150
+    with pytest.raises(ValueError, match="load_state_dict: theta_factor put the prior spread"):
+        fresh.load_state_dict(sd)
+    # nothing half-loaded: the model is as it was before the load
+    assert torch.equal(fresh.predict(obs, env=d.test_env[:1]).mean, want)
+    assert torch.equal(fresh.theta_factor, m.theta_factor)
+
+
+def test_a_file_without_the_recorded_range_and_gains_loads_and_is_still_checked(fitted, tmp_path):
+    """Files of versions before the demonstrations' range and the DMP gains were recorded:
+    the range comes back from the demonstrations' parameters, the gains are not checked."""
+    m, d = fitted
+
+    def old(p):
+        del _sd(p)["demo_range"], _sd(p)["dmp_gains"]
+
+    back = ep.EnvironmentAdaptiveIP.load(_tampered(m, tmp_path, old))
+    assert back.dmp_gains.numel() == 0
+    # the rebuilt range is the rollouts' and the mean demonstration's: within the toy's
+    # frames of the recorded range (a DMP rollout reproduces its demonstration to a fraction
+    # of the DoF's spread)
+    torch.testing.assert_close(back.demo_range, m.demo_range, rtol=0, atol=0.05 * 360)
+    obs = _obs(d, 1)
+    assert torch.equal(
+        back.predict(obs, env=d.test_env[:1]).mean, m.predict(obs, env=d.test_env[:1]).mean
+    )
+    with pytest.warns(UserWarning, match="observed: DoF 0"):
+        back.predict(obs * 1000, env=d.test_env[:1])
+
+
+# --- 4. the "auto" fallback with too few demonstrations ---------------------------------------
+def test_auto_noise_with_two_demonstrations_warns_and_says_so_in_the_summary(
+    fitted, small_toy, tmp_path
+):
+    d = small_toy
+    with pytest.warns(
+        UserWarning,
+        match=r"'auto' needs at least 3 .* got S=2: it fell back to "
+        r"noise_var=0\.01, env_noise_var=",
+    ):
+        m = ep.EnvironmentAdaptiveIP([0]).fit(d.train[:2], d.train_env[:2])
+    why = m.summary()["noise_selection"]["fallback"]
+    assert "S=2" in why and "noise_var=0.01" in why
+    m.save(tmp_path / "m.pt")
+    back = ep.EnvironmentAdaptiveIP.load(tmp_path / "m.pt")
+    assert back.summary()["noise_selection"]["fallback"] == why
+    assert fitted[0].summary()["noise_selection"]["fallback"] is None  # S=12: chosen
+
+
+# --- 5. clear errors, named by the argument ---------------------------------------------------
+def test_errors_name_the_argument_that_caused_them(ip, small_toy):
+    d = small_toy
+    pred = ip.predict(_frames(d))
+    with pytest.raises(ValueError, match=r"^values lies far outside the demonstrations: DoF 1"):
+        pred.condition([60], [[1e200]])
+    with pytest.raises(ValueError, match=r"^values lies far outside"):
+        ep.StreamingPredictor(ip).add_via(60, [1e200])
+    with pytest.raises(ValueError, match=r"noise_var=1e-300 is below .*use noise_var >=") as err:
+        pred.condition([60], [[200.0]], noise_var=1e-300)
+    assert "lam" not in str(err.value)
+    with pytest.raises(ValueError, match=r"noise_var=1e-300 is below"):
+        pred.within_limits([-1e9], [150.0], noise_var=1e-300)
+    with pytest.raises(ValueError, match=r"robot_noise_var=1e-300 is below"):
+        ep.StreamingPredictor(ip, robot_noise_var=1e-300)
+    pred.condition([60], [[200.0]], noise_var=1e-12)  # small, but above the floor: exact
+
+
+def test_a_broken_state_is_not_blamed_on_the_observation():
+    from eaip_torch._checks import check_posterior
+
+    z = torch.full((1, 3), math.nan, dtype=torch.float64)
+    with pytest.raises(
+        ValueError,
+        match=r"^the posterior mean is not finite although observed "
+        r"lies within 1\.5 .*fitted state",
+    ):
+        check_posterior(z, torch.tensor([[1.5, -0.5]]))
+
+
+# --- 6. a scalar env; a stream's missing env ----------------------------------------------------
+def test_a_scalar_env_is_accepted_and_a_streams_missing_env_is_named(fitted, small_toy):
+    m, d = fitted
+    e = float(d.test_env[0, 0])
+    obs = _obs(d, 1)[0]
+    assert torch.equal(m.predict(obs, env=e).mean, m.predict(obs, env=[e]).mean)
+    a, b = ep.StreamingPredictor(m, env=e), ep.StreamingPredictor(m, env=[e])
+    for f in obs:
+        a.observe(f)
+        b.observe(f)
+    assert torch.equal(a.predict().mean, b.predict().mean)
+    with pytest.raises(ValueError, match=r"env \(e\*\) is required by StreamingPredictor"):
+        ep.StreamingPredictor(m)
+
+
+# --- gripper targets (Baxter's arm: 6 observed DoFs, then the 7 joints) -------------------------
+@pytest.fixture(scope="module")
+def arm_pred():
+    g = torch.Generator().manual_seed(0)
+    t = torch.linspace(0, 1, 60, dtype=torch.float64)
+    amp = torch.rand(8, 13, generator=g, dtype=torch.float64)
+    pose = torch.tensor([0.0] * 6 + [0.0, -0.5, 0.0, 1.0, 0.0, 0.5, 0.0], dtype=torch.float64)
+    demos = pose + 0.3 * amp[:, None, :] * torch.sin(math.pi * t)[None, :, None]
+    m = ep.InteractionPrimitive(list(range(6)), noise_var=1e-2).fit(demos)
+    return m, demos
+
+
+def test_gripper_targets_are_checked_and_the_partners_dofs_are_not_joints(arm_pred):
+    from eaip_torch.kinematics import BaxterLeftArm, gripper_via_points
+
+    m, demos = arm_pred
+    pred = m.predict(demos[0, :20, :6])
+    reach = BaxterLeftArm().forward_kinematics(pred.mean[-1, 6:]).position
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gripper_via_points(pred, -1, reach, max_iterations=2)  # where it goes anyway: quiet
+    with pytest.warns(UserWarning, match=r"targets: coordinate x = 30 lies above"):
+        gripper_via_points(pred, -1, [30.0, 0.0, 0.0], max_iterations=2)
+    with pytest.raises(ValueError, match=r"^targets lies far outside .* m from the base frame"):
+        gripper_via_points(pred, -1, [1e200, 0.0, 0.0], max_iterations=2)
+    with pytest.raises(
+        ValueError, match=r"joint_dofs must be the robot arm's DoFs.*\[0, 1, 2, 3, 4, 5\]"
+    ):
+        gripper_via_points(pred, -1, reach, joint_dofs=range(7))
+    m.strict_inputs = True
+    with pytest.raises(ValueError, match=r"targets: coordinate x .*strict_inputs=True"):
+        gripper_via_points(m.predict(demos[0, :20, :6]), -1, [30.0, 0.0, 0.0], max_iterations=2)
+    m.strict_inputs = False
