@@ -340,7 +340,7 @@ def condition(pred, steps, values, dofs=None, noise_var=1e-6):
     b = None if pred._squeeze else int(pred._z_mean.shape[0])
     t, d, v, nv = check_via(p, steps, values, dofs, noise_var, b)
     zv = (v - p.loc[d]) / p.scale[d]
-    info = ev.via_points(p, t, d, zv, start_positions(pred), nv)
+    info = ev.via_points(p, t, d, zv, start_positions(pred), nv, pred._present)
     return condition_on(pred, info, "values", zv)
 
 

@@ -425,16 +425,20 @@ class StreamingPredictor:
         """The DoFs whose measured state :meth:`observe` takes as ``robot``."""
         return list(self._robot_dofs)
 
-    def _standing_information(self):
-        """The standing via-points' Information for this movement's start (or None)."""
+    def _standing_information(self, now=None):
+        """The standing via-points' Information for this movement's start (or None), on the
+        rollout continued from the present ``now`` where there is one (formed per frame: the
+        present moves), else kept for the movement."""
         if not self._vias:
             return None
-        if self._via_info is None:
+        if self._via_info is None or now is not None:
             info = None
             p = self._prior
             for t, d, v, nv in self._vias.values():
                 zv = (v - p.loc[d]) / p.scale[d]
-                info = info + ev.via_points(p, t, d, zv, self._y0, nv)
+                info = info + ev.via_points(p, t, d, zv, self._y0, nv, now)
+            if now is not None:
+                return info
             self._via_info = info
         return self._via_info
 
@@ -467,9 +471,11 @@ class StreamingPredictor:
         if self._cached is not None:
             return self._cached
         prior = self._prior
+        pe = self._phase
+        now = self._present_state(pe.t_star)  # the via-points' rows hold on the continuation
         zero = torch.zeros(1, dtype=self._eta.dtype)
         frames = ev.Information(self._lam[None], self._eta[None], zero, zero, 0)
-        frames = frames + self._standing_information()
+        frames = frames + self._standing_information(now)
         # eq 14 through the same function as predict (e* relinearised as it does)
         z_mean, chol = engine.conditioned(prior, frames, self._ez, self._env_info)
         z_mean = check_posterior(z_mean, self._first)  # never a silent NaN/inf
@@ -477,8 +483,6 @@ class StreamingPredictor:
             mean = prior.mean_trajectory(self._y0, z_mean)[0]
         else:
             mean = prior.mean_default_start(z_mean, self._first[None])[0]
-        pe = self._phase
-        now = self._present_state(pe.t_star)
         mean = present.apply_mean(prior, now, mean[None], z_mean)[0]
         # the stream's start is its own (never written after frame 0): the prediction's too
         self._cached = Prediction(

@@ -384,8 +384,10 @@ def test_learned_hyperparameters_belong_to_the_model_that_predicts():
             with torch.no_grad():
                 mean, chol, prior, now = learner.held_out_prediction(fold, j, 30)
             obs = tr.raw[j][:30, list(model.observed_dofs)]
-            pred = public.predict(obs, env=tr.env[j])
-            assert int(pred.t_star) == int(learner._fold_phase(fold, 30)[j])
+            # at the phase the learner holds fixed (found under the initial values)
+            t_fixed = int(learner._fold_phase(fold, 30)[j])
+            pred = public.predict(obs, env=tr.env[j], t_star=t_fixed)
+            assert int(pred.t_star) == t_fixed
             assert torch.allclose(pred.mean, mean[0], rtol=1e-9, atol=1e-9)
             band = predictive_variance(prior, chol, now).sqrt()[0]
             assert torch.allclose(pred.std, band, rtol=1e-9, atol=1e-12)
@@ -525,7 +527,9 @@ def test_a_single_predictions_candidate_set_is_kept_once_within_the_budget(small
     first = m.predict(obs[0], env=env)
     sets = [k for k in m.prior.strategy.tables if k[0] == "set"]
     again = m.predict(obs[0], env=env)
-    assert len(sets) == 1 and [k for k in m.prior.strategy.tables if k[0] == "set"] == sets
+    # one set per round of the coarse-to-fine search (or one where the phase prior leaves a
+    # single round), and the same window again adds none
+    assert 1 <= len(sets) <= 4 and [k for k in m.prior.strategy.tables if k[0] == "set"] == sets
     assert m.prior.strategy.nbytes <= m.prior.strategy.max_bytes
     m.prediction_strategy = KeptTables(max_bytes=2**16)  # a set (~0.4 MB) > 2**16 / 128
     small = m.predict(obs[0], env=env)

@@ -230,7 +230,8 @@ def test_a_load_of_nothing_with_strict_false_leaves_an_unfitted_model(fixture, r
     m.load_state_dict(fitted.state_dict())
     before = {k: v.dtype for k, v in m.named_buffers(recurse=False)}
     result = m.load_state_dict({}, strict=False)
-    own = set(before) - {*_SELECTION_BUFFERS, *_COV_REG_BUFFERS}  # (those default to empty)
+    # (those default to empty, and so does the phase prior of files that predate it)
+    own = set(before) - {*_SELECTION_BUFFERS, *_COV_REG_BUFFERS, "rate_prior"}
     assert own <= set(result.missing_keys)
     assert not m.is_fitted
     for k, v in m.named_buffers(recurse=False):

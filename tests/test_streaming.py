@@ -70,7 +70,8 @@ def _dense_posterior(model, frames, placed, env=None):
 @pytest.mark.parametrize("kind", ["ip", "eaip"])
 def test_stream_equals_batch_conditioning_at_the_same_placements(small_toy, kind):
     cls = ep.EnvironmentAdaptiveIP if kind == "eaip" else ep.InteractionPrimitive
-    m = _fit(cls, small_toy)
+    # the paper's rollout from the start (the continuation is tested in test_present.py)
+    m = _fit(cls, small_toy, from_present=False)
     obs, _ = small_toy.observe(40)
     frames, env = obs[1], (small_toy.test_env[1] if kind == "eaip" else None)
     sp, placed, _ = _stream(m, frames, env)
