@@ -1,9 +1,62 @@
 import os
 
+import numpy as np
 import pytest
 import torch
 
 from eaip_torch.data.toy import make_toy_data
+
+# --- derived tolerances -----------------------------------------------------------------------
+#
+# The same float64 computation rounds a few ulps differently on another CPU or BLAS kernel, so
+# a tolerance is never "10x the error this machine shows". It is the first-order bound of the
+# computation's rounding, eps x size x conditioning, times a margin (>= 100 over the error
+# measured on the project's machine); a wrong formula errs by orders of magnitude more.
+#
+# EAIP_TEST_TOL_SCALE multiplies every derived tolerance: with 0.01 the default margin of 100 is
+# gone, and a test that still passes has its margin >= 100 over the error measured where it ran.
+
+TOL_SCALE = float(os.environ.get("EAIP_TEST_TOL_SCALE", "1"))
+
+
+def eps(dtype=torch.float64) -> float:
+    """The unit roundoff's spacing, torch.finfo(dtype).eps (2.2e-16 for float64), of a torch or
+    numpy dtype, or of a tensor's or array's dtype."""
+    if isinstance(dtype, (torch.Tensor, np.ndarray)):
+        dtype = dtype.dtype
+    if not isinstance(dtype, torch.dtype):
+        return float(np.finfo(dtype).eps)
+    return float(torch.finfo(dtype).eps)
+
+
+def condition_number(a) -> float:
+    """The 2-norm condition number of a matrix (the largest over a batch of them)."""
+    a = a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
+    return float(np.max(np.linalg.cond(a)))
+
+
+def tol(dtype=torch.float64, size=1, cond=1.0, margin=100.0) -> float:
+    """A tolerance relative to the size of the values compared:
+    margin x eps(dtype) x size x cond.
+
+    size: how many rounded operations an entry accumulates: n for a sum or a dot product of n
+    terms, n for a factorisation or triangular solve of order n; chained steps multiply.
+    cond: the condition number of the problem where a solve or a factorisation amplifies the
+    rounding (a number, or the matrix itself: its condition_number); 1 where none does.
+    margin: the safety factor over that bound.
+    """
+    if not isinstance(cond, (int, float)):
+        cond = condition_number(cond)
+    return margin * eps(dtype) * size * cond * TOL_SCALE
+
+
+def fd_tol(h, terms, deriv, trunc=0.0, dtype=torch.float64, margin=100.0) -> float:
+    """The relative tolerance of a central difference (f(x + h v) - f(x - h v)) / 2h against
+    the derivative ``deriv`` it estimates: its rounding, eps x terms / h (terms: the sum of the
+    absolute values f adds up, the size its evaluations round relative to), plus ``trunc``, its
+    O(h^2) truncation (0 where f is linear along v; else estimated from the step doubled,
+    |D(2h) - D(h)| / 3), times the margin, over |deriv|."""
+    return margin * (eps(dtype) * terms / h + trunc) / abs(deriv) * TOL_SCALE
 
 
 def module_scope(fixture_name: str, config) -> str:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
-from conftest import module_scope
+from conftest import fd_tol, module_scope, tol
 from torch.func import functional_call
 
 import eaip_torch as ep
@@ -49,10 +49,14 @@ def test_condition_gaussian_is_eq14_by_numpy():
     want_m, want_c = ref.condition(
         mean.numpy(), (fac @ fac.T).numpy(), h.numpy(), y.numpy(), np.diag(noise.numpy())
     )
-    # measured 2.2e-16 and 1.1e-15 absolute on values ~1 and ~0.2 (Joseph form against the
-    # textbook form)
-    np.testing.assert_allclose(out.mean.numpy(), want_m, rtol=0, atol=2e-15)
-    np.testing.assert_allclose(out.covariance.numpy(), want_c, rtol=0, atol=5e-15)
+    # The Joseph form against the textbook form: both solve A = R + H Sigma H^T (m x m) and
+    # sum d + m terms, an error of eps (d + m) cond(A) relative to the mean's and to Sigma's
+    # size (cond(A) = 113; measured 2.3e-15 and 4.3e-16 relative on an AMD EPYC: margins
+    # 8.8e3 and 4.6e4). A noise variance 0.1% off moves both by 2e-4.
+    sigma = (fac @ fac.T).numpy()
+    t = tol(F64, size=d + m, cond=np.diag(noise.numpy()) + h.numpy() @ sigma @ h.numpy().T)
+    np.testing.assert_allclose(out.mean.numpy(), want_m, rtol=0, atol=t * np.abs(want_m).max())
+    np.testing.assert_allclose(out.covariance.numpy(), want_c, rtol=0, atol=t * np.abs(sigma).max())
 
 
 def test_condition_latent_and_evidence_gradcheck_wrt_noise():
@@ -80,8 +84,10 @@ def test_condition_latent_and_evidence_gradcheck_wrt_noise():
     want = ref.gaussian_logpdf(
         resid.numpy(), np.zeros(m_obs + k), rows.numpy() @ rows.numpy().T + np.diag(noise)
     )
-    # measured 1.8e-15 relative
-    assert float(evidence(*args).detach()) == pytest.approx(want, rel=1e-14)
+    # a solve and a log det of order m + k: eps (m + k) cond relative (measured 1.3e-16)
+    cov = rows.numpy() @ rows.numpy().T + np.diag(noise)
+    rel = tol(F64, size=m_obs + k, cond=cov)
+    assert float(evidence(*args).detach()) == pytest.approx(want, rel=rel)
 
 
 @pytest.fixture(scope=module_scope)
@@ -133,6 +139,11 @@ def test_held_out_loss_gradcheck_wrt_the_learned_variances(tiny, cls, obs_space,
     def loss(*values):
         return functional_call(wrapped, dict(zip(names, values)), (), strict=False)
 
+    # gradcheck's own test, |analytic - central difference| <= atol + rtol |difference|, with
+    # its rtol 1e-3 and, for the gradients near 0 (~5e-6), atol 1e-7: a difference's rounding
+    # (eps |loss| / step ~ 4e-11, |loss| < 0.5) is 2.5e3 below it, and the differences
+    # measured <= 8e-3 of that bound (1.5e-9 absolute: margin 125); a wrong gradient errs
+    # by its own size.
     assert torch.autograd.gradcheck(loss, start, eps=1e-6, atol=1e-7)
     # the loss does depend on the variances (gradients measured 6e-5 ... 0.19 in size; their
     # values move with what ran earlier in the process, see the report of issue 15)
@@ -170,16 +181,18 @@ def test_predict_gradients_match_finite_differences(small_toy, small_eaip):
     o = obs.clone().requires_grad_()
     (g_obs,) = torch.autograd.grad(loss_obs(o), o)
     v = _rand(*obs.shape, seed=14)
-    fd = _directional_fd(loss_obs, obs, v)
-    # measured 3.5e-9 relative: a central difference of a function linear in o (t* fixed)
-    assert float((g_obs * v).sum()) == pytest.approx(float(fd), rel=3e-8)
+    fd = float(_directional_fd(loss_obs, obs, v))
+    # a central difference of a function linear in o (t* fixed): its rounding only, eps
+    # sum |mean w| / h (measured 1.4e-8 relative, 3e-2 of the bound: margin 3e3)
+    terms = float((m.predict(obs, env=env).mean * w).abs().sum())
+    assert float((g_obs * v).sum()) == pytest.approx(fd, rel=fd_tol(1e-5, terms, fd))
 
     e = env.clone().requires_grad_()
     (g_env,) = torch.autograd.grad(loss_env(e), e)
     v = _rand(*env.shape, seed=15)
-    fd = _directional_fd(loss_env, env, v)
-    # measured 1.2e-8 relative
-    assert float((g_env * v).sum()) == pytest.approx(float(fd), rel=1e-7)
+    fd = float(_directional_fd(loss_env, env, v))
+    # as for o: the mean is linear in e* (measured 1.5e-8 relative: margin 4e3)
+    assert float((g_env * v).sum()) == pytest.approx(fd, rel=fd_tol(1e-5, terms, fd))
 
     nv0 = m.env_likelihood.noise_var.detach().clone()
     try:
@@ -190,8 +203,13 @@ def test_predict_gradients_match_finite_differences(small_toy, small_eaip):
 
         x = nv0.log().clone().requires_grad_()
         (g_nv,) = torch.autograd.grad(loss_nv(x), x)
-        fd = _directional_fd(loss_nv, nv0.log(), torch.ones_like(nv0))
-        # measured 1.0e-9 relative (the loss is smooth, not linear, in log sigma_e^2)
-        assert float(g_nv.sum()) == pytest.approx(float(fd), rel=1e-8)
+        ones = torch.ones_like(nv0)
+        fd = float(_directional_fd(loss_nv, nv0.log(), ones))
+        # smooth, not linear, in log sigma_e^2: the rounding and the h^2 truncation, that
+        # from the step doubled (measured 4.1e-10 relative: margin > 100)
+        trunc = abs(float(_directional_fd(loss_nv, nv0.log(), ones, eps=2e-5)) - fd) / 3
+        terms = float((m.predict(obs[:2], env=env[:2]).mean * w[:2]).abs().sum())
+        rel = fd_tol(1e-5, terms, fd, trunc=trunc)
+        assert float(g_nv.sum()) == pytest.approx(fd, rel=rel)
     finally:
         m.env_likelihood.noise_var = nv0

@@ -11,10 +11,12 @@ import copy
 
 import pytest
 import torch
-from conftest import module_scope
+from conftest import condition_number, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch.strategy import _VIEW_RANK, KeptTables, PerCall
+
+F64 = torch.float64
 
 
 @pytest.fixture(scope=module_scope)
@@ -47,7 +49,9 @@ def _env(name, d, b):
     return None if name == "ip" else e
 
 
-def _close(a, b, tol, what):
+def _close(a, b, tol, what, scale=None):
+    """max |a - b| <= tol x scale, scale the size of the values that round (by default the
+    largest value of b, at least 1)."""
     assert (a is None) == (b is None), what
     if a is None:
         return
@@ -55,13 +59,14 @@ def _close(a, b, tol, what):
     b = torch.as_tensor(b, dtype=torch.float64)  # to as_tensor otherwise
     assert a.shape == b.shape, (what, a.shape, b.shape)
     a, b = a.detach(), b.detach()
-    scale = max(float(b.abs().max()), 1.0)
+    if scale is None:
+        scale = max(float(b.abs().max()), 1.0)
     assert float((a - b).abs().max()) <= tol * scale, (what, float((a - b).abs().max()) / scale)
 
 
-def _info_close(a, b, tol, what):
+def _info_close(a, b, tol, what, scale=None):
     for f in ("eta", "quad", "logdet"):
-        _close(getattr(a, f), getattr(b, f), tol, (what, f))
+        _close(getattr(a, f), getattr(b, f), tol, (what, f), scale)
     assert a.m == b.m, (what, a.m, b.m)
 
 
@@ -72,18 +77,29 @@ def _search(prior, z, cand, env):
     ez = prior.check_env(env, z.shape[0]) if prior.uses_env else None
     ek, token = kept.env_information(prior, ez)
     ep_, _ = PerCall().env_information(prior, ez)
+    r = prior.rank
     if ez is not None:
-        # the same products: measured <= 2.2e-16 relative
-        _close(ek.lam, ep_.lam, 2e-15, "env lam")
-        _info_close(ek, ep_, 2e-15, "env info")
+        # the e* rows' products, sums of r terms: margin x eps x r relative to the largest
+        # value (measured 0: the same products here)
+        _close(ek.lam, ep_.lam, tol(F64, size=r), "env lam")
+        _info_close(ek, ep_, tol(F64, size=r), "env info")
     llk, infok, cholk = kept.candidate_information(prior, z, cand, ek, token)
     llp, infop, cholp = PerCall().candidate_information(prior, z, cand, ep_, None)
-    # kept and per-call maths, relative to the largest value (at least 1), over this file:
-    # measured ll <= 2.8e-12, frames' eta, quad, log det R <= 7.7e-13, factors <= 6.4e-16
-    _close(llk, llp, 1e-11, "ll")
-    _info_close(infok, infop, 5e-12, "frames")
+    # Kept and per-call maths round differently. The frames' terms are sums over the T' n
+    # observed rows, and the kept ones expand |resid|^2 / sigma^2: they round relative to
+    # zz = |z|^2 / sigma^2. The evidence adds eta^T C^-1 eta (at most the total quad), solved
+    # with C = I + Lambda of order r; C's factor moves by cond(C) x its perturbation, eps T' n.
+    # Measured on an AMD EPYC: frames <= 4.5e-3 of these bounds, ll <= 1.3e-3, factors
+    # <= 2e-5 (margins 220, 800, 5e4); a wrong term errs by > 1e-3 relative.
+    rows = z.shape[1] * z.shape[2]
+    zz = float(z.detach().square().sum((1, 2)).max()) / prior.noise_var
+    _info_close(infok, infop, tol(F64, size=rows), "frames", scale=zz)
+    cond_c = 1.0 if cholp is None else condition_number(cholp) ** 2
+    quad = float(infop.quad.detach().max()) + (0.0 if ep_ is None else float(ep_.quad.max()))
+    quad = max(quad, 1.0)
+    _close(llk, llp, tol(F64, size=rows * zz / quad + r * cond_c), "ll", scale=quad)
     if cholk is not None and cholp is not None:
-        _close(cholk, cholp, 5e-15, "chol")
+        _close(cholk, cholp, tol(F64, size=rows, cond=cond_c), "chol")
     return llk
 
 
