@@ -50,6 +50,21 @@ def tol(dtype=torch.float64, size=1, cond=1.0, margin=100.0) -> float:
     return margin * eps(dtype) * size * cond * TOL_SCALE
 
 
+def eq14_tol(cov, obs_matrix, noise_cov, margin=100.0) -> float:
+    """The relative tolerance of eq 14's posterior of one item against another form of it: both
+    solve A = R + H Sigma H^T (m x m) and sum d + m terms, eps (d + m) cond(A). ``noise_cov``:
+    R as a matrix, a vector of variances or one variance; torch or numpy."""
+    cov, h, r = (
+        x.detach().numpy() if isinstance(x, torch.Tensor) else x
+        for x in (cov, obs_matrix, noise_cov)
+    )
+    cov, h, r = (np.asarray(x, dtype=np.float64) for x in (cov, h, r))
+    m, d = h.shape[-2:]
+    if r.ndim < 2:
+        r = np.eye(m) * r
+    return tol(np.float64, size=d + m, cond=r + h @ cov @ np.swapaxes(h, -1, -2), margin=margin)
+
+
 def fd_tol(h, terms, deriv, trunc=0.0, dtype=torch.float64, margin=100.0) -> float:
     """The relative tolerance of a central difference (f(x + h v) - f(x - h v)) / 2h against
     the derivative ``deriv`` it estimates: its rounding, eps x terms / h (terms: the sum of the

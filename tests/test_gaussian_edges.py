@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
+from conftest import eq14_tol, tol
 
 import eaip_torch as ep
 from eaip_torch.gaussian import GaussianPosterior, latent_factor
@@ -29,9 +30,12 @@ def test_condition_gaussian_batches_and_noise_forms():
         want_m, want_c = ref.condition(
             mean[i].numpy(), cov[i].numpy(), h[i].numpy(), y[i].numpy(), np.diag(noise[i].numpy())
         )
-        # measured <= 1.1e-15 absolute on values ~1
-        np.testing.assert_allclose(out.mean[i].numpy(), want_m, rtol=0, atol=1e-14)
-        np.testing.assert_allclose(out.covariance[i].numpy(), want_c, rtol=0, atol=1e-14)
+        # eq 14 in two forms, relative to the mean's and to Sigma's size (measured <= 1.1e-15
+        # absolute on values ~1: margin > 4e3)
+        t = eq14_tol(cov[i], h[i], noise[i])
+        sm, sc = np.abs(want_m).max(), float(cov[i].abs().max())
+        np.testing.assert_allclose(out.mean[i].numpy(), want_m, rtol=0, atol=t * sm)
+        np.testing.assert_allclose(out.covariance[i].numpy(), want_c, rtol=0, atol=t * sc)
     # a scalar, a vector and the diagonal matrix of one variance: the same posterior
     forms = [
         torch.tensor(0.3, dtype=F64),
@@ -39,19 +43,22 @@ def test_condition_gaussian_batches_and_noise_forms():
         0.3 * torch.eye(m, dtype=F64),
     ]
     outs = [ep.condition_gaussian(mean[0], cov[0], h[0], y[0], r) for r in forms]
+    t = eq14_tol(cov[0], h[0], 0.3)  # the same sums, maybe in another order (measured 0)
+    sm, sc = float(outs[0].mean.abs().max()), float(cov[0].abs().max())
     for o in outs[1:]:
-        torch.testing.assert_close(o.mean, outs[0].mean, rtol=0, atol=1e-15)
-        torch.testing.assert_close(o.covariance, outs[0].covariance, rtol=0, atol=1e-15)
+        torch.testing.assert_close(o.mean, outs[0].mean, rtol=0, atol=t * sm)
+        torch.testing.assert_close(o.covariance, outs[0].covariance, rtol=0, atol=t * sc)
     # a full (correlated) noise matrix against numpy
     a = _rand(m, m, seed=6)
     r = a @ a.T + 0.1 * torch.eye(m, dtype=F64)
     o = ep.condition_gaussian(mean[0], cov[0], h[0], y[0], r)
     wm, wc = ref.condition(mean[0].numpy(), cov[0].numpy(), h[0].numpy(), y[0].numpy(), r.numpy())
-    np.testing.assert_allclose(o.mean.numpy(), wm, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(o.covariance.numpy(), wc, rtol=0, atol=1e-14)
+    t_r = eq14_tol(cov[0], h[0], r)  # (measured 4.4e-16 absolute: margin > 2e3)
+    np.testing.assert_allclose(o.mean.numpy(), wm, rtol=0, atol=t_r * np.abs(wm).max())
+    np.testing.assert_allclose(o.covariance.numpy(), wc, rtol=0, atol=t_r * sc)
     # inputs given as lists are taken in the mean's dtype
     o = ep.condition_gaussian(mean[0], cov[0].tolist(), h[0].tolist(), y[0].tolist(), 0.3)
-    torch.testing.assert_close(o.mean, outs[0].mean, rtol=0, atol=1e-15)
+    torch.testing.assert_close(o.mean, outs[0].mean, rtol=0, atol=t * sm)
 
 
 @pytest.mark.parametrize(
@@ -75,25 +82,29 @@ def test_a_shared_scalar_noise_is_the_vector_of_it():
     scalar, vector = torch.tensor(0.4, dtype=F64), torch.full((7,), 0.4, dtype=F64)
     zs, cs = ep.condition_latent(rows, resid, scalar)
     zv, cv = ep.condition_latent(rows, resid, vector)
-    # measured <= 9e-16
-    torch.testing.assert_close(zs, zv, rtol=0, atol=1e-14)
-    torch.testing.assert_close(cs, cv, rtol=0, atol=1e-14)
+    # eq 14 on z ~ N(0, I_3) from 7 rows, in two forms: eps (7 + 3) cond(A) relative to the
+    # values (measured <= 9e-16 absolute on values ~1: margin > 1e4)
+    t = max(eq14_tol(np.eye(3), rows[i], 0.4) for i in range(2))
+    torch.testing.assert_close(zs, zv, rtol=0, atol=t * float(zs.abs().max()))
+    torch.testing.assert_close(cs, cv, rtol=0, atol=t * float(cs.abs().max()))
     ls = ep.log_marginal_likelihood(rows, resid, scalar)
     lv = ep.log_marginal_likelihood(rows, resid, vector)
-    torch.testing.assert_close(ls, lv, rtol=0, atol=1e-13)
+    torch.testing.assert_close(ls, lv, rtol=0, atol=t * float(ls.abs().max()))  # (measured 0)
     for i in range(2):
         want = ref.gaussian_logpdf(
             resid[i].numpy(), np.zeros(7), rows[i].numpy() @ rows[i].numpy().T + 0.4 * np.eye(7)
         )
-        assert float(ls[i]) == pytest.approx(want, rel=1e-14)
+        # (measured 6.9e-16 relative: margin > 1e4)
+        assert float(ls[i]) == pytest.approx(want, rel=t)
     # the posterior of z is eq 14 on the prior N(0, I)
     for i in range(2):
         wm, wc = ref.condition(
             np.zeros(3), np.eye(3), rows[i].numpy(), resid[i].numpy(), 0.4 * np.eye(7)
         )
         f = latent_factor(cs[i])
-        np.testing.assert_allclose(zs[i].numpy(), wm, rtol=0, atol=1e-14)
-        np.testing.assert_allclose((f @ f.T).numpy(), wc, rtol=0, atol=1e-14)
+        # (measured <= 1.2e-15 absolute on values ~0.5 and ~1: margin > 2e3)
+        np.testing.assert_allclose(zs[i].numpy(), wm, rtol=0, atol=t * np.abs(wm).max())
+        np.testing.assert_allclose((f @ f.T).numpy(), wc, rtol=0, atol=t)
 
 
 def test_posterior_object_moments_samples_and_distribution():
@@ -101,10 +112,10 @@ def test_posterior_object_moments_samples_and_distribution():
     factor = _rand(2, 4, 2, seed=10)  # rank 2 of 4: singular
     post = GaussianPosterior(mean, factor)
     cov = factor @ factor.transpose(-1, -2)
-    torch.testing.assert_close(post.covariance_matrix, cov, rtol=0, atol=1e-15)
-    torch.testing.assert_close(
-        post.variance, torch.diagonal(cov, dim1=-2, dim2=-1), rtol=0, atol=1e-15
-    )
+    # the same sums of 2 products each, maybe in another order (measured 0)
+    t = tol(F64, size=2) * float(cov.abs().max())
+    torch.testing.assert_close(post.covariance_matrix, cov, rtol=0, atol=t)
+    torch.testing.assert_close(post.variance, torch.diagonal(cov, dim1=-2, dim2=-1), rtol=0, atol=t)
     torch.testing.assert_close(post.stddev, post.variance.sqrt(), rtol=0, atol=0)
     g = torch.Generator().manual_seed(0)
     draws = post.sample(20000, generator=g)
@@ -117,13 +128,18 @@ def test_posterior_object_moments_samples_and_distribution():
     # draws lie in the span of the factor (the covariance is singular)
     resid = draws - mean
     proj = factor @ torch.linalg.pinv(factor)
-    torch.testing.assert_close(torch.einsum("bij,kbj->kbi", proj, resid), resid, rtol=0, atol=1e-10)
+    # the pseudo-inverse of a 4 x 2 factor, to eps 4 cond(F) (measured 3.6e-15 absolute on
+    # values ~10: margin > 800)
+    t = tol(F64, size=4, cond=factor) * float(resid.abs().max())
+    torch.testing.assert_close(torch.einsum("bij,kbj->kbi", proj, resid), resid, rtol=0, atol=t)
     again = post.sample(20000, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(again, draws, rtol=0, atol=0)  # a seed reproduces the draws
     dist = post.to_distribution(jitter=1e-6)
     torch.testing.assert_close(dist.mean, mean, rtol=0, atol=0)
     jit = 1e-6 * post.variance.mean(-1)[:, None, None] * torch.eye(4, dtype=F64)
-    torch.testing.assert_close(dist.covariance_matrix, cov + jit, rtol=1e-12, atol=1e-15)
+    # L L^T of its Cholesky factor: backward stable, eps 4 of the matrix's size (measured 0)
+    t = tol(F64, size=4) * float(cov.abs().max())
+    torch.testing.assert_close(dist.covariance_matrix, cov + jit, rtol=0, atol=t)
 
 
 # --- added for the mutants that survived the tests above (issue 15, part 4) -------------------
@@ -151,10 +167,12 @@ def test_batched_noise_matrices_and_their_symmetric_part():
         wm, wc = ref.condition(
             mean[i].numpy(), cov[i].numpy(), h[i].numpy(), y[i].numpy(), _sym(noise[i].numpy())
         )
-        # measured <= 3.1e-15 on values ~2; eq 14 with the unsymmetrised noise differs by
-        # 7e-10 to 3e-9
-        np.testing.assert_allclose(out.mean[i].numpy(), wm, rtol=0, atol=3e-14)
-        np.testing.assert_allclose(out.covariance[i].numpy(), wc, rtol=0, atol=3e-14)
+        # (measured <= 3.1e-15 on values ~2: margin > 1e3); eq 14 with the unsymmetrised
+        # noise differs by 7e-10 to 3e-9, above these bounds (<= 4e-11 here)
+        t = eq14_tol(cov[i], h[i], _sym(noise[i].numpy()))
+        sm, sc = np.abs(wm).max(), float(cov[i].abs().max())
+        np.testing.assert_allclose(out.mean[i].numpy(), wm, rtol=0, atol=t * sm)
+        np.testing.assert_allclose(out.covariance[i].numpy(), wc, rtol=0, atol=t * sc)
 
 
 def test_inputs_in_float32_are_taken_in_float64():
@@ -171,9 +189,12 @@ def test_inputs_in_float32_are_taken_in_float64():
         wm, wc = ref.condition(
             mean.numpy(), cov32.double().numpy(), h32.double().numpy(), y32.double().numpy(), r
         )
-        # measured <= 3.3e-15 on values ~0.5 (float64 throughout; a float32 step: ~1e-7)
-        np.testing.assert_allclose(out.mean.numpy(), wm, rtol=0, atol=1e-14)
-        np.testing.assert_allclose(out.covariance.numpy(), wc, rtol=0, atol=1e-14)
+        # float64 throughout (measured <= 2.7e-15 on values ~0.5: margin > 1e3); a float32
+        # step would err by ~1e-7
+        t = eq14_tol(cov32.double(), h32.double(), r)
+        sm, sc = np.abs(wm).max(), float(cov32.abs().max())
+        np.testing.assert_allclose(out.mean.numpy(), wm, rtol=0, atol=t * sm)
+        np.testing.assert_allclose(out.covariance.numpy(), wc, rtol=0, atol=t * sc)
 
 
 @pytest.mark.parametrize("which", range(5))
@@ -203,11 +224,13 @@ def test_latent_noise_given_as_a_python_float_is_taken_in_float64():
             b, e = rows[i].numpy(), resid[i].numpy()
             wm, wc = ref.condition(np.zeros(3), np.eye(3), b, e, 0.4 * np.eye(6))
             f = latent_factor(chol[i])
-            # measured <= 1.9e-15 on values ~1.2; the float32 0.4 moves z by 3e-9 to 7e-9
-            np.testing.assert_allclose(z[i].numpy(), wm, rtol=0, atol=1e-14)
-            np.testing.assert_allclose((f @ f.T).numpy(), wc, rtol=0, atol=1e-14)
+            # (measured <= 2.1e-15 on values ~1.2, log density 8e-16 relative: margin > 1e3);
+            # the float32 0.4 moves z by 3e-9 to 7e-9, above this bound (<= 1e-11 here)
+            t = eq14_tol(np.eye(3), b, 0.4)
+            np.testing.assert_allclose(z[i].numpy(), wm, rtol=0, atol=t * np.abs(wm).max())
+            np.testing.assert_allclose((f @ f.T).numpy(), wc, rtol=0, atol=t)
             want = ref.gaussian_logpdf(e, np.zeros(6), b @ b.T + 0.4 * np.eye(6))
-            assert float(lml[i]) == pytest.approx(want, rel=1e-14, abs=0)  # measured 7.8e-16
+            assert float(lml[i]) == pytest.approx(want, rel=t, abs=0)
 
 
 def test_latent_factor_of_a_two_level_batch():
@@ -219,8 +242,9 @@ def test_latent_factor_of_a_two_level_batch():
     for i in range(2):
         for j in range(3):
             want = np.linalg.solve(chol[i, j].numpy().T, np.eye(4))
-            # measured 0 (numpy's solve and torch's triangular solve agree) on values <= 0.9
-            np.testing.assert_allclose(f[i, j].numpy(), want, rtol=0, atol=1e-15)
+            # a triangular solve of order 4: eps 4 cond(L) relative (measured 0)
+            t = tol(F64, size=4, cond=chol[i, j]) * np.abs(want).max()
+            np.testing.assert_allclose(f[i, j].numpy(), want, rtol=0, atol=t)
 
 
 def test_to_distribution_of_a_two_level_batch():
@@ -234,10 +258,10 @@ def test_to_distribution_of_a_two_level_batch():
             fij = factor[i, j].numpy()
             cov = fij @ fij.T
             want = cov + 1e-3 * np.mean(np.diag(cov)) * np.eye(4)
-            # measured <= 4.4e-16 on values ~7
-            np.testing.assert_allclose(
-                dist.covariance_matrix[i, j].numpy(), want, rtol=0, atol=4e-15
-            )
+            # F F^T (2 products) and its Cholesky factor's L L^T (backward stable, order 4):
+            # eps 4 of the values (measured <= 4.4e-16 on values ~7: margin > 800)
+            t = tol(F64, size=4) * np.abs(want).max()
+            np.testing.assert_allclose(dist.covariance_matrix[i, j].numpy(), want, rtol=0, atol=t)
 
 
 def test_float32_posterior_stays_float32_under_a_float64_default():
@@ -254,8 +278,10 @@ def test_float32_posterior_stays_float32_under_a_float64_default():
     for i in range(2):
         fi = factor[i].double().numpy()
         want = fi @ fi.T + 1e-3 * np.mean(np.diag(fi @ fi.T)) * np.eye(3)
-        # float32 rounding: measured <= 4.1e-7 on values ~13
-        np.testing.assert_allclose(dist.covariance_matrix[i].numpy(), want, rtol=0, atol=4e-6)
+        # float32 F F^T and L L^T, order 3: eps32 3 of the values (measured <= 4.1e-7 on
+        # values ~13: margin > 800)
+        t = tol(torch.float32, size=3) * np.abs(want).max()
+        np.testing.assert_allclose(dist.covariance_matrix[i].numpy(), want, rtol=0, atol=t)
 
 
 def test_sample_is_mean_plus_factor_times_the_generators_normals():
@@ -270,9 +296,13 @@ def test_sample_is_mean_plus_factor_times_the_generators_normals():
     f, mu = factor.numpy(), mean.numpy()
     for k in range(5):
         for b in range(2):
-            # measured <= 4.4e-16 on values ~4
+            # mean + F z, sums of 3 + 1 terms of size |mu| + |F| |z| (measured <= 4.4e-16 on
+            # values ~4: margin > 700)
             want = mu[b] + f[b] @ z[k, b]
-            np.testing.assert_allclose(draws[k, b].numpy(), want, rtol=0, atol=4e-15)
+            t = tol(F64, size=4) * (
+                np.abs(mu[b]).max() + np.abs(f[b]).sum(1).max() * np.abs(z[k, b]).max()
+            )
+            np.testing.assert_allclose(draws[k, b].numpy(), want, rtol=0, atol=t)
 
 
 def test_sample_draws_each_batch_item_independently():
@@ -298,8 +328,11 @@ def test_latent_information_is_the_whitened_rows_by_numpy():
     lam, eta, quad, logdet = _latent_information(rows, resid, noise)
     b, e, r = rows.numpy(), resid.numpy(), noise.numpy()
     rinv = np.diag(1 / r)
-    # measured <= 4.4e-16 absolute on values up to ~6, and <= 2.7e-16 relative
-    np.testing.assert_allclose(lam.numpy(), b.T @ rinv @ b, rtol=0, atol=4e-15)
-    np.testing.assert_allclose(eta.numpy(), b.T @ rinv @ e, rtol=0, atol=4e-15)
-    assert float(quad) == pytest.approx(e @ rinv @ e, rel=3e-15, abs=0)
-    assert float(logdet) == pytest.approx(np.sum(np.log(r)), rel=3e-15, abs=0)
+    # sums of 5 positive-weighted products: eps 5 of the sums of their absolute values, and
+    # 5 logs (measured <= 4.4e-16 absolute, 2.7e-16 relative: margin > 800)
+    t = tol(F64, size=5)
+    bw = np.abs(b).T @ rinv
+    np.testing.assert_allclose(lam.numpy(), b.T @ rinv @ b, rtol=0, atol=t * (bw @ np.abs(b)).max())
+    np.testing.assert_allclose(eta.numpy(), b.T @ rinv @ e, rtol=0, atol=t * (bw @ np.abs(e)).max())
+    assert float(quad) == pytest.approx(e @ rinv @ e, rel=t, abs=0)
+    assert float(logdet) == pytest.approx(np.sum(np.log(r)), rel=0, abs=t * np.abs(np.log(r)).sum())
