@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import random_psd
+from conftest import eq14_tol, random_psd, tol
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -31,8 +31,12 @@ def test_condition_gaussian_matches_dense_reference(d, m, rank):
     noise = 0.3
     post = ep.condition_gaussian(mu, cov, h, y, noise)
     ref_mean, ref_cov = numpy_eq14(mu.numpy(), cov.numpy(), h.numpy(), y.numpy(), noise * np.eye(m))
-    assert np.allclose(post.mean.numpy(), ref_mean, atol=1e-9)
-    assert np.allclose(post.covariance.numpy(), ref_cov, atol=1e-9)
+    # eq 14 in two forms: eps (d + m) cond(A) of the mean's and Sigma's size (measured
+    # <= 3.7e-12 absolute on values ~200: margin > 1e3)
+    t = eq14_tol(cov, h, noise)
+    sm, sc = np.abs(ref_mean).max(), float(cov.abs().max())
+    np.testing.assert_allclose(post.mean.numpy(), ref_mean, rtol=0, atol=t * sm)
+    np.testing.assert_allclose(post.covariance.numpy(), ref_cov, rtol=0, atol=t * sc)
 
 
 def test_noise_as_scalar_vector_or_matrix_agree():
@@ -41,8 +45,11 @@ def test_noise_as_scalar_vector_or_matrix_agree():
     a = ep.condition_gaussian(mu, cov, h, y, 0.2)
     b = ep.condition_gaussian(mu, cov, h, y, v)
     c = ep.condition_gaussian(mu, cov, h, y, torch.diag(v))
-    assert torch.allclose(a.mean, b.mean) and torch.allclose(a.mean, c.mean)
-    assert torch.allclose(a.covariance, c.covariance)
+    t = eq14_tol(cov, h, 0.2)  # the same eq 14 (measured 0)
+    sm, sc = float(a.mean.abs().max()), float(cov.abs().max())
+    torch.testing.assert_close(b.mean, a.mean, rtol=0, atol=t * sm)
+    torch.testing.assert_close(c.mean, a.mean, rtol=0, atol=t * sm)
+    torch.testing.assert_close(c.covariance, a.covariance, rtol=0, atol=t * sc)
 
 
 def test_condition_gaussian_is_batched():
@@ -51,7 +58,8 @@ def test_condition_gaussian_is_batched():
     batched = ep.condition_gaussian(mu, cov, h, ys, 0.5)
     for i in range(3):
         single = ep.condition_gaussian(mu, cov, h, ys[i], 0.5)
-        assert torch.allclose(batched.mean[i], single.mean)
+        t = eq14_tol(cov, h, 0.5) * float(single.mean.abs().max())  # (measured 0)
+        torch.testing.assert_close(batched.mean[i], single.mean, rtol=0, atol=t)
 
 
 def test_latent_form_equals_eq14_for_rank_deficient_prior():
@@ -65,15 +73,26 @@ def test_latent_form_equals_eq14_for_rank_deficient_prior():
     z_mean, chol = ep.condition_latent(h @ f, y - h @ mu, noise)
     fac = f @ latent_factor(chol)
     dense = ep.condition_gaussian(mu, f @ f.T, h, y, noise)
-    assert torch.allclose(mu + f @ z_mean, dense.mean, atol=1e-10)
-    assert torch.allclose(fac @ fac.T, dense.covariance, atol=1e-10)
+    # the latent and the dense eq 14 (measured 4e-12 absolute on values ~3, 1.4e-15 on the
+    # covariance: margin > 1e3)
+    t = eq14_tol(f @ f.T, h, noise)
+    sm, sc = float(dense.mean.abs().max()), float((f @ f.T).abs().max())
+    torch.testing.assert_close(mu + f @ z_mean, dense.mean, rtol=0, atol=t * sm)
+    torch.testing.assert_close(fac @ fac.T, dense.covariance, rtol=0, atol=t * sc)
 
 
 def test_posterior_tends_to_prior_as_noise_grows():
     mu, cov, h, y = _problem(10, 6, 4, seed=4)
     post = ep.condition_gaussian(mu, cov, h, y, 1e12)
-    assert torch.allclose(post.mean, mu, atol=1e-8)
-    assert torch.allclose(post.covariance, cov, atol=1e-8)
+    # the update is Sigma H^T A^-1 (y - H mu) and Sigma H^T A^-1 H Sigma, A ~ 1e12 I: its
+    # size, with a margin, plus eq 14's rounding (measured 1.7e-9 on the covariance: margin
+    # 115 over the update, which is not rounding but the exact posterior)
+    upd = float(
+        (cov @ h.T @ h @ cov).abs().max() + (cov @ h.T).abs().max() * (y - h @ mu).abs().max()
+    )
+    atol = 100 * upd / 1e12 + eq14_tol(cov, h, 1e12) * float(cov.abs().max())
+    torch.testing.assert_close(post.mean, mu, rtol=0, atol=atol)
+    torch.testing.assert_close(post.covariance, cov, rtol=0, atol=atol)
 
 
 def test_sequential_conditioning_equals_joint():
@@ -81,8 +100,12 @@ def test_sequential_conditioning_equals_joint():
     joint = ep.condition_gaussian(mu, cov, h, y, 0.25)
     first = ep.condition_gaussian(mu, cov, h[:4], y[:4], 0.25)
     second = ep.condition_gaussian(first.mean, first.covariance, h[4:], y[4:], 0.25)
-    assert torch.allclose(second.mean, joint.mean, atol=1e-10)
-    assert torch.allclose(second.covariance, joint.covariance, atol=1e-10)
+    # eq 14 in one step or two: the worse of their bounds (measured 7.9e-14 absolute on
+    # values ~2.5: margin > 1e3)
+    t = max(eq14_tol(cov, h, 0.25), eq14_tol(first.covariance, h[4:], 0.25))
+    sm, sc = float(joint.mean.abs().max()), float(cov.abs().max())
+    torch.testing.assert_close(second.mean, joint.mean, rtol=0, atol=t * sm)
+    torch.testing.assert_close(second.covariance, joint.covariance, rtol=0, atol=t * sc)
 
 
 def test_marginal_likelihood_matches_dense_gaussian():
@@ -93,7 +116,11 @@ def test_marginal_likelihood_matches_dense_gaussian():
     dense = torch.distributions.MultivariateNormal(
         torch.zeros(9, dtype=torch.float64), b @ b.T + torch.diag(r)
     )
-    assert float(ep.log_marginal_likelihood(b, x, r)) == pytest.approx(float(dense.log_prob(x)))
+    # a solve and a log det of order 9 (measured 2e-16 relative: margin > 1e4)
+    rel = tol(torch.float64, size=9, cond=b @ b.T + torch.diag(r))
+    assert float(ep.log_marginal_likelihood(b, x, r)) == pytest.approx(
+        float(dense.log_prob(x)), rel=rel
+    )
 
 
 def test_posterior_object_samples_match_its_covariance():
@@ -104,7 +131,12 @@ def test_posterior_object_samples_match_its_covariance():
     emp = torch.cov(draws.T)
     assert torch.allclose(emp, post.covariance_matrix, atol=0.1 * post.variance.max())
     mvn = post.to_distribution()
-    assert torch.allclose(mvn.covariance_matrix, post.covariance_matrix, atol=1e-6)
+    # the documented jitter, 1e-9 of the mean variance on the diagonal; F F^T and L L^T of
+    # order 5 round to eps 5 of the values (measured 0)
+    cov = post.covariance_matrix
+    want = cov + 1e-9 * post.variance.mean() * torch.eye(5, dtype=torch.float64)
+    atol = tol(torch.float64, size=5) * float(cov.abs().max())
+    torch.testing.assert_close(mvn.covariance_matrix, want, rtol=0, atol=atol)
 
 
 def test_bad_inputs_are_named():
