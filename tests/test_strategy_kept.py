@@ -9,12 +9,14 @@ import copy
 
 import pytest
 import torch
-from conftest import module_scope
+from conftest import condition_number, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch import engine, strategy
 from eaip_torch.primitives import Prediction
 from eaip_torch.strategy import _VIEW_RANK, KeptTables, PerCall
+
+F64 = torch.float64
 
 
 @pytest.fixture(scope=module_scope)
@@ -51,6 +53,13 @@ def _same(a, b, tol):
         assert float((x - y).abs().max()) <= tol * scale, float((x - y).abs().max()) / scale
 
 
+def _pred_tol(p, n_obs, n=2):
+    """A prediction formed two ways (kept or per call, batched or not), relative to its size:
+    the frames' sums over T' n rows, solved with C = I + Lambda (p's factor),
+    eps T' n cond(C) with the margin."""
+    return tol(F64, size=n_obs * n, cond=condition_number(p._chol) ** 2)
+
+
 def _nbytes(entry):
     return sum(x.nbytes for x in entry if torch.is_tensor(x))
 
@@ -67,9 +76,10 @@ def test_kept_single_prediction_at_unit_noise_float_and_tensor_equals_per_call(i
         for i in range(z.shape[0]):
             a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
             # the same products in both strategies here: measured 0
-            _same(a, b, 1e-14)
+            _same(a, b, _pred_tol(b, 25))
         # the batch search (its log det R term), kept maps: measured 1.3e-16 relative
-        _same(_prediction(kept, z), _prediction(per_call, z), 1e-15)
+        b = _prediction(per_call, z)
+        _same(_prediction(kept, z), b, _pred_tol(b, 25))
 
 
 @pytest.mark.parametrize("refine", [0.25, 0.0])
@@ -89,7 +99,7 @@ def test_a_batch_whose_maps_do_not_fit_takes_the_per_value_path_and_equals_per_c
         want = _prediction(per_call, z[:b])
         assert len(set(want.t_star.tolist())) == b  # the items' t* differ
         # the same products in both strategies here: measured 0
-        _same(_prediction(kept, z[:b]), want, 1e-14)
+        _same(_prediction(kept, z[:b]), want, _pred_tol(want, 40))
 
 
 def test_a_candidate_set_is_kept_exactly_when_it_fits_a_128th_of_the_budget(ip, small_toy):
@@ -109,7 +119,7 @@ def test_a_candidate_set_is_kept_exactly_when_it_fits_a_128th_of_the_budget(ip, 
         got = _prediction(prior, z)
         assert any(k[0] == "set" for k in prior.strategy.tables) is kept_set, budget
         # kept and per-call maths: measured 1.3e-16 relative
-        _same(got, want, 1e-15)
+        _same(got, want, _pred_tol(want, 25))
 
 
 def test_prepare_fills_every_t_star_and_its_tables_give_the_per_call_prediction(
@@ -135,7 +145,7 @@ def test_prepare_fills_every_t_star_and_its_tables_give_the_per_call_prediction(
         for x, e in ((obs, env), (obs[0], None if env is None else env[0])):
             got, want = m.predict(x, env=e), ref.predict(x, env=e)
             # kept and per-call maths: measured <= 1.9e-15 relative
-            _same(got, want, 2e-14)
+            _same(got, want, _pred_tol(want, 25))
         after = {k: v[-1] for k, v in tables.items() if k[0] in kinds}
         assert after.keys() == masks.keys()
         assert all(torch.equal(after[k], masks[k]) for k in masks)
@@ -157,7 +167,7 @@ def test_relinearising_a_linear_likelihood_kept_and_per_call_change_nothing(eaip
             scale = float(once.mean.abs().max())
             # relinearised at the posterior mean: measured <= 1.1e-15 of the largest value
             err = float((got.mean - once.mean[sl]).abs().max())
-            assert err <= 1e-14 * scale, (strat, err / scale)
+            assert err <= _pred_tol(once, 25) * scale, (strat, err / scale)
 
 
 @pytest.mark.parametrize("max_bytes", [256 * 2**20, 2**23])
@@ -193,7 +203,7 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
             for _ in range(2):  # cold, then warm
                 # kept and per-call maths: measured <= 9.2e-16 relative
                 got = _prediction(kept, z[i : i + 1], env[i : i + 1])
-                _same(got, want, 1e-14)
+                _same(got, want, _pred_tol(want, 30))
     assert drop or any(k[0] == "chol" for k in strat.tables)
 
 
@@ -207,11 +217,13 @@ def test_chosen_lam_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
     want = PerCall().frames_information(prior, z[:3], t_star[:, None]).lam[:, 0]
     one = PerCall().frames_information(prior, z[:1], t_star[:1, None]).lam[:, 0]
     scale = float(want.abs().max())
-    # the same Gram product (kept or not): measured 0; 1e-14 allows a reordered sum
-    torch.testing.assert_close(one, want[:1], rtol=0, atol=1e-14 * scale)
+    # the same Gram product (kept or not), a sum over T' n = 50 rows: eps 50 of the largest
+    # entry allows it reordered (measured 0)
+    atol = tol(F64, size=25 * 2) * scale
+    torch.testing.assert_close(one, want[:1], rtol=0, atol=atol)
     for strat in (PerCall(), KeptTables()):
         got = strat.chosen_lam(prior, 25, t_star)
-        torch.testing.assert_close(got, want, rtol=0, atol=1e-14 * scale)
+        torch.testing.assert_close(got, want, rtol=0, atol=atol)
 
 
 def test_prepare_after_an_in_place_edit_of_the_likelihood_gives_the_edited_band(eaip2, small_toy):
@@ -228,7 +240,8 @@ def test_prepare_after_an_in_place_edit_of_the_likelihood_gives_the_edited_band(
     ref.keep_tables = False
     for x, e in ((obs, env), (obs[0], env[0])):
         # kept and per-call maths: measured <= 1.6e-15 relative
-        _same(m.predict(x, env=e), ref.predict(x, env=e), 2e-14)
+        want = ref.predict(x, env=e)
+        _same(m.predict(x, env=e), want, _pred_tol(want, 25))
 
 
 def test_prepare_under_a_budget_too_small_for_a_band_keeps_none(ip, small_toy):
@@ -244,7 +257,8 @@ def test_prepare_under_a_budget_too_small_for_a_band_keeps_none(ip, small_toy):
     ref.keep_tables = False
     obs, _ = small_toy.observe(25)
     # the same products in both strategies here: measured 0
-    _same(m.predict(obs), ref.predict(obs), 1e-14)
+    want = ref.predict(obs)
+    _same(m.predict(obs), want, _pred_tol(want, 25))
 
 
 def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_toy):
@@ -258,8 +272,8 @@ def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_
     t = pred.t_star.reshape(-1)
     got = PerCall().std(kept, 25, ("no env",), t, pred._chol)
     want = kept.strategy.std(kept, 25, ("no env",), t, pred._chol)
-    # the same band formula on the same factors: measured 0
-    torch.testing.assert_close(got, want, rtol=1e-14, atol=0)
+    # the same band formula on the same factors, sums of r terms (measured 0)
+    torch.testing.assert_close(got, want, rtol=tol(F64, size=kept.rank), atol=0)
 
 
 def test_kept_predictions_with_two_e_star_components_equal_per_call(eaip2, small_toy):
@@ -272,7 +286,8 @@ def test_kept_predictions_with_two_e_star_components_equal_per_call(eaip2, small
     ref.keep_tables = False
     for x, e in ((obs[0], env[0]), (obs, env)):
         # kept and per-call maths: measured <= 1.1e-15 relative
-        _same(m.predict(x, env=e), ref.predict(x, env=e), 2e-14)
+        want = ref.predict(x, env=e)
+        _same(m.predict(x, env=e), want, _pred_tol(want, 25))
 
 
 def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small_toy):
@@ -287,7 +302,7 @@ def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small
     token = kept.strategy._env_lam_token(kept)[1]
     band = kept.strategy.std(kept, 25, token, per_call.t_star, None)
     # the kept factors and the per-call ones: measured 3.7e-16 relative
-    torch.testing.assert_close(band, per_call.std, rtol=4e-15, atol=0)
+    torch.testing.assert_close(band, per_call.std, rtol=_pred_tol(per_call, 25), atol=0)
 
 
 @pytest.mark.parametrize("cls", [KeptTables, PerCall])
@@ -335,7 +350,7 @@ def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
         got = _prediction(p, z)
         assert calls == [min(chunk, b - i) for i in range(0, b, chunk)], (chunk, calls)
         # the same per-item maths in smaller batches (or alone): measured <= 1.9e-15 relative
-        _same(got, whole, 2e-14)
+        _same(got, whole, _pred_tol(whole, 25))
     assert len(seen) == 3, seen  # one at a time, the whole batch and a size between
 
 
@@ -361,7 +376,7 @@ def test_a_batch_at_the_maps_budget_border_keeps_the_maps_exactly_when_they_fit(
     # the maps in one row a block: 8 blocks fit the budget, the batch's values are more
     assert bool(got_maps) is bool(extra) and all(x is not None for x in got_maps)
     # the same products in both strategies here: measured 0 (extra = 0), 1.3e-16 relative (1)
-    _same(got, want, 1e-14)
+    _same(got, want, _pred_tol(want, 25))
 
 
 @pytest.mark.parametrize("n_cand", [2, 1])
@@ -380,7 +395,7 @@ def test_a_batch_search_over_one_or_two_candidates_equals_per_call(ip, small_toy
         cand = base.candidates(base.dtw(z).t_star.to(z.dtype))
         assert not torch.equal(want.t_star, cand[:, 0].long())  # not all the first candidate
     # kept and per-call maths: measured <= 1.3e-16 relative
-    _same(got, want, 1e-14)
+    _same(got, want, _pred_tol(want, 25))
 
 
 def test_a_float32_batch_under_a_float64_default_is_the_float32_one(ip, small_toy):
@@ -399,7 +414,7 @@ def test_a_float32_batch_under_a_float64_default_is_the_float32_one(ip, small_to
     finally:
         torch.set_default_dtype(default)
     assert got.mean.dtype == torch.float32
-    # the same float32 products: measured 0
+    # the same float32 products in the same order, whatever the default dtype: exactly
     torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=0)
     torch.testing.assert_close(got.std, want.std, rtol=0, atol=0)
 
