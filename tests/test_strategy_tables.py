@@ -7,7 +7,7 @@ docs/mutation-report.md)."""
 
 import pytest
 import torch
-from conftest import module_scope
+from conftest import condition_number, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch import engine
@@ -34,8 +34,10 @@ def _check_grams(kt, prior, n_obs, c):
     """kt.grams of t* values c equals the prior's per-call Gram blocks, and the budget holds."""
     got = kt.grams(prior, n_obs, c)
     want = prior.position_grams(n_obs, c)
-    # the same products on a subset of the rows: measured 0 (budgets and t* of these tests)
-    torch.testing.assert_close(got, want, rtol=1e-14, atol=0)
+    # the same products on a subset of the rows, sums over at most T' n: eps T' n of the
+    # largest entry (measured <= 2.2e-16 absolute: margin > 2e3)
+    atol = tol(torch.float64, size=n_obs * len(prior.observed_dofs)) * float(want.abs().max())
+    torch.testing.assert_close(got, want, rtol=0, atol=atol)
     assert kt.nbytes <= kt.max_bytes
 
 
@@ -153,9 +155,11 @@ def test_kept_predictions_under_a_small_budget_and_few_lengths_equal_per_call(ip
         for i in range(2):
             a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
             assert torch.equal(a.t_star, b.t_star)
-            # measured 1.4e-14 relative to the largest value (mean and band)
+            # the frames' sums over T' n rows solved with C = I + Lambda: eps T' n cond(C)
+            # of the largest value (measured 1.4e-14, mean and band: margin > 1e3)
+            rel = tol(torch.float64, size=n_obs * 2, cond=condition_number(b._chol) ** 2)
             for x, y in ((a.mean, b.mean), (a.std, b.std)):
-                assert float((x - y).abs().max()) <= 1e-13 * float(y.abs().max())
+                assert float((x - y).abs().max()) <= rel * float(y.abs().max())
             assert kt.nbytes <= kt.max_bytes
         assert len(_lengths_kept(kt)) <= 2
 
