@@ -50,6 +50,12 @@ def tol(dtype=torch.float64, size=1, cond=1.0, margin=100.0) -> float:
     return margin * eps(dtype) * size * cond * TOL_SCALE
 
 
+def est_tol(err, margin=100.0) -> float:
+    """A tolerance over an error the test estimates itself, not rounding (a reference's own
+    truncation error, from the reference refined): margin x err."""
+    return margin * float(err) * TOL_SCALE
+
+
 def eq14_tol(cov, obs_matrix, noise_cov, margin=100.0) -> float:
     """The relative tolerance of eq 14's posterior of one item against another form of it: both
     solve A = R + H Sigma H^T (m x m) and sum d + m terms, eps (d + m) cond(A). ``noise_cov``:

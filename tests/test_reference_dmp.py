@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
+from conftest import est_tol, tol
 
 import eaip_torch as ep
 from eaip_torch.dmp import derivatives
@@ -40,12 +41,15 @@ def test_basis_is_eq2(gains, width_scale):
     x = np.concatenate([np.linspace(1e-3, 1.0, 57), [1.0, 0.5, 0.02]])
     want = ref.basis(x, m, gains["alpha_x"], gains["tau"], width_scale)
     got = dmp.basis(torch.tensor(x, dtype=torch.float64)).numpy()
-    # measured 2.2e-16 (softmax against exp/sum rounding); eq 2 values are <= 1
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
-    # Phi~ of eq 12 appends alpha_y beta_y
+    # softmax against exp / sum: a sum of M terms, eq 2's values <= 1 (measured 3.5e-16:
+    # margin 570)
+    t = tol(torch.float64, size=m)
+    np.testing.assert_allclose(got, want, rtol=0, atol=t)
+    # Phi~ of eq 12 appends alpha_y beta_y (one product)
     tilde = dmp.basis_tilde(torch.tensor(x, dtype=torch.float64)).numpy()
-    np.testing.assert_allclose(tilde[:, -1], gains["alpha_y"] * gains["beta_y"], rtol=1e-15)
-    np.testing.assert_allclose(tilde[:, :-1], want, rtol=0, atol=1e-15)
+    ab = gains["alpha_y"] * gains["beta_y"]
+    np.testing.assert_allclose(tilde[:, -1], ab, rtol=tol(torch.float64), atol=0)
+    np.testing.assert_allclose(tilde[:, :-1], want, rtol=0, atol=t)
 
 
 @pytest.mark.parametrize("gains", GAINS)
@@ -53,11 +57,13 @@ def test_canonical_system_and_its_inverse(gains):
     dmp = _dmp(5, gains)
     s = torch.linspace(0, 1, 11, dtype=torch.float64)
     x = dmp.canonical(s)
-    np.testing.assert_allclose(
-        x.numpy(), np.exp(-gains["alpha_x"] * gains["tau"] * s.numpy()), rtol=1e-15
-    )
-    # measured 1.1e-16
-    np.testing.assert_allclose(dmp.time_of_phase(x).numpy(), s.numpy(), rtol=0, atol=1e-14)
+    # exp of an argument up to alpha_x tau rounds to eps (1 + |argument|) relative, and the
+    # log back to s to that over alpha_x tau (measured 1.8e-16 and 1.1e-16: margin > 280)
+    at = gains["alpha_x"] * gains["tau"]
+    want = np.exp(-at * s.numpy())
+    np.testing.assert_allclose(x.numpy(), want, rtol=tol(torch.float64, size=1 + at), atol=0)
+    atol = tol(torch.float64, size=(1 + at) / at)
+    np.testing.assert_allclose(dmp.time_of_phase(x).numpy(), s.numpy(), rtol=0, atol=atol)
 
 
 @pytest.mark.parametrize("gains", GAINS)
@@ -75,9 +81,18 @@ def test_rollout_is_the_documented_trapezoid_hold_of_eq1(gains):
         axis=1,
     )
     scale = np.abs(want).max()
-    # measured 1.7e-11 and 3.4e-12 relative (RK4's own error at 40 sub-steps); a left hold
-    # of the input or tau in place of tau^2 in the spring gives > 1e-3
-    assert np.abs(got - want).max() / scale < 1e-10
+    # RK4's own error at 40 sub-steps, by Richardson from 80 (measured 1.7e-11 and 3.4e-12
+    # relative, the estimate within 1e-3 of it), plus the rollout's rounding over T steps;
+    # a left hold of the input or tau in place of tau^2 in the spring gives > 1e-3
+    fine = np.stack(
+        [
+            ref.integrate_eq1(th[d], y0[d], v0[d], t, hold="trapezoid", substeps=80, **gains)
+            for d in range(2)
+        ],
+        axis=1,
+    )
+    rk4 = np.abs(want - fine).max() * 16 / 15 / scale
+    assert np.abs(got - want).max() / scale <= est_tol(rk4) + tol(torch.float64, size=t)
 
 
 @pytest.mark.parametrize("gains", GAINS)
@@ -118,10 +133,14 @@ def test_rollout_from_a_phase_is_eq1_from_that_time(gains):
         length=t,
         start_phase=x0,
     ).numpy()[:, 0]
-    want = ref.integrate_eq1(th[0], 0.2, -1.0, t, hold="trapezoid", s0=s0, steps=t - k, **gains)
+    kw = dict(hold="trapezoid", s0=s0, steps=t - k, **gains)
+    want = ref.integrate_eq1(th[0], 0.2, -1.0, t, **kw)
     assert got.shape == want.shape
-    # measured 2.5e-11 and 4.6e-12 relative
-    assert np.abs(got - want).max() / np.abs(want).max() < 1e-10
+    # as above: RK4's error by Richardson (measured 2.5e-11 and 4.6e-12 relative)
+    scale = np.abs(want).max()
+    rk4 = np.abs(want - ref.integrate_eq1(th[0], 0.2, -1.0, t, substeps=80, **kw)).max()
+    rel = est_tol(rk4 * 16 / 15 / scale) + tol(torch.float64, size=t)
+    assert np.abs(got - want).max() / scale <= rel
 
 
 def test_rollout_is_linear_in_start_state_and_theta():
@@ -134,8 +153,13 @@ def test_rollout_is_linear_in_start_state_and_theta():
     a, b = 0.7, -1.9
     lhs = dmp.rollout(a * th1 + b * th2, a * y1 + b * y2, a * v1 + b * v2, length=t)
     rhs = a * dmp.rollout(th1, y1, v1, length=t) + b * dmp.rollout(th2, y2, v2, length=t)
-    # measured 1.1e-16 relative: linearity holds to rounding
-    assert ((lhs - rhs).abs().max() / rhs.abs().max()) < 1e-14
+    # linearity holds to rounding: the recursion's T steps, relative to the terms combined
+    # (measured 1.1e-16 relative: margin > 1e3)
+    terms = (
+        abs(a) * dmp.rollout(th1, y1, v1, length=t).abs()
+        + abs(b) * dmp.rollout(th2, y2, v2, length=t).abs()
+    )
+    assert (lhs - rhs).abs().max() <= tol(torch.float64, size=t) * terms.max()
 
 
 @pytest.mark.parametrize("gains", GAINS)
@@ -149,9 +173,11 @@ def test_savgol_derivatives_match_scipy(gains, t):
         w = ref.default_window(t) if window is None else window
         d1, d2 = derivatives(torch.tensor(y), dt, "savgol", window=window)
         r1, r2 = ref.savgol_derivatives(y, dt, w)
-        # measured at most 2.4e-14 (first) and 1.0e-12 (second) relative to the largest
-        np.testing.assert_allclose(d1.numpy(), r1, rtol=0, atol=2e-13 * np.abs(r1).max())
-        np.testing.assert_allclose(d2.numpy(), r2, rtol=0, atol=1e-11 * np.abs(r2).max())
+        # window sums of w terms of y, over dt and dt^2: eps w |y| / dt^k (measured <= 0.4
+        # of it: margin 250)
+        t1 = tol(torch.float64, size=w) * np.abs(y).max() / dt
+        np.testing.assert_allclose(d1.numpy(), r1, rtol=0, atol=t1)
+        np.testing.assert_allclose(d2.numpy(), r2, rtol=0, atol=t1 / dt)
 
 
 def test_finite_differences_match_numpy_gradient():
@@ -162,9 +188,11 @@ def test_finite_differences_match_numpy_gradient():
     v, a = derivatives(torch.tensor(y), dt, "finite_difference")
     rv = np.gradient(y, dt, axis=0, edge_order=2)
     ra = np.gradient(rv, dt, axis=0, edge_order=2)
-    # measured 0 and 2e-15 relative
-    np.testing.assert_allclose(v.numpy(), rv, rtol=1e-13, atol=1e-13)
-    np.testing.assert_allclose(a.numpy(), ra, rtol=1e-12, atol=1e-11)
+    # differences of 3 terms of y over dt, twice: eps 3 |y| / dt^k (measured 2.2e-15, 2.2e-13
+    # absolute: margin > 700)
+    t1 = tol(torch.float64, size=3) * np.abs(y).max() / dt
+    np.testing.assert_allclose(v.numpy(), rv, rtol=0, atol=t1)
+    np.testing.assert_allclose(a.numpy(), ra, rtol=0, atol=t1 / dt)
 
 
 @pytest.mark.parametrize("gains", GAINS)
@@ -187,6 +215,10 @@ def test_fit_is_eq3_and_eq4_by_least_squares(gains):
         ref.default_window(t),
     )
     scale = np.abs(want).max(axis=1, keepdims=True)
-    # measured 9.5e-13 and 5.3e-13 relative (normal equations by Cholesky against lstsq)
-    np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=1e-11)
+    # normal equations by Cholesky against lstsq: eps T cond(Phi)^2 (cond(Phi) = 186 and 60;
+    # measured 1.5e-12 and 8.8e-13 relative: margin > 1e4)
+    s = np.linspace(0.0, 1.0, t)
+    phi = ref.basis(np.exp(-gains["alpha_x"] * gains["tau"] * s), m, gains["alpha_x"], gains["tau"])
+    atol = tol(torch.float64, size=t, cond=np.linalg.cond(phi) ** 2)
+    np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=atol)
     np.testing.assert_array_equal(got[:, -1], y[-1])
