@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
+from conftest import fd_tol, tol
 
 import eaip_torch as ep
 from eaip_torch import phase
@@ -35,9 +36,10 @@ def test_dtw_distance_is_the_brute_force_recursion(name, dtype, grad, seed):
     ta = torch.tensor(a, dtype=dtype, requires_grad=grad)
     tb = torch.tensor(b, dtype=dtype)
     got = float(ep.dtw_distance(ta, tb).detach())
-    # float64 paths measured <= 1.3e-16 relative; float32 measured <= 1.2e-8
-    tol = 1e-7 if dtype == torch.float32 else 1e-15
-    assert abs(got - want) <= tol * want, (name, got, want)
+    # a path's sum of Ta + Tb positive costs of d terms each: eps (Ta + Tb + d) relative, in
+    # the path's dtype (measured <= 1.3e-16 in float64, 1.2e-8 in float32: margins > 4e3)
+    rel = tol(dtype, size=a.shape[0] + b.shape[0] + a.shape[1])
+    assert abs(got - want) <= rel * want, (name, got, want)
 
 
 def test_every_path_gives_the_same_last_row():
@@ -54,9 +56,9 @@ def test_every_path_gives_the_same_last_row():
         ).detach(),
     }
     for name, row in rows.items():
-        # measured 1.2e-7 (float32) and <= 2.2e-16 (float64) relative
-        tol = 1e-6 if row.dtype == torch.float32 else 2e-15
-        np.testing.assert_allclose(row.double().numpy(), want, rtol=tol, err_msg=name)
+        # as above (measured 1.2e-7 in float32 and <= 2.2e-16 in float64: margin > 400)
+        rel = tol(row.dtype, size=7 + 10 + 2)
+        np.testing.assert_allclose(row.double().numpy(), want, rtol=rel, err_msg=name)
 
 
 def test_batched_and_broadcast_queries_match_one_at_a_time():
@@ -66,8 +68,8 @@ def test_batched_and_broadcast_queries_match_one_at_a_time():
     want = [ref.dtw_distance(a[i], b) for i in range(3)]
     for grad in (False, True):
         got = ep.dtw_distance(torch.tensor(a, requires_grad=grad), torch.tensor(b))
-        # measured <= 2e-16 relative
-        np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-15)
+        # as above (measured <= 2e-16 relative: margin > 1e3)
+        np.testing.assert_allclose(got.detach().numpy(), want, rtol=tol(torch.float64, size=16))
 
 
 def test_wide_rows_take_the_in_place_scan():
@@ -80,8 +82,11 @@ def test_wide_rows_take_the_in_place_scan():
     got = phase._dtw_last_row_of(
         torch.tensor(a, dtype=torch.float32), torch.tensor(b, dtype=torch.float32)
     )
-    # float32 running sums over ~4000 costs: measured 3.3e-6 relative
-    np.testing.assert_allclose(got.double().numpy(), want, rtol=3e-5)
+    # float32 running sums over n = Ta + Tb ~ 4000 costs, whose rounding errors add up like
+    # a random walk: eps sqrt(n) relative (measured 3.3e-6 relative: margin 230; the worst
+    # case eps n would allow 5%)
+    rel = tol(torch.float32, size=math.sqrt(a.shape[0] + b.shape[0]))
+    np.testing.assert_allclose(got.double().numpy(), want, rtol=rel)
 
 
 def _numeric_gradient(f, x, eps=1e-6):
@@ -102,10 +107,14 @@ def test_dtw_gradient_matches_finite_differences_of_the_reference(seed):
     ep.dtw_distance(ta, tb).backward()
     ga = _numeric_gradient(lambda x: ref.dtw_distance(x, b), a)
     gb = _numeric_gradient(lambda x: ref.dtw_distance(a, x), b)
-    # central differences of a piecewise-quadratic cost (the path is unique for generic
-    # data): measured <= 9.7e-10 absolute on gradients of size ~1
-    np.testing.assert_allclose(ta.grad.numpy(), ga, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(tb.grad.numpy(), gb, rtol=0, atol=1e-8)
+    # central differences (step 1e-6) of a piecewise-quadratic cost (the path is unique for
+    # generic data): their rounding, the distance's eps (Ta + Tb) / 2 relative (its square
+    # root halves it) over the step (measured <= 9.7e-10 absolute on gradients ~1: margin
+    # > 500)
+    terms = (a.shape[0] + b.shape[0]) / 2 * ref.dtw_distance(a, b)
+    atol = fd_tol(1e-6, terms, 1.0)
+    np.testing.assert_allclose(ta.grad.numpy(), ga, rtol=0, atol=atol)
+    np.testing.assert_allclose(tb.grad.numpy(), gb, rtol=0, atol=atol)
 
 
 def test_dtw_gradcheck():
@@ -139,9 +148,13 @@ def test_estimate_phase_is_open_end_dtw_and_eq5(grad):
         torch.tensor(obs, requires_grad=grad), torch.tensor(refm), alpha_x=alpha_x, tau=tau
     )
     assert int(pe.t_star) == t_star
-    # measured 0 and 1e-16 relative
-    assert float(pe.phase) == pytest.approx(x_star, rel=1e-14)
-    np.testing.assert_allclose(pe.cost.detach().numpy(), cost, rtol=1e-12)
+    # exp of alpha_x tau t* / T: eps (1 + alpha_x tau) relative (measured 0). The costs are
+    # sums over T' + T positive terms, but of features less their first frame, which round
+    # relative to the frames, not to their small differences: eps (T' + T) of the largest
+    # cost (measured 3e-16 of it: margin 8e3)
+    assert float(pe.phase) == pytest.approx(x_star, rel=tol(torch.float64, size=1 + alpha_x * tau))
+    atol = tol(torch.float64, size=len(obs) + len(refm)) * cost.max()
+    np.testing.assert_allclose(pe.cost.detach().numpy(), cost, rtol=0, atol=atol)
     assert 0.25 * 80 <= t_star <= 0.35 * 80  # the match is where the observation ends
 
 
@@ -177,14 +190,16 @@ def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
     want = [ref.dtw_accumulated(np.concatenate([head[0], tl]), b)[-1] for tl in tails]
     got = phase._dtw_extend(t(row), t(cost))
     assert got.shape == (2, tb)
-    # measured <= 1.8e-15 relative (the wide grid's rows sum ~2000 costs)
-    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-14)
+    # a row's sums of up to Ta + Tb positive costs: eps (Ta + Tb) relative (measured <=
+    # 1.8e-15 relative, the wide grid's rows summing ~2000 costs: margin > 800)
+    rel = tol(torch.float64, size=5 + tb)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=rel)
     # two rows (prefixes head[0], head[1]) extended by the same tail: cost (2, Tb)
     rows = np.stack([ref.dtw_accumulated(h, b)[-1] for h in head])
     want = [ref.dtw_accumulated(np.concatenate([h, tails[0]]), b)[-1] for h in head]
     got = phase._dtw_extend(t(rows), t(_sq(tails[0], b)))
     assert got.shape == (2, tb)
-    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-14)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=rel)
     # the row passed in is not modified
     np.testing.assert_array_equal(rows, np.stack([ref.dtw_accumulated(h, b)[-1] for h in head]))
     if tb > 100:
@@ -197,13 +212,13 @@ def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
         want = [ref.dtw_accumulated(np.concatenate([head[0], tl]), b)[-1] for tl in more]
         got = phase._dtw_extend(t(row.reshape(*lead, tb)), t(cost.reshape(*lead, n, 2, tb)))
         assert got.shape == (*lead, n, tb)
-        np.testing.assert_allclose(got.detach().numpy().reshape(n, tb), want, rtol=1e-14)
+        np.testing.assert_allclose(got.detach().numpy().reshape(n, tb), want, rtol=rel)
     # rows (2, 1, Tb) against cost rows (2, 2, Tb): item [i, j] is prefix i then tail j
     got = phase._dtw_extend(t(rows.reshape(2, 1, tb)), t(cost[:2]))
     assert got.shape == (2, 2, tb)
     for i, j in np.ndindex(2, 2):
         want = ref.dtw_accumulated(np.concatenate([head[i], more[j]]), b)[-1]
-        np.testing.assert_allclose(got[i, j].detach().numpy(), want, rtol=1e-14)
+        np.testing.assert_allclose(got[i, j].detach().numpy(), want, rtol=rel)
 
 
 def test_a_cost_that_needs_gradients_takes_the_autograd_scan_on_its_own():
@@ -214,7 +229,8 @@ def test_a_cost_that_needs_gradients_takes_the_autograd_scan_on_its_own():
     row = torch.tensor(ref.dtw_accumulated(a[:3], b)[-1])
     cost = torch.tensor(_sq(a[3:], b), requires_grad=True)
     out = phase._dtw_extend(row, cost)
-    np.testing.assert_allclose(out.detach().numpy(), ref.dtw_accumulated(a, b)[-1], rtol=1e-14)
+    want = ref.dtw_accumulated(a, b)[-1]  # sums of <= 5 + 7 costs (measured 1.7e-16)
+    np.testing.assert_allclose(out.detach().numpy(), want, rtol=tol(torch.float64, size=12))
     out[-1].backward()
     # d D[-1, -1] / d cost is 1 on the cells of the (unique) optimal path's last two query
     # rows, 0 elsewhere: the gradient has only 0s and 1s and the last cell is on it
@@ -236,8 +252,9 @@ def test_dtw_gradient_through_either_argument_alone(which):
         want = _numeric_gradient(lambda v: ref.dtw_distance(v, b), a)
     else:
         want = _numeric_gradient(lambda v: ref.dtw_distance(a, v), b)
-    # as the two-sided check above: measured <= 1e-9 absolute on gradients of size ~1
-    np.testing.assert_allclose(x.grad.numpy(), want, rtol=0, atol=1e-8)
+    # as the two-sided check above (measured <= 1.8e-9 absolute on gradients ~1)
+    atol = fd_tol(1e-6, (a.shape[0] + b.shape[0]) / 2 * ref.dtw_distance(a, b), 1.0)
+    np.testing.assert_allclose(x.grad.numpy(), want, rtol=0, atol=atol)
 
 
 @pytest.mark.parametrize(
@@ -255,8 +272,10 @@ def test_without_the_compiled_loop_dtw_broadcasts_like_the_reference(monkeypatch
     aa = np.broadcast_to(a, (*shape, *a_shape[-2:]))
     bb = np.broadcast_to(b, (*shape, *b_shape[-2:]))
     want = np.array([ref.dtw_distance(aa[i], bb[i]) for i in np.ndindex(shape)]).reshape(shape)
-    # measured <= 2.2e-16 relative; cdist's root squared back costs a few ulp
-    np.testing.assert_allclose(got.numpy(), want, rtol=1e-14)
+    # sums of Ta + Tb costs of d terms; cdist's root squared back costs a few ulp more
+    # (measured <= 2.2e-16 relative: margin > 1e3)
+    rel = tol(torch.float64, size=a_shape[-2] + b_shape[-2] + a_shape[-1] + 4)
+    np.testing.assert_allclose(got.numpy(), want, rtol=rel)
 
 
 @pytest.mark.parametrize("grad", [False, True])
@@ -277,5 +296,7 @@ def test_point_costs_do_not_cancel_for_near_identical_frames_far_from_the_origin
     a = b[:30] + 1e-3 * g.normal(size=(30, 3))
     want = ref.dtw_distance(a, b)
     got = float(ep.dtw_distance(torch.tensor(a), torch.tensor(b)))
-    # measured 3.2e-15 relative; the matrix-product form is off by 2.9e-9 relative here
-    assert got == pytest.approx(want, rel=3e-14)
+    # coordinate differences are exact here (Sterbenz), so eps (Ta + Tb + d) relative
+    # (measured 3.2e-15 relative: margin 500); the matrix-product form is off by 2.9e-9,
+    # 1.8e3 above it
+    assert got == pytest.approx(want, rel=tol(torch.float64, size=30 + 40 + 3))
