@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
+from conftest import tol
 
 from eaip_torch import LinearEnvironmentLikelihood
 from eaip_torch.environment import EnvironmentLikelihood
@@ -25,6 +26,15 @@ def _lam(z, ridge):
     return ridge * np.trace(z @ z.T) / z.shape[0]
 
 
+def _ridge_tol(z, lam):
+    """The ridge solve's relative rounding, primal or dual: Grams of S + d terms, solved
+    with the centred Z's normal matrix plus lam I, of condition number
+    (s_max^2 + lam) / (s_min^2 + lam)."""
+    sv = np.linalg.svd(z - z.mean(0), compute_uv=False)
+    cond = (sv[0] ** 2 + lam) / (sv[-1] ** 2 + lam)
+    return tol(torch.float64, size=sum(z.shape), cond=cond)
+
+
 @pytest.mark.parametrize(("s", "d", "k"), CASES)
 @pytest.mark.parametrize("ridge", [1e-2, 0.3])
 def test_weights_are_ridge_on_zscored_theta(s, d, k, ridge):
@@ -34,12 +44,17 @@ def test_weights_are_ridge_on_zscored_theta(s, d, k, ridge):
     beta, b = ref.ridge_fit(z, env, _lam(z, ridge))
     weight = (beta / sd[:, None]).T  # back to theta's units: e = theta W^T + bias
     bias = b - weight @ mean
-    # measured <= 3e-14 relative (dual Cholesky against the primal numpy solve)
-    np.testing.assert_allclose(lik.weight.numpy(), weight, rtol=0, atol=3e-13 * abs(weight).max())
-    np.testing.assert_allclose(lik.bias.numpy(), bias, rtol=0, atol=3e-13 * abs(bias).max())
+    # dual Cholesky against the primal numpy solve (measured <= 3e-14 relative: margin >
+    # 500); the bias b - W mean cancels, so relative to |W| |mean| + |b|
+    t = _ridge_tol(z, _lam(z, ridge))
+    np.testing.assert_allclose(lik.weight.numpy(), weight, rtol=0, atol=t * abs(weight).max())
+    bias_terms = abs(b) + abs(weight) @ abs(mean)
+    np.testing.assert_allclose(lik.bias.numpy(), bias, rtol=0, atol=t * bias_terms.max())
     got = lik(torch.tensor(theta[:3])).numpy()
-    # measured 1.2e-12 relative (cancellation in theta W^T + bias)
-    np.testing.assert_allclose(got, theta[:3] @ weight.T + bias, rtol=1e-11)
+    # theta W^T + bias cancels: relative to |theta| |W|^T + |bias| (measured 1.2e-12 of
+    # the result, 4.5e-16 of those)
+    terms = abs(theta[:3]) @ abs(weight).T + abs(bias) + bias_terms
+    np.testing.assert_allclose(got, theta[:3] @ weight.T + bias, rtol=0, atol=t * terms.max())
 
 
 def _explicit_loo(theta, env, ridge):
@@ -69,9 +84,14 @@ def test_noise_var_is_the_leave_one_out_error(s, d, k, ridge):
     lik = LinearEnvironmentLikelihood(ridge=ridge, min_noise_var=1e-12)
     lik.fit(torch.tensor(theta), torch.tensor(env))
     want = _explicit_loo(theta, env, ridge)
-    # measured <= 4e-14 relative (the closed form against S refits). The mean squared
-    # training residual (no leave-one-out correction) is 1.3x-280x smaller.
-    np.testing.assert_allclose(lik.noise_var.numpy(), want, rtol=4e-13)
+    # The closed form against S refits: a residual e - z beta rounds to the ridge solve's
+    # error of |e|, and its square's mean doubles that relative to the residual's size
+    # (measured <= 4e-14 relative: margin > 1e3). The mean squared training residual (no
+    # leave-one-out correction) is 1.3x-280x smaller.
+    z, _, _ = ref.zscore_columns(theta)
+    ec2 = ((env - env.mean(0)) ** 2).mean(0)
+    rel = 2 * _ridge_tol(z, _lam(z, ridge)) * float(np.sqrt(ec2 / want).max())
+    np.testing.assert_allclose(lik.noise_var.numpy(), want, rtol=rel)
 
 
 def test_fixed_and_floored_noise_var():
@@ -119,8 +139,10 @@ def test_components_that_vary_less_than_1e_12_of_their_size_count_as_constant():
     got = lik.weight.numpy()
     # a constant-treated column's weight is ~1e-12, a scaled one's ~1e11: the rule decides
     assert np.abs(got[0, const]).max() < 1e-6 and np.abs(got[0, ~const]).min() > 1e-2
-    # measured 1.5e-14 relative per column (the dual Cholesky against the primal solve)
-    np.testing.assert_allclose(got, weight, rtol=1.5e-13)
+    # the dual Cholesky against the primal solve, per column as the weights span 1e-12 to
+    # 1e11 (measured 4e-14 relative: margin 165)
+    z = (theta - mean) / sd
+    np.testing.assert_allclose(got, weight, rtol=_ridge_tol(z, _lam(z, 0.1)))
 
 
 def test_training_pairs_are_float64_and_a_vector_env_is_one_column():
