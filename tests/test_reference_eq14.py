@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
-from conftest import module_scope
+from conftest import est_tol, module_scope, tol
 
 import eaip_torch as ep
 
@@ -59,6 +59,20 @@ def rollout_matrices():
     p1 = ref.integrate_eq1(zero, 0.0, 1.0, T, **kw)
     r = np.stack([ref.integrate_eq1(np.eye(M + 1)[j], 0.0, 0.0, T, **kw) for j in range(M + 1)], 1)
     return p0, p1, r
+
+
+@pytest.fixture(scope=module_scope)
+def rk4_error(rollout_matrices):
+    """The reference integrator's own relative error at 20 sub-steps (Richardson: against
+    40, times 16 / 15), which enters H in position space and every rollout."""
+    zero = np.zeros(M + 1)
+    kw = {"hold": "trapezoid", "substeps": 40, **GAINS}
+    fine = (
+        ref.integrate_eq1(zero, 1.0, 0.0, T, **kw),
+        ref.integrate_eq1(zero, 0.0, 1.0, T, **kw),
+        np.stack([ref.integrate_eq1(np.eye(M + 1)[j], 0.0, 0.0, T, **kw) for j in range(M + 1)], 1),
+    )
+    return max(_rel(a, b) for a, b in zip(rollout_matrices, fine)) * 16 / 15
 
 
 def _prior(y):
@@ -180,7 +194,7 @@ def _check_phase(model, z_obs, zref, t_star):
 
 @pytest.mark.parametrize("obs_space", ["position", "forcing"])
 @pytest.mark.parametrize("use_env", [False, True])
-def test_eq14_from_raw_demonstrations(demos, rollout_matrices, obs_space, use_env):
+def test_eq14_from_raw_demonstrations(demos, rollout_matrices, rk4_error, obs_space, use_env):
     y, env = demos
     kw = {"n_basis": M, **GAINS, "dmp_ridge": 0.0, "phase_refine": 0.0, "noise_var": 0.05}
     cls = ep.EnvironmentAdaptiveIP if use_env else ep.InteractionPrimitive
@@ -219,14 +233,25 @@ def test_eq14_from_raw_demonstrations(demos, rollout_matrices, obs_space, use_en
                 _rel(got.covariance_matrix.numpy(), want_cov),
             )
         )
-    # measured (relative) mean 1.3e-11 and covariance 1.8e-12 in position space, where the
-    # reference integrator's RK4 error enters H; 2.8e-14 and 7.4e-14 in forcing space
-    tol_mean, tol_cov = (1e-10, 2e-11) if obs_space == "position" else (3e-13, 5e-13)
+    # Rounding: theta by the normal equations (the package) against lstsq (the reference),
+    # eps T cond(Phi)^2 relative, then eq 14's own eps (d + m), both through cond(A); in
+    # position space the reference integrator's RK4 error (6.4e-10 relative) enters H too.
+    # Measured (relative): mean 1.3e-11 and covariance 1.8e-12 in position space, 4.8e-14
+    # and 4.3e-14 in forcing space; the bounds are 3e-8 to 5.7e-6 (margins > 5e3). Noise
+    # variances 1% off move the posterior by 3.5e-5 to 9.3e-4, above every bound.
+    s_ = np.linspace(0, 1, T)
+    phi = ref.basis(
+        np.exp(-GAINS["alpha_x"] * GAINS["tau"] * s_), M, GAINS["alpha_x"], GAINS["tau"]
+    )
+    size = T * np.linalg.cond(phi) ** 2 + d + len(yv)
+    rel = tol(torch.float64, size=size, cond=h @ sigma @ h.T + np.diag(noise))
+    if obs_space == "position":
+        rel += est_tol(rk4_error)
     np.testing.assert_allclose(
-        got.mean.numpy(), want_mean, rtol=0, atol=tol_mean * np.abs(want_mean).max()
+        got.mean.numpy(), want_mean, rtol=0, atol=rel * np.abs(want_mean).max()
     )
     np.testing.assert_allclose(
-        got.covariance_matrix.numpy(), want_cov, rtol=0, atol=tol_cov * np.abs(want_cov).max()
+        got.covariance_matrix.numpy(), want_cov, rtol=0, atol=rel * np.abs(want_cov).max()
     )
 
     # the predicted trajectory: eq 1 rolled out from the posterior mean, observed DoFs from
@@ -250,11 +275,13 @@ def test_eq14_from_raw_demonstrations(demos, rollout_matrices, obs_space, use_en
     want_std = np.sqrt(var + 0.05) * scale
     if _MEASURE is not None:
         _MEASURE.append((_rel(pred.mean.numpy(), want_traj), _rel(pred.std.numpy(), want_std)))
-    # measured <= 6.2e-11 (mean) and 8.4e-11 (std) relative: the rollout's RK4 error
+    # the rollout's RK4 error on top of the posterior's (measured <= 6.2e-11 (mean) and
+    # 8.4e-11 (std) relative: margin > 1e3)
+    rel_traj = rel + est_tol(rk4_error)
     np.testing.assert_allclose(
-        pred.mean.numpy(), want_traj, rtol=0, atol=5e-10 * np.abs(want_traj).max()
+        pred.mean.numpy(), want_traj, rtol=0, atol=rel_traj * np.abs(want_traj).max()
     )
     if obs_space == "position":
         np.testing.assert_allclose(
-            pred.std.numpy(), want_std, rtol=0, atol=5e-10 * np.abs(want_std).max()
+            pred.std.numpy(), want_std, rtol=0, atol=rel_traj * np.abs(want_std).max()
         )
