@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import condition_number, tol
 
 import eaip_torch as ep
 from eaip_torch import evidence
@@ -48,15 +49,16 @@ def test_information_per_row_and_shared_noise():
         r_inv = np.diag(1 / np.broadcast_to(nv.numpy(), (rows.shape[1],)))
         for i in range(rows.shape[0]):
             bi, ri = rows[i].numpy(), resid[i].numpy()
-            # the same sums in another order: measured <= 3.9e-16 relative
-            _close(info.lam[i].numpy(), bi.T @ r_inv @ bi, 4e-15)
-            _close(info.eta[i].numpy(), bi.T @ r_inv @ ri, 4e-15)
-            _close(float(info.quad[i]), ri @ r_inv @ ri, 4e-15)
+            # the same sums of m terms in another order (measured <= 3.9e-16 relative)
+            t = tol(torch.float64, size=rows.shape[1])
+            _close(info.lam[i].numpy(), bi.T @ r_inv @ bi, t)
+            _close(info.eta[i].numpy(), bi.T @ r_inv @ ri, t)
+            _close(float(info.quad[i]), ri @ r_inv @ ri, t)
         want = float(np.log(np.broadcast_to(nv.numpy(), (rows.shape[1],))).sum())
         logdet = torch.as_tensor(info.logdet)
         if nv.dim():
             assert logdet.shape == (rows.shape[0],)
-        np.testing.assert_allclose(logdet.numpy(), want, rtol=1e-14)
+        np.testing.assert_allclose(logdet.numpy(), want, rtol=t)  # m logs summed
         assert info.m == rows.shape[1]
 
 
@@ -67,18 +69,24 @@ def test_log_evidence_is_the_dense_gaussian_from_any_parts_given():
     info = evidence.information(rows, resid, noise)
     want = _dense_log_evidence(rows, resid, noise)
     ll, chol = evidence.log_evidence(info)
-    # measured <= 4.8e-16 relative against the dense slogdet / solve
-    np.testing.assert_allclose(ll.numpy(), want, rtol=5e-15)
+    # against the dense slogdet / solve of B B^T + R (m x m): eps m cond (measured <= 4.8e-16
+    # relative: margin > 1e3)
+    noise_m = torch.diag(noise).expand(rows.shape[0], -1, -1)
+    rel = tol(torch.float64, size=rows.shape[1], cond=rows @ rows.transpose(1, 2) + noise_m)
+    np.testing.assert_allclose(ll.numpy(), want, rtol=rel)
     logdet_c = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
     u = torch.linalg.solve_triangular(chol, info.eta.unsqueeze(-1), upper=False)
     q = u.squeeze(-1).square().sum(-1)
     for kw in ({"logdet_chol": logdet_c}, {"eta_cinv_eta": q}, {"chol": chol}):
-        np.testing.assert_allclose(evidence.log_evidence(info, **kw)[0].numpy(), want, rtol=5e-15)
-    # the posterior of eq 14 in information form: (I + Lambda)^-1 eta (measured 8e-16)
+        np.testing.assert_allclose(evidence.log_evidence(info, **kw)[0].numpy(), want, rtol=rel)
+    # the posterior of eq 14 in information form: (I + Lambda)^-1 eta, of order r after m
+    # rows (measured 8e-16 relative)
     z, _ = evidence.condition(info)
     eye = np.eye(rows.shape[-1])
     for i in range(rows.shape[0]):
-        _close(z[i].numpy(), np.linalg.solve(eye + info.lam[i].numpy(), info.eta[i].numpy()), 1e-14)
+        c = eye + info.lam[i].numpy()
+        t = tol(torch.float64, size=rows.shape[1] + rows.shape[2], cond=c)
+        _close(z[i].numpy(), np.linalg.solve(c, info.eta[i].numpy()), t)
 
 
 def test_information_without_lambda_and_with_a_number_for_logdet_broadcasts_and_selects():
@@ -135,9 +143,11 @@ def test_a_batch_searched_in_chunks_equals_one_pass(small_toy, space):
         got = m.predict(obs, env=env)
         assert torch.equal(got.t_star, want.t_star)
         scale = float(want.mean.abs().max())
-        # the same sums in another grouping: measured <= 8e-16 relative
-        assert float((got.mean - want.mean).abs().max()) <= 1e-14 * scale
-        assert float((got.std - want.std).abs().max()) <= 1e-14 * float(want.std.max())
+        # the same sums over T' n rows in another grouping, solved with C = I + Lambda:
+        # eps T' n cond(C) (measured <= 8e-16 relative: margin > 1e3)
+        rel = tol(torch.float64, size=20 * 2, cond=condition_number(want._chol) ** 2)
+        assert float((got.mean - want.mean).abs().max()) <= rel * scale
+        assert float((got.std - want.std).abs().max()) <= rel * float(want.std.max())
 
 
 def test_frames_are_the_prior_s_observation_space(small_toy):
@@ -179,7 +189,8 @@ def test_positions_at_steps_take_dofs_as_any_integer_array(small_toy):
         rows, offset = evidence.positions_at_steps(p, steps, dofs, y0)
         assert rows.shape == (3, 2, p.rank) and offset.shape == (1, 3, 2)
         got = offset[0] + (rows @ pred.latent_mean[0].unsqueeze(-1)).squeeze(-1)
-        _close(got.numpy(), want.numpy(), 3e-15)
+        # the rollout's T steps against the tables (measured 3.3e-16 relative)
+        _close(got.numpy(), want.numpy(), tol(torch.float64, size=p.length))
 
 
 def test_via_points_noise_given_as_python_numbers_is_taken_in_float64(small_toy):
@@ -199,5 +210,6 @@ def test_via_points_noise_given_as_python_numbers_is_taken_in_float64(small_toy)
     per_point = [[0.01, 0.03], [0.07, 0.11]]
     for nv, r_diag in ((0.01, np.full(4, 0.01)), (per_point, np.array(per_point).ravel())):
         info = evidence.via_points(p, steps, [0, 1], values, y0, nv)
-        _close(info.lam[0].numpy(), b.T @ np.diag(1 / r_diag) @ b, 3e-15)
-        _close(info.eta[0].numpy(), b.T @ (resid / r_diag), 3e-15)
+        t = tol(torch.float64, size=4)  # sums over 4 rows (measured <= 2.8e-16 relative)
+        _close(info.lam[0].numpy(), b.T @ np.diag(1 / r_diag) @ b, t)
+        _close(info.eta[0].numpy(), b.T @ (resid / r_diag), t)
