@@ -10,11 +10,19 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from conftest import module_scope
+from conftest import condition_number, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch import engine
 from eaip_torch.strategy import KeptTables, PerCall
+
+F64 = torch.float64
+
+
+def _pred_tol(p, n_obs, n=2):
+    """A prediction formed two ways, relative to its size: the frames' sums over T' n rows
+    solved with C = I + Lambda (p's factor), eps T' n cond(C) with the margin."""
+    return tol(F64, size=n_obs * n, cond=condition_number(p._chol) ** 2)
 
 
 def _fit(cls, data, **kw):
@@ -40,11 +48,13 @@ def test_an_explicit_start_equal_to_the_default_gives_the_default_prediction(sma
     want = m.predict(obs, env=env)
     start = _default_start(m, obs)
     scale = float(want.mean.abs().max())
-    # two products of the same tables: measured 0
+    # two products of the same tables, rolled out over T steps: eps T of the mean's size
+    # (measured 0)
+    atol = tol(F64, size=m.length) * scale
     got = m.predict(obs, env=env, start=start)
-    assert float((got.mean - want.mean).abs().max()) <= 1e-14 * scale
+    assert float((got.mean - want.mean).abs().max()) <= atol
     one = m.predict(obs[1], env=None if env is None else env[1], start=start[1])
-    assert float((one.mean - want.mean[1]).abs().max()) <= 1e-14 * scale
+    assert float((one.mean - want.mean[1]).abs().max()) <= atol
     # a start moved by delta moves each DoF's rollout by p0(t) delta (the response to the
     # start position: the rollout is linear in it), the same for every item
     delta = torch.tensor([0.3, -0.2, 0.5, 0.1], dtype=torch.float64)[: m.n_dofs]
@@ -53,11 +63,12 @@ def test_an_explicit_start_equal_to_the_default_gives_the_default_prediction(sma
     shift = p0[:, None] * delta  # (T, N) in original units
     for i in range(obs.shape[0]):
         np.testing.assert_allclose(
-            # measured 1.3e-16 relative to the mean's size
+            # the difference of two rollouts: eps T of the mean's size (measured 1.3e-16 of
+            # it: margin > 2e4)
             (moved.mean[i] - want.mean[i]).numpy(),
             shift.numpy(),
             rtol=0,
-            atol=1e-15 * scale,
+            atol=atol,
         )
 
 
@@ -99,7 +110,8 @@ def test_a_stream_s_one_frame_rows_are_the_batch_rows_at_that_frame(small_toy):
         b_rows, b_resid, b_noise = prior.position_rows(frame[None, None], idx, y0[None])
         torch.testing.assert_close(rows, b_rows[0], rtol=0, atol=0)
         # the same three terms, gathered or interpolated with weights (1, 0): measured 0
-        torch.testing.assert_close(resid, b_resid[0], rtol=0, atol=1e-15)
+        atol = tol(F64, size=3) * float(b_resid.abs().max())
+        torch.testing.assert_close(resid, b_resid[0], rtol=0, atol=atol)
         assert float(noise) == float(b_noise) == m.noise_var
 
 
@@ -119,8 +131,10 @@ def test_forcing_rows_reach_the_reference_s_last_frame(small_toy):
         f = prior.theta_factor[dof * p : (dof + 1) * p]  # (P, r)
         want = phi @ f  # (T, r): every reference frame's row
         got = rows[0].reshape(t, 2, -1)[:, dof]
-        # integer indices: the interpolation weights are exactly (1, 0), measured 0
-        torch.testing.assert_close(got, want, rtol=0, atol=1e-15 * float(want.abs().max()))
+        # integer indices: the interpolation weights are exactly (1, 0); sums of P products,
+        # eps P of their absolute values (measured 1.4e-14 absolute: margin > 1e3)
+        atol = tol(F64, size=p) * float((phi.abs() @ f.abs()).max())
+        torch.testing.assert_close(got, want, rtol=0, atol=atol)
 
 
 def test_forcing_rows_use_the_model_s_savgol_window(small_toy):
@@ -140,8 +154,15 @@ def test_forcing_rows_use_the_model_s_savgol_window(small_toy):
     d1, d2 = ref.savgol_derivatives(z[0].numpy(), 1.0 / (t - 1), 7)
     a, b, tau = m.dmp.alpha_y, m.dmp.beta_y, m.dmp.tau
     want = d2 / tau**2 + a * b * z[0].numpy() + a * d1 / tau
-    # measured 1.4e-15 relative to the largest value (the default window instead: 1.45)
-    np.testing.assert_allclose(fstar.numpy(), want, rtol=0, atol=1.4e-14 * np.abs(want).max())
+    # window sums of 7 terms of z over dt and dt^2 (eps 7 |z| / dt^k), with coefficients
+    # from a cubic's least squares over 7 points (cond(V) of its Vandermonde matrix), the
+    # terms of eq 11, and f* - mu added back (measured 1.3e-10 absolute, 1.4e-15 of the
+    # largest value: margin > 1e3; the default window instead errs by 1.45 of it)
+    dt, zmax = 1.0 / (t - 1), float(z.abs().max())
+    terms = zmax * (1 / (dt * tau) ** 2 + a * b + a / (dt * tau))
+    cond_v = np.linalg.cond(np.vander(np.arange(-3, 4), 4))
+    atol = tol(F64, size=7, cond=cond_v) * terms + tol(F64) * float(prior.frc_mu.abs().max())
+    np.testing.assert_allclose(fstar.numpy(), want, rtol=0, atol=atol)
 
 
 # --- held to dense references, one engine route at a time --------------------------------
@@ -206,10 +227,12 @@ def test_the_single_search_at_candidates_up_to_the_last_frame_is_dense_eq_14(ip)
     for j, c in enumerate(cand[0].tolist()):
         _, eta, quad = _dense_information(prior, ip.dmp, y[0], c)
         scale = float(eta.abs().max())
-        # three orderings of the same sums: measured <= 9e-16 of the largest entry
+        # three orderings of the same sums over T' n rows: eps T' n (measured <= 9e-16 of the
+        # largest entry, 2.9e-16 relative on quad: margin > 1e3)
+        t_rows = tol(F64, size=30 * 2)
         for e, q in ((eta1, quad1), (eta2, quad2)):
-            torch.testing.assert_close(e[0, j], eta, rtol=0, atol=1e-14 * scale)
-            assert float(q[0, j]) == pytest.approx(quad, rel=1e-13)
+            torch.testing.assert_close(e[0, j], eta, rtol=0, atol=t_rows * scale)
+            assert float(q[0, j]) == pytest.approx(quad, rel=t_rows)
 
 
 def test_the_batched_search_maps_give_each_item_its_dense_information(ip):
@@ -245,12 +268,17 @@ def test_the_batched_search_maps_give_each_item_its_dense_information(ip):
             for j, c in enumerate(cand[i].tolist()):
                 _, eta_d, quad_d = _dense_information(prior, ip.dmp, y[i], c)
                 scale = float(eta_d.abs().max())
-                # measured <= 1e-15 of the largest entry (the quad expands |y - prior - p0 y0|^2
-                # into terms that cancel: allowed 1e-11 relative)
-                torch.testing.assert_close(eta[i, j], eta_d, rtol=0, atol=1e-14 * scale)
-                assert float(quad[i, j]) == pytest.approx(quad_d, rel=1e-11)
+                # sums over T' n rows: eps T' n (measured <= 1.4e-15 of the largest entry);
+                # the quad expands |y - prior - p0 y0|^2 into terms that cancel, so relative
+                # to |y|^2 / sigma^2 (measured 1.7e-16 relative); eta_all^T C^-1 eta_all, a
+                # quadratic form of order r, eps (T' n + r) cond(C^-1)
+                t_rows = tol(F64, size=n_obs * 2)
+                torch.testing.assert_close(eta[i, j], eta_d, rtol=0, atol=t_rows * scale)
+                yy = float(y[i].square().sum()) / prior.noise_var
+                assert float(quad[i, j]) == pytest.approx(quad_d, rel=t_rows * max(1, yy / quad_d))
                 ea = eta_d + e_eta[i]
-                assert float(q[i, j]) == pytest.approx(float(ea @ c_inv[int(c)] @ ea), rel=1e-11)
+                rel = tol(F64, size=n_obs * 2 + r, cond=c_inv[int(c)])
+                assert float(q[i, j]) == pytest.approx(float(ea @ c_inv[int(c)] @ ea), rel=rel)
 
 
 def _reference_band(m, chol):
@@ -280,16 +308,20 @@ def test_the_band_of_either_route_is_the_dense_band_with_its_gradient(ip, b):
     chol = torch.linalg.cholesky(a @ a.transpose(-1, -2) + torch.eye(r, dtype=torch.float64))
     want = _reference_band(ip, chol)
     got = prior.std_band(chol)
-    # measured <= 7.4e-16 relative (a solve against a triangular inverse or the pairs' GEMM)
-    torch.testing.assert_close(got, want, rtol=1e-14, atol=0)
+    # a solve against a triangular inverse or the pairs' GEMM, of order r: eps r cond(C),
+    # C = chol chol^T (measured <= 8.3e-16 relative: margin > 1e3)
+    cond_c = condition_number(chol) ** 2
+    torch.testing.assert_close(got, want, rtol=tol(F64, size=r, cond=cond_c), atol=0)
     w = torch.randn(want.shape, dtype=torch.float64, generator=g)
     leaf = chol.clone().requires_grad_(True)
     (prior.std_band(leaf) * w).sum().backward()
     ref_leaf = chol.clone().requires_grad_(True)
     (_reference_band(ip, ref_leaf) * w).sum().backward()
-    # a factor is read as lower triangular: the gradients of its lower triangle
-    # measured <= 3.2e-15 of the largest entry
-    torch.testing.assert_close(leaf.grad.tril(), ref_leaf.grad.tril(), rtol=1e-11, atol=1e-12)
+    # a factor is read as lower triangular: the gradients of its lower triangle, sums over
+    # the T N steps and DoFs (measured <= 3.4e-15 of the largest entry: margin > 1e3)
+    want_g = ref_leaf.grad.tril()
+    atol = tol(F64, size=ip.length * ip.n_dofs, cond=cond_c) * float(want_g.abs().max())
+    torch.testing.assert_close(leaf.grad.tril(), want_g, rtol=0, atol=atol)
 
 
 def test_a_batch_band_is_each_item_s_band(ip, small_toy):
@@ -303,8 +335,9 @@ def test_a_batch_band_is_each_item_s_band(ip, small_toy):
         band = per_call.std_band(chol)
         for i in range(b):
             one = per_call.std_band(chol[i : i + 1])
-            # the same sums, batched or not: measured <= 6.3e-16 relative
-            torch.testing.assert_close(band[i], one[0], rtol=5e-15, atol=0)
+            # the same sums of order r, batched or not (measured <= 6.3e-16 relative)
+            rel = tol(F64, size=per_call.rank, cond=condition_number(chol[i]) ** 2)
+            torch.testing.assert_close(band[i], one[0], rtol=rel, atol=0)
 
 
 def test_the_phase_is_eq_5_of_the_chosen_t_star(small_toy):
@@ -316,7 +349,9 @@ def test_the_phase_is_eq_5_of_the_chosen_t_star(small_toy):
         pred = m.predict(obs)
         assert pred.phase.dtype == torch.float64
         want = np.exp(-3.0 * (pred.t_star.numpy() / m.length) * 1.7)
-        np.testing.assert_allclose(pred.phase.numpy(), want, rtol=1e-15, atol=0)
+        # exp of an argument up to alpha_x tau: eps (1 + alpha_x tau) relative (measured
+        # 1.5e-16)
+        np.testing.assert_allclose(pred.phase.numpy(), want, rtol=tol(F64, size=1 + 3 * 1.7))
 
 
 def test_candidates_are_rounded_and_kept_in_2_to_t(ip):
@@ -433,10 +468,11 @@ def test_relinearising_a_linear_likelihood_of_two_components_changes_nothing(eai
     thrice = _prediction(eaip2.prior.replace(env_iterations=3), z, env)
     assert torch.equal(once.t_star, thrice.t_star)
     scale = float(once.mean.abs().max())
-    # measured <= 6e-16 of the largest value, 6.5e-15 relative on the band (the same rows,
-    # formed at another point)
-    torch.testing.assert_close(thrice.mean, once.mean, rtol=0, atol=1e-14 * scale)
-    torch.testing.assert_close(thrice.std, once.std, rtol=5e-14, atol=0)
+    # the same rows, formed at another point (measured <= 5e-16 of the largest value,
+    # 2.2e-16 relative on the band: margin > 1e3)
+    rel = _pred_tol(once, 25)
+    torch.testing.assert_close(thrice.mean, once.mean, rtol=0, atol=rel * scale)
+    torch.testing.assert_close(thrice.std, once.std, rtol=rel, atol=0)
 
 
 def test_a_relinearised_prediction_s_band_is_its_own_posterior_s(eaip2, small_toy):
@@ -453,8 +489,8 @@ def test_a_relinearised_prediction_s_band_is_its_own_posterior_s(eaip2, small_to
         per_call = kept.replace(strategy=PerCall())
         a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
         assert torch.equal(a.t_star, b.t_star)
-        # the kept and per-call maths: measured <= 2.6e-15 relative
-        torch.testing.assert_close(a.std, b.std, rtol=3e-14, atol=0)
+        # the kept and per-call maths: measured <= 3.5e-15 relative
+        torch.testing.assert_close(a.std, b.std, rtol=_pred_tol(b, 25), atol=0)
         one = kept.replace(env_iterations=1)
         assert float((_prediction(one, z, env).std - b.std).abs().max()) > 1e-6
 
@@ -513,7 +549,7 @@ def test_the_kept_env_rows_follow_in_place_edits_and_new_views(eaip2, small_toy)
         a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
         scale = float(b.mean.abs().max())
         # the kept and per-call maths: measured <= 1.1e-15 of the largest value
-        torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=1e-14 * scale)
+        torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=_pred_tol(b, 25) * scale)
         return b.mean
 
     first = check()
@@ -540,8 +576,10 @@ def test_a_noise_override_that_needs_gradients_gets_them_through_kept_tables(eai
         z_mean.square().sum().backward()
         grads.append(over.grad)
     assert grads[0] is not None and float(grads[1].abs()) > 0
-    # measured 4.6e-16 relative
-    torch.testing.assert_close(grads[0], grads[1], rtol=5e-15, atol=0)
+    # the kept and per-call maths through C = I + Lambda (measured 3e-16 relative)
+    chol = engine.predict(eaip.prior.replace(strategy=PerCall()), z, small_toy.test_env)[1]
+    rel = tol(F64, size=25 * 2, cond=condition_number(chol.detach()) ** 2)
+    torch.testing.assert_close(grads[0], grads[1], rtol=rel, atol=0)
 
 
 def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip, small_toy):
@@ -582,14 +620,16 @@ def test_reg_scale_rescales_the_shrinkage_columns_to_another_cov_reg(small_toy):
     moved = a.prior.replace(reg_scale=torch.tensor(2.0, dtype=torch.float64))  # sqrt(0.4 / 0.1)
     assert torch.equal(moved.theta_factor[:, :n], a.prior.theta_factor[:, :n])
     want = b.prior.theta_factor
-    # the same products sqrt(0.1 var) 2 and sqrt(0.4 var): measured equal (0.0)
+    # the same products sqrt(0.1 var) 2 and sqrt(0.4 var), a root and a product each
+    # (measured 0)
     scale = float(want.abs().max())
-    torch.testing.assert_close(moved.theta_factor, want, rtol=0, atol=1e-14 * scale)
+    torch.testing.assert_close(moved.theta_factor, want, rtol=0, atol=tol(F64, size=2) * scale)
     obs, _ = small_toy.observe(25)
     z, _ = b.standardise_observed(obs)
     got, ref = _prediction(moved, z), _prediction(b.prior, z)
     assert torch.equal(got.t_star, ref.t_star)
-    torch.testing.assert_close(got.mean, ref.mean, rtol=0, atol=1e-12 * float(ref.mean.abs().max()))
+    atol = _pred_tol(ref, 25) * float(ref.mean.abs().max())  # (measured 0)
+    torch.testing.assert_close(got.mean, ref.mean, rtol=0, atol=atol)
 
 
 def test_build_prior_linearises_e_star_once_by_default(eaip):
@@ -608,8 +648,8 @@ def test_placement_indices_take_the_reference_s_dtype(ip):
     idx = prior.placement_indices(5, t_star)
     assert idx.dtype == torch.float32 and idx.shape == (3, 5)
     want = np.arange(5)[None, :] * (t_star.numpy()[:, None] - 1) / 4
-    # float32 rounding at most (measured 0: these values are exact in float32)
-    np.testing.assert_allclose(idx.numpy(), want, rtol=1e-7, atol=0)
+    # a product and a quotient in float32 (measured 0: these values are exact in float32)
+    np.testing.assert_allclose(idx.numpy(), want, rtol=tol(torch.float32, size=2), atol=0)
 
 
 def test_a_refined_t_star_keeps_the_dtw_s_cost_and_its_own_phase(ip, small_toy):
@@ -642,10 +682,11 @@ def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monk
             parts = _prediction(prior.replace(strategy=strategy), z, e)
         assert torch.equal(parts.t_star, whole.t_star)
         scale = float(whole.mean.abs().max())
-        # the same per-item maths in smaller batches: measured <= 2.5e-15 of the largest
-        # value (mean), 2.5e-14 relative (band)
-        torch.testing.assert_close(parts.mean, whole.mean, rtol=0, atol=3e-14 * scale)
-        torch.testing.assert_close(parts.std, whole.std, rtol=3e-13, atol=0)
+        # the same per-item maths in smaller batches (measured <= 1.5e-15 of the largest
+        # value (mean), 2.5e-16 relative (band): margin > 1e3)
+        rel = _pred_tol(whole, 25)
+        torch.testing.assert_close(parts.mean, whole.mean, rtol=0, atol=rel * scale)
+        torch.testing.assert_close(parts.std, whole.std, rtol=rel, atol=0)
 
 
 def test_a_still_observation_without_search_is_placed_on_the_first_frame(ip, small_toy):
@@ -661,8 +702,9 @@ def test_a_still_observation_without_search_is_placed_on_the_first_frame(ip, sma
     rows, eta, _ = _dense_information(prior, ip.dmp, z[0], 1.0)
     c = torch.eye(prior.rank, dtype=torch.float64) + rows.T @ rows / prior.noise_var
     want = torch.linalg.solve(c, eta)
-    # measured 0 (the same solve of the same sums)
-    torch.testing.assert_close(z_mean[0], want, rtol=0, atol=1e-14 * float(want.abs().max()))
+    # the same solve of the same sums, eps (T' n + r) cond(C) (measured 0)
+    atol = tol(F64, size=10 * 2 + prior.rank, cond=c) * float(want.abs().max())
+    torch.testing.assert_close(z_mean[0], want, rtol=0, atol=atol)
 
 
 def test_one_candidate_is_the_search_s_only_choice(ip, small_toy):
@@ -686,9 +728,11 @@ def test_a_rank_one_prior_s_batch_band_is_each_item_s(small_toy):
     g = torch.Generator().manual_seed(12)
     for b in (2, 9):
         chol = 0.5 + torch.rand(b, 1, 1, dtype=torch.float64, generator=g)
-        # measured <= 3.6e-15 relative
+        # a band of rank 1 (measured <= 1.7e-15 relative): eps cond(C) of order 1, and the
+        # T N rows' products
+        rel = tol(F64, size=m.length, cond=condition_number(chol) ** 2)
         torch.testing.assert_close(
-            m.prior.std_band(chol), _reference_band(m, chol), rtol=3e-14, atol=0
+            m.prior.std_band(chol), _reference_band(m, chol), rtol=rel, atol=0
         )
 
 
@@ -728,8 +772,9 @@ def test_the_band_forms_its_pairs_table_only_within_its_byte_budget(ip, monkeypa
         made.clear()
         band = prior.std_band(chol)
         assert bool(made) is formed, (budget - need, b)
-        # measured <= 7.4e-16 relative (see the test of both routes)
-        torch.testing.assert_close(band, _reference_band(ip, chol), rtol=1e-14, atol=0)
+        # as in the test of both routes (measured <= 8e-16 relative)
+        rel = tol(F64, size=r, cond=condition_number(chol) ** 2)
+        torch.testing.assert_close(band, _reference_band(ip, chol), rtol=rel, atol=0)
 
 
 def test_the_t_star_estimate_alone_uses_the_kept_tables(ip, eaip, small_toy):
