@@ -31,8 +31,16 @@ lint: $(STAMP)
 
 # pytest includes the slow packaging checks (wheel, fresh venvs), the docs build
 # (mkdocs build --strict) and the examples; `-m "not slow"` skips the fresh venvs.
+# The second pass re-runs the numeric tests (marker `numeric`, see tests/conftest.py) rounded
+# another way, so that a tolerance that holds only on one machine's rounding fails here too:
+# 2 threads, MKL's and OpenBLAS's generic kernels and ATen's unvectorised ones (other
+# summation orders and blockings in the BLAS, other ulps in exp/log), and the toy fits' sums
+# over the demonstrations in another order (EAIP_TEST_REORDER). About a minute on 2 cores.
 test: lint
 	$(VPY) -m pytest --durations=10
+	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 MKL_CBWR=COMPATIBLE OPENBLAS_CORETYPE=Prescott \
+	ATEN_CPU_CAPABILITY=default EAIP_TEST_REORDER=1 \
+	$(VPY) -m pytest -m "numeric and not slow" -p no:cacheprovider -q
 
 # the documentation site, into site/ (the API reference comes from the docstrings)
 docs: $(STAMP)

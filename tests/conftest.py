@@ -1,3 +1,4 @@
+import dataclasses
 import os
 
 import numpy as np
@@ -88,14 +89,78 @@ def module_scope(fixture_name: str, config) -> str:
     return "function" if os.environ.get("MUTANT_UNDER_TEST") == "stats" else "module"
 
 
+# --- the same tests, rounded another way (the second pass of `make test`) ----------------------
+#
+# EAIP_TEST_REORDER=1 gives the shared toy data sets their training demonstrations in another
+# fixed order within each object (every label stays where it was), so that every fit sums over
+# the demonstrations in another order and each model is rounded differently, as it would be on
+# another machine. The Makefile's second pass sets it, with other BLAS kernels, for the files
+# NUMERIC_FILES names (marked `numeric`).
+
+REORDER = os.environ.get("EAIP_TEST_REORDER") == "1"
+
+# the files whose tests compare float results (against references, or two routes): the second
+# pass runs these
+NUMERIC_FILES = {
+    "test_dmp.py",
+    "test_dmp_edges.py",
+    "test_engine.py",
+    "test_engine_paths.py",
+    "test_environment.py",
+    "test_evidence_terms.py",
+    "test_gaussian.py",
+    "test_gaussian_edges.py",
+    "test_gradients.py",
+    "test_phase.py",
+    "test_phase_edges.py",
+    "test_primitives.py",
+    "test_properties.py",
+    "test_reference_dmp.py",
+    "test_reference_dtw.py",
+    "test_reference_env.py",
+    "test_reference_eq14.py",
+    "test_strategy_kept.py",
+    "test_strategy_search.py",
+    "test_strategy_tables.py",
+    "test_streaming_via.py",
+    "test_via_points.py",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in NUMERIC_FILES:
+            item.add_marker(pytest.mark.numeric)
+
+
+def reordered(data):
+    """The toy data with its training demonstrations permuted within each object (under
+    EAIP_TEST_REORDER=1; else as they are)."""
+    if not REORDER:
+        return data
+    g = np.random.default_rng(2024)
+    labels = data.train_labels
+    idx = []
+    for name in dict.fromkeys(labels):
+        idx += g.permutation([i for i, x in enumerate(labels) if x == name]).tolist()
+    return dataclasses.replace(
+        data,
+        train=data.train[idx],
+        train_env=data.train_env[idx],
+        train_lengths=data.train_lengths[idx],
+        train_raw=[data.train_raw[i] for i in idx],
+        train_labels=[labels[i] for i in idx],
+    )
+
+
 @pytest.fixture(scope="session")
 def toy():
-    return make_toy_data(seed=0)
+    return reordered(make_toy_data(seed=0))
 
 
 @pytest.fixture(scope="session")
 def small_toy():
-    return make_toy_data(n_train_per_object=4, n_test_per_object=2, length=120, seed=3)
+    return reordered(make_toy_data(n_train_per_object=4, n_test_per_object=2, length=120, seed=3))
 
 
 def random_psd(d: int, rank: int, generator: torch.Generator) -> torch.Tensor:
