@@ -8,11 +8,27 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
+from conftest import est_tol, tol
+from scipy.signal import savgol_coeffs
 
 import eaip_torch as ep
 from eaip_torch.dmp import default_savgol_window, derivatives
 
 F64, F32 = torch.float64, torch.float32
+
+
+def _savgol_size(window, order, deriv, dt, n):
+    """What a Savitzky-Golay derivative's rounding is relative to, per unit of max |y|: its
+    stencil's |c|_1 (the largest of the centre's and the edges' off-centre stencils) times
+    the terms that round: the window's sum, the coefficients' least squares (cond of the
+    local Vandermonde matrix) and an FFT's log2 n stages."""
+    h = (window - 1) // 2
+    c1 = max(
+        np.abs(savgol_coeffs(window, order, deriv=deriv, delta=dt, pos=p, use="dot")).sum()
+        for p in range(h + 1)
+    )
+    cond_v = np.linalg.cond(np.vander(np.arange(-h, h + 1), order + 1))
+    return c1 * (window + cond_v + math.log2(n))
 
 
 def _interp(y, length):
@@ -27,22 +43,28 @@ def test_resample_is_linear_interpolation(t_in, length):
     got = ep.resample(torch.tensor(y), length)
     assert got.dtype == F64 and got.shape == (length, 3)
     sc = np.abs(y).max()
-    # measured <= 1.2e-15 relative to the largest value
-    np.testing.assert_allclose(got.numpy(), _interp(y, length), rtol=0, atol=1e-14 * sc)
-    # float32 keeps its dtype, with positions computed in float64 (measured 2.4e-7)
+    # a lerp y0 + w (y1 - y0) at a position k (t_in - 1) / (length - 1), whose rounding (eps
+    # t_in) moves it along slopes up to 2 max |y|: eps (3 + 2 t_in) of the largest value
+    # (measured <= 2.1e-15 of it: margin > 1e3)
+    atol = tol(F64, size=3 + 2 * t_in) * sc
+    np.testing.assert_allclose(got.numpy(), _interp(y, length), rtol=0, atol=atol)
+    # float32 keeps its dtype, with positions computed in float64: a float32 lerp (measured
+    # 2.4e-7 of the largest value: margin > 1e3)
     g32 = ep.resample(torch.tensor(y, dtype=F32), length)
     assert g32.dtype == F32
-    np.testing.assert_allclose(g32.double().numpy(), _interp(y, length), rtol=0, atol=2e-6 * sc)
+    atol32 = tol(F32, size=3) * sc
+    np.testing.assert_allclose(g32.double().numpy(), _interp(y, length), rtol=0, atol=atol32)
     # batched over leading dimensions
     both = ep.resample(torch.tensor(np.stack([y, 2 * y])), length)
-    np.testing.assert_allclose(both[1].numpy(), 2 * _interp(y, length), rtol=0, atol=2e-14 * sc)
+    np.testing.assert_allclose(both[1].numpy(), 2 * _interp(y, length), rtol=0, atol=2 * atol)
 
 
 def test_resample_of_integers_is_float64():
     y = torch.arange(10).reshape(5, 2)
     got = ep.resample(y, 9)
     assert got.dtype == F64
-    np.testing.assert_allclose(got.numpy(), _interp(y.numpy().astype(float), 9), atol=1e-14)
+    atol = tol(F64, size=3 + 2 * 5) * 9  # as above, on values up to 9
+    np.testing.assert_allclose(got.numpy(), _interp(y.numpy().astype(float), 9), rtol=0, atol=atol)
 
 
 @pytest.mark.parametrize(
@@ -78,9 +100,13 @@ def test_savgol_window_and_order_are_clamped_as_scipys(n, window):
     d1, d2 = derivatives(torch.tensor(y), dt, "savgol", window=window)
     order = min(3, w - 1)
     r1, r2 = ref.savgol_derivatives(y, dt, w, order)
-    # measured <= 1e-12 relative
-    np.testing.assert_allclose(d1.numpy(), r1, rtol=0, atol=1e-11 * np.abs(r1).max())
-    np.testing.assert_allclose(d2.numpy(), r2, rtol=0, atol=1e-10 * max(np.abs(r2).max(), 1))
+    # eps x the stencils' size (see _savgol_size) of max |y| (measured <= 1e-12 of the
+    # largest value)
+    ym = np.abs(y).max()
+    atol1 = tol(F64, size=_savgol_size(w, order, 1, dt, n)) * ym
+    np.testing.assert_allclose(d1.numpy(), r1, rtol=0, atol=atol1)
+    atol2 = tol(F64, size=_savgol_size(w, order, 2, dt, n)) * ym
+    np.testing.assert_allclose(d2.numpy(), r2, rtol=0, atol=atol2)
     # float32 data stay float32
     f1, f2 = derivatives(torch.tensor(y, dtype=F32), dt, "savgol", window=window)
     assert f1.dtype == F32 and f2.dtype == F32
@@ -98,7 +124,7 @@ def test_derivatives_reject():
 def test_constructor_defaults_and_boundaries():
     d = ep.DMP()
     assert (d.n_basis, d.alpha_y, d.beta_y, d.tau, d.width_scale) == (20, 25.0, 6.25, 1.0, 1.0)
-    assert d.alpha_x == pytest.approx(math.log(100.0), rel=1e-15)
+    assert d.alpha_x == pytest.approx(math.log(100.0), rel=tol(F64))  # one log
     assert ep.DMP(alpha_y=20.0).beta_y == 5.0  # critically damped: alpha_y / 4
     assert ep.DMP(alpha_y=20.0, beta_y=3.0).beta_y == 3.0
     assert ep.DMP(n_basis=2).n_basis == 2
@@ -132,8 +158,11 @@ def test_fit_uses_the_configured_window():
     g = {"alpha_y": 25.0, "beta_y": 6.25, "alpha_x": math.log(100.0), "tau": 1.0}
     got = ep.DMP(n_basis=8, ridge=0.0, savgol_window=13).fit(torch.tensor(y)).numpy()
     want = ref.fit_dmp(y, 8, window=13, **g)
-    # measured 3e-13 relative
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * np.abs(want).max())
+    # normal equations by Cholesky against lstsq: eps T cond(Phi)^2 (measured 3e-13
+    # relative)
+    phi = ref.basis(np.exp(-g["alpha_x"] * s), 8, g["alpha_x"], 1.0)
+    atol = tol(F64, size=t, cond=np.linalg.cond(phi) ** 2) * np.abs(want).max()
+    np.testing.assert_allclose(got, want, rtol=0, atol=atol)
 
 
 def test_fit_ridge_is_relative_to_the_mean_diagonal():
@@ -148,8 +177,9 @@ def test_fit_ridge_is_relative_to_the_mean_diagonal():
     phi = ref.basis(np.exp(-g["alpha_x"] * s), m, g["alpha_x"], 1.0)
     gram = phi.T @ phi
     w = np.linalg.solve(gram + ridge * np.diag(gram).mean() * np.eye(m), phi.T @ f)[:, 0]
-    # measured 2e-15 relative
-    np.testing.assert_allclose(got[:-1], w, rtol=0, atol=1e-13 * np.abs(w).max())
+    # the same ridge system solved two ways: eps T cond (measured 2.8e-14 relative)
+    a = gram + ridge * np.diag(gram).mean() * np.eye(m)
+    np.testing.assert_allclose(got[:-1], w, rtol=0, atol=tol(F64, size=t, cond=a) * np.abs(w).max())
     # three frames are enough
     assert ep.DMP(n_basis=2).fit(torch.tensor(y[:3])).shape == (1, 3)
     with pytest.raises(ValueError, match="at least 3 frames"):
@@ -191,11 +221,14 @@ def test_rollout_batches_dtypes_and_phase_boundaries():
     y0 = torch.randn(2, 3, dtype=F64, generator=g)
     out = d.rollout(theta, y0, length=30)
     assert out.shape == (2, 30, 3)
-    torch.testing.assert_close(out[1], d.rollout(theta[1], y0[1], length=30), rtol=0, atol=1e-13)
+    # the same recursion over T = 30 steps, batched or not (measured 7.1e-15 absolute on
+    # values ~33: margin > 1e3)
+    atol = tol(F64, size=30) * float(out.abs().max())
+    torch.testing.assert_close(out[1], d.rollout(theta[1], y0[1], length=30), rtol=0, atol=atol)
     assert d.rollout(theta, y0, length=2).shape == (2, 2, 3)
     # resuming at phase 1 is the whole movement; at the last phase it is one frame
     full = d.rollout(theta[0], y0[0], length=30, start_phase=1.0)
-    torch.testing.assert_close(full, d.rollout(theta[0], y0[0], length=30), rtol=0, atol=1e-13)
+    torch.testing.assert_close(full, d.rollout(theta[0], y0[0], length=30), rtol=0, atol=atol)
     end = float(d.canonical(torch.tensor(1.0, dtype=F64)))
     assert d.rollout(theta[0], y0[0], length=30, start_phase=end).shape == (1, 3)
     for bad in (0.0, 1.5):
@@ -212,21 +245,14 @@ def test_rollout_batches_dtypes_and_phase_boundaries():
 LONG = 2049  # the first length past dmp._DENSE_MAX = 2048
 
 
-# (window, order, tolerance of d1, of d2): 10x the measured error relative to the largest
-# value (the unscaled local polynomials of order 4-5 over 31-41 frames lose digits, in scipy's
-# filter or ours)
-LONG_CASES = [
-    (5, 2, 3e-12, 1e-10),  # measured 3.1e-13, 1.0e-11
-    (7, 3, 3e-11, 3e-10),  # 2.8e-12, 2.6e-11
-    (31, 4, 6e-11, 6e-8),  # 5.5e-12, 6.3e-9
-    (None, 3, 1e-12, 1.5e-9),  # the default window (85 frames): 1.0e-13, 1.5e-10
-    (41, 5, 4e-9, 4e-8),  # 4.4e-10, 3.9e-9
-]
+# (window, order): the unscaled local polynomials of order 4-5 over 31-41 frames lose digits
+# (cond of their Vandermonde matrix up to 2e6), in scipy's filter or ours
+LONG_CASES = [(5, 2), (7, 3), (31, 4), (None, 3), (41, 5)]  # None: the default, 85 frames
 
 
 @pytest.mark.parametrize("t", [LONG + 40, LONG + 41])  # odd and even: FFT sizes of each parity
-@pytest.mark.parametrize(("window", "order", "tol1", "tol2"), LONG_CASES)
-def test_long_savgol_derivatives_match_scipy(t, window, order, tol1, tol2):
+@pytest.mark.parametrize(("window", "order"), LONG_CASES)
+def test_long_savgol_derivatives_match_scipy(t, window, order):
     """The FFT-convolution route (interior) and its off-centre edge stencils against scipy's
     savgol_filter(mode="interp"), batched, with dt = 1 / (T - 1)."""
     s = np.linspace(0, 1, t)
@@ -238,18 +264,30 @@ def test_long_savgol_derivatives_match_scipy(t, window, order, tol1, tol2):
     w = ref.default_window(t) if window is None else window
     d1, d2 = derivatives(torch.tensor(batch), dt, "savgol", window=window, order=order)
     assert d1.shape == d2.shape == batch.shape and d1.dtype == d2.dtype == F64
+    # eps x the stencils' size (_savgol_size) of max |y| (measured <= 0.11 of that: margin
+    # >= 900; up to 0.4% of the largest value for the second derivative of order 5 over 41)
+    sizes = [_savgol_size(w, order, k, dt, t) for k in (1, 2)]
     for b in range(2):
         r1, r2 = ref.savgol_derivatives(batch[b], dt, w, order)
-        np.testing.assert_allclose(d1[b].numpy(), r1, rtol=0, atol=tol1 * np.abs(r1).max())
-        np.testing.assert_allclose(d2[b].numpy(), r2, rtol=0, atol=tol2 * np.abs(r2).max())
+        ym = np.abs(batch[b]).max()
+        np.testing.assert_allclose(d1[b].numpy(), r1, rtol=0, atol=tol(F64, size=sizes[0]) * ym)
+        np.testing.assert_allclose(d2[b].numpy(), r2, rtol=0, atol=tol(F64, size=sizes[1]) * ym)
     # float32 data stay float32 on this route too: against float64 on the same (rounded)
-    # data, measured <= 1.4e-4 (d1) and 3.9e-3 (d2) relative (float32 FFT rounding / dt^2)
+    # data, the float32 FFT's rounding, eps32 log2(T) ||c||_2 max |y| (measured <= 0.32 of
+    # it: margin > 300). Over dt^2 that is ~1e-2 of the second derivative's size, so a
+    # margin of 100 leaves its check coarse (a wrong scale or stencil still fails it).
     y32 = torch.tensor(batch, dtype=F32)
     f1, f2 = derivatives(y32, dt, "savgol", window=window, order=order)
     g1, g2 = derivatives(y32.double(), dt, "savgol", window=window, order=order)
     assert f1.dtype == f2.dtype == F32
-    torch.testing.assert_close(f1.double(), g1, rtol=0, atol=1.5e-3 * float(g1.abs().max()))
-    torch.testing.assert_close(f2.double(), g2, rtol=0, atol=4e-2 * float(g2.abs().max()))
+    ym = float(y32.abs().max())
+    for k, (f, g) in enumerate(((f1, g1), (f2, g2)), 1):
+        c2 = max(
+            np.linalg.norm(savgol_coeffs(w, order, deriv=k, delta=dt, pos=p, use="dot"))
+            for p in range((w - 1) // 2 + 1)
+        )
+        atol = tol(F32, size=math.log2(t)) * c2 * ym
+        torch.testing.assert_close(f.double(), g, rtol=0, atol=atol)
 
 
 def test_savgol_route_changes_past_2048_frames(monkeypatch):
@@ -292,8 +330,17 @@ def test_long_rollout_is_the_trapezoid_hold_of_eq1():
         1,
     )
     scale = np.abs(want).max()
-    # measured 1e-12 relative (RK4 at two sub-steps of 1/2058)
-    assert np.abs(got.numpy() - want).max() / scale < 1e-11
+    # RK4's own error at two sub-steps of 1/2058, by Richardson from four (measured 1e-12
+    # relative), plus the recursion's rounding over T steps
+    fine = np.stack(
+        [
+            ref.integrate_eq1(th[d], y0[d], v0[d], t, hold="trapezoid", substeps=4, **GAINS)
+            for d in range(2)
+        ],
+        1,
+    )
+    rk4 = np.abs(want - fine).max() * 16 / 15 / scale
+    assert np.abs(got.numpy() - want).max() / scale <= est_tol(rk4) + tol(F64, size=t)
     p0, p1, r = dmp.rollout_operator(t, dtype=F32)
     assert p0.dtype == p1.dtype == r.dtype == F32 and r.shape == (t, m + 1)
     assert float(r[0].abs().max()) == 0.0
@@ -306,8 +353,12 @@ def test_two_sample_rollout_spans_the_whole_movement():
     p0, p1, r = dmp.rollout_operator(2)
     got = p0 * 0.4 + p1 * 2.0 + r @ torch.tensor(th)
     want = ref.integrate_eq1(th, 0.4, 2.0, 2, hold="trapezoid", substeps=400, **GAINS)
-    # measured 2e-12 relative (RK4 at 400 sub-steps)
-    np.testing.assert_allclose(got.numpy(), want, rtol=0, atol=2e-11 * np.abs(want).max())
+    # RK4 at 400 sub-steps, its error by Richardson from 800 (measured 5.5e-12 relative), and
+    # the operator's rounding
+    fine = ref.integrate_eq1(th, 0.4, 2.0, 2, hold="trapezoid", substeps=800, **GAINS)
+    rk4 = np.abs(want - fine).max() * 16 / 15
+    atol = est_tol(rk4) + tol(F64, size=th.size) * np.abs(want).max()
+    np.testing.assert_allclose(got.numpy(), want, rtol=0, atol=atol)
 
 
 @pytest.mark.parametrize("x", [0.3, 0.77, 0.5])
@@ -324,8 +375,9 @@ def test_start_phase_is_converted_to_time_in_float64(x):
     got = dmp.rollout(
         th, torch.tensor([0.2], dtype=F64), torch.tensor([-1.0], dtype=F64), length=t, start_phase=x
     )[:, 0]
-    # measured 3e-16 relative
-    assert float((got - want).abs().max() / want.abs().max()) < 1e-14
+    # the same operator's products over k steps, in float64 (measured 3e-16 relative); a
+    # float32 s* moves it by 1e-10, above this bound
+    assert float((got - want).abs().max() / want.abs().max()) <= tol(F64, size=k)
 
 
 @pytest.mark.parametrize("name", ["n_basis", "alpha_y", "beta_y", "tau", "ridge", "derivative"])
