@@ -4,9 +4,11 @@ depend on the units of the data or the order of the DoFs."""
 
 import math
 
+import numpy as np
 import pytest
+import reference as ref
 import torch
-from conftest import module_scope
+from conftest import condition_number, eq14_tol, module_scope, tol
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -47,6 +49,13 @@ def _scale(*ts):
     return max(1.0, *(float(t.abs().max()) for t in ts if t.numel()))
 
 
+def _fit_cond(length, n_basis=20):
+    """cond(Phi) of the default DMP's basis on ``length`` samples: how much a fit amplifies
+    its data's rounding."""
+    s = np.linspace(0.0, 1.0, length)
+    return np.linalg.cond(ref.basis(np.exp(-math.log(100.0) * s), n_basis, math.log(100.0), 1.0))
+
+
 @FAST
 @given(problems())
 def test_posterior_covariance_is_symmetric_psd(p):
@@ -56,11 +65,14 @@ def test_posterior_covariance_is_symmetric_psd(p):
     c = post.covariance
     assert torch.equal(c, c.T)
     eig = torch.linalg.eigvalsh(c)
-    # eigenvalues of a PSD matrix computed in float64: >= -d eps |C|
-    assert float(eig.min()) >= -10 * c.shape[0] * 2.2e-16 * _scale(c), eig
-    # and never above the prior: C_post <= C_prior (conditioning only removes variance)
+    # eigenvalues of a PSD matrix computed in float64: >= -eps d |C| (and eq 14's own
+    # rounding of C, relative to Sigma)
+    t = eq14_tol(cov, h, noise)
+    assert float(eig.min()) >= -(tol(F64, size=c.shape[0]) * _scale(c) + t * _scale(cov)), eig
+    # and never above the prior: C_post <= C_prior (conditioning only removes variance), to
+    # eq 14's rounding
     diff = torch.linalg.eigvalsh(cov - c)
-    assert float(diff.min()) >= -1e-9 * _scale(cov), diff
+    assert float(diff.min()) >= -t * _scale(cov), diff
 
 
 @FAST
@@ -78,9 +90,13 @@ def test_sequential_conditioning_equals_joint(p, split):
     else:
         both = first
     s = _scale(joint.mean, joint.covariance, mean, cov)
-    # measured <= 2.6e-14 relative over these (derandomised) draws
-    torch.testing.assert_close(both.mean, joint.mean, rtol=0, atol=3e-13 * s)
-    torch.testing.assert_close(both.covariance, joint.covariance, rtol=0, atol=3e-13 * s)
+    # eq 14 at once or in two steps: the worse of their bounds (measured <= 4.5e-14 relative
+    # over these derandomised draws: margin > 2e3)
+    t = eq14_tol(cov, h, noise)
+    if split < h.shape[0]:
+        t = max(t, eq14_tol(first.covariance, h[split:], noise[split:]))
+    torch.testing.assert_close(both.mean, joint.mean, rtol=0, atol=t * s)
+    torch.testing.assert_close(both.covariance, joint.covariance, rtol=0, atol=t * s)
 
 
 @FAST
@@ -93,10 +109,14 @@ def test_latent_conditioning_is_eq14(p):
     z_mean, chol = ep.condition_latent(h @ fac, y - h @ mean, noise)
     f = fac @ latent_factor(chol)
     post = ep.condition_gaussian(mean, fac @ fac.T, h, y, noise)
-    s = _scale(post.mean, post.covariance, fac)
-    # measured <= 1.4e-13 relative over these draws
-    torch.testing.assert_close(mean + fac @ z_mean, post.mean, rtol=0, atol=1.5e-12 * s)
-    torch.testing.assert_close(f @ f.T, post.covariance, rtol=0, atol=1.5e-12 * s)
+    # eq 14 against its factor form, which solves C = I + (H F)^T R^-1 H F: the worse of
+    # their conditions, relative to the values and to the products' terms |F| |z| and
+    # |F'| |F'|^T (measured <= 2e-12 of those over these draws: margin 200)
+    d, m = h.shape[1], h.shape[0]
+    t = max(eq14_tol(fac @ fac.T, h, noise), tol(F64, size=d + m, cond=condition_number(chol) ** 2))
+    s = _scale(post.mean, post.covariance, fac, fac.abs() @ z_mean.abs(), f.abs() @ f.abs().T)
+    torch.testing.assert_close(mean + fac @ z_mean, post.mean, rtol=0, atol=t * s)
+    torch.testing.assert_close(f @ f.T, post.covariance, rtol=0, atol=t * s)
 
 
 @FAST
@@ -116,8 +136,10 @@ def test_posterior_tends_to_the_prior_as_the_noise_grows(p):
     sn, hn = float(torch.linalg.matrix_norm(cov, 2)), float(torch.linalg.matrix_norm(h, 2))
     rn = float(torch.linalg.vector_norm(y - h @ mean))
     bound = max(sn * hn * rn, (sn * hn) ** 2) / (float(noise.min()) * 1e9)
-    assert errs[1] <= 2 * bound + 1e-15, (errs, bound)
-    assert errs[1] <= 2e-3 * errs[0] + 1e-15, errs
+    # on top of eq 14's rounding of values of the prior's size
+    floor = eq14_tol(cov, h, noise * 1e9) * _scale(mean, cov)
+    assert errs[1] <= 2 * bound + floor, (errs, bound)
+    assert errs[1] <= 2e-3 * errs[0] + floor, errs
 
 
 # --- the model ------------------------------------------------------------------------------
@@ -147,11 +169,14 @@ def test_infinite_noise_gives_back_the_prior(toy_small, obs_space):
     theta = ep.DMP().fit(d.train).reshape(d.train.shape[0], -1)  # (S, d), original units
     prior_mean = theta.mean(0)
     prior_cov = torch.cov(theta.T, correction=0)
-    # measured 2.7e-13 / 4.3e-13 (position) and 5.4e-12 / 2.9e-12 (forcing) relative
+    # the model fits standardised data, the reference the raw: fits of T samples that
+    # amplify the data's rounding by cond(Phi) (596), eps T cond(Phi) (measured 2.7e-13 /
+    # 4.3e-13 (position) and 5.4e-12 / 2.9e-12 (forcing) relative: margin 300)
+    rel = tol(F64, size=d.length, cond=_fit_cond(d.length))
     s = float(prior_mean.abs().max())
-    torch.testing.assert_close(post.mean, prior_mean, rtol=0, atol=5e-11 * s)
+    torch.testing.assert_close(post.mean, prior_mean, rtol=0, atol=rel * s)
     sc = float(prior_cov.abs().max())
-    torch.testing.assert_close(post.covariance_matrix, prior_cov, rtol=0, atol=5e-11 * sc)
+    torch.testing.assert_close(post.covariance_matrix, prior_cov, rtol=0, atol=rel * sc)
 
 
 @SLOW
@@ -175,9 +200,13 @@ def test_predictions_do_not_depend_on_units(toy_small, unit, shift, env_unit, us
     pb = b.predict(obs * unit + shift, env=d.test_env * env_unit if use_env else None)
     assert torch.equal(pa.t_star, pb.t_star)
     s = float(pa.mean.abs().max()) * unit + abs(shift)
-    # measured <= 2.1e-12 relative (every unit, shift 37, with and without e)
-    torch.testing.assert_close(pb.mean, pa.mean * unit + shift, rtol=0, atol=2e-11 * s)
-    torch.testing.assert_close(pb.std, pa.std * unit, rtol=0, atol=2e-11 * s)
+    # data rounded in other units: fits that amplify it by cond(Phi), solved with C = I +
+    # Lambda, eps T cond(Phi) cond(C) (measured <= 2.1e-12 relative, every unit, shift 37,
+    # with and without e: margin > 1e3)
+    cond = _fit_cond(d.length) * condition_number(pa._chol) ** 2
+    rel = tol(F64, size=d.length, cond=cond)
+    torch.testing.assert_close(pb.mean, pa.mean * unit + shift, rtol=0, atol=rel * s)
+    torch.testing.assert_close(pb.std, pa.std * unit, rtol=0, atol=rel * s)
 
 
 @SLOW
@@ -202,6 +231,8 @@ def test_predictions_do_not_depend_on_the_order_of_the_dofs(toy_small, perm, use
     pb = b.predict(obs_b, env=d.test_env if use_env else None)
     assert torch.equal(pa.t_star, pb.t_star)
     s = float(pa.mean.abs().max())
-    # the same arithmetic in another order: measured <= 5.1e-15 relative (every order)
-    torch.testing.assert_close(pb.mean, pa.mean[..., perm], rtol=0, atol=5e-14 * s)
-    torch.testing.assert_close(pb.std, pa.std[..., perm], rtol=0, atol=5e-14 * s)
+    # the same arithmetic in another order, over T' n rows, solved with C = I + Lambda
+    # (measured <= 5.1e-15 relative, every order: margin > 1e3)
+    rel = tol(F64, size=n_obs * 2, cond=condition_number(pa._chol) ** 2)
+    torch.testing.assert_close(pb.mean, pa.mean[..., perm], rtol=0, atol=rel * s)
+    torch.testing.assert_close(pb.std, pa.std[..., perm], rtol=0, atol=rel * s)
