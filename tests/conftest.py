@@ -99,21 +99,19 @@ def module_scope(fixture_name: str, config) -> str:
 
 REORDER = os.environ.get("EAIP_TEST_REORDER") == "1"
 
-# the files whose tests compare float results (against references, or two routes): the second
-# pass runs these
+# the files whose tests compare float results against references or across routes, and run in
+# about a minute on 2 cores: the second pass runs these (the model-level files that train or
+# fit many models, test_engine, test_environment, test_primitives, are left to the first)
 NUMERIC_FILES = {
     "test_dmp.py",
     "test_dmp_edges.py",
-    "test_engine.py",
     "test_engine_paths.py",
-    "test_environment.py",
     "test_evidence_terms.py",
     "test_gaussian.py",
     "test_gaussian_edges.py",
     "test_gradients.py",
     "test_phase.py",
     "test_phase_edges.py",
-    "test_primitives.py",
     "test_properties.py",
     "test_reference_dmp.py",
     "test_reference_dtw.py",
@@ -122,8 +120,6 @@ NUMERIC_FILES = {
     "test_strategy_kept.py",
     "test_strategy_search.py",
     "test_strategy_tables.py",
-    "test_streaming_via.py",
-    "test_via_points.py",
 }
 
 

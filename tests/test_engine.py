@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 import torch
-from conftest import dense_eaip_evidence
+from conftest import condition_number, dense_eaip_evidence, eq14_tol, tol
 
 import eaip_torch as ep
 from eaip_torch import engine, evidence
@@ -20,12 +20,23 @@ def _fit(cls, data, **kw):
     return m.fit(data.train, data.train_env, lengths=data.train_lengths)
 
 
-def _same(a, b, tol=1e-10):
-    """Predictions a and b agree to ``tol`` relative to their size (mean, band, posterior)."""
+F64 = torch.float64
+
+
+def _rel(p):
+    """A prediction formed two ways, relative to its size: sums over at most T N rows solved
+    with C = I + Lambda (p's factor), eps T N cond(C) with the margin."""
+    return tol(F64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=condition_number(p._chol) ** 2)
+
+
+def _same(a, b, rel=None):
+    """Predictions a and b agree to ``rel`` (by default _rel(b)) relative to their size (mean,
+    band, posterior)."""
+    rel = _rel(b) if rel is None else rel
     assert torch.equal(a.t_star, b.t_star)
     for x, y in ((a.mean, b.mean), (a.std, b.std), (a.posterior.factor, b.posterior.factor)):
         scale = float(y.abs().max())
-        assert float((x - y).abs().max()) <= tol * scale, float((x - y).abs().max()) / scale
+        assert float((x - y).abs().max()) <= rel * scale, float((x - y).abs().max()) / scale
 
 
 # --- kept == not kept --------------------------------------------------------------------
@@ -34,7 +45,7 @@ def _same(a, b, tol=1e-10):
 @pytest.mark.parametrize("refine", [0.25, 0.0])
 def test_kept_equals_not_kept(small_toy, cls, space, refine):
     """The strategy that keeps the tables of (T', t*) and the one that forms everything per
-    call give the same numbers to 1e-10, single and batched, at several lengths, on the
+    call give the same numbers to rounding, single and batched, at several lengths, on the
     first call (tables cold) and on later ones (warm)."""
     kept = _fit(cls, small_toy, obs_space=space, phase_refine=refine)
     per_call = copy.deepcopy(kept)
@@ -50,7 +61,8 @@ def test_kept_equals_not_kept(small_toy, cls, space, refine):
         for i in (0, obs.shape[0] - 1):
             one = per_call.predict(obs[i], env=env[i])
             _same(kept.predict(obs[i], env=env[i]), one)
-            assert torch.allclose(one.mean, ref.mean[i], rtol=1e-10, atol=1e-9)
+            atol = _rel(ref) * float(ref.mean.abs().max())
+            torch.testing.assert_close(one.mean, ref.mean[i], rtol=0, atol=atol)
     if space == "position":
         assert len(kept.prior.strategy.tables) > 0  # something was kept
     assert not hasattr(per_call.prior.strategy, "tables")
@@ -101,7 +113,7 @@ def test_hyperparameters_set_by_attribute_are_saved(small_toy, tmp_path):
     for k in ("noise_var", "phase_refine", "phase_candidates", "phase_rate_weight"):
         assert getattr(back, k) == getattr(m, k)
     assert back.env_iterations == 2
-    _same(back.predict(obs, env=env), before, tol=1e-12)
+    _same(back.predict(obs, env=env), before)
 
 
 def test_a_prediction_read_after_a_refit_is_unchanged(small_toy, toy):
@@ -118,7 +130,7 @@ def test_a_prediction_read_after_a_refit_is_unchanged(small_toy, toy):
     m.clear_cache()
     m.float().double()
     for p, e in zip(preds, expect, strict=True):
-        _same(p, e, tol=0)
+        _same(p, e, rel=0)
         assert torch.equal(p.posterior.mean, e.posterior.mean)
         g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
         assert torch.equal(p.sample(3, generator=g1), e.sample(3, generator=g2))
@@ -172,9 +184,10 @@ def test_refit_during_predict_gives_one_model_or_the_other(small_toy):
             i
             for i, e in enumerate(expect)
             if torch.equal(t_star, e.t_star)
-            and torch.allclose(mean, e.mean, rtol=1e-10, atol=1e-9)
-            and torch.allclose(std, e.std, rtol=1e-10, atol=1e-9)
-            and torch.allclose(factor, e.posterior.factor, rtol=1e-10, atol=1e-12)
+            and float((mean - e.mean).abs().max()) <= _rel(e) * float(e.mean.abs().max())
+            and float((std - e.std).abs().max()) <= _rel(e) * float(e.std.abs().max())
+            and float((factor - e.posterior.factor).abs().max())
+            <= _rel(e) * float(e.posterior.factor.abs().max())
         ]
         assert match, "a prediction that matches neither model"
         seen.add(match[0])
@@ -197,15 +210,18 @@ def test_a_stream_keeps_its_fit_until_reset(small_toy, toy):
         ref.observe(frames[k])
     assert sp.prior is not m.prior
     a, b = sp.predict(), ref.predict()
-    assert torch.allclose(a.mean, b.mean, rtol=1e-12, atol=1e-10)
-    assert torch.allclose(a.std, b.std, rtol=1e-12, atol=1e-10)
+    # the same stream on two copies of the fit (measured 0)
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=_rel(b) * float(b.mean.abs().max()))
+    torch.testing.assert_close(a.std, b.std, rtol=0, atol=_rel(b) * float(b.std.abs().max()))
     sp.reset()
     assert sp.prior is m.prior
     new = ep.StreamingPredictor(m, env=env)
     for k in range(30):
         sp.observe(frames[k])
         new.observe(frames[k])
-    assert torch.allclose(sp.predict().mean, new.predict().mean, rtol=1e-12, atol=1e-10)
+    want = new.predict()
+    atol = _rel(want) * float(want.mean.abs().max())
+    torch.testing.assert_close(sp.predict().mean, want.mean, rtol=0, atol=atol)
     assert sp.predict().mean.shape != b.mean.shape  # the new fit (T 500)
 
 
@@ -219,7 +235,10 @@ def test_sample_factor_is_exact_with_min_s_minus_1_d_columns():
         assert f.shape == (d, min(s - 1, d))
         x = theta.numpy() - theta.numpy().mean(0)
         cov = x.T @ x / s
-        np.testing.assert_allclose((f @ f.T).numpy(), cov, rtol=0, atol=1e-13 * np.abs(cov).max())
+        # F F^T of a backward-stable factorisation (order d) against sums of S products: eps
+        # (S + d) of the largest entry (measured <= 7.9e-16 of it: margin > 400)
+        atol = tol(F64, size=s + d) * np.abs(cov).max()
+        np.testing.assert_allclose((f @ f.T).numpy(), cov, rtol=0, atol=atol)
 
 
 def test_sample_factor_of_float32_demos_under_a_float64_default_is_float32_and_exact():
@@ -238,8 +257,10 @@ def test_sample_factor_of_float32_demos_under_a_float64_default_is_float32_and_e
     x = x - x.mean(0)
     cov = x.T @ x / 5
     f = f.double().numpy()
-    # float32 rounding: measured 1.3e-7 of the largest entry
-    np.testing.assert_allclose(f @ f.T, cov, rtol=0, atol=1.5e-6 * np.abs(cov).max())
+    # as above in float32, S = 5 (measured 1.3e-7 of the largest entry: margin 450)
+    np.testing.assert_allclose(
+        f @ f.T, cov, rtol=0, atol=tol(torch.float32, size=5) * np.abs(cov).max()
+    )
 
 
 def test_truncate_factor_keeps_the_leading_eigenpairs_of_f_f_t():
@@ -254,15 +275,20 @@ def test_truncate_factor_keeps_the_leading_eigenpairs_of_f_f_t():
     want = (v[:, :3] * w[:3]) @ v[:, :3].T
     assert kept.shape == (8, 3)
     k = kept.numpy()
-    # measured 1.2e-15 of the largest entry, and 7e-17 for the fraction
-    np.testing.assert_allclose(k @ k.T, want, rtol=0, atol=1e-14 * np.abs(want).max())
-    assert dropped == pytest.approx(w[3:].sum() / w.sum(), rel=0, abs=1e-15)
+    # the leading eigenspace of F F^T (order 8) to eps 8 |F F^T| / gap, the gap between the
+    # kept and the dropped eigenvalues; the fraction, sums of 8 eigenvalues (measured
+    # 1.2e-15 of the largest entry and 1.1e-16: margins > 1e3)
+    cond = w[0] / (w[2] - w[3])
+    np.testing.assert_allclose(k @ k.T, want, rtol=0, atol=tol(F64, size=8, cond=cond) * w[0])
+    assert dropped == pytest.approx(w[3:].sum() / w.sum(), rel=0, abs=tol(F64, size=8, cond=cond))
     zero, none = engine.truncate_factor(torch.zeros(5, 3, dtype=torch.float64), 1)
     assert none == 0.0 and zero.shape == (5, 1) and not zero.any()
     half = 0.5 * torch.eye(4, dtype=torch.float64)  # singular values 1/2: a trace of exactly 1
     assert float(torch.linalg.svdvals(half).square().sum()) == 1.0
     kept, dropped = engine.truncate_factor(half, 1)
-    assert dropped == 0.75 and float(kept.square().sum()) == pytest.approx(0.25, rel=1e-15)
+    assert dropped == 0.75 and float(kept.square().sum()) == pytest.approx(
+        0.25, rel=tol(F64, size=4)
+    )
 
 
 def test_more_demonstrations_than_parameters_equals_dense_eq14():
@@ -285,11 +311,15 @@ def test_more_demonstrations_than_parameters_equals_dense_eq14():
     dense = ep.condition_gaussian(torch.from_numpy(mu), cov, h, y, noise)
     post = pred.posterior
     s_ = m.prior.theta_scale
-    assert torch.allclose(post.mean, dense.mean * s_ + m.prior.theta_shift, rtol=1e-9, atol=1e-8)
+    # the factor form against eq 14 formed densely (eq14_tol, relative to the values in
+    # original units; measured 4.4e-15 and 7.2e-15 of them)
+    t = eq14_tol(cov, h, noise)
+    want_mean = dense.mean * s_ + m.prior.theta_shift
+    atol = t * float(want_mean.abs().max())
+    torch.testing.assert_close(post.mean, want_mean, rtol=0, atol=atol)
     dense_cov = dense.covariance * s_[:, None] * s_[None, :]
-    assert torch.allclose(
-        post.covariance_matrix, dense_cov, rtol=0, atol=1e-9 * float(dense_cov.abs().max())
-    )
+    atol = t * float((cov * s_[:, None] * s_[None, :]).abs().max())
+    torch.testing.assert_close(post.covariance_matrix, dense_cov, rtol=0, atol=atol)
 
 
 def test_max_rank_at_full_rank_is_exact_and_below_it_reports_what_it_dropped(small_toy):
@@ -299,11 +329,12 @@ def test_max_rank_at_full_rank_is_exact_and_below_it_reports_what_it_dropped(sma
     assert same.prior.rank == r and float(same.dropped_variance) == 0.0
     obs, _ = small_toy.observe(30)
     env = small_toy.test_env
-    _same(same.predict(obs, env=env), full.predict(obs, env=env), tol=1e-9)
+    _same(same.predict(obs, env=env), full.predict(obs, env=env))
     low = _fit(ep.EnvironmentAdaptiveIP, small_toy, max_rank=3)
     assert low.prior.rank == 3 and low.config["max_rank"] == 3
     sv = torch.linalg.svdvals(full.theta_factor).square()
-    assert float(low.dropped_variance) == pytest.approx(float(sv[3:].sum() / sv.sum()), rel=1e-9)
+    rel = tol(F64, size=r, cond=float(sv[0] / (sv[2] - sv[3])))  # as for truncate_factor
+    assert float(low.dropped_variance) == pytest.approx(float(sv[3:].sum() / sv.sum()), rel=rel)
     assert low.predict(obs, env=env).std.isfinite().all()
 
 
@@ -336,17 +367,23 @@ def test_evidence_terms_add_and_condition_like_stacked_rows(small_toy):
     stacked = evidence.information(
         torch.cat([rows, er], 1), torch.cat([resid, eres], 1), torch.cat([noise, enoise])
     )
+    # the same sums over the rows, grouped otherwise: eps (rows) of the largest value
+    t = tol(F64, size=rows.shape[1] + er.shape[1])
     for a, b in ((total.lam, stacked.lam), (total.eta, stacked.eta), (total.quad, stacked.quad)):
-        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(a, b, rtol=0, atol=t * float(b.abs().max()))
     assert total.m == stacked.m
     z_mean, _ = evidence.condition(total)
     ll, _ = evidence.log_evidence(total)
     lml = ep.log_marginal_likelihood(
         torch.cat([rows, er], 1), torch.cat([resid, eres], 1), torch.cat([noise, enoise])
     )
-    assert torch.allclose(ll, lml, rtol=1e-12)
+    # and solved with C = I + Lambda: eps (rows) cond(C), ll relative to its quad's size
+    # (measured 9.3e-15 relative)
+    c = torch.eye(prior.rank, dtype=F64) + total.lam
+    tc = tol(F64, size=rows.shape[1] + er.shape[1], cond=c)
+    torch.testing.assert_close(ll, lml, rtol=0, atol=tc * float(total.quad.abs().max()))
     ref_mean, _ = engine.conditioned(prior, frames, ez)
-    assert torch.allclose(z_mean, ref_mean, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(z_mean, ref_mean, rtol=0, atol=tc * float(ref_mean.abs().max()))
 
 
 # --- the learner predicts with the model it learns for --------------------------------------
@@ -382,8 +419,12 @@ def test_learned_hyperparameters_belong_to_the_model_that_predicts():
             obs = tr.raw[j][:30, list(model.observed_dofs)]
             pred = public.predict(obs, env=tr.env[j])
             assert int(pred.t_star) == int(learner._fold_phase(fold, 30)[j])
-            assert torch.allclose(pred.mean, mean[0], rtol=1e-9, atol=1e-9)
-            assert torch.allclose(pred.std, prior.std_band(chol)[0], rtol=1e-9, atol=1e-12)
+            # the same model's maths by two routes (measured <= 2e-15 relative)
+            rel = _rel(pred)
+            atol = rel * float(pred.mean.abs().max())
+            torch.testing.assert_close(pred.mean, mean[0], rtol=0, atol=atol)
+            band = prior.std_band(chol)[0]
+            torch.testing.assert_close(pred.std, band, rtol=0, atol=rel * float(band.max()))
     # and the relinearisation matters here: one linearisation predicts otherwise
     once = apply_hyperparameters(learner.fold_models[0], values)
     once.env_iterations = 1
@@ -412,10 +453,17 @@ def test_long_movements_use_operators_linear_in_their_length(monkeypatch):
     dm._lti_operator.cache_clear()
     banded = dm.derivatives(y, 0.01, "savgol", 41)
     op_long = dm.DMP(n_basis=8).rollout_operator(700)
-    for a, b in zip(banded, dense, strict=True):
-        assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max())
+    # the FFT against the dense filter: eps (w + log2 T) |c|_1 max |y| per derivative, |c|_1
+    # from the filter's own dense operator (its rows' sums of absolute values); the
+    # recursion against the dense operator, eps T (measured <= 1e-14 relative)
+    ym, n = float(y.abs().max()), y.shape[-2]
+    for k, (a, b) in enumerate(zip(banded, dense, strict=True), 1):
+        c1 = float(
+            dm.derivatives(torch.eye(n, dtype=F64), 0.01, "savgol", 41)[k - 1].abs().sum(0).max()
+        )
+        assert float((a - b).abs().max()) <= tol(F64, size=41 + math.log2(n)) * c1 * ym
     for a, b in zip(op_long, op_dense, strict=True):
-        assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max())
+        assert float((a - b).abs().max()) <= tol(F64, size=700) * float(b.abs().max())
     dm._lti_operator.cache_clear()
 
 
@@ -432,8 +480,14 @@ def test_linear_likelihood_primal_form_equals_the_dual_one():
     # the same regression with 40 extra all-zero columns of theta: S <= d, the dual form
     padded = torch.cat([theta, torch.zeros(40, 40, dtype=torch.float64)], 1)
     dual = LinearEnvironmentLikelihood().fit(padded, env)
-    assert torch.allclose(dual.weight[:, :6], primal.weight, rtol=1e-10, atol=1e-12)
-    assert torch.allclose(dual.noise_var, primal.noise_var, rtol=1e-10)
+    # the same ridge solve in two forms: eps (S + d) cond of the centred normal matrix (an
+    # upper bound: the ridge only lowers it; measured 2.5e-13 relative)
+    x = theta - theta.mean(0)
+    t = tol(F64, size=40 + 46, cond=x.T @ x)
+    torch.testing.assert_close(
+        dual.weight[:, :6], primal.weight, rtol=0, atol=t * float(primal.weight.abs().max())
+    )
+    torch.testing.assert_close(dual.noise_var, primal.noise_var, rtol=t, atol=0)
 
 
 def test_the_readme_equation_map_names_what_the_default_path_runs(small_toy):
@@ -526,5 +580,8 @@ def test_a_single_predictions_candidate_set_is_kept_once_within_the_budget(small
     assert not [k for k in m.prior.strategy.tables if k[0] == "set"]
     for p in (again, small):
         assert torch.equal(p.t_star, first.t_star)
-        torch.testing.assert_close(p.mean, first.mean, rtol=0, atol=1e-10)
-        torch.testing.assert_close(p.std, first.std, rtol=0, atol=1e-10)
+        rel = _rel(first)  # kept in a set, or not (measured 0)
+        torch.testing.assert_close(
+            p.mean, first.mean, rtol=0, atol=rel * float(first.mean.abs().max())
+        )
+        torch.testing.assert_close(p.std, first.std, rtol=0, atol=rel * float(first.std.max()))
