@@ -8,9 +8,16 @@ import numpy as np
 import pytest
 import reference as ref
 import torch
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch import phase
+
+
+def _cost_tol(obs, refm):
+    """eq 5's costs: sums over T' + T positive terms, of features that round relative to the
+    frames: eps (T' + T) relative to the largest cost."""
+    return tol(torch.float64, size=len(obs) + len(refm))
 
 
 def _features(y, kind, per_frame):
@@ -67,10 +74,13 @@ def test_estimate_phase_options_match_the_reference(kind, normalize, rate, rate_
         rate=rate,
         rate_weight=rate_weight,
     )
-    # measured 0 (the same sums in the same order); a few ulp are allowed
-    np.testing.assert_allclose(pe.cost.numpy(), cost, rtol=1e-15)
+    # sums over T' + T positive terms of features that round relative to the frames:
+    # eps (T' + T) of the largest cost (measured 1.4e-17 absolute); the phase an exp of up
+    # to alpha_x tau (measured 0)
+    atol = _cost_tol(obs, refm) * cost.max()
+    np.testing.assert_allclose(pe.cost.numpy(), cost, rtol=0, atol=atol)
     assert int(pe.t_star) == t_star
-    assert float(pe.phase) == pytest.approx(x_star, rel=1e-14)
+    assert float(pe.phase) == pytest.approx(x_star, rel=tol(torch.float64, size=1 + 2.0 * 1.5))
 
 
 def test_estimate_phase_batches_and_scales():
@@ -80,7 +90,9 @@ def test_estimate_phase_batches_and_scales():
     want = [_reference_phase(o, refm, "displacement", True, None, 0.0) for o in obs]
     pe = ep.estimate_phase(torch.tensor(obs), torch.tensor(refm), alpha_x=2.0, tau=1.5)
     assert pe.t_star.tolist() == [w[0] for w in want]
-    np.testing.assert_allclose(pe.cost.numpy(), np.stack([w[2] for w in want]), rtol=1e-15)
+    want_cost = np.stack([w[2] for w in want])
+    atol = _cost_tol(obs[0], refm) * want_cost.max()  # as above
+    np.testing.assert_allclose(pe.cost.numpy(), want_cost, rtol=0, atol=atol)
     # a per-DoF scale divides both sequences before aligning
     scale = np.array([0.5, 4.0])
     ws = [_reference_phase(o / scale, refm / scale, "position", True, None, 0.0) for o in obs]
@@ -93,7 +105,9 @@ def test_estimate_phase_batches_and_scales():
         scale=scale,
     )
     assert ps.t_star.tolist() == [w[0] for w in ws]
-    np.testing.assert_allclose(ps.cost.numpy(), np.stack([w[2] for w in ws]), rtol=1e-15)
+    want_cost = np.stack([w[2] for w in ws])
+    atol = _cost_tol(obs[0], refm) * want_cost.max()
+    np.testing.assert_allclose(ps.cost.numpy(), want_cost, rtol=0, atol=atol)
     # three frames are enough
     assert ep.estimate_phase(torch.tensor(obs[0, :3]), torch.tensor(refm)).cost.shape == (40,)
 
@@ -123,15 +137,18 @@ def test_dtw_distance_broadcasts(grad):
     got = ep.dtw_distance(torch.tensor(a, requires_grad=grad), torch.tensor(b))
     assert got.shape == (2, 3)
     want = np.array([[ref.dtw_distance(a[i, 0], b[j]) for j in range(3)] for i in range(2)])
-    # measured 0; a few ulp are allowed
-    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-15)
+    # a path's sum of Ta + Tb positive costs of d terms: eps (Ta + Tb + d) relative, in the
+    # path's dtype (measured <= 3.4e-16 in float64, 5e-8 in float32: margins > 400)
+    rel = tol(torch.float64, size=5 + 7 + 3)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=rel)
     # one reference for a batch of queries, and the same batch shape on both sides
     one = ep.dtw_distance(torch.tensor(a[:, 0]), torch.tensor(b[0]))
-    np.testing.assert_allclose(one.numpy(), want[:, 0], rtol=1e-14)
+    np.testing.assert_allclose(one.numpy(), want[:, 0], rtol=rel)
     same = ep.dtw_distance(torch.tensor(a[:, 0]), torch.tensor(b[:2]))
-    np.testing.assert_allclose(same.numpy(), [want[0, 0], want[1, 1]], rtol=1e-14)
+    np.testing.assert_allclose(same.numpy(), [want[0, 0], want[1, 1]], rtol=rel)
     f32 = ep.dtw_distance(torch.tensor(a[:, 0], dtype=torch.float32), torch.tensor(b[:2]))
-    np.testing.assert_allclose(f32.double().numpy(), [want[0, 0], want[1, 1]], rtol=1e-6)
+    rel32 = tol(torch.float32, size=5 + 7 + 3)
+    np.testing.assert_allclose(f32.double().numpy(), [want[0, 0], want[1, 1]], rtol=rel32)
 
 
 def test_dtw_distance_of_zero_dofs_and_bad_shapes():
@@ -157,7 +174,7 @@ def test_many_threads_give_the_compiled_loop_the_same_answer():
     finally:
         torch.set_num_threads(old)
     want = [ref.dtw_distance(a[i], b) for i in range(70)]
-    np.testing.assert_allclose(got.numpy(), want, rtol=1e-14)
+    np.testing.assert_allclose(got.numpy(), want, rtol=tol(torch.float64, size=6 + 8 + 2))
 
 
 # --- what the reference checks above left open (see docs/mutation-report.md) ---------------
@@ -173,7 +190,8 @@ def test_batched_displacement_and_velocity_features_match_one_at_a_time():
     for i, (o, _) in enumerate(pairs):
         t_star, _, cost = _reference_phase(o, refm, "displacement+velocity", True, None, 0.0)
         assert int(pe.t_star[i]) == t_star
-        np.testing.assert_allclose(pe.cost[i].numpy(), cost, rtol=1e-12)  # as above
+        atol = _cost_tol(o, refm) * cost.max()  # as above
+        np.testing.assert_allclose(pe.cost[i].numpy(), cost, rtol=0, atol=atol)
 
 
 def test_the_rate_prior_is_off_unless_weighted():
@@ -193,7 +211,9 @@ def test_a_float32_reference_is_aligned_in_float64():
     want = ep.estimate_phase(torch.tensor(obs), torch.tensor(refm.astype(np.float32)).double())
     got = ep.estimate_phase(torch.tensor(obs), torch.tensor(refm, dtype=torch.float32))
     assert got.cost.dtype == torch.float64 and torch.equal(got.t_star, want.t_star)
-    np.testing.assert_allclose(got.cost.numpy(), want.cost.numpy(), rtol=1e-15)  # same numbers
+    # the same numbers, maybe summed in another order
+    atol = _cost_tol(obs, refm) * float(want.cost.max())
+    np.testing.assert_allclose(got.cost.numpy(), want.cost.numpy(), rtol=0, atol=atol)
 
 
 def test_the_frame_numbers_are_right_on_a_cold_cache_and_the_cache_stays_bounded():
@@ -204,7 +224,9 @@ def test_the_frame_numbers_are_right_on_a_cold_cache_and_the_cache_stays_bounded
     pe = ep.estimate_phase(torch.tensor(obs), torch.tensor(refm), alpha_x=2.0, tau=1.5)
     t_star, _, cost = _reference_phase(obs, refm, "displacement", True, None, 0.0)
     assert int(pe.t_star) == t_star
-    np.testing.assert_allclose(pe.cost.numpy(), cost, rtol=1e-12)
+    np.testing.assert_allclose(
+        pe.cost.numpy(), cost, rtol=0, atol=_cost_tol(obs, refm) * cost.max()
+    )
     for n in range(3, 80):
         j = phase._frames(n, torch.float64, torch.device("cpu"))
         assert j.dtype == torch.float64 and torch.equal(j, torch.arange(1.0, n + 1))
@@ -252,7 +274,8 @@ def test_the_compiled_loop_splits_any_batch_across_threads(a_shape, b_shape):
     aa = np.broadcast_to(a, (*shape, *a_shape[-2:]))
     bb = np.broadcast_to(b, (*shape, *b_shape[-2:]))
     want = np.array([ref.dtw_distance(aa[i], bb[i]) for i in np.ndindex(shape)]).reshape(shape)
-    np.testing.assert_allclose(got.numpy(), want, rtol=1e-14)  # as the test above
+    rel = tol(torch.float64, size=a_shape[-2] + b_shape[-2] + 2)  # as the test above
+    np.testing.assert_allclose(got.numpy(), want, rtol=rel)
 
 
 def test_an_empty_or_one_frame_reference_is_refused_by_name():
