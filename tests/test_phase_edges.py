@@ -138,7 +138,7 @@ def test_dtw_distance_broadcasts(grad):
     assert got.shape == (2, 3)
     want = np.array([[ref.dtw_distance(a[i, 0], b[j]) for j in range(3)] for i in range(2)])
     # a path's sum of Ta + Tb positive costs of d terms: eps (Ta + Tb + d) relative, in the
-    # path's dtype (measured <= 3.4e-16 in float64, 5e-8 in float32: margins > 400)
+    # path's dtype (measured <= 1.6e-16 in float64, 9.5e-9 in float32: margins > 2e3)
     rel = tol(torch.float64, size=5 + 7 + 3)
     np.testing.assert_allclose(got.detach().numpy(), want, rtol=rel)
     # one reference for a batch of queries, and the same batch shape on both sides
