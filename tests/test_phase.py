@@ -3,6 +3,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch import phase
@@ -33,7 +34,9 @@ def test_dtw_distance_matches_brute_force(seed):
     a = rng.normal(size=(rng.integers(2, 9), 3))
     b = rng.normal(size=(rng.integers(2, 9), 3))
     ours = float(ep.dtw_distance(torch.as_tensor(a), torch.as_tensor(b)))
-    assert ours == pytest.approx(math.sqrt(brute_dtw(a, b)[-1, -1]), rel=1e-12)
+    # a path's sum of Ta + Tb positive costs of 3 terms each, square-rooted
+    rel = tol(torch.float64, size=len(a) + len(b) + 3)
+    assert ours == pytest.approx(math.sqrt(brute_dtw(a, b)[-1, -1]), rel=rel)
 
 
 def test_dtw_distance_is_batched_and_zero_on_identity():
@@ -42,8 +45,9 @@ def test_dtw_distance_is_batched_and_zero_on_identity():
     b = torch.randn(4, 9, 2, dtype=torch.float64, generator=g)
     batched = ep.dtw_distance(a, b)
     single = torch.stack([ep.dtw_distance(a[i], b[i]) for i in range(4)])
-    assert torch.allclose(batched, single)
-    assert torch.allclose(ep.dtw_distance(a, a), torch.zeros(4, dtype=torch.float64))
+    torch.testing.assert_close(batched, single, rtol=tol(torch.float64, size=7 + 9 + 2), atol=0)
+    # the identity path costs exactly 0
+    torch.testing.assert_close(ep.dtw_distance(a, a), torch.zeros(4, dtype=torch.float64))
 
 
 def test_open_end_cost_matches_brute_force_last_row():
@@ -53,7 +57,7 @@ def test_open_end_cost_matches_brute_force_last_row():
         torch.as_tensor(obs), torch.as_tensor(ref), features="position", normalize=False
     )
     last = brute_dtw(obs, ref)[-1]
-    assert np.allclose(pe.cost.numpy(), last)
+    np.testing.assert_allclose(pe.cost.numpy(), last, rtol=tol(torch.float64, size=6 + 15 + 2))
     assert int(pe.t_star) == int(np.argmin(last)) + 1
 
 
@@ -69,7 +73,10 @@ def test_prefix_of_stretched_reference_recovers_phase(stretch, frac):
     pe = ep.estimate_phase(stretched[:k], ref)
     true = 1 + (k - 1) * (t - 1) / (n - 1)
     assert abs(float(pe.t_star) - true) <= 0.02 * t
-    assert float(pe.phase) == pytest.approx(math.exp(-math.log(100) * float(pe.t_star) / t))
+    # estimate_phase's default alpha_x is ln 100 rounded to float32, so the exponent is off
+    # by eps32 ln 100 at most (measured 5.1e-8 relative: margin > 1e3)
+    want = math.exp(-math.log(100) * float(pe.t_star) / t)
+    assert float(pe.phase) == pytest.approx(want, rel=tol(torch.float32, size=math.log(100)))
 
 
 def test_displacement_features_survive_an_offset_partner(toy):
@@ -131,9 +138,16 @@ def test_compiled_dtw_matches_the_vectorised_scan_and_brute_force(a_shape, b_sha
     fast = phase._dtw_last_row_of(a, b)
     scan = phase._dtw_last_row(phase._sq_dist(a, b))
     assert fast.shape == scan.shape
-    assert torch.allclose(fast, scan, rtol=1e-13, atol=1e-13)
+    # sums of up to Ta + Tb positive costs of d terms, relative to the row's largest
+    # (measured <= 4.7e-16 of it)
+    atol = tol(torch.float64, size=a.shape[-2] + b.shape[-2] + a.shape[-1]) * float(
+        scan.abs().max()
+    )
+    torch.testing.assert_close(fast, scan, rtol=0, atol=atol)
     if a.dim() == 2:
-        assert np.allclose(fast.numpy(), brute_dtw(a.numpy(), b.numpy())[-1], rtol=1e-13)
+        np.testing.assert_allclose(
+            fast.numpy(), brute_dtw(a.numpy(), b.numpy())[-1], rtol=0, atol=atol
+        )
 
 
 @compiled
@@ -169,7 +183,9 @@ def test_phase_without_the_compiled_loop_is_the_same(monkeypatch, toy):
     monkeypatch.setattr(phase, "_cdtw", None)
     without = model.predict(obs)
     assert torch.equal(with_c.t_star, without.t_star)
-    assert torch.allclose(with_c.mean, without.mean, rtol=1e-10, atol=1e-10)
+    # the same costs by another loop: the same t*, so the same prediction (measured 0)
+    atol = tol(torch.float64, size=model.length) * float(without.mean.abs().max())
+    torch.testing.assert_close(with_c.mean, without.mean, rtol=0, atol=atol)
     a = torch.randn(6, 2, dtype=torch.float64, requires_grad=True)
     b = torch.randn(9, 2, dtype=torch.float64)
     ep.dtw_distance(a, b).backward()
