@@ -10,6 +10,7 @@ import os
 import numpy as np
 import pytest
 import torch
+from conftest import tol
 
 from eaip_torch.environment import (
     EnvironmentLikelihood,
@@ -39,6 +40,20 @@ def _member(params, j, u):
         if i < len(ws) - 1:
             x = np.tanh(x)
     return x + (0 if skip is None else u @ skip[j])
+
+
+def _axes_cond(sv, q):
+    """How much an SVD's q leading singular vectors amplify rounding: the largest singular
+    value over the smallest gap between two kept ones or to the next (0 for centred data)."""
+    gaps = np.abs(np.diff(sv[: q + 1])) if q < len(sv) else np.abs(np.diff(sv[:q]))
+    if q == len(sv):
+        gaps = np.append(gaps, sv[q - 1])
+    return sv[0] / max(gaps.min(), np.finfo(float).tiny)
+
+
+def _fan_ins(lik):
+    """The lengths of the dot products a member's forward pass sums (every layer's fan-in)."""
+    return sum(w.shape[-2] for w in _params(lik)[0])
 
 
 def _params(lik):
@@ -77,10 +92,13 @@ def test_h_is_the_committee_mean_of_tanh_mlps_on_the_demonstrations_principal_ax
     proj = vh[:q].T / sv[0] / sd[:, None]
     got_proj = lik.proj.numpy()
     assert got_proj.shape == (th.shape[1], q)
-    # each axis is defined up to its sign: measured 7.0e-15 relative to the largest entry
+    # each axis is defined up to its sign, and to eps (S + d) over its singular-value gap
+    # (measured 7.0e-15 relative to the largest entry); the mean of S values
     signs = np.sign((got_proj * proj).sum(0))
-    np.testing.assert_allclose(got_proj, proj * signs, rtol=0, atol=7e-14 * np.abs(proj).max())
-    np.testing.assert_allclose(lik.proj_mean.numpy(), mean, rtol=1e-14)
+    t = tol(torch.float64, size=sum(th.shape), cond=_axes_cond(sv, q))
+    np.testing.assert_allclose(got_proj, proj * signs, rtol=0, atol=t * np.abs(proj).max())
+    atol = tol(torch.float64, size=s) * np.abs(th).max()
+    np.testing.assert_allclose(lik.proj_mean.numpy(), mean, rtol=0, atol=atol)
     # h_phi(theta) = (1/K) sum_j g_j(u), u = P^T D^-1 (theta - m) / s_1, on new points too
     pts = th[:4] + np.random.default_rng(5).normal(size=(4, th.shape[1]))
     u = (pts - mean) @ got_proj
@@ -88,8 +106,10 @@ def test_h_is_the_committee_mean_of_tanh_mlps_on_the_demonstrations_principal_ax
     assert params[2] is not None and np.abs(params[2]).max() > 0  # the skip path was trained
     want = np.mean([_member(params, j, u) for j in range(3)], axis=0)
     got = lik(torch.tensor(pts)).numpy()
-    # float64 sums in another order: measured 3.7e-16 relative to the largest value
-    np.testing.assert_allclose(got, want, rtol=0, atol=4e-15 * np.abs(want).max())
+    # float64 sums in another order, the layers' dot products (measured 3.7e-16 relative
+    # to the largest value: margin > 1e3)
+    atol = tol(torch.float64, size=_fan_ins(lik)) * np.abs(want).max()
+    np.testing.assert_allclose(got, want, rtol=0, atol=atol)
     # batched input keeps its leading dimensions
     assert lik(torch.tensor(pts).reshape(2, 2, -1)).shape == (2, 2, env.shape[1])
 
@@ -105,10 +125,13 @@ def test_the_held_out_scores_are_recomputed_from_the_folds(trained):
     params = _params(lik)
     resid = np.stack([_member(params, j, u) - e for j in range(3)])  # (K, S, k)
     val = [(resid[j][held[j]] ** 2).mean() for j in range(3)]
-    # measured 1.2e-16 and 1.4e-16 relative
-    np.testing.assert_allclose(lik.val_mse.numpy(), val, rtol=2e-15)
+    # means of squared residuals of the forward passes: twice their relative rounding, which
+    # is relative to the outputs, not the residuals (measured 1.2e-16 and 1.4e-16 relative)
+    ratio = np.sqrt((e**2).mean() / min(val))
+    rel = 2 * tol(torch.float64, size=_fan_ins(lik) + th.shape[0]) * ratio
+    np.testing.assert_allclose(lik.val_mse.numpy(), val, rtol=rel)
     oof = (resid**2 * held[..., None]).sum((0, 1)) / th.shape[0]
-    np.testing.assert_allclose(lik.noise_var.numpy(), np.maximum(oof, 1e-3), rtol=2e-15)
+    np.testing.assert_allclose(lik.noise_var.numpy(), np.maximum(oof, 1e-3), rtol=rel)
     assert lik.best_epoch.shape == (3,) and bool((lik.best_epoch >= 0).all())
     assert bool((lik.best_epoch < 40).all())
     # 40 epochs fit the training pairs better than the constant (MSE 1 per standardised dim)
@@ -140,9 +163,8 @@ def test_the_initialisation_is_nn_linear_s_and_the_skip_path_starts_at_zero():
     u = (theta.numpy() - no_skip.proj_mean.numpy()) @ no_skip.proj.numpy()
     want = np.mean([_member(_params(no_skip), j, u) for j in range(2)], axis=0)
     # as the trained committee above (3.7e-16 relative)
-    np.testing.assert_allclose(
-        no_skip(theta).numpy(), want, rtol=0, atol=4e-15 * np.abs(want).max()
-    )
+    atol = tol(torch.float64, size=_fan_ins(no_skip)) * np.abs(want).max()
+    np.testing.assert_allclose(no_skip(theta).numpy(), want, rtol=0, atol=atol)
 
 
 def test_the_linear_likelihood_survives_demonstrations_that_do_not_vary():
@@ -154,7 +176,8 @@ def test_the_linear_likelihood_survives_demonstrations_that_do_not_vary():
         env = torch.tensor(np.random.default_rng(s).normal(size=(s, 2)))
         lik = LinearEnvironmentLikelihood(ridge=1e-2).fit(theta, env)
         assert bool(torch.isfinite(lik.weight).all()) and float(lik.weight.abs().max()) == 0
-        torch.testing.assert_close(lik(theta[:1])[0], env.mean(0), rtol=1e-14, atol=1e-14)
+        atol = tol(torch.float64, size=s) * float(env.abs().max())  # a mean of S values
+        torch.testing.assert_close(lik(theta[:1])[0], env.mean(0), rtol=0, atol=atol)
 
 
 def test_the_linear_likelihood_linearises_a_batch_with_one_jacobian_per_point():
@@ -339,15 +362,17 @@ def test_training_is_full_batch_adamw_stopped_early_on_the_held_out_folds(case):
     else:
         assert epochs == 3 and want_epoch.tolist() == [0, 0, 0]
     assert torch.equal(lik.best_epoch, want_epoch) and lik.best_epoch.dtype == torch.long
-    # measured 0 (weights) and 2.2e-16 (MSE): Adam's normalised steps absorb the rounding of a
-    # gradient; 1e-14 leaves room for another BLAS. Scaling a member's training loss (which
-    # only Adam's eps sees) moves the weights by ~1e-5 relative; the training rows' weights
-    # rounded to float32 (a loss scale of 1 + 1e-8) by 1e-14, 7x the bound; the held-out
-    # rows' weights rounded to float32 move val_mse by 1e-8.
+    # Adam's normalised steps take a gradient's rounding (eps x the fan-ins) to each step,
+    # relative to the weights, over the epochs run; val_mse as above (measured 0 (weights)
+    # and 2.2e-16 (MSE)). Scaling a member's training loss (which only Adam's eps sees)
+    # moves the weights by ~1e-5 relative and the held-out rows' weights rounded to float32
+    # move val_mse by 1e-8, both above these bounds (<= 2e-12); rounding the training rows'
+    # weights to float32 (a loss scale of 1 + 1e-8, 1e-14) is below them.
+    t = tol(torch.float64, size=max(epochs, 1) * _fan_ins(lik))
     for got, want in zip(lik.net.parameters(), net.parameters(), strict=True):
         want = want.detach()
-        torch.testing.assert_close(got, want, rtol=0, atol=1e-14 * float(want.abs().max()))
-    torch.testing.assert_close(lik.val_mse, want_mse, rtol=1e-14, atol=0)
+        torch.testing.assert_close(got, want, rtol=0, atol=t * float(want.abs().max()))
+    torch.testing.assert_close(lik.val_mse, want_mse, rtol=t, atol=0)
 
 
 def test_fit_prints_nothing_writes_nothing_and_leaves_the_global_rng_alone(
@@ -487,7 +512,8 @@ def test_three_demonstrations_are_enough_and_the_raw_axes_are_used_unstandardise
     proj = vh[:6].T / sv[0]
     signs = np.sign((lik.proj.numpy() * proj).sum(0))
     # as the standardised axes above (7.0e-15 relative)
-    np.testing.assert_allclose(lik.proj.numpy(), proj * signs, rtol=0, atol=7e-14 * abs(proj).max())
+    t = tol(torch.float64, size=sum(th.shape), cond=_axes_cond(sv, 6))
+    np.testing.assert_allclose(lik.proj.numpy(), proj * signs, rtol=0, atol=t * abs(proj).max())
 
 
 def test_one_theta_without_a_batch_dimension(trained):
