@@ -123,9 +123,19 @@ NUMERIC_FILES = {
 }
 
 
+# ... less these, which take most of those files' time and compare finite differences or
+# data of their own (not the reordered toy sets) at tolerances far above rounding
+NUMERIC_EXCLUDED = {
+    "test_held_out_loss_gradcheck_wrt_the_learned_variances",
+    "test_predict_gradients_match_finite_differences",
+    "test_predictions_do_not_depend_on_units",
+    "test_predictions_do_not_depend_on_the_order_of_the_dofs",
+}
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.path.name in NUMERIC_FILES:
+        if item.path.name in NUMERIC_FILES and item.originalname not in NUMERIC_EXCLUDED:
             item.add_marker(pytest.mark.numeric)
 
 
