@@ -9,9 +9,11 @@ import copy
 import numpy as np
 import pytest
 import torch
-from conftest import module_scope
+from conftest import module_scope, tol
 
 import eaip_torch as ep
+
+F64 = torch.float64
 
 NV = 1e-3  # an explicit noise level: fast, and nothing here depends on its choice
 
@@ -170,8 +172,14 @@ def test_env_is_standardised_by_its_mean_and_population_std(small_toy):
     rng = np.random.default_rng(0)
     env = np.stack([rng.normal(3.0, 2.0, s), rng.normal(-50.0, 0.1, s)], axis=1)  # (S, 2)
     m = _eaip(small_toy, torch.as_tensor(env))
-    np.testing.assert_allclose(m.env_loc.numpy(), env.mean(0), rtol=1e-13)
-    np.testing.assert_allclose(m.env_scale.numpy(), env.std(0, ddof=0), rtol=1e-13)
+    # means of S values (eps S of the largest), and spreads of their deviations, which
+    # round relative to the values, not to the spread: eps S |mean| / sd relative (500 for
+    # the second column; measured 1.1e-14 relative)
+    mean, sd = env.mean(0), env.std(0, ddof=0)
+    atol = tol(F64, size=s) * np.abs(env).max()
+    np.testing.assert_allclose(m.env_loc.numpy(), mean, rtol=0, atol=atol)
+    rel = tol(F64, size=s) * float((1 + np.abs(mean) / sd).max())
+    np.testing.assert_allclose(m.env_scale.numpy(), sd, rtol=rel)
     assert torch.equal(m.demo_env, torch.as_tensor(env))
 
 
@@ -213,5 +221,6 @@ def test_the_constant_tolerance_is_strict_at_its_boundary(small_toy):
     assert at.mean(0) == 0 and at.std(0, unbiased=False) == 1e-12  # exactly the tolerance
     assert _eaip(small_toy, at).env_scale == 1.0
     got = _eaip(small_toy, above).env_scale
-    torch.testing.assert_close(got, above.std(0, unbiased=False), rtol=1e-12, atol=0)
+    # a spread of S values of mean 0 (measured 0)
+    torch.testing.assert_close(got, above.std(0, unbiased=False), rtol=tol(F64, size=s), atol=0)
     assert 1e-12 < got < 2e-12

@@ -4,10 +4,24 @@ import threading
 import numpy as np
 import pytest
 import torch
-from conftest import dense_eaip_evidence
+from conftest import condition_number, dense_eaip_evidence, eq14_tol, fd_tol, tol
 
 import eaip_torch as ep
 from eaip_torch.strategy import KeptTables
+
+F64 = torch.float64
+
+
+def _rel(p):
+    """A prediction formed two ways, relative to its size: sums over at most T N rows solved
+    with C = I + Lambda (p's factor), eps T N cond(C) with the margin."""
+    return tol(F64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=condition_number(p._chol) ** 2)
+
+
+def _same(a, b):
+    """Predictions a and b, formed two ways, agree to _rel(b) of their size."""
+    for x, y in ((a.mean, b.mean), (a.std, b.std)):
+        torch.testing.assert_close(x, y, rtol=0, atol=_rel(b) * float(y.abs().max()))
 
 
 def _fit(cls, data, **kw):
@@ -27,8 +41,9 @@ def test_predict_shapes_and_batching(small_toy):
     assert pred.posterior.mean.shape == (b, 2 * 21)
     one = m.predict(obs[1], env=small_toy.test_env[1])
     assert one.mean.shape == (t, 2)
-    assert torch.allclose(one.mean, pred.mean[1], atol=1e-9)
-    assert torch.allclose(one.std, pred.std[1], atol=1e-9)
+    atol = _rel(pred) * float(pred.mean.abs().max())  # alone or in the batch
+    torch.testing.assert_close(one.mean, pred.mean[1], rtol=0, atol=atol)
+    torch.testing.assert_close(one.std, pred.std[1], rtol=0, atol=atol)
 
 
 def test_posterior_mean_rollout_is_the_predicted_mean(small_toy):
@@ -38,7 +53,9 @@ def test_posterior_mean_rollout_is_the_predicted_mean(small_toy):
     pred = m.predict(obs[0])
     v0 = m.start_vel_mean * m.scale
     roll = m.dmp.rollout(pred.theta, obs[0, 0], v0, length=small_toy.length)
-    assert torch.allclose(roll, pred.mean, atol=1e-8 * float(pred.mean.abs().max()))
+    # the same rollout's T steps (measured 0)
+    atol = tol(F64, size=small_toy.length) * float(pred.mean.abs().max())
+    torch.testing.assert_close(roll, pred.mean, rtol=0, atol=atol)
 
 
 def test_model_matches_dense_eq14_with_explicit_observation_matrix(small_toy):
@@ -52,11 +69,14 @@ def test_model_matches_dense_eq14_with_explicit_observation_matrix(small_toy):
     dense = ep.condition_gaussian(m.theta_mean, cov, h, y, noise)
     post = pred.posterior
     s = m._theta_scale
-    assert torch.allclose(post.mean, dense.mean * s + m._theta_shift, rtol=1e-8, atol=1e-6)
+    # the factor form against eq 14 formed densely (eq14_tol, of the values in original
+    # units)
+    t = eq14_tol(cov, h, noise)
+    want = dense.mean * s + m._theta_shift
+    torch.testing.assert_close(post.mean, want, rtol=0, atol=t * float(want.abs().max()))
     dense_cov = dense.covariance * s[:, None] * s[None, :]
-    assert torch.allclose(
-        post.covariance_matrix, dense_cov, rtol=1e-6, atol=1e-6 * float(dense_cov.abs().max())
-    )
+    atol = t * float((cov * s[:, None] * s[None, :]).abs().max())
+    torch.testing.assert_close(post.covariance_matrix, dense_cov, rtol=0, atol=atol)
 
 
 def test_eaip_with_infinite_env_noise_equals_ip(small_toy):
@@ -66,7 +86,8 @@ def test_eaip_with_infinite_env_noise_equals_ip(small_toy):
     a = ip.predict(obs[..., :1])
     b = ea.predict(obs[..., :1], env=small_toy.test_env)
     assert torch.equal(a.t_star, b.t_star)
-    assert torch.allclose(a.mean, b.mean, atol=1e-5)
+    # sigma_e^2 = 1e14: the e* rows' information is 1e-14 of theirs, far below rounding
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=_rel(a) * float(a.mean.abs().max()))
 
 
 def test_eaip_uses_the_environment_when_x_only_is_observed(toy):
@@ -153,7 +174,8 @@ def test_degenerate_data_gives_no_nan():
         pred = m.predict(demos[0, :20, :1], env=torch.tensor([0.9]))
     for t in (pred.mean, pred.std, pred.posterior.mean):
         assert torch.isfinite(t).all()
-    assert torch.allclose(pred.mean[..., 2], torch.full((60,), 4.0, dtype=torch.float64))
+    const = torch.full((60,), 4.0, dtype=torch.float64)  # to the rollout's rounding
+    torch.testing.assert_close(pred.mean[..., 2], const, rtol=0, atol=tol(F64, size=60) * 4.0)
 
 
 def test_fit_and_predict_errors_name_the_argument(small_toy):
@@ -202,9 +224,13 @@ def test_units_do_not_matter(small_toy):
     b = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1]).fit(
         small_toy.train * k, small_toy.train_env * k, lengths=small_toy.train_lengths
     )
-    pa = a.predict(obs, env=small_toy.test_env).mean
+    pred = a.predict(obs, env=small_toy.test_env)
+    pa = pred.mean
     pb = b.predict(obs * k, env=small_toy.test_env * k).mean
-    assert np.allclose(pa.numpy() * k, pb.numpy(), rtol=1e-6, atol=1e-9)
+    # data rounded in other units: fits of T samples that amplify it by cond(Phi) (596 for
+    # the default basis), solved with C = I + Lambda
+    rel = tol(F64, size=small_toy.length, cond=596 * condition_number(pred._chol) ** 2)
+    np.testing.assert_allclose(pa.numpy() * k, pb.numpy(), rtol=0, atol=rel * float(pb.abs().max()))
 
 
 def test_samples_follow_the_predictive_band(small_toy):
@@ -230,12 +256,12 @@ def test_kept_tables_follow_refits_noise_changes_and_stay_bounded(small_toy, toy
     obs2, _ = toy.observe(25)
     a, b = m.predict(obs2, env=toy.test_env), fresh.predict(obs2, env=toy.test_env)
     assert torch.equal(a.t_star, b.t_star)
-    assert torch.allclose(a.mean, b.mean) and torch.allclose(a.std, b.std)
+    _same(a, b)
     # a changed noise variance is a different table, not a stale one
     m.noise_var = fresh.noise_var = 0.05
     fresh.clear_cache()
     a, b = m.predict(obs2, env=toy.test_env), fresh.predict(obs2, env=toy.test_env)
-    assert torch.allclose(a.mean, b.mean) and torch.allclose(a.std, b.std)
+    _same(a, b)
     # many observed lengths: the oldest tables go, the count stays bounded
     obs3, _ = toy.observe(60)
     for n_obs in range(5, 45, 2):
@@ -244,7 +270,7 @@ def test_kept_tables_follow_refits_noise_changes_and_stay_bounded(small_toy, toy
     assert 0 < len(lengths) <= m.prior.strategy.max_lengths and max(lengths) == 43
     m.clear_cache()
     assert len(m.prior.strategy.tables) == 0
-    assert torch.allclose(m.predict(obs2, env=toy.test_env).std, b.std)
+    _same(m.predict(obs2, env=toy.test_env), b)
 
 
 def test_prepare_forms_every_table_a_loop_needs(small_toy):
@@ -265,7 +291,7 @@ def test_prepare_forms_every_table_a_loop_needs(small_toy):
     before = {k: [x.clone() for x in tensors(v)] for k, v in kept.items()}
     got = m.predict(obs, env=small_toy.test_env)
     assert torch.equal(got.t_star, expect.t_star)
-    assert torch.allclose(got.mean, expect.mean) and torch.allclose(got.std, expect.std)
+    _same(got, expect)
     # nothing was formed on first use: every table was already whole (compared bit for bit:
     # the rows for t* < 2 are never written)
     assert m.prior.strategy.tables is kept and set(kept) == set(before)
@@ -297,11 +323,15 @@ def test_moving_the_model_drops_the_kept_tables(small_toy):
     assert len(m.prior.strategy.tables) == 0 and len(m.prior.strategy.consts) == 0
     p32 = m.predict(obs.float(), env=small_toy.test_env.float())
     assert p32.mean.dtype == torch.float32 and p32.std.dtype == torch.float32
-    assert torch.allclose(p32.mean.double(), ref.mean, rtol=1e-3, atol=1e-2)
+    # the state and the maths in float32, solved with C = I + Lambda over T' n rows
+    rel32 = tol(torch.float32, size=25 * 2, cond=condition_number(ref._chol) ** 2)
+    atol = rel32 * float(ref.mean.abs().max())
+    torch.testing.assert_close(p32.mean.double(), ref.mean, rtol=0, atol=atol)
     m.double()  # back, with the float32-rounded state: close to, not equal to, the first
     again = m.predict(obs, env=small_toy.test_env)
     assert again.std.dtype == torch.float64
-    assert torch.allclose(again.std, ref.std, rtol=1e-2) and torch.equal(again.t_star, ref.t_star)
+    torch.testing.assert_close(again.std, ref.std, rtol=rel32, atol=0)
+    assert torch.equal(again.t_star, ref.t_star)
 
 
 def test_a_predictions_band_is_its_own_whatever_the_model_does_next(small_toy):
@@ -315,13 +345,15 @@ def test_a_predictions_band_is_its_own_whatever_the_model_does_next(small_toy):
     one = m.predict(obs[2], env=env[2])
     expect = m._std_band(preds[0]._chol)
     m.float().double()  # rounds the state, drops the tables
-    assert torch.allclose(preds[0].std, expect, rtol=1e-6)  # (from the rounded tables)
+    # (from the tables rounded to float32 at most, eps32 of the band)
+    rel = tol(torch.float32)
+    torch.testing.assert_close(preds[0].std, expect, rtol=rel, atol=0)
     m.clear_cache()
-    assert torch.allclose(preds[1].std, expect, rtol=1e-6)
+    torch.testing.assert_close(preds[1].std, expect, rtol=rel, atol=0)
     m.noise_var = 0.2
     assert m.predict(obs, env=env).std.isfinite().all()  # tables for the new noise
-    assert torch.allclose(preds[2].std, expect, rtol=1e-6)
-    assert torch.allclose(one.std, expect[2], rtol=1e-6)
+    torch.testing.assert_close(preds[2].std, expect, rtol=rel, atol=0)
+    torch.testing.assert_close(one.std, expect[2], rtol=rel, atol=0)
 
 
 class _TrainableLinear(ep.EnvironmentLikelihood):
@@ -360,10 +392,10 @@ def test_kept_tables_follow_the_likelihood_and_keep_its_gradients(small_toy):
     with torch.no_grad():
         m.env_likelihood.weight.mul_(3.0)
     a, b = m.predict(obs, env=env), fresh_prediction(m)
-    assert torch.allclose(a.mean, b.mean) and torch.allclose(a.std, b.std)
+    _same(a, b)
     m.env_likelihood = ep.LinearEnvironmentLikelihood(ridge=10.0).fit(m.demo_theta, m.demo_env)
     a, b = m.predict(obs, env=env), fresh_prediction(m)
-    assert torch.allclose(a.mean, b.mean) and torch.allclose(a.std, b.std)
+    _same(a, b)
 
     t = ep.EnvironmentAdaptiveIP([0, 1], env_likelihood=_TrainableLinear())
     t.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
@@ -377,13 +409,17 @@ def test_kept_tables_follow_the_likelihood_and_keep_its_gradients(small_toy):
     eps = 2e-5 * float(w0.abs().max())  # w is ~5e-4: a step relative to it
     with torch.no_grad():
         vals = []
-        for sign in (1, -1):
-            t.env_likelihood.w.copy_(w0 + sign * eps * v)
-            vals.append(t.predict(obs, env=env).mean.square().mean())
+        for step in (eps, 2 * eps):  # and the step doubled, for the truncation
+            for sign in (1, -1):
+                t.env_likelihood.w.copy_(w0 + sign * step * v)
+                vals.append(t.predict(obs, env=env).mean.square().mean())
         t.env_likelihood.w.copy_(w0)
     fd = float((vals[0] - vals[1]) / (2 * eps))
-    # measured 7e-7 relative
-    assert float((grad * v).sum()) == pytest.approx(fd, rel=5e-6)
+    fd2 = float((vals[2] - vals[3]) / (4 * eps))
+    # the difference's rounding (eps |loss| / step, a mean of squares) and its h^2
+    # truncation (measured 7e-7 relative)
+    rel = fd_tol(eps, float(loss.detach()), fd, trunc=abs(fd2 - fd) / 3)
+    assert float((grad * v).sum()) == pytest.approx(fd, rel=rel)
     with torch.no_grad():
         before = t.predict(obs, env=env).mean
         t.env_likelihood.w.mul_(2.0)  # an optimiser step
@@ -398,7 +434,9 @@ def test_kept_tables_under_inference_mode_threads_and_gradients(small_toy):
         first = m.predict(obs, env=env)
         s_first = first.std
     later = m.predict(obs, env=env)  # the tables made inside inference mode can be filled
-    assert torch.allclose(later.std, s_first) and torch.equal(later.t_star, first.t_star)
+    rel = _rel(first)
+    torch.testing.assert_close(later.std, s_first, rtol=0, atol=rel * float(s_first.max()))
+    assert torch.equal(later.t_star, first.t_star)
     # a batch whose observation needs gradients takes the path autograd follows
     o = obs.clone().requires_grad_()
     m.predict(o, env=env).mean.sum().backward()
@@ -408,8 +446,10 @@ def test_kept_tables_under_inference_mode_threads_and_gradients(small_toy):
             m.predict(obs + 1e-5 * v, env=env).mean.sum()
             - m.predict(obs - 1e-5 * v, env=env).mean.sum()
         ) / 2e-5
-    # measured 8e-8 relative (the mean is linear in the frames at fixed t*)
-    assert float((o.grad * v).sum()) == pytest.approx(float(fd), rel=1e-6)
+    # the mean is linear in the frames at fixed t*: the difference's rounding only, eps
+    # sum |mean| / step (measured 8e-8 relative)
+    terms = float(m.predict(obs, env=env).mean.abs().sum())
+    assert float((o.grad * v).sum()) == pytest.approx(float(fd), rel=fd_tol(1e-5, terms, float(fd)))
     # predictions from several threads at once, more lengths than are kept: all correct
     lengths, expect = list(range(6, 31, 2)), {}
     for n in lengths:
@@ -423,7 +463,8 @@ def test_kept_tables_under_inference_mode_threads_and_gradients(small_toy):
             for _ in range(40):
                 n = lengths[int(torch.randint(len(lengths), (1,), generator=g))]
                 p = m.predict(obs[:, :n], env=env)
-                assert torch.allclose(p.mean, expect[n][0]) and torch.allclose(p.std, expect[n][1])
+                for x, y in zip((p.mean, p.std), expect[n], strict=True):
+                    assert float((x - y).abs().max()) <= rel * float(y.abs().max())
         except Exception as err:  # reported below
             errors.append(repr(err))
 
@@ -452,8 +493,11 @@ def test_kept_tables_stay_within_their_byte_budget(small_toy):
     got = m.predict(obs, env=small_toy.test_env)
     assert len(m.prior.strategy.tables) == 0
     assert torch.equal(got.t_star, expect.t_star)
-    assert torch.allclose(got.mean, expect.mean, rtol=1e-10, atol=1e-9)
-    assert torch.allclose(got.std, expect_std, rtol=1e-10, atol=1e-9)
+    rel = _rel(expect)
+    torch.testing.assert_close(
+        got.mean, expect.mean, rtol=0, atol=rel * float(expect.mean.abs().max())
+    )
+    torch.testing.assert_close(got.std, expect_std, rtol=0, atol=rel * float(expect_std.max()))
 
 
 def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
@@ -469,8 +513,9 @@ def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
             m.predict(obs, env=e0 + 1e-4 * v).mean.sum()
             - m.predict(obs, env=e0 - 1e-4 * v).mean.sum()
         ) / 2e-4
-    # measured 1e-8 relative (linear in e*)
-    assert float((e.grad * v).sum()) == pytest.approx(float(fd), rel=1e-7)
+    # linear in e*: the difference's rounding only (measured 1.6e-8 relative)
+    terms = float(m.predict(obs, env=e0).mean.abs().sum())
+    assert float((e.grad * v).sum()) == pytest.approx(float(fd), rel=fd_tol(1e-4, terms, float(fd)))
     # a learned env noise set as the likelihood's buffer: its gradient is kept
     log_nv = m.env_likelihood.noise_var.detach().log().clone().requires_grad_()
     for b in (1, 3):
@@ -479,13 +524,16 @@ def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
         (g,) = torch.autograd.grad(loss, log_nv)
         with torch.no_grad():
             vals = []
-            for sign in (1, -1):
-                m.env_likelihood.noise_var = (log_nv + sign * 1e-4).exp()
-                vals.append(m.predict(obs[:b], env=small_toy.test_env[:b]).mean.square().mean())
+            for step in (1e-4, 2e-4):  # and the step doubled, for the truncation
+                for sign in (1, -1):
+                    m.env_likelihood.noise_var = (log_nv + sign * step).exp()
+                    vals.append(m.predict(obs[:b], env=small_toy.test_env[:b]).mean.square().mean())
         fd = float((vals[0] - vals[1]) / 2e-4)
-        # measured 1.5e-9 (one item) and 9e-10 (three) relative run alone; the loss is ~1e4
-        # px^2, so rounding in the difference allows ~1e-7 after other tests' state
-        assert float(g.sum()) == pytest.approx(fd, rel=1e-6)
+        fd2 = float((vals[2] - vals[3]) / 4e-4)
+        # the difference's rounding, eps |loss| / step with the loss ~1e4 px^2, and its h^2
+        # truncation (measured 2.5e-8 relative)
+        rel = fd_tol(1e-4, float(loss.detach()), fd, trunc=abs(fd2 - fd) / 3)
+        assert float(g.sum()) == pytest.approx(fd, rel=rel)
     # many states of the likelihood leave one kept entry per kind, not one per state
     m.env_likelihood.noise_var = log_nv.detach().exp()
     for _ in range(20):
