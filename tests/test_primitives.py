@@ -323,8 +323,10 @@ def test_moving_the_model_drops_the_kept_tables(small_toy):
     assert len(m.prior.strategy.tables) == 0 and len(m.prior.strategy.consts) == 0
     p32 = m.predict(obs.float(), env=small_toy.test_env.float())
     assert p32.mean.dtype == torch.float32 and p32.std.dtype == torch.float32
-    # the state and the maths in float32, solved with C = I + Lambda over T' n rows
-    rel32 = tol(torch.float32, size=25 * 2, cond=condition_number(ref._chol) ** 2)
+    # the state rounded to float32 once (eps32, moved by cond(C) through the solve with
+    # C = I + Lambda) and the maths' sums over T' n rows in float32 (measured 1.5e-7 of the
+    # largest value: margin > 1e4)
+    rel32 = tol(torch.float32, size=condition_number(ref._chol) ** 2 + 25 * 2)
     atol = rel32 * float(ref.mean.abs().max())
     torch.testing.assert_close(p32.mean.double(), ref.mean, rtol=0, atol=atol)
     m.double()  # back, with the float32-rounded state: close to, not equal to, the first
