@@ -7,6 +7,7 @@ import warnings
 
 import pytest
 import torch
+from conftest import condition_number, fd_tol, tol
 
 import eaip_torch as ep
 from eaip_torch.baxter.task import (
@@ -49,13 +50,18 @@ def test_position_jacobian_matches_central_differences():
     p, jac = ARM.position_jacobian(q)
     assert p.dtype == jac.dtype == torch.float64
     assert p.shape == (2, 3, 3) and jac.shape == (2, 3, 3, 7)
-    torch.testing.assert_close(p, ARM.forward_kinematics(q).position, rtol=0, atol=1e-15)
+    # the same chain of 7 joints' transforms (measured 0)
+    atol = tol(torch.float64, size=7) * float(p.abs().max())
+    torch.testing.assert_close(p, ARM.forward_kinematics(q).position, rtol=0, atol=atol)
     h = 1e-6
     eye = torch.eye(7, dtype=torch.float64) * h
     plus = ARM.forward_kinematics(q[..., None, :] + eye).position  # (2, 3, 7, 3)
     minus = ARM.forward_kinematics(q[..., None, :] - eye).position
     numeric = ((plus - minus) / (2 * h)).transpose(-1, -2)
-    torch.testing.assert_close(jac, numeric, rtol=0, atol=1e-8)
+    # central differences: the position's rounding (7 links' terms, eps 7 |p|) over the
+    # step; the h^2 truncation (~1e-12 m) is far below (measured 1.9e-10: margin > 1e3)
+    atol = fd_tol(h, 7 * float(p.abs().max()), 1.0)
+    torch.testing.assert_close(jac, numeric, rtol=0, atol=atol)
 
 
 def _map_gradient(original, result, step, target, noise_std):
@@ -81,8 +87,10 @@ def test_cartesian_via_point_is_hit_within_1cm(pred):
     hit = (gripper(res.prediction, step) - target).norm()
     assert bool(res.converged) and bool(res.settled)
     assert float(hit) < 0.01  # measured 1e-6 m in 4 rounds
-    assert float(res.error[0]) == pytest.approx(float(hit), abs=1e-12)
-    assert float(res.error_before[0]) == pytest.approx(math.hypot(0.03, 0.02), abs=1e-12)
+    # distances between positions of ~1 m: eps 7 of the positions' size
+    atol = tol(torch.float64, size=7) * float(target.abs().max())
+    assert float(res.error[0]) == pytest.approx(float(hit), abs=atol)
+    assert float(res.error_before[0]) == pytest.approx(math.hypot(0.03, 0.02), abs=atol)
     assert 1 < int(res.iterations) < 20
     # the fixed point is the MAP estimate: the objective's gradient vanishes there
     grad, scale = _map_gradient(pred, res, step, target, 1e-5)
@@ -108,8 +116,15 @@ def test_several_targets_and_a_batch_equal_single_calls(small, model, pred):
     for i in range(2):
         one = model.predict(obs[i], env=env[i])
         ri = gripper_via_points(one, steps, tb[i])
-        torch.testing.assert_close(rb.prediction.mean[i], ri.prediction.mean, rtol=0, atol=1e-8)
-        torch.testing.assert_close(rb.error[i], ri.error, rtol=0, atol=1e-9)
+        # the same Gauss-Newton steps alone or in a batch, each solved with C = I + Lambda
+        # (measured 1.9e-12 of the largest value)
+        want = ri.prediction.mean
+        n = want.shape[-2] * want.shape[-1]
+        rel = tol(torch.float64, size=n, cond=condition_number(ri.prediction._chol) ** 2)
+        torch.testing.assert_close(
+            rb.prediction.mean[i], want, rtol=0, atol=rel * float(want.abs().max())
+        )
+        torch.testing.assert_close(rb.error[i], ri.error, rtol=0, atol=rel * float(tb.abs().max()))
         assert int(rb.iterations[i]) == int(ri.iterations)
 
 
@@ -183,7 +198,9 @@ def test_the_task_passes_the_point_and_still_covers(small, tmp_path):
     (rec,) = res.records
     row = rec.row
     assert row["via_converged"] and row["via_error"] < 0.01  # measured 5e-6 m
-    assert row["via_error_before"] == pytest.approx(0.05, abs=1e-9)
+    # a distance between positions of ~1 m, off by the 0.05 m shift
+    atol = tol(torch.float64, size=7) * float(rec.via_target.abs().max())
+    assert row["via_error_before"] == pytest.approx(0.05, abs=atol)
     shift = torch.tensor([0.0, 0.05, 0.0], dtype=torch.float64)
     torch.testing.assert_close(rec.via_target, rec.gripper_pred[-1] + shift)
     assert float((rec.gripper_via[-1] - rec.via_target).norm()) == pytest.approx(row["via_error"])
