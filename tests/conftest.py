@@ -1,9 +1,84 @@
+import dataclasses
 import os
 
+import numpy as np
 import pytest
 import torch
 
 from eaip_torch.data.toy import make_toy_data
+
+# --- derived tolerances -----------------------------------------------------------------------
+#
+# The same float64 computation rounds a few ulps differently on another CPU or BLAS kernel, so
+# a tolerance is never "10x the error this machine shows". It is the first-order bound of the
+# computation's rounding, eps x size x conditioning, times a margin (>= 100 over the error
+# measured on the project's machine); a wrong formula errs by orders of magnitude more.
+#
+# EAIP_TEST_TOL_SCALE multiplies every derived tolerance: with 0.01 the default margin of 100 is
+# gone, and a test that still passes has its margin >= 100 over the error measured where it ran.
+
+TOL_SCALE = float(os.environ.get("EAIP_TEST_TOL_SCALE", "1"))
+
+
+def eps(dtype=torch.float64) -> float:
+    """The unit roundoff's spacing, torch.finfo(dtype).eps (2.2e-16 for float64), of a torch or
+    numpy dtype, or of a tensor's or array's dtype."""
+    if isinstance(dtype, (torch.Tensor, np.ndarray)):
+        dtype = dtype.dtype
+    if not isinstance(dtype, torch.dtype):
+        return float(np.finfo(dtype).eps)
+    return float(torch.finfo(dtype).eps)
+
+
+def condition_number(a) -> float:
+    """The 2-norm condition number of a matrix (the largest over a batch of them)."""
+    a = a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
+    return float(np.max(np.linalg.cond(a)))
+
+
+def tol(dtype=torch.float64, size=1, cond=1.0, margin=100.0) -> float:
+    """A tolerance relative to the size of the values compared:
+    margin x eps(dtype) x size x cond.
+
+    size: how many rounded operations an entry accumulates: n for a sum or a dot product of n
+    terms, n for a factorisation or triangular solve of order n; chained steps multiply.
+    cond: the condition number of the problem where a solve or a factorisation amplifies the
+    rounding (a number, or the matrix itself: its condition_number); 1 where none does.
+    margin: the safety factor over that bound.
+    """
+    if not isinstance(cond, (int, float)):
+        cond = condition_number(cond)
+    return margin * eps(dtype) * size * cond * TOL_SCALE
+
+
+def est_tol(err, margin=100.0) -> float:
+    """A tolerance over an error the test estimates itself, not rounding (a reference's own
+    truncation error, from the reference refined): margin x err."""
+    return margin * float(err) * TOL_SCALE
+
+
+def eq14_tol(cov, obs_matrix, noise_cov, margin=100.0) -> float:
+    """The relative tolerance of eq 14's posterior of one item against another form of it: both
+    solve A = R + H Sigma H^T (m x m) and sum d + m terms, eps (d + m) cond(A). ``noise_cov``:
+    R as a matrix, a vector of variances or one variance; torch or numpy."""
+    cov, h, r = (
+        x.detach().numpy() if isinstance(x, torch.Tensor) else x
+        for x in (cov, obs_matrix, noise_cov)
+    )
+    cov, h, r = (np.asarray(x, dtype=np.float64) for x in (cov, h, r))
+    m, d = h.shape[-2:]
+    if r.ndim < 2:
+        r = np.eye(m) * r
+    return tol(np.float64, size=d + m, cond=r + h @ cov @ np.swapaxes(h, -1, -2), margin=margin)
+
+
+def fd_tol(h, terms, deriv, trunc=0.0, dtype=torch.float64, margin=100.0) -> float:
+    """The relative tolerance of a central difference (f(x + h v) - f(x - h v)) / 2h against
+    the derivative ``deriv`` it estimates: its rounding, eps x terms / h (terms: the sum of the
+    absolute values f adds up, the size its evaluations round relative to), plus ``trunc``, its
+    O(h^2) truncation (0 where f is linear along v; else estimated from the step doubled,
+    |D(2h) - D(h)| / 3), times the margin, over |deriv|."""
+    return margin * (eps(dtype) * terms / h + trunc) / abs(deriv) * TOL_SCALE
 
 
 def module_scope(fixture_name: str, config) -> str:
@@ -14,14 +89,84 @@ def module_scope(fixture_name: str, config) -> str:
     return "function" if os.environ.get("MUTANT_UNDER_TEST") == "stats" else "module"
 
 
+# --- the same tests, rounded another way (the second pass of `make test`) ----------------------
+#
+# EAIP_TEST_REORDER=1 gives the shared toy data sets their training demonstrations in another
+# fixed order within each object (every label stays where it was), so that every fit sums over
+# the demonstrations in another order and each model is rounded differently, as it would be on
+# another machine. The Makefile's second pass sets it, with other BLAS kernels, for the files
+# NUMERIC_FILES names (marked `numeric`).
+
+REORDER = os.environ.get("EAIP_TEST_REORDER") == "1"
+
+# the files whose tests compare float results against references or across routes, and run in
+# about a minute on 2 cores: the second pass runs these (the model-level files that train or
+# fit many models, test_engine, test_environment, test_primitives, are left to the first)
+NUMERIC_FILES = {
+    "test_dmp.py",
+    "test_dmp_edges.py",
+    "test_engine_paths.py",
+    "test_evidence_terms.py",
+    "test_gaussian.py",
+    "test_gaussian_edges.py",
+    "test_gradients.py",
+    "test_phase.py",
+    "test_phase_edges.py",
+    "test_properties.py",
+    "test_reference_dmp.py",
+    "test_reference_dtw.py",
+    "test_reference_env.py",
+    "test_reference_eq14.py",
+    "test_strategy_kept.py",
+    "test_strategy_search.py",
+    "test_strategy_tables.py",
+}
+
+
+# ... less these, which take most of those files' time and compare finite differences or
+# data of their own (not the reordered toy sets) at tolerances far above rounding
+NUMERIC_EXCLUDED = {
+    "test_held_out_loss_gradcheck_wrt_the_learned_variances",
+    "test_predict_gradients_match_finite_differences",
+    "test_predictions_do_not_depend_on_units",
+    "test_predictions_do_not_depend_on_the_order_of_the_dofs",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in NUMERIC_FILES and item.originalname not in NUMERIC_EXCLUDED:
+            item.add_marker(pytest.mark.numeric)
+
+
+def reordered(data):
+    """The toy data with its training demonstrations permuted within each object (under
+    EAIP_TEST_REORDER=1; else as they are)."""
+    if not REORDER:
+        return data
+    g = np.random.default_rng(2024)
+    labels = data.train_labels
+    idx = []
+    for name in dict.fromkeys(labels):
+        idx += g.permutation([i for i, x in enumerate(labels) if x == name]).tolist()
+    return dataclasses.replace(
+        data,
+        train=data.train[idx],
+        train_env=data.train_env[idx],
+        train_lengths=data.train_lengths[idx],
+        train_raw=[data.train_raw[i] for i in idx],
+        train_labels=[labels[i] for i in idx],
+    )
+
+
 @pytest.fixture(scope="session")
 def toy():
-    return make_toy_data(seed=0)
+    return reordered(make_toy_data(seed=0))
 
 
 @pytest.fixture(scope="session")
 def small_toy():
-    return make_toy_data(n_train_per_object=4, n_test_per_object=2, length=120, seed=3)
+    return reordered(make_toy_data(n_train_per_object=4, n_test_per_object=2, length=120, seed=3))
 
 
 def random_psd(d: int, rank: int, generator: torch.Generator) -> torch.Tensor:
