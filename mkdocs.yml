@@ -14,6 +14,7 @@ nav:
   - Concepts:
       - The paper's equations, beside the code: concepts.md
       - Where the paper is loose: choices.md
+      - The phase, and a future from the present: phase-and-present.md
       - Via-points and goals: via-points.md
       - Streaming, with the robot's state: streaming.md
       - Noise selection (auto): noise.md

@@ -172,7 +172,7 @@ def check_config_sizes(config: dict, state: dict, where: str) -> None:
     """Refuse a config whose sizes would allocate more than the file holds, before the
     model is built from it: ``n_basis`` sizes the DMP's basis, ``savgol_window`` and
     ``phase_candidates`` arrays at prediction (whether the sizes fit the state exactly is
-    checked once the model is built, by :func:`check_model_state`). A size is capped by
+    checked once the model is built, by `check_model_state`). A size is capped by
     the number of values the state stores (at least 4096): a genuine file stores at least
     one value per basis function and DoF, so the cap bounds what a load allocates by the
     file's own size."""
@@ -468,8 +468,8 @@ def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
 
 
 def build_checked(klass, payload: dict, path):
-    """A model of ``klass`` rebuilt from a payload of :func:`read_model_file`: its config
-    checked by the constructor, its state by :func:`check_model_state`, its likelihood's
+    """A model of ``klass`` rebuilt from a payload of `read_model_file`: its config
+    checked by the constructor, its state by `check_model_state`, its likelihood's
     output shapes by one linearisation. Every failure is a ValueError naming ``path``."""
     check_config_sizes(payload["config"], payload["state_dict"], str(path))
     try:

@@ -1,10 +1,10 @@
 """Writing files whole or not at all: the package's one atomic writer.
 
 Every file the package writes (models, metrics, figures, recordings, reports) goes through
-:func:`atomic_file` (or :func:`write_atomic`, its one-call form): the bytes go to a temporary
+`atomic_file` (or `write_atomic`, its one-call form): the bytes go to a temporary
 file beside the target, are flushed and fsynced, the temporary file is renamed over the target,
 and the folder is fsynced so that the rename itself survives a power cut. A failure at any
-point leaves the old file (or nothing), never half a file. :func:`atomic_dir` does the same for
+point leaves the old file (or nothing), never half a file. `atomic_dir` does the same for
 a folder of files (the CSV and ROS bag writers).
 
 A writer that is killed (``kill -9``, a power cut) leaves its temporary behind: a hidden
@@ -134,7 +134,7 @@ def atomic_file(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Bin
 
 
 def write_atomic(path: str | os.PathLike, data: str | bytes, overwrite: bool = True) -> Path:
-    """Write ``data`` (text as UTF-8, or bytes) to ``path`` through :func:`atomic_file`."""
+    """Write ``data`` (text as UTF-8, or bytes) to ``path`` through `atomic_file`."""
     if not isinstance(data, str | bytes | bytearray | memoryview):
         raise TypeError(f"data must be str or bytes, got {type(data).__name__}")
     with atomic_file(path, overwrite) as fh:

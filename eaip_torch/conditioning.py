@@ -1,8 +1,9 @@
 """Conditioning a prediction on more evidence: via-points, a goal, joint limits.
 
-A :class:`eaip_torch.primitives.Prediction` holds the latent posterior z | data ~
+A [`Prediction`][eaip_torch.primitives.Prediction] holds the latent posterior z | data ~
 N(C^-1 eta, C^-1) of the prior theta = mu + F z, by its mean and the Cholesky factor of C.
-Any further evidence term (:mod:`eaip_torch.evidence`) about z adds to it in information form:
+Any further evidence term ([`eaip_torch.evidence`][eaip_torch.evidence]) about z adds to it in
+information form:
 
     C' = C + Lambda,   eta' = C z_mean + eta,   z_mean' = C'^-1 eta',
 
@@ -359,7 +360,8 @@ def positions_affine(pred, steps):
 # --- joint limits ----------------------------------------------------------------------------
 @dataclass
 class LimitReport:
-    """What :meth:`Prediction.within_limits` did, per item of the prediction (a list of one
+    """What [`Prediction.within_limits`][eaip_torch.primitives.Prediction.within_limits] did, per
+    item of the prediction (a list of one
     for a single prediction).
 
     * ``converged``: the mean lies within [lower, upper] at every step 1 ... T-1 of every

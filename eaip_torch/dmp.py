@@ -12,9 +12,10 @@ spaced in time and whose widths follow the centre spacing.
 Per DoF the parameters are theta = [w (M), g], stored with shape (..., D, M + 1).
 
 With fixed gains the DMP is a linear time-invariant system driven by the forcing term, so a
-rollout is a linear function of (y0, v0, theta). :meth:`DMP.rollout_operator` builds that map
-once per time grid; :meth:`DMP.rollout` is one matrix product with it. The same operator is the
-position-space observation model of :mod:`eaip_torch.primitives`.
+rollout is a linear function of (y0, v0, theta).
+[`DMP.rollout_operator`][eaip_torch.dmp.DMP.rollout_operator] builds that map once per time grid;
+[`DMP.rollout`][eaip_torch.dmp.DMP.rollout] is one matrix product with it. The same operator is the
+position-space observation model of `eaip_torch.primitives`.
 """
 
 from __future__ import annotations
@@ -125,7 +126,7 @@ _DENSE_MAX = 2048
 
 def _savgol_stencils(window: int, order: int) -> tuple[np.ndarray, np.ndarray]:
     """(d1, d2) coefficient rows (window, window) of the Savitzky-Golay derivatives at each
-    offset u = -half ... half from the window centre: the rows of :func:`_savgol_matrices`."""
+    offset u = -half ... half from the window centre: the rows of `_savgol_matrices`."""
     half = window // 2
     offsets = np.arange(-half, half + 1, dtype=np.float64)
     pinv = np.linalg.pinv(np.vander(offsets, order + 1, increasing=True))
@@ -186,7 +187,8 @@ class DMP(nn.Module):
         tau: time constant of eq 1.
         width_scale: basis width as a multiple of the spacing between neighbouring centres.
         ridge: Tikhonov regulariser of eq 4, relative to the mean diagonal of Phi^T Phi.
-        derivative: how :meth:`fit` differentiates demonstrations (see :func:`derivatives`).
+        derivative: how [`fit`][eaip_torch.dmp.DMP.fit] differentiates demonstrations (see
+            [`derivatives`][eaip_torch.dmp.derivatives]).
         savgol_window: Savitzky-Golay window in frames (None: about 4% of the demonstration).
     """
 

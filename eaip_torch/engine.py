@@ -1,26 +1,26 @@
 """The fitted state as a value, and the maths of prediction as functions of it.
 
-``InteractionPrimitive.fit`` produces one :class:`FittedPrior`: the prior over theta (mean,
-factor, the standardisation), the DMP operators and the tables derived from them, the
-hyperparameters that change predictions, and (EaIP) the environment likelihood. It is never
-modified after construction; a refit, a new noise variance or a move to another dtype builds
-a new one and the model swaps it in with one assignment, so a prediction running meanwhile
-sees the old state or the new one, never a mixture, and a :class:`Prediction` keeps the state
-it came from.
+``InteractionPrimitive.fit`` produces one [`FittedPrior`][eaip_torch.engine.FittedPrior]: the prior
+over theta (mean, factor, the standardisation), the DMP operators and the tables derived from them,
+the hyperparameters that change predictions, and (EaIP) the environment likelihood. It is never
+modified after construction; a refit, a new noise variance or a move to another dtype builds a new
+one and the model swaps it in with one assignment, so a prediction running meanwhile sees the old
+state or the new one, never a mixture, and a [`Prediction`][eaip_torch.primitives.Prediction] keeps
+the state it came from.
 
 What predictions keep between calls (the tables that depend on (T', t*) alone) is not here:
-it is the prior's prediction strategy (:mod:`eaip_torch.strategy`), a separate object.
+it is the prior's prediction strategy (`eaip_torch.strategy`), a separate object.
 
-The pipeline of one prediction, :func:`predict`:
+The pipeline of one prediction, `predict`:
 
-1. eq 5: open-end DTW of the observation against the reference (:meth:`FittedPrior.dtw`);
+1. eq 5: open-end DTW of the observation against the reference (`FittedPrior.dtw`);
 2. (``phase_refine > 0``) the t* among candidates around the DTW estimate under which the
-   frames (and e*) are most likely: each candidate's :class:`eaip_torch.evidence.Information`
-   plus the e* term's, through :func:`eaip_torch.evidence.log_evidence`;
-3. eq 14 from the chosen t*'s information plus e*'s: :func:`conditioned` (which also
+   frames (and e*) are most likely: each candidate's
+   [`Information`][eaip_torch.evidence.Information] plus the e* term's, through `log_evidence`;
+3. eq 14 from the chosen t*'s information plus e*'s: `conditioned` (which also
    relinearises a nonlinear likelihood, ``env_iterations`` > 1);
-4. the mean rollout :meth:`FittedPrior.mean_trajectory`; the band on demand
-   (:meth:`FittedPrior.std_band`).
+4. the mean rollout `FittedPrior.mean_trajectory`; the band on demand
+   (`FittedPrior.std_band`).
 """
 
 from __future__ import annotations
@@ -116,7 +116,7 @@ def truncate_factor(factor: torch.Tensor, max_rank: int | None):
 class FittedPrior:
     """The fitted state of an IP or EaIP, immutable: see the module docstring.
 
-    Built by :func:`build_prior`; ``replace`` gives a copy with other hyperparameters or
+    Built by `build_prior`; ``replace`` gives a copy with other hyperparameters or
     another strategy. Attributes (standardised units unless said):
 
     * ``loc``, ``scale`` (N,): each DoF's mean and spread (original units);
@@ -129,9 +129,9 @@ class FittedPrior:
     * the hyperparameters: ``noise_var``, ``phase_*``, ``obs_space``, ``observed_dofs``,
       ``env_iterations`` and the environment part (``env_likelihood``, ``env_loc``,
       ``env_scale``, ``env_noise_override``);
-    * ``strategy``: what predictions keep between calls (:mod:`eaip_torch.strategy`);
+    * ``strategy``: what predictions keep between calls (`eaip_torch.strategy`);
     * ``input_range``: the demonstrations' range per DoF and what an input far outside it
-      meets (:class:`eaip_torch._checks.InputRange`; None where unknown).
+      meets (`InputRange`; None where unknown).
     """
 
     _frozen = False
@@ -245,7 +245,7 @@ class FittedPrior:
         return rows, resid, self.position_noise(rows.dtype, rows.device)
 
     def position_rows_at_frame(self, frame: torch.Tensor, index: int, y0: torch.Tensor):
-        """:meth:`position_rows` of one standardised frame (n,) placed exactly on reference
+        """`position_rows` of one standardised frame (n,) placed exactly on reference
         frame ``index`` (0 ... T-1): a plain gather, equal to the interpolating one since its
         weights are then (1, 0). Returns (rows (n, r), residual (n,), noise)."""
         n = len(self.observed_dofs)
@@ -278,7 +278,7 @@ class FittedPrior:
         """Where T' frames fall for each candidate t* in ``cand`` (C,): (lo (C, T') long,
         frac (C, T', 1), prior (C, T', n), p0 (C, T', 1), lo and lo + 1 repeated over the n
         DoFs (C, T', n), spans (C,) list), reference index lo + frac, prior + p0 y0 the prior
-        mean's response there (see :meth:`position_rows`), spans[c] = lo[c, -1] + 2."""
+        mean's response there (see `position_rows`), spans[c] = lo[c, -1] + 2."""
         n, t = len(self.observed_dofs), self.length
         idx = self.placement_indices(n_obs, cand)
         lo = idx.floor().long().clamp(0, t - 2)
@@ -301,7 +301,7 @@ class FittedPrior:
 
     def candidate_rows(self, n_obs: int, cand: torch.Tensor):
         """(rows (C, T' n, r) = H F, prior (C, T', n), p0 (C, T', 1)) of T' frames placed for
-        each candidate t* in ``cand`` (C,): the rows of :meth:`position_rows` and the prior
+        each candidate t* in ``cand`` (C,): the rows of `position_rows` and the prior
         mean's response prior + p0 y0 there, for any start y0."""
         n, r = len(self.observed_dofs), self.rank
         idx = self.placement_indices(n_obs, cand)
@@ -315,7 +315,7 @@ class FittedPrior:
 
     def position_information_rows(self, observed: torch.Tensor, rows, prior, p0):
         """(eta (1, kk, r), quad (1, kk)) of one observation (1, T', n) against the kk
-        candidates' :meth:`candidate_rows` (rows, prior, p0): eta = (H F)^T resid / sigma^2,
+        candidates' `candidate_rows` (rows, prior, p0): eta = (H F)^T resid / sigma^2,
         one batched product."""
         kk = rows.shape[0]
         resid = (observed - prior - p0 * observed[:, :1]).reshape(kk, 1, -1)  # (kk, 1, T' n)
@@ -325,7 +325,7 @@ class FittedPrior:
 
     def position_information_one(self, observed: torch.Tensor, cand: torch.Tensor, place):
         """(eta (1, kk, r), quad (1, kk)) of one observation (1, T', n) at candidates cand
-        (1, kk), given their :meth:`placement` ``place``: eta = (H F)^T resid / sigma^2
+        (1, kk), given their `placement` ``place``: eta = (H F)^T resid / sigma^2
         without forming H F. Each frame's residual is split between its two neighbouring
         reference frames with the interpolation weights (1 - frac, frac), summed onto the
         reference frames the candidates reach, and multiplied by those frames' rows once."""
@@ -345,13 +345,13 @@ class FittedPrior:
 
     def batch_maps(self, n_obs: int, uniq: torch.Tensor, place) -> torch.Tensor:
         """For T' frames placed for each distinct candidate t* in ``uniq`` (U,) (with their
-        :meth:`placement` ``place``): the maps A (U, m + n + 2, r + 1 + n) with which, for an
+        `placement` ``place``): the maps A (U, m + n + 2, r + 1 + n) with which, for an
         observation y (m = T' n, frame-major) that started at y0 (n), [y, y0, 1, |y0|^2] @ A
         gives g with
 
             eta = g[:r],   resid^2 = |y|^2 - 2 g[r] - 2 g[r+1:] . y0,
 
-        the information of :meth:`position_rows` without forming each item's residuals:
+        the information of `position_rows` without forming each item's residuals:
         g[:r] = (H F)^T (y - p0 x y0 - prior), g[r] = y . prior - D . y0 - (cp + e |y0|^2) / 2,
         g[r+1:] = sum_k y_k p0_k, where prior (T', n) + p0 (T',) y0 is the prior mean's
         response at the placed frames, D = prior^T p0, cp = |prior|^2 and e = |p0|^2."""
@@ -381,7 +381,7 @@ class FittedPrior:
 
     def position_information_batch(self, observed, cand, maps, evidence=None):
         """(eta (B, kk, r), quad (B, kk), q) of a batch at candidates cand (B, kk) (divided
-        by the noise), with ``maps(uniq)`` giving :meth:`batch_maps` (U, ...) for the
+        by the noise), with ``maps(uniq)`` giving `batch_maps` (U, ...) for the
         distinct values (in their order):
         the items that share a candidate value are one GEMM against its map, so no per-item
         residuals are formed.
@@ -515,11 +515,11 @@ class FittedPrior:
         return trainable, (id(lik), tuple(tensors))
 
     def env_trainable(self) -> bool:
-        """Whether the likelihood is being trained: see :meth:`env_state`."""
+        """Whether the likelihood is being trained: see `env_state`."""
         return self.env_state()[0]
 
     def env_key(self) -> tuple:
-        """What the e* rows at the prior mean depend on: see :meth:`env_state`."""
+        """What the e* rows at the prior mean depend on: see `env_state`."""
         return self.env_state()[1]
 
     # --- phase (eq 5) -------------------------------------------------------------------
@@ -559,7 +559,7 @@ class FittedPrior:
     def admissible_range(self, n_obs: int) -> tuple[int, int]:
         """(lo, hi): the whole reference frames t* that T' = ``n_obs`` frames may end on,
         2 ... T narrowed by the phase prior to rates within ``_PRIOR_SDS`` spreads of its
-        centre (see :func:`_global_search`); never empty."""
+        centre (see `_global_search`); never empty."""
         t = self.length
         if self.rate_prior is None:
             return 2, t
@@ -611,7 +611,7 @@ class FittedPrior:
         return torch.addmm(self.mean_const, zy, self.mean_map).view(-1, self.length, self.n_dofs)
 
     def mean_default_start(self, z_mean: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
-        """:meth:`mean_trajectory` with the default start (the observed DoFs at their first
+        """`mean_trajectory` with the default start (the observed DoFs at their first
         frame ``first`` (B, n), the others at the mean start): one GEMM."""
         one = torch.ones((z_mean.shape[0], 1), dtype=z_mean.dtype, device=z_mean.device)
         zy = torch.cat([z_mean, first, one], dim=1)
@@ -695,11 +695,12 @@ def build_prior(
     rate_prior=None,
     input_range=None,
 ) -> FittedPrior:
-    """The :class:`FittedPrior` of fitted tensors and hyperparameters: the DMP operators and
+    """The [`FittedPrior`][eaip_torch.engine.FittedPrior] of fitted tensors and hyperparameters: the
+    DMP operators and
     every table a prediction reads, formed once. ``reg_scale`` (0-dim) multiplies the
     regularised columns of the factor (the learner's cov_reg); ``strategy`` is what the
     prior's predictions keep (a fresh one of the kind given; by default
-    :class:`eaip_torch.strategy.PerCall`, which keeps nothing)."""
+    `PerCall`, which keeps nothing)."""
     from .strategy import PerCall
 
     p = FittedPrior.__new__(FittedPrior)
@@ -929,10 +930,10 @@ _PRIOR_SDS = 4.0
 def _global_search(prior, observed, env_info, token, information=True):
     """The t* of largest posterior probability over the admissible range: the log evidence
     of the frames (and e*) plus the phase prior's log density
-    (:meth:`FittedPrior.phase_log_prior`), coarse to fine.
+    (`FittedPrior.phase_log_prior`), coarse to fine.
 
     The admissible range is 2 ... T, narrowed by the phase prior (where the demonstrations'
-    raw lengths gave one) to the t* whose rate lies within :data:`_PRIOR_SDS` of its spread
+    raw lengths gave one) to the t* whose rate lies within `_PRIOR_SDS` of its spread
     of the typical rate. Where it holds at most ``phase_candidates`` whole frames, each is
     tried. Otherwise the coarse round tries ``phase_candidates`` values spread evenly over
     it, the phase prior's centre and open-end DTW's estimate (eq 5); each later round tries
@@ -1009,8 +1010,8 @@ def predict(
     """One prediction from standardised frames (B, T', n): (z_mean (B, r), chol (B, r, r),
     mean (B, T, N), PhaseEstimate, std_key, present) where std_key = (T', token) names the
     band the strategy keeps for the chosen t*, or None, and ``present`` is the continuation
-    from the present state (:mod:`eaip_torch.present`) or None (``from_present`` off).
-    ``t_star`` (B,) long: a known phase, checked by :func:`check_t_star`, used instead of
+    from the present state (`eaip_torch.present`) or None (``from_present`` off).
+    ``t_star`` (B,) long: a known phase, checked by `check_t_star`, used instead of
     the search; ``robot_z`` (B, N - n): the robot DoFs' measured, standardised positions at
     t*, which their future then continues from."""
     b = z_obs.shape[0]
@@ -1071,7 +1072,7 @@ def check_t_star(t_star, batch: int, length: int, device=None) -> torch.Tensor:
 
 
 def estimate_t_star(prior: FittedPrior, z_obs: torch.Tensor, env=None) -> torch.Tensor:
-    """t* (B,) that :func:`predict` chooses for standardised frames (B, T', n) (and e*)."""
+    """t* (B,) that `predict` chooses for standardised frames (B, T', n) (and e*)."""
     ez = prior.check_env(env, z_obs.shape[0]) if prior.uses_env else None
     env_info, token = prior.strategy.env_information(prior, ez)
     return search_phase(prior, z_obs, env_info, token, information=False)[0].t_star

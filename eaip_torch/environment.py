@@ -22,7 +22,7 @@ expansion at a point theta0,
 
 so that e* - h(theta0) + J (theta0 - mu) = (J F) z + eps: rows J F (k, r), residual
 e* - h(theta0) + J (theta0 - mu) and noise sigma_e^2, stacked under the partner's rows and
-conditioned on together in z by eq 14 / eq 19 (:mod:`eaip_torch.gaussian`).
+conditioned on together in z by eq 14 / eq 19 (`eaip_torch.gaussian`).
 
 * ``EnvironmentAdaptiveIP(env_iterations=1)`` linearises once at the prior mean theta0 = mu
   (an extended Kalman filter update). For a linear h this is exact: it is eqs 17-19.
@@ -40,26 +40,32 @@ extrapolation to environments far outside the demonstrations reliable.
 The interface
 -------------
 A likelihood is a torch module (buffers are fine, and may be registered empty: they are
-resized when a saved model is loaded, see :class:`eaip_torch._buffers.ResizableBuffers`):
+resized when a saved model is loaded, see `ResizableBuffers`):
 
-* :meth:`EnvironmentLikelihood.fit` ``(theta (S, d), env (S, k)) -> self``: learn h and
-  sigma_e^2 from the S demonstrations;
-* :meth:`EnvironmentLikelihood.forward` ``theta (..., d) -> h(theta) (..., k)``, batched;
+* [`EnvironmentLikelihood.fit`][eaip_torch.environment.EnvironmentLikelihood.fit]
+  ``(theta (S, d), env (S, k)) -> self``: learn h and sigma_e^2 from the S demonstrations;
+* [`EnvironmentLikelihood.forward`][eaip_torch.environment.EnvironmentLikelihood.forward]
+``theta (..., d) -> h(theta) (..., k)``, batched;
 * a ``noise_var`` tensor (k,) of variances, set by ``fit``;
-* :attr:`EnvironmentLikelihood.config`, the JSON-able constructor arguments, so that a saved
-  model rebuilds the likelihood as ``{"_target_": "pkg.module.Class", **config}`` (a class
-  registered with :func:`register_likelihood`: a saved model never names code to import);
-* optionally :meth:`EnvironmentLikelihood.linearize` ``theta0 (..., d) -> (h0 (..., k),
-  J (..., k, d))``: by default ``forward`` is differentiated with ``torch.func.jacrev``
-  (vmapped over the batch), so ``forward`` must be written in torch operations without
-  data-dependent Python control flow.
+* [`EnvironmentLikelihood.config`][eaip_torch.environment.EnvironmentLikelihood.config], the
+  JSON-able constructor arguments, so that a saved model rebuilds the likelihood as
+  ``{"_target_": "pkg.module.Class", **config}`` (a class registered with
+  [`register_likelihood`][eaip_torch.environment.register_likelihood]: a saved model never names
+  code to import);
+* optionally
+  [`EnvironmentLikelihood.linearize`][eaip_torch.environment.EnvironmentLikelihood.linearize]
+  ``theta0 (..., d) -> (h0 (..., k), J (..., k, d))``: by default ``forward`` is differentiated with
+  ``torch.func.jacrev`` (vmapped over the batch), so ``forward`` must be written in torch operations
+  without data-dependent Python control flow.
 
 All quantities are in the model's standardised coordinates: theta of per-DoF standardised
 trajectories, e standardised per dimension over the training demonstrations (zero mean, unit
 variance), so the same defaults work for pixels, metres or radians.
 
-Two likelihoods come with the package: :class:`LinearEnvironmentLikelihood` (the paper's
-regression, made well posed by ridge) and :class:`MLPEnvironmentLikelihood` (a small network
+Two likelihoods come with the package:
+[`LinearEnvironmentLikelihood`][eaip_torch.environment.LinearEnvironmentLikelihood] (the paper's
+regression, made well posed by ridge) and
+[`MLPEnvironmentLikelihood`][eaip_torch.environment.MLPEnvironmentLikelihood] (a small network
 trained with Lightning). A user's own class plugs in unchanged, in code or by config
 (``model.env_likelihood._target_=my_pkg.MyLikelihood`` with Hydra)::
 
@@ -97,8 +103,9 @@ trained with Lightning). A user's own class plugs in unchanged, in code or by co
 
     model = EnvironmentAdaptiveIP([0], env_likelihood=QuadraticPeak([...]), env_iterations=3)
 
-Check a class of your own against every duty of :class:`EnvironmentLikelihood` with
-:class:`eaip_torch.testing.LikelihoodTestCase`.
+Check a class of your own against every duty of
+[`EnvironmentLikelihood`][eaip_torch.environment.EnvironmentLikelihood] with
+[`LikelihoodTestCase`][eaip_torch.testing.LikelihoodTestCase].
 """
 
 from __future__ import annotations
@@ -146,12 +153,14 @@ def tensor_state(module: nn.Module) -> tuple:
 class EnvironmentLikelihood(ResizableBuffers):
     """Interface of p(e | theta) = N(e | h(theta), diag(noise_var)) (eq 16).
 
-    Subclasses implement :meth:`fit` and :meth:`forward`, set ``noise_var`` (k,) and list
-    their constructor arguments in :attr:`config`; see the module docstring.
+    Subclasses implement [`fit`][eaip_torch.environment.EnvironmentLikelihood.fit] and
+    [`forward`][eaip_torch.environment.EnvironmentLikelihood.forward], set ``noise_var`` (k,) and
+    list their constructor arguments in
+    [`config`][eaip_torch.environment.EnvironmentLikelihood.config]; see the module docstring.
 
     The duties of a likelihood. The first five are checked at the EaIP's ``fit`` (a
     ValueError or TypeError that names the duty), and every one that can be checked is a test
-    of :class:`eaip_torch.testing.LikelihoodTestCase`:
+    of [`LikelihoodTestCase`][eaip_torch.testing.LikelihoodTestCase]:
 
     1. *deepcopy*: ``copy.deepcopy`` works and shares no state with the original (the EaIP
        fits a copy, so a prediction running meanwhile keeps the old one);
@@ -173,8 +182,8 @@ class EnvironmentLikelihood(ResizableBuffers):
        ``cache_key()``; buffers may be registered empty, and a fresh instance loads a fitted
        one's ``state_dict`` and predicts the same;
     9. *fitted once*: the EaIP fits the likelihood once, on all demonstrations; the
-       held-out noise search of :mod:`eaip_torch.noise` does not refit it per fold and uses
-       its noise_var as given, so noise_var should be a held-out estimate (leave-one-out or
+       held-out noise search of [`eaip_torch.noise`][eaip_torch.noise] does not refit it per fold
+       and uses its noise_var as given, so noise_var should be a held-out estimate (leave-one-out or
        out-of-fold), not the in-sample residual;
     10. *config*: the JSON-able constructor arguments, with ``type(lik)(**config)``
         rebuilding it;
@@ -183,14 +192,16 @@ class EnvironmentLikelihood(ResizableBuffers):
 
     What predictions keep of a likelihood. A model that keeps tables between predictions
     (``keep_tables=True``, the default) keeps the e* rows linearised at the prior mean, and the
-    factors and bands formed with them, under the key :meth:`cache_key` returns, and forms
-    them again whenever that key changes. Which likelihoods are kept:
+    factors and bands formed with them, under the key
+    [`cache_key`][eaip_torch.environment.EnvironmentLikelihood.cache_key] returns, and forms them
+    again whenever that key changes. Which likelihoods are kept:
 
-    * the package's own (:class:`LinearEnvironmentLikelihood`,
-      :class:`MLPEnvironmentLikelihood`; not a subclass of them), whose h and noise_var read
-      their parameters and buffers only: kept under the default key, the identity, memory
-      and version of every parameter and buffer (an in-place edit, an assignment, a load or
-      a move changes it);
+    * the package's own
+      ([`LinearEnvironmentLikelihood`][eaip_torch.environment.LinearEnvironmentLikelihood],
+      [`MLPEnvironmentLikelihood`][eaip_torch.environment.MLPEnvironmentLikelihood]; not a subclass
+      of them), whose h and noise_var read their parameters and buffers only: kept under the default
+      key, the identity, memory and version of every parameter and buffer (an in-place edit, an
+      assignment, a load or a move changes it);
     * a class that defines ``cache_key``: kept under the key it returns, which must hold
       everything h and noise_var read besides parameters and buffers, as hashable values,
       e.g. ``return (super().cache_key(), self.offset)`` (``return super().cache_key()`` where
@@ -200,15 +211,15 @@ class EnvironmentLikelihood(ResizableBuffers):
       is formed on every call, never answered from an earlier state. It is correct and
       slower; define ``cache_key`` to have it kept.
 
-    :class:`eaip_torch.testing.LikelihoodTestCase` checks a class against this (and its other
-    duties).
+    [`LikelihoodTestCase`][eaip_torch.testing.LikelihoodTestCase] checks a class against this (and
+    its other duties).
     """
 
     noise_var: torch.Tensor
 
     def cache_key(self):
         """A hashable value that changes whenever h or noise_var may change (see the class
-        docstring). The default: :func:`tensor_state` of the likelihood, the parameters'
+        docstring). The default: `tensor_state` of the likelihood, the parameters'
         and buffers' identity and version, which is complete only where h and noise_var read
         nothing else."""
         return tensor_state(self)
@@ -247,8 +258,8 @@ class EnvironmentLikelihood(ResizableBuffers):
     def linearize(self, theta0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(h(theta0) (..., k), J (..., k, d)) at linearisation points theta0 (..., d).
 
-        The default differentiates :meth:`forward` by reverse mode, one Jacobian per point
-        (``torch.func.vmap(torch.func.jacrev(...))``)."""
+        The default differentiates [`forward`][eaip_torch.environment.EnvironmentLikelihood.forward]
+        by reverse mode, one Jacobian per point (``torch.func.vmap(torch.func.jacrev(...))``)."""
         if theta0.dim() == 0:
             raise ValueError(f"theta0 must have shape (..., d), got {tuple(theta0.shape)}")
         flat = theta0.reshape(-1, theta0.shape[-1])
@@ -278,10 +289,10 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
     ``noise_var`` (sigma_e^2 of eq 16):
 
     * ``"loo"`` (or None): the mean squared leave-one-out residual of that regression, in
-      closed form (see :meth:`fit`);
+      closed form (see `fit`);
     * ``"auto"``: chosen by the EaIP that owns the likelihood, at its ``fit``, by the held-out
-      objective of :mod:`eaip_torch.noise`. Fitted on its own, the likelihood holds the
-      leave-one-out estimate (the search's start);
+      objective of [`eaip_torch.noise`][eaip_torch.noise]. Fitted on its own, the likelihood holds
+      the leave-one-out estimate (the search's start);
     * a float: fixed.
     """
 
@@ -515,7 +526,9 @@ class MLPEnvironmentLikelihood(EnvironmentLikelihood):
     the span of the demonstrations, so with q = S - 1 the projection loses nothing the EaIP
     can move along (with ``cov_reg = 0``). The axes share one scale instead of being
     whitened: weight decay then penalises a direction the less the demonstrations vary along
-    it, as the ridge of :class:`LinearEnvironmentLikelihood` (which also standardises) does.
+    it, as the ridge of
+    [`LinearEnvironmentLikelihood`][eaip_torch.environment.LinearEnvironmentLikelihood] (which also
+    standardises) does.
 
     With a handful of demonstrations a single network is at the mercy of its held-out split,
     so h_phi is a cross-validation committee: the S demonstrations are split into
@@ -525,7 +538,7 @@ class MLPEnvironmentLikelihood(EnvironmentLikelihood):
     scored by the member that did not see it), floored at ``min_noise_var``; a fixed value may
     be given instead.
 
-    Training uses Lightning (imported only by :meth:`fit`), full batch on the CPU, and is
+    Training uses Lightning (imported only by `fit`), full batch on the CPU, and is
     deterministic for a given ``seed``; the global RNG is left untouched. Use it with
     ``EnvironmentAdaptiveIP(env_iterations=3..5)``: a nonlinear h is poorly summarised by its
     Jacobian at the prior mean alone.
@@ -693,7 +706,8 @@ _KEYED_BY_TENSORS = (LinearEnvironmentLikelihood, MLPEnvironmentLikelihood)
 
 def memo_key(likelihood: EnvironmentLikelihood):
     """The key under which what predictions form from ``likelihood`` may be kept, or None
-    where it must be formed on every call: see :class:`EnvironmentLikelihood`."""
+    where it must be formed on every call: see
+    [`EnvironmentLikelihood`][eaip_torch.environment.EnvironmentLikelihood]."""
     cls = type(likelihood)
     if cls.cache_key is EnvironmentLikelihood.cache_key and cls not in _KEYED_BY_TENSORS:
         return None  # h may read what no key sees
@@ -713,9 +727,10 @@ def _describe(x) -> str:
 
 def check_fitted(likelihood: EnvironmentLikelihood, theta: torch.Tensor, k: int) -> None:
     """The duties of a fitted likelihood that cost little to check (noise_var, linearize,
-    forward, cache_key; see :class:`EnvironmentLikelihood`), at theta (S, d) of the
-    demonstrations and k environment parameters: a ValueError or TypeError naming the
-    duty that is broken."""
+    forward, cache_key; see
+    [`EnvironmentLikelihood`][eaip_torch.environment.EnvironmentLikelihood]), at theta (S, d) of the
+    demonstrations and k environment parameters: a ValueError or TypeError naming the duty that is
+    broken."""
     cls, (s, d) = type(likelihood), theta.shape
     nv = getattr(likelihood, "noise_var", None)
     if not (torch.is_tensor(nv) and nv.is_floating_point() and tuple(nv.shape) == (k,)):
@@ -766,7 +781,7 @@ def check_fitted(likelihood: EnvironmentLikelihood, theta: torch.Tensor, k: int)
 
 def fit_copy(likelihood: EnvironmentLikelihood, theta, env) -> EnvironmentLikelihood:
     """A deep copy of ``likelihood`` fitted to theta (S, d) and standardised env (S, k),
-    its duties checked (:func:`check_fitted`); the original is left as it was."""
+    its duties checked (`check_fitted`); the original is left as it was."""
     try:
         lik = copy.deepcopy(likelihood)
     except Exception as err:  # whatever a user's class raises, named as the duty
@@ -812,14 +827,15 @@ def register_likelihood(cls: type[EnvironmentLikelihood]) -> type[EnvironmentLik
 
 
 def registered_likelihoods() -> list[str]:
-    """The names :func:`resolve_likelihood` accepts, sorted."""
+    """The names `resolve_likelihood` accepts, sorted."""
     return sorted(_LIKELIHOODS)
 
 
 def resolve_likelihood(spec) -> EnvironmentLikelihood:
     """Rebuild a likelihood from its saved spec ``{"_target_": name, **config}``.
 
-    Only registered classes are built (:func:`register_likelihood`); nothing is imported."""
+    Only registered classes are built
+    ([`register_likelihood`][eaip_torch.environment.register_likelihood]); nothing is imported."""
     if not isinstance(spec, dict):
         raise ValueError(f"env_likelihood must be a dict with a '_target_', got {spec!r}")
     target = spec.get("_target_")

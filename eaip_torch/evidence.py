@@ -1,29 +1,29 @@
 """Evidence terms: what each source of information says about theta, in one currency.
 
 The prior of a fitted model is theta = mu + F z with z ~ N(0, I_r) (eq 8, see
-:class:`eaip_torch.engine.FittedPrior`). Every source of information about theta is a set of
+[`FittedPrior`][eaip_torch.engine.FittedPrior]). Every source of information about theta is a set of
 rows resid = B z + eps, eps ~ N(0, diag(R)), with B = H F (H: how theta produces the
-observation). What such rows say about z is an :class:`Information`:
+observation). What such rows say about z is an [`Information`][eaip_torch.evidence.Information]:
 
     Lambda = B^T R^-1 B (r x r),  eta = B^T R^-1 resid (r),
     quad = resid^T R^-1 resid,     logdet = log det R,     m rows.
 
 Independent terms add (the information of stacked rows is the sum of theirs). The posterior
 (eq 14 in information form) and the log evidence log p(resid) used to choose t* come from
-the sum through :func:`condition` and :func:`log_evidence`, the only two places in the
+the sum through `condition` and `log_evidence`, the only two places in the
 package where those formulas are written.
 
-The terms (each a function of the fitted prior; see :mod:`eaip_torch.engine`):
+The terms (each a function of the fitted prior; see [`eaip_torch.engine`][eaip_torch.engine]):
 
-* :func:`position_frames` -- the partner's observed frames in position space (the DMP
+* `position_frames` -- the partner's observed frames in position space (the DMP
   rollout is linear in theta given the start state);
-* :func:`forcing_frames` -- the same frames in the paper's forcing space (eqs 10-12);
-* :func:`environment` -- e* (eqs 15-19), from a linear likelihood or one linearised at a
+* `forcing_frames` -- the same frames in the paper's forcing space (eqs 10-12);
+* `environment` -- e* (eqs 15-19), from a linear likelihood or one linearised at a
   given estimate of theta;
-* :func:`via_points` -- positions that the movement passes through at given steps of the
-  predicted trajectory (via-points, a goal, the robot's own measured joint state): position
-  rows at those steps, from the same rollout tables as :func:`position_frames`
-  (:func:`positions_at_steps`).
+* [`via_points`][eaip_torch.evidence.via_points] -- positions that the movement passes through at
+  given steps of the predicted trajectory (via-points, a goal, the robot's own measured joint
+  state): position rows at those steps, from the same rollout tables as `position_frames`
+  ([`positions_at_steps`][eaip_torch.evidence.positions_at_steps]).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ class Information:
 
     Shapes: lam (..., r, r), eta (..., r), quad (...), logdet (...) or a number. ``lam`` is
     None where a prediction strategy keeps the Cholesky factor of I + Lambda in its place
-    (see :mod:`eaip_torch.strategy`); such information still adds, its lam stays None."""
+    (see `eaip_torch.strategy`); such information still adds, its lam stays None."""
 
     lam: torch.Tensor | None
     eta: torch.Tensor
@@ -90,7 +90,8 @@ class Information:
 
 
 def information(rows: torch.Tensor, resid: torch.Tensor, noise_var: torch.Tensor) -> Information:
-    """The :class:`Information` of rows B (..., m, r), residuals (..., m) and noise variances
+    """The [`Information`][eaip_torch.evidence.Information] of rows B (..., m, r), residuals (...,
+    m) and noise variances
     (m,) or one shared 0-dim variance (which saves scaling the rows)."""
     m = rows.shape[-2]
     if noise_var.dim() == 0:
@@ -114,7 +115,7 @@ def information(rows: torch.Tensor, resid: torch.Tensor, noise_var: torch.Tensor
 def condition(info: Information, chol: torch.Tensor | None = None):
     """Eq 14 in information form: (z_mean (..., r), chol (..., r, r)) of z given the
     information, C = I + Lambda = L L^T and z_mean = C^-1 eta. ``chol``: L where it is
-    already known (a kept factor, or one formed by :func:`log_evidence`)."""
+    already known (a kept factor, or one formed by `log_evidence`)."""
     if chol is None:
         chol = _latent_precision_cholesky(info.lam)
     return torch.cholesky_solve(info.eta.unsqueeze(-1), chol).squeeze(-1), chol
@@ -150,7 +151,7 @@ def log_evidence(
 
 def position_frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:
     """Standardised frames (B, T', n) of the observed DoFs, placed on reference frames
-    1 ... t* (B,) as :meth:`eaip_torch.engine.FittedPrior.placement_indices` places them, as
+    1 ... t* (B,) as `FittedPrior.placement_indices` places them, as
     position-space rows (the rollout from the first frame is linear in theta)."""
     idx = prior.placement_indices(observed.shape[-2], t_star)
     rows, resid, noise = prior.position_rows(observed, idx, observed[..., 0, :])
@@ -183,7 +184,7 @@ def positions_at_steps(prior, steps: torch.Tensor, dofs, y0: torch.Tensor, prese
     (B, K, n)) with position = offset + rows @ z, for a movement that started at the
     standardised positions ``y0`` (B, N) with the demonstrations' mean start velocity.
 
-    The same DMP rollout tables as the partner's frames (:func:`position_frames`; there at
+    The same DMP rollout tables as the partner's frames (`position_frames`; there at
     fractional reference indices, here at whole steps): rows = (H F) at those steps and
     offset = H mu + p1 v0 + p0 y0 there."""
     dofs = torch.as_tensor(dofs, dtype=torch.long, device=steps.device)
@@ -207,11 +208,11 @@ def via_points(
     present=None,
 ) -> Information:
     """Standardised positions ``values`` (B, K, n) of DoFs ``dofs`` (n,) at steps ``steps``
-    (K,) as position rows (:func:`positions_at_steps`), for movements that started at ``y0``
-    (B, N): value = offset + rows z + eps, eps ~ N(0, noise_var), with ``noise_var``
-    relative to each DoF's variance (a number, or (K, n) for one per point), like the model's
-    own ``noise_var``. Rows are step-major, DoFs inner. ``present``: the prediction's
-    continuation from the present state (:mod:`eaip_torch.present`), whose rows then hold."""
+    (K,) as position rows ([`positions_at_steps`][eaip_torch.evidence.positions_at_steps]), for
+    movements that started at ``y0`` (B, N): value = offset + rows z + eps, eps ~ N(0, noise_var),
+    with ``noise_var`` relative to each DoF's variance (a number, or (K, n) for one per point), like
+    the model's own ``noise_var``. Rows are step-major, DoFs inner. ``present``: the prediction's
+    continuation from the present state (`eaip_torch.present`), whose rows then hold."""
     rows, offset = positions_at_steps(prior, steps, dofs, y0, present)
     k, n, r = rows.shape[-3:]
     b = values.shape[0]

@@ -1,10 +1,10 @@
 """Experiment data and evaluation shared by the scripts (no Hydra here).
 
-:class:`ExperimentData` is what a training/evaluation script needs from any task: time-aligned
-training demonstrations of all DoFs with their environments and raw lengths, and test samples
-kept at their raw length so that a run-time observation is "the first L frames the camera
-saw". :func:`evaluate` computes the paper's accuracy metric and ours at several observed
-lengths.
+[`ExperimentData`][eaip_torch.experiment.ExperimentData] is what a training/evaluation script needs
+from any task: time-aligned training demonstrations of all DoFs with their environments and raw
+lengths, and test samples kept at their raw length so that a run-time observation is "the first L
+frames the camera saw". [`evaluate`][eaip_torch.experiment.evaluate] computes the paper's accuracy
+metric and ours at several observed lengths.
 """
 
 from __future__ import annotations
@@ -79,7 +79,8 @@ def toy_experiment_data(
     n_novel_per_object: int = 5,
     n_val_per_object: int = 2,
 ) -> ExperimentData:
-    """The toy study (Section IV) as :class:`ExperimentData`. ``observe``: ``full`` (X and Y)
+    """The toy study (Section IV) as [`ExperimentData`][eaip_torch.experiment.ExperimentData].
+    ``observe``: ``full`` (X and Y)
     or ``partial`` (X only)."""
     from .data.toy import NOVEL_OBJECTS, make_novel_trajectories, make_toy_data
 
@@ -172,7 +173,8 @@ def evaluate(
 
 
 def _metrics(pred, target: torch.Tensor, t_true: torch.Tensor, data: ExperimentData) -> dict:
-    """The metrics of :func:`evaluate` of a batched prediction against ``target``."""
+    """The metrics of [`evaluate`][eaip_torch.experiment.evaluate] of a batched prediction against
+    ``target``."""
     dtw = dtw_distance(pred.mean, target)
     std = pred.std
     inside = ((target - pred.mean).abs() <= 1.96 * std).to(torch.float64).mean()
@@ -226,7 +228,8 @@ def evaluate_via(
     n_observed: int,
     split: str = "test",
 ) -> list[dict]:
-    """One row (split ``"via"``) of :func:`evaluate`'s metrics at ``n_observed`` frames of
+    """One row (split ``"via"``) of [`evaluate`][eaip_torch.experiment.evaluate]'s metrics at
+    ``n_observed`` frames of
     ``split`` after conditioning every prediction on ``vias``, with the same metrics without
     them (``*_without``), the mean |mean - value| at the via-points (``via_hit_error``, in
     the DoFs' units) and the mean ratio of the band there after / before (``via_band_ratio``)."""
@@ -281,7 +284,8 @@ def recording_experiment_data(
     rate_hz: float = 30.0,
     name: str = "recording",
 ) -> ExperimentData:
-    """Demonstrations of a :class:`eaip_torch.data.Recording` as :class:`ExperimentData`.
+    """Demonstrations of a [`Recording`][eaip_torch.data.recordings.Recording] as
+    [`ExperimentData`][eaip_torch.experiment.ExperimentData].
 
     The partner's (human) DoFs are observed. A seeded ``test_fraction`` of the
     demonstrations is held out. A recording stores time-scaled demonstrations; their raw
@@ -331,7 +335,8 @@ def recording_experiment_data(
 def npz_experiment_data(
     path: str, test_fraction: float = 0.2, seed: int = 0, rate_hz: float = 30.0
 ) -> ExperimentData:
-    """Demonstrations from an NPZ file (schema: :mod:`eaip_torch.data.recordings`), read with
+    """Demonstrations from an NPZ file (schema:
+    [`eaip_torch.data.recordings`][eaip_torch.data.recordings]), read with
     ``allow_pickle=False``."""
     from .data.recordings import load_npz
 

@@ -2,14 +2,14 @@
 
 Two exact algorithms, both free of explicit inverses:
 
-* :func:`condition_gaussian` is eq 14 as written, for any mean, covariance (PSD, possibly
-  singular), observation matrix and noise: it factorises A = H Sigma H^T + R (eq 13) by
-  Cholesky and forms the posterior covariance in Joseph form, a sum of congruences, so it is
-  symmetric PSD by construction.
-* :func:`condition_latent` works on a prior given as a factor, theta = mu + F z with
-  z ~ N(0, I_r). The sample covariance of S demonstrations is exactly such a factor with
-  r = S (eq 8), so conditioning costs an r x r Cholesky however large dim theta is. By the
-  Woodbury identity it is the same posterior as eq 14, and it stays exact when Sigma = F F^T is
+* [`condition_gaussian`][eaip_torch.gaussian.condition_gaussian] is eq 14 as written, for any mean,
+  covariance (PSD, possibly singular), observation matrix and noise: it factorises A = H Sigma H^T +
+  R (eq 13) by Cholesky and forms the posterior covariance in Joseph form, a sum of congruences, so
+  it is symmetric PSD by construction.
+* [`condition_latent`][eaip_torch.gaussian.condition_latent] works on a prior given as a factor,
+  theta = mu + F z with z ~ N(0, I_r). The sample covariance of S demonstrations is exactly such a
+  factor with r = S (eq 8), so conditioning costs an r x r Cholesky however large dim theta is. By
+  the Woodbury identity it is the same posterior as eq 14, and it stays exact when Sigma = F F^T is
   rank deficient, because the matrix it factorises, I + F^T H^T R^-1 H F, is >= I.
 """
 
@@ -72,7 +72,8 @@ class GaussianPosterior:
 
 @dataclass
 class ConditionedGaussian:
-    """Result of :func:`condition_gaussian`: mean (..., d) and covariance (..., d, d)."""
+    """Result of [`condition_gaussian`][eaip_torch.gaussian.condition_gaussian]: mean (..., d) and
+    covariance (..., d, d)."""
 
     mean: torch.Tensor
     covariance: torch.Tensor
@@ -139,7 +140,7 @@ def condition_gaussian(mean, cov, obs_matrix, obs, noise_cov) -> ConditionedGaus
 
 
 def _latent_information(obs_factor, resid, noise_var):
-    """(Lambda, eta, quad, log det R) of rows B z + eps: :func:`eaip_torch.evidence.information`."""
+    """(Lambda, eta, quad, log det R) of rows B z + eps: `information`."""
     info = _ev.information(obs_factor, resid, noise_var)
     return info.lam, info.eta, info.quad, info.logdet
 
@@ -157,7 +158,7 @@ def condition_latent(
     Returns (z_mean (..., r), chol (..., r, r)) with chol the Cholesky factor of the posterior
     precision C = I + B^T R^-1 B, so z | y ~ N(z_mean, C^-1). The posterior over theta is then
     N(mu + F z_mean, (F L^-T)(F L^-T)^T). The same algebra as every prediction's:
-    :func:`eaip_torch.evidence.information` then :func:`eaip_torch.evidence.condition`.
+    `information` then `condition`.
     """
     noise_var = torch.as_tensor(noise_var, dtype=resid.dtype, device=resid.device)
     return _ev.condition(_ev.information(obs_factor, resid, noise_var))
@@ -177,7 +178,7 @@ def log_marginal_likelihood(
     By the matrix determinant lemma and Woodbury, with C = I + B^T R^-1 B = L L^T:
     log det(B B^T + R) = log det C + sum log R, and
     resid^T (B B^T + R)^-1 resid = resid^T R^-1 resid - |L^-1 B^T R^-1 resid|^2
-    (:func:`eaip_torch.evidence.log_evidence`, which also chooses every prediction's t*).
+    (`log_evidence`, which also chooses every prediction's t*).
     """
     noise_var = torch.as_tensor(noise_var, dtype=resid.dtype, device=resid.device)
     return _ev.log_evidence(_ev.information(obs_factor, resid, noise_var))[0]

@@ -7,45 +7,48 @@ predictive density to the rest of that demonstration after seeing its beginning.
 
 The held-out objective
 ----------------------
-* **Folds.** Leave-one-out over the S demonstrations up to :data:`LOO_MAX` of them, else
-  :data:`K_FOLDS` seeded folds, with at most :data:`MAX_SCORED` held-out demonstrations
-  scored in all (a seeded choice, spread over the folds). Each fold's prior (mean, factor,
-  start state, and the default linear environment regression) is fitted in closed form on the
-  other demonstrations, as ``fit`` fits the final one. The per-DoF standardisation (and e's)
-  is held at its full-data value, so that sigma^2 means the same in every fold.
+* **Folds.** Leave-one-out over the S demonstrations up to [`LOO_MAX`][eaip_torch.noise.LOO_MAX] of
+  them, else [`K_FOLDS`][eaip_torch.noise.K_FOLDS] seeded folds, with at most
+  [`MAX_SCORED`][eaip_torch.noise.MAX_SCORED] held-out demonstrations scored in all (a seeded
+  choice, spread over the folds). Each fold's prior (mean, factor, start state, and the default
+  linear environment regression) is fitted in closed form on the other demonstrations, as ``fit``
+  fits the final one. The per-DoF standardisation (and e's) is held at its full-data value, so that
+  sigma^2 means the same in every fold.
 * **What is observed.** The model's own ``observed_dofs`` (the partner's), over the first
-  fraction f of each held-out demonstration, f in :data:`FRACTIONS` (0.1, 0.3, 0.5: the first
-  half of a movement, where an IP is used, since it predicts the rest from an early
-  observation; fixed, not tuned), ending at its true phase t* = 1 + f (T - 1), at the frame
-  rate of the fold's held-out demonstrations (``round(f (L - 1)) + 1`` frames for their mean
-  raw length L, read off the time-aligned demonstrations), plus e* (EaIP). ``predict``'s own
-  phase search (DTW and the evidence refinement, at the search's starting noise levels)
-  places them, and they become position or forcing rows as in ``predict``
-  (:func:`eaip_torch.evidence.frames`): the phase is part of the prediction, so its errors
-  are part of what sigma^2 must cover.
+  fraction f of each held-out demonstration, f in [`FRACTIONS`][eaip_torch.noise.FRACTIONS] (0.1,
+  0.3, 0.5: the first half of a movement, where an IP is used, since it predicts the rest from an
+  early observation; fixed, not tuned), ending at its true phase t* = 1 + f (T - 1), at the frame
+  rate of the fold's held-out demonstrations (``round(f (L - 1)) + 1`` frames for their mean raw
+  length L, read off the time-aligned demonstrations), plus e* (EaIP). ``predict``'s own phase
+  search (DTW and the evidence refinement, at the search's starting noise levels) places them, and
+  they become position or forcing rows as in ``predict`` (`frames`): the phase is part of the
+  prediction, so its errors are part of what sigma^2 must cover.
 * **What is scored.** Everything that was not observed: every DoF at each of
-  :data:`SCORED_FRAMES` evenly spaced reference frames, where it lies after t* (the observed
-  DoFs' future) or belongs to a DoF that is not observed (the robot's, throughout), each
-  from the start ``predict`` uses (the observed DoFs at their first frame, the others at the
-  mean start). Its score is the mean *marginal* log predictive density, log N(y; mean,
-  band^2), with the mean and band of eq 14 (the posterior spread of the rollout plus
-  sigma^2), in standardised units: the band is what a user reads, and a marginal score is
-  robust to what the iid noise of eq 10 gets wrong (the residuals of a smooth trajectory are
-  correlated; the joint density counts hundreds of them as independent and chose sigma^2
-  ~1e-5 on the clean toy, where the band then covered a third of the truth).
-* **The search.** A 1-D search in log10 space per quantity: a grid of :data:`GRID` points
-  (0.5 decade apart) over :data:`NOISE_RANGE` (sigma^2) or :data:`ENV_RANGE` (sigma_e^2),
-  then :data:`FINE` points over the decade around the best. With both "auto", in turn: sigma^2
-  with sigma_e^2 at the regression's leave-one-out estimate, then sigma_e^2 at that sigma^2,
-  then sigma^2 again at the chosen sigma_e^2 (coordinate ascent, one round). A chosen value
-  on the edge of its range is kept (and reported: ``at_edge``).
+  [`SCORED_FRAMES`][eaip_torch.noise.SCORED_FRAMES] evenly spaced reference frames, where it lies
+  after t* (the observed DoFs' future) or belongs to a DoF that is not observed (the robot's,
+  throughout), each from the start ``predict`` uses (the observed DoFs at their first frame, the
+  others at the mean start). Its score is the mean *marginal* log predictive density, log N(y; mean,
+  band^2), with the mean and band of eq 14 (the posterior spread of the rollout plus sigma^2), in
+  standardised units: the band is what a user reads, and a marginal score is robust to what the iid
+  noise of eq 10 gets wrong (the residuals of a smooth trajectory are correlated; the joint density
+  counts hundreds of them as independent and chose sigma^2 ~1e-5 on the clean toy, where the band
+  then covered a third of the truth).
+* **The search.** A 1-D search in log10 space per quantity: a grid of
+  [`GRID`][eaip_torch.noise.GRID] points (0.5 decade apart) over
+  [`NOISE_RANGE`][eaip_torch.noise.NOISE_RANGE] (sigma^2) or
+  [`ENV_RANGE`][eaip_torch.noise.ENV_RANGE] (sigma_e^2), then [`FINE`][eaip_torch.noise.FINE] points
+  over the decade around the best. With both "auto", in turn: sigma^2 with sigma_e^2 at the
+  regression's leave-one-out estimate, then sigma_e^2 at that sigma^2, then sigma^2 again at the
+  chosen sigma_e^2 (coordinate ascent, one round). A chosen value on the edge of its range is kept
+  (and reported: ``at_edge``).
 
-``cov_reg="auto"`` (opt-in, see :class:`eaip_torch.InteractionPrimitive`): the same
-objective, its noise searches run once per shrinkage of :data:`COV_REG_GRID` (0, none, among
-them) on fold priors with that shrinkage, the best kept. The held-out phases are found once,
-under the unshrunk fold priors, and reused for every shrinkage. With S - 1 < dim theta a
-held-out demonstration leaves the span of the others, which only a shrinkage's band covers;
-the price is a latent size of about dim theta in every prediction.
+``cov_reg="auto"`` (opt-in, see
+[`InteractionPrimitive`][eaip_torch.primitives.InteractionPrimitive]): the same objective, its noise
+searches run once per shrinkage of [`COV_REG_GRID`][eaip_torch.noise.COV_REG_GRID] (0, none, among
+them) on fold priors with that shrinkage, the best kept. The held-out phases are found once, under
+the unshrunk fold priors, and reused for every shrinkage. With S - 1 < dim theta a held-out
+demonstration leaves the span of the others, which only a shrinkage's band covers; the price is a
+latent size of about dim theta in every prediction.
 
 Why this objective: it is the model's own probability of what it is asked to predict, from
 what it will be shown, on demonstrations it did not see. sigma^2 plays two parts at once (how
@@ -161,8 +164,9 @@ class NoiseSelection:
 
 
 def folds_of(s: int, seed: int = 0) -> list[list[int]]:
-    """The held-out sets: leave-one-out up to :data:`LOO_MAX` demonstrations, else
-    :data:`K_FOLDS` seeded folds."""
+    """The held-out sets: leave-one-out up to [`LOO_MAX`][eaip_torch.noise.LOO_MAX] demonstrations,
+    else
+    [`K_FOLDS`][eaip_torch.noise.K_FOLDS] seeded folds."""
     if s <= LOO_MAX:
         return [[i] for i in range(s)]
     perm = torch.randperm(s, generator=torch.Generator().manual_seed(seed)).tolist()
@@ -170,7 +174,8 @@ def folds_of(s: int, seed: int = 0) -> list[list[int]]:
 
 
 def _scored(folds: list[list[int]], seed: int = 0) -> list[list[int]]:
-    """At most :data:`MAX_SCORED` held-out demonstrations in all, spread over the folds."""
+    """At most [`MAX_SCORED`][eaip_torch.noise.MAX_SCORED] held-out demonstrations in all, spread
+    over the folds."""
     total = sum(len(f) for f in folds)
     if total <= MAX_SCORED:
         return folds
@@ -307,7 +312,7 @@ class PredictiveScan:
     posterior precision is C(s) = L Q D(s) Q^T L^T, D(s) = I + diag(l) / s, so for a row g
     (standardised units) the predictive mean g^T C^-1 eta(s) = a^T (x / D) and the variance
     g^T C^-1 g = a^T (a / D), with a = Q^T L^-1 g and x = Q^T L^-1 (eta_f + eta_v / s): eq 14
-    in information form (:func:`eaip_torch.evidence.condition`), exactly; a test holds them
+    in information form (`condition`), exactly; a test holds them
     equal."""
 
     def __init__(self, fixed: ev.Information, varying: ev.Information, rows: torch.Tensor):
@@ -423,7 +428,7 @@ def select_noise(
         with_score: also give the objective at the values kept (``NoiseSelection.score``), searched
             or not: what ``cov_reg="auto"`` compares its fold priors by.
         phases: a dict that keeps the held-out phases found, per fold, between calls (see
-            :func:`_unit_terms`); None finds them anew.
+            `_unit_terms`); None finds them anew.
     """
     t0 = time.perf_counter()
     s = z.shape[0]

@@ -13,7 +13,7 @@ Python loop only over the rows of the (short) query.
 Where the package's C extension ``eaip_torch._dtw`` was built (``pip install`` compiles it
 when a C compiler is present), whole sequences are aligned by the same programme written as a
 plain double loop, with the point costs computed on the fly: the same numbers up to rounding,
-without the per-row interpreter overhead. :data:`COMPILED` says whether it is in use; tensors
+without the per-row interpreter overhead. `COMPILED` says whether it is in use; tensors
 that need gradients, or live off the CPU, or are not float64, always take the vectorised path.
 """
 
@@ -216,7 +216,7 @@ def _features(y: torch.Tensor, kind: str, per_frame: float) -> torch.Tensor:
 def _frame_features(
     frame: torch.Tensor, first: torch.Tensor, prev: torch.Tensor, kind: str, per_frame: float
 ) -> torch.Tensor:
-    """What :func:`_features` gives the newest frame (..., n) of a sequence, from that frame,
+    """What `_features` gives the newest frame (..., n) of a sequence, from that frame,
     the sequence's first frame and the frame before it: the features of a stream, one frame
     at a time."""
     if kind == "position":
@@ -296,8 +296,8 @@ def estimate_phase(
             rate_weight * log(t* / (rate T'))^2, the observation's own duration as evidence.
         scale: optional (n,) per-DoF scale to divide by before aligning (units-free costs).
 
-    Returns a :class:`PhaseEstimate`; t* starts the start tied to the reference's first frame
-    and leaves the end free.
+    Returns a [`PhaseEstimate`][eaip_torch.phase.PhaseEstimate]; t* starts the start tied to the
+    reference's first frame and leaves the end free.
     """
     obs = check_finite(as_tensor(observed, "observed"), "observed")
     ref = check_finite(as_tensor(reference, "reference", dtype=obs.dtype), "reference")
@@ -335,7 +335,8 @@ def _open_end_phase(
     rate_weight: float,
     ref_features: torch.Tensor | None = None,
 ) -> PhaseEstimate:
-    """:func:`estimate_phase` on inputs already checked: obs (..., T', n), ref (T, n);
+    """[`estimate_phase`][eaip_torch.phase.estimate_phase] on inputs already checked: obs (..., T',
+    n), ref (T, n);
     ``ref_features``: the reference's features, if the caller keeps them."""
     n_obs, n_ref = obs.shape[-2], ref.shape[-2]
     # a reference frame is 1/(T-1) of the movement and an observed frame, at the nominal

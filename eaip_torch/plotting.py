@@ -197,7 +197,7 @@ def via_points_plot(
     model: InteractionPrimitive, data: ExperimentData, path, n_observed: int, vias, sample=0
 ) -> Path:
     """One test movement predicted without and with the via-points ``vias``
-    (:class:`eaip_torch.experiment.ViaPoint`), one panel per DoF they name: mean and 95% band
+    (`ViaPoint`), one panel per DoF they name: mean and 95% band
     of each, the truth, and the via-points."""
     from .experiment import condition_on_vias, via_targets
 

@@ -10,16 +10,15 @@ response to the gap at t*:
     y_c(t) = y(t) + p0(t - t*) (y* - y(t*)) + p1(t - t*) (v* - v(t*)),     t >= t*
 
 with p0, p1 the responses to a unit start position and velocity (those of
-:meth:`eaip_torch.dmp.DMP.rollout_operator`), y*, v* the present state and y(t*), v(t*) the
-rollout's. The rollout is affine in the latent z of theta = mu + F z, and so is the gap, so
-y_c is affine in z too: its band, samples and via-points stay exact (this module's
-:class:`Present` carries the affine pieces; :func:`apply_mean`, :func:`band_variance`,
-:func:`rows_at`).
+[`DMP.rollout_operator`][eaip_torch.dmp.DMP.rollout_operator]), y*, v* the present state and y(t*),
+v(t*) the rollout's. The rollout is affine in the latent z of theta = mu + F z, and so is the gap,
+so y_c is affine in z too: its band, samples and via-points stay exact (this module's `Present`
+carries the affine pieces; `apply_mean`, `band_variance`, `rows_at`).
 
 * The observed DoFs: the gap y* - y(t*), v* - v(t*) is the value at the last frame and the
   slope of a least-squares line through the gaps between the last frames and the rollout at
   their placements (the frames placed on the reference as for the evidence, so velocities are
-  per unit of the reference's normalised time), over :func:`window` frames.
+  per unit of the reference's normalised time), over `window` frames.
 * The robot's DoFs, where its measured joints ``robot`` are given: y* is the measurement and
   v* the rollout's own velocity (a joint reading carries no velocity), so only the position
   gap is closed.
@@ -100,7 +99,7 @@ def _responses(prior, step: torch.Tensor, steps: torch.Tensor | None = None):
 
 def window(prior, n_obs: int, t_star: torch.Tensor) -> torch.Tensor:
     """Frames (B,) long of the line fitted to the last frames' gap, for T' = ``n_obs`` frames
-    ending at t* (B,): those of the last :data:`RESPONSE_TIMES` free-response times
+    ending at t* (B,): those of the last `RESPONSE_TIMES` free-response times
     1 / (alpha_y tau / 2) of the movement, at the observation's rate of (t* - 1) / (T' - 1)
     reference frames per frame; at least 2 (a line) and at most T'."""
     ref = RESPONSE_TIMES * (prior.length - 1) * 2.0 / (prior.dmp.alpha_y * prior.dmp.tau)
@@ -112,7 +111,7 @@ def window(prior, n_obs: int, t_star: torch.Tensor) -> torch.Tensor:
 
 
 def observed_present(prior, z_obs: torch.Tensor, t_star: torch.Tensor) -> Present:
-    """The observed DoFs' :class:`Present` from standardised frames z_obs (B, T', n) placed
+    """The observed DoFs' `Present` from standardised frames z_obs (B, T', n) placed
     on reference frames 1 ... t* (B,) (as the evidence places them). What depends on (T', t*)
     alone (the line's weights, the fitted table rows, the free responses) is memoised per
     fitted state for a single prediction, whose t* a control loop meets again and again."""
@@ -150,7 +149,7 @@ def _memo_put(prior, key, value):
 
 
 def frames_present(prior, frames, idx, n_obs: int, t_star, y0, w=None) -> Present:
-    """:class:`Present` of the observed DoFs from the last K frames (B, K, n) standardised,
+    """`Present` of the observed DoFs from the last K frames (B, K, n) standardised,
     placed at reference indices idx (B, K), of T' = ``n_obs`` frames ending at t* (B,), of a
     movement that started at y0 (B, n); ``w`` (B,): how many of the K each item uses (all
     by default).
@@ -168,7 +167,7 @@ def frames_present(prior, frames, idx, n_obs: int, t_star, y0, w=None) -> Presen
 
 
 def _table_fit(prior, idx, n_obs: int, t_star, w, k: int):
-    """What :func:`frames_present` needs of the fitted state at placements idx (B, K): the
+    """What `frames_present` needs of the fitted state at placements idx (B, K): the
     line's weights (B, 2, K), the fitted table rows (B, 2, n, r) and [prior | p0] (B, 2,
     n + 1), 1 / the normalised time per frame (B,), the step and the free responses."""
     b = idx.shape[0]
@@ -206,7 +205,7 @@ def _table_fit(prior, idx, n_obs: int, t_star, w, k: int):
 
 
 def _with_frames(prior, part, frames, y0) -> Present:
-    """The :class:`Present` of frames (B, K, n) and start y0 (B, n) from :func:`_table_fit`'s
+    """The `Present` of frames (B, K, n) and start y0 (B, n) from `_table_fit`'s
     ``part``: the line through the frames' gaps to the rollout at z = 0."""
     wts, pos_rows, vel_rows, aux, inv_ds, step, resp = part
     n = frames.shape[-1]
@@ -218,7 +217,7 @@ def _with_frames(prior, part, frames, y0) -> Present:
 
 
 def robot_present(prior, robot_z: torch.Tensor, t_star: torch.Tensor, y0: torch.Tensor, dofs=None):
-    """The robot's DoFs' :class:`Present` from their standardised measurement robot_z (B, c)
+    """The robot's DoFs' `Present` from their standardised measurement robot_z (B, c)
     at t* (B,), for a rollout from the standardised start y0 (B, N): the position gap only.
     ``dofs``: the c DoFs measured (by default every DoF that is not observed)."""
     if dofs is None:
@@ -237,7 +236,7 @@ def robot_present(prior, robot_z: torch.Tensor, t_star: torch.Tensor, y0: torch.
 
 
 def merge(a: Present | None, b: Present | None) -> Present | None:
-    """One :class:`Present` of two over disjoint DoFs (either may be None)."""
+    """One `Present` of two over disjoint DoFs (either may be None)."""
     if a is None or b is None:
         return a if b is None else b
     cat = torch.cat
@@ -348,7 +347,7 @@ def band_variance(prior, present: Present | None, var: torch.Tensor, chol: torch
 
 def _band_terms(prior, present: Present, chol: torch.Tensor) -> torch.Tensor:
     """(B, T, c) what the continuation adds to the continued DoFs' latent variance (see
-    :func:`band_variance`)."""
+    `band_variance`)."""
     d = list(present.dofs)
     b = chol.shape[0]
     c = len(d)

@@ -15,11 +15,11 @@ is conditioned on it (eq 14). Two observation models:
   which are linear in theta through Phi~ = [phi(x_t)^T, alpha_y beta_y] (eq 12). It needs
   the second derivative of the observation.
 * ``obs_space="position"`` (default): given the start state, a DMP rollout is linear in theta
-  (see :meth:`eaip_torch.dmp.DMP.rollout_operator`), so observed positions are used directly,
-  with no derivatives of noisy data.
+  (see [`DMP.rollout_operator`][eaip_torch.dmp.DMP.rollout_operator]), so observed positions are
+  used directly, with no derivatives of noisy data.
 
 The EaIP (eqs 15-19) adds the environment e* as further observation rows from a pluggable
-likelihood p(e | theta) (:mod:`eaip_torch.environment`).
+likelihood p(e | theta) ([`eaip_torch.environment`][eaip_torch.environment]).
 
 Units: every DoF is standardised internally (its mean and standard deviation over the
 demonstrations), and ``noise_var`` is relative to that scale: to a DoF's variance in position
@@ -27,14 +27,14 @@ space, and to the variance of its forcing values in forcing space. The same defa
 work on pixels, metres or radians. Everything a user sees is in the original units.
 
 Conditioning uses the factor form: each source of information (the frames, e*) is an
-evidence term (:mod:`eaip_torch.evidence`) whose latent information adds; the posterior is an
-r x r Cholesky with r = min(S - 1, dim theta) (plus the regularised parameters), exact when
-Sigma is rank deficient, and stays a factor that is cheap to sample.
+evidence term ([`eaip_torch.evidence`][eaip_torch.evidence]) whose latent information adds; the
+posterior is an r x r Cholesky with r = min(S - 1, dim theta) (plus the regularised parameters),
+exact when Sigma is rank deficient, and stays a factor that is cheap to sample.
 
-The fitted state is one immutable value, :class:`eaip_torch.engine.FittedPrior` (``model.prior``),
-and the maths are functions of it (:mod:`eaip_torch.engine`); what predictions keep between
-calls is its prediction strategy (:mod:`eaip_torch.strategy`), switched off with
-``model.keep_tables = False``.
+The fitted state is one immutable value, [`FittedPrior`][eaip_torch.engine.FittedPrior]
+(``model.prior``), and the maths are functions of it ([`eaip_torch.engine`][eaip_torch.engine]);
+what predictions keep between calls is its prediction strategy (`eaip_torch.strategy`), switched off
+with ``model.keep_tables = False``.
 """
 
 from __future__ import annotations
@@ -96,19 +96,22 @@ _FIT_LOCK = threading.RLock()
 
 @dataclass(frozen=True)
 class Prediction:
-    """The result of :meth:`InteractionPrimitive.predict`.
+    """The result of
+    [`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict].
 
     ``mean`` (..., T, N) is the full-horizon trajectory of every DoF in original units;
     ``phase`` (...,) is x* of eq 5 and ``t_star`` (...,) the matched reference frames. ``std``,
-    ``posterior`` and :meth:`sample` are computed on demand, from what the prediction owns:
-    its latent posterior and the fitted state it came from (``prior``), which is immutable. A
-    refit, a new noise variance, an in-place edit of the model's buffers or a move of the
-    model after ``predict`` returned changes none of them.
+    ``posterior`` and [`sample`][eaip_torch.primitives.Prediction.sample] are computed on demand,
+    from what the prediction owns: its latent posterior and the fitted state it came from
+    (``prior``), which is immutable. A refit, a new noise variance, an in-place edit of the model's
+    buffers or a move of the model after ``predict`` returned changes none of them.
 
     The tensors a caller sees (``mean``, ``latent_mean``, ...) are the caller's: editing them
-    changes nothing of what :meth:`condition`, :meth:`condition_on`, :meth:`within_limits`
-    and :meth:`positions_affine` compute, which work from the prediction's own latent
-    posterior and start state.
+    changes nothing of what [`condition`][eaip_torch.primitives.Prediction.condition],
+    [`condition_on`][eaip_torch.primitives.Prediction.condition_on],
+    [`within_limits`][eaip_torch.primitives.Prediction.within_limits] and
+    [`positions_affine`][eaip_torch.primitives.Prediction.positions_affine] compute, which work from
+    the prediction's own latent posterior and start state.
     """
 
     mean: torch.Tensor
@@ -145,15 +148,16 @@ class Prediction:
     def band(self, noise: bool = True) -> torch.Tensor:
         """Per-step standard deviation (..., T, N) of every DoF, in original units.
 
-        * ``noise=True`` (= :attr:`std`), the predictive band: where a new measurement of
-          the movement would fall, sqrt(Var[y_t] + sigma^2 scale^2) with the model's
-          ``noise_var``. Use it to compare the prediction with data (a tracked hand, a
+        * ``noise=True`` (= [`std`][eaip_torch.primitives.Prediction.std]), the predictive band:
+          where a new measurement of the movement would fall, sqrt(Var[y_t] + sigma^2 scale^2) with
+          the model's ``noise_var``. Use it to compare the prediction with data (a tracked hand, a
           recorded trajectory), or to gate on observations.
         * ``noise=False``, the band of the trajectory itself: sqrt(J Sigma J^T) at each step,
           Sigma the posterior covariance of theta and J the DMP rollout's Jacobian; what
-          :meth:`sample` draws scatter by. Use it for how sure the model is of the movement
-          it commands: it narrows to the via-point's own noise at a via-point
-          (:meth:`condition`), and to 0 at the start, which the prediction fixes.
+          [`sample`][eaip_torch.primitives.Prediction.sample] draws scatter by. Use it for how sure
+          the model is of the movement it commands: it narrows to the via-point's own noise at a
+          via-point ([`condition`][eaip_torch.primitives.Prediction.condition]), and to 0 at the
+          start, which the prediction fixes.
 
         In the linear-Gaussian model the posterior covariance does not depend on the observed
         values, only on where the frames were placed (t*) and the noise: where the prior's
@@ -211,8 +215,9 @@ class Prediction:
     @property
     def latent_mean(self) -> torch.Tensor:
         """The posterior mean (B, r) of the latent z of the prior theta = mu + F z (B = 1 for
-        a single prediction): the z at which :meth:`positions_affine` gives ``mean``. A copy:
-        the prediction keeps its own."""
+        a single prediction): the z at which
+        [`positions_affine`][eaip_torch.primitives.Prediction.positions_affine] gives ``mean``. A
+        copy: the prediction keeps its own."""
         return self._z_mean.clone()
 
     def condition(self, steps, values, dofs=None, noise_var: float = 1e-6) -> Prediction:
@@ -237,15 +242,15 @@ class Prediction:
                 r the latent size), is refused naming ``noise_var``.
 
         This is exact in the linear-Gaussian model: the via-points are one more evidence
-        term (:func:`eaip_torch.evidence.via_points`, position rows from the same rollout
-        tables as the partner's frames), added to the posterior by :meth:`condition_on`.
-        Conditioning twice equals conditioning once on both sets; the band (``std``) at a
-        via-point shrinks to the via-point's noise plus the model's own noise floor
-        (``noise_var`` of the model, which ``std`` always includes). Any bad argument is a
-        ValueError or TypeError naming it and the expected shape. Two via-points at one step
-        and DoF whose values differ by more than their noise allows (4 standard deviations
-        of the two together) contradict each other and are refused; ``values`` far outside
-        the demonstrations' range warn or are refused as the model's ``plausible_range``
+        term ([`via_points`][eaip_torch.evidence.via_points], position rows from the same rollout
+        tables as the partner's frames), added to the posterior by
+        [`condition_on`][eaip_torch.primitives.Prediction.condition_on]. Conditioning twice equals
+        conditioning once on both sets; the band (``std``) at a via-point shrinks to the via-point's
+        noise plus the model's own noise floor (``noise_var`` of the model, which ``std`` always
+        includes). Any bad argument is a ValueError or TypeError naming it and the expected shape.
+        Two via-points at one step and DoF whose values differ by more than their noise allows (4
+        standard deviations of the two together) contradict each other and are refused; ``values``
+        far outside the demonstrations' range warn or are refused as the model's ``plausible_range``
         and ``strict_inputs`` say."""
         from .conditioning import condition
 
@@ -253,7 +258,7 @@ class Prediction:
 
     def condition_on(self, info) -> Prediction:
         """A new Prediction that adds any evidence term's information about the latent z
-        (:class:`eaip_torch.evidence.Information`, lam (r, r) or (B, r, r), eta (r,) or
+        ([`Information`][eaip_torch.evidence.Information], lam (r, r) or (B, r, r), eta (r,) or
         (B, r)) to this one's posterior: C' = C + lam, eta' = C z_mean + eta. The mean is
         rolled out again from the same start state; ``std``, ``posterior`` and ``sample``
         follow the new posterior; ``phase`` and ``t_star`` are kept. This prediction is
@@ -268,10 +273,12 @@ class Prediction:
         + rows @ z (B = 1 for a single prediction; the batch dimension is always there).
 
         ``steps``: an int or a sequence of K steps 0 ... T-1 (negative from the end). The
-        map includes this prediction's start state; at z = :attr:`latent_mean` it gives
-        ``mean`` at those steps. It is the map behind :meth:`condition` (at step 0 the rows
-        are zero: the start is fixed), for terms that linearise a function of the positions
-        (e.g. forward kinematics) and add their rows through :meth:`condition_on`."""
+        map includes this prediction's start state; at z =
+        [`latent_mean`][eaip_torch.primitives.Prediction.latent_mean] it gives ``mean`` at those
+        steps. It is the map behind [`condition`][eaip_torch.primitives.Prediction.condition] (at
+        step 0 the rows are zero: the start is fixed), for terms that linearise a function of the
+        positions (e.g. forward kinematics) and add their rows through
+        [`condition_on`][eaip_torch.primitives.Prediction.condition_on]."""
         from .conditioning import positions_affine
 
         return positions_affine(self, steps)
@@ -286,15 +293,15 @@ class Prediction:
         max_iter: int = 20,
     ):
         """Pull a mean that breaches joint limits back inside by conditioning (not clamping):
-        (new Prediction, :class:`eaip_torch.conditioning.LimitReport`).
+        (new Prediction, [`LimitReport`][eaip_torch.conditioning.LimitReport]).
 
         Args:
             lower, upper: (n,) limits of the DoFs ``dofs`` in original units (-inf / inf for
                 none); by default the DoFs that are not observed.
             margin: how far inside a limit a breaching point is pinned, as a fraction of the
                 DoF's spread (and at most half the range).
-            noise_var, max_iter: the pins' relative noise (see :meth:`condition`) and the
-                most rounds.
+            noise_var, max_iter: the pins' relative noise (see
+                [`condition`][eaip_torch.primitives.Prediction.condition]) and the most rounds.
 
         Each round finds, per DoF, the step of largest excursion in each run of breaching
         steps and adds a via-point there at the limit (moved inside by ``margin``); the
@@ -399,7 +406,8 @@ def _version(t: torch.Tensor) -> int:
 
 
 def _check_noise(v, name: str = "noise_var"):
-    """A noise variance: "auto" (chosen by ``fit``, see :mod:`eaip_torch.noise`) or > 0."""
+    """A noise variance: "auto" (chosen by ``fit``, see [`eaip_torch.noise`][eaip_torch.noise]) or >
+    0."""
     if isinstance(v, str):
         if v != AUTO:
             raise ValueError(f"{name} must be 'auto' or a float > 0, got {v!r}")
@@ -465,7 +473,8 @@ def _rate_prior(lengths: torch.Tensor, t: int) -> torch.Tensor:
 
 
 def _check_cov_reg(v):
-    """The diagonal shrinkage: "auto" (chosen by ``fit`` from :data:`COV_REG_GRID`) or >= 0."""
+    """The diagonal shrinkage: "auto" (chosen by ``fit`` from
+    [`COV_REG_GRID`][eaip_torch.noise.COV_REG_GRID]) or >= 0."""
     if isinstance(v, str):
         if v != AUTO:
             raise ValueError(f"cov_reg must be 'auto' or a float >= 0, got {v!r}")
@@ -517,25 +526,27 @@ class InteractionPrimitive(ResizableBuffers):
     Args:
         observed_dofs: indices of the DoFs observed at run time (the human's).
         n_basis, alpha_y, beta_y, alpha_x, tau, width_scale, dmp_ridge, derivative, savgol_window:
-            the DMP (see :class:`eaip_torch.dmp.DMP`).
+            the DMP (see [`DMP`][eaip_torch.dmp.DMP]).
         obs_space: ``"position"`` (default) or ``"forcing"`` (the paper's eqs 10-12).
         noise_var: observation noise sigma^2 of eq 10, relative to each DoF's scale: a float,
             or ``"auto"`` (the default): chosen by ``fit`` by empirical Bayes on held-out
-            demonstrations (:mod:`eaip_torch.noise`; the choice and its curve are in
-            ``noise_selection`` and :meth:`summary`). With fewer than 3 demonstrations none
-            can be held out: "auto" then keeps the fallback sigma^2 = 0.01 (and, for an
-            EaIP, the regression's leave-one-out sigma_e^2, floored at its
-            ``min_noise_var``), ``fit`` warns, and ``summary()["noise_selection"]["fallback"]``
-            says so.
+            demonstrations ([`eaip_torch.noise`][eaip_torch.noise]; the choice and its curve are in
+            ``noise_selection`` and
+            [`summary`][eaip_torch.primitives.InteractionPrimitive.summary]). With fewer than 3
+            demonstrations none can be held out: "auto" then keeps the fallback sigma^2 = 0.01 (and,
+            for an EaIP, the regression's leave-one-out sigma_e^2, floored at its
+            ``min_noise_var``), ``fit`` warns, and ``summary()["noise_selection"]["fallback"]`` says
+            so.
         cov_reg: diagonal shrinkage of Sigma, as a fraction of each parameter's variance: a
             float >= 0 (default 0: the exact sample covariance, rank min(S - 1, dim theta)),
-            or ``"auto"``: ``fit`` tries each value of :data:`COV_REG_GRID` (0 among them)
-            with the held-out objective of :mod:`eaip_torch.noise` (the noise levels searched
-            at each) and keeps the best. A shrinkage > 0 makes Sigma full rank: it helps
-            where the demonstrations are few for dim theta, at the cost of a latent size of
-            about dim theta in every prediction instead of S - 1 (slower).
+            or ``"auto"``: ``fit`` tries each value of
+            [`COV_REG_GRID`][eaip_torch.noise.COV_REG_GRID] (0 among them) with the held-out
+            objective of [`eaip_torch.noise`][eaip_torch.noise] (the noise levels searched at each)
+            and keeps the best. A shrinkage > 0 makes Sigma full rank: it helps where the
+            demonstrations are few for dim theta, at the cost of a latent size of about dim theta in
+            every prediction instead of S - 1 (slower).
         phase_features, phase_normalize, phase_rate_weight: see
-            :func:`eaip_torch.phase.estimate_phase`.
+            [`estimate_phase`][eaip_torch.phase.estimate_phase].
         phase_search, phase_refine, phase_candidates: how t* is found. ``"auto"`` (the
             default): ``"global"`` in position space, ``"dtw"`` in forcing space, whose
             observed forcing values are derivatives rescaled by the t* tried (so their
@@ -544,12 +555,12 @@ class InteractionPrimitive(ResizableBuffers):
             the evidence of the observation (and e*) times a phase prior from the
             demonstrations' raw lengths (``fit(..., lengths=...)``; flat without them),
             coarse to fine from ``phase_candidates`` evenly spread values (see
-            :func:`eaip_torch.engine.search_phase`). ``"dtw"``: open-end DTW (eq 5), then
+            `search_phase`). ``"dtw"``: open-end DTW (eq 5), then
             ``phase_candidates`` values within +-``phase_refine`` (relative) of its estimate,
             the most likely kept. ``phase_refine=0`` keeps the paper's DTW estimate alone.
         from_present: (default True) the predicted future of the observed DoFs continues
             from their present state, position and velocity at the last frame: the DMP
-            restarted there with the posterior parameters (:mod:`eaip_torch.present`);
+            restarted there with the posterior parameters (`eaip_torch.present`);
             affine in theta, so the band stays exact. False: the posterior rollout from the
             start, as in the paper.
         max_rank: keep only this many leading principal components of the sample covariance
@@ -726,7 +737,7 @@ class InteractionPrimitive(ResizableBuffers):
 
     @property
     def prior(self) -> FittedPrior:
-        """The fitted state (immutable): see :class:`eaip_torch.engine.FittedPrior`."""
+        """The fitted state (immutable): see [`FittedPrior`][eaip_torch.engine.FittedPrior]."""
         self._require_fitted()
         return self._prior
 
@@ -809,9 +820,9 @@ class InteractionPrimitive(ResizableBuffers):
     # --- what predictions keep -------------------------------------------------------------
     @property
     def prediction_strategy(self):
-        """What predictions keep between calls: a :class:`eaip_torch.strategy.KeptTables`
+        """What predictions keep between calls: a `KeptTables`
         (the default; its ``max_bytes`` bounds the memory) or a
-        :class:`eaip_torch.strategy.PerCall` (nothing kept). Setting it swaps in a fitted
+        `PerCall` (nothing kept). Setting it swaps in a fitted
         state with a fresh, empty strategy of that kind."""
         return self._strategy
 
@@ -841,7 +852,7 @@ class InteractionPrimitive(ResizableBuffers):
             self.prediction_strategy = KeptTables() if value else PerCall()
 
     def clear_cache(self) -> None:
-        """Free what predictions keep between calls (see :mod:`eaip_torch.strategy`): the
+        """Free what predictions keep between calls (see `eaip_torch.strategy`): the
         fitted state is swapped for one with an empty strategy, e.g. to time a cold start or
         to free the memory. Predictions already returned keep their own."""
         with _FIT_LOCK:
@@ -1030,8 +1041,8 @@ class InteractionPrimitive(ResizableBuffers):
 
     def _select(self, fitted, env_part, theta, z, v0, lengths, c0):
         """(the noise selection or None, the cov_reg to fit with): with cov_reg="auto", the
-        held-out search at each value of :data:`COV_REG_GRID`, the best kept (the first of
-        equals: the smallest shrinkage)."""
+        held-out search at each value of [`COV_REG_GRID`][eaip_torch.noise.COV_REG_GRID], the best
+        kept (the first of equals: the smallest shrinkage)."""
         if self._config["cov_reg"] != AUTO:
             return self._select_noise(fitted, env_part, theta, z, v0, lengths, c0), c0
         tried, phases = [], {}  # the held-out phases, found once (at c = 0) for every c
@@ -1060,7 +1071,8 @@ class InteractionPrimitive(ResizableBuffers):
     def _select_noise(
         self, fitted, env_part, theta, z, v0, lengths, cov_reg, score=False, phases=None
     ) -> NoiseSelection | None:
-        """The held-out search of :mod:`eaip_torch.noise` where a noise level is "auto" (with
+        """The held-out search of [`eaip_torch.noise`][eaip_torch.noise] where a noise level is
+        "auto" (with
         ``score``, also the objective at the values it keeps, searched or not), for fold
         priors with shrinkage ``cov_reg``."""
         auto_noise, auto_env = self._auto()
@@ -1117,8 +1129,8 @@ class InteractionPrimitive(ResizableBuffers):
     @property
     def noise_selection(self) -> NoiseSelection | None:
         """What ``fit`` chose for ``noise_var`` / ``env_noise_var`` = "auto" and the held-out
-        objective's curves (:class:`eaip_torch.noise.NoiseSelection`); None where both are
-        fixed or the model is not fitted. Kept by save/load."""
+        objective's curves ([`NoiseSelection`][eaip_torch.noise.NoiseSelection]); None where both
+        are fixed or the model is not fitted. Kept by save/load."""
         if self._noise_selection is None and self.noise_folds.numel() == 2:
             self._noise_selection = self._selection_from_buffers()
         return self._noise_selection
@@ -1300,8 +1312,8 @@ class InteractionPrimitive(ResizableBuffers):
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """As ``nn.Module.load_state_dict``; a fitted state is checked first as
-        :meth:`load` checks a file's (a ValueError names what is wrong), and states of
-        earlier versions are migrated."""
+        [`load`][eaip_torch.primitives.InteractionPrimitive.load] checks a file's (a ValueError
+        names what is wrong), and states of earlier versions are migrated."""
         where = self.__dict__.pop("_load_where", "load_state_dict")
         sd = dict(state_dict)
         if "theta_factor" in sd and "n_sample" not in sd and "demo_theta" in sd:
@@ -1482,12 +1494,13 @@ class InteractionPrimitive(ResizableBuffers):
 
     @classmethod
     def load(cls, path) -> InteractionPrimitive:
-        """Read a model written by :meth:`save`, with ``torch.load(weights_only=True)``.
+        """Read a model written by [`save`][eaip_torch.primitives.InteractionPrimitive.save], with
+        ``torch.load(weights_only=True)``.
 
         A file that carries pickled objects is refused, never executed; its likelihood class
-        must be registered (:func:`eaip_torch.register_likelihood`), nothing is imported. A
-        bad file (truncated, tampered, non-finite or inconsistent state) is a ValueError that
-        names it. The model comes back in float64."""
+        must be registered ([`register_likelihood`][eaip_torch.environment.register_likelihood]),
+        nothing is imported. A bad file (truncated, tampered, non-finite or inconsistent state) is a
+        ValueError that names it. The model comes back in float64."""
         payload = read_model_file(path, FORMAT)
         kind = {c.__name__: c for c in (InteractionPrimitive, EnvironmentAdaptiveIP)}
         name = payload.get("class")
@@ -1508,21 +1521,24 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
     """An EaIP (eqs 15-19): an IP that also conditions on environment parameters e*.
 
     Args:
-        env_likelihood: p(e | theta) as an :class:`EnvironmentLikelihood`; by default the
-            paper's linear regression (eq 16), :class:`LinearEnvironmentLikelihood`.
+        env_likelihood: p(e | theta) as an
+            [`EnvironmentLikelihood`][eaip_torch.environment.EnvironmentLikelihood]; by default the
+            paper's linear regression (eq 16),
+            [`LinearEnvironmentLikelihood`][eaip_torch.environment.LinearEnvironmentLikelihood].
         env_noise_var: sigma_e^2 of the default linear likelihood, relative to each env
             dimension's variance: ``"auto"`` (the default) chooses it at ``fit`` with sigma^2
-            by the held-out objective of :mod:`eaip_torch.noise`; ``"loo"`` (or None) is the
-            regression's leave-one-out residual (the default before "auto"); or a float.
-            A likelihood passed as ``env_likelihood`` keeps its own sigma_e^2.
+            by the held-out objective of [`eaip_torch.noise`][eaip_torch.noise]; ``"loo"`` (or None)
+            is the regression's leave-one-out residual (the default before "auto"); or a float. A
+            likelihood passed as ``env_likelihood`` keeps its own sigma_e^2.
         env_ridge: ridge of the default linear likelihood.
         env_iterations: linearisations of h per prediction. 1: once, at the prior mean (EKF
             style; exact for a linear h); n > 1: n - 1 more at the current posterior mean of
             theta (iterated EKF / Gauss-Newton), for a nonlinear h such as
-            :class:`eaip_torch.environment.MLPEnvironmentLikelihood`.
-        Every other argument is that of :class:`InteractionPrimitive`.
+            [`MLPEnvironmentLikelihood`][eaip_torch.environment.MLPEnvironmentLikelihood].
+        **kwargs: every other argument is that of
+            [`InteractionPrimitive`][eaip_torch.primitives.InteractionPrimitive].
 
-    The EaIP is the IP plus one more evidence term, e* (:func:`eaip_torch.evidence.environment`).
+    The EaIP is the IP plus one more evidence term, e* (`environment`).
     ``env_iterations`` may be set on a fitted model (it is saved); assigning a new
     ``env_likelihood`` (fitted) swaps in a fitted state that uses it.
     """
@@ -1584,7 +1600,8 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         return int(self.env_loc.numel())
 
     def fit(self, demos, env=None, lengths=None) -> EnvironmentAdaptiveIP:
-        """As :meth:`InteractionPrimitive.fit`; ``env`` (S, k) is required (eq 15)."""
+        """As [`InteractionPrimitive.fit`][eaip_torch.primitives.InteractionPrimitive.fit]; ``env``
+        (S, k) is required (eq 15)."""
         if env is None:
             raise ValueError("env is required by EnvironmentAdaptiveIP.fit: shape (S, k)")
         s = self._check_demos(demos).shape[0]
@@ -1609,7 +1626,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
     def _fold_env(self, env_part, theta, keep):
         """The e* term of a fold: the default linear regression refitted on the fold's
         demonstrations (cheap, closed form); another likelihood is used as fitted on all of
-        them (see :mod:`eaip_torch.noise`)."""
+        them (see [`eaip_torch.noise`][eaip_torch.noise])."""
         lik = env_part["likelihood"]
         if not isinstance(lik, LinearEnvironmentLikelihood):
             return env_part

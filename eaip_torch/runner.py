@@ -233,8 +233,8 @@ def check_data_size(spec: dict, where: str, max_mb: float = MAX_DATA_MB) -> None
 
 def data_from_record(spec, where: str, max_mb: float = MAX_DATA_MB):
     """The ExperimentData a run's recorded ``data`` config describes, rebuilt only by a builder
-    of :data:`DATA_SOURCES` with the arguments its signature names, and only if it takes at most
-    ``max_mb`` MB (:func:`check_data_size`). Anything else (another target, an unknown argument,
+    of `DATA_SOURCES` with the arguments its signature names, and only if it takes at most
+    ``max_mb`` MB (`check_data_size`). Anything else (another target, an unknown argument,
     a nested ``_target_``, too large a size) is a ValueError naming ``where``."""
     import importlib
     import inspect
@@ -302,7 +302,7 @@ def check_eval(ev, data=None) -> tuple[list[int], int]:
 
 
 def check_via_points(ev, data, model) -> list[ViaPoint]:
-    """``eval.via_points`` (absent or [] for none) as :class:`ViaPoint` s, checked before any
+    """``eval.via_points`` (absent or [] for none) as `ViaPoint` s, checked before any
     work: each a mapping with ``step`` (an int in 1 ... T-1, or negative from the end),
     optional ``dofs`` (indices; by default every DoF that is not observed), ``values`` (one
     number per DoF, or ``truth``: each evaluated movement's own value there) and optional
@@ -377,7 +377,7 @@ def check_via_points(ev, data, model) -> list[ViaPoint]:
 
 
 def run_job(cfg: DictConfig) -> float:
-    """:func:`run_training`, except that in a multirun a failing job (a config error or any
+    """`run_training`, except that in a multirun a failing job (a config error or any
     other exception) records its error in ``error.txt`` of its own directory and returns NaN,
     so the other jobs still run, with the basic and the joblib launcher alike, and
     ``eaip-report`` lists it as failed. A single run re-raises (a config error exits 2)."""
@@ -541,7 +541,7 @@ def run_meta(cfg, model, data, fit_s: float) -> dict:
 
 def noise_meta(model) -> dict:
     """The noise levels the run used and, where "auto" chose them, the held-out objective's
-    curves (``model.noise_selection``, see :mod:`eaip_torch.noise`)."""
+    curves (``model.noise_selection``, see [`eaip_torch.noise`][eaip_torch.noise])."""
     summary = model.summary()
     out = {"noise_var": summary["noise_var"], "noise_var_spec": summary["noise_var_spec"]}
     out["cov_reg"], out["cov_reg_spec"] = summary["cov_reg"], summary["cov_reg_spec"]

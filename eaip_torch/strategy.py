@@ -9,19 +9,19 @@ candidate, depends on what was observed.
 
 Two strategies compute the same numbers (to rounding; a test holds them to 1e-10):
 
-* :class:`PerCall` forms everything from the rows on every call;
-* :class:`KeptTables` (the default) keeps the tables above, indexed by t*, so that the slowly
+* `PerCall` forms everything from the rows on every call;
+* `KeptTables` (the default) keeps the tables above, indexed by t*, so that the slowly
   varying t* of a control loop finds them. A table is kept only if it fits the strategy's
   byte budget (``max_bytes``, 256 MB by default) -- its size is known before it is made; one
   that does not fit is never made, and that quantity is formed per call instead. At most
   ``max_lengths`` observed lengths are kept; the least recently used go first.
 
-A strategy belongs to one :class:`eaip_torch.engine.FittedPrior` (a refit builds a new prior
+A strategy belongs to one [`FittedPrior`][eaip_torch.engine.FittedPrior] (a refit builds a new prior
 with a fresh strategy, so nothing kept is ever stale). Switch keeping off with
 ``model.keep_tables = False`` (or on again with ``True``).
 
-The strategy decides what to keep and calls the maths of :mod:`eaip_torch.engine` and
-:mod:`eaip_torch.evidence`; those modules hold no cache.
+The strategy decides what to keep and calls the maths of [`eaip_torch.engine`][eaip_torch.engine]
+and [`eaip_torch.evidence`][eaip_torch.evidence]; those modules hold no cache.
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ _CHUNK_ELEMENTS = 2**22
 
 def env_state(prior):
     """The key of everything the e* rows at the prior mean read besides the fitted state
-    (the likelihood's :func:`eaip_torch.environment.memo_key`), or None where they are formed
+    (the likelihood's `memo_key`), or None where they are formed
     on every call: a likelihood that no key describes, or one being trained (a parameter or
     buffer of it, or the noise override, needs gradients, which its rows must then carry)."""
     if torch.is_grad_enabled():
@@ -277,7 +277,7 @@ class KeptTables(PerCall):
         return tuple(outs)
 
     def _row_views(self, key: tuple, shapes: list, prior, values: list, fill):
-        """As :meth:`_rows`, but a list (one per value) of tuples of views into the kept
+        """As `_rows`, but a list (one per value) of tuples of views into the kept
         blocks, without copying them out: for large rows read once each. None where one row
         does not fit the budget."""
         row_bytes, per = self._layout(shapes, prior)
@@ -339,7 +339,7 @@ class KeptTables(PerCall):
 
     def _block(self, key: tuple, per: int, shapes: list, prior, row_bytes: int):
         """The kept block ``key``: ``per`` rows of each of ``shapes`` and a mask of the rows
-        filled in, made empty on first use (see :meth:`_rows`)."""
+        filled in, made empty on first use (see `_rows`)."""
         with _LOCK:
             cache = self.tables
             entry = cache.pop(key, None)
@@ -389,7 +389,7 @@ class KeptTables(PerCall):
     # --- the environment -------------------------------------------------------------
     def env_prior(self, prior):
         """The e* rows at the prior mean, formed once per state of the likelihood (see
-        :func:`env_state`), or per call where no key describes it or it is being trained."""
+        `env_state`), or per call where no key describes it or it is being trained."""
         state = env_state(prior)
         if state is None:
             return prior.env_prior_rows()
@@ -398,13 +398,13 @@ class KeptTables(PerCall):
     def _env_lam_token(self, prior):
         """((w (k, r), 1/sd (k,), Lambda (r, r), log det R), token) of the e* rows at the
         prior mean, whitened by their noise: what does not depend on e*, kept under
-        ``token`` (None where it is not kept: see :func:`env_state`)."""
+        ``token`` (None where it is not kept: see `env_state`)."""
         got, token, _ = self._env_whitened(prior, env_state(prior))
         return got, token
 
     def _env_whitened(self, prior, state):
-        """(whitened rows as :meth:`_env_lam_token`, token, h(mu) (k,)) for the likelihood's
-        ``state`` (:func:`env_state`): kept under the token, or formed now where state is
+        """(whitened rows as `_env_lam_token`, token, h(mu) (k,)) for the likelihood's
+        ``state`` (`env_state`): kept under the token, or formed now where state is
         None."""
         noise = prior.env_noise()
         if state is None:
@@ -435,7 +435,7 @@ class KeptTables(PerCall):
 
     # --- tables of (T', t*) ------------------------------------------------------------
     def placement(self, prior, n_obs: int, c: torch.Tensor):
-        """:meth:`FittedPrior.placement` of candidates c (C,), kept per (T', t*)."""
+        """`FittedPrior.placement` of candidates c (C,), kept per (T', t*)."""
         n = len(prior.observed_dofs)
         dt = prior.obs_pos_rows.dtype
         shapes = [((n_obs,), torch.long), ((n_obs, 1), dt), ((n_obs, n), dt), ((n_obs, 1), dt)]
@@ -505,7 +505,7 @@ class KeptTables(PerCall):
     def candidate_set(self, prior, n_obs: int, cand: torch.Tensor, e_lam, token):
         """(rows (kk, T' n, r), prior (kk, T', n), p0 (kk, T', 1), chol (1, kk, r, r), log det
         C (1, kk), C^-1 (1, kk, r, r)) of one item's candidates cand (1, kk): their
-        :meth:`FittedPrior.candidate_rows` and kept factors, read whole from one kept entry
+        `FittedPrior.candidate_rows` and kept factors, read whole from one kept entry
         per distinct set of candidate values. The candidates are a function of the DTW
         estimate, which a control loop meets again and again: a single prediction then costs
         one batched product against the rows, and gathers nothing. Made on first use. None
@@ -542,7 +542,7 @@ class KeptTables(PerCall):
         return self._row_views(key, [((r, r), dt), ((), dt)], prior, values, fill)
 
     def batch_maps(self, prior, n_obs: int, uniq: torch.Tensor):
-        """:meth:`FittedPrior.batch_maps` of the distinct values uniq (U,) as a list of U
+        """`FittedPrior.batch_maps` of the distinct values uniq (U,) as a list of U
         views into the kept table (per (T', t*)); None where one map does not fit the budget."""
         n, r = len(prior.observed_dofs), prior.rank
         m = n_obs * n
@@ -579,8 +579,8 @@ class KeptTables(PerCall):
     def frames_information(
         self, prior, observed, cand, with_lam=False, rows=None
     ) -> ev.Information:
-        """As :class:`PerCall`'s, with lam None: the kept factors stand for it. ``rows``: a
-        single item's candidates' (rows, prior, p0) of :meth:`candidate_set`, if kept."""
+        """As `PerCall`'s, with lam None: the kept factors stand for it. ``rows``: a
+        single item's candidates' (rows, prior, p0) of `candidate_set`, if kept."""
         b = cand.shape[0]
         if b == 1:
             if rows is not None:
@@ -688,7 +688,7 @@ class KeptTables(PerCall):
 
     # --- outputs ---------------------------------------------------------------------
     def std(self, prior, n_obs, token, t_star, chol, noise=True):
-        """The std band (B, T, N) (``noise``: :meth:`FittedPrior.std_band`'s) of predictions
+        """The std band (B, T, N) (``noise``: `FittedPrior.std_band`'s) of predictions
         whose factors are the kept ones of
         (T', t*, ``token``): one band per distinct t*, formed when first asked for and kept
         beside the factors (a batch of B predictions costs its distinct t* values, and a

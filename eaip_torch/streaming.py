@@ -1,20 +1,22 @@
 """Frame-by-frame prediction at control rate (paper eqs 5, 9-14, 17-19, as a stream).
 
 A robot that works with a person calls its model at the camera's rate (say 30 Hz) while the
-person moves. :meth:`InteractionPrimitive.predict` redoes the whole observation every call; a
-:class:`StreamingPredictor` keeps two running summaries instead and updates each with the new
-frame only, so a call costs the same at frame 5 as at frame 5000 and its memory does not grow:
+person moves. [`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict]
+redoes the whole observation every call; a
+[`StreamingPredictor`][eaip_torch.streaming.StreamingPredictor] keeps two running summaries instead
+and updates each with the new frame only, so a call costs the same at frame 5 as at frame 5000 and
+its memory does not grow:
 
 * **Phase (eq 5).** The last row D[k, :] of the open-end DTW between the frames so far and the
   reference (T values). A new frame adds one row: O(T) work (see
-  :func:`eaip_torch.phase._dtw_extend`). The phase and t* are those :func:`estimate_phase`
+  `_dtw_extend`). The phase and t* are those [`estimate_phase`][eaip_torch.phase.estimate_phase]
   gives on all frames so far, with the model's ``phase_features``, ``phase_normalize`` and
   ``phase_rate_weight``. The likelihood refinement of t* (``phase_refine``) re-places every
   past frame, which a stream cannot do in O(1); it is not applied here.
 * **Posterior (eqs 9-14, 17-19).** The information that the frames carry about the latent
   coordinates z of the prior theta = mu + F z (r = S dimensions, see
-  :func:`eaip_torch.gaussian.condition_latent`): Lambda = sum_k W_k^T W_k / sigma^2 and
-  eta = sum_k W_k^T r_k / sigma^2 over the frames' rows W_k = H_k F and residuals r_k. A new
+  [`condition_latent`][eaip_torch.gaussian.condition_latent]): Lambda = sum_k W_k^T W_k / sigma^2
+  and eta = sum_k W_k^T r_k / sigma^2 over the frames' rows W_k = H_k F and residuals r_k. A new
   frame adds its n rows: O(n r^2). The posterior precision is C = I + Lambda (+ the e* rows).
 
 **Where a frame is placed.** Each frame's rows are built once, when it arrives, at the
@@ -22,31 +24,35 @@ reference index its arrival implies: frame 0 at the reference's first frame (the
 tied there), and frame k > 0 at t*_k - 1, the end of the open-end DTW match of frames 0 ... k,
 i.e. the reference frame that frame k is aligned with at that moment. The placement is then
 fixed: later frames never move it. This is what makes the update O(1) per frame, and it is the
-one way the result differs from :meth:`InteractionPrimitive.predict`, which spreads all T'
-frames evenly over 1 ... t* of the final estimate. Given the same placements, the two are the
-same conditioning: the stream's posterior equals :func:`condition_latent` (and the dense
-:func:`condition_gaussian`) on all frames at once, to rounding.
+one way the result differs from
+[`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict], which spreads
+all T' frames evenly over 1 ... t* of the final estimate. Given the same placements, the two are the
+same conditioning: the stream's posterior equals
+[`condition_latent`][eaip_torch.gaussian.condition_latent] (and the dense
+[`condition_gaussian`][eaip_torch.gaussian.condition_gaussian]) on all frames at once, to rounding.
 
 **Which fit a stream uses.** A stream keeps the fitted state (``model.prior``) that was
-current when it was made or last :meth:`~StreamingPredictor.reset`: a refit of the model
-meanwhile does not touch the movement in progress (it is predicted whole from the old fit),
-and the next :meth:`~StreamingPredictor.reset` starts the next movement on the new fit.
+current when it was made or last [`reset`][eaip_torch.streaming.StreamingPredictor.reset]: a refit
+of the model meanwhile does not touch the movement in progress (it is predicted whole from the old
+fit), and the next [`reset`][eaip_torch.streaming.StreamingPredictor.reset] starts the next movement
+on the new fit.
 
-**Via-points and the robot's own state.** Standing via-points (:meth:`~StreamingPredictor.add_via`,
-:meth:`~StreamingPredictor.remove_via`) are positions of given DoFs at given steps of the
-predicted trajectory that every prediction of the stream passes through, as in
-:meth:`Prediction.condition`; they may be added or removed between any two frames. Their
-information is formed once, when first needed after a change, and added at prediction time.
-The robot's measured joint state (``observe(frame, robot=q)``) is its executed prefix: at
-frame 0 it becomes the robot DoFs' start (unless ``start`` was given), and at frame k > 0 it
-is placed where the partner's frame k is placed, as position rows of the robot DoFs, so the
-prediction continues from where the robot actually is. Both add r x r information, O(n r^2)
+**Via-points and the robot's own state.** Standing via-points
+([`add_via`][eaip_torch.streaming.StreamingPredictor.add_via],
+[`remove_via`][eaip_torch.streaming.StreamingPredictor.remove_via]) are positions of given DoFs at
+given steps of the predicted trajectory that every prediction of the stream passes through, as in
+[`Prediction.condition`][eaip_torch.primitives.Prediction.condition]; they may be added or removed
+between any two frames. Their information is formed once, when first needed after a change, and
+added at prediction time. The robot's measured joint state (``observe(frame, robot=q)``) is its
+executed prefix: at frame 0 it becomes the robot DoFs' start (unless ``start`` was given), and at
+frame k > 0 it is placed where the partner's frame k is placed, as position rows of the robot DoFs,
+so the prediction continues from where the robot actually is. Both add r x r information, O(n r^2)
 per frame, and keep the state flat in the number of frames.
 
 Only the position-space observation model (``obs_space="position"``, the default) streams:
 the forcing-space model needs second derivatives of the observation over a window. For an EaIP
 the e* rows are added at prediction time, relinearised ``env_iterations`` times exactly as
-:meth:`InteractionPrimitive.predict` does.
+[`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict] does.
 
 A 30 Hz control loop (one intra-op thread keeps the latency steady: at these sizes threads
 only add synchronisation, and they stall when the machine is busy)::
@@ -80,28 +86,31 @@ class StreamingPredictor:
     """Predict from a stream of frames of the partner's DoFs, one frame at a time.
 
     Args:
-        model: a fitted :class:`InteractionPrimitive` or :class:`EnvironmentAdaptiveIP` with
+        model: a fitted [`InteractionPrimitive`][eaip_torch.primitives.InteractionPrimitive] or
+            [`EnvironmentAdaptiveIP`][eaip_torch.primitives.EnvironmentAdaptiveIP] with
             ``obs_space="position"``.
         env: e* of shape (k,) (a number where k = 1), required by an EaIP (fixed for the
             stream), ignored by an IP.
         start: optional (N,) start positions of every DoF in original units; by default the
             observed DoFs start at their first frame and the others at the demonstrations'
             mean start (or at the robot's measured state at frame 0), as in
-            :meth:`InteractionPrimitive.predict`.
+            [`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict].
         robot_dofs: the DoFs whose measured state ``observe(frame, robot=...)`` takes; by
             default every DoF that is not observed.
         robot_noise_var: the noise variance of that measured state, relative to each DoF's
             variance; by default the model's ``noise_var``.
 
-    Per frame, :meth:`observe` costs O(T + n r^2) and :meth:`predict` O(r^3 + T N r); the state
-    is O(T + r^2) whatever the number of frames. The stream uses the model's fit as it was at
-    construction or the last :meth:`reset` (see the module docstring).
+    Per frame, [`observe`][eaip_torch.streaming.StreamingPredictor.observe] costs O(T + n r^2) and
+    [`predict`][eaip_torch.streaming.StreamingPredictor.predict] O(r^3 + T N r); the state is O(T +
+    r^2) whatever the number of frames. The stream uses the model's fit as it was at construction or
+    the last [`reset`][eaip_torch.streaming.StreamingPredictor.reset] (see the module docstring).
 
-    What the stream is given (``env``, ``start``, :meth:`add_via`'s values) is copied: editing
-    the caller's tensors afterwards changes nothing. Frames, the robot's state, ``start`` and
-    via-point values far outside the demonstrations' range warn or are refused as the model's
-    ``plausible_range`` and ``strict_inputs`` say, naming the argument and the DoF; a
-    via-point that contradicts a standing one at the same step and DoF is refused.
+    What the stream is given (``env``, ``start``,
+    [`add_via`][eaip_torch.streaming.StreamingPredictor.add_via]'s values) is copied: editing the
+    caller's tensors afterwards changes nothing. Frames, the robot's state, ``start`` and via-point
+    values far outside the demonstrations' range warn or are refused as the model's
+    ``plausible_range`` and ``strict_inputs`` say, naming the argument and the DoF; a via-point that
+    contradicts a standing one at the same step and DoF is refused.
     """
 
     def __init__(
@@ -214,8 +223,10 @@ class StreamingPredictor:
 
     # --- state ------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget every frame: the next :meth:`observe` starts a new movement, on the model's
-        current fit. Standing via-points stay (:meth:`clear_vias` drops them)."""
+        """Forget every frame: the next [`observe`][eaip_torch.streaming.StreamingPredictor.observe]
+        starts a new movement, on the model's
+        current fit. Standing via-points stay
+        ([`clear_vias`][eaip_torch.streaming.StreamingPredictor.clear_vias] drops them)."""
         prior = self.model.prior
         for h, (t, _, _, _) in getattr(self, "_vias", {}).items():
             if int(t.max()) >= prior.length:
@@ -249,7 +260,8 @@ class StreamingPredictor:
 
     @property
     def n_frames(self) -> int:
-        """Frames observed since construction or the last :meth:`reset`."""
+        """Frames observed since construction or the last
+        [`reset`][eaip_torch.streaming.StreamingPredictor.reset]."""
         return self._n
 
     @property
@@ -306,7 +318,7 @@ class StreamingPredictor:
         """Ingest one frame (n,) of the observed DoFs in original units; returns ``self``.
 
         Updates the DTW row and t*, places the frame at its reference index (see the module
-        docstring) and adds its rows' information (:func:`eaip_torch.evidence.information`).
+        docstring) and adds its rows' information (`information`).
         ``robot``: optionally the robot's measured state (n_r,) of ``robot_dofs`` at this
         frame, in original units: at frame 0 the robot DoFs' start (unless ``start`` was
         given), later position rows of those DoFs at the frame's placement. An input that is
@@ -365,9 +377,11 @@ class StreamingPredictor:
     # --- standing via-points ------------------------------------------------------------
     def add_via(self, steps, values, dofs=None, noise_var: float = 1e-6) -> int:
         """A via-point (or several, one per step) that every prediction passes through until
-        it is removed: the arguments of :meth:`Prediction.condition` (``values`` (K, n) in
-        original units, or (n,) for an int step). Returns a handle for :meth:`remove_via`.
-        May be called before or between frames."""
+        it is removed: the arguments of
+        [`Prediction.condition`][eaip_torch.primitives.Prediction.condition] (``values`` (K, n) in
+        original units, or (n,) for an int step). Returns a handle for
+        [`remove_via`][eaip_torch.streaming.StreamingPredictor.remove_via]. May be called before or
+        between frames."""
         p = self._prior
         t, d, v, nv = cond.check_via(p, steps, values, dofs, noise_var, None)
         v = v.clone()  # the stream's own copy: it stays put whatever the caller does
@@ -381,7 +395,7 @@ class StreamingPredictor:
 
     def _check_agree(self, handle, old, new) -> None:
         """Refuse a via-point that contradicts standing via-point ``handle`` at a step and DoF
-        they share (see :meth:`Prediction.condition`)."""
+        they share (see [`Prediction.condition`][eaip_torch.primitives.Prediction.condition])."""
         (t1, d1, v1, nv1), (t2, d2, v2, nv2) = old, new
         scale = self._prior.scale
         for j2, dof in enumerate(d2):
@@ -401,7 +415,8 @@ class StreamingPredictor:
                         )
 
     def remove_via(self, handle: int) -> None:
-        """Drop the via-point(s) that :meth:`add_via` returned ``handle`` for."""
+        """Drop the via-point(s) that [`add_via`][eaip_torch.streaming.StreamingPredictor.add_via]
+        returned ``handle`` for."""
         if handle not in self._vias:
             raise ValueError(
                 f"handle {handle!r} names no standing via-point (have {sorted(self._vias)})"
@@ -422,7 +437,8 @@ class StreamingPredictor:
 
     @property
     def robot_dofs(self) -> list[int]:
-        """The DoFs whose measured state :meth:`observe` takes as ``robot``."""
+        """The DoFs whose measured state
+        [`observe`][eaip_torch.streaming.StreamingPredictor.observe] takes as ``robot``."""
         return list(self._robot_dofs)
 
     def _standing_information(self, now=None):
@@ -443,7 +459,7 @@ class StreamingPredictor:
         return self._via_info
 
     def _present_state(self, t_star: torch.Tensor):
-        """The continuation from the present (:mod:`eaip_torch.present`): the observed DoFs
+        """The continuation from the present (`eaip_torch.present`): the observed DoFs
         from the last frames as they were placed (``from_present``), the robot's DoFs from
         their state at the latest frame where it was given; or None."""
         prior = self._prior
@@ -462,9 +478,11 @@ class StreamingPredictor:
         return now
 
     def predict(self) -> Prediction:
-        """The prediction from every frame so far: a :class:`Prediction` with ``mean`` (T, N) in
+        """The prediction from every frame so far: a
+        [`Prediction`][eaip_torch.primitives.Prediction] with ``mean`` (T, N) in
         original units, ``std`` (T, N), ``phase`` and ``t_star`` (0-dim), ``posterior`` and
-        :meth:`~Prediction.sample`. Repeated calls without a new frame return the same object.
+        [`sample`][eaip_torch.primitives.Prediction.sample]. Repeated calls without a new frame
+        return the same object.
         """
         if self._n == 0:
             raise RuntimeError("StreamingPredictor.predict needs a frame first: call observe()")

@@ -1,8 +1,9 @@
 """Checks for extension authors: a test case that a user's environment likelihood subclasses.
 
-A likelihood p(e | theta) of your own (:class:`eaip_torch.EnvironmentLikelihood`) has the
-duties listed in that class's docstring. :class:`LikelihoodTestCase` checks each one that can
-be checked; subclass it in your test suite and say how to build your likelihood::
+A likelihood p(e | theta) of your own
+([`EnvironmentLikelihood`][eaip_torch.environment.EnvironmentLikelihood]) has the duties listed in
+that class's docstring. [`LikelihoodTestCase`][eaip_torch.testing.LikelihoodTestCase] checks each
+one that can be checked; subclass it in your test suite and say how to build your likelihood::
 
     from eaip_torch.testing import LikelihoodTestCase
 
@@ -19,7 +20,7 @@ with, standardised as the EaIP hands them over (e with zero mean and unit varian
 dimension); by default S = ``n_demos`` smooth random parameter vectors of d =
 ``n_dofs * (n_basis + 1)`` values and k = ``env_dim`` environment parameters that depend on
 them nonlinearly. Override ``make_data`` (or the class attributes) where your likelihood
-needs other data; :meth:`test_plugs_into_an_eaip` fits an EaIP of ``n_dofs`` DoFs and
+needs other data; `test_plugs_into_an_eaip` fits an EaIP of ``n_dofs`` DoFs and
 ``n_basis`` basis functions with it, whose theta has that d.
 """
 
@@ -87,10 +88,11 @@ def _rounding(model, n_obs: int, pred) -> float:
 class LikelihoodTestCase:
     """The duties of an environment likelihood, one test each (see the module docstring).
 
-    Subclass it and define :meth:`make_likelihood`; optionally override :meth:`make_data`,
-    the sizes (``n_demos``, ``n_dofs``, ``n_basis``, ``env_dim``, ``seed``) or
-    ``jacobian_tolerance`` (relative, for a custom ``linearize`` against central
-    differences of ``forward``)."""
+    Subclass it and define
+    [`make_likelihood`][eaip_torch.testing.LikelihoodTestCase.make_likelihood]; optionally override
+    [`make_data`][eaip_torch.testing.LikelihoodTestCase.make_data], the sizes (``n_demos``,
+    ``n_dofs``, ``n_basis``, ``env_dim``, ``seed``) or ``jacobian_tolerance`` (relative, for a
+    custom ``linearize`` against central differences of ``forward``)."""
 
     n_demos = 12
     n_dofs = 2

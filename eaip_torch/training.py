@@ -77,7 +77,8 @@ class HeldOutDataset(Dataset):
 
 
 class HeldOutDataModule(L.LightningDataModule):
-    """Serves held-out (fold, demo, observed length) triples of an :class:`ExperimentData`:
+    """Serves held-out (fold, demo, observed length) triples of an
+    [`ExperimentData`][eaip_torch.experiment.ExperimentData]:
     the toy study, the Baxter task or demonstrations read from NPZ files alike."""
 
     def __init__(
@@ -121,8 +122,8 @@ class HeldOutDataModule(L.LightningDataModule):
 
 def start_values(model: InteractionPrimitive, data: ExperimentData) -> dict:
     """``model.config`` with every "auto" (a noise level or cov_reg) replaced by the value
-    the closed-form search of :mod:`eaip_torch.noise` chooses on ``data.train``: the learner
-    starts from those, and its fold models fit without searching again."""
+    the closed-form search of [`eaip_torch.noise`][eaip_torch.noise] chooses on ``data.train``: the
+    learner starts from those, and its fold models fit without searching again."""
     base = copy.deepcopy(model.config)
     spec = base.get("env_likelihood") or {}
     if "auto" not in (base["noise_var"], spec.get("noise_var"), base["cov_reg"]):
@@ -141,9 +142,9 @@ class HyperparameterLearner(L.LightningModule):
     """Learns log sigma^2, log sigma_e^2 and log cov_reg of a model by held-out prediction.
 
     Args:
-        model: an unfitted :class:`InteractionPrimitive` / ``EnvironmentAdaptiveIP``; its
-            constructor values are the initial values, a noise level "auto" starting at what
-            the closed-form search chooses (:func:`start_values`).
+        model: an unfitted [`InteractionPrimitive`][eaip_torch.primitives.InteractionPrimitive] /
+            ``EnvironmentAdaptiveIP``; its constructor values are the initial values, a noise level
+            "auto" starting at what the closed-form search chooses (`start_values`).
         data: the demonstrations (``data.train``: demos, env, lengths, raw).
         learn: which of ``noise_var``, ``env_noise_var``, ``cov_reg`` are learned.
         objective: ``nll`` | ``mse`` | ``pose``; ``pose_loss(pred, true)`` is required for
@@ -218,7 +219,7 @@ class HyperparameterLearner(L.LightningModule):
     def _fold_prior(self, fold: int):
         """The fold model's fitted state with the current hyperparameters: the noise
         variances and the regularised columns carry gradients, and nothing is kept between
-        calls (a :class:`eaip_torch.strategy.PerCall` strategy). Every number a prediction of
+        calls (a `PerCall` strategy). Every number a prediction of
         the final model would form comes from this state through the same functions."""
         m = self.fold_models[fold]
         changes = {"noise_var": self.log_noise.exp(), "strategy": PerCall()}
@@ -230,9 +231,9 @@ class HyperparameterLearner(L.LightningModule):
 
     def held_out_prediction(self, fold: int, j: int, n_obs: int, prior=None):
         """(mean (1, T, N) in original units, chol (1, r, r), prior, the continuation from the
-        present (:mod:`eaip_torch.present`) or None) of held-out demonstration j
+        present (`eaip_torch.present`) or None) of held-out demonstration j
         of ``fold`` observed for ``n_obs`` raw frames, by the public prediction path: the
-        frames' and e*'s evidence terms through :func:`eaip_torch.engine.conditioned` (which
+        frames' and e*'s evidence terms through `conditioned` (which
         relinearises a nonlinear likelihood ``env_iterations`` times, as ``predict`` does),
         with t* fixed at what ``predict`` chooses under the initial values. With the current
         values it is ``predict`` of the model those values make (a test holds it so)."""
@@ -250,7 +251,8 @@ class HyperparameterLearner(L.LightningModule):
 
     def _held_out_loss(self, fold: int, j: int, n_obs: int, prior=None) -> torch.Tensor:
         """The objective of held-out demonstration j of ``fold`` observed for ``n_obs`` frames,
-        on :meth:`held_out_prediction`."""
+        on
+        [`held_out_prediction`][eaip_torch.training.HyperparameterLearner.held_out_prediction]."""
         mean, chol, prior, now = self.held_out_prediction(fold, j, n_obs, prior)
         tr = self.data.train
         if self.objective == "pose":
@@ -318,7 +320,7 @@ RESUMABLE_KEYS = ("trainer.max_epochs", "trainer.enable_progress_bar", "learner.
 def predictive_variance(prior, chol: torch.Tensor, now) -> torch.Tensor:
     """The predictive variance (B, T, N) in original units, as ``Prediction.std`` squared:
     the rollout's latent spread (continued from the present where ``now`` is not None, see
-    :func:`eaip_torch.present.band_variance`) plus the observation noise."""
+    `band_variance`) plus the observation noise."""
     var = prior.std_band(chol, noise=False).square()
     if now is not None:
         var = present.band_variance(prior, now, var, chol)
@@ -347,7 +349,7 @@ def _digest(data: ExperimentData) -> str:
 
 
 def config_differences(saved: dict, now: dict) -> list[str]:
-    """``key: saved -> now`` for every leaf that differs, except :data:`RESUMABLE_KEYS`."""
+    """``key: saved -> now`` for every leaf that differs, except `RESUMABLE_KEYS`."""
     a, b = _flatten(saved), _flatten(now)
     keys = sorted(set(a) | set(b))
     missing = "(absent)"
@@ -451,7 +453,7 @@ def fit_hyperparameters(
     is called with the logger, the callbacks and the two flags this learner needs
     (``reload_dataloaders_every_n_epochs=1``, ``num_sanity_val_steps=0``), and then
     ``max_epochs``, ``accelerator``, ``devices``, ``strategy`` and ``progress_bar`` here are
-    not used. Without a :class:`~lightning.pytorch.callbacks.ModelCheckpoint` among
+    not used. Without a `ModelCheckpoint` among
     ``callbacks``, one keeps ``out_dir/checkpoints/last.ckpt`` every epoch.
     """
     from pathlib import Path

@@ -12,17 +12,18 @@ Metrics per prediction, against the held-out demonstration:
 * ``position_rmse`` (m) and ``orientation_error`` (rad, mean geodesic angle), time-aligned;
 * ``peak_height``: the predicted gripper's highest point above the floor, beside the object's
   height and the demonstration's own peak;
-* covering success, :func:`covering_success`;
+* covering success, `covering_success`;
 * joint limits: position excess and speed ratio of the joint trajectory, executed over the
   duration implied by the estimated phase (``t*``). Pose-space predictions are first solved
   for joint angles by IK (an unreachable waypoint fails the limits check). Violations are
   flagged in the rows and warned about; ``clamp=True`` clamps positions into the limits (with
   a warning) before the remaining metrics are computed.
-* a gripper via-point (``gripper_via``, :class:`GripperVia`): each joint-space prediction is
+* a gripper via-point (``gripper_via``, `GripperVia`): each joint-space prediction is
   also conditioned so that the gripper passes a point (by default 5 cm further along the sweep
-  than where it ends), by :func:`eaip_torch.kinematics.gripper_via_points`; the ``via_*``
-  columns give the remaining distance, whether it converged and whether the conditioned
-  motion still covers the object.
+  than where it ends), by
+  [`gripper_via_points`][eaip_torch.kinematics.taskspace.gripper_via_points]; the ``via_*`` columns
+  give the remaining distance, whether it converged and whether the conditioned motion still covers
+  the object.
 
 Importing this module loads neither Hydra nor Lightning; matplotlib is imported by the figure
 functions only.
@@ -96,7 +97,7 @@ def robot_poses(robot: torch.Tensor, robot_space: str) -> tuple[torch.Tensor, to
 # --- covering success --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class CoveringResult:
-    """:func:`covering_success` of one gripper trajectory.
+    """`covering_success` of one gripper trajectory.
 
     Attributes:
         success: all three conditions hold.
@@ -177,7 +178,8 @@ def covering_success(
 class GripperVia:
     """A task-space via-point for every prediction of the protocol (config key
     ``task.gripper_via``): the left gripper is made to pass a point at ``step`` of the
-    predicted joint trajectory by :func:`eaip_torch.kinematics.gripper_via_points`.
+    predicted joint trajectory by
+    [`gripper_via_points`][eaip_torch.kinematics.taskspace.gripper_via_points].
 
     Attributes:
         step: step of the predicted trajectory (T steps; negative counts from the end, so -1
@@ -238,11 +240,12 @@ class GripperVia:
         """(target (3,), conditioned gripper path (T, 3), the ``via_*`` row entries) for one
         prediction of the task.
 
-        Joint-space predictions go through :func:`eaip_torch.kinematics.gripper_via_points`.
-        In pose space the gripper position is itself three DoFs (6-8), linear in theta, so
-        the via-point is one exact conditioning (``Prediction.condition``, with the noise
-        ``noise_std`` in every coordinate): 1 iteration, and no joint-limit excess
-        (``via_limit_excess`` NaN: the joints come from IK only when scored)."""
+        Joint-space predictions go through
+        [`gripper_via_points`][eaip_torch.kinematics.taskspace.gripper_via_points]. In pose space
+        the gripper position is itself three DoFs (6-8), linear in theta, so the via-point is one
+        exact conditioning (``Prediction.condition``, with the noise ``noise_std`` in every
+        coordinate): 1 iteration, and no joint-limit excess (``via_limit_excess`` NaN: the joints
+        come from IK only when scored)."""
         _check_space(robot_space)
         if robot_space == "joints":
             arm = BaxterLeftArm()
@@ -497,19 +500,20 @@ def evaluate_task(
     """The Section V protocol (module doc) for an IP and an EaIP built like ``model``.
 
     Args:
-        model: a model whose settings both models share (:func:`paired_models`); it is not
+        model: a model whose settings both models share (`paired_models`); it is not
             modified.
-        data: the covering task's :class:`BaxterData`.
+        data: the covering task's `BaxterData`.
         n_observed: raw partner frames observed before predicting (the paper: 50 = 1.5 s).
         models: which of "ip" and "eaip" to run.
         clamp: clamp predicted joint positions into the limits (with a warning).
         leave_one_out: also run the leave-one-out over the training demonstrations.
-        gripper_via: a task-space via-point (:class:`GripperVia`'s fields as a mapping, e.g.
+        gripper_via: a task-space via-point (`GripperVia`'s fields as a mapping, e.g.
             ``{"step": -1, "offset": [0, 0.05, 0]}``) every joint-space prediction is also
-            conditioned on (:func:`eaip_torch.kinematics.gripper_via_points`); its hit error,
-            convergence and the conditioned motion's covering success go into the rows as
-            ``via_*``. ``None``: none. In pose space it is one exact conditioning of the
-            position DoFs (:meth:`GripperVia.apply`).
+            conditioned on
+            ([`gripper_via_points`][eaip_torch.kinematics.taskspace.gripper_via_points]); its hit
+            error, convergence and the conditioned motion's covering success go into the rows as
+            ``via_*``. ``None``: none. In pose space it is one exact conditioning of the position
+            DoFs (`GripperVia.apply`).
         progress: show tqdm bars (the fits and predictions, the scoring; in pose space the
             IK) on stderr.
     """
@@ -855,13 +859,13 @@ def fig_gripper_via(results: TaskResults, data: BaxterData, out_dir, model: str 
 
 # --- harness entry point -----------------------------------------------------------------------
 def run_baxter_task(model: InteractionPrimitive, data, out_dir, **kwargs) -> TaskResults:
-    """Evaluate (:func:`evaluate_task`), print the peak table and write ``task_rows.csv``,
+    """Evaluate (`evaluate_task`), print the peak table and write ``task_rows.csv``,
     ``task_summary.json``, ``peak_table.txt`` and the Fig 6/7 PNGs into ``out_dir``; with a
-    ``gripper_via`` also print and write ``gripper_via.txt`` (:func:`gripper_via_table`) and
+    ``gripper_via`` also print and write ``gripper_via.txt`` (`gripper_via_table`) and
     ``fig_gripper_via.png``.
 
-    ``data`` is a :class:`BaxterData` or an ``ExperimentData`` holding one in
-    ``extras["baxter"]``; ``kwargs`` go to :func:`evaluate_task` (``figures=False`` skips
+    ``data`` is a `BaxterData` or an ``ExperimentData`` holding one in
+    ``extras["baxter"]``; ``kwargs`` go to `evaluate_task` (``figures=False`` skips
     the PNGs; ``progress=False`` the progress bars, shown by default)."""
     import csv
     import io

@@ -19,8 +19,8 @@ What is measured (medians of repeated runs, wall clock):
   on (T', t*) alone between calls (``model.clear_cache``): the headline is the steady state
   of a controller (tables warm), reported beside partners at six speeds cycled (t* changing
   every call) and a cold start (tables emptied before every call).
-* Streaming (:class:`eaip_torch.streaming.StreamingPredictor`): per-frame update and predict,
-  state size and time per frame after 10 ... 10^4 frames.
+* Streaming ([`StreamingPredictor`][eaip_torch.streaming.StreamingPredictor]): per-frame update and
+  predict, state size and time per frame after 10 ... 10^4 frames.
 * Batched throughput for B = 1 ... 4096 observations; on a GPU as well when there is one.
 * Peers, in the same run, every figure a ratio against them: (a) a literal numpy
   implementation of eqs 11-14 that inverts A explicitly (written below), and a literal

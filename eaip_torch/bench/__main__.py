@@ -1,4 +1,4 @@
-"""``python -m eaip_torch.bench``: see :mod:`eaip_torch.bench`."""
+"""``python -m eaip_torch.bench``: see `eaip_torch.bench`."""
 
 import sys
 

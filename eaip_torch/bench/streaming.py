@@ -1,4 +1,4 @@
-"""Benchmark section of the streaming predictor (entry point: :func:`run`)."""
+"""Benchmark section of the streaming predictor (entry point: `run`)."""
 
 from __future__ import annotations
 

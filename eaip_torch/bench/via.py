@@ -1,7 +1,7 @@
 """Streaming with via-points and the robot's own state, timed at Baxter size (issue 11).
 
 ``python -m eaip_torch.bench.via [--quick]`` prints the figures (one intra-op thread, as a
-controller runs); the full benchmark (``python -m eaip_torch.bench``) calls :func:`streaming`
+controller runs); the full benchmark (``python -m eaip_torch.bench``) calls `streaming`
 from its streaming section and records the same dict under ``streaming.via``.
 
 What is timed, per new frame, round-robin with a rotating start (``interleaved(...,
@@ -29,7 +29,7 @@ GOAL = 3e-4  # s: the per-frame target of the streaming update
 
 def streaming(model, prob, reps: int) -> dict:
     """Per-frame medians (s) of the streaming variants above, for a fitted Baxter-size
-    ``model`` of ``prob`` (:func:`eaip_torch.bench.problems.synthetic_problem`)."""
+    ``model`` of ``prob`` (`synthetic_problem`)."""
     import torch
 
     from eaip_torch.streaming import StreamingPredictor

@@ -3,12 +3,12 @@
 The sections, in the order they run (each a function of one shared ``ctx`` dict; the Baxter
 headline adds the problem, its models and observation to it):
 
-* :func:`eaip_torch.bench.headline.headline` -- the Baxter-size stages and end to end;
-* :mod:`eaip_torch.bench.versus` -- the peers: literal eqs 11-14, dtaidistance, movement_primitives;
-* :func:`eaip_torch.bench.streaming.run` -- the streaming predictor;
-* :func:`eaip_torch.bench.headline.toy_size` -- the paper's toy size;
-* :mod:`eaip_torch.bench.batched` -- batched throughput, and on a GPU when there is one;
-* :func:`eaip_torch.bench.sweeps.run` -- sweeps over T', S, M and the DoFs.
+* `headline` -- the Baxter-size stages and end to end;
+* `eaip_torch.bench.versus` -- the peers: literal eqs 11-14, dtaidistance, movement_primitives;
+* `run` -- the streaming predictor;
+* `toy_size` -- the paper's toy size;
+* `eaip_torch.bench.batched` -- batched throughput, and on a GPU when there is one;
+* `run` -- sweeps over T', S, M and the DoFs.
 """
 
 from __future__ import annotations

@@ -6,12 +6,12 @@
 
 A run folder may come from someone else, so nothing in it names code to run: the model is read
 with ``torch.load(weights_only=True)`` and its likelihood from the registry
-(:func:`eaip_torch.register_likelihood`), and the data are rebuilt from ``config_resolved.json``
-beside the checkpoint only by one of the package's own data builders
-(:data:`eaip_torch.runner.DATA_SOURCES`), its arguments checked against the builder's signature.
-A tampered file is refused, and so is a record that would build more than ``max_data_mb`` MB
-of data (default 1024). metrics.csv and metrics.json are written into this evaluation's run
-directory. A ``checkpoint=`` path may hold ``=`` and ``,`` (as sweep job folders do).
+([`register_likelihood`][eaip_torch.environment.register_likelihood]), and the data are rebuilt from
+``config_resolved.json`` beside the checkpoint only by one of the package's own data builders
+(`DATA_SOURCES`), its arguments checked against the builder's signature. A tampered file is refused,
+and so is a record that would build more than ``max_data_mb`` MB of data (default 1024). metrics.csv
+and metrics.json are written into this evaluation's run directory. A ``checkpoint=`` path may hold
+``=`` and ``,`` (as sweep job folders do).
 
 A model with a likelihood of your own needs its class registered in this process: name the
 modules that register it with ``imports``, and they are imported before the checkpoint is read
@@ -78,7 +78,8 @@ def read_record(path: Path) -> dict:
 
 def import_user_modules(names) -> list[str]:
     """Import the modules ``imports`` names (each registers a likelihood class, see
-    :func:`eaip_torch.register_likelihood`): a config error naming the entry otherwise."""
+    [`register_likelihood`][eaip_torch.environment.register_likelihood]): a config error naming the
+    entry otherwise."""
     if names is None:
         return []
     if isinstance(names, str) or not hasattr(names, "__iter__"):

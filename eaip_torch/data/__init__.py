@@ -1,4 +1,5 @@
-"""Demonstration data: the toy study's generator, the :class:`Recording` schema and its NPZ,
+"""Demonstration data: the toy study's generator, the
+[`Recording`][eaip_torch.data.recordings.Recording] schema and its NPZ,
 CSV and ROS bag files."""
 
 from .recordings import (

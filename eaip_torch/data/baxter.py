@@ -32,7 +32,7 @@ smooth speed plateau, so the joint speeds stay below their limits. The first 50 
 height, as in the paper. Kinect-like i.i.d. tracking noise (``noise_std``, default 1.5 cm) is
 added to the hands only; ``BaxterData.clean_human`` keeps them without it.
 
-The joint trajectories come from inverse kinematics of the gripper path (:func:`solve_path_ik`),
+The joint trajectories come from inverse kinematics of the gripper path (`solve_path_ik`),
 solved frame by frame for all demonstrations in one batch, each frame warm-started from the
 previous one (the start configuration is refined once from a fixed elbow-up posture and
 cached). Every waypoint must converge and every trajectory must stay within the joint
@@ -125,16 +125,17 @@ class BaxterData:
     """Demonstrations of the covering task (see the module doc).
 
     Attributes:
-        train, test, novel: :class:`Recording` s time-scaled to ``length`` frames: human
-            (S, T, 6) hands, robot (S, T, 7) joint angles or (S, T, 6) gripper pose features
-            (``robot_space``), env (S, 1) object height. ``test`` may be empty (None).
+        train, test, novel: [`Recording`][eaip_torch.data.recordings.Recording] s time-scaled to
+            ``length`` frames: human (S, T, 6) hands, robot (S, T, 7) joint angles or (S, T, 6)
+            gripper pose features (``robot_space``), env (S, 1) object height. ``test`` may be empty
+            (None).
         raw_train, raw_test, raw_novel: the same demonstrations at their raw 30 Hz length,
             each (R_i, 6 + n_r): human DoFs then robot DoFs.
         lengths_train, lengths_test, lengths_novel: (S,) raw frame counts R_i.
         joints_train, joints_test, joints_novel: (S, T, 7) joint trajectories (time-scaled),
             whatever ``robot_space`` is (the pose-space evaluation scores against them).
         labels_*: the object of each demonstration.
-        objects: every object's :class:`ObjectGeometry`, by name.
+        objects: every object's `ObjectGeometry`, by name.
         robot_space: "joints" or "pose".
         clean_human_*: (S, T, 6) the hands without tracking noise (time-scaled).
     """
@@ -448,7 +449,7 @@ def gripper_pose_features(position: torch.Tensor, rotation: torch.Tensor) -> tor
     The paper learned "the imaginary axes of gripper orientation Quaternions" (Section V);
     that needs the real part w to keep one sign. A down-pointing gripper has w ~ 0 in the base
     frame, where q and -q swap and the imaginary part jumps, so the quaternion here is that of
-    the orientation relative to :func:`reference_rotation`, R = R_ref R_rel, with w >= 0:
+    the orientation relative to `reference_rotation`, R = R_ref R_rel, with w >= 0:
     the sweep's orientations lie within ~40 degrees of it, far from the flip."""
     rel = reference_rotation().to(rotation).transpose(-1, -2) @ rotation
     quat = pk.matrix_to_quaternion(rel)
@@ -457,7 +458,7 @@ def gripper_pose_features(position: torch.Tensor, rotation: torch.Tensor) -> tor
 
 
 def pose_features_to_rotation(features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inverse of :func:`gripper_pose_features`: (..., 6) -> positions (..., 3) and rotations
+    """Inverse of `gripper_pose_features`: (..., 6) -> positions (..., 3) and rotations
     (..., 3, 3). A predicted imaginary part need not have norm <= 1; it is projected back
     onto the unit quaternions with w >= 0."""
     vec = features[..., 3:]
@@ -645,16 +646,16 @@ def _stack(items: list[torch.Tensor], n: int, length: int) -> torch.Tensor:
 
 
 def to_experiment_data(data: BaxterData):
-    """The lead harness's :class:`eaip_torch.experiment.ExperimentData` of a data set.
+    """The lead harness's [`ExperimentData`][eaip_torch.experiment.ExperimentData] of a data set.
 
     DoFs: the 6 hand coordinates (observed), then the robot's 7 joint angles or 6 pose
     features. ``test`` holds the extra held-out demonstrations (``n_test_per_object``), or the
     training ones (in-sample) when there are none; ``extras["baxter"]`` is the
-    :class:`BaxterData` (the task's own evaluation, :mod:`eaip_torch.baxter.task`, needs its
+    `BaxterData` (the task's own evaluation, `eaip_torch.baxter.task`, needs its
     geometry and joint trajectories), ``extras["clean_<split>"]`` the demonstrations
     without tracking noise, the truth to score against, and in joint space
     ``extras["pose_loss"]`` the differentiable FK loss
-    :func:`eaip_torch.kinematics.robot_pose_loss`."""
+    [`robot_pose_loss`][eaip_torch.kinematics.baxter.robot_pose_loss]."""
     from ..experiment import ExperimentData, Split
 
     def split(rec, raw, lengths, labels):
@@ -708,7 +709,7 @@ def baxter_experiment_data(
     robot_space: str = "joints",
     progress: bool = True,
 ):
-    """:func:`make_baxter_data` as :class:`eaip_torch.experiment.ExperimentData` (the Hydra
+    """`make_baxter_data` as [`ExperimentData`][eaip_torch.experiment.ExperimentData] (the Hydra
     ``data=baxter`` target). Hydra passes DictConfig / ListConfig; they are read as plain
     mappings and sequences."""
     data = make_baxter_data(

@@ -1,4 +1,5 @@
-"""Real demonstration recordings: the :class:`Recording` schema and its NPZ, CSV and ROS bag files.
+"""Real demonstration recordings: the [`Recording`][eaip_torch.data.recordings.Recording] schema and
+its NPZ, CSV and ROS bag files.
 
 A recording holds S demonstrations of one human-robot task, each time-scaled to a common length of
 T frames (the paper time-scales every demonstration this way before fitting, Section III-B):
@@ -23,13 +24,15 @@ differ; ``dt`` is then the mean interval, ``mean(durations) / (T - 1)``.
 
 File formats
 ------------
-**NPZ** (:func:`load_npz`, :func:`save_npz`): one ``.npz`` archive holding the float64 arrays
+**NPZ** ([`load_npz`][eaip_torch.data.recordings.load_npz],
+[`save_npz`][eaip_torch.data.recordings.save_npz]): one ``.npz`` archive holding the float64 arrays
 ``human`` (S, T, n_h), ``robot`` (S, T, n_r), ``env`` (S, k), ``dt`` (0-d), optional ``durations``
 (S,), and the unicode string arrays ``human_names``, ``robot_names``, ``env_names``. It is read with
-``allow_pickle=False``: an archive holding object arrays is refused, never unpickled. Other keys
-are ignored.
+``allow_pickle=False``: an archive holding object arrays is refused, never unpickled. Other keys are
+ignored.
 
-**CSV folder** (:func:`load_csv`, :func:`save_csv`)::
+**CSV folder** ([`load_csv`][eaip_torch.data.recordings.load_csv],
+[`save_csv`][eaip_torch.data.recordings.save_csv])::
 
     folder/meta.json     {"format": "eaip_torch.csv", "version": 1, "dt": 0.05,
                           "human_names": [...], "robot_names": [...],
@@ -44,13 +47,15 @@ in its entry of ``demos``) replaces the folder's for its rows. ``duration`` is o
 to the span of ``t``; given, it must agree with that span to 1.5 frame intervals, so a file cut
 short (or one with rows beyond its duration) is refused, never stretched to ``duration``.
 Demonstrations may have different numbers of rows: the reader time-scales each one to ``length``
-frames (default: the median number of rows, rounded) with :func:`eaip_torch.dmp.resample`, which
-keeps its first and last row. Every ``.csv`` file beside a listed one must be listed too: a file
-that ``meta.json`` does not name has no ``env`` row, and it is refused with its name rather than
-left out of the recording. :func:`save_csv` writes each demonstration's rows at its own interval
-``duration / (T - 1)`` (with its ``dt`` in its entry when that differs from the folder's).
+frames (default: the median number of rows, rounded) with [`resample`][eaip_torch.dmp.resample],
+which keeps its first and last row. Every ``.csv`` file beside a listed one must be listed too: a
+file that ``meta.json`` does not name has no ``env`` row, and it is refused with its name rather
+than left out of the recording. [`save_csv`][eaip_torch.data.recordings.save_csv] writes each
+demonstration's rows at its own interval ``duration / (T - 1)`` (with its ``dt`` in its entry when
+that differs from the folder's).
 
-**ROS bags** (:func:`read_rosbag`, :func:`write_rosbag`; needs ``pip install eaip_torch[ros]``):
+**ROS bags** ([`read_rosbag`][eaip_torch.data.recordings.read_rosbag],
+[`write_rosbag`][eaip_torch.data.recordings.write_rosbag]; needs ``pip install eaip_torch[ros]``):
 one bag per demonstration, ROS 2 (sqlite3 or mcap folder) or ROS 1 (``.bag`` file, in any case:
 ``demo.BAG`` too), read with the pure-Python ``rosbags`` library; no ROS install is needed. A folder
 of bags is read one level deep: a subfolder that is not itself a bag but holds bags is an error
@@ -74,7 +79,7 @@ The streams are synchronised on their header stamps: each one is linearly interp
 ``round(overlap * rate) + 1`` evenly spaced times (about ``1 / rate`` apart) spanning the interval
 in which every stream has data; that interval's length is the demonstration's duration. The
 demonstrations are then time-scaled to ``length`` frames (default: the median grid length) with
-:func:`eaip_torch.dmp.resample`.
+[`resample`][eaip_torch.dmp.resample].
 
 Every reader raises a ValueError naming the file and the problem for a bad file: a missing key or
 topic (listing those that are there), a wrong shape, mismatched lengths, NaN or inf, streams that
@@ -195,7 +200,8 @@ class Recording:
 
     @property
     def n_human(self) -> int:
-        """Number of human DoFs n_h; they come first in :meth:`demos`."""
+        """Number of human DoFs n_h; they come first in
+        [`demos`][eaip_torch.data.recordings.Recording.demos]."""
         return self.human.shape[-1]
 
     @property
@@ -282,7 +288,8 @@ def save_npz(recording: Recording, path: str | os.PathLike, *, overwrite: bool =
 
 
 def load_npz(path: str | os.PathLike) -> Recording:
-    """Read a :class:`Recording` from an NPZ archive written by :func:`save_npz` (or by hand)."""
+    """Read a [`Recording`][eaip_torch.data.recordings.Recording] from an NPZ archive written by
+    [`save_npz`][eaip_torch.data.recordings.save_npz] (or by hand)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"NPZ file {path} does not exist")
@@ -652,7 +659,7 @@ def _holds_bags(path: Path) -> bool:
 def _bag_paths(paths, skip_incomplete: bool = False) -> list[Path]:
     """One path per demonstration; a folder that is not itself a ROS 2 bag lists its bags.
 
-    An incomplete bag (see :func:`_incomplete_bag`) is an error naming it, or with
+    An incomplete bag (see `_incomplete_bag`) is an error naming it, or with
     ``skip_incomplete`` a warning that lists every one skipped."""
     if isinstance(paths, str | os.PathLike):
         path = Path(paths)
@@ -715,7 +722,8 @@ def read_rosbag(
     use_header_stamps: bool = True,
     skip_incomplete: bool = False,
 ) -> Recording:
-    """Read one demonstration per ROS bag into a :class:`Recording` (topics in the module doc).
+    """Read one demonstration per ROS bag into a [`Recording`][eaip_torch.data.recordings.Recording]
+    (topics in the module doc).
 
     Args:
         paths: bag paths (ROS 2 bag folders or ROS 1 ``.bag`` files) in demonstration order, or one

@@ -1,6 +1,6 @@
 """A toy variant in which the environment relates nonlinearly to the motion.
 
-As in :mod:`eaip_torch.data.toy`, a 2-D trajectory (X, Y in px) passes over a rectangular
+As in `eaip_torch.data.toy`, a 2-D trajectory (X, Y in px) passes over a rectangular
 object, but the object now has two environment parameters, e = (height h, width w), and is
 centred at x_c = 450 px. They shape the motion as follows:
 
@@ -18,10 +18,10 @@ but the peak is a saturating function of the product h w: h(theta) = (h, w) is a
 function of the DMP parameters theta, and no linear regression e = theta w_e + b can recover h
 (on the default 3 x 3 training grid, the best affine fit of the peak in (h, w) misses by 11 px
 on average and 26 px at worst). Training objects are a grid of heights x widths;
-:data:`INSIDE_OBJECTS` are new objects inside the grid's range, :data:`OUTSIDE_OBJECTS` far
+`INSIDE_OBJECTS` are new objects inside the grid's range, `OUTSIDE_OBJECTS` far
 outside it.
 
-Speed, warp and start/end variation follow :func:`eaip_torch.data.toy.toy_trajectory`, and
+Speed, warp and start/end variation follow `toy_trajectory`, and
 samples are time-scaled to a common length as there.
 """
 
@@ -124,10 +124,10 @@ def toy_nonlinear_experiment_data(
     novel: dict | None = None,
     n_novel_per_object: int = 3,
 ) -> ExperimentData:
-    """The nonlinear toy as :class:`eaip_torch.experiment.ExperimentData`.
+    """The nonlinear toy as [`ExperimentData`][eaip_torch.experiment.ExperimentData].
 
     Training and test samples cover the grid ``heights`` x ``widths``; the ``novel`` split
-    (default :data:`OUTSIDE_OBJECTS`; pass :data:`INSIDE_OBJECTS` for new objects inside the
+    (default `OUTSIDE_OBJECTS`; pass `INSIDE_OBJECTS` for new objects inside the
     grid) maps names to (height, width). ``env`` is (S, 2) = (height, width) in px;
     ``objects`` maps each training object to its height (as the toy's plots expect) and
     ``extras["env"]`` to its (height, width).

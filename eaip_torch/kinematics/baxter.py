@@ -303,7 +303,8 @@ class BaxterLeftArm:
         """Gripper position (..., 3) and its Jacobian (..., 3, 7) w.r.t. the joint angles
         ``q`` (..., 7), from one pass of the chain (base frame, m and m/rad).
 
-        The Jacobian is the linear-velocity part of :meth:`jacobian`: d position / d q."""
+        The Jacobian is the linear-velocity part of
+        [`jacobian`][eaip_torch.kinematics.baxter.BaxterLeftArm.jacobian]: d position / d q."""
         q = self._joints(q)
         jac, pose = _chain(q.dtype, q.device).jacobian(q.reshape(-1, N_JOINTS), ret_eef_pose=True)
         batch = q.shape[:-1]
@@ -581,8 +582,8 @@ def robot_pose_loss(
     """Differentiable FK pose loss of trajectories in the model's DoF layout (..., T, N).
 
     The robot's joint angles are ``pred[..., robot_dofs]`` (default: DoFs 6-12, after the six
-    hand coordinates); the loss is :func:`eaip_torch.kinematics.pose_loss` of them: per
-    trajectory, the mean over T of |p_pred - p_true|^2 + orientation_weight (3 - tr(R_pred^T
+    hand coordinates); the loss is [`pose_loss`][eaip_torch.kinematics.baxter.pose_loss] of them:
+    per trajectory, the mean over T of |p_pred - p_true|^2 + orientation_weight (3 - tr(R_pred^T
     R_true)). Gradients flow to ``pred`` (and ``target``)."""
     pred = torch.as_tensor(pred)
     target = torch.as_tensor(target)

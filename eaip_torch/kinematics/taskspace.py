@@ -24,7 +24,8 @@ spread.
 
 A target the arm cannot reach (outside its workspace, or one that fights the partner's
 evidence harder than the noise allows) is never silently accepted: the result says it did not
-converge and gives the distance that remains (:class:`GripperViaResult`).
+converge and gives the distance that remains
+([`GripperViaResult`][eaip_torch.kinematics.taskspace.GripperViaResult]).
 """
 
 from __future__ import annotations
@@ -48,11 +49,12 @@ _LINE_SEARCH = 20  # step lengths tried per round: 1, 1/2, ..., 2^-19
 
 @dataclass(frozen=True)
 class GripperViaResult:
-    """The outcome of :func:`gripper_via_points` for a prediction of batch shape (...)
+    """The outcome of [`gripper_via_points`][eaip_torch.kinematics.taskspace.gripper_via_points] for
+    a prediction of batch shape (...)
     (empty for an unbatched one) and K targets.
 
     Attributes:
-        prediction: the conditioned :class:`~eaip_torch.primitives.Prediction` (the original
+        prediction: the conditioned [`Prediction`][eaip_torch.primitives.Prediction] (the original
             one's partner frames and e*, plus the linearised targets at the last
             linearisation point).
         converged: (...,) the iteration settled and every target is within ``tolerance``.
@@ -187,7 +189,7 @@ def gripper_via_points(
     ``targets`` at ``steps`` (iterated linearisation of the FK; see the module doc).
 
     Args:
-        prediction: a :class:`~eaip_torch.primitives.Prediction` (unbatched, or batched over
+        prediction: a [`Prediction`][eaip_torch.primitives.Prediction] (unbatched, or batched over
             B) whose ``joint_dofs`` are the arm's joint angles (rad).
         steps: an int or K step indices of the predicted trajectory (1 ... T - 1; negative
             ones count from the end, so -1 is the goal). Step 0 is refused: the prediction
@@ -203,10 +205,12 @@ def gripper_via_points(
         max_iterations: most linearise-and-condition rounds.
         step_tolerance: the iteration has settled once no joint angle at the steps moves by
             more than this (rad) in a round.
-        arm: the kinematics (default: a float64 :class:`BaxterLeftArm`).
+        arm: the kinematics (default: a float64
+            [`BaxterLeftArm`][eaip_torch.kinematics.baxter.BaxterLeftArm]).
 
     Returns:
-        :class:`GripperViaResult`: the conditioned prediction, whether it converged and the
+        [`GripperViaResult`][eaip_torch.kinematics.taskspace.GripperViaResult]: the conditioned
+            prediction, whether it converged and the
         distance that remains at each target.
 
     Targets far outside the gripper's positions over the demonstrations (its path along the
