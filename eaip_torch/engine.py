@@ -621,7 +621,13 @@ class FittedPrior:
         """(B, T, N) std of every DoF from precision factors chol (B, r, r) of the latent
         posterior, C = L L^T: the rollout's posterior spread sqrt(g_t^T C^-1 g_t), g_t the
         rows of (H F)^T in original units (J Sigma_theta J^T, J the rollout's Jacobian), plus,
-        with ``noise`` (the predictive band), the observation noise noise_var scale^2."""
+        with ``noise`` (the predictive band), the observation noise noise_var scale^2: the
+        square root of :meth:`band_variance`."""
+        return self.band_variance(chol, noise).sqrt()
+
+    def band_variance(self, chol: torch.Tensor, noise: bool = True) -> torch.Tensor:
+        """(B, T, N) the variance whose square root :meth:`std_band` is (differentiable
+        where the spread is 0, as at the fixed start, which its square root is not)."""
         b, r = chol.shape[0], chol.shape[-1]
         tn = self.length * self.n_dofs
         if b < _STD_PAIRS_MIN_BATCH or tn * r * (r + 1) * 4 > _STD_PAIRS_BYTES:
@@ -642,7 +648,7 @@ class FittedPrior:
         var = var.reshape(-1, self.length, self.n_dofs)
         if noise:
             var = var + self.noise_var * self.scale**2
-        return var.sqrt()
+        return var
 
     def std_pairs(self):
         """(pairs (T N, r (r + 1) / 2), iu): g_ta g_tb over the upper triangle iu of r x r,

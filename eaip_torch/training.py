@@ -321,7 +321,7 @@ def predictive_variance(prior, chol: torch.Tensor, now) -> torch.Tensor:
     """The predictive variance (B, T, N) in original units, as ``Prediction.std`` squared:
     the rollout's latent spread (continued from the present where ``now`` is not None, see
     `band_variance`) plus the observation noise."""
-    var = prior.std_band(chol, noise=False).square()
+    var = prior.band_variance(chol, noise=False)
     if now is not None:
         var = present.band_variance(prior, now, var, chol)
     return var + prior.noise_var * prior.scale**2

@@ -331,7 +331,7 @@ def test_a_batch_band_is_each_item_s_band(ip, small_toy):
     for b in (2, 9):
         obs = _frames(small_toy, 25, b)
         z, _ = ip.standardise_observed(obs)
-        _, chol, _, _, _ = engine.predict(per_call, z)
+        _, chol, _, _, _, _ = engine.predict(per_call, z)
         band = per_call.std_band(chol)
         for i in range(b):
             one = per_call.std_band(chol[i : i + 1])
@@ -454,7 +454,7 @@ def _prediction(prior, z, env=None):
     """engine.predict wrapped as the model wraps it (the band on demand)."""
     from eaip_torch.primitives import Prediction
 
-    z_mean, chol, mean, pe, key = engine.predict(prior, z, env)
+    z_mean, chol, mean, pe, key, _ = engine.predict(prior, z, env)
     return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
 
 
@@ -697,7 +697,7 @@ def test_a_still_observation_without_search_is_placed_on_the_first_frame(ip, sma
     still = obs[:1, :1].expand(1, 10, 2).clone()
     prior = ip.prior.replace(phase_refine=0.0)
     z, _ = ip.standardise_observed(still)
-    z_mean, _, _, pe, _ = engine.predict(prior, z)
+    z_mean, _, _, pe, _, _ = engine.predict(prior, z)
     assert pe.t_star.tolist() == [1]
     rows, eta, _ = _dense_information(prior, ip.dmp, z[0], 1.0)
     c = torch.eye(prior.rank, dtype=torch.float64) + rows.T @ rows / prior.noise_var

@@ -41,7 +41,7 @@ def eaip2(small_toy):
 
 def _prediction(prior, z, env=None):
     """engine.predict wrapped as the model wraps it (the band on demand)."""
-    z_mean, chol, mean, pe, key = engine.predict(prior, z, env)
+    z_mean, chol, mean, pe, key, _ = engine.predict(prior, z, env)
     return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
 
 

@@ -43,7 +43,7 @@ def _check_grams(kt, prior, n_obs, c):
 
 def _prediction(prior, z):
     """engine.predict wrapped as the model wraps it (the band on demand)."""
-    z_mean, chol, mean, pe, key = engine.predict(prior, z, None)
+    z_mean, chol, mean, pe, key, _ = engine.predict(prior, z, None)
     return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
 
 
