@@ -427,6 +427,24 @@ def _check_features(v):
     return v
 
 
+# the buffers a fitted state (FittedPrior) is built from: an edit of one is what predicts next
+_PRIOR_BUFFERS = (
+    "loc",
+    "scale",
+    "theta_mean",
+    "theta_factor",
+    "reference",
+    "start_mean",
+    "start_vel_mean",
+    "forcing_scale",
+    "rate",
+    "n_sample",
+    "noise_selected",
+    "demo_range",
+    "env_loc",
+    "env_scale",
+)
+
 _SELECTION_BUFFERS = (
     "noise_selected",  # () sigma^2 chosen by fit (noise_var="auto")
     "noise_curve",  # (2, G) the sigma^2 tried and the held-out objective at each
@@ -537,6 +555,7 @@ class InteractionPrimitive(ResizableBuffers):
         super().__init__()
         self._prior = None
         self._stamp = None  # the buffers (and their versions) the fitted state was built from
+        self._replaced = False  # a buffer was assigned since (see __setattr__)
         self._warned_inputs: set[str] = set()  # inputs warned of as implausible (once each)
         if isinstance(observed_dofs, int | str) or not isinstance(observed_dofs, Sequence):
             raise TypeError(
@@ -625,6 +644,8 @@ class InteractionPrimitive(ResizableBuffers):
                 f"model, e.g. type(model)(**{{**model.config, ...}}), and fit it"
             )
         super().__setattr__(name, value)
+        if name in state.get("_buffers", ()):  # the fitted state is rebuilt from it
+            state["_replaced"] = True
 
     # --- bookkeeping -----------------------------------------------------------------------
     @property
@@ -659,30 +680,36 @@ class InteractionPrimitive(ResizableBuffers):
         if not self._stamp_holds(self._stamp):
             self._take_up_edits()
 
+    def _stamped(self) -> list[tuple[str, torch.Tensor]]:
+        """(name, tensor) of the buffers the fitted state is built from: the model's that
+        predictions depend on, and its DMP's basis."""
+        own = self._buffers
+        out = [(k, own[k]) for k in _PRIOR_BUFFERS if k in own]
+        return out + [(f"dmp.{k}", v) for k, v in self.dmp._buffers.items()]
+
     def _buffer_stamp(self) -> tuple:
-        """What the fitted state is built from: the buffers (the model's and its DMP's) and
-        their versions (None for inference tensors, which keep no version)."""
-        own, basis = self._buffers, self.dmp._buffers
-        bufs = [*own.values(), *basis.values()]
+        """What the fitted state is built from, as it is now: the tensors, their versions and
+        the versions' sum (None for inference tensors, which keep no version). Taking it
+        clears the mark an assignment to a buffer leaves (see ``__setattr__``)."""
+        self.__dict__["_replaced"] = False
+        held = tuple(t for _, t in self._stamped())
         try:
-            versions = list(map(_VERSION, bufs))
+            versions = tuple(map(_VERSION, held))
         except RuntimeError:
-            versions = None
-        return own, basis, bufs, versions
+            return held, None, None
+        return held, versions, sum(versions)
 
     def _stamp_holds(self, stamp) -> bool:
-        """Whether the buffers are the tensors, at the versions, the fitted state was built
-        from (an in-place edit bumps a tensor's version; an assignment replaces it). Two
-        C-level passes over the buffers: a few microseconds per prediction."""
+        """Whether the fitted state is still that of the buffers: none assigned since
+        (``__setattr__`` marks it) and none edited in place (an edit bumps its tensor's
+        version, and versions only grow, so their sum tells). One C-level pass."""
         if stamp is None:
             return True
-        own, basis, held, versions = stamp
-        bufs = [*own.values(), *basis.values()]
-        if len(bufs) != len(held) or not all(map(operator.is_, bufs, held)):
+        if self._replaced:
             return False
         try:
-            return versions is None or list(map(_VERSION, bufs)) == versions
-        except RuntimeError:  # an inference tensor assigned since
+            return stamp[2] is None or sum(map(_VERSION, stamp[0])) == stamp[2]
+        except RuntimeError:  # an inference tensor since
             return False
 
     def _take_up_edits(self) -> None:
@@ -692,13 +719,10 @@ class InteractionPrimitive(ResizableBuffers):
             stamp = self._stamp
             if self._stamp_holds(stamp):  # a fit or load took the lock first
                 return
-            names = [*self._buffers, *(f"dmp.{k}" for k in self.dmp._buffers)]
-            now = [*self._buffers.values(), *self.dmp._buffers.values()]
-            old = stamp[2]
-            versions = stamp[3] or [None] * len(old)
+            old, versions = stamp[0], stamp[1] or (None,) * len(stamp[0])
             changed = [
                 k
-                for k, a, b, v in zip(names, now, old, versions, strict=False)
+                for (k, a), b, v in zip(self._stamped(), old, versions, strict=False)
                 if a is not b or (v is not None and _version(a) != v)
             ]
             where = (
