@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import module_scope
+from conftest import module_scope, tol
 
 import eaip_torch.primitives as primitives
 from eaip_torch.dmp import derivatives
@@ -80,7 +80,7 @@ def test_rate_is_frames_over_mean_raw_length():
     lens = [20, 30, 40, 50, 60, 3]
     m = ip().fit(y, lengths=lens)
     assert m.rate.dtype == F64
-    assert float(m.rate) == pytest.approx(40 / np.mean(lens), rel=1e-15)
+    assert float(m.rate) == pytest.approx(40 / np.mean(lens), rel=tol(F64, size=len(lens) + 1))
 
 
 def test_eaip_passes_lengths_on():
@@ -88,7 +88,7 @@ def test_eaip_passes_lengths_on():
     env = torch.linspace(0, 1, 6, dtype=F64)[:, None]
     m = EnvironmentAdaptiveIP([0], n_basis=5, noise_var=1e-3, env_noise_var=1e-2)
     m.fit(y, env, lengths=[80] * 6)
-    assert float(m.rate) == pytest.approx(0.5, rel=1e-15)
+    assert float(m.rate) == pytest.approx(0.5, rel=tol(F64, size=7))  # a mean of 6, a ratio
 
 
 @pytest.mark.parametrize(
@@ -137,9 +137,13 @@ def test_scale_thresholds_are_relative_to_the_offset(odd_scales):
     y, m = odd_scales
     std = y.numpy().reshape(-1, 4).std(0)
     assert std[1] < 1e-6 and float(m.scale[1]) == 1.0
-    assert float(m.scale[2]) == pytest.approx(1.5e-12, rel=1e-12)
+    # spreads of S T values: eps S T relative, of deviations from a mean 0 (DoF 2) or of
+    # the size of the values (DoF 0)
+    rel = tol(F64, size=y.shape[0] * y.shape[1])
+    assert float(m.scale[2]) == pytest.approx(1.5e-12, rel=rel)
     assert float(m.scale[3]) == 1.0
-    assert float(m.scale[0]) == pytest.approx(std[0], rel=1e-12)
+    ratio = 1 + float(np.abs(y.numpy()[..., 0]).max()) / std[0]
+    assert float(m.scale[0]) == pytest.approx(std[0], rel=rel * ratio)
 
 
 def test_forcing_scale_keeps_a_tiny_spread(odd_scales):
@@ -167,10 +171,17 @@ def test_theta_and_moments_against_numpy():
     z = (y - m.loc) / m.scale
     for i in range(6):  # each demonstration's DMP fit on its own
         ref = m.dmp.fit(z[i : i + 1]).reshape(-1)
-        torch.testing.assert_close(m.demo_theta[i], ref, rtol=1e-12, atol=1e-12)
+        # the same fit, batched or not: eps T of theta's size
+        atol = tol(F64, size=y.shape[1]) * float(ref.abs().max())
+        torch.testing.assert_close(m.demo_theta[i], ref, rtol=0, atol=atol)
     theta = m.demo_theta.numpy()
-    np.testing.assert_allclose(m.theta_mean.numpy(), theta.mean(0), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(sigma(m), np.cov(theta.T, bias=True), rtol=1e-10, atol=1e-10)
+    # moments of S = 6 fits: eps S of the values' (and their squares') size
+    t = tol(F64, size=theta.shape[0])
+    np.testing.assert_allclose(
+        m.theta_mean.numpy(), theta.mean(0), rtol=0, atol=t * np.abs(theta).max()
+    )
+    cov = np.cov(theta.T, bias=True)
+    np.testing.assert_allclose(sigma(m), cov, rtol=0, atol=t * np.abs(theta).max() ** 2)
     assert int(m.n_sample) == np.linalg.matrix_rank(theta - theta.mean(0)) == 5
 
 
@@ -179,7 +190,9 @@ def test_start_velocity_uses_the_dmp_savgol_window():
     m = ip(savgol_window=9).fit(y)
     z = (y - m.loc) / m.scale
     v0 = derivatives(z, 1.0 / 39, "savgol", 9)[0][:, 0]  # the whole demos, window 9
-    torch.testing.assert_close(m.start_vel_mean, v0.mean(0), rtol=1e-10, atol=1e-10)
+    # a mean of S window sums (9 terms over dt, and the edge's off-centre stencil)
+    atol = tol(F64, size=9 + y.shape[0]) * float(z.abs().max()) * 39 * 9
+    torch.testing.assert_close(m.start_vel_mean, v0.mean(0), rtol=0, atol=atol)
 
 
 def test_fixed_shrinkage_is_a_fraction_of_each_variance():
@@ -187,7 +200,8 @@ def test_fixed_shrinkage_is_a_fraction_of_each_variance():
     m = ip(cov_reg=0.5).fit(y)
     theta = m.demo_theta.numpy()
     ref = np.cov(theta.T, bias=True) + 0.5 * np.diag(theta.var(0))
-    np.testing.assert_allclose(sigma(m), ref, rtol=1e-10, atol=1e-12)
+    atol = tol(F64, size=theta.shape[0]) * np.abs(theta).max() ** 2  # moments of S fits
+    np.testing.assert_allclose(sigma(m), ref, rtol=0, atol=atol)
     assert m.cov_reg_selected.numel() == 0 and m.cov_reg_selected.dtype == F64
     assert m.cov_reg_curve.numel() == 0 and m.cov_reg_curve.dtype == F64
 
@@ -219,7 +233,8 @@ def test_auto_cov_reg_prior_is_the_fixed_fit_at_its_choice(auto_cov):
     torch.testing.assert_close(m.theta_factor, fixed.theta_factor, rtol=0, atol=0)
     theta = m.demo_theta.numpy()
     ref = np.cov(theta.T, bias=True) + c * np.diag(theta.var(0))
-    np.testing.assert_allclose(sigma(m), ref, rtol=1e-10, atol=1e-12)
+    atol = tol(F64, size=theta.shape[0]) * np.abs(theta).max() ** 2  # moments of S fits
+    np.testing.assert_allclose(sigma(m), ref, rtol=0, atol=atol)
 
 
 # --- the buffers of the noise selection -----------------------------------------------------
