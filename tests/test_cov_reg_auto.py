@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import condition_number, tol
 
 import eaip_torch as ep
 from eaip_torch import noise
@@ -47,7 +48,10 @@ def test_each_point_of_the_curve_is_the_objective_of_that_shrinkage_fitted_alone
     values, obj = m.noise_selection.curves["cov_reg"]
     for c, o in zip(values.tolist(), obj.tolist(), strict=True):
         alone = ep.InteractionPrimitive([0], n_basis=6, cov_reg=c, phase_refine=0.0).fit(y)
-        assert alone.noise_selection.objective("noise_var") == pytest.approx(o, abs=1e-12)
+        # the same arithmetic: a held-out log evidence over the demonstrations' frames, to
+        # eps (S T) of its size
+        atol = tol(torch.float64, size=y.shape[0] * y.shape[1]) * max(abs(o), 1.0)
+        assert alone.noise_selection.objective("noise_var") == pytest.approx(o, abs=atol)
 
 
 def test_the_fitted_model_is_the_one_fixed_at_the_chosen_values(auto_fit):
@@ -58,8 +62,11 @@ def test_the_fitted_model_is_the_one_fixed_at_the_chosen_values(auto_fit):
     torch.testing.assert_close(m.theta_factor, fixed.theta_factor, rtol=0, atol=0)
     obs = y[0, :20, :1]
     a, b = m.predict(obs), fixed.predict(obs)
-    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=1e-12)
-    torch.testing.assert_close(a.std, b.std, rtol=0, atol=1e-12)
+    # the same factor and noise: eps T N cond(C) of the values (measured 0)
+    n = b.mean.shape[-2] * b.mean.shape[-1]
+    rel = tol(torch.float64, size=n, cond=condition_number(b._chol) ** 2)
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=rel * float(b.mean.abs().max()))
+    torch.testing.assert_close(a.std, b.std, rtol=0, atol=rel * float(b.std.max()))
 
 
 def test_shrinkage_is_chosen_where_the_demonstrations_are_too_few_to_span_the_variation():
