@@ -2,10 +2,25 @@
 
 import pytest
 import torch
+from conftest import condition_number, tol
 
 import eaip_torch as ep
 from eaip_torch import evidence as ev
 from eaip_torch.phase import dtw_distance
+
+
+def _rel(p):
+    """A (conditioned) prediction formed two ways, relative to its size: sums over at most
+    T N rows solved with its C = I + Lambda, eps T N cond(C) with the margin; a tight via
+    point's rows make cond(C) large."""
+    return tol(
+        torch.float64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=condition_number(p._chol) ** 2
+    )
+
+
+def _atol(p, x=None):
+    """_rel(p) of the size of x (by default p's mean)."""
+    return _rel(p) * float((p.mean if x is None else x).abs().max())
 
 
 def _fit(data, cls=ep.InteractionPrimitive, observed=(0,), **kw):
@@ -34,7 +49,8 @@ def test_tight_via_point_is_hit_and_the_band_shrinks(small_toy):
     assert abs(float(out.mean[step, 1] - value)) <= 1e-3 * float(m.scale[1])
     assert float(out.std[step, 1]) <= 0.05 * float(pred.std[step, 1])
     # the prediction it came from is unchanged (a Prediction never changes)
-    assert float(pred.mean[step, 1]) == pytest.approx(float(_predict(m, small_toy).mean[step, 1]))
+    again = float(_predict(m, small_toy).mean[step, 1])
+    assert float(pred.mean[step, 1]) == pytest.approx(again, abs=_atol(pred))
     assert abs(float(pred.mean[step, 1] - value)) > 10 * abs(float(out.mean[step, 1] - value))
     # far from the via-point the band is (nearly) what it was
     assert float(out.std[5, 1]) == pytest.approx(float(pred.std[5, 1]), rel=0.2)
@@ -47,7 +63,7 @@ def test_goal_via_negative_step(small_toy):
     goal = small_toy.test[0, -1]  # both DoFs' true end
     a = pred.condition(-1, goal, dofs=[0, 1])
     b = pred.condition([t - 1], goal[None], dofs=[0, 1])
-    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=1e-10)
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=_atol(b))
     assert (a.mean[-1] - goal).abs().max() <= 1e-3 * m.scale.min()
 
 
@@ -67,9 +83,12 @@ def test_sequential_equals_joint(small_toy, cls, obs_space):
     noise = torch.tensor([[1e-6], [1e-4], [1e-4]], dtype=torch.float64)
     info = ev.via_points(m.prior, torch.tensor([40, 80, m.length - 1]), [1], z, y0[None], noise)
     joint = pred.condition_on(info)
+    # in two steps or at once: the worse conditioned of the two's bounds
+    rel = max(_rel(seq), _rel(joint))
     for a, b in [(seq.mean, joint.mean), (seq.std, joint.std)]:
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-8 * float(m.scale.max()))
-    torch.testing.assert_close(seq.posterior.mean, joint.posterior.mean, rtol=1e-8, atol=1e-8)
+        torch.testing.assert_close(a, b, rtol=0, atol=rel * float(b.abs().max()))
+    want = joint.posterior.mean
+    torch.testing.assert_close(seq.posterior.mean, want, rtol=0, atol=rel * float(want.abs().max()))
 
 
 def test_batched_equals_single(small_toy):
@@ -80,8 +99,8 @@ def test_batched_equals_single(small_toy):
     out = batch.condition([30, 70], vals)
     for k, i in enumerate(items):
         one = _predict(m, small_toy, i).condition([30, 70], vals[k])
-        torch.testing.assert_close(out.mean[k], one.mean, rtol=0, atol=1e-9)
-        torch.testing.assert_close(out.std[k], one.std, rtol=0, atol=1e-9)
+        torch.testing.assert_close(out.mean[k], one.mean, rtol=0, atol=_atol(one))
+        torch.testing.assert_close(out.std[k], one.std, rtol=0, atol=_atol(one, one.std))
 
 
 def test_positions_affine_is_the_map_condition_uses(small_toy):
@@ -91,14 +110,17 @@ def test_positions_affine_is_the_map_condition_uses(small_toy):
     offset, rows = pred.positions_affine(steps)
     assert offset.shape == (1, 3, 2) and rows.shape == (1, 3, 2, m.prior.rank)
     at_mean = offset + (rows @ pred.latent_mean[:, None, :, None]).squeeze(-1)
-    torch.testing.assert_close(at_mean[0], pred.mean[[0, 25, -1]], rtol=0, atol=1e-9)
+    torch.testing.assert_close(at_mean[0], pred.mean[[0, 25, -1]], rtol=0, atol=_atol(pred))
     assert float(rows[0, 0].abs().max()) == 0  # the start is fixed
     # a term built on the map in original units == condition()
     v = torch.tensor([150.0], dtype=torch.float64)
     r1 = rows[:, 1, 1:2]  # (1, 1, r): DoF 1 at step 25
     info = ev.information(r1, v - offset[:, 1, 1:2], 1e-6 * m.scale[1:2] ** 2)
     torch.testing.assert_close(
-        pred.condition_on(info).mean, pred.condition(25, v).mean, rtol=0, atol=1e-9
+        pred.condition_on(info).mean,
+        pred.condition(25, v).mean,
+        rtol=0,
+        atol=_atol(pred.condition(25, v)),
     )
 
 
@@ -121,7 +143,8 @@ def test_within_limits_conditions_rather_than_clamps(small_toy):
     top = float(pred.mean[:, 1].max()) - 15.0
     out, rep = pred.within_limits([-1e9], [top])
     assert rep.converged == [True] and rep.all_converged and rep.iterations[0] >= 1
-    assert rep.breach_before[0] == pytest.approx(15.0) and rep.breach_after[0] == 0.0
+    assert rep.breach_before[0] == pytest.approx(15.0, abs=_atol(pred))
+    assert rep.breach_after[0] == 0.0
     assert float(out.mean[:, 1].max()) <= top
     # a smooth movement of the model, not a clamped copy: no plateau at the limit
     assert int((out.mean[:, 1] > top - 1e-3).sum()) <= 2
@@ -133,7 +156,7 @@ def test_within_limits_conditions_rather_than_clamps(small_toy):
     low = float(pred.mean[0, 1]) + 1.0
     out3, rep3 = pred.within_limits([low], [1e9])
     assert rep3.start_outside == [[1]] and rep3.converged == [False]
-    assert float(out3.mean[0, 1]) == pytest.approx(float(pred.mean[0, 1]))
+    assert float(out3.mean[0, 1]) == pytest.approx(float(pred.mean[0, 1]), abs=_atol(out3))
 
 
 def test_within_limits_batched(small_toy):
@@ -144,7 +167,7 @@ def test_within_limits_batched(small_toy):
     assert len(rep.converged) == 2 and out.mean.shape == batch.mean.shape
     assert float(out.mean[..., 1].max()) <= top
     one, _ = _predict(m, small_toy, 1).within_limits([-1e9], [top])
-    torch.testing.assert_close(out.mean[1], one.mean, rtol=0, atol=1e-9)
+    torch.testing.assert_close(out.mean[1], one.mean, rtol=0, atol=_atol(one))
 
 
 # --- bad input: a ValueError naming the argument and the expected shape -------------------------
