@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from conftest import condition_number, tol
 
 import eaip_torch as ep
 from eaip_torch.bench.problems import synthetic_problem
@@ -22,9 +23,13 @@ def arm():
     return m, test, torch.as_tensor(prob["test_env"][0])
 
 
-def _close(a, b, tol=1e-9):
-    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=tol)
-    torch.testing.assert_close(a.std, b.std, rtol=0, atol=tol)
+def _close(a, b):
+    """Two routes to one conditioned prediction: eps T N cond(C) (b's C = I + Lambda) with
+    the margin, of the values' size."""
+    n = b.mean.shape[-2] * b.mean.shape[-1]
+    rel = tol(torch.float64, size=n, cond=condition_number(b._chol) ** 2)
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=rel * float(b.mean.abs().max()))
+    torch.testing.assert_close(a.std, b.std, rtol=0, atol=rel * float(b.std.max()))
 
 
 def test_standing_via_equals_conditioning_the_stream_prediction(arm):
@@ -58,10 +63,10 @@ def test_vias_added_and_removed_between_frames(arm):
         if k == 8:  # standing: the prediction passes through it whatever frames arrive
             p = sp.predict()
             assert (p.mean[50, 3:] - test[75, 3:]).abs().max() < 1e-3 * m.scale[3:].max()
-    _close(sp.predict(), plain.predict(), 1e-10)
+    _close(sp.predict(), plain.predict())
     sp.add_via(50, test[75, 3:])
     sp.clear_vias()
-    _close(sp.predict(), plain.predict(), 1e-10)
+    _close(sp.predict(), plain.predict())
 
 
 def test_robot_state_is_the_executed_prefix(arm):
@@ -88,9 +93,10 @@ def test_robot_state_is_the_executed_prefix(arm):
     manual = ref.predict()
     for s_, v in zip(steps, vals, strict=True):
         manual = manual.condition(s_, v, noise_var=m.noise_var)
-    _close(sp.predict(), manual, 1e-8)
-    # and the prediction starts where the robot was
-    torch.testing.assert_close(sp.predict().mean[0, 3:], test[0, 3:], rtol=0, atol=1e-10)
+    _close(sp.predict(), manual)
+    # and the prediction starts where the robot was (to the start state's few operations)
+    atol = tol(torch.float64, size=4) * float(test[0, 3:].abs().max())
+    torch.testing.assert_close(sp.predict().mean[0, 3:], test[0, 3:], rtol=0, atol=atol)
 
 
 def test_robot_state_improves_the_robot_prediction(arm):
