@@ -18,7 +18,7 @@ import re
 
 import pytest
 import torch
-from conftest import module_scope
+from conftest import condition_number, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch.environment import LinearEnvironmentLikelihood
@@ -117,7 +117,11 @@ def test_a_file_of_the_first_version_loads_and_predicts_as_the_model_it_came_fro
     assert_same_state(loaded.state_dict(), want)
     # the same Sigma in one more latent column: the same predictions to rounding (measured:
     # at most 6.7e-15 of the largest entry, the posterior mean's; the trajectory's 2.0e-15)
-    assert_same_predictions(loaded, m, small_toy, rtol=3e-14)
+    # the factor's extra (zero) column sums in another order: eps T N cond(C) of each's
+    # largest entry, C = I + Lambda of the prediction (measured 4.2e-15 of it)
+    pm = _predict(m, small_toy)
+    rel = tol(torch.float64, size=pm.mean.numel() // 2, cond=condition_number(pm._chol) ** 2)
+    assert_same_predictions(loaded, m, small_toy, rtol=rel)
     got, ref = loaded.summary(), m.summary()
     assert got.pop("rank") == ref.pop("rank") + 1  # the factor's extra column
     assert got == ref
@@ -126,10 +130,9 @@ def test_a_file_of_the_first_version_loads_and_predicts_as_the_model_it_came_fro
     f_old = loaded.prior.replace(reg_scale=k).theta_factor
     f_new = m.prior.replace(reg_scale=k).theta_factor
     sig_new = f_new @ f_new.T
-    # measured 1.7e-16 of the largest entry
-    torch.testing.assert_close(
-        f_old @ f_old.T, sig_new, rtol=0, atol=2e-15 * float(sig_new.abs().max())
-    )
+    # sums over the factor's r columns (measured 1.7e-16 of the largest entry)
+    atol = tol(torch.float64, size=f_old.shape[1]) * float(sig_new.abs().max())
+    torch.testing.assert_close(f_old @ f_old.T, sig_new, rtol=0, atol=atol)
 
 
 @pytest.mark.parametrize("fixture", ["ip_reg", "eaip"])
