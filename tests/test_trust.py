@@ -11,6 +11,7 @@ import warnings
 
 import pytest
 import torch
+from conftest import condition_number, tol
 
 import eaip_torch as ep
 
@@ -150,8 +151,13 @@ def test_float32_model_saves_and_loads(fitted, tmp_path):
     back = ep.EnvironmentAdaptiveIP.load(tmp_path / "m32.pt")
     assert back.theta_mean.dtype == torch.float64
     obs = d.test[:2, :30, :1]
-    ref = m.predict(obs, env=d.test_env[:2]).mean
-    assert torch.allclose(back.predict(obs, env=d.test_env[:2]).mean, ref, rtol=1e-4, atol=1e-3)
+    want = m.predict(obs, env=d.test_env[:2])
+    ref = want.mean
+    # the state rounded to float32 once (eps32), moved by cond(C) through the solve with
+    # C = I + Lambda; the maths run in float64 again (measured 7.9e-8 of the largest value)
+    rel = tol(torch.float32, cond=condition_number(want._chol) ** 2)
+    atol = rel * float(ref.abs().max())
+    torch.testing.assert_close(back.predict(obs, env=d.test_env[:2]).mean, ref, rtol=0, atol=atol)
 
 
 def test_zero_ridge_with_more_basis_functions_than_frames_names_ridge(small_toy):
