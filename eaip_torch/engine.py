@@ -872,7 +872,7 @@ def search_phase(
         t_dtw = pe.t_star.to(observed.dtype)
         cand = prior.candidates(t_dtw) if prior.phase_refine > 0 else t_dtw.unsqueeze(-1)
     best, info, chol = _pick(prior, observed, cand, env_info, token)
-    if cand.shape[1] > 1:
+    if t_star is None and prior.phase_refine > 0:  # the refinement's choice
         pe = PhaseEstimate(t_star=best, phase=prior.phase_of(best), cost=pe.cost)
     if not information:
         return pe, None, None
@@ -962,7 +962,7 @@ def _global_search(prior, observed, env_info, token, information=True):
         if centre is not None:
             extra.append(torch.full((b, 1), centre, dtype=dtype, device=device))
         cand = torch.cat([grid.expand(b, k), *extra], 1).round_().clamp_(lo, hi)
-        step = (hi - lo) / (k - 1)
+        step = (hi - lo) / max(k - 1, 1)
     offsets = _ROUND.to(dtype=dtype, device=device)
     while True:
         best, info, chol = _pick(

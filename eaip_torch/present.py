@@ -189,7 +189,9 @@ def _table_fit(prior, idx, n_obs: int, t_star, w, k: int):
     aux = embedding_bag(pair, prior.obs_pos_aux, mode="sum", per_sample_weights=weight)
     # a frame is (t* - 1) / ((T' - 1) (T - 1)) of the normalised time
     ds = (t_star.to(dtype) - 1) / ((n_obs - 1) * (t - 1))
-    inv_ds = 1.0 / ds.clamp_min(torch.finfo(dtype).tiny)
+    # t* = 1 (DTW's estimate of a still observation): every frame on the first reference
+    # frame, no time between them, so no velocity to read: its gap is left at 0
+    inv_ds = torch.where(ds > 0, 1.0 / ds.clamp_min(torch.finfo(dtype).tiny), 0.0)
     step = t_star.long() - 1
     resp = torch.stack(_responses(prior, step), -1)
     rows = rows.reshape(b, 2, n, r)

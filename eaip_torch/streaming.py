@@ -472,7 +472,7 @@ class StreamingPredictor:
             idx = torch.tensor([[i for _, i in last]], dtype=frames.dtype)
             y0 = self._y0[:, self._od]
             now = present.frames_present(prior, frames, idx, self._n, ts, y0)
-        if self._last_q is not None and self._n >= 2:
+        if self._last_q is not None and self._n >= 2 and prior.from_present:
             rob = present.robot_present(prior, self._last_q[None], ts, self._y0, self._robot_dofs)
             now = present.merge(now, rob)
         return now

@@ -21,6 +21,10 @@ from eaip_torch.bench.problems import fit_model, synthetic_problem
 def baxter():
     prob = synthetic_problem()
     model = fit_model(prob, torch, ep)
+    # the benchmark checks the paper's prediction (the rollout from the start, t* around
+    # DTW's), whose literal forms it has: as bench.headline does
+    model.from_present = False
+    model.phase_search = "dtw"
     od = list(range(prob["n_human"]))
     obs = torch.as_tensor(prob["test"][0, :50, : prob["n_human"]])
     env = torch.as_tensor(prob["test_env"][0])

@@ -454,8 +454,8 @@ def _prediction(prior, z, env=None):
     """engine.predict wrapped as the model wraps it (the band on demand)."""
     from eaip_torch.primitives import Prediction
 
-    z_mean, chol, mean, pe, key, _ = engine.predict(prior, z, env)
-    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
+    z_mean, chol, mean, pe, key, now = engine.predict(prior, z, env)
+    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key, now)
 
 
 def test_relinearising_a_linear_likelihood_of_two_components_changes_nothing(eaip2, small_toy):
@@ -505,9 +505,9 @@ def test_a_kept_prediction_s_band_is_kept(ip, eaip, small_toy):
             m.keep_tables = False
             m.keep_tables = True
             pred = m.predict(x, env=env if x is obs or env is None else env[0])
-            assert not any(key[0] == "std" for key in m.prior.strategy.tables)
+            assert not any(key[0] == "latent std" for key in m.prior.strategy.tables)
             assert pred.std.shape[-2:] == (m.length, m.n_dofs)
-            assert any(key[0] == "std" for key in m.prior.strategy.tables)
+            assert any(key[0] == "latent std" for key in m.prior.strategy.tables)
 
 
 def test_a_likelihood_that_linearises_to_wrong_shapes_is_refused(eaip):
@@ -711,7 +711,7 @@ def test_one_candidate_is_the_search_s_only_choice(ip, small_toy):
     """phase_candidates = 1: the t* search has one candidate, t_dtw (1 - phase_refine)
     rounded, and takes it, alone and in a batch."""
     obs, _ = small_toy.observe(40)
-    prior = ip.prior.replace(phase_candidates=1)
+    prior = ip.prior.replace(phase_candidates=1, phase_search="dtw")
     for x in (obs[:1], obs):
         z, _ = ip.standardise_observed(x)
         t_dtw = prior.dtw(z).t_star.to(torch.float64)

@@ -168,7 +168,9 @@ def test_frames_are_the_prior_s_observation_space(small_toy):
 
 
 def _toy_prediction(data):
-    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=1e-5)  # explicit noise: fast
+    # explicit noise (a fast fit); the rollout from the start, whose rows positions_at_steps
+    # gives (the continuation's are added by Prediction.positions_affine: test_present.py)
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=1e-5, from_present=False)
     m.fit(data.train, data.train_env, lengths=data.train_lengths)
     return m.predict(data.test_raw[0][:30, [0]])
 

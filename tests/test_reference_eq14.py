@@ -200,7 +200,8 @@ def test_eq14_from_raw_demonstrations(demos, rollout_matrices, rk4_error, obs_sp
     cls = ep.EnvironmentAdaptiveIP if use_env else ep.InteractionPrimitive
     if use_env:  # the reference's sigma_e^2 is the regression's leave-one-out residual
         kw["env_noise_var"] = "loo"
-    model = cls(OBSERVED, obs_space=obs_space, **kw)
+    # eq 14 and the rollout from the start, literally: the paper's prediction
+    model = cls(OBSERVED, obs_space=obs_space, from_present=False, **kw)
     model.fit(torch.tensor(y), torch.tensor(env))
     obs = _observation(y)
     env_star = np.array([210.0])

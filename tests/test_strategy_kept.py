@@ -21,13 +21,17 @@ F64 = torch.float64
 
 @pytest.fixture(scope=module_scope)
 def ip(small_toy):
-    m = ep.InteractionPrimitive(observed_dofs=[0, 1], noise_var=1e-3)
+    # the kept search around DTW (phase_search="dtw"); the default global search's kept
+    # tables are held equal to per-call maths by test_memo_property
+    m = ep.InteractionPrimitive(observed_dofs=[0, 1], noise_var=1e-3, phase_search="dtw")
     return m.fit(small_toy.train, lengths=small_toy.train_lengths)
 
 
 @pytest.fixture(scope=module_scope)
 def eaip(small_toy):
-    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05)
+    m = ep.EnvironmentAdaptiveIP(
+        observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05, phase_search="dtw"
+    )
     return m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
 
 
@@ -35,14 +39,16 @@ def eaip(small_toy):
 def eaip2(small_toy):
     """An EaIP with two environment components (k = 2: the toy's e* and its square)."""
     env = torch.cat([small_toy.train_env, small_toy.train_env.square() / 100], 1)
-    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05)
+    m = ep.EnvironmentAdaptiveIP(
+        observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05, phase_search="dtw"
+    )
     return m.fit(small_toy.train, env, lengths=small_toy.train_lengths)
 
 
 def _prediction(prior, z, env=None):
     """engine.predict wrapped as the model wraps it (the band on demand)."""
-    z_mean, chol, mean, pe, key, _ = engine.predict(prior, z, env)
-    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
+    z_mean, chol, mean, pe, key, now = engine.predict(prior, z, env)
+    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key, now)
 
 
 def _same(a, b, tol):
@@ -134,7 +140,7 @@ def test_prepare_fills_every_t_star_and_its_tables_give_the_per_call_prediction(
         m = copy.deepcopy(model)
         m.prepare(25)
         tables = m.prior.strategy.tables
-        kinds = ("chol", "cinv", "std")
+        kinds = ("chol", "cinv", "latent std")
         masks = {k: v[-1].clone() for k, v in tables.items() if k[0] in kinds}
         assert {k[0] for k in masks} == set(kinds)
         for k, known in masks.items():
@@ -297,7 +303,9 @@ def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small
     obs, _ = small_toy.observe(25)
     env = torch.cat([small_toy.test_env, small_toy.test_env.square() / 100], 1)
     z, _ = eaip2.standardise_observed(obs)
-    per_call = _prediction(eaip2.prior.replace(strategy=PerCall()), z, env)
+    # the band of the rollout from the start, which the strategy keeps (the continuation's
+    # terms are added by the Prediction)
+    per_call = _prediction(eaip2.prior.replace(strategy=PerCall(), from_present=False), z, env)
     kept = eaip2.prior.replace(strategy=KeptTables())
     token = kept.strategy._env_lam_token(kept)[1]
     band = kept.strategy.std(kept, 25, token, per_call.t_star, None)

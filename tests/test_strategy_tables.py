@@ -43,8 +43,8 @@ def _check_grams(kt, prior, n_obs, c):
 
 def _prediction(prior, z):
     """engine.predict wrapped as the model wraps it (the band on demand)."""
-    z_mean, chol, mean, pe, key, _ = engine.predict(prior, z, None)
-    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key)
+    z_mean, chol, mean, pe, key, now = engine.predict(prior, z, None)
+    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key, now)
 
 
 def _lengths_kept(kt):

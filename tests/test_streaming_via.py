@@ -1,5 +1,7 @@
 """StreamingPredictor: standing via-points and the robot's own measured state (issue 11)."""
 
+import copy
+
 import pytest
 import torch
 from conftest import condition_number, tol
@@ -73,6 +75,8 @@ def test_robot_state_is_the_executed_prefix(arm):
     """The measured state sets the robot's start at frame 0 and is position evidence at each
     later frame's placement: the same as conditioning a stream without it, started there."""
     m, test, env = arm
+    m = copy.deepcopy(m)
+    m.from_present = False  # the evidence alone: the continuation is tested in test_present.py
     rd = [3, 4, 5, 6]
     sp = StreamingPredictor(m, env=env)
     assert sp.robot_dofs == rd
