@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch.dmp import derivatives
@@ -36,7 +37,10 @@ def test_fit_is_batched_over_demonstrations():
     assert th.shape == (2, 3, 21)
     assert torch.allclose(th[0], dmp.fit(y))
     # affine equivariance: scaling a trajectory scales w and maps g
-    assert torch.allclose(th[1, :, :-1], 2 * th[0, :, :-1], rtol=1e-8, atol=1e-6)
+    # the fit of 2 y + 1 against twice y's: normal equations of T samples, eps T cond(Phi)^2
+    # (cond(Phi) = 600 for the default basis) of the weights' size
+    atol = tol(torch.float64, size=y.shape[0], cond=600.0**2) * float(th[1].abs().max())
+    torch.testing.assert_close(th[1, :, :-1], 2 * th[0, :, :-1], rtol=0, atol=atol)
 
 
 def test_rollout_from_phase_resumes_the_movement():

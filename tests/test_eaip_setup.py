@@ -6,7 +6,7 @@ import copy
 
 import pytest
 import torch
-from conftest import module_scope
+from conftest import module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch.environment import LinearEnvironmentLikelihood, MLPEnvironmentLikelihood
@@ -76,8 +76,10 @@ def test_a_fold_refits_the_linear_regression_on_its_demonstrations_only(small_to
     got = fold["likelihood"]
     assert got is not part["likelihood"]
     for name in ("weight", "bias", "noise_var"):
-        # the same closed form on the same data: measured 0
-        torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=1e-12, atol=0)
+        # the same closed form on the same data, maybe summed in another order: eps (S + d)
+        # (measured 0)
+        rel = tol(torch.float64, size=sum(theta.shape))
+        torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=rel, atol=0)
     # and not the regression of all the demonstrations (it differs by far more than that)
     full = part["likelihood"]
     assert (got.weight - full.weight).abs().max() > 1e-3 * full.weight.abs().max()

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import module_scope
+from conftest import condition_number, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch.data.toy_nonlinear import (
@@ -73,6 +73,13 @@ class TanhOfLinear(EnvironmentLikelihood):
         return torch.tanh(self.gain * self.inner(theta)) / self.gain
 
 
+def _rel(p):
+    """A prediction formed two ways, relative to its size: sums over at most T N rows solved
+    with C = I + Lambda (p's factor), eps T N cond(C) with the margin."""
+    n = p.mean.shape[-2] * p.mean.shape[-1]
+    return tol(torch.float64, size=n, cond=condition_number(p._chol) ** 2)
+
+
 def _fit(data, **kw):
     m = ep.EnvironmentAdaptiveIP(observed_dofs=kw.pop("observed_dofs", [0]), **kw)
     return m.fit(data.train, data.train_env, lengths=data.train_lengths)
@@ -104,16 +111,18 @@ def test_linear_likelihood_iterated_equals_single_equals_exact(small_toy):
     env = small_toy.test_env
     one = _fit(small_toy).predict(obs, env=env)
     five = _fit(small_toy, env_iterations=5).predict(obs, env=env)
-    tol = {"rtol": 0, "atol": 1e-9 * float(one.mean.abs().max())}
-    torch.testing.assert_close(five.mean, one.mean, **tol)
-    torch.testing.assert_close(five.std, one.std, **tol)
+    # a linear h relinearised gives the same rows: eps T N cond(C) of the values
+    rel = _rel(one)
+    torch.testing.assert_close(five.mean, one.mean, rtol=0, atol=rel * float(one.mean.abs().max()))
+    torch.testing.assert_close(five.std, one.std, rtol=0, atol=rel * float(one.std.max()))
     assert torch.equal(five.t_star, one.t_star)
     # exact: the predicted z is the stationary point of the (quadratic) log posterior
     m = _fit(small_toy, env_iterations=5)
     for j in range(2):
         p = m.predict(obs[j], env=env[j])
         g = _map_gradient(m, p, obs[j], env[j])
-        assert float(g.abs().max()) < 1e-8 * (1 + float(p._z_mean.abs().max()))
+        # the gradient C z - eta to rounding: eps T N cond(C) of (1 + |z|)
+        assert float(g.abs().max()) < _rel(p) * (1 + float(p._z_mean.abs().max()))
 
 
 def test_default_jacrev_linearize_gives_the_same_prediction_for_a_linear_h(small_toy):
@@ -127,9 +136,9 @@ def test_default_jacrev_linearize_gives_the_same_prediction_for_a_linear_h(small
         pred = _fit(small_toy, env_likelihood=lik, env_iterations=it, noise_var=0.01).predict(
             obs, env=env
         )
-        torch.testing.assert_close(
-            pred.mean, ref.mean, rtol=0, atol=1e-9 * float(ref.mean.abs().max())
-        )
+        # jacrev's Jacobian of a linear h is its weight (measured <= 1e-13 relative)
+        atol = _rel(ref) * float(ref.mean.abs().max())
+        torch.testing.assert_close(pred.mean, ref.mean, rtol=0, atol=atol)
 
 
 def test_iterated_linearisation_reaches_the_map_of_a_nonlinear_h(small_toy):

@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import module_scope
+from conftest import module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch import noise
@@ -132,7 +132,9 @@ def test_the_summary_of_an_eaip_reports_sigma_e2_and_its_spec(data, env_noise_va
     assert nv.shape == (env.shape[1],)
     assert s["env_noise_var"] == float(nv.mean())
     if env_noise_var != "loo":
-        assert s["env_noise_var"] == pytest.approx(env_noise_var, rel=1e-12)
+        # the mean of k copies of the fixed value
+        rel = tol(torch.float64, size=env.shape[1])
+        assert s["env_noise_var"] == pytest.approx(env_noise_var, rel=rel)
     json.dumps(s, allow_nan=False)
 
 
@@ -145,7 +147,8 @@ def test_a_likelihood_without_a_noise_var_setting_reports_its_own(data):
     s = m.summary()
     assert s["env_noise_var_spec"] == "own"
     # the likelihood's sigma_e^2 of the standardised e: the unbiased variance, S / (S - 1)
-    assert s["env_noise_var"] == pytest.approx(S / (S - 1), rel=1e-12)
+    # (a sum of S squares; measured 1.9e-16 relative)
+    assert s["env_noise_var"] == pytest.approx(S / (S - 1), rel=tol(torch.float64, size=S))
 
 
 def test_an_unfitted_likelihood_has_no_sigma_e2(eaip_loo):
