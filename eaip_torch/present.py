@@ -176,8 +176,10 @@ def _table_fit(prior, idx, n_obs: int, t_star, w, k: int):
     if w is None or bool((w == w[0]).all()):
         wts = _line_weights(k, k if w is None else int(w[0])).to(dtype=dtype, device=device)
         wts = wts.expand(b, 2, k)
-    else:
-        wts = torch.stack([_line_weights(k, int(x)) for x in w.tolist()]).to(device, dtype)
+    else:  # one row of weights per distinct window, gathered per item
+        uniq, inv = torch.unique(w, return_inverse=True)
+        table = torch.stack([_line_weights(k, int(x)) for x in uniq.tolist()])
+        wts = table.to(device, dtype)[inv.to(device)]
     t = prior.length
     lo = idx.floor().long().clamp(0, t - 2)  # (B, K)
     frac = (idx - lo.to(dtype)).clamp(0, 1)
@@ -262,15 +264,26 @@ def _resp(prior, present: Present) -> torch.Tensor:
 
 def apply_mean(prior, present: Present | None, mean: torch.Tensor, z: torch.Tensor):
     """The continued mean (B, T, N) in original units: ``mean`` (the posterior rollout at
-    latent z (B, r)) plus the free response to the gap at the present."""
+    latent z (B, r), a tensor of the caller's own making, which this adds into) plus the free
+    response to the gap at the present."""
     if present is None:
         return mean
     pos, vel = present.gaps(z)  # (B, c)
     d = list(present.dofs)
     gaps = torch.stack([pos, vel], 1) * prior.scale[d]  # (B, 2, c), original units
     corr = torch.bmm(_resp(prior, present), gaps)  # (B, T, c)
-    idx = torch.tensor(d, device=mean.device)
-    return mean.index_add(-1, idx, corr)
+    sl = _as_slice(d)
+    if sl is not None:  # the DoFs are one run (the usual layout): a view, no gather
+        mean[..., sl] += corr
+        return mean
+    return mean.index_add(-1, torch.tensor(d, device=mean.device), corr)
+
+
+def _as_slice(d: list[int]) -> slice | None:
+    """``d`` as a slice where it is one increasing run of DoFs, else None."""
+    if d and d == list(range(d[0], d[0] + len(d))):
+        return slice(d[0], d[0] + len(d))
+    return None
 
 
 def rows_at(prior, present: Present | None, steps: torch.Tensor, dofs, rows, offset):
@@ -343,7 +356,13 @@ def band_variance(prior, present: Present | None, var: torch.Tensor, chol: torch
             _memo_put(prior, ("band", key), extra)
     out = var.reshape(b, prior.length, -1).clone()
     # the expansion of a squared norm: rounding alone can take it below 0
-    out[..., d] = (out[..., d] + extra).clamp_min(0)
+    sl = _as_slice(d)
+    if sl is not None:
+        view = out[..., sl]
+        view += extra
+        view.clamp_(min=0)
+    else:
+        out[..., d] = (out[..., d] + extra).clamp_min(0)
     return out
 
 
@@ -366,9 +385,11 @@ def _band_terms(prior, present: Present, chol: torch.Tensor) -> torch.Tensor:
     rp = _resp(prior, present)
     p0, p1 = rp[..., :1], rp[..., 1:]  # (B, T, 1)
     s = prior.scale[d]
-    return -2 * s * (p0 * gpa + p1 * gpb) + s**2 * (
-        p0**2 * apa[:, None] + 2 * p0 * p1 * apb[:, None] + p1**2 * bpb[:, None]
-    )
+    # s^2 (p0^2 a'Pa + 2 p0 p1 a'Pb + p1^2 b'Pb) as one product: (B, T, 3) @ (B, 3, c)
+    pp = torch.cat([p0 * p0, 2 * p0 * p1, p1 * p1], -1)
+    quad = torch.bmm(pp, torch.stack([apa, apb, bpb], 1) * s**2)
+    lin = torch.addcmul(p0 * gpa, p1, gpb)
+    return quad.sub_(lin.mul_(2 * s))
 
 
 def deviation(prior, present: Present | None, dev: torch.Tensor, z: torch.Tensor):
