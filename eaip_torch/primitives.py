@@ -577,9 +577,10 @@ class InteractionPrimitive(ResizableBuffers):
             ``phase_candidates`` values within +-``phase_refine`` (relative) of its estimate,
             the most likely kept. ``phase_refine=0`` keeps the paper's DTW estimate alone.
         from_present: (default True) the predicted future of the observed DoFs continues
-            from their present state, position and velocity at the last frame: the DMP
-            restarted there with the posterior parameters (`eaip_torch.present`);
-            affine in theta, so the band stays exact. False: the posterior rollout from the
+            from their present state, position and velocity at the last frame (a line
+            through the last frames' gaps to the rollout): the DMP restarted there with
+            the posterior parameters (`eaip_torch.present`); affine in theta, so the band
+            stays exact. False: the posterior rollout from the
             start, as in the paper.
         max_rank: keep only this many leading principal components of the sample covariance
             (None, the default, keeps all min(S - 1, dim theta)); ``dropped_variance`` then
