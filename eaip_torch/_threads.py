@@ -7,6 +7,7 @@ real-time loop pinned with ``torch.set_num_threads(1)``) everything runs in the 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from collections.abc import Callable
@@ -42,3 +43,18 @@ def run_split(fn: Callable[[int, int], None], n: int, workers: int, bounds=None)
     futures = [_pool(workers).submit(fn, bounds[i], bounds[i + 1]) for i in range(workers)]
     for f in futures:
         f.result()
+
+
+@contextlib.contextmanager
+def one_thread():
+    """torch on one thread for the block, the caller's setting restored after: small
+    problems (a study's 20-40 parameters, tiny batched kinematics) run several times faster on
+    one thread than on several contended ones."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)

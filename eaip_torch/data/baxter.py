@@ -43,7 +43,6 @@ lengths are kept (the run-time observation is the first 50 raw frames of the par
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 from collections.abc import Mapping
@@ -53,6 +52,7 @@ import numpy as np
 import pytorch_kinematics as pk
 import torch
 
+from .._threads import one_thread
 from ..dmp import resample
 from ..kinematics import BASE_HEIGHT, JOINT_LOWER, JOINT_UPPER, BaxterLeftArm
 from .recordings import HUMAN_NAMES, ROBOT_NAMES, Recording
@@ -308,17 +308,6 @@ _DAMPING = 1e-2  # damped least squares, lambda (m or rad)
 _POSTURE_GAIN = 0.05  # fraction of the distance to _SEED_POSTURE moved per step, null space
 
 
-@contextlib.contextmanager
-def _one_thread():
-    """Tiny batched kinematics run ~10x faster on one thread than on several contended ones."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
-
-
 @functools.cache
 def _start_configuration() -> tuple[float, ...]:
     """Joint angles of the nominal path start, refined once from ``_SEED_POSTURE`` (the warm
@@ -406,7 +395,7 @@ def solve_path_ik(
     out = torch.empty(n, r_max, 7, dtype=torch.float64)
     converged = torch.empty(n, r_max, dtype=torch.bool)
     frames = tqdm(range(r_max), desc="Baxter IK", leave=False, disable=not progress_bar)
-    with _one_thread():
+    with one_thread():
         for k in frames:
             q, ok, _, _ = _track(arm, pos[:, k], rot[:, k], q, 100 if k == 0 else 30)
             if not bool(ok.all()):

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from .._io import write_atomic
+from .._threads import one_thread
 from ..dmp import resample
 
 __all__ = [
@@ -390,18 +391,6 @@ def _check_fractions(observed_fraction) -> list[float]:
     return values
 
 
-@contextlib.contextmanager
-def _one_thread():
-    """The study's problems are small (20-40 parameters, <= 250 frames): on one thread they run
-    several times faster than on two contended ones. The caller's setting comes back after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
-
-
 def evaluate_study(
     model,
     shapes: dict[str, LasaShape],
@@ -444,7 +433,7 @@ def evaluate_study(
     status = "run" if use_promp else ("off" if not promp else "not installed")
     study = f"{observe}{', ' + timing if timing else ''}"
     rows, kept = [], {f: {} for f in fractions}
-    with _one_thread():
+    with one_thread():
         for name, shape in shapes.items():
             held = range(N_DEMOS) if leave_one_out else [test_demo]
             for i in held:
