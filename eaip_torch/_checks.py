@@ -411,6 +411,13 @@ def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
             f"{where}: the noise variance in effect (noise_var, or noise_selected where the "
             f"config says 'auto') must be a finite number > 0, got {nv!r}"
         )
+    kappa = prior.frame_correlation
+    if isinstance(kappa, str) or not math.isfinite(float(kappa)) or not float(kappa) >= 1:
+        raise ValueError(
+            f"{where}: the frames' correlation in effect (frame_correlation, or "
+            f"correlation_selected where the config says 'auto') must be a finite number >= 1, "
+            f"got {kappa!r}"
+        )
     for name in ("pos_F", "pos_mu", "frc_F", "frc_mu", "mean_map", "mean_const"):
         if not bool(torch.isfinite(getattr(prior, name)).all()):
             raise ValueError(

@@ -43,6 +43,7 @@ OBS_SPACES = ("position", "forcing")
 _LIGHT = {
     "strategy",
     "noise_var",
+    "frame_correlation",
     "phase_features",
     "phase_normalize",
     "phase_rate_weight",
@@ -190,6 +191,19 @@ class FittedPrior:
         return int(self.theta_factor.shape[-1])
 
     @property
+    def frames_noise_var(self) -> float:
+        """The observed frames' noise variance in eq 10's likelihood: noise_var (sigma^2, one
+        frame's, which the band adds) times ``frame_correlation`` (kappa >= 1, the frames one
+        independent observation spans): n frames whose residuals stay correlated over kappa
+        frames inform the posterior as n / kappa independent ones would."""
+        return self.noise_var * self.frame_correlation
+
+    @property
+    def noise_key(self) -> tuple:
+        """What the frames' information and the band depend on of the noise, for keys."""
+        return (self.noise_var, self.frame_correlation)
+
+    @property
     def uses_env(self) -> bool:
         return self.env_likelihood is not None
 
@@ -226,7 +240,9 @@ class FittedPrior:
 
     def position_noise(self, dtype=None, device=None) -> torch.Tensor:
         """The position rows' noise: one 0-dim variance shared by every row."""
-        return torch.as_tensor(self.noise_var, dtype=dtype or self.reference.dtype, device=device)
+        return torch.as_tensor(
+            self.frames_noise_var, dtype=dtype or self.reference.dtype, device=device
+        )
 
     def position_rows(self, observed: torch.Tensor, idx: torch.Tensor, y0: torch.Tensor):
         """Position-space rows of standardised frames ``observed`` (..., K, n) placed at
@@ -270,7 +286,7 @@ class FittedPrior:
         rows = _lerp_rows(self.frc_F[od], idx)
         mu = _lerp_rows(self.frc_mu[od], idx)
         resid = fstar - mu
-        noise = self.noise_var * self.forcing_scale[od] ** 2
+        noise = self.frames_noise_var * self.forcing_scale[od] ** 2
         r = rows.shape[-1]
         return rows.reshape(b, n_obs * n, r), resid.reshape(b, -1), noise.repeat(n_obs)
 
@@ -319,8 +335,8 @@ class FittedPrior:
         one batched product."""
         kk = rows.shape[0]
         resid = (observed - prior - p0 * observed[:, :1]).reshape(kk, 1, -1)  # (kk, 1, T' n)
-        eta = torch.bmm(resid, rows).reshape(1, kk, -1) / self.noise_var
-        quad = torch.linalg.vecdot(resid, resid).reshape(1, kk) / self.noise_var
+        eta = torch.bmm(resid, rows).reshape(1, kk, -1) / self.frames_noise_var
+        quad = torch.linalg.vecdot(resid, resid).reshape(1, kk) / self.frames_noise_var
         return eta, quad
 
     def position_information_one(self, observed: torch.Tensor, cand: torch.Tensor, place):
@@ -339,8 +355,8 @@ class FittedPrior:
         hi = frac * resid
         w.scatter_add_(1, at_lo, resid - hi)
         w.scatter_add_(1, at_hi, hi)
-        eta = (w.reshape(kk, span * n) @ tab[:span].reshape(span * n, r)) / self.noise_var
-        quad = resid.square().sum((-1, -2)) / self.noise_var
+        eta = (w.reshape(kk, span * n) @ tab[:span].reshape(span * n, r)) / self.frames_noise_var
+        quad = resid.square().sum((-1, -2)) / self.frames_noise_var
         return eta[None], quad[None]
 
     def batch_maps(self, n_obs: int, uniq: torch.Tensor, place) -> torch.Tensor:
@@ -392,7 +408,7 @@ class FittedPrior:
         b, kk = cand.shape
         _, n_obs, n = observed.shape
         m = n_obs * n
-        noise = self.noise_var
+        noise = self.frames_noise_var
         y0 = observed[:, 0]
         ones = torch.ones((b, 1), dtype=observed.dtype, device=observed.device)
         y0_sq = y0.square().sum(-1, keepdim=True)
@@ -700,6 +716,7 @@ def build_prior(
     from_present=True,
     rate_prior=None,
     input_range=None,
+    frame_correlation=1.0,
 ) -> FittedPrior:
     """The [`FittedPrior`][eaip_torch.engine.FittedPrior] of fitted tensors and hyperparameters: the
     DMP operators and
@@ -739,6 +756,7 @@ def build_prior(
         "phase_search",
         "from_present",
         "input_range",
+        "frame_correlation",
     ):
         set_(name, base[name])
     rp = None if rate_prior is None or rate_prior.numel() != 2 else rate_prior

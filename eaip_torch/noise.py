@@ -33,6 +33,17 @@ The held-out objective
   noise of eq 10 gets wrong (the residuals of a smooth trajectory are correlated; the joint density
   counts hundreds of them as independent and chose sigma^2 ~1e-5 on the clean toy, where the band
   then covered a third of the truth).
+* **The frames' correlation** (``frame_correlation="auto"``): the frames condition at noise
+  sigma^2 kappa and the band adds sigma^2, so kappa (how many frames one independent
+  observation spans) is scored by the same objective. sigma^2 and kappa are searched jointly
+  (the frames' pull depends on their product, the band on sigma^2): a grid of
+  [`GRID`][eaip_torch.noise.GRID] x [`KAPPA_GRID`][eaip_torch.noise.KAPPA_GRID] points over
+  [`NOISE_RANGE`][eaip_torch.noise.NOISE_RANGE] x
+  [`CORRELATION_RANGE`][eaip_torch.noise.CORRELATION_RANGE] (log10), then
+  [`FINE`][eaip_torch.noise.FINE] x [`FINE`][eaip_torch.noise.FINE] around the best. On the
+  LASA handwriting it chooses kappa of a few hundred frames: a held-out demonstration leaves
+  the span of the others by a smooth deviation, which independent frames would count hundreds
+  of times over and fit.
 * **The search.** A 1-D search in log10 space per quantity: a grid of
   [`GRID`][eaip_torch.noise.GRID] points (0.5 decade apart) over
   [`NOISE_RANGE`][eaip_torch.noise.NOISE_RANGE] (sigma^2) or
@@ -86,6 +97,10 @@ NOISE_RANGE = (-5.0, 1.0)  # log10 sigma^2
 ENV_RANGE = (-4.0, 2.0)  # log10 sigma_e^2
 GRID = 13
 FINE = 9
+# kappa (frame_correlation="auto"): log10 kappa over [0, 3], 0.5 decade apart: 1 (independent
+# frames, the paper's eq 10) to a residual that stays correlated over 1000 frames
+CORRELATION_RANGE = (0.0, 3.0)
+KAPPA_GRID = 7
 SCORED_FRAMES = 64
 # cov_reg="auto" tries these shrinkages (fractions of each parameter's variance), 0 (none)
 # first, then a decade apart up to 1 (as much shrinkage as spread): each with its own
@@ -116,11 +131,14 @@ class NoiseSelection:
     seconds: float = 0.0
     cov_reg: float | None = None
     score: float = math.nan
+    frame_correlation: float = 1.0
 
     def _value(self, name: str) -> float:
-        return {"noise_var": self.noise_var, "env_noise_var": self.env_noise_var}.get(
-            name, self.cov_reg
-        )
+        return {
+            "noise_var": self.noise_var,
+            "env_noise_var": self.env_noise_var,
+            "frame_correlation": self.frame_correlation,
+        }.get(name, self.cov_reg)
 
     @property
     def at_edge(self) -> dict[str, bool]:
@@ -131,9 +149,11 @@ class NoiseSelection:
             if name == "cov_reg":
                 out[name] = self.cov_reg >= COV_REG_GRID[-1]
                 continue
-            v = self._value(name)
+            lv = math.log10(self._value(name))
+            if name == "frame_correlation":  # 1 (independent frames) is a value, not an edge
+                out[name] = lv >= CORRELATION_RANGE[1] - 1e-9
+                continue
             lo, hi = NOISE_RANGE if name == "noise_var" else ENV_RANGE
-            lv = math.log10(v)
             out[name] = lv <= lo + 1e-9 or lv >= hi - 1e-9
         return out
 
@@ -147,6 +167,7 @@ class NoiseSelection:
         """JSON-able: the values, what was searched, the curves as lists."""
         return {
             "noise_var": self.noise_var,
+            "frame_correlation": self.frame_correlation,
             "env_noise_var": self.env_noise_var,
             "cov_reg": self.cov_reg,
             "chosen": list(self.chosen),
@@ -341,7 +362,9 @@ class PredictiveScan:
 
 
 class _Objective:
-    """The held-out objective of the module docstring, over sigma^2 or over sigma_e^2."""
+    """The held-out objective of the module docstring, over sigma^2, kappa (the frames'
+    correlation) or sigma_e^2: the frames condition at noise sigma^2 kappa, the band adds
+    sigma^2."""
 
     def __init__(self, groups, n_values: float, env_search: bool):
         # per latent size: (prefix info, rows, resid, weight, env info or None), unit noise
@@ -349,20 +372,22 @@ class _Objective:
         self.n_values = n_values
         self.env_search = env_search
 
-    def _score(self, scans, band):
+    def _score(self, scans, frames_noise, band):
+        """f(v (G,)) with the frames' noise scale frames_noise(v) and the band's band(v)."""
+
         def f(v: torch.Tensor) -> torch.Tensor:
             total = torch.zeros_like(v)
+            s, b = frames_noise(v), band(v)
             for scan, resid, weight in scans:
-                mean, var = scan(v)
-                var = var + band(v)[None, :, None]
+                mean, var = scan(s)
+                var = var + b[None, :, None]
                 nll = torch.log(2 * math.pi * var) + (resid[:, None, :] - mean).square() / var
                 total = total - 0.5 * (nll * weight[:, None, :]).sum((0, 2))
             return total / self.n_values
 
         return f
 
-    def over_noise(self, se2: float):
-        """The objective as a function of sigma^2 (G,), at sigma_e^2 = se2."""
+    def _frames_scans(self, se2: float):
         scans = []
         for pre, rows, resid, weight, env in self.groups:
             if env is None:
@@ -370,15 +395,35 @@ class _Objective:
             else:
                 fixed = _times(env, 1.0 / se2) if self.env_search else env
             scans.append((PredictiveScan(fixed, pre, rows), resid, weight))
-        return self._score(scans, lambda v: v)
+        return scans
 
-    def over_env(self, s2: float):
-        """The objective as a function of sigma_e^2 (G,), at sigma^2 = s2."""
+    def over_noise(self, se2: float, kappa: float = 1.0):
+        """The objective as a function of sigma^2 (G,), at sigma_e^2 = se2 and kappa."""
+        return self._score(self._frames_scans(se2), lambda v: v * kappa, lambda v: v)
+
+    def over_correlation(self, se2: float, s2: float):
+        """The objective as a function of kappa (G,), at sigma^2 = s2 and sigma_e^2 = se2."""
+        return self._score(
+            self._frames_scans(se2), lambda k: k * s2, lambda k: torch.full_like(k, s2)
+        )
+
+    def over_pairs(self, se2: float):
+        """The objective as a function of pairs (sigma^2 (G,), kappa (G,)), at sigma_e^2 =
+        se2: one scan per item for every pair."""
+        scans = self._frames_scans(se2)
+
+        def f(v: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+            return self._score(scans, lambda _: v * k, lambda _: v)(v)
+
+        return f
+
+    def over_env(self, s2: float, kappa: float = 1.0):
+        """The objective as a function of sigma_e^2 (G,), at sigma^2 = s2 and kappa."""
         scans = [
-            (PredictiveScan(_times(pre, 1.0 / s2), env, rows), resid, weight)
+            (PredictiveScan(_times(pre, 1.0 / (s2 * kappa)), env, rows), resid, weight)
             for pre, rows, resid, weight, env in self.groups
         ]
-        return self._score(scans, lambda v: torch.full_like(v, s2))
+        return self._score(scans, lambda v: v, lambda v: torch.full_like(v, s2))
 
 
 def _search(f: Callable[[torch.Tensor], torch.Tensor], lo: float, hi: float):
@@ -401,6 +446,38 @@ def _search(f: Callable[[torch.Tensor], torch.Tensor], lo: float, hi: float):
     return float(10.0 ** allg[j]), 10.0**allg, allv
 
 
+def _search_pair(f, lo: float, hi: float, klo: float, khi: float):
+    """(best sigma^2, best kappa, objective over sigma^2 at the best kappa, and over kappa at
+    the best sigma^2, each (values (G,), objective (G,))): the joint grid (GRID x KAPPA_GRID,
+    log10 spaced), then a finer one (FINE x FINE) around its best. sigma^2 and kappa are
+    searched together: the frames' pull depends on their product, the band on sigma^2."""
+
+    def grid2(gv, gk):
+        vv, kk = torch.meshgrid(gv, gk, indexing="ij")  # (Gv, Gk)
+        val = f(10.0 ** vv.reshape(-1), 10.0 ** kk.reshape(-1)).view(vv.shape)
+        return torch.nan_to_num(val, nan=-math.inf)
+
+    dt = torch.float64
+    gv, gk = torch.linspace(lo, hi, GRID, dtype=dt), torch.linspace(klo, khi, KAPPA_GRID, dtype=dt)
+    val = grid2(gv, gk)
+    i, j = divmod(int(val.argmax()), gk.numel())
+    sv, sk = (hi - lo) / (GRID - 1), (khi - klo) / (KAPPA_GRID - 1)
+    fv = torch.linspace(max(lo, float(gv[i]) - sv), min(hi, float(gv[i]) + sv), FINE, dtype=dt)
+    fk = torch.linspace(max(klo, float(gk[j]) - sk), min(khi, float(gk[j]) + sk), FINE, dtype=dt)
+    fval = grid2(fv, fk)
+    if float(fval.max()) >= float(val.max()):
+        i, j = divmod(int(fval.argmax()), fk.numel())
+        bv, bk = float(fv[i]), float(fk[j])
+    else:
+        bv, bk = float(gv[i]), float(gk[j])
+    # the curves through the best pair, on the coarse grids plus the best value
+    cv = torch.cat([gv, torch.tensor([bv], dtype=dt)]).unique()
+    ck = torch.cat([gk, torch.tensor([bk], dtype=dt)]).unique()
+    obj_v = f(10.0**cv, torch.full_like(cv, 10.0**bk))
+    obj_k = f(torch.full_like(ck, 10.0**bv), 10.0**ck)
+    return 10.0**bv, 10.0**bk, (10.0**cv, obj_v), (10.0**ck, obj_k)
+
+
 def select_noise(
     fold_prior: Callable[[list[int]], object],
     z: torch.Tensor,
@@ -411,6 +488,8 @@ def select_noise(
     search_env: bool,
     noise_var: float,
     env_noise_var: float | None,
+    search_correlation: bool = False,
+    frame_correlation: float = 1.0,
     seed: int = 0,
     with_score: bool = False,
     phases: dict | None = None,
@@ -424,7 +503,10 @@ def select_noise(
             1), the standardisation held at its full-data value.
         z: (S, T, N) standardised time-aligned demonstrations; lengths (S,) raw lengths.
         ez: (S, k) standardised environments (EaIP) or None.
-        noise_var, env_noise_var: the values used where not searched (and sigma_e^2's start).
+        noise_var, env_noise_var, frame_correlation: the values used where not searched (and
+            the starts of those searched: the held-out phases are placed under them).
+        search_correlation: also search kappa (``frame_correlation``), jointly with sigma^2
+            where that is searched too.
         with_score: also give the objective at the values kept (``NoiseSelection.score``), searched
             or not: what ``cov_reg="auto"`` compares its fold priors by.
         phases: a dict that keeps the held-out phases found, per fold, between calls (see
@@ -435,6 +517,7 @@ def select_noise(
     if s < MIN_DEMOS:  # a fold of one demonstration has no spread: nothing to score
         return NoiseSelection(
             noise_var=float(noise_var),
+            frame_correlation=float(frame_correlation),
             env_noise_var=env_noise_var if ez is not None else None,
             chosen=(),
             seconds=time.perf_counter() - t0,
@@ -450,7 +533,7 @@ def select_noise(
             continue
         keep = [i for i in range(s) if i not in set(held)]
         prior = fold_prior(keep)
-        changes = {"noise_var": float(noise_var)}
+        changes = {"noise_var": float(noise_var), "frame_correlation": float(frame_correlation)}
         if search_env:
             changes["env_noise_override"] = torch.tensor(float(env_noise_var), dtype=z.dtype)
         phase_prior = prior.replace(**changes)
@@ -479,26 +562,34 @@ def select_noise(
         groups.append((pre, rows, resid, weight, env))
     obj = _Objective(groups, n_values, search_env)
     s2 = float(noise_var)
+    kappa = float(frame_correlation)
     se2 = 1.0 if env_noise_var is None else float(env_noise_var)
     curves = {}
 
-    if search_noise:
-        s2, g, c = _search(obj.over_noise(se2), *NOISE_RANGE)
-        curves["noise_var"] = (g, c)
-    if search_env and ez is not None:
-        se2, g, c = _search(obj.over_env(s2), *ENV_RANGE)
-        curves["env_noise_var"] = (g, c)
-        if search_noise:
-            s2, g, c = _search(obj.over_noise(se2), *NOISE_RANGE)
+    def frames_search():
+        nonlocal s2, kappa
+        if search_noise and search_correlation:
+            s2, kappa, cv, ck = _search_pair(obj.over_pairs(se2), *NOISE_RANGE, *CORRELATION_RANGE)
+            curves["noise_var"], curves["frame_correlation"] = cv, ck
+        elif search_noise:
+            s2, g, c = _search(obj.over_noise(se2, kappa), *NOISE_RANGE)
             curves["noise_var"] = (g, c)
+        elif search_correlation:
+            kappa, g, c = _search(obj.over_correlation(se2, s2), *CORRELATION_RANGE)
+            curves["frame_correlation"] = (g, c)
+
+    frames_search()
+    if search_env and ez is not None:
+        se2, g, c = _search(obj.over_env(s2, kappa), *ENV_RANGE)
+        curves["env_noise_var"] = (g, c)
+        frames_search()
     chosen = tuple(curves)
     best = math.nan
-    if with_score and curves:  # the last search's best: the objective at the values kept
-        best = float(torch.nan_to_num(c, nan=-math.inf).max())
-    elif with_score:
-        best = float(obj.over_noise(se2)(torch.tensor([s2], dtype=torch.float64))[0])
+    if with_score:  # the objective at the values kept
+        best = float(obj.over_noise(se2, kappa)(torch.tensor([s2], dtype=torch.float64))[0])
     return NoiseSelection(
         noise_var=s2,
+        frame_correlation=kappa,
         env_noise_var=None if ez is None else (se2 if search_env else env_noise_var),
         chosen=chosen,
         curves=curves,

@@ -443,6 +443,54 @@ class _NoiseVar(_Setting):
                 obj._stamp = obj._buffer_stamp()
 
 
+def _correlation_value(spec) -> float:
+    """The kappa a spec stands for before a fit chooses: 1 (independent frames) for "auto"."""
+    return 1.0 if spec == AUTO else float(spec)
+
+
+def _check_correlation(v, name: str = "frame_correlation"):
+    """kappa: "auto" (chosen by ``fit``) or a number >= 1."""
+    if isinstance(v, str):
+        if v != AUTO:
+            raise ValueError(f"{name} must be 'auto' or a number >= 1, got {v!r}")
+        return v
+    v = check_positive(v, name)
+    if v < 1:
+        raise ValueError(
+            f"{name} must be 'auto' or a number >= 1 (the frames one independent observation "
+            f"spans; 1: independent frames), got {v!r}"
+        )
+    return v
+
+
+class _FrameCorrelation(_Setting):
+    """``frame_correlation``: the kappa in effect (the chosen one after a fit with "auto");
+    setting a number >= 1 on a fitted model swaps in a fitted state that uses it (saved in
+    ``config``)."""
+
+    def __init__(self):
+        super().__init__("frame_correlation", _FrameCorrelation.__doc__)
+
+    def _chosen(self, obj):
+        return None if obj._prior is None else float(obj._prior.frame_correlation)
+
+    def __set__(self, obj, value):
+        value = _check_correlation(value)
+        with _FIT_LOCK:
+            if value == AUTO and obj._prior is not None:
+                raise ValueError(
+                    "frame_correlation='auto' is chosen by fit from the demonstrations: build "
+                    "the model with it (or set it before fit) and fit again"
+                )
+            obj._config["frame_correlation"] = value
+            if obj._prior is not None:
+                for name in _CORRELATION_BUFFERS:
+                    setattr(obj, name, torch.empty(0, dtype=torch.float64))
+                obj._noise_selection = None
+                obj._prior = obj._prior.replace(frame_correlation=value)
+                obj._stamp = obj._buffer_stamp()
+
+
 PHASE_SEARCHES = ("auto", "global", "dtw")
 
 
@@ -530,6 +578,12 @@ _SELECTION_BUFFERS = (
     "env_noise_curve",  # (2, G) the same for sigma_e^2 (EaIP, env_noise_var="auto")
     "noise_folds",  # (2,) folds and held-out demonstrations scored
 )
+# frame_correlation="auto": the kappa fit chose and the objective over kappa (kept apart:
+# setting noise_var on a fitted model keeps the kappa chosen with it)
+_CORRELATION_BUFFERS = (
+    "correlation_selected",  # () kappa chosen by fit
+    "correlation_curve",  # (2, G) the kappa tried and the held-out objective at each
+)
 # cov_reg="auto": the shrinkage fit chose and the held-out objective at each tried value
 # (kept apart: setting noise_var on a fitted model drops the noise curves, not these)
 _COV_REG_BUFFERS = (
@@ -555,6 +609,17 @@ class InteractionPrimitive(ResizableBuffers):
             for an EaIP, the regression's leave-one-out sigma_e^2, floored at its
             ``min_noise_var``), ``fit`` warns, and ``summary()["noise_selection"]["fallback"]`` says
             so.
+        frame_correlation: kappa >= 1, how many consecutive observed frames one independent
+            observation spans. Eq 10 treats every frame's residual as independent; a person's
+            deviation from the demonstrations is smooth, so n frames carry about the
+            information of n / kappa independent ones (the effective sample size of a
+            residual correlated over kappa frames). The frames condition at noise sigma^2
+            kappa; the band keeps sigma^2 (one frame's noise). ``"auto"`` (the default):
+            chosen by ``fit`` together with sigma^2 where ``noise_var`` is ``"auto"`` too (the
+            same held-out objective, a joint grid over log10 kappa in [0, 3];
+            [`eaip_torch.noise`][eaip_torch.noise]); with a fixed ``noise_var`` it stands for 1.
+            1: independent frames, the paper's eq 10. Kappa is in frames of the rate the
+            model is observed at (the demonstrations' raw rate, ``lengths``).
         cov_reg: diagonal shrinkage of Sigma, as a fraction of each parameter's variance: a
             float >= 0 (default 0: the exact sample covariance, rank min(S - 1, dim theta)),
             or ``"auto"``: ``fit`` tries each value of
@@ -595,8 +660,9 @@ class InteractionPrimitive(ResizableBuffers):
         strict_inputs: refuse such an input with a ValueError instead of warning (default
             False). Either may be set on a fitted model, and is saved.
 
-    ``noise_var`` and the ``phase_*`` arguments may be set on a fitted model (the change is
-    recorded in ``config``, so ``save`` keeps it); the others are fixed when it is built.
+    ``noise_var``, ``frame_correlation`` and the ``phase_*`` arguments may be set on a fitted
+    model (the change is recorded in ``config``, so ``save`` keeps it); the others are fixed
+    when it is built.
 
     The fitted buffers (``theta_mean``, ``loc``, ...) are what predicts and what ``save``
     writes: an in-place edit of one (or a new tensor assigned to it) is taken up by the next
@@ -608,6 +674,7 @@ class InteractionPrimitive(ResizableBuffers):
     uses_env = False
 
     noise_var = _NoiseVar()
+    frame_correlation = _FrameCorrelation()
     phase_features = _Hyperparameter("phase_features", _check_features)
     phase_normalize = _Hyperparameter("phase_normalize", bool)
     phase_rate_weight = _Hyperparameter(
@@ -640,6 +707,7 @@ class InteractionPrimitive(ResizableBuffers):
         obs_space: str = "position",
         noise_var: float | str = AUTO,
         cov_reg: float | str = 0.0,
+        frame_correlation: float | str = AUTO,
         phase_features: str = "displacement",
         phase_normalize: bool = True,
         phase_rate_weight: float = 0.0,
@@ -693,6 +761,7 @@ class InteractionPrimitive(ResizableBuffers):
             "savgol_window": savgol_window,
             "obs_space": obs_space,
             "noise_var": _check_noise(noise_var),
+            "frame_correlation": _check_correlation(frame_correlation),
             "cov_reg": _check_cov_reg(cov_reg),
             "phase_features": _check_features(phase_features),
             "phase_normalize": bool(phase_normalize),
@@ -730,7 +799,7 @@ class InteractionPrimitive(ResizableBuffers):
             self.register_buffer(name, e.clone())
         # noise_var / env_noise_var = "auto": what fit chose and the held-out objective's
         # curves (values, objective), empty otherwise (see eaip_torch.noise)
-        for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS:
+        for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS + _CORRELATION_BUFFERS:
             self.register_buffer(name, e.clone())
         self._noise_selection = None
 
@@ -995,11 +1064,13 @@ class InteractionPrimitive(ResizableBuffers):
             if "env_noise_var" in selection.chosen:
                 lik = env_part["likelihood"]
                 lik.noise_var = torch.full_like(lik.noise_var, selection.env_noise_var)
-        prior = self._make_prior(fitted, env_part, chosen.get("noise_selected"))
+        prior = self._make_prior(
+            fitted, env_part, chosen.get("noise_selected"), chosen.get("correlation_selected")
+        )
         with _FIT_LOCK:
             for name, value in fitted.items():
                 setattr(self, name, value)
-            for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS:
+            for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS + _CORRELATION_BUFFERS:
                 setattr(self, name, chosen.get(name, torch.empty(0, dtype=torch.float64)))
             self._noise_selection = selection
             self._set_env(env_part)
@@ -1014,6 +1085,12 @@ class InteractionPrimitive(ResizableBuffers):
     def _any_auto(self) -> bool:
         return any(self._auto()) or self._config["cov_reg"] == AUTO
 
+    def _auto_correlation(self) -> bool:
+        """Whether kappa is chosen by fit: "auto" with noise_var "auto" (a fixed noise_var
+        keeps eq 10's independent frames unless kappa is given)."""
+        cfg = self._config
+        return cfg.get("frame_correlation") == AUTO and cfg["noise_var"] == AUTO
+
     def _fallback_reason(self, s: int, sel: NoiseSelection) -> str:
         """Why "auto" kept its fallback values: too few demonstrations to hold one out."""
         auto_noise, auto_env = self._auto()
@@ -1025,6 +1102,8 @@ class InteractionPrimitive(ResizableBuffers):
                 f"env_noise_var={sel.env_noise_var:.3g} (the regression's leave-one-out "
                 "residual, floored)"
             )
+        if self._auto_correlation():
+            kept.append("frame_correlation=1")
         if self._config["cov_reg"] == AUTO:
             kept.append("cov_reg=0")
         return (
@@ -1101,7 +1180,8 @@ class InteractionPrimitive(ResizableBuffers):
         ``score``, also the objective at the values it keeps, searched or not), for fold
         priors with shrinkage ``cov_reg``."""
         auto_noise, auto_env = self._auto()
-        if not (auto_noise or auto_env or score):
+        auto_corr = self._auto_correlation()
+        if not (auto_noise or auto_env or auto_corr or score):
             return None
         search_env, env_fixed, ez = self._env_for_selection(env_part, auto_env)
 
@@ -1124,6 +1204,8 @@ class InteractionPrimitive(ResizableBuffers):
             search_env=search_env,
             noise_var=FALLBACK_NOISE_VAR if start == AUTO else float(start),
             env_noise_var=env_fixed,
+            search_correlation=auto_corr,
+            frame_correlation=_correlation_value(self._config.get("frame_correlation", 1.0)),
             with_score=score,
             phases=phases,
         )
@@ -1149,6 +1231,9 @@ class InteractionPrimitive(ResizableBuffers):
         }
         if self._config["noise_var"] == AUTO:  # chosen, or the fallback of too few demos
             out["noise_selected"] = torch.tensor(sel.noise_var, dtype=torch.float64)
+        if self._auto_correlation():
+            out["correlation_selected"] = torch.tensor(sel.frame_correlation, dtype=torch.float64)
+            out["correlation_curve"] = curve("frame_correlation")
         return out
 
     @property
@@ -1164,6 +1249,7 @@ class InteractionPrimitive(ResizableBuffers):
         curves = {}
         for name, buf in (
             ("noise_var", self.noise_curve),
+            ("frame_correlation", self.correlation_curve),
             ("env_noise_var", self.env_noise_curve),
             ("cov_reg", self.cov_reg_curve),
         ):
@@ -1172,6 +1258,7 @@ class InteractionPrimitive(ResizableBuffers):
         env = self._env_noise_value() if self.uses_env else None
         return NoiseSelection(
             noise_var=float(self._prior.noise_var),
+            frame_correlation=float(self._prior.frame_correlation),
             env_noise_var=env,
             chosen=tuple(curves),
             curves=curves,
@@ -1201,6 +1288,8 @@ class InteractionPrimitive(ResizableBuffers):
             "rank": p.rank,
             "noise_var": float(p.noise_var),
             "noise_var_spec": self._config["noise_var"],
+            "frame_correlation": float(p.frame_correlation),
+            "frame_correlation_spec": self._config.get("frame_correlation", 1.0),
             "cov_reg": float(self.cov_reg),
             "cov_reg_spec": self._config["cov_reg"],
         }
@@ -1249,13 +1338,19 @@ class InteractionPrimitive(ResizableBuffers):
             "rate_prior": fitted.get("rate_prior"),
             "phase_search": cfg.get("phase_search", "auto"),
             "from_present": cfg.get("from_present", True),
+            # "auto" before a choice, and states of versions without it: independent frames
+            "frame_correlation": _correlation_value(cfg.get("frame_correlation", 1.0)),
             "strategy": self._strategy,
         }
 
-    def _make_prior(self, fitted: dict, env_part, noise_selected=None) -> FittedPrior:
+    def _make_prior(
+        self, fitted: dict, env_part, noise_selected=None, correlation_selected=None
+    ) -> FittedPrior:
         kw = self._prior_kwargs(fitted, env_part)
         if noise_selected is not None:
             kw["noise_var"] = float(noise_selected)
+        if correlation_selected is not None:
+            kw["frame_correlation"] = float(correlation_selected)
         # the prior's own copies: an in-place edit of a buffer never reaches a prior, nor a
         # prediction, already made (the model rebuilds its prior from the edited buffers)
         kw = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in kw.items()}
@@ -1312,7 +1407,8 @@ class InteractionPrimitive(ResizableBuffers):
         if self.theta_mean.numel() == 0:
             return None
         chosen = self.noise_selected if self.noise_selected.numel() == 1 else None
-        return self._make_prior(self._fitted_buffers(), self._env_part_of_buffers(), chosen)
+        kappa = self.correlation_selected if self.correlation_selected.numel() == 1 else None
+        return self._make_prior(self._fitted_buffers(), self._env_part_of_buffers(), chosen, kappa)
 
     def _demo_range_of_buffers(self) -> torch.Tensor:
         """(2, N) for a state of a version that did not record the demonstrations' range: the
@@ -1346,7 +1442,7 @@ class InteractionPrimitive(ResizableBuffers):
             sd["n_sample"] = torch.tensor(int(sd["demo_theta"].shape[0]))
             sd["dropped_variance"] = torch.tensor(0.0, dtype=torch.float64)
         # files of versions before noise_var="auto" (and cov_reg="auto")
-        for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS:
+        for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS + _CORRELATION_BUFFERS:
             sd.setdefault(name, torch.empty(0, dtype=torch.float64))
         # files of versions before the phase prior: none (a flat prior over t*)
         sd.setdefault("rate_prior", torch.empty(0, dtype=torch.float64))

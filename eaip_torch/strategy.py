@@ -150,7 +150,7 @@ class PerCall:
         return None
 
     def chosen_lam(self, prior, n_obs, t_star):
-        return prior.position_grams(n_obs, t_star) / prior.noise_var
+        return prior.position_grams(n_obs, t_star) / prior.frames_noise_var
 
     # --- outputs ---------------------------------------------------------------------
     def std(self, prior, n_obs, token, t_star, chol, noise=True):
@@ -474,7 +474,7 @@ class KeptTables(PerCall):
         c = cand.long().reshape(-1)
 
         def fill(values):
-            lam = self.grams(prior, n_obs, values) / prior.noise_var
+            lam = self.grams(prior, n_obs, values) / prior.frames_noise_var
             if e_lam is not None:
                 lam = lam + e_lam
             ch = _latent_precision_cholesky(lam)
@@ -482,7 +482,7 @@ class KeptTables(PerCall):
 
         if _fresh:  # the fill of :meth:`_chol_views`
             return fill(c)
-        key = ("chol", n_obs, prior.noise_var, token, dt)
+        key = ("chol", n_obs, prior.noise_key, token, dt)
         got = self._rows(key, [((r, r), dt), ((), dt)], prior, c, fill)
         if got is None:
             got = fill(c)
@@ -491,7 +491,7 @@ class KeptTables(PerCall):
             return chol, logdet
         # C^-1 from the factor (never an explicit inverse), kept beside it for the batch search
         cinv = self._rows(
-            ("cinv", n_obs, prior.noise_var, token, dt),
+            ("cinv", n_obs, prior.noise_key, token, dt),
             [((r, r), dt)],
             prior,
             c,
@@ -515,7 +515,7 @@ class KeptTables(PerCall):
         dt = prior.obs_pos_rows.dtype
         if kk * (n_obs * (n * r + n + 1) + 2 * r * r + 1) * dt.itemsize > self.max_bytes // 128:
             return None
-        key = ("set", n_obs, prior.noise_var, token, dt, tuple(cand.tolist()[0]))
+        key = ("set", n_obs, prior.noise_key, token, dt, tuple(cand.tolist()[0]))
         with _LOCK:
             entry = self.tables.pop(key, None)
             if entry is not None:
@@ -538,7 +538,7 @@ class KeptTables(PerCall):
         def fill(v):
             return self.candidate_chols(prior, n_obs, v, e_lam, token, _fresh=True)
 
-        key = ("chol", n_obs, prior.noise_var, token, dt)
+        key = ("chol", n_obs, prior.noise_key, token, dt)
         return self._row_views(key, [((r, r), dt), ((), dt)], prior, values, fill)
 
     def batch_maps(self, prior, n_obs: int, uniq: torch.Tensor):
@@ -589,7 +589,9 @@ class KeptTables(PerCall):
                 place = self.placement(prior, observed.shape[1], cand[0].long())
                 eta, quad = prior.position_information_one(observed, cand, place)
             m = observed.shape[1] * observed.shape[2]
-            return ev.Information(None, eta, quad, _noise_logdet(prior.noise_var, observed), m)
+            return ev.Information(
+                None, eta, quad, _noise_logdet(prior.frames_noise_var, observed), m
+            )
         return _distinct_values_information(prior, observed, cand, False)
 
     def candidate_information(self, prior, observed, cand, env_info, token):
@@ -646,7 +648,7 @@ class KeptTables(PerCall):
         b, kk = cand.shape
         n_obs, n = observed.shape[1], observed.shape[2]
         m = n_obs * n
-        noise = prior.noise_var
+        noise = prior.frames_noise_var
         logdet_r = m * torch.log(torch.as_tensor(noise, dtype=observed.dtype))
 
         def maps(uniq):
@@ -684,7 +686,7 @@ class KeptTables(PerCall):
         return self.candidate_chols(prior, n_obs, t_star, e_lam, token)[0]
 
     def chosen_lam(self, prior, n_obs, t_star):
-        return self.grams(prior, n_obs, t_star) / prior.noise_var
+        return self.grams(prior, n_obs, t_star) / prior.frames_noise_var
 
     # --- outputs ---------------------------------------------------------------------
     def std(self, prior, n_obs, token, t_star, chol, noise=True):
@@ -697,7 +699,7 @@ class KeptTables(PerCall):
         kept factors."""
         t, n = prior.length, prior.n_dofs
         dt = prior.obs_pos_rows.dtype
-        key = ("std" if noise else "latent std", n_obs, prior.noise_var, token, dt)
+        key = ("std" if noise else "latent std", n_obs, prior.noise_key, token, dt)
         whole = self._layout([((t, n), dt)], prior)[1] == t + 1
         if t_star.shape[0] == 1 or whole:  # rows gathered straight from the table
             uniq, inv = t_star, None

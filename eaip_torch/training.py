@@ -126,12 +126,14 @@ def start_values(model: InteractionPrimitive, data: ExperimentData) -> dict:
     learner starts from those, and its fold models fit without searching again."""
     base = copy.deepcopy(model.config)
     spec = base.get("env_likelihood") or {}
-    if "auto" not in (base["noise_var"], spec.get("noise_var"), base["cov_reg"]):
+    auto = (base["noise_var"], spec.get("noise_var"), base["cov_reg"], base["frame_correlation"])
+    if "auto" not in auto:
         return base
     tr = data.train
     probe = type(model)._from_config(copy.deepcopy(base))
     probe.fit(tr.demos, tr.env, lengths=tr.lengths)
     base["noise_var"] = float(probe.noise_var)
+    base["frame_correlation"] = float(probe.frame_correlation)
     base["cov_reg"] = float(probe.cov_reg)
     if spec.get("noise_var") == "auto":
         base["env_likelihood"] = {**spec, "noise_var": probe.summary()["env_noise_var"]}

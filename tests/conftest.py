@@ -194,7 +194,9 @@ def dense_eaip_evidence(m, obs, env, t_star: int):
     lik = m.env_likelihood
     h = torch.cat([h.reshape(-1, 2 * p), lik.weight])
     y = torch.cat([y.reshape(-1), (env - m.env_loc) / m.env_scale - lik.bias])
-    noise = torch.cat([torch.full((2 * n_obs,), m.noise_var, dtype=torch.float64), lik.noise_var])
+    noise = torch.cat(
+        [torch.full((2 * n_obs,), m.prior.frames_noise_var, dtype=torch.float64), lik.noise_var]
+    )
     return h, y, noise
 
 

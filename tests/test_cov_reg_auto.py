@@ -57,7 +57,11 @@ def test_each_point_of_the_curve_is_the_objective_of_that_shrinkage_fitted_alone
 def test_the_fitted_model_is_the_one_fixed_at_the_chosen_values(auto_fit):
     y, m = auto_fit
     fixed = ep.InteractionPrimitive(
-        [0], n_basis=6, cov_reg=m.cov_reg, noise_var=float(m.noise_var)
+        [0],
+        n_basis=6,
+        cov_reg=m.cov_reg,
+        noise_var=float(m.noise_var),
+        frame_correlation=float(m.frame_correlation),
     ).fit(y)
     torch.testing.assert_close(m.theta_factor, fixed.theta_factor, rtol=0, atol=0)
     obs = y[0, :20, :1]
@@ -71,8 +75,11 @@ def test_the_fitted_model_is_the_one_fixed_at_the_chosen_values(auto_fit):
 
 def test_shrinkage_is_chosen_where_the_demonstrations_are_too_few_to_span_the_variation():
     """4 directions of variation per DoF and 4 demonstrations (rank 3): a held-out one always
-    leaves the span of the other 3, which only the shrinkage's band covers."""
-    m = ep.InteractionPrimitive([0], n_basis=6, cov_reg="auto").fit(_demos(4, seed=1))
+    leaves the span of the other 3, which only the shrinkage's band covers. (With
+    independent frames: a frames' correlation kappa > 1 also keeps the frames from fitting
+    the deviation, and with kappa "auto" the objective may prefer it to a shrinkage.)"""
+    m = ep.InteractionPrimitive([0], n_basis=6, cov_reg="auto", frame_correlation=1.0)
+    m.fit(_demos(4, seed=1))
     assert m.cov_reg > 0
     assert m.prior.rank > 3  # the shrinkage's columns were added
 

@@ -19,6 +19,8 @@ S, T, N, N_BASIS = 6, 40, 3, 5  # S < dim theta: a count of demos is not a size 
 
 IP_KEYS = {
     "class",
+    "frame_correlation",
+    "frame_correlation_spec",
     "n_demos",
     "n_dofs",
     "length",
@@ -112,6 +114,8 @@ def test_the_summary_of_an_ip_describes_what_was_fitted(ip, data):
     # the specs are the constructor's arguments; the values in effect are those (none auto)
     assert s["noise_var_spec"] == ip.config["noise_var"] == 0.01 == s["noise_var"]
     assert s["cov_reg_spec"] == ip.config["cov_reg"] == 0.0 == s["cov_reg"]
+    # kappa "auto" with a fixed noise_var: eq 10's independent frames, not searched
+    assert s["frame_correlation_spec"] == "auto" and s["frame_correlation"] == 1.0
     # nothing was searched: no selection, and no search run behind it
     assert s["noise_selection"] is None and ip.noise_selection is None
     assert ip.noise_folds.numel() == 0 and ip.noise_curve.numel() == 0

@@ -53,7 +53,13 @@ def test_auto_is_the_default_and_is_chosen_by_fit(fitted):
     assert m.config["noise_var"] == "auto"
     assert m.env_likelihood.config["noise_var"] == "auto"
     sel = m.noise_selection
-    assert sel is not None and set(sel.chosen) == {"noise_var", "env_noise_var"}
+    # (kappa, frame_correlation="auto", is chosen with sigma^2)
+    assert sel is not None and set(sel.chosen) == {
+        "noise_var",
+        "env_noise_var",
+        "frame_correlation",
+    }
+    assert m.frame_correlation == sel.frame_correlation == float(m.prior.frame_correlation) >= 1
     # the values in effect are the chosen ones, and each is the maximum of its curve
     assert m.noise_var == sel.noise_var == float(m.prior.noise_var)
     assert float(m.env_likelihood.noise_var.mean()) == pytest.approx(sel.env_noise_var)

@@ -22,7 +22,12 @@ from conftest import condition_number, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch.environment import LinearEnvironmentLikelihood
-from eaip_torch.primitives import _COV_REG_BUFFERS, _SELECTION_BUFFERS, FORMAT
+from eaip_torch.primitives import (
+    _CORRELATION_BUFFERS,
+    _COV_REG_BUFFERS,
+    _SELECTION_BUFFERS,
+    FORMAT,
+)
 
 # explicit noise levels: fast fits whose state does not depend on a search
 FIXED = {"noise_var": 1e-2}
@@ -234,7 +239,12 @@ def test_a_load_of_nothing_with_strict_false_leaves_an_unfitted_model(fixture, r
     before = {k: v.dtype for k, v in m.named_buffers(recurse=False)}
     result = m.load_state_dict({}, strict=False)
     # (those default to empty, and so does the phase prior of files that predate it)
-    own = set(before) - {*_SELECTION_BUFFERS, *_COV_REG_BUFFERS, "rate_prior"}
+    own = set(before) - {
+        *_SELECTION_BUFFERS,
+        *_COV_REG_BUFFERS,
+        *_CORRELATION_BUFFERS,
+        "rate_prior",
+    }
     assert own <= set(result.missing_keys)
     assert not m.is_fitted
     for k, v in m.named_buffers(recurse=False):

@@ -57,7 +57,7 @@ def _dense_posterior(model, frames, placed, env=None):
         h[:, j, dof * p : (dof + 1) * p] = rows
     y = z - p0i[:, None] * z[0] - p1i[:, None] * model.start_vel_mean[od]
     h, y = h.reshape(-1, d), y.reshape(-1)
-    noise = torch.full((n_obs * n,), model.noise_var, dtype=torch.float64)
+    noise = torch.full((n_obs * n,), model.prior.frames_noise_var, dtype=torch.float64)
     if env is not None:
         lik = model.env_likelihood
         h = torch.cat([h, lik.weight])

@@ -40,6 +40,7 @@ def headline(ctx: dict) -> None:
         ep,
         phase_refine=0.0,
         noise_var=chosen.noise_var,
+        frame_correlation=chosen.frame_correlation,
         env_noise_var=chosen.env_noise_var,
     )
     # predictions keep what depends on (T', t*) alone (model.clear_cache): ``cold`` times

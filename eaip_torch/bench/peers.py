@@ -94,7 +94,7 @@ def literal_pipeline(model, obs_np, env_np, lit, dtw_ndim):
         traj = lit["r_full"] @ mean[blk] + lit["p0"] * y0[dof] + lit["p1"] * lit["v0_all"][dof]
         var = np.einsum("tm,mk,tk->t", lit["r_full"], cov[blk, blk], lit["r_full"])
         out_m.append(traj * lit["scale"][dof] + lit["loc"][dof])
-        out_s.append(np.sqrt(var + lit["noise"]) * lit["scale"][dof])
+        out_s.append(np.sqrt(var + lit["band_noise"]) * lit["scale"][dof])
     return t_star, np.stack(out_m, 1), np.stack(out_s, 1)
 
 
@@ -127,7 +127,9 @@ def literal_tables(model):
         "env_scale": model.env_scale.numpy(),
         "w_env": lik.weight.numpy(),
         "b_env": lik.bias.numpy(),
-        "noise": model.noise_var,
+        # the frames condition at sigma^2 kappa (frame_correlation); the band adds sigma^2
+        "noise": model.prior.frames_noise_var,
+        "band_noise": model.noise_var,
         # the fit's sigma_e^2 (what "auto" chose overrides the likelihood's)
         "noise_env": model.prior.env_noise().numpy(),
         "start": start,
@@ -154,7 +156,7 @@ def dense_observation(torch, model, z, idx):
 
 def dense_posterior(torch, ep, model, z, idx, env):
     h, y = dense_observation(torch, model, z, idx)
-    noise = torch.full((y.shape[0],), model.noise_var, dtype=torch.float64)
+    noise = torch.full((y.shape[0],), model.prior.frames_noise_var, dtype=torch.float64)
     if env is not None:
         lik = model.env_likelihood
         h = torch.cat([h, lik.weight])
@@ -176,7 +178,7 @@ def slow_refined_t_star(torch, model, z, env, t_dtw):
     for c in cands.tolist():
         idx = torch.arange(z.shape[0], dtype=z.dtype) * (c - 1) / (z.shape[0] - 1)
         h, y = dense_observation(torch, model, z, idx)
-        noise = torch.full((y.shape[0],), model.noise_var, dtype=torch.float64)
+        noise = torch.full((y.shape[0],), model.prior.frames_noise_var, dtype=torch.float64)
         if env is not None:
             lik = model.env_likelihood
             h = torch.cat([h, lik.weight])

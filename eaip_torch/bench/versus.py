@@ -108,7 +108,9 @@ def literal(ctx: dict) -> None:
             omega = np.vstack([omega, litf["w_env"]])
             ez = (env.numpy() - litf["env_loc"]) / litf["env_scale"]
             y = np.concatenate([y, ez - litf["b_env"]])
-            nz = np.concatenate([np.tile(frc.noise_var * fs[od] ** 2, n_obs), litf["noise_env"]])
+            nz = np.concatenate(
+                [np.tile(frc.prior.frames_noise_var * fs[od] ** 2, n_obs), litf["noise_env"]]
+            )
             return literal_condition(litf["mu"], litf["sigma"], omega, y, nz)
 
         def ours_frc():
