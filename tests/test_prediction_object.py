@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import module_scope
+from conftest import TOL_SCALE, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch.strategy import KeptTables, PerCall
@@ -37,6 +37,29 @@ def _rollout(m, pred, theta=None):
     theta = pred.theta if theta is None else theta
     v0 = m.start_vel_mean * m.scale
     return m.dmp.rollout(theta, pred.mean[0], v0, length=m.length)
+
+
+def _kappa(m, n_obs: int) -> float:
+    """A bound on the condition number of the latent posterior precision C = I + sum_t
+    (H_t F)^T (H_t F) / sigma^2 over n_obs frames: 1 + n_obs max_t |H_t F|^2 / sigma^2."""
+    p = m.prior
+    od = list(m.observed_dofs)
+    return 1 + n_obs * float(p.pos_F[od].square().sum((0, 2)).max()) / p.noise_var
+
+
+def _rollout_atol(m, values) -> float:
+    """Two routes to one trajectory from the same theta or latent draw (the DMP's rollout of
+    eq 1 and the model's latent map): its T steps and the r terms of theta = mu + F z, eps
+    (T + r) of the trajectory's size."""
+    return tol(torch.float64, size=m.length + m.prior.rank) * float(values.abs().max())
+
+
+def _mean_atol(m, n_obs: int, values, extra: int = 0) -> float:
+    """Two computations of one posterior mean trajectory (batched or not, kept tables or not):
+    sums over the T N steps and ``extra`` rows, solved with C (conditioning <= _kappa), of the
+    trajectory's size."""
+    size = m.length * m.n_dofs + extra + m.prior.rank
+    return tol(torch.float64, size=size, cond=_kappa(m, n_obs)) * float(values.abs().max())
 
 
 # --- sample ----------------------------------------------------------------------------------
@@ -81,6 +104,7 @@ def test_samples_scatter_as_the_posterior_pushed_through_the_rollout(ip, obs):
     assert bool(((sample_cov - cov).abs() <= 5 * se).all()), (sample_cov, cov)
 
 
+@pytest.mark.numeric
 def test_each_draw_is_the_rollout_of_the_posterior_draw_of_the_same_seed(ip, obs):
     """With one seed, trajectory draws and theta draws pair up: draw i of ``sample`` is the
     DMP rollout of draw i of ``posterior.sample`` (both take the same normals, in order)."""
@@ -90,34 +114,45 @@ def test_each_draw_is_the_rollout_of_the_posterior_draw_of_the_same_seed(ip, obs
     thetas = pred.posterior.sample(k, generator=torch.Generator().manual_seed(11))
     for i in range(k):
         roll = _rollout(ip, pred, thetas[i].reshape(pred.theta.shape))
-        assert torch.allclose(draws[i], roll, rtol=1e-9, atol=1e-9 * float(roll.abs().max()))
+        # the same draw by two routes (measured 5.5e-4 of _rollout_atol)
+        torch.testing.assert_close(draws[i], roll, rtol=0, atol=_rollout_atol(ip, roll))
     assert not torch.allclose(draws[0], pred.mean)  # the draws do scatter
 
 
 # --- a batch of one keeps its batch dimension ------------------------------------------------
+@pytest.mark.numeric
 def test_a_batch_of_one_keeps_its_batch_dimension_in_std_and_sample(ip, obs):
     one = ip.predict(obs[0])
     batch = ip.predict(obs[:1])
     t = ip.length
     assert batch.mean.shape == (1, t, 2)
     assert batch.std.shape == (1, t, 2)
-    assert torch.allclose(batch.std[0], one.std, rtol=1e-10)
+    # one band, batched or not: its variance within _variance_tolerance, plus the noise's
+    # variance (measured 0)
+    n_obs = obs.shape[1]
+    var_tol = _variance_tolerance(ip, n_obs, ip.length * ip.n_dofs)
+    assert bool(((batch.std[0] ** 2 - one.std**2).abs() <= var_tol).all())
     draws = batch.sample(3, generator=torch.Generator().manual_seed(0))
     assert draws.shape == (3, 1, t, 2)
     single = one.sample(3, generator=torch.Generator().manual_seed(0))
-    assert torch.allclose(draws[:, 0], single, rtol=1e-10, atol=1e-10)
+    # the same normals through one factor, batched or not (measured 0)
+    atol = _mean_atol(ip, n_obs, single)
+    torch.testing.assert_close(draws[:, 0], single, rtol=0, atol=atol)
 
 
 # --- predict(start=...) --------------------------------------------------------------------
+@pytest.mark.numeric
 def test_predict_starts_at_the_given_start(ip, obs):
     default = ip.predict(obs[0])
     start = default.mean[0] + torch.tensor([0.0, 7.5], dtype=torch.float64)
     pred = ip.predict(obs[0], start=start)
-    assert torch.allclose(pred.mean[0], start, rtol=0, atol=1e-9)
+    # the start, standardised and back (measured 0)
+    torch.testing.assert_close(pred.mean[0], start, rtol=0, atol=tol(size=4) * start.abs().max())
     assert not torch.allclose(pred.mean[0], default.mean[0])
-    # the whole trajectory is the rollout of the posterior mean from that start
+    # the whole trajectory is the rollout of the posterior mean from that start (measured 6e-4
+    # of _rollout_atol)
     roll = _rollout(ip, pred)
-    assert torch.allclose(roll, pred.mean, atol=1e-8 * float(pred.mean.abs().max()))
+    torch.testing.assert_close(roll, pred.mean, rtol=0, atol=_rollout_atol(ip, pred.mean))
 
 
 def test_an_observation_far_outside_the_demonstrations_is_a_clear_error(ip, obs):
@@ -142,6 +177,7 @@ def test_within_limits_that_do_not_bind_change_nothing(ip, obs):
     assert torch.equal(new.mean, pred.mean)
 
 
+@pytest.mark.numeric
 def test_within_limits_pulls_the_mean_inside_and_names_the_dofs(ip, obs):
     pred = ip.predict(obs[0])
     hi = _upper_below_peak(pred, 0.9)
@@ -153,7 +189,10 @@ def test_within_limits_pulls_the_mean_inside_and_names_the_dofs(ip, obs):
     # gives the same as the default DoFs; the limits then have one entry per named DoF
     named, rep2 = pred.within_limits([-math.inf, -math.inf], [math.inf, hi], dofs=[0, 1])
     assert rep2.pinned == rep.pinned
-    assert torch.allclose(named.mean, new.mean, rtol=1e-12, atol=1e-12)
+    # the same pins, their rows in another order: one posterior mean (measured 0)
+    n_pins = sum(len(x) for x in rep.pinned)
+    atol = _mean_atol(ip, obs.shape[1] + n_pins, new.mean, extra=n_pins)
+    torch.testing.assert_close(named.mean, new.mean, rtol=0, atol=atol)
     # DoF 0 alone, limited below its own peak: only DoF 0's steps are pinned
     hi0 = float(pred.mean[0, 0] + 0.9 * (pred.mean[:, 0].max() - pred.mean[0, 0]))
     only0, rep0 = pred.within_limits([-math.inf], [hi0], dofs=[0])
@@ -172,6 +211,7 @@ def test_within_limits_stops_after_max_iter_rounds(ip, obs):
 
 
 # --- prepare -------------------------------------------------------------------------------
+@pytest.mark.numeric
 def test_prepare_then_predict_equals_predict_and_batch_maps_only_when_asked(ip, obs):
     m = copy.deepcopy(ip)
     m.prediction_strategy = KeptTables()
@@ -183,8 +223,11 @@ def test_prepare_then_predict_equals_predict_and_batch_maps_only_when_asked(ip, 
     assert m.prior.strategy.nbytes > plain  # the batched search's maps: only with batch=True
     a, b = m.predict(obs), ref.predict(obs)
     assert torch.equal(a.t_star, b.t_star)
-    assert torch.allclose(a.mean, b.mean, rtol=1e-10, atol=1e-10)
-    assert torch.allclose(a.std, b.std, rtol=1e-10, atol=1e-10)
+    # one prediction from kept tables and formed per call (measured 0, and 5e-4 of the
+    # variance's tolerance)
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=_mean_atol(m, obs.shape[1], b.mean))
+    var_tol = _variance_tolerance(m, obs.shape[1], m.length * m.n_dofs)
+    assert bool(((a.std**2 - b.std**2).abs() <= var_tol).all())
 
 
 def test_prepare_allows_as_many_lengths_as_the_strategy_keeps(ip):
@@ -202,6 +245,7 @@ def test_prepare_allows_as_many_lengths_as_the_strategy_keeps(ip):
 
 
 # --- _rows_at in forcing space ---------------------------------------------------------------
+@pytest.mark.numeric
 def test_rows_at_of_a_forcing_space_model_are_the_rows_it_conditions_on(small_toy, obs):
     """The latent posterior mean of a forcing-space prediction, solved densely from
     ``_rows_at``'s rows at its t*: (I + R^T N^-1 R) z = R^T N^-1 r (z has prior N(0, I))."""
@@ -213,7 +257,11 @@ def test_rows_at_of_a_forcing_space_model_are_the_rows_it_conditions_on(small_to
     r = rows[0]
     prec = torch.eye(r.shape[-1], dtype=r.dtype) + r.T @ (r / noise[:, None])
     z = torch.cholesky_solve((r.T @ (resid[0] / noise)).unsqueeze(-1), torch.linalg.cholesky(prec))
-    assert torch.allclose(z[:, 0], pred.latent_mean[0], rtol=1e-8, atol=1e-8)
+    # a solve of order r with prec, its right side a sum over the rows (measured 7.7e-14
+    # relative against 1.4e-11)
+    rel = tol(size=r.shape[0] + r.shape[1], cond=prec)
+    atol = rel * float(z.abs().max())
+    torch.testing.assert_close(z[:, 0], pred.latent_mean[0], rtol=0, atol=atol)
     # position-space rows of the same frames give another posterior: the test can tell
     idx = m.prior.placement_indices(z_obs.shape[-2], pred.t_star.reshape(1))
     pos_rows, _, _ = m._position_rows(z_obs, idx, z_obs[..., 0, :])
@@ -322,11 +370,10 @@ def _variance_tolerance(m, n_obs: int, extra: int) -> torch.Tensor:
     p = m.prior
     r, eps = p.rank, torch.finfo(torch.float64).eps
     prior_var = p.mean_map[:r].square().sum(0).reshape(m.length, m.n_dofs)
-    od = list(m.observed_dofs)
-    kappa = 1 + n_obs * float(p.pos_F[od].square().sum((0, 2)).max()) / p.noise_var
-    return 100 * eps * (extra + r) * kappa**0.5 * prior_var
+    return 100 * eps * (extra + r) * _kappa(m, n_obs) ** 0.5 * prior_var * TOL_SCALE
 
 
+@pytest.mark.numeric
 def test_the_trajectory_band_is_the_posterior_pushed_through_the_rollout(ip, obs):
     """band(noise=False)^2 is diag(J Sigma J^T), Sigma the posterior covariance of theta and J
     the Jacobian of the DMP rollout (autograd through dmp.rollout, an independent route); the
@@ -343,17 +390,19 @@ def test_the_trajectory_band_is_the_posterior_pushed_through_the_rollout(ip, obs
     jac = torch.autograd.functional.jacobian(positions, post.mean)  # (T N, dim theta)
     var = (jac @ post.covariance_matrix @ jac.T).diagonal().reshape(lat.shape)
     # the rollout's T steps and J Sigma J^T's dim theta terms: measured 0.002 of the bound
-    tol = _variance_tolerance(ip, obs.shape[1], ip.length + shape.numel())
-    assert bool(((lat**2 - var).abs() <= tol).all())
-    assert bool((var[1:] > 1e3 * tol[1:]).all())  # the test can tell a wrong band
+    var_tol = _variance_tolerance(ip, obs.shape[1], ip.length + shape.numel())
+    assert bool(((lat**2 - var).abs() <= var_tol).all())
+    assert bool((var[1:] > 1e3 * var_tol[1:]).all())  # the test can tell a wrong band
     noise = ip.prior.noise_var * ip.scale**2
-    eps = torch.finfo(torch.float64).eps
-    torch.testing.assert_close(pred.std**2, lat**2 + noise, rtol=100 * eps, atol=0)
+    # std = sqrt(lat^2 + noise), squared, against lat^2 + noise: a sum, a square root and a
+    # square, 3 roundings relative (measured 2e-16)
+    torch.testing.assert_close(pred.std**2, lat**2 + noise, rtol=tol(size=3), atol=0)
     assert torch.equal(lat[0], torch.zeros_like(lat[0]))  # the start is fixed
     with pytest.raises(TypeError, match="noise must be a bool, got 'no'"):
         pred.band("no")
 
 
+@pytest.mark.numeric
 def test_at_a_pinned_via_point_only_the_predictive_band_keeps_the_noise(ip, obs):
     """A via-point of noise 1e-12 pins DoF 1 at step 60: the trajectory's band there is the
     via-point's own sqrt(1e-12) scale, while std keeps the model's noise floor sqrt(noise_var)
@@ -361,21 +410,30 @@ def test_at_a_pinned_via_point_only_the_predictive_band_keeps_the_noise(ip, obs)
     pred = ip.predict(obs[0])
     pinned = pred.condition([60], pred.mean[60:61, 1:] + 2.0, noise_var=1e-12)
     scale = float(ip.scale[1])
-    assert float(pinned.band(noise=False)[60, 1]) <= 1e-6 * scale
-    assert float(pred.band(noise=False)[60, 1]) > 1e-2 * scale  # it was not pinned before
+    # conditioning on a value of variance v leaves a posterior variance below v (eq 14): the
+    # band at most sqrt(1e-12) of the DoF's scale (measured 1 - 1.5e-12 of it), up to the
+    # rounding of a variance, eps r x the prior variance there (C >= I bounds the solve)
+    p = ip.prior
+    prior_var = float(p.mean_map[: p.rank].square().sum(0).reshape(ip.length, ip.n_dofs)[60, 1])
+    bound = (1e-12 * scale**2 + tol(size=p.rank) * prior_var) ** 0.5
+    assert float(pinned.band(noise=False)[60, 1]) <= bound
+    # it was not pinned before: the model's own band there is of the scale's order (measured
+    # 0.58 of it), 1e5 times the pinned one
+    assert float(pred.band(noise=False)[60, 1]) > 1e-2 * scale
     assert float(pinned.std[60, 1]) >= (ip.prior.noise_var**0.5) * scale
 
 
+@pytest.mark.numeric
 @pytest.mark.parametrize("keep", [True, False])
 def test_the_trajectory_band_of_a_batch_is_each_item_s(ip, obs, keep):
     """A batched prediction's band(noise=False) is each single prediction's, with kept tables
     or without, for a batch of 4 and one of 8 (the band's products-of-pairs route)."""
     m = copy.deepcopy(ip)
     m.keep_tables = keep
-    tol = _variance_tolerance(m, obs.shape[1], m.length * m.n_dofs)
+    var_tol = _variance_tolerance(m, obs.shape[1], m.length * m.n_dofs)
     eight = torch.cat([obs, obs[:2] * 1.01])
     for b in (4, 8):
         lat = m.predict(eight[:b]).band(noise=False)
         for i in range(b):
             one = m.predict(eight[i]).band(noise=False)
-            assert bool(((lat[i] ** 2 - one**2).abs() <= tol).all()), (b, i)
+            assert bool(((lat[i] ** 2 - one**2).abs() <= var_tol).all()), (b, i)
