@@ -4,6 +4,7 @@ decide). At Baxter size: 6 partner + 7 robot DoFs, M = 20, S = 15, T = 300, 50 f
 import numpy as np
 import pytest
 import torch
+from conftest import condition_number, eq14_tol, tol
 
 import eaip_torch as ep
 from eaip_torch import engine
@@ -31,19 +32,22 @@ def baxter():
     return prob, model, od, obs, env
 
 
+@pytest.mark.numeric
 def test_predict_equals_dense_eq14_and_the_rollout_of_its_theta(baxter):
     _, model, od, obs, env = baxter
     pred = model.predict(obs, env)
     z = (obs - model.loc[od]) / model.scale[od]
     idx = torch.arange(50, dtype=torch.float64) * (int(pred.t_star) - 1) / 49
-    dense, _ = dense_posterior(torch, ep, model, z, idx, env)
+    dense, (h, _, noise) = dense_posterior(torch, ep, model, z, idx, env)
     s, shift = model.prior.theta_scale, model.prior.theta_shift
     post = pred.posterior
-    # measured 3e-15 relative (bench, 2026-12-14); tolerance 1e-12
+    # eq 14 in two forms: eps (d + m) cond(A) relative to the mean's and Sigma's size
+    # (measured 6.6e-16 and 9.2e-16 relative against t = 1.1e-10)
+    t = eq14_tol(model.theta_factor @ model.theta_factor.T, h, noise)
     rel = (post.mean - (dense.mean * s + shift)).abs().max() / (dense.mean * s).abs().max()
-    assert float(rel) < 1e-12
+    assert float(rel) <= t
     dcov = dense.covariance * s[:, None] * s[None, :]
-    assert float((post.covariance_matrix - dcov).abs().max() / dcov.abs().max()) < 1e-11
+    assert float((post.covariance_matrix - dcov).abs().max() / dcov.abs().max()) <= t
     # the band: R Sigma_post R^T per DoF, densely
     _, _, r_op = model.dmp.rollout_operator(model.length)
     p = model.dmp.n_params
@@ -60,13 +64,20 @@ def test_predict_equals_dense_eq14_and_the_rollout_of_its_theta(baxter):
         -1,
     )
     std_dense = (var + model.noise_var).sqrt() * model.scale
-    assert float((pred.std - std_dense).abs().max()) < 1e-11 * float(std_dense.max())
+    # Sigma's rounding (t of its size) pushed through a DoF's p x p block, plus those p^2 terms'
+    # sums, relative to the band; halved by the square root (measured 3.6e-16 relative,
+    # against 6e-11)
+    rel = (t + tol(size=p * p)) / 2
+    assert float((pred.std - std_dense).abs().max()) <= rel * float(std_dense.max())
     # the mean is the DMP rollout of the posterior mean theta
     y0 = model.prior.start_positions(z[None, 0])[0] * model.scale + model.loc
     roll = model.dmp.rollout(
         pred.theta, y0, model.start_vel_mean * model.scale, length=model.length
     )
-    assert float((roll - pred.mean).abs().max()) < 1e-10 * float(pred.mean.abs().max())
+    # the rollout's T steps and the mean map's p terms, from one theta (measured 6.3e-16 relative,
+    # against 7.1e-12)
+    rel = tol(size=model.length + p)
+    assert float((roll - pred.mean).abs().max()) <= rel * float(pred.mean.abs().max())
 
 
 def test_refined_t_star_is_the_brute_force_dense_evidence_argmax(baxter):
@@ -90,6 +101,7 @@ def test_refined_t_star_is_the_brute_force_dense_evidence_argmax(baxter):
     assert int(engine.estimate_t_star(model.prior, z, env)) == best
 
 
+@pytest.mark.numeric
 @pytest.mark.parametrize("n_obs", [50, 200])
 def test_conditioning_equals_the_literal_inverse_of_eq14(baxter, n_obs):
     prob, model, od, _, env = baxter
@@ -111,25 +123,41 @@ def test_conditioning_equals_the_literal_inverse_of_eq14(baxter, n_obs):
     zm, chol = engine.conditioned(prior, frames, prior.check_env(env, 1))
     ours = (model.theta_mean + zm @ model.theta_factor.T)[0].numpy()
     fac = (model.theta_factor @ ep.gaussian.latent_factor(chol)[0]).numpy()
-    # measured 1e-13 (200 frames) against the explicit inverse; tolerance 1e-9
-    np.testing.assert_allclose(ours, mean, rtol=0, atol=1e-9 * np.abs(mean).max())
-    np.testing.assert_allclose(fac @ fac.T, cov, rtol=0, atol=1e-9 * np.abs(cov).max())
+    # eq 14 against its literal form, the explicit inverse of A: eps (d + m) cond(A) of the
+    # mean's and Sigma's size (measured 2.8e-14 relative at 200 frames, against t = 3.8e-8)
+    t = eq14_tol(lit["sigma"], omega, nz)
+    np.testing.assert_allclose(ours, mean, rtol=0, atol=t * np.abs(mean).max())
+    np.testing.assert_allclose(fac @ fac.T, cov, rtol=0, atol=t * np.abs(cov).max())
 
 
+@pytest.mark.numeric
 def test_batched_equals_one_at_a_time_and_kept_equals_per_call_at_baxter_size(baxter):
     prob, model, _, _, _ = baxter
     ob = torch.as_tensor(prob["test"][:, :50, : prob["n_human"]])
     eb = torch.as_tensor(prob["test_env"])
     pb = model.predict(ob, eb)
+
+    def close(a, b):
+        # one prediction formed two ways: sums over at most T N rows, solved with C = I +
+        # Lambda (the factor b holds), eps T N cond(C) of the mean's and band's size
+        rel = tol(size=b.mean.shape[-2] * b.mean.shape[-1], cond=condition_number(b._chol) ** 2)
+        torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=rel * float(b.mean.abs().max()))
+        torch.testing.assert_close(a.std, b.std, rtol=0, atol=rel * float(b.std.abs().max()))
+
     for i in range(ob.shape[0]):
         one = model.predict(ob[i], eb[i])
-        assert torch.allclose(one.mean, pb.mean[i], rtol=1e-10, atol=1e-10)
-        assert torch.allclose(one.std, pb.std[i], rtol=1e-10, atol=1e-12)
+        # the batch's item i, as close() (measured 1.1e-15 of their size, against 3.8e-9)
+        rel = tol(size=pb.mean.shape[-2] * pb.mean.shape[-1], cond=condition_number(one._chol) ** 2)
+        torch.testing.assert_close(
+            one.mean, pb.mean[i], rtol=0, atol=rel * float(one.mean.abs().max())
+        )
+        torch.testing.assert_close(
+            one.std, pb.std[i], rtol=0, atol=rel * float(one.std.abs().max())
+        )
     model.keep_tables = False
     try:
         formed = model.predict(ob, eb)
     finally:
         model.keep_tables = True
     assert torch.equal(formed.t_star, pb.t_star)
-    assert torch.allclose(formed.mean, pb.mean, rtol=1e-10, atol=1e-10)
-    assert torch.allclose(formed.std, pb.std, rtol=1e-10, atol=1e-12)
+    close(formed, pb)  # kept tables and formed per call
