@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from conftest import module_scope
+from conftest import module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch import evidence as ev
@@ -48,6 +48,7 @@ def test_predictive_scan_equals_eq14_at_every_scale():
         torch.testing.assert_close(var[:, k], torch.einsum("pmr,prq,pmq->pm", rows, cinv, rows))
 
 
+@pytest.mark.numeric
 def test_auto_is_the_default_and_is_chosen_by_fit(fitted):
     _d, m = fitted
     assert m.config["noise_var"] == "auto"
@@ -56,11 +57,17 @@ def test_auto_is_the_default_and_is_chosen_by_fit(fitted):
     assert sel is not None and set(sel.chosen) == {"noise_var", "env_noise_var"}
     # the values in effect are the chosen ones, and each is the maximum of its curve
     assert m.noise_var == sel.noise_var == float(m.prior.noise_var)
-    assert float(m.env_likelihood.noise_var.mean()) == pytest.approx(sel.env_noise_var)
+    # the chosen value in every env dimension, averaged: k roundings (measured 0)
+    k = m.env_likelihood.noise_var.numel()
+    assert float(m.env_likelihood.noise_var.mean()) == pytest.approx(
+        sel.env_noise_var, rel=tol(size=k), abs=0
+    )
     for name, value in (("noise_var", sel.noise_var), ("env_noise_var", sel.env_noise_var)):
         values, obj = sel.curves[name]
         assert values.shape == obj.shape and len(values) >= noise.GRID
-        assert float(values[obj.argmax()]) == pytest.approx(value)
+        # the same grid point's 10^g, taken from the curve's vector or alone: one rounding of
+        # the power (measured 0)
+        assert float(values[obj.argmax()]) == pytest.approx(value, rel=tol(), abs=0)
         assert bool(torch.isfinite(obj).all())
     assert sel.n_folds == 10 and sel.n_scored == 12  # 10 folds over 12 demos, all scored
     summary = m.summary()
@@ -122,14 +129,18 @@ def test_setting_a_float_replaces_the_choice(fitted):
     assert m2.noise_selection is None and m2.summary()["noise_selection"] is None
 
 
+@pytest.mark.numeric
 def test_the_choice_does_not_depend_on_units(fitted):
     d, m = fitted
     k = 1e-3
     b = ep.EnvironmentAdaptiveIP(observed_dofs=[0]).fit(
         d.train * k, d.train_env * k, lengths=d.train_lengths
     )
-    assert b.noise_var == pytest.approx(m.noise_var, rel=1e-9)
-    assert b.summary()["env_noise_var"] == pytest.approx(m.summary()["env_noise_var"], rel=1e-9)
+    # the choice is a grid point, 10^g: in other units the same point, to the power's rounding
+    # (measured 0); another point would differ by a fine step, a factor 10^(1/(FINE - 1))
+    assert b.noise_var == pytest.approx(m.noise_var, rel=tol(), abs=0)
+    env_var = m.summary()["env_noise_var"]
+    assert b.summary()["env_noise_var"] == pytest.approx(env_var, rel=tol(), abs=0)
 
 
 def test_noisier_demonstrations_get_a_larger_sigma2():
