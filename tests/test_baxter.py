@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch.baxter.task import (
@@ -54,7 +55,9 @@ def test_shapes_and_names(small):
     lengths = small.lengths_train
     assert bool(((lengths >= 120) & (lengths <= 180)).all())
     assert [len(r) for r in small.raw_train] == lengths.long().tolist()
-    assert small.train.durations.tolist() == pytest.approx(((lengths - 1) / 30.0).tolist())
+    # (L - 1) / 30 s, computed here and by the generator: one rounding each (measured 0)
+    want = ((lengths - 1) / 30.0).tolist()
+    assert small.train.durations.tolist() == pytest.approx(want, rel=tol(size=2), abs=0)
 
 
 def test_demonstrations_cover_every_object_within_limits(small):
@@ -114,7 +117,10 @@ def test_pose_space_matches_forward_kinematics():
     assert pose.train.robot_names[:3] == ["gripper_x", "gripper_y", "gripper_z"]
     p_j, r_j = robot_poses(joints.train.robot, "joints")
     p_p, r_p = robot_poses(pose.train.robot, "pose")
-    # resampling in joint space vs in pose space differs by well under a millimetre
+    # resampling in joint space vs in pose space: an interpolation difference, not rounding.
+    # FK of interpolated angles leaves the chord of the FK'd raw frames by at most |D2 p| / 8
+    # (D2: the raw frames' second difference; 1.2 mm here); the bounds are of that order, in
+    # m and in rotation entries (measured 0.1 mm and 1.4e-4)
     assert float((p_j - p_p).norm(dim=-1).max()) < 2e-3
     assert float((r_j - r_p).abs().max()) < 1e-2
     assert torch.equal(pose.train.human, joints.train.human)
@@ -203,6 +209,7 @@ def test_pose_space_evaluation_runs_ik(tmp_path):
     assert all(r["orientation_error"] < 0.05 for r in res.rows)
 
 
+@pytest.mark.numeric
 def test_pose_loss_is_differentiable(small):
     demos = small.train.demos()[:2]
     pred = demos + 0.01 * torch.randn(demos.shape, generator=torch.Generator().manual_seed(0))
@@ -214,7 +221,9 @@ def test_pose_loss_is_differentiable(small):
     assert float(pred.grad[..., 6:].abs().sum()) > 0
     assert float(pred.grad[..., :6].abs().sum()) == 0  # the hands do not enter the loss
     zero = robot_pose_loss(demos, demos)
-    assert zero.item() == pytest.approx(0.0, abs=1e-12)
+    # |p - p|^2 is 0 and 3 - tr(R^T R) rounds by 3 eps (2 x 80 + 9): FK's ~20 products of 4 x 4
+    # matrices, as in test_kinematics, times the weight 0.01 (measured 2.3e-18)
+    assert zero.item() == pytest.approx(0.0, abs=0.01 * 3 * tol(size=2 * 80 + 9))
     per = robot_pose_loss(pred.detach(), demos, reduction="none")
     assert per.shape == (2,)
 
@@ -234,6 +243,7 @@ def test_limit_violations_are_flagged_and_clamped(small):
     assert clamped.rows[0]["clamped"]
 
 
+@pytest.mark.numeric
 def test_covering_success_definition(small):
     geom = small.objects["cabinet"]
     near, far = geom.y_range
@@ -249,7 +259,10 @@ def test_covering_success_definition(small):
     low[(y > near + 0.1) & (y < near + 0.15)] = top + 0.01  # dips within 2 cm of the top
     res = covering_success(path(low), geom)
     assert not res.success and not res.clears and res.ends_past
-    assert res.min_clearance == pytest.approx(0.01, abs=1e-9)
+    # the path is float32: top + 0.01 rounded there, and the height above the top once more
+    # (measured 4.5e-10 against 9.5e-7)
+    clear_tol = tol(torch.float32, size=2) * (abs(top) + 0.01)
+    assert res.min_clearance == pytest.approx(0.01, abs=clear_tol)
     short = path(high)[:30]  # stops over the object
     assert not covering_success(short, geom).ends_past
     stays_high = high.clone()
