@@ -3,6 +3,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import condition_number, eq14_tol, tol
 
 import eaip_torch as ep
 from eaip_torch.phase import _dtw_last_row, _features, _sq_dist
@@ -41,7 +42,8 @@ def _stream(model, frames, env=None):
 
 
 def _dense_posterior(model, frames, placed, env=None):
-    """Eq 14 on theta with H built from the DMP rollout operator at the stream's placements."""
+    """Eq 14 on theta with H built from the DMP rollout operator at the stream's placements,
+    and eq14_tol of it (the relative tolerance of another form of this posterior)."""
     od = list(model.observed_dofs)
     z = (frames - model.loc[od]) / model.scale[od]
     n_obs, n, p = z.shape[0], len(od), model.dmp.n_params
@@ -64,9 +66,21 @@ def _dense_posterior(model, frames, placed, env=None):
         y = torch.cat([y, (env - model.env_loc) / model.env_scale - lik.bias])
         noise = torch.cat([noise, lik.noise_var])
     cov = model.theta_factor @ model.theta_factor.T
-    return ep.condition_gaussian(model.theta_mean, cov, h, y, noise)
+    return ep.condition_gaussian(model.theta_mean, cov, h, y, noise), eq14_tol(cov, h, noise)
 
 
+def _latent_rel(chol, n_rows: int) -> float:
+    """The relative tolerance of a latent posterior (mean and factor) accumulated over n_rows
+    rows in another order or way: sums of n_rows + r terms, solved with C = L L^T."""
+    return tol(size=n_rows + chol.shape[-1], cond=condition_number(chol) ** 2)
+
+
+def _close(a, b, rel):
+    """a and b agree to rel of b's size."""
+    torch.testing.assert_close(a, b, rtol=0, atol=rel * float(b.abs().max()))
+
+
+@pytest.mark.numeric
 @pytest.mark.parametrize("kind", ["ip", "eaip"])
 def test_stream_equals_batch_conditioning_at_the_same_placements(small_toy, kind):
     cls = ep.EnvironmentAdaptiveIP if kind == "eaip" else ep.InteractionPrimitive
@@ -87,35 +101,41 @@ def test_stream_equals_batch_conditioning_at_the_same_placements(small_toy, kind
         rows, resid = torch.cat([rows, er], 1), torch.cat([resid, eres], 1)
         noise = torch.cat([noise, enoise])
     z_mean, chol = ep.condition_latent(rows, resid, noise)
-    assert torch.allclose(pred._z_mean, z_mean, rtol=1e-10, atol=1e-10)
-    assert torch.allclose(pred._chol, chol, rtol=1e-10, atol=1e-10)
+    # the stream's information added frame by frame, against all rows at once (measured 1.3e-5
+    # to 2.6e-5 of the tolerance)
+    rel = _latent_rel(chol, rows.shape[1])
+    _close(pred._z_mean, z_mean, rel)
+    _close(pred._chol, chol, rel)
 
     # the same posterior over theta, densely by eq 14, independent of the model's tables
-    dense = _dense_posterior(m, frames, placed, env)
+    dense, t = _dense_posterior(m, frames, placed, env)
     theta = m.theta_mean + z_mean[0] @ m.theta_factor.T
     fac = m.theta_factor @ torch.linalg.solve_triangular(
         chol[0].T, torch.eye(chol.shape[-1]), upper=True
     )
-    assert torch.allclose(theta, dense.mean, rtol=1e-8, atol=1e-8)
-    cov = fac @ fac.T
-    scale = float(dense.covariance.abs().max())
-    assert torch.allclose(cov, dense.covariance, atol=1e-8 * scale)
+    # eq 14 two ways: eps (d + m) cond(A) of the mean's and Sigma's size, plus the latent
+    # posterior's rounding (each within 1% of it: EAIP_TEST_TOL_SCALE=0.01 passes)
+    _close(theta, dense.mean, t + rel)
+    _close(fac @ fac.T, dense.covariance, t + rel)
 
     # and the Prediction the stream hands out is the rollout of that posterior
     post = pred.posterior
     s = m._theta_scale
-    assert torch.allclose(post.mean, dense.mean * s + m._theta_shift, rtol=1e-8, atol=1e-6)
+    _close(post.mean, dense.mean * s + m._theta_shift, t + rel)
     v0 = m.start_vel_mean * m.scale
     roll = m.dmp.rollout(pred.theta, frames[0], v0, length=m.length)
-    assert torch.allclose(roll, pred.mean, atol=1e-8 * float(pred.mean.abs().max()))
+    # the rollout's T steps and the mean map's p terms, from one theta
+    _close(roll, pred.mean, tol(size=m.length + m.dmp.n_params))
     t, n = m.length, m.n_dofs
     assert pred.mean.shape == (t, n) and pred.std.shape == (t, n)
     assert pred.sample(2).shape == (2, t, n)
     assert pred.t_star.shape == () and int(pred.t_star) == int(sp.t_star)
     expected_phase = math.exp(-m.dmp.alpha_x * m.dmp.tau * int(pred.t_star) / t)
-    assert float(pred.phase) == pytest.approx(expected_phase)
+    # exp of one product, rounded a few times (measured 0)
+    assert float(pred.phase) == pytest.approx(expected_phase, rel=tol(size=4), abs=0)
 
 
+@pytest.mark.numeric
 def test_stream_on_many_dofs_with_partial_observation():
     demos, env = _arm_demos()
     m = ep.EnvironmentAdaptiveIP([0, 1, 2], n_basis=10).fit(demos, env)
@@ -123,13 +143,15 @@ def test_stream_on_many_dofs_with_partial_observation():
     frames = demos[2, :30, :3] + 0.01 * torch.randn(30, 3, generator=g, dtype=torch.float64)
     e = env[2] + 0.02
     sp, placed, _ = _stream(m, frames, e)
-    dense = _dense_posterior(m, frames, placed, e)
+    dense, t = _dense_posterior(m, frames, placed, e)
     pred = sp.predict()
     theta = m.theta_mean + pred._z_mean[0] @ m.theta_factor.T
-    assert torch.allclose(theta, dense.mean, rtol=1e-8, atol=1e-8)
+    rel = _latent_rel(pred._chol, 3 * frames.shape[0] + 1)
+    _close(theta, dense.mean, t + rel)  # as above (measured 2.5e-6 of it)
     assert sp.predict() is pred  # no new frame: the same result
 
 
+@pytest.mark.numeric
 @pytest.mark.parametrize(
     "features, rate_weight",
     [
@@ -169,7 +191,9 @@ def test_incremental_dtw_phase_equals_estimate_phase(small_toy, features, rate_w
     # and the DTW row itself is the batch one
     per_frame = (m.length - 1) / float(m.rate)
     cost = _sq_dist(_features(z, features, per_frame), _features(ref, features, m.length - 1.0))
-    assert torch.allclose(sp._row, _dtw_last_row(cost), rtol=1e-12, atol=1e-12)
+    # the row's entries are sums along a warping path of at most frames + T costs, added
+    # frame by frame or at once (measured 0)
+    _close(sp._row, _dtw_last_row(cost), tol(size=len(frames) + m.length))
 
 
 def _state(sp):
@@ -281,6 +305,7 @@ def test_constructor_checks(small_toy):
         StreamingPredictor(ea, env=small_toy.test_env[0], start=[1.0, 2.0, 3.0])
 
 
+@pytest.mark.numeric
 def test_start_positions_are_used(small_toy):
     m = _fit(ep.InteractionPrimitive, small_toy)
     obs, _ = small_toy.observe(30)
@@ -289,7 +314,8 @@ def test_start_positions_are_used(small_toy):
     for f in obs[0]:
         sp.observe(f)
     pred = sp.predict()
-    assert torch.allclose(pred.mean[0], start, atol=1e-8)
+    # the start, standardised and back (measured 2.1e-14 against 4.5e-12)
+    _close(pred.mean[0], start, tol(size=4))
 
 
 class _QuadraticEnv(ep.EnvironmentLikelihood):
@@ -329,6 +355,7 @@ def _gauss_newton_rows(m, rows, resid, noise, env, iterations):
     return z_mean, chol
 
 
+@pytest.mark.numeric
 def test_env_iterations_relinearise_in_stream_and_batch(small_toy):
     m = _fit(
         ep.EnvironmentAdaptiveIP,
@@ -345,12 +372,15 @@ def test_env_iterations_relinearise_in_stream_and_batch(small_toy):
     pred = sp.predict()
     rows, resid, noise = m._position_rows(z[None], placed[None], z[:1])
     z_ref, chol_ref = _gauss_newton_rows(m, rows, resid, noise, env, 3)
-    assert torch.allclose(pred._z_mean, z_ref, rtol=1e-9, atol=1e-10)
-    assert torch.allclose(pred._chol, chol_ref, rtol=1e-9, atol=1e-10)
+    # three linearisations, each a latent posterior over the rows (measured 2.2e-5 of it)
+    rel = 3 * _latent_rel(chol_ref, rows.shape[1] + 1)
+    _close(pred._z_mean, z_ref, rel)
+    _close(pred._chol, chol_ref, rel)
     once, _ = _gauss_newton_rows(m, rows, resid, noise, env, 1)
-    assert not torch.allclose(once, z_ref, atol=1e-6)  # the iterations do something
+    # the iterations do something: the mean moves by far more than rounding
+    assert float((once - z_ref).abs().max()) > 1e6 * rel * float(z_ref.abs().max())
     # batch predict: the same iterations at its own (evenly spread) placements
     batch = m.predict(frames, env)
     rows, resid, noise = m._rows_at(z[None], batch.t_star[None])
-    z_ref, _ = _gauss_newton_rows(m, rows, resid, noise, env, 3)
-    assert torch.allclose(batch._z_mean, z_ref, rtol=1e-9, atol=1e-10)
+    z_ref, chol_ref = _gauss_newton_rows(m, rows, resid, noise, env, 3)
+    _close(batch._z_mean, z_ref, 3 * _latent_rel(chol_ref, rows.shape[1] + 1))  # as above
