@@ -8,6 +8,7 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch.experiment import toy_experiment_data
@@ -44,7 +45,9 @@ def test_training_lowers_the_held_out_objective(tiny, tmp_path):
         loss1 = float(after._batch_loss(items))
     assert loss1 < loss0 - 0.1, (loss0, loss1)
     assert summary["learned"]["noise_var"] < 1.0
-    assert final.is_fitted and final.noise_var == pytest.approx(summary["learned"]["noise_var"])
+    # the summary records the model's value: one rounding at most (measured 0)
+    learned = summary["learned"]["noise_var"]
+    assert final.is_fitted and final.noise_var == pytest.approx(learned, rel=tol(), abs=0)
 
 
 class _Kill(L.Callback):
@@ -67,8 +70,14 @@ def test_resume_after_interruption_reaches_the_same_result(tiny, tmp_path):
     _, resumed = fit_hyperparameters(
         model, tiny, tmp_path / "b", max_epochs=4, learn=learn, resume="last", **FAST
     )
+    # the checkpoint restores the parameters and Adam's state exactly, so both runs repeat the
+    # same steps; were they rounded differently, Adam's normalised step (lr <= 1 in log space)
+    # carries a gradient's relative rounding, eps x the held-out loss's terms (batch x T x
+    # DoFs), into each of the 4 x 3 steps (measured 0)
+    n_terms = FAST["batch_size"] * tiny.length * len(tiny.dof_names)
+    rel = tol(size=4 * FAST["steps_per_epoch"] * n_terms)
     for k, v in straight["learned"].items():
-        assert resumed["learned"][k] == pytest.approx(v, rel=1e-6), k
+        assert resumed["learned"][k] == pytest.approx(v, rel=rel, abs=0), k
 
 
 def test_lightning_checkpoint_loads_with_weights_only(tiny, tmp_path):
