@@ -19,6 +19,7 @@ from .gaussian import (
     condition_latent,
     log_marginal_likelihood,
 )
+from .mixture import MixtureIP, MixturePrediction
 from .phase import PhaseEstimate, dtw_distance, estimate_phase
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
 from .streaming import StreamingPredictor
@@ -34,6 +35,8 @@ __all__ = [
     "InteractionPrimitive",
     "LinearEnvironmentLikelihood",
     "MLPEnvironmentLikelihood",
+    "MixtureIP",
+    "MixturePrediction",
     "PhaseEstimate",
     "Prediction",
     "StreamingPredictor",

@@ -1082,3 +1082,15 @@ def estimate_t_star(prior: FittedPrior, z_obs: torch.Tensor, env=None) -> torch.
     ez = prior.check_env(env, z_obs.shape[0]) if prior.uses_env else None
     env_info, token = prior.strategy.env_information(prior, ez)
     return search_phase(prior, z_obs, env_info, token, information=False)[0].t_star
+
+
+def log_evidence_at(prior: FittedPrior, z_obs: torch.Tensor, t_star: torch.Tensor, env=None):
+    """log p(frames (and e*) | t*) (B,): the log evidence that the phase search maximises,
+    of standardised frames (B, T', n) placed for t* (B,), with the e* term where the prior
+    has an environment likelihood (linearised at the prior mean, as the search does). In
+    standardised units: a density of the original units subtracts T' sum log obs_scale (and
+    sum log env_scale)."""
+    info = ev.frames(prior, z_obs, t_star)
+    if prior.uses_env:
+        info = info + ev.environment(prior, prior.check_env(env, z_obs.shape[0]))
+    return ev.log_evidence(info)[0]

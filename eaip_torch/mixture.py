@@ -1,0 +1,681 @@
+"""A mixture of Interaction Primitives: several skills in one model, recognised from the
+first frames.
+
+One Gaussian over theta (eq 8) fitted to demonstrations of several skills averages them into a
+motion nobody demonstrated. [`MixtureIP`][eaip_torch.mixture.MixtureIP] holds K components, each
+an [`InteractionPrimitive`][eaip_torch.primitives.InteractionPrimitive] (or
+[`EnvironmentAdaptiveIP`][eaip_torch.primitives.EnvironmentAdaptiveIP]) fitted on the
+demonstrations of one skill, and weights w_k (the share of demonstrations in each).
+
+**Fitting.** With labels (``fit(..., skills=...)``) each skill's demonstrations fit one
+component. Without them the demonstrations are grouped by a classification EM (hard
+assignments), then each group fits one component exactly as a single model fits all of them:
+
+* the features are the demonstrations' theta (the single model's standardised DMP parameters)
+  mapped through the DMP rollout to the positions they produce (the part of the rollout that is
+  linear in theta), projected on their ``n_scores`` leading principal components and whitened.
+  The raw weights are a poor metric: neighbouring basis weights of a ridge fit swing by large
+  amounts that cancel in the movement, and that swing, not the skill, dominates their spread.
+  For an EaIP the whitened principal scores of the standardised e are appended (θ and e
+  together);
+* the groups are those of a Gaussian mixture over the features with a shared (tied)
+  covariance, fitted by classification EM from ``n_init`` k-means++ starts drawn with ``seed``
+  (the best classification likelihood kept). With 6-7 demonstrations per skill a per-component
+  full covariance, let alone a weighted EM over dim theta, is not estimable; a tied covariance
+  in a few dimensions is, and a tied Gaussian mixture is invariant to any affine map of the
+  features, so the scaling of the scores does not matter.
+
+``n_components="auto"`` chooses K in 1 ... ``max_components`` by held-out predictive
+likelihood: leave each demonstration out in turn, re-estimate the mixture (weights, means and
+the tied covariance; the groups as found on all demonstrations) from the others, and sum the
+log density of the one left out; the K of largest sum is kept, the smallest K of equal ones.
+Held-out likelihood rather than BIC: BIC's penalty is an asymptotic approximation that, at 6-12
+demonstrations, chose K > 1 on most single-skill LASA shapes (a tied Gaussian fitted to 6 points
+gains much by splitting them), where the held-out score chose 1 on every one. A K whose groups
+cannot all keep 3 demonstrations (2 once one is left out) is not tried. With K = 1 the one
+component is the single model fitted on all demonstrations: its predictions are the single
+model's, bit for bit, and the mixture's are those with responsibility 1.
+
+**Prediction.** Each component predicts exactly as a single model does (its own phase search,
+e*, start and robot state); its responsibility for the observation is
+
+    r_k = softmax_k(log w_k + log p_k(observed [, e*] | t*_k)),
+
+the component's log evidence at the t* it chose (`engine.log_evidence_at`, the number the phase
+search maximises). Each component standardises with its own location and scale, so the
+evidences are made densities of the same data in original units: minus T' sum log scale of the
+observed DoFs (and minus sum log scale of e*), the Jacobian of the standardisation. The
+position-space observation model only (``obs_space="position"``, the default): in forcing space
+the scored values are derivatives rescaled by each component's own t*, not the same data.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from . import conditioning as cond
+from . import engine
+from ._checks import as_tensor, build_checked, check_finite, check_int, read_model_file
+from ._io import write_atomic
+from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
+
+__all__ = ["MixtureIP", "MixturePrediction"]
+
+FORMAT = "eaip_torch.mixture/1"
+MODELS = {"ip": InteractionPrimitive, "eaip": EnvironmentAdaptiveIP}
+_KINDS = {c.__name__: c for c in MODELS.values()}
+# the smallest group "auto" tries: one left out, 2 remain to estimate its mean from
+AUTO_MIN_MEMBERS = 3
+# the floor of the tied covariance, in units of the whitened features' total covariance (I):
+# a within-group covariance below it is a degenerate fit, not a finding
+_COV_FLOOR = 1e-9
+_CEM_ITER = 100
+
+
+# --- the grouping -------------------------------------------------------------------------------
+def _whitened_scores(x: torch.Tensor, q: int) -> torch.Tensor:
+    """The leading (at most) q principal scores of the rows of x (S, D), each of unit
+    variance over the rows (U sqrt(S)); directions of no spread are dropped."""
+    s = x.shape[0]
+    u, sv, _ = torch.linalg.svd(x - x.mean(0), full_matrices=False)
+    keep = int((sv > 1e-10 * sv[0]).sum()) if sv.numel() and sv[0] > 0 else 0
+    return u[:, : min(q, keep)] * math.sqrt(s)
+
+
+def features(model: InteractionPrimitive, n_scores: int) -> torch.Tensor:
+    """The grouping features (S, q) of a single model's demonstrations (module docstring): the
+    whitened principal scores of the rollouts of their theta, and for an EaIP of their e."""
+    th = model.demo_theta
+    s, n, t = th.shape[0], model.n_dofs, model.length
+    _, _, rpos = model.dmp.rollout_operator(t, dtype=th.dtype)
+    roll = torch.einsum("tm,snm->stn", rpos.to(th), th.reshape(s, n, -1)).reshape(s, -1)
+    parts = [_whitened_scores(roll, n_scores)]
+    if model.uses_env:
+        ez = (model.demo_env - model.env_loc) / model.env_scale
+        parts.append(_whitened_scores(ez, n_scores))
+    return torch.cat(parts, 1)
+
+
+def _tied_params(x: torch.Tensor, labels: torch.Tensor, k: int):
+    """(means (K, q), Cholesky factor of the tied covariance (q, q), log weights (K,)) of
+    hard-assigned features."""
+    s, q = x.shape
+    counts = torch.bincount(labels, minlength=k).to(x.dtype)
+    means = torch.zeros(k, q, dtype=x.dtype).index_add_(0, labels, x) / counts[:, None]
+    res = x - means[labels]
+    cov = res.T @ res / s + _COV_FLOOR * torch.eye(q, dtype=x.dtype)
+    return means, torch.linalg.cholesky(cov), torch.log(counts / s)
+
+
+def _component_logpdf(x, means, chol, log_w) -> torch.Tensor:
+    """log w_k + log N(x_i; m_k, Sigma) (S, K) of a tied Gaussian mixture."""
+    q = x.shape[1]
+    diff = (x[:, None, :] - means[None]).reshape(-1, q)
+    u = torch.linalg.solve_triangular(chol, diff.T, upper=False).T.reshape(x.shape[0], -1, q)
+    logdet = 2 * torch.log(torch.diagonal(chol)).sum()
+    return log_w - 0.5 * (u.square().sum(-1) + logdet + q * math.log(2 * math.pi))
+
+
+def _kmeans_pp(x: torch.Tensor, k: int, gen: torch.Generator) -> torch.Tensor:
+    """k-means++ centres (K, q): the first uniformly, each next with probability
+    proportional to its squared distance from the nearest centre so far."""
+    s = x.shape[0]
+    idx = [int(torch.randint(s, (1,), generator=gen))]
+    for _ in range(1, k):
+        d2 = torch.cdist(x, x[idx]).square().amin(1)
+        if float(d2.sum()) <= 0:
+            break
+        idx.append(int(torch.multinomial(d2, 1, generator=gen)))
+    return x[idx]
+
+
+def classification_em(
+    x: torch.Tensor, k: int, gen: torch.Generator, min_members: int, n_init: int = 10
+) -> torch.Tensor | None:
+    """Hard groups (S,) long of features x (S, q) into k, by classification EM of a tied
+    Gaussian mixture from ``n_init`` k-means++ starts, the best classification likelihood
+    kept; groups numbered by their first member. None where no start keeps every group at
+    ``min_members`` or more."""
+    best, best_ll = None, -math.inf
+    for _ in range(n_init):
+        centres = _kmeans_pp(x, k, gen)
+        if centres.shape[0] < k:
+            continue
+        labels = torch.cdist(x, centres).argmin(1)
+        ok = False
+        for _ in range(_CEM_ITER):
+            if bool((torch.bincount(labels, minlength=k) < min_members).any()):
+                ok = False
+                break
+            ok = True
+            lp = _component_logpdf(x, *_tied_params(x, labels, k))
+            new = lp.argmax(1)
+            if torch.equal(new, labels):
+                break
+            labels = new
+        if not ok:
+            continue
+        ll = float(lp.gather(1, labels[:, None]).sum())
+        if ll > best_ll:
+            best, best_ll = labels, ll
+    if best is None:
+        return None
+    order = {}
+    for v in best.tolist():
+        order.setdefault(v, len(order))
+    return torch.tensor([order[v] for v in best.tolist()], dtype=torch.long)
+
+
+def held_out_score(x: torch.Tensor, labels: torch.Tensor, k: int) -> float:
+    """sum_i log p(x_i | the tied mixture re-estimated without i) of groups ``labels``."""
+    s = x.shape[0]
+    total = 0.0
+    for i in range(s):
+        keep = torch.arange(s) != i
+        means, chol, log_w = _tied_params(x[keep], labels[keep], k)
+        total += float(torch.logsumexp(_component_logpdf(x[i : i + 1], means, chol, log_w), 1))
+    return total
+
+
+# --- the prediction -----------------------------------------------------------------------------
+def _via_log_density(pred: Prediction, info) -> torch.Tensor:
+    """log p(via-point rows | the prediction's posterior) (B,), standardised: rows
+    resid = B z + eps with z ~ N(m, C^-1), C = L L^T, i.e. N(resid; B m, B C^-1 B^T + R).
+    Woodbury and the determinant lemma in the information of the rows (Lambda = B^T R^-1 B,
+    eta = B^T R^-1 resid): with g = eta - Lambda m and C' = C + Lambda,
+    quad = resid'^T R^-1 resid' - g^T C'^-1 g (resid' = resid - B m) and
+    log det(B C^-1 B^T + R) = log det R + log det C' - log det C."""
+    m, chol = pred._z_mean, pred._chol
+    lam = info.lam.expand(m.shape[0], *info.lam.shape[-2:])
+    lam_m = (lam @ m.unsqueeze(-1)).squeeze(-1)
+    quad_r = info.quad - 2 * (m * info.eta).sum(-1) + (m * lam_m).sum(-1)
+    c = chol @ chol.transpose(-1, -2)
+    new = torch.linalg.cholesky(0.5 * (c + lam + (c + lam).transpose(-1, -2)))
+    g = torch.linalg.solve_triangular(new, (info.eta - lam_m).unsqueeze(-1), upper=False)
+    quad = quad_r - g.squeeze(-1).square().sum(-1)
+
+    def logdet(f):
+        return 2 * torch.log(torch.diagonal(f, dim1=-2, dim2=-1)).sum(-1)
+
+    ld = info.logdet + logdet(new) - logdet(chol)
+    return -0.5 * (quad + ld + info.m * math.log(2 * math.pi))
+
+
+@dataclass(frozen=True)
+class MixturePrediction:
+    """The result of [`MixtureIP.predict`][eaip_torch.mixture.MixtureIP.predict].
+
+    ``components``: each component's [`Prediction`][eaip_torch.primitives.Prediction], as that
+    component alone predicts; ``responsibilities`` (..., K): p(skill k | observation), summing
+    to 1; ``log_evidence`` (..., K): each component's log evidence of the observation (and e*)
+    at its t*, in original units (what the responsibilities weigh with the mixture's weights);
+    ``skills``: the component labels (the ``skills=`` of the fit, else 0 ... K-1). Leading
+    dimensions are those of the observation, as for a Prediction.
+    """
+
+    components: tuple[Prediction, ...]
+    responsibilities: torch.Tensor
+    log_evidence: torch.Tensor
+    skills: tuple
+    _log_weights: torch.Tensor
+
+    @property
+    def skill(self) -> torch.Tensor:
+        """The most likely component (...,) long: an index into ``components``."""
+        return self.responsibilities.argmax(-1)
+
+    def _stack(self, name: str) -> torch.Tensor:
+        return torch.stack([getattr(p, name) for p in self.components], -1)  # (..., [T, N,] K)
+
+    def _best(self, values: torch.Tensor) -> torch.Tensor:
+        """The most likely component's entry of values (..., [T, N,] K)."""
+        idx = self.skill.reshape(*self.skill.shape, *([1] * (values.dim() - self.skill.dim())))
+        return values.gather(-1, idx.expand(*values.shape[:-1], 1)).squeeze(-1)
+
+    def _weights(self, extra: int) -> torch.Tensor:
+        r = self.responsibilities
+        return r.reshape(*r.shape[:-1], *([1] * extra), r.shape[-1])
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """(..., T, N) the most likely component's mean (``mean_of("best")``)."""
+        return self.mean_of("best")
+
+    def mean_of(self, kind: str = "best") -> torch.Tensor:
+        """(..., T, N): ``"best"``, the most likely component's mean; ``"moment"``, the
+        mixture's mean sum_k r_k mean_k."""
+        if kind not in ("best", "moment"):
+            raise ValueError(f"kind must be 'best' or 'moment', got {kind!r}")
+        means = self._stack("mean")
+        if kind == "best":
+            return self._best(means)
+        return (means * self._weights(2)).sum(-1)
+
+    @property
+    def std(self) -> torch.Tensor:
+        """(..., T, N) ``band(noise=True)``: the mixture's moment-matched predictive spread."""
+        return self.band(noise=True)
+
+    def band(self, noise: bool = True) -> torch.Tensor:
+        """(..., T, N) the standard deviation of the mixture, moment-matched:
+        sqrt(sum_k r_k (s_k^2 + (mean_k - mean)^2)), s_k each component's band (with or
+        without the observation noise, see
+        [`Prediction.band`][eaip_torch.primitives.Prediction.band]) and mean the moment mean."""
+        if len(self.components) == 1:
+            return self.components[0].band(noise)
+        means = self._stack("mean")
+        w = self._weights(2)
+        centre = (means * w).sum(-1, keepdim=True)
+        spread = torch.stack([p.band(noise) for p in self.components], -1)
+        return ((spread.square() + (means - centre).square()) * w).sum(-1).sqrt()
+
+    @property
+    def t_star(self) -> torch.Tensor:
+        """The most likely component's t* (...,)."""
+        return self._best(self._stack("t_star"))
+
+    @property
+    def phase(self) -> torch.Tensor:
+        """The most likely component's phase x* (...,)."""
+        return self._best(self._stack("phase"))
+
+    def sample(self, k: int = 1, generator: torch.Generator | None = None) -> torch.Tensor:
+        """k trajectories (k, ..., T, N) from the mixture: per draw and item a component by
+        its responsibility, then a draw of that component's posterior predictive."""
+        check_int(k, "k", minimum=1)
+        draws = torch.stack([p.sample(k, generator) for p in self.components], -1)
+        r = self.responsibilities.reshape(-1, self.responsibilities.shape[-1])
+        pick = torch.multinomial(r, k, replacement=True, generator=generator)  # (B, k)
+        pick = pick.T.reshape(k, *self.responsibilities.shape[:-1], 1, 1, 1)
+        return draws.gather(-1, pick.expand(*draws.shape[:-1], 1)).squeeze(-1)
+
+    def condition(self, steps, values, dofs=None, noise_var: float = 1e-6) -> MixturePrediction:
+        """This prediction made to pass through ``values`` at ``steps`` (the arguments of
+        [`Prediction.condition`][eaip_torch.primitives.Prediction.condition]): every component
+        conditioned on them, and the responsibilities reweighted by each component's predictive
+        density of the via-points (in original units), r_k' proportional to r_k p_k(values |
+        observation). A new MixturePrediction; this one is unchanged."""
+        new, logp = [], []
+        for p in self.components:
+            info = cond.via_information(p, steps, values, dofs, noise_var)
+            prior = p.prior
+            d = cond.check_dofs(dofs, prior.n_dofs, prior.observed_dofs)
+            k = info.m // len(d)
+            jac = k * torch.log(prior.scale[d]).sum()
+            lp = _via_log_density(p, info) - jac
+            logp.append(lp.squeeze(0) if p._squeeze else lp)
+            new.append(p.condition(steps, values, dofs, noise_var))
+        logp = torch.stack(logp, -1)
+        logits = torch.log(self.responsibilities) + logp
+        return MixturePrediction(
+            tuple(new),
+            torch.softmax(logits, -1),
+            self.log_evidence + logp,
+            self.skills,
+            self._log_weights,
+        )
+
+
+# --- the model ----------------------------------------------------------------------------------
+class MixtureIP:
+    """K Interaction Primitives (or EaIPs), one per skill, and the skill recognised from the
+    first frames (see the module docstring for the fit and the choice of K).
+
+    Args:
+        observed_dofs: the partner's DoFs, as for
+            [`InteractionPrimitive`][eaip_torch.primitives.InteractionPrimitive].
+        n_components: ``"auto"`` (held-out predictive likelihood, 1 ... ``max_components``)
+            or an int K >= 1.
+        model: ``"ip"``, ``"eaip"``, or a factory (a class or callable) that takes
+            ``observed_dofs`` and ``settings`` as keywords and returns an unfitted
+            InteractionPrimitive or EnvironmentAdaptiveIP.
+        seed: the seed of the k-means++ starts.
+        max_components: the largest K that ``"auto"`` tries.
+        n_scores: the principal scores of the rollouts (and of e) that the grouping uses.
+        n_init: the k-means++ starts of each K.
+        **settings: every other argument of the single model (``n_basis``, ``noise_var``, ...);
+            each component is built with them.
+    """
+
+    def __init__(
+        self,
+        observed_dofs: Sequence[int] | None = None,
+        n_components: int | str = "auto",
+        model="ip",
+        seed: int = 0,
+        max_components: int = 4,
+        n_scores: int = 2,
+        n_init: int = 10,
+        **settings,
+    ) -> None:
+        if isinstance(n_components, str):
+            if n_components != "auto":
+                raise ValueError(
+                    f"n_components must be 'auto' or an int >= 1, got {n_components!r}"
+                )
+        else:
+            n_components = check_int(n_components, "n_components", minimum=1)
+        if isinstance(model, str):
+            if model not in MODELS:
+                raise ValueError(
+                    f"model must be one of {sorted(MODELS)} or a factory, got {model!r}"
+                )
+            factory = MODELS[model]
+        elif callable(model):
+            factory = model
+        else:
+            raise TypeError(f"model must be 'ip', 'eaip' or a factory, got {type(model).__name__}")
+        self.n_components = n_components
+        self.seed = check_int(seed, "seed", minimum=0)
+        self.max_components = check_int(max_components, "max_components", minimum=1)
+        self.n_scores = check_int(n_scores, "n_scores", minimum=1)
+        self.n_init = check_int(n_init, "n_init", minimum=1)
+        self._factory = factory
+        self._settings = dict(settings)
+        if observed_dofs is not None:
+            self._settings["observed_dofs"] = list(observed_dofs)
+        probe = self._new()  # the settings are checked by the single model, now
+        if probe.obs_space != "position":
+            raise ValueError(
+                f"obs_space must be 'position' for MixtureIP, got {probe.obs_space!r}: in forcing "
+                "space each component scores derivatives rescaled by its own t*, so their "
+                "evidences are not of the same data"
+            )
+        self.uses_env = probe.uses_env
+        self.observed_dofs = probe.observed_dofs
+        self.obs_space = probe.obs_space
+        self._model_name = next((k for k, v in MODELS.items() if v is type(probe)), None)
+        self.components: list[InteractionPrimitive] = []
+        self.weights = torch.empty(0, dtype=torch.float64)
+        self.skills: tuple = ()
+        self.selection: dict | None = None
+
+    def _new(self) -> InteractionPrimitive:
+        m = self._factory(**self._settings)
+        if not isinstance(m, InteractionPrimitive):
+            raise TypeError(
+                "model: the factory must return an InteractionPrimitive or EnvironmentAdaptiveIP, "
+                f"got {type(m).__name__}"
+            )
+        return m
+
+    @property
+    def config(self) -> dict:
+        """The constructor arguments (a factory is recorded by the class it built)."""
+        return {
+            "n_components": self.n_components,
+            "model": self._model_name or "custom",
+            "seed": self.seed,
+            "max_components": self.max_components,
+            "n_scores": self.n_scores,
+            "n_init": self.n_init,
+            **self._settings,
+        }
+
+    @property
+    def is_fitted(self) -> bool:
+        return bool(self.components)
+
+    @property
+    def n_fitted(self) -> int:
+        """K, the number of fitted components."""
+        return len(self.components)
+
+    def _require_fitted(self) -> None:
+        if not self.components:
+            raise RuntimeError("MixtureIP is not fitted: call fit(demos) first")
+
+    # --- fitting ----------------------------------------------------------------------------
+    def fit(self, demos, env=None, lengths=None, skills=None) -> MixtureIP:
+        """Fit the components (see the module docstring).
+
+        Args:
+            demos, env, lengths: as for
+                [`InteractionPrimitive.fit`][eaip_torch.primitives.InteractionPrimitive.fit].
+            skills: optional (S,) labels (ints or strings) of the demonstrations: one
+                component per distinct label (in order of first appearance), fitted on its
+                demonstrations; no grouping, and ``n_components`` must then be "auto" or the
+                number of labels.
+        """
+        y = check_finite(as_tensor(demos, "demos"), "demos")
+        if y.dim() != 3:
+            raise ValueError(f"demos must have shape (S, T, N), got {tuple(y.shape)}")
+        s = y.shape[0]
+        e = None if env is None else check_finite(as_tensor(env, "env"), "env")
+        lens = None if lengths is None else as_tensor(lengths, "lengths")
+        for name, v in (("env", e), ("lengths", lens)):
+            if v is not None and (v.dim() == 0 or v.shape[0] != s):
+                raise ValueError(f"{name} must have {s} rows (one per demo), got {tuple(v.shape)}")
+
+        def fit_on(idx):
+            sub = None if e is None else e[idx]
+            return self._new().fit(y[idx], sub, None if lens is None else lens[idx])
+
+        if skills is not None:
+            groups, names = self._groups_of_labels(skills, s)
+            comps = [fit_on(g) for g in groups]
+            selection = {"method": "labels"}
+        else:
+            pooled = self._new().fit(y, e, lens)
+            groups, selection = self._group(pooled)
+            names = tuple(range(len(groups)))
+            comps = [pooled] if len(groups) == 1 else [fit_on(g) for g in groups]
+        counts = torch.tensor([len(g) for g in groups], dtype=torch.float64)
+        self.components, self.weights = comps, counts / s
+        self.skills, self.selection = names, selection
+        return self
+
+    def _groups_of_labels(self, skills, s: int):
+        if isinstance(skills, torch.Tensor):
+            skills = skills.tolist()
+        if isinstance(skills, str) or not isinstance(skills, Sequence) or len(skills) != s:
+            raise ValueError(
+                f"skills must be a sequence of {s} labels (one per demo), got {skills!r}"
+            )
+        names = []
+        for v in skills:
+            if isinstance(v, bool) or not isinstance(v, int | str):
+                raise TypeError(f"skills must hold ints or strings, got {v!r}")
+            if v not in names:
+                names.append(v)
+        groups = [[i for i, v in enumerate(skills) if v == n] for n in names]
+        few = [(n, len(g)) for n, g in zip(names, groups, strict=True) if len(g) < 2]
+        if few:
+            raise ValueError(
+                f"skills: each skill needs at least 2 demonstrations (a single model's minimum), "
+                f"got {few}"
+            )
+        if self.n_components != "auto" and self.n_components != len(names):
+            raise ValueError(
+                f"skills names {len(names)} skills but n_components={self.n_components}; give "
+                "n_components='auto' (or the number of skills) with labels"
+            )
+        return groups, tuple(names)
+
+    def _group(self, pooled: InteractionPrimitive):
+        """(groups, the selection record) of the pooled model's demonstrations."""
+        x = features(pooled, self.n_scores)
+        s = x.shape[0]
+        gen = torch.Generator().manual_seed(self.seed)
+        one = [list(range(s))]
+        if self.n_components == 1:
+            return one, {"method": "fixed"}
+        if self.n_components != "auto":
+            k = self.n_components
+            labels = classification_em(x, k, gen, 2, self.n_init) if 2 * k <= s else None
+            if labels is None:
+                raise ValueError(
+                    f"n_components={k}: the {s} demonstrations do not split into {k} groups of at "
+                    "least 2 (a single model's minimum); give fewer components or more demos"
+                )
+            return _groups(labels, k), {"method": "fixed"}
+        tried = {
+            1: (
+                torch.zeros(s, dtype=torch.long),
+                held_out_score(x, torch.zeros(s, dtype=torch.long), 1),
+            )
+        }
+        for k in range(2, min(self.max_components, s // AUTO_MIN_MEMBERS) + 1):
+            labels = classification_em(x, k, gen, AUTO_MIN_MEMBERS, self.n_init)
+            if labels is not None:
+                tried[k] = (labels, held_out_score(x, labels, k))
+        best = max(tried, key=lambda k: (tried[k][1], -k))
+        record = {"method": "held_out", "scores": {k: v[1] for k, v in tried.items()}, "k": best}
+        return (one if best == 1 else _groups(tried[best][0], best)), record
+
+    # --- prediction -------------------------------------------------------------------------
+    def predict(self, observed, env=None, start=None, t_star=None, robot=None) -> MixturePrediction:
+        """Each component's prediction (the arguments of
+        [`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict]) and
+        the responsibilities of the components for the observation (module docstring)."""
+        self._require_fitted()
+        preds, logev = [], []
+        for c in self.components:
+            p = c.predict(observed, env, start, t_star, robot)
+            logev.append(_log_evidence(c, p, observed, env))
+            preds.append(p)
+        logev = torch.stack(logev, -1)
+        log_w = torch.log(self.weights).to(logev)
+        resp = torch.softmax(log_w + logev, -1)
+        return MixturePrediction(tuple(preds), resp, logev, self.skills, log_w)
+
+    # --- saving -----------------------------------------------------------------------------
+    def save(self, path) -> None:
+        """Write the components' state dicts and configs, the weights and the skills to
+        ``path`` in one file, atomically (read back by ``torch.load(weights_only=True)``)."""
+        self._require_fitted()
+        state = {"weights": self.weights.detach().cpu().clone()}
+        comps = []
+        for i, c in enumerate(self.components):
+            for k, v in c.state_dict().items():
+                state[f"component{i}.{k}"] = v.detach().cpu()
+            comps.append({"class": type(c).__name__, "config": c.config})
+        payload = {
+            "format": FORMAT,
+            "class": "MixtureIP",
+            "config": {k: v for k, v in self.config.items()},
+            "state_dict": state,
+            "components": comps,
+            "skills": list(self.skills),
+            "selection": _plain_selection(self.selection),
+        }
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        write_atomic(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path) -> MixtureIP:
+        """Read a file of [`save`][eaip_torch.mixture.MixtureIP.save]: each component is
+        checked as [`InteractionPrimitive.load`][eaip_torch.primitives.InteractionPrimitive.load]
+        checks a model file; a bad file is a ValueError naming it."""
+        payload = read_model_file(path, FORMAT)
+        comps, state = payload.get("components"), payload["state_dict"]
+        if not isinstance(comps, list) or not comps:
+            raise ValueError(f"{path}: 'components' must be a non-empty list")
+        k = len(comps)
+        w = state.get("weights")
+        if not isinstance(w, torch.Tensor) or tuple(w.shape) != (k,):
+            raise ValueError(f"{path}: 'weights' must be a tensor of shape ({k},)")
+        # weights are shares of the demonstrations: > 0, summing to 1 up to the rounding of
+        # K float64 (or float32, 6e-8 each) values, with a margin of 100
+        if not bool(torch.isfinite(w).all()) or bool((w <= 0).any()):
+            raise ValueError(f"{path}: 'weights' must be finite and > 0, got {w.tolist()}")
+        if abs(float(w.sum()) - 1.0) > 100 * k * 6e-8:
+            raise ValueError(f"{path}: 'weights' must sum to 1, got {float(w.sum())!r}")
+        skills = payload.get("skills")
+        if not isinstance(skills, list) or len(skills) != k:
+            raise ValueError(f"{path}: 'skills' must be a list of {k} labels")
+        cfg = dict(payload["config"])
+        models = []
+        for i, spec in enumerate(comps):
+            if not isinstance(spec, dict) or spec.get("class") not in _KINDS:
+                raise ValueError(f"{path}: component {i} is not one of {sorted(_KINDS)}")
+            if not isinstance(spec.get("config"), dict):
+                raise ValueError(f"{path}: component {i} has no config dict")
+            prefix = f"component{i}."
+            sub = {n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)}
+            where = f"{path} (component {i})"
+            models.append(build_checked(_KINDS[spec["class"]], {**spec, "state_dict": sub}, where))
+        kinds = {type(m) for m in models}
+        if len(kinds) != 1:
+            raise ValueError(
+                f"{path}: the components mix classes {sorted(c.__name__ for c in kinds)}"
+            )
+        name = cfg.pop("model", None)
+        first = models[0]
+        settings = {
+            k2: v
+            for k2, v in cfg.items()
+            if k2 not in ("n_components", "seed", "max_components", "n_scores", "n_init")
+        }
+        try:
+            out = cls(
+                n_components=cfg.get("n_components", "auto"),
+                model=name if name in MODELS else type(first),
+                seed=cfg.get("seed", 0),
+                max_components=cfg.get("max_components", 4),
+                n_scores=cfg.get("n_scores", 2),
+                n_init=cfg.get("n_init", 10),
+                **settings,
+            )
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{path}: its config does not build a MixtureIP: {err}") from None
+        out.components, out.weights = models, w.to(torch.float64)
+        out.skills = tuple(skills)
+        out.selection = payload.get("selection")
+        return out
+
+    def summary(self) -> dict:
+        """A JSON-able description: K, the weights, the skills, how K was chosen, and each
+        component's [`summary`][eaip_torch.primitives.InteractionPrimitive.summary]. The noise
+        entries (``noise_var``, ``cov_reg``, ...) are the components' as lists."""
+        self._require_fitted()
+        comps = [c.summary() for c in self.components]
+        out = {
+            "class": "MixtureIP",
+            "n_components": self.n_fitted,
+            "weights": self.weights.tolist(),
+            "skills": list(self.skills),
+            "selection": _plain_selection(self.selection),
+            "components": comps,
+        }
+        for key in ("noise_var", "cov_reg", "env_noise_var"):
+            if key in comps[0]:
+                out[key] = [c[key] for c in comps]
+        for key in ("noise_var_spec", "cov_reg_spec", "env_noise_var_spec"):
+            if key in comps[0]:
+                out[key] = comps[0][key]
+        out["noise_selection"] = None
+        return out
+
+
+def _groups(labels: torch.Tensor, k: int) -> list[list[int]]:
+    return [torch.nonzero(labels == j).reshape(-1).tolist() for j in range(k)]
+
+
+def _plain_selection(sel):
+    if sel is None:
+        return None
+    out = dict(sel)
+    if "scores" in out:
+        out["scores"] = {str(k): float(v) for k, v in out["scores"].items()}
+    return out
+
+
+def _log_evidence(model: InteractionPrimitive, pred: Prediction, observed, env) -> torch.Tensor:
+    """log p_k(observed [, e*] | t*_k) (...,) in original units (module docstring)."""
+    prior = pred.prior
+    z_obs, squeeze = model.standardise_observed(observed, prior)
+    ll = engine.log_evidence_at(
+        prior, z_obs, pred.t_star.reshape(-1), env if prior.uses_env else None
+    )
+    jac = z_obs.shape[1] * torch.log(prior.obs_scale).sum()
+    if prior.uses_env:
+        jac = jac + torch.log(prior.env_scale).sum()
+    ll = ll - jac
+    return ll.squeeze(0) if squeeze else ll
