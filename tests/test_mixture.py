@@ -1,0 +1,229 @@
+"""MixtureIP: the grouping, the choice of K, the responsibilities, the mixture's moments,
+conditioning, save/load and the checks (eaip_torch.mixture)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from eaip_torch import EnvironmentAdaptiveIP, InteractionPrimitive, MixtureIP
+from eaip_torch.engine import log_evidence_at
+from eaip_torch.gaussian import latent_factor
+
+T = 60
+SETTINGS = {"n_basis": 8, "noise_var": 1e-3}
+EPS = torch.finfo(torch.float64).eps
+
+
+def _skill(sign: float, s: int, gen: torch.Generator, t: int = T) -> torch.Tensor:
+    """s demonstrations (s, t, 3) of one skill: the partner's (x, y) and the robot's DoF,
+    y bending up (sign 1) or down (-1), with per-demo amplitude, timing and offset."""
+    out = []
+    for _ in range(s):
+        amp = 1 + 0.1 * torch.randn((), generator=gen, dtype=torch.float64)
+        warp = 1 + 0.15 * torch.rand((), generator=gen, dtype=torch.float64)
+        u = torch.linspace(0, 1, t, dtype=torch.float64) ** warp
+        x = u + 0.02 * torch.randn((), generator=gen, dtype=torch.float64)
+        y = sign * amp * torch.sin(math.pi * u)
+        r = sign * u**2 + 0.5 * u
+        out.append(torch.stack([x, y, r], -1))
+    return torch.stack(out)
+
+
+@pytest.fixture(scope="module")
+def two_skills():
+    gen = torch.Generator().manual_seed(3)
+    return torch.cat([_skill(1.0, 6, gen), _skill(-1.0, 6, gen)])
+
+
+@pytest.fixture(scope="module")
+def mixture(two_skills):
+    return MixtureIP([0, 1], **SETTINGS).fit(two_skills)
+
+
+def test_auto_finds_the_two_skills_and_recognises_them(mixture):
+    assert mixture.n_fitted == 2 and mixture.selection["k"] == 2
+    assert torch.equal(mixture.weights, torch.tensor([0.5, 0.5], dtype=torch.float64))
+    gen = torch.Generator().manual_seed(11)
+    for sign, want in ((1.0, 0), (-1.0, 1)):
+        demo = _skill(sign, 1, gen)[0]
+        pred = mixture.predict(demo[:12, :2])  # the first 20% of the frames
+        assert int(pred.skill) == want
+        r = pred.responsibilities
+        assert r.shape == (2,) and float(r[want]) > 0.99
+        # sums to 1 up to the rounding of a K-term softmax
+        assert abs(float(r.sum()) - 1) < 100 * 2 * EPS
+        # the robot's DoF follows the recognised skill: its goal is sign * 1 + 0.5
+        assert abs(float(pred.mean[-1, 2]) - (sign + 0.5)) < 0.1
+
+
+def test_single_skill_auto_is_the_single_model():
+    gen = torch.Generator().manual_seed(5)
+    demos = _skill(1.0, 7, gen)
+    mix = MixtureIP([0, 1], **SETTINGS).fit(demos)
+    assert mix.n_fitted == 1 and mix.selection["k"] == 1
+    single = InteractionPrimitive([0, 1], **SETTINGS).fit(demos)
+    obs = _skill(1.0, 1, gen)[0, :15, :2]
+    a, b = mix.predict(obs), single.predict(obs)
+    assert torch.equal(a.responsibilities, torch.ones(1, dtype=torch.float64))
+    # the one component is the single model fitted on the same demonstrations: the same
+    # operations in the same order, so the same numbers
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.mean_of("moment"), b.mean)
+    assert torch.equal(a.std, b.std) and torch.equal(a.t_star, b.t_star)
+
+
+def test_log_evidence_is_a_density_of_the_original_units(two_skills, mixture):
+    """Scaling every value by c scales the density by c^-(T' n): each component's Jacobian."""
+    c = 1000.0
+    big = MixtureIP([0, 1], **SETTINGS).fit(two_skills * c)
+    obs = two_skills[0, :12, :2]
+    a, b = mixture.predict(obs), big.predict(obs * c)
+    shift = obs.numel() * math.log(c)
+    # the numbers are sums of about T' n = 24 terms of size |log evidence| ~ 1e2: rounding
+    # of 1e2 x 24 eps relative, 100 times over
+    tol = 100 * 24 * EPS * float(a.log_evidence.abs().max() + shift)
+    assert torch.allclose(b.log_evidence, a.log_evidence - shift, rtol=0, atol=tol)
+    assert torch.allclose(b.responsibilities, a.responsibilities, rtol=0, atol=1e-12)
+
+
+def test_log_evidence_at_is_the_dense_gaussian(mixture, two_skills):
+    comp = mixture.components[0]
+    prior = comp.prior
+    z, _ = comp.standardise_observed(two_skills[:2, :10, :2])
+    t_star = torch.tensor([14, 20])
+    got = log_evidence_at(prior, z, t_star)
+    idx = prior.placement_indices(z.shape[1], t_star)
+    rows, resid, noise = prior.position_rows(z, idx, z[:, 0])
+    cov = rows @ rows.transpose(-1, -2) + noise * torch.eye(rows.shape[1], dtype=rows.dtype)
+    want = torch.distributions.MultivariateNormal(torch.zeros_like(resid), cov).log_prob(resid)
+    # the dense route factors a (T' n)^2 covariance of condition ~ 1 / noise_var: its rounding
+    # is ~ m eps / noise_var of |log p|; 100 times over
+    tol = 100 * rows.shape[1] * EPS / 1e-3 * float(want.abs().max())
+    assert torch.allclose(got, want, rtol=0, atol=tol)
+
+
+def test_moments_and_sample(mixture, two_skills):
+    gen = torch.Generator().manual_seed(2)
+    # item 0 halfway between the skills (y = 0): neither is certain; item 1 the second's
+    between = two_skills[0, :4, :2].clone()
+    between[:, 1] = 0
+    obs = torch.stack([between, two_skills[7, :4, :2]])
+    pred = mixture.predict(obs)
+    r = pred.responsibilities
+    assert 0.01 < float(r[0, 0]) < 0.99, r
+    assert r.shape == (2, 2) and pred.skill.shape == (2,)
+    means = torch.stack([p.mean for p in pred.components], -1)
+    bands = torch.stack([p.std for p in pred.components], -1)
+    m = (means * r[:, None, None]).sum(-1)
+    var = ((bands.square() + (means - m[..., None]).square()) * r[:, None, None]).sum(-1)
+    assert torch.allclose(pred.mean_of("moment"), m, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(pred.std, var.sqrt(), rtol=1e-12, atol=1e-12)
+    best = torch.stack([means[b, ..., int(pred.skill[b])] for b in range(2)])
+    assert torch.equal(pred.mean, best)
+    draws = pred.sample(200, generator=gen)
+    assert draws.shape == (200, 2, T, 3)
+    # the second item is certain: its draws scatter about its component's mean by its band
+    k = int(pred.skill[1])
+    dev = (draws[:, 1, 1:] - pred.components[k].mean[1, 1:]) / pred.components[k].std[1, 1:]
+    assert float(dev.abs().max()) < 6
+    with pytest.raises(ValueError, match="kind"):
+        pred.mean_of("median")
+
+
+def test_condition_reweights_by_the_via_points_density(mixture, two_skills):
+    obs = two_skills[0, :4, :2].clone()
+    obs[:, 1] = 0  # halfway between the skills: both plausible
+    assert 0.01 < float(mixture.predict(obs).responsibilities[1]) < 0.99
+    pred = mixture.predict(obs)
+    goal = torch.tensor([[-0.5]], dtype=torch.float64)  # the robot's goal of the second skill
+    new = pred.condition([-1], goal, dofs=[2], noise_var=1e-4)
+    assert int(new.skill) == 1 and float(new.responsibilities[1]) > 0.99
+    # each component's reweighting is its predictive density of the goal, dense
+    for k, p in enumerate(pred.components):
+        off, rows = p.positions_affine([-1])
+        z_cov = (lambda f: f @ f.transpose(-1, -2))(latent_factor(p._chol))
+        g = rows[0, 0, 2]
+        sd2 = p.prior.scale[2] ** 2
+        var = g @ z_cov[0] @ g + 1e-4 * sd2
+        mu = off[0, 0, 2] + g @ p.latent_mean[0]
+        want = torch.distributions.Normal(mu, var.sqrt()).log_prob(goal[0, 0])
+        got = new.log_evidence[k] - pred.log_evidence[k]
+        # Woodbury in r latent dimensions against the dense 1 x 1 variance: rounding of
+        # r eps of the magnitudes involved (measured 3e-16 relative), 100 times over
+        size = abs(float(want)) + abs(float(pred.log_evidence[k])) + 1
+        assert abs(float(got - want)) < 100 * p.prior.rank * EPS * size
+    assert abs(float(new.components[1].mean[-1, 2]) + 0.5) < 0.01
+
+
+def test_skills_labels_fit_one_component_each(two_skills):
+    labels = ["up"] * 6 + ["down"] * 6
+    mix = MixtureIP([0, 1], **SETTINGS).fit(two_skills, skills=labels)
+    assert mix.skills == ("up", "down") and mix.n_fitted == 2
+    alone = InteractionPrimitive([0, 1], **SETTINGS).fit(two_skills[6:])
+    obs = two_skills[8, :12, :2]
+    assert torch.equal(mix.predict(obs).components[1].mean, alone.predict(obs).mean)
+    with pytest.raises(ValueError, match="n_components=3"):
+        MixtureIP([0, 1], n_components=3, **SETTINGS).fit(two_skills, skills=labels)
+    with pytest.raises(ValueError, match="at least 2 demonstrations"):
+        MixtureIP([0, 1], **SETTINGS).fit(two_skills, skills=["a"] * 11 + ["b"])
+    with pytest.raises(ValueError, match="12 labels"):
+        MixtureIP([0, 1], **SETTINGS).fit(two_skills, skills=labels[:5])
+
+
+def test_fixed_k_and_its_checks(two_skills):
+    mix = MixtureIP([0, 1], n_components=2, seed=4, **SETTINGS).fit(two_skills)
+    # the two skills, 6 each: the first component's demos are the first skill's
+    first = InteractionPrimitive([0, 1], **SETTINGS).fit(two_skills[:6])
+    assert torch.equal(mix.components[0].demo_theta, first.demo_theta)
+    with pytest.raises(ValueError, match="groups of at least 2"):
+        MixtureIP([0, 1], n_components=7, **SETTINGS).fit(two_skills)
+    with pytest.raises(ValueError, match="n_components"):
+        MixtureIP([0, 1], n_components="many")
+    with pytest.raises(ValueError, match="n_components"):
+        MixtureIP([0, 1], n_components=0)
+    with pytest.raises(ValueError, match="model must be one of"):
+        MixtureIP([0, 1], model="promp")
+    with pytest.raises(ValueError, match="obs_space"):
+        MixtureIP([0, 1], obs_space="forcing")
+    with pytest.raises(RuntimeError, match="not fitted"):
+        MixtureIP([0, 1]).predict(two_skills[0, :5, :2])
+
+
+def test_save_load_round_trip_and_refusals(mixture, two_skills, tmp_path):
+    path = tmp_path / "mix.pt"
+    mixture.save(path)
+    back = MixtureIP.load(path)
+    obs = two_skills[3, :12, :2]
+    a, b = mixture.predict(obs), back.predict(obs)
+    assert torch.equal(a.responsibilities, b.responsibilities) and torch.equal(a.mean, b.mean)
+    assert back.skills == mixture.skills and back.selection["k"] == 2
+    payload = torch.load(path, weights_only=True)
+    payload["state_dict"]["weights"] = torch.tensor([0.9, 0.9], dtype=torch.float64)
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="sum to 1"):
+        MixtureIP.load(tmp_path / "bad.pt")
+    payload["state_dict"]["weights"] = torch.tensor([0.5, 0.5], dtype=torch.float64)
+    payload["state_dict"]["component1.theta_mean"] = torch.full((24,), math.nan)
+    torch.save(payload, tmp_path / "nan.pt")
+    with pytest.raises(ValueError, match="component 1"):
+        MixtureIP.load(tmp_path / "nan.pt")
+    torch.save({"format": "eaip_torch.mixture/1", "x": _Pickled()}, tmp_path / "pickle.pt")
+    with pytest.raises(ValueError, match="refusing to load"):
+        MixtureIP.load(tmp_path / "pickle.pt")
+
+
+class _Pickled:
+    """An object only a full unpickler rebuilds: weights_only refuses it."""
+
+
+def test_eaip_components_take_e(two_skills):
+    env = torch.cat([torch.full((6, 1), 1.0), torch.full((6, 1), -1.0)]).double()
+    env = env + 0.05 * torch.randn(12, 1, generator=torch.Generator().manual_seed(0)).double()
+    mix = MixtureIP([0, 1], model="eaip", **SETTINGS).fit(two_skills, env)
+    assert mix.n_fitted == 2 and all(isinstance(c, EnvironmentAdaptiveIP) for c in mix.components)
+    # the other skill's component has not seen e* = 1 and says so, as a single model does
+    with pytest.warns(UserWarning, match="env"):
+        pred = mix.predict(two_skills[2, :12, :2], env=torch.tensor([1.0], dtype=torch.float64))
+    assert int(pred.skill) == 0 and float(pred.responsibilities[0]) > 0.99
