@@ -393,6 +393,7 @@ class MixtureIP:
         self.components: list[InteractionPrimitive] = []
         self.weights = torch.empty(0, dtype=torch.float64)
         self.skills: tuple = ()
+        self.groups: tuple[tuple[int, ...], ...] = ()
         self.selection: dict | None = None
 
     def _new(self) -> InteractionPrimitive:
@@ -468,6 +469,7 @@ class MixtureIP:
         counts = torch.tensor([len(g) for g in groups], dtype=torch.float64)
         self.components, self.weights = comps, counts / s
         self.skills, self.selection = names, selection
+        self.groups = tuple(tuple(g) for g in groups)
         return self
 
     def _groups_of_labels(self, skills, s: int):
@@ -562,6 +564,7 @@ class MixtureIP:
             "state_dict": state,
             "components": comps,
             "skills": list(self.skills),
+            "groups": [list(g) for g in self.groups],
             "selection": _plain_selection(self.selection),
         }
         buf = io.BytesIO()
@@ -590,6 +593,9 @@ class MixtureIP:
         skills = payload.get("skills")
         if not isinstance(skills, list) or len(skills) != k:
             raise ValueError(f"{path}: 'skills' must be a list of {k} labels")
+        groups = payload.get("groups")
+        if not isinstance(groups, list) or len(groups) != k:
+            raise ValueError(f"{path}: 'groups' must be a list of {k} lists of demo indices")
         cfg = dict(payload["config"])
         models = []
         for i, spec in enumerate(comps):
@@ -627,6 +633,7 @@ class MixtureIP:
             raise ValueError(f"{path}: its config does not build a MixtureIP: {err}") from None
         out.components, out.weights = models, w.to(torch.float64)
         out.skills = tuple(skills)
+        out.groups = tuple(tuple(int(i) for i in g) for g in groups)
         out.selection = payload.get("selection")
         return out
 
