@@ -18,6 +18,7 @@ nav:
       - Via-points and goals: via-points.md
       - Streaming, with the robot's state: streaming.md
       - Noise selection (auto): noise.md
+      - Several skills in one model: mixture.md
   - How-to guides:
       - Your own recordings (NPZ, CSV, ROS bag): how-to/recordings.md
       - Learning the hyperparameters: how-to/hyperparameters.md

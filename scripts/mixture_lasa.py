@@ -58,7 +58,7 @@ def run(pairs, fraction: float = FRACTION, length: int = LENGTH) -> dict:
             pooled = InteractionPrimitive([0, 1]).fit(train, lengths=lengths)
             auto = MixtureIP([0, 1]).fit(train, lengths=lengths)
             two = MixtureIP([0, 1], n_components=2).fit(train, lengths=lengths)
-            ks.append(auto.n_fitted)
+            ks.append((f"{a}+{b}", auto.n_fitted))
             for side, name in enumerate((a, b)):
                 own = slice(0, 6) if side == 0 else slice(6, 12)
                 oracle = InteractionPrimitive([0, 1]).fit(train[own], lengths=lengths[own])
@@ -121,7 +121,7 @@ def main(argv=None) -> None:
             f"| {label} | {statistics.mean(v):.2f} | {statistics.median(v):.2f} | "
             f"{statistics.mean(v) / oracle:.3f} |"
         )
-    ks = out["k"]
+    ks = [k for _, k in out["k"]]
     print(f"auto chose K: {dict(sorted((k, ks.count(k)) for k in set(ks)))} over {len(ks)} fits")
     for key in ("k2", "auto"):
         rec = [r[key + "_recognised"] for r in rows if key + "_recognised" in r]
@@ -130,14 +130,15 @@ def main(argv=None) -> None:
     per_pair = {}
     for r in rows:
         per_pair.setdefault(r["pair"], []).append(r)
-    print("| pair | pooled | oracle | auto | K=2 | recognised (K=2) |")
-    print("|---|---|---|---|---|---|")
+    print("| pair | pooled | oracle | auto | K=2 | recognised (K=2) | auto's K per fold |")
+    print("|---|---|---|---|---|---|---|")
     for pair, rs in per_pair.items():
         m = {k: statistics.mean(r[k] for r in rs) for k in ("pooled", "oracle", "auto", "k2")}
         rec = sum(r["k2_recognised"] for r in rs)
+        chosen = "".join(str(k) for p, k in out["k"] if p == pair)
         print(
             f"| {pair} | {m['pooled']:.2f} | {m['oracle']:.2f} | {m['auto']:.2f} | "
-            f"{m['k2']:.2f} | {rec}/{len(rs)} |"
+            f"{m['k2']:.2f} | {rec}/{len(rs)} | {chosen} |"
         )
     t = out["times"]
     print(
