@@ -524,7 +524,8 @@ def learn_hyperparameters(model, data, cfg, out: Path):
 
 def run_meta(cfg, model, data, fit_s: float) -> dict:
     return {
-        "model": "eaip" if model.uses_env else "ip",
+        "model": ("mixture" if type(model).__name__ == "MixtureIP" else "")
+        or ("eaip" if model.uses_env else "ip"),
         "data": data.name,
         "observe": cfg.data.get("observe", "custom"),
         "obs_space": model.obs_space,
