@@ -42,7 +42,8 @@ e*, start and robot state); its responsibility for the observation is
     r_k = softmax_k(log w_k + log p_k(observed [, e*] | t*_k)),
 
 the component's log evidence at the t* it chose (`engine.log_evidence_at`, the number the phase
-search maximises). Each component standardises with its own location and scale, so the
+search maximises), with the frames independent (``frame_correlation`` 1): the components choose
+their own kappa, and evidences tempered by different ones are not densities of the same data. Each component standardises with its own location and scale, so the
 evidences are made densities of the same data in original units: minus T' sum log scale of the
 observed DoFs (and minus sum log scale of e*), the Jacobian of the standardisation. The
 position-space observation model only (``obs_space="position"``, the default): in forcing space
@@ -678,8 +679,13 @@ def _log_evidence(model: InteractionPrimitive, pred: Prediction, observed, env) 
     """log p_k(observed [, e*] | t*_k) (...,) in original units (module docstring)."""
     prior = pred.prior
     z_obs, squeeze = model.standardise_observed(observed, prior)
+    # at independent frames (kappa = 1): each component chooses its own frame_correlation, and
+    # evidences tempered by different kappas are not densities of the same data
     ll = engine.log_evidence_at(
-        prior, z_obs, pred.t_star.reshape(-1), env if prior.uses_env else None
+        prior.replace(frame_correlation=1.0),
+        z_obs,
+        pred.t_star.reshape(-1),
+        env if prior.uses_env else None,
     )
     jac = z_obs.shape[1] * torch.log(prior.obs_scale).sum()
     if prior.uses_env:
