@@ -43,7 +43,8 @@ e*, start and robot state); its responsibility for the observation is
 
 the component's log evidence at the t* it chose (`engine.log_evidence_at`, the number the phase
 search maximises), with the frames independent (``frame_correlation`` 1): the components choose
-their own kappa, and evidences tempered by different ones are not densities of the same data. Each component standardises with its own location and scale, so the
+their own kappa, and evidences tempered by different ones are not densities of the same data.
+Each component standardises with its own location and scale, so the
 evidences are made densities of the same data in original units: minus T' sum log scale of the
 observed DoFs (and minus sum log scale of e*), the Jacobian of the standardisation. The
 position-space observation model only (``obs_space="position"``, the default): in forcing space
