@@ -192,11 +192,27 @@ class FittedPrior:
 
     @property
     def frames_noise_var(self) -> float:
-        """The observed frames' noise variance in eq 10's likelihood: noise_var (sigma^2, one
-        frame's, which the band adds) times ``frame_correlation`` (kappa >= 1, the frames one
-        independent observation spans): n frames whose residuals stay correlated over kappa
-        frames inform the posterior as n / kappa independent ones would."""
-        return self.noise_var * self.frame_correlation
+        """The noise variance of the observed frames' whitened rows: sigma^2 (``noise_var``,
+        one frame's, which the band adds too)."""
+        return self.noise_var
+
+    @property
+    def frame_rho(self) -> float:
+        """The lag-one correlation rho = (kappa - 1) / (kappa + 1) of the frames' residual
+        between consecutive observed frames, kappa = ``frame_correlation``: an AR(1)
+        residual of stationary variance sigma^2, whose n frames inform a constant deviation
+        as n / kappa independent ones would (for n >> kappa) and its changes in full. 0 for
+        kappa = 1: eq 10's independent frames."""
+        k = float(self.frame_correlation)
+        return (k - 1.0) / (k + 1.0)
+
+    def frames_logdet(self, n_obs: int, n: int) -> float:
+        """log det of the AR(1) correlation of T' = ``n_obs`` frames of n DoFs, which the
+        whitened rows' sigma^2 I leaves out: (T' - 1) n log(1 - rho^2) (0 for rho = 0)."""
+        rho = self.frame_rho
+        if rho == 0.0 or n_obs < 2:
+            return 0.0
+        return (n_obs - 1) * n * math.log1p(-rho * rho)
 
     @property
     def noise_key(self) -> tuple:
@@ -249,15 +265,20 @@ class FittedPrior:
         fractional reference indices ``idx`` (..., K) (0 ... T-1, linear between reference
         frames), for a movement that started at ``y0`` (..., n). Leading dimensions broadcast.
 
-        Returns (rows (..., K n, r) = H F, residual (..., K n) = y - H mu - offset, noise
-        (0-dim, shared by every row)), rows frame-major; offset = p0 y0 + p1 v0 is the
-        response to the start state (v0: the demonstrations' mean start velocity)."""
+        Returns (rows (..., K n, r) = W H F, residual (..., K n) = W (y - H mu - offset),
+        noise (0-dim, shared by every row)), rows frame-major; offset = p0 y0 + p1 v0 is the
+        response to the start state (v0: the demonstrations' mean start velocity) and W the
+        AR(1) whitening of the K frames (`whiten_frames`, the identity for kappa = 1; its log
+        determinant is `frames_logdet`)."""
         n, r = len(self.observed_dofs), self.rank
         rows, aux = self.interpolate_position_tables(idx)
-        rows = rows.reshape(*idx.shape[:-1], idx.shape[-1] * n, r)
+        rows = rows.reshape(*idx.shape, n, r)
         aux = aux.reshape(*idx.shape, n + 1)
         prior, p0 = aux[..., :n], aux[..., n:]
-        resid = (observed - prior - p0 * y0.unsqueeze(-2)).reshape(*rows.shape[:-1])
+        resid = observed - prior - p0 * y0.unsqueeze(-2)
+        rho = self.frame_rho
+        rows = ev.whiten_frames(rows, rho, -3).reshape(*idx.shape[:-1], idx.shape[-1] * n, r)
+        resid = ev.whiten_frames(resid, rho, -2).reshape(*rows.shape[:-1])
         return rows, resid, self.position_noise(rows.dtype, rows.device)
 
     def position_rows_at_frame(self, frame: torch.Tensor, index: int, y0: torch.Tensor):
@@ -288,6 +309,8 @@ class FittedPrior:
         resid = fstar - mu
         noise = self.frames_noise_var * self.forcing_scale[od] ** 2
         r = rows.shape[-1]
+        rho = self.frame_rho  # the frames' AR(1) whitening (see position_rows)
+        rows, resid = ev.whiten_frames(rows, rho, -3), ev.whiten_frames(resid, rho, -2)
         return rows.reshape(b, n_obs * n, r), resid.reshape(b, -1), noise.repeat(n_obs)
 
     def placement(self, n_obs: int, cand: torch.Tensor):
@@ -308,23 +331,25 @@ class FittedPrior:
         return lo, frac, prior, p0, at_lo, at_lo + 1, spans
 
     def position_grams(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
-        """(H F)^T (H F) (C, r, r), unscaled by the noise, of T' frames placed for each
-        distinct candidate t* in ``cand`` (C,)."""
+        """(W H F)^T (W H F) (C, r, r), unscaled by the noise, of T' frames placed for each
+        distinct candidate t* in ``cand`` (C,), W the frames' whitening (`position_rows`)."""
         n, r = len(self.observed_dofs), self.rank
         idx = self.placement_indices(n_obs, cand)
-        rows = self.interpolate_position_tables(idx)[0].view(cand.shape[0], n_obs * n, r)
+        rows = self.interpolate_position_tables(idx)[0].view(cand.shape[0], n_obs, n, r)
+        rows = ev.whiten_frames(rows, self.frame_rho, 1).reshape(cand.shape[0], n_obs * n, r)
         return rows.transpose(-1, -2) @ rows
 
     def candidate_rows(self, n_obs: int, cand: torch.Tensor):
-        """(rows (C, T' n, r) = H F, prior (C, T', n), p0 (C, T', 1)) of T' frames placed for
-        each candidate t* in ``cand`` (C,): the rows of `position_rows` and the prior
-        mean's response prior + p0 y0 there, for any start y0."""
+        """(rows (C, T' n, r) = W H F, prior (C, T', n), p0 (C, T', 1)) of T' frames placed
+        for each candidate t* in ``cand`` (C,): the (whitened) rows of `position_rows` and
+        the prior mean's response prior + p0 y0 there, for any start y0 (not whitened)."""
         n, r = len(self.observed_dofs), self.rank
         idx = self.placement_indices(n_obs, cand)
         rows, aux = self.interpolate_position_tables(idx)
         aux = aux.view(cand.shape[0], n_obs, n + 1)
+        rows = ev.whiten_frames(rows.view(cand.shape[0], n_obs, n, r), self.frame_rho, 1)
         return (
-            rows.view(cand.shape[0], n_obs * n, r),
+            rows.reshape(cand.shape[0], n_obs * n, r),
             aux[..., :n].contiguous(),
             aux[..., n:].contiguous(),
         )
@@ -334,7 +359,8 @@ class FittedPrior:
         candidates' `candidate_rows` (rows, prior, p0): eta = (H F)^T resid / sigma^2,
         one batched product."""
         kk = rows.shape[0]
-        resid = (observed - prior - p0 * observed[:, :1]).reshape(kk, 1, -1)  # (kk, 1, T' n)
+        resid = ev.whiten_frames(observed - prior - p0 * observed[:, :1], self.frame_rho, 1)
+        resid = resid.reshape(kk, 1, -1)  # (kk, 1, T' n), whitened as the rows are
         eta = torch.bmm(resid, rows).reshape(1, kk, -1) / self.frames_noise_var
         quad = torch.linalg.vecdot(resid, resid).reshape(1, kk) / self.frames_noise_var
         return eta, quad
@@ -349,14 +375,18 @@ class FittedPrior:
         tab = self.obs_pos_rows
         r = tab.shape[-1] // n
         _, frac, prior, p0, at_lo, at_hi, spans = place
-        resid = observed - prior - p0 * observed[:, :1]  # (kk, T', n)
+        rho = self.frame_rho
+        # the whitened residual W resid (kk, T', n); eta = (W H F)^T W resid = (H F)^T u with
+        # u = W^T W resid, which is split onto the reference frames as a residual would be
+        white = ev.whiten_frames(observed - prior - p0 * observed[:, :1], rho, 1)
+        resid = ev.whiten_frames_adjoint(white, rho, 1)
         span = max(spans)  # the reference frames the candidates reach
         w = torch.zeros((kk, span, n), dtype=observed.dtype, device=observed.device)
         hi = frac * resid
         w.scatter_add_(1, at_lo, resid - hi)
         w.scatter_add_(1, at_hi, hi)
         eta = (w.reshape(kk, span * n) @ tab[:span].reshape(span * n, r)) / self.frames_noise_var
-        quad = resid.square().sum((-1, -2)) / self.frames_noise_var
+        quad = white.square().sum((-1, -2)) / self.frames_noise_var
         return eta[None], quad[None]
 
     def batch_maps(self, n_obs: int, uniq: torch.Tensor, place) -> torch.Tensor:
@@ -370,15 +400,22 @@ class FittedPrior:
         the information of `position_rows` without forming each item's residuals:
         g[:r] = (H F)^T (y - p0 x y0 - prior), g[r] = y . prior - D . y0 - (cp + e |y0|^2) / 2,
         g[r+1:] = sum_k y_k p0_k, where prior (T', n) + p0 (T',) y0 is the prior mean's
-        response at the placed frames, D = prior^T p0, cp = |prior|^2 and e = |p0|^2."""
+        response at the placed frames, D = prior^T p0, cp = |prior|^2 and e = |p0|^2. With the
+        frames' AR(1) whitening W (`position_rows`), y, H F, prior and p0 stand for their images
+        under W (`position_information_batch` whitens y); y0 is not whitened."""
         tab = self.obs_pos_rows
         n = len(self.observed_dofs)
         r = tab.shape[-1] // n
         m = n_obs * n
         u = uniq.shape[0]
-        prior, p0 = place[2], place[3]  # (U, T', n), (U, T', 1)
+        rho = self.frame_rho
+        # whitened along the frames as the rows (position_rows): W prior, W p0; the item's
+        # frames are whitened in position_information_batch, its start y0 is not
+        prior = ev.whiten_frames(place[2], rho, 1)  # (U, T', n)
+        p0 = ev.whiten_frames(place[3], rho, 1)  # (U, T', 1)
         idx = self.placement_indices(n_obs, uniq)
-        rows = self.interpolate_position_tables(idx)[0].view(u, m, r)
+        rows = self.interpolate_position_tables(idx)[0].view(u, n_obs, n, r)
+        rows = ev.whiten_frames(rows, rho, 1).reshape(u, m, r)
         eye = torch.eye(n, dtype=tab.dtype, device=tab.device)
         p0_rows = (p0.unsqueeze(-1) * eye).reshape(u, m, n)  # p0 x I_n
         kmat = rows.transpose(-1, -2) @ p0_rows  # (U, r, n)
@@ -412,7 +449,8 @@ class FittedPrior:
         y0 = observed[:, 0]
         ones = torch.ones((b, 1), dtype=observed.dtype, device=observed.device)
         y0_sq = y0.square().sum(-1, keepdim=True)
-        y_aug = torch.cat([observed.reshape(b, m), y0, ones, y0_sq], dim=1)  # (B, m + n + 2)
+        white = ev.whiten_frames(observed, self.frame_rho, 1)  # W y, as the maps' tables are
+        y_aug = torch.cat([white.reshape(b, m), y0, ones, y0_sq], dim=1)  # (B, m + n + 2)
         # the distinct (item, value) pairs: rounding makes an item's candidates repeat where
         # they are closer than one frame (t* below ~50 with 26 candidates over +/-25%)
         t1 = self.length + 1
@@ -451,7 +489,7 @@ class FittedPrior:
         g = g.index_select(0, back).view(b, kk, width)
         eta = g[..., :r] / noise
         quad = (
-            observed.reshape(b, 1, m).square().sum(-1)
+            white.reshape(b, 1, m).square().sum(-1)
             - 2 * g[..., r]
             - 2 * (g[..., r + 1 :] * y0.unsqueeze(1)).sum(-1)
         ) / noise

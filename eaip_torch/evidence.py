@@ -36,6 +36,35 @@ import torch
 from .present import rows_at as continued_rows
 
 
+def whiten_frames(x: torch.Tensor, rho: float, dim: int) -> torch.Tensor:
+    """The frames' residual as AR(1) innovations, along the frames axis ``dim`` of ``x``:
+    out_0 = x_0, out_k = (x_k - rho x_(k-1)) / sqrt(1 - rho^2). For a residual e that is
+    AR(1) with lag-one correlation rho and stationary variance sigma^2, W e has independent
+    entries of variance sigma^2: rows and residuals whitened alike give eq 10's information
+    under that correlation. rho = 0 returns ``x`` itself."""
+    n = x.shape[dim]
+    if rho == 0.0 or n < 2:
+        return x
+    s = 1.0 / math.sqrt(1.0 - rho * rho)
+    head = x.narrow(dim, 0, 1)
+    tail = (x.narrow(dim, 1, n - 1) - rho * x.narrow(dim, 0, n - 1)) * s
+    return torch.cat([head, tail], dim)
+
+
+def whiten_frames_adjoint(x: torch.Tensor, rho: float, dim: int) -> torch.Tensor:
+    """W^T x for the W of `whiten_frames` along ``dim``: (W^T x)_j = c_j x_j - rho s x_(j+1),
+    c_0 = 1, c_j = s = 1 / sqrt(1 - rho^2) for j > 0 (no second term for the last j)."""
+    n = x.shape[dim]
+    if rho == 0.0 or n < 2:
+        return x
+    s = 1.0 / math.sqrt(1.0 - rho * rho)
+    scaled = torch.cat([x.narrow(dim, 0, 1), x.narrow(dim, 1, n - 1) * s], dim)
+    nxt = torch.cat(
+        [x.narrow(dim, 1, n - 1) * (rho * s), torch.zeros_like(x.narrow(dim, 0, 1))], dim
+    )
+    return scaled - nxt
+
+
 def _latent_precision_cholesky(lam: torch.Tensor) -> torch.Tensor:
     """Cholesky factor of the posterior precision C = I + Lambda (>= I, so always PD)."""
     eye = torch.eye(lam.shape[-1], dtype=lam.dtype, device=lam.device)
@@ -149,19 +178,30 @@ def log_evidence(
 # --- the terms ---------------------------------------------------------------------------
 
 
+def frames_information(prior, rows, resid, noise, n_obs: int, n: int) -> Information:
+    """The Information of T' = ``n_obs`` frames' whitened rows (`FittedPrior.position_rows`,
+    `FittedPrior.forcing_rows`): their sigma^2 plus the log determinant of the AR(1)
+    correlation across frames (`FittedPrior.frames_logdet`; 0 for independent frames)."""
+    info = information(rows, resid, noise)
+    extra = prior.frames_logdet(n_obs, n)
+    if extra == 0.0:
+        return info
+    return Information(info.lam, info.eta, info.quad, info.logdet + extra, info.m)
+
+
 def position_frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:
     """Standardised frames (B, T', n) of the observed DoFs, placed on reference frames
     1 ... t* (B,) as `FittedPrior.placement_indices` places them, as
     position-space rows (the rollout from the first frame is linear in theta)."""
     idx = prior.placement_indices(observed.shape[-2], t_star)
     rows, resid, noise = prior.position_rows(observed, idx, observed[..., 0, :])
-    return information(rows, resid, noise)
+    return frames_information(prior, rows, resid, noise, *observed.shape[-2:])
 
 
 def forcing_frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:
     """The same frames as forcing values (eq 11), linear in theta through Phi~ (eq 12)."""
     rows, resid, noise = prior.forcing_rows(observed, t_star)
-    return information(rows, resid, noise)
+    return frames_information(prior, rows, resid, noise, *observed.shape[-2:])
 
 
 def frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:

@@ -33,17 +33,16 @@ The held-out objective
   noise of eq 10 gets wrong (the residuals of a smooth trajectory are correlated; the joint density
   counts hundreds of them as independent and chose sigma^2 ~1e-5 on the clean toy, where the band
   then covered a third of the truth).
-* **The frames' correlation** (``frame_correlation="auto"``): the frames condition at noise
-  sigma^2 kappa and the band adds sigma^2, so kappa (how many frames one independent
-  observation spans) is scored by the same objective. sigma^2 and kappa are searched jointly
-  (the frames' pull depends on their product, the band on sigma^2): a grid of
+* **The frames' correlation** (``frame_correlation="auto"``): the frames' residual is AR(1)
+  across frames (rho = (kappa - 1) / (kappa + 1), stationary variance sigma^2), so kappa is
+  scored by the same objective, each value with the prefixes' rows whitened by it. sigma^2
+  and kappa are searched jointly (both set the frames' pull, sigma^2 the band too): a grid of
   [`GRID`][eaip_torch.noise.GRID] x [`KAPPA_GRID`][eaip_torch.noise.KAPPA_GRID] points over
   [`NOISE_RANGE`][eaip_torch.noise.NOISE_RANGE] x
   [`CORRELATION_RANGE`][eaip_torch.noise.CORRELATION_RANGE] (log10), then
-  [`FINE`][eaip_torch.noise.FINE] x [`FINE`][eaip_torch.noise.FINE] around the best. On the
-  LASA handwriting it chooses kappa of a few hundred frames: a held-out demonstration leaves
-  the span of the others by a smooth deviation, which independent frames would count hundreds
-  of times over and fit.
+  [`FINE`][eaip_torch.noise.FINE] x [`FINE`][eaip_torch.noise.FINE] around the best. A held-out
+  demonstration leaves the span of the others by a smooth deviation, which independent frames
+  would count once per frame and fit.
 * **The search.** A 1-D search in log10 space per quantity: a grid of
   [`GRID`][eaip_torch.noise.GRID] points (0.5 decade apart) over
   [`NOISE_RANGE`][eaip_torch.noise.NOISE_RANGE] (sigma^2) or
@@ -269,7 +268,7 @@ def _unit_terms(
             est = engine.estimate_t_star(phase_prior, obs, e_orig)
             if phases is not None:
                 phases[f] = est
-        pre = ev.frames(prior, obs, est.to(dtype))
+        pre = _Prefix(prior, obs, est.to(dtype))
         after = frames > t_star - 1  # reference frames after the last observed one
         weight = (unobserved[None, :] | after[:, None]).to(dtype).reshape(-1)
         # the prediction scored is predict's: continued from the present where it is
@@ -293,6 +292,44 @@ def _unit_terms(
                 )
             )
     return out
+
+
+class _Prefix:
+    """The observed prefix of held-out demonstrations (B, T', n) as the frames' rows before
+    the AR(1) whitening (the fold prior has independent frames): ``info(kappa)`` gives their
+    unit-noise Information under the frames' correlation kappa (`FittedPrior.position_rows`),
+    so that kappa is searched without placing the frames again."""
+
+    def __init__(self, prior, obs, t_star, rows=None):
+        if rows is None:
+            if prior.frame_rho != 0.0:
+                raise ValueError("the held-out prefix is formed at independent frames")
+            if prior.obs_space == "position":
+                idx = prior.placement_indices(obs.shape[-2], t_star)
+                rows = prior.position_rows(obs, idx, obs[..., 0, :])
+            else:
+                rows = prior.forcing_rows(obs, t_star)
+        self.rows, self.resid, self.noise = rows
+        self.n_obs, self.n = obs.shape[-2], obs.shape[-1]
+        self._obs_shape = obs.shape
+
+    def select(self, sel) -> _Prefix:
+        shape = (*self.rows[sel].shape[:1], self.n_obs, self.n)
+        out = _Prefix.__new__(_Prefix)
+        out.rows, out.resid, out.noise = self.rows[sel], self.resid[sel], self.noise
+        out.n_obs, out.n, out._obs_shape = self.n_obs, self.n, shape
+        return out
+
+    def info(self, kappa: float) -> ev.Information:
+        rho = (kappa - 1.0) / (kappa + 1.0)
+        b, r = self.rows.shape[0], self.rows.shape[-1]
+        rows = ev.whiten_frames(self.rows.reshape(b, self.n_obs, self.n, r), rho, 1)
+        resid = ev.whiten_frames(self.resid.reshape(b, self.n_obs, self.n), rho, 1)
+        info = ev.information(rows.reshape(b, -1, r), resid.reshape(b, -1), self.noise)
+        if rho == 0.0:
+            return info
+        extra = (self.n_obs - 1) * self.n * math.log1p(-rho * rho)
+        return ev.Information(info.lam, info.eta, info.quad, info.logdet + extra, info.m)
 
 
 def _stack(infos: list[ev.Information]) -> ev.Information:
@@ -363,14 +400,23 @@ class PredictiveScan:
 
 class _Objective:
     """The held-out objective of the module docstring, over sigma^2, kappa (the frames'
-    correlation) or sigma_e^2: the frames condition at noise sigma^2 kappa, the band adds
-    sigma^2."""
+    AR(1) correlation) or sigma_e^2: the frames' whitened rows condition at noise sigma^2,
+    the band adds sigma^2."""
 
     def __init__(self, groups, n_values: float, env_search: bool):
-        # per latent size: (prefix info, rows, resid, weight, env info or None), unit noise
+        # per latent size: (prefix info as a function of kappa, rows, resid, weight, env
+        # info or None), unit noise
         self.groups = groups
         self.n_values = n_values
         self.env_search = env_search
+        self._pre: dict = {}
+        self._scans: dict = {}
+
+    def _prefix(self, g: int, kappa: float) -> ev.Information:
+        key = (g, float(kappa))
+        if key not in self._pre:
+            self._pre[key] = self.groups[g][0](float(kappa))
+        return self._pre[key]
 
     def _score(self, scans, frames_noise, band):
         """f(v (G,)) with the frames' noise scale frames_noise(v) and the band's band(v)."""
@@ -387,41 +433,50 @@ class _Objective:
 
         return f
 
-    def _frames_scans(self, se2: float):
+    def _frames_scans(self, se2: float, kappa: float):
+        key = (float(se2), float(kappa))
+        if key in self._scans:
+            return self._scans[key]
+        if any(k[0] != key[0] for k in self._scans):  # kept for one sigma_e^2 at a time
+            self._scans = {}
         scans = []
-        for pre, rows, resid, weight, env in self.groups:
+        for g, (_pre, rows, resid, weight, env) in enumerate(self.groups):
+            pre = self._prefix(g, kappa)
             if env is None:
                 fixed = _none_like(pre)
             else:
                 fixed = _times(env, 1.0 / se2) if self.env_search else env
             scans.append((PredictiveScan(fixed, pre, rows), resid, weight))
+        self._scans[key] = scans
         return scans
 
     def over_noise(self, se2: float, kappa: float = 1.0):
         """The objective as a function of sigma^2 (G,), at sigma_e^2 = se2 and kappa."""
-        return self._score(self._frames_scans(se2), lambda v: v * kappa, lambda v: v)
-
-    def over_correlation(self, se2: float, s2: float):
-        """The objective as a function of kappa (G,), at sigma^2 = s2 and sigma_e^2 = se2."""
-        return self._score(
-            self._frames_scans(se2), lambda k: k * s2, lambda k: torch.full_like(k, s2)
-        )
+        return self._score(self._frames_scans(se2, kappa), lambda v: v, lambda v: v)
 
     def over_pairs(self, se2: float):
         """The objective as a function of pairs (sigma^2 (G,), kappa (G,)), at sigma_e^2 =
-        se2: one scan per item for every pair."""
-        scans = self._frames_scans(se2)
+        se2: one scan per item and kappa for every sigma^2 paired with it."""
 
         def f(v: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-            return self._score(scans, lambda _: v * k, lambda _: v)(v)
+            out = torch.empty_like(v)
+            for kv in torch.unique(k).tolist():
+                sel = k == kv
+                out[sel] = self.over_noise(se2, kv)(v[sel])
+            return out
 
         return f
+
+    def over_correlation(self, se2: float, s2: float):
+        """The objective as a function of kappa (G,), at sigma^2 = s2 and sigma_e^2 = se2."""
+        pairs = self.over_pairs(se2)
+        return lambda k: pairs(torch.full_like(k, s2), k)
 
     def over_env(self, s2: float, kappa: float = 1.0):
         """The objective as a function of sigma_e^2 (G,), at sigma^2 = s2 and kappa."""
         scans = [
-            (PredictiveScan(_times(pre, 1.0 / (s2 * kappa)), env, rows), resid, weight)
-            for pre, rows, resid, weight, env in self.groups
+            (PredictiveScan(_times(self._prefix(g, kappa), 1.0 / s2), env, rows), resid, weight)
+            for g, (_pre, rows, resid, weight, env) in enumerate(self.groups)
         ]
         return self._score(scans, lambda v: v, lambda v: torch.full_like(v, s2))
 
@@ -554,7 +609,11 @@ def select_noise(
         by_rank.setdefault(prior.rank, []).extend(terms)
     groups = []
     for items in by_rank.values():
-        pre = _stack([it[0] for it in items])
+        prefixes = [it[0] for it in items]
+
+        def pre(kappa, prefixes=prefixes):
+            return _stack([p.info(kappa) for p in prefixes])
+
         rows = torch.stack([it[1] for it in items])
         resid = torch.stack([it[2] for it in items])
         weight = torch.stack([it[3] for it in items])

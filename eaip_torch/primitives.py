@@ -610,13 +610,16 @@ class InteractionPrimitive(ResizableBuffers):
             ``min_noise_var``), ``fit`` warns, and ``summary()["noise_selection"]["fallback"]`` says
             so.
         frame_correlation: kappa >= 1, how many consecutive observed frames one independent
-            observation spans. Eq 10 treats every frame's residual as independent; a person's
-            deviation from the demonstrations is smooth, so n frames carry about the
-            information of n / kappa independent ones (the effective sample size of a
-            residual correlated over kappa frames). The frames condition at noise sigma^2
-            kappa; the band keeps sigma^2 (one frame's noise). ``"auto"`` (the default):
-            chosen by ``fit`` together with sigma^2 where ``noise_var`` is ``"auto"`` too (the
-            same held-out objective, a joint grid over log10 kappa in [0, 3];
+            observation of a steady deviation spans. Eq 10 treats every frame's residual as
+            independent; a person's deviation from the demonstrations is smooth. Here the
+            residual is AR(1) across consecutive frames, with lag-one correlation rho =
+            (kappa - 1) / (kappa + 1) and stationary variance sigma^2: n frames inform a
+            steady offset as about n / kappa independent ones would, and the changes between
+            frames in full. The frames' rows are whitened (`eaip_torch.evidence.whiten_frames`),
+            so the posterior stays eq 14, exact; the band adds sigma^2, one frame's noise.
+            ``"auto"`` (the default): chosen by ``fit`` together with sigma^2 where
+            ``noise_var`` is ``"auto"`` too (the same held-out objective, a joint grid over
+            log10 kappa in [0, 3];
             [`eaip_torch.noise`][eaip_torch.noise]); with a fixed ``noise_var`` it stands for 1.
             1: independent frames, the paper's eq 10. Kappa is in frames of the rate the
             model is observed at (the demonstrations' raw rate, ``lengths``).

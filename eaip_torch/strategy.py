@@ -129,11 +129,11 @@ class PerCall:
             rep = observed.repeat_interleave(kk, dim=0)
             rows, resid, noise = prior.forcing_rows(rep, cand.reshape(-1).long())
             rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
-            return ev.information(rows, resid, noise)
+            return ev.frames_information(prior, rows, resid, noise, *observed.shape[1:])
         if b == 1:
             idx = prior.placement_indices(observed.shape[1], cand)  # (1, kk, T')
             rows, resid, noise = prior.position_rows(observed.unsqueeze(1), idx, observed[:, :1])
-            return ev.information(rows, resid, noise)
+            return ev.frames_information(prior, rows, resid, noise, *observed.shape[1:])
         return _distinct_values_information(prior, observed, cand, with_lam)
 
     def candidate_information(self, prior, observed, cand, env_info, token):
@@ -163,12 +163,16 @@ class PerCall:
         """Nothing is kept: nothing to prepare."""
 
 
-def _noise_logdet(noise, observed: torch.Tensor):
-    """log det R of the T' n position rows of ``observed`` (B, T', n), one shared variance."""
-    m = observed.shape[1] * observed.shape[2]
+def _noise_logdet(prior, observed: torch.Tensor):
+    """log det R of the T' n position rows of ``observed`` (B, T', n): one shared variance
+    sigma^2 and the frames' AR(1) correlation (`FittedPrior.frames_logdet`)."""
+    n_obs, n = observed.shape[1], observed.shape[2]
+    m = n_obs * n
+    extra = prior.frames_logdet(n_obs, n)
+    noise = prior.frames_noise_var
     if isinstance(noise, float):
-        return m * math.log(noise)
-    return m * torch.log(torch.as_tensor(noise, dtype=observed.dtype))
+        return m * math.log(noise) + extra
+    return m * torch.log(torch.as_tensor(noise, dtype=observed.dtype)) + extra
 
 
 def _distinct_values_information(prior, observed, cand, with_lam):
@@ -183,11 +187,13 @@ def _distinct_values_information(prior, observed, cand, with_lam):
     rows, aux = prior.interpolate_position_tables(idx)
     r = rows.shape[-1] // n
     m = n_obs * n
-    rows = rows.reshape(u, m, r)
     aux = aux.reshape(u, n_obs, n + 1)
     pri, p0 = aux[..., :n], aux[..., n:]
     resid = observed.unsqueeze(1) - pri[inv] - p0[inv] * observed[:, None, :1]
-    resid = resid.reshape(b, kk, m)
+    # the frames' AR(1) whitening (FittedPrior.position_rows), of the rows and residuals alike
+    rho = prior.frame_rho
+    rows = ev.whiten_frames(rows.reshape(u, n_obs, n, r), rho, 1).reshape(u, m, r)
+    resid = ev.whiten_frames(resid, rho, 2).reshape(b, kk, m)
     lam = ((rows.transpose(-1, -2) @ rows) / noise)[inv] if with_lam else None
     # eta: one product per distinct candidate, over the items that have it
     flat = inv.reshape(-1)
@@ -199,7 +205,7 @@ def _distinct_values_information(prior, observed, cand, with_lam):
     eta[order] = out
     eta = eta.reshape(b, kk, r) / noise
     quad = resid.square().sum(-1) / noise
-    return ev.Information(lam, eta, quad, m * torch.log(noise), m)
+    return ev.Information(lam, eta, quad, _noise_logdet(prior, observed), m)
 
 
 class KeptTables(PerCall):
@@ -589,9 +595,7 @@ class KeptTables(PerCall):
                 place = self.placement(prior, observed.shape[1], cand[0].long())
                 eta, quad = prior.position_information_one(observed, cand, place)
             m = observed.shape[1] * observed.shape[2]
-            return ev.Information(
-                None, eta, quad, _noise_logdet(prior.frames_noise_var, observed), m
-            )
+            return ev.Information(None, eta, quad, _noise_logdet(prior, observed), m)
         return _distinct_values_information(prior, observed, cand, False)
 
     def candidate_information(self, prior, observed, cand, env_info, token):
@@ -648,8 +652,7 @@ class KeptTables(PerCall):
         b, kk = cand.shape
         n_obs, n = observed.shape[1], observed.shape[2]
         m = n_obs * n
-        noise = prior.frames_noise_var
-        logdet_r = m * torch.log(torch.as_tensor(noise, dtype=observed.dtype))
+        logdet_r = _noise_logdet(prior, observed)
 
         def maps(uniq):
             return self.batch_maps(prior, n_obs, uniq)

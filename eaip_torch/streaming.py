@@ -243,6 +243,7 @@ class StreamingPredictor:
         self._row = None  # (T,) open-end DTW row D[k, :]
         self._phase = None  # PhaseEstimate of the frames so far
         self._placed = None  # reference index of the latest frame's rows
+        self._frame_prev = None  # (rows, residual) of the latest frame, before whitening
         self._lam = torch.zeros(r, r, dtype=dtype)  # sum W^T W / sigma^2 over the frames
         self._eta = torch.zeros(r, dtype=dtype)  # sum W^T resid / sigma^2
         self._y0 = None  # (1, N) standardised start of every DoF, fixed at frame 0
@@ -336,7 +337,18 @@ class StreamingPredictor:
         pe = _phase_from_row(row, self._n + 1, **self._phase_kw)
         # frame 0 sits where the DTW start is tied; frame k > 0 at the end of its match
         placed = 0 if self._n == 0 else int(pe.t_star) - 1
-        info = ev.information(*prior.position_rows_at_frame(z, placed, first))
+        rows, resid, noise = prior.position_rows_at_frame(z, placed, first)
+        rho = prior.frame_rho
+        if self._n and rho:
+            # the frames' AR(1) whitening (FittedPrior.position_rows): this frame's innovation
+            # on the previous one, each at its own placement
+            prev_rows, prev_resid = self._frame_prev
+            s = (1.0 - rho * rho) ** -0.5
+            info = ev.information(
+                (rows - rho * prev_rows) * s, (resid - rho * prev_resid) * s, noise
+            )
+        else:
+            info = ev.information(rows, resid, noise)
         lam, eta = self._lam + info.lam, self._eta + info.eta
         y0, robot_start = self._y0, self._robot_start
         if self._n == 0:
@@ -357,6 +369,7 @@ class StreamingPredictor:
         self._robot_frames += q is not None
         self._row, self._phase, self._placed = row, pe, placed
         self._first, self._prev = first, z
+        self._frame_prev = (rows, resid)
         # the frames the present is read from: at most T (the window never holds more)
         self._recent = [*self._recent[-(prior.length - 1) :], (z, placed)]
         self._last_q = q

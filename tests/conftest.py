@@ -174,6 +174,18 @@ def random_psd(d: int, rank: int, generator: torch.Generator) -> torch.Tensor:
     return f @ f.T
 
 
+def frames_noise_matrix(m, n_obs: int, n: int) -> torch.Tensor:
+    """The frames' noise covariance (T' n, T' n), frame-major, formed densely: sigma^2
+    rho^|i - j| between frames i and j of one DoF (the AR(1) residual of frame_correlation,
+    rho = (kappa - 1) / (kappa + 1); the identity times sigma^2 for kappa = 1), 0 across DoFs.
+    The references condition with it directly, where the model whitens its rows."""
+    kappa = float(m.prior.frame_correlation)
+    rho = (kappa - 1.0) / (kappa + 1.0)
+    k = torch.arange(n_obs, dtype=torch.float64)
+    corr = rho ** (k[:, None] - k[None, :]).abs()
+    return float(m.noise_var) * torch.kron(corr, torch.eye(n, dtype=torch.float64))
+
+
 def dense_eaip_evidence(m, obs, env, t_star: int):
     """H, y and the noise of eqs 17-19 built densely for an EaIP observing DoFs 0 and 1, in
     standardised coordinates: the position rows from the public DMP operator, interpolated at
@@ -194,9 +206,7 @@ def dense_eaip_evidence(m, obs, env, t_star: int):
     lik = m.env_likelihood
     h = torch.cat([h.reshape(-1, 2 * p), lik.weight])
     y = torch.cat([y.reshape(-1), (env - m.env_loc) / m.env_scale - lik.bias])
-    noise = torch.cat(
-        [torch.full((2 * n_obs,), m.prior.frames_noise_var, dtype=torch.float64), lik.noise_var]
-    )
+    noise = torch.block_diag(frames_noise_matrix(m, n_obs, 2), torch.diag(lik.noise_var))
     return h, y, noise
 
 

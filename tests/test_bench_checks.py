@@ -10,6 +10,7 @@ import eaip_torch as ep
 from eaip_torch import engine
 from eaip_torch.bench.peers import (
     dense_posterior,
+    frames_noise,
     literal_condition,
     literal_position_omega,
     literal_tables,
@@ -116,7 +117,11 @@ def test_conditioning_equals_the_literal_inverse_of_eq14(baxter, n_obs):
     omega = np.vstack([omega, lit["w_env"]])
     ez = (env.numpy() - lit["env_loc"]) / lit["env_scale"]
     y = np.concatenate([y, ez - lit["b_env"]])
-    nz = np.concatenate([np.full(len(y) - len(ez), lit["noise"]), lit["noise_env"]])
+    # the frames' AR(1) noise covariance written densely (frame_correlation), then e*'s
+    frames = frames_noise(np, lit["kappa"], np.full(len(od), lit["noise"]), n_obs)
+    nz = np.zeros((len(y), len(y)))
+    nz[: frames.shape[0], : frames.shape[0]] = frames
+    nz[frames.shape[0] :, frames.shape[0] :] = np.diag(lit["noise_env"])
     mean, cov = literal_condition(lit["mu"], lit["sigma"], omega, y, nz)
     prior = model.prior
     frames = ep.evidence.frames(prior, zz, t_star)

@@ -377,6 +377,9 @@ def test_evidence_terms_add_and_condition_like_stacked_rows(small_toy):
     lml = ep.log_marginal_likelihood(
         torch.cat([rows, er], 1), torch.cat([resid, eres], 1), torch.cat([noise, enoise])
     )
+    # the rows are whitened across frames (frame_correlation): their correlation's log
+    # determinant is the frames' term's own, not the stacked rows'
+    lml = lml - 0.5 * prior.frames_logdet(z.shape[1], z.shape[2])
     # and solved with C = I + Lambda: eps (rows) cond(C), ll relative to its quad's size
     # (measured 9.3e-15 relative)
     c = torch.eye(prior.rank, dtype=F64) + total.lam

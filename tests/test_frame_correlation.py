@@ -1,5 +1,6 @@
-"""frame_correlation (kappa): the frames condition at noise sigma^2 kappa, the band keeps sigma^2;
-"auto" chooses kappa with sigma^2 by the held-out objective (eaip_torch.noise)."""
+"""frame_correlation (kappa): the frames' residual is AR(1) across frames, rho = (kappa - 1) /
+(kappa + 1), of stationary variance sigma^2 (the band's); "auto" chooses kappa with sigma^2 by
+the held-out objective (eaip_torch.noise)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 
 import pytest
 import torch
-from conftest import make_toy_data, module_scope, tol
+from conftest import dense_eaip_evidence, eq14_tol, make_toy_data, module_scope, tol
 
 import eaip_torch as ep
 
@@ -24,38 +25,34 @@ def auto_model(toy):
     )
 
 
-def _fit(d, **kw):
-    return ep.EnvironmentAdaptiveIP(observed_dofs=[0], env_noise_var=0.05, **kw).fit(
-        d.train, d.train_env, lengths=d.train_lengths
-    )
+def _fit(d, observed_dofs=(0, 1), **kw):
+    return ep.EnvironmentAdaptiveIP(
+        observed_dofs=list(observed_dofs), env_noise_var=0.05, **kw
+    ).fit(d.train, d.train_env, lengths=d.train_lengths)
 
 
 @pytest.mark.numeric
 @pytest.mark.parametrize("kappa", [1.0, 7.5, 300.0])
-def test_the_frames_condition_at_sigma2_kappa_and_the_band_adds_sigma2(toy, kappa):
-    """A model at (sigma^2, kappa) conditions as one at (sigma^2 kappa, 1): the same mean and
-    the same band of the trajectory; its predictive band adds sigma^2, not sigma^2 kappa."""
-    s2 = 0.004
-    a = _fit(toy, noise_var=s2, frame_correlation=kappa)
-    b = _fit(toy, noise_var=s2 * kappa, frame_correlation=1.0)
-    obs = toy.test[:, :40, :1]
-    pa, pb = (m.predict(obs, env=toy.test_env, t_star=40) for m in (a, b))
-    # one solve of the latent size r (<= 11) per item and a rollout of it: eps r cond(C) |mean|
-    # with cond(C) <= 1 + 40 |H F|^2 / (sigma^2 kappa), a few 1e4 here
-    t = tol(torch.float64, size=40, cond=1e5)
-    scale = float(pa.mean.abs().max())
-    assert float((pa.mean - pb.mean).abs().max()) <= t * scale
-    band_a, band_b = pa.band(noise=False), pb.band(noise=False)
-    assert float((band_a - band_b).abs().max()) <= t * float(band_a.max())
-    noise = a.noise_var * a.prior.scale**2  # sigma^2 in each DoF's units
-    torch.testing.assert_close(
-        pa.std.square() - band_a.square(),
-        noise.expand_as(band_a),
-        rtol=t * 10,
-        atol=t * float(pa.std.square().max()),
-    )
-    if kappa > 1:  # the other's band adds its frames' noise: wider by sigma^2 (kappa - 1)
-        assert bool((pb.std > pa.std).all())
+def test_the_frames_condition_under_their_ar1_correlation_and_the_band_adds_sigma2(toy, kappa):
+    """At (sigma^2, kappa) the posterior over theta is eq 14 with the frames' noise
+    covariance sigma^2 rho^|i - j| (rho = (kappa - 1) / (kappa + 1)), formed densely; the
+    predictive band adds sigma^2 to the band of the trajectory."""
+    m = _fit(toy, noise_var=0.004, frame_correlation=kappa, phase_refine=0.0)
+    obs, env = toy.test[0, :40, :2], toy.test_env[0]
+    pred = m.predict(obs, env=env, t_star=40)
+    h, y, noise = dense_eaip_evidence(m, obs, env, 40)
+    cov = m.theta_factor @ m.theta_factor.T
+    dense = ep.condition_gaussian(m.theta_mean, cov, h, y, noise)
+    s = m.prior.theta_scale
+    t = eq14_tol(cov, h, noise)
+    want = dense.mean * s + m.prior.theta_shift
+    got = pred.posterior.mean
+    assert float((got - want).abs().max()) <= t * float(want.abs().max())
+    band = pred.band(noise=False)
+    noise_units = m.noise_var * m.prior.scale**2  # sigma^2 in each DoF's units
+    diff = pred.std.square() - band.square() - noise_units
+    # a sum of two squares and their difference: eps of the largest
+    assert float(diff.abs().max()) <= tol(torch.float64, size=4) * float(pred.std.square().max())
 
 
 def test_auto_chooses_kappa_with_sigma2_at_the_best_of_both_curves(auto_model):
@@ -93,7 +90,7 @@ def test_kappa_is_saved_loaded_and_set(auto_model, toy, tmp_path):
     # a number set on a fitted model is what predicts next, and is saved
     back.frame_correlation = 3.0
     assert back.frame_correlation == 3.0 and back.config["frame_correlation"] == 3.0
-    assert back.prior.frames_noise_var == pytest.approx(3.0 * back.noise_var)
+    assert back.prior.frame_rho == pytest.approx(0.5)  # (3 - 1) / (3 + 1)
     back.save(tmp_path / "b.pt")
     assert ep.EnvironmentAdaptiveIP.load(tmp_path / "b.pt").frame_correlation == 3.0
 
@@ -101,7 +98,7 @@ def test_kappa_is_saved_loaded_and_set(auto_model, toy, tmp_path):
 def test_a_fixed_noise_var_keeps_independent_frames(toy):
     m = _fit(toy, noise_var=0.01)
     assert m.config["frame_correlation"] == "auto" and m.frame_correlation == 1.0
-    assert m.prior.frames_noise_var == 0.01
+    assert m.prior.frame_rho == 0.0 and m.prior.frames_noise_var == 0.01
 
 
 @pytest.mark.parametrize("bad", [0.5, 0.0, -3.0, math.nan, math.inf, "often", True])

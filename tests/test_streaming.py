@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import condition_number, eq14_tol, tol
+from conftest import condition_number, eq14_tol, frames_noise_matrix, tol
 
 import eaip_torch as ep
 from eaip_torch.phase import _dtw_last_row, _features, _sq_dist
@@ -59,12 +59,12 @@ def _dense_posterior(model, frames, placed, env=None):
         h[:, j, dof * p : (dof + 1) * p] = rows
     y = z - p0i[:, None] * z[0] - p1i[:, None] * model.start_vel_mean[od]
     h, y = h.reshape(-1, d), y.reshape(-1)
-    noise = torch.full((n_obs * n,), model.prior.frames_noise_var, dtype=torch.float64)
+    noise = frames_noise_matrix(model, n_obs, n)
     if env is not None:
         lik = model.env_likelihood
         h = torch.cat([h, lik.weight])
         y = torch.cat([y, (env - model.env_loc) / model.env_scale - lik.bias])
-        noise = torch.cat([noise, lik.noise_var])
+        noise = torch.block_diag(noise, torch.diag(lik.noise_var))
     cov = model.theta_factor @ model.theta_factor.T
     return ep.condition_gaussian(model.theta_mean, cov, h, y, noise), eq14_tol(cov, h, noise)
 

@@ -9,9 +9,29 @@ import numpy as np
 
 
 # --- peer (a): the paper's formulas, literally, in numpy -------------------------------------
+def frames_noise(xp, kappa: float, noise_per_dof, n_obs: int):
+    """The frames' noise covariance (T' n, T' n), frame-major, written densely: noise_d
+    rho^|i - j| between frames i and j of DoF d, rho = (kappa - 1) / (kappa + 1) (the AR(1)
+    residual of ``frame_correlation``; diagonal for kappa = 1), 0 across DoFs. ``xp``: numpy
+    or torch; ``noise_per_dof`` (n,)."""
+    rho = (kappa - 1.0) / (kappa + 1.0)
+    k = xp.arange(n_obs, dtype=xp.float64)
+    corr = rho ** abs(k[:, None] - k[None, :])
+    return xp.kron(corr, xp.diag(xp.asarray(noise_per_dof, dtype=xp.float64)))
+
+
+def _block_diag(a, b):
+    out = np.zeros((a.shape[0] + b.shape[0],) * 2)
+    out[: a.shape[0], : a.shape[0]] = a
+    out[a.shape[0] :, a.shape[0] :] = b
+    return out
+
+
 def literal_condition(mu, sigma, omega, f_star, noise):
-    """Eqs 13-14 as written: A = noise + Omega Sigma Omega^T, inverted explicitly."""
-    a = np.diag(noise) + omega @ sigma @ omega.T  # eq 13 / eq 19
+    """Eqs 13-14 as written: A = noise + Omega Sigma Omega^T, inverted explicitly; ``noise``
+    a vector of variances or a covariance matrix."""
+    noise = np.asarray(noise)
+    a = (np.diag(noise) if noise.ndim == 1 else noise) + omega @ sigma @ omega.T  # eq 13 / 19
     a_inv = np.linalg.inv(a)
     k = sigma @ omega.T @ a_inv
     mean = mu + k @ (f_star - omega @ mu)  # eq 14
@@ -84,7 +104,8 @@ def literal_pipeline(model, obs_np, env_np, lit, dtw_ndim):
     ez = (env_np - lit["env_loc"]) / lit["env_scale"]
     omega = np.vstack([omega, lit["w_env"]])
     y = np.concatenate([y, ez - lit["b_env"]])
-    noise = np.concatenate([np.full(len(y) - len(ez), lit["noise"]), lit["noise_env"]])
+    frames = frames_noise(np, lit["kappa"], np.full(len(od), lit["noise"]), z.shape[0])
+    noise = _block_diag(frames, np.diag(lit["noise_env"]))
     mean, cov = literal_condition(lit["mu"], lit["sigma"], omega, y, noise)
     out_m, out_s = [], []
     y0 = lit["start"].copy()
@@ -129,6 +150,7 @@ def literal_tables(model):
         "b_env": lik.bias.numpy(),
         # the frames condition at sigma^2 kappa (frame_correlation); the band adds sigma^2
         "noise": model.prior.frames_noise_var,
+        "kappa": float(model.prior.frame_correlation),
         "band_noise": model.noise_var,
         # the fit's sigma_e^2 (what "auto" chose overrides the likelihood's)
         "noise_env": model.prior.env_noise().numpy(),
@@ -154,14 +176,21 @@ def dense_observation(torch, model, z, idx):
     return h.reshape(-1, d), y.reshape(-1)
 
 
+def _dense_frames_noise(torch, model, z):
+    """The frames' noise covariance of standardised frames z (T', n), densely."""
+    n = len(model.observed_dofs)
+    per_dof = torch.full((n,), model.prior.frames_noise_var, dtype=torch.float64)
+    return frames_noise(torch, float(model.prior.frame_correlation), per_dof, z.shape[0])
+
+
 def dense_posterior(torch, ep, model, z, idx, env):
     h, y = dense_observation(torch, model, z, idx)
-    noise = torch.full((y.shape[0],), model.prior.frames_noise_var, dtype=torch.float64)
+    noise = _dense_frames_noise(torch, model, z)
     if env is not None:
         lik = model.env_likelihood
         h = torch.cat([h, lik.weight])
         y = torch.cat([y, (env - model.env_loc) / model.env_scale - lik.bias])
-        noise = torch.cat([noise, model.prior.env_noise()])
+        noise = torch.block_diag(noise, torch.diag(model.prior.env_noise()))
     cov = model.theta_factor @ model.theta_factor.T
     return ep.condition_gaussian(model.theta_mean, cov, h, y, noise), (h, y, noise)
 
@@ -178,13 +207,13 @@ def slow_refined_t_star(torch, model, z, env, t_dtw):
     for c in cands.tolist():
         idx = torch.arange(z.shape[0], dtype=z.dtype) * (c - 1) / (z.shape[0] - 1)
         h, y = dense_observation(torch, model, z, idx)
-        noise = torch.full((y.shape[0],), model.prior.frames_noise_var, dtype=torch.float64)
+        noise = _dense_frames_noise(torch, model, z)
         if env is not None:
             lik = model.env_likelihood
             h = torch.cat([h, lik.weight])
             y = torch.cat([y, (env - model.env_loc) / model.env_scale - lik.bias])
-            noise = torch.cat([noise, model.prior.env_noise()])
-        a = h @ cov @ h.T + torch.diag(noise)
+            noise = torch.block_diag(noise, torch.diag(model.prior.env_noise()))
+        a = h @ cov @ h.T + noise
         mvn = torch.distributions.MultivariateNormal(h @ model.theta_mean, covariance_matrix=a)
         ll = float(mvn.log_prob(y))
         if ll > best_ll:

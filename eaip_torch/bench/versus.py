@@ -8,6 +8,8 @@ import math
 import numpy as np
 
 from .peers import (
+    _block_diag,
+    frames_noise,
     literal_condition,
     literal_forcing_omega,
     literal_forcing_targets,
@@ -54,7 +56,9 @@ def literal(ctx: dict) -> None:
             omega = np.vstack([omega, lit["w_env"]])
             ez = (en - lit["env_loc"]) / lit["env_scale"]
             y = np.concatenate([y, ez - lit["b_env"]])
-            nz = np.concatenate([np.full(len(y) - len(ez), lit["noise"]), lit["noise_env"]])
+            per_dof = np.full(len(od), lit["noise"])
+            frames = frames_noise(np, lit["kappa"], per_dof, len(zn))
+            nz = _block_diag(frames, np.diag(lit["noise_env"]))
             return literal_condition(lit["mu"], lit["sigma"], omega, y, nz)
 
         def ours_pos(zz=zz, t_star=t_star):
@@ -108,9 +112,9 @@ def literal(ctx: dict) -> None:
             omega = np.vstack([omega, litf["w_env"]])
             ez = (env.numpy() - litf["env_loc"]) / litf["env_scale"]
             y = np.concatenate([y, ez - litf["b_env"]])
-            nz = np.concatenate(
-                [np.tile(frc.prior.frames_noise_var * fs[od] ** 2, n_obs), litf["noise_env"]]
-            )
+            per_dof = frc.prior.frames_noise_var * fs[od] ** 2
+            frames = frames_noise(np, float(frc.prior.frame_correlation), per_dof, n_obs)
+            nz = _block_diag(frames, np.diag(litf["noise_env"]))
             return literal_condition(litf["mu"], litf["sigma"], omega, y, nz)
 
         def ours_frc():
