@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
 import eaip_torch as ep
@@ -89,6 +90,19 @@ class _NoNewModules:
         new = set(sys.modules) - self.before
         assert not new, f"reading the file imported {sorted(new)}"
         return False
+
+
+# names of the package's own variables, never of the caller's arguments: a message that names
+# one where the caller's argument was the cause sends the reader into the source (the words of a
+# path or a quoted state key, preceded by a letter, a dot, a quote or a slash, are not these)
+INTERNAL = re.compile(r"(?<![\w.'\"/-])(lam|info|chol|eta|_[A-Za-z]\w*)\b")
+
+
+def _internal_names(message: str, *paths) -> list[str]:
+    """The internal names in an error message (the files named in it left out)."""
+    for path in paths:
+        message = message.replace(str(path), "<file>")
+    return INTERNAL.findall(message)
 
 
 # --- checkpoints ------------------------------------------------------------------------------
@@ -457,6 +471,9 @@ def _probe(model, d, probe: str, scale: float):
 
 @SMALL
 @given(probe=st.sampled_from(PROBES), scale=SCALES, strict=st.booleans())
+# a via value of 1e200 was once blamed on `observed`: each way of giving one, always tried
+@example(probe="values", scale=1e200, strict=False)
+@example(probe="standing values", scale=1e200, strict=False)
 def test_implausible_inputs_warn_or_are_refused_by_their_name(toy_model, probe, scale, strict):
     import warnings
 
@@ -471,6 +488,7 @@ def test_implausible_inputs_warn_or_are_refused_by_their_name(toy_model, probe, 
         except ValueError as err:
             event(f"refused {probe}")
             assert str(err).startswith(name), str(err)
+            assert not _internal_names(str(err)), str(err)
             return
     event(f"predicted {probe}")
     assert bool(torch.isfinite(pred.mean).all()) and bool(torch.isfinite(pred.std).all())
@@ -534,3 +552,244 @@ def test_scaled_checkpoint_values_and_config_sizes_are_refused_or_load_finite(
     event("loaded")
     pred = model.predict(d.test[:1, :20, :1], env=d.test_env[:1])
     assert bool(torch.isfinite(pred.mean).all()) and bool(torch.isfinite(pred.std).all())
+
+
+# --- recordings that meta.json or the bag layout do not describe ---------------------------------
+@pytest.mark.parametrize("edit", ["cut short", "not listed", "entry taken out"])
+@settings(SMALL, max_examples=8)
+@given(data=st.data())
+def test_csv_rows_or_files_that_meta_json_does_not_describe_are_read_whole_or_refused_by_name(
+    tmp_path_factory, edit, data
+):
+    """A file cut short at a row boundary, a CSV that meta.json does not list (a new file, or
+    an entry taken out): refused naming the file, or read whole: every CSV a demonstration,
+    each over the span of its own rows (never stretched to meta.json's duration)."""
+    folder = save_csv(_recording(), tmp_path_factory.mktemp("csv") / "rec")
+    rows = {f"demo_{i:03d}.csv": 20 for i in range(3)}  # the file's rows, by file
+    if edit == "cut short":
+        named = data.draw(st.sampled_from(sorted(rows)))
+        # one row less is within the frame a duration to the end of the last frame adds
+        keep = data.draw(st.sampled_from([19, 18]) | st.integers(1, 19))
+        lines = (folder / named).read_text().splitlines(keepends=True)
+        (folder / named).write_text("".join(lines[: 1 + keep]))  # the header and `keep` rows
+        rows[named] = keep
+    elif edit == "not listed":
+        named = data.draw(st.sampled_from(["demo_003.csv", "extra.CSV", "Demo_000.csv"]))
+        (folder / named).write_text((folder / "demo_000.csv").read_text())
+        rows[named] = 20
+    else:
+        meta = json.loads((folder / "meta.json").read_text())
+        named = meta["demos"].pop(data.draw(st.integers(0, 2)))["file"]
+        (folder / "meta.json").write_text(json.dumps(meta))
+    event(edit)
+    try:
+        rec = load_csv(folder)
+    except ValueError as err:
+        event(f"{edit}: refused")
+        assert named in str(err), str(err)
+        assert not _internal_names(str(err), folder), str(err)
+        return
+    event(f"{edit}: read")
+    assert rec.human.shape[0] == len(rows)  # no file left out
+    # 20 rows 0.05 s apart span 0.95 s; a duration measured to the end of the last frame is one
+    # interval more. A stretched file is off by at least one more whole interval; 1e-9 of a
+    # second covers the rounding of a few products of dt
+    for duration, n in zip(rec.durations.tolist(), (rows[k] for k in sorted(rows)), strict=True):
+        assert duration <= n * 0.05 + 1e-9, (duration, n)
+
+
+ODD_BAGS = [
+    *((f"storage {name} without metadata.yaml", name) for name in ("db3", "mcap")),
+    *((f"storage {name} without metadata.yaml", name) for name in ("db3.zstd", "mcap.zstd")),
+    *(("ROS 1 bag", name) for name in ("odd.BAG", "odd.Bag", "odd.bag")),
+    ("ROS 1 bag one level down", "sub/odd.bag"),
+    ("ROS 2 bag one level down", "sub/odd"),
+]
+
+
+@pytest.mark.parametrize("odd", ODD_BAGS, ids=[f"{k}: {n}" for k, n in ODD_BAGS])
+def test_rosbags_beside_a_good_one_are_read_or_refused_by_name(bags, tmp_path_factory, odd):
+    """Beside a good ROS 1 bag: a ROS 2 bag without metadata.yaml (compressed or not), a
+    ROS 1 bag whose extension is not lower case, a bag one folder deeper. Each is read (two
+    demonstrations) or refused naming it, never skipped."""
+    kind, name = odd
+    root = tmp_path_factory.mktemp("bags")
+    (root / "good.bag").write_bytes(bags["ros1"])
+    storage = next(v for k, v in bags.items() if k.endswith(".db3"))
+    if kind.startswith("storage"):
+        (root / "odd").mkdir()
+        (root / "odd" / f"odd_0.{name}").write_bytes(storage)  # (zstd or not: never read)
+        named = "odd"
+    elif kind == "ROS 2 bag one level down":
+        for key, raw in bags.items():
+            if key.startswith("ros2/"):
+                path = root / name / key.removeprefix("ros2/")
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_bytes(raw)
+        named = "sub"
+    else:
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_bytes(bags["ros1"])
+        named = name.split("/")[0]
+    try:
+        rec = read_rosbag(root)
+    except ValueError as err:
+        assert named in str(err).replace(str(root), "<root>"), str(err)
+        assert not _internal_names(str(err), root), str(err)
+        return
+    assert rec.human.shape[0] == 2 and bool(torch.isfinite(rec.demos()).all())
+
+
+# --- checkpoint values outside the domain the maths needs ----------------------------------------
+DOMAIN_EDITS = ["noise_selected", "dmp.widths", "alpha_y", "theta_factor", "theta_mean"]
+
+
+def _domain_edit(payload: dict, kind: str, data) -> None:
+    """One value ``kind`` of a checkpoint moved out of its domain (or to its edge)."""
+    sd, cfg = payload["state_dict"], payload["config"]
+    if kind == "noise_selected":
+        v = data.draw(st.sampled_from([0.0, -0.5, -1e-300, 1e-300, math.nan, math.inf, "empty"]))
+        sd[kind] = torch.empty(0) if v == "empty" else torch.full((), v, dtype=torch.float64)
+    elif kind == "dmp.widths":
+        v = data.draw(st.sampled_from([0.0, -1.0, 1e-300, math.nan, 1.001, 1 + 1e-12]))
+        if data.draw(st.booleans()):  # every width, or one
+            sd[kind] = sd[kind] * v
+        else:
+            sd[kind][data.draw(st.integers(0, sd[kind].numel() - 1))] *= v
+    elif kind == "alpha_y":
+        cfg[kind] = cfg[kind] * data.draw(st.sampled_from([0.5, 2.0, 1.001, 1 + 1e-12]))
+    elif kind == "theta_factor":
+        v = data.draw(st.sampled_from([1e150, 1e100, 1e-150, math.inf]))
+        sd[kind] = sd[kind] * v
+    else:
+        v = data.draw(st.sampled_from([math.nan, math.inf, 1e200]))
+        if data.draw(st.booleans()):
+            sd[kind] = torch.full_like(sd[kind], v)
+        else:
+            sd[kind][data.draw(st.integers(0, sd[kind].numel() - 1))] = v
+
+
+@pytest.mark.parametrize("kind", DOMAIN_EDITS)
+@settings(SMALL, max_examples=8)
+@given(data=st.data())
+def test_checkpoint_values_outside_their_domain_are_refused_at_load_or_load_finite(
+    saved_model, tmp_path, kind, data
+):
+    """Noise <= 0 or missing, widths <= 0, a config's alpha_y that is not the fit's, a factor
+    x 1e150, a NaN in the prior mean: refused at load with a ValueError naming the file (and
+    no internal name), or loaded whole, summarised and predicting finitely (not refused at
+    predict, nor blamed on the observation)."""
+    raw, d = saved_model
+    payload = torch.load(io.BytesIO(raw), weights_only=True)
+    _domain_edit(payload, kind, data)
+    path = tmp_path / "v.pt"
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    path.write_bytes(buf.getvalue())
+    try:
+        model = ep.InteractionPrimitive.load(path)
+    except ValueError as err:
+        event(f"{kind}: load refused")
+        assert str(err).startswith(str(path)), str(err)
+        assert not _internal_names(str(err), path), str(err)
+        return
+    event(f"{kind}: loaded")
+    model.summary()
+    obs, env = d.test[:1, :20, :1], d.test_env[:1]
+    pred = model.predict(obs, env=env)
+    assert bool(torch.isfinite(pred.mean).all()) and bool(torch.isfinite(pred.std).all())
+    if kind in ("dmp.widths", "alpha_y"):
+        # the config's basis and gains are the fit's: a file whose widths or alpha_y differ
+        # from them (0 or below gave 341-6,140 px, a config alpha_y 2,000 px) loads only where
+        # they differ by rounding (here 1e-12 of themselves), and predicts as the file's fit
+        # did: to 1e-6 of the trajectory's size, 1e6 times over the first-order effect of a
+        # 1e-12 change and 1e5 times below the error of a wrong basis
+        path.write_bytes(raw)
+        want = ep.InteractionPrimitive.load(path).predict(obs, env=env).mean
+        assert float((pred.mean - want).abs().max()) <= 1e-6 * float(want.abs().max())
+
+
+# --- errors of what is given at run time name the argument that caused them -------------------
+NOISES = st.sampled_from(
+    [1e-300, 1e-30, 1e-16, 0.0, -1.0, math.nan, math.inf, 1e-12, 1e-6, 1.0, 1e300, "1e-6", None]
+)
+
+
+@pytest.mark.parametrize("where", ["condition", "within_limits", "add_via", "robot"])
+@settings(SMALL, max_examples=13)  # each level once
+@given(noise=NOISES)
+@example(noise=1e-300)  # once "lam must be symmetric PSD"
+def test_noise_levels_are_refused_by_their_name_or_condition_finitely(toy_model, where, noise):
+    model, d = toy_model
+    obs, env, y = d.test[0, :20, :1], d.test_env[0], d.test[0, :, 1]
+    name = "robot_noise_var" if where == "robot" else "noise_var"
+    try:
+        if where == "condition":
+            pred = model.predict(obs, env=env).condition([30], [[float(y[30])]], noise_var=noise)
+        elif where == "within_limits":
+            pred, _ = model.predict(obs, env=env).within_limits([-1e9], [150.0], noise_var=noise)
+        else:
+            kw = {"robot_noise_var": noise} if where == "robot" else {}
+            stream = ep.StreamingPredictor(model, env=env, **kw)
+            if where == "add_via":
+                stream.add_via(30, [float(y[30])], noise_var=noise)
+            for k, f in enumerate(obs):
+                stream.observe(f, robot=y[k : k + 1] if where == "robot" else None)
+            pred = stream.predict()
+    except (ValueError, TypeError) as err:
+        event(f"{where}: refused")
+        assert str(err).startswith(name), str(err)
+        assert not _internal_names(str(err)), str(err)
+        return
+    event(f"{where}: conditioned")
+    assert bool(torch.isfinite(pred.mean).all()) and bool(torch.isfinite(pred.std).all())
+
+
+@pytest.fixture(scope="module")
+def arm_prediction():
+    """An IP of Baxter's arm: a partner's 6 observed DoFs, then the 7 joints."""
+    from eaip_torch.kinematics import BaxterLeftArm
+
+    g = torch.Generator().manual_seed(0)
+    t = torch.linspace(0, 1, 60, dtype=torch.float64)
+    amp = torch.rand(8, 13, generator=g, dtype=torch.float64)
+    pose = torch.tensor([0.0] * 6 + [0.0, -0.5, 0.0, 1.0, 0.0, 0.5, 0.0], dtype=torch.float64)
+    demos = pose + 0.3 * amp[:, None, :] * torch.sin(math.pi * t)[None, :, None]
+    model = ep.InteractionPrimitive(list(range(6)), noise_var=1e-2).fit(demos)
+    pred = model.predict(demos[0, :20, :6])
+    reach = BaxterLeftArm().forward_kinematics(pred.mean[-1, 6:]).position
+    return pred, reach
+
+
+@SMALL
+@given(
+    scale=st.sampled_from([1.0, 1.0, 1e3, 1e200, -1e200, math.nan]),
+    coordinate=st.integers(0, 2),
+    joint_dofs=st.none() | st.sampled_from([range(6, 13), range(7), [0, 7, 8], [5]]),
+)
+@example(scale=1e200, coordinate=0, joint_dofs=None)  # once blamed on `observed`
+@example(scale=1.0, coordinate=0, joint_dofs=range(7))  # once converged on the partner's DoFs
+def test_gripper_targets_and_joints_are_refused_by_their_name_or_reached(
+    arm_prediction, scale, coordinate, joint_dofs
+):
+    import warnings
+
+    from eaip_torch.kinematics import gripper_via_points
+
+    pred, reach = arm_prediction
+    target = reach.clone()
+    target[coordinate] *= scale
+    partners = joint_dofs is not None and bool(set(joint_dofs) & set(range(6)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a target far away warns (test_trust's)
+        try:
+            out = gripper_via_points(pred, -1, target, joint_dofs=joint_dofs, max_iterations=2)
+        except ValueError as err:
+            event("refused")
+            name = "joint_dofs" if partners else "targets"
+            assert str(err).startswith(name), str(err)
+            assert not _internal_names(str(err)), str(err)
+            return
+    event("conditioned")
+    assert not partners, "the partner's DoFs were conditioned as joints"
+    assert bool(torch.isfinite(out.prediction.mean).all())
