@@ -133,3 +133,19 @@ def test_batched_equals_one_at_a_time_and_kept_equals_per_call_at_baxter_size(ba
     assert torch.equal(formed.t_star, pb.t_star)
     assert torch.allclose(formed.mean, pb.mean, rtol=1e-10, atol=1e-10)
     assert torch.allclose(formed.std, pb.std, rtol=1e-10, atol=1e-12)
+
+
+def test_the_input_checks_section_runs_and_reports(baxter):
+    """The benchmark's share of the input checks (no timing is asserted: the figures are
+    printed by ``python -m eaip_torch.bench.input_checks``)."""
+    from eaip_torch.bench import input_checks
+
+    prob, model, _, _, _ = baxter
+    res = input_checks.measure(model, prob, reps=3)
+    for call in ("predict", "predict_start", "condition_2_vias"):
+        assert res[f"{call}_share"] == (res[f"{call}_checks"]["median_s"] / res[call]["median_s"])
+        assert 0 < res[f"{call}_share"] < 1  # the checks are part of their call
+    rows = input_checks.target_rows({"input_checks": res})
+    assert [r[1] for r in rows] == ["≤ 5%", "(≤ 5%)", "(info)"]
+    assert rows[0][3] in (True, False) and rows[2][3] is None
+    assert input_checks.target_rows({}) == []

@@ -27,6 +27,9 @@ What is measured (medians of repeated runs, wall clock):
   pipeline built on it; (b) dtaidistance's C DTW on the same feature sequences; (c)
   movement_primitives' DMP rollout (7 DoFs x 500 steps). A peer that cannot be imported is
   reported as missing.
+* Input checks (`eaip_torch.bench.input_checks`): what a prediction and a conditioning
+  spend on checking what they are given (fitted buffers against in-place edits, the inputs'
+  ranges, copies), as a share of the call.
 * Correctness alongside speed: each fast path against a slow exact one (max abs diff). A
   failed check makes the exit status non-zero.
 

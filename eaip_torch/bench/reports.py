@@ -68,6 +68,9 @@ def targets_table(single, default, rss):
     from .via import target_rows  # issue 11: the robot's state and standing via-points
 
     t += target_rows(single)
+    from .input_checks import target_rows as check_rows  # what checking the inputs costs
+
+    t += check_rows(single)
     lit = single["literal"]["position_200"]["speedup"]
     t.append(
         (

@@ -4,6 +4,8 @@ The sections, in the order they run (each a function of one shared ``ctx`` dict;
 headline adds the problem, its models and observation to it):
 
 * `headline` -- the Baxter-size stages and end to end;
+* `eaip_torch.bench.input_checks` -- what the checks of the inputs cost (single-threaded
+  worker only);
 * `eaip_torch.bench.versus` -- the peers: literal eqs 11-14, dtaidistance, movement_primitives;
 * `run` -- the streaming predictor;
 * `toy_size` -- the paper's toy size;
@@ -18,7 +20,7 @@ import resource
 import time
 from pathlib import Path
 
-from . import batched, headline, streaming, sweeps, versus
+from . import batched, headline, input_checks, streaming, sweeps, versus
 from .problems import Checks, fit_model, synthetic_problem
 from .reports import _atomic_write
 
@@ -45,6 +47,7 @@ def worker(mode: str, quick: bool, out_path: Path) -> None:
     }
     sections = [
         ("Baxter-size headline", headline.headline),
+        ("input checks' share", input_checks.run if mode == "single" else None),
         ("peer (a): literal numpy eqs 11-14", versus.literal),
         ("peer (b): DTW vs dtaidistance", versus.dtw),
         ("peer (c): DMP rollout vs movement_primitives", versus.rollout),
