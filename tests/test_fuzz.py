@@ -793,3 +793,68 @@ def test_gripper_targets_and_joints_are_refused_by_their_name_or_reached(
     event("conditioned")
     assert not partners, "the partner's DoFs were conditioned as joints"
     assert bool(torch.isfinite(out.prediction.mean).all())
+
+
+# --- values that stay put ----------------------------------------------------------------------
+GIVEN = ["via values", "start", "env", "observed frame", "prediction mean", "latent mean"]
+
+
+@pytest.mark.parametrize("given", GIVEN)
+@settings(SMALL, max_examples=4)
+@given(fill=st.sampled_from([-1e4, 0.0, 1e4, math.nan]))
+def test_what_a_stream_or_a_prediction_was_given_is_its_own(toy_model, given, fill):
+    """Whatever the caller does to a tensor after handing it over (or to a tensor a
+    Prediction handed out) changes nothing the stream or the prediction answers."""
+    model, d = toy_model
+    obs, y = d.test[0, :20, :1], d.test[0, :, 1]
+
+    def answer(spoil: bool):
+        env = d.test_env[0].clone()
+        start = d.test[0, 0].clone()
+        via = y[30:31].clone()
+        stream = ep.StreamingPredictor(model, env=env, start=start)
+        stream.add_via(30, via)
+        frames = [f.clone() for f in obs]
+        for f in frames:
+            stream.observe(f)
+        pred = model.predict(obs, env=d.test_env[0])
+        if spoil:
+            kept = {"via values": via, "start": start, "env": env, "observed frame": frames[-1]}
+            kept |= {"prediction mean": pred.mean, "latent mean": pred.latent_mean}
+            kept[given].fill_(fill)
+        stream.reset()  # the env and start the stream was given, again
+        for f in obs:
+            stream.observe(f)
+        return stream.predict().mean, pred.condition([45], [[float(y[45])]]).mean
+
+    for got, want in zip(answer(True), answer(False), strict=True):
+        assert torch.equal(got, want)
+
+
+@settings(SMALL, max_examples=8)
+@given(data=st.data())
+def test_an_in_place_edit_of_a_fitted_buffer_is_what_predicts_and_what_is_saved(
+    toy_model, tmp_path, data
+):
+    """A fitted buffer edited in place: predict refuses it naming the buffer (the value
+    outside its domain) or predicts from it, as the model saved and loaded again does."""
+    base, d = toy_model
+    model = ep.EnvironmentAdaptiveIP.load(_saved(base))  # its own buffers to edit
+    name = data.draw(st.sampled_from(["theta_mean", "theta_factor", "loc", "scale", "rate"]))
+    buf = getattr(model, name)
+    factor = data.draw(st.sampled_from([1.5, 0.0, -1.0, 1e6]))
+    if buf.dim() and data.draw(st.booleans()):
+        buf.view(-1)[data.draw(st.integers(0, buf.numel() - 1))] *= factor
+    else:
+        buf.mul_(factor)
+    obs, env = d.test[:1, :20, :1], d.test_env[:1]
+    try:
+        pred = model.predict(obs, env=env)
+    except ValueError as err:
+        event(f"{name}: refused")
+        assert name in str(err) and "changed in place" in str(err), str(err)
+        return
+    event(f"{name}: taken up")
+    model.save(tmp_path / "e.pt")
+    back = ep.EnvironmentAdaptiveIP.load(tmp_path / "e.pt").predict(obs, env=env)
+    assert torch.equal(back.mean, pred.mean) and torch.equal(back.std, pred.std)
