@@ -166,3 +166,19 @@ def test_batched_equals_one_at_a_time_and_kept_equals_per_call_at_baxter_size(ba
         model.keep_tables = True
     assert torch.equal(formed.t_star, pb.t_star)
     close(formed, pb)  # kept tables and formed per call
+
+
+def test_the_input_checks_section_runs_and_reports(baxter):
+    """The benchmark's share of the input checks (no timing is asserted: the figures are
+    printed by ``python -m eaip_torch.bench.input_checks``)."""
+    from eaip_torch.bench import input_checks
+
+    prob, model, _, _, _ = baxter
+    res = input_checks.measure(model, prob, reps=3)
+    for call in ("predict", "predict_start", "condition_2_vias"):
+        assert res[f"{call}_share"] == (res[f"{call}_checks"]["median_s"] / res[call]["median_s"])
+        assert 0 < res[f"{call}_share"] < 1  # the checks are part of their call
+    rows = input_checks.target_rows({"input_checks": res})
+    assert [r[1] for r in rows] == ["≤ 5%", "(≤ 5%)", "(info)"]
+    assert rows[0][3] in (True, False) and rows[2][3] is None
+    assert input_checks.target_rows({}) == []
