@@ -398,6 +398,9 @@ def check_model_state(model, state: dict, where: str) -> None:
 # Baxter-size and random-walk fits, cov_reg up to 1); 1000 times that (far above the 100x
 # margin) still keeps every product of a prediction far from overflowing float64
 _SPREAD_LIMIT = 1e3
+# the largest frame_correlation: an AR(1) residual correlated over a million frames, rho within
+# 2e-6 of 1, whose whitening (1 - rho^2)^-1/2 ~ 700 float64 still forms to full accuracy
+KAPPA_MAX = 1e6
 
 
 def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
@@ -412,11 +415,11 @@ def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
             f"config says 'auto') must be a finite number > 0, got {nv!r}"
         )
     kappa = prior.frame_correlation
-    if isinstance(kappa, str) or not math.isfinite(float(kappa)) or not float(kappa) >= 1:
+    if isinstance(kappa, str) or not 1 <= float(kappa) <= KAPPA_MAX:
         raise ValueError(
             f"{where}: the frames' correlation in effect (frame_correlation, or "
-            f"correlation_selected where the config says 'auto') must be a finite number >= 1, "
-            f"got {kappa!r}"
+            f"correlation_selected where the config says 'auto') must be a number in "
+            f"[1, {KAPPA_MAX:g}], got {kappa!r}"
         )
     for name in ("pos_F", "pos_mu", "frc_F", "frc_mu", "mean_map", "mean_const"):
         if not bool(torch.isfinite(getattr(prior, name)).all()):

@@ -54,6 +54,7 @@ import torch
 from . import engine
 from ._buffers import ResizableBuffers
 from ._checks import (
+    KAPPA_MAX,
     PLAUSIBLE_RANGE,
     InputRange,
     as_tensor,
@@ -455,10 +456,10 @@ def _check_correlation(v, name: str = "frame_correlation"):
             raise ValueError(f"{name} must be 'auto' or a number >= 1, got {v!r}")
         return v
     v = check_positive(v, name)
-    if v < 1:
+    if not 1 <= v <= KAPPA_MAX:
         raise ValueError(
-            f"{name} must be 'auto' or a number >= 1 (the frames one independent observation "
-            f"spans; 1: independent frames), got {v!r}"
+            f"{name} must be 'auto' or a number in [1, {KAPPA_MAX:g}] (the frames one "
+            f"independent observation spans; 1: independent frames), got {v!r}"
         )
     return v
 

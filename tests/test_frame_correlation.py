@@ -101,10 +101,23 @@ def test_a_fixed_noise_var_keeps_independent_frames(toy):
     assert m.prior.frame_rho == 0.0 and m.prior.frames_noise_var == 0.01
 
 
-@pytest.mark.parametrize("bad", [0.5, 0.0, -3.0, math.nan, math.inf, "often", True])
+@pytest.mark.parametrize("bad", [0.5, 0.0, -3.0, 2e6, math.nan, math.inf, "often", True])
 def test_bad_kappas_are_refused_by_name(bad):
     with pytest.raises((ValueError, TypeError), match="frame_correlation"):
         ep.InteractionPrimitive(observed_dofs=[0], frame_correlation=bad)
+
+
+def test_a_checkpoint_with_a_kappa_out_of_its_domain_is_refused(auto_model, tmp_path):
+    """A tampered chosen kappa (correlation_selected) beyond [1, 1e6] would whiten with
+    1 - rho^2 rounded to 0: refused at load, naming the file."""
+    m = auto_model
+    m.save(tmp_path / "m.pt")
+    payload = torch.load(tmp_path / "m.pt", weights_only=True)
+    for bad in (1e300, 0.5, -1.0):
+        payload["state_dict"]["correlation_selected"] = torch.tensor(bad, dtype=torch.float64)
+        torch.save(payload, tmp_path / "t.pt")
+        with pytest.raises(ValueError, match=r"t\.pt.*frame_correlation"):
+            ep.EnvironmentAdaptiveIP.load(tmp_path / "t.pt")
 
 
 def test_auto_cannot_be_set_on_a_fitted_model(auto_model):
