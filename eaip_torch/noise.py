@@ -505,11 +505,11 @@ def _search_pair(f, lo: float, hi: float, klo: float, khi: float):
     """(best sigma^2, best kappa, objective over sigma^2 at the best kappa, and over kappa at
     the best sigma^2, each (values (G,), objective (G,))): the joint grid (GRID x KAPPA_GRID,
     log10 spaced), then a finer one (FINE x FINE) around its best. sigma^2 and kappa are
-    searched together: the frames' pull depends on their product, the band on sigma^2."""
+    searched together: both set how hard the frames pull, sigma^2 the band too."""
 
     def grid2(gv, gk):
         vv, kk = torch.meshgrid(gv, gk, indexing="ij")  # (Gv, Gk)
-        val = f(10.0 ** vv.reshape(-1), 10.0 ** kk.reshape(-1)).view(vv.shape)
+        val = f(10.0 ** vv.reshape(-1), 10.0 ** kk.reshape(-1)).view(vv.shape).detach()
         return torch.nan_to_num(val, nan=-math.inf)
 
     dt = torch.float64

@@ -179,7 +179,9 @@ class Prediction:
             # rows (eaip_torch.present)
             key = None
             if self._std_key is not None and self._chol.shape[0] == 1:
-                key = (*self._std_key, int(self.t_star))  # the kept factor of (T', e*, t*)
+                # the kept factor of (T', e*, t*), and the DoFs the present continues (the
+                # robot's too where its state was given): the terms differ with them
+                key = (*self._std_key, int(self.t_star), self._present.dofs)
             var = present_band_variance(p, self._present, var, self._chol, key)
         if noise:
             var = var + p.noise_var * p.scale**2
@@ -1543,11 +1545,16 @@ class InteractionPrimitive(ResizableBuffers):
             t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
         robot_z = None if robot is None else self._check_robot_state(robot, prior, z_obs)
         if start is not None:
-            # the prediction's own copy of the caller's start
-            start = check_finite(as_tensor(start, "start", dtype=z_obs.dtype), "start").clone()
+            # the prediction's own copy of the caller's start; plausible values are finite:
+            # one pass over them where they are (as for the frames)
+            start = as_tensor(start, "start", dtype=z_obs.dtype).clone()
+            rng = prior.input_range
+            plausible = rng is not None and rng.passes(start)
+            if not plausible:
+                check_finite(start, "start")
             check_start(start, z_obs.shape[0], prior.n_dofs)
-            if prior.input_range is not None:
-                prior.input_range.check("start", start)
+            if not plausible and rng is not None:
+                rng.check("start", start)
         z_mean, chol, mean, pe, std_key, present = engine.predict(
             prior, z_obs, env if self.uses_env else None, start, t_star, robot_z
         )

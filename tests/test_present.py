@@ -177,6 +177,28 @@ def test_the_robots_measured_joint_starts_its_future(fitted):
         m.predict(test[:40, :2], robot=torch.zeros(2))
 
 
+def test_the_band_with_and_without_the_robots_state_is_each_its_own(fitted):
+    """The band's terms are kept per (T', t*) and per the DoFs the present continues: with
+    the robot's state the robot DoF is continued too, so the band with it and the band
+    without it (same frames, same t*) differ there, in either order of the calls."""
+    m, test = fitted
+    obs, q = test[:40, :2], test[39, 2:]
+    for first_robot in (True, False):
+        m.clear_cache()
+        calls = [("robot", q), ("free", None)]
+        if not first_robot:
+            calls.reverse()
+        bands = {}
+        for name, robot in calls:
+            p = m.predict(obs) if robot is None else m.predict(obs, robot=robot)
+            bands[name] = p.std
+        assert bands["robot"].shape == bands["free"].shape
+        assert bool(torch.isfinite(bands["robot"]).all() and torch.isfinite(bands["free"]).all())
+        ts = int(m.predict(obs).t_star)
+        # after t*, the robot DoF continues from its measured joint: a narrower band there
+        assert bool((bands["robot"][ts:, 2] < bands["free"][ts:, 2]).any())
+
+
 def test_via_points_hold_on_the_continued_prediction(fitted):
     m, test = fitted
     p = m.predict(test[:40, :2], robot=test[39, 2:])
