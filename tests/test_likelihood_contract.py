@@ -7,6 +7,7 @@ import copy
 
 import pytest
 import torch
+from test_memo_property import _bounds, _errors
 
 import eaip_torch as ep
 from eaip_torch.environment import (
@@ -242,6 +243,6 @@ def test_a_declared_plain_attribute_changed_after_fit_reaches_the_kept_predictio
     fresh = per_call.predict(obs, e)
     assert float((fresh.mean - before.mean).abs().max()) > 1e-3  # the offset does move it
     assert torch.equal(kept.t_star, fresh.t_star)
-    # the kept and per-call maths: measured 1e-15 of the largest value
-    scale = float(fresh.mean.abs().max())
-    torch.testing.assert_close(kept.mean, fresh.mean, rtol=0, atol=1e-12 * scale)
+    # the kept and per-call maths: the mean and both bands within the first-order rounding
+    # bound of two routes of one solve (test_memo_property's, eps size kappa)
+    assert _errors(kept, fresh, *_bounds(model, obs, e, fresh)) <= 1

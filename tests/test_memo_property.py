@@ -61,10 +61,9 @@ def test_a_plain_attribute_of_the_likelihood_changed_after_fit_reaches_the_predi
     fresh = per_call.predict(obs, e)
     assert float((fresh.mean - before).abs().max()) > 1e-3  # the offset does move it
     assert torch.equal(kept.t_star, fresh.t_star)
-    scale = float(fresh.mean.abs().max())
-    # the kept and per-call maths on the same state: measured 1e-15 of the largest value
-    torch.testing.assert_close(kept.mean, fresh.mean, rtol=0, atol=1e-12 * scale)
-    torch.testing.assert_close(kept.std, fresh.std, rtol=1e-12, atol=0)
+    # the kept and per-call maths on the same state: the mean and both bands within the
+    # first-order rounding bound of two routes of one solve (_bounds, below)
+    assert _errors(kept, fresh, *_bounds(model, obs, e, fresh)) <= 1
 
 
 # --- the property: memoised == not memoised ---------------------------------------------------
@@ -136,7 +135,7 @@ def _inputs(case, env):
     return y, e
 
 
-def _bounds(m, case, x, e, pred):
+def _bounds(m, x, e, pred):
     """(mean (B, T, N), variance (B, T, N)) bounds on the rounding between two routes of
     the same maths (the kept tables' and the per-call ones: other sums, another factor of
     the same precision).
@@ -152,8 +151,9 @@ def _bounds(m, case, x, e, pred):
     sigma."""
     p = m.prior
     od = list(m.observed_dofs)
-    n_obs = case["n_obs"]
-    size = n_obs * len(od) + case["k"] + p.rank
+    n_obs = x.shape[-2]
+    k = 0 if e is None else torch.as_tensor(e).shape[-1]
+    size = n_obs * len(od) + k + p.rank
     g = EPS * size
     if p.obs_space == "position":
         rows2 = p.pos_F[od].square().sum((0, 2)).max() / p.noise_var
@@ -200,7 +200,7 @@ def _compare(m, per_call, case, x, e):
     lay = case["layout"]
     xi, ei = _layout(x, lay), None if e is None else _layout(e, lay)
     want = per_call.predict(xi, ei)
-    bounds = _bounds(m, case, x, e, want)
+    bounds = _bounds(m, x, e, want)
     return max(_errors(m.predict(xi, ei), want, *bounds) for _ in range(2))
 
 
