@@ -229,6 +229,7 @@ def test_only_likelihoods_that_a_key_describes_are_kept():
         assert bool(held) is kept, type(lik).__name__
 
 
+@pytest.mark.numeric
 def test_a_declared_plain_attribute_changed_after_fit_reaches_the_kept_prediction():
     y, env = _demos()
     model = ep.EnvironmentAdaptiveIP([0], env_likelihood=Offset(), noise_var=0.01, n_basis=4)

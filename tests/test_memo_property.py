@@ -6,6 +6,7 @@ whatever state of the environment likelihood the prediction reads."""
 import copy
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
@@ -45,6 +46,7 @@ class _Shifted(EnvironmentLikelihood):
         return self.inner(theta) + self.offset
 
 
+@pytest.mark.numeric
 def test_a_plain_attribute_of_the_likelihood_changed_after_fit_reaches_the_prediction():
     """h reads a plain attribute that changes after fit: the kept tables answer what the
     per-call maths answers for the likelihood as it is now, never the earlier state."""

@@ -449,6 +449,7 @@ def test_via_points_and_standing_via_points_far_outside_warn_or_are_refused(ip, 
         ep.StreamingPredictor(ip).add_via(60, [4e4])
 
 
+@pytest.mark.numeric
 def test_contradictory_via_points_at_one_step_are_refused(ip, small_toy):
     d = small_toy
     pred = ip.predict(_frames(d))
@@ -460,7 +461,12 @@ def test_contradictory_via_points_at_one_step_are_refused(ip, small_toy):
     # on it with half its noise (two rows of the same value)
     twice = pred.condition([100, 100], [[200.0], [200.0]], noise_var=1e-4)
     once = pred.condition([100], [[200.0]], noise_var=0.5e-4)
-    torch.testing.assert_close(twice.mean, once.mean, rtol=0, atol=1e-9 * 360)
+    # one latent solve two ways: eps T N cond(C) of the mean's size (measured 0; a via-point
+    # at the unhalved noise errs by 1.6e-2 of it, 5e7 times the tolerance)
+    rel = tol(size=once.mean.numel(), cond=condition_number(once._chol) ** 2)
+    torch.testing.assert_close(
+        twice.mean, once.mean, rtol=0, atol=rel * float(once.mean.abs().max())
+    )
     stream = ep.StreamingPredictor(ip)
     h = stream.add_via(100, [0.0])
     with pytest.raises(ValueError, match=rf"contradicts standing via-point {h}.*remove_via"):
@@ -508,7 +514,9 @@ def test_conditioning_works_from_the_predictions_own_copy(ip, small_toy):
     pred.latent_mean.add_(5.0)  # a copy: the prediction keeps its own
     got = pred.condition([100], [[[200.0]], [[220.0]]])
     assert torch.equal(got.mean, want.mean)
-    # at the via-points, not 1000 px off (noise_var 1e-6: within about 1e-3 of the DoF's spread)
+    # at the via-points, not 1000 px off: the promise of Prediction.condition's docstring
+    # (noise_var 1e-6 puts the mean within about 1e-3 of the DoF's spread), ten times for its
+    # "about"; not rounding (measured 6.4e-4; unconditioned, the mean is 1.8 spreads off)
     at = torch.tensor([200.0, 220.0], dtype=torch.float64)
     assert float((got.mean[:, 100, 1] - at).abs().max()) < 1e-2 * float(ip.scale[1])
     again, report = pred.within_limits([-1e9], [150.0])
@@ -648,10 +656,14 @@ def test_a_file_without_the_recorded_range_and_gains_loads_and_is_still_checked(
 
     back = ep.EnvironmentAdaptiveIP.load(_tampered(m, tmp_path, old))
     assert back.dmp_gains.numel() == 0
-    # the rebuilt range is the rollouts' and the mean demonstration's: within the toy's
-    # frames of the recorded range (a DMP rollout reproduces its demonstration to a fraction
-    # of the DoF's spread)
-    torch.testing.assert_close(back.demo_range, m.demo_range, rtol=0, atol=0.05 * 360)
+    # the rebuilt range is the rollouts' (from the mean start) and the mean demonstration's:
+    # per DoF within the start's spread about its mean, which the rollouts do not see, plus
+    # the DMP's fit of a smooth demonstration, 1% of the DoF's spread (the accuracy test_dmp
+    # asks of it, as an RMSE). Not rounding: measured 17.1 and 1.7 against 26.8 and 9.5
+    y = d.train
+    spread = y.amax((0, 1)) - y.amin((0, 1))
+    bound = (y[:, 0] - y[:, 0].mean(0)).abs().amax(0) + 0.01 * spread
+    assert bool(((back.demo_range - m.demo_range).abs() <= bound).all())
     obs = _obs(d, 1)
     assert torch.equal(
         back.predict(obs, env=d.test_env[:1]).mean, m.predict(obs, env=d.test_env[:1]).mean
