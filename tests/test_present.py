@@ -21,11 +21,10 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import condition_number, tol
 
 import eaip_torch as ep
 from eaip_torch.present import window
-
-EPS = torch.finfo(torch.float64).eps
 
 
 def _demos(s=8, t=120, seed=0):
@@ -50,6 +49,7 @@ def fitted():
     return m, test
 
 
+@pytest.mark.numeric
 def test_a_known_phase_is_used_and_a_bad_one_refused(fitted):
     m, test = fitted
     obs = test[:40, :2]
@@ -58,9 +58,10 @@ def test_a_known_phase_is_used_and_a_bad_one_refused(fitted):
     pb = m.predict(torch.stack([obs, obs]), t_star=torch.tensor([40, 60]))
     assert pb.t_star.tolist() == [40, 60]
     one = m.predict(obs, t_star=40).mean
-    # batched and single products round differently: ~T steps of eps at the trajectory's scale
-    tol = 1e3 * m.length * EPS * float(one.abs().max())
-    assert torch.allclose(pb.mean[0], one, rtol=0, atol=tol)
+    # batched and single products round differently: the latent solve (cond(C)) and ~T
+    # steps of the rollout, at the trajectory's scale (measured 1.4e-16 of it)
+    atol = tol(size=m.length, cond=condition_number(pb._chol) ** 2) * float(one.abs().max())
+    assert torch.allclose(pb.mean[0], one, rtol=0, atol=atol)
     for bad in (1, m.length + 1, 40.5, [40, 41, 42]):
         with pytest.raises(ValueError, match="t_star"):
             m.predict(obs, t_star=bad)
@@ -84,6 +85,7 @@ def test_without_lengths_the_search_runs_over_the_whole_range(fitted):
     assert abs(int(m.predict(test[:40, :2]).t_star) - 40) <= 6
 
 
+@pytest.mark.numeric
 def test_the_future_is_the_dmp_restarted_from_the_present(fitted):
     """The continued mean is the posterior rollout from the start until t*, then the DMP of
     the same theta restarted at t* from the present state: the rollout's own state there plus
@@ -116,63 +118,76 @@ def test_the_future_is_the_dmp_restarted_from_the_present(fitted):
     lag = torch.arange(t - ts + 1)
     expect = full[ts - 1 :, :2] + p0[lag, None] * gap_y + p1[lag, None] * gap_v
     got = p.mean[ts - 1 :, :2]
-    # ~T rounding steps of the rollout, and the line fit's conditioning (~W^2), times 1e3
-    tol = 1e3 * t * w**2 * EPS * float(full.abs().max())
-    assert torch.allclose(got, expect, rtol=0, atol=tol)
+    # ~T rounding steps of the rollout and the W gaps, through the line fit's conditioning
+    # (cond of its W x 2 design), at the trajectory's scale (measured 1.6e-15 of it)
+    cond_fit = float(np.linalg.cond(np.vander(u, 2)))
+    atol = tol(size=t + w, cond=cond_fit) * float(full.abs().max())
+    assert torch.allclose(got, expect, rtol=0, atol=atol)
     # before the present, the posterior rollout as in the paper
-    assert torch.allclose(p.mean[: ts - 1], full[: ts - 1], rtol=0, atol=tol)
+    assert torch.allclose(p.mean[: ts - 1], full[: ts - 1], rtol=0, atol=atol)
     # and the present is near the last frame (the line through the frames' gaps passes
     # within their scatter: this movement is smooth, so well within 1% of its range)
     assert (p.mean[ts - 1, :2] - obs[-1]).abs().max() < 0.01 * float(test.abs().max())
 
 
+@pytest.mark.numeric
 def test_the_band_is_that_of_the_continued_rollout(fitted):
     m, test = fitted
     p = m.predict(test[:40, :2], robot=test[39, 2:])
     t = m.length
     offset, rows = p.positions_affine(list(range(t)))  # (1, T, N), (1, T, N, r)
-    # the latent posterior covariance P = C^-1 from the prediction's own posterior over theta
+    # the latent posterior's factor X (P = X X^T) from the prediction's own posterior over
+    # theta, whose factor is F X (F = d theta / d z in original units): X by least squares
     post = p.posterior
-    f = m.prior.theta_factor * m.prior.theta_scale[:, None]  # d theta / d z, original units
-    cov_theta = post.factor @ post.factor.T
-    # z = F^+ (theta - mu): F has full column rank, so P = F^+ Cov F^+T
-    fp = torch.linalg.pinv(f)
-    pz = fp @ cov_theta @ fp.T
-    var = torch.einsum("tnr,rq,tnq->tn", rows[0], pz, rows[0])
-    band = (var + m.prior.noise_var * m.scale**2).sqrt()
-    cond = float(torch.linalg.cond(f))
-    assert torch.allclose(
-        p.std, band, rtol=1e4 * cond * EPS, atol=1e4 * cond * EPS * float(band.max())
-    )
+    f = m.prior.theta_factor * m.prior.theta_scale[:, None]
+    x = torch.linalg.lstsq(f, post.factor).solution
+    var = (rows[0] @ x).square().sum(-1)
+    # these demonstrations are a two-parameter family, so F is of rank 2 to rounding (cond
+    # 1e14) and X is lost along its null directions; but the rows, J F, vanish along those by
+    # the same factor, so the variance two ways differs by eps (d + r) of the band's squared
+    # size, from which the noise is taken (measured 2.4e-4 of it; pinv, which truncates those
+    # directions, errs by 3.5e-5 of the band)
+    r = rows.shape[-1]
+    band_var = p.std.square() - m.prior.noise_var * m.scale**2
+    atol = tol(size=f.shape[0] + r) * float(p.std.max()) ** 2
+    assert torch.allclose(band_var, var, rtol=0, atol=atol)
     at_mean = offset[0] + rows[0] @ p.latent_mean[0]
-    assert torch.allclose(at_mean, p.mean, rtol=0, atol=1e3 * t * EPS * float(p.mean.abs().max()))
-    # at the present the measured robot DoF's latent spread is 0, and the observed DoFs'
-    # is below that of the rollout from the start
-    floor = (m.prior.noise_var * m.scale**2).sqrt()
-    assert torch.allclose(p.std[39, 2], floor[2], rtol=1e-6)
+    # the affine map's r terms and the rollout's T steps (measured 2.7e-16 of the mean)
+    assert torch.allclose(at_mean, p.mean, rtol=0, atol=tol(size=t + r) * float(p.mean.abs().max()))
+    # at the present the measured robot DoF's latent spread is 0 (to eps r of its prior
+    # variance there; measured 0), and the observed DoFs' is below that of the rollout from
+    # the start
     m.from_present = False
     try:
-        assert (p.std[39, :2] < m.predict(test[:40, :2]).std[39, :2]).all()
+        start = m.predict(test[:40, :2])
     finally:
         m.from_present = True
-    # samples: their spread is the band's latent part (Monte Carlo, 4000 draws: ~5% on a std)
+    assert float(p.band(False)[39, 2]) ** 2 <= tol(size=r) * float(start.band(False)[39, 2]) ** 2
+    floor = (m.prior.noise_var * m.scale**2).sqrt()
+    assert torch.allclose(p.std[39, 2], floor[2], rtol=tol(size=r), atol=0)
+    assert (p.std[39, :2] < start.std[39, :2]).all()
+    # samples: their spread is the band's latent part. The sample std of n draws has a
+    # relative standard error of 1 / sqrt(2 (n - 1)) (1.1% here); every entry within six
+    # of them (measured 2.0)
+    n = 4000
     g = torch.Generator().manual_seed(0)
-    draws = p.sample(4000, generator=g)
-    sd = draws.std(0)
+    sd = p.sample(n, generator=g).std(0)
     latent = var.sqrt()
     big = latent > 0.05 * float(latent.max())
-    assert ((sd[big] / latent[big]) - 1).abs().max() < 0.1
+    assert ((sd[big] / latent[big]) - 1).abs().max() < 6 / math.sqrt(2 * (n - 1))
 
 
+@pytest.mark.numeric
 def test_the_robots_measured_joint_starts_its_future(fitted):
     m, test = fitted
     q = test[39, 2:] + 5.0
     p = m.predict(test[:40, :2], robot=q)
     ts = int(p.t_star)
-    tol = 1e3 * m.length * EPS * float(p.mean.abs().max())
-    assert torch.allclose(p.mean[ts - 1, 2:], q, rtol=0, atol=tol)
+    # the rollout's ~T steps at the trajectory's scale (measured 6.8e-17 of it, and 0)
+    atol = tol(size=m.length) * float(p.mean.abs().max())
+    assert torch.allclose(p.mean[ts - 1, 2:], q, rtol=0, atol=atol)
     free = m.predict(test[:40, :2])
-    assert torch.allclose(p.mean[: ts - 1], free.mean[: ts - 1], rtol=0, atol=tol)
+    assert torch.allclose(p.mean[: ts - 1], free.mean[: ts - 1], rtol=0, atol=atol)
     with pytest.raises(ValueError, match="robot must have shape"):
         m.predict(test[:40, :2], robot=torch.zeros(2))
 
@@ -181,15 +196,17 @@ def test_via_points_hold_on_the_continued_prediction(fitted):
     m, test = fitted
     p = m.predict(test[:40, :2], robot=test[39, 2:])
     c = p.condition([80, -1], torch.tensor([[150.0], [120.0]]), noise_var=1e-10)
-    # 1e-10 relative noise: the mean within ~1e-5 of the DoF's scale of the value
-    assert torch.allclose(
-        c.mean[[80, -1], 2], torch.tensor([150.0, 120.0], dtype=torch.float64), atol=1e-3
-    )
+    # Prediction.condition's documented promise, not rounding: the mean within about 1e-3 of
+    # the DoF's spread at noise_var 1e-6, as the via-point's noise std, so 1e-5 at 1e-10
+    # (measured 7.8e-6); ten times for its "about" (the prior mean is 33 and 88 off)
+    want = torch.tensor([150.0, 120.0], dtype=torch.float64)
+    assert torch.allclose(c.mean[[80, -1], 2], want, rtol=0, atol=1e-4 * float(m.scale[2]))
     # the observed DoFs still continue from the present: near the last frame (the via-points
     # move the posterior, and the line through the last frames' gaps with it, a little)
     assert (c.mean[39, :2] - test[39, :2]).abs().max() < 0.02 * float(test.abs().max())
 
 
+@pytest.mark.numeric
 def test_from_present_false_is_the_papers_rollout(fitted):
     m, test = fitted
     m2 = ep.InteractionPrimitive(**{**m.config, "from_present": False})
@@ -200,9 +217,9 @@ def test_from_present_false_is_the_papers_rollout(fitted):
     roll = m2.dmp.rollout(
         p.theta, torch.cat([obs[0], (m2.start_mean * m2.scale + m2.loc)[2:]]), v0, length=m2.length
     )
-    assert torch.allclose(
-        roll, p.mean, rtol=0, atol=1e3 * m2.length * EPS * float(roll.abs().max())
-    )
+    # the rollout's T steps and the mean map's p terms, from one theta (measured 1.9e-15)
+    atol = tol(size=m2.length + m2.dmp.n_params) * float(roll.abs().max())
+    assert torch.allclose(roll, p.mean, rtol=0, atol=atol)
     with pytest.raises(TypeError, match="from_present"):
         m2.from_present = 1
 
