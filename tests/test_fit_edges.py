@@ -136,7 +136,9 @@ def odd_scales():
 def test_scale_thresholds_are_relative_to_the_offset(odd_scales):
     y, m = odd_scales
     std = y.numpy().reshape(-1, 4).std(0)
-    assert std[1] < 1e-6 and float(m.scale[1]) == 1.0
+    # DoF 1 is under the standardisation's rule, a spread at most 1e-12 (1 + |mean|) counts
+    # as none (the fixture's premise; measured 1.8e-8 against 1e-6): unit scale
+    assert std[1] <= 1e-12 * (1 + abs(float(y[..., 1].mean()))) and float(m.scale[1]) == 1.0
     # spreads of S T values: eps S T relative, of deviations from a mean 0 (DoF 2) or of
     # the size of the values (DoF 0)
     rel = tol(F64, size=y.shape[0] * y.shape[1])

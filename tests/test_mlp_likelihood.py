@@ -155,7 +155,10 @@ def test_the_initialisation_is_nn_linear_s_and_the_skip_path_starts_at_zero():
             # a uniform draw over +/- bound: the extremes reach past half of it on both sides
             assert x.max() > 0.5 * bound and x.min() < -0.5 * bound
         assert abs(w.mean()) < 0.1 * bound  # 2 * 12 * 40 or more draws: centred
-    assert skip.shape == (2, 12, 2) and np.abs(skip).max() < 1e-9
+    # the skip path starts at 0 and the one AdamW step (max_epochs=1) moves it by at most
+    # lr: Adam's first step is lr g / (|g| + eps), below lr in size, and weight decay leaves
+    # a 0 weight at 0 (measured lr (1 - 1.4e-8))
+    assert skip.shape == (2, 12, 2) and np.abs(skip).max() <= lik.lr
     no_skip = MLPEnvironmentLikelihood(
         hidden=3, depth=1, n_folds=2, max_epochs=1, linear_skip=False, seed=4
     ).fit(theta, env)

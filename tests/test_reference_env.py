@@ -137,8 +137,13 @@ def test_components_that_vary_less_than_1e_12_of_their_size_count_as_constant():
     beta, _ = ref.ridge_fit((theta - mean) / sd, env, _lam((theta - mean) / sd, 0.1))
     weight = (beta / sd[:, None]).T
     got = lik.weight.numpy()
-    # a constant-treated column's weight is ~1e-12, a scaled one's ~1e11: the rule decides
-    assert np.abs(got[0, const]).max() < 1e-6 and np.abs(got[0, ~const]).min() > 1e-2
+    # the rule decides a weight's size, not rounding: a constant-treated column keeps scale
+    # 1, so its weight is of the order of its spread (<= 1.5e-12) times an ordinary column's
+    # (measured 0.016 of that), a scaled one's of an ordinary one's over its spread
+    # (measured 0.016 of that too); each checked with 1e6 of room
+    spread, ordinary = 1.5e-12, np.abs(got[0, :3]).max()
+    assert np.abs(got[0, const]).max() < 1e6 * spread * ordinary
+    assert abs(got[0, -1]) > ordinary / (1e6 * spread) and not const[-1]
     # the dual Cholesky against the primal solve, per column as the weights span 1e-12 to
     # 1e11 (measured 4e-14 relative: margin 165)
     z = (theta - mean) / sd
