@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import tol
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -33,6 +34,23 @@ START_NS = 1_700_000_000 * 1_000_000_000
 # Linear interpolation of a*sin(pi t) sampled every h seconds errs by at most a*pi^2*h^2/8: with
 # a = 0.5 that is 1.6e-3 at h = 0.05 s, and the bag readers interpolate twice (grid, then length).
 BAG_ATOL = 5e-3
+# times read back from text (str(float) is exact) or from integer nanosecond stamps, and their
+# spans and means: a few roundings, relative
+TIME_REL = tol(size=4)
+# a bag's stamps are integer nanoseconds: a span between two of them is exact to 1 ns, and to
+# another nanosecond where the writer rounded the times it was given to stamps
+STAMP_ABS = 2e-9
+# baxter_like_bag's stamps are START_NS plus the times in float64, which rounds them to half its
+# spacing there (256 ns): a span between two of them is exact to one spacing and a nanosecond
+BAXTER_STAMP_ABS = float(np.spacing(float(START_NS))) * 1e-9 + 1e-9
+
+
+def interp_bound(y: np.ndarray) -> np.ndarray:
+    """The largest error (D,) of linear interpolation between the samples y (N, D), h apart:
+    |y''| h^2 / 8, with |y''| h^2 read off the samples' second differences; twice that, as
+    the samples read |y''| up to h/2 from its peak (the bound itself is attained: a midpoint
+    at the peak of the curvature)."""
+    return 2 * np.abs(np.diff(y, 2, axis=0)).max(0) / 8
 
 
 def hands(t: np.ndarray, s: int) -> np.ndarray:
@@ -246,25 +264,32 @@ def test_csv_round_trip_is_exact(tmp_path):
         "meta.json",
     ]
     assert torch.equal(back.demos(), rec.demos()) and torch.equal(back.env, rec.env)
-    assert back.dt == pytest.approx(rec.dt, rel=1e-12)
+    assert back.dt == pytest.approx(rec.dt, rel=TIME_REL, abs=0)
     assert torch.equal(back.durations, rec.durations)
     assert back.human_names == rec.human_names and back.robot_names == rec.robot_names
 
 
 @pytest.mark.parametrize(("length", "expected"), [(None, 41), (25, 25)])
 def test_csv_demos_of_different_lengths_become_uniform(tmp_path, length, expected):
-    spans = write_csv_folder(tmp_path / "rec", lengths=[30, 41, 50])
+    lengths = [30, 41, 50]
+    spans = write_csv_folder(tmp_path / "rec", lengths=lengths)
     rec = load_csv(tmp_path / "rec", length=length)
     assert rec.human.shape == (3, expected, 6) and rec.robot.shape == (3, expected, 7)
-    assert rec.durations.tolist() == pytest.approx(spans)
-    assert rec.dt == pytest.approx(np.mean(spans) / (expected - 1))
+    assert rec.durations.tolist() == pytest.approx(spans, rel=TIME_REL, abs=0)
+    assert rec.dt == pytest.approx(np.mean(spans) / (expected - 1), rel=TIME_REL, abs=0)
     assert rec.env.tolist() == HEIGHTS
     for s, span in enumerate(spans):
         t = np.linspace(0, span, expected)
-        assert np.allclose(rec.human[s], hands(t, s), atol=2e-3)
-        assert np.allclose(rec.robot[s], joints(t, s), atol=2e-3)
-        # time scaling keeps the first and last recorded frame exactly
-        assert np.allclose(rec.robot[s, [0, -1]], joints(np.array([0, span]), s), atol=1e-12)
+        # time scaling interpolates linearly between the rows, DT apart (measured up to 0.50
+        # of interp_bound)
+        rows = np.arange(lengths[s]) * DT
+        assert (np.abs(rec.human[s].numpy() - hands(t, s)) <= interp_bound(hands(rows, s))).all()
+        assert (np.abs(rec.robot[s].numpy() - joints(t, s)) <= interp_bound(joints(rows, s))).all()
+        # time scaling keeps the first and last recorded frame, to a rounding of the times
+        # (measured 0)
+        ends = joints(np.array([0, span]), s)
+        atol = tol(size=4) * np.abs(ends).max()
+        assert np.allclose(rec.robot[s, [0, -1]], ends, rtol=0, atol=atol)
 
 
 def _nan_at_line_5(s, rows):
@@ -369,7 +394,8 @@ def test_csv_duration_must_match_the_rows_to_a_frame(tmp_path, frames_off, ok):
     _set_meta(tmp_path / "rec", durations)
     if ok:
         rec = load_csv(tmp_path / "rec")
-        assert rec.durations[1] == pytest.approx(spans[1] + frames_off * DT)
+        want = spans[1] + frames_off * DT
+        assert rec.durations[1] == pytest.approx(want, rel=TIME_REL, abs=0)
     else:
         with pytest.raises(ValueError, match=r"demo_001\.csv: its 40 rows span 1\.95 s"):
             load_csv(tmp_path / "rec")
@@ -383,11 +409,11 @@ def test_csv_round_trip_of_demonstrations_of_different_durations(tmp_path):
     folder = save_csv(rec, tmp_path / "rec")
     back = load_csv(folder)
     assert torch.equal(back.demos(), rec.demos())
-    assert back.durations.tolist() == pytest.approx([1.0, 1.5, 2.5], rel=1e-12)
-    assert back.dt == pytest.approx(rec.dt, rel=1e-12)
+    assert back.durations.tolist() == pytest.approx([1.0, 1.5, 2.5], rel=TIME_REL, abs=0)
+    assert back.dt == pytest.approx(rec.dt, rel=TIME_REL, abs=0)
     with open(folder / "demo_002.csv") as f:
         last = list(csv.reader(f))[-1]
-    assert float(last[0]) == pytest.approx(2.5, rel=1e-12)
+    assert float(last[0]) == pytest.approx(2.5, rel=TIME_REL, abs=0)
 
 
 @pytest.mark.parametrize("name", ["demo_003.csv", "extra.CSV"])
@@ -419,11 +445,14 @@ def test_rosbag_round_trip(tmp_path, ros_version, storage):
     back = read_rosbag(tmp_path / "bags", length=T)  # env comes from /env/object_height
     assert back.human.shape == rec.human.shape and back.robot.shape == rec.robot.shape
     assert (back.demos() - rec.demos()).abs().max() < BAG_ATOL
-    # the first and last frames are samples, not interpolations
-    assert torch.allclose(back.demos()[:, [0, -1]], rec.demos()[:, [0, -1]], atol=1e-12)
+    # the first and last frames are samples, not interpolations: to a rounding of the times
+    # (measured 0)
+    ends = rec.demos()[:, [0, -1]]
+    atol = tol(size=4) * float(ends.abs().max())
+    assert torch.allclose(back.demos()[:, [0, -1]], ends, rtol=0, atol=atol)
     assert torch.allclose(back.env, rec.env, atol=0)
-    assert back.durations.tolist() == pytest.approx(rec.durations.tolist(), abs=1e-9)
-    assert back.dt == pytest.approx(DT, rel=1e-9)
+    assert back.durations.tolist() == pytest.approx(rec.durations.tolist(), rel=0, abs=STAMP_ABS)
+    assert back.dt == pytest.approx(DT, rel=0, abs=STAMP_ABS / (T - 1))  # a span over T - 1
     assert back.human_names == list(HUMAN_NAMES) and back.robot_names == list(ROBOT_NAMES)
     assert back.env_names == ["object_height"]
 
@@ -501,6 +530,7 @@ def baxter_like_bag(path, ros_version, s, hand_span, joint_span, hand_hz=100.0, 
     """
     t_h = np.arange(hand_span[0], hand_span[1] + 1e-9, 1 / hand_hz)
     t_j = np.arange(joint_span[0], joint_span[1] + 1e-9, 1 / joint_hz)
+    # (START_NS + a float is a float64: these stamps are rounded to BAXTER_STAMP_ABS / 2)
     ns = lambda t: (START_NS + np.round(t * 1e9)).astype(np.int64)  # noqa: E731
     h = hands(t_h, s)
     names = ["head_pan", "right_s0", *ROBOT_NAMES[::-1]]
@@ -524,18 +554,25 @@ def test_rosbag_synchronises_streams_on_header_stamps(tmp_path, ros_version):
 
     # overlap [0.13, 2.0] s -> round(1.87 * 30) + 1 = 57 grid frames
     assert rec.human.shape == (2, 57, 6) and rec.robot.shape == (2, 57, 7)
-    assert rec.durations.tolist() == pytest.approx([1.87, 1.87], abs=1e-6)
-    assert rec.dt == pytest.approx(1.87 / 56)
+    assert rec.durations.tolist() == pytest.approx([1.87, 1.87], rel=0, abs=BAXTER_STAMP_ABS)
+    assert rec.dt == pytest.approx(1.87 / 56, rel=0, abs=BAXTER_STAMP_ABS / 56)
     t = np.linspace(0.13, 2.0, 57)
+    # each stream interpolated linearly onto the grid from its own samples, 1 / hand_hz and
+    # 1 / joint_hz apart
+    hand_t, joint_t = np.arange(0.0, 2.0, 0.01), np.arange(0.13, 2.4, 1 / 37.0)
     for s in range(2):
-        assert np.abs(rec.human[s].numpy() - hands(t, s)).max() < 2e-3
-        assert np.abs(rec.robot[s].numpy() - joints(t, s)).max() < 2e-3
+        hand_err = interp_bound(hands(hand_t, s))
+        assert (np.abs(rec.human[s].numpy() - hands(t, s)) <= hand_err).all()
+        joint_err = interp_bound(joints(joint_t, s))
+        assert (np.abs(rec.robot[s].numpy() - joints(t, s)) <= joint_err).all()
 
-    # the record times lag the joint stamps by 50 ms: synchronising on them misaligns the joints
+    # the record times lag the joint stamps by 50 ms: synchronising on them misaligns the
+    # joints by 50 ms times their speed, up to 0.5 pi rad/s: 0.079 rad, far above the
+    # interpolation's bound (9e-4)
     lagged = read_rosbag(paths, env=[[0.7], [0.8]], use_header_stamps=False)
-    assert lagged.durations[0] == pytest.approx(1.87 - 0.05, abs=1e-6)
+    assert lagged.durations[0] == pytest.approx(1.87 - 0.05, rel=0, abs=BAXTER_STAMP_ABS)
     t = np.linspace(0.13 + 0.05, 2.0, lagged.robot.shape[1])
-    assert np.abs(lagged.human[0].numpy() - hands(t, 0)).max() < 2e-3
+    assert (np.abs(lagged.human[0].numpy() - hands(t, 0)) <= interp_bound(hands(hand_t, 0))).all()
     assert np.abs(lagged.robot[0].numpy() - joints(t, 0)).max() > 0.05
 
 
