@@ -64,9 +64,10 @@ def test_position_jacobian_matches_central_differences():
     torch.testing.assert_close(jac, numeric, rtol=0, atol=atol)
 
 
-def _map_gradient(original, result, step, target, noise_std):
-    """Gradient in z of the MAP objective 1/2 |z - m0|^2_C0 + 1/2 |target - FK(q(z))|^2 /
-    noise^2 at the result's latent mean (zero at a Gauss-Newton fixed point), and a scale."""
+def _next_step(original, result, step, target, noise_std):
+    """The joint angles' move (7,) at ``step`` of one more Gauss-Newton step on the MAP
+    objective 1/2 |z - m0|^2_C0 + 1/2 |target - FK(q(z))|^2 / noise^2 from the result's
+    latent mean: -H^-1 g, g its gradient (by autograd), H = C0 + J^T J / noise^2."""
     offset, rows = original.positions_affine([step])
     m0, chol0 = original.latent_mean[0], original._chol[0]
     c0 = chol0 @ chol0.T
@@ -76,7 +77,11 @@ def _map_gradient(original, result, step, target, noise_std):
     prior = 0.5 * (z - m0) @ c0 @ (z - m0)
     cost = prior + 0.5 * misfit.square().sum() / noise_std**2
     (grad,) = torch.autograd.grad(cost, z)
-    return grad, (c0 @ (z - m0)).detach().norm()
+    rows_q = rows[0, 0, 6:]
+    _, jac = ARM.position_jacobian(q.detach())
+    jac_z = jac @ rows_q
+    hessian = c0 + jac_z.T @ jac_z / noise_std**2
+    return rows_q @ torch.linalg.solve(hessian, -grad)
 
 
 def test_cartesian_via_point_is_hit_within_1cm(pred):
@@ -86,15 +91,18 @@ def test_cartesian_via_point_is_hit_within_1cm(pred):
     res = gripper_via_points(pred, step, target)
     hit = (gripper(res.prediction, step) - target).norm()
     assert bool(res.converged) and bool(res.settled)
-    assert float(hit) < 0.01  # measured 1e-6 m in 4 rounds
+    # within gripper_via_points' documented default tolerance, 0.01 m (measured 1e-6 m in 4
+    # rounds)
+    assert float(hit) < 0.01
     # distances between positions of ~1 m: eps 7 of the positions' size
     atol = tol(torch.float64, size=7) * float(target.abs().max())
     assert float(res.error[0]) == pytest.approx(float(hit), abs=atol)
     assert float(res.error_before[0]) == pytest.approx(math.hypot(0.03, 0.02), abs=atol)
     assert 1 < int(res.iterations) < 20
-    # the fixed point is the MAP estimate: the objective's gradient vanishes there
-    grad, scale = _map_gradient(pred, res, step, target, 1e-5)
-    assert float(grad.norm()) < 1e-6 * float(scale)
+    # the fixed point is the MAP estimate: one more Gauss-Newton step from it moves no joint
+    # by more than the iteration's settled criterion, step_tolerance (1e-6 rad by default;
+    # measured 2.7e-10 rad; from the first linearisation's point it is 3.1e-3)
+    assert float(_next_step(pred, res, step, target, 1e-5).abs().max()) <= 1e-6
     # the original prediction is left as it was
     assert torch.equal(pred.mean, before)
 
@@ -197,13 +205,15 @@ def test_the_task_passes_the_point_and_still_covers(small, tmp_path):
         )
     (rec,) = res.records
     row = rec.row
-    assert row["via_converged"] and row["via_error"] < 0.01  # measured 5e-6 m
+    # within the documented default tolerance, 0.01 m (measured 5e-6 m)
+    assert row["via_converged"] and row["via_error"] < 0.01
     # a distance between positions of ~1 m, off by the 0.05 m shift
     atol = tol(torch.float64, size=7) * float(rec.via_target.abs().max())
     assert row["via_error_before"] == pytest.approx(0.05, abs=atol)
     shift = torch.tensor([0.0, 0.05, 0.0], dtype=torch.float64)
     torch.testing.assert_close(rec.via_target, rec.gripper_pred[-1] + shift)
-    assert float((rec.gripper_via[-1] - rec.via_target).norm()) == pytest.approx(row["via_error"])
+    dist = float((rec.gripper_via[-1] - rec.via_target).norm())
+    assert dist == pytest.approx(row["via_error"], rel=0, abs=atol)  # as above
     cover = covering_success(rec.gripper_via, small.objects[rec.label])
     # still a covering motion: clears the top, ends past the far edge and low
     assert row["success"] and row["via_success"] and cover.success
@@ -243,6 +253,7 @@ def test_hydra_experiment_holds_the_gripper_target(small, pred):
     assert via == GripperVia(step=150)  # the config's other values are the defaults
     target, path, row = via.apply(pred, small.objects["raised_cabinet"], {})
     torch.testing.assert_close(target, gripper(pred, 150) + torch.tensor([0.0, 0.05, 0.0]).double())
+    # hit within GripperVia's documented default tolerance, 0.01 m
     assert row["via_converged"] and float((path[150] - target).norm()) < 0.01
 
 
@@ -256,8 +267,11 @@ def test_in_pose_space_the_via_point_is_one_exact_conditioning():
     target, path, row = GripperVia().apply(pred, data.objects["raised_cabinet"], {}, "pose")
     torch.testing.assert_close(target, pred.mean[-1, 6:9] + torch.tensor([0.0, 0.05, 0.0]).double())
     assert row["via_converged"] and row["via_iterations"] == 1
-    assert (
-        float((path[-1] - target).norm()) == pytest.approx(row["via_error"])
-        and row["via_error"] < 1e-3
-    )
+    # the error the row reports, and within the module's documented promise
+    # (kinematics.taskspace): each direction moves s^2 / (s^2 + noise_std^2) of the way, so a
+    # spread s >= 0.1 mm leaves at most 1% of the 5 cm offset, 5e-4 m; twice that (measured
+    # 1.5e-4 m). The distance: a norm of 3 differences of ~1 m
+    atol = tol(torch.float64, size=3) * float(target.abs().max())
+    assert float((path[-1] - target).norm()) == pytest.approx(row["via_error"], rel=0, abs=atol)
+    assert row["via_error"] < 1e-3
     assert math.isnan(row["via_limit_excess"])
