@@ -438,8 +438,11 @@ def test_learned_hyperparameters_belong_to_the_model_that_predicts():
     once.fit(tr.demos[keep], tr.env[keep], lengths=tr.lengths[keep])
     with torch.no_grad():
         mean3 = learner.held_out_prediction(0, 0, 30)[0][0]
-    mean1 = once.predict(tr.raw[0][:30, list(model.observed_dofs)], env=tr.env[0]).mean
-    assert not torch.allclose(mean1, mean3, rtol=1e-6)
+    pred1 = once.predict(tr.raw[0][:30, list(model.observed_dofs)], env=tr.env[0])
+    # by far more than the rounding of one prediction two ways, _rel (measured 3.7e-2 of the
+    # mean, 2.2e8 times _rel)
+    moved = float((pred1.mean - mean3).abs().max()) / float(mean3.abs().max())
+    assert moved > 1e3 * _rel(pred1)
     assert math.isfinite(float(learner._batch_loss([(0, 0, 30), (1, 5, 40)]).detach()))
 
 

@@ -127,9 +127,14 @@ def test_posterior_object_samples_match_its_covariance():
     g = torch.Generator().manual_seed(7)
     f = torch.randn(5, 2, dtype=torch.float64, generator=g)
     post = ep.GaussianPosterior(torch.zeros(5, dtype=torch.float64), f)
-    draws = post.sample(20000, generator=g)
+    n = 20000
+    draws = post.sample(n, generator=g)
     emp = torch.cov(draws.T)
-    assert torch.allclose(emp, post.covariance_matrix, atol=0.1 * post.variance.max())
+    # Monte Carlo: a sample covariance's entry has the standard error
+    # sqrt((S_ii S_jj + S_ij^2) / n); every entry within six of them (measured 0.87)
+    cov = post.covariance_matrix
+    se = ((cov.diagonal()[:, None] * cov.diagonal()[None, :] + cov.square()) / n).sqrt()
+    assert bool(((emp - cov).abs() <= 6 * se).all())
     mvn = post.to_distribution()
     # the documented jitter, 1e-9 of the mean variance on the diagonal; F F^T and L L^T of
     # order 5 round to eps 5 of the values (measured 0)

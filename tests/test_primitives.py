@@ -1,4 +1,5 @@
 import copy
+import math
 import threading
 
 import numpy as np
@@ -247,10 +248,17 @@ def test_samples_follow_the_predictive_band(small_toy):
     m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
     obs, _ = small_toy.observe(30)
     pred = m.predict(obs[0], env=small_toy.test_env[0])
-    draws = pred.sample(4000, generator=torch.Generator().manual_seed(0))
-    assert torch.allclose(draws.mean(0), pred.mean, atol=0.1 * float(pred.std.max()))
-    rollout_std = (pred.std**2 - m.noise_var * m.scale**2).clamp_min(0).sqrt()
-    assert torch.allclose(draws.std(0), rollout_std, rtol=0.1, atol=0.05 * float(pred.std.max()))
+    n = 4000
+    draws = pred.sample(n, generator=torch.Generator().manual_seed(0))
+    # Monte Carlo: a sample mean has the standard error s / sqrt(n), a sample std the relative
+    # one 1 / sqrt(2 (n - 1)), s the rollout's band; every entry within six of them (measured
+    # 1.8 and 1.0), plus rounding where s is 0 (the start, which every draw fixes)
+    band = pred.band(noise=False)
+    atol = tol(F64, size=4) * float(pred.mean.abs().max())
+    err = (draws.mean(0) - pred.mean).abs()
+    assert bool((err <= 6 * band / math.sqrt(n) + atol).all())
+    err = (draws.std(0) - band).abs()
+    assert bool((err <= 6 * band / math.sqrt(2 * (n - 1)) + atol).all())
 
 
 def test_kept_tables_follow_refits_noise_changes_and_stay_bounded(small_toy, toy):
