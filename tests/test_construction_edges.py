@@ -200,7 +200,9 @@ def test_a_constant_env_column_gets_scale_1(small_toy):
     s = small_toy.train.shape[0]
     c = 12345678.9
     wobble = torch.tensor([c, np.nextafter(c, np.inf)] * (s // 2), dtype=torch.float64)
-    assert 0 < wobble.std(unbiased=False) < 1e-12 * c  # rounding noise only
+    # rounding noise only (half an ulp of c), under the standardisation's rule: a spread of at
+    # most 1e-12 (1 + |mean|) counts as none
+    assert 0 < wobble.std(unbiased=False) <= 1e-12 * (1 + c)
     env = torch.stack(
         [torch.full((s,), 5.0, dtype=torch.float64), wobble, torch.arange(s) * 1.0], dim=1
     )

@@ -85,7 +85,8 @@ def test_log_evidence_is_a_density_of_the_original_units(two_skills, mixture):
     # of 1e2 x 24 eps relative, 100 times over
     tol = 100 * 24 * EPS * float(a.log_evidence.abs().max() + shift)
     assert torch.allclose(b.log_evidence, a.log_evidence - shift, rtol=0, atol=tol)
-    assert torch.allclose(b.responsibilities, a.responsibilities, rtol=0, atol=1e-12)
+    # a softmax of the evidences: r_k moves by at most a quarter of the evidences' change
+    assert torch.allclose(b.responsibilities, a.responsibilities, rtol=0, atol=tol)
 
 
 def test_log_evidence_at_is_the_dense_gaussian(mixture, two_skills):
@@ -118,8 +119,10 @@ def test_moments_and_sample(mixture, two_skills):
     bands = torch.stack([p.std for p in pred.components], -1)
     m = (means * r[:, None, None]).sum(-1)
     var = ((bands.square() + (means - m[..., None]).square()) * r[:, None, None]).sum(-1)
-    assert torch.allclose(pred.mean_of("moment"), m, rtol=1e-12, atol=1e-12)
-    assert torch.allclose(pred.std, var.sqrt(), rtol=1e-12, atol=1e-12)
+    # sums of K = 2 weighted terms and a square root, in another order
+    rel = 100 * 4 * EPS
+    assert torch.allclose(pred.mean_of("moment"), m, rtol=0, atol=rel * float(m.abs().max()))
+    assert torch.allclose(pred.std, var.sqrt(), rtol=0, atol=rel * float(var.max()) ** 0.5)
     best = torch.stack([means[b, ..., int(pred.skill[b])] for b in range(2)])
     assert torch.equal(pred.mean, best)
     draws = pred.sample(200, generator=gen)
