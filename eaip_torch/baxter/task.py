@@ -538,6 +538,7 @@ def evaluate_task(
 
     pending = []  # (name, split, index, label, env, robot_pred, robot_true, t_star)
     predictions = []  # the Prediction behind each pending entry
+    true_t = []  # the true t* of each pending entry
 
     def run(name, fitted, split, index, raw, label, env, robot_true):
         obs = raw[:n_observed, :N_HUMAN]
@@ -547,6 +548,8 @@ def evaluate_task(
             (name, split, index, label, env, pred.mean[:, N_HUMAN:], robot_true, pred.t_star)
         )
         predictions.append(pred)
+        # the true phase: n_observed of the demonstration's raw frames, time-scaled to T
+        true_t.append(1.0 + (n_observed - 1) * (t - 1) / (raw.shape[0] - 1))
 
     # one fit per entry: (model, "loo", the held-out demonstration) or (model, "novel", None)
     fits = []
@@ -600,6 +603,8 @@ def evaluate_task(
         )
         row = {"model": name, "split": split, "index": index, "object": label, **row}
         row["t_star"] = float(t_star)
+        row["t_star_true"] = true_t[k]
+        row["phase_error"] = abs(float(t_star) - true_t[k])  # reference frames of T
         record = PredictionRecord(
             name, split, index, label, robot_pred, robot_true, pos_p, pos_t, row
         )
@@ -642,7 +647,23 @@ def peak_table(results: TaskResults) -> str:
         "* novel object (never trained on); others: leave-one-out. Heights in m above "
         "the floor, RMSE in m."
     )
+    errs = {}
+    for r in results.rows:
+        if "phase_error" in r:
+            errs.setdefault(r["model"], []).append(r["phase_error"])
+    if errs:
+        parts = [
+            f"{m} {sum(v) / len(v):.1f} (max {max(v):.1f})"
+            for m, v in sorted(errs.items(), key=lambda kv: kv[0] != "ip")
+        ]
+        lines.append(f"Phase error, |t* - true t*| in frames of T = {_length_of(results)}: ")
+        lines[-1] += ", ".join(parts) + "."
     return "\n".join(lines)
+
+
+def _length_of(results: TaskResults) -> int:
+    """T, the predicted trajectories' length."""
+    return int(results.records[0].robot_pred.shape[0]) if results.records else 0
 
 
 # --- figures -----------------------------------------------------------------------------------
