@@ -337,7 +337,7 @@ class StreamingPredictor:
         pe = _phase_from_row(row, self._n + 1, **self._phase_kw)
         # frame 0 sits where the DTW start is tied; frame k > 0 at the end of its match
         placed = 0 if self._n == 0 else int(pe.t_star) - 1
-        rows, resid, noise = prior.position_rows_at_frame(z, placed, first)
+        frame_rows, frame_resid, noise = prior.position_rows_at_frame(z, placed, first)
         rho = prior.frame_rho
         if self._n and rho:
             # the frames' AR(1) whitening (FittedPrior.position_rows): this frame's innovation
@@ -345,10 +345,10 @@ class StreamingPredictor:
             prev_rows, prev_resid = self._frame_prev
             s = (1.0 - rho * rho) ** -0.5
             info = ev.information(
-                (rows - rho * prev_rows) * s, (resid - rho * prev_resid) * s, noise
+                (frame_rows - rho * prev_rows) * s, (frame_resid - rho * prev_resid) * s, noise
             )
         else:
-            info = ev.information(rows, resid, noise)
+            info = ev.information(frame_rows, frame_resid, noise)
         lam, eta = self._lam + info.lam, self._eta + info.eta
         y0, robot_start = self._y0, self._robot_start
         if self._n == 0:
@@ -369,7 +369,7 @@ class StreamingPredictor:
         self._robot_frames += q is not None
         self._row, self._phase, self._placed = row, pe, placed
         self._first, self._prev = first, z
-        self._frame_prev = (rows, resid)
+        self._frame_prev = (frame_rows, frame_resid)
         # the frames the present is read from: at most T (the window never holds more)
         self._recent = [*self._recent[-(prior.length - 1) :], (z, placed)]
         self._last_q = q

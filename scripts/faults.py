@@ -1,4 +1,4 @@
-"""The 8 faults issue 15 found no test caught, applied one at a time to a working copy of the
+"""Eight faults a review found no test caught, applied one at a time to a working copy of the
 package, with the reference tests run against each; every file is restored afterwards.
 
 Usage: python scripts/faults.py [fault ...]   (prints, per fault, the tests that fail)

@@ -78,7 +78,7 @@ SUBSETS = {
         "tests/test_properties.py",
         "tests/test_gradients.py",
         "tests/test_environment.py",  # relinearised e* rows (a nonlinear h)
-        "tests/test_via_points.py",  # via_points and positions_at_steps (issue 11)
+        "tests/test_via_points.py",  # via_points and positions_at_steps
     ],
     "engine": [
         "tests/test_engine.py",
@@ -95,7 +95,7 @@ SUBSETS = {
         "tests/test_evidence_terms.py",
         "tests/test_primitives.py",
         "tests/test_reference_eq14.py",
-        "tests/test_strategy_kept.py",  # kept == per-call off the default routes (issue 15)
+        "tests/test_strategy_kept.py",  # kept == per-call off the default routes
         "tests/test_strategy_tables.py",  # the tables' blocks, layouts and eviction
         "tests/test_strategy_search.py",  # the kept candidate search against per-call
     ],

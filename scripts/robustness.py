@@ -1,5 +1,5 @@
 """The robustness table: the auto noise levels against today's fixed defaults, on data we did
-not tune them on (issue 14, part 2).
+not tune them on.
 
 For an IP and an EaIP, on each row's data, the prediction error and the 95% band's coverage
 with ``noise_var="auto", env_noise_var="auto"`` (chosen at fit from the demonstrations) beside
@@ -42,7 +42,7 @@ from eaip_torch.experiment import evaluate, toy_experiment_data
 
 START, END = "<!-- robustness:start -->", "<!-- robustness:end -->"
 SETTINGS = {
-    "fixed": {"noise_var": 0.01, "env_noise_var": "loo"},  # the defaults before issue 14
+    "fixed": {"noise_var": 0.01, "env_noise_var": "loo"},  # the defaults before noise_var="auto"
     "auto": {"noise_var": "auto", "env_noise_var": "auto"},
     # opt-in (--shrinkage): the auto noise levels and cov_reg="auto", the shrinkage of Sigma
     "shrink": {"noise_var": "auto", "env_noise_var": "auto", "cov_reg": "auto"},

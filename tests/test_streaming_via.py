@@ -71,12 +71,17 @@ def test_vias_added_and_removed_between_frames(arm):
     _close(sp.predict(), plain.predict())
 
 
-def test_robot_state_is_the_executed_prefix(arm):
+@pytest.mark.parametrize("kappa", [None, 5.0])
+def test_robot_state_is_the_executed_prefix(arm, kappa):
     """The measured state sets the robot's start at frame 0 and is position evidence at each
-    later frame's placement: the same as conditioning a stream without it, started there."""
+    later frame's placement: the same as conditioning a stream without it, started there.
+    Also with the frames' residual AR(1) (``kappa``), whose whitening pairs each frame with the
+    previous one: the robot's rows are apart from it."""
     m, test, env = arm
     m = copy.deepcopy(m)
     m.from_present = False  # the evidence alone: the continuation is tested in test_present.py
+    if kappa is not None:
+        m.frame_correlation = kappa
     rd = [3, 4, 5, 6]
     sp = StreamingPredictor(m, env=env)
     assert sp.robot_dofs == rd

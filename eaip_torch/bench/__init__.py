@@ -1,4 +1,4 @@
-"""Real-time benchmark of eaip_torch against literal and third-party peers (issue 6).
+"""Real-time benchmark of eaip_torch against literal and third-party peers.
 
     python -m eaip_torch.bench            # full run (several minutes on a 2-core CPU)
     python -m eaip_torch.bench --quick    # every section, small sweeps: under a minute

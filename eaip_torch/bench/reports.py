@@ -65,7 +65,7 @@ def targets_table(single, default, rss):
     )
     sp = single["streaming"]["observe_predict_mean_std"]["median_s"]
     t.append(("— observe + predict (mean + std band) per frame, 1 thread", "(info)", _ms(sp), None))
-    from .via import target_rows  # issue 11: the robot's state and standing via-points
+    from .via import target_rows  # the robot's state and standing via-points
 
     t += target_rows(single)
     from .input_checks import target_rows as check_rows  # what checking the inputs costs

@@ -1,4 +1,4 @@
-"""Scaling: what fit and predict cost as the work grows (issue 10), one thread.
+"""Scaling: what fit and predict cost as the work grows, one thread.
 
 Three sweeps around the Baxter-size problem (S = 15 demonstrations, T = 300 frames, T' = 50
 observed, N = 13 DoFs of which 6 observed, M = 20, EaIP, default configuration):

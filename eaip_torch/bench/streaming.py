@@ -88,7 +88,7 @@ def run(ctx: dict) -> None:
             }
         )
     strm["growth"] = grow
-    from .via import streaming as via_streaming  # issue 11: via-points, the robot's state
+    from .via import streaming as via_streaming  # via-points, the robot's state
 
     strm["via"] = via_streaming(model, prob, reps * 3)
     res["streaming"] = strm

@@ -1,4 +1,4 @@
-"""Streaming with via-points and the robot's own state, timed at Baxter size (issue 11).
+"""Streaming with via-points and the robot's own state, timed at Baxter size.
 
 ``python -m eaip_torch.bench.via [--quick]`` prints the figures (one intra-op thread, as a
 controller runs); the full benchmark (``python -m eaip_torch.bench``) calls `streaming`

@@ -9,7 +9,7 @@ ships the files (later releases download them at first use, which fails offline)
 Two timings of the raw frames a model observes:
 
 * ``rate_hz=None`` (default): the 1000 samples subsampled by ``subsample`` (x4: 250 frames per
-  demonstration, whatever its duration), the setting of issue 14;
+  demonstration, whatever its duration), the resampled study;
 * ``rate_hz=r``: resampled at ``r`` Hz over each demonstration's own duration, as a camera
   would see it (real timing: a 3 s demonstration has half the frames of a 6 s one).
 
