@@ -65,7 +65,8 @@ def test_auto_chooses_kappa_with_sigma2_at_the_best_of_both_curves(auto_model):
     for name, value in (("noise_var", sel.noise_var), ("frame_correlation", sel.frame_correlation)):
         values, obj = sel.curves[name]
         assert bool(torch.isfinite(obj).all())
-        assert float(values[obj.argmax()]) == pytest.approx(value)
+        # the chosen value is a point of its grid: the same float
+        assert float(values[obj.argmax()]) == value
     # kappa = 1 (the paper's independent frames) is among the values tried, and scores no
     # better than the choice
     values, obj = sel.curves["frame_correlation"]
@@ -90,7 +91,7 @@ def test_kappa_is_saved_loaded_and_set(auto_model, toy, tmp_path):
     # a number set on a fitted model is what predicts next, and is saved
     back.frame_correlation = 3.0
     assert back.frame_correlation == 3.0 and back.config["frame_correlation"] == 3.0
-    assert back.prior.frame_rho == pytest.approx(0.5)  # (3 - 1) / (3 + 1)
+    assert back.prior.frame_rho == 0.5  # (3 - 1) / (3 + 1), exact in binary
     back.save(tmp_path / "b.pt")
     assert ep.EnvironmentAdaptiveIP.load(tmp_path / "b.pt").frame_correlation == 3.0
 

@@ -528,13 +528,16 @@ def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
     v = torch.randn(e.shape, dtype=e.dtype, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
         e0 = small_toy.test_env
+        # a step of 1e-2 (the heights are ~100 px): t* stays, and the mean is linear in e* there
         fd = (
-            m.predict(obs, env=e0 + 1e-4 * v).mean.sum()
-            - m.predict(obs, env=e0 - 1e-4 * v).mean.sum()
-        ) / 2e-4
-    # linear in e*: the difference's rounding only (measured 1.6e-8 relative)
+            m.predict(obs, env=e0 + 1e-2 * v).mean.sum()
+            - m.predict(obs, env=e0 - 1e-2 * v).mean.sum()
+        ) / 2e-2
+        same = m.predict(obs, env=e0 + 1e-2 * v).t_star
+    assert torch.equal(same, m.predict(obs, env=e0).t_star)
+    # linear in e* at a fixed t*: the difference's rounding only, eps terms / h
     terms = float(m.predict(obs, env=e0).mean.abs().sum())
-    assert float((e.grad * v).sum()) == pytest.approx(float(fd), rel=fd_tol(1e-4, terms, float(fd)))
+    assert float((e.grad * v).sum()) == pytest.approx(float(fd), rel=fd_tol(1e-2, terms, float(fd)))
     # a learned env noise set as the likelihood's buffer: its gradient is kept
     log_nv = m.env_likelihood.noise_var.detach().log().clone().requires_grad_()
     for b in (1, 3):

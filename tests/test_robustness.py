@@ -9,6 +9,7 @@ import math
 from pathlib import Path
 
 import pytest
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch.experiment import evaluate, toy_experiment_data
@@ -108,8 +109,10 @@ def test_one_cheap_row_for_real(rb):
     m.fit(data.train.demos, data.train.env, lengths=data.train.lengths)
     (direct,) = evaluate(m, data, [rb.TOY_OBSERVED])
     fixed = results[2]
-    assert fixed["error"] == pytest.approx(direct["dtw_mean"])
-    assert fixed["coverage95"] == pytest.approx(direct["coverage95"])
+    # the same model and arithmetic on the same data: the same numbers, to a mean's rounding
+    rel = tol(size=data.test.demos.shape[0] * data.test.demos.shape[1])
+    assert fixed["error"] == pytest.approx(direct["dtw_mean"], rel=rel)
+    assert fixed["coverage95"] == pytest.approx(direct["coverage95"], rel=rel)
     assert fixed["noise_var"] == 0.01
 
 

@@ -52,7 +52,8 @@ def test_tight_via_point_is_hit_and_the_band_shrinks(small_toy):
     again = float(_predict(m, small_toy).mean[step, 1])
     assert float(pred.mean[step, 1]) == pytest.approx(again, abs=_atol(pred))
     assert abs(float(pred.mean[step, 1] - value)) > 10 * abs(float(out.mean[step, 1] - value))
-    # far from the via-point the band is (nearly) what it was
+    # far from the via-point the band is (nearly) what it was: a modelling claim, not rounding
+    # (the via-point's pull fades with distance along the trajectory; within 20% here)
     assert float(out.std[5, 1]) == pytest.approx(float(pred.std[5, 1]), rel=0.2)
 
 
