@@ -19,7 +19,7 @@ from .gaussian import (
     condition_latent,
     log_marginal_likelihood,
 )
-from .mixture import MixtureIP, MixturePrediction
+from .mixture import MixtureIP, MixturePrediction, MixtureStream
 from .phase import PhaseEstimate, dtw_distance, estimate_phase
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
 from .streaming import StreamingPredictor
@@ -37,6 +37,7 @@ __all__ = [
     "MLPEnvironmentLikelihood",
     "MixtureIP",
     "MixturePrediction",
+    "MixtureStream",
     "PhaseEstimate",
     "Prediction",
     "StreamingPredictor",

@@ -49,6 +49,16 @@ evidences are made densities of the same data in original units: minus T' sum lo
 observed DoFs (and minus sum log scale of e*), the Jacobian of the standardisation. The
 position-space observation model only (``obs_space="position"``, the default): in forcing space
 the scored values are derivatives rescaled by each component's own t*, not the same data.
+
+**Streaming.** [`MixtureStream`][eaip_torch.mixture.MixtureStream] runs one
+[`StreamingPredictor`][eaip_torch.streaming.StreamingPredictor] per component and keeps, beside
+each, the information of the frames so far at independent frames (kappa = 1, as above), each
+frame's rows formed once, at the placement that component's stream gave it. The
+responsibilities after every frame are the softmax of log w_k plus that evidence (and e*'s, at
+the prior mean), in original units: the same formula as ``predict``, at the stream's placements
+(frame 0 on the reference's first frame, frame k on the end of the incremental DTW match of
+frames 0 ... k, never moved) where ``predict`` spreads the frames evenly over 1 ... t* of its
+final phase search. The two agree wherever the placements do.
 """
 
 from __future__ import annotations
@@ -62,11 +72,13 @@ import torch
 
 from . import conditioning as cond
 from . import engine
+from . import evidence as ev
 from ._checks import as_tensor, build_checked, check_finite, check_int, read_model_file
 from ._io import write_atomic
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
+from .streaming import StreamingPredictor
 
-__all__ = ["MixtureIP", "MixturePrediction"]
+__all__ = ["MixtureIP", "MixturePrediction", "MixtureStream"]
 
 FORMAT = "eaip_torch.mixture/1"
 MODELS = {"ip": InteractionPrimitive, "eaip": EnvironmentAdaptiveIP}
@@ -661,6 +673,150 @@ class MixtureIP:
                 out[key] = comps[0][key]
         out["noise_selection"] = None
         return out
+
+
+# --- streaming ----------------------------------------------------------------------------------
+class MixtureStream:
+    """The responsibilities of a [`MixtureIP`][eaip_torch.mixture.MixtureIP]'s components, and
+    each component's prediction, from a stream of frames of the partner's DoFs, one frame at a
+    time (see the module docstring).
+
+    Args:
+        mixture: a fitted MixtureIP.
+        env, start, robot_dofs, robot_noise_var: as for
+            [`StreamingPredictor`][eaip_torch.streaming.StreamingPredictor], given to every
+            component's stream.
+
+    Per frame, [`observe`][eaip_torch.mixture.MixtureStream.observe] costs K times a
+    stream's observe plus O(K n r^2) for the evidence, and reading ``responsibilities``
+    O(K r^3) once per frame. The stream uses the mixture's components as they were at
+    construction or the last [`reset`][eaip_torch.mixture.MixtureStream.reset]. Standing
+    via-points are not streamed: condition a prediction instead
+    ([`MixturePrediction.condition`][eaip_torch.mixture.MixturePrediction.condition]).
+    """
+
+    def __init__(
+        self,
+        mixture: MixtureIP,
+        env=None,
+        start=None,
+        robot_dofs=None,
+        robot_noise_var: float | None = None,
+    ) -> None:
+        if not isinstance(mixture, MixtureIP):
+            raise TypeError(f"mixture must be a MixtureIP, got {type(mixture).__name__}")
+        mixture._require_fitted()
+        self.mixture = mixture
+        self._args = (env, start, robot_dofs, robot_noise_var)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every frame: the next frame starts a new movement, on the mixture's current
+        components and weights."""
+        mix = self.mixture
+        mix._require_fitted()
+        env = self._args[0]
+        self.streams = [StreamingPredictor(c, *self._args) for c in mix.components]
+        self._log_w = torch.log(mix.weights).to(self.streams[0].prior.loc.dtype)
+        self.skills = mix.skills
+        self._base = []  # per component: e*'s information (at the prior mean) or None
+        self._log_scale = []  # per component: (sum log obs_scale, sum log env_scale)
+        for st in self.streams:
+            prior = st.prior
+            env_info, env_jac = None, 0.0
+            if prior.uses_env:
+                env_info = ev.environment(prior, prior.check_env(env, 1))
+                env_jac = torch.log(prior.env_scale).sum()
+            self._base.append(env_info)
+            self._log_scale.append((torch.log(prior.obs_scale).sum(), env_jac))
+        self._frames = [None] * len(self.streams)  # the frames' Information at kappa = 1
+        self._first = [None] * len(self.streams)  # each component's standardised first frame
+        self._placements: list[list[int]] = [[] for _ in self.streams]
+        self._n = 0
+        self._resp = None
+        self._cached = None
+
+    @property
+    def n_frames(self) -> int:
+        """Frames observed since construction or the last reset."""
+        return self._n
+
+    @property
+    def placements(self) -> list[list[int]]:
+        """Per component, the reference index (0 ... T-1) at which its stream placed each
+        frame so far."""
+        return [list(p) for p in self._placements]
+
+    def observe(self, frame, robot=None) -> MixtureStream:
+        """Ingest one frame (n,) of the observed DoFs in original units (and the robot's
+        measured state, as for
+        [`StreamingPredictor.observe`][eaip_torch.streaming.StreamingPredictor.observe]) into
+        every component's stream; returns ``self``. A bad input raises before any component
+        has taken the frame: the stream is unchanged."""
+        # every component's checks first (their plausible ranges differ), so that a frame
+        # one of them refuses is taken by none
+        for st in self.streams:
+            st._check_frame(frame)
+            if robot is not None:
+                st._check_robot(robot)
+        for k, st in enumerate(self.streams):
+            st.observe(frame, robot)
+            prior = st.prior
+            y = as_tensor(frame, "frame", dtype=prior.loc.dtype)
+            z = (y - prior.obs_loc) / prior.obs_scale
+            if self._n == 0:
+                self._first[k] = z
+            placed = st.last_placement
+            rows, resid, noise = prior.position_rows_at_frame(z, placed, self._first[k])
+            info = ev.information(rows, resid, noise)
+            self._frames[k] = info if self._frames[k] is None else self._frames[k] + info
+            self._placements[k].append(placed)
+        self._n += 1
+        self._resp, self._cached = None, None
+        return self
+
+    def _require_frame(self, what: str) -> None:
+        if self._n == 0:
+            raise RuntimeError(f"MixtureStream.{what} needs a frame first: call observe()")
+
+    @property
+    def log_evidence(self) -> torch.Tensor:
+        """(K,) each component's log evidence of the frames so far (and e*) at its stream's
+        placements, at independent frames, in original units."""
+        self._require_frame("log_evidence")
+        if self._resp is None:
+            out = []
+            for info, env_info, (obs_ls, env_ls) in zip(
+                self._frames, self._base, self._log_scale, strict=True
+            ):
+                ll = ev.log_evidence(info + env_info)[0]
+                out.append(ll - self._n * obs_ls - env_ls)
+            logev = torch.stack(out)
+            self._resp = (logev, torch.softmax(self._log_w + logev, -1))
+        return self._resp[0]
+
+    @property
+    def responsibilities(self) -> torch.Tensor:
+        """(K,) p(skill k | the frames so far): softmax(log w_k + ``log_evidence``)."""
+        self.log_evidence  # noqa: B018 (forms both)
+        return self._resp[1]
+
+    @property
+    def skill(self) -> torch.Tensor:
+        """The most likely component so far (0-dim long)."""
+        return self.responsibilities.argmax(-1)
+
+    def predict(self) -> MixturePrediction:
+        """Every component's streamed prediction and the responsibilities so far, as a
+        [`MixturePrediction`][eaip_torch.mixture.MixturePrediction]. Repeated calls without a
+        new frame return the same object."""
+        self._require_frame("predict")
+        if self._cached is None:
+            preds = tuple(st.predict() for st in self.streams)
+            self._cached = MixturePrediction(
+                preds, self.responsibilities, self.log_evidence, self.skills, self._log_w
+            )
+        return self._cached
 
 
 def _groups(labels: torch.Tensor, k: int) -> list[list[int]]:

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from eaip_torch import EnvironmentAdaptiveIP, InteractionPrimitive, MixtureIP
+from eaip_torch import EnvironmentAdaptiveIP, InteractionPrimitive, MixtureIP, MixtureStream
 from eaip_torch.engine import log_evidence_at
 from eaip_torch.gaussian import latent_factor
 
@@ -230,3 +230,89 @@ def test_eaip_components_take_e(two_skills):
     with pytest.warns(UserWarning, match="env"):
         pred = mix.predict(two_skills[2, :12, :2], env=torch.tensor([1.0], dtype=torch.float64))
     assert int(pred.skill) == 0 and float(pred.responsibilities[0]) > 0.99
+
+
+def _log_evidence_dense(comp, frames, placements) -> torch.Tensor:
+    """log p(frames) of one component at independent frames placed at ``placements``, in
+    original units: the dense Gaussian of the rows, minus the standardisation's Jacobian."""
+    prior = comp.prior
+    z, _ = comp.standardise_observed(frames[None])
+    idx = torch.tensor([placements], dtype=z.dtype)
+    rows, resid, noise = prior.replace(frame_correlation=1.0).position_rows(z, idx, z[:, 0])
+    rows, resid = rows[0], resid[0]
+    cov = rows @ rows.T + noise * torch.eye(rows.shape[0], dtype=rows.dtype)
+    mvn = torch.distributions.MultivariateNormal(torch.zeros_like(resid), cov)
+    return mvn.log_prob(resid) - frames.shape[0] * torch.log(prior.obs_scale).sum()
+
+
+def test_stream_responsibilities_are_predicts_where_the_placements_match(mixture):
+    n = 15
+    for k, comp in enumerate(mixture.components):
+        # the component's own mean movement at the demonstrations' pace: its stream's DTW
+        # places frame i on reference frame i, as predict with t* = n spreads them
+        frames = (comp.reference * comp.scale + comp.loc)[:n, :2]
+        stream = MixtureStream(mixture)
+        for f in frames:
+            stream.observe(f)
+            r = stream.responsibilities
+            assert r.shape == (2,) and abs(float(r.sum()) - 1) < 100 * 2 * EPS
+        assert stream.placements[k] == list(range(n))
+        pred = mixture.predict(frames, t_star=torch.tensor(n))
+        got, want = stream.log_evidence[k], pred.log_evidence[k]
+        # the same Woodbury evidence, its n x 2 rows' information summed frame by frame
+        # instead of at once: rounding of m eps relative per entry, amplified by the
+        # conditioning of I + Lambda (~ m / noise_var); 100 times over
+        m = 2 * n
+        tol = 100 * m * EPS / SETTINGS["noise_var"] * (abs(float(want)) + 1)
+        assert abs(float(got - want)) < tol
+        # the other component's stream places the frames by its own DTW, not predict's
+        # spread: its evidence is the dense Gaussian at those placements
+        other = 1 - k
+        dense = _log_evidence_dense(mixture.components[other], frames, stream.placements[other])
+        assert abs(float(stream.log_evidence[other] - dense)) < 100 * m * EPS / SETTINGS[
+            "noise_var"
+        ] * (abs(float(dense)) + 1)
+        logits = [want, dense] if k == 0 else [dense, want]
+        want_r = torch.softmax(torch.log(mixture.weights) + torch.stack(logits), -1)
+        # a softmax moves by at most a quarter of its logits' change
+        assert torch.allclose(stream.responsibilities, want_r, rtol=0, atol=tol)
+        assert int(stream.skill) == int(pred.skill) == k
+
+
+def test_stream_responsibilities_move_to_the_observed_skill():
+    gen = torch.Generator().manual_seed(11)
+    demos = torch.cat([_skill(1.0, 6, gen), _skill(-1.0, 6, gen)])
+    mix = MixtureIP([0, 1], **SETTINGS).fit(demos)
+    for sign, right in ((1.0, 0), (-1.0, 1)):
+        demo = _skill(sign, 1, gen)[0]
+        stream = MixtureStream(mix)
+        trace = []
+        for f in demo[:20, :2]:
+            trace.append(float(stream.observe(f).responsibilities[right]))
+        # both skills start at rest at the same place: the first frame cannot tell them apart
+        assert 0.1 < trace[0] < 0.9
+        # y bends up or down within the first frames; from the 4th on the skill is known
+        assert min(trace[3:]) > 0.99
+        pred = stream.predict()
+        assert int(pred.skill) == right and pred.mean.shape == (T, 3)
+        assert pred is stream.predict()  # no new frame, the same object
+        # the robot's DoF follows the recognised skill (goal sign + 0.5)
+        assert abs(float(pred.mean[-1, 2]) - (sign + 0.5)) < 0.1
+
+
+def test_stream_refuses_bad_input_unchanged(mixture, two_skills):
+    stream = MixtureStream(mixture)
+    with pytest.raises(RuntimeError, match="frame first"):
+        stream.responsibilities  # noqa: B018
+    stream.observe(two_skills[0, 0, :2])
+    before = stream.responsibilities.clone()
+    with pytest.raises(ValueError, match="frame must have shape"):
+        stream.observe(two_skills[0, 1])
+    with pytest.raises(ValueError, match="NaN"):
+        stream.observe(torch.tensor([math.nan, 0.0], dtype=torch.float64))
+    assert stream.n_frames == 1 and all(s.n_frames == 1 for s in stream.streams)
+    assert torch.equal(stream.responsibilities, before)
+    with pytest.raises(TypeError, match="mixture must be a MixtureIP"):
+        MixtureStream(mixture.components[0])
+    stream.reset()
+    assert stream.n_frames == 0 and stream.placements == [[], []]
