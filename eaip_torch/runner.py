@@ -573,6 +573,11 @@ def write_figures(model, data, cfg, out: Path) -> None:
     vias = check_via_points(cfg.eval, data, model)
     if vias:
         plotting.via_points_plot(model, data, out / "via_points.png", cfg.eval.main_length, vias)
+    if type(model).__name__ == "MixtureIP":
+        from eaip_torch.mixture import plot_responsibilities
+
+        frames, env, titles = _first_test_frames(model, data, cfg)
+        plot_responsibilities(model, frames, out / "responsibilities.png", env, titles)
     if data.name != "toy":
         return
     plotting.fig2_data(data, out / "fig2_data.png")
@@ -581,3 +586,13 @@ def write_figures(model, data, cfg, out: Path) -> None:
         plotting.fig3_generalisation(
             model, data, out / "fig3_generalisation.png", cfg.eval.main_length, seed=int(cfg.seed)
         )
+
+
+def _first_test_frames(model, data, cfg, samples=(0, 5, 10)):
+    """(frames, env, titles) of a few test movements' first ``eval.main_length`` frames."""
+    n = cfg.eval.main_length
+    obs, _ = data.test.observe(n, data.observed_dofs)
+    picked = [s for s in samples if s < obs.shape[0]] or [0]
+    env = data.test.env[picked] if model.uses_env else None
+    titles = [f"test {s} ({data.test.labels[s]}), first {n} frames" for s in picked]
+    return obs[picked], env, titles

@@ -11,6 +11,7 @@ import torch
 from eaip_torch import EnvironmentAdaptiveIP, InteractionPrimitive, MixtureIP, MixtureStream
 from eaip_torch.engine import log_evidence_at
 from eaip_torch.gaussian import latent_factor
+from eaip_torch.mixture import plot_responsibilities, responsibility_trace
 
 T = 60
 SETTINGS = {"n_basis": 8, "noise_var": 1e-3}
@@ -316,3 +317,19 @@ def test_stream_refuses_bad_input_unchanged(mixture, two_skills):
         MixtureStream(mixture.components[0])
     stream.reset()
     assert stream.n_frames == 0 and stream.placements == [[], []]
+
+
+def test_trace_and_figure_of_the_responsibilities(mixture, two_skills, tmp_path):
+    frames = two_skills[[0, 7], :10, :2]
+    trace = responsibility_trace(mixture, frames)
+    assert trace.shape == (2, 10, 2)
+    stream = MixtureStream(mixture)
+    for i, f in enumerate(frames[1]):
+        assert torch.equal(stream.observe(f).responsibilities, trace[1, i])
+    assert torch.equal(responsibility_trace(mixture, frames[1]), trace[1])
+    path = plot_responsibilities(mixture, frames, tmp_path / "r.png", titles=["up", "down"])
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="titles"):
+        plot_responsibilities(mixture, frames, tmp_path / "r.png", titles=["up"])
+    with pytest.raises(ValueError, match="frames must have shape"):
+        responsibility_trace(mixture, frames[0, 0])
