@@ -82,7 +82,6 @@ __all__ = [
     "MixtureIP",
     "MixturePrediction",
     "MixtureStream",
-    "plot_responsibilities",
     "responsibility_trace",
 ]
 
@@ -850,43 +849,6 @@ def responsibility_trace(mixture: MixtureIP, frames, env=None) -> torch.Tensor:
         out.append(torch.stack([stream.observe(f).responsibilities for f in movement]))
     out = torch.stack(out)
     return out[0] if single else out
-
-
-def plot_responsibilities(mixture: MixtureIP, frames, path, env=None, titles=None, suptitle=None):
-    """A figure of the responsibilities after each observed frame
-    ([`responsibility_trace`][eaip_torch.mixture.responsibility_trace]), one panel per
-    movement of ``frames`` (B, T', n), one line per component (named by its skill), written
-    to ``path`` (PNG); ``titles``: one per movement. Returns the path."""
-    from . import plotting
-
-    trace = responsibility_trace(mixture, frames, env)
-    trace = trace[None] if trace.dim() == 2 else trace
-    b, n_obs, k = trace.shape
-    if titles is not None and len(titles) != b:
-        raise ValueError(f"titles must name the {b} movements, got {len(titles)}")
-    plt = plotting._plt()
-    cols = min(b, 3)
-    rows = -(-b // cols)
-    fig, axes = plt.subplots(
-        rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False, layout="constrained"
-    )
-    for ax in axes.flat[b:]:
-        ax.set_visible(False)
-    frame_no = torch.arange(1, n_obs + 1)
-    for i, ax in enumerate(axes.flat[:b]):
-        for j in range(k):
-            ax.plot(
-                frame_no, trace[i, :, j], color=f"C{j}", lw=1.5, label=f"skill {mixture.skills[j]}"
-            )
-        ax.set(xlabel="frames observed", ylabel="responsibility", ylim=(-0.03, 1.03))
-        ax.set_title(titles[i] if titles is not None else f"movement {i}", fontsize=9)
-        ax.grid(alpha=0.3)
-    axes.flat[0].legend(fontsize=7)
-    fig.suptitle(
-        suptitle or f"MixtureIP, K = {k}: p(skill | the frames so far), streamed frame by frame",
-        fontsize=9,
-    )
-    return plotting._save(fig, path)
 
 
 def _groups(labels: torch.Tensor, k: int) -> list[list[int]]:

@@ -574,7 +574,7 @@ def write_figures(model, data, cfg, out: Path) -> None:
     if vias:
         plotting.via_points_plot(model, data, out / "via_points.png", cfg.eval.main_length, vias)
     if type(model).__name__ == "MixtureIP":
-        from eaip_torch.mixture import plot_responsibilities
+        from eaip_torch.plotting import plot_responsibilities
 
         frames, env, titles = _first_test_frames(model, data, cfg)
         plot_responsibilities(model, frames, out / "responsibilities.png", env, titles)

@@ -11,7 +11,8 @@ import torch
 from eaip_torch import EnvironmentAdaptiveIP, InteractionPrimitive, MixtureIP, MixtureStream
 from eaip_torch.engine import log_evidence_at
 from eaip_torch.gaussian import latent_factor
-from eaip_torch.mixture import plot_responsibilities, responsibility_trace
+from eaip_torch.mixture import responsibility_trace
+from eaip_torch.plotting import plot_responsibilities
 
 T = 60
 SETTINGS = {"n_basis": 8, "noise_var": 1e-3}
