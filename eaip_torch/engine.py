@@ -191,28 +191,18 @@ class FittedPrior:
         return int(self.theta_factor.shape[-1])
 
     @property
-    def frames_noise_var(self) -> float:
-        """The noise variance of the observed frames' whitened rows: sigma^2 (``noise_var``,
-        one frame's, which the band adds too)."""
-        return self.noise_var
-
-    @property
     def frame_rho(self) -> float:
         """The lag-one correlation rho = (kappa - 1) / (kappa + 1) of the frames' residual
         between consecutive observed frames, kappa = ``frame_correlation``: an AR(1)
         residual of stationary variance sigma^2, whose n frames inform a constant deviation
         as n / kappa independent ones would (for n >> kappa) and its changes in full. 0 for
         kappa = 1: eq 10's independent frames."""
-        k = float(self.frame_correlation)
-        return (k - 1.0) / (k + 1.0)
+        return ev.ar1_rho(self.frame_correlation)
 
     def frames_logdet(self, n_obs: int, n: int) -> float:
         """log det of the AR(1) correlation of T' = ``n_obs`` frames of n DoFs, which the
         whitened rows' sigma^2 I leaves out: (T' - 1) n log(1 - rho^2) (0 for rho = 0)."""
-        rho = self.frame_rho
-        if rho == 0.0 or n_obs < 2:
-            return 0.0
-        return (n_obs - 1) * n * math.log1p(-rho * rho)
+        return ev.ar1_logdet(self.frame_rho, n_obs, n)
 
     @property
     def noise_key(self) -> tuple:
@@ -256,9 +246,7 @@ class FittedPrior:
 
     def position_noise(self, dtype=None, device=None) -> torch.Tensor:
         """The position rows' noise: one 0-dim variance shared by every row."""
-        return torch.as_tensor(
-            self.frames_noise_var, dtype=dtype or self.reference.dtype, device=device
-        )
+        return torch.as_tensor(self.noise_var, dtype=dtype or self.reference.dtype, device=device)
 
     def position_rows(self, observed: torch.Tensor, idx: torch.Tensor, y0: torch.Tensor):
         """Position-space rows of standardised frames ``observed`` (..., K, n) placed at
@@ -307,7 +295,7 @@ class FittedPrior:
         rows = _lerp_rows(self.frc_F[od], idx)
         mu = _lerp_rows(self.frc_mu[od], idx)
         resid = fstar - mu
-        noise = self.frames_noise_var * self.forcing_scale[od] ** 2
+        noise = self.noise_var * self.forcing_scale[od] ** 2
         r = rows.shape[-1]
         rho = self.frame_rho  # the frames' AR(1) whitening (see position_rows)
         rows, resid = ev.whiten_frames(rows, rho, -3), ev.whiten_frames(resid, rho, -2)
@@ -361,8 +349,8 @@ class FittedPrior:
         kk = rows.shape[0]
         resid = ev.whiten_frames(observed - prior - p0 * observed[:, :1], self.frame_rho, 1)
         resid = resid.reshape(kk, 1, -1)  # (kk, 1, T' n), whitened as the rows are
-        eta = torch.bmm(resid, rows).reshape(1, kk, -1) / self.frames_noise_var
-        quad = torch.linalg.vecdot(resid, resid).reshape(1, kk) / self.frames_noise_var
+        eta = torch.bmm(resid, rows).reshape(1, kk, -1) / self.noise_var
+        quad = torch.linalg.vecdot(resid, resid).reshape(1, kk) / self.noise_var
         return eta, quad
 
     def position_information_one(self, observed: torch.Tensor, cand: torch.Tensor, place):
@@ -385,8 +373,8 @@ class FittedPrior:
         hi = frac * resid
         w.scatter_add_(1, at_lo, resid - hi)
         w.scatter_add_(1, at_hi, hi)
-        eta = (w.reshape(kk, span * n) @ tab[:span].reshape(span * n, r)) / self.frames_noise_var
-        quad = white.square().sum((-1, -2)) / self.frames_noise_var
+        eta = (w.reshape(kk, span * n) @ tab[:span].reshape(span * n, r)) / self.noise_var
+        quad = white.square().sum((-1, -2)) / self.noise_var
         return eta[None], quad[None]
 
     def batch_maps(self, n_obs: int, uniq: torch.Tensor, place) -> torch.Tensor:
@@ -445,7 +433,7 @@ class FittedPrior:
         b, kk = cand.shape
         _, n_obs, n = observed.shape
         m = n_obs * n
-        noise = self.frames_noise_var
+        noise = self.noise_var
         y0 = observed[:, 0]
         ones = torch.ones((b, 1), dtype=observed.dtype, device=observed.device)
         y0_sq = y0.square().sum(-1, keepdim=True)

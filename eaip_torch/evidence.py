@@ -36,6 +36,22 @@ import torch
 from .present import rows_at as continued_rows
 
 
+def ar1_rho(kappa) -> float:
+    """The lag-one correlation rho = (kappa - 1) / (kappa + 1) of an AR(1) residual across
+    frames whose steady part kappa consecutive frames inform as one independent frame would
+    (the effective sample size of a mean: n (1 - rho) / (1 + rho) = n / kappa)."""
+    k = float(kappa)
+    return (k - 1.0) / (k + 1.0)
+
+
+def ar1_logdet(rho: float, n_obs: int, n: int) -> float:
+    """log det of the AR(1) correlation (rho^|i - j|) of ``n_obs`` frames of ``n`` independent
+    DoFs: (n_obs - 1) n log(1 - rho^2), which `whiten_frames`'s unit-variance rows leave out."""
+    if rho == 0.0 or n_obs < 2:
+        return 0.0
+    return (n_obs - 1) * n * math.log1p(-rho * rho)
+
+
 def whiten_frames(x: torch.Tensor, rho: float, dim: int) -> torch.Tensor:
     """The frames' residual as AR(1) innovations, along the frames axis ``dim`` of ``x``:
     out_0 = x_0, out_k = (x_k - rho x_(k-1)) / sqrt(1 - rho^2). For a residual e that is

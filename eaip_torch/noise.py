@@ -300,35 +300,30 @@ class _Prefix:
     unit-noise Information under the frames' correlation kappa (`FittedPrior.position_rows`),
     so that kappa is searched without placing the frames again."""
 
-    def __init__(self, prior, obs, t_star, rows=None):
-        if rows is None:
-            if prior.frame_rho != 0.0:
-                raise ValueError("the held-out prefix is formed at independent frames")
-            if prior.obs_space == "position":
-                idx = prior.placement_indices(obs.shape[-2], t_star)
-                rows = prior.position_rows(obs, idx, obs[..., 0, :])
-            else:
-                rows = prior.forcing_rows(obs, t_star)
-        self.rows, self.resid, self.noise = rows
+    def __init__(self, prior, obs, t_star):
+        # the fold priors are built at kappa = 1 (FittedPrior.position_rows: W the identity)
+        if prior.obs_space == "position":
+            idx = prior.placement_indices(obs.shape[-2], t_star)
+            self.rows, self.resid, self.noise = prior.position_rows(obs, idx, obs[..., 0, :])
+        else:
+            self.rows, self.resid, self.noise = prior.forcing_rows(obs, t_star)
         self.n_obs, self.n = obs.shape[-2], obs.shape[-1]
-        self._obs_shape = obs.shape
 
     def select(self, sel) -> _Prefix:
-        shape = (*self.rows[sel].shape[:1], self.n_obs, self.n)
         out = _Prefix.__new__(_Prefix)
         out.rows, out.resid, out.noise = self.rows[sel], self.resid[sel], self.noise
-        out.n_obs, out.n, out._obs_shape = self.n_obs, self.n, shape
+        out.n_obs, out.n = self.n_obs, self.n
         return out
 
     def info(self, kappa: float) -> ev.Information:
-        rho = (kappa - 1.0) / (kappa + 1.0)
+        rho = ev.ar1_rho(kappa)
         b, r = self.rows.shape[0], self.rows.shape[-1]
         rows = ev.whiten_frames(self.rows.reshape(b, self.n_obs, self.n, r), rho, 1)
         resid = ev.whiten_frames(self.resid.reshape(b, self.n_obs, self.n), rho, 1)
         info = ev.information(rows.reshape(b, -1, r), resid.reshape(b, -1), self.noise)
-        if rho == 0.0:
+        extra = ev.ar1_logdet(rho, self.n_obs, self.n)
+        if extra == 0.0:
             return info
-        extra = (self.n_obs - 1) * self.n * math.log1p(-rho * rho)
         return ev.Information(info.lam, info.eta, info.quad, info.logdet + extra, info.m)
 
 
@@ -467,11 +462,6 @@ class _Objective:
 
         return f
 
-    def over_correlation(self, se2: float, s2: float):
-        """The objective as a function of kappa (G,), at sigma^2 = s2 and sigma_e^2 = se2."""
-        pairs = self.over_pairs(se2)
-        return lambda k: pairs(torch.full_like(k, s2), k)
-
     def over_env(self, s2: float, kappa: float = 1.0):
         """The objective as a function of sigma_e^2 (G,), at sigma^2 = s2 and kappa."""
         scans = [
@@ -561,12 +551,16 @@ def select_noise(
         noise_var, env_noise_var, frame_correlation: the values used where not searched (and
             the starts of those searched: the held-out phases are placed under them).
         search_correlation: also search kappa (``frame_correlation``), jointly with sigma^2
-            where that is searched too.
+            (with ``search_noise`` only: a fixed sigma^2 keeps its kappa).
         with_score: also give the objective at the values kept (``NoiseSelection.score``), searched
             or not: what ``cov_reg="auto"`` compares its fold priors by.
         phases: a dict that keeps the held-out phases found, per fold, between calls (see
             `_unit_terms`); None finds them anew.
     """
+    if search_correlation and not search_noise:
+        raise ValueError(
+            "search_correlation: kappa is searched jointly with sigma^2 (search_noise=True)"
+        )
     t0 = time.perf_counter()
     s = z.shape[0]
     if s < MIN_DEMOS:  # a fold of one demonstration has no spread: nothing to score
@@ -633,9 +627,6 @@ def select_noise(
         elif search_noise:
             s2, g, c = _search(obj.over_noise(se2, kappa), *NOISE_RANGE)
             curves["noise_var"] = (g, c)
-        elif search_correlation:
-            kappa, g, c = _search(obj.over_correlation(se2, s2), *CORRELATION_RANGE)
-            curves["frame_correlation"] = (g, c)
 
     frames_search()
     if search_env and ez is not None:

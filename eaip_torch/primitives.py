@@ -1195,7 +1195,9 @@ class InteractionPrimitive(ResizableBuffers):
             part = dict(fitted)
             part.update(self._prior_moments(theta[keep], z[keep], v0[keep], cov_reg))
             kw = self._prior_kwargs(part, self._fold_env(env_part, theta, keep))
-            kw.update(noise_var=1.0, strategy=PerCall())
+            # unit noise and independent frames: the search whitens the held-out prefixes at
+            # each kappa it scores (eaip_torch.noise), from rows formed once
+            kw.update(noise_var=1.0, frame_correlation=1.0, strategy=PerCall())
             if search_env:
                 kw["env_noise_override"] = torch.tensor(1.0, dtype=theta.dtype)
             return build_prior(**kw)

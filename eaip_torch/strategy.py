@@ -150,7 +150,7 @@ class PerCall:
         return None
 
     def chosen_lam(self, prior, n_obs, t_star):
-        return prior.position_grams(n_obs, t_star) / prior.frames_noise_var
+        return prior.position_grams(n_obs, t_star) / prior.noise_var
 
     # --- outputs ---------------------------------------------------------------------
     def std(self, prior, n_obs, token, t_star, chol, noise=True):
@@ -169,7 +169,7 @@ def _noise_logdet(prior, observed: torch.Tensor):
     n_obs, n = observed.shape[1], observed.shape[2]
     m = n_obs * n
     extra = prior.frames_logdet(n_obs, n)
-    noise = prior.frames_noise_var
+    noise = prior.noise_var
     if isinstance(noise, float):
         return m * math.log(noise) + extra
     return m * torch.log(torch.as_tensor(noise, dtype=observed.dtype)) + extra
@@ -480,7 +480,7 @@ class KeptTables(PerCall):
         c = cand.long().reshape(-1)
 
         def fill(values):
-            lam = self.grams(prior, n_obs, values) / prior.frames_noise_var
+            lam = self.grams(prior, n_obs, values) / prior.noise_var
             if e_lam is not None:
                 lam = lam + e_lam
             ch = _latent_precision_cholesky(lam)
@@ -689,7 +689,7 @@ class KeptTables(PerCall):
         return self.candidate_chols(prior, n_obs, t_star, e_lam, token)[0]
 
     def chosen_lam(self, prior, n_obs, t_star):
-        return self.grams(prior, n_obs, t_star) / prior.frames_noise_var
+        return self.grams(prior, n_obs, t_star) / prior.noise_var
 
     # --- outputs ---------------------------------------------------------------------
     def std(self, prior, n_obs, token, t_star, chol, noise=True):

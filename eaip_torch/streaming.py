@@ -341,12 +341,11 @@ class StreamingPredictor:
         rho = prior.frame_rho
         if self._n and rho:
             # the frames' AR(1) whitening (FittedPrior.position_rows): this frame's innovation
-            # on the previous one, each at its own placement
+            # on the previous one, each at its own placement (the pair's second whitened row)
             prev_rows, prev_resid = self._frame_prev
-            s = (1.0 - rho * rho) ** -0.5
-            info = ev.information(
-                (frame_rows - rho * prev_rows) * s, (frame_resid - rho * prev_resid) * s, noise
-            )
+            rows_w = ev.whiten_frames(torch.stack([prev_rows, frame_rows]), rho, 0)[1]
+            resid_w = ev.whiten_frames(torch.stack([prev_resid, frame_resid]), rho, 0)[1]
+            info = ev.information(rows_w, resid_w, noise)
         else:
             info = ev.information(frame_rows, frame_resid, noise)
         lam, eta = self._lam + info.lam, self._eta + info.eta

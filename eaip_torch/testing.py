@@ -75,12 +75,12 @@ def _rounding(model, n_obs: int, pred) -> float:
     kappa(C) <= 1 + T' max_t |H_t F|^2 / sigma^2 + sum |J F|^2 / sigma_e^2. Times 100."""
     p = model.prior
     lik = model.env_likelihood
-    kappa = 1 + n_obs * float(p.pos_F[[0]].square().sum((0, 2)).max()) / p.frames_noise_var
+    kappa = 1 + n_obs * float(p.pos_F[[0]].square().sum((0, 2)).max()) / p.noise_var
     with torch.no_grad():
         _, jac = lik.linearize(p.theta_mean)
     kappa += float(((jac @ p.theta_factor).square().sum(-1) / lik.noise_var).sum())
     m = n_obs + lik.noise_var.numel() + p.rank
-    data = m**0.5 * (1 + float(p.reference.abs().max())) / p.frames_noise_var**0.5
+    data = m**0.5 * (1 + float(p.reference.abs().max())) / p.noise_var**0.5
     rows = float(p.mean_map[: p.rank].norm(dim=0).max())
     return 100 * EPS * m * kappa * (float(pred.latent_mean.norm()) + data) * rows
 

@@ -191,7 +191,7 @@ def _dense_information(prior, dmp, y, c):
     mean = torch.stack([h @ prior.theta_mean[d * p : (d + 1) * p] for d in dofs], 1)
     resid = y - mean - p0i[:, None] * y[0] - p1i[:, None] * prior.start_vel_mean[dofs]
     rows = rows.reshape(n_obs * n, -1)
-    noise = prior.frames_noise_var
+    noise = prior.noise_var
     return rows, rows.T @ resid.reshape(-1) / noise, float(resid.square().sum()) / noise
 
 
@@ -274,7 +274,7 @@ def test_the_batched_search_maps_give_each_item_its_dense_information(ip):
                 # quadratic form of order r, eps (T' n + r) cond(C^-1)
                 t_rows = tol(F64, size=n_obs * 2)
                 torch.testing.assert_close(eta[i, j], eta_d, rtol=0, atol=t_rows * scale)
-                yy = float(y[i].square().sum()) / prior.frames_noise_var
+                yy = float(y[i].square().sum()) / prior.noise_var
                 assert float(quad[i, j]) == pytest.approx(quad_d, rel=t_rows * max(1, yy / quad_d))
                 ea = eta_d + e_eta[i]
                 rel = tol(F64, size=n_obs * 2 + r, cond=c_inv[int(c)])
@@ -700,7 +700,7 @@ def test_a_still_observation_without_search_is_placed_on_the_first_frame(ip, sma
     z_mean, _, _, pe, _, _ = engine.predict(prior, z)
     assert pe.t_star.tolist() == [1]
     rows, eta, _ = _dense_information(prior, ip.dmp, z[0], 1.0)
-    c = torch.eye(prior.rank, dtype=torch.float64) + rows.T @ rows / prior.frames_noise_var
+    c = torch.eye(prior.rank, dtype=torch.float64) + rows.T @ rows / prior.noise_var
     want = torch.linalg.solve(c, eta)
     # the same solve of the same sums, eps (T' n + r) cond(C) (measured 0)
     atol = tol(F64, size=10 * 2 + prior.rank, cond=c) * float(want.abs().max())

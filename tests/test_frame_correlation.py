@@ -11,6 +11,7 @@ import torch
 from conftest import dense_eaip_evidence, eq14_tol, make_toy_data, module_scope, tol
 
 import eaip_torch as ep
+from eaip_torch import noise
 
 
 @pytest.fixture(scope=module_scope)
@@ -73,6 +74,28 @@ def test_auto_chooses_kappa_with_sigma2_at_the_best_of_both_curves(auto_model):
     assert float(values[0]) == 1.0 and float(obj[0]) <= float(obj.max())
 
 
+def test_a_fixed_kappa_scores_sigma2_as_the_search_at_that_kappa(toy):
+    """sigma^2 searched at a fixed kappa scores each sigma^2 as the joint search does at that
+    kappa: the held-out prefixes are whitened once, by the kappa scored. With DTW phases
+    alone (no evidence refinement) both place the held-out frames alike, so the two curves
+    agree on the grid points they share."""
+    kw = dict(phase_search="dtw", phase_refine=0.0)
+    joint = _fit(toy, **kw)
+    kappa = joint.frame_correlation
+    assert kappa > 1.0  # the joint search chose correlated frames here
+    fixed = _fit(toy, frame_correlation=kappa, **kw)
+    (v1, o1), (v2, o2) = (
+        joint.noise_selection.curves["noise_var"],
+        fixed.noise_selection.curves["noise_var"],
+    )
+    shared = [(a, b) for a, b in zip(v1.tolist(), o1.tolist()) if a in v2.tolist()]
+    assert len(shared) >= noise.GRID - 1
+    got = {a: b for a, b in zip(v2.tolist(), o2.tolist())}
+    # the same sums of the same terms: a mean of log densities, eps x its terms
+    for v, o in shared:
+        assert got[v] == pytest.approx(o, rel=tol(size=10**4), abs=tol(size=10**4))
+
+
 def test_kappa_is_saved_loaded_and_set(auto_model, toy, tmp_path):
     m = auto_model
     m.save(tmp_path / "m.pt")
@@ -99,7 +122,7 @@ def test_kappa_is_saved_loaded_and_set(auto_model, toy, tmp_path):
 def test_a_fixed_noise_var_keeps_independent_frames(toy):
     m = _fit(toy, noise_var=0.01)
     assert m.config["frame_correlation"] == "auto" and m.frame_correlation == 1.0
-    assert m.prior.frame_rho == 0.0 and m.prior.frames_noise_var == 0.01
+    assert m.prior.frame_rho == 0.0 and m.prior.noise_var == 0.01
 
 
 @pytest.mark.parametrize("bad", [0.5, 0.0, -3.0, 2e6, math.nan, math.inf, "often", True])

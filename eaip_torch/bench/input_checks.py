@@ -18,10 +18,7 @@ to (`interleaved`, one thread), and reported as its median over the call's media
 
 from __future__ import annotations
 
-import argparse
-import json
-
-from .problems import fit_model, interleaved, synthetic_problem
+from .problems import interleaved, run_section
 
 GOAL = 0.05  # the checks' share of a Baxter-size prediction
 
@@ -135,27 +132,7 @@ def print_figures(res: dict) -> None:
 
 
 def main(argv=None) -> int:
-    import torch
-
-    import eaip_torch as ep
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
-    ap.add_argument("--json", help="also write the figures to this file")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(1)
-    prob = synthetic_problem()
-    model = fit_model(prob, torch, ep)
-    print(
-        f"Baxter size: N={model.n_dofs} ({prob['n_human']} observed), T={model.length}, "
-        f"r={model.prior.rank}; torch {torch.__version__}, {torch.get_num_threads()} thread"
-    )
-    res = measure(model, prob, 200 if args.quick else 2000)
-    print_figures(res)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-    return 0
+    return run_section(__doc__, measure, print_figures, (200, 2000), argv)
 
 
 if __name__ == "__main__":

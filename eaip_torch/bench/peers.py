@@ -149,7 +149,7 @@ def literal_tables(model):
         "w_env": lik.weight.numpy(),
         "b_env": lik.bias.numpy(),
         # the frames condition at sigma^2 kappa (frame_correlation); the band adds sigma^2
-        "noise": model.prior.frames_noise_var,
+        "noise": model.prior.noise_var,
         "kappa": float(model.prior.frame_correlation),
         "band_noise": model.noise_var,
         # the fit's sigma_e^2 (what "auto" chose overrides the likelihood's)
@@ -179,7 +179,7 @@ def dense_observation(torch, model, z, idx):
 def _dense_frames_noise(torch, model, z):
     """The frames' noise covariance of standardised frames z (T', n), densely."""
     n = len(model.observed_dofs)
-    per_dof = torch.full((n,), model.prior.frames_noise_var, dtype=torch.float64)
+    per_dof = torch.full((n,), model.prior.noise_var, dtype=torch.float64)
     return frames_noise(torch, float(model.prior.frame_correlation), per_dof, z.shape[0])
 
 

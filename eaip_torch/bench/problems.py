@@ -136,3 +136,34 @@ class Checks:
             }
         )
         print(f"  check {'ok  ' if ok else 'FAIL'} {name}: {a} vs {b}")
+
+
+def run_section(doc: str, measure, print_figures, reps: tuple[int, int], argv=None) -> int:
+    """The command line of a benchmark section run alone: fit the Baxter-size model of
+    `synthetic_problem` (one thread), ``measure(model, prob, reps)`` with reps[0] under
+    ``--quick`` and reps[1] otherwise, ``print_figures`` of the result, and with ``--json``
+    the figures into that file."""
+    import argparse
+    import json
+
+    import torch
+
+    import eaip_torch as ep
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--json", help="also write the figures to this file")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    prob = synthetic_problem()
+    model = fit_model(prob, torch, ep)
+    print(
+        f"Baxter size: N={model.n_dofs} ({prob['n_human']} observed), T={model.length}, "
+        f"r={model.prior.rank}; torch {torch.__version__}, {torch.get_num_threads()} thread"
+    )
+    res = measure(model, prob, reps[0] if args.quick else reps[1])
+    print_figures(res)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return 0

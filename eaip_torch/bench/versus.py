@@ -112,7 +112,7 @@ def literal(ctx: dict) -> None:
             omega = np.vstack([omega, litf["w_env"]])
             ez = (env.numpy() - litf["env_loc"]) / litf["env_scale"]
             y = np.concatenate([y, ez - litf["b_env"]])
-            per_dof = frc.prior.frames_noise_var * fs[od] ** 2
+            per_dof = frc.prior.noise_var * fs[od] ** 2
             frames = frames_noise(np, float(frc.prior.frame_correlation), per_dof, n_obs)
             nz = _block_diag(frames, np.diag(litf["noise_env"]))
             return literal_condition(litf["mu"], litf["sigma"], omega, y, nz)

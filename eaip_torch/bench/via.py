@@ -19,10 +19,7 @@ its own stream fed the same frames):
 
 from __future__ import annotations
 
-import argparse
-import json
-
-from .problems import fit_model, interleaved, synthetic_problem
+from .problems import interleaved, run_section
 
 GOAL = 3e-4  # s: the per-frame target of the streaming update
 
@@ -88,7 +85,9 @@ def streaming(model, prob, reps: int) -> dict:
             change_sp.reset()
         if handle[0] is not None:
             change_sp.remove_via(handle[0])
-        step = 1 + (kc[0] * 7) % (model.length - 1)
+        step = 1 + (kc[0] * 7) % (model.length - 2)
+        if step == model.length // 2:  # not on a standing via-point: another value there
+            step += 1  # would contradict it (refused); 1 ... T - 2 avoids the goal's step
         handle[0] = change_sp.add_via(step, robot[i], dofs=robot_dofs)
         change_sp.observe(frames[i], robot=robot[i])
         kc[0] += 1
@@ -140,27 +139,7 @@ def print_figures(res: dict) -> None:
 
 
 def main(argv=None) -> int:
-    import torch
-
-    import eaip_torch as ep
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
-    ap.add_argument("--json", help="also write the figures to this file")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(1)
-    prob = synthetic_problem()
-    model = fit_model(prob, torch, ep)
-    print(
-        f"Baxter size: N={model.n_dofs} ({prob['n_human']} observed), T={model.length}, "
-        f"r={model.prior.rank}; torch {torch.__version__}, {torch.get_num_threads()} thread"
-    )
-    res = streaming(model, prob, 100 if args.quick else 1000)
-    print_figures(res)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-    return 0
+    return run_section(__doc__, streaming, print_figures, (100, 1000), argv)
 
 
 if __name__ == "__main__":
