@@ -141,6 +141,17 @@ class Prediction:
         return latent_factor(self._chol)  # (B, r, r)
 
     @property
+    def precision_condition(self) -> torch.Tensor:
+        """The 2-norm condition number (...,) of each prediction's latent posterior precision
+        (equally, of its covariance): how much a solve against it can amplify rounding. A
+        prediction's mean and band carry a relative rounding error of about
+        eps x r x ``precision_condition`` (r the latent size), which is how the package's own
+        tests derive their tolerances; a value near 1/eps (about 4.5e15 in float64) says the
+        observation pins a direction of theta as hard as the arithmetic allows."""
+        s = torch.linalg.svdvals(self._chol.detach())  # precision = L L^T: cond = (s_max/s_min)^2
+        return self._out((s[..., 0] / s[..., -1]).square())
+
+    @property
     def std(self) -> torch.Tensor:
         """Per-step predictive standard deviation (..., T, N): ``band(noise=True)``, the
         posterior spread of the rollout plus the observation noise in position units."""

@@ -437,3 +437,23 @@ def test_the_trajectory_band_of_a_batch_is_each_item_s(ip, obs, keep):
         for i in range(b):
             one = m.predict(eight[i]).band(noise=False)
             assert bool(((lat[i] ** 2 - one**2).abs() <= var_tol).all()), (b, i)
+
+
+def test_precision_condition_is_bounded_by_the_frames_and_grows_where_a_via_point_pins(ip, obs):
+    """The latent posterior precision C = I + sum_t (H_t F)^T (H_t F) / sigma^2 (eq 14 in the
+    latent z) has eigenvalues in [1, _kappa]: its condition number lies there, one per item of
+    a batch, a 0-d tensor for a single prediction. A via-point of noise 1e-12 adds a row of
+    weight ~ prior variance / 1e-12 of the scale: the condition grows by orders of magnitude."""
+    batched = ip.predict(obs)
+    cond = batched.precision_condition
+    assert cond.shape == (obs.shape[0],)
+    # rounding of the singular values: eps r of the largest, relative
+    slack = 1 + tol(size=ip.prior.rank)
+    assert bool((cond >= 1 / slack).all())
+    assert bool((cond <= _kappa(ip, obs.shape[1]) * slack).all())
+    one = ip.predict(obs[0])
+    assert one.precision_condition.shape == ()
+    pinned = one.condition([60], one.mean[60:61, 1:], noise_var=1e-12)
+    # the pinned row's weight is its prior variance over 1e-12 (measured 1.4e11 x the frames'
+    # condition); 1e6 leaves five orders of margin
+    assert float(pinned.precision_condition) > 1e6 * float(one.precision_condition)
