@@ -270,7 +270,7 @@ def estimate_phase(
     observed,
     reference,
     *,
-    alpha_x: float = float(torch.log(torch.tensor(100.0))),
+    alpha_x: float = math.log(100.0),
     tau: float = 1.0,
     features: str = "displacement",
     normalize: bool = True,
