@@ -4,7 +4,8 @@ random shapes and values given to fit, predict and conditioning give a correct a
 ValueError/TypeError.
 
 Derandomized, so CI sees the same examples every run; each property is bounded by
-``max_examples`` and a per-example deadline, the whole file takes a few tens of seconds.
+``max_examples`` and a per-example deadline (a hang detector); the whole file takes a few tens
+of seconds.
 """
 
 from __future__ import annotations
@@ -37,7 +38,10 @@ from eaip_torch.data import (
 FUZZ = settings(
     derandomize=True,
     max_examples=40,
-    deadline=2000,  # ms: a reader that hangs on a corruption fails here
+    # ms: a reader that hangs on a corruption fails here. A hang is unbounded, so the limit is
+    # set far above an example's time (about 0.1-1 s, 4 s on two cores at a load of 12), not near
+    # it: a speed limit would fail on a slow or busy machine and prove nothing of correctness
+    deadline=60_000,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
     database=None,
 )
