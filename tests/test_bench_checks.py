@@ -4,7 +4,7 @@ decide). At Baxter size: 6 partner + 7 robot DoFs, M = 20, S = 15, T = 300, 50 f
 import numpy as np
 import pytest
 import torch
-from conftest import condition_number, eq14_tol, tol
+from conftest import eq14_tol, tol
 
 import eaip_torch as ep
 from eaip_torch import engine
@@ -145,14 +145,14 @@ def test_batched_equals_one_at_a_time_and_kept_equals_per_call_at_baxter_size(ba
     def close(a, b):
         # one prediction formed two ways: sums over at most T N rows, solved with C = I +
         # Lambda (the factor b holds), eps T N cond(C) of the mean's and band's size
-        rel = tol(size=b.mean.shape[-2] * b.mean.shape[-1], cond=condition_number(b._chol) ** 2)
+        rel = tol(size=b.mean.shape[-2] * b.mean.shape[-1], cond=float(b.precision_condition.max()))
         torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=rel * float(b.mean.abs().max()))
         torch.testing.assert_close(a.std, b.std, rtol=0, atol=rel * float(b.std.abs().max()))
 
     for i in range(ob.shape[0]):
         one = model.predict(ob[i], eb[i])
         # the batch's item i, as close() (measured 1.1e-15 of their size, against 3.8e-9)
-        rel = tol(size=pb.mean.shape[-2] * pb.mean.shape[-1], cond=condition_number(one._chol) ** 2)
+        rel = tol(size=pb.mean.shape[-2] * pb.mean.shape[-1], cond=float(one.precision_condition.max()))
         torch.testing.assert_close(
             one.mean, pb.mean[i], rtol=0, atol=rel * float(one.mean.abs().max())
         )

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import condition_number, tol
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch import noise
@@ -68,7 +68,7 @@ def test_the_fitted_model_is_the_one_fixed_at_the_chosen_values(auto_fit):
     a, b = m.predict(obs), fixed.predict(obs)
     # the same factor and noise: eps T N cond(C) of the values (measured 0)
     n = b.mean.shape[-2] * b.mean.shape[-1]
-    rel = tol(torch.float64, size=n, cond=condition_number(b._chol) ** 2)
+    rel = tol(torch.float64, size=n, cond=float(b.precision_condition.max()))
     torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=rel * float(b.mean.abs().max()))
     torch.testing.assert_close(a.std, b.std, rtol=0, atol=rel * float(b.std.max()))
 

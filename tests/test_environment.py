@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import condition_number, module_scope, tol
+from conftest import module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch.data.toy_nonlinear import (
@@ -77,7 +77,7 @@ def _rel(p):
     """A prediction formed two ways, relative to its size: sums over at most T N rows solved
     with C = I + Lambda (p's factor), eps T N cond(C) with the margin."""
     n = p.mean.shape[-2] * p.mean.shape[-1]
-    return tol(torch.float64, size=n, cond=condition_number(p._chol) ** 2)
+    return tol(torch.float64, size=n, cond=float(p.precision_condition.max()))
 
 
 def _fit(data, **kw):

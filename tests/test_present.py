@@ -21,7 +21,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import condition_number, tol
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch.present import window
@@ -60,7 +60,7 @@ def test_a_known_phase_is_used_and_a_bad_one_refused(fitted):
     one = m.predict(obs, t_star=40).mean
     # batched and single products round differently: the latent solve (cond(C)) and ~T
     # steps of the rollout, at the trajectory's scale (measured 1.4e-16 of it)
-    atol = tol(size=m.length, cond=condition_number(pb._chol) ** 2) * float(one.abs().max())
+    atol = tol(size=m.length, cond=float(pb.precision_condition.max())) * float(one.abs().max())
     assert torch.allclose(pb.mean[0], one, rtol=0, atol=atol)
     for bad in (1, m.length + 1, 40.5, [40, 41, 42]):
         with pytest.raises(ValueError, match="t_star"):

@@ -5,7 +5,7 @@ import threading
 import numpy as np
 import pytest
 import torch
-from conftest import condition_number, dense_eaip_evidence, eq14_tol, fd_tol, tol
+from conftest import dense_eaip_evidence, eq14_tol, fd_tol, tol
 
 import eaip_torch as ep
 from eaip_torch.strategy import KeptTables
@@ -16,7 +16,7 @@ F64 = torch.float64
 def _rel(p):
     """A prediction formed two ways, relative to its size: sums over at most T N rows solved
     with C = I + Lambda (p's factor), eps T N cond(C) with the margin."""
-    return tol(F64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=condition_number(p._chol) ** 2)
+    return tol(F64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=float(p.precision_condition.max()))
 
 
 def _same(a, b):
@@ -239,7 +239,7 @@ def test_units_do_not_matter(small_toy):
     pb = b.predict(obs * k, env=small_toy.test_env * k).mean
     # data rounded in other units: fits of T samples that amplify it by cond(Phi) (596 for
     # the default basis), solved with C = I + Lambda
-    rel = tol(F64, size=small_toy.length, cond=596 * condition_number(pred._chol) ** 2)
+    rel = tol(F64, size=small_toy.length, cond=596 * float(pred.precision_condition.max()))
     np.testing.assert_allclose(pa.numpy() * k, pb.numpy(), rtol=0, atol=rel * float(pb.abs().max()))
 
 
@@ -343,7 +343,7 @@ def test_moving_the_model_drops_the_kept_tables(small_toy):
     # the state rounded to float32 once (eps32, moved by cond(C) through the solve with
     # C = I + Lambda) and the maths' sums over T' n rows in float32 (measured 1.5e-7 of the
     # largest value: margin > 1e4)
-    rel32 = tol(torch.float32, size=condition_number(ref._chol) ** 2 + 25 * 2)
+    rel32 = tol(torch.float32, size=float(ref.precision_condition.max()) + 25 * 2)
     atol = rel32 * float(ref.mean.abs().max())
     torch.testing.assert_close(p32.mean.double(), ref.mean, rtol=0, atol=atol)
     m.double()  # back, with the float32-rounded state: close to, not equal to, the first

@@ -203,7 +203,7 @@ def test_predictions_do_not_depend_on_units(toy_small, unit, shift, env_unit, us
     # data rounded in other units: fits that amplify it by cond(Phi), solved with C = I +
     # Lambda, eps T cond(Phi) cond(C) (measured <= 2.1e-12 relative, every unit, shift 37,
     # with and without e: margin > 1e3)
-    cond = _fit_cond(d.length) * condition_number(pa._chol) ** 2
+    cond = _fit_cond(d.length) * float(pa.precision_condition.max())
     rel = tol(F64, size=d.length, cond=cond)
     torch.testing.assert_close(pb.mean, pa.mean * unit + shift, rtol=0, atol=rel * s)
     torch.testing.assert_close(pb.std, pa.std * unit, rtol=0, atol=rel * s)
@@ -233,6 +233,6 @@ def test_predictions_do_not_depend_on_the_order_of_the_dofs(toy_small, perm, use
     s = float(pa.mean.abs().max())
     # the same arithmetic in another order, over T' n rows, solved with C = I + Lambda
     # (measured <= 5.1e-15 relative, every order: margin > 1e3)
-    rel = tol(F64, size=n_obs * 2, cond=condition_number(pa._chol) ** 2)
+    rel = tol(F64, size=n_obs * 2, cond=float(pa.precision_condition.max()))
     torch.testing.assert_close(pb.mean, pa.mean[..., perm], rtol=0, atol=rel * s)
     torch.testing.assert_close(pb.std, pa.std[..., perm], rtol=0, atol=rel * s)

@@ -18,7 +18,7 @@ import re
 
 import pytest
 import torch
-from conftest import condition_number, module_scope, tol
+from conftest import module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch.environment import LinearEnvironmentLikelihood
@@ -125,7 +125,7 @@ def test_a_file_of_the_first_version_loads_and_predicts_as_the_model_it_came_fro
     # the factor's extra (zero) column sums in another order: eps T N cond(C) of each's
     # largest entry, C = I + Lambda of the prediction (measured 4.2e-15 of it)
     pm = _predict(m, small_toy)
-    rel = tol(torch.float64, size=pm.mean.numel() // 2, cond=condition_number(pm._chol) ** 2)
+    rel = tol(torch.float64, size=pm.mean.numel() // 2, cond=float(pm.precision_condition.max()))
     assert_same_predictions(loaded, m, small_toy, rtol=rel)
     got, ref = loaded.summary(), m.summary()
     assert got.pop("rank") == ref.pop("rank") + 1  # the factor's extra column

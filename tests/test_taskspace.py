@@ -7,7 +7,7 @@ import warnings
 
 import pytest
 import torch
-from conftest import condition_number, fd_tol, tol
+from conftest import fd_tol, tol
 
 import eaip_torch as ep
 from eaip_torch.baxter.task import (
@@ -128,7 +128,7 @@ def test_several_targets_and_a_batch_equal_single_calls(small, model, pred):
         # (measured 1.9e-12 of the largest value)
         want = ri.prediction.mean
         n = want.shape[-2] * want.shape[-1]
-        rel = tol(torch.float64, size=n, cond=condition_number(ri.prediction._chol) ** 2)
+        rel = tol(torch.float64, size=n, cond=float(ri.prediction.precision_condition.max()))
         torch.testing.assert_close(
             rb.prediction.mean[i], want, rtol=0, atol=rel * float(want.abs().max())
         )

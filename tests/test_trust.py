@@ -11,7 +11,7 @@ import warnings
 
 import pytest
 import torch
-from conftest import condition_number, tol
+from conftest import tol
 
 import eaip_torch as ep
 
@@ -155,7 +155,7 @@ def test_float32_model_saves_and_loads(fitted, tmp_path):
     ref = want.mean
     # the state rounded to float32 once (eps32), moved by cond(C) through the solve with
     # C = I + Lambda; the maths run in float64 again (measured 7.9e-8 of the largest value)
-    rel = tol(torch.float32, cond=condition_number(want._chol) ** 2)
+    rel = tol(torch.float32, cond=float(want.precision_condition.max()))
     atol = rel * float(ref.abs().max())
     torch.testing.assert_close(back.predict(obs, env=d.test_env[:2]).mean, ref, rtol=0, atol=atol)
 
@@ -463,7 +463,7 @@ def test_contradictory_via_points_at_one_step_are_refused(ip, small_toy):
     once = pred.condition([100], [[200.0]], noise_var=0.5e-4)
     # one latent solve two ways: eps T N cond(C) of the mean's size (measured 0; a via-point
     # at the unhalved noise errs by 1.6e-2 of it, 5e7 times the tolerance)
-    rel = tol(size=once.mean.numel(), cond=condition_number(once._chol) ** 2)
+    rel = tol(size=once.mean.numel(), cond=float(once.precision_condition.max()))
     torch.testing.assert_close(
         twice.mean, once.mean, rtol=0, atol=rel * float(once.mean.abs().max())
     )

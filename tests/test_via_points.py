@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from conftest import condition_number, tol
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch import evidence as ev
@@ -14,7 +14,7 @@ def _rel(p):
     T N rows solved with its C = I + Lambda, eps T N cond(C) with the margin; a tight via
     point's rows make cond(C) large."""
     return tol(
-        torch.float64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=condition_number(p._chol) ** 2
+        torch.float64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=float(p.precision_condition.max())
     )
 
 
