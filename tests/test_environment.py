@@ -25,6 +25,7 @@ from eaip_torch.environment import (
     LinearEnvironmentLikelihood,
     MLPEnvironmentLikelihood,
 )
+from eaip_torch.evidence import information
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST_MLP = {"max_epochs": 300, "patience": 50}
@@ -85,23 +86,39 @@ def _fit(data, **kw):
     return m.fit(data.train, data.train_env, lengths=data.train_lengths)
 
 
-def _map_gradient(m, pred, obs, env) -> torch.Tensor:
-    """Gradient in z of the negative log posterior |z|^2/2 + |y - B z|^2_R/2
-    + |e* - h(mu + F z)|^2_{sigma_e^2}/2 at the predicted z_mean, with h evaluated directly."""
-    od = list(m.observed_dofs)
-    z_obs = ((obs - m.loc[od]) / m.scale[od]).unsqueeze(0)
-    rows, resid, noise = m._rows_at(z_obs, pred.t_star.reshape(1))
-    ez = (env - m.env_loc) / m.env_scale
-    z = pred._z_mean.detach().clone().requires_grad_(True)
-    theta = m.theta_mean + z @ m.theta_factor.T
+def _frames_only(m, data):
+    """The IP with the EaIP's fitted prior and noise: its prediction is the posterior of the
+    frames' evidence alone, the EaIP's without the e* term."""
+    ip = ep.InteractionPrimitive(
+        observed_dofs=list(m.observed_dofs),
+        noise_var=float(m.noise_var),
+        cov_reg=m.cov_reg,
+        frame_correlation=float(m.frame_correlation),
+    ).fit(data.train, lengths=data.train_lengths)
+    # the same latent space z (theta = mu + F z), or the step below would mix two of them
+    assert torch.equal(ip.theta_mean, m.theta_mean) and torch.equal(ip.theta_factor, m.theta_factor)
+    return ip
+
+
+def _gauss_newton_step(m, ip, pred, obs, env) -> torch.Tensor:
+    """One more Gauss-Newton step in z on the negative log posterior |z|^2/2 + frames' term
+    + |e* - h(mu + F z)|^2_{sigma_e^2}/2 from the predicted latent mean z: the frames' posterior
+    (``ip``'s prediction at the same t*) conditioned on the e* term linearised at z, with h and
+    its Jacobian evaluated directly. The step is C'^-1 times the gradient there (C' the posterior
+    precision, I plus the terms' information: C' >= I, so the step is no longer than the
+    gradient): 0 exactly at the MAP."""
+    z = pred.latent_mean  # (1, r)
     lik = m.env_likelihood
-    obj = (
-        0.5 * (z**2).sum()
-        + 0.5 * (((resid - (rows @ z.unsqueeze(-1)).squeeze(-1)) ** 2) / noise).sum()
-    )
-    obj = obj + 0.5 * (((ez - lik(theta)) ** 2) / lik.noise_var).sum()
-    (grad,) = torch.autograd.grad(obj, z)
-    return grad
+    ez = ((env - m.env_loc) / m.env_scale).reshape(1, -1)
+
+    def h(zz):
+        return lik(m.theta_mean + zz @ m.theta_factor.T)
+
+    jac = torch.func.jacrev(h)(z[0].unsqueeze(0))[0, :, 0]  # (k, r)
+    resid = ez - h(z) + z @ jac.T  # the linearised term's data: h(z') ~ h(z) + J (z' - z)
+    info = information(jac.unsqueeze(0), resid, lik.noise_var)
+    frames = ip.predict(obs, t_star=pred.t_star)
+    return frames.condition_on(info).latent_mean - z
 
 
 # --- conditioning on a linear h: every route gives the exact posterior --------------------
@@ -118,11 +135,12 @@ def test_linear_likelihood_iterated_equals_single_equals_exact(small_toy):
     assert torch.equal(five.t_star, one.t_star)
     # exact: the predicted z is the stationary point of the (quadratic) log posterior
     m = _fit(small_toy, env_iterations=5)
+    ip = _frames_only(m, small_toy)
     for j in range(2):
         p = m.predict(obs[j], env=env[j])
-        g = _map_gradient(m, p, obs[j], env[j])
-        # the gradient C z - eta to rounding: eps T N cond(C) of (1 + |z|)
-        assert float(g.abs().max()) < _rel(p) * (1 + float(p._z_mean.abs().max()))
+        step = _gauss_newton_step(m, ip, p, obs[j], env[j])
+        # the same posterior solved two ways: eps T N cond(C) of (1 + |z|)
+        assert float(step.abs().max()) < _rel(p) * (1 + float(p.latent_mean.abs().max()))
 
 
 def test_default_jacrev_linearize_gives_the_same_prediction_for_a_linear_h(small_toy):
@@ -144,12 +162,14 @@ def test_default_jacrev_linearize_gives_the_same_prediction_for_a_linear_h(small
 def test_iterated_linearisation_reaches_the_map_of_a_nonlinear_h(small_toy):
     obs, _ = small_toy.observe(25)
     obs, env = obs[0, :, :1], small_toy.test_env[0] + 20.0  # a little off the demos
-    grads = {}
+    steps = {}
     for it in (1, 8):
         m = _fit(small_toy, env_likelihood=TanhOfLinear(gain=0.8), env_iterations=it)
-        grads[it] = float(_map_gradient(m, m.predict(obs, env=env), obs, env).abs().max())
-    assert grads[1] > 1e-4  # one linearisation at the prior mean is not the MAP ...
-    assert grads[8] < 1e-5 * grads[1]  # ... Gauss-Newton converges to it
+        ip = _frames_only(m, small_toy)
+        step = _gauss_newton_step(m, ip, m.predict(obs, env=env), obs, env)
+        steps[it] = float(step.abs().max())
+    assert steps[1] > 1e-4  # one linearisation at the prior mean is not the MAP ...
+    assert steps[8] < 1e-5 * steps[1]  # ... Gauss-Newton converges to it
 
 
 def test_default_linearize_matches_the_analytic_jacobian():
