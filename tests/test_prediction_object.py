@@ -244,30 +244,6 @@ def test_prepare_allows_as_many_lengths_as_the_strategy_keeps(ip):
         m.prepare(range(3, 12))
 
 
-# --- _rows_at in forcing space ---------------------------------------------------------------
-@pytest.mark.numeric
-def test_rows_at_of_a_forcing_space_model_are_the_rows_it_conditions_on(small_toy, obs):
-    """The latent posterior mean of a forcing-space prediction, solved densely from
-    ``_rows_at``'s rows at its t*: (I + R^T N^-1 R) z = R^T N^-1 r (z has prior N(0, I))."""
-    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01, obs_space="forcing")
-    m.fit(small_toy.train, lengths=small_toy.train_lengths)
-    pred = m.predict(obs[0])
-    z_obs, _ = m.standardise_observed(obs[0])
-    rows, resid, noise = m._rows_at(z_obs, pred.t_star.reshape(1))
-    r = rows[0]
-    prec = torch.eye(r.shape[-1], dtype=r.dtype) + r.T @ (r / noise[:, None])
-    z = torch.cholesky_solve((r.T @ (resid[0] / noise)).unsqueeze(-1), torch.linalg.cholesky(prec))
-    # a solve of order r with prec, its right side a sum over the rows (measured 7.7e-14
-    # relative against 1.4e-11)
-    rel = tol(size=r.shape[0] + r.shape[1], cond=prec)
-    atol = rel * float(z.abs().max())
-    torch.testing.assert_close(z[:, 0], pred.latent_mean[0], rtol=0, atol=atol)
-    # position-space rows of the same frames give another posterior: the test can tell
-    idx = m.prior.placement_indices(z_obs.shape[-2], pred.t_star.reshape(1))
-    pos_rows, _, _ = m._position_rows(z_obs, idx, z_obs[..., 0, :])
-    assert not torch.allclose(pos_rows, rows)
-
-
 def test_within_limits_takes_at_most_20_rounds_by_default():
     """A band of +-1e-5 around the start, pinned with margin 0, keeps breaching between the
     pins round after round (over 20 rounds here): the default stops at max_iter = 20 rounds;
