@@ -152,7 +152,9 @@ def test_batched_equals_one_at_a_time_and_kept_equals_per_call_at_baxter_size(ba
     for i in range(ob.shape[0]):
         one = model.predict(ob[i], eb[i])
         # the batch's item i, as close() (measured 1.1e-15 of their size, against 3.8e-9)
-        rel = tol(size=pb.mean.shape[-2] * pb.mean.shape[-1], cond=float(one.precision_condition.max()))
+        rel = tol(
+            size=pb.mean.shape[-2] * pb.mean.shape[-1], cond=float(one.precision_condition.max())
+        )
         torch.testing.assert_close(
             one.mean, pb.mean[i], rtol=0, atol=rel * float(one.mean.abs().max())
         )

@@ -16,7 +16,9 @@ F64 = torch.float64
 def _rel(p):
     """A prediction formed two ways, relative to its size: sums over at most T N rows solved
     with C = I + Lambda (p's factor), eps T N cond(C) with the margin."""
-    return tol(F64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=float(p.precision_condition.max()))
+    return tol(
+        F64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=float(p.precision_condition.max())
+    )
 
 
 def _same(a, b):
@@ -71,11 +73,16 @@ def test_model_matches_dense_eq14_with_explicit_observation_matrix(small_toy):
     cov = m.theta_factor @ m.theta_factor.T
     dense = ep.condition_gaussian(m.theta_mean, cov, h, y, noise)
     post = pred.posterior
-    s = m._theta_scale
+    # theta = [w_1, g_1, ..., w_N, g_N] in original units: each DoF's block scales by its
+    # spread, and its goal g is a position (shifted by the DoF's mean), its weights are not
+    n_params = m.dmp.n_params
+    s = m.scale.repeat_interleave(n_params)
+    shift = torch.zeros(m.loc.numel(), n_params, dtype=F64)
+    shift[:, -1] = m.loc
     # the factor form against eq 14 formed densely (eq14_tol, of the values in original
     # units)
     t = eq14_tol(cov, h, noise)
-    want = dense.mean * s + m._theta_shift
+    want = dense.mean * s + shift.reshape(-1)
     torch.testing.assert_close(post.mean, want, rtol=0, atol=t * float(want.abs().max()))
     dense_cov = dense.covariance * s[:, None] * s[None, :]
     atol = t * float((cov * s[:, None] * s[None, :]).abs().max())

@@ -14,7 +14,9 @@ def _rel(p):
     T N rows solved with its C = I + Lambda, eps T N cond(C) with the margin; a tight via
     point's rows make cond(C) large."""
     return tol(
-        torch.float64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=float(p.precision_condition.max())
+        torch.float64,
+        size=p.mean.shape[-2] * p.mean.shape[-1],
+        cond=float(p.precision_condition.max()),
     )
 
 
