@@ -139,12 +139,6 @@ def condition_gaussian(mean, cov, obs_matrix, obs, noise_cov) -> ConditionedGaus
     return ConditionedGaussian(post_mean, 0.5 * (post_cov + post_cov.transpose(-1, -2)))
 
 
-def _latent_information(obs_factor, resid, noise_var):
-    """(Lambda, eta, quad, log det R) of rows B z + eps: `information`."""
-    info = _ev.information(obs_factor, resid, noise_var)
-    return info.lam, info.eta, info.quad, info.logdet
-
-
 def condition_latent(
     obs_factor: torch.Tensor, resid: torch.Tensor, noise_var: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -320,12 +320,14 @@ def test_sample_draws_each_batch_item_independently():
 
 
 def test_latent_information_is_the_whitened_rows_by_numpy():
-    """gaussian._latent_information: (B^T R^-1 B, B^T R^-1 e, e^T R^-1 e, log det R)."""
-    from eaip_torch.gaussian import _latent_information
+    """evidence.information: (B^T R^-1 B, B^T R^-1 e, e^T R^-1 e, log det R, m)."""
+    from eaip_torch.evidence import information
 
     rows, resid = _rand(5, 3, seed=31), _rand(5, seed=32)
     noise = _rand(5, seed=33).abs() + 0.1
-    lam, eta, quad, logdet = _latent_information(rows, resid, noise)
+    info = information(rows, resid, noise)
+    lam, eta, quad, logdet = info.lam, info.eta, info.quad, info.logdet
+    assert info.m == 5
     b, e, r = rows.numpy(), resid.numpy(), noise.numpy()
     rinv = np.diag(1 / r)
     # sums of 5 positive-weighted products: eps 5 of the sums of their absolute values, and
