@@ -103,17 +103,20 @@ def tiny():
 
 
 class _Loss(torch.nn.Module):
-    """The learner's held-out loss (what Lightning's training_step minimises) as a module
-    whose parameters functional_call can replace by gradcheck's inputs."""
+    """The learner's held-out loss of a batch (what Lightning's training_step minimises, and
+    validation_step returns) as a module whose parameters functional_call can replace by
+    gradcheck's inputs."""
 
     def __init__(self, learner, items):
         super().__init__()
         self.learner, self.items = learner, items
 
     def forward(self):
-        return self.learner._batch_loss(self.items)
+        return self.learner.validation_step(self.items, 0)
 
 
+# outside a Trainer, Lightning's self.log is a no-op that warns (so that steps can be tested)
+@pytest.mark.filterwarnings("ignore:You are trying to `self.log\\(\\)`")
 @pytest.mark.parametrize(
     ("cls", "obs_space", "objective"),
     [
