@@ -4,6 +4,7 @@ end-to-end checks), so that the mutation run can afford them: h_phi recomputed i
 the committee's parameters, the projection from the demonstrations' SVD, the initialisation,
 and the held-out scores recomputed from the folds. Plus the linear likelihood's edge cases."""
 
+import copy
 import math
 import os
 
@@ -350,9 +351,16 @@ def test_training_is_full_batch_adamw_stopped_early_on_the_held_out_folds(case):
     theta, env = _pairs(s=10, seed=0)
     lik = MLPEnvironmentLikelihood(hidden=4, depth=1, n_folds=3, noise_var=0.1, **kw)
     lik.fit(theta, env)
-    # the same start: the seeded initialisation (checked on its own above), and u from the
-    # projection (checked against numpy above)
-    net = MLPEnvironmentLikelihood(hidden=4, depth=1, seed=kw["seed"])._new_net(3, 9, 2)
+    # the same start: the seeded initialisation (checked on its own above), as a fit of one
+    # step of 1e-300 keeps it (a step below every weight's last digit) but for the skip path,
+    # which starts at 0 and moves by at most lr: set back to 0; and u from the projection
+    # (checked against numpy above)
+    start = MLPEnvironmentLikelihood(
+        hidden=4, depth=1, n_folds=3, noise_var=0.1, max_epochs=1, lr=1e-300, seed=kw["seed"]
+    ).fit(theta, env)
+    net = copy.deepcopy(start.net).requires_grad_(True)
+    with torch.no_grad():
+        net.skip.zero_()
     u = (theta - lik.proj_mean) @ lik.proj
     want_epoch, want_mse, epochs = _reference_training(
         net, u, env, _folds(10, 3, kw["seed"]), **{k: kw[k] for k in TRAININGS[case] if k != "seed"}
