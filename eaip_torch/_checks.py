@@ -803,11 +803,13 @@ def check_dtw_inputs(a: torch.Tensor, b: torch.Tensor) -> None:
         ) from None
 
 
-def check_dtw_result(d: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def check_dtw_result(
+    d: torch.Tensor, a: torch.Tensor, b: torch.Tensor, name: str = "dtw_distance"
+) -> torch.Tensor:
     if d.numel() and not bool(torch.isfinite(d).all()):
         big = max(float(a.abs().max()), float(b.abs().max()))
         raise ValueError(
-            f"dtw_distance overflowed float64: a and b reach {big:.3g}, and their squared point "
+            f"{name} overflowed float64: a and b reach {big:.3g}, and their squared point "
             "costs summed along the path are not finite; rescale the inputs"
         )
     return d

@@ -13,8 +13,13 @@ Python loop only over the rows of the (short) query.
 Where the package's C extension ``eaip_torch._dtw`` was built (``pip install`` compiles it
 when a C compiler is present), whole sequences are aligned by the same programme written as a
 plain double loop, with the point costs computed on the fly: the same numbers up to rounding,
-without the per-row interpreter overhead. `COMPILED` says whether it is in use; tensors
-that need gradients, or live off the CPU, or are not float64, always take the vectorised path.
+without the per-row interpreter overhead. `COMPILED` says whether it is in use (setting it to
+False runs the vectorised scans instead, as a build without a C compiler does); tensors that
+need gradients, or live off the CPU, or are not float64, always take the vectorised path.
+
+[`dtw_last_row`][eaip_torch.phase.dtw_last_row] gives a query's whole last row, the open-end
+costs eq 5 chooses from; [`dtw_extend`][eaip_torch.phase.dtw_extend] extends rows by more query
+frames, as a stream does when a frame arrives.
 """
 
 from __future__ import annotations
@@ -39,7 +44,8 @@ try:
 except ImportError:  # built without a C compiler: the vectorised scans below do the same work
     _cdtw = None
 
-#: whether whole-sequence DTW runs in the compiled loop of ``eaip_torch._dtw``
+#: whether whole-sequence DTW runs in the compiled loop of ``eaip_torch._dtw`` (False where it
+#: was not built); set it to False to run the vectorised torch/numpy scans instead
 COMPILED = _cdtw is not None
 
 PHASE_FEATURES = ("position", "displacement", "velocity", "displacement+velocity")
@@ -132,8 +138,12 @@ def _dtw_last_row(cost: torch.Tensor) -> torch.Tensor:
 
 
 def _compiled_ok(*xs: torch.Tensor) -> bool:
-    return _cdtw is not None and all(
-        x.dtype == torch.float64 and x.device.type == "cpu" and not x.requires_grad for x in xs
+    return (
+        COMPILED
+        and _cdtw is not None
+        and all(
+            x.dtype == torch.float64 and x.device.type == "cpu" and not x.requires_grad for x in xs
+        )
     )
 
 
@@ -176,6 +186,50 @@ def dtw_distance(a, b) -> torch.Tensor:
     sum of squared Euclidean point costs along the optimal warping path, both ends tied. This
     is the convention of tslearn and dtaidistance, so numbers compare directly; it is the
     accuracy metric of the paper (Section IV). Returns (...,)."""
+    a, b = _dtw_inputs(a, b)
+    return check_dtw_result(_dtw_last_row_of(a, b)[..., -1].sqrt(), a, b)
+
+
+def dtw_last_row(a, b) -> torch.Tensor:
+    """The open-end DTW costs (..., Tb) of sequence a (..., Ta, D) against every prefix of b
+    (..., Tb, D) (batch dimensions broadcast): entry j - 1 is the least sum of squared
+    Euclidean point costs along a warping path from the first frames of both to the last
+    frame of a and frame j of b, the row D[Ta-1, :] of the module's recursion. Its last entry
+    is ``dtw_distance(a, b) ** 2``; [`estimate_phase`][eaip_torch.phase.estimate_phase] chooses
+    its t* from this row of the features (normalised by Ta + j with ``normalize``)."""
+    a, b = _dtw_inputs(a, b)
+    return check_dtw_result(_dtw_last_row_of(a, b), a, b, "dtw_last_row")
+
+
+def dtw_extend(row, cost) -> torch.Tensor:
+    """Extend open-end DTW rows by k more query frames: from the row D[i-1, :] (..., Tb) of a
+    query and the point costs (..., k, Tb) of its next k frames against the reference (squared
+    Euclidean distances, for [`dtw_last_row`][eaip_torch.phase.dtw_last_row]'s costs), the row
+    D[i-1+k, :] of the longer query, as a new tensor (``row`` is not modified). Leading
+    dimensions broadcast: one row extended by a batch of different continuations, or a batch
+    of rows by one. Each frame costs O(Tb): what a stream does when a frame arrives, instead
+    of aligning the whole query again."""
+    row = check_finite(as_tensor(row, "row"), "row")
+    cost = check_finite(as_tensor(cost, "cost", dtype=row.dtype), "cost")
+    check_rank(row, "row", range(1, 8), "(..., Tb)")
+    check_rank(cost, "cost", range(2, 9), "(..., k, Tb)")
+    if row.shape[-1] != cost.shape[-1]:
+        raise ValueError(
+            f"row and cost must cover the same Tb reference frames, got row "
+            f"{tuple(row.shape)} and cost {tuple(cost.shape)}"
+        )
+    try:
+        torch.broadcast_shapes(row.shape[:-1], cost.shape[:-2])
+    except RuntimeError:
+        raise ValueError(
+            f"the batch shapes of row {tuple(row.shape[:-1])} and cost {tuple(cost.shape[:-2])} "
+            f"must be equal or broadcast, got row {tuple(row.shape)} and cost {tuple(cost.shape)}"
+        ) from None
+    return _dtw_extend(row, cost)
+
+
+def _dtw_inputs(a, b) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two sequences of `dtw_distance` and `dtw_last_row` as tensors, refused by name."""
     a = check_finite(as_tensor(a, "a"), "a")
     b = check_finite(as_tensor(b, "b", dtype=a.dtype), "b")
     check_rank(a, "a", range(2, 8), "(..., Ta, D)")
@@ -186,7 +240,7 @@ def dtw_distance(a, b) -> torch.Tensor:
             f"b {tuple(b.shape)}"
         )
     check_dtw_inputs(a, b)
-    return check_dtw_result(_dtw_last_row_of(a, b)[..., -1].sqrt(), a, b)
+    return a, b
 
 
 @dataclass

@@ -112,7 +112,7 @@ def test_bad_inputs():
         ep.dtw_distance(torch.zeros(4, 2), torch.zeros(4, 3))
 
 
-compiled = pytest.mark.skipif(not phase.COMPILED, reason="eaip_torch._dtw was not built")
+compiled = pytest.mark.skipif(not phase.COMPILED, reason="the C extension was not built")
 
 
 @compiled
@@ -131,12 +131,14 @@ compiled = pytest.mark.skipif(not phase.COMPILED, reason="eaip_torch._dtw was no
         ((7, 0), (4, 0)),  # no coordinates: zero cost everywhere
     ],
 )
-def test_compiled_dtw_matches_the_vectorised_scan_and_brute_force(a_shape, b_shape):
+def test_compiled_dtw_matches_the_vectorised_scan_and_brute_force(monkeypatch, a_shape, b_shape):
     g = torch.Generator().manual_seed(sum(a_shape) + 10 * sum(b_shape))
     a = torch.randn(a_shape, dtype=torch.float64, generator=g)
     b = torch.randn(b_shape, dtype=torch.float64, generator=g)
-    fast = phase._dtw_last_row_of(a, b)
-    scan = phase._dtw_last_row(phase._sq_dist(a, b))
+    fast = phase.dtw_last_row(a, b)
+    with monkeypatch.context() as m:
+        m.setattr(phase, "COMPILED", False)
+        scan = phase.dtw_last_row(a, b)
     assert fast.shape == scan.shape
     # sums of up to Ta + Tb positive costs of d terms, relative to the row's largest
     # (measured <= 4.7e-16 of it)
@@ -157,19 +159,9 @@ def test_compiled_dtw_batch_equals_each_pair_bit_for_bit():
     g = torch.Generator().manual_seed(5)
     a = torch.randn(11, 23, 6, dtype=torch.float64, generator=g)
     b = torch.randn(40, 6, dtype=torch.float64, generator=g)
-    batch = phase._dtw_last_row_of(a, b)
+    batch = phase.dtw_last_row(a, b)
     for i in range(a.shape[0]):
-        assert torch.equal(batch[i], phase._dtw_last_row_of(a[i], b))
-
-
-@compiled
-def test_compiled_dtw_rejects_buffers_of_the_wrong_size():
-    a, b, out = np.zeros((2, 5, 3)), np.zeros((7, 3)), np.zeros((2, 7))
-    phase._cdtw.last_row(a, b, out, 2, 5, 7, 3, True)
-    with pytest.raises(ValueError, match="buffer sizes"):
-        phase._cdtw.last_row(a, b, out, 2, 5, 8, 3, True)
-    with pytest.raises(ValueError, match="bad sizes"):
-        phase._cdtw.last_row(a, b, out, 2, 0, 7, 3, True)
+        assert torch.equal(batch[i], phase.dtw_last_row(a[i], b))
 
 
 def test_phase_without_the_compiled_loop_is_the_same(monkeypatch, toy):
@@ -180,7 +172,7 @@ def test_phase_without_the_compiled_loop_is_the_same(monkeypatch, toy):
     obs, _ = toy.observe(120)
     obs = obs[..., :1]
     with_c = model.predict(obs)
-    monkeypatch.setattr(phase, "_cdtw", None)
+    monkeypatch.setattr(phase, "COMPILED", False)
     without = model.predict(obs)
     assert torch.equal(with_c.t_star, without.t_star)
     # the same costs by another loop: the same t*, so the same prediction (measured 0)

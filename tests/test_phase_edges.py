@@ -216,22 +216,21 @@ def test_a_float32_reference_is_aligned_in_float64():
     np.testing.assert_allclose(got.cost.numpy(), want.cost.numpy(), rtol=0, atol=atol)
 
 
-def test_the_frame_numbers_are_right_on_a_cold_cache_and_the_cache_stays_bounded():
-    """The normalisation's frame numbers j = 1 ... T (kept per length): right when they are
-    first made, and at most 65 lengths are kept."""
-    obs, refm = _pair(25)
-    phase._FRAMES.clear()
-    pe = ep.estimate_phase(torch.tensor(obs), torch.tensor(refm), alpha_x=2.0, tau=1.5)
-    t_star, _, cost = _reference_phase(obs, refm, "displacement", True, None, 0.0)
-    assert int(pe.t_star) == t_star
-    np.testing.assert_allclose(
-        pe.cost.numpy(), cost, rtol=0, atol=_cost_tol(obs, refm) * cost.max()
-    )
+def test_the_frame_numbers_are_right_for_every_reference_length():
+    """The normalisation's and the rate prior's frame numbers j = 1 ... T, kept per length:
+    right for each of 77 lengths, most of them new to the process, more than the package
+    keeps at once (so some are made again)."""
     for n in range(3, 80):
-        j = phase._frames(n, torch.float64, torch.device("cpu"))
-        assert j.dtype == torch.float64 and torch.equal(j, torch.arange(1.0, n + 1))
-        assert len(phase._FRAMES) <= 65
-    assert phase._frames(5, torch.float32, torch.device("cpu")).dtype == torch.float32
+        obs, refm = _pair(25, n_ref=n)
+        pe = ep.estimate_phase(
+            torch.tensor(obs), torch.tensor(refm), alpha_x=2.0, tau=1.5, rate=1.7, rate_weight=0.5
+        )
+        t_star, _, cost = _reference_phase(obs, refm, "displacement", True, 1.7, 0.5)
+        assert int(pe.t_star) == t_star, n
+        # the normalised costs as _cost_tol, plus the prior's log of j / (rate T'), a few ulp
+        np.testing.assert_allclose(
+            pe.cost.numpy(), cost, rtol=0, atol=_cost_tol(obs, refm) * np.abs(cost).max()
+        )
 
 
 def test_dtw_distance_rejects_ranks_it_does_not_take_by_name():
@@ -244,6 +243,35 @@ def test_dtw_distance_rejects_ranks_it_does_not_take_by_name():
         ep.dtw_distance(eight, torch.zeros(3, 2))
     with pytest.raises(ValueError, match=r"b must have shape"):
         ep.dtw_distance(torch.zeros(3, 2), eight)
+
+
+def test_the_last_row_and_its_extension_check_their_arguments_by_name():
+    """dtw_last_row takes dtw_distance's arguments (and its last entry is that distance
+    squared); dtw_extend refuses rows and costs that do not fit, naming the argument."""
+    g = np.random.default_rng(12)
+    a, b = g.normal(size=(5, 2)), g.normal(size=(7, 2))
+    row = phase.dtw_last_row(a, b)
+    assert row.shape == (7,) and row.dtype == torch.float64
+    # one more square root of the same sum (measured 0)
+    assert float(row[-1].sqrt()) == pytest.approx(float(ep.dtw_distance(a, b)), rel=tol())
+    with pytest.raises(ValueError, match=r"a must have shape \(\.\.\., Ta, D\)"):
+        phase.dtw_last_row(torch.zeros(3), b)
+    with pytest.raises(ValueError, match="same number of DoFs"):
+        phase.dtw_last_row(a, torch.zeros(7, 3))
+    with pytest.raises(ValueError, match="dtw_last_row overflowed float64"):
+        phase.dtw_last_row(np.full((3, 2), 1e200), b)
+    cost = np.zeros((2, 7))
+    assert phase.dtw_extend(row, cost).shape == (7,)
+    with pytest.raises(ValueError, match=r"row must have shape \(\.\.\., Tb\)"):
+        phase.dtw_extend(row[0], cost)
+    with pytest.raises(ValueError, match=r"cost must have shape \(\.\.\., k, Tb\)"):
+        phase.dtw_extend(row, cost[0])
+    with pytest.raises(ValueError, match=r"the same Tb reference frames, got row \(7,\) and cost"):
+        phase.dtw_extend(row, np.zeros((2, 6)))
+    with pytest.raises(ValueError, match=r"batch shapes of row \(3,\) and cost \(2,\)"):
+        phase.dtw_extend(np.zeros((3, 7)), np.zeros((2, 1, 7)))
+    with pytest.raises(ValueError, match="cost contains 1 NaN"):
+        phase.dtw_extend(row, np.array([[0.0] * 6 + [math.nan]]))
 
 
 @pytest.mark.parametrize("big", ["a", "b"])

@@ -1,7 +1,8 @@
 """DTW (the phase estimate of eq 5 and Section IV's metric) against the brute-force double
 loop of tests/reference.py, on every path the package takes: the compiled loop (float64 on
-the CPU), the vectorised row scans (float32; rows past the numpy-view size), and the
-autograd path that tensors needing gradients (and tensors on a GPU) take."""
+the CPU), the vectorised row scans (phase.COMPILED = False, as a build without a C compiler;
+rows past the numpy-view size), and the autograd path that tensors needing gradients (and
+tensors on a GPU) take."""
 
 import math
 
@@ -13,6 +14,10 @@ from conftest import fd_tol, tol
 
 import eaip_torch as ep
 from eaip_torch import phase
+
+# rows of more than this many elements take the in-place torch scan instead of numpy views of
+# the same memory (eaip_torch/phase.py): the sizes below straddle it
+NUMPY_ROW_MAX = 4096
 
 
 def _pair(seed, ta=9, tb=13, d=2):
@@ -42,21 +47,19 @@ def test_dtw_distance_is_the_brute_force_recursion(name, dtype, grad, seed):
     assert abs(got - want) <= rel * want, (name, got, want)
 
 
-def test_every_path_gives_the_same_last_row():
-    """The open-end row D[T'-1, :] that eq 5 minimises, on each path (and for a batch)."""
+def test_every_path_gives_the_same_last_row(monkeypatch):
+    """The open-end row D[T'-1, :] that eq 5 minimises, on each path."""
     a, b = _pair(11, ta=7, tb=10)
     want = ref.dtw_accumulated(a, b)[-1]
     rows = {
-        "compiled": phase._dtw_last_row_of(torch.tensor(a), torch.tensor(b)),
-        "float32": phase._dtw_last_row_of(
-            torch.tensor(a, dtype=torch.float32), torch.tensor(b, dtype=torch.float32)
-        ),
-        "autograd": phase._dtw_last_row_of(
-            torch.tensor(a, requires_grad=True), torch.tensor(b)
-        ).detach(),
+        "compiled where built": phase.dtw_last_row(torch.tensor(a), torch.tensor(b)),
+        "autograd": phase.dtw_last_row(torch.tensor(a, requires_grad=True), b).detach(),
     }
+    monkeypatch.setattr(phase, "COMPILED", False)
+    rows["vectorised"] = phase.dtw_last_row(a, b)
     for name, row in rows.items():
-        # as above (measured 1.2e-7 in float32 and <= 2.2e-16 in float64: margin > 400)
+        assert row.dtype == torch.float64, name
+        # as above (measured <= 2.2e-16: margin > 400)
         rel = tol(row.dtype, size=7 + 10 + 2)
         np.testing.assert_allclose(row.double().numpy(), want, rtol=rel, err_msg=name)
 
@@ -72,21 +75,20 @@ def test_batched_and_broadcast_queries_match_one_at_a_time():
         np.testing.assert_allclose(got.detach().numpy(), want, rtol=tol(torch.float64, size=16))
 
 
-def test_wide_rows_take_the_in_place_scan():
-    """Rows longer than the numpy-view limit run the torch in-place scan (float32 here, so
-    the compiled loop does not take them)."""
+def test_wide_rows_take_the_in_place_scan(monkeypatch):
+    """Rows longer than the numpy-view limit run the torch in-place scan (the vectorised
+    scans here, so that the compiled loop does not take them)."""
+    monkeypatch.setattr(phase, "COMPILED", False)
     g = np.random.default_rng(8)
     a = np.cumsum(g.normal(size=(5, 1)), axis=0)
-    b = np.cumsum(g.normal(size=(phase._NUMPY_ROW_MAX + 40, 1)), axis=0) * 0.05
+    b = np.cumsum(g.normal(size=(NUMPY_ROW_MAX + 40, 1)), axis=0) * 0.05
     want = ref.dtw_accumulated(a, b)[-1]
-    got = phase._dtw_last_row_of(
-        torch.tensor(a, dtype=torch.float32), torch.tensor(b, dtype=torch.float32)
-    )
-    # float32 running sums over n = Ta + Tb ~ 4000 costs, whose rounding errors add up like
-    # a random walk: eps sqrt(n) relative (measured 3.3e-6 relative: margin 230; the worst
-    # case eps n would allow 5%)
-    rel = tol(torch.float32, size=math.sqrt(a.shape[0] + b.shape[0]))
-    np.testing.assert_allclose(got.double().numpy(), want, rtol=rel)
+    got = phase.dtw_last_row(a, b)
+    # running sums over n = Ta + Tb ~ 4000 costs, whose rounding errors add up like a random
+    # walk: eps sqrt(n) relative (measured 8.9e-15 relative: margin 160; the worst case
+    # eps n would allow 9e-11)
+    rel = tol(torch.float64, size=math.sqrt(a.shape[0] + b.shape[0]))
+    np.testing.assert_allclose(got.numpy(), want, rtol=rel)
 
 
 def _numeric_gradient(f, x, eps=1e-6):
@@ -168,10 +170,10 @@ def _sq(a, b):
 
 @pytest.mark.parametrize(
     ("path", "tb"),
-    [("numpy views", 9), ("in-place torch", phase._NUMPY_ROW_MAX // 2 + 10), ("autograd", 9)],
+    [("numpy views", 9), ("in-place torch", NUMPY_ROW_MAX // 2 + 10), ("autograd", 9)],
 )
 def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
-    """_dtw_extend(D[i-1, :], cost rows) is D of the longer query, for one row shared by a
+    """dtw_extend(D[i-1, :], cost rows) is D of the longer query, for one row shared by a
     batch of queries that go on differently, and for a batch of rows that go on alike.
     The three sizes/flags take the numpy-view scan, the in-place torch scan (rows past the
     numpy-view limit) and the autograd scan."""
@@ -188,7 +190,7 @@ def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
     row = ref.dtw_accumulated(head[0], b)[-1]
     cost = np.stack([_sq(tl, b) for tl in tails])
     want = [ref.dtw_accumulated(np.concatenate([head[0], tl]), b)[-1] for tl in tails]
-    got = phase._dtw_extend(t(row), t(cost))
+    got = phase.dtw_extend(t(row), t(cost))
     assert got.shape == (2, tb)
     # a row's sums of up to Ta + Tb positive costs: eps (Ta + Tb) relative (measured <=
     # 1.8e-15 relative, the wide grid's rows summing ~2000 costs: margin > 800)
@@ -197,7 +199,7 @@ def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
     # two rows (prefixes head[0], head[1]) extended by the same tail: cost (2, Tb)
     rows = np.stack([ref.dtw_accumulated(h, b)[-1] for h in head])
     want = [ref.dtw_accumulated(np.concatenate([h, tails[0]]), b)[-1] for h in head]
-    got = phase._dtw_extend(t(rows), t(_sq(tails[0], b)))
+    got = phase.dtw_extend(t(rows), t(_sq(tails[0], b)))
     assert got.shape == (2, tb)
     np.testing.assert_allclose(got.detach().numpy(), want, rtol=rel)
     # the row passed in is not modified
@@ -210,11 +212,11 @@ def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
         more = [g.normal(size=(2, 2)) for _ in range(n)]
         cost = np.stack([_sq(tl, b) for tl in more])
         want = [ref.dtw_accumulated(np.concatenate([head[0], tl]), b)[-1] for tl in more]
-        got = phase._dtw_extend(t(row.reshape(*lead, tb)), t(cost.reshape(*lead, n, 2, tb)))
+        got = phase.dtw_extend(t(row.reshape(*lead, tb)), t(cost.reshape(*lead, n, 2, tb)))
         assert got.shape == (*lead, n, tb)
         np.testing.assert_allclose(got.detach().numpy().reshape(n, tb), want, rtol=rel)
     # rows (2, 1, Tb) against cost rows (2, 2, Tb): item [i, j] is prefix i then tail j
-    got = phase._dtw_extend(t(rows.reshape(2, 1, tb)), t(cost[:2]))
+    got = phase.dtw_extend(t(rows.reshape(2, 1, tb)), t(cost[:2]))
     assert got.shape == (2, 2, tb)
     for i, j in np.ndindex(2, 2):
         want = ref.dtw_accumulated(np.concatenate([head[i], more[j]]), b)[-1]
@@ -228,7 +230,7 @@ def test_a_cost_that_needs_gradients_takes_the_autograd_scan_on_its_own():
     a, b = np.cumsum(g.normal(size=(5, 2)), axis=0), np.cumsum(g.normal(size=(7, 2)), axis=0)
     row = torch.tensor(ref.dtw_accumulated(a[:3], b)[-1])
     cost = torch.tensor(_sq(a[3:], b), requires_grad=True)
-    out = phase._dtw_extend(row, cost)
+    out = phase.dtw_extend(row, cost)
     want = ref.dtw_accumulated(a, b)[-1]  # sums of <= 5 + 7 costs (measured 1.7e-16)
     np.testing.assert_allclose(out.detach().numpy(), want, rtol=tol(torch.float64, size=12))
     out[-1].backward()
@@ -263,7 +265,7 @@ def test_dtw_gradient_through_either_argument_alone(which):
 def test_without_the_compiled_loop_dtw_broadcasts_like_the_reference(monkeypatch, a_shape, b_shape):
     """A build without a C compiler (and a GPU) aligns by the vectorised scan, with its own
     point costs (torch.cdist, batch dimensions broadcast)."""
-    monkeypatch.setattr(phase, "_cdtw", None)
+    monkeypatch.setattr(phase, "COMPILED", False)
     g = np.random.default_rng(43)
     a, b = g.normal(size=a_shape), g.normal(size=b_shape)
     got = ep.dtw_distance(torch.tensor(a), torch.tensor(b))
@@ -280,7 +282,7 @@ def test_without_the_compiled_loop_dtw_broadcasts_like_the_reference(monkeypatch
 
 @pytest.mark.parametrize("grad", [False, True])
 def test_zero_dof_sequences_on_the_vectorised_paths(monkeypatch, grad):
-    monkeypatch.setattr(phase, "_cdtw", None)
+    monkeypatch.setattr(phase, "COMPILED", False)
     a = torch.zeros(4, 0, dtype=torch.float64, requires_grad=grad)
     z = ep.dtw_distance(a, torch.zeros(2, 6, 0))
     assert z.shape == (2,) and bool((z == 0).all())
@@ -290,7 +292,7 @@ def test_point_costs_do_not_cancel_for_near_identical_frames_far_from_the_origin
     """Far from the origin, |a|^2 + |b|^2 - 2 a.b loses every digit of a small distance; the
     point costs are summed from coordinate differences instead (the uncompiled build, and
     more than 25 frames, where torch.cdist would switch to that matrix-product form)."""
-    monkeypatch.setattr(phase, "_cdtw", None)
+    monkeypatch.setattr(phase, "COMPILED", False)
     g = np.random.default_rng(44)
     b = 1e4 + np.cumsum(g.normal(size=(40, 3)), axis=0)
     a = b[:30] + 1e-3 * g.normal(size=(30, 3))
