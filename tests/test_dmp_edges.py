@@ -240,9 +240,9 @@ def test_rollout_batches_dtypes_and_phase_boundaries():
         d.rollout(theta[0], torch.zeros(2, dtype=F64), length=10)
 
 
-# --- long recordings: past _DENSE_MAX frames the operators are applied in O(T) memory ------
+# --- long recordings: past 2048 frames the operators are applied in O(T) memory -----------
 # (the subset's other tests stay below 2048 frames, so nothing else reaches these routes)
-LONG = 2049  # the first length past dmp._DENSE_MAX = 2048
+LONG = 2049  # the first length past the dense operators' 2048 frames
 
 
 # (window, order): the unscaled local polynomials of order 4-5 over 31-41 frames lose digits
@@ -290,31 +290,27 @@ def test_long_savgol_derivatives_match_scipy(t, window, order):
         torch.testing.assert_close(f.double(), g, rtol=0, atol=atol)
 
 
-def test_savgol_route_changes_past_2048_frames(monkeypatch):
-    """Up to _DENSE_MAX frames the dense (n, n) matrices serve, beyond the banded route
-    (the module's documented boundary)."""
-    import eaip_torch.dmp as dm
-
-    calls = []
-    real = dm._savgol_banded
-
-    def spy(y, window, order):
-        calls.append(y.shape[-2])
-        return real(y, window, order)
-
-    monkeypatch.setattr(dm, "_savgol_banded", spy)
-    y = torch.randn(dm._DENSE_MAX + 1, 1, dtype=F64, generator=torch.Generator().manual_seed(0))
-    derivatives(y[:-1], 0.1, "savgol", window=5)
-    assert calls == []
-    derivatives(y, 0.1, "savgol", window=5)
-    assert calls == [dm._DENSE_MAX + 1]
+@pytest.mark.parametrize("t", [LONG - 1, LONG])
+def test_savgol_derivatives_match_scipy_on_both_sides_of_2048_frames(t):
+    """2048 frames take the dense (n, n) matrices and 2049 the O(T)-memory route (the
+    module's documented boundary): both are scipy's savgol_filter(mode="interp")."""
+    s = np.linspace(0, 1, t)
+    y = np.stack([np.sin(9 * s) + s**3, np.exp(-3 * s) * 40], 1)
+    dt, w, order = 1 / (t - 1), 7, 3
+    d1, d2 = derivatives(torch.tensor(y), dt, "savgol", window=w, order=order)
+    r1, r2 = ref.savgol_derivatives(y, dt, w, order)
+    # as the long recordings above: eps x the stencils' size of max |y| (measured <= 2.6e-4 of it)
+    ym = np.abs(y).max()
+    for got, want, k in ((d1, r1, 1), (d2, r2, 2)):
+        atol = tol(F64, size=_savgol_size(w, order, k, dt, t)) * ym
+        np.testing.assert_allclose(got.numpy(), want, rtol=0, atol=atol)
 
 
 GAINS = {"alpha_y": 18.0, "beta_y": 3.1, "alpha_x": 2.3, "tau": 1.7}
 
 
 def test_long_rollout_is_the_trapezoid_hold_of_eq1():
-    """Past _DENSE_MAX steps the operator is built by its recursion: against the RK4
+    """Past 2048 steps the operator is built by its recursion: against the RK4
     reference of the trapezoid hold, two DoFs, float64 and float32."""
     m, t = 6, LONG + 10
     dmp = ep.DMP(n_basis=m, **GAINS)
