@@ -54,11 +54,11 @@ def test_two_demonstrations_and_ten_frames_are_enough():
 def test_frames_needed_are_half_the_basis_functions_rounded_down():
     # n_basis = 23: at least 11 frames (23 // 2), so 11 frames are enough
     y11 = smooth_demos(s=3, t=11)
-    ip(n_basis=23)._check_demos(y11)
+    assert ip(n_basis=23).fit(y11).is_fitted
     # n_basis = 24: at least 12 frames, so 11 are too few
     with pytest.raises(ValueError, match="frames"):
-        ip(n_basis=24)._check_demos(y11)
-    ip(n_basis=24)._check_demos(smooth_demos(s=3, t=12))
+        ip(n_basis=24).fit(y11)
+    assert ip(n_basis=24).fit(smooth_demos(s=3, t=12)).is_fitted
 
 
 def test_observed_dof_beyond_the_demos_is_refused_by_name():
@@ -242,7 +242,9 @@ def test_auto_cov_reg_prior_is_the_fixed_fit_at_its_choice(auto_cov):
 # --- the buffers of the noise selection -----------------------------------------------------
 def test_fixed_noise_leaves_empty_float64_buffers():
     m = ip().fit(smooth_demos())
-    for name in primitives._SELECTION_BUFFERS + primitives._COV_REG_BUFFERS:
+    # what fit records of its noise and cov_reg searches (the state_dict's names)
+    searches = ("noise_selected", "noise_curve", "env_noise_curve", "noise_folds")
+    for name in (*searches, "cov_reg_selected", "cov_reg_curve"):
         buf = getattr(m, name)
         assert buf.numel() == 0 and buf.dtype == F64, name
     assert m.noise_selection is None
