@@ -21,13 +21,15 @@ import torch
 from conftest import module_scope, tol
 
 import eaip_torch as ep
-from eaip_torch.environment import LinearEnvironmentLikelihood
-from eaip_torch.primitives import (
-    _CORRELATION_BUFFERS,
-    _COV_REG_BUFFERS,
-    _SELECTION_BUFFERS,
-    FORMAT,
-)
+from eaip_torch.environment import LinearEnvironmentLikelihood, resolve_likelihood
+from eaip_torch.primitives import FORMAT
+
+# what fit records of its searches (noise_var, cov_reg and frame_correlation "auto"), by their
+# state_dict names: files of earlier versions lack them, and a fit with fixed values leaves
+# them empty
+SELECTION_BUFFERS = ("noise_selected", "noise_curve", "env_noise_curve", "noise_folds")
+COV_REG_BUFFERS = ("cov_reg_selected", "cov_reg_curve")
+CORRELATION_BUFFERS = ("correlation_selected", "correlation_curve")
 
 # explicit noise levels: fast fits whose state does not depend on a search
 FIXED = {"noise_var": 1e-2}
@@ -50,8 +52,13 @@ def eaip(small_toy):
 
 
 def _fresh(m):
-    """An unfitted model of ``m``'s config."""
-    return type(m)._from_config(m.config)
+    """An unfitted model of ``m``'s config: its constructor arguments, an EaIP's likelihood
+    rebuilt from its saved spec (as ``load`` does)."""
+    cfg = m.config
+    spec = cfg.pop("env_likelihood", None)
+    if spec is None:
+        return type(m)(**cfg)
+    return type(m)(env_likelihood=resolve_likelihood(spec), **cfg)
 
 
 def _predict(m, data):
@@ -108,7 +115,7 @@ def test_a_file_of_the_first_version_loads_and_predicts_as_the_model_it_came_fro
     old = {
         k: v
         for k, v in sd.items()
-        if k not in ("n_sample", "dropped_variance", *_SELECTION_BUFFERS, *_COV_REG_BUFFERS)
+        if k not in ("n_sample", "dropped_variance", *SELECTION_BUFFERS, *COV_REG_BUFFERS)
     }
     # its factor: one column per demonstration, then the same cov_reg columns
     centred = (m.demo_theta - m.theta_mean).T / math.sqrt(s)
@@ -148,7 +155,7 @@ def test_a_state_before_noise_selection_loads_as_the_model_it_came_from(
     come back empty, in float64, as a fit with fixed noise levels leaves them."""
     m = request.getfixturevalue(fixture)
     sd = m.state_dict()
-    old = {k: v for k, v in sd.items() if k not in _SELECTION_BUFFERS + _COV_REG_BUFFERS}
+    old = {k: v for k, v in sd.items() if k not in SELECTION_BUFFERS + COV_REG_BUFFERS}
     loaded = _fresh(m)
     result = loaded.load_state_dict(old)
     assert result.missing_keys == [] and result.unexpected_keys == []
@@ -240,9 +247,9 @@ def test_a_load_of_nothing_with_strict_false_leaves_an_unfitted_model(fixture, r
     result = m.load_state_dict({}, strict=False)
     # (those default to empty, and so does the phase prior of files that predate it)
     own = set(before) - {
-        *_SELECTION_BUFFERS,
-        *_COV_REG_BUFFERS,
-        *_CORRELATION_BUFFERS,
+        *SELECTION_BUFFERS,
+        *COV_REG_BUFFERS,
+        *CORRELATION_BUFFERS,
         "rate_prior",
     }
     assert own <= set(result.missing_keys)

@@ -14,6 +14,7 @@ import torch
 from conftest import tol
 
 import eaip_torch as ep
+from eaip_torch.environment import resolve_likelihood
 
 
 @pytest.fixture(scope="module")
@@ -630,7 +631,9 @@ def test_load_state_dict_checks_the_state_and_names_the_buffer(fitted):
     m, d = fitted
     sd = m.state_dict()
     sd["theta_mean"] = torch.full_like(sd["theta_mean"], math.nan)
-    fresh = ep.EnvironmentAdaptiveIP._from_config(m.config)
+    cfg = m.config  # an unfitted model of m's config (its likelihood rebuilt as load does)
+    lik = resolve_likelihood(cfg.pop("env_likelihood"))
+    fresh = ep.EnvironmentAdaptiveIP(env_likelihood=lik, **cfg)
     with pytest.raises(ValueError, match=r"load_state_dict: state 'theta_mean' holds \d+ NaN"):
         fresh.load_state_dict(sd)
     assert not fresh.is_fitted
