@@ -18,6 +18,7 @@ from eaip_torch.baxter.task import (
     run_baxter_task,
 )
 from eaip_torch.data.baxter import make_baxter_data
+from eaip_torch.evidence import information
 from eaip_torch.kinematics import BaxterLeftArm, gripper_via_points
 
 ARM = BaxterLeftArm()
@@ -66,22 +67,21 @@ def test_position_jacobian_matches_central_differences():
 
 def _next_step(original, result, step, target, noise_std):
     """The joint angles' move (7,) at ``step`` of one more Gauss-Newton step on the MAP
-    objective 1/2 |z - m0|^2_C0 + 1/2 |target - FK(q(z))|^2 / noise^2 from the result's
-    latent mean: -H^-1 g, g its gradient (by autograd), H = C0 + J^T J / noise^2."""
+    objective 1/2 |z - m0|^2_C0 + 1/2 |target - FK(q(z))|^2 / noise^2 (m0, C0 the original
+    prediction's latent posterior) from the result's latent mean z: the original conditioned
+    on FK linearised at z (the arm's own position Jacobian), whose mean is z - H^-1 g, g the
+    objective's gradient at z and H = C0 + J^T J / noise^2."""
     offset, rows = original.positions_affine([step])
-    m0, chol0 = original.latent_mean[0], original._chol[0]
-    c0 = chol0 @ chol0.T
-    z = result.prediction.latent_mean[0].clone().requires_grad_(True)
-    q = offset[0, 0, 6:] + rows[0, 0, 6:] @ z
-    misfit = target - ARM.forward_kinematics(q).position
-    prior = 0.5 * (z - m0) @ c0 @ (z - m0)
-    cost = prior + 0.5 * misfit.square().sum() / noise_std**2
-    (grad,) = torch.autograd.grad(cost, z)
+    z = result.prediction.latent_mean[0]
     rows_q = rows[0, 0, 6:]
-    _, jac = ARM.position_jacobian(q.detach())
-    jac_z = jac @ rows_q
-    hessian = c0 + jac_z.T @ jac_z / noise_std**2
-    return rows_q @ torch.linalg.solve(hessian, -grad)
+    q = offset[0, 0, 6:] + rows_q @ z
+    _, jac = ARM.position_jacobian(q)
+    jac_z = jac @ rows_q  # (3, r)
+    # the linearised term's data: FK(q(z')) ~ FK(q(z)) + J (z' - z)
+    resid = target - ARM.forward_kinematics(q).position + jac_z @ z
+    noise = torch.tensor(noise_std**2, dtype=torch.float64)
+    info = information(jac_z.unsqueeze(0), resid.unsqueeze(0), noise)
+    return rows_q @ (original.condition_on(info).latent_mean[0] - z)
 
 
 def test_cartesian_via_point_is_hit_within_1cm(pred):
