@@ -199,11 +199,12 @@ def test_extending_a_row_broadcasts_it_against_a_batch_of_cost_rows(path, tb):
     # two rows (prefixes head[0], head[1]) extended by the same tail: cost (2, Tb)
     rows = np.stack([ref.dtw_accumulated(h, b)[-1] for h in head])
     want = [ref.dtw_accumulated(np.concatenate([h, tails[0]]), b)[-1] for h in head]
-    got = phase.dtw_extend(t(rows), t(_sq(tails[0], b)))
+    rows_in = t(rows)
+    got = phase.dtw_extend(rows_in, t(_sq(tails[0], b)))
     assert got.shape == (2, tb)
     np.testing.assert_allclose(got.detach().numpy(), want, rtol=rel)
     # the row passed in is not modified
-    np.testing.assert_array_equal(rows, np.stack([ref.dtw_accumulated(h, b)[-1] for h in head]))
+    np.testing.assert_array_equal(rows_in.detach().numpy(), rows)
     if tb > 100:
         return
     # batch shapes that only broadcasting relates: one row (1, 1, Tb) against cost rows of a
