@@ -11,9 +11,10 @@ import warnings
 
 import pytest
 import torch
-from conftest import condition_number, tol
+from conftest import tol
 
 import eaip_torch as ep
+from eaip_torch.environment import resolve_likelihood
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +156,7 @@ def test_float32_model_saves_and_loads(fitted, tmp_path):
     ref = want.mean
     # the state rounded to float32 once (eps32), moved by cond(C) through the solve with
     # C = I + Lambda; the maths run in float64 again (measured 7.9e-8 of the largest value)
-    rel = tol(torch.float32, cond=condition_number(want._chol) ** 2)
+    rel = tol(torch.float32, cond=float(want.precision_condition.max()))
     atol = rel * float(ref.abs().max())
     torch.testing.assert_close(back.predict(obs, env=d.test_env[:2]).mean, ref, rtol=0, atol=atol)
 
@@ -463,7 +464,7 @@ def test_contradictory_via_points_at_one_step_are_refused(ip, small_toy):
     once = pred.condition([100], [[200.0]], noise_var=0.5e-4)
     # one latent solve two ways: eps T N cond(C) of the mean's size (measured 0; a via-point
     # at the unhalved noise errs by 1.6e-2 of it, 5e7 times the tolerance)
-    rel = tol(size=once.mean.numel(), cond=condition_number(once._chol) ** 2)
+    rel = tol(size=once.mean.numel(), cond=float(once.precision_condition.max()))
     torch.testing.assert_close(
         twice.mean, once.mean, rtol=0, atol=rel * float(once.mean.abs().max())
     )
@@ -630,7 +631,9 @@ def test_load_state_dict_checks_the_state_and_names_the_buffer(fitted):
     m, d = fitted
     sd = m.state_dict()
     sd["theta_mean"] = torch.full_like(sd["theta_mean"], math.nan)
-    fresh = ep.EnvironmentAdaptiveIP._from_config(m.config)
+    cfg = m.config  # an unfitted model of m's config (its likelihood rebuilt as load does)
+    lik = resolve_likelihood(cfg.pop("env_likelihood"))
+    fresh = ep.EnvironmentAdaptiveIP(env_likelihood=lik, **cfg)
     with pytest.raises(ValueError, match=r"load_state_dict: state 'theta_mean' holds \d+ NaN"):
         fresh.load_state_dict(sd)
     assert not fresh.is_fitted
