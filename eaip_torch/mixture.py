@@ -25,28 +25,41 @@ assignments), then each group fits one component exactly as a single model fits 
   in a few dimensions is, and a tied Gaussian mixture is invariant to any affine map of the
   features, so the scaling of the scores does not matter.
 
-``n_components="auto"`` chooses K in 1 ... ``max_components`` by held-out predictive
-likelihood: leave each demonstration out in turn, re-estimate the mixture (weights, means and
-the tied covariance; the groups as found on all demonstrations) from the others, and sum the
-log density of the one left out; the K of largest sum is kept, the smallest K of equal ones.
-Held-out likelihood rather than BIC: BIC's penalty is an asymptotic approximation that, at 6-12
-demonstrations, chose K > 1 on most single-skill LASA shapes (a tied Gaussian fitted to 6 points
-gains much by splitting them), where the held-out score chose 1 on every one. A K whose groups
-cannot all keep 3 demonstrations (2 once one is left out) is not tried. With K = 1 the one
-component is the single model fitted on all demonstrations: its predictions are the single
-model's, bit for bit, and the mixture's are those with responsibility 1.
+``n_components="auto"`` chooses K in 1 ... ``max_components`` by what the model is for:
+predicting the rest of a movement from its first frames. Each demonstration is held out in
+turn; the mixture of each K (the groups as found on all demonstrations, the held-out one's
+group refitted without it, the weights its counts) observes its first ``auto_observed`` (20%)
+of frames, at its own pace (time-scaled back to its raw length), and predicts the rest; the
+error is the RMS over the unseen rest and every DoF of the most likely component's mean,
+each DoF in units of its spread over all demonstrations. Every K is fitted with the noise
+variance and kappa that the single model chose on all demonstrations (one closed-form fit per
+fold). K is chosen by the one-standard-error rule on the paired per-demonstration errors: the
+smallest K whose mean error exceeds the best K's by at most one standard error of their
+differences. Held-out prediction rather than a likelihood of the grouping features (or BIC):
+those measure whether the demonstrations form groups, not whether telling the groups apart
+from the first frames predicts better. A task whose variation shows only later (the paper's
+toy: the object's height shows in Y after about a fifth of the movement) forms groups that a
+mixture cannot recognise in time, and its wrong component predicts worse than one Gaussian
+over all of them; two skills that one Gaussian conditions apart as well (a direction that the
+first frames reveal linearly) gain nothing from K = 2 either. The paired rule, rather than the
+smallest mean, keeps K = 1 where the gain is within the folds' spread. A K whose groups cannot
+all keep 3 demonstrations (2 once one is left out) is not tried. With K = 1 the one component
+is the single model fitted on all demonstrations: its predictions are the single model's, bit
+for bit, and the mixture's are those with responsibility 1.
 
 **Prediction.** Each component predicts exactly as a single model does (its own phase search,
 e*, start and robot state); its responsibility for the observation is
 
     r_k = softmax_k(log w_k + log p_k(observed [, e*] | t*_k)),
 
-the component's log evidence at the t* it chose (`engine.log_evidence_at`, the number the phase
-search maximises), with the frames independent (``frame_correlation`` 1): the components choose
-their own kappa, and evidences tempered by different ones are not densities of the same data.
-Each component standardises with its own location and scale, so the
+the component's log evidence at the t* it chose (the number `engine.log_evidence_at` gives, the
+one the phase search maximises), with the frames independent (``frame_correlation`` 1): the
+components choose their own kappa, and evidences tempered by different ones are not densities
+of the same data. Each component standardises with its own location and scale, so the
 evidences are made densities of the same data in original units: minus T' sum log scale of the
-observed DoFs (and minus sum log scale of e*), the Jacobian of the standardisation. The
+observed DoFs (and minus sum log scale of e*), the Jacobian of the standardisation. The K
+evidences are computed together (`log_evidences`: the rows of every component gathered at
+once, r x r factors, O(K (T' n r^2 + r^3))). The
 position-space observation model only (``obs_space="position"``, the default): in forcing space
 the scored values are derivatives rescaled by each component's own t*, not the same data.
 
@@ -71,10 +84,10 @@ from dataclasses import dataclass
 import torch
 
 from . import conditioning as cond
-from . import engine
 from . import evidence as ev
 from ._checks import as_tensor, build_checked, check_finite, check_int, read_model_file
 from ._io import write_atomic
+from .dmp import resample
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
 from .streaming import StreamingPredictor
 
@@ -88,7 +101,7 @@ __all__ = [
 FORMAT = "eaip_torch.mixture/1"
 MODELS = {"ip": InteractionPrimitive, "eaip": EnvironmentAdaptiveIP}
 _KINDS = {c.__name__: c for c in MODELS.values()}
-# the smallest group "auto" tries: one left out, 2 remain to estimate its mean from
+# the smallest group "auto" tries: one left out, 2 remain (a single model's minimum)
 AUTO_MIN_MEMBERS = 3
 # the floor of the tied covariance, in units of the whitened features' total covariance (I):
 # a within-group covariance below it is a degenerate fit, not a finding
@@ -190,15 +203,44 @@ def classification_em(
     return torch.tensor([order[v] for v in best.tolist()], dtype=torch.long)
 
 
-def held_out_score(x: torch.Tensor, labels: torch.Tensor, k: int) -> float:
-    """sum_i log p(x_i | the tied mixture re-estimated without i) of groups ``labels``."""
-    s = x.shape[0]
-    total = 0.0
-    for i in range(s):
-        keep = torch.arange(s) != i
-        means, chol, log_w = _tied_params(x[keep], labels[keep], k)
-        total += float(torch.logsumexp(_component_logpdf(x[i : i + 1], means, chol, log_w), 1))
-    return total
+def _observed_prefix(demo: torch.Tensor, raw_length: float | None, fraction: float, dofs):
+    """(the first ``fraction`` of a demonstration's frames (n, len(dofs)) at its own pace, the
+    indices (on the model's time axis of T frames) strictly after the last of them): the
+    demonstration (T, N), time-scaled back to its ``raw_length`` frames (T where unknown) as a
+    partner would show it; the last observed frame is at 1 + (n - 1)(T - 1)/(L - 1) of T."""
+    t = demo.shape[0]
+    raw_len = t if raw_length is None else max(3, round(float(raw_length)))
+    raw = demo if raw_len == t else resample(demo, raw_len)
+    n = min(max(3, round(fraction * raw_len)), raw_len - 1)
+    t_obs = 1 + (n - 1) * (t - 1) / (raw_len - 1)
+    return raw[:n, list(dofs)], slice(math.floor(t_obs), t)
+
+
+def held_out_errors(fit_group, demos, env, lengths, groups, scale, fraction, dofs) -> torch.Tensor:
+    """(S,) the held-out predictive error of a grouping (module docstring): for each
+    demonstration i, the mixture of ``groups`` refitted without it (``fit_group(indices)``
+    fits one component; only i's group changes, the others are fitted once) predicts it from
+    its first ``fraction`` of frames, and the error is the RMS over the unseen rest and every
+    DoF of (the most likely component's mean - the demonstration) / ``scale``."""
+    s = demos.shape[0]
+    full = [fit_group(g) for g in groups]
+    counts = torch.tensor([len(g) for g in groups], dtype=torch.float64)
+    out = torch.empty(s, dtype=torch.float64)
+    for j, g in enumerate(groups):
+        for i in g:
+            comps = list(full)
+            comps[j] = fit_group([m for m in g if m != i])
+            w = counts.clone()
+            w[j] -= 1
+            obs, rest = _observed_prefix(
+                demos[i], None if lengths is None else lengths[i], fraction, dofs
+            )
+            e = None if env is None or not comps[0].uses_env else env[i]
+            log_w = torch.log(w / (s - 1))
+            pred = _predict_components(comps, log_w, tuple(range(len(comps))), obs, e)
+            err = (pred.mean[rest] - demos[i, rest].to(pred.mean)) / scale
+            out[i] = err.square().mean().sqrt()
+    return out
 
 
 # --- the prediction -----------------------------------------------------------------------------
@@ -256,9 +298,19 @@ class MixturePrediction:
         idx = self.skill.reshape(*self.skill.shape, *([1] * (values.dim() - self.skill.dim())))
         return values.gather(-1, idx.expand(*values.shape[:-1], 1)).squeeze(-1)
 
-    def _weights(self, extra: int) -> torch.Tensor:
+    def _column(self, live: list[int]) -> torch.Tensor:
+        """The responsibilities of components ``live`` as (..., 1, K, 1): sums over K of
+        (..., T, N, K) values as one matrix-vector product each."""
         r = self.responsibilities
-        return r.reshape(*r.shape[:-1], *([1] * extra), r.shape[-1])
+        if len(live) < r.shape[-1]:
+            r = r[..., live]
+        return r[..., None, :, None]
+
+    def _live(self) -> list[int]:
+        """The components of responsibility > 0 for some item: a term r_k x (finite) of the
+        moments with r_k = 0 is exactly 0, so the others are left out (their bands unformed)."""
+        r = self.responsibilities.reshape(-1, self.responsibilities.shape[-1])
+        return torch.nonzero((r > 0).any(0)).reshape(-1).tolist()
 
     @property
     def mean(self) -> torch.Tensor:
@@ -270,10 +322,13 @@ class MixturePrediction:
         mixture's mean sum_k r_k mean_k."""
         if kind not in ("best", "moment"):
             raise ValueError(f"kind must be 'best' or 'moment', got {kind!r}")
-        means = self._stack("mean")
         if kind == "best":
-            return self._best(means)
-        return (means * self._weights(2)).sum(-1)
+            return self._best(self._stack("mean"))
+        live = self._live()
+        if len(live) == 1:  # r = 1 exactly: its mean
+            return self.components[live[0]].mean
+        means = torch.stack([self.components[k].mean for k in live], -1)
+        return torch.matmul(means, self._column(live)).squeeze(-1)
 
     @property
     def std(self) -> torch.Tensor:
@@ -285,13 +340,15 @@ class MixturePrediction:
         sqrt(sum_k r_k (s_k^2 + (mean_k - mean)^2)), s_k each component's band (with or
         without the observation noise, see
         [`Prediction.band`][eaip_torch.primitives.Prediction.band]) and mean the moment mean."""
-        if len(self.components) == 1:
-            return self.components[0].band(noise)
-        means = self._stack("mean")
-        w = self._weights(2)
-        centre = (means * w).sum(-1, keepdim=True)
-        spread = torch.stack([p.band(noise) for p in self.components], -1)
-        return ((spread.square() + (means - centre).square()) * w).sum(-1).sqrt()
+        live = self._live()
+        if len(live) == 1:  # r = 1 exactly: its band
+            return self.components[live[0]].band(noise)
+        comps = [self.components[k] for k in live]
+        means = torch.stack([p.mean for p in comps], -1)  # (..., T, N, K)
+        w = self._column(live)
+        centre = torch.matmul(means, w)
+        spread = torch.stack([p.band(noise) for p in comps], -1)
+        return torch.matmul(spread.square() + (means - centre).square(), w).squeeze(-1).sqrt()
 
     @property
     def t_star(self) -> torch.Tensor:
@@ -357,6 +414,8 @@ class MixtureIP:
         max_components: the largest K that ``"auto"`` tries.
         n_scores: the principal scores of the rollouts (and of e) that the grouping uses.
         n_init: the k-means++ starts of each K.
+        auto_observed: the fraction of each held-out demonstration that ``"auto"`` observes
+            before it scores the prediction of the rest.
         **settings: every other argument of the single model (``n_basis``, ``noise_var``, ...);
             each component is built with them.
     """
@@ -370,6 +429,7 @@ class MixtureIP:
         max_components: int = 4,
         n_scores: int = 2,
         n_init: int = 10,
+        auto_observed: float = 0.2,
         **settings,
     ) -> None:
         if isinstance(n_components, str):
@@ -394,6 +454,14 @@ class MixtureIP:
         self.max_components = check_int(max_components, "max_components", minimum=1)
         self.n_scores = check_int(n_scores, "n_scores", minimum=1)
         self.n_init = check_int(n_init, "n_init", minimum=1)
+        if isinstance(auto_observed, bool) or not isinstance(auto_observed, int | float):
+            raise TypeError(f"auto_observed must be a number in (0, 1), got {auto_observed!r}")
+        if not 0 < auto_observed < 1:
+            raise ValueError(
+                f"auto_observed must be in (0, 1) (the fraction of a held-out demonstration "
+                f"observed), got {auto_observed!r}"
+            )
+        self.auto_observed = float(auto_observed)
         self._factory = factory
         self._settings = dict(settings)
         if observed_dofs is not None:
@@ -415,8 +483,8 @@ class MixtureIP:
         self.groups: tuple[tuple[int, ...], ...] = ()
         self.selection: dict | None = None
 
-    def _new(self) -> InteractionPrimitive:
-        m = self._factory(**self._settings)
+    def _new(self, **override) -> InteractionPrimitive:
+        m = self._factory(**{**self._settings, **override})
         if not isinstance(m, InteractionPrimitive):
             raise TypeError(
                 "model: the factory must return an InteractionPrimitive or EnvironmentAdaptiveIP, "
@@ -434,6 +502,7 @@ class MixtureIP:
             "max_components": self.max_components,
             "n_scores": self.n_scores,
             "n_init": self.n_init,
+            "auto_observed": self.auto_observed,
             **self._settings,
         }
 
@@ -482,7 +551,7 @@ class MixtureIP:
             selection = {"method": "labels"}
         else:
             pooled = self._new().fit(y, e, lens)
-            groups, selection = self._group(pooled)
+            groups, selection = self._group(pooled, y, e, lens)
             names = tuple(range(len(groups)))
             comps = [pooled] if len(groups) == 1 else [fit_on(g) for g in groups]
         counts = torch.tensor([len(g) for g in groups], dtype=torch.float64)
@@ -518,7 +587,7 @@ class MixtureIP:
             )
         return groups, tuple(names)
 
-    def _group(self, pooled: InteractionPrimitive):
+    def _group(self, pooled: InteractionPrimitive, demos, env, lengths):
         """(groups, the selection record) of the pooled model's demonstrations."""
         x = features(pooled, self.n_scores)
         s = x.shape[0]
@@ -535,19 +604,50 @@ class MixtureIP:
                     "least 2 (a single model's minimum); give fewer components or more demos"
                 )
             return _groups(labels, k), {"method": "fixed"}
-        tried = {
-            1: (
-                torch.zeros(s, dtype=torch.long),
-                held_out_score(x, torch.zeros(s, dtype=torch.long), 1),
-            )
-        }
+        tried = {1: one}
         for k in range(2, min(self.max_components, s // AUTO_MIN_MEMBERS) + 1):
             labels = classification_em(x, k, gen, AUTO_MIN_MEMBERS, self.n_init)
             if labels is not None:
-                tried[k] = (labels, held_out_score(x, labels, k))
-        best = max(tried, key=lambda k: (tried[k][1], -k))
-        record = {"method": "held_out", "scores": {k: v[1] for k, v in tried.items()}, "k": best}
-        return (one if best == 1 else _groups(tried[best][0], best)), record
+                tried[k] = _groups(labels, k)
+        if len(tried) == 1:
+            return one, {"method": "held_out_prediction", "k": 1, "errors": {1: None}}
+
+        override = {}
+        if (
+            pooled.uses_env
+            and "env_likelihood" not in self._settings
+            and self._settings.get("env_noise_var", "auto") == "auto"
+        ):
+            override["env_noise_var"] = float(pooled.summary()["env_noise_var"])
+
+        def fit_group(idx):
+            # the pooled fit's noise variances and kappa, fixed: each fold is one closed-form
+            # fit, and every K is scored with the same noise model
+            m = self._new(**override)
+            m.noise_var = float(pooled.noise_var)
+            m.frame_correlation = float(pooled.frame_correlation)
+            sub = None if env is None else env[idx]
+            return m.fit(demos[idx], sub, None if lengths is None else lengths[idx])
+
+        scale = pooled.prior.scale
+        errors = {
+            k: held_out_errors(
+                fit_group, demos, env, lengths, g, scale, self.auto_observed, pooled.observed_dofs
+            )
+            for k, g in tried.items()
+        }
+        # the one-standard-error rule (Hastie, Tibshirani and Friedman, The Elements of
+        # Statistical Learning, 7.10), paired: the smallest K whose mean error exceeds the
+        # best K's by at most one standard error of their per-demonstration differences
+        means = {k: float(err.mean()) for k, err in errors.items()}
+        top = min(means, key=lambda k: (means[k], k))
+        record = {"method": "held_out_prediction", "errors": means, "margins": {}}
+        for k, err in errors.items():
+            d = err - errors[top]
+            record["margins"][k] = float(d.std(unbiased=True)) / math.sqrt(s) if k != top else 0.0
+        best = min(k for k in errors if means[k] - means[top] <= record["margins"][k])
+        record["k"] = best
+        return tried[best], record
 
     # --- prediction -------------------------------------------------------------------------
     def predict(self, observed, env=None, start=None, t_star=None, robot=None) -> MixturePrediction:
@@ -555,15 +655,10 @@ class MixtureIP:
         [`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict]) and
         the responsibilities of the components for the observation (module docstring)."""
         self._require_fitted()
-        preds, logev = [], []
-        for c in self.components:
-            p = c.predict(observed, env, start, t_star, robot)
-            logev.append(_log_evidence(c, p, observed, env))
-            preds.append(p)
-        logev = torch.stack(logev, -1)
-        log_w = torch.log(self.weights).to(logev)
-        resp = torch.softmax(log_w + logev, -1)
-        return MixturePrediction(tuple(preds), resp, logev, self.skills, log_w)
+        log_w = torch.log(self.weights)
+        return _predict_components(
+            self.components, log_w, self.skills, observed, env, start, t_star, robot
+        )
 
     # --- saving -----------------------------------------------------------------------------
     def save(self, path) -> None:
@@ -636,7 +731,8 @@ class MixtureIP:
         settings = {
             k2: v
             for k2, v in cfg.items()
-            if k2 not in ("n_components", "seed", "max_components", "n_scores", "n_init")
+            if k2
+            not in ("n_components", "seed", "max_components", "n_scores", "n_init", "auto_observed")
         }
         try:
             out = cls(
@@ -646,6 +742,7 @@ class MixtureIP:
                 max_components=cfg.get("max_components", 4),
                 n_scores=cfg.get("n_scores", 2),
                 n_init=cfg.get("n_init", 10),
+                auto_observed=cfg.get("auto_observed", 0.2),
                 **settings,
             )
         except (TypeError, ValueError) as err:
@@ -859,25 +956,157 @@ def _plain_selection(sel):
     if sel is None:
         return None
     out = dict(sel)
-    if "scores" in out:
-        out["scores"] = {str(k): float(v) for k, v in out["scores"].items()}
+    for key in ("errors", "margins"):
+        if key in out:
+            out[key] = {str(k): None if v is None else float(v) for k, v in out[key].items()}
     return out
 
 
-def _log_evidence(model: InteractionPrimitive, pred: Prediction, observed, env) -> torch.Tensor:
-    """log p_k(observed [, e*] | t*_k) (...,) in original units (module docstring)."""
-    prior = pred.prior
-    z_obs, squeeze = model.standardise_observed(observed, prior)
-    # at independent frames (kappa = 1): each component chooses its own frame_correlation, and
-    # evidences tempered by different kappas are not densities of the same data
-    ll = engine.log_evidence_at(
-        prior.replace(frame_correlation=1.0),
-        z_obs,
-        pred.t_star.reshape(-1),
-        env if prior.uses_env else None,
-    )
-    jac = z_obs.shape[1] * torch.log(prior.obs_scale).sum()
-    if prior.uses_env:
-        jac = jac + torch.log(prior.env_scale).sum()
-    ll = ll - jac
-    return ll.squeeze(0) if squeeze else ll
+def _predict_components(
+    components, log_w, skills, observed, env=None, start=None, t_star=None, robot=None
+) -> MixturePrediction:
+    """Every component's prediction and their responsibilities, softmax(log_w + evidence)."""
+    preds = tuple(c.predict(observed, env, start, t_star, robot) for c in components)
+    logev = log_evidences(preds, observed, env)
+    log_w = log_w.to(logev)
+    resp = torch.softmax(log_w + logev, -1)
+    return MixturePrediction(preds, resp, logev, skills, log_w)
+
+
+class _Stacked:
+    """What `log_evidences` needs of K priors that does not depend on the observation, padded
+    to one rank r and stacked: the observed DoFs' position tables and their responses
+    (K T, n r) and (K T, n + 1), the standardisation, 1/sigma, and e*'s rows at the prior
+    mean whitened by their noise. Built once per set of priors (they are immutable)."""
+
+    def __init__(self, priors) -> None:
+        first = priors[0]
+        self.priors = tuple(priors)  # held: the cache's key is their identity
+        self.length, self.n = first.length, len(first.observed_dofs)
+        if any(p.length != self.length or len(p.observed_dofs) != self.n for p in priors):
+            raise ValueError("the components' priors differ in length or observed DoFs")
+        k, t, n = len(priors), self.length, self.n
+        self.r = r = max(p.rank for p in priors)
+        dt = first.loc.dtype
+        self.rows = torch.cat(
+            [
+                torch.nn.functional.pad(p.obs_pos_rows.view(t, n, p.rank), (0, r - p.rank))
+                for p in priors
+            ]
+        ).reshape(k * t, n * r)
+        self.aux = torch.cat([p.obs_pos_aux for p in priors])
+        self.loc = torch.stack([p.obs_loc for p in priors])[:, None, None, :]
+        self.scale = torch.stack([p.obs_scale for p in priors])[:, None, None, :]
+        noise = torch.tensor([float(p.noise_var) for p in priors], dtype=dt)
+        self.isd = noise.rsqrt()
+        # per frame: half of log det R (n log sigma^2) plus the standardisation's Jacobian
+        self.half_frame = 0.5 * n * torch.log(noise) + torch.log(self.scale).sum((1, 2, 3))
+        self.base = torch.arange(k)[:, None, None] * t
+        self.uses_env = [p.uses_env for p in priors]
+        self.env = None
+        self.trainable = any(u and p.env_trainable() for u, p in zip(self.uses_env, priors))
+        if any(self.uses_env) and not self.trainable:
+            self.env = self._env(priors)
+
+    def _env(self, priors):
+        """(loc, scale, h(mu), whitened rows, 1/sd (K, k), half log det R + Jacobian (K,),
+        rows per component (K,)) of e* at the prior means; zeros for a component without."""
+        dims = {p.env_dim for p, u in zip(priors, self.uses_env) if u}
+        if len(dims) != 1:
+            raise ValueError("the components' priors differ in the size of e*")
+        (ke,) = dims
+        dt = priors[0].loc.dtype
+        z = torch.zeros(ke, dtype=dt)
+        loc, scale, h0, rows, isd, half = [], [], [], [], [], []
+        for p, u in zip(priors, self.uses_env):
+            if not u:
+                loc.append(z), scale.append(z + 1), h0.append(z)
+                rows.append(torch.zeros(ke, self.r, dtype=dt)), isd.append(z)
+                half.append(torch.zeros((), dtype=dt))
+                continue
+            h, jf = p.env_prior_rows()
+            sd = p.env_noise().to(dt).expand(ke).rsqrt()
+            loc.append(p.env_loc), scale.append(p.env_scale), h0.append(h), isd.append(sd)
+            rows.append(torch.nn.functional.pad(jf * sd[:, None], (0, self.r - p.rank)))
+            half.append(-torch.log(sd).sum() + torch.log(p.env_scale).sum())
+        m = torch.tensor([ke * u for u in self.uses_env], dtype=dt)
+        return (*(torch.stack(v) for v in (loc, scale, h0, rows, isd, half)), m)
+
+
+_STACKED: dict = {}  # tuple of prior ids -> _Stacked (a few recent sets of components)
+
+
+def _stacked(priors) -> _Stacked:
+    key = tuple(id(p) for p in priors)
+    got = _STACKED.get(key)
+    if got is None or got.trainable:
+        got = _Stacked(priors)
+        if len(_STACKED) >= 8:
+            _STACKED.pop(next(iter(_STACKED)), None)
+        _STACKED[key] = got
+    return got
+
+
+def log_evidences(preds: Sequence[Prediction], observed, env=None) -> torch.Tensor:
+    """(..., K) each prediction's log evidence of ``observed`` (T', n) or (B, T', n) (and e*)
+    at its own t*, with the frames independent (kappa = 1), in original units (module
+    docstring): the number `engine.log_evidence_at` gives at kappa = 1 less the
+    standardisation's log Jacobian, for the K components' predictions at once.
+
+    The marginal of the m observed values under theta = mu + F z, z ~ N(0, I_r), is
+    N(H mu + offset, A A^T + R) with A = H F (m x r): by the determinant lemma and Woodbury
+    it needs only A (the position tables' rows at the frames' placements, as
+    `FittedPrior.interpolate_position_tables` forms them) and the r x r Cholesky factor L of
+    C = I + A^T R^-1 A,
+
+        log det(A A^T + R) = log det R + log det C,
+        resid^T (A A^T + R)^-1 resid = |R^-1/2 resid|^2 - |L^-1 A^T R^-1 resid|^2,
+
+    O(m r^2 + r^3) per item. The K components are one gather, one batched product and one
+    batched factorisation: a smaller rank is padded with zero columns (C gains an identity
+    block, which changes neither term)."""
+    first = preds[0].prior
+    st = _stacked([p.prior for p in preds])
+    if st.trainable:
+        st = _Stacked([p.prior for p in preds])
+    y = as_tensor(observed, "observed", dtype=first.loc.dtype)
+    squeeze = y.dim() == 2
+    y = y.unsqueeze(0) if squeeze else y
+    b, n_obs, n = y.shape
+    k, t, r = len(preds), st.length, st.r
+    z = (y - st.loc) / st.scale  # (K, B, T', n)
+    t_star = torch.stack([p.t_star.reshape(-1).expand(b) for p in preds]).to(y.dtype)
+    # the placement and interpolation of FittedPrior.placement_indices and
+    # interpolate_position_tables, for the K stacked tables at once
+    frame = torch.arange(n_obs, dtype=y.dtype)
+    idx = frame * (t_star - 1).unsqueeze(-1) / (n_obs - 1)  # (K, B, T')
+    lo = idx.floor().long().clamp(0, t - 2)
+    frac = (idx - lo.to(idx.dtype)).clamp(0, 1).reshape(-1, 1)
+    lo = (lo + st.base).reshape(-1, 1)
+    pair = torch.cat([lo, lo + 1], dim=1)
+    weight = torch.cat([1 - frac, frac], dim=1)
+    bag = torch.nn.functional.embedding_bag
+    rows = bag(pair, st.rows, mode="sum", per_sample_weights=weight)
+    aux = bag(pair, st.aux, mode="sum", per_sample_weights=weight).view(k, b, n_obs, n + 1)
+    isd = st.isd[:, None, None]
+    rows = rows.view(k, b, n_obs * n, r) * isd[..., None]
+    resid = (z - aux[..., :n] - aux[..., n:] * z[:, :, :1]).reshape(k, b, -1) * isd
+    m = torch.full((k,), float(n_obs * n), dtype=y.dtype)
+    half = n_obs * st.half_frame
+    if any(st.uses_env):
+        e_loc, e_scale, h0, e_rows, e_isd, e_half, e_m = st.env if st.env else st._env(st.priors)
+        e = as_tensor(env, "env", dtype=y.dtype).reshape(-1, e_loc.shape[-1]).expand(b, -1)
+        ez = (e - e_loc[:, None]) / e_scale[:, None]  # (K, B, k)
+        rows = torch.cat([rows, e_rows[:, None].expand(k, b, *e_rows.shape[1:])], 2)
+        resid = torch.cat([resid, (ez - h0[:, None]) * e_isd[:, None]], 2)
+        m, half = m + e_m, half + e_half
+    rt = rows.transpose(-1, -2)
+    eye = torch.eye(r, dtype=y.dtype).expand(k * b, r, r)
+    prec = torch.baddbmm(eye, rt.reshape(k * b, r, -1), rows.reshape(k * b, -1, r))
+    chol = torch.linalg.cholesky(prec)
+    eta = torch.bmm(rt.reshape(k * b, r, -1), resid.reshape(k * b, -1, 1))
+    u = torch.linalg.solve_triangular(chol, eta, upper=False)
+    logdet_c = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1).view(k, b)
+    quad = resid.square().sum(-1) - u.square().sum((-2, -1)).view(k, b)
+    out = (-0.5 * (quad + logdet_c + (m * math.log(2 * math.pi))[:, None]) - half[:, None]).T
+    return out.squeeze(0) if squeeze else out

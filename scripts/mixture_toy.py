@@ -9,8 +9,9 @@ amplitudes, end points, a monotone time warp and its speed (raw length R = c T, 
 their start (sin(pi u / 2)), so the skills part from the first frames; ``--mirrored`` makes
 cover hand over mirrored in y, two skills of the same spread.
 
-A MixtureIP with ``n_components="auto"`` is fitted on the pooled, unlabelled training
-demonstrations (time-scaled to T, raw lengths given). Each test movement is observed for its
+A MixtureIP with ``n_components=2`` is fitted on the pooled, unlabelled training
+demonstrations (time-scaled to T, raw lengths given); the K that ``"auto"`` chooses on the same
+demonstrations, and its held-out errors, are printed beside. Each test movement is observed for its
 first f R raw frames (f = 5, 10, 20, 40%); recognised means the most likely component is the
 one that holds most of that skill's training demonstrations. Both ``predict`` on the first
 frames and a ``MixtureStream`` fed the same frames one by one are scored.
@@ -84,7 +85,8 @@ def run(seed: int, noise: float, n_train: int, n_test: int, mirrored: bool = Fal
     raw, labels = _demos(n_train, rng, noise, mirrored)
     train = torch.stack([resample(r, T) for r in raw])
     lengths = torch.tensor([len(r) for r in raw], dtype=torch.float64)
-    mix = MixtureIP([0, 1]).fit(train, lengths=lengths)
+    mix = MixtureIP([0, 1], n_components=2).fit(train, lengths=lengths)
+    auto = MixtureIP([0, 1]).fit(train, lengths=lengths)
     right = {}
     for skill in (0, 1):
         mine = {i for i, v in enumerate(labels) if v == skill}
@@ -108,7 +110,7 @@ def run(seed: int, noise: float, n_train: int, n_test: int, mirrored: bool = Fal
                     "stream_r": float(trace[n - 1][k]),
                 }
             )
-    return {"rows": rows, "k": mix.n_fitted, "selection": mix.selection, "groups": mix.groups}
+    return {"rows": rows, "k": auto.n_fitted, "selection": auto.selection, "groups": mix.groups}
 
 
 def main(argv=None) -> None:
@@ -129,8 +131,13 @@ def main(argv=None) -> None:
     print(
         f"{args.train} + {args.train} training demos, {n_test} test movements, T = {T}, "
         f"tracking noise {args.noise}, seed {args.seed}"
-        f"{', mirrored' if args.mirrored else ''}; auto chose K = {out['k']}"
+        f"{', mirrored' if args.mirrored else ''}; K = 2 scored; auto chose K = {out['k']}"
     )
+    sel = out["selection"]
+    errors = ", ".join(
+        f"K = {k}: {v:.4f} (margin {sel['margins'][k]:.4f})" for k, v in sel["errors"].items()
+    )
+    print(f"auto's held-out errors of the rest (standardised RMS): {errors}")
     print("| observed | recognised (predict) | mean r | recognised (stream) | mean r |")
     print("|---|---|---|---|---|")
     for f in FRACTIONS:

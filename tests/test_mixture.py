@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from eaip_torch import EnvironmentAdaptiveIP, InteractionPrimitive, MixtureIP, MixtureStream
+from eaip_torch.data.toy import make_toy_data
 from eaip_torch.engine import log_evidence_at
 from eaip_torch.gaussian import latent_factor
 from eaip_torch.mixture import responsibility_trace
@@ -42,11 +43,17 @@ def two_skills():
 
 @pytest.fixture(scope="module")
 def mixture(two_skills):
-    return MixtureIP([0, 1], **SETTINGS).fit(two_skills)
+    return MixtureIP([0, 1], max_components=3, **SETTINGS).fit(two_skills)
 
 
 def test_auto_finds_the_two_skills_and_recognises_them(mixture):
-    assert mixture.n_fitted == 2 and mixture.selection["k"] == 2
+    sel = mixture.selection
+    assert mixture.n_fitted == 2 and sel["k"] == 2 and sel["method"] == "held_out_prediction"
+    # the one-standard-error rule: one component predicts the held-out rest worse than two by
+    # more than its margin, and two is the smallest K within its margin of the best
+    err, margin = sel["errors"], sel["margins"]
+    best = min(err.values())
+    assert err[1] - best > margin[1] and err[2] - best <= margin[2]
     assert torch.equal(mixture.weights, torch.tensor([0.5, 0.5], dtype=torch.float64))
     gen = torch.Generator().manual_seed(11)
     for sign, want in ((1.0, 0), (-1.0, 1)):
@@ -76,10 +83,27 @@ def test_single_skill_auto_is_the_single_model():
     assert torch.equal(a.std, b.std) and torch.equal(a.t_star, b.t_star)
 
 
+def test_auto_on_the_paper_toy_is_the_single_model():
+    """One task whose variation (the object's height) shows only after the first frames: a
+    mixture cannot predict the rest better, and "auto" keeps the single model."""
+    data = make_toy_data(n_train_per_object=4, n_test_per_object=1, length=150, seed=0)
+    demos, lengths = torch.as_tensor(data.train), torch.as_tensor(data.train_lengths)
+    settings = {"n_basis": 10, "noise_var": 1e-3}
+    mix = MixtureIP([0, 1], max_components=2, **settings).fit(demos, lengths=lengths)
+    assert mix.n_fitted == 1 and mix.selection["k"] == 1
+    assert set(mix.selection["errors"]) == {1, 2}  # K = 2 was tried
+    single = InteractionPrimitive([0, 1], **settings).fit(demos, lengths=lengths)
+    obs = torch.as_tensor(data.test_raw[0])[:40]
+    a, b = mix.predict(obs), single.predict(obs)
+    # the single model itself (same operations, same order): equal, within 1e-8 a fortiori
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.std, b.std)
+    assert float((a.mean - b.mean).abs().max()) <= 1e-8
+
+
 def test_log_evidence_is_a_density_of_the_original_units(two_skills, mixture):
     """Scaling every value by c scales the density by c^-(T' n): each component's Jacobian."""
     c = 1000.0
-    big = MixtureIP([0, 1], **SETTINGS).fit(two_skills * c)
+    big = MixtureIP([0, 1], n_components=2, **SETTINGS).fit(two_skills * c)
     obs = two_skills[0, :12, :2]
     a, b = mixture.predict(obs), big.predict(obs * c)
     shift = obs.numel() * math.log(c)
@@ -192,6 +216,10 @@ def test_fixed_k_and_its_checks(two_skills):
         MixtureIP([0, 1], model="promp")
     with pytest.raises(ValueError, match="obs_space"):
         MixtureIP([0, 1], obs_space="forcing")
+    with pytest.raises(ValueError, match="auto_observed"):
+        MixtureIP([0, 1], auto_observed=1.0)
+    with pytest.raises(TypeError, match="auto_observed"):
+        MixtureIP([0, 1], auto_observed="half")
     with pytest.raises(RuntimeError, match="not fitted"):
         MixtureIP([0, 1]).predict(two_skills[0, :5, :2])
 
@@ -204,6 +232,7 @@ def test_save_load_round_trip_and_refusals(mixture, two_skills, tmp_path):
     a, b = mixture.predict(obs), back.predict(obs)
     assert torch.equal(a.responsibilities, b.responsibilities) and torch.equal(a.mean, b.mean)
     assert back.skills == mixture.skills and back.selection["k"] == 2
+    assert back.config == mixture.config and back.auto_observed == mixture.auto_observed
     payload = torch.load(path, weights_only=True)
     payload["state_dict"]["weights"] = torch.tensor([0.9, 0.9], dtype=torch.float64)
     torch.save(payload, tmp_path / "bad.pt")
@@ -226,12 +255,46 @@ class _Pickled:
 def test_eaip_components_take_e(two_skills):
     env = torch.cat([torch.full((6, 1), 1.0), torch.full((6, 1), -1.0)]).double()
     env = env + 0.05 * torch.randn(12, 1, generator=torch.Generator().manual_seed(0)).double()
-    mix = MixtureIP([0, 1], model="eaip", **SETTINGS).fit(two_skills, env)
+    mix = MixtureIP([0, 1], n_components=2, model="eaip", **SETTINGS).fit(two_skills, env)
     assert mix.n_fitted == 2 and all(isinstance(c, EnvironmentAdaptiveIP) for c in mix.components)
     # the other skill's component has not seen e* = 1 and says so, as a single model does
     with pytest.warns(UserWarning, match="env"):
         pred = mix.predict(two_skills[2, :12, :2], env=torch.tensor([1.0], dtype=torch.float64))
     assert int(pred.skill) == 0 and float(pred.responsibilities[0]) > 0.99
+
+
+def test_log_evidence_is_the_dense_gaussian_of_every_component(two_skills):
+    """The batched evidence (Woodbury in r, K components at once, ranks padded) equals the
+    dense Gaussian of each component's frame and e* rows, in original units."""
+    env = torch.cat([torch.full((6, 1), 1.0), torch.full((6, 1), -1.0)]).double()
+    env = env + 0.05 * torch.randn(12, 1, generator=torch.Generator().manual_seed(0)).double()
+    labels = [0] * 4 + [1] * 8  # unequal ranks: the first component's is padded
+    demos = torch.cat([two_skills[:4], two_skills[4:6], two_skills[6:]])
+    env = torch.cat([env[:4], env[4:6], env[6:]])
+    mix = MixtureIP([0, 1], model="eaip", env_noise_var=0.01, **SETTINGS)
+    mix.fit(demos, env, skills=labels)
+    assert mix.components[0].prior.rank != mix.components[1].prior.rank
+    obs, e = two_skills[[2, 9], :10, :2], env[[2, 9]]
+    with pytest.warns(UserWarning, match="env"):  # each component's other-skill e*
+        pred = mix.predict(obs, e)
+    for k, (comp, p) in enumerate(zip(mix.components, pred.components, strict=True)):
+        prior = comp.prior.replace(frame_correlation=1.0)
+        z, _ = comp.standardise_observed(obs)
+        idx = prior.placement_indices(z.shape[1], p.t_star)
+        rows, resid, noise = prior.position_rows(z, idx, z[:, 0])
+        e_rows, e_resid, e_noise = prior.env_rows(prior.check_env(e, 2))
+        a = torch.cat([rows, e_rows], 1)
+        v = torch.cat([resid, e_resid], 1)
+        r = torch.cat([noise.expand(rows.shape[1]), e_noise])
+        cov = a @ a.transpose(-1, -2) + torch.diag(r)
+        dense = torch.distributions.MultivariateNormal(torch.zeros_like(v), cov).log_prob(v)
+        dense = dense - z.shape[1] * torch.log(prior.obs_scale).sum()
+        dense = dense - torch.log(prior.env_scale).sum()
+        # the dense route factors an m x m covariance: its rounding is ~ m eps cond(cov) of
+        # |log p| (the Woodbury one's is smaller, r x r of condition <= cond(cov)); 100 times
+        m = cov.shape[-1]
+        tol = 100 * m * EPS * float(torch.linalg.cond(cov).max()) * float(dense.abs().max())
+        assert torch.allclose(pred.log_evidence[:, k], dense, rtol=0, atol=tol)
 
 
 def _log_evidence_dense(comp, frames, placements) -> torch.Tensor:
@@ -284,7 +347,7 @@ def test_stream_responsibilities_are_predicts_where_the_placements_match(mixture
 def test_stream_responsibilities_move_to_the_observed_skill():
     gen = torch.Generator().manual_seed(11)
     demos = torch.cat([_skill(1.0, 6, gen), _skill(-1.0, 6, gen)])
-    mix = MixtureIP([0, 1], **SETTINGS).fit(demos)
+    mix = MixtureIP([0, 1], n_components=2, **SETTINGS).fit(demos)
     for sign, right in ((1.0, 0), (-1.0, 1)):
         demo = _skill(sign, 1, gen)[0]
         stream = MixtureStream(mix)
