@@ -55,7 +55,14 @@ e*, start and robot state); its responsibility for the observation is
 the component's log evidence at the t* it chose (the number `engine.log_evidence_at` gives, the
 one the phase search maximises), with the frames independent (``frame_correlation`` 1): the
 components choose their own kappa, and evidences tempered by different ones are not densities
-of the same data. Each component standardises with its own location and scale, so the
+of the same data. For the same reason the frames' noise is one model for every component: the
+observed values' noise variances in original units, sum_k w_k sigma_k^2 obs_scale_k^2 per DoF
+(`values_noise`, each component's own pooled by its weight), rescaled into each component's
+units. Each component's sigma^2 was chosen together with its own kappa; compared at their own
+sigma^2, a component of larger sigma^2 explains any frames more loosely and one of smaller
+sigma^2 is penalised for every frame off its mean, so the responsibilities would weigh the
+noise levels as much as the skills (on the LASA pairs of docs/mixture.md, one shape of a pair
+took the other's movements). Each component standardises with its own location and scale, so the
 evidences are made densities of the same data in original units: minus T' sum log scale of the
 observed DoFs (and minus sum log scale of e*), the Jacobian of the standardisation. The K
 evidences are computed together (`log_evidences`: the rows of every component gathered at
@@ -68,7 +75,8 @@ the scored values are derivatives rescaled by each component's own t*, not the s
 each, the information of the frames so far at independent frames (kappa = 1, as above), each
 frame's rows formed once, at the placement that component's stream gave it. The
 responsibilities after every frame are the softmax of log w_k plus that evidence (and e*'s, at
-the prior mean), in original units: the same formula as ``predict``, at the stream's placements
+the prior mean), in original units, under the same values' noise: the same formula as
+``predict``, at the stream's placements
 (frame 0 on the reference's first frame, frame k on the end of the incremental DTW match of
 frames 0 ... k, never moved) where ``predict`` spreads the frames evenly over 1 ... t* of its
 final phase search. The two agree wherever the placements do.
@@ -823,6 +831,9 @@ class MixtureStream:
         self.skills = mix.skills
         self._base = []  # per component: e*'s information (at the prior mean) or None
         self._log_scale = []  # per component: (sum log obs_scale, sum log env_scale)
+        noise = values_noise([st.prior for st in self.streams], mix.weights)
+        # per component: the values' noise in its standardised units, one per observed DoF
+        self._noise = [noise / st.prior.obs_scale.square() for st in self.streams]
         for st in self.streams:
             prior = st.prior
             env_info, env_jac = None, 0.0
@@ -869,8 +880,8 @@ class MixtureStream:
             if self._n == 0:
                 self._first[k] = z
             placed = st.last_placement
-            rows, resid, noise = prior.position_rows_at_frame(z, placed, self._first[k])
-            info = ev.information(rows, resid, noise)
+            rows, resid, _ = prior.position_rows_at_frame(z, placed, self._first[k])
+            info = ev.information(rows, resid, self._noise[k])
             self._frames[k] = info if self._frames[k] is None else self._frames[k] + info
             self._placements[k].append(placed)
         self._n += 1
@@ -962,12 +973,21 @@ def _plain_selection(sel):
     return out
 
 
+def values_noise(priors, weights: torch.Tensor) -> torch.Tensor:
+    """(n,) the observed values' noise variances in original units under which the
+    responsibilities compare the components (module docstring): sum_k w_k sigma_k^2
+    obs_scale_k^2, each component's own noise pooled by its weight."""
+    w = weights.to(priors[0].loc.dtype)
+    return sum(wk * float(p.noise_var) * p.obs_scale.square() for wk, p in zip(w, priors))
+
+
 def _predict_components(
     components, log_w, skills, observed, env=None, start=None, t_star=None, robot=None
 ) -> MixturePrediction:
     """Every component's prediction and their responsibilities, softmax(log_w + evidence)."""
     preds = tuple(c.predict(observed, env, start, t_star, robot) for c in components)
-    logev = log_evidences(preds, observed, env)
+    noise = values_noise([p.prior for p in preds], torch.exp(log_w))
+    logev = log_evidences(preds, observed, env, noise)
     log_w = log_w.to(logev)
     resp = torch.softmax(log_w + logev, -1)
     return MixturePrediction(preds, resp, logev, skills, log_w)
@@ -979,7 +999,7 @@ class _Stacked:
     (K T, n r) and (K T, n + 1), the standardisation, 1/sigma, and e*'s rows at the prior
     mean whitened by their noise. Built once per set of priors (they are immutable)."""
 
-    def __init__(self, priors) -> None:
+    def __init__(self, priors, noise: torch.Tensor | None = None) -> None:
         first = priors[0]
         self.priors = tuple(priors)  # held: the cache's key is their identity
         self.length, self.n = first.length, len(first.observed_dofs)
@@ -997,10 +1017,15 @@ class _Stacked:
         self.aux = torch.cat([p.obs_pos_aux for p in priors])
         self.loc = torch.stack([p.obs_loc for p in priors])[:, None, None, :]
         self.scale = torch.stack([p.obs_scale for p in priors])[:, None, None, :]
-        noise = torch.tensor([float(p.noise_var) for p in priors], dtype=dt)
-        self.isd = noise.rsqrt()
-        # per frame: half of log det R (n log sigma^2) plus the standardisation's Jacobian
-        self.half_frame = 0.5 * n * torch.log(noise) + torch.log(self.scale).sum((1, 2, 3))
+        # each row's noise variance (K, n) in the component's standardised units: its own
+        # sigma^2, or the values' noise variances in original units (n,) rescaled
+        if noise is None:
+            var = torch.tensor([float(p.noise_var) for p in priors], dtype=dt)[:, None].expand(k, n)
+        else:
+            var = noise.to(dt) / self.scale.reshape(k, n).square()
+        self.isd = var.rsqrt()
+        # per frame: half of log det R plus the standardisation's Jacobian
+        self.half_frame = 0.5 * torch.log(var).sum(1) + torch.log(self.scale).sum((1, 2, 3))
         self.base = torch.arange(k)[:, None, None] * t
         self.uses_env = [p.uses_env for p in priors]
         self.env = None
@@ -1036,18 +1061,20 @@ class _Stacked:
 _STACKED: dict = {}  # tuple of prior ids -> _Stacked (a few recent sets of components)
 
 
-def _stacked(priors) -> _Stacked:
-    key = tuple(id(p) for p in priors)
+def _stacked(priors, noise: torch.Tensor | None = None) -> _Stacked:
+    key = (tuple(id(p) for p in priors), None if noise is None else tuple(noise.tolist()))
     got = _STACKED.get(key)
-    if got is None or got.trainable:
-        got = _Stacked(priors)
+    if got is None or got.trainable:  # a likelihood in training: its e* rows formed anew
+        got = _Stacked(priors, noise)
         if len(_STACKED) >= 8:
             _STACKED.pop(next(iter(_STACKED)), None)
         _STACKED[key] = got
     return got
 
 
-def log_evidences(preds: Sequence[Prediction], observed, env=None) -> torch.Tensor:
+def log_evidences(
+    preds: Sequence[Prediction], observed, env=None, noise: torch.Tensor | None = None
+) -> torch.Tensor:
     """(..., K) each prediction's log evidence of ``observed`` (T', n) or (B, T', n) (and e*)
     at its own t*, with the frames independent (kappa = 1), in original units (module
     docstring): the number `engine.log_evidence_at` gives at kappa = 1 less the
@@ -1064,18 +1091,25 @@ def log_evidences(preds: Sequence[Prediction], observed, env=None) -> torch.Tens
 
     O(m r^2 + r^3) per item. The K components are one gather, one batched product and one
     batched factorisation: a smaller rank is padded with zero columns (C gains an identity
-    block, which changes neither term)."""
-    first = preds[0].prior
-    st = _stacked([p.prior for p in preds])
-    if st.trainable:
-        st = _Stacked([p.prior for p in preds])
-    y = as_tensor(observed, "observed", dtype=first.loc.dtype)
+    block, which changes neither term).
+
+    ``noise``: the observed values' noise variances (n,) in original units, the same for every
+    component (`values_noise`); None: each component's own sigma^2 (times its scale^2)."""
+    st = _stacked([p.prior for p in preds], noise)
+    y = as_tensor(observed, "observed", dtype=preds[0].prior.loc.dtype)
     squeeze = y.dim() == 2
     y = y.unsqueeze(0) if squeeze else y
-    b, n_obs, n = y.shape
-    k, t, r = len(preds), st.length, st.r
-    z = (y - st.loc) / st.scale  # (K, B, T', n)
+    b = y.shape[0]
     t_star = torch.stack([p.t_star.reshape(-1).expand(b) for p in preds]).to(y.dtype)
+    out = _evidence_at(st, y, t_star, env).T
+    return out.squeeze(0) if squeeze else out
+
+
+def _evidence_at(st: _Stacked, y: torch.Tensor, t_star: torch.Tensor, env) -> torch.Tensor:
+    """(K, B) `log_evidences` of frames y (B, T', n) in original units at t* (K, B)."""
+    b, n_obs, n = y.shape
+    k, t, r = t_star.shape[0], st.length, st.r
+    z = (y - st.loc) / st.scale  # (K, B, T', n)
     # the placement and interpolation of FittedPrior.placement_indices and
     # interpolate_position_tables, for the K stacked tables at once
     frame = torch.arange(n_obs, dtype=y.dtype)
@@ -1088,9 +1122,9 @@ def log_evidences(preds: Sequence[Prediction], observed, env=None) -> torch.Tens
     bag = torch.nn.functional.embedding_bag
     rows = bag(pair, st.rows, mode="sum", per_sample_weights=weight)
     aux = bag(pair, st.aux, mode="sum", per_sample_weights=weight).view(k, b, n_obs, n + 1)
-    isd = st.isd[:, None, None]
-    rows = rows.view(k, b, n_obs * n, r) * isd[..., None]
-    resid = (z - aux[..., :n] - aux[..., n:] * z[:, :, :1]).reshape(k, b, -1) * isd
+    isd = st.isd[:, None, None, :]  # (K, 1, 1, n)
+    rows = (rows.view(k, b, n_obs, n, r) * isd[..., None]).reshape(k, b, n_obs * n, r)
+    resid = ((z - aux[..., :n] - aux[..., n:] * z[:, :, :1]) * isd).reshape(k, b, -1)
     m = torch.full((k,), float(n_obs * n), dtype=y.dtype)
     half = n_obs * st.half_frame
     if any(st.uses_env):
@@ -1108,5 +1142,4 @@ def log_evidences(preds: Sequence[Prediction], observed, env=None) -> torch.Tens
     u = torch.linalg.solve_triangular(chol, eta, upper=False)
     logdet_c = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1).view(k, b)
     quad = resid.square().sum(-1) - u.square().sum((-2, -1)).view(k, b)
-    out = (-0.5 * (quad + logdet_c + (m * math.log(2 * math.pi))[:, None]) - half[:, None]).T
-    return out.squeeze(0) if squeeze else out
+    return -0.5 * (quad + logdet_c + (m * math.log(2 * math.pi))[:, None]) - half[:, None]

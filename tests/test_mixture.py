@@ -265,7 +265,8 @@ def test_eaip_components_take_e(two_skills):
 
 def test_log_evidence_is_the_dense_gaussian_of_every_component(two_skills):
     """The batched evidence (Woodbury in r, K components at once, ranks padded) equals the
-    dense Gaussian of each component's frame and e* rows, in original units."""
+    dense Gaussian of each component's frame and e* rows, in original units, the frames'
+    noise the values' pooled one (sum_k w_k sigma_k^2 scale_k^2 per DoF) for every component."""
     env = torch.cat([torch.full((6, 1), 1.0), torch.full((6, 1), -1.0)]).double()
     env = env + 0.05 * torch.randn(12, 1, generator=torch.Generator().manual_seed(0)).double()
     labels = [0] * 4 + [1] * 8  # unequal ranks: the first component's is padded
@@ -277,15 +278,20 @@ def test_log_evidence_is_the_dense_gaussian_of_every_component(two_skills):
     obs, e = two_skills[[2, 9], :10, :2], env[[2, 9]]
     with pytest.warns(UserWarning, match="env"):  # each component's other-skill e*
         pred = mix.predict(obs, e)
+    pooled = sum(
+        w * c.prior.noise_var * c.prior.obs_scale.square()
+        for w, c in zip(mix.weights, mix.components, strict=True)
+    )
     for k, (comp, p) in enumerate(zip(mix.components, pred.components, strict=True)):
         prior = comp.prior.replace(frame_correlation=1.0)
         z, _ = comp.standardise_observed(obs)
         idx = prior.placement_indices(z.shape[1], p.t_star)
-        rows, resid, noise = prior.position_rows(z, idx, z[:, 0])
+        rows, resid, _ = prior.position_rows(z, idx, z[:, 0])
         e_rows, e_resid, e_noise = prior.env_rows(prior.check_env(e, 2))
         a = torch.cat([rows, e_rows], 1)
         v = torch.cat([resid, e_resid], 1)
-        r = torch.cat([noise.expand(rows.shape[1]), e_noise])
+        frames = (pooled / prior.obs_scale.square()).repeat(z.shape[1])  # rows frame-major
+        r = torch.cat([frames, e_noise])
         cov = a @ a.transpose(-1, -2) + torch.diag(r)
         dense = torch.distributions.MultivariateNormal(torch.zeros_like(v), cov).log_prob(v)
         dense = dense - z.shape[1] * torch.log(prior.obs_scale).sum()
@@ -297,15 +303,22 @@ def test_log_evidence_is_the_dense_gaussian_of_every_component(two_skills):
         assert torch.allclose(pred.log_evidence[:, k], dense, rtol=0, atol=tol)
 
 
-def _log_evidence_dense(comp, frames, placements) -> torch.Tensor:
-    """log p(frames) of one component at independent frames placed at ``placements``, in
-    original units: the dense Gaussian of the rows, minus the standardisation's Jacobian."""
+def _log_evidence_dense(mixture, k, frames, placements) -> torch.Tensor:
+    """log p(frames) of component k at independent frames placed at ``placements``, in
+    original units: the dense Gaussian of the rows, with the values' pooled noise
+    (sum_j w_j sigma_j^2 scale_j^2 per DoF), minus the standardisation's Jacobian."""
+    comp = mixture.components[k]
     prior = comp.prior
     z, _ = comp.standardise_observed(frames[None])
     idx = torch.tensor([placements], dtype=z.dtype)
-    rows, resid, noise = prior.replace(frame_correlation=1.0).position_rows(z, idx, z[:, 0])
+    rows, resid, _ = prior.replace(frame_correlation=1.0).position_rows(z, idx, z[:, 0])
     rows, resid = rows[0], resid[0]
-    cov = rows @ rows.T + noise * torch.eye(rows.shape[0], dtype=rows.dtype)
+    pooled = sum(
+        w * c.prior.noise_var * c.prior.obs_scale.square()
+        for w, c in zip(mixture.weights, mixture.components, strict=True)
+    )
+    noise = (pooled / prior.obs_scale.square()).repeat(frames.shape[0])  # rows frame-major
+    cov = rows @ rows.T + torch.diag(noise)
     mvn = torch.distributions.MultivariateNormal(torch.zeros_like(resid), cov)
     return mvn.log_prob(resid) - frames.shape[0] * torch.log(prior.obs_scale).sum()
 
@@ -333,7 +346,7 @@ def test_stream_responsibilities_are_predicts_where_the_placements_match(mixture
         # the other component's stream places the frames by its own DTW, not predict's
         # spread: its evidence is the dense Gaussian at those placements
         other = 1 - k
-        dense = _log_evidence_dense(mixture.components[other], frames, stream.placements[other])
+        dense = _log_evidence_dense(mixture, other, frames, stream.placements[other])
         assert abs(float(stream.log_evidence[other] - dense)) < 100 * m * EPS / SETTINGS[
             "noise_var"
         ] * (abs(float(dense)) + 1)
