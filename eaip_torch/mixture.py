@@ -995,9 +995,11 @@ def _predict_components(
 
 class _Stacked:
     """What `log_evidences` needs of K priors that does not depend on the observation, padded
-    to one rank r and stacked: the observed DoFs' position tables and their responses
-    (K T, n r) and (K T, n + 1), the standardisation, 1/sigma, and e*'s rows at the prior
-    mean whitened by their noise. Built once per set of priors (they are immutable)."""
+    to one rank r and stacked (built once per set of priors, which are immutable): one table
+    (K T, n r + 2 n + 1) per reference frame of the observed DoFs' position rows and their
+    prior responses, both whitened by the rows' noise (1/sd per DoF), the start response p0,
+    and the standardisation's scale folded into 1/sd; e*'s rows at the prior mean whitened by
+    their noise."""
 
     def __init__(self, priors, noise: torch.Tensor | None = None) -> None:
         first = priors[0]
@@ -1008,25 +1010,28 @@ class _Stacked:
         k, t, n = len(priors), self.length, self.n
         self.r = r = max(p.rank for p in priors)
         dt = first.loc.dtype
-        self.rows = torch.cat(
-            [
-                torch.nn.functional.pad(p.obs_pos_rows.view(t, n, p.rank), (0, r - p.rank))
-                for p in priors
-            ]
-        ).reshape(k * t, n * r)
-        self.aux = torch.cat([p.obs_pos_aux for p in priors])
-        self.loc = torch.stack([p.obs_loc for p in priors])[:, None, None, :]
-        self.scale = torch.stack([p.obs_scale for p in priors])[:, None, None, :]
+        scale = torch.stack([p.obs_scale for p in priors])  # (K, n)
         # each row's noise variance (K, n) in the component's standardised units: its own
         # sigma^2, or the values' noise variances in original units (n,) rescaled
         if noise is None:
             var = torch.tensor([float(p.noise_var) for p in priors], dtype=dt)[:, None].expand(k, n)
         else:
-            var = noise.to(dt) / self.scale.reshape(k, n).square()
-        self.isd = var.rsqrt()
+            var = noise.to(dt) / scale.square()
+        isd = var.rsqrt()
+        parts = []
+        for j, p in enumerate(priors):
+            rows = p.obs_pos_rows.view(t, n, p.rank) * isd[j, :, None]
+            rows = torch.nn.functional.pad(rows, (0, r - p.rank)).reshape(t, n * r)
+            aux = p.obs_pos_aux
+            parts.append(torch.cat([rows, aux[:, :n] * isd[j], aux[:, n:]], 1))
+        self.table = torch.cat(parts)
+        self.loc = torch.stack([p.obs_loc for p in priors])[:, None, None, :]
+        self.zscale = (isd / scale)[:, None, None, :]  # standardised and whitened at once
         # per frame: half of log det R plus the standardisation's Jacobian
-        self.half_frame = 0.5 * torch.log(var).sum(1) + torch.log(self.scale).sum((1, 2, 3))
+        self.half_frame = 0.5 * torch.log(var).sum(1) + torch.log(scale).sum(1)
         self.base = torch.arange(k)[:, None, None] * t
+        self.eye = torch.eye(r, dtype=dt)
+        self.frames: dict = {}  # T' -> (0 ... T' - 1) / (T' - 1)
         self.uses_env = [p.uses_env for p in priors]
         self.env = None
         self.trainable = any(u and p.env_trainable() for u, p in zip(self.uses_env, priors))
@@ -1034,28 +1039,36 @@ class _Stacked:
             self.env = self._env(priors)
 
     def _env(self, priors):
-        """(loc, scale, h(mu), whitened rows, 1/sd (K, k), half log det R + Jacobian (K,),
-        rows per component (K,)) of e* at the prior means; zeros for a component without."""
+        """(centre, 1/(sd scale) (K, k): e*'s whitened residual is (e* - centre) / (sd scale);
+        its whitened rows (K, k, r); half log det R plus the Jacobian (K,); rows per
+        component (K,)) at the prior means; zeros for a component without e*."""
         dims = {p.env_dim for p, u in zip(priors, self.uses_env) if u}
         if len(dims) != 1:
             raise ValueError("the components' priors differ in the size of e*")
         (ke,) = dims
         dt = priors[0].loc.dtype
         z = torch.zeros(ke, dtype=dt)
-        loc, scale, h0, rows, isd, half = [], [], [], [], [], []
+        centre, w, rows, half = [], [], [], []
         for p, u in zip(priors, self.uses_env):
             if not u:
-                loc.append(z), scale.append(z + 1), h0.append(z)
-                rows.append(torch.zeros(ke, self.r, dtype=dt)), isd.append(z)
+                centre.append(z), w.append(z)
+                rows.append(torch.zeros(ke, self.r, dtype=dt))
                 half.append(torch.zeros((), dtype=dt))
                 continue
             h, jf = p.env_prior_rows()
             sd = p.env_noise().to(dt).expand(ke).rsqrt()
-            loc.append(p.env_loc), scale.append(p.env_scale), h0.append(h), isd.append(sd)
+            centre.append(p.env_loc + h * p.env_scale), w.append(sd / p.env_scale)
             rows.append(torch.nn.functional.pad(jf * sd[:, None], (0, self.r - p.rank)))
             half.append(-torch.log(sd).sum() + torch.log(p.env_scale).sum())
         m = torch.tensor([ke * u for u in self.uses_env], dtype=dt)
-        return (*(torch.stack(v) for v in (loc, scale, h0, rows, isd, half)), m)
+        return (*(torch.stack(v) for v in (centre, w, rows, half)), m)
+
+    def frame_steps(self, n_obs: int) -> torch.Tensor:
+        got = self.frames.get(n_obs)
+        if got is None:
+            got = torch.arange(n_obs, dtype=self.eye.dtype) / (n_obs - 1)
+            self.frames[n_obs] = got
+        return got
 
 
 _STACKED: dict = {}  # tuple of prior ids -> _Stacked (a few recent sets of components)
@@ -1109,37 +1122,35 @@ def _evidence_at(st: _Stacked, y: torch.Tensor, t_star: torch.Tensor, env) -> to
     """(K, B) `log_evidences` of frames y (B, T', n) in original units at t* (K, B)."""
     b, n_obs, n = y.shape
     k, t, r = t_star.shape[0], st.length, st.r
-    z = (y - st.loc) / st.scale  # (K, B, T', n)
-    # the placement and interpolation of FittedPrior.placement_indices and
+    zw = (y - st.loc) * st.zscale  # (K, B, T', n): standardised, then whitened
+    # the placement and the interpolation of FittedPrior.placement_indices and
     # interpolate_position_tables, for the K stacked tables at once
-    frame = torch.arange(n_obs, dtype=y.dtype)
-    idx = frame * (t_star - 1).unsqueeze(-1) / (n_obs - 1)  # (K, B, T')
+    idx = st.frame_steps(n_obs) * (t_star - 1).unsqueeze(-1)  # (K, B, T')
     lo = idx.floor().long().clamp(0, t - 2)
     frac = (idx - lo.to(idx.dtype)).clamp(0, 1).reshape(-1, 1)
     lo = (lo + st.base).reshape(-1, 1)
     pair = torch.cat([lo, lo + 1], dim=1)
     weight = torch.cat([1 - frac, frac], dim=1)
-    bag = torch.nn.functional.embedding_bag
-    rows = bag(pair, st.rows, mode="sum", per_sample_weights=weight)
-    aux = bag(pair, st.aux, mode="sum", per_sample_weights=weight).view(k, b, n_obs, n + 1)
-    isd = st.isd[:, None, None, :]  # (K, 1, 1, n)
-    rows = (rows.view(k, b, n_obs, n, r) * isd[..., None]).reshape(k, b, n_obs * n, r)
-    resid = ((z - aux[..., :n] - aux[..., n:] * z[:, :, :1]) * isd).reshape(k, b, -1)
-    m = torch.full((k,), float(n_obs * n), dtype=y.dtype)
+    got = torch.nn.functional.embedding_bag(
+        pair, st.table, mode="sum", per_sample_weights=weight
+    ).view(k, b, n_obs, -1)
+    rows = got[..., : n * r].reshape(k, b, n_obs * n, r)
+    resid = (zw - got[..., n * r : n * r + n] - got[..., n * r + n :] * zw[:, :, :1]).reshape(
+        k, b, -1
+    )
+    m = float(n_obs * n)
     half = n_obs * st.half_frame
     if any(st.uses_env):
-        e_loc, e_scale, h0, e_rows, e_isd, e_half, e_m = st.env if st.env else st._env(st.priors)
-        e = as_tensor(env, "env", dtype=y.dtype).reshape(-1, e_loc.shape[-1]).expand(b, -1)
-        ez = (e - e_loc[:, None]) / e_scale[:, None]  # (K, B, k)
+        centre, w, e_rows, e_half, e_m = st.env if st.env else st._env(st.priors)
+        e = as_tensor(env, "env", dtype=y.dtype).reshape(-1, centre.shape[-1]).expand(b, -1)
         rows = torch.cat([rows, e_rows[:, None].expand(k, b, *e_rows.shape[1:])], 2)
-        resid = torch.cat([resid, (ez - h0[:, None]) * e_isd[:, None]], 2)
+        resid = torch.cat([resid, (e - centre[:, None]) * w[:, None]], 2)
         m, half = m + e_m, half + e_half
-    rt = rows.transpose(-1, -2)
-    eye = torch.eye(r, dtype=y.dtype).expand(k * b, r, r)
-    prec = torch.baddbmm(eye, rt.reshape(k * b, r, -1), rows.reshape(k * b, -1, r))
+    rt = rows.transpose(-1, -2).reshape(k * b, r, -1)
+    prec = torch.baddbmm(st.eye, rt, rows.reshape(k * b, -1, r))
     chol = torch.linalg.cholesky(prec)
-    eta = torch.bmm(rt.reshape(k * b, r, -1), resid.reshape(k * b, -1, 1))
-    u = torch.linalg.solve_triangular(chol, eta, upper=False)
-    logdet_c = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1).view(k, b)
-    quad = resid.square().sum(-1) - u.square().sum((-2, -1)).view(k, b)
-    return -0.5 * (quad + logdet_c + (m * math.log(2 * math.pi))[:, None]) - half[:, None]
+    u = torch.linalg.solve_triangular(chol, torch.bmm(rt, resid.reshape(k * b, -1, 1)), upper=False)
+    logdet_c = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+    quad = resid.square().sum(-1) - (u.square().sum((-2, -1)) - logdet_c).view(k, b)
+    const = -0.5 * m * math.log(2 * math.pi) - half
+    return -0.5 * quad + (const if torch.is_tensor(const) else torch.tensor(const))[:, None]

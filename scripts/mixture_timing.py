@@ -4,9 +4,10 @@ Three synthetic Baxter-size problems (`eaip_torch.bench.problems.synthetic_probl
 1, 2: 15 demonstrations each, T = 300, 6 partner and 7 robot DoFs, e* of one value) are pooled
 as three labelled skills; each component is an EaIP with 20 basis functions, as the benchmark's
 single model, which is fitted on the first problem alone. Timed, one intra-op thread, median of
-interleaved repetitions after a warm-up: one prediction from the first 50 frames of a test
-movement (``mean`` and ``std``), and one streaming frame (``observe`` and the
-responsibilities for the mixture; ``observe`` for a single model's stream).
+interleaved repetitions after a warm-up (and their minimum, which other load on the machine
+does not inflate): one prediction from the first 50 frames of a test movement (``mean`` and
+``std``), and one streaming frame (``observe`` and the responsibilities for the mixture;
+``observe`` for a single model's stream).
 
     PYTHONPATH=. python scripts/mixture_timing.py [--reps 200]
 """
@@ -33,7 +34,7 @@ def _interleaved(fns: dict, reps: int) -> dict:
             t0 = time.perf_counter()
             fn()
             times[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return {k: (statistics.median(v), min(v)) for k, v in times.items()}
 
 
 def main(argv=None) -> None:
@@ -87,15 +88,17 @@ def main(argv=None) -> None:
     print(
         f"fit: mixture K = 3 {fit_mix:.2f} s, single {fit_single:.2f} s; skill of test 0: {right}"
     )
-    ratio = pred["mixture"] / pred["single"]
-    print(
-        f"predict (mean + std), median: single {1e3 * pred['single']:.3f} ms, mixture K = 3 "
-        f"{1e3 * pred['mixture']:.3f} ms ({ratio:.2f}x; target <= 3x)"
-    )
-    print(
-        f"streaming frame, median: single observe {1e3 * frame['single']:.3f} ms, mixture "
-        f"observe + responsibilities {1e3 * frame['mixture']:.3f} ms (target <= 1 ms)"
-    )
+    for i, stat in enumerate(("median", "minimum")):
+        ratio = pred["mixture"][i] / pred["single"][i]
+        print(
+            f"predict (mean + std), {stat}: single {1e3 * pred['single'][i]:.3f} ms, mixture "
+            f"K = 3 {1e3 * pred['mixture'][i]:.3f} ms ({ratio:.2f}x; target <= 3x)"
+        )
+        print(
+            f"streaming frame, {stat}: single observe {1e3 * frame['single'][i]:.3f} ms, "
+            f"mixture observe + responsibilities {1e3 * frame['mixture'][i]:.3f} ms "
+            "(target <= 1 ms)"
+        )
 
 
 if __name__ == "__main__":
