@@ -86,6 +86,7 @@ from __future__ import annotations
 
 import io
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -634,16 +635,30 @@ class MixtureIP:
             m = self._new(**override)
             m.noise_var = float(pooled.noise_var)
             m.frame_correlation = float(pooled.frame_correlation)
+            # the other groups' held-out frames lie outside a component's range by design:
+            # scored, not refused
+            m.strict_inputs = False
             sub = None if env is None else env[idx]
             return m.fit(demos[idx], sub, None if lengths is None else lengths[idx])
 
         scale = pooled.prior.scale
-        errors = {
-            k: held_out_errors(
-                fit_group, demos, env, lengths, g, scale, self.auto_observed, pooled.observed_dofs
-            )
-            for k, g in tried.items()
-        }
+        with warnings.catch_warnings():
+            # the fold models' own warnings of frames outside their range (the other groups'):
+            # the user meets those of the fitted components, not of these
+            warnings.simplefilter("ignore", UserWarning)
+            errors = {
+                k: held_out_errors(
+                    fit_group,
+                    demos,
+                    env,
+                    lengths,
+                    g,
+                    scale,
+                    self.auto_observed,
+                    pooled.observed_dofs,
+                )
+                for k, g in tried.items()
+            }
         # the one-standard-error rule (Hastie, Tibshirani and Friedman, The Elements of
         # Statistical Learning, 7.10), paired: the smallest K whose mean error exceeds the
         # best K's by at most one standard error of their per-demonstration differences
