@@ -122,20 +122,16 @@ from ._checks import as_tensor, check_finite, check_int, check_positive
 from ._lightning import quiet_lightning
 
 
-class _Same:
-    """A part of a key that stands for one object: equal to a part for the same object only,
-    and holding it alive, so that its id is not reused while a key holds it."""
+class _Same(int):
+    """A part of a key that stands for one object: the object's id as an int, holding the object
+    alive so that its id is not reused while a key holds it. Two parts are equal exactly when
+    they stand for the same live object; being an int, a key made of them hashes and compares
+    in C, with no Python call per lookup."""
 
-    __slots__ = ("obj",)
-
-    def __init__(self, obj) -> None:
-        self.obj = obj
-
-    def __hash__(self) -> int:
-        return id(self.obj)
-
-    def __eq__(self, other) -> bool:
-        return isinstance(other, _Same) and other.obj is self.obj
+    def __new__(cls, obj):
+        part = super().__new__(cls, id(obj))
+        part.obj = obj
+        return part
 
 
 def tensor_state(module: nn.Module) -> tuple:
