@@ -25,7 +25,6 @@ The pipeline of one prediction, `predict`:
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import torch
@@ -114,12 +113,27 @@ def truncate_factor(factor: torch.Tensor, max_rank: int | None):
     return kept, dropped
 
 
+def _set_derived(state: dict) -> None:
+    """The sizes and noise-derived values of a prior's ``state`` (its attribute dict), read on
+    every prediction: attributes, not properties (see `FittedPrior`)."""
+    state["length"] = int(state["reference"].shape[0])
+    state["n_dofs"] = int(state["loc"].numel())
+    state["rank"] = int(state["theta_factor"].shape[-1])
+    kappa = float(state["frame_correlation"])
+    # a kappa outside [1, 1e6] (a tampered checkpoint) is refused naming frame_correlation by
+    # the state's checks, which run after the prior is built: no rho until then
+    state["frame_rho"] = ev.ar1_rho(kappa) if 1.0 <= kappa <= 1e6 else math.nan
+    state["noise_key"] = (state["noise_var"], state["frame_correlation"])
+
+
 class FittedPrior:
     """The fitted state of an IP or EaIP, immutable: see the module docstring.
 
     Built by `build_prior`; ``replace`` gives a copy with other hyperparameters or
     another strategy. Attributes (standardised units unless said):
 
+    * ``length`` T, ``n_dofs`` N, ``rank`` r (ints), ``frame_rho`` and ``noise_key`` (see
+      `_set_derived`);
     * ``loc``, ``scale`` (N,): each DoF's mean and spread (original units);
     * ``theta_mean`` (d,), ``theta_factor`` (d, r): mu and F of eq 8, Sigma = F F^T, with
       r = min(S - 1, d) (``n_sample`` columns) plus the regularised columns;
@@ -164,6 +178,7 @@ class FittedPrior:
             if name != "strategy":
                 state[name] = changes[name]
         state["strategy"] = self.strategy.fresh() if strategy is None else base["strategy"]
+        _set_derived(state)
         dtype, device = self.reference.dtype, self.reference.device
         state["ref_features"] = _features(self.ref_obs, base["phase_features"], self.length - 1.0)
         state["cand_grid"] = torch.linspace(
@@ -177,37 +192,16 @@ class FittedPrior:
         object.__setattr__(p, "_frozen", True)
         return p
 
-    # --- sizes --------------------------------------------------------------------------
-    @property
-    def length(self) -> int:
-        return int(self.reference.shape[0])
-
-    @property
-    def n_dofs(self) -> int:
-        return int(self.loc.numel())
-
-    @property
-    def rank(self) -> int:
-        return int(self.theta_factor.shape[-1])
-
-    @property
-    def frame_rho(self) -> float:
-        """The lag-one correlation rho = (kappa - 1) / (kappa + 1) of the frames' residual
-        between consecutive observed frames, kappa = ``frame_correlation``: an AR(1)
-        residual of stationary variance sigma^2, whose n frames inform a constant deviation
-        as n / kappa independent ones would (for n >> kappa) and its changes in full. 0 for
-        kappa = 1: eq 10's independent frames."""
-        return ev.ar1_rho(self.frame_correlation)
+    # --- sizes and what the noise settings imply: plain attributes, set when the prior is
+    # built (`_set_derived`): ``length`` T, ``n_dofs`` N, ``rank`` r, ``frame_rho`` (the
+    # lag-one correlation of the frames' AR(1) residual, `evidence.ar1_rho` of
+    # ``frame_correlation``: 0 for eq 10's independent frames) and ``noise_key`` (what the
+    # frames' information and the band depend on of the noise, for keys)
 
     def frames_logdet(self, n_obs: int, n: int) -> float:
         """log det of the AR(1) correlation of T' = ``n_obs`` frames of n DoFs, which the
         whitened rows' sigma^2 I leaves out: (T' - 1) n log(1 - rho^2) (0 for rho = 0)."""
         return ev.ar1_logdet(self.frame_rho, n_obs, n)
-
-    @property
-    def noise_key(self) -> tuple:
-        """What the frames' information and the band depend on of the noise, for keys."""
-        return (self.noise_var, self.frame_correlation)
 
     @property
     def uses_env(self) -> bool:
@@ -535,35 +529,6 @@ class FittedPrior:
         resid = ez - h0 + (jac @ (theta0 - self.theta_mean).unsqueeze(-1)).squeeze(-1)
         return jac @ self.theta_factor, resid, self.env_noise()
 
-    def env_state(self) -> tuple[bool, tuple]:
-        """(trainable, key) in one pass over the likelihood's tensors: whether it is being
-        trained (a parameter or buffer of it needs gradients, or the noise override does: its
-        rows must then carry them), and what the e* rows at the prior mean depend on besides
-        the fitted state (the likelihood object and its tensors, which in-place edits and
-        loads change)."""
-        lik = self.env_likelihood
-        grad = torch.is_grad_enabled()
-        trainable = False
-        tensors = []
-        for mod in lik.modules():
-            for x in itertools.chain(mod._parameters.values(), mod._buffers.values()):
-                if x is None:
-                    continue
-                tensors.append((id(x), x.data_ptr(), x._version))
-                trainable = trainable or (grad and x.requires_grad)
-        over = self.env_noise_override
-        if over is not None and grad and over.requires_grad:
-            trainable = True
-        return trainable, (id(lik), tuple(tensors))
-
-    def env_trainable(self) -> bool:
-        """Whether the likelihood is being trained: see `env_state`."""
-        return self.env_state()[0]
-
-    def env_key(self) -> tuple:
-        """What the e* rows at the prior mean depend on: see `env_state`."""
-        return self.env_state()[1]
-
     # --- phase (eq 5) -------------------------------------------------------------------
     def dtw(self, observed: torch.Tensor) -> PhaseEstimate:
         """Eq 5 by open-end DTW of standardised frames (B, T', n) against the reference."""
@@ -795,6 +760,7 @@ def build_prior(
         )
     set_("theta_factor", theta_factor)
     set_("strategy", PerCall() if strategy is None else base["strategy"])
+    _set_derived(p.__dict__)
     t, n, pp = reference.shape[0], loc.numel(), dmp.n_params
     dtype, device = theta_mean.dtype, theta_mean.device
     p0, p1, rpos = dmp.rollout_operator(t, dtype=dtype)

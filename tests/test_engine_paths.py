@@ -542,7 +542,6 @@ def test_the_kept_env_rows_follow_in_place_edits_and_new_views(eaip2, small_toy)
     env = _env2(small_toy)
     bent = _Bent(eaip2.env_likelihood)
     kept = eaip2.prior.replace(env_likelihood=bent)
-    assert kept.env_trainable() is False
     per_call = kept.replace(strategy=PerCall())
 
     def check():
@@ -571,7 +570,6 @@ def test_a_noise_override_that_needs_gradients_gets_them_through_kept_tables(eai
     for strategy in (KeptTables(), PerCall()):
         over = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)
         prior = eaip.prior.replace(env_noise_override=over, strategy=strategy)
-        assert prior.env_trainable() is True
         z_mean = engine.predict(prior, z, small_toy.test_env)[0]
         z_mean.square().sum().backward()
         grads.append(over.grad)
@@ -736,9 +734,10 @@ def test_a_rank_one_prior_s_batch_band_is_each_item_s(small_toy):
         )
 
 
-def test_a_likelihood_with_no_tensors_is_not_being_trained(eaip):
+def test_a_likelihood_with_no_tensors_predicts_as_per_call(eaip, small_toy):
     """A user's likelihood that registers no parameter or buffer (its noise a plain
-    attribute): env_trainable() is False, not merely falsy."""
+    attribute) and declares no cache_key: the kept strategy forms its e* rows per call, so a
+    prediction equals the per-call strategy's, before and after the attribute changes."""
 
     class Fixed(ep.EnvironmentLikelihood):
         def __init__(self, lin):
@@ -749,8 +748,19 @@ def test_a_likelihood_with_no_tensors_is_not_being_trained(eaip):
         def forward(self, theta):
             return self.lin(theta)
 
-    prior = eaip.prior.replace(env_likelihood=Fixed(eaip.env_likelihood))
-    assert prior.env_trainable() is False
+    obs, _ = small_toy.observe(25)
+    z, _ = eaip.standardise_observed(obs)
+    fixed = Fixed(eaip.env_likelihood)
+    kept = eaip.prior.replace(env_likelihood=fixed, strategy=KeptTables())
+    per_call = kept.replace(strategy=PerCall())
+    for _ in range(2):
+        a = engine.predict(kept, z, small_toy.test_env)[2]
+        _, chol, b, *_ = engine.predict(per_call, z, small_toy.test_env)
+        # the kept and per-call maths through C = I + Lambda: eps x size x cond(C), of the
+        # largest value (measured <= 1e-15 of it)
+        atol = tol(F64, size=25 * 2, cond=condition_number(chol) ** 2) * float(b.abs().max())
+        torch.testing.assert_close(a, b, rtol=0, atol=atol)
+        fixed.__dict__["noise_var"] = fixed.noise_var * 4  # read by the next call
 
 
 def test_the_band_forms_its_pairs_table_only_within_its_byte_budget(ip, monkeypatch):
