@@ -66,6 +66,11 @@ def check_finite(t: torch.Tensor, name: str) -> torch.Tensor:
     return t
 
 
+def finite_tensor(value, name: str, *, dtype: torch.dtype | None = DEFAULT_DTYPE) -> torch.Tensor:
+    """`as_tensor` then `check_finite`, in one call (the inputs of a real-time loop)."""
+    return check_finite(as_tensor(value, name, dtype=dtype), name)
+
+
 def check_rank(t: torch.Tensor, name: str, ranks: Sequence[int], layout: str) -> torch.Tensor:
     if t.dim() not in ranks:
         raise ValueError(
@@ -524,6 +529,32 @@ def check_batch(t: torch.Tensor, name: str, layout: str) -> torch.Tensor:
     return t
 
 
+def check_observed(observed, dtype: torch.dtype, observed_dofs: tuple, input_range=None):
+    """(frames (B, T', n), squeeze) of a prediction's ``observed`` (T', n) or (B, T', n) of the
+    DoFs ``observed_dofs``, every check in one call: numeric, finite, its shape and at least 3
+    frames; frames far outside the demonstrations' range (``input_range``, an `InputRange`)
+    warn or are refused, naming the DoF. ``squeeze``: whether a single (T', n) came in."""
+    obs = as_tensor(observed, "observed", dtype=dtype)
+    # plausible frames are finite: one pass over them where they are (the usual case)
+    plausible = input_range is not None and input_range.passes(obs, observed_dofs)
+    if not plausible:
+        check_finite(obs, "observed")
+    n = len(observed_dofs)
+    check_rank(obs, "observed", (2, 3), f"(T', {n}) or (B, T', {n})")
+    check_batch(obs, "observed", f"(B, T', {n})")
+    if obs.shape[-1] != n:
+        raise ValueError(
+            f"observed must have shape (T', {n}) or (B, T', {n}) for observed_dofs "
+            f"{list(observed_dofs)}, got {tuple(obs.shape)}"
+        )
+    if obs.shape[-2] < 3:
+        raise ValueError(f"observed must have at least 3 frames, got shape {tuple(obs.shape)}")
+    if not plausible and input_range is not None:  # warn or refuse, naming the DoF
+        input_range.check("observed", obs, observed_dofs)
+    squeeze = obs.dim() == 2
+    return (obs.unsqueeze(0) if squeeze else obs), squeeze
+
+
 def check_start(start: torch.Tensor, batch: int, n_dofs: int) -> torch.Tensor:
     """``start`` (N,) or (B, N) for a batch of B."""
     if (
@@ -744,7 +775,9 @@ ENV_MARGIN = 1.0
 def warn_env_range(model, env: torch.Tensor, margin: float = ENV_MARGIN) -> None:
     """Warn once per model when an e* lies outside the training environments' range by more
     than ``margin`` times that range (per dimension), saying by how much: the regression of
-    eq 16 extrapolates there, and nothing in the demonstrations supports the answer."""
+    eq 16 extrapolates there, and nothing in the demonstrations supports the answer. ``env``:
+    any input `as_tensor` takes."""
+    env = as_tensor(env, "env")
     state = vars(model)  # plain attributes, read without nn.Module's __getattr__
     if state.get("_warned_env_range", False):
         return

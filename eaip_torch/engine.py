@@ -32,7 +32,7 @@ from torch.nn.functional import embedding_bag
 
 from . import evidence as ev
 from . import present as pr
-from ._checks import as_tensor, check_finite, check_start
+from ._checks import as_tensor, check_finite, check_start, finite_tensor
 from .dmp import derivatives
 from .gaussian import latent_factor
 from .phase import PhaseEstimate, _features, _open_end_phase
@@ -488,7 +488,7 @@ class FittedPrior:
                 f"env (e*) is required by EnvironmentAdaptiveIP.predict: shape ({self.env_dim},) "
                 f"or (B, {self.env_dim})"
             )
-        e = check_finite(as_tensor(env, "env", dtype=self.loc.dtype), "env")
+        e = finite_tensor(env, "env", dtype=self.loc.dtype)
         k = self.env_dim
         if e.dim() == 0 and k == 1:
             e = e.reshape(1)  # one environment parameter, given as a number

@@ -59,10 +59,10 @@ from ._checks import (
     InputRange,
     as_tensor,
     build_checked,
-    check_batch,
     check_finite,
     check_int,
     check_model_state,
+    check_observed,
     check_positive,
     check_posterior,
     check_prior,
@@ -1502,26 +1502,7 @@ class InteractionPrimitive(ResizableBuffers):
 
     # --- prediction (eqs 5, 9-14, 17-19) ----------------------------------------------------
     def _check_observed(self, observed, prior: FittedPrior) -> tuple[torch.Tensor, bool]:
-        obs = as_tensor(observed, "observed", dtype=prior.loc.dtype)
-        # plausible frames are finite: one pass over them where they are (the usual case)
-        rng = prior.input_range
-        plausible = rng is not None and rng.passes(obs, prior.observed_dofs)
-        if not plausible:
-            check_finite(obs, "observed")
-        n = len(self.observed_dofs)
-        check_rank(obs, "observed", (2, 3), f"(T', {n}) or (B, T', {n})")
-        check_batch(obs, "observed", f"(B, T', {n})")
-        if obs.shape[-1] != n:
-            raise ValueError(
-                f"observed must have shape (T', {n}) or (B, T', {n}) for observed_dofs "
-                f"{list(self.observed_dofs)}, got {tuple(obs.shape)}"
-            )
-        if obs.shape[-2] < 3:
-            raise ValueError(f"observed must have at least 3 frames, got shape {tuple(obs.shape)}")
-        if not plausible and rng is not None:  # warn or refuse, naming the DoF
-            rng.check("observed", obs, prior.observed_dofs)
-        squeeze = obs.dim() == 2
-        return (obs.unsqueeze(0) if squeeze else obs), squeeze
+        return check_observed(observed, prior.loc.dtype, prior.observed_dofs, prior.input_range)
 
     def standardise_observed(self, observed, prior: FittedPrior | None = None):
         """(standardised frames (B, T', n), squeeze) of ``observed`` (T', n) or (B, T', n),
@@ -1573,7 +1554,7 @@ class InteractionPrimitive(ResizableBuffers):
         )
         check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
         if self.uses_env:
-            warn_env_range(self, as_tensor(env, "env"))  # once per model, far outside
+            warn_env_range(self, env)  # once per model, far outside
         t_star, phase = pe.t_star, pe.phase
         if squeeze:
             mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
