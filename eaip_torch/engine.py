@@ -315,10 +315,7 @@ class FittedPrior:
     def position_grams(self, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
         """(W H F)^T (W H F) (C, r, r), unscaled by the noise, of T' frames placed for each
         distinct candidate t* in ``cand`` (C,), W the frames' whitening (`position_rows`)."""
-        n, r = len(self.observed_dofs), self.rank
-        idx = self.placement_indices(n_obs, cand)
-        rows = self.interpolate_position_tables(idx)[0].view(cand.shape[0], n_obs, n, r)
-        rows = ev.whiten_frames(rows, self.frame_rho, 1).reshape(cand.shape[0], n_obs * n, r)
+        rows = self.candidate_rows(n_obs, cand)[0]
         return rows.transpose(-1, -2) @ rows
 
     def candidate_rows(self, n_obs: int, cand: torch.Tensor):

@@ -194,12 +194,24 @@ def log_evidence(
 # --- the terms ---------------------------------------------------------------------------
 
 
-def frames_information(prior, rows, resid, noise, n_obs: int, n: int) -> Information:
-    """The Information of T' = ``n_obs`` frames' whitened rows (`FittedPrior.position_rows`,
-    `FittedPrior.forcing_rows`): their sigma^2 plus the log determinant of the AR(1)
-    correlation across frames (`FittedPrior.frames_logdet`; 0 for independent frames)."""
+def frames_logdet(noise, rho: float, n_obs: int, n: int):
+    """log det R of the T' n rows of T' = ``n_obs`` frames of n DoFs, whitened by
+    `whiten_frames`: the rows' variances (``noise``: one shared variance, a number or 0-dim,
+    or (..., T' n)) plus the AR(1) correlation's `ar1_logdet` (0 for independent frames)."""
+    extra = ar1_logdet(rho, n_obs, n)
+    if isinstance(noise, float):
+        return n_obs * n * math.log(noise) + extra
+    if noise.dim() == 0:
+        return n_obs * n * torch.log(noise) + extra
+    return torch.log(noise).sum(-1) + extra
+
+
+def frames_information(rows, resid, noise, n_obs: int, n: int, rho: float) -> Information:
+    """The Information of T' = ``n_obs`` frames' rows whitened with lag-one correlation ``rho``
+    (`FittedPrior.position_rows`, `FittedPrior.forcing_rows`): `information` of the rows with
+    the log determinant of the AR(1) correlation across frames (`frames_logdet`)."""
     info = information(rows, resid, noise)
-    extra = prior.frames_logdet(n_obs, n)
+    extra = ar1_logdet(rho, n_obs, n)
     if extra == 0.0:
         return info
     return Information(info.lam, info.eta, info.quad, info.logdet + extra, info.m)
@@ -211,13 +223,13 @@ def position_frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Info
     position-space rows (the rollout from the first frame is linear in theta)."""
     idx = prior.placement_indices(observed.shape[-2], t_star)
     rows, resid, noise = prior.position_rows(observed, idx, observed[..., 0, :])
-    return frames_information(prior, rows, resid, noise, *observed.shape[-2:])
+    return frames_information(rows, resid, noise, *observed.shape[-2:], prior.frame_rho)
 
 
 def forcing_frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:
     """The same frames as forcing values (eq 11), linear in theta through Phi~ (eq 12)."""
     rows, resid, noise = prior.forcing_rows(observed, t_star)
-    return frames_information(prior, rows, resid, noise, *observed.shape[-2:])
+    return frames_information(rows, resid, noise, *observed.shape[-2:], prior.frame_rho)
 
 
 def frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:

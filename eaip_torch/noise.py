@@ -320,11 +320,9 @@ class _Prefix:
         b, r = self.rows.shape[0], self.rows.shape[-1]
         rows = ev.whiten_frames(self.rows.reshape(b, self.n_obs, self.n, r), rho, 1)
         resid = ev.whiten_frames(self.resid.reshape(b, self.n_obs, self.n), rho, 1)
-        info = ev.information(rows.reshape(b, -1, r), resid.reshape(b, -1), self.noise)
-        extra = ev.ar1_logdet(rho, self.n_obs, self.n)
-        if extra == 0.0:
-            return info
-        return ev.Information(info.lam, info.eta, info.quad, info.logdet + extra, info.m)
+        return ev.frames_information(
+            rows.reshape(b, -1, r), resid.reshape(b, -1), self.noise, self.n_obs, self.n, rho
+        )
 
 
 def _stack(infos: list[ev.Information]) -> ev.Information:

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-import math
 import threading
 
 import torch
@@ -129,11 +128,9 @@ class PerCall:
             rep = observed.repeat_interleave(kk, dim=0)
             rows, resid, noise = prior.forcing_rows(rep, cand.reshape(-1).long())
             rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
-            return ev.frames_information(prior, rows, resid, noise, *observed.shape[1:])
-        if b == 1:
-            idx = prior.placement_indices(observed.shape[1], cand)  # (1, kk, T')
-            rows, resid, noise = prior.position_rows(observed.unsqueeze(1), idx, observed[:, :1])
-            return ev.frames_information(prior, rows, resid, noise, *observed.shape[1:])
+            return ev.frames_information(rows, resid, noise, *observed.shape[1:], prior.frame_rho)
+        if b == 1:  # the kk candidates as a batch of placements of the one observation
+            return ev.position_frames(prior, observed.unsqueeze(1), cand)
         return _distinct_values_information(prior, observed, cand, with_lam)
 
     def candidate_information(self, prior, observed, cand, env_info, token):
@@ -164,15 +161,8 @@ class PerCall:
 
 
 def _noise_logdet(prior, observed: torch.Tensor):
-    """log det R of the T' n position rows of ``observed`` (B, T', n): one shared variance
-    sigma^2 and the frames' AR(1) correlation (`FittedPrior.frames_logdet`)."""
-    n_obs, n = observed.shape[1], observed.shape[2]
-    m = n_obs * n
-    extra = prior.frames_logdet(n_obs, n)
-    noise = prior.noise_var
-    if isinstance(noise, float):
-        return m * math.log(noise) + extra
-    return m * torch.log(torch.as_tensor(noise, dtype=observed.dtype)) + extra
+    """log det R of the T' n position rows of ``observed`` (B, T', n) (`evidence.frames_logdet`)."""
+    return ev.frames_logdet(prior.noise_var, prior.frame_rho, observed.shape[1], observed.shape[2])
 
 
 def _distinct_values_information(prior, observed, cand, with_lam):
@@ -183,17 +173,11 @@ def _distinct_values_information(prior, observed, cand, with_lam):
     noise = prior.position_noise(observed.dtype, observed.device)
     uniq, inv = torch.unique(cand, return_inverse=True)  # (U,), (B, kk)
     u = uniq.shape[0]
-    idx = prior.placement_indices(n_obs, uniq)  # (U, T')
-    rows, aux = prior.interpolate_position_tables(idx)
-    r = rows.shape[-1] // n
-    m = n_obs * n
-    aux = aux.reshape(u, n_obs, n + 1)
-    pri, p0 = aux[..., :n], aux[..., n:]
+    rows, pri, p0 = prior.candidate_rows(n_obs, uniq)  # (U, T' n, r), whitened
+    r, m = rows.shape[-1], n_obs * n
     resid = observed.unsqueeze(1) - pri[inv] - p0[inv] * observed[:, None, :1]
-    # the frames' AR(1) whitening (FittedPrior.position_rows), of the rows and residuals alike
-    rho = prior.frame_rho
-    rows = ev.whiten_frames(rows.reshape(u, n_obs, n, r), rho, 1).reshape(u, m, r)
-    resid = ev.whiten_frames(resid, rho, 2).reshape(b, kk, m)
+    # the frames' AR(1) whitening (FittedPrior.position_rows), as the rows'
+    resid = ev.whiten_frames(resid, prior.frame_rho, 2).reshape(b, kk, m)
     lam = ((rows.transpose(-1, -2) @ rows) / noise)[inv] if with_lam else None
     # eta: one product per distinct candidate, over the items that have it
     flat = inv.reshape(-1)
