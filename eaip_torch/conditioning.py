@@ -277,20 +277,19 @@ def condition_on(pred, info: ev.Information, name: str = "info", ref=None, unit=
             f"{name}: the information it gives overflows float64 (NaN or inf); check {name}"
         )
     c = chol @ chol.transpose(-1, -2)
-    prec = c + lam
-    new_chol, bad = torch.linalg.cholesky_ex(0.5 * (prec + prec.transpose(-1, -2)))
-    if bool(bad.any()):
+    eta_new = (c @ z.unsqueeze(-1)).squeeze(-1) + eta
+    try:  # eq 14 from the prediction's precision C and the term's: C' = C + lam
+        z_new, new_chol = ev.condition(ev.Information(lam, eta_new, 0.0, 0.0, 0), base=c)
+    except torch.linalg.LinAlgError:
         if name == "info":
             raise ValueError(
                 "info.lam makes the posterior precision C + lam not positive definite; lam "
                 "must be symmetric positive semi-definite (B^T R^-1 B of the term's rows)"
-            )
+            ) from None
         raise ValueError(
             f"{name}: the posterior precision with it cannot be factored in float64; check "
             f"{name} (a noise far below the prediction's own spread)"
-        )
-    eta_new = (c @ z.unsqueeze(-1)).squeeze(-1) + eta
-    z_new = torch.cholesky_solve(eta_new.unsqueeze(-1), new_chol).squeeze(-1)
+        ) from None
     y0 = start_positions(pred)
     if name == "info":
         check_posterior(z_new, eta, "info", "in its eta (the information about z)")

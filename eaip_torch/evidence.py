@@ -81,10 +81,14 @@ def whiten_frames_adjoint(x: torch.Tensor, rho: float, dim: int) -> torch.Tensor
     return scaled - nxt
 
 
-def _latent_precision_cholesky(lam: torch.Tensor) -> torch.Tensor:
-    """Cholesky factor of the posterior precision C = I + Lambda (>= I, so always PD)."""
-    eye = torch.eye(lam.shape[-1], dtype=lam.dtype, device=lam.device)
-    prec = eye + lam
+def _latent_precision_cholesky(lam: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
+    """Cholesky factor of the posterior precision C = base + Lambda, symmetrised: ``base`` I by
+    default (C >= I, so always PD), or a prediction's own precision that a further term adds
+    to (`Prediction.condition_on`), where a C that is not PD in floating point raises
+    ``torch.linalg.LinAlgError``."""
+    if base is None:
+        base = torch.eye(lam.shape[-1], dtype=lam.dtype, device=lam.device)
+    prec = base + lam
     return torch.linalg.cholesky(0.5 * (prec + prec.transpose(-1, -2)))
 
 
@@ -157,12 +161,13 @@ def information(rows: torch.Tensor, resid: torch.Tensor, noise_var: torch.Tensor
     return Information(lam, eta, quad, logdet, m)
 
 
-def condition(info: Information, chol: torch.Tensor | None = None):
+def condition(info: Information, chol: torch.Tensor | None = None, base=None):
     """Eq 14 in information form: (z_mean (..., r), chol (..., r, r)) of z given the
     information, C = I + Lambda = L L^T and z_mean = C^-1 eta. ``chol``: L where it is
-    already known (a kept factor, or one formed by `log_evidence`)."""
+    already known (a kept factor, or one formed by `log_evidence`). ``base``: a precision in
+    place of I (a posterior that ``info`` adds to; its eta then includes base z_mean)."""
     if chol is None:
-        chol = _latent_precision_cholesky(info.lam)
+        chol = _latent_precision_cholesky(info.lam, base)
     return torch.cholesky_solve(info.eta.unsqueeze(-1), chol).squeeze(-1), chol
 
 
@@ -238,10 +243,34 @@ def frames(prior, observed: torch.Tensor, t_star: torch.Tensor) -> Information:
     return term(prior, observed, t_star)
 
 
+def shared_rows(rows: torch.Tensor, noise: torch.Tensor):
+    """What rows B (m, r) that every item of a batch shares, with noise variances (m,), say
+    whatever the residuals: (w = B / sd (m, r), 1/sd (m,), Lambda = w^T w (r, r), log det R).
+    Formed once per call, or kept where a strategy keeps the e* rows at the prior mean."""
+    isd = noise.rsqrt()
+    w = rows * isd.unsqueeze(-1)
+    return w, isd, w.T @ w, torch.log(noise).sum()
+
+
+def shared_information(shared, resid: torch.Tensor) -> Information:
+    """The [`Information`][eaip_torch.evidence.Information] (B, ...) of residuals (B, m)
+    against rows of `shared_rows` ``shared``: `information` of the rows expanded over the
+    batch, with Lambda and log det R formed once."""
+    w, isd, lam, logdet = shared
+    b, r = resid.shape[0], lam.shape[-1]
+    wr = resid * isd
+    return Information(
+        lam.expand(b, r, r), wr @ w, wr.square().sum(-1), logdet.expand(b), int(w.shape[0])
+    )
+
+
 def environment(prior, ez: torch.Tensor, theta0: torch.Tensor | None = None) -> Information:
     """Standardised e* (B, k) (see ``FittedPrior.check_env``) as rows of p(e | theta)
     (eq 16), linearised at theta0 (B, d) (standardised theta) or, by default, at the prior
-    mean (exact for a linear h)."""
+    mean (exact for a linear h), where the rows are every item's (`shared_rows`)."""
+    if theta0 is None:
+        h0, rows = prior.strategy.env_prior(prior)
+        return shared_information(shared_rows(rows, prior.env_noise()), ez - h0)
     rows, resid, noise = prior.env_rows(ez, theta0)
     return information(rows, resid, noise)
 

@@ -107,7 +107,7 @@ class PerCall:
         """(the e* term's Information at the prior mean or None, token)."""
         if ez is None:
             return None, None
-        return ev.information(*prior.env_rows(ez)), None
+        return ev.environment(prior, ez), None
 
     # --- the candidate search --------------------------------------------------------
     def chunk(self, prior, observed, cand, token) -> int:
@@ -386,8 +386,8 @@ class KeptTables(PerCall):
         return self._keep_const(("env_prior", state), prior.env_prior_rows)
 
     def _env_lam_token(self, prior):
-        """((w (k, r), 1/sd (k,), Lambda (r, r), log det R), token) of the e* rows at the
-        prior mean, whitened by their noise: what does not depend on e*, kept under
+        """(`evidence.shared_rows` (w, 1/sd, Lambda, log det R), token) of the e* rows at
+        the prior mean: what does not depend on e*, kept under
         ``token`` (None where it is not kept: see `env_state`)."""
         got, token, _ = self._env_whitened(prior, env_state(prior))
         return got, token
@@ -399,29 +399,16 @@ class KeptTables(PerCall):
         noise = prior.env_noise()
         if state is None:
             h0, rows = prior.env_prior_rows()
-            return self._whiten(rows, noise), None, h0
+            return ev.shared_rows(rows, noise), None, h0
         h0, rows = self._keep_const(("env_prior", state), prior.env_prior_rows)
         token = ("env info", tuple(noise.tolist()), state)
-        return self._keep_const(token, lambda: self._whiten(rows, noise)), token, h0
+        return self._keep_const(token, lambda: ev.shared_rows(rows, noise)), token, h0
 
     def env_information(self, prior, ez):
         if ez is None:
             return None, ("no env",)
-        b = ez.shape[0]
-        (w, isd, lam, logdet), token, h0 = self._env_whitened(prior, env_state(prior))
-        wr = (ez - h0) * isd
-        r = lam.shape[-1]
-        info = ev.Information(
-            lam.expand(b, r, r), wr @ w, wr.square().sum(-1), logdet.expand(b), int(w.shape[0])
-        )
-        return info, token
-
-    @staticmethod
-    def _whiten(rows, noise):
-        """(w = rows / sd (k, r), 1/sd (k,), w^T w, log det R) of e* rows with noise (k,)."""
-        isd = noise.rsqrt()
-        w = rows * isd.unsqueeze(-1)
-        return w, isd, w.T @ w, torch.log(noise).sum()
+        shared, token, h0 = self._env_whitened(prior, env_state(prior))
+        return ev.shared_information(shared, ez - h0), token
 
     # --- tables of (T', t*) ------------------------------------------------------------
     def placement(self, prior, n_obs: int, c: torch.Tensor):

@@ -62,6 +62,37 @@ def test_information_per_row_and_shared_noise():
         assert info.m == rows.shape[1]
 
 
+def test_rows_shared_by_a_batch_give_the_information_of_the_rows_repeated():
+    """shared_information of one set of rows (m, r) against B residuals is information of the
+    rows repeated per item: lam, eta, quad, log det R and m."""
+    rows, resid, noise = _rows(1)
+    one = rows[0]
+    got = evidence.shared_information(evidence.shared_rows(one, noise), resid)
+    want = evidence.information(one.expand_as(rows), resid, noise)
+    # the same m-term sums in another order (measured <= 4e-16 relative)
+    t = tol(torch.float64, size=rows.shape[1])
+    for a, b in ((got.lam, want.lam), (got.eta, want.eta), (got.quad, want.quad)):
+        _close(a.numpy(), b.numpy(), t)
+    np.testing.assert_allclose(got.logdet.numpy(), want.logdet.numpy(), rtol=t)
+    assert got.m == want.m == rows.shape[1]
+
+
+def test_the_frames_log_det_is_the_noise_s_plus_the_ar1_correlation_s():
+    """frames_logdet of T' frames of n DoFs: T' n log sigma^2 (a number or a 0-dim tensor) or
+    the sum of per-row logs, plus (T' - 1) n log(1 - rho^2); frames_information carries it."""
+    n_obs, n, rho = 5, 2, 0.5
+    ar1 = (n_obs - 1) * n * math.log(1 - rho * rho)
+    t = tol(torch.float64, size=n_obs * n)
+    for nv in (0.37, torch.tensor(0.37, dtype=torch.float64)):
+        got = float(evidence.frames_logdet(nv, rho, n_obs, n))
+        assert got == pytest.approx(n_obs * n * math.log(0.37) + ar1, rel=t)
+    rows, resid, noise = _rows(2, m=n_obs * n)
+    info = evidence.frames_information(rows, resid, noise, n_obs, n, rho)
+    want = evidence.frames_logdet(noise, rho, n_obs, n)
+    np.testing.assert_allclose(info.logdet.numpy(), want.expand(rows.shape[0]).numpy(), rtol=t)
+    assert float(evidence.frames_logdet(0.37, 0.0, n_obs, n)) == n_obs * n * math.log(0.37)
+
+
 def test_log_evidence_is_the_dense_gaussian_from_any_parts_given():
     """log_evidence from the information alone, and from a caller that passes only
     log det C or only eta^T C^-1 eta (the rest is formed): the dense Gaussian each time."""
