@@ -74,6 +74,7 @@ prior mean).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -83,6 +84,7 @@ import torch
 
 from . import engine, present
 from . import evidence as ev
+from .strategy import PerCall
 
 FRACTIONS = (0.1, 0.3, 0.5)
 LOO_MAX = 10
@@ -646,4 +648,154 @@ def select_noise(
         fractions=FRACTIONS,
         seconds=time.perf_counter() - t0,
         score=best,
+    )
+
+
+# --- the model's side of the search: what fit asks for, and what it keeps ------------------
+
+
+def correlation_value(spec) -> float:
+    """The kappa a spec stands for before a fit chooses: 1 (independent frames) for "auto"."""
+    return 1.0 if spec == AUTO else float(spec)
+
+
+def select_for_fit(model, fitted, env_part, theta, z, v0, lengths, c0):
+    """What ``model.fit`` chooses, from its fitted part ``fitted`` and environment part, the
+    demonstrations' theta (S, d), standardised demos z (S, T, N), start velocities v0 (S, N),
+    raw ``lengths`` (S,) and the configured cov_reg ``c0``: (the noise selection or None, the
+    cov_reg to fit with): with cov_reg="auto", the held-out search at each value of
+    [`COV_REG_GRID`][eaip_torch.noise.COV_REG_GRID], the best kept (the first of equals: the
+    smallest shrinkage)."""
+    if model._config["cov_reg"] != AUTO:
+        return _select_at(model, fitted, env_part, theta, z, v0, lengths, c0), c0
+    tried, phases = [], {}  # the held-out phases, found once (at c = 0) for every c
+    for c in COV_REG_GRID:
+        sel = _select_at(
+            model, fitted, env_part, theta, z, v0, lengths, c, score=True, phases=phases
+        )
+        if not sel.n_folds:  # too few demonstrations to score: no shrinkage
+            return dataclasses.replace(sel, cov_reg=0.0), 0.0
+        tried.append(sel)
+    scores = torch.tensor([t.score for t in tried], dtype=torch.float64)
+    best = int(torch.nan_to_num(scores, nan=-math.inf).argmax())
+    sel = tried[best]
+    grid = torch.tensor(COV_REG_GRID, dtype=torch.float64)
+    return (
+        dataclasses.replace(
+            sel,
+            cov_reg=COV_REG_GRID[best],
+            chosen=(*sel.chosen, "cov_reg"),
+            curves={**sel.curves, "cov_reg": (grid, scores)},
+            seconds=sum(t.seconds for t in tried),
+        ),
+        COV_REG_GRID[best],
+    )
+
+
+def _select_at(
+    model, fitted, env_part, theta, z, v0, lengths, cov_reg, score=False, phases=None
+) -> NoiseSelection | None:
+    """`select_noise` for ``model``'s fit where a noise level is "auto" (with ``score``, also
+    the objective at the values it keeps, searched or not), for fold priors with shrinkage
+    ``cov_reg``; None where nothing is chosen."""
+    auto_noise, auto_env = model._auto()
+    auto_corr = model._auto_correlation()
+    if not (auto_noise or auto_env or auto_corr or score):
+        return None
+    search_env, env_fixed, ez = model._env_for_selection(env_part, auto_env)
+
+    def fold_prior(keep):
+        part = dict(fitted)
+        part.update(model._prior_moments(theta[keep], z[keep], v0[keep], cov_reg))
+        kw = model._prior_kwargs(part, model._fold_env(env_part, theta, keep))
+        # unit noise and independent frames: the search whitens the held-out prefixes at
+        # each kappa it scores (eaip_torch.noise), from rows formed once
+        kw.update(noise_var=1.0, frame_correlation=1.0, strategy=PerCall())
+        if search_env:
+            kw["env_noise_override"] = torch.tensor(1.0, dtype=theta.dtype)
+        return engine.build_prior(**kw)
+
+    start = model._config["noise_var"]
+    return select_noise(
+        fold_prior,
+        z,
+        lengths,
+        ez,
+        search_noise=auto_noise,
+        search_env=search_env,
+        noise_var=FALLBACK_NOISE_VAR if start == AUTO else float(start),
+        env_noise_var=env_fixed,
+        search_correlation=auto_corr,
+        frame_correlation=correlation_value(model._config.get("frame_correlation", 1.0)),
+        with_score=score,
+        phases=phases,
+    )
+
+
+def selection_buffers(model, sel: NoiseSelection) -> dict:
+    """The buffers in which ``model`` keeps the selection ``sel`` (saved by its state_dict)."""
+
+    def curve(name):
+        if name not in sel.curves:
+            return torch.empty(0, dtype=torch.float64)
+        values, obj = sel.curves[name]
+        return torch.stack([values, obj]).to(torch.float64)
+
+    out = {
+        "noise_curve": curve("noise_var"),
+        "env_noise_curve": curve("env_noise_var"),
+        "noise_folds": torch.tensor([sel.n_folds, sel.n_scored], dtype=torch.float64),
+    }
+    if model._config["noise_var"] == AUTO:  # chosen, or the fallback of too few demos
+        out["noise_selected"] = torch.tensor(sel.noise_var, dtype=torch.float64)
+    if model._auto_correlation():
+        out["correlation_selected"] = torch.tensor(sel.frame_correlation, dtype=torch.float64)
+        out["correlation_curve"] = curve("frame_correlation")
+    return out
+
+
+def selection_of_buffers(model) -> NoiseSelection:
+    """The [`NoiseSelection`][eaip_torch.noise.NoiseSelection] that ``model``'s buffers keep
+    (`selection_buffers`), as a loaded model's ``noise_selection``."""
+    curves = {}
+    for name, buf in (
+        ("noise_var", model.noise_curve),
+        ("frame_correlation", model.correlation_curve),
+        ("env_noise_var", model.env_noise_curve),
+        ("cov_reg", model.cov_reg_curve),
+    ):
+        if buf.numel():
+            curves[name] = (buf[0].clone(), buf[1].clone())
+    env = model._env_noise_value() if model.uses_env else None
+    return NoiseSelection(
+        noise_var=float(model._prior.noise_var),
+        frame_correlation=float(model._prior.frame_correlation),
+        env_noise_var=env,
+        chosen=tuple(curves),
+        curves=curves,
+        n_folds=int(model.noise_folds[0]),
+        n_scored=int(model.noise_folds[1]),
+        cov_reg=float(model.cov_reg_selected) if model.cov_reg_selected.numel() else None,
+    )
+
+
+def fallback_reason(model, s: int, sel: NoiseSelection) -> str:
+    """Why "auto" kept its fallback values: too few demonstrations to hold one out."""
+    auto_noise, auto_env = model._auto()
+    kept = []
+    if auto_noise:
+        kept.append(f"noise_var={sel.noise_var:g}")
+    if auto_env and sel.env_noise_var is not None:
+        kept.append(
+            f"env_noise_var={sel.env_noise_var:.3g} (the regression's leave-one-out "
+            "residual, floored)"
+        )
+    if model._auto_correlation():
+        kept.append("frame_correlation=1")
+    if model._config["cov_reg"] == AUTO:
+        kept.append("cov_reg=0")
+    return (
+        f"'auto' needs at least {MIN_DEMOS} demonstrations to hold one out and score the "
+        f"rest, got S={s}: it fell back to {', '.join(kept)} instead of choosing from the "
+        "data (give more demonstrations, or fixed values)"
     )

@@ -40,7 +40,6 @@ with ``model.keep_tables = False``.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import io
 import math
 import operator
@@ -81,7 +80,15 @@ from .environment import (
     resolve_likelihood,
 )
 from .gaussian import GaussianPosterior, latent_factor
-from .noise import AUTO, COV_REG_GRID, FALLBACK_NOISE_VAR, MIN_DEMOS, NoiseSelection, select_noise
+from .noise import (
+    AUTO,
+    NoiseSelection,
+    correlation_value,
+    fallback_reason,
+    select_for_fit,
+    selection_buffers,
+    selection_of_buffers,
+)
 from .phase import PHASE_FEATURES
 from .present import band_variance as present_band_variance
 from .present import deviation as present_deviation
@@ -455,11 +462,6 @@ class _NoiseVar(_Setting):
                     setattr(obj, name, torch.empty(0, dtype=torch.float64))
                 obj._prior = obj._prior.replace(noise_var=value)
                 obj._stamp = obj._buffer_stamp()
-
-
-def _correlation_value(spec) -> float:
-    """The kappa a spec stands for before a fit chooses: 1 (independent frames) for "auto"."""
-    return 1.0 if spec == AUTO else float(spec)
 
 
 def _check_correlation(v, name: str = "frame_correlation"):
@@ -1067,7 +1069,7 @@ class InteractionPrimitive(ResizableBuffers):
         # the environment is fitted first, on a copy: if it fails, the model keeps its state
         env_part = self._fit_env(theta, env)
         raw = torch.full((s,), float(t)) if lengths is None else lens.to(torch.float64)
-        selection, c = self._select(fitted, env_part, theta, z, v0, raw, c0)
+        selection, c = select_for_fit(self, fitted, env_part, theta, z, v0, raw, c0)
         if c != c0:  # cov_reg="auto" chose a shrinkage: the final prior's factor uses it
             fitted.update(self._prior_moments(theta, z, v0, c))
         chosen = {}
@@ -1077,7 +1079,7 @@ class InteractionPrimitive(ResizableBuffers):
             if curve is not None:
                 chosen["cov_reg_curve"] = torch.stack(curve).to(torch.float64)
         if selection is not None:
-            chosen.update(self._selection_buffers(selection))
+            chosen.update(selection_buffers(self, selection))
             if "env_noise_var" in selection.chosen:
                 lik = env_part["likelihood"]
                 lik.noise_var = torch.full_like(lik.noise_var, selection.env_noise_var)
@@ -1096,7 +1098,7 @@ class InteractionPrimitive(ResizableBuffers):
         if selection is not None and selection.n_folds == 0 and self._any_auto():
             # (through EnvironmentAdaptiveIP.fit, one frame more to the caller's)
             level = 2 if type(self).fit is InteractionPrimitive.fit else 3
-            warnings.warn(self._fallback_reason(s, selection), UserWarning, stacklevel=level)
+            warnings.warn(fallback_reason(self, s, selection), UserWarning, stacklevel=level)
         return self
 
     def _any_auto(self) -> bool:
@@ -1107,27 +1109,6 @@ class InteractionPrimitive(ResizableBuffers):
         keeps eq 10's independent frames unless kappa is given)."""
         cfg = self._config
         return cfg.get("frame_correlation") == AUTO and cfg["noise_var"] == AUTO
-
-    def _fallback_reason(self, s: int, sel: NoiseSelection) -> str:
-        """Why "auto" kept its fallback values: too few demonstrations to hold one out."""
-        auto_noise, auto_env = self._auto()
-        kept = []
-        if auto_noise:
-            kept.append(f"noise_var={sel.noise_var:g}")
-        if auto_env and sel.env_noise_var is not None:
-            kept.append(
-                f"env_noise_var={sel.env_noise_var:.3g} (the regression's leave-one-out "
-                "residual, floored)"
-            )
-        if self._auto_correlation():
-            kept.append("frame_correlation=1")
-        if self._config["cov_reg"] == AUTO:
-            kept.append("cov_reg=0")
-        return (
-            f"'auto' needs at least {MIN_DEMOS} demonstrations to hold one out and score the "
-            f"rest, got S={s}: it fell back to {', '.join(kept)} instead of choosing from the "
-            "data (give more demonstrations, or fixed values)"
-        )
 
     def _prior_moments(
         self, theta: torch.Tensor, z: torch.Tensor, v0: torch.Tensor, cov_reg: float
@@ -1160,75 +1141,6 @@ class InteractionPrimitive(ResizableBuffers):
         """Whether sigma^2 and sigma_e^2 are chosen by fit."""
         return self._config["noise_var"] == AUTO, False
 
-    def _select(self, fitted, env_part, theta, z, v0, lengths, c0):
-        """(the noise selection or None, the cov_reg to fit with): with cov_reg="auto", the
-        held-out search at each value of [`COV_REG_GRID`][eaip_torch.noise.COV_REG_GRID], the best
-        kept (the first of equals: the smallest shrinkage)."""
-        if self._config["cov_reg"] != AUTO:
-            return self._select_noise(fitted, env_part, theta, z, v0, lengths, c0), c0
-        tried, phases = [], {}  # the held-out phases, found once (at c = 0) for every c
-        for c in COV_REG_GRID:
-            sel = self._select_noise(
-                fitted, env_part, theta, z, v0, lengths, c, score=True, phases=phases
-            )
-            if not sel.n_folds:  # too few demonstrations to score: no shrinkage
-                return dataclasses.replace(sel, cov_reg=0.0), 0.0
-            tried.append(sel)
-        scores = torch.tensor([t.score for t in tried], dtype=torch.float64)
-        best = int(torch.nan_to_num(scores, nan=-math.inf).argmax())
-        sel = tried[best]
-        grid = torch.tensor(COV_REG_GRID, dtype=torch.float64)
-        return (
-            dataclasses.replace(
-                sel,
-                cov_reg=COV_REG_GRID[best],
-                chosen=(*sel.chosen, "cov_reg"),
-                curves={**sel.curves, "cov_reg": (grid, scores)},
-                seconds=sum(t.seconds for t in tried),
-            ),
-            COV_REG_GRID[best],
-        )
-
-    def _select_noise(
-        self, fitted, env_part, theta, z, v0, lengths, cov_reg, score=False, phases=None
-    ) -> NoiseSelection | None:
-        """The held-out search of [`eaip_torch.noise`][eaip_torch.noise] where a noise level is
-        "auto" (with
-        ``score``, also the objective at the values it keeps, searched or not), for fold
-        priors with shrinkage ``cov_reg``."""
-        auto_noise, auto_env = self._auto()
-        auto_corr = self._auto_correlation()
-        if not (auto_noise or auto_env or auto_corr or score):
-            return None
-        search_env, env_fixed, ez = self._env_for_selection(env_part, auto_env)
-
-        def fold_prior(keep):
-            part = dict(fitted)
-            part.update(self._prior_moments(theta[keep], z[keep], v0[keep], cov_reg))
-            kw = self._prior_kwargs(part, self._fold_env(env_part, theta, keep))
-            # unit noise and independent frames: the search whitens the held-out prefixes at
-            # each kappa it scores (eaip_torch.noise), from rows formed once
-            kw.update(noise_var=1.0, frame_correlation=1.0, strategy=PerCall())
-            if search_env:
-                kw["env_noise_override"] = torch.tensor(1.0, dtype=theta.dtype)
-            return build_prior(**kw)
-
-        start = self._config["noise_var"]
-        return select_noise(
-            fold_prior,
-            z,
-            lengths,
-            ez,
-            search_noise=auto_noise,
-            search_env=search_env,
-            noise_var=FALLBACK_NOISE_VAR if start == AUTO else float(start),
-            env_noise_var=env_fixed,
-            search_correlation=auto_corr,
-            frame_correlation=_correlation_value(self._config.get("frame_correlation", 1.0)),
-            with_score=score,
-            phases=phases,
-        )
-
     def _env_for_selection(self, env_part, auto_env):
         """(search sigma_e^2?, its start or fixed value, standardised e (S, k) or None)."""
         return False, None, None
@@ -1236,55 +1148,14 @@ class InteractionPrimitive(ResizableBuffers):
     def _fold_env(self, env_part, theta, keep):
         return env_part
 
-    def _selection_buffers(self, sel: NoiseSelection) -> dict:
-        def curve(name):
-            if name not in sel.curves:
-                return torch.empty(0, dtype=torch.float64)
-            values, obj = sel.curves[name]
-            return torch.stack([values, obj]).to(torch.float64)
-
-        out = {
-            "noise_curve": curve("noise_var"),
-            "env_noise_curve": curve("env_noise_var"),
-            "noise_folds": torch.tensor([sel.n_folds, sel.n_scored], dtype=torch.float64),
-        }
-        if self._config["noise_var"] == AUTO:  # chosen, or the fallback of too few demos
-            out["noise_selected"] = torch.tensor(sel.noise_var, dtype=torch.float64)
-        if self._auto_correlation():
-            out["correlation_selected"] = torch.tensor(sel.frame_correlation, dtype=torch.float64)
-            out["correlation_curve"] = curve("frame_correlation")
-        return out
-
     @property
     def noise_selection(self) -> NoiseSelection | None:
         """What ``fit`` chose for ``noise_var`` / ``env_noise_var`` = "auto" and the held-out
         objective's curves ([`NoiseSelection`][eaip_torch.noise.NoiseSelection]); None where both
         are fixed or the model is not fitted. Kept by save/load."""
         if self._noise_selection is None and self.noise_folds.numel() == 2:
-            self._noise_selection = self._selection_from_buffers()
+            self._noise_selection = selection_of_buffers(self)
         return self._noise_selection
-
-    def _selection_from_buffers(self) -> NoiseSelection:
-        curves = {}
-        for name, buf in (
-            ("noise_var", self.noise_curve),
-            ("frame_correlation", self.correlation_curve),
-            ("env_noise_var", self.env_noise_curve),
-            ("cov_reg", self.cov_reg_curve),
-        ):
-            if buf.numel():
-                curves[name] = (buf[0].clone(), buf[1].clone())
-        env = self._env_noise_value() if self.uses_env else None
-        return NoiseSelection(
-            noise_var=float(self._prior.noise_var),
-            frame_correlation=float(self._prior.frame_correlation),
-            env_noise_var=env,
-            chosen=tuple(curves),
-            curves=curves,
-            n_folds=int(self.noise_folds[0]),
-            n_scored=int(self.noise_folds[1]),
-            cov_reg=float(self.cov_reg_selected) if self.cov_reg_selected.numel() else None,
-        )
 
     def _env_noise_value(self):
         return None
@@ -1321,7 +1192,7 @@ class InteractionPrimitive(ResizableBuffers):
             fell_back = sel.n_folds == 0 and self._any_auto()
             s = int(self.demo_theta.shape[0])
             out["noise_selection"]["fallback"] = (
-                self._fallback_reason(s, sel) if fell_back else None
+                fallback_reason(self, s, sel) if fell_back else None
             )
         return out
 
@@ -1358,7 +1229,7 @@ class InteractionPrimitive(ResizableBuffers):
             "phase_search": cfg.get("phase_search", "auto"),
             "from_present": cfg.get("from_present", True),
             # "auto" before a choice, and states of versions without it: independent frames
-            "frame_correlation": _correlation_value(cfg.get("frame_correlation", 1.0)),
+            "frame_correlation": correlation_value(cfg.get("frame_correlation", 1.0)),
             "strategy": self._strategy,
         }
 
@@ -1599,9 +1470,6 @@ class InteractionPrimitive(ResizableBuffers):
     def _position_rows(self, observed: torch.Tensor, idx: torch.Tensor, y0: torch.Tensor):
         rows, resid, noise = self.prior.position_rows(observed, idx, y0)
         return rows, resid, noise.expand(rows.shape[-2])
-
-    def _std_band(self, chol: torch.Tensor) -> torch.Tensor:
-        return self.prior.std_band(chol)
 
     # --- saving -----------------------------------------------------------------------------
     def save(self, path) -> None:

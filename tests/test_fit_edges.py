@@ -11,6 +11,7 @@ import pytest
 import torch
 from conftest import module_scope, tol
 
+import eaip_torch.noise as noise
 import eaip_torch.primitives as primitives
 from eaip_torch.dmp import derivatives
 from eaip_torch.noise import COV_REG_GRID
@@ -103,13 +104,13 @@ def test_bad_lengths_are_refused(lens):
 
 def test_raw_lengths_reach_the_held_out_search(monkeypatch):
     seen = []
-    original = primitives.select_noise
+    original = noise.select_noise
 
     def spy(fold_prior, z, lengths, *a, **kw):
         seen.append(lengths.clone())
         return original(fold_prior, z, lengths, *a, **kw)
 
-    monkeypatch.setattr(primitives, "select_noise", spy)
+    monkeypatch.setattr(noise, "select_noise", spy)
     lens = [30, 35, 40, 45, 50, 55]
     ip(noise_var="auto").fit(smooth_demos(), lengths=lens)
     assert seen and all(torch.equal(v, torch.tensor(lens, dtype=F64)) for v in seen)
