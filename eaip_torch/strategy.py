@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-import math
 import threading
 
 import torch
@@ -108,7 +107,7 @@ class PerCall:
         """(the e* term's Information at the prior mean or None, token)."""
         if ez is None:
             return None, None
-        return ev.information(*prior.env_rows(ez)), None
+        return ev.environment(prior, ez), None
 
     # --- the candidate search --------------------------------------------------------
     def chunk(self, prior, observed, cand, token) -> int:
@@ -129,11 +128,9 @@ class PerCall:
             rep = observed.repeat_interleave(kk, dim=0)
             rows, resid, noise = prior.forcing_rows(rep, cand.reshape(-1).long())
             rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
-            return ev.frames_information(prior, rows, resid, noise, *observed.shape[1:])
-        if b == 1:
-            idx = prior.placement_indices(observed.shape[1], cand)  # (1, kk, T')
-            rows, resid, noise = prior.position_rows(observed.unsqueeze(1), idx, observed[:, :1])
-            return ev.frames_information(prior, rows, resid, noise, *observed.shape[1:])
+            return ev.frames_information(rows, resid, noise, *observed.shape[1:], prior.frame_rho)
+        if b == 1:  # the kk candidates as a batch of placements of the one observation
+            return ev.position_frames(prior, observed.unsqueeze(1), cand)
         return _distinct_values_information(prior, observed, cand, with_lam)
 
     def candidate_information(self, prior, observed, cand, env_info, token):
@@ -164,15 +161,8 @@ class PerCall:
 
 
 def _noise_logdet(prior, observed: torch.Tensor):
-    """log det R of the T' n position rows of ``observed`` (B, T', n): one shared variance
-    sigma^2 and the frames' AR(1) correlation (`FittedPrior.frames_logdet`)."""
-    n_obs, n = observed.shape[1], observed.shape[2]
-    m = n_obs * n
-    extra = prior.frames_logdet(n_obs, n)
-    noise = prior.noise_var
-    if isinstance(noise, float):
-        return m * math.log(noise) + extra
-    return m * torch.log(torch.as_tensor(noise, dtype=observed.dtype)) + extra
+    """log det R of the T' n position rows of ``observed`` (B, T', n) (`evidence.frames_logdet`)."""
+    return ev.frames_logdet(prior.noise_var, prior.frame_rho, observed.shape[1], observed.shape[2])
 
 
 def _distinct_values_information(prior, observed, cand, with_lam):
@@ -183,17 +173,11 @@ def _distinct_values_information(prior, observed, cand, with_lam):
     noise = prior.position_noise(observed.dtype, observed.device)
     uniq, inv = torch.unique(cand, return_inverse=True)  # (U,), (B, kk)
     u = uniq.shape[0]
-    idx = prior.placement_indices(n_obs, uniq)  # (U, T')
-    rows, aux = prior.interpolate_position_tables(idx)
-    r = rows.shape[-1] // n
-    m = n_obs * n
-    aux = aux.reshape(u, n_obs, n + 1)
-    pri, p0 = aux[..., :n], aux[..., n:]
+    rows, pri, p0 = prior.candidate_rows(n_obs, uniq)  # (U, T' n, r), whitened
+    r, m = rows.shape[-1], n_obs * n
     resid = observed.unsqueeze(1) - pri[inv] - p0[inv] * observed[:, None, :1]
-    # the frames' AR(1) whitening (FittedPrior.position_rows), of the rows and residuals alike
-    rho = prior.frame_rho
-    rows = ev.whiten_frames(rows.reshape(u, n_obs, n, r), rho, 1).reshape(u, m, r)
-    resid = ev.whiten_frames(resid, rho, 2).reshape(b, kk, m)
+    # the frames' AR(1) whitening (FittedPrior.position_rows), as the rows'
+    resid = ev.whiten_frames(resid, prior.frame_rho, 2).reshape(b, kk, m)
     lam = ((rows.transpose(-1, -2) @ rows) / noise)[inv] if with_lam else None
     # eta: one product per distinct candidate, over the items that have it
     flat = inv.reshape(-1)
@@ -402,8 +386,8 @@ class KeptTables(PerCall):
         return self._keep_const(("env_prior", state), prior.env_prior_rows)
 
     def _env_lam_token(self, prior):
-        """((w (k, r), 1/sd (k,), Lambda (r, r), log det R), token) of the e* rows at the
-        prior mean, whitened by their noise: what does not depend on e*, kept under
+        """(`evidence.shared_rows` (w, 1/sd, Lambda, log det R), token) of the e* rows at
+        the prior mean: what does not depend on e*, kept under
         ``token`` (None where it is not kept: see `env_state`)."""
         got, token, _ = self._env_whitened(prior, env_state(prior))
         return got, token
@@ -415,29 +399,16 @@ class KeptTables(PerCall):
         noise = prior.env_noise()
         if state is None:
             h0, rows = prior.env_prior_rows()
-            return self._whiten(rows, noise), None, h0
+            return ev.shared_rows(rows, noise), None, h0
         h0, rows = self._keep_const(("env_prior", state), prior.env_prior_rows)
         token = ("env info", tuple(noise.tolist()), state)
-        return self._keep_const(token, lambda: self._whiten(rows, noise)), token, h0
+        return self._keep_const(token, lambda: ev.shared_rows(rows, noise)), token, h0
 
     def env_information(self, prior, ez):
         if ez is None:
             return None, ("no env",)
-        b = ez.shape[0]
-        (w, isd, lam, logdet), token, h0 = self._env_whitened(prior, env_state(prior))
-        wr = (ez - h0) * isd
-        r = lam.shape[-1]
-        info = ev.Information(
-            lam.expand(b, r, r), wr @ w, wr.square().sum(-1), logdet.expand(b), int(w.shape[0])
-        )
-        return info, token
-
-    @staticmethod
-    def _whiten(rows, noise):
-        """(w = rows / sd (k, r), 1/sd (k,), w^T w, log det R) of e* rows with noise (k,)."""
-        isd = noise.rsqrt()
-        w = rows * isd.unsqueeze(-1)
-        return w, isd, w.T @ w, torch.log(noise).sum()
+        shared, token, h0 = self._env_whitened(prior, env_state(prior))
+        return ev.shared_information(shared, ez - h0), token
 
     # --- tables of (T', t*) ------------------------------------------------------------
     def placement(self, prior, n_obs: int, c: torch.Tensor):
