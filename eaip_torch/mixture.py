@@ -98,6 +98,7 @@ from ._checks import as_tensor, build_checked, check_finite, check_int, read_mod
 from ._io import write_atomic
 from .dmp import resample
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
+from .strategy import env_state
 from .streaming import StreamingPredictor
 
 __all__ = [
@@ -1049,7 +1050,9 @@ class _Stacked:
         self.frames: dict = {}  # T' -> (0 ... T' - 1) / (T' - 1)
         self.uses_env = [p.uses_env for p in priors]
         self.env = None
-        self.trainable = any(u and p.env_trainable() for u, p in zip(self.uses_env, priors))
+        # formed per call where any component's e* rows are (a likelihood being trained, or
+        # one that no key describes: see strategy.env_state)
+        self.trainable = any(u and env_state(p) is None for u, p in zip(self.uses_env, priors))
         if any(self.uses_env) and not self.trainable:
             self.env = self._env(priors)
 
