@@ -999,8 +999,12 @@ class InteractionPrimitive(ResizableBuffers):
             raise ValueError(
                 f"demos must hold at least 2 demonstrations, got shape {tuple(y.shape)}"
             )
-        if t < max(10, self.dmp.n_basis // 2):
-            raise ValueError(f"demos must have at least 10 frames, got shape {tuple(y.shape)}")
+        need = max(10, self.dmp.n_basis // 2)  # 10, or half the basis functions (rounded down)
+        if t < need:
+            raise ValueError(
+                f"demos must have at least {need} frames (10, and n_basis={self.dmp.n_basis} // 2),"
+                f" got shape {tuple(y.shape)}"
+            )
         if max(self.observed_dofs) >= n:
             raise ValueError(
                 f"observed_dofs {list(self.observed_dofs)} do not fit demos with N={n} DoFs "

@@ -12,7 +12,6 @@ import torch
 from conftest import module_scope, tol
 
 import eaip_torch.noise as noise
-import eaip_torch.primitives as primitives
 from eaip_torch.dmp import derivatives
 from eaip_torch.noise import COV_REG_GRID
 from eaip_torch.primitives import EnvironmentAdaptiveIP, InteractionPrimitive
@@ -56,8 +55,8 @@ def test_frames_needed_are_half_the_basis_functions_rounded_down():
     # n_basis = 23: at least 11 frames (23 // 2), so 11 frames are enough
     y11 = smooth_demos(s=3, t=11)
     assert ip(n_basis=23).fit(y11).is_fitted
-    # n_basis = 24: at least 12 frames, so 11 are too few
-    with pytest.raises(ValueError, match="frames"):
+    # n_basis = 24: at least 12 frames, so 11 are too few, and the message says 12
+    with pytest.raises(ValueError, match=r"at least 12 frames .*n_basis=24"):
         ip(n_basis=24).fit(y11)
     assert ip(n_basis=24).fit(smooth_demos(s=3, t=12)).is_fitted
 
