@@ -11,7 +11,6 @@ import torch
 from eaip_torch import EnvironmentAdaptiveIP, InteractionPrimitive, MixtureIP, MixtureStream
 from eaip_torch.data.toy import make_toy_data
 from eaip_torch.engine import log_evidence_at
-from eaip_torch.gaussian import latent_factor
 from eaip_torch.mixture import responsibility_trace
 from eaip_torch.plotting import plot_responsibilities
 
@@ -172,10 +171,11 @@ def test_condition_reweights_by_the_via_points_density(mixture, two_skills):
     # each component's reweighting is its predictive density of the goal, dense
     for k, p in enumerate(pred.components):
         off, rows = p.positions_affine([-1])
-        z_cov = (lambda f: f @ f.transpose(-1, -2))(latent_factor(p._chol))
         g = rows[0, 0, 2]
         sd2 = p.prior.scale[2] ** 2
-        var = g @ z_cov[0] @ g + 1e-4 * sd2
+        # the goal's variance in the component: its trajectory band there (J Sigma J^T, held
+        # to the rollout of posterior draws in test_prediction_object) plus the via noise
+        var = p.band(noise=False)[-1, 2] ** 2 + 1e-4 * sd2
         mu = off[0, 0, 2] + g @ p.latent_mean[0]
         want = torch.distributions.Normal(mu, var.sqrt()).log_prob(goal[0, 0])
         got = new.log_evidence[k] - pred.log_evidence[k]
