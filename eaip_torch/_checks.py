@@ -488,7 +488,7 @@ def build_checked(klass, payload: dict, path):
     output shapes by one linearisation. Every failure is a ValueError naming ``path``."""
     check_config_sizes(payload["config"], payload["state_dict"], str(path))
     try:
-        model = klass._from_config(dict(payload["config"]))
+        model = klass.from_config(dict(payload["config"]))
     except (TypeError, ValueError) as err:
         raise ValueError(f"{path}: its config does not build a {klass.__name__}: {err}") from None
     state = payload["state_dict"]

@@ -1507,7 +1507,11 @@ class InteractionPrimitive(ResizableBuffers):
         return build_checked(kind[name], payload, path)
 
     @classmethod
-    def _from_config(cls, config: dict) -> InteractionPrimitive:
+    def from_config(cls, config: dict) -> InteractionPrimitive:
+        """An unfitted model of the settings ``config`` (what
+        [`config`][eaip_torch.primitives.InteractionPrimitive.config] returns; an EaIP's
+        likelihood from its spec, registered classes only): e.g. a fresh copy to fit on other
+        demonstrations, or to load a ``state_dict`` into."""
         return cls(**config)
 
 
@@ -1587,7 +1591,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         return cfg
 
     @classmethod
-    def _from_config(cls, config: dict) -> EnvironmentAdaptiveIP:
+    def from_config(cls, config: dict) -> EnvironmentAdaptiveIP:
         config = dict(config)
         spec = config.pop("env_likelihood", None)
         lik = _resolve_likelihood(spec) if spec else None

@@ -130,7 +130,7 @@ def start_values(model: InteractionPrimitive, data: ExperimentData) -> dict:
     if "auto" not in auto:
         return base
     tr = data.train
-    probe = type(model)._from_config(copy.deepcopy(base))
+    probe = type(model).from_config(copy.deepcopy(base))
     probe.fit(tr.demos, tr.env, lengths=tr.lengths)
     base["noise_var"] = float(probe.noise_var)
     base["frame_correlation"] = float(probe.frame_correlation)
@@ -187,7 +187,7 @@ class HyperparameterLearner(L.LightningModule):
         tr = data.train
         for held in folds:
             keep = [i for i in range(tr.demos.shape[0]) if i not in set(held)]
-            m = self.kind._from_config(copy.deepcopy(base))
+            m = self.kind.from_config(copy.deepcopy(base))
             m.fit(tr.demos[keep], tr.env[keep], lengths=tr.lengths[keep])
             self.fold_models.append(m)
         self.folds = [list(f) for f in folds]
@@ -410,7 +410,7 @@ def apply_hyperparameters(model: InteractionPrimitive, values: dict) -> Interact
         if "noise_var" in spec:
             spec["noise_var"] = values["env_noise_var"]
             cfg["env_likelihood"] = spec
-    return type(model)._from_config(cfg)
+    return type(model).from_config(cfg)
 
 
 def fit_hyperparameters(

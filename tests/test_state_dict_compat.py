@@ -21,7 +21,7 @@ import torch
 from conftest import module_scope, tol
 
 import eaip_torch as ep
-from eaip_torch.environment import LinearEnvironmentLikelihood, resolve_likelihood
+from eaip_torch.environment import LinearEnvironmentLikelihood
 from eaip_torch.primitives import FORMAT
 
 # what fit records of its searches (noise_var, cov_reg and frame_correlation "auto"), by their
@@ -53,12 +53,19 @@ def eaip(small_toy):
 
 def _fresh(m):
     """An unfitted model of ``m``'s config: its constructor arguments, an EaIP's likelihood
-    rebuilt from its saved spec (as ``load`` does)."""
-    cfg = m.config
-    spec = cfg.pop("env_likelihood", None)
-    if spec is None:
-        return type(m)(**cfg)
-    return type(m)(env_likelihood=resolve_likelihood(spec), **cfg)
+    rebuilt from its saved spec (as ``load`` does): ``from_config``."""
+    return type(m).from_config(m.config)
+
+
+def test_from_config_rebuilds_the_settings_unfitted_and_refits_to_the_same_model(eaip, small_toy):
+    """from_config(config) is an unfitted model of the same settings (its likelihood rebuilt
+    from the spec, not the fitted object); fitted on the same demonstrations it is the same
+    model: the fit is deterministic, so its state is bit-equal."""
+    fresh = type(eaip).from_config(eaip.config)
+    assert not fresh.is_fitted and fresh.config == eaip.config
+    assert fresh.env_likelihood is not eaip.env_likelihood
+    fresh.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    assert_same_state(fresh.state_dict(), eaip.state_dict())
 
 
 def _predict(m, data):

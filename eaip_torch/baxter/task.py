@@ -339,7 +339,7 @@ def paired_models(model: InteractionPrimitive) -> dict[str, InteractionPrimitive
     cfg = model.config
     ip_cfg = {k: v for k, v in cfg.items() if not k.startswith("env_")}
     eaip = (
-        type(model)._from_config(cfg)
+        type(model).from_config(cfg)
         if isinstance(model, EnvironmentAdaptiveIP)
         else EnvironmentAdaptiveIP(**ip_cfg)
     )
@@ -392,7 +392,7 @@ class TaskResults:
 
 
 def _clone(model: InteractionPrimitive) -> InteractionPrimitive:
-    return type(model)._from_config(model.config)
+    return type(model).from_config(model.config)
 
 
 def _execution_dt(t_star: torch.Tensor, n_observed: int, length: int) -> torch.Tensor:
