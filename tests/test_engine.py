@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 import torch
-from conftest import condition_number, dense_eaip_evidence, eq14_tol, tol
+from conftest import dense_eaip_evidence, eq14_tol, tol
 
 import eaip_torch as ep
 from eaip_torch import engine, evidence
@@ -26,7 +26,9 @@ F64 = torch.float64
 def _rel(p):
     """A prediction formed two ways, relative to its size: sums over at most T N rows solved
     with C = I + Lambda (p's factor), eps T N cond(C) with the margin."""
-    return tol(F64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=condition_number(p._chol) ** 2)
+    return tol(
+        F64, size=p.mean.shape[-2] * p.mean.shape[-1], cond=float(p.precision_condition.max())
+    )
 
 
 def _same(a, b, rel=None):

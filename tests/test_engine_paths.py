@@ -22,7 +22,7 @@ F64 = torch.float64
 def _pred_tol(p, n_obs, n=2):
     """A prediction formed two ways, relative to its size: the frames' sums over T' n rows
     solved with C = I + Lambda (p's factor), eps T' n cond(C) with the margin."""
-    return tol(F64, size=n_obs * n, cond=condition_number(p._chol) ** 2)
+    return tol(F64, size=n_obs * n, cond=float(p.precision_condition.max()))
 
 
 def _fit(cls, data, **kw):

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import condition_number, tol
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch import evidence
@@ -176,7 +176,7 @@ def test_a_batch_searched_in_chunks_equals_one_pass(small_toy, space):
         scale = float(want.mean.abs().max())
         # the same sums over T' n rows in another grouping, solved with C = I + Lambda:
         # eps T' n cond(C) (measured <= 8e-16 relative: margin > 1e3)
-        rel = tol(torch.float64, size=20 * 2, cond=condition_number(want._chol) ** 2)
+        rel = tol(torch.float64, size=20 * 2, cond=float(want.precision_condition.max()))
         assert float((got.mean - want.mean).abs().max()) <= rel * scale
         assert float((got.std - want.std).abs().max()) <= rel * float(want.std.max())
 

@@ -9,7 +9,7 @@ import copy
 
 import pytest
 import torch
-from conftest import condition_number, module_scope, tol
+from conftest import module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch import engine, strategy
@@ -63,7 +63,7 @@ def _pred_tol(p, n_obs, n=2):
     """A prediction formed two ways (kept or per call, batched or not), relative to its size:
     the frames' sums over T' n rows, solved with C = I + Lambda (p's factor),
     eps T' n cond(C) with the margin."""
-    return tol(F64, size=n_obs * n, cond=condition_number(p._chol) ** 2)
+    return tol(F64, size=n_obs * n, cond=float(p.precision_condition.max()))
 
 
 def _nbytes(entry):

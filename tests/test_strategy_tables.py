@@ -7,7 +7,7 @@ docs/mutation-report.md)."""
 
 import pytest
 import torch
-from conftest import condition_number, module_scope, tol
+from conftest import module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch import engine
@@ -157,7 +157,7 @@ def test_kept_predictions_under_a_small_budget_and_few_lengths_equal_per_call(ip
             assert torch.equal(a.t_star, b.t_star)
             # the frames' sums over T' n rows solved with C = I + Lambda: eps T' n cond(C)
             # of the largest value (measured 1.4e-14, mean and band: margin > 1e3)
-            rel = tol(torch.float64, size=n_obs * 2, cond=condition_number(b._chol) ** 2)
+            rel = tol(torch.float64, size=n_obs * 2, cond=float(b.precision_condition.max()))
             for x, y in ((a.mean, b.mean), (a.std, b.std)):
                 assert float((x - y).abs().max()) <= rel * float(y.abs().max())
             assert kt.nbytes <= kt.max_bytes

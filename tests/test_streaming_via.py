@@ -4,7 +4,7 @@ import copy
 
 import pytest
 import torch
-from conftest import condition_number, tol
+from conftest import tol
 
 import eaip_torch as ep
 from eaip_torch.bench.problems import synthetic_problem
@@ -29,7 +29,7 @@ def _close(a, b):
     """Two routes to one conditioned prediction: eps T N cond(C) (b's C = I + Lambda) with
     the margin, of the values' size."""
     n = b.mean.shape[-2] * b.mean.shape[-1]
-    rel = tol(torch.float64, size=n, cond=condition_number(b._chol) ** 2)
+    rel = tol(torch.float64, size=n, cond=float(b.precision_condition.max()))
     torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=rel * float(b.mean.abs().max()))
     torch.testing.assert_close(a.std, b.std, rtol=0, atol=rel * float(b.std.max()))
 
