@@ -1,4 +1,5 @@
 import dataclasses
+import inspect
 import os
 
 import numpy as np
@@ -225,6 +226,60 @@ def run_cli(script, *args, cwd=None, check=True):
         text=True,
         timeout=300,
     )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def _console_scripts() -> dict:
+    # taken before any test imports eaip_torch.cli.train (or evaluate, report): importing a
+    # submodule sets the package's attribute of that name to the module, over the function
+    import eaip_torch.cli
+
+    funcs = {n: getattr(eaip_torch.cli, n) for n in ("train", "evaluate", "report")}
+    assert all(inspect.isfunction(f) for f in funcs.values()), funcs
+    return funcs
+
+
+CONSOLE_SCRIPTS = _console_scripts()
+
+
+def cli_in_process(script, *args, cwd=None, check=True):
+    """Run one of the package's console scripts (``train``, ``evaluate``, ``report``) in this
+    process, through the function its entry point calls (``eaip_torch.cli.train`` etc., with
+    ``sys.argv``): its exit status and what it printed, as `run_cli` returns them from a fresh
+    Python, without the 2-3 s of a Python and torch start. For a run's outputs, messages and exit
+    status; what only a fresh process shows (the modules it imports, the launchers' own
+    processes, a user's module on PYTHONPATH) needs `run_cli`. ``check`` raises with its output
+    on a non-zero exit."""
+    import contextlib
+    import io
+    import subprocess
+    import sys
+    import warnings
+    from pathlib import Path
+
+    name = Path(script).stem
+    entry = CONSOLE_SCRIPTS[name]
+    out, err = io.StringIO(), io.StringIO()
+    saved = sys.argv, warnings.showwarning, os.getcwd()
+    argv = [f"eaip-{name}", *map(str, args)]
+    sys.argv = list(argv)
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = entry()
+            except SystemExit as done:
+                code = done.code
+                if isinstance(code, str):  # sys.exit("message") prints it and exits 1
+                    print(code, file=sys.stderr)
+                    code = 1
+    finally:
+        sys.argv, warnings.showwarning = saved[:2]
+        os.chdir(saved[2])
+    proc = subprocess.CompletedProcess(argv, code or 0, out.getvalue(), err.getvalue())
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed:\n{proc.stdout}\n{proc.stderr}")
     return proc

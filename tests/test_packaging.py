@@ -2,8 +2,8 @@
 controller install with torch and numpy only, and `[all]` driving the console scripts from an
 empty folder.
 
-The wheel and fresh-venv tests are marked slow (a few minutes: they install torch and the
-extras into new virtual environments, from pip's cache where it has them); CI runs them.
+The wheel and fresh-venv tests are marked slow (they build two wheels and install them into new
+virtual environments, about a minute); CI runs them.
 """
 
 from __future__ import annotations
@@ -23,8 +23,6 @@ import tomllib
 import eaip_torch
 
 ROOT = Path(__file__).resolve().parents[1]
-# always the CPU build that lies on this project's machines (a bare `torch` pulls CUDA builds)
-TORCH_PIN = os.environ.get("TORCH_PIN", "torch==2.13.0")
 HEAVY = ("lightning", "hydra", "omegaconf", "matplotlib", "pytorch_kinematics", "rosbags")
 
 # What a controller does with the bare install: fit, predict, stream, save, load.
@@ -245,22 +243,103 @@ def test_wheel_builds_without_a_c_compiler(wheel_without_compiler):
     assert not [n for n in names if n.endswith(".so")], "CC=/bin/false still compiled the DTW"
 
 
-@pytest.fixture
-def venv(tmp_path):
-    """A fresh virtual environment (no system site-packages). Left to pytest's own clean-up
-    of old temporary folders: removing its ~1 GB torch install here took 60-100 s."""
+def _requirements(dist_requires, extra: str) -> list:
+    """The requirements among ``dist_requires`` (Requires-Dist strings) that hold for ``extra``
+    ("" for the bare install) on this interpreter."""
+    from packaging.requirements import Requirement
+
+    out = []
+    for text in dist_requires or ():
+        req = Requirement(text)
+        if req.marker is None or req.marker.evaluate({"extra": extra}):
+            out.append(req)
+    return out
+
+
+def _resolved_here(wheel: Path, extras: tuple[str, ...]) -> list:
+    """The distributions of this environment that the wheel's own requirements (with
+    ``extras``, followed through the wheel's extras that name each other and through every
+    dependency's requirements) resolve to: what pip would install for it, as installed here."""
+    from importlib import metadata
+
+    from packaging.utils import canonicalize_name
+
+    own = canonicalize_name("eaip_torch")
+    wheel_requires = [
+        ln.split(":", 1)[1].strip()
+        for ln in _metadata(wheel, "METADATA").splitlines()
+        if ln.startswith("Requires-Dist:")
+    ]
+    found: dict[str, metadata.Distribution] = {}
+    todo = [(own, e) for e in ("", *extras)]
+    done = set()
+    while todo:
+        name, extra = todo.pop()
+        if (name, extra) in done:
+            continue
+        done.add((name, extra))
+        if name == own:
+            requires = wheel_requires
+        elif name in found:
+            requires = found[name].requires
+        else:
+            continue
+        for req in _requirements(requires, extra):
+            key = canonicalize_name(req.name)
+            if key != own and key not in found:
+                try:
+                    found[key] = metadata.distribution(req.name)
+                except metadata.PackageNotFoundError:
+                    continue  # not here: pip installs it from the index
+            todo += [(key, e) for e in ("", *req.extras)]
+    return list(found.values())
+
+
+def _link_site(dists, dest: Path) -> Path:
+    """A folder holding links to exactly the files of ``dists`` (their top-level modules,
+    packages and .dist-info; a folder without ``__init__.py``, such as a namespace package
+    several distributions share, is made here and linked one entry deeper)."""
+    dest.mkdir()
+    for dist in dists:
+        for f in dist.files or ():
+            parts = f.parts
+            if parts[0] == ".." or parts[0].endswith(".pth") or "__pycache__" in parts:
+                continue
+            src_top = Path(dist.locate_file(parts[0]))
+            if src_top.is_dir() and not (src_top / "__init__.py").exists() and len(parts) > 1:
+                (dest / parts[0]).mkdir(exist_ok=True)
+                rel = Path(parts[0], parts[1])
+            else:
+                rel = Path(parts[0])
+            src = Path(dist.locate_file(rel))
+            if src.exists() and not (dest / rel).exists():
+                (dest / rel).symlink_to(src)
+    return dest
+
+
+def _fresh_venv(tmp_path: Path, wheel: Path, extras: tuple[str, ...]) -> Path:
+    """A new virtual environment (no system site-packages) with the wheel installed by pip,
+    its dependencies resolved and checked by pip as ever. What they resolve to is linked in
+    from this environment (`_resolved_here`, through a .pth file) instead of copied: a fresh
+    torch install took 30-60 s, and this proves the same about the wheel, that its declared
+    requirements (and nothing else of this environment) make it work."""
     path = tmp_path / "venv"
-    _sh([sys.executable, "-m", "venv", path], timeout=300)
+    _sh([sys.executable, "-m", "venv", "--without-pip", path], timeout=300)
+    (site,) = (path / "lib").glob("python3*/site-packages")
+    linked = _link_site(_resolved_here(wheel, extras), tmp_path / "linked")
+    (site / "resolved_deps.pth").write_text(f"{linked}\n")
+    spec = f"{wheel}[{','.join(extras)}]" if extras else str(wheel)
+    pip = [sys.executable, "-m", "pip", "--python", path / "bin" / "python"]
+    _sh([*pip, "install", "-q", spec])
     return path / "bin"
 
 
 @pytest.mark.slow
 def test_bare_wheel_serves_a_controller_without_the_training_stack(
-    wheel_without_compiler, venv, tmp_path
+    wheel_without_compiler, tmp_path
 ):
     """torch and numpy only: fit, predict, stream, save and load, the DTW in torch/numpy."""
-    bin_ = venv
-    _sh([bin_ / "python", "-m", "pip", "install", "-q", TORCH_PIN, wheel_without_compiler])
+    bin_ = _fresh_venv(tmp_path, wheel_without_compiler, ())
     probe = "import importlib.util as u; print([m for m in HEAVY if u.find_spec(m)])"
     missing = _sh([bin_ / "python", "-c", f"HEAVY = {HEAVY!r}\n{probe}"]).stdout.strip()
     assert missing == "[]", f"the bare install has {missing}"
@@ -273,9 +352,8 @@ def test_bare_wheel_serves_a_controller_without_the_training_stack(
 
 
 @pytest.mark.slow
-def test_all_extra_runs_the_console_scripts_from_an_empty_folder(wheel, venv, tmp_path):
-    bin_ = venv
-    _sh([bin_ / "python", "-m", "pip", "install", "-q", TORCH_PIN, f"{wheel}[all]"])
+def test_all_extra_runs_the_console_scripts_from_an_empty_folder(wheel, tmp_path):
+    bin_ = _fresh_venv(tmp_path, wheel, ("all",))
     work = tmp_path / "empty"
     work.mkdir()
     tiny = [

@@ -4,7 +4,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import run_cli
+from conftest import cli_in_process
 from hydra import compose, initialize_config_dir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,7 +19,8 @@ TINY = [
 ]
 
 
-_run = run_cli
+# in this process: the console script's own function, without a Python start per run
+_run = cli_in_process
 
 
 @pytest.mark.parametrize("model", ["ip", "eaip"])
@@ -178,18 +179,11 @@ def test_npz_recordings_train_through_hydra(tmp_path):
 
 
 def test_console_evaluate_takes_a_sweep_jobs_checkpoint_path_as_it_is(tmp_path):
-    # the installed ``eaip-evaluate`` entry point (eaip_torch.cli.evaluate), not ``python -m``:
-    # a sweep job's folder name holds "=" and ",", which Hydra's grammar would parse as a sweep
-    import subprocess
-    import sys
-
+    # the ``eaip-evaluate`` entry point's function (eaip_torch.cli.evaluate), not the module's
+    # main: a sweep job's folder name holds "=" and ",", which Hydra's grammar would parse as a
+    # sweep
     path = tmp_path / "0_model=ip,data.observe=full" / "model.pt"
-    code = (
-        "import sys; from eaip_torch.cli import evaluate; "
-        f"sys.argv = ['eaip-evaluate', 'checkpoint={path}', 'hydra.run.dir={tmp_path}/run']; "
-        "sys.exit(evaluate())"
-    )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    proc = _run("evaluate", f"checkpoint={path}", f"hydra.run.dir={tmp_path}/run", check=False)
     out = proc.stdout + proc.stderr
     assert proc.returncode != 0
     assert f"checkpoint {path} does not exist" in out, out

@@ -52,12 +52,14 @@ def _train(cfg: DictConfig) -> float:
 def main() -> int:
     """Run ``eaip-train`` with ``sys.argv``: 0 when every job finished, 1 when a job of a sweep
     failed (the sweeper has printed the list); a single run's config error exits 2."""
-    _train()
     try:
-        from hydra_plugins.eaip_torch_sweeper import last_failures
+        from hydra_plugins import eaip_torch_sweeper as sweeper
     except ImportError:  # hydra/sweeper=basic with the plugin missing: Hydra's own behaviour
-        return 0
-    return 1 if last_failures() else 0
+        sweeper = None
+    else:  # this call's sweep only: a sweep that an earlier call in this process ran is not it
+        sweeper._LAST = None
+    _train()
+    return 1 if sweeper is not None and sweeper.last_failures() else 0
 
 
 if __name__ == "__main__":
