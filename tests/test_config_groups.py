@@ -10,6 +10,7 @@ import sys
 import textwrap
 
 import pytest
+from conftest import cli_in_process
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
@@ -100,14 +101,7 @@ def test_logger_group(name, cls, module, tmp_path):
 
 def test_paths_group_moves_every_output(tmp_path):
     root = tmp_path / "somewhere"
-    proc = subprocess.run(
-        [sys.executable, "-m", "eaip_torch.cli.train", f"paths.output_root={root}", *TINY],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
+    cli_in_process("train", f"paths.output_root={root}", *TINY, cwd=tmp_path)
     (run,) = (root / "runs").iterdir()
     assert (run / "model.pt").is_file() and (run / "metrics.json").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["somewhere"]
@@ -128,23 +122,15 @@ def test_a_users_own_config_group_through_config_dir(tmp_path):
         )
     )
     run = tmp_path / "run"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "eaip_torch.cli.train",
-            "--config-dir",
-            str(tmp_path / "my_conf"),
-            "model=small_ip",
-            f"hydra.run.dir={run}",
-            *TINY,
-        ],
+    cli_in_process(
+        "train",
+        "--config-dir",
+        tmp_path / "my_conf",
+        "model=small_ip",
+        f"hydra.run.dir={run}",
+        *TINY,
         cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
     )
-    assert proc.returncode == 0, proc.stderr
     cfg = json.loads((run / "config_resolved.json").read_text())
     assert cfg["model"]["_target_"] == "eaip_torch.InteractionPrimitive"
     assert cfg["model"]["n_basis"] == 7 and cfg["model"]["noise_var"] == 0.02

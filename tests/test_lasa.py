@@ -244,12 +244,12 @@ def test_summary_per_fraction_and_group():
 
 
 def test_hydra_run_report_and_evaluate(tmp_path):
-    from conftest import run_cli
+    from conftest import cli_in_process
 
     from eaip_torch.cli.report import main as report
 
     sweep = tmp_path / "sweep"
-    run_cli(
+    cli_in_process(
         "train",
         "-m",
         "experiment=lasa",
@@ -284,7 +284,7 @@ def test_hydra_run_report_and_evaluate(tmp_path):
     # the data are rebuilt from the run's record by the allow-listed builder
     record = json.loads((job / "config_resolved.json").read_text())
     assert record["data"]["_target_"] == "eaip_torch.data.lasa.lasa_experiment_data"
-    run_cli(
+    cli_in_process(
         "evaluate",
         f"checkpoint={job / 'model.pt'}",
         "eval.observed_lengths=[100]",

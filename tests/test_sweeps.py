@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import run_cli
+from conftest import cli_in_process, run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -24,7 +24,9 @@ TINY = [
 ]
 
 
-_run = run_cli
+# in this process (the console scripts' own functions); run_cli where only a fresh Python shows
+# the behaviour: the launchers' worker processes, DDP, a user's module on PYTHONPATH
+_run = cli_in_process
 
 
 def _jobs(sweep: Path) -> dict[int, Path]:
@@ -35,7 +37,7 @@ def _sweep(out: Path, launcher: str) -> Path:
     """model.n_basis=10,-1,20: job 1 is a config error, jobs 0 and 2 are good. The sweep exits 1
     and lists job 1, whichever process ran it."""
     extra = ["hydra/launcher=parallel", "hydra.launcher.n_jobs=2"] if launcher == "parallel" else []
-    proc = _run(
+    proc = (run_cli if launcher == "parallel" else _run)(
         "train.py",
         "-m",
         f"hydra.sweep.dir={out}",
@@ -103,6 +105,23 @@ def test_a_sweep_whose_jobs_all_fail_exits_1_and_lists_them(tmp_path):
             f"be >= 2, got {value}" in listed
         )
     assert "Traceback" not in proc.stderr
+
+
+def test_a_good_run_after_a_failed_sweep_in_the_same_process_exits_0(tmp_path):
+    """The exit status is the call's own: a sweep that failed earlier in the same process (a
+    notebook, a test session) does not make a later good run exit 1."""
+    failed = _run(
+        "train.py",
+        "-m",
+        f"hydra.sweep.dir={tmp_path / 's'}",
+        "model.n_basis=-1",
+        *FAST,
+        check=False,
+    )
+    assert failed.returncode == 1, failed.stdout + failed.stderr
+    good = _run("train.py", f"hydra.run.dir={tmp_path / 'r'}", *FAST, check=False)
+    assert good.returncode == 0, good.stdout + good.stderr
+    assert (tmp_path / "r" / "metrics.json").is_file()
 
 
 def _train_in_process(monkeypatch, *args) -> int:
@@ -187,10 +206,10 @@ def _tampered_run(sweep, tmp_path, edit) -> Path:
 
 
 def test_evaluate_refuses_a_tampered_run_config_without_running_it(sweep, tmp_path):
-    """The run folder's JSON names eaip_torch._io.write_atomic with a path: instantiating it
-    would write any file (a .pth in site-packages runs at the next Python start)."""
+    """The run folder's JSON names a function that writes a file where it is told: instantiating
+    it would write any file (a .pth in site-packages runs at the next Python start)."""
     pwned = tmp_path / "PWNED"
-    bad = {"_target_": "eaip_torch._io.write_atomic", "path": str(pwned), "data": "import os"}
+    bad = {"_target_": "numpy.savetxt", "fname": str(pwned), "X": [1.0]}
     run = _tampered_run(sweep, tmp_path, lambda c: c.update(data=bad))
     proc = _run(
         "evaluate.py",
@@ -207,10 +226,12 @@ def test_evaluate_refuses_a_tampered_run_config_without_running_it(sweep, tmp_pa
 
 
 def _evaluate_in_process(monkeypatch, *args) -> None:
-    import importlib
-
-    monkeypatch.setattr(sys, "argv", ["eaip-evaluate", *args])
-    importlib.import_module("eaip_torch.cli.evaluate").main()
+    """``eaip-evaluate ARGS`` in this process, its output on the test's own stderr; a refusal
+    raises SystemExit as in the console script."""
+    proc = cli_in_process("evaluate", *args, check=False)
+    sys.stderr.write(proc.stderr)
+    if proc.returncode:
+        raise SystemExit(proc.returncode)
 
 
 def test_evaluate_caps_what_a_foreign_config_may_build(sweep, tmp_path, monkeypatch, capsys):
@@ -285,7 +306,7 @@ def test_evaluate_imports_the_users_module_that_registers_a_likelihood(
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path / "pkg"), str(ROOT)]))
     out = tmp_path / "ev"
     args = [f"checkpoint={run / 'model.pt'}", f"hydra.run.dir={out}", *ev]
-    _run("evaluate.py", *args, "imports=[trustb_user_lik]")
+    run_cli("evaluate.py", *args, "imports=[trustb_user_lik]")  # a fresh Python: PYTHONPATH
     again = json.loads((out / "metrics.json").read_text())["rows"]
     rows = json.loads((run / "metrics.json").read_text())["rows"]
     assert [r["dtw_mean"] for r in again] == pytest.approx([r["dtw_mean"] for r in rows])
@@ -298,7 +319,7 @@ def test_evaluate_imports_the_users_module_that_registers_a_likelihood(
         (
             {
                 "_target_": "eaip_torch.experiment.toy_experiment_data",
-                "objects": {"_target_": "eaip_torch._io.write_atomic", "path": "x", "data": "y"},
+                "objects": {"_target_": "numpy.savetxt", "fname": "x", "X": [1.0]},
             },
             "_target_",
         ),
@@ -400,7 +421,7 @@ def test_resuming_with_another_config_is_refused_listing_the_differences(tmp_pat
 def test_ddp_run_writes_its_outputs_once_from_rank_zero(tmp_path):
     """Two CPU processes (gloo): rank 1 trains with rank 0 but writes and prints nothing."""
     run = tmp_path / "run"
-    proc = _run(
+    proc = run_cli(
         "train.py",
         f"hydra.run.dir={run}",
         *LIGHTNING,

@@ -3,12 +3,13 @@
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import lightning as L
 import pytest
 import torch
-from conftest import tol
+from conftest import cli_in_process, tol
 
 import eaip_torch as ep
 from eaip_torch.experiment import toy_experiment_data
@@ -32,17 +33,23 @@ def tiny():
     return toy_experiment_data(observe="full", noise_std=2.0, **TINY)
 
 
+def _val_loss(learner, items) -> float:
+    """The held-out objective on ``items``, as the learner's validation step computes it (run
+    here without a Trainer, whose absence Lightning's self.log only warns of)."""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "You are trying to `self.log")
+        return float(learner.validation_step(items, 0))
+
+
 def test_training_lowers_the_held_out_objective(tiny, tmp_path):
     model = ep.EnvironmentAdaptiveIP(observed_dofs=tiny.observed_dofs, noise_var=1.0)
     dm = HeldOutDataModule(tiny, folds=3, min_observed=20, max_observed=60, val_items=12)
     before = HyperparameterLearner(model, tiny, dm.fold_ids, ("noise_var", "env_noise_var"))
     items = dm.val_dataloader().dataset.items
-    with torch.no_grad():
-        loss0 = float(before._batch_loss(items))
+    loss0 = _val_loss(before, items)
     final, summary = fit_hyperparameters(model, tiny, tmp_path, max_epochs=6, lr=0.2, **FAST)
     after = HyperparameterLearner(final, tiny, dm.fold_ids, ("noise_var", "env_noise_var"))
-    with torch.no_grad():
-        loss1 = float(after._batch_loss(items))
+    loss1 = _val_loss(after, items)
     assert loss1 < loss0 - 0.1, (loss0, loss1)
     assert summary["learned"]["noise_var"] < 1.0
     # the summary records the model's value: one rounding at most (measured 0)
@@ -51,31 +58,35 @@ def test_training_lowers_the_held_out_objective(tiny, tmp_path):
 
 
 class _Kill(L.Callback):
+    """Raises at the start of the last epoch: one epoch done and checkpointed, one to go."""
+
     def on_train_epoch_start(self, trainer, module):
-        if trainer.current_epoch == 2:
+        if trainer.current_epoch == trainer.max_epochs - 1:
             raise RuntimeError("killed mid-training")
 
 
 def test_resume_after_interruption_reaches_the_same_result(tiny, tmp_path):
     model = ep.EnvironmentAdaptiveIP(observed_dofs=tiny.observed_dofs, noise_var=0.5)
     learn = ("noise_var", "env_noise_var", "cov_reg")
+    epochs = 2  # the resumed epoch's Adam steps start from the checkpointed moments
     _, straight = fit_hyperparameters(
-        model, tiny, tmp_path / "a", max_epochs=4, learn=learn, **FAST
+        model, tiny, tmp_path / "a", max_epochs=epochs, learn=learn, **FAST
     )
     with pytest.raises(RuntimeError, match="killed"):
         fit_hyperparameters(
-            model, tiny, tmp_path / "b", max_epochs=4, learn=learn, callbacks=[_Kill()], **FAST
+            model, tiny, tmp_path / "b", max_epochs=epochs, learn=learn, callbacks=[_Kill()], **FAST
         )
     assert (tmp_path / "b" / "checkpoints" / "last.ckpt").is_file()
     _, resumed = fit_hyperparameters(
-        model, tiny, tmp_path / "b", max_epochs=4, learn=learn, resume="last", **FAST
+        model, tiny, tmp_path / "b", max_epochs=epochs, learn=learn, resume="last", **FAST
     )
+    assert resumed["epochs"] == epochs
     # the checkpoint restores the parameters and Adam's state exactly, so both runs repeat the
     # same steps; were they rounded differently, Adam's normalised step (lr <= 1 in log space)
     # carries a gradient's relative rounding, eps x the held-out loss's terms (batch x T x
-    # DoFs), into each of the 4 x 3 steps (measured 0)
+    # DoFs), into each of the epochs x steps (measured 0)
     n_terms = FAST["batch_size"] * tiny.length * len(tiny.dof_names)
-    rel = tol(size=4 * FAST["steps_per_epoch"] * n_terms)
+    rel = tol(size=epochs * FAST["steps_per_epoch"] * n_terms)
     for k, v in straight["learned"].items():
         assert resumed["learned"][k] == pytest.approx(v, rel=rel, abs=0), k
 
@@ -105,6 +116,7 @@ HYDRA_TINY = [f"data.{k}={v}" for k, v in TINY.items()] + [
 
 
 def _train(*args, timeout=400):
+    """``eaip-train ARGS`` in a fresh Python: the launchers start processes of their own."""
     proc = subprocess.run(
         [sys.executable, "-m", "eaip_torch.cli.train", *args],
         cwd=ROOT,
@@ -118,7 +130,8 @@ def _train(*args, timeout=400):
 
 def test_lightning_trainer_through_hydra(tmp_path):
     run = tmp_path / "run"
-    out = _train(
+    out = cli_in_process(
+        "train",
         "trainer=lightning",
         f"hydra.run.dir={run}",
         "trainer.max_epochs=2",
@@ -152,23 +165,7 @@ def test_two_job_sweeps_complete_and_aggregate(tmp_path, launcher):
     )
     jobs = sorted(p.name for p in sweep.iterdir() if (p / "metrics.json").is_file())
     assert len(jobs) == 2, jobs
-    rep = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "eaip_torch.cli.report",
-            str(sweep),
-            "--rank",
-            "dtw_mean",
-            "--at",
-            "60",
-            "--no-figures",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    rep = cli_in_process("report", sweep, "--rank", "dtw_mean", "--at", "60", "--no-figures")
     assert rep.returncode == 0, rep.stderr
     assert rep.stdout.count("| 1 |") == 1 and "| 2 |" in rep.stdout
 

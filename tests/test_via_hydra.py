@@ -8,7 +8,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from conftest import run_cli
+from conftest import cli_in_process
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
@@ -76,7 +76,7 @@ def test_bad_entries_are_config_errors_naming_them(entry, message):
 
 def test_a_run_evaluates_and_draws_its_via_points_and_the_report_shows_them(tmp_path):
     job = tmp_path / "sweep" / "0_via"
-    run_cli(
+    cli_in_process(
         "train.py",
         f"hydra.run.dir={job}",
         "experiment=paper_toy",
