@@ -48,14 +48,16 @@ lint: $(STAMP)
 	$(VPY) -m ruff format --check .
 
 # pytest includes the slow packaging checks (wheel, fresh venvs), the docs build
-# (mkdocs build --strict) and the examples; `-m "not slow"` skips the fresh venvs.
+# (mkdocs build --strict) and the examples; `-m "not slow"` skips the fresh venvs. It runs in
+# parallel (pytest-xdist: one worker per logical CPU, at most 4), each test file on one worker
+# (--dist loadfile), so that a file's module fixtures are built once.
 # The second pass re-runs the numeric tests (marker `numeric`, see tests/conftest.py) rounded
 # another way, so that a tolerance that holds only on one machine's rounding fails here too:
 # 2 threads, MKL's and OpenBLAS's generic kernels and ATen's unvectorised ones (other
 # summation orders and blockings in the BLAS, other ulps in exp/log), and the toy fits' sums
 # over the demonstrations in another order (EAIP_TEST_REORDER). About a minute on 2 cores.
 test: lint
-	$(VPY) -m pytest --durations=10
+	$(VPY) -m pytest -n logical --maxprocesses=4 --dist loadfile --durations=10
 	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 MKL_CBWR=COMPATIBLE OPENBLAS_CORETYPE=Prescott \
 	ATEN_CPU_CAPABILITY=default EAIP_TEST_REORDER=1 \
 	$(VPY) -m pytest -m "numeric and not slow" -p no:cacheprovider -q

@@ -5,9 +5,16 @@ import statement, function-level ones included), so a lazy import inside a funct
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "eaip_torch"
+
+
+@functools.cache
+def _nodes(path: Path) -> tuple[ast.AST, ...]:
+    """Every node of a source file's syntax tree (parsed once per test session)."""
+    return tuple(ast.walk(ast.parse(path.read_text())))
 
 
 def _modules() -> dict[str, Path]:
@@ -22,7 +29,7 @@ def _modules() -> dict[str, Path]:
 
 def _imports(name: str, path: Path, known) -> set[str]:
     deps = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in _nodes(path):
         if isinstance(node, ast.ImportFrom):
             if node.level:
                 base = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
@@ -77,7 +84,7 @@ def test_kinematics_imports_no_data_or_task_module():
 def _defs(name: str) -> list[str]:
     hits = []
     for p in PKG.rglob("*.py"):
-        for node in ast.walk(ast.parse(p.read_text())):
+        for node in _nodes(p):
             if isinstance(node, ast.FunctionDef | ast.ClassDef) and node.name == name:
                 hits.append(str(p.relative_to(PKG)))
     return hits
