@@ -90,6 +90,18 @@ def module_scope(fixture_name: str, config) -> str:
     return "function" if os.environ.get("MUTANT_UNDER_TEST") == "stats" else "module"
 
 
+# --- parallel runs (pytest-xdist, `make test`) -------------------------------------------------
+#
+# Each worker gets its share of the CPUs for torch's intra-op threads (and, through
+# OMP_NUM_THREADS, the Pythons its tests start): n workers of torch's default of one thread per
+# core would run n x cores threads on the cores, whose OpenMP spin-waits then stall each other.
+# A thread count set by the caller (the second pass sets 2) is kept.
+if os.environ.get("PYTEST_XDIST_WORKER") and "OMP_NUM_THREADS" not in os.environ:
+    _share = max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+    os.environ["OMP_NUM_THREADS"] = str(_share)
+    torch.set_num_threads(_share)
+
+
 # --- the same tests, rounded another way (the second pass of `make test`) ----------------------
 #
 # EAIP_TEST_REORDER=1 gives the shared toy data sets their training demonstrations in another
