@@ -221,3 +221,20 @@ def test_report_help_shows_no_rest_markup(capsys):
     out = capsys.readouterr().out
     assert out.startswith("usage: eaip-report") and "eaip-report: aggregate a sweep" in out
     assert "``" not in out
+
+
+def test_a_second_evaluate_in_one_process_forgets_the_first_ones_checkpoint(tmp_path):
+    """Each call of the ``eaip-evaluate`` function reads only its own ``checkpoint=``: a second
+    call in the same process (a notebook, a test session) that gives none must not evaluate the
+    first call's path."""
+    first = tmp_path / "first" / "model.pt"
+    proc = cli_in_process(
+        "evaluate", f"checkpoint={first}", f"hydra.run.dir={tmp_path}/a", check=False
+    )
+    assert (
+        proc.returncode != 0 and f"checkpoint {first} does not exist" in proc.stdout + proc.stderr
+    )
+    proc = cli_in_process("evaluate", f"hydra.run.dir={tmp_path}/b", check=False)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0
+    assert str(first) not in out, out

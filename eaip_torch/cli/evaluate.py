@@ -163,7 +163,9 @@ def evaluate_checkpoint(cfg: DictConfig) -> None:
 
 def take_checkpoint(argv: list[str]) -> list[str]:
     """Take ``checkpoint=PATH`` out of ``argv``: Hydra's override grammar would read the ``=``
-    and ``,`` of a sweep job's folder name as syntax (a sweep, or a parse error)."""
+    and ``,`` of a sweep job's folder name as syntax (a sweep, or a parse error). Each call
+    starts afresh: a path an earlier call in this process took is forgotten."""
+    _CHECKPOINT.clear()
     rest = []
     for arg in argv:
         if arg.startswith("checkpoint="):
