@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from ._checks import check_int
-from ._io import write_atomic
+from .atomic import write_atomic
 from .phase import dtw_distance
 from .primitives import InteractionPrimitive
 

@@ -95,7 +95,7 @@ import torch
 from . import conditioning as cond
 from . import evidence as ev
 from ._checks import as_tensor, build_checked, check_finite, check_int, read_model_file
-from ._io import write_atomic
+from .atomic import write_atomic
 from .dmp import resample
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
 from .strategy import env_state

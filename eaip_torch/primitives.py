@@ -70,7 +70,7 @@ from ._checks import (
     read_model_file,
     warn_env_range,
 )
-from ._io import write_atomic
+from .atomic import write_atomic
 from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
 from .environment import (

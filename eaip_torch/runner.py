@@ -98,7 +98,7 @@ def _instantiate(node, group: str, **kwargs):
 
 # --- rebuilding a run's data from a file someone sent --------------------------------------------
 # A run folder's config_resolved.json is foreign input: instantiating its ``data._target_``
-# would call whatever it names (eaip_torch._io.write_atomic with a path into site-packages
+# would call whatever it names (eaip_torch.atomic.write_atomic with a path into site-packages
 # writes a .pth file that runs at the next Python start). The data are rebuilt instead by one
 # of the package's own builders, named below, with arguments checked against its signature.
 DATA_SOURCES = {

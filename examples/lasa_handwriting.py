@@ -130,7 +130,7 @@ def _plot(train, observed, truth, mean, std, t_star, out: Path, shape: str) -> N
 
 def ep_write(fig, out: Path) -> None:
     """Save the figure whole or not at all (the package's atomic writer)."""
-    from eaip_torch._io import write_atomic
+    from eaip_torch.atomic import write_atomic
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

@@ -22,17 +22,17 @@ F = {
         "            nv = ((ec - gram @ alpha) ** 2).mean(0)",
     ),
     "io_in_place": (
-        "eaip_torch/_io.py",
+        "eaip_torch/atomic.py",
         '    tmp = _temp_beside(path, ".tmp")\n    try:\n        with open(tmp, "xb") as f:',
         '    tmp = path\n    try:\n        with open(tmp, "wb") as f:',
     ),
     "io_mode_0600": (
-        "eaip_torch/_io.py",
+        "eaip_torch/atomic.py",
         "        os.chmod(tmp, 0o666 & ~umask)\n",
         "        os.chmod(tmp, 0o600)\n",  # a mkstemp-style temporary's mode, kept
     ),
     "io_temp_left": (
-        "eaip_torch/_io.py",
+        "eaip_torch/atomic.py",
         "        os.replace(tmp, path)",
         "        __import__('shutil').copyfile(tmp, path)",
     ),

@@ -34,7 +34,7 @@ OUT = ROOT / "outputs" / "mutation"
 
 # module -> the fast tests that check it (the independent references first)
 SUBSETS = {
-    "_io": ["tests/test_io.py"],
+    "atomic": ["tests/test_io.py"],
     "dmp": ["tests/test_reference_dmp.py", "tests/test_dmp_edges.py", "tests/test_dmp.py"],
     "phase": [
         "tests/test_reference_dtw.py",

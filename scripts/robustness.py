@@ -37,7 +37,7 @@ from typing import NamedTuple
 import torch
 
 import eaip_torch as ep
-from eaip_torch._io import write_atomic
+from eaip_torch.atomic import write_atomic
 from eaip_torch.experiment import evaluate, toy_experiment_data
 
 START, END = "<!-- robustness:start -->", "<!-- robustness:end -->"

@@ -1,4 +1,4 @@
-"""eaip_torch._io.write_atomic: outputs are written whole or not at all."""
+"""eaip_torch.atomic.write_atomic: outputs are written whole or not at all."""
 
 import os
 import stat
@@ -8,8 +8,8 @@ import textwrap
 
 import pytest
 
-from eaip_torch import _io
-from eaip_torch._io import write_atomic
+from eaip_torch import atomic
+from eaip_torch.atomic import write_atomic
 
 
 def _mode(path):
@@ -65,7 +65,7 @@ def test_a_failure_mid_write_keeps_the_old_file(tmp_path):
     script = textwrap.dedent(
         f"""
         import resource, signal, sys
-        from eaip_torch._io import write_atomic
+        from eaip_torch.atomic import write_atomic
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of the signal
         resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
         try:
@@ -106,8 +106,8 @@ def test_fsync_is_called_on_the_data_before_the_rename(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "fsync", fsync)
     monkeypatch.setattr(os, "replace", replace)
-    monkeypatch.setattr(_io.os, "fsync", fsync, raising=False)
-    monkeypatch.setattr(_io.os, "replace", replace, raising=False)
+    monkeypatch.setattr(atomic.os, "fsync", fsync, raising=False)
+    monkeypatch.setattr(atomic.os, "replace", replace, raising=False)
     write_atomic(tmp_path / "x.bin", b"12345678")
     names = [e[0] for e in events]
     assert "replace" in names
@@ -156,14 +156,14 @@ def test_fsync_dir_flushes_a_folder_and_only_a_folder(tmp_path, monkeypatch):
     alone (the open refuses it), as is a platform without the flag (the folder is then
     opened read-only, as Windows cannot)."""
     calls = _recorded_fsyncs(monkeypatch)
-    _io.fsync_dir(tmp_path)
+    atomic.fsync_dir(tmp_path)
     assert len(calls) == 1 and stat.S_ISDIR(calls[0].st_mode)
     a_file = tmp_path / "f"
     a_file.write_text("x")
-    _io.fsync_dir(a_file)
+    atomic.fsync_dir(a_file)
     assert len(calls) == 1  # not a folder: no fsync
     monkeypatch.delattr(os, "O_DIRECTORY", raising=False)
-    _io.fsync_dir(tmp_path)  # no flag: still opened read-only, and flushed
+    atomic.fsync_dir(tmp_path)  # no flag: still opened read-only, and flushed
     assert len(calls) == 2 and stat.S_ISDIR(calls[1].st_mode)
 
 
@@ -180,12 +180,13 @@ def _age(path, seconds: float) -> None:
 
 
 def test_a_killed_write_leaves_a_temporary_that_the_next_write_removes(tmp_path):
-    """kill -9 mid-write (the writer loads _io alone, which imports the standard library only)."""
+    """kill -9 mid-write (the writer loads the atomic module alone: it imports the standard
+    library only)."""
     target = tmp_path / "model.pt"
     code = textwrap.dedent(
         f"""
         import importlib.util, os, signal
-        spec = importlib.util.spec_from_file_location("io_", {_io.__file__!r})
+        spec = importlib.util.spec_from_file_location("io_", {atomic.__file__!r})
         io_ = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(io_)
         with io_.atomic_file({str(target)!r}) as f:
@@ -240,7 +241,7 @@ def test_only_stale_temporaries_of_the_same_target_are_removed(tmp_path):
     assert all(p.exists() for p in kept)
     assert (tmp_path / ".out.csv.notes.tmp").exists()
 
-    from eaip_torch._io import atomic_dir  # a killed CSV or bag folder write: a folder
+    from eaip_torch.atomic import atomic_dir  # a killed CSV or bag folder write: a folder
 
     stale_dir = temp("rec", dead, 2, folder=True)
     fresh_dir = temp("rec", dead, 0.2, folder=True)

@@ -91,22 +91,22 @@ def _defs(name: str) -> list[str]:
 
 
 def test_one_atomic_writer_and_one_lightning_quieter():
-    assert _defs("write_atomic") == ["_io.py"]
-    assert _defs("atomic_file") == ["_io.py"] and _defs("atomic_dir") == ["_io.py"]
+    assert _defs("write_atomic") == ["atomic.py"]
+    assert _defs("atomic_file") == ["atomic.py"] and _defs("atomic_dir") == ["atomic.py"]
     for old in ("_atomic_file", "_atomic_dir", "_quiet_lightning"):
         assert _defs(old) == [], old
     assert _defs("quiet_lightning") == ["_lightning.py"]
     # every os.fsync / os.replace of the package is in the one writer
     for p in PKG.rglob("*.py"):
         text = p.read_text()
-        if p.name != "_io.py":
+        if p.name != "atomic.py":
             assert "os.replace(" not in text and "os.fsync(" not in text, p
 
 
 def test_atomic_writer_fsyncs_the_file_and_its_folder(tmp_path, monkeypatch):
     import os
 
-    from eaip_torch import _io
+    from eaip_torch import atomic
 
     events = []
     real_fsync, real_replace = os.fsync, os.replace
@@ -119,12 +119,12 @@ def test_atomic_writer_fsyncs_the_file_and_its_folder(tmp_path, monkeypatch):
         events.append("replace")
         return real_replace(a, b)
 
-    monkeypatch.setattr(_io.os, "fsync", fsync)
-    monkeypatch.setattr(_io.os, "replace", replace)
-    _io.write_atomic(tmp_path / "f.json", "{}")
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+    monkeypatch.setattr(atomic.os, "replace", replace)
+    atomic.write_atomic(tmp_path / "f.json", "{}")
     assert events == ["fsync-file", "replace", "fsync-dir"]
     events.clear()
-    with _io.atomic_dir(tmp_path / "folder", overwrite=False) as d:
+    with atomic.atomic_dir(tmp_path / "folder", overwrite=False) as d:
         (d / "a.csv").write_text("t\n0\n")
     assert events[:2] == ["fsync-file", "fsync-dir"] and "replace" in events
     assert events[-1] == "fsync-dir"

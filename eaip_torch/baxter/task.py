@@ -892,7 +892,7 @@ def run_baxter_task(model: InteractionPrimitive, data, out_dir, **kwargs) -> Tas
     import io
     import json
 
-    from .._io import write_atomic
+    from ..atomic import write_atomic
 
     figures = kwargs.pop("figures", True)
     progress = kwargs.setdefault("progress", True)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 
 def _atomic_write(path: Path, text: str | bytes) -> None:
-    from eaip_torch._io import write_atomic  # late: torch's thread count is set first
+    from eaip_torch.atomic import write_atomic  # late: torch's thread count is set first
 
     write_atomic(path, text)
 

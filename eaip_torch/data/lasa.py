@@ -49,8 +49,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._io import write_atomic
 from .._threads import one_thread
+from ..atomic import write_atomic
 from ..dmp import resample
 
 __all__ = [

@@ -102,7 +102,7 @@ import numpy as np
 import torch
 
 from .._checks import as_tensor, check_finite, check_int, check_positive, check_rank
-from .._io import atomic_dir, atomic_file
+from ..atomic import atomic_dir, atomic_file
 from ..dmp import resample
 
 __all__ = [
@@ -257,7 +257,7 @@ def _in_file(path: Path, err: Exception) -> ValueError:
 # Atomic writes
 
 
-# The package's one atomic writer (fsyncs the files and their folder), see eaip_torch._io.
+# The package's one atomic writer (fsyncs the files and their folder), see eaip_torch.atomic.
 _atomic_file = atomic_file
 _atomic_dir = atomic_dir
 

@@ -157,7 +157,7 @@ def _record_uncomposable(config, parser, num: int, job: list[str], message: str)
     text = f"config error: job {num} cannot be composed ({' '.join(job)}): {message}\n"
     where = _job_dir(config, parser, num, job)
     try:
-        from eaip_torch._io import write_atomic
+        from eaip_torch.atomic import write_atomic
 
         write_atomic(where / "error.txt", text)
         shown = f"; see {where / 'error.txt'}"
