@@ -392,6 +392,8 @@ def test_evidence_terms_add_and_condition_like_stacked_rows(small_toy):
 
 
 # --- the learner predicts with the model it learns for --------------------------------------
+# outside a Trainer, Lightning's self.log (in validation_step) is a no-op that warns
+@pytest.mark.filterwarnings("ignore:You are trying to `self.log\\(\\)`")
 def test_learned_hyperparameters_belong_to_the_model_that_predicts():
     """With a nonlinear likelihood and env_iterations = 3 on toy_nonlinear, the learner's
     held-out prediction is the public predict of the model its values make: the same
@@ -448,7 +450,8 @@ def test_learned_hyperparameters_belong_to_the_model_that_predicts():
     # mean, 2.2e8 times _rel)
     moved = float((pred1.mean - mean3).abs().max()) / float(mean3.abs().max())
     assert moved > 1e3 * _rel(pred1)
-    assert math.isfinite(float(learner._batch_loss([(0, 0, 30), (1, 5, 40)]).detach()))
+    # the held-out loss a step minimises (validation_step returns it) is finite at these values
+    assert math.isfinite(float(learner.validation_step([(0, 0, 30), (1, 5, 40)], 0).detach()))
 
 
 # --- long movements and many demonstrations: nothing quadratic ------------------------------
@@ -552,14 +555,18 @@ def test_dmp_hyperparameters_are_read_only_on_a_built_model(small_toy):
     """model.dmp.<hyperparameter> = v would change (or silently not change) predictions
     without config/save recording it: it raises, names the way to build a new model, and
     leaves predictions and config as they were; the recipe in the message works."""
-    from eaip_torch.dmp import _FIXED
+    import inspect
+
+    # every constructor argument of the DMP is fixed once it is built
+    fixed = [n for n in inspect.signature(ep.DMP).parameters if n != "self"]
+    assert "n_basis" in fixed and "tau" in fixed
 
     m = ep.EnvironmentAdaptiveIP([0, 1], noise_var=1e-2)
     m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
     obs, _ = small_toy.observe(25)
     before = m.predict(obs[0], env=small_toy.test_env[0]).mean
     config = m.config
-    for name in _FIXED:
+    for name in fixed:
         with pytest.raises(AttributeError, match=rf"dmp\.{name} is fixed.*EnvironmentAdaptiveIP\("):
             setattr(m.dmp, name, 3)
     for name in ("dmp", "observed_dofs"):
