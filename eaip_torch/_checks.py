@@ -821,19 +821,27 @@ def warn_env_range(model, env: torch.Tensor, margin: float = ENV_MARGIN) -> None
     )
 
 
+def check_batch_broadcast(names: tuple[str, str], x, y, core: tuple[int, int]) -> None:
+    """The leading (batch) dimensions of ``x`` and ``y``, all but their last ``core[0]`` and
+    ``core[1]``, must broadcast: a ValueError naming both arguments and their shapes."""
+    xb, yb = x.shape[: x.dim() - core[0]], y.shape[: y.dim() - core[1]]
+    try:
+        torch.broadcast_shapes(xb, yb)
+    except RuntimeError:
+        raise ValueError(
+            f"the batch shapes of {names[0]} {tuple(xb)} and {names[1]} {tuple(yb)} must be "
+            f"equal or broadcast, got {names[0]} {tuple(x.shape)} and {names[1]} "
+            f"{tuple(y.shape)}"
+        ) from None
+
+
 def check_dtw_inputs(a: torch.Tensor, b: torch.Tensor) -> None:
     if a.shape[-2] == 0 or b.shape[-2] == 0:
         raise ValueError(
             f"a and b must hold at least one frame each, got a {tuple(a.shape)} and "
             f"b {tuple(b.shape)}"
         )
-    try:
-        torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
-    except RuntimeError:
-        raise ValueError(
-            f"the batch shapes of a {tuple(a.shape[:-2])} and b {tuple(b.shape[:-2])} must be "
-            f"equal or broadcast, got a {tuple(a.shape)} and b {tuple(b.shape)}"
-        ) from None
+    check_batch_broadcast(("a", "b"), a, b, (2, 2))
 
 
 def check_dtw_result(

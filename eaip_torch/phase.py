@@ -32,6 +32,7 @@ import torch
 
 from ._checks import (
     as_tensor,
+    check_batch_broadcast,
     check_dtw_inputs,
     check_dtw_result,
     check_finite,
@@ -218,13 +219,7 @@ def dtw_extend(row, cost) -> torch.Tensor:
             f"row and cost must cover the same Tb reference frames, got row "
             f"{tuple(row.shape)} and cost {tuple(cost.shape)}"
         )
-    try:
-        torch.broadcast_shapes(row.shape[:-1], cost.shape[:-2])
-    except RuntimeError:
-        raise ValueError(
-            f"the batch shapes of row {tuple(row.shape[:-1])} and cost {tuple(cost.shape[:-2])} "
-            f"must be equal or broadcast, got row {tuple(row.shape)} and cost {tuple(cost.shape)}"
-        ) from None
+    check_batch_broadcast(("row", "cost"), row, cost, (1, 2))
     return _dtw_extend(row, cost)
 
 

@@ -60,12 +60,19 @@ def _fresh(m):
 def test_from_config_rebuilds_the_settings_unfitted_and_refits_to_the_same_model(eaip, small_toy):
     """from_config(config) is an unfitted model of the same settings (its likelihood rebuilt
     from the spec, not the fitted object); fitted on the same demonstrations it is the same
-    model: the fit is deterministic, so its state is bit-equal."""
+    model: the same buffers, and the same predictions."""
     fresh = type(eaip).from_config(eaip.config)
     assert not fresh.is_fitted and fresh.config == eaip.config
     assert fresh.env_likelihood is not eaip.env_likelihood
     fresh.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
-    assert_same_state(fresh.state_dict(), eaip.state_dict())
+    got, want = fresh.state_dict(), eaip.state_dict()
+    assert got.keys() == want.keys()
+    assert all(got[k].shape == want[k].shape and got[k].dtype == want[k].dtype for k in want)
+    # the same operations on the same data (bit-equal here); a BLAS whose rounding follows
+    # memory alignment may differ by the solve's rounding, eps T N cond(C) of each's largest entry
+    pm = _predict(eaip, small_toy)
+    rel = tol(torch.float64, size=pm.mean.numel() // 2, cond=float(pm.precision_condition.max()))
+    assert_same_predictions(fresh, eaip, small_toy, rtol=rel)
 
 
 def _predict(m, data):
