@@ -66,7 +66,11 @@ took the other's movements). Each component standardises with its own location a
 evidences are made densities of the same data in original units: minus T' sum log scale of the
 observed DoFs (and minus sum log scale of e*), the Jacobian of the standardisation. The K
 evidences are computed together (`log_evidences`: the rows of every component gathered at
-once, r x r factors, O(K (T' n r^2 + r^3))). The
+once, r x r factors, O(K (T' n r^2 + r^3))); for one movement, what they need of (T', t*) alone
+is kept per (T', t*) of the components (where every component keeps tables), so that a call
+costs one product and one triangular solve of the residuals, O(K T' n r). The mixture's band
+of one prediction is the most likely component's where a bound shows the others' terms below
+its rounding (`_band_of_best`). The
 position-space observation model only (``obs_space="position"``, the default): in forcing space
 the scored values are derivatives rescaled by each component's own t*, not the same data.
 
@@ -87,6 +91,7 @@ from __future__ import annotations
 import io
 import math
 import warnings
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -246,8 +251,7 @@ def held_out_errors(fit_group, demos, env, lengths, groups, scale, fraction, dof
                 demos[i], None if lengths is None else lengths[i], fraction, dofs
             )
             e = None if env is None or not comps[0].uses_env else env[i]
-            log_w = torch.log(w / (s - 1))
-            pred = _predict_components(comps, log_w, tuple(range(len(comps))), obs, e)
+            pred = _predict_components(comps, w / (s - 1), tuple(range(len(comps))), obs, e)
             err = (pred.mean[rest] - demos[i, rest].to(pred.mean)) / scale
             out[i] = err.square().mean().sqrt()
     return out
@@ -350,6 +354,10 @@ class MixturePrediction:
         sqrt(sum_k r_k (s_k^2 + (mean_k - mean)^2)), s_k each component's band (with or
         without the observation noise, see
         [`Prediction.band`][eaip_torch.primitives.Prediction.band]) and mean the moment mean."""
+        if noise:
+            best = _band_of_best(self.components, self.responsibilities)
+            if best is not None:
+                return self.components[best].band(True)
         live = self._live()
         if len(live) == 1:  # r = 1 exactly: its band
             return self.components[live[0]].band(noise)
@@ -405,6 +413,69 @@ class MixturePrediction:
             self.skills,
             self._log_weights,
         )
+
+
+def _variance_bound(pred: Prediction) -> float:
+    """An upper bound of every entry of ``pred.band(noise=True) ** 2`` (one prediction), from
+    what the prediction holds without forming its band: the latent posterior precision is
+    C = I + (information), so its covariance P = C^-1 <= I, and a row g of the rollout's
+    Jacobian (original units) has g^T P g <= |g|^2; the continuation from the present makes
+    a continued DoF's row g - s (p0 a + p1 b) (eaip_torch.present), of norm at most
+    max |g| + max s (max |p0| |a| + max |p1| |b|), each |a| and |b| at most the Frobenius norm
+    of the continued DoFs' rows; the noise adds at most sigma^2 max scale^2."""
+    prior = pred.prior
+    got = _BOUNDS.get(prior)
+    if got is None:
+        rows = prior.mean_map[: prior.rank]  # (r, T N): the rollout's latent rows, transposed
+        s = prior.scale.max()
+        got = tuple(
+            float(v)
+            for v in (
+                rows.square().sum(0).max().sqrt(),
+                s * prior.p0.abs().max(),
+                s * prior.p1.abs().max(),
+                float(prior.noise_var) * s.square(),
+                float(prior.noise_var) * prior.scale.min().square(),
+            )
+        )
+        _BOUNDS[prior] = got
+    g, p0, p1, noise, _ = got
+    present = pred._present
+    if present is not None:  # |a|, |b| at most the Frobenius norms of their rows
+        g += p0 * float(_norm(present.pos_rows)) + p1 * float(_norm(present.vel_rows))
+    return g * g + noise
+
+
+_BOUNDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # prior -> its constants
+_norm = torch.linalg.vector_norm
+
+
+def _band_of_best(components, responsibilities: torch.Tensor) -> int | None:
+    """The most likely component b where the mixture's predictive band of one prediction is
+    its band to within rounding, else None. The band's variance is V = sum_k r_k (s_k^2 +
+    (mean_k - mean)^2) with mean = sum_k r_k mean_k, and V >= r_b sigma_b^2 min scale_b^2 (the
+    noise alone). With M_k = max |mean_k - mean_b| and U_k >= s_k^2 (`_variance_bound`),
+    (mean_b - mean)^2 <= sum_(k != b) r_k M_k^2 (Cauchy-Schwarz, sum r_k <= 1) and
+    (mean_k - mean)^2 <= 2 M_k^2 + 2 (mean_b - mean)^2, so |V - s_b^2| <= sum_(k != b) r_k
+    (U_b + U_k + 5 M_k^2). Where that is at most eps / 8 of the lower bound, s_b is V's square
+    root to within its rounding, and the other components' bands are not formed."""
+    if responsibilities.numel() != len(components):
+        return None  # a batch: the moments per item
+    r = responsibilities.reshape(-1).tolist()
+    b = max(range(len(r)), key=r.__getitem__)
+    others = [k for k in range(len(r)) if k != b and r[k] > 0]
+    eps = torch.finfo(responsibilities.dtype).eps
+    if sum(r[k] for k in others) > eps:  # not even the responsibilities' rounding
+        return None
+    best = components[b]
+    mean_b = best.mean
+    u_b = _variance_bound(best)
+    floor = _BOUNDS[best.prior][4]
+    err = 0.0
+    for k in others:
+        m_k = float((components[k].mean - mean_b).abs().max())
+        err += r[k] * (u_b + _variance_bound(components[k]) + 5 * m_k * m_k)
+    return b if err <= eps / 8 * r[b] * floor else None
 
 
 # --- the model ----------------------------------------------------------------------------------
@@ -679,9 +750,8 @@ class MixtureIP:
         [`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict]) and
         the responsibilities of the components for the observation (module docstring)."""
         self._require_fitted()
-        log_w = torch.log(self.weights)
         return _predict_components(
-            self.components, log_w, self.skills, observed, env, start, t_star, robot
+            self.components, self.weights, self.skills, observed, env, start, t_star, robot
         )
 
     # --- saving -----------------------------------------------------------------------------
@@ -998,13 +1068,13 @@ def values_noise(priors, weights: torch.Tensor) -> torch.Tensor:
 
 
 def _predict_components(
-    components, log_w, skills, observed, env=None, start=None, t_star=None, robot=None
+    components, weights, skills, observed, env=None, start=None, t_star=None, robot=None
 ) -> MixturePrediction:
-    """Every component's prediction and their responsibilities, softmax(log_w + evidence)."""
+    """Every component's prediction and their responsibilities, softmax(log w + evidence)."""
     preds = tuple(c.predict(observed, env, start, t_star, robot) for c in components)
-    noise = values_noise([p.prior for p in preds], torch.exp(log_w))
-    logev = log_evidences(preds, observed, env, noise)
-    log_w = log_w.to(logev)
+    st = _stacked([p.prior for p in preds], weights=weights)
+    logev = _log_evidences(st, preds, observed, env)
+    log_w = torch.log(weights).to(logev)
     resp = torch.softmax(log_w + logev, -1)
     return MixturePrediction(preds, resp, logev, skills, log_w)
 
@@ -1012,10 +1082,12 @@ def _predict_components(
 class _Stacked:
     """What `log_evidences` needs of K priors that does not depend on the observation, padded
     to one rank r and stacked (built once per set of priors, which are immutable): one table
-    (K T, n r + 2 n + 1) per reference frame of the observed DoFs' position rows and their
-    prior responses, both whitened by the rows' noise (1/sd per DoF), the start response p0,
-    and the standardisation's scale folded into 1/sd; e*'s rows at the prior mean whitened by
-    their noise."""
+    (K T, 2 (n r + n + 1)) per reference frame of the observed DoFs' position rows, whitened
+    by the rows' noise (1/sd per DoF), and of their prior responses (whitened too) and start
+    responses p0, each beside its step to the next frame (so that the interpolation between
+    two frames is one gather and one fused multiply-add, into contiguous rows); the
+    standardisation's scale folded into 1/sd; e*'s rows at the prior means whitened by their
+    noise, and their Gram added to the identity, since they do not depend on the frames."""
 
     def __init__(self, priors, noise: torch.Tensor | None = None) -> None:
         first = priors[0]
@@ -1034,13 +1106,20 @@ class _Stacked:
         else:
             var = noise.to(dt) / scale.square()
         isd = var.rsqrt()
-        parts = []
+        rows, aux = [], []
         for j, p in enumerate(priors):
-            rows = p.obs_pos_rows.view(t, n, p.rank) * isd[j, :, None]
-            rows = torch.nn.functional.pad(rows, (0, r - p.rank)).reshape(t, n * r)
-            aux = p.obs_pos_aux
-            parts.append(torch.cat([rows, aux[:, :n] * isd[j], aux[:, n:]], 1))
-        self.table = torch.cat(parts)
+            got = p.obs_pos_rows.view(t, n, p.rank) * isd[j, :, None]
+            rows.append(torch.nn.functional.pad(got, (0, r - p.rank)).reshape(t, n * r))
+            a = p.obs_pos_aux
+            aux.append(torch.cat([a[:, :n] * isd[j], a[:, n:]], 1))
+        rows, aux = torch.stack(rows), torch.stack(aux)  # (K, T, n r), (K, T, n + 1)
+
+        def with_step(v):  # [v_t | v_{t+1} - v_t]; the last frame's step is never read
+            step = torch.nn.functional.pad(v[:, 1:] - v[:, :-1], (0, 0, 0, 1))
+            return torch.cat([v, step], -1)
+
+        self.split = (n * r, n * r, n + 1, n + 1)
+        self.table = torch.cat([with_step(rows), with_step(aux)], -1).reshape(k * t, -1)
         self.loc = torch.stack([p.obs_loc for p in priors])[:, None, None, :]
         self.zscale = (isd / scale)[:, None, None, :]  # standardised and whitened at once
         # per frame: half of log det R plus the standardisation's Jacobian
@@ -1048,6 +1127,10 @@ class _Stacked:
         self.base = torch.arange(k)[:, None, None] * t
         self.eye = torch.eye(r, dtype=dt)
         self.frames: dict = {}  # T' -> (0 ... T' - 1) / (T' - 1)
+        # (T', t* of each component) -> `_factors` of one movement, where every component's
+        # strategy keeps tables (as its own predictions do: kept per T' and t*)
+        self.kept: dict = {}
+        self.max_kept = 32
         self.uses_env = [p.uses_env for p in priors]
         self.env = None
         # formed per call where any component's e* rows are (a likelihood being trained, or
@@ -1055,11 +1138,14 @@ class _Stacked:
         self.trainable = any(u and env_state(p) is None for u, p in zip(self.uses_env, priors))
         if any(self.uses_env) and not self.trainable:
             self.env = self._env(priors)
+        self.keeps = not self.trainable and all(p.strategy.keeps_tables for p in priors)
+        self.requires_grad = any(p.obs_pos_rows.requires_grad for p in priors)
 
     def _env(self, priors):
-        """(centre, 1/(sd scale) (K, k): e*'s whitened residual is (e* - centre) / (sd scale);
-        its whitened rows (K, k, r); half log det R plus the Jacobian (K,); rows per
-        component (K,)) at the prior means; zeros for a component without e*."""
+        """(centre, 1/(sd scale) (K, 1, k): e*'s whitened residual is (e* - centre) /
+        (sd scale); its whitened rows transposed (K, 1, r, k); half log det R plus the
+        Jacobian (K,); rows per component (K,)) at the prior means; zeros for a component
+        without e*."""
         dims = {p.env_dim for p, u in zip(priors, self.uses_env) if u}
         if len(dims) != 1:
             raise ValueError("the components' priors differ in the size of e*")
@@ -1079,12 +1165,14 @@ class _Stacked:
             rows.append(torch.nn.functional.pad(jf * sd[:, None], (0, self.r - p.rank)))
             half.append(-torch.log(sd).sum() + torch.log(p.env_scale).sum())
         m = torch.tensor([ke * u for u in self.uses_env], dtype=dt)
-        return (*(torch.stack(v) for v in (centre, w, rows, half)), m)
+        rows_t = torch.stack(rows).mT[:, None]  # (K, 1, r, k)
+        centre, w = torch.stack(centre)[:, None], torch.stack(w)[:, None]
+        return centre, w, rows_t, torch.stack(half), m
 
     def frame_steps(self, n_obs: int) -> torch.Tensor:
         got = self.frames.get(n_obs)
         if got is None:
-            got = torch.arange(n_obs, dtype=self.eye.dtype) / (n_obs - 1)
+            got = torch.arange(n_obs, dtype=self.table.dtype) / (n_obs - 1)
             self.frames[n_obs] = got
         return got
 
@@ -1092,10 +1180,16 @@ class _Stacked:
 _STACKED: dict = {}  # tuple of prior ids -> _Stacked (a few recent sets of components)
 
 
-def _stacked(priors, noise: torch.Tensor | None = None) -> _Stacked:
-    key = (tuple(id(p) for p in priors), None if noise is None else tuple(noise.tolist()))
+def _stacked(priors, noise: torch.Tensor | None = None, weights=None) -> _Stacked:
+    """The `_Stacked` of ``priors`` under ``noise`` (n,), or under the values' noise of the
+    mixture weights ``weights`` (`values_noise`, formed once with the stack), or each
+    component's own (both None)."""
+    w = None if weights is None else tuple(weights.tolist())
+    key = (tuple(id(p) for p in priors), None if noise is None else tuple(noise.tolist()), w)
     got = _STACKED.get(key)
     if got is None or got.trainable:  # a likelihood in training: its e* rows formed anew
+        if weights is not None:
+            noise = values_noise(priors, weights)
         got = _Stacked(priors, noise)
         if len(_STACKED) >= 8:
             _STACKED.pop(next(iter(_STACKED)), None)
@@ -1126,49 +1220,77 @@ def log_evidences(
 
     ``noise``: the observed values' noise variances (n,) in original units, the same for every
     component (`values_noise`); None: each component's own sigma^2 (times its scale^2)."""
-    st = _stacked([p.prior for p in preds], noise)
-    y = as_tensor(observed, "observed", dtype=preds[0].prior.loc.dtype)
+    return _log_evidences(_stacked([p.prior for p in preds], noise), preds, observed, env)
+
+
+def _log_evidences(st: _Stacked, preds, observed, env) -> torch.Tensor:
+    y = as_tensor(observed, "observed", dtype=st.table.dtype)
     squeeze = y.dim() == 2
     y = y.unsqueeze(0) if squeeze else y
     b = y.shape[0]
-    t_star = torch.stack([p.t_star.reshape(-1).expand(b) for p in preds]).to(y.dtype)
+    if squeeze:
+        t_star = [float(p.t_star) for p in preds]
+    else:
+        t_star = torch.stack([p.t_star.reshape(-1).expand(b) for p in preds]).to(y.dtype)
     out = _evidence_at(st, y, t_star, env).T
     return out.squeeze(0) if squeeze else out
 
 
-def _evidence_at(st: _Stacked, y: torch.Tensor, t_star: torch.Tensor, env) -> torch.Tensor:
-    """(K, B) `log_evidences` of frames y (B, T', n) in original units at t* (K, B)."""
-    b, n_obs, n = y.shape
-    k, t, r = t_star.shape[0], st.length, st.r
-    zw = (y - st.loc) * st.zscale  # (K, B, T', n): standardised, then whitened
+def _factors(st: _Stacked, n_obs: int, t_star: torch.Tensor):
+    """What the evidence of T' = ``n_obs`` frames at t* (K, B) needs that does not depend on
+    the frames' values (the model is linear-Gaussian): the whitened rows A, e*'s below them
+    (K B, T' n [+ k], r), the prior and start responses (K, B, T', n + 1), the transposed
+    Cholesky factor L^T of C = I + A^T R^-1 A (K B, r, r), and the evidence's constant
+    -(m log 2 pi + log det R + log det C) / 2 less the standardisation's log Jacobian (K B,)."""
+    b = t_star.shape[1]
+    k, t, r, n = t_star.shape[0], st.length, st.r, st.n
     # the placement and the interpolation of FittedPrior.placement_indices and
-    # interpolate_position_tables, for the K stacked tables at once
+    # interpolate_position_tables, for the K stacked tables at once: each frame's rows are
+    # those of reference frame lo plus frac times the step to lo + 1
     idx = st.frame_steps(n_obs) * (t_star - 1).unsqueeze(-1)  # (K, B, T')
-    lo = idx.floor().long().clamp(0, t - 2)
-    frac = (idx - lo.to(idx.dtype)).clamp(0, 1).reshape(-1, 1)
-    lo = (lo + st.base).reshape(-1, 1)
-    pair = torch.cat([lo, lo + 1], dim=1)
-    weight = torch.cat([1 - frac, frac], dim=1)
-    got = torch.nn.functional.embedding_bag(
-        pair, st.table, mode="sum", per_sample_weights=weight
-    ).view(k, b, n_obs, -1)
-    rows = got[..., : n * r].reshape(k, b, n_obs * n, r)
-    resid = (zw - got[..., n * r : n * r + n] - got[..., n * r + n :] * zw[:, :, :1]).reshape(
-        k, b, -1
-    )
-    m = float(n_obs * n)
-    half = n_obs * st.half_frame
+    lo = idx.floor().clamp_(0, t - 2)
+    frac = (idx - lo).clamp_(0, 1).unsqueeze(-1)
+    rows, d_rows, aux, d_aux = st.table[lo.long() + st.base].split(st.split, -1)
+    rows = torch.addcmul(rows, frac, d_rows).view(k * b, n_obs * n, r)
+    aux = torch.addcmul(aux, frac, d_aux)
+    m, half = float(n_obs * n), n_obs * st.half_frame
+    rows_t = rows.mT
     if any(st.uses_env):
-        centre, w, e_rows, e_half, e_m = st.env if st.env else st._env(st.priors)
-        e = as_tensor(env, "env", dtype=y.dtype).reshape(-1, centre.shape[-1]).expand(b, -1)
-        rows = torch.cat([rows, e_rows[:, None].expand(k, b, *e_rows.shape[1:])], 2)
-        resid = torch.cat([resid, (e - centre[:, None]) * w[:, None]], 2)
+        _, _, e_rows_t, e_half, e_m = st.env if st.env else st._env(st.priors)
+        rows_t = torch.cat([rows_t, e_rows_t.expand(k, b, r, -1).reshape(k * b, r, -1)], -1)
         m, half = m + e_m, half + e_half
-    rt = rows.transpose(-1, -2).reshape(k * b, r, -1)
-    prec = torch.baddbmm(st.eye, rt, rows.reshape(k * b, -1, r))
-    chol = torch.linalg.cholesky(prec)
-    u = torch.linalg.solve_triangular(chol, torch.bmm(rt, resid.reshape(k * b, -1, 1)), upper=False)
+    chol = torch.linalg.cholesky(torch.baddbmm(st.eye, rows_t, rows_t.mT))
     logdet_c = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
-    quad = resid.square().sum(-1) - (u.square().sum((-2, -1)) - logdet_c).view(k, b)
-    const = -0.5 * m * math.log(2 * math.pi) - half
-    return -0.5 * quad + (const if torch.is_tensor(const) else torch.tensor(const))[:, None]
+    m = torch.as_tensor(m, dtype=chol.dtype).reshape(-1, 1)  # a float alone, (K,) with e*
+    const = -0.5 * (m * math.log(2 * math.pi) + logdet_c.view(k, b)) - half.reshape(-1, 1)
+    return rows_t.contiguous().mT, aux, chol.mT, const.reshape(-1)
+
+
+def _evidence_at(st: _Stacked, y: torch.Tensor, t_star, env) -> torch.Tensor:
+    """(K, B) `log_evidences` of frames y (B, T', n) in original units at t* (K, B), or for
+    B = 1 at t* given as K floats (the key of the factors kept for them)."""
+    b, n_obs, n = y.shape
+    k = len(st.priors)
+    if isinstance(t_star, list):
+        key = (n_obs, *t_star)
+        keeps = st.keeps and not (st.requires_grad and torch.is_grad_enabled())
+        got = st.kept.get(key) if keeps else None
+        if got is None:
+            got = _factors(st, n_obs, torch.tensor(t_star, dtype=y.dtype)[:, None])
+            if keeps:
+                if len(st.kept) >= st.max_kept:
+                    st.kept.pop(next(iter(st.kept)))
+                st.kept[key] = got
+    else:
+        got = _factors(st, n_obs, t_star)
+    rows, aux, chol_t, const = got
+    zw = (y - st.loc) * st.zscale  # (K, B, T', n): standardised, then whitened
+    resid = (zw - aux[..., :n] - aux[..., n:] * zw[:, :, :1]).view(k * b, -1)
+    if any(st.uses_env):
+        centre, w = st.env[:2] if st.env else st._env(st.priors)[:2]
+        e = as_tensor(env, "env", dtype=y.dtype).reshape(-1, centre.shape[-1]).expand(b, -1)
+        resid = torch.cat([resid, ((e - centre) * w).view(k * b, -1)], -1)
+    # u^T = resid^T A L^-T: row vectors, whose batched products run faster here
+    u = torch.linalg.solve_triangular(chol_t, resid.unsqueeze(1) @ rows, upper=True, left=False)
+    quad = torch.linalg.vecdot(resid, resid) - torch.linalg.vecdot(u, u).view(-1)
+    return (const - 0.5 * quad).view(k, b)

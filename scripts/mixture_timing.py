@@ -6,7 +6,8 @@ as three labelled skills; each component is an EaIP with 20 basis functions, as 
 single model, which is fitted on the first problem alone. Timed, one intra-op thread, median of
 interleaved repetitions after a warm-up (and their minimum, which other load on the machine
 does not inflate): one prediction from the first 50 frames of a test movement (``mean`` and
-``std``), and one streaming frame (``observe`` and the responsibilities for the mixture;
+``std``; also with its responsibilities replaced by 1/3 each, so that the mixture's band forms
+every component's), and one streaming frame (``observe`` and the responsibilities for the mixture;
 ``observe`` for a single model's stream).
 
     PYTHONPATH=. python scripts/mixture_timing.py [--reps 200]
@@ -15,6 +16,7 @@ does not inflate): one prediction from the first 50 frames of a test movement (`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 import warnings
@@ -58,10 +60,17 @@ def main(argv=None) -> None:
         fit_single = time.perf_counter() - t0
         obs = torch.as_tensor(probs[0]["test"][0, :50, :n_h])
         e = torch.as_tensor(probs[0]["test_env"][0])
+        even = torch.full((3,), 1 / 3, dtype=torch.float64)
+
+        def undecided():  # the same prediction, every component's band in the moments
+            p = mix.predict(obs, e)
+            return dataclasses.replace(p, responsibilities=even).std
+
         pred = _interleaved(
             {
                 "single": lambda: single.predict(obs, e).std,
                 "mixture": lambda: mix.predict(obs, e).std,
+                "undecided": undecided,
             },
             args.reps,
         )
@@ -92,7 +101,9 @@ def main(argv=None) -> None:
         ratio = pred["mixture"][i] / pred["single"][i]
         print(
             f"predict (mean + std), {stat}: single {1e3 * pred['single'][i]:.3f} ms, mixture "
-            f"K = 3 {1e3 * pred['mixture'][i]:.3f} ms ({ratio:.2f}x; target <= 3x)"
+            f"K = 3 {1e3 * pred['mixture'][i]:.3f} ms ({ratio:.2f}x; target <= 3x); with "
+            f"responsibilities 1/3 each {1e3 * pred['undecided'][i]:.3f} ms "
+            f"({pred['undecided'][i] / pred['single'][i]:.2f}x)"
         )
         print(
             f"streaming frame, {stat}: single observe {1e3 * frame['single'][i]:.3f} ms, "

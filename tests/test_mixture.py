@@ -3,7 +3,9 @@ conditioning, save/load and the checks (eaip_torch.mixture)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import warnings
 
 import pytest
 import torch
@@ -160,6 +162,29 @@ def test_moments_and_sample(mixture, two_skills):
         pred.mean_of("median")
 
 
+@pytest.mark.parametrize("other", [0.0, 1e-300, 1e-30, 1e-17, 1e-16, 2e-16, 1e-14, 1e-9, 1e-3])
+def test_the_band_of_one_prediction_is_the_moments_at_any_responsibility(
+    mixture, two_skills, other
+):
+    """One prediction's band is sqrt(sum_k r_k (s_k^2 + (mean_k - mean)^2)) whatever the
+    responsibilities: where the other component's share is below the band's rounding the
+    most likely one's band is returned without forming the other's, and only there (a share
+    of 2e-16 with means ~2 apart and a band of ~0.02 moves the band by ~1e-12 of itself)."""
+    pred = mixture.predict(two_skills[7, :20, :2])
+    k = int(pred.skill)
+    r = torch.full((2,), other, dtype=torch.float64)
+    r[k] = 1 - other
+    pred = dataclasses.replace(pred, responsibilities=r)
+    means = torch.stack([p.mean for p in pred.components], -1)
+    bands = torch.stack([p.std for p in pred.components], -1)
+    m = means @ r
+    var = (bands.square() + (means - m[..., None]).square()) @ r
+    # sums of K = 2 weighted terms and a square root, in another order (the package's
+    # shortcut is within eps / 16 of the band by its bound)
+    rel = 100 * 4 * EPS
+    assert torch.allclose(pred.std, var.sqrt(), rtol=rel, atol=0)
+
+
 def test_condition_reweights_by_the_via_points_density(mixture, two_skills):
     obs = two_skills[0, :4, :2].clone()
     obs[:, 1] = 0  # halfway between the skills: both plausible
@@ -301,6 +326,24 @@ def test_log_evidence_is_the_dense_gaussian_of_every_component(two_skills):
         m = cov.shape[-1]
         tol = 100 * m * EPS * float(torch.linalg.cond(cov).max()) * float(dense.abs().max())
         assert torch.allclose(pred.log_evidence[:, k], dense, rtol=0, atol=tol)
+        # one movement at a time: its factors formed on the first call and kept for the
+        # second, or formed on every call where the components keep no tables
+        for i in range(2):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # warned once per model, above
+                firsts = [mix.predict(obs[i], e[i]).log_evidence for _ in range(2)]
+            for got in firsts:
+                assert torch.allclose(got[k], dense[i], rtol=0, atol=tol)
+    for comp in mix.components:
+        comp.keep_tables = False
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            got = mix.predict(obs[1], e[1]).log_evidence
+        assert torch.allclose(got, firsts[0], rtol=0, atol=tol)
+    finally:
+        for comp in mix.components:
+            comp.keep_tables = True
 
 
 def _log_evidence_dense(mixture, k, frames, placements) -> torch.Tensor:
