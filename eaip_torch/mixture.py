@@ -90,6 +90,7 @@ from __future__ import annotations
 
 import io
 import math
+import threading
 import warnings
 import weakref
 from collections.abc import Sequence
@@ -1178,6 +1179,7 @@ class _Stacked:
 
 
 _STACKED: dict = {}  # tuple of prior ids -> _Stacked (a few recent sets of components)
+_LOCK = threading.Lock()  # for the evictions of _STACKED and of the stacks' kept factors
 
 
 def _stacked(priors, noise: torch.Tensor | None = None, weights=None) -> _Stacked:
@@ -1191,9 +1193,10 @@ def _stacked(priors, noise: torch.Tensor | None = None, weights=None) -> _Stacke
         if weights is not None:
             noise = values_noise(priors, weights)
         got = _Stacked(priors, noise)
-        if len(_STACKED) >= 8:
-            _STACKED.pop(next(iter(_STACKED)), None)
-        _STACKED[key] = got
+        with _LOCK:  # a controller's threads may predict at once
+            if len(_STACKED) >= 8:
+                _STACKED.pop(next(iter(_STACKED)), None)
+            _STACKED[key] = got
     return got
 
 
@@ -1278,9 +1281,10 @@ def _evidence_at(st: _Stacked, y: torch.Tensor, t_star, env) -> torch.Tensor:
         if got is None:
             got = _factors(st, n_obs, torch.tensor(t_star, dtype=y.dtype)[:, None])
             if keeps:
-                if len(st.kept) >= st.max_kept:
-                    st.kept.pop(next(iter(st.kept)))
-                st.kept[key] = got
+                with _LOCK:
+                    if len(st.kept) >= st.max_kept:
+                        st.kept.pop(next(iter(st.kept)), None)
+                    st.kept[key] = got
     else:
         got = _factors(st, n_obs, t_star)
     rows, aux, chol_t, const = got
