@@ -63,7 +63,7 @@ def test_predictions_name_each_dof_with_its_unit(toy, figures, tmp_path):
     assert [ax.get_ylabel() for ax in axes] == ["x (px)", "y (px)"]
     assert all(ax.get_xlabel() == "time step (of T = 100)" for ax in axes)
     assert [ax.get_title() for ax in axes] == ["x (observed)", "y (predicted)"]
-    title = fig._suptitle.get_text()
+    title = fig.get_suptitle()
     assert "observed x (DoF 0), the first 20 frames" in title
     assert "[0]" not in title  # no index list
 
@@ -75,7 +75,7 @@ def test_via_points_and_fig3_carry_units(toy, figures, tmp_path):
     via, fig3 = figures
     (ax,) = _panels(via)
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("time step (of T = 100)", "y (px)")
-    assert "observed x (DoF 0)" in via._suptitle.get_text()
+    assert "observed x (DoF 0)" in via.get_suptitle()
     (ax,) = fig3.axes
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("X (px)", "Y (px)")
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
@@ -104,7 +104,7 @@ def test_many_dofs_get_a_grid_and_names_with_units(figures, tmp_path):
     labels = [ax.get_ylabel() for ax in _panels(fig)]
     units = ["left_hand_x (m)", "left_hand_y (m)", "left_s0 (rad)", "left_s1 (rad)"]
     assert labels == [*units, "gripper_qx", "load"]
-    assert "left_hand_x, left_hand_y (DoFs 0, 1)" in fig._suptitle.get_text()
+    assert "left_hand_x, left_hand_y (DoFs 0, 1)" in fig.get_suptitle()
 
 
 def test_dof_units_by_data_set_and_given():
