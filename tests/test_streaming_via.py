@@ -124,12 +124,20 @@ def test_bad_robot_states_and_vias_leave_the_state_unchanged(arm):
     m, test, env = arm
     sp = StreamingPredictor(m, env=env)
     sp.observe(test[0, :3], robot=test[0, 3:])
-    n, lam = sp.n_frames, sp._lam.clone()
+    before = sp.predict()
     with pytest.raises(ValueError, match=r"robot must have shape \(4,\)"):
         sp.observe(test[1, :3], robot=test[1, 3:5])
     with pytest.raises(ValueError, match="robot contains NaN or inf"):
         sp.observe(test[1, :3], robot=torch.full((4,), float("nan")))
-    assert sp.n_frames == n and torch.equal(sp._lam, lam)
+    assert sp.n_frames == 1 and sp.predict() is before
+    # the next good frame continues from the state before the refused ones: the stream that
+    # never met them gives the same numbers, bit for bit
+    clean = StreamingPredictor(m, env=env)
+    clean.observe(test[0, :3], robot=test[0, 3:])
+    for stream in (sp, clean):
+        stream.observe(test[1, :3], robot=test[1, 3:])
+    assert torch.equal(sp.predict().latent_mean, clean.predict().latent_mean)
+    assert torch.equal(sp.predict().std, clean.predict().std)
     with pytest.raises(ValueError, match="steps must lie in"):
         sp.add_via([500], torch.zeros(1, 4))
     with pytest.raises(ValueError, match=r"values must have shape \(1, 2\)"):
