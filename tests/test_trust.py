@@ -712,16 +712,24 @@ def test_errors_name_the_argument_that_caused_them(ip, small_toy):
     pred.condition([60], [[200.0]], noise_var=1e-12)  # small, but above the floor: exact
 
 
-def test_a_broken_state_is_not_blamed_on_the_observation():
-    from eaip_torch._checks import check_posterior
-
-    z = torch.full((1, 3), math.nan, dtype=torch.float64)
-    with pytest.raises(
-        ValueError,
-        match=r"^the posterior mean is not finite although observed "
-        r"lies within 1\.5 .*fitted state",
-    ):
-        check_posterior(z, torch.tensor([[1.5, -0.5]]))
+def test_a_broken_state_is_not_blamed_on_the_observation(small_toy):
+    """A likelihood broken after the fit (its bias edited in place to NaN: the likelihood is
+    checked at fit and load, not on every call) gives a NaN posterior mean from a moderate
+    observation; the message blames the fitted state, not the input, kept or per call."""
+    d = small_toy
+    m = ep.EnvironmentAdaptiveIP([0]).fit(d.train, d.train_env)
+    with torch.no_grad():
+        m.env_likelihood.bias.fill_(math.nan)
+    obs = _obs(d, 1)[0]
+    far = float(((obs - m.loc[0]) / m.scale[0]).abs().max())  # the observation, standardised
+    for keep in (True, False):
+        m.keep_tables = keep
+        with pytest.raises(
+            ValueError,
+            match=rf"^the posterior mean is not finite although observed lies within "
+            rf"{far:.3g} standard deviations .*fitted state",
+        ):
+            m.predict(obs, env=d.test_env[0])
 
 
 # --- 6. a scalar env; a stream's missing env ----------------------------------------------------
