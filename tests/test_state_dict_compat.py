@@ -1,5 +1,6 @@
-"""load_state_dict, load and _apply of the models: files of earlier versions, strict / assign,
-partial loads, and the fitted state in use never written to (issue 15, mutation testing).
+"""load_state_dict, load and to_empty (nn.Module._apply) of the models: files of earlier
+versions, strict / assign, partial loads, and the fitted state in use never written to (issue
+15, mutation testing).
 
 The files of earlier versions are built from today's state by the changes each version
 lacked (their layouts are in git history):
@@ -300,26 +301,23 @@ def test_a_load_never_writes_into_the_fitted_state_in_use(eaip, small_toy):
     assert torch.equal(m.prior.env_likelihood.weight, sd["env_likelihood.weight"])
 
 
-# --- _apply ----------------------------------------------------------------------------------
+# --- to_empty: torch's nn.Module._apply ----------------------------------------------------
 
 
-@pytest.mark.parametrize("how", ["positional", "keyword"])
-def test_apply_passes_recurse_to_torch(how, eaip, small_toy):
-    """The override keeps nn.Module._apply's signature: recurse=False, positional (as torch's
-    RNNBase passes it) or by keyword (as to_empty does), leaves the submodules' tensors alone."""
+@pytest.mark.parametrize("recurse", [False, True])
+def test_to_empty_passes_recurse_through_the_models_apply(recurse, eaip, small_toy):
+    """The models' override of nn.Module._apply (a new fitted state after .to(), .double(),
+    ...) passes ``recurse`` on to torch by keyword, as to_empty does: recurse=False replaces
+    the model's own buffers and leaves its likelihood's alone, True replaces both. The state
+    loaded back predicts as before."""
     m = _fresh(eaip)
     m.load_state_dict(eaip.state_dict())
     child = dict(m.env_likelihood.named_buffers())
     own = dict(m.named_buffers(recurse=False))
-    if how == "positional":
-        m._apply(lambda t: t.clone(), False)
-    else:
-        m._apply(lambda t: t.clone(), recurse=False)
+    m.to_empty(device="cpu", recurse=recurse)
     for k, v in m.env_likelihood.named_buffers():
-        assert v is child[k], k
+        assert (v is child[k]) is not recurse, k
     for k, v in m.named_buffers(recurse=False):
         assert v is not own[k], k
+    m.load_state_dict(eaip.state_dict())
     assert_same_predictions(m, eaip, small_toy)
-    m._apply(lambda t: t.clone())  # the default recurses, as torch's
-    for k, v in m.env_likelihood.named_buffers():
-        assert v is not child[k], k
