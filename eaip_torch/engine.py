@@ -129,8 +129,8 @@ def _set_derived(state: dict) -> None:
 class FittedPrior:
     """The fitted state of an IP or EaIP, immutable: see the module docstring.
 
-    Built by `build_prior`; ``replace`` gives a copy with other hyperparameters or
-    another strategy. Attributes (standardised units unless said):
+    Built by `build_prior` (``build_arguments`` gives its arguments); ``replace`` gives a copy
+    with other hyperparameters or another strategy. Attributes (standardised units unless said):
 
     * ``length`` T, ``n_dofs`` N, ``rank`` r (ints), ``frame_rho`` and ``noise_key`` (see
       `_set_derived`);
@@ -197,6 +197,13 @@ class FittedPrior:
     # lag-one correlation of the frames' AR(1) residual, `evidence.ar1_rho` of
     # ``frame_correlation``: 0 for eq 10's independent frames) and ``noise_key`` (what the
     # frames' information and the band depend on of the noise, for keys)
+
+    def build_arguments(self) -> dict:
+        """The keyword arguments of `build_prior` that give this prior (a new dict, with the
+        changes ``replace`` made): ``build_prior(**p.build_arguments())`` builds it afresh,
+        and ``build_prior(**{**p.build_arguments(), name: value})`` with one change, every
+        table rebuilt (where ``replace`` shares those a change does not reach)."""
+        return dict(self._base)
 
     def frames_logdet(self, n_obs: int, n: int) -> float:
         """log det of the AR(1) correlation of T' = ``n_obs`` frames of n DoFs, which the

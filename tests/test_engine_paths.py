@@ -591,16 +591,16 @@ def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip
         light.noise_var = 1.0
     assert light.noise_var == 2e-3 and light.pos_F is prior.pos_F
     heavy = prior.replace(observed_dofs=(0,))
-    fresh = engine.build_prior(**{**prior._base, "observed_dofs": (0,)})
+    fresh = engine.build_prior(**{**prior.build_arguments(), "observed_dofs": (0,)})
     assert heavy.obs_pos_rows.shape == fresh.obs_pos_rows.shape == (ip.length, prior.rank)
     assert torch.equal(heavy.obs_pos_rows, fresh.obs_pos_rows)
     obs, _ = small_toy.observe(25)
     z, _ = ip.standardise_observed(obs)
     for kind in ("velocity", "position"):
         new = prior.replace(phase_features=kind).dtw(z)
-        want = engine.build_prior(**{**prior._base, "phase_features": kind}).dtw(z)
+        want = engine.build_prior(**{**prior.build_arguments(), "phase_features": kind}).dtw(z)
         assert torch.equal(new.t_star, want.t_star) and torch.equal(new.cost, want.cost)
-    bare = engine.build_prior(**{**prior._base, "strategy": None})
+    bare = engine.build_prior(**{**prior.build_arguments(), "strategy": None})
     moved = bare.replace(noise_var=2e-3)
     assert type(moved.strategy) is PerCall
     a, b = _prediction(moved, z), _prediction(light.replace(strategy=PerCall()), z)
@@ -633,7 +633,7 @@ def test_reg_scale_rescales_the_shrinkage_columns_to_another_cov_reg(small_toy):
 def test_build_prior_linearises_e_star_once_by_default(eaip):
     """build_prior called without env_iterations (a caller of the engine's own function) gets
     the model's documented default, one linearisation at the prior mean."""
-    base = {k: v for k, v in eaip.prior._base.items() if k != "env_iterations"}
+    base = {k: v for k, v in eaip.prior.build_arguments().items() if k != "env_iterations"}
     assert engine.build_prior(**base).env_iterations == 1
     assert eaip.config["env_iterations"] == eaip.prior.env_iterations == 1
 
