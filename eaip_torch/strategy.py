@@ -14,7 +14,9 @@ Two strategies compute the same numbers (to rounding; a test holds them to 1e-10
   varying t* of a control loop finds them. A table is kept only if it fits the strategy's
   byte budget (``max_bytes``, 256 MB by default) -- its size is known before it is made; one
   that does not fit is never made, and that quantity is formed per call instead. At most
-  ``max_lengths`` observed lengths are kept; the least recently used go first.
+  ``max_lengths`` observed lengths are kept; the least recently used go first. From a
+  latent dimension of ``VIEW_RANK`` (48) on, a single prediction reads the kept factors in
+  place rather than copying them.
 
 A strategy belongs to one [`FittedPrior`][eaip_torch.engine.FittedPrior] (a refit builds a new prior
 with a fresh strategy, so nothing kept is ever stale). Switch keeping off with
@@ -51,8 +53,10 @@ def keeping():
         yield
 
 
-# from this latent dimension on, a single prediction reads the kept factors in place
-_VIEW_RANK = 48
+# from this latent dimension r on, a single prediction's search reads each kept factor in
+# place (a view of its table) instead of gathering the candidates' factors into a new tensor:
+# the same numbers, less copying where the factors are large
+VIEW_RANK = 48
 
 
 # the elements (about 32 MB of float64) that the temporaries of one chunk of a batched
@@ -579,7 +583,7 @@ class KeptTables(PerCall):
             if out is not None:
                 return out
         e_lam = None if env_info is None else env_info.lam[0]
-        if b == 1 and kk > 1 and prior.rank < _VIEW_RANK:
+        if b == 1 and kk > 1 and prior.rank < VIEW_RANK:
             # a single prediction: its candidates' rows and factors in one kept entry
             got = self.candidate_set(prior, n_obs, cand, e_lam, token)
             if got is not None:
@@ -596,7 +600,7 @@ class KeptTables(PerCall):
         if kk == 1:
             return None, info, None
         total = info + (None if env_info is None else env_info.expand_candidates())
-        if b == 1 and prior.rank >= _VIEW_RANK:
+        if b == 1 and prior.rank >= VIEW_RANK:
             # large factors: read each kept one in place (copying 26 of them out would cost
             # more than the solves)
             views = self._chol_views(prior, n_obs, cand[0].long().tolist(), e_lam, token)

@@ -1,7 +1,7 @@
 """KeptTables (eaip_torch/strategy.py) against PerCall and exact references on the routes
 the default prediction does not take: a unit or tensor noise variance, batches whose maps do
 not fit the budget, the candidate-set budget at its border, prepare (IP and EaIP),
-relinearisation and latent ranks from _VIEW_RANK on. Kept tables are a cache: each
+relinearisation and latent ranks from VIEW_RANK on. Kept tables are a cache: each
 prediction must equal the per-call one to rounding. Written to kill the mutants that
 survived the strategy's subset (see docs/mutation-report.md)."""
 
@@ -14,7 +14,7 @@ from conftest import module_scope, tol
 import eaip_torch as ep
 from eaip_torch import engine, strategy
 from eaip_torch.primitives import Prediction
-from eaip_torch.strategy import _VIEW_RANK, KeptTables, PerCall
+from eaip_torch.strategy import VIEW_RANK, KeptTables, PerCall
 
 F64 = torch.float64
 
@@ -178,7 +178,7 @@ def test_relinearising_a_linear_likelihood_kept_and_per_call_change_nothing(eaip
 
 @pytest.mark.parametrize("max_bytes", [256 * 2**20, 2**23])
 def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max_bytes):
-    """r >= _VIEW_RANK (an EaIP: the e* rows' Lambda is in each factor): a single
+    """r >= VIEW_RANK (an EaIP: the e* rows' Lambda is in each factor): a single
     prediction's search reads each kept factor as a view (_chol_views); cold and warm, it
     equals the per-call prediction. With 2**23 bytes each factor is a block of its own, and
     a block dropped between its fill and its read (another thread's prediction making room)
@@ -186,7 +186,7 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
     data = ep.data.make_toy_data(n_train_per_object=20, n_test_per_object=1, length=80, seed=5)
     m = ep.EnvironmentAdaptiveIP([0, 1], n_basis=30, noise_var=1e-3, env_noise_var=0.05)
     m.fit(data.train, data.train_env, lengths=data.train_lengths)
-    assert m.prior.rank >= _VIEW_RANK
+    assert m.prior.rank >= VIEW_RANK
     obs, _ = data.observe(30)
     z, _ = m.standardise_observed(obs)
     env = data.test_env
@@ -273,11 +273,14 @@ def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_
     same factors."""
     obs, _ = small_toy.observe(25)
     z, _ = ip.standardise_observed(obs)
-    kept = ip.prior
-    pred = _prediction(kept, z)
-    t = pred.t_star.reshape(-1)
-    got = PerCall().std(kept, 25, ("no env",), t, pred._chol)
-    want = kept.strategy.std(kept, 25, ("no env",), t, pred._chol)
+    kept = ip.prior.replace(strategy=KeptTables())
+    t = _prediction(kept, z).t_star.reshape(-1)
+    # the factors of C = I + Lambda of the frames placed for each t*, by condition_latent on
+    # their rows
+    rows, resid, noise = kept.position_rows(z, kept.placement_indices(25, t), z[:, 0])
+    _, chol = ep.condition_latent(rows, resid, noise.expand(rows.shape[-2]))
+    got = PerCall().std(kept, 25, ("no env",), t, chol)
+    want = kept.strategy.std(kept, 25, ("no env",), t, chol)
     # the same band formula on the same factors, sums of r terms (measured 0)
     torch.testing.assert_close(got, want, rtol=tol(F64, size=kept.rank), atol=0)
 
@@ -307,7 +310,8 @@ def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small
     # terms are added by the Prediction)
     per_call = _prediction(eaip2.prior.replace(strategy=PerCall(), from_present=False), z, env)
     kept = eaip2.prior.replace(strategy=KeptTables())
-    token = kept.strategy._env_lam_token(kept)[1]
+    # the token the strategy keeps the e* rows' whitened form under (the same for every e*)
+    token = kept.strategy.env_information(kept, kept.check_env(env, z.shape[0]))[1]
     band = kept.strategy.std(kept, 25, token, per_call.t_star, None)
     # the kept factors and the per-call ones: measured 3.7e-16 relative
     torch.testing.assert_close(band, per_call.std, rtol=_pred_tol(per_call, 25), atol=0)

@@ -2,7 +2,7 @@
 env_information) against PerCall's, compared term by term (log evidence per candidate, the
 frames' and the e* rows' Information, the factors) on the routes the search can take: a
 single prediction (kept candidate set, per-t* tables, factors read in place from
-_VIEW_RANK on), a batch (kept maps, per-value path where they do not fit or an observation
+VIEW_RANK on), a batch (kept maps, per-value path where they do not fit or an observation
 needs gradients), one or two candidates, and budgets too small for the factors or C^-1.
 Kept tables are a cache: each term must equal the per-call one to rounding. Written to kill
 the survivors of the strategy's mutation run (issue 15)."""
@@ -14,7 +14,7 @@ import torch
 from conftest import condition_number, module_scope, tol
 
 import eaip_torch as ep
-from eaip_torch.strategy import _VIEW_RANK, KeptTables, PerCall
+from eaip_torch.strategy import VIEW_RANK, KeptTables, PerCall
 
 F64 = torch.float64
 
@@ -34,11 +34,11 @@ def models(small_toy):
 
 @pytest.fixture(scope=module_scope)
 def big():
-    """An EaIP of latent rank >= _VIEW_RANK (kept factors read in place)."""
+    """An EaIP of latent rank >= VIEW_RANK (kept factors read in place)."""
     data = ep.data.make_toy_data(n_train_per_object=20, n_test_per_object=1, length=80, seed=5)
     m = ep.EnvironmentAdaptiveIP([0, 1], n_basis=30, noise_var=1e-3, env_noise_var=0.05)
     m.fit(data.train, data.train_env, lengths=data.train_lengths)
-    assert m.prior.rank >= _VIEW_RANK
+    assert m.prior.rank >= VIEW_RANK
     return m, data
 
 
@@ -168,7 +168,7 @@ def test_budgets_below_a_factor_or_c_inverse_row_form_them_per_call(big, extra):
 
 @pytest.mark.parametrize("max_bytes", [256 * 2**20, 2**15, 2**16])
 def test_large_factors_single_and_per_value_batches_equal_per_call(big, max_bytes):
-    """r >= _VIEW_RANK: a single prediction reads the kept factors in place (2**16: a
+    """r >= VIEW_RANK: a single prediction reads the kept factors in place (2**16: a
     factor row does not fit, formed per call); a batch whose maps do not fit (2**15,
     2**16) or that needs gradients takes the per-value path."""
     m, data = big
@@ -185,7 +185,7 @@ def test_large_factors_single_and_per_value_batches_equal_per_call(big, max_byte
 
 def test_an_in_place_edit_of_the_likelihood_gives_new_kept_factors(big, models, small_toy):
     """The kept factors hold the e* rows' Lambda: after an in-place edit of the likelihood
-    (a new token) the search uses the edited one's, on the in-place read (r >= _VIEW_RANK)
+    (a new token) the search uses the edited one's, on the in-place read (r >= VIEW_RANK)
     and the per-t* tables."""
     cases = [(big[0], big[1], 30, 2**26), (models["eaip"], small_toy, 25, 2**20)]
     for m0, d, n_obs, max_bytes in cases:
