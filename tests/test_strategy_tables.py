@@ -2,17 +2,18 @@
 blocks of consecutive t*) at the borders of its byte budget, rows read across blocks in any
 order, the eviction of the least recently used lengths and blocks, the kept constants, and
 fresh(). Kept tables are a cache: every row read must be the per-call one, and the bytes kept
-never exceed max_bytes. Written to kill the mutants of issue 15 part 4 (see
+never exceed max_bytes (whole predictions, kept against per call, over random models and
+inputs: test_memo_property.py). Written to kill the mutants of issue 15 part 4 (see
 docs/mutation-report.md)."""
+
+import copy
 
 import pytest
 import torch
 from conftest import module_scope, tol
 
 import eaip_torch as ep
-from eaip_torch import engine
-from eaip_torch.primitives import Prediction
-from eaip_torch.strategy import KeptTables, PerCall
+from eaip_torch.strategy import KeptTables
 
 
 @pytest.fixture(scope=module_scope)
@@ -22,12 +23,9 @@ def ip(small_toy):
 
 
 def _gram_row_bytes(prior):
-    """One row of the kept Gram table as _layout counts it: r x r float64 and a mask byte."""
+    """One row of the kept Gram table as the budget counts it: r x r float64 and a mask
+    byte."""
     return 1 + prior.rank**2 * prior.obs_pos_rows.element_size()
-
-
-def _gram_layout_key(prior):
-    return (((((prior.rank, prior.rank), prior.obs_pos_rows.dtype),)), prior.length)
 
 
 def _check_grams(kt, prior, n_obs, c):
@@ -39,12 +37,6 @@ def _check_grams(kt, prior, n_obs, c):
     atol = tol(torch.float64, size=n_obs * len(prior.observed_dofs)) * float(want.abs().max())
     torch.testing.assert_close(got, want, rtol=0, atol=atol)
     assert kt.nbytes <= kt.max_bytes
-
-
-def _prediction(prior, z):
-    """engine.predict wrapped as the model wraps it (the band on demand)."""
-    z_mean, chol, mean, pe, key, now = engine.predict(prior, z, None)
-    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key, now)
 
 
 def _lengths_kept(kt):
@@ -63,21 +55,19 @@ def _lengths_kept(kt):
     ],
 )
 def test_a_table_s_layout_at_the_borders_of_its_budget(ip, budget, want_per):
-    """_layout's (row bytes, rows per block) as its docstring and _rows' give them, cached in
-    _layouts; the rows read (t* spread over the whole horizon, unsorted, repeated) are the
-    per-call ones, and each block kept has exactly that many rows."""
+    """The (row bytes, rows per block) of a table as KeptTables' docstring gives them: the rows
+    read (t* spread over the whole horizon, unsorted, repeated) are the per-call ones, and each
+    block kept has exactly that many rows of those bytes (none where one row does not fit)."""
     prior = ip.prior
     rb, t1 = _gram_row_bytes(prior), prior.length + 1
     kt = KeptTables(max_bytes=budget(rb, t1))
     c = torch.tensor([prior.length, 0, 57, 3, 57, 119, 2, 64])
     _check_grams(kt, prior, 25, c)
     _check_grams(kt, prior, 25, c)  # read back
-    want = (None, None) if want_per is None else (rb, t1 if want_per == "t1" else want_per)
-    assert kt._layouts[_gram_layout_key(prior)] == want
     if want_per is None:
         assert kt.tables == {}
         return
-    per = want[1]
+    per = t1 if want_per == "t1" else want_per
     assert kt.tables
     for key, entry in kt.tables.items():
         assert key[:2] == ("gram", 25)
@@ -146,14 +136,15 @@ def test_kept_predictions_under_a_small_budget_and_few_lengths_equal_per_call(ip
     """Whole predictions from 4 observed lengths under a budget that keeps tables in blocks
     and 2 lengths at most: the per-call ones, within the budget after every call."""
     rb, t1 = _gram_row_bytes(ip.prior), ip.length + 1
-    kt = KeptTables(max_bytes=8 * t1 * rb - 1, max_lengths=2)
-    kept = ip.prior.replace(strategy=kt)
-    per_call = ip.prior.replace(strategy=PerCall())
+    kept, per_call = copy.deepcopy(ip), copy.deepcopy(ip)
+    kept.prediction_strategy = KeptTables(max_bytes=8 * t1 * rb - 1, max_lengths=2)
+    per_call.keep_tables = False
+    kt = kept.prior.strategy  # the fitted state's own strategy, of that budget
+    assert kt.max_bytes == 8 * t1 * rb - 1 and kt.max_lengths == 2
     for n_obs in (20, 45, 70, 20, 100):
         obs, _ = small_toy.observe(n_obs)
-        z, _ = ip.standardise_observed(obs)
         for i in range(2):
-            a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
+            a, b = kept.predict(obs[i]), per_call.predict(obs[i])
             assert torch.equal(a.t_star, b.t_star)
             # the frames' sums over T' n rows solved with C = I + Lambda: eps T' n cond(C)
             # of the largest value (measured 1.4e-14, mean and band: margin > 1e3)
@@ -161,31 +152,31 @@ def test_kept_predictions_under_a_small_budget_and_few_lengths_equal_per_call(ip
             for x, y in ((a.mean, b.mean), (a.std, b.std)):
                 assert float((x - y).abs().max()) <= rel * float(y.abs().max())
             assert kt.nbytes <= kt.max_bytes
-        assert len(_lengths_kept(kt)) <= 2
+        assert 0 < len(_lengths_kept(kt)) <= 2  # the predictions kept tables, of 2 lengths at most
 
 
-def test_a_constant_is_made_once_and_replaces_those_of_its_kind(ip):
-    """_keep_const makes a value once per key, keeps it in consts, and a new key of the
-    same kind (key[0]) drops the earlier ones; std_pairs reads the kept pairs."""
-    kt = KeptTables()
-    made = []
-
-    def make(v):
-        def f():
-            made.append(v)
-            return torch.tensor([float(v)])
-
-        return f
-
-    a = kt._keep_const(("k", 1), make(1))
-    assert kt._keep_const(("k", 1), make(99)) is a
-    assert made == [1] and kt.consts[("k", 1)] is a
-    kt._keep_const(("other",), make(3))
-    b = kt._keep_const(("k", 2), make(2))
-    assert made == [1, 3, 2]
-    assert set(kt.consts) == {("other",), ("k", 2)} and kt.consts[("k", 2)] is b
-    pairs = kt.std_pairs(ip.prior)
-    assert kt.std_pairs(ip.prior) is pairs and kt.consts[("std pairs",)] is pairs
+def test_a_constant_is_made_once_per_state_and_replaces_the_earlier_states(small_toy):
+    """The e* rows at the prior mean (env_prior) are made once per state of the likelihood and
+    kept in consts; an in-place edit of the likelihood (a new state) makes them anew, of the
+    edited likelihood, and drops the earlier state's, while a constant of another kind (the
+    std pairs) stays kept."""
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3)
+    m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    prior, kt = m.prior, KeptTables()
+    pairs = kt.std_pairs(prior)
+    assert kt.std_pairs(prior) is pairs
+    first = kt.env_prior(prior)
+    assert kt.env_prior(prior) is first and len(kt.consts) == 2
+    with torch.no_grad():
+        m.env_likelihood.weight.mul_(2.0)
+    second = kt.env_prior(prior)
+    assert second is not first and kt.env_prior(prior) is second
+    # the edited likelihood's rows: the same function of the same state (measured 0)
+    for got, want in zip(second, prior.env_prior_rows(), strict=True):
+        assert torch.equal(got, want)
+    assert not torch.equal(second[1], first[1])
+    kept = list(kt.consts.values())
+    assert len(kept) == 2 and any(v is pairs for v in kept) and any(v is second for v in kept)
 
 
 def test_the_smallest_budgets_are_accepted_and_fresh_keeps_them(ip):
@@ -204,4 +195,4 @@ def test_the_smallest_budgets_are_accepted_and_fresh_keeps_them(ip):
     new = kt.fresh()
     assert isinstance(new, KeptTables) and new is not kt
     assert (new.max_bytes, new.max_lengths) == (12345, 3)
-    assert new.tables == {} and new.consts == {} and new._layouts == {}
+    assert new.tables == {} and new.consts == {}
