@@ -364,7 +364,8 @@ def test_evidence_terms_add_and_condition_like_stacked_rows(small_toy):
     env = evidence.environment(prior, ez)
     total = frames + env
     # the same as the rows stacked
-    rows, resid, noise = m._rows_at(z, t_star)
+    rows, resid, noise = prior.position_rows(z, prior.placement_indices(20, t_star), z[:, 0])
+    noise = noise.expand(rows.shape[-2])
     er, eres, enoise = prior.env_rows(ez)
     stacked = evidence.information(
         torch.cat([rows, er], 1), torch.cat([resid, eres], 1), torch.cat([noise, enoise])
@@ -424,12 +425,15 @@ def test_learned_hyperparameters_belong_to_the_model_that_predicts():
         public = apply_hyperparameters(learner.fold_models[fold], values)
         public.fit(tr.demos[keep], tr.env[keep], lengths=tr.lengths[keep])
         assert public.env_iterations == 3
+        # the phase the learner holds fixed: what predict chooses under the initial values
+        # (the fold's model), for the fold's held-out demonstrations together
+        held_obs = torch.stack([tr.raw[i][:30, list(model.observed_dofs)] for i in held])
+        initial = learner.fold_models[fold].predict(held_obs, env=tr.env[held]).t_star
         for j in held:
             with torch.no_grad():
                 mean, chol, prior, now = learner.held_out_prediction(fold, j, 30)
             obs = tr.raw[j][:30, list(model.observed_dofs)]
-            # at the phase the learner holds fixed (found under the initial values)
-            t_fixed = int(learner._fold_phase(fold, 30)[j])
+            t_fixed = int(initial[held.index(j)])
             pred = public.predict(obs, env=tr.env[j], t_star=t_fixed)
             assert int(pred.t_star) == t_fixed
             # the same model's maths by two routes (measured <= 2e-15 relative)
@@ -455,33 +459,38 @@ def test_learned_hyperparameters_belong_to_the_model_that_predicts():
 
 
 # --- long movements and many demonstrations: nothing quadratic ------------------------------
-def test_long_movements_use_operators_linear_in_their_length(monkeypatch):
+def test_long_movements_use_operators_linear_in_their_length():
     """Past a few thousand frames, the Savitzky-Golay derivatives and the rollout operator
     are applied in O(T) memory (FFT convolution, a recursion) instead of (T, T) matrices;
-    they give the dense results to rounding."""
+    they give the dense results of a shorter grid to rounding where the two grids agree: the
+    derivatives are local (a window of w frames: the long recording's first and last frames
+    are a short one's, each edge with its own), the rollout is causal (its first steps on the
+    same dt do not depend on how long it runs)."""
     import eaip_torch.dmp as dm
 
     g = torch.Generator().manual_seed(0)
-    y = torch.randn(2, 700, 3, dtype=torch.float64, generator=g).cumsum(-2)
-    dense = dm.derivatives(y, 0.01, "savgol", 41)
-    dmp_dense = dm.DMP(n_basis=8)
-    op_dense = dmp_dense.rollout_operator(700)
-    monkeypatch.setattr(dm, "_DENSE_MAX", 100)
-    dm._lti_operator.cache_clear()
-    banded = dm.derivatives(y, 0.01, "savgol", 41)
-    op_long = dm.DMP(n_basis=8).rollout_operator(700)
+    n_long, n, w = 3000, 600, 41  # 3000 frames: past the dense operators' 2048
+    y = torch.randn(2, n_long, 3, dtype=torch.float64, generator=g).cumsum(-2)
+    long = dm.derivatives(y, 0.01, "savgol", w)
+    head = dm.derivatives(y[:, :n], 0.01, "savgol", w)
+    tail = dm.derivatives(y[:, -n:], 0.01, "savgol", w)
     # the FFT against the dense filter: eps (w + log2 T) |c|_1 max |y| per derivative, |c|_1
-    # from the filter's own dense operator (its rows' sums of absolute values); the
-    # recursion against the dense operator, eps T (measured <= 1e-14 relative)
-    ym, n = float(y.abs().max()), y.shape[-2]
-    for k, (a, b) in enumerate(zip(banded, dense, strict=True), 1):
-        c1 = float(
-            dm.derivatives(torch.eye(n, dtype=F64), 0.01, "savgol", 41)[k - 1].abs().sum(0).max()
-        )
-        assert float((a - b).abs().max()) <= tol(F64, size=41 + math.log2(n)) * c1 * ym
+    # from the filter's own dense operator (its rows' sums of absolute values, the edge rows'
+    # included) (measured <= 1e-14 relative)
+    ym = float(y.abs().max())
+    eye = dm.derivatives(torch.eye(n, dtype=F64), 0.01, "savgol", w)
+    for k, (a, b, c) in enumerate(zip(long, head, tail, strict=True)):
+        c1 = float(eye[k].abs().sum(0).max())
+        bound = tol(F64, size=w + math.log2(n_long)) * c1 * ym
+        assert float((a[:, : n - w] - b[:, : n - w]).abs().max()) <= bound
+        assert float((a[:, -(n - w) :] - c[:, w:]).abs().max()) <= bound
+    dt = 1.0 / (n_long - 1)
+    op_long = dm.DMP(n_basis=8).rollout_operator(n_long, dt=dt)
+    op_dense = dm.DMP(n_basis=8).rollout_operator(n, dt=dt)
+    # the recursion against the dense operator, eps T (measured <= 1e-14 relative)
     for a, b in zip(op_long, op_dense, strict=True):
-        assert float((a - b).abs().max()) <= tol(F64, size=700) * float(b.abs().max())
-    dm._lti_operator.cache_clear()
+        assert a.shape[0] == n_long
+        assert float((a[:n] - b).abs().max()) <= tol(F64, size=n_long) * float(b.abs().max())
 
 
 def test_linear_likelihood_primal_form_equals_the_dual_one():
