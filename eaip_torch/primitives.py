@@ -1636,6 +1636,46 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         fold = copy.deepcopy(self.env_likelihood).fit(theta[keep], ez[keep])
         return {**env_part, "likelihood": fold}
 
+    def fold_likelihood(self, keep) -> EnvironmentLikelihood:
+        """The environment likelihood with which a cross-validation fold of the fit (the
+        held-out objective behind ``noise_var`` / ``env_noise_var`` = "auto", see
+        [`eaip_torch.noise`][eaip_torch.noise]) conditions the demonstrations it holds out on
+        their e: the default linear regression refitted, on a copy, on the demonstrations
+        ``keep`` alone (in the fit's standardised units of e), so that no fold's e* term has
+        seen the demonstrations it is scored on; any other likelihood as fitted on all of them
+        (a training per fold would cost too much). The model's own likelihood is unchanged.
+
+        ``keep``: a (S,) bool mask over the fitted demonstrations or a sequence of distinct
+        indices 0 ... S-1, at least 2 of them."""
+        self._require_predictable()
+        s = int(self.demo_theta.shape[0])
+        want = f"a bool mask of shape ({s},) or distinct indices 0 ... {s - 1}"
+        try:
+            k = keep if torch.is_tensor(keep) else torch.as_tensor(keep)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(f"keep must be {want}, got {type(keep).__name__}") from None
+        if k.dtype == torch.bool:
+            if tuple(k.shape) != (s,):
+                raise ValueError(f"keep must be {want}, got a mask of shape {tuple(k.shape)}")
+            k = torch.nonzero(k).reshape(-1)
+        elif k.is_floating_point() or k.is_complex():
+            raise TypeError(f"keep must be {want}, got a {k.dtype} tensor")
+        elif k.dim() != 1 or (k.numel() and (int(k.min()) < 0 or int(k.max()) >= s)):
+            raise ValueError(f"keep must be {want}, got {k.tolist()}")
+        elif k.unique().numel() != k.numel():
+            raise ValueError(f"keep must be {want}, got repeated indices {k.tolist()}")
+        if k.numel() < 2:
+            raise ValueError(
+                f"keep must keep at least 2 of the {s} demonstrations, got {k.numel()}"
+            )
+        part = {
+            "env_loc": self.env_loc,
+            "env_scale": self.env_scale,
+            "demo_env": self.demo_env,
+            "likelihood": self.env_likelihood,
+        }
+        return self._fold_env(part, self.demo_theta, k)["likelihood"]
+
     def _require_predictable(self) -> None:
         super()._require_predictable()
         # a likelihood assigned after the fit and not fitted yet (fit fits a copy of it)

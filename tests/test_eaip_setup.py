@@ -58,43 +58,58 @@ def test_fit_takes_env_as_s_or_s_by_k_and_refuses_other_shapes(small_toy, eaip):
             bad.fit(demos, e, lengths=lengths)
 
 
-def _env_part(m, env):
-    return m._fit_env(m.demo_theta, env)
-
-
-def test_a_fold_refits_the_linear_regression_on_its_demonstrations_only(small_toy, eaip):
+def test_a_fold_refits_the_linear_regression_on_its_demonstrations_only(eaip):
     """The e* term of a held-out fold (noise_var/env_noise_var="auto") is the regression
-    refitted on the fold's kept demonstrations, never the one that saw the held-out ones;
-    the full fit's likelihood is left as it was."""
+    refitted on the fold's kept demonstrations, in the full fit's standardised units of e,
+    never the one that saw the held-out ones; the full fit's likelihood is left as it was."""
     theta = eaip.demo_theta
-    part = _env_part(eaip, small_toy.train_env)
-    before = copy.deepcopy(part["likelihood"].state_dict())
+    before = copy.deepcopy(eaip.env_likelihood.state_dict())
     keep = torch.arange(theta.shape[0]) != 2
-    fold = eaip._fold_env(part, theta, keep)
-    ez = (part["demo_env"] - part["env_loc"]) / part["env_scale"]
+    got = eaip.fold_likelihood(keep)
+    ez = (eaip.demo_env - eaip.env_loc) / eaip.env_scale
     want = copy.deepcopy(eaip.env_likelihood).fit(theta[keep], ez[keep])
-    got = fold["likelihood"]
-    assert got is not part["likelihood"]
+    assert got is not eaip.env_likelihood
     for name in ("weight", "bias", "noise_var"):
         # the same closed form on the same data, maybe summed in another order: eps (S + d)
         # (measured 0)
         rel = tol(torch.float64, size=sum(theta.shape))
         torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=rel, atol=0)
+    # the same fold by its indices
+    by_index = eaip.fold_likelihood(torch.nonzero(keep).reshape(-1).tolist())
+    assert torch.equal(by_index.weight, got.weight)
     # and not the regression of all the demonstrations (it differs by far more than that)
-    full = part["likelihood"]
+    full = eaip.env_likelihood
     assert (got.weight - full.weight).abs().max() > 1e-3 * full.weight.abs().max()
     for name, value in before.items():
-        assert torch.equal(part["likelihood"].state_dict()[name], value), name
-    for name in ("env_loc", "env_scale", "demo_env"):
-        assert fold[name] is part[name]
+        assert torch.equal(eaip.env_likelihood.state_dict()[name], value), name
 
 
-def test_a_fold_keeps_a_learned_likelihood_as_fitted(small_toy, eaip):
+def test_a_fold_keeps_a_learned_likelihood_as_fitted(small_toy):
     """A likelihood other than the linear regression is not refitted per fold (it would cost a
     training each): the fold's e* term is the full fit's."""
-    part = {**_env_part(eaip, small_toy.train_env), "likelihood": MLPEnvironmentLikelihood()}
-    keep = torch.arange(eaip.demo_theta.shape[0]) != 0
-    assert eaip._fold_env(part, eaip.demo_theta, keep) is part
+    lik = MLPEnvironmentLikelihood(hidden=4, max_epochs=20, patience=5, seed=0)
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0], env_likelihood=lik, noise_var=1e-3)
+    m.fit(small_toy.train, small_toy.train_env)
+    keep = torch.arange(m.demo_theta.shape[0]) != 0
+    assert m.fold_likelihood(keep) is m.env_likelihood
+
+
+@pytest.mark.parametrize(
+    "keep, error, match",
+    [
+        (torch.ones(3, dtype=torch.bool), ValueError, r"keep must be a bool mask of shape \(12,\)"),
+        ([0, 12], ValueError, r"keep must be .*indices 0 \.\.\. 11, got \[0, 12\]"),
+        ([-1, 2], ValueError, r"got \[-1, 2\]"),
+        ([1, 1, 2], ValueError, r"got repeated indices \[1, 1, 2\]"),
+        ([[0, 1]], ValueError, r"got \[\[0, 1\]\]"),
+        ([3], ValueError, r"keep must keep at least 2 of the 12 demonstrations, got 1"),
+        ([0.0, 1.0], TypeError, r"keep must be .*got a torch.float32 tensor"),
+        ("ab", TypeError, r"keep must be .*got str"),
+    ],
+)
+def test_a_fold_s_keep_is_checked_by_name(eaip, keep, error, match):
+    with pytest.raises(error, match=match):
+        eaip.fold_likelihood(keep)
 
 
 class _NoNoiseYet(ep.EnvironmentLikelihood):
