@@ -9,7 +9,8 @@ its memory does not grow:
 
 * **Phase (eq 5).** The last row D[k, :] of the open-end DTW between the frames so far and the
   reference (T values). A new frame adds one row: O(T) work (see
-  `_dtw_extend`). The phase and t* are those [`estimate_phase`][eaip_torch.phase.estimate_phase]
+  [`dtw_extend`][eaip_torch.phase.dtw_extend]). The phase and t* (and the cost over the
+  reference, ``phase_cost``) are those [`estimate_phase`][eaip_torch.phase.estimate_phase]
   gives on all frames so far, with the model's ``phase_features``, ``phase_normalize`` and
   ``phase_rate_weight``. The likelihood refinement of t* (``phase_refine``) re-places every
   past frame, which a stream cannot do in O(1); it is not applied here.
@@ -274,6 +275,15 @@ class StreamingPredictor:
     def phase(self) -> torch.Tensor | None:
         """Current phase x* = exp(-alpha_x tau t*/T) of eq 5, or None before the first frame."""
         return None if self._phase is None else self._phase.phase
+
+    @property
+    def phase_cost(self) -> torch.Tensor | None:
+        """(T,) the cost of ending the frames so far at each reference frame 1 ... T, as
+        [`estimate_phase`][eaip_torch.phase.estimate_phase] gives it on all of them
+        (``PhaseEstimate.cost``: the open-end DTW cost, normalised and with the rate term as
+        the model's phase settings say); ``t_star`` is where it is least. None before the
+        first frame. A copy."""
+        return None if self._phase is None else self._phase.cost.clone()
 
     @property
     def last_placement(self) -> int | None:

@@ -6,7 +6,6 @@ import torch
 from conftest import condition_number, eq14_tol, frames_noise_matrix, tol
 
 import eaip_torch as ep
-from eaip_torch.phase import _dtw_last_row, _features, _sq_dist
 from eaip_torch.streaming import StreamingPredictor
 
 
@@ -75,6 +74,36 @@ def _latent_rel(chol, n_rows: int) -> float:
     return tol(size=n_rows + chol.shape[-1], cond=condition_number(chol) ** 2)
 
 
+def _rows(m, z, placed, start):
+    """(rows, residual, noise (rows,)) of standardised frames z (B, T', n) placed at reference
+    indices ``placed`` (B, T'), for a movement that started at ``start`` (B, n)."""
+    rows, resid, noise = m.prior.position_rows(z, placed, start)
+    return rows, resid, noise.expand(rows.shape[-2])
+
+
+def _env_rows(m, env, theta0=None):
+    """(rows (1, k, r), residual (1, k), noise (k,)) of one e* in original units, linearised
+    at the prior mean or at theta0 (1, d)."""
+    p = m.prior
+    return p.env_rows(p.check_env(env, 1), theta0)
+
+
+def _posterior_factor(m, chol):
+    """The factor of p(theta | ...) in original units, Sigma = G G^T, of a latent posterior
+    with precision factor chol (1, r, r): theta_factor L^-T, scaled as the prediction's."""
+    inv_t = torch.linalg.solve_triangular(chol[0].T, torch.eye(chol.shape[-1]), upper=True)
+    return (m.prior.theta_factor @ inv_t) * m.prior.theta_scale.unsqueeze(-1)
+
+
+def _close_latent(pred, m, z_mean, chol, rel):
+    """A prediction's latent posterior against (z_mean, chol) formed another way: the mean to
+    rel, and the posterior factor of theta to rel cond(L) (L^-T amplifies L's error by up to
+    its condition number; cond(L)^2 = cond(C), the prediction's precision_condition)."""
+    _close(pred.latent_mean, z_mean, rel)
+    amplified = rel * float(pred.precision_condition) ** 0.5
+    _close(pred.posterior.factor, _posterior_factor(m, chol), amplified)
+
+
 def _close(a, b, rel):
     """a and b agree to rel of b's size."""
     torch.testing.assert_close(a, b, rtol=0, atol=rel * float(b.abs().max()))
@@ -95,17 +124,16 @@ def test_stream_equals_batch_conditioning_at_the_same_placements(small_toy, kind
 
     # the latent posterior: condition_latent on every frame's rows at once
     z = (frames - m.loc) / m.scale
-    rows, resid, noise = m._position_rows(z[None], placed[None], z[:1])
+    rows, resid, noise = _rows(m, z[None], placed[None], z[:1])
     if kind == "eaip":
-        er, eres, enoise = m._env_rows(env, 1)
+        er, eres, enoise = _env_rows(m, env)
         rows, resid = torch.cat([rows, er], 1), torch.cat([resid, eres], 1)
         noise = torch.cat([noise, enoise])
     z_mean, chol = ep.condition_latent(rows, resid, noise)
-    # the stream's information added frame by frame, against all rows at once (measured 1.3e-5
-    # to 2.6e-5 of the tolerance)
+    # the stream's information added frame by frame, against all rows at once (measured
+    # <= 1.5e-4 of the tolerance, the posterior factor <= 7.2e-6)
     rel = _latent_rel(chol, rows.shape[1])
-    _close(pred._z_mean, z_mean, rel)
-    _close(pred._chol, chol, rel)
+    _close_latent(pred, m, z_mean, chol, rel)
 
     # the same posterior over theta, densely by eq 14, independent of the model's tables
     dense, t = _dense_posterior(m, frames, placed, env)
@@ -120,8 +148,8 @@ def test_stream_equals_batch_conditioning_at_the_same_placements(small_toy, kind
 
     # and the Prediction the stream hands out is the rollout of that posterior
     post = pred.posterior
-    s = m._theta_scale
-    _close(post.mean, dense.mean * s + m._theta_shift, t + rel)
+    s = m.prior.theta_scale
+    _close(post.mean, dense.mean * s + m.prior.theta_shift, t + rel)
     v0 = m.start_vel_mean * m.scale
     roll = m.dmp.rollout(pred.theta, frames[0], v0, length=m.length)
     # the rollout's T steps and the mean map's p terms, from one theta
@@ -145,9 +173,9 @@ def test_stream_on_many_dofs_with_partial_observation():
     sp, placed, _ = _stream(m, frames, e)
     dense, t = _dense_posterior(m, frames, placed, e)
     pred = sp.predict()
-    theta = m.theta_mean + pred._z_mean[0] @ m.theta_factor.T
-    rel = _latent_rel(pred._chol, 3 * frames.shape[0] + 1)
-    _close(theta, dense.mean, t + rel)  # as above (measured 2.5e-6 of it)
+    theta = m.theta_mean + pred.latent_mean[0] @ m.theta_factor.T
+    rel = tol(size=3 * frames.shape[0] + 1 + m.prior.rank, cond=float(pred.precision_condition))
+    _close(theta, dense.mean, t + rel)  # as above (measured <= 2.5e-6 of it)
     assert sp.predict() is pred  # no new frame: the same result
 
 
@@ -171,10 +199,13 @@ def test_incremental_dtw_phase_equals_estimate_phase(small_toy, features, rate_w
     )
     obs, _ = small_toy.observe(60)
     frames = obs[0]
-    sp, _, t_stream = _stream(m, frames)
     z = (frames - m.loc) / m.scale
     ref = m.reference
-    for k in range(3, len(frames) + 1, 7):
+    sp = StreamingPredictor(m)
+    for k, f in enumerate(frames, 1):
+        sp.observe(f)
+        if k < 3 or (k - 3) % 7:
+            continue
         pe = ep.estimate_phase(
             z[:k],
             ref,
@@ -185,31 +216,28 @@ def test_incremental_dtw_phase_equals_estimate_phase(small_toy, features, rate_w
             rate=float(m.rate),
             rate_weight=rate_weight,
         )
-        assert int(pe.t_star) == t_stream[k - 1]
+        assert int(pe.t_star) == int(sp.t_star)
+        # and the cost over the reference frames is the batch one: the DTW row's entries
+        # are sums along a warping path of at most frames + T costs, added frame by frame or
+        # at once, then normalised (measured 0)
+        _close(sp.phase_cost, pe.cost, tol(size=k + m.length))
     # the model's own DTW phase (phase_refine=0) on all frames is the stream's
-    assert int(m.predict(frames).t_star) == t_stream[-1]
-    # and the DTW row itself is the batch one
-    per_frame = (m.length - 1) / float(m.rate)
-    cost = _sq_dist(_features(z, features, per_frame), _features(ref, features, m.length - 1.0))
-    # the row's entries are sums along a warping path of at most frames + T costs, added
-    # frame by frame or at once (measured 0)
-    _close(sp._row, _dtw_last_row(cost), tol(size=len(frames) + m.length))
+    assert int(m.predict(frames).t_star) == int(sp.t_star)
 
 
 def _state(sp):
-    return (
-        sp.n_frames,
-        None if sp.t_star is None else int(sp.t_star),
-        None if sp._row is None else sp._row.clone(),
-        sp._lam.clone(),
-        sp._eta.clone(),
-    )
+    """What a stream's state shows: its frames, phase and cost over the reference, and the
+    prediction of the frames so far (its latent posterior mean and band)."""
+    if sp.n_frames == 0:
+        return (0, None, None, None, None)
+    pred = sp.predict()
+    return (sp.n_frames, int(sp.t_star), sp.phase_cost, pred.latent_mean, pred.std)
 
 
 def _same_state(a, b):
     assert a[:2] == b[:2]
-    assert (a[2] is None and b[2] is None) or torch.equal(a[2], b[2])
-    assert torch.equal(a[3], b[3]) and torch.equal(a[4], b[4])
+    for x, y in zip(a[2:], b[2:], strict=True):
+        assert (x is None and y is None) or torch.equal(x, y)
 
 
 @pytest.mark.parametrize(
@@ -275,7 +303,7 @@ def test_state_memory_is_flat_in_the_number_of_frames(small_toy):
         return sum(
             v.numel() * v.element_size()
             for v in vars(sp).values()
-            if isinstance(v, torch.Tensor) and v is not sp._ref_features
+            if isinstance(v, torch.Tensor) and v is not sp.prior.ref_features
         )
 
     sp = StreamingPredictor(m)
@@ -344,14 +372,14 @@ class _QuadraticEnv(ep.EnvironmentLikelihood):
 
 def _gauss_newton_rows(m, rows, resid, noise, env, iterations):
     """The iterated linearisation by hand, on concatenated rows and condition_latent."""
-    er, eres, enoise = m._env_rows(env, 1)
+    er, eres, enoise = _env_rows(m, env)
     for i in range(iterations):
         z_mean, chol = ep.condition_latent(
             torch.cat([rows, er], 1), torch.cat([resid, eres], 1), torch.cat([noise, enoise])
         )
         if i + 1 < iterations:
             theta_hat = m.theta_mean + z_mean @ m.theta_factor.T
-            er, eres, enoise = m._env_rows(env, 1, theta_hat)
+            er, eres, enoise = _env_rows(m, env, theta_hat)
     return z_mean, chol
 
 
@@ -370,17 +398,18 @@ def test_env_iterations_relinearise_in_stream_and_batch(small_toy):
     # stream: information form, at the stream's placements
     sp, placed, _ = _stream(m, frames, env)
     pred = sp.predict()
-    rows, resid, noise = m._position_rows(z[None], placed[None], z[:1])
+    rows, resid, noise = _rows(m, z[None], placed[None], z[:1])
     z_ref, chol_ref = _gauss_newton_rows(m, rows, resid, noise, env, 3)
-    # three linearisations, each a latent posterior over the rows (measured 2.2e-5 of it)
+    # three linearisations, each a latent posterior over the rows (measured <= 9.2e-6 of it)
     rel = 3 * _latent_rel(chol_ref, rows.shape[1] + 1)
-    _close(pred._z_mean, z_ref, rel)
-    _close(pred._chol, chol_ref, rel)
+    _close_latent(pred, m, z_ref, chol_ref, rel)
     once, _ = _gauss_newton_rows(m, rows, resid, noise, env, 1)
     # the iterations do something: the mean moves by far more than rounding
     assert float((once - z_ref).abs().max()) > 1e6 * rel * float(z_ref.abs().max())
     # batch predict: the same iterations at its own (evenly spread) placements
     batch = m.predict(frames, env)
-    rows, resid, noise = m._rows_at(z[None], batch.t_star[None])
+    # (evenly: frame k at k (t* - 1) / (T' - 1))
+    placed = m.prior.placement_indices(z.shape[0], batch.t_star[None])
+    rows, resid, noise = _rows(m, z[None], placed, z[:1])
     z_ref, chol_ref = _gauss_newton_rows(m, rows, resid, noise, env, 3)
-    _close(batch._z_mean, z_ref, 3 * _latent_rel(chol_ref, rows.shape[1] + 1))  # as above
+    _close(batch.latent_mean, z_ref, 3 * _latent_rel(chol_ref, rows.shape[1] + 1))  # as above
