@@ -20,7 +20,9 @@ The pipeline of one prediction, `predict`:
 3. eq 14 from the chosen t*'s information plus e*'s: `conditioned` (which also
    relinearises a nonlinear likelihood, ``env_iterations`` > 1);
 4. the mean rollout `FittedPrior.mean_trajectory`; the band on demand
-   (`FittedPrior.std_band`).
+   (`FittedPrior.std_band`; for a batch of 8 or more, through a table of the rollout rows'
+   products of pairs where it takes at most ``STD_PAIRS_BYTES``, 256 MB, else directly: the
+   same numbers to rounding).
 """
 
 from __future__ import annotations
@@ -58,8 +60,11 @@ _LIGHT = {
 
 # from this batch size on, the std band takes the products-of-pairs route
 _STD_PAIRS_MIN_BATCH = 8
-# the products of pairs are formed only up to this size (bytes); past it, the direct route
-_STD_PAIRS_BYTES = 256 * 2**20
+# the memory budget (bytes) of the band's products-of-pairs table (T N r (r + 1) / 2 float64,
+# formed for batches of _STD_PAIRS_MIN_BATCH or more); a larger table is never formed and
+# the band takes the direct route: the same numbers to rounding. Public: lower it (set
+# eaip_torch.engine.STD_PAIRS_BYTES) where memory is tight
+STD_PAIRS_BYTES = 256 * 2**20
 
 
 def _lerp_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -641,7 +646,7 @@ class FittedPrior:
         where the spread is 0, as at the fixed start, which its square root is not)."""
         b, r = chol.shape[0], chol.shape[-1]
         tn = self.length * self.n_dofs
-        if b < _STD_PAIRS_MIN_BATCH or tn * r * (r + 1) * 4 > _STD_PAIRS_BYTES:
+        if b < _STD_PAIRS_MIN_BATCH or tn * r * (r + 1) * 4 > STD_PAIRS_BYTES:
             # |row g_t of H F L^-T|^2 per step and DoF, as the column sums of
             # (L^-1 (H F)^T)^2: one (r, r) x (r, T N) product, then a sum over r that runs
             # along contiguous rows

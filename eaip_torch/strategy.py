@@ -18,6 +18,9 @@ Two strategies compute the same numbers (to rounding; a test holds them to 1e-10
   latent dimension of ``VIEW_RANK`` (48) on, a single prediction reads the kept factors in
   place rather than copying them.
 
+Either strategy searches a batch in chunks whose temporaries take at most ``CHUNK_ELEMENTS``
+(2**22, about 32 MB of float64) elements; the chunk size bounds memory and changes no result.
+
 A strategy belongs to one [`FittedPrior`][eaip_torch.engine.FittedPrior] (a refit builds a new prior
 with a fresh strategy, so nothing kept is ever stale). Switch keeping off with
 ``model.keep_tables = False`` (or on again with ``True``).
@@ -60,8 +63,9 @@ VIEW_RANK = 48
 
 
 # the elements (about 32 MB of float64) that the temporaries of one chunk of a batched
-# search may take: the chunk size only bounds memory, it changes no result
-_CHUNK_ELEMENTS = 2**22
+# search may take: the chunk size only bounds memory, it changes no result. Public: lower it
+# (set eaip_torch.strategy.CHUNK_ELEMENTS) where memory is tight
+CHUNK_ELEMENTS = 2**22
 
 
 def env_state(prior):
@@ -86,8 +90,8 @@ def _nbytes(entry) -> int:
 
 def _items_per_chunk(b: int, per_item: int) -> int:
     """Items of a batch of ``b`` per chunk where each takes ``per_item`` elements: all of
-    them where they fit _CHUNK_ELEMENTS, else as many as fit, at least one."""
-    return min(b, max(1, _CHUNK_ELEMENTS // per_item))
+    them where they fit CHUNK_ELEMENTS, else as many as fit, at least one."""
+    return min(b, max(1, CHUNK_ELEMENTS // per_item))
 
 
 class PerCall:
@@ -119,7 +123,7 @@ class PerCall:
         chunk at a time keeps them near 32 MB however large B is."""
         b, kk = cand.shape
         n_obs, n, r, t = observed.shape[1], observed.shape[2], prior.rank, prior.length
-        if prior.obs_space == "position" and (t - 1) * n_obs * n * r <= _CHUNK_ELEMENTS:
+        if prior.obs_space == "position" and (t - 1) * n_obs * n * r <= CHUNK_ELEMENTS:
             per_item = kk * (r * r + 4 * n_obs * n)
         else:
             per_item = kk * n_obs * n * r

@@ -766,8 +766,8 @@ def test_a_likelihood_with_no_tensors_predicts_as_per_call(eaip, small_toy):
 def test_the_band_forms_its_pairs_table_only_within_its_byte_budget(ip, monkeypatch):
     """The products-of-pairs route of std_band (batches of 8 or more) forms a table of the
     T N rows' r (r + 1) / 2 products, float64: T N r (r + 1) 4 bytes. It is formed only where
-    that fits _STD_PAIRS_BYTES (a budget of exactly that size is enough, one byte less is
-    not), and never for a batch of 7; the band is the dense one either way."""
+    that fits engine.STD_PAIRS_BYTES (a budget of exactly that size is enough, one byte less
+    is not), and never for a batch of 7; the band is the dense one either way."""
     prior = ip.prior.replace(strategy=PerCall())
     r = prior.rank
     need = ip.length * ip.n_dofs * (r * (r + 1) // 2) * 8
@@ -776,7 +776,7 @@ def test_the_band_forms_its_pairs_table_only_within_its_byte_budget(ip, monkeypa
     monkeypatch.setattr(PerCall, "std_pairs", lambda self, p: made.append(1) or real(self, p))
     g = torch.Generator().manual_seed(13)
     for budget, b, formed in ((need, 8, True), (need - 1, 8, False), (need, 7, False)):
-        monkeypatch.setattr(engine, "_STD_PAIRS_BYTES", budget)
+        monkeypatch.setattr(engine, "STD_PAIRS_BYTES", budget)
         a = torch.randn(b, r, r, dtype=torch.float64, generator=g)
         chol = torch.linalg.cholesky(a @ a.transpose(-1, -2) + torch.eye(r, dtype=torch.float64))
         made.clear()

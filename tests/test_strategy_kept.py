@@ -321,7 +321,7 @@ def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small
 def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
     ip, small_toy, monkeypatch, cls
 ):
-    """The chunk of a batched search only bounds its temporaries (strategy._CHUNK_ELEMENTS
+    """The chunk of a batched search only bounds its temporaries (strategy.CHUNK_ELEMENTS
     elements): with the budget lowered, chunk gives an int in 1 ... B (1 where no item fits,
     B where all do), the search runs in ceil(B / chunk) chunks, and the t*, mean and band
     are those of the unchunked batch (chunks of one: each item predicted alone). The test
@@ -340,7 +340,7 @@ def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
     token = ("no env",)
     seen = set()
     for budget in (1, 2**7, 2**9, 2**13, 2**16, 2**22):
-        monkeypatch.setattr(strategy, "_CHUNK_ELEMENTS", budget)
+        monkeypatch.setattr(strategy, "CHUNK_ELEMENTS", budget)
         p = prior.replace(strategy=cls())
         chunk = p.strategy.chunk(p, z, cand, token)
         assert type(chunk) is int and 1 <= chunk <= b, (budget, chunk)
