@@ -140,6 +140,24 @@ class Prediction:
     # for a Prediction built elsewhere)
     _y0: torch.Tensor | tuple | None = None
 
+    @classmethod
+    def from_prior(
+        cls, prior: FittedPrior, observed, env=None, start=None, t_star=None, robot=None
+    ) -> Prediction:
+        """What [`predict`][eaip_torch.primitives.InteractionPrimitive.predict] returns, from a
+        fitted state itself: ``model.prior``, or a copy of it that ``FittedPrior.replace`` made
+        with other hyperparameters (``noise_var``, ``phase_refine``, ``env_iterations``, ...) or
+        another prediction strategy, without a model to swap it into. The arguments are
+        ``predict``'s, checked as it checks them (``env`` is ignored by an IP's state); unlike
+        ``predict``, an e* far outside the demonstrations' range does not warn (that warning
+        is once per model)."""
+        if not isinstance(prior, FittedPrior):
+            raise TypeError(
+                f"prior must be an eaip_torch.engine.FittedPrior (a model's prior), got "
+                f"{type(prior).__name__}"
+            )
+        return _predict(prior, observed, env if prior.uses_env else None, start, t_star, robot)
+
     def _out(self, t: torch.Tensor) -> torch.Tensor:
         return t.squeeze(0) if self._squeeze else t
 
@@ -334,6 +352,53 @@ class Prediction:
         from .conditioning import within_limits
 
         return within_limits(self, lower, upper, dofs, margin, noise_var, max_iter)
+
+
+def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.Tensor:
+    """``robot`` (N - n,) or (B, N - n) in original units as (B, N - n) standardised."""
+    others = [d for d in range(prior.n_dofs) if d not in set(prior.observed_dofs)]
+    b, c = z_obs.shape[0], len(others)
+    if c == 0:
+        raise ValueError("robot: this model has no robot DoFs (every DoF is observed)")
+    q = check_finite(as_tensor(robot, "robot", dtype=z_obs.dtype), "robot")
+    if q.shape not in ((c,), (1, c), (b, c)):
+        raise ValueError(
+            f"robot must have shape ({c},) or ({b}, {c}) (the measured positions of DoFs "
+            f"{others} at the last observed frame), got shape {tuple(q.shape)}"
+        )
+    q = q.reshape(-1, c).expand(b, c)
+    return (q - prior.loc[others]) / prior.scale[others]
+
+
+def _predict(prior: FittedPrior, observed, env, start, t_star, robot) -> Prediction:
+    """`InteractionPrimitive.predict` on the fitted state ``prior`` (``env`` None for an IP):
+    the inputs checked, `engine.predict`, a non-finite posterior refused by its cause."""
+    obs, squeeze = check_observed(observed, prior.loc.dtype, prior.observed_dofs, prior.input_range)
+    z_obs = ((obs - prior.obs_loc) / prior.obs_scale).contiguous()
+    if t_star is not None:
+        t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
+    robot_z = None if robot is None else _check_robot_state(robot, prior, z_obs)
+    if start is not None:
+        # the prediction's own copy of the caller's start; plausible values are finite:
+        # one pass over them where they are (as for the frames)
+        start = as_tensor(start, "start", dtype=z_obs.dtype).clone()
+        rng = prior.input_range
+        plausible = rng is not None and rng.passes(start)
+        if not plausible:
+            check_finite(start, "start")
+        check_start(start, z_obs.shape[0], prior.n_dofs)
+        if not plausible and rng is not None:
+            rng.check("start", start)
+    z_mean, chol, mean, pe, std_key, present = engine.predict(
+        prior, z_obs, env, start, t_star, robot_z
+    )
+    check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
+    t_star, phase = pe.t_star, pe.phase
+    if squeeze:
+        mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
+    # the start is the prediction's own: its frames (z_obs is formed here) and start
+    y0 = (z_obs, start)
+    return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, std_key, present, y0)
 
 
 class _Setting:
@@ -1408,50 +1473,11 @@ class InteractionPrimitive(ResizableBuffers):
         as ``plausible_range`` and ``strict_inputs`` say (the message names the DoF).
         """
         self._require_predictable()
-        prior = self._prior  # read once: the whole prediction uses this state
-        z_obs, squeeze = self.standardise_observed(observed, prior)
-        if t_star is not None:
-            t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
-        robot_z = None if robot is None else self._check_robot_state(robot, prior, z_obs)
-        if start is not None:
-            # the prediction's own copy of the caller's start; plausible values are finite:
-            # one pass over them where they are (as for the frames)
-            start = as_tensor(start, "start", dtype=z_obs.dtype).clone()
-            rng = prior.input_range
-            plausible = rng is not None and rng.passes(start)
-            if not plausible:
-                check_finite(start, "start")
-            check_start(start, z_obs.shape[0], prior.n_dofs)
-            if not plausible and rng is not None:
-                rng.check("start", start)
-        z_mean, chol, mean, pe, std_key, present = engine.predict(
-            prior, z_obs, env if self.uses_env else None, start, t_star, robot_z
-        )
-        check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
+        # the state read once: the whole prediction uses it
+        pred = _predict(self._prior, observed, env if self.uses_env else None, start, t_star, robot)
         if self.uses_env:
             warn_env_range(self, env)  # once per model, far outside
-        t_star, phase = pe.t_star, pe.phase
-        if squeeze:
-            mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
-        # the start is the prediction's own: its frames (z_obs is formed here) and start
-        y0 = (z_obs, start)
-        return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, std_key, present, y0)
-
-    @staticmethod
-    def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.Tensor:
-        """``robot`` (N - n,) or (B, N - n) in original units as (B, N - n) standardised."""
-        others = [d for d in range(prior.n_dofs) if d not in set(prior.observed_dofs)]
-        b, c = z_obs.shape[0], len(others)
-        if c == 0:
-            raise ValueError("robot: this model has no robot DoFs (every DoF is observed)")
-        q = check_finite(as_tensor(robot, "robot", dtype=z_obs.dtype), "robot")
-        if q.shape not in ((c,), (1, c), (b, c)):
-            raise ValueError(
-                f"robot must have shape ({c},) or ({b}, {c}) (the measured positions of DoFs "
-                f"{others} at the last observed frame), got shape {tuple(q.shape)}"
-            )
-        q = q.reshape(-1, c).expand(b, c)
-        return (q - prior.loc[others]) / prior.scale[others]
+        return pred
 
     # --- the earlier private layout, delegated to the engine (tests and scripts written
     # against it keep working; new code reads ``model.prior`` and :mod:`eaip_torch.evidence`)

@@ -450,22 +450,19 @@ def _env2(small_toy):
     return torch.cat([e, e.square() / 100], 1)
 
 
-def _prediction(prior, z, env=None):
-    """engine.predict wrapped as the model wraps it (the band on demand)."""
-    from eaip_torch.primitives import Prediction
-
-    z_mean, chol, mean, pe, key, now = engine.predict(prior, z, env)
-    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key, now)
+def _prediction(prior, obs, env=None):
+    """The prediction of the fitted state ``prior`` from frames ``obs`` (B, T', n) in original
+    units: the model's predict on that state."""
+    return ep.Prediction.from_prior(prior, obs, env)
 
 
 def test_relinearising_a_linear_likelihood_of_two_components_changes_nothing(eaip2, small_toy):
     """For a linear h the e* rows relinearised at the posterior mean are the rows at the
     prior mean: env_iterations = 3 gives env_iterations = 1's prediction (k = 2)."""
     obs, _ = small_toy.observe(25)
-    z, _ = eaip2.standardise_observed(obs)
     env = _env2(small_toy)
-    once = _prediction(eaip2.prior, z, env)
-    thrice = _prediction(eaip2.prior.replace(env_iterations=3), z, env)
+    once = _prediction(eaip2.prior, obs, env)
+    thrice = _prediction(eaip2.prior.replace(env_iterations=3), obs, env)
     assert torch.equal(once.t_star, thrice.t_star)
     scale = float(once.mean.abs().max())
     # the same rows, formed at another point (measured <= 5e-16 of the largest value,
@@ -480,19 +477,18 @@ def test_a_relinearised_prediction_s_band_is_its_own_posterior_s(eaip2, small_to
     prediction of the strategy that keeps tables is the one of its own (relinearised)
     factor, as the per-call strategy gives it, not the kept band of the prior-mean rows."""
     obs, _ = small_toy.observe(25)
-    z, _ = eaip2.standardise_observed(obs)
     env = _env2(small_toy)
     bent = _Bent(eaip2.env_likelihood)
     for iters in (2, 3):
         kept = eaip2.prior.replace(env_likelihood=bent, env_iterations=iters)
         assert isinstance(kept.strategy, KeptTables)
         per_call = kept.replace(strategy=PerCall())
-        a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
+        a, b = _prediction(kept, obs, env), _prediction(per_call, obs, env)
         assert torch.equal(a.t_star, b.t_star)
         # the kept and per-call maths: measured <= 3.5e-15 relative
         torch.testing.assert_close(a.std, b.std, rtol=_pred_tol(b, 25), atol=0)
         one = kept.replace(env_iterations=1)
-        assert float((_prediction(one, z, env).std - b.std).abs().max()) > 1e-6
+        assert float((_prediction(one, obs, env).std - b.std).abs().max()) > 1e-6
 
 
 def test_a_kept_prediction_s_band_is_kept(ip, eaip, small_toy):
@@ -538,14 +534,13 @@ def test_the_kept_env_rows_follow_in_place_edits_and_new_views(eaip2, small_toy)
     of the same memory (same data pointer and version, new values): each prediction equals
     the per-call one of the likelihood as it is then."""
     obs, _ = small_toy.observe(25)
-    z, _ = eaip2.standardise_observed(obs)
     env = _env2(small_toy)
     bent = _Bent(eaip2.env_likelihood)
     kept = eaip2.prior.replace(env_likelihood=bent)
     per_call = kept.replace(strategy=PerCall())
 
     def check():
-        a, b = _prediction(kept, z, env), _prediction(per_call, z, env)
+        a, b = _prediction(kept, obs, env), _prediction(per_call, obs, env)
         scale = float(b.mean.abs().max())
         # the kept and per-call maths: measured <= 1.1e-15 of the largest value
         torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=_pred_tol(b, 25) * scale)
@@ -603,7 +598,7 @@ def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip
     bare = engine.build_prior(**{**prior.build_arguments(), "strategy": None})
     moved = bare.replace(noise_var=2e-3)
     assert type(moved.strategy) is PerCall
-    a, b = _prediction(moved, z), _prediction(light.replace(strategy=PerCall()), z)
+    a, b = _prediction(moved, obs), _prediction(light.replace(strategy=PerCall()), obs)
     torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=0)
 
 
@@ -623,8 +618,7 @@ def test_reg_scale_rescales_the_shrinkage_columns_to_another_cov_reg(small_toy):
     scale = float(want.abs().max())
     torch.testing.assert_close(moved.theta_factor, want, rtol=0, atol=tol(F64, size=2) * scale)
     obs, _ = small_toy.observe(25)
-    z, _ = b.standardise_observed(obs)
-    got, ref = _prediction(moved, z), _prediction(b.prior, z)
+    got, ref = _prediction(moved, obs), _prediction(b.prior, obs)
     assert torch.equal(got.t_star, ref.t_star)
     atol = _pred_tol(ref, 25) * float(ref.mean.abs().max())  # (measured 0)
     torch.testing.assert_close(got.mean, ref.mean, rtol=0, atol=atol)
@@ -671,13 +665,12 @@ def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monk
     env5 = small_toy.test_env.repeat(2, 1)[:5]
     for model, b, strategy in itertools.product((ip, eaip), (4, 5), (KeptTables(), PerCall())):
         e = env5[:b] if model is eaip else None
-        z, _ = model.standardise_observed(obs5[:b])
         prior = model.prior.replace(phase_refine=refine, strategy=strategy)
-        whole = _prediction(prior, z, e)
+        whole = _prediction(prior, obs5[:b], e)
         with monkeypatch.context() as mp:
             for cls in (PerCall, KeptTables):
                 mp.setattr(cls, "chunk", lambda self, *a: 2)
-            parts = _prediction(prior.replace(strategy=strategy), z, e)
+            parts = _prediction(prior.replace(strategy=strategy), obs5[:b], e)
         assert torch.equal(parts.t_star, whole.t_star)
         scale = float(whole.mean.abs().max())
         # the same per-item maths in smaller batches (measured <= 1.5e-15 of the largest

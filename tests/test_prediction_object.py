@@ -433,3 +433,20 @@ def test_precision_condition_is_bounded_by_the_frames_and_grows_where_a_via_poin
     # the pinned row's weight is its prior variance over 1e-12 (measured 1.4e11 x the frames'
     # condition); 1e6 leaves five orders of margin
     assert float(pinned.precision_condition) > 1e6 * float(one.precision_condition)
+
+
+def test_a_prediction_from_the_fitted_state_is_the_model_s(ip, obs, small_toy):
+    """Prediction.from_prior(model.prior, ...) is model.predict(...), bit for bit (one
+    function behind both), single and batched; a state that replace() made predicts with its
+    own hyperparameters; anything but a fitted state is refused by name."""
+    for x in (obs[0], obs):
+        a, b = ep.Prediction.from_prior(ip.prior, x), ip.predict(x)
+        assert torch.equal(a.mean, b.mean) and torch.equal(a.std, b.std)
+        assert torch.equal(a.t_star, b.t_star) and a.mean.shape == b.mean.shape
+    noisier = ip.prior.replace(noise_var=4 * ip.prior.noise_var)
+    wide = ep.Prediction.from_prior(noisier, obs[0])
+    assert bool((wide.std > ip.predict(obs[0]).std).all())
+    with pytest.raises(TypeError, match=r"prior must be an eaip_torch\.engine\.FittedPrior.*got"):
+        ep.Prediction.from_prior(ip, obs[0])
+    with pytest.raises(ValueError, match=r"observed must have shape"):
+        ep.Prediction.from_prior(ip.prior, torch.cat([obs[0], obs[0]], -1))

@@ -12,7 +12,7 @@ import torch
 from conftest import module_scope, tol
 
 import eaip_torch as ep
-from eaip_torch import engine, strategy
+from eaip_torch import strategy
 from eaip_torch.primitives import Prediction
 from eaip_torch.strategy import VIEW_RANK, KeptTables, PerCall
 
@@ -45,10 +45,10 @@ def eaip2(small_toy):
     return m.fit(small_toy.train, env, lengths=small_toy.train_lengths)
 
 
-def _prediction(prior, z, env=None):
-    """engine.predict wrapped as the model wraps it (the band on demand)."""
-    z_mean, chol, mean, pe, key, now = engine.predict(prior, z, env)
-    return Prediction(mean, pe.phase, pe.t_star, prior, z_mean, chol, False, key, now)
+def _prediction(prior, obs, env=None):
+    """The prediction of the fitted state ``prior`` from frames ``obs`` (B, T', n) in original
+    units: the model's predict on that state."""
+    return Prediction.from_prior(prior, obs, env)
 
 
 def _same(a, b, tol):
@@ -80,12 +80,12 @@ def test_kept_single_prediction_at_unit_noise_float_and_tensor_equals_per_call(i
         assert isinstance(kept.strategy, KeptTables)
         per_call = kept.replace(strategy=PerCall())
         for i in range(z.shape[0]):
-            a, b = _prediction(kept, z[i : i + 1]), _prediction(per_call, z[i : i + 1])
+            a, b = _prediction(kept, obs[i : i + 1]), _prediction(per_call, obs[i : i + 1])
             # the same products in both strategies here: measured 0
             _same(a, b, _pred_tol(b, 25))
         # the batch search (its log det R term), kept maps: measured 1.3e-16 relative
-        b = _prediction(per_call, z)
-        _same(_prediction(kept, z), b, _pred_tol(b, 25))
+        b = _prediction(per_call, obs)
+        _same(_prediction(kept, obs), b, _pred_tol(b, 25))
 
 
 @pytest.mark.parametrize("refine", [0.25, 0.0])
@@ -95,34 +95,33 @@ def test_a_batch_whose_maps_do_not_fit_takes_the_per_value_path_and_equals_per_c
     """A budget too small for the batch maps: batches of 2 and 3 items with their own t*
     (one candidate each, or several) are searched per distinct value, as PerCall does."""
     obs, _ = small_toy.observe(40)
-    z, _ = ip.standardise_observed(obs)
     base = ip.prior.replace(phase_refine=refine)
     kept = base.replace(strategy=KeptTables(max_bytes=40000))
     r, n, m = kept.rank, 2, 40 * 2
     assert (m + n + 2) * (r + 1 + n) * 8 > 40000 // 8  # the maps are not kept
     per_call = base.replace(strategy=PerCall())
     for b in (2, 3):
-        want = _prediction(per_call, z[:b])
+        want = _prediction(per_call, obs[:b])
         assert len(set(want.t_star.tolist())) == b  # the items' t* differ
         # the same products in both strategies here: measured 0
-        _same(_prediction(kept, z[:b]), want, _pred_tol(want, 40))
+        _same(_prediction(kept, obs[:b]), want, _pred_tol(want, 40))
 
 
 def test_a_candidate_set_is_kept_exactly_when_it_fits_a_128th_of_the_budget(ip, small_toy):
     """candidate_set's documented border: a set of S bytes is kept under max_bytes = 128 S
     and not under 128 S - 1; the predictions are the per-call ones either way."""
     obs, _ = small_toy.observe(25)
-    z, _ = ip.standardise_observed(obs[:1])
+    obs = obs[:1]
     per_call = ip.prior.replace(strategy=PerCall())
-    want = _prediction(per_call, z)
+    want = _prediction(per_call, obs)
     probe = ip.prior.replace(strategy=KeptTables())
-    _prediction(probe, z)
+    _prediction(probe, obs)
     sets = [v for k, v in probe.strategy.tables.items() if k[0] == "set"]
     assert len(sets) == 1
     size = _nbytes(sets[0])
     for budget, kept_set in ((128 * size, True), (128 * size - 1, False)):
         prior = ip.prior.replace(strategy=KeptTables(max_bytes=budget))
-        got = _prediction(prior, z)
+        got = _prediction(prior, obs)
         assert any(k[0] == "set" for k in prior.strategy.tables) is kept_set, budget
         # kept and per-call maths: measured 1.3e-16 relative
         _same(got, want, _pred_tol(want, 25))
@@ -162,13 +161,12 @@ def test_relinearising_a_linear_likelihood_kept_and_per_call_change_nothing(eaip
     chosen_lam (kept grams / noise, or per call) and the prediction is the one of
     env_iterations = 1, for both strategies."""
     obs, _ = small_toy.observe(25)
-    z, _ = eaip.standardise_observed(obs)
     env = small_toy.test_env
-    once = _prediction(eaip.prior.replace(strategy=PerCall()), z, env)
+    once = _prediction(eaip.prior.replace(strategy=PerCall()), obs, env)
     for strat in (KeptTables(), PerCall()):
         twice = eaip.prior.replace(env_iterations=2, strategy=strat)
         for sl in (slice(0, 1), slice(None)):
-            got = _prediction(twice, z[sl], env[sl])
+            got = _prediction(twice, obs[sl], env[sl])
             assert torch.equal(got.t_star, once.t_star[sl])
             scale = float(once.mean.abs().max())
             # relinearised at the posterior mean: measured <= 1.1e-15 of the largest value
@@ -188,7 +186,6 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
     m.fit(data.train, data.train_env, lengths=data.train_lengths)
     assert m.prior.rank >= VIEW_RANK
     obs, _ = data.observe(30)
-    z, _ = m.standardise_observed(obs)
     env = data.test_env
     kept = m.prior.replace(strategy=KeptTables(max_bytes=max_bytes))
     per_call = kept.replace(strategy=PerCall())
@@ -205,10 +202,10 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
 
             strat._block_rows = dropping
         for i in (0, 1):
-            want = _prediction(per_call, z[i : i + 1], env[i : i + 1])
+            want = _prediction(per_call, obs[i : i + 1], env[i : i + 1])
             for _ in range(2):  # cold, then warm
                 # kept and per-call maths: measured <= 9.2e-16 relative
-                got = _prediction(kept, z[i : i + 1], env[i : i + 1])
+                got = _prediction(kept, obs[i : i + 1], env[i : i + 1])
                 _same(got, want, _pred_tol(want, 30))
     assert drop or any(k[0] == "chol" for k in strat.tables)
 
@@ -274,7 +271,7 @@ def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_
     obs, _ = small_toy.observe(25)
     z, _ = ip.standardise_observed(obs)
     kept = ip.prior.replace(strategy=KeptTables())
-    t = _prediction(kept, z).t_star.reshape(-1)
+    t = _prediction(kept, obs).t_star.reshape(-1)
     # the factors of C = I + Lambda of the frames placed for each t*, by condition_latent on
     # their rows
     rows, resid, noise = kept.position_rows(z, kept.placement_indices(25, t), z[:, 0])
@@ -308,7 +305,7 @@ def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small
     z, _ = eaip2.standardise_observed(obs)
     # the band of the rollout from the start, which the strategy keeps (the continuation's
     # terms are added by the Prediction)
-    per_call = _prediction(eaip2.prior.replace(strategy=PerCall(), from_present=False), z, env)
+    per_call = _prediction(eaip2.prior.replace(strategy=PerCall(), from_present=False), obs, env)
     kept = eaip2.prior.replace(strategy=KeptTables())
     # the token the strategy keeps the e* rows' whitened form under (the same for every e*)
     token = kept.strategy.env_information(kept, kept.check_env(env, z.shape[0]))[1]
@@ -331,11 +328,11 @@ def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
     every t* ((T - 1) T' n r = 65450 here: the branch whose items take less) but not the
     whole batch."""
     obs, _ = small_toy.observe(25)
+    obs = torch.cat([obs, obs[:2]])
     z, _ = ip.standardise_observed(obs)
-    z = torch.cat([z, z[:2]])
     b = z.shape[0]
     prior = ip.prior.replace(strategy=cls())
-    whole = _prediction(prior, z)
+    whole = _prediction(prior, obs)
     cand = prior.candidates(prior.dtw(z).t_star.to(z.dtype))
     token = ("no env",)
     seen = set()
@@ -359,7 +356,7 @@ def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
             return real(prior_, observed, *args)
 
         p.strategy.candidate_information = counting
-        got = _prediction(p, z)
+        got = _prediction(p, obs)
         assert calls == [min(chunk, b - i) for i in range(0, b, chunk)], (chunk, calls)
         # the same per-item maths in smaller batches (or alone): measured <= 1.9e-15 relative
         _same(got, whole, _pred_tol(whole, 25))
@@ -375,7 +372,6 @@ def test_a_batch_at_the_maps_budget_border_keeps_the_maps_exactly_when_they_fit(
     _layout counts them, and the batch prediction is the per-call one in both (at 0:
     TypeError before the fix of the border)."""
     obs, _ = small_toy.observe(25)
-    z, _ = ip.standardise_observed(obs)
     r, n, m = ip.prior.rank, 2, 25 * 2
     row = (m + n + 2) * (r + 1 + n) * 8
     kept = ip.prior.replace(strategy=KeptTables(max_bytes=8 * (row + extra)))
@@ -383,8 +379,8 @@ def test_a_batch_at_the_maps_budget_border_keeps_the_maps_exactly_when_they_fit(
     got_maps = []
     real = strat.batch_maps
     strat.batch_maps = lambda *a: got_maps.append(real(*a)) or got_maps[-1]
-    want = _prediction(ip.prior.replace(strategy=PerCall()), z)
-    got = _prediction(kept, z)
+    want = _prediction(ip.prior.replace(strategy=PerCall()), obs)
+    got = _prediction(kept, obs)
     # the maps in one row a block: 8 blocks fit the budget, the batch's values are more
     assert bool(got_maps) is bool(extra) and all(x is not None for x in got_maps)
     # the same products in both strategies here: measured 0 (extra = 0), 1.3e-16 relative (1)
@@ -399,9 +395,9 @@ def test_a_batch_search_over_one_or_two_candidates_equals_per_call(ip, small_toy
     obs, _ = small_toy.observe(25)
     z, _ = ip.standardise_observed(obs)
     base = ip.prior.replace(phase_candidates=n_cand)
-    want = _prediction(base.replace(strategy=PerCall()), z)
+    want = _prediction(base.replace(strategy=PerCall()), obs)
     kept = base.replace(strategy=KeptTables())
-    got = _prediction(kept, z)
+    got = _prediction(kept, obs)
     assert any(k[0] == "maps" for k in kept.strategy.tables)  # the batch search's path
     if n_cand == 2:
         cand = base.candidates(base.dtw(z).t_star.to(z.dtype))
