@@ -1479,28 +1479,6 @@ class InteractionPrimitive(ResizableBuffers):
             warn_env_range(self, env)  # once per model, far outside
         return pred
 
-    # --- the earlier private layout, delegated to the engine (tests and scripts written
-    # against it keep working; new code reads ``model.prior`` and :mod:`eaip_torch.evidence`)
-    @property
-    def _theta_scale(self) -> torch.Tensor:
-        return self.prior.theta_scale
-
-    @property
-    def _theta_shift(self) -> torch.Tensor:
-        return self.prior.theta_shift
-
-    def _rows_at(self, observed: torch.Tensor, t_star: torch.Tensor):
-        """(rows, residual, noise (m,)) of standardised frames (B, T', n) placed for t* (B,)."""
-        p = self.prior
-        if p.obs_space == "forcing":
-            return p.forcing_rows(observed, t_star)
-        idx = p.placement_indices(observed.shape[-2], t_star)
-        return self._position_rows(observed, idx, observed[..., 0, :])
-
-    def _position_rows(self, observed: torch.Tensor, idx: torch.Tensor, y0: torch.Tensor):
-        rows, resid, noise = self.prior.position_rows(observed, idx, y0)
-        return rows, resid, noise.expand(rows.shape[-2])
-
     # --- saving -----------------------------------------------------------------------------
     def save(self, path) -> None:
         """Write the state_dict and the constructor config to ``path``, atomically."""
@@ -1750,11 +1728,6 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
     def _linearize(self, at: torch.Tensor):
         """h(at) and its Jacobian from the likelihood, shapes checked (the fitted state's)."""
         return self.prior.linearize(at)
-
-    def _env_rows(self, env, batch: int, theta0: torch.Tensor | None = None):
-        """(rows (B, k, r), residual (B, k), noise (k,)) of e* in original units."""
-        p = self.prior
-        return p.env_rows(p.check_env(env, batch), theta0)
 
     def _prior_kwargs(self, fitted: dict, env_part) -> dict:
         kw = super()._prior_kwargs(fitted, env_part)

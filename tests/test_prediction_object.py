@@ -1,5 +1,5 @@
 """The Prediction object (``sample``, ``std``'s batch handling, ``within_limits``) and the
-model's ``prepare``, ``predict(start=...)`` and ``_rows_at``, each against a reference that
+model's ``prepare``, ``predict(start=...)`` and the frames' rows, each against a reference that
 does not share the code under test: the DMP rollout of the posterior (its mean, and its
 covariance pushed through the rollout's Jacobian), the unprepared model, and a dense solve
 of the latent posterior from the rows."""
