@@ -140,6 +140,24 @@ class Prediction:
     # for a Prediction built elsewhere)
     _y0: torch.Tensor | tuple | None = None
 
+    @classmethod
+    def from_prior(
+        cls, prior: FittedPrior, observed, env=None, start=None, t_star=None, robot=None
+    ) -> Prediction:
+        """What [`predict`][eaip_torch.primitives.InteractionPrimitive.predict] returns, from a
+        fitted state itself: ``model.prior``, or a copy of it that ``FittedPrior.replace`` made
+        with other hyperparameters (``noise_var``, ``phase_refine``, ``env_iterations``, ...) or
+        another prediction strategy, without a model to swap it into. The arguments are
+        ``predict``'s, checked as it checks them (``env`` is ignored by an IP's state); unlike
+        ``predict``, an e* far outside the demonstrations' range does not warn (that warning
+        is once per model)."""
+        if not isinstance(prior, FittedPrior):
+            raise TypeError(
+                f"prior must be an eaip_torch.engine.FittedPrior (a model's prior), got "
+                f"{type(prior).__name__}"
+            )
+        return _predict(prior, observed, env if prior.uses_env else None, start, t_star, robot)
+
     def _out(self, t: torch.Tensor) -> torch.Tensor:
         return t.squeeze(0) if self._squeeze else t
 
@@ -334,6 +352,53 @@ class Prediction:
         from .conditioning import within_limits
 
         return within_limits(self, lower, upper, dofs, margin, noise_var, max_iter)
+
+
+def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.Tensor:
+    """``robot`` (N - n,) or (B, N - n) in original units as (B, N - n) standardised."""
+    others = [d for d in range(prior.n_dofs) if d not in set(prior.observed_dofs)]
+    b, c = z_obs.shape[0], len(others)
+    if c == 0:
+        raise ValueError("robot: this model has no robot DoFs (every DoF is observed)")
+    q = check_finite(as_tensor(robot, "robot", dtype=z_obs.dtype), "robot")
+    if q.shape not in ((c,), (1, c), (b, c)):
+        raise ValueError(
+            f"robot must have shape ({c},) or ({b}, {c}) (the measured positions of DoFs "
+            f"{others} at the last observed frame), got shape {tuple(q.shape)}"
+        )
+    q = q.reshape(-1, c).expand(b, c)
+    return (q - prior.loc[others]) / prior.scale[others]
+
+
+def _predict(prior: FittedPrior, observed, env, start, t_star, robot) -> Prediction:
+    """`InteractionPrimitive.predict` on the fitted state ``prior`` (``env`` None for an IP):
+    the inputs checked, `engine.predict`, a non-finite posterior refused by its cause."""
+    obs, squeeze = check_observed(observed, prior.loc.dtype, prior.observed_dofs, prior.input_range)
+    z_obs = ((obs - prior.obs_loc) / prior.obs_scale).contiguous()
+    if t_star is not None:
+        t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
+    robot_z = None if robot is None else _check_robot_state(robot, prior, z_obs)
+    if start is not None:
+        # the prediction's own copy of the caller's start; plausible values are finite:
+        # one pass over them where they are (as for the frames)
+        start = as_tensor(start, "start", dtype=z_obs.dtype).clone()
+        rng = prior.input_range
+        plausible = rng is not None and rng.passes(start)
+        if not plausible:
+            check_finite(start, "start")
+        check_start(start, z_obs.shape[0], prior.n_dofs)
+        if not plausible and rng is not None:
+            rng.check("start", start)
+    z_mean, chol, mean, pe, std_key, present = engine.predict(
+        prior, z_obs, env, start, t_star, robot_z
+    )
+    check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
+    t_star, phase = pe.t_star, pe.phase
+    if squeeze:
+        mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
+    # the start is the prediction's own: its frames (z_obs is formed here) and start
+    y0 = (z_obs, start)
+    return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, std_key, present, y0)
 
 
 class _Setting:
@@ -1408,72 +1473,11 @@ class InteractionPrimitive(ResizableBuffers):
         as ``plausible_range`` and ``strict_inputs`` say (the message names the DoF).
         """
         self._require_predictable()
-        prior = self._prior  # read once: the whole prediction uses this state
-        z_obs, squeeze = self.standardise_observed(observed, prior)
-        if t_star is not None:
-            t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
-        robot_z = None if robot is None else self._check_robot_state(robot, prior, z_obs)
-        if start is not None:
-            # the prediction's own copy of the caller's start; plausible values are finite:
-            # one pass over them where they are (as for the frames)
-            start = as_tensor(start, "start", dtype=z_obs.dtype).clone()
-            rng = prior.input_range
-            plausible = rng is not None and rng.passes(start)
-            if not plausible:
-                check_finite(start, "start")
-            check_start(start, z_obs.shape[0], prior.n_dofs)
-            if not plausible and rng is not None:
-                rng.check("start", start)
-        z_mean, chol, mean, pe, std_key, present = engine.predict(
-            prior, z_obs, env if self.uses_env else None, start, t_star, robot_z
-        )
-        check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
+        # the state read once: the whole prediction uses it
+        pred = _predict(self._prior, observed, env if self.uses_env else None, start, t_star, robot)
         if self.uses_env:
             warn_env_range(self, env)  # once per model, far outside
-        t_star, phase = pe.t_star, pe.phase
-        if squeeze:
-            mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
-        # the start is the prediction's own: its frames (z_obs is formed here) and start
-        y0 = (z_obs, start)
-        return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, std_key, present, y0)
-
-    @staticmethod
-    def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.Tensor:
-        """``robot`` (N - n,) or (B, N - n) in original units as (B, N - n) standardised."""
-        others = [d for d in range(prior.n_dofs) if d not in set(prior.observed_dofs)]
-        b, c = z_obs.shape[0], len(others)
-        if c == 0:
-            raise ValueError("robot: this model has no robot DoFs (every DoF is observed)")
-        q = check_finite(as_tensor(robot, "robot", dtype=z_obs.dtype), "robot")
-        if q.shape not in ((c,), (1, c), (b, c)):
-            raise ValueError(
-                f"robot must have shape ({c},) or ({b}, {c}) (the measured positions of DoFs "
-                f"{others} at the last observed frame), got shape {tuple(q.shape)}"
-            )
-        q = q.reshape(-1, c).expand(b, c)
-        return (q - prior.loc[others]) / prior.scale[others]
-
-    # --- the earlier private layout, delegated to the engine (tests and scripts written
-    # against it keep working; new code reads ``model.prior`` and :mod:`eaip_torch.evidence`)
-    @property
-    def _theta_scale(self) -> torch.Tensor:
-        return self.prior.theta_scale
-
-    @property
-    def _theta_shift(self) -> torch.Tensor:
-        return self.prior.theta_shift
-
-    def _rows_at(self, observed: torch.Tensor, t_star: torch.Tensor):
-        """(rows, residual, noise (m,)) of standardised frames (B, T', n) placed for t* (B,)."""
-        p = self.prior
-        if p.obs_space == "forcing":
-            return p.forcing_rows(observed, t_star)
-        idx = p.placement_indices(observed.shape[-2], t_star)
-        return self._position_rows(observed, idx, observed[..., 0, :])
-
-    def _position_rows(self, observed: torch.Tensor, idx: torch.Tensor, y0: torch.Tensor):
-        rows, resid, noise = self.prior.position_rows(observed, idx, y0)
-        return rows, resid, noise.expand(rows.shape[-2])
+        return pred
 
     # --- saving -----------------------------------------------------------------------------
     def save(self, path) -> None:
@@ -1636,6 +1640,46 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         fold = copy.deepcopy(self.env_likelihood).fit(theta[keep], ez[keep])
         return {**env_part, "likelihood": fold}
 
+    def fold_likelihood(self, keep) -> EnvironmentLikelihood:
+        """The environment likelihood with which a cross-validation fold of the fit (the
+        held-out objective behind ``noise_var`` / ``env_noise_var`` = "auto", see
+        [`eaip_torch.noise`][eaip_torch.noise]) conditions the demonstrations it holds out on
+        their e: the default linear regression refitted, on a copy, on the demonstrations
+        ``keep`` alone (in the fit's standardised units of e), so that no fold's e* term has
+        seen the demonstrations it is scored on; any other likelihood as fitted on all of them
+        (a training per fold would cost too much). The model's own likelihood is unchanged.
+
+        ``keep``: a (S,) bool mask over the fitted demonstrations or a sequence of distinct
+        indices 0 ... S-1, at least 2 of them."""
+        self._require_predictable()
+        s = int(self.demo_theta.shape[0])
+        want = f"a bool mask of shape ({s},) or distinct indices 0 ... {s - 1}"
+        try:
+            k = keep if torch.is_tensor(keep) else torch.as_tensor(keep)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(f"keep must be {want}, got {type(keep).__name__}") from None
+        if k.dtype == torch.bool:
+            if tuple(k.shape) != (s,):
+                raise ValueError(f"keep must be {want}, got a mask of shape {tuple(k.shape)}")
+            k = torch.nonzero(k).reshape(-1)
+        elif k.is_floating_point() or k.is_complex():
+            raise TypeError(f"keep must be {want}, got a {k.dtype} tensor")
+        elif k.dim() != 1 or (k.numel() and (int(k.min()) < 0 or int(k.max()) >= s)):
+            raise ValueError(f"keep must be {want}, got {k.tolist()}")
+        elif k.unique().numel() != k.numel():
+            raise ValueError(f"keep must be {want}, got repeated indices {k.tolist()}")
+        if k.numel() < 2:
+            raise ValueError(
+                f"keep must keep at least 2 of the {s} demonstrations, got {k.numel()}"
+            )
+        part = {
+            "env_loc": self.env_loc,
+            "env_scale": self.env_scale,
+            "demo_env": self.demo_env,
+            "likelihood": self.env_likelihood,
+        }
+        return self._fold_env(part, self.demo_theta, k)["likelihood"]
+
     def _require_predictable(self) -> None:
         super()._require_predictable()
         # a likelihood assigned after the fit and not fitted yet (fit fits a copy of it)
@@ -1684,11 +1728,6 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
     def _linearize(self, at: torch.Tensor):
         """h(at) and its Jacobian from the likelihood, shapes checked (the fitted state's)."""
         return self.prior.linearize(at)
-
-    def _env_rows(self, env, batch: int, theta0: torch.Tensor | None = None):
-        """(rows (B, k, r), residual (B, k), noise (k,)) of e* in original units."""
-        p = self.prior
-        return p.env_rows(p.check_env(env, batch), theta0)
 
     def _prior_kwargs(self, fitted: dict, env_part) -> dict:
         kw = super()._prior_kwargs(fitted, env_part)

@@ -14,7 +14,12 @@ Two strategies compute the same numbers (to rounding; a test holds them to 1e-10
   varying t* of a control loop finds them. A table is kept only if it fits the strategy's
   byte budget (``max_bytes``, 256 MB by default) -- its size is known before it is made; one
   that does not fit is never made, and that quantity is formed per call instead. At most
-  ``max_lengths`` observed lengths are kept; the least recently used go first.
+  ``max_lengths`` observed lengths are kept; the least recently used go first. From a
+  latent dimension of ``VIEW_RANK`` (48) on, a single prediction reads the kept factors in
+  place rather than copying them.
+
+Either strategy searches a batch in chunks whose temporaries take at most ``CHUNK_ELEMENTS``
+(2**22, about 32 MB of float64) elements; the chunk size bounds memory and changes no result.
 
 A strategy belongs to one [`FittedPrior`][eaip_torch.engine.FittedPrior] (a refit builds a new prior
 with a fresh strategy, so nothing kept is ever stale). Switch keeping off with
@@ -51,13 +56,16 @@ def keeping():
         yield
 
 
-# from this latent dimension on, a single prediction reads the kept factors in place
-_VIEW_RANK = 48
+# from this latent dimension r on, a single prediction's search reads each kept factor in
+# place (a view of its table) instead of gathering the candidates' factors into a new tensor:
+# the same numbers, less copying where the factors are large
+VIEW_RANK = 48
 
 
 # the elements (about 32 MB of float64) that the temporaries of one chunk of a batched
-# search may take: the chunk size only bounds memory, it changes no result
-_CHUNK_ELEMENTS = 2**22
+# search may take: the chunk size only bounds memory, it changes no result. Public: lower it
+# (set eaip_torch.strategy.CHUNK_ELEMENTS) where memory is tight
+CHUNK_ELEMENTS = 2**22
 
 
 def env_state(prior):
@@ -82,8 +90,8 @@ def _nbytes(entry) -> int:
 
 def _items_per_chunk(b: int, per_item: int) -> int:
     """Items of a batch of ``b`` per chunk where each takes ``per_item`` elements: all of
-    them where they fit _CHUNK_ELEMENTS, else as many as fit, at least one."""
-    return min(b, max(1, _CHUNK_ELEMENTS // per_item))
+    them where they fit CHUNK_ELEMENTS, else as many as fit, at least one."""
+    return min(b, max(1, CHUNK_ELEMENTS // per_item))
 
 
 class PerCall:
@@ -115,7 +123,7 @@ class PerCall:
         chunk at a time keeps them near 32 MB however large B is."""
         b, kk = cand.shape
         n_obs, n, r, t = observed.shape[1], observed.shape[2], prior.rank, prior.length
-        if prior.obs_space == "position" and (t - 1) * n_obs * n * r <= _CHUNK_ELEMENTS:
+        if prior.obs_space == "position" and (t - 1) * n_obs * n * r <= CHUNK_ELEMENTS:
             per_item = kk * (r * r + 4 * n_obs * n)
         else:
             per_item = kk * n_obs * n * r
@@ -579,7 +587,7 @@ class KeptTables(PerCall):
             if out is not None:
                 return out
         e_lam = None if env_info is None else env_info.lam[0]
-        if b == 1 and kk > 1 and prior.rank < _VIEW_RANK:
+        if b == 1 and kk > 1 and prior.rank < VIEW_RANK:
             # a single prediction: its candidates' rows and factors in one kept entry
             got = self.candidate_set(prior, n_obs, cand, e_lam, token)
             if got is not None:
@@ -596,7 +604,7 @@ class KeptTables(PerCall):
         if kk == 1:
             return None, info, None
         total = info + (None if env_info is None else env_info.expand_candidates())
-        if b == 1 and prior.rank >= _VIEW_RANK:
+        if b == 1 and prior.rank >= VIEW_RANK:
             # large factors: read each kept one in place (copying 26 of them out would cost
             # more than the solves)
             views = self._chol_views(prior, n_obs, cand[0].long().tolist(), e_lam, token)
