@@ -85,11 +85,22 @@ def _latent_precision_cholesky(lam: torch.Tensor, base: torch.Tensor | None = No
     """Cholesky factor of the posterior precision C = base + Lambda, symmetrised: ``base`` I by
     default (C >= I, so always PD), or a prediction's own precision that a further term adds
     to (`Prediction.condition_on`), where a C that is not PD in floating point raises
-    ``torch.linalg.LinAlgError``."""
+    ``torch.linalg.LinAlgError``. A Lambda that is not finite raises a ValueError that says
+    so."""
     if base is None:
         base = torch.eye(lam.shape[-1], dtype=lam.dtype, device=lam.device)
     prec = base + lam
-    return torch.linalg.cholesky(0.5 * (prec + prec.transpose(-1, -2)))
+    try:
+        return torch.linalg.cholesky(0.5 * (prec + prec.transpose(-1, -2)))
+    except torch.linalg.LinAlgError:
+        if bool(torch.isfinite(lam).all()):
+            raise  # a base that a further term makes not PD (see above)
+        raise ValueError(
+            "the information conditioned on holds NaN or inf, so the posterior precision has "
+            "no Cholesky factor: a likelihood or a buffer of the fitted state was edited after "
+            "the fit to a non-finite value (fit or load the model again), or a term passed to "
+            "condition_on is not finite"
+        ) from None
 
 
 @dataclass(frozen=True)

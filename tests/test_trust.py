@@ -732,6 +732,20 @@ def test_a_broken_state_is_not_blamed_on_the_observation(small_toy):
             m.predict(obs, env=d.test_env[0])
 
 
+def test_a_likelihood_weight_broken_after_the_fit_is_named_not_a_linalg_error(small_toy):
+    """A likelihood whose weight is edited to NaN after the fit makes e*'s rows, and so the
+    posterior precision, NaN: predict says that the information is not finite and what to
+    do, kept or per call, never torch's bare LinAlgError."""
+    d = small_toy
+    m = ep.EnvironmentAdaptiveIP([0]).fit(d.train, d.train_env)
+    with torch.no_grad():
+        m.env_likelihood.weight.fill_(math.nan)
+    for keep in (True, False):
+        m.keep_tables = keep
+        with pytest.raises(ValueError, match=r"holds NaN or inf.*fit or load the model again"):
+            m.predict(_obs(d, 1)[0], env=d.test_env[0])
+
+
 # --- 6. a scalar env; a stream's missing env ----------------------------------------------------
 def test_a_scalar_env_is_accepted_and_a_streams_missing_env_is_named(fitted, small_toy):
     m, d = fitted
