@@ -426,7 +426,14 @@ def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
             f"correlation_selected where the config says 'auto') must be a number in "
             f"[1, {KAPPA_MAX:g}], got {kappa!r}"
         )
-    for name in ("pos_F", "pos_mu", "frc_F", "frc_mu", "mean_map", "mean_const"):
+    for name in (
+        "position_factor",
+        "position_mean",
+        "forcing_factor",
+        "forcing_mean",
+        "mean_map",
+        "mean_const",
+    ):
         if not bool(torch.isfinite(getattr(prior, name)).all()):
             raise ValueError(
                 f"{where}: theta_mean and theta_factor make the DMP's rollout tables non-finite "
@@ -434,8 +441,8 @@ def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
             )
     t = prior.length
     bound = _SPREAD_LIMIT * math.sqrt(max(n_demos, 1) * t)
-    spread = prior.pos_F.detach().square().sum(-1).mean(-1).sqrt()  # (N,)
-    mean = prior.pos_mu + prior.p0 * prior.start_mean[:, None]
+    spread = prior.position_factor.detach().square().sum(-1).mean(-1).sqrt()  # (N,)
+    mean = prior.position_mean + prior.p0 * prior.start_mean[:, None]
     mean = (mean + prior.p1 * prior.start_vel_mean[:, None]).detach().square().mean(-1).sqrt()
     for what, value, key in (
         ("spread", spread, "theta_factor"),
@@ -451,7 +458,7 @@ def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
             )
     # the frames' precision W^T W / noise_var beside I must still be factored in float64: the
     # floor of Prediction.condition's via-points (100 eps r |w|^2), for the observed DoFs' rows
-    rows = prior.obs_pos_rows.detach()
+    rows = prior.observed_position_table.detach()
     r = prior.rank
     w2 = float(rows.reshape(rows.shape[0], -1, r).square().sum(-1).max()) if rows.numel() else 0.0
     floor = 100.0 * float(torch.finfo(rows.dtype).eps) * r * w2

@@ -201,7 +201,7 @@ def via_noise_floor(prior, steps: torch.Tensor, dofs) -> float:
     at noise_var ~ eps |w|^2 / 10 (one via-point on the toy data); the floor is 100 times
     eps r |w|^2, at least 1000 times above them."""
     # the steps first: a (N, K, r) gather, not a copy of every step of the DoFs
-    rows = prior.pos_F[:, steps][list(dofs)]  # (n, K, r), standardised
+    rows = prior.position_factor[:, steps][list(dofs)]  # (n, K, r), standardised
     w2 = float(rows.detach().square().sum(-1).max()) if rows.numel() else 0.0
     return _FLOOR_MARGIN * float(torch.finfo(rows.dtype).eps) * prior.rank * w2
 

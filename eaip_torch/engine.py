@@ -145,7 +145,11 @@ class FittedPrior:
     * ``reference`` (T, N), ``start_mean``, ``start_vel_mean`` (N,), ``forcing_scale`` (N,),
       ``rate``: what the phase and the observation rows need;
     * the DMP rollout operator (``p0``, ``p1``) and the tables H F / H mu of every DoF and
-      step (``pos_F``, ``pos_mu``, ``frc_F``, ``frc_mu``, ``mean_map``, ...);
+      step (``position_factor``, ``position_mean``, ``forcing_factor``, ``forcing_mean``,
+      ``mean_map``, ...): the rollout's response to the latent z (F) and to the prior mean
+      (mu), in position and in forcing space; ``observed_position_table`` and
+      ``observed_offset_table``, the observed DoFs' rows and offsets per reference frame
+      (see `interpolate_position_tables`);
     * the hyperparameters: ``noise_var``, ``phase_*``, ``obs_space``, ``observed_dofs``,
       ``env_iterations`` and the environment part (``env_likelihood``, ``env_loc``,
       ``env_scale``, ``env_noise_override``);
@@ -246,8 +250,10 @@ class FittedPrior:
         lo = lo.reshape(-1, 1)
         pair = torch.cat([lo, lo + 1], dim=1)
         weight = torch.cat([1 - frac, frac], dim=1)
-        rows = embedding_bag(pair, self.obs_pos_rows, mode="sum", per_sample_weights=weight)
-        aux = embedding_bag(pair, self.obs_pos_aux, mode="sum", per_sample_weights=weight)
+        rows = embedding_bag(
+            pair, self.observed_position_table, mode="sum", per_sample_weights=weight
+        )
+        aux = embedding_bag(pair, self.observed_offset_table, mode="sum", per_sample_weights=weight)
         return rows, aux
 
     def position_noise(self, dtype=None, device=None) -> torch.Tensor:
@@ -280,8 +286,8 @@ class FittedPrior:
         frame ``index`` (0 ... T-1): a plain gather, equal to the interpolating one since its
         weights are then (1, 0). Returns (rows (n, r), residual (n,), noise)."""
         n = len(self.observed_dofs)
-        aux = self.obs_pos_aux[index]
-        rows = self.obs_pos_rows[index].reshape(n, -1)
+        aux = self.observed_offset_table[index]
+        rows = self.observed_position_table[index].reshape(n, -1)
         return rows, frame - aux[:n] - aux[n:] * y0, self.position_noise(rows.dtype, rows.device)
 
     def forcing_rows(self, observed: torch.Tensor, t_star: torch.Tensor):
@@ -298,8 +304,8 @@ class FittedPrior:
         ydd = ydd / ds[:, None, None] ** 2
         a, bb, tau = self.dmp.alpha_y, self.dmp.beta_y, self.dmp.tau
         fstar = ydd / tau**2 + a * bb * observed + a * yd / tau  # eq 11
-        rows = _lerp_rows(self.frc_F[od], idx)
-        mu = _lerp_rows(self.frc_mu[od], idx)
+        rows = _lerp_rows(self.forcing_factor[od], idx)
+        mu = _lerp_rows(self.forcing_mean[od], idx)
         resid = fstar - mu
         noise = self.noise_var * self.forcing_scale[od] ** 2
         r = rows.shape[-1]
@@ -316,7 +322,7 @@ class FittedPrior:
         idx = self.placement_indices(n_obs, cand)
         lo = idx.floor().long().clamp(0, t - 2)
         frac = (idx - lo.to(idx.dtype)).clamp(0, 1).unsqueeze(-1)
-        aux = self.obs_pos_aux
+        aux = self.observed_offset_table
         a_lo = aux[lo]
         a = a_lo + frac * (aux[lo + 1] - a_lo)
         prior, p0 = a[..., :n].contiguous(), a[..., n:].contiguous()
@@ -363,7 +369,7 @@ class FittedPrior:
         reference frames with the interpolation weights (1 - frac, frac), summed onto the
         reference frames the candidates reach, and multiplied by those frames' rows once."""
         kk, n = cand.shape[-1], observed.shape[-1]
-        tab = self.obs_pos_rows
+        tab = self.observed_position_table
         r = tab.shape[-1] // n
         _, frac, prior, p0, at_lo, at_hi, spans = place
         rho = self.frame_rho
@@ -394,7 +400,7 @@ class FittedPrior:
         response at the placed frames, D = prior^T p0, cp = |prior|^2 and e = |p0|^2. With the
         frames' AR(1) whitening W (`position_rows`), y, H F, prior and p0 stand for their images
         under W (`position_information_batch` whitens y); y0 is not whitened."""
-        tab = self.obs_pos_rows
+        tab = self.observed_position_table
         n = len(self.observed_dofs)
         r = tab.shape[-1] // n
         m = n_obs * n
@@ -631,7 +637,7 @@ class FittedPrior:
         frame ``first`` (B, n), the others at the mean start): one GEMM."""
         one = torch.ones((z_mean.shape[0], 1), dtype=z_mean.dtype, device=z_mean.device)
         zy = torch.cat([z_mean, first, one], dim=1)
-        return (zy @ self.mean_map_obs).view(-1, self.length, self.n_dofs)
+        return (zy @ self.mean_map_default_start).view(-1, self.length, self.n_dofs)
 
     def std_band(self, chol: torch.Tensor, noise: bool = True) -> torch.Tensor:
         """(B, T, N) std of every DoF from precision factors chol (B, r, r) of the latent
@@ -780,11 +786,11 @@ def build_prior(
     set_("p0", p0)
     set_("p1", p1)
     pos_f = torch.einsum("tm,nmr->ntr", rpos, f)
-    pos_mu = torch.einsum("tm,nm->nt", rpos, mu)
-    set_("pos_F", pos_f)
-    set_("pos_mu", pos_mu)
-    set_("frc_F", torch.einsum("tm,nmr->ntr", phi_t, f))
-    set_("frc_mu", torch.einsum("tm,nm->nt", phi_t, mu))
+    position_mean = torch.einsum("tm,nm->nt", rpos, mu)
+    set_("position_factor", pos_f)
+    set_("position_mean", position_mean)
+    set_("forcing_factor", torch.einsum("tm,nmr->ntr", phi_t, f))
+    set_("forcing_mean", torch.einsum("tm,nm->nt", phi_t, mu))
     sc = scale.repeat_interleave(pp)
     shift = torch.zeros(n, pp, dtype=sc.dtype, device=device)
     shift[:, -1] = loc  # the goal is a position; the weights only scale
@@ -795,14 +801,14 @@ def build_prior(
     # H F (T, n r), and [H mu + p1 v0 (n) | p0] (T, n + 1): the prior mean's response
     # with the mean start velocity's, and the response to the start position
     od = list(observed_dofs)
-    set_("obs_pos_rows", pos_f[od].transpose(0, 1).reshape(t, -1))
-    prior_resp = pos_mu[od].T + p1[:, None] * start_vel_mean[od]
-    set_("obs_pos_aux", torch.cat([prior_resp, p0[:, None]], dim=1))
+    set_("observed_position_table", pos_f[od].transpose(0, 1).reshape(t, -1))
+    prior_resp = position_mean[od].T + p1[:, None] * start_vel_mean[od]
+    set_("observed_offset_table", torch.cat([prior_resp, p0[:, None]], dim=1))
     # every DoF's rollout in original units, for one product per prediction: mean (T N) =
     # [z_mean, y0] @ [(H F)^T; P0] + const, with P0[n, t N + n] = p0[t] scale[n] the
     # response to standardised start positions y0
     traj_f = pos_f.transpose(0, 1).reshape(t * n, -1)
-    traj_prior = pos_mu.T + p1[:, None] * start_vel_mean
+    traj_prior = position_mean.T + p1[:, None] * start_vel_mean
     scale_tn = scale.repeat(t)
     p0_map = torch.zeros(n, t, n, dtype=dtype, device=device)
     p0_map[torch.arange(n), :, torch.arange(n)] = p0[None, :] * scale[:, None]
@@ -817,7 +823,7 @@ def build_prior(
     others = [d for d in range(n) if d not in set(od)]
     const_obs = mean_const + start_mean[others] @ mean_map[[r + d for d in others]]
     set_(
-        "mean_map_obs",
+        "mean_map_default_start",
         torch.cat([mean_map[:r], mean_map[[r + d for d in od]], const_obs.unsqueeze(0)]),
     )
     set_("obs_loc", loc[od])
@@ -1033,7 +1039,7 @@ def predict(
     prior: FittedPrior, z_obs: torch.Tensor, env=None, start=None, t_star=None, robot_z=None
 ):
     """One prediction from standardised frames (B, T', n): (z_mean (B, r), chol (B, r, r),
-    mean (B, T, N), PhaseEstimate, std_key, present) where std_key = (T', token) names the
+    mean (B, T, N), PhaseEstimate, band_key, present) where band_key = (T', token) names the
     band the strategy keeps for the chosen t*, or None, and ``present`` is the continuation
     from the present state (`eaip_torch.present`) or None (``from_present`` off).
     ``t_star`` (B,) long: a known phase, checked by `check_t_star`, used instead of
@@ -1050,7 +1056,9 @@ def predict(
         ez,
         env_info,
         chol,
-        frames_lam=lambda: prior.strategy.chosen_lam(prior, z_obs.shape[1], pe.t_star),
+        frames_lam=lambda: prior.strategy.frames_information_matrix(
+            prior, z_obs.shape[1], pe.t_star
+        ),
     )
     if start is None:
         mean = prior.mean_default_start(z_mean, z_obs[:, 0])
@@ -1069,8 +1077,8 @@ def predict(
             present = pr.merge(present, pr.robot_present(prior, robot_z, ts, y0))
         mean = pr.apply_mean(prior, present, mean, z_mean)
     keeps = prior.strategy.keeps(prior, token) and not relin
-    std_key = (z_obs.shape[1], token) if keeps else None
-    return z_mean, chol, mean, pe, std_key, present
+    band_key = (z_obs.shape[1], token) if keeps else None
+    return z_mean, chol, mean, pe, band_key, present
 
 
 def check_t_star(t_star, batch: int, length: int, device=None) -> torch.Tensor:

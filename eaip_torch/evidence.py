@@ -297,8 +297,8 @@ def positions_at_steps(prior, steps: torch.Tensor, dofs, y0: torch.Tensor, prese
     offset = H mu + p1 v0 + p0 y0 there."""
     dofs = torch.as_tensor(dofs, dtype=torch.long, device=steps.device)
     at = (steps.unsqueeze(-1), dofs)  # (K, 1), (n,): one gather of the K n rows
-    rows = prior.pos_F.transpose(0, 1)[at]  # (K, n, r)
-    mu = prior.pos_mu.T[at]  # (K, n)
+    rows = prior.position_factor.transpose(0, 1)[at]  # (K, n, r)
+    mu = prior.position_mean.T[at]  # (K, n)
     p0, p1 = prior.p0[steps].unsqueeze(-1), prior.p1[steps].unsqueeze(-1)  # (K, 1)
     offset = mu + p1 * prior.start_vel_mean[dofs] + p0 * y0[:, dofs].unsqueeze(-2)
     if present is not None:  # the continued rollout (eaip_torch.present): rows (B, K, n, r)

@@ -1109,9 +1109,9 @@ class _Stacked:
         isd = var.rsqrt()
         rows, aux = [], []
         for j, p in enumerate(priors):
-            got = p.obs_pos_rows.view(t, n, p.rank) * isd[j, :, None]
+            got = p.observed_position_table.view(t, n, p.rank) * isd[j, :, None]
             rows.append(torch.nn.functional.pad(got, (0, r - p.rank)).reshape(t, n * r))
-            a = p.obs_pos_aux
+            a = p.observed_offset_table
             aux.append(torch.cat([a[:, :n] * isd[j], a[:, n:]], 1))
         rows, aux = torch.stack(rows), torch.stack(aux)  # (K, T, n r), (K, T, n + 1)
 
@@ -1140,7 +1140,7 @@ class _Stacked:
         if any(self.uses_env) and not self.trainable:
             self.env = self._env(priors)
         self.keeps = not self.trainable and all(p.strategy.keeps_tables for p in priors)
-        self.requires_grad = any(p.obs_pos_rows.requires_grad for p in priors)
+        self.requires_grad = any(p.observed_position_table.requires_grad for p in priors)
 
     def _env(self, priors):
         """(centre, 1/(sd scale) (K, 1, k): e*'s whitened residual is (e* - centre) /

@@ -187,8 +187,8 @@ def _table_fit(prior, idx, n_obs: int, t_star, w, k: int):
     pair = torch.cat([lo, lo + 1], -1).unsqueeze(1).expand(b, 2, 2 * k).reshape(2 * b, 2 * k)
     lerp = torch.cat([1 - frac, frac], -1).unsqueeze(1)  # (B, 1, 2K)
     weight = (wts.repeat(1, 1, 2) * lerp).reshape(2 * b, 2 * k)
-    rows = embedding_bag(pair, prior.obs_pos_rows, mode="sum", per_sample_weights=weight)
-    aux = embedding_bag(pair, prior.obs_pos_aux, mode="sum", per_sample_weights=weight)
+    rows = embedding_bag(pair, prior.observed_position_table, mode="sum", per_sample_weights=weight)
+    aux = embedding_bag(pair, prior.observed_offset_table, mode="sum", per_sample_weights=weight)
     # a frame is (t* - 1) / ((T' - 1) (T - 1)) of the normalised time
     ds = (t_star.to(dtype) - 1) / ((n_obs - 1) * (t - 1))
     # t* = 1 (DTW's estimate of a still observation): every frame on the first reference
@@ -230,8 +230,8 @@ def robot_present(prior, robot_z: torch.Tensor, t_star: torch.Tensor, y0: torch.
     dofs = tuple(dofs)
     j = (t_star - 1).long()
     d = torch.tensor(dofs, device=j.device)
-    pos_rows = prior.pos_F[d][:, j].transpose(0, 1)  # (B, c, r)
-    resp = prior.pos_mu[d][:, j].T + prior.p1[j, None] * prior.start_vel_mean[d]
+    pos_rows = prior.position_factor[d][:, j].transpose(0, 1)  # (B, c, r)
+    resp = prior.position_mean[d][:, j].T + prior.p1[j, None] * prior.start_vel_mean[d]
     const = resp + prior.p0[j, None] * y0[:, d]
     zeros = torch.zeros_like(pos_rows)
     step = t_star.long() - 1

@@ -131,7 +131,7 @@ class Prediction:
     _squeeze: bool
     # (T', token) where _chol is the factor the prior's strategy keeps for t*: the band is
     # then one kept row per t*
-    _std_key: tuple | None = None
+    _band_key: tuple | None = None
     # the continuation from the present state (eaip_torch.present), or None
     _present: object = None
     # the start state the mean was rolled out from, the prediction's own: y0 (B, N)
@@ -202,8 +202,8 @@ class Prediction:
         if not isinstance(noise, bool):
             raise TypeError(f"noise must be a bool, got {noise!r}")
         p = self.prior
-        if self._std_key is not None:
-            n_obs, token = self._std_key
+        if self._band_key is not None:
+            n_obs, token = self._band_key
             latent = p.strategy.std(p, n_obs, token, self.t_star.reshape(-1), self._chol, False)
         else:
             latent = p.std_band(self._chol, False)
@@ -214,10 +214,10 @@ class Prediction:
             # the band of the continued rollout: the latent part with the free response's
             # rows (eaip_torch.present)
             key = None
-            if self._std_key is not None and self._chol.shape[0] == 1:
+            if self._band_key is not None and self._chol.shape[0] == 1:
                 # the kept factor of (T', e*, t*), and the DoFs the present continues (the
                 # robot's too where its state was given): the terms differ with them
-                key = (*self._std_key, int(self.t_star), self._present.dofs)
+                key = (*self._band_key, int(self.t_star), self._present.dofs)
             var = present_band_variance(p, self._present, var, self._chol, key)
         if noise:
             var = var + p.noise_var * p.scale**2
@@ -244,7 +244,7 @@ class Prediction:
         check_int(k, "k", minimum=1)
         eps = torch.randn((k, *self._z_mean.shape), dtype=self._z_mean.dtype, generator=generator)
         z = torch.einsum("brq,kbq->kbr", self._z_factor, eps)
-        dev = torch.einsum("ntr,kbr->kbtn", p.pos_F, z)
+        dev = torch.einsum("ntr,kbr->kbtn", p.position_factor, z)
         if self._present is not None:  # the continued rollout's deviation
             dev = present_deviation(p, self._present, dev, z)
         dev = dev * p.scale
@@ -389,7 +389,7 @@ def _predict(prior: FittedPrior, observed, env, start, t_star, robot) -> Predict
         check_start(start, z_obs.shape[0], prior.n_dofs)
         if not plausible and rng is not None:
             rng.check("start", start)
-    z_mean, chol, mean, pe, std_key, present = engine.predict(
+    z_mean, chol, mean, pe, band_key, present = engine.predict(
         prior, z_obs, env, start, t_star, robot_z
     )
     check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
@@ -398,7 +398,7 @@ def _predict(prior: FittedPrior, observed, env, start, t_star, robot) -> Predict
         mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
     # the start is the prediction's own: its frames (z_obs is formed here) and start
     y0 = (z_obs, start)
-    return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, std_key, present, y0)
+    return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, band_key, present, y0)
 
 
 class _Setting:

@@ -154,7 +154,9 @@ class PerCall:
     def chosen_chol(self, prior, n_obs, t_star, env_info, token):
         return None
 
-    def chosen_lam(self, prior, n_obs, t_star):
+    def frames_information_matrix(self, prior, n_obs, t_star):
+        """Lambda = (H F)^T (H F) / sigma^2 (B, r, r) of T' = ``n_obs`` frames placed for t*
+        (B,): the information matrix the frames give the latent z (position space)."""
         return prior.position_grams(n_obs, t_star) / prior.noise_var
 
     # --- outputs ---------------------------------------------------------------------
@@ -224,7 +226,7 @@ class KeptTables(PerCall):
 
     def _ok(self, prior) -> bool:
         """Kept tables carry no gradient: they are used unless the prior's tables need one."""
-        return not (torch.is_grad_enabled() and prior.obs_pos_rows.requires_grad)
+        return not (torch.is_grad_enabled() and prior.observed_position_table.requires_grad)
 
     def keeps(self, prior, token) -> bool:
         return token is not None and prior.obs_space == "position" and self._ok(prior)
@@ -345,7 +347,7 @@ class KeptTables(PerCall):
                 cache[key] = entry  # most recently used last
                 return entry
             self._make_room(key, per * row_bytes)
-            dev = prior.obs_pos_rows.device
+            dev = prior.observed_position_table.device
             with keeping():
                 entry = (
                     *(
@@ -422,7 +424,7 @@ class KeptTables(PerCall):
     def placement(self, prior, n_obs: int, c: torch.Tensor):
         """`FittedPrior.placement` of candidates c (C,), kept per (T', t*)."""
         n = len(prior.observed_dofs)
-        dt = prior.obs_pos_rows.dtype
+        dt = prior.observed_position_table.dtype
         shapes = [((n_obs,), torch.long), ((n_obs, 1), dt), ((n_obs, n), dt), ((n_obs, 1), dt)]
         shapes += [((n_obs, n), torch.long), ((n_obs, n), torch.long), ((), torch.long)]
 
@@ -438,7 +440,7 @@ class KeptTables(PerCall):
     def grams(self, prior, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
         """(H F)^T (H F) (*cand.shape, r, r), kept per (T', t*)."""
         r = prior.rank
-        dt = prior.obs_pos_rows.dtype
+        dt = prior.observed_position_table.dtype
         c = cand.long().reshape(-1)
         got = self._rows(
             ("gram", n_obs, dt),
@@ -455,7 +457,7 @@ class KeptTables(PerCall):
         placed for each candidate t*, their log determinants and (``inverse``) C^-1 (from the
         factor, never an explicit inverse), kept per (T', t*, noise, ``token``)."""
         r = prior.rank
-        dt = prior.obs_pos_rows.dtype
+        dt = prior.observed_position_table.dtype
         c = cand.long().reshape(-1)
 
         def fill(values):
@@ -497,7 +499,7 @@ class KeptTables(PerCall):
         where one set would take more than max_bytes / 128 (long observations): the caller
         then takes the per-t* tables' path, which forms no rows."""
         kk, n, r = cand.shape[1], len(prior.observed_dofs), prior.rank
-        dt = prior.obs_pos_rows.dtype
+        dt = prior.observed_position_table.dtype
         if kk * (n_obs * (n * r + n + 1) + 2 * r * r + 1) * dt.itemsize > self.max_bytes // 128:
             return None
         key = ("set", n_obs, prior.noise_key, token, dt, tuple(cand.tolist()[0]))
@@ -518,7 +520,7 @@ class KeptTables(PerCall):
     def _chol_views(self, prior, n_obs: int, values: list, e_lam, token):
         """Views (chol (r, r), log det C) of the kept factors of ``values``, or None."""
         r = prior.rank
-        dt = prior.obs_pos_rows.dtype
+        dt = prior.observed_position_table.dtype
 
         def fill(v):
             return self.candidate_chols(prior, n_obs, v, e_lam, token, _fresh=True)
@@ -531,7 +533,7 @@ class KeptTables(PerCall):
         views into the kept table (per (T', t*)); None where one map does not fit the budget."""
         n, r = len(prior.observed_dofs), prior.rank
         m = n_obs * n
-        dt = prior.obs_pos_rows.dtype
+        dt = prior.observed_position_table.dtype
 
         def fill(values):
             return (prior.batch_maps(n_obs, values, self.placement(prior, n_obs, values)),)
@@ -667,7 +669,7 @@ class KeptTables(PerCall):
         e_lam = None if env_info is None else env_info.lam[0]
         return self.candidate_chols(prior, n_obs, t_star, e_lam, token)[0]
 
-    def chosen_lam(self, prior, n_obs, t_star):
+    def frames_information_matrix(self, prior, n_obs, t_star):
         return self.grams(prior, n_obs, t_star) / prior.noise_var
 
     # --- outputs ---------------------------------------------------------------------
@@ -680,7 +682,7 @@ class KeptTables(PerCall):
         (B, r, r), the predictions' own factors; without ``chol`` (``prepare``) from the
         kept factors."""
         t, n = prior.length, prior.n_dofs
-        dt = prior.obs_pos_rows.dtype
+        dt = prior.observed_position_table.dtype
         key = ("std" if noise else "latent std", n_obs, prior.noise_key, token, dt)
         whole = self._layout([((t, n), dt)], prior)[1] == t + 1
         if t_star.shape[0] == 1 or whole:  # rows gathered straight from the table
@@ -722,7 +724,7 @@ class KeptTables(PerCall):
         if not self.keeps(prior, token):
             return
         e_lam = None if hit is None else hit[2]
-        c = torch.arange(2, prior.length + 1, device=prior.obs_pos_rows.device)
+        c = torch.arange(2, prior.length + 1, device=prior.observed_position_table.device)
         with keeping():
             for n_obs in lengths:
                 self.candidate_chols(prior, n_obs, c, e_lam, token, inverse=True)

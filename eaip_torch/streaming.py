@@ -203,9 +203,12 @@ class StreamingPredictor:
             dtype=dtype,
         )
         # the robot DoFs' rows at every step, (T, n_r, r), and [H mu + p1 v0 | p0] (T, n_r + 1)
-        self._robot_rows = prior.pos_F[rd].transpose(0, 1).contiguous()
+        self._robot_rows = prior.position_factor[rd].transpose(0, 1).contiguous()
         self._robot_aux = torch.cat(
-            [prior.pos_mu[rd].T + prior.p1[:, None] * prior.start_vel_mean[rd], prior.p0[:, None]],
+            [
+                prior.position_mean[rd].T + prior.p1[:, None] * prior.start_vel_mean[rd],
+                prior.p0[:, None],
+            ],
             dim=1,
         )
         t = prior.length

@@ -75,7 +75,7 @@ def _rounding(model, n_obs: int, pred) -> float:
     kappa(C) <= 1 + T' max_t |H_t F|^2 / sigma^2 + sum |J F|^2 / sigma_e^2. Times 100."""
     p = model.prior
     lik = model.env_likelihood
-    kappa = 1 + n_obs * float(p.pos_F[[0]].square().sum((0, 2)).max()) / p.noise_var
+    kappa = 1 + n_obs * float(p.position_factor[[0]].square().sum((0, 2)).max()) / p.noise_var
     with torch.no_grad():
         _, jac = lik.linearize(p.theta_mean)
     kappa += float(((jac @ p.theta_factor).square().sum(-1) / lik.noise_var).sum())

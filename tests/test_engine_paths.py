@@ -150,7 +150,7 @@ def test_forcing_rows_use_the_model_s_savgol_window(small_toy):
     )
     # t* = T': frame k on reference index k exactly, one reference frame per observed frame
     _, resid, _ = prior.forcing_rows(z, torch.tensor([n_obs]))
-    fstar = resid[0].reshape(n_obs, 2) + prior.frc_mu[[0, 1], :n_obs].T
+    fstar = resid[0].reshape(n_obs, 2) + prior.forcing_mean[[0, 1], :n_obs].T
     d1, d2 = ref.savgol_derivatives(z[0].numpy(), 1.0 / (t - 1), 7)
     a, b, tau = m.dmp.alpha_y, m.dmp.beta_y, m.dmp.tau
     want = d2 / tau**2 + a * b * z[0].numpy() + a * d1 / tau
@@ -161,7 +161,7 @@ def test_forcing_rows_use_the_model_s_savgol_window(small_toy):
     dt, zmax = 1.0 / (t - 1), float(z.abs().max())
     terms = zmax * (1 / (dt * tau) ** 2 + a * b + a / (dt * tau))
     cond_v = np.linalg.cond(np.vander(np.arange(-3, 4), 4))
-    atol = tol(F64, size=7, cond=cond_v) * terms + tol(F64) * float(prior.frc_mu.abs().max())
+    atol = tol(F64, size=7, cond=cond_v) * terms + tol(F64) * float(prior.forcing_mean.abs().max())
     np.testing.assert_allclose(fstar.numpy(), want, rtol=0, atol=atol)
 
 
@@ -584,11 +584,15 @@ def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip
     light = prior.replace(noise_var=2e-3)
     with pytest.raises(AttributeError, match="immutable"):
         light.noise_var = 1.0
-    assert light.noise_var == 2e-3 and light.pos_F is prior.pos_F
+    assert light.noise_var == 2e-3 and light.position_factor is prior.position_factor
     heavy = prior.replace(observed_dofs=(0,))
     fresh = engine.build_prior(**{**prior.build_arguments(), "observed_dofs": (0,)})
-    assert heavy.obs_pos_rows.shape == fresh.obs_pos_rows.shape == (ip.length, prior.rank)
-    assert torch.equal(heavy.obs_pos_rows, fresh.obs_pos_rows)
+    assert (
+        heavy.observed_position_table.shape
+        == fresh.observed_position_table.shape
+        == (ip.length, prior.rank)
+    )
+    assert torch.equal(heavy.observed_position_table, fresh.observed_position_table)
     obs, _ = small_toy.observe(25)
     z, _ = ip.standardise_observed(obs)
     for kind in ("velocity", "position"):

@@ -158,9 +158,9 @@ def _bounds(m, x, e, pred):
     size = n_obs * len(od) + k + p.rank
     g = EPS * size
     if p.obs_space == "position":
-        rows2 = p.pos_F[od].square().sum((0, 2)).max() / p.noise_var
+        rows2 = p.position_factor[od].square().sum((0, 2)).max() / p.noise_var
     else:
-        rows2 = (p.frc_F[od].square().sum(2) / p.forcing_scale[od, None] ** 2).sum(0).max()
+        rows2 = (p.forcing_factor[od].square().sum(2) / p.forcing_scale[od, None] ** 2).sum(0).max()
         rows2 = rows2 / p.noise_var
     kappa = 1 + n_obs * float(rows2)
     z_obs, _ = m.standardise_observed(x)

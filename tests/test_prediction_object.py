@@ -44,7 +44,7 @@ def _kappa(m, n_obs: int) -> float:
     (H_t F)^T (H_t F) / sigma^2 over n_obs frames: 1 + n_obs max_t |H_t F|^2 / sigma^2."""
     p = m.prior
     od = list(m.observed_dofs)
-    return 1 + n_obs * float(p.pos_F[od].square().sum((0, 2)).max()) / p.noise_var
+    return 1 + n_obs * float(p.position_factor[od].square().sum((0, 2)).max()) / p.noise_var
 
 
 def _rollout_atol(m, values) -> float:

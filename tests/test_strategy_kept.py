@@ -158,7 +158,7 @@ def test_prepare_fills_every_t_star_and_its_tables_give_the_per_call_prediction(
 
 def test_relinearising_a_linear_likelihood_kept_and_per_call_change_nothing(eaip, small_toy):
     """env_iterations = 2 with the linear likelihood: the frames' Lambda comes from
-    chosen_lam (kept grams / noise, or per call) and the prediction is the one of
+    frames_information_matrix (kept grams / noise, or per call) and the prediction is the one of
     env_iterations = 1, for both strategies."""
     obs, _ = small_toy.observe(25)
     env = small_toy.test_env
@@ -210,9 +210,10 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
     assert drop or any(k[0] == "chol" for k in strat.tables)
 
 
-def test_chosen_lam_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
-    """chosen_lam (the frames' Lambda that relinearisation reads where the search left it
-    out) equals the Lambda of the frames' Information at the same t*, for both strategies."""
+def test_frames_information_matrix_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
+    """frames_information_matrix (the frames' Lambda that relinearisation reads where the
+    search left it out) equals the Lambda of the frames' Information at the same t*, for both
+    strategies."""
     obs, _ = small_toy.observe(25)
     z, _ = ip.standardise_observed(obs)
     prior = ip.prior
@@ -225,7 +226,7 @@ def test_chosen_lam_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
     atol = tol(F64, size=25 * 2) * scale
     torch.testing.assert_close(one, want[:1], rtol=0, atol=atol)
     for strat in (PerCall(), KeptTables()):
-        got = strat.chosen_lam(prior, 25, t_star)
+        got = strat.frames_information_matrix(prior, 25, t_star)
         torch.testing.assert_close(got, want, rtol=0, atol=atol)
 
 

@@ -25,7 +25,7 @@ def ip(small_toy):
 def _gram_row_bytes(prior):
     """One row of the kept Gram table as the budget counts it: r x r float64 and a mask
     byte."""
-    return 1 + prior.rank**2 * prior.obs_pos_rows.element_size()
+    return 1 + prior.rank**2 * prior.observed_position_table.element_size()
 
 
 def _check_grams(kt, prior, n_obs, c):
