@@ -878,9 +878,11 @@ def conditioned(
 def search_phase(
     prior: FittedPrior, observed: torch.Tensor, env_info, token, information=True, t_star=None
 ):
-    """Eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that maximises the log
-    evidence of the observation (and e*) among candidates around it. A known ``t_star`` (B,)
-    long replaces the search: its information alone is formed.
+    """The phase: where the prior searches globally (``phase_search`` "global", or "auto" in
+    position space) the t* of largest posterior probability over the admissible range
+    (`_global_search`); else eq 5 by open-end DTW, then (``phase_refine > 0``) the t* that
+    maximises the log evidence of the observation (and e*) among candidates around it. A
+    known ``t_star`` (B,) long replaces the search: its information alone is formed.
 
     Returns (PhaseEstimate, the frames' Information at that t* (lam None where the strategy
     keeps the factor), chol): chol (B, r, r) is the Cholesky factor of I + the summed Lambda

@@ -516,48 +516,64 @@ def test_linear_likelihood_primal_form_equals_the_dual_one():
     torch.testing.assert_close(dual.noise_var, primal.noise_var, rtol=t, atol=0)
 
 
-def test_the_equation_map_names_what_the_default_path_runs(small_toy):
-    """Every function the equation map (docs/concepts.md) lists under 'what the default path
-    runs' is called by a default EaIP fit, predict (one observation, then a batch) and .std,
-    traced."""
+def test_the_equation_map_names_what_every_default_call_runs(small_toy):
+    """Every function the equation map (docs/concepts.md) lists under 'what every default
+    call runs' is called by each such call, traced one at a time: a default EaIP fit for
+    eqs 1-4, 6-8 and 15-16; for the rest, each of a first and a repeated single prediction
+    with .std, and a first and a repeated batched one (the map is true of every call, not
+    of their union)."""
     import re
     import sys
     from pathlib import Path
 
     text = (Path(__file__).resolve().parents[1] / "docs" / "concepts.md").read_text()
     section = text.split("## Where each equation lives")[1].split("\n## ")[0]
-    named = set()
+    fit_rows = ("eqs 1–4", "eqs 6–8", "eqs 15–16")
+    named = {"fit": set(), "predict": set()}
     for line in section.splitlines():
-        cells = [c.strip() for c in line.split("|")]
-        if (len(cells) > 3 and cells[1].startswith("eq")) or (
-            len(cells) > 3 and "outputs" in cells[1]
-        ):
+        cells = [c.strip() for c in re.split(r"(?<!\\)\|", line)]  # not at "\|" (escaped)
+        if len(cells) > 3 and (cells[1].startswith("eq") or "outputs" in cells[1]):
+            kind = "fit" if cells[1].startswith(fit_rows) else "predict"
             for name in re.findall(r"`([A-Za-z_][\w.]*)`", cells[2]):
                 if not name.startswith("eaip_torch"):  # module paths are not functions
-                    named.add(name)
-    assert len(named) >= 20, named
-    called = set()
+                    named[kind].add(name)
+    assert "LinearEnvironmentLikelihood.linearize" in named["fit"], named  # eqs 15-16's row
+    assert len(named["fit"]) >= 7 and len(named["predict"]) >= 12, named
 
-    def prof(frame, event, arg):
-        if event == "call":
-            code = frame.f_code
-            mod = frame.f_globals.get("__name__", "").rsplit(".", 1)[-1]
-            called.add(code.co_qualname)
-            called.add(f"{mod}.{code.co_qualname}")
+    def traced(fn):
+        called = set()
+
+        def prof(frame, event, arg):
+            if event == "call":
+                code = frame.f_code
+                mod = frame.f_globals.get("__name__", "").rsplit(".", 1)[-1]
+                called.add(code.co_qualname)
+                called.add(f"{mod}.{code.co_qualname}")
+
+        sys.setprofile(prof)
+        try:
+            fn()
+        finally:
+            sys.setprofile(None)
+        return called
 
     obs, _ = small_toy.observe(25)
-    sys.setprofile(prof)
-    try:
-        m = ep.EnvironmentAdaptiveIP([0, 1])
-        m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
-        p = m.predict(obs[0], env=small_toy.test_env[0])
-        _ = p.std
-        q = m.predict(obs, env=small_toy.test_env)
-        _ = q.std
-    finally:
-        sys.setprofile(None)
-    missing = sorted(n for n in named if n not in called)
-    assert missing == [], missing
+    m = ep.EnvironmentAdaptiveIP([0, 1])
+    calls = {
+        "fit": lambda: m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    }
+    single = lambda: m.predict(obs[0], env=small_toy.test_env[0]).std  # noqa: E731
+    batch = lambda: m.predict(obs, env=small_toy.test_env).std  # noqa: E731
+    calls.update({"single, first": single, "single, repeated": single})
+    calls.update({"batch, first": batch, "batch, repeated": batch})
+    missing = {}
+    for what, fn in calls.items():
+        called = traced(fn)
+        kind = "fit" if what == "fit" else "predict"
+        gone = sorted(n for n in named[kind] if n not in called)
+        if gone:
+            missing[what] = gone
+    assert missing == {}, missing
 
 
 def test_dmp_hyperparameters_are_read_only_on_a_built_model(small_toy):
