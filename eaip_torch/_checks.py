@@ -149,21 +149,37 @@ def read_model_file(path, fmt: str) -> dict:
     return payload
 
 
-# the fitted state of an InteractionPrimitive: buffer -> shape in terms of N DoFs, d = N p
-# parameters, r factor columns, S demonstrations and T frames
-_STATE_LAYOUT = {
-    "loc": ("N",),
-    "scale": ("N",),
-    "theta_mean": ("d",),
-    "theta_factor": ("d", "r"),
-    "demo_theta": ("S", "d"),
-    "reference": ("T", "N"),
-    "start_mean": ("N",),
-    "start_vel_mean": ("N",),
-    "forcing_scale": ("N",),
-    "rate": (),
+# The fitted state of an InteractionPrimitive, declared once: buffer -> (its shape in terms of
+# N DoFs, d = N p parameters, r factor columns, S demonstrations and T frames, which a load
+# checks, or None where it is not checked (empty in files of earlier versions, or sized by
+# the fit alone); what it holds). The model registers these (empty until fit), fit and load
+# write them, its fitted prior is built from them, and an in-place edit of any is taken up
+# as a load takes it (see InteractionPrimitive._take_up_edits).
+FITTED_STATE = {
+    "loc": (("N",), "per-DoF mean over the demonstrations"),
+    "scale": (("N",), "per-DoF standard deviation"),
+    "theta_mean": (("d",), "mu of eq 8, standardised"),
+    "theta_factor": (("d", "r"), "Sigma = F F^T (eq 8) [+ diagonal shrinkage]"),
+    "demo_theta": (("S", "d"), "the demonstrations' parameters, standardised"),
+    "reference": (("T", "N"), "mean time-aligned demonstration, standardised"),
+    "start_mean": (("N",), "mean start position, standardised"),
+    "start_vel_mean": (("N",), "mean start velocity, standardised, per unit time"),
+    "forcing_scale": (("N",), "spread of the forcing-space observation per DoF"),
+    "rate": ((), "reference frames per observed frame"),
+    "rate_prior": (None, "(2,) mean, spread of log (T-1)/(L-1) over raw lengths L; or empty"),
+    "n_sample": (None, "() the factor's sample columns (the others are regularised)"),
+    "dropped_variance": (None, "() fraction of Sigma's trace that max_rank dropped"),
+    "demo_range": (None, "(2, N) each DoF's lowest and highest demonstrated value"),
+    "dmp_gains": (None, "(3,) the DMP's alpha_y, beta_y, tau the fit used"),
 }
-_ENV_LAYOUT = {"env_loc": ("k",), "env_scale": ("k",), "demo_env": ("S", "k")}
+# the EnvironmentAdaptiveIP's part, likewise (k environment parameters)
+ENV_STATE = {
+    "env_loc": (("k",), "per-parameter mean of the training environments"),
+    "env_scale": (("k",), "per-parameter standard deviation of the training environments"),
+    "demo_env": (("S", "k"), "the demonstrations' environment parameters"),
+}
+_STATE_LAYOUT = {k: v[0] for k, v in FITTED_STATE.items() if v[0] is not None}
+_ENV_LAYOUT = {k: v[0] for k, v in ENV_STATE.items() if v[0] is not None}
 
 
 # the config's sizes that the constructor and the first fitted state allocate from: checked

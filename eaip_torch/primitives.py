@@ -53,6 +53,8 @@ import torch
 from . import engine
 from ._buffers import ResizableBuffers
 from ._checks import (
+    ENV_STATE,
+    FITTED_STATE,
     KAPPA_MAX,
     PLAUSIBLE_RANGE,
     InputRange,
@@ -635,24 +637,6 @@ def _check_features(v):
     return v
 
 
-# the buffers a fitted state (FittedPrior) is built from: an edit of one is what predicts next
-_PRIOR_BUFFERS = (
-    "loc",
-    "scale",
-    "theta_mean",
-    "theta_factor",
-    "reference",
-    "start_mean",
-    "start_vel_mean",
-    "forcing_scale",
-    "rate",
-    "n_sample",
-    "noise_selected",
-    "demo_range",
-    "env_loc",
-    "env_scale",
-)
-
 _SELECTION_BUFFERS = (
     "noise_selected",  # () sigma^2 chosen by fit (noise_var="auto")
     "noise_curve",  # (2, G) the sigma^2 tried and the held-out objective at each
@@ -670,6 +654,14 @@ _CORRELATION_BUFFERS = (
 _COV_REG_BUFFERS = (
     "cov_reg_selected",  # () the cov_reg chosen by fit
     "cov_reg_curve",  # (2, G) the cov_reg tried (0 first) and the objective at each
+)
+# every buffer of the fitted state: the stamp that takes up in-place edits covers them all
+_STAMPED = (
+    *FITTED_STATE,
+    *_SELECTION_BUFFERS,
+    *_CORRELATION_BUFFERS,
+    *_COV_REG_BUFFERS,
+    *ENV_STATE,
 )
 
 
@@ -863,23 +855,7 @@ class InteractionPrimitive(ResizableBuffers):
             self._config["max_rank"] = max_rank
         self._strategy = KeptTables()
         e = torch.empty(0, dtype=torch.float64)
-        for name in (
-            "loc",  # (N,) per-DoF mean over the demonstrations
-            "scale",  # (N,) per-DoF standard deviation
-            "theta_mean",  # (d,) mu of eq 8, standardised
-            "theta_factor",  # (d, r) Sigma = F F^T (eq 8) [+ diagonal shrinkage]
-            "demo_theta",  # (S, d) the demonstrations' parameters, standardised
-            "reference",  # (T, N) mean time-aligned demonstration, standardised
-            "start_mean",  # (N,) mean start position, standardised
-            "start_vel_mean",  # (N,) mean start velocity, standardised, per unit time
-            "forcing_scale",  # (N,) spread of the forcing-space observation per DoF
-            "rate",  # () reference frames per observed frame
-            "rate_prior",  # (2,) mean, spread of log (T-1)/(L-1) over raw lengths L; or empty
-            "n_sample",  # () the factor's sample columns (the others are regularised)
-            "dropped_variance",  # () fraction of Sigma's trace that max_rank dropped
-            "demo_range",  # (2, N) each DoF's lowest and highest demonstrated value
-            "dmp_gains",  # (3,) the DMP's alpha_y, beta_y, tau the fit used
-        ):
+        for name in FITTED_STATE:  # the fitted state, empty until fit (see FITTED_STATE)
             self.register_buffer(name, e.clone())
         # noise_var / env_noise_var = "auto": what fit chose and the held-out objective's
         # curves (values, objective), empty otherwise (see eaip_torch.noise)
@@ -936,10 +912,11 @@ class InteractionPrimitive(ResizableBuffers):
             self._take_up_edits()
 
     def _stamped(self) -> list[tuple[str, torch.Tensor]]:
-        """(name, tensor) of the buffers the fitted state is built from: the model's that
-        predictions depend on, and its DMP's basis."""
+        """(name, tensor) of the model's fitted state (every buffer of `FITTED_STATE`,
+        `ENV_STATE` and what fit chose), and its DMP's basis: an edit of any is taken up as a
+        load takes it, so that what predicts is what ``save`` writes."""
         own = self._buffers
-        out = [(k, own[k]) for k in _PRIOR_BUFFERS if k in own]
+        out = [(k, own[k]) for k in _STAMPED if k in own]
         return out + [(f"dmp.{k}", v) for k, v in self.dmp._buffers.items()]
 
     def _buffer_stamp(self) -> tuple:
@@ -1335,24 +1312,7 @@ class InteractionPrimitive(ResizableBuffers):
         )
 
     def _fitted_buffers(self) -> dict:
-        names = (
-            "loc",
-            "scale",
-            "theta_mean",
-            "theta_factor",
-            "demo_theta",
-            "reference",
-            "start_mean",
-            "start_vel_mean",
-            "forcing_scale",
-            "rate",
-            "rate_prior",
-            "n_sample",
-            "dropped_variance",
-            "demo_range",
-            "dmp_gains",
-        )
-        return {k: getattr(self, k) for k in names}
+        return {k: getattr(self, k) for k in FITTED_STATE}
 
     def _env_part_of_buffers(self):
         return None
@@ -1574,9 +1534,8 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
                 f"{type(env_likelihood).__name__}"
             )
         self.env_likelihood = env_likelihood
-        self.register_buffer("env_loc", torch.empty(0, dtype=torch.float64))
-        self.register_buffer("env_scale", torch.empty(0, dtype=torch.float64))
-        self.register_buffer("demo_env", torch.empty(0, dtype=torch.float64))
+        for name in ENV_STATE:  # the environment's fitted state (see ENV_STATE)
+            self.register_buffer(name, torch.empty(0, dtype=torch.float64))
 
     def __setattr__(self, name, value):
         super().__setattr__(name, value)

@@ -321,3 +321,44 @@ def test_to_empty_passes_recurse_through_the_models_apply(recurse, eaip, small_t
         assert v is not own[k], k
     m.load_state_dict(eaip.state_dict())
     assert_same_predictions(m, eaip, small_toy)
+
+
+@pytest.mark.parametrize("kind", ["ip", "eaip"])
+def test_a_buffer_edited_in_place_predicts_as_the_state_it_writes(kind, small_toy):
+    """What predicts is what ``save`` writes: every float buffer of a fitted model's
+    state_dict, edited in place, gives the predictions of a fresh model loaded from the
+    edited state_dict, or the same refusal (the buffers the fitted state is built from
+    included, the phase prior's and the chosen kappa's among them)."""
+    obs, _ = small_toy.observe(25)
+    if kind == "ip":
+        m = ep.InteractionPrimitive([0, 1]).fit(small_toy.train, lengths=small_toy.train_lengths)
+        env = None
+    else:
+        m = ep.EnvironmentAdaptiveIP([0, 1]).fit(
+            small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths
+        )
+        env = small_toy.test_env[0]
+    names = [n for n, b in m.named_buffers(recurse=False) if b.is_floating_point() and b.numel()]
+    assert {"rate_prior", "correlation_selected", "theta_mean"} <= set(names), names
+    for name in names:
+        buf = getattr(m, name)
+        kept = buf.clone()
+        m.predict(obs[0], env=env)  # the fitted state in use, built before the edit
+        with torch.no_grad():
+            buf.view(-1)[0] += 2.0  # (the phase prior: its centre moves by a factor e^2)
+        fresh = _fresh(m)
+        try:
+            try:
+                fresh.load_state_dict(m.state_dict())
+                want = fresh.predict(obs[0], env=env)
+            except ValueError:
+                with pytest.raises(ValueError):
+                    m.predict(obs[0], env=env)
+                continue
+            got = m.predict(obs[0], env=env)
+            # the same state built the same way: the same numbers
+            assert torch.equal(got.t_star, want.t_star), name
+            assert torch.equal(got.mean, want.mean) and torch.equal(got.std, want.std), name
+        finally:
+            with torch.no_grad():
+                buf.copy_(kept)
