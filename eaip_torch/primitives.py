@@ -976,10 +976,12 @@ class InteractionPrimitive(ResizableBuffers):
     @property
     def prediction_strategy(self):
         """What predictions keep between calls: a `KeptTables`
-        (the default; its ``max_bytes`` bounds the memory) or a
-        `PerCall` (nothing kept). Setting it swaps in a fitted
-        state with a fresh, empty strategy of that kind."""
-        return self._strategy
+        (the default; its ``max_bytes`` bounds the memory, its ``nbytes`` says what is kept
+        now) or a `PerCall` (nothing kept). On a fitted model it is the one in use, the fitted
+        state's (``model.prior.strategy``). Setting it swaps in a fitted state with a fresh,
+        empty strategy of that kind."""
+        prior = self._prior
+        return self._strategy if prior is None else prior.strategy
 
     @prediction_strategy.setter
     def prediction_strategy(self, strategy) -> None:

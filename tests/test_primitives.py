@@ -526,6 +526,21 @@ def test_kept_tables_stay_within_their_byte_budget(small_toy):
     torch.testing.assert_close(got.std, expect_std, rtol=0, atol=rel * float(expect_std.max()))
 
 
+def test_the_prediction_strategy_read_back_is_the_one_in_use(small_toy):
+    """model.prediction_strategy is what predictions keep now (its nbytes counts what they
+    kept), not the empty template it was set from; setting it still starts empty."""
+    m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(25)
+    m.predict(obs, env=small_toy.test_env).std  # noqa: B018
+    assert m.prediction_strategy is m.prior.strategy and m.prediction_strategy.nbytes > 0
+    m.prediction_strategy = KeptTables(max_bytes=2**20)
+    assert m.prediction_strategy.nbytes == 0 and m.prediction_strategy.max_bytes == 2**20
+    m.predict(obs, env=small_toy.test_env)
+    assert 0 < m.prediction_strategy.nbytes <= 2**20
+    unfitted = ep.InteractionPrimitive([0, 1])
+    assert isinstance(unfitted.prediction_strategy, KeptTables)
+
+
 def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
     m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
     obs, _ = small_toy.observe(30)
