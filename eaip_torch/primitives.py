@@ -372,6 +372,22 @@ def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.
     return (q - prior.loc[others]) / prior.scale[others]
 
 
+def checked_start(start, prior: FittedPrior, batch: int, dtype: torch.dtype) -> torch.Tensor:
+    """The prediction's own copy of a caller's ``start`` (N,) or (B, N) for a batch of
+    ``batch``, checked: plausible values are finite, so one pass over them where they are (as
+    for the frames); otherwise finite, and far outside the demonstrations' range warned of or
+    refused, naming the DoF."""
+    start = as_tensor(start, "start", dtype=dtype).clone()
+    rng = prior.input_range
+    plausible = rng is not None and rng.passes(start)
+    if not plausible:
+        check_finite(start, "start")
+    check_start(start, batch, prior.n_dofs)
+    if not plausible and rng is not None:
+        rng.check("start", start)
+    return start
+
+
 def _predict(prior: FittedPrior, observed, env, start, t_star, robot) -> Prediction:
     """`InteractionPrimitive.predict` on the fitted state ``prior`` (``env`` None for an IP):
     the inputs checked, `engine.predict`, a non-finite posterior refused by its cause."""
@@ -381,16 +397,7 @@ def _predict(prior: FittedPrior, observed, env, start, t_star, robot) -> Predict
         t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
     robot_z = None if robot is None else _check_robot_state(robot, prior, z_obs)
     if start is not None:
-        # the prediction's own copy of the caller's start; plausible values are finite:
-        # one pass over them where they are (as for the frames)
-        start = as_tensor(start, "start", dtype=z_obs.dtype).clone()
-        rng = prior.input_range
-        plausible = rng is not None and rng.passes(start)
-        if not plausible:
-            check_finite(start, "start")
-        check_start(start, z_obs.shape[0], prior.n_dofs)
-        if not plausible and rng is not None:
-            rng.check("start", start)
+        start = checked_start(start, prior, z_obs.shape[0], z_obs.dtype)
     z_mean, chol, mean, pe, band_key, present = engine.predict(
         prior, z_obs, env, start, t_star, robot_z
     )

@@ -28,8 +28,9 @@ def measure(model, prob, reps: int) -> dict:
     model of ``prob`` (`synthetic_problem`)."""
     import torch
 
-    from eaip_torch._checks import as_tensor, check_finite, warn_env_range
+    from eaip_torch._checks import as_tensor, warn_env_range
     from eaip_torch.conditioning import _check_contradictions, check_via_noise
+    from eaip_torch.primitives import checked_start
 
     n_h = prob["n_human"]
     obs = torch.as_tensor(prob["test"][0, :50, :n_h])
@@ -53,8 +54,7 @@ def measure(model, prob, reps: int) -> dict:
 
     def start_checks():
         predict_checks()
-        s = check_finite(as_tensor(start, "start", dtype=obs.dtype), "start").clone()
-        rng.check("start", s)
+        checked_start(start, prior, 1, obs.dtype)  # what predict runs on a start
 
     def via_checks():
         nv = check_via_noise(prior, t_via, robot_dofs, 1e-6)
