@@ -372,7 +372,7 @@ def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.
     return (q - prior.loc[others]) / prior.scale[others]
 
 
-def checked_start(start, prior: FittedPrior, batch: int, dtype: torch.dtype) -> torch.Tensor:
+def _checked_start(start, prior: FittedPrior, batch: int, dtype: torch.dtype) -> torch.Tensor:
     """The prediction's own copy of a caller's ``start`` (N,) or (B, N) for a batch of
     ``batch``, checked: plausible values are finite, so one pass over them where they are (as
     for the frames); otherwise finite, and far outside the demonstrations' range warned of or
@@ -397,7 +397,7 @@ def _predict(prior: FittedPrior, observed, env, start, t_star, robot) -> Predict
         t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
     robot_z = None if robot is None else _check_robot_state(robot, prior, z_obs)
     if start is not None:
-        start = checked_start(start, prior, z_obs.shape[0], z_obs.dtype)
+        start = _checked_start(start, prior, z_obs.shape[0], z_obs.dtype)
     z_mean, chol, mean, pe, band_key, present = engine.predict(
         prior, z_obs, env, start, t_star, robot_z
     )

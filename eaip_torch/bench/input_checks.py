@@ -30,7 +30,7 @@ def measure(model, prob, reps: int) -> dict:
 
     from eaip_torch._checks import as_tensor, warn_env_range
     from eaip_torch.conditioning import _check_contradictions, check_via_noise
-    from eaip_torch.primitives import checked_start
+    from eaip_torch.primitives import _checked_start
 
     n_h = prob["n_human"]
     obs = torch.as_tensor(prob["test"][0, :50, :n_h])
@@ -54,7 +54,7 @@ def measure(model, prob, reps: int) -> dict:
 
     def start_checks():
         predict_checks()
-        checked_start(start, prior, 1, obs.dtype)  # what predict runs on a start
+        _checked_start(start, prior, 1, obs.dtype)  # what predict runs on a start
 
     def via_checks():
         nv = check_via_noise(prior, t_via, robot_dofs, 1e-6)
