@@ -244,11 +244,10 @@ def run_cli(script, *args, cwd=None, check=True):
 
 
 def _console_scripts() -> dict:
-    # taken before any test imports eaip_torch.cli.train (or evaluate, report): importing a
-    # submodule sets the package's attribute of that name to the module, over the function
+    # the functions the entry points name (eaip_torch.cli.run_train etc.)
     import eaip_torch.cli
 
-    funcs = {n: getattr(eaip_torch.cli, n) for n in ("train", "evaluate", "report")}
+    funcs = {n: getattr(eaip_torch.cli, f"run_{n}") for n in ("train", "evaluate", "report")}
     assert all(inspect.isfunction(f) for f in funcs.values()), funcs
     return funcs
 
@@ -258,7 +257,7 @@ CONSOLE_SCRIPTS = _console_scripts()
 
 def cli_in_process(script, *args, cwd=None, check=True):
     """Run one of the package's console scripts (``train``, ``evaluate``, ``report``) in this
-    process, through the function its entry point calls (``eaip_torch.cli.train`` etc., with
+    process, through the function its entry point calls (``eaip_torch.cli.run_train`` etc., with
     ``sys.argv``): its exit status and what it printed, as `run_cli` returns them from a fresh
     Python, without the 2-3 s of a Python and torch start. For a run's outputs, messages and exit
     status; what only a fresh process shows (the modules it imports, the launchers' own

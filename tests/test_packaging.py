@@ -128,9 +128,9 @@ def test_bare_dependencies_are_torch_and_numpy_only():
         got = " ".join(extras[extra]).lower()
         assert all(n.lower() in got for n in needs), (extra, extras[extra])
     assert project["scripts"] == {
-        "eaip-train": "eaip_torch.cli:train",
-        "eaip-evaluate": "eaip_torch.cli:evaluate",
-        "eaip-report": "eaip_torch.cli:report",
+        "eaip-train": "eaip_torch.cli:run_train",
+        "eaip-evaluate": "eaip_torch.cli:run_evaluate",
+        "eaip-report": "eaip_torch.cli:run_report",
         "eaip-bench": "eaip_torch.bench:main",
     }
 

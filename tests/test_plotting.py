@@ -200,7 +200,7 @@ def test_console_scripts_print_a_warning_as_one_line():
     # a fresh process: the entry eaip-report runs, its main replaced by one that warns
     code = """if True:
         import sys, warnings
-        from eaip_torch.cli import report as entry  # the console script's function
+        from eaip_torch.cli import run_report as entry  # the console script's function
         import eaip_torch.cli.report as module
         shown = warnings.showwarning
         assert shown is warnings._showwarning_orig, "importing the CLI changed the display"
@@ -217,3 +217,20 @@ def test_console_scripts_print_a_warning_as_one_line():
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == "UserWarning: predicted trajectory over chair violates the arm's limits\n"
+
+
+def test_the_console_scripts_functions_are_not_shadowed_by_their_modules():
+    # a fresh process: the function an entry point names stays that function after its
+    # command ran once (importing a submodule sets the package's attribute of its name)
+    code = """if True:
+        import importlib, inspect, sys
+        import eaip_torch.cli as cli
+        entries = {n: getattr(cli, f"run_{n}") for n in ("train", "evaluate", "report")}
+        for n in entries:
+            importlib.import_module(f"eaip_torch.cli.{n}")  # what running the command does
+        assert all(getattr(cli, f"run_{n}") is f for n, f in entries.items())
+        assert all(inspect.isfunction(f) for f in entries.values())
+        assert all(inspect.ismodule(getattr(cli, n)) for n in entries)
+    """
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr

@@ -179,7 +179,7 @@ def test_npz_recordings_train_through_hydra(tmp_path):
 
 
 def test_console_evaluate_takes_a_sweep_jobs_checkpoint_path_as_it_is(tmp_path):
-    # the ``eaip-evaluate`` entry point's function (eaip_torch.cli.evaluate), not the module's
+    # the ``eaip-evaluate`` entry point's function (eaip_torch.cli.run_evaluate), not the module's
     # main: a sweep job's folder name holds "=" and ",", which Hydra's grammar would parse as a
     # sweep
     path = tmp_path / "0_model=ip,data.observe=full" / "model.pt"

@@ -1,6 +1,10 @@
 """The console scripts ``eaip-train``, ``eaip-evaluate`` and ``eaip-report`` (installed with
 ``pip install "eaip_torch[train]"``; ``python -m eaip_torch.cli.train`` is the same command).
 
+The entry points are ``run_train``, ``run_evaluate`` and ``run_report`` (each names the extra a
+bare install lacks, then runs its module's ``main``): named apart from the modules
+``eaip_torch.cli.train`` etc., whose import would otherwise replace a function of the same name.
+
 Their Hydra configs ship inside the package, in `CONFIG_DIR` (``eaip_torch/conf``). A user
 adds config groups of their own with Hydra's ``--config-dir DIR`` (or ``hydra.searchpath``):
 ``DIR/model/mine.yaml`` becomes ``model=mine``. Every run writes into the folder the command runs
@@ -57,16 +61,16 @@ def _run(command: str, module: str, needs: tuple[str, ...]):
     return mod.main()
 
 
-def train():
+def run_train():
     """``eaip-train``: see :mod:`eaip_torch.cli.train`."""
     return _run("eaip-train", "train", ("hydra", "omegaconf", "tqdm"))
 
 
-def evaluate():
+def run_evaluate():
     """``eaip-evaluate``: see :mod:`eaip_torch.cli.evaluate`."""
     return _run("eaip-evaluate", "evaluate", ("hydra", "omegaconf", "tqdm"))
 
 
-def report():
+def run_report():
     """``eaip-report``: see :mod:`eaip_torch.cli.report` (figures need matplotlib)."""
     return _run("eaip-report", "report", ())
