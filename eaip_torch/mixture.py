@@ -1073,7 +1073,7 @@ def _predict_components(
 ) -> MixturePrediction:
     """Every component's prediction and their responsibilities, softmax(log w + evidence)."""
     preds = tuple(c.predict(observed, env, start, t_star, robot) for c in components)
-    st = _stacked([p.prior for p in preds], weights=weights)
+    st = _stacked([p.prior for p in preds], weights=weights, tokens=_env_tokens(preds))
     logev = _log_evidences(st, preds, observed, env)
     log_w = torch.log(weights).to(logev)
     resp = torch.softmax(log_w + logev, -1)
@@ -1182,12 +1182,20 @@ _STACKED: dict = {}  # tuple of prior ids -> _Stacked (a few recent sets of comp
 _LOCK = threading.Lock()  # for the evictions of _STACKED and of the stacks' kept factors
 
 
-def _stacked(priors, noise: torch.Tensor | None = None, weights=None) -> _Stacked:
+def _stacked(priors, noise: torch.Tensor | None = None, weights=None, tokens=None) -> _Stacked:
     """The `_Stacked` of ``priors`` under ``noise`` (n,), or under the values' noise of the
     mixture weights ``weights`` (`values_noise`, formed once with the stack), or each
-    component's own (both None)."""
+    component's own (both None). ``tokens``: each component prediction's key of its e* rows
+    as its strategy keeps them (`_env_tokens`): a stack is kept under them, so that a
+    likelihood edited in place since is met with its rows as they are now; None for a
+    component with e* (a likelihood that no key describes, or tables not kept): formed anew."""
+    if tokens is not None and any(
+        t is None and p.uses_env for t, p in zip(tokens, priors, strict=True)
+    ):
+        return _Stacked(priors, noise if weights is None else values_noise(priors, weights))
     w = None if weights is None else tuple(weights.tolist())
-    key = (tuple(id(p) for p in priors), None if noise is None else tuple(noise.tolist()), w)
+    ids = tuple(id(p) for p in priors)
+    key = (ids, None if noise is None else tuple(noise.tolist()), w, tokens)
     got = _STACKED.get(key)
     if got is None or got.trainable:  # a likelihood in training: its e* rows formed anew
         if weights is not None:
@@ -1198,6 +1206,11 @@ def _stacked(priors, noise: torch.Tensor | None = None, weights=None) -> _Stacke
                 _STACKED.pop(next(iter(_STACKED)), None)
             _STACKED[key] = got
     return got
+
+
+def _env_tokens(preds) -> tuple:
+    """Each prediction's key of the e* rows its strategy keeps (its band's key), or None."""
+    return tuple(None if p._band_key is None else p._band_key[1] for p in preds)
 
 
 def log_evidences(
@@ -1223,7 +1236,8 @@ def log_evidences(
 
     ``noise``: the observed values' noise variances (n,) in original units, the same for every
     component (`values_noise`); None: each component's own sigma^2 (times its scale^2)."""
-    return _log_evidences(_stacked([p.prior for p in preds], noise), preds, observed, env)
+    st = _stacked([p.prior for p in preds], noise, tokens=_env_tokens(preds))
+    return _log_evidences(st, preds, observed, env)
 
 
 def _log_evidences(st: _Stacked, preds, observed, env) -> torch.Tensor:

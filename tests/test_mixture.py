@@ -346,6 +346,34 @@ def test_log_evidence_is_the_dense_gaussian_of_every_component(two_skills):
             comp.keep_tables = True
 
 
+def test_a_likelihood_edited_in_place_moves_the_responsibilities(two_skills):
+    """The evidence's e* rows and the factors kept for it are those of the components'
+    likelihoods as they are now: an in-place edit of one (its weight tripled) gives the
+    log evidence of a mixture fitted fresh with that likelihood, single and batched."""
+    env = torch.cat([torch.full((6, 1), 1.0), torch.full((6, 1), -1.0)]).double()
+    env = env + 0.05 * torch.randn(12, 1, generator=torch.Generator().manual_seed(0)).double()
+    mix = MixtureIP([0, 1], n_components=2, model="eaip", **SETTINGS).fit(two_skills, env)
+    obs, e = two_skills[2, :12, :2], torch.tensor([0.0], dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the other skill's e*
+        before = mix.predict(obs, env=e).log_evidence
+        with torch.no_grad():
+            mix.components[0].env_likelihood.weight.mul_(3.0)
+        single = mix.predict(obs, env=e).log_evidence
+        batch = mix.predict(obs[None], env=e[None]).log_evidence[0]
+        # the same components, with the stacks and factors formed anew (keep_tables off)
+        for comp in mix.components:
+            comp.keep_tables = False
+        fresh = mix.predict(obs, env=e).log_evidence
+        cond = max(float(p.precision_condition) for p in mix.predict(obs, env=e).components)
+    assert float((single[0] - before[0]).abs()) > 1.0  # the edit moves the evidence
+    # the same maths formed kept and per call: sums of m = 25 terms and r x r solves, each
+    # within ~ m eps cond(C) of |log p|; 100 times over
+    tol = 100 * 25 * EPS * cond * float(fresh.abs().max())
+    assert torch.allclose(single, fresh, rtol=0, atol=tol)
+    assert torch.allclose(batch, fresh, rtol=0, atol=tol)
+
+
 def _log_evidence_dense(mixture, k, frames, placements) -> torch.Tensor:
     """log p(frames) of component k at independent frames placed at ``placements``, in
     original units: the dense Gaussian of the rows, with the values' pooled noise
