@@ -276,6 +276,20 @@ def condition_on(pred, info: ev.Information, name: str = "info", ref=None, unit=
         raise ValueError(
             f"{name}: the information it gives overflows float64 (NaN or inf); check {name}"
         )
+    if name == "info":
+        # a caller's term must be an information matrix, B^T R^-1 B (the package's own are by
+        # construction), symmetric PSD within rounding, 100 r eps of its largest entry, so
+        # that one formed in float64 always passes: a term that lowered the precision would
+        # claim to make the prediction less certain than its prior allows
+        tol = 100 * r * torch.finfo(lam.dtype).eps * max(float(lam.abs().amax()), 1e-300)
+        asym = float((lam - lam.transpose(-1, -2)).abs().amax())
+        low = float(torch.linalg.eigvalsh(0.5 * (lam + lam.transpose(-1, -2))).amin())
+        if asym > tol or low < -tol:
+            raise ValueError(
+                "info.lam must be symmetric positive semi-definite (B^T R^-1 B of the term's "
+                f"rows); it is {asym:.3g} from its transpose and its smallest eigenvalue is "
+                f"{low:.3g}"
+            )
     c = chol @ chol.transpose(-1, -2)
     eta_new = (c @ z.unsqueeze(-1)).squeeze(-1) + eta
     try:  # eq 14 from the prediction's precision C and the term's: C' = C + lam

@@ -85,8 +85,9 @@ def _latent_precision_cholesky(lam: torch.Tensor, base: torch.Tensor | None = No
     """Cholesky factor of the posterior precision C = base + Lambda, symmetrised: ``base`` I by
     default (C >= I, so always PD), or a prediction's own precision that a further term adds
     to (`Prediction.condition_on`), where a C that is not PD in floating point raises
-    ``torch.linalg.LinAlgError``. A Lambda that is not finite raises a ValueError that says
-    so."""
+    ``torch.linalg.LinAlgError``. A Lambda that is not finite, where the factorisation fails
+    on it, raises a ValueError that says so (a factor that comes out non-finite instead gives
+    a posterior mean that `check_posterior` refuses)."""
     if base is None:
         base = torch.eye(lam.shape[-1], dtype=lam.dtype, device=lam.device)
     prec = base + lam

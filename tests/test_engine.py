@@ -559,16 +559,20 @@ def test_the_equation_map_names_what_every_default_call_runs(small_toy):
 
     obs, _ = small_toy.observe(25)
     m = ep.EnvironmentAdaptiveIP([0, 1])
-    calls = {
-        "fit": lambda: m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
-    }
+
+    def fit():
+        m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+
     single = lambda: m.predict(obs[0], env=small_toy.test_env[0]).std  # noqa: E731
     batch = lambda: m.predict(obs, env=small_toy.test_env).std  # noqa: E731
-    calls.update({"single, first": single, "single, repeated": single})
-    calls.update({"batch, first": batch, "batch, repeated": batch})
+    # each first call on a model fresh from fit: nothing kept by the other kind
+    calls = {"fit": fit, "single, first": single, "single, repeated": single}
+    calls.update({"refit": fit, "batch, first": batch, "batch, repeated": batch})
     missing = {}
     for what, fn in calls.items():
         called = traced(fn)
+        if what == "refit":
+            continue
         kind = "fit" if what == "fit" else "predict"
         gone = sorted(n for n in named[kind] if n not in called)
         if gone:

@@ -450,3 +450,24 @@ def test_a_prediction_from_the_fitted_state_is_the_model_s(ip, obs, small_toy):
         ep.Prediction.from_prior(ip, obs[0])
     with pytest.raises(ValueError, match=r"observed must have shape"):
         ep.Prediction.from_prior(ip.prior, torch.cat([obs[0], obs[0]], -1))
+
+
+def test_condition_on_refuses_information_that_is_not_psd(ip, obs):
+    """condition_on's term is an information matrix B^T R^-1 B: one that is not symmetric
+    positive semi-definite is refused, naming it (it would make the prediction less certain
+    than its prior allows); a PSD one of lower rank, formed in float64, is taken."""
+    pred = ip.predict(obs)
+    r = pred.latent_mean.shape[-1]
+    gen = torch.Generator().manual_seed(0)
+    rows = torch.randn(2, r, generator=gen, dtype=torch.float64)
+    ok = ep.evidence.information(rows, torch.zeros(2, dtype=torch.float64), torch.tensor(0.1))
+    assert torch.isfinite(pred.condition_on(ok).mean).all()  # rank 2 < r: PSD with zeros
+    bad_lam = -0.5 * torch.eye(r, dtype=torch.float64)
+    bad = ep.evidence.Information(bad_lam, torch.zeros(r, dtype=torch.float64), 0.0, 0.0, 0)
+    with pytest.raises(ValueError, match=r"info\.lam must be symmetric positive semi-definite"):
+        pred.condition_on(bad)
+    skew = torch.zeros(r, r, dtype=torch.float64)
+    skew[0, 1] = 1.0
+    bad = ep.evidence.Information(skew, torch.zeros(r, dtype=torch.float64), 0.0, 0.0, 0)
+    with pytest.raises(ValueError, match=r"from its transpose"):
+        pred.condition_on(bad)
