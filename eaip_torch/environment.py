@@ -111,6 +111,7 @@ Check a class of your own against every duty of
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import math
 
@@ -787,6 +788,91 @@ def fit_copy(likelihood: EnvironmentLikelihood, theta, env) -> EnvironmentLikeli
     lik.fit(theta, env)
     check_fitted(lik, torch.as_tensor(theta), int(env.shape[-1]) if env.dim() > 1 else 1)
     return lik
+
+
+# --- the environment's part of an EaIP's fit ------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class EnvironmentPart:
+    """The environment's part of an EaIP's fit (eqs 15-16): the likelihood p(e | theta), fitted
+    in standardised units of e, and that standardisation. Immutable: a fit, a cross-validation
+    fold or a load makes a new one. An IP has none.
+
+    ``likelihood``: the fitted
+    [`EnvironmentLikelihood`][eaip_torch.environment.EnvironmentLikelihood] (the model's own
+    module where the part is read off a model); ``loc`` and ``scale`` (k,): the per-parameter
+    mean and standard deviation of the demonstrations' e; ``demo_env`` (S, k): the
+    demonstrations' e in original units.
+    """
+
+    likelihood: EnvironmentLikelihood
+    loc: torch.Tensor
+    scale: torch.Tensor
+    demo_env: torch.Tensor
+
+    def refit(self, theta: torch.Tensor, env) -> EnvironmentPart:
+        """A new part from the demonstrations' theta (S, d) and their e ``env`` (S, k), or (S,)
+        for k = 1: e standardised per parameter, and a copy of this part's likelihood fitted to
+        it, its duties that cost little checked by name (`fit_copy`). This part, and the
+        likelihood it holds, are left as they were."""
+        s = theta.shape[0]
+        e = check_finite(as_tensor(env, "env"), "env")
+        if e.dim() == 1:
+            e = e.unsqueeze(-1)
+        if e.dim() != 2 or e.shape[0] != s:
+            raise ValueError(f"env must have shape ({s}, k) for {s} demos, got {tuple(e.shape)}")
+        loc = e.mean(0)
+        scale = e.std(0, unbiased=False)
+        # a parameter constant over every demonstration keeps a unit scale instead of 1/0
+        scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
+        return EnvironmentPart(fit_copy(self.likelihood, theta, (e - loc) / scale), loc, scale, e)
+
+    @property
+    def standardised_env(self) -> torch.Tensor:
+        """(S, k) the demonstrations' e in the likelihood's standardised units."""
+        return (self.demo_env - self.loc) / self.scale
+
+    @property
+    def searches_noise(self) -> bool:
+        """Whether the EaIP's fit chooses sigma_e^2 by the held-out objective (the default
+        linear likelihood with ``noise_var="auto"``; any other keeps its own)."""
+        lik = self.likelihood
+        return isinstance(lik, LinearEnvironmentLikelihood) and lik.fixed_noise_var == "auto"
+
+    @property
+    def noise_value(self) -> float | None:
+        """The likelihood's sigma_e^2 averaged over the k parameters (None where it is not
+        fitted): the start of sigma_e^2's search, and the value a summary reports."""
+        nv = self.likelihood.noise_var
+        return float(nv.mean()) if nv.numel() else None
+
+    def fold(self, theta: torch.Tensor, keep) -> EnvironmentPart:
+        """The part with which a cross-validation fold conditions the demonstrations it holds
+        out, from all S demonstrations' theta (S, d) and the indices ``keep`` of the fold's
+        own: the default linear regression refitted, on a copy, on those alone (cheap, closed
+        form; the standardisation of e is kept at its full-data value), so that no fold's e*
+        term has seen what it is scored on; any other likelihood as fitted on all of them (a
+        training per fold would cost too much). This part is unchanged."""
+        if not isinstance(self.likelihood, LinearEnvironmentLikelihood):
+            return self
+        fitted = copy.deepcopy(self.likelihood).fit(theta[keep], self.standardised_env[keep])
+        return dataclasses.replace(self, likelihood=fitted)
+
+    def prior_kwargs(self, iterations: int) -> dict:
+        """The keyword arguments of `eaip_torch.engine.build_prior` that carry the e* term,
+        with ``iterations`` linearisations of h per prediction."""
+        return {
+            "env_likelihood": self.likelihood,
+            "env_loc": self.loc,
+            "env_scale": self.scale,
+            "env_iterations": iterations,
+        }
+
+    def state_buffers(self) -> dict[str, torch.Tensor]:
+        """The part as the EaIP's buffers hold it (``ENV_STATE``; the likelihood is its
+        submodule ``env_likelihood``)."""
+        return {"env_loc": self.loc, "env_scale": self.scale, "demo_env": self.demo_env}
 
 
 # --- the registry of likelihood classes a saved model may name ---------------------------------
