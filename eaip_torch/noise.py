@@ -660,10 +660,11 @@ def correlation_value(spec) -> float:
 
 
 def select_for_fit(model, fitted, env_part, theta, z, v0, lengths, c0):
-    """What ``model.fit`` chooses, from its fitted part ``fitted`` and environment part, the
-    demonstrations' theta (S, d), standardised demos z (S, T, N), start velocities v0 (S, N),
-    raw ``lengths`` (S,) and the configured cov_reg ``c0``: (the noise selection or None, the
-    cov_reg to fit with): with cov_reg="auto", the held-out search at each value of
+    """What ``model.fit`` chooses, from its fitted part ``fitted`` and environment part
+    ``env_part`` (an `eaip_torch.environment.EnvironmentPart`, None for an
+    IP), the demonstrations' theta (S, d), standardised demos z (S, T, N), start velocities v0
+    (S, N), raw ``lengths`` (S,) and the configured cov_reg ``c0``: (the noise selection or
+    None, the cov_reg to fit with): with cov_reg="auto", the held-out search at each value of
     [`COV_REG_GRID`][eaip_torch.noise.COV_REG_GRID], the best kept (the first of equals: the
     smallest shrinkage)."""
     if model._config["cov_reg"] != AUTO:
@@ -698,16 +699,20 @@ def _select_at(
     """`select_noise` for ``model``'s fit where a noise level is "auto" (with ``score``, also
     the objective at the values it keeps, searched or not), for fold priors with shrinkage
     ``cov_reg``; None where nothing is chosen."""
-    auto_noise, auto_env = model._auto()
+    auto_noise, search_env = model._auto()
     auto_corr = model._auto_correlation()
-    if not (auto_noise or auto_env or auto_corr or score):
+    if not (auto_noise or search_env or auto_corr or score):
         return None
-    search_env, env_fixed, ez = model._env_for_selection(env_part, auto_env)
+    # the start of sigma_e^2's search (and sigma^2's before it): the regression's leave-one-out
+    # estimate; a likelihood's own sigma_e^2 where it is not searched
+    env_fixed = None if env_part is None else env_part.noise_value
+    ez = None if env_part is None else env_part.standardised_env  # (S, k)
 
     def fold_prior(keep):
         part = dict(fitted)
         part.update(model._prior_moments(theta[keep], z[keep], v0[keep], cov_reg))
-        kw = model._prior_kwargs(part, model._fold_env(env_part, theta, keep))
+        fold_env = None if env_part is None else env_part.fold(theta, keep)
+        kw = model._prior_kwargs(part, fold_env)
         # unit noise and independent frames: the search whitens the held-out prefixes at
         # each kappa it scores (eaip_torch.noise), from rows formed once
         kw.update(noise_var=1.0, frame_correlation=1.0, strategy=PerCall())
@@ -766,7 +771,8 @@ def selection_of_buffers(model) -> NoiseSelection:
     ):
         if buf.numel():
             curves[name] = (buf[0].clone(), buf[1].clone())
-    env = model._env_noise_value() if model.uses_env else None
+    env_part = model._environment()
+    env = None if env_part is None else env_part.noise_value
     return NoiseSelection(
         noise_var=float(model._prior.noise_var),
         frame_correlation=float(model._prior.frame_correlation),

@@ -77,8 +77,8 @@ from .dmp import DMP, default_savgol_window, derivatives
 from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
 from .environment import (
     EnvironmentLikelihood,
+    EnvironmentPart,
     LinearEnvironmentLikelihood,
-    fit_copy,
     resolve_likelihood,
 )
 from .gaussian import GaussianPosterior, latent_factor
@@ -1122,7 +1122,9 @@ class InteractionPrimitive(ResizableBuffers):
             ),
         }
         # the environment is fitted first, on a copy: if it fails, the model keeps its state
-        env_part = self._fit_env(theta, env)
+        env_part = self._environment()
+        if env_part is not None:
+            env_part = env_part.refit(theta, env)
         raw = torch.full((s,), float(t)) if lengths is None else lens.to(torch.float64)
         selection, c = select_for_fit(self, fitted, env_part, theta, z, v0, raw, c0)
         if c != c0:  # cov_reg="auto" chose a shrinkage: the final prior's factor uses it
@@ -1136,7 +1138,7 @@ class InteractionPrimitive(ResizableBuffers):
         if selection is not None:
             chosen.update(selection_buffers(self, selection))
             if "env_noise_var" in selection.chosen:
-                lik = env_part["likelihood"]
+                lik = env_part.likelihood
                 lik.noise_var = torch.full_like(lik.noise_var, selection.env_noise_var)
         prior = self._make_prior(
             fitted, env_part, chosen.get("noise_selected"), chosen.get("correlation_selected")
@@ -1147,7 +1149,10 @@ class InteractionPrimitive(ResizableBuffers):
             for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS + _CORRELATION_BUFFERS:
                 setattr(self, name, chosen.get(name, torch.empty(0, dtype=torch.float64)))
             self._noise_selection = selection
-            self._set_env(env_part)
+            if env_part is not None:  # the EaIP's buffers and likelihood
+                for name, value in env_part.state_buffers().items():
+                    setattr(self, name, value)
+                self._modules["env_likelihood"] = env_part.likelihood
             self._prior = prior  # the swap
             self._stamp = self._buffer_stamp()
         if selection is not None and selection.n_folds == 0 and self._any_auto():
@@ -1194,14 +1199,13 @@ class InteractionPrimitive(ResizableBuffers):
     # --- noise levels from the data (noise_var / env_noise_var = "auto") --------------------
     def _auto(self) -> tuple[bool, bool]:
         """Whether sigma^2 and sigma_e^2 are chosen by fit."""
-        return self._config["noise_var"] == AUTO, False
+        env = self._environment()
+        return self._config["noise_var"] == AUTO, env is not None and env.searches_noise
 
-    def _env_for_selection(self, env_part, auto_env):
-        """(search sigma_e^2?, its start or fixed value, standardised e (S, k) or None)."""
-        return False, None, None
-
-    def _fold_env(self, env_part, theta, keep):
-        return env_part
+    def _environment(self) -> EnvironmentPart | None:
+        """The environment's part of the model as its buffers and likelihood hold it now: None
+        for an IP (see `eaip_torch.environment.EnvironmentPart`)."""
+        return None
 
     @property
     def noise_selection(self) -> NoiseSelection | None:
@@ -1211,9 +1215,6 @@ class InteractionPrimitive(ResizableBuffers):
         if self._noise_selection is None and self.noise_folds.numel() == 2:
             self._noise_selection = selection_of_buffers(self)
         return self._noise_selection
-
-    def _env_noise_value(self):
-        return None
 
     def summary(self) -> dict:
         """A JSON-able description of the fitted model: sizes, the noise levels in effect and
@@ -1238,9 +1239,10 @@ class InteractionPrimitive(ResizableBuffers):
             "cov_reg": float(self.cov_reg),
             "cov_reg_spec": self._config["cov_reg"],
         }
-        if self.uses_env:
-            out["env_noise_var"] = self._env_noise_value()
-            out["env_noise_var_spec"] = self.env_likelihood.config.get("noise_var", "own")
+        env = self._environment()
+        if env is not None:
+            out["env_noise_var"] = env.noise_value
+            out["env_noise_var_spec"] = env.likelihood.config.get("noise_var", "own")
         out["noise_selection"] = None if sel is None else sel.as_dict()
         if sel is not None:
             # "auto" with too few demonstrations keeps fallback values: say so, and why
@@ -1251,16 +1253,9 @@ class InteractionPrimitive(ResizableBuffers):
             )
         return out
 
-    def _fit_env(self, theta: torch.Tensor, env):
-        """The IP has no environment likelihood; the EaIP overrides this."""
-        return None
-
-    def _set_env(self, env_part) -> None:
-        """The IP has no environment part."""
-
-    def _prior_kwargs(self, fitted: dict, env_part) -> dict:
+    def _prior_kwargs(self, fitted: dict, env_part: EnvironmentPart | None) -> dict:
         cfg = self._config
-        return {
+        kw = {
             "dmp": self.dmp,
             "observed_dofs": self.observed_dofs,
             "obs_space": cfg["obs_space"],
@@ -1287,6 +1282,9 @@ class InteractionPrimitive(ResizableBuffers):
             "frame_correlation": correlation_value(cfg.get("frame_correlation", 1.0)),
             "strategy": self._strategy,
         }
+        if env_part is not None:  # the EaIP's e* term (eqs 17-19)
+            kw.update(env_part.prior_kwargs(cfg["env_iterations"]))
+        return kw
 
     def _make_prior(
         self, fitted: dict, env_part, noise_selected=None, correlation_selected=None
@@ -1323,9 +1321,6 @@ class InteractionPrimitive(ResizableBuffers):
     def _fitted_buffers(self) -> dict:
         return {k: getattr(self, k) for k in FITTED_STATE}
 
-    def _env_part_of_buffers(self):
-        return None
-
     def _rebuild_prior(self) -> None:
         """The fitted state from the buffers (after a load or a move)."""
         self._prior = self._prior_of_buffers()
@@ -1336,7 +1331,7 @@ class InteractionPrimitive(ResizableBuffers):
             return None
         chosen = self.noise_selected if self.noise_selected.numel() == 1 else None
         kappa = self.correlation_selected if self.correlation_selected.numel() == 1 else None
-        return self._make_prior(self._fitted_buffers(), self._env_part_of_buffers(), chosen, kappa)
+        return self._make_prior(self._fitted_buffers(), self._environment(), chosen, kappa)
 
     def _demo_range_of_buffers(self) -> torch.Tensor:
         """(2, N) for a state of a version that did not record the demonstrations' range: the
@@ -1383,12 +1378,16 @@ class InteractionPrimitive(ResizableBuffers):
             check_model_state(self, sd, where)
         with _FIT_LOCK:
             # what a load that fails its checks restores
-            kept = (dict(self._buffers), self._modules.get("env_likelihood"), self._prior)
+            env = self._environment()
+            kept = (dict(self._buffers), None if env is None else env.likelihood, self._prior)
             kept += (self._stamp, self._noise_selection)
             # the loaded tensors are new ones: the fitted state in use is never written to
             for name in self._fitted_buffers():
                 self._buffers[name] = torch.empty(0, dtype=self._buffers[name].dtype)
-            self._detach_env_for_load()
+            if env is not None:  # (the EaIP's: its likelihood is loaded into a copy)
+                self._modules["env_likelihood"] = copy.deepcopy(env.likelihood)
+                for name in env.state_buffers():
+                    self._buffers[name] = torch.empty(0, dtype=torch.float64)
             self._noise_selection = None
             out = super().load_state_dict(sd, strict=strict, assign=assign)
             try:
@@ -1405,9 +1404,6 @@ class InteractionPrimitive(ResizableBuffers):
                 raise
             self._prior, self._stamp = prior, self._buffer_stamp()
         return out
-
-    def _detach_env_for_load(self) -> None:
-        """The IP has no likelihood to load into."""
 
     # --- prediction (eqs 5, 9-14, 17-19) ----------------------------------------------------
     def _check_observed(self, observed, prior: FittedPrior) -> tuple[torch.Tensor, bool]:
@@ -1584,29 +1580,10 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
             raise ValueError(f"env must have shape ({s}, k) for {s} demos, got {tuple(e.shape)}")
         return super().fit(demos, env=e, lengths=lengths)
 
-    def _auto(self) -> tuple[bool, bool]:
-        lik = self.env_likelihood
-        auto_env = isinstance(lik, LinearEnvironmentLikelihood) and lik.fixed_noise_var == AUTO
-        return self._config["noise_var"] == AUTO, auto_env
-
-    def _env_for_selection(self, env_part, auto_env):
-        # demo_env is (S, k): _fit_env made a 1-D env a column
-        ez = (env_part["demo_env"] - env_part["env_loc"]) / env_part["env_scale"]
-        nv = env_part["likelihood"].noise_var
-        # the start of sigma_e^2's search (and sigma^2's before it): the regression's
-        # leave-one-out estimate; a likelihood's own sigma_e^2 where it is not searched
-        return auto_env, float(nv.mean()), ez
-
-    def _fold_env(self, env_part, theta, keep):
-        """The e* term of a fold: the default linear regression refitted on the fold's
-        demonstrations (cheap, closed form); another likelihood is used as fitted on all of
-        them (see [`eaip_torch.noise`][eaip_torch.noise])."""
-        lik = env_part["likelihood"]
-        if not isinstance(lik, LinearEnvironmentLikelihood):
-            return env_part
-        ez = (env_part["demo_env"] - env_part["env_loc"]) / env_part["env_scale"]  # (S, k)
-        fold = copy.deepcopy(self.env_likelihood).fit(theta[keep], ez[keep])
-        return {**env_part, "likelihood": fold}
+    def _environment(self) -> EnvironmentPart:
+        return EnvironmentPart(
+            self._modules["env_likelihood"], self.env_loc, self.env_scale, self.demo_env
+        )
 
     def fold_likelihood(self, keep) -> EnvironmentLikelihood:
         """The environment likelihood with which a cross-validation fold of the fit (the
@@ -1640,13 +1617,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
             raise ValueError(
                 f"keep must keep at least 2 of the {s} demonstrations, got {k.numel()}"
             )
-        part = {
-            "env_loc": self.env_loc,
-            "env_scale": self.env_scale,
-            "demo_env": self.demo_env,
-            "likelihood": self.env_likelihood,
-        }
-        return self._fold_env(part, self.demo_theta, k)["likelihood"]
+        return self._environment().fold(self.demo_theta, k).likelihood
 
     def _require_predictable(self) -> None:
         super()._require_predictable()
@@ -1661,49 +1632,6 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
                 "fit(demos, env) again, which fits a copy of it"
             )
 
-    def _env_noise_value(self):
-        nv = self.env_likelihood.noise_var
-        return float(nv.mean()) if nv.numel() else None
-
-    def _fit_env(self, theta: torch.Tensor, env):
-        s = theta.shape[0]
-        e = check_finite(as_tensor(env, "env"), "env")
-        if e.dim() == 1:
-            e = e.unsqueeze(-1)
-        if e.dim() != 2 or e.shape[0] != s:
-            raise ValueError(f"env must have shape ({s}, k) for {s} demos, got {tuple(e.shape)}")
-        loc = e.mean(0)
-        scale = e.std(0, unbiased=False)
-        scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
-        # a copy is fitted, so that predictions using the current one are not disturbed;
-        # the likelihood's duties that cost little are checked there, each by name
-        lik = fit_copy(self.env_likelihood, theta, (e - loc) / scale)
-        return {"env_loc": loc, "env_scale": scale, "demo_env": e, "likelihood": lik}
-
-    def _set_env(self, env_part) -> None:
-        self.env_loc, self.env_scale = env_part["env_loc"], env_part["env_scale"]
-        self.demo_env = env_part["demo_env"]
-        self._modules["env_likelihood"] = env_part["likelihood"]
-
-    def _env_part_of_buffers(self):
-        return {"env_loc": self.env_loc, "env_scale": self.env_scale, "likelihood": None}
-
-    def _detach_env_for_load(self) -> None:
-        self._modules["env_likelihood"] = copy.deepcopy(self._modules["env_likelihood"])
-        for name in ("env_loc", "env_scale", "demo_env"):
-            self._buffers[name] = torch.empty(0, dtype=torch.float64)
-
     def _linearize(self, at: torch.Tensor):
         """h(at) and its Jacobian from the likelihood, shapes checked (the fitted state's)."""
         return self.prior.linearize(at)
-
-    def _prior_kwargs(self, fitted: dict, env_part) -> dict:
-        kw = super()._prior_kwargs(fitted, env_part)
-        lik = env_part["likelihood"] or self._modules["env_likelihood"]
-        kw.update(
-            env_likelihood=lik,
-            env_loc=env_part["env_loc"],
-            env_scale=env_part["env_scale"],
-            env_iterations=self._config["env_iterations"],
-        )
-        return kw
