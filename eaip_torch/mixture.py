@@ -96,14 +96,23 @@ import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from . import conditioning as cond
 from . import evidence as ev
-from ._checks import as_tensor, build_checked, check_finite, check_int, read_model_file
+from ._checks import (
+    InputRange,
+    as_tensor,
+    build_checked,
+    check_finite,
+    check_int,
+    read_model_file,
+    warn_env_range,
+)
 from .atomic import write_atomic
 from .dmp import resample
-from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction
+from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction, _predict
 from .strategy import env_state
 from .streaming import StreamingPredictor
 
@@ -564,6 +573,7 @@ class MixtureIP:
         self.skills: tuple = ()
         self.groups: tuple[tuple[int, ...], ...] = ()
         self.selection: dict | None = None
+        self._warned_inputs: set = set()  # what the mixture warned of (once per input name)
 
     def _new(self, **override) -> InteractionPrimitive:
         m = self._factory(**{**self._settings, **override})
@@ -751,9 +761,61 @@ class MixtureIP:
         [`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict]) and
         the responsibilities of the components for the observation (module docstring)."""
         self._require_fitted()
+        rng = self.input_range
+        if self.uses_env and env is not None:
+            warn_env_range(self, env)  # once per mixture, against every skill's e*
         return _predict_components(
-            self.components, self.weights, self.skills, observed, env, start, t_star, robot
+            self.components, self.weights, self.skills, observed, env, start, t_star, robot, rng
         )
+
+    # --- the inputs' range ------------------------------------------------------------------
+    def _ranges(self):
+        """(the `InputRange` over every component's demonstrations, their e* (S, k) or None),
+        formed once per set of the components' fitted states."""
+        priors = [c.prior for c in self.components]  # each as its buffers are now
+        key = tuple(id(p) for p in priors)
+        got = self.__dict__.get("_range_cache")
+        if got is None or got[0] != key:
+            rngs = [p.input_range for p in priors]
+            rng = None
+            if all(r is not None for r in rngs):
+                first = rngs[0]
+                rng = InputRange(
+                    np.min([r.low for r in rngs], 0),
+                    np.max([r.high for r in rngs], 0),
+                    np.mean([r.loc for r in rngs], 0),
+                    np.max([r.scale for r in rngs], 0),  # the far refusal: the widest spread
+                    margin=first.margin,
+                    strict=first.strict,
+                    warned=self._warned_inputs,
+                    labels=first.labels,
+                    unit=first.unit,
+                )
+            demo_env = None
+            if self.uses_env:
+                demo_env = torch.cat(
+                    [c.demo_env.reshape(c.demo_env.shape[0], -1) for c in self.components]
+                )
+            got = (key, rng, demo_env, priors)  # the priors held: the ids stay theirs
+            self._range_cache = got
+        return got[1], got[2]
+
+    @property
+    def input_range(self):
+        """The range the mixture's inputs (frames, start, a robot's state) are checked
+        against: every component's demonstrations together, with the components'
+        ``plausible_range`` and ``strict_inputs``. One skill's movements lie far outside the
+        other skills' demonstrations by nature, so a component's own range would warn of (or
+        refuse) every movement of another skill. None where the components check no range."""
+        self._require_fitted()
+        return self._ranges()[0]
+
+    @property
+    def demo_env(self) -> torch.Tensor:
+        """(S, k) every component's demonstrations' e*: what an e* far outside warns against
+        (once per mixture)."""
+        self._require_fitted()
+        return self._ranges()[1]
 
     # --- saving -----------------------------------------------------------------------------
     def save(self, path) -> None:
@@ -913,7 +975,10 @@ class MixtureStream:
         mix = self.mixture
         mix._require_fitted()
         env = self._args[0]
-        self.streams = [StreamingPredictor(c, *self._args) for c in mix.components]
+        rng = mix.input_range
+        self.streams = [_ComponentStream(c, rng, *self._args) for c in mix.components]
+        if mix.uses_env and env is not None:
+            warn_env_range(mix, env)  # once per mixture, against every skill's e*
         self._log_w = torch.log(mix.weights).to(self.streams[0].prior.loc.dtype)
         self.skills = mix.skills
         self._base = []  # per component: e*'s information (at the prior mean) or None
@@ -953,12 +1018,11 @@ class MixtureStream:
         [`StreamingPredictor.observe`][eaip_torch.streaming.StreamingPredictor.observe]) into
         every component's stream; returns ``self``. A bad input raises before any component
         has taken the frame: the stream is unchanged."""
-        # every component's checks first (their plausible ranges differ), so that a frame
-        # one of them refuses is taken by none
-        for st in self.streams:
-            st._check_frame(frame)
-            if robot is not None:
-                st._check_robot(robot)
+        # the checks first (against the mixture's range, every skill's demonstrations), so
+        # that a frame refused is taken by no component
+        self.streams[0]._check_frame(frame)
+        if robot is not None:
+            self.streams[0]._check_robot(robot)
         for k, st in enumerate(self.streams):
             st.observe(frame, robot)
             prior = st.prior
@@ -989,8 +1053,8 @@ class MixtureStream:
             for info, env_info, (obs_ls, env_ls) in zip(
                 self._frames, self._base, self._log_scale, strict=True
             ):
-                ll = ev.log_evidence(info + env_info)[0]
-                out.append(ll - self._n * obs_ls - env_ls)
+                ll = ev.log_evidence(info + env_info)[0]  # (1,) with e*'s term, else ()
+                out.append((ll - self._n * obs_ls - env_ls).reshape(()))
             logev = torch.stack(out)
             self._resp = (logev, torch.softmax(self._log_w + logev, -1))
         return self._resp[0]
@@ -1017,6 +1081,22 @@ class MixtureStream:
                 preds, self.responsibilities, self.log_evidence, self.skills, self._log_w
             )
         return self._cached
+
+
+class _ComponentStream(StreamingPredictor):
+    """A component's stream inside a `MixtureStream`: its frames, start and robot states are
+    checked against the mixture's range (``rng``, every skill's demonstrations), and its e*
+    is warned of by the mixture, not against the component's own demonstrations alone."""
+
+    def __init__(self, model, rng, *args) -> None:
+        self._mixture_range = rng
+        super().__init__(model, *args)
+
+    def _input_range(self, prior):
+        return self._mixture_range
+
+    def _warn_env(self) -> None:
+        pass
 
 
 def responsibility_trace(mixture: MixtureIP, frames, env=None) -> torch.Tensor:
@@ -1069,10 +1149,18 @@ def values_noise(priors, weights: torch.Tensor) -> torch.Tensor:
 
 
 def _predict_components(
-    components, weights, skills, observed, env=None, start=None, t_star=None, robot=None
+    components, weights, skills, observed, env=None, start=None, t_star=None, robot=None, rng=None
 ) -> MixturePrediction:
-    """Every component's prediction and their responsibilities, softmax(log w + evidence)."""
-    preds = tuple(c.predict(observed, env, start, t_star, robot) for c in components)
+    """Every component's prediction and their responsibilities, softmax(log w + evidence).
+    ``rng``: the `InputRange` every component checks the frames and the start against (the
+    mixture's, over every skill's demonstrations); None: each its own, with its warnings."""
+    if rng is None:
+        preds = tuple(c.predict(observed, env, start, t_star, robot) for c in components)
+    else:
+        preds = tuple(
+            _predict(c.prior, observed, env if c.uses_env else None, start, t_star, robot, rng)
+            for c in components
+        )
     st = _stacked([p.prior for p in preds], weights=weights, tokens=_env_tokens(preds))
     logev = _log_evidences(st, preds, observed, env)
     log_w = torch.log(weights).to(logev)

@@ -372,13 +372,13 @@ def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.
     return (q - prior.loc[others]) / prior.scale[others]
 
 
-def _checked_start(start, prior: FittedPrior, batch: int, dtype: torch.dtype) -> torch.Tensor:
+def _checked_start(start, prior: FittedPrior, batch: int, dtype: torch.dtype, rng=None):
     """The prediction's own copy of a caller's ``start`` (N,) or (B, N) for a batch of
     ``batch``, checked: plausible values are finite, so one pass over them where they are (as
-    for the frames); otherwise finite, and far outside the demonstrations' range warned of or
-    refused, naming the DoF."""
+    for the frames); otherwise finite, and far outside the demonstrations' range (``rng``, by
+    default the prior's `InputRange`) warned of or refused, naming the DoF."""
     start = as_tensor(start, "start", dtype=dtype).clone()
-    rng = prior.input_range
+    rng = prior.input_range if rng is None else rng
     plausible = rng is not None and rng.passes(start)
     if not plausible:
         check_finite(start, "start")
@@ -388,16 +388,19 @@ def _checked_start(start, prior: FittedPrior, batch: int, dtype: torch.dtype) ->
     return start
 
 
-def _predict(prior: FittedPrior, observed, env, start, t_star, robot) -> Prediction:
+def _predict(prior: FittedPrior, observed, env, start, t_star, robot, rng=None) -> Prediction:
     """`InteractionPrimitive.predict` on the fitted state ``prior`` (``env`` None for an IP):
-    the inputs checked, `engine.predict`, a non-finite posterior refused by its cause."""
-    obs, squeeze = check_observed(observed, prior.loc.dtype, prior.observed_dofs, prior.input_range)
+    the inputs checked, `engine.predict`, a non-finite posterior refused by its cause.
+    ``rng``: the `InputRange` the frames and the start are checked against (by default the
+    prior's; a mixture's spans every skill's demonstrations)."""
+    rng = prior.input_range if rng is None else rng
+    obs, squeeze = check_observed(observed, prior.loc.dtype, prior.observed_dofs, rng)
     z_obs = ((obs - prior.obs_loc) / prior.obs_scale).contiguous()
     if t_star is not None:
         t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
     robot_z = None if robot is None else _check_robot_state(robot, prior, z_obs)
     if start is not None:
-        start = _checked_start(start, prior, z_obs.shape[0], z_obs.dtype)
+        start = _checked_start(start, prior, z_obs.shape[0], z_obs.dtype, rng)
     z_mean, chol, mean, pe, band_key, present = engine.predict(
         prior, z_obs, env, start, t_star, robot_z
     )

@@ -174,6 +174,15 @@ class StreamingPredictor:
         self._next_via = 0
         self.reset()
 
+    def _input_range(self, prior):
+        """The `InputRange` the stream's frames, start and robot states are checked against:
+        the fitted state's (a mixture's components use the mixture's)."""
+        return prior.input_range
+
+    def _warn_env(self) -> None:
+        """Warn, once per model, of an e* far outside the training environments."""
+        warn_env_range(self.model, self._env)
+
     def _use_prior(self, prior) -> None:
         """Take the fitted state ``prior`` for the next movement: everything derived from it."""
         od = self._od
@@ -182,13 +191,14 @@ class StreamingPredictor:
         if start is not None:
             st = start.to(dtype)
             start = prior.start_positions(torch.zeros(1, len(od), dtype=dtype), st)
-            if prior.input_range is not None:
-                prior.input_range.check("start", st)
+        self._rng = self._input_range(prior)
+        if start is not None and self._rng is not None:
+            self._rng.check("start", st)
         self._start = start
         # validates e*; the e* term's information at the prior mean (None for an IP)
         self._ez = prior.check_env(self._env, 1) if prior.uses_env else None
         if self._ez is not None:
-            warn_env_range(self.model, self._env)
+            self._warn_env()
         if self._robot_noise_arg is not None and self._robot_dofs:
             steps = torch.arange(1, prior.length)
             cond.check_via_noise(
@@ -302,7 +312,7 @@ class StreamingPredictor:
                 f"frame must have shape ({n},) (one frame of observed_dofs {self._od}), got "
                 f"shape {tuple(y.shape)}"
             )
-        rng, od = self._prior.input_range, self._prior.observed_dofs
+        rng, od = self._rng, self._prior.observed_dofs
         if rng is None or not rng.passes(y, od):  # (one pass: plausible frames are finite)
             if not bool(torch.isfinite(y).all()):
                 raise ValueError(f"frame contains NaN or inf: {y.tolist()} (shape ({n},))")
@@ -320,7 +330,7 @@ class StreamingPredictor:
                 f"robot must have shape ({n},) (the measured state of robot_dofs "
                 f"{self._robot_dofs}), got shape {tuple(q.shape)}"
             )
-        rng = self._prior.input_range
+        rng = self._rng
         if rng is None or not rng.passes(q, self._robot_key):
             if not bool(torch.isfinite(q).all()):
                 raise ValueError(f"robot contains NaN or inf: {q.tolist()} (shape ({n},))")

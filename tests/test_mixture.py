@@ -282,8 +282,10 @@ def test_eaip_components_take_e(two_skills):
     env = env + 0.05 * torch.randn(12, 1, generator=torch.Generator().manual_seed(0)).double()
     mix = MixtureIP([0, 1], n_components=2, model="eaip", **SETTINGS).fit(two_skills, env)
     assert mix.n_fitted == 2 and all(isinstance(c, EnvironmentAdaptiveIP) for c in mix.components)
-    # the other skill's component has not seen e* = 1 and says so, as a single model does
-    with pytest.warns(UserWarning, match="env"):
+    # e* = 1 is the first skill's: within the mixture's demonstrations, no warning (the other
+    # component has not seen it; the mixture checks against every skill's e*)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
         pred = mix.predict(two_skills[2, :12, :2], env=torch.tensor([1.0], dtype=torch.float64))
     assert int(pred.skill) == 0 and float(pred.responsibilities[0]) > 0.99
 
@@ -301,8 +303,7 @@ def test_log_evidence_is_the_dense_gaussian_of_every_component(two_skills):
     mix.fit(demos, env, skills=labels)
     assert mix.components[0].prior.rank != mix.components[1].prior.rank
     obs, e = two_skills[[2, 9], :10, :2], env[[2, 9]]
-    with pytest.warns(UserWarning, match="env"):  # each component's other-skill e*
-        pred = mix.predict(obs, e)
+    pred = mix.predict(obs, e)
     pooled = sum(
         w * c.prior.noise_var * c.prior.obs_scale.square()
         for w, c in zip(mix.weights, mix.components, strict=True)
@@ -372,6 +373,44 @@ def test_a_likelihood_edited_in_place_moves_the_responsibilities(two_skills):
     tol = 100 * 25 * EPS * cond * float(fresh.abs().max())
     assert torch.allclose(single, fresh, rtol=0, atol=tol)
     assert torch.allclose(batch, fresh, rtol=0, atol=tol)
+
+
+@pytest.mark.parametrize("strict", [False, True])
+def test_inputs_are_checked_against_every_skill_not_each_component(two_skills, strict):
+    """A skill's movements lie far outside the other skills' demonstrations by nature: the
+    mixture checks its inputs (frames, start, e*) against every skill's together. Each skill's
+    movements then predict and stream without a warning or, strict, a refusal; an input
+    outside every skill's is still warned of (once per mixture), or refused."""
+    offset = torch.tensor([5.0, 5.0, 0.0], dtype=torch.float64)  # skill B far from skill A
+    demos = torch.cat([two_skills[:6], two_skills[6:] + offset])
+    env = torch.cat([torch.full((6, 1), 1.0), torch.full((6, 1), -1.0)]).double()
+    env = env + 0.05 * torch.randn(12, 1, generator=torch.Generator().manual_seed(0)).double()
+    mix = MixtureIP([0, 1], n_components=2, model="eaip", strict_inputs=strict, **SETTINGS)
+    mix.fit(demos, env)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # not one warning
+        for i in (0, 7):
+            demo = demos[i]
+            pred = mix.predict(demo[:12, :2], env=env[i], start=demo[0])
+            assert int(pred.skill) == (i >= 6)
+            stream = MixtureStream(mix, env=env[i], start=demo[0])
+            for frame in demo[:12, :2]:
+                stream.observe(frame)
+            assert stream.responsibilities.shape == (2,)  # one per component
+            assert int(stream.skill) == (i >= 6)
+    far = demos[7, :12, :2] + 50.0  # outside both skills' ranges
+    if strict:
+        with pytest.raises(ValueError, match="strict_inputs=True"):
+            mix.predict(far, env=env[7])
+        stream = MixtureStream(mix, env=env[7])
+        with pytest.raises(ValueError, match="strict_inputs=True"):
+            stream.observe(far[0])
+        assert stream.n_frames == 0
+    else:
+        with pytest.warns(UserWarning, match="observed: DoF"):
+            mix.predict(far, env=env[7])
+        with pytest.warns(UserWarning, match="env \\(e\\*\\)"):
+            mix.predict(demos[7, :12, :2], env=torch.tensor([10.0], dtype=torch.float64))
 
 
 def _log_evidence_dense(mixture, k, frames, placements) -> torch.Tensor:
