@@ -19,7 +19,6 @@ import argparse
 import dataclasses
 import statistics
 import time
-import warnings
 
 import torch
 
@@ -43,8 +42,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=200)
     args = ap.parse_args(argv)
-    with one_thread(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # frames outside the other skills' range
+    with one_thread():
         probs = [synthetic_problem(seed=s) for s in (0, 1, 2)]
         n_h = probs[0]["n_human"]
         demos = torch.cat([torch.as_tensor(p["demos"]) for p in probs])
