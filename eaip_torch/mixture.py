@@ -653,7 +653,7 @@ class MixtureIP:
         return self
 
     def _groups_of_labels(self, skills, s: int):
-        if isinstance(skills, torch.Tensor):
+        if isinstance(skills, torch.Tensor | np.ndarray):  # (numpy's ints and strings too)
             skills = skills.tolist()
         if isinstance(skills, str) or not isinstance(skills, Sequence) or len(skills) != s:
             raise ValueError(

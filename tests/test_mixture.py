@@ -226,6 +226,20 @@ def test_skills_labels_fit_one_component_each(two_skills):
         MixtureIP([0, 1], **SETTINGS).fit(two_skills, skills=labels[:5])
 
 
+def test_skills_labels_in_a_numpy_array_are_the_same_labels(two_skills):
+    """fit(skills=) takes a numpy array of ints or strings as it takes a list or a tensor
+    (an array was refused as not a sequence)."""
+    import numpy as np
+
+    labels = [0] * 6 + [1] * 6
+    want = MixtureIP([0, 1], **SETTINGS).fit(two_skills, skills=labels)
+    obs = two_skills[7, :12, :2]
+    for arr in (np.array(labels), np.array(["a"] * 6 + ["b"] * 6)):
+        got = MixtureIP([0, 1], **SETTINGS).fit(two_skills, skills=arr)
+        assert got.n_fitted == 2 and list(got.skills) == list(dict.fromkeys(arr.tolist()))
+        assert torch.equal(got.predict(obs).mean, want.predict(obs).mean)
+
+
 def test_fixed_k_and_its_checks(two_skills):
     mix = MixtureIP([0, 1], n_components=2, seed=4, **SETTINGS).fit(two_skills)
     # the two skills, 6 each: the first component's demos are the first skill's
