@@ -26,7 +26,9 @@ def as_tensor(
     """Convert ``value`` to a floating tensor, refusing non-numeric input by name."""
     if isinstance(value, torch.Tensor):
         t = value
-    elif isinstance(value, np.ndarray | list | tuple | float | int):
+        if t.device.type == "meta":
+            raise ValueError(f"{name} is a tensor on the meta device, which holds no values")
+    elif isinstance(value, np.ndarray | np.generic | list | tuple | float | int):
         try:
             arr = np.asarray(value)
         except ValueError:
@@ -39,8 +41,8 @@ def as_tensor(
         t = torch.as_tensor(arr)
     else:
         raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}")
-    if not (t.is_floating_point() or t.dtype in (torch.int32, torch.int64, torch.int16)):
-        raise TypeError(f"{name} must be a real numeric tensor, got dtype {t.dtype}")
+    if t.is_complex() or t.dtype == torch.bool:
+        raise TypeError(f"{name} must hold real numbers, got dtype {t.dtype}")
     if dtype is not None or not t.is_floating_point():
         t = t.to(dtype=dtype or DEFAULT_DTYPE)
     if device is not None:
@@ -482,7 +484,8 @@ def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
         raise ValueError(
             f"{where}: the noise variance in effect ({float(nv):.3g}: noise_var, or "
             f"noise_selected where the config says 'auto') is below {floor:.3g}, the smallest "
-            "whose frames' precision float64 can factor (100 eps r |w|^2)"
+            f"whose frames' precision {str(rows.dtype).removeprefix('torch.')} can factor "
+            "(100 eps r |w|^2)"
         )
     if env and prior.uses_env:
         # the same for e* (standardised over S demonstrations: none beyond sqrt(S)): what the

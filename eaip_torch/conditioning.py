@@ -209,11 +209,13 @@ def via_noise_floor(prior, steps: torch.Tensor, dofs) -> float:
 def check_via_noise(prior, steps, dofs, noise_var: float, name: str = "noise_var") -> float:
     floor = via_noise_floor(prior, steps, dofs)
     if noise_var < floor:
+        dt = str(prior.position_factor.dtype).removeprefix("torch.")
+        hint = " (a float64 model's floor is 2^29 times lower)" if dt == "float32" else ""
         raise ValueError(
             f"{name}={noise_var!r} is below {floor:.3g}, the smallest relative noise variance "
-            "whose via-point precision float64 can factor alongside the prediction's own (100 "
+            f"whose via-point precision {dt} can factor alongside the prediction's own (100 "
             "eps r |w|^2, |w|^2 the largest squared row of the via-points); a via-point held "
-            f"practically exactly needs no less: use {name} >= {floor:.3g}"
+            f"practically exactly needs no less: use {name} >= {floor:.3g}{hint}"
         )
     return noise_var
 

@@ -773,6 +773,16 @@ class InteractionPrimitive(ResizableBuffers):
     phase_search = _Hyperparameter("phase_search", lambda v: _check_choice(v, "phase_search"))
     from_present = _Hyperparameter("from_present", lambda v: _check_bool(v, "from_present"))
     obs_space = _Fixed("obs_space")
+    # the DMP's settings (see eaip_torch.dmp.DMP): what the fit's theta are parameters of
+    n_basis = _Fixed("n_basis")
+    alpha_y = _Fixed("alpha_y")
+    beta_y = _Fixed("beta_y")
+    alpha_x = _Fixed("alpha_x")
+    tau = _Fixed("tau")
+    width_scale = _Fixed("width_scale")
+    dmp_ridge = _Fixed("dmp_ridge")
+    derivative = _Fixed("derivative")
+    savgol_window = _Fixed("savgol_window")
     cov_reg = _CovReg()
     max_rank = _Fixed("max_rank")
     plausible_range = _InputSetting("plausible_range", _check_plausible, "margin")
@@ -1046,7 +1056,8 @@ class InteractionPrimitive(ResizableBuffers):
 
     # --- fitting (eqs 6-8, 15-16) -----------------------------------------------------------
     def _check_demos(self, demos) -> torch.Tensor:
-        y = check_finite(as_tensor(demos, "demos"), "demos")
+        # the fit is closed form: its state is the demonstrations' values, never a graph
+        y = check_finite(as_tensor(demos, "demos"), "demos").detach()
         check_rank(y, "demos", (3,), "(S, T, N)")
         s, t, n = y.shape
         if s < 2:
@@ -1083,7 +1094,7 @@ class InteractionPrimitive(ResizableBuffers):
         s, t, n = y.shape
         rate = torch.tensor(1.0, dtype=torch.float64)
         if lengths is not None:
-            lens = check_finite(as_tensor(lengths, "lengths"), "lengths")
+            lens = check_finite(as_tensor(lengths, "lengths"), "lengths").detach()
             if lens.shape != (s,) or bool((lens < 3).any()):
                 raise ValueError(f"lengths must have shape ({s},) with values >= 3, got {lens}")
             rate = torch.tensor(t / float(lens.mean()), dtype=torch.float64)
@@ -1350,7 +1361,22 @@ class InteractionPrimitive(ResizableBuffers):
         return torch.stack([z.amin(0), z.amax(0)]) * self.scale + self.loc
 
     def _apply(self, fn, *args, **kwargs):
-        # .to(), .cuda(), .double(), ...: a new fitted state on the new device/dtype
+        # .to(), .cuda(), .double(), ...: a new fitted state on the new device/dtype. What no
+        # fitted state can run in is refused before any tensor moves (a half-moved model
+        # predicts nothing): the conversion is tried on a probe first
+        probe = fn(torch.zeros((), dtype=torch.float64))
+        if isinstance(probe, torch.Tensor):
+            if probe.dtype in (torch.float16, torch.bfloat16):
+                raise TypeError(
+                    f"{type(self).__name__} runs in float64 (the default) or float32, not "
+                    f"{probe.dtype}: the phase search's distances and the Cholesky solves "
+                    "need one of them"
+                )
+            if probe.device.type == "meta":
+                raise ValueError(
+                    f"{type(self).__name__} cannot move to the meta device: its fitted state "
+                    "is formed from its buffers' values, which meta tensors do not hold"
+                )
         out = super()._apply(fn, *args, **kwargs)
         with _FIT_LOCK:
             if getattr(self, "_prior", None) is not None:
@@ -1546,6 +1572,11 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
             self.register_buffer(name, torch.empty(0, dtype=torch.float64))
 
     def __setattr__(self, name, value):
+        if name == "env_likelihood" and not isinstance(value, EnvironmentLikelihood):
+            raise TypeError(
+                "env_likelihood must be an eaip_torch.environment.EnvironmentLikelihood, got "
+                f"{type(value).__name__}"
+            )
         super().__setattr__(name, value)
         if name == "env_likelihood" and getattr(self, "_prior", None) is not None:
             with _FIT_LOCK:
@@ -1578,9 +1609,11 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         if env is None:
             raise ValueError("env is required by EnvironmentAdaptiveIP.fit: shape (S, k)")
         s = self._check_demos(demos).shape[0]
-        e = check_finite(as_tensor(env, "env"), "env")
-        if e.dim() not in (1, 2) or e.shape[0] != s:
-            raise ValueError(f"env must have shape ({s}, k) for {s} demos, got {tuple(e.shape)}")
+        e = check_finite(as_tensor(env, "env"), "env").detach()
+        if e.dim() not in (1, 2) or e.shape[0] != s or (e.dim() == 2 and e.shape[1] == 0):
+            raise ValueError(
+                f"env must have shape ({s}, k) with k >= 1 for {s} demos, got {tuple(e.shape)}"
+            )
         return super().fit(demos, env=e, lengths=lengths)
 
     def _environment(self) -> EnvironmentPart:

@@ -580,6 +580,36 @@ def test_the_equation_map_names_what_every_default_call_runs(small_toy):
     assert missing == {}, missing
 
 
+def test_every_constructor_argument_the_fit_depends_on_is_read_only_on_the_model(small_toy):
+    """model.n_basis = 5 (or any DMP setting, set on the model rather than on model.dmp)
+    raises and names the way to build a new model, as model.cov_reg does: it used to become a
+    plain attribute that predictions, config and save ignored. Each reads back its value."""
+    m = ep.EnvironmentAdaptiveIP([0, 1], noise_var=1e-2, n_basis=12)
+    m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    obs, _ = small_toy.observe(25)
+    before = m.predict(obs[0], env=small_toy.test_env[0]).mean
+    assert m.n_basis == 12 and m.tau == m.config["tau"]
+    settable = {"observed_dofs", "env_likelihood"}  # refused or swapped by their own rules
+    for name in sorted(set(m.config) - settable):
+        desc = getattr(type(m), name, None)
+        assert desc is not None, f"{name}: neither a setting nor read-only on the model"
+    for name in (
+        "n_basis",
+        "alpha_y",
+        "beta_y",
+        "alpha_x",
+        "tau",
+        "width_scale",
+        "dmp_ridge",
+        "derivative",
+        "savgol_window",
+    ):
+        with pytest.raises(AttributeError, match=rf"{name} is fixed when the model is built"):
+            setattr(m, name, 5)
+    assert m.config["n_basis"] == 12
+    assert torch.equal(m.predict(obs[0], env=small_toy.test_env[0]).mean, before)
+
+
 def test_dmp_hyperparameters_are_read_only_on_a_built_model(small_toy):
     """model.dmp.<hyperparameter> = v would change (or silently not change) predictions
     without config/save recording it: it raises, names the way to build a new model, and

@@ -428,3 +428,17 @@ def test_importing_the_mlp_likelihood_loads_no_lightning():
         "MLPEnvironmentLikelihood(); assert 'lightning' not in sys.modules, 'lightning'"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=120)
+
+
+def test_a_likelihood_that_is_not_one_is_refused_when_set(small_toy):
+    """model.env_likelihood = None (or any non-likelihood) on a fitted EaIP raises a TypeError
+    naming it, and the model predicts on as before (None used to be taken, then predict
+    failed with a RuntimeError about an unfitted likelihood)."""
+    m = ep.EnvironmentAdaptiveIP([0, 1], noise_var=1e-2, env_noise_var=0.05)
+    m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    obs, _ = small_toy.observe(25)
+    before = m.predict(obs[0], env=small_toy.test_env[0]).mean
+    for bad in (None, torch.nn.Linear(2, 1)):
+        with pytest.raises(TypeError, match="env_likelihood must be an"):
+            m.env_likelihood = bad
+    assert torch.equal(m.predict(obs[0], env=small_toy.test_env[0]).mean, before)

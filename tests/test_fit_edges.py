@@ -11,6 +11,7 @@ import pytest
 import torch
 from conftest import module_scope, tol
 
+import eaip_torch as ep
 import eaip_torch.noise as noise
 from eaip_torch.dmp import derivatives
 from eaip_torch.noise import COV_REG_GRID
@@ -259,3 +260,23 @@ def test_auto_noise_buffers_and_selection():
     sel = m.noise_selection
     assert sel.seconds > 0  # the fit's own selection, not one formed again from buffers
     assert float(m.noise_selected) == sel.noise_var
+
+
+def test_fit_takes_tensors_that_require_grad_and_names_an_empty_env(small_toy):
+    """fit is closed form: demonstrations, e and lengths that require grad are taken as their
+    values (the fit used to fail deep in a deepcopy); an env of shape (S, 0) is refused
+    naming env and the k >= 1 it needs (it failed in a float() of None)."""
+    d = small_toy
+    demos = torch.as_tensor(d.train).clone().requires_grad_()
+    env = torch.as_tensor(d.train_env).clone().requires_grad_()
+    m = ep.EnvironmentAdaptiveIP([0, 1], noise_var=1e-2, env_noise_var=0.05)
+    m.fit(demos, env, lengths=d.train_lengths)
+    ref = ep.EnvironmentAdaptiveIP([0, 1], noise_var=1e-2, env_noise_var=0.05)
+    ref.fit(d.train, d.train_env, lengths=d.train_lengths)
+    obs, _ = d.observe(25)
+    assert torch.equal(
+        m.predict(obs[0], env=d.test_env[0]).mean, ref.predict(obs[0], env=d.test_env[0]).mean
+    )
+    assert not any(b.requires_grad for b in m.buffers())
+    with pytest.raises(ValueError, match=r"env must have shape \(\d+, k\) with k >= 1"):
+        ep.EnvironmentAdaptiveIP([0, 1]).fit(d.train, torch.empty(len(d.train), 0))

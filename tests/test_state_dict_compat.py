@@ -362,3 +362,31 @@ def test_a_buffer_edited_in_place_predicts_as_the_state_it_writes(kind, small_to
         finally:
             with torch.no_grad():
                 buf.copy_(kept)
+
+
+def test_a_dtype_or_device_no_fitted_state_runs_in_is_refused_before_anything_moves(
+    ip_reg, small_toy
+):
+    """.half(), .to(torch.bfloat16) and .to("meta") raise before any buffer moves: the model
+    predicts on as it did (float16 used to be taken, then every predict failed in the phase
+    search, and a failed move to meta left the buffers half moved)."""
+    import copy
+
+    m = copy.deepcopy(ip_reg)
+    obs, _ = small_toy.observe(25)
+    before = m.predict(obs[0]).mean
+    for move, err in (
+        (lambda: m.half(), TypeError),
+        (lambda: m.to(torch.bfloat16), TypeError),
+        (lambda: m.to("meta"), ValueError),
+    ):
+        with pytest.raises(err, match=r"float64|meta device"):
+            move()
+        assert all(b.dtype != torch.float16 and b.device.type == "cpu" for b in m.buffers())
+        assert torch.equal(m.predict(obs[0]).mean, before)
+    m.to(torch.float32)  # float32 is supported
+    pred = m.predict(obs[0])
+    assert pred.mean.dtype == torch.float32
+    # a via-point's noise floor is float32's, and the message says so
+    with pytest.raises(ValueError, match=r"precision float32 can factor.*float64 model"):
+        pred.condition([m.length // 2], [[0.0]], dofs=[1], noise_var=1e-9)

@@ -252,7 +252,7 @@ def _same_state(a, b):
         (None, TypeError, r"frame must be .*got NoneType"),
         ({"x": 1.0}, TypeError, r"frame must be .*got dict"),
         (np.array(["a", "b"]), TypeError, r"frame must be numeric"),
-        (torch.tensor([True, False]), TypeError, r"frame must be a real numeric tensor"),
+        (torch.tensor([True, False]), TypeError, r"frame must hold real numbers"),
     ],
 )
 def test_bad_frames_are_rejected_and_leave_the_state_unchanged(small_toy, bad, error, match):

@@ -9,6 +9,7 @@ import math
 import sys
 import warnings
 
+import numpy as np
 import pytest
 import torch
 from conftest import tol
@@ -744,6 +745,31 @@ def test_a_likelihood_weight_broken_after_the_fit_is_named_not_a_linalg_error(sm
         m.keep_tables = keep
         with pytest.raises(ValueError, match=r"holds NaN or inf.*fit or load the model again"):
             m.predict(_obs(d, 1)[0], env=d.test_env[0])
+
+
+def test_numpy_scalars_and_small_ints_are_numbers_and_meta_tensors_are_named(fitted, small_toy):
+    """A numpy scalar of any real dtype is a number where a number is taken (env=np.float32(e)
+    was refused, np.float64 taken, as it subclasses float); uint8 / int8 values are numbers
+    (refused as not "real numeric"); bool and complex are refused; a tensor on the meta
+    device is refused by name, not with torch's .item() error."""
+    m, d = fitted
+    obs = _obs(d, 1)[0]
+    e = float(d.test_env[0, 0])
+    want = m.predict(obs, env=e).mean
+    for scalar in (np.float32(e), np.float64(e), np.int64(round(e))):
+        got = m.predict(obs, env=scalar).mean
+        if isinstance(scalar, np.int64):
+            assert torch.equal(got, m.predict(obs, env=float(round(e))).mean)
+        else:  # e rounded to float32 (6e-8 of itself): the mean moves by about that times
+            # its sensitivity to e, which 1e-4 of the mean's scale bounds with a wide margin
+            assert torch.allclose(got, want, rtol=0, atol=1e-4 * float(want.abs().max()))
+    small = torch.as_tensor(obs).round().clamp(0, 255)
+    as_int = m.predict(small.to(torch.uint8), env=e).mean
+    assert torch.equal(as_int, m.predict(small, env=e).mean)
+    with pytest.raises(TypeError, match="observed must hold real numbers"):
+        m.predict(torch.as_tensor(obs) > 0, env=e)
+    with pytest.raises(ValueError, match="observed is a tensor on the meta device"):
+        m.predict(torch.as_tensor(obs).to("meta"), env=e)
 
 
 # --- 6. a scalar env; a stream's missing env ----------------------------------------------------
