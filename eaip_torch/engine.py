@@ -1086,7 +1086,10 @@ def predict(
 def check_t_star(t_star, batch: int, length: int, device=None) -> torch.Tensor:
     """A known phase ``t_star`` (an int, or (B,) ints) as a (B,) long tensor in 2 ... T: the
     reference frame that the last observed frame is placed on (the first sits on frame 1)."""
-    t = torch.as_tensor(t_star, device=device)
+    try:
+        t = torch.as_tensor(t_star, device=device)
+    except (TypeError, ValueError, RuntimeError):  # a string, None, a ragged list, ...
+        raise TypeError(f"t_star must be an int or a (B,) tensor of ints, got {t_star!r}") from None
     if t.is_floating_point():
         if not bool(torch.isfinite(t).all()) or bool((t != t.round()).any()):
             raise ValueError(f"t_star must be whole reference frames, got {t_star!r}")

@@ -244,6 +244,8 @@ class Prediction:
         """k trajectories drawn from the posterior predictive of the rollout, (k, ..., T, N)."""
         p = self.prior
         check_int(k, "k", minimum=1)
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator or None, got {generator!r}")
         eps = torch.randn((k, *self._z_mean.shape), dtype=self._z_mean.dtype, generator=generator)
         z = torch.einsum("brq,kbq->kbr", self._z_factor, eps)
         dev = torch.einsum("ntr,kbr->kbtn", p.position_factor, z)

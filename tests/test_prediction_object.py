@@ -471,3 +471,15 @@ def test_condition_on_refuses_information_that_is_not_psd(ip, obs):
     bad = ep.evidence.Information(skew, torch.zeros(r, dtype=torch.float64), 0.0, 0.0, 0)
     with pytest.raises(ValueError, match=r"from its transpose"):
         pred.condition_on(bad)
+
+
+def test_a_t_star_or_generator_of_the_wrong_type_is_named(ip, obs):
+    """predict(t_star='a') and sample(generator='x') raise TypeErrors naming the argument, not
+    torch's own messages about new() or randn()."""
+    with pytest.raises(TypeError, match="t_star must be an int"):
+        ip.predict(obs, t_star="a")
+    with pytest.raises(TypeError, match="t_star must be an int"):
+        ip.predict(obs, t_star={})
+    pred = ip.predict(obs)
+    with pytest.raises(TypeError, match=r"generator must be a torch\.Generator"):
+        pred.sample(2, generator="x")
