@@ -1341,9 +1341,10 @@ def _log_evidences(st: _Stacked, preds, observed, env) -> torch.Tensor:
     return out.squeeze(0) if squeeze else out
 
 
-def _factors(st: _Stacked, n_obs: int, t_star: torch.Tensor):
+def _factors(st: _Stacked, n_obs: int, t_star: torch.Tensor, env_rows=None):
     """What the evidence of T' = ``n_obs`` frames at t* (K, B) needs that does not depend on
-    the frames' values (the model is linear-Gaussian): the whitened rows A, e*'s below them
+    the frames' values (the model is linear-Gaussian; ``env_rows``: `_Stacked._env`'s, None
+    without e*): the whitened rows A, e*'s below them
     (K B, T' n [+ k], r), the prior and start responses (K, B, T', n + 1), the transposed
     Cholesky factor L^T of C = I + A^T R^-1 A (K B, r, r), and the evidence's constant
     -(m log 2 pi + log det R + log det C) / 2 less the standardisation's log Jacobian (K B,)."""
@@ -1360,8 +1361,8 @@ def _factors(st: _Stacked, n_obs: int, t_star: torch.Tensor):
     aux = torch.addcmul(aux, frac, d_aux)
     m, half = float(n_obs * n), n_obs * st.half_frame
     rows_t = rows.mT
-    if any(st.uses_env):
-        _, _, e_rows_t, e_half, e_m = st.env if st.env else st._env(st.priors)
+    if env_rows is not None:
+        _, _, e_rows_t, e_half, e_m = env_rows
         rows_t = torch.cat([rows_t, e_rows_t.expand(k, b, r, -1).reshape(k * b, r, -1)], -1)
         m, half = m + e_m, half + e_half
     chol = torch.linalg.cholesky(torch.baddbmm(st.eye, rows_t, rows_t.mT))
@@ -1376,24 +1377,28 @@ def _evidence_at(st: _Stacked, y: torch.Tensor, t_star, env) -> torch.Tensor:
     B = 1 at t* given as K floats (the key of the factors kept for them)."""
     b, n_obs, n = y.shape
     k = len(st.priors)
+    # e*'s rows at the prior means: the stack's, or formed for this call (a likelihood in
+    # training, or one no key describes)
+    env_rows = None if not any(st.uses_env) else (st.env or st._env(st.priors))
     if isinstance(t_star, list):
         key = (n_obs, *t_star)
         keeps = st.keeps and not (st.requires_grad and torch.is_grad_enabled())
         got = st.kept.get(key) if keeps else None
         if got is None:
-            got = _factors(st, n_obs, torch.tensor(t_star, dtype=y.dtype)[:, None])
+            t = torch.tensor(t_star, dtype=y.dtype)[:, None]
+            got = _factors(st, n_obs, t, env_rows)
             if keeps:
                 with _LOCK:
                     if len(st.kept) >= st.max_kept:
                         st.kept.pop(next(iter(st.kept)), None)
                     st.kept[key] = got
     else:
-        got = _factors(st, n_obs, t_star)
+        got = _factors(st, n_obs, t_star, env_rows)
     rows, aux, chol_t, const = got
     zw = (y - st.loc) * st.zscale  # (K, B, T', n): standardised, then whitened
     resid = (zw - aux[..., :n] - aux[..., n:] * zw[:, :, :1]).view(k * b, -1)
-    if any(st.uses_env):
-        centre, w = st.env[:2] if st.env else st._env(st.priors)[:2]
+    if env_rows is not None:
+        centre, w = env_rows[:2]
         e = as_tensor(env, "env", dtype=y.dtype).reshape(-1, centre.shape[-1]).expand(b, -1)
         resid = torch.cat([resid, ((e - centre) * w).view(k * b, -1)], -1)
     # u^T = resid^T A L^-T: row vectors, whose batched products run faster here

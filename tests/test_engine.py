@@ -584,6 +584,8 @@ def test_every_constructor_argument_the_fit_depends_on_is_read_only_on_the_model
     """model.n_basis = 5 (or any DMP setting, set on the model rather than on model.dmp)
     raises and names the way to build a new model, as model.cov_reg does: it used to become a
     plain attribute that predictions, config and save ignored. Each reads back its value."""
+    import inspect
+
     m = ep.EnvironmentAdaptiveIP([0, 1], noise_var=1e-2, n_basis=12)
     m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
     obs, _ = small_toy.observe(25)
@@ -593,17 +595,10 @@ def test_every_constructor_argument_the_fit_depends_on_is_read_only_on_the_model
     for name in sorted(set(m.config) - settable):
         desc = getattr(type(m), name, None)
         assert desc is not None, f"{name}: neither a setting nor read-only on the model"
-    for name in (
-        "n_basis",
-        "alpha_y",
-        "beta_y",
-        "alpha_x",
-        "tau",
-        "width_scale",
-        "dmp_ridge",
-        "derivative",
-        "savgol_window",
-    ):
+    # the DMP's constructor arguments, as the model names them (its ridge is dmp_ridge)
+    dmp_args = [n for n in inspect.signature(ep.DMP).parameters if n != "self"]
+    assert "n_basis" in dmp_args and "ridge" in dmp_args
+    for name in ("dmp_ridge" if n == "ridge" else n for n in dmp_args):
         with pytest.raises(AttributeError, match=rf"{name} is fixed when the model is built"):
             setattr(m, name, 5)
     assert m.config["n_basis"] == 12
