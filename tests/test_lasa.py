@@ -321,3 +321,36 @@ def test_the_report_skips_a_per_shape_summary_of_an_earlier_release(tmp_path, ca
     assert load_lasa_summaries(tmp_path) == [("1_new", [row])]
     err = capsys.readouterr().err
     assert "skipping" in err and "0_old" in err and "earlier release; rerun the job" in err
+
+
+def _phase_floor_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "lasa_phase_floor.py"
+    spec = importlib.util.spec_from_file_location("lasa_phase_floor", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_phase_floor_script_measures_what_it_says():
+    """scripts/lasa_phase_floor.py: the path share and the frame at a share by hand, and one
+    shape's run: the true-phase cost is the study's own ratio_true_phase at real timing."""
+    mod = _phase_floor_script()
+    path = torch.tensor([[0.0, 0.0], [3.0, 0.0], [3.0, 1.0]], dtype=torch.float64)
+    assert torch.equal(mod._arc_share(path), torch.tensor([0.0, 0.75, 1.0], dtype=torch.float64))
+    share = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    assert mod._frame_at_share(share, 0.25) == pytest.approx(1.5)  # halfway from frame 1 to 2
+    assert mod._frame_at_share(share, 0.0) == 1.0 and mod._frame_at_share(share, 1.0) == 3.0
+    out = mod.run(["CShape"], [0.4])[0.4]
+    assert set(out["cost"]) == set(mod.OFFSETS) and len(out["model"]) == lasa.N_DEMOS
+    shape = lasa.load_shape("CShape", rate_hz=100.0)
+    rows = lasa.evaluate_study(
+        InteractionPrimitive(observed_dofs=[0, 1]), {"CShape": shape}, observed_fraction=0.4,
+        promp=False,
+    )
+    assert out["cost"][0] == pytest.approx([r["ratio_true_phase"] for r in rows], rel=1e-9)
+    assert out["model"] == pytest.approx([r["phase_error"] for r in rows], abs=1e-9)
+    assert all(0 <= e < mod.LENGTH for e in out["informed"])
+    assert "| 40% |" in mod.table({0.4: out})
