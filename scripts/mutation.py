@@ -119,9 +119,10 @@ SLOW = {
     "primitives": ["learned_hyperparameters_belong_to_the_model"],
 }
 # left out of every subset: the first traces the names of the functions a prediction calls,
-# which mutmut's trampolines rename (it checks the README's map, not the maths); the second
-# registers a likelihood class for the whole process, and mutmut runs the tests twice in one
-NOT_UNDER_MUTMUT = ["readme_equation_map", "user_likelihood_plugs_in_by_hydra_config"]
+# which mutmut's trampolines rename (it checks the equation map of docs/concepts.md, not the
+# maths); the second registers a likelihood class for the whole process, and mutmut runs the
+# tests twice in one
+NOT_UNDER_MUTMUT = ["equation_map", "user_likelihood_plugs_in_by_hydra_config"]
 
 
 def _config(module: str, tests: list[str]) -> str:
@@ -132,7 +133,7 @@ def _config(module: str, tests: list[str]) -> str:
     return (
         "\n[tool.mutmut]\n"
         'source_paths = ["eaip_torch"]\n'
-        'also_copy = ["scripts", "README.md"]\n'
+        'also_copy = ["scripts", "docs", "README.md"]\n'
         f'only_mutate = ["eaip_torch/{module}.py"]\n'
         f"pytest_add_cli_args_test_selection = [{args}]\n"
         f"pytest_add_cli_args = [{extra}]\n"
@@ -162,10 +163,11 @@ def prepare(module: str, keep: bool = False) -> Path:
         shutil.rmtree(work)
     work.mkdir(parents=True)
     shutil.copytree(ROOT / "eaip_torch", work / "eaip_torch", ignore=ignore)
-    for folder in ("tests", "scripts"):  # the Hydra configs are in eaip_torch/conf
+    # the Hydra configs are in eaip_torch/conf; test_engine reads the equation map in docs/
+    for folder in ("tests", "scripts", "docs"):
         if (ROOT / folder).is_dir():
             shutil.copytree(ROOT / folder, work / folder, ignore=ignore)
-    shutil.copy(ROOT / "README.md", work / "README.md")  # test_engine reads its equation map
+    shutil.copy(ROOT / "README.md", work / "README.md")
     text = (ROOT / "pyproject.toml").read_text()
     (work / "pyproject.toml").write_text(text + _config(module, SUBSETS[module]))
     return work
