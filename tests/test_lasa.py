@@ -347,7 +347,9 @@ def test_the_phase_floor_script_measures_what_it_says():
     assert set(out["cost"]) == set(mod.OFFSETS) and len(out["model"]) == lasa.N_DEMOS
     shape = lasa.load_shape("CShape", rate_hz=100.0)
     rows = lasa.evaluate_study(
-        InteractionPrimitive(observed_dofs=[0, 1]), {"CShape": shape}, observed_fraction=0.4,
+        InteractionPrimitive(observed_dofs=[0, 1]),
+        {"CShape": shape},
+        observed_fraction=0.4,
         promp=False,
     )
     assert out["cost"][0] == pytest.approx([r["ratio_true_phase"] for r in rows], rel=1e-9)
