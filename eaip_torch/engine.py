@@ -9,7 +9,10 @@ state or the new one, never a mixture, and a [`Prediction`][eaip_torch.primitive
 the state it came from.
 
 What predictions keep between calls (the tables that depend on (T', t*) alone) is not here:
-it is the prior's prediction strategy (`eaip_torch.strategy`), a separate object.
+it is the prior's prediction strategy (`eaip_torch.strategy`), a separate object and a memo
+only. Each quantity of (T', t*) is one function here (`grams`, `candidate_chols`,
+`candidate_set`, `band`, ...) that asks the memo for it under its key and forms it where the
+memo keeps none; the candidate search (`candidate_information`) calls them.
 
 The pipeline of one prediction, `predict`:
 
@@ -27,6 +30,7 @@ The pipeline of one prediction, `predict`:
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import torch
@@ -34,10 +38,13 @@ from torch.nn.functional import embedding_bag
 
 from . import evidence as ev
 from . import present as pr
+from . import strategy as strategies
 from ._checks import as_tensor, check_finite, check_start, finite_tensor
 from .dmp import derivatives
+from .environment import memo_key
 from .gaussian import latent_factor
 from .phase import PhaseEstimate, _features, _open_end_phase
+from .strategy import PerCall
 
 OBS_SPACES = ("position", "forcing")
 # what FittedPrior.replace may change without rebuilding the tables
@@ -532,13 +539,17 @@ class FittedPrior:
         h0, jac = self.linearize(self.theta_mean)
         return h0, jac @ self.theta_factor
 
+    def env_prior_memo(self):
+        """`env_prior_rows` through the strategy's memo (`eaip_torch.engine.env_prior`)."""
+        return env_prior(self)
+
     def env_rows(self, ez: torch.Tensor, theta0: torch.Tensor | None = None):
         """Rows J F (B, k, r), residuals e* - h(theta0) + J (theta0 - mu) (B, k) and noise
         (k,) of standardised e* (B, k), with h linearised at theta0 (B, d); by default at
         the prior mean (the strategy may keep those rows)."""
         batch, k = ez.shape
         if theta0 is None:
-            h0, rows = self.strategy.env_prior(self)
+            h0, rows = env_prior(self)
             return rows.expand(batch, k, -1), ez - h0, self.env_noise()
         h0, jac = self.linearize(theta0)
         resid = ez - h0 + (jac @ (theta0 - self.theta_mean).unsqueeze(-1)).squeeze(-1)
@@ -664,7 +675,7 @@ class FittedPrior:
             # a batch: g_t^T P g_t with P = C^-1 = L^-T L^-1, as one GEMM of every item's
             # upper triangle of P (doubled off the diagonal) against the fixed products
             # g_ta g_tb (T N, r (r + 1) / 2); (B, r, T N) would be formed otherwise
-            pairs, iu = self.strategy.std_pairs(self)
+            pairs, iu = self.strategy.const(("std pairs",), self.std_pairs)
             p = torch.cholesky_inverse(chol)[:, iu[0], iu[1]]
             var = (p @ pairs.T).clamp_min(0)  # rounding only can take it below 0
         var = var.reshape(-1, self.length, self.n_dofs)
@@ -730,7 +741,6 @@ def build_prior(
     regularised columns of the factor (the learner's cov_reg); ``strategy`` is what the
     prior's predictions keep (a fresh one of the kind given; by default
     `PerCall`, which keeps nothing)."""
-    from .strategy import PerCall
 
     p = FittedPrior.__new__(FittedPrior)
     base = {k: v for k, v in locals().items() if k not in ("p", "PerCall")}
@@ -841,6 +851,469 @@ def build_prior(
     return p
 
 
+# --- the memoised quantities -------------------------------------------------------------
+# Each quantity of (T', t*) is one function here. It asks the prior's strategy (its memo,
+# `eaip_torch.strategy`) for the rows under its key, handing it the function that forms them;
+# where the memo keeps none (PerCall, or a row over its budget) it forms them now.
+
+
+def env_state(prior):
+    """The key of everything the e* rows at the prior mean read besides the fitted state
+    (the likelihood's [`memo_key`][eaip_torch.environment.memo_key]), or None where they are formed
+    on every call: a likelihood that no key describes, or one being trained (a parameter or
+    buffer of it, or the noise override, needs gradients, which its rows must then carry)."""
+    if torch.is_grad_enabled():
+        lik, over = prior.env_likelihood, prior.env_noise_override
+        if over is not None and over.requires_grad:
+            return None
+        for mod in lik.modules():
+            for x in itertools.chain(mod._parameters.values(), mod._buffers.values()):
+                if x is not None and x.requires_grad:
+                    return None
+    return memo_key(prior.env_likelihood)
+
+
+def keeps(prior, token) -> bool:
+    """Whether the memo keeps the factors and band of (T', t*) for e* rows named ``token``
+    (None: rows that no key describes): a strategy that keeps tables, in position space,
+    with no gradient through the prior's tables (kept tables carry none)."""
+    return (
+        prior.strategy.keeps_tables
+        and token is not None
+        and prior.obs_space == "position"
+        and not (torch.is_grad_enabled() and prior.observed_position_table.requires_grad)
+    )
+
+
+def _table_dtype(prior):
+    return prior.observed_position_table.dtype
+
+
+def kept_placement(prior, n_obs: int, c: torch.Tensor):
+    """`FittedPrior.placement` of candidates c (C,), memoised per (T', t*)."""
+    n = len(prior.observed_dofs)
+    dt = _table_dtype(prior)
+    shapes = [((n_obs,), torch.long), ((n_obs, 1), dt), ((n_obs, n), dt), ((n_obs, 1), dt)]
+    shapes += [((n_obs, n), torch.long), ((n_obs, n), torch.long), ((), torch.long)]
+
+    def fill(values):
+        place = prior.placement(n_obs, values)
+        return (*place[:6], torch.tensor(place[6], dtype=torch.long))
+
+    got = prior.strategy.rows(("place", n_obs, dt), shapes, prior, c, fill)
+    if got is None:
+        return prior.placement(n_obs, c)
+    return (*got[:6], got[6].tolist())
+
+
+def grams(prior, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
+    """(H F)^T (H F) (*cand.shape, r, r) (`FittedPrior.position_grams`), memoised per
+    (T', t*)."""
+    r = prior.rank
+    dt = _table_dtype(prior)
+    c = cand.long().reshape(-1)
+    got = prior.strategy.rows(
+        ("gram", n_obs, dt), [((r, r), dt)], prior, c, lambda v: (prior.position_grams(n_obs, v),)
+    )
+    out = prior.position_grams(n_obs, c) if got is None else got[0]
+    return out.reshape(*cand.shape, r, r)
+
+
+def _chol_fill(prior, n_obs: int, e_lam):
+    def fill(values):
+        lam = grams(prior, n_obs, values) / prior.noise_var
+        if e_lam is not None:
+            lam = lam + e_lam
+        ch = ev._latent_precision_cholesky(lam)
+        return ch, 2 * torch.log(torch.diagonal(ch, dim1=-2, dim2=-1)).sum(-1)
+
+    return fill
+
+
+def candidate_chols(prior, n_obs: int, cand, e_lam, token, inverse=False):
+    """Cholesky factors (*cand.shape, r, r) of C = I + Lambda [+ e_lam] of T' frames placed
+    for each candidate t*, their log determinants and (``inverse``) C^-1 (from the factor,
+    never an explicit inverse), memoised per (T', t*, noise, ``token``)."""
+    memo = prior.strategy
+    r = prior.rank
+    dt = _table_dtype(prior)
+    c = cand.long().reshape(-1)
+    fill = _chol_fill(prior, n_obs, e_lam)
+    key = ("chol", n_obs, prior.noise_key, token, dt)
+    got = memo.rows(key, [((r, r), dt), ((), dt)], prior, c, fill)
+    if got is None:
+        got = fill(c)
+    chol, logdet = (x.reshape(*cand.shape, *x.shape[1:]) for x in got)
+    if not inverse:
+        return chol, logdet
+    # C^-1 from the factor (never an explicit inverse), kept beside it for the batch search
+    cinv = memo.rows(
+        ("cinv", n_obs, prior.noise_key, token, dt),
+        [((r, r), dt)],
+        prior,
+        c,
+        lambda v: (torch.cholesky_inverse(candidate_chols(prior, n_obs, v, e_lam, token)[0]),),
+    )
+    cinv = torch.cholesky_inverse(chol.reshape(-1, r, r)) if cinv is None else cinv[0]
+    return chol, logdet, cinv.reshape(*cand.shape, r, r)
+
+
+def candidate_set(prior, n_obs: int, cand: torch.Tensor, e_lam, token):
+    """(rows (kk, T' n, r), prior (kk, T', n), p0 (kk, T', 1), chol (1, kk, r, r), log det
+    C (1, kk), C^-1 (1, kk, r, r)) of one item's candidates cand (1, kk): their
+    `FittedPrior.candidate_rows` and factors, one memo entry per distinct set of candidate
+    values. The candidates are a function of the DTW estimate, which a control loop meets
+    again and again: a single prediction then costs one batched product against the rows,
+    and gathers nothing. None where the memo keeps no entries, or one set would take more
+    than max_bytes / 128 (long observations): the caller then takes the per-t* tables' path,
+    which forms no rows."""
+    memo = prior.strategy
+    kk, n, r = cand.shape[1], len(prior.observed_dofs), prior.rank
+    dt = _table_dtype(prior)
+    if kk * (n_obs * (n * r + n + 1) + 2 * r * r + 1) * dt.itemsize > memo.max_bytes // 128:
+        return None
+    key = ("set", n_obs, prior.noise_key, token, dt, tuple(cand.tolist()[0]))
+
+    def make():
+        rows = prior.candidate_rows(n_obs, cand[0].long())
+        return (*rows, *candidate_chols(prior, n_obs, cand, e_lam, token, inverse=True))
+
+    return memo.entry(key, make)
+
+
+def _chol_views(prior, n_obs: int, values: list, e_lam, token):
+    """Views (chol (r, r), log det C) of the memoised factors of ``values``, or None."""
+    r = prior.rank
+    dt = _table_dtype(prior)
+    key = ("chol", n_obs, prior.noise_key, token, dt)
+    fill = _chol_fill(prior, n_obs, e_lam)
+    return prior.strategy.row_views(key, [((r, r), dt), ((), dt)], prior, values, fill)
+
+
+def kept_batch_maps(prior, n_obs: int, uniq: torch.Tensor):
+    """`FittedPrior.batch_maps` of the distinct values uniq (U,) as a list of U views into
+    the memo's table (per (T', t*)); None where one map does not fit its budget."""
+    n, r = len(prior.observed_dofs), prior.rank
+    m = n_obs * n
+    dt = _table_dtype(prior)
+
+    def fill(values):
+        return (prior.batch_maps(n_obs, values, kept_placement(prior, n_obs, values)),)
+
+    key = ("maps", n_obs, dt)
+    got = prior.strategy.row_views(key, [((m + n + 2, r + 1 + n), dt)], prior, uniq.tolist(), fill)
+    return None if got is None else [x[0] for x in got]  # views: no map is copied
+
+
+def env_prior(prior):
+    """The e* rows at the prior mean (`FittedPrior.env_prior_rows`), memoised per state of
+    the likelihood (see `env_state`), formed per call where no key describes it or
+    it is being trained."""
+    state = env_state(prior)
+    if state is None:
+        return prior.env_prior_rows()
+    return prior.strategy.const(("env_prior", state), prior.env_prior_rows)
+
+
+def _env_whitened(prior):
+    """(`evidence.shared_rows` of the e* rows at the prior mean (w, 1/sd, Lambda, log det R),
+    token, h(mu) (k,)): what does not depend on e*, memoised under the token (None where
+    no key describes the likelihood: see `env_state`)."""
+    state = env_state(prior)
+    noise = prior.env_noise()
+    if state is None:
+        h0, rows = prior.env_prior_rows()
+        return ev.shared_rows(rows, noise), None, h0
+    token = ("env info", tuple(noise.tolist()), state)
+
+    def make():
+        h0, rows = prior.strategy.const(("env_prior", state), prior.env_prior_rows)
+        return ev.shared_rows(rows, noise), h0
+
+    shared, h0 = prior.strategy.const(token, make)
+    return shared, token, h0
+
+
+def env_information(prior, ez):
+    """(the e* term's Information at the prior mean or None, token): the token names the
+    e* rows' memoised tables (("no env",) without e*, None where nothing is kept)."""
+    if ez is None:
+        return None, ("no env",) if prior.strategy.keeps_tables else None
+    shared, token, h0 = _env_whitened(prior)
+    if not prior.strategy.keeps_tables:
+        token = None
+    return ev.shared_information(shared, ez - h0), token
+
+
+def frames_information_matrix(prior, n_obs, t_star):
+    """Lambda = (H F)^T (H F) / sigma^2 (B, r, r) of T' = ``n_obs`` frames placed for t*
+    (B,): the information matrix the frames give the latent z (position space)."""
+    return grams(prior, n_obs, t_star) / prior.noise_var
+
+
+def band(prior, n_obs, token, t_star, chol, noise=True):
+    """The std band (B, T, N) (``noise``: `FittedPrior.std_band`'s) of predictions whose
+    factors are those of (T', t*, ``token``), memoised: one band per distinct t*, formed
+    when first asked for and kept beside the factors (a batch of B predictions costs its
+    distinct t* values, and a stream whose t* recurs costs a gather). A band not yet kept is
+    formed from ``chol`` (B, r, r), the predictions' own factors; without ``chol``
+    (`prepare_tables`) from the memoised factors."""
+    t, n = prior.length, prior.n_dofs
+    dt = _table_dtype(prior)
+    memo = prior.strategy
+    key = ("std" if noise else "latent std", n_obs, prior.noise_key, token, dt)
+    if t_star.shape[0] == 1 or (
+        memo.keeps_tables and memo.layout([((t, n), dt)], prior)[1] == t + 1
+    ):  # rows gathered straight from the table
+        uniq, inv = t_star, None
+    else:
+        uniq, inv = torch.unique(t_star, return_inverse=True)
+
+    def fill(values):
+        if chol is None:
+            hit = _env_whitened(prior)[0] if prior.uses_env else None
+            e_lam = None if hit is None else hit[2]
+            factors = candidate_chols(prior, n_obs, values, e_lam, token)[0]
+        elif inv is None:  # each value's first prediction in t_star
+            first = (t_star.unsqueeze(0) == values.unsqueeze(1)).to(torch.int8).argmax(1)
+            factors = chol[first]
+        else:  # a prediction with each t* (they share the kept factor: any one)
+            pick = torch.empty(uniq.shape[0], dtype=torch.long, device=t_star.device)
+            pick.scatter_(0, inv, torch.arange(t_star.shape[0], device=t_star.device))
+            where = torch.searchsorted(uniq, values)
+            factors = chol[pick[where]]
+        return (prior.std_band(factors, noise),)
+
+    got = memo.rows(key, [((t, n), dt)], prior, uniq, fill)
+    if got is None:
+        return None if chol is None else prior.std_band(chol, noise)
+    out = got[0]
+    return out if inv is None else out.index_select(0, inv)
+
+
+def prepare_tables(prior, lengths, batch: bool) -> None:
+    """Form every table that predictions from each T' in ``lengths`` keep, for every t* in
+    2 ... T, so that no call in a loop pays for a first use (nothing where the strategy
+    keeps nothing)."""
+    if not prior.strategy.keeps_tables:
+        return
+    if prior.uses_env:
+        hit, token, _ = _env_whitened(prior)
+    else:
+        hit, token = None, ("no env",)
+    if not keeps(prior, token):
+        return
+    e_lam = None if hit is None else hit[2]
+    c = torch.arange(2, prior.length + 1, device=prior.observed_position_table.device)
+    for n_obs in lengths:
+        candidate_chols(prior, n_obs, c, e_lam, token, inverse=True)
+        band(prior, n_obs, token, c, None, False)  # the band reads the latent one
+        if batch:
+            kept_batch_maps(prior, n_obs, c)
+
+
+# --- the frames' information at candidate t* ---------------------------------------------
+
+
+def _items_per_chunk(b: int, per_item: int) -> int:
+    """Items of a batch of ``b`` per chunk where each takes ``per_item`` elements: all of
+    them where they fit CHUNK_ELEMENTS, else as many as fit, at least one."""
+    return min(b, max(1, strategies.CHUNK_ELEMENTS // per_item))
+
+
+def _chunk(prior, observed, cand, token) -> int:
+    """Items per chunk of a batched search: the candidates' rows (B, kk, T' n, r), or what
+    the kept tables' search forms per item, kept near CHUNK_ELEMENTS however large B is."""
+    b, kk = cand.shape
+    if keeps(prior, token):
+        per_item = kk * (4 * prior.rank + 2 * observed.shape[2] + 8)
+        return _items_per_chunk(b, per_item)
+    n_obs, n, r, t = observed.shape[1], observed.shape[2], prior.rank, prior.length
+    if prior.obs_space == "position" and (t - 1) * n_obs * n * r <= strategies.CHUNK_ELEMENTS:
+        per_item = kk * (r * r + 4 * n_obs * n)
+    else:
+        per_item = kk * n_obs * n * r
+    return _items_per_chunk(b, per_item)
+
+
+def _noise_logdet(prior, observed: torch.Tensor):
+    """log det R of the T' n position rows of ``observed`` (B, T', n) (`evidence.frames_logdet`)."""
+    return ev.frames_logdet(prior.noise_var, prior.frame_rho, observed.shape[1], observed.shape[2])
+
+
+def _distinct_values_information(prior, observed, cand, with_lam):
+    """The frames' Information (B, kk) of a batch, rows formed once per distinct candidate
+    value (at most T - 1 of them however large B is); only the residuals are per item."""
+    b, kk = cand.shape
+    n_obs, n = observed.shape[1], observed.shape[2]
+    noise = prior.position_noise(observed.dtype, observed.device)
+    uniq, inv = torch.unique(cand, return_inverse=True)  # (U,), (B, kk)
+    u = uniq.shape[0]
+    rows, pri, p0 = prior.candidate_rows(n_obs, uniq)  # (U, T' n, r), whitened
+    r, m = rows.shape[-1], n_obs * n
+    resid = observed.unsqueeze(1) - pri[inv] - p0[inv] * observed[:, None, :1]
+    # the frames' AR(1) whitening (FittedPrior.position_rows), as the rows'
+    resid = ev.whiten_frames(resid, prior.frame_rho, 2).reshape(b, kk, m)
+    lam = ((rows.transpose(-1, -2) @ rows) / noise)[inv] if with_lam else None
+    # eta: one product per distinct candidate, over the items that have it
+    flat = inv.reshape(-1)
+    order = flat.argsort()
+    counts = torch.bincount(flat, minlength=u).tolist()
+    parts = resid.reshape(-1, m)[order].split(counts)
+    out = torch.cat([p @ rows[i] for i, p in enumerate(parts) if p.shape[0]])
+    eta = torch.empty_like(out)
+    eta[order] = out
+    eta = eta.reshape(b, kk, r) / noise
+    quad = resid.square().sum(-1) / noise
+    return ev.Information(lam, eta, quad, _noise_logdet(prior, observed), m)
+
+
+def candidate_frames_information(prior, observed, cand, with_lam=True) -> ev.Information:
+    """The frames' Information (B, kk) at each candidate t* of cand (B, kk), every term
+    formed now (lam too, where ``with_lam``): the route of `PerCall`, of autograd and of
+    forcing space."""
+    b, kk = cand.shape
+    if prior.obs_space != "position":
+        rep = observed.repeat_interleave(kk, dim=0)
+        rows, resid, noise = prior.forcing_rows(rep, cand.reshape(-1).long())
+        rows, resid = rows.reshape(b, kk, *rows.shape[1:]), resid.reshape(b, kk, -1)
+        return ev.frames_information(rows, resid, noise, *observed.shape[1:], prior.frame_rho)
+    if b == 1:  # the kk candidates as a batch of placements of the one observation
+        return ev.position_frames(prior, observed.unsqueeze(1), cand)
+    return _distinct_values_information(prior, observed, cand, with_lam)
+
+
+def _kept_frames_information(prior, observed, cand, rows=None) -> ev.Information:
+    """As `candidate_frames_information`, with lam None: the memoised factors stand for it.
+    ``rows``: a single item's candidates' (rows, prior, p0) of `candidate_set`, if kept."""
+    b = cand.shape[0]
+    if b == 1:
+        if rows is not None:
+            eta, quad = prior.position_information_rows(observed, *rows)
+        else:
+            place = kept_placement(prior, observed.shape[1], cand[0].long())
+            eta, quad = prior.position_information_one(observed, cand, place)
+        m = observed.shape[1] * observed.shape[2]
+        return ev.Information(None, eta, quad, _noise_logdet(prior, observed), m)
+    return _distinct_values_information(prior, observed, cand, False)
+
+
+def _maps_ok(observed, env_info) -> bool:
+    """The batched search writes its GEMMs into buffers (``out=``), which autograd does not
+    follow: an observation or e* rows that need gradients take the per-value path."""
+    if not torch.is_grad_enabled():
+        return True
+    tensors = [observed]
+    if env_info is not None:
+        tensors += [x for x in (env_info.lam, env_info.eta, env_info.quad) if x is not None]
+        if torch.is_tensor(env_info.logdet):
+            tensors.append(env_info.logdet)
+    return not any(x.requires_grad for x in tensors)
+
+
+def candidate_information(prior, observed, cand, env_info, token):
+    """(ll (B, kk) or None for one candidate, the frames' Information (B, kk), chol
+    (B, kk, r, r) of I + the summed Lambda or None) of the candidates cand (B, kk): through
+    the memoised factors where the strategy keeps those of ``token``, else every term
+    formed now (`candidate_frames_information`)."""
+    if not keeps(prior, token):
+        info = candidate_frames_information(prior, observed, cand)
+        if cand.shape[1] == 1:
+            return None, info, None
+        total = info + (None if env_info is None else env_info.expand_candidates())
+        ll, chol = ev.log_evidence(total)
+        return ll, info, chol
+    b, kk = cand.shape
+    n_obs = observed.shape[1]
+    if b > 1 and _maps_ok(observed, env_info):
+        out = _batch_search(prior, observed, cand, env_info, token)
+        if out is not None:
+            return out
+    e_lam = None if env_info is None else env_info.lam[0]
+    if b == 1 and kk > 1 and prior.rank < strategies.VIEW_RANK:
+        # a single prediction: its candidates' rows and factors in one memo entry
+        got = candidate_set(prior, n_obs, cand, e_lam, token)
+        if got is not None:
+            *rows, chol, logdet_c, cinv = got
+            info = _kept_frames_information(prior, observed, cand, rows=rows)
+            total = info + (None if env_info is None else env_info.expand_candidates())
+            # eta^T C^-1 eta with the kept C^-1 (from the factor): one batched product
+            r = cinv.shape[-1]
+            eta = total.eta.reshape(kk, 1, r)
+            q = torch.linalg.vecdot(torch.bmm(eta, cinv.reshape(kk, r, r)), eta).reshape(1, kk)
+            ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
+            return ll, info, chol
+    info = _kept_frames_information(prior, observed, cand)
+    if kk == 1:
+        return None, info, None
+    total = info + (None if env_info is None else env_info.expand_candidates())
+    if b == 1 and prior.rank >= strategies.VIEW_RANK:
+        # large factors: read each kept one in place (copying 26 of them out would cost
+        # more than the solves)
+        views = _chol_views(prior, n_obs, cand[0].long().tolist(), e_lam, token)
+        if views is not None:
+            q = torch.stack(
+                [
+                    torch.linalg.solve_triangular(ch, total.eta[0, i, :, None], upper=False)
+                    .square()
+                    .sum()
+                    for i, (ch, _) in enumerate(views)
+                ]
+            )
+            logdet_c = torch.stack([ld for _, ld in views])
+            ll, _ = ev.log_evidence(total, logdet_chol=logdet_c[None], eta_cinv_eta=q[None])
+            return ll, info, None
+    chol, logdet_c = candidate_chols(prior, n_obs, cand, e_lam, token)
+    ll, _ = ev.log_evidence(total, chol, logdet_c)
+    return ll, info, chol
+
+
+def _batch_search(prior, observed, cand, env_info, token):
+    """The search of a batch: everything per candidate value (the maps, the factors, C^-1)
+    is memoised and applied to the items that have it, one GEMM each; None where the maps
+    do not fit the budget."""
+    b, kk = cand.shape
+    n_obs, n = observed.shape[1], observed.shape[2]
+    m = n_obs * n
+    logdet_r = _noise_logdet(prior, observed)
+
+    def maps(uniq):
+        return kept_batch_maps(prior, n_obs, uniq)
+
+    n_, r_ = len(prior.observed_dofs), prior.rank
+    # one kept map's row as the memo's layout counts it (its mask byte included), so that
+    # both agree on whether the maps are kept
+    row = 1 + (m + n_ + 2) * (r_ + 1 + n_) * observed.element_size()
+    if row > prior.strategy.max_bytes // 8:
+        return None  # the maps are not kept: the per-value path
+    if kk == 1:
+        eta, quad, _ = prior.position_information_batch(observed, cand, maps)
+        return None, ev.Information(None, eta, quad, logdet_r, m), None
+    e_lam = None if env_info is None else env_info.lam[0]
+    uniq, inv = torch.unique(cand.long(), return_inverse=True)
+    _, logdet_u, cinv_u = candidate_chols(prior, n_obs, uniq, e_lam, token, inverse=True)
+    r = cinv_u.shape[-1]
+    e_eta = (
+        torch.zeros((b, r), dtype=observed.dtype, device=observed.device)
+        if env_info is None
+        else env_info.eta
+    )
+    eta, quad, q = prior.position_information_batch(observed, cand, maps, (e_eta, cinv_u))
+    info = ev.Information(None, eta, quad, logdet_r, m)
+    total = info + (None if env_info is None else env_info.expand_candidates())
+    logdet_c = logdet_u.index_select(0, inv.reshape(-1)).reshape(b, kk)
+    ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
+    return ll, info, None
+
+
+def chosen_chol(prior, n_obs, t_star, env_info, token):
+    """The memoised factor (B, r, r) of the chosen t* (B,), or None where nothing is kept."""
+    if not keeps(prior, token):
+        return None
+    e_lam = None if env_info is None else env_info.lam[0]
+    return candidate_chols(prior, n_obs, t_star, e_lam, token)[0]
+
+
 # --- the pipeline ------------------------------------------------------------------------
 
 
@@ -904,7 +1377,7 @@ def search_phase(
     if not information:
         return pe, None, None
     if chol is None:
-        chol = prior.strategy.chosen_chol(prior, observed.shape[1], pe.t_star, env_info, token)
+        chol = chosen_chol(prior, observed.shape[1], pe.t_star, env_info, token)
     return pe, info, chol
 
 
@@ -912,10 +1385,9 @@ def _pick(prior, observed, cand, env_info, token, log_prior=None):
     """(t* (B,) long, the frames' Information there, chol or None) of the candidate of
     largest log evidence (plus ``log_prior`` (B, kk), the phase prior) among cand (B, kk)."""
     b = observed.shape[0]
-    strat = prior.strategy
-    chunk = 1 if b == 1 else strat.chunk(prior, observed, cand, token)
+    chunk = 1 if b == 1 else _chunk(prior, observed, cand, token)
     if chunk >= b:  # one chunk (a single prediction always): no slicing, nothing to join
-        ll, info, chol = strat.candidate_information(prior, observed, cand, env_info, token)
+        ll, info, chol = candidate_information(prior, observed, cand, env_info, token)
         pick, info, chol = _best_candidate(ll, info, chol, log_prior)
     else:
         parts = []
@@ -925,7 +1397,7 @@ def _pick(prior, observed, cand, env_info, token, log_prior=None):
             bias = None if log_prior is None else log_prior[sl]
             parts.append(
                 _best_candidate(
-                    *strat.candidate_information(prior, observed[sl], cand[sl], ext, token), bias
+                    *candidate_information(prior, observed[sl], cand[sl], ext, token), bias
                 )
             )
         infos = [p[1] for p in parts]
@@ -1004,7 +1476,7 @@ def _global_search(prior, observed, env_info, token, information=True):
     if not information:
         return pe, None, None
     if chol is None:
-        chol = prior.strategy.chosen_chol(prior, n_obs, best, env_info, token)
+        chol = chosen_chol(prior, n_obs, best, env_info, token)
     return pe, info, chol
 
 
@@ -1049,7 +1521,7 @@ def predict(
     t*, which their future then continues from."""
     b = z_obs.shape[0]
     ez = prior.check_env(env, b) if prior.uses_env else None
-    env_info, token = prior.strategy.env_information(prior, ez)
+    env_info, token = env_information(prior, ez)
     pe, frames, chol = search_phase(prior, z_obs, env_info, token, t_star=t_star)
     relin = ez is not None and prior.env_iterations > 1
     z_mean, chol = conditioned(
@@ -1058,9 +1530,7 @@ def predict(
         ez,
         env_info,
         chol,
-        frames_lam=lambda: prior.strategy.frames_information_matrix(
-            prior, z_obs.shape[1], pe.t_star
-        ),
+        frames_lam=lambda: frames_information_matrix(prior, z_obs.shape[1], pe.t_star),
     )
     if start is None:
         mean = prior.mean_default_start(z_mean, z_obs[:, 0])
@@ -1078,8 +1548,8 @@ def predict(
                 y0 = prior.start_positions(z_obs[:, 0])
             present = pr.merge(present, pr.robot_present(prior, robot_z, ts, y0))
         mean = pr.apply_mean(prior, present, mean, z_mean)
-    keeps = prior.strategy.keeps(prior, token) and not relin
-    band_key = (z_obs.shape[1], token) if keeps else None
+    kept = keeps(prior, token) and not relin
+    band_key = (z_obs.shape[1], token) if kept else None
     return z_mean, chol, mean, pe, band_key, present
 
 
@@ -1112,7 +1582,7 @@ def check_t_star(t_star, batch: int, length: int, device=None) -> torch.Tensor:
 def estimate_t_star(prior: FittedPrior, z_obs: torch.Tensor, env=None) -> torch.Tensor:
     """t* (B,) that `predict` chooses for standardised frames (B, T', n) (and e*)."""
     ez = prior.check_env(env, z_obs.shape[0]) if prior.uses_env else None
-    env_info, token = prior.strategy.env_information(prior, ez)
+    env_info, token = env_information(prior, ez)
     return search_phase(prior, z_obs, env_info, token, information=False)[0].t_star
 
 

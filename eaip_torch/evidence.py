@@ -281,7 +281,7 @@ def environment(prior, ez: torch.Tensor, theta0: torch.Tensor | None = None) -> 
     (eq 16), linearised at theta0 (B, d) (standardised theta) or, by default, at the prior
     mean (exact for a linear h), where the rows are every item's (`shared_rows`)."""
     if theta0 is None:
-        h0, rows = prior.strategy.env_prior(prior)
+        h0, rows = prior.env_prior_memo()
         return shared_information(shared_rows(rows, prior.env_noise()), ez - h0)
     rows, resid, noise = prior.env_rows(ez, theta0)
     return information(rows, resid, noise)

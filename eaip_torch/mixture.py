@@ -112,8 +112,8 @@ from ._checks import (
 )
 from .atomic import write_atomic
 from .dmp import resample
+from .engine import env_state
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction, _predict
-from .strategy import env_state
 from .streaming import StreamingPredictor
 
 __all__ = [
@@ -1223,7 +1223,7 @@ class _Stacked:
         self.uses_env = [p.uses_env for p in priors]
         self.env = None
         # formed per call where any component's e* rows are (a likelihood being trained, or
-        # one that no key describes: see strategy.env_state)
+        # one that no key describes: see engine.env_state)
         self.trainable = any(u and env_state(p) is None for u, p in zip(self.uses_env, priors))
         if any(self.uses_env) and not self.trainable:
             self.env = self._env(priors)

@@ -206,7 +206,7 @@ class Prediction:
         p = self.prior
         if self._band_key is not None:
             n_obs, token = self._band_key
-            latent = p.strategy.std(p, n_obs, token, self.t_star.reshape(-1), self._chol, False)
+            latent = engine.band(p, n_obs, token, self.t_star.reshape(-1), self._chol, False)
         else:
             latent = p.std_band(self._chol, False)
         if self._present is None and not noise:
@@ -1053,7 +1053,7 @@ class InteractionPrimitive(ResizableBuffers):
         if len(lengths) > limit:
             raise ValueError(f"n_observed names {len(lengths)} lengths; at most {limit} are kept")
         prior = self._prior
-        prior.strategy.prepare(prior, lengths, batch)
+        engine.prepare_tables(prior, lengths, batch)
         return self
 
     # --- fitting (eqs 6-8, 15-16) -----------------------------------------------------------

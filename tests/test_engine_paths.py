@@ -672,8 +672,7 @@ def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monk
         prior = model.prior.replace(phase_refine=refine, strategy=strategy)
         whole = _prediction(prior, obs5[:b], e)
         with monkeypatch.context() as mp:
-            for cls in (PerCall, KeptTables):
-                mp.setattr(cls, "chunk", lambda self, *a: 2)
+            mp.setattr(engine, "_chunk", lambda *a: 2)
             parts = _prediction(prior.replace(strategy=strategy), obs5[:b], e)
         assert torch.equal(parts.t_star, whole.t_star)
         scale = float(whole.mean.abs().max())
@@ -769,8 +768,8 @@ def test_the_band_forms_its_pairs_table_only_within_its_byte_budget(ip, monkeypa
     r = prior.rank
     need = ip.length * ip.n_dofs * (r * (r + 1) // 2) * 8
     made = []
-    real = PerCall.std_pairs
-    monkeypatch.setattr(PerCall, "std_pairs", lambda self, p: made.append(1) or real(self, p))
+    real = type(prior).std_pairs
+    monkeypatch.setattr(type(prior), "std_pairs", lambda p: made.append(1) or real(p))
     g = torch.Generator().manual_seed(13)
     for budget, b, formed in ((need, 8, True), (need - 1, 8, False), (need, 7, False)):
         monkeypatch.setattr(engine, "STD_PAIRS_BYTES", budget)

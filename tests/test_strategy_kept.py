@@ -12,7 +12,7 @@ import torch
 from conftest import module_scope, tol
 
 import eaip_torch as ep
-from eaip_torch import strategy
+from eaip_torch import engine, strategy
 from eaip_torch.primitives import Prediction
 from eaip_torch.strategy import VIEW_RANK, KeptTables, PerCall
 
@@ -218,15 +218,15 @@ def test_frames_information_matrix_is_the_frames_lambda_of_the_chosen_t_star(ip,
     z, _ = ip.standardise_observed(obs)
     prior = ip.prior
     t_star = torch.tensor([40, 70, 41])
-    want = PerCall().frames_information(prior, z[:3], t_star[:, None]).lam[:, 0]
-    one = PerCall().frames_information(prior, z[:1], t_star[:1, None]).lam[:, 0]
+    want = engine.candidate_frames_information(prior, z[:3], t_star[:, None]).lam[:, 0]
+    one = engine.candidate_frames_information(prior, z[:1], t_star[:1, None]).lam[:, 0]
     scale = float(want.abs().max())
     # the same Gram product (kept or not), a sum over T' n = 50 rows: eps 50 of the largest
     # entry allows it reordered (measured 0)
     atol = tol(F64, size=25 * 2) * scale
     torch.testing.assert_close(one, want[:1], rtol=0, atol=atol)
     for strat in (PerCall(), KeptTables()):
-        got = strat.frames_information_matrix(prior, 25, t_star)
+        got = engine.frames_information_matrix(prior.replace(strategy=strat), 25, t_star)
         torch.testing.assert_close(got, want, rtol=0, atol=atol)
 
 
@@ -265,10 +265,9 @@ def test_prepare_under_a_budget_too_small_for_a_band_keeps_none(ip, small_toy):
     _same(m.predict(obs), want, _pred_tol(want, 25))
 
 
-def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_toy):
-    """PerCall.std (the strategy interface's band; no prediction of PerCall calls it, as
-    PerCall keeps nothing) is the band of the factor it is given, the kept band of the
-    same factors."""
+def test_percall_band_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_toy):
+    """engine.band with a PerCall memo (no prediction of PerCall calls it, as PerCall keeps
+    nothing) is the band of the factor it is given, the kept band of the same factors."""
     obs, _ = small_toy.observe(25)
     z, _ = ip.standardise_observed(obs)
     kept = ip.prior.replace(strategy=KeptTables())
@@ -277,8 +276,8 @@ def test_percall_std_is_the_band_of_the_given_factor_and_the_kept_one(ip, small_
     # their rows
     rows, resid, noise = kept.position_rows(z, kept.placement_indices(25, t), z[:, 0])
     _, chol = ep.condition_latent(rows, resid, noise.expand(rows.shape[-2]))
-    got = PerCall().std(kept, 25, ("no env",), t, chol)
-    want = kept.strategy.std(kept, 25, ("no env",), t, chol)
+    got = engine.band(kept.replace(strategy=PerCall()), 25, ("no env",), t, chol)
+    want = engine.band(kept, 25, ("no env",), t, chol)
     # the same band formula on the same factors, sums of r terms (measured 0)
     torch.testing.assert_close(got, want, rtol=tol(F64, size=kept.rank), atol=0)
 
@@ -309,8 +308,8 @@ def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small
     per_call = _prediction(eaip2.prior.replace(strategy=PerCall(), from_present=False), obs, env)
     kept = eaip2.prior.replace(strategy=KeptTables())
     # the token the strategy keeps the e* rows' whitened form under (the same for every e*)
-    token = kept.strategy.env_information(kept, kept.check_env(env, z.shape[0]))[1]
-    band = kept.strategy.std(kept, 25, token, per_call.t_star, None)
+    token = engine.env_information(kept, kept.check_env(env, z.shape[0]))[1]
+    band = engine.band(kept, 25, token, per_call.t_star, None)
     # the kept factors and the per-call ones: measured 3.7e-16 relative
     torch.testing.assert_close(band, per_call.std, rtol=_pred_tol(per_call, 25), atol=0)
 
@@ -340,7 +339,7 @@ def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
     for budget in (1, 2**7, 2**9, 2**13, 2**16, 2**22):
         monkeypatch.setattr(strategy, "CHUNK_ELEMENTS", budget)
         p = prior.replace(strategy=cls())
-        chunk = p.strategy.chunk(p, z, cand, token)
+        chunk = engine._chunk(p, z, cand, token)
         assert type(chunk) is int and 1 <= chunk <= b, (budget, chunk)
         if budget == 1:
             assert chunk == 1  # no item fits: one at a time
@@ -350,14 +349,15 @@ def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
             continue  # the prediction depends on the chunk size alone
         seen.add(chunk)
         calls = []
-        real = p.strategy.candidate_information
+        real = engine.candidate_information
 
         def counting(prior_, observed, *args, real=real, calls=calls):
             calls.append(observed.shape[0])
             return real(prior_, observed, *args)
 
-        p.strategy.candidate_information = counting
-        got = _prediction(p, obs)
+        with monkeypatch.context() as mp:
+            mp.setattr(engine, "candidate_information", counting)
+            got = _prediction(p, obs)
         assert calls == [min(chunk, b - i) for i in range(0, b, chunk)], (chunk, calls)
         # the same per-item maths in smaller batches (or alone): measured <= 1.9e-15 relative
         _same(got, whole, _pred_tol(whole, 25))
@@ -366,20 +366,21 @@ def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
 
 @pytest.mark.parametrize("extra", [0, 1])
 def test_a_batch_at_the_maps_budget_border_keeps_the_maps_exactly_when_they_fit(
-    ip, small_toy, extra
+    ip, small_toy, extra, monkeypatch
 ):
     """A budget whose eighth is one batch map's bytes without (extra = 0) or with (extra =
     1) its mask byte: the batch search keeps the maps exactly in the second case, as
-    _layout counts them, and the batch prediction is the per-call one in both (at 0:
+    the memo's layout counts them, and the batch prediction is the per-call one in both (at 0:
     TypeError before the fix of the border)."""
     obs, _ = small_toy.observe(25)
     r, n, m = ip.prior.rank, 2, 25 * 2
     row = (m + n + 2) * (r + 1 + n) * 8
     kept = ip.prior.replace(strategy=KeptTables(max_bytes=8 * (row + extra)))
-    strat = kept.strategy
     got_maps = []
-    real = strat.batch_maps
-    strat.batch_maps = lambda *a: got_maps.append(real(*a)) or got_maps[-1]
+    real = engine.kept_batch_maps
+    monkeypatch.setattr(
+        engine, "kept_batch_maps", lambda *a: got_maps.append(real(*a)) or got_maps[-1]
+    )
     want = _prediction(ip.prior.replace(strategy=PerCall()), obs)
     got = _prediction(kept, obs)
     # the maps in one row a block: 8 blocks fit the budget, the batch's values are more
@@ -430,14 +431,14 @@ def test_a_float32_batch_under_a_float64_default_is_the_float32_one(ip, small_to
 
 @pytest.mark.parametrize("max_bytes", [256 * 2**20, 0])
 def test_the_kept_placement_is_the_prior_s(ip, max_bytes):
-    """KeptTables.placement (T' frames placed for each candidate t*, unsorted and repeated)
+    """engine.kept_placement (T' frames placed for each candidate t*, unsorted and repeated)
     is FittedPrior.placement itself, dtypes and shapes included: formed, read back, and
     (max_bytes = 0: no row fits) formed per call."""
     prior = ip.prior.replace(strategy=KeptTables(max_bytes=max_bytes))
     c = torch.tensor([40, 2, ip.length, 40, 77])
     want = prior.placement(25, c)
     for _ in range(2):  # formed, then read from the kept table
-        got = prior.strategy.placement(prior, 25, c)
+        got = engine.kept_placement(prior, 25, c)
         assert len(got) == len(want)
         for x, y in zip(got[:6], want[:6], strict=True):
             assert x.dtype == y.dtype and torch.equal(x, y)

@@ -1,11 +1,11 @@
-"""The kept tables' candidate search (KeptTables.candidate_information, candidate_chols,
-env_information) against PerCall's, compared term by term (log evidence per candidate, the
-frames' and the e* rows' Information, the factors) on the routes the search can take: a
-single prediction (kept candidate set, per-t* tables, factors read in place from
-VIEW_RANK on), a batch (kept maps, per-value path where they do not fit or an observation
-needs gradients), one or two candidates, and budgets too small for the factors or C^-1.
-Kept tables are a cache: each term must equal the per-call one to rounding. Written to kill
-the survivors of the strategy's mutation run (issue 15)."""
+"""The candidate search through kept tables (engine.candidate_information, candidate_chols,
+env_information with a KeptTables memo) against the same with PerCall, compared term by
+term (log evidence per candidate, the frames' and the e* rows' Information, the factors) on
+the routes the search can take: a single prediction (kept candidate set, per-t* tables,
+factors read in place from VIEW_RANK on), a batch (kept maps, per-value path where they do
+not fit or an observation needs gradients), one or two candidates, and budgets too small
+for the factors or C^-1. Kept tables are a cache: each term must equal the per-call one to
+rounding. Written to kill the survivors of the strategy's mutation run (issue 15)."""
 
 import copy
 
@@ -14,6 +14,7 @@ import torch
 from conftest import condition_number, module_scope, tol
 
 import eaip_torch as ep
+from eaip_torch import engine
 from eaip_torch.strategy import VIEW_RANK, KeptTables, PerCall
 
 F64 = torch.float64
@@ -72,19 +73,20 @@ def _info_close(a, b, tol, what, scale=None):
 
 def _search(prior, z, cand, env):
     """The kept and per-call candidate searches of one call, compared term by term."""
-    kept = prior.strategy
-    assert isinstance(kept, KeptTables)
+    assert isinstance(prior.strategy, KeptTables)
+    per_call = prior.replace(strategy=PerCall())
     ez = prior.check_env(env, z.shape[0]) if prior.uses_env else None
-    ek, token = kept.env_information(prior, ez)
-    ep_, _ = PerCall().env_information(prior, ez)
+    ek, token = engine.env_information(prior, ez)
+    ep_, none = engine.env_information(per_call, ez)
+    assert none is None  # PerCall keeps nothing: no token
     r = prior.rank
     if ez is not None:
         # the e* rows' products, sums of r terms: margin x eps x r relative to the largest
         # value (measured 0: the same products here)
         _close(ek.lam, ep_.lam, tol(F64, size=r), "env lam")
         _info_close(ek, ep_, tol(F64, size=r), "env info")
-    llk, infok, cholk = kept.candidate_information(prior, z, cand, ek, token)
-    llp, infop, cholp = PerCall().candidate_information(prior, z, cand, ep_, None)
+    llk, infok, cholk = engine.candidate_information(prior, z, cand, ek, token)
+    llp, infop, cholp = engine.candidate_information(per_call, z, cand, ep_, None)
     # Kept and per-call maths round differently. The frames' terms are sums over the T' n
     # observed rows, and the kept ones expand |resid|^2 / sigma^2: they round relative to
     # zz = |z|^2 / sigma^2. The evidence adds eta^T C^-1 eta (at most the total quad), solved

@@ -13,6 +13,7 @@ import torch
 from conftest import module_scope, tol
 
 import eaip_torch as ep
+from eaip_torch import engine
 from eaip_torch.strategy import KeptTables
 
 
@@ -28,9 +29,17 @@ def _gram_row_bytes(prior):
     return 1 + prior.rank**2 * prior.observed_position_table.element_size()
 
 
+def _kept(prior, **budget):
+    """The prior with a fresh KeptTables of ``budget`` as its memo: (prior, its memo)."""
+    p = prior.replace(strategy=KeptTables(**budget))
+    return p, p.strategy
+
+
 def _check_grams(kt, prior, n_obs, c):
-    """kt.grams of t* values c equals the prior's per-call Gram blocks, and the budget holds."""
-    got = kt.grams(prior, n_obs, c)
+    """engine.grams of t* values c, memoised in kt (``prior``'s memo), equals the prior's
+    per-call Gram blocks, and the budget holds."""
+    assert prior.strategy is kt
+    got = engine.grams(prior, n_obs, c)
     want = prior.position_grams(n_obs, c)
     # the same products on a subset of the rows, sums over at most T' n: eps T' n of the
     # largest entry (measured <= 2.2e-16 absolute: margin > 2e3)
@@ -60,7 +69,7 @@ def test_a_table_s_layout_at_the_borders_of_its_budget(ip, budget, want_per):
     block kept has exactly that many rows of those bytes (none where one row does not fit)."""
     prior = ip.prior
     rb, t1 = _gram_row_bytes(prior), prior.length + 1
-    kt = KeptTables(max_bytes=budget(rb, t1))
+    prior, kt = _kept(prior, max_bytes=budget(rb, t1))
     c = torch.tensor([prior.length, 0, 57, 3, 57, 119, 2, 64])
     _check_grams(kt, prior, 25, c)
     _check_grams(kt, prior, 25, c)  # read back
@@ -83,9 +92,9 @@ def test_rows_in_any_order_within_one_block_or_across_blocks(ip, c):
     prior = ip.prior
     rb, t1 = _gram_row_bytes(prior), prior.length + 1
     for mb in (512 * rb, 8 * t1 * rb - 1):  # 2, 3 rows per block
-        kt = KeptTables(max_bytes=mb)
-        _check_grams(kt, prior, 25, torch.tensor(c))
-        _check_grams(kt, prior, 25, torch.tensor(c[::-1]))
+        p, kt = _kept(prior, max_bytes=mb)
+        _check_grams(kt, p, 25, torch.tensor(c))
+        _check_grams(kt, p, 25, torch.tensor(c[::-1]))
 
 
 def test_a_full_budget_keeps_exactly_max_bytes_and_drops_the_oldest_blocks(ip):
@@ -94,7 +103,7 @@ def test_a_full_budget_keeps_exactly_max_bytes_and_drops_the_oldest_blocks(ip):
     not fit), and those kept are the most recently used ones."""
     prior = ip.prior
     rb = _gram_row_bytes(prior)
-    kt = KeptTables(max_bytes=512 * rb)
+    prior, kt = _kept(prior, max_bytes=512 * rb)
     every = torch.arange(0, prior.length + 1)
     order = []
     for n_obs in (5, 9, 14, 25, 40):
@@ -111,7 +120,7 @@ def test_more_observed_lengths_than_max_lengths_drop_the_least_recently_used(ip)
     block of a length already kept drops no other length."""
     prior = ip.prior
     rb, t1 = _gram_row_bytes(prior), prior.length + 1
-    kt = KeptTables(max_bytes=8 * t1 * rb - 1, max_lengths=3)
+    prior, kt = _kept(prior, max_bytes=8 * t1 * rb - 1, max_lengths=3)
     c = torch.tensor([2, 40, 80, 120])
     for n_obs in (5, 9, 14):
         _check_grams(kt, prior, n_obs, c)
@@ -126,9 +135,9 @@ def test_more_observed_lengths_than_max_lengths_drop_the_least_recently_used(ip)
     _check_grams(kt, prior, 40, c)
     assert _lengths_kept(kt) == {5, 25, 40}
 
-    one = KeptTables(max_bytes=8 * t1 * rb - 1, max_lengths=1)
+    p1, one = _kept(prior, max_bytes=8 * t1 * rb - 1, max_lengths=1)
     for n_obs in (5, 9, 5):
-        _check_grams(one, prior, n_obs, c)
+        _check_grams(one, p1, n_obs, c)
         assert _lengths_kept(one) == {n_obs}
 
 
@@ -156,21 +165,21 @@ def test_kept_predictions_under_a_small_budget_and_few_lengths_equal_per_call(ip
 
 
 def test_a_constant_is_made_once_per_state_and_replaces_the_earlier_states(small_toy):
-    """The e* rows at the prior mean (env_prior) are made once per state of the likelihood and
-    kept in consts; an in-place edit of the likelihood (a new state) makes them anew, of the
-    edited likelihood, and drops the earlier state's, while a constant of another kind (the
-    std pairs) stays kept."""
+    """The e* rows at the prior mean (engine.env_prior) are made once per state of the
+    likelihood and kept in consts; an in-place edit of the likelihood (a new state) makes
+    them anew, of the edited likelihood, and drops the earlier state's, while a constant of
+    another kind (the std pairs) stays kept."""
     m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3)
     m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
-    prior, kt = m.prior, KeptTables()
-    pairs = kt.std_pairs(prior)
-    assert kt.std_pairs(prior) is pairs
-    first = kt.env_prior(prior)
-    assert kt.env_prior(prior) is first and len(kt.consts) == 2
+    prior, kt = _kept(m.prior)
+    pairs = kt.const(("std pairs",), prior.std_pairs)
+    assert kt.const(("std pairs",), prior.std_pairs) is pairs
+    first = engine.env_prior(prior)
+    assert engine.env_prior(prior) is first and len(kt.consts) == 2
     with torch.no_grad():
         m.env_likelihood.weight.mul_(2.0)
-    second = kt.env_prior(prior)
-    assert second is not first and kt.env_prior(prior) is second
+    second = engine.env_prior(prior)
+    assert second is not first and engine.env_prior(prior) is second
     # the edited likelihood's rows: the same function of the same state (measured 0)
     for got, want in zip(second, prior.env_prior_rows(), strict=True):
         assert torch.equal(got, want)
@@ -182,16 +191,16 @@ def test_a_constant_is_made_once_per_state_and_replaces_the_earlier_states(small
 def test_the_smallest_budgets_are_accepted_and_fresh_keeps_them(ip):
     """max_bytes = 0 (nothing kept: every row per call) and max_lengths = 1 are valid;
     below them a ValueError names the argument. fresh() is empty, with the same budget."""
-    zero = KeptTables(max_bytes=0)
-    _check_grams(zero, ip.prior, 25, torch.tensor([3, 90]))
+    p0, zero = _kept(ip.prior, max_bytes=0)
+    _check_grams(zero, p0, 25, torch.tensor([3, 90]))
     assert zero.tables == {} and zero.nbytes == 0
     assert KeptTables(max_lengths=1).max_lengths == 1
     with pytest.raises(ValueError, match="max_bytes"):
         KeptTables(max_bytes=-1)
     with pytest.raises(ValueError, match="max_lengths"):
         KeptTables(max_lengths=0)
-    kt = KeptTables(max_bytes=12345, max_lengths=3)
-    _check_grams(kt, ip.prior, 25, torch.tensor([3, 90]))
+    p, kt = _kept(ip.prior, max_bytes=12345, max_lengths=3)
+    _check_grams(kt, p, 25, torch.tensor([3, 90]))
     new = kt.fresh()
     assert isinstance(new, KeptTables) and new is not kt
     assert (new.max_bytes, new.max_lengths) == (12345, 3)
