@@ -873,20 +873,42 @@ def env_state(prior):
     return memo_key(prior.env_likelihood)
 
 
+def memoisable(prior, token) -> bool:
+    """Whether the quantities of (T', t*) of e* rows named ``token`` (None: rows that no key
+    describes) are formed by the route that the memo can keep (kept where the strategy keeps
+    tables, formed alike where it keeps none): position space, and no gradient through the
+    fitted tables or the noise (kept tables carry none). Otherwise every term is formed now,
+    with autograd (`candidate_frames_information`)."""
+    if token is None or prior.obs_space != "position":
+        return False
+    if torch.is_grad_enabled():
+        noise = prior.noise_var
+        if prior.observed_position_table.requires_grad or (
+            torch.is_tensor(noise) and noise.requires_grad
+        ):
+            return False
+    return True
+
+
 def keeps(prior, token) -> bool:
-    """Whether the memo keeps the factors and band of (T', t*) for e* rows named ``token``
-    (None: rows that no key describes): a strategy that keeps tables, in position space,
-    with no gradient through the prior's tables (kept tables carry none)."""
-    return (
-        prior.strategy.keeps_tables
-        and token is not None
-        and prior.obs_space == "position"
-        and not (torch.is_grad_enabled() and prior.observed_position_table.requires_grad)
-    )
+    """Whether the memo keeps the factors and band of (T', t*) for e* rows named ``token``:
+    a strategy that keeps tables, on the route that `memoisable` names."""
+    return prior.strategy.keeps_tables and memoisable(prior, token)
 
 
 def _table_dtype(prior):
     return prior.observed_position_table.dtype
+
+
+def _per_distinct_value(fill, c: torch.Tensor) -> tuple:
+    """``fill(c)`` for t* values c (C,) that the memo does not keep, formed once per distinct
+    value (a batch's candidates repeat; at most T - 1 distinct ones) and gathered."""
+    if c.shape[0] <= 1:
+        return fill(c)
+    uniq, inv = torch.unique(c, return_inverse=True)
+    if uniq.shape[0] == c.shape[0]:
+        return fill(c)
+    return tuple(x.index_select(0, inv) for x in fill(uniq))
 
 
 def kept_placement(prior, n_obs: int, c: torch.Tensor):
@@ -915,8 +937,11 @@ def grams(prior, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
     got = prior.strategy.rows(
         ("gram", n_obs, dt), [((r, r), dt)], prior, c, lambda v: (prior.position_grams(n_obs, v),)
     )
-    out = prior.position_grams(n_obs, c) if got is None else got[0]
-    return out.reshape(*cand.shape, r, r)
+    if got is None:
+        (got,) = _per_distinct_value(lambda v: (prior.position_grams(n_obs, v),), c)
+    else:
+        got = got[0]
+    return got.reshape(*cand.shape, r, r)
 
 
 def _chol_fill(prior, n_obs: int, e_lam):
@@ -942,7 +967,7 @@ def candidate_chols(prior, n_obs: int, cand, e_lam, token, inverse=False):
     key = ("chol", n_obs, prior.noise_key, token, dt)
     got = memo.rows(key, [((r, r), dt), ((), dt)], prior, c, fill)
     if got is None:
-        got = fill(c)
+        got = _per_distinct_value(fill, c)
     chol, logdet = (x.reshape(*cand.shape, *x.shape[1:]) for x in got)
     if not inverse:
         return chol, logdet
@@ -1036,12 +1061,10 @@ def _env_whitened(prior):
 
 def env_information(prior, ez):
     """(the e* term's Information at the prior mean or None, token): the token names the
-    e* rows' memoised tables (("no env",) without e*, None where nothing is kept)."""
+    e* rows' memoised tables (("no env",) without e*, None where no key describes them)."""
     if ez is None:
-        return None, ("no env",) if prior.strategy.keeps_tables else None
+        return None, ("no env",)
     shared, token, h0 = _env_whitened(prior)
-    if not prior.strategy.keeps_tables:
-        token = None
     return ev.shared_information(shared, ez - h0), token
 
 
@@ -1216,7 +1239,7 @@ def candidate_information(prior, observed, cand, env_info, token):
     (B, kk, r, r) of I + the summed Lambda or None) of the candidates cand (B, kk): through
     the memoised factors where the strategy keeps those of ``token``, else every term
     formed now (`candidate_frames_information`)."""
-    if not keeps(prior, token):
+    if not memoisable(prior, token):
         info = candidate_frames_information(prior, observed, cand)
         if cand.shape[1] == 1:
             return None, info, None
@@ -1307,8 +1330,9 @@ def _batch_search(prior, observed, cand, env_info, token):
 
 
 def chosen_chol(prior, n_obs, t_star, env_info, token):
-    """The memoised factor (B, r, r) of the chosen t* (B,), or None where nothing is kept."""
-    if not keeps(prior, token):
+    """The factor (B, r, r) of the chosen t* (B,) on the memo's route (kept, or formed now
+    where nothing is kept), or None off it (the search's own factor stands)."""
+    if not memoisable(prior, token):
         return None
     e_lam = None if env_info is None else env_info.lam[0]
     return candidate_chols(prior, n_obs, t_star, e_lam, token)[0]

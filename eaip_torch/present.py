@@ -30,7 +30,6 @@ default beta_y = alpha_y / 4): the gap closes over about 4 / (alpha_y tau) of th
 from __future__ import annotations
 
 import functools
-import threading
 import weakref
 from dataclasses import dataclass
 
@@ -113,39 +112,34 @@ def window(prior, n_obs: int, t_star: torch.Tensor) -> torch.Tensor:
 def observed_present(prior, z_obs: torch.Tensor, t_star: torch.Tensor) -> Present:
     """The observed DoFs' `Present` from standardised frames z_obs (B, T', n) placed
     on reference frames 1 ... t* (B,) (as the evidence places them). What depends on (T', t*)
-    alone (the line's weights, the fitted table rows, the free responses) is memoised per
-    fitted state for a single prediction, whose t* a control loop meets again and again."""
+    alone (the line's weights, the fitted table rows, the free responses) is kept by the
+    prior's strategy for a single prediction, whose t* a control loop meets again and again."""
     b, n_obs, _ = z_obs.shape
     w = window(prior, n_obs, t_star)
     k = int(w.max())
     if b == 1:
-        key = (n_obs, int(t_star), z_obs.dtype, z_obs.device)
-        part = _memo_get(prior, key)
-        if part is None:
+
+        def fit():
             idx = prior.placement_indices(n_obs, t_star)[:, n_obs - k :]
-            part = _memo_put(prior, key, _table_fit(prior, idx, n_obs, t_star, w, k))
+            return _table_fit(prior, idx, n_obs, t_star, w, k)
+
+        key = ("present", n_obs, int(t_star), z_obs.dtype, z_obs.device)
+        part = _memo(prior, key, fit)
         return _with_frames(prior, part, z_obs[:, n_obs - k :], z_obs[:, 0])
     idx = prior.placement_indices(n_obs, t_star)[:, n_obs - k :]  # (B, K)
     return frames_present(prior, z_obs[:, n_obs - k :], idx, n_obs, t_star, z_obs[:, 0], w)
 
 
-_MEMO: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-_MEMO_SIZE = 1024  # entries per fitted state; the oldest go first
-_MEMO_LOCK = threading.Lock()
-
-
-def _memo_get(prior, key):
-    with _MEMO_LOCK:
-        return _MEMO.get(prior, {}).get(key)
-
-
-def _memo_put(prior, key, value):
-    with _MEMO_LOCK:
-        memo = _MEMO.setdefault(prior, {})
-        if len(memo) >= _MEMO_SIZE:
-            memo.pop(next(iter(memo)))
-        memo[key] = value
-    return value
+def _memo(prior, key: tuple, make) -> tuple:
+    """``make()`` (a tuple of tensors), memoised under ``key`` in the prior's strategy where it
+    keeps tables and no gradient runs through the fitted tables (key[1]: the observed length,
+    as the strategy's tables are keyed); formed now otherwise."""
+    memo = prior.strategy
+    if not memo.keeps_tables or (
+        torch.is_grad_enabled() and prior.observed_position_table.requires_grad
+    ):
+        return make()
+    return memo.entry(key, make)
 
 
 def frames_present(prior, frames, idx, n_obs: int, t_star, y0, w=None) -> Present:
@@ -349,11 +343,10 @@ def band_variance(prior, present: Present | None, var: torch.Tensor, chol: torch
         return var
     d = list(present.dofs)
     b = chol.shape[0]
-    extra = None if key is None else _memo_get(prior, ("band", key))
-    if extra is None:
+    if key is None:
         extra = _band_terms(prior, present, chol)
-        if key is not None:
-            _memo_put(prior, ("band", key), extra)
+    else:
+        (extra,) = _memo(prior, ("band", *key), lambda: (_band_terms(prior, present, chol),))
     out = var.reshape(b, prior.length, -1).clone()
     # the expansion of a squared norm: rounding alone can take it below 0
     sl = _as_slice(d)

@@ -67,6 +67,7 @@ class PerCall:
     """Keeps nothing: every quantity a prediction asks for is formed on every call."""
 
     keeps_tables = False
+    max_bytes = 0  # the budget of what it keeps: nothing
 
     def fresh(self) -> PerCall:
         """A new, empty strategy of the same kind and settings."""
@@ -268,8 +269,9 @@ class KeptTables(PerCall):
         return hit
 
     def entry(self, key: tuple, make):
-        """The kept entry ``key`` (a tuple of tensors), made by ``make()`` on first use and
-        kept whole (the least recently used entries go first where it does not fit)."""
+        """The kept entry ``key`` (a tuple of tensors; key[1] the observed length), made by
+        ``make()`` on first use and kept whole, where it takes at most max_bytes / 8 (else
+        returned unkept); the least recently used entries go first to make room."""
         with _LOCK:
             hit = self.tables.pop(key, None)
             if hit is not None:
@@ -277,7 +279,9 @@ class KeptTables(PerCall):
         if hit is None:
             with keeping():
                 hit = make()
-            with _LOCK:
-                self._make_room(key, _nbytes(hit))
-                self.tables[key] = hit
+            nbytes = _nbytes(hit)
+            if nbytes <= self.max_bytes // 8:
+                with _LOCK:
+                    self._make_room(key, nbytes)
+                    self.tables[key] = hit
         return hit

@@ -444,3 +444,27 @@ def test_the_kept_placement_is_the_prior_s(ip, max_bytes):
             assert x.dtype == y.dtype and torch.equal(x, y)
         assert got[6] == want[6]
     assert any(k[0] == "place" for k in prior.strategy.tables) is (max_bytes > 0)
+
+
+def test_the_continuation_s_pieces_are_kept_by_the_strategy_alone(ip, small_toy):
+    """The continuation from the present (default) of a single prediction keeps its pieces of
+    (T', t*) (the line's table rows, the band's extra terms) in the strategy's tables, under
+    its budget: KeptTables keeps them and reads them back unchanged; PerCall and a budget of
+    0 keep nothing. PerCall is the memo that keeps nothing: the same prediction as a budget
+    of 0 to the last bit (the same functions of the same inputs), and the kept one to
+    rounding (a kept candidate set takes the route of one product against its rows)."""
+    obs, _ = small_toy.observe(25)
+    kept = ip.prior.replace(strategy=KeptTables())
+    first = _prediction(kept, obs[:1])
+    assert first.std.shape == first.mean.shape  # the band's terms form when it is read
+    kinds = {k[0] for k in kept.strategy.tables}
+    assert {"present", "band"} <= kinds, kinds
+    again = _prediction(kept, obs[:1])  # read back from the tables
+    assert torch.equal(again.mean, first.mean) and torch.equal(again.std, first.std)
+    per_call = _prediction(ip.prior.replace(strategy=PerCall()), obs[:1])
+    zero = ip.prior.replace(strategy=KeptTables(0))
+    none = _prediction(zero, obs[:1])
+    assert zero.strategy.tables == {} and zero.strategy.consts == {}
+    assert torch.equal(per_call.t_star, none.t_star)
+    assert torch.equal(per_call.mean, none.mean) and torch.equal(per_call.std, none.std)
+    _same(per_call, first, _pred_tol(first, 25))

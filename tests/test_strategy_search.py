@@ -1,11 +1,12 @@
 """The candidate search through kept tables (engine.candidate_information, candidate_chols,
-env_information with a KeptTables memo) against the same with PerCall, compared term by
-term (log evidence per candidate, the frames' and the e* rows' Information, the factors) on
-the routes the search can take: a single prediction (kept candidate set, per-t* tables,
-factors read in place from VIEW_RANK on), a batch (kept maps, per-value path where they do
-not fit or an observation needs gradients), one or two candidates, and budgets too small
-for the factors or C^-1. Kept tables are a cache: each term must equal the per-call one to
-rounding. Written to kill the survivors of the strategy's mutation run (issue 15)."""
+env_information with a KeptTables memo) against every term formed now (the route of
+gradients and forcing space), compared term by term (log evidence per candidate, the
+frames' and the e* rows' Information, the factors) on the routes the search can take: a
+single prediction (kept candidate set, per-t* tables, factors read in place from VIEW_RANK
+on), a batch (kept maps, per-value path where they do not fit or an observation needs
+gradients), one or two candidates, and budgets too small for the factors or C^-1. Kept
+tables are a cache: each term must equal the per-call one to rounding. Written to kill the
+survivors of the strategy's mutation run (issue 15)."""
 
 import copy
 
@@ -77,8 +78,7 @@ def _search(prior, z, cand, env):
     per_call = prior.replace(strategy=PerCall())
     ez = prior.check_env(env, z.shape[0]) if prior.uses_env else None
     ek, token = engine.env_information(prior, ez)
-    ep_, none = engine.env_information(per_call, ez)
-    assert none is None  # PerCall keeps nothing: no token
+    ep_, _ = engine.env_information(per_call, ez)
     r = prior.rank
     if ez is not None:
         # the e* rows' products, sums of r terms: margin x eps x r relative to the largest
@@ -86,6 +86,7 @@ def _search(prior, z, cand, env):
         _close(ek.lam, ep_.lam, tol(F64, size=r), "env lam")
         _info_close(ek, ep_, tol(F64, size=r), "env info")
     llk, infok, cholk = engine.candidate_information(prior, z, cand, ek, token)
+    # token None: every term formed now (the route of gradients and forcing space)
     llp, infop, cholp = engine.candidate_information(per_call, z, cand, ep_, None)
     # Kept and per-call maths round differently. The frames' terms are sums over the T' n
     # observed rows, and the kept ones expand |resid|^2 / sigma^2: they round relative to
