@@ -246,3 +246,69 @@ def test_via_points_noise_given_as_python_numbers_is_taken_in_float64(small_toy)
         t = tol(torch.float64, size=4)  # sums over 4 rows (measured <= 2.8e-16 relative)
         _close(info.lam[0].numpy(), b.T @ np.diag(1 / r_diag) @ b, t)
         _close(info.eta[0].numpy(), b.T @ (resid / r_diag), t)
+
+
+@pytest.mark.parametrize("rho", [0.6, -0.3])
+@pytest.mark.parametrize("n", [1, 2, 3, 6])
+def test_the_ar1_whitening_and_its_log_det_against_the_dense_correlation(rho, n):
+    """whiten_frames is W with W R W^T = I for the AR(1) correlation R = rho^|i - j| of n
+    frames (along any axis), whiten_frames_adjoint is W^T, and ar1_logdet is log det R per
+    DoF times the DoFs: by numpy's dense matrices, from one frame (nothing to whiten) on."""
+    idx = np.arange(n)
+    corr = rho ** np.abs(idx[:, None] - idx[None, :])
+    eye = torch.eye(n, dtype=torch.float64)
+    w = evidence.whiten_frames(eye, rho, 0).numpy()  # W applied to each column of I
+    # products of n terms, the correlation's condition number at most (1 + |rho|)/(1 - |rho|)
+    cond = (1 + abs(rho)) / (1 - abs(rho))
+    t = tol(torch.float64, size=n, cond=cond)
+    np.testing.assert_allclose(w @ corr @ w.T, np.eye(n), atol=t)
+    wt = evidence.whiten_frames_adjoint(eye, rho, 0).numpy()
+    np.testing.assert_allclose(wt, w.T, atol=t)
+    # along another axis, with leading and trailing dimensions
+    x = torch.randn(2, n, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(n))
+    want = np.einsum("ij,ajk->aik", w, x.numpy())
+    np.testing.assert_allclose(evidence.whiten_frames(x, rho, 1).numpy(), want, atol=t * 10)
+    want = np.einsum("ji,ajk->aik", w, x.numpy())
+    np.testing.assert_allclose(
+        evidence.whiten_frames_adjoint(x, rho, -2).numpy(), want, atol=t * 10
+    )
+    _, logdet = np.linalg.slogdet(corr)
+    assert evidence.ar1_logdet(rho, n, 3) == pytest.approx(3 * logdet, abs=t)
+
+
+def test_the_e_star_term_is_the_information_of_its_rows_at_the_prior_mean(small_toy):
+    """evidence.environment (e* linearised at the prior mean) is the information of the rows
+    J F, residual e* - h(mu) and noise of FittedPrior.env_rows (one solve of k rows: the same
+    products in another order, eps k of the largest value)."""
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3, env_noise_var=0.05)
+    m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    p = m.prior
+    ez = p.check_env(small_toy.test_env, small_toy.test_env.shape[0])
+    got = evidence.environment(p, ez)
+    rows, resid, noise = p.env_rows(ez)
+    want = evidence.information(rows, resid, noise)
+    for f in ("lam", "eta", "quad", "logdet"):
+        a, b = getattr(got, f), getattr(want, f)
+        scale = max(float(torch.as_tensor(b).abs().max()), 1.0)
+        assert float(torch.as_tensor(a - b).abs().max()) <= tol(size=p.env_dim) * scale, f
+    assert got.m == want.m
+
+
+def test_a_via_point_on_the_continued_future_pins_the_continued_mean(small_toy):
+    """A prediction continued from the present (the default): a via-point of a partner's DoF
+    a few steps after t*, where the free response from the present is still large, pins the
+    continued mean there (its rows include the free response); the rows of the rollout from
+    the start would miss it by that response."""
+    m = ep.InteractionPrimitive(observed_dofs=[0, 1], noise_var=1e-3)
+    m.fit(small_toy.train, lengths=small_toy.train_lengths)
+    obs, _ = small_toy.observe(30)
+    pred = m.predict(obs[0] + torch.tensor([8.0, -6.0], dtype=torch.float64))
+    step = int(pred.t_star) + 3
+    target = pred.mean[step, [0, 1]] + torch.tensor([5.0, 4.0], dtype=torch.float64)
+    pinned = pred.condition(step, target, dofs=[0, 1], noise_var=1e-10)
+    # the via-point's noise: 1e-5 of each DoF's spread, and the solve's rounding
+    spread = m.prior.scale[[0, 1]]
+    err = (pinned.mean[step, [0, 1]] - target).abs() / spread
+    assert float(err.max()) < 1e-4, err
+    free = (pred.mean[step, [0, 1]] - m.predict(obs[0]).mean[step, [0, 1]]).abs() / spread
+    assert float(free.max()) > 1e-2  # the present moves the future there (so rows matter)
