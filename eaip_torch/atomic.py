@@ -110,9 +110,14 @@ def atomic_file(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Bin
     """Yield a binary file beside ``path`` that replaces ``path`` only once it is complete.
 
     The result gets the usual permissions (0666 less the umask), not a temporary file's 0600.
-    ``overwrite=False`` refuses (``FileExistsError``) to replace an existing file.
+    ``overwrite=False`` refuses (``FileExistsError``) to replace an existing file; a ``path``
+    that is a folder is refused (``IsADirectoryError``) before anything is written.
     """
     path = Path(path)
+    if path.is_dir():  # the rename would fail only after the whole file was written
+        raise IsADirectoryError(
+            f"{path} is a folder: give the path of a file to write (e.g. {path / 'model.pt'})"
+        )
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)

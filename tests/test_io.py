@@ -257,3 +257,22 @@ def test_loading_a_folder_says_it_is_a_folder(tmp_path):
         ep.InteractionPrimitive.load(tmp_path)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         ep.InteractionPrimitive.load(tmp_path / "model.pt")
+
+
+def test_writing_to_a_folder_says_it_is_a_folder_and_writes_nothing(tmp_path):
+    """A target that is a folder (``model.save("outputs/")``) is refused naming the folder,
+    before any temporary is written (the rename used to fail after the whole write, naming the
+    temporary), and the folder is left as it was."""
+    import eaip_torch as ep
+    from eaip_torch.data import make_toy_data
+
+    (tmp_path / "inside.txt").write_text("kept")
+    with pytest.raises(IsADirectoryError, match=rf"{tmp_path} is a folder: give the path"):
+        write_atomic(tmp_path, b"data")
+    d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=60, seed=1)
+    m = ep.InteractionPrimitive([0], noise_var=0.01).fit(d.train)
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        m.save(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["inside.txt"]
+    m.save(tmp_path / "model.pt")  # a file inside it is written
+    assert (tmp_path / "model.pt").stat().st_size > 0
