@@ -14,7 +14,7 @@ from conftest import module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch import engine
-from eaip_torch.strategy import KeptTables
+from eaip_torch.strategy import KeptTables, PerCall
 
 
 @pytest.fixture(scope=module_scope)
@@ -205,3 +205,27 @@ def test_the_smallest_budgets_are_accepted_and_fresh_keeps_them(ip):
     assert isinstance(new, KeptTables) and new is not kt
     assert (new.max_bytes, new.max_lengths) == (12345, 3)
     assert new.tables == {} and new.consts == {}
+
+
+def test_an_entry_is_made_once_kept_within_its_budget_and_read_back():
+    """KeptTables.entry: made by make() on first use and read back (the same tensors, make
+    not called again); an entry of exactly max_bytes // 8 bytes is kept, one of a byte more
+    is returned unkept (made anew on every call); PerCall's entry keeps nothing."""
+    calls = []
+
+    def make(nbytes):
+        def fill():
+            calls.append(nbytes)
+            return (torch.zeros(nbytes, dtype=torch.uint8),)
+
+        return fill
+
+    kt = KeptTables(max_bytes=8 * 100)
+    first = kt.entry(("present", 25, 1), make(100))
+    assert kt.entry(("present", 25, 1), make(100)) is first and calls == [100]
+    assert kt.nbytes == 100 <= kt.max_bytes
+    other = kt.entry(("present", 25, 2), make(101))  # over max_bytes // 8: not kept
+    assert other[0].numel() == 101 and ("present", 25, 2) not in kt.tables
+    kt.entry(("present", 25, 2), make(101))
+    assert calls == [100, 101, 101] and kt.nbytes == 100
+    assert PerCall().entry(("present", 25, 1), make(100)) is None
