@@ -1193,8 +1193,8 @@ def _distinct_values_information(prior, observed, cand, with_lam):
 
 def candidate_frames_information(prior, observed, cand, with_lam=True) -> ev.Information:
     """The frames' Information (B, kk) at each candidate t* of cand (B, kk), every term
-    formed now (lam too, where ``with_lam``): the route of `PerCall`, of autograd and of
-    forcing space."""
+    formed now (lam too, where ``with_lam``): the route off `memoisable`'s (gradients
+    through the tables or the noise, forcing space, a likelihood that no key describes)."""
     b, kk = cand.shape
     if prior.obs_space != "position":
         rep = observed.repeat_interleave(kk, dim=0)

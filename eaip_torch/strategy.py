@@ -136,7 +136,9 @@ class KeptTables(PerCall):
             i = v - b * per
             known = entry[-1]
             if not (known.numpy()[i] if known.device.type == "cpu" else bool(known[i])):
-                self._block_rows(key, b, per, shapes, prior, c, fill, row_bytes, gather=False)
+                # the block that was filled: another thread may have dropped this one meanwhile
+                # (making room), and its row would then never be filled
+                entry = self._block_rows(key, b, per, shapes, prior, c, fill, row_bytes, False)
             return tuple(x[i : i + 1].clone() for x in entry[:-1])
         if per == prior.length + 1:
             return self._block_rows(key, 0, per, shapes, prior, c, fill, row_bytes)
@@ -171,18 +173,16 @@ class KeptTables(PerCall):
             by_block.setdefault(v // per, []).append(i)
         for b, items in by_block.items():
             c = torch.tensor([values[i] for i in items], dtype=torch.long)
-            self._block_rows(key, b, per, shapes, prior, c, fill, row_bytes, gather=False)
-            entry = self.tables.get((*key, b))
-            if entry is None:  # dropped meanwhile by another thread: formed afresh
-                got = fill(c)
-                for j, i in enumerate(items):
-                    out[i] = tuple(x[j] for x in got)
-                continue
+            # views into the block that was filled, whether or not it is still kept (another
+            # thread may drop it, or make a new empty one in its place, meanwhile)
+            entry = self._block_rows(key, b, per, shapes, prior, c, fill, row_bytes, False)
             for i in items:
                 out[i] = tuple(x[values[i] - b * per] for x in entry[:-1])
         return out
 
     def _block_rows(self, key, b, per, shapes, prior, c, fill, row_bytes, gather=True):
+        """Rows ``c`` of block ``b`` of table ``key``, the missing ones filled: gathered
+        (``gather``), else the block itself (the tensors it holds, filled at ``c``)."""
         entry = self._block((*key, b), per, shapes, prior, row_bytes)
         local = c - b * per if b else c
         known = entry[-1]
@@ -194,7 +194,7 @@ class KeptTables(PerCall):
                     dst[miss] = src
                 known[miss] = True
         if not gather:
-            return None
+            return entry
         return tuple(x.index_select(0, local) for x in entry[:-1])
 
     def layout(self, shapes: list, prior):

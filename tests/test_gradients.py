@@ -216,3 +216,39 @@ def test_predict_gradients_match_finite_differences(small_toy, small_eaip):
         assert float(g_nv.sum()) == pytest.approx(fd, rel=rel)
     finally:
         m.env_likelihood.noise_var = nv0
+
+
+@pytest.mark.parametrize("kept", [True, False])
+@pytest.mark.parametrize("batch", [1, 3])
+def test_a_prediction_s_gradient_in_the_noise_variance_matches_finite_differences(
+    small_toy, small_eaip, kept, batch
+):
+    """d(mean . w)/d(log sigma^2) where sigma^2 is a tensor that needs gradients (as the
+    hyperparameter learner sets it), t* held, on a prior that keeps tables and on one that
+    does not, single and batched: the kept tables carry no gradient, so such a noise takes
+    the route that forms every term with autograd (the kept route gave a wrong gradient for
+    one item, and failed for a batch)."""
+    from eaip_torch.primitives import Prediction
+    from eaip_torch.strategy import KeptTables, PerCall
+
+    m = small_eaip
+    obs, _ = small_toy.observe(30)
+    obs, env = obs[:batch], small_toy.test_env[:batch]
+    base = m.prior.replace(strategy=KeptTables() if kept else PerCall())
+    t_star = m.predict(obs, env=env).t_star.reshape(-1)
+    w = _rand(batch, m.length, m.n_dofs, seed=21)
+
+    def loss(log_nv):
+        prior = base.replace(noise_var=log_nv.exp())
+        return (Prediction.from_prior(prior, obs, env, t_star=t_star).mean * w).sum()
+
+    x0 = torch.tensor(float(m.prior.noise_var), dtype=F64).log()
+    x = x0.clone().requires_grad_()
+    (g,) = torch.autograd.grad(loss(x), x)
+    one = torch.ones((), dtype=F64)
+    fd = float(_directional_fd(loss, x0, one))
+    # smooth in log sigma^2: the rounding and the h^2 truncation, from the step doubled
+    trunc = abs(float(_directional_fd(loss, x0, one, eps=2e-5)) - fd) / 3
+    with torch.no_grad():
+        terms = float((Prediction.from_prior(base, obs, env, t_star=t_star).mean * w).abs().sum())
+    assert float(g) == pytest.approx(fd, rel=fd_tol(1e-5, terms, fd, trunc=trunc))

@@ -229,3 +229,44 @@ def test_an_entry_is_made_once_kept_within_its_budget_and_read_back():
     kt.entry(("present", 25, 2), make(101))
     assert calls == [100, 101, 101] and kt.nbytes == 100
     assert PerCall().entry(("present", 25, 1), make(100)) is None
+
+
+def test_a_block_dropped_by_another_thread_mid_read_still_gives_the_filled_rows(ip):
+    """Another thread making room can drop a block between a read finding it and filling it,
+    or drop it after the fill and make a new empty block in its place. A single row
+    (``rows`` of one t*) and ``row_views`` then read the block that was filled, never an
+    unfilled one (uninitialised memory): both simulated here, deterministically."""
+    prior, kt = _kept(ip.prior, max_bytes=512 * _gram_row_bytes(ip.prior))  # 2 rows a block
+    want = prior.position_grams(25, torch.tensor([57, 58, 90]))
+    real = kt._block_rows
+    r = prior.rank
+    dt = prior.observed_position_table.dtype
+
+    def fill(v):
+        return (prior.position_grams(25, v),)
+
+    def drop_before(key, b, *args, **kw):  # dropped (and made anew) before the fill
+        kt.tables.pop((*key, b), None)
+        return real(key, b, *args, **kw)
+
+    def drop_after(key, b, per, shapes, p, c, f, row_bytes, gather=True):
+        out = real(key, b, per, shapes, p, c, f, row_bytes, gather)
+        kt.tables.pop((*key, b), None)  # dropped after the fill, and a new empty block made
+        kt._block((*key, b), per, shapes, p, row_bytes)
+        return out
+
+    shapes = [((r, r), dt)]
+    t = tol(torch.float64, size=25 * 2) * float(want.abs().max())
+    for spy in (drop_before, drop_after):
+        kt.tables.clear()
+        kt._block_rows = spy
+        try:
+            # a block made empty first, as a read that found it unfilled would see it
+            kt._block(("gram", 25, dt, 28), 2, shapes, prior, _gram_row_bytes(prior))
+            (one,) = kt.rows(("gram", 25, dt), shapes, prior, torch.tensor([57]), fill)
+            views = kt.row_views(("gram", 25, dt), shapes, prior, [58, 90], fill)
+        finally:
+            kt._block_rows = real
+        torch.testing.assert_close(one[0], want[0], rtol=0, atol=t)
+        torch.testing.assert_close(views[0][0], want[1], rtol=0, atol=t)
+        torch.testing.assert_close(views[1][0], want[2], rtol=0, atol=t)
