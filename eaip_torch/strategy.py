@@ -262,10 +262,12 @@ class KeptTables(PerCall):
         hit = self.consts.get(key)
         if hit is None:
             with keeping():
-                hit = make()
-                for k in [k for k in self.consts if k[0] == key[0]]:
-                    del self.consts[k]
-                self.consts[key] = hit
+                hit = self.consts.get(key)  # another thread may have made it meanwhile
+                if hit is None:
+                    hit = make()
+                    for k in [k for k in self.consts if k[0] == key[0]]:
+                        del self.consts[k]
+                    self.consts[key] = hit
         return hit
 
     def entry(self, key: tuple, make):
@@ -278,10 +280,11 @@ class KeptTables(PerCall):
                 self.tables[key] = hit  # most recently used last
         if hit is None:
             with keeping():
-                hit = make()
-            nbytes = _nbytes(hit)
-            if nbytes <= self.max_bytes // 8:
-                with _LOCK:
-                    self._make_room(key, nbytes)
-                    self.tables[key] = hit
+                hit = self.tables.get(key)  # another thread may have made it meanwhile
+                if hit is None:
+                    hit = make()
+                    nbytes = _nbytes(hit)
+                    if nbytes <= self.max_bytes // 8:
+                        self._make_room(key, nbytes)
+                        self.tables[key] = hit
         return hit

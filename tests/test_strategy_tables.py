@@ -270,3 +270,30 @@ def test_a_block_dropped_by_another_thread_mid_read_still_gives_the_filled_rows(
         torch.testing.assert_close(one[0], want[0], rtol=0, atol=t)
         torch.testing.assert_close(views[0][0], want[1], rtol=0, atol=t)
         torch.testing.assert_close(views[1][0], want[2], rtol=0, atol=t)
+
+
+@pytest.mark.parametrize("kind", ["const", "entry"])
+def test_two_threads_asking_for_one_missing_entry_make_it_once(kind):
+    """Two threads that miss the same constant or entry at once: the second waits for the
+    first's make() and reads what it kept, instead of making it again and replacing it."""
+    import threading
+    import time
+
+    kt = KeptTables()
+    calls, got = [], []
+
+    def make():
+        calls.append(1)
+        time.sleep(0.3)  # the second thread arrives while this one makes it
+        return (torch.zeros(4),)
+
+    def ask():
+        got.append(getattr(kt, kind)(("present", 25, 1), make))
+
+    threads = [threading.Thread(target=ask) for _ in range(2)]
+    for t in threads:
+        t.start()
+        time.sleep(0.05)
+    for t in threads:
+        t.join()
+    assert calls == [1] and got[0] is got[1]
