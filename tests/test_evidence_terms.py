@@ -266,11 +266,12 @@ def test_the_ar1_whitening_and_its_log_det_against_the_dense_correlation(rho, n)
     np.testing.assert_allclose(wt, w.T, atol=t)
     # along another axis, with leading and trailing dimensions
     x = torch.randn(2, n, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(n))
+    scale = float(x.abs().max())  # the tolerance above is relative to values of size 1
     want = np.einsum("ij,ajk->aik", w, x.numpy())
-    np.testing.assert_allclose(evidence.whiten_frames(x, rho, 1).numpy(), want, atol=t * 10)
+    np.testing.assert_allclose(evidence.whiten_frames(x, rho, 1).numpy(), want, atol=t * scale)
     want = np.einsum("ji,ajk->aik", w, x.numpy())
     np.testing.assert_allclose(
-        evidence.whiten_frames_adjoint(x, rho, -2).numpy(), want, atol=t * 10
+        evidence.whiten_frames_adjoint(x, rho, -2).numpy(), want, atol=t * scale
     )
     _, logdet = np.linalg.slogdet(corr)
     assert evidence.ar1_logdet(rho, n, 3) == pytest.approx(3 * logdet, abs=t)
