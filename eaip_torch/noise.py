@@ -356,6 +356,20 @@ def _none_like(info: ev.Information) -> ev.Information:
     return ev.Information(torch.zeros_like(info.lam), torch.zeros_like(info.eta), z, z, z)
 
 
+class FixedPart:
+    """What a scan's fixed information and rows give before any varying term: the factor
+    I + Lambda_f = L L^T and the solves L^-1 eta_f, L^-1 g. Formed once and shared by the
+    scans of every varying term at that fixed term (every kappa of a sigma_e^2)."""
+
+    def __init__(self, fixed: ev.Information, rows: torch.Tensor):
+        self.chol = ev._latent_precision_cholesky(fixed.lam)
+        self.eta = self.solve(fixed.eta.unsqueeze(-1))  # (P, r, 1)
+        self.rows = self.solve(rows.transpose(-1, -2))  # (P, r, m)
+
+    def solve(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.solve_triangular(self.chol, x, upper=False)
+
+
 class PredictiveScan:
     """The posterior predictive of given rows, at many noise scales, for one
     eigendecomposition per item (instead of one Cholesky per item and scale).
@@ -365,31 +379,29 @@ class PredictiveScan:
     posterior precision is C(s) = L Q D(s) Q^T L^T, D(s) = I + diag(l) / s, so for a row g
     (standardised units) the predictive mean g^T C^-1 eta(s) = a^T (x / D) and the variance
     g^T C^-1 g = a^T (a / D), with a = Q^T L^-1 g and x = Q^T L^-1 (eta_f + eta_v / s): eq 14
-    in information form (`condition`), exactly; a test holds them
-    equal."""
+    in information form (`condition`), exactly; a test holds them equal. ``fixed`` is the
+    fixed information or its `FixedPart` (with ``rows`` None): the scans of one fixed term
+    share its factor and solves."""
 
-    def __init__(self, fixed: ev.Information, varying: ev.Information, rows: torch.Tensor):
-        chol = ev._latent_precision_cholesky(fixed.lam)
-        half = torch.linalg.solve_triangular(chol, varying.lam, upper=False)
-        m = torch.linalg.solve_triangular(chol, half.transpose(-1, -2), upper=False)
+    def __init__(self, fixed, varying: ev.Information, rows: torch.Tensor | None = None):
+        part = fixed if isinstance(fixed, FixedPart) else FixedPart(fixed, rows)
+        half = part.solve(varying.lam)
+        m = part.solve(half.transpose(-1, -2))
         lam, q = torch.linalg.eigh(0.5 * (m + m.transpose(-1, -2)))
         self.lam = lam.clamp_min(0)  # Lambda_v is PSD; rounding only takes it below 0
         qt = q.transpose(-1, -2)
-
-        def rotate(x):  # (P, r, c) -> Q^T L^-1 x
-            return qt @ torch.linalg.solve_triangular(chol, x, upper=False)
-
-        self.wf = rotate(fixed.eta.unsqueeze(-1)).squeeze(-1)
-        self.wv = rotate(varying.eta.unsqueeze(-1)).squeeze(-1)
-        self.a = rotate(rows.transpose(-1, -2))  # (P, r, m)
-        self.a2 = self.a.square()
+        self.wf = (qt @ part.eta).squeeze(-1)
+        self.wv = (qt @ part.solve(varying.eta.unsqueeze(-1))).squeeze(-1)
+        # (P, r, m); its square is formed where it is used: a search keeps a scan per kappa,
+        # and at r = 273, m = 832 each copy is 109 MB
+        self.a = qt @ part.rows
 
     def __call__(self, s: torch.Tensor):
         """(mean (P, G, m), latent variance (P, G, m)) of the rows at noise scales s (G,)."""
         d = 1 + self.lam[:, None, :] / s[None, :, None]  # (P, G, r)
         coef = (self.wf[:, None, :] + self.wv[:, None, :] / s[None, :, None]) / d
         mean = coef @ self.a
-        var = (1 / d) @ self.a2
+        var = (1 / d) @ self.a.square()
         return mean, var
 
 
@@ -406,6 +418,8 @@ class _Objective:
         self.env_search = env_search
         self._pre: dict = {}
         self._scans: dict = {}
+        self._fixed: dict = {}
+        self._at: float | None = None  # the sigma_e^2 that _scans and _fixed are for
 
     def _prefix(self, g: int, kappa: float) -> ev.Information:
         key = (g, float(kappa))
@@ -428,21 +442,25 @@ class _Objective:
 
         return f
 
-    def _frames_scans(self, se2: float, kappa: float):
+    def _frames_scans(self, se2: float, kappa: float, keep: bool = True):
+        """The scans at (se2, kappa), kept for later calls where ``keep``."""
         key = (float(se2), float(kappa))
         if key in self._scans:
             return self._scans[key]
-        if any(k[0] != key[0] for k in self._scans):  # kept for one sigma_e^2 at a time
-            self._scans = {}
+        if self._at != key[0]:  # kept for one sigma_e^2 at a time
+            self._scans, self._fixed, self._at = {}, {}, key[0]
         scans = []
         for g, (_pre, rows, resid, weight, env) in enumerate(self.groups):
             pre = self._prefix(g, kappa)
-            if env is None:
-                fixed = _none_like(pre)
-            else:
-                fixed = _times(env, 1.0 / se2) if self.env_search else env
-            scans.append((PredictiveScan(fixed, pre, rows), resid, weight))
-        self._scans[key] = scans
+            if g not in self._fixed:  # the same for every kappa at this sigma_e^2
+                if env is None:
+                    fixed = _none_like(pre)
+                else:
+                    fixed = _times(env, 1.0 / se2) if self.env_search else env
+                self._fixed[g] = FixedPart(fixed, rows)
+            scans.append((PredictiveScan(self._fixed[g], pre), resid, weight))
+        if keep:
+            self._scans[key] = scans
         return scans
 
     def over_noise(self, se2: float, kappa: float = 1.0):
@@ -451,13 +469,28 @@ class _Objective:
 
     def over_pairs(self, se2: float):
         """The objective as a function of pairs (sigma^2 (G,), kappa (G,)), at sigma_e^2 =
-        se2: one scan per item and kappa for every sigma^2 paired with it."""
+        se2: one scan per item and kappa for every sigma^2 paired with it. The scans of a
+        kappa are kept for later calls, except with ``transient=True`` (a grid whose kappas
+        are not asked for again, but for its best one): of the kappas it newly scans, only
+        the one with the highest value is kept, so a search holds its coarse grid and one
+        more kappa's scans at a time, not every kappa's."""
 
-        def f(v: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        def f(v: torch.Tensor, k: torch.Tensor, transient: bool = False) -> torch.Tensor:
             out = torch.empty_like(v)
+            best = None  # (value, kappa, scans) of the best kappa newly scanned
             for kv in torch.unique(k).tolist():
                 sel = k == kv
-                out[sel] = self.over_noise(se2, kv)(v[sel])
+                new = transient and (float(se2), float(kv)) not in self._scans
+                scans = self._frames_scans(se2, kv, keep=not new)
+                vals = self._score(scans, lambda x: x, lambda x: x)(v[sel])
+                out[sel] = vals
+                if new:
+                    top = float(torch.nan_to_num(vals, nan=-math.inf).max())
+                    if best is None or top > best[0]:
+                        best = (top, kv, scans)
+                    del scans
+            if best is not None:
+                self._scans[(float(se2), float(best[1]))] = best[2]
             return out
 
         return f
@@ -497,9 +530,9 @@ def _search_pair(f, lo: float, hi: float, klo: float, khi: float):
     log10 spaced), then a finer one (FINE x FINE) around its best. sigma^2 and kappa are
     searched together: both set how hard the frames pull, sigma^2 the band too."""
 
-    def grid2(gv, gk):
+    def grid2(gv, gk, **kw):
         vv, kk = torch.meshgrid(gv, gk, indexing="ij")  # (Gv, Gk)
-        val = f(10.0 ** vv.reshape(-1), 10.0 ** kk.reshape(-1)).view(vv.shape).detach()
+        val = f(10.0 ** vv.reshape(-1), 10.0 ** kk.reshape(-1), **kw).view(vv.shape).detach()
         return torch.nan_to_num(val, nan=-math.inf)
 
     dt = torch.float64
@@ -509,7 +542,7 @@ def _search_pair(f, lo: float, hi: float, klo: float, khi: float):
     sv, sk = (hi - lo) / (GRID - 1), (khi - klo) / (KAPPA_GRID - 1)
     fv = torch.linspace(max(lo, float(gv[i]) - sv), min(hi, float(gv[i]) + sv), FINE, dtype=dt)
     fk = torch.linspace(max(klo, float(gk[j]) - sk), min(khi, float(gk[j]) + sk), FINE, dtype=dt)
-    fval = grid2(fv, fk)
+    fval = grid2(fv, fk, transient=True)  # its kappas are asked for again only at the best
     if float(fval.max()) >= float(val.max()):
         i, j = divmod(int(fval.argmax()), fk.numel())
         bv, bk = float(fv[i]), float(fk[j])
@@ -580,7 +613,8 @@ def select_noise(
     for held, score in zip(folds, scored, strict=True):
         if not score:
             continue
-        keep = [i for i in range(s) if i not in set(held)]
+        held_out = set(held)
+        keep = [i for i in range(s) if i not in held_out]
         prior = fold_prior(keep)
         changes = {"noise_var": float(noise_var), "frame_correlation": float(frame_correlation)}
         if search_env:
@@ -630,9 +664,11 @@ def select_noise(
 
     frames_search()
     if search_env and ez is not None:
+        searched_at = se2
         se2, g, c = _search(obj.over_env(s2, kappa), *ENV_RANGE)
         curves["env_noise_var"] = (g, c)
-        frames_search()
+        if se2 != searched_at:  # at the same sigma_e^2 the search would find the same again
+            frames_search()
     chosen = tuple(curves)
     best = math.nan
     if with_score:  # the objective at the values kept

@@ -186,7 +186,8 @@ class HyperparameterLearner(L.LightningModule):
         self.fold_models: list[InteractionPrimitive] = []
         tr = data.train
         for held in folds:
-            keep = [i for i in range(tr.demos.shape[0]) if i not in set(held)]
+            held_out = set(held)
+            keep = [i for i in range(tr.demos.shape[0]) if i not in held_out]
             m = self.kind.from_config(copy.deepcopy(base))
             m.fit(tr.demos[keep], tr.env[keep], lengths=tr.lengths[keep])
             self.fold_models.append(m)

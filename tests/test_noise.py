@@ -48,6 +48,34 @@ def test_predictive_scan_equals_eq14_at_every_scale():
         torch.testing.assert_close(var[:, k], torch.einsum("pmr,prq,pmq->pm", rows, cinv, rows))
 
 
+def test_scans_sharing_a_fixed_part_equal_scans_formed_alone():
+    """A search forms the fixed term's factor and solves once for every kappa's varying term
+    (noise.FixedPart): each scan that shares them is the one formed alone, bit for bit (the
+    same operations on the same operands), and still eq 14's."""
+    g = torch.Generator().manual_seed(1)
+    p, r, m = 4, 6, 9
+
+    def info(rows_n):
+        rows = torch.randn(p, rows_n, r, dtype=torch.float64, generator=g)
+        resid = torch.randn(p, rows_n, dtype=torch.float64, generator=g)
+        return ev.information(rows, resid, torch.tensor(1.0, dtype=torch.float64))
+
+    fixed = info(3)
+    rows = torch.randn(p, m, r, dtype=torch.float64, generator=g)
+    part = noise.FixedPart(fixed, rows)
+    s = torch.tensor([1e-2, 1.0, 30.0], dtype=torch.float64)
+    for varying in (info(5), info(11)):
+        shared = noise.PredictiveScan(part, varying)(s)
+        alone = noise.PredictiveScan(fixed, varying, rows)(s)
+        for a, b in zip(shared, alone, strict=True):
+            assert torch.equal(a, b)
+        total = fixed + ev.Information(
+            varying.lam / s[1], varying.eta / s[1], varying.quad / s[1], 0.0, varying.m
+        )
+        z, _chol = ev.condition(total)
+        torch.testing.assert_close(shared[0][:, 1], (rows @ z.unsqueeze(-1)).squeeze(-1))
+
+
 @pytest.mark.numeric
 def test_auto_is_the_default_and_is_chosen_by_fit(fitted):
     _d, m = fitted
