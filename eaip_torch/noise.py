@@ -49,8 +49,9 @@ The held-out objective
   [`ENV_RANGE`][eaip_torch.noise.ENV_RANGE] (sigma_e^2), then [`FINE`][eaip_torch.noise.FINE] points
   over the decade around the best. With both "auto", in turn: sigma^2 with sigma_e^2 at the
   regression's leave-one-out estimate, then sigma_e^2 at that sigma^2, then sigma^2 again at the
-  chosen sigma_e^2 (coordinate ascent, one round). A chosen value on the edge of its range is kept
-  (and reported: ``at_edge``).
+  chosen sigma_e^2 where it moved (coordinate ascent, one round; at an unchanged sigma_e^2 the
+  search would find the same). A chosen value on the edge of its range is kept (and reported:
+  ``at_edge``).
 
 ``cov_reg="auto"`` (opt-in, see
 [`InteractionPrimitive`][eaip_torch.primitives.InteractionPrimitive]): the same objective, its noise
