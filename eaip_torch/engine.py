@@ -74,6 +74,16 @@ _STD_PAIRS_MIN_BATCH = 8
 STD_PAIRS_BYTES = 256 * 2**20
 
 
+def band_sqrt(var: torch.Tensor) -> torch.Tensor:
+    """The standard deviation of a variance >= 0. Where the variance needs gradients, its
+    gradient is 0 where the variance is 0 (as at the fixed start, whose spread is 0 whatever
+    the noise): a square root's is infinite there, and a band's gradient would be NaN."""
+    if not var.requires_grad:
+        return var.sqrt()
+    pos = var > 0
+    return torch.where(pos, torch.where(pos, var, torch.ones_like(var)).sqrt(), 0.0)
+
+
 def _lerp_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Linear interpolation of table (N, T, *rest) along T at fractional indices idx (..., K).
 
@@ -656,7 +666,7 @@ class FittedPrior:
         rows of (H F)^T in original units (J Sigma_theta J^T, J the rollout's Jacobian), plus,
         with ``noise`` (the predictive band), the observation noise noise_var scale^2: the
         square root of :meth:`band_variance`."""
-        return self.band_variance(chol, noise).sqrt()
+        return band_sqrt(self.band_variance(chol, noise))
 
     def band_variance(self, chol: torch.Tensor, noise: bool = True) -> torch.Tensor:
         """(B, T, N) the variance whose square root :meth:`std_band` is (differentiable

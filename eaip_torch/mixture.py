@@ -112,7 +112,7 @@ from ._checks import (
 )
 from .atomic import write_atomic
 from .dmp import resample
-from .engine import env_state
+from .engine import band_sqrt, env_state
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction, _predict
 from .streaming import StreamingPredictor
 
@@ -376,7 +376,7 @@ class MixturePrediction:
         w = self._column(live)
         centre = torch.matmul(means, w)
         spread = torch.stack([p.band(noise) for p in comps], -1)
-        return torch.matmul(spread.square() + (means - centre).square(), w).squeeze(-1).sqrt()
+        return band_sqrt(torch.matmul(spread.square() + (means - centre).square(), w).squeeze(-1))
 
     @property
     def t_star(self) -> torch.Tensor:

@@ -223,7 +223,7 @@ class Prediction:
             var = present_band_variance(p, self._present, var, self._chol, key)
         if noise:
             var = var + p.noise_var * p.scale**2
-        return self._out(var.sqrt())
+        return self._out(engine.band_sqrt(var))
 
     @property
     def posterior(self) -> GaussianPosterior:

@@ -252,3 +252,45 @@ def test_a_prediction_s_gradient_in_the_noise_variance_matches_finite_difference
     with torch.no_grad():
         terms = float((Prediction.from_prior(base, obs, env, t_star=t_star).mean * w).abs().sum())
     assert float(g) == pytest.approx(fd, rel=fd_tol(1e-5, terms, fd, trunc=trunc))
+
+
+@pytest.mark.parametrize("noise", [True, False])
+@pytest.mark.parametrize("kept", [True, False])
+def test_a_band_s_gradient_in_the_noise_variance_matches_finite_differences(
+    small_toy, small_eaip, noise, kept
+):
+    """d(band . w)/d(log sigma^2), t* held, for the predictive band (``std``) and the
+    trajectory's own: the band is exactly 0 at the fixed start whatever sigma^2, where a
+    square root's gradient is infinite; it was NaN there, and so was the whole gradient.
+    Now finite, and the central difference's."""
+    from eaip_torch.primitives import Prediction
+    from eaip_torch.strategy import KeptTables, PerCall
+
+    m = small_eaip
+    obs, _ = small_toy.observe(30)
+    obs, env = obs[:3], small_toy.test_env[:3]
+    base = m.prior.replace(strategy=KeptTables() if kept else PerCall())
+    t_star = m.predict(obs, env=env).t_star.reshape(-1)
+    w = _rand(3, m.length, m.n_dofs, seed=22)
+
+    def band(log_nv):
+        prior = base.replace(noise_var=log_nv.exp())
+        return Prediction.from_prior(prior, obs, env, t_star=t_star).band(noise=noise)
+
+    def loss(log_nv):
+        return (band(log_nv) * w).sum()
+
+    x0 = torch.tensor(float(m.prior.noise_var), dtype=F64).log()
+    if not noise:  # the case that was NaN: a band of exactly 0 at the start
+        assert float(band(x0)[:, 0].abs().max()) == 0.0
+    x = x0.clone().requires_grad_()
+    (g,) = torch.autograd.grad(loss(x), x)
+    assert torch.isfinite(g)
+    one = torch.ones((), dtype=F64)
+    fd = float(_directional_fd(loss, x0, one))
+    # smooth in log sigma^2 (the zero band stays 0): the rounding and the h^2 truncation,
+    # from the step doubled
+    trunc = abs(float(_directional_fd(loss, x0, one, eps=2e-5)) - fd) / 3
+    with torch.no_grad():
+        terms = float((band(x0) * w).abs().sum())
+    assert float(g) == pytest.approx(fd, rel=fd_tol(1e-5, terms, fd, trunc=trunc))
