@@ -89,6 +89,10 @@ SUBSETS = {
         "tests/test_primitives.py",
         "tests/test_environment.py",
         "tests/test_streaming.py",  # a stream's one-frame rows
+        # the kept quantities and the candidate search are the engine's functions now
+        "tests/test_strategy_kept.py",
+        "tests/test_strategy_search.py",
+        "tests/test_strategy_tables.py",
     ],
     "strategy": [
         "tests/test_engine.py",
