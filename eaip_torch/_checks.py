@@ -50,6 +50,27 @@ def as_tensor(
     return t
 
 
+def standardisation(x: torch.Tensor, dim, name: str, what: str) -> tuple[torch.Tensor, ...]:
+    """(loc, scale) that standardise ``x`` along ``dim``: the mean and the spread (population
+    std) of each of its ``what`` (a DoF, a parameter), a unit scale for one constant over
+    every value (instead of dividing by 0). The model's variances in original units are the
+    standardised ones times scale^2, so a spread whose square float64 cannot hold (past about
+    1.3e154) is refused by name: kept, it would give a band of inf or NaN and no error."""
+    loc = x.mean(dim)
+    scale = x.std(dim=dim, unbiased=False)
+    bad = ~(torch.isfinite(loc) & torch.isfinite(scale.square()))
+    if bool(bad.any()):
+        which = torch.nonzero(bad.reshape(-1)).reshape(-1).tolist()
+        biggest = float(x.abs().amax())
+        raise ValueError(
+            f"{name} has {what}(s) {which} whose spread is too large for float64 to hold its "
+            f"variance (values up to {biggest:.3g}; a spread past about 1.3e154 overflows when "
+            f"squared): give them in smaller units; shape {tuple(x.shape)}"
+        )
+    scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
+    return loc, scale
+
+
 def check_finite(t: torch.Tensor, name: str) -> torch.Tensor:
     finite = None
     if t.device.type == "cpu" and t.dtype in (torch.float64, torch.float32):

@@ -119,7 +119,7 @@ import torch
 from torch import nn
 
 from ._buffers import ResizableBuffers
-from ._checks import as_tensor, check_finite, check_int, check_positive
+from ._checks import as_tensor, check_finite, check_int, check_positive, standardisation
 from ._lightning import quiet_lightning
 
 
@@ -266,11 +266,8 @@ class EnvironmentLikelihood(ResizableBuffers):
 
 
 def _zscore(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    mean = x.mean(0)
-    sd = x.std(0, unbiased=False)
     # components that never vary carry no information; a unit scale keeps them harmless
-    sd = torch.where(sd > 1e-12 * (1 + mean.abs()), sd, torch.ones_like(sd))
-    return mean, sd
+    return standardisation(x, 0, "theta", "component")
 
 
 class LinearEnvironmentLikelihood(EnvironmentLikelihood):
@@ -822,10 +819,8 @@ class EnvironmentPart:
             e = e.unsqueeze(-1)
         if e.dim() != 2 or e.shape[0] != s:
             raise ValueError(f"env must have shape ({s}, k) for {s} demos, got {tuple(e.shape)}")
-        loc = e.mean(0)
-        scale = e.std(0, unbiased=False)
         # a parameter constant over every demonstration keeps a unit scale instead of 1/0
-        scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
+        loc, scale = standardisation(e, 0, "env", "parameter")
         return EnvironmentPart(fit_copy(self.likelihood, theta, (e - loc) / scale), loc, scale, e)
 
     @property

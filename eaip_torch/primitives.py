@@ -70,6 +70,7 @@ from ._checks import (
     check_rank,
     check_start,
     read_model_file,
+    standardisation,
     warn_env_range,
 )
 from .atomic import write_atomic
@@ -1103,10 +1104,8 @@ class InteractionPrimitive(ResizableBuffers):
             rate_prior = _rate_prior(lens.to(torch.float64), t)
         else:
             rate_prior = torch.empty(0, dtype=torch.float64)
-        loc = y.mean(dim=(0, 1))
-        scale = y.std(dim=(0, 1), unbiased=False)
         # a DoF constant over every demonstration keeps a unit scale instead of dividing by 0
-        scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
+        loc, scale = standardisation(y, (0, 1), "demos", "DoF")
         z = (y - loc) / scale
         # eq 4 per demonstration, a chunk of them at a time (bounded temporaries for large S)
         chunk = max(1, 2**24 // (t * n))

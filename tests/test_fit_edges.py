@@ -149,6 +149,25 @@ def test_scale_thresholds_are_relative_to_the_offset(odd_scales):
     assert float(m.scale[0]) == pytest.approx(std[0], rel=rel * ratio)
 
 
+def test_a_spread_whose_variance_overflows_is_refused_by_name():
+    """The band is the standardised variance times scale^2: a DoF (or an environment
+    parameter) spread past ~1.3e154 has a square float64 cannot hold. Such demos used to fit
+    without a word and predict NaN; they are refused, naming the argument and the DoF, while
+    1e150 (whose square 1e300 is finite) still fits and predicts finite values."""
+    y = smooth_demos(s=6, t=40, n=3)
+    big = y.clone()
+    big[..., 1] *= 1e160
+    with pytest.raises(ValueError, match=r"demos has DoF\(s\) \[1\] whose spread is too large"):
+        ip().fit(big)
+    ok = y.clone()
+    ok[..., 1] *= 1e150
+    p = ip().fit(ok).predict(ok[0, :12, :1])
+    assert bool(torch.isfinite(p.mean).all()) and bool(torch.isfinite(p.std).all())
+    env = torch.linspace(1.0, 2.0, 6, dtype=F64)[:, None]
+    with pytest.raises(ValueError, match=r"env has parameter\(s\) \[0\] whose spread is too"):
+        EnvironmentAdaptiveIP([0], n_basis=5, noise_var=1e-3).fit(y, env * 1e160)
+
+
 def test_forcing_scale_keeps_a_tiny_spread(odd_scales):
     _, m = odd_scales
     fs = m.forcing_scale
