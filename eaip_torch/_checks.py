@@ -54,19 +54,24 @@ def standardisation(x: torch.Tensor, dim, name: str, what: str) -> tuple[torch.T
     """(loc, scale) that standardise ``x`` along ``dim``: the mean and the spread (population
     std) of each of its ``what`` (a DoF, a parameter), a unit scale for one constant over
     every value (instead of dividing by 0). The model's variances in original units are the
-    standardised ones times scale^2, so a spread whose square float64 cannot hold (past about
-    1.3e154) is refused by name: kept, it would give a band of inf or NaN and no error."""
+    standardised ones times scale^2, so values whose mean, spread or squared spread float64
+    cannot hold are refused by name: kept, they would give a band of inf or NaN and no
+    error. (The spread overflows first: its sum of squares, S T values of size about the
+    spread, passes float64's 1.8e308 at a spread near 1.3e154 / sqrt(S T).)"""
     loc = x.mean(dim)
     scale = x.std(dim=dim, unbiased=False)
-    bad = ~(torch.isfinite(loc) & torch.isfinite(scale.square()))
-    if bool(bad.any()):
-        which = torch.nonzero(bad.reshape(-1)).reshape(-1).tolist()
-        biggest = float(x.abs().amax())
-        raise ValueError(
-            f"{name} has {what}(s) {which} whose spread is too large for float64 to hold its "
-            f"variance (values up to {biggest:.3g}; a spread past about 1.3e154 overflows when "
-            f"squared): give them in smaller units; shape {tuple(x.shape)}"
-        )
+    big = x.abs().amax(dim).reshape(-1)
+    for bad, says in (
+        (~torch.isfinite(loc), "mean overflows float64"),
+        (~torch.isfinite(scale.square()), "spread overflows float64 (its variance or its square)"),
+    ):
+        if bool(bad.any()):
+            which = torch.nonzero(bad.reshape(-1)).reshape(-1).tolist()
+            sizes = ", ".join(f"{float(big[i]):.3g}" for i in which)
+            raise ValueError(
+                f"{name} has {what}(s) {which} whose {says}: values up to {sizes}; give them in "
+                f"smaller units; shape {tuple(x.shape)}"
+            )
     scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
     return loc, scale
 

@@ -42,7 +42,7 @@ from . import strategy as strategies
 from ._checks import as_tensor, check_finite, check_start, finite_tensor
 from .dmp import derivatives
 from .environment import memo_key
-from .gaussian import latent_factor
+from .gaussian import latent_factor, std_from_variance
 from .phase import PhaseEstimate, _features, _open_end_phase
 from .strategy import PerCall
 
@@ -72,16 +72,6 @@ _STD_PAIRS_MIN_BATCH = 8
 # the band takes the direct route: the same numbers to rounding. Public: lower it (set
 # eaip_torch.engine.STD_PAIRS_BYTES) where memory is tight
 STD_PAIRS_BYTES = 256 * 2**20
-
-
-def band_sqrt(var: torch.Tensor) -> torch.Tensor:
-    """The standard deviation of a variance >= 0. Where the variance needs gradients, its
-    gradient is 0 where the variance is 0 (as at the fixed start, whose spread is 0 whatever
-    the noise): a square root's is infinite there, and a band's gradient would be NaN."""
-    if not var.requires_grad:
-        return var.sqrt()
-    pos = var > 0
-    return torch.where(pos, torch.where(pos, var, torch.ones_like(var)).sqrt(), 0.0)
 
 
 def _lerp_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -666,7 +656,7 @@ class FittedPrior:
         rows of (H F)^T in original units (J Sigma_theta J^T, J the rollout's Jacobian), plus,
         with ``noise`` (the predictive band), the observation noise noise_var scale^2: the
         square root of :meth:`band_variance`."""
-        return band_sqrt(self.band_variance(chol, noise))
+        return std_from_variance(self.band_variance(chol, noise))
 
     def band_variance(self, chol: torch.Tensor, noise: bool = True) -> torch.Tensor:
         """(B, T, N) the variance whose square root :meth:`std_band` is (differentiable

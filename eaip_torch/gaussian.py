@@ -24,6 +24,18 @@ from ._checks import as_tensor, check_finite
 from .evidence import _latent_precision_cholesky  # noqa: F401 - re-exported
 
 
+def std_from_variance(var: torch.Tensor) -> torch.Tensor:
+    """The standard deviation sqrt(var) of variances ``var``. Where they need gradients, the
+    gradient is 0 where a variance is exactly 0 (a band at the fixed start, a component
+    that no demonstration varies: 0 whatever the hyperparameters), where a square root's is
+    infinite and would make the whole gradient NaN. A negative or NaN variance still gives
+    NaN."""
+    if not var.requires_grad:
+        return var.sqrt()
+    zero = var == 0
+    return torch.where(zero, 0.0, torch.where(zero, torch.ones_like(var), var).sqrt())
+
+
 @dataclass
 class GaussianPosterior:
     """N(mean, factor @ factor^T): a Gaussian held by a (possibly low-rank) factor.
@@ -46,7 +58,7 @@ class GaussianPosterior:
 
     @property
     def stddev(self) -> torch.Tensor:
-        return self.variance.sqrt()
+        return std_from_variance(self.variance)
 
     def sample(self, k: int = 1, generator: torch.Generator | None = None) -> torch.Tensor:
         """k draws, shape (k, ..., d)."""

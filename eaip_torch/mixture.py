@@ -112,7 +112,8 @@ from ._checks import (
 )
 from .atomic import write_atomic
 from .dmp import resample
-from .engine import band_sqrt, env_state
+from .engine import env_state
+from .gaussian import std_from_variance
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction, _predict
 from .streaming import StreamingPredictor
 
@@ -376,7 +377,9 @@ class MixturePrediction:
         w = self._column(live)
         centre = torch.matmul(means, w)
         spread = torch.stack([p.band(noise) for p in comps], -1)
-        return band_sqrt(torch.matmul(spread.square() + (means - centre).square(), w).squeeze(-1))
+        return std_from_variance(
+            torch.matmul(spread.square() + (means - centre).square(), w).squeeze(-1)
+        )
 
     @property
     def t_star(self) -> torch.Tensor:

@@ -82,7 +82,7 @@ from .environment import (
     LinearEnvironmentLikelihood,
     resolve_likelihood,
 )
-from .gaussian import GaussianPosterior, latent_factor
+from .gaussian import GaussianPosterior, latent_factor, std_from_variance
 from .noise import (
     AUTO,
     NoiseSelection,
@@ -224,7 +224,7 @@ class Prediction:
             var = present_band_variance(p, self._present, var, self._chol, key)
         if noise:
             var = var + p.noise_var * p.scale**2
-        return self._out(engine.band_sqrt(var))
+        return self._out(std_from_variance(var))
 
     @property
     def posterior(self) -> GaussianPosterior:

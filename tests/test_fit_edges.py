@@ -151,20 +151,27 @@ def test_scale_thresholds_are_relative_to_the_offset(odd_scales):
 
 def test_a_spread_whose_variance_overflows_is_refused_by_name():
     """The band is the standardised variance times scale^2: a DoF (or an environment
-    parameter) spread past ~1.3e154 has a square float64 cannot hold. Such demos used to fit
-    without a word and predict NaN; they are refused, naming the argument and the DoF, while
-    1e150 (whose square 1e300 is finite) still fits and predicts finite values."""
+    parameter) whose spread, or its square, float64 cannot hold (here 1e160) used to fit
+    without a word and predict NaN; it is refused, naming the argument and the DoF, and so is
+    one whose mean overflows. 1e150 (a square of about 1e300, finite) still fits and predicts
+    finite values."""
     y = smooth_demos(s=6, t=40, n=3)
     big = y.clone()
     big[..., 1] *= 1e160
-    with pytest.raises(ValueError, match=r"demos has DoF\(s\) \[1\] whose spread is too large"):
+    with pytest.raises(
+        ValueError, match=r"demos has DoF\(s\) \[1\] whose spread overflows float64"
+    ):
         ip().fit(big)
     ok = y.clone()
     ok[..., 1] *= 1e150
     p = ip().fit(ok).predict(ok[0, :12, :1])
     assert bool(torch.isfinite(p.mean).all()) and bool(torch.isfinite(p.std).all())
     env = torch.linspace(1.0, 2.0, 6, dtype=F64)[:, None]
-    with pytest.raises(ValueError, match=r"env has parameter\(s\) \[0\] whose spread is too"):
+    off = y.clone()
+    off[..., 2] += 1e307  # finite values, but their sum, so their mean, overflows: said so
+    with pytest.raises(ValueError, match=r"demos has DoF\(s\) \[2\] whose mean overflows"):
+        ip().fit(off)
+    with pytest.raises(ValueError, match=r"env has parameter\(s\) \[0\] whose spread overflows"):
         EnvironmentAdaptiveIP([0], n_basis=5, noise_var=1e-3).fit(y, env * 1e160)
 
 

@@ -8,6 +8,8 @@ log sigma^2, log sigma_e^2 and log cov_reg, in position and in forcing space) an
 (as a function of the observed frames, of e* and of the likelihood's noise variances).
 """
 
+import math
+
 import numpy as np
 import pytest
 import reference as ref
@@ -294,3 +296,38 @@ def test_a_band_s_gradient_in_the_noise_variance_matches_finite_differences(
     with torch.no_grad():
         terms = float((band(x0) * w).abs().sum())
     assert float(g) == pytest.approx(fd, rel=fd_tol(1e-5, terms, fd, trunc=trunc))
+
+
+def test_the_posterior_stddev_gradient_is_finite_where_a_component_does_not_vary(small_toy):
+    """A DoF constant over every demonstration has theta components of posterior variance
+    exactly 0, whatever sigma^2: their square root's gradient is infinite, and it made
+    d posterior.stddev / d log sigma^2 NaN. It is finite and the central difference's."""
+    from eaip_torch.gaussian import std_from_variance
+    from eaip_torch.primitives import Prediction
+
+    y = torch.as_tensor(small_toy.train).clone()
+    y[..., 1] = 3.0  # a robot DoF no demonstration moves
+    m = ep.InteractionPrimitive([0], noise_var=1e-3, frame_correlation=1.0)
+    m.fit(y, lengths=small_toy.train_lengths)
+    obs = y[:2, :30, :1]
+    t_star = m.predict(obs).t_star.reshape(-1)
+
+    def stddev(log_nv):
+        prior = m.prior.replace(noise_var=log_nv.exp())
+        return Prediction.from_prior(prior, obs, None, t_star=t_star).posterior.stddev
+
+    x0 = torch.tensor(1e-3, dtype=F64).log()
+    assert int((stddev(x0) == 0).sum()) > 0  # the premise: components of no spread
+    x = x0.clone().requires_grad_()
+    (g,) = torch.autograd.grad(stddev(x).sum(), x)
+    assert torch.isfinite(g)
+    one = torch.ones((), dtype=F64)
+    fd = float(_directional_fd(lambda v: stddev(v).sum(), x0, one))
+    trunc = abs(float(_directional_fd(lambda v: stddev(v).sum(), x0, one, eps=2e-5)) - fd) / 3
+    with torch.no_grad():
+        terms = float(stddev(x0).abs().sum())
+    assert float(g) == pytest.approx(fd, rel=fd_tol(1e-5, terms, fd, trunc=trunc))
+    # a negative or NaN variance still says so (only an exact 0 gets the zero gradient)
+    v = torch.tensor([4.0, 0.0, -1.0, math.nan], dtype=F64, requires_grad=True)
+    out = std_from_variance(v)
+    assert out[:2].tolist() == [2.0, 0.0] and bool(out[2:].isnan().all())
