@@ -1144,7 +1144,7 @@ def _items_per_chunk(b: int, per_item: int) -> int:
     return min(b, max(1, strategies.CHUNK_ELEMENTS // per_item))
 
 
-def _chunk(prior, observed, cand, token) -> int:
+def batch_chunk(prior, observed, cand, token) -> int:
     """Items per chunk of a batched search: the candidates' rows (B, kk, T' n, r), or what
     the kept tables' search forms per item, kept near CHUNK_ELEMENTS however large B is."""
     b, kk = cand.shape
@@ -1409,7 +1409,7 @@ def _pick(prior, observed, cand, env_info, token, log_prior=None):
     """(t* (B,) long, the frames' Information there, chol or None) of the candidate of
     largest log evidence (plus ``log_prior`` (B, kk), the phase prior) among cand (B, kk)."""
     b = observed.shape[0]
-    chunk = 1 if b == 1 else _chunk(prior, observed, cand, token)
+    chunk = 1 if b == 1 else batch_chunk(prior, observed, cand, token)
     if chunk >= b:  # one chunk (a single prediction always): no slicing, nothing to join
         ll, info, chol = candidate_information(prior, observed, cand, env_info, token)
         pick, info, chol = _best_candidate(ll, info, chol, log_prior)

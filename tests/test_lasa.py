@@ -340,10 +340,10 @@ def test_the_phase_floor_script_measures_what_it_says():
     shape's run: the true-phase cost is the study's own ratio_true_phase at real timing."""
     mod = _phase_floor_script()
     path = torch.tensor([[0.0, 0.0], [3.0, 0.0], [3.0, 1.0]], dtype=torch.float64)
-    assert torch.equal(mod._arc_share(path), torch.tensor([0.0, 0.75, 1.0], dtype=torch.float64))
+    assert torch.equal(mod.arc_share(path), torch.tensor([0.0, 0.75, 1.0], dtype=torch.float64))
     share = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
-    assert mod._frame_at_share(share, 0.25) == pytest.approx(1.5)  # halfway from frame 1 to 2
-    assert mod._frame_at_share(share, 0.0) == 1.0 and mod._frame_at_share(share, 1.0) == 3.0
+    assert mod.frame_at_share(share, 0.25) == pytest.approx(1.5)  # halfway from frame 1 to 2
+    assert mod.frame_at_share(share, 0.0) == 1.0 and mod.frame_at_share(share, 1.0) == 3.0
     out = mod.run(["CShape"], [0.4])[0.4]
     assert set(out["cost"]) == set(mod.OFFSETS) and len(out["model"]) == lasa.N_DEMOS
     shape = lasa.load_shape("CShape", rate_hz=100.0)

@@ -339,7 +339,7 @@ def test_every_chunk_size_of_a_batched_search_gives_the_same_prediction(
     for budget in (1, 2**7, 2**9, 2**13, 2**16, 2**22):
         monkeypatch.setattr(strategy, "CHUNK_ELEMENTS", budget)
         p = prior.replace(strategy=cls())
-        chunk = engine._chunk(p, z, cand, token)
+        chunk = engine.batch_chunk(p, z, cand, token)
         assert type(chunk) is int and 1 <= chunk <= b, (budget, chunk)
         if budget == 1:
             assert chunk == 1  # no item fits: one at a time
