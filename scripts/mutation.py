@@ -89,6 +89,7 @@ SUBSETS = {
         "tests/test_primitives.py",
         "tests/test_environment.py",
         "tests/test_streaming.py",  # a stream's one-frame rows
+        "tests/test_present.py",  # a known phase, the continuation and the robot's state
         # the kept quantities and the candidate search are the engine's functions now
         "tests/test_strategy_kept.py",
         "tests/test_strategy_search.py",
