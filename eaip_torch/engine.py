@@ -663,7 +663,12 @@ class FittedPrior:
         where the spread is 0, as at the fixed start, which its square root is not)."""
         b, r = chol.shape[0], chol.shape[-1]
         tn = self.length * self.n_dofs
-        if b < _STD_PAIRS_MIN_BATCH or tn * r * (r + 1) * 4 > STD_PAIRS_BYTES:
+        pair_bytes = tn * r * (r + 1) * 4
+        if (
+            b < _STD_PAIRS_MIN_BATCH
+            or pair_bytes > STD_PAIRS_BYTES
+            or not self.strategy.fits_const(pair_bytes)
+        ):
             # |row g_t of H F L^-T|^2 per step and DoF, as the column sums of
             # (L^-1 (H F)^T)^2: one (r, r) x (r, T N) product, then a sum over r that runs
             # along contiguous rows
@@ -674,7 +679,9 @@ class FittedPrior:
         else:
             # a batch: g_t^T P g_t with P = C^-1 = L^-T L^-1, as one GEMM of every item's
             # upper triangle of P (doubled off the diagonal) against the fixed products
-            # g_ta g_tb (T N, r (r + 1) / 2); (B, r, T N) would be formed otherwise
+            # g_ta g_tb (T N, r (r + 1) / 2), where the strategy keeps them (formed per call
+            # they would cost more than the direct route); (B, r, T N) would be formed
+            # otherwise
             pairs, iu = self.strategy.const(("std pairs",), self.std_pairs)
             p = torch.cholesky_inverse(chol)[:, iu[0], iu[1]]
             var = (p @ pairs.T).clamp_min(0)  # rounding only can take it below 0

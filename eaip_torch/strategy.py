@@ -60,7 +60,12 @@ CHUNK_ELEMENTS = 2**22
 
 
 def _nbytes(entry) -> int:
-    return sum(x.nbytes for x in entry if isinstance(x, torch.Tensor))
+    """The bytes of the tensors an entry holds, in tuples and lists at any depth."""
+    if isinstance(entry, torch.Tensor):
+        return entry.nbytes
+    if isinstance(entry, tuple | list):
+        return sum(_nbytes(x) for x in entry)
+    return 0
 
 
 class PerCall:
@@ -68,6 +73,10 @@ class PerCall:
 
     keeps_tables = False
     max_bytes = 0  # the budget of what it keeps: nothing
+
+    def fits_const(self, nbytes: int) -> bool:
+        """Whether a constant of ``nbytes`` would be kept: never."""
+        return False
 
     def fresh(self) -> PerCall:
         """A new, empty strategy of the same kind and settings."""
@@ -110,8 +119,9 @@ class KeptTables(PerCall):
 
     @property
     def nbytes(self) -> int:
-        """Bytes kept now."""
-        return sum(_nbytes(v) for v in self.tables.values())
+        """Bytes kept now: the tables, the entries and the constants."""
+        kept = list(self.tables.values()) + list(self.consts.values())
+        return sum(_nbytes(v) for v in kept)
 
     def rows(self, key: tuple, shapes: list, prior, c: torch.Tensor, fill):
         """Rows ``c`` (1-D long: t* values, 0 ... T) of the kept table ``key`` (observed
@@ -250,15 +260,27 @@ class KeptTables(PerCall):
         if key[1] not in lengths and len(lengths) >= self.max_lengths:
             for k in [k for k in cache if k[1] == lengths[-1]]:
                 del cache[k]
+        self._evict(nbytes)
+
+    def _evict(self, nbytes: int) -> None:
+        """Drop the least recently used tables and entries until ``nbytes`` more fit the
+        budget (under the lock; the constants stay)."""
+        cache = self.tables
         total = self.nbytes
         for k in list(cache):
             if total + nbytes <= self.max_bytes:
                 break
             total -= _nbytes(cache.pop(k))
 
+    def fits_const(self, nbytes: int) -> bool:
+        """Whether a constant of ``nbytes`` would be kept (see `const`)."""
+        return nbytes <= self.max_bytes // 8
+
     def const(self, key: tuple, make):
-        """Keep make() under ``key``, dropping the entries of the same kind (key[0]) kept
-        for earlier states of the likelihood."""
+        """make() under ``key``: kept where it takes at most max_bytes / 8 (the rule of an
+        entry; the tables and entries make room for it), else returned unkept. A new one
+        drops the constants of the same kind (key[0]) kept for earlier states of the
+        likelihood."""
         hit = self.consts.get(key)
         if hit is None:
             with keeping():
@@ -267,7 +289,10 @@ class KeptTables(PerCall):
                     hit = make()
                     for k in [k for k in self.consts if k[0] == key[0]]:
                         del self.consts[k]
-                    self.consts[key] = hit
+                    nbytes = _nbytes(hit)
+                    if self.fits_const(nbytes):
+                        self._evict(nbytes)
+                        self.consts[key] = hit
         return hit
 
     def entry(self, key: tuple, make):

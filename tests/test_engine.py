@@ -341,15 +341,18 @@ def test_max_rank_at_full_rank_is_exact_and_below_it_reports_what_it_dropped(sma
 
 
 def test_a_table_too_large_for_the_budget_is_never_made(small_toy):
-    """The budget is checked before a table is allocated: with a tiny budget nothing is
-    kept and the predictions are those of the per-call path."""
+    """The budget is checked before a table is allocated: with a tiny budget no table is
+    kept, what is kept (a constant within max_bytes / 8) stays within the budget, and the
+    predictions are those of the per-call path."""
     m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
     m.prediction_strategy = KeptTables(max_bytes=1000)
     obs, _ = small_toy.observe(25)
     ref = copy.deepcopy(m)
     ref.keep_tables = False
     _same(m.predict(obs, env=small_toy.test_env), ref.predict(obs, env=small_toy.test_env))
-    assert m.prior.strategy.nbytes == 0
+    kept = m.prior.strategy
+    assert not kept.tables and kept.nbytes <= 1000 // 8
+    assert all(sum(x.nbytes for x in c if torch.is_tensor(x)) <= 125 for c in kept.consts.values())
 
 
 # --- evidence terms add -------------------------------------------------------------------

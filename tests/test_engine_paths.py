@@ -672,7 +672,7 @@ def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monk
         prior = model.prior.replace(phase_refine=refine, strategy=strategy)
         whole = _prediction(prior, obs5[:b], e)
         with monkeypatch.context() as mp:
-            mp.setattr(engine, "_chunk", lambda *a: 2)
+            mp.setattr(engine, "batch_chunk", lambda *a: 2)
             parts = _prediction(prior.replace(strategy=strategy), obs5[:b], e)
         assert torch.equal(parts.t_star, whole.t_star)
         scale = float(whole.mean.abs().max())
@@ -763,21 +763,30 @@ def test_the_band_forms_its_pairs_table_only_within_its_byte_budget(ip, monkeypa
     """The products-of-pairs route of std_band (batches of 8 or more) forms a table of the
     T N rows' r (r + 1) / 2 products, float64: T N r (r + 1) 4 bytes. It is formed only where
     that fits engine.STD_PAIRS_BYTES (a budget of exactly that size is enough, one byte less
-    is not), and never for a batch of 7; the band is the dense one either way."""
-    prior = ip.prior.replace(strategy=PerCall())
-    r = prior.rank
+    is not) and the strategy keeps it (a constant of at most max_bytes / 8: formed per call
+    it would cost more than the direct route, so PerCall never forms it), and never for a
+    batch of 7; the band is the dense one either way."""
+    r = ip.prior.rank
     need = ip.length * ip.n_dofs * (r * (r + 1) // 2) * 8
     made = []
-    real = type(prior).std_pairs
-    monkeypatch.setattr(type(prior), "std_pairs", lambda p: made.append(1) or real(p))
+    real = type(ip.prior).std_pairs
+    monkeypatch.setattr(type(ip.prior), "std_pairs", lambda p: made.append(1) or real(p))
     g = torch.Generator().manual_seed(13)
-    for budget, b, formed in ((need, 8, True), (need - 1, 8, False), (need, 7, False)):
+    cases = (
+        (need, 8, KeptTables(8 * need), True),
+        (need - 1, 8, KeptTables(8 * need), False),
+        (need, 7, KeptTables(8 * need), False),
+        (need, 8, KeptTables(8 * need - 8), False),  # max_bytes / 8 one byte short
+        (need, 8, PerCall(), False),
+    )
+    for budget, b, strategy, formed in cases:
+        prior = ip.prior.replace(strategy=strategy)
         monkeypatch.setattr(engine, "STD_PAIRS_BYTES", budget)
         a = torch.randn(b, r, r, dtype=torch.float64, generator=g)
         chol = torch.linalg.cholesky(a @ a.transpose(-1, -2) + torch.eye(r, dtype=torch.float64))
         made.clear()
         band = prior.std_band(chol)
-        assert bool(made) is formed, (budget - need, b)
+        assert bool(made) is formed, (budget - need, b, type(strategy).__name__)
         # as in the test of both routes (measured <= 8e-16 relative)
         rel = tol(F64, size=r, cond=condition_number(chol) ** 2)
         torch.testing.assert_close(band, _reference_band(ip, chol), rtol=rel, atol=0)

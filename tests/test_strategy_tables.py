@@ -297,3 +297,20 @@ def test_two_threads_asking_for_one_missing_entry_make_it_once(kind):
     for t in threads:
         t.join()
     assert calls == [1] and got[0] is got[1]
+
+
+def test_a_constant_is_kept_only_within_the_budget_and_counted():
+    """A constant is kept where it takes at most max_bytes / 8, as an entry is, and counted
+    in nbytes; a larger one is returned unkept. PerCall keeps none. (A constant was kept
+    whatever the budget, and nbytes did not count it.)"""
+
+    def make(n):
+        return lambda: (torch.zeros(n, dtype=torch.float64), torch.arange(2))
+
+    kt = KeptTables(max_bytes=8 * 800 + 8 * 16)  # max_bytes / 8 = 816 bytes
+    small = kt.const(("small",), make(100))  # 800 + 16 bytes: fits exactly
+    assert kt.const(("small",), make(100)) is small and kt.nbytes == 816
+    big = kt.const(("big",), make(101))  # 808 + 16: one element too many
+    assert big[0].shape == (101,) and ("big",) not in kt.consts and kt.nbytes == 816
+    pc = PerCall()
+    assert pc.const(("small",), make(1)) is not pc.const(("small",), make(1))
