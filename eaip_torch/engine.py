@@ -630,11 +630,6 @@ class FittedPrior:
             return y0
         st = check_finite(as_tensor(start, "start", dtype=first.dtype), "start")
         check_start(st, b, self.n_dofs)
-        if st.shape[-1] != self.n_dofs or st.dim() > 2:
-            raise ValueError(
-                f"start must have shape ({self.n_dofs},) or (B, {self.n_dofs}), got "
-                f"{tuple(st.shape)}"
-            )
         return ((st - self.loc) / self.scale).expand(b, -1)
 
     def mean_trajectory(self, y0: torch.Tensor, z_mean: torch.Tensor) -> torch.Tensor:

@@ -67,6 +67,43 @@ def test_a_known_phase_is_used_and_a_bad_one_refused(fitted):
             m.predict(obs, t_star=bad)
 
 
+def test_a_known_phase_takes_every_whole_frame_of_2_to_t_and_nothing_else(fitted):
+    """The edges of what ``t_star`` takes: 2 and T themselves, a whole float, one value for
+    a whole batch; refused by name: NaN and inf, a (B, 1) or (1, 1) array, a length other
+    than 1 or B, bools and complex numbers (TypeError), and a string."""
+    m, test = fitted
+    obs = test[:40, :2]
+    two = torch.stack([obs, obs])
+    for ok in (2, m.length, 40.0, np.int64(40), torch.tensor(40)):
+        assert int(m.predict(obs, t_star=ok).t_star) == int(ok)
+    assert m.predict(two, t_star=torch.tensor([41])).t_star.tolist() == [41, 41]
+    for bad in (math.nan, math.inf, torch.tensor([[40], [41]]), torch.tensor([[40]])):
+        with pytest.raises(ValueError, match="t_star"):
+            m.predict(two if torch.is_tensor(bad) and bad.shape[0] == 2 else obs, t_star=bad)
+    with pytest.raises(ValueError, match=r"t_star must be an int or have shape \(2,\)"):
+        m.predict(two, t_star=torch.tensor([40, 41, 42]))
+    for bad in (True, torch.tensor(40 + 0j), "40"):
+        with pytest.raises(TypeError, match="t_star"):
+            m.predict(obs, t_star=bad)
+
+
+def test_a_bad_start_is_refused_by_name(fitted):
+    """``start`` is (N,) or (B, N) positions: NaN, the wrong N and a 3-D array are refused,
+    each naming start and what it got; a stream's NaN start too."""
+    m, test = fitted
+    obs = test[:40, :2]
+    n = m.n_dofs
+    for bad, says in (
+        (torch.full((n,), math.nan, dtype=torch.float64), "start contains"),
+        (torch.zeros(n + 1, dtype=torch.float64), r"start must have shape \(3,\)"),
+        (torch.zeros(1, 1, n, dtype=torch.float64), r"start must have shape .*got \(1, 1, 3\)"),
+    ):
+        with pytest.raises(ValueError, match=says):
+            m.predict(obs, start=bad)
+    with pytest.raises(ValueError, match="start contains"):  # a stream's, at its start
+        ep.StreamingPredictor(m, start=torch.full((n,), math.nan, dtype=torch.float64))
+
+
 def test_equal_raw_lengths_put_t_star_where_the_observation_ends(fitted):
     """All demonstrations took T raw frames, so T' frames of a new one end on reference
     frame T' (the phase prior is sharp); the global search finds it."""
