@@ -464,9 +464,12 @@ class _Objective:
             self._scans[key] = scans
         return scans
 
-    def over_noise(self, se2: float, kappa: float = 1.0):
-        """The objective as a function of sigma^2 (G,), at sigma_e^2 = se2 and kappa."""
-        return self._score(self._frames_scans(se2, kappa), lambda v: v, lambda v: v)
+    def over_noise(self, se2: float, kappa: float = 1.0, scans=None):
+        """The objective as a function of sigma^2 (G,), at sigma_e^2 = se2 and kappa (of
+        ``scans``, those of (se2, kappa), where given)."""
+        if scans is None:
+            scans = self._frames_scans(se2, kappa)
+        return self._score(scans, lambda v: v, lambda v: v)
 
     def over_pairs(self, se2: float):
         """The objective as a function of pairs (sigma^2 (G,), kappa (G,)), at sigma_e^2 =
@@ -483,7 +486,7 @@ class _Objective:
                 sel = k == kv
                 new = transient and (float(se2), float(kv)) not in self._scans
                 scans = self._frames_scans(se2, kv, keep=not new)
-                vals = self._score(scans, lambda x: x, lambda x: x)(v[sel])
+                vals = self.over_noise(se2, kv, scans)(v[sel])
                 out[sel] = vals
                 if new:
                     top = float(torch.nan_to_num(vals, nan=-math.inf).max())

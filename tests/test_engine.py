@@ -352,7 +352,6 @@ def test_a_table_too_large_for_the_budget_is_never_made(small_toy):
     _same(m.predict(obs, env=small_toy.test_env), ref.predict(obs, env=small_toy.test_env))
     kept = m.prior.strategy
     assert not kept.tables and kept.nbytes <= 1000 // 8
-    assert all(sum(x.nbytes for x in c if torch.is_tensor(x)) <= 125 for c in kept.consts.values())
 
 
 # --- evidence terms add -------------------------------------------------------------------

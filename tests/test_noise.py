@@ -24,17 +24,18 @@ def fitted(request):
     return d, m
 
 
+def _information(p, rows_n, r, g):
+    """The unit-noise Information of P items of ``rows_n`` random rows over r latents."""
+    rows = torch.randn(p, rows_n, r, dtype=torch.float64, generator=g)
+    resid = torch.randn(p, rows_n, dtype=torch.float64, generator=g)
+    return ev.information(rows, resid, torch.tensor(1.0, dtype=torch.float64))
+
+
 def test_predictive_scan_equals_eq14_at_every_scale():
     """The eigendecomposed scan gives eq 14's mean and variance (evidence.condition) exactly."""
     g = torch.Generator().manual_seed(0)
     p, r, m = 3, 5, 7
-
-    def info(rows_n):
-        rows = torch.randn(p, rows_n, r, dtype=torch.float64, generator=g)
-        resid = torch.randn(p, rows_n, dtype=torch.float64, generator=g)
-        return ev.information(rows, resid, torch.tensor(1.0, dtype=torch.float64))
-
-    fixed, varying = info(2), info(9)
+    fixed, varying = _information(p, 2, r, g), _information(p, 9, r, g)
     rows = torch.randn(p, m, r, dtype=torch.float64, generator=g)
     s = torch.tensor([1e-3, 0.1, 2.0], dtype=torch.float64)
     mean, var = noise.PredictiveScan(fixed, varying, rows)(s)
@@ -51,29 +52,18 @@ def test_predictive_scan_equals_eq14_at_every_scale():
 def test_scans_sharing_a_fixed_part_equal_scans_formed_alone():
     """A search forms the fixed term's factor and solves once for every kappa's varying term
     (noise.FixedPart): each scan that shares them is the one formed alone, bit for bit (the
-    same operations on the same operands), and still eq 14's."""
+    same operations on the same operands; the scan formed alone is eq 14's, above)."""
     g = torch.Generator().manual_seed(1)
     p, r, m = 4, 6, 9
-
-    def info(rows_n):
-        rows = torch.randn(p, rows_n, r, dtype=torch.float64, generator=g)
-        resid = torch.randn(p, rows_n, dtype=torch.float64, generator=g)
-        return ev.information(rows, resid, torch.tensor(1.0, dtype=torch.float64))
-
-    fixed = info(3)
+    fixed = _information(p, 3, r, g)
     rows = torch.randn(p, m, r, dtype=torch.float64, generator=g)
     part = noise.FixedPart(fixed, rows)
     s = torch.tensor([1e-2, 1.0, 30.0], dtype=torch.float64)
-    for varying in (info(5), info(11)):
+    for varying in (_information(p, 5, r, g), _information(p, 11, r, g)):
         shared = noise.PredictiveScan(part, varying)(s)
         alone = noise.PredictiveScan(fixed, varying, rows)(s)
         for a, b in zip(shared, alone, strict=True):
             assert torch.equal(a, b)
-        total = fixed + ev.Information(
-            varying.lam / s[1], varying.eta / s[1], varying.quad / s[1], 0.0, varying.m
-        )
-        z, _chol = ev.condition(total)
-        torch.testing.assert_close(shared[0][:, 1], (rows @ z.unsqueeze(-1)).squeeze(-1))
 
 
 @pytest.mark.numeric
