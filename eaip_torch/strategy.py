@@ -142,28 +142,28 @@ class KeptTables(PerCall):
         if c.shape[0] == 1:  # one row (a single prediction's band): no tensor bookkeeping
             v = int(c)
             b = v // per
-            entry = self._block((*key, b), per, shapes, prior, row_bytes)
+            entry = self.block((*key, b), per, shapes, prior, row_bytes)
             i = v - b * per
             known = entry[-1]
             if not (known.numpy()[i] if known.device.type == "cpu" else bool(known[i])):
                 # the block that was filled: another thread may have dropped this one meanwhile
                 # (making room), and its row would then never be filled
-                entry = self._block_rows(key, b, per, shapes, prior, c, fill, row_bytes, False)
+                entry = self.block_rows(key, b, per, shapes, prior, c, fill, row_bytes, False)
             return tuple(x[i : i + 1].clone() for x in entry[:-1])
         if per == prior.length + 1:
-            return self._block_rows(key, 0, per, shapes, prior, c, fill, row_bytes)
+            return self.block_rows(key, 0, per, shapes, prior, c, fill, row_bytes)
         first, last = (int(c[0]) // per, int(c[-1]) // per) if c.shape[0] < 3 else (None, None)
         if first is None:
             lo, hi = torch.aminmax(c)
             first, last = int(lo) // per, int(hi) // per
         if first == last:
-            return self._block_rows(key, first, per, shapes, prior, c, fill, row_bytes)
+            return self.block_rows(key, first, per, shapes, prior, c, fill, row_bytes)
         ids = torch.div(c, per, rounding_mode="floor")
         blocks = torch.unique(ids).tolist()
         outs = None
         for b in blocks:
             where = torch.nonzero(ids == b).squeeze(-1)
-            got = self._block_rows(key, b, per, shapes, prior, c[where], fill, row_bytes)
+            got = self.block_rows(key, b, per, shapes, prior, c[where], fill, row_bytes)
             if outs is None:
                 outs = [x.new_empty((c.shape[0], *x.shape[1:])) for x in got]
             for o, x in zip(outs, got, strict=True):
@@ -185,15 +185,19 @@ class KeptTables(PerCall):
             c = torch.tensor([values[i] for i in items], dtype=torch.long)
             # views into the block that was filled, whether or not it is still kept (another
             # thread may drop it, or make a new empty one in its place, meanwhile)
-            entry = self._block_rows(key, b, per, shapes, prior, c, fill, row_bytes, False)
+            entry = self.block_rows(key, b, per, shapes, prior, c, fill, row_bytes, False)
             for i in items:
                 out[i] = tuple(x[values[i] - b * per] for x in entry[:-1])
         return out
 
-    def _block_rows(self, key, b, per, shapes, prior, c, fill, row_bytes, gather=True):
-        """Rows ``c`` of block ``b`` of table ``key``, the missing ones filled: gathered
-        (``gather``), else the block itself (the tensors it holds, filled at ``c``)."""
-        entry = self._block((*key, b), per, shapes, prior, row_bytes)
+    def block_rows(self, key, b, per, shapes, prior, c, fill, row_bytes, gather=True):
+        """Rows ``c`` (1-D long, t* values within block ``b``) of block ``b`` of table
+        ``key``, the missing ones formed by ``fill`` and kept: gathered (``gather``), else the
+        block itself (the tensors it holds, filled at ``c``, and its mask). `rows` and
+        `row_views` read every block through this method, so a subclass (or a test of
+        another thread's eviction) may wrap it: what they return is the block this call
+        filled, whether or not it is still kept."""
+        entry = self.block((*key, b), per, shapes, prior, row_bytes)
         local = c - b * per if b else c
         known = entry[-1]
         have = known.index_select(0, local)
@@ -229,9 +233,10 @@ class KeptTables(PerCall):
             self._layouts[key] = hit
         return hit
 
-    def _block(self, key: tuple, per: int, shapes: list, prior, row_bytes: int):
-        """The kept block ``key``: ``per`` rows of each of ``shapes`` and a mask of the rows
-        filled in, made empty on first use (see `rows`)."""
+    def block(self, key: tuple, per: int, shapes: list, prior, row_bytes: int):
+        """The kept block ``key`` (a table's key and a block index): ``per`` rows of each of
+        ``shapes`` and a mask of the rows filled in, made empty on first use, beyond the
+        budget the least recently used blocks dropped first (see `rows`). Thread-safe."""
         with _LOCK:
             cache = self.tables
             entry = cache.pop(key, None)

@@ -192,7 +192,7 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
     strat = kept.strategy
     for drop in (False, True):
         if drop:
-            real = strat._block_rows
+            real = strat.block_rows
 
             def dropping(key, b, *args, real=real, **kw):
                 out = real(key, b, *args, **kw)
@@ -200,7 +200,7 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
                     strat.tables.pop((*key, b), None)
                 return out
 
-            strat._block_rows = dropping
+            strat.block_rows = dropping
         for i in (0, 1):
             want = _prediction(per_call, obs[i : i + 1], env[i : i + 1])
             for _ in range(2):  # cold, then warm

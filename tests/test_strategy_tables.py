@@ -238,7 +238,7 @@ def test_a_block_dropped_by_another_thread_mid_read_still_gives_the_filled_rows(
     unfilled one (uninitialised memory): both simulated here, deterministically."""
     prior, kt = _kept(ip.prior, max_bytes=512 * _gram_row_bytes(ip.prior))  # 2 rows a block
     want = prior.position_grams(25, torch.tensor([57, 58, 90]))
-    real = kt._block_rows
+    real = kt.block_rows
     r = prior.rank
     dt = prior.observed_position_table.dtype
 
@@ -252,21 +252,21 @@ def test_a_block_dropped_by_another_thread_mid_read_still_gives_the_filled_rows(
     def drop_after(key, b, per, shapes, p, c, f, row_bytes, gather=True):
         out = real(key, b, per, shapes, p, c, f, row_bytes, gather)
         kt.tables.pop((*key, b), None)  # dropped after the fill, and a new empty block made
-        kt._block((*key, b), per, shapes, p, row_bytes)
+        kt.block((*key, b), per, shapes, p, row_bytes)
         return out
 
     shapes = [((r, r), dt)]
     t = tol(torch.float64, size=25 * 2) * float(want.abs().max())
     for spy in (drop_before, drop_after):
         kt.tables.clear()
-        kt._block_rows = spy
+        kt.block_rows = spy
         try:
             # a block made empty first, as a read that found it unfilled would see it
-            kt._block(("gram", 25, dt, 28), 2, shapes, prior, _gram_row_bytes(prior))
+            kt.block(("gram", 25, dt, 28), 2, shapes, prior, _gram_row_bytes(prior))
             (one,) = kt.rows(("gram", 25, dt), shapes, prior, torch.tensor([57]), fill)
             views = kt.row_views(("gram", 25, dt), shapes, prior, [58, 90], fill)
         finally:
-            kt._block_rows = real
+            kt.block_rows = real
         torch.testing.assert_close(one[0], want[0], rtol=0, atol=t)
         torch.testing.assert_close(views[0][0], want[1], rtol=0, atol=t)
         torch.testing.assert_close(views[1][0], want[2], rtol=0, atol=t)
