@@ -269,13 +269,15 @@ class KeptTables(PerCall):
 
     def _evict(self, nbytes: int) -> None:
         """Drop the least recently used tables and entries until ``nbytes`` more fit the
-        budget (under the lock; the constants stay)."""
-        cache = self.tables
+        budget, then, where the constants alone still leave no room, the oldest constants
+        (under the lock): what is kept never passes max_bytes, however many kinds of
+        constant there are."""
         total = self.nbytes
-        for k in list(cache):
-            if total + nbytes <= self.max_bytes:
-                break
-            total -= _nbytes(cache.pop(k))
+        for cache in (self.tables, self.consts):
+            for k in list(cache):
+                if total + nbytes <= self.max_bytes:
+                    return
+                total -= _nbytes(cache.pop(k))
 
     def fits_const(self, nbytes: int) -> bool:
         """Whether a constant of ``nbytes`` would be kept (see `const`)."""
@@ -283,9 +285,9 @@ class KeptTables(PerCall):
 
     def const(self, key: tuple, make):
         """make() under ``key``: kept where it takes at most max_bytes / 8 (the rule of an
-        entry; the tables and entries make room for it), else returned unkept. A new one
-        drops the constants of the same kind (key[0]) kept for earlier states of the
-        likelihood."""
+        entry; the tables and entries, then the oldest constants, make room for it), else
+        returned unkept. A new one drops the constants of the same kind (key[0]) kept for
+        earlier states of the likelihood."""
         hit = self.consts.get(key)
         if hit is None:
             with keeping():

@@ -314,3 +314,16 @@ def test_a_constant_is_kept_only_within_the_budget_and_counted():
     assert big[0].shape == (101,) and ("big",) not in kt.consts and kt.nbytes == 816
     pc = PerCall()
     assert pc.const(("small",), make(1)) is not pc.const(("small",), make(1))
+
+
+def test_constants_of_many_kinds_together_stay_within_the_budget():
+    """Each constant may take max_bytes / 8, and only one per kind is kept: twelve kinds of
+    the largest size would take 1.5 max_bytes. The oldest constants go (after every table)
+    so that what is kept never passes max_bytes, and the newest is kept."""
+    kt = KeptTables(max_bytes=8 * 800)  # max_bytes / 8 = 800 bytes = 100 float64
+    kt.entry(("present", 25, 1), lambda: (torch.zeros(50, dtype=torch.float64),))
+    for kind in range(12):
+        kt.const((f"kind{kind}",), lambda: (torch.zeros(100, dtype=torch.float64),))
+        assert kt.nbytes <= kt.max_bytes
+        assert (f"kind{kind}",) in kt.consts
+    assert not kt.tables and len(kt.consts) == 8 and ("kind4",) in kt.consts
