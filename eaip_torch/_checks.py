@@ -129,6 +129,35 @@ def check_int(value, name: str, *, minimum: int) -> int:
     return int(value)
 
 
+def _memory_bytes(device: torch.device) -> int | None:
+    """The memory of ``device``: a GPU's own, else the machine's physical memory; None where
+    it cannot be read."""
+    if device.type == "cuda":
+        return int(torch.cuda.get_device_properties(device).total_memory)
+    try:
+        import os
+
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_draws(k, like: torch.Tensor, copies: int = 1) -> int:
+    """``k`` (an int >= 1) draws of ``like``'s shape, ``copies`` times over: refused naming
+    ``k`` where they alone would take more than the memory of ``like``'s device, rather than
+    failing in the allocator."""
+    k = check_int(k, "k", minimum=1)
+    need = k * like.numel() * like.element_size() * copies
+    have = _memory_bytes(like.device)
+    if have is not None and need > have:
+        raise ValueError(
+            f"k = {k} draws of shape {tuple(like.shape)} need about {need / 2**30:.1f} GiB "
+            f"at once, more than the {have / 2**30:.1f} GiB of memory of {like.device}; "
+            "draw them in smaller batches"
+        )
+    return k
+
+
 # --- files from outside: checkpoints ---------------------------------------------------------
 
 

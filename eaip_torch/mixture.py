@@ -105,6 +105,7 @@ from ._checks import (
     InputRange,
     as_tensor,
     build_checked,
+    check_draws,
     check_finite,
     check_int,
     read_model_file,
@@ -394,7 +395,8 @@ class MixturePrediction:
     def sample(self, k: int = 1, generator: torch.Generator | None = None) -> torch.Tensor:
         """k trajectories (k, ..., T, N) from the mixture: per draw and item a component by
         its responsibility, then a draw of that component's posterior predictive."""
-        check_int(k, "k", minimum=1)
+        # every component's draws, stacked: twice their size at once
+        k = check_draws(k, self.components[0].mean, copies=2 * len(self.components))
         draws = torch.stack([p.sample(k, generator) for p in self.components], -1)
         r = self.responsibilities.reshape(-1, self.responsibilities.shape[-1])
         pick = torch.multinomial(r, k, replacement=True, generator=generator)  # (B, k)

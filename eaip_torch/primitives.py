@@ -60,6 +60,7 @@ from ._checks import (
     InputRange,
     as_tensor,
     build_checked,
+    check_draws,
     check_finite,
     check_int,
     check_model_state,
@@ -244,7 +245,8 @@ class Prediction:
     def sample(self, k: int = 1, generator: torch.Generator | None = None) -> torch.Tensor:
         """k trajectories drawn from the posterior predictive of the rollout, (k, ..., T, N)."""
         p = self.prior
-        check_int(k, "k", minimum=1)
+        # the draws, their deviation and its continuation: about three of the output at once
+        k = check_draws(k, self.mean, copies=3)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator or None, got {generator!r}")
         eps = torch.randn((k, *self._z_mean.shape), dtype=self._z_mean.dtype, generator=generator)

@@ -154,6 +154,8 @@ def test_moments_and_sample(mixture, two_skills):
     assert torch.equal(pred.mean, best)
     draws = pred.sample(200, generator=gen)
     assert draws.shape == (200, 2, T, 3)
+    with pytest.raises(ValueError, match=r"k = 10000000000 draws of shape \(2, \d+, 3\)"):
+        pred.sample(10**10)  # more than any machine's memory: refused naming k
     # the second item is certain: its draws scatter about its component's mean by its band
     k = int(pred.skill[1])
     dev = (draws[:, 1, 1:] - pred.components[k].mean[1, 1:]) / pred.components[k].std[1, 1:]

@@ -73,6 +73,19 @@ def test_sample_default_is_one_draw_and_k_one_is_allowed(ip, obs):
         pred.sample(0)
 
 
+def test_more_draws_than_memory_holds_are_refused_naming_k(ip, obs):
+    """k draws that would outgrow any machine's memory are a ValueError naming k, the draws'
+    shape and the memory they need, before anything is allocated (the allocator's own failure
+    named neither); a batched prediction's too."""
+    pred = ip.predict(obs[0])
+    with pytest.raises(ValueError, match=r"k = 1000000000000 draws of shape \(\d+, 2\) need"):
+        pred.sample(10**12)
+    batched = ip.predict(obs[:2])
+    with pytest.raises(ValueError, match=r"k = 10000000000 draws of shape \(2, \d+, 2\)"):
+        batched.sample(10**10)
+    assert batched.sample(3).shape == (3, 2, ip.length, 2)
+
+
 def test_samples_scatter_as_the_posterior_pushed_through_the_rollout(ip, obs):
     """Draws reproduce per seed; their mean is the predicted mean and their covariance at a
     few steps is J Sigma J^T, Sigma the posterior covariance of theta and J the Jacobian of
