@@ -4,8 +4,8 @@
 
 The toy study of Section IV: a partner's hand (X) and a robot's (Y) cover objects of three
 heights. The EaIP sees the partner's X for the first 100 camera frames and the object's
-height e*, and predicts both DoFs over the whole task with a band. This is the "In Python"
-section of the README, run as a script (CI runs it).
+height e*, and predicts both DoFs over the whole task with a band. This is the README's "A
+first prediction", run as a script (CI runs it).
 """
 
 from __future__ import annotations

@@ -112,3 +112,59 @@ def test_the_readme_results_are_the_tooling_s():
     body = README.split(report.START)[1].split(report.END)[0]
     assert body.lstrip().startswith("Produced by `make readme` (sweep `")
     assert "| EaIP | partial |" in body
+
+
+def _python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README, flags=re.S)
+
+
+def test_the_readme_python_runs_as_written(tmp_path, monkeypatch):
+    """The README's code, as a user pastes it: the first prediction (fit, predict, save and
+    load, in a scratch folder), then its via-points and joint limits on that prediction, then
+    the stream with the controller's names stood in for by five frames of a test
+    demonstration. Each does what the README says of it."""
+    import torch
+
+    blocks = _python_blocks()
+    assert len(blocks) == 3, "the README's python blocks changed: update this test"
+    monkeypatch.chdir(tmp_path)
+    ns: dict = {}
+    exec(compile(blocks[0], "README first prediction", "exec"), ns)
+    data, pred, model = ns["data"], ns["pred"], ns["model"]
+    b = data.test.demos.shape[0]
+    assert pred.mean.shape == pred.std.shape == (b, 500, 2) and pred.t_star.shape == (b,)
+    assert (tmp_path / "eaip.pt").is_file() and model.is_fitted
+
+    exec(compile(blocks[1], "README via-points", "exec"), ns)
+    spread = data.train.demos.std(0).amax(0)  # each DoF's spread, px
+    want = data.test.demos[:, 250, 1:]
+    # noise_var=1e-6 puts the mean within about 1e-3 of the DoF's spread (condition's
+    # docstring): 10 times that
+    assert bool(((ns["via"].mean[:, 250, 1:] - want).abs() <= 1e-2 * spread[1:]).all())
+    goal = (ns["goal"].mean[:, -1] - data.test.demos[:, -1]).abs()
+    assert bool((goal <= 1e-2 * spread).all())
+    y = ns["safe"].mean[..., 1]
+    assert bool(ns["report"].converged) and float(y.min()) >= -20.0 and float(y.max()) <= 250.0
+
+    demo = data.test.demos[0]
+    frames = iter(range(5))
+    now = {"i": 0}
+
+    def person_is_moving():
+        now["i"] = next(frames, None)
+        return now["i"] is not None
+
+    ns.update(
+        object_height=data.test.env[0],
+        goal_position=demo[-1, 1:],  # the robot DoFs' goal
+        person_is_moving=person_is_moving,
+        read_hand_positions=lambda: demo[now["i"], :1],
+        read_joints=lambda: demo[now["i"], 1:],
+    )
+    stream_block = blocks[2]
+    last = stream_block.rindex("stream.reset()")
+    exec(compile(stream_block[:last], "README stream", "exec"), ns)
+    got = ns["pred"]
+    assert got.mean.shape == (500, 2) and bool(torch.isfinite(got.std).all())
+    assert float((got.mean[-1, 1:] - demo[-1, 1:]).abs().max()) <= 1e-2 * float(spread[1])
+    exec(compile(stream_block[last:], "README stream reset", "exec"), ns)
