@@ -192,11 +192,27 @@ def _check_phase(model, z_obs, zref, t_star):
     assert int(t_star) == want
 
 
+def _frames_covariance(noise, n_obs, kappa):
+    """The frames' noise covariance, rows frame-major: noise_i rho^|k - l| between frames k
+    and l of one observed DoF (AR(1), rho = (kappa - 1) / (kappa + 1)), 0 across DoFs."""
+    rho = (kappa - 1.0) / (kappa + 1.0)
+    k = np.arange(n_obs)
+    corr = np.kron(rho ** np.abs(k[:, None] - k[None, :]), np.eye(len(OBSERVED)))
+    sd = np.sqrt(noise)
+    return sd[:, None] * corr * sd[None, :]
+
+
 @pytest.mark.parametrize("obs_space", ["position", "forcing"])
 @pytest.mark.parametrize("use_env", [False, True])
-def test_eq14_from_raw_demonstrations(demos, rollout_matrices, rk4_error, obs_space, use_env):
+@pytest.mark.parametrize("kappa", [1.0, 7.5])
+def test_eq14_from_raw_demonstrations(
+    demos, rollout_matrices, rk4_error, obs_space, use_env, kappa
+):
+    """kappa = 1 is the paper's eq 10 (independent frames); 7.5 the frames' AR(1) residual,
+    its covariance formed densely here where the package whitens its rows."""
     y, env = demos
     kw = {"n_basis": M, **GAINS, "dmp_ridge": 0.0, "phase_refine": 0.0, "noise_var": 0.05}
+    kw["frame_correlation"] = kappa
     cls = ep.EnvironmentAdaptiveIP if use_env else ep.InteractionPrimitive
     if use_env:  # the reference's sigma_e^2 is the regression's leave-one-out residual
         kw["env_noise_var"] = "loo"
@@ -218,10 +234,16 @@ def test_eq14_from_raw_demonstrations(demos, rollout_matrices, rk4_error, obs_sp
     else:
         h, yv, fscale = _forcing_observation(z_obs, t_star, theta, d)
         noise = 0.05 * fscale**2
+    cov_noise = _frames_covariance(noise, len(z_obs), kappa)
     if use_env:
         he, re, nve = _env_rows(theta, env, env_star)
         h, yv, noise = np.vstack([h, he]), np.concatenate([yv, re]), np.concatenate([noise, nve])
-    post_mean, post_cov = ref.condition(mu, sigma, h, yv, np.diag(noise))
+        m = len(yv)
+        full = np.zeros((m, m))
+        full[: len(cov_noise), : len(cov_noise)] = cov_noise
+        full[len(cov_noise) :, len(cov_noise) :] = np.diag(nve)
+        cov_noise = full
+    post_mean, post_cov = ref.condition(mu, sigma, h, yv, cov_noise)
     want_mean, want_cov = _original_units(post_mean, post_cov, loc, scale)
 
     got = pred.posterior
@@ -245,7 +267,7 @@ def test_eq14_from_raw_demonstrations(demos, rollout_matrices, rk4_error, obs_sp
         np.exp(-GAINS["alpha_x"] * GAINS["tau"] * s_), M, GAINS["alpha_x"], GAINS["tau"]
     )
     size = T * np.linalg.cond(phi) ** 2 + d + len(yv)
-    rel = tol(torch.float64, size=size, cond=h @ sigma @ h.T + np.diag(noise))
+    rel = tol(torch.float64, size=size, cond=h @ sigma @ h.T + cov_noise)
     if obs_space == "position":
         rel += est_tol(rk4_error)
     np.testing.assert_allclose(

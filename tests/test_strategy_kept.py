@@ -207,7 +207,8 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
                 # kept and per-call maths: measured <= 9.2e-16 relative
                 got = _prediction(kept, obs[i : i + 1], env[i : i + 1])
                 _same(got, want, _pred_tol(want, 30))
-    assert drop or any(k[0] == "chol" for k in strat.tables)
+        # the factors were kept as blocks of their own (and, dropped after each read, are not)
+        assert any(k[0] == "chol" for k in strat.tables) is not drop
 
 
 def test_frames_information_matrix_is_the_frames_lambda_of_the_chosen_t_star(ip, small_toy):
