@@ -353,6 +353,14 @@ def test_moving_the_model_drops_the_kept_tables(small_toy):
     rel32 = tol(torch.float32, size=float(ref.precision_condition.max()) + 25 * 2)
     atol = rel32 * float(ref.mean.abs().max())
     torch.testing.assert_close(p32.mean.double(), ref.mean, rtol=0, atol=atol)
+    # a start in float64 (a tensor or a list) is the float32 model's: a float32 prediction
+    # that starts there (to float32 rounding of the start and of the rollout's first step)
+    start = ref.mean[0, 0] + 3.0
+    for given in (start, start.tolist()):
+        s32 = m.predict(obs[0].float(), env=small_toy.test_env[0].float(), start=given)
+        assert s32.mean.dtype == torch.float32 and s32.std.dtype == torch.float32
+        bound = tol(torch.float32, size=m.n_dofs + 25 * 2) * float(start.abs().max())
+        torch.testing.assert_close(s32.mean[0].double(), start, rtol=0, atol=bound)
     m.double()  # back, with the float32-rounded state: close to, not equal to, the first
     again = m.predict(obs, env=small_toy.test_env)
     assert again.std.dtype == torch.float64
