@@ -334,6 +334,25 @@ def test_constructor_checks(small_toy):
 
 
 @pytest.mark.numeric
+def test_a_stream_predicts_from_its_first_frame(small_toy):
+    """After one frame the stream's phase is t* = 1 and its prediction starts where that
+    frame is (the prior conditioned on the start), band finite; after two, t* = 2. predict
+    itself asks for at least 3 frames."""
+    m = _fit(ep.InteractionPrimitive, small_toy)
+    obs, _ = small_toy.observe(30)
+    sp = StreamingPredictor(m)
+    with pytest.raises(RuntimeError, match="needs a frame first"):
+        sp.predict()
+    for k in (1, 2):
+        sp.observe(obs[0, k - 1])
+        pred = sp.predict()
+        assert int(pred.t_star) == k and bool(torch.isfinite(pred.std).all())
+        # the start, standardised and back
+        _close(pred.mean[0, list(m.observed_dofs)], obs[0, 0], tol(size=4))
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        m.predict(obs[0, :2])
+
+
 def test_start_positions_are_used(small_toy):
     m = _fit(ep.InteractionPrimitive, small_toy)
     obs, _ = small_toy.observe(30)
