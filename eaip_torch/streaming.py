@@ -496,7 +496,8 @@ class StreamingPredictor:
     def _present_state(self, t_star: torch.Tensor):
         """The continuation from the present (`eaip_torch.present`): the observed DoFs
         from the last frames as they were placed (``from_present``), the robot's DoFs from
-        their state at the latest frame where it was given; or None."""
+        their state at the latest frame where it was given (whatever ``from_present``, as
+        `predict(..., robot=q)` does; at the first frame that state is the start); or None."""
         prior = self._prior
         ts = t_star.reshape(1).long().clamp_min(2)
         now = None
@@ -507,7 +508,7 @@ class StreamingPredictor:
             idx = torch.tensor([[i for _, i in last]], dtype=frames.dtype)
             y0 = self._y0[:, self._od]
             now = present.frames_present(prior, frames, idx, self._n, ts, y0)
-        if self._last_q is not None and self._n >= 2 and prior.from_present:
+        if self._last_q is not None and self._n >= 2:
             rob = present.robot_present(prior, self._last_q[None], ts, self._y0, self._robot_dofs)
             now = present.merge(now, rob)
         return now

@@ -229,6 +229,26 @@ def test_the_robots_measured_joint_starts_its_future(fitted):
         m.predict(test[:40, :2], robot=torch.zeros(2))
 
 
+@pytest.mark.parametrize("from_present", [True, False])
+def test_the_robots_measured_joint_starts_its_future_in_predict_and_the_stream(
+    fitted, from_present
+):
+    """Given the robot's measured joints, predict and the stream both start its future
+    there, whether or not the observed DoFs continue from the present (from_present): the
+    robot's state is a measurement the user gave, not a setting."""
+    m0, test = fitted
+    m = ep.InteractionPrimitive(**{**m0.config, "from_present": from_present})
+    m.load_state_dict(m0.state_dict())
+    q = test[39, 2:] + 5.0
+    sp = ep.StreamingPredictor(m)
+    for k in range(40):
+        sp.observe(test[k, :2], robot=test[k, 2:] if k < 39 else q)
+    for p in (m.predict(test[:40, :2], robot=q), sp.predict()):
+        ts = int(p.t_star)
+        atol = tol(size=m.length) * float(p.mean.abs().max())
+        assert torch.allclose(p.mean[ts - 1, 2:], q, rtol=0, atol=atol)
+
+
 def test_the_band_with_and_without_the_robots_state_is_each_its_own(fitted):
     """The band's terms are kept per (T', t*) and per the DoFs the present continues: with
     the robot's state the robot DoF is continued too, so the band with it and the band
