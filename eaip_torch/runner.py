@@ -546,6 +546,9 @@ def noise_meta(model) -> dict:
     summary = model.summary()
     out = {"noise_var": summary["noise_var"], "noise_var_spec": summary["noise_var_spec"]}
     out["cov_reg"], out["cov_reg_spec"] = summary["cov_reg"], summary["cov_reg_spec"]
+    chosen = (summary["noise_selection"] or {}).get("chosen", ())
+    out["frame_correlation"] = summary["frame_correlation"]
+    out["frame_correlation_spec"] = "auto" if "frame_correlation" in chosen else "fixed"
     if model.uses_env:
         out["env_noise_var"] = summary["env_noise_var"]
         out["env_noise_var_spec"] = summary["env_noise_var_spec"]

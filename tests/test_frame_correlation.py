@@ -150,3 +150,30 @@ def test_auto_cannot_be_set_on_a_fitted_model(auto_model):
     m = copy.deepcopy(auto_model)
     with pytest.raises(ValueError, match="frame_correlation='auto'"):
         m.frame_correlation = "auto"
+
+
+def test_the_run_metrics_and_the_sweep_report_carry_kappa(auto_model, toy):
+    """A run's metrics meta holds the kappa in effect and whether "auto" chose it, and
+    eaip-report's noise table shows it beside sigma^2 (a sweep over frame_correlation reads
+    its values there); a job without it (metrics of an earlier version) shows a dash."""
+    import importlib
+
+    from eaip_torch import runner
+
+    report = importlib.import_module("eaip_torch.cli.report")
+    fixed = _fit(toy, observed_dofs=(0,), noise_var=0.01)  # kappa "auto" stands for 1
+    rows = []
+    for job, m, spec in (("a", auto_model, "auto"), ("b", fixed, "fixed")):
+        meta = runner.noise_meta(m)
+        assert meta["frame_correlation"] == float(m.frame_correlation)
+        assert meta["frame_correlation_spec"] == spec
+        meta = {k: v for k, v in meta.items() if not isinstance(v, dict | list)}
+        rows.append({"job": job, "model": "eaip", "observe": "full", "obs_space": "position"})
+        rows[-1].update(meta)
+    rows.append({**rows[-1], "job": "c"})
+    del rows[-1]["frame_correlation"]
+    table = report.noise_table(rows).splitlines()
+    assert "| κ |" in table[0]
+    cells = [line.split("|")[6].strip() for line in table[2:]]
+    assert f"{float(auto_model.frame_correlation):.3g} (auto)" in cells
+    assert "1 (fixed)" in cells and "–" in cells

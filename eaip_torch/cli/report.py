@@ -410,15 +410,16 @@ def depends_on_data(rows, table) -> list[str]:
 
 
 def noise_table(rows) -> str:
-    """The noise levels each job's fit used (chosen by "auto" or fixed)."""
+    """The noise levels each job's fit used (chosen by "auto" or fixed): sigma^2, the
+    frames' correlation kappa (where the job's metrics hold it) and sigma_e^2."""
     jobs = {}
     for r in rows:
         jobs.setdefault(r["job"], r)
     if not any("noise_var" in r for r in jobs.values()):
         return ""
     lines = [
-        "| model | observe | obs space | noise (px) | σ² | σ_e² |",
-        "|---|---|---|---|---|---|",
+        "| model | observe | obs space | noise (px) | σ² | κ | σ_e² |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in sorted(
         jobs.values(),
@@ -428,9 +429,11 @@ def noise_table(rows) -> str:
         spec = "auto" if r.get("noise_var_spec") == "auto" else "fixed"
         env_spec = r.get("env_noise_var_spec")
         env_cell = "–" if env is None else f"{env:.3g} ({env_spec})"
+        kappa = r.get("frame_correlation")
+        k_cell = "–" if kappa is None else f"{kappa:.3g} ({r.get('frame_correlation_spec')})"
         lines.append(
             f"| {r['model']} | {r.get('observe')} | {r.get('obs_space')} | "
-            f"{r.get('noise_std', 0):g} | {r['noise_var']:.3g} ({spec}) | {env_cell} |"
+            f"{r.get('noise_std', 0):g} | {r['noise_var']:.3g} ({spec}) | {k_cell} | {env_cell} |"
         )
     return "\n".join(lines)
 
