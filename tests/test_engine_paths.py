@@ -491,6 +491,35 @@ def test_a_relinearised_prediction_s_band_is_its_own_posterior_s(eaip2, small_to
         assert float((_prediction(one, obs, env).std - b.std).abs().max()) > 1e-6
 
 
+class _KeyedBent(_Bent):
+    """_Bent that declares what its h reads besides its buffers (bend), so the memo keeps
+    what it can of it."""
+
+    def cache_key(self):
+        return (self.bend,)
+
+
+def test_a_relinearised_band_is_never_read_from_another_e_star_s_prediction(eaip2, small_toy):
+    """A keyed nonlinear likelihood relinearised (env_iterations 2): a prediction's band is
+    its own relinearised factor's, even where an earlier prediction at the same (T', t*)
+    with another e* was read first (a band kept per t* would hand the second the first's:
+    15.7 px off here)."""
+    obs, _ = small_toy.observe(25)
+    env = _env2(small_toy)
+    kept = eaip2.prior.replace(env_likelihood=_KeyedBent(eaip2.env_likelihood), env_iterations=2)
+    per_call = kept.replace(strategy=PerCall())
+    o = obs[:1]
+    first = env[:1]
+    second = first.clone()
+    second[:, 0] += 40.0  # another object's height
+    _ = ep.Prediction.from_prior(kept, o, first, t_star=20).std  # read first: would be kept
+    got = ep.Prediction.from_prior(kept, o, second, t_star=20)
+    want = ep.Prediction.from_prior(per_call, o, second, t_star=20)
+    # the kept and per-call maths (measured 0 here)
+    torch.testing.assert_close(got.std, want.std, rtol=_pred_tol(want, 25), atol=0)
+    torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=_pred_tol(want, 25) * 1e3)
+
+
 def test_a_kept_prediction_s_band_is_kept(ip, eaip, small_toy):
     """The band of a prediction whose factors are kept (IP; EaIP linearised once) is kept
     beside them, one row per t*: reading it makes a kept std table."""
