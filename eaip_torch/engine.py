@@ -1076,9 +1076,10 @@ def frames_information_matrix(prior, n_obs, t_star):
     return grams(prior, n_obs, t_star) / prior.noise_var
 
 
-def band(prior, n_obs, token, t_star, chol, noise=True):
-    """The std band (B, T, N) (``noise``: `FittedPrior.std_band`'s) of predictions whose
-    factors are those of (T', t*, ``token``), memoised: one band per distinct t*, formed
+def band(prior, n_obs, token, t_star, chol):
+    """The trajectory's own band (B, T, N) (`FittedPrior.std_band` without the noise, which
+    the Prediction adds) of predictions whose factors are those of (T', t*, ``token``),
+    memoised: one band per distinct t*, formed
     when first asked for and kept beside the factors (a batch of B predictions costs its
     distinct t* values, and a stream whose t* recurs costs a gather). A band not yet kept is
     formed from ``chol`` (B, r, r), the predictions' own factors; without ``chol``
@@ -1086,7 +1087,7 @@ def band(prior, n_obs, token, t_star, chol, noise=True):
     t, n = prior.length, prior.n_dofs
     dt = _table_dtype(prior)
     memo = prior.strategy
-    key = ("std" if noise else "latent std", n_obs, prior.noise_key, token, dt)
+    key = ("latent std", n_obs, prior.noise_key, token, dt)
     if t_star.shape[0] == 1 or (
         memo.keeps_tables and memo.layout([((t, n), dt)], prior)[1] == t + 1
     ):  # rows gathered straight from the table
@@ -1107,11 +1108,11 @@ def band(prior, n_obs, token, t_star, chol, noise=True):
             pick.scatter_(0, inv, torch.arange(t_star.shape[0], device=t_star.device))
             where = torch.searchsorted(uniq, values)
             factors = chol[pick[where]]
-        return (prior.std_band(factors, noise),)
+        return (prior.std_band(factors, False),)
 
     got = memo.rows(key, [((t, n), dt)], prior, uniq, fill)
     if got is None:
-        return None if chol is None else prior.std_band(chol, noise)
+        return None if chol is None else prior.std_band(chol, False)
     out = got[0]
     return out if inv is None else out.index_select(0, inv)
 
@@ -1132,7 +1133,7 @@ def prepare_tables(prior, lengths, batch: bool) -> None:
     c = torch.arange(2, prior.length + 1, device=prior.observed_position_table.device)
     for n_obs in lengths:
         candidate_chols(prior, n_obs, c, e_lam, token, inverse=True)
-        band(prior, n_obs, token, c, None, False)  # the band reads the latent one
+        band(prior, n_obs, token, c, None)
         if batch:
             kept_batch_maps(prior, n_obs, c)
 

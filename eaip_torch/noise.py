@@ -489,7 +489,7 @@ class _Objective:
                 vals = self.over_noise(se2, kv, scans)(v[sel])
                 out[sel] = vals
                 if new:
-                    top = float(torch.nan_to_num(vals, nan=-math.inf).max())
+                    top = float(torch.nan_to_num(vals.detach(), nan=-math.inf).max())
                     if best is None or top > best[0]:
                         best = (top, kv, scans)
                     del scans

@@ -208,7 +208,7 @@ class Prediction:
         p = self.prior
         if self._band_key is not None:
             n_obs, token = self._band_key
-            latent = engine.band(p, n_obs, token, self.t_star.reshape(-1), self._chol, False)
+            latent = engine.band(p, n_obs, token, self.t_star.reshape(-1), self._chol)
         else:
             latent = p.std_band(self._chol, False)
         if self._present is None and not noise:

@@ -257,7 +257,7 @@ def test_prepare_under_a_budget_too_small_for_a_band_keeps_none(ip, small_toy):
     m.prediction_strategy = KeptTables(max_bytes=8 * row - 8)
     m.prepare(25)
     tables = m.prior.strategy.tables
-    assert not any(k[0] == "std" for k in tables) and any(k[0] == "chol" for k in tables)
+    assert not any(k[0] == "latent std" for k in tables) and any(k[0] == "chol" for k in tables)
     ref = copy.deepcopy(ip)
     ref.keep_tables = False
     obs, _ = small_toy.observe(25)
@@ -312,7 +312,8 @@ def test_a_band_formed_without_a_factor_uses_the_e_star_rows_lambda(eaip2, small
     token = engine.env_information(kept, kept.check_env(env, z.shape[0]))[1]
     band = engine.band(kept, 25, token, per_call.t_star, None)
     # the kept factors and the per-call ones: measured 3.7e-16 relative
-    torch.testing.assert_close(band, per_call.std, rtol=_pred_tol(per_call, 25), atol=0)
+    want = per_call.band(noise=False)
+    torch.testing.assert_close(band, want, rtol=_pred_tol(per_call, 25), atol=0)
 
 
 @pytest.mark.parametrize("cls", [KeptTables, PerCall])
