@@ -831,3 +831,36 @@ def test_the_t_star_estimate_alone_uses_the_kept_tables(ip, eaip, small_toy):
             prior = m.prior.replace(strategy=KeptTables())
             engine.estimate_t_star(prior, x, e)
             assert prior.strategy.tables, (type(m).__name__, x.shape[0])
+
+
+def test_the_phase_prior_is_the_demonstrations_log_rate_as_documented(ip, small_toy):
+    """The phase prior of fit(..., lengths=L): log r, r = (T - 1) / (L - 1), is normal with
+    the demonstrations' mean and the sample spread times sqrt(1 + 1/S) (at least 0.5 / mean
+    L); T' frames end at t* = 1 + (T' - 1) r. So its centre is 1 + (T' - 1) exp(mean), its
+    log density at t* is -(log((t* - 1) / (T' - 1)) - mean)^2 / (2 sd^2), and the admissible
+    range is the whole frames within 4 spreads, clipped to 2 ... T: all from the lengths
+    alone, an independent route."""
+    prior, t = ip.prior, ip.length
+    lengths = small_toy.train_lengths.to(F64)
+    u = torch.log((t - 1) / (lengths - 1))
+    s = lengths.numel()
+    mean = float(u.mean())
+    sd = max(float(u.std()) * (1 + 1 / s) ** 0.5, 0.5 / float(lengths.mean()))
+    assert sd > 0.5 / float(lengths.mean())  # the sample's spread, not the floor
+    # a mean and a spread of S logs: a few roundings relative (measured 0)
+    eps = tol(F64, size=s)
+    for n_obs in (10, 25):
+        centre = 1 + (n_obs - 1) * np.exp(mean)
+        assert abs(prior.phase_centre(n_obs) - centre) <= eps * centre
+        cand = torch.arange(2, t + 1, dtype=F64)
+        want = -0.5 * ((torch.log((cand - 1) / (n_obs - 1)) - mean) / sd) ** 2
+        got = prior.phase_log_prior(n_obs, cand)
+        # log and square of values up to ~(log T)^2 / sd^2: eps relative of the largest
+        torch.testing.assert_close(got, want, rtol=0, atol=eps * float(want.abs().max()))
+        lo_x = 1 + (n_obs - 1) * np.exp(mean - 4 * sd)
+        hi_x = 1 + (n_obs - 1) * np.exp(mean + 4 * sd)
+        # the bounds are not within rounding of a whole frame, where floor / ceil could flip
+        assert min(abs(x - round(x)) for x in (lo_x, hi_x)) > 1e-6
+        lo, hi = max(2, int(np.floor(lo_x))), min(t, int(np.ceil(hi_x)))
+        assert prior.admissible_range(n_obs) == (min(lo, t), max(min(lo, t), hi))
+        assert lo <= centre <= hi and (lo, hi) != (2, t)  # the prior narrows the range
