@@ -849,7 +849,7 @@ def test_the_phase_prior_is_the_demonstrations_log_rate_as_documented(ip, small_
     assert sd > 0.5 / float(lengths.mean())  # the sample's spread, not the floor
     # a mean and a spread of S logs: a few roundings relative (measured 0)
     eps = tol(F64, size=s)
-    for n_obs in (10, 25):
+    for n_obs in (3, 10, 25):
         centre = 1 + (n_obs - 1) * np.exp(mean)
         assert abs(prior.phase_centre(n_obs) - centre) <= eps * centre
         cand = torch.arange(2, t + 1, dtype=F64)
@@ -863,4 +863,5 @@ def test_the_phase_prior_is_the_demonstrations_log_rate_as_documented(ip, small_
         assert min(abs(x - round(x)) for x in (lo_x, hi_x)) > 1e-6
         lo, hi = max(2, int(np.floor(lo_x))), min(t, int(np.ceil(hi_x)))
         assert prior.admissible_range(n_obs) == (min(lo, t), max(min(lo, t), hi))
-        assert lo <= centre <= hi and (lo, hi) != (2, t)  # the prior narrows the range
+        assert lo <= centre <= hi
+        assert n_obs < 10 or (lo, hi) != (2, t)  # the prior narrows the range
