@@ -865,3 +865,23 @@ def test_the_phase_prior_is_the_demonstrations_log_rate_as_documented(ip, small_
         assert prior.admissible_range(n_obs) == (min(lo, t), max(min(lo, t), hi))
         assert lo <= centre <= hi
         assert n_obs < 10 or (lo, hi) != (2, t)  # the prior narrows the range
+
+
+def test_the_phase_search_never_leaves_the_admissible_range(ip, small_toy):
+    """Movements twice as fast as the demonstrations (every 2nd frame) and three times as
+    slow (20 frames stretched to 60): open-end DTW places them beyond the phase prior's
+    admissible range (above its top, below its bottom), and the search's t* stays inside
+    it, at the bound nearest to what the frames say."""
+    fast = small_toy.test[:, :60:2, :2]
+    seg = small_toy.test[:, :20, :2].transpose(1, 2)
+    slow = torch.nn.functional.interpolate(seg, size=60, mode="linear", align_corners=True)
+    for obs, beyond in ((fast, "above"), (slow.transpose(1, 2).contiguous(), "below")):
+        lo, hi = ip.prior.admissible_range(obs.shape[1])
+        dtw = ip.prior.dtw(ip.standardise_observed(obs)[0]).t_star
+        t = ip.predict(obs).t_star
+        if beyond == "above":
+            assert bool((dtw > hi).any())  # DTW would leave the range: the test can fail
+            assert torch.equal(t, torch.full_like(t, hi))
+        else:
+            assert bool((dtw < lo).any())
+            assert torch.equal(t, torch.full_like(t, lo))
