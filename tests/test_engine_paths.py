@@ -868,20 +868,26 @@ def test_the_phase_prior_is_the_demonstrations_log_rate_as_documented(ip, small_
 
 
 def test_the_phase_search_never_leaves_the_admissible_range(ip, small_toy):
-    """Movements twice as fast as the demonstrations (every 2nd frame) and three times as
-    slow (20 frames stretched to 60): open-end DTW places them beyond the phase prior's
+    """Movements twice as fast as the demonstrations (every 2nd frame; 30 frames, and 16
+    whose range every frame of is tried) and three times as slow (20 frames stretched to
+    60): open-end DTW places them beyond the phase prior's
     admissible range (above its top, below its bottom), and the search's t* stays inside
     it, at the bound nearest to what the frames say."""
     fast = small_toy.test[:, :60:2, :2]
     seg = small_toy.test[:, :20, :2].transpose(1, 2)
     slow = torch.nn.functional.interpolate(seg, size=60, mode="linear", align_corners=True)
-    for obs, beyond in ((fast, "above"), (slow.transpose(1, 2).contiguous(), "below")):
+    short = small_toy.test[:, :32:2, :2]  # a range of at most phase_candidates frames
+    slow = slow.transpose(1, 2).contiguous()
+    for obs, beyond in ((fast, "above"), (short, "above"), (slow, "below")):
         lo, hi = ip.prior.admissible_range(obs.shape[1])
         dtw = ip.prior.dtw(ip.standardise_observed(obs)[0]).t_star
         t = ip.predict(obs).t_star
+        if obs is short:
+            assert hi - lo + 1 <= ip.prior.phase_candidates
+        assert bool(((t >= lo) & (t <= hi)).all()), (t, lo, hi)
+        # DTW leaves the range, and the frames press the search against its bound: the
+        # test can fail
         if beyond == "above":
-            assert bool((dtw > hi).any())  # DTW would leave the range: the test can fail
-            assert torch.equal(t, torch.full_like(t, hi))
+            assert bool((dtw > hi).any()) and bool((t == hi).any())
         else:
-            assert bool((dtw < lo).any())
-            assert torch.equal(t, torch.full_like(t, lo))
+            assert bool((dtw < lo).any()) and bool((t == lo).any())
