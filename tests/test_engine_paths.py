@@ -891,3 +891,25 @@ def test_the_phase_search_never_leaves_the_admissible_range(ip, small_toy):
             assert bool((dtw > hi).any()) and bool((t == hi).any())
         else:
             assert bool((dtw < lo).any()) and bool((t == lo).any())
+
+
+def test_the_phase_search_finds_the_most_probable_t_star_of_the_whole_range(ip, small_toy):
+    """predict's t* is the frame of largest log posterior (log evidence plus the phase
+    prior) among every whole frame of the admissible range, each scored on its own by
+    engine.log_evidence_at: the coarse-to-fine search misses none of these toy movements
+    (range of 71 frames and more: the grid and its refinement, not every frame)."""
+    prior = ip.prior
+    for n_obs in (25, 60, 90):
+        obs = small_toy.test[:, :n_obs, :2]
+        z, _ = ip.standardise_observed(obs)
+        lo, hi = prior.admissible_range(n_obs)
+        assert n_obs < 60 or hi - lo + 1 > 2 * prior.phase_candidates
+        pred = ip.predict(obs)
+        cand = torch.arange(lo, hi + 1)
+        for i in range(z.shape[0]):
+            lp = engine.log_evidence_at(prior, z[i : i + 1].expand(len(cand), -1, -1), cand)
+            lp = lp + prior.phase_log_prior(n_obs, cand.to(F64))
+            got = lp[int(pred.t_star[i]) - lo]
+            # the search's route and this one: the same sums, rounded apart (measured 0)
+            slack = _pred_tol(pred, n_obs) * float(lp.abs().max())
+            assert float(lp.max() - got) <= slack, (n_obs, i, int(pred.t_star[i]))
