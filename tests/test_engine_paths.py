@@ -913,3 +913,16 @@ def test_the_phase_search_finds_the_most_probable_t_star_of_the_whole_range(ip, 
             # the search's route and this one: the same sums, rounded apart (measured 0)
             slack = _pred_tol(pred, n_obs) * float(lp.abs().max())
             assert float(lp.max() - got) <= slack, (n_obs, i, int(pred.t_star[i]))
+
+
+def test_one_environment_parameter_may_be_given_as_a_number(eaip, eaip2, small_toy):
+    """With k = 1, env as a Python float or a 0-d tensor is env as a (1,) tensor: the same
+    prediction, bit for bit; a number where k = 2 is refused by its shape."""
+    obs, _ = small_toy.observe(25)
+    e = float(small_toy.test_env[0, 0])
+    want = eaip.predict(obs[0], env=torch.tensor([e], dtype=F64))
+    for number in (e, torch.tensor(e, dtype=F64)):
+        got = eaip.predict(obs[0], env=number)
+        assert torch.equal(got.mean, want.mean) and torch.equal(got.std, want.std)
+    with pytest.raises(ValueError, match=r"env must have shape \(2,\) or \(1, 2\), got \(\)"):
+        eaip2.predict(obs[0], env=e)
