@@ -409,10 +409,20 @@ class _TrainableLinear(ep.EnvironmentLikelihood):
         return theta @ self.w.T
 
 
+class _KeyedTrainableLinear(_TrainableLinear):
+    """_TrainableLinear that declares h reads nothing but its parameters and buffers, so
+    its rows may be kept (while it is not being trained)."""
+
+    def cache_key(self):
+        return super().cache_key()  # its tensors' identity and version
+
+
 def test_kept_tables_follow_the_likelihood_and_keep_its_gradients(small_toy):
     """The e* rows at the prior mean are kept per state of the likelihood: swapping it or
     editing it in place is seen at once, and a likelihood being trained gets gradients even
-    after a no_grad prediction kept rows without them."""
+    after a no_grad prediction kept rows without them: one that no key describes (formed on
+    every call) and one keyed by its tensors (kept under no_grad, formed with autograd while
+    a parameter requires a gradient)."""
     m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
     obs, _ = small_toy.observe(25)
     env = small_toy.test_env * 1.3
@@ -431,7 +441,12 @@ def test_kept_tables_follow_the_likelihood_and_keep_its_gradients(small_toy):
     a, b = m.predict(obs, env=env), fresh_prediction(m)
     _same(a, b)
 
-    t = ep.EnvironmentAdaptiveIP([0, 1], env_likelihood=_TrainableLinear())
+    for lik in (_TrainableLinear, _KeyedTrainableLinear):  # formed on every call, or keyed
+        _check_a_trained_likelihood_s_gradient(lik(), small_toy, obs, env)
+
+
+def _check_a_trained_likelihood_s_gradient(lik, small_toy, obs, env):
+    t = ep.EnvironmentAdaptiveIP([0, 1], env_likelihood=lik)
     t.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
     with torch.no_grad():
         t.predict(obs, env=env)  # a validation pass keeps nothing that needs a gradient
