@@ -690,15 +690,22 @@ def test_a_refined_t_star_keeps_the_dtw_s_cost_and_its_own_phase(ip, small_toy):
 
 
 @pytest.mark.parametrize("refine", [0.25, 0.0])
-def test_a_search_in_chunks_joins_to_the_search_in_one(ip, eaip, small_toy, monkeypatch, refine):
+def test_a_search_in_chunks_joins_to_the_search_in_one(
+    ip, eaip, eaip2, small_toy, monkeypatch, refine
+):
     """A batch searched a few items at a time (chunks of 2 of B = 4, and of B = 5 with the last
-    one alone), kept or per call, IP and EaIP: the same t*, mean and band as one search of
-    the batch."""
+    one alone), kept or per call, IP and EaIP, and an EaIP whose likelihood no key describes
+    (every term formed now, the frames' Lambda joined across chunks): the same t*, mean and
+    band as one search of the batch."""
     obs5 = _frames(small_toy, 25, 5, seed=3)
     env5 = small_toy.test_env.repeat(2, 1)[:5]
-    for model, b, strategy in itertools.product((ip, eaip), (4, 5), (KeptTables(), PerCall())):
-        e = env5[:b] if model is eaip else None
-        prior = model.prior.replace(phase_refine=refine, strategy=strategy)
+    unkeyed = eaip2.prior.replace(env_likelihood=_Bent(eaip2.env_likelihood))
+    assert engine.env_state(unkeyed) is None  # formed on every call
+    envs = {id(eaip.prior): env5, id(unkeyed): _env2(small_toy).repeat(2, 1)[:5]}
+    priors = (ip.prior, eaip.prior, unkeyed)
+    for base, b, strategy in itertools.product(priors, (4, 5), (KeptTables(), PerCall())):
+        e = envs[id(base)][:b] if base.uses_env else None
+        prior = base.replace(phase_refine=refine, strategy=strategy)
         whole = _prediction(prior, obs5[:b], e)
         with monkeypatch.context() as mp:
             mp.setattr(engine, "batch_chunk", lambda *a: 2)
@@ -926,3 +933,26 @@ def test_one_environment_parameter_may_be_given_as_a_number(eaip, eaip2, small_t
         assert torch.equal(got.mean, want.mean) and torch.equal(got.std, want.std)
     with pytest.raises(ValueError, match=r"env must have shape \(2,\) or \(1, 2\), got \(\)"):
         eaip2.predict(obs[0], env=e)
+
+
+def test_a_likelihood_no_key_describes_is_never_answered_from_a_kept_table(eaip2, small_toy):
+    """A likelihood that reads a plain attribute (bend) and declares no cache_key: after a
+    prediction (its band read), bend changes, and the next prediction's mean and band are
+    those of the changed likelihood, formed per call; nothing of it was kept."""
+    obs, _ = small_toy.observe(25)
+    env = _env2(small_toy)
+    lik = _Bent(eaip2.env_likelihood)
+    lik.bias += 1.0  # u = 1 at the prior mean, where the slope 1 + 2 bend u reads bend
+    kept = eaip2.prior.replace(env_likelihood=lik, strategy=KeptTables())
+    before = [_prediction(kept, o, e) for o, e in ((obs, env), (obs[:1], env[:1]))]
+    _ = [p.std for p in before]
+    lik.bend = 0.9  # what no key sees
+    for (o, e), old in zip(((obs, env), (obs[:1], env[:1])), before, strict=True):
+        got = _prediction(kept, o, e)
+        want = _prediction(kept.replace(strategy=PerCall()), o, e)
+        # the test can fail: bend moves the band (measured: by up to 0.34 of it)
+        assert float(((want.std - old.std) / want.std).abs().max()) > 1e-3
+        rel = _pred_tol(want, 25)
+        torch.testing.assert_close(got.std, want.std, rtol=rel, atol=0)
+        torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=rel * 1e3)
+    assert not any(None in key for key in kept.strategy.tables)
