@@ -607,13 +607,19 @@ def test_a_noise_override_that_needs_gradients_gets_them_through_kept_tables(eai
 def test_replace_keeps_the_state_immutable_and_rebuilds_what_a_change_reaches(ip, small_toy):
     """FittedPrior.replace: the copy is immutable; a hyperparameter change shares the tables
     (never written); a change the tables depend on (observed DoFs) rebuilds them as
-    build_prior does; a new phase_features gets its own reference features (the DTW of a
-    prior built with it); a prior built with no strategy replaced keeps the per-call one."""
+    build_prior does, and keeps the earlier changes; a new phase_features gets its own
+    reference features (the DTW of a prior built with it); a prior built with no strategy
+    replaced keeps the per-call one."""
     prior = ip.prior
     light = prior.replace(noise_var=2e-3)
     with pytest.raises(AttributeError, match="immutable"):
         light.noise_var = 1.0
     assert light.noise_var == 2e-3 and light.position_factor is prior.position_factor
+    # the change is the copy's own argument: a rebuild from it, or a later replace that
+    # rebuilds the tables, keeps it
+    assert light.build_arguments()["noise_var"] == 2e-3
+    assert light.replace(observed_dofs=(0,)).noise_var == 2e-3
+    assert light.replace(phase_refine=0.1).replace(strategy=PerCall()).noise_var == 2e-3
     heavy = prior.replace(observed_dofs=(0,))
     fresh = engine.build_prior(**{**prior.build_arguments(), "observed_dofs": (0,)})
     assert (
