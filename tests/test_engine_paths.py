@@ -10,7 +10,7 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from conftest import condition_number, module_scope, tol
+from conftest import condition_number, fd_tol, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch import engine
@@ -962,3 +962,27 @@ def test_a_likelihood_no_key_describes_is_never_answered_from_a_kept_table(eaip2
         torch.testing.assert_close(got.std, want.std, rtol=rel, atol=0)
         torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=rel * 1e3)
     assert not any(None in key for key in kept.strategy.tables)
+
+
+def test_a_noise_variance_that_requires_a_gradient_gets_one_through_a_kept_model(ip, small_toy):
+    """noise_var as a tensor being learned (requires_grad), on a model whose strategy keeps
+    tables: predict forms every term with autograd, so d mean / d noise_var is its central
+    difference, not the 0 or the error of rows read from a table."""
+    obs, _ = small_toy.observe(25)
+    v0 = float(ip.prior.noise_var)
+    nv = torch.tensor(v0, dtype=F64, requires_grad=True)
+    prior = ip.prior.replace(noise_var=nv, strategy=KeptTables())
+    loss = _prediction(prior, obs).mean.square().mean()
+    (grad,) = torch.autograd.grad(loss, nv)
+    h = 1e-3 * v0
+    with torch.no_grad():
+        vals = [
+            _prediction(ip.prior.replace(noise_var=v0 + s, strategy=PerCall()), obs)
+            .mean.square()
+            .mean()
+            for s in (h, -h, 2 * h, -2 * h)
+        ]
+    fd, fd2 = float((vals[0] - vals[1]) / (2 * h)), float((vals[2] - vals[3]) / (4 * h))
+    assert abs(fd) > 0  # the noise moves the mean: the test can fail
+    rel = fd_tol(h, float(loss.detach()), fd, trunc=abs(fd2 - fd) / 3)
+    assert float(grad) == pytest.approx(fd, rel=rel)
