@@ -986,3 +986,13 @@ def test_a_noise_variance_that_requires_a_gradient_gets_one_through_a_kept_model
     assert abs(fd) > 0  # the noise moves the mean: the test can fail
     rel = fd_tol(h, float(loss.detach()), fd, trunc=abs(fd2 - fd) / 3)
     assert float(grad) == pytest.approx(fd, rel=rel)
+
+
+def test_the_largest_frame_correlation_is_a_finite_prediction(ip, small_toy):
+    """frame_correlation takes kappa in [1, 1e6], both ends included: at kappa = 1e6 the
+    frames' AR(1) correlation is ar1_rho(1e6) (just below 1) and the prediction is finite."""
+    prior = ip.prior.replace(frame_correlation=1e6)
+    assert prior.frame_rho == ep.evidence.ar1_rho(1e6) and 0.999 < prior.frame_rho < 1
+    obs, _ = small_toy.observe(25)
+    pred = _prediction(prior, obs)
+    assert bool(pred.mean.isfinite().all()) and bool(pred.std.isfinite().all())
