@@ -996,3 +996,25 @@ def test_the_largest_frame_correlation_is_a_finite_prediction(ip, small_toy):
     obs, _ = small_toy.observe(25)
     pred = _prediction(prior, obs)
     assert bool(pred.mean.isfinite().all()) and bool(pred.std.isfinite().all())
+
+
+def test_an_eaip_s_phase_search_finds_its_most_probable_t_star(eaip, small_toy):
+    """As for the IP: the EaIP's t* is the frame of largest log posterior of the frames and
+    e* together (engine.log_evidence_at with env, plus the phase prior) over every whole
+    frame of its admissible range."""
+    prior = eaip.prior
+    n_obs = 60
+    obs = small_toy.test[:, :n_obs, :2]
+    env = small_toy.test_env
+    z, _ = eaip.standardise_observed(obs)
+    lo, hi = prior.admissible_range(n_obs)
+    pred = eaip.predict(obs, env=env)
+    cand = torch.arange(lo, hi + 1)
+    for i in range(z.shape[0]):
+        zi = z[i : i + 1].expand(len(cand), -1, -1)
+        lp = engine.log_evidence_at(prior, zi, cand, env[i : i + 1].expand(len(cand), -1))
+        lp = lp + prior.phase_log_prior(n_obs, cand.to(F64))
+        got = lp[int(pred.t_star[i]) - lo]
+        # the search's route and this one: the same sums, rounded apart (measured 0)
+        slack = _pred_tol(pred, n_obs) * float(lp.abs().max())
+        assert float(lp.max() - got) <= slack, (i, int(pred.t_star[i]))
