@@ -74,9 +74,11 @@ def test_vias_added_and_removed_between_frames(arm):
 @pytest.mark.parametrize("kappa", [None, 5.0])
 def test_robot_state_is_the_executed_prefix(arm, kappa):
     """The measured state sets the robot's start at frame 0 and is position evidence at each
-    later frame's placement: the same as conditioning a stream without it, started there.
-    Also with the frames' residual AR(1) (``kappa``), whose whitening pairs each frame with the
-    previous one: the robot's rows are apart from it."""
+    later frame's placement: the same as conditioning a stream without it, started there,
+    up to the last frame's placement (from there on the robot's future continues from its
+    last measured joints, whatever from_present says: test_present.py). Also with the
+    frames' residual AR(1) (``kappa``), whose whitening pairs each frame with the previous
+    one: the robot's rows are apart from it."""
     m, test, env = arm
     m = copy.deepcopy(m)
     m.from_present = False  # the evidence alone: the continuation is tested in test_present.py
@@ -102,7 +104,12 @@ def test_robot_state_is_the_executed_prefix(arm, kappa):
     manual = ref.predict()
     for s_, v in zip(steps, vals, strict=True):
         manual = manual.condition(s_, v, noise_var=m.noise_var)
-    _close(sp.predict(), manual)
+    got, last = sp.predict(), placed[-1]
+    assert last > 30  # the evidence is compared over most of what was observed
+    n = last * manual.mean.shape[-1]
+    rel = tol(torch.float64, size=n, cond=float(manual.precision_condition.max()))
+    for a, b in ((got.mean, manual.mean), (got.std, manual.std)):
+        torch.testing.assert_close(a[:last], b[:last], rtol=0, atol=rel * float(b.abs().max()))
     # and the prediction starts where the robot was (to the start state's few operations)
     atol = tol(torch.float64, size=4) * float(test[0, 3:].abs().max())
     torch.testing.assert_close(sp.predict().mean[0, 3:], test[0, 3:], rtol=0, atol=atol)
