@@ -106,6 +106,9 @@ SUBSETS = {
     ],
 }
 
+# mutmut's CPU limit per mutant, in multiples of its tests' estimated time (halved: see _config)
+TIMEOUT_MULTIPLIER = 5.0
+
 # tests left out of a module's subset because they take many seconds each (mutmut runs the
 # subset once per mutant); what only they reach shows up as "untested" or "live"
 SLOW = {
@@ -142,6 +145,10 @@ def _config(module: str, tests: list[str]) -> str:
         f'only_mutate = ["eaip_torch/{module}.py"]\n'
         f"pytest_add_cli_args_test_selection = [{args}]\n"
         f"pytest_add_cli_args = [{extra}]\n"
+        # a mutant that runs 10x its subset's estimated time (mutmut doubles the multiplier)
+        # is a timeout: mutmut's default, 30x, spends a quarter of an hour of a core on each
+        # mutant that loops forever (the phase search's refinement has several)
+        f"timeout_multiplier = {TIMEOUT_MULTIPLIER}\n"
     )
 
 
