@@ -250,6 +250,37 @@ def test_only_stale_temporaries_of_the_same_target_are_removed(tmp_path):
     assert not stale_dir.exists() and fresh_dir.exists()
 
 
+def test_a_running_writer_and_a_folder_still_being_written_keep_their_temporaries(tmp_path):
+    """A temporary two minutes old whose writer is another process that still runs is kept
+    (a child of the test's, and pid 1), and the probe leaves that process running (it sends
+    no signal); a folder temporary whose
+    own entry is two minutes old but holds a file written just now is kept (its age is its
+    newest entry's); a dead writer's is removed, and remove_stale_temporaries returns it."""
+    target = tmp_path / "out.csv"
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        alive = tmp_path / f".out.csv.{child.pid}-{1:012x}.tmp"
+        alive.write_bytes(b"x")
+        _age(alive, 120)
+        folder = tmp_path / f".out.csv.{_dead_pid()}-{2:012x}.tmp"
+        folder.mkdir()
+        (folder / "demo_000.csv").write_text("t,x\n")  # written now
+        _age(folder, 120)
+        dead = tmp_path / f".out.csv.{_dead_pid()}-{3:012x}.tmp"
+        dead.write_bytes(b"x")
+        _age(dead, 120)
+        # pid 1 always runs (a user may not signal it: a probe that cannot tell says running)
+        init = tmp_path / f".out.csv.1-{4:012x}.tmp"
+        init.write_bytes(b"x")
+        _age(init, 120)
+        assert atomic.remove_stale_temporaries(target) == [dead]
+        assert alive.exists() and folder.exists() and init.exists() and not dead.exists()
+        assert child.poll() is None  # still running: the probe did not signal it
+    finally:
+        child.kill()
+        child.wait()
+
+
 def test_loading_a_folder_says_it_is_a_folder(tmp_path):
     import eaip_torch as ep
 
