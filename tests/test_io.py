@@ -275,7 +275,10 @@ def test_a_running_writer_and_a_folder_still_being_written_keep_their_temporarie
         _age(init, 120)
         assert atomic.remove_stale_temporaries(target) == [dead]
         assert alive.exists() and folder.exists() and init.exists() and not dead.exists()
-        assert child.poll() is None  # still running: the probe did not signal it
+        # still running half a second later: the probe did not signal it (a signal's death
+        # is not immediate, so poll() alone could not tell)
+        with pytest.raises(subprocess.TimeoutExpired):
+            child.wait(timeout=0.5)
     finally:
         child.kill()
         child.wait()
