@@ -106,7 +106,7 @@ SUBSETS = {
     ],
 }
 
-# mutmut's CPU limit per mutant, in multiples of its tests' estimated time (halved: see _config)
+# mutmut's CPU limit per mutant: (its tests' estimated time + 1 s) x this x 2 (see _config)
 TIMEOUT_MULTIPLIER = 5.0
 
 # tests left out of a module's subset because they take many seconds each (mutmut runs the

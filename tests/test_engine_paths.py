@@ -516,8 +516,10 @@ def test_a_relinearised_band_is_never_read_from_another_e_star_s_prediction(eaip
     got = ep.Prediction.from_prior(kept, o, second, t_star=20)
     want = ep.Prediction.from_prior(per_call, o, second, t_star=20)
     # the kept and per-call maths (measured 0 here)
-    torch.testing.assert_close(got.std, want.std, rtol=_pred_tol(want, 25), atol=0)
-    torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=_pred_tol(want, 25) * 1e3)
+    rel = _pred_tol(want, 25)
+    torch.testing.assert_close(got.std, want.std, rtol=rel, atol=0)
+    scale = float(want.mean.abs().max())
+    torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=rel * scale)
 
 
 def test_a_kept_prediction_s_band_is_kept(ip, eaip, small_toy):
@@ -883,9 +885,9 @@ def test_the_phase_prior_is_the_demonstrations_log_rate_as_documented(ip, small_
 def test_the_phase_search_never_leaves_the_admissible_range(ip, small_toy):
     """Movements twice as fast as the demonstrations (every 2nd frame; 30 frames, and 16
     whose range every frame of is tried) and three times as slow (20 frames stretched to
-    60): open-end DTW places them beyond the phase prior's
-    admissible range (above its top, below its bottom), and the search's t* stays inside
-    it, at the bound nearest to what the frames say."""
+    60): open-end DTW places them beyond the phase prior's admissible range (above its top,
+    below its bottom), and the search's t* stays inside it, at the bound nearest to what
+    the frames say."""
     fast = small_toy.test[:, :60:2, :2]
     seg = small_toy.test[:, :20, :2].transpose(1, 2)
     slow = torch.nn.functional.interpolate(seg, size=60, mode="linear", align_corners=True)
@@ -906,26 +908,33 @@ def test_the_phase_search_never_leaves_the_admissible_range(ip, small_toy):
             assert bool((dtw < lo).any()) and bool((t == lo).any())
 
 
+def _assert_the_most_probable_t_star(model, obs, env=None):
+    """predict's t* for each item of obs (B, T', n) is the frame of largest log posterior
+    (engine.log_evidence_at, with env where given, plus the phase prior) among every whole
+    frame of the admissible range, each scored on its own."""
+    prior, n_obs = model.prior, obs.shape[1]
+    z, _ = model.standardise_observed(obs)
+    lo, hi = prior.admissible_range(n_obs)
+    pred = model.predict(obs, env=env)
+    cand = torch.arange(lo, hi + 1)
+    for i in range(z.shape[0]):
+        e = None if env is None else env[i : i + 1].expand(len(cand), -1)
+        lp = engine.log_evidence_at(prior, z[i : i + 1].expand(len(cand), -1, -1), cand, e)
+        lp = lp + prior.phase_log_prior(n_obs, cand.to(F64))
+        got = lp[int(pred.t_star[i]) - lo]
+        # the search's route and this one: the same sums, rounded apart (measured 0)
+        slack = _pred_tol(pred, n_obs) * float(lp.abs().max())
+        assert float(lp.max() - got) <= slack, (n_obs, i, int(pred.t_star[i]))
+
+
 def test_the_phase_search_finds_the_most_probable_t_star_of_the_whole_range(ip, small_toy):
-    """predict's t* is the frame of largest log posterior (log evidence plus the phase
-    prior) among every whole frame of the admissible range, each scored on its own by
-    engine.log_evidence_at: the coarse-to-fine search misses none of these toy movements
-    (range of 71 frames and more: the grid and its refinement, not every frame)."""
-    prior = ip.prior
+    """predict's t* is the most probable whole frame of the admissible range: the
+    coarse-to-fine search misses none of these toy movements (ranges of 71 frames and more
+    at T' >= 60: the grid and its refinement, not every frame)."""
     for n_obs in (25, 60, 90):
-        obs = small_toy.test[:, :n_obs, :2]
-        z, _ = ip.standardise_observed(obs)
-        lo, hi = prior.admissible_range(n_obs)
-        assert n_obs < 60 or hi - lo + 1 > 2 * prior.phase_candidates
-        pred = ip.predict(obs)
-        cand = torch.arange(lo, hi + 1)
-        for i in range(z.shape[0]):
-            lp = engine.log_evidence_at(prior, z[i : i + 1].expand(len(cand), -1, -1), cand)
-            lp = lp + prior.phase_log_prior(n_obs, cand.to(F64))
-            got = lp[int(pred.t_star[i]) - lo]
-            # the search's route and this one: the same sums, rounded apart (measured 0)
-            slack = _pred_tol(pred, n_obs) * float(lp.abs().max())
-            assert float(lp.max() - got) <= slack, (n_obs, i, int(pred.t_star[i]))
+        lo, hi = ip.prior.admissible_range(n_obs)
+        assert n_obs < 60 or hi - lo + 1 > 2 * ip.prior.phase_candidates
+        _assert_the_most_probable_t_star(ip, small_toy.test[:, :n_obs, :2])
 
 
 def test_one_environment_parameter_may_be_given_as_a_number(eaip, eaip2, small_toy):
@@ -960,7 +969,8 @@ def test_a_likelihood_no_key_describes_is_never_answered_from_a_kept_table(eaip2
         assert float(((want.std - old.std) / want.std).abs().max()) > 1e-3
         rel = _pred_tol(want, 25)
         torch.testing.assert_close(got.std, want.std, rtol=rel, atol=0)
-        torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=rel * 1e3)
+        scale = float(want.mean.abs().max())
+        torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=rel * scale)
     assert not any(None in key for key in kept.strategy.tables)
 
 
@@ -999,22 +1009,6 @@ def test_the_largest_frame_correlation_is_a_finite_prediction(ip, small_toy):
 
 
 def test_an_eaip_s_phase_search_finds_its_most_probable_t_star(eaip, small_toy):
-    """As for the IP: the EaIP's t* is the frame of largest log posterior of the frames and
-    e* together (engine.log_evidence_at with env, plus the phase prior) over every whole
-    frame of its admissible range."""
-    prior = eaip.prior
-    n_obs = 60
-    obs = small_toy.test[:, :n_obs, :2]
-    env = small_toy.test_env
-    z, _ = eaip.standardise_observed(obs)
-    lo, hi = prior.admissible_range(n_obs)
-    pred = eaip.predict(obs, env=env)
-    cand = torch.arange(lo, hi + 1)
-    for i in range(z.shape[0]):
-        zi = z[i : i + 1].expand(len(cand), -1, -1)
-        lp = engine.log_evidence_at(prior, zi, cand, env[i : i + 1].expand(len(cand), -1))
-        lp = lp + prior.phase_log_prior(n_obs, cand.to(F64))
-        got = lp[int(pred.t_star[i]) - lo]
-        # the search's route and this one: the same sums, rounded apart (measured 0)
-        slack = _pred_tol(pred, n_obs) * float(lp.abs().max())
-        assert float(lp.max() - got) <= slack, (i, int(pred.t_star[i]))
+    """As for the IP: the EaIP's t* is the most probable whole frame of its admissible
+    range, the frames and e* scored together (engine.log_evidence_at with env)."""
+    _assert_the_most_probable_t_star(eaip, small_toy.test[:, :60, :2], small_toy.test_env)

@@ -253,9 +253,9 @@ def test_only_stale_temporaries_of_the_same_target_are_removed(tmp_path):
 def test_a_running_writer_and_a_folder_still_being_written_keep_their_temporaries(tmp_path):
     """A temporary two minutes old whose writer is another process that still runs is kept
     (a child of the test's, and pid 1), and the probe leaves that process running (it sends
-    no signal); a folder temporary whose
-    own entry is two minutes old but holds a file written just now is kept (its age is its
-    newest entry's); a dead writer's is removed, and remove_stale_temporaries returns it."""
+    no signal); a folder temporary whose own entry is two minutes old but holds a file
+    written just now is kept (its age is its newest entry's); a dead writer's is removed,
+    and remove_stale_temporaries returns it."""
     target = tmp_path / "out.csv"
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:

@@ -81,7 +81,7 @@ def test_robot_state_is_the_executed_prefix(arm, kappa):
     one: the robot's rows are apart from it."""
     m, test, env = arm
     m = copy.deepcopy(m)
-    m.from_present = False  # the evidence alone: the continuation is tested in test_present.py
+    m.from_present = False  # the observed DoFs' rollout from the start: evidence alone
     if kappa is not None:
         m.frame_correlation = kappa
     rd = [3, 4, 5, 6]
