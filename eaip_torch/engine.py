@@ -677,7 +677,7 @@ class FittedPrior:
             # g_ta g_tb (T N, r (r + 1) / 2), where the strategy keeps them (formed per call
             # they would cost more than the direct route); (B, r, T N) would be formed
             # otherwise
-            pairs, iu = self.strategy.const(("std pairs",), self.std_pairs)
+            pairs, iu = memo_const(self.strategy, ("std pairs",), self.std_pairs)
             p = torch.cholesky_inverse(chol)[:, iu[0], iu[1]]
             var = (p @ pairs.T).clamp_min(0)  # rounding only can take it below 0
         var = var.reshape(-1, self.length, self.n_dofs)
@@ -855,8 +855,56 @@ def build_prior(
 
 # --- the memoised quantities -------------------------------------------------------------
 # Each quantity of (T', t*) is one function here. It asks the prior's strategy (its memo,
-# `eaip_torch.strategy`) for the rows under its key, handing it the function that forms them;
-# where the memo keeps none (PerCall, or a row over its budget) it forms them now.
+# `eaip_torch.strategy`) for the rows under its key (`memo_rows`, `memo_const`, `memo_entry`):
+# the memo answers with what it keeps and names what it lacks, which this module forms and
+# hands back; where the memo keeps none (PerCall, or a row over its budget) it forms them now.
+# The memo never calls the maths.
+
+
+def memo_rows(prior, key: tuple, shapes: list, c, form, views: bool = False):
+    """Rows c (1-D long t* values; with ``views`` a list of ints) of a quantity of (T', t*)
+    kept by the prior's strategy under ``key``: ``form(values)`` gives the rows of t*
+    ``values`` (a tuple of (len(values), *shape) tensors for ``shapes``). The rows the memo
+    keeps are read; those it lacks are formed here, inside its `strategy.keeping` context
+    (its lock: two threads never form the same rows; no autograd), and handed back. Returns
+    a tuple of (len(c), *shape) tensors (with ``views`` a list of tuples of views into the
+    memo's tables), or None where the memo keeps no such table: the caller forms them."""
+    memo = prior.strategy
+    got = memo.row_views(key, shapes, prior, c) if views else memo.rows(key, shapes, prior, c)
+    if isinstance(got, strategies.Missing):
+        with strategies.keeping():
+            miss = got.values()  # under the lock: what no other thread formed meanwhile
+            got = got.fill(miss, form(miss) if miss.numel() else ())
+    return got
+
+
+def memo_const(memo, key: tuple, make):
+    """``make()`` (a tuple of tensors), kept by the strategy ``memo`` under ``key`` where it
+    keeps constants (formed once, inside `strategy.keeping`), else formed now."""
+    hit = memo.const(key)
+    if hit is None:
+        if not memo.keeps_tables:
+            return make()
+        with strategies.keeping():
+            hit = memo.const(key)  # another thread may have made it meanwhile
+            if hit is None:
+                hit = memo.keep_const(key, make())
+    return hit
+
+
+def memo_entry(memo, key: tuple, make):
+    """``make()`` (a tuple of tensors; key[1] the observed length), kept whole by the
+    strategy ``memo`` under ``key`` (formed once, inside `strategy.keeping`); None where the
+    memo keeps nothing: the caller takes its per-call route."""
+    if not memo.keeps_tables:
+        return None
+    hit = memo.entry(key)
+    if hit is None:
+        with strategies.keeping():
+            hit = memo.entry(key)  # another thread may have made it meanwhile
+            if hit is None:
+                hit = memo.keep_entry(key, make())
+    return hit
 
 
 def env_state(prior):
@@ -924,7 +972,7 @@ def kept_placement(prior, n_obs: int, c: torch.Tensor):
         place = prior.placement(n_obs, values)
         return (*place[:6], torch.tensor(place[6], dtype=torch.long))
 
-    got = prior.strategy.rows(("place", n_obs, dt), shapes, prior, c, fill)
+    got = memo_rows(prior, ("place", n_obs, dt), shapes, c, fill)
     if got is None:
         return prior.placement(n_obs, c)
     return (*got[:6], got[6].tolist())
@@ -936,8 +984,8 @@ def grams(prior, n_obs: int, cand: torch.Tensor) -> torch.Tensor:
     r = prior.rank
     dt = _table_dtype(prior)
     c = cand.long().reshape(-1)
-    got = prior.strategy.rows(
-        ("gram", n_obs, dt), [((r, r), dt)], prior, c, lambda v: (prior.position_grams(n_obs, v),)
+    got = memo_rows(
+        prior, ("gram", n_obs, dt), [((r, r), dt)], c, lambda v: (prior.position_grams(n_obs, v),)
     )
     if got is None:
         (got,) = _per_distinct_value(lambda v: (prior.position_grams(n_obs, v),), c)
@@ -961,23 +1009,22 @@ def candidate_chols(prior, n_obs: int, cand, e_lam, token, inverse=False):
     """Cholesky factors (*cand.shape, r, r) of C = I + Lambda [+ e_lam] of T' frames placed
     for each candidate t*, their log determinants and (``inverse``) C^-1 (from the factor,
     never an explicit inverse), memoised per (T', t*, noise, ``token``)."""
-    memo = prior.strategy
     r = prior.rank
     dt = _table_dtype(prior)
     c = cand.long().reshape(-1)
     fill = _chol_fill(prior, n_obs, e_lam)
     key = ("chol", n_obs, prior.noise_key, token, dt)
-    got = memo.rows(key, [((r, r), dt), ((), dt)], prior, c, fill)
+    got = memo_rows(prior, key, [((r, r), dt), ((), dt)], c, fill)
     if got is None:
         got = _per_distinct_value(fill, c)
     chol, logdet = (x.reshape(*cand.shape, *x.shape[1:]) for x in got)
     if not inverse:
         return chol, logdet
     # C^-1 from the factor (never an explicit inverse), kept beside it for the batch search
-    cinv = memo.rows(
+    cinv = memo_rows(
+        prior,
         ("cinv", n_obs, prior.noise_key, token, dt),
         [((r, r), dt)],
-        prior,
         c,
         lambda v: (torch.cholesky_inverse(candidate_chols(prior, n_obs, v, e_lam, token)[0]),),
     )
@@ -1005,7 +1052,7 @@ def candidate_set(prior, n_obs: int, cand: torch.Tensor, e_lam, token):
         rows = prior.candidate_rows(n_obs, cand[0].long())
         return (*rows, *candidate_chols(prior, n_obs, cand, e_lam, token, inverse=True))
 
-    return memo.entry(key, make)
+    return memo_entry(memo, key, make)
 
 
 def _chol_views(prior, n_obs: int, values: list, e_lam, token):
@@ -1014,7 +1061,7 @@ def _chol_views(prior, n_obs: int, values: list, e_lam, token):
     dt = _table_dtype(prior)
     key = ("chol", n_obs, prior.noise_key, token, dt)
     fill = _chol_fill(prior, n_obs, e_lam)
-    return prior.strategy.row_views(key, [((r, r), dt), ((), dt)], prior, values, fill)
+    return memo_rows(prior, key, [((r, r), dt), ((), dt)], values, fill, views=True)
 
 
 def kept_batch_maps(prior, n_obs: int, uniq: torch.Tensor):
@@ -1028,7 +1075,7 @@ def kept_batch_maps(prior, n_obs: int, uniq: torch.Tensor):
         return (prior.batch_maps(n_obs, values, kept_placement(prior, n_obs, values)),)
 
     key = ("maps", n_obs, dt)
-    got = prior.strategy.row_views(key, [((m + n + 2, r + 1 + n), dt)], prior, uniq.tolist(), fill)
+    got = memo_rows(prior, key, [((m + n + 2, r + 1 + n), dt)], uniq.tolist(), fill, views=True)
     return None if got is None else [x[0] for x in got]  # views: no map is copied
 
 
@@ -1039,7 +1086,7 @@ def env_prior(prior):
     state = env_state(prior)
     if state is None:
         return prior.env_prior_rows()
-    return prior.strategy.const(("env_prior", state), prior.env_prior_rows)
+    return memo_const(prior.strategy, ("env_prior", state), prior.env_prior_rows)
 
 
 def _env_whitened(prior):
@@ -1054,10 +1101,10 @@ def _env_whitened(prior):
     token = ("env info", tuple(noise.tolist()), state)
 
     def make():
-        h0, rows = prior.strategy.const(("env_prior", state), prior.env_prior_rows)
+        h0, rows = memo_const(prior.strategy, ("env_prior", state), prior.env_prior_rows)
         return ev.shared_rows(rows, noise), h0
 
-    shared, h0 = prior.strategy.const(token, make)
+    shared, h0 = memo_const(prior.strategy, token, make)
     return shared, token, h0
 
 
@@ -1110,7 +1157,7 @@ def band(prior, n_obs, token, t_star, chol):
             factors = chol[pick[where]]
         return (prior.std_band(factors, False),)
 
-    got = memo.rows(key, [((t, n), dt)], prior, uniq, fill)
+    got = memo_rows(prior, key, [((t, n), dt)], uniq, fill)
     if got is None:
         return None if chol is None else prior.std_band(chol, False)
     out = got[0]

@@ -139,7 +139,12 @@ def _memo(prior, key: tuple, make) -> tuple:
         torch.is_grad_enabled() and prior.observed_position_table.requires_grad
     ):
         return make()
-    return memo.entry(key, make)
+    hit = memo.entry(key)
+    if hit is None:  # formed once, through the engine's exchange with the memo
+        from .engine import memo_entry
+
+        hit = memo_entry(memo, key, make)
+    return hit
 
 
 def frames_present(prior, frames, idx, n_obs: int, t_star, y0, w=None) -> Present:

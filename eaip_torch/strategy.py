@@ -8,9 +8,14 @@ std band. Only the residual, and with it eta, the posterior mean and the evidenc
 candidate, depends on what was observed.
 
 A strategy is a memo of those quantities and nothing more: the maths that forms them, and the
-search that asks for them, are [`eaip_torch.engine`][eaip_torch.engine]'s. The engine asks the
-memo for a quantity under a key and hands it the function that forms it; the memo answers
-with what it keeps or None, and never calls into the maths on its own.
+search that asks for them, are [`eaip_torch.engine`][eaip_torch.engine]'s, and the memo never
+calls them. The maths asks the memo for a quantity under a key (`rows`, `row_views`, `const`,
+`entry`); the memo answers with what it keeps, with a [`Missing`][eaip_torch.strategy.Missing]
+naming the rows it lacks, or with None where it keeps nothing of that kind. The maths forms
+what is missing and hands it back (`Missing.fill`, `keep_const`, `keep_entry`), inside the
+memo's `keeping` context (its lock, without autograd), so that two threads never form the
+same rows twice. The engine's `memo_rows`, `memo_const` and `memo_entry` are that exchange,
+written once.
 
 * `PerCall` keeps nothing: every quantity is formed on every call;
 * `KeptTables` (the default) keeps them, indexed by t*, so that the slowly varying t* of a
@@ -68,6 +73,107 @@ def _nbytes(entry) -> int:
     return 0
 
 
+def _by_block(c: torch.Tensor, per: int, t1: int) -> list:
+    """The t* values c (1-D long) of a table kept in blocks of ``per`` consecutive t* (of
+    ``t1`` = T + 1 in all), by block: (block, its rows of c (local indices), where they sit
+    in c, or None where c lies in one block)."""
+    if per == t1:
+        return [(0, c, None)]
+    if c.shape[0] < 3:
+        first, last = int(c[0]) // per, int(c[-1]) // per
+    else:
+        lo, hi = torch.aminmax(c)
+        first, last = int(lo) // per, int(hi) // per
+    if first == last:
+        return [(first, c - first * per if first else c, None)]
+    ids = torch.div(c, per, rounding_mode="floor")
+    out = []
+    for b in torch.unique(ids).tolist():
+        where = torch.nonzero(ids == b).squeeze(-1)
+        out.append((b, c[where] - b * per, where))
+    return out
+
+
+def _read(parts: list, entries: dict, n: int, views: bool):
+    """Rows of blocks ``entries`` (block -> its tensors and mask) at ``parts`` (`_by_block`)
+    for n values: gathered into new tensors (n, *shape), or (``views``) a list of n tuples
+    of views into the blocks."""
+    if views:
+        out = [None] * n
+        for b, local, where in parts:
+            tensors = entries[b][:-1]
+            for j, i in enumerate(local.tolist()):
+                out[j if where is None else int(where[j])] = tuple(x[i] for x in tensors)
+        return out
+    if len(parts) == 1:
+        b, local, _ = parts[0]
+        return tuple(x.index_select(0, local) for x in entries[b][:-1])
+    outs = None
+    for b, local, where in parts:
+        got = [x.index_select(0, local) for x in entries[b][:-1]]
+        if outs is None:
+            outs = [x.new_empty((n, *x.shape[1:])) for x in got]
+        for o, x in zip(outs, got, strict=True):
+            o[where] = x
+    return tuple(outs)
+
+
+class Missing:
+    """What a read of kept rows (`KeptTables.rows`, `KeptTables.row_views`) did not all find.
+    Inside `keeping` (the lock, so no other thread fills them meanwhile): `values` names
+    the t* values still missing, the caller forms their rows, and `fill` keeps them and
+    returns what the read would have (the blocks read are those this object holds, kept or
+    not by then: another thread may drop a block to make room, never the rows read from it)."""
+
+    def __init__(self, memo, key, shapes, prior, c, views, row_bytes, per, parts):
+        self._memo, self._key, self._shapes, self._prior = memo, key, shapes, prior
+        self._n, self._views, self._row_bytes, self._per = c.shape[0], views, row_bytes, per
+        self._parts = parts
+        self._entries: dict = {}
+
+    def values(self) -> torch.Tensor:
+        """The t* values (1-D long, sorted, distinct) whose rows no block holds yet."""
+        miss = []
+        per = self._per
+        for b, local, _ in self._parts:
+            entry = self._memo.block(
+                (*self._key, b), per, self._shapes, self._prior, self._row_bytes
+            )
+            self._entries[b] = entry
+            have = entry[-1].index_select(0, local)
+            if not bool(have.all()):
+                miss.append(local[~have] + b * per)
+        if not miss:
+            return self._parts[0][1].new_empty(0)
+        return torch.unique(torch.cat(miss))
+
+    def fill(self, values: torch.Tensor, formed: tuple):
+        """Keep ``formed`` (a tuple of (len(values), *shape) tensors, one per shape of the
+        table) as the rows of ``values`` (those `values` named), and return the rows read."""
+        per = self._per
+        with _LOCK:
+            ids = torch.div(values, per, rounding_mode="floor") if values.numel() else None
+            for b, old in list(self._entries.items()):
+                # the block as kept now (most recently used): forming the rows may have asked
+                # for other tables whose blocks dropped this one; the rows it held then carry
+                # over into the one kept in its place
+                entry = self._memo.block(
+                    (*self._key, b), per, self._shapes, self._prior, self._row_bytes
+                )
+                if entry is not old:
+                    carry = old[-1] & ~entry[-1]
+                    for dst, src in zip(entry, old, strict=True):
+                        dst[carry] = src[carry]
+                    self._entries[b] = entry
+                if ids is not None:
+                    sel = None if len(self._entries) == 1 else torch.nonzero(ids == b).squeeze(-1)
+                    local = (values if sel is None else values[sel]) - b * per
+                    for dst, src in zip(entry[:-1], formed, strict=True):
+                        dst[local] = src if sel is None else src[sel]
+                    entry[-1][local] = True
+        return _read(self._parts, self._entries, self._n, self._views)
+
+
 class PerCall:
     """Keeps nothing: every quantity a prediction asks for is formed on every call."""
 
@@ -83,21 +189,29 @@ class PerCall:
         return type(self)()
 
     # --- the memo: nothing is kept ------------------------------------------------------
-    def rows(self, key: tuple, shapes: list, prior, c: torch.Tensor, fill):
-        """Rows ``c`` of the table ``key``, or None: the caller forms them."""
+    def rows(self, key: tuple, shapes: list, prior, c: torch.Tensor):
+        """Rows ``c`` of the table ``key``: None, the caller forms them."""
         return None
 
-    def row_views(self, key: tuple, shapes: list, prior, values: list, fill):
-        """Views of rows ``values`` of the table ``key``, or None: the caller forms them."""
+    def row_views(self, key: tuple, shapes: list, prior, values: list):
+        """Views of rows ``values`` of the table ``key``: None, the caller forms them."""
         return None
 
-    def const(self, key: tuple, make):
-        """What ``make()`` forms under ``key``: formed now."""
-        return make()
-
-    def entry(self, key: tuple, make):
-        """A kept entry (a tuple of tensors) ``key``, or None: the caller forms it."""
+    def const(self, key: tuple):
+        """The constant kept under ``key``: None, none is kept."""
         return None
+
+    def keep_const(self, key: tuple, value):
+        """``value``, not kept."""
+        return value
+
+    def entry(self, key: tuple):
+        """The entry kept under ``key``: None, none is kept."""
+        return None
+
+    def keep_entry(self, key: tuple, value):
+        """``value``, not kept."""
+        return value
 
 
 class KeptTables(PerCall):
@@ -123,12 +237,12 @@ class KeptTables(PerCall):
         kept = list(self.tables.values()) + list(self.consts.values())
         return sum(_nbytes(v) for v in kept)
 
-    def rows(self, key: tuple, shapes: list, prior, c: torch.Tensor, fill):
+    def rows(self, key: tuple, shapes: list, prior, c: torch.Tensor):
         """Rows ``c`` (1-D long: t* values, 0 ... T) of the kept table ``key`` (observed
-        length at key[1]): a tuple of tensors (len(c), *shape) for ``shapes`` (a row shape
-        and a dtype each). Missing rows are formed by ``fill(values)`` (a tuple of
-        (len(values), *shape) tensors) and kept. None where one row alone does not fit the
-        budget: the caller forms what it needs per call.
+        length at key[1]) for ``shapes`` (a row shape and a dtype each): a tuple of tensors
+        (len(c), *shape) where every row is kept, a `Missing` where some are not (the
+        caller forms them), None where one row alone does not fit the budget (the caller
+        forms what it needs per call).
 
         A table is kept whole where it takes at most max_bytes / 8, else in blocks of
         consecutive t* (about max_bytes / 256 each), allocated on first use: the slowly
@@ -145,71 +259,29 @@ class KeptTables(PerCall):
             entry = self.block((*key, b), per, shapes, prior, row_bytes)
             i = v - b * per
             known = entry[-1]
-            if not (known.numpy()[i] if known.device.type == "cpu" else bool(known[i])):
-                # the block that was filled: another thread may have dropped this one meanwhile
-                # (making room), and its row would then never be filled
-                entry = self.block_rows(key, b, per, shapes, prior, c, fill, row_bytes, False)
-            return tuple(x[i : i + 1].clone() for x in entry[:-1])
-        if per == prior.length + 1:
-            return self.block_rows(key, 0, per, shapes, prior, c, fill, row_bytes)
-        first, last = (int(c[0]) // per, int(c[-1]) // per) if c.shape[0] < 3 else (None, None)
-        if first is None:
-            lo, hi = torch.aminmax(c)
-            first, last = int(lo) // per, int(hi) // per
-        if first == last:
-            return self.block_rows(key, first, per, shapes, prior, c, fill, row_bytes)
-        ids = torch.div(c, per, rounding_mode="floor")
-        blocks = torch.unique(ids).tolist()
-        outs = None
-        for b in blocks:
-            where = torch.nonzero(ids == b).squeeze(-1)
-            got = self.block_rows(key, b, per, shapes, prior, c[where], fill, row_bytes)
-            if outs is None:
-                outs = [x.new_empty((c.shape[0], *x.shape[1:])) for x in got]
-            for o, x in zip(outs, got, strict=True):
-                o[where] = x
-        return tuple(outs)
+            if known.numpy()[i] if known.device.type == "cpu" else bool(known[i]):
+                return tuple(x[i : i + 1].clone() for x in entry[:-1])
+        return self._lookup(key, shapes, prior, c, False, row_bytes, per)
 
-    def row_views(self, key: tuple, shapes: list, prior, values: list, fill):
+    def row_views(self, key: tuple, shapes: list, prior, values: list):
         """As `rows`, but a list (one per value) of tuples of views into the kept
-        blocks, without copying them out: for large rows read once each. None where one row
-        does not fit the budget."""
+        blocks, without copying them out: for large rows read once each."""
         row_bytes, per = self.layout(shapes, prior)
         if row_bytes is None:
             return None
-        out = [None] * len(values)
-        by_block: dict = {}
-        for i, v in enumerate(values):
-            by_block.setdefault(v // per, []).append(i)
-        for b, items in by_block.items():
-            c = torch.tensor([values[i] for i in items], dtype=torch.long)
-            # views into the block that was filled, whether or not it is still kept (another
-            # thread may drop it, or make a new empty one in its place, meanwhile)
-            entry = self.block_rows(key, b, per, shapes, prior, c, fill, row_bytes, False)
-            for i in items:
-                out[i] = tuple(x[values[i] - b * per] for x in entry[:-1])
-        return out
+        c = torch.tensor(values, dtype=torch.long)
+        return self._lookup(key, shapes, prior, c, True, row_bytes, per)
 
-    def block_rows(self, key, b, per, shapes, prior, c, fill, row_bytes, gather=True):
-        """Rows ``c`` (1-D long, t* values within block ``b``) of block ``b`` of table
-        ``key``, the missing ones formed by ``fill`` and kept: gathered (``gather``), else the
-        block itself (the tensors it holds, filled at ``c``, and its mask). `rows` and
-        `row_views` read every block through this method, so a subclass (or a test of
-        another thread's eviction) may wrap it: what they return is the block this call
-        filled, whether or not it is still kept."""
-        entry = self.block((*key, b), per, shapes, prior, row_bytes)
-        local = c - b * per if b else c
-        known = entry[-1]
-        have = known.index_select(0, local)
-        if not bool(have.all()):
-            with keeping():
-                miss = torch.unique(local[~have])
-                for dst, src in zip(entry[:-1], fill(miss + b * per), strict=True):
-                    dst[miss] = src
-                known[miss] = True
-        if not gather:
-            return entry
-        return tuple(x.index_select(0, local) for x in entry[:-1])
+    def _lookup(self, key, shapes, prior, c, views, row_bytes, per):
+        """The rows c read from their blocks where all are kept, else a `Missing`."""
+        parts = _by_block(c, per, prior.length + 1)
+        entries = {}
+        for b, local, _ in parts:
+            entry = self.block((*key, b), per, shapes, prior, row_bytes)
+            if not bool(entry[-1].index_select(0, local).all()):
+                return Missing(self, key, shapes, prior, c, views, row_bytes, per, parts)
+            entries[b] = entry
+        return _read(parts, entries, c.shape[0], views)
 
     def layout(self, shapes: list, prior):
         """(bytes of one row, rows per block) of a table of ``shapes``, or (None, None) where
@@ -236,7 +308,9 @@ class KeptTables(PerCall):
     def block(self, key: tuple, per: int, shapes: list, prior, row_bytes: int):
         """The kept block ``key`` (a table's key and a block index): ``per`` rows of each of
         ``shapes`` and a mask of the rows filled in, made empty on first use, beyond the
-        budget the least recently used blocks dropped first (see `rows`). Thread-safe."""
+        budget the least recently used blocks dropped first (see `rows`). Every read of a
+        block goes through this method, so a subclass (or a test of another thread's
+        eviction) may wrap it. Thread-safe."""
         with _LOCK:
             cache = self.tables
             entry = cache.pop(key, None)
@@ -280,43 +354,42 @@ class KeptTables(PerCall):
                 total -= _nbytes(cache.pop(k))
 
     def fits_const(self, nbytes: int) -> bool:
-        """Whether a constant of ``nbytes`` would be kept (see `const`)."""
+        """Whether a constant of ``nbytes`` would be kept (see `keep_const`)."""
         return nbytes <= self.max_bytes // 8
 
-    def const(self, key: tuple, make):
-        """make() under ``key``: kept where it takes at most max_bytes / 8 (the rule of an
-        entry; the tables and entries, then the oldest constants, make room for it), else
-        returned unkept. A new one drops the constants of the same kind (key[0]) kept for
-        earlier states of the likelihood."""
-        hit = self.consts.get(key)
-        if hit is None:
-            with keeping():
-                hit = self.consts.get(key)  # another thread may have made it meanwhile
-                if hit is None:
-                    hit = make()
-                    for k in [k for k in self.consts if k[0] == key[0]]:
-                        del self.consts[k]
-                    nbytes = _nbytes(hit)
-                    if self.fits_const(nbytes):
-                        self._evict(nbytes)
-                        self.consts[key] = hit
-        return hit
+    def const(self, key: tuple):
+        """The constant kept under ``key``, or None."""
+        return self.consts.get(key)
 
-    def entry(self, key: tuple, make):
-        """The kept entry ``key`` (a tuple of tensors; key[1] the observed length), made by
-        ``make()`` on first use and kept whole, where it takes at most max_bytes / 8 (else
-        returned unkept); the least recently used entries go first to make room."""
+    def keep_const(self, key: tuple, value):
+        """``value``, kept under ``key`` where it takes at most max_bytes / 8 (the rule of an
+        entry; the tables and entries, then the oldest constants, make room for it). It
+        replaces the constants of the same kind (key[0]) kept for earlier states of the
+        likelihood."""
+        with _LOCK:
+            for k in [k for k in self.consts if k[0] == key[0]]:
+                del self.consts[k]
+            nbytes = _nbytes(value)
+            if self.fits_const(nbytes):
+                self._evict(nbytes)
+                self.consts[key] = value
+        return value
+
+    def entry(self, key: tuple):
+        """The entry kept under ``key`` (a tuple of tensors; key[1] the observed length), or
+        None."""
         with _LOCK:
             hit = self.tables.pop(key, None)
             if hit is not None:
                 self.tables[key] = hit  # most recently used last
-        if hit is None:
-            with keeping():
-                hit = self.tables.get(key)  # another thread may have made it meanwhile
-                if hit is None:
-                    hit = make()
-                    nbytes = _nbytes(hit)
-                    if nbytes <= self.max_bytes // 8:
-                        self._make_room(key, nbytes)
-                        self.tables[key] = hit
         return hit
+
+    def keep_entry(self, key: tuple, value):
+        """``value``, kept whole under ``key`` where it takes at most max_bytes / 8; the least
+        recently used entries go first to make room."""
+        with _LOCK:
+            nbytes = _nbytes(value)
+            if nbytes <= self.max_bytes // 8:
+                self._make_room(key, nbytes)
+                self.tables[key] = value
+        return value

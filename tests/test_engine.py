@@ -71,14 +71,62 @@ def test_kept_equals_not_kept(small_toy, cls, space, refine):
 
 
 def test_the_maths_modules_hold_no_cache():
-    """engine.py and evidence.py keep nothing between calls: no dict, no lock, no strategy
-    type test (what to keep is the strategy's business)."""
+    """engine.py and evidence.py keep nothing between calls: no dict, no lock of their own,
+    no strategy type test (what to keep is the strategy's business; the engine forms what the
+    memo lacks inside the memo's own ``keeping`` context)."""
     import inspect
 
     for mod in (engine, evidence):
         src = inspect.getsource(mod)
-        for word in ("KeptTables", "_LOCK", "keeping(", ".tables", ".consts", "known["):
+        for word in ("KeptTables", "_LOCK", ".tables", ".consts", "known["):
             assert word not in src, (mod, word)
+
+
+@pytest.mark.parametrize("kept", [True, False])
+def test_the_memo_never_calls_the_maths(small_toy, kept):
+    """No function of eaip_torch/strategy.py calls into another file of the package (but the
+    argument checks) during a fit, first and repeated single and batched predictions with
+    their bands, a stream and prepare: the maths asks the memo and forms what it lacks, the
+    memo only answers and keeps."""
+    import os
+    import sys
+
+    import eaip_torch.strategy as strategy_module
+
+    pkg = os.path.dirname(ep.__file__)
+    memo_file = strategy_module.__file__
+    allowed = {memo_file, os.path.join(pkg, "_checks.py")}
+    seen, calls_out = [], []
+
+    def probe(frame, event, arg):
+        if event != "call":
+            return
+        callee = frame.f_code.co_filename
+        caller = frame.f_back.f_code.co_filename if frame.f_back is not None else ""
+        if caller == memo_file:
+            seen.append(frame.f_code.co_name)
+            if callee.startswith(pkg) and callee not in allowed:
+                calls_out.append((frame.f_code.co_name, callee))
+
+    obs, _ = small_toy.observe(25)
+    sys.setprofile(probe)
+    try:
+        m = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+        m.keep_tables = kept
+        bands = []
+        for _ in range(2):  # cold, then warm
+            bands.append(m.predict(obs[0], env=small_toy.test_env[0]).std)
+            bands.append(m.predict(obs, env=small_toy.test_env).std)
+        stream = ep.StreamingPredictor(m, env=small_toy.test_env[0])
+        for frame in obs[0]:
+            stream.observe(frame)
+        bands.append(stream.predict().std)
+        m.prepare(25)
+    finally:
+        sys.setprofile(None)
+    assert seen  # the probe saw the memo at work
+    assert calls_out == []
+    assert all(bool(torch.isfinite(b).all()) for b in bands)
 
 
 # --- the fitted state is a value -----------------------------------------------------------

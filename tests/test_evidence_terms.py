@@ -11,7 +11,7 @@ import torch
 from conftest import tol
 
 import eaip_torch as ep
-from eaip_torch import evidence
+from eaip_torch import engine, evidence
 from eaip_torch.strategy import KeptTables, PerCall
 
 
@@ -148,28 +148,24 @@ def test_information_without_lambda_and_with_a_number_for_logdet_broadcasts_and_
     assert torch.equal(per.select(torch.tensor([2, 0])).lam, per.lam[[2, 0]])
 
 
-class _TwoAtATime(PerCall):
-    """A strategy whose batched search takes two items at a time (as a batch too large for
-    one pass is taken)."""
-
-    def chunk(self, prior, observed, cand, token):
-        return 2
-
-
-class _TwoAtATimeKept(KeptTables):
-    def chunk(self, prior, observed, cand, token):
-        return 2
-
-
 @pytest.mark.parametrize("space", ["position", "forcing"])
-def test_a_batch_searched_in_chunks_equals_one_pass(small_toy, space):
+def test_a_batch_searched_in_chunks_equals_one_pass(small_toy, space, monkeypatch):
+    """A batch whose search takes two items at a time (as a batch too large for one pass is
+    taken: engine.batch_chunk) gives the one-pass prediction, per call and with kept tables."""
     m = ep.EnvironmentAdaptiveIP([0, 1], obs_space=space, noise_var=1e-3)
     m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
     obs, _ = small_toy.observe(20)
     env = small_toy.test_env
     m.prediction_strategy = PerCall()
     want = m.predict(obs, env=env)
-    for strat in (_TwoAtATime(), _TwoAtATimeKept()):
+    chunks = []
+
+    def two_at_a_time(*args):
+        chunks.append(2)
+        return 2
+
+    monkeypatch.setattr(engine, "batch_chunk", two_at_a_time)
+    for strat in (PerCall(), KeptTables()):
         m.prediction_strategy = strat
         got = m.predict(obs, env=env)
         assert torch.equal(got.t_star, want.t_star)
@@ -179,6 +175,7 @@ def test_a_batch_searched_in_chunks_equals_one_pass(small_toy, space):
         rel = tol(torch.float64, size=20 * 2, cond=float(want.precision_condition.max()))
         assert float((got.mean - want.mean).abs().max()) <= rel * scale
         assert float((got.std - want.std).abs().max()) <= rel * float(want.std.max())
+    assert chunks  # the search took the chunked route
 
 
 def test_frames_are_the_prior_s_observation_space(small_toy):

@@ -192,15 +192,15 @@ def test_a_latent_rank_from_the_view_rank_on_reads_the_kept_factors_in_place(max
     strat = kept.strategy
     for drop in (False, True):
         if drop:
-            real = strat.block_rows
+            real = strat.block
 
-            def dropping(key, b, *args, real=real, **kw):
-                out = real(key, b, *args, **kw)
+            def dropping(key, *args, real=real):
+                entry = real(key, *args)
                 if key[0] == "chol":
-                    strat.tables.pop((*key, b), None)
-                return out
+                    strat.tables.pop(key, None)  # dropped as soon as it is read
+                return entry
 
-            strat.block_rows = dropping
+            strat.block = dropping
         for i in (0, 1):
             want = _prediction(per_call, obs[i : i + 1], env[i : i + 1])
             for _ in range(2):  # cold, then warm
@@ -251,13 +251,15 @@ def test_prepare_after_an_in_place_edit_of_the_likelihood_gives_the_edited_band(
 
 def test_prepare_under_a_budget_too_small_for_a_band_keeps_none(ip, small_toy):
     """A budget whose eighth is below one band row (T N floats and a mask byte): prepare
-    keeps factors but no band, and the predictions are the per-call ones."""
+    keeps factor tables (C's factors or C^-1, whichever it formed last: the budget holds a
+    few dozen of their rows) but no band, and the predictions are the per-call ones."""
     row = ip.length * ip.n_dofs * 8 + 1
     m = copy.deepcopy(ip)
     m.prediction_strategy = KeptTables(max_bytes=8 * row - 8)
     m.prepare(25)
     tables = m.prior.strategy.tables
-    assert not any(k[0] == "latent std" for k in tables) and any(k[0] == "chol" for k in tables)
+    assert not any(k[0] == "latent std" for k in tables)
+    assert any(k[0] in ("chol", "cinv") for k in tables)
     ref = copy.deepcopy(ip)
     ref.keep_tables = False
     obs, _ = small_toy.observe(25)

@@ -172,8 +172,9 @@ def test_a_constant_is_made_once_per_state_and_replaces_the_earlier_states(small
     m = ep.EnvironmentAdaptiveIP(observed_dofs=[0, 1], noise_var=1e-3)
     m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
     prior, kt = _kept(m.prior)
-    pairs = kt.const(("std pairs",), prior.std_pairs)
-    assert kt.const(("std pairs",), prior.std_pairs) is pairs
+    pairs = engine.memo_const(kt, ("std pairs",), prior.std_pairs)
+    assert engine.memo_const(kt, ("std pairs",), prior.std_pairs) is pairs
+    assert kt.const(("std pairs",)) is pairs
     first = engine.env_prior(prior)
     assert engine.env_prior(prior) is first and len(kt.consts) == 2
     with torch.no_grad():
@@ -208,9 +209,11 @@ def test_the_smallest_budgets_are_accepted_and_fresh_keeps_them(ip):
 
 
 def test_an_entry_is_made_once_kept_within_its_budget_and_read_back():
-    """KeptTables.entry: made by make() on first use and read back (the same tensors, make
-    not called again); an entry of exactly max_bytes // 8 bytes is kept, one of a byte more
-    is returned unkept (made anew on every call); PerCall's entry keeps nothing."""
+    """An entry through the engine's exchange with the memo (engine.memo_entry): made by
+    make() on first use and read back (the same tensors, make not called again); an entry of
+    exactly max_bytes // 8 bytes is kept, one of a byte more is returned unkept (made anew on
+    every call); PerCall keeps nothing and memo_entry does not call make (the caller takes its
+    per-call route)."""
     calls = []
 
     def make(nbytes):
@@ -221,52 +224,56 @@ def test_an_entry_is_made_once_kept_within_its_budget_and_read_back():
         return fill
 
     kt = KeptTables(max_bytes=8 * 100)
-    first = kt.entry(("present", 25, 1), make(100))
-    assert kt.entry(("present", 25, 1), make(100)) is first and calls == [100]
+    assert kt.entry(("present", 25, 1)) is None
+    first = engine.memo_entry(kt, ("present", 25, 1), make(100))
+    assert engine.memo_entry(kt, ("present", 25, 1), make(100)) is first and calls == [100]
+    assert kt.entry(("present", 25, 1)) is first
     assert kt.nbytes == 100 <= kt.max_bytes
-    other = kt.entry(("present", 25, 2), make(101))  # over max_bytes // 8: not kept
+    other = engine.memo_entry(kt, ("present", 25, 2), make(101))  # over max_bytes // 8
     assert other[0].numel() == 101 and ("present", 25, 2) not in kt.tables
-    kt.entry(("present", 25, 2), make(101))
+    engine.memo_entry(kt, ("present", 25, 2), make(101))
     assert calls == [100, 101, 101] and kt.nbytes == 100
-    assert PerCall().entry(("present", 25, 1), make(100)) is None
+    assert engine.memo_entry(PerCall(), ("present", 25, 1), make(100)) is None
+    assert calls == [100, 101, 101]
 
 
 def test_a_block_dropped_by_another_thread_mid_read_still_gives_the_filled_rows(ip):
-    """Another thread making room can drop a block between a read finding it and filling it,
-    or drop it after the fill and make a new empty block in its place. A single row
-    (``rows`` of one t*) and ``row_views`` then read the block that was filled, never an
-    unfilled one (uninitialised memory): both simulated here, deterministically."""
+    """Another thread making room can drop a block between a read finding it unfilled and
+    the fill, or drop it after the fill and make a new empty block in its place. A single row
+    (``rows`` of one t*) and ``row_views``, through the engine's exchange (memo_rows), then
+    read the block that was filled, never an unfilled one (uninitialised memory): both
+    simulated here, deterministically, by a memo whose every block read drops the block it
+    returns (before: the next read makes a new empty one; after: one is made at once)."""
     prior, kt = _kept(ip.prior, max_bytes=512 * _gram_row_bytes(ip.prior))  # 2 rows a block
     want = prior.position_grams(25, torch.tensor([57, 58, 90]))
-    real = kt.block_rows
+    real = kt.block
     r = prior.rank
     dt = prior.observed_position_table.dtype
 
     def fill(v):
         return (prior.position_grams(25, v),)
 
-    def drop_before(key, b, *args, **kw):  # dropped (and made anew) before the fill
-        kt.tables.pop((*key, b), None)
-        return real(key, b, *args, **kw)
+    def drop_before(key, *args):  # the block read is dropped: the next read makes it anew
+        entry = real(key, *args)
+        kt.tables.pop(key, None)
+        return entry
 
-    def drop_after(key, b, per, shapes, p, c, f, row_bytes, gather=True):
-        out = real(key, b, per, shapes, p, c, f, row_bytes, gather)
-        kt.tables.pop((*key, b), None)  # dropped after the fill, and a new empty block made
-        kt.block((*key, b), per, shapes, p, row_bytes)
-        return out
+    def drop_after(key, *args):  # dropped, and a new empty block made in its place
+        entry = real(key, *args)
+        kt.tables.pop(key, None)
+        real(key, *args)
+        return entry
 
     shapes = [((r, r), dt)]
     t = tol(torch.float64, size=25 * 2) * float(want.abs().max())
     for spy in (drop_before, drop_after):
         kt.tables.clear()
-        kt.block_rows = spy
+        kt.block = spy
         try:
-            # a block made empty first, as a read that found it unfilled would see it
-            kt.block(("gram", 25, dt, 28), 2, shapes, prior, _gram_row_bytes(prior))
-            (one,) = kt.rows(("gram", 25, dt), shapes, prior, torch.tensor([57]), fill)
-            views = kt.row_views(("gram", 25, dt), shapes, prior, [58, 90], fill)
+            (one,) = engine.memo_rows(prior, ("gram", 25, dt), shapes, torch.tensor([57]), fill)
+            views = engine.memo_rows(prior, ("gram", 25, dt), shapes, [58, 90], fill, views=True)
         finally:
-            kt.block_rows = real
+            kt.block = real
         torch.testing.assert_close(one[0], want[0], rtol=0, atol=t)
         torch.testing.assert_close(views[0][0], want[1], rtol=0, atol=t)
         torch.testing.assert_close(views[1][0], want[2], rtol=0, atol=t)
@@ -288,7 +295,7 @@ def test_two_threads_asking_for_one_missing_entry_make_it_once(kind):
         return (torch.zeros(4),)
 
     def ask():
-        got.append(getattr(kt, kind)(("present", 25, 1), make))
+        got.append(getattr(engine, f"memo_{kind}")(kt, ("present", 25, 1), make))
 
     threads = [threading.Thread(target=ask) for _ in range(2)]
     for t in threads:
@@ -308,12 +315,14 @@ def test_a_constant_is_kept_only_within_the_budget_and_counted():
         return lambda: (torch.zeros(n, dtype=torch.float64), torch.arange(2))
 
     kt = KeptTables(max_bytes=8 * 800 + 8 * 16)  # max_bytes / 8 = 816 bytes
-    small = kt.const(("small",), make(100))  # 800 + 16 bytes: fits exactly
-    assert kt.const(("small",), make(100)) is small and kt.nbytes == 816
-    big = kt.const(("big",), make(101))  # 808 + 16: one element too many
+    small = engine.memo_const(kt, ("small",), make(100))  # 800 + 16 bytes: fits exactly
+    assert engine.memo_const(kt, ("small",), make(100)) is small and kt.nbytes == 816
+    big = engine.memo_const(kt, ("big",), make(101))  # 808 + 16: one element too many
     assert big[0].shape == (101,) and ("big",) not in kt.consts and kt.nbytes == 816
     pc = PerCall()
-    assert pc.const(("small",), make(1)) is not pc.const(("small",), make(1))
+    assert engine.memo_const(pc, ("small",), make(1)) is not engine.memo_const(
+        pc, ("small",), make(1)
+    )
 
 
 def test_constants_of_many_kinds_together_stay_within_the_budget():
@@ -321,9 +330,9 @@ def test_constants_of_many_kinds_together_stay_within_the_budget():
     the largest size would take 1.5 max_bytes. The oldest constants go (after every table)
     so that what is kept never passes max_bytes, and the newest is kept."""
     kt = KeptTables(max_bytes=8 * 800)  # max_bytes / 8 = 800 bytes = 100 float64
-    kt.entry(("present", 25, 1), lambda: (torch.zeros(50, dtype=torch.float64),))
+    engine.memo_entry(kt, ("present", 25, 1), lambda: (torch.zeros(50, dtype=torch.float64),))
     for kind in range(12):
-        kt.const((f"kind{kind}",), lambda: (torch.zeros(100, dtype=torch.float64),))
+        engine.memo_const(kt, (f"kind{kind}",), lambda: (torch.zeros(100, dtype=torch.float64),))
         assert kt.nbytes <= kt.max_bytes
         assert (f"kind{kind}",) in kt.consts
     assert not kt.tables and len(kt.consts) == 8 and ("kind4",) in kt.consts
