@@ -336,3 +336,45 @@ def test_constants_of_many_kinds_together_stay_within_the_budget():
         assert kt.nbytes <= kt.max_bytes
         assert (f"kind{kind}",) in kt.consts
     assert not kt.tables and len(kt.consts) == 8 and ("kind4",) in kt.consts
+
+
+class _KeptByAnotherThread(KeptTables):
+    """A memo whose first read of an entry or constant misses, and which another thread fills
+    right after that miss (before the asking thread takes the lock): deterministic, so that the
+    exchange's second look under the lock is seen to matter."""
+
+    def __init__(self, made):
+        super().__init__()
+        self.made = made
+        self.first = {"entry": True, "const": True}
+
+    def entry(self, key):
+        if self.first["entry"]:
+            self.first["entry"] = False
+            self.keep_entry(key, self.made)  # the other thread keeps it just after the miss
+            return None
+        return super().entry(key)
+
+    def const(self, key):
+        if self.first["const"]:
+            self.first["const"] = False
+            self.keep_const(key, self.made)
+            return None
+        return super().const(key)
+
+
+@pytest.mark.parametrize("kind", ["const", "entry"])
+def test_an_entry_another_thread_kept_after_a_miss_is_read_not_made_again(kind):
+    """engine.memo_entry / memo_const look again under the memo's lock: what another thread
+    kept between the first miss and the lock is returned, and make() is not called (a second
+    make would form it twice and replace the kept one)."""
+    made = (torch.zeros(4),)
+    kt = _KeptByAnotherThread(made)
+    calls = []
+
+    def make():
+        calls.append(1)
+        return (torch.ones(4),)
+
+    got = getattr(engine, f"memo_{kind}")(kt, ("present", 25, 1), make)
+    assert got is made and calls == []
