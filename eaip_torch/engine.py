@@ -125,6 +125,40 @@ def truncate_factor(factor: torch.Tensor, max_rank: int | None):
     return kept, dropped
 
 
+def prior_moments(theta, z, v0, cov_reg: float, max_rank: int | None = None) -> dict:
+    """The prior's part that depends on which demonstrations are used: mu and F of eq 8
+    (exact, with min(S - 1, d) columns, at most ``max_rank`` (`truncate_factor`), plus the
+    ``cov_reg`` shrinkage: that fraction of each parameter's variance on the diagonal), the
+    reference and the mean start state, from theta (S, d), standardised demos z (S, T, N) and
+    their start velocities v0 (S, N). Keys: ``theta_mean``, ``theta_factor``, ``reference``,
+    ``start_mean``, ``start_vel_mean``, ``n_sample`` (the factor's sample columns) and
+    ``dropped_variance`` (the share of the variance ``max_rank`` left out)."""
+    mu = theta.mean(0)
+    # Sigma = F F^T exactly, with min(S - 1, d) columns (a square factor for S > d)
+    factor, dropped = truncate_factor(sample_factor(theta), max_rank)
+    n_sample = factor.shape[1]
+    if cov_reg > 0:
+        var = (theta - mu).square().mean(0)
+        keep = var > 0
+        diag = torch.diag((cov_reg * var).sqrt())[:, keep]
+        factor = torch.cat([factor, diag], dim=1)
+    return {
+        "theta_mean": mu,
+        "theta_factor": factor,
+        "reference": z.mean(0),
+        "start_mean": z[:, 0].mean(0),
+        "start_vel_mean": v0.mean(0),
+        "n_sample": torch.tensor(n_sample),
+        "dropped_variance": torch.tensor(dropped, dtype=torch.float64),
+    }
+
+
+def moment_arguments(moments: dict) -> dict:
+    """The keyword arguments of `build_prior` that `prior_moments` gives."""
+    keys = ("theta_mean", "theta_factor", "reference", "start_mean", "start_vel_mean")
+    return {**{k: moments[k] for k in keys}, "n_sample": int(moments["n_sample"])}
+
+
 def _set_derived(state: dict) -> None:
     """The sizes and noise-derived values of a prior's ``state`` (its attribute dict), read on
     every prediction: attributes, not properties (see `FittedPrior`)."""

@@ -699,21 +699,52 @@ def correlation_value(spec) -> float:
     return 1.0 if spec == AUTO else float(spec)
 
 
-def select_for_fit(model, fitted, env_part, theta, z, v0, lengths, c0):
-    """What ``model.fit`` chooses, from its fitted part ``fitted`` and environment part
-    ``env_part`` (an `eaip_torch.environment.EnvironmentPart`, None for an
-    IP), the demonstrations' theta (S, d), standardised demos z (S, T, N), start velocities v0
-    (S, N), raw ``lengths`` (S,) and the configured cov_reg ``c0``: (the noise selection or
-    None, the cov_reg to fit with): with cov_reg="auto", the held-out search at each value of
+@dataclass(frozen=True)
+class SelectionSpec:
+    """What a model's settings ask of the selection: the specs of ``noise_var``,
+    ``frame_correlation`` and ``cov_reg`` (a number, or "auto"), whether sigma_e^2 is searched
+    (``search_env``: an EaIP whose likelihood takes the searched noise), and what the fold
+    priors are built with (the factor's ``max_rank``, ``env_iterations``)."""
+
+    noise_var: float | str
+    frame_correlation: float | str = 1.0
+    cov_reg: float | str = 0.0
+    search_env: bool = False
+    max_rank: int | None = None
+    env_iterations: int = 1
+
+    @property
+    def auto_noise(self) -> bool:
+        """Whether sigma^2 is chosen."""
+        return self.noise_var == AUTO
+
+    @property
+    def auto_correlation(self) -> bool:
+        """Whether kappa is chosen: "auto" with noise_var "auto" (a fixed noise_var keeps eq
+        10's independent frames unless kappa is given)."""
+        return self.frame_correlation == AUTO and self.noise_var == AUTO
+
+    @property
+    def any_auto(self) -> bool:
+        """Whether anything is chosen from the data (sigma^2, sigma_e^2 or cov_reg)."""
+        return self.auto_noise or self.search_env or self.cov_reg == AUTO
+
+
+def select_for_fit(spec: SelectionSpec, base: dict, env_part, theta, z, v0, lengths, c0):
+    """What ``fit`` chooses under the settings ``spec``, from ``base`` (the keyword arguments
+    of `eaip_torch.engine.build_prior` of the fitted state: a fold prior replaces its moments
+    and its e* term), the environment part ``env_part`` (an
+    `eaip_torch.environment.EnvironmentPart`, None for an IP), the demonstrations' theta
+    (S, d), standardised demos z (S, T, N), start velocities v0 (S, N), raw ``lengths`` (S,)
+    and the configured cov_reg ``c0``: (the noise selection or None, the cov_reg to fit
+    with): with cov_reg="auto", the held-out search at each value of
     [`COV_REG_GRID`][eaip_torch.noise.COV_REG_GRID], the best kept (the first of equals: the
     smallest shrinkage)."""
-    if model._config["cov_reg"] != AUTO:
-        return _select_at(model, fitted, env_part, theta, z, v0, lengths, c0), c0
+    if spec.cov_reg != AUTO:
+        return _select_at(spec, base, env_part, theta, z, v0, lengths, c0), c0
     tried, phases = [], {}  # the held-out phases, found once (at c = 0) for every c
     for c in COV_REG_GRID:
-        sel = _select_at(
-            model, fitted, env_part, theta, z, v0, lengths, c, score=True, phases=phases
-        )
+        sel = _select_at(spec, base, env_part, theta, z, v0, lengths, c, score=True, phases=phases)
         if not sel.n_folds:  # too few demonstrations to score: no shrinkage
             return dataclasses.replace(sel, cov_reg=0.0), 0.0
         tried.append(sel)
@@ -734,13 +765,13 @@ def select_for_fit(model, fitted, env_part, theta, z, v0, lengths, c0):
 
 
 def _select_at(
-    model, fitted, env_part, theta, z, v0, lengths, cov_reg, score=False, phases=None
+    spec, base, env_part, theta, z, v0, lengths, cov_reg, score=False, phases=None
 ) -> NoiseSelection | None:
-    """`select_noise` for ``model``'s fit where a noise level is "auto" (with ``score``, also
-    the objective at the values it keeps, searched or not), for fold priors with shrinkage
+    """`select_noise` for a fit where a noise level is "auto" (with ``score``, also the
+    objective at the values it keeps, searched or not), for fold priors with shrinkage
     ``cov_reg``; None where nothing is chosen."""
-    auto_noise, search_env = model._auto()
-    auto_corr = model._auto_correlation()
+    auto_noise, search_env = spec.auto_noise, spec.search_env
+    auto_corr = spec.auto_correlation
     if not (auto_noise or search_env or auto_corr or score):
         return None
     # the start of sigma_e^2's search (and sigma^2's before it): the regression's leave-one-out
@@ -749,10 +780,11 @@ def _select_at(
     ez = None if env_part is None else env_part.standardised_env  # (S, k)
 
     def fold_prior(keep):
-        part = dict(fitted)
-        part.update(model._prior_moments(theta[keep], z[keep], v0[keep], cov_reg))
-        fold_env = None if env_part is None else env_part.fold(theta, keep)
-        kw = model._prior_kwargs(part, fold_env)
+        kw = dict(base)
+        moments = engine.prior_moments(theta[keep], z[keep], v0[keep], cov_reg, spec.max_rank)
+        kw.update(engine.moment_arguments(moments))
+        if env_part is not None:  # the fold's e* term: its regression refitted on ``keep``
+            kw.update(env_part.fold(theta, keep).prior_kwargs(spec.env_iterations))
         # unit noise and independent frames: the search whitens the held-out prefixes at
         # each kappa it scores (eaip_torch.noise), from rows formed once
         kw.update(noise_var=1.0, frame_correlation=1.0, strategy=PerCall())
@@ -760,7 +792,7 @@ def _select_at(
             kw["env_noise_override"] = torch.tensor(1.0, dtype=theta.dtype)
         return engine.build_prior(**kw)
 
-    start = model._config["noise_var"]
+    start = spec.noise_var
     return select_noise(
         fold_prior,
         z,
@@ -771,14 +803,15 @@ def _select_at(
         noise_var=FALLBACK_NOISE_VAR if start == AUTO else float(start),
         env_noise_var=env_fixed,
         search_correlation=auto_corr,
-        frame_correlation=correlation_value(model._config.get("frame_correlation", 1.0)),
+        frame_correlation=correlation_value(spec.frame_correlation),
         with_score=score,
         phases=phases,
     )
 
 
-def selection_buffers(model, sel: NoiseSelection) -> dict:
-    """The buffers in which ``model`` keeps the selection ``sel`` (saved by its state_dict)."""
+def selection_buffers(spec: SelectionSpec, sel: NoiseSelection) -> dict:
+    """The buffers in which a model of settings ``spec`` keeps the selection ``sel`` (saved
+    by its state_dict)."""
 
     def curve(name):
         if name not in sel.curves:
@@ -791,17 +824,18 @@ def selection_buffers(model, sel: NoiseSelection) -> dict:
         "env_noise_curve": curve("env_noise_var"),
         "noise_folds": torch.tensor([sel.n_folds, sel.n_scored], dtype=torch.float64),
     }
-    if model._config["noise_var"] == AUTO:  # chosen, or the fallback of too few demos
+    if spec.auto_noise:  # chosen, or the fallback of too few demos
         out["noise_selected"] = torch.tensor(sel.noise_var, dtype=torch.float64)
-    if model._auto_correlation():
+    if spec.auto_correlation:
         out["correlation_selected"] = torch.tensor(sel.frame_correlation, dtype=torch.float64)
         out["correlation_curve"] = curve("frame_correlation")
     return out
 
 
-def selection_of_buffers(model) -> NoiseSelection:
+def selection_of_buffers(model, env_noise: float | None) -> NoiseSelection:
     """The [`NoiseSelection`][eaip_torch.noise.NoiseSelection] that ``model``'s buffers keep
-    (`selection_buffers`), as a loaded model's ``noise_selection``."""
+    (`selection_buffers`), as a loaded model's ``noise_selection``; ``env_noise``: the
+    sigma_e^2 its likelihood holds (None for an IP)."""
     curves = {}
     for name, buf in (
         ("noise_var", model.noise_curve),
@@ -811,12 +845,10 @@ def selection_of_buffers(model) -> NoiseSelection:
     ):
         if buf.numel():
             curves[name] = (buf[0].clone(), buf[1].clone())
-    env_part = model._environment()
-    env = None if env_part is None else env_part.noise_value
     return NoiseSelection(
         noise_var=float(model._prior.noise_var),
         frame_correlation=float(model._prior.frame_correlation),
-        env_noise_var=env,
+        env_noise_var=env_noise,
         chosen=tuple(curves),
         curves=curves,
         n_folds=int(model.noise_folds[0]),
@@ -825,20 +857,20 @@ def selection_of_buffers(model) -> NoiseSelection:
     )
 
 
-def fallback_reason(model, s: int, sel: NoiseSelection) -> str:
-    """Why "auto" kept its fallback values: too few demonstrations to hold one out."""
-    auto_noise, auto_env = model._auto()
+def fallback_reason(spec: SelectionSpec, s: int, sel: NoiseSelection) -> str:
+    """Why "auto" kept its fallback values (settings ``spec``): too few demonstrations to
+    hold one out."""
     kept = []
-    if auto_noise:
+    if spec.auto_noise:
         kept.append(f"noise_var={sel.noise_var:g}")
-    if auto_env and sel.env_noise_var is not None:
+    if spec.search_env and sel.env_noise_var is not None:
         kept.append(
             f"env_noise_var={sel.env_noise_var:.3g} (the regression's leave-one-out "
             "residual, floored)"
         )
-    if model._auto_correlation():
+    if spec.auto_correlation:
         kept.append("frame_correlation=1")
-    if model._config["cov_reg"] == AUTO:
+    if spec.cov_reg == AUTO:
         kept.append("cov_reg=0")
     return (
         f"'auto' needs at least {MIN_DEMOS} demonstrations to hold one out and score the "

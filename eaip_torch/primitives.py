@@ -76,7 +76,7 @@ from ._checks import (
 )
 from .atomic import write_atomic
 from .dmp import DMP, default_savgol_window, derivatives
-from .engine import FittedPrior, build_prior, sample_factor, truncate_factor
+from .engine import FittedPrior, build_prior, prior_moments
 from .environment import (
     EnvironmentLikelihood,
     EnvironmentPart,
@@ -87,6 +87,7 @@ from .gaussian import GaussianPosterior, latent_factor, std_from_variance
 from .noise import (
     AUTO,
     NoiseSelection,
+    SelectionSpec,
     correlation_value,
     fallback_reason,
     select_for_fit,
@@ -1128,7 +1129,7 @@ class InteractionPrimitive(ResizableBuffers):
         fitted = {
             "loc": loc,
             "scale": scale,
-            **self._prior_moments(theta, z, v0, c0),
+            **prior_moments(theta, z, v0, c0, self._config.get("max_rank")),
             "demo_theta": theta,
             "forcing_scale": torch.where(fs > 1e-12, fs, torch.ones_like(fs)),
             "rate": rate,
@@ -1143,9 +1144,11 @@ class InteractionPrimitive(ResizableBuffers):
         if env_part is not None:
             env_part = env_part.refit(theta, env)
         raw = torch.full((s,), float(t)) if lengths is None else lens.to(torch.float64)
-        selection, c = select_for_fit(self, fitted, env_part, theta, z, v0, raw, c0)
+        spec = self._selection_spec(env_part)
+        base = self._prior_kwargs(fitted, env_part)
+        selection, c = select_for_fit(spec, base, env_part, theta, z, v0, raw, c0)
         if c != c0:  # cov_reg="auto" chose a shrinkage: the final prior's factor uses it
-            fitted.update(self._prior_moments(theta, z, v0, c))
+            fitted.update(prior_moments(theta, z, v0, c, spec.max_rank))
         chosen = {}
         if c_spec == AUTO:
             chosen["cov_reg_selected"] = torch.tensor(c, dtype=torch.float64)
@@ -1153,7 +1156,7 @@ class InteractionPrimitive(ResizableBuffers):
             if curve is not None:
                 chosen["cov_reg_curve"] = torch.stack(curve).to(torch.float64)
         if selection is not None:
-            chosen.update(selection_buffers(self, selection))
+            chosen.update(selection_buffers(spec, selection))
             if "env_noise_var" in selection.chosen:
                 lik = env_part.likelihood
                 lik.noise_var = torch.full_like(lik.noise_var, selection.env_noise_var)
@@ -1172,53 +1175,26 @@ class InteractionPrimitive(ResizableBuffers):
                 self._modules["env_likelihood"] = env_part.likelihood
             self._prior = prior  # the swap
             self._stamp = self._buffer_stamp()
-        if selection is not None and selection.n_folds == 0 and self._any_auto():
+        if selection is not None and selection.n_folds == 0 and spec.any_auto:
             # (through EnvironmentAdaptiveIP.fit, one frame more to the caller's)
             level = 2 if type(self).fit is InteractionPrimitive.fit else 3
-            warnings.warn(fallback_reason(self, s, selection), UserWarning, stacklevel=level)
+            warnings.warn(fallback_reason(spec, s, selection), UserWarning, stacklevel=level)
         return self
 
-    def _any_auto(self) -> bool:
-        return any(self._auto()) or self._config["cov_reg"] == AUTO
-
-    def _auto_correlation(self) -> bool:
-        """Whether kappa is chosen by fit: "auto" with noise_var "auto" (a fixed noise_var
-        keeps eq 10's independent frames unless kappa is given)."""
+    def _selection_spec(self, env_part: EnvironmentPart | None) -> SelectionSpec:
+        """What the settings ask of noise selection (`eaip_torch.noise.SelectionSpec`), with
+        the environment part ``env_part`` (None for an IP)."""
         cfg = self._config
-        return cfg.get("frame_correlation") == AUTO and cfg["noise_var"] == AUTO
-
-    def _prior_moments(
-        self, theta: torch.Tensor, z: torch.Tensor, v0: torch.Tensor, cov_reg: float
-    ) -> dict:
-        """The prior's part that depends on which demonstrations are used: mu and F of eq 8
-        (exact, with min(S - 1, d) columns, plus the ``cov_reg`` shrinkage), the reference
-        and the mean start state, from theta (S, d), standardised demos z (S, T, N) and their
-        start velocities v0 (S, N)."""
-        mu = theta.mean(0)
-        # Sigma = F F^T exactly, with min(S - 1, d) columns (a square factor for S > d)
-        factor, dropped = truncate_factor(sample_factor(theta), self._config.get("max_rank"))
-        n_sample = factor.shape[1]
-        if cov_reg > 0:
-            var = (theta - mu).square().mean(0)
-            keep = var > 0
-            diag = torch.diag((cov_reg * var).sqrt())[:, keep]
-            factor = torch.cat([factor, diag], dim=1)
-        return {
-            "theta_mean": mu,
-            "theta_factor": factor,
-            "reference": z.mean(0),
-            "start_mean": z[:, 0].mean(0),
-            "start_vel_mean": v0.mean(0),
-            "n_sample": torch.tensor(n_sample),
-            "dropped_variance": torch.tensor(dropped, dtype=torch.float64),
-        }
+        return SelectionSpec(
+            noise_var=cfg["noise_var"],
+            frame_correlation=cfg.get("frame_correlation", 1.0),
+            cov_reg=cfg["cov_reg"],
+            search_env=env_part is not None and env_part.searches_noise,
+            max_rank=cfg.get("max_rank"),
+            env_iterations=cfg.get("env_iterations", 1),
+        )
 
     # --- noise levels from the data (noise_var / env_noise_var = "auto") --------------------
-    def _auto(self) -> tuple[bool, bool]:
-        """Whether sigma^2 and sigma_e^2 are chosen by fit."""
-        env = self._environment()
-        return self._config["noise_var"] == AUTO, env is not None and env.searches_noise
-
     def _environment(self) -> EnvironmentPart | None:
         """The environment's part of the model as its buffers and likelihood hold it now: None
         for an IP (see `eaip_torch.environment.EnvironmentPart`)."""
@@ -1230,7 +1206,10 @@ class InteractionPrimitive(ResizableBuffers):
         objective's curves ([`NoiseSelection`][eaip_torch.noise.NoiseSelection]); None where both
         are fixed or the model is not fitted. Kept by save/load."""
         if self._noise_selection is None and self.noise_folds.numel() == 2:
-            self._noise_selection = selection_of_buffers(self)
+            env = self._environment()
+            self._noise_selection = selection_of_buffers(
+                self, None if env is None else env.noise_value
+            )
         return self._noise_selection
 
     def summary(self) -> dict:
@@ -1263,10 +1242,11 @@ class InteractionPrimitive(ResizableBuffers):
         out["noise_selection"] = None if sel is None else sel.as_dict()
         if sel is not None:
             # "auto" with too few demonstrations keeps fallback values: say so, and why
-            fell_back = sel.n_folds == 0 and self._any_auto()
+            spec = self._selection_spec(env)
+            fell_back = sel.n_folds == 0 and spec.any_auto
             s = int(self.demo_theta.shape[0])
             out["noise_selection"]["fallback"] = (
-                fallback_reason(self, s, sel) if fell_back else None
+                fallback_reason(spec, s, sel) if fell_back else None
             )
         return out
 

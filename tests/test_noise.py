@@ -186,3 +186,36 @@ def test_noisier_demonstrations_get_a_larger_sigma2():
     ]
     assert chosen[0] < chosen[1] < chosen[2], chosen
     assert chosen[2] >= 1e-1 / 2, chosen
+
+
+@pytest.mark.parametrize("cov_reg", [0.0, "auto"])
+def test_noise_selection_never_calls_back_into_the_model(cov_reg):
+    """The held-out search is a function of the fitted state's arguments and the settings
+    (noise.SelectionSpec): during a fit, nothing in eaip_torch/noise.py calls into
+    eaip_torch/primitives.py (it called the model's own moments and arguments back, once per
+    fold prior)."""
+    import os
+    import sys
+
+    from conftest import make_toy_data
+
+    pkg = os.path.dirname(ep.__file__)
+    here, model_file = noise.__file__, os.path.join(pkg, "primitives.py")
+    back, seen = [], []
+
+    def probe(frame, event, arg):
+        if event == "call" and frame.f_back is not None:
+            if frame.f_back.f_code.co_filename == here:
+                seen.append(frame.f_code.co_name)
+                if frame.f_code.co_filename == model_file:
+                    back.append(frame.f_code.co_name)
+
+    d = make_toy_data(n_train_per_object=2, n_test_per_object=1, length=60, seed=4)
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0], n_basis=6, cov_reg=cov_reg)
+    sys.setprofile(probe)
+    try:
+        m.fit(d.train, d.train_env, lengths=d.train_lengths)
+    finally:
+        sys.setprofile(None)
+    assert seen and m.noise_selection is not None and m.noise_selection.n_folds > 0
+    assert back == []
