@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -219,3 +220,84 @@ def test_noise_selection_never_calls_back_into_the_model(cov_reg):
         sys.setprofile(None)
     assert seen and m.noise_selection is not None and m.noise_selection.n_folds > 0
     assert back == []
+
+
+def test_the_summary_holds_the_selection_whole_and_each_choice_is_its_curves_best(fitted):
+    """summary()["noise_selection"] is the NoiseSelection field by field, JSON-able; each
+    searched quantity's value is the best point of its curve (the last pass holds the others
+    at their choice), and ``objective`` reads the curve there."""
+    _, m = fitted
+    sel = m.noise_selection
+    got = m.summary()["noise_selection"]
+    assert json.loads(json.dumps(got)) == got
+    assert got == {
+        "noise_var": sel.noise_var,
+        "frame_correlation": sel.frame_correlation,
+        "env_noise_var": sel.env_noise_var,
+        "cov_reg": sel.cov_reg,
+        "chosen": list(sel.chosen),
+        "objective": "held-out log p(rest | first fraction, e*) per predicted value",
+        "fractions": list(sel.fractions),
+        "n_folds": sel.n_folds,
+        "n_scored": sel.n_scored,
+        "seconds": sel.seconds,
+        "at_edge": sel.at_edge,
+        "curves": {
+            k: {"values": v.tolist(), "objective": o.tolist()} for k, (v, o) in sel.curves.items()
+        },
+        "fallback": None,  # the data sufficed for the search
+    }
+    assert set(sel.chosen) == set(sel.curves) == {"noise_var", "frame_correlation", "env_noise_var"}
+    chosen = {
+        "noise_var": sel.noise_var,
+        "frame_correlation": sel.frame_correlation,
+        "env_noise_var": sel.env_noise_var,
+    }
+    for name, (values, obj) in sel.curves.items():
+        best = int(obj.argmax())
+        assert float(values[best]) == chosen[name]
+        assert sel.objective(name) == float(obj[best])
+    assert sel.objective() == sel.objective("noise_var")
+
+
+def _on_grid(values: torch.Tensor, grid: torch.Tensor) -> bool:
+    """Whether each point of ``grid`` (log10) is among ``values`` (log10), to the rounding of
+    10 ** x and its log (a few ulps of numbers of order 10)."""
+    return bool(((values[None, :] - grid[:, None]).abs().min(1).values <= 1e-12).all())
+
+
+def test_each_curve_is_its_grid_then_the_finer_one_around_its_best(fitted):
+    """The searched ranges as documented: sigma^2 and kappa on their joint log10 grids
+    (GRID x KAPPA_GRID), then a FINE x FINE grid one coarse step either side of the best
+    pair, so each choice lies on the lattice of an eighth of a coarse step; each curve through
+    the best pair holds its whole coarse grid and the choice. sigma_e^2: its grid (GRID), then
+    FINE values one step either side of its best, all of them kept, sorted and distinct."""
+    _, m = fitted
+    sel = m.noise_selection
+    chosen = {"noise_var": sel.noise_var, "frame_correlation": sel.frame_correlation}
+    ranges = {
+        "noise_var": (noise.NOISE_RANGE, noise.GRID),
+        "frame_correlation": (noise.CORRELATION_RANGE, noise.KAPPA_GRID),
+        "env_noise_var": (noise.ENV_RANGE, noise.GRID),
+    }
+    for name, ((lo, hi), n) in ranges.items():
+        values, obj = sel.curves[name]
+        lv = values.log10()
+        assert values.shape == obj.shape and bool((lv[1:] > lv[:-1]).all())
+        coarse = torch.linspace(lo, hi, n, dtype=torch.float64)
+        assert _on_grid(lv, coarse)
+        step = (hi - lo) / (n - 1)
+        if name in chosen:  # the coarse grid and the choice, nothing else
+            best = math.log10(chosen[name])
+            assert len(values) <= n + 1 and _on_grid(lv, torch.tensor([best]))
+            k = (best - lo) / (step / 8)
+            assert abs(k - round(k)) <= 1e-9
+            continue
+        # sigma_e^2: the coarse grid's best, then the fine grid around it
+        at = torch.tensor([bool((coarse - x).abs().min() <= 1e-12) for x in lv])
+        i = int(obj[at].argmax())
+        a, b = max(lo, float(coarse[i]) - step), min(hi, float(coarse[i]) + step)
+        fine = torch.linspace(a, b, noise.FINE, dtype=torch.float64)
+        assert _on_grid(lv, fine)
+        both = torch.cat([coarse, fine]).sort().values  # distinct: more than rounding apart
+        assert len(values) == 1 + int((both[1:] - both[:-1] > 1e-12).sum())
