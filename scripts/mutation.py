@@ -95,6 +95,16 @@ SUBSETS = {
         "tests/test_strategy_search.py",
         "tests/test_strategy_tables.py",
     ],
+    # noise_var / frame_correlation / cov_reg = "auto": the held-out search at fit
+    "noise": [
+        "tests/test_noise.py",
+        "tests/test_frame_correlation.py",
+        "tests/test_cov_reg_auto.py",
+        "tests/test_model_summary.py",  # the selection's curves and buffers in summary()
+        "tests/test_state_dict_compat.py",  # the selection's buffers saved and loaded
+        "tests/test_fit_edges.py",  # the fallbacks: too few demonstrations, short ones
+        "tests/test_construction_edges.py",
+    ],
     "strategy": [
         "tests/test_engine.py",
         "tests/test_evidence_terms.py",

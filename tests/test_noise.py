@@ -258,6 +258,10 @@ def test_the_summary_holds_the_selection_whole_and_each_choice_is_its_curves_bes
         assert float(values[best]) == chosen[name]
         assert sel.objective(name) == float(obj[best])
     assert sel.objective() == sel.objective("noise_var")
+    # the curves over sigma^2 and over kappa cross at the chosen pair: one objective there
+    # (the same sums, batched apart: rounding of a sum over the scored values)
+    both = sel.objective("noise_var"), sel.objective("frame_correlation")
+    assert both[0] == pytest.approx(both[1], rel=tol(size=sel.n_scored * noise.SCORED_FRAMES))
 
 
 def _on_grid(values: torch.Tensor, grid: torch.Tensor) -> bool:
