@@ -305,3 +305,83 @@ def test_each_curve_is_its_grid_then_the_finer_one_around_its_best(fitted):
         assert _on_grid(lv, fine)
         both = torch.cat([coarse, fine]).sort().values  # distinct: more than rounding apart
         assert len(values) == 1 + int((both[1:] - both[:-1] > 1e-12).sum())
+
+
+def _interpolated(z: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """z (T, n) at fractional frame indices idx (K,), linearly between neighbours."""
+    lo = idx.floor().long().clamp(0, z.shape[0] - 2)
+    w = (idx - lo.to(idx.dtype)).unsqueeze(-1)
+    return z[lo] * (1 - w) + z[lo + 1] * w
+
+
+def _held_out_objective(m, demos, lengths, noise_var, kappa):
+    """The module docstring's objective, written out with ``predict``: leave-one-out fold
+    priors (the final prior with the fold's moments), each held-out demonstration observed
+    over the first fraction f (placed at its true t*, at its own frame rate), its t* found
+    by predict's search under the search's starting noise, then predict's mean and band at
+    the scored frames, the mean marginal log density of what was not observed; and the
+    largest condition number of the posterior precisions it solved against."""
+    from eaip_torch import engine
+    from eaip_torch.dmp import default_savgol_window, derivatives
+
+    y = torch.as_tensor(demos, dtype=torch.float64)
+    s, t, n = y.shape
+    z = (y - m.loc) / m.scale
+    win = m.dmp.savgol_window or default_savgol_window(t)
+    head = min(t, win if m.dmp.derivative == "savgol" else 3)
+    v0 = derivatives(z[:, :head], 1.0 / (t - 1), m.dmp.derivative, win)[0][:, 0]
+    od = list(m.observed_dofs)
+    frames = torch.linspace(0, t - 1, min(t, noise.SCORED_FRAMES)).round().long().unique()
+    total = count = cond = 0.0
+    for k in range(s):
+        keep = [i for i in range(s) if i != k]
+        kw = m.prior.build_arguments()
+        moments = engine.prior_moments(m.demo_theta[keep], z[keep], v0[keep], 0.0)
+        kw.update(engine.moment_arguments(moments))
+        start = engine.build_prior(
+            **{**kw, "noise_var": noise.FALLBACK_NOISE_VAR, "frame_correlation": 1.0}
+        )
+        fold = engine.build_prior(**{**kw, "noise_var": noise_var, "frame_correlation": kappa})
+        for f in noise.FRACTIONS:
+            t_true = 1.0 + f * (t - 1)
+            n_obs = max(3, round(f * (float(lengths[k]) - 1)) + 1)
+            idx = fold.placement_indices(n_obs, torch.tensor([t_true], dtype=torch.float64))[0]
+            obs = _interpolated(z[k][:, od], idx)
+            t_star = engine.estimate_t_star(start, obs[None])
+            pred = ep.Prediction.from_prior(fold, obs * m.scale[od] + m.loc[od], t_star=t_star)
+            cond = max(cond, float(pred.precision_condition.max()))
+            mean = ((pred.mean - m.loc) / m.scale)[frames]
+            var = (pred.std / m.scale).square()[frames]
+            w = torch.ones(len(frames), n, dtype=torch.float64)
+            w[:, od] = (frames > t_true - 1).to(torch.float64)[:, None]
+            ll = -0.5 * (torch.log(2 * math.pi * var) + (z[k][frames] - mean).square() / var)
+            total += float((ll * w).sum())
+            count += float(w.sum())
+    return total / count, cond
+
+
+@pytest.mark.parametrize("frame_correlation", [1.0, "auto"])
+def test_the_search_scores_what_predict_predicts_for_held_out_demonstrations(frame_correlation):
+    """Each point of the curves is the held-out objective that predict's own mean and band
+    give (`_held_out_objective`): the search's scans (one eigendecomposition per item for
+    every noise level, the frames whitened per kappa) are the same numbers as a prediction of
+    each fold's prior, over sigma^2 at the chosen kappa and over kappa at the chosen sigma^2."""
+    from conftest import make_toy_data
+
+    d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=100, seed=5)
+    m = ep.InteractionPrimitive(observed_dofs=[0], frame_correlation=frame_correlation)
+    m.fit(d.train, lengths=d.train_lengths)
+    sel = m.noise_selection
+    assert sel.n_folds == sel.n_scored == len(d.train)  # leave-one-out, every one scored
+    at = {"noise_var": sel.noise_var, "frame_correlation": sel.frame_correlation}
+    for name, (values, obj) in sel.curves.items():
+        # the ends, the best and a point between
+        for j in sorted({0, 3, int(obj.argmax()), len(values) - 1}):
+            point = {**at, name: float(values[j])}
+            ref, cond = _held_out_objective(
+                m, d.train, d.train_lengths, point["noise_var"], point["frame_correlation"]
+            )
+            # each term a solve of rank r against the posterior precision (its rounding:
+            # eps r cond, Prediction.precision_condition), terms of order 1..30 averaged
+            bound = tol(size=m.prior.rank, cond=cond)
+            assert float(obj[j]) == pytest.approx(ref, rel=bound, abs=bound), (name, j)
