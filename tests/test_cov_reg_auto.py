@@ -35,6 +35,7 @@ def test_the_chosen_shrinkage_is_the_best_of_its_curve(auto_fit):
     values, obj = sel.curves["cov_reg"]
     assert values.tolist() == list(noise.COV_REG_GRID)
     assert m.cov_reg == sel.cov_reg == float(values[int(obj.argmax())])
+    assert sel.objective("cov_reg") == float(obj.max())
     assert "cov_reg" in sel.chosen and m.summary()["cov_reg_spec"] == "auto"
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import pytest
 import torch
@@ -360,16 +361,26 @@ def _held_out_objective(m, demos, lengths, noise_var, kappa):
     return total / count, cond
 
 
-@pytest.mark.parametrize("frame_correlation", [1.0, "auto"])
-def test_the_search_scores_what_predict_predicts_for_held_out_demonstrations(frame_correlation):
+@pytest.mark.parametrize(
+    ("frame_correlation", "from_present", "length"),
+    # T = 61: the true t* - 1 = f (T - 1) of every fraction is a scored frame, the last one
+    # observed (not scored)
+    [(1.0, True, 100), ("auto", True, 100), (1.0, False, 61)],
+)
+def test_the_search_scores_what_predict_predicts_for_held_out_demonstrations(
+    frame_correlation, from_present, length
+):
     """Each point of the curves is the held-out objective that predict's own mean and band
     give (`_held_out_objective`): the search's scans (one eigendecomposition per item for
     every noise level, the frames whitened per kappa) are the same numbers as a prediction of
-    each fold's prior, over sigma^2 at the chosen kappa and over kappa at the chosen sigma^2."""
+    each fold's prior, over sigma^2 at the chosen kappa and over kappa at the chosen sigma^2,
+    the future continued from the present or rolled out from the start."""
     from conftest import make_toy_data
 
-    d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=100, seed=5)
-    m = ep.InteractionPrimitive(observed_dofs=[0], frame_correlation=frame_correlation)
+    d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=length, seed=5)
+    m = ep.InteractionPrimitive(
+        observed_dofs=[0], frame_correlation=frame_correlation, from_present=from_present
+    )
     m.fit(d.train, lengths=d.train_lengths)
     sel = m.noise_selection
     assert sel.n_folds == sel.n_scored == len(d.train)  # leave-one-out, every one scored
@@ -385,3 +396,66 @@ def test_the_search_scores_what_predict_predicts_for_held_out_demonstrations(fra
             # eps r cond, Prediction.precision_condition), terms of order 1..30 averaged
             bound = tol(size=m.prior.rank, cond=cond)
             assert float(obj[j]) == pytest.approx(ref, rel=bound, abs=bound), (name, j)
+
+
+@pytest.mark.parametrize("s", [noise.MIN_DEMOS, noise.LOO_MAX, noise.LOO_MAX + 1])
+def test_the_folds_are_leave_one_out_up_to_loo_max_then_k_folds(s):
+    """MIN_DEMOS demonstrations are enough to choose; leave-one-out up to LOO_MAX of them,
+    K_FOLDS folds beyond; every held-out one scored up to MAX_SCORED."""
+    from conftest import make_toy_data
+
+    d = make_toy_data(n_train_per_object=4, n_test_per_object=1, length=60, seed=2)
+    demos, lengths = d.train[:s], d.train_lengths[:s]
+    t0 = time.perf_counter()
+    m = ep.InteractionPrimitive(observed_dofs=[0]).fit(demos, lengths=lengths)
+    took = time.perf_counter() - t0
+    sel = m.noise_selection
+    assert "noise_var" in sel.chosen and m.summary()["noise_selection"]["fallback"] is None
+    assert sel.n_folds == (s if s <= noise.LOO_MAX else noise.K_FOLDS)
+    assert sel.n_scored == min(s, noise.MAX_SCORED)
+    assert 0 < sel.seconds <= took  # the search's own time, within the fit's
+
+
+def test_too_few_demonstrations_fall_back_and_say_so():
+    """Below MIN_DEMOS nothing is held out: the fallback values, no curve, and the summary
+    names why; with cov_reg="auto", no shrinkage."""
+    from conftest import make_toy_data
+
+    d = make_toy_data(n_train_per_object=1, n_test_per_object=1, length=60, seed=2)
+    demos = d.train[: noise.MIN_DEMOS - 1]
+    t0 = time.perf_counter()
+    with pytest.warns(UserWarning, match="fell back to noise_var=0.01, frame_correlation=1"):
+        m = ep.InteractionPrimitive(observed_dofs=[0], cov_reg="auto").fit(demos)
+    took = time.perf_counter() - t0
+    sel = m.noise_selection
+    assert sel.chosen == () and sel.curves == {} and sel.n_folds == 0
+    assert sel.noise_var == noise.FALLBACK_NOISE_VAR and sel.frame_correlation == 1.0
+    assert sel.cov_reg == 0.0 == float(m.cov_reg) and sel.env_noise_var is None
+    assert 0 <= sel.seconds <= took
+    assert "S=2" in m.summary()["noise_selection"]["fallback"]
+
+
+def test_a_fixed_env_noise_is_kept_and_not_searched(fitted):
+    """An EaIP with env_noise_var fixed searches sigma^2 and kappa only: sigma_e^2 stays
+    what was given."""
+    d, _ = fitted
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0], env_noise_var=0.05)
+    m.fit(d.train, d.train_env, lengths=d.train_lengths)
+    sel = m.noise_selection
+    assert sel.chosen == ("noise_var", "frame_correlation")
+    assert set(sel.curves) == {"noise_var", "frame_correlation"}
+    assert sel.env_noise_var == 0.05
+
+
+def test_auto_chooses_in_forcing_space_too():
+    """obs_space="forcing" (eqs 10-12): the held-out prefixes become forcing rows, and the
+    choice is still the best point of its curve."""
+    from conftest import make_toy_data
+
+    d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=80, seed=4)
+    m = ep.InteractionPrimitive(observed_dofs=[0], obs_space="forcing", frame_correlation=1)
+    m.fit(d.train, lengths=d.train_lengths)
+    sel = m.noise_selection
+    values, obj = sel.curves["noise_var"]
+    assert sel.chosen == ("noise_var",) and bool(torch.isfinite(obj).all())
+    assert float(values[int(obj.argmax())]) == sel.noise_var == m.noise_var
