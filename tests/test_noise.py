@@ -416,23 +416,39 @@ def test_the_folds_are_leave_one_out_up_to_loo_max_then_k_folds(s):
     assert 0 < sel.seconds <= took  # the search's own time, within the fit's
 
 
-def test_too_few_demonstrations_fall_back_and_say_so():
-    """Below MIN_DEMOS nothing is held out: the fallback values, no curve, and the summary
-    names why; with cov_reg="auto", no shrinkage."""
+@pytest.mark.parametrize("kind", ["ip", "eaip"])
+def test_too_few_demonstrations_fall_back_and_say_so(kind):
+    """Below MIN_DEMOS nothing is held out: the fallback values, no curve, and a warning and
+    the summary that name each value kept (the EaIP's sigma_e^2 the regression's own); with
+    cov_reg="auto", no shrinkage."""
     from conftest import make_toy_data
 
     d = make_toy_data(n_train_per_object=1, n_test_per_object=1, length=60, seed=2)
-    demos = d.train[: noise.MIN_DEMOS - 1]
+    s = noise.MIN_DEMOS - 1
+    demos, env = d.train[:s], d.train_env[:s]
+    kept = "noise_var=0.01, frame_correlation=1, cov_reg=0"
+    if kind == "eaip":
+        m = ep.EnvironmentAdaptiveIP(observed_dofs=[0], cov_reg="auto")
+        kept = (
+            r"noise_var=0\.01, env_noise_var=[0-9.e+-]+ \(the regression's leave-one-out "
+            r"residual, floored\), frame_correlation=1, cov_reg=0"
+        )
+    else:
+        m = ep.InteractionPrimitive(observed_dofs=[0], cov_reg="auto")
     t0 = time.perf_counter()
-    with pytest.warns(UserWarning, match="fell back to noise_var=0.01, frame_correlation=1"):
-        m = ep.InteractionPrimitive(observed_dofs=[0], cov_reg="auto").fit(demos)
+    with pytest.warns(UserWarning, match=f"fell back to {kept} instead of choosing"):
+        m.fit(demos, env)
     took = time.perf_counter() - t0
     sel = m.noise_selection
     assert sel.chosen == () and sel.curves == {} and sel.n_folds == 0
     assert sel.noise_var == noise.FALLBACK_NOISE_VAR and sel.frame_correlation == 1.0
-    assert sel.cov_reg == 0.0 == float(m.cov_reg) and sel.env_noise_var is None
+    assert sel.cov_reg == 0.0 == float(m.cov_reg)
+    if kind == "eaip":
+        assert sel.env_noise_var == m.summary()["env_noise_var"] > 0
+    else:
+        assert sel.env_noise_var is None
     assert 0 <= sel.seconds <= took
-    assert "S=2" in m.summary()["noise_selection"]["fallback"]
+    assert f"S={s}" in m.summary()["noise_selection"]["fallback"]
 
 
 def test_a_fixed_env_noise_is_kept_and_not_searched(fitted):
