@@ -315,13 +315,15 @@ def _interpolated(z: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return z[lo] * (1 - w) + z[lo + 1] * w
 
 
-def _held_out_objective(m, demos, lengths, noise_var, kappa):
+def _held_out_objective(m, demos, lengths, noise_var, kappa, env=None, env_noise=None, start=None):
     """The module docstring's objective, written out with ``predict``: leave-one-out fold
     priors (the final prior with the fold's moments), each held-out demonstration observed
     over the first fraction f (placed at its true t*, at its own frame rate), its t* found
     by predict's search under the search's starting noise, then predict's mean and band at
     the scored frames, the mean marginal log density of what was not observed; and the
-    largest condition number of the posterior precisions it solved against."""
+    largest condition number of the posterior precisions it solved against. An EaIP's folds
+    condition on e (``env``, original units) through `fold_likelihood` at sigma_e^2
+    ``env_noise``, their phases found at sigma_e^2 ``start``."""
     from eaip_torch import engine
     from eaip_torch.dmp import default_savgol_window, derivatives
 
@@ -339,17 +341,28 @@ def _held_out_objective(m, demos, lengths, noise_var, kappa):
         kw = m.prior.build_arguments()
         moments = engine.prior_moments(m.demo_theta[keep], z[keep], v0[keep], 0.0)
         kw.update(engine.moment_arguments(moments))
-        start = engine.build_prior(
-            **{**kw, "noise_var": noise.FALLBACK_NOISE_VAR, "frame_correlation": 1.0}
-        )
-        fold = engine.build_prior(**{**kw, "noise_var": noise_var, "frame_correlation": kappa})
+        at_start = {"noise_var": noise.FALLBACK_NOISE_VAR, "frame_correlation": 1.0}
+        at = {"noise_var": noise_var, "frame_correlation": kappa}
+        e = None
+        if env is not None:
+            kw["env_likelihood"] = m.fold_likelihood(keep)
+            at_start = {
+                "noise_var": noise_var,
+                "env_noise_override": torch.tensor(start, dtype=torch.float64),
+            }
+            at["env_noise_override"] = torch.tensor(env_noise, dtype=torch.float64)
+            e = torch.as_tensor(env[k], dtype=torch.float64)[None]
+        first = engine.build_prior(**{**kw, **at_start})
+        fold = engine.build_prior(**{**kw, **at})
         for f in noise.FRACTIONS:
             t_true = 1.0 + f * (t - 1)
             n_obs = max(3, round(f * (float(lengths[k]) - 1)) + 1)
             idx = fold.placement_indices(n_obs, torch.tensor([t_true], dtype=torch.float64))[0]
             obs = _interpolated(z[k][:, od], idx)
-            t_star = engine.estimate_t_star(start, obs[None])
-            pred = ep.Prediction.from_prior(fold, obs * m.scale[od] + m.loc[od], t_star=t_star)
+            t_star = engine.estimate_t_star(first, obs[None], e)
+            pred = ep.Prediction.from_prior(
+                fold, obs * m.scale[od] + m.loc[od], env=e, t_star=t_star
+            )
             cond = max(cond, float(pred.precision_condition.max()))
             mean = ((pred.mean - m.loc) / m.scale)[frames]
             var = (pred.std / m.scale).square()[frames]
@@ -475,3 +488,27 @@ def test_auto_chooses_in_forcing_space_too():
     values, obj = sel.curves["noise_var"]
     assert sel.chosen == ("noise_var",) and bool(torch.isfinite(obj).all())
     assert float(values[int(obj.argmax())]) == sel.noise_var == m.noise_var
+
+
+def test_the_search_over_env_noise_scores_what_predict_predicts():
+    """The EaIP's curve over sigma_e^2 (sigma^2 and kappa fixed) is the held-out objective of
+    predict conditioned on e* too: each fold's regression refitted on its own demonstrations
+    (`fold_likelihood`), at each sigma_e^2, the phases found at the search's start (the
+    regression's leave-one-out estimate, what env_noise_var="loo" keeps)."""
+    from conftest import make_toy_data
+
+    d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=100, seed=5)
+    fixed = dict(observed_dofs=[0], noise_var=0.01, frame_correlation=1)
+    m = ep.EnvironmentAdaptiveIP(**fixed).fit(d.train, d.train_env, lengths=d.train_lengths)
+    loo = ep.EnvironmentAdaptiveIP(**fixed, env_noise_var="loo")
+    loo.fit(d.train, d.train_env, lengths=d.train_lengths)
+    start = float(loo.env_likelihood.noise_var.mean())
+    sel = m.noise_selection
+    assert sel.chosen == ("env_noise_var",)
+    values, obj = sel.curves["env_noise_var"]
+    for j in sorted({0, 3, int(obj.argmax()), len(values) - 1}):
+        ref, cond = _held_out_objective(
+            m, d.train, d.train_lengths, 0.01, 1.0, d.train_env, float(values[j]), start
+        )
+        bound = tol(size=m.prior.rank, cond=cond)
+        assert float(obj[j]) == pytest.approx(ref, rel=bound, abs=bound), j
