@@ -346,10 +346,7 @@ def _held_out_objective(m, demos, lengths, noise_var, kappa, env=None, env_noise
         e = None
         if env is not None:
             kw["env_likelihood"] = m.fold_likelihood(keep)
-            at_start = {
-                "noise_var": noise_var,
-                "env_noise_override": torch.tensor(start, dtype=torch.float64),
-            }
+            at_start["env_noise_override"] = torch.tensor(start, dtype=torch.float64)
             at["env_noise_override"] = torch.tensor(env_noise, dtype=torch.float64)
             e = torch.as_tensor(env[k], dtype=torch.float64)[None]
         first = engine.build_prior(**{**kw, **at_start})
@@ -498,7 +495,8 @@ def test_the_search_over_env_noise_scores_what_predict_predicts():
     from conftest import make_toy_data
 
     d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=100, seed=5)
-    fixed = dict(observed_dofs=[0], noise_var=0.01, frame_correlation=1)
+    # sigma^2 and kappa fixed at the search's starts (the phases are found under the starts)
+    fixed = dict(observed_dofs=[0], noise_var=noise.FALLBACK_NOISE_VAR, frame_correlation=1)
     m = ep.EnvironmentAdaptiveIP(**fixed).fit(d.train, d.train_env, lengths=d.train_lengths)
     loo = ep.EnvironmentAdaptiveIP(**fixed, env_noise_var="loo")
     loo.fit(d.train, d.train_env, lengths=d.train_lengths)
@@ -508,7 +506,42 @@ def test_the_search_over_env_noise_scores_what_predict_predicts():
     values, obj = sel.curves["env_noise_var"]
     for j in sorted({0, 3, int(obj.argmax()), len(values) - 1}):
         ref, cond = _held_out_objective(
-            m, d.train, d.train_lengths, 0.01, 1.0, d.train_env, float(values[j]), start
+            m, d.train, d.train_lengths, m.noise_var, 1.0, d.train_env, float(values[j]), start
         )
         bound = tol(size=m.prior.rank, cond=cond)
         assert float(obj[j]) == pytest.approx(ref, rel=bound, abs=bound), j
+
+
+def test_the_joint_search_ends_on_curves_through_its_choice():
+    """With sigma^2, kappa and sigma_e^2 all "auto" (coordinate ascent: sigma^2 and kappa,
+    then sigma_e^2, then sigma^2 and kappa again where sigma_e^2 moved), the curves over
+    sigma^2 and kappa are those of the last pass: predict's held-out objective at the chosen
+    sigma_e^2 (and each other's choice)."""
+    from conftest import make_toy_data
+
+    d = make_toy_data(n_train_per_object=3, n_test_per_object=1, length=100, seed=5)
+    m = ep.EnvironmentAdaptiveIP(observed_dofs=[0])
+    m.fit(d.train, d.train_env, lengths=d.train_lengths)
+    sel = m.noise_selection
+    assert sel.n_folds == len(d.train)  # leave-one-out, as the reference
+    loo = ep.EnvironmentAdaptiveIP(observed_dofs=[0], env_noise_var="loo")
+    loo.fit(d.train, d.train_env, lengths=d.train_lengths)
+    start = float(loo.env_likelihood.noise_var.mean())
+    assert sel.env_noise_var != start  # sigma_e^2 moved: the last pass is the second
+    at = {"noise_var": sel.noise_var, "frame_correlation": sel.frame_correlation}
+    for name in ("noise_var", "frame_correlation"):
+        values, obj = sel.curves[name]
+        for j in sorted({0, int(obj.argmax()), len(values) - 1}):
+            point = {**at, name: float(values[j])}
+            ref, cond = _held_out_objective(
+                m,
+                d.train,
+                d.train_lengths,
+                point["noise_var"],
+                point["frame_correlation"],
+                d.train_env,
+                sel.env_noise_var,
+                start,
+            )
+            bound = tol(size=m.prior.rank, cond=cond)
+            assert float(obj[j]) == pytest.approx(ref, rel=bound, abs=bound), (name, j)
