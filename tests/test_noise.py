@@ -319,9 +319,12 @@ def _held_out_objective(m, demos, lengths, noise_var, kappa, env=None, env_noise
     """The module docstring's objective, written out with ``predict``: leave-one-out fold
     priors (the final prior with the fold's moments), each held-out demonstration observed
     over the first fraction f (placed at its true t*, at its own frame rate), its t* found
-    by predict's search under the search's starting noise, then predict's mean and band at
-    the scored frames, the mean marginal log density of what was not observed; and the
-    largest condition number of the posterior precisions it solved against. An EaIP's folds
+    by predict's search under the search's starting noise (sigma^2 = FALLBACK_NOISE_VAR,
+    kappa = 1: a model whose sigma^2 is "auto" or fixed at that value), then predict's mean
+    and band at the scored frames, the mean marginal log density of what was not observed.
+    Returns it, the largest condition number of the posterior precisions it solved against,
+    and the mean magnitude of its terms (what a rounding error of each term scales with, where
+    terms of both signs cancel in the mean). An EaIP's folds
     condition on e (``env``, original units) through `fold_likelihood` at sigma_e^2
     ``env_noise``, their phases found at sigma_e^2 ``start``."""
     from eaip_torch import engine
@@ -335,7 +338,7 @@ def _held_out_objective(m, demos, lengths, noise_var, kappa, env=None, env_noise
     v0 = derivatives(z[:, :head], 1.0 / (t - 1), m.dmp.derivative, win)[0][:, 0]
     od = list(m.observed_dofs)
     frames = torch.linspace(0, t - 1, min(t, noise.SCORED_FRAMES)).round().long().unique()
-    total = count = cond = 0.0
+    total = count = cond = size = 0.0
     for k in range(s):
         keep = [i for i in range(s) if i != k]
         kw = m.prior.build_arguments()
@@ -367,8 +370,9 @@ def _held_out_objective(m, demos, lengths, noise_var, kappa, env=None, env_noise
             w[:, od] = (frames > t_true - 1).to(torch.float64)[:, None]
             ll = -0.5 * (torch.log(2 * math.pi * var) + (z[k][frames] - mean).square() / var)
             total += float((ll * w).sum())
+            size += float((ll * w).abs().sum())
             count += float(w.sum())
-    return total / count, cond
+    return total / count, cond, size / count
 
 
 @pytest.mark.parametrize(
@@ -399,13 +403,14 @@ def test_the_search_scores_what_predict_predicts_for_held_out_demonstrations(
         # the ends, the best and a point between
         for j in sorted({0, 3, int(obj.argmax()), len(values) - 1}):
             point = {**at, name: float(values[j])}
-            ref, cond = _held_out_objective(
+            ref, cond, scale = _held_out_objective(
                 m, d.train, d.train_lengths, point["noise_var"], point["frame_correlation"]
             )
-            # each term a solve of rank r against the posterior precision (its rounding:
-            # eps r cond, Prediction.precision_condition), terms of order 1..30 averaged
-            bound = tol(size=m.prior.rank, cond=cond)
-            assert float(obj[j]) == pytest.approx(ref, rel=bound, abs=bound), (name, j)
+            # each term a solve of rank r against the posterior precision: its rounding is
+            # eps r cond (Prediction.precision_condition) of its size, and the mean's at most
+            # that of the terms' mean magnitude
+            bound = tol(size=m.prior.rank, cond=cond) * scale
+            assert abs(float(obj[j]) - ref) <= bound, (name, j, float(obj[j]), ref)
 
 
 @pytest.mark.parametrize("s", [noise.MIN_DEMOS, noise.LOO_MAX, noise.LOO_MAX + 1])
@@ -505,11 +510,11 @@ def test_the_search_over_env_noise_scores_what_predict_predicts():
     assert sel.chosen == ("env_noise_var",)
     values, obj = sel.curves["env_noise_var"]
     for j in sorted({0, 3, int(obj.argmax()), len(values) - 1}):
-        ref, cond = _held_out_objective(
+        ref, cond, scale = _held_out_objective(
             m, d.train, d.train_lengths, m.noise_var, 1.0, d.train_env, float(values[j]), start
         )
-        bound = tol(size=m.prior.rank, cond=cond)
-        assert float(obj[j]) == pytest.approx(ref, rel=bound, abs=bound), j
+        bound = tol(size=m.prior.rank, cond=cond) * scale  # as in the IP's test
+        assert abs(float(obj[j]) - ref) <= bound, (j, float(obj[j]), ref)
 
 
 def test_the_joint_search_ends_on_curves_through_its_choice():
@@ -533,7 +538,7 @@ def test_the_joint_search_ends_on_curves_through_its_choice():
         values, obj = sel.curves[name]
         for j in sorted({0, int(obj.argmax()), len(values) - 1}):
             point = {**at, name: float(values[j])}
-            ref, cond = _held_out_objective(
+            ref, cond, scale = _held_out_objective(
                 m,
                 d.train,
                 d.train_lengths,
@@ -543,5 +548,5 @@ def test_the_joint_search_ends_on_curves_through_its_choice():
                 sel.env_noise_var,
                 start,
             )
-            bound = tol(size=m.prior.rank, cond=cond)
-            assert float(obj[j]) == pytest.approx(ref, rel=bound, abs=bound), (name, j)
+            bound = tol(size=m.prior.rank, cond=cond) * scale  # as in the IP's test
+            assert abs(float(obj[j]) - ref) <= bound, (name, j, float(obj[j]), ref)
