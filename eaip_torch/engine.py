@@ -558,13 +558,17 @@ class FittedPrior:
         return ((e - self.env_loc) / self.env_scale).expand(batch, k)
 
     def linearize(self, at: torch.Tensor):
-        """h(at) and its Jacobian J from the likelihood, shapes checked."""
+        """h(at) and its Jacobian J from the likelihood, shapes checked: at (..., d) gives h0
+        (..., k) and J (..., k, d) with the same leading dimensions (a state whose parameters
+        broadcast to more, say a bias (2, 1) for k = 1, is refused here, not met later as a
+        shape error)."""
         k, d = self.env_dim, self.theta_mean.shape[0]
         h0, jac = self.env_likelihood.linearize(at)  # exact for a linear h
-        if h0.shape[-1:] != (k,) or jac.shape[-2:] != (k, d):
+        lead = tuple(at.shape[:-1])
+        if tuple(h0.shape) != (*lead, k) or tuple(jac.shape) != (*lead, k, d):
             raise ValueError(
-                f"env_likelihood.linearize must return h0 (..., {k}) and J (..., {k}, {d}), got "
-                f"{tuple(h0.shape)} and {tuple(jac.shape)}"
+                f"env_likelihood.linearize must return h0 {(*lead, k)} and J {(*lead, k, d)} at "
+                f"theta {tuple(at.shape)}, got {tuple(h0.shape)} and {tuple(jac.shape)}"
             )
         return h0, jac
 

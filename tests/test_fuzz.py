@@ -184,6 +184,24 @@ def test_tampered_checkpoint_payloads_are_refused_or_load_finite(saved_model, tm
     _load_or_refuse(path, d)
 
 
+@pytest.mark.parametrize("shape", [(2, 1), (0, 1), (1, 1)])
+def test_a_likelihood_state_that_broadcasts_to_another_shape_is_refused(
+    saved_model, tmp_path, shape
+):
+    """A linear likelihood's bias (1,) replaced by one of shape (2, 1), (0, 1) or (1, 1)
+    broadcasts h(theta) to that shape. Such a checkpoint used to load, and its first prediction
+    raised a RuntimeError (or an IndexError) from deep in the phase search. Its load is refused
+    with a ValueError that names the file and the shapes linearize must return."""
+    raw, _ = saved_model
+    payload = torch.load(io.BytesIO(raw), weights_only=True)
+    assert tuple(payload["state_dict"]["env_likelihood.bias"].shape) == (1,)
+    payload["state_dict"]["env_likelihood.bias"] = torch.zeros(shape, dtype=torch.float64)
+    path = tmp_path / "t.pt"
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match=r"t\.pt: .*linearize must return h0 \(1,\) and J \(1, "):
+        ep.InteractionPrimitive.load(path)
+
+
 # --- NPZ --------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def npz_bytes():
