@@ -67,6 +67,15 @@ def whiten_frames(x: torch.Tensor, rho: float, dim: int) -> torch.Tensor:
     return torch.cat([head, tail], dim)
 
 
+def whiten_next(prev: torch.Tensor, x: torch.Tensor, rho: float) -> torch.Tensor:
+    """The innovation (x - rho prev) / sqrt(1 - rho^2) of a frame's rows or residual ``x`` on
+    the previous frame's ``prev``: the last row of `whiten_frames` of the frames so far, which
+    a stream adds one frame at a time. rho = 0 returns ``x`` itself."""
+    if rho == 0.0:
+        return x
+    return (x - rho * prev) * (1.0 / math.sqrt(1.0 - rho * rho))
+
+
 def whiten_frames_adjoint(x: torch.Tensor, rho: float, dim: int) -> torch.Tensor:
     """W^T x for the W of `whiten_frames` along ``dim``: (W^T x)_j = c_j x_j - rho s x_(j+1),
     c_0 = 1, c_j = s = 1 / sqrt(1 - rho^2) for j > 0 (no second term for the last j)."""
@@ -171,6 +180,21 @@ def information(rows: torch.Tensor, resid: torch.Tensor, noise_var: torch.Tensor
         quad = wr.square().sum(-1)
         logdet = torch.log(noise_var).expand(*resid.shape[:-1], m).sum(-1)
     return Information(lam, eta, quad, logdet, m)
+
+
+def add_rows(
+    lam: torch.Tensor, eta: torch.Tensor, rows: torch.Tensor, resid: torch.Tensor, inv_noise: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(lam + B^T B / sigma^2, eta + B^T resid / sigma^2): the Lambda and eta of
+    `information` of rows B (m, r) and residuals (m,) with one shared noise variance sigma^2
+    (``inv_noise`` = 1 / sigma^2; 1 for rows already whitened by their noise), added to a
+    running sum (r, r), (r,) in two fused steps. A stream adds each frame's rows so; it needs
+    neither quad nor the log determinant. New tensors: ``lam`` and ``eta`` are not changed."""
+    bt = rows.transpose(-1, -2)
+    return (
+        torch.addmm(lam, bt, rows, alpha=inv_noise),
+        torch.addmv(eta, bt, resid, alpha=inv_noise),
+    )
 
 
 def condition(info: Information, chol: torch.Tensor | None = None, base=None):

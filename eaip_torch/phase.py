@@ -75,6 +75,20 @@ def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 _NUMPY_ROW_MAX = 4096
 
 
+def _dtw_step(row: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
+    """`_dtw_extend` of one row D[i-1, :] (Tb,) by one cost row (Tb,) (a stream's new frame),
+    CPU, no autograd: the same operations in the same order, on numpy views."""
+    c = torch.cumsum(cost, dim=-1).numpy()
+    d = row.numpy()
+    p = np.empty_like(d)
+    p[0] = d[0]  # D[i-1, -1] = inf: P_0 = D[i-1, 0], and C_{-1} = 0
+    np.minimum(d[1:], d[:-1], out=p[1:])
+    np.subtract(p[1:], c[:-1], out=p[1:])
+    np.minimum.accumulate(p, out=p)
+    np.add(c, p, out=p)
+    return torch.from_numpy(p)
+
+
 def _dtw_extend(row: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
     """Extend the accumulated-cost row D[i-1, :] (..., Tb) by the k cost rows (..., k, Tb).
 
@@ -97,6 +111,8 @@ def _dtw_extend(row: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
             row = c + torch.cummin(p - shifted, dim=-1).values
         return row
     # CPU without autograd: the same arithmetic, in place on preallocated buffers
+    if k == 1 and row.dim() == 1 and cost.dim() == 2 and row.numel() <= _NUMPY_ROW_MAX:
+        return _dtw_step(row, cost[0])
     shape = row.shape
     if cost.shape[:-2] != shape[:-1]:
         shape = torch.broadcast_shapes(shape, cost.shape[:-2] + cost.shape[-1:])

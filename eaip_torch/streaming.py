@@ -208,12 +208,17 @@ class StreamingPredictor:
         self._loc, self._scale = prior.obs_loc, prior.obs_scale
         rd = self._robot_dofs
         self._robot_loc, self._robot_scale = prior.loc[rd], prior.scale[rd]
-        self._robot_noise = torch.as_tensor(
+        robot_noise = torch.as_tensor(
             prior.noise_var if self._robot_noise_arg is None else self._robot_noise_arg,
             dtype=dtype,
         )
-        # the robot DoFs' rows at every step, (T, n_r, r), and [H mu + p1 v0 | p0] (T, n_r + 1)
-        self._robot_rows = prior.position_factor[rd].transpose(0, 1).contiguous()
+        # 1 / sqrt of the robot rows' noise (n_r,): their rows and residuals are whitened by it
+        self._robot_isd = robot_noise.rsqrt().expand(len(rd)).contiguous()
+        # the robot DoFs' whitened rows at every step, (T, n_r, r), and
+        # [H mu + p1 v0 | p0] (T, n_r + 1)
+        self._robot_rows = (
+            prior.position_factor[rd].transpose(0, 1) * self._robot_isd[:, None]
+        ).contiguous()
         self._robot_aux = torch.cat(
             [
                 prior.position_mean[rd].T + prior.p1[:, None] * prior.start_vel_mean[rd],
@@ -261,6 +266,7 @@ class StreamingPredictor:
         self._lam = torch.zeros(r, r, dtype=dtype)  # sum W^T W / sigma^2 over the frames
         self._eta = torch.zeros(r, dtype=dtype)  # sum W^T resid / sigma^2
         self._y0 = None  # (1, N) standardised start of every DoF, fixed at frame 0
+        self._robot_base = None  # (T, n_r) the robot rows' whitened offsets from that start
         self._robot_start = False  # whether the robot's measured state set the start
         self._robot_frames = 0
         self._via_info = None  # the standing via-points' Information (formed on demand)
@@ -360,34 +366,33 @@ class StreamingPredictor:
         pe = _phase_from_row(row, self._n + 1, **self._phase_kw)
         # frame 0 sits where the DTW start is tied; frame k > 0 at the end of its match
         placed = 0 if self._n == 0 else int(pe.t_star) - 1
-        frame_rows, frame_resid, noise = prior.position_rows_at_frame(z, placed, first)
-        rho = prior.frame_rho
-        if self._n and rho:
+        frame_rows, frame_resid, _ = prior.position_rows_at_frame(z, placed, first)
+        rows_w, resid_w = frame_rows, frame_resid
+        if self._n:
             # the frames' AR(1) whitening (FittedPrior.position_rows): this frame's innovation
-            # on the previous one, each at its own placement (the pair's second whitened row)
+            # on the previous one, each at its own placement (the identity for kappa = 1)
             prev_rows, prev_resid = self._frame_prev
-            rows_w = ev.whiten_frames(torch.stack([prev_rows, frame_rows]), rho, 0)[1]
-            resid_w = ev.whiten_frames(torch.stack([prev_resid, frame_resid]), rho, 0)[1]
-            info = ev.information(rows_w, resid_w, noise)
-        else:
-            info = ev.information(frame_rows, frame_resid, noise)
-        lam, eta = self._lam + info.lam, self._eta + info.eta
-        y0, robot_start = self._y0, self._robot_start
+            rows_w = ev.whiten_next(prev_rows, frame_rows, prior.frame_rho)
+            resid_w = ev.whiten_next(prev_resid, frame_resid, prior.frame_rho)
+        lam, eta = ev.add_rows(self._lam, self._eta, rows_w, resid_w, 1.0 / prior.noise_var)
+        y0, robot_start, robot_base = self._y0, self._robot_start, self._robot_base
         if self._n == 0:
             y0 = self._start_state(z, q)
             robot_start = q is not None and self._start is None
-        elif q is not None:
-            # the robot's executed prefix: its DoFs' position rows at this frame's placement
+            # the robot DoFs' whitened offsets at every step, from this start: (T, n_r)
             rd = self._robot_dofs
-            aux = self._robot_aux[placed]
-            n_r = len(rd)
-            resid = q - aux[:n_r] - aux[n_r:] * y0[0, rd]
-            rinfo = ev.information(self._robot_rows[placed], resid, self._robot_noise)
-            lam, eta = lam + rinfo.lam, eta + rinfo.eta
+            aux, n_r = self._robot_aux, len(rd)
+            robot_base = (aux[:, :n_r] + aux[:, n_r:] * y0[0, rd]) * self._robot_isd
+        elif q is not None:
+            # the robot's executed prefix: its DoFs' position rows at this frame's placement,
+            # rows and residual whitened by the robot's noise
+            resid = q * self._robot_isd - robot_base[placed]
+            lam, eta = ev.add_rows(lam, eta, self._robot_rows[placed], resid, 1.0)
         # commit only once everything has been computed
         self._lam, self._eta = lam, eta
         if self._n == 0:
             self._y0, self._robot_start, self._via_info = y0, robot_start, None
+            self._robot_base = robot_base
         self._robot_frames += q is not None
         self._row, self._phase, self._placed = row, pe, placed
         self._first, self._prev = first, z

@@ -62,6 +62,39 @@ def test_information_per_row_and_shared_noise():
         assert info.m == rows.shape[1]
 
 
+def test_rows_added_to_a_running_sum_are_their_information():
+    """add_rows(lam, eta, B, resid, 1 / sigma^2) is (lam + B^T B / sigma^2, eta + B^T resid /
+    sigma^2), what `information` gives for a shared variance, as new tensors: the sum passed
+    in is not changed."""
+    rows, resid, _ = _rows(0)
+    b, e = rows[0], resid[0]  # (m, r), (m,)
+    r = b.shape[1]
+    g = torch.Generator().manual_seed(5)
+    lam0 = torch.randn(r, r, dtype=torch.float64, generator=g)
+    lam0 = lam0 @ lam0.T
+    eta0 = torch.randn(r, dtype=torch.float64, generator=g)
+    keep = (lam0.clone(), eta0.clone())
+    for nv in (1.0, 0.37):
+        lam, eta = evidence.add_rows(lam0, eta0, b, e, 1.0 / nv)
+        info = evidence.information(b, e, torch.tensor(nv, dtype=torch.float64))
+        # sums of m products, and one addition to the running sum
+        t = tol(torch.float64, size=b.shape[0] + 1)
+        _close(lam.numpy(), (lam0 + info.lam).numpy(), t)
+        _close(eta.numpy(), (eta0 + info.eta).numpy(), t)
+    assert torch.equal(lam0, keep[0]) and torch.equal(eta0, keep[1])
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.6, -0.3])
+def test_a_frame_whitened_on_the_one_before_is_the_last_row_of_the_frames_whitened(rho):
+    """whiten_next(prev, x, rho), a stream's newest frame, is bit for bit the last row of
+    whiten_frames of the two frames, rows (n, r) and residuals (n,) alike."""
+    g = torch.Generator().manual_seed(3)
+    for shape in ((4, 6), (4,)):
+        prev, x = (torch.randn(shape, dtype=torch.float64, generator=g) for _ in range(2))
+        want = evidence.whiten_frames(torch.stack([prev, x]), rho, 0)[1]
+        assert torch.equal(evidence.whiten_next(prev, x, rho), want)
+
+
 def test_rows_shared_by_a_batch_give_the_information_of_the_rows_repeated():
     """shared_information of one set of rows (m, r) against B residuals is information of the
     rows repeated per item: lam, eta, quad, log det R and m."""

@@ -168,6 +168,23 @@ def _sq(a, b):
     return ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
 
 
+@pytest.mark.parametrize("tb", [1, 2, 9, 300])
+def test_one_row_extended_by_one_frame_is_the_longer_query_and_the_batched_scan(tb):
+    """A stream's step, one row (Tb,) by one cost row (1, Tb), is D of the query one frame
+    longer (to a row's rounding) and, bit for bit, the batched scan's step of the same row as
+    a batch of one: the stream's t* and phase cost are the batch's own numbers."""
+    g = np.random.default_rng(7 + tb)
+    b = np.cumsum(g.normal(size=(tb, 2)), axis=0)
+    head, tail = np.cumsum(g.normal(size=(4, 2)), axis=0), g.normal(size=(1, 2))
+    row = torch.tensor(ref.dtw_accumulated(head, b)[-1])
+    cost = torch.tensor(_sq(tail, b))
+    got = phase.dtw_extend(row, cost)
+    want = ref.dtw_accumulated(np.concatenate([head, tail]), b)[-1]
+    np.testing.assert_allclose(got.numpy(), want, rtol=tol(torch.float64, size=5 + tb))
+    assert torch.equal(got, phase.dtw_extend(row[None], cost[None])[0])
+    assert torch.equal(row, torch.tensor(ref.dtw_accumulated(head, b)[-1]))  # not modified
+
+
 @pytest.mark.parametrize(
     ("path", "tb"),
     [("numpy views", 9), ("in-place torch", NUMPY_ROW_MAX // 2 + 10), ("autograd", 9)],
