@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from . import evidence as _ev
@@ -105,18 +106,51 @@ def _noise_matrix(noise_cov: torch.Tensor, m: int, name: str = "noise_cov") -> t
     )
 
 
+def _input_eps(value, dtype: torch.dtype) -> float:
+    """The rounding unit of an input as given (a float32 array promoted to float64 keeps its
+    float32 rounding), or of ``dtype`` where that is coarser or the input has none."""
+    eps = float(torch.finfo(dtype).eps)
+    given = getattr(value, "dtype", None)
+    if isinstance(given, torch.dtype) and given.is_floating_point:
+        return max(eps, float(torch.finfo(given).eps))
+    if isinstance(given, np.dtype) and np.issubdtype(given, np.floating):
+        return max(eps, float(np.finfo(given).eps))
+    return eps
+
+
+def _check_psd(x: torch.Tensor, name: str, what: str, eps: float) -> None:
+    """A ValueError naming ``name`` where the symmetric parts of x (..., k, k), the matrices
+    eq 14 uses, are not positive semi-definite beyond rounding: an eigenvalue below
+    -1000 k eps max|x|, with eps the input's rounding unit (forming a PSD matrix of k terms
+    per entry, and its eigenvalues, round by a few k eps max|x|: a wide margin)."""
+    if x.numel() == 0:
+        return
+    x = x.detach()
+    k = x.shape[-1]
+    scale = float(x.abs().max())
+    low = float(torch.linalg.eigvalsh(0.5 * (x + x.transpose(-1, -2))).min())
+    if low < -1000.0 * k * eps * scale:
+        raise ValueError(
+            f"{name} must be positive semi-definite ({what}), got shape {tuple(x.shape)} with "
+            f"an eigenvalue {low:.3g} (largest entry {scale:.3g})"
+        )
+
+
 def condition_gaussian(mean, cov, obs_matrix, obs, noise_cov) -> ConditionedGaussian:
     """Condition N(mean, cov) on obs = obs_matrix @ theta + eps, eps ~ N(0, noise_cov) (eq 14).
 
     Args:
         mean: (..., d); cov: (..., d, d), symmetric PSD (singular is fine).
         obs_matrix: (..., m, d); obs: (..., m).
-        noise_cov: scalar, vector (..., m) of variances, or matrix (..., m, m); must make
-            A = H cov H^T + noise_cov positive definite.
+        noise_cov: scalar, vector (..., m) of variances (>= 0), or matrix (..., m, m),
+            symmetric PSD; must make A = H cov H^T + noise_cov positive definite.
 
-    Leading batch dimensions broadcast. Returns the posterior mean and covariance.
+    Leading batch dimensions broadcast. Returns the posterior mean and covariance. A cov or
+    noise_cov whose symmetric part (the one used) is not PSD beyond rounding, or a negative
+    variance, is a ValueError: it would give a posterior covariance with negative variances.
     """
     mean = check_finite(as_tensor(mean, "mean"), "mean")
+    cov_arg = cov
     cov = check_finite(as_tensor(cov, "cov", dtype=mean.dtype), "cov")
     h = check_finite(as_tensor(obs_matrix, "obs_matrix", dtype=mean.dtype), "obs_matrix")
     y = check_finite(as_tensor(obs, "obs", dtype=mean.dtype), "obs")
@@ -129,7 +163,16 @@ def condition_gaussian(mean, cov, obs_matrix, obs, noise_cov) -> ConditionedGaus
     m = h.shape[-2]
     if y.shape[-1:] != (m,):
         raise ValueError(f"obs must have shape (..., {m}), got {tuple(y.shape)}")
-    r = _noise_matrix(r, m)
+    _check_psd(cov, "cov", "a covariance", _input_eps(cov_arg, mean.dtype))
+    if r.dim() < 2 or r.shape[-2:] != (m, m):
+        if bool((r < 0).any()):
+            raise ValueError(
+                f"noise_cov must hold variances >= 0, got shape {tuple(r.shape)} with minimum "
+                f"{float(r.detach().min()):.3g}"
+            )
+        r = _noise_matrix(r, m)
+    else:
+        _check_psd(r, "noise_cov", "a noise covariance", _input_eps(noise_cov, mean.dtype))
     ht = h.transpose(-1, -2)
     cov_ht = cov @ ht  # (..., d, m)
     a = h @ cov_ht + r  # eq 13's A

@@ -69,6 +69,19 @@ def test_condition_gaussian_batches_and_noise_forms():
         ((np.zeros(3), np.eye(3), np.zeros((2, 3)), np.zeros(3), 1.0), "obs must"),
         ((np.zeros(3), np.eye(3), np.zeros((2, 3)), np.zeros(2), np.ones(3)), "noise_cov"),
         ((np.zeros(3), np.zeros((3, 3)), np.zeros((2, 3)), np.zeros(2), 0.0), "positive"),
+        # a negative variance with a prior wide enough that A is still positive definite: it
+        # gave a posterior covariance with a negative variance
+        ((np.zeros(1), 2.4 * np.eye(1), np.ones((1, 1)), np.ones(1), -1.0), r"noise_cov .*>= 0"),
+        ((np.zeros(2), np.eye(2), np.eye(2), np.ones(2), np.array([0.1, -0.5])), "noise_cov"),
+        # an indefinite noise matrix or prior covariance (eigenvalues 3 and -1)
+        (
+            (np.zeros(2), 9 * np.eye(2), np.eye(2), np.ones(2), np.array([[1.0, 2.0], [2.0, 1.0]])),
+            r"noise_cov must be positive semi-definite .*eigenvalue -1",
+        ),
+        (
+            (np.zeros(2), np.array([[1.0, 2.0], [2.0, 1.0]]), np.eye(2), np.ones(2), 10.0),
+            r"cov must be positive semi-definite .*eigenvalue -1",
+        ),
     ],
 )
 def test_condition_gaussian_rejects(args, match):
