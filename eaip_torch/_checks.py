@@ -290,6 +290,32 @@ def _scalar(state: dict, key: str, where: str) -> float | None:
     return float(v.reshape(()))
 
 
+def _check_rate_prior(prior, t: int, rate: float, s: int, where: str) -> None:
+    """The phase prior (mean, spread) of log r, r = (T - 1) / (L - 1) over raw lengths L >= 3
+    whose mean is T / rate (see `InteractionPrimitive.fit`), within what such lengths give:
+    the mean at most log((T - 1) / 2) (every L >= 3) and at least log((T - 1) / (T / rate - 1))
+    (Jensen: the mean of log r is at least log r of the mean length); the spread > 0 and at most
+    sqrt(S + 1) (max - mean), the widest a sample of S values below max with that mean has."""
+    if prior is None or prior.numel() == 0:
+        return
+    if tuple(prior.shape) != (2,):
+        raise ValueError(
+            f"{where}: state 'rate_prior' must be empty or (2,) (mean, spread of log (T-1)/(L-1)), "
+            f"got shape {tuple(prior.shape)}"
+        )
+    mean, sd = (float(v) for v in prior.to(torch.float64))
+    top = math.log((t - 1) / 2)
+    low = math.log((t - 1) / max(t / rate - 1, 2.0))
+    slack = _CONFIG_RTOL * (1 + abs(top) + abs(low))
+    widest = math.sqrt(s + 1) * (top - low) + 0.5 * rate / t
+    if not (low - slack <= mean <= top + slack and 0 < sd <= widest * (1 + _CONFIG_RTOL) + slack):
+        raise ValueError(
+            f"{where}: state 'rate_prior' (mean, spread of log (T-1)/(L-1) over raw lengths "
+            f"L >= 3 of mean T/rate = {t / rate:.4g}) must have a mean in [{low:.4g}, {top:.4g}] "
+            f"and a spread in (0, {widest:.4g}], got {prior.tolist()}"
+        )
+
+
 def _check_domains(model, state: dict, sizes: dict, where: str) -> None:
     """The values the maths needs in their domain, and the config consistent with what the
     fit recorded (called by check_model_state once the shapes are known)."""
@@ -306,6 +332,13 @@ def _check_domains(model, state: dict, sizes: dict, where: str) -> None:
                 f"{where}: state {key!r} must be > 0 everywhere (and above {_SCALE_FLOOR:g} "
                 f"times 1 + |mean|, the fit's floor), got {state[key].tolist()}"
             )
+        if not bool(torch.isfinite(v.square()).all()):
+            # fit refuses a spread whose square overflows float64 (`standardisation`): the
+            # band is formed in squared units
+            raise ValueError(
+                f"{where}: state {key!r} must have a finite square in float64 (fit refuses a "
+                f"spread whose variance overflows), got {state[key].tolist()}"
+            )
     rate = float(state["rate"])
     # rate = T / mean(raw lengths), and fit refuses raw lengths below 3 frames
     if not 0 < rate <= t / 3 * (1 + _CONFIG_RTOL):
@@ -313,6 +346,7 @@ def _check_domains(model, state: dict, sizes: dict, where: str) -> None:
             f"{where}: state 'rate' must lie in (0, T/3] = (0, {t / 3:.4g}] (T={t} reference "
             f"frames per observed frame of a demonstration of at least 3 frames), got {rate}"
         )
+    _check_rate_prior(state.get("rate_prior"), t, rate, sizes["S"], where)
     cfg = model._config
     for key in ("n_sample", "dropped_variance", "noise_selected", "cov_reg_selected"):
         if key not in state:

@@ -635,8 +635,11 @@ class FittedPrior:
         if self.rate_prior is None:
             return 2, t
         mean, sd = float(self.rate_prior[0]), float(self.rate_prior[1])
-        lo = 1 + (n_obs - 1) * math.exp(mean - _PRIOR_SDS * sd)
-        hi = 1 + (n_obs - 1) * math.exp(mean + _PRIOR_SDS * sd)
+        # a rate beyond T reference frames per frame puts hi past T, where it is cut anyway:
+        # the exponent is capped there, so a wide prior cannot overflow
+        cap = math.log(t)
+        lo = 1 + (n_obs - 1) * math.exp(min(mean - _PRIOR_SDS * sd, cap))
+        hi = 1 + (n_obs - 1) * math.exp(min(mean + _PRIOR_SDS * sd, cap))
         lo = min(max(2, math.floor(lo)), t)
         return lo, max(lo, min(t, math.ceil(hi)))
 

@@ -846,8 +846,8 @@ def selection_of_buffers(model, env_noise: float | None) -> NoiseSelection:
         if buf.numel():
             curves[name] = (buf[0].clone(), buf[1].clone())
     return NoiseSelection(
-        noise_var=float(model._prior.noise_var),
-        frame_correlation=float(model._prior.frame_correlation),
+        noise_var=float(model.prior.noise_var),
+        frame_correlation=float(model.prior.frame_correlation),
         env_noise_var=env_noise,
         chosen=tuple(curves),
         curves=curves,

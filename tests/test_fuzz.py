@@ -202,6 +202,62 @@ def test_a_likelihood_state_that_broadcasts_to_another_shape_is_refused(
         ep.InteractionPrimitive.load(path)
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "match"),
+    [
+        # the band is formed in squared units: a spread whose square overflows gave an inf std
+        ("scale", [1e300, 1e300], r"'scale' must have a finite square"),
+        # a phase prior no lengths of >= 3 frames give: exp of its bounds overflowed in the
+        # phase search (OverflowError), or its spread is not a spread
+        ("rate_prior", [1e300, 1e300], r"'rate_prior' .* must have a mean in"),
+        ("rate_prior", [0.5, 1e300], r"'rate_prior' .* a spread in \(0, "),
+        ("rate_prior", [0.5, 0.0], r"'rate_prior' .* a spread in \(0, "),
+        ("rate_prior", [-50.0, 0.1], r"'rate_prior' .* must have a mean in"),
+        ("rate_prior", [0.1, 0.2, 0.3], r"'rate_prior' must be empty or \(2,\)"),
+    ],
+)
+def test_state_values_no_fit_gives_are_refused_at_load(saved_model, tmp_path, key, value, match):
+    """Values of the fitted state that no fit produces, each of which a load used to accept
+    and the first prediction then met as an inf band or an OverflowError: refused at load,
+    naming the file and the entry."""
+    raw, _ = saved_model
+    payload = torch.load(io.BytesIO(raw), weights_only=True)
+    payload["state_dict"][key] = torch.tensor(value, dtype=torch.float64)
+    path = tmp_path / "t.pt"
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match=r"t\.pt: (state )?" + match):
+        ep.InteractionPrimitive.load(path)
+
+
+def test_the_phase_prior_of_a_fit_with_lengths_loads(tmp_path):
+    """The bounds on a loaded phase prior hold for what fit makes of very unequal lengths
+    (3 frames to 10^5): such a model saves and loads, with its prior unchanged."""
+    from eaip_torch.data.toy import make_toy_data
+
+    d = make_toy_data(n_train_per_object=2, n_test_per_object=1, length=40, seed=2)
+    s = d.train.shape[0]
+    lengths = torch.tensor([3.0, 1e5] + [40.0] * (s - 2), dtype=torch.float64)
+    m = ep.InteractionPrimitive([0], n_basis=6, noise_var=0.01).fit(d.train, lengths=lengths)
+    m.save(tmp_path / "m.pt")
+    back = ep.InteractionPrimitive.load(tmp_path / "m.pt")
+    assert torch.equal(back.prior.rate_prior, m.prior.rate_prior)
+
+
+def test_a_phase_prior_as_wide_as_a_load_allows_predicts():
+    """A spread of log rates up to sqrt(S + 1) times their range is what some lengths give
+    (and what a load accepts): exp(mean + 4 spread) of the admissible range overflowed a float
+    at a spread of 400. The range is then every frame, and the prediction is finite."""
+    from eaip_torch.data.toy import make_toy_data
+
+    d = make_toy_data(n_train_per_object=2, n_test_per_object=1, length=40, seed=2)
+    lengths = torch.full((d.train.shape[0],), 40.0, dtype=torch.float64)
+    m = ep.InteractionPrimitive([0], n_basis=6, noise_var=0.01).fit(d.train, lengths=lengths)
+    wide = m.prior.replace(rate_prior=torch.tensor([1.0, 400.0], dtype=torch.float64))
+    assert wide.admissible_range(20) == (2, 40)
+    pred = ep.Prediction.from_prior(wide, d.test[0, :20, :1])
+    assert bool(torch.isfinite(pred.mean).all()) and bool(torch.isfinite(pred.std).all())
+
+
 # --- NPZ --------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def npz_bytes():
