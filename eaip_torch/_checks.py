@@ -586,6 +586,17 @@ def check_prior(prior, n_demos: int, where: str, env: bool = True) -> None:
                 f"{where}: its env_likelihood state does not fit the model "
                 f"({type(err).__name__}: {first})"
             ) from None
+        # the e* rows' precision (J F)^T (J F) / sigma_e^2 beside I must factor too: the frames'
+        # floor (100 eps r |w|^2) for the e* rows
+        env_nv = prior.env_noise().detach()
+        w2 = float(rows.detach().square().sum(-1).max()) if rows.numel() else 0.0
+        env_floor = 100.0 * float(torch.finfo(rows.dtype).eps) * r * w2
+        if not bool((env_nv >= env_floor).all()):
+            raise ValueError(
+                f"{where}: env_likelihood.noise_var {env_nv.tolist()} (the e* rows' noise, "
+                f"standardised) must be at least {env_floor:.3g}, the smallest whose e* precision "
+                f"{str(rows.dtype).removeprefix('torch.')} can factor (100 eps r |J F|^2)"
+            )
         bound = _SPREAD_LIMIT * math.sqrt(max(n_demos, 1))
         for what, value in (("mean", h0.detach().abs()), ("spread", rows.detach().norm(dim=-1))):
             if not bool((value <= bound).all()):  # (False for NaN too)

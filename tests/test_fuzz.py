@@ -214,12 +214,18 @@ def test_a_likelihood_state_that_broadcasts_to_another_shape_is_refused(
         ("rate_prior", [0.5, 0.0], r"'rate_prior' .* a spread in \(0, "),
         ("rate_prior", [-50.0, 0.1], r"'rate_prior' .* must have a mean in"),
         ("rate_prior", [0.1, 0.2, 0.3], r"'rate_prior' must be empty or \(2,\)"),
+        # an e* noise whose precision float64 cannot factor beside I: a LinAlgError in predict
+        (
+            "env_likelihood.noise_var",
+            [1e-300],
+            r"env_likelihood.noise_var \[1e-300\] .* must be at least",
+        ),
     ],
 )
 def test_state_values_no_fit_gives_are_refused_at_load(saved_model, tmp_path, key, value, match):
     """Values of the fitted state that no fit produces, each of which a load used to accept
-    and the first prediction then met as an inf band or an OverflowError: refused at load,
-    naming the file and the entry."""
+    and the first prediction then met as an inf band, an OverflowError or a failed Cholesky
+    factorisation: refused at load, naming the file and the entry."""
     raw, _ = saved_model
     payload = torch.load(io.BytesIO(raw), weights_only=True)
     payload["state_dict"][key] = torch.tensor(value, dtype=torch.float64)
