@@ -458,9 +458,14 @@ class _Hyperparameter(_Setting):
     def __set__(self, obj, value):
         value = self.check(value)
         with _FIT_LOCK:
+            prior = obj._prior
+            if prior is not None:
+                # checked as a fit or load checks its state (a noise_var below the floor its
+                # frames' precision can be factored at is refused here, not in predict)
+                prior = prior.replace(**{self.name: value})
+                check_prior(prior, int(obj.demo_theta.shape[0]), f"{self.name}={value!r}")
             obj._config[self.name] = value
-            if obj._prior is not None:
-                obj._prior = obj._prior.replace(**{self.name: value})
+            obj._prior = prior
 
 
 class _Fixed(_Setting):
@@ -537,13 +542,19 @@ class _NoiseVar(_Setting):
                     "noise_var='auto' is chosen by fit from the demonstrations: build the model "
                     "with it (or set it before fit) and fit again"
                 )
+            prior = obj._prior
+            if prior is not None:
+                # checked as a fit checks it, before anything changes: a value below the floor
+                # the frames' precision can be factored at is refused here, not in predict
+                prior = prior.replace(noise_var=value)
+                check_prior(prior, int(obj.demo_theta.shape[0]), f"noise_var={value!r}")
             obj._config["noise_var"] = value
-            if obj._prior is not None:
+            if prior is not None:
                 # a fixed value replaces the search's choice: nothing chosen is left
                 obj._noise_selection = None
                 for name in _SELECTION_BUFFERS:
                     setattr(obj, name, torch.empty(0, dtype=torch.float64))
-                obj._prior = obj._prior.replace(noise_var=value)
+                obj._prior = prior
                 obj._stamp = obj._buffer_stamp()
 
 
@@ -1163,6 +1174,10 @@ class InteractionPrimitive(ResizableBuffers):
         prior = self._make_prior(
             fitted, env_part, chosen.get("noise_selected"), chosen.get("correlation_selected")
         )
+        # what a load would refuse is refused here, before the swap: a noise variance below
+        # the floor its precision can be factored at (the frames' or e*'s) fails in every
+        # prediction otherwise
+        check_prior(prior, s, f"{type(self).__name__}.fit")
         with _FIT_LOCK:
             for name, value in fitted.items():
                 setattr(self, name, value)

@@ -609,3 +609,22 @@ def test_gradients_reach_e_star_and_likelihood_buffers_in_a_batch(small_toy):
             m.predict(obs, env=small_toy.test_env)
     kinds = [k[0] for k in m.prior.strategy.consts if isinstance(k, tuple)]
     assert kinds.count("env_prior") == 1 and kinds.count("env info") == 1
+
+
+def test_a_noise_var_too_small_to_factor_is_refused_at_fit_and_when_set(small_toy):
+    """noise_var = 1e-30 makes the frames' precision I + W^T W / sigma^2 impossible to factor
+    in float64 (below 100 eps r |w|^2, the floor a load already applied). fit used to accept
+    it and every prediction then raised torch's LinAlgError; fit refuses it now, naming
+    noise_var, and so does setting it on a fitted model, which then keeps its value."""
+    obs, _ = small_toy.observe(20)
+    with pytest.raises(
+        ValueError,
+        match=r"^InteractionPrimitive\.fit: the noise variance in effect \(1e-30: noise_var",
+    ):
+        _fit(ep.InteractionPrimitive, small_toy, noise_var=1e-30)
+    m = _fit(ep.InteractionPrimitive, small_toy, noise_var=1e-2)
+    before = m.predict(obs[0]).mean
+    with pytest.raises(ValueError, match=r"^noise_var=1e-30: .*smallest whose frames' precision"):
+        m.noise_var = 1e-30
+    assert m.noise_var == 1e-2 and m.config["noise_var"] == 1e-2
+    assert torch.equal(m.predict(obs[0]).mean, before)
