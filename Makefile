@@ -10,7 +10,7 @@ STAMP   := $(VENV)/.installed
 STAMP_ALL := $(VENV)/.installed-all
 
 .PHONY: run readme test lint install install-all docs docs-serve examples wheel release clean \
-	mutation robustness
+	mutation robustness fuzz
 
 # [test] = [all] (train, robot, plot, ros, sweep, examples) + [docs] + the test tools
 $(STAMP): pyproject.toml eaip_torch/_dtw.c
@@ -89,6 +89,17 @@ release: $(STAMP_ALL)
 # rewritten between the robustness markers of docs/robustness.md; a few minutes, so not in CI.
 robustness: $(STAMP)
 	nice -n 10 $(VPY) scripts/robustness.py --shrinkage --update-readme docs/robustness.md
+
+# A fuzz campaign: tests/test_fuzz.py with FUZZ_EXAMPLES examples per property from a random
+# seed, printed first (SEED=<n> repeats a campaign), not the suite's fixed 40. Slow, so not
+# in CI.
+FUZZ_EXAMPLES ?= 300
+SEED ?=
+fuzz: $(STAMP)
+	@seed=$(if $(SEED),$(SEED),$$(od -An -N4 -tu4 /dev/urandom | tr -d ' ')); \
+	echo "fuzz campaign: make fuzz SEED=$$seed FUZZ_EXAMPLES=$(FUZZ_EXAMPLES)"; \
+	EAIP_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(VPY) -m pytest tests/test_fuzz.py -m "" -q \
+	-p no:cacheprovider --hypothesis-seed=$$seed
 
 # Mutation testing (mutmut) of the core modules on their fast test subsets; slow, so not in
 # CI. Writes outputs/mutation/report.md (kill rates and every survivor). One module:

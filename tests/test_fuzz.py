@@ -5,7 +5,8 @@ ValueError/TypeError.
 
 Derandomized, so CI sees the same examples every run; each property is bounded by
 ``max_examples`` and a per-example deadline (a hang detector); the whole file takes a few tens
-of seconds.
+of seconds. ``make fuzz`` runs the same properties as a campaign: more examples, from a
+random seed.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import re
 import sys
 import tempfile
@@ -35,9 +37,13 @@ from eaip_torch.data import (
     write_rosbag,
 )
 
+# `make fuzz` sets EAIP_FUZZ_EXAMPLES: a campaign of that many examples per test (a third of it
+# for the SMALL tests) from a random seed, which pytest's --hypothesis-seed repeats. The suite
+# itself runs a fixed, derandomised 40 (15).
+CAMPAIGN = int(os.environ.get("EAIP_FUZZ_EXAMPLES", "0") or 0)
 FUZZ = settings(
-    derandomize=True,
-    max_examples=40,
+    derandomize=CAMPAIGN <= 0,
+    max_examples=CAMPAIGN if CAMPAIGN > 0 else 40,
     # ms: a reader that hangs on a corruption fails here. A hang is unbounded, so the limit is
     # set far above an example's time (about 0.1-1 s, 4 s on two cores at a load of 12), not near
     # it: a speed limit would fail on a slow or busy machine and prove nothing of correctness
@@ -45,7 +51,7 @@ FUZZ = settings(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
     database=None,
 )
-SMALL = settings(FUZZ, max_examples=15)
+SMALL = settings(FUZZ, max_examples=max(15, CAMPAIGN // 3))
 
 JSON = st.recursive(
     st.none() | st.booleans() | st.integers(-10, 10**6) | st.floats() | st.text(max_size=8),
