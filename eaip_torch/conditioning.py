@@ -500,27 +500,29 @@ def within_limits(pred, lower, upper, dofs=None, margin=0.01, noise_var=1e-6, ma
         torch.cat([o._z_mean for o in out]),
         torch.cat([o._chol for o in out]),
         False,
-        None,
-        torch.cat([start_positions(o) for o in out]),
+        _present=pred._present,
+        _y0=torch.cat([start_positions(o) for o in out]),
     )
     return res, report
 
 
 def _item(pred, i: int):
-    """Item i of a batched prediction as a single one (its mean from what it owns)."""
+    """Item i of a batched prediction as a single one (its mean from what it owns: the
+    rollout of its latent mean, continued from its present)."""
     y0 = start_positions(pred)[i : i + 1]
     z = pred._z_mean[i : i + 1]
+    present = None if pred._present is None else pred._present.select(slice(i, i + 1))
+    mean = apply_present(pred.prior, present, pred.prior.mean_trajectory(y0, z), z)
     return type(pred)(
-        pred.prior.mean_trajectory(y0, z)[0],
+        mean[0],
         pred.phase[i].clone(),
         pred.t_star[i].clone(),
         pred.prior,
         z,
         pred._chol[i : i + 1],
         True,
-        None,
-        None if pred._present is None else pred._present.select(slice(i, i + 1)),
-        y0,
+        _present=present,
+        _y0=y0,
     )
 
 

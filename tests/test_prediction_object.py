@@ -213,6 +213,35 @@ def test_within_limits_pulls_the_mean_inside_and_names_the_dofs(ip, obs):
     assert float(only0.mean[1:, 0].max()) <= hi0
 
 
+@pytest.mark.numeric
+def test_within_limits_of_a_batch_is_each_item_within_limits_with_the_present(small_toy, obs):
+    """A batch continued from the present (the default, ``from_present=True``) with limits
+    that bind some items and not others: each item of the batched result is that item's own
+    single call (a mean that did not bind is unchanged), and the result is a whole
+    Prediction (its band, draws and conditioning work)."""
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01)
+    m.fit(small_toy.train, lengths=small_toy.train_lengths)
+    pb = m.predict(obs[:4])
+    peaks = pb.mean[:, 1:, 1].amax(1).sort().values
+    hi = float(peaks[1:3].mean())  # between the middle two peaks: binds two items of four
+    new, rep = pb.within_limits([-math.inf], [hi])
+    assert 0 in rep.iterations and max(rep.iterations) >= 1  # a mixed batch
+    n_pins = max(len(x) for x in rep.pinned)
+    for i in range(4):
+        one, rep1 = m.predict(obs[i]).within_limits([-math.inf], [hi])
+        assert rep1.pinned[0] == rep.pinned[i]
+        atol = _mean_atol(m, obs.shape[1] + n_pins, one.mean, extra=n_pins)
+        torch.testing.assert_close(new.mean[i], one.mean, rtol=0, atol=atol)
+        if rep.iterations[i] == 0:
+            torch.testing.assert_close(new.mean[i], pb.mean[i], rtol=0, atol=atol)
+        var_tol = _variance_tolerance(m, obs.shape[1] + n_pins, m.length * m.n_dofs + n_pins)
+        assert bool(((new.std[i] ** 2 - one.std**2).abs() <= var_tol).all())
+    assert new.band(noise=False).shape == pb.mean.shape
+    assert new.sample(2).shape == (2, *pb.mean.shape)
+    pinned = new.condition(10, pb.mean[:, 10, 1:])
+    torch.testing.assert_close(pinned.mean[:, 10, 1], pb.mean[:, 10, 1], rtol=0, atol=1e-2)
+
+
 def test_within_limits_stops_after_max_iter_rounds(ip, obs):
     pred = ip.predict(obs[0])
     hi = _upper_below_peak(pred, 0.9)
