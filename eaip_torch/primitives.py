@@ -362,8 +362,10 @@ class Prediction:
         return within_limits(self, lower, upper, dofs, margin, noise_var, max_iter)
 
 
-def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.Tensor:
-    """``robot`` (N - n,) or (B, N - n) in original units as (B, N - n) standardised."""
+def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor, rng=None) -> torch.Tensor:
+    """``robot`` (N - n,) or (B, N - n) in original units as (B, N - n) standardised, checked
+    as the stream checks it: finite, and far outside the demonstrations' range of those DoFs
+    (``rng``, by default the prior's `InputRange`) warned of or refused, naming the DoF."""
     others = [d for d in range(prior.n_dofs) if d not in set(prior.observed_dofs)]
     b, c = z_obs.shape[0], len(others)
     if c == 0:
@@ -374,6 +376,9 @@ def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor) -> torch.
             f"robot must have shape ({c},) or ({b}, {c}) (the measured positions of DoFs "
             f"{others} at the last observed frame), got shape {tuple(q.shape)}"
         )
+    rng = prior.input_range if rng is None else rng
+    if rng is not None:
+        rng.check("robot", q, tuple(others))
     q = q.reshape(-1, c).expand(b, c)
     return (q - prior.loc[others]) / prior.scale[others]
 
@@ -404,7 +409,7 @@ def _predict(prior: FittedPrior, observed, env, start, t_star, robot, rng=None) 
     z_obs = ((obs - prior.obs_loc) / prior.obs_scale).contiguous()
     if t_star is not None:
         t_star = engine.check_t_star(t_star, z_obs.shape[0], prior.length, z_obs.device)
-    robot_z = None if robot is None else _check_robot_state(robot, prior, z_obs)
+    robot_z = None if robot is None else _check_robot_state(robot, prior, z_obs, rng)
     if start is not None:
         start = _checked_start(start, prior, z_obs.shape[0], z_obs.dtype, rng)
     z_mean, chol, mean, pe, band_key, present = engine.predict(
@@ -1461,8 +1466,9 @@ class InteractionPrimitive(ResizableBuffers):
                 not observed, in index order) at the last observed frame, in original units:
                 their predicted future then continues from there (see ``from_present``).
 
-        ``observed`` and ``start`` far outside the demonstrations' range warn, or are refused,
-        as ``plausible_range`` and ``strict_inputs`` say (the message names the DoF).
+        ``observed``, ``start`` and ``robot`` far outside the demonstrations' range warn, or
+        are refused, as ``plausible_range`` and ``strict_inputs`` say (the message names the
+        DoF).
         """
         self._require_predictable()
         # the state read once: the whole prediction uses it

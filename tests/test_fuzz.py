@@ -537,7 +537,7 @@ def test_conditioning_gives_a_psd_posterior_or_a_clear_error(d, m, batch, noise,
 # --- hostile inputs at run time and in checkpoints (issue 23's probes) --------------------------
 # what the robot is given, at every scale a wrong unit or a corrupted message gives, each named
 # by its argument in the warning or the error; each probe is (input, how it is given)
-PROBES = ("observed", "start", "robot", "values", "standing values", "frame")
+PROBES = ("observed", "start", "robot", "predict robot", "values", "standing values", "frame")
 SCALES = st.sampled_from([1.0, 1e3, 1e6, 1e50, 1e200, -1e6])
 
 
@@ -550,6 +550,8 @@ def _probe(model, d, probe: str, scale: float):
         return model.predict(obs, env=d.test_env[0], start=[float(obs[0, 0]), 50.0 * scale])
     if probe == "values":
         return model.predict(obs, env=d.test_env[0]).condition([30], [[float(y[30]) * scale]])
+    if probe == "predict robot":
+        return model.predict(obs, env=d.test_env[0], robot=y[19:20] * scale)
     stream = ep.StreamingPredictor(model, env=d.test_env[0])
     if probe == "standing values":
         stream.add_via(30, [float(y[30]) * scale])
@@ -564,13 +566,16 @@ def _probe(model, d, probe: str, scale: float):
 # a via value of 1e200 was once blamed on `observed`: each way of giving one, always tried
 @example(probe="values", scale=1e200, strict=False)
 @example(probe="standing values", scale=1e200, strict=False)
+# predict's robot= once passed unchecked (a joint in the wrong units gave a 1e6 mean)
+@example(probe="predict robot", scale=1e6, strict=False)
+@example(probe="predict robot", scale=1e6, strict=True)
 def test_implausible_inputs_warn_or_are_refused_by_their_name(toy_model, probe, scale, strict):
     import warnings
 
     model, d = toy_model
     model = ep.EnvironmentAdaptiveIP.load(_saved(model))  # a fresh model: warnings once each
     model.strict_inputs = strict
-    name = "values" if probe == "standing values" else probe
+    name = {"standing values": "values", "predict robot": "robot"}.get(probe, probe)
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
         try:
