@@ -272,7 +272,9 @@ def apply_mean(prior, present: Present | None, mean: torch.Tensor, z: torch.Tens
     gaps = torch.stack([pos, vel], 1) * prior.scale[d]  # (B, 2, c), original units
     corr = torch.bmm(_resp(prior, present), gaps)  # (B, T, c)
     sl = _as_slice(d)
-    if sl is not None:  # the DoFs are one run (the usual layout): a view, no gather
+    # the DoFs are one run (the usual layout): added into a view, no gather; not into a leaf
+    # that the gap's gradient would flow through (a robot state that requires grad)
+    if sl is not None and not (mean.is_leaf and (mean.requires_grad or corr.requires_grad)):
         mean[..., sl] += corr
         return mean
     return mean.index_add(-1, torch.tensor(d, device=mean.device), corr)

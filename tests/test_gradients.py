@@ -220,6 +220,28 @@ def test_predict_gradients_match_finite_differences(small_toy, small_eaip):
         m.env_likelihood.noise_var = nv0
 
 
+def test_predict_gradient_in_the_robot_s_measured_state_matches_finite_differences(small_toy):
+    """d(loss)/d(robot) of a prediction continued from the robot's measured joints (a state
+    that requires grad once crashed in the continuation's in-place add), against a central
+    difference: the mean is affine in the state (t* is the observation's, unmoved)."""
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01)
+    m.fit(small_toy.train, lengths=small_toy.train_lengths)
+    obs, _ = small_toy.observe(30)
+    obs, q0 = obs[:3, :, :1], obs[:3, -1, 1:].clone()
+    w = _rand(3, m.length, m.n_dofs, seed=16)
+
+    def loss(q):
+        return (m.predict(obs, robot=q).mean * w).sum()
+
+    q = q0.clone().requires_grad_()
+    (g,) = torch.autograd.grad(loss(q), q)
+    assert float(g.abs().max()) > 0  # the future does continue from the robot's state
+    v = _rand(*q0.shape, seed=17)
+    fd = float(_directional_fd(loss, q0, v))
+    terms = float((m.predict(obs, robot=q0).mean * w).abs().sum())
+    assert float((g * v).sum()) == pytest.approx(fd, rel=fd_tol(1e-5, terms, fd))
+
+
 @pytest.mark.parametrize("kept", [True, False])
 @pytest.mark.parametrize("batch", [1, 3])
 def test_a_prediction_s_gradient_in_the_noise_variance_matches_finite_differences(
