@@ -39,7 +39,7 @@ from torch.nn.functional import embedding_bag
 from . import evidence as ev
 from . import present as pr
 from . import strategy as strategies
-from ._checks import as_tensor, check_finite, check_start, finite_tensor
+from ._checks import _FAR, as_tensor, check_finite, check_start, finite_tensor
 from .dmp import derivatives
 from .environment import memo_key
 from .gaussian import latent_factor, std_from_variance
@@ -555,7 +555,15 @@ class FittedPrior:
             or (e.dim() == 2 and e.shape[0] != batch)
         ):
             raise ValueError(f"env must have shape ({k},) or ({batch}, {k}), got {tuple(e.shape)}")
-        return ((e - self.env_loc) / self.env_scale).expand(batch, k)
+        z = (e - self.env_loc) / self.env_scale
+        far = float(z.detach().abs().max())
+        if not far < _FAR:  # as for the frames: no float64 posterior holds it
+            raise ValueError(
+                f"env lies far outside the training environments: its values reach {far:.3g} "
+                "standard deviations of the demonstrations' env, beyond what a float64 "
+                "posterior holds; check the units and the order of env"
+            )
+        return z.expand(batch, k)
 
     def linearize(self, at: torch.Tensor):
         """h(at) and its Jacobian J from the likelihood, shapes checked: at (..., d) gives h0

@@ -313,6 +313,12 @@ def test_observations_far_outside_the_demonstrations_raise_instead_of_nan(fitted
     with pytest.raises(ValueError, match="frame lies far outside the demonstrations: DoF 0"):
         stream.observe(_obs(d, 1)[0, 0] * 1e200)
     assert stream.n_frames == 0
+    # an e* as far out is refused by its name too, not blamed on the model's fitted state
+    for env in (d.test_env[:3] * 1e100, 1e150):
+        with pytest.raises(ValueError, match=r"^env lies far outside the training environments"):
+            m.predict(_obs(d), env=env)
+    with pytest.raises(ValueError, match=r"^env lies far outside the training environments"):
+        ep.StreamingPredictor(m, env=1e150)
     ok = m.predict(_obs(d), env=d.test_env[:3])  # the same model still answers finitely
     assert bool(torch.isfinite(ok.mean).all()) and bool(torch.isfinite(ok.std).all())
 
