@@ -29,7 +29,17 @@ def as_tensor(
         t = value
         if t.device.type == "meta":
             raise ValueError(f"{name} is a tensor on the meta device, which holds no values")
+        if t.layout != torch.strided:
+            raise TypeError(
+                f"{name} must be a dense tensor, got layout {t.layout} (call .to_dense())"
+            )
     elif isinstance(value, np.ndarray | np.generic | list | tuple | float | int):
+        if isinstance(value, np.ma.MaskedArray) and np.ma.getmaskarray(value).any():
+            raise ValueError(
+                f"{name} is a numpy masked array with {int(np.ma.getmaskarray(value).sum())} "
+                "masked value(s), which would be used as they are: fill them or drop those "
+                f"entries; shape {value.shape}"
+            )
         try:
             arr = np.asarray(value)
         except ValueError:
@@ -39,16 +49,38 @@ def as_tensor(
             ) from None
         if arr.dtype == object or not np.issubdtype(arr.dtype, np.number):
             raise TypeError(f"{name} must be numeric, got an array of dtype {arr.dtype}")
+        if arr.dtype.kind == "f" and arr.dtype.itemsize > 8:  # long double: torch has none
+            arr = arr.astype(np.float64)
+        if any(st < 0 for st in arr.strides):  # a reversed view: torch takes none
+            arr = np.ascontiguousarray(arr)
         t = torch.as_tensor(arr)
     else:
         raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}")
     if t.is_complex() or t.dtype == torch.bool:
         raise TypeError(f"{name} must hold real numbers, got dtype {t.dtype}")
+    if dtype is not None and t.is_floating_point() and t.dtype != dtype:
+        _check_fits(t, name, dtype)
     if dtype is not None or not t.is_floating_point():
         t = t.to(dtype=dtype or DEFAULT_DTYPE)
     if device is not None:
         t = t.to(device)
     return t
+
+
+def _check_fits(t: torch.Tensor, name: str, dtype: torch.dtype) -> None:
+    """Finite values of ``t`` beyond the range of the narrower float ``dtype`` it is cast to
+    (a float32 model's) are refused by name: cast, they would be inf, and then read as if the
+    caller had given inf."""
+    if not dtype.is_floating_point or torch.finfo(t.dtype).max <= torch.finfo(dtype).max:
+        return
+    top = torch.finfo(dtype).max
+    big = t.detach().abs()
+    over = (big > top) & torch.isfinite(big)
+    if bool(over.any()):
+        raise ValueError(
+            f"{name} holds values up to {float(big[over].max()):.4g}, beyond the range of "
+            f"{dtype} ({top:.4g}) that the model computes in; shape {tuple(t.shape)}"
+        )
 
 
 def standardisation(x: torch.Tensor, dim, name: str, what: str) -> tuple[torch.Tensor, ...]:

@@ -18,6 +18,7 @@ This module holds the argument checks and the algorithms behind ``Prediction.con
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -432,14 +433,16 @@ def within_limits(pred, lower, upper, dofs=None, margin=0.01, noise_var=1e-6, ma
             f"lower must lie below upper for every DoF, got lower {lo.tolist()}, "
             f"upper {hi.tolist()}"
         )
-    if isinstance(margin, bool) or not isinstance(margin, int | float) or not 0 <= margin < 0.5:
+    if isinstance(margin, bool) or not isinstance(margin, numbers.Real) or not 0 <= margin < 0.5:
         raise ValueError(
             f"margin must be a number in [0, 0.5) (a fraction of each DoF's spread), got {margin!r}"
         )
+    margin = float(margin)
     # every step may be pinned: the floor of the rows of all steps 1 ... T-1 of the DoFs
     nv = check_via_noise(p, torch.arange(1, p.length), d, check_noise(noise_var))
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+    if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 1:
         raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
+    max_iter = int(max_iter)
     sc = p.scale[d]
     span = torch.where(torch.isfinite(hi - lo), hi - lo, torch.full_like(sc, float("inf")))
     inset = margin * torch.minimum(sc, span / 2)  # never past the middle of a narrow range

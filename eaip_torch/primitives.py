@@ -371,6 +371,8 @@ def _check_robot_state(robot, prior: FittedPrior, z_obs: torch.Tensor, rng=None)
     if c == 0:
         raise ValueError("robot: this model has no robot DoFs (every DoF is observed)")
     q = check_finite(as_tensor(robot, "robot", dtype=z_obs.dtype), "robot")
+    if q.dim() == 0 and c == 1:
+        q = q.reshape(1)  # one robot DoF, given as a number (as env may be)
     if q.shape not in ((c,), (1, c), (b, c)):
         raise ValueError(
             f"robot must have shape ({c},) or ({b}, {c}) (the measured positions of DoFs "

@@ -331,6 +331,8 @@ class StreamingPredictor:
         if n == 0:
             raise ValueError("robot: this stream has no robot DoFs (every DoF is observed)")
         q = as_tensor(robot, "robot", dtype=self._prior.loc.dtype)
+        if q.dim() == 0 and n == 1:
+            q = q.reshape(1)  # one robot DoF, given as a number
         if q.shape != (n,):
             raise ValueError(
                 f"robot must have shape ({n},) (the measured state of robot_dofs "

@@ -188,6 +188,9 @@ def test_within_limits_that_do_not_bind_change_nothing(ip, obs):
     new, rep = pred.within_limits([lo], [hi])
     assert rep.converged == [True] and rep.iterations == [0] and rep.pinned == [[]]
     assert torch.equal(new.mean, pred.mean)
+    # numpy's numbers are numbers
+    again, rep2 = pred.within_limits([lo], [hi], margin=np.float32(0.02), max_iter=np.int64(3))
+    assert rep2.iterations == [0] and torch.equal(again.mean, pred.mean)
 
 
 @pytest.mark.numeric
@@ -309,14 +312,20 @@ def test_within_limits_takes_at_most_20_rounds_by_default():
 def _layouts(x: torch.Tensor) -> dict:
     """The values of x (..., T', n) in the layouts users hand in: Fortran-ordered numpy
     (pandas' ``to_numpy()`` often is), a tensor made from it, a tensor transposed back from a
-    contiguous transpose, and every other row of a longer one."""
+    contiguous transpose, every other row of a longer one, and a numpy view in reverse order
+    (negative strides, as ``a[::-1]`` or ``np.flip`` give)."""
     f = np.asfortranarray(x.numpy())
     return {
         "fortran numpy": f,
         "fortran tensor": torch.tensor(f),
         "transposed": x.transpose(-1, -2).contiguous().transpose(-1, -2),
         "strided": torch.repeat_interleave(x, 2, dim=-2)[..., ::2, :],
+        "reversed numpy": np.flip(np.flip(x.numpy(), -2).copy(), -2),
     }
+
+
+def _contiguous(a) -> bool:
+    return a.flags.c_contiguous if isinstance(a, np.ndarray) else a.is_contiguous()
 
 
 def _strided(v: torch.Tensor) -> torch.Tensor:
@@ -347,7 +356,7 @@ def test_an_observation_in_any_memory_layout_predicts_as_its_contiguous_copy(
         for kw, odd_kw in (({}, {}), ({"start": st}, {"start": _strided(st)})):
             ref = m.predict(x, e, **kw)
             for name, odd in _layouts(x).items():
-                assert not torch.as_tensor(odd).is_contiguous(), name
+                assert not _contiguous(odd), name
                 for odd_e in (e, _strided(e)):
                     pred = m.predict(odd, odd_e, **odd_kw)
                     assert torch.equal(pred.t_star, ref.t_star), name

@@ -776,6 +776,33 @@ def test_numpy_scalars_and_small_ints_are_numbers_and_meta_tensors_are_named(fit
         m.predict(torch.as_tensor(obs) > 0, env=e)
     with pytest.raises(ValueError, match="observed is a tensor on the meta device"):
         m.predict(torch.as_tensor(obs).to("meta"), env=e)
+    # a long double array is its float64 values; a sparse tensor is refused by name, as is a
+    # masked array with masked entries (numpy would hand over the values under the mask)
+    long = np.asarray(torch.as_tensor(obs).numpy(), dtype=np.longdouble)
+    assert torch.equal(m.predict(long, env=e).mean, want)
+    with pytest.raises(TypeError, match=r"^observed must be a dense tensor, got layout"):
+        m.predict(torch.as_tensor(obs).to_sparse(), env=e)
+    masked = np.ma.masked_array(torch.as_tensor(obs).numpy(), mask=False)
+    assert torch.equal(m.predict(masked, env=e).mean, want)  # nothing masked: its values
+    masked[3, 0] = np.ma.masked
+    with pytest.raises(ValueError, match=r"^observed is a numpy masked array with 1 masked"):
+        m.predict(masked, env=e)
+
+
+def test_a_float32_model_names_a_finite_input_beyond_float32_not_as_nan(fitted):
+    """A float32 model casts its inputs to float32: a finite value beyond its range is refused
+    by its name and size, not reported as the NaN or inf the cast would make of it."""
+    m, d = fitted
+    m32 = ep.EnvironmentAdaptiveIP.from_config(m.config)
+    m32.load_state_dict(m.state_dict())
+    m32.float()
+    obs, e = _obs(d, 1)[0], d.test_env[0]
+    assert m32.predict(obs, env=e).mean.dtype == torch.float32
+    for kw, name in (({"start": [1e39, 1.0]}, "start"), ({"robot": [1e100]}, "robot")):
+        with pytest.raises(ValueError, match=rf"^{name} holds values up to 1e\+(39|100), beyond"):
+            m32.predict(obs, env=e, **kw)
+    with pytest.raises(ValueError, match=r"^observed holds values up to 1e\+60, beyond"):
+        m32.predict(torch.full_like(torch.as_tensor(obs), 1e60), env=e)
 
 
 # --- 6. a scalar env; a stream's missing env ----------------------------------------------------
@@ -788,6 +815,14 @@ def test_a_scalar_env_is_accepted_and_a_streams_missing_env_is_named(fitted, sma
     for f in obs:
         a.observe(f)
         b.observe(f)
+    assert torch.equal(a.predict().mean, b.predict().mean)
+    # one robot DoF: its measured state may be a number too, in predict and in the stream
+    q = float(d.test[0, obs.shape[0] - 1, 1])
+    assert torch.equal(m.predict(obs, env=e, robot=q).mean, m.predict(obs, env=e, robot=[q]).mean)
+    a, b = ep.StreamingPredictor(m, env=e), ep.StreamingPredictor(m, env=e)
+    for f in obs:
+        a.observe(f, robot=q)
+        b.observe(f, robot=[q])
     assert torch.equal(a.predict().mean, b.predict().mean)
     with pytest.raises(ValueError, match=r"env \(e\*\) is required by StreamingPredictor"):
         ep.StreamingPredictor(m)
