@@ -40,6 +40,7 @@ from . import evidence as ev
 from . import present as pr
 from . import strategy as strategies
 from ._checks import _FAR, as_tensor, check_finite, check_start, finite_tensor
+from ._grid import even_grid
 from .dmp import derivatives
 from .environment import memo_key
 from .gaussian import latent_factor, std_from_variance
@@ -231,7 +232,7 @@ class FittedPrior:
         _set_derived(state)
         dtype, device = self.reference.dtype, self.reference.device
         state["ref_features"] = _features(self.ref_obs, base["phase_features"], self.length - 1.0)
-        state["cand_grid"] = torch.linspace(
+        state["cand_grid"] = even_grid(
             1 - base["phase_refine"],
             1 + base["phase_refine"],
             base["phase_candidates"],
@@ -894,9 +895,7 @@ def build_prior(
     set_("ref_features", _features(ref_obs, phase_features, t - 1.0))
     set_(
         "cand_grid",
-        torch.linspace(
-            1 - phase_refine, 1 + phase_refine, phase_candidates, dtype=dtype, device=device
-        ),
+        even_grid(1 - phase_refine, 1 + phase_refine, phase_candidates, dtype, device),
     )
     object.__setattr__(p, "_frozen", True)
     return p
@@ -1578,7 +1577,7 @@ def _global_search(prior, observed, env_info, token, information=True):
         step = 1.0
     else:
         pe = prior.dtw(observed)
-        grid = torch.linspace(lo, hi, k, dtype=dtype, device=device)
+        grid = even_grid(lo, hi, k, dtype, device)
         extra = [pe.t_star.to(dtype).unsqueeze(-1)]
         centre = prior.phase_centre(n_obs)
         if centre is not None:

@@ -85,6 +85,7 @@ import torch
 
 from . import engine, present
 from . import evidence as ev
+from ._grid import even_grid
 from .strategy import PerCall
 
 FRACTIONS = (0.1, 0.3, 0.5)
@@ -223,7 +224,7 @@ def _scored_frames(t: int, k: int) -> torch.Tensor:
     """k evenly spaced reference frames (the first and last included) at which the rest is
     scored: the objective is a mean over values, which a subsample of a smooth trajectory
     estimates, and its cost no longer grows with T."""
-    return torch.linspace(0, t - 1, min(t, k)).round().long().unique()
+    return even_grid(0, t - 1, min(t, k)).round().long().unique()
 
 
 def _unit_terms(
@@ -510,13 +511,11 @@ class _Objective:
 
 def _search(f: Callable[[torch.Tensor], torch.Tensor], lo: float, hi: float):
     """(best value, values (G,), objective (G,)): the grid, then a finer one around its best."""
-    grid = torch.linspace(lo, hi, GRID, dtype=torch.float64)
+    grid = even_grid(lo, hi, GRID)
     vals = f(10.0**grid)
     step = (hi - lo) / (GRID - 1)
     i = int(torch.nan_to_num(vals, nan=-math.inf).argmax())
-    fine = torch.linspace(
-        max(lo, float(grid[i]) - step), min(hi, float(grid[i]) + step), FINE, dtype=torch.float64
-    )
+    fine = even_grid(max(lo, float(grid[i]) - step), min(hi, float(grid[i]) + step), FINE)
     fv = f(10.0**fine)
     allg, allv = torch.cat([grid, fine]), torch.cat([vals, fv])
     order = allg.argsort()
@@ -540,12 +539,12 @@ def _search_pair(f, lo: float, hi: float, klo: float, khi: float):
         return torch.nan_to_num(val, nan=-math.inf)
 
     dt = torch.float64
-    gv, gk = torch.linspace(lo, hi, GRID, dtype=dt), torch.linspace(klo, khi, KAPPA_GRID, dtype=dt)
+    gv, gk = even_grid(lo, hi, GRID, dt), even_grid(klo, khi, KAPPA_GRID, dt)
     val = grid2(gv, gk)
     i, j = divmod(int(val.argmax()), gk.numel())
     sv, sk = (hi - lo) / (GRID - 1), (khi - klo) / (KAPPA_GRID - 1)
-    fv = torch.linspace(max(lo, float(gv[i]) - sv), min(hi, float(gv[i]) + sv), FINE, dtype=dt)
-    fk = torch.linspace(max(klo, float(gk[j]) - sk), min(khi, float(gk[j]) + sk), FINE, dtype=dt)
+    fv = even_grid(max(lo, float(gv[i]) - sv), min(hi, float(gv[i]) + sv), FINE, dt)
+    fk = even_grid(max(klo, float(gk[j]) - sk), min(khi, float(gk[j]) + sk), FINE, dt)
     fval = grid2(fv, fk, transient=True)  # its kappas are asked for again only at the best
     if float(fval.max()) >= float(val.max()):
         i, j = divmod(int(fval.argmax()), fk.numel())

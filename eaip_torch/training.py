@@ -32,6 +32,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from . import engine, evidence, present
+from ._grid import even_grid
 from ._lightning import quiet_lightning
 from .experiment import ExperimentData
 from .primitives import InteractionPrimitive
@@ -98,7 +99,7 @@ class HeldOutDataModule(L.LightningDataModule):
         self.fold_ids = _folds(int(data.train.demos.shape[0]), folds, seed)
         # observed lengths come from a small grid, so each (fold, length) phase is estimated
         # once, batched over the fold's held-out demonstrations
-        grid = torch.linspace(min_observed, max_observed, n_lengths).round().long().unique()
+        grid = even_grid(min_observed, max_observed, n_lengths).round().long().unique()
         self.observed_grid = [int(n) for n in grid]
         self.kw = (steps_per_epoch, batch_size, val_items, seed)
 

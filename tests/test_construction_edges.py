@@ -208,20 +208,26 @@ def test_a_constant_env_column_gets_scale_1(small_toy):
     )
     m = _eaip(small_toy, env)
     assert m.env_scale[0] == 1.0 and m.env_scale[1] == 1.0
-    assert m.env_scale[2] == torch.arange(s, dtype=torch.float64).std(unbiased=False)
+    # the spread of 0 ... S - 1 by another reduction than the model's: eps S relative
+    want = torch.arange(s, dtype=torch.float64).std(unbiased=False)
+    torch.testing.assert_close(m.env_scale[2], want, rtol=tol(F64, size=s), atol=0)
     assert torch.isfinite(m.env_likelihood.weight).all()
 
 
 def test_the_constant_tolerance_is_strict_at_its_boundary(small_toy):
-    """A spread above 1e-12 (1 + |mean|) is kept; one at or below it is constant (scale 1)."""
+    """A spread above 1e-12 (1 + |mean|) is kept; one at or below it is constant (scale 1).
+    The spreads tried lie either side of the boundary by more than the std's own rounding
+    (eps S relative, with margin), so no CPU's summation order moves one across it."""
     s = small_toy.train.shape[0]
 
     def alternating(d):
         return torch.tensor([[d], [-d]] * (s // 2), dtype=torch.float64)  # (S, 1), mean 0
 
-    at, above = alternating(1e-12), alternating(1.5e-12)
-    assert at.mean(0) == 0 and at.std(0, unbiased=False) == 1e-12  # exactly the tolerance
-    assert _eaip(small_toy, at).env_scale == 1.0
+    t = tol(F64, size=s)
+    below, above = alternating(1e-12 * (1 - t)), alternating(1e-12 * (1 + t))
+    assert below.mean(0) == 0 and above.mean(0) == 0
+    assert float(below.std(0, unbiased=False)) <= 1e-12 < float(above.std(0, unbiased=False))
+    assert _eaip(small_toy, below).env_scale == 1.0
     got = _eaip(small_toy, above).env_scale
     # a spread of S values of mean 0 (measured 0)
     torch.testing.assert_close(got, above.std(0, unbiased=False), rtol=tol(F64, size=s), atol=0)

@@ -356,13 +356,16 @@ def test_the_phase_is_eq_5_of_the_chosen_t_star(small_toy):
 
 def test_candidates_are_rounded_and_kept_in_2_to_t(ip):
     """candidates(t_dtw): phase_candidates values over t_dtw (1 -/+ phase_refine), rounded,
-    clamped to 2 ... T (numpy's arithmetic as the reference)."""
+    clamped to 2 ... T (numpy's arithmetic as the reference). At 50 and 70 some products
+    fall on a half (50 x 0.77 = 38.5): the grid is numpy's numbers on every CPU (torch's
+    linspace kernels differ by an ulp from one CPU to another), so the ties round alike."""
     prior, t = ip.prior, ip.length
-    t_dtw = torch.tensor([1.0, 2.0, 40.0, t - 3.0, float(t)], dtype=torch.float64)
+    t_dtw = torch.tensor([1.0, 2.0, 40.0, 50.0, 70.0, t - 3.0, float(t)], dtype=torch.float64)
     grid = np.linspace(0.75, 1.25, prior.phase_candidates)
     want = np.clip(np.round(t_dtw.numpy()[:, None] * grid), 2, t)
+    assert (np.abs(t_dtw.numpy()[:, None] * grid % 1 - 0.5) == 0).any()  # ties are tried
     got = prior.candidates(t_dtw)
-    assert got.shape == (5, prior.phase_candidates)
+    assert got.shape == (7, prior.phase_candidates)
     np.testing.assert_array_equal(got.numpy(), want)
 
 

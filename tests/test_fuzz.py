@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import eq14_tol
 from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
@@ -528,10 +529,10 @@ def test_conditioning_gives_a_psd_posterior_or_a_clear_error(d, m, batch, noise,
     event("conditioned")
     assert bool(torch.isfinite(post.mean).all()) and bool(torch.isfinite(post.covariance).all())
     c = post.covariance.numpy()
-    sym = np.abs(c - np.swapaxes(c, -1, -2))
-    assert sym.max(initial=0.0) < 1e-9
-    eig = np.linalg.eigvalsh(c) if c.size else np.zeros(0)
-    assert eig.min(initial=0.0) > -1e-8 * max(1.0, float(np.abs(cov.numpy()).max(initial=1.0)))
+    assert np.array_equal(c, np.swapaxes(c, -1, -2))  # symmetrised: exactly, by construction
+    if c.size and m:  # PSD within eq 14's rounding: eps (d + m) cond(A) of the prior's scale
+        bound = eq14_tol(cov, h, noise) * max(1.0, float(np.abs(cov.numpy()).max()))
+        assert np.linalg.eigvalsh(c).min() > -bound
 
 
 # --- hostile inputs at run time and in checkpoints (issue 23's probes) --------------------------

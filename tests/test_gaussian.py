@@ -175,4 +175,7 @@ def test_posterior_covariance_is_symmetric_psd(d, m, rank, log_noise, seed):
     c = post.covariance
     assert torch.equal(c, c.T)
     eig = torch.linalg.eigvalsh(c)
-    assert float(eig.min()) >= -1e-9 * max(float(cov.diagonal().max()), 1e-300)
+    # PSD within eq 14's rounding: eps (d + m) cond(A) of the prior's scale (measured at most
+    # 7.6e-15 of it over 6000 draws, against a bound of at least 7e-14)
+    bound = eq14_tol(cov, h, 10.0**log_noise) * max(float(cov.diagonal().max()), 1e-300)
+    assert float(eig.min()) >= -bound

@@ -529,7 +529,12 @@ def test_three_demonstrations_are_enough_and_the_raw_axes_are_used_unstandardise
 
 def test_one_theta_without_a_batch_dimension(trained):
     lik, theta, _ = trained
-    assert torch.equal(lik(theta[3]), lik(theta[3:4])[0])
+    # a vector and a batch of one may take other kernels (gemv, gemm): the layers' dot
+    # products in another order
+    one, batch = lik(theta[3]), lik(theta[3:4])[0]
+    assert one.shape == batch.shape
+    atol = tol(torch.float64, size=_fan_ins(lik)) * float(batch.abs().max())
+    torch.testing.assert_close(one, batch, rtol=0, atol=atol)
     with pytest.raises(ValueError, match="theta must have shape"):
         lik(torch.tensor(1.0, dtype=torch.float64))
 
