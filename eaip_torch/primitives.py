@@ -1413,18 +1413,23 @@ class InteractionPrimitive(ResizableBuffers):
         with _FIT_LOCK:
             # what a load that fails its checks restores
             env = self._environment()
-            kept = (dict(self._buffers), None if env is None else env.likelihood, self._prior)
+            # (the buffers the load writes into in place, the noise search's, as copies)
+            fitted = set(self._fitted_buffers())
+            bufs = {n: b if n in fitted else b.clone() for n, b in self._buffers.items()}
+            kept = (bufs, None if env is None else env.likelihood, self._prior)
             kept += (self._stamp, self._noise_selection)
             # the loaded tensors are new ones: the fitted state in use is never written to
-            for name in self._fitted_buffers():
+            for name in fitted:
                 self._buffers[name] = torch.empty(0, dtype=self._buffers[name].dtype)
             if env is not None:  # (the EaIP's: its likelihood is loaded into a copy)
                 self._modules["env_likelihood"] = copy.deepcopy(env.likelihood)
                 for name in env.state_buffers():
                     self._buffers[name] = torch.empty(0, dtype=torch.float64)
             self._noise_selection = None
-            out = super().load_state_dict(sd, strict=strict, assign=assign)
             try:
+                # torch copies every tensor before it reports missing or unexpected keys: a
+                # refusal of either restores the model too
+                out = super().load_state_dict(sd, strict=strict, assign=assign)
                 if self.theta_mean.numel() and self.demo_range.numel() == 0:
                     self._buffers["demo_range"] = self._demo_range_of_buffers()
                 prior = self._prior_of_buffers()

@@ -654,6 +654,16 @@ def test_load_state_dict_checks_the_state_and_names_the_buffer(fitted):
     # nothing half-loaded: the model is as it was before the load
     assert torch.equal(fresh.predict(obs, env=d.test_env[:1]).mean, want)
     assert torch.equal(fresh.theta_factor, m.theta_factor)
+    # nor after torch's own refusals (an unexpected key, or the likelihood's weight missing),
+    # which torch raises only after it has copied every tensor: here of another model's state
+    other = ep.EnvironmentAdaptiveIP([0]).fit(d.train[::2], d.train_env[::2])
+    unexpected = {**other.state_dict(), "typo_key": torch.zeros(1)}
+    missing = {k: v for k, v in other.state_dict().items() if k != "env_likelihood.weight"}
+    for sd, says in ((unexpected, "Unexpected key"), (missing, "Missing key")):
+        with pytest.raises(RuntimeError, match=says):
+            fresh.load_state_dict(sd)
+        assert torch.equal(fresh.predict(obs, env=d.test_env[:1]).mean, want)
+        assert fresh.summary()["n_demos"] == m.summary()["n_demos"]
 
 
 def test_a_file_without_the_recorded_range_and_gains_loads_and_is_still_checked(fitted, tmp_path):
