@@ -1620,7 +1620,7 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         if env is None:
             raise ValueError("env is required by EnvironmentAdaptiveIP.fit: shape (S, k)")
         s = self._check_demos(demos).shape[0]
-        e = check_finite(as_tensor(env, "env"), "env").detach()
+        e = check_finite(as_tensor(env, "env"), "env").detach().clone()  # its own copy
         if e.dim() not in (1, 2) or e.shape[0] != s or (e.dim() == 2 and e.shape[1] == 0):
             raise ValueError(
                 f"env must have shape ({s}, k) with k >= 1 for {s} demos, got {tuple(e.shape)}"

@@ -306,3 +306,22 @@ def test_fit_takes_tensors_that_require_grad_and_names_an_empty_env(small_toy):
     assert not any(b.requires_grad for b in m.buffers())
     with pytest.raises(ValueError, match=r"env must have shape \(\d+, k\) with k >= 1"):
         ep.EnvironmentAdaptiveIP([0, 1]).fit(d.train, torch.empty(len(d.train), 0))
+
+
+def test_a_fitted_model_holds_its_own_copy_of_what_it_was_fitted_on(small_toy):
+    """Editing the caller's demonstrations, env or lengths after fit (a float64 tensor or
+    array, which a model could have kept without a copy) changes neither the model's state,
+    nor its predictions, nor what it saves."""
+    d = small_toy
+    demos, env = torch.as_tensor(d.train).clone(), torch.as_tensor(d.train_env).clone()
+    lengths = np.asarray(d.train_lengths, dtype=np.float64).copy()
+    m = ep.EnvironmentAdaptiveIP([0], noise_var=1e-2, env_noise_var=0.05)
+    m.fit(demos, env.numpy(), lengths=lengths)
+    state = {k: v.clone() for k, v in m.state_dict().items()}
+    obs, _ = d.observe(25)
+    want = m.predict(obs[0, :, :1], env=d.test_env[0]).mean
+    demos.mul_(100.0)
+    env.mul_(100.0)  # the array given was a view of this tensor's memory
+    lengths *= 3
+    assert all(torch.equal(v, state[k]) for k, v in m.state_dict().items())
+    assert torch.equal(m.predict(obs[0, :, :1], env=d.test_env[0]).mean, want)
