@@ -420,6 +420,7 @@ def _check_domains(model, state: dict, sizes: dict, where: str) -> None:
                     f"{where}: its config has noise_var='auto' but state 'noise_selected' is "
                     "empty: the file does not say which sigma^2 the fit chose"
                 )
+            _check_chosen_fits(cfg, "noise_var", "noise_selected", value, where)
         if key == "cov_reg_selected":
             if value is not None and not value >= 0:
                 raise ValueError(f"{where}: state 'cov_reg_selected' must be >= 0, got {value}")
@@ -428,6 +429,9 @@ def _check_domains(model, state: dict, sizes: dict, where: str) -> None:
                     f"{where}: its config has cov_reg='auto' but state 'cov_reg_selected' is "
                     "empty: the file does not say which shrinkage the fit chose"
                 )
+    if "correlation_selected" in state:
+        value = _scalar(state, "correlation_selected", where)
+        _check_chosen_fits(cfg, "frame_correlation", "correlation_selected", value, where)
     for key in ("noise_curve", "env_noise_curve", "cov_reg_curve"):
         v = state.get(key)
         if v is not None and v.numel() and (v.dim() != 2 or v.shape[0] != 2):
@@ -476,6 +480,20 @@ def _check_dmp(model, state: dict, where: str) -> None:
                 f"tau={d.tau}) differ from those the state was fitted with "
                 f"{gains.reshape(-1).tolist()}: the rollout would not reproduce the fit"
             )
+
+
+def _check_chosen_fits(cfg: dict, setting: str, key: str, value, where: str) -> None:
+    """A state whose fit chose ``setting`` ("auto": ``key`` holds the choice) does not load
+    into a model whose config fixes it: the model would report its own value and predict
+    with the state's (fixing it after the load is the way to that)."""
+    spec = cfg.get(setting)
+    if value is not None and not (isinstance(spec, str) and spec == "auto"):
+        raise ValueError(
+            f"{where}: state {key!r} holds the {setting} a fit with {setting}='auto' chose "
+            f"({value:.4g}), but this model's config fixes {setting}={spec!r}; build the model "
+            f"with {setting}='auto' (load builds it from the file's own config), then set "
+            f"model.{setting} after loading to fix it"
+        )
 
 
 def check_model_state(model, state: dict, where: str) -> None:

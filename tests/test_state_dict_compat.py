@@ -236,6 +236,27 @@ def test_strict_refuses_an_unknown_key_and_strict_false_reports_it(ip_reg, small
     assert_same_predictions(loaded, ip_reg, small_toy)
 
 
+def test_a_state_whose_fit_chose_a_setting_is_refused_by_a_model_that_fixes_it(small_toy):
+    """A state fitted with noise_var and frame_correlation "auto" holds their choices; a
+    model built with either fixed would report its own value and predict with the state's.
+    It is refused, naming both; the model stays unfitted; the way the message gives (build
+    with "auto", then fix the value) predicts with the fixed value."""
+    auto = ep.InteractionPrimitive([0]).fit(small_toy.train, lengths=small_toy.train_lengths)
+    for kw, key in (
+        ({"noise_var": 0.05}, "noise_selected"),
+        ({"frame_correlation": 2.0}, "correlation_selected"),
+    ):
+        (setting,) = kw
+        fixed = ep.InteractionPrimitive([0], **kw)
+        with pytest.raises(ValueError, match=rf"state '{key}' holds the {setting} .* fixes"):
+            fixed.load_state_dict(auto.state_dict())
+        assert not fixed.is_fitted
+        way = ep.InteractionPrimitive([0])
+        way.load_state_dict(auto.state_dict())
+        setattr(way, setting, kw[setting])
+        assert getattr(way, setting) == kw[setting] == getattr(way.prior, setting)
+
+
 def test_a_load_copies_the_tensors_and_assign_true_takes_them(ip_reg, small_toy):
     sd = {k: v.clone() for k, v in ip_reg.state_dict().items()}
     copied, taken = _fresh(ip_reg), _fresh(ip_reg)
