@@ -105,8 +105,14 @@ def standardisation(x: torch.Tensor, dim, name: str, what: str) -> tuple[torch.T
                 f"{name} has {what}(s) {which} whose {says}: values up to {sizes}; give them in "
                 f"smaller units; shape {tuple(x.shape)}"
             )
-    scale = torch.where(scale > 1e-12 * (1 + loc.abs()), scale, torch.ones_like(scale))
+    scale = torch.where(constant_spread(scale, loc), torch.ones_like(scale), scale)
     return loc, scale
+
+
+def constant_spread(spread: torch.Tensor, loc: torch.Tensor) -> torch.Tensor:
+    """Where a spread is none but rounding's: at most 1e-12 (1 + |mean|), the rule by which
+    `standardisation` gives such a DoF a unit scale (it then stands for its one value)."""
+    return spread <= 1e-12 * (1 + loc.abs())
 
 
 def check_finite(t: torch.Tensor, name: str) -> torch.Tensor:

@@ -27,12 +27,14 @@ The held-out objective
   [`SCORED_FRAMES`][eaip_torch.noise.SCORED_FRAMES] evenly spaced reference frames, where it lies
   after t* (the observed DoFs' future) or belongs to a DoF that is not observed (the robot's,
   throughout), each from the start ``predict`` uses (the observed DoFs at their first frame, the
-  others at the mean start). Its score is the mean *marginal* log predictive density, log N(y; mean,
-  band^2), with the mean and band of eq 14 (the posterior spread of the rollout plus sigma^2), in
-  standardised units: the band is what a user reads, and a marginal score is robust to what the iid
-  noise of eq 10 gets wrong (the residuals of a smooth trajectory are correlated; the joint density
-  counts hundreds of them as independent and chose sigma^2 ~1e-5 on the clean toy, where the band
-  then covered a third of the truth).
+  others at the mean start). A DoF that never moves in the demonstrations (one value, to rounding:
+  a gripper never opened) is not scored: every sigma^2 predicts its one value, and its density
+  would only grow as sigma^2 shrinks. The score is the mean *marginal* log predictive density, log
+  N(y; mean, band^2), with the mean and band of eq 14 (the posterior spread of the rollout plus
+  sigma^2), in standardised units: the band is what a user reads, and a marginal score is robust
+  to what the iid noise of eq 10 gets wrong (the residuals of a smooth trajectory are correlated;
+  the joint density counts hundreds of them as independent and chose sigma^2 ~1e-5 on the clean
+  toy, where the band then covered a third of the truth).
 * **The frames' correlation** (``frame_correlation="auto"``): the frames' residual is AR(1)
   across frames (rho = (kappa - 1) / (kappa + 1), stationary variance sigma^2), so kappa is
   scored by the same objective, each value with the prefixes' rows whitened by it. sigma^2
@@ -85,6 +87,7 @@ import torch
 
 from . import engine, present
 from . import evidence as ev
+from ._checks import constant_spread
 from ._grid import even_grid
 from .strategy import PerCall
 
@@ -228,7 +231,15 @@ def _scored_frames(t: int, k: int) -> torch.Tensor:
 
 
 def _unit_terms(
-    prior, zs: torch.Tensor, length: float, ez, fractions, frames, phase_prior, phases=None
+    prior,
+    zs: torch.Tensor,
+    length: float,
+    ez,
+    fractions,
+    frames,
+    phase_prior,
+    phases=None,
+    varying=None,
 ):
     """What the held-out demonstrations of one fold give: a list, per fraction and
     demonstration, of (the prefix's unit-noise Information, the rows (m, r), residuals (m,)
@@ -239,7 +250,10 @@ def _unit_terms(
     one batched call); the prior was built with noise_var = 1 (and sigma_e^2 = 1 where it
     is searched). ``phases``: a dict fraction -> t* (B,) of these demonstrations, used where
     it has the fraction and filled where it has not (cov_reg="auto" finds the phases once,
-    under the unshrunk fold priors, for every shrinkage it tries)."""
+    under the unshrunk fold priors, for every shrinkage it tries). ``varying`` (N,) bool:
+    the DoFs scored (None: all); a DoF that never moves in the demonstrations is not: its
+    held-out values are its one value, which every sigma^2 predicts, and their density
+    would only grow as sigma^2 shrinks."""
     b, t, n_dofs = zs.shape
     od = list(prior.observed_dofs)
     r = prior.rank
@@ -274,7 +288,10 @@ def _unit_terms(
                 phases[f] = est
         pre = _Prefix(prior, obs, est.to(dtype))
         after = frames > t_star - 1  # reference frames after the last observed one
-        weight = (unobserved[None, :] | after[:, None]).to(dtype).reshape(-1)
+        scored = unobserved[None, :] | after[:, None]
+        if varying is not None:
+            scored = scored & varying[None, :]
+        weight = scored.to(dtype).reshape(-1)
         # the prediction scored is predict's: continued from the present where it is
         now = present.observed_present(prior, obs, est.long()) if prior.from_present else None
         for i in range(b):
@@ -625,6 +642,11 @@ def select_noise(
         phase_prior = prior.replace(**changes)
         if frames is None:
             frames = _scored_frames(t, SCORED_FRAMES)
+            # the DoFs that vary: not those the standardisation holds as one value
+            spread = (z * prior.scale).std(dim=(0, 1), unbiased=False)
+            varying = ~((prior.scale == 1) & constant_spread(spread, prior.loc))
+            if not bool(varying.any()):  # nothing moves: every DoF scored, as it is
+                varying = None
         length = float(lengths[score].to(torch.float64).mean())
         terms = _unit_terms(
             prior,
@@ -635,6 +657,7 @@ def select_noise(
             frames,
             phase_prior,
             None if phases is None else phases.setdefault(tuple(held), {}),
+            varying,
         )
         n_values += float(sum(w.sum() for _, _, _, w, _ in terms))
         by_rank.setdefault(prior.rank, []).extend(terms)

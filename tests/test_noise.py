@@ -550,3 +550,26 @@ def test_the_joint_search_ends_on_curves_through_its_choice():
             )
             bound = tol(size=m.prior.rank, cond=cond) * scale  # as in the IP's test
             assert abs(float(obj[j]) - ref) <= bound, (name, j, float(obj[j]), ref)
+
+
+def test_a_dof_that_never_moves_changes_no_choice_and_no_other_dof(small_toy):
+    """A robot DoF that stays at one value in every demonstration (a gripper never opened)
+    is not scored by the held-out objective: its values are that one value, which every
+    sigma^2 predicts, and their density only grows as sigma^2 shrinks (it pulled the choice
+    from 2.4e-3 to 7.5e-4 and moved DoF 1 by 11 px on the toy). With it appended, sigma^2,
+    kappa and the other DoFs' predictions are those of the model without it."""
+    d = small_toy
+    demos = torch.as_tensor(d.train)
+    held = torch.cat([demos, torch.full_like(demos[..., :1], 7.0)], -1)
+    plain = ep.InteractionPrimitive([0]).fit(demos, lengths=d.train_lengths)
+    with_it = ep.InteractionPrimitive([0]).fit(held, lengths=d.train_lengths)
+    assert with_it.noise_var == plain.noise_var
+    assert with_it.frame_correlation == plain.frame_correlation
+    obs, _ = d.observe(30)
+    a, b = plain.predict(obs[..., :1]), with_it.predict(obs[..., :1])
+    # the same posterior from sums over a third more rows: eps (T N + r) cond(C) of its size
+    size = with_it.length * with_it.n_dofs + with_it.prior.rank
+    cond = float(b.precision_condition.max())
+    atol = tol(torch.float64, size=size, cond=cond) * float(a.mean.abs().max())
+    torch.testing.assert_close(b.mean[..., :2], a.mean, rtol=0, atol=atol)
+    assert bool((b.mean[..., 2] == 7.0).all())
