@@ -449,7 +449,8 @@ class _Setting:
     def __set__(self, obj, value):
         raise AttributeError(
             f"{self.name} is fixed when the model is built (the fit depends on it): build a new "
-            f"model, e.g. type(model)(**{{**model.config, {self.name!r}: {value!r}}}), and fit it"
+            f"model, e.g. type(model).from_config({{**model.config, {self.name!r}: {value!r}}}), "
+            "and fit it"
         )
 
 
@@ -786,7 +787,9 @@ class InteractionPrimitive(ResizableBuffers):
     noise_var = _NoiseVar()
     frame_correlation = _FrameCorrelation()
     phase_features = _Hyperparameter("phase_features", _check_features)
-    phase_normalize = _Hyperparameter("phase_normalize", bool)
+    phase_normalize = _Hyperparameter(
+        "phase_normalize", lambda v: _check_bool(v, "phase_normalize")
+    )
     phase_rate_weight = _Hyperparameter(
         "phase_rate_weight", lambda v: check_positive(v, "phase_rate_weight", allow_zero=True)
     )
@@ -884,7 +887,7 @@ class InteractionPrimitive(ResizableBuffers):
             "frame_correlation": _check_correlation(frame_correlation),
             "cov_reg": _check_cov_reg(cov_reg),
             "phase_features": _check_features(phase_features),
-            "phase_normalize": bool(phase_normalize),
+            "phase_normalize": _check_bool(phase_normalize, "phase_normalize"),
             "phase_rate_weight": check_positive(
                 phase_rate_weight, "phase_rate_weight", allow_zero=True
             ),
@@ -916,7 +919,7 @@ class InteractionPrimitive(ResizableBuffers):
         ):
             raise AttributeError(
                 f"{name} is fixed when the model is built (the fit depends on it): build a new "
-                f"model, e.g. type(model)(**{{**model.config, ...}}), and fit it"
+                f"model, e.g. type(model).from_config({{**model.config, ...}}), and fit it"
             )
         super().__setattr__(name, value)
         if name in state.get("_buffers", ()):  # the fitted state is rebuilt from it

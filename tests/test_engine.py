@@ -651,6 +651,15 @@ def test_every_constructor_argument_the_fit_depends_on_is_read_only_on_the_model
     for name in ("dmp_ridge" if n == "ridge" else n for n in dmp_args):
         with pytest.raises(AttributeError, match=rf"{name} is fixed when the model is built"):
             setattr(m, name, 5)
+    # the way the message gives builds an EaIP too (its config holds the likelihood's spec)
+    with pytest.raises(AttributeError, match=r"type\(model\)\.from_config\(\{\*\*model"):
+        m.n_basis = 5
+    assert type(m).from_config({**m.config, "n_basis": 5}).n_basis == 5
+    for bad in ("False", 1, None):  # a bool setting takes a bool, as from_present does
+        with pytest.raises(TypeError, match="phase_normalize must be True or False"):
+            m.phase_normalize = bad
+        with pytest.raises(TypeError, match="phase_normalize must be True or False"):
+            ep.InteractionPrimitive([0], phase_normalize=bad)
     assert m.config["n_basis"] == 12
     assert torch.equal(m.predict(obs[0], env=small_toy.test_env[0]).mean, before)
 
