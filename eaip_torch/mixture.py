@@ -912,7 +912,7 @@ class MixtureIP:
         out.components, out.weights = models, w.to(torch.float64)
         out.skills = tuple(skills)
         out.groups = tuple(tuple(int(i) for i in g) for g in groups)
-        out.selection = payload.get("selection")
+        out.selection = _selection_of_payload(payload.get("selection"))
         return out
 
     def summary(self) -> dict:
@@ -1142,6 +1142,18 @@ def _plain_selection(sel):
     for key in ("errors", "margins"):
         if key in out:
             out[key] = {str(k): None if v is None else float(v) for k, v in out[key].items()}
+    return out
+
+
+def _selection_of_payload(sel):
+    """``selection`` as fit left it, from a file's (whose keys are strings): the errors and
+    margins keyed by the number of components again."""
+    if not isinstance(sel, dict):
+        return sel
+    out = dict(sel)
+    for key in ("errors", "margins"):
+        if isinstance(out.get(key), dict):
+            out[key] = {int(k) if str(k).isdigit() else k: v for k, v in out[key].items()}
     return out
 
 

@@ -273,6 +273,8 @@ def test_save_load_round_trip_and_refusals(mixture, two_skills, tmp_path):
     a, b = mixture.predict(obs), back.predict(obs)
     assert torch.equal(a.responsibilities, b.responsibilities) and torch.equal(a.mean, b.mean)
     assert back.skills == mixture.skills and back.selection["k"] == 2
+    assert back.selection == mixture.selection  # keyed as fit keys it (the file's keys are str)
+    assert set(back.selection["errors"]) == set(range(1, 4))
     assert back.config == mixture.config and back.auto_observed == mixture.auto_observed
     payload = torch.load(path, weights_only=True)
     payload["state_dict"]["weights"] = torch.tensor([0.9, 0.9], dtype=torch.float64)
