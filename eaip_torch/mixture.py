@@ -578,6 +578,8 @@ class MixtureIP:
         self.skills: tuple = ()
         self.groups: tuple[tuple[int, ...], ...] = ()
         self.selection: dict | None = None
+        # the single model's settings, which are each component's (see __setattr__)
+        self._component_settings = frozenset(probe.config) - {"observed_dofs", "obs_space"}
         self._warned_inputs: set = set()  # what the mixture warned of (once per input name)
 
     def _new(self, **override) -> InteractionPrimitive:
@@ -774,6 +776,15 @@ class MixtureIP:
         )
 
     # --- the inputs' range ------------------------------------------------------------------
+    def __setattr__(self, name, value):
+        if name in self.__dict__.get("_component_settings", ()):
+            raise AttributeError(
+                f"{name} is a setting of each component, not of the mixture (which would "
+                f"ignore it): set it on the components, e.g. for c in mix.components: "
+                f"c.{name} = {value!r}"
+            )
+        super().__setattr__(name, value)
+
     def _ranges(self):
         """(the `InputRange` over every component's demonstrations, their e* (S, k) or None),
         formed once per set of the components' fitted states."""
@@ -785,13 +796,16 @@ class MixtureIP:
             rng = None
             if all(r is not None for r in rngs):
                 first = rngs[0]
+                # the most cautious of the components' settings: the narrowest margin, and
+                # strict where any component is
+                margins = [r.margin for r in rngs if r.margin is not None]
                 rng = InputRange(
                     np.min([r.low for r in rngs], 0),
                     np.max([r.high for r in rngs], 0),
                     np.mean([r.loc for r in rngs], 0),
                     np.max([r.scale for r in rngs], 0),  # the far refusal: the widest spread
-                    margin=first.margin,
-                    strict=first.strict,
+                    margin=min(margins) if margins else None,
+                    strict=any(r.strict for r in rngs),
                     warned=self._warned_inputs,
                     labels=first.labels,
                     unit=first.unit,

@@ -3,6 +3,7 @@ conditioning, save/load and the checks (eaip_torch.mixture)."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import warnings
@@ -429,6 +430,11 @@ def test_inputs_are_checked_against_every_skill_not_each_component(two_skills, s
             mix.predict(far, env=env[7])
         with pytest.warns(UserWarning, match="env \\(e\\*\\)"):
             mix.predict(demos[7, :12, :2], env=torch.tensor([10.0], dtype=torch.float64))
+        # one component made strict makes the mixture's check strict (not only the first's)
+        mix.components[1].strict_inputs = True
+        with pytest.raises(ValueError, match="strict_inputs=True"):
+            mix.predict(far, env=env[7])
+        mix.components[1].strict_inputs = False
 
 
 def _log_evidence_dense(mixture, k, frames, placements) -> torch.Tensor:
@@ -538,3 +544,18 @@ def test_trace_and_figure_of_the_responsibilities(mixture, two_skills, tmp_path)
         plot_responsibilities(mixture, frames, tmp_path / "r.png", titles=["up"])
     with pytest.raises(ValueError, match="frames must have shape"):
         responsibility_trace(mixture, frames[0, 0])
+
+
+def test_a_component_setting_set_on_the_mixture_is_refused_by_name(mixture, two_skills):
+    """mix.noise_var = 0.5 was taken and did nothing (each component predicts with its own):
+    it is refused, naming the components as the place to set it; the mixture's own settings
+    and attributes stay settable."""
+    obs = two_skills[3, :12, :2]
+    before = mixture.predict(obs).mean
+    for name, value in (("noise_var", 0.5), ("strict_inputs", True), ("n_basis", 5)):
+        with pytest.raises(AttributeError, match=rf"^{name} is a setting of each component"):
+            setattr(mixture, name, value)
+    assert torch.equal(mixture.predict(obs).mean, before)
+    copy_ = copy.deepcopy(mixture)
+    copy_.seed = 3  # the mixture's own
+    assert copy_.seed == 3 and mixture.seed != 3
