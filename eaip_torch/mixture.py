@@ -639,6 +639,10 @@ class MixtureIP:
         for name, v in (("env", e), ("lengths", lens)):
             if v is not None and (v.dim() == 0 or v.shape[0] != s):
                 raise ValueError(f"{name} must have {s} rows (one per demo), got {tuple(v.shape)}")
+        if lens is not None and lens.dim() != 1:  # (named here, not by a component's slice)
+            raise ValueError(
+                f"lengths must have shape ({s},) (one raw length per demo), got {tuple(lens.shape)}"
+            )
 
         def fit_on(idx):
             sub = None if e is None else e[idx]
@@ -667,6 +671,7 @@ class MixtureIP:
                 f"skills must be a sequence of {s} labels (one per demo), got {skills!r}"
             )
         names = []
+        skills = [v.item() if isinstance(v, np.generic) else v for v in skills]  # numpy's
         for v in skills:
             if isinstance(v, bool) or not isinstance(v, int | str):
                 raise TypeError(f"skills must hold ints or strings, got {v!r}")

@@ -241,6 +241,13 @@ def test_skills_labels_in_a_numpy_array_are_the_same_labels(two_skills):
         got = MixtureIP([0, 1], **SETTINGS).fit(two_skills, skills=arr)
         assert got.n_fitted == 2 and list(got.skills) == list(dict.fromkeys(arr.tolist()))
         assert torch.equal(got.predict(obs).mean, want.predict(obs).mean)
+    # a list of numpy's ints (indexing an array gives them) is the same labels too
+    got = MixtureIP([0, 1], **SETTINGS).fit(two_skills, skills=list(np.array(labels)))
+    assert got.skills == (0, 1) and torch.equal(got.predict(obs).mean, want.predict(obs).mean)
+    # lengths of the wrong shape are named by the shape given, not a component's slice of it
+    lengths = torch.full((12, 1), 40.0)
+    with pytest.raises(ValueError, match=r"^lengths must have shape \(12,\).*\(12, 1\)"):
+        MixtureIP([0, 1], **SETTINGS).fit(two_skills, skills=labels, lengths=lengths)
 
 
 def test_fixed_k_and_its_checks(two_skills):
