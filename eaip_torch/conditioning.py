@@ -130,6 +130,7 @@ def check_values(values, batch: int | None, k: int, n: int, scalar_step: bool, d
     """``values`` as (B, K, n): (K, n) for a single prediction, (B, K, n) for a batch of B;
     with an int step also (n,) or (B, n)."""
     v = as_tensor(values, "values", dtype=dtype)
+    given = tuple(v.shape)  # the messages name the shape given, not one formed from it
     single = batch is None
     if scalar_step and v.dim() == (1 if single else 2):
         v = v.unsqueeze(-2)  # (n,) -> (1, n), (B, n) -> (B, 1, n)
@@ -139,24 +140,22 @@ def check_values(values, batch: int | None, k: int, n: int, scalar_step: bool, d
     if single and v.dim() == 3:
         raise ValueError(
             f"values must have shape {want}{extra} for a single prediction (K steps, n DoFs), "
-            f"got {tuple(v.shape)}"
+            f"got {given}"
         )
     if not single and v.dim() == 2:
         raise ValueError(
             f"values must have shape {want}{extra} for a batched prediction of {batch} items "
-            f"(one set of values per item), got unbatched values of shape {tuple(v.shape)}"
+            f"(one set of values per item), got unbatched values of shape {given}"
         )
     expect = (k, n) if single else (batch, k, n)
     if tuple(v.shape) != expect:
         raise ValueError(
-            f"values must have shape {want}{extra} for {k} step(s) and {n} DoF(s), got "
-            f"{tuple(v.shape)}"
+            f"values must have shape {want}{extra} for {k} step(s) and {n} DoF(s), got {given}"
         )
     if not bool(torch.isfinite(v).all()):
         n_bad = int((~torch.isfinite(v)).sum())
         raise ValueError(
-            f"values contains {n_bad} NaN or inf value(s); shape {tuple(v.shape)} (expected "
-            f"finite {want})"
+            f"values contains {n_bad} NaN or inf value(s); shape {given} (expected finite {want})"
         )
     return v.unsqueeze(0) if single else v
 

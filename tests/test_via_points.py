@@ -204,6 +204,9 @@ def test_bad_inputs_batched_and_typed(small_toy):
         batch.condition([10], [[1.0]])
     with pytest.raises(ValueError, match=r"values must have shape \(2, 1, 1\)"):
         batch.condition([10], torch.ones(3, 1, 1))
+    # an int step with (B', n) values: the message names the shape given, (1, 1)
+    with pytest.raises(ValueError, match=r"values must have shape \(2, 1, 1\).*got \(1, 1\)$"):
+        batch.condition(10, [[1.0]])
     pred = _predict(m, small_toy)
     with pytest.raises(TypeError, match="steps must be an int or a sequence of ints"):
         pred.condition([1.5], [[1.0]])
