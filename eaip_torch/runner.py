@@ -33,6 +33,29 @@ from eaip_torch.experiment import (
     write_metrics,
 )
 
+# a sweep job's folder is named by its number and its overrides (hydra.sweep.subdir): a "/" in
+# an override (a data.path) would nest folders, and a long list of overrides would pass the
+# 255 bytes a file name may have
+JOB_DIRNAME_MAX = 120
+
+
+def job_dirname(overrides: str) -> str:
+    """The folder-name part of a sweep job's overrides (``hydra.job.override_dirname``): the
+    separators of paths replaced by "_", and, past `JOB_DIRNAME_MAX` characters, the start of
+    it and a hash of the whole (the job's .hydra/overrides.yaml holds them all)."""
+    import hashlib
+
+    name = str(overrides).replace("/", "_").replace("\\", "_")
+    if len(name.encode()) > JOB_DIRNAME_MAX:  # (bytes: a file name's limit is in bytes)
+        digest = hashlib.sha256(name.encode()).hexdigest()[:12]
+        head = name.encode()[: JOB_DIRNAME_MAX - 13].decode(errors="ignore")
+        name = f"{head}_{digest}"
+    return name
+
+
+if not OmegaConf.has_resolver("eaip_job_dirname"):
+    OmegaConf.register_new_resolver("eaip_job_dirname", job_dirname)
+
 
 class ConfigError(SystemExit):
     """A bad config value: the run stops before any work, with exit status 2 (a single run)
@@ -435,9 +458,25 @@ def _record_failure(hc, text: str, summary: str) -> None:
     print(f"job {hc.job.num} failed ({summary}); see {out / 'error.txt'}", file=sys.stderr)
 
 
+def check_scored(ev) -> None:
+    """What a training run needs of ``eval`` beyond `check_eval`: its score is the test
+    split's DTW at ``main_length``, which must be one of the lengths evaluated; ``figures``
+    a bool."""
+    lengths, main = list(ev.get("observed_lengths")), ev.get("main_length")
+    if main not in lengths:
+        fail(
+            f"eval.main_length={main} must be one of eval.observed_lengths {lengths} (the run's "
+            "score is the test split's DTW at it)"
+        )
+    figures = ev.get("figures", True)
+    if not isinstance(figures, bool):
+        fail(f"eval.figures must be true or false, got {type(figures).__name__} {figures!r}")
+
+
 def run_training(cfg: DictConfig) -> float:
     out = Path(HydraConfig.get().runtime.output_dir)
     check_eval(cfg.eval)
+    check_scored(cfg.eval)
     seed_everything(check_seed(cfg))
     model, data = build(cfg)
     check_eval(cfg.eval, data)
@@ -455,6 +494,10 @@ def run_training(cfg: DictConfig) -> float:
     model.save(out / "model.pt")
     write_atomic(out / "config_resolved.json", json.dumps(resolved, indent=2))
     rows = evaluate_run(model, data, cfg)
+    main = [r for r in rows if r["split"] == "test" and r["observed"] == cfg.eval.main_length]
+    score = main[0]["dtw_mean"] if main else float("nan")
+    if not math.isfinite(score):  # never a run that exits 0 (or writes metrics) with DTW = nan
+        raise ValueError(f"DTW@{cfg.eval.main_length} on the test split is {score}, not finite")
     meta = run_meta(cfg, model, data, fit_s)
     if training is not None:
         meta["training"] = training
@@ -465,10 +508,6 @@ def run_training(cfg: DictConfig) -> float:
     if task is not None:  # a task's own protocol (e.g. the Baxter covering task, Section V)
         run_task = instantiate(task, _partial_=True)
         run_task(model, data, out, figures=bool(cfg.eval.get("figures", True)))
-    main = [r for r in rows if r["split"] == "test" and r["observed"] == cfg.eval.main_length]
-    score = main[0]["dtw_mean"] if main else float("nan")
-    if not math.isfinite(score):  # never a run that exits 0 with DTW = nan
-        raise ValueError(f"DTW@{cfg.eval.main_length} on the test split is {score}, not finite")
     print(
         f"{meta['model']} ({meta['obs_space']}, observe={meta['observe']}, "
         f"noise={meta['noise_std']}): DTW@{cfg.eval.main_length} = {score:.1f}; wrote {out}"

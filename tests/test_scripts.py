@@ -103,6 +103,23 @@ def test_bad_overrides_fail_clearly_before_work(tmp_path, override, message):
     assert not (tmp_path / "r" / "model.pt").exists()
 
 
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        # the run's score is the DTW at main_length: once a NaN after the fit and the writes
+        ("eval.main_length=30", "eval.main_length=30 must be one of eval.observed_lengths"),
+        ("eval.figures=maybe", "eval.figures must be true or false, got str 'maybe'"),
+    ],
+)
+def test_eval_settings_a_run_is_scored_by_fail_before_work(tmp_path, override, message):
+    key = override.split("=", 1)[0]
+    tiny = [o for o in TINY if not o.startswith(key)]
+    proc = _run("train.py", f"hydra.run.dir={tmp_path / 'r'}", override, *tiny, check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert f"config error: {message}" in proc.stderr
+    assert not (tmp_path / "r").exists()
+
+
 def test_paper_claims_direction_on_default_seed():
     """EaIP's partial-observation error at 300 steps is well below IP's (claim 2)."""
     import eaip_torch as ep
@@ -135,6 +152,34 @@ def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
     failed = [p for p in sweep.iterdir() if (p / "error.txt").is_file()]
     assert len(done) == 1 and len(failed) == 1
     assert "eval.main_length must be >= 3" in (failed[0] / "error.txt").read_text()
+    # a job whose folder holds results of an earlier run but whose last run failed (it left
+    # error.txt) is failed for the report, and nothing of it is aggregated
+    (failed[0] / "metrics.json").write_bytes((done[0] / "metrics.json").read_bytes())
+    rep = _run("report.py", sweep, "--no-figures", check=False)
+    assert "1 finished, 1 failed" in rep.stdout + rep.stderr, rep.stdout + rep.stderr
+
+
+def test_sweep_folders_take_paths_and_long_override_lists(tmp_path):
+    """A "/" in an override (a data.path) made nested job folders that the report could not
+    find, and a dozen overrides a name longer than a file name may be: each job's folder is
+    its number and its overrides, "/" replaced, a long list cut to its start and a hash."""
+    sweep = tmp_path / "sweep"
+    proc = _run(
+        "train.py",
+        "-m",
+        f"hydra.sweep.dir={sweep}",
+        "model=ip,eaip",
+        "eval.figures=false",
+        f"+note={tmp_path}/a/b",
+        "+zz=" + "x" * 300,
+        *TINY,
+    )
+    assert proc.returncode == 0, proc.stderr
+    jobs = sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
+    assert len(jobs) == 2 and all((j / "metrics.json").is_file() for j in jobs)
+    assert all(len(j.name.encode()) <= 130 and "_a_b," in j.name for j in jobs)
+    rep = _run("report.py", sweep, "--no-figures")
+    assert "2 finished, 0 failed" in rep.stdout, rep.stdout
 
 
 def test_npz_recordings_train_through_hydra(tmp_path):

@@ -90,7 +90,9 @@ def load_sweep(sweep: Path) -> tuple[list[dict], list[str], list[str]]:
         if num is not None:
             nums.add(num)
         f = job / "metrics.json"
-        if not f.is_file():
+        # a job whose last run failed left error.txt (each run removes an earlier one): its
+        # folder may still hold a metrics.json of an earlier run, or one written before it failed
+        if (job / "error.txt").is_file() or not f.is_file():
             if num is not None or (job / "error.txt").is_file():
                 failed.append(f"{job.name} ({_why(job)})")
             continue
@@ -115,7 +117,7 @@ def load_task_summaries(sweep: Path) -> list[dict]:
     out = []
     for job in sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith(".")):
         f = job / "task_summary.json"
-        if f.is_file():
+        if f.is_file() and not (job / "error.txt").is_file():  # (a failed job: listed as such)
             try:
                 meta = read_metrics(job / "metrics.json")["meta"]
                 task_rows = json.loads(f.read_text(encoding="utf-8"))
@@ -134,7 +136,7 @@ def load_lasa_summaries(sweep: Path) -> list[tuple[str, list[dict]]]:
     out = []
     for job in _jobs(sweep):
         f = job / "lasa_summary.json"
-        if not f.is_file():
+        if not f.is_file() or (job / "error.txt").is_file():  # (a failed job: listed as such)
             continue
         try:
             summary = json.loads(f.read_text(encoding="utf-8"))

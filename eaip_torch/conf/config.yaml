@@ -73,4 +73,5 @@ hydra:
     dir: ${paths.run_dir}
   sweep:
     dir: ${paths.sweep_dir}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    # the job's number and overrides, "/" replaced and long lists shortened (runner.job_dirname)
+    subdir: ${hydra.job.num}_${eaip_job_dirname:${hydra.job.override_dirname}}
