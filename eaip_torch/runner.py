@@ -21,6 +21,7 @@ from hydra.errors import InstantiationException
 from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
 
 import eaip_torch as ep
@@ -117,6 +118,8 @@ def _instantiate(node, group: str, **kwargs):
     except InstantiationException as err:
         cause = err.__cause__ or err
         fail(f"{group}: {type(cause).__name__}: {cause}")
+    except OmegaConfBaseException as err:  # a ??? left unset, an interpolation to nothing
+        fail(f"{group}: {type(err).__name__}: {str(err).splitlines()[0]}")
 
 
 # --- rebuilding a run's data from a file someone sent --------------------------------------------

@@ -60,6 +60,9 @@ def test_train_evaluate_report_end_to_end(tmp_path):
     )
     again = json.loads((ev / "metrics.json").read_text())["rows"]
     assert [r["dtw_mean"] for r in again] == pytest.approx([r["dtw_mean"] for r in rows])
+    # the run's folder given as the checkpoint: named a folder, with the way to its model.pt
+    proc = _run("evaluate.py", f"checkpoint={run}", f"hydra.run.dir={ev}2", check=False)
+    assert proc.returncode == 2 and f"checkpoint {run} is a folder" in proc.stderr, proc.stderr
 
 
 def test_two_job_multirun_and_report(tmp_path):
@@ -220,7 +223,11 @@ def test_npz_recordings_train_through_hydra(tmp_path):
     rows = json.loads((run / "metrics.json").read_text())["rows"]
     assert [r["observed"] for r in rows] == [20, 40]
     proc = _run("train.py", "data=npz", f"hydra.run.dir={tmp_path / 'bad'}", check=False)
-    assert proc.returncode != 0 and "data.path" in proc.stderr
+    # the path left unset (???) is a config error naming it, not a traceback
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert "config error: data: MissingMandatoryValue: Missing mandatory value: data.path" in (
+        proc.stderr
+    )
 
 
 def test_console_evaluate_takes_a_sweep_jobs_checkpoint_path_as_it_is(tmp_path):

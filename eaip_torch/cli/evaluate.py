@@ -122,6 +122,11 @@ def evaluate_checkpoint(cfg: DictConfig) -> None:
     if not given:
         fail("give checkpoint=<run dir>/model.pt")
     ckpt = Path(given)
+    if ckpt.is_dir():
+        fail(
+            f"checkpoint {ckpt} is a folder; give the model.pt in it: "
+            f"checkpoint={ckpt / 'model.pt'}"
+        )
     if not ckpt.is_file():
         fail(f"checkpoint {ckpt} does not exist")
     max_mb = check_max_mb(cfg.get("max_data_mb"))
@@ -133,8 +138,13 @@ def evaluate_checkpoint(cfg: DictConfig) -> None:
     try:
         model = ep.InteractionPrimitive.load(ckpt)
         data = data_from_record(rec["data"], str(record_path), max_mb)
-    except (TypeError, ValueError) as err:
+    except (TypeError, ValueError, OSError) as err:  # (OSError: a data file that is gone)
         hint = ""
+        if isinstance(err, FileNotFoundError):
+            hint = (
+                "; the run recorded its data path as given, relative to the folder it ran in: "
+                "run eaip-evaluate from there, or record an absolute data.path"
+            )
         if "is not registered" in str(err):
             hint = "; with eaip-evaluate, name the module that registers it: imports=[my_pkg.lik]"
         fail(f"{type(err).__name__}: {err}{hint}")
