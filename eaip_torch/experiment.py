@@ -13,7 +13,9 @@ import csv
 import io
 import json
 import math
+import numbers
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -294,8 +296,13 @@ def recording_experiment_data(
     """
     from .dmp import resample
 
+    for name, v in (("test_fraction", test_fraction), ("rate_hz", rate_hz)):
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            raise TypeError(f"{name} must be a number, got {type(v).__name__} {v!r}")
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must lie in [0, 1), got {test_fraction!r}")
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be a finite frame rate > 0 (Hz), got {rate_hz!r}")
     seed = check_int(seed, "seed", minimum=0)
     demos = recording.demos()
     s, t = demos.shape[:2]
@@ -323,6 +330,14 @@ def recording_experiment_data(
             [labels[i] for i in ids],
         )
 
+    if not test_ids:
+        warnings.warn(
+            f"test_fraction=0: every demonstration trains the model, and the test split is the "
+            f"training demonstration {labels[train_ids[0]]}, so its metrics are in-sample (give "
+            "test_fraction > 0 to hold demonstrations out)",
+            UserWarning,
+            stacklevel=2,
+        )
     return ExperimentData(
         name=name,
         train=split(train_ids),

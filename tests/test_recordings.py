@@ -789,3 +789,28 @@ def test_write_rosbag_failing_midway_leaves_no_folder(tmp_path, monkeypatch, ros
     with pytest.raises(OSError, match="disk full"):
         write_rosbag(make_recording(), tmp_path / "bags", ros_version=ros_version, storage=storage)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_recording_as_experiment_data_checks_its_split_and_rate():
+    """test_fraction and rate_hz are numbers (a str named them not), rate_hz a finite rate
+    > 0 (a negative one was clamped to 3-frame demonstrations and blamed on the eval lengths);
+    test_fraction=0 trains on every demonstration and says that its test split is in-sample."""
+    import warnings
+
+    from eaip_torch.experiment import recording_experiment_data
+
+    rec = make_recording()
+    for kw, err, match in (
+        ({"test_fraction": "abc"}, TypeError, r"^test_fraction must be a number, got str"),
+        ({"rate_hz": -1.0}, ValueError, r"^rate_hz must be a finite frame rate > 0"),
+        ({"rate_hz": float("nan")}, ValueError, r"^rate_hz must be a finite frame rate > 0"),
+        ({"rate_hz": True}, TypeError, r"^rate_hz must be a number"),
+    ):
+        with pytest.raises(err, match=match):
+            recording_experiment_data(rec, **kw)
+    with pytest.warns(UserWarning, match=r"test_fraction=0: .* its metrics are in-sample"):
+        data = recording_experiment_data(rec, test_fraction=0.0)
+    assert data.train.demos.shape[0] == S
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        recording_experiment_data(rec, test_fraction=0.34)  # one held out: no warning
