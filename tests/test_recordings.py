@@ -269,6 +269,34 @@ def test_csv_round_trip_is_exact(tmp_path):
     assert back.human_names == rec.human_names and back.robot_names == rec.robot_names
 
 
+def test_csv_files_with_a_byte_order_mark_read_as_without(tmp_path):
+    """Excel's "CSV UTF-8" and Notepad write a byte-order mark: each file of the folder read
+    with one reads as it does without it."""
+    rec = make_recording()
+    folder = save_csv(rec, tmp_path / "rec")
+    for f in folder.iterdir():
+        f.write_bytes(b"\xef\xbb\xbf" + f.read_bytes())
+    back = load_csv(folder)
+    assert torch.equal(back.demos(), rec.demos()) and back.human_names == rec.human_names
+
+
+def test_names_that_would_not_read_back_from_a_csv_header_are_refused(tmp_path):
+    """A CSV header's cells are read stripped: a name with white space at either end would
+    save and then fail to load, so a Recording refuses it; a folder where a demonstration
+    file should be, and an NPZ path that is a folder, are named as folders."""
+    fields = dict(make_recording().__dict__)
+    fields["human_names"] = [" " + fields["human_names"][0], *fields["human_names"][1:]]
+    with pytest.raises(ValueError, match=r"^human_names must not begin or end with white space"):
+        Recording(**fields)
+    folder = save_csv(make_recording(), tmp_path / "rec")
+    (folder / "demo_001.csv").unlink()
+    (folder / "demo_001.csv").mkdir()
+    with pytest.raises(ValueError, match=r"demo_001.csv is listed in meta.json .* is a folder"):
+        load_csv(folder)
+    with pytest.raises(ValueError, match=r"is a folder, not a file"):
+        load_npz(folder)
+
+
 @pytest.mark.parametrize(("length", "expected"), [(None, 41), (25, 25)])
 def test_csv_demos_of_different_lengths_become_uniform(tmp_path, length, expected):
     lengths = [30, 41, 50]

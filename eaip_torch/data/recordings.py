@@ -234,6 +234,9 @@ def _names(names, field: str, data: torch.Tensor, data_field: str) -> list[str]:
     bad = [n for n in names if not isinstance(n, str) or not n]
     if bad:
         raise TypeError(f"{field} must hold non-empty str, got {bad!r}")
+    padded = [n for n in names if n != n.strip()]
+    if padded:  # a CSV header's cells are read stripped: such a name would not read back
+        raise ValueError(f"{field} must not begin or end with white space, got {padded!r}")
     if len(names) != data.shape[-1]:
         raise ValueError(
             f"{field} has {len(names)} names but {data_field} has shape {tuple(data.shape)}; "
@@ -291,6 +294,8 @@ def load_npz(path: str | os.PathLike) -> Recording:
     """Read a [`Recording`][eaip_torch.data.recordings.Recording] from an NPZ archive written by
     [`save_npz`][eaip_torch.data.recordings.save_npz] (or by hand)."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"NPZ file {path} is a folder, not a file")
     if not path.is_file():
         raise FileNotFoundError(f"NPZ file {path} does not exist")
     try:
@@ -399,7 +404,8 @@ def load_csv(folder: str | os.PathLike, *, length: int | None = None) -> Recordi
     if not meta_path.is_file():
         raise FileNotFoundError(f"{folder} has no {_CSV_META}; a CSV recording folder needs one")
     try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        # utf-8-sig: a byte-order mark (Excel's "CSV UTF-8", Notepad) is read past
+        meta = json.loads(meta_path.read_text(encoding="utf-8-sig"))
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
         raise ValueError(f"{meta_path}: not valid JSON ({type(err).__name__}: {err})") from err
     if not isinstance(meta, dict):
@@ -540,10 +546,12 @@ def _inside(folder: Path, name, where: str) -> Path:
 
 def _read_demo_csv(path: Path, columns: list[str], dt: float) -> tuple[np.ndarray, np.ndarray]:
     """One demonstration's times (N,) and DoF values (N, D), checked row by row."""
+    if path.is_dir():
+        raise ValueError(f"{path} is listed in {_CSV_META} as a demonstration but is a folder")
     if not path.is_file():
         raise ValueError(f"{path} is listed in {_CSV_META} but does not exist")
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        with open(path, newline="", encoding="utf-8-sig") as f:  # (a byte-order mark: past it)
             rows = list(csv.reader(f))
     except (UnicodeDecodeError, csv.Error) as err:
         raise ValueError(f"{path}: not a UTF-8 CSV file ({type(err).__name__}: {err})") from err
