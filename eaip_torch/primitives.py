@@ -1575,6 +1575,15 @@ class EnvironmentAdaptiveIP(InteractionPrimitive):
         super().__init__(observed_dofs, **kwargs)
         self._config["env_iterations"] = check_int(env_iterations, "env_iterations", minimum=1)
         if env_likelihood is None:
+            # checked here, so that a message names the EaIP's arguments, not the likelihood's
+            check_positive(env_ridge, "env_ridge")
+            if isinstance(env_noise_var, str):
+                if env_noise_var not in ("loo", AUTO):
+                    raise ValueError(
+                        f"env_noise_var must be 'auto', 'loo' or a float > 0, got {env_noise_var!r}"
+                    )
+            elif env_noise_var is not None:
+                check_positive(env_noise_var, "env_noise_var")
             env_likelihood = LinearEnvironmentLikelihood(ridge=env_ridge, noise_var=env_noise_var)
         if not isinstance(env_likelihood, EnvironmentLikelihood):
             raise TypeError(

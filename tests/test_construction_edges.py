@@ -106,6 +106,18 @@ def test_phase_rate_weight_is_refused_by_its_name():
             ep.InteractionPrimitive(observed_dofs=[0], phase_rate_weight=bad)
 
 
+def test_the_eaips_likelihood_arguments_are_refused_by_the_eaips_names():
+    """env_noise_var and env_ridge go to the default linear likelihood, whose messages said
+    noise_var and ridge: the EaIP's own names are the ones a user gave."""
+    for kw, match in (
+        ({"env_noise_var": -2.0}, r"^env_noise_var must be a finite number > 0, got -2"),
+        ({"env_noise_var": "often"}, r"^env_noise_var must be 'auto', 'loo' or a float > 0"),
+        ({"env_ridge": -1.0}, r"^env_ridge must be a finite number > 0, got -1"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            ep.EnvironmentAdaptiveIP(observed_dofs=[0], **kw)
+
+
 def test_cov_reg_takes_auto_or_a_number_and_no_other_string():
     assert ep.InteractionPrimitive(observed_dofs=[0], cov_reg="auto").config["cov_reg"] == "auto"
     for bad in ("Auto", "none", ""):
