@@ -290,3 +290,28 @@ def test_a_second_evaluate_in_one_process_forgets_the_first_ones_checkpoint(tmp_
     out = proc.stdout + proc.stderr
     assert proc.returncode != 0
     assert str(first) not in out, out
+
+
+def test_report_tables_name_each_job_that_shares_a_condition():
+    """A sweep over another setting (model.n_basis=6,12) gives two jobs of one model,
+    observation, space and noise: the tables keep one line per job, named by it (the last
+    job's line used to stand alone); coverage is read where the header says."""
+    from eaip_torch.cli.report import accuracy_table, robustness_table
+
+    def row(job, observed, dtw):
+        return {
+            "job": job, "model": "eaip", "observe": "full", "obs_space": "position",
+            "noise_std": 0.0, "split": "test", "observed": observed, "dtw_mean": dtw,
+            "dtw_std": 1.0, "coverage95": 0.9 if observed == 50 else 0.5, "phase_error": 0.01,
+        }  # fmt: skip
+
+    rows = [row("0_model.n_basis=6", n, 400.0 + n) for n in (20, 50)]
+    rows += [row("1_model.n_basis=12", n, 100.0 + n) for n in (20, 50)]
+    acc = accuracy_table(rows)
+    assert "| coverage95 @50 |" in acc  # no t*=100 row: the last length, and its coverage
+    assert "| EaIP | full (job 0_model.n_basis=6) | 420 ± 1 | 450 ± 1 | 0.90 |" in acc
+    assert "| EaIP | full (job 1_model.n_basis=12) | 120 ± 1 | 150 ± 1 | 0.90 |" in acc
+    rob = robustness_table(rows, at=50)
+    assert rob.count("(job ") == 2 and "450 ± 1" in rob and "150 ± 1" in rob
+    one = accuracy_table(rows[2:])  # one job: the plain label
+    assert "| EaIP | full | 120 ± 1 | 150 ± 1 | 0.90 |" in one

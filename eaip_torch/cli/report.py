@@ -184,22 +184,26 @@ def _fmt(r):
 
 
 def accuracy_table(rows, space="position", noise=0.0) -> str:
+    """The test DTW by observed length of each model and observation; where several jobs of
+    a sweep share one (a sweep over another setting), one line per job, named by it."""
     lengths = sorted({r["observed"] for r in rows if r["split"] == "test"})
-    head = "| model | observe | " + " | ".join(f"t*={n}" for n in lengths) + " | coverage95 @100 |"
-    lines = [head, "|" + "---|" * (len(lengths) + 3)]
+    at = 100 if 100 in lengths or not lengths else lengths[-1]  # where coverage is read
+    head = "| model | observe | " + " | ".join(f"t*={n}" for n in lengths)
+    lines = [f"{head} | coverage95 @{at} |", "|" + "---|" * (len(lengths) + 3)]
     for model in ("ip", "eaip"):
         for obs in ("full", "partial"):
             sel = _get(
                 rows, model=model, observe=obs, obs_space=space, noise_std=noise, split="test"
             )
-            if not sel:
-                continue
-            by = {r["observed"]: r for r in sel}
-            cov = by.get(100, sel[-1])["coverage95"]
-            cells = " | ".join(_fmt(by[n]) if n in by else "–" for n in lengths)
-            lines.append(
-                f"| {model.upper().replace('EAIP', 'EaIP')} | {obs} | {cells} | {cov:.2f} |"
-            )
+            jobs = list(dict.fromkeys(r.get("job") for r in sel))
+            for job in jobs:
+                by = {r["observed"]: r for r in sel if r.get("job") == job}
+                cov = by[at]["coverage95"] if at in by else float("nan")
+                cells = " | ".join(_fmt(by[n]) if n in by else "–" for n in lengths)
+                label = obs if len(jobs) == 1 else f"{obs} (job {job})"
+                lines.append(
+                    f"| {model.upper().replace('EAIP', 'EaIP')} | {label} | {cells} | {cov:.2f} |"
+                )
     return "\n".join(lines)
 
 
@@ -208,12 +212,14 @@ def robustness_table(rows, at=100) -> str:
         "| model | observe | obs space | noise (px) | DTW | coverage95 | phase error (% T) |",
         "|---|---|---|---|---|---|---|",
     ]
-    for r in sorted(
-        (r for r in rows if r["split"] == "test" and r["observed"] == at),
-        key=lambda r: (r["noise_std"], r["obs_space"], r["observe"], r["model"]),
-    ):
+    sel = [r for r in rows if r["split"] == "test" and r["observed"] == at]
+    keys = [(r["noise_std"], r["obs_space"], r["observe"], r["model"]) for r in sel]
+    for r in sorted(sel, key=lambda r: (r["noise_std"], r["obs_space"], r["observe"], r["model"])):
+        key = (r["noise_std"], r["obs_space"], r["observe"], r["model"])
+        # jobs that share the condition (a sweep over another setting): each named by its job
+        observe = r["observe"] if keys.count(key) == 1 else f"{r['observe']} (job {r.get('job')})"
         lines.append(
-            f"| {r['model']} | {r['observe']} | {r['obs_space']} | {r['noise_std']:g} | "
+            f"| {r['model']} | {observe} | {r['obs_space']} | {r['noise_std']:g} | "
             f"{_fmt(r)} | {r['coverage95']:.2f} | {100 * r['phase_error']:.1f} |"
         )
     return "\n".join(lines)
