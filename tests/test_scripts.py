@@ -88,6 +88,21 @@ def test_two_job_multirun_and_report(tmp_path):
     assert (sweep / "results.md").is_file() and (sweep / "fig4_position_noise0.png").is_file()
     csv_rows = (sweep / "results.csv").read_text().splitlines()
     assert len(csv_rows) > 4
+    # a figure that cannot be written (a full disk): one line and exit 1, and no new tables
+    # beside the old figures (the figures are written first)
+    import eaip_torch.plotting as plotting
+
+    def full(*args, **kw):
+        raise OSError(28, "No space left on device")
+
+    (sweep / "results.md").unlink()
+    saved, plotting.fig4_accuracy = plotting.fig4_accuracy, full
+    try:
+        rep = _run("report.py", str(sweep), check=False)
+    finally:
+        plotting.fig4_accuracy = saved
+    assert rep.returncode == 1 and "report: could not write the report:" in rep.stderr
+    assert "Traceback" not in rep.stderr and not (sweep / "results.md").exists()
 
 
 @pytest.mark.parametrize(

@@ -672,7 +672,6 @@ def main(argv=None) -> int:
         "",
     ]
     text = "\n".join(parts)
-    write_atomic(args.sweep / "results.md", text)
     buf = io.StringIO()
     keys = []
     for r in rows:
@@ -680,23 +679,27 @@ def main(argv=None) -> int:
     w = csv.DictWriter(buf, fieldnames=keys)
     w.writeheader()
     w.writerows(rows)
-    write_atomic(args.sweep / "results.csv", buf.getvalue())
     figs = []
-    if not args.no_figures:
-        from eaip_torch.plotting import fig4_accuracy
+    try:
+        # the figures first and the tables after them: a figure that cannot be written (a
+        # full disk) leaves no new tables beside the figures of an earlier report
+        if not args.no_figures:
+            from eaip_torch.plotting import fig4_accuracy
 
-        for space in spaces:
-            for noise in noises:
-                if _get(rows, obs_space=space, noise_std=noise, split="test"):
-                    figs.append(
-                        fig4_accuracy(
-                            rows, args.sweep / f"fig4_{space}_noise{noise:g}.png", noise, space
-                        )
-                    )
-    if args.update_results:
-        update_results(args.update_results, text, args.sweep)
-    if args.update_readme:
-        update_readme(args.update_readme, rows, args.sweep, args.update_results)
+            for space in spaces:
+                for noise in noises:
+                    if _get(rows, obs_space=space, noise_std=noise, split="test"):
+                        out = args.sweep / f"fig4_{space}_noise{noise:g}.png"
+                        figs.append(fig4_accuracy(rows, out, noise, space))
+        write_atomic(args.sweep / "results.md", text)
+        write_atomic(args.sweep / "results.csv", buf.getvalue())
+        if args.update_results:
+            update_results(args.update_results, text, args.sweep)
+        if args.update_readme:
+            update_readme(args.update_readme, rows, args.sweep, args.update_results)
+    except OSError as err:
+        print(f"report: could not write the report: {err}", file=sys.stderr)
+        return 1
     print(text)
     print(
         f"\nwrote {args.sweep / 'results.md'}, {args.sweep / 'results.csv'}"
