@@ -518,10 +518,41 @@ def run_training(cfg: DictConfig) -> float:
     return score
 
 
+def check_learner(learner: dict, trainer) -> None:
+    """``learner`` and ``trainer.max_epochs`` (trainer=lightning), checked before the Trainer
+    is built: a value Lightning or the learner would refuse mid-way (a negative learning rate
+    deep in the optimiser, ``max_epochs=abc`` as a bare AssertionError) is a config error."""
+    from eaip_torch.training import LEARNABLE, OBJECTIVES
+
+    learn = learner.get("learn", [])
+    if isinstance(learn, str) or not all(k in LEARNABLE for k in learn):
+        fail(f"learner.learn must be a list of {list(LEARNABLE)}, got {learn!r}")
+    objective = learner.get("objective", "nll")
+    if objective not in OBJECTIVES:
+        fail(f"learner.objective must be one of {list(OBJECTIVES)}, got {objective!r}")
+    lr = learner.get("lr", 0.05)
+    if (
+        isinstance(lr, bool)
+        or not isinstance(lr, int | float)
+        or not (math.isfinite(lr) and lr > 0)
+    ):
+        fail(f"learner.lr must be a finite learning rate > 0, got {lr!r}")
+    for key in ("steps_per_epoch", "batch_size", "min_observed", "max_observed"):
+        v = learner.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            fail(f"learner.{key} must be an int >= 1, got {v!r}")
+    epochs = None if trainer is None else trainer.get("max_epochs")
+    if epochs is not None and (
+        isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < -1
+    ):
+        fail(f"trainer.max_epochs must be an int >= 0 (or -1: no limit), got {epochs!r}")
+
+
 def learn_hyperparameters(model, data, cfg, out: Path):
     from eaip_torch.training import fit_hyperparameters
 
     t = OmegaConf.to_container(cfg.learner, resolve=True)
+    check_learner(t, cfg.get("trainer"))
     if t.get("objective") == "pose":
         t["pose_loss"] = data.extras.get("pose_loss")
         if t["pose_loss"] is None:

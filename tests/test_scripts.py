@@ -138,6 +138,28 @@ def test_eval_settings_a_run_is_scored_by_fail_before_work(tmp_path, override, m
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("learner.lr=-1", "learner.lr must be a finite learning rate > 0, got -1"),
+        ("learner.objective=foo", "learner.objective must be one of ['nll', 'mse', 'pose']"),
+        ("learner.learn=[bogus]", "learner.learn must be a list of"),
+        ("trainer.max_epochs=abc", "trainer.max_epochs must be an int >= 0 (or -1: no limit)"),
+    ],
+)
+def test_lightning_settings_fail_before_the_trainer_starts(tmp_path, override, message):
+    """trainer=lightning: a negative learning rate was a 44-line traceback from the
+    optimiser, max_epochs=abc a bare AssertionError from Lightning's loop; each is a config
+    error naming the key, exit 2, and no run folder left."""
+    run = tmp_path / "r"
+    proc = _run(
+        "train.py", "trainer=lightning", f"hydra.run.dir={run}", override, *TINY, check=False
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert f"config error: {message}" in proc.stderr and "Traceback" not in proc.stderr
+    assert not run.exists()
+
+
 def test_paper_claims_direction_on_default_seed():
     """EaIP's partial-observation error at 300 steps is well below IP's (claim 2)."""
     import eaip_torch as ep
