@@ -36,8 +36,8 @@ from eaip_torch.experiment import (
 
 # a sweep job's folder is named by its number and its overrides (hydra.sweep.subdir): a "/" in
 # an override (a data.path) would nest folders, and a long list of overrides would pass the
-# 255 bytes a file name may have
-JOB_DIRNAME_MAX = 120
+# 255 bytes a file name may have (240 leave room for the job number before it)
+JOB_DIRNAME_MAX = 240
 
 
 def job_dirname(overrides: str) -> str:

@@ -217,7 +217,7 @@ def test_sweep_folders_take_paths_and_long_override_lists(tmp_path):
     assert proc.returncode == 0, proc.stderr
     jobs = sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
     assert len(jobs) == 2 and all((j / "metrics.json").is_file() for j in jobs)
-    assert all(len(j.name.encode()) <= 130 and "_a_b," in j.name for j in jobs)
+    assert all(len(j.name.encode()) <= 255 and "_a_b," in j.name for j in jobs)
     rep = _run("report.py", sweep, "--no-figures")
     assert "2 finished, 0 failed" in rep.stdout, rep.stdout
 

@@ -355,7 +355,7 @@ def test_recorded_toy_config_rebuilds_the_same_data():
     ("override", "message"),
     [
         ("eval.observed_lengths=[2]", "eval.observed_lengths[0] must be >= 3"),
-        ("eval.main_length=1000", "exceed the shortest test demonstration"),
+        ("eval.observed_lengths=[20,60,1000]", "exceed the shortest test demonstration"),
         ("model.noise_var=abc", "noise_var must be 'auto' or a float > 0, got 'abc'"),
         ("data.noise_std=abc", "noise_std must be a number, got str 'abc'"),
         ("seed=abc", "seed must be an int, got str 'abc'"),
