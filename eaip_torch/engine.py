@@ -557,7 +557,7 @@ class FittedPrior:
         ):
             raise ValueError(f"env must have shape ({k},) or ({batch}, {k}), got {tuple(e.shape)}")
         z = (e - self.env_loc) / self.env_scale
-        far = float(z.detach().abs().max())
+        far = float(z.detach().abs().amax()) if z.numel() else 0.0
         if not far < _FAR:  # as for the frames: no float64 posterior holds it
             raise ValueError(
                 f"env lies far outside the training environments: its values reach {far:.3g} "
