@@ -272,6 +272,7 @@ class StreamingPredictor:
         self._via_info = None  # the standing via-points' Information (formed on demand)
         self._recent = []  # the last frames (standardised) and their placements: the present
         self._last_q = None  # the robot's standardised state at the latest frame, if given
+        self._last_q_frame = -1  # ... and that frame's index
         self._cached = None
 
     @property
@@ -401,7 +402,8 @@ class StreamingPredictor:
         self._frame_prev = (frame_rows, frame_resid)
         # the frames the present is read from: at most T (the window never holds more)
         self._recent = [*self._recent[-(prior.length - 1) :], (z, placed)]
-        self._last_q = q
+        if q is not None:  # a frame without one keeps the latest state given, and its frame
+            self._last_q, self._last_q_frame = q, self._n
         self._n += 1
         self._cached = None
         return self
@@ -508,14 +510,17 @@ class StreamingPredictor:
         prior = self._prior
         ts = t_star.reshape(1).long().clamp_min(2)
         now = None
+        w = min(int(present.window(prior, self._n, ts)), len(self._recent)) if self._n >= 2 else 0
         if prior.from_present and self._n >= 2:
-            w = min(int(present.window(prior, self._n, ts)), len(self._recent))
             last = self._recent[-w:]
             frames = torch.stack([z for z, _ in last])[None]
             idx = torch.tensor([[i for _, i in last]], dtype=frames.dtype)
             y0 = self._y0[:, self._od]
             now = present.frames_present(prior, frames, idx, self._n, ts, y0)
-        if self._last_q is not None and self._n >= 2:
+        # the robot's state is its present where it was given within the frames the observed
+        # DoFs' present is read from (a dropped message or two), not one from long before
+        recent = self._n - 1 - self._last_q_frame < max(w, 1)
+        if self._last_q is not None and self._n >= 2 and recent:
             rob = present.robot_present(prior, self._last_q[None], ts, self._y0, self._robot_dofs)
             now = present.merge(now, rob)
         return now

@@ -249,6 +249,28 @@ def test_the_robots_measured_joint_starts_its_future_in_predict_and_the_stream(
         assert torch.allclose(p.mean[ts - 1, 2:], q, rtol=0, atol=atol)
 
 
+def test_a_dropped_robot_message_keeps_the_robots_present_but_a_stale_one_does_not(fitted):
+    """A frame without the robot's state (a message lost at 30 Hz) used to drop the robot
+    DoFs' continuation: the predicted robot jumped back to the posterior rollout. The latest
+    state given stands for the present while it lies within the frames the present is read
+    from; one given only at frame 0 does not stand for frame 39."""
+    m, test = fitted
+    q = test[38, 2:] + 5.0
+    sp = ep.StreamingPredictor(m)
+    for k in range(40):  # the state at frame 38 is the last one given
+        sp.observe(test[k, :2], robot=(test[k, 2:] if k < 38 else q) if k < 39 else None)
+    p = sp.predict()
+    atol = tol(size=m.length) * float(p.mean.abs().max())
+    assert torch.allclose(p.mean[int(p.t_star) - 1, 2:], q, rtol=0, atol=atol)
+    # a state at frame 0 only is the robot's start, as start= would give it, and no present
+    stale, started = ep.StreamingPredictor(m), ep.StreamingPredictor(m, start=[*test[0, :2], *q])
+    for k in range(40):
+        stale.observe(test[k, :2], robot=q if k == 0 else None)
+        started.observe(test[k, :2])
+    a, b = stale.predict(), started.predict()
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=atol)
+
+
 def test_the_band_with_and_without_the_robots_state_is_each_its_own(fitted):
     """The band's terms are kept per (T', t*) and per the DoFs the present continues: with
     the robot's state the robot DoF is continued too, so the band with it and the band
