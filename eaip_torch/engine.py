@@ -1664,7 +1664,9 @@ def predict(
     if prior.from_present or robot_z is not None:
         ts = pe.t_star.long()
         if prior.from_present:
-            present = pr.observed_present(prior, z_obs, ts)
+            # from the start the rollout starts from: a start given, or the first frame
+            y_obs = None if y0 is None else y0[:, list(prior.observed_dofs)]
+            present = pr.observed_present(prior, z_obs, ts, y_obs)
         if robot_z is not None:
             if y0 is None:
                 y0 = prior.start_positions(z_obs[:, 0])

@@ -109,12 +109,15 @@ def window(prior, n_obs: int, t_star: torch.Tensor) -> torch.Tensor:
     return (ref / per_frame).round().long().add(1).clamp(2, n_obs)
 
 
-def observed_present(prior, z_obs: torch.Tensor, t_star: torch.Tensor) -> Present:
+def observed_present(prior, z_obs: torch.Tensor, t_star: torch.Tensor, y0=None) -> Present:
     """The observed DoFs' `Present` from standardised frames z_obs (B, T', n) placed
-    on reference frames 1 ... t* (B,) (as the evidence places them). What depends on (T', t*)
-    alone (the line's weights, the fitted table rows, the free responses) is kept by the
-    prior's strategy for a single prediction, whose t* a control loop meets again and again."""
+    on reference frames 1 ... t* (B,) (as the evidence places them). ``y0`` (B, n): the
+    observed DoFs' start the rollout starts from, where it is not their first frame (a
+    ``start`` given). What depends on (T', t*) alone (the line's weights, the fitted table
+    rows, the free responses) is kept by the prior's strategy for a single prediction, whose
+    t* a control loop meets again and again."""
     b, n_obs, _ = z_obs.shape
+    y0 = z_obs[:, 0] if y0 is None else y0
     w = window(prior, n_obs, t_star)
     k = int(w.max())
     if b == 1:
@@ -125,9 +128,9 @@ def observed_present(prior, z_obs: torch.Tensor, t_star: torch.Tensor) -> Presen
 
         key = ("present", n_obs, int(t_star), z_obs.dtype, z_obs.device)
         part = _memo(prior, key, fit)
-        return _with_frames(prior, part, z_obs[:, n_obs - k :], z_obs[:, 0])
+        return _with_frames(prior, part, z_obs[:, n_obs - k :], y0)
     idx = prior.placement_indices(n_obs, t_star)[:, n_obs - k :]  # (B, K)
-    return frames_present(prior, z_obs[:, n_obs - k :], idx, n_obs, t_star, z_obs[:, 0], w)
+    return frames_present(prior, z_obs[:, n_obs - k :], idx, n_obs, t_star, y0, w)
 
 
 def _memo(prior, key: tuple, make) -> tuple:

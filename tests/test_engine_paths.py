@@ -56,20 +56,26 @@ def test_an_explicit_start_equal_to_the_default_gives_the_default_prediction(sma
     one = m.predict(obs[1], env=None if env is None else env[1], start=start[1])
     assert float((one.mean - want.mean[1]).abs().max()) <= atol
     # a start moved by delta moves each DoF's rollout by p0(t) delta (the response to the
-    # start position: the rollout is linear in it), the same for every item
+    # start position: the rollout is linear in it), the same for every item, up to the
+    # present; from there the observed DoFs (both, here) continue from where the frames say
+    # they are, whatever the start
     delta = torch.tensor([0.3, -0.2, 0.5, 0.1], dtype=torch.float64)[: m.n_dofs]
     moved = m.predict(obs, env=env, start=start + delta)
     p0, _, _ = m.dmp.rollout_operator(m.length)
     shift = p0[:, None] * delta  # (T, N) in original units
     for i in range(obs.shape[0]):
+        now = int(moved.t_star[i]) - 1
+        assert now == int(want.t_star[i]) - 1
         np.testing.assert_allclose(
             # the difference of two rollouts: eps T of the mean's size (measured 1.3e-16 of
             # it: margin > 2e4)
-            (moved.mean[i] - want.mean[i]).numpy(),
-            shift.numpy(),
+            (moved.mean[i, :now] - want.mean[i, :now]).numpy(),
+            shift[:now].numpy(),
             rtol=0,
             atol=atol,
         )
+        # at the present, the rollout's curvature over the present's window alone
+        assert float((moved.mean[i, now] - want.mean[i, now]).abs().max()) < 0.01 * 0.5
 
 
 def test_a_bad_start_is_refused_by_name(small_toy):

@@ -271,6 +271,25 @@ def test_a_dropped_robot_message_keeps_the_robots_present_but_a_stale_one_does_n
     torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=atol)
 
 
+def test_a_start_given_does_not_move_the_present_of_the_observed_dofs(fitted):
+    """predict(start=...) rolls the mean out from the start given, and the observed DoFs'
+    continuation must be from there too: it was anchored at their first frame instead, so a
+    start 15 px off the first frame moved the present by 4 px (27% of the offset) on the toy.
+    The present is where the frames say the partner is now: a start offset moves it by the
+    rollout's curvature over the present's window alone."""
+    m, test = fitted
+    obs = test[:40, :2]
+    base = m.predict(obs, start=test[0])
+    ts = int(base.t_star)
+    for dx in (1.0, 5.0):
+        start = test[0].clone()
+        start[:2] += dx
+        p = m.predict(obs, start=start)
+        assert int(p.t_star) == ts
+        moved = (p.mean[ts - 1, :2] - base.mean[ts - 1, :2]).abs().max()
+        assert float(moved) < 0.01 * dx  # (measured 0.06% of it; 8.5% when anchored wrong)
+
+
 def test_the_band_with_and_without_the_robots_state_is_each_its_own(fitted):
     """The band's terms are kept per (T', t*) and per the DoFs the present continues: with
     the robot's state the robot DoF is continued too, so the band with it and the band
