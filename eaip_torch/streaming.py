@@ -157,6 +157,8 @@ class StreamingPredictor:
             if has_robot
             else []
         )
+        # the DoFs given (None: those the partner's frames do not give, of each fit)
+        self._robot_dofs_arg = None if robot_dofs is None else list(self._robot_dofs)
         both = sorted(set(self._robot_dofs) & set(self._od))
         if both:
             raise ValueError(
@@ -184,42 +186,55 @@ class StreamingPredictor:
         warn_env_range(self.model, self._env)
 
     def _use_prior(self, prior) -> None:
-        """Take the fitted state ``prior`` for the next movement: everything derived from it."""
+        """Take the fitted state ``prior`` for the next movement: everything derived from it,
+        formed and checked first and then taken whole (a refit the stream cannot take leaves
+        it as it was)."""
         od = self._od
         dtype = prior.loc.dtype
+        new: dict = {}
+        if self._robot_dofs_arg is None:  # the DoFs the partner's frames do not give
+            rd = [d for d in range(prior.n_dofs) if d not in set(od)]
+        else:
+            bad = [d for d in self._robot_dofs_arg if not 0 <= d < prior.n_dofs]
+            if bad:
+                raise ValueError(
+                    f"robot_dofs {bad} do not exist in the model's fit of {prior.n_dofs} DoFs; "
+                    "build a new StreamingPredictor for it"
+                )
+            rd = list(self._robot_dofs_arg)
         start = self._start_arg
         if start is not None:
+            if start.shape != (prior.n_dofs,):
+                raise ValueError(
+                    f"start has shape {tuple(start.shape)}, but the model's fit has "
+                    f"{prior.n_dofs} DoFs; build a new StreamingPredictor with its start"
+                )
             st = start.to(dtype)
             start = prior.start_positions(torch.zeros(1, len(od), dtype=dtype), st)
-        self._rng = self._input_range(prior)
-        if start is not None and self._rng is not None:
-            self._rng.check("start", st)
-        self._start = start
+        rng = self._input_range(prior)
+        if start is not None and rng is not None:
+            rng.check("start", st)
         # validates e*; the e* term's information at the prior mean (None for an IP)
-        self._ez = prior.check_env(self._env, 1) if prior.uses_env else None
-        if self._ez is not None:
-            self._warn_env()
-        if self._robot_noise_arg is not None and self._robot_dofs:
+        ez = prior.check_env(self._env, 1) if prior.uses_env else None
+        if self._robot_noise_arg is not None and rd:
             steps = torch.arange(1, prior.length)
-            cond.check_via_noise(
-                prior, steps, self._robot_dofs, self._robot_noise_arg, "robot_noise_var"
-            )
-        self._env_info = None if self._ez is None else ev.environment(prior, self._ez)
-        self._loc, self._scale = prior.obs_loc, prior.obs_scale
-        rd = self._robot_dofs
-        self._robot_loc, self._robot_scale = prior.loc[rd], prior.scale[rd]
+            cond.check_via_noise(prior, steps, rd, self._robot_noise_arg, "robot_noise_var")
+        new["_robot_dofs"], new["_robot_key"] = rd, tuple(rd)
+        new["_rng"], new["_start"], new["_ez"] = rng, start, ez
+        new["_env_info"] = None if ez is None else ev.environment(prior, ez)
+        new["_loc"], new["_scale"] = prior.obs_loc, prior.obs_scale
+        new["_robot_loc"], new["_robot_scale"] = prior.loc[rd], prior.scale[rd]
         robot_noise = torch.as_tensor(
             prior.noise_var if self._robot_noise_arg is None else self._robot_noise_arg,
             dtype=dtype,
         )
         # 1 / sqrt of the robot rows' noise (n_r,): their rows and residuals are whitened by it
-        self._robot_isd = robot_noise.rsqrt().expand(len(rd)).contiguous()
+        isd = robot_noise.rsqrt().expand(len(rd)).contiguous()
+        new["_robot_isd"] = isd
         # the robot DoFs' whitened rows at every step, (T, n_r, r), and
         # [H mu + p1 v0 | p0] (T, n_r + 1)
-        self._robot_rows = (
-            prior.position_factor[rd].transpose(0, 1) * self._robot_isd[:, None]
-        ).contiguous()
-        self._robot_aux = torch.cat(
+        new["_robot_rows"] = (prior.position_factor[rd].transpose(0, 1) * isd[:, None]).contiguous()
+        new["_robot_aux"] = torch.cat(
             [
                 prior.position_mean[rd].T + prior.p1[:, None] * prior.start_vel_mean[rd],
                 prior.p0[:, None],
@@ -229,16 +244,19 @@ class StreamingPredictor:
         t = prior.length
         # the reference's features and the observation's velocity scale, as estimate_phase
         # computes them for model.predict
-        self._ref_features = prior.ref_features
-        self._per_frame = (t - 1) / prior.rate
-        self._phase_kw = {
+        new["_ref_features"] = prior.ref_features
+        new["_per_frame"] = (t - 1) / prior.rate
+        new["_phase_kw"] = {
             "alpha_x": prior.dmp.alpha_x,
             "tau": prior.dmp.tau,
             "normalize": prior.phase_normalize,
             "rate": prior.rate,
             "rate_weight": prior.phase_rate_weight,
         }
-        self._prior = prior
+        new["_prior"] = prior
+        self.__dict__.update(new)  # everything checked: taken whole
+        if ez is not None:
+            self._warn_env()
 
     # --- state ------------------------------------------------------------------------------
     def reset(self) -> None:

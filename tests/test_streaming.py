@@ -432,3 +432,31 @@ def test_env_iterations_relinearise_in_stream_and_batch(small_toy):
     rows, resid, noise = _rows(m, z[None], placed, z[:1])
     z_ref, chol_ref = _gauss_newton_rows(m, rows, resid, noise, env, 3)
     _close(batch.latent_mean, z_ref, 3 * _latent_rel(chol_ref, rows.shape[1] + 1))  # as above
+
+
+def test_a_reset_onto_a_refit_it_cannot_take_leaves_the_stream_as_it_was(small_toy):
+    """A reset after a refit to fewer DoFs raised IndexError half-way, leaving the new fit's
+    input range on the old movement (every later observe raised IndexError too). Now: with
+    the default robot DoFs the stream takes the new fit; with robot_dofs that the new fit
+    lacks, a ValueError names them and the stream goes on with its movement, as it was."""
+    d = small_toy
+    train = torch.as_tensor(d.train)
+    three = torch.cat([train, 0.5 * train[..., 1:]], -1)  # a third DoF, robot's
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01)
+    m.fit(three, lengths=d.train_lengths)
+    test = torch.as_tensor(d.test[0])
+    test3 = torch.cat([test, 0.5 * test[:, 1:]], -1)
+    default, named = StreamingPredictor(m), StreamingPredictor(m, robot_dofs=[2])
+    for k in range(10):
+        default.observe(test3[k, :1], robot=test3[k, 1:])
+        named.observe(test3[k, :1], robot=test3[k, 2:])
+    before = named.predict().mean.clone()
+    m.fit(train, lengths=d.train_lengths)  # two DoFs now
+    default.reset()
+    assert default.prior.n_dofs == 2
+    default.observe(test[0, :1], robot=test[0, 1:])
+    with pytest.raises(ValueError, match=r"^robot_dofs \[2\] do not exist in the model's fit"):
+        named.reset()
+    assert named.n_frames == 10 and torch.equal(named.predict().mean, before)
+    named.observe(test3[10, :1], robot=test3[10, 2:])  # the movement goes on
+    assert named.n_frames == 11
