@@ -173,6 +173,8 @@ class StreamingPredictor:
         self._robot_key = tuple(self._robot_dofs)
         # handle -> (steps (K,), dofs, values (1, K, n) in original units, noise)
         self._vias: dict[int, tuple] = {}
+        # handle -> (which of its steps were given from the end (K,) bool, the length then)
+        self._via_ends: dict[int, tuple] = {}
         self._next_via = 0
         self.reset()
 
@@ -265,13 +267,22 @@ class StreamingPredictor:
         current fit. Standing via-points stay
         ([`clear_vias`][eaip_torch.streaming.StreamingPredictor.clear_vias] drops them)."""
         prior = self.model.prior
-        for h, (t, _, _, _) in getattr(self, "_vias", {}).items():
-            if int(t.max()) >= prior.length:
+        # the standing via-points on the new fit's steps: those given from the end (-1, the
+        # goal) stay there; the others beyond a shorter fit are refused
+        vias, ends = {}, getattr(self, "_via_ends", {})
+        for h, (t, d, v, nv) in getattr(self, "_vias", {}).items():
+            from_end, length = ends[h]
+            t = torch.where(from_end, t - length + prior.length, t)
+            if int(t.max()) >= prior.length or int(t.min()) < 1:
                 raise ValueError(
                     f"via-point {h} has steps {t.tolist()} beyond the refit model's "
                     f"{prior.length} steps; remove_via({h}) first"
                 )
+            vias[h] = (t, d, v, nv)
         self._use_prior(prior)
+        if vias:
+            self._vias.update(vias)
+            self._via_ends = {h: (e, prior.length) for h, (e, _) in ends.items()}
         r = self._prior.rank
         dtype = self._prior.loc.dtype
         self._n = 0
@@ -452,6 +463,8 @@ class StreamingPredictor:
         handle = self._next_via
         self._next_via += 1
         self._vias[handle] = (t, d, v, nv)
+        raw = torch.as_tensor(steps)  # (checked by check_via: ints)
+        self._via_ends[handle] = (raw.reshape(-1) < 0, p.length)
         self._via_info, self._cached = None, None
         return handle
 
@@ -484,11 +497,13 @@ class StreamingPredictor:
                 f"handle {handle!r} names no standing via-point (have {sorted(self._vias)})"
             )
         del self._vias[handle]
+        del self._via_ends[handle]
         self._via_info, self._cached = None, None
 
     def clear_vias(self) -> None:
         """Drop every standing via-point."""
         self._vias.clear()
+        self._via_ends.clear()
         self._via_info, self._cached = None, None
 
     @property

@@ -172,3 +172,35 @@ def test_the_via_benchmark_runs_and_reports(arm):
     rows = via.target_rows({"streaming": {"via": res}})
     assert rows[0][1] == "≤ 0.3 ms" and rows[0][3] in (True, False)
     assert via.target_rows({"streaming": {}}) == []
+
+
+def test_standing_via_points_keep_their_steps_from_the_end_across_a_refit(small_toy):
+    """add_via(-1, goal) pins the goal: after a refit to another length and reset it is the
+    new last step (it stayed at the old one, a mid-movement step of a longer fit); a step
+    given from the start stays that step; a fit too short for one is refused by name, and
+    the stream keeps its via-points as they were."""
+    import torch.nn.functional as F
+
+    d = small_toy
+    train = torch.as_tensor(d.train)
+    m = ep.InteractionPrimitive(observed_dofs=[0], noise_var=0.01)
+    m.fit(train, lengths=d.train_lengths)
+    t0 = m.length
+    y = torch.as_tensor(d.test[0])
+    sp = StreamingPredictor(m)
+    goal, mid = sp.add_via(-1, y[-1, 1:]), sp.add_via(t0 // 2, y[t0 // 2, 1:])
+
+    def refit(length):
+        demos = F.interpolate(train.transpose(1, 2), size=length, mode="linear", align_corners=True)
+        m.fit(demos.transpose(1, 2).contiguous(), lengths=d.train_lengths)
+
+    refit(t0 + 50)
+    sp.reset()
+    assert int(sp.via_points[goal][0]) == t0 + 49 and int(sp.via_points[mid][0]) == t0 // 2
+    refit(t0 // 2)  # too short for the step given from the start
+    with pytest.raises(ValueError, match=rf"via-point {mid} has steps \[{t0 // 2}\] beyond"):
+        sp.reset()
+    assert int(sp.via_points[goal][0]) == t0 + 49  # as it was
+    sp.remove_via(mid)
+    sp.reset()
+    assert int(sp.via_points[goal][0]) == t0 // 2 - 1
