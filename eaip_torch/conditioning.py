@@ -132,6 +132,8 @@ def check_values(values, batch: int | None, k: int, n: int, scalar_step: bool, d
     v = as_tensor(values, "values", dtype=dtype)
     given = tuple(v.shape)  # the messages name the shape given, not one formed from it
     single = batch is None
+    if single and scalar_step and n == 1 and v.dim() == 0:
+        v = v.reshape(1)  # one value of one DoF at an int step, given as a number
     if scalar_step and v.dim() == (1 if single else 2):
         v = v.unsqueeze(-2)  # (n,) -> (1, n), (B, n) -> (B, 1, n)
     want = f"({k}, {n})" if single else f"({batch}, {k}, {n})"

@@ -204,6 +204,15 @@ def test_bad_inputs_batched_and_typed(small_toy):
         batch.condition([10], [[1.0]])
     with pytest.raises(ValueError, match=r"values must have shape \(2, 1, 1\)"):
         batch.condition([10], torch.ones(3, 1, 1))
+    # one DoF at an int step: its value may be a number, in condition and a stream's add_via
+    single = _predict(m, small_toy)
+    a, b = single.condition(10, 1.5), single.condition(10, [1.5])
+    assert torch.equal(a.mean, b.mean)
+    from eaip_torch.streaming import StreamingPredictor
+
+    sp = StreamingPredictor(m)
+    h = sp.add_via(10, 1.5)
+    assert sp.via_points[h][2].tolist() == [[1.5]]
     # an int step with (B', n) values: the message names the shape given, (1, 1)
     with pytest.raises(ValueError, match=r"values must have shape \(2, 1, 1\).*got \(1, 1\)$"):
         batch.condition(10, [[1.0]])
