@@ -24,11 +24,14 @@ its memory does not grow:
 reference index its arrival implies: frame 0 at the reference's first frame (the DTW start is
 tied there), and frame k > 0 at t*_k - 1, the end of the open-end DTW match of frames 0 ... k,
 i.e. the reference frame that frame k is aligned with at that moment. The placement is then
-fixed: later frames never move it. This is what makes the update O(1) per frame, and it is the
-one way the result differs from
-[`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict], which spreads
-all T' frames evenly over 1 ... t* of the final estimate. Given the same placements, the two are the
-same conditioning: the stream's posterior equals
+fixed: later frames never move it. This is what makes the update O(1) per frame. The result
+differs from [`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict]
+on the same frames in these ways: ``predict`` spreads all T' frames evenly over 1 ... t* of its
+final estimate (frames past T then crowd the reference, where a stream places them at its last
+frame); its t* comes from its phase search (``phase_search``), the stream's from open-end DTW;
+and the robot states a stream observes are evidence at their frames' placements, where
+``predict(..., robot=q)`` takes the latest one only, as the robot's present. Given the same
+placements and no robot states, the two are the same conditioning: the stream's posterior equals
 [`condition_latent`][eaip_torch.gaussian.condition_latent] (and the dense
 [`condition_gaussian`][eaip_torch.gaussian.condition_gaussian]) on all frames at once, to rounding.
 
