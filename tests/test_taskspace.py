@@ -141,8 +141,17 @@ def test_unreachable_target_is_reported_not_accepted(pred):
     far = torch.tensor([3.0, 0.5, 0.0], dtype=torch.float64)
     res = gripper_via_points(pred, -1, far, max_iterations=10)
     assert not bool(res.converged)
-    assert float(res.error[0]) > 1.5  # measured 2.96 m
+    assert float(res.error[0]) > 1.5  # measured 1.92 m, from 2.38 m
     assert math.isfinite(float(res.error[0]))
+    # the result is the point the line search accepted, whose objective is never above the
+    # prediction's own: its target error never grows (the last Gauss-Newton step, which the
+    # search may have refused, came back instead: 2.41 m before and 2.85 m after on one fit,
+    # and 30 cm off growing to 1.57 m over 50 iterations)
+    off = gripper(pred, -1) + torch.tensor([0.0, 0.3, 0.0], dtype=torch.float64)
+    for target in (far, off):
+        for it in (1, 3, 10, 30):
+            res = gripper_via_points(pred, -1, target, max_iterations=it)
+            assert float(res.error[0]) <= float(res.error_before[0])
     # two targets 10 cm apart at one step cannot both be hit (their distances add up to at
     # least 10 cm): the iteration settles on a compromise between them and says so
     p = gripper(pred, 120)

@@ -30,6 +30,7 @@ converge and gives the distance that remains
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -287,6 +288,12 @@ def gripper_via_points(
         q_lin = torch.where(keep[..., None], q_lin, q_lin + move)
         j_lin = torch.where(settled, j_lin, j_try[pick, torch.arange(b)])
 
+    # the result is the accepted point z_lin (the objective never above the prediction's
+    # own), not the last Gauss-Newton step, which the line search may have shortened or
+    # refused; its band is that of the last linearisation
+    accepted = dataclasses.replace(current, _z_mean=z_lin)
+    whole = own_mean(accepted)
+    current = dataclasses.replace(accepted, mean=whole.squeeze(0) if current._squeeze else whole)
     q_final = _joints_at(current, steps_i, dofs)
     error = (arm.forward_kinematics(q_final).position - target).norm(dim=-1)  # (B, K)
     mean = current.mean if current.mean.dim() == 3 else current.mean.unsqueeze(0)
