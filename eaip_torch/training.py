@@ -179,6 +179,7 @@ class HyperparameterLearner(L.LightningModule):
         self.objective, self.lr, self.pose_loss = objective, float(lr), pose_loss
         self.data = data
         base = start_values(model, data)
+        self.base = base  # the config the fold models train at (every "auto" fixed)
         c0 = float(base["cov_reg"]) if base["cov_reg"] > 0 else cov_reg_init
         if "cov_reg" in self.learn:
             base["cov_reg"] = c0
@@ -401,13 +402,20 @@ def _observe_one(split, j: int, n_obs: int, dofs) -> tuple[torch.Tensor, torch.T
     return raw[:n_obs, dofs], torch.tensor(1 + (n_obs - 1) * (t - 1) / (raw.shape[0] - 1))
 
 
-def apply_hyperparameters(model: InteractionPrimitive, values: dict) -> InteractionPrimitive:
-    """A new, unfitted model of the same kind with the learned values set."""
-    cfg = model.config
-    cfg["noise_var"] = values["noise_var"]
-    if "cov_reg" in values:
+def apply_hyperparameters(
+    model: InteractionPrimitive, values: dict, base: dict | None = None, learn=None
+) -> InteractionPrimitive:
+    """A new, unfitted model of the same kind with the learned values set: from ``base``
+    (the config the learner trained at, every "auto" fixed as `start_values` fixed it;
+    by default ``model.config``), the values of ``learn`` (by default every one of
+    ``values``) set, and nothing else changed."""
+    cfg = copy.deepcopy(model.config if base is None else base)
+    learn = tuple(values) if learn is None else tuple(learn)
+    if "noise_var" in learn:
+        cfg["noise_var"] = values["noise_var"]
+    if "cov_reg" in learn and "cov_reg" in values:
         cfg["cov_reg"] = values["cov_reg"]
-    if "env_noise_var" in values:
+    if "env_noise_var" in learn and "env_noise_var" in values:
         spec = dict(cfg.get("env_likelihood") or {})
         if "noise_var" in spec:
             spec["noise_var"] = values["env_noise_var"]
@@ -546,7 +554,9 @@ def fit_hyperparameters(
         )
     trainer.fit(learner, datamodule=dm, ckpt_path=ckpt_path)
     learned = learner.values()
-    final = apply_hyperparameters(model, learned)
+    # the model the values were learned for: the learner's config (kappa and any other
+    # "auto" as it trained at them) with the learned values, and nothing not learned changed
+    final = apply_hyperparameters(model, learned, learner.base, learner.learn)
     final.fit(data.train.demos, data.train.env, lengths=data.train.lengths)
     summary = {
         "initial": initial,

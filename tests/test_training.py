@@ -196,3 +196,26 @@ def test_metrics_are_synced_across_ranks(tiny, monkeypatch):
     names = {n for n, _ in calls}
     assert {"train_loss", "val_loss", "noise_var"} <= names
     assert all(kw.get("sync_dist") is True for _, kw in calls), calls
+
+
+def test_the_learned_model_is_the_one_its_values_were_learned_for(tiny, tmp_path):
+    """The fold models train at the start values (every "auto" fixed, kappa included); the
+    model returned used to start again from the config, searching kappa anew under the
+    learned sigma^2 (kappa 100 learned, 1 returned: 20 px off on the toy), and to fix
+    sigma_e^2 at fold 0's value where it was not learned ('loo' became a float 3x off).
+    Now: the start values, the learned ones set, nothing else changed."""
+    from eaip_torch.training import start_values
+
+    model = ep.EnvironmentAdaptiveIP(observed_dofs=tiny.observed_dofs, env_noise_var="loo")
+    start = start_values(model, tiny)
+    final, summary = fit_hyperparameters(
+        model, tiny, tmp_path, learn=("noise_var",), max_epochs=1, **FAST
+    )
+    assert final.frame_correlation == start["frame_correlation"]
+    assert final.noise_var == pytest.approx(summary["learned"]["noise_var"], rel=1e-12)
+    assert final.config["env_likelihood"]["noise_var"] == "loo"  # not learned: as configured
+    built = ep.EnvironmentAdaptiveIP.from_config({**start, "noise_var": final.noise_var})
+    built.fit(tiny.train.demos, tiny.train.env, lengths=tiny.train.lengths)
+    obs, _ = tiny.test.observe(40, tiny.observed_dofs)
+    a = final.predict(obs, env=tiny.test.env).mean
+    assert torch.equal(a, built.predict(obs, env=tiny.test.env).mean)
