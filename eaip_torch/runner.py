@@ -549,7 +549,7 @@ def check_learner(learner: dict, trainer) -> None:
 
 
 def learn_hyperparameters(model, data, cfg, out: Path):
-    from eaip_torch.training import fit_hyperparameters
+    from eaip_torch.training import data_digest, fit_hyperparameters
 
     t = OmegaConf.to_container(cfg.learner, resolve=True)
     check_learner(t, cfg.get("trainer"))
@@ -560,7 +560,11 @@ def learn_hyperparameters(model, data, cfg, out: Path):
     # what a resumed run must share with the one it resumes (see training.check_resume)
     run_config = {
         "model": OmegaConf.to_container(cfg.model, resolve=True),
-        "data": OmegaConf.to_container(cfg.data, resolve=True),
+        # the data's config and its content: a file at the same path may hold other demos
+        "data": {
+            **OmegaConf.to_container(cfg.data, resolve=True),
+            "sha256": data_digest(data),
+        },
         "trainer": OmegaConf.to_container(cfg.trainer, resolve=True),
         "learner": OmegaConf.to_container(cfg.learner, resolve=True),
         "seed": int(cfg.seed),

@@ -341,8 +341,9 @@ def _flatten(tree, prefix: str = "") -> dict:
     return {prefix[:-1]: tree}
 
 
-def _digest(data: ExperimentData) -> str:
-    """A fingerprint of the training demonstrations (demos, env, lengths)."""
+def data_digest(data: ExperimentData) -> str:
+    """A fingerprint (sha256) of the training demonstrations (demos, env, lengths): what a
+    resumed run must share with the run it resumes, whatever file or config they came from."""
     import hashlib
 
     h = hashlib.sha256()
@@ -490,7 +491,7 @@ def fit_hyperparameters(
         tr = data.train.demos
         run_config = {
             "model": {"class": type(model).__name__, **model.config},
-            "data": {"name": data.name, "train_shape": list(tr.shape), "sha256": _digest(data)},
+            "data": {"name": data.name, "train_shape": list(tr.shape), "sha256": data_digest(data)},
             "trainer": {
                 "learn": list(learn),
                 "objective": objective,

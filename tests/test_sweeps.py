@@ -413,8 +413,10 @@ def test_resuming_with_another_config_is_refused_listing_the_differences(tmp_pat
         check=False,
     )
     assert proc.returncode == 2, proc.stdout + proc.stderr
-    assert "refusing to resume with 2 difference(s)" in proc.stderr
+    # the data's content is compared too (a file at the same path may hold other demos)
+    assert "refusing to resume with 3 difference(s)" in proc.stderr
     assert "model.n_basis: 20 -> 10" in proc.stderr and "data.noise_std: 0.0 -> 2.0" in proc.stderr
+    assert "data.sha256: " in proc.stderr
     assert (run / "model.pt").read_bytes() == before
 
 
