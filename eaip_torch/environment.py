@@ -138,7 +138,8 @@ class _Same(int):
 def tensor_state(module: nn.Module) -> tuple:
     """The identity, memory and version of every parameter and buffer of ``module`` and its
     submodules: it changes with an in-place edit (through torch), an assignment, a load or
-    a move to another device or dtype."""
+    a move to another device or dtype. Not with an edit through ``.data`` or a numpy view,
+    which bypass the version counter: call the model's ``clear_cache()`` after one."""
     out = []
     for mod in module.modules():
         for x in itertools.chain(mod._parameters.values(), mod._buffers.values()):
@@ -198,7 +199,8 @@ class EnvironmentLikelihood(ResizableBuffers):
       [`MLPEnvironmentLikelihood`][eaip_torch.environment.MLPEnvironmentLikelihood]; not a subclass
       of them), whose h and noise_var read their parameters and buffers only: kept under the default
       key, the identity, memory and version of every parameter and buffer (an in-place edit, an
-      assignment, a load or a move changes it);
+      assignment, a load or a move changes it; an edit through ``.data`` or a numpy view does
+      not, as it bypasses the version counter: call the model's ``clear_cache()`` after one);
     * a class that defines ``cache_key``: kept under the key it returns, which must hold
       everything h and noise_var read besides parameters and buffers, as hashable values,
       e.g. ``return (super().cache_key(), self.offset)`` (``return super().cache_key()`` where

@@ -442,3 +442,29 @@ def test_a_likelihood_that_is_not_one_is_refused_when_set(small_toy):
         with pytest.raises(TypeError, match="env_likelihood must be an"):
             m.env_likelihood = bad
     assert torch.equal(m.predict(obs[0], env=small_toy.test_env[0]).mean, before)
+
+
+def test_an_edit_through_data_is_seen_after_clear_cache(small_toy):
+    """The kept tables key on each tensor's version: an edit through ``.data`` (or a numpy
+    view) bypasses it, as documented, and ``clear_cache()`` makes the next prediction the one
+    formed per call from the edited weight."""
+    import copy
+
+    d = small_toy
+    m = ep.EnvironmentAdaptiveIP([0], noise_var=0.01, env_noise_var=0.05)
+    m.fit(d.train, d.train_env, lengths=d.train_lengths)
+    obs, _ = d.observe(25)
+    obs, env = obs[:2, :, :1], d.test_env[:2]
+    m.predict(obs, env=env)  # the tables are kept
+    m.env_likelihood.weight.data.mul_(3.0)
+    per_call = copy.deepcopy(m)
+    per_call.keep_tables = False
+    ref = per_call.predict(obs, env=env)
+    want = ref.mean
+    m.clear_cache()
+    got = m.predict(obs, env=env).mean
+    # the same posterior through kept or formed tables: eps (T N + r) cond(C) of its size
+    size = m.length * m.n_dofs + m.prior.rank
+    cond = float(ref.precision_condition.max())
+    atol = tol(torch.float64, size=size, cond=cond) * float(want.abs().max())
+    torch.testing.assert_close(got, want, rtol=0, atol=atol)
