@@ -553,7 +553,16 @@ def fit_hyperparameters(
             default_root_dir=str(out_dir),
             **needed,
         )
-    trainer.fit(learner, datamodule=dm, ckpt_path=ckpt_path)
+    try:
+        trainer.fit(learner, datamodule=dm, ckpt_path=ckpt_path)
+    except (torch.linalg.LinAlgError, ValueError) as err:
+        # the values left where a held-out posterior exists (the checks above passed: what
+        # fails inside the steps is the arithmetic of values gone too far)
+        raise ValueError(
+            f"the learning diverged: at {learner.values()} a held-out prediction failed "
+            f"({type(err).__name__}: {str(err).splitlines()[0][:160]}); lower lr (now {lr}) "
+            "or learn fewer values"
+        ) from None
     learned = learner.values()
     # the model the values were learned for: the learner's config (kappa and any other
     # "auto" as it trained at them) with the learned values, and nothing not learned changed

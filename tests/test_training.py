@@ -219,3 +219,21 @@ def test_the_learned_model_is_the_one_its_values_were_learned_for(tiny, tmp_path
     obs, _ = tiny.test.observe(40, tiny.observed_dofs)
     a = final.predict(obs, env=tiny.test.env).mean
     assert torch.equal(a, built.predict(obs, env=tiny.test.env).mean)
+
+
+def test_a_learning_rate_that_diverges_is_named_not_a_raw_failure(tiny, tmp_path):
+    """A learning rate far too large drives the values to where no held-out posterior exists:
+    the failure (a LinAlgError from a Cholesky, or a check deep in the evidence blaming the
+    fitted state) names the divergence, the values it reached and the lr to lower."""
+    model = ep.EnvironmentAdaptiveIP(observed_dofs=tiny.observed_dofs)
+    with pytest.raises(ValueError, match=r"^the learning diverged: at \{.*lower lr \(now 500"):
+        fit_hyperparameters(
+            model,
+            tiny,
+            tmp_path,
+            objective="mse",
+            lr=500.0,
+            max_epochs=2,
+            learn=("noise_var", "env_noise_var", "cov_reg"),
+            **FAST,
+        )
