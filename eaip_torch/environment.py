@@ -360,8 +360,9 @@ class LinearEnvironmentLikelihood(EnvironmentLikelihood):
             else:  # the primal form: H_ii = z_i^T (Z^T Z + lam I)^-1 z_i, no S x S matrix
                 u = torch.linalg.solve_triangular(chol, z.T, upper=False)  # (d, S)
                 loo = (ec - z @ beta) / (1 - u.square().sum(0)).unsqueeze(-1)
-            nv = (loo**2).mean(0)
-        self.noise_var = nv.clamp_min(self.min_noise_var)
+            # the estimate floored: a fixed value is the user's, taken as it is
+            nv = (loo**2).mean(0).clamp_min(self.min_noise_var)
+        self.noise_var = nv
         return self
 
     def forward(self, theta: torch.Tensor) -> torch.Tensor:

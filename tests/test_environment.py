@@ -468,3 +468,13 @@ def test_an_edit_through_data_is_seen_after_clear_cache(small_toy):
     cond = float(ref.precision_condition.max())
     atol = tol(torch.float64, size=size, cond=cond) * float(want.abs().max())
     torch.testing.assert_close(got, want, rtol=0, atol=atol)
+
+
+def test_a_fixed_env_noise_var_is_taken_as_given_not_raised_to_the_floor(small_toy):
+    """min_noise_var floors the leave-one-out estimate; a fixed sigma_e^2 below it (1e-6, or
+    one a learner chose) was silently raised to 1e-4. "a float: fixed" is the user's value."""
+    d = small_toy
+    m = ep.EnvironmentAdaptiveIP([0], noise_var=0.01, env_noise_var=1e-6)
+    m.fit(d.train, d.train_env, lengths=d.train_lengths)
+    assert m.env_likelihood.noise_var.tolist() == [1e-6]
+    assert m.summary()["env_noise_var"] == pytest.approx(1e-6, rel=1e-12)
