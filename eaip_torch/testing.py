@@ -31,7 +31,9 @@ import io
 import json
 import math
 
+import numpy as np
 import torch
+from torch import nn
 
 from .environment import (
     EnvironmentLikelihood,
@@ -49,18 +51,29 @@ def _fail(duty: str, text: str):
 
 
 def _perturbed(value):
-    """Another value of the same kind as ``value`` (a number, a floating tensor, a tuple or
-    list of numbers), or None where it is not such a value."""
+    """Another value of the same kind as ``value`` (a number, a floating tensor or numpy
+    array, a tuple or list of numbers, a dict of such values), or None where it is not such
+    a value."""
     if isinstance(value, bool):
         return not value
     if isinstance(value, int | float) and math.isfinite(value):
         return value * 1.5 + 0.25 if isinstance(value, float) else value + 1
     if torch.is_tensor(value) and value.is_floating_point() and value.numel():
         return value.detach() * 1.5 + 0.25
+    if isinstance(value, np.ndarray) and np.issubdtype(value.dtype, np.floating) and value.size:
+        return value * 1.5 + 0.25
     if isinstance(value, list | tuple) and value and all(_perturbed(v) is not None for v in value):
         if all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
             return type(value)(_perturbed(v) for v in value)
+    if isinstance(value, dict) and value:
+        new = {k: _perturbed(v) for k, v in value.items()}
+        if all(v is not None for v in new.values()):
+            return new
     return None
+
+
+# what every nn.Module holds of its own (its registries and hooks): not state of a likelihood's
+_MODULE_INTERNALS = frozenset(vars(nn.Module())) | {"training"}
 
 
 # the fitted likelihood of each test class, made by its first test that needs one
@@ -274,8 +287,12 @@ class LikelihoodTestCase:
         missed = []
         for prefix, mod in lik.named_modules():
             where = f"{prefix}." if prefix else ""
+            # every attribute but the module's own registries: a private one (self._offset)
+            # that h reads must be in cache_key() as much as a public one (torch's own modules,
+            # a ParameterList's _size, keep their private ones to themselves)
+            own = not type(mod).__module__.startswith("torch.")
             for name, value in list(vars(mod).items()):
-                if name.startswith("_") or name == "training":
+                if name in _MODULE_INTERNALS or (name.startswith("_") and not own):
                     continue
                 new = _perturbed(value)
                 if new is None:

@@ -5,6 +5,7 @@ likelihood follows its cache_key."""
 
 import copy
 
+import numpy as np
 import pytest
 import torch
 from test_memo_property import _bounds, _errors
@@ -81,6 +82,47 @@ class Plain(EnvironmentLikelihood):
         return self.inner(theta) * self.gain
 
 
+@ep.register_likelihood
+class Hidden(EnvironmentLikelihood):
+    """h reads state no key sees in a form the case once skipped: ``how`` says which (a
+    private attribute, a numpy array, a dict of numbers)."""
+
+    def __init__(self, how: str = "private"):
+        super().__init__()
+        self.how = how
+        self.inner = LinearEnvironmentLikelihood()
+        if how == "private":
+            self._offset = 0.0
+        elif how == "numpy":
+            self.offsets = np.zeros(1)
+        else:
+            self.opts = {"offset": 0.0}
+
+    @property
+    def config(self):
+        return {"how": self.how}
+
+    @property
+    def noise_var(self):
+        return self.inner.noise_var
+
+    def fit(self, theta, env):
+        self.inner.fit(theta, env)
+        return self
+
+    def forward(self, theta):
+        if self.how == "private":
+            off = self._offset
+        elif self.how == "numpy":
+            off = float(self.offsets[0])
+        else:
+            off = self.opts["offset"]
+        return self.inner(theta) + off
+
+    def cache_key(self):
+        return super().cache_key()  # it forgets the offset: duty 'state' broken
+
+
 def _check(factory, test: str):
     """Run one test of the test case on the likelihoods ``factory`` makes, in a test class
     of its own (made here, so pytest does not collect it)."""
@@ -99,9 +141,19 @@ def test_the_test_case_passes_a_class_that_declares_its_plain_state():
         _check(Offset, test)
 
 
-@pytest.mark.parametrize("factory", [Plain, lambda: Offset(declare=False)])
+@pytest.mark.parametrize(
+    "factory",
+    [
+        Plain,
+        lambda: Offset(declare=False),
+        # each passed the whole case before: a private attribute, a numpy array, a dict
+        lambda: Hidden("private"),
+        lambda: Hidden("numpy"),
+        lambda: Hidden("dict"),
+    ],
+)
 def test_the_test_case_finds_a_plain_attribute_that_no_key_sees(factory):
-    with pytest.raises(AssertionError, match=r"duty 'state'.*(gain|offset)"):
+    with pytest.raises(AssertionError, match=r"duty 'state'.*(gain|offset|opts)"):
         _check(factory, "test_everything_h_reads_is_registered_or_in_cache_key")
 
 
