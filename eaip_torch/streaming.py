@@ -173,7 +173,6 @@ class StreamingPredictor:
             if robot_noise_var is None
             else cond.check_noise(robot_noise_var, "robot_noise_var")
         )
-        self._robot_key = tuple(self._robot_dofs)
         # handle -> (steps (K,), dofs, values (1, K, n) in original units, noise)
         self._vias: dict[int, tuple] = {}
         # handle -> (which of its steps were given from the end (K,) bool, the length then)

@@ -75,7 +75,8 @@ def test_an_explicit_start_equal_to_the_default_gives_the_default_prediction(sma
             atol=atol,
         )
         # at the present, the rollout's curvature over the present's window alone
-        assert float((moved.mean[i, now] - want.mean[i, now]).abs().max()) < 0.01 * 0.5
+        step = float((moved.mean[i, now] - want.mean[i, now]).abs().max())
+        assert step < 0.01 * float(delta.abs().max())  # 1% of the start's largest move
 
 
 def test_a_bad_start_is_refused_by_name(small_toy):

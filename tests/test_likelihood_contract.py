@@ -31,20 +31,13 @@ class TestMLPEnvironmentLikelihood(LikelihoodTestCase):
 
 
 # --- user classes, each with one duty broken ---------------------------------------------------
-@ep.register_likelihood
-class Offset(EnvironmentLikelihood):
-    """The linear regression plus an offset held in a plain attribute; ``declare`` says
-    whether cache_key holds it."""
+class _Wrapped(EnvironmentLikelihood):
+    """The linear regression inside (``inner``): its noise_var and its fit; a subclass adds
+    what its h reads on top."""
 
-    def __init__(self, declare: bool = True):
+    def __init__(self):
         super().__init__()
-        self.declare = declare
         self.inner = LinearEnvironmentLikelihood()
-        self.offset = 0.0
-
-    @property
-    def config(self):
-        return {"declare": self.declare}
 
     @property
     def noise_var(self):
@@ -53,6 +46,21 @@ class Offset(EnvironmentLikelihood):
     def fit(self, theta, env):
         self.inner.fit(theta, env)
         return self
+
+
+@ep.register_likelihood
+class Offset(_Wrapped):
+    """The linear regression plus an offset held in a plain attribute; ``declare`` says
+    whether cache_key holds it."""
+
+    def __init__(self, declare: bool = True):
+        super().__init__()
+        self.declare = declare
+        self.offset = 0.0
+
+    @property
+    def config(self):
+        return {"declare": self.declare}
 
     def forward(self, theta):
         return self.inner(theta) + self.offset
@@ -62,35 +70,25 @@ class Offset(EnvironmentLikelihood):
 
 
 @ep.register_likelihood
-class Plain(EnvironmentLikelihood):
+class Plain(_Wrapped):
     """h reads a plain attribute and the class defines no cache_key."""
 
     def __init__(self):
         super().__init__()
-        self.inner = LinearEnvironmentLikelihood()
         self.gain = 1.0
-
-    @property
-    def noise_var(self):
-        return self.inner.noise_var
-
-    def fit(self, theta, env):
-        self.inner.fit(theta, env)
-        return self
 
     def forward(self, theta):
         return self.inner(theta) * self.gain
 
 
 @ep.register_likelihood
-class Hidden(EnvironmentLikelihood):
+class Hidden(_Wrapped):
     """h reads state no key sees in a form the case once skipped: ``how`` says which (a
     private attribute, a numpy array, a dict of numbers)."""
 
     def __init__(self, how: str = "private"):
         super().__init__()
         self.how = how
-        self.inner = LinearEnvironmentLikelihood()
         if how == "private":
             self._offset = 0.0
         elif how == "numpy":
@@ -101,14 +99,6 @@ class Hidden(EnvironmentLikelihood):
     @property
     def config(self):
         return {"how": self.how}
-
-    @property
-    def noise_var(self):
-        return self.inner.noise_var
-
-    def fit(self, theta, env):
-        self.inner.fit(theta, env)
-        return self
 
     def forward(self, theta):
         if self.how == "private":

@@ -241,8 +241,13 @@ def test_within_limits_of_a_batch_is_each_item_within_limits_with_the_present(sm
         assert bool(((new.std[i] ** 2 - one.std**2).abs() <= var_tol).all())
     assert new.band(noise=False).shape == pb.mean.shape
     assert new.sample(2).shape == (2, *pb.mean.shape)
-    pinned = new.condition(10, pb.mean[:, 10, 1:])
-    torch.testing.assert_close(pinned.mean[:, 10, 1], pb.mean[:, 10, 1], rtol=0, atol=1e-2)
+    # conditioning on its own mean at a step moves nothing (the result's present included)
+    # (a solve with the pinned precision: eps (T N + r) cond(C') of the mean's size)
+    pinned = new.condition(10, new.mean[:, 10, 1:])
+    cond = float(pinned.precision_condition.max())
+    size = m.length * m.n_dofs + m.prior.rank
+    atol = tol(torch.float64, size=size, cond=cond) * float(new.mean.abs().max())
+    torch.testing.assert_close(pinned.mean, new.mean, rtol=0, atol=atol)
 
 
 def test_within_limits_stops_after_max_iter_rounds(ip, obs):

@@ -12,6 +12,7 @@ finished ones.
 from __future__ import annotations
 
 import argparse
+import collections
 import csv
 import io
 import json
@@ -212,12 +213,16 @@ def robustness_table(rows, at=100) -> str:
         "| model | observe | obs space | noise (px) | DTW | coverage95 | phase error (% T) |",
         "|---|---|---|---|---|---|---|",
     ]
-    sel = [r for r in rows if r["split"] == "test" and r["observed"] == at]
-    keys = [(r["noise_std"], r["obs_space"], r["observe"], r["model"]) for r in sel]
-    for r in sorted(sel, key=lambda r: (r["noise_std"], r["obs_space"], r["observe"], r["model"])):
-        key = (r["noise_std"], r["obs_space"], r["observe"], r["model"])
+
+    def condition(r):
+        return (r["noise_std"], r["obs_space"], r["observe"], r["model"])
+
+    sel = sorted((r for r in rows if r["split"] == "test" and r["observed"] == at), key=condition)
+    counts = collections.Counter(map(condition, sel))
+    for r in sel:
         # jobs that share the condition (a sweep over another setting): each named by its job
-        observe = r["observe"] if keys.count(key) == 1 else f"{r['observe']} (job {r.get('job')})"
+        shared = counts[condition(r)] > 1
+        observe = f"{r['observe']} (job {r.get('job')})" if shared else r["observe"]
         lines.append(
             f"| {r['model']} | {observe} | {r['obs_space']} | {r['noise_std']:g} | "
             f"{_fmt(r)} | {r['coverage95']:.2f} | {100 * r['phase_error']:.1f} |"
