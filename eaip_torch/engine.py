@@ -1262,7 +1262,7 @@ def _noise_logdet(prior, observed: torch.Tensor):
     return ev.frames_logdet(prior.noise_var, prior.frame_rho, observed.shape[1], observed.shape[2])
 
 
-def _distinct_values_information(prior, observed, cand, with_lam):
+def _distinct_values_information(prior, observed, cand, with_lam, logdet_r=None):
     """The frames' Information (B, kk) of a batch, rows formed once per distinct candidate
     value (at most T - 1 of them however large B is); only the residuals are per item."""
     b, kk = cand.shape
@@ -1286,7 +1286,9 @@ def _distinct_values_information(prior, observed, cand, with_lam):
     eta[order] = out
     eta = eta.reshape(b, kk, r) / noise
     quad = resid.square().sum(-1) / noise
-    return ev.Information(lam, eta, quad, _noise_logdet(prior, observed), m)
+    if logdet_r is None:
+        logdet_r = _noise_logdet(prior, observed)
+    return ev.Information(lam, eta, quad, logdet_r, m)
 
 
 def candidate_frames_information(prior, observed, cand, with_lam=True) -> ev.Information:
@@ -1304,9 +1306,10 @@ def candidate_frames_information(prior, observed, cand, with_lam=True) -> ev.Inf
     return _distinct_values_information(prior, observed, cand, with_lam)
 
 
-def _kept_frames_information(prior, observed, cand, rows=None) -> ev.Information:
+def _kept_frames_information(prior, observed, cand, logdet_r, rows=None) -> ev.Information:
     """As `candidate_frames_information`, with lam None: the memoised factors stand for it.
-    ``rows``: a single item's candidates' (rows, prior, p0) of `candidate_set`, if kept."""
+    ``logdet_r``: the frames' log det R (`_noise_logdet`); ``rows``: a single item's
+    candidates' (rows, prior, p0) of `candidate_set`, if kept."""
     b = cand.shape[0]
     if b == 1:
         if rows is not None:
@@ -1315,8 +1318,8 @@ def _kept_frames_information(prior, observed, cand, rows=None) -> ev.Information
             place = kept_placement(prior, observed.shape[1], cand[0].long())
             eta, quad = prior.position_information_one(observed, cand, place)
         m = observed.shape[1] * observed.shape[2]
-        return ev.Information(None, eta, quad, _noise_logdet(prior, observed), m)
-    return _distinct_values_information(prior, observed, cand, False)
+        return ev.Information(None, eta, quad, logdet_r, m)
+    return _distinct_values_information(prior, observed, cand, False, logdet_r)
 
 
 def _maps_ok(observed, env_info) -> bool:
@@ -1332,22 +1335,24 @@ def _maps_ok(observed, env_info) -> bool:
     return not any(x.requires_grad for x in tensors)
 
 
-def candidate_information(prior, observed, cand, env_info, token):
+def candidate_information(prior, observed, cand, env_info, token, logdet_r=None):
     """(ll (B, kk) or None for one candidate, the frames' Information (B, kk), chol
     (B, kk, r, r) of I + the summed Lambda or None) of the candidates cand (B, kk): through
     the memoised factors where the strategy keeps those of ``token``, else every term
-    formed now (`candidate_frames_information`)."""
+    formed now (`candidate_frames_information`). ``logdet_r``: the frames' log det R
+    (`_noise_logdet`) where the caller formed it (a search's rounds share it)."""
     if not memoisable(prior, token):
         info = candidate_frames_information(prior, observed, cand)
         if cand.shape[1] == 1:
             return None, info, None
-        total = info + (None if env_info is None else env_info.expand_candidates())
-        ll, chol = ev.log_evidence(total)
+        ll, chol = ev.candidates_log_evidence(info, env_info)
         return ll, info, chol
     b, kk = cand.shape
     n_obs = observed.shape[1]
+    if logdet_r is None:
+        logdet_r = _noise_logdet(prior, observed)
     if b > 1 and _maps_ok(observed, env_info):
-        out = _batch_search(prior, observed, cand, env_info, token)
+        out = _batch_search(prior, observed, cand, env_info, token, logdet_r)
         if out is not None:
             return out
     e_lam = None if env_info is None else env_info.lam[0]
@@ -1356,47 +1361,32 @@ def candidate_information(prior, observed, cand, env_info, token):
         got = candidate_set(prior, n_obs, cand, e_lam, token)
         if got is not None:
             *rows, chol, logdet_c, cinv = got
-            info = _kept_frames_information(prior, observed, cand, rows=rows)
-            total = info + (None if env_info is None else env_info.expand_candidates())
-            # eta^T C^-1 eta with the kept C^-1 (from the factor): one batched product
-            r = cinv.shape[-1]
-            eta = total.eta.reshape(kk, 1, r)
-            q = torch.linalg.vecdot(torch.bmm(eta, cinv.reshape(kk, r, r)), eta).reshape(1, kk)
-            ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
+            info = _kept_frames_information(prior, observed, cand, logdet_r, rows)
+            # eta^T C^-1 eta with the kept C^-1 (from the factor)
+            ll, _ = ev.candidates_log_evidence(info, env_info, logdet_chol=logdet_c, cinv=cinv)
             return ll, info, chol
-    info = _kept_frames_information(prior, observed, cand)
+    info = _kept_frames_information(prior, observed, cand, logdet_r)
     if kk == 1:
         return None, info, None
-    total = info + (None if env_info is None else env_info.expand_candidates())
     if b == 1 and prior.rank >= strategies.VIEW_RANK:
         # large factors: read each kept one in place (copying 26 of them out would cost
         # more than the solves)
         views = _chol_views(prior, n_obs, cand[0].long().tolist(), e_lam, token)
         if views is not None:
-            q = torch.stack(
-                [
-                    torch.linalg.solve_triangular(ch, total.eta[0, i, :, None], upper=False)
-                    .square()
-                    .sum()
-                    for i, (ch, _) in enumerate(views)
-                ]
-            )
-            logdet_c = torch.stack([ld for _, ld in views])
-            ll, _ = ev.log_evidence(total, logdet_chol=logdet_c[None], eta_cinv_eta=q[None])
+            ll, _ = ev.candidates_log_evidence(info, env_info, factors=views)
             return ll, info, None
     chol, logdet_c = candidate_chols(prior, n_obs, cand, e_lam, token)
-    ll, _ = ev.log_evidence(total, chol, logdet_c)
+    ll, _ = ev.candidates_log_evidence(info, env_info, chol, logdet_c)
     return ll, info, chol
 
 
-def _batch_search(prior, observed, cand, env_info, token):
+def _batch_search(prior, observed, cand, env_info, token, logdet_r):
     """The search of a batch: everything per candidate value (the maps, the factors, C^-1)
     is memoised and applied to the items that have it, one GEMM each; None where the maps
     do not fit the budget."""
     b, kk = cand.shape
     n_obs, n = observed.shape[1], observed.shape[2]
     m = n_obs * n
-    logdet_r = _noise_logdet(prior, observed)
 
     def maps(uniq):
         return kept_batch_maps(prior, n_obs, uniq)
@@ -1421,9 +1411,8 @@ def _batch_search(prior, observed, cand, env_info, token):
     )
     eta, quad, q = prior.position_information_batch(observed, cand, maps, (e_eta, cinv_u))
     info = ev.Information(None, eta, quad, logdet_r, m)
-    total = info + (None if env_info is None else env_info.expand_candidates())
     logdet_c = logdet_u.index_select(0, inv.reshape(-1)).reshape(b, kk)
-    ll, _ = ev.log_evidence(total, logdet_chol=logdet_c, eta_cinv_eta=q)
+    ll, _ = ev.candidates_log_evidence(info, env_info, logdet_chol=logdet_c, eta_cinv_eta=q)
     return ll, info, None
 
 
@@ -1503,13 +1492,14 @@ def search_phase(
     return pe, info, chol
 
 
-def _pick(prior, observed, cand, env_info, token, log_prior=None):
+def _pick(prior, observed, cand, env_info, token, log_prior=None, logdet_r=None):
     """(t* (B,) long, the frames' Information there, chol or None) of the candidate of
-    largest log evidence (plus ``log_prior`` (B, kk), the phase prior) among cand (B, kk)."""
+    largest log evidence (plus ``log_prior`` (B, kk), the phase prior) among cand (B, kk);
+    ``logdet_r`` as `candidate_information` takes it."""
     b = observed.shape[0]
     chunk = 1 if b == 1 else batch_chunk(prior, observed, cand, token)
     if chunk >= b:  # one chunk (a single prediction always): no slicing, nothing to join
-        ll, info, chol = candidate_information(prior, observed, cand, env_info, token)
+        ll, info, chol = candidate_information(prior, observed, cand, env_info, token, logdet_r)
         pick, info, chol = _best_candidate(ll, info, chol, log_prior)
     else:
         parts = []
@@ -1519,7 +1509,8 @@ def _pick(prior, observed, cand, env_info, token, log_prior=None):
             bias = None if log_prior is None else log_prior[sl]
             parts.append(
                 _best_candidate(
-                    *candidate_information(prior, observed[sl], cand[sl], ext, token), bias
+                    *candidate_information(prior, observed[sl], cand[sl], ext, token, logdet_r),
+                    bias,
                 )
             )
         infos = [p[1] for p in parts]
@@ -1585,9 +1576,10 @@ def _global_search(prior, observed, env_info, token, information=True):
         cand = torch.cat([grid.expand(b, k), *extra], 1).round_().clamp_(lo, hi)
         step = (hi - lo) / max(k - 1, 1)
     offsets = _ROUND.to(dtype=dtype, device=device)
+    logdet_r = _noise_logdet(prior, observed)  # the same in every round
     while True:
         best, info, chol = _pick(
-            prior, observed, cand, env_info, token, prior.phase_log_prior(n_obs, cand)
+            prior, observed, cand, env_info, token, prior.phase_log_prior(n_obs, cand), logdet_r
         )
         if step <= 1:
             break

@@ -232,6 +232,41 @@ def log_evidence(
     return -0.5 * (quad + logdet_chol + info.logdet + info.m * math.log(2 * math.pi)), chol
 
 
+def candidates_log_evidence(
+    frames: Information,
+    env: Information | None = None,
+    chol: torch.Tensor | None = None,
+    logdet_chol: torch.Tensor | None = None,
+    eta_cinv_eta: torch.Tensor | None = None,
+    cinv: torch.Tensor | None = None,
+    factors: list | None = None,
+):
+    """`log_evidence` (B, kk) of a phase search's candidates: the frames' Information at
+    each candidate t* (B, kk, ...) plus ``env``, the e* term of each item (B, ...), which
+    every candidate of the item sees. What a strategy keeps of C = I + the summed Lambda
+    stands for it where given: its factor ``chol`` (B, kk, r, r) and log det ``logdet_chol``
+    (B, kk), or with the log det either eta^T C^-1 eta itself (``eta_cinv_eta`` (B, kk)),
+    C^-1 (``cinv`` (B, kk, r, r)), or one item's ``factors``, a (factor, log det) pair per
+    candidate, each read in place. Returns (ll, chol) as `log_evidence` does."""
+    total = frames if env is None else frames + env.expand_candidates()
+    if cinv is not None:  # eta^T C^-1 eta as one batched product
+        r = cinv.shape[-1]
+        eta = total.eta.reshape(-1, 1, r)
+        eta_cinv_eta = torch.linalg.vecdot(torch.bmm(eta, cinv.reshape(-1, r, r)), eta)
+        eta_cinv_eta = eta_cinv_eta.reshape(total.eta.shape[:-1])
+    elif factors is not None:
+        eta_cinv_eta = torch.stack(
+            [
+                torch.linalg.solve_triangular(ch, total.eta[0, i, :, None], upper=False)
+                .square()
+                .sum()
+                for i, (ch, _) in enumerate(factors)
+            ]
+        )[None]
+        logdet_chol = torch.stack([ld for _, ld in factors])[None]
+    return log_evidence(total, chol, logdet_chol, eta_cinv_eta)
+
+
 # --- the terms ---------------------------------------------------------------------------
 
 

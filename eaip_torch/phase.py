@@ -184,6 +184,9 @@ def _dtw_last_row_of(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     an, bn, on = a.numpy().reshape(n, n_a, d), b.numpy(), out.numpy().reshape(n, n_b)
     bn = bn if shared else bn.reshape(n, n_b, d)
     workers = min(torch.get_num_threads(), n // _DTW_PAIRS_PER_THREAD)
+    if workers <= 1:  # a single prediction, or a small batch: the loop in this thread
+        _cdtw.last_row(an, bn, on, n, n_a, n_b, d, shared)
+        return out
 
     # the loop releases the GIL: torch's intra-op thread count of slices run side by side
     def run(lo: int, hi: int) -> None:
