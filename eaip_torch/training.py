@@ -563,7 +563,8 @@ def fit_hyperparameters(
             f"({type(err).__name__}: {str(err).splitlines()[0][:160]}); lower lr (now {lr}) "
             "or learn fewer values"
         ) from None
-    learned = learner.values()
+    # the values learned, and only those (a value not learned stays as configured)
+    learned = {k: v for k, v in learner.values().items() if k in learner.learn}
     # the model the values were learned for: the learner's config (kappa and any other
     # "auto" as it trained at them) with the learned values, and nothing not learned changed
     final = apply_hyperparameters(model, learned, learner.base, learner.learn)

@@ -212,6 +212,8 @@ def test_the_learned_model_is_the_one_its_values_were_learned_for(tiny, tmp_path
         model, tiny, tmp_path, learn=("noise_var",), max_epochs=1, **FAST
     )
     assert final.frame_correlation == start["frame_correlation"]
+    # what was learned, and only that: sigma_e^2 stayed as configured
+    assert list(summary["learned"]) == ["noise_var"]
     assert final.noise_var == pytest.approx(summary["learned"]["noise_var"], rel=1e-12)
     assert final.config["env_likelihood"]["noise_var"] == "loo"  # not learned: as configured
     built = ep.EnvironmentAdaptiveIP.from_config({**start, "noise_var": final.noise_var})
