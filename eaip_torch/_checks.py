@@ -953,16 +953,18 @@ class InputRange:
 ENV_MARGIN = 1.0
 
 
-def warn_env_range(model, env: torch.Tensor, margin: float = ENV_MARGIN) -> None:
+def warn_env_range(model, env: torch.Tensor, margin: float = ENV_MARGIN, demo=None) -> None:
     """Warn once per model when an e* lies outside the training environments' range by more
     than ``margin`` times that range (per dimension), saying by how much: the regression of
     eq 16 extrapolates there, and nothing in the demonstrations supports the answer. ``env``:
-    any input `as_tensor` takes."""
+    any input `as_tensor` takes; ``demo``: the training environments (S, k) the prediction
+    used (by default the model's ``demo_env`` now)."""
     env = as_tensor(env, "env")
     state = vars(model)  # plain attributes, read without nn.Module's __getattr__
     if state.get("_warned_env_range", False):
         return
-    demo = state["_buffers"]["demo_env"] if "_buffers" in state else model.demo_env
+    if demo is None:
+        demo = state["_buffers"]["demo_env"] if "_buffers" in state else model.demo_env
     key = (demo.data_ptr(), demo._version, tuple(demo.shape), margin)
     kept = state.get("_env_range")
     if kept is None or kept[0] != key:

@@ -116,7 +116,7 @@ from .dmp import resample
 from .engine import env_state
 from .gaussian import std_from_variance
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction, _predict
-from .streaming import StreamingPredictor
+from .streaming import StreamingPredictor, _in_turn
 
 __all__ = [
     "MixtureIP",
@@ -975,7 +975,8 @@ class MixtureStream:
     O(K r^3) once per frame. The stream uses the mixture's components as they were at
     construction or the last [`reset`][eaip_torch.mixture.MixtureStream.reset]. Standing
     via-points are not streamed: condition a prediction instead
-    ([`MixturePrediction.condition`][eaip_torch.mixture.MixturePrediction.condition]).
+    ([`MixturePrediction.condition`][eaip_torch.mixture.MixturePrediction.condition]). As a
+    StreamingPredictor's, its calls take turns: one thread may observe while another predicts.
     """
 
     def __init__(
@@ -989,10 +990,21 @@ class MixtureStream:
         if not isinstance(mixture, MixtureIP):
             raise TypeError(f"mixture must be a MixtureIP, got {type(mixture).__name__}")
         mixture._require_fitted()
+        self._lock = threading.RLock()  # the calls take turns, as a StreamingPredictor's do
         self.mixture = mixture
         self._args = (env, start, robot_dofs, robot_noise_var)
         self.reset()
 
+    def __getstate__(self) -> dict:  # (copy, deepcopy, pickle: the lock is the copy's own)
+        state = self.__dict__.copy()
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.RLock()
+
+    @_in_turn
     def reset(self) -> None:
         """Forget every frame: the next frame starts a new movement, on the mixture's current
         components and weights."""
@@ -1036,6 +1048,7 @@ class MixtureStream:
         frame so far."""
         return [list(p) for p in self._placements]
 
+    @_in_turn
     def observe(self, frame, robot=None) -> MixtureStream:
         """Ingest one frame (n,) of the observed DoFs in original units (and the robot's
         measured state, as for
@@ -1068,6 +1081,7 @@ class MixtureStream:
             raise RuntimeError(f"MixtureStream.{what} needs a frame first: call observe()")
 
     @property
+    @_in_turn
     def log_evidence(self) -> torch.Tensor:
         """(K,) each component's log evidence of the frames so far (and e*) at its stream's
         placements, at independent frames, in original units."""
@@ -1094,6 +1108,7 @@ class MixtureStream:
         """The most likely component so far (0-dim long)."""
         return self.responsibilities.argmax(-1)
 
+    @_in_turn
     def predict(self) -> MixturePrediction:
         """Every component's streamed prediction and the responsibilities so far, as a
         [`MixturePrediction`][eaip_torch.mixture.MixturePrediction]. Repeated calls without a

@@ -1480,11 +1480,15 @@ class InteractionPrimitive(ResizableBuffers):
         are refused, as ``plausible_range`` and ``strict_inputs`` say (the message names the
         DoF).
         """
-        self._require_predictable()
-        # the state read once: the whole prediction uses it
-        pred = _predict(self._prior, observed, env if self.uses_env else None, start, t_star, robot)
+        # the state read once, whole (a fit or load in another thread holds the lock while it
+        # swaps the state in): the whole prediction uses it
+        with _FIT_LOCK:
+            self._require_predictable()
+            prior = self._prior
+            demo_env = self._buffers["demo_env"] if self.uses_env else None
+        pred = _predict(prior, observed, env if self.uses_env else None, start, t_star, robot)
         if self.uses_env:
-            warn_env_range(self, env)  # once per model, far outside
+            warn_env_range(self, env, demo=demo_env)  # once per model, far outside
         return pred
 
     # --- saving -----------------------------------------------------------------------------

@@ -76,6 +76,9 @@ only add synchronisation, and they stall when the machine is busy)::
 
 from __future__ import annotations
 
+import functools
+import threading
+
 import torch
 
 from . import conditioning as cond
@@ -84,6 +87,19 @@ from . import evidence as ev
 from ._checks import as_tensor, check_posterior, warn_env_range
 from .phase import _dtw_extend, _frame_features, _phase_from_row, _sq_dist
 from .primitives import InteractionPrimitive, Prediction
+
+
+def _in_turn(method):
+    """``method`` of a stream, run while it holds the stream's lock: one thread may observe
+    while another predicts (a camera's and a controller's), each call seeing the stream as a
+    whole frame left it."""
+
+    @functools.wraps(method)
+    def in_turn(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return in_turn
 
 
 class StreamingPredictor:
@@ -115,6 +131,10 @@ class StreamingPredictor:
     values far outside the demonstrations' range warn or are refused as the model's
     ``plausible_range`` and ``strict_inputs`` say, naming the argument and the DoF; a via-point that
     contradicts a standing one at the same step and DoF is refused.
+
+    One thread may feed the stream while another reads it: ``observe``, ``predict``, ``reset``
+    and the via-point calls take turns, so a prediction is always that of the frames observed
+    when it began, and the next ``predict`` after a frame is that frame's.
     """
 
     def __init__(
@@ -125,6 +145,7 @@ class StreamingPredictor:
         robot_dofs=None,
         robot_noise_var: float | None = None,
     ) -> None:
+        self._lock = threading.RLock()  # the calls take turns (see the class docstring)
         if not isinstance(model, InteractionPrimitive):
             raise TypeError(
                 f"model must be an InteractionPrimitive or EnvironmentAdaptiveIP, got "
@@ -179,6 +200,15 @@ class StreamingPredictor:
         self._via_ends: dict[int, tuple] = {}
         self._next_via = 0
         self.reset()
+
+    def __getstate__(self) -> dict:  # (copy, deepcopy, pickle: the lock is the copy's own)
+        state = self.__dict__.copy()
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.RLock()
 
     def _input_range(self, prior):
         """The `InputRange` the stream's frames, start and robot states are checked against:
@@ -263,6 +293,7 @@ class StreamingPredictor:
             self._warn_env()
 
     # --- state ------------------------------------------------------------------------------
+    @_in_turn
     def reset(self) -> None:
         """Forget every frame: the next [`observe`][eaip_torch.streaming.StreamingPredictor.observe]
         starts a new movement, on the model's
@@ -378,6 +409,7 @@ class StreamingPredictor:
                 rng.check("robot", q, self._robot_key)
         return (q - self._robot_loc) / self._robot_scale
 
+    @_in_turn
     def observe(self, frame, robot=None) -> StreamingPredictor:
         """Ingest one frame (n,) of the observed DoFs in original units; returns ``self``.
 
@@ -450,6 +482,7 @@ class StreamingPredictor:
         return y0
 
     # --- standing via-points ------------------------------------------------------------
+    @_in_turn
     def add_via(self, steps, values, dofs=None, noise_var: float = 1e-6) -> int:
         """A via-point (or several, one per step) that every prediction passes through until
         it is removed: the arguments of
@@ -491,6 +524,7 @@ class StreamingPredictor:
                             f"({tol:.3g}); remove_via({handle}) first"
                         )
 
+    @_in_turn
     def remove_via(self, handle: int) -> None:
         """Drop the via-point(s) that [`add_via`][eaip_torch.streaming.StreamingPredictor.add_via]
         returned ``handle`` for."""
@@ -502,6 +536,7 @@ class StreamingPredictor:
         del self._via_ends[handle]
         self._via_info, self._cached = None, None
 
+    @_in_turn
     def clear_vias(self) -> None:
         """Drop every standing via-point."""
         self._vias.clear()
@@ -560,6 +595,7 @@ class StreamingPredictor:
             now = present.merge(now, rob)
         return now
 
+    @_in_turn
     def predict(self) -> Prediction:
         """The prediction from every frame so far: a
         [`Prediction`][eaip_torch.primitives.Prediction] with ``mean`` (T, N) in

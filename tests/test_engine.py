@@ -244,6 +244,61 @@ def test_refit_during_predict_gives_one_model_or_the_other(small_toy):
     assert len(got) == 50
 
 
+class _PausedLoad(ep.EnvironmentAdaptiveIP):
+    """An EaIP whose load waits for ``release`` once ``entered`` is set, after it has
+    emptied the buffers it loads into and before it fills them: a load held half done, so
+    that a prediction can be made in the middle of it."""
+
+    entered: threading.Event | None = None
+    release: threading.Event | None = None
+
+    def _load_from_state_dict(self, *args, **kwargs):  # (torch's hook for each module)
+        if type(self).entered is not None:
+            type(self).entered.set()
+            type(self).release.wait(30)
+        return super()._load_from_state_dict(*args, **kwargs)
+
+
+def test_a_prediction_during_a_load_gives_the_old_model_or_the_new(small_toy):
+    """load_state_dict swaps the fitted state in under the fit's lock, emptying the buffers it
+    loads into on the way; an EaIP's predict read its likelihood and demo_env without that
+    lock, so a prediction made in the middle of a load raised "env_likelihood is not fitted"
+    (or warned of an e* outside a training range of nothing). It now takes the state whole:
+    the old one or, as here, the new one."""
+    obs, _ = small_toy.observe(25)
+    env = small_toy.test_env
+    new_fit = (small_toy.train.flip(0) * 1.05 + 2.0, small_toy.train_env * 1.1)
+    new = ep.EnvironmentAdaptiveIP([0, 1]).fit(*new_fit, lengths=small_toy.train_lengths)
+    m = _PausedLoad([0, 1])
+    m.fit(small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths)
+    old = m.predict(obs, env=env).mean
+    loader = threading.Thread(target=m.load_state_dict, args=(new.state_dict(),))
+    got, errors = [], []
+
+    def predict():
+        try:
+            got.append(m.predict(obs, env=env).mean)
+        except Exception as err:  # reported below
+            errors.append(repr(err))
+
+    _PausedLoad.entered, _PausedLoad.release = threading.Event(), threading.Event()
+    try:
+        loader.start()
+        assert _PausedLoad.entered.wait(30)
+        worker = threading.Thread(target=predict)
+        worker.start()
+        worker.join(0.5)  # the prediction waits for the load (it raised here before)
+    finally:
+        _PausedLoad.release.set()
+        loader.join()
+        _PausedLoad.entered = _PausedLoad.release = None
+    worker.join()
+    assert errors == []
+    after = m.predict(obs, env=env).mean  # the loaded model's
+    assert not torch.equal(after, old)
+    assert torch.equal(got[0], after)
+
+
 def test_a_stream_keeps_its_fit_until_reset(small_toy, toy):
     """As documented in eaip_torch.streaming: a refit does not touch the movement in
     progress; reset() starts the next movement on the new fit."""

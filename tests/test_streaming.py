@@ -460,3 +460,45 @@ def test_a_reset_onto_a_refit_it_cannot_take_leaves_the_stream_as_it_was(small_t
     assert named.n_frames == 10 and torch.equal(named.predict().mean, before)
     named.observe(test3[10, :1], robot=test3[10, 2:])  # the movement goes on
     assert named.n_frames == 11
+
+
+def test_a_stream_fed_by_one_thread_and_read_by_another(small_toy, monkeypatch):
+    """The camera's thread observes, the controller's predicts. A predict that had read the
+    stream's state when a frame came in used to store its answer after observe had cleared the
+    kept one: every later predict returned that older frame's prediction until the next frame
+    (5 px off on the toy). The stream's calls now take turns."""
+    import threading
+
+    from eaip_torch import engine
+
+    model = _fit(ep.EnvironmentAdaptiveIP, small_toy)
+    obs, _ = small_toy.observe(30)
+    env = small_toy.test_env[0]
+    s = StreamingPredictor(model, env=env)
+    for k in range(20):
+        s.observe(obs[0, k])
+    real = engine.conditioned
+    armed, entered, release = [True], threading.Event(), threading.Event()
+
+    def paused(*args, **kwargs):  # the first call waits, halfway through the predict
+        if armed[0]:
+            armed[0] = False
+            entered.set()
+            release.wait(30)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(engine, "conditioned", paused)
+    reader = threading.Thread(target=s.predict)
+    feeder = threading.Thread(target=s.observe, args=(obs[0, 20],))
+    try:
+        reader.start()
+        assert entered.wait(30)
+        feeder.start()
+        feeder.join(0.5)  # the frame waits for the predict in progress
+    finally:
+        release.set()
+        reader.join()
+    feeder.join()
+    fresh = _stream(model, obs[0, :21], env)[0]
+    assert s.n_frames == 21
+    assert torch.equal(s.predict().mean, fresh.predict().mean)
