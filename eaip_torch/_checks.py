@@ -397,13 +397,17 @@ def _check_domains(model, state: dict, sizes: dict, where: str) -> None:
                     f"{where}: state 'n_sample' must be a whole number of the factor's sample "
                     f"columns in 1 ... {min(r, s)} (r={r}, S={s}), got {value}"
                 )
-            extra = r - int(value)
-            fixed = cfg.get("cov_reg")
-            if extra and isinstance(fixed, float | int) and fixed == 0:
-                raise ValueError(
-                    f"{where}: its config's cov_reg=0 does not fit its state: theta_factor has "
-                    f"{extra} regularised column(s) beyond its {int(value)} sample columns"
+            spec = cfg.get("cov_reg")
+            if isinstance(spec, str) and spec == "auto":
+                chosen = (
+                    _scalar(state, "cov_reg_selected", where)
+                    if "cov_reg_selected" in state
+                    else None
                 )
+                if chosen is not None:
+                    _check_shrinkage(state, int(value), chosen, where, "cov_reg_selected")
+            elif isinstance(spec, float | int):
+                _check_shrinkage(state, int(value), float(spec), where, "config's cov_reg")
             limit = cfg.get("max_rank")
             if isinstance(limit, int) and int(value) > limit:
                 raise ValueError(
@@ -485,6 +489,33 @@ def _check_dmp(model, state: dict, where: str) -> None:
                 f"{where}: its config's DMP gains (alpha_y={d.alpha_y}, beta_y={d.beta_y}, "
                 f"tau={d.tau}) differ from those the state was fitted with "
                 f"{gains.reshape(-1).tolist()}: the rollout would not reproduce the fit"
+            )
+
+
+def _check_shrinkage(state: dict, n_sample: int, c: float, where: str, source: str) -> None:
+    """The regularised columns of a state's factor are those of shrinkage ``c`` (named by
+    ``source``): none for c = 0, else one per parameter that varies over the demonstrations,
+    holding sqrt(c var) (`eaip_torch.engine.prior_moments`). A model whose config says one
+    shrinkage and whose state holds another would report the one and predict with the other."""
+    factor = state["theta_factor"].detach().to(torch.float64)
+    theta = state["demo_theta"].detach().to(torch.float64)
+    var = (theta - theta.mean(0)).square().mean(0)
+    keep = var > 0
+    want = int(keep.sum()) if c > 0 else 0
+    extra = factor.shape[1] - n_sample
+    if extra != want:
+        raise ValueError(
+            f"{where}: its {source}={c:.4g} does not fit its state: theta_factor has {extra} "
+            f"regularised column(s) beyond its {n_sample} sample columns, where cov_reg={c:.4g} "
+            f"gives {want}"
+        )
+    if want:
+        # each regularised column holds one value, sqrt(c var) of its parameter
+        held = factor[:, n_sample:].square().sum(0) / var[keep]
+        if not bool(torch.isclose(held, torch.full_like(held, c), rtol=_CONFIG_RTOL, atol=0).all()):
+            raise ValueError(
+                f"{where}: its {source}={c:.4g} does not fit its state: theta_factor's "
+                f"regularised columns are those of cov_reg={float(held.median()):.4g}"
             )
 
 

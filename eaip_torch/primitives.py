@@ -779,7 +779,9 @@ class InteractionPrimitive(ResizableBuffers):
     writes: an in-place edit of one (or a new tensor assigned to it) is taken up by the next
     prediction, ``save`` or ``prior``, which rebuild the fitted state from the buffers and
     check them as a load does (a non-finite or inconsistent edit is a ValueError naming the
-    buffer). Predictions and streams made before keep the state they came from.
+    buffer). Predictions and streams made before keep the state they came from. An edit
+    through ``.data`` or a numpy view bypasses torch's version counter, which is how the model
+    sees an edit: after one, ``model.load_state_dict(model.state_dict())`` takes it up.
     """
 
     uses_env = False

@@ -411,3 +411,45 @@ def test_a_dtype_or_device_no_fitted_state_runs_in_is_refused_before_anything_mo
     # a via-point's noise floor is float32's, and the message says so
     with pytest.raises(ValueError, match=r"precision float32 can factor.*float64 model"):
         pred.condition([m.length // 2], [[0.0]], dofs=[1], noise_var=1e-9)
+
+
+def test_an_edit_through_data_is_taken_up_by_reloading_the_state_dict(small_toy):
+    """An edit through ``.data`` bypasses the version counter the model watches, so the model
+    cannot see it; the documented remedy, ``load_state_dict(state_dict())``, makes what
+    predicts what ``save`` writes again."""
+    obs, _ = small_toy.observe(25)
+    env = small_toy.test_env[0]
+    m = ep.EnvironmentAdaptiveIP([0, 1]).fit(
+        small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths
+    )
+    before = m.predict(obs[0], env=env).mean
+    m.loc.data.add_(5.0)
+    assert torch.equal(m.predict(obs[0], env=env).mean, before)  # not seen: the limitation
+    m.load_state_dict(m.state_dict())
+    fresh = _fresh(m)
+    fresh.load_state_dict(m.state_dict())
+    got = m.predict(obs[0], env=env).mean
+    assert not torch.equal(got, before)
+    assert torch.equal(got, fresh.predict(obs[0], env=env).mean)
+
+
+@pytest.mark.parametrize(
+    "fitted_with, loaded_into",
+    [(0.1, 0.0), (0.0, 0.1), (0.2, 0.1)],
+    ids=["shrunk-into-none", "none-into-shrunk", "other-shrinkage"],
+)
+def test_a_state_of_another_shrinkage_is_refused(small_toy, fitted_with, loaded_into):
+    """A state's regularised columns are those of the cov_reg it was fitted with. A model whose
+    config fixes another refused a shrunk state only when its own cov_reg was 0; a cov_reg=0.1
+    model took an unshrunk state (or one of 0.2) and predicted with it while its config,
+    summary and files said 0.1."""
+    kw = dict(noise_var=0.01, frame_correlation=1.0, env_noise_var=0.5)
+    fit = (small_toy.train, small_toy.train_env)
+    state = ep.EnvironmentAdaptiveIP([0, 1], cov_reg=fitted_with, **kw).fit(*fit).state_dict()
+    model = ep.EnvironmentAdaptiveIP([0, 1], cov_reg=loaded_into, **kw)
+    with pytest.raises(ValueError, match=r"cov_reg=.* does not fit its state: theta_factor"):
+        model.load_state_dict(state)
+    assert not model.is_fitted
+    same = ep.EnvironmentAdaptiveIP([0, 1], cov_reg=fitted_with, **kw)
+    same.load_state_dict(state)  # the shrinkage it was fitted with: taken
+    assert same.is_fitted
