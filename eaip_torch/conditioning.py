@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -353,14 +354,77 @@ def via_information(pred, steps, values, dofs=None, noise_var=1e-6) -> ev.Inform
     return ev.via_points(p, t, d, zv, start_positions(pred), nv, pred._present)
 
 
-def condition(pred, steps, values, dofs=None, noise_var=1e-6):
-    """``Prediction.condition``: see there."""
+def _via_information(pred, steps, values, dofs, noise_var):
+    """(the via-points' Information, their standardised values, their noise) for ``pred``."""
     p = pred.prior
     b = None if pred._squeeze else int(pred._z_mean.shape[0])
     t, d, v, nv = check_via(p, steps, values, dofs, noise_var, b)
     zv = (v - p.loc[d]) / p.scale[d]
-    info = ev.via_points(p, t, d, zv, start_positions(pred), nv, pred._present)
-    return condition_on(pred, info, "values", zv)
+    return ev.via_points(p, t, d, zv, start_positions(pred), nv, pred._present), zv, nv
+
+
+def condition(pred, steps, values, dofs=None, noise_var=1e-6):
+    """``Prediction.condition``: see there."""
+    info, zv, nv = _via_information(pred, steps, values, dofs, noise_var)
+    out = condition_on(pred, info, "values", zv)
+    _warn_far(pred, info, out, nv)
+    return out
+
+
+def distance(pred, steps, values, dofs=None, noise_var=1e-6) -> torch.Tensor:
+    """``Prediction.via_distance``: see there."""
+    info, zv, _ = _via_information(pred, steps, values, dofs, noise_var)
+    out = via_distance(pred, info, condition_on(pred, info, "values", zv))
+    return out[0] if pred._squeeze else out
+
+
+def _warn_far(pred, info: ev.Information, conditioned, noise_var) -> None:
+    """Warn, once per model, where via-point values lie beyond the 1 - 1e-6 quantile of their
+    distance from the prediction (`via_distance`): values the prediction cannot meet without
+    bending elsewhere (more exact values than the posterior has dimensions, a value beside a
+    start the prediction fixes, a target the model never saw)."""
+    rng = pred.prior.input_range
+    warned = set() if rng is None else rng.warned
+    if "via-points" in warned:
+        return
+    far = via_distance(pred, info, conditioned)
+    if not bool((far > _far_distance(info.m)).any()):
+        return
+    warned.add("via-points")
+    nv = float(noise_var.max()) if torch.is_tensor(noise_var) else float(noise_var)
+    warnings.warn(
+        f"values: the {info.m} via-point value(s) lie far from anything this prediction allows "
+        f"at noise_var={nv:.3g} (squared Mahalanobis distance {float(far.max()):.3g}, beyond "
+        f"the 1 - 1e-6 quantile of its chi-squared with {info.m} degrees of freedom): meeting "
+        "them bends the rest of the prediction and narrows its band below its errors; give "
+        f"fewer via-points (the posterior has {pred.prior.rank} dimensions) or a larger "
+        "noise_var, as noisy measurements need (warned once per model)",
+        UserWarning,
+        stacklevel=4,
+    )
+
+
+def via_distance(pred, info: ev.Information, conditioned) -> torch.Tensor:
+    """(B,) the squared Mahalanobis distance of the values behind ``info`` (m rows, whitened
+    by their noise) from the prediction ``pred``: r^T (G P G^T + R)^-1 r, r the values' residual
+    at pred's latent mean and P its posterior covariance, by Woodbury from ``conditioned``'s
+    factor of C + Lambda. Under the model it is chi-squared with m degrees of freedom."""
+    z = pred._z_mean
+    lam = info.lam.expand(z.shape[0], *info.lam.shape[-2:])
+    lz = (lam @ z.unsqueeze(-1)).squeeze(-1)
+    u = info.eta - lz  # G^T R^-1 r at the mean
+    w = torch.linalg.solve_triangular(conditioned._chol, u.unsqueeze(-1), upper=False)
+    resid = info.quad - 2 * torch.linalg.vecdot(z, info.eta) + torch.linalg.vecdot(z, lz)
+    return (resid - w.squeeze(-1).square().sum(-1)).clamp_min(0)
+
+
+def _far_distance(m: int) -> float:
+    """The 1 - 1e-6 quantile of a chi-squared distance with m degrees of freedom (Wilson and
+    Hilferty's cube-root normal approximation, a little above the exact value for small m):
+    a distance beyond it arises by chance less than once in a million."""
+    z = 4.753  # the standard normal's 1 - 1e-6 quantile
+    h = 2.0 / (9.0 * m)
+    return m * (1.0 - h + z * math.sqrt(h)) ** 3
 
 
 def positions_affine(pred, steps):

@@ -303,6 +303,22 @@ class Prediction:
 
         return condition(self, steps, values, dofs, noise_var)
 
+    def via_distance(self, steps, values, dofs=None, noise_var: float = 1e-6) -> torch.Tensor:
+        """How far via-point ``values`` lie from what this prediction allows: the squared
+        Mahalanobis distance r^T (G P G^T + R)^-1 r of their residual r from the mean, under the
+        trajectory's own covariance at those points plus the via-points' noise R. A 0-dim
+        tensor, or (B,) for a batched prediction; the arguments are those of
+        [`condition`][eaip_torch.primitives.Prediction.condition].
+
+        Under the model it is chi-squared with as many degrees of freedom as values. Far beyond
+        that (``condition`` warns past its 1 - 1e-6 quantile, once per model) the values are
+        more exact ones than the posterior has dimensions, values beside the start the
+        prediction fixes, or targets the demonstrations never reached: conditioning on them
+        bends the rest of the prediction, and a larger ``noise_var`` lets it meet them."""
+        from .conditioning import distance
+
+        return distance(self, steps, values, dofs, noise_var)
+
     def condition_on(self, info) -> Prediction:
         """A new Prediction that adds any evidence term's information about the latent z
         ([`Information`][eaip_torch.evidence.Information], lam (r, r) or (B, r, r), eta (r,) or

@@ -227,3 +227,44 @@ def test_bad_inputs_batched_and_typed(small_toy):
         pred.within_limits([0.0], [1.0, 2.0])
     with pytest.raises(ValueError, match="lower must lie below upper"):
         pred.within_limits([2.0], [1.0])
+
+
+def test_the_distance_of_one_value_is_its_squared_z_score_on_the_trajectorys_band(small_toy):
+    """`via_distance` of one value is (v - mean)^2 over the trajectory's own variance there plus
+    the via-point's noise (in the DoF's units): the chi-squared distance the warning reads."""
+    m = _fit(small_toy)
+    pred = _predict(m, small_toy)
+    step, value, nv = 60, float(small_toy.test[0, 60, 1]), 1e-3
+    sd = float(pred.band(noise=False)[step, 1])
+    want = (value - float(pred.mean[step, 1])) ** 2 / (sd**2 + nv * float(m.scale[1]) ** 2)
+    got = pred.via_distance(step, [value], noise_var=nv)
+    assert got.shape == ()
+    # Woodbury subtracts two terms that are larger than the distance by up to the ratio of
+    # the trajectory's variance to the via-point's noise, over r-sized solves
+    amplification = 1 + sd**2 / (nv * float(m.scale[1]) ** 2)
+    assert float(got) == pytest.approx(want, rel=tol(size=m.prior.rank, cond=amplification))
+    batch = _batch(m, small_toy)
+    values = small_toy.test[[0, 1, 2], 60, 1:2]
+    assert batch.via_distance(step, values, noise_var=nv).shape == (3,)
+
+
+def test_values_the_prediction_cannot_meet_warn_once_and_its_own_do_not(small_toy):
+    """Exact values beside the start the prediction fixes (the test movement's own heights
+    near its start, where the band is nearly 0) bend the prediction: a warning names them and
+    the way out, once per model. Values on the prediction's own mean at more points than the
+    posterior has dimensions ask nothing of it: no warning."""
+    import warnings
+
+    m = _fit(small_toy)
+    pred = _predict(m, small_toy)
+    steps = list(range(1, m.prior.rank + 8))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pred.condition(steps, pred.mean[steps, 1:2])
+    truth = small_toy.test[0, steps, 1:2]
+    far = r"^values: the \d+ via-point value\(s\) lie far.*noise_var"
+    with pytest.warns(UserWarning, match=far):
+        pred.condition(steps, truth)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per model
+        pred.condition(steps, truth)
