@@ -798,6 +798,11 @@ class InteractionPrimitive(ResizableBuffers):
     buffer). Predictions and streams made before keep the state they came from. An edit
     through ``.data`` or a numpy view bypasses torch's version counter, which is how the model
     sees an edit: after one, ``model.load_state_dict(model.state_dict())`` takes it up.
+
+    ``fit`` forms the fitted state in float64 on the CPU, whatever the model's dtype before it:
+    move the fitted model (``model.float()``, ``model.to(device)``) to predict in float32 or
+    on another device. ``load_state_dict`` takes the state's dtype and device, as ``load``
+    gives a file's state in float64.
     """
 
     uses_env = False
@@ -927,6 +932,18 @@ class InteractionPrimitive(ResizableBuffers):
         for name in _SELECTION_BUFFERS + _COV_REG_BUFFERS + _CORRELATION_BUFFERS:
             self.register_buffer(name, e.clone())
         self._noise_selection = None
+
+    def __copy__(self) -> InteractionPrimitive:
+        """``copy.copy``: a model that shares the fitted tensors (never written in place by
+        the model) but not the containers that hold them. nn.Module's default shallow copy
+        shares its ``_buffers`` dict, so a fit of the copy rewrote the original's buffers,
+        which then saved the copy's fit while predicting its own."""
+        new = type(self).__new__(type(self))
+        held = (dict, set, list)  # (OrderedDict and the hooks' dicts among them)
+        new.__dict__.update(
+            {k: v.copy() if isinstance(v, held) else v for k, v in self.__dict__.items()}
+        )
+        return new
 
     def __setattr__(self, name, value):
         # the DMP and the observed DoFs are part of what was built (the DMP's own

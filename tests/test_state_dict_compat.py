@@ -453,3 +453,30 @@ def test_a_state_of_another_shrinkage_is_refused(small_toy, fitted_with, loaded_
     same = ep.EnvironmentAdaptiveIP([0, 1], cov_reg=fitted_with, **kw)
     same.load_state_dict(state)  # the shrinkage it was fitted with: taken
     assert same.is_fitted
+
+
+def test_a_shallow_copy_refitted_leaves_the_original_whole(small_toy):
+    """copy.copy of a fitted model shared nn.Module's buffer dict: a fit of the copy rewrote
+    the original's buffers, and the original then saved the copy's fit while it predicted its
+    own (40 px apart). The copy now holds its own containers."""
+    import copy
+
+    obs, _ = small_toy.observe(25)
+    env = small_toy.test_env
+    m = ep.EnvironmentAdaptiveIP([0, 1]).fit(
+        small_toy.train, small_toy.train_env, lengths=small_toy.train_lengths
+    )
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    mean = m.predict(obs, env=env).mean
+    c = copy.copy(m)
+    c.fit(small_toy.train.flip(0) * 1.05 + 2.0, small_toy.train_env * 1.1)
+    c.noise_var = 0.5
+    assert not torch.equal(c.predict(obs, env=env).mean, mean)
+    after = m.state_dict()
+    assert after.keys() == before.keys()
+    assert all(torch.equal(after[k], before[k]) for k in before)
+    assert m.config["noise_var"] == "auto"
+    fresh = _fresh(m)
+    fresh.load_state_dict(after)
+    assert torch.equal(fresh.predict(obs, env=env).mean, mean)
+    assert torch.equal(m.predict(obs, env=env).mean, mean)
