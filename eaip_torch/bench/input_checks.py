@@ -18,6 +18,8 @@ to (`interleaved`, one thread), and reported as its median over the call's media
 
 from __future__ import annotations
 
+import warnings
+
 from .problems import interleaved, run_section
 
 GOAL = 0.05  # the checks' share of a Baxter-size prediction
@@ -70,7 +72,11 @@ def measure(model, prob, reps: int) -> dict:
         "condition_2_vias": lambda: pred.condition(steps, values, dofs=robot_dofs).mean,
         "condition_2_vias_checks": via_checks,
     }
-    res = interleaved(fns, reps, warmup=10, rotate=True)
+    with warnings.catch_warnings():
+        # the test movement's own joints, exact: far from what the prediction allows, which
+        # condition warns of once (the subject here is what its checks cost)
+        warnings.filterwarnings("ignore", r"values: the \d+ via-point", UserWarning)
+        res = interleaved(fns, reps, warmup=10, rotate=True)
     for call in ("predict", "predict_start", "condition_2_vias"):
         res[f"{call}_share"] = res[f"{call}_checks"]["median_s"] / res[call]["median_s"]
     return res
