@@ -1541,7 +1541,8 @@ def _pick(prior, observed, cand, env_info, token, log_prior=None, logdet_r=None)
 # the refinement rounds of the global search: offsets of the best t* so far, in steps
 _ROUND = torch.arange(-3, 4)
 # the phase prior's admissible range: rates within this many spreads of the typical one
-# (a prior density below exp(-8) of its peak: no evidence of a few frames outweighs that)
+# (a prior density below exp(-8) of its peak): the coarse grid's span. Many frames can outweigh
+# that, so DTW's estimate is tried wherever it lies and the rounds may leave the range
 _PRIOR_SDS = 4.0
 
 
@@ -1554,10 +1555,11 @@ def _global_search(prior, observed, env_info, token, information=True):
     raw lengths gave one) to the t* whose rate lies within `_PRIOR_SDS` of its spread
     of the typical rate. Where it holds at most ``phase_candidates`` whole frames, each is
     tried. Otherwise the coarse round tries ``phase_candidates`` values spread evenly over
-    it, the phase prior's centre and open-end DTW's estimate (eq 5); each later round tries
-    the best so far and 3 values either side of it, at a quarter of the last round's spacing,
-    down to whole frames. A t* that is never the best of a round is never looked at closely:
-    the coarse spacing is the resolution at which the evidence must single out the region."""
+    it, the phase prior's centre and open-end DTW's estimate (eq 5) wherever it lies in
+    2 ... T; each later round tries the best so far and 3 values either side of it (in
+    2 ... T), at a quarter of the last round's spacing, down to whole frames. A t* that is
+    never the best of a round is never looked at closely: the coarse spacing is the
+    resolution at which the evidence must single out the region."""
     b, n_obs = observed.shape[0], observed.shape[1]
     dtype, device = observed.dtype, observed.device
     lo, hi = prior.admissible_range(n_obs)
@@ -1573,7 +1575,9 @@ def _global_search(prior, observed, env_info, token, information=True):
         centre = prior.phase_centre(n_obs)
         if centre is not None:
             extra.append(torch.full((b, 1), centre, dtype=dtype, device=device))
-        cand = torch.cat([grid.expand(b, k), *extra], 1).round_().clamp_(lo, hi)
+        # DTW's estimate wherever it lies: a partner faster or slower than the phase prior
+        # expects puts it outside the range, where enough frames outweigh the prior
+        cand = torch.cat([grid.expand(b, k), *extra], 1).round_().clamp_(2, prior.length)
         step = (hi - lo) / max(k - 1, 1)
     offsets = _ROUND.to(dtype=dtype, device=device)
     logdet_r = _noise_logdet(prior, observed)  # the same in every round
@@ -1584,7 +1588,7 @@ def _global_search(prior, observed, env_info, token, information=True):
         if step <= 1:
             break
         step = max(1.0, math.ceil(step / 4))
-        cand = (best.to(dtype).unsqueeze(-1) + step * offsets).clamp_(lo, hi)
+        cand = (best.to(dtype).unsqueeze(-1) + step * offsets).clamp_(2, prior.length)
     cost = None if pe is None else pe.cost
     pe = PhaseEstimate(t_star=best, phase=prior.phase_of(best), cost=cost)
     if not information:

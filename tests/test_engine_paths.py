@@ -892,30 +892,42 @@ def test_the_phase_prior_is_the_demonstrations_log_rate_as_documented(ip, small_
         assert n_obs < 10 or (lo, hi) != (2, t)  # the prior narrows the range
 
 
-def test_the_phase_search_never_leaves_the_admissible_range(ip, small_toy):
-    """Movements twice as fast as the demonstrations (every 2nd frame; 30 frames, and 16
-    whose range every frame of is tried) and three times as slow (20 frames stretched to
-    60): open-end DTW places them beyond the phase prior's admissible range (above its top,
-    below its bottom), and the search's t* stays inside it, at the bound nearest to what
-    the frames say."""
+def test_the_phase_search_follows_the_frames_beyond_the_phase_prior(ip, small_toy):
+    """Movements twice as fast as the demonstrations (every 2nd frame, 30 frames) and three
+    times as slow (20 frames stretched to 60): open-end DTW places them beyond the phase
+    prior's admissible range. The search used to stop at the range's bound; it now scores
+    DTW's estimate where it lies and refines around the best, so its t* is at least as probable
+    as the best of the range, and lies beyond it where the frames outweigh the prior. Where the
+    range holds at most phase_candidates frames (16 frames twice as fast), each of its frames
+    is tried and DTW is not run: t* stays inside (docs/phase-and-present.md)."""
     fast = small_toy.test[:, :60:2, :2]
     seg = small_toy.test[:, :20, :2].transpose(1, 2)
     slow = torch.nn.functional.interpolate(seg, size=60, mode="linear", align_corners=True)
-    short = small_toy.test[:, :32:2, :2]  # a range of at most phase_candidates frames
     slow = slow.transpose(1, 2).contiguous()
-    for obs, beyond in ((fast, "above"), (short, "above"), (slow, "below")):
-        lo, hi = ip.prior.admissible_range(obs.shape[1])
-        dtw = ip.prior.dtw(ip.standardise_observed(obs)[0]).t_star
+    short = small_toy.test[:, :32:2, :2]  # a range of at most phase_candidates frames
+    prior = ip.prior
+    for obs, beyond in ((fast, "above"), (slow, "below"), (short, "inside")):
+        n_obs = obs.shape[1]
+        lo, hi = prior.admissible_range(n_obs)
+        z, _ = ip.standardise_observed(obs)
+        dtw = prior.dtw(z).t_star
         t = ip.predict(obs).t_star
-        if obs is short:
-            assert hi - lo + 1 <= ip.prior.phase_candidates
-        assert bool(((t >= lo) & (t <= hi)).all()), (t, lo, hi)
-        # DTW leaves the range, and the frames press the search against its bound: the
-        # test can fail
+        if beyond == "inside":
+            assert hi - lo + 1 <= prior.phase_candidates
+            assert bool(((t >= lo) & (t <= hi)).all()), (t, lo, hi)
+            continue
+        cand = torch.arange(2, prior.length + 1)
+        for i in range(z.shape[0]):
+            lp = engine.log_evidence_at(prior, z[i : i + 1].expand(len(cand), -1, -1), cand)
+            lp = lp + prior.phase_log_prior(n_obs, cand.to(F64))
+            slack = 100 * len(cand) * torch.finfo(F64).eps * float(lp.abs().max())
+            in_range = float(lp[lo - 2 : hi - 1].max())
+            assert float(lp[int(t[i]) - 2]) >= in_range - slack, (i, int(t[i]), lo, hi)
+        # DTW leaves the range, and the search follows it out: the test can fail
         if beyond == "above":
-            assert bool((dtw > hi).any()) and bool((t == hi).any())
+            assert bool((dtw > hi).any()) and bool((t > hi).any())
         else:
-            assert bool((dtw < lo).any()) and bool((t == lo).any())
+            assert bool((dtw < lo).any()) and bool((t < lo).any())
 
 
 def _assert_the_most_probable_t_star(model, obs, env=None):
