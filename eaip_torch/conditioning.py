@@ -347,15 +347,12 @@ def check_via(prior, steps, values, dofs, noise_var, batch, name="values"):
 
 def via_information(pred, steps, values, dofs=None, noise_var=1e-6) -> ev.Information:
     """The via-point term of ``Prediction.condition``'s arguments, checked."""
-    p = pred.prior
-    b = None if pred._squeeze else int(pred._z_mean.shape[0])
-    t, d, v, nv = check_via(p, steps, values, dofs, noise_var, b)
-    zv = (v - p.loc[d]) / p.scale[d]
-    return ev.via_points(p, t, d, zv, start_positions(pred), nv, pred._present)
+    return _via_information(pred, steps, values, dofs, noise_var)[0]
 
 
 def _via_information(pred, steps, values, dofs, noise_var):
-    """(the via-points' Information, their standardised values, their noise) for ``pred``."""
+    """(the via-points' Information, their standardised values, their noise) for ``pred``,
+    the arguments checked."""
     p = pred.prior
     b = None if pred._squeeze else int(pred._z_mean.shape[0])
     t, d, v, nv = check_via(p, steps, values, dofs, noise_var, b)

@@ -116,7 +116,7 @@ from .dmp import resample
 from .engine import env_state
 from .gaussian import std_from_variance
 from .primitives import EnvironmentAdaptiveIP, InteractionPrimitive, Prediction, _predict
-from .streaming import StreamingPredictor, _in_turn
+from .streaming import StreamingPredictor, _in_turn, _TakesTurns
 
 __all__ = [
     "MixtureIP",
@@ -959,7 +959,7 @@ class MixtureIP:
 
 
 # --- streaming ----------------------------------------------------------------------------------
-class MixtureStream:
+class MixtureStream(_TakesTurns):
     """The responsibilities of a [`MixtureIP`][eaip_torch.mixture.MixtureIP]'s components, and
     each component's prediction, from a stream of frames of the partner's DoFs, one frame at a
     time (see the module docstring).
@@ -994,15 +994,6 @@ class MixtureStream:
         self.mixture = mixture
         self._args = (env, start, robot_dofs, robot_noise_var)
         self.reset()
-
-    def __getstate__(self) -> dict:  # (copy, deepcopy, pickle: the lock is the copy's own)
-        state = self.__dict__.copy()
-        del state["_lock"]
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self._lock = threading.RLock()
 
     @_in_turn
     def reset(self) -> None:

@@ -102,7 +102,21 @@ def _in_turn(method):
     return in_turn
 
 
-class StreamingPredictor:
+class _TakesTurns:
+    """A stream whose calls take turns on its ``_lock`` (made in its ``__init__``; see
+    `_in_turn`): a copy, deep copy or unpickled stream has a lock of its own."""
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.RLock()
+
+
+class StreamingPredictor(_TakesTurns):
     """Predict from a stream of frames of the partner's DoFs, one frame at a time.
 
     Args:
@@ -200,15 +214,6 @@ class StreamingPredictor:
         self._via_ends: dict[int, tuple] = {}
         self._next_via = 0
         self.reset()
-
-    def __getstate__(self) -> dict:  # (copy, deepcopy, pickle: the lock is the copy's own)
-        state = self.__dict__.copy()
-        del state["_lock"]
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self._lock = threading.RLock()
 
     def _input_range(self, prior):
         """The `InputRange` the stream's frames, start and robot states are checked against:
