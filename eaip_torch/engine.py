@@ -171,6 +171,15 @@ def _set_derived(state: dict) -> None:
     # the state's checks, which run after the prior is built: no rho until then
     state["frame_rho"] = ev.ar1_rho(kappa) if 1.0 <= kappa <= 1e6 else math.nan
     state["noise_key"] = (state["noise_var"], state["frame_correlation"])
+    # the predictive band's noise is sigma^2 scale^2 per DoF, in its units; none for a DoF
+    # constant over every demonstration (its unit scale stands for no spread: the model
+    # knows its one value, whatever units it is given in)
+    scale2 = state["scale"].square()
+    rng = state.get("input_range")
+    if rng is not None and bool(rng.constant.any()):
+        const = torch.as_tensor(rng.constant, device=scale2.device)
+        scale2 = torch.where(const, torch.zeros_like(scale2), scale2)
+    state["band_noise_scale2"] = scale2
 
 
 class FittedPrior:
@@ -732,7 +741,7 @@ class FittedPrior:
             var = (p @ pairs.T).clamp_min(0)  # rounding only can take it below 0
         var = var.reshape(-1, self.length, self.n_dofs)
         if noise:
-            var = var + self.noise_var * self.scale**2
+            var = var + self.noise_var * self.band_noise_scale2
         return var
 
     def std_pairs(self):

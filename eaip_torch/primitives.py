@@ -192,8 +192,9 @@ class Prediction:
 
         * ``noise=True`` (= [`std`][eaip_torch.primitives.Prediction.std]), the predictive band:
           where a new measurement of the movement would fall, sqrt(Var[y_t] + sigma^2 scale^2) with
-          the model's ``noise_var``. Use it to compare the prediction with data (a tracked hand, a
-          recorded trajectory), or to gate on observations.
+          the model's ``noise_var`` (no noise term for a DoF constant over every demonstration,
+          whose one value the model knows). Use it to compare the prediction with data (a
+          tracked hand, a recorded trajectory), or to gate on observations.
         * ``noise=False``, the band of the trajectory itself: sqrt(J Sigma J^T) at each step,
           Sigma the posterior covariance of theta and J the DMP rollout's Jacobian; what
           [`sample`][eaip_torch.primitives.Prediction.sample] draws scatter by. Use it for how sure
@@ -225,7 +226,7 @@ class Prediction:
                 key = (*self._band_key, int(self.t_star), self._present.dofs)
             var = present_band_variance(p, self._present, var, self._chol, key)
         if noise:
-            var = var + p.noise_var * p.scale**2
+            var = var + p.noise_var * p.band_noise_scale2
         return self._out(std_from_variance(var))
 
     @property

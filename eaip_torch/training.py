@@ -329,7 +329,7 @@ def predictive_variance(prior, chol: torch.Tensor, now) -> torch.Tensor:
     var = prior.band_variance(chol, noise=False)
     if now is not None:
         var = present.band_variance(prior, now, var, chol)
-    return var + prior.noise_var * prior.scale**2
+    return var + prior.noise_var * prior.band_noise_scale2
 
 
 def _flatten(tree, prefix: str = "") -> dict:

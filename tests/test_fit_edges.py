@@ -325,3 +325,26 @@ def test_a_fitted_model_holds_its_own_copy_of_what_it_was_fitted_on(small_toy):
     lengths *= 3
     assert all(torch.equal(v, state[k]) for k, v in m.state_dict().items())
     assert torch.equal(m.predict(obs[0, :, :1], env=d.test_env[0]).mean, want)
+
+
+@pytest.mark.parametrize("unit", [1.0, 1e3, 1e-3])
+def test_a_dof_constant_in_every_demonstration_has_no_band(unit):
+    """A DoF that never moves (a gripper held closed) keeps a unit scale in place of its spread
+    of 0. Its band was sigma times that unit scale, in whatever units it came in (0.065 m, mm
+    or km alike); the model knows its one value, so the band there is 0, and the moving DoFs'
+    bands are those of the model without it."""
+    from eaip_torch.experiment import toy_experiment_data
+
+    d = toy_experiment_data(observe="partial", n_train_per_object=4, n_test_per_object=1)
+    tr, te = d.train, d.test
+    held = torch.full_like(tr.demos[..., :1], 0.25 * unit)
+    with_it = InteractionPrimitive([0]).fit(torch.cat([tr.demos, held], -1), lengths=tr.lengths)
+    without = InteractionPrimitive([0]).fit(tr.demos, lengths=tr.lengths)
+    obs, _ = te.observe(100, [0])
+    p, q = with_it.predict(obs), without.predict(obs)
+    assert torch.equal(p.mean[..., 2], torch.full_like(p.mean[..., 2], 0.25 * unit))
+    # the latent part of a DoF whose every parameter is 0: rounding of nothing
+    assert float(p.std[..., 2].abs().max()) <= tol() * 0.25 * unit
+    # the same choices and factor, rounded apart over the band's r^2 products
+    rel = float(((p.std[..., :2] - q.std) / q.std).abs().max())
+    assert rel <= tol(size=with_it.prior.rank**2), rel
