@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from eaip_torch.data.toy import make_toy_data
+from eaip_torch.environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
 
 # --- derived tolerances -----------------------------------------------------------------------
 #
@@ -294,3 +295,21 @@ def cli_in_process(script, *args, cwd=None, check=True):
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed:\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+class WrappedLinear(EnvironmentLikelihood):
+    """A test likelihood built on the linear regression inside it (``inner``, made with
+    ``linear``'s arguments): its noise_var and its fit; a subclass gives forward (what h adds
+    on top of ``inner``)."""
+
+    def __init__(self, **linear):
+        super().__init__()
+        self.inner = LinearEnvironmentLikelihood(**linear)
+
+    @property
+    def noise_var(self):
+        return self.inner.noise_var
+
+    def fit(self, theta, env):
+        self.inner.fit(theta, env)
+        return self

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import module_scope, tol
+from conftest import WrappedLinear, module_scope, tol
 
 import eaip_torch as ep
 from eaip_torch.data.toy_nonlinear import (
@@ -31,44 +31,23 @@ ROOT = Path(__file__).resolve().parents[1]
 FAST_MLP = {"max_epochs": 300, "patience": 50}
 
 
-class LinearViaJacrev(EnvironmentLikelihood):
+class LinearViaJacrev(WrappedLinear):
     """A linear h whose Jacobian comes from the interface's default (torch.func) linearize."""
-
-    def __init__(self):
-        super().__init__()
-        self.inner = LinearEnvironmentLikelihood()
-
-    @property
-    def noise_var(self):
-        return self.inner.noise_var
-
-    def fit(self, theta, env):
-        self.inner.fit(theta, env)
-        return self
 
     def forward(self, theta):
         return self.inner(theta)
 
 
-class TanhOfLinear(EnvironmentLikelihood):
+class TanhOfLinear(WrappedLinear):
     """A smooth nonlinear h: the linear regression passed through a scaled tanh."""
 
     def __init__(self, gain: float = 0.5):
         super().__init__()
         self.gain = gain
-        self.inner = LinearEnvironmentLikelihood()
 
     @property
     def config(self):
         return {"gain": self.gain}
-
-    @property
-    def noise_var(self):
-        return self.inner.noise_var
-
-    def fit(self, theta, env):
-        self.inner.fit(theta, env)
-        return self
 
     def forward(self, theta):
         return torch.tanh(self.gain * self.inner(theta)) / self.gain

@@ -8,11 +8,11 @@ import copy
 import numpy as np
 import pytest
 import torch
+from conftest import WrappedLinear
 from test_memo_property import _bounds, _errors
 
 import eaip_torch as ep
 from eaip_torch.environment import (
-    EnvironmentLikelihood,
     LinearEnvironmentLikelihood,
     MLPEnvironmentLikelihood,
     memo_key,
@@ -31,21 +31,7 @@ class TestMLPEnvironmentLikelihood(LikelihoodTestCase):
 
 
 # --- user classes, each with one duty broken ---------------------------------------------------
-class _Wrapped(EnvironmentLikelihood):
-    """The linear regression inside (``inner``): its noise_var and its fit; a subclass adds
-    what its h reads on top."""
-
-    def __init__(self):
-        super().__init__()
-        self.inner = LinearEnvironmentLikelihood()
-
-    @property
-    def noise_var(self):
-        return self.inner.noise_var
-
-    def fit(self, theta, env):
-        self.inner.fit(theta, env)
-        return self
+_Wrapped = WrappedLinear  # a subclass adds what its h reads on top
 
 
 @ep.register_likelihood

@@ -8,11 +8,11 @@ import copy
 import numpy as np
 import pytest
 import torch
+from conftest import WrappedLinear
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import eaip_torch as ep
-from eaip_torch.environment import EnvironmentLikelihood, LinearEnvironmentLikelihood
 
 
 def _demos(s: int, t: int, n: int, seed: int) -> torch.Tensor:
@@ -25,22 +25,13 @@ def _demos(s: int, t: int, n: int, seed: int) -> torch.Tensor:
     )
 
 
-class _Shifted(EnvironmentLikelihood):
+class _Shifted(WrappedLinear):
     """The linear regression plus an offset held in a plain attribute (not a buffer): a
     likelihood that declares no cache_key."""
 
     def __init__(self):
-        super().__init__()
-        self.inner = LinearEnvironmentLikelihood(noise_var=0.05)
+        super().__init__(noise_var=0.05)
         self.offset = 0.0
-
-    @property
-    def noise_var(self):
-        return self.inner.noise_var
-
-    def fit(self, theta, env):
-        self.inner.fit(theta, env)
-        return self
 
     def forward(self, theta):
         return self.inner(theta) + self.offset
