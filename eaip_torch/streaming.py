@@ -23,7 +23,10 @@ its memory does not grow:
 **Where a frame is placed.** Each frame's rows are built once, when it arrives, at the
 reference index its arrival implies: frame 0 at the reference's first frame (the DTW start is
 tied there), and frame k > 0 at t*_k - 1, the end of the open-end DTW match of frames 0 ... k,
-i.e. the reference frame that frame k is aligned with at that moment. The placement is then
+i.e. the reference frame that frame k is aligned with at that moment, or at frame k - 1's
+placement if that is later. Placements therefore never run backwards: under sensor noise the
+open end of the match jitters, and frames placed where it fell back would tell the posterior
+that the partner went back along the movement. The placement is then
 fixed: later frames never move it. This is what makes the update O(1) per frame. The result
 differs from [`InteractionPrimitive.predict`][eaip_torch.primitives.InteractionPrimitive.predict]
 on the same frames in these ways: ``predict`` spreads all T' frames evenly over 1 ... t* of its
@@ -435,8 +438,10 @@ class StreamingPredictor(_TakesTurns):
         cost = _sq_dist(feat.unsqueeze(0), self._ref_features)  # (1, T)
         row = torch.cumsum(cost[0], dim=-1) if self._n == 0 else _dtw_extend(self._row, cost)
         pe = _phase_from_row(row, self._n + 1, **self._phase_kw)
-        # frame 0 sits where the DTW start is tied; frame k > 0 at the end of its match
-        placed = 0 if self._n == 0 else int(pe.t_star) - 1
+        # frame 0 sits where the DTW start is tied; frame k > 0 at the end of its match, or
+        # at the previous frame's placement if that is later: a phase never runs backwards,
+        # where the open end of noisy frames' matches does
+        placed = 0 if self._n == 0 else max(int(pe.t_star) - 1, self._placed)
         frame_rows, frame_resid, _ = prior.position_rows_at_frame(z, placed, first)
         rows_w, resid_w = frame_rows, frame_resid
         if self._n:

@@ -502,3 +502,20 @@ def test_a_stream_fed_by_one_thread_and_read_by_another(small_toy, monkeypatch):
     fresh = _stream(model, obs[0, :21], env)[0]
     assert s.n_frames == 21
     assert torch.equal(s.predict().mean, fresh.predict().mean)
+
+
+def test_placements_never_run_backwards_under_sensor_noise(small_toy):
+    """Noisy frames make the open end of the DTW match jitter back and forth; a frame is
+    placed at the end of its match or at the previous frame's placement, whichever is later,
+    so the placements never decrease (a partner does not go back along the movement)."""
+    m = _fit(ep.InteractionPrimitive, small_toy)
+    obs, _ = small_toy.observe(60)
+    frames = obs[0]
+    spread = frames.amax(0) - frames.amin(0)
+    gen = torch.Generator().manual_seed(0)
+    noisy = frames + 0.02 * spread * torch.randn(frames.shape, generator=gen, dtype=frames.dtype)
+    _, placed, t_star = _stream(m, noisy)
+    ends = torch.tensor([0] + [t - 1 for t in t_star[1:]], dtype=torch.float64)
+    assert bool((ends.diff() < 0).any())  # the match's end does fall back here
+    assert bool((placed.diff() >= 0).all())
+    assert torch.equal(placed, torch.cummax(ends, 0).values)
