@@ -265,6 +265,11 @@ FITTED_STATE = {
     "dropped_variance": (None, "() fraction of Sigma's trace that max_rank dropped"),
     "demo_range": (None, "(2, N) each DoF's lowest and highest demonstrated value"),
     "dmp_gains": (None, "(3,) the DMP's alpha_y, beta_y, tau the fit used"),
+    "demo_still_reach": (
+        None,
+        "(T,) the least any demonstration has moved from its start by each reference frame "
+        "(squared distance over the observed DoFs, standardised, running maximum); or empty",
+    ),
 }
 # the EnvironmentAdaptiveIP's part, likewise (k environment parameters)
 ENV_STATE = {
@@ -354,6 +359,25 @@ def _check_rate_prior(prior, t: int, rate: float, s: int, where: str) -> None:
         )
 
 
+def _check_still_reach(reach, t: int, where: str) -> None:
+    """``demo_still_reach``: empty (files of earlier versions) or (T,) finite, starting at 0
+    (a demonstration has not moved at its first frame) and never decreasing (a running
+    maximum)."""
+    if reach is None or reach.numel() == 0:
+        return
+    r = reach.to(torch.float64)
+    if tuple(r.shape) != (t,) or not bool(torch.isfinite(r).all()):
+        raise ValueError(
+            f"{where}: state 'demo_still_reach' must be empty or ({t},) finite (T reference "
+            f"frames), got shape {tuple(r.shape)}"
+        )
+    if float(r[0]) != 0.0 or bool((r.diff() < 0).any()):
+        raise ValueError(
+            f"{where}: state 'demo_still_reach' (how far the demonstrations have moved from "
+            "their start by each reference frame) must start at 0 and never decrease"
+        )
+
+
 def _check_domains(model, state: dict, sizes: dict, where: str) -> None:
     """The values the maths needs in their domain, and the config consistent with what the
     fit recorded (called by check_model_state once the shapes are known)."""
@@ -385,6 +409,7 @@ def _check_domains(model, state: dict, sizes: dict, where: str) -> None:
             f"frames per observed frame of a demonstration of at least 3 frames), got {rate}"
         )
     _check_rate_prior(state.get("rate_prior"), t, rate, sizes["S"], where)
+    _check_still_reach(state.get("demo_still_reach"), t, where)
     cfg = model._config
     for key in ("n_sample", "dropped_variance", "noise_selected", "cov_reg_selected"):
         if key not in state:

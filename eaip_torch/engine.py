@@ -180,6 +180,14 @@ def _set_derived(state: dict) -> None:
         const = torch.as_tensor(rng.constant, device=scale2.device)
         scale2 = torch.where(const, torch.zeros_like(scale2), scale2)
     state["band_noise_scale2"] = scale2
+    # the least any demonstration has moved from its start by each reference frame (T,),
+    # which a partner's idle start is measured against (eaip_torch.idle); for a state of a
+    # version that did not record it, the demonstrations' mean's
+    reach = state.get("still_reach")
+    if reach is None or reach.numel() == 0:
+        ref = state["reference"][:, list(state["observed_dofs"])]
+        reach = (ref - ref[:1]).square().sum(-1).cummax(0).values
+    state["still_reach"] = reach.to(state["reference"].dtype).contiguous()
 
 
 class FittedPrior:
@@ -795,6 +803,7 @@ def build_prior(
     rate_prior=None,
     input_range=None,
     frame_correlation=1.0,
+    still_reach=None,
 ) -> FittedPrior:
     """The [`FittedPrior`][eaip_torch.engine.FittedPrior] of fitted tensors and hyperparameters: the
     DMP operators and
@@ -834,6 +843,7 @@ def build_prior(
         "from_present",
         "input_range",
         "frame_correlation",
+        "still_reach",
     ):
         set_(name, base[name])
     rp = None if rate_prior is None or rate_prior.numel() != 2 else rate_prior

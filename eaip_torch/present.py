@@ -82,6 +82,25 @@ class Present:
         return pos, vel
 
 
+def cat(parts: list[Present], order: torch.Tensor) -> Present:
+    """One `Present` of the items of ``parts`` (each of the same DoFs), joined and taken in
+    ``order`` (the batch positions of the joined items, argsorted)."""
+
+    def join(xs):
+        return torch.cat(xs)[order]
+
+    resp = None if any(p.resp is None for p in parts) else join([p.resp for p in parts])
+    return Present(
+        join([p.step for p in parts]),
+        parts[0].dofs,
+        join([p.pos0 for p in parts]),
+        join([p.pos_rows for p in parts]),
+        join([p.vel0 for p in parts]),
+        join([p.vel_rows for p in parts]),
+        resp,
+    )
+
+
 def _responses(prior, step: torch.Tensor, steps: torch.Tensor | None = None):
     """(P0, P1) (B, K): the free responses p0, p1 at each of ``steps`` (K,) (default every
     step 0 ... T-1) from each item's present ``step`` (B,) on, 0 before it: at the present

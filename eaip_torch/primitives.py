@@ -50,7 +50,7 @@ from dataclasses import dataclass
 
 import torch
 
-from . import engine
+from . import engine, idle
 from ._buffers import ResizableBuffers
 from ._checks import (
     ENV_STATE,
@@ -96,6 +96,7 @@ from .noise import (
 )
 from .phase import PHASE_FEATURES
 from .present import band_variance as present_band_variance
+from .present import cat as present_cat
 from .present import deviation as present_deviation
 from .strategy import KeptTables, PerCall
 
@@ -431,16 +432,65 @@ def _predict(prior: FittedPrior, observed, env, start, t_star, robot, rng=None) 
     robot_z = None if robot is None else _check_robot_state(robot, prior, z_obs, rng)
     if start is not None:
         start = _checked_start(start, prior, z_obs.shape[0], z_obs.dtype, rng)
-    z_mean, chol, mean, pe, band_key, present = engine.predict(
-        prior, z_obs, env, start, t_star, robot_z
-    )
+    # frames of a partner who has not started yet (eaip_torch.idle) are left out
+    drop = idle.idle_frames(prior, z_obs, env, t_star)
+    if drop is None:
+        out = engine.predict(prior, z_obs, env, start, t_star, robot_z)
+        frames = z_obs
+    else:
+        out, frames = _predict_groups(prior, z_obs, drop, env, start, t_star, robot_z)
+    z_mean, chol, mean, pe, band_key, present = out
     check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
     t_star, phase = pe.t_star, pe.phase
     if squeeze:
         mean, t_star, phase = mean.squeeze(0), t_star.squeeze(0), phase.squeeze(0)
-    # the start is the prediction's own: its frames (z_obs is formed here) and start
-    y0 = (z_obs, start)
+    # the start is the prediction's own: its frames (formed here) and start
+    y0 = (frames, start)
     return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, band_key, present, y0)
+
+
+def _predict_groups(prior, z_obs, drop, env, start, t_star, robot_z):
+    """`engine.predict` of each item on its frames from ``drop`` (B,) on, items that drop
+    as many predicted together: (its outputs for the whole batch, in order; the first frames
+    (B, 1, n) the rollouts start from). The band is then formed from each factor (no kept
+    band key) where the items fall into more than one group."""
+    groups = [(int(k), (drop == k).nonzero().flatten()) for k in torch.unique(drop)]
+    env_b = idle.batch_env(prior, env, drop.shape[0])
+    start_b = start is not None and start.dim() == 2  # (B, N), else one (N,) for every item
+
+    def part(x, idx):
+        return None if x is None else x[idx]
+
+    outs = [
+        engine.predict(
+            prior,
+            z_obs[idx, k:],
+            part(env_b, idx),
+            start[idx] if start_b else start,
+            part(t_star, idx),
+            part(robot_z, idx),
+        )
+        for k, idx in groups
+    ]
+    order = torch.cat([idx for _, idx in groups]).argsort()
+    first = torch.stack([z_obs[i, int(drop[i])] for i in range(drop.shape[0])])[:, None]
+    if len(outs) == 1:
+        return outs[0], first
+
+    def cat(xs):
+        return torch.cat(xs)[order]
+
+    z_mean, chol, mean = (cat([o[i] for o in outs]) for i in range(3))
+    pes = [o[3] for o in outs]
+    costs = [p.cost for p in pes]
+    pe = engine.PhaseEstimate(
+        t_star=cat([p.t_star for p in pes]),
+        phase=cat([p.phase for p in pes]),
+        cost=None if any(c is None for c in costs) else cat(costs),
+    )
+    presents = [o[5] for o in outs]
+    present = None if presents[0] is None else present_cat(presents, order)
+    return (z_mean, chol, mean, pe, None, present), first
 
 
 class _Setting:
@@ -1192,6 +1242,7 @@ class InteractionPrimitive(ResizableBuffers):
             "rate": rate,
             "rate_prior": rate_prior,
             "demo_range": torch.stack([y.amin((0, 1)), y.amax((0, 1))]),
+            "demo_still_reach": idle.demo_still_reach(z[..., list(self.observed_dofs)]),
             "dmp_gains": torch.tensor(
                 [self.dmp.alpha_y, self.dmp.beta_y, self.dmp.tau], dtype=torch.float64
             ),
@@ -1334,6 +1385,7 @@ class InteractionPrimitive(ResizableBuffers):
             "forcing_scale": fitted["forcing_scale"],
             "rate": float(fitted["rate"]),
             "rate_prior": fitted.get("rate_prior"),
+            "still_reach": fitted.get("demo_still_reach"),
             "phase_search": cfg.get("phase_search", "auto"),
             "from_present": cfg.get("from_present", True),
             # "auto" before a choice, and states of versions without it: independent frames
@@ -1448,6 +1500,8 @@ class InteractionPrimitive(ResizableBuffers):
             # or the DMP's gains (then not checked)
             for name in ("demo_range", "dmp_gains"):
                 sd.setdefault(name, torch.empty(0, dtype=torch.float64))
+            # files of versions before the idle start: measured against the mean instead
+            sd.setdefault("demo_still_reach", torch.empty(0, dtype=torch.float64))
             check_model_state(self, sd, where)
         with _FIT_LOCK:
             # what a load that fails its checks restores

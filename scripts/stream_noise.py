@@ -14,6 +14,7 @@ ratio for ``predict`` given the stream's final t*.
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import statistics
 import warnings
@@ -59,7 +60,7 @@ def main() -> None:
             for frame in obs:
                 sp.observe(frame)
                 ends.append(int(sp.t_star) - 1)
-            steps = [b - a for a, b in zip(ends[1:-1], ends[2:])]
+            steps = [b - a for a, b in itertools.pairwise(ends[1:])]
             back.append(sum(s < 0 for s in steps) / len(steps))
             fall.append(-min(0, *steps))
             got = sp.predict()

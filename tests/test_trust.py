@@ -590,6 +590,14 @@ def _sd(p):
             lambda p: _sd(p).__setitem__("demo_range", _sd(p)["demo_range"].flip(0)),
             r"'demo_range'.*low <= high",
         ),
+        (
+            lambda p: _sd(p).__setitem__("demo_still_reach", _sd(p)["demo_still_reach"].flip(0)),
+            r"'demo_still_reach'.*start at 0 and never decrease",
+        ),
+        (
+            lambda p: _sd(p).__setitem__("demo_still_reach", _sd(p)["demo_still_reach"][:-1]),
+            r"'demo_still_reach' must be empty or \(\d+,\) finite",
+        ),
     ],
 )
 def test_values_the_maths_needs_are_checked_at_load(fitted, tmp_path, edit, message):

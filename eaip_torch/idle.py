@@ -1,0 +1,170 @@
+"""Frames before the partner starts to move: an idle start, found by the evidence.
+
+A camera usually runs before the person moves. ``predict`` spreads the observed frames evenly
+over reference frames 1 ... t*, so frames of a partner who has not started yet would be placed
+along the movement, where the demonstrations have already moved, and bend the prediction
+towards a partner who lags.
+
+**When it is looked for.** Each item's frame-to-frame noise sigma^2 is estimated from its own
+frames (`jitter_var`: the median of the squared second differences, robust to the motion and
+to a few glitches). A frame within the ball of squared radius 2 sigma^2 q around the first
+frame (q the chi-squared 1 - 1e-6 quantile over the observed DoFs: two frames of one point
+differ by noise of variance 2 sigma^2 per coordinate) has not moved. By reference frame j
+every demonstration has left the same ball around its own start (`demo_still_reach`, which
+``fit`` records). Only an item that stays inside for more than j rho + 1 frames, rho the
+typical raw frames per reference frame (the phase prior's centre; the demonstrations' mean
+raw length over T without it), is looked at: it waited longer than any demonstration did. A
+partner who moves from the first frames is predicted exactly as before, and the cost below is
+paid only for a wait.
+
+**How many frames.** Those beyond the longest demonstrated wait: of K frames inside the ball,
+the first k = K - round(j rho) (at most T' - 3, which ``predict`` needs). A partner who moves
+more slowly than the demonstrations from the start keeps some waiting frames spread evenly,
+as before; none of the movement's own frames is taken for waiting unless it stays inside the
+ball longer than every demonstration did.
+
+**Whether they waited.** Two hypotheses are scored by the log density of *all* the frames,
+each at its best t* with the phase prior's log density: the frames spread evenly as usual,
+and the first k frames waiting at the start (reference frame 0) with the rest spread evenly
+from the movement's start at frame k. A frame on reference frame 0 has position rows zero
+and the start as its prior mean, so the second density is exactly the log evidence of the
+frames from k on plus `idle_log_density` of the first k (tested against the dense Gaussian).
+The larger wins (even odds: the wait is only a hypothesis where it is longer than any
+demonstration's); ``predict`` then runs on the frames from k on.
+
+It applies where the phase is chosen by the evidence (``phase_refine > 0``) in position space
+(``obs_space="position"``), the defaults, to ``predict`` of an `InteractionPrimitive` or
+`EnvironmentAdaptiveIP`. Pauses during the movement and a hold at its end are not detected:
+a [`StreamingPredictor`][eaip_torch.streaming.StreamingPredictor] places each frame where its
+DTW match ends, and so follows both.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from . import engine
+from .conditioning import _far_distance
+from .evidence import whiten_frames
+
+
+def typical_rate(prior) -> float:
+    """Raw frames per reference frame of a typical partner: exp(-m), m the phase prior's mean
+    log rate (reference frames per raw frame); without raw lengths, the demonstrations' mean
+    raw length over T (1 where they were given at T frames)."""
+    if prior.rate_prior is None:
+        return 1.0 / prior.rate
+    return math.exp(-float(prior.rate_prior[0]))
+
+
+# the median of chi-squared with one degree of freedom: a median of squares over variance
+_CHI2_1_MEDIAN = 0.454936
+
+
+def jitter_var(z_obs: torch.Tensor) -> torch.Tensor:
+    """Each item's frame-to-frame noise variance (B,) from its frames (B, T', n): the median
+    of the squared second differences over frames and DoFs, which is 6 sigma^2 times the
+    median of chi-squared(1) for white noise of variance sigma^2 on a motion smooth at the
+    frame rate (a robust estimate: a few fast frames or glitches do not move a median)."""
+    d2 = torch.diff(z_obs, n=2, dim=1).square().flatten(1)
+    return d2.median(-1).values / (6.0 * _CHI2_1_MEDIAN)
+
+
+def demo_still_reach(z: torch.Tensor) -> torch.Tensor:
+    """The least any demonstration has moved from its start by each reference frame (T,):
+    the minimum over demonstrations z (S, T, n) (standardised, the observed DoFs) of the
+    running maximum of their squared distance from their first frame. Its first frame past a
+    radius is the frame by which every demonstration has left that ball around its start."""
+    reach = (z - z[:, :1]).square().sum(-1).cummax(1).values  # (S, T)
+    return reach.amin(0).contiguous()
+
+
+def still_radius2(var: torch.Tensor, n: int) -> torch.Tensor:
+    """The squared radius 2 sigma^2 q (B,) of the ball around the first frame within which a
+    frame of n DoFs is the partner not yet moving, for noise variance ``var`` (B,)."""
+    return 2.0 * var * _far_distance(n)
+
+
+def idle_log_density(prior, frames: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+    """log density (B,) of k idle frames ``frames`` (B, k, n), standardised, placed on reference
+    frame 0 before a movement that starts at ``start`` (B, n), the frame after them: residuals
+    e_i = frames_i - start, AR(1)-whitened with the prior's ``frame_rho`` as the frames of
+    `engine.FittedPrior.position_rows` are, including the innovation of the start frame on the
+    last of them; variance ``noise_var`` per row."""
+    _, k, n = frames.shape
+    rho, var = prior.frame_rho, float(prior.noise_var)
+    e = frames - start.unsqueeze(1)
+    chain = torch.cat([e, torch.zeros_like(e[:, :1])], dim=1)  # the start's residual is 0
+    # (B, k + 1, n): the last is the start frame's innovation on the last idle frame, which
+    # replaces that frame's own term in the evidence of the frames from the start on (0 there)
+    quad = whiten_frames(chain, rho, 1).square().sum((1, 2))
+    logdet = k * n * (math.log(2 * math.pi * var) + (math.log1p(-rho * rho) if rho else 0.0))
+    return -0.5 * (quad / var + logdet)
+
+
+def _applies(prior) -> bool:
+    return prior.phase_refine > 0 and prior.obs_space == "position"
+
+
+def leading_still(prior, z_obs: torch.Tensor):
+    """(K (B,) long: the leading frames within the still ball of each item's first frame,
+    j (B,) long: the reference frame by which every demonstration has left the same ball) of
+    standardised frames z_obs (B, T', n)."""
+    r2 = still_radius2(jitter_var(z_obs), z_obs.shape[-1])  # (B,)
+    inside = (z_obs - z_obs[:, :1]).square().sum(-1) <= r2[:, None]  # (B, T')
+    count = inside.cumprod(-1).sum(-1)
+    # the first reference frame by which every demonstration has left each ball (T where
+    # one never leaves it)
+    return count, torch.searchsorted(prior.still_reach, r2, right=True)
+
+
+def idle_frames(prior, z_obs: torch.Tensor, env=None, t_star=None) -> torch.Tensor | None:
+    """How many leading frames (B,) long of standardised frames z_obs (B, T', n) are the
+    partner waiting at the start, by the comparison of the module docstring; None where no
+    item waited longer than any demonstration did (nothing to compare), or the comparison
+    does not apply (``phase_refine`` 0, forcing space). ``env``: the EaIP's e*
+    (B, k) in original units; ``t_star`` (B,) long: a known phase, used for every hypothesis."""
+    if not _applies(prior):
+        return None
+    count, j = leading_still(prior, z_obs)
+    typical = typical_rate(prior)
+    # waited longer than any demonstration did, at the typical pace
+    long_stay = count > j.to(z_obs.dtype) * typical + 1
+    if not bool(long_stay.any()):
+        return None
+    drop = torch.zeros(z_obs.shape[0], dtype=torch.long, device=z_obs.device)
+    env = batch_env(prior, env, z_obs.shape[0])
+    for i in long_stay.nonzero().flatten().tolist():
+        z = z_obs[i : i + 1]
+        k = min(int(count[i]) - round(float(j[i]) * typical), z.shape[1] - 3)
+        if k < 1:
+            continue
+        e = None if env is None else env[i : i + 1]
+        ts = None if t_star is None else t_star[i : i + 1]
+        idle_score = _score(prior, z[:, k:], e, ts) + float(
+            idle_log_density(prior, z[:, :k], z[:, k])[0]
+        )
+        if idle_score > _score(prior, z, e, ts):
+            drop[i] = k
+    return drop if bool(drop.any()) else None
+
+
+def batch_env(prior, env, batch: int):
+    """An EaIP's e* (k,) or (B, k) in original units as (B, k), checked as ``predict``
+    checks it (None for an IP, which has none)."""
+    if not prior.uses_env:
+        return None
+    prior.check_env(env, batch)  # the error ``predict`` gives, where env is not one
+    e = torch.as_tensor(env, dtype=prior.loc.dtype, device=prior.loc.device)
+    return e.reshape(-1, prior.env_dim).expand(batch, prior.env_dim)
+
+
+def _score(prior, z: torch.Tensor, env, t_star) -> float:
+    """The log posterior density of frames z (1, T', n) at their t* (the search's, or the
+    known ``t_star``): log evidence plus the phase prior's log density."""
+    t = engine.estimate_t_star(prior, z, env) if t_star is None else t_star
+    score = float(engine.log_evidence_at(prior, z, t, env)[0])
+    lp = prior.phase_log_prior(z.shape[1], t.to(z.dtype))
+    return score + (0.0 if lp is None else float(lp.reshape(-1)[0]))
