@@ -1196,11 +1196,23 @@ def _predict_components(
     """Every component's prediction and their responsibilities, softmax(log w + evidence).
     ``rng``: the `InputRange` every component checks the frames and the start against (the
     mixture's, over every skill's demonstrations); None: each its own, with its warnings."""
+    # every component on the same frames: no idle start is left out (eaip_torch.idle)
     if rng is None:
-        preds = tuple(c.predict(observed, env, start, t_star, robot) for c in components)
+        preds = tuple(
+            c._prediction(observed, env, start, t_star, robot, idle_start=False) for c in components
+        )
     else:
         preds = tuple(
-            _predict(c.prior, observed, env if c.uses_env else None, start, t_star, robot, rng)
+            _predict(
+                c.prior,
+                observed,
+                env if c.uses_env else None,
+                start,
+                t_star,
+                robot,
+                rng,
+                idle_start=False,
+            )
             for c in components
         )
     st = _stacked([p.prior for p in preds], weights=weights, tokens=_env_tokens(preds))

@@ -419,11 +419,15 @@ def _checked_start(start, prior: FittedPrior, batch: int, dtype: torch.dtype, rn
     return start
 
 
-def _predict(prior: FittedPrior, observed, env, start, t_star, robot, rng=None) -> Prediction:
+def _predict(
+    prior: FittedPrior, observed, env, start, t_star, robot, rng=None, idle_start=True
+) -> Prediction:
     """`InteractionPrimitive.predict` on the fitted state ``prior`` (``env`` None for an IP):
     the inputs checked, `engine.predict`, a non-finite posterior refused by its cause.
     ``rng``: the `InputRange` the frames and the start are checked against (by default the
-    prior's; a mixture's spans every skill's demonstrations)."""
+    prior's; a mixture's spans every skill's demonstrations). ``idle_start``: whether an idle
+    start is looked for and left out (`eaip_torch.idle`); a mixture, whose responsibilities
+    score every component on the same frames, does not look."""
     rng = prior.input_range if rng is None else rng
     obs, squeeze = check_observed(observed, prior.loc.dtype, prior.observed_dofs, rng)
     z_obs = ((obs - prior.obs_loc) / prior.obs_scale).contiguous()
@@ -433,7 +437,7 @@ def _predict(prior: FittedPrior, observed, env, start, t_star, robot, rng=None) 
     if start is not None:
         start = _checked_start(start, prior, z_obs.shape[0], z_obs.dtype, rng)
     # frames of a partner who has not started yet (eaip_torch.idle) are left out
-    drop = idle.idle_frames(prior, z_obs, env, t_star)
+    drop = idle.idle_frames(prior, z_obs, env, t_star) if idle_start else None
     if drop is None:
         out = engine.predict(prior, z_obs, env, start, t_star, robot_z)
         frames = z_obs
@@ -1572,11 +1576,16 @@ class InteractionPrimitive(ResizableBuffers):
         """
         # the state read once, whole (a fit or load in another thread holds the lock while it
         # swaps the state in): the whole prediction uses it
+        return self._prediction(observed, env, start, t_star, robot)
+
+    def _prediction(self, observed, env, start, t_star, robot, idle_start=True) -> Prediction:
+        """`predict`, with or without looking for an idle start (`_predict`'s ``idle_start``)."""
         with _FIT_LOCK:
             self._require_predictable()
             prior = self._prior
             demo_env = self._buffers["demo_env"] if self.uses_env else None
-        pred = _predict(prior, observed, env if self.uses_env else None, start, t_star, robot)
+        env = env if self.uses_env else None
+        pred = _predict(prior, observed, env, start, t_star, robot, idle_start=idle_start)
         if self.uses_env:
             warn_env_range(self, env, demo=demo_env)  # once per model, far outside
         return pred

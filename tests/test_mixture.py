@@ -566,3 +566,19 @@ def test_a_component_setting_set_on_the_mixture_is_refused_by_name(mixture, two_
     copy_ = copy.deepcopy(mixture)
     copy_.seed = 3  # the mixture's own
     assert copy_.seed == 3 and mixture.seed != 3
+
+
+def test_every_component_is_scored_on_the_same_frames_with_an_idle_start(mixture, two_skills):
+    """A mixture does not leave out an idle start: its responsibilities compare the
+    components' evidence on one set of frames, so each component predicts from all of them,
+    as the component's engine.predict (which does not look) does."""
+    from eaip_torch import engine
+
+    obs = torch.cat([two_skills[7, :1, :2].expand(40, -1), two_skills[7, :15, :2]])
+    pred = mixture.predict(obs)
+    for comp, got in zip(mixture.components, pred.components, strict=True):
+        z = ((obs - comp.prior.obs_loc) / comp.prior.obs_scale)[None].contiguous()
+        assert torch.equal(got.t_star.reshape(-1), engine.predict(comp.prior, z)[3].t_star)
+    # the component alone does look (the frames from the partner's start on)
+    alone = mixture.components[1].predict(obs)
+    assert int(alone.t_star) != int(pred.components[1].t_star)
