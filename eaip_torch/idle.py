@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from . import engine
@@ -68,8 +69,16 @@ def jitter_var(z_obs: torch.Tensor) -> torch.Tensor:
     of the squared second differences over frames and DoFs, which is 6 sigma^2 times the
     median of chi-squared(1) for white noise of variance sigma^2 on a motion smooth at the
     frame rate (a robust estimate: a few fast frames or glitches do not move a median)."""
-    d2 = torch.diff(z_obs, n=2, dim=1).square().flatten(1)
-    return d2.median(-1).values / (6.0 * _CHI2_1_MEDIAN)
+    d2 = torch.diff(z_obs.detach(), n=2, dim=1).square().flatten(1)
+    if d2.device.type == "cpu" and d2.shape[0] > 16:
+        # numpy's selection (introselect) finds the same lower median as torch.median, which
+        # sorts, in a third of the time for a batch (for a few items its overhead is more)
+        half = (d2.shape[1] - 1) // 2
+        low = np.partition(d2.numpy(), half, axis=1)[:, half]
+        median = torch.from_numpy(low).to(d2.dtype)
+    else:
+        median = d2.median(-1).values
+    return median / (6.0 * _CHI2_1_MEDIAN)
 
 
 def demo_still_reach(z: torch.Tensor) -> torch.Tensor:
@@ -120,12 +129,11 @@ def leading_still(prior, z_obs: torch.Tensor):
     return count, torch.searchsorted(prior.still_reach, r2, right=True)
 
 
-def idle_frames(prior, z_obs: torch.Tensor, env=None, t_star=None) -> torch.Tensor | None:
-    """How many leading frames (B,) long of standardised frames z_obs (B, T', n) are the
-    partner waiting at the start, by the comparison of the module docstring; None where no
-    item waited longer than any demonstration did (nothing to compare), or the comparison
-    does not apply (``phase_refine`` 0, forcing space). ``env``: the EaIP's e*
-    (B, k) in original units; ``t_star`` (B,) long: a known phase, used for every hypothesis."""
+def candidate_waits(prior, z_obs: torch.Tensor) -> torch.Tensor | None:
+    """The waits (B,) long to compare for standardised frames z_obs (B, T', n): the frames
+    beyond the longest demonstrated wait (at most T' - 3, which ``predict`` needs), 0 for an
+    item that did not wait longer than any demonstration did; None where no item did, or the
+    comparison does not apply (``phase_refine`` 0, forcing space)."""
     if not _applies(prior):
         return None
     count, j = leading_still(prior, z_obs)
@@ -134,20 +142,51 @@ def idle_frames(prior, z_obs: torch.Tensor, env=None, t_star=None) -> torch.Tens
     long_stay = count > j.to(z_obs.dtype) * typical + 1
     if not bool(long_stay.any()):
         return None
-    drop = torch.zeros(z_obs.shape[0], dtype=torch.long, device=z_obs.device)
-    env = batch_env(prior, env, z_obs.shape[0])
-    for i in long_stay.nonzero().flatten().tolist():
-        z = z_obs[i : i + 1]
-        k = min(int(count[i]) - round(float(j[i]) * typical), z.shape[1] - 3)
-        if k < 1:
-            continue
-        e = None if env is None else env[i : i + 1]
-        ts = None if t_star is None else t_star[i : i + 1]
-        idle_score = _score(prior, z[:, k:], e, ts) + float(
-            idle_log_density(prior, z[:, :k], z[:, k])[0]
-        )
-        if idle_score > _score(prior, z, e, ts):
-            drop[i] = k
+    wait = (count - (j.to(z_obs.dtype) * typical).round().long()).clamp(max=z_obs.shape[1] - 3)
+    wait = torch.where(long_stay, wait, torch.zeros_like(wait))
+    return wait if bool((wait > 0).any()) else None
+
+
+def choose_waits(prior, z_obs, wait, even_t_star, env=None, t_star=None):
+    """Which candidate waits ``wait`` (B,) (`candidate_waits`) the evidence keeps: (drop (B,)
+    long, the waited items' t* (B,) long: the search's on the frames from the wait on, or the
+    known ``t_star``; 0 where the frames stay spread evenly). ``even_t_star`` (B,): the t* of
+    the frames spread evenly, which ``predict`` searched already: its log posterior density
+    is scored there. ``env``: the EaIP's e* in original units; ``t_star`` (B,): a known
+    phase, used for both."""
+    b = z_obs.shape[0]
+    env = batch_env(prior, env, b)
+
+    def part(x, idx):
+        return None if x is None else x[idx]
+
+    drop = torch.zeros(b, dtype=torch.long, device=z_obs.device)
+    t_waited = torch.zeros(b, dtype=torch.long, device=z_obs.device)
+    asked = (wait > 0).nonzero().flatten()
+    even = _score(prior, z_obs[asked], part(env, asked), even_t_star[asked])
+    for k in torch.unique(wait[asked]).tolist():
+        sel = (wait[asked] == k).nonzero().flatten()
+        idx = asked[sel]
+        z, e = z_obs[idx], part(env, idx)
+        t = engine.estimate_t_star(prior, z[:, k:], e) if t_star is None else t_star[idx]
+        waited = _score(prior, z[:, k:], e, t) + idle_log_density(prior, z[:, :k], z[:, k])
+        keep = waited > even[sel]
+        drop[idx] = torch.where(keep, k, 0)
+        t_waited[idx] = torch.where(keep, t.long(), 0)
+    return drop, t_waited
+
+
+def idle_frames(prior, z_obs: torch.Tensor, env=None, t_star=None) -> torch.Tensor | None:
+    """How many leading frames (B,) long of standardised frames z_obs (B, T', n) are the
+    partner waiting at the start, as ``predict`` decides (module docstring): None where no
+    item waited longer than any demonstration did, or the comparison does not apply
+    (``phase_refine`` 0, forcing space). ``env``: the EaIP's e* (B, k) in original units;
+    ``t_star`` (B,) long: a known phase, used for every hypothesis."""
+    wait = candidate_waits(prior, z_obs)
+    if wait is None:
+        return None
+    even = engine.estimate_t_star(prior, z_obs, env) if t_star is None else t_star
+    drop = choose_waits(prior, z_obs, wait, even, env, t_star)[0]
     return drop if bool(drop.any()) else None
 
 
@@ -161,10 +200,9 @@ def batch_env(prior, env, batch: int):
     return e.reshape(-1, prior.env_dim).expand(batch, prior.env_dim)
 
 
-def _score(prior, z: torch.Tensor, env, t_star) -> float:
-    """The log posterior density of frames z (1, T', n) at their t* (the search's, or the
-    known ``t_star``): log evidence plus the phase prior's log density."""
-    t = engine.estimate_t_star(prior, z, env) if t_star is None else t_star
-    score = float(engine.log_evidence_at(prior, z, t, env)[0])
+def _score(prior, z: torch.Tensor, env, t: torch.Tensor) -> torch.Tensor:
+    """The log posterior density (B,) of frames z (B, T', n) at t* ``t`` (B,): log evidence
+    plus the phase prior's log density."""
+    score = engine.log_evidence_at(prior, z, t, env)
     lp = prior.phase_log_prior(z.shape[1], t.to(z.dtype))
-    return score + (0.0 if lp is None else float(lp.reshape(-1)[0]))
+    return score if lp is None else score + lp.reshape(-1)

@@ -82,21 +82,23 @@ class Present:
         return pos, vel
 
 
-def cat(parts: list[Present], order: torch.Tensor) -> Present:
-    """One `Present` of the items of ``parts`` (each of the same DoFs), joined and taken in
-    ``order`` (the batch positions of the joined items, argsorted)."""
+def scatter(base: Present, idx: torch.Tensor, part: Present) -> Present:
+    """``base`` (B items) with the items at batch positions ``idx`` (G,) replaced by those of
+    ``part`` (G items, the same DoFs): new tensors, ``base``'s are not written to."""
 
-    def join(xs):
-        return torch.cat(xs)[order]
+    def put(whole, some):
+        out = whole.clone()
+        out[idx] = some
+        return out
 
-    resp = None if any(p.resp is None for p in parts) else join([p.resp for p in parts])
+    resp = None if base.resp is None or part.resp is None else put(base.resp, part.resp)
     return Present(
-        join([p.step for p in parts]),
-        parts[0].dofs,
-        join([p.pos0 for p in parts]),
-        join([p.pos_rows for p in parts]),
-        join([p.vel0 for p in parts]),
-        join([p.vel_rows for p in parts]),
+        put(base.step, part.step),
+        base.dofs,
+        put(base.pos0, part.pos0),
+        put(base.pos_rows, part.pos_rows),
+        put(base.vel0, part.vel0),
+        put(base.vel_rows, part.vel_rows),
         resp,
     )
 

@@ -96,8 +96,8 @@ from .noise import (
 )
 from .phase import PHASE_FEATURES
 from .present import band_variance as present_band_variance
-from .present import cat as present_cat
 from .present import deviation as present_deviation
+from .present import scatter as present_scatter
 from .strategy import KeptTables, PerCall
 
 OBS_SPACES = engine.OBS_SPACES
@@ -209,11 +209,7 @@ class Prediction:
         if not isinstance(noise, bool):
             raise TypeError(f"noise must be a bool, got {noise!r}")
         p = self.prior
-        if self._band_key is not None:
-            n_obs, token = self._band_key
-            latent = engine.band(p, n_obs, token, self.t_star.reshape(-1), self._chol)
-        else:
-            latent = p.std_band(self._chol, False)
+        latent = _latent_band(p, self._band_key, self.t_star.reshape(-1), self._chol)
         if self._present is None and not noise:
             return self._out(latent)
         var = latent.reshape(-1, p.length, p.n_dofs).square()
@@ -221,7 +217,8 @@ class Prediction:
             # the band of the continued rollout: the latent part with the free response's
             # rows (eaip_torch.present)
             key = None
-            if self._band_key is not None and self._chol.shape[0] == 1:
+            single = self._chol.shape[0] == 1 and not isinstance(self._band_key, _GroupBands)
+            if self._band_key is not None and single:
                 # the kept factor of (T', e*, t*), and the DoFs the present continues (the
                 # robot's too where its state was given): the terms differ with them
                 key = (*self._band_key, int(self.t_star), self._present.dofs)
@@ -436,13 +433,12 @@ def _predict(
     robot_z = None if robot is None else _check_robot_state(robot, prior, z_obs, rng)
     if start is not None:
         start = _checked_start(start, prior, z_obs.shape[0], z_obs.dtype, rng)
-    # frames of a partner who has not started yet (eaip_torch.idle) are left out
-    drop = idle.idle_frames(prior, z_obs, env, t_star) if idle_start else None
-    if drop is None:
-        out = engine.predict(prior, z_obs, env, start, t_star, robot_z)
-        frames = z_obs
-    else:
-        out, frames = _predict_groups(prior, z_obs, drop, env, start, t_star, robot_z)
+    out = engine.predict(prior, z_obs, env, start, t_star, robot_z)
+    frames = z_obs
+    # frames of a partner who had not started yet are left out (eaip_torch.idle)
+    wait = idle.candidate_waits(prior, z_obs) if idle_start else None
+    if wait is not None:
+        out, frames = _left_out(prior, z_obs, wait, out, env, start, t_star, robot_z)
     z_mean, chol, mean, pe, band_key, present = out
     check_posterior(z_mean, z_obs)  # never a silent NaN/inf: raise naming the cause
     t_star, phase = pe.t_star, pe.phase
@@ -453,48 +449,70 @@ def _predict(
     return Prediction(mean, phase, t_star, prior, z_mean, chol, squeeze, band_key, present, y0)
 
 
-def _predict_groups(prior, z_obs, drop, env, start, t_star, robot_z):
-    """`engine.predict` of each item on its frames from ``drop`` (B,) on, items that drop
-    as many predicted together: (its outputs for the whole batch, in order; the first frames
-    (B, 1, n) the rollouts start from). The band is then formed from each factor (no kept
-    band key) where the items fall into more than one group."""
-    groups = [(int(k), (drop == k).nonzero().flatten()) for k in torch.unique(drop)]
-    env_b = idle.batch_env(prior, env, drop.shape[0])
+@dataclass(frozen=True)
+class _GroupBands:
+    """The kept band keys of a batch predicted in groups (`_left_out`): per group, its
+    (T', token) or None, and the batch positions (G,) of its items."""
+
+    parts: tuple
+
+
+def _latent_band(prior, key, t_star: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    """The trajectory's own band (B, T, N) of predictions with factors ``chol``: one kept row
+    per t* where ``key`` names the kept band (`engine.band`), else from each factor."""
+    if key is None:
+        return prior.std_band(chol, False)
+    if not isinstance(key, _GroupBands):
+        return engine.band(prior, *key, t_star, chol)
+    out = chol.new_empty((t_star.shape[0], prior.length, prior.n_dofs))
+    for part, idx in key.parts:
+        out[idx] = _latent_band(prior, part, t_star[idx], chol[idx])
+    return out
+
+
+def _left_out(prior, z_obs, wait, out, env, start, t_star, robot_z):
+    """`engine.predict`'s outputs ``out`` for frames z_obs (B, T', n) spread evenly, with the
+    items whose candidate ``wait`` (B,) the evidence keeps (`idle.choose_waits`) predicted
+    again from the frames after it, those that leave out as many together, into their rows:
+    (the outputs, the band key a `_GroupBands` where some items were; the first frames
+    (B, 1, n) the rollouts start from)."""
+    z_mean, chol, mean, pe, key, present = out
+    drop, t_waited = idle.choose_waits(prior, z_obs, wait, pe.t_star, env, t_star)
+    b, n = drop.shape[0], z_obs.shape[-1]
+    first = z_obs.gather(1, drop.view(b, 1, 1).expand(b, 1, n))
+    if not bool(drop.any()):
+        return out, z_obs
+    env_b = idle.batch_env(prior, env, b)
     start_b = start is not None and start.dim() == 2  # (B, N), else one (N,) for every item
 
     def part(x, idx):
         return None if x is None else x[idx]
 
-    outs = [
-        engine.predict(
+    if b == 1:  # (a single prediction: no rows to keep)
+        k = int(drop[0])
+        out = engine.predict(prior, z_obs[:, k:], env_b, start, t_waited, robot_z)
+        return out, first
+    # the kept tables' tensors are never written to: these are the prediction's own
+    z_mean, chol = z_mean.clone(), chol.clone()
+    t_out, phase = pe.t_star.clone(), pe.phase.clone()
+    parts = [(key, (drop == 0).nonzero().flatten())]
+    for k in torch.unique(drop[drop > 0]).tolist():
+        idx = (drop == k).nonzero().flatten()
+        zm, ch, mn, p, k_key, now = engine.predict(
             prior,
             z_obs[idx, k:],
             part(env_b, idx),
             start[idx] if start_b else start,
-            part(t_star, idx),
+            t_waited[idx],
             part(robot_z, idx),
         )
-        for k, idx in groups
-    ]
-    order = torch.cat([idx for _, idx in groups]).argsort()
-    first = torch.stack([z_obs[i, int(drop[i])] for i in range(drop.shape[0])])[:, None]
-    if len(outs) == 1:
-        return outs[0], first
-
-    def cat(xs):
-        return torch.cat(xs)[order]
-
-    z_mean, chol, mean = (cat([o[i] for o in outs]) for i in range(3))
-    pes = [o[3] for o in outs]
-    costs = [p.cost for p in pes]
-    pe = engine.PhaseEstimate(
-        t_star=cat([p.t_star for p in pes]),
-        phase=cat([p.phase for p in pes]),
-        cost=None if any(c is None for c in costs) else cat(costs),
-    )
-    presents = [o[5] for o in outs]
-    present = None if presents[0] is None else present_cat(presents, order)
-    return (z_mean, chol, mean, pe, None, present), first
+        z_mean[idx], chol[idx], mean[idx] = zm, ch, mn
+        t_out[idx], phase[idx] = p.t_star, p.phase
+        present = None if present is None else present_scatter(present, idx, now)
+        parts.append((k_key, idx))
+    pe = engine.PhaseEstimate(t_star=t_out, phase=phase, cost=None)
+    bands = _GroupBands(tuple((k, idx) for k, idx in parts if idx.numel()))
+    return (z_mean, chol, mean, pe, bands, present), first
 
 
 class _Setting:

@@ -152,3 +152,14 @@ def test_a_known_phase_is_kept_and_the_wait_still_left_out(ip, small_toy):
     assert int(waited.t_star) == 35
     spread = float((clean.mean.amax(0) - clean.mean.amin(0)).max())
     assert float((waited.mean - clean.mean).abs().max()) <= 1e-9 * spread
+
+
+@pytest.mark.parametrize("frames", [3, 4, 9, 50])
+def test_jitter_var_is_the_median_of_squared_second_differences(frames):
+    """The lower median (torch.median's) of the squared second differences over frames and
+    DoFs, over 6 times chi-squared(1)'s median, for an odd and an even count of them."""
+    gen = torch.Generator().manual_seed(frames)
+    z = torch.randn(3, frames, 2, dtype=torch.float64, generator=gen)
+    d2 = torch.diff(z, n=2, dim=1).square().flatten(1)
+    want = d2.median(-1).values / (6.0 * 0.454936)
+    assert torch.equal(idle.jitter_var(z), want)
