@@ -13,9 +13,11 @@ differ by noise of variance 2 sigma^2 per coordinate) has not moved. By referenc
 every demonstration has left the same ball around its own start (`demo_still_reach`, which
 ``fit`` records). Only an item that stays inside for more than j rho + 1 frames, rho the
 typical raw frames per reference frame (the phase prior's centre; the demonstrations' mean
-raw length over T without it), is looked at: it waited longer than any demonstration did. A
-partner who moves from the first frames is predicted exactly as before, and the cost below is
-paid only for a wait.
+raw length over T without it), and for more than j rho' + 1 at its own pace rho' (the raw
+frames per reference frame at which its frames after the wait reach open-end DTW's t*, which
+waiting frames, matched to the reference's start, barely move), is looked at: it waited
+longer than any demonstration did, and is not merely slow. A partner who moves from the first
+frames is predicted exactly as before, and the cost below is paid only for a wait.
 
 **How many frames.** Those beyond the longest demonstrated wait: of K frames inside the ball,
 the first k = K - round(j rho) (at most T' - 3, which ``predict`` needs). A partner who moves
@@ -142,7 +144,19 @@ def candidate_waits(prior, z_obs: torch.Tensor) -> torch.Tensor | None:
     long_stay = count > j.to(z_obs.dtype) * typical + 1
     if not bool(long_stay.any()):
         return None
-    wait = (count - (j.to(z_obs.dtype) * typical).round().long()).clamp(max=z_obs.shape[1] - 3)
+    n_obs = z_obs.shape[1]
+    wait = count - (j.to(z_obs.dtype) * typical).round().long()
+    # and longer than any demonstration would at the partner's own pace, so that a slow
+    # partner is not a waiting one: the raw frames per reference frame at which the frames
+    # after the wait reach open-end DTW's t* (which waiting frames, matched to the
+    # reference's start, barely move)
+    asked = long_stay.nonzero().flatten()
+    t_dtw = prior.dtw(z_obs[asked]).t_star.to(z_obs.dtype)
+    own = (n_obs - 1 - wait[asked]).to(z_obs.dtype) / (t_dtw - 1).clamp_min(1.0)
+    long_stay[asked] = count[asked] > j[asked].to(z_obs.dtype) * own + 1
+    if not bool(long_stay.any()):
+        return None
+    wait = wait.clamp(max=n_obs - 3)
     wait = torch.where(long_stay, wait, torch.zeros_like(wait))
     return wait if bool((wait > 0).any()) else None
 

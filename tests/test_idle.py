@@ -163,3 +163,19 @@ def test_jitter_var_is_the_median_of_squared_second_differences(frames):
     d2 = torch.diff(z, n=2, dim=1).square().flatten(1)
     want = d2.median(-1).values / (6.0 * 0.454936)
     assert torch.equal(idle.jitter_var(z), want)
+
+
+def test_a_slow_partner_is_not_a_waiting_one(ip, small_toy):
+    """A partner at half the demonstrations' pace stays near its start longer than any
+    demonstration did at the typical pace, but not at its own: no wait is compared."""
+    from eaip_torch.dmp import resample
+
+    typical = idle.typical_rate(ip.prior)
+    slower = 0
+    for raw in small_toy.test_raw:
+        slow = resample(raw[:, :2], 2 * raw.shape[0])[:80]
+        z = ip.standardise_observed(slow)[0].reshape(1, -1, 2)
+        count, j = idle.leading_still(ip.prior, z)
+        slower += bool(count > j * typical + 1)
+        assert idle.candidate_waits(ip.prior, z) is None
+    assert slower >= len(small_toy.test_raw) // 2  # the typical pace alone would compare
