@@ -36,7 +36,8 @@ demonstration's); ``predict`` then runs on the frames from k on.
 
 It applies where the phase is chosen by the evidence (``phase_refine > 0``) in position space
 (``obs_space="position"``), the defaults, to ``predict`` of an `InteractionPrimitive` or
-`EnvironmentAdaptiveIP`. Pauses during the movement and a hold at its end are not detected:
+`EnvironmentAdaptiveIP`; a `MixtureIP` does not look (its responsibilities score every
+component on the same frames). Pauses during the movement and a hold at its end are not detected:
 a [`StreamingPredictor`][eaip_torch.streaming.StreamingPredictor] places each frame where its
 DTW match ends, and so follows both.
 """
