@@ -478,10 +478,10 @@ def _left_out(prior, z_obs, wait, out, env, start, t_star, robot_z):
     (B, 1, n) the rollouts start from)."""
     z_mean, chol, mean, pe, key, present = out
     drop, t_waited = idle.choose_waits(prior, z_obs, wait, pe.t_star, env, t_star)
-    b, n = drop.shape[0], z_obs.shape[-1]
-    first = z_obs.gather(1, drop.view(b, 1, 1).expand(b, 1, n))
     if not bool(drop.any()):
         return out, z_obs
+    b, n = drop.shape[0], z_obs.shape[-1]
+    first = z_obs.gather(1, drop.view(b, 1, 1).expand(b, 1, n))
     env_b = idle.batch_env(prior, env, b)
     start_b = start is not None and start.dim() == 2  # (B, N), else one (N,) for every item
 

@@ -59,9 +59,8 @@ def _cases(shapes: int):
 
 def _evenly(m, obs: torch.Tensor) -> tuple[torch.Tensor, int]:
     """The mean (T, N) and t* of ``obs`` with every frame spread evenly over 1 ... t*."""
-    prior = m.prior
-    z = ((obs - prior.obs_loc) / prior.obs_scale).unsqueeze(0).contiguous()
-    _, _, mean, pe, _, _ = engine.predict(prior, z)
+    z = m.standardise_observed(obs)[0].reshape(1, obs.shape[0], -1)
+    _, _, mean, pe, _, _ = engine.predict(m.prior, z)
     return mean[0], int(pe.t_star[0])
 
 

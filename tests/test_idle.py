@@ -3,11 +3,19 @@ found by the evidence and left out of the placement, so that they do not push th
 
 import pytest
 import torch
-from conftest import eps
+from conftest import condition_number, tol
 
 import eaip_torch as ep
 from eaip_torch import engine, idle
 from eaip_torch.evidence import ar1_logdet
+
+
+def _rel(p) -> float:
+    """A prediction formed two ways (batched or not, its t* searched or given), relative to its
+    size: sums over at most T N rows solved with the posterior precision C, eps T N cond(C)
+    with the margin."""
+    size = p.mean.shape[-2] * p.mean.shape[-1]
+    return tol(torch.float64, size=size, cond=float(p.precision_condition.max()))
 
 
 def _fit(cls, data, **kw):
@@ -55,8 +63,9 @@ def test_idle_frames_and_the_rest_are_the_density_of_all_frames(ip, small_toy, k
     cov = rows @ rows.transpose(-1, -2) + noise * torch.eye(rows.shape[1], dtype=rows.dtype)
     want = torch.distributions.MultivariateNormal(torch.zeros_like(resid), cov).log_prob(resid)
     want = want - 0.5 * ar1_logdet(prior.frame_rho, n_obs, n)  # the whitening's Jacobian
-    # a dense (T' n)^2 factorisation of condition ~ 1 / noise_var, 100 times over
-    atol = 100 * rows.shape[1] * eps() / float(prior.noise_var) * float(want.abs().max())
+    # the dense route factors the (T' n)^2 covariance: eps (T' n) cond with the margin
+    atol = tol(torch.float64, size=rows.shape[1], cond=condition_number(cov))
+    atol *= float(want.abs().max())
     torch.testing.assert_close(got, want, rtol=0, atol=atol)
 
 
@@ -82,7 +91,7 @@ def test_an_idle_start_leaves_the_prediction_as_without_it(ip, small_toy, jitter
         off = float((waited.mean - clean.mean).abs().max())
         if jitter == 0:  # the waiting frames repeat the first exactly: all of them go
             assert int(waited.t_star) == int(clean.t_star), i
-            assert off <= 1e-9 * spread, i
+            assert off <= _rel(clean) * float(clean.mean.abs().max()), i
         else:  # a frame or two of either may be taken for the other
             assert abs(int(waited.t_star) - int(clean.t_star)) <= 3, i
             assert off < 0.1 * spread, i
@@ -104,9 +113,9 @@ def test_a_batch_of_different_idle_starts_equals_its_items(small_toy, kind):
             robot=None if robot is None else robot[i],
         )
         assert int(batch.t_star[i]) == int(one.t_star)
-        scale = float(one.mean.abs().max())
-        torch.testing.assert_close(batch.mean[i], one.mean, rtol=0, atol=1e-9 * scale)
-        torch.testing.assert_close(batch.std[i], one.std, rtol=0, atol=1e-9 * scale)
+        for got, want in ((batch.mean[i], one.mean), (batch.std[i], one.std)):
+            atol = _rel(one) * float(want.abs().max())
+            torch.testing.assert_close(got, want, rtol=0, atol=atol)
 
 
 def test_without_the_evidence_nothing_is_left_out(small_toy):
@@ -150,8 +159,8 @@ def test_a_known_phase_is_kept_and_the_wait_still_left_out(ip, small_toy):
     clean = ip.predict(obs[0], t_star=35)
     waited = ip.predict(_idle(obs[0], 40), t_star=35)
     assert int(waited.t_star) == 35
-    spread = float((clean.mean.amax(0) - clean.mean.amin(0)).max())
-    assert float((waited.mean - clean.mean).abs().max()) <= 1e-9 * spread
+    off = float((waited.mean - clean.mean).abs().max())
+    assert off <= _rel(clean) * float(clean.mean.abs().max())
 
 
 @pytest.mark.parametrize("frames", [3, 4, 9, 50])

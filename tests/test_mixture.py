@@ -577,7 +577,7 @@ def test_every_component_is_scored_on_the_same_frames_with_an_idle_start(mixture
     obs = torch.cat([two_skills[7, :1, :2].expand(40, -1), two_skills[7, :15, :2]])
     pred = mixture.predict(obs)
     for comp, got in zip(mixture.components, pred.components, strict=True):
-        z = ((obs - comp.prior.obs_loc) / comp.prior.obs_scale)[None].contiguous()
+        z = comp.standardise_observed(obs)[0].reshape(1, -1, 2)
         assert torch.equal(got.t_star.reshape(-1), engine.predict(comp.prior, z)[3].t_star)
     # the component alone does look (the frames from the partner's start on)
     alone = mixture.components[1].predict(obs)
